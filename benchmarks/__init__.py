@@ -1,0 +1,1 @@
+"""Performance benchmarks (not tests). Run with ``make bench``; results go to benchmarks/results/."""

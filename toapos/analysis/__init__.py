@@ -1,0 +1,1 @@
+"""Diagnostics, checks, bounds, metrics, figures, reports and the thesis's studies."""

@@ -1,0 +1,1 @@
+"""toapos.analysis.studies."""

@@ -1,0 +1,158 @@
+"""The ``toapos`` command-line app: parse -> call the library -> write outputs (DESIGN.md 5).
+
+Every verb is ``toapos VERB INPUT... [options] --out PATH`` with ``--seed`` and ``--quiet``.  A user
+mistake (bad file, bad option value) prints one line on stderr and exits with status 2, never a
+traceback; outputs are written atomically by :mod:`toapos.io`.
+
+Verbs register themselves with :func:`verb`; each adds its options in ``add`` and does its work in
+``run(args) -> int``.  Only verbs that work are registered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from toapos.io import InputError
+
+__all__ = ["main"]
+
+
+@dataclass(frozen=True)
+class _Verb:
+    name: str
+    help: str
+    add: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+_VERBS: dict[str, _Verb] = {}
+
+
+def verb(name: str, help: str):
+    """Register ``(add, run)`` for ``toapos NAME``: decorate ``add``; ``run`` is ``add.run``."""
+
+    def deco(add):
+        _VERBS[name] = _Verb(name, help, add, add.run)
+        return add
+
+    return deco
+
+
+def _common(p: argparse.ArgumentParser, *, out_help: str | None = None, seed: bool = True) -> None:
+    """The options every verb shares: ``--out``, ``--seed``, ``--quiet``."""
+    if out_help is not None:
+        p.add_argument("--out", required=True, metavar="PATH", help=out_help)
+    if seed:
+        p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or chatter on stderr")
+
+
+def _say(args: argparse.Namespace, message: str) -> None:
+    """Print a progress message on stderr unless ``--quiet``."""
+    if not getattr(args, "quiet", False):
+        print(message, file=sys.stderr)
+
+
+def _enable_x64() -> None:
+    """The CLI computes in float64: field coordinates are large and errors small."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_platforms", "cpu")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports option mistakes as one line and exits 2 (its default status)."""
+
+    def error(self, message: str):  # noqa: D102
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the parser with every registered verb."""
+    parser = _Parser(
+        prog="toapos",
+        description="Timing-based radio positioning with realistic, non-Gaussian NLOS errors.",
+    )
+    sub = parser.add_subparsers(dest="verb", metavar="VERB", parser_class=_Parser)
+    sub.required = True
+    for v in _VERBS.values():
+        p = sub.add_parser(v.name, help=v.help, description=v.help)
+        v.add(p)
+        p.set_defaults(_run=v.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``toapos``; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _enable_x64()
+    try:
+        return int(args._run(args) or 0)
+    except InputError as err:
+        print(f"toapos {args.verb}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"toapos {args.verb}: interrupted", file=sys.stderr)
+        return 130
+
+
+# ----------------------------------------------------------------------------------------------
+# Verbs.  One block each; keep each verb's code inside its own block.
+# ----------------------------------------------------------------------------------------------
+
+# === verb: simulate ===
+# === end simulate ===
+
+# === verb: errors ===
+# === end errors ===
+
+# === verb: fit / select / compare ===
+# === end fit / select / compare ===
+
+# === verb: locate ===
+# === end locate ===
+
+# === verb: track ===
+# === end track ===
+
+# === verb: study ===
+# Studies register with ``study("NAME", help)`` the same way verbs do; ``toapos study NAME``.
+_STUDIES: dict[str, _Verb] = {}
+
+
+def study(name: str, help: str):
+    """Register ``(add, run)`` for ``toapos study NAME``: decorate ``add``; ``run`` is ``add.run``."""
+
+    def deco(add):
+        _STUDIES[name] = _Verb(name, help, add, add.run)
+        return add
+
+    return deco
+
+
+def _add_study(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="study", metavar="NAME", parser_class=_Parser)
+    sub.required = True
+    for s in _STUDIES.values():
+        q = sub.add_parser(s.name, help=s.help, description=s.help)
+        s.add(q)
+        q.set_defaults(_run=s.run)
+
+
+# (the per-study blocks below register into _STUDIES; the verb itself is registered at the end)
+# === end study ===
+
+# === verb: demo ===
+# === end demo ===
+
+if _STUDIES:
+    _VERBS["study"] = _Verb("study", "reproduce the thesis's studies", _add_study, lambda a: 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""The estimation side: mixture fitters, snapshot estimators, Kalman filters, the filter bank."""

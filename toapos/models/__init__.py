@@ -1,0 +1,1 @@
+"""The generative side: what the world does (geometry, measurements, noise, motion, campaigns)."""
