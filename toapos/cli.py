@@ -25,7 +25,11 @@ class _Verb:
     name: str
     help: str
     add: Callable[[argparse.ArgumentParser], None]
-    run: Callable[[argparse.Namespace], int]
+
+    @property
+    def run(self) -> Callable[[argparse.Namespace], int]:
+        """``add.run``, set after the decorated ``add`` is defined."""
+        return self.add.run
 
 
 _VERBS: dict[str, _Verb] = {}
@@ -35,7 +39,7 @@ def verb(name: str, help: str):
     """Register ``(add, run)`` for ``toapos NAME``: decorate ``add``; ``run`` is ``add.run``."""
 
     def deco(add):
-        _VERBS[name] = _Verb(name, help, add, add.run)
+        _VERBS[name] = _Verb(name, help, add)
         return add
 
     return deco
@@ -46,7 +50,7 @@ def _common(p: argparse.ArgumentParser, *, out_help: str | None = None, seed: bo
     if out_help is not None:
         p.add_argument("--out", required=True, metavar="PATH", help=out_help)
     if seed:
-        p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+        p.add_argument("--seed", type=int, default=0, help="seed of all randomness (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars or chatter on stderr")
 
 
@@ -126,10 +130,10 @@ _STUDIES: dict[str, _Verb] = {}
 
 
 def study(name: str, help: str):
-    """Register ``(add, run)`` for ``toapos study NAME``: decorate ``add``; ``run`` is ``add.run``."""
+    """Register ``(add, run)`` for ``toapos study NAME``, as :func:`verb` does for verbs."""
 
     def deco(add):
-        _STUDIES[name] = _Verb(name, help, add, add.run)
+        _STUDIES[name] = _Verb(name, help, add)
         return add
 
     return deco
@@ -148,10 +152,27 @@ def _add_study(p: argparse.ArgumentParser) -> None:
 # === end study ===
 
 # === verb: demo ===
+@verb("demo", "run the whole toolkit on a built-in campaign and write report.md with figures")
+def _add_demo(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="demo-output", metavar="DIR",
+                   help="output directory (default: demo-output/)")
+    _common(p)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    from toapos.analysis.demo import run_demo
+
+    path = run_demo(args.out, seed=args.seed, quiet=args.quiet)
+    _say(args, f"toapos demo: wrote {path}")
+    return 0
+
+
+_add_demo.run = _run_demo
 # === end demo ===
 
 if _STUDIES:
-    _VERBS["study"] = _Verb("study", "reproduce the thesis's studies", _add_study, lambda a: 0)
+    _add_study.run = lambda args: 0  # each study sets its own ``_run`` default
+    _VERBS["study"] = _Verb("study", "reproduce the thesis's studies", _add_study)
 
 
 if __name__ == "__main__":  # pragma: no cover

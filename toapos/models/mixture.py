@@ -1,4 +1,4 @@
-"""Gaussian-mixture parameters and the thesis's priors (SPEC.md 7.1, 7.3, 8.4; eqs. 6.1-6.4, 6.12-6.15).
+"""Gaussian-mixture parameters and the thesis's priors (SPEC.md 7.1, 7.3, 8.4; eqs. 6.1-6.15).
 
 The containers here are shared by every fitter (EM, Gibbs, quasi-Bayes, NUTS) and by the error
 densities that feed positioning, so that one parameter pytree means the same thing everywhere.
