@@ -1,1 +1,1 @@
-"""Performance benchmarks (not tests). Run with ``make bench``; results go to benchmarks/results/."""
+"""Performance benchmarks (not tests): ``make bench`` writes benchmarks/results/*.json."""
