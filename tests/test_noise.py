@@ -1,0 +1,149 @@
+"""Mixture densities against scipy.stats; labels from sample_with_intermediates; checks."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from toapos.models.mixture import MixtureParams
+from toapos.models.noise import (
+    check_params,
+    gaussian_params,
+    los_nlos_params,
+    mixture_cdf,
+    mixture_distribution,
+    mixture_log_prob,
+    mixture_params,
+)
+
+
+def _random_params(rng, k, d):
+    w = rng.dirichlet(np.ones(k))
+    mu = rng.normal(size=(k, d)) * 3
+    a = rng.normal(size=(k, d, d))
+    cov = a @ np.swapaxes(a, -1, -2) + 0.5 * np.eye(d)
+    return MixtureParams(jnp.asarray(w), jnp.asarray(mu), jnp.asarray(cov))
+
+
+def _scipy_logpdf(params, x):
+    w, mu, cov = (np.asarray(a) for a in params)
+    dens = sum(w[k] * stats.multivariate_normal(mu[k], cov[k]).pdf(x) for k in range(len(w)))
+    return np.log(dens)
+
+
+@pytest.mark.parametrize(("k", "d"), [(1, 1), (3, 1), (2, 3)])
+def test_log_prob_matches_scipy(rng, k, d):
+    params = _random_params(rng, k, d)
+    x = rng.normal(size=(7, 5, d)) * 3
+    got = np.asarray(mixture_log_prob(params, x))
+    assert got.shape == (7, 5)
+    want = _scipy_logpdf(params, x.reshape(-1, d)).reshape(7, 5)
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+    # the NumPyro distribution gives the same density
+    np.testing.assert_allclose(mixture_distribution(params).log_prob(x), want, rtol=1e-10)
+
+
+def test_log_prob_single_point_and_float32(rng):
+    params = _random_params(rng, 2, 2)
+    x = rng.normal(size=2)
+    assert mixture_log_prob(params, x).shape == ()
+    np.testing.assert_allclose(
+        mixture_log_prob(params, x), float(_scipy_logpdf(params, x)), rtol=1e-10
+    )
+    p32 = MixtureParams(*(a.astype(jnp.float32) for a in params))
+    out = mixture_log_prob(p32, jnp.asarray(x, jnp.float32))
+    assert out.dtype == jnp.float32
+    np.testing.assert_allclose(out, float(_scipy_logpdf(params, x)), rtol=1e-5)
+
+
+def test_log_prob_far_tail_is_finite():
+    params = mixture_params([0.5, 0.5], [0.0, 1.0], [1.0, 1.0])
+    out = mixture_log_prob(params, jnp.array([[1e3]]))
+    assert np.isfinite(out).all()
+    # logsumexp keeps far tails exact: the dominant component alone
+    np.testing.assert_allclose(out, np.log(0.5) + stats.norm(1.0, 1.0).logpdf(1e3), rtol=1e-12)
+
+
+def test_cdf_matches_scipy(rng):
+    params = _random_params(rng, 3, 1)
+    x = np.linspace(-10, 10, 41)
+    w, mu, cov = (np.asarray(a) for a in params)
+    want = sum(w[k] * stats.norm(mu[k, 0], np.sqrt(cov[k, 0, 0])).cdf(x) for k in range(3))
+    np.testing.assert_allclose(mixture_cdf(params, x), want, rtol=1e-10, atol=1e-14)
+    with pytest.raises(ValueError, match="one-dimensional"):
+        mixture_cdf(_random_params(rng, 2, 2), x)
+
+
+def test_gaussian_params_is_one_component():
+    p = gaussian_params(1.5, 4.0)
+    assert p.weights.shape == (1,) and p.means.shape == (1, 1) and p.covariances.shape == (1, 1, 1)
+    x = np.linspace(-5, 5, 11)[:, None]
+    np.testing.assert_allclose(
+        mixture_log_prob(p, x), stats.norm(1.5, 2.0).logpdf(x[:, 0]), rtol=1e-12
+    )
+    p2 = gaussian_params(jnp.array([1.0, 2.0]), jnp.diag(jnp.array([1.0, 0.25])))
+    assert p2.covariances.shape == (1, 2, 2)
+
+
+def test_labels_have_right_frequencies_and_component_laws():
+    eps = 0.3
+    p = los_nlos_params(sigma_los=2.0, nlos_prob=eps, nlos_mean=50.0, nlos_std=10.0)
+    n = 20000
+    e, (s,) = mixture_distribution(p).sample_with_intermediates(jax.random.PRNGKey(1), (n,))
+    assert e.shape == (n, 1) and s.shape == (n,)
+    s, e = np.asarray(s), np.asarray(e[:, 0])
+    # binomial tolerance: 5 standard errors
+    assert abs(s.mean() - eps) < 5 * np.sqrt(eps * (1 - eps) / n)
+    # each label's samples come from its own component
+    assert stats.kstest(e[s == 0], stats.norm(0.0, 2.0).cdf).pvalue > 1e-3
+    assert stats.kstest(e[s == 1], stats.norm(50.0, 10.0).cdf).pvalue > 1e-3
+
+
+def test_distribution_is_a_pytree_through_jit_and_vmap(rng):
+    params = _random_params(rng, 2, 2)
+    x = jnp.asarray(rng.normal(size=(4, 2)))
+    d = mixture_distribution(params)
+    got = jax.jit(lambda dd, xx: dd.log_prob(xx))(d, x)
+    np.testing.assert_allclose(got, mixture_log_prob(params, x), rtol=1e-12)
+    # a batch of parameter sets, vmapped through the constructor and log_prob
+    stacked = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), params)
+    out = jax.vmap(lambda p: mixture_distribution(p).log_prob(x))(stacked)
+    assert out.shape == (2, 4)
+    np.testing.assert_allclose(out[1], mixture_log_prob(params, x), rtol=1e-12)
+    out2 = jax.jit(jax.vmap(mixture_log_prob, in_axes=(0, None)))(stacked, x)
+    np.testing.assert_allclose(out2, out, rtol=1e-12)
+
+
+def test_grad_is_finite(rng):
+    params = _random_params(rng, 2, 1)
+    g = jax.grad(lambda p: mixture_log_prob(p, jnp.array([[0.3], [5.0]])).sum())(params)
+    assert all(np.isfinite(np.asarray(a)).all() for a in g)
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (([0.5, 0.6], [0.0, 1.0], [1.0, 1.0]), "sum to 1"),
+        (([1.2, -0.2], [0.0, 1.0], [1.0, 1.0]), "non-negative"),
+        (([0.5, 0.5], [0.0, 1.0], [1.0, -1.0]), "component 1 is not positive definite"),
+        (([0.5, 0.5], [0.0, 1.0], [1.0]), "inconsistent"),
+        (([0.5, 0.5], [0.0, np.nan], [1.0, 1.0]), "non-finite"),
+    ],
+)
+def test_constructor_checks(args, match):
+    with pytest.raises(ValueError, match=match):
+        mixture_params(*args)
+
+
+def test_check_params_rejects_asymmetric_and_bad_shapes():
+    with pytest.raises(ValueError, match="symmetric"):
+        check_params(
+            MixtureParams(jnp.ones(1), jnp.zeros((1, 2)), jnp.array([[[1.0, 0.5], [0.0, 1.0]]]))
+        )
+    with pytest.raises(ValueError, match="shape"):
+        mixture_log_prob(gaussian_params(0.0, 1.0), jnp.zeros(3))
+    with pytest.raises(ValueError, match="nlos_prob"):
+        los_nlos_params(1.0, 1.5, 10.0, 5.0)
+    with pytest.raises(ValueError, match="positive"):
+        los_nlos_params(0.0, 0.1, 10.0, 5.0)

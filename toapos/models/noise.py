@@ -1,0 +1,258 @@
+"""Error densities: Gaussian mixtures and the LOS/NLOS model (SPEC.md 2.10, 7.1; eqs. 6.1-6.4).
+
+One parameter pytree (:class:`~toapos.models.mixture.MixtureParams`) describes every error model;
+the functions here evaluate it in pure JAX (log space, Cholesky factors, ``logsumexp``) and wrap
+it as a NumPyro distribution whose ``sample_with_intermediates`` returns the component labels
+(for the LOS/NLOS model: 0 = LOS, 1 = NLOS).  The same density serves the simulators, the
+mixture fitters and the position likelihoods.
+
+Example:
+    >>> import jax, jax.numpy as jnp
+    >>> p = los_nlos_params(sigma_los=5.0, nlos_prob=0.2, nlos_mean=60.0, nlos_std=40.0)
+    >>> mixture_log_prob(p, jnp.zeros((3, 1))).shape
+    (3,)
+    >>> e, (s,) = mixture_distribution(p).sample_with_intermediates(jax.random.PRNGKey(0), (4,))
+    >>> e.shape, s.shape
+    ((4, 1), (4,))
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import jax.scipy.special as jss
+import numpy as np
+import numpyro.distributions as dist
+from jax import Array
+from jax.typing import ArrayLike
+
+from toapos.models.mixture import MixtureParams
+
+__all__ = [
+    "check_params",
+    "component_log_probs",
+    "gaussian_params",
+    "los_nlos_params",
+    "mixture_cdf",
+    "mixture_distribution",
+    "mixture_log_prob",
+    "mixture_params",
+]
+
+
+def _is_concrete(*arrays) -> bool:
+    """True when none of the arrays is a JAX tracer (so values can be checked in Python)."""
+    return not any(isinstance(a, jax.core.Tracer) for a in arrays)
+
+
+def check_params(params: MixtureParams, *, atol: float = 1e-6) -> None:
+    """Raise ``ValueError`` unless ``params`` is a valid mixture (shapes, simplex, PD covariances).
+
+    Skipped silently for traced values (inside ``jit``/``vmap``), where Python checks are
+    impossible; every public constructor calls it on concrete input.
+
+    Args:
+        params: weights ``(K,)``, means ``(K, D)``, covariances ``(K, D, D)``.
+        atol: tolerance of the sum-to-one check of the weights.
+    """
+    w, mu, cov = params
+    if not _is_concrete(w, mu, cov):
+        return
+    w, mu, cov = np.asarray(w), np.asarray(mu), np.asarray(cov)
+    if w.ndim != 1 or mu.ndim != 2 or cov.ndim != 3:
+        raise ValueError(
+            "mixture parameters need weights (K,), means (K, D), covariances (K, D, D); got "
+            f"{w.shape}, {mu.shape}, {cov.shape}"
+        )
+    k, d = mu.shape
+    if w.shape[0] != k or cov.shape != (k, d, d):
+        raise ValueError(
+            f"inconsistent mixture shapes: weights {w.shape}, means {mu.shape}, "
+            f"covariances {cov.shape} (expected ({k},), ({k}, {d}), ({k}, {d}, {d}))"
+        )
+    if k == 0 or d == 0:
+        raise ValueError("a mixture needs at least one component of dimension at least one")
+    for name, a in (("weights", w), ("means", mu), ("covariances", cov)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"mixture {name} contain non-finite values: {a.tolist()}")
+    if np.any(w < 0) or abs(float(w.sum()) - 1.0) > atol:
+        raise ValueError(f"mixture weights must be non-negative and sum to 1, got {w.tolist()}")
+    if not np.allclose(cov, np.swapaxes(cov, -1, -2), rtol=1e-8, atol=1e-12):
+        raise ValueError("mixture covariances must be symmetric")
+    eig = np.linalg.eigvalsh(cov)
+    bad = np.flatnonzero(eig.min(axis=-1) <= 0)
+    if bad.size:
+        raise ValueError(
+            f"covariance of component {int(bad[0])} is not positive definite "
+            f"(smallest eigenvalue {float(eig[bad[0]].min()):.3g})"
+        )
+
+
+def mixture_params(weights: ArrayLike, means: ArrayLike, covariances: ArrayLike) -> MixtureParams:
+    """Build checked :class:`MixtureParams`, accepting the 1-D shorthand shapes.
+
+    Args:
+        weights: ``(K,)`` mixing weights on the simplex.
+        means: ``(K, D)``, or ``(K,)`` for D = 1 [data units].
+        covariances: ``(K, D, D)``, or ``(K,)`` variances for D = 1 [units^2].
+
+    Returns:
+        ``MixtureParams`` with the full shapes ``(K,)``, ``(K, D)``, ``(K, D, D)``.
+
+    Raises:
+        ValueError: on inconsistent shapes, weights off the simplex or non-PD covariances.
+    """
+    w = jnp.asarray(weights)
+    mu = jnp.asarray(means, dtype=jnp.result_type(w, float))
+    cov = jnp.asarray(covariances, dtype=mu.dtype)
+    w = w.astype(mu.dtype)
+    if mu.ndim == 1:
+        mu = mu[:, None]
+    if cov.ndim == 1:
+        cov = cov[:, None, None]
+    params = MixtureParams(w, mu, cov)
+    check_params(params)
+    return params
+
+
+def gaussian_params(mean: ArrayLike, cov: ArrayLike) -> MixtureParams:
+    """Return the one-component mixture N(mean, cov) (eq. 6.1 as the K = 1 case of 6.3).
+
+    Args:
+        mean: ``(D,)`` mean, or a scalar for D = 1 [data units].
+        cov: ``(D, D)`` covariance, or a scalar variance for D = 1 [units^2].
+
+    Returns:
+        ``MixtureParams`` with weights ``(1,)``, means ``(1, D)``, covariances ``(1, D, D)``.
+    """
+    m = jnp.atleast_1d(jnp.asarray(mean, dtype=jnp.result_type(mean, float)))
+    c = jnp.asarray(cov, dtype=m.dtype)
+    if c.ndim == 0:
+        c = c[None, None]
+    return mixture_params(jnp.ones((1,), m.dtype), m[None, :], c[None, :, :])
+
+
+def los_nlos_params(
+    sigma_los: float, nlos_prob: float, nlos_mean: float, nlos_std: float
+) -> MixtureParams:
+    """Return the two-component LOS/NLOS TOA error model of SPEC.md 2.10.
+
+    p(e) = (1 - eps) N(e; 0, sigma_los^2) + eps N(e; nlos_mean, nlos_std^2): component 0 is LOS
+    (zero mean), component 1 is NLOS (the thesis's H(e), here Gaussian, with a positive bias and
+    a larger variance in physical use; only validity is enforced).
+
+    Args:
+        sigma_los: LOS standard deviation [m], > 0.
+        nlos_prob: NLOS probability eps, in [0, 1].
+        nlos_mean: NLOS bias [m].
+        nlos_std: NLOS standard deviation [m], > 0.
+
+    Returns:
+        ``MixtureParams`` with K = 2, D = 1.
+    """
+    if not 0.0 <= nlos_prob <= 1.0:
+        raise ValueError(f"nlos_prob must lie in [0, 1], got {nlos_prob}")
+    if not (sigma_los > 0 and nlos_std > 0):
+        raise ValueError(
+            f"standard deviations must be positive, got sigma_los={sigma_los}, nlos_std={nlos_std}"
+        )
+    return mixture_params(
+        jnp.array([1.0 - nlos_prob, nlos_prob]),
+        jnp.array([0.0, nlos_mean]),
+        jnp.array([sigma_los**2, nlos_std**2]),
+    )
+
+
+def component_log_probs(params: MixtureParams, x: ArrayLike) -> Array:
+    """Return log pi^(k) + log N(x | mu^(k), Sigma^(k)) per component (the terms of 6.3).
+
+    Uses the Cholesky factor L of each covariance: log N = -D/2 log 2pi - sum log diag L
+    - |L^-1 (x - mu)|^2 / 2.
+
+    Args:
+        params: ``MixtureParams`` (weights ``(K,)``, means ``(K, D)``, covariances ``(K, D, D)``).
+        x: ``(..., D)`` points [data units].
+
+    Returns:
+        ``(..., K)`` joint log densities log p(x, s = k).
+    """
+    w, mu, cov = params
+    x = jnp.asarray(x)
+    d = mu.shape[-1]
+    if x.ndim == 0 or x.shape[-1] != d:
+        raise ValueError(
+            f"points must have shape (..., {d}) for a {d}-dimensional mixture, got {x.shape}"
+        )
+    chol = jnp.linalg.cholesky(cov)  # (K, D, D)
+    diff = x[..., None, :] - mu  # (..., K, D)
+    batch = diff.shape[:-2]
+    k = mu.shape[0]
+    # solve L z = diff for every component: move components to the front
+    diff_k = jnp.moveaxis(diff, -2, 0).reshape(k, -1, d)  # (K, M, D)
+    z = jax.vmap(lambda lk, dk: jsl.solve_triangular(lk, dk.T, lower=True))(
+        chol, diff_k
+    )  # (K, D, M)
+    maha = jnp.sum(z**2, axis=1).T.reshape(batch + (k,))  # (..., K)
+    half_logdet = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)  # (K,)
+    log_norm = -0.5 * d * math.log(2.0 * math.pi) - half_logdet
+    log_w = jnp.log(w)
+    return log_w + log_norm - 0.5 * maha
+
+
+def mixture_log_prob(params: MixtureParams, x: ArrayLike) -> Array:
+    """Return log p(x) = log sum_k pi^(k) N(x | mu^(k), Sigma^(k)) (eq. 6.3), in log space.
+
+    Zero weights give -inf terms that ``logsumexp`` ignores.
+
+    Args:
+        params: ``MixtureParams`` with K components of dimension D.
+        x: ``(..., D)`` points [data units].
+
+    Returns:
+        ``(...)`` log densities [log units^-D].
+    """
+    return jss.logsumexp(component_log_probs(params, x), axis=-1)
+
+
+def mixture_cdf(params: MixtureParams, x: ArrayLike) -> Array:
+    """Return the CDF F(x) = sum_k pi^(k) Phi((x - mu^(k)) / sigma^(k)) of a 1-D mixture.
+
+    Args:
+        params: ``MixtureParams`` with D = 1.
+        x: ``(...)`` scalar points [data units] (not ``(..., 1)``).
+
+    Returns:
+        ``(...)`` probabilities in [0, 1].
+    """
+    w, mu, cov = params
+    if mu.shape[-1] != 1:
+        raise ValueError(f"mixture_cdf needs a one-dimensional mixture, got dim {mu.shape[-1]}")
+    x = jnp.asarray(x)
+    sd = jnp.sqrt(cov[:, 0, 0])
+    u = (x[..., None] - mu[:, 0]) / sd
+    return jnp.sum(w * jss.ndtr(u), axis=-1)
+
+
+def mixture_distribution(params: MixtureParams) -> dist.MixtureSameFamily:
+    """Return the mixture (6.3) as a NumPyro ``MixtureSameFamily`` over ``MultivariateNormal``.
+
+    The result is a pytree (passes through ``jit``/``vmap``) with event shape ``(D,)``;
+    ``log_prob`` is a guarded ``logsumexp`` and ``sample_with_intermediates(key, shape)``
+    returns ``(samples (*shape, D), [labels (*shape,)])``: the component labels (LOS/NLOS
+    indicators for :func:`los_nlos_params`).
+
+    Args:
+        params: ``MixtureParams`` (checked when concrete).
+
+    Returns:
+        ``numpyro.distributions.MixtureSameFamily``.
+    """
+    check_params(params)
+    w, mu, cov = params
+    chol = jnp.linalg.cholesky(cov)
+    return dist.MixtureSameFamily(
+        dist.Categorical(probs=w), dist.MultivariateNormal(loc=mu, scale_tril=chol)
+    )
