@@ -6,12 +6,17 @@ densities that feed positioning, so that one parameter pytree means the same thi
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import jax.scipy.special as jss
+import numpyro
+import numpyro.distributions as dist
 from jax import Array
 
-__all__ = ["MixtureParams", "MixturePrior", "default_prior"]
+__all__ = ["MixtureParams", "MixturePrior", "default_prior", "log_prior", "mixture_model"]
 
 
 class MixtureParams(NamedTuple):
@@ -91,3 +96,121 @@ def default_prior(
         nu0=jnp.full((k,), nu, dtype=x.dtype),
         omega0=jnp.broadcast_to((nu - d - 1.0) * cov, (k, d, d)),
     )
+
+
+def _as_2d(data: Array) -> Array:
+    x = jnp.asarray(data)
+    return x[:, None] if x.ndim == 1 else x
+
+
+def log_prior(params: MixtureParams, prior: MixturePrior) -> Array:
+    """Return log p(psi) of the thesis's prior (6.15), as a density in (pi, mu, Sigma).
+
+    log Dir(pi | alpha0) + sum_k [log N(mu^(k) | m0^(k), Sigma^(k)/tau^(k))
+    + log IW(Sigma^(k) | nu0^(k), Omega0^(k))]  (6.12)-(6.14), with
+    IW(S | nu, Omega) = |Omega|^{nu/2} / (2^{nu D/2} Gamma_D(nu/2)) |S|^{-(nu+D+1)/2}
+    exp(-tr(Omega S^-1)/2) (scipy's ``invwishart(df=nu, scale=Omega)``; for D = 1 the
+    inverse-gamma(nu/2, scale Omega/2)).  Cholesky solves throughout.
+
+    Args:
+        params: weights ``(K,)``, means ``(K, D)``, covariances ``(K, D, D)``.
+        prior: :class:`MixturePrior` with leading axis K.
+
+    Returns:
+        Scalar log density.
+    """
+    w, mu, cov = params
+    d = mu.shape[-1]
+    chol = jnp.linalg.cholesky(cov)  # (K, D, D)
+    chol_omega = jnp.linalg.cholesky(prior.omega0)
+    logdet_cov = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
+    logdet_omega = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol_omega, axis1=-2, axis2=-1)), axis=-1)
+    # tr(Omega Sigma^-1) = |L_Sigma^-1 L_Omega|_F^2
+    a = jsl.solve_triangular(chol, chol_omega, lower=True)
+    trace = jnp.sum(a**2, axis=(-2, -1))
+    nu = prior.nu0
+    log_iw = (
+        0.5 * nu * logdet_omega
+        - 0.5 * nu * d * math.log(2.0)
+        - jss.multigammaln(0.5 * nu, d)
+        - 0.5 * (nu + d + 1.0) * logdet_cov
+        - 0.5 * trace
+    )
+    # mu ~ N(m0, Sigma / tau): Cholesky factor L / sqrt(tau)
+    z = jsl.solve_triangular(chol, (mu - prior.m0)[..., None], lower=True)[..., 0]
+    log_normal = (
+        -0.5 * d * math.log(2.0 * math.pi)
+        - 0.5 * logdet_cov
+        + 0.5 * d * jnp.log(prior.tau)
+        - 0.5 * prior.tau * jnp.sum(z**2, axis=-1)
+    )
+    log_dir = dist.Dirichlet(prior.alpha0).log_prob(w)
+    return log_dir + jnp.sum(log_iw + log_normal)
+
+
+def mixture_model(
+    data: Array | None,
+    num_components: int,
+    prior: MixturePrior | None = None,
+    *,
+    num_observations: int | None = None,
+) -> None:
+    """NumPyro program of the K-component Gaussian mixture with the thesis's prior (6.12)-(6.16).
+
+    Sites (the labels s_n are marginalised, so NUTS sees only continuous parameters):
+
+    - ``chol_cov`` ``(K, D, D)``: Cholesky factor L^(k) of Sigma^(k), distributed as the image of
+      IW(nu0, Omega0) (6.12) under Sigma -> chol(Sigma): NumPyro's ``InverseWishartCholesky``,
+      whose density includes the Jacobian |dSigma/dL| = 2^D prod_i L_ii^(D - i + 1).  Its
+      unconstrained form (log-diagonal + free lower triangle) is what NUTS moves in; sampling L
+      rather than Sigma also saves a Cholesky per likelihood evaluation.  For D = 1 this is the
+      inverse-gamma(nu0/2, Omega0/2) prior on sigma^2 (Normal-inverse-gamma with the mean).
+    - ``covariances`` (deterministic): Sigma^(k) = L^(k) L^(k)T.
+    - ``means`` ``(K, D)``: mu^(k) | Sigma^(k) ~ N(m0^(k), Sigma^(k)/tau^(k)) (6.13).
+    - ``weights`` ``(K,)``: pi ~ Dir(alpha0) (6.14).
+    - ``obs`` ``(N, D)``: prod_n sum_k pi^(k) N(e_n | mu^(k), Sigma^(k)) (6.4), a
+      ``MixtureSameFamily`` (the same density as :func:`toapos.models.noise.mixture_log_prob`).
+
+    The program is exchangeable in the component labels; identifiability is restored after
+    sampling by relabelling (see :mod:`toapos.inference.nuts`).
+
+    Args:
+        data: ``(N,)`` or ``(N, D)`` observations, or ``None`` to sample from the prior
+            predictive (then ``num_observations`` and a ``prior`` are required).
+        num_components: K (static).
+        prior: hyperparameters; ``None`` -> :func:`default_prior` of ``data`` (SPEC.md 8.4
+            defaults, not from the thesis).
+        num_observations: N when ``data`` is ``None``.
+
+    Example:
+        >>> from numpyro.infer import MCMC, NUTS
+        >>> mcmc = MCMC(NUTS(mixture_model), num_warmup=100, num_samples=100)  # doctest: +SKIP
+        >>> mcmc.run(key, data, 2)  # doctest: +SKIP
+    """
+    if data is None:
+        if prior is None or num_observations is None:
+            raise ValueError("prior predictive sampling needs a prior and num_observations")
+        x = None
+        n = num_observations
+    else:
+        x = _as_2d(data)
+        n = x.shape[0]
+        if prior is None:
+            prior = default_prior(x, num_components)
+    with numpyro.plate("components", num_components):
+        chol = numpyro.sample(
+            "chol_cov", dist.InverseWishartCholesky(prior.nu0, scale_matrix=prior.omega0)
+        )
+        numpyro.deterministic("covariances", chol @ jnp.swapaxes(chol, -1, -2))
+        mu = numpyro.sample(
+            "means",
+            dist.MultivariateNormal(
+                prior.m0, scale_tril=chol / jnp.sqrt(prior.tau)[:, None, None]
+            ),
+        )
+    w = numpyro.sample("weights", dist.Dirichlet(prior.alpha0))
+    likelihood = dist.MixtureSameFamily(
+        dist.Categorical(probs=w), dist.MultivariateNormal(loc=mu, scale_tril=chol)
+    )
+    with numpyro.plate("data", n):
+        numpyro.sample("obs", likelihood, obs=x)

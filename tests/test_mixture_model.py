@@ -1,0 +1,152 @@
+"""The NumPyro program with the thesis's prior: densities against scipy.stats."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from numpyro.infer import Predictive
+from numpyro.infer.util import log_density
+from scipy import stats
+
+from toapos.models.mixture import (
+    MixtureParams,
+    MixturePrior,
+    default_prior,
+    log_prior,
+    mixture_model,
+)
+
+
+def _prior(rng, k, d, nu_extra=2.0):
+    a = rng.normal(size=(k, d, d))
+    omega = a @ np.swapaxes(a, -1, -2) + np.eye(d)
+    return MixturePrior(
+        alpha0=jnp.asarray(rng.uniform(0.5, 3.0, size=k)),
+        m0=jnp.asarray(rng.normal(size=(k, d))),
+        tau=jnp.asarray(rng.uniform(0.05, 2.0, size=k)),
+        nu0=jnp.asarray(d + nu_extra + rng.uniform(0, 2, size=k)),
+        omega0=jnp.asarray(omega),
+    )
+
+
+def _params(rng, k, d):
+    a = rng.normal(size=(k, d, d))
+    cov = a @ np.swapaxes(a, -1, -2) + 0.3 * np.eye(d)
+    return MixtureParams(
+        jnp.asarray(rng.dirichlet(np.ones(k))),
+        jnp.asarray(rng.normal(size=(k, d))),
+        jnp.asarray(cov),
+    )
+
+
+def _scipy_log_prior(params, prior):
+    w, mu, cov = (np.asarray(a) for a in params)
+    out = stats.dirichlet(np.asarray(prior.alpha0)).logpdf(w)
+    for k in range(len(w)):
+        nu, om, tau = float(prior.nu0[k]), np.asarray(prior.omega0[k]), float(prior.tau[k])
+        out += stats.invwishart(df=nu, scale=om).logpdf(cov[k])
+        out += stats.multivariate_normal(np.asarray(prior.m0[k]), cov[k] / tau).logpdf(mu[k])
+    return out
+
+
+@pytest.mark.parametrize(("k", "d"), [(1, 1), (3, 1), (2, 2), (2, 3)])
+def test_log_prior_matches_scipy(rng, k, d):
+    prior, params = _prior(rng, k, d), _params(rng, k, d)
+    np.testing.assert_allclose(
+        log_prior(params, prior), _scipy_log_prior(params, prior), rtol=1e-10
+    )
+
+
+def test_one_dimensional_prior_is_normal_inverse_gamma(rng):
+    prior, params = _prior(rng, 2, 1), _params(rng, 2, 1)
+    w, mu, cov = (np.asarray(a) for a in params)
+    want = stats.dirichlet(np.asarray(prior.alpha0)).logpdf(w)
+    for k in range(2):
+        nu, om, tau = float(prior.nu0[k]), float(prior.omega0[k, 0, 0]), float(prior.tau[k])
+        s2 = cov[k, 0, 0]
+        want += stats.invgamma(nu / 2, scale=om / 2).logpdf(s2)
+        want += stats.norm(float(prior.m0[k, 0]), np.sqrt(s2 / tau)).logpdf(mu[k, 0])
+    np.testing.assert_allclose(log_prior(params, prior), want, rtol=1e-10)
+
+
+def _log_jacobian_chol(chol):
+    """log |d vech(L L^T) / d vech(L)| by autodiff (independent of the closed form)."""
+    d = chol.shape[-1]
+    i, j = np.tril_indices(d)
+
+    def f(v):
+        lmat = jnp.zeros((d, d)).at[i, j].set(v)
+        return (lmat @ lmat.T)[i, j]
+
+    jac = jax.jacfwd(f)(chol[i, j])
+    return np.linalg.slogdet(np.asarray(jac))[1]
+
+
+@pytest.mark.parametrize("d", [1, 2])
+def test_model_joint_density_matches_scipy(rng, d):
+    k, n = 2, 6
+    prior, params = _prior(rng, k, d), _params(rng, k, d)
+    x = rng.normal(size=(n, d))
+    chol = jnp.linalg.cholesky(params.covariances)
+    lp, trace = log_density(
+        mixture_model,
+        (jnp.asarray(x), k, prior),
+        {},
+        {"chol_cov": chol, "means": params.means, "weights": params.weights},
+    )
+    w, mu, cov = (np.asarray(a) for a in params)
+    loglik = np.log(
+        sum(w[c] * stats.multivariate_normal(mu[c], cov[c]).pdf(x) for c in range(k))
+    ).sum()
+    # density of the Cholesky factor = density of Sigma times |dSigma/dL|
+    jac = sum(_log_jacobian_chol(np.asarray(chol[c])) for c in range(k))
+    want = _scipy_log_prior(params, prior) + jac + loglik
+    np.testing.assert_allclose(lp, want, rtol=1e-10)
+    np.testing.assert_allclose(trace["covariances"]["value"], cov, rtol=1e-12)
+
+
+def test_prior_predictive_variance_is_inverse_gamma(key):
+    prior = MixturePrior(
+        alpha0=jnp.ones(2),
+        m0=jnp.zeros((2, 1)),
+        tau=jnp.ones(2),
+        nu0=jnp.array([5.0, 5.0]),
+        omega0=jnp.full((2, 1, 1), 3.0),
+    )
+    draws = Predictive(mixture_model, num_samples=4000)(key, None, 2, prior, num_observations=3)
+    s2 = np.asarray(draws["covariances"])[:, 0, 0, 0]
+    assert stats.kstest(s2, stats.invgamma(2.5, scale=1.5).cdf).pvalue > 1e-3
+    assert draws["obs"].shape == (4000, 3, 1)
+    assert draws["weights"].shape == (4000, 2)
+
+
+def test_default_prior_model_runs_on_one_dimensional_data(rng):
+    x = jnp.asarray(rng.normal(size=20))
+    prior = default_prior(x, 3)
+    params = _params(rng, 3, 1)
+    lp, _ = log_density(
+        mixture_model,
+        (x, 3),
+        {},
+        {
+            "chol_cov": jnp.linalg.cholesky(params.covariances),
+            "means": params.means,
+            "weights": params.weights,
+        },
+    )
+    lp2, _ = log_density(
+        mixture_model,
+        (x, 3, prior),
+        {},
+        {
+            "chol_cov": jnp.linalg.cholesky(params.covariances),
+            "means": params.means,
+            "weights": params.weights,
+        },
+    )
+    assert np.isfinite(lp) and lp == pytest.approx(float(lp2), rel=1e-12)
+
+
+def test_prior_predictive_needs_prior():
+    with pytest.raises(ValueError, match="prior predictive"):
+        mixture_model(None, 2)
