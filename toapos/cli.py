@@ -113,6 +113,40 @@ def main(argv: list[str] | None = None) -> int:
 # === end simulate ===
 
 # === verb: errors ===
+@verb("errors", "per-measurement errors against the ground truth (measured minus geometric value)")
+def _add_errors(p: argparse.ArgumentParser) -> None:
+    p.add_argument("measurements", metavar="MEAS",
+                   help="measurements table, .csv or .parquet (field-log v1, docs/field-logs.md)")
+    p.add_argument("--stations", required=True, metavar="ST",
+                   help="stations table, .csv or .parquet")
+    _common(p, out_help="errors table to write, .csv or .parquet (written atomically)")
+
+
+def _run_errors(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from toapos.io import errors_from_log, read_log, summarize_errors, write_table
+
+    out = Path(args.out)
+    if out.suffix.lower() not in (".csv", ".parquet"):
+        raise InputError("expected an --out file ending in .csv or .parquet", path=out)
+    for given in (args.measurements, args.stations):
+        if Path(given).exists() and out.exists() and out.resolve() == Path(given).resolve():
+            raise InputError("--out is an input file; expected a different output path",
+                             path=out)
+    log = read_log(args.measurements, args.stations)
+    errors = errors_from_log(log)
+    write_table(out, errors)
+    skipped = int((log.measurements["kind"] == "rss").sum())
+    note = f" ({skipped} rss rows skipped: no geometric value without a path-loss model)"
+    _say(args, f"wrote {len(errors)} errors to {out}" + (note if skipped else ""))
+    summary = summarize_errors(errors)
+    _say(args, "error_m per role and kind [m; rad for aoa]:\n"
+         + summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    return 0
+
+
+_add_errors.run = _run_errors
 # === end errors ===
 
 # === verb: fit / select / compare ===

@@ -41,6 +41,7 @@ __all__ = [
     "read_log",
     "read_measurements",
     "read_stations",
+    "summarize_errors",
     "write_json",
     "write_table",
     "write_text",
@@ -80,6 +81,18 @@ class InputError(ValueError):
         super().__init__(f"{prefix}: {message}" if prefix else message)
 
 
+def _output_mode(target: Path) -> int:
+    """Permissions of a new output: the existing file's, else 0o666 minus the umask.
+
+    (``mkstemp`` creates 0o600 files; a result should be as readable as any ``open()``-ed file.)
+    """
+    with contextlib.suppress(OSError):
+        return target.stat().st_mode & 0o7777
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it over ``path`` only on success.
@@ -94,6 +107,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        os.chmod(tmp_path, _output_mode(target))
         os.replace(tmp_path, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -837,3 +851,10 @@ def errors_from_log(log: FieldLog) -> pd.DataFrame:
     out["true_value"] = true_value
     out["error_m"] = error
     return out
+
+
+def summarize_errors(errors: pd.DataFrame) -> pd.DataFrame:
+    """Per ``role`` and ``kind``: ``count``, ``mean``, ``std``, ``median``, ``min``, ``max`` of
+    ``error_m`` (metres; radians for aoa), for a table from :func:`errors_from_log`."""
+    grouped = errors.groupby(["role", "kind"], sort=True)["error_m"]
+    return grouped.agg(["count", "mean", "std", "median", "min", "max"]).reset_index()
