@@ -110,6 +110,55 @@ def main(argv: list[str] | None = None) -> int:
 # ----------------------------------------------------------------------------------------------
 
 # === verb: simulate ===
+@verb("simulate", "simulate a synthetic drive-test campaign and write it as a field log")
+def _add_simulate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("what", choices=["campaign"],
+                   help="what to simulate: 'campaign' (3 sites, 1 s reports, Kista-like drive)")
+    _common(p, out_help="output directory; receives measurements.csv, stations.csv, meta.json")
+    p.add_argument("--duration-s", type=float, default=None, metavar="S",
+                   help="drive duration in seconds (default 1080 = 18 min)")
+    p.add_argument("--report-period-s", type=float, default=None, metavar="S",
+                   help="time between reports in seconds (default 1)")
+    p.add_argument("--noise-free", action="store_true",
+                   help="every link LOS and every measurement error exactly zero")
+
+
+def _run_simulate(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from toapos.analysis.campaign import write_campaign
+    from toapos.models.campaign import CampaignConfig, simulate_campaign
+
+    if args.seed < 0:
+        raise InputError(f"--seed: expected a non-negative integer, found {args.seed}")
+    changes = {"noise_free": bool(args.noise_free)}
+    for opt, name in (("--duration-s", "duration_s"), ("--report-period-s", "report_period_s")):
+        value = getattr(args, name)
+        if value is not None:
+            if not (value > 0 and value < float("inf")):
+                raise InputError(f"{opt}: expected a positive number of seconds, found {value:g}")
+            changes[name] = value
+    try:
+        config = dataclasses.replace(CampaignConfig(), **changes)
+    except ValueError as err:
+        raise InputError(str(err)) from None
+    from pathlib import Path
+
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise InputError("--out: expected a directory, found an existing file", path=args.out)
+    campaign = simulate_campaign(config, seed=args.seed)
+    try:
+        paths = write_campaign(campaign, args.out)
+    except OSError as err:
+        raise InputError(f"--out: cannot write the campaign ({err.strerror or err})",
+                         path=args.out) from None
+    _say(args, f"toapos simulate: {len(campaign.time_s)} epochs, "
+               f"{len(campaign.measurements.value_m)} measurements -> "
+               + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+_add_simulate.run = _run_simulate
 # === end simulate ===
 
 # === verb: errors ===

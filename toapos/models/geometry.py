@@ -7,7 +7,15 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["hex_sites"]
+__all__ = [
+    "distances",
+    "hex_sites",
+    "inter_site_distances",
+    "nearest_station",
+    "point_on_polyline",
+    "polyline_arclength",
+    "turn_angles_deg",
+]
 
 
 def hex_sites(num_rings: int, isd: float) -> np.ndarray:
@@ -33,3 +41,115 @@ def hex_sites(num_rings: int, isd: float) -> np.ndarray:
                 sites.append(p.copy())
                 p = p + step
     return np.asarray(sites)
+
+
+# ----------------------------------------------------------------------------------------------
+# Polylines (street-like paths) and station geometry, used by the campaign simulator.
+# ----------------------------------------------------------------------------------------------
+
+
+def polyline_arclength(vertices: np.ndarray) -> np.ndarray:
+    """Cumulative arc length at each vertex of a polyline.
+
+    Args:
+        vertices: ``(num_vertices, 2)`` positions [m].
+
+    Returns:
+        ``(num_vertices,)`` arc length [m] from the first vertex (0 first, non-decreasing).
+    """
+    v = np.asarray(vertices, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 2 or v.shape[0] < 2:
+        raise ValueError(f"expected vertices of shape (num_vertices >= 2, 2), got {v.shape}")
+    seg = np.linalg.norm(np.diff(v, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def point_on_polyline(
+    vertices: np.ndarray, arclength: np.ndarray, s: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Position and unit tangent at arc length ``s`` along a polyline.
+
+    A point exactly on a vertex takes the tangent of the segment that starts there; ``s`` is
+    clipped to ``[0, total length]``.  Zero-length segments are allowed (their tangent is the
+    one of the next non-degenerate segment side that contains ``s``).
+
+    Args:
+        vertices: ``(num_vertices, 2)`` [m].
+        arclength: ``(num_vertices,)`` from :func:`polyline_arclength`.
+        s: ``(...)`` arc lengths [m].
+
+    Returns:
+        positions ``(..., 2)`` [m] and unit tangents ``(..., 2)``.
+    """
+    v = np.asarray(vertices, dtype=float)
+    cum = np.asarray(arclength, dtype=float)
+    s = np.clip(np.asarray(s, dtype=float), 0.0, cum[-1])
+    seg = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2)
+    d = v[seg + 1] - v[seg]
+    length = cum[seg + 1] - cum[seg]
+    safe = np.where(length > 0, length, 1.0)
+    frac = np.where(length > 0, (s - cum[seg]) / safe, 0.0)
+    pos = v[seg] + frac[..., None] * d
+    tangent = d / safe[..., None]
+    return pos, tangent
+
+
+def turn_angles_deg(vertices: np.ndarray) -> np.ndarray:
+    """Absolute heading change at every vertex of a polyline [deg], 0 at both ends.
+
+    Args:
+        vertices: ``(num_vertices, 2)`` [m], consecutive vertices distinct.
+
+    Returns:
+        ``(num_vertices,)`` angles in ``[0, 180]`` degrees.
+    """
+    v = np.asarray(vertices, dtype=float)
+    d = np.diff(v, axis=0)
+    heading = np.arctan2(d[:, 1], d[:, 0])
+    change = np.angle(np.exp(1j * np.diff(heading)))
+    out = np.zeros(len(v))
+    out[1:-1] = np.degrees(np.abs(change))
+    return out
+
+
+def distances(positions: np.ndarray, stations: np.ndarray) -> np.ndarray:
+    """Horizontal distances between positions and stations.
+
+    Args:
+        positions: ``(..., 2)`` [m].
+        stations: ``(num_stations, 2)`` [m].
+
+    Returns:
+        ``(..., num_stations)`` ranges r_s = ||theta - l_s|| [m] (SPEC.md 0).
+    """
+    p = np.asarray(positions, dtype=float)[..., None, :]
+    return np.linalg.norm(p - np.asarray(stations, dtype=float), axis=-1)
+
+
+def inter_site_distances(stations: np.ndarray) -> np.ndarray:
+    """Distances of all unordered station pairs, in ``itertools.combinations`` order.
+
+    Args:
+        stations: ``(num_stations, 2)`` [m].
+
+    Returns:
+        ``(num_stations * (num_stations - 1) / 2,)`` distances [m].
+    """
+    st = np.asarray(stations, dtype=float)
+    i, j = np.triu_indices(len(st), k=1)
+    return np.linalg.norm(st[i] - st[j], axis=1)
+
+
+def nearest_station(positions: np.ndarray, stations: np.ndarray) -> np.ndarray:
+    """Index of the geometrically closest station (the serving-BS rule of SPEC.md 6.1).
+
+    Ties go to the lower index.
+
+    Args:
+        positions: ``(..., 2)`` [m].
+        stations: ``(num_stations, 2)`` [m].
+
+    Returns:
+        ``(...)`` integer station indices.
+    """
+    return np.argmin(distances(positions, stations), axis=-1)
