@@ -292,9 +292,7 @@ def _iterated_update(mean, cov, y, h, spec, R, mask, num_iter, tol):
     return x, P, ll0, i
 
 
-@partial(
-    jax.jit, static_argnames=("h", "f", "num_iter", "gate", "gate_probability")
-)
+@partial(jax.jit, static_argnames=("h", "f", "num_iter", "gate", "gate_probability"))
 def extended_kalman_filter(
     initial_mean,
     initial_cov,

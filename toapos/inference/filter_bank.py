@@ -1,0 +1,612 @@
+"""Two-station TOF + TDOA fusion and the jump-Markov Kalman filter bank (thesis Ch. 5, SPEC 6).
+
+Pieces, in the order of the thesis's flow diagram (Fig. 5.4):
+
+1. :func:`local_frame` / :func:`to_local` / :func:`to_global`: the frame of SPEC 6.2 with the
+   serving BS at ``(-D/2, 0)`` and the neighbour at ``(D/2, 0)``.
+2. :func:`intersect_local` / :func:`solve_position`: the closed-form circle-hyperbola
+   intersection (5.1) and ``g(z, delta)`` with ``r1 = z1/2`` [A-11].
+3. :func:`gauss_moments` (5.4-5.5) and :func:`ut_moments` (Algorithm 3, 5.9): the position
+   pseudo-measurement ``N(theta_hat(delta), Lambda(delta))`` for both modes;
+   :func:`pseudo_measurements` gives both at once.
+4. :func:`filter_bank`: Algorithm 4 (5.13-5.17) with fixed-size arrays inside ``lax.scan``.
+5. :func:`select_states`: delayed state selection at handovers (5.18) by a backward pass over the
+   stored parent indices; :func:`mixture_moments`: the MMSE estimate (5.19).
+6. :func:`crlb_tof_tdoa`: the static CRLB (5.20-5.22) with ``mu = (2 r1, r21)`` [A-13];
+   :func:`performance_measure`: the approximate performance measure (5.23-5.24) with the
+   alpha rule [A-15].
+
+Mode convention (SPEC 6.2): ``delta = +1`` is the solution with positive local y, i.e. to the
+*left* of the directed line serving -> neighbour; mode index 0 <-> ``delta = +1`` and index 1 <->
+``delta = -1`` in every array.
+
+Degenerate and empty intersections (SPEC 6.3 [NIT]); ``status`` codes returned by
+:func:`intersect_local`:
+
+* ``0`` two distinct solutions (``r1 + r2 > D`` and ``|r21| < D``);
+* ``1`` ``B = (2 r1 + r21)^2 - D^2 <= 0`` (``r1 + r2 <= D``: the degenerate case, or the empty
+  case caused by noise): ``gy`` is set to 0, so both modes coincide on the baseline;
+* ``2`` ``|r21| >= D - eps`` (noise pushed the TDOA outside the hyperbola's range): ``r21`` is
+  clipped to ``±(D - eps)`` before solving; ``3`` = both ``1`` and ``2``.
+
+The same rule holds inside the UT sigma-point propagation (every sigma point is solved with it).
+
+Role swaps (same two BSs, serving and neighbour exchanged): the local frame turns by 180°, so the
+physical solution with ``delta = +1`` before the swap has ``delta = -1`` after it.  The bank takes a
+per-step ``flips`` flag and maps the previous mode through the frame change (``a -> -a``) before
+applying the transition matrix, so a sticky ``Pi`` keeps the *physical* solution; the stored
+``modes`` are always in the frame of their own step.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from toapos.inference.kalman import condition_on, predict, unscented_transform
+from toapos.models.dynamics import LinearDynamics
+
+__all__ = [
+    "Frame",
+    "BankResult",
+    "SelectionResult",
+    "PerformanceMeasure",
+    "local_frame",
+    "to_local",
+    "to_global",
+    "intersect_local",
+    "solve_position",
+    "analytic_jacobian",
+    "gauss_moments",
+    "ut_moments",
+    "pseudo_measurements",
+    "tof_tdoa_covariance",
+    "tof_tdoa_mean",
+    "transition_matrices",
+    "filter_bank",
+    "select_states",
+    "mixture_moments",
+    "crlb_tof_tdoa",
+    "performance_measure",
+]
+
+_LOG_HALF = float(np.log(0.5))
+
+
+class Frame(NamedTuple):
+    """Local frame of a BS pair (SPEC 6.2): ``theta_bar = rotation @ theta + translation``.
+
+    Attributes:
+        rotation: ``(2, 2)`` R.
+        translation: ``(2,)`` t [m].
+        baseline: ``()`` D = ||l2 - l1|| [m].
+    """
+
+    rotation: jnp.ndarray
+    translation: jnp.ndarray
+    baseline: jnp.ndarray
+
+
+def local_frame(serving, neighbour) -> Frame:
+    """Rotation and translation putting ``serving`` at ``(-D/2, 0)``, ``neighbour`` at ``(D/2, 0)``.
+
+    Args:
+        serving: ``(2,)`` position l1 [m]; neighbour: ``(2,)`` position l2 [m].
+    """
+    serving = jnp.asarray(serving)
+    neighbour = jnp.asarray(neighbour)
+    d = neighbour - serving
+    phi = jnp.arctan2(d[1], d[0])
+    c, s = jnp.cos(phi), jnp.sin(phi)
+    R = jnp.array([[c, s], [-s, c]])
+    t = -R @ (serving + neighbour) / 2.0
+    return Frame(R, t, jnp.linalg.norm(d))
+
+
+def to_local(frame: Frame, theta):
+    """``theta_bar = R theta + t`` for ``theta`` of shape ``(..., 2)``."""
+    return theta @ frame.rotation.T + frame.translation
+
+
+def to_global(frame: Frame, theta_bar):
+    """``theta = R^T (theta_bar - t)`` for ``theta_bar`` of shape ``(..., 2)``."""
+    return (theta_bar - frame.translation) @ frame.rotation
+
+
+def _safe_sqrt(x):
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def intersect_local(r1, r21, D, eps=1e-3):
+    """Closed-form circle-hyperbola intersection in the local frame, eq. (5.1).
+
+    ``gx = -r21 (r21 + 2 r1) / (2D)`` (5.1b), ``gy = sqrt((D^2 - r21^2)((2 r1 + r21)^2 - D^2)) /
+    (2D)`` (5.1c); the solutions are ``(gx, ±gy)``.  Infeasible input from noise is handled as in
+    the module docstring (clip ``r21`` to ``±(D - eps)``, ``gy = 0`` when ``B <= 0``).
+
+    Args:
+        r1: ``()`` serving range [m]; r21: ``()`` range difference ``r2 - r1`` [m].
+        D: ``()`` baseline [m]; eps: clipping margin [m].
+
+    Returns:
+        ``(gx, gy, status)``: ``gy >= 0`` [m] and the int status code.
+    """
+    clipped = jnp.abs(r21) >= D - eps
+    r21 = jnp.clip(r21, -D + eps, D - eps)
+    gx = -r21 * (r21 + 2.0 * r1) / (2.0 * D)
+    A = D**2 - r21**2
+    B = (2.0 * r1 + r21) ** 2 - D**2
+    degenerate = B <= 0
+    gy = _safe_sqrt(A * B) / (2.0 * D)
+    status = degenerate.astype(jnp.int32) + 2 * clipped.astype(jnp.int32)
+    return gx, gy, status
+
+
+def solve_position(z, delta, frame: Frame, eps=1e-3):
+    """``g(z, delta)`` in global coordinates with ``r1 = z1 / 2``, ``r21 = z2`` [A-11], (5.1).
+
+    Args:
+        z: ``(2,)`` ``(TOF round trip 2 r1, TDOA r2 - r1)`` [m].
+        delta: ``+1`` or ``-1`` (SPEC 6.2 convention).
+        frame: :class:`Frame` of (serving, neighbour).
+
+    Returns:
+        ``(2,)`` position [m].
+    """
+    gx, gy, _ = intersect_local(z[0] / 2.0, z[1], frame.baseline, eps)
+    return to_global(frame, jnp.stack([gx, delta * gy]))
+
+
+def analytic_jacobian(r1, r21, delta, frame: Frame):
+    """Analytic ``d g / d (r1, r21)`` in global coordinates (SPEC 6.3), ``(2, 2)``.
+
+    Singular (infinite) where ``gy = 0``; use only for two distinct solutions.
+    """
+    D = frame.baseline
+    A = D**2 - r21**2
+    B = (2 * r1 + r21) ** 2 - D**2
+    sq = jnp.sqrt(A * B)
+    J_local = jnp.array(
+        [
+            [-r21 / D, -(r1 + r21) / D],
+            [
+                delta * A * (2 * r1 + r21) / (D * sq),
+                delta * (A * (2 * r1 + r21) - B * r21) / (2 * D * sq),
+            ],
+        ]
+    )
+    return frame.rotation.T @ J_local
+
+
+def tof_tdoa_covariance(sigma_dl, sigma_ul):
+    """Covariance of ``z = (TOF, TDOA)`` [m^2], eq. (5.3), ``(2, 2)``."""
+    return jnp.array(
+        [[sigma_dl**2 + sigma_ul**2, -(sigma_dl**2)], [-(sigma_dl**2), 2.0 * sigma_dl**2]]
+    )
+
+
+def tof_tdoa_mean(theta, serving, neighbour):
+    """Noise-free ``mu(theta) = (2 r1, r2 - r1)`` [m] [A-13, A-14], ``(2,)``."""
+    r1 = jnp.linalg.norm(theta - serving)
+    r2 = jnp.linalg.norm(theta - neighbour)
+    return jnp.stack([2.0 * r1, r2 - r1])
+
+
+def gauss_moments(z, R, delta, frame: Frame, eps=1e-3):
+    """Gauss approximation (5.4-5.5): ``theta_hat = g(z, delta)``, ``P = g' R g'^T``.
+
+    ``g'`` (``(2, 2)``, with respect to z) by ``jax.jacfwd``.
+
+    Returns:
+        ``(mean (2,), cov (2, 2))``.
+    """
+    g = lambda zz: solve_position(zz, delta, frame, eps)
+    J = jax.jacfwd(g)(z)
+    cov = J @ R @ J.T
+    return g(z), 0.5 * (cov + cov.T)
+
+
+def ut_moments(z, R, delta, frame: Frame, lam=1.0, eps=1e-3, min_eigenvalue=1e-9):
+    """UT moments of ``g(z - e, delta)``, ``e ~ N(0, R)`` (Algorithm 3, eqs. 5.6-5.9).
+
+    Returns:
+        ``(mean (2,), cov (2, 2))``.
+    """
+    ut = unscented_transform(
+        z,
+        R,
+        lambda zz: solve_position(zz, delta, frame, eps),
+        lam=lam,
+        min_eigenvalue=min_eigenvalue,
+    )
+    return ut.mean, ut.cov
+
+
+def pseudo_measurements(
+    z, R, serving, neighbour, *, method: str = "ut", lam=1.0, eps=1e-3, min_variance=1e-6
+):
+    """Position pseudo-measurements of both modes from one (TOF, TDOA) pair.
+
+    Args:
+        z: ``(2,)`` ``(TOF 2 r1, TDOA r2 - r1)`` [m]; R: ``(2, 2)`` its covariance (5.3).
+        serving, neighbour: ``(2,)`` station positions [m].
+        method: ``"ut"`` (5.9, default) or ``"gauss"`` (5.5).
+        lam: UT λ; eps: clipping margin [m].
+        min_variance: ``[m^2]`` added to the diagonal of Lambda so that it stays positive definite
+            where a solution is degenerate (documented regularisation).
+
+    Returns:
+        ``(means (2, 2), covs (2, 2, 2), status ())``: index 0 is ``delta = +1``, index 1 is
+        ``delta = -1``; status as in :func:`intersect_local` for the measured z.
+    """
+    frame = local_frame(serving, neighbour)
+    outs = []
+    for delta in (1.0, -1.0):
+        if method == "ut":
+            outs.append(ut_moments(z, R, delta, frame, lam, eps))
+        elif method == "gauss":
+            outs.append(gauss_moments(z, R, delta, frame, eps))
+        else:
+            raise ValueError(f"method must be 'ut' or 'gauss', got {method!r}")
+    means = jnp.stack([o[0] for o in outs])
+    covs = jnp.stack([o[1] for o in outs]) + min_variance * jnp.eye(2)
+    _, _, status = intersect_local(z[0] / 2.0, z[1], frame.baseline, eps)
+    return means, covs, status
+
+
+def transition_matrices(pair_changed, stay=None):
+    """Log mode-transition matrices ``log Pi_t`` [A-12], ``(T, 2, 2)``.
+
+    ``stay=None``: uniform ``Pi = 0.5``.  Otherwise sticky: ``Pi = [[stay, 1-stay], [1-stay,
+    stay]]`` while the BS pair is unchanged and uniform at steps where ``pair_changed`` is True.
+
+    Args:
+        pair_changed: ``(T,)`` bool, the unordered BS pair differs from the previous step's.
+        stay: probability of keeping the (physical) mode, or None.
+    """
+    pair_changed = jnp.asarray(pair_changed, dtype=bool)
+    uniform = jnp.full((2, 2), _LOG_HALF)
+    if stay is None:
+        return jnp.broadcast_to(uniform, (pair_changed.shape[0], 2, 2))
+    sticky = jnp.log(jnp.array([[stay, 1.0 - stay], [1.0 - stay, stay]]))
+    return jnp.where(pair_changed[:, None, None], uniform, sticky)
+
+
+class BankResult(NamedTuple):
+    """Output of :func:`filter_bank` for ``M`` kept branches over ``T`` steps.
+
+    Attributes:
+        means: ``(T, M, n)`` filtered ``x^{(i)}_{t|t}`` of the kept branches.
+        covs: ``(T, M, n, n)`` ``P^{(i)}_{t|t}``.
+        log_weights: ``(T, M)`` normalised log weights after pruning (5.15-5.16), sorted.
+        modes: ``(T, M)`` ``delta^{(i)}_t`` in ``{+1, -1}`` (frame of step t).
+        parents: ``(T, M)`` int, index of each branch's parent among the previous step's branches.
+        mmse_mean: ``(T, n)`` MMSE estimate (5.19a); mmse_cov: ``(T, n, n)`` (5.19b).
+        log_likelihood: ``()`` ``log p(y_{1:T})`` of the kept mixture (sum of per-step
+            log-normalisers of 5.15a; exact when no branch is ever pruned).
+    """
+
+    means: jnp.ndarray
+    covs: jnp.ndarray
+    log_weights: jnp.ndarray
+    modes: jnp.ndarray
+    parents: jnp.ndarray
+    mmse_mean: jnp.ndarray
+    mmse_cov: jnp.ndarray
+    log_likelihood: jnp.ndarray
+
+
+def mixture_moments(log_weights, means, covs):
+    """MMSE moments of a Gaussian mixture, eq. (5.19).
+
+    Args:
+        log_weights: ``(M,)`` normalised log weights (``-inf`` for empty branches).
+        means: ``(M, n)``; covs: ``(M, n, n)``.
+
+    Returns:
+        ``(mean (n,), cov (n, n))``.
+    """
+    w = jnp.exp(log_weights - jax.scipy.special.logsumexp(log_weights))
+    mean = w @ means
+    d = means - mean
+    cov = jnp.einsum("m,mij->ij", w, covs) + jnp.einsum("m,mi,mj->ij", w, d, d)
+    return mean, 0.5 * (cov + cov.T)
+
+
+def _gauss_loglik(residual, S):
+    L = jnp.linalg.cholesky(S)
+    a = jax.scipy.linalg.solve_triangular(L, residual, lower=True)
+    return (
+        -0.5 * a @ a - jnp.sum(jnp.log(jnp.diag(L))) - 0.5 * residual.shape[-1] * np.log(2 * np.pi)
+    )
+
+
+@partial(jax.jit, static_argnames=("num_branches", "renormalise"))
+def filter_bank(
+    initial_mean,
+    initial_cov,
+    dynamics: LinearDynamics,
+    H,
+    pseudo_means,
+    pseudo_covs,
+    log_transition=None,
+    flips=None,
+    valid=None,
+    log_initial_modes=None,
+    *,
+    num_branches: int = 2,
+    renormalise: bool = True,
+) -> BankResult:
+    """Kalman filter bank with splitting and pruning, Algorithm 4 (eqs. 5.13-5.17).
+
+    Fixed-size arrays: ``M = num_branches`` branches are carried, ``2M`` exist after splitting;
+    empty branches carry log weight ``-inf``.  Child ``i`` (``i < M``) continues parent ``i`` with
+    ``delta = +1`` and child ``i + M`` continues it with ``delta = -1`` (5.14).  Weights (5.15a)
+    are updated in log space, normalised (5.15b), the ``M`` best kept (5.16) and renormalised
+    ([NIT], ``renormalise``), then the kept branches get the measurement update (5.17).  The
+    first step has no time update (``x_{1|0} = x_0``) and uses ``log_initial_modes`` instead of
+    the transition matrix.
+
+    Args:
+        initial_mean: ``(n,)`` x0; initial_cov: ``(n, n)`` P0.
+        dynamics: CV model (5.10f-g).
+        H: ``(p, n)`` position selector ``[I 0]``.
+        pseudo_means: ``(T, 2, p)`` ``theta_hat_t(delta)`` (index 0: +1, 1: -1).
+        pseudo_covs: ``(T, 2, p, p)`` ``Lambda_t(delta)``.
+        log_transition: ``(T, 2, 2)`` or ``(2, 2)`` ``log Pi_t^{a,b}`` (default uniform) [A-12].
+        flips: ``(T,)`` bool, role swap at t: the previous mode is mapped ``a -> -a`` first.
+        valid: ``(T,)`` bool, False = no pseudo-measurement at t (prediction only, no split).
+        log_initial_modes: ``(2,)`` ``log p(delta_1)`` (default ``log 0.5`` each).
+        num_branches: M.
+        renormalise: renormalise the kept weights after pruning.
+
+    Returns:
+        :class:`BankResult`.
+    """
+    T = pseudo_means.shape[0]
+    M = num_branches
+    n = initial_mean.shape[-1]
+    dtype = pseudo_means.dtype
+    if log_transition is None:
+        log_transition = jnp.full((T, 2, 2), _LOG_HALF, dtype)
+    log_transition = jnp.broadcast_to(jnp.asarray(log_transition, dtype), (T, 2, 2))
+    flips = jnp.zeros(T, bool) if flips is None else jnp.asarray(flips, bool)
+    valid = jnp.ones(T, bool) if valid is None else jnp.asarray(valid, bool)
+    if log_initial_modes is None:
+        log_initial_modes = jnp.full(2, _LOG_HALF, dtype)
+    log_initial_modes = jnp.asarray(log_initial_modes, dtype)
+
+    children = jnp.arange(2 * M, dtype=jnp.int32)
+    parent_of = children % M
+    mode_of = children // M  # 0 <-> delta = +1, 1 <-> delta = -1
+    neg_inf = jnp.asarray(-jnp.inf, dtype)
+
+    def step(carry, inputs):
+        means, covs, lw, modes, started, ll = carry
+        y_both, Lam_both, log_pi, flip, ok = inputs
+        # 2. splitting (5.14): children share the parent's predicted state
+        prev_eff = jnp.where(flip, 1 - modes, modes)[parent_of]
+        new_mode = jnp.where(ok, mode_of, modes[parent_of])
+        x_c = means[parent_of]
+        P_c = covs[parent_of]
+        y = y_both[new_mode]
+        Lam = Lam_both[new_mode]
+        resid = y - x_c @ H.T
+        S = jnp.einsum("ij,cjk,lk->cil", H, P_c, H) + Lam
+        loglik = jax.vmap(_gauss_loglik)(resid, S)
+        log_tr = jnp.where(started, log_pi[prev_eff, new_mode], log_initial_modes[new_mode])
+        # 3. weight update (5.15a) in log space
+        lw_bar = jnp.where(
+            ok, lw[parent_of] + log_tr + loglik, jnp.where(children < M, lw[parent_of], neg_inf)
+        )
+        log_norm = jax.scipy.special.logsumexp(lw_bar)
+        lw_bar = lw_bar - log_norm  # (5.15b)
+        # 4. pruning (5.16): keep the M best
+        lw_keep, idx = lax.top_k(lw_bar, M)
+        if renormalise:
+            lw_keep = lw_keep - jax.scipy.special.logsumexp(lw_keep)
+
+        # 5. measurement update (5.17) of the kept branches
+        def update(x, P, r, L):
+            xm, Pm, _, _ = condition_on(x, P, H, L, r)
+            return xm, Pm
+
+        xu, Pu = jax.vmap(update)(x_c[idx], P_c[idx], resid[idx], Lam[idx])
+        xf = jnp.where(ok, xu, x_c[idx])
+        Pf = jnp.where(ok, Pu, P_c[idx])
+        kept_modes = new_mode[idx].astype(jnp.int32)
+        mm, mc = mixture_moments(lw_keep, xf, Pf)
+        # 1. time update (5.13) for the next step
+        xp, Pp = jax.vmap(lambda x, P: predict(x, P, dynamics.F, dynamics.Q))(xf, Pf)
+        out = (xf, Pf, lw_keep, 1 - 2 * kept_modes, parent_of[idx], mm, mc)
+        new_ll = ll + jnp.where(ok, log_norm, 0.0)
+        return (xp, Pp, lw_keep, kept_modes, started | ok, new_ll), out
+
+    means0 = jnp.broadcast_to(jnp.asarray(initial_mean, dtype), (M, n))
+    covs0 = jnp.broadcast_to(jnp.asarray(initial_cov, dtype), (M, n, n))
+    lw0 = jnp.full(M, neg_inf).at[0].set(0.0)
+    modes0 = jnp.zeros(M, jnp.int32)
+    init = (means0, covs0, lw0, modes0, jnp.asarray(False), jnp.zeros((), dtype))
+    xs = (pseudo_means, pseudo_covs, log_transition, flips, valid)
+    (*_, ll), outs = lax.scan(step, init, xs)
+    xf, Pf, lw, modes, parents, mm, mc = outs
+    return BankResult(xf, Pf, lw, modes, parents.astype(jnp.int32), mm, mc, ll)
+
+
+class SelectionResult(NamedTuple):
+    """Delayed state selection (5.18).
+
+    Attributes:
+        branch: ``(T,)`` int, index of the selected branch at each step.
+        mean: ``(T, n)`` selected ``x_{t|t}(delta_hat)``; cov: ``(T, n, n)``.
+        modes: ``(T,)`` selected mode sequence ``delta_hat_t`` in ``{+1, -1}``.
+    """
+
+    branch: jnp.ndarray
+    mean: jnp.ndarray
+    cov: jnp.ndarray
+    modes: jnp.ndarray
+
+
+@jax.jit
+def select_states(result: BankResult, handovers) -> SelectionResult:
+    """State selection at handovers, eq. (5.18), by a backward pass over parent indices.
+
+    At each handover time ``t~`` (the set of involved BSs differs from the previous step's) the
+    best branch ``argmax_delta w_{t~}(delta)`` is chosen and every step ``t`` in ``[t~_0, t~)``
+    takes
+    the estimate of that branch's ancestor at ``t``.  Steps after the last handover are decided
+    at the final step.  No history is copied: the lineage is traced back through
+    ``result.parents``.
+
+    Args:
+        result: :class:`BankResult` of :func:`filter_bank`.
+        handovers: ``(T,)`` bool, True at steps where the BS set changes (ignored at step 0).
+
+    Returns:
+        :class:`SelectionResult`.
+    """
+    handovers = jnp.asarray(handovers, bool)
+    best = jnp.argmax(result.log_weights, axis=-1).astype(jnp.int32)  # (T,)
+    T = best.shape[0]
+
+    def back(idx, t):
+        # idx: selected branch at step t; the branch at t-1 is the parent of the branch followed
+        follow = jnp.where(handovers[t] & (t > 0), best[t], idx)
+        prev = result.parents[t, follow]
+        return prev, idx
+
+    _, branch = lax.scan(back, best[T - 1], jnp.arange(T), reverse=True)
+    steps = jnp.arange(T)
+    return SelectionResult(
+        branch,
+        result.means[steps, branch],
+        result.covs[steps, branch],
+        result.modes[steps, branch],
+    )
+
+
+def crlb_tof_tdoa(theta, serving, neighbour, R):
+    """Static CRLB of the TOF + TDOA snapshot, eqs. (5.20-5.22) with ``mu = (2 r1, r21)`` [A-13].
+
+    ``J = dmu^T R^{-1} dmu`` with ``dmu = [2 u1^T; u2^T - u1^T]``; returns ``sqrt(tr J^{-1})`` [m]
+    and ``J^{-1}`` ``(2, 2)``.  ``tr J^{-1} = tr J / det J`` for 2x2; exactly collinear points
+    (``det J = 0``) give ``+inf`` (never NaN).
+
+    Args:
+        theta: ``(2,)`` true position [m]; serving, neighbour: ``(2,)`` [m]; R: ``(2, 2)`` (5.3).
+    """
+    dmu = jax.jacfwd(tof_tdoa_mean)(theta, serving, neighbour)  # (2, 2)
+    L = jnp.linalg.cholesky(R)
+    W = jax.scipy.linalg.solve_triangular(L, dmu, lower=True)
+    J = W.T @ W
+    det = J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0]
+    tiny = jnp.finfo(J.dtype).tiny
+    ok = det > tiny * 1e4
+    safe = jnp.where(ok, det, 1.0)
+    J_inv = jnp.array([[J[1, 1], -J[0, 1]], [-J[1, 0], J[0, 0]]]) / safe
+    bound = jnp.where(ok, jnp.sqrt(jnp.trace(J) / safe), jnp.inf)
+    return bound, jnp.where(ok, J_inv, jnp.inf)
+
+
+class PerformanceMeasure(NamedTuple):
+    """Approximate performance measure of the bank, eq. (5.24).
+
+    Attributes:
+        cov: ``(T, n, n)`` ``C^{PM}_{t|t}``.
+        mean: ``(T, n)`` ``x_hat_{t|t}`` of the PM mixture.
+        alpha: ``(T,)`` ``alpha^{(1)}_t`` (weight of the true sequence; the shadow gets 1 - alpha).
+        true_mean, shadow_mean: ``(T, n)`` noise-free KF estimates of both sequences.
+        rmse_bound: ``(T,)`` ``sqrt(tr C^{PM})`` of the position block [m].
+    """
+
+    cov: jnp.ndarray
+    mean: jnp.ndarray
+    alpha: jnp.ndarray
+    true_mean: jnp.ndarray
+    shadow_mean: jnp.ndarray
+    rmse_bound: jnp.ndarray
+
+
+def _mirror(theta, serving, neighbour):
+    frame = local_frame(serving, neighbour)
+    loc = to_local(frame, theta)
+    return to_global(frame, loc * jnp.array([1.0, -1.0]))
+
+
+@jax.jit
+def performance_measure(
+    initial_mean,
+    initial_cov,
+    dynamics: LinearDynamics,
+    truth,
+    serving,
+    neighbour,
+    R,
+    pair_changed,
+    close_distance,
+) -> PerformanceMeasure:
+    """Approximate performance measure ``C^{PM}`` (5.23-5.24) with the alpha rule [A-15].
+
+    Two Kalman filters run on the noise-free ``z0_t = (2 r_s, r_n - r_s)(theta_t)`` [A-14], each
+    with the model linearised about its own solution (5.23): the true sequence about the true
+    position, the shadow sequence about the mirror image of the truth in the current baseline.
+    ``alpha_t = 0.5`` while the ambiguity is alive, ``1`` otherwise.  The ambiguity is alive at
+    the start (the branches are initiated from the same prior) and from every step where the two
+    solutions are closer than ``close_distance`` (where the shadow filter is re-initiated from the
+    true filter), until the next change of the unordered BS pair.
+
+    Args:
+        initial_mean: ``(n,)``; initial_cov: ``(n, n)``; dynamics: CV model.
+        truth: ``(T, 2)`` true positions [m]; serving, neighbour: ``(T, 2)`` station positions.
+        R: ``(2, 2)`` (5.3).
+        pair_changed: ``(T,)`` bool, the unordered pair differs from the previous step's.
+        close_distance: ``()`` [m] distance between the two solutions below which they count as
+            coinciding [A-15, NIT].
+
+    Returns:
+        :class:`PerformanceMeasure`.
+    """
+    n = initial_mean.shape[-1]
+    pad = jnp.zeros((2, n - 2), truth.dtype)
+    shadow = jax.vmap(_mirror)(truth, serving, neighbour)
+    close = jnp.linalg.norm(shadow - truth, axis=-1) < close_distance
+
+    def linearised_update(x, P, theta_lin, z0, s, nb):
+        Hp = jax.jacfwd(tof_tdoa_mean)(theta_lin, s, nb)
+        H = jnp.concatenate([Hp, pad], axis=1)
+        resid = z0 - tof_tdoa_mean(theta_lin, s, nb) - Hp @ (x[:2] - theta_lin)
+        xm, Pm, _, _ = condition_on(x, P, H, R, resid)
+        return xm, Pm
+
+    def step(carry, inputs):
+        xt, Pt, xs, Ps, alive, first = carry
+        th, sh, s, nb, changed, cl = inputs
+        reinit = cl & ~first
+        xs = jnp.where(reinit, xt, xs)
+        Ps = jnp.where(reinit, Pt, Ps)
+        alive = first | cl | (alive & ~changed)
+        z0 = tof_tdoa_mean(th, s, nb)
+        xt, Pt = linearised_update(xt, Pt, th, z0, s, nb)
+        xs, Ps = linearised_update(xs, Ps, sh, z0, s, nb)
+        a = jnp.where(alive, 0.5, 1.0)
+        mean = a * xt + (1 - a) * xs
+        dt_, ds_ = xt - mean, xs - mean
+        C = a * (Pt + jnp.outer(dt_, dt_)) + (1 - a) * (Ps + jnp.outer(ds_, ds_))
+        out = (C, mean, a, xt, xs, jnp.sqrt(jnp.trace(C[:2, :2])))
+        xt, Pt = predict(xt, Pt, dynamics.F, dynamics.Q)
+        xs, Ps = predict(xs, Ps, dynamics.F, dynamics.Q)
+        return (xt, Pt, xs, Ps, alive, jnp.asarray(False)), out
+
+    x0 = jnp.asarray(initial_mean, truth.dtype)
+    P0 = jnp.asarray(initial_cov, truth.dtype)
+    init = (x0, P0, x0, P0, jnp.asarray(True), jnp.asarray(True))
+    xs_in = (truth, shadow, serving, neighbour, jnp.asarray(pair_changed, bool), close)
+    _, outs = lax.scan(step, init, xs_in)
+    return PerformanceMeasure(*outs)
