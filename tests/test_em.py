@@ -1,0 +1,183 @@
+"""EM (Algorithm 5) against scikit-learn, a NumPy oracle, invariants and degenerate data."""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from reference.numpy_em import em as numpy_em
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.mixture import GaussianMixture
+
+from toapos.inference import em
+from toapos.inference.mixture_fit import fit_mixture
+from toapos.models.mixture import MixtureParams
+
+# one jitted runner shared by the tests, so each (shape, K) compiles once
+RUN = jax.jit(em.run_em, static_argnames="max_iter")
+ITERS = 40
+
+
+def _gmm_2d(rng, n=600):
+    a = rng.multivariate_normal([1.0, 2.0], [[1.0, 0.3], [0.3, 0.5]], n // 2)
+    b = rng.multivariate_normal([-2.0, 0.5], [[0.6, -0.2], [-0.2, 0.4]], n - n // 2)
+    return np.concatenate([a, b])
+
+
+def _gmm_1d(rng, n=800):
+    return np.concatenate([rng.normal(0.0, 1.0, n // 2), rng.normal(4.0, 2.0, n // 4),
+                           rng.normal(12.0, 3.0, n - n // 2 - n // 4)])
+
+
+@pytest.fixture(scope="module")
+def data2d():
+    return _gmm_2d(np.random.default_rng(1))
+
+
+@pytest.fixture(scope="module")
+def data1d():
+    return _gmm_1d(np.random.default_rng(2))
+
+
+def _start(x, k, seed):
+    p = em.init_thesis_random(jax.random.PRNGKey(seed), jnp.asarray(x), k)
+    # a start that is not too far off so both runs stay in the same basin
+    x2 = x if x.ndim == 2 else x[:, None]
+    idx = np.random.default_rng(seed).choice(len(x2), k, replace=False)
+    return MixtureParams(p.weights, jnp.asarray(x2[idx]), p.covariances * 0 + jnp.cov(x2.T).reshape(
+        x2.shape[1], x2.shape[1]))
+
+
+@pytest.mark.parametrize("which,k", [("2d", 2), ("1d", 3)])
+def test_matches_sklearn_from_same_start(which, k, data2d, data1d):
+    x = data2d if which == "2d" else data1d
+    p0 = _start(x, k, 3)
+    iters, reg = ITERS, 1e-6
+    res = RUN(jnp.asarray(x), p0, max_iter=iters, tol=-jnp.inf, reg_covar=reg)
+    x2 = x if x.ndim == 2 else x[:, None]
+    gm = GaussianMixture(k, covariance_type="full", max_iter=iters, tol=0.0, reg_covar=reg,
+                         weights_init=np.asarray(p0.weights), means_init=np.asarray(p0.means),
+                         precisions_init=np.linalg.inv(np.asarray(p0.covariances)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        gm.fit(x2)
+    assert int(res.num_iterations) == iters and not bool(res.converged)
+    np.testing.assert_allclose(res.params.weights, gm.weights_, atol=1e-6)
+    np.testing.assert_allclose(res.params.means, gm.means_, atol=1e-6)
+    np.testing.assert_allclose(res.params.covariances, gm.covariances_, atol=1e-6)
+
+
+def test_matches_numpy_oracle_and_fused_1d_step(data1d, data2d):
+    for x, k in ((data1d, 3), (data2d, 2)):
+        p0 = _start(x, k, 5)
+        w, m, c, lls = numpy_em(x, p0.weights, p0.means, p0.covariances, ITERS, reg_covar=1e-8)
+        res = RUN(jnp.asarray(x), p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8)
+        np.testing.assert_allclose(res.params.weights, w, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(res.params.means, m, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(res.params.covariances, c, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(res.objective_trace, lls, rtol=1e-11)
+    # the fused 1-D step equals the general E-step + M-step
+    x = jnp.asarray(data1d)[:, None]
+    p0 = _start(data1d, 3, 7)
+    a, lla, _ = jax.jit(em.em_step_1d)(p0, x, 1e-8)
+    b, llb, _ = jax.jit(em.em_step)(p0, x, 1e-8)
+    for u, v in zip(a, b, strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(lla, llb, rtol=1e-12)
+
+
+def test_log_likelihood_never_decreases(data2d, data1d):
+    for x, k in ((data2d, 2), (data1d, 3)):
+        for seed in range(3):
+            p0 = em.init_thesis_random(jax.random.PRNGKey(seed), jnp.asarray(x), k)
+            res = RUN(jnp.asarray(x), p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=0.0)
+            tr = np.asarray(res.objective_trace)
+            assert np.all(np.isfinite(tr))
+            assert np.all(np.diff(tr) >= -1e-9 * np.abs(tr[1:]))
+            assert float(res.objective) == pytest.approx(tr[-1], rel=1e-12)
+
+
+def test_best_of_restarts_not_below_sklearn(rng):
+    for seed in range(3):
+        x = _gmm_2d(np.random.default_rng(10 + seed), 600)
+        fit = fit_mixture(x, 2, seed=seed, tol=1e-9)
+        gm = GaussianMixture(2, n_init=1, tol=1e-9, max_iter=300, random_state=seed).fit(x)
+        ll_sk = gm.score(x) * len(x)
+        assert fit.log_likelihood >= ll_sk - 1e-6 * abs(ll_sk)
+        assert fit.log_likelihood == pytest.approx(float(em.log_likelihood(
+            MixtureParams(jnp.asarray(fit.weights), jnp.asarray(fit.means),
+                          jnp.asarray(fit.covariances)), jnp.asarray(x))))
+
+
+def test_recovers_known_parameters_up_to_permutation():
+    rng = np.random.default_rng(4)
+    n = 600
+    w = np.array([0.3, 0.7])
+    mu = np.array([[0.0, 0.0], [4.0, -1.0]])
+    cov = np.array([[[1.0, 0.2], [0.2, 0.5]], [[0.8, 0.0], [0.0, 1.5]]])
+    z = rng.random(n) < w[0]
+    x = np.where(z[:, None], rng.multivariate_normal(mu[0], cov[0], n),
+                 rng.multivariate_normal(mu[1], cov[1], n))
+    fit = fit_mixture(x, 2, seed=1, tol=1e-9)
+    order = np.argsort(fit.means[:, 0])
+    nk = w * n
+    # 5 standard errors of the component estimators (well separated: ~ complete-data errors)
+    assert np.all(np.abs(fit.weights[order] - w) < 5 * np.sqrt(w * (1 - w) / n))
+    for k in range(2):
+        se_mu = np.sqrt(np.diag(cov[k]) / nk[k])
+        assert np.all(np.abs(fit.means[order][k] - mu[k]) < 5 * se_mu)
+        se_cov = np.sqrt((cov[k] ** 2 + np.outer(np.diag(cov[k]), np.diag(cov[k]))) / nk[k])
+        assert np.all(np.abs(fit.covariances[order][k] - cov[k]) < 5 * se_cov)
+
+
+def test_stopping_rule_and_cap(data1d):
+    x = jnp.asarray(data1d)
+    p0 = _start(data1d, 3, 1)
+    r = RUN(x, p0, max_iter=ITERS, tol=-jnp.inf)
+    assert int(r.num_iterations) == ITERS and not bool(r.converged)
+    assert np.isnan(np.asarray(r.objective_trace)).sum() == 0
+    r = RUN(x, p0, max_iter=ITERS, tol=1e9)  # any increase is below 1e9 -> stop after 1
+    assert int(r.num_iterations) == 1 and bool(r.converged)
+    r = RUN(x, p0, max_iter=ITERS, tol=em.THESIS_TOL)
+    tr = np.asarray(r.objective_trace)[: int(r.num_iterations) + 1]
+    assert bool(r.converged) and tr[-1] - tr[-2] < em.THESIS_TOL
+    assert np.all(np.diff(tr[:-1]) >= em.THESIS_TOL)
+
+
+def test_vmap_over_datasets_equals_loop_and_no_retrace():
+    xs = jnp.asarray(np.stack([_gmm_1d(np.random.default_rng(s), 200) for s in range(3)]))
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    fn = jax.jit(lambda k, x: em.fit_em(k, x, 2, num_restarts=1, max_iter=20)[0])
+    batched = jax.vmap(fn)(keys, xs)
+    for i in range(3):
+        single = fn(keys[i], xs[i])
+        np.testing.assert_allclose(batched.params.means[i], single.params.means, rtol=1e-9)
+        assert int(batched.num_iterations[i]) == int(single.num_iterations)
+    n_cache = fn._cache_size()
+    fn(keys[0], xs[1])
+    assert fn._cache_size() == n_cache
+
+
+def test_degenerate_data():
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="non-finite.*row 3"):
+        fit_mixture(np.r_[rng.normal(size=3), np.nan, rng.normal(size=10)], 2)
+    with pytest.raises(ValueError, match="non-finite"):
+        fit_mixture(np.r_[rng.normal(size=10), np.inf], 2)
+    with pytest.raises(ValueError, match="constant"):
+        fit_mixture(np.full(50, 3.0), 2)
+    with pytest.raises(ValueError, match="distinct"):
+        fit_mixture(np.repeat([0.0, 1.0], 20), 3)
+    with pytest.raises(ValueError, match="fewer than the 11 free parameters"):
+        fit_mixture(rng.normal(size=(10, 2)), 2)
+    with pytest.raises(ValueError, match="dimension 1 is constant"):
+        fit_mixture(np.c_[rng.normal(size=30), np.ones(30)], 1)
+    with pytest.raises(ValueError, match="method"):
+        fit_mixture(rng.normal(size=30), 1, method="bogus")
+    # ties: a component collapses onto the repeated value -> documented floor + warning, no NaN
+    x = np.r_[np.zeros(40), rng.normal(0, 1, 60)]
+    with pytest.warns(RuntimeWarning, match="collapsed"):
+        fit = fit_mixture(x, 2, init="random")
+    assert np.all(np.isfinite(fit.covariances)) and np.isfinite(fit.log_likelihood)
+    assert np.min(fit.covariances) > 0
