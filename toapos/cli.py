@@ -187,7 +187,8 @@ def _run_errors(args: argparse.Namespace) -> int:
     errors = errors_from_log(log)
     write_table(out, errors)
     skipped = int((log.measurements["kind"] == "rss").sum())
-    note = f" ({skipped} rss rows skipped: no geometric value without a path-loss model)"
+    note = (f" ({skipped} rss row{'s' if skipped != 1 else ''} skipped: no geometric value "
+            "without a path-loss model)")
     _say(args, f"wrote {len(errors)} errors to {out}" + (note if skipped else ""))
     summary = summarize_errors(errors)
     _say(args, "error_m per role and kind [m; rad for aoa]:\n"

@@ -475,7 +475,7 @@ def _require(table: _Table, required: tuple[str, ...], what: str) -> None:
             have = ", ".join(table.names) if table.names else "none"
             raise InputError(
                 f"missing required column; a {what} table needs {', '.join(required)} "
-                f"(found: {have})",
+                f"(the header has: {have})",
                 path=table.path,
                 row=table.header_row,
                 column=name,
@@ -514,6 +514,10 @@ def _texts(table: _Table, column: str, *, ids: bool = False) -> np.ndarray:
     return (_as_ids if ids else _as_text)(table.cells[column])
 
 
+def _a(kind: str) -> str:
+    return f"an {kind}" if kind in ("aoa", "rss") else f"a {kind}"
+
+
 def _str_column(values: np.ndarray) -> pd.Series:
     return pd.Series(values.astype(str), dtype=str)
 
@@ -549,8 +553,8 @@ def _measurements(table: _Table) -> pd.DataFrame:
                  lambda i: f"the reference station equals the station ('{ref[i]}'); a tdoa needs "
                  "two different stations")
     problems.add(known & ~tdoa & (ref != ""), "ref_station",
-                 lambda i: f"ref_station is only for tdoa rows; expected an empty cell on a "
-                 f"{kind[i]} row, found '{ref[i]}'")
+                 lambda i: f"ref_station is only for tdoa rows; expected an empty cell on "
+                 f"{_a(kind[i])} row, found '{ref[i]}'")
 
     value, _ = _numbers(table, problems, "value", required=True)
     unit = np.array([t.lower() for t in _texts(table, "unit")], dtype=object)
@@ -560,7 +564,7 @@ def _measurements(table: _Table) -> pd.DataFrame:
 
         def unit_message(i: int) -> str:
             accepted = {"aoa": "'rad'", "rss": "'dBm'"}.get(kind[i], "'m', 's' or 'ns'")
-            return (f"expected an empty cell or {accepted} for a {kind[i]} row, found "
+            return (f"expected an empty cell or {accepted} for {_a(kind[i])} row, found "
                     + _found(table.cells["unit"], i))
 
         problems.add(~ok, "unit", unit_message)
