@@ -325,3 +325,46 @@ def test_read_back_log_matches_the_campaign(tmp_path, camp):
     err = errors_from_log(log)
     np.testing.assert_allclose(err["error_m"], m.error_m, atol=1e-6, rtol=0)
     np.testing.assert_array_equal(err["los"].to_numpy(dtype=bool), m.label == LOS)
+
+
+# ----------------------------------------------------------------------------------------------
+# the demo's errors section
+# ----------------------------------------------------------------------------------------------
+
+
+def test_errors_section_statistics_and_figures(tmp_path):
+    from toapos.analysis.demo import DemoContext
+    from toapos.analysis.report import Report
+    from toapos.analysis.sections.errors import add_section, error_statistics
+    from toapos.io import errors_from_log, read_log
+
+    short = simulate_campaign(dataclasses.replace(CFG, duration_s=240.0), 2)
+    paths = write_campaign(short, tmp_path / "campaign")
+    log = read_log(paths["measurements.csv"], paths["stations.csv"])
+    meta = json.loads(paths["meta.json"].read_text())
+    errors = errors_from_log(log)
+    ctx = DemoContext(out_dir=tmp_path, seed=0, quiet=True, log=log, meta=meta, errors=errors)
+    report = Report(tmp_path, "t")
+    add_section(report, ctx)
+    text = report.render()
+    assert "## Measurement errors" in text and "nlos_share" in text
+    for name in ("errors_histograms", "drive_map"):
+        png = tmp_path / "figures" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the table against a direct computation from the campaign arrays
+    stats = ctx.shared["error_statistics"].set_index(["role", "kind"])
+    m = short.measurements
+    serving_toa = (m.kind == "toa") & (m.station == np.repeat(short.serving, 6))
+    x = m.error_m[serving_toa]
+    row = stats.loc[("serving", "toa")]
+    assert row["count"] == serving_toa.sum()
+    np.testing.assert_allclose([row["mean_m"], row["sd_m"], row["median_m"], row["p90_m"]],
+                               [x.mean(), x.std(ddof=1), np.median(x), np.quantile(x, 0.9)],
+                               atol=1e-6)
+    np.testing.assert_allclose(row["nlos_share"], np.mean(m.label[serving_toa] == NLOS))
+    np.testing.assert_allclose(row["non_los_share"], np.mean(m.label[serving_toa] != LOS))
+    # without meta the section falls back to the los column
+    plain = error_statistics(errors)
+    assert "nlos_share" not in plain.columns
+    np.testing.assert_allclose(plain["non_los_share"], ctx.shared["error_statistics"][
+        "non_los_share"])
