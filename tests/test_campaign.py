@@ -81,6 +81,8 @@ def test_cli_bad_options_exit_2_and_keep_existing_outputs(tmp_path, capsys):
         (["--duration-s", "-5"], "--duration-s"),
         (["--duration-s", "10.5"], "whole number of report periods"),
         (["--seed", "-1"], "--seed"),
+        (["--duration-s", "1e9"], "at most 1 000 000 reports"),
+        (["--duration-s", "nan"], "--duration-s"),
     ):
         capsys.readouterr()
         assert main(["simulate", "campaign", "--out", str(out), "--quiet", *argv]) == 2
@@ -245,6 +247,30 @@ def test_error_components_match_the_generator(many, direction):
     _check_moments(err[lab == NLOS], *moments["nlos"], 6 * model.nlos_scale_m**4)
     # the NLOS excess is positive before the Gaussian noise: few values below the shift - 4 sd
     assert np.mean(err[lab == NLOS] < model.nlos_shift_m - 4 * model.nlos_sd_m) < 1e-3
+
+
+@pytest.mark.parametrize("direction", ["downlink", "uplink"])
+def test_error_components_have_the_documented_distributions(many, direction):
+    """KS against an independent implementation of each component's law (scipy.stats):
+    los N(0, sd^2), multipath N(mu, sd^2), nlos = shift + Exp(scale) + N(0, sd^2), which is
+    scipy's exponnorm(K = scale / sd, loc = shift, scale = sd)."""
+    from scipy import stats
+
+    model = getattr(CFG, direction)
+    attr = "error_dl" if direction == "downlink" else "error_ul"
+    err = np.concatenate([getattr(c, attr).ravel() for c in many])
+    lab = np.concatenate([c.link_label.ravel() for c in many])
+    laws = {
+        LOS: stats.norm(0.0, model.los_sd_m),
+        MULTIPATH: stats.norm(model.multipath_mean_m, model.multipath_sd_m),
+        NLOS: stats.exponnorm(model.nlos_scale_m / model.nlos_sd_m, loc=model.nlos_shift_m,
+                              scale=model.nlos_sd_m),
+    }
+    for code, law in laws.items():
+        assert stats.kstest(err[lab == code], law.cdf).pvalue > 1e-3
+    # and the NLOS law is not a Gaussian of the same mean and variance
+    mean, var = model.moments()["nlos"]
+    assert stats.kstest(err[lab == NLOS], stats.norm(mean, math.sqrt(var)).cdf).pvalue < 1e-6
 
 
 def test_tof_errors_have_the_summed_moments(many):

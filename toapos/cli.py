@@ -142,6 +142,9 @@ def _run_simulate(args: argparse.Namespace) -> int:
         config = dataclasses.replace(CampaignConfig(), **changes)
     except ValueError as err:
         raise InputError(str(err)) from None
+    if config.num_epochs > 1_000_000:
+        raise InputError(f"--duration-s / --report-period-s: expected at most 1 000 000 "
+                         f"reports, found {config.num_epochs}")
     from pathlib import Path
 
     if Path(args.out).exists() and not Path(args.out).is_dir():
