@@ -394,3 +394,25 @@ def test_errors_section_statistics_and_figures(tmp_path):
     assert "nlos_share" not in plain.columns
     np.testing.assert_allclose(plain["non_los_share"], ctx.shared["error_statistics"][
         "non_los_share"])
+
+
+def test_los_epochs_have_the_covariance_of_eq_5_3(many):
+    """All links LOS: (tof, tdoa_a, tdoa_b) ~ N(0, R) with R from eq. 5.3 extended to two
+    neighbours: var tof = s_dl^2 + s_ul^2, cov(tof, tdoa) = -s_dl^2, var tdoa = 2 s_dl^2,
+    cov(tdoa_a, tdoa_b) = s_dl^2 (the shared serving link)."""
+    rows = []
+    for c in many:
+        m = c.measurements
+        err = m.error_m.reshape(-1, 6)
+        all_los = np.all(c.link_label == LOS, axis=1)
+        rows.append(err[all_los][:, [0, 4, 5]])
+    x = np.concatenate(rows)
+    n = len(x)
+    assert n > 500
+    sdl, sul = CFG.downlink.los_sd_m ** 2, CFG.uplink.los_sd_m ** 2
+    R = np.array([[sdl + sul, -sdl, -sdl], [-sdl, 2 * sdl, sdl], [-sdl, sdl, 2 * sdl]])
+    S = np.cov(x, rowvar=False)
+    # se of a Gaussian sample covariance: sqrt((R_ii R_jj + R_ij^2) / n)
+    se = np.sqrt((np.outer(np.diag(R), np.diag(R)) + R**2) / n)
+    assert np.all(np.abs(S - R) <= 4 * se), (S, R)
+    assert np.all(np.abs(x.mean(axis=0)) <= 4 * np.sqrt(np.diag(R) / n))
