@@ -416,3 +416,14 @@ def test_los_epochs_have_the_covariance_of_eq_5_3(many):
     se = np.sqrt((np.outer(np.diag(R), np.diag(R)) + R**2) / n)
     assert np.all(np.abs(S - R) <= 4 * se), (S, R)
     assert np.all(np.abs(x.mean(axis=0)) <= 4 * np.sqrt(np.diag(R) / n))
+
+
+def test_other_layouts_and_periods():
+    """Two stations without zones, and the thesis's filter period T = 5 s (216 epochs)."""
+    two = simulate_campaign(dataclasses.replace(CFG, stations=CFG.stations[:2], zones=(),
+                                                duration_s=60.0), 1)
+    assert two.measurements.kind[:4].tolist() == ["tof", "toa", "toa", "tdoa"]
+    assert len(two.measurements.value_m) == 60 * 4 and not two.in_zone.any()
+    slow = simulate_campaign(dataclasses.replace(CFG, report_period_s=5.0), 1)
+    assert len(slow.time_s) == 216 and slow.time_s[-1] == 1075.0
+    assert slow.speed_mps.max() * 3.6 <= CFG.drive.cruise_speed_kmh[1] + 1e-9
