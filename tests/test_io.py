@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import math
 import os
 import re
@@ -10,9 +12,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from toapos.constants import SPEED_OF_LIGHT
 from toapos.io import (
+    KINDS,
     MEASUREMENT_COLUMNS,
     STATION_COLUMNS,
     FieldLog,
@@ -548,3 +553,83 @@ def test_docs_match_the_example_files():
     log = read_log(DATA / "example_measurements.csv", DATA / "example_stations.csv")
     produced = errors_from_log(log).to_csv(index=False)
     assert produced in blocks
+
+
+# --- whatever the cells hold: a FieldLog or one InputError line, never another exception ---------
+
+NASTY = ["", " ", "0", "1.0", "nan", "inf", "abc", "TDOA", " C ", "km", "maybe", "a\nb", '"',
+         ",", ";", "é", "1,5", "\t", "D"]
+PLAUSIBLE = {
+    "time_s": ["0", "1", "2.5"],
+    "kind": list(KINDS),
+    "station": ["A", "B", "C"],
+    "ref_station": ["", "A", "B"],
+    "value": ["100", "-50.5", "0.3"],
+    "unit": ["", "m", "s", "ns", "rad", "dBm"],
+    "ue": ["", "0", "u1"],
+    "snr_db": ["", "3"],
+    "true_x_m": ["", "10", "300"],
+    "true_y_m": ["", "10", "400"],
+    "los": ["", "true", "0"],
+}
+
+
+@st.composite
+def _messy_tables(draw):
+    """Mostly plausible tables (so the checks deep inside are reached) with nasty cells."""
+    groups = ["ref_station", "unit", "ue", "snr_db", "true_x_m,true_y_m", "los", "extra"]
+    optional = ",".join(draw(st.lists(st.sampled_from(groups), unique=True))).split(",")
+    optional = [c for c in optional if c]
+    header = list(draw(st.permutations(["time_s", "kind", "station", "value", *optional])))
+    if draw(st.integers(0, 9)) == 0:
+        header[draw(st.integers(0, len(header) - 1))] = draw(st.sampled_from(["", "Kind", "x"]))
+    rows = []
+    for _ in range(draw(st.integers(0, 6))):
+        rows.append([draw(st.sampled_from(PLAUSIBLE.get(c, ["1"]) * 12 + NASTY)) for c in header])
+    return header, rows
+
+
+@settings(max_examples=80, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(table=_messy_tables())
+def test_fuzz_never_crashes(tmp_path, table):
+    header, cells = table
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(header)
+    writer.writerows(cells)
+    meas = tmp_path / "fuzz.csv"
+    meas.write_text(buffer.getvalue(), encoding="utf-8")
+    st_path = tmp_path / "st.csv"
+    st_path.write_text(STATIONS)
+    try:
+        log = read_log(meas, st_path)
+    except InputError as err:
+        assert "\n" not in str(err) and str(err).startswith(str(meas))
+        return
+    assert tuple(log.measurements.columns) == MEASUREMENT_COLUMNS
+    assert np.isfinite(log.measurements[["time_s", "value"]].to_numpy()).all()
+    try:
+        errors = errors_from_log(log)
+    except InputError as err:
+        assert "\n" not in str(err)
+        return
+    assert np.isfinite(errors["error_m"]).all()
+
+
+def test_messages_stay_on_one_line(tmp_path):
+    meas, st = _files(tmp_path, _replace(3, '0,"to\na",B,,400,,5,300,400,0'))
+    with pytest.raises(InputError) as info:
+        read_log(meas, st)
+    assert str(info.value).endswith("found 'to\\na'") and info.value.row == 3
+
+
+def test_excel_file_and_overflowing_seconds(tmp_path):
+    xlsx = tmp_path / "m.csv"
+    xlsx.write_bytes(b"PK\x03\x04\x14\x00\x06\x00\x08\x00\x00\x00!\x00\xb5U")
+    with pytest.raises(InputError, match="zip/Excel file"):
+        read_measurements(xlsx)
+    meas, st = _files(tmp_path, _replace(3, "0,toa,B,,1e305,s,5,300,400,0"))
+    with pytest.raises(InputError) as info:
+        read_log(meas, st)
+    assert (info.value.row, info.value.column) == (3, "value")

@@ -78,7 +78,8 @@ class InputError(ValueError):
         if column is not None:
             where.append(f"column '{column}'")
         prefix = ", ".join(where)
-        super().__init__(f"{prefix}: {message}" if prefix else message)
+        text = f"{prefix}: {message}" if prefix else message
+        super().__init__(" ".join(text.splitlines()))  # one line, whatever the user's cells hold
 
 
 def _output_mode(target: Path) -> int:
@@ -245,7 +246,7 @@ def _open_table(path: str | os.PathLike) -> _Table:
     p = Path(path)
     ext = p.suffix.lower()
     if ext not in (".csv", ".parquet"):
-        found = f"'{p.suffix}'" if p.suffix else "no extension"
+        found = _q(p.suffix) if p.suffix else "no extension"
         raise InputError(
             f"expected a file ending in .csv or .parquet, found {found} "
             "(export spreadsheets as 'CSV UTF-8')",
@@ -270,6 +271,9 @@ def _decode(shown: str, data: bytes) -> str:
     try:
         return data.decode(encoding or "utf-8-sig")
     except UnicodeDecodeError as err:
+        if data.startswith(b"PK\x03\x04"):
+            raise InputError("this is a zip/Excel file, not CSV text; export the sheet as "
+                             "'CSV UTF-8'", path=shown) from None
         row = data[: err.start].count(b"\n") + 1
         raise InputError(
             f"expected UTF-8 text, found the byte 0x{data[err.start]:02x} "
@@ -307,7 +311,7 @@ def _parse_csv(shown: str, data: bytes) -> _Table:
         if len(record) > width and any(cell.strip() for cell in record[width:]):
             raise InputError(
                 f"found {len(record)} cells but the header has {width} columns; expected one "
-                f"cell per header column (a value containing an unquoted '{delimiter}', such as "
+                f"cell per header column (a value containing an unquoted {_q(delimiter)}, such as "
                 "a decimal comma?)",
                 path=shown,
                 row=number,
@@ -407,13 +411,21 @@ def _as_ids(cells: np.ndarray) -> np.ndarray:
     return text
 
 
+def _q(text: str, limit: int = 40) -> str:
+    """Quote a user's cell for a one-line message: escaped line breaks, long cells shortened."""
+    text = str(text)
+    if len(text) > limit:
+        text = text[: limit - 3] + "..."
+    return "'" + text.replace("\r", "\\r").replace("\n", "\\n").replace("\t", "\\t") + "'"
+
+
 def _found(cells: np.ndarray, i: int) -> str:
     v = cells[i]
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "an empty cell" if cells.dtype == object else "NaN/null"
     if isinstance(v, str) and not v.strip():
         return "an empty cell"
-    return f"'{_cell_text(v)}'" if isinstance(v, str) else repr(_cell_text(v))
+    return _q(_cell_text(v))
 
 
 def _as_numbers(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -550,11 +562,11 @@ def _measurements(table: _Table) -> pd.DataFrame:
         problems.add(tdoa, "ref_station", "a tdoa row needs the id of its reference station i, "
                      "but the file has no ref_station column")
     problems.add(tdoa & (ref != "") & (ref == station), "ref_station",
-                 lambda i: f"the reference station equals the station ('{ref[i]}'); a tdoa needs "
+                 lambda i: f"the reference station equals the station ({_q(ref[i])}); a tdoa needs "
                  "two different stations")
     problems.add(known & ~tdoa & (ref != ""), "ref_station",
                  lambda i: f"ref_station is only for tdoa rows; expected an empty cell on "
-                 f"{_a(kind[i])} row, found '{ref[i]}'")
+                 f"{_a(kind[i])} row, found {_q(ref[i])}")
 
     value, _ = _numbers(table, problems, "value", required=True)
     unit = np.array([t.lower() for t in _texts(table, "unit")], dtype=object)
@@ -569,8 +581,11 @@ def _measurements(table: _Table) -> pd.DataFrame:
 
         problems.add(~ok, "unit", unit_message)
     timing = np.isin(kind, TIMING_KINDS)
-    value = np.where(timing & (unit == "s"), value * SPEED_OF_LIGHT, value)
-    value = np.where(timing & (unit == "ns"), value * SPEED_OF_LIGHT / 1e9, value)
+    with np.errstate(over="ignore"):
+        value = np.where(timing & (unit == "s"), value * SPEED_OF_LIGHT, value)
+        value = np.where(timing & (unit == "ns"), value * SPEED_OF_LIGHT / 1e9, value)
+    problems.add(np.isinf(value), "value", lambda i: "expected a time whose range in metres is "
+                 f"finite, found {_found(table.cells['value'], i)} {unit[i]}")
 
     ue = _texts(table, "ue", ids=True)
     ue[ue == ""] = "0"
@@ -625,8 +640,8 @@ def _stations(table: _Table) -> pd.DataFrame:
             duplicate[i] = True
         elif s:
             first_row[s] = int(table.rows[i])
-    problems.add(duplicate, "station", lambda i: f"station id '{station[i]}' appears again (first "
-                 f"on row {first_row[station[i]]}); expected unique ids")
+    problems.add(duplicate, "station", lambda i: f"station id {_q(station[i])} appears again "
+                 f"(first on row {first_row[station[i]]}); expected unique ids")
     x, _ = _numbers(table, problems, "x_m", required=True)
     y, _ = _numbers(table, problems, "y_m", required=True)
     azimuth, _ = _numbers(table, problems, "azimuth_deg", required=False)
@@ -685,10 +700,10 @@ def _check_station_ids(measurements: pd.DataFrame, stations: pd.DataFrame, measu
     i_r = int(np.argmax(bad_ref)) if bad_ref.any() else len(station)
     i, column = (i_s, "station") if i_s <= i_r else (i_r, "ref_station")
     sid = (station if column == "station" else ref)[i]
-    listed = ", ".join(f"'{k}'" for k in known[:10]) + (", ..." if len(known) > 10 else "")
-    hint = next((f"; did you mean '{k}'? (ids are case-sensitive)" for k in known
+    listed = ", ".join(_q(k) for k in known[:10]) + (", ..." if len(known) > 10 else "")
+    hint = next((f"; did you mean {_q(k)}? (ids are case-sensitive)" for k in known
                  if k.lower() == sid.lower()), "")
-    raise InputError(f"station '{sid}' is not in the stations table {stations_path} (it has "
+    raise InputError(f"station {_q(sid)} is not in the stations table {stations_path} (it has "
                      f"{listed}){hint}", path=measurements_path,
                      row=int(measurements["row"].iloc[i]), column=column)
 
@@ -758,8 +773,8 @@ def _serving_stations(m: pd.DataFrame, stations: pd.DataFrame, path: str) -> np.
             if e in first_row:
                 if ids[i] != serving[e]:
                     raise InputError(
-                        f"{what} '{ids[i]}' differs from '{serving[e]}' on row {first_row[e]} "
-                        f"of the same epoch (ue '{m['ue'].iloc[i]}', time_s "
+                        f"{what} {_q(ids[i])} differs from {_q(serving[e])} on row {first_row[e]} "
+                        f"of the same epoch (ue {_q(m['ue'].iloc[i])}, time_s "
                         f"{m['time_s'].iloc[i]:g}); expected one serving station per epoch",
                         path=path, row=int(m["row"].iloc[i]), column=column)
             elif serving[e] is None:
@@ -825,7 +840,7 @@ def errors_from_log(log: FieldLog) -> pd.DataFrame:
         unknown = ~ids.isin(st.index)
         if unknown.any():
             i = int(unknown.to_numpy().argmax())
-            raise InputError(f"station '{ids.iloc[i]}' is not in the stations table "
+            raise InputError(f"station {_q(ids.iloc[i])} is not in the stations table "
                              f"{log.stations_path}", path=path,
                              row=int(m["row"].loc[ids.index[i]]), column=column)
 
