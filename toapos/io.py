@@ -435,6 +435,17 @@ def _as_numbers(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         x = cells.astype(np.float64)
         missing = np.isnan(x)
         return x, missing, np.isinf(x)
+    if all(type(v) is str for v in cells):  # CSV: try one float() per cell in C first
+        text = np.array([v.strip() for v in cells], dtype=object).reshape(n)
+        missing = text == ""
+        try:
+            x = np.where(missing, "nan", text).astype(np.float64)
+        except ValueError:
+            pass  # some cell is not a number: find it below
+        else:
+            bad = ~missing & ~np.isfinite(x)
+            x[bad] = np.nan
+            return x, missing, bad
     x = np.full(n, np.nan)
     missing = np.zeros(n, dtype=bool)
     bad = np.zeros(n, dtype=bool)
