@@ -166,3 +166,20 @@ def test_subprocess_bad_input_no_traceback(tmp_path):
     assert missing.returncode == 2 and "Traceback" not in missing.stderr
     assert missing.stderr.strip() == (
         f"toapos errors: error: {tmp_path / 'gone.parquet'}: no such file")
+
+
+@pytest.mark.parametrize("where", ["under_a_file", "a_directory"])
+def test_unwritable_out_is_one_line(tmp_path, capsys, where):
+    blocker = tmp_path / "blocker.csv"
+    if where == "under_a_file":
+        blocker.write_text("x\n")
+        out = blocker / "errors.csv"
+    else:
+        blocker.mkdir()
+        out = blocker
+    status, _, err = _run(capsys, MEAS, "--stations", STATIONS, "--out", out)
+    assert status == 2 and "cannot write the output here" in err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocker.csv"]
+    if where == "a_directory":
+        assert list(blocker.iterdir()) == []

@@ -100,16 +100,29 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 
     A failure inside the block removes the temporary file and leaves ``path`` untouched, so an
     earlier result is never lost or half-written.
+
+    Raises:
+        InputError: the output cannot be created there (its folder is a file, no permission,
+            ``path`` is a directory).
     """
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix, dir=target.parent)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix,
+                                   dir=target.parent)
+    except OSError as err:
+        raise InputError(f"cannot write the output here ({err.strerror or err})",
+                         path=target) from None
     os.close(fd)
     tmp_path = Path(tmp)
     try:
         yield tmp_path
         os.chmod(tmp_path, _output_mode(target))
-        os.replace(tmp_path, target)
+        try:
+            os.replace(tmp_path, target)
+        except OSError as err:
+            raise InputError(f"cannot write the output here ({err.strerror or err})",
+                             path=target) from None
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
