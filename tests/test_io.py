@@ -633,3 +633,19 @@ def test_excel_file_and_overflowing_seconds(tmp_path):
     with pytest.raises(InputError) as info:
         read_log(meas, st)
     assert (info.value.row, info.value.column) == (3, "value")
+
+
+def test_tdoa_without_ref_station_column(tmp_path):
+    meas, st = _files(tmp_path, ["0,toa,A,400", "0,tdoa,B,-100"], "time_s,kind,station,value\n")
+    with pytest.raises(InputError) as info:
+        read_log(meas, st)
+    assert (info.value.row, info.value.column) == (3, "ref_station")
+    assert "the file has no ref_station column" in str(info.value)
+
+
+def test_utf16_bom_only_is_empty(tmp_path):
+    path = tmp_path / "m.csv"
+    path.write_bytes(b"\xff\xfe")
+    with pytest.raises(InputError, match="the file is empty") as info:
+        read_measurements(path)
+    assert info.value.row == 1

@@ -199,8 +199,9 @@ STATION_COLUMNS = ("station", "x_m", "y_m", "site", "azimuth_deg", "height_m")
 
 _MEAS_REQUIRED = ("time_s", "kind", "station", "value")
 _ST_REQUIRED = ("station", "x_m", "y_m")
-#: Accepted ``unit`` cells (lower-cased) per kind -> factor to the normalised unit.  ``ns`` is
-#: applied as ``value * c / 1e9`` so that whole nanoseconds convert with a single rounding.
+#: Accepted ``unit`` cells (lower-cased) per kind; empty = the kind's default (m, rad, dBm).
+#: Times convert as ``s``: ``value * c`` and ``ns``: ``value * c / 1e9`` (whole nanoseconds then
+#: convert with a single rounding).
 _UNITS = {
     "toa": ("", "m", "s", "ns"),
     "tof": ("", "m", "s", "ns"),
@@ -316,7 +317,7 @@ def _parse_csv(shown: str, data: bytes) -> _Table:
                 rows.append(number)
     except csv.Error as err:
         raise InputError(f"cannot parse the CSV ({err})", path=shown, row=reader.line_num) from None
-    if header is None:  # pragma: no cover - the empty-file check above catches this
+    if header is None:  # only blank lines (e.g. a UTF-16 file holding just its BOM)
         raise InputError("the file is empty; expected a header row", path=shown, row=1)
     names = [_norm_name(h) for h in header]
     width = len(names)
@@ -376,7 +377,7 @@ def _series_cells(series: pd.Series) -> np.ndarray:
     if pd.api.types.is_integer_dtype(dtype):
         if series.isna().any():
             return series.to_numpy(dtype=object, na_value=None)
-        return series.to_numpy(dtype=np.int64)
+        return series.to_numpy()
     values = series.to_numpy(dtype=object)
     values[pd.isna(series).to_numpy()] = None
     return values
