@@ -1,0 +1,232 @@
+"""NB-IoT positioning reference signal (NPRS) and the correlation TOA receiver (SPEC.md 5.2-5.4).
+
+What is modelled (every [NIT] choice is an argument with the default named here):
+
+* **Reference sequence.** The LTE pseudo-random (Gold) sequence c(n) of 3GPP TS 36.211 7.2
+  (two length-31 LFSRs, N_c = 1600), QPSK-mapped, with the PRS initialisation
+  c_init = 2^10 (7 (n_s + 1) + l + 1)(2 N_ID + 1) + 2 N_ID + 1 (normal CP).  Simplification
+  [NIT]: the QPSK symbols fill all 12 subcarriers (180 kHz, one PRB) of all 14 OFDM symbols of a
+  subframe, instead of the diagonal NPRS resource-element pattern; the bandwidth, and hence the
+  TOA resolution, is the NPRS's.
+* **Waveform.** OFDM at 1.92 MHz (128-point FFT, 15 kHz spacing, normal CP of 10 / 9 samples):
+  1920 complex samples per 1 ms subframe, unit mean power.
+* **Receiver** (4.2)-(4.3): r = u * h + w per subframe; the cross-correlation R_s(tau) with the
+  known reference on an upsampled lag grid (band-limited interpolation, ``upsample``); the
+  magnitude (non-coherent) average over the N_NPRS subframes of an occasion [A-6]; the first-tap
+  estimate tau = min{tau : R_ave(tau) >= zeta max R_ave} with zeta = 0.5 (4.3).
+* **Calibration.** With 180 kHz of bandwidth the main lobe of |R| is microseconds wide, so the
+  half-maximum crossing precedes the path delay by a fixed offset of the pulse (about 1 km!).
+  ``first_tap_offset`` measures that offset on the noise-free autocorrelation and
+  :func:`estimate_toa` adds it back, so a single LOS path gives an unbiased TOA.  The offset is
+  common to all cells and cancels in RSTDs (4.4) anyway.
+
+Example:
+    >>> ref = nprs_occasion(cell_id=7, num_subframes=40)          # (40, 1920) complex
+    >>> tau = estimate_toa(key, ref, 2.1e-6, taps, EPA.delays_s, snr_db=-10.0)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from toapos.models.channel import apply_channel
+
+__all__ = [
+    "FS",
+    "SUBFRAME_SAMPLES",
+    "gold_sequence",
+    "nprs_subframe",
+    "nprs_occasion",
+    "correlate",
+    "first_tap",
+    "first_tap_offset",
+    "estimate_toa",
+]
+
+#: Sampling rate of the simulated receiver [Hz] [NIT].
+FS = 1.92e6
+#: FFT size at FS (15 kHz subcarriers).
+NFFT = 128
+#: Samples per 1 ms subframe at FS.
+SUBFRAME_SAMPLES = 1920
+_CP = (10, 9, 9, 9, 9, 9, 9)  # normal CP per slot at 1.92 MHz
+_NC = 1600
+
+
+def gold_sequence(c_init: int, length: int) -> np.ndarray:
+    """LTE pseudo-random sequence c(n), n = 0..length-1 (3GPP TS 36.211 7.2).
+
+    x1(n+31) = x1(n+3) + x1(n) mod 2 with x1(0) = 1, x1(1..30) = 0;
+    x2(n+31) = x2(n+3) + x2(n+2) + x2(n+1) + x2(n) mod 2 with x2(0..30) the bits of c_init;
+    c(n) = x1(n + 1600) + x2(n + 1600) mod 2.
+
+    Returns:
+        ``(length,)`` array of 0/1 (uint8).
+    """
+    total = length + _NC + 31
+    x1 = np.zeros(total, dtype=np.uint8)
+    x2 = np.zeros(total, dtype=np.uint8)
+    x1[0] = 1
+    x2[:31] = [(c_init >> i) & 1 for i in range(31)]
+    for n in range(total - 31):
+        x1[n + 31] = x1[n + 3] ^ x1[n]
+        x2[n + 31] = x2[n + 3] ^ x2[n + 2] ^ x2[n + 1] ^ x2[n]
+    return x1[_NC : _NC + length] ^ x2[_NC : _NC + length]
+
+
+def _qpsk(bits: np.ndarray) -> np.ndarray:
+    b = bits.reshape(-1, 2).astype(float)
+    return ((1 - 2 * b[:, 0]) + 1j * (1 - 2 * b[:, 1])) / np.sqrt(2.0)
+
+
+@lru_cache(maxsize=512)
+def _subframe_cached(cell_id: int, subframe: int) -> np.ndarray:
+    symbols = []
+    for slot in (2 * subframe, 2 * subframe + 1):
+        for sym in range(7):
+            c_init = (2**10) * (7 * (slot + 1) + sym + 1) * (2 * cell_id + 1) + 2 * cell_id + 1
+            qam = _qpsk(gold_sequence(c_init % (2**31), 24))  # 12 subcarriers
+            grid = np.zeros(NFFT, dtype=complex)
+            grid[1:7] = qam[6:]  # subcarriers +1..+6 (DC left empty)
+            grid[-6:] = qam[:6]  # subcarriers -6..-1
+            body = np.fft.ifft(grid) * np.sqrt(NFFT / 12.0) * np.sqrt(NFFT)
+            symbols.append(np.concatenate([body[-_CP[sym] :], body]))
+    out = np.concatenate(symbols)
+    return out / np.sqrt(np.mean(np.abs(out) ** 2))
+
+
+def nprs_subframe(cell_id: int, subframe: int = 0) -> np.ndarray:
+    """One NPRS subframe of cell ``cell_id`` (subframe index 0..9 of the frame).
+
+    Returns:
+        ``(1920,)`` complex samples at :data:`FS`, unit mean power.
+    """
+    return _subframe_cached(int(cell_id), int(subframe) % 10).copy()
+
+
+def nprs_occasion(cell_id: int, num_subframes: int = 40) -> np.ndarray:
+    """The ``num_subframes`` consecutive NPRS subframes of one positioning occasion (N_NPRS).
+
+    Returns:
+        ``(num_subframes, 1920)`` complex samples.
+    """
+    return np.stack([nprs_subframe(cell_id, s) for s in range(num_subframes)])
+
+
+def correlate(
+    rx: Array, ref: Array, max_lag: int, upsample: int = 8, min_lag: int = -16
+) -> tuple[Array, Array]:
+    """Cross-correlation magnitude |R(tau)| = |sum_n rx[n + tau] conj(ref[n])| on a fine lag grid.
+
+    Computed by FFT with zero-padding of the cross spectrum (band-limited interpolation).  The
+    window starts before lag 0 (``min_lag``) because the main lobe of a path at delay 0 begins
+    earlier: the first-tap crossing of a 180 kHz pulse lies ~2.9 us before the path.
+
+    Args:
+        rx: ``(..., num_samples)`` received samples (num_samples >= len(ref) + max_lag).
+        ref: ``(len_ref,)`` reference samples.
+        max_lag: largest lag in samples.
+        upsample: interpolation factor of the lag grid.
+        min_lag: smallest (negative) lag in samples.
+
+    Returns:
+        ``(lags_s, magnitude)``: ``(num_lags,)`` lags [s] (min_lag .. max_lag, step
+        1/(upsample FS)) and ``(..., num_lags)`` |R|.
+    """
+    n = rx.shape[-1]
+    ref_pad = jnp.zeros(n, dtype=jnp.complex128 if rx.dtype == jnp.complex128 else rx.dtype)
+    ref_pad = ref_pad.at[: ref.shape[-1]].set(ref)
+    spec = jnp.fft.fft(rx) * jnp.conj(jnp.fft.fft(ref_pad))
+    # zero-pad the spectrum in the middle (between positive and negative frequencies)
+    half = n // 2
+    pad = jnp.zeros((*spec.shape[:-1], n * (upsample - 1)), dtype=spec.dtype)
+    spec_up = jnp.concatenate([spec[..., :half], pad, spec[..., half:]], axis=-1)
+    r = jnp.fft.ifft(spec_up) * upsample
+    first = min_lag * upsample  # negative lags wrap to the end of the circular correlation
+    r = jnp.roll(r, -first, axis=-1)
+    num_lags = (max_lag - min_lag) * upsample + 1
+    lags = (first + jnp.arange(num_lags)) / (upsample * FS)
+    return lags, jnp.abs(r[..., :num_lags])
+
+
+def first_tap(lags_s: Array, r_ave: Array, zeta: float = 0.5) -> Array:
+    """First-tap TOA (4.3): the earliest lag with R_ave(tau) >= zeta * max R_ave.
+
+    Args:
+        lags_s: ``(num_lags,)`` lag grid [s].
+        r_ave: ``(..., num_lags)`` averaged correlation magnitude.
+        zeta: threshold fraction of the peak (0.5 in the thesis, Table 8.2-A).
+
+    Returns:
+        ``(...)`` TOA estimates [s].
+    """
+    above = r_ave >= zeta * jnp.max(r_ave, axis=-1, keepdims=True)
+    return lags_s[jnp.argmax(above, axis=-1)]
+
+
+def first_tap_offset(cell_id: int = 0, zeta: float = 0.5, upsample: int = 8) -> float:
+    """Offset [s] between the path delay and the first-tap estimate of the noise-free pulse.
+
+    Measured on the autocorrelation of one NPRS subframe delayed by a whole number of samples
+    (the offset is a property of the pulse; it depends on ``zeta`` and the band-limited shape).
+    """
+    ref = nprs_subframe(cell_id, 0)
+    rx = np.concatenate([ref, np.zeros(256)])
+    lags, r = correlate(jnp.asarray(rx), jnp.asarray(ref), max_lag=64, upsample=upsample)
+    return float(-first_tap(lags, r, zeta))
+
+
+def estimate_toa(
+    key: Array,
+    ref: Array,
+    delay_s: float,
+    taps: Array,
+    tap_delays_s: Array,
+    snr_db: float,
+    *,
+    window_s: float = 25e-6,
+    zeta: float = 0.5,
+    upsample: int = 8,
+    offset_s: float = 0.0,
+) -> Array:
+    """Simulate one positioning occasion and return the first-tap TOA estimate [s] (4.2)-(4.3).
+
+    Each subframe s: r_s = (u_s * h_s)(t - delay) + w_s, w ~ CN(0, 10^(-snr/10)) per sample
+    (the reference has unit power, so ``snr_db`` is the per-sample SNR before correlation;
+    the correlation over 1920 x N_NPRS samples adds ~49 dB of processing gain at N_NPRS = 40).
+
+    Args:
+        key: PRNG key (noise).
+        ref: ``(num_subframes, 1920)`` reference subframes of the cell (:func:`nprs_occasion`).
+        delay_s: true propagation delay [s] (0 <= delay < window_s).
+        taps: ``(num_taps,)`` gains constant over the occasion, or ``(num_subframes, num_taps)``
+            (time-varying fading).
+        tap_delays_s: ``(num_taps,)`` excess delays of the taps [s].
+        snr_db: per-sample SNR of this cell [dB].
+        window_s: search window of lags [s].
+        zeta: first-tap threshold (4.3).
+        upsample: lag-grid interpolation factor.
+        offset_s: pulse offset added to the raw first-tap lag (:func:`first_tap_offset`).
+
+    Returns:
+        Scalar TOA estimate [s].
+    """
+    ref = jnp.asarray(ref)
+    num_sub, n_ref = ref.shape
+    max_lag = int(np.ceil(window_s * FS))
+    n = n_ref + max_lag + 32
+    taps = jnp.broadcast_to(jnp.asarray(taps), (num_sub, jnp.shape(taps)[-1]))
+    delays = jnp.asarray(tap_delays_s) + delay_s
+    padded = jnp.concatenate([ref, jnp.zeros((num_sub, n - n_ref), dtype=ref.dtype)], axis=1)
+    rx = jax.vmap(lambda s, t: apply_channel(s, t, delays, FS))(padded, taps)
+    sd = jnp.sqrt(10.0 ** (-snr_db / 10.0) / 2.0)
+    kr, ki = jax.random.split(key)
+    rx = rx + sd * (jax.random.normal(kr, rx.shape) + 1j * jax.random.normal(ki, rx.shape))
+    lags, mag = jax.vmap(lambda r, u: correlate(r, u, max_lag, upsample))(rx, ref)
+    r_ave = jnp.mean(mag, axis=0)  # magnitude (non-coherent) average [A-6]
+    return first_tap(lags[0], r_ave, zeta) + offset_s
