@@ -57,7 +57,8 @@ def test_apply_channel_is_the_sum_of_delayed_taps():
     x = jnp.asarray(rng.normal(size=256) + 1j * rng.normal(size=256))
     taps = jnp.asarray([0.8 + 0.1j, -0.3j, 0.2])
     delays = jnp.asarray([1e-7, 4.3e-7, 2.5e-6])
-    expected = sum(t * channel.delay_signal(x, d, nprs.FS) for t, d in zip(taps, delays, strict=True))
+    pairs = zip(taps, delays, strict=True)
+    expected = sum(t * channel.delay_signal(x, d, nprs.FS) for t, d in pairs)
     np.testing.assert_allclose(
         np.asarray(channel.apply_channel(x, taps, delays, nprs.FS)), np.asarray(expected),
         atol=1e-12,
