@@ -89,20 +89,20 @@ def occasion():
 
 @pytest.mark.parametrize("delay", [0.0, 1.37e-6, 7.9e-6])
 def test_single_path_noise_free_toa_is_exact_to_the_lag_grid(occasion, delay):
-    off = nprs.first_tap_offset(upsample=16)
+    off = nprs.first_tap_offset(occasion)
     one_tap = jnp.asarray([1.0 + 0j])
     tau = nprs.estimate_toa(jax.random.PRNGKey(0), occasion, delay, one_tap, jnp.zeros(1), 200.0,
-                            upsample=16, offset_s=off)
-    step = 1.0 / (16 * nprs.FS)
-    assert abs(float(tau) - delay) <= step
+                            offset_s=off)
+    # a delayed band-limited pulse is the same pulse: the calibrated estimate is exact to
+    # round-off and interpolation error (far below the 156 m lag step)
+    assert abs(float(tau) - delay) * 3e8 < 0.5
 
 
 def test_rstd_cancels_the_pulse_offset(occasion):
     """Without calibration both TOAs carry the same offset; their difference (4.4) does not."""
     one_tap = jnp.asarray([1.0 + 0j])
     est = [
-        nprs.estimate_toa(jax.random.PRNGKey(0), occasion, d, one_tap, jnp.zeros(1), 200.0,
-                          upsample=16)
+        nprs.estimate_toa(jax.random.PRNGKey(0), occasion, d, one_tap, jnp.zeros(1), 200.0)
         for d in (2.0e-6, 6.5e-6)
     ]
-    assert abs(float(est[1] - est[0]) - 4.5e-6) <= 1.0 / (16 * nprs.FS)
+    assert abs(float(est[1] - est[0]) - 4.5e-6) * 3e8 < 0.5

@@ -119,7 +119,7 @@ def nprs_occasion(cell_id: int, num_subframes: int = 40) -> np.ndarray:
 
 
 def correlate(
-    rx: Array, ref: Array, max_lag: int, upsample: int = 8, min_lag: int = -16
+    rx: Array, ref: Array, max_lag: int, upsample: int = 1, min_lag: int = -16
 ) -> tuple[Array, Array]:
     """Cross-correlation magnitude |R(tau)| = |sum_n rx[n + tau] conj(ref[n])| on a fine lag grid.
 
@@ -154,31 +154,71 @@ def correlate(
     return lags, jnp.abs(r[..., :num_lags])
 
 
-def first_tap(lags_s: Array, r_ave: Array, zeta: float = 0.5) -> Array:
+def first_tap(lags_s: Array, r_ave: Array, zeta: float = 0.5, interpolate: bool = True) -> Array:
     """First-tap TOA (4.3): the earliest lag with R_ave(tau) >= zeta * max R_ave.
 
+    With ``interpolate`` the crossing of the level zeta * max is located by linear interpolation
+    between the last lag below and the first lag above it [NIT]: the correlation of a 180 kHz
+    signal sampled at 1.92 MHz is ten times oversampled, so the crossing is resolved far below
+    the lag step.
+
     Args:
-        lags_s: ``(num_lags,)`` lag grid [s].
+        lags_s: ``(num_lags,)`` lag grid [s], increasing and evenly spaced.
         r_ave: ``(..., num_lags)`` averaged correlation magnitude.
         zeta: threshold fraction of the peak (0.5 in the thesis, Table 8.2-A).
+        interpolate: refine the crossing between grid points.
 
     Returns:
         ``(...)`` TOA estimates [s].
     """
-    above = r_ave >= zeta * jnp.max(r_ave, axis=-1, keepdims=True)
-    return lags_s[jnp.argmax(above, axis=-1)]
+    level = zeta * jnp.max(r_ave, axis=-1, keepdims=True)
+    k = jnp.argmax(r_ave >= level, axis=-1)
+    tau = lags_s[k]
+    if not interpolate:
+        return tau
+    km1 = jnp.maximum(k - 1, 0)
+    r_hi = jnp.take_along_axis(r_ave, k[..., None], axis=-1)[..., 0]
+    r_lo = jnp.take_along_axis(r_ave, km1[..., None], axis=-1)[..., 0]
+    frac = jnp.clip((level[..., 0] - r_lo) / jnp.maximum(r_hi - r_lo, 1e-300), 0.0, 1.0)
+    step = lags_s[1] - lags_s[0]
+    return jnp.where(k > 0, tau - (1.0 - frac) * step, tau)
 
 
-def first_tap_offset(cell_id: int = 0, zeta: float = 0.5, upsample: int = 8) -> float:
-    """Offset [s] between the path delay and the first-tap estimate of the noise-free pulse.
+def first_tap_offset(
+    ref: Array, zeta: float = 0.5, upsample: int = 1, window_s: float = 25e-6
+) -> float:
+    """Offset [s] between the path delay and the raw first-tap estimate of the noise-free pulse.
 
-    Measured on the autocorrelation of one NPRS subframe delayed by a whole number of samples
-    (the offset is a property of the pulse; it depends on ``zeta`` and the band-limited shape).
+    The offset is a property of the reference occasion (its band-limited autocorrelation,
+    averaged as the receiver averages), of ``zeta`` and of the lag grid: it is measured by the
+    receiver itself on one noise-free path at delay 0.
+
+    Args:
+        ref: ``(num_subframes, 1920)`` reference subframes (:func:`nprs_occasion`).
     """
-    ref = nprs_subframe(cell_id, 0)
-    rx = np.concatenate([ref, np.zeros(256)])
-    lags, r = correlate(jnp.asarray(rx), jnp.asarray(ref), max_lag=64, upsample=upsample)
-    return float(-first_tap(lags, r, zeta))
+    ref = jnp.asarray(ref)
+    lags, r_ave = _averaged_correlation(
+        jax.random.PRNGKey(0), ref, 0.0, jnp.ones(1, ref.dtype), jnp.zeros(1), None,
+        window_s, upsample,
+    )
+    return float(-first_tap(lags, r_ave, zeta))
+
+
+def _averaged_correlation(key, ref, delay_s, taps, tap_delays_s, snr_db, window_s, upsample):
+    """R_ave over the occasion: received subframes correlated with the reference, |.| averaged."""
+    num_sub, n_ref = ref.shape
+    max_lag = int(np.ceil(window_s * FS))
+    n = int(2 ** np.ceil(np.log2(n_ref + max_lag + 32)))  # FFT-friendly length
+    taps = jnp.broadcast_to(jnp.asarray(taps), (num_sub, jnp.shape(taps)[-1]))
+    delays = jnp.asarray(tap_delays_s) + delay_s
+    padded = jnp.concatenate([ref, jnp.zeros((num_sub, n - n_ref), dtype=ref.dtype)], axis=1)
+    rx = jax.vmap(lambda s, t: apply_channel(s, t, delays, FS))(padded, taps)
+    if snr_db is not None:
+        sd = jnp.sqrt(10.0 ** (-jnp.asarray(snr_db) / 10.0) / 2.0)
+        kr, ki = jax.random.split(key)
+        rx = rx + sd * (jax.random.normal(kr, rx.shape) + 1j * jax.random.normal(ki, rx.shape))
+    lags, mag = jax.vmap(lambda r, u: correlate(r, u, max_lag, upsample))(rx, ref)
+    return lags[0], jnp.mean(mag, axis=0)  # magnitude (non-coherent) average [A-6]
 
 
 def estimate_toa(
@@ -191,7 +231,7 @@ def estimate_toa(
     *,
     window_s: float = 25e-6,
     zeta: float = 0.5,
-    upsample: int = 8,
+    upsample: int = 1,
     offset_s: float = 0.0,
 ) -> Array:
     """Simulate one positioning occasion and return the first-tap TOA estimate [s] (4.2)-(4.3).
@@ -210,23 +250,13 @@ def estimate_toa(
         snr_db: per-sample SNR of this cell [dB].
         window_s: search window of lags [s].
         zeta: first-tap threshold (4.3).
-        upsample: lag-grid interpolation factor.
+        upsample: lag-grid interpolation factor (1: the 1.92 MHz grid, refined by interpolation).
         offset_s: pulse offset added to the raw first-tap lag (:func:`first_tap_offset`).
 
     Returns:
         Scalar TOA estimate [s].
     """
-    ref = jnp.asarray(ref)
-    num_sub, n_ref = ref.shape
-    max_lag = int(np.ceil(window_s * FS))
-    n = n_ref + max_lag + 32
-    taps = jnp.broadcast_to(jnp.asarray(taps), (num_sub, jnp.shape(taps)[-1]))
-    delays = jnp.asarray(tap_delays_s) + delay_s
-    padded = jnp.concatenate([ref, jnp.zeros((num_sub, n - n_ref), dtype=ref.dtype)], axis=1)
-    rx = jax.vmap(lambda s, t: apply_channel(s, t, delays, FS))(padded, taps)
-    sd = jnp.sqrt(10.0 ** (-snr_db / 10.0) / 2.0)
-    kr, ki = jax.random.split(key)
-    rx = rx + sd * (jax.random.normal(kr, rx.shape) + 1j * jax.random.normal(ki, rx.shape))
-    lags, mag = jax.vmap(lambda r, u: correlate(r, u, max_lag, upsample))(rx, ref)
-    r_ave = jnp.mean(mag, axis=0)  # magnitude (non-coherent) average [A-6]
-    return first_tap(lags[0], r_ave, zeta) + offset_s
+    lags, r_ave = _averaged_correlation(
+        key, jnp.asarray(ref), delay_s, taps, tap_delays_s, snr_db, window_s, upsample
+    )
+    return first_tap(lags, r_ave, zeta) + offset_s
