@@ -236,6 +236,46 @@ def _add_study(p: argparse.ArgumentParser) -> None:
 
 
 # (the per-study blocks below register into _STUDIES; the verb itself is registered at the end)
+
+
+# --- study: two-bs (tracking helper) ---
+@study("two-bs", "thesis Ch. 5: two-BS TOF+TDOA fusion with a jump-Markov Kalman filter bank")
+def _add_study_two_bs(p: argparse.ArgumentParser) -> None:
+    _common(p, out_help="output directory (report.md, figures/, config.json, summary.json)")
+    p.add_argument("--runs", type=int, default=1000, help="Monte Carlo runs (default 1000)")
+    p.add_argument("--init", choices=["disc", "closest-bs"], default="disc",
+                   help="initial position: thesis disc around the closest BS (default) or "
+                        "exactly at it; the other one runs as the comparison")  # fmt: skip
+    p.add_argument("--stay", type=float, default=None, metavar="P",
+                   help="sticky mode-transition probability [A-12] (default: uniform 0.5)")
+
+
+def _run_study_two_bs(args: argparse.Namespace) -> int:
+    import dataclasses
+    from pathlib import Path
+
+    from toapos.analysis.studies.two_bs import TwoBSConfig, run_two_bs, write_two_bs
+
+    if args.runs < 1:
+        raise InputError(f"--runs: expected a positive integer, found {args.runs}")
+    if args.seed < 0:
+        raise InputError(f"--seed: expected a non-negative integer, found {args.seed}")
+    if args.stay is not None and not 0.0 < args.stay < 1.0:
+        raise InputError(f"--stay: expected a probability in (0, 1), found {args.stay:g}")
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise InputError("--out: expected a directory, found an existing file", path=args.out)
+    cfg = TwoBSConfig(runs=args.runs, seed=args.seed, init=args.init, stay=args.stay)
+    other = "closest-bs" if args.init == "disc" else "disc"
+    _say(args, f"toapos study two-bs: {args.runs} runs (init {args.init}, then {other}) ...")
+    res = run_two_bs(cfg)
+    var = run_two_bs(dataclasses.replace(cfg, init=other))
+    path = write_two_bs(res, args.out, var)
+    _say(args, f"toapos study two-bs: {res['seconds'] + var['seconds']:.1f} s -> {path}")
+    return 0
+
+
+_add_study_two_bs.run = _run_study_two_bs
+# --- end study: two-bs ---
 # === end study ===
 
 # === verb: demo ===

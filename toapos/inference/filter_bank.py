@@ -551,6 +551,8 @@ def performance_measure(
     R,
     pair_changed,
     close_distance,
+    truth_velocity=None,
+    close_speed=jnp.inf,
 ) -> PerformanceMeasure:
     """Approximate performance measure ``C^{PM}`` (5.23-5.24) with the alpha rule [A-15].
 
@@ -558,9 +560,13 @@ def performance_measure(
     with the model linearised about its own solution (5.23): the true sequence about the true
     position, the shadow sequence about the mirror image of the truth in the current baseline.
     ``alpha_t = 0.5`` while the ambiguity is alive, ``1`` otherwise.  The ambiguity is alive at
-    the start (the branches are initiated from the same prior) and from every step where the two
-    solutions are closer than ``close_distance`` (where the shadow filter is re-initiated from the
-    true filter), until the next change of the unordered BS pair.
+    the start (the branches are initiated from the same prior) and from every later step where
+    the two solutions coincide *in state space* -- positions closer than ``close_distance`` and,
+    when ``truth_velocity`` is given, velocities (the truth's and its mirror image's) closer than
+    ``close_speed`` -- until the next change of the unordered BS pair.  At such a step the shadow
+    filter is re-initiated from the true filter.  A CV tracker crossing a baseline at speed
+    keeps its velocity, so the mirror hypothesis (which would reverse the cross-baseline
+    velocity) is not re-born there; only a tangential touch of the baseline re-arms the ambiguity.
 
     Args:
         initial_mean: ``(n,)``; initial_cov: ``(n, n)``; dynamics: CV model.
@@ -569,6 +575,8 @@ def performance_measure(
         pair_changed: ``(T,)`` bool, the unordered pair differs from the previous step's.
         close_distance: ``()`` [m] distance between the two solutions below which they count as
             coinciding [A-15, NIT].
+        truth_velocity: ``(T, 2)`` [m/s] true velocity, or None (positions only).
+        close_speed: ``()`` [m/s] velocity-difference threshold (used with ``truth_velocity``).
 
     Returns:
         :class:`PerformanceMeasure`.
@@ -577,6 +585,13 @@ def performance_measure(
     pad = jnp.zeros((2, n - 2), truth.dtype)
     shadow = jax.vmap(_mirror)(truth, serving, neighbour)
     close = jnp.linalg.norm(shadow - truth, axis=-1) < close_distance
+    if truth_velocity is not None:
+        # the mirror image's velocity: reflect about the baseline direction
+        d = neighbour - serving
+        u = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+        v = jnp.asarray(truth_velocity, truth.dtype)
+        v_shadow = 2.0 * jnp.sum(v * u, -1, keepdims=True) * u - v
+        close = close & (jnp.linalg.norm(v_shadow - v, axis=-1) < close_speed)
 
     def linearised_update(x, P, theta_lin, z0, s, nb):
         Hp = jax.jacfwd(tof_tdoa_mean)(theta_lin, s, nb)

@@ -1,0 +1,86 @@
+"""The Chapter 5 study: geometry constraints, handover resolution, SPEC 8.5 checks, outputs."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from toapos.analysis.studies import two_bs as st
+from toapos.models.geometry import hex_sites
+
+CFG = st.TwoBSConfig(runs=24, num_steps=60, seed=3)
+
+
+@pytest.fixture(scope="module")
+def results():
+    disc = st.run_two_bs(CFG)
+    sym = st.run_two_bs(dataclasses.replace(CFG, init="closest-bs"))
+    return disc, sym
+
+
+def test_sites_and_trajectory_meet_table_83():
+    names, sites = st.site_positions()
+    # same 7 points as hex_sites(1, 1500), up to order (1299 ~ 1500 sqrt(3)/2)
+    hexes = hex_sites(1, 1500.0)
+    d = np.linalg.norm(sites[:, None] - hexes[None], axis=-1)
+    assert np.all(d.min(axis=1) < 1.0)
+    t, truth, vel = st.flower_trajectory(st.TwoBSConfig())
+    np.testing.assert_allclose(truth[0], [600.0, 0.0], atol=1e-9)
+    pairs = st.select_pairs(truth, sites)
+    bs = {n: i for i, n in enumerate(names)}
+    assert np.all(pairs["serving"][:19] == bs["BS5"])
+    assert np.all(pairs["neighbour"][:18] == bs["BS1"]) and pairs["neighbour"][18] == bs["BS2"]
+    assert np.flatnonzero(pairs["pair_changed"])[0] == 18 and t[18] == 19.0
+    np.testing.assert_allclose(truth[17], [690.0, 390.0], atol=8.0)  # thesis (690, 390)
+    # velocities are the derivative of the positions
+    np.testing.assert_allclose(np.gradient(truth, t, axis=0)[1:-1], vel[1:-1], rtol=0.02, atol=0.3)
+
+
+def test_select_pairs_role_swap():
+    sites = np.array([[0.0, 0.0], [1000.0, 0.0], [0.0, 3000.0]])
+    path = np.array([[400.0, 10.0], [450.0, 10.0], [550.0, 10.0], [600.0, 500.0], [700, 1800]])
+    p = st.select_pairs(path, sites)
+    np.testing.assert_array_equal(p["role_swap"], [False, False, True, False, False])
+    np.testing.assert_array_equal(p["pair_changed"], [False, False, False, False, True])
+
+
+def test_weights_equal_then_collapse_and_handover_resolves(results):
+    disc, sym = results
+    c = st.checks(sym)
+    # mirror-symmetric start: weights exactly 1/2 until the first pair change, then collapse
+    assert c["weights_before_first_change_max_abs_dev_from_half_median_run"] < 1e-6
+    assert c["fraction_runs_collapsed_at_first_change"] > 0.95
+    # the handover resolves the ambiguity: selected mode = truth on the first segment after it
+    seg = slice(18, 30)
+    agree = sym["selected_modes"][:, seg] == sym["true_modes"][seg][None]
+    assert np.mean(agree.all(axis=1)) > 0.9
+    # the selected estimate is then close to the truth, far closer than the shadow (~780 m away)
+    assert np.median(sym["err_sel"][:, 18]) < 60.0
+    # before the change the MMSE estimate sits between both solutions: about half the separation
+    half_sep = np.abs(sym["local_y"][17])
+    assert abs(np.sqrt(np.mean(sym["err_mmse"][:, 17] ** 2)) - half_sep) < 0.25 * half_sep
+    assert np.all(np.isfinite(disc["err_mmse"])) and np.all(np.isfinite(sym["err_sel"]))
+
+
+def test_crlb_and_bound(results):
+    _, sym = results
+    c = st.checks(sym)
+    assert c["fraction_crlb_below_80m_away_from_collinear"] == 1.0
+    assert np.isfinite(sym["pm_bound"]).all()
+    # alpha = 1/2 until the first pair change, then 1 (the flower crosses baselines at speed)
+    np.testing.assert_array_equal(sym["alpha"][:18], 0.5)
+    np.testing.assert_array_equal(sym["alpha"][18:], 1.0)
+
+
+def test_writer_outputs(results, tmp_path):
+    disc, sym = results
+    path = st.write_two_bs(disc, tmp_path, sym)
+    text = path.read_text()
+    assert "SPEC 8.5 checks" in text and "init closest-bs" in text
+    for name in ("trajectory", "crlb", "weights", "rmse", "scatter", "cdf"):
+        assert (tmp_path / "figures" / f"two_bs_{name}.png").stat().st_size > 1000
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    assert cfg["config"]["runs"] == CFG.runs and "dt" in cfg["not_from_thesis"]
+    summ = json.loads((tmp_path / "summary.json").read_text())
+    assert summ["main"]["first_pair_change_s"] == 19.0
