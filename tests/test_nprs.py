@@ -78,8 +78,10 @@ def test_tap_powers_match_the_profile(profile):
 def test_first_tap_takes_the_earliest_lag_above_the_threshold():
     lags = jnp.arange(6) * 1.0
     r = jnp.asarray([0.1, 0.3, 0.6, 0.4, 1.0, 0.2])
-    assert float(nprs.first_tap(lags, r, 0.5)) == 2.0
-    assert float(nprs.first_tap(lags, r, 0.9)) == 4.0
+    assert float(nprs.first_tap(lags, r, 0.5, interpolate=False)) == 2.0
+    assert float(nprs.first_tap(lags, r, 0.9, interpolate=False)) == 4.0
+    # interpolated: the level 0.5 is crossed between lag 1 (0.3) and lag 2 (0.6)
+    assert float(nprs.first_tap(lags, r, 0.5)) == pytest.approx(1 + 2 / 3)
 
 
 @pytest.fixture(scope="module")

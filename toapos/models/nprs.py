@@ -185,7 +185,7 @@ def first_tap(lags_s: Array, r_ave: Array, zeta: float = 0.5, interpolate: bool 
 
 
 def first_tap_offset(
-    ref: Array, zeta: float = 0.5, upsample: int = 1, window_s: float = 25e-6
+    ref: Array, zeta: float = 0.5, upsample: int = 4, window_s: float = 25e-6
 ) -> float:
     """Offset [s] between the path delay and the raw first-tap estimate of the noise-free pulse.
 
@@ -231,7 +231,7 @@ def estimate_toa(
     *,
     window_s: float = 25e-6,
     zeta: float = 0.5,
-    upsample: int = 1,
+    upsample: int = 4,
     offset_s: float = 0.0,
 ) -> Array:
     """Simulate one positioning occasion and return the first-tap TOA estimate [s] (4.2)-(4.3).
@@ -250,7 +250,7 @@ def estimate_toa(
         snr_db: per-sample SNR of this cell [dB].
         window_s: search window of lags [s].
         zeta: first-tap threshold (4.3).
-        upsample: lag-grid interpolation factor (1: the 1.92 MHz grid, refined by interpolation).
+        upsample: lag-grid interpolation factor (4: a 130 ns grid, refined by interpolation).
         offset_s: pulse offset added to the raw first-tap lag (:func:`first_tap_offset`).
 
     Returns:
