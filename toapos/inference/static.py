@@ -17,7 +17,8 @@ Estimators (all pure, ``jit``-able and ``vmap``-able over epochs; loops are ``la
 * :func:`solve` with ``method`` = ``"sd"`` (3.5), ``"gn"`` (3.6), ``"dgn"`` (3.7, step halving
   over {1, 1/2, 1/4, 1/8} with ``fallback_step`` [A-5]) or ``"ml"`` (Newton on the negative
   log-likelihood, Levenberg-shifted when the Hessian is indefinite, step halving down to 2^-12);
-* :func:`maximum_likelihood` -- ``solve(method="ml")`` from several starts, best objective kept.
+* :func:`maximum_likelihood` -- ``solve(method="ml")`` from several starts, best objective kept
+  (starts from :func:`grid_starts`: a coarse grid search of J, or :func:`spread_starts`).
 
 Every estimator returns a :class:`StaticResult` with the estimate, a covariance, a convergence
 flag, the iteration count and a status code.  **Rules for geometry that cannot determine a
@@ -55,7 +56,6 @@ from jax import Array, lax
 
 from toapos.models import measurements as mm
 from toapos.models.mixture import MixtureParams
-from toapos.models.noise import mixture_log_prob
 
 __all__ = [
     "OK",
@@ -76,6 +76,7 @@ __all__ = [
     "damped_gauss_newton",
     "maximum_likelihood",
     "spread_starts",
+    "grid_starts",
     "wls_toa",
     "wls_tdoa",
     "wls_aoa",
@@ -159,8 +160,17 @@ class StaticResult(NamedTuple):
 
 
 def _row_log_prob(params: MixtureParams, e: Array) -> Array:
-    """Per-row mixture log-density ``(M,)`` of residuals ``e (M,)``."""
-    return jax.vmap(lambda p, x: mixture_log_prob(p, x[None]))(params, e)
+    """Per-row 1-D mixture log-density ``(M,)`` of residuals ``e (M,)``.
+
+    The closed 1-D form of :func:`toapos.models.noise.mixture_log_prob` (equal to it, tested):
+    logsumexp_k(log pi_k - 1/2 log(2 pi v_k) - (e - mu_k)^2 / (2 v_k)); written out because it
+    is evaluated inside every Newton step and keeps the compiled graph small.
+    """
+    mu = params.means[..., 0]
+    var = params.covariances[..., 0, 0]
+    z = (e[:, None] - mu) ** 2 / var
+    logw = jnp.log(params.weights)
+    return jax.nn.logsumexp(logw - 0.5 * jnp.log(2.0 * jnp.pi * var) - 0.5 * z, axis=-1)
 
 
 def negative_log_likelihood(theta: Array, y: Array, spec: mm.MeasurementSpec, noise) -> Array:
@@ -276,10 +286,12 @@ def solve(
     * ``"dgn"`` damped Gauss-Newton (3.7): GN direction, alpha = the largest of ``steps``
       (default {1, 1/2, 1/4, 1/8}) that decreases J; when none does, ``fallback_step`` (1/8
       [A-5]) or, with ``fallback_step=None``, stop as converged.
-    * ``"ml"`` maximum likelihood (3.2a) under ``noise`` (Gaussian or mixture): Newton direction
-      -(nabla^2 J + lambda I)^-1 nabla J with lambda >= 0 the smallest shift making the Hessian
-      positive definite, alpha the largest of ``steps`` (default 2^0..2^-12) decreasing J; stop
-      as converged when none does.
+    * ``"ml"`` maximum likelihood (3.2a) under ``noise``; alpha the largest of ``steps`` (default
+      2^0..2^-12) that decreases J, stop as converged when none does.  Mixture noise: Newton
+      direction -(nabla^2 J)^-1 nabla J (Hessian by autodiff) where the Hessian is positive
+      definite, else the scoring-like direction with H^T diag(1 / var_m) H (var_m the variance
+      of row m's mixture).  Gaussian noise: ML is WNLS (3.2c) and the
+      direction is the Gauss-Newton (Fisher-scoring) one.
 
     ``sd``/``gn``/``dgn`` need :class:`GaussianNoise`.
 
@@ -307,16 +319,21 @@ def solve(
     grad = jax.grad(cost)
     hess = jax.hessian(cost)
 
+    def _fallback_information(theta):
+        """H^T diag(1 / var_m) H + tiny ridge: Gauss-Newton with each mixture's variance."""
+        h = mm.jacobian(theta, spec)
+        wgt = jnp.where(spec.mask, 1.0 / _mixture_row_variance(noise.params), 0.0)
+        info = (h * wgt[:, None]).T @ h
+        return info + jnp.finfo(theta.dtype).eps * jnp.trace(info) * jnp.eye(2)
+
     def direction(theta):
-        if method == "ml":
+        if method == "ml" and not gaussian:
             g = grad(theta)
             hm = hess(theta)
             hm = 0.5 * (hm + hm.T)
             ev = jnp.linalg.eigvalsh(hm)
-            scale = jnp.maximum(jnp.abs(ev[1]), jnp.finfo(theta.dtype).tiny)
-            lam = jnp.maximum(0.0, 1e-8 * scale - ev[0])
-            a = hm + lam * jnp.eye(2, dtype=theta.dtype)
-            a = jnp.where(jnp.all(jnp.isfinite(a)), a, jnp.eye(2, dtype=theta.dtype))
+            pd = (ev[0] > 1e-8 * jnp.abs(ev[1])) & jnp.all(jnp.isfinite(hm))
+            a = jnp.where(pd, hm, _fallback_information(theta))
             return -jnp.linalg.solve(a, g), None
         ew, hw = _whitened(theta, y, spec, chol)
         g = hw.T @ ew  # = -grad J
@@ -413,6 +430,47 @@ def spread_starts(theta0: Array, spec: mm.MeasurementSpec, num_ring: int = 6) ->
     ang = 2.0 * jnp.pi * jnp.arange(num_ring) / num_ring
     ring = theta0 + radius * jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=1)
     return jnp.concatenate([theta0[None], centre[None], ring])
+
+
+def grid_starts(
+    y: Array,
+    spec: mm.MeasurementSpec,
+    noise,
+    theta0: Array,
+    *,
+    num_grid: int = 41,
+    num_best: int = 8,
+    margin: float = 0.3,
+) -> Array:
+    """Starts for multi-start ML from a coarse grid search of J ``(4 + num_best, 2)`` [m].
+
+    J is evaluated on a ``num_grid x num_grid`` grid over the valid stations' bounding box
+    widened by ``margin`` of its size on every side (at least 100 m); the ``num_best`` grid
+    points that are local minima of J in their 3x3 neighbourhood, lowest first, are returned
+    after ``theta0``, the station centroid and two points of :func:`spread_starts`.  Under a
+    mixture the likelihood has one basin per hypothesis of which rows are NLOS; the grid finds the
+    basins that a local search from a Gaussian estimate misses.
+    """
+    w = spec.mask[:, None]
+    big = jnp.asarray(jnp.finfo(spec.station.dtype).max / 4, spec.station.dtype)
+    lo = jnp.min(jnp.where(w, spec.station, big), axis=0)
+    hi = jnp.max(jnp.where(w, spec.station, -big), axis=0)
+    pad = jnp.maximum(margin * (hi - lo), 100.0)
+    t = jnp.linspace(0.0, 1.0, num_grid)
+    gx = lo[0] - pad[0] + t * (hi[0] - lo[0] + 2 * pad[0])
+    gy = lo[1] - pad[1] + t * (hi[1] - lo[1] + 2 * pad[1])
+    pts = jnp.stack(jnp.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
+    c = jax.vmap(lambda p: negative_log_likelihood(p, y, spec, noise))(pts)
+    c = jnp.where(jnp.isfinite(c), c, jnp.inf).reshape(num_grid, num_grid)
+    cp = jnp.pad(c, 1, constant_values=jnp.inf)
+    neigh = jnp.stack([
+        cp[1 + di:1 + di + num_grid, 1 + dj:1 + dj + num_grid]
+        for di in (-1, 0, 1) for dj in (-1, 0, 1) if (di, dj) != (0, 0)
+    ])
+    is_min = jnp.all(c <= neigh, axis=0)
+    score = jnp.where(is_min, c, jnp.inf).reshape(-1)
+    best = jnp.argsort(score)[:num_best]
+    return jnp.concatenate([spread_starts(theta0, spec, 2), pts[best]])
 
 
 def maximum_likelihood(

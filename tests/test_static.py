@@ -1,0 +1,325 @@
+"""Snapshot estimators (SPEC.md 3): exact recovery, CRLB efficiency, geometry status, robustness."""
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from toapos.analysis.bounds import crlb
+from toapos.inference import static as st
+from toapos.models import measurements as mm
+from toapos.models.noise import los_nlos_params, mixture_params
+
+STATIONS = np.array([[0.0, 0.0], [1000.0, 0.0], [500.0, 900.0], [-200.0, 700.0], [900.0, 800.0]])
+TRUTH = jnp.array([320.0, 270.0])
+START = jnp.array([650.0, 620.0])
+
+
+def _gpad(cov, pad_to=6):
+    """Gaussian noise with the covariance padded by identity rows."""
+    m = cov.shape[0]
+    return st.GaussianNoise(jnp.eye(pad_to).at[:m, :m].set(cov))
+
+
+def _spec(kind, n=5, pad_to=None):
+    """A stack of one kind (or the mixed one), optionally padded with masked rows to ``pad_to``."""
+    if kind == "tdoa":
+        spec = mm.make_spec(["tdoa"] * (n - 1), STATIONS[1:n], np.repeat(STATIONS[:1], n - 1, 0),
+                            station_id=range(1, n), ref_id=[0] * (n - 1))
+    elif kind == "mixed":
+        spec = mm.make_spec(["tof", "tdoa", "tdoa", "aoa", "toa", "rss"],
+                            STATIONS[[0, 1, 2, 3, 4, 1]], np.repeat(STATIONS[:1], 6, 0),
+                            p0=-30.0, eta=3.0)
+    else:
+        spec = mm.make_spec([kind] * n, STATIONS[:n], p0=-30.0, eta=3.0)
+    return spec if pad_to is None else _pad(spec, pad_to)
+
+
+def _pad(spec, pad_to=6):
+    """Append masked rows so the stack has ``pad_to`` rows."""
+    m = spec.kind.shape[0]
+    if m == pad_to:
+        return spec
+    extra = pad_to - m
+    return mm.MeasurementSpec(*[
+        jnp.concatenate([a, jnp.zeros((extra,) + a.shape[1:], a.dtype)]) for a in spec
+    ])._replace(eta=jnp.concatenate([spec.eta, jnp.ones(extra)]),
+                d0=jnp.concatenate([spec.d0, jnp.ones(extra)]))
+
+
+M = 6  # every stack in this file is padded to 6 rows so compiled functions are reused
+STOP = st.StopRule(step_tol=1e-6, max_iter=50)
+SD_STOP = st.StopRule(step_tol=1e-6, max_iter=3000)
+
+
+N_MC = 200  # every batched call uses this batch size, so each batched function compiles once
+
+
+def _single(method):
+    stop = SD_STOP if method == "sd" else STOP
+    return jax.jit(partial(st.solve, method=method, stop=stop))
+
+
+SOLVE = {m: _single(m) for m in ("sd", "gn", "dgn", "ml")}
+VSOLVE = {m: jax.jit(jax.vmap(partial(st.solve, method=m, stop=STOP))) for m in ("gn", "ml")}
+
+
+@jax.jit
+def ML1(y, spec, noise, theta0):
+    """Grid-started multi-start ML for one epoch."""
+    return st.maximum_likelihood(y, spec, noise, st.grid_starts(y, spec, noise, theta0))
+
+
+VML = jax.jit(jax.vmap(ML1))
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *a: jnp.stack(a), *trees)
+
+
+def _bcast(tree, n):
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), tree)
+
+
+KINDS = ["toa", "tof", "tdoa", "aoa", "rss", "mixed"]
+
+
+def _sigma(kind):
+    return {"aoa": 0.01, "rss": 2.0}.get(kind, 5.0)
+
+
+def _row_mixtures(m, p):
+    return st.MixtureNoise(jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), p))
+
+
+@pytest.mark.parametrize("method", ["sd", "gn", "dgn", "ml", "ml-mixture"])
+def test_exact_recovery_iterative(method):
+    """Noise-free data of every kind (and the mixed stack) are recovered exactly."""
+    for kind in KINDS:
+        spec = _spec(kind, pad_to=M)
+        y = mm.predict(TRUTH, spec)
+        sig = jnp.asarray([_sigma(mm.KIND_NAMES[int(k)]) for k in spec.kind])
+        if method == "ml-mixture":
+            # symmetric scale mixture: its mode is at 0, so noise-free data are recovered exactly
+            prm = _row_mixtures(M, mixture_params([0.8, 0.2], [[0.0], [0.0]],
+                                                  [[[1.0]], [[25.0]]])).params
+            cov = prm.covariances * sig[:, None, None, None] ** 2
+            res = ML1(y, spec, st.MixtureNoise(prm._replace(covariances=cov)), START)
+        else:
+            noise = st.GaussianNoise(mm.diagonal_covariance(spec, sig))
+            res = SOLVE[method](y, spec, noise, START)
+        assert bool(res.converged), (kind, st.STATUS_NAMES[int(res.status)])
+        np.testing.assert_allclose(res.theta, TRUTH, atol=1e-3 if method == "sd" else 1e-6,
+                                   err_msg=kind)
+
+
+@pytest.mark.parametrize("weights", ["thesis", "identity", "propagated"])
+def test_exact_recovery_wls(weights):
+    y = mm.predict(TRUTH, _spec("toa"))
+    r = st.wls_toa(y, STATIONS, 5.0, weights=weights)
+    np.testing.assert_allclose(r.theta, TRUTH, atol=1e-8)
+    yd = mm.predict(TRUTH, _spec("tdoa"))
+    rd = st.wls_tdoa(yd, STATIONS[1:], STATIONS[0], mm.tdoa_covariance(jnp.full(4, 5.0), 5.0),
+                     weights=weights)
+    np.testing.assert_allclose(rd.theta, TRUTH, atol=1e-8)
+    ya = mm.predict(TRUTH, _spec("aoa"))
+    ra = st.wls_aoa(ya, STATIONS, 0.01, weights=weights)
+    np.testing.assert_allclose(ra.theta, TRUTH, atol=1e-8)
+    assert bool(r.converged) and bool(rd.converged) and bool(ra.converged)
+
+
+def test_wls_sandwich_covariance_matches_monte_carlo(rng):
+    """The first-order WLS covariance matches the Monte Carlo covariance at high SNR."""
+    n = 4000
+    sigma = 0.5
+    y0 = np.asarray(mm.predict(TRUTH, _spec("toa")))
+    ys = y0 + sigma * rng.standard_normal((n, 5))
+    for w in ("thesis", "propagated"):
+        res = jax.vmap(lambda y, w=w: st.wls_toa(y, STATIONS, sigma, weights=w))(jnp.asarray(ys))
+        s = np.cov(np.asarray(res.theta).T)
+        c = np.asarray(res.cov[0])
+        se = np.sqrt(2 * np.trace(c @ c) / (n - 1))
+        assert abs(np.trace(s) - np.trace(c)) < 3 * se
+
+
+def _mc_trace_check(thetas, truth, bound):
+    """|tr S - tr C| within 3 standard errors, Var(tr S) = 2 tr(C^2) / (n - 1) (Wishart)."""
+    err = np.asarray(thetas) - np.asarray(truth)
+    n = err.shape[0]
+    s = err.T @ err / n  # truth known: mean-square error matrix
+    se = np.sqrt(2 * np.trace(bound @ bound) / n)
+    assert abs(np.trace(s) - np.trace(bound)) < 3 * se, (np.trace(s), np.trace(bound), se)
+
+
+def test_gn_and_ml_reach_crlb_at_high_snr(key):
+    """GN (independent TOA) and ML (correlated TDOA, Gaussian) attain the CRLB at high SNR.
+
+    At sigma = 0.5 m against ~500 m ranges the model is linear over the error cloud, so the
+    estimator covariance equals J^-1; the tolerance is 3 standard errors of the trace of a
+    Wishart estimate, sqrt(2 tr(C^2) / n).
+    """
+    n = N_MC
+    k1, k2 = jax.random.split(key)
+    spec = _spec("toa", pad_to=M)
+    cov = mm.diagonal_covariance(spec, jnp.full(M, 0.5))
+    y = mm.predict(TRUTH, spec) + 0.5 * jax.random.normal(k1, (n, M)) * spec.mask
+    start = jnp.broadcast_to(START, (n, 2))
+    res = VSOLVE["gn"](y, _bcast(spec, n), _bcast(st.GaussianNoise(cov), n), start)
+    assert bool(jnp.all(res.converged))
+    _mc_trace_check(res.theta, TRUTH, np.asarray(crlb(TRUTH, spec, st.GaussianNoise(cov))))
+
+    spec_d = _spec("tdoa", pad_to=M)
+    r = jnp.eye(M).at[:4, :4].set(mm.tdoa_covariance(jnp.full(4, 0.5), 0.5))
+    yd = mm.predict(TRUTH, spec_d) + jax.random.multivariate_normal(k2, jnp.zeros(M), r, (n,))
+    res_d = VSOLVE["ml"](yd, _bcast(spec_d, n), _bcast(st.GaussianNoise(r), n), start)
+    assert bool(jnp.all(res_d.converged))
+    bound = np.asarray(crlb(TRUTH, spec_d, st.GaussianNoise(r)))
+    _mc_trace_check(res_d.theta, TRUTH, bound)
+    # the reported covariance is the CRLB at the estimate
+    np.testing.assert_allclose(res_d.cov[0], bound, rtol=0.01)
+
+
+@pytest.mark.slow
+def test_ml_mixture_near_crlb_many_stations(key):
+    """ML under a scale mixture with 16 stations: MSE trace within [CRLB - 3 SE, 1.1 CRLB].
+
+    ML is only asymptotically efficient; with 16 rows it is within 10 % of the bound.
+    """
+    n = 2000
+    ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    stations = 800 * np.stack([np.cos(ang), np.sin(ang)], 1)
+    spec = mm.make_spec(["toa"] * 16, stations)
+    p = mixture_params([0.8, 0.2], [[0.0], [0.0]], [[[1.0]], [[100.0]]])
+    noise = _row_mixtures(16, p)
+    k1, k2 = jax.random.split(key)
+    lab = jax.random.bernoulli(k1, 0.2, (n, 16))
+    e = jnp.where(lab, 10.0, 1.0) * jax.random.normal(k2, (n, 16))
+    truth = jnp.array([100.0, -50.0])
+    y = mm.predict(truth, spec) + e
+    res = jax.vmap(lambda yy: st.maximum_likelihood(
+        yy, spec, noise, st.spread_starts(jnp.zeros(2), spec, 2)))(y)
+    bound = np.asarray(crlb(truth, spec, noise))
+    err = np.asarray(res.theta) - np.asarray(truth)
+    tr = np.trace(err.T @ err / n)
+    se = np.sqrt(2 * np.trace(bound @ bound) / n)
+    assert np.trace(bound) - 3 * se < tr < 1.1 * np.trace(bound)
+
+
+def test_geometry_status_rules():
+    gn = SOLVE["gn"]
+    g = _gpad(jnp.eye(3))
+    line = _pad(mm.make_spec(["toa"] * 3, [[0.0, 0.0], [500.0, 0.0], [1000.0, 0.0]]))
+    r = gn(mm.predict(TRUTH, line), line, g, START)
+    assert int(r.status) == st.COLLINEAR and not bool(r.converged)
+    two = _pad(mm.make_spec(["toa", "toa", "tof"], STATIONS[[0, 1, 1]]))
+    assert int(gn(mm.predict(TRUTH, two), two, g, START).status) == st.COLLINEAR
+    one = _pad(mm.make_spec(["toa", "toa", "toa"], STATIONS[:3], mask=[True, False, False]))
+    assert int(gn(mm.predict(TRUTH, one), one, g, START).status) == st.TOO_FEW
+    # AOA + TOA from one station determines the position
+    polar = _pad(mm.make_spec(["aoa", "toa"], STATIONS[[0, 0]]))
+    gp = _gpad(jnp.diag(jnp.array([0.01, 5.0]) ** 2))
+    rp = gn(mm.predict(TRUTH, polar), polar, gp, START)
+    assert bool(rp.converged)
+    np.testing.assert_allclose(rp.theta, TRUTH, atol=1e-6)
+    # parallel bearings (device on the line of both stations): singular information
+    par = mm.make_spec(["aoa", "aoa"], [[0.0, 0.0], [100.0, 0.0]])
+    ra = st.wls_aoa(mm.predict(jnp.array([300.0, 0.0]), par), par.station, 0.01)
+    assert int(ra.status) == st.SINGULAR
+    # non-finite data: diverged, estimate stays finite
+    y = mm.predict(TRUTH, _spec("toa", pad_to=M)).at[2].set(jnp.nan)
+    rn = gn(y, _spec("toa", pad_to=M), _gpad(jnp.eye(5)), START)
+    assert int(rn.status) == st.DIVERGED and bool(jnp.all(jnp.isfinite(rn.theta)))
+    # WLS minimum counts
+    assert int(st.wls_toa(jnp.ones(2) * 500, STATIONS[:2], 5.0).status) == st.TOO_FEW
+    rd = st.wls_tdoa(jnp.ones(2), STATIONS[1:3], STATIONS[0], jnp.eye(2))
+    assert int(rd.status) == st.TOO_FEW
+
+
+def test_damped_gn_fallback_step_and_max_iter():
+    spec = _spec("toa", pad_to=M)
+    y = mm.predict(TRUTH, spec)
+    g = _gpad(jnp.eye(5) * 25.0)
+    r = jax.jit(partial(st.damped_gauss_newton, stop=st.StopRule(max_iter=1)))(y, spec, g, START)
+    assert int(r.status) == st.MAX_ITER and int(r.iterations) == 1
+    r2 = jax.jit(partial(st.damped_gauss_newton, fallback_step=None))(y, spec, g, START)
+    assert bool(r2.converged)
+    np.testing.assert_allclose(r2.theta, TRUTH, atol=1e-6)
+
+
+def test_robust_ml_beats_gaussian_nls_under_nlos(key):
+    """20 % NLOS (positive bias ~ exp(mean 150 m)) on 6 TOAs: ML with the mixture, RMSE < 0.6 x NLS.
+
+    (Measured: ratio ~0.4; median error 4 m against 27 m.)
+    """
+    n = N_MC
+    stations = np.r_[STATIONS, [[300.0, -500.0]]]
+    spec = mm.make_spec(["toa"] * M, stations)
+    k1, k2, k3 = jax.random.split(key, 3)
+    nlos = jax.random.bernoulli(k1, 0.2, (n, M))
+    e = 5.0 * jax.random.normal(k2, (n, M)) + nlos * 150.0 * jax.random.exponential(k3, (n, M))
+    y = mm.predict(TRUTH, spec) + e
+    start = jnp.broadcast_to(START, (n, 2))
+    nls = VSOLVE["gn"](y, _bcast(spec, n), _bcast(st.GaussianNoise(jnp.eye(M) * 25.0), n), start)
+    noise = _bcast(_row_mixtures(M, los_nlos_params(5.0, 0.2, 150.0, 150.0)), n)
+    bspec = _bcast(spec, n)
+    ml = VML(y, bspec, noise, nls.theta)
+    rmse = lambda t: float(jnp.sqrt(jnp.mean(jnp.sum((t - TRUTH) ** 2, 1))))  # noqa: E731
+    assert rmse(ml.theta) < 0.6 * rmse(nls.theta), (rmse(ml.theta), rmse(nls.theta))
+    assert float(jnp.mean(ml.converged)) > 0.95
+
+
+def test_jit_eager_vmap_loop_and_no_retrace(rng):
+    spec = _spec("toa", pad_to=M)
+    g = st.GaussianNoise(jnp.eye(M) * 25.0)
+    ys = jnp.asarray(np.asarray(mm.predict(TRUTH, spec)) + 5 * rng.standard_normal((3, M)))
+    traces = []
+
+    def f(y):
+        traces.append(1)
+        return st.gauss_newton(y, spec, g, START, stop=STOP)
+
+    fj = jax.jit(jax.vmap(f))
+    batched = fj(ys)
+    fj(ys + 1.0)
+    assert len(traces) == 1
+    eager = st.gauss_newton(ys[0], spec, g, START, stop=STOP)
+    np.testing.assert_allclose(batched.theta[0], eager.theta, rtol=1e-10)
+    for i in range(3):
+        single = SOLVE["gn"](ys[i], spec, g, START)
+        np.testing.assert_allclose(batched.theta[i], single.theta, rtol=1e-10)
+        np.testing.assert_allclose(batched.cov[i], single.cov, rtol=1e-8)
+        assert int(batched.iterations[i]) == int(single.iterations)
+
+
+def test_row_log_prob_equals_mixture_log_prob():
+    from toapos.models.noise import mixture_log_prob
+
+    p = los_nlos_params(5.0, 0.2, 100.0, 50.0)
+    e = jnp.array([-7.0, 0.0, 3.0, 120.0])
+    got = st._row_log_prob(jax.tree.map(lambda a: jnp.broadcast_to(a, (4,) + a.shape), p), e)
+    np.testing.assert_allclose(got, mixture_log_prob(p, e[:, None]), rtol=1e-12)
+
+
+def test_ml_mixture_covariance_is_observed_information():
+    spec = _spec("toa", pad_to=M)
+    noise = _row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 50.0))
+    y = mm.predict(TRUTH, spec) + jnp.array([1.0, -2.0, 90.0, 0.5, 3.0, 0.0])
+    r = ML1(y, spec, noise, START)
+    hess = jax.hessian(lambda t: st.negative_log_likelihood(t, y, spec, noise))(r.theta)
+    assert int(r.cov_source) == 1
+    np.testing.assert_allclose(r.cov @ hess, np.eye(2), atol=1e-8)
+    np.testing.assert_allclose(jax.grad(st.negative_log_likelihood)(r.theta, y, spec, noise),
+                               0.0, atol=1e-4)
+
+
+def test_bad_arguments():
+    spec = _spec("toa")
+    noise = _row_mixtures(5, los_nlos_params(5.0, 0.2, 100.0, 50.0))
+    with pytest.raises(ValueError, match="GaussianNoise"):
+        st.solve(jnp.zeros(5), spec, noise, START, method="gn")
+    with pytest.raises(ValueError, match="method"):
+        st.solve(jnp.zeros(5), spec, noise, START, method="newton")
+    with pytest.raises(ValueError, match="weights"):
+        st.wls_toa(jnp.ones(5), STATIONS, 1.0, weights="inverse")

@@ -1,0 +1,220 @@
+"""Cramer-Rao lower bounds for snapshot positioning (SPEC.md 6.10, eqs. 5.20-5.22) and CRLB maps.
+
+* :func:`fisher_information` -- J(theta) for any mix of kinds (a
+  :class:`~toapos.models.measurements.MeasurementSpec`) under Gaussian noise of any covariance,
+  J = H^T R^-1 H (5.22), or under independent per-row mixture noise,
+  J = sum_m I_m h_m^T h_m with I_m = E[(d/de log p_m(e))^2] the location Fisher information of
+  row m's density (5.20), computed by quadrature (:func:`mixture_fisher_information`).
+* :func:`crlb` -- J^-1 (5.21); :func:`crlb_rmse` -- sqrt(tr J^-1) [m].
+* :func:`network_spec`, :func:`crlb_map`, :func:`plot_crlb_map` -- sqrt(tr CRLB) over an area for
+  a network and a set of kinds (thesis Fig. 5.6 style).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from toapos.inference.static import GaussianNoise, MixtureNoise
+from toapos.models import measurements as mm
+from toapos.models.mixture import MixtureParams
+from toapos.models.noise import mixture_log_prob
+
+__all__ = [
+    "mixture_fisher_information",
+    "fisher_information",
+    "crlb",
+    "crlb_rmse",
+    "network_spec",
+    "crlb_map",
+    "plot_crlb_map",
+]
+
+
+def mixture_fisher_information(params: MixtureParams, num_points: int = 4001) -> Array:
+    """Location Fisher information I = int (d/dx log p(x))^2 p(x) dx of a 1-D mixture.
+
+    Trapezoidal quadrature on a uniform grid covering every component's mean +- 12 std; for a
+    Gaussian this returns 1/sigma^2 to ~1e-12 relative (tested), for a mixture a value between
+    the precision of its widest and narrowest component.
+
+    Args:
+        params: 1-D :class:`MixtureParams` (weights ``(K,)``, means ``(K, 1)``, covariances
+            ``(K, 1, 1)``) [row units].
+        num_points: quadrature nodes (static).
+    Returns:
+        scalar I [row units^-2].
+    """
+    mu = params.means[:, 0]
+    sd = jnp.sqrt(params.covariances[:, 0, 0])
+    live = params.weights > 0
+    lo = jnp.min(jnp.where(live, mu - 12.0 * sd, jnp.inf))
+    hi = jnp.max(jnp.where(live, mu + 12.0 * sd, -jnp.inf))
+    x = jnp.linspace(lo, hi, num_points)
+    logp = lambda t: mixture_log_prob(params, t[None])  # noqa: E731
+    score = jax.vmap(jax.grad(logp))(x)
+    integrand = score**2 * jnp.exp(jax.vmap(logp)(x))
+    return jnp.trapezoid(integrand, x)
+
+
+def fisher_information(theta: Array, spec: mm.MeasurementSpec, noise) -> Array:
+    """Fisher information J(theta) ``(2, 2)`` of the position [m^-2] (5.20, 5.22).
+
+    Args:
+        theta: ``(2,)`` true position [m].
+        spec: the measurement stack.
+        noise: :class:`~toapos.inference.static.GaussianNoise` (R independent of theta, 5.22) or
+            :class:`~toapos.inference.static.MixtureNoise` (independent rows; the density of each
+            row's error is a location family, so J = sum_m I_m h_m^T h_m).
+    """
+    h = mm.jacobian(jnp.asarray(theta), spec)
+    if isinstance(noise, GaussianNoise):
+        chol = jnp.linalg.cholesky(noise.cov)
+        hw = jax.scipy.linalg.solve_triangular(chol, h, lower=True)
+        return hw.T @ hw
+    if isinstance(noise, MixtureNoise):
+        info = jax.vmap(mixture_fisher_information)(noise.params)
+        info = jnp.where(spec.mask, info, 0.0)
+        return (h * info[:, None]).T @ h
+    raise TypeError(f"noise must be GaussianNoise or MixtureNoise, got {type(noise).__name__}")
+
+
+def crlb(theta: Array, spec: mm.MeasurementSpec, noise) -> Array:
+    """CRLB J(theta)^-1 ``(2, 2)`` [m^2] (5.21); inf entries when J is singular."""
+    j = fisher_information(theta, spec, noise)
+    det = j[0, 0] * j[1, 1] - j[0, 1] * j[1, 0]
+    adj = jnp.array([[j[1, 1], -j[0, 1]], [-j[1, 0], j[0, 0]]])
+    ok = det > 1e-12 * jnp.maximum(jnp.trace(j) ** 2, jnp.finfo(j.dtype).tiny)
+    return jnp.where(ok, adj / jnp.where(ok, det, 1.0), jnp.inf)
+
+
+def crlb_rmse(theta: Array, spec: mm.MeasurementSpec, noise) -> Array:
+    """sqrt(tr J^-1) [m], the bound on the position RMSE (SPEC.md 6.10)."""
+    return jnp.sqrt(jnp.trace(crlb(theta, spec, noise)))
+
+
+def network_spec(
+    stations: np.ndarray,
+    kinds=("toa",),
+    *,
+    serving: int = 0,
+    sigma: dict | None = None,
+):
+    """A stack and its Gaussian link covariance for a network and a set of kinds.
+
+    Rows: ``toa`` -- every station; ``tof`` -- the serving station; ``tdoa`` -- every other
+    station against the serving one; ``aoa`` -- every station.  The covariance is
+    :func:`~toapos.models.measurements.link_covariance` with one-way link std ``sigma["toa"]``
+    (default 8 m), uplink std ``sigma["ul"]`` (default = the link std; thesis Ch. 5: sigma_dl =
+    sigma_ul = 8 m [A-13]) and AOA std ``sigma["aoa"]`` (default 0.05 rad).  TOA and TDOA together
+    are linearly dependent, so a 1e-9 m^2 jitter keeps R positive definite.
+
+    Returns:
+        ``(spec, noise)`` with ``noise`` a :class:`GaussianNoise`.
+    """
+    st = np.asarray(stations, float)
+    sig = {"toa": 8.0, "aoa": 0.05} | (sigma or {})
+    sig.setdefault("ul", sig["toa"])
+    kind, s_pos, r_pos, sid, rid = [], [], [], [], []
+    n = len(st)
+    for k in kinds:
+        if k == "toa" or k == "aoa":
+            idx = list(range(n))
+        elif k == "tof":
+            idx = [serving]
+        elif k == "tdoa":
+            idx = [i for i in range(n) if i != serving]
+        else:
+            raise ValueError(f"network_spec supports toa, tof, tdoa, aoa; got {k!r}")
+        for i in idx:
+            kind.append(k)
+            s_pos.append(st[i])
+            r_pos.append(st[serving])
+            sid.append(i if k != "aoa" else -1)
+            rid.append(serving if k == "tdoa" else -1)
+    spec = mm.make_spec(kind, np.array(s_pos), np.array(r_pos), station_id=sid, ref_id=rid)
+    other = np.where(np.array(kind) == "aoa", sig["aoa"], 0.0)
+    cov = mm.link_covariance(
+        spec, jnp.full(n, sig["toa"]), jnp.full(n, sig["ul"]), jnp.asarray(other), jitter=1e-9
+    )
+    return spec, GaussianNoise(cov)
+
+
+def crlb_map(spec_fn, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """sqrt(tr CRLB) [m] on the grid ``xs x ys``: ``(len(ys), len(xs))``.
+
+    Args:
+        spec_fn: ``theta -> (spec, noise)``, or a fixed ``(spec, noise)`` tuple.
+    """
+    if isinstance(spec_fn, tuple):
+        spec, noise = spec_fn
+        gx, gy = np.meshgrid(xs, ys)
+        pts = jnp.asarray(np.stack([gx.ravel(), gy.ravel()], axis=1))
+        vals = jax.jit(jax.vmap(lambda t: crlb_rmse(t, spec, noise)))(pts)
+        return np.asarray(vals).reshape(len(ys), len(xs))
+    out = np.empty((len(ys), len(xs)))
+    for i, y in enumerate(ys):
+        for j, x in enumerate(xs):
+            spec, noise = spec_fn(np.array([x, y]))
+            out[i, j] = float(crlb_rmse(jnp.array([x, y]), spec, noise))
+    return out
+
+
+def plot_crlb_map(
+    stations: np.ndarray,
+    kinds=("tof", "tdoa"),
+    *,
+    serving: int = 0,
+    sigma: dict | None = None,
+    extent: tuple[float, float, float, float] | None = None,
+    resolution: int = 150,
+    vmax: float | None = None,
+    title: str | None = None,
+):
+    """Figure of sqrt(tr CRLB) [m] over an area (thesis Fig. 5.6 style); returns the Figure.
+
+    Args:
+        stations: ``(N, 2)`` station positions [m].
+        kinds, serving, sigma: the measurement set, see :func:`network_spec`.
+        extent: ``(xmin, xmax, ymin, ymax)`` [m] (default: the stations' box plus a margin).
+        resolution: grid points per axis.
+        vmax: colour-scale cap [m] (default: the 95th percentile of the map).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    st = np.asarray(stations, float)
+    if extent is None:
+        lo, hi = st.min(axis=0), st.max(axis=0)
+        pad = max(0.5 * float(np.max(hi - lo)), 200.0)
+        extent = (lo[0] - pad, hi[0] + pad, lo[1] - pad, hi[1] + pad)
+    xs = np.linspace(extent[0], extent[1], resolution)
+    ys = np.linspace(extent[2], extent[3], resolution)
+    spec, noise = network_spec(st, kinds, serving=serving, sigma=sigma)
+    z = crlb_map((spec, noise), xs, ys)
+    finite = z[np.isfinite(z)]
+    vmax = vmax or float(np.percentile(finite, 95))
+    vmin = max(float(finite.min()), 1e-3)
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    im = ax.pcolormesh(xs, ys, np.clip(np.where(np.isfinite(z), z, vmax), vmin, vmax),
+                       norm=LogNorm(vmin=vmin, vmax=vmax), cmap="viridis", shading="auto")
+    levels = [v for v in (10, 20, 50, 100, 200, 500) if vmin < v < vmax]
+    if levels:
+        cs = ax.contour(xs, ys, z, levels=levels, colors="white", linewidths=0.7)
+        ax.clabel(cs, fmt="%g m", fontsize=7)
+    ax.plot(st[:, 0], st[:, 1], "r^", ms=9, label="stations")
+    ax.plot(st[serving, 0], st[serving, 1], "r*", ms=14, label="serving")
+    fig.colorbar(im, ax=ax, label="sqrt(tr CRLB) [m]")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal")
+    ax.legend(loc="upper right", fontsize=8)
+    sig = {"toa": 8.0} | (sigma or {})
+    ax.set_title(title or f"CRLB map: {'+'.join(kinds)}, sigma = {sig['toa']:g} m")
+    fig.tight_layout()
+    return fig
