@@ -71,6 +71,7 @@ def test_cdf_matches_scipy(rng):
     w, mu, cov = (np.asarray(a) for a in params)
     want = sum(w[k] * stats.norm(mu[k, 0], np.sqrt(cov[k, 0, 0])).cdf(x) for k in range(3))
     np.testing.assert_allclose(mixture_cdf(params, x), want, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(mixture_distribution(params).cdf(x[:, None]), want, rtol=1e-10)
     with pytest.raises(ValueError, match="one-dimensional"):
         mixture_cdf(_random_params(rng, 2, 2), x)
 
@@ -98,6 +99,29 @@ def test_labels_have_right_frequencies_and_component_laws():
     # each label's samples come from its own component
     assert stats.kstest(e[s == 0], stats.norm(0.0, 2.0).cdf).pvalue > 1e-3
     assert stats.kstest(e[s == 1], stats.norm(50.0, 10.0).cdf).pvalue > 1e-3
+    d = mixture_distribution(p)
+    # moments: mean (1 - eps) 0 + eps 50; variance by the law of total variance
+    np.testing.assert_allclose(d.mean, [eps * 50.0], rtol=1e-12)
+    var = (1 - eps) * 4.0 + eps * 100.0 + eps * (1 - eps) * 50.0**2
+    np.testing.assert_allclose(d.variance, [var], rtol=1e-12)
+    assert abs(e.mean() - eps * 50.0) < 5 * np.sqrt(var / n)
+
+
+def test_two_dimensional_samples_have_component_covariances(rng):
+    params = _random_params(rng, 2, 2)
+    e, (s,) = mixture_distribution(params).sample_with_intermediates(
+        jax.random.PRNGKey(3), (20000,)
+    )
+    e, s = np.asarray(e), np.asarray(s)
+    for k in range(2):
+        ek = e[s == k]
+        cov = np.asarray(params.covariances[k])
+        # sample covariance within a few standard errors (Wishart sd ~ sqrt((c_ii c_jj + c_ij^2)/n))
+        se = np.sqrt((np.outer(np.diag(cov), np.diag(cov)) + cov**2) / len(ek))
+        assert np.all(np.abs(np.cov(ek, rowvar=False) - cov) < 5 * se)
+        assert np.all(
+            np.abs(ek.mean(axis=0) - params.means[k]) < 5 * np.sqrt(np.diag(cov) / len(ek))
+        )
 
 
 def test_distribution_is_a_pytree_through_jit_and_vmap(rng):

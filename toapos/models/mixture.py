@@ -168,8 +168,9 @@ def mixture_model(
     - ``covariances`` (deterministic): Sigma^(k) = L^(k) L^(k)T.
     - ``means`` ``(K, D)``: mu^(k) | Sigma^(k) ~ N(m0^(k), Sigma^(k)/tau^(k)) (6.13).
     - ``weights`` ``(K,)``: pi ~ Dir(alpha0) (6.14).
-    - ``obs`` ``(N, D)``: prod_n sum_k pi^(k) N(e_n | mu^(k), Sigma^(k)) (6.4), a
-      ``MixtureSameFamily`` (the same density as :func:`toapos.models.noise.mixture_log_prob`).
+    - ``obs`` ``(N, D)``: prod_n sum_k pi^(k) N(e_n | mu^(k), Sigma^(k)) (6.4), the
+      :class:`toapos.models.noise.GaussianMixture` distribution (the density of
+      :func:`toapos.models.noise.mixture_log_prob`).
 
     The program is exchangeable in the component labels; identifiability is restored after
     sampling by relabelling (see :mod:`toapos.inference.nuts`).
@@ -209,8 +210,7 @@ def mixture_model(
             ),
         )
     w = numpyro.sample("weights", dist.Dirichlet(prior.alpha0))
-    likelihood = dist.MixtureSameFamily(
-        dist.Categorical(probs=w), dist.MultivariateNormal(loc=mu, scale_tril=chol)
-    )
+    from toapos.models.noise import GaussianMixture  # noise imports this module
+
     with numpyro.plate("data", n):
-        numpyro.sample("obs", likelihood, obs=x)
+        numpyro.sample("obs", GaussianMixture(w, mu, chol), obs=x)

@@ -32,6 +32,7 @@ from jax.typing import ArrayLike
 from toapos.models.mixture import MixtureParams
 
 __all__ = [
+    "GaussianMixture",
     "check_params",
     "component_log_probs",
     "gaussian_params",
@@ -166,11 +167,28 @@ def los_nlos_params(
     )
 
 
+def _log_probs_chol(log_w: Array, mu: Array, chol: Array, x: Array) -> Array:
+    """Per-component log pi + log N(x | mu, L L^T) from Cholesky factors (see below)."""
+    d = mu.shape[-1]
+    if x.ndim == 0 or x.shape[-1] != d:
+        raise ValueError(
+            f"points must have shape (..., {d}) for a {d}-dimensional mixture, got {x.shape}"
+        )
+    eye = jnp.broadcast_to(jnp.eye(d, dtype=chol.dtype), chol.shape)
+    prec_chol = jsl.solve_triangular(chol, eye, lower=True)  # (K, D, D): L^-1, triangular
+    z = jnp.einsum("ked,...kd->...ke", prec_chol, x[..., None, :] - mu)  # (..., K, D)
+    half_logdet = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)  # (K,)
+    log_norm = -0.5 * d * math.log(2.0 * math.pi) - half_logdet
+    return log_w + log_norm - 0.5 * jnp.sum(z**2, axis=-1)
+
+
 def component_log_probs(params: MixtureParams, x: ArrayLike) -> Array:
     """Return log pi^(k) + log N(x | mu^(k), Sigma^(k)) per component (the terms of 6.3).
 
-    Uses the Cholesky factor L of each covariance: log N = -D/2 log 2pi - sum log diag L
-    - |L^-1 (x - mu)|^2 / 2.
+    With the Cholesky factor Sigma = L L^T and its triangular inverse L^-1 (the precision
+    Cholesky factor, a K x D x D triangular solve, as scikit-learn does): log N = -D/2 log 2pi
+    - sum log diag L - |L^-1 (x - mu)|^2 / 2.  The N x K products are then one ``einsum``, which
+    is several times faster on CPU than a triangular solve against all points.
 
     Args:
         params: ``MixtureParams`` (weights ``(K,)``, means ``(K, D)``, covariances ``(K, D, D)``).
@@ -180,26 +198,7 @@ def component_log_probs(params: MixtureParams, x: ArrayLike) -> Array:
         ``(..., K)`` joint log densities log p(x, s = k).
     """
     w, mu, cov = params
-    x = jnp.asarray(x)
-    d = mu.shape[-1]
-    if x.ndim == 0 or x.shape[-1] != d:
-        raise ValueError(
-            f"points must have shape (..., {d}) for a {d}-dimensional mixture, got {x.shape}"
-        )
-    chol = jnp.linalg.cholesky(cov)  # (K, D, D)
-    diff = x[..., None, :] - mu  # (..., K, D)
-    batch = diff.shape[:-2]
-    k = mu.shape[0]
-    # solve L z = diff for every component: move components to the front
-    diff_k = jnp.moveaxis(diff, -2, 0).reshape(k, -1, d)  # (K, M, D)
-    z = jax.vmap(lambda lk, dk: jsl.solve_triangular(lk, dk.T, lower=True))(
-        chol, diff_k
-    )  # (K, D, M)
-    maha = jnp.sum(z**2, axis=1).T.reshape(batch + (k,))  # (..., K)
-    half_logdet = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)  # (K,)
-    log_norm = -0.5 * d * math.log(2.0 * math.pi) - half_logdet
-    log_w = jnp.log(w)
-    return log_w + log_norm - 0.5 * maha
+    return _log_probs_chol(jnp.log(w), mu, jnp.linalg.cholesky(cov), jnp.asarray(x))
 
 
 def mixture_log_prob(params: MixtureParams, x: ArrayLike) -> Array:
@@ -236,23 +235,94 @@ def mixture_cdf(params: MixtureParams, x: ArrayLike) -> Array:
     return jnp.sum(w * jss.ndtr(u), axis=-1)
 
 
-def mixture_distribution(params: MixtureParams) -> dist.MixtureSameFamily:
-    """Return the mixture (6.3) as a NumPyro ``MixtureSameFamily`` over ``MultivariateNormal``.
+class GaussianMixture(dist.Distribution):
+    """NumPyro distribution of a Gaussian mixture (6.3), event shape ``(D,)``, labels available.
+
+    A pytree (passes through ``jit``/``vmap``).  ``log_prob`` is the guarded ``logsumexp`` of
+    :func:`component_log_probs` (zero weights contribute -inf terms and no gradient NaNs);
+    ``sample_with_intermediates(key, shape)`` returns ``(e (*shape, D), [s (*shape,)])`` with the
+    component labels s (for :func:`los_nlos_params`: 0 = LOS, 1 = NLOS).
+
+    Args:
+        weights: ``(K,)`` mixing weights.
+        means: ``(K, D)`` component means.
+        scale_tril: ``(K, D, D)`` lower Cholesky factors of the covariances.
+    """
+
+    arg_constraints = {
+        "weights": dist.constraints.simplex,
+        "means": dist.constraints.real_matrix,
+        "scale_tril": dist.constraints.lower_cholesky,
+    }
+    support = dist.constraints.real_vector
+    pytree_data_fields = ("weights", "means", "scale_tril")
+
+    def __init__(self, weights, means, scale_tril, *, validate_args=None):
+        self.weights, self.means, self.scale_tril = weights, means, scale_tril
+        super().__init__(
+            batch_shape=(), event_shape=jnp.shape(means)[-1:], validate_args=validate_args
+        )
+
+    @property
+    def num_components(self) -> int:
+        return jnp.shape(self.weights)[-1]
+
+    @property
+    def covariances(self) -> Array:
+        return self.scale_tril @ jnp.swapaxes(self.scale_tril, -1, -2)
+
+    @property
+    def mean(self) -> Array:
+        return self.weights @ self.means
+
+    @property
+    def variance(self) -> Array:
+        var_k = jnp.sum(self.scale_tril**2, axis=-1)  # (K, D) diagonal of L L^T
+        second = self.weights @ (var_k + self.means**2)
+        return second - self.mean**2
+
+    def component_log_probs(self, value: ArrayLike) -> Array:
+        """``(..., K)`` joint log densities log p(value, s = k)."""
+        return _log_probs_chol(
+            jnp.log(self.weights), self.means, self.scale_tril, jnp.asarray(value)
+        )
+
+    def log_prob(self, value: ArrayLike) -> Array:
+        lp = self.component_log_probs(value)
+        # value-preserving guard: -inf terms (zero weights) pass no NaN gradients
+        lp = jnp.where(jnp.isneginf(lp), -jnp.inf, lp)
+        return jss.logsumexp(lp, axis=-1)
+
+    def cdf(self, value: ArrayLike) -> Array:
+        """CDF of a 1-D mixture at ``value (..., 1)``, returning ``(...)``."""
+        value = jnp.asarray(value)
+        return mixture_cdf(MixtureParams(self.weights, self.means, self.covariances), value[..., 0])
+
+    def sample_with_intermediates(self, key, sample_shape=()):
+        key_s, key_e = jax.random.split(key)
+        shape = tuple(sample_shape)
+        s = jax.random.categorical(key_s, jnp.log(self.weights), shape=shape)
+        eps = jax.random.normal(key_e, shape + self.event_shape, dtype=self.means.dtype)
+        e = self.means[s] + jnp.einsum("...de,...e->...d", self.scale_tril[s], eps)
+        return e, [s]
+
+    def sample(self, key, sample_shape=()):
+        return self.sample_with_intermediates(key, sample_shape)[0]
+
+
+def mixture_distribution(params: MixtureParams) -> GaussianMixture:
+    """Return the mixture (6.3) as a NumPyro distribution (:class:`GaussianMixture`).
 
     The result is a pytree (passes through ``jit``/``vmap``) with event shape ``(D,)``;
-    ``log_prob`` is a guarded ``logsumexp`` and ``sample_with_intermediates(key, shape)``
-    returns ``(samples (*shape, D), [labels (*shape,)])``: the component labels (LOS/NLOS
-    indicators for :func:`los_nlos_params`).
+    ``sample_with_intermediates(key, shape)`` returns ``(samples (*shape, D), [labels
+    (*shape,)])``: the component labels (LOS/NLOS indicators for :func:`los_nlos_params`).
 
     Args:
         params: ``MixtureParams`` (checked when concrete).
 
     Returns:
-        ``numpyro.distributions.MixtureSameFamily``.
+        :class:`GaussianMixture`.
     """
     check_params(params)
     w, mu, cov = params
-    chol = jnp.linalg.cholesky(cov)
-    return dist.MixtureSameFamily(
-        dist.Categorical(probs=w), dist.MultivariateNormal(loc=mu, scale_tril=chol)
-    )
+    return GaussianMixture(w, mu, jnp.linalg.cholesky(cov))

@@ -1,0 +1,391 @@
+"""NUTS on the Gaussian-mixture program with the thesis's prior (DESIGN.md 5, method "nuts").
+
+NumPyro's No-U-Turn sampler runs on :func:`toapos.models.mixture.mixture_model`, in which the
+labels s_n are summed out (6.4), so only (pi, mu, Sigma) are sampled, in the unconstrained space
+of (stick-breaking weights, means, log-diagonal + free lower triangle of chol Sigma).
+
+Identifiability (label switching).  The program is exchangeable in the component labels, so the
+posterior has K! symmetric modes.  We do NOT impose an ordering constraint: an ordering of the
+first mean coordinate distorts the posterior whenever components overlap in that coordinate
+(e.g. the equal-mean scenarios 2 and 3 of Table 6.1), and a hard wall hurts NUTS.  Instead every
+draw is relabelled after sampling (:func:`align_labels`): each draw's components are permuted to
+minimise the summed Kullback-Leibler divergence to a reference mixture (Hungarian assignment),
+the reference starting at the highest-posterior draw and being refreshed as the mean of the
+aligned draws until no permutation changes (a Stephens-style fixed point).  Chains started in
+different label orders are thereby brought into one labelling before R-hat and the summaries.
+
+Example:
+    >>> import jax
+    >>> fit = fit_nuts(jax.random.PRNGKey(0), data, 2)  # doctest: +SKIP
+    >>> fit.samples["means"].shape  # (num_chains, num_samples, K, D)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from numpyro.diagnostics import effective_sample_size, split_gelman_rubin
+from numpyro.distributions import constraints
+from numpyro.distributions.transforms import biject_to
+from numpyro.infer.hmc import hmc
+from numpyro.infer.util import constrain_fn, potential_energy
+from scipy.optimize import linear_sum_assignment
+
+from toapos.inference.mixture_fit import MixtureFit
+from toapos.models.mixture import MixtureParams, MixturePrior, default_prior, mixture_model
+from toapos.models.noise import mixture_log_prob
+
+__all__ = ["align_labels", "fit_nuts", "initial_params", "parameter_diagnostics"]
+
+CHAIN_METHODS = ("sequential", "vectorized")
+
+
+def initial_params(data: np.ndarray, num_components: int) -> MixtureParams:
+    """Return a deterministic starting mixture: K equal-count slices along the first principal axis.
+
+    Each slice's sample mean and covariance (plus 1e-3 of the total covariance, to keep it
+    positive definite for tied data), equal weights.  Used as the centre of the NUTS chains'
+    starting points.
+
+    Args:
+        data: ``(N, D)`` observations.
+        num_components: K.
+
+    Returns:
+        ``MixtureParams`` with shapes ``(K,)``, ``(K, D)``, ``(K, D, D)``.
+    """
+    x = np.asarray(data, dtype=np.float64)
+    n, d = x.shape
+    total = np.atleast_2d(np.cov(x, rowvar=False)) if n > 1 else np.eye(d)
+    _, vecs = np.linalg.eigh(total)
+    order = np.argsort(x @ vecs[:, -1])
+    slices = np.array_split(order, num_components)
+    eye = np.eye(d) * max(np.trace(total) / d, 1e-12)
+    means, covs = [], []
+    for idx in slices:
+        xs = x[idx] if idx.size else x
+        means.append(xs.mean(axis=0))
+        c = np.atleast_2d(np.cov(xs, rowvar=False)) if xs.shape[0] > 1 else np.zeros((d, d))
+        covs.append(c + 1e-3 * (total + eye))
+    k = num_components
+    return MixtureParams(np.full(k, 1.0 / k), np.stack(means), np.stack(covs))
+
+
+def _model(data, prior, *, num_components):
+    mixture_model(data, num_components, prior)
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=(
+        "num_components",
+        "num_warmup",
+        "num_samples",
+        "chain_method",
+        "target_accept",
+        "max_tree_depth",
+    ),
+)
+def _sample_chains(
+    keys: jax.Array,
+    z0: dict[str, jax.Array],
+    data: jax.Array,
+    prior: MixturePrior,
+    *,
+    num_components: int,
+    num_warmup: int,
+    num_samples: int,
+    chain_method: str,
+    target_accept: float,
+    max_tree_depth: int,
+):
+    """Run NumPyro's NUTS kernel (``numpyro.infer.hmc.hmc``) for every chain, in one jit.
+
+    Warm-up (step size and diagonal mass-matrix adaptation, NumPyro's windowed scheme) and
+    sampling are two ``lax.scan`` loops over ``sample_kernel``; chains are ``lax.map``-ped
+    (``"sequential"``) or ``vmap``-ped (``"vectorized"``).  Data and prior are traced arguments,
+    so a second fit of a same-sized data set reuses the compiled program (NumPyro's ``MCMC``
+    driver recompiles its collection loop for every chain of every run).
+
+    Args:
+        keys: ``(C, 2)`` per-chain PRNG keys.
+        z0: unconstrained starting sites, leading axis C.
+        data: ``(N, D)``; prior: hyperparameters.
+
+    Returns:
+        ``(sites, diverging (C, S), potential_energy (C, S), step_size (C,), leapfrog steps in
+        warm-up (C,), leapfrog steps in sampling (C,))`` with constrained
+        ``sites`` (``weights``, ``means``, ``covariances``, ...) of leading shape ``(C, S)``.
+    """
+    model = functools.partial(_model, num_components=num_components)
+    args = (data, prior)
+
+    def potential(z):
+        return potential_energy(model, args, {}, z)
+
+    init_kernel, sample_kernel = hmc(potential_fn=potential, algo="NUTS")
+
+    def one_chain(key_and_z):
+        key, z = key_and_z
+        state = init_kernel(
+            z,
+            num_warmup=num_warmup,
+            target_accept_prob=target_accept,
+            max_tree_depth=max_tree_depth,
+            rng_key=key,
+        )
+
+        def step(st, _):
+            st = sample_kernel(st)
+            return st, (st.z, st.diverging, st.potential_energy, st.num_steps)
+
+        state, (_, _, _, warm_steps) = jax.lax.scan(step, state, None, length=num_warmup)
+        state, (zs, div, pe, steps) = jax.lax.scan(step, state, None, length=num_samples)
+        sites = jax.vmap(lambda zz: constrain_fn(model, args, {}, zz, return_deterministic=True))(
+            zs
+        )
+        return sites, div, pe, state.adapt_state.step_size, jnp.sum(warm_steps), jnp.sum(steps)
+
+    if chain_method == "vectorized":
+        return jax.vmap(lambda k, z: one_chain((k, z)))(keys, z0)
+    return jax.lax.map(one_chain, (keys, z0))
+
+
+def _unconstrained(params: MixtureParams, dtype) -> dict[str, jax.Array]:
+    """Map a mixture to the unconstrained sites of :func:`mixture_model` (NumPyro's bijections)."""
+    chol = np.linalg.cholesky(np.asarray(params.covariances))
+    return {
+        "chol_cov": biject_to(constraints.lower_cholesky).inv(jnp.asarray(chol, dtype)),
+        "means": jnp.asarray(params.means, dtype),
+        "weights": biject_to(constraints.simplex).inv(jnp.asarray(params.weights, dtype)),
+    }
+
+
+def _kl_cost(means, covs, ref_means, ref_covs):
+    """KL(N_draw,j || N_ref,k) for every draw, draw component j, reference component k.
+
+    Args:
+        means ``(M, K, D)``, covs ``(M, K, D, D)``; ref_means ``(K, D)``, ref_covs ``(K, D, D)``.
+
+    Returns:
+        ``(M, K, K)`` costs, cost[m, j, k].
+    """
+    d = means.shape[-1]
+    ref_prec = np.linalg.inv(ref_covs)  # (K, D, D), a KxDxD host-side helper, not in the core
+    _, ref_logdet = np.linalg.slogdet(ref_covs)  # (K,)
+    _, logdet = np.linalg.slogdet(covs)  # (M, K)
+    trace = np.einsum("kab,mjba->mjk", ref_prec, covs)
+    diff = ref_means[None, None, :, :] - means[:, :, None, :]  # (M, J, K, D)
+    maha = np.einsum("mjka,kab,mjkb->mjk", diff, ref_prec, diff)
+    return 0.5 * (trace + maha - d + ref_logdet[None, None, :] - logdet[:, :, None])
+
+
+def align_labels(
+    samples: dict[str, np.ndarray], *, reference: int = 0, max_sweeps: int = 20
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Relabel mixture draws into one labelling (see the module docstring for the rule).
+
+    Args:
+        samples: ``weights (M, K)``, ``means (M, K, D)``, ``covariances (M, K, D, D)`` (any
+            leading draw shape flattened to M by the caller).
+        reference: index of the draw used as the first reference (e.g. the highest-posterior
+            draw).
+        max_sweeps: cap on the reference refresh iterations.
+
+    Returns:
+        ``(aligned, perms)``: the relabelled draws (same shapes) and ``perms (M, K)`` with
+        ``aligned[m, k] = samples[m, perms[m, k]]``.
+    """
+    w = np.asarray(samples["weights"])
+    mu = np.asarray(samples["means"])
+    cov = np.asarray(samples["covariances"])
+    m, k = w.shape
+    perms = np.tile(np.arange(k), (m, 1))
+    if k == 1:
+        return {"weights": w, "means": mu, "covariances": cov}, perms
+    ref_mu, ref_cov = mu[reference], cov[reference]
+    rows = np.arange(m)[:, None]
+    for _ in range(max_sweeps):
+        cost = _kl_cost(mu, cov, ref_mu, ref_cov)  # (M, J, K)
+        new = np.empty_like(perms)
+        for i in range(m):
+            r, c = linear_sum_assignment(cost[i])
+            new[i, c] = r  # reference slot c takes draw component r
+        changed = not np.array_equal(new, perms)
+        perms = new
+        ref_mu = mu[rows, perms].mean(axis=0)
+        ref_cov = cov[rows, perms].mean(axis=0)
+        if not changed:
+            break
+    aligned = {"weights": w[rows, perms], "means": mu[rows, perms], "covariances": cov[rows, perms]}
+    return aligned, perms
+
+
+def parameter_diagnostics(samples: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Split R-hat and ESS (NumPyro's estimators) of every scalar parameter.
+
+    Scalars: the K weights, K*D means and the K*D(D+1)/2 unique covariance entries; a parameter
+    that is constant over all draws (the weight of a one-component mixture) is left out.
+
+    Args:
+        samples: ``weights (C, S, K)``, ``means (C, S, K, D)``, ``covariances (C, S, K, D, D)``.
+
+    Returns:
+        ``{"r_hat": (P,), "ess": (P,)}``.
+    """
+    cols = _scalar_columns(samples)
+    keep = np.ptp(cols.reshape(-1, cols.shape[-1]), axis=0) > 0
+    cols = cols[..., keep]
+    if cols.shape[-1] == 0:
+        return {"r_hat": np.ones(0), "ess": np.ones(0)}
+    return {
+        "r_hat": np.asarray(split_gelman_rubin(cols)),
+        "ess": np.asarray(effective_sample_size(cols)),
+    }
+
+
+def _scalar_columns(samples):
+    w, mu, cov = samples["weights"], samples["means"], samples["covariances"]
+    c, s, k, d = mu.shape
+    iu, ju = np.triu_indices(d)
+    return np.concatenate(
+        [w.reshape(c, s, -1), mu.reshape(c, s, -1), cov[..., iu, ju].reshape(c, s, -1)], axis=-1
+    )
+
+
+def fit_nuts(
+    key: jax.Array,
+    data,
+    num_components: int,
+    *,
+    prior: MixturePrior | None = None,
+    num_warmup: int = 500,
+    num_samples: int = 500,
+    num_chains: int = 2,
+    target_accept: float = 0.8,
+    progress: bool = False,
+    chain_method: str = "sequential",
+    init_jitter: float = 0.1,
+    max_tree_depth: int = 10,
+) -> MixtureFit:
+    """Sample the mixture posterior p(psi | e) (6.15)-(6.16), labels marginalised, with NUTS.
+
+    Chains start at :func:`initial_params` moved by ``init_jitter`` standard normals in the
+    unconstrained space (independently per chain); draws are relabelled by
+    :func:`align_labels`; point estimates are posterior means of the aligned draws.
+
+    Args:
+        key: PRNG key.
+        data: ``(N,)`` or ``(N, D)`` observations [units].
+        num_components: K.
+        prior: hyperparameters (default :func:`~toapos.models.mixture.default_prior`, SPEC.md 8.4).
+        num_warmup: adaptation draws per chain (discarded).
+        num_samples: kept draws per chain.
+        num_chains: independent chains.
+        target_accept: NUTS target acceptance probability of the step-size adaptation.
+        progress: accepted for interface compatibility; the whole run is one compiled call, so
+            there is no per-draw progress to show.
+        chain_method: ``"sequential"`` (default: on 2 CPU cores one chain after the other was
+            faster than NumPyro's lock-step ``"vectorized"`` chains, whose trees all grow to the
+            deepest chain's depth; see benchmarks/bench_gibbs_nuts.py) or ``"vectorized"``.
+        init_jitter: standard deviation of the per-chain start perturbation (unconstrained).
+        max_tree_depth: NUTS tree-depth cap (2^depth leapfrog steps at most).
+
+    Returns:
+        :class:`MixtureFit` with ``method="nuts"``, samples ``(num_chains, num_samples, ...)``
+        label-aligned, ``converged = max split R-hat < 1.01``, ``info`` with ``num_divergences``,
+        ``r_hat_max``, ``ess_min``, ``step_size``, ``num_relabelled`` and ``chain_method``.
+    """
+    t0 = time.perf_counter()
+    if chain_method not in CHAIN_METHODS:
+        raise ValueError(f"chain_method must be one of {CHAIN_METHODS}, got {chain_method!r}")
+    x = np.asarray(data, dtype=np.float64)
+    if x.ndim == 1:
+        x = x[:, None]
+    if x.ndim != 2 or x.shape[0] < 2 or not np.isfinite(x).all():
+        raise ValueError("fit_nuts needs finite data of shape (N,) or (N, D) with N >= 2")
+    k = int(num_components)
+    xj = jnp.asarray(x)
+    if prior is None:
+        prior = default_prior(xj, k)
+    key_init, key_run = jax.random.split(key)
+
+    z0 = _unconstrained(initial_params(x, k), xj.dtype)
+    leaves, tree = jax.tree_util.tree_flatten(z0)
+    noise_keys = jax.random.split(key_init, len(leaves))
+    init = jax.tree_util.tree_unflatten(
+        tree,
+        [
+            leaf[None] + init_jitter * jax.random.normal(kk, (num_chains,) + leaf.shape, leaf.dtype)
+            for leaf, kk in zip(leaves, noise_keys, strict=True)
+        ],
+    )
+    prior = MixturePrior(*(jnp.asarray(a, xj.dtype) for a in prior))
+    t_sample = time.perf_counter()
+    raw, diverging, potential, step, warm_steps, steps = _sample_chains(
+        jax.random.split(key_run, num_chains),
+        init,
+        xj,
+        prior,
+        num_components=k,
+        num_warmup=int(num_warmup),
+        num_samples=int(num_samples),
+        chain_method=chain_method,
+        target_accept=float(target_accept),
+        max_tree_depth=int(max_tree_depth),
+    )
+    jax.block_until_ready(raw)
+    t_sample = time.perf_counter() - t_sample
+    shape = (num_chains, num_samples)
+    flat = {
+        name: np.asarray(raw[name]).reshape((-1,) + raw[name].shape[2:])
+        for name in ("weights", "means", "covariances")
+    }
+    potential = np.asarray(potential).reshape(-1)
+    aligned, perms = align_labels(flat, reference=int(np.argmin(potential)))
+    samples = {name: a.reshape(shape + a.shape[1:]) for name, a in aligned.items()}
+    diag = parameter_diagnostics(samples)
+    r_hat_max = float(np.max(diag["r_hat"])) if diag["r_hat"].size else 1.0
+    ess_min = float(np.min(diag["ess"])) if diag["ess"].size else float(num_chains * num_samples)
+
+    point = MixtureParams(
+        jnp.asarray(aligned["weights"].mean(axis=0)),
+        jnp.asarray(aligned["means"].mean(axis=0)),
+        jnp.asarray(aligned["covariances"].mean(axis=0)),
+    )
+    log_lik = float(jnp.sum(mixture_log_prob(point, xj)))
+    num_div = int(np.sum(np.asarray(diverging)))
+    seconds = time.perf_counter() - t0
+    return MixtureFit(
+        method="nuts",
+        weights=np.asarray(point.weights),
+        means=np.asarray(point.means),
+        covariances=np.asarray(point.covariances),
+        log_likelihood=log_lik,
+        num_iterations=int(num_samples),
+        converged=bool(np.isfinite(r_hat_max) and r_hat_max < 1.01),
+        objective_trace=np.zeros(0),
+        seconds=seconds,
+        samples=samples,
+        data=x,
+        info={
+            "num_divergences": num_div,
+            "r_hat_max": r_hat_max,
+            "ess_min": ess_min,
+            "step_size": np.asarray(step).tolist(),
+            "num_leapfrog_warmup": np.asarray(warm_steps).tolist(),
+            "num_leapfrog": np.asarray(steps).tolist(),
+            "sampling_seconds": t_sample,
+            "num_relabelled": int(np.sum(np.any(perms != np.arange(k), axis=1))),
+            "chain_method": chain_method,
+            "num_warmup": int(num_warmup),
+            "num_chains": int(num_chains),
+            "target_accept": float(target_accept),
+            "prior": {name: np.asarray(v).tolist() for name, v in prior._asdict().items()},
+            "potential_energy": potential.reshape(shape),
+        },
+    )
