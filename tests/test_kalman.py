@@ -187,3 +187,20 @@ def test_dynamics_models():
     np.testing.assert_allclose(cv.Q[2, 2], 9.0 * 4.0)  # sigma^2 T^2
     np.testing.assert_allclose(cv.F @ np.array([1.0, 2.0, 3.0, 4.0]), [7.0, 10.0, 3.0, 4.0])
     np.testing.assert_array_equal(position_selector(4), np.eye(2, 4))
+
+
+def test_gate_warmup_and_track_loss_guard():
+    # a prior far from the truth with a tight covariance: a plain gate locks everything out
+    dyn = constant_position(1.0, 0.5)
+    H, R = np.eye(2), np.eye(2)
+    ys = np.tile([100.0, 0.0], (8, 1))
+    m0, P0 = np.zeros(2), np.eye(2)
+    locked = kalman_filter(m0, P0, dyn, H, R, ys, gate_probability=0.99)
+    assert not bool(locked.accepted.any())
+    guarded = kalman_filter(m0, P0, dyn, H, R, ys, gate_probability=0.99, gate_max_misses=2)
+    acc = np.asarray(guarded.accepted).any(axis=1)
+    assert not acc[0] and not acc[1] and acc[2]  # forced after two misses
+    warm = kalman_filter(m0, P0, dyn, H, R, ys, gate_probability=0.99,
+                         gate_steps=np.arange(8) >= 3)  # fmt: skip
+    assert np.asarray(warm.accepted)[:3].all()
+    assert float(warm.filtered_means[2, 0]) > 50.0  # the warm-up pulled the state towards 100

@@ -355,7 +355,8 @@ def filter_bank(
 
     Args:
         initial_mean: ``(n,)`` x0; initial_cov: ``(n, n)`` P0.
-        dynamics: CV model (5.10f-g).
+        dynamics: CV model (5.10f-g); ``F``, ``Q`` fixed ``(n, n)`` or per step ``(T, n, n)``
+            (step t's matrices predict from t to t + 1).
         H: ``(p, n)`` position selector ``[I 0]``.
         pseudo_means: ``(T, 2, p)`` ``theta_hat_t(delta)`` (index 0: +1, 1: -1).
         pseudo_covs: ``(T, 2, p, p)`` ``Lambda_t(delta)``.
@@ -389,7 +390,7 @@ def filter_bank(
 
     def step(carry, inputs):
         means, covs, lw, modes, started, ll = carry
-        y_both, Lam_both, log_pi, flip, ok = inputs
+        y_both, Lam_both, log_pi, flip, ok, F, Q = inputs
         # 2. splitting (5.14): children share the parent's predicted state
         prev_eff = jnp.where(flip, 1 - modes, modes)[parent_of]
         new_mode = jnp.where(ok, mode_of, modes[parent_of])
@@ -423,7 +424,7 @@ def filter_bank(
         kept_modes = new_mode[idx].astype(jnp.int32)
         mm, mc = mixture_moments(lw_keep, xf, Pf)
         # 1. time update (5.13) for the next step
-        xp, Pp = jax.vmap(lambda x, P: predict(x, P, dynamics.F, dynamics.Q))(xf, Pf)
+        xp, Pp = jax.vmap(lambda x, P: predict(x, P, F, Q))(xf, Pf)
         out = (xf, Pf, lw_keep, 1 - 2 * kept_modes, parent_of[idx], mm, mc)
         new_ll = ll + jnp.where(ok, log_norm, 0.0)
         return (xp, Pp, lw_keep, kept_modes, started | ok, new_ll), out
@@ -433,7 +434,9 @@ def filter_bank(
     lw0 = jnp.full(M, neg_inf).at[0].set(0.0)
     modes0 = jnp.zeros(M, jnp.int32)
     init = (means0, covs0, lw0, modes0, jnp.asarray(False), jnp.zeros((), dtype))
-    xs = (pseudo_means, pseudo_covs, log_transition, flips, valid)
+    Fs = jnp.broadcast_to(jnp.asarray(dynamics.F, dtype), (T, n, n))
+    Qs = jnp.broadcast_to(jnp.asarray(dynamics.Q, dtype), (T, n, n))
+    xs = (pseudo_means, pseudo_covs, log_transition, flips, valid, Fs, Qs)
     (*_, ll), outs = lax.scan(step, init, xs)
     xf, Pf, lw, modes, parents, mm, mc = outs
     return BankResult(xf, Pf, lw, modes, parents.astype(jnp.int32), mm, mc, ll)

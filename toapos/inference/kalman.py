@@ -191,6 +191,19 @@ def _gate(cov, H, R, residual, mask, thresholds, kind):
     return mask & (z2 <= thr[0])
 
 
+def _gate_with_guard(gated, mask, g_on, misses, max_misses):
+    """Apply the gate unless ``max_misses`` consecutive steps had every measurement rejected.
+
+    Returns ``(accepted, new_misses)``; a forced step accepts the whole (masked) vector.
+    """
+    force = misses >= max_misses
+    acc = jnp.where(g_on & ~force, gated, mask)
+    any_obs = jnp.any(mask)
+    any_acc = jnp.any(acc)
+    new = jnp.where(any_acc, 0, jnp.where(any_obs, misses + 1, misses))
+    return acc, new
+
+
 def _per_step(a, num_timesteps, ndim):
     """Broadcast a fixed model matrix to ``(T, ...)`` (no copy when already per step)."""
     a = jnp.asarray(a)
@@ -205,7 +218,7 @@ def _masks_or_all(masks, emissions):
     return jnp.asarray(masks, dtype=bool)
 
 
-@partial(jax.jit, static_argnames=("gate", "gate_probability"))
+@partial(jax.jit, static_argnames=("gate", "gate_probability", "gate_max_misses"))
 def kalman_filter(
     initial_mean,
     initial_cov,
@@ -217,6 +230,8 @@ def kalman_filter(
     *,
     gate_probability: float | None = None,
     gate: str = "vector",
+    gate_steps=None,
+    gate_max_misses: int | None = None,
 ) -> FilterResult:
     """Kalman filter, Algorithm 1 (eqs. 3.16-3.17), over ``lax.scan``.
 
@@ -230,11 +245,16 @@ def kalman_filter(
         masks: ``(T, m)`` bool, True = observed (default all).
         gate_probability: chi-square gate probability (e.g. 0.99) or None for no gating.
         gate: ``"vector"`` or ``"component"`` (SPEC 4.7).
+        gate_steps: ``(T,)`` bool, steps where the gate applies (default all), e.g. False during
+            a warm-up so that a poor prior cannot lock every measurement out.
+        gate_max_misses: after this many consecutive steps with every measurement rejected the
+            next step is accepted whole (track-loss guard, [NIT]); None = never.
 
     Returns:
         :class:`FilterResult`.
     """
     T, m = emissions.shape
+    gate_steps = jnp.ones(T, bool) if gate_steps is None else jnp.asarray(gate_steps, bool)
     thresholds = None if gate_probability is None else gate_thresholds(m, gate_probability, gate)
     Fs = _per_step(dynamics.F, T, 2)
     Qs = _per_step(dynamics.Q, T, 2)
@@ -243,18 +263,22 @@ def kalman_filter(
     masks = _masks_or_all(masks, emissions)
     ys = jnp.where(masks, emissions, 0.0)
 
+    max_misses = 2**30 if gate_max_misses is None else int(gate_max_misses)
+
     def step(carry, inputs):
-        mean, cov, ll = carry
-        F, Q, H_k, R_k, y, mask = inputs
+        mean, cov, ll, misses = carry
+        F, Q, H_k, R_k, y, mask, g_on = inputs
         residual = y - H_k @ mean
-        acc = _gate(cov, H_k, R_k, residual, mask, thresholds, gate)
+        gated = _gate(cov, H_k, R_k, residual, mask, thresholds, gate)
+        acc, misses = _gate_with_guard(gated, mask, g_on, misses, max_misses)
         f_mean, f_cov, step_ll, _ = condition_on(mean, cov, H_k, R_k, residual, acc)
         p_mean, p_cov = predict(f_mean, f_cov, F, Q)
         out = (f_mean, f_cov, mean, cov, step_ll, acc)
-        return (p_mean, p_cov, ll + step_ll), out
+        return (p_mean, p_cov, ll + step_ll, misses), out
 
-    init = (jnp.asarray(initial_mean), jnp.asarray(initial_cov), jnp.zeros((), ys.dtype))
-    (_, _, ll), outs = lax.scan(step, init, (Fs, Qs, Hs, Rs, ys, masks))
+    init = (jnp.asarray(initial_mean), jnp.asarray(initial_cov), jnp.zeros((), ys.dtype),
+            jnp.zeros((), jnp.int32))  # fmt: skip
+    (_, _, ll, _), outs = lax.scan(step, init, (Fs, Qs, Hs, Rs, ys, masks, gate_steps))
     f_m, f_P, p_m, p_P, step_ll, acc = outs
     return FilterResult(f_m, f_P, p_m, p_P, ll, step_ll, acc, jnp.ones(T, dtype=jnp.int32))
 
@@ -292,7 +316,10 @@ def _iterated_update(mean, cov, y, h, spec, R, mask, num_iter, tol):
     return x, P, ll0, i
 
 
-@partial(jax.jit, static_argnames=("h", "f", "num_iter", "gate", "gate_probability"))
+@partial(
+    jax.jit,
+    static_argnames=("h", "f", "num_iter", "gate", "gate_probability", "gate_max_misses"),
+)
 def extended_kalman_filter(
     initial_mean,
     initial_cov,
@@ -308,6 +335,8 @@ def extended_kalman_filter(
     tol: float = 1e-3,
     gate_probability: float | None = None,
     gate: str = "vector",
+    gate_steps=None,
+    gate_max_misses: int | None = None,
 ) -> FilterResult:
     """Extended Kalman filter, Algorithm 2 (3.19-3.20); iterated EKF when ``num_iter > 1``.
 
@@ -325,11 +354,14 @@ def extended_kalman_filter(
         num_iter: linearisation passes per update (SPEC 4.4 [NIT]: 10 for the IEKF).
         tol: IEKF stopping tolerance on the state change (SPEC 4.4 [NIT]: 1e-3).
         gate_probability, gate: chi-square innovation gating (SPEC 4.7), evaluated at the prior.
+        gate_steps: ``(T,)`` bool, steps where the gate applies (default all).
+        gate_max_misses: consecutive all-rejected steps before a forced update (None = never).
 
     Returns:
         :class:`FilterResult`.
     """
     T, m = emissions.shape
+    gate_steps = jnp.ones(T, bool) if gate_steps is None else jnp.asarray(gate_steps, bool)
     thresholds = None if gate_probability is None else gate_thresholds(m, gate_probability, gate)
     Fs = _per_step(dynamics.F, T, 2)
     Qs = _per_step(dynamics.Q, T, 2)
@@ -339,12 +371,15 @@ def extended_kalman_filter(
     specs_xs = jnp.zeros(T) if specs is None else specs
     h_s = (lambda x, s: h(x)) if specs is None else h
 
+    max_misses = 2**30 if gate_max_misses is None else int(gate_max_misses)
+
     def step(carry, inputs):
-        mean, cov, ll = carry
-        F, Q, R_k, y, mask, spec = inputs
+        mean, cov, ll, misses = carry
+        F, Q, R_k, y, mask, spec, g_on = inputs
         H0 = jax.jacfwd(h_s)(mean, spec)
         residual0 = y - h_s(mean, spec)
-        acc = _gate(cov, H0, R_k, residual0, mask, thresholds, gate)
+        gated = _gate(cov, H0, R_k, residual0, mask, thresholds, gate)
+        acc, misses = _gate_with_guard(gated, mask, g_on, misses, max_misses)
         f_mean, f_cov, step_ll, iters = _iterated_update(
             mean, cov, y, h_s, spec, R_k, acc, num_iter, tol
         )
@@ -354,10 +389,11 @@ def extended_kalman_filter(
             Fk = jax.jacfwd(f)(f_mean)
             p_mean, p_cov = f(f_mean), _symmetrise(Fk @ f_cov @ Fk.T + Q)
         out = (f_mean, f_cov, mean, cov, step_ll, acc, iters)
-        return (p_mean, p_cov, ll + step_ll), out
+        return (p_mean, p_cov, ll + step_ll, misses), out
 
-    init = (jnp.asarray(initial_mean), jnp.asarray(initial_cov), jnp.zeros((), ys.dtype))
-    (_, _, ll), outs = lax.scan(step, init, (Fs, Qs, Rs, ys, masks, specs_xs))
+    init = (jnp.asarray(initial_mean), jnp.asarray(initial_cov), jnp.zeros((), ys.dtype),
+            jnp.zeros((), jnp.int32))  # fmt: skip
+    (_, _, ll, _), outs = lax.scan(step, init, (Fs, Qs, Rs, ys, masks, specs_xs, gate_steps))
     f_m, f_P, p_m, p_P, step_ll, acc, iters = outs
     return FilterResult(f_m, f_P, p_m, p_P, ll, step_ll, acc, iters)
 
