@@ -1,0 +1,155 @@
+"""NUTS on the mixture program: recovery of known parameters, relabelling, caching, errors."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from toapos.inference import nuts
+from toapos.inference.nuts import align_labels, fit_nuts, initial_params
+from toapos.models.noise import mixture_log_prob, mixture_params
+
+# one static configuration shared by the test modules, so the NUTS program compiles once
+N, WARMUP, SAMPLES, CHAINS = 300, 300, 300, 2
+TRUE = {"weights": [0.4, 0.6], "means": [-5.0, 4.0], "variances": [1.0, 2.25]}
+
+
+def well_separated(seed: int = 7) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    s = rng.random(N) < TRUE["weights"][1]
+    return np.where(
+        s,
+        rng.normal(TRUE["means"][1], np.sqrt(TRUE["variances"][1]), N),
+        rng.normal(TRUE["means"][0], np.sqrt(TRUE["variances"][0]), N),
+    )
+
+
+@pytest.fixture(scope="module")
+def fit():
+    return fit_nuts(
+        jax.random.PRNGKey(0),
+        well_separated(),
+        2,
+        num_warmup=WARMUP,
+        num_samples=SAMPLES,
+        num_chains=CHAINS,
+    )
+
+
+def test_shapes_and_bookkeeping(fit):
+    assert fit.method == "nuts"
+    assert fit.samples["weights"].shape == (CHAINS, SAMPLES, 2)
+    assert fit.samples["means"].shape == (CHAINS, SAMPLES, 2, 1)
+    assert fit.samples["covariances"].shape == (CHAINS, SAMPLES, 2, 1, 1)
+    assert fit.data.shape == (N, 1) and fit.num_iterations == SAMPLES
+    assert isinstance(fit.info["num_divergences"], int) and fit.info["num_divergences"] == 0
+    assert fit.converged == (fit.info["r_hat_max"] < 1.01)
+    assert fit.converged
+    # point estimate = posterior mean of the aligned draws; log-likelihood at that point
+    np.testing.assert_allclose(fit.means, fit.samples["means"].mean(axis=(0, 1)))
+    point = mixture_params(fit.weights, fit.means, fit.covariances)
+    want = float(jnp.sum(mixture_log_prob(point, jnp.asarray(fit.data))))
+    assert fit.log_likelihood == pytest.approx(want, rel=1e-12)
+    np.testing.assert_allclose(fit.samples["weights"].sum(axis=-1), 1.0, rtol=1e-12)
+
+
+def test_recovers_known_parameters(fit):
+    # the truth lies within 4 posterior standard deviations plus the sampling error of the
+    # data set itself (posterior sd already reflects it); labels are aligned to the truth order
+    order = np.argsort(fit.means[:, 0])
+    sd = {name: a.std(axis=(0, 1)) for name, a in fit.samples.items()}
+    truth_w, truth_mu, truth_var = (np.asarray(TRUE[n]) for n in ("weights", "means", "variances"))
+    assert np.all(np.abs(fit.weights[order] - truth_w) < 4 * sd["weights"][order])
+    assert np.all(np.abs(fit.means[order, 0] - truth_mu) < 4 * sd["means"][order, 0])
+    assert np.all(
+        np.abs(fit.covariances[order, 0, 0] - truth_var) < 4 * sd["covariances"][order, 0, 0]
+    )
+
+
+def test_second_fit_of_same_shape_does_not_retrace(fit):
+    before = nuts._sample_chains._cache_size()
+    again = fit_nuts(
+        jax.random.PRNGKey(1),
+        well_separated(seed=8),
+        2,
+        num_warmup=WARMUP,
+        num_samples=SAMPLES,
+        num_chains=CHAINS,
+    )
+    assert nuts._sample_chains._cache_size() == before
+    assert again.converged
+    # a different key gives different draws
+    assert not np.allclose(again.samples["means"], fit.samples["means"])
+
+
+def test_same_key_same_draws(fit):
+    again = fit_nuts(
+        jax.random.PRNGKey(0),
+        well_separated(),
+        2,
+        num_warmup=WARMUP,
+        num_samples=SAMPLES,
+        num_chains=CHAINS,
+    )
+    np.testing.assert_array_equal(again.samples["means"], fit.samples["means"])
+
+
+def test_align_labels_undoes_random_permutations(rng):
+    m, k, d = 200, 3, 2
+    base_mu = np.array([[0.0, 0.0], [5.0, 0.0], [0.0, 5.0]])
+    mu = base_mu + 0.3 * rng.normal(size=(m, k, d))
+    cov = np.broadcast_to(np.eye(d), (m, k, d, d)) * rng.uniform(0.5, 1.5, size=(m, k, 1, 1))
+    w = rng.dirichlet(np.ones(k) * 50, size=m)
+    perms = np.array([rng.permutation(k) for _ in range(m)])
+    rows = np.arange(m)[:, None]
+    scrambled = {
+        "weights": w[rows, perms],
+        "means": mu[rows, perms],
+        "covariances": cov[rows, perms],
+    }
+    aligned, found = align_labels(scrambled)
+    # the labelling is recovered up to one global permutation
+    matches = [
+        np.allclose(aligned["means"], mu[:, list(g)]) for g in itertools.permutations(range(k))
+    ]
+    assert sum(matches) == 1
+    for name in ("weights", "covariances"):
+        g = list(itertools.permutations(range(k)))[matches.index(True)]
+        np.testing.assert_array_equal(aligned[name], {"weights": w, "covariances": cov}[name][:, g])
+    np.testing.assert_array_equal(aligned["means"], scrambled["means"][rows, found])
+
+
+def test_initial_params_are_valid_for_tied_data():
+    x = np.repeat(np.array([[0.0], [1.0], [2.0]]), 10, axis=0)
+    p = initial_params(x, 3)
+    assert np.all(np.linalg.eigvalsh(p.covariances) > 0)
+    np.testing.assert_allclose(np.sort(p.means[:, 0]), [0.0, 1.0, 2.0])
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="finite"):
+        fit_nuts(jax.random.PRNGKey(0), np.array([1.0, np.nan, 2.0]), 2)
+    with pytest.raises(ValueError, match="chain_method"):
+        fit_nuts(jax.random.PRNGKey(0), np.arange(10.0), 2, chain_method="parallel")
+
+
+@pytest.mark.slow
+def test_recovers_two_dimensional_mixture():
+    rng = np.random.default_rng(3)
+    mu = np.array([[1.0, 2.0], [-2.0, 1.0]])
+    cov = np.array([np.diag([1.0, 0.25]), np.diag([1.0, 0.25])])
+    s = rng.random(1000) < 0.5
+    x = np.where(
+        s[:, None],
+        rng.multivariate_normal(mu[1], cov[1], 1000),
+        rng.multivariate_normal(mu[0], cov[0], 1000),
+    )
+    f = fit_nuts(jax.random.PRNGKey(2), x, 2, num_warmup=500, num_samples=500)
+    order = np.argsort(-f.means[:, 0])
+    sd = f.samples["means"].std(axis=(0, 1))[order]
+    assert f.info["r_hat_max"] < 1.05 and f.info["num_divergences"] == 0
+    assert np.all(np.abs(f.means[order] - mu) < 4 * sd)
+    csd = f.samples["covariances"].std(axis=(0, 1))[order]
+    assert np.all(np.abs(f.covariances[order] - cov) < 4 * csd + 1e-12)
