@@ -14,7 +14,9 @@ __all__ = [
     "nearest_station",
     "point_on_polyline",
     "polyline_arclength",
+    "rhombic_sites",
     "turn_angles_deg",
+    "wrapped_images",
 ]
 
 
@@ -153,3 +155,54 @@ def nearest_station(positions: np.ndarray, stations: np.ndarray) -> np.ndarray:
         ``(...)`` integer station indices.
     """
     return np.argmin(distances(positions, stations), axis=-1)
+
+
+def rhombic_sites(n: int, isd: float) -> tuple[np.ndarray, np.ndarray]:
+    """An n x n rhombic patch of a hexagonal site grid and its torus wrap vectors (SPEC.md 5.5).
+
+    Sites are ``i a1 + j a2`` for ``i, j = 0..n-1`` with ``a1 = isd (1, 0)`` and
+    ``a2 = isd (1/2, sqrt(3)/2)``; the radio-distance wrap-around identifies positions that differ
+    by ``n a1`` or ``n a2`` [NIT: the thesis's 16-site arrangement is not given; 4 x 4 is the
+    natural torus].
+
+    Returns:
+        ``(sites (n*n, 2), wrap (2, 2))`` [m]; rows of ``wrap`` are the two wrap vectors.
+    """
+    a1 = np.array([1.0, 0.0]) * isd
+    a2 = np.array([0.5, np.sqrt(3.0) / 2.0]) * isd
+    ij = np.array([(i, j) for j in range(n) for i in range(n)], dtype=float)
+    return ij[:, :1] * a1 + ij[:, 1:] * a2, np.stack([n * a1, n * a2])
+
+
+def wrapped_images(positions: np.ndarray, sites: np.ndarray, wrap: np.ndarray) -> np.ndarray:
+    """The periodic image of every site nearest to each position (radio-distance wrap-around).
+
+    Every site is treated as repeated at ``site + m w1 + n w2`` for all integers m, n; the image
+    nearest to the device is the one it hears (SPEC.md 5.5, ref. [106]).
+
+    Args:
+        positions: ``(..., 2)`` device positions [m] (anywhere in the plane).
+        sites: ``(num_stations, 2)`` site positions [m].
+        wrap: ``(2, 2)`` wrap vectors (rows) [m].
+
+    Returns:
+        ``(..., num_stations, 2)`` image positions [m]; ``||position - image||`` is the wrapped
+        distance.
+    """
+    p = np.asarray(positions, dtype=float)[..., None, :]  # (..., 1, 2)
+    d = p - np.asarray(sites, dtype=float)  # (..., S, 2) device minus site
+    coef = d @ np.linalg.inv(wrap)  # lattice coordinates of d in the wrap basis
+    base = np.round(coef)
+    best = None
+    best_dist = None
+    for dm in (-1, 0, 1):
+        for dn in (-1, 0, 1):
+            shift = (base + np.array([dm, dn])) @ wrap  # (..., S, 2)
+            dist = np.sum((d - shift) ** 2, axis=-1)
+            if best is None:
+                best, best_dist = shift, dist
+            else:
+                closer = dist < best_dist
+                best = np.where(closer[..., None], shift, best)
+                best_dist = np.where(closer, dist, best_dist)
+    return np.asarray(sites, dtype=float) + best
