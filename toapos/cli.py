@@ -339,6 +339,40 @@ def _run_study_two_bs(args: argparse.Namespace) -> int:
 
 _add_study_two_bs.run = _run_study_two_bs
 # --- end study: two-bs ---
+
+
+# --- study: nbiot (lead) ---
+@study("nbiot", "thesis Ch. 4: NB-IoT OTDOA over EPA/ETU, RSTD snapshots and EKF tracking")
+def _add_study_nbiot(p: argparse.ArgumentParser) -> None:
+    _common(p, out_help="output directory (report.md, figures/, config.json, static/tracking.csv)")
+    p.add_argument("--runs", type=int, default=None,
+                   help="Monte Carlo runs per curve (default 50, as in the thesis)")
+    p.add_argument("--quick", action="store_true",
+                   help="small sizes (10 NPRS subframes, 4 runs, 2-minute tracks): a smoke run")
+
+
+def _run_study_nbiot(args: argparse.Namespace) -> int:
+    import dataclasses
+    from pathlib import Path
+
+    from toapos.analysis.studies.nbiot import NbiotConfig, quick_config, run_study
+
+    if args.runs is not None and args.runs < 1:
+        raise InputError(f"--runs: expected a positive integer, found {args.runs}")
+    if args.seed < 0:
+        raise InputError(f"--seed: expected a non-negative integer, found {args.seed}")
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise InputError("--out: expected a directory, found an existing file", path=args.out)
+    cfg = quick_config(seed=args.seed) if args.quick else NbiotConfig(seed=args.seed)
+    if args.runs is not None:
+        cfg = dataclasses.replace(cfg, runs=args.runs)
+    path = run_study(args.out, cfg, quiet=args.quiet)
+    _say(args, f"toapos study nbiot: wrote {path}")
+    return 0
+
+
+_add_study_nbiot.run = _run_study_nbiot
+# --- end study: nbiot ---
 # === end study ===
 
 # === verb: demo ===
