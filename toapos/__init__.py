@@ -1,8 +1,53 @@
 """toapos: timing-based radio positioning with realistic, non-Gaussian NLOS errors.
 
-The curated public API; see DESIGN.md section 5.
+The curated public API (DESIGN.md section 5).  Names are imported lazily on first use, so
+``import toapos`` (and the CLI's ``--help``) stays fast; ``dir(toapos)`` lists them all.
+
+>>> import toapos
+>>> fit = toapos.fit_mixture(errors, 3, method="qb")              # doctest: +SKIP
+>>> positions = toapos.locate(log.measurements, log.stations)     # doctest: +SKIP
 """
+
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__"]
+#: public name -> module that defines it
+_EXPORTS = {
+    # field logs
+    "FieldLog": "toapos.io",
+    "InputError": "toapos.io",
+    "read_log": "toapos.io",
+    "read_measurements": "toapos.io",
+    "read_stations": "toapos.io",
+    "errors_from_log": "toapos.io",
+    # campaigns
+    "CampaignConfig": "toapos.models.campaign",
+    "simulate_campaign": "toapos.models.campaign",
+    # mixtures
+    "MixtureParams": "toapos.models.mixture",
+    "MixturePrior": "toapos.models.mixture",
+    "default_prior": "toapos.models.mixture",
+    "MixtureFit": "toapos.inference.mixture_fit",
+    "fit_mixture": "toapos.inference.mixture_fit",
+    # positioning and tracking
+    "locate": "toapos.analysis.locate",
+    "track": "toapos.analysis.track",
+}
+
+__all__ = ["__version__", *sorted(_EXPORTS)]
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'toapos' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__
