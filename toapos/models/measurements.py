@@ -211,8 +211,11 @@ def make_spec(
         p0, eta, d0: RSS parameters, scalars or ``(M,)``.
         dtype: float dtype of the position arrays (default: JAX's default float).
     """
-    kind = [KIND_CODES[k] if isinstance(k, str) else int(k) for k in np.atleast_1d(kind)]
-    kind = jnp.asarray(kind, dtype=jnp.int32)
+    if isinstance(kind, jax.Array) or (isinstance(kind, np.ndarray) and kind.dtype.kind in "iu"):
+        kind = jnp.asarray(kind, dtype=jnp.int32)  # codes already (possibly traced)
+    else:
+        kind = [KIND_CODES[k] if isinstance(k, str) else int(k) for k in np.atleast_1d(kind)]
+        kind = jnp.asarray(kind, dtype=jnp.int32)
     m = kind.shape[0]
     ftype = dtype or jnp.zeros(()).dtype
     station = jnp.asarray(station, dtype=ftype).reshape(m, 2)

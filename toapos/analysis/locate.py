@@ -1,0 +1,570 @@
+"""``toapos.locate``: per-epoch snapshot positions from field-log tables (DESIGN.md 5).
+
+The pandas side of positioning: :func:`epochs_from_log` turns the normalised measurement table of
+:func:`toapos.io.read_log` into fixed-size, masked arrays (one epoch = one ``(ue, time_s)``), and
+:func:`locate` runs a snapshot estimator of :mod:`toapos.inference.static` on every epoch
+(``vmap``, in fixed-size chunks so one compilation serves any log length).
+
+Noise models
+------------
+Default per-kind error standard deviations (:data:`DEFAULT_SIGMA`, override with ``sigma=``):
+toa 10 m, tof 14 m (round trip, ~sqrt(2) x a one-way link), tdoa 14 m, aoa 0.05 rad, rss 6 dB.
+
+* Gaussian (``wls``, ``sd``, ``gn``, ``dgn``, and ``ml`` without an error model): independent rows,
+  except that the TDOAs of an epoch that share a reference station are correlated as in SPEC.md
+  5.4 [A-8]: each is e_j - e_ref with one-way link std sigma_tdoa / sqrt(2), so
+  R = (sigma_tdoa^2 / 2)(I + 11^T).  Correlations across kinds are not modelled.
+* ``error_model`` (``ml`` only): a fit.json dict or path with ``dim = 1``, ``weights``, ``means``,
+  ``covariances`` (a 1-D Gaussian mixture of errors in metres of the measured kind), or grouped
+  ``{"groups": {name: {...}}}``.  Which density a row gets:
+
+  - ungrouped: every toa and tof row;
+  - grouped by kind (group names among toa/tof/tdoa/aoa): the rows of that kind;
+  - grouped by role (``serving``/``neighbour``, as in :func:`toapos.io.errors_from_log`: serving
+    = the epoch's TOF station, else its TDOA reference, else the station nearest to the truth,
+    else the one with the smallest TOA): the toa and tof rows of that role (so the serving-role
+    model applies to the TOF and to the serving TOA);
+  - a tdoa row without its own kind group: the exact density of the difference e_j - e_ref of two
+    independent link errors with the densities of the neighbour/serving roles (or the ungrouped
+    density): the mixture with weights w_a w_b, means mu_a - mu_b, variances v_a + v_b.  The
+    correlation of TDOAs sharing a reference is ignored in this case (rows are treated as
+    independent);
+  - any other row: Gaussian with its kind's sigma (a one-component mixture).
+
+Kinds
+-----
+``kinds=None`` uses the toa, tof and aoa rows, and the tdoa rows only when the log has no toa
+rows: TDOAs formed from the same links as the TOAs carry no extra information (in the campaign
+simulator they are exact differences), and stacking both double-counts them.  RSS rows need a
+path-loss model (``rss_model={"p0": dBm, "eta": exponent, "d0": m}``) and are only used when it is
+given and ``"rss"`` is in ``kinds``.
+
+Initialisation: linear WLS (2.10) on the epoch's range rows (toa, tof/2) when it succeeds, else the
+centroid of the epoch's stations.  ML under a mixture is multi-started from a coarse grid search
+(:func:`toapos.inference.static.grid_starts`) plus the Gaussian (GN) estimate.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from functools import partial
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from toapos.inference import static as st
+from toapos.io import FieldLog, InputError
+from toapos.models import measurements as mm
+from toapos.models.mixture import MixtureParams
+
+__all__ = [
+    "DEFAULT_SIGMA",
+    "ESTIMATORS",
+    "Epochs",
+    "epochs_from_log",
+    "load_error_model",
+    "locate",
+]
+
+#: Default per-kind error std (toa/tof/tdoa [m], aoa [rad], rss [dB]); not from the thesis [NIT].
+DEFAULT_SIGMA = {"toa": 10.0, "tof": 14.0, "tdoa": 14.0, "aoa": 0.05, "rss": 6.0}
+#: The estimators of :func:`locate`.
+ESTIMATORS = ("wls", "sd", "gn", "dgn", "ml")
+_CHUNK = 1024
+
+
+class Epochs(NamedTuple):
+    """A field log as fixed-size, masked arrays; one row per epoch (``ue``, ``time_s``).
+
+    Epochs are sorted by ``ue`` then ``time_s``; within an epoch rows keep file order.  Shapes:
+    E = number of epochs, M = the most measurements of any epoch (shorter epochs are padded with
+    masked rows), S = number of stations.
+
+    Attributes:
+        ue: ``(E,)`` object array of device ids.
+        time_s: ``(E,)`` report times [s].
+        y: ``(E, M)`` measured values (metres for timing kinds; padding 0).
+        spec: :class:`~toapos.models.measurements.MeasurementSpec` with a leading epoch axis
+            (``station_id``/``ref_id`` index ``station_ids``; rss rows carry ``rss_model``).
+        truth: ``(E, 2)`` ground-truth position [m] (NaN when absent).
+        serving: ``(E,)`` index of the epoch's serving station (-1 when undetermined): the TOF
+            station, else the TDOA reference, else the station nearest to the truth, else the
+            station with the smallest TOA.
+        serving_row: ``(E, M)`` bool, the row's ``station`` is the serving station.
+        source_row: ``(E, M)`` int, spreadsheet row of each measurement (-1 padding).
+        num_measurements: ``(E,)`` valid rows per epoch.
+        station_ids: ``(S,)`` object array of station ids (the order of ``stations``).
+        station_xy: ``(S, 2)`` station positions [m].
+    """
+
+    ue: np.ndarray
+    time_s: np.ndarray
+    y: np.ndarray
+    spec: mm.MeasurementSpec
+    truth: np.ndarray
+    serving: np.ndarray
+    serving_row: np.ndarray
+    source_row: np.ndarray
+    num_measurements: np.ndarray
+    station_ids: np.ndarray
+    station_xy: np.ndarray
+
+
+def epochs_from_log(
+    measurements: pd.DataFrame | FieldLog,
+    stations: pd.DataFrame | None = None,
+    *,
+    kinds=None,
+    rss_model: dict | None = None,
+) -> Epochs:
+    """Convert normalised field-log tables to per-epoch masked arrays (:class:`Epochs`).
+
+    Args:
+        measurements: the measurement table of :func:`toapos.io.read_log` (columns ``time_s,
+            kind, station, ref_station, value, ue, true_x_m, true_y_m, row``; ``ue`` and the
+            truth columns optional), or a :class:`~toapos.io.FieldLog`.
+        stations: the stations table (``station, x_m, y_m``); taken from the FieldLog if omitted.
+        kinds: kinds to keep (default: see the module docstring); other rows are dropped.
+        rss_model: ``{"p0", "eta", "d0"}`` of the log-distance law for rss rows.
+
+    Returns:
+        :class:`Epochs`.  The arrays are NumPy except ``spec`` (JAX).
+
+    Raises:
+        InputError: an unknown kind in ``kinds``, a station id missing from the stations table,
+            rss rows requested without ``rss_model``, or no rows left.
+
+    Example:
+        >>> ep = epochs_from_log(log)                       # doctest: +SKIP
+        >>> jax.vmap(mm.predict)(ep.truth, ep.spec)         # noise-free values, (E, M)
+    """
+    if isinstance(measurements, FieldLog):
+        stations = measurements.stations if stations is None else stations
+        measurements = measurements.measurements
+    if stations is None:
+        raise InputError("epochs_from_log needs the stations table")
+    m = measurements
+    present = set(m["kind"].unique())
+    if kinds is None:
+        kinds = [k for k in ("toa", "tof", "aoa") if k in present]
+        if "toa" not in present and "tdoa" in present:
+            kinds.append("tdoa")
+        if rss_model is not None and "rss" in present:
+            kinds.append("rss")
+    kinds = list(kinds)
+    bad = [k for k in kinds if k not in mm.KIND_CODES or k == "doppler"]
+    if bad:
+        raise InputError(f"unknown kind {bad[0]!r}; expected some of toa, tof, tdoa, aoa, rss")
+    if "rss" in kinds and rss_model is None:
+        raise InputError("rss rows need a path-loss model (rss_model p0, eta, d0)")
+    m = m[m["kind"].isin(kinds)]
+    if len(m) == 0:
+        raise InputError(f"no measurements of the kinds {', '.join(kinds)}")
+    if "ue" not in m.columns:
+        m = m.assign(ue="0")
+    st_ids = stations["station"].astype(str).to_numpy(dtype=object)
+    st_xy = stations[["x_m", "y_m"]].to_numpy(dtype=np.float64)
+    index = {s: i for i, s in enumerate(st_ids)}
+    for column in ("station", "ref_station"):
+        ids = m[column].astype(str)
+        if column == "ref_station":
+            ids = ids[m["kind"] == "tdoa"]
+        unknown = ~ids.isin(list(index))
+        if unknown.any():
+            i = ids.index[int(np.argmax(unknown.to_numpy()))]
+            row = int(m.loc[i, "row"]) if "row" in m.columns else None
+            raise InputError(f"station {ids.loc[i]!r} is not in the stations table",
+                             row=row, column=column)
+
+    m = m.sort_values(["ue", "time_s"], kind="stable")
+    epoch = m.groupby(["ue", "time_s"], sort=False).ngroup().to_numpy()
+    pos = m.groupby(["ue", "time_s"], sort=False).cumcount().to_numpy()
+    num_e = int(epoch.max()) + 1
+    num_m = int(pos.max()) + 1
+
+    kind = m["kind"].map(mm.KIND_CODES).to_numpy(dtype=np.int32)
+    sid = m["station"].astype(str).map(index).to_numpy(dtype=np.int32)
+    is_tdoa = kind == mm.TDOA
+    rid = np.where(is_tdoa, m["ref_station"].astype(str).map(index).fillna(-1).to_numpy(), -1)
+    rid = rid.astype(np.int32)
+
+    def grid(values, fill, dtype):
+        out = np.full((num_e, num_m) + np.shape(values)[1:], fill, dtype=dtype)
+        out[epoch, pos] = values
+        return out
+
+    kind_g = grid(kind, 0, np.int32)
+    sid_g = grid(sid, 0, np.int32)
+    rid_g = grid(rid, -1, np.int32)
+    mask_g = grid(np.ones(len(m), bool), False, bool)
+    y_g = grid(m["value"].to_numpy(dtype=np.float64), 0.0, np.float64)
+    row_g = grid(m["row"].to_numpy(dtype=np.int64) if "row" in m.columns
+                 else np.arange(len(m)) + 2, -1, np.int64)
+    station_g = st_xy[sid_g]
+    ref_g = st_xy[np.where(rid_g >= 0, rid_g, 0)]
+    ref_g = np.where((rid_g >= 0)[..., None], ref_g, 0.0)
+
+    first = np.zeros(num_e, dtype=np.int64)
+    first[epoch[::-1]] = np.arange(len(m))[::-1]
+    ue = m["ue"].astype(str).to_numpy(dtype=object)[first]
+    time_s = m["time_s"].to_numpy(dtype=np.float64)[first]
+    if {"true_x_m", "true_y_m"} <= set(m.columns):
+        truth = m[["true_x_m", "true_y_m"]].to_numpy(dtype=np.float64)[first]
+    else:
+        truth = np.full((num_e, 2), np.nan)
+
+    # serving station: tof station > tdoa reference > nearest to truth > smallest toa
+    serving = np.full(num_e, -1, dtype=np.int64)
+    for code, ids in ((mm.TOF, sid_g), (mm.TDOA, rid_g)):
+        hit = mask_g & (kind_g == code) & (ids >= 0)
+        has = hit.any(axis=1) & (serving < 0)
+        serving[has] = ids[has, np.argmax(hit[has], axis=1)]
+    need = serving < 0
+    if need.any():
+        d = np.linalg.norm(truth[:, None, :] - st_xy[None], axis=-1)  # (E, S)
+        near = np.where(np.isfinite(d).all(axis=1), np.argmin(np.nan_to_num(d, nan=np.inf), 1), -1)
+        serving[need] = near[need]
+        need = serving < 0
+        toa_r = np.where(mask_g & (kind_g == mm.TOA), y_g, np.inf)
+        has = need & np.isfinite(toa_r).any(axis=1)
+        serving[has] = sid_g[has, np.argmin(toa_r[has], axis=1)]
+    serving_row = mask_g & (sid_g == serving[:, None])
+
+    rss = rss_model or {}
+    spec = mm.MeasurementSpec(
+        kind=jnp.asarray(kind_g),
+        station=jnp.asarray(station_g),
+        ref_station=jnp.asarray(ref_g),
+        mask=jnp.asarray(mask_g),
+        station_id=jnp.asarray(sid_g),
+        ref_id=jnp.asarray(rid_g),
+        p0=jnp.full((num_e, num_m), float(rss.get("p0", 0.0))),
+        eta=jnp.full((num_e, num_m), float(rss.get("eta", 3.5))),
+        d0=jnp.full((num_e, num_m), float(rss.get("d0", 1.0))),
+    )
+    return Epochs(ue, time_s, y_g, spec, truth, serving, serving_row, row_g,
+                  mask_g.sum(axis=1), st_ids, st_xy)
+
+
+# ---------------------------------------------------------------------------------------------
+# Error models
+# ---------------------------------------------------------------------------------------------
+
+
+def load_error_model(error_model) -> dict[str, Any]:
+    """Read and check a fit.json-like error model (dict or path); returns ``{name: params}``.
+
+    ``name`` is ``"all"`` for an ungrouped model, else the group names.  Each value is a dict of
+    NumPy arrays ``weights (K,)``, ``means (K,)``, ``variances (K,)`` [m, m^2].
+
+    Raises:
+        InputError: unreadable file, missing keys, ``dim != 1``, or invalid weights/variances.
+    """
+    source = None
+    if isinstance(error_model, (str, Path)):
+        source = str(error_model)
+        try:
+            error_model = json.loads(Path(error_model).read_text())
+        except OSError as exc:
+            raise InputError(f"cannot read the error model: {exc.strerror}", path=source) from None
+        except json.JSONDecodeError as exc:
+            raise InputError(f"the error model is not valid JSON ({exc.msg}, line {exc.lineno})",
+                             path=source) from None
+    if not isinstance(error_model, dict):
+        raise InputError("the error model must be a JSON object", path=source)
+    groups = error_model["groups"] if "groups" in error_model else {"all": error_model}
+    if not isinstance(groups, dict) or not groups:
+        raise InputError("'groups' must be a non-empty object of name: model", path=source)
+    out = {}
+    for name, g in groups.items():
+        where = f"group {name!r}: " if name != "all" else ""
+        if not isinstance(g, dict):
+            raise InputError(f"{where}a model must be an object", path=source)
+        for key in ("weights", "means", "covariances"):
+            if key not in g:
+                raise InputError(f"{where}missing key {key!r} (need dim, weights, means, "
+                                 "covariances)", path=source)
+        dim = int(g.get("dim", 1))
+        if dim != 1:
+            raise InputError(f"{where}positioning needs a 1-D error model (dim 1), got dim {dim}",
+                             path=source)
+        try:
+            w = np.asarray(g["weights"], float).reshape(-1)
+            mu = np.asarray(g["means"], float).reshape(-1)
+            var = np.asarray(g["covariances"], float).reshape(-1)
+        except (TypeError, ValueError):
+            raise InputError(f"{where}weights, means and covariances must be numbers",
+                             path=source) from None
+        if not (len(w) == len(mu) == len(var)) or len(w) == 0:
+            raise InputError(f"{where}weights, means and covariances must have one entry per "
+                             f"component (got {len(w)}, {len(mu)}, {len(var)})", path=source)
+        if (not np.all(np.isfinite(np.r_[w, mu, var]))) or np.any(w < 0) or np.any(var <= 0):
+            raise InputError(f"{where}weights must be >= 0 and variances > 0 (finite)",
+                             path=source)
+        if not math.isclose(float(w.sum()), 1.0, abs_tol=1e-6):
+            raise InputError(f"{where}weights must sum to 1 (got {w.sum():.6g})", path=source)
+        out[str(name)] = {"weights": w / w.sum(), "means": mu, "variances": var}
+    return out
+
+
+def _difference(a: dict, b: dict) -> dict:
+    """Density of e_a - e_b for independent 1-D Gaussian mixtures (exact: K_a K_b components)."""
+    return {
+        "weights": np.outer(a["weights"], b["weights"]).ravel(),
+        "means": np.subtract.outer(a["means"], b["means"]).ravel(),
+        "variances": np.add.outer(a["variances"], b["variances"]).ravel(),
+    }
+
+
+def _gaussian(sigma: float) -> dict:
+    return {"weights": np.ones(1), "means": np.zeros(1), "variances": np.array([sigma**2])}
+
+
+def _row_densities(ep: Epochs, model: dict, sigma: dict):
+    """Per-row mixture table: (table of densities, (E, M) index into it)."""
+    names = set(model)
+    by_kind = names & {"toa", "tof", "tdoa", "aoa"}
+    by_role = names & {"serving", "neighbour"}
+    if names != {"all"} and not by_kind and not by_role:
+        raise InputError(f"error-model groups {sorted(names)} are neither kinds "
+                         "(toa, tof, tdoa, aoa) nor roles (serving, neighbour)")
+    table: list[dict] = []
+    lookup: dict[str, int] = {}
+
+    def add(key, dens):
+        if key not in lookup:
+            lookup[key] = len(table)
+            table.append(dens)
+        return lookup[key]
+
+    kind = np.asarray(ep.spec.kind)
+    idx = np.zeros(kind.shape, dtype=np.int64)
+    for code, name in mm.KIND_NAMES.items():
+        if name == "doppler":
+            continue
+        rows = kind == code
+        if not rows.any():
+            continue
+        if name in model:
+            idx[rows] = add(name, model[name])
+        elif name in ("toa", "tof") and "all" in model:
+            idx[rows] = add("all", model["all"])
+        elif name in ("toa", "tof") and by_role:
+            for role, sel in (("serving", ep.serving_row), ("neighbour", ~ep.serving_row)):
+                dens = model.get(role)
+                r = rows & sel
+                idx[r] = add(role, dens) if dens is not None else add(
+                    f"gauss-{name}", _gaussian(sigma[name]))
+        elif name == "tdoa" and ("all" in model or by_role):
+            nb = model.get("neighbour", model.get("all"))
+            sv = model.get("serving", model.get("all"))
+            if nb is not None and sv is not None:
+                idx[rows] = add("tdoa-diff", _difference(nb, sv))
+            else:
+                idx[rows] = add("gauss-tdoa", _gaussian(sigma["tdoa"]))
+        else:
+            idx[rows] = add(f"gauss-{name}", _gaussian(sigma[name]))
+    k_max = max(len(d["weights"]) for d in table)
+
+    def pad(a, fill):
+        return np.r_[a, np.full(k_max - len(a), fill)]
+
+    w = np.stack([pad(d["weights"], 0.0) for d in table])
+    mu = np.stack([pad(d["means"], 0.0) for d in table])
+    var = np.stack([pad(d["variances"], 1.0) for d in table])
+    return (w, mu, var), idx
+
+
+def _gaussian_cov(spec: mm.MeasurementSpec, sig: dict, num_stations: int):
+    """(E, M, M) Gaussian covariances: independent rows; TDOAs sharing a reference correlated."""
+    code_sigma = np.zeros(len(mm.KIND_CODES))
+    for name, code in mm.KIND_CODES.items():
+        code_sigma[code] = sig.get(name, 1.0)
+    other = jnp.asarray(code_sigma)[spec.kind]
+    is_tdoa = spec.kind == mm.TDOA
+    sid = jnp.where(is_tdoa, spec.station_id, -1)
+    link = jnp.full(num_stations, sig["tdoa"] / math.sqrt(2.0))
+    tspec = spec._replace(station_id=sid)
+    return jax.vmap(lambda s, o: mm.link_covariance(s, link, link * 0.0, o))(tspec, other)
+
+
+# ---------------------------------------------------------------------------------------------
+# Batched estimators
+# ---------------------------------------------------------------------------------------------
+
+
+@partial(jax.jit, static_argnames=("method", "stop", "fallback_step"))
+def _run_gaussian(y, spec, cov, theta0, *, method, stop, fallback_step):
+    return jax.vmap(lambda yy, ss, nn, t0: st.solve(
+        yy, ss, st.GaussianNoise(nn), t0, method=method, stop=stop, fallback_step=fallback_step
+    ))(y, spec, cov, theta0)
+
+
+@partial(jax.jit, static_argnames=("stop",))
+def _run_ml_mixture(y, spec, params, theta0, *, stop):
+    def one(yy, ss, pp, t0):
+        noise = st.MixtureNoise(pp)
+        starts = st.grid_starts(yy, ss, noise, t0)
+        return st.maximum_likelihood(yy, ss, noise, starts, stop=stop)
+
+    return jax.vmap(one)(y, spec, params, theta0)
+
+
+@partial(jax.jit, static_argnames=("weights",))
+def _run_wls(y, spec, cov, sig_range, sig_aoa, *, weights):
+    """Per-epoch WLS: ranges (toa, tof/2) if possible, else TDOA, else AOA; plus the centroid."""
+
+    def one(yy, ss, cc, sig_range, sig_aoa):
+        rng_rows = ss.mask & ((ss.kind == mm.TOA) | (ss.kind == mm.TOF))
+        ranges = jnp.where(ss.kind == mm.TOF, 0.5 * yy, yy)
+        r_toa = st.wls_toa(ranges, ss.station, sig_range, rng_rows, weights=weights)
+        t_rows = ss.mask & (ss.kind == mm.TDOA)
+        ref = ss.ref_station[jnp.argmax(t_rows)]
+        r_tdoa = st.wls_tdoa(yy, ss.station, ref, cc, t_rows, weights=weights)
+        a_rows = ss.mask & (ss.kind == mm.AOA)
+        r_aoa = st.wls_aoa(yy, ss.station, sig_aoa, a_rows, weights=weights)
+        pick = jnp.where(r_toa.converged, 0, jnp.where(r_tdoa.converged, 1, 2))
+        return jax.tree.map(lambda a, b, c: jnp.stack([a, b, c])[pick], r_toa, r_tdoa, r_aoa)
+
+    return jax.vmap(one)(y, spec, cov, sig_range, sig_aoa)
+
+
+def _centroid(spec):
+    w = spec.mask.astype(float)
+    return jnp.sum(w[..., None] * spec.station, axis=-2) / jnp.maximum(w.sum(-1), 1.0)[..., None]
+
+
+def _chunks(num, size):
+    for a in range(0, num, size):
+        yield a, min(a + size, num)
+
+
+def _pad_batch(tree, a, b, size):
+    """Slice [a, b) of every leaf and pad (by repeating the first row) to ``size`` rows."""
+
+    def f(x):
+        x = x[a:b]
+        if x.shape[0] < size:
+            x = jnp.concatenate([x, jnp.repeat(x[:1], size - x.shape[0], axis=0)])
+        return x
+
+    return jax.tree.map(f, tree)
+
+
+def _batched(fn, trees, num, **kw):
+    size = min(num, _CHUNK)
+    parts = []
+    for a, b in _chunks(num, size):
+        res = fn(*[_pad_batch(t, a, b, size) for t in trees], **kw)
+        parts.append(jax.tree.map(lambda x, n=b - a: np.asarray(x[:n]), res))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+
+
+def locate(
+    measurements: pd.DataFrame | FieldLog,
+    stations: pd.DataFrame | None = None,
+    *,
+    estimator: str = "gn",
+    error_model=None,
+    kinds=None,
+    sigma: dict | None = None,
+    rss_model: dict | None = None,
+    weights: str = "thesis",
+    max_iter: int | None = None,
+    fallback_step: float | None = 0.125,
+) -> pd.DataFrame:
+    """Per-epoch snapshot positions from field-log tables (DESIGN.md 5).
+
+    Args:
+        measurements: normalised measurement table (:func:`toapos.io.read_log`) or a FieldLog.
+        stations: the stations table (from the FieldLog when omitted).
+        estimator: ``wls`` (2.10-2.12), ``sd`` (3.5), ``gn`` (3.6), ``dgn`` (3.7) or ``ml``
+            (3.2a; with ``error_model`` the robust mixture likelihood, else Gaussian).
+        error_model: fit.json dict or path (see the module docstring); ``ml`` only.
+        kinds: kinds to use (default: see the module docstring).
+        sigma: per-kind error std overriding :data:`DEFAULT_SIGMA`.
+        rss_model: path-loss model for rss rows (``p0`` dBm, ``eta``, ``d0`` m).
+        weights: WLS weighting [A-3] (``thesis``, ``identity``, ``propagated``).
+        max_iter: iteration cap (default 50; 500 for ``sd``).
+        fallback_step: damped-GN step when no trial step decreases J [A-5] (None: stop).
+
+    Returns:
+        DataFrame, one row per epoch: ``ue, time_s, x_m, y_m, cov_xx, cov_xy, cov_yy, converged,
+        status, iterations, num_measurements`` and, with ground truth, ``true_x_m, true_y_m,
+        error_m`` (horizontal error [m]).  ``status`` is ``ok`` or why the epoch could not be
+        positioned (``too_few``, ``collinear``, ``singular``, ``max_iter``, ``diverged``; see
+        :mod:`toapos.inference.static`); x_m/y_m of such rows are the last iterate and must not
+        be used as positions.
+
+    Raises:
+        InputError: an unknown estimator, an error model with another estimator than ``ml``, a
+            bad error model, or bad tables (see :func:`epochs_from_log`).
+    """
+    if estimator not in ESTIMATORS:
+        raise InputError(f"unknown estimator {estimator!r}; expected one of "
+                         f"{', '.join(ESTIMATORS)}")
+    if error_model is not None and estimator != "ml":
+        raise InputError(f"an error model needs --estimator ml (got {estimator})")
+    if weights not in ("thesis", "identity", "propagated"):
+        raise InputError(f"weights must be thesis, identity or propagated, got {weights!r}")
+    sig = dict(DEFAULT_SIGMA)
+    for k, v in (sigma or {}).items():
+        if k not in sig:
+            raise InputError(f"sigma for unknown kind {k!r}")
+        if not (float(v) > 0 and math.isfinite(float(v))):
+            raise InputError(f"sigma of {k} must be a positive number, got {v!r}")
+        sig[k] = float(v)
+    model = load_error_model(error_model) if error_model is not None else None
+
+    ep = epochs_from_log(measurements, stations, kinds=kinds, rss_model=rss_model)
+    num_e = len(ep.time_s)
+    y = jnp.asarray(ep.y)
+    cov = _gaussian_cov(ep.spec, sig, len(ep.station_ids))
+    stop = st.StopRule(max_iter=max_iter or (500 if estimator == "sd" else 50))
+
+    kind = np.asarray(ep.spec.kind)
+    sig_range = jnp.asarray(np.where(kind == mm.TOF, 0.5 * sig["tof"], sig["toa"]))
+    sig_aoa = jnp.full(kind.shape, sig["aoa"])
+    wls = _batched(_run_wls, (y, ep.spec, cov, sig_range, sig_aoa), num_e, weights=weights)
+    if estimator == "wls":
+        res = wls
+    else:
+        theta0 = np.where(wls.converged[:, None], wls.theta, np.asarray(_centroid(ep.spec)))
+        theta0 = jnp.asarray(theta0)
+        if estimator == "ml" and model is not None:
+            gn = _batched(_run_gaussian, (y, ep.spec, cov, theta0), num_e, method="gn",
+                          stop=stop, fallback_step=fallback_step)
+            start = np.where(gn.converged[:, None], gn.theta, np.asarray(theta0))
+            (w, mu, var), idx = _row_densities(ep, model, sig)
+            params = MixtureParams(jnp.asarray(w[idx]), jnp.asarray(mu[idx])[..., None],
+                                   jnp.asarray(var[idx])[..., None, None])
+            res = _batched(_run_ml_mixture, (y, ep.spec, params, jnp.asarray(start)), num_e,
+                           stop=stop)
+        else:
+            res = _batched(_run_gaussian, (y, ep.spec, cov, theta0), num_e, method=estimator,
+                           stop=stop, fallback_step=fallback_step)
+
+    out = pd.DataFrame({
+        "ue": pd.Series(ep.ue.astype(str), dtype=str),
+        "time_s": ep.time_s,
+        "x_m": res.theta[:, 0],
+        "y_m": res.theta[:, 1],
+        "cov_xx": res.cov[:, 0, 0],
+        "cov_xy": res.cov[:, 0, 1],
+        "cov_yy": res.cov[:, 1, 1],
+        "converged": np.asarray(res.converged, bool),
+        "status": pd.Series([st.STATUS_NAMES[int(s)] for s in res.status], dtype=str),
+        "iterations": np.asarray(res.iterations, np.int64),
+        "num_measurements": np.asarray(ep.num_measurements, np.int64),
+    })
+    if np.isfinite(ep.truth).all(axis=1).any():
+        out["true_x_m"] = ep.truth[:, 0]
+        out["true_y_m"] = ep.truth[:, 1]
+        out["error_m"] = np.hypot(res.theta[:, 0] - ep.truth[:, 0],
+                                  res.theta[:, 1] - ep.truth[:, 1])
+    return out
