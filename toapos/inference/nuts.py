@@ -374,6 +374,7 @@ def fit_nuts(
         data=x,
         info={
             "num_divergences": num_div,
+            "diverging": np.asarray(diverging).reshape(shape),
             "r_hat_max": r_hat_max,
             "ess_min": ess_min,
             "step_size": np.asarray(step).tolist(),

@@ -1,0 +1,230 @@
+"""ArviZ diagnostics of the Bayesian mixture fits (gibbs, nuts): InferenceData, summaries, WAIC/LOO.
+
+:func:`mixture_inference_data` turns a :class:`~toapos.inference.mixture_fit.MixtureFit` with
+label-aligned draws into an ``arviz.InferenceData`` with the groups
+
+- ``posterior``: ``weights (chain, draw, component)``, ``means (chain, draw, component, dim)``,
+  ``covariances (chain, draw, component, dim, dim2)``;
+- ``log_likelihood``: ``obs (chain, draw, observation)``, log p(e_n | psi_draw) per observation (6.3),
+  what ``az.waic``/``az.loo`` need;
+- ``posterior_predictive``: ``obs (chain, draw, observation, dim)``, one replicated data set per draw
+  (label s_n ~ Cat(pi), then e_n ~ N(mu^(s_n), Sigma^(s_n)));
+- ``observed_data``: ``obs (observation, dim)``;
+- ``sample_stats``: ``lp`` (log joint density, nuts: of the unconstrained parameters) and
+  ``diverging`` for NUTS.
+
+Example:
+    >>> idata = mixture_inference_data(fit)  # doctest: +SKIP
+    >>> summary_table(fit)[0]["parameter"]  # doctest: +SKIP
+    'weights[0]'
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+
+import arviz as az
+import jax
+import jax.numpy as jnp
+import numpy as np
+import xarray as xr
+
+from toapos.inference.mixture_fit import MixtureFit
+from toapos.models.mixture import MixtureParams
+from toapos.models.noise import GaussianMixture, mixture_log_prob
+
+__all__ = ["mixture_inference_data", "pointwise_log_likelihood", "summary_table", "waic_loo"]
+
+SUMMARY_COLUMNS = ("parameter", "mean", "sd", "r_hat", "ess_bulk", "ess_tail", "mcse_mean")
+
+
+def _draws(fit: MixtureFit) -> MixtureParams:
+    if fit.samples is None:
+        raise ValueError(
+            f"method {fit.method!r} has no posterior draws (only gibbs and nuts have diagnostics)"
+        )
+    s = fit.samples
+    return MixtureParams(
+        np.asarray(s["weights"]), np.asarray(s["means"]), np.asarray(s["covariances"])
+    )
+
+
+def _flat(draws: MixtureParams) -> tuple[MixtureParams, tuple[int, int]]:
+    c, d = draws.weights.shape[:2]
+    return MixtureParams(*(jnp.asarray(a.reshape((c * d,) + a.shape[2:])) for a in draws)), (c, d)
+
+
+@jax.jit
+def _pointwise(draws: MixtureParams, x: jax.Array) -> jax.Array:
+    return jax.lax.map(lambda p: mixture_log_prob(p, x), draws)
+
+
+@jax.jit
+def _replicate(keys: jax.Array, draws: MixtureParams, x: jax.Array) -> jax.Array:
+    def one(key, p):
+        chol = jnp.linalg.cholesky(p.covariances)
+        return GaussianMixture(p.weights, p.means, chol).sample(key, (x.shape[0],))
+
+    return jax.lax.map(lambda a: one(*a), (keys, draws))
+
+
+def pointwise_log_likelihood(fit: MixtureFit) -> np.ndarray:
+    """Return log p(e_n | psi_draw) for every draw and observation (6.3).
+
+    Returns:
+        ``(num_chains, num_samples, N)`` array.
+    """
+    flat, (c, d) = _flat(_draws(fit))
+    x = jnp.asarray(fit.data, flat.means.dtype)
+    return np.asarray(_pointwise(flat, x)).reshape(c, d, -1)
+
+
+def mixture_inference_data(fit: MixtureFit, *, seed: int = 0) -> az.InferenceData:
+    """Build the ArviZ InferenceData of a gibbs or nuts fit (groups in the module docstring).
+
+    Args:
+        fit: a Bayesian :class:`MixtureFit` (``samples`` and ``data`` set).
+        seed: seed of the posterior predictive replicates.
+
+    Returns:
+        ``arviz.InferenceData``.
+    """
+    draws = _draws(fit)
+    if fit.data is None:
+        raise ValueError("the fit carries no data; cannot build log_likelihood/observed_data")
+    c, s, k, d = draws.means.shape
+    flat, _ = _flat(draws)
+    x = jnp.asarray(fit.data, flat.means.dtype)
+    loglik = np.asarray(_pointwise(flat, x)).reshape(c, s, -1)
+    keys = jax.random.split(jax.random.PRNGKey(seed), c * s)
+    replicas = np.asarray(_replicate(keys, flat, x)).reshape(c, s, x.shape[0], d)
+    sample_stats = {}
+    info = fit.info or {}
+    if "potential_energy" in info:
+        sample_stats["lp"] = -np.asarray(info["potential_energy"]).reshape(c, s)
+    if fit.method == "nuts" and "diverging" in info:
+        sample_stats["diverging"] = np.asarray(info["diverging"]).reshape(c, s).astype(bool)
+    coords = {
+        "component": np.arange(k),
+        "dim": np.arange(d),
+        "dim2": np.arange(d),
+        "observation": np.arange(x.shape[0]),
+    }
+    dims = {
+        "weights": ["component"],
+        "means": ["component", "dim"],
+        "covariances": ["component", "dim", "dim2"],
+        "obs": ["observation", "dim"],
+    }
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        idata = az.from_dict(
+            posterior={
+                "weights": draws.weights,
+                "means": draws.means,
+                "covariances": draws.covariances,
+            },
+            posterior_predictive={"obs": replicas},
+            observed_data={"obs": np.asarray(fit.data)},
+            sample_stats=sample_stats or None,
+            coords=coords,
+            dims=dims,
+            attrs={"method": fit.method, "num_components": k, "dim": d},
+        )
+    # pointwise log-likelihood: one value per observation (the data point is the vector e_n)
+    loglik_da = xr.DataArray(
+        loglik,
+        dims=("chain", "draw", "observation"),
+        coords={
+            "chain": idata.posterior.chain,
+            "draw": idata.posterior.draw,
+            "observation": coords["observation"],
+        },
+    )
+    idata.add_groups(log_likelihood=xr.Dataset({"obs": loglik_da}))
+    return idata
+
+
+_LABEL = re.compile(r"^(\w+)\[(.*)\]$")
+
+
+def summary_table(fit: MixtureFit, *, idata: az.InferenceData | None = None) -> list[dict]:
+    """Return one row per scalar parameter: mean, sd, r_hat, ess_bulk, ess_tail, mcse_mean.
+
+    ``arviz.summary`` (rank-normalised split R-hat, bulk and tail ESS) on the aligned draws; of
+    each symmetric covariance only the entries with dim <= dim2 are listed.
+
+    Args:
+        fit: a gibbs or nuts :class:`MixtureFit`.
+        idata: a prebuilt InferenceData of ``fit`` (saves recomputation).
+
+    Returns:
+        list of dicts with keys ``parameter`` (e.g. ``"means[1, 0]"``), ``mean``, ``sd``,
+        ``r_hat``, ``ess_bulk``, ``ess_tail``, ``mcse_mean``.
+    """
+    draws = _draws(fit)
+    if idata is None:
+        idata = az.from_dict(
+            posterior={
+                "weights": draws.weights,
+                "means": draws.means,
+                "covariances": draws.covariances,
+            },
+            dims={
+                "weights": ["component"],
+                "means": ["component", "dim"],
+                "covariances": ["component", "dim", "dim2"],
+            },
+        )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        table = az.summary(
+            idata, var_names=["weights", "means", "covariances"], round_to="none", kind="all"
+        )
+    rows = []
+    for label, r in table.iterrows():
+        m = _LABEL.match(str(label))
+        if m and m.group(1) == "covariances":
+            idx = [int(i) for i in m.group(2).split(",")]
+            if idx[1] > idx[2]:
+                continue
+        rows.append(
+            {
+                "parameter": str(label),
+                **{col: float(r[col]) for col in SUMMARY_COLUMNS[1:]},
+            }
+        )
+    return rows
+
+
+def waic_loo(fit: MixtureFit, *, idata: az.InferenceData | None = None) -> dict:
+    """Return WAIC and PSIS-LOO of a Bayesian fit (``az.waic``, ``az.loo``, log scale).
+
+    ``waic`` and ``loo`` are on the deviance scale (-2 elpd), lower is better, comparable with
+    AIC/BIC (6.33).
+
+    Returns:
+        dict with ``elpd_waic, se_waic, p_waic, waic, elpd_loo, se_loo, p_loo, loo,
+        pareto_k_max, num_bad_k`` (k > 0.7) and ``warnings`` (ArviZ's messages).
+    """
+    if idata is None:
+        idata = mixture_inference_data(fit)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        w = az.waic(idata, scale="log")
+        lo = az.loo(idata, pointwise=True, scale="log")
+    k = np.asarray(lo["pareto_k"])
+    return {
+        "elpd_waic": float(w["elpd_waic"]),
+        "se_waic": float(w["se"]),
+        "p_waic": float(w["p_waic"]),
+        "waic": -2.0 * float(w["elpd_waic"]),
+        "elpd_loo": float(lo["elpd_loo"]),
+        "se_loo": float(lo["se"]),
+        "p_loo": float(lo["p_loo"]),
+        "loo": -2.0 * float(lo["elpd_loo"]),
+        "pareto_k_max": float(np.max(k)),
+        "num_bad_k": int(np.sum(k > 0.7)),
+        "warnings": sorted({str(c.message).splitlines()[0] for c in caught}),
+    }
