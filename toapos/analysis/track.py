@@ -276,7 +276,7 @@ def track(
     gate_probability: float | None = 0.99,
     gate: str = "vector",
     gate_warmup: int = 10,
-    gate_max_misses: int | None = 3,
+    gate_max_misses: int | None = 1,
     kinds: tuple[str, ...] | None = None,
     num_iter: int = 1,
     jitter: float = 1e-6,
@@ -394,7 +394,7 @@ def error_cdf_figure(tables: dict, *, title: str = "Horizontal error CDF"):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = plt.subplots(figsize=(8, 4.5))
     for label, df in tables.items():
         for col, suffix in (("error_m", ""), ("error_sel_m", ", state selection")):
             if col not in df:
@@ -411,6 +411,6 @@ def error_cdf_figure(tables: dict, *, title: str = "Horizontal error CDF"):
     ax.set_xlabel("horizontal error [m]")
     ax.set_ylabel("CDF")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(loc="lower right", fontsize=7.5, framealpha=0.9)
     ax.set_title(title)
     return fig
