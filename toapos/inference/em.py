@@ -100,6 +100,26 @@ def default_reg_covar(data: Array, scale: float = 1e-6) -> Array:
     return scale * jnp.mean(jnp.var(x, axis=0))
 
 
+def _whiten(chol: Array, diff: Array) -> Array:
+    """Solve ``L z = diff`` for lower-triangular ``chol (K, D, D)`` and ``diff (N, K, D)``.
+
+    Forward substitution unrolled over the (static, small) dimension: plain elementwise
+    arithmetic that XLA fuses, much faster on CPU than a batched triangular-solve call for the
+    D <= 8 of error models; larger D use ``solve_triangular``.
+    """
+    d = chol.shape[-1]
+    if d > 8:
+        return jax.vmap(lambda l, v: solve_triangular(l, v.T, lower=True).T, in_axes=(0, 1),
+                        out_axes=1)(chol, diff)
+    z = []
+    for i in range(d):
+        acc = diff[..., i]
+        for j in range(i):
+            acc = acc - chol[:, i, j] * z[j]
+        z.append(acc / chol[:, i, i])
+    return jnp.stack(z, axis=-1)
+
+
 def component_log_densities(params: MixtureParams, x: Array) -> Array:
     """Return ``log pi_k + log N(x_n | mu_k, Sigma_k)`` (6.1), shape ``(num_samples, K)``.
 
@@ -112,13 +132,9 @@ def component_log_densities(params: MixtureParams, x: Array) -> Array:
     """
     d = x.shape[-1]
     chol = jnp.linalg.cholesky(params.covariances)  # (K, D, D)
-
-    def one(mean, lower):
-        z = solve_triangular(lower, (x - mean).T, lower=True)  # (D, N)
-        half_log_det = jnp.sum(jnp.log(jnp.diagonal(lower)))
-        return -0.5 * jnp.sum(z * z, axis=0) - half_log_det - 0.5 * d * jnp.log(2 * jnp.pi)
-
-    log_n = jax.vmap(one, out_axes=1)(params.means, chol)  # (N, K)
+    z = _whiten(chol, x[:, None, :] - params.means[None])  # (N, K, D)
+    half_log_det = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)  # (K,)
+    log_n = -0.5 * jnp.sum(z * z, axis=-1) - half_log_det - 0.5 * d * jnp.log(2 * jnp.pi)
     return log_n + jnp.log(params.weights)
 
 

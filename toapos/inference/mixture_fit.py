@@ -189,9 +189,10 @@ def fit_mixture(
         num_warmup: burn-in draws per chain (gibbs default 200, nuts default 500).
         num_samples: kept draws per chain (gibbs default 1000, nuts default 500).
         num_chains: chains (default 4 for gibbs, 2 for nuts).
-        init: EM/QB start: ``"mixed"`` (EM default: k-means++ and the thesis's random init
+        init: EM/QB start: ``"mixed"`` (default: k-means++ and the thesis's random init
             alternately), ``"kmeans++"``, ``"random"`` [A-27]; QB also ``"prior"`` (draws from the
-            priors (6.22) [A-18]).
+            priors (6.22) [A-18]).  Gibbs: ``"kmeans++"`` (default, one start per chain) or
+            ``"prior"`` (Algorithm 6's prior draw).
         reg_covar: EM covariance floor [units^2] (default 1e-6 x mean data variance; QB default 0,
             its penalty B already keeps covariances positive definite).
         point_estimate: gibbs: ``"mean"`` (posterior mean after label alignment [A-16]) or
@@ -224,7 +225,7 @@ def fit_mixture(
 
         fit = fit_mixture_gibbs(x, k, seed=seed, prior=prior, num_warmup=num_warmup,
                                 num_samples=num_samples, num_chains=num_chains,
-                                point_estimate=point_estimate)
+                                point_estimate=point_estimate, init=init)
     else:
         try:
             from toapos.inference.nuts import fit_nuts

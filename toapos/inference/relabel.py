@@ -1,0 +1,133 @@
+"""Label switching: align mixture draws to a reference by the best permutation of components.
+
+The mixture likelihood is invariant to permuting the components, so Gibbs/NUTS chains visit
+K! symmetric copies of each mode and a raw posterior mean mixes them.  Before any summary every
+draw is relabelled by the permutation that minimises its distance to a reference draw (SPEC 7.3,
+[A-16]): the reference is first the last draw, then (Stephens-style fixed point) the mean of the
+aligned draws, repeated until no label changes (at most ``num_rounds`` rounds).
+
+Distance between draw component j and reference component k (data scale ``s`` per dimension)::
+
+    |(mu_j - mu_k)/s|^2 + |(Sigma_j - Sigma_k)/(s s^T)|_F^2 + (pi_j - pi_k)^2
+
+It is additive over components, so for K <= 6 all K! permutations are enumerated
+(``itertools.permutations``, vectorised in JAX); for larger K each draw is solved as a linear
+assignment (scipy's Hungarian algorithm, host side).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from toapos.models.mixture import MixtureParams
+
+__all__ = ["align_draws", "align_to_reference", "cost_matrix", "permutations", "relabel_chains"]
+
+MAX_ENUMERATE = 6
+
+
+def permutations(num_components: int) -> np.ndarray:
+    """All K! permutations of ``range(K)``, shape ``(K!, K)`` (K small)."""
+    return np.array(list(itertools.permutations(range(num_components))), dtype=np.int32)
+
+
+def cost_matrix(draws: MixtureParams, reference: MixtureParams, scale: Array) -> Array:
+    """``C[s, j, k]`` = distance of draw s's component j to reference component k.
+
+    Args:
+        draws: batched params, leading axis ``num_draws``.
+        reference: single params.
+        scale: ``(D,)`` per-dimension data scale (e.g. the sample standard deviation).
+    """
+    dmu = (draws.means[:, :, None, :] - reference.means[None, None]) / scale
+    s2 = scale[:, None] * scale[None, :]
+    dcov = (draws.covariances[:, :, None] - reference.covariances[None, None]) / s2
+    dw = draws.weights[:, :, None] - reference.weights[None, None, :]
+    return jnp.sum(dmu**2, -1) + jnp.sum(dcov**2, (-1, -2)) + dw**2
+
+
+def _permute(draws: MixtureParams, perm: Array) -> MixtureParams:
+    """Apply per-draw permutations ``perm (S, K)``: new component k = old component perm[k]."""
+    take = jax.vmap(lambda a, p: a[p])
+    return MixtureParams(*(take(a, perm) for a in draws))
+
+
+def align_to_reference(draws: MixtureParams, reference: MixtureParams, scale: Array):
+    """Relabel each draw by the permutation closest to ``reference`` (pure JAX, K <= 6).
+
+    Returns:
+        ``(aligned_draws, perms (S, K))``.
+    """
+    k = reference.weights.shape[0]
+    perms = jnp.asarray(permutations(k))  # (P, K)
+    cost = cost_matrix(draws, reference, scale)  # (S, K, K)
+    total = jnp.sum(cost[:, perms, jnp.arange(k)], axis=-1)  # (S, P): sum_k C[perm[k], k]
+    best = perms[jnp.argmin(total, axis=1)]
+    return _permute(draws, best), best
+
+
+def _align_hungarian(draws: MixtureParams, reference: MixtureParams, scale):
+    from scipy.optimize import linear_sum_assignment
+
+    cost = np.asarray(cost_matrix(draws, reference, scale))
+    perms = np.empty(cost.shape[:2], dtype=np.int32)
+    for s in range(cost.shape[0]):
+        rows, cols = linear_sum_assignment(cost[s])  # rows: draw comps, cols: reference comps
+        perms[s, cols] = rows
+    perms = jnp.asarray(perms)
+    return _permute(draws, perms), perms
+
+
+def _mean(draws: MixtureParams) -> MixtureParams:
+    return jax.tree.map(lambda a: jnp.mean(a, axis=0), draws)
+
+
+def align_draws(draws: MixtureParams, scale: Array, *, reference: MixtureParams | None = None,
+                num_rounds: int = 10) -> tuple[MixtureParams, Array]:
+    """Align a flat batch of draws (leading axis ``S``) to a common labelling.
+
+    Reference: ``reference`` if given, else the last draw; then ``num_rounds - 1`` times the mean
+    of the aligned draws (a fixed-point iteration).  Pure JAX
+    for K <= 6 (jit/vmap-able); Hungarian on the host otherwise.
+
+    Returns:
+        ``(aligned, perms (S, K))`` where ``perms`` maps the original labels.
+    """
+    k = draws.weights.shape[-1]
+    ref = jax.tree.map(lambda a: a[-1], draws) if reference is None else reference
+    if k > MAX_ENUMERATE:
+        aligned, perms = _align_hungarian(draws, ref, scale)
+        for _ in range(num_rounds - 1):
+            again, p2 = _align_hungarian(draws, _mean(aligned), scale)
+            if bool(jnp.all(p2 == perms)):
+                break
+            aligned, perms = again, p2
+        return aligned, perms
+
+    def body(carry, _):  # a fixed point: once labels stop changing, further rounds are no-ops
+        ref, _ = carry
+        aligned, perms = align_to_reference(draws, ref, scale)
+        return (_mean(aligned), perms), None
+
+    aligned0, perms0 = align_to_reference(draws, ref, scale)
+    (_, perms), _ = jax.lax.scan(body, (_mean(aligned0), perms0), None, length=num_rounds - 1)
+    return _permute(draws, perms), perms
+
+
+def relabel_chains(samples: MixtureParams, scale: Array, reference: MixtureParams | None = None):
+    """Align draws of shape ``(num_chains, num_draws, K, ...)`` jointly across chains.
+
+    The default reference is the last draw of the first chain.
+    """
+    c, s = samples.weights.shape[:2]
+    flat = jax.tree.map(lambda a: a.reshape((c * s,) + a.shape[2:]), samples)
+    if reference is None:
+        reference = jax.tree.map(lambda a: a[0, -1], samples)
+    aligned, perms = align_draws(flat, scale, reference=reference)
+    unflat = jax.tree.map(lambda a: a.reshape((c, s) + a.shape[1:]), aligned)
+    return unflat, perms.reshape(c, s, -1)
