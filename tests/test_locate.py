@@ -1,0 +1,166 @@
+"""toapos.locate and epochs_from_log on small synthetic field logs; the CLI verb."""
+
+import json
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+
+from toapos.analysis import locate as loc
+from toapos.cli import main
+from toapos.io import InputError, log_from_frames
+from toapos.models import measurements as mm
+
+ST = pd.DataFrame({"station": ["A", "B", "C", "D"], "x_m": [0.0, 900.0, 400.0, -300.0],
+                   "y_m": [0.0, 100.0, 800.0, 600.0]})
+TRUTHS = np.array([[100.0, 150.0], [300.0, 300.0], [500.0, 200.0], [0.0, 400.0], [200.0, 600.0]])
+
+
+def _log(truths=TRUTHS, noise=None, rng=None, collinear_epoch=False):
+    """Noise-free (or noisy) toa to every station, tof to the nearest, tdoa vs the nearest."""
+    xy = ST[["x_m", "y_m"]].to_numpy()
+    rows = []
+    for t, p in enumerate(truths):
+        r = np.hypot(*(p - xy).T)
+        s = int(np.argmin(r))
+        e = (lambda: 0.0) if noise is None else (lambda: float(noise * rng.standard_normal()))
+        rows.append(("tof", ST.station[s], "", 2 * r[s] + e(), t, p))
+        for i in range(4):
+            rows.append(("toa", ST.station[i], "", r[i] + e(), t, p))
+        for i in range(4):
+            if i != s:
+                rows.append(("tdoa", ST.station[i], ST.station[s], r[i] - r[s] + e(), t, p))
+    if collinear_epoch:  # only two stations: mirror-ambiguous
+        p = np.array([200.0, 300.0])
+        r = np.hypot(*(p - xy).T)
+        rows += [("toa", "A", "", r[0], 99, p), ("toa", "B", "", r[1], 99, p)]
+    m = pd.DataFrame({
+        "time_s": [float(r[4]) for r in rows], "kind": [r[0] for r in rows],
+        "station": [r[1] for r in rows], "ref_station": [r[2] for r in rows],
+        "value": [r[3] for r in rows], "true_x_m": [r[5][0] for r in rows],
+        "true_y_m": [r[5][1] for r in rows],
+    })
+    return log_from_frames(m, ST)
+
+
+def test_epochs_from_log_arrays_and_exact_model():
+    log = _log(collinear_epoch=True)
+    ep = loc.epochs_from_log(log, kinds=["toa", "tof", "tdoa"])
+    assert ep.y.shape == (6, 8) and ep.spec.kind.shape == (6, 8)
+    np.testing.assert_array_equal(ep.num_measurements, [8, 8, 8, 8, 8, 2])
+    assert not bool(ep.spec.mask[5, 2:].any())
+    # noise-free values equal the stacked model at the truth
+    h = jax.vmap(mm.predict)(np.asarray(ep.truth), ep.spec)
+    np.testing.assert_allclose(np.where(ep.spec.mask, h, 0.0), ep.y, atol=1e-9)
+    # serving = tof station; role of rows
+    xy = ST[["x_m", "y_m"]].to_numpy()
+    near = [int(np.argmin(np.hypot(*(p - xy).T))) for p in TRUTHS]
+    np.testing.assert_array_equal(ep.serving[:5], near)
+    assert ep.serving[5] == 0  # no tof/tdoa: nearest to the truth (A)
+    assert ep.serving_row[0].sum() == 2  # the tof and the serving toa
+    np.testing.assert_array_equal(ep.station_ids, ["A", "B", "C", "D"])
+
+
+def test_default_kinds_skip_tdoa_when_toa_present():
+    ep = loc.epochs_from_log(_log())
+    kinds = set(np.asarray(ep.spec.kind)[np.asarray(ep.spec.mask)].tolist())
+    assert kinds == {mm.TOA, mm.TOF}
+    ep2 = loc.epochs_from_log(_log(), kinds=["tdoa"])
+    assert set(np.asarray(ep2.spec.kind)[np.asarray(ep2.spec.mask)].tolist()) == {mm.TDOA}
+
+
+@pytest.mark.parametrize("estimator", ["wls", "gn", "dgn", "sd", "ml"])
+def test_locate_noise_free_exact(estimator):
+    out = loc.locate(_log(collinear_epoch=True), estimator=estimator)
+    assert list(out.columns[:11]) == ["ue", "time_s", "x_m", "y_m", "cov_xx", "cov_xy", "cov_yy",
+                                      "converged", "status", "iterations", "num_measurements"]
+    good = out.iloc[:5]
+    assert good.converged.all()
+    np.testing.assert_allclose(good[["x_m", "y_m"]], TRUTHS, atol=1e-3)
+    assert (good.error_m < 1e-3).all()
+    assert out.status.iloc[5] in ("collinear", "too_few") and not out.converged.iloc[5]
+    assert (good.cov_xx > 0).all() and (good.cov_yy > 0).all()
+
+
+def test_locate_tdoa_only_and_ml_with_error_model(rng):
+    out = loc.locate(_log(), estimator="gn", kinds=["tdoa"])
+    np.testing.assert_allclose(out[["x_m", "y_m"]], TRUTHS, atol=1e-3)
+    model = {"groups": {
+        "serving": {"dim": 1, "weights": [0.7, 0.3], "means": [[0.0], [0.0]],
+                    "covariances": [[[25.0]]] * 2},
+        "neighbour": {"dim": 1, "weights": [0.6, 0.4], "means": [[0.0], [0.0]],
+                      "covariances": [[[16.0]], [[400.0]]]},
+    }}
+    ml = loc.locate(_log(), estimator="ml", error_model=model)
+    assert ml.converged.all()
+    np.testing.assert_allclose(ml[["x_m", "y_m"]], TRUTHS, atol=1e-3)
+
+
+def test_row_densities_roles_kinds_and_tdoa_difference():
+    ep = loc.epochs_from_log(_log(), kinds=["toa", "tof", "tdoa"])
+    g = {"serving": {"weights": np.array([1.0]), "means": np.array([2.0]),
+                     "variances": np.array([4.0])},
+         "neighbour": {"weights": np.array([0.5, 0.5]), "means": np.array([0.0, 10.0]),
+                       "variances": np.array([1.0, 9.0])}}
+    (w, mu, var), idx = loc._row_densities(ep, g, loc.DEFAULT_SIGMA)
+    kind = np.asarray(ep.spec.kind)
+    tof_rows = idx[kind == mm.TOF]
+    serving_toa = idx[(kind == mm.TOA) & ep.serving_row]
+    assert np.all(mu[tof_rows, 0] == 2.0) and np.all(mu[serving_toa, 0] == 2.0)
+    tdoa = idx[(kind == mm.TDOA) & np.asarray(ep.spec.mask)][0]
+    # difference neighbour - serving: means {-2, 8}, variances {5, 13}
+    live = w[tdoa] > 0
+    np.testing.assert_allclose(np.sort(mu[tdoa][live]), [-2.0, 8.0])
+    np.testing.assert_allclose(np.sort(var[tdoa][live]), [5.0, 13.0])
+    np.testing.assert_allclose(w[tdoa].sum(), 1.0)
+
+
+def test_error_model_and_option_errors(tmp_path):
+    log = _log()
+    with pytest.raises(InputError, match="needs --estimator ml"):
+        loc.locate(log, estimator="gn", error_model={"weights": [1]})
+    with pytest.raises(InputError, match="dim 1"):
+        loc.load_error_model({"dim": 2, "weights": [1.0], "means": [[0, 0]],
+                              "covariances": [np.eye(2).tolist()]})
+    with pytest.raises(InputError, match="sum to 1"):
+        loc.load_error_model({"dim": 1, "weights": [0.5], "means": [0.0], "covariances": [1.0]})
+    with pytest.raises(InputError, match="missing key"):
+        loc.load_error_model({"groups": {"serving": {"weights": [1.0]}}})
+    bad = tmp_path / "bad.json"
+    bad.write_text("{nope")
+    with pytest.raises(InputError, match="not valid JSON"):
+        loc.load_error_model(bad)
+    with pytest.raises(InputError, match="unknown estimator"):
+        loc.locate(log, estimator="kalman")
+    with pytest.raises(InputError, match="positive"):
+        loc.locate(log, sigma={"toa": -1.0})
+    with pytest.raises(InputError, match="neither kinds"):
+        loc.locate(log, estimator="ml", error_model={"groups": {"x": {
+            "dim": 1, "weights": [1.0], "means": [0.0], "covariances": [1.0]}}})
+
+
+def test_cli_locate(tmp_path, capsys, rng):
+    log = _log(noise=3.0, rng=rng)
+    meas, sta = tmp_path / "m.csv", tmp_path / "s.csv"
+    log.measurements.drop(columns=["row"]).to_csv(meas, index=False)
+    ST.to_csv(sta, index=False)
+    out = tmp_path / "pos.csv"
+    png = tmp_path / "cdf.png"
+    rc = main(["locate", str(meas), "--stations", str(sta), "--estimator", "gn",
+               "--out", str(out), "--cdf-plot", str(png)])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert "RMSE" in err and "95 %" in err
+    table = pd.read_csv(out)
+    assert len(table) == 5 and "error_m" in table.columns and table.converged.all()
+    assert png.stat().st_size > 1000
+    fit = tmp_path / "fit.json"
+    fit.write_text(json.dumps({"dim": 2, "weights": [1.0], "means": [[0, 0]],
+                               "covariances": [[[1, 0], [0, 1]]]}))
+    rc = main(["locate", str(meas), "--stations", str(sta), "--estimator", "ml",
+               "--error-model", str(fit), "--out", str(tmp_path / "p2.csv")])
+    assert rc == 2 and "dim 1" in capsys.readouterr().err
+    rc = main(["locate", str(meas), "--stations", str(sta), "--sigma", "toa:3",
+               "--out", str(tmp_path / "p3.csv"), "--quiet"])
+    assert rc == 2 and not (tmp_path / "p3.csv").exists()
