@@ -44,6 +44,7 @@ __all__ = [
     "select_pairs",
     "simulate_runs",
     "run_two_bs",
+    "study_inputs",
     "checks",
     "write_two_bs",
 ]
@@ -269,13 +270,12 @@ def _true_modes(truth, serving_xy, neighbour_xy):
     return np.sign(local_y), local_y
 
 
-def run_two_bs(cfg: TwoBSConfig, *, quiet: bool = True) -> dict:
-    """Run the study and return every array needed by the report (NumPy, float64).
+def study_inputs(cfg: TwoBSConfig) -> tuple[tuple, dict, dict]:
+    """Geometry and the arguments of :func:`simulate_runs` for ``cfg``.
 
     Returns:
-        dict with the configuration, geometry (``times``, ``truth``, ``sites``, pairs), the
-        per-run outputs of :func:`simulate_runs`, derived curves (``rmse_mmse``, ``rmse_sel``,
-        ``pm_bound``, ``crlb``), noise-free solutions of both modes, and ``seconds``.
+        ``(args, kwargs, geometry)``: ``simulate_runs(*args, **kwargs)`` runs the Monte Carlo;
+        ``geometry`` holds ``names, sites, times, truth, velocity, pairs, s_xy, n_xy, R, x0``.
     """
     if cfg.runs < 1 or cfg.num_steps < 2:
         raise ValueError("runs must be >= 1 and num_steps >= 2")
@@ -311,6 +311,28 @@ def run_two_bs(cfg: TwoBSConfig, *, quiet: bool = True) -> dict:
         cfg.clip_eps, cfg.min_variance,
     )  # fmt: skip
     kw = dict(num_branches=cfg.num_branches, renormalise=cfg.renormalise, lam=cfg.ut_lambda)
+    geometry = dict(names=names, sites=sites, times=times, truth=truth, velocity=velocity,
+                    pairs=pairs, s_xy=s_xy, n_xy=n_xy, R=R, x0=x0)  # fmt: skip
+    return args, kw, geometry
+
+
+def run_two_bs(cfg: TwoBSConfig, *, quiet: bool = True) -> dict:
+    """Run the study and return every array needed by the report (NumPy, float64).
+
+    Returns:
+        dict with the configuration, geometry (``times``, ``truth``, ``sites``, pairs), the
+        per-run outputs of :func:`simulate_runs`, derived curves (``rmse_mmse``, ``rmse_sel``,
+        ``pm_bound``, ``crlb``), noise-free solutions of both modes, and ``seconds``.
+    """
+    args, kw, g = study_inputs(cfg)
+    names, sites, times, truth, velocity = (
+        g["names"],
+        g["sites"],
+        g["times"],
+        g["truth"],
+        g["velocity"],
+    )
+    pairs, s_xy, n_xy, R, x0 = g["pairs"], g["s_xy"], g["n_xy"], g["R"], g["x0"]
     t0 = time.perf_counter()
     out = jax.block_until_ready(simulate_runs(*args, **kw))
     seconds = time.perf_counter() - t0
@@ -665,9 +687,11 @@ def write_two_bs(res: dict, out_dir: str | Path, variant: dict | None = None) ->
         f"{cfg.close_speed:g} m/s), until the next change of the unordered BS pair; α = 1 "
         "otherwise. The flower crosses each baseline at 18 m/s, so a CV tracker keeps the true "
         "branch through the crossing (the mirror branch would have to reverse its cross-baseline "
-        "velocity) and the ambiguity is alive only until the first pair change. The bound "
-        "ignores model mismatch: the petals' accelerations (2.5–3.8 m/s²) exceed σ_w = 1 m/s², "
-        "which is most of the RMSE/bound gap after the first pair change. Infeasible pairs "
-        "(r1 + r2 < D from noise) put both solutions on the baseline (SPEC 6.3)."
+        "velocity) and the ambiguity is alive only until the first pair change. The bound is "
+        "a linearised, noise-free, known-mode quantity: it ignores model mismatch (the petals' "
+        "accelerations, 2.5–3.8 m/s², exceed σ_w = 1 m/s²), the bias of the pseudo-measurements "
+        "near the baselines, where noise makes many pairs infeasible (r1 + r2 < D) and SPEC "
+        "6.3's rule puts both solutions on the baseline, and the occasional wrong lineage kept "
+        "after a baseline crossing; the RMSE therefore stays above it."
     )
     return rep.write()
