@@ -209,7 +209,12 @@ def plot_crlb_map(
         ax.clabel(cs, fmt="%g m", fontsize=7)
     ax.plot(st[:, 0], st[:, 1], "r^", ms=9, label="stations")
     ax.plot(st[serving, 0], st[serving, 1], "r*", ms=14, label="serving")
-    fig.colorbar(im, ax=ax, label="sqrt(tr CRLB) [m]")
+    from matplotlib.ticker import FuncFormatter
+
+    cb = fig.colorbar(im, ax=ax, label="sqrt(tr CRLB) [m]")
+    plain = FuncFormatter(lambda v, _: f"{v:g}")
+    cb.ax.yaxis.set_major_formatter(plain)
+    cb.ax.yaxis.set_minor_formatter(plain)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_aspect("equal")

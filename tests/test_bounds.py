@@ -1,0 +1,99 @@
+"""CRLB (SPEC.md 6.10, eqs. 5.20-5.22) for Gaussian and mixture noise; the CRLB map figure."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import integrate, stats
+
+from toapos.analysis import bounds
+from toapos.inference.static import GaussianNoise, MixtureNoise
+from toapos.models import measurements as mm
+from toapos.models.noise import los_nlos_params, mixture_params
+
+
+@pytest.mark.parametrize("n", [3, 4, 7])
+def test_circle_of_toa_stations_trace_is_4_sigma2_over_n(n):
+    """N TOA stations evenly spaced on a circle around the device: tr CRLB = 4 sigma^2 / N.
+
+    Derivation: with i.i.d. N(0, sigma^2) range errors, (5.22) gives
+    J = (1/sigma^2) sum_i u_i u_i^T, u_i = (cos a_i, sin a_i) the unit vectors towards the device.
+    For a_i = a_0 + 2 pi i / N and N >= 3, sum cos^2 a_i = sum sin^2 a_i = N/2 and
+    sum cos a_i sin a_i = (1/2) sum sin 2a_i = 0, so J = (N / (2 sigma^2)) I,
+    J^-1 = (2 sigma^2 / N) I and tr J^-1 = 4 sigma^2 / N (independent of the radius and a_0).
+    """
+    sigma, radius, a0 = 7.0, 850.0, 0.3
+    theta = np.array([120.0, -40.0])
+    a = a0 + 2 * np.pi * np.arange(n) / n
+    stations = theta + radius * np.stack([np.cos(a), np.sin(a)], 1)
+    spec = mm.make_spec(["toa"] * n, stations)
+    c = bounds.crlb(jnp.asarray(theta), spec, GaussianNoise(sigma**2 * jnp.eye(n)))
+    assert float(jnp.trace(c)) == pytest.approx(4 * sigma**2 / n, rel=1e-10)
+    np.testing.assert_allclose(c, 2 * sigma**2 / n * np.eye(2), atol=1e-10)
+
+
+def test_tof_tdoa_two_station_crlb_matches_eq_5_22():
+    """Two-BS TOF + TDOA (thesis Ch. 5, [A-13]): mu = (2 r_1, r_21), R of (5.3), sigma = 8 m."""
+    l1, l2 = np.array([0.0, 0.0]), np.array([600.0, 0.0])
+    theta = np.array([250.0, 180.0])
+    u1 = (theta - l1) / np.linalg.norm(theta - l1)
+    u2 = (theta - l2) / np.linalg.norm(theta - l2)
+    h = np.stack([2 * u1, u2 - u1])
+    r = np.array([[128.0, -64.0], [-64.0, 128.0]])
+    expected = np.linalg.inv(h.T @ np.linalg.solve(r, h))
+    spec, noise = bounds.network_spec(np.stack([l1, l2]), ("tof", "tdoa"), sigma={"toa": 8.0})
+    np.testing.assert_allclose(noise.cov, r, atol=1e-6)
+    np.testing.assert_allclose(bounds.crlb(jnp.asarray(theta), spec, noise), expected, rtol=1e-6)
+    # on the baseline u1 || u2: singular information -> inf bound
+    on_line = bounds.crlb_rmse(jnp.array([900.0, 0.0]), spec, noise)
+    assert not np.isfinite(float(on_line))
+
+
+def test_mixture_fisher_information_vs_scipy_quadrature():
+    g = mixture_params([1.0], [[3.0]], [[[4.0]]])
+    assert float(bounds.mixture_fisher_information(g)) == pytest.approx(0.25, rel=1e-10)
+    w, mu, sd = np.array([0.7, 0.3]), np.array([0.0, 40.0]), np.array([5.0, 20.0])
+    p = mixture_params(w, mu[:, None], (sd**2)[:, None, None])
+
+    def pdf(x):
+        return np.sum(w * stats.norm.pdf(x, mu, sd))
+
+    def dpdf(x):
+        return np.sum(-w * (x - mu) / sd**2 * stats.norm.pdf(x, mu, sd))
+
+    ref, _ = integrate.quad(lambda x: dpdf(x) ** 2 / pdf(x), -200, 300, limit=400, epsabs=1e-13)
+    assert float(bounds.mixture_fisher_information(p)) == pytest.approx(ref, rel=1e-6)
+    assert 1 / 20.0**2 < ref < 1 / 5.0**2
+
+
+def test_mixture_crlb_reduces_to_gaussian_and_is_tighter_than_variance_bound():
+    stations = np.array([[0.0, 0.0], [900.0, 0.0], [400.0, 800.0]])
+    spec = mm.make_spec(["toa"] * 3, stations)
+    theta = jnp.array([300.0, 200.0])
+    one = mixture_params([1.0], [[0.0]], [[[25.0]]])
+    rows = lambda p: MixtureNoise(jax_bcast(p, 3))  # noqa: E731
+    np.testing.assert_allclose(bounds.crlb(theta, spec, rows(one)),
+                               bounds.crlb(theta, spec, GaussianNoise(25.0 * jnp.eye(3))),
+                               rtol=1e-8)
+    mix = los_nlos_params(5.0, 0.2, 100.0, 50.0)
+    var = float(np.sum(mix.weights * (mix.covariances[:, 0, 0] + mix.means[:, 0] ** 2))
+                - np.sum(mix.weights * mix.means[:, 0]) ** 2)
+    c_mix = bounds.crlb(theta, spec, rows(mix))
+    c_var = bounds.crlb(theta, spec, GaussianNoise(var * jnp.eye(3)))
+    # a Gaussian is the least informative density of a given variance: I >= 1 / var
+    assert float(jnp.trace(c_mix)) < float(jnp.trace(c_var))
+
+
+def jax_bcast(p, m):
+    import jax
+
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), p)
+
+
+def test_plot_crlb_map_figure(tmp_path):
+    from matplotlib.figure import Figure
+
+    fig = bounds.plot_crlb_map(np.array([[0.0, 0.0], [600.0, 0.0]]), ("tof", "tdoa"),
+                               resolution=40)
+    assert isinstance(fig, Figure)
+    fig.savefig(tmp_path / "crlb.png")
+    assert (tmp_path / "crlb.png").stat().st_size > 5000
