@@ -209,19 +209,16 @@ def test_pruned_bank_simplex_and_one_mode_reduces_to_kf(tiny_bank):
     )
     np.testing.assert_allclose(np.exp(res.log_weights).sum(-1), 1.0, atol=1e-12)
     # both modes identical: the mixture equals one KF with measurement covariance per step
-    T = b["T"]
-    kf_means = []
-    for t in range(T):
-        kf = kalman_filter(
-            jnp.asarray(b["x0"]),
-            jnp.asarray(b["P0"]),
-            b["dyn"],
-            b["H"],
-            jnp.asarray(pc[: t + 1, 0]),
-            jnp.asarray(pm[: t + 1, 0]),
-        )
-        kf_means.append(kf.filtered_means[-1])
-    np.testing.assert_allclose(res.mmse_mean, np.array(kf_means), atol=1e-8)
+    kf = kalman_filter(
+        jnp.asarray(b["x0"]),
+        jnp.asarray(b["P0"]),
+        b["dyn"],
+        b["H"],
+        jnp.asarray(pc[:, 0]),
+        jnp.asarray(pm[:, 0]),
+    )
+    np.testing.assert_allclose(res.mmse_mean, kf.filtered_means, atol=1e-8)
+    np.testing.assert_allclose(res.mmse_cov, kf.filtered_covs, atol=1e-8)
 
 
 def test_invalid_step_is_prediction_only(tiny_bank):
