@@ -141,6 +141,7 @@ class NbiotConfig:
     ekf_p0_std: tuple[float, float] = (500.0, 10.0)  # position [m], velocity [m/s] [NIT]
     gate_probability: float = 0.9973  # |nu_j| <= 3 sqrt(S_jj) per component (SPEC 4.7) [NIT]
     gate_after_s: float = 60.0  # no gating during the first minute of tracking [NIT]
+    gate_max_misses: int = 2  # track-loss guard: accept a report after 2 fully rejected [NIT]
     ekf_iterations: int = 10  # iterated EKF (SPEC 4.4): 10 passes, tol 1e-3 m [NIT]
     extra_sinr_db: float = -3.0  # case 4: extra RSTDs from cells above this SINR [A-9]
     strong_sinr_db: float = 0.0  # case 5: a third RSTD only if its cell is above this [A-9]
@@ -438,7 +439,6 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
         ``{(channel, case, speed): dict(errors (runs, T), budget (runs,), times (T,))}``.
     """
     from toapos.inference.kalman import extended_kalman_filter
-    from toapos.inference.kalman import predict as kalman_predict
     from toapos.models.dynamics import constant_velocity
 
     net = make_network(config)
@@ -449,16 +449,14 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
         return mm.predict(state, spec_of(*sp))
 
     def filt(x0, p0, dyn, cov, y, st, rf, mk, *, w):
-        """IEKF without gating for the warm-up (``w`` steps), then with gating from the
-        predicted state on: gating a filter that has not converged yet rejects the good
-        measurements and loses lock for good [NIT]."""
-        ekf = partial(extended_kalman_filter, h=h, num_iter=config.ekf_iterations)
-        first = ekf(x0, p0, dyn, R=cov[:w], emissions=y[:w], specs=(st[:w], rf[:w], mk[:w]),
-                    masks=mk[:w])
-        xp, pp = kalman_predict(first.filtered_means[-1], first.filtered_covs[-1], dyn.F, dyn.Q)
-        rest = ekf(xp, pp, dyn, R=cov[w:], emissions=y[w:], specs=(st[w:], rf[w:], mk[w:]),
-                   masks=mk[w:], gate_probability=config.gate_probability, gate="component")
-        return jnp.concatenate([first.filtered_means, rest.filtered_means])
+        """IEKF, gated from step ``w`` on: gating a filter that has not converged yet rejects
+        the good measurements and loses lock; after ``gate_max_misses`` fully rejected reports
+        the next one is taken whole (track-loss guard) [NIT]."""
+        res = extended_kalman_filter(
+            x0, p0, dyn, h, cov, y, (st, rf, mk), mk, num_iter=config.ekf_iterations,
+            gate_probability=config.gate_probability, gate="component",
+            gate_steps=jnp.arange(y.shape[0]) >= w, gate_max_misses=config.gate_max_misses)
+        return res.filtered_means
 
     filters: dict[int, object] = {}  # one compiled filter per warm-up length (shape)
     out = {}
