@@ -550,22 +550,26 @@ def _figures(report: Report, config, tables, static, dynamic, example_path):
     ax.set_xlabel("per-sample SINR [dB]")
     ax.set_ylabel("TOA error [m]")
     ax.set_title(f"NPRS first-tap TOA errors, N_NPRS = {config.num_nprs}")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
     report.figure(fig, "nbiot_link_level", "Link level: TOA error of the first-tap receiver "
                   "(4.3) against SINR; mean (bias), 90th percentile of |error|, robust sd.")
     # Fig. 4.3: static CDFs
     fig, axes = plt.subplots(1, len(config.channels), figsize=(11, 4), sharey=True)
     for ax, ch in zip(np.atleast_1d(axes), config.channels, strict=True):
         for k in config.static_cells:
-            _cdf(ax, static[(ch, k)]["errors"], label=f"{k} cells")
+            d = static[(ch, k)]
+            _cdf(ax, np.where(d["converged"], d["errors"], np.inf),
+                 label=f"{k} cells ({100 * np.mean(~d['converged']):.0f}% failed)")
         ax.set_xscale("log")
+        ax.set_xlim(1.0, 1e4)
         ax.set_xlabel("horizontal error [m]")
         ax.set_title(f"static, {ch}")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     np.atleast_1d(axes)[0].set_ylabel("CDF")
     report.figure(fig, "nbiot_static_cdf", "Fig. 4.3: CDFs of the static horizontal error "
-                  "(damped Gauss-Newton, WNLS with correlated R) by the number of measured cells.")
+                  "(damped Gauss-Newton, WNLS with correlated R) by the number of measured cells; "
+                  "snapshots the estimator reports as failed count as infinite errors.")
     # Fig. 4.4: case 1 at the top speed
     vmax = max(config.speeds_kmh)
     fig, axes = plt.subplots(1, len(config.channels), figsize=(11, 3.8), sharey=False)
