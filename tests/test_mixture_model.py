@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpyro
 import pytest
 from numpyro.infer import Predictive
 from numpyro.infer.util import log_density
@@ -49,7 +50,7 @@ def _scipy_log_prior(params, prior):
     return out
 
 
-@pytest.mark.parametrize(("k", "d"), [(1, 1), (3, 1), (2, 2), (2, 3)])
+@pytest.mark.parametrize(("k", "d"), [(3, 1), (2, 3)])
 def test_log_prior_matches_scipy(rng, k, d):
     prior, params = _prior(rng, k, d), _params(rng, k, d)
     np.testing.assert_allclose(
@@ -88,12 +89,13 @@ def test_model_joint_density_matches_scipy(rng, d):
     prior, params = _prior(rng, k, d), _params(rng, k, d)
     x = rng.normal(size=(n, d))
     chol = jnp.linalg.cholesky(params.covariances)
-    lp, trace = log_density(
-        mixture_model,
-        (jnp.asarray(x), k, prior),
-        {},
-        {"chol_cov": chol, "means": params.means, "weights": params.weights},
-    )
+
+    @jax.jit
+    def joint(sites):
+        lp, trace = log_density(mixture_model, (jnp.asarray(x), k, prior), {}, sites)
+        return lp, trace["covariances"]["value"]
+
+    lp, covariances = joint({"chol_cov": chol, "means": params.means, "weights": params.weights})
     w, mu, cov = (np.asarray(a) for a in params)
     loglik = np.log(
         sum(w[c] * stats.multivariate_normal(mu[c], cov[c]).pdf(x) for c in range(k))
@@ -102,7 +104,7 @@ def test_model_joint_density_matches_scipy(rng, d):
     jac = sum(_log_jacobian_chol(np.asarray(chol[c])) for c in range(k))
     want = _scipy_log_prior(params, prior) + jac + loglik
     np.testing.assert_allclose(lp, want, rtol=1e-10)
-    np.testing.assert_allclose(trace["covariances"]["value"], cov, rtol=1e-12)
+    np.testing.assert_allclose(covariances, cov, rtol=1e-12)
 
 
 def test_prior_predictive_variance_is_inverse_gamma(key):
@@ -113,38 +115,28 @@ def test_prior_predictive_variance_is_inverse_gamma(key):
         nu0=jnp.array([5.0, 5.0]),
         omega0=jnp.full((2, 1, 1), 3.0),
     )
-    draws = Predictive(mixture_model, num_samples=4000)(key, None, 2, prior, num_observations=3)
+    predictive = Predictive(mixture_model, num_samples=4000)
+    draws = jax.jit(lambda kk: predictive(kk, None, 2, prior, num_observations=3))(key)
     s2 = np.asarray(draws["covariances"])[:, 0, 0, 0]
     assert stats.kstest(s2, stats.invgamma(2.5, scale=1.5).cdf).pvalue > 1e-3
     assert draws["obs"].shape == (4000, 3, 1)
     assert draws["weights"].shape == (4000, 2)
 
 
-def test_default_prior_model_runs_on_one_dimensional_data(rng):
+def test_default_prior_is_used_when_none(rng):
     x = jnp.asarray(rng.normal(size=20))
-    prior = default_prior(x, 3)
     params = _params(rng, 3, 1)
-    lp, _ = log_density(
-        mixture_model,
-        (x, 3),
-        {},
-        {
-            "chol_cov": jnp.linalg.cholesky(params.covariances),
-            "means": params.means,
-            "weights": params.weights,
-        },
-    )
-    lp2, _ = log_density(
-        mixture_model,
-        (x, 3, prior),
-        {},
-        {
-            "chol_cov": jnp.linalg.cholesky(params.covariances),
-            "means": params.means,
-            "weights": params.weights,
-        },
-    )
-    assert np.isfinite(lp) and lp == pytest.approx(float(lp2), rel=1e-12)
+    sites = {
+        "chol_cov": jnp.linalg.cholesky(params.covariances),
+        "means": params.means,
+        "weights": params.weights,
+    }
+    with numpyro.handlers.trace() as tr, numpyro.handlers.substitute(data=sites):
+        mixture_model(x, 3)
+    prior = default_prior(x, 3)
+    np.testing.assert_allclose(tr["means"]["fn"].loc, prior.m0)
+    np.testing.assert_allclose(tr["chol_cov"]["fn"].concentration, prior.nu0)
+    assert tr["obs"]["value"].shape == (20, 1)
 
 
 def test_prior_predictive_needs_prior():

@@ -153,3 +153,34 @@ def test_recovers_two_dimensional_mixture():
     assert np.all(np.abs(f.means[order] - mu) < 4 * sd)
     csd = f.samples["covariances"].std(axis=(0, 1))[order]
     assert np.all(np.abs(f.covariances[order] - cov) < 4 * csd + 1e-12)
+
+
+def _summary_by_param(f):
+    from toapos.analysis.diagnostics import summary_table
+
+    # relabel to increasing first mean, so both samplers name components alike
+    order = np.argsort(f.means[:, 0])
+    s = {n: np.take(a, order, axis=2) for n, a in f.samples.items()}
+    g = type(f)(**{**f.__dict__, "samples": s})
+    return {r["parameter"]: r for r in summary_table(g)}
+
+
+def test_gibbs_and_nuts_posteriors_agree(fit):
+    """Same data, same prior (6.12)-(6.15): posterior means agree within MCSE-based tolerances.
+
+    Gibbs (Algorithm 6) and NUTS target the identical posterior (the NUTS program marginalises
+    the labels that Gibbs samples), so no prior-difference allowance is needed; tolerance per
+    parameter 4 * sqrt(mcse_gibbs^2 + mcse_nuts^2).
+    """
+    from toapos.inference.mixture_fit import fit_mixture
+
+    gibbs = fit_mixture(fit.data[:, 0], 2, method="gibbs", seed=3)
+    assert gibbs.samples["means"].shape[2:] == (2, 1)
+    sg, sn = _summary_by_param(gibbs), _summary_by_param(fit)
+    assert set(sg) == set(sn)
+    for name in sn:
+        g, n = sg[name], sn[name]
+        tol = 4 * np.hypot(g["mcse_mean"], n["mcse_mean"])
+        assert abs(g["mean"] - n["mean"]) < tol, (name, g["mean"], n["mean"], tol)
+        # and the posterior spreads agree to within 25 % (ESS of several hundred each)
+        assert g["sd"] == pytest.approx(n["sd"], rel=0.25), name

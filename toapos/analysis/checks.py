@@ -64,9 +64,13 @@ def marginal(fit_or_params, dim: int) -> MixtureParams:
     return MixtureParams(w, mu[:, dim : dim + 1], cov[:, dim : dim + 1, dim : dim + 1])
 
 
+_mixture_cdf = jax.jit(mixture_cdf)
+_mixture_log_prob = jax.jit(mixture_log_prob)
+
+
 def _cdf(params: MixtureParams, x: np.ndarray) -> np.ndarray:
     p = MixtureParams(*(jnp.asarray(a) for a in params))
-    return np.asarray(mixture_cdf(p, jnp.asarray(x)))
+    return np.asarray(_mixture_cdf(p, jnp.asarray(x)))
 
 
 def pit_values(fit_or_params, data) -> np.ndarray:
@@ -202,7 +206,7 @@ def histogram_figure(
     grid = np.linspace(edges[0], edges[-1], 800)
     for name, f in fits.items():
         m = MixtureParams(*(jnp.asarray(a) for a in marginal(f, dim)))
-        pdf = np.exp(np.asarray(mixture_log_prob(m, jnp.asarray(grid)[:, None])))
+        pdf = np.exp(np.asarray(_mixture_log_prob(m, jnp.asarray(grid)[:, None])))
         ax.plot(grid, pdf, color=METHOD_COLOURS.get(name), lw=1.6, label=_label(name, f))
     ax.set_xlabel(f"error [{unit}]")
     ax.set_ylabel(f"density [1/{unit}]")
