@@ -203,6 +203,325 @@ _add_errors.run = _run_errors
 # === end errors ===
 
 # === verb: fit / select / compare ===
+def _mixture_table_options(p: argparse.ArgumentParser) -> None:
+    """DATA, --columns, --method, --group-by: shared by ``fit`` and ``select``."""
+    p.add_argument("data", metavar="DATA",
+                   help="table with the values to model, .csv or .parquet (e.g. the errors table "
+                        "of 'toapos errors')")
+    p.add_argument("--columns", required=True, metavar="C1[,C2]",
+                   help="comma-separated numeric column(s): one column = 1-D data (e.g. error_m)")
+    p.add_argument("--method", default="em", choices=["em", "gibbs", "qb", "nuts"],
+                   help="fitter (default em)")
+    p.add_argument("--group-by", metavar="COL",
+                   help="fit each value of COL separately (e.g. role: serving / neighbour)")
+    p.add_argument("--restarts", type=int, metavar="N", help="EM/QB parallel restarts")
+    p.add_argument("--max-iter", type=int, metavar="N", help="EM/QB iteration cap (default 100)")
+    p.add_argument("--tol", type=float,
+                   help="EM/QB stopping threshold on the objective increase (default exp(-6))")
+    p.add_argument("--warmup", type=int, metavar="N", help="gibbs/nuts burn-in draws per chain")
+    p.add_argument("--samples", type=int, metavar="N", help="gibbs/nuts kept draws per chain")
+    p.add_argument("--chains", type=int, metavar="N", help="gibbs/nuts chains")
+
+
+def _read_mixture_data(path: str, columns_text: str, group_by: str | None):
+    """Read the numeric ``columns`` of a CSV/Parquet table, optionally split by ``group_by``.
+
+    Returns ``{group_name: (N, D) float array}`` (one group ``"all"`` without ``group_by``).
+    Rows whose value is missing (empty cell) are skipped and counted; text that is not a number
+    or an infinite value is an :class:`InputError` naming the file, the row and the column.
+    """
+    from pathlib import Path
+
+    import numpy as np
+    import pandas as pd
+
+    columns = [c.strip() for c in columns_text.split(",") if c.strip()]
+    if not columns:
+        raise InputError("--columns: expected one or more column names, e.g. error_m")
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext not in (".csv", ".parquet"):
+        raise InputError("expected a file ending in .csv or .parquet", path=path)
+    if not p.is_file():
+        raise InputError("no such file", path=path)
+    try:
+        frame = pd.read_csv(p, dtype=str, keep_default_na=False) if ext == ".csv" \
+            else pd.read_parquet(p)
+    except Exception as err:  # noqa: BLE001 - any reader failure is a bad input file
+        raise InputError(f"cannot read the table ({str(err).splitlines()[0]})", path=path) \
+            from None
+    frame.columns = [str(c).strip() for c in frame.columns]
+    for col in [*columns, *([group_by] if group_by else [])]:
+        if col not in frame.columns:
+            raise InputError(f"no such column; the table has: {', '.join(frame.columns)}",
+                             path=path, column=col)
+    values = np.empty((len(frame), len(columns)))
+    missing = np.zeros(len(frame), dtype=bool)
+    for j, col in enumerate(columns):
+        raw = frame[col]
+        text = raw.astype(str).str.strip()
+        empty = raw.isna().to_numpy() | text.str.lower().isin(["", "nan", "na", "none"]).to_numpy()
+        num = pd.to_numeric(raw.where(~empty, None), errors="coerce").to_numpy(dtype=float)
+        bad = ~empty & ~np.isfinite(num)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise InputError(f"expected a finite number, found {str(raw.iloc[i])[:40]!r}",
+                             path=path, row=i + 2, column=col)
+        values[:, j] = num
+        missing |= empty
+    if group_by:
+        keys = frame[group_by].astype(str).str.strip().to_numpy()
+        groups = {g: values[(keys == g) & ~missing] for g in sorted(set(keys[~missing]))}
+    else:
+        groups = {"all": values[~missing]}
+    if not groups:
+        raise InputError("no rows with values to fit", path=path, column=columns[0])
+    return groups, int(missing.sum()), columns
+
+
+def _fit_kwargs(args: argparse.Namespace) -> dict:
+    return {"max_iter": args.max_iter, "tol": args.tol, "num_restarts": args.restarts,
+            "num_warmup": args.warmup, "num_samples": args.samples, "num_chains": args.chains}
+
+
+def _check_counts(args: argparse.Namespace) -> None:
+    for opt in ("restarts", "max_iter", "warmup", "samples", "chains"):
+        v = getattr(args, opt)
+        if v is not None and v < (0 if opt == "warmup" else 1):
+            raise InputError(f"--{opt.replace('_', '-')}: expected a positive integer, found {v}")
+
+
+@verb("fit", "fit a Gaussian-mixture error model (EM, Gibbs, quasi-Bayes or NUTS) to table columns")
+def _add_fit(p: argparse.ArgumentParser) -> None:
+    _mixture_table_options(p)
+    p.add_argument("--components", required=True, type=int, metavar="K",
+                   help="number of mixture components")
+    p.add_argument("--idata", metavar="NC",
+                   help="gibbs/nuts: also write the ArviZ InferenceData (.nc); with --group-by "
+                        "one file per group, NAME_GROUP.nc")
+    _common(p, out_help="fit.json to write (DESIGN.md 5; written atomically)")
+
+
+def _run_fit(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from toapos.inference.mixture_fit import fit_mixture, fit_record
+    from toapos.io import atomic_path, write_json
+
+    if Path(args.out).suffix.lower() != ".json":
+        raise InputError("expected an --out file ending in .json", path=args.out)
+    if args.idata and Path(args.idata).suffix.lower() != ".nc":
+        raise InputError("expected an --idata file ending in .nc", path=args.idata)
+    if args.idata and args.method not in ("gibbs", "nuts"):
+        raise InputError(f"--idata needs a Bayesian method (gibbs or nuts), not {args.method}")
+    if args.components < 1:
+        raise InputError(f"--components: expected a positive integer, found {args.components}")
+    _check_counts(args)
+    groups, skipped, columns = _read_mixture_data(args.data, args.columns, args.group_by)
+    if skipped:
+        _say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
+    records, idatas = {}, {}
+    for name, x in groups.items():
+        data = x[:, 0] if x.shape[1] == 1 else x
+        try:
+            fit = fit_mixture(data, args.components, method=args.method, seed=args.seed,
+                              **_fit_kwargs(args))
+        except ValueError as err:
+            where = f" (group {args.group_by}={name})" if args.group_by else ""
+            raise InputError(f"cannot fit{where}: {err}", path=args.data,
+                             column=",".join(columns)) from None
+        rec = fit_record(fit)
+        if fit.samples is not None:
+            from toapos.analysis.diagnostics import mixture_inference_data, summary_table
+
+            idata = mixture_inference_data(fit, seed=args.seed)
+            rec["summary"] = [{k: r[k] for k in ("parameter", "mean", "sd", "r_hat", "ess_bulk",
+                                                 "ess_tail")} for r in summary_table(fit)]
+            idatas[name] = idata
+        records[name] = rec
+        _say(args, f"{name}: {args.method} K={args.components} N={len(x)} "
+                   f"log-likelihood {fit.log_likelihood:.2f}, {fit.num_iterations} iterations, "
+                   f"{fit.seconds:.2f} s")
+    out = {"groups": records} if args.group_by else records["all"]
+    write_json(args.out, out)
+    if args.idata:
+        target = Path(args.idata)
+        for name, idata in idatas.items():
+            path = target if not args.group_by else target.with_name(
+                f"{target.stem}_{name}{target.suffix}")
+            with atomic_path(path) as tmp:
+                idata.to_netcdf(str(tmp))
+            _say(args, f"wrote {path}")
+    _say(args, f"wrote {args.out}")
+    return 0
+
+
+_add_fit.run = _run_fit
+
+
+@verb("select", "choose the number of mixture components by AIC/BIC (WAIC/LOO for Bayesian fits)")
+def _add_select(p: argparse.ArgumentParser) -> None:
+    _mixture_table_options(p)
+    p.add_argument("--max-components", type=int, default=10, metavar="K",
+                   help="largest number of components tried (default 10, the thesis's)")
+    p.add_argument("--plot", metavar="PNG", help="also draw AIC and BIC against k (Fig. 6.5)")
+    _common(p, out_help="selection.json to write (DESIGN.md 5; written atomically)")
+
+
+def _run_select(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from toapos._progress import progress
+    from toapos.inference.selection import select_components
+    from toapos.io import write_json
+
+    if Path(args.out).suffix.lower() != ".json":
+        raise InputError("expected an --out file ending in .json", path=args.out)
+    if args.plot and Path(args.plot).suffix.lower() != ".png":
+        raise InputError("expected a --plot file ending in .png", path=args.plot)
+    if args.max_components < 1:
+        raise InputError(f"--max-components: expected a positive integer, found "
+                         f"{args.max_components}")
+    _check_counts(args)
+    groups, skipped, columns = _read_mixture_data(args.data, args.columns, args.group_by)
+    if skipped:
+        _say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
+    results = {}
+    for name, x in groups.items():
+        data = x[:, 0] if x.shape[1] == 1 else x
+        kw = _fit_kwargs(args)
+        try:
+            sel = select_components(
+                data, args.max_components, method=args.method, seed=args.seed,
+                progress=lambda ks, name=name: progress(ks, total=len(ks), desc=f"select {name}",
+                                                        quiet=args.quiet),
+                max_iter=kw["max_iter"], tol=kw["tol"], num_restarts=kw["num_restarts"],
+                num_warmup=kw["num_warmup"], num_samples=kw["num_samples"],
+                num_chains=kw["num_chains"])
+        except ValueError as err:
+            where = f" (group {args.group_by}={name})" if args.group_by else ""
+            raise InputError(f"cannot select{where}: {err}", path=args.data,
+                             column=",".join(columns)) from None
+        results[name] = sel
+        _say(args, f"{name}: best k by AIC {sel.best_aic}, by BIC {sel.best_bic}")
+    out = {"groups": {n: s.to_dict() for n, s in results.items()}} if args.group_by \
+        else results["all"].to_dict()
+    write_json(args.out, out)
+    if args.plot:
+        from toapos.analysis.studies.gmm_scenarios import plot_selection
+        from toapos.io import atomic_path
+
+        fig = plot_selection(results, title=f"{args.method.upper()} on {', '.join(columns)}")
+        with atomic_path(args.plot) as tmp:
+            fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+        _say(args, f"wrote {args.plot}")
+    _say(args, f"wrote {args.out}")
+    return 0
+
+
+_add_select.run = _run_select
+
+# (compare: added by the mixtures-Bayes helper below this line, inside this block)
+
+
+@verb("compare", "fit EM, QB, Gibbs and NUTS to the same data: parameters, ESS/s, R-hat, KS, PPC")
+def _add_compare(p: argparse.ArgumentParser) -> None:
+    p.add_argument("data", metavar="DATA", help="table with the values to model, .csv or .parquet")
+    p.add_argument("--columns", required=True, metavar="C1[,C2]",
+                   help="comma-separated numeric column(s): one column = 1-D data (e.g. error_m)")
+    p.add_argument("--components", default="auto", metavar="K|auto",
+                   help="number of components, or 'auto': BIC of QB fits (eq. 6.33; default)")
+    p.add_argument("--max-components", type=int, default=5, metavar="K",
+                   help="largest k tried by --components auto (default 5)")
+    p.add_argument("--group-by", metavar="COL",
+                   help="compare each value of COL separately (e.g. role: serving / neighbour)")
+    p.add_argument("--warmup", type=int, metavar="N", help="gibbs/nuts burn-in draws per chain")
+    p.add_argument("--samples", type=int, metavar="N", help="gibbs/nuts kept draws per chain")
+    p.add_argument("--chains", type=int, metavar="N", help="gibbs/nuts chains")
+    _common(p, out_help="output directory: report.md, compare.json, figures/, gibbs.nc, nuts.nc")
+
+
+def _run_compare(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from toapos.analysis.report import Report
+    from toapos.analysis.sections.mixtures import add_comparison, compare_fits
+    from toapos.io import atomic_path, write_json
+
+    if args.components == "auto":
+        k_fixed = None
+    else:
+        try:
+            k_fixed = int(args.components)
+        except ValueError:
+            k_fixed = 0
+        if k_fixed < 1:
+            raise InputError(f"--components: expected a positive integer or 'auto', found "
+                             f"{args.components!r}")
+    if args.max_components < 1:
+        raise InputError(f"--max-components: expected a positive integer, found "
+                         f"{args.max_components}")
+    for opt in ("warmup", "samples", "chains"):
+        v = getattr(args, opt)
+        if v is not None and v < (0 if opt == "warmup" else 1):
+            raise InputError(f"--{opt}: expected a positive integer, found {v}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError("--out must be a directory", path=args.out)
+    groups, skipped, columns = _read_mixture_data(args.data, args.columns, args.group_by)
+    if skipped:
+        _say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
+    kw = {k: v for k, v in (("num_warmup", args.warmup), ("num_samples", args.samples),
+                            ("num_chains", args.chains)) if v is not None}
+    report = Report(out, f"toapos compare: {', '.join(columns)} of {Path(args.data).name}")
+    report.text("All four fitters on the same data (DESIGN.md 5): EM (Algorithm 5), quasi-Bayes "
+                "(Algorithm 7), Gibbs (Algorithm 6) and NUTS; priors: SPEC 8.4 defaults.")
+    results, idatas = {}, {}
+    for name, x in groups.items():
+        data = x[:, 0] if x.shape[1] == 1 else x
+        where = f" (group {args.group_by}={name})" if args.group_by else ""
+        try:
+            prefit, selection = {}, None
+            if k_fixed is None:
+                from toapos.inference.selection import select_components
+
+                _say(args, f"{name}: choosing K by BIC (QB, k = 1..{args.max_components})")
+                sel = select_components(data, args.max_components, method="qb", seed=args.seed)
+                k = int(sel.best_bic)
+                prefit["qb"] = next(f for r, f in zip(sel.criteria, sel.fits, strict=True)
+                                    if r["num_components"] == k)
+                selection = sel.to_dict()
+            else:
+                k = k_fixed
+            _say(args, f"{name}: K = {k}, N = {len(x)}")
+            fits = compare_fits(data, k, seed=args.seed, bayes_kwargs=kw, prefit=prefit,
+                                say=lambda m: _say(args, m))
+        except ValueError as err:
+            raise InputError(f"cannot fit{where}: {err}", path=args.data,
+                             column=",".join(columns)) from None
+        from toapos.analysis.diagnostics import mixture_inference_data
+
+        report.heading(f"{name}: K = {k}" + (" (BIC)" if k_fixed is None else ""))
+        idatas[name] = {m: mixture_inference_data(f, seed=args.seed) for m, f in fits.items()
+                        if f.samples is not None}
+        records = add_comparison(report, name if args.group_by else "data", fits,
+                                 seed=args.seed, unit="m" if "_m" in columns[0] else "units",
+                                 idatas=idatas[name])
+        results[name] = {"num_components": k, "num_points": int(len(x)), "methods": records,
+                         **({"selection": selection} if selection else {})}
+    report.write()
+    write_json(out / "compare.json", {"groups": results} if args.group_by else results["all"])
+    for name, per in idatas.items():
+        for m, idata in per.items():
+            path = out / (f"{m}.nc" if not args.group_by else f"{m}_{name}.nc")
+            with atomic_path(path) as tmp:
+                idata.to_netcdf(str(tmp))
+    _say(args, f"wrote {out / 'report.md'}, {out / 'compare.json'} and "
+               f"{len(report.figures)} figures")
+    return 0
+
+
+_add_compare.run = _run_compare
 # === end fit / select / compare ===
 
 # === verb: locate ===
@@ -450,6 +769,53 @@ def _run_study_nbiot(args: argparse.Namespace) -> int:
 
 _add_study_nbiot.run = _run_study_nbiot
 # --- end study: nbiot ---
+
+
+# --- study: mixtures (mixtures-core helper) ---
+@study("mixtures", "thesis Ch. 6: EM, Gibbs and QB on the three GMM scenarios (Table 6.2, floor)")
+def _add_study_mixtures(p: argparse.ArgumentParser) -> None:
+    _common(p, out_help="output directory (report.md, figures/, table_6_2.csv, config.json)")
+    p.add_argument("--runs", type=int, default=500, help="data sets per scenario (default 500)")
+    p.add_argument("--size", type=int, default=1000, help="draws per data set N (default 1000)")
+    p.add_argument("--methods", default="em,gibbs,qb",
+                   help="comma-separated subset of em,gibbs,qb (default all three)")
+    p.add_argument("--nuts-runs", type=int, default=0, metavar="R",
+                   help="also fit the first R data sets of each scenario with NUTS (slow)")
+    p.add_argument("--fisher-samples", type=int, default=200_000, metavar="M",
+                   help="Monte Carlo draws for the Fisher-information floor (default 200000)")
+
+
+def _run_study_mixtures(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from toapos.analysis.studies.gmm_scenarios import StudyConfig, run_study, write_study
+
+    for opt in ("runs", "size", "fisher_samples"):
+        if getattr(args, opt) < 1:
+            raise InputError(f"--{opt.replace('_', '-')}: expected a positive integer, found "
+                             f"{getattr(args, opt)}")
+    if args.size < 12:
+        raise InputError(f"--size: expected at least 12 draws (J(2) = 11), found {args.size}")
+    if args.nuts_runs < 0:
+        raise InputError(f"--nuts-runs: expected a non-negative integer, found {args.nuts_runs}")
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    bad = [m for m in methods if m not in ("em", "gibbs", "qb")]
+    if bad or not methods:
+        raise InputError(f"--methods: expected a subset of em,gibbs,qb, found {args.methods!r}")
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise InputError("--out: expected a directory, found an existing file", path=args.out)
+    cfg = StudyConfig(runs=args.runs, size=args.size, methods=methods, seed=args.seed,
+                      nuts_runs=args.nuts_runs, fisher_samples=args.fisher_samples)
+    _say(args, f"toapos study mixtures: 3 scenarios x {args.runs} runs x N = {args.size}, "
+               f"methods {', '.join(methods)}")
+    result = run_study(cfg, quiet=args.quiet)
+    path = write_study(result, args.out)
+    _say(args, f"toapos study mixtures: wrote {path}")
+    return 0
+
+
+_add_study_mixtures.run = _run_study_mixtures
+# --- end study: mixtures ---
 # === end study ===
 
 # === verb: demo ===

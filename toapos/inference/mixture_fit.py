@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["METHODS", "MixtureFit", "fit_mixture", "num_parameters", "validate_data"]
+__all__ = ["METHODS", "MixtureFit", "fit_mixture", "fit_record", "num_parameters", "validate_data"]
 
 
 @dataclass(frozen=True)
@@ -250,3 +250,30 @@ def fit_mixture(
 
             fit = replace(fit, seconds=time.perf_counter() - t0)
     return _check_finite_fit(fit)
+
+
+def fit_record(fit: MixtureFit) -> dict[str, Any]:
+    """The ``fit.json`` fields of one fit (DESIGN.md 5), JSON-ready (lists and floats).
+
+    ``method, num_components, dim, weights, means, covariances, log_likelihood, aic, bic,
+    num_iterations, converged, seconds``; AIC/BIC from the plain log-likelihood (6.33).
+    """
+    import math
+
+    n = 0 if fit.data is None else int(np.asarray(fit.data).shape[0])
+    j = num_parameters(fit.num_components, fit.dim)
+    ll = float(fit.log_likelihood)
+    return {
+        "method": fit.method,
+        "num_components": fit.num_components,
+        "dim": fit.dim,
+        "weights": np.asarray(fit.weights, dtype=float).tolist(),
+        "means": np.asarray(fit.means, dtype=float).tolist(),
+        "covariances": np.asarray(fit.covariances, dtype=float).tolist(),
+        "log_likelihood": ll,
+        "aic": -2.0 * ll + 2.0 * j,
+        "bic": -2.0 * ll + j * math.log(n) if n > 0 else float("nan"),
+        "num_iterations": int(fit.num_iterations),
+        "converged": bool(fit.converged),
+        "seconds": float(fit.seconds),
+    }

@@ -1,0 +1,144 @@
+"""Model-order selection for Gaussian mixtures (SPEC.md 7.6; eqs. 6.32-6.33).
+
+For k = 1..K_max fit the mixture, take the plain log-likelihood at the estimate [A-19] and
+
+    J(k)   = k (d^2 + 3d)/2 + k - 1                      (6.32)
+    AIC(k) = -2 log p(e | psi_hat) + 2 J(k)              (6.33a)
+    BIC(k) = -2 log p(e | psi_hat) + J(k) ln N           (6.33b)
+
+lower is better.  The thesis uses the QB estimates; any fitter works here.  For the Bayesian
+fitters (gibbs, nuts) WAIC and PSIS-LOO (ArviZ, deviance scale -2 elpd, lower is better) are added
+from :func:`toapos.analysis.diagnostics.waic_loo` (imported lazily).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from toapos.inference.mixture_fit import MixtureFit, fit_mixture, num_parameters, validate_data
+
+__all__ = ["Selection", "information_criteria", "num_parameters", "select_components"]
+
+
+def information_criteria(log_likelihood: float, num_components: int, dim: int,
+                         num_samples: int) -> dict:
+    """Return ``{"num_parameters": J(k), "aic": ..., "bic": ...}`` (6.32)-(6.33)."""
+    j = num_parameters(num_components, dim)
+    return {
+        "num_parameters": j,
+        "aic": -2.0 * float(log_likelihood) + 2.0 * j,
+        "bic": -2.0 * float(log_likelihood) + j * math.log(num_samples),
+    }
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Result of :func:`select_components`.
+
+    Attributes:
+        method: the fitter used.
+        criteria: one dict per k with ``num_components, log_likelihood, num_parameters, aic, bic``
+            (plus ``waic, loo`` for gibbs/nuts).
+        best_aic: k minimising AIC.
+        best_bic: k minimising BIC.
+        fits: the :class:`MixtureFit` of every k (same order as ``criteria``).
+        notes: remarks, e.g. orders skipped because the data cannot support them.
+    """
+
+    method: str
+    criteria: list[dict]
+    best_aic: int
+    best_bic: int
+    fits: list[MixtureFit] = field(default_factory=list, repr=False)
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``selection.json`` content (DESIGN.md 5)."""
+        out = {"method": self.method, "criteria": self.criteria, "best_aic": self.best_aic,
+               "best_bic": self.best_bic}
+        for key in ("best_waic", "best_loo"):
+            if all(key[5:] in r for r in self.criteria):
+                out[key] = int(min(self.criteria, key=lambda r, k=key[5:]: r[k])["num_components"])
+        if self.notes:
+            out["notes"] = self.notes
+        return out
+
+
+def select_components(
+    data,
+    max_components: int = 10,
+    *,
+    method: str = "em",
+    min_components: int = 1,
+    seed: int = 0,
+    max_iter: int | None = None,
+    tol: float | None = None,
+    num_restarts: int | None = None,
+    prior_fn=None,
+    num_warmup: int | None = None,
+    num_samples: int | None = None,
+    num_chains: int | None = None,
+    progress=None,
+) -> Selection:
+    """Fit k = ``min_components``..``max_components`` and tabulate J(k), AIC, BIC (6.32)-(6.33).
+
+    Orders the data cannot support (fewer points than parameters, more components than distinct
+    values) are skipped with a note and a warning; the first order must be feasible.
+
+    Args:
+        data: ``(N,)`` or ``(N, D)`` observations.
+        max_components: K_max (thesis: 10).
+        method: any :func:`~toapos.inference.mixture_fit.fit_mixture` method (thesis: ``"qb"``).
+        min_components: first k (default 1).
+        seed: seed of every fit.
+        max_iter, tol, num_restarts, num_warmup, num_samples, num_chains: passed to the fitter.
+        prior_fn: optional ``prior_fn(data, k) -> MixturePrior`` (default: the default prior).
+        progress: optional callable wrapping the iterable of k (e.g. a progress bar).
+
+    Returns:
+        :class:`Selection`.
+    """
+    if max_components < min_components or min_components < 1:
+        raise ValueError(f"need 1 <= min_components <= max_components, got {min_components}, "
+                         f"{max_components}")
+    x = validate_data(data, min_components)
+    n, d = x.shape
+    rows, fits, notes = [], [], []
+    ks = range(int(min_components), int(max_components) + 1)
+    for k in progress(ks) if progress is not None else ks:
+        try:
+            validate_data(x, k)
+        except ValueError as err:
+            if k == min_components:
+                raise
+            notes.append(f"k >= {k} skipped: {err}")
+            warnings.warn(notes[-1], RuntimeWarning, stacklevel=2)
+            break
+        fit = fit_mixture(x, k, method=method, seed=seed, max_iter=max_iter, tol=tol,
+                          num_restarts=num_restarts,
+                          prior=None if prior_fn is None else prior_fn(x, k),
+                          num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains)
+        row = {"num_components": k, "log_likelihood": fit.log_likelihood,
+               **information_criteria(fit.log_likelihood, k, d, n)}
+        if method in ("gibbs", "nuts"):
+            from toapos.analysis.diagnostics import waic_loo
+
+            wl = waic_loo(fit)
+            row["waic"] = wl["waic"]
+            row["loo"] = wl["loo"]
+        rows.append(row)
+        fits.append(fit)
+    best_aic = int(min(rows, key=lambda r: r["aic"])["num_components"])
+    best_bic = int(min(rows, key=lambda r: r["bic"])["num_components"])
+    return Selection(method, rows, best_aic, best_bic, fits, notes)
+
+
+def criteria_arrays(selection: Selection) -> dict[str, np.ndarray]:
+    """Columns of ``selection.criteria`` as arrays (for plotting)."""
+    keys = selection.criteria[0].keys()
+    return {k: np.array([r[k] for r in selection.criteria]) for k in keys}
