@@ -32,6 +32,7 @@ _EXPORTS = {
     "default_prior": "toapos.models.mixture",
     "MixtureFit": "toapos.inference.mixture_fit",
     "fit_mixture": "toapos.inference.mixture_fit",
+    "select_components": "toapos.inference.selection",
     # positioning and tracking
     "locate": "toapos.analysis.locate",
     "track": "toapos.analysis.track",
