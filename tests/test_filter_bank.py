@@ -291,3 +291,22 @@ def test_performance_measure_true_branch_is_linearised_kf():
         np.asarray(pm.rmse_bound[:3])
         >= np.sqrt(np.trace(kf.filtered_covs[:3, :2, :2], axis1=1, axis2=2)) - 1e-9
     )
+
+
+def test_identical_parents_are_merged_before_pruning():
+    # step 0: both modes give the same pseudo-measurement -> two identical branches
+    dyn = constant_velocity(1.0, 1.0)
+    H = position_selector(4)
+    pm = jnp.array([[[0.0, 0.0], [0.0, 0.0]], [[5.0, 20.0], [5.0, -20.0]], [[9, 40.0], [9, -40.0]]])
+    pc = jnp.broadcast_to(4.0 * jnp.eye(2), (3, 2, 2, 2))
+    x0, P0 = jnp.zeros(4), jnp.diag(jnp.array([100.0, 100.0, 1.0, 1.0]))
+    res = fb.filter_bank(x0, P0, dyn, H, pm, pc, num_branches=2)
+    assert set(np.asarray(res.modes[1]).tolist()) == {1, -1}  # distinct hypotheses kept
+    np.testing.assert_allclose(np.exp(res.log_weights[1]), [0.5, 0.5], atol=1e-12)
+    no_merge = fb.filter_bank(x0, P0, dyn, H, pm, pc, num_branches=2, merge_tol=-1.0)
+    assert set(np.asarray(no_merge.modes[1]).tolist()) == {1}  # the tie drops the mirror
+    # without pruning, merging leaves the mixture unchanged
+    a = fb.filter_bank(x0, P0, dyn, H, pm, pc, num_branches=8)
+    b = fb.filter_bank(x0, P0, dyn, H, pm, pc, num_branches=8, merge_tol=-1.0)
+    np.testing.assert_allclose(a.mmse_mean, b.mmse_mean, atol=1e-9)
+    np.testing.assert_allclose(a.mmse_cov, b.mmse_cov, atol=1e-9)

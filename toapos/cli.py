@@ -725,11 +725,14 @@ def _run_study_two_bs(args: argparse.Namespace) -> int:
         raise InputError("--out: expected a directory, found an existing file", path=args.out)
     cfg = TwoBSConfig(runs=args.runs, seed=args.seed, init=args.init, stay=args.stay)
     other = "closest-bs" if args.init == "disc" else "disc"
-    _say(args, f"toapos study two-bs: {args.runs} runs (init {args.init}, then {other}) ...")
+    _say(args, f"toapos study two-bs: {args.runs} runs (init {args.init}, then {other}, then "
+               "closest-bs with Gauss-approximation moments) ...")
     res = run_two_bs(cfg)
     var = run_two_bs(dataclasses.replace(cfg, init=other))
-    path = write_two_bs(res, args.out, var)
-    _say(args, f"toapos study two-bs: {res['seconds'] + var['seconds']:.1f} s -> {path}")
+    gauss = run_two_bs(dataclasses.replace(cfg, init="closest-bs", pseudo="gauss"))
+    path = write_two_bs(res, args.out, var, extras=(gauss,))
+    took = res["seconds"] + var["seconds"] + gauss["seconds"]
+    _say(args, f"toapos study two-bs: {took:.1f} s -> {path}")
     return 0
 
 

@@ -342,6 +342,7 @@ def filter_bank(
     *,
     num_branches: int = 2,
     renormalise: bool = True,
+    merge_tol=1e-9,
 ) -> BankResult:
     """Kalman filter bank with splitting and pruning, Algorithm 4 (eqs. 5.13-5.17).
 
@@ -366,6 +367,11 @@ def filter_bank(
         log_initial_modes: ``(2,)`` ``log p(delta_1)`` (default ``log 0.5`` each).
         num_branches: M.
         renormalise: renormalise the kept weights after pruning.
+        merge_tol: children of parents whose predicted means and covariances agree to
+            ``merge_tol`` (relative to the largest entry) and that take the same mode are the same
+            hypothesis: their weights are added before pruning, so that M = 2 keeps two distinct
+            branches even where a degenerate pseudo-measurement made the parents identical (an
+            exact operation on the mixture; [NIT]).  A negative value disables merging.
 
     Returns:
         :class:`BankResult`.
@@ -408,6 +414,16 @@ def filter_bank(
         )
         log_norm = jax.scipy.special.logsumexp(lw_bar)
         lw_bar = lw_bar - log_norm  # (5.15b)
+        # merge duplicates: children of identical parents with the same mode are one hypothesis
+        # (their futures coincide); their weights are added so pruning keeps distinct branches
+        scale = 1.0 + jnp.abs(means).max() + jnp.abs(covs).max()
+        d_mean = jnp.abs(means[:, None] - means[None]).max(axis=-1)
+        d_cov = jnp.abs(covs[:, None] - covs[None]).max(axis=(-2, -1))
+        same = (jnp.maximum(d_mean, d_cov) <= merge_tol * scale) & jnp.isfinite(lw)[None, :]
+        canonical = jnp.argmax(same | jnp.eye(M, dtype=bool), axis=1)  # first identical parent
+        target = canonical[parent_of] + M * new_mode
+        hit = target[None, :] == children[:, None]  # (2M child slots, 2M children)
+        lw_bar = jax.scipy.special.logsumexp(jnp.where(hit, lw_bar[None, :], neg_inf), axis=1)
         # 4. pruning (5.16): keep the M best
         lw_keep, idx = lax.top_k(lw_bar, M)
         if renormalise:

@@ -45,6 +45,7 @@ __all__ = [
     "simulate_runs",
     "run_two_bs",
     "study_inputs",
+    "variant_label",
     "checks",
     "write_two_bs",
 ]
@@ -90,6 +91,7 @@ class TwoBSConfig:
         init: ``"disc"`` (thesis, Table 8.3-A: x0 uniform in the ``init_radius`` disc around the
             closest BS) or ``"closest-bs"`` (x0 exactly at the closest BS, the thesis's real-data
             initialisation, Table 8.3-C; mirror-symmetric about the first baseline).
+        pseudo: pseudo-measurement moments: ``"ut"`` (Algorithm 3, thesis) or ``"gauss"`` (5.5).
         resolve_factor: the mode counts as resolvable at steps where the two solutions are more
             than ``resolve_factor * sigma_dl`` apart (for the mode-agreement statistics) [NIT].
         collinear_angle_deg: a point counts as near-collinear with its BS pair when the angle
@@ -121,6 +123,7 @@ class TwoBSConfig:
     collinear_angle_deg: float = 20.0
     init: str = "disc"
     resolve_factor: float = 10.0
+    pseudo: str = "ut"
 
 
 NOT_FROM_THESIS = {
@@ -184,7 +187,7 @@ def select_pairs(positions: np.ndarray, sites: np.ndarray) -> dict[str, np.ndarr
     return {"serving": s, "neighbour": n, "pair_changed": changed, "role_swap": swap}
 
 
-@partial(jax.jit, static_argnames=("num_branches", "renormalise", "lam"))
+@partial(jax.jit, static_argnames=("num_branches", "renormalise", "lam", "method"))
 def simulate_runs(
     keys,
     truth,
@@ -206,6 +209,7 @@ def simulate_runs(
     num_branches: int = 2,
     renormalise: bool = True,
     lam: float = 1.0,
+    method: str = "ut",
 ):
     """All Monte Carlo runs of the study at once (``vmap`` over runs).
 
@@ -232,7 +236,7 @@ def simulate_runs(
         z = mu + e
         pmeans, pcovs, status = jax.vmap(
             lambda zz, s, n: fb.pseudo_measurements(
-                zz, R, s, n, method="ut", lam=lam, eps=clip_eps, min_variance=min_variance
+                zz, R, s, n, method=method, lam=lam, eps=clip_eps, min_variance=min_variance
             )
         )(z, serving, neighbour)
         bank = fb.filter_bank(
@@ -279,6 +283,8 @@ def study_inputs(cfg: TwoBSConfig) -> tuple[tuple, dict, dict]:
     """
     if cfg.runs < 1 or cfg.num_steps < 2:
         raise ValueError("runs must be >= 1 and num_steps >= 2")
+    if cfg.pseudo not in ("ut", "gauss"):
+        raise ValueError(f"pseudo must be 'ut' or 'gauss', got {cfg.pseudo!r}")
     if cfg.init not in ("disc", "closest-bs"):
         raise ValueError(f"init must be 'disc' or 'closest-bs', got {cfg.init!r}")
     names, sites = site_positions()
@@ -310,7 +316,8 @@ def study_inputs(cfg: TwoBSConfig) -> tuple[tuple, dict, dict]:
         log_pi, cfg.close_factor * cfg.sigma_dl, jnp.asarray(velocity, dtype), cfg.close_speed,
         cfg.clip_eps, cfg.min_variance,
     )  # fmt: skip
-    kw = dict(num_branches=cfg.num_branches, renormalise=cfg.renormalise, lam=cfg.ut_lambda)
+    kw = dict(num_branches=cfg.num_branches, renormalise=cfg.renormalise, lam=cfg.ut_lambda,
+              method=cfg.pseudo)  # fmt: skip
     geometry = dict(names=names, sites=sites, times=times, truth=truth, velocity=velocity,
                     pairs=pairs, s_xy=s_xy, n_xy=n_xy, R=R, x0=x0)  # fmt: skip
     return args, kw, geometry
@@ -392,10 +399,10 @@ def checks(res: dict) -> dict:
     changes = np.flatnonzero(res["pair_changed"])
     first = int(changes[0]) if len(changes) else res["truth"].shape[0]
     w = np.exp(res["log_weights"])  # (runs, T, M)
-    modes = res["modes"]
-    w_plus = np.sum(np.where(modes == 1, w, 0.0), axis=-1)  # (runs, T)
-    before = np.abs(w_plus[:, :first] - 0.5)
-    after = np.abs(w_plus[:, first] - 0.5) if first < w_plus.shape[1] else np.array([np.nan])
+    # label-free: where both solutions coincide the mode labels carry no meaning
+    w_top = w.max(axis=-1)  # (runs, T) weight of the best kept branch
+    before = w_top[:, :first] - 0.5
+    after = w_top[:, first] - 0.5 if first < w_top.shape[1] else np.array([np.nan])
     # selected mode = truth after the first change, where the two solutions are well apart
     far = 2.0 * np.abs(res["local_y"]) > cfg.resolve_factor * cfg.sigma_dl
     mask = far.copy()
@@ -567,10 +574,23 @@ def _figures(rep, res: dict, variant: dict | None = None) -> None:
     rep.figure(fig, "two_bs_cdf", "Error CDF with 95th percentiles")
 
 
-def write_two_bs(res: dict, out_dir: str | Path, variant: dict | None = None) -> Path:
+def variant_label(cfg: TwoBSConfig) -> str:
+    """Short label of a study variant: initialisation, moments, transition matrix."""
+    label = f"init {cfg.init}"
+    if cfg.pseudo != "ut":
+        label += f", {cfg.pseudo}"
+    if cfg.stay is not None:
+        label += f", sticky {cfg.stay:g}"
+    return label
+
+
+def write_two_bs(
+    res: dict, out_dir: str | Path, variant: dict | None = None, extras: tuple = ()
+) -> Path:
     """Write report.md, figures/*.png, config.json, summary.json and curves.csv into ``out_dir``.
 
-    ``variant``: an optional second result (another initialisation) shown beside the first.
+    ``variant``: an optional second result (another initialisation) shown beside the first in
+    the tables and figures; ``extras``: further results shown in the tables only.
     """
     from toapos.analysis.report import Report
     from toapos.io import write_json, write_table
@@ -582,9 +602,12 @@ def write_two_bs(res: dict, out_dir: str | Path, variant: dict | None = None) ->
     write_json(out / "config.json", {"config": config, "not_from_thesis": NOT_FROM_THESIS,
                                      "sites": SITES_83B})  # fmt: skip
     vsum = checks(variant) if variant is not None else None
-    write_json(out / "summary.json", {"main": summary, "variant": vsum,
-                                      "variant_config": None if variant is None
-                                      else dataclasses.asdict(variant["config"])})  # fmt: skip
+    others = [r for r in (variant, *extras) if r is not None]
+    write_json(out / "summary.json", {
+        "main": summary, "main_label": variant_label(cfg),
+        "variants": [{"label": variant_label(r["config"]), "summary": checks(r),
+                      "config": dataclasses.asdict(r["config"])} for r in others],
+    })  # fmt: skip
     import pandas as pd
 
     curves = pd.DataFrame(
@@ -623,19 +646,18 @@ def write_two_bs(res: dict, out_dir: str | Path, variant: dict | None = None) ->
         "lies on a BS5 baseline, where both solutions coincide and the ambiguity re-appears until "
         "the next pair change."
     )
-    sums = [(cfg.init, summary)] + ([] if vsum is None else [(variant["config"].init, vsum)])
+    sums = [(variant_label(cfg), summary)] + [
+        (variant_label(r["config"]), vsum if r is variant else checks(r)) for r in others
+    ]
 
     def rows_of(items):
-        return [
-            {"quantity": label, **{f"init {name}": sm[key] for name, sm in sums}}
-            for label, key in items
-        ]
+        return [{"quantity": label, **{name: sm[key] for name, sm in sums}} for label, key in items]
 
     rep.heading("SPEC 8.5 checks")
     rep.table(rows_of([
-        ("weights equal until the first pair change: median over runs of max abs(w(+1) − ½)",
+        ("weights equal until the first pair change: median over runs of max (w_best − ½)",
          "weights_before_first_change_max_abs_dev_from_half_median_run"),
-        ("weights collapse at the first pair change: fraction of runs with abs(w(+1) − ½) > 0.49",
+        ("weights collapse at the first pair change: fraction of runs with w_best > 0.99",
          "fraction_runs_collapsed_at_first_change"),
         (f"selected mode = truth at every step after the first change where the solutions are "
          f"> {cfg.resolve_factor * cfg.sigma_dl:g} m apart: fraction of runs",
