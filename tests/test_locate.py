@@ -107,7 +107,9 @@ def test_row_densities_roles_kinds_and_tdoa_difference():
     kind = np.asarray(ep.spec.kind)
     tof_rows = idx[kind == mm.TOF]
     serving_toa = idx[(kind == mm.TOA) & ep.serving_row]
-    assert np.all(mu[tof_rows, 0] == 2.0) and np.all(mu[serving_toa, 0] == 2.0)
+    assert np.all(mu[serving_toa, 0] == 2.0) and np.all(var[serving_toa, 0] == 4.0)
+    # tof: round trip e_dl + e_ul, both from the serving density
+    assert np.all(mu[tof_rows, 0] == 4.0) and np.all(var[tof_rows, 0] == 8.0)
     tdoa = idx[(kind == mm.TDOA) & np.asarray(ep.spec.mask)][0]
     # difference neighbour - serving: means {-2, 8}, variances {5, 13}
     live = w[tdoa] > 0

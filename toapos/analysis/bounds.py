@@ -208,7 +208,8 @@ def plot_crlb_map(
         cs = ax.contour(xs, ys, z, levels=levels, colors="white", linewidths=0.7)
         ax.clabel(cs, fmt="%g m", fontsize=7)
     ax.plot(st[:, 0], st[:, 1], "r^", ms=9, label="stations")
-    ax.plot(st[serving, 0], st[serving, 1], "r*", ms=14, label="serving")
+    if {"tof", "tdoa"} & set(kinds):
+        ax.plot(st[serving, 0], st[serving, 1], "r*", ms=14, label="serving")
     from matplotlib.ticker import FuncFormatter
 
     cb = fig.colorbar(im, ax=ax, label="sqrt(tr CRLB) [m]")

@@ -18,12 +18,16 @@ toa 10 m, tof 14 m (round trip, ~sqrt(2) x a one-way link), tdoa 14 m, aoa 0.05 
   ``covariances`` (a 1-D Gaussian mixture of errors in metres of the measured kind), or grouped
   ``{"groups": {name: {...}}}``.  Which density a row gets:
 
-  - ungrouped: every toa and tof row;
-  - grouped by kind (group names among toa/tof/tdoa/aoa): the rows of that kind;
+  - grouped by kind (group names among toa/tof/tdoa/aoa): the rows of that kind, as they are
+    (a kind group is a density of that kind's own errors, e.g. round-trip metres for tof);
+  - ungrouped: every toa row (the model is read as a one-way link error density);
   - grouped by role (``serving``/``neighbour``, as in :func:`toapos.io.errors_from_log`: serving
     = the epoch's TOF station, else its TDOA reference, else the station nearest to the truth,
-    else the one with the smallest TOA): the toa and tof rows of that role (so the serving-role
-    model applies to the TOF and to the serving TOA);
+    else the one with the smallest TOA): the toa rows of that role (one-way link densities);
+  - a tof row without a tof kind group: the round trip e_dl + e_ul with both links drawn
+    independently from the serving-role (or ungrouped) density -- the exact self-convolution
+    (weights w_a w_b, means mu_a + mu_b, variances v_a + v_b).  That the TOF shares e_dl with
+    the serving TOA is ignored (rows are treated as independent);
   - a tdoa row without its own kind group: the exact density of the difference e_j - e_ref of two
     independent link errors with the densities of the neighbour/serving roles (or the ungrouped
     density): the mixture with weights w_a w_b, means mu_a - mu_b, variances v_a + v_b.  The
@@ -321,6 +325,15 @@ def _difference(a: dict, b: dict) -> dict:
     }
 
 
+def _sum(a: dict, b: dict) -> dict:
+    """Density of e_a + e_b for independent 1-D Gaussian mixtures (exact: K_a K_b components)."""
+    return {
+        "weights": np.outer(a["weights"], b["weights"]).ravel(),
+        "means": np.add.outer(a["means"], b["means"]).ravel(),
+        "variances": np.add.outer(a["variances"], b["variances"]).ravel(),
+    }
+
+
 def _gaussian(sigma: float) -> dict:
     return {"weights": np.ones(1), "means": np.zeros(1), "variances": np.array([sigma**2])}
 
@@ -352,9 +365,12 @@ def _row_densities(ep: Epochs, model: dict, sigma: dict):
             continue
         if name in model:
             idx[rows] = add(name, model[name])
-        elif name in ("toa", "tof") and "all" in model:
+        elif name == "tof" and ("all" in model or "serving" in model):
+            one_way = model.get("serving", model.get("all"))
+            idx[rows] = add("tof-round-trip", _sum(one_way, one_way))
+        elif name == "toa" and "all" in model:
             idx[rows] = add("all", model["all"])
-        elif name in ("toa", "tof") and by_role:
+        elif name == "toa" and by_role:
             for role, sel in (("serving", ep.serving_row), ("neighbour", ~ep.serving_row)):
                 dens = model.get(role)
                 r = rows & sel
@@ -405,11 +421,11 @@ def _run_gaussian(y, spec, cov, theta0, *, method, stop, fallback_step):
     ))(y, spec, cov, theta0)
 
 
-@partial(jax.jit, static_argnames=("stop",))
-def _run_ml_mixture(y, spec, params, theta0, *, stop):
+@partial(jax.jit, static_argnames=("stop", "num_grid", "num_best"))
+def _run_ml_mixture(y, spec, params, theta0, *, stop, num_grid, num_best):
     def one(yy, ss, pp, t0):
         noise = st.MixtureNoise(pp)
-        starts = st.grid_starts(yy, ss, noise, t0)
+        starts = st.grid_starts(yy, ss, noise, t0, num_grid=num_grid, num_best=num_best)
         return st.maximum_likelihood(yy, ss, noise, starts, stop=stop)
 
     return jax.vmap(one)(y, spec, params, theta0)
@@ -477,6 +493,7 @@ def locate(
     weights: str = "thesis",
     max_iter: int | None = None,
     fallback_step: float | None = 0.125,
+    ml_grid: tuple[int, int] = (31, 6),
 ) -> pd.DataFrame:
     """Per-epoch snapshot positions from field-log tables (DESIGN.md 5).
 
@@ -492,6 +509,8 @@ def locate(
         weights: WLS weighting [A-3] (``thesis``, ``identity``, ``propagated``).
         max_iter: iteration cap (default 50; 500 for ``sd``).
         fallback_step: damped-GN step when no trial step decreases J [A-5] (None: stop).
+        ml_grid: ``(num_grid, num_best)`` of the grid search that multi-starts robust ML
+            (:func:`toapos.inference.static.grid_starts`).
 
     Returns:
         DataFrame, one row per epoch: ``ue, time_s, x_m, y_m, cov_xx, cov_xy, cov_yy, converged,
@@ -544,7 +563,7 @@ def locate(
             params = MixtureParams(jnp.asarray(w[idx]), jnp.asarray(mu[idx])[..., None],
                                    jnp.asarray(var[idx])[..., None, None])
             res = _batched(_run_ml_mixture, (y, ep.spec, params, jnp.asarray(start)), num_e,
-                           stop=stop)
+                           stop=stop, num_grid=ml_grid[0], num_best=ml_grid[1])
         else:
             res = _batched(_run_gaussian, (y, ep.spec, cov, theta0), num_e, method=estimator,
                            stop=stop, fallback_step=fallback_step)
