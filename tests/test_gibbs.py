@@ -19,6 +19,7 @@ def test_loop_free_gamma_sampler_matches_scipy():
         assert stats.kstest(g[:, j], stats.gamma(a).cdf).pvalue > 1e-3
 
 
+@pytest.mark.slow
 def test_inverse_wishart_moments_match_scipy():
     nu, omega = 9.0, jnp.array([[2.0, 0.5], [0.5, 1.0]])
     n = 20000
@@ -50,6 +51,7 @@ def test_log_prior_matches_scipy():
     assert float(gibbs.log_prior(p, prior)) == pytest.approx(want, rel=1e-10)
 
 
+@pytest.mark.slow
 def test_empty_component_draws_from_prior():
     """With N_k = 0 (6.18)-(6.19) reduce to the prior: standardised mean ~ N(0, I)."""
     x = jnp.asarray(np.random.default_rng(1).normal(size=(40, 2)))

@@ -1,0 +1,93 @@
+"""``toapos fit`` and ``toapos select``: fit.json / selection.json formats, errors, exit codes."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from test_selection import N, bimodal
+
+from toapos.cli import main
+
+FIT_KEYS = {"method", "num_components", "dim", "weights", "means", "covariances",
+            "log_likelihood", "aic", "bic", "num_iterations", "converged", "seconds"}
+
+
+@pytest.fixture(scope="module")
+def errors_csv(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fitcli")
+    frame = pd.DataFrame({
+        "role": ["serving"] * N + ["neighbour"] * N,
+        "error_m": np.r_[bimodal(0), bimodal(1) + 1.0],
+        "other": 1.0,
+    })
+    path = d / "errors.csv"
+    frame.to_csv(path, index=False)
+    return path
+
+
+def test_fit_writes_design_format(errors_csv, tmp_path):
+    out = tmp_path / "fit.json"
+    assert main(["fit", str(errors_csv), "--columns", "error_m", "--components", "2",
+                 "--group-by", "role", "--out", str(out), "--quiet"]) == 0
+    doc = json.loads(out.read_text())
+    assert set(doc) == {"groups"} and set(doc["groups"]) == {"serving", "neighbour"}
+    for rec in doc["groups"].values():
+        assert set(rec) == FIT_KEYS
+        assert rec["method"] == "em" and rec["dim"] == 1 and rec["num_components"] == 2
+        assert np.asarray(rec["means"]).shape == (2, 1)
+        assert np.asarray(rec["covariances"]).shape == (2, 1, 1)
+        assert sum(rec["weights"]) == pytest.approx(1.0)
+    means = sorted(np.ravel(doc["groups"]["serving"]["means"]))
+    assert means[0] == pytest.approx(0.0, abs=0.5) and means[1] == pytest.approx(8.0, abs=0.6)
+
+
+def test_fit_gibbs_summary_and_idata(errors_csv, tmp_path):
+    out, nc = tmp_path / "fit.json", tmp_path / "fit.nc"
+    frame = pd.read_csv(errors_csv)
+    one = tmp_path / "one.parquet"
+    frame[frame.role == "serving"].to_parquet(one)
+    assert main(["fit", str(one), "--columns", "error_m", "--components", "2", "--method",
+                 "gibbs", "--warmup", "10", "--samples", "50", "--chains", "2", "--out",
+                 str(out), "--idata", str(nc), "--quiet"]) == 0
+    rec = json.loads(out.read_text())
+    assert set(rec) == FIT_KEYS | {"summary"}
+    row = rec["summary"][0]
+    assert set(row) == {"parameter", "mean", "sd", "r_hat", "ess_bulk", "ess_tail"}
+    import arviz as az
+
+    idata = az.from_netcdf(nc)
+    assert "posterior" in idata.groups() and "log_likelihood" in idata.groups()
+
+
+def test_select_writes_criteria_and_plot(errors_csv, tmp_path):
+    out, png = tmp_path / "sel.json", tmp_path / "sel.png"
+    assert main(["select", str(errors_csv), "--columns", "error_m", "--max-components", "2",
+                 "--group-by", "role", "--out", str(out), "--plot", str(png), "--quiet"]) == 0
+    doc = json.loads(out.read_text())
+    sel = doc["groups"]["serving"]
+    assert sel["best_bic"] == 2 and len(sel["criteria"]) == 2
+    assert set(sel["criteria"][0]) == {"num_components", "log_likelihood", "num_parameters",
+                                       "aic", "bic"}
+    assert png.stat().st_size > 1000
+
+
+def test_bad_inputs_exit_2_with_one_line(errors_csv, tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("error_m,role\n1.0,serving\nabc,serving\n")
+    cases = [
+        (["fit", str(errors_csv), "--columns", "nope", "--components", "2"], "column 'nope'"),
+        (["fit", str(bad), "--columns", "error_m", "--components", "1"], "row 3, column 'error_m'"),
+        (["fit", str(errors_csv), "--columns", "error_m", "--components", "0"], "--components"),
+        (["fit", str(tmp_path / "missing.csv"), "--columns", "error_m", "--components", "1"],
+         "no such file"),
+        (["fit", str(errors_csv), "--columns", "other", "--components", "2"], "constant"),
+        (["select", str(errors_csv), "--columns", "error_m", "--max-components", "2",
+          "--plot", str(tmp_path / "x.jpg")], ".png"),
+    ]
+    out = tmp_path / "never.json"
+    for argv, needle in cases:
+        code = main([*argv, "--out", str(out), "--quiet"])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and needle in err and "\n" not in err and "Traceback" not in err
+    assert not out.exists()

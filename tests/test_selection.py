@@ -1,0 +1,59 @@
+"""Model selection: J(k), AIC, BIC (6.32)-(6.33) against hand-computed values; best k."""
+
+import math
+
+import numpy as np
+import pytest
+
+from toapos.inference.mixture_fit import fit_record, num_parameters
+from toapos.inference.selection import information_criteria, select_components
+
+# shared with tests/test_fit_cli.py: one 1-D data shape, so the jitted fitters compile once
+N = 200
+
+
+def bimodal(seed=0):
+    rng = np.random.default_rng(seed)
+    return np.r_[rng.normal(0.0, 1.0, N // 2), rng.normal(8.0, 1.5, N - N // 2)]
+
+
+def test_num_parameters_by_hand():
+    assert num_parameters(2, 2) == 11  # the thesis's J(2) for the 2-D study
+    assert [num_parameters(k, 1) for k in (1, 2, 3, 10)] == [2, 5, 8, 29]  # 3k - 1
+    assert num_parameters(3, 3) == 3 * 9 + 2  # 3 means + 6 covariance entries each, 2 weights
+
+
+def test_information_criteria_by_hand():
+    ic = information_criteria(-1234.5, 3, 1, 500)
+    assert ic["num_parameters"] == 8
+    assert ic["aic"] == pytest.approx(2469.0 + 16.0)
+    assert ic["bic"] == pytest.approx(2469.0 + 8 * math.log(500))
+
+
+def test_select_em_picks_two_components():
+    x = bimodal()
+    sel = select_components(x, 2, method="em", seed=0)
+    assert [r["num_components"] for r in sel.criteria] == [1, 2]
+    for r, fit in zip(sel.criteria, sel.fits, strict=True):
+        assert r["log_likelihood"] == fit.log_likelihood  # plain log-likelihood [A-19]
+        j = 3 * r["num_components"] - 1
+        assert r["num_parameters"] == j
+        assert r["aic"] == pytest.approx(-2 * r["log_likelihood"] + 2 * j)
+        assert r["bic"] == pytest.approx(-2 * r["log_likelihood"] + j * math.log(N))
+        rec = fit_record(fit)
+        assert rec["aic"] == pytest.approx(r["aic"]) and rec["bic"] == pytest.approx(r["bic"])
+    assert sel.best_aic == 2 and sel.best_bic == 2
+    d = sel.to_dict()
+    assert set(d) >= {"criteria", "best_aic", "best_bic"}
+    with pytest.raises(ValueError, match="min_components"):
+        select_components(x, 0)
+
+
+def test_select_gibbs_adds_waic_and_loo():
+    x = bimodal(1)
+    sel = select_components(x, 2, method="gibbs", num_warmup=10, num_samples=50, num_chains=2)
+    for r in sel.criteria:
+        assert np.isfinite(r["waic"]) and np.isfinite(r["loo"])
+    # the bimodal data strongly prefer 2 components under every criterion
+    assert sel.criteria[1]["waic"] < sel.criteria[0]["waic"]
+    assert sel.to_dict()["best_loo"] == 2
