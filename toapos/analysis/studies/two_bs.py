@@ -408,6 +408,10 @@ def checks(res: dict) -> dict:
     mask = far.copy()
     mask[:first] = False
     agree = res["selected_modes"][:, mask] == res["true_modes"][mask][None]
+    # steps where the truth is > 100 m from the baseline: an error above that distance means
+    # the estimate sits on the mirror side
+    wide = np.abs(res["local_y"]) > 100.0
+    wide[:first] = False
     crlb = res["crlb"]
     away = ~res["collinear"]
     pooled = res["err_mmse"].ravel()
@@ -435,6 +439,12 @@ def checks(res: dict) -> dict:
         "rmse_over_pm_mean": float(np.mean(ratio)),
         "rmse_over_pm_median": float(np.median(ratio)),
         "rmse_over_pm_max": float(np.max(ratio)),
+        "median_sel_error_over_pm_after_first_change_median": float(
+            np.median(np.median(res["err_sel"], axis=0)[first:] / res["pm_bound"][first:])
+        ),
+        "fraction_runs_on_mirror_somewhere_after_first_change": float(
+            np.mean((res["err_sel"][:, wide] > np.abs(res["local_y"][wide])[None]).any(axis=1))
+        ),
         "err95_mmse_m": float(np.percentile(pooled, 95)),
         "err95_selected_m": float(np.percentile(pooled_sel, 95)),
         "fraction_infeasible_measurements": float(np.mean(res["status"] != 0)),
@@ -530,6 +540,8 @@ def _figures(rep, res: dict, variant: dict | None = None) -> None:
     if variant is not None:
         ax.semilogy(t, variant["rmse_sel"], color="tab:purple", lw=1,
                     label=f"state selection, init {variant['config'].init}")  # fmt: skip
+    ax.semilogy(t, np.median(res["err_sel"], axis=0), ":", color="tab:green",
+                label=f"median error after state selection, init {cfg.init}")  # fmt: skip
     ax.semilogy(t, res["pm_bound"], "--", color="tab:orange", label="PM bound")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("[m]")
@@ -687,6 +699,11 @@ def write_two_bs(
         ("RMSE / PM over time: mean", "rmse_over_pm_mean"),
         ("RMSE / PM over time: median", "rmse_over_pm_median"),
         ("RMSE / PM over time: max", "rmse_over_pm_max"),
+        ("median state-selection error / PM after the first change: median over time",
+         "median_sel_error_over_pm_after_first_change_median"),
+        ("runs on the mirror side at some step after the first change (selected error above "
+         "the truth's distance to the baseline, where that exceeds 100 m): fraction",
+         "fraction_runs_on_mirror_somewhere_after_first_change"),
         ("95 % error, MMSE [m]", "err95_mmse_m"),
         ("95 % error, state selection [m]", "err95_selected_m"),
         ("fraction of infeasible (clipped) measurement pairs", "fraction_infeasible_measurements"),
@@ -714,6 +731,8 @@ def write_two_bs(
         "accelerations, 2.5–3.8 m/s², exceed σ_w = 1 m/s²), the bias of the pseudo-measurements "
         "near the baselines, where noise makes many pairs infeasible (r1 + r2 < D) and SPEC "
         "6.3's rule puts both solutions on the baseline, and the occasional wrong lineage kept "
-        "after a baseline crossing; the RMSE therefore stays above it."
+        "after a baseline crossing; the RMSE therefore stays above it. The last effect "
+        "dominates the RMSE peaks before each pair change: the median error stays close to the "
+        "bound while the few runs on the mirror solution (hundreds of metres off) set the RMSE."
     )
     return rep.write()
