@@ -8,11 +8,12 @@ Identifiability (label switching).  The program is exchangeable in the component
 posterior has K! symmetric modes.  We do NOT impose an ordering constraint: an ordering of the
 first mean coordinate distorts the posterior whenever components overlap in that coordinate
 (e.g. the equal-mean scenarios 2 and 3 of Table 6.1), and a hard wall hurts NUTS.  Instead every
-draw is relabelled after sampling (:func:`align_labels`): each draw's components are permuted to
-minimise the summed Kullback-Leibler divergence to a reference mixture (Hungarian assignment),
-the reference starting at the highest-posterior draw and being refreshed as the mean of the
-aligned draws until no permutation changes (a Stephens-style fixed point).  Chains started in
-different label orders are thereby brought into one labelling before R-hat and the summaries.
+draw is relabelled after sampling (:func:`align_labels`) by the same rule as the Gibbs sampler,
+:mod:`toapos.inference.relabel`: each draw's components are permuted to minimise a scaled
+squared distance to a reference mixture, the reference starting at the highest-posterior draw
+and being refreshed as the mean of the aligned draws until no permutation changes (a
+Stephens-style fixed point).  Chains started in different label orders are thereby brought into
+one labelling before R-hat and the summaries.
 
 Example:
     >>> import jax
@@ -33,7 +34,6 @@ from numpyro.distributions import constraints
 from numpyro.distributions.transforms import biject_to
 from numpyro.infer.hmc import hmc
 from numpyro.infer.util import constrain_fn, potential_energy
-from scipy.optimize import linear_sum_assignment
 
 from toapos.inference.mixture_fit import MixtureFit
 from toapos.models.mixture import MixtureParams, MixturePrior, default_prior, mixture_model
@@ -165,64 +165,37 @@ def _unconstrained(params: MixtureParams, dtype) -> dict[str, jax.Array]:
     }
 
 
-def _kl_cost(means, covs, ref_means, ref_covs):
-    """KL(N_draw,j || N_ref,k) for every draw, draw component j, reference component k.
-
-    Args:
-        means ``(M, K, D)``, covs ``(M, K, D, D)``; ref_means ``(K, D)``, ref_covs ``(K, D, D)``.
-
-    Returns:
-        ``(M, K, K)`` costs, cost[m, j, k].
-    """
-    d = means.shape[-1]
-    ref_prec = np.linalg.inv(ref_covs)  # (K, D, D), a KxDxD host-side helper, not in the core
-    _, ref_logdet = np.linalg.slogdet(ref_covs)  # (K,)
-    _, logdet = np.linalg.slogdet(covs)  # (M, K)
-    trace = np.einsum("kab,mjba->mjk", ref_prec, covs)
-    diff = ref_means[None, None, :, :] - means[:, :, None, :]  # (M, J, K, D)
-    maha = np.einsum("mjka,kab,mjkb->mjk", diff, ref_prec, diff)
-    return 0.5 * (trace + maha - d + ref_logdet[None, None, :] - logdet[:, :, None])
-
-
 def align_labels(
-    samples: dict[str, np.ndarray], *, reference: int = 0, max_sweeps: int = 20
+    samples: dict[str, np.ndarray], *, reference: int = 0, scale=None
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Relabel mixture draws into one labelling (see the module docstring for the rule).
+    """Relabel mixture draws into one labelling with :mod:`toapos.inference.relabel`.
+
+    The same rule as the Gibbs sampler's (best permutation against a reference, refreshed as
+    the mean of the aligned draws until no label changes), started here at draw ``reference``
+    (the highest-posterior draw in :func:`fit_nuts`).
 
     Args:
-        samples: ``weights (M, K)``, ``means (M, K, D)``, ``covariances (M, K, D, D)`` (any
-            leading draw shape flattened to M by the caller).
-        reference: index of the draw used as the first reference (e.g. the highest-posterior
-            draw).
-        max_sweeps: cap on the reference refresh iterations.
+        samples: ``weights (M, K)``, ``means (M, K, D)``, ``covariances (M, K, D, D)``.
+        reference: index of the draw used as the first reference.
+        scale: ``(D,)`` per-dimension scale of the distance (default: the standard deviation of
+            the draws' mixture means, or 1).
 
     Returns:
         ``(aligned, perms)``: the relabelled draws (same shapes) and ``perms (M, K)`` with
         ``aligned[m, k] = samples[m, perms[m, k]]``.
     """
-    w = np.asarray(samples["weights"])
-    mu = np.asarray(samples["means"])
-    cov = np.asarray(samples["covariances"])
-    m, k = w.shape
-    perms = np.tile(np.arange(k), (m, 1))
-    if k == 1:
-        return {"weights": w, "means": mu, "covariances": cov}, perms
-    ref_mu, ref_cov = mu[reference], cov[reference]
-    rows = np.arange(m)[:, None]
-    for _ in range(max_sweeps):
-        cost = _kl_cost(mu, cov, ref_mu, ref_cov)  # (M, J, K)
-        new = np.empty_like(perms)
-        for i in range(m):
-            r, c = linear_sum_assignment(cost[i])
-            new[i, c] = r  # reference slot c takes draw component r
-        changed = not np.array_equal(new, perms)
-        perms = new
-        ref_mu = mu[rows, perms].mean(axis=0)
-        ref_cov = cov[rows, perms].mean(axis=0)
-        if not changed:
-            break
-    aligned = {"weights": w[rows, perms], "means": mu[rows, perms], "covariances": cov[rows, perms]}
-    return aligned, perms
+    from toapos.inference.relabel import align_draws
+
+    draws = MixtureParams(*(jnp.asarray(samples[n]) for n in ("weights", "means", "covariances")))
+    if scale is None:
+        spread = jnp.std(draws.means.reshape(-1, draws.means.shape[-1]), axis=0)
+        scale = jnp.where(spread > 0, spread, 1.0)
+    ref = MixtureParams(*(a[reference] for a in draws))
+    aligned, perms = align_draws(draws, jnp.asarray(scale), reference=ref)
+    out = {
+        n: np.asarray(a) for n, a in zip(("weights", "means", "covariances"), aligned, strict=True)
+    }
+    return out, np.asarray(perms)
 
 
 def parameter_diagnostics(samples: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -346,7 +319,9 @@ def fit_nuts(
         for name in ("weights", "means", "covariances")
     }
     potential = np.asarray(potential).reshape(-1)
-    aligned, perms = align_labels(flat, reference=int(np.argmin(potential)))
+    aligned, perms = align_labels(
+        flat, reference=int(np.argmin(potential)), scale=jnp.std(xj, axis=0)
+    )
     samples = {name: a.reshape(shape + a.shape[1:]) for name, a in aligned.items()}
     diag = parameter_diagnostics(samples)
     r_hat_max = float(np.max(diag["r_hat"])) if diag["r_hat"].size else 1.0
