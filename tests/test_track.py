@@ -91,7 +91,7 @@ def test_bad_input():
 
 
 def test_cli_round_trip(rng, tmp_path, capsys):
-    meas, _ = _log(rng, T=30)
+    meas, _ = _log(rng)  # same shapes as above: no new compilation
     mp, sp = tmp_path / "m.csv", tmp_path / "s.csv"
     meas.to_csv(mp, index=False)
     STATIONS.to_csv(sp, index=False)
@@ -105,3 +105,12 @@ def test_cli_round_trip(rng, tmp_path, capsys):
     assert "95 %" in capsys.readouterr().out
     assert png.stat().st_size > 1000
     assert main(["track", str(mp), "--stations", str(sp), "--out", str(tmp_path / "x.txt")]) == 2
+
+
+def test_decimate_keeps_every_kth_epoch(rng):
+    from toapos.analysis.sections.tracking import decimate
+
+    meas, _ = _log(rng, T=12)
+    d = decimate(meas, 5)
+    assert sorted(set(d["time_s"])) == [0.0, 5.0, 10.0]
+    assert len(d) == len(meas[meas["time_s"].isin([0.0, 5.0, 10.0])])
