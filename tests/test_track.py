@@ -88,6 +88,10 @@ def test_bad_input():
         track(meas, STATIONS, method="kalman")
     with pytest.raises(InputError):
         track(meas, STATIONS)  # unknown station
+    with pytest.raises(InputError):
+        track(meas.assign(station="A"), STATIONS, kinds=("rss",))
+    with pytest.raises(InputError):
+        track(meas.assign(station="A", kind="tdoa", ref_station="Q"), STATIONS)
 
 
 def test_cli_round_trip(rng, tmp_path, capsys):

@@ -321,12 +321,16 @@ def track(
             raise InputError(f"track: {name} must be a positive number, got {v}")
     sid, st_xy = _station_table(stations)
     m = measurements.copy()
+    if "ref_station" not in m:
+        m["ref_station"] = ""
     for col in ("station", "ref_station", "ue"):
         if col in m:
             m[col] = m[col].fillna("").astype(str)
     if "ue" not in m:
         m["ue"] = "0"
-    unknown = set(m["station"]) - set(sid)
+    unknown = (set(m["station"]) | (set(m["ref_station"]) - {""})) - set(sid)
+    if kinds is not None and not set(kinds) <= {"toa", "tof", "tdoa"}:
+        raise InputError(f"track: kinds must be timing kinds (toa, tof, tdoa), got {kinds}")
     if unknown:
         raise InputError(f"track: unknown station id(s) {', '.join(sorted(unknown)[:5])}")
     opts = dict(sigma_dl=sigma_dl, sigma_ul=sigma_ul, sigma_w=sigma_w, p0_pos_std=p0_pos_std,
