@@ -48,6 +48,7 @@ __all__ = [
     "e_step",
     "em_step",
     "em_step_1d",
+    "make_em_step_1d",
     "fit_em",
     "init_kmeans_plus_plus",
     "init_thesis_random",
@@ -179,38 +180,81 @@ def em_step(params: MixtureParams, x: Array, reg_covar: Array | float = 0.0):
     return new, ll, jnp.isfinite(ll)
 
 
+CHUNK_1D = 8192
+"""Points per block of the fused 1-D step: a block's temporaries stay in cache."""
+
+
+def make_em_step_1d(x: Array, reg_covar: Array | float = 0.0, chunk: int = CHUNK_1D):
+    """Build the fused one-dimensional EM step for data ``x``; see :func:`em_step_1d`.
+
+    Precomputes once: the data centred on their mean (``y = x - mean``, which keeps
+    ``S2/S0 - mu^2`` free of cancellation for data far from the origin) and the design
+    ``[1, y, y^2]`` in blocks of ``chunk`` points (zero-padded; padded rows carry weight 0).
+    Each step then makes one pass per block (``lax.map``): per point K log-densities, their
+    log-sum-exp, responsibilities, and the sufficient statistics
+    ``S0_k = sum r``, ``S1_k = sum r y``, ``S2_k = sum r y^2`` as one small matrix product.
+
+    Returns:
+        ``step(params) -> (next_params, log_likelihood_at_params, ok)``.
+    """
+    x = x.reshape(-1)
+    n = x.shape[0]
+    dtype = x.dtype
+    shift = jnp.mean(x)
+    y = x - shift
+    blocks = max(1, -(-n // chunk))
+    size = chunk if blocks > 1 else n
+    pad = blocks * size - n
+    yb = jnp.pad(y, (0, pad)).reshape(blocks, size)
+    mask = jnp.pad(jnp.ones((n,), dtype), (0, pad)).reshape(blocks, size)
+    design = jnp.stack([mask, yb, yb * yb], axis=-1)  # (B, size, 3); padded rows all 0
+    eps = 10 * jnp.finfo(dtype).eps
+
+    def block_stats(const, mu, prec, yv, dv):
+        k = const.shape[0]
+        logs = [const[j] - 0.5 * prec[j] * (yv - mu[j]) ** 2 for j in range(k)]  # static K
+        top = logs[0]
+        for lj in logs[1:]:
+            top = jnp.maximum(top, lj)
+        ex = [jnp.exp(lj - top) for lj in logs]
+        tot = ex[0]
+        for e in ex[1:]:
+            tot = tot + e
+        inv = 1.0 / tot
+        resp = jnp.stack([e * inv for e in ex])  # (K, size)
+        return resp @ dv, jnp.sum(dv[:, 0] * (top + jnp.log(tot)))
+
+    def step(params: MixtureParams):
+        mu = params.means[:, 0] - shift
+        var = params.covariances[:, 0, 0]
+        const = jnp.log(params.weights) - 0.5 * jnp.log(2 * jnp.pi * var)
+        prec = 1.0 / var
+        stats, lls = lax.map(lambda a: block_stats(const, mu, prec, a[0], a[1]), (yb, design))
+        stats = jnp.sum(stats, axis=0)  # (K, 3)
+        ll = jnp.sum(lls)
+        s0 = stats[:, 0] + eps
+        new_mu = stats[:, 1] / s0
+        new_var = jnp.maximum(stats[:, 2] / s0 - new_mu**2, 0.0) + reg_covar
+        new = MixtureParams(s0 / n, (new_mu + shift)[:, None], new_var[:, None, None])
+        return new, ll, jnp.isfinite(ll)
+
+    return step
+
+
 def em_step_1d(params: MixtureParams, x: Array, reg_covar: Array | float = 0.0):
     """One fused EM iteration for ``D = 1``: ``(next_params, log_likelihood_at_params, ok)``.
 
-    A single pass over ``x`` computes the log-likelihood and the sufficient statistics
-    ``S0_k = sum_n r_nk``, ``S1_k = sum_n r_nk x_n``, ``S2_k = sum_n r_nk x_n^2``; then
-    ``pi = S0/N``, ``mu = S1/S0``, ``sigma^2 = S2/S0 - mu^2 + reg_covar`` (6.10).  The data are
-    centred on their mean first, which keeps ``S2/S0 - mu^2`` free of cancellation for data far from
-    the origin.
+    Same iteration as :func:`e_step` + :func:`m_step` (6.9)-(6.10): one pass over the data
+    computes the log-likelihood and the sufficient statistics ``sum r``, ``sum r x``,
+    ``sum r x^2`` per component, then ``pi = S0/N``, ``mu = S1/S0``,
+    ``sigma^2 = S2/S0 - mu^2 + reg_covar``; scalar variances, no Cholesky, no ``(N, K)`` matrix
+    kept.  Built by :func:`make_em_step_1d` (which :func:`run_em` uses to precompute once).
 
     Args:
         params: 1-D mixture (``means (K, 1)``, ``covariances (K, 1, 1)``).
         x: ``(N, 1)`` or ``(N,)`` data.
     """
-    x = x.reshape(-1)
-    n = x.shape[0]
-    shift = jnp.mean(x)
-    y = x - shift
-    mu = params.means[:, 0] - shift
-    var = params.covariances[:, 0, 0]
-    const = jnp.log(params.weights) - 0.5 * jnp.log(2 * jnp.pi * var)  # (K,)
-    prec = 1.0 / var
-    log_joint = const - 0.5 * prec * (y[:, None] - mu) ** 2  # (N, K), fused by XLA
-    log_norm = logsumexp(log_joint, axis=1, keepdims=True)
-    r = jnp.exp(log_joint - log_norm)
-    s0 = jnp.sum(r, axis=0) + 10 * jnp.finfo(x.dtype).eps
-    s1 = r.T @ y
-    s2 = r.T @ (y * y)
-    new_mu = s1 / s0
-    new_var = jnp.maximum(s2 / s0 - new_mu**2, 0.0) + reg_covar
-    ll = jnp.sum(log_norm)
-    new = MixtureParams(s0 / n, (new_mu + shift)[:, None], new_var[:, None, None])
-    return new, ll, jnp.isfinite(ll)
+    return make_em_step_1d(x, reg_covar)(params)
 
 
 def iterate(step, params0: MixtureParams, *, max_iter: int, tol: float) -> EMResult:
@@ -294,8 +338,12 @@ def run_em(
         >>> res = run_em(x, init_thesis_random(key, x, 2))       # doctest: +SKIP
     """
     x = _as_2d(x)
-    step = em_step_1d if x.shape[1] == 1 else em_step
-    return iterate(lambda p: step(p, x, reg_covar), params0, max_iter=max_iter, tol=tol)
+    if x.shape[1] == 1:
+        step = make_em_step_1d(x, reg_covar)
+    else:
+        def step(p):
+            return em_step(p, x, reg_covar)
+    return iterate(step, params0, max_iter=max_iter, tol=tol)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,123 @@
+"""EM on 1,000,000 one-dimensional errors, K = 3, exactly 100 iterations, one start.
+
+Compares, on the same data, from the same start, in the same process:
+
+* toapos EM (jitted, fused 1-D step: one blocked pass per iteration accumulating the sufficient
+  statistics), float64 and float32 (compile time reported apart from run time);
+* scikit-learn ``GaussianMixture(max_iter=100, tol=0, n_init=1)`` with the same initial weights,
+  means and precisions;
+* a plain NumPy EM (``tests/reference/numpy_em.py::em_1d``).
+
+Reports wall times and the ratios sklearn / toapos and NumPy / toapos (targets: >= 10x and >= 2x),
+and the largest parameter difference between the implementations (they compute the same
+iterates; float32 is checked against float64).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks._common import timed, write_result
+
+NUM_ITER = 100
+
+
+def _data(n: int, seed: int = 0) -> np.ndarray:
+    """LOS noise, multipath and NLOS errors [m] (a campaign-like 3-component mixture)."""
+    rng = np.random.default_rng(seed)
+    z = rng.choice(3, size=n, p=[0.6, 0.3, 0.1])
+    loc, scale = np.array([0.0, 4.0, 25.0]), np.array([3.0, 6.0, 15.0])
+    return loc[z] + scale[z] * rng.standard_normal(n)
+
+
+def _start(x: np.ndarray):
+    w = np.full(3, 1 / 3)
+    mu = np.quantile(x, [0.1, 0.5, 0.9])
+    var = np.full(3, np.var(x))
+    return w, mu, var
+
+
+def main(quick: bool = False) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from toapos.inference import em
+    from toapos.models.mixture import MixtureParams
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from reference.numpy_em import em_1d
+
+    n = 20_000 if quick else 1_000_000
+    x = _data(n)
+    w0, mu0, var0 = _start(x)
+    reg = 1e-6
+    results: dict = {"num_samples": n, "num_components": 3, "num_iterations": NUM_ITER}
+
+    def run(dtype):
+        xj = jnp.asarray(x, dtype)
+        p0 = MixtureParams(jnp.asarray(w0, dtype), jnp.asarray(mu0[:, None], dtype),
+                           jnp.asarray(var0[:, None, None], dtype))
+        f = jax.jit(lambda xx, p: em.run_em(xx, p, max_iter=NUM_ITER, tol=-jnp.inf,
+                                            reg_covar=reg))
+        t = timed(f, xj, p0, repeats=2)
+        res = t["result"]
+        assert int(res.num_iterations) == NUM_ITER
+        return t, res
+
+    t64, r64 = run(jnp.float64)
+    t32, r32 = run(jnp.float32)
+    mu64 = np.asarray(r64.params.means).ravel()
+    var64 = np.asarray(r64.params.covariances).ravel()
+
+    t0 = time.perf_counter()
+    wn, mun, varn, _ = em_1d(x, w0, mu0, var0, NUM_ITER, reg)
+    numpy_s = time.perf_counter() - t0
+
+    from sklearn.mixture import GaussianMixture
+
+    gm = GaussianMixture(3, covariance_type="full", max_iter=NUM_ITER, tol=0.0, n_init=1,
+                         reg_covar=reg, weights_init=w0, means_init=mu0[:, None],
+                         precisions_init=(1.0 / var0)[:, None, None])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t0 = time.perf_counter()
+        gm.fit(x[:, None])
+        sklearn_s = time.perf_counter() - t0
+    assert gm.n_iter_ == NUM_ITER
+
+    results.update({
+        "toapos_f64_run_s": t64["run_s"],
+        "toapos_f64_compile_s": max(t64["first_call_s"] - t64["run_s"], 0.0),
+        "toapos_f32_run_s": t32["run_s"],
+        "toapos_f32_compile_s": max(t32["first_call_s"] - t32["run_s"], 0.0),
+        "sklearn_s": sklearn_s,
+        "numpy_s": numpy_s,
+        "ratio_sklearn_over_toapos_f64": sklearn_s / t64["run_s"],
+        "ratio_numpy_over_toapos_f64": numpy_s / t64["run_s"],
+        "ratio_sklearn_over_toapos_f32": sklearn_s / t32["run_s"],
+        "ratio_numpy_over_toapos_f32": numpy_s / t32["run_s"],
+        "max_abs_mean_diff_vs_sklearn_m": float(np.max(np.abs(mu64 - gm.means_.ravel()))),
+        "max_abs_mean_diff_vs_numpy_m": float(np.max(np.abs(mu64 - mun))),
+        "max_rel_var_diff_vs_numpy": float(np.max(np.abs(var64 / varn - 1))),
+        "max_abs_mean_diff_f32_vs_f64_m": float(np.max(np.abs(
+            np.asarray(r32.params.means, np.float64).ravel() - mu64))),
+        "max_rel_var_diff_f32_vs_f64": float(np.max(np.abs(
+            np.asarray(r32.params.covariances, np.float64).ravel() / var64 - 1))),
+        "targets": {"sklearn_ratio": 10.0, "numpy_ratio": 2.0},
+        "note": "run_s = best of 2 calls after the compiling first call; the fused 1-D step "
+                "makes one blocked pass per iteration (toapos.inference.em.make_em_step_1d)",
+    })
+    write_result("bench_em", results)
+    return results
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    print(main(quick="--quick" in sys.argv))
