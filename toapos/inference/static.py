@@ -208,15 +208,27 @@ def _mixture_row_variance(params: MixtureParams) -> Array:
     return jnp.sum(w * (var + mu**2), axis=-1) - mean**2
 
 
+def _eig2(a: Array) -> tuple[Array, Array]:
+    """Eigenvalues (low, high) of a symmetric 2x2 matrix in closed form (no LAPACK call)."""
+    half_tr = 0.5 * (a[0, 0] + a[1, 1])
+    rad = jnp.sqrt(0.25 * (a[0, 0] - a[1, 1]) ** 2 + a[0, 1] ** 2)
+    return half_tr - rad, half_tr + rad
+
+
+def _inv2(a: Array) -> Array:
+    """Inverse of a non-singular 2x2 matrix by the adjugate (callers check conditioning)."""
+    det = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+    det = jnp.where(det == 0, 1.0, det)
+    return jnp.array([[a[1, 1], -a[0, 1]], [-a[1, 0], a[0, 0]]]) / det
+
+
 def _inv_spd_2x2(info: Array, cond_tol: float):
-    """Inverse of a 2x2 information matrix and whether it is well conditioned (eigvalsh)."""
+    """Inverse of a 2x2 information matrix and whether it is well conditioned (closed form)."""
     info = 0.5 * (info + info.T)
-    ev = jnp.linalg.eigvalsh(info)
-    ok = (ev[0] > cond_tol * ev[1]) & (ev[0] > 0) & jnp.all(jnp.isfinite(ev))
+    lo, hi = _eig2(info)
+    ok = (lo > cond_tol * hi) & (lo > 0) & jnp.isfinite(lo) & jnp.isfinite(hi)
     safe = jnp.where(ok, info, jnp.eye(2, dtype=info.dtype))
-    chol = jnp.linalg.cholesky(safe)
-    cov = jsl.cho_solve((chol, True), jnp.eye(2, dtype=info.dtype))
-    return cov, ok
+    return _inv2(safe), ok
 
 
 # ---------------------------------------------------------------------------------------------
@@ -241,7 +253,7 @@ def geometry_status(spec: mm.MeasurementSpec, *, min_rows: int = 2, collinear_to
     centre = jnp.sum(pw[:, None] * pts, axis=0) / tot
     d = pts - centre
     scatter = (pw[:, None] * d).T @ d / tot
-    ev = jnp.linalg.eigvalsh(0.5 * (scatter + scatter.T))
+    ev = _eig2(0.5 * (scatter + scatter.T))
     ratio = jnp.sqrt(jnp.maximum(ev[0], 0.0) / jnp.maximum(ev[1], jnp.finfo(w.dtype).tiny))
     has_aoa = jnp.any(spec.mask & (spec.kind == mm.AOA))
     collinear = (~has_aoa) & ((ratio < collinear_tol) | (ev[1] <= 0))
@@ -314,6 +326,9 @@ def solve(
     chol = jnp.linalg.cholesky(noise.cov) if gaussian else None
 
     def cost(theta):
+        if gaussian:  # the Cholesky factor of R is computed once per solve, not per evaluation
+            z = jsl.solve_triangular(chol, mm.residual(y, theta, spec), lower=True)
+            return 0.5 * jnp.sum(z * z)
         return negative_log_likelihood(theta, y, spec, noise)
 
     grad = jax.grad(cost)
@@ -331,10 +346,10 @@ def solve(
             g = grad(theta)
             hm = hess(theta)
             hm = 0.5 * (hm + hm.T)
-            ev = jnp.linalg.eigvalsh(hm)
-            pd = (ev[0] > 1e-8 * jnp.abs(ev[1])) & jnp.all(jnp.isfinite(hm))
+            lo, hi = _eig2(hm)
+            pd = (lo > 1e-8 * jnp.abs(hi)) & jnp.all(jnp.isfinite(hm))
             a = jnp.where(pd, hm, _fallback_information(theta))
-            return -jnp.linalg.solve(a, g), None
+            return -_inv2(a) @ g, None
         ew, hw = _whitened(theta, y, spec, chol)
         g = hw.T @ ew  # = -grad J
         info = hw.T @ hw
@@ -343,7 +358,7 @@ def solve(
             alpha0 = (g @ g) / jnp.where(curv > 0, curv, 1.0)
             return alpha0 * g, None
         info_reg = info + jnp.finfo(theta.dtype).eps * jnp.trace(info) * jnp.eye(2)
-        return jnp.linalg.solve(info_reg, g), None
+        return _inv2(info_reg) @ g, None
 
     def body(c: _Carry) -> _Carry:
         p, _ = direction(c.theta)

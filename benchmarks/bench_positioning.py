@@ -1,0 +1,173 @@
+"""Benchmark of the snapshot estimators (``toapos.inference.static``).
+
+* throughput [problems/s] of vmapped Gauss-Newton on 100,000 snapshot problems and of ML under a
+  LOS/NLOS mixture on 20,000 of them (6 TOA stations, a different device position per problem),
+  compile time apart.  ML is multi-started from :func:`~toapos.inference.static.spread_starts`
+  of the GN estimate (8 starts) and, on 2,000 problems, from the grid search
+  (:func:`~toapos.inference.static.grid_starts`, what ``toapos.locate`` uses).  A vmapped
+  ``while_loop`` runs until the slowest problem of the batch stops: the median start needs 7
+  Newton iterations, 0.3 % of the starts hit the cap of 50, so ML pays ~7x for its tail;
+* efficiency in LOS: RMSE of ML / sqrt(mean tr CRLB) with i.i.d. Gaussian errors (target <= 1.1),
+  for ML with the true (Gaussian) density and for ML with the robust mixture (misspecified here);
+* robustness under NLOS contamination (20 % of the links, bias 20 m + Exp(mean 100 m)): RMSE and
+  95 % error of robust ML (mixture fitted by EM to a sample of the errors, as the pipeline does)
+  against Gaussian NLS -- reported as ratios measured in the same run.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks._common import timed, write_result
+
+SIGMA = 5.0
+NLOS_SHARE = 0.2
+
+
+def _network():
+    ang = np.deg2rad(np.arange(0, 360, 72))
+    ring = 700.0 * np.stack([np.cos(ang), np.sin(ang)], 1)
+    return np.r_[np.zeros((1, 2)), ring]
+
+
+def _problems(key, n, stations, nlos: bool):
+    from toapos.models import measurements as mm
+
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    truth = jax.random.uniform(k1, (n, 2), minval=-400.0, maxval=400.0)
+    spec = mm.make_spec(["toa"] * len(stations), stations)
+    h = jax.vmap(mm.predict, in_axes=(0, None))(truth, spec)
+    e = SIGMA * jax.random.normal(k2, h.shape)
+    if nlos:
+        lab = jax.random.bernoulli(k3, NLOS_SHARE, h.shape)
+        e = e + lab * (20.0 + 100.0 * jax.random.exponential(k4, h.shape))
+    return truth, spec, h + e, np.asarray(e)
+
+
+def _rmse(est, truth):
+    d = np.asarray(est) - np.asarray(truth)
+    return float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
+
+
+def _p95(est, truth):
+    return float(np.percentile(np.linalg.norm(np.asarray(est) - np.asarray(truth), axis=1), 95))
+
+
+def main(quick: bool = False) -> dict:
+    from toapos.analysis.bounds import crlb
+    from toapos.inference import static as st
+    from toapos.inference.mixture_fit import fit_mixture
+    from toapos.models.noise import los_nlos_params, mixture_params
+
+    jax.config.update("jax_enable_x64", True)
+    n = 5_000 if quick else 100_000
+    n_ml = 2_000 if quick else 20_000
+    n_grid = 300 if quick else 2_000
+    stations = _network()
+    m = len(stations)
+    gauss = st.GaussianNoise(SIGMA**2 * jnp.eye(m))
+
+    def rows(p):
+        return st.MixtureNoise(jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), p))
+
+    start = jnp.zeros(2)
+    gn = jax.jit(jax.vmap(lambda y, spec: st.gauss_newton(y, spec, gauss, start),
+                          in_axes=(0, None)))
+
+    @partial(jax.jit, static_argnames=("grid",))
+    def ml(y, spec, t0, noise, grid=False):
+        def one(yy, tt):
+            starts = (st.grid_starts(yy, spec, noise, tt, num_grid=31, num_best=6) if grid
+                      else st.spread_starts(tt, spec))
+            return st.maximum_likelihood(yy, spec, noise, starts)
+
+        return jax.vmap(one)(y, t0)
+
+    key = jax.random.PRNGKey(0)
+    k_los, k_nlos = jax.random.split(key)
+
+    # --- LOS: throughput and efficiency ---------------------------------------------------
+    truth, spec, y, _ = _problems(k_los, n, stations, nlos=False)
+    t_gn = timed(gn, y, spec, repeats=2)
+    r_gn = t_gn.pop("result")
+    robust = rows(los_nlos_params(SIGMA, NLOS_SHARE, 70.0, 60.0))
+    t_ml = timed(ml, y[:n_ml], spec, r_gn.theta[:n_ml], robust, repeats=1)
+    r_ml = t_ml.pop("result")
+    r_mlg = ml(y[:n_ml], spec, r_gn.theta[:n_ml],
+               rows(mixture_params([1.0], [[0.0]], [[[SIGMA**2]]])))
+    bound = jax.vmap(lambda t: jnp.trace(crlb(t, spec, gauss)))(truth)
+    sqrt_crlb = float(np.sqrt(np.mean(np.asarray(bound))))
+    sqrt_crlb_ml = float(np.sqrt(np.mean(np.asarray(bound[:n_ml]))))
+    truth_ml = truth[:n_ml]
+    t_grid = timed(ml, y[:n_grid], spec, r_gn.theta[:n_grid], robust, grid=True, repeats=1)
+    t_grid.pop("result")
+
+    # --- NLOS contamination: robust ML vs Gaussian NLS -------------------------------------
+    truth_n, _, y_n, e_n = _problems(k_nlos, n, stations, nlos=True)
+    sample = np.random.default_rng(0).choice(e_n.ravel(), 5000, replace=False)
+    fit = fit_mixture(sample, 3, method="em", seed=0)
+    from toapos.models.mixture import MixtureParams
+
+    fitted = rows(MixtureParams(jnp.asarray(fit.weights), jnp.asarray(fit.means),
+                                jnp.asarray(fit.covariances)))
+    g_n = gn(y_n, spec)
+    m_n = ml(y_n[:n_ml], spec, g_n.theta[:n_ml], fitted)
+    g_ml, t_ml_n = g_n.theta[:n_ml], truth_n[:n_ml]
+    m_ng = ml(y_n[:n_grid], spec, g_n.theta[:n_grid], fitted, grid=True)
+
+    payload = {
+        "num_problems": n,
+        "num_stations": m,
+        "sigma_m": SIGMA,
+        "gn": {"first_call_s": t_gn["first_call_s"], "run_s": t_gn["run_s"],
+               "problems_per_s": n / t_gn["run_s"],
+               "converged_share": float(np.mean(r_gn.converged))},
+        "ml_mixture_spread_starts": {"num_problems": n_ml, "first_call_s": t_ml["first_call_s"],
+                                     "run_s": t_ml["run_s"], "problems_per_s": n_ml / t_ml["run_s"],
+                                     "num_starts": 8},
+        "ml_mixture_grid_starts": {"num_problems": n_grid, "first_call_s": t_grid["first_call_s"],
+                                   "run_s": t_grid["run_s"],
+                                   "problems_per_s": n_grid / t_grid["run_s"]},
+        "los": {
+            "sqrt_mean_trace_crlb_m": sqrt_crlb,
+            "rmse_gn_m": _rmse(r_gn.theta, truth),
+            "sqrt_mean_trace_crlb_ml_subset_m": sqrt_crlb_ml,
+            "rmse_ml_gaussian_density_m": _rmse(r_mlg.theta, truth_ml),
+            "rmse_ml_robust_mixture_m": _rmse(r_ml.theta, truth_ml),
+            "ratio_ml_gaussian_to_crlb": _rmse(r_mlg.theta, truth_ml) / sqrt_crlb_ml,
+            "ratio_ml_robust_to_crlb": _rmse(r_ml.theta, truth_ml) / sqrt_crlb_ml,
+            "ratio_gn_to_crlb": _rmse(r_gn.theta, truth) / sqrt_crlb,
+            "target_ratio": 1.1,
+        },
+        "nlos": {
+            "nlos_share": NLOS_SHARE,
+            "fitted_mixture": {"weights": np.asarray(fit.weights).tolist(),
+                               "means": np.asarray(fit.means).ravel().tolist(),
+                               "variances": np.asarray(fit.covariances).ravel().tolist()},
+            "num_problems": n_ml,
+            "rmse_gn_m": _rmse(g_ml, t_ml_n),
+            "rmse_ml_m": _rmse(m_n.theta, t_ml_n),
+            "rmse_ratio_ml_over_gn": _rmse(m_n.theta, t_ml_n) / _rmse(g_ml, t_ml_n),
+            "p95_ratio_ml_over_gn": _p95(m_n.theta, t_ml_n) / _p95(g_ml, t_ml_n),
+            "grid_started_subset": {
+                "num_problems": n_grid,
+                "rmse_ratio_ml_over_gn": _rmse(m_ng.theta, truth_n[:n_grid])
+                / _rmse(g_n.theta[:n_grid], truth_n[:n_grid]),
+                "p95_ratio_ml_over_gn": _p95(m_ng.theta, truth_n[:n_grid])
+                / _p95(g_n.theta[:n_grid], truth_n[:n_grid]),
+            },
+        },
+    }
+    write_result("positioning", payload)
+    return payload
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(json.dumps(main("--quick" in sys.argv), indent=2, default=float))
