@@ -469,6 +469,7 @@ def _table(errors, floors, methods, runs) -> list[dict]:
                 src = errors[(s, m, "all")] if g.endswith("_all") else errors[(s, m)]
                 v = src[base]
                 row[m] = float(np.mean(v))
+                row[f"{m}_median"] = float(np.median(v))
                 row[f"{m}_se"] = float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else \
                     float("nan")
             thesis = THESIS_TABLE_6_2[s].get(g)
@@ -694,6 +695,32 @@ def write_study(result: StudyResult, out_dir: str | Path) -> Path:
         row["floor"] = r["floor"]
         show.append(row)
     rep.table(show, floatfmt=".4f")
+    rep.text(
+        "The MSE of a method that sometimes stops in a poor local optimum (EM and QB from the "
+        "thesis's single random start [A-27] with the loose exp(-6) threshold [A-28]; Gibbs "
+        "after only 100 sweeps from a prior draw) is dominated by those runs. The median squared "
+        "error per run shows the typical run; *failed* = share of runs whose total squared "
+        "error exceeds 1."
+    )
+    med = []
+    fails = {}
+    for key, gr in result.errors.items():
+        if len(key) == 2:
+            fails[key] = float(np.mean(gr["total"] > 1.0))
+    for r in result.table:
+        if r["group"].endswith("_all"):
+            continue
+        row = {"scen.": r["scenario"], "parameter": r["parameter"]}
+        for m in methods:
+            if f"{m}_median" in r:
+                row[f"{m.upper()} median"] = r[f"{m}_median"]
+        if r["group"] == "total":
+            for m in methods:
+                if (r["scenario"], m) in fails:
+                    row[f"{m.upper()} failed"] = f"{100 * fails[(r['scenario'], m)]:.1f}%"
+        med.append(row)
+    cols = list(dict.fromkeys(c for r in med for c in r))
+    rep.table(med, columns=cols, floatfmt=".4f")
     checks = []
     for key, g in result.errors.items():
         if len(key) == 2:
