@@ -83,7 +83,7 @@ def _log_jacobian_chol(chol):
     return np.linalg.slogdet(np.asarray(jac))[1]
 
 
-@pytest.mark.parametrize("d", [1, 2])
+@pytest.mark.parametrize("d", [2])  # D = 1 is the inverse-gamma special case tested above
 def test_model_joint_density_matches_scipy(rng, d):
     k, n = 2, 6
     prior, params = _prior(rng, k, d), _params(rng, k, d)

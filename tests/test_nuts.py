@@ -184,3 +184,20 @@ def test_gibbs_and_nuts_posteriors_agree(fit):
         assert abs(g["mean"] - n["mean"]) < tol, (name, g["mean"], n["mean"], tol)
         # and the posterior spreads agree to within 25 % (ESS of several hundred each)
         assert g["sd"] == pytest.approx(n["sd"], rel=0.25), name
+
+
+@pytest.mark.slow
+def test_gibbs_and_nuts_agree_in_two_dimensions():
+    """Scenario 1 of Table 6.1 (N = 500): the 11 free parameters' posterior means agree."""
+    from toapos.inference.mixture_fit import fit_mixture
+
+    rng = np.random.default_rng(21)
+    mu = np.array([[1.0, 2.0], [-2.0, 1.0]])
+    s = (rng.random(500) < 0.5).astype(int)
+    x = mu[s] + np.sqrt([1.0, 0.25]) * rng.normal(size=(500, 2))
+    nuts_fit = fit_nuts(jax.random.PRNGKey(4), x, 2, num_warmup=500, num_samples=1000)
+    gibbs = fit_mixture(x, 2, method="gibbs", seed=4)
+    sg, sn = _summary_by_param(gibbs), _summary_by_param(nuts_fit)
+    for name in sn:
+        tol = 4 * np.hypot(sg[name]["mcse_mean"], sn[name]["mcse_mean"])
+        assert abs(sg[name]["mean"] - sn[name]["mean"]) < tol, name
