@@ -700,13 +700,15 @@ def write_study(result: StudyResult, out_dir: str | Path) -> Path:
         "thesis's single random start [A-27] with the loose exp(-6) threshold [A-28]; Gibbs "
         "after only 100 sweeps from a prior draw) is dominated by those runs. The median squared "
         "error per run shows the typical run; *failed* = share of runs whose total squared "
-        "error exceeds 1."
+        "error exceeds 10 x the floor's total (1 in scenario 3, which has no floor)."
     )
     med = []
     fails = {}
     for key, gr in result.errors.items():
         if len(key) == 2:
-            fails[key] = float(np.mean(gr["total"] > 1.0))
+            floor = result.floors[key[0]].get("total", float("nan"))
+            limit = 10.0 * floor if np.isfinite(floor) else 1.0
+            fails[key] = float(np.mean(gr["total"] > limit))
     for r in result.table:
         if r["group"].endswith("_all"):
             continue
