@@ -69,7 +69,7 @@ def test_recovers_known_parameters(fit):
 
 
 def test_second_fit_of_same_shape_does_not_retrace(fit):
-    before = nuts._sample_chains._cache_size()
+    before = nuts.sample_chains._cache_size()
     again = fit_nuts(
         jax.random.PRNGKey(1),
         well_separated(seed=8),
@@ -78,7 +78,7 @@ def test_second_fit_of_same_shape_does_not_retrace(fit):
         num_samples=SAMPLES,
         num_chains=CHAINS,
     )
-    assert nuts._sample_chains._cache_size() == before
+    assert nuts.sample_chains._cache_size() == before
     assert again.converged
     # a different key gives different draws
     assert not np.allclose(again.samples["means"], fit.samples["means"])
@@ -201,3 +201,28 @@ def test_gibbs_and_nuts_agree_in_two_dimensions():
     for name in sn:
         tol = 4 * np.hypot(sg[name]["mcse_mean"], sn[name]["mcse_mean"])
         assert abs(sg[name]["mean"] - sn[name]["mean"]) < tol, name
+
+
+@pytest.mark.slow
+def test_compiled_sampler_vmaps_over_data_sets():
+    from toapos.models.mixture import default_prior
+
+    rng = np.random.default_rng(0)
+    xs = np.stack([np.r_[rng.normal(0, 1, 100), rng.normal(6, 1, 100)] for _ in range(2)])
+    xs = jnp.asarray(xs[..., None])
+    z0 = nuts._unconstrained(initial_params(np.asarray(xs[0]), 2), jnp.float64)
+    z0 = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), z0)
+    priors = [default_prior(x, 2) for x in xs]
+    prior = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *priors)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4).reshape(2, 2, -1)
+
+    def run(k, x, p):
+        return nuts.sample_chains(
+            k, z0, x, p, num_components=2, num_warmup=100, num_samples=100,
+            chain_method="sequential", target_accept=0.8, max_tree_depth=10,
+        )  # fmt: skip
+
+    batched = jax.vmap(run)(keys, xs, prior)
+    single = run(keys[1], xs[1], priors[1])
+    # the same trajectory; batched reductions round differently (~1e-9 relative)
+    np.testing.assert_allclose(batched[0]["means"][1], single[0]["means"], rtol=1e-6)

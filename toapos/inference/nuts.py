@@ -39,7 +39,7 @@ from toapos.inference.mixture_fit import MixtureFit
 from toapos.models.mixture import MixtureParams, MixturePrior, default_prior, mixture_model
 from toapos.models.noise import mixture_log_prob
 
-__all__ = ["align_labels", "fit_nuts", "initial_params", "parameter_diagnostics"]
+__all__ = ["align_labels", "fit_nuts", "initial_params", "parameter_diagnostics", "sample_chains"]
 
 CHAIN_METHODS = ("sequential", "vectorized")
 
@@ -90,7 +90,7 @@ def _model(data, prior, *, num_components):
         "max_tree_depth",
     ),
 )
-def _sample_chains(
+def sample_chains(
     keys: jax.Array,
     z0: dict[str, jax.Array],
     data: jax.Array,
@@ -108,7 +108,9 @@ def _sample_chains(
     Warm-up (step size and diagonal mass-matrix adaptation, NumPyro's windowed scheme) and
     sampling are two ``lax.scan`` loops over ``sample_kernel``; chains are ``lax.map``-ped
     (``"sequential"``) or ``vmap``-ped (``"vectorized"``).  Data and prior are traced arguments,
-    so a second fit of a same-sized data set reuses the compiled program (NumPyro's ``MCMC``
+    so a second fit of a same-sized data set reuses the compiled program, and ``jax.vmap`` of
+    this function over a batch of equal-shape data sets (keys, starts, data, prior stacked)
+    equals the loop (tested) (NumPyro's ``MCMC``
     driver recompiles its collection loop for every chain of every run).
 
     Args:
@@ -299,7 +301,7 @@ def fit_nuts(
     )
     prior = MixturePrior(*(jnp.asarray(a, xj.dtype) for a in prior))
     t_sample = time.perf_counter()
-    raw, diverging, potential, step, warm_steps, steps = _sample_chains(
+    raw, diverging, potential, step, warm_steps, steps = sample_chains(
         jax.random.split(key_run, num_chains),
         init,
         xj,
