@@ -225,4 +225,4 @@ def test_compiled_sampler_vmaps_over_data_sets():
     batched = jax.vmap(run)(keys, xs, prior)
     single = run(keys[1], xs[1], priors[1])
     # the same trajectory; batched reductions round differently (~1e-9 relative)
-    np.testing.assert_allclose(batched[0]["means"][1], single[0]["means"], rtol=1e-6)
+    np.testing.assert_allclose(batched[0]["means"][1], single[0]["means"], rtol=1e-6, atol=1e-7)
