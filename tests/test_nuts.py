@@ -128,6 +128,18 @@ def test_initial_params_are_valid_for_tied_data():
     np.testing.assert_allclose(np.sort(p.means[:, 0]), [0.0, 1.0, 2.0])
 
 
+def test_tied_data_give_finite_draws_without_collapse():
+    """Two distinct values for two components: the proper NIW prior keeps every Sigma > 0."""
+    x = np.where(np.arange(N) % 3 == 0, -5.0, 4.0)
+    f = fit_nuts(
+        jax.random.PRNGKey(5), x, 2, num_warmup=WARMUP, num_samples=SAMPLES, num_chains=CHAINS
+    )
+    for a in f.samples.values():
+        assert np.all(np.isfinite(a))
+    assert np.all(f.samples["covariances"] > 0) and np.isfinite(f.log_likelihood)
+    np.testing.assert_allclose(np.sort(f.means[:, 0]), [-5.0, 4.0], atol=0.1)
+
+
 def test_bad_input():
     with pytest.raises(ValueError, match="finite"):
         fit_nuts(jax.random.PRNGKey(0), np.array([1.0, np.nan, 2.0]), 2)

@@ -270,6 +270,11 @@ def fit_nuts(
         init_jitter: standard deviation of the per-chain start perturbation (unconstrained).
         max_tree_depth: NUTS tree-depth cap (2^depth leapfrog steps at most).
 
+    Degenerate data: :func:`toapos.fit_mixture` rejects them first (its ``validate_data``);
+    called directly, the proper Normal-inverse-Wishart prior keeps the posterior proper, so tied
+    data, or K equal to the number of distinct values, still give finite draws with every
+    Sigma^(k) bounded away from 0 by Omega0 (tested); there is no likelihood singularity to hit.
+
     Returns:
         :class:`MixtureFit` with ``method="nuts"``, samples ``(num_chains, num_samples, ...)``
         label-aligned, ``converged = max split R-hat < 1.01``, ``info`` with ``num_divergences``,
