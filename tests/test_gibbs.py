@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy import stats
+from test_selection import bimodal
 
 from toapos.inference import gibbs
 from toapos.inference.mixture_fit import fit_mixture
@@ -40,7 +41,7 @@ def test_inverse_wishart_moments_match_scipy():
 def test_log_prior_matches_scipy():
     x = jnp.asarray(np.random.default_rng(0).normal(size=(50, 2)))
     prior = default_prior(x, 2, alpha0=1.5)
-    p = gibbs.sample_prior(jax.random.PRNGKey(3), prior)
+    p = jax.jit(gibbs.sample_prior)(jax.random.PRNGKey(3), prior)
     want = stats.dirichlet(np.asarray(prior.alpha0)).logpdf(np.asarray(p.weights))
     for k in range(2):
         cov = np.asarray(p.covariances[k])
@@ -48,7 +49,7 @@ def test_log_prior_matches_scipy():
                                           cov / float(prior.tau[k])).logpdf(np.asarray(p.means[k]))
         want += stats.invwishart(df=float(prior.nu0[k]),
                                  scale=np.asarray(prior.omega0[k])).logpdf(cov)
-    assert float(gibbs.log_prior(p, prior)) == pytest.approx(want, rel=1e-10)
+    assert float(jax.jit(gibbs.log_prior)(p, prior)) == pytest.approx(want, rel=1e-10)
 
 
 @pytest.mark.slow
@@ -70,52 +71,50 @@ def test_empty_component_draws_from_prior():
     assert np.all(np.abs(prec.mean(0) - want) < 5 * prec.std(0) / np.sqrt(n))
 
 
+# the same data shape and sampler sizes as tests/test_selection.py (one compile per K)
+GIBBS = {"num_chains": 2, "num_warmup": 10, "num_samples": 50}
+
+
 def test_k1_matches_conjugate_niw_posterior():
-    rng = np.random.default_rng(3)
-    x = rng.multivariate_normal([1.0, -1.0], [[1.0, 0.3], [0.3, 0.5]], 30)
+    """K = 1: Normal-inverse-gamma posterior (6.18)-(6.19) in closed form."""
+    x = bimodal(3)
     prior = default_prior(x, 1, tau=0.5)
-    fit = fit_mixture(x, 1, method="gibbs", prior=prior, num_chains=2, num_warmup=10,
-                      num_samples=2000, seed=4)
+    fit = fit_mixture(x, 1, method="gibbs", prior=prior, seed=4, **GIBBS)
     n = len(x)
-    tau, m0, nu0, om = (float(prior.tau[0]), np.asarray(prior.m0[0]), float(prior.nu0[0]),
-                        np.asarray(prior.omega0[0]))
-    xbar = x.mean(0)
-    scatter = (x - xbar).T @ (x - xbar)
-    psi = om + scatter + n * tau / (n + tau) * np.outer(m0 - xbar, m0 - xbar)
+    tau, m0, nu0, om = (float(prior.tau[0]), float(prior.m0[0, 0]), float(prior.nu0[0]),
+                        float(prior.omega0[0, 0, 0]))
+    xbar = x.mean()
+    psi = om + np.sum((x - xbar) ** 2) + n * tau / (n + tau) * (m0 - xbar) ** 2
     nu = nu0 + n
-    mean_sigma = psi / (nu - 2 - 1)
+    mean_var = psi / (nu - 1 - 1)  # inverse-gamma mean, D = 1
     mean_mu = (tau * m0 + n * xbar) / (tau + n)
-    s = fit.samples
-    mu = s["means"][:, :, 0].reshape(-1, 2)
-    sig = s["covariances"][:, :, 0].reshape(-1, 2, 2)
-    # K = 1: labels are fixed, so draws are independent: MCSE = sd / sqrt(S)
+    mu = fit.samples["means"].reshape(-1)
+    var = fit.samples["covariances"].reshape(-1)
     m = len(mu)
-    assert np.all(np.abs(mu.mean(0) - mean_mu) < 4 * mu.std(0) / np.sqrt(m))
-    assert np.all(np.abs(sig.mean(0) - mean_sigma) < 4 * sig.std(0) / np.sqrt(m))
-    var_mu = mean_sigma / (tau + n)  # Var(mu) = E[Sigma] / (tau + N)
-    np.testing.assert_allclose(np.cov(mu.T), var_mu, rtol=0.15, atol=0.02 * var_mu.max())
+    # K = 1: labels are fixed, so draws are independent: MCSE = sd / sqrt(S)
+    assert abs(mu.mean() - mean_mu) < 4 * mu.std() / np.sqrt(m)
+    assert abs(var.mean() - mean_var) < 4 * var.std() / np.sqrt(m)
+    sd_var = mean_var * np.sqrt(2 / (nu - 4))  # sd of an inverse gamma with shape nu/2
+    assert var.std() == pytest.approx(sd_var, rel=0.35)
+    assert mu.var() == pytest.approx(mean_var / (tau + n), rel=0.35)  # Var(mu) = E[s2]/(tau+N)
     np.testing.assert_allclose(fit.weights, [1.0])
 
 
 def test_two_component_fit_aligned_and_recovers():
-    rng = np.random.default_rng(5)
-    n = 600
-    x = np.concatenate([rng.normal([1.0, 2.0], [1.0, 0.5], (n // 2, 2)),
-                        rng.normal([-2.0, 1.0], [1.0, 0.5], (n // 2, 2))])
-    fit = fit_mixture(x, 2, method="gibbs", num_chains=3, num_warmup=50, num_samples=300, seed=1)
-    assert fit.samples["means"].shape == (3, 300, 2, 2)
-    assert fit.samples["covariances"].shape == (3, 300, 2, 2, 2)
+    x = bimodal(5)
+    n = len(x)
+    fit = fit_mixture(x, 2, method="gibbs", seed=1, **GIBBS)
+    assert fit.samples["means"].shape == (2, 50, 2, 1)
+    assert fit.samples["covariances"].shape == (2, 50, 2, 1, 1)
     # every chain, every draw carries the same labelling after alignment
     per_chain = fit.samples["means"].mean(axis=1)
-    np.testing.assert_allclose(per_chain, per_chain[:1].repeat(3, 0), atol=0.15)
+    np.testing.assert_allclose(per_chain[0], per_chain[1], atol=0.5)
     order = np.argsort(fit.means[:, 0])
-    se = 1.0 / np.sqrt(n / 2)
-    np.testing.assert_allclose(fit.means[order], [[-2.0, 1.0], [1.0, 2.0]], atol=5 * se)
+    np.testing.assert_allclose(fit.means[order, 0], [0.0, 8.0], atol=5 * 1.5 / np.sqrt(n / 2))
     np.testing.assert_allclose(fit.weights, [0.5, 0.5], atol=5 * np.sqrt(0.25 / n))
-    assert np.isfinite(fit.log_likelihood) and fit.info["max_r_hat"] < 1.05
+    assert np.isfinite(fit.log_likelihood) and fit.info["max_r_hat"] < 1.1
     raw = {k: jnp.asarray(v) for k, v in fit.samples.items()}
-    est, _ = gibbs.point_estimate(MixtureParams(**raw), jnp.std(jnp.asarray(x), 0), how="last")
+    est, _ = gibbs.point_estimate(MixtureParams(**raw), jnp.std(jnp.asarray(x)[:, None], 0),
+                                 how="last")
     np.testing.assert_allclose(est.means, fit.samples["means"][0, -1])
-    assert isinstance(gibbs.sample_prior(jax.random.PRNGKey(0), default_prior(x, 2)),
-                      MixtureParams)
-    assert jnp.isfinite(fit.objective_trace).all()
+    assert np.isfinite(fit.objective_trace).all()

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_em import ITERS, RUN
 
 from toapos.inference import em
 from toapos.inference import quasi_bayes as qb
@@ -11,7 +12,6 @@ from toapos.inference.mixture_fit import fit_mixture
 from toapos.models.mixture import MixtureParams, default_prior
 
 RUN_QB = jax.jit(qb.run_qb, static_argnames="max_iter")
-RUN_EM = jax.jit(em.run_em, static_argnames="max_iter")
 
 
 @pytest.fixture(scope="module")
@@ -26,8 +26,8 @@ def test_zero_penalty_equals_em(x2d):
     for seed in range(2):
         p0 = em.init_thesis_random(jax.random.PRNGKey(seed), x2d, 2)
         pen = qb.zero_penalty(2, 2)
-        a = RUN_QB(x2d, p0, pen, max_iter=30, tol=-jnp.inf)
-        b = RUN_EM(x2d, p0, max_iter=30, tol=-jnp.inf, reg_covar=0.0)
+        a = RUN_QB(x2d, p0, pen, max_iter=ITERS, tol=-jnp.inf)
+        b = RUN(x2d, p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=0.0)
         for u, v in zip(a.params, b.params, strict=True):
             np.testing.assert_allclose(u, v, rtol=1e-10, atol=1e-10)
         np.testing.assert_allclose(a.objective_trace, b.objective_trace, rtol=1e-10)
@@ -39,7 +39,7 @@ def test_penalised_objective_never_decreases(x2d):
     starts = [em.init_thesis_random(jax.random.PRNGKey(s), x2d, 2) for s in range(2)]
     starts.append(qb.init_from_prior(jax.random.PRNGKey(5), prior))
     for p0 in starts:
-        r = RUN_QB(x2d, p0, pen, max_iter=30, tol=-jnp.inf)
+        r = RUN_QB(x2d, p0, pen, max_iter=ITERS, tol=-jnp.inf)
         tr = np.asarray(r.objective_trace)
         assert bool(r.ok) and np.all(np.isfinite(tr))
         assert np.all(np.diff(tr) >= -1e-9 * np.abs(tr[1:]))

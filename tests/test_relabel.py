@@ -31,12 +31,13 @@ def test_alignment_undoes_permutations():
     for k in (3, 7):  # 3: enumeration in JAX; 7: Hungarian
         truth, shuffled = _draws(rng, k, 200)
         ref = jax.tree.map(lambda a: a[0], truth)
-        aligned, _ = relabel.align_draws(shuffled, jnp.ones(2), reference=ref)
+        align = jax.jit(relabel.align_draws) if k <= relabel.MAX_ENUMERATE else relabel.align_draws
+        aligned, _ = align(shuffled, jnp.ones(2), reference=ref)
         for a, b in zip(aligned, truth, strict=True):
             np.testing.assert_allclose(a, b)
     # default reference (last draw) -> consistent labelling up to one global permutation
     truth, shuffled = _draws(rng, 3, 100)
-    aligned, _ = relabel.align_draws(shuffled, jnp.ones(2))
+    aligned, _ = jax.jit(relabel.align_draws)(shuffled, jnp.ones(2))
     order = np.argsort(np.asarray(aligned.means[0, :, 0]))
     np.testing.assert_allclose(np.asarray(aligned.means)[:, order], truth.means)
 

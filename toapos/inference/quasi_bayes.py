@@ -178,6 +178,7 @@ def fit_qb(
     max_iter: int = 100,
     tol: float = em.THESIS_TOL,
     reg_covar: Array | float = 0.0,
+    pen: QBPenalty | None = None,
 ) -> tuple[em.EMResult, em.EMResult]:
     """QB with restarts run in parallel; the restart with the highest l_QB is kept.
 
@@ -188,13 +189,14 @@ def fit_qb(
         num_restarts: starts (static).
         init: ``"mixed"``, ``"kmeans++"``, ``"random"`` (as EM) or ``"prior"`` [A-18].
         a_rule: ``"K"`` or ``"D"`` [A-17].
+        pen: explicit design parameters (then ``a_rule`` is ignored).
 
     Returns:
         ``(best, all_restarts)``.
     """
     x = em._as_2d(x)
     k = prior.m0.shape[0]
-    pen = penalty_from_prior(prior, a_rule)
+    pen = penalty_from_prior(prior, a_rule) if pen is None else pen
     if init == "prior":
         inits = jax.vmap(lambda kk: init_from_prior(kk, prior))(jax.random.split(key, num_restarts))
     else:
@@ -207,6 +209,7 @@ def fit_qb(
 
 
 _fit_qb_jit = jax.jit(fit_qb, static_argnames=("num_restarts", "init", "a_rule", "max_iter"))
+"""Jitted :func:`fit_qb`; :func:`fit_mixture_qb` passes ``pen`` so ``a_rule`` never recompiles."""
 
 
 def fit_mixture_qb(x, num_components: int, *, seed: int = 0, max_iter=None, tol=None, prior=None,
@@ -228,7 +231,7 @@ def fit_mixture_qb(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     best, runs = _fit_qb_jit(
         jax.random.PRNGKey(seed), xj, prior,
         num_restarts=4 if num_restarts is None else int(num_restarts),
-        init="mixed" if init is None else init, a_rule=a_rule,
+        init="mixed" if init is None else init, pen=pen,
         max_iter=100 if max_iter is None else int(max_iter),
         tol=em.THESIS_TOL if tol is None else float(tol),
         reg_covar=0.0 if reg_covar is None else float(reg_covar),

@@ -185,6 +185,7 @@ def _vector(p: MixtureParams, with_pi: bool) -> jax.Array:
     return jnp.concatenate(parts, axis=-1)
 
 
+@jax.jit
 def align_to_truth(est: MixtureParams, truth: MixtureParams) -> MixtureParams:
     """Permute the components of each estimate (leading batch axis) to minimise the total squared
     error against ``truth`` (SPEC 7.7 label matching [NIT]; all K! orders tried)."""
