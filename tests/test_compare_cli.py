@@ -112,3 +112,19 @@ def test_degenerate_data_is_an_input_error(tmp_path, capsys):
                  str(tmp_path / "o"), "--quiet"]) == 2  # fmt: skip
     err = capsys.readouterr().err
     assert "constant" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_group_by_with_auto_components(table, tmp_path):
+    out = tmp_path / "grouped"
+    argv = ["compare", str(table), "--columns", "error_m", "--group-by", "role",
+            "--max-components", "3", "--out", str(out), "--quiet"]  # fmt: skip
+    assert main(argv) == 0
+    res = json.loads((out / "compare.json").read_text())
+    assert set(res["groups"]) == {"serving", "neighbour"}
+    for name, g in res["groups"].items():
+        sel = g["selection"]
+        assert g["num_components"] == sel["best_bic"]
+        assert [r["num_components"] for r in sel["criteria"]] == [1, 2, 3]
+        assert (out / f"nuts_{name}.nc").is_file() and (out / f"gibbs_{name}.nc").is_file()
+        assert (out / "figures" / f"{name}_ecdf.png").is_file()
