@@ -5,10 +5,10 @@ label-aligned draws into an ``arviz.InferenceData`` with the groups
 
 - ``posterior``: ``weights (chain, draw, component)``, ``means (chain, draw, component, dim)``,
   ``covariances (chain, draw, component, dim, dim2)``;
-- ``log_likelihood``: ``obs (chain, draw, observation)``, log p(e_n | psi_draw) per observation (6.3),
-  what ``az.waic``/``az.loo`` need;
-- ``posterior_predictive``: ``obs (chain, draw, observation, dim)``, one replicated data set per draw
-  (label s_n ~ Cat(pi), then e_n ~ N(mu^(s_n), Sigma^(s_n)));
+- ``log_likelihood``: ``obs (chain, draw, observation)``, log p(e_n | psi_draw) per
+  observation (6.3), what ``az.waic``/``az.loo`` need;
+- ``posterior_predictive``: ``obs (chain, draw, observation, dim)``, one replicated data set per
+  draw (label s_n ~ Cat(pi), then e_n ~ N(mu^(s_n), Sigma^(s_n)));
 - ``observed_data``: ``obs (observation, dim)``;
 - ``sample_stats``: ``lp`` (log joint density, nuts: of the unconstrained parameters) and
   ``diverging`` for NUTS.
