@@ -264,9 +264,11 @@ def fit_nuts(
         target_accept: NUTS target acceptance probability of the step-size adaptation.
         progress: accepted for interface compatibility; the whole run is one compiled call, so
             there is no per-draw progress to show.
-        chain_method: ``"sequential"`` (default: on 2 CPU cores one chain after the other was
-            faster than NumPyro's lock-step ``"vectorized"`` chains, whose trees all grow to the
-            deepest chain's depth; see benchmarks/bench_gibbs_nuts.py) or ``"vectorized"``.
+        chain_method: ``"sequential"`` (``lax.map`` over chains, the default) or
+            ``"vectorized"`` (``vmap``: lock-step chains whose trees all grow to the deepest
+            chain's depth).  Measured on 2 shared CPU cores, N = 1000, K = 2
+            (benchmarks/bench_gibbs_nuts.py): vectorized took ~0.6x the time at D = 1 but ~2x
+            at D = 2; sequential is the default because its cost never doubles.
         init_jitter: standard deviation of the per-chain start perturbation (unconstrained).
         max_tree_depth: NUTS tree-depth cap (2^depth leapfrog steps at most).
 
