@@ -448,6 +448,9 @@ def run_study(cfg: StudyConfig, *, quiet: bool = True) -> StudyResult:
             seconds[f"scenario{s}_nuts"] = time.perf_counter() - t0
             aligned = align_to_truth(est, truth)
             errors[(s, "nuts")] = group_squared_errors(aligned, truth, include_pi=include_pi)
+            errors[(s, "nuts", "all")] = group_squared_errors(aligned, truth,
+                                                              include_pi=include_pi,
+                                                              cov_entries="all")
     bar.close()
     all_methods = methods + (("nuts",) if cfg.nuts_runs > 0 else ())
     table = _table(errors, floors, all_methods, cfg.runs)
@@ -689,7 +692,8 @@ def write_study(result: StudyResult, out_dir: str | Path) -> Path:
         row = {"scen.": r["scenario"], "parameter": r["parameter"]}
         for m in methods:
             if m in r:
-                row[m.upper()] = f"{r[m]:.4f} ± {r[m + '_se']:.4f}"
+                se = r[m + "_se"]
+                row[m.upper()] = f"{r[m]:.4f}" + (f" ± {se:.4f}" if np.isfinite(se) else "")
         row["thesis QB"] = r["thesis_qb"]
         row["thesis Gibbs (printed)"] = r["thesis_gibbs_printed"]
         row["thesis EM (printed)"] = r["thesis_em_printed"]
