@@ -33,9 +33,20 @@ _EXPORTS = {
     "MixtureFit": "toapos.inference.mixture_fit",
     "fit_mixture": "toapos.inference.mixture_fit",
     "select_components": "toapos.inference.selection",
+    "Selection": "toapos.inference.selection",
+    "mixture_log_prob": "toapos.models.noise",
+    "mixture_distribution": "toapos.models.noise",
+    "mixture_model": "toapos.models.mixture",
+    "mixture_inference_data": "toapos.analysis.diagnostics",
+    "summary_table": "toapos.analysis.diagnostics",
     # positioning and tracking
     "locate": "toapos.analysis.locate",
     "track": "toapos.analysis.track",
+    "kalman_filter": "toapos.inference.kalman",
+    "extended_kalman_filter": "toapos.inference.kalman",
+    "unscented_transform": "toapos.inference.kalman",
+    "filter_bank": "toapos.inference.filter_bank",
+    "select_states": "toapos.inference.filter_bank",
 }
 
 __all__ = ["__version__", *sorted(_EXPORTS)]
