@@ -1,7 +1,7 @@
 """Benchmark of the snapshot estimators (``toapos.inference.static``).
 
 * throughput [problems/s] of vmapped Gauss-Newton on 100,000 snapshot problems and of ML under a
-  LOS/NLOS mixture on 20,000 of them (6 TOA stations, a different device position per problem),
+  LOS/NLOS mixture on 10,000 of them (6 TOA stations, a different device position per problem),
   compile time apart.  ML is multi-started from :func:`~toapos.inference.static.spread_starts`
   of the GN estimate (8 starts) and, on 2,000 problems, from the grid search
   (:func:`~toapos.inference.static.grid_starts`, what ``toapos.locate`` uses).  A vmapped
@@ -65,7 +65,7 @@ def main(quick: bool = False) -> dict:
 
     jax.config.update("jax_enable_x64", True)
     n = 5_000 if quick else 100_000
-    n_ml = 2_000 if quick else 20_000
+    n_ml = 2_000 if quick else 10_000
     n_grid = 300 if quick else 2_000
     stations = _network()
     m = len(stations)

@@ -1,5 +1,6 @@
 """CRLB (SPEC.md 6.10, eqs. 5.20-5.22) for Gaussian and mixture noise; the CRLB map figure."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -50,7 +51,8 @@ def test_tof_tdoa_two_station_crlb_matches_eq_5_22():
 
 def test_mixture_fisher_information_vs_scipy_quadrature():
     g = mixture_params([1.0], [[3.0]], [[[4.0]]])
-    assert float(bounds.mixture_fisher_information(g)) == pytest.approx(0.25, rel=1e-10)
+    info = jax.jit(bounds.mixture_fisher_information)
+    assert float(info(g)) == pytest.approx(0.25, rel=1e-10)
     w, mu, sd = np.array([0.7, 0.3]), np.array([0.0, 40.0]), np.array([5.0, 20.0])
     p = mixture_params(w, mu[:, None], (sd**2)[:, None, None])
 
@@ -61,7 +63,7 @@ def test_mixture_fisher_information_vs_scipy_quadrature():
         return np.sum(-w * (x - mu) / sd**2 * stats.norm.pdf(x, mu, sd))
 
     ref, _ = integrate.quad(lambda x: dpdf(x) ** 2 / pdf(x), -200, 300, limit=400, epsabs=1e-13)
-    assert float(bounds.mixture_fisher_information(p)) == pytest.approx(ref, rel=1e-6)
+    assert float(info(p)) == pytest.approx(ref, rel=1e-6)
     assert 1 / 20.0**2 < ref < 1 / 5.0**2
 
 
@@ -84,8 +86,6 @@ def test_mixture_crlb_reduces_to_gaussian_and_is_tighter_than_variance_bound():
 
 
 def jax_bcast(p, m):
-    import jax
-
     return jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), p)
 
 

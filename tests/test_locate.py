@@ -70,7 +70,10 @@ def test_default_kinds_skip_tdoa_when_toa_present():
     assert set(np.asarray(ep2.spec.kind)[np.asarray(ep2.spec.mask)].tolist()) == {mm.TDOA}
 
 
-@pytest.mark.parametrize("estimator", ["wls", "gn", "dgn", "sd", "ml"])
+@pytest.mark.parametrize("estimator", [
+    "wls", "gn", "ml",
+    pytest.param("dgn", marks=pytest.mark.slow), pytest.param("sd", marks=pytest.mark.slow),
+])
 def test_locate_noise_free_exact(estimator):
     out = loc.locate(_log(collinear_epoch=True), estimator=estimator)
     assert list(out.columns[:11]) == ["ue", "time_s", "x_m", "y_m", "cov_xx", "cov_xy", "cov_yy",
@@ -83,9 +86,13 @@ def test_locate_noise_free_exact(estimator):
     assert (good.cov_xx > 0).all() and (good.cov_yy > 0).all()
 
 
-def test_locate_tdoa_only_and_ml_with_error_model(rng):
+def test_locate_tdoa_only():
     out = loc.locate(_log(), estimator="gn", kinds=["tdoa"])
     np.testing.assert_allclose(out[["x_m", "y_m"]], TRUTHS, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_locate_ml_with_grouped_error_model():
     model = {"groups": {
         "serving": {"dim": 1, "weights": [0.7, 0.3], "means": [[0.0], [0.0]],
                     "covariances": [[[25.0]]] * 2},

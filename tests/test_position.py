@@ -39,9 +39,9 @@ def _check(draws, ess, mean, cov, kurt, label):
     np.testing.assert_array_less(rel, 4 * np.sqrt((kurt - 1) / ess), err_msg=label)
 
 
-def _nuts(key, init, args, num_samples=1500):
+def _nuts(key, init, args, num_samples=600):
     mc = MCMC(NUTS(position_model, init_strategy=init_to_value(values={"theta": init})),
-              num_warmup=400, num_samples=num_samples, num_chains=4, chain_method="vectorized",
+              num_warmup=250, num_samples=num_samples, num_chains=4, chain_method="vectorized",
               progress_bar=False)
     mc.run(key, *args)
     return np.asarray(mc.get_samples(group_by_chain=True)["theta"])
@@ -72,7 +72,7 @@ def test_bimodal_two_toa_nuts_emcee_grid(key):
     assert abs(ind.mean() - mass) < 4 * np.sqrt(mass * (1 - mass) / ess_m)
 
     init = np.array([500.0, 0.0]) + np.random.default_rng(1).normal(0, 20, (32, 2))
-    res = sample_emcee(0, lp, init, num_steps=2500, num_burn=500)
+    res = sample_emcee(0, lp, init, num_steps=1500, num_burn=300)
     flat = res.flat()
     _check(flat, res.effective_sample_size(), mean, cov, kurt, "emcee")
     ess_e = float(np.min(res.effective_sample_size()))

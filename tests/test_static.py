@@ -72,7 +72,6 @@ def ML1(y, spec, noise, theta0):
     return st.maximum_likelihood(y, spec, noise, st.grid_starts(y, spec, noise, theta0))
 
 
-VML = jax.jit(jax.vmap(ML1))
 
 
 def _stack(trees):
@@ -91,7 +90,9 @@ def _sigma(kind):
 
 
 def _row_mixtures(m, p):
-    return st.MixtureNoise(jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), p))
+    """One mixture per row, float64 strong-typed so every call hits the same compilation."""
+    return st.MixtureNoise(jax.tree.map(
+        lambda a: jnp.array(jnp.broadcast_to(a, (m,) + a.shape), dtype=jnp.float64), p))
 
 
 @pytest.mark.parametrize("method", ["sd", "gn", "dgn", "ml", "ml-mixture"])
@@ -118,14 +119,14 @@ def test_exact_recovery_iterative(method):
 @pytest.mark.parametrize("weights", ["thesis", "identity", "propagated"])
 def test_exact_recovery_wls(weights):
     y = mm.predict(TRUTH, _spec("toa"))
-    r = st.wls_toa(y, STATIONS, 5.0, weights=weights)
+    r = jax.jit(partial(st.wls_toa, weights=weights))(y, STATIONS, 5.0)
     np.testing.assert_allclose(r.theta, TRUTH, atol=1e-8)
     yd = mm.predict(TRUTH, _spec("tdoa"))
-    rd = st.wls_tdoa(yd, STATIONS[1:], STATIONS[0], mm.tdoa_covariance(jnp.full(4, 5.0), 5.0),
-                     weights=weights)
+    rd = jax.jit(partial(st.wls_tdoa, weights=weights))(
+        yd, STATIONS[1:], STATIONS[0], mm.tdoa_covariance(jnp.full(4, 5.0), 5.0))
     np.testing.assert_allclose(rd.theta, TRUTH, atol=1e-8)
     ya = mm.predict(TRUTH, _spec("aoa"))
-    ra = st.wls_aoa(ya, STATIONS, 0.01, weights=weights)
+    ra = jax.jit(partial(st.wls_aoa, weights=weights))(ya, STATIONS, 0.01)
     np.testing.assert_allclose(ra.theta, TRUTH, atol=1e-8)
     assert bool(r.converged) and bool(rd.converged) and bool(ra.converged)
 
@@ -137,7 +138,8 @@ def test_wls_sandwich_covariance_matches_monte_carlo(rng):
     y0 = np.asarray(mm.predict(TRUTH, _spec("toa")))
     ys = y0 + sigma * rng.standard_normal((n, 5))
     for w in ("thesis", "propagated"):
-        res = jax.vmap(lambda y, w=w: st.wls_toa(y, STATIONS, sigma, weights=w))(jnp.asarray(ys))
+        res = jax.jit(jax.vmap(lambda y, w=w: st.wls_toa(y, STATIONS, sigma, weights=w)))(
+            jnp.asarray(ys))
         s = np.cov(np.asarray(res.theta).T)
         c = np.asarray(res.cov[0])
         se = np.sqrt(2 * np.trace(c @ c) / (n - 1))
@@ -262,9 +264,8 @@ def test_robust_ml_beats_gaussian_nls_under_nlos(key):
     y = mm.predict(TRUTH, spec) + e
     start = jnp.broadcast_to(START, (n, 2))
     nls = VSOLVE["gn"](y, _bcast(spec, n), _bcast(st.GaussianNoise(jnp.eye(M) * 25.0), n), start)
-    noise = _bcast(_row_mixtures(M, los_nlos_params(5.0, 0.2, 150.0, 150.0)), n)
-    bspec = _bcast(spec, n)
-    ml = VML(y, bspec, noise, nls.theta)
+    noise = _row_mixtures(M, los_nlos_params(5.0, 0.2, 150.0, 150.0))
+    ml = _stack([ML1(y[i], spec, noise, nls.theta[i]) for i in range(n)])
     rmse = lambda t: float(jnp.sqrt(jnp.mean(jnp.sum((t - TRUTH) ** 2, 1))))  # noqa: E731
     assert rmse(ml.theta) < 0.6 * rmse(nls.theta), (rmse(ml.theta), rmse(nls.theta))
     assert float(jnp.mean(ml.converged)) > 0.95
@@ -307,11 +308,11 @@ def test_ml_mixture_covariance_is_observed_information():
     noise = _row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 50.0))
     y = mm.predict(TRUTH, spec) + jnp.array([1.0, -2.0, 90.0, 0.5, 3.0, 0.0])
     r = ML1(y, spec, noise, START)
-    hess = jax.hessian(lambda t: st.negative_log_likelihood(t, y, spec, noise))(r.theta)
+    hess = jax.jit(jax.hessian(st.negative_log_likelihood))(r.theta, y, spec, noise)
     assert int(r.cov_source) == 1
     np.testing.assert_allclose(r.cov @ hess, np.eye(2), atol=1e-8)
-    np.testing.assert_allclose(jax.grad(st.negative_log_likelihood)(r.theta, y, spec, noise),
-                               0.0, atol=1e-4)
+    np.testing.assert_allclose(jax.jit(jax.grad(st.negative_log_likelihood))(
+        r.theta, y, spec, noise), 0.0, atol=1e-4)
 
 
 def test_bad_arguments():

@@ -59,6 +59,12 @@ def mixture_fisher_information(params: MixtureParams, num_points: int = 4001) ->
     return jnp.trapezoid(integrand, x)
 
 
+@jax.jit
+def _row_fisher_information(params: MixtureParams) -> Array:
+    """:func:`mixture_fisher_information` of each row's mixture ``(M,)`` (compiled once)."""
+    return jax.vmap(mixture_fisher_information)(params)
+
+
 def fisher_information(theta: Array, spec: mm.MeasurementSpec, noise) -> Array:
     """Fisher information J(theta) ``(2, 2)`` of the position [m^-2] (5.20, 5.22).
 
@@ -75,7 +81,7 @@ def fisher_information(theta: Array, spec: mm.MeasurementSpec, noise) -> Array:
         hw = jax.scipy.linalg.solve_triangular(chol, h, lower=True)
         return hw.T @ hw
     if isinstance(noise, MixtureNoise):
-        info = jax.vmap(mixture_fisher_information)(noise.params)
+        info = _row_fisher_information(noise.params)
         info = jnp.where(spec.mask, info, 0.0)
         return (h * info[:, None]).T @ h
     raise TypeError(f"noise must be GaussianNoise or MixtureNoise, got {type(noise).__name__}")

@@ -338,14 +338,19 @@ def _gaussian(sigma: float) -> dict:
     return {"weights": np.ones(1), "means": np.zeros(1), "variances": np.array([sigma**2])}
 
 
-def _row_densities(ep: Epochs, model: dict, sigma: dict):
-    """Per-row mixture table: (table of densities, (E, M) index into it)."""
+def _check_groups(model: dict) -> None:
+    """Group names must be kinds (toa, tof, tdoa, aoa) or roles (serving, neighbour)."""
     names = set(model)
-    by_kind = names & {"toa", "tof", "tdoa", "aoa"}
-    by_role = names & {"serving", "neighbour"}
-    if names != {"all"} and not by_kind and not by_role:
+    if names != {"all"} and not names & {"toa", "tof", "tdoa", "aoa", "serving", "neighbour"}:
         raise InputError(f"error-model groups {sorted(names)} are neither kinds "
                          "(toa, tof, tdoa, aoa) nor roles (serving, neighbour)")
+
+
+def _row_densities(ep: Epochs, model: dict, sigma: dict):
+    """Per-row mixture table: (table of densities, (E, M) index into it)."""
+    _check_groups(model)
+    names = set(model)
+    by_role = names & {"serving", "neighbour"}
     table: list[dict] = []
     lookup: dict[str, int] = {}
 
@@ -539,6 +544,8 @@ def locate(
             raise InputError(f"sigma of {k} must be a positive number, got {v!r}")
         sig[k] = float(v)
     model = load_error_model(error_model) if error_model is not None else None
+    if model is not None:
+        _check_groups(model)
 
     ep = epochs_from_log(measurements, stations, kinds=kinds, rss_model=rss_model)
     num_e = len(ep.time_s)
