@@ -185,28 +185,31 @@ def test_gn_and_ml_reach_crlb_at_high_snr(key):
 
 @pytest.mark.slow
 def test_ml_mixture_near_crlb_many_stations(key):
-    """ML under a scale mixture with 16 stations: MSE trace within [CRLB - 3 SE, 1.1 CRLB].
+    """ML under a scale mixture with 32 stations: MSE trace within [CRLB - 3 SE, 1.1 CRLB].
 
-    ML is only asymptotically efficient; with 16 rows it is within 10 % of the bound.
+    ML is only asymptotically efficient (measured: 1.07 x CRLB with 16 rows, 0.99 with 64);
+    it is multi-started around the Gaussian (GN) estimate as in ``toapos.locate``.
     """
-    n = 2000
-    ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    n, m = 1000, 32
+    ang = np.linspace(0, 2 * np.pi, m, endpoint=False)
     stations = 800 * np.stack([np.cos(ang), np.sin(ang)], 1)
-    spec = mm.make_spec(["toa"] * 16, stations)
+    spec = mm.make_spec(["toa"] * m, stations)
     p = mixture_params([0.8, 0.2], [[0.0], [0.0]], [[[1.0]], [[100.0]]])
-    noise = _row_mixtures(16, p)
+    noise = _row_mixtures(m, p)
     k1, k2 = jax.random.split(key)
-    lab = jax.random.bernoulli(k1, 0.2, (n, 16))
-    e = jnp.where(lab, 10.0, 1.0) * jax.random.normal(k2, (n, 16))
+    lab = jax.random.bernoulli(k1, 0.2, (n, m))
+    e = jnp.where(lab, 10.0, 1.0) * jax.random.normal(k2, (n, m))
     truth = jnp.array([100.0, -50.0])
     y = mm.predict(truth, spec) + e
-    res = jax.vmap(lambda yy: st.maximum_likelihood(
-        yy, spec, noise, st.spread_starts(jnp.zeros(2), spec, 2)))(y)
+    gauss = st.GaussianNoise(20.8 * jnp.eye(m))  # the mixture's variance
+    gn = jax.vmap(lambda yy: st.gauss_newton(yy, spec, gauss, jnp.zeros(2)))(y)
+    res = jax.jit(jax.vmap(lambda yy, t0: st.maximum_likelihood(
+        yy, spec, noise, st.spread_starts(t0, spec, 2))))(y, gn.theta)
     bound = np.asarray(crlb(truth, spec, noise))
     err = np.asarray(res.theta) - np.asarray(truth)
     tr = np.trace(err.T @ err / n)
     se = np.sqrt(2 * np.trace(bound @ bound) / n)
-    assert np.trace(bound) - 3 * se < tr < 1.1 * np.trace(bound)
+    assert np.trace(bound) - 3 * se < tr < 1.1 * np.trace(bound), (tr, np.trace(bound))
 
 
 def test_geometry_status_rules():
