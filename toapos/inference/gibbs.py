@@ -279,6 +279,317 @@ def gibbs_step(key: Array, params: MixtureParams, x: Array, prior: MixturePrior)
     return new, nk, ll
 
 
+# ----------------------------------------------------------------------------------------------
+# The fused sweep behind run_chain (same conditionals (6.17)-(6.20), fewer passes over the data)
+# ----------------------------------------------------------------------------------------------
+#
+# * Standardised coordinates: the chain runs on z = (x - c) / s (c, s: per-dimension data mean and
+#   standard deviation) with the prior mapped accordingly (m0' = (m0 - c)/s, Omega0' = Omega0 /
+#   (s s^T), tau, nu0, alpha0 unchanged).  The NIW-Gaussian mixture is equivariant under this
+#   affine map, so the draws mapped back (mu = c + s mu', Sigma = (s s^T) * Sigma') have exactly the
+#   posterior of the untransformed chain; the map keeps the quadratic features below well scaled.
+# * Features phi(z) = [1, z_i, z_i z_j (i <= j)] (F = 1 + D + D(D+1)/2): log pi_k + log N(z|mu_k,
+#   Sigma_k) = W_k . phi(z), with W_k from (pi_k, mu_k, Sigma_k^-1, log|Sigma_k|).  One pass gives
+#   the log-odds, the labels (6.17) (one uniform per point, inverse CDF) and the sufficient
+#   statistics sum_n [s_n = k] phi(z_n) = (N_k, sum z, sum z z^T) needed by (6.18)-(6.19); no
+#   (N, K) one-hot or (K, N, D) residuals are materialised.  K = 2 uses one exp per point (the
+#   log-odds d = l_1 - l_0): s_n = 1 iff u_n (1 + e^-|d|) < (1 if d > 0 else e^-|d|).
+# * log p(z | psi) = sum_n [m_n + log t_n] with t_n in [1, K] is accumulated as the log of block
+#   products of t_n (blocks short enough not to overflow): one log per block instead of per point.
+# * Inverse-Wishart by Bartlett with small-D algebra unrolled: Sigma = M M^T, M = L A^-T
+#   (L = chol(Omega_post)); M is also the square root used for mu ~ N(m, Sigma/(tau + N_k)), and the
+#   precision for the next label step is (L^-T A)(L^-T A)^T, log|Sigma| = 2 log|L| - sum log chi2.
+# * Uniforms: with 64-bit types enabled, a counter-based SplitMix64 stream (Steele, Lea & Flood
+#   2014; passes BigCrush) u = mix64(seed + i * gamma) seeded per chain from the JAX key, i = sweep
+#   * M + j; ~10x cheaper on CPU than a ``jax.random`` call per sweep.  Without x64 a
+#   ``jax.random.uniform`` call per sweep (``fold_in(key, sweep)``) is used instead.
+
+_GOLDEN = 0x9E3779B97F4A7C15
+_MIX1 = 0xBF58476D1CE4E5B9
+_MIX2 = 0x94D049BB133111EB
+
+
+def _x64() -> bool:
+    return jnp.zeros((), jnp.uint64).dtype == jnp.dtype("uint64")
+
+
+def _splitmix64(seed: Array, counter: Array) -> Array:
+    """SplitMix64 output ``mix64(seed + counter * gamma)`` (uint64, elementwise)."""
+    u64 = jnp.uint64
+    z = seed + counter * u64(_GOLDEN)
+    z = (z ^ (z >> u64(30))) * u64(_MIX1)
+    z = (z ^ (z >> u64(27))) * u64(_MIX2)
+    return z ^ (z >> u64(31))
+
+
+def _bits_to_uniform(bits: Array, dtype) -> Array:
+    """Uniforms strictly inside (0, 1) from uint64 bits: (2m + 1) / 2^(p+1) for p-bit m."""
+    if jnp.dtype(dtype) == jnp.dtype("float64"):
+        one = lax.bitcast_convert_type((bits >> jnp.uint64(12)) | jnp.uint64(0x3FF0000000000000),
+                                       jnp.float64)
+        return (one - 1.0) + 2.0**-53  # exact: (2m + 1) 2^-53, m < 2^52
+    m = (bits >> jnp.uint64(41)).astype(jnp.int32).astype(dtype)  # 23 bits
+    return (m + 0.5) * (2.0**-23)
+
+
+class _Stream(NamedTuple):
+    """Per-chain source of uniforms: SplitMix64 ``seed`` (x64) or a JAX ``key`` (fallback)."""
+
+    seed: Array | None
+    key: Array | None
+
+
+def _make_stream(key: Array) -> _Stream:
+    if _x64():
+        return _Stream(jax.random.bits(key, (), jnp.uint64), None)
+    return _Stream(None, key)
+
+
+def _stream_uniforms(stream: _Stream, sweep: Array, n: int, dtype) -> Array:
+    """``n`` uniforms in (0, 1) for sweep number ``sweep`` (disjoint counters per sweep)."""
+    if stream.seed is not None:
+        ctr = sweep.astype(jnp.uint64) * jnp.uint64(n) + jnp.arange(n, dtype=jnp.uint64)
+        return _bits_to_uniform(_splitmix64(stream.seed, ctr), dtype)
+    return _uniforms(jax.random.fold_in(stream.key, sweep), n, dtype)
+
+
+def _pairs(d: int) -> list[tuple[int, int]]:
+    return [(i, j) for i in range(d) for j in range(i, d)]
+
+
+def _features(z: Array) -> Array:
+    """``(F, N)`` rows 1, z_i, z_i z_j (i <= j) of ``z (N, D)``."""
+    d = z.shape[1]
+    rows = [jnp.ones_like(z[:, 0])] + [z[:, i] for i in range(d)]
+    rows += [z[:, i] * z[:, j] for i, j in _pairs(d)]
+    return jnp.stack(rows)
+
+
+def _mm(a: Array, b: Array) -> Array:
+    """Batched small matrix product ``a @ b`` as broadcast-multiply-sum (fuses on CPU)."""
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
+def _chol_small(a: Array) -> Array:
+    """Lower Cholesky factor of ``(..., D, D)`` SPD matrices, unrolled (D small and static)."""
+    d = a.shape[-1]
+    if d > 8:
+        return jnp.linalg.cholesky(a)
+    ll = [[None] * d for _ in range(d)]
+    zero = jnp.zeros_like(a[..., 0, 0])
+    for j in range(d):
+        ll[j][j] = jnp.sqrt(a[..., j, j] - sum((ll[j][k] ** 2 for k in range(j)), start=zero))
+        for i in range(j + 1, d):
+            s = a[..., i, j] - sum((ll[i][k] * ll[j][k] for k in range(j)), start=zero)
+            ll[i][j] = s / ll[j][j]
+    return jnp.stack([jnp.stack([ll[i][j] if j <= i else zero for j in range(d)], -1)
+                      for i in range(d)], -2)
+
+
+def _tri_inv_small(lo: Array) -> Array:
+    """Inverse of lower-triangular ``(..., D, D)`` matrices, unrolled (D small and static)."""
+    d = lo.shape[-1]
+    if d > 8:
+        eye = jnp.broadcast_to(jnp.eye(d, dtype=lo.dtype), lo.shape)
+        return solve_triangular(lo, eye, lower=True)
+    x = [[None] * d for _ in range(d)]
+    zero = jnp.zeros_like(lo[..., 0, 0])
+    for i in range(d):
+        x[i][i] = 1.0 / lo[..., i, i]
+        for j in range(i):
+            acc = sum((lo[..., i, k] * x[k][j] for k in range(j, i)), start=zero)
+            x[i][j] = -acc * x[i][i]
+    return jnp.stack([jnp.stack([x[i][j] if j <= i else zero for j in range(d)], -1)
+                      for i in range(d)], -2)
+
+
+def _coefficients(log_w: Array, means: Array, prec: Array, log_det: Array) -> Array:
+    """``W (K, F)`` with ``W_k . phi(z) = log pi_k + log N(z | mu_k, Sigma_k)``."""
+    d = means.shape[-1]
+    b = jnp.einsum("kij,kj->ki", prec, means)
+    a = log_w - 0.5 * d * math.log(2 * math.pi) - 0.5 * log_det - 0.5 * jnp.sum(b * means, -1)
+    q = [(-0.5 if i == j else -1.0) * prec[:, i, j] for i, j in _pairs(d)]
+    return jnp.concatenate([a[:, None], b, jnp.stack(q, -1)], axis=1)
+
+
+def _coefficients_from_params(params: MixtureParams) -> Array:
+    chol = _chol_small(params.covariances)
+    inv = _tri_inv_small(chol)
+    prec = _mm(jnp.swapaxes(inv, -1, -2), inv)
+    log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), -1)
+    return _coefficients(jnp.log(params.weights), params.means, prec, log_det)
+
+
+def _sum_log(t: Array, bound: float) -> Array:
+    """``sum log t`` over the last axis for ``t`` in [1, bound], via block products."""
+    n = t.shape[-1]
+    per = max(1, int(math.log2(float(jnp.finfo(t.dtype).max)) // math.log2(max(bound, 2.0))) - 1)
+    per = min(per, n)
+    pad = (-n) % per
+    if pad:
+        t = jnp.concatenate([t, jnp.ones(t.shape[:-1] + (pad,), t.dtype)], axis=-1)
+    blocks = t.reshape(t.shape[:-1] + (-1, per))
+    return jnp.sum(jnp.log(jnp.prod(blocks, axis=-1)), axis=-1)
+
+
+def _label_pass(coef: Array, phi: Array, total: Array, u: Array):
+    """Labels (6.17) and their statistics in one pass.
+
+    Args:
+        coef: ``(K, F)`` coefficients (:func:`_coefficients`).
+        phi: ``(F, N)`` features; total: ``(F,)`` their sums over n.
+        u: ``(N,)`` uniforms.
+
+    Returns:
+        ``(stats (K, F) = sum_n [s_n = k] phi_n, log p(z | psi) ())``.
+    """
+    k = coef.shape[0]
+    if k == 1:
+        return total[None], jnp.dot(coef[0], total)
+    if k == 2:
+        w = coef[1] - coef[0]
+        d = sum(w[f] * phi[f] for f in range(phi.shape[0]))
+        e = jnp.exp(-jnp.abs(d))
+        s = (u * (1.0 + e) < jnp.where(d > 0, 1.0, e)).astype(phi.dtype)
+        s1 = jnp.dot(phi, s)
+        ll = jnp.dot(coef[0], total) + jnp.sum(jnp.maximum(d, 0.0)) + _sum_log(1.0 + e, 2.0)
+        return jnp.stack([total - s1, s1]), ll
+    logit = coef @ phi  # (K, N)
+    m = jnp.max(logit, axis=0)
+    e = jnp.exp(logit - m)
+    cum = jnp.cumsum(e, axis=0)
+    labels = jnp.sum(u * cum[-1] > cum[:-1], axis=0)
+    onehot = (labels[None] == jnp.arange(k)[:, None]).astype(phi.dtype)
+    return onehot @ phi.T, jnp.sum(m) + _sum_log(cum[-1], float(k))
+
+
+def _num_param_uniforms(k: int, d: int) -> tuple[int, int]:
+    n_gamma = k * (d + 1)
+    n_norm = k * d * (d - 1) // 2 + k * d
+    return n_gamma, n_norm + n_norm % 2
+
+
+def _posterior_hyper(stats: Array, prior: MixturePrior):
+    """Hyperparameters of (6.18)-(6.20) from ``stats (K, F)``.
+
+    Returns:
+        ``(nk (K,), nu (K,), scale (K, D, D), post_mean (K, D), kappa (K,))`` with
+        ``Sigma_k ~ IW(nu_k, scale_k)``, ``mu_k ~ N(post_mean_k, Sigma_k / kappa_k)``,
+        ``pi ~ Dir(alpha0 + nk)``.
+    """
+    k, d = prior.m0.shape
+    nk = stats[:, 0]
+    s1 = stats[:, 1: 1 + d]
+    s2 = jnp.zeros((k, d, d), stats.dtype)
+    for f, (i, j) in enumerate(_pairs(d)):
+        s2 = s2.at[:, i, j].set(stats[:, 1 + d + f]).at[:, j, i].set(stats[:, 1 + d + f])
+    ebar = s1 / jnp.maximum(nk, 1.0)[:, None]  # 0 for empty components
+    scatter = s2 - nk[:, None, None] * ebar[:, :, None] * ebar[:, None, :]
+    dm = prior.m0 - ebar
+    shrink = nk * prior.tau / (nk + prior.tau)
+    scale = prior.omega0 + shrink[:, None, None] * dm[:, :, None] * dm[:, None, :] + scatter
+    kappa = prior.tau + nk
+    post_mean = (prior.tau[:, None] * prior.m0 + nk[:, None] * ebar) / kappa[:, None]
+    return nk, prior.nu0 + nk, scale, post_mean, kappa
+
+
+def _param_pass(stats: Array, u: Array, prior: MixturePrior):
+    """Draw (Sigma, mu, pi) | labels (6.18)-(6.20) from the statistics; also the next coefficients.
+
+    Returns:
+        ``(coef (K, F), params, nk (K,))``.
+    """
+    k, d = prior.m0.shape
+    dtype = stats.dtype
+    nk, nu, scale, post_mean, kappa = _posterior_hyper(stats, prior)
+    shapes = jnp.concatenate([(0.5 * (nu[:, None] - jnp.arange(d, dtype=dtype))).ravel(),
+                              prior.alpha0 + nk])
+    n_gamma, n_norm = _num_param_uniforms(k, d)
+    g = _gamma_from_uniforms(u[: _UNIFORMS_PER_GAMMA * n_gamma].reshape(-1, n_gamma), shapes)
+    z = _normal(u[_UNIFORMS_PER_GAMMA * n_gamma:])
+    chi2 = 2.0 * g[: k * d].reshape(k, d)
+    z_mean = z[: k * d].reshape(k, d)
+    z_off = z[k * d: k * d + k * d * (d - 1) // 2]
+    rows = []
+    pos = 0
+    for i in range(d):  # Bartlett factor A, lower triangular
+        row = []
+        for j in range(d):
+            if j < i:
+                row.append(z_off[pos * k: (pos + 1) * k])
+                pos += 1
+            elif j == i:
+                row.append(jnp.sqrt(chi2[:, i]))
+            else:
+                row.append(jnp.zeros((k,), dtype))
+        rows.append(jnp.stack(row, -1))
+    a = jnp.stack(rows, -2)  # (K, D, D)
+    chol = _chol_small(scale)
+    chol_inv = _tri_inv_small(chol)
+    a_inv = _tri_inv_small(a)
+    m = _mm(chol, jnp.swapaxes(a_inv, -1, -2))  # Sigma = M M^T ~ IW(nu, scale)   (6.18a)
+    covs = _mm(m, jnp.swapaxes(m, -1, -2))
+    r = _mm(jnp.swapaxes(chol_inv, -1, -2), a)  # Sigma^-1 = R R^T
+    prec = _mm(r, jnp.swapaxes(r, -1, -2))
+    log_det = (2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), -1)
+               - jnp.sum(jnp.log(chi2), -1))
+    means = post_mean + jnp.einsum("kij,kj->ki", m, z_mean) / jnp.sqrt(kappa)[:, None]  # (6.19)
+    weights = _dirichlet_from_gamma(g[k * d:])  # (6.20)
+    coef = _coefficients(jnp.log(weights), means, prec, log_det)
+    return coef, MixtureParams(weights, means, covs), nk
+
+
+def _standardise(x: Array):
+    """Per-dimension centre and scale of ``x (N, D)`` (scale 1 for a constant column)."""
+    c = jnp.mean(x, axis=0)
+    s = jnp.std(x, axis=0)
+    return c, jnp.where(s > 0, s, jnp.ones_like(s))
+
+
+def _prior_to_z(prior: MixturePrior, c: Array, s: Array) -> MixturePrior:
+    ss = s[:, None] * s[None, :]
+    return prior._replace(m0=(prior.m0 - c) / s, omega0=prior.omega0 / ss)
+
+
+def _params_to_z(params: MixtureParams, c: Array, s: Array) -> MixtureParams:
+    ss = s[:, None] * s[None, :]
+    return MixtureParams(params.weights, (params.means - c) / s, params.covariances / ss)
+
+
+def _params_from_z(params: MixtureParams, c: Array, s: Array) -> MixtureParams:
+    ss = s[:, None] * s[None, :]
+    return MixtureParams(params.weights, c + s * params.means, params.covariances * ss)
+
+
+def _run_fused(stream: _Stream, x: Array, prior: MixturePrior, params0: MixtureParams,
+               num_sweeps: int):
+    """``num_sweeps`` fused sweeps from ``params0`` (data units in and out).
+
+    Returns:
+        ``(draws (T, ...), counts (T, K), log_likelihood_at_entering_state (T,))``.
+    """
+    n, d = x.shape
+    k = prior.m0.shape[0]
+    c, s = _standardise(x)
+    z = (x - c) / s
+    prior_z = _prior_to_z(prior, c, s)
+    phi = _features(z)
+    total = jnp.sum(phi, axis=1)
+    n_gamma, n_norm = _num_param_uniforms(k, d)
+    n_u = n + _UNIFORMS_PER_GAMMA * n_gamma + n_norm
+    coef0 = _coefficients_from_params(_params_to_z(params0, c, s))
+
+    def sweep(coef, t):
+        u = _stream_uniforms(stream, t, n_u, x.dtype)
+        stats, ll = _label_pass(coef, phi, total, u[:n])
+        coef_next, params, nk = _param_pass(stats, u[n:], prior_z)
+        return coef_next, (params, nk, ll)
+
+    _, (draws, counts, ll) = lax.scan(sweep, coef0, jnp.arange(num_sweeps))
+    log_jac = n * jnp.sum(jnp.log(s))  # p(x | psi) = p(z | psi') / prod s
+    return _params_from_z(draws, c, s), counts, ll - log_jac
+
+
 def run_chain(key: Array, x: Array, prior: MixturePrior, *, num_warmup: int, num_samples: int,
               init: MixtureParams | None = None):
     """Run one chain of ``num_warmup + num_samples`` sweeps (``lax.scan``); keep the last ones.
@@ -297,13 +608,8 @@ def run_chain(key: Array, x: Array, prior: MixturePrior, *, num_warmup: int, num
     x = em._as_2d(x)
     k_init, k_run = jax.random.split(key)
     params0 = sample_prior(k_init, prior) if init is None else init
-
-    def step(params, k):
-        new, nk, ll = gibbs_step(k, params, x, prior)
-        return new, (new, nk, ll)
-
-    keys = jax.random.split(k_run, num_warmup + num_samples)
-    _, (draws, counts, ll) = lax.scan(step, params0, keys)
+    draws, counts, ll = _run_fused(_make_stream(k_run), x, prior, params0,
+                                   num_warmup + num_samples)
     # log joint of the state entering each sweep (psi_0 = the start), vectorised after the loop
     entering = jax.tree.map(lambda a0, d: jnp.concatenate([a0[None], d[:-1]]), params0, draws)
     log_joint = ll + jax.vmap(lambda p: log_prior(p, prior))(entering)
