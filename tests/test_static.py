@@ -327,3 +327,19 @@ def test_bad_arguments():
         st.solve(jnp.zeros(5), spec, noise, START, method="newton")
     with pytest.raises(ValueError, match="weights"):
         st.wls_toa(jnp.ones(5), STATIONS, 1.0, weights="inverse")
+
+
+def test_runaway_estimate_is_reported_as_diverged():
+    """A start far outside the network on a flat TDOA cost is a failure, not a fix."""
+    from toapos.inference import static as st
+    from toapos.models import measurements as mm
+
+    stations = jnp.asarray([[0.0, 0.0], [500.0, 0.0], [0.0, 500.0]])
+    spec = mm.make_spec(["tdoa", "tdoa"], stations[1:], ref_station=stations[:1].repeat(2, 0))
+    truth = jnp.asarray([100.0, 120.0])
+    y = mm.predict(truth, spec)
+    noise = st.GaussianNoise(jnp.eye(2) * 25.0)
+    near = st.damped_gauss_newton(y, spec, noise, jnp.asarray([50.0, 50.0]))
+    assert bool(near.converged) and float(jnp.linalg.norm(near.theta - truth)) < 1e-3
+    far = st.solve(y, spec, noise, jnp.asarray([2.0e6, 1.5e6]), method="dgn", max_range_factor=10.0)
+    assert int(far.status) == st.DIVERGED and not bool(far.converged)

@@ -33,7 +33,10 @@ position** (``converged=False`` and the status, never a confident answer):
 * ``SINGULAR`` -- the information matrix at the solution is singular or has condition number
   above ``1 / cond_tol`` (default cond_tol = 1e-12); e.g. parallel bearings.
 * ``MAX_ITER`` -- the stopping rule was not met within ``max_iter`` iterations.
-* ``DIVERGED`` -- a non-finite cost or iterate.
+* ``DIVERGED`` -- a non-finite cost or iterate, or a runaway estimate: farther from the centroid
+  of the involved stations than ``max_range_factor`` (default 10) times their spread (at least
+  1 km).  Far outside the network TDOA/TOF costs flatten along the hyperbola asymptotes, so the
+  relative-decrease rule can be met at an absurd position; that is a failure, not a fix.
 
 Stopping rule (SPEC.md 3.3 [NIT], :class:`StopRule`): stop when ||alpha_k p_k|| < ``step_tol``
 (1e-3 m), when the relative decrease of J is below ``rel_tol`` (1e-9), when no trial step
@@ -287,6 +290,7 @@ def solve(
     fallback_step: float | None = 0.125,
     collinear_tol: float = 1e-6,
     cond_tol: float = 1e-12,
+    max_range_factor: float = 10.0,
 ) -> StaticResult:
     """Minimise J(theta) by the line-search iteration (3.3)-(3.4) from ``theta0``.
 
@@ -310,7 +314,8 @@ def solve(
     Args:
         y: ``(M,)`` measurements [row units]; spec: the stack; noise: the error density;
         theta0: ``(2,)`` initial position [m].
-        stop: :class:`StopRule`; collinear_tol, cond_tol: see the module docstring.
+        stop: :class:`StopRule`; collinear_tol, cond_tol, max_range_factor: see the module
+        docstring.
     Returns:
         :class:`StaticResult`.
     """
@@ -412,7 +417,21 @@ def solve(
         well = well_obs | well_fb
         cov_source = jnp.where(well_obs, 1, 2)
     status = jnp.where(geo != OK, geo, jnp.where((c.status == OK) & ~well, SINGULAR, c.status))
+    status = jnp.where((geo == OK) & _runaway(c.theta, spec, max_range_factor), DIVERGED, status)
     return StaticResult(c.theta, cov, status == OK, c.k, status, c.cost, cov_source)
+
+
+def _runaway(theta: Array, spec: mm.MeasurementSpec, factor: float) -> Array:
+    """True when ``theta`` lies farther than ``factor`` x max(station spread, 1 km) from the
+    centroid of the stations (and references) of the valid rows."""
+    w = spec.mask.astype(theta.dtype)
+    pts = jnp.concatenate([spec.station, spec.ref_station])
+    uses_ref = spec.mask & (spec.kind == mm.TDOA)
+    wp = jnp.concatenate([w, uses_ref.astype(theta.dtype)])
+    tot = jnp.maximum(jnp.sum(wp), 1.0)
+    centre = jnp.sum(wp[:, None] * pts, axis=0) / tot
+    spread = jnp.sqrt(jnp.sum(wp * jnp.sum((pts - centre) ** 2, axis=1)) / tot)
+    return jnp.linalg.norm(theta - centre) > factor * jnp.maximum(spread, 1000.0)
 
 
 def steepest_descent(y, spec, noise, theta0, **kw) -> StaticResult:
