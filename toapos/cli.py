@@ -46,11 +46,16 @@ def verb(name: str, help: str):
 
 
 def _common(p: argparse.ArgumentParser, *, out_help: str | None = None, seed: bool = True) -> None:
-    """The options every verb shares: ``--out``, ``--seed``, ``--quiet``."""
+    """The options every verb shares: ``--out``, ``--seed``, ``--quiet``.
+
+    ``seed=False`` marks a deterministic verb: ``--seed`` is still accepted (every command takes
+    it, DESIGN.md 5) and changes nothing.
+    """
     if out_help is not None:
         p.add_argument("--out", required=True, metavar="PATH", help=out_help)
-    if seed:
-        p.add_argument("--seed", type=int, default=0, help="seed of all randomness (default 0)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of all randomness (default 0)" if seed
+                   else "accepted for uniformity; this command is deterministic")
     p.add_argument("--quiet", action="store_true", help="no progress bars or chatter on stderr")
 
 
