@@ -198,14 +198,13 @@ def log_prior(params: MixtureParams, prior: MixturePrior) -> Array:
     k, d = prior.m0.shape
     a = prior.alpha0
     log_dir = gammaln(jnp.sum(a)) - jnp.sum(gammaln(a)) + jnp.sum((a - 1) * jnp.log(params.weights))
-    chol = jnp.linalg.cholesky(params.covariances)
+    chol = _chol_small(params.covariances)  # unrolled for small D (fast under vmap)
     log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)  # (K,)
-    z = jax.vmap(lambda l, v: solve_triangular(l, v, lower=True))(chol, params.means - prior.m0)
+    inv = _tri_inv_small(chol)  # L^-1
+    z = jnp.einsum("kij,kj->ki", inv, params.means - prior.m0)
     log_norm = (-0.5 * d * jnp.log(2 * jnp.pi) - 0.5 * (log_det - d * jnp.log(prior.tau))
                 - 0.5 * prior.tau * jnp.sum(z * z, axis=-1))
-    sol = jax.vmap(lambda l, m: solve_triangular(l, solve_triangular(l, m, lower=True).T,
-                                                 lower=True))(chol, prior.omega0)
-    tr = jnp.trace(sol, axis1=-2, axis2=-1)  # tr(Omega Sigma^-1)
+    tr = jnp.sum(_mm(jnp.swapaxes(inv, -1, -2), inv) * prior.omega0, axis=(-1, -2))  # tr(O S^-1)
     nu = prior.nu0
     log_det_omega = jnp.linalg.slogdet(prior.omega0)[1]
     log_iw = (0.5 * nu * log_det_omega - 0.5 * nu * d * jnp.log(2.0)
@@ -647,25 +646,82 @@ def fit_gibbs(key: Array, x: Array, prior: MixturePrior, *, num_chains: int = 4,
     return GibbsSamples(params, log_joint, counts)
 
 
+def _label_features(params: MixtureParams, scale: Array) -> Array:
+    """``(..., K, D + D^2 + 1)`` rows [mu/s, vec(Sigma/(s s^T)), pi]: relabel.cost_matrix's metric
+    is the squared Euclidean distance between these rows."""
+    k, d = params.means.shape[-2:]
+    s2 = scale[:, None] * scale[None, :]
+    covs = (params.covariances / s2).reshape(params.covariances.shape[:-2] + (d * d,))
+    return jnp.concatenate([params.means / scale, covs, params.weights[..., None]], axis=-1)
+
+
+def _relabel_perms(samples: MixtureParams, scale: Array, reference: MixtureParams | None,
+                   num_rounds: int = 10) -> Array:
+    """The permutations of :func:`toapos.inference.relabel.relabel_chains` (K <= 6), faster.
+
+    Same rule (reference = last draw of chain 0 or ``reference``, then up to ``num_rounds - 1``
+    fixed-point rounds against the mean of the aligned draws, K! permutations enumerated), on the
+    flattened feature rows of :func:`_label_features`, and stopping as soon as no label changes
+    (further rounds are no-ops there).  Returns ``perms (C, S, K)``.
+    """
+    from toapos.inference.relabel import permutations
+
+    c, s, k = samples.weights.shape
+    feats = _label_features(samples, scale).reshape(c * s, k, -1)  # (S, K, P)
+    ref = feats[s - 1] if reference is None else _label_features(reference, scale)
+    perms = jnp.asarray(permutations(k))  # (P!, K)
+
+    def best(r):
+        cost = jnp.sum((feats[:, :, None, :] - r[None, None]) ** 2, axis=-1)  # (S, j, k)
+        total = jnp.sum(cost[:, perms, jnp.arange(k)], axis=-1)  # (S, P!)
+        return perms[jnp.argmin(total, axis=1)]
+
+    def mean_ref(p):
+        return jnp.mean(jnp.take_along_axis(feats, p[:, :, None], axis=1), axis=0)
+
+    p0 = best(ref)
+    if num_rounds == 1:
+        return p0.reshape(c, s, k)
+
+    def cond(state):
+        done, p_old, p = state
+        return (done < num_rounds) & jnp.any(p_old != p)
+
+    def body(state):
+        done, _, p = state
+        return done + 1, p, best(mean_ref(p))
+
+    _, _, p = lax.while_loop(cond, body, (jnp.asarray(2), p0, best(mean_ref(p0))))
+    return p.reshape(c, s, k)
+
+
 def point_estimate(samples: MixtureParams, scale: Array, how: str = "mean",
                    reference: MixtureParams | None = None):
     """Reduce ``(num_chains, num_samples, ...)`` draws to one estimate after label alignment.
 
     ``how="mean"``: posterior mean of the label-aligned draws [A-16]; ``"last"``: the final draw
-    of the first chain.  The alignment reference is the last draw of chain 0 (or ``reference``).
+    of the first chain.  The alignment reference is the last draw of chain 0 (or ``reference``);
+    the alignment is that of :func:`toapos.inference.relabel.relabel_chains` (for K <= 6
+    computed by :func:`_relabel_perms`, which gives the same permutations faster).
 
     Returns:
         ``(estimate, aligned_samples)``.
     """
-    from toapos.inference.relabel import relabel_chains
+    from toapos.inference.relabel import MAX_ENUMERATE, relabel_chains
 
-    aligned, _ = relabel_chains(samples, scale, reference)
+    if how not in ("mean", "last"):
+        raise ValueError(f"point_estimate must be 'mean' or 'last', got {how!r}")
+    if samples.weights.shape[-1] > MAX_ENUMERATE:
+        aligned, _ = relabel_chains(samples, scale, reference)
+    else:
+        perms = _relabel_perms(samples, scale, reference)
+        aligned = MixtureParams(*(
+            jnp.take_along_axis(a, perms.reshape(perms.shape + (1,) * (a.ndim - 3)), axis=2)
+            for a in samples))
     if how == "mean":
         est = jax.tree.map(lambda a: jnp.mean(a, axis=(0, 1)), aligned)
-    elif how == "last":
-        est = jax.tree.map(lambda a: a[0, -1], aligned)
     else:
-        raise ValueError(f"point_estimate must be 'mean' or 'last', got {how!r}")
+        est = jax.tree.map(lambda a: a[0, -1], aligned)
     return est, aligned
 
 
@@ -674,64 +730,102 @@ _fit_gibbs_jit = jax.jit(
 )
 
 
+def _split_rhat_max(samples: MixtureParams) -> Array:
+    """Max split R-hat over all scalar entries (numpyro's ``split_gelman_rubin``), NaN if none.
+
+    Entries that are constant (e.g. the weight of K = 1) give 0/0 and are skipped.
+    """
+    def rhat(v):  # (C, S, ...)
+        h = v.shape[1] // 2
+        v = jnp.concatenate([v[:, :h], v[:, v.shape[1] - h:]], axis=0)
+        n = v.shape[1]
+        within = jnp.mean(jnp.var(v, axis=1, ddof=1), axis=0)
+        est = within * (n - 1) / n + jnp.var(jnp.mean(v, axis=1), axis=0, ddof=1)
+        return jnp.ravel(jnp.sqrt(est / within))
+
+    r = jnp.concatenate([rhat(a) for a in samples])
+    m = jnp.max(jnp.where(jnp.isfinite(r), r, -jnp.inf))
+    return jnp.where(jnp.isfinite(m), m, jnp.nan)
+
+
+def _fit_all(key, x, prior, *, num_components, num_chains, num_warmup, num_samples, init, how):
+    """Sampler, relabelling, point estimate, its log-likelihood and R-hat: one compiled call."""
+    from toapos.models.mixture import default_prior
+
+    prior = default_prior(x, num_components) if prior is None else prior
+    raw = fit_gibbs(key, x, prior, num_chains=num_chains, num_warmup=num_warmup,
+                    num_samples=num_samples, init=init)
+    est, aligned = point_estimate(raw.params, jnp.std(x, axis=0), how)
+    rhat = _split_rhat_max(aligned) if num_samples >= 4 else jnp.asarray(jnp.nan, x.dtype)
+    return prior, raw.log_joint, est, aligned, em.log_likelihood(est, x), rhat
+
+
+_fit_all_jit = jax.jit(_fit_all, static_argnames=(
+    "num_components", "num_chains", "num_warmup", "num_samples", "init", "how"))
+
+DEFAULT_NUM_CHAINS = 8
+DEFAULT_NUM_WARMUP = 100
+DEFAULT_NUM_SAMPLES = 1000
+
+
 def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_warmup=None,
                       num_samples=None, num_chains=None, point_estimate: str = "mean",
                       init=None):
     """Gibbs behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data).
 
-    Default start ``init="kmeans++"`` (see :func:`fit_gibbs`); ``"prior"`` is Algorithm 6's.
+    Defaults: ``DEFAULT_NUM_CHAINS = 8`` chains (batched: per chain-sweep the fused sweep is
+    cheaper with 8 chains than with 4) of ``DEFAULT_NUM_WARMUP = 100`` burn-in and
+    ``DEFAULT_NUM_SAMPLES = 1000`` kept sweeps, start ``init="kmeans++"`` (see
+    :func:`fit_gibbs`; ``"prior"`` is Algorithm 6's).  Sampling, relabelling, the point
+    estimate, its log-likelihood and the max split R-hat run as one compiled call.
     """
     import time
 
     import numpy as np
-    from numpyro.diagnostics import split_gelman_rubin
 
     from toapos.inference.mixture_fit import MixtureFit
-    from toapos.models.mixture import default_prior
 
     how = point_estimate
+    if how not in ("mean", "last"):
+        raise ValueError(f"point_estimate must be 'mean' or 'last', got {how!r}")
     t0 = time.perf_counter()
     xj = jnp.asarray(x)
-    prior = default_prior(xj, num_components) if prior is None else prior
-    if prior.m0.shape != (num_components, xj.shape[1]):
+    if prior is not None and prior.m0.shape != (num_components, xj.shape[1]):
         raise ValueError(f"prior is for {prior.m0.shape[0]} components of dimension "
                          f"{prior.m0.shape[1]}, data need ({num_components}, {xj.shape[1]})")
-    num_chains = 4 if num_chains is None else int(num_chains)
-    num_warmup = 200 if num_warmup is None else int(num_warmup)
-    num_samples = 1000 if num_samples is None else int(num_samples)
+    num_chains = DEFAULT_NUM_CHAINS if num_chains is None else int(num_chains)
+    num_warmup = DEFAULT_NUM_WARMUP if num_warmup is None else int(num_warmup)
+    num_samples = DEFAULT_NUM_SAMPLES if num_samples is None else int(num_samples)
     if num_samples < 2 or num_chains < 1 or num_warmup < 0:
         raise ValueError("gibbs needs num_samples >= 2, num_chains >= 1, num_warmup >= 0")
-    # the "rbg" PRNG (XLA RngBitGenerator) is ~1.4x faster than threefry for this sampler on CPU
-    raw = _fit_gibbs_jit(jax.random.key(seed, impl="rbg"), xj, prior, num_chains=num_chains,
-                         num_warmup=num_warmup, num_samples=num_samples,
-                         init="kmeans++" if init is None else init)
-    scale = jnp.std(xj, axis=0)
-    est, aligned = _point_jit(raw.params, scale, how)
-    jax.block_until_ready(aligned)
+    init = "kmeans++" if init is None else init
+    if init not in ("prior", "kmeans++"):
+        raise ValueError(f"gibbs init must be 'prior' or 'kmeans++', got {init!r}")
+    # the "rbg" key only seeds the starts and the per-chain SplitMix64 streams
+    out = _fit_all_jit(jax.random.key(seed, impl="rbg"), xj, prior,
+                       num_components=int(num_components), num_chains=num_chains,
+                       num_warmup=num_warmup, num_samples=num_samples, init=init, how=how)
+    prior, log_joint, est, aligned, ll, rhat = jax.device_get(out)
     seconds = time.perf_counter() - t0
     samples = {name: np.asarray(getattr(aligned, name)) for name in MixtureParams._fields}
-    rhat = float("nan")
-    if num_samples >= 4:  # constant entries (e.g. the weight of K = 1) have no R-hat
-        r = np.concatenate([np.ravel(split_gelman_rubin(v)) for v in samples.values()])
-        rhat = float(np.max(r[np.isfinite(r)])) if np.isfinite(r).any() else float("nan")
-    ll = float(em.log_likelihood(est, xj))
+    rhat = float(rhat)
+    log_joint = np.asarray(log_joint)
     return MixtureFit(
         method="gibbs",
         weights=np.asarray(est.weights),
         means=np.asarray(est.means),
         covariances=np.asarray(est.covariances),
-        log_likelihood=ll,
+        log_likelihood=float(ll),
         num_iterations=num_samples,
         converged=bool(rhat < 1.01),
-        objective_trace=np.asarray(raw.log_joint).mean(axis=0),
+        objective_trace=log_joint.mean(axis=0),
         seconds=seconds,
         samples=samples,
         data=np.asarray(x),
         info={"num_chains": num_chains, "num_warmup": num_warmup, "num_samples": num_samples,
-              "point_estimate": how, "max_r_hat": rhat,
-              "init": "kmeans++" if init is None else init, "prior": {
+              "point_estimate": how, "max_r_hat": rhat, "init": init, "prior": {
                   f: np.asarray(getattr(prior, f)).tolist() for f in MixturePrior._fields},
-              "log_joint": np.asarray(raw.log_joint)},
+              "log_joint": log_joint},
     )
 
 
