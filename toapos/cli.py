@@ -59,6 +59,26 @@ def _common(p: argparse.ArgumentParser, *, out_help: str | None = None, seed: bo
     p.add_argument("--quiet", action="store_true", help="no progress bars or chatter on stderr")
 
 
+def _expect_suffix(path, option: str, *suffixes: str) -> None:
+    """One-line InputError unless ``path`` (when given) ends in one of ``suffixes``."""
+    if path is None:
+        return
+    from pathlib import Path
+
+    if Path(path).suffix.lower() not in suffixes:
+        ends = " or ".join(suffixes)
+        article = "an" if option.lstrip("-")[:1] in "aeiou" else "a"
+        raise InputError(f"expected {article} {option} file ending in {ends}", path=path)
+
+
+def _expect_dir(path, option: str = "--out") -> None:
+    """One-line InputError when ``path`` exists and is not a directory."""
+    from pathlib import Path
+
+    if Path(path).exists() and not Path(path).is_dir():
+        raise InputError(f"{option}: expected a directory, found an existing file", path=path)
+
+
 def _say(args: argparse.Namespace, message: str) -> None:
     """Print a progress message on stderr unless ``--quiet``."""
     if not getattr(args, "quiet", False):
@@ -150,10 +170,8 @@ def _run_simulate(args: argparse.Namespace) -> int:
     if config.num_epochs > 1_000_000:
         raise InputError(f"--duration-s / --report-period-s: expected at most 1 000 000 "
                          f"reports, found {config.num_epochs}")
-    from pathlib import Path
 
-    if Path(args.out).exists() and not Path(args.out).is_dir():
-        raise InputError("--out: expected a directory, found an existing file", path=args.out)
+    _expect_dir(args.out)
     campaign = simulate_campaign(config, seed=args.seed)
     try:
         paths = write_campaign(campaign, args.out)
@@ -185,8 +203,7 @@ def _run_errors(args: argparse.Namespace) -> int:
     from toapos.io import errors_from_log, read_log, summarize_errors, write_table
 
     out = Path(args.out)
-    if out.suffix.lower() not in (".csv", ".parquet"):
-        raise InputError("expected an --out file ending in .csv or .parquet", path=out)
+    _expect_suffix(out, "--out", ".csv", ".parquet")
     for given in (args.measurements, args.stations):
         if Path(given).exists() and out.exists() and out.resolve() == Path(given).resolve():
             raise InputError("--out is an input file; expected a different output path",
@@ -313,10 +330,8 @@ def _run_fit(args: argparse.Namespace) -> int:
     from toapos.inference.mixture_fit import fit_mixture, fit_record
     from toapos.io import atomic_path, write_json
 
-    if Path(args.out).suffix.lower() != ".json":
-        raise InputError("expected an --out file ending in .json", path=args.out)
-    if args.idata and Path(args.idata).suffix.lower() != ".nc":
-        raise InputError("expected an --idata file ending in .nc", path=args.idata)
+    _expect_suffix(args.out, "--out", ".json")
+    _expect_suffix(args.idata, "--idata", ".nc")
     if args.idata and args.method not in ("gibbs", "nuts"):
         raise InputError(f"--idata needs a Bayesian method (gibbs or nuts), not {args.method}")
     if args.components < 1:
@@ -374,16 +389,13 @@ def _add_select(p: argparse.ArgumentParser) -> None:
 
 
 def _run_select(args: argparse.Namespace) -> int:
-    from pathlib import Path
 
     from toapos._progress import progress
     from toapos.inference.selection import select_components
     from toapos.io import write_json
 
-    if Path(args.out).suffix.lower() != ".json":
-        raise InputError("expected an --out file ending in .json", path=args.out)
-    if args.plot and Path(args.plot).suffix.lower() != ".png":
-        raise InputError("expected a --plot file ending in .png", path=args.plot)
+    _expect_suffix(args.out, "--out", ".json")
+    _expect_suffix(args.plot, "--plot", ".png")
     if args.max_components < 1:
         raise InputError(f"--max-components: expected a positive integer, found "
                          f"{args.max_components}")
@@ -470,9 +482,8 @@ def _run_compare(args: argparse.Namespace) -> int:
         v = getattr(args, opt)
         if v is not None and v < (0 if opt == "warmup" else 1):
             raise InputError(f"--{opt}: expected a positive integer, found {v}")
+    _expect_dir(args.out)
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError("--out must be a directory", path=args.out)
     groups, skipped, columns = _read_mixture_data(args.data, args.columns, args.group_by)
     if skipped:
         _say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
@@ -574,10 +585,8 @@ def _run_locate(args: argparse.Namespace) -> int:
     from toapos.io import atomic_path, read_log, write_table
 
     out = Path(args.out)
-    if out.suffix.lower() not in (".csv", ".parquet"):
-        raise InputError("expected an --out file ending in .csv or .parquet", path=out)
-    if args.cdf_plot and not args.cdf_plot.lower().endswith(".png"):
-        raise InputError("expected a --cdf-plot file ending in .png", path=args.cdf_plot)
+    _expect_suffix(out, "--out", ".csv", ".parquet")
+    _expect_suffix(args.cdf_plot, "--cdf-plot", ".png")
     if args.max_iter is not None and args.max_iter < 1:
         raise InputError(f"--max-iter must be at least 1, got {args.max_iter}")
     kinds = [k.strip() for k in args.kinds.split(",") if k.strip()] if args.kinds else None
@@ -716,7 +725,6 @@ def _add_study_two_bs(p: argparse.ArgumentParser) -> None:
 
 def _run_study_two_bs(args: argparse.Namespace) -> int:
     import dataclasses
-    from pathlib import Path
 
     from toapos.analysis.studies.two_bs import TwoBSConfig, run_two_bs, write_two_bs
 
@@ -726,8 +734,7 @@ def _run_study_two_bs(args: argparse.Namespace) -> int:
         raise InputError(f"--seed: expected a non-negative integer, found {args.seed}")
     if args.stay is not None and not 0.0 < args.stay < 1.0:
         raise InputError(f"--stay: expected a probability in (0, 1), found {args.stay:g}")
-    if Path(args.out).exists() and not Path(args.out).is_dir():
-        raise InputError("--out: expected a directory, found an existing file", path=args.out)
+    _expect_dir(args.out)
     cfg = TwoBSConfig(runs=args.runs, seed=args.seed, init=args.init, stay=args.stay)
     other = "closest-bs" if args.init == "disc" else "disc"
     _say(args, f"toapos study two-bs: {args.runs} runs (init {args.init}, then {other}, then "
@@ -757,7 +764,6 @@ def _add_study_nbiot(p: argparse.ArgumentParser) -> None:
 
 def _run_study_nbiot(args: argparse.Namespace) -> int:
     import dataclasses
-    from pathlib import Path
 
     from toapos.analysis.studies.nbiot import NbiotConfig, quick_config, run_study
 
@@ -765,8 +771,7 @@ def _run_study_nbiot(args: argparse.Namespace) -> int:
         raise InputError(f"--runs: expected a positive integer, found {args.runs}")
     if args.seed < 0:
         raise InputError(f"--seed: expected a non-negative integer, found {args.seed}")
-    if Path(args.out).exists() and not Path(args.out).is_dir():
-        raise InputError("--out: expected a directory, found an existing file", path=args.out)
+    _expect_dir(args.out)
     cfg = quick_config(seed=args.seed) if args.quick else NbiotConfig(seed=args.seed)
     if args.runs is not None:
         cfg = dataclasses.replace(cfg, runs=args.runs)
@@ -794,7 +799,6 @@ def _add_study_mixtures(p: argparse.ArgumentParser) -> None:
 
 
 def _run_study_mixtures(args: argparse.Namespace) -> int:
-    from pathlib import Path
 
     from toapos.analysis.studies.gmm_scenarios import StudyConfig, run_study, write_study
 
@@ -810,8 +814,7 @@ def _run_study_mixtures(args: argparse.Namespace) -> int:
     bad = [m for m in methods if m not in ("em", "gibbs", "qb")]
     if bad or not methods:
         raise InputError(f"--methods: expected a subset of em,gibbs,qb, found {args.methods!r}")
-    if Path(args.out).exists() and not Path(args.out).is_dir():
-        raise InputError("--out: expected a directory, found an existing file", path=args.out)
+    _expect_dir(args.out)
     cfg = StudyConfig(runs=args.runs, size=args.size, methods=methods, seed=args.seed,
                       nuts_runs=args.nuts_runs, fisher_samples=args.fisher_samples)
     _say(args, f"toapos study mixtures: 3 scenarios x {args.runs} runs x N = {args.size}, "
