@@ -7,7 +7,7 @@ import pytest
 from scipy import stats
 from test_selection import bimodal
 
-from toapos.inference import gibbs
+from toapos.inference import em, gibbs
 from toapos.inference.mixture_fit import fit_mixture
 from toapos.models.mixture import MixtureParams, default_prior
 
@@ -118,3 +118,196 @@ def test_two_component_fit_aligned_and_recovers():
                                  how="last")
     np.testing.assert_allclose(est.means, fit.samples["means"][0, -1])
     assert np.isfinite(fit.objective_trace).all()
+
+
+# ---- the fused sweep behind run_chain: each ingredient against an independent reference ----
+
+
+def _splitmix64_python(seed, i):
+    """Reference SplitMix64 (Steele, Lea & Flood 2014) in Python integers: i-th output."""
+    mask = (1 << 64) - 1
+    z = (seed + i * 0x9E3779B97F4A7C15) & mask
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & mask
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & mask
+    return z ^ (z >> 31)
+
+
+def test_splitmix64_stream_matches_reference_and_is_uniform():
+    seed = 0x1234_5678_9ABC_DEF0
+    got = np.asarray(gibbs._splitmix64(jnp.uint64(seed), jnp.arange(1, 6, dtype=jnp.uint64)))
+    assert [int(v) for v in got] == [_splitmix64_python(seed, i) for i in range(1, 6)]
+    assert _splitmix64_python(0, 1) == 0xE220A8397B1DCDAF  # first output of seed 0 (splitmix64.c)
+    stream = gibbs._make_stream(jax.random.PRNGKey(0))
+    u = np.asarray(jax.vmap(lambda t: gibbs._stream_uniforms(stream, t, 500, jnp.float64))(
+        jnp.arange(40)))
+    assert u.min() > 0 and u.max() < 1
+    assert stats.kstest(u.ravel(), "uniform").pvalue > 1e-3
+    # consecutive sweeps and neighbouring points are uncorrelated (|r| < 5 / sqrt(n))
+    assert abs(np.corrcoef(u[:-1].ravel(), u[1:].ravel())[0, 1]) < 5 / np.sqrt(u[1:].size)
+    assert abs(np.corrcoef(u[:, :-1].ravel(), u[:, 1:].ravel())[0, 1]) < 5 / np.sqrt(u.size)
+    f32 = np.asarray(gibbs._bits_to_uniform(jnp.asarray(got), jnp.float32))
+    assert f32.dtype == np.float32 and np.all((f32 > 0) & (f32 < 1))
+    # without a SplitMix64 seed the stream falls back to jax.random
+    fb = gibbs._stream_uniforms(gibbs._Stream(None, jax.random.PRNGKey(1)), jnp.asarray(3), 64,
+                                jnp.float64)
+    assert fb.shape == (64,) and bool(jnp.all((fb > 0) & (fb < 1)))
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_unrolled_cholesky_and_triangular_inverse(d, rng):
+    a = rng.normal(size=(4, d, d))
+    spd = a @ np.swapaxes(a, -1, -2) + d * np.eye(d)
+    chol = np.asarray(gibbs._chol_small(jnp.asarray(spd)))
+    np.testing.assert_allclose(chol, np.linalg.cholesky(spd), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(gibbs._tri_inv_small(jnp.asarray(chol))),
+                               np.linalg.inv(chol), rtol=1e-10, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def mixture_case():
+    """2-D data, a 3-component state and random labels, in standardised coordinates."""
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(rng.normal(size=(60, 2)) * [3.0, 0.5] + [10.0, -2.0])
+    prior = default_prior(x, 3, tau=0.3)
+    params = gibbs.sample_prior(jax.random.PRNGKey(5), prior)
+    c, s = gibbs._standardise(x)
+    return x, prior, params, c, s, jnp.asarray(rng.integers(0, 3, 60))
+
+
+def test_feature_coefficients_give_component_log_densities(mixture_case):
+    x, prior, params, c, s, _ = mixture_case
+    z = (x - c) / s
+    pz = gibbs._params_to_z(params, c, s)
+    coef = gibbs._coefficients_from_params(pz)
+    logit = np.asarray(coef @ gibbs._features(z)).T  # (N, K)
+    np.testing.assert_allclose(logit, np.asarray(em.component_log_densities(pz, z)), rtol=1e-10)
+    # the label pass returns log p(z | psi), which is log p(x | psi) + N sum log s
+    phi = gibbs._features(z)
+    for k in (1, 2, 3):
+        sub = MixtureParams(pz.weights[:k] / jnp.sum(pz.weights[:k]), pz.means[:k],
+                            pz.covariances[:k])
+        _, ll = jax.jit(gibbs._label_pass)(gibbs._coefficients_from_params(sub), phi, phi.sum(1),
+                                           jnp.full((60,), 0.5))
+        assert float(ll) == pytest.approx(float(em.log_likelihood(sub, z)), rel=1e-12)
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_label_pass_draws_the_conditional_6_17(k, mixture_case):
+    """Label frequencies over many uniforms match the responsibilities (6.17) point by point."""
+    x, _, params, c, s, _ = mixture_case
+    z = (x - c) / s
+    pz = gibbs._params_to_z(params, c, s)
+    pz = MixtureParams(pz.weights[:k] / jnp.sum(pz.weights[:k]), pz.means[:k], pz.covariances[:k])
+    coef = gibbs._coefficients_from_params(pz)
+    phi = gibbs._features(z)
+    eye = jnp.eye(60)
+
+    def counts(u):  # N_k of each single point: push phi = e_n through the pass
+        return jax.vmap(lambda e: gibbs._label_pass(coef, phi * e, (phi * e).sum(1), u)[0][:, 0])(
+            eye)
+
+    m = 4000
+    u = jax.random.uniform(jax.random.PRNGKey(2), (m, 60), minval=1e-12)
+    freq = np.asarray(jnp.mean(jax.vmap(counts)(u), axis=0))  # (N, K)
+    resp = np.asarray(jax.nn.softmax(em.component_log_densities(pz, z), axis=1))
+    assert np.all(np.abs(freq - resp) < 5 * np.sqrt(resp * (1 - resp) / m) + 1e-9)
+
+
+def test_posterior_hyperparameters_match_direct_formulas(mixture_case):
+    """(6.18b), (6.19a-c) from the feature statistics equal the one-hot formulas in data units."""
+    x, prior, _, c, s, labels = mixture_case
+    z = (x - c) / s
+    onehot = jax.nn.one_hot(labels, 3, dtype=x.dtype)
+    stats_ = onehot.T @ gibbs._features(z).T
+    nk, nu, scale, post_mean, kappa = gibbs._posterior_hyper(stats_, gibbs._prior_to_z(prior, c, s))
+    ss = np.outer(s, s)
+    for k in range(3):
+        xk = np.asarray(x)[np.asarray(labels) == k]
+        n = len(xk)
+        ebar = xk.mean(0)
+        tau, m0 = float(prior.tau[k]), np.asarray(prior.m0[k])
+        theta = (xk - ebar).T @ (xk - ebar) + n * tau / (n + tau) * np.outer(m0 - ebar, m0 - ebar)
+        assert float(nk[k]) == n and float(nu[k]) == float(prior.nu0[k]) + n
+        np.testing.assert_allclose(np.asarray(scale[k]) * ss, np.asarray(prior.omega0[k]) + theta,
+                                   rtol=1e-10)
+        np.testing.assert_allclose(c + s * np.asarray(post_mean[k]),
+                                   (tau * m0 + n * ebar) / (tau + n), rtol=1e-10)
+        assert float(kappa[k]) == pytest.approx(tau + n)
+
+
+def test_param_pass_coefficients_match_its_draws(mixture_case):
+    """The precision/log-det carried to the next label pass are those of the drawn covariances."""
+    x, prior, _, c, s, labels = mixture_case
+    z = (x - c) / s
+    stats_ = jax.nn.one_hot(labels, 3, dtype=x.dtype).T @ gibbs._features(z).T
+    n_gamma, n_norm = gibbs._num_param_uniforms(3, 2)
+    u = jax.random.uniform(jax.random.PRNGKey(4), (17 * n_gamma + n_norm,), minval=1e-12)
+    coef, p, nk = gibbs._param_pass(stats_, u, gibbs._prior_to_z(prior, c, s))
+    np.testing.assert_allclose(np.asarray(coef), np.asarray(gibbs._coefficients_from_params(p)),
+                               rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(p.weights).sum(), 1.0)
+    assert np.all(np.linalg.eigvalsh(np.asarray(p.covariances)) > 0)
+
+
+def test_fast_relabelling_equals_relabel_module():
+    from toapos.inference.relabel import relabel_chains
+
+    x = jnp.asarray(bimodal(2)[:, None])
+    k = 3  # label switching happens often from prior starts with K = 3
+    raw = jax.jit(gibbs.fit_gibbs, static_argnames=("num_chains", "num_warmup", "num_samples",
+                                                    "init"))(
+        jax.random.PRNGKey(k), x, default_prior(x, k), num_chains=2, num_warmup=0,
+        num_samples=60, init="prior")
+    scale = jnp.std(x, axis=0)
+    want, perms = jax.jit(relabel_chains)(raw.params, scale)
+    got_perms = jax.jit(gibbs._relabel_perms, static_argnames="num_rounds")(raw.params, scale, None)
+    np.testing.assert_array_equal(np.asarray(got_perms), np.asarray(perms))
+    assert len(np.unique(np.asarray(perms).reshape(-1, k), axis=0)) > 1  # relabelling did work
+    _, got = jax.jit(gibbs.point_estimate)(raw.params, scale)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_split_rhat_matches_numpyro(rng):
+    from numpyro.diagnostics import split_gelman_rubin
+
+    draws = MixtureParams(jnp.asarray(rng.random((3, 40, 2))),
+                          jnp.asarray(rng.normal(size=(3, 40, 2, 1)) + np.arange(3)[:, None, None,
+                                                                                   None] * 0.3),
+                          jnp.ones((3, 40, 2, 1, 1)))  # constant entries are skipped
+    want = max(float(np.nanmax(split_gelman_rubin(np.asarray(a)))) for a in draws[:2])
+    assert float(gibbs._split_rhat_max(draws)) == pytest.approx(want, rel=1e-12)
+    assert np.isnan(float(gibbs._split_rhat_max(MixtureParams(*(jnp.ones((2, 8, 1)),) * 3))))
+
+
+@pytest.mark.slow
+def test_fused_chain_agrees_with_reference_gibbs_step():
+    """run_chain (fused sweep) and a scan of gibbs_step target the same posterior (MCSE bound)."""
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(150, 2)) * [1.0, 0.5]
+                    + np.where(np.arange(150) < 75, 0.0, 2.5)[:, None])
+    prior = default_prior(x, 2)
+
+    def ref_chain(key):
+        k0, k1 = jax.random.split(key)
+
+        def step(p, k):
+            new, _, _ = gibbs.gibbs_step(k, p, x, prior)
+            return new, new
+
+        _, d = jax.lax.scan(step, em.init_kmeans_plus_plus(k0, x, 2), jax.random.split(k1, 3500))
+        return jax.tree.map(lambda a: a[500:], d)
+
+    def fast_chain(key):
+        k0, k1 = jax.random.split(key)
+        return gibbs.run_chain(k1, x, prior, num_warmup=500, num_samples=3000,
+                               init=em.init_kmeans_plus_plus(k0, x, 2))[0]
+
+    keys = jax.random.split(jax.random.PRNGKey(1), 8)
+    scale = jnp.std(x, 0)
+    _, ref = gibbs.point_estimate(jax.jit(jax.vmap(ref_chain))(keys), scale)
+    _, fast = gibbs.point_estimate(jax.jit(jax.vmap(fast_chain))(keys), scale)
+    for a, b in zip(ref, fast, strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        se = np.sqrt(a.mean(1).var(0, ddof=1) / 8 + b.mean(1).var(0, ddof=1) / 8) + 1e-12
+        assert np.all(np.abs(a.mean((0, 1)) - b.mean((0, 1))) < 5 * se)
+        np.testing.assert_allclose(b.std((0, 1)), a.std((0, 1)), rtol=0.15, atol=1e-12)
