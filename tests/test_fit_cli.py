@@ -91,3 +91,42 @@ def test_bad_inputs_exit_2_with_one_line(errors_csv, tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert code == 2 and needle in err and "\n" not in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_where_filters_rows_and_keeps_row_numbers(tmp_path):
+    """--where keeps only matching rows; a bad value is still reported at its source row."""
+    import numpy as np
+
+    from toapos.cli import main
+
+    rng = np.random.default_rng(5)
+    n = 400
+    kind = np.where(np.arange(n) % 2 == 0, "toa", "tof")
+    err = np.where(kind == "toa", rng.normal(0.0, 1.0, n), rng.normal(50.0, 1.0, n))
+    data = tmp_path / "e.csv"
+    lines = ["kind,error_m"] + [f"{k},{e:.6f}" for k, e in zip(kind, err, strict=True)]
+    data.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "fit.json"
+    assert main(["fit", str(data), "--columns", "error_m", "--components", "1", "--where",
+                 "kind=toa", "--out", str(out), "--quiet"]) == 0
+    import json
+
+    rec = json.loads(out.read_text())
+    assert abs(rec["means"][0][0]) < 0.3  # only the toa rows (mean 0), not the tof ones (50)
+    lines[6] = "toa,abc"  # spreadsheet row 7
+    data.write_text("\n".join(lines) + "\n")
+    assert main(["fit", str(data), "--columns", "error_m", "--components", "1", "--where",
+                 "kind=toa", "--out", str(out), "--quiet"]) == 2
+    assert main(["fit", str(data), "--columns", "error_m", "--components", "1", "--where",
+                 "kind=aoa", "--out", str(out), "--quiet"]) == 2
+
+
+def test_where_bad_row_is_named(tmp_path, capsys):
+    from toapos.cli import main
+
+    data = tmp_path / "e.csv"
+    data.write_text("kind,error_m\ntof,1.0\ntoa,2.0\ntoa,x\ntoa,3.0\n")
+    assert main(["fit", str(data), "--columns", "error_m", "--components", "1", "--where",
+                 "kind=toa", "--out", str(tmp_path / "f.json"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "row 4" in err and "error_m" in err and len(err.strip().splitlines()) == 1

@@ -225,6 +225,12 @@ _add_errors.run = _run_errors
 # === end errors ===
 
 # === verb: fit / select / compare ===
+def _where_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--where", metavar="COL=V1[,V2]",
+                   help="keep only the rows whose COL is one of the values, e.g. kind=toa (the "
+                        "errors table mixes kinds: TOF errors are round trips)")
+
+
 def _mixture_table_options(p: argparse.ArgumentParser) -> None:
     """DATA, --columns, --method, --group-by: shared by ``fit`` and ``select``."""
     p.add_argument("data", metavar="DATA",
@@ -236,6 +242,9 @@ def _mixture_table_options(p: argparse.ArgumentParser) -> None:
                    help="fitter (default em)")
     p.add_argument("--group-by", metavar="COL",
                    help="fit each value of COL separately (e.g. role: serving / neighbour)")
+    _where_option(p)
+    p.add_argument("--a-rule", choices=["K", "D"], default="K",
+                   help="QB penalty a = nu0 - K as the thesis prints (default) or nu0 - D [A-17]")
     p.add_argument("--restarts", type=int, metavar="N", help="EM/QB parallel restarts")
     p.add_argument("--max-iter", type=int, metavar="N", help="EM/QB iteration cap (default 100)")
     p.add_argument("--tol", type=float,
@@ -245,9 +254,11 @@ def _mixture_table_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--chains", type=int, metavar="N", help="gibbs/nuts chains")
 
 
-def _read_mixture_data(path: str, columns_text: str, group_by: str | None):
+def _read_mixture_data(path: str, columns_text: str, group_by: str | None,
+                       where: str | None = None):
     """Read the numeric ``columns`` of a CSV/Parquet table, optionally split by ``group_by``.
 
+    ``where`` (``COL=V1[,V2]``) keeps only the rows whose COL is one of the values.
     Returns ``{group_name: (N, D) float array}`` (one group ``"all"`` without ``group_by``).
     Rows whose value is missing (empty cell) are skipped and counted; text that is not a number
     or an infinite value is an :class:`InputError` naming the file, the row and the column.
@@ -273,10 +284,25 @@ def _read_mixture_data(path: str, columns_text: str, group_by: str | None):
         raise InputError(f"cannot read the table ({str(err).splitlines()[0]})", path=path) \
             from None
     frame.columns = [str(c).strip() for c in frame.columns]
-    for col in [*columns, *([group_by] if group_by else [])]:
+    where_col, where_values = None, None
+    if where is not None:
+        where_col, sep, vals = where.partition("=")
+        where_col = where_col.strip()
+        where_values = {v.strip() for v in vals.split(",") if v.strip()}
+        if not sep or not where_col or not where_values:
+            raise InputError(f"--where: expected COL=VALUE[,VALUE], found {where!r}")
+    for col in [*columns, *([group_by] if group_by else []), *([where_col] if where else [])]:
         if col not in frame.columns:
             raise InputError(f"no such column; the table has: {', '.join(frame.columns)}",
                              path=path, column=col)
+    if where is not None:
+        keep = frame[where_col].astype(str).str.strip().isin(where_values).to_numpy()
+        if not keep.any():
+            raise InputError(f"--where: no row has {where_col} in {sorted(where_values)}",
+                             path=path, column=where_col)
+        # keep the original spreadsheet row numbers for messages about values
+        frame = frame.assign(_row=np.arange(len(frame)) + 2)[keep].reset_index(drop=True)
+    rows = frame["_row"].to_numpy() if where is not None else np.arange(len(frame)) + 2
     values = np.empty((len(frame), len(columns)))
     missing = np.zeros(len(frame), dtype=bool)
     for j, col in enumerate(columns):
@@ -288,7 +314,7 @@ def _read_mixture_data(path: str, columns_text: str, group_by: str | None):
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise InputError(f"expected a finite number, found {str(raw.iloc[i])[:40]!r}",
-                             path=path, row=i + 2, column=col)
+                             path=path, row=int(rows[i]), column=col)
         values[:, j] = num
         missing |= empty
     if group_by:
@@ -337,7 +363,8 @@ def _run_fit(args: argparse.Namespace) -> int:
     if args.components < 1:
         raise InputError(f"--components: expected a positive integer, found {args.components}")
     _check_counts(args)
-    groups, skipped, columns = _read_mixture_data(args.data, args.columns, args.group_by)
+    groups, skipped, columns = _read_mixture_data(
+        args.data, args.columns, args.group_by, args.where)
     if skipped:
         _say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
     records, idatas = {}, {}
@@ -345,7 +372,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         data = x[:, 0] if x.shape[1] == 1 else x
         try:
             fit = fit_mixture(data, args.components, method=args.method, seed=args.seed,
-                              **_fit_kwargs(args))
+                              a_rule=args.a_rule, **_fit_kwargs(args))
         except ValueError as err:
             where = f" (group {args.group_by}={name})" if args.group_by else ""
             raise InputError(f"cannot fit{where}: {err}", path=args.data,
@@ -400,7 +427,8 @@ def _run_select(args: argparse.Namespace) -> int:
         raise InputError(f"--max-components: expected a positive integer, found "
                          f"{args.max_components}")
     _check_counts(args)
-    groups, skipped, columns = _read_mixture_data(args.data, args.columns, args.group_by)
+    groups, skipped, columns = _read_mixture_data(
+        args.data, args.columns, args.group_by, args.where)
     if skipped:
         _say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
     results = {}
@@ -414,7 +442,7 @@ def _run_select(args: argparse.Namespace) -> int:
                                                         quiet=args.quiet),
                 max_iter=kw["max_iter"], tol=kw["tol"], num_restarts=kw["num_restarts"],
                 num_warmup=kw["num_warmup"], num_samples=kw["num_samples"],
-                num_chains=kw["num_chains"])
+                num_chains=kw["num_chains"], a_rule=args.a_rule)
         except ValueError as err:
             where = f" (group {args.group_by}={name})" if args.group_by else ""
             raise InputError(f"cannot select{where}: {err}", path=args.data,
@@ -452,6 +480,7 @@ def _add_compare(p: argparse.ArgumentParser) -> None:
                    help="largest k tried by --components auto (default 5)")
     p.add_argument("--group-by", metavar="COL",
                    help="compare each value of COL separately (e.g. role: serving / neighbour)")
+    _where_option(p)
     p.add_argument("--warmup", type=int, metavar="N", help="gibbs/nuts burn-in draws per chain")
     p.add_argument("--samples", type=int, metavar="N", help="gibbs/nuts kept draws per chain")
     p.add_argument("--chains", type=int, metavar="N", help="gibbs/nuts chains")
@@ -484,7 +513,8 @@ def _run_compare(args: argparse.Namespace) -> int:
             raise InputError(f"--{opt}: expected a positive integer, found {v}")
     _expect_dir(args.out)
     out = Path(args.out)
-    groups, skipped, columns = _read_mixture_data(args.data, args.columns, args.group_by)
+    groups, skipped, columns = _read_mixture_data(
+        args.data, args.columns, args.group_by, args.where)
     if skipped:
         _say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
     kw = {k: v for k, v in (("num_warmup", args.warmup), ("num_samples", args.samples),

@@ -242,7 +242,7 @@ def fit_mixture_qb(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
         a = np.asarray(pen.a)
         raise ValueError(
             f"qb: a + N_k <= 0 for a component (a = nu0 - {a_rule} = {a.min():g}): the M-step "
-            "(6.28b) is undefined; increase nu0 or use a_rule='D'"
+            "(6.28b) is undefined; increase nu0 or use a_rule='D' (CLI: --a-rule D)"
         )
     info = {
         "restart_objectives": np.asarray(runs.objective).tolist(),

@@ -83,6 +83,7 @@ def select_components(
     num_warmup: int | None = None,
     num_samples: int | None = None,
     num_chains: int | None = None,
+    a_rule: str = "K",
     progress=None,
 ) -> Selection:
     """Fit k = ``min_components``..``max_components`` and tabulate J(k), AIC, BIC (6.32)-(6.33).
@@ -98,6 +99,9 @@ def select_components(
         seed: seed of every fit.
         max_iter, tol, num_restarts, num_warmup, num_samples, num_chains: passed to the fitter.
         prior_fn: optional ``prior_fn(data, k) -> MixturePrior`` (default: the default prior).
+        a_rule: QB only: ``"K"`` (a = nu0 - K as printed) or ``"D"`` (a = nu0 - D) [A-17]; with
+            "K" and the default nu0 = D + 2, k > D + 2 makes a negative and small components
+            leave the M-step (6.28b) undefined.
         progress: optional callable wrapping the iterable of k (e.g. a progress bar).
 
     Returns:
@@ -122,7 +126,8 @@ def select_components(
         fit = fit_mixture(x, k, method=method, seed=seed, max_iter=max_iter, tol=tol,
                           num_restarts=num_restarts,
                           prior=None if prior_fn is None else prior_fn(x, k),
-                          num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains)
+                          num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
+                          a_rule=a_rule)
         row = {"num_components": k, "log_likelihood": fit.log_likelihood,
                **information_criteria(fit.log_likelihood, k, d, n)}
         if method in ("gibbs", "nuts"):
