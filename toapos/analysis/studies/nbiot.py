@@ -146,6 +146,7 @@ class NbiotConfig:
     extra_sinr_db: float = -3.0  # case 4: extra RSTDs from cells above this SINR
     strong_sinr_db: float = 0.0  # case 5: a third RSTD only if its cell is above this
     max_rstd: int = 8
+    lost_after_m: float = 200.0  # a run ending farther off than this counts as lost [NIT]
     sigma_floor_m: float = 5.0  # floor of the per-link sigma used in R [NIT]
     seed: int = 0
 
@@ -645,7 +646,9 @@ def run_study(out_dir, config: NbiotConfig = NbiotConfig(), *, quiet: bool = Fal
         vi = config.speeds_kmh.index(v) if th and len(config.speeds_kmh) == 3 else None
         drows.append({
             "channel": ch, "case": c, "speed_kmh": v, "mean_m": e.mean(),
+            "median_m": np.median(e),
             "p67_m": np.percentile(e, 67), "p90_m": np.percentile(e, 90),
+            "lost_runs": float(np.mean(d["errors"][:, -1] > config.lost_after_m)),
             "budget_per_min": float(np.mean(d["budget"])),
             "thesis_mean_m": th[0][vi] if vi is not None else float("nan"),
             "thesis_p67_m": th[1][vi] if vi is not None else float("nan"),
@@ -681,7 +684,10 @@ def run_study(out_dir, config: NbiotConfig = NbiotConfig(), *, quiet: bool = Fal
     report.table(static_df, floatfmt=".3g")
     report.heading("Tracking under reporting budgets (Table 4.3)")
     report.text("Pooled per-epoch horizontal errors of the EKF [A-10]; `budget_per_min` is the "
-                "measured number of RSTDs per minute. Thesis rows are taken as cases 1..5 in "
+                "measured number of RSTDs per minute; `lost_runs` is the share of runs whose "
+                f"final error exceeds {config.lost_after_m:g} m: an EKF that has locked onto a "
+                "wrong position (gating then rejects the good reports), which drives the means "
+                "of some EPA rows far above their medians. Thesis rows are taken as cases 1..5 in "
                 "printed order [A-22]; compare by case definition, and expect orders of "
                 "magnitude, not digits: the thesis's system simulator is not public.")
     report.table(dyn_df, floatfmt=".3g")
