@@ -43,7 +43,9 @@ def timed(fn: Callable, *args, repeats: int = 3, block=None, **kwargs) -> dict:
         t0 = time.perf_counter()
         out = block(fn(*args, **kwargs))
         runs.append(time.perf_counter() - t0)
-    return {"first_call_s": first, "run_s": min(runs), "runs_s": runs, "result": out}
+    # repeats=0: one timed call, compilation included (for runs too long to repeat)
+    return {"first_call_s": first, "run_s": min(runs) if runs else first, "runs_s": runs,
+            "result": out}
 
 
 def write_result(name: str, payload: dict) -> Path:

@@ -1,10 +1,10 @@
 """Benchmark of the snapshot estimators (``toapos.inference.static``).
 
 * throughput [problems/s] of vmapped Gauss-Newton on 100,000 snapshot problems and of ML under a
-  LOS/NLOS mixture on 10,000 of them (6 TOA stations, a different device position per problem),
-  compile time apart.  ML is multi-started from :func:`~toapos.inference.static.spread_starts`
-  of the GN estimate (8 starts) and, on 2,000 problems, from the grid search
-  (:func:`~toapos.inference.static.grid_starts`, what ``toapos.locate`` uses).  A vmapped
+  LOS/NLOS mixture (6 TOA stations, a different device position per problem), compile time
+  apart.  ML is multi-started from the grid search (:func:`~toapos.inference.static.grid_starts`,
+  what ``toapos.locate`` uses) on all 100,000 problems in chunks of 10,000, and from
+  :func:`~toapos.inference.static.spread_starts` of the GN estimate (8 starts) on 10,000.  A vmapped
   ``while_loop`` runs until the slowest problem of the batch stops: the median start needs 7
   Newton iterations, 0.3 % of the starts hit the cap of 50, so ML pays ~7x for its tail;
 * efficiency in LOS: RMSE of ML / sqrt(mean tr CRLB) with i.i.d. Gaussian errors (target <= 1.1),
@@ -66,7 +66,8 @@ def main(quick: bool = False) -> dict:
     jax.config.update("jax_enable_x64", True)
     n = 5_000 if quick else 100_000
     n_ml = 2_000 if quick else 10_000
-    n_grid = 300 if quick else 2_000
+    n_grid = 300 if quick else 100_000  # grid-started ML (what toapos.locate runs), chunked
+    chunk = 300 if quick else 10_000
     stations = _network()
     m = len(stations)
     gauss = st.GaussianNoise(SIGMA**2 * jnp.eye(m))
@@ -103,8 +104,14 @@ def main(quick: bool = False) -> dict:
     sqrt_crlb = float(np.sqrt(np.mean(np.asarray(bound))))
     sqrt_crlb_ml = float(np.sqrt(np.mean(np.asarray(bound[:n_ml]))))
     truth_ml = truth[:n_ml]
-    t_grid = timed(ml, y[:n_grid], spec, r_gn.theta[:n_grid], robust, grid=True, repeats=1)
-    t_grid.pop("result")
+    def ml_grid_all(yy, tt):
+        """All n_grid problems in chunks of ``chunk`` (one compilation; the host loops)."""
+        out = [ml(yy[i:i + chunk], spec, tt[i:i + chunk], robust, grid=True)
+               for i in range(0, yy.shape[0], chunk)]
+        return jax.block_until_ready(out)
+
+    t_grid = timed(ml_grid_all, y[:n_grid], r_gn.theta[:n_grid], repeats=0)
+    t_grid.pop("result")  # run_s = the one pass, compilation of the chunk included
 
     # --- NLOS contamination: robust ML vs Gaussian NLS -------------------------------------
     truth_n, _, y_n, e_n = _problems(k_nlos, n, stations, nlos=True)
