@@ -241,7 +241,8 @@ def test_param_pass_coefficients_match_its_draws(mixture_case):
     z = (x - c) / s
     stats_ = jax.nn.one_hot(labels, 3, dtype=x.dtype).T @ gibbs._features(z).T
     n_gamma, n_norm = gibbs._num_param_uniforms(3, 2)
-    u = jax.random.uniform(jax.random.PRNGKey(4), (17 * n_gamma + n_norm,), minval=1e-12)
+    u = jax.random.uniform(jax.random.PRNGKey(4), (gibbs._UNIFORMS_PER_GAMMA * n_gamma + n_norm,),
+                           minval=1e-12)
     coef, p, nk = gibbs._param_pass(stats_, u, gibbs._prior_to_z(prior, c, s))
     np.testing.assert_allclose(np.asarray(coef), np.asarray(gibbs._coefficients_from_params(p)),
                                rtol=1e-9, atol=1e-9)
