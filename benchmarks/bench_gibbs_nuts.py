@@ -7,7 +7,7 @@ ArviZ's rank-normalised bulk ESS of the label-aligned draws) for Gibbs and NUTS,
 chains against the default "sequential" ones.
 
 Data: the thesis's scenario 1 (Table 6.1): mu = (1, 2), (-2, 1), Sigma = diag(1, 0.25), pi = 0.5;
-for D = 1 the first coordinate.  Samplers at their defaults: Gibbs 4 chains x (200 + 1000),
+for D = 1 the first coordinate.  Samplers at their defaults: Gibbs 8 chains x (100 + 1000),
 NUTS 2 chains x (500 + 500), the same prior (SPEC 8.4 defaults).
 """
 

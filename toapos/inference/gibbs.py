@@ -16,6 +16,13 @@ triangular Bartlett factor A (``A_ii^2 ~ chi2(nu - i)``, ``A_ij ~ N(0, 1)`` belo
 The chain is a ``lax.scan`` over iterations, ``vmap``ped over chains (and, in the study, over data
 sets).  The initial state is a draw from the priors (6.12)-(6.14), as Algorithm 6 says.  Label
 switching is handled by :mod:`toapos.inference.relabel` before any summary.
+
+``gibbs_step`` (with ``sample_labels`` / ``sample_params_given_labels``) is the plain reference
+form of one sweep.  :func:`run_chain` runs the same conditionals through a fused sweep (see the
+comment block above ``_run_fused``: standardised coordinates, quadratic features so that labels and
+sufficient statistics come from one pass over the data, SplitMix64 uniforms, unrolled small-D
+algebra), about 7x faster per sweep on CPU; tests check each ingredient against the reference and
+the two chains' posteriors against each other.
 """
 
 from __future__ import annotations
