@@ -250,8 +250,9 @@ def test_param_pass_coefficients_match_its_draws(mixture_case):
     assert np.all(np.linalg.eigvalsh(np.asarray(p.covariances)) > 0)
 
 
-def test_fast_relabelling_equals_relabel_module():
-    from toapos.inference.relabel import relabel_chains
+def test_relabelling_equals_the_plain_fixed_point_iteration():
+    """relabel_chains (feature rows, early stop) = align_to_reference iterated 10 times."""
+    from toapos.inference.relabel import align_to_reference, relabel_chains
 
     x = jnp.asarray(bimodal(2)[:, None])
     k = 3  # label switching happens often from prior starts with K = 3
@@ -261,8 +262,12 @@ def test_fast_relabelling_equals_relabel_module():
         num_samples=60, init="prior")
     scale = jnp.std(x, axis=0)
     want, perms = jax.jit(relabel_chains)(raw.params, scale)
-    got_perms = jax.jit(gibbs._relabel_perms, static_argnames="num_rounds")(raw.params, scale, None)
-    np.testing.assert_array_equal(np.asarray(got_perms), np.asarray(perms))
+    flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), raw.params)
+    ref = jax.tree.map(lambda a: a[0, -1], raw.params)
+    for _ in range(10):  # the plain fixed point: align to the reference, then to the mean
+        aligned, plain = align_to_reference(flat, ref, scale)
+        ref = jax.tree.map(lambda a: jnp.mean(a, axis=0), aligned)
+    np.testing.assert_array_equal(np.asarray(plain), np.asarray(perms).reshape(plain.shape))
     assert len(np.unique(np.asarray(perms).reshape(-1, k), axis=0)) > 1  # relabelling did work
     _, got = jax.jit(gibbs.point_estimate)(raw.params, scale)
     for a, b in zip(got, want, strict=True):

@@ -653,78 +653,22 @@ def fit_gibbs(key: Array, x: Array, prior: MixturePrior, *, num_chains: int = 4,
     return GibbsSamples(params, log_joint, counts)
 
 
-def _label_features(params: MixtureParams, scale: Array) -> Array:
-    """``(..., K, D + D^2 + 1)`` rows [mu/s, vec(Sigma/(s s^T)), pi]: relabel.cost_matrix's metric
-    is the squared Euclidean distance between these rows."""
-    k, d = params.means.shape[-2:]
-    s2 = scale[:, None] * scale[None, :]
-    covs = (params.covariances / s2).reshape(params.covariances.shape[:-2] + (d * d,))
-    return jnp.concatenate([params.means / scale, covs, params.weights[..., None]], axis=-1)
-
-
-def _relabel_perms(samples: MixtureParams, scale: Array, reference: MixtureParams | None,
-                   num_rounds: int = 10) -> Array:
-    """The permutations of :func:`toapos.inference.relabel.relabel_chains` (K <= 6), faster.
-
-    Same rule (reference = last draw of chain 0 or ``reference``, then up to ``num_rounds - 1``
-    fixed-point rounds against the mean of the aligned draws, K! permutations enumerated), on the
-    flattened feature rows of :func:`_label_features`, and stopping as soon as no label changes
-    (further rounds are no-ops there).  Returns ``perms (C, S, K)``.
-    """
-    from toapos.inference.relabel import permutations
-
-    c, s, k = samples.weights.shape
-    feats = _label_features(samples, scale).reshape(c * s, k, -1)  # (S, K, P)
-    ref = feats[s - 1] if reference is None else _label_features(reference, scale)
-    perms = jnp.asarray(permutations(k))  # (P!, K)
-
-    def best(r):
-        cost = jnp.sum((feats[:, :, None, :] - r[None, None]) ** 2, axis=-1)  # (S, j, k)
-        total = jnp.sum(cost[:, perms, jnp.arange(k)], axis=-1)  # (S, P!)
-        return perms[jnp.argmin(total, axis=1)]
-
-    def mean_ref(p):
-        return jnp.mean(jnp.take_along_axis(feats, p[:, :, None], axis=1), axis=0)
-
-    p0 = best(ref)
-    if num_rounds == 1:
-        return p0.reshape(c, s, k)
-
-    def cond(state):
-        done, p_old, p = state
-        return (done < num_rounds) & jnp.any(p_old != p)
-
-    def body(state):
-        done, _, p = state
-        return done + 1, p, best(mean_ref(p))
-
-    _, _, p = lax.while_loop(cond, body, (jnp.asarray(2), p0, best(mean_ref(p0))))
-    return p.reshape(c, s, k)
-
-
 def point_estimate(samples: MixtureParams, scale: Array, how: str = "mean",
                    reference: MixtureParams | None = None):
     """Reduce ``(num_chains, num_samples, ...)`` draws to one estimate after label alignment.
 
     ``how="mean"``: posterior mean of the label-aligned draws [A-16]; ``"last"``: the final draw
     of the first chain.  The alignment reference is the last draw of chain 0 (or ``reference``);
-    the alignment is that of :func:`toapos.inference.relabel.relabel_chains` (for K <= 6
-    computed by :func:`_relabel_perms`, which gives the same permutations faster).
+    the alignment is that of :func:`toapos.inference.relabel.relabel_chains`.
 
     Returns:
         ``(estimate, aligned_samples)``.
     """
-    from toapos.inference.relabel import MAX_ENUMERATE, relabel_chains
+    from toapos.inference.relabel import relabel_chains
 
     if how not in ("mean", "last"):
         raise ValueError(f"point_estimate must be 'mean' or 'last', got {how!r}")
-    if samples.weights.shape[-1] > MAX_ENUMERATE:
-        aligned, _ = relabel_chains(samples, scale, reference)
-    else:
-        perms = _relabel_perms(samples, scale, reference)
-        aligned = MixtureParams(*(
-            jnp.take_along_axis(a, perms.reshape(perms.shape + (1,) * (a.ndim - 3)), axis=2)
-            for a in samples))
+    aligned, _ = relabel_chains(samples, scale, reference)
     if how == "mean":
         est = jax.tree.map(lambda a: jnp.mean(a, axis=(0, 1)), aligned)
     else:

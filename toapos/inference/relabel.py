@@ -109,14 +109,41 @@ def align_draws(draws: MixtureParams, scale: Array, *, reference: MixtureParams 
             aligned, perms = again, p2
         return aligned, perms
 
-    def body(carry, _):  # a fixed point: once labels stop changing, further rounds are no-ops
-        ref, _ = carry
-        aligned, perms = align_to_reference(draws, ref, scale)
-        return (_mean(aligned), perms), None
+    # K <= 6: enumerate the K! permutations on feature rows [mu/s, vec(Sigma/(s s^T)), pi], whose
+    # squared Euclidean distance is exactly cost_matrix's metric; stop as soon as no label
+    # changes (further rounds are no-ops at a fixed point).
+    all_perms = jnp.asarray(permutations(k))  # (K!, K)
+    feats = _features(draws, scale)  # (S, K, F)
 
-    aligned0, perms0 = align_to_reference(draws, ref, scale)
-    (_, perms), _ = jax.lax.scan(body, (_mean(aligned0), perms0), None, length=num_rounds - 1)
+    def best(r):
+        cost = jnp.sum((feats[:, :, None, :] - r[None, None]) ** 2, axis=-1)  # (S, j, k)
+        total = jnp.sum(cost[:, all_perms, jnp.arange(k)], axis=-1)  # (S, K!)
+        return all_perms[jnp.argmin(total, axis=1)]
+
+    def mean_ref(p):
+        return jnp.mean(jnp.take_along_axis(feats, p[:, :, None], axis=1), axis=0)
+
+    perms = best(_features(ref, scale))
+    if num_rounds > 1:
+        def cond(state):
+            done, p_old, p = state
+            return (done < num_rounds) & jnp.any(p_old != p)
+
+        def body(state):
+            done, _, p = state
+            return done + 1, p, best(mean_ref(p))
+
+        _, _, perms = jax.lax.while_loop(cond, body,
+                                         (jnp.asarray(2), perms, best(mean_ref(perms))))
     return _permute(draws, perms), perms
+
+
+def _features(params: MixtureParams, scale: Array) -> Array:
+    """``(..., K, D + D^2 + 1)`` rows [mu/s, vec(Sigma/(s s^T)), pi] of each component."""
+    d = params.means.shape[-1]
+    s2 = scale[:, None] * scale[None, :]
+    covs = (params.covariances / s2).reshape(params.covariances.shape[:-2] + (d * d,))
+    return jnp.concatenate([params.means / scale, covs, params.weights[..., None]], axis=-1)
 
 
 def relabel_chains(samples: MixtureParams, scale: Array, reference: MixtureParams | None = None):
