@@ -3,7 +3,7 @@
 * throughput [problems/s] of vmapped Gauss-Newton on 100,000 snapshot problems and of ML under a
   LOS/NLOS mixture (6 TOA stations, a different device position per problem), compile time
   apart.  ML is multi-started from the grid search (:func:`~toapos.inference.static.grid_starts`,
-  what ``toapos.locate`` uses) on all 100,000 problems in chunks of 10,000, and from
+  what ``toapos.locate`` uses) on all 100,000 problems in chunks of 1,000, and from
   :func:`~toapos.inference.static.spread_starts` of the GN estimate (8 starts) on 10,000.  A vmapped
   ``while_loop`` runs until the slowest problem of the batch stops: the median start needs 7
   Newton iterations, 0.3 % of the starts hit the cap of 50, so ML pays ~7x for its tail;
@@ -67,7 +67,7 @@ def main(quick: bool = False) -> dict:
     n = 5_000 if quick else 100_000
     n_ml = 2_000 if quick else 10_000
     n_grid = 300 if quick else 100_000  # grid-started ML (what toapos.locate runs), chunked
-    chunk = 300 if quick else 10_000
+    chunk = 300 if quick else 1_000  # the 31 x 31 grid search holds ~2.5 GB per 1,000
     stations = _network()
     m = len(stations)
     gauss = st.GaussianNoise(SIGMA**2 * jnp.eye(m))
