@@ -124,7 +124,8 @@ def main(quick: bool = False) -> dict:
     g_n = gn(y_n, spec)
     m_n = ml(y_n[:n_ml], spec, g_n.theta[:n_ml], fitted)
     g_ml, t_ml_n = g_n.theta[:n_ml], truth_n[:n_ml]
-    m_ng = ml(y_n[:n_grid], spec, g_n.theta[:n_grid], fitted, grid=True)
+    n_sub = 300 if quick else 2_000  # NLOS comparison with grid starts on a subset
+    m_ng = ml(y_n[:n_sub], spec, g_n.theta[:n_sub], fitted, grid=True)
 
     payload = {
         "num_problems": n,
@@ -161,11 +162,11 @@ def main(quick: bool = False) -> dict:
             "rmse_ratio_ml_over_gn": _rmse(m_n.theta, t_ml_n) / _rmse(g_ml, t_ml_n),
             "p95_ratio_ml_over_gn": _p95(m_n.theta, t_ml_n) / _p95(g_ml, t_ml_n),
             "grid_started_subset": {
-                "num_problems": n_grid,
-                "rmse_ratio_ml_over_gn": _rmse(m_ng.theta, truth_n[:n_grid])
-                / _rmse(g_n.theta[:n_grid], truth_n[:n_grid]),
-                "p95_ratio_ml_over_gn": _p95(m_ng.theta, truth_n[:n_grid])
-                / _p95(g_n.theta[:n_grid], truth_n[:n_grid]),
+                "num_problems": n_sub,
+                "rmse_ratio_ml_over_gn": _rmse(m_ng.theta, truth_n[:n_sub])
+                / _rmse(g_n.theta[:n_sub], truth_n[:n_sub]),
+                "p95_ratio_ml_over_gn": _p95(m_ng.theta, truth_n[:n_sub])
+                / _p95(g_n.theta[:n_sub], truth_n[:n_sub]),
             },
         },
     }
