@@ -71,6 +71,18 @@ def _expect_suffix(path, option: str, *suffixes: str) -> None:
         raise InputError(f"expected {article} {option} file ending in {ends}", path=path)
 
 
+def _write_png(args: argparse.Namespace, fig, path) -> None:
+    """Save a matplotlib figure as PNG atomically, close it, and say so."""
+    import matplotlib.pyplot as plt
+
+    from toapos.io import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+    plt.close(fig)
+    _say(args, f"wrote {path}")
+
+
 def _expect_dir(path, option: str = "--out") -> None:
     """One-line InputError when ``path`` exists and is not a directory."""
     from pathlib import Path
@@ -454,12 +466,9 @@ def _run_select(args: argparse.Namespace) -> int:
     write_json(args.out, out)
     if args.plot:
         from toapos.analysis.studies.gmm_scenarios import plot_selection
-        from toapos.io import atomic_path
 
         fig = plot_selection(results, title=f"{args.method.upper()} on {', '.join(columns)}")
-        with atomic_path(args.plot) as tmp:
-            fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
-        _say(args, f"wrote {args.plot}")
+        _write_png(args, fig, args.plot)
     _say(args, f"wrote {args.out}")
     return 0
 
@@ -612,7 +621,7 @@ def _run_locate(args: argparse.Namespace) -> int:
 
     from toapos.analysis.locate import locate
     from toapos.analysis.metrics import error_cdf_figure, error_summary
-    from toapos.io import atomic_path, read_log, write_table
+    from toapos.io import read_log, write_table
 
     out = Path(args.out)
     _expect_suffix(out, "--out", ".csv", ".parquet")
@@ -638,10 +647,7 @@ def _run_locate(args: argparse.Namespace) -> int:
             _say(args, f"{args.estimator}: RMSE {s['rmse_m']:.2f} m, 67 % {s['p67_m']:.2f} m, "
                        f"90 % {s['p90_m']:.2f} m, 95 % {s['p95_m']:.2f} m over {s['n']} epochs")
             if args.cdf_plot:
-                fig = error_cdf_figure({args.estimator: errs})
-                with atomic_path(args.cdf_plot) as tmp:
-                    fig.savefig(tmp, format="png", dpi=120)
-                _say(args, f"wrote {args.cdf_plot}")
+                _write_png(args, error_cdf_figure({args.estimator: errs}), args.cdf_plot)
     return 0
 
 
@@ -703,11 +709,8 @@ def _run_track(args: argparse.Namespace) -> int:
             raise InputError("--cdf-plot: the log has no ground truth (true_x_m/true_y_m)",
                              path=args.measurements)  # fmt: skip
         from toapos.analysis.track import error_cdf_figure
-        from toapos.io import atomic_path
 
-        fig = error_cdf_figure({args.method: table})
-        with atomic_path(args.cdf_plot) as tmp:
-            fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+        _write_png(args, error_cdf_figure({args.method: table}), args.cdf_plot)
     return 0
 
 
