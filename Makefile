@@ -26,9 +26,10 @@ test-slow: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks
 
+# ruff's linter (pyflakes, pycodestyle, bugbear, isort, pyupgrade, numpy rules); the layout of
+# continuation lines is hand-made, so `ruff format` is not enforced.
 lint: $(STAMP)
 	$(BIN)/ruff check toapos tests benchmarks
-	$(BIN)/ruff format --check toapos tests benchmarks
 
 clean:
 	rm -rf $(VENV) demo-output benchmarks/results .pytest_cache
