@@ -83,6 +83,15 @@ def _write_png(args: argparse.Namespace, fig, path) -> None:
     _say(args, f"wrote {path}")
 
 
+def _expect_runs_seed(args: argparse.Namespace) -> None:
+    """One-line InputError for a non-positive ``--runs`` (when given) or a negative ``--seed``."""
+    runs = getattr(args, "runs", None)
+    if runs is not None and runs < 1:
+        raise InputError(f"--runs: expected a positive integer, found {runs}")
+    if args.seed < 0:
+        raise InputError(f"--seed: expected a non-negative integer, found {args.seed}")
+
+
 def _expect_dir(path, option: str = "--out") -> None:
     """One-line InputError when ``path`` exists and is not a directory."""
     from pathlib import Path
@@ -166,8 +175,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
     from toapos.analysis.campaign import write_campaign
     from toapos.models.campaign import CampaignConfig, simulate_campaign
 
-    if args.seed < 0:
-        raise InputError(f"--seed: expected a non-negative integer, found {args.seed}")
+    _expect_runs_seed(args)
     changes = {"noise_free": bool(args.noise_free)}
     for opt, name in (("--duration-s", "duration_s"), ("--report-period-s", "report_period_s")):
         value = getattr(args, name)
@@ -761,10 +769,7 @@ def _run_study_two_bs(args: argparse.Namespace) -> int:
 
     from toapos.analysis.studies.two_bs import TwoBSConfig, run_two_bs, write_two_bs
 
-    if args.runs < 1:
-        raise InputError(f"--runs: expected a positive integer, found {args.runs}")
-    if args.seed < 0:
-        raise InputError(f"--seed: expected a non-negative integer, found {args.seed}")
+    _expect_runs_seed(args)
     if args.stay is not None and not 0.0 < args.stay < 1.0:
         raise InputError(f"--stay: expected a probability in (0, 1), found {args.stay:g}")
     _expect_dir(args.out)
@@ -800,10 +805,7 @@ def _run_study_nbiot(args: argparse.Namespace) -> int:
 
     from toapos.analysis.studies.nbiot import NbiotConfig, quick_config, run_study
 
-    if args.runs is not None and args.runs < 1:
-        raise InputError(f"--runs: expected a positive integer, found {args.runs}")
-    if args.seed < 0:
-        raise InputError(f"--seed: expected a non-negative integer, found {args.seed}")
+    _expect_runs_seed(args)
     _expect_dir(args.out)
     cfg = quick_config(seed=args.seed) if args.quick else NbiotConfig(seed=args.seed)
     if args.runs is not None:
