@@ -41,6 +41,7 @@ __all__ = [
     "read_log",
     "read_measurements",
     "read_stations",
+    "read_value_table",
     "summarize_errors",
     "write_json",
     "write_table",
@@ -902,3 +903,74 @@ def summarize_errors(errors: pd.DataFrame) -> pd.DataFrame:
     ``error_m`` (metres; radians for aoa), for a table from :func:`errors_from_log`."""
     grouped = errors.groupby(["role", "kind"], sort=True)["error_m"]
     return grouped.agg(["count", "mean", "std", "median", "min", "max"]).reset_index()
+
+
+def read_value_table(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
+                     where: str | None = None):
+    """Read the numeric ``columns`` of a CSV/Parquet table, optionally split by ``group_by``.
+
+    The table reader of the mixture verbs (``fit``, ``select``, ``compare``); any table works,
+    not only field logs.
+
+    ``where`` (``COL=V1[,V2]``) keeps only the rows whose COL is one of the values.
+    Returns ``{group_name: (N, D) float array}`` (one group ``"all"`` without ``group_by``).
+    Rows whose value is missing (empty cell) are skipped and counted; text that is not a number
+    or an infinite value is an :class:`InputError` naming the file, the row and the column.
+    """
+    columns = [c.strip() for c in columns_text.split(",") if c.strip()]
+    if not columns:
+        raise InputError("--columns: expected one or more column names, e.g. error_m")
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext not in (".csv", ".parquet"):
+        raise InputError("expected a file ending in .csv or .parquet", path=path)
+    if not p.is_file():
+        raise InputError("no such file", path=path)
+    try:
+        frame = pd.read_csv(p, dtype=str, keep_default_na=False) if ext == ".csv" \
+            else pd.read_parquet(p)
+    except Exception as err:  # noqa: BLE001 - any reader failure is a bad input file
+        raise InputError(f"cannot read the table ({str(err).splitlines()[0]})", path=path) \
+            from None
+    frame.columns = [str(c).strip() for c in frame.columns]
+    where_col, where_values = None, None
+    if where is not None:
+        where_col, sep, vals = where.partition("=")
+        where_col = where_col.strip()
+        where_values = {v.strip() for v in vals.split(",") if v.strip()}
+        if not sep or not where_col or not where_values:
+            raise InputError(f"--where: expected COL=VALUE[,VALUE], found {where!r}")
+    for col in [*columns, *([group_by] if group_by else []), *([where_col] if where else [])]:
+        if col not in frame.columns:
+            raise InputError(f"no such column; the table has: {', '.join(frame.columns)}",
+                             path=path, column=col)
+    if where is not None:
+        keep = frame[where_col].astype(str).str.strip().isin(where_values).to_numpy()
+        if not keep.any():
+            raise InputError(f"--where: no row has {where_col} in {sorted(where_values)}",
+                             path=path, column=where_col)
+        # keep the original spreadsheet row numbers for messages about values
+        frame = frame.assign(_row=np.arange(len(frame)) + 2)[keep].reset_index(drop=True)
+    rows = frame["_row"].to_numpy() if where is not None else np.arange(len(frame)) + 2
+    values = np.empty((len(frame), len(columns)))
+    missing = np.zeros(len(frame), dtype=bool)
+    for j, col in enumerate(columns):
+        raw = frame[col]
+        text = raw.astype(str).str.strip()
+        empty = raw.isna().to_numpy() | text.str.lower().isin(["", "nan", "na", "none"]).to_numpy()
+        num = pd.to_numeric(raw.where(~empty, None), errors="coerce").to_numpy(dtype=float)
+        bad = ~empty & ~np.isfinite(num)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise InputError(f"expected a finite number, found {str(raw.iloc[i])[:40]!r}",
+                             path=path, row=int(rows[i]), column=col)
+        values[:, j] = num
+        missing |= empty
+    if group_by:
+        keys = frame[group_by].astype(str).str.strip().to_numpy()
+        groups = {g: values[(keys == g) & ~missing] for g in sorted(set(keys[~missing]))}
+    else:
+        groups = {"all": values[~missing]}
+    if not groups:
+        raise InputError("no rows with values to fit", path=path, column=columns[0])
+    return groups, int(missing.sum()), columns

@@ -1,0 +1,7 @@
+"""``python -m toapos.cli``."""
+
+import sys
+
+from toapos.cli import main
+
+sys.exit(main())

@@ -1,0 +1,155 @@
+"""What every verb of the ``toapos`` CLI shares: the verb registry and the option/output helpers.
+
+A verb module registers itself with :func:`verb` (``toapos NAME``) or :func:`study`
+(``toapos study NAME``) by decorating its ``add(parser)`` function and setting ``add.run`` to its
+``run(args) -> int``.  User mistakes are raised as :class:`toapos.io.InputError` and printed as one
+line with exit status 2 by :func:`toapos.cli.main`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from toapos.io import InputError
+
+__all__ = [
+    "InputError",
+    "Parser",
+    "STUDIES",
+    "VERBS",
+    "common_options",
+    "expect_dir",
+    "expect_runs_seed",
+    "expect_suffix",
+    "parse_sigma",
+    "say",
+    "study",
+    "verb",
+    "write_png",
+]
+
+
+@dataclass(frozen=True)
+class Verb:
+    """A registered verb: its name, its help line and its ``add(parser)`` (``add.run`` runs it)."""
+
+    name: str
+    help: str
+    add: Callable[[argparse.ArgumentParser], None]
+
+    @property
+    def run(self) -> Callable[[argparse.Namespace], int]:
+        """``add.run``, set after the decorated ``add`` is defined."""
+        return self.add.run
+
+
+VERBS: dict[str, Verb] = {}
+STUDIES: dict[str, Verb] = {}
+
+
+def verb(name: str, help: str):
+    """Register ``(add, run)`` for ``toapos NAME``: decorate ``add``; ``run`` is ``add.run``."""
+
+    def deco(add):
+        VERBS[name] = Verb(name, help, add)
+        return add
+
+    return deco
+
+
+def study(name: str, help: str):
+    """Register ``(add, run)`` for ``toapos study NAME``, as :func:`verb` does for verbs."""
+
+    def deco(add):
+        STUDIES[name] = Verb(name, help, add)
+        return add
+
+    return deco
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse that reports option mistakes as one line and exits 2 (its default status)."""
+
+    def error(self, message: str):  # noqa: D102
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def common_options(p: argparse.ArgumentParser, *, out_help: str | None = None,
+                   seed: bool = True) -> None:
+    """The options every verb shares: ``--out``, ``--seed``, ``--quiet``.
+
+    ``seed=False`` marks a deterministic verb: ``--seed`` is still accepted (every command takes
+    it, DESIGN.md 5) and changes nothing.
+    """
+    if out_help is not None:
+        p.add_argument("--out", required=True, metavar="PATH", help=out_help)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of all randomness (default 0)" if seed
+                   else "accepted for uniformity; this command is deterministic")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or chatter on stderr")
+
+
+def expect_suffix(path, option: str, *suffixes: str) -> None:
+    """One-line InputError unless ``path`` (when given) ends in one of ``suffixes``."""
+    if path is None:
+        return
+    from pathlib import Path
+
+    if Path(path).suffix.lower() not in suffixes:
+        ends = " or ".join(suffixes)
+        article = "an" if option.lstrip("-")[:1] in "aeiou" else "a"
+        raise InputError(f"expected {article} {option} file ending in {ends}", path=path)
+
+
+def write_png(args: argparse.Namespace, fig, path) -> None:
+    """Save a matplotlib figure as PNG atomically, close it, and say so."""
+    import matplotlib.pyplot as plt
+
+    from toapos.io import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+    plt.close(fig)
+    say(args, f"wrote {path}")
+
+
+def expect_runs_seed(args: argparse.Namespace) -> None:
+    """One-line InputError for a non-positive ``--runs`` (when given) or a negative ``--seed``."""
+    runs = getattr(args, "runs", None)
+    if runs is not None and runs < 1:
+        raise InputError(f"--runs: expected a positive integer, found {runs}")
+    if args.seed < 0:
+        raise InputError(f"--seed: expected a non-negative integer, found {args.seed}")
+
+
+def expect_dir(path, option: str = "--out") -> None:
+    """One-line InputError when ``path`` exists and is not a directory."""
+    from pathlib import Path
+
+    if Path(path).exists() and not Path(path).is_dir():
+        raise InputError(f"{option}: expected a directory, found an existing file", path=path)
+
+
+def say(args: argparse.Namespace, message: str) -> None:
+    """Print a progress message on stderr unless ``--quiet``."""
+    if not getattr(args, "quiet", False):
+        print(message, file=sys.stderr)
+
+
+def parse_sigma(text: str | None) -> dict | None:
+    """``KIND=STD,...`` -> ``{kind: std}`` (None when empty); a malformed pair is an InputError."""
+    if not text:
+        return None
+    out = {}
+    for part in text.split(","):
+        name, eq, val = part.partition("=")
+        try:
+            out[name.strip()] = float(val)
+        except ValueError:
+            raise InputError(f"--sigma expects KIND=STD pairs, got {part!r}") from None
+        if not eq:
+            raise InputError(f"--sigma expects KIND=STD pairs, got {part!r}")
+    return out

@@ -1,0 +1,119 @@
+"""``toapos compare``: EM, QB, Gibbs and NUTS on the same data, one report."""
+
+from __future__ import annotations
+
+import argparse
+
+from toapos.cli._shared import (
+    InputError,
+    common_options,
+    expect_dir,
+    say,
+    verb,
+)
+from toapos.cli._tables import (
+    read_value_table,
+    where_option,
+)
+
+
+@verb("compare", "fit EM, QB, Gibbs and NUTS to the same data: parameters, ESS/s, R-hat, KS, PPC")
+def add(p: argparse.ArgumentParser) -> None:
+    p.add_argument("data", metavar="DATA", help="table with the values to model, .csv or .parquet")
+    p.add_argument("--columns", required=True, metavar="C1[,C2]",
+                   help="comma-separated numeric column(s): one column = 1-D data (e.g. error_m)")
+    p.add_argument("--components", default="auto", metavar="K|auto",
+                   help="number of components, or 'auto': BIC of QB fits (eq. 6.33; default)")
+    p.add_argument("--max-components", type=int, default=5, metavar="K",
+                   help="largest k tried by --components auto (default 5)")
+    p.add_argument("--group-by", metavar="COL",
+                   help="compare each value of COL separately (e.g. role: serving / neighbour)")
+    where_option(p)
+    p.add_argument("--warmup", type=int, metavar="N", help="gibbs/nuts burn-in draws per chain")
+    p.add_argument("--samples", type=int, metavar="N", help="gibbs/nuts kept draws per chain")
+    p.add_argument("--chains", type=int, metavar="N", help="gibbs/nuts chains")
+    common_options(
+        p, out_help="output directory: report.md, compare.json, figures/, gibbs.nc, nuts.nc")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from toapos.analysis.report import Report
+    from toapos.analysis.sections.mixtures import add_comparison, compare_fits
+    from toapos.io import atomic_path, write_json
+
+    if args.components == "auto":
+        k_fixed = None
+    else:
+        try:
+            k_fixed = int(args.components)
+        except ValueError:
+            k_fixed = 0
+        if k_fixed < 1:
+            raise InputError(f"--components: expected a positive integer or 'auto', found "
+                             f"{args.components!r}")
+    if args.max_components < 1:
+        raise InputError(f"--max-components: expected a positive integer, found "
+                         f"{args.max_components}")
+    for opt in ("warmup", "samples", "chains"):
+        v = getattr(args, opt)
+        if v is not None and v < (0 if opt == "warmup" else 1):
+            raise InputError(f"--{opt}: expected a positive integer, found {v}")
+    expect_dir(args.out)
+    out = Path(args.out)
+    groups, skipped, columns = read_value_table(
+        args.data, args.columns, args.group_by, args.where)
+    if skipped:
+        say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
+    kw = {k: v for k, v in (("num_warmup", args.warmup), ("num_samples", args.samples),
+                            ("num_chains", args.chains)) if v is not None}
+    report = Report(out, f"toapos compare: {', '.join(columns)} of {Path(args.data).name}")
+    report.text("All four fitters on the same data (DESIGN.md 5): EM (Algorithm 5), quasi-Bayes "
+                "(Algorithm 7), Gibbs (Algorithm 6) and NUTS; priors: SPEC 8.4 defaults.")
+    results, idatas = {}, {}
+    for name, x in groups.items():
+        data = x[:, 0] if x.shape[1] == 1 else x
+        where = f" (group {args.group_by}={name})" if args.group_by else ""
+        try:
+            prefit, selection = {}, None
+            if k_fixed is None:
+                from toapos.inference.selection import select_components
+
+                say(args, f"{name}: choosing K by BIC (QB, k = 1..{args.max_components})")
+                sel = select_components(data, args.max_components, method="qb", seed=args.seed)
+                k = int(sel.best_bic)
+                prefit["qb"] = next(f for r, f in zip(sel.criteria, sel.fits, strict=True)
+                                    if r["num_components"] == k)
+                selection = sel.to_dict()
+            else:
+                k = k_fixed
+            say(args, f"{name}: K = {k}, N = {len(x)}")
+            fits = compare_fits(data, k, seed=args.seed, bayes_kwargs=kw, prefit=prefit,
+                                say=lambda m: say(args, m))
+        except ValueError as err:
+            raise InputError(f"cannot fit{where}: {err}", path=args.data,
+                             column=",".join(columns)) from None
+        from toapos.analysis.diagnostics import mixture_inference_data
+
+        report.heading(f"{name}: K = {k}" + (" (BIC)" if k_fixed is None else ""))
+        idatas[name] = {m: mixture_inference_data(f, seed=args.seed) for m, f in fits.items()
+                        if f.samples is not None}
+        records = add_comparison(report, name if args.group_by else "data", fits,
+                                 seed=args.seed, unit="m" if "_m" in columns[0] else "units",
+                                 idatas=idatas[name])
+        results[name] = {"num_components": k, "num_points": int(len(x)), "methods": records,
+                         **({"selection": selection} if selection else {})}
+    report.write()
+    write_json(out / "compare.json", {"groups": results} if args.group_by else results["all"])
+    for name, per in idatas.items():
+        for m, idata in per.items():
+            path = out / (f"{m}.nc" if not args.group_by else f"{m}_{name}.nc")
+            with atomic_path(path) as tmp:
+                idata.to_netcdf(str(tmp))
+    say(args, f"wrote {out / 'report.md'}, {out / 'compare.json'} and "
+               f"{len(report.figures)} figures")
+    return 0
+
+
+add.run = run

@@ -1,0 +1,49 @@
+"""``toapos errors``: per-measurement errors against the ground truth of a field log."""
+
+from __future__ import annotations
+
+import argparse
+
+from toapos.cli._shared import (
+    InputError,
+    common_options,
+    expect_suffix,
+    say,
+    verb,
+)
+
+
+@verb("errors", "per-measurement errors against the ground truth (measured minus geometric value)")
+def add(p: argparse.ArgumentParser) -> None:
+    p.add_argument("measurements", metavar="MEAS",
+                   help="measurements table, .csv or .parquet (field-log v1, docs/field-logs.md)")
+    p.add_argument("--stations", required=True, metavar="ST",
+                   help="stations table, .csv or .parquet")
+    common_options(p, out_help="errors table to write, .csv or .parquet (written atomically)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from toapos.io import errors_from_log, read_log, summarize_errors, write_table
+
+    out = Path(args.out)
+    expect_suffix(out, "--out", ".csv", ".parquet")
+    for given in (args.measurements, args.stations):
+        if Path(given).exists() and out.exists() and out.resolve() == Path(given).resolve():
+            raise InputError("--out is an input file; expected a different output path",
+                             path=out)
+    log = read_log(args.measurements, args.stations)
+    errors = errors_from_log(log)
+    write_table(out, errors)
+    skipped = int((log.measurements["kind"] == "rss").sum())
+    note = (f" ({skipped} rss row{'s' if skipped != 1 else ''} skipped: no geometric value "
+            "without a path-loss model)")
+    say(args, f"wrote {len(errors)} errors to {out}" + (note if skipped else ""))
+    summary = summarize_errors(errors)
+    say(args, "error_m per role and kind [m; rad for aoa]:\n"
+         + summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    return 0
+
+
+add.run = run

@@ -1,0 +1,75 @@
+"""``toapos track``: tracking of a field log (EKF or the two-station filter bank)."""
+
+from __future__ import annotations
+
+import argparse
+
+from toapos.cli._shared import (
+    InputError,
+    common_options,
+    say,
+    verb,
+    write_png,
+)
+
+
+@verb("track", "track devices of a field log with the EKF or the two-station filter bank")
+def add(p: argparse.ArgumentParser) -> None:
+    p.add_argument("measurements", metavar="MEAS", help="measurements table (.csv or .parquet)")
+    p.add_argument("--stations", required=True, metavar="ST", help="stations table")
+    p.add_argument("--method", choices=["ekf", "filter-bank"], default="ekf",
+                   help="ekf: every station, CV model, gating; filter-bank: serving TOF + "
+                        "strongest neighbour's TDOA (thesis Ch. 5)")  # fmt: skip
+    p.add_argument("--sigma-dl", type=float, default=8.0, metavar="M",
+                   help="one-way downlink error std [m] (default 8)")
+    p.add_argument("--sigma-ul", type=float, default=8.0, metavar="M",
+                   help="uplink error std [m] (default 8)")
+    p.add_argument("--sigma-w", type=float, default=1.0, metavar="A",
+                   help="CV process noise [m/s^2] (default 1)")
+    p.add_argument("--no-gate", action="store_true", help="EKF: no innovation gating")
+    p.add_argument("--cdf-plot", metavar="PNG", default=None,
+                   help="also write the error CDF (needs ground truth in the log)")
+    common_options(p, out_help="track table (.csv or .parquet)", seed=False)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from toapos.analysis.track import track
+    from toapos.io import read_log, write_table
+
+    for opt, v in (("--sigma-dl", args.sigma_dl), ("--sigma-ul", args.sigma_ul),
+                   ("--sigma-w", args.sigma_w)):  # fmt: skip
+        if not (v > 0 and v < float("inf")):
+            raise InputError(f"{opt}: expected a positive number, found {v:g}")
+    if not str(args.out).lower().endswith((".csv", ".parquet")):
+        raise InputError("--out: expected a .csv or .parquet file name", path=args.out)
+    if args.cdf_plot is not None and not str(args.cdf_plot).lower().endswith(".png"):
+        raise InputError("--cdf-plot: expected a .png file name", path=args.cdf_plot)
+    log = read_log(args.measurements, args.stations)
+    gate = None if args.no_gate else 0.99
+    table = track(log.measurements, log.stations, method=args.method, sigma_dl=args.sigma_dl,
+                  sigma_ul=args.sigma_ul, sigma_w=args.sigma_w, gate_probability=gate)  # fmt: skip
+    write_table(args.out, table)
+    msg = f"toapos track: {len(table)} epochs ({args.method}) -> {args.out}"
+    if "error_m" in table and table["error_m"].notna().any():
+        e = table["error_m"].dropna().to_numpy()
+        msg += (f"; RMSE {np.sqrt(np.mean(e**2)):.1f} m, 95 % {np.percentile(e, 95):.1f} m, "
+                f"median {np.median(e):.1f} m")  # fmt: skip
+        if "error_sel_m" in table:
+            es = table["error_sel_m"].dropna().to_numpy()
+            msg += f"; after state selection 95 % {np.percentile(es, 95):.1f} m"
+        print(msg)
+    else:
+        say(args, msg)
+    if args.cdf_plot is not None:
+        if "error_m" not in table:
+            raise InputError("--cdf-plot: the log has no ground truth (true_x_m/true_y_m)",
+                             path=args.measurements)  # fmt: skip
+        from toapos.analysis.track import error_cdf_figure
+
+        write_png(args, error_cdf_figure({args.method: table}), args.cdf_plot)
+    return 0
+
+
+add.run = run
