@@ -1,10 +1,11 @@
-"""Benchmark of the snapshot estimators (``toapos.inference.static``).
+"""Benchmark of the snapshot estimators (``toapos.inference.snapshot``).
 
 * throughput [problems/s] of vmapped Gauss-Newton on 100,000 snapshot problems and of ML under a
   LOS/NLOS mixture (6 TOA stations, a different device position per problem), compile time
-  apart.  ML is multi-started from the grid search (:func:`~toapos.inference.static.grid_starts`,
+  apart.  ML is multi-started from the grid search (:func:`~toapos.inference.snapshot.grid_starts`,
   what ``toapos.locate`` uses) on all 100,000 problems in chunks of 1,000, and from
-  :func:`~toapos.inference.static.spread_starts` of the GN estimate (8 starts) on 10,000.  A vmapped
+  :func:`~toapos.inference.snapshot.spread_starts`
+  of the GN estimate (8 starts) on 10,000.  A vmapped
   ``while_loop`` runs until the slowest problem of the batch stops: the median start needs 7
   Newton iterations, 0.3 % of the starts hit the cap of 50, so ML pays ~7x for its tail;
 * efficiency in LOS: RMSE of ML / sqrt(mean tr CRLB) with i.i.d. Gaussian errors (target <= 1.1),
@@ -59,9 +60,9 @@ def _p95(est, truth):
 
 def main(quick: bool = False) -> dict:
     from toapos.analysis.bounds import crlb
-    from toapos.inference import static as st
+    from toapos.inference import snapshot as st
     from toapos.inference.mixture_fit import fit_mixture
-    from toapos.models.noise import los_nlos_params, mixture_params
+    from toapos.models.noise import GaussianNoise, MixtureNoise, los_nlos_params, mixture_params
 
     jax.config.update("jax_enable_x64", True)
     n = 5_000 if quick else 100_000
@@ -70,10 +71,10 @@ def main(quick: bool = False) -> dict:
     chunk = 300 if quick else 1_000  # the 31 x 31 grid search holds ~2.5 GB per 1,000
     stations = _network()
     m = len(stations)
-    gauss = st.GaussianNoise(SIGMA**2 * jnp.eye(m))
+    gauss = GaussianNoise(SIGMA**2 * jnp.eye(m))
 
     def rows(p):
-        return st.MixtureNoise(jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), p))
+        return MixtureNoise(jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), p))
 
     start = jnp.zeros(2)
     gn = jax.jit(jax.vmap(lambda y, spec: st.gauss_newton(y, spec, gauss, start),

@@ -7,9 +7,8 @@ import pytest
 from scipy import integrate, stats
 
 from toapos.analysis import bounds
-from toapos.inference.static import GaussianNoise, MixtureNoise
 from toapos.models import measurements as mm
-from toapos.models.noise import los_nlos_params, mixture_params
+from toapos.models.noise import GaussianNoise, MixtureNoise, los_nlos_params, mixture_params
 
 
 @pytest.mark.parametrize("n", [3, 4, 7])

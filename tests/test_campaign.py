@@ -360,8 +360,8 @@ def test_read_back_log_matches_the_campaign(tmp_path, camp):
 
 def test_errors_section_statistics_and_figures(tmp_path):
     from toapos.analysis.demo import DemoContext
+    from toapos.analysis.demo_sections.errors import add_section, error_statistics
     from toapos.analysis.report import Report
-    from toapos.analysis.sections.errors import add_section, error_statistics
     from toapos.io import errors_from_log, read_log
 
     short = simulate_campaign(dataclasses.replace(CFG, duration_s=240.0), 2)

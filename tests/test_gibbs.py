@@ -10,6 +10,7 @@ from test_selection import bimodal
 from toapos.inference import em, gibbs
 from toapos.inference.mixture_fit import fit_mixture
 from toapos.models.mixture import MixtureParams, default_prior
+from toapos.models.noise import component_log_probs
 
 
 def test_loop_free_gamma_sampler_matches_scipy():
@@ -180,7 +181,7 @@ def test_feature_coefficients_give_component_log_densities(mixture_case):
     pz = gibbs._params_to_z(params, c, s)
     coef = gibbs._coefficients_from_params(pz)
     logit = np.asarray(coef @ gibbs._features(z)).T  # (N, K)
-    np.testing.assert_allclose(logit, np.asarray(em.component_log_densities(pz, z)), rtol=1e-10)
+    np.testing.assert_allclose(logit, np.asarray(component_log_probs(pz, z)), rtol=1e-10)
     # the label pass returns log p(z | psi), which is log p(x | psi) + N sum log s
     phi = gibbs._features(z)
     for k in (1, 2, 3):
@@ -209,7 +210,7 @@ def test_label_pass_draws_the_conditional_6_17(k, mixture_case):
     m = 4000
     u = jax.random.uniform(jax.random.PRNGKey(2), (m, 60), minval=1e-12)
     freq = np.asarray(jnp.mean(jax.vmap(counts)(u), axis=0))  # (N, K)
-    resp = np.asarray(jax.nn.softmax(em.component_log_densities(pz, z), axis=1))
+    resp = np.asarray(jax.nn.softmax(component_log_probs(pz, z), axis=1))
     assert np.all(np.abs(freq - resp) < 5 * np.sqrt(resp * (1 - resp) / m) + 1e-9)
 
 

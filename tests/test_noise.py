@@ -171,3 +171,69 @@ def test_check_params_rejects_asymmetric_and_bad_shapes():
         los_nlos_params(1.0, 1.5, 10.0, 5.0)
     with pytest.raises(ValueError, match="positive"):
         los_nlos_params(0.0, 0.1, 10.0, 5.0)
+
+
+def test_whiten_beyond_the_unrolled_sizes_matches_a_solve(rng):
+    """D > 8 takes the triangular-solve branch of :func:`whiten`; both give L^-1 diff."""
+    from toapos.models.noise import whiten
+
+    for d in (3, 10):
+        p = _random_params(rng, 2, d)
+        chol = jnp.linalg.cholesky(p.covariances)
+        diff = jnp.asarray(rng.normal(size=(5, 2, d)))
+        want = np.stack([np.linalg.solve(np.asarray(chol[k]), np.asarray(diff[:, k]).T).T
+                         for k in range(2)], axis=1)
+        np.testing.assert_allclose(np.asarray(whiten(chol, diff)), want, rtol=1e-10, atol=1e-12)
+
+
+def test_one_dimensional_path_equals_the_general_density(rng):
+    from toapos.models.noise import mixture_log_prob_1d
+
+    params = _random_params(rng, 4, 1)
+    x = jnp.asarray(rng.normal(size=(6,)) * 5)
+    rows = jax.tree.map(lambda a: jnp.broadcast_to(a, (6,) + a.shape), params)
+    np.testing.assert_allclose(np.asarray(mixture_log_prob_1d(rows, x)),
+                               np.asarray(mixture_log_prob(params, x[:, None])), rtol=1e-12)
+
+
+def test_sum_and_difference_are_the_exact_convolutions(rng):
+    """Monte Carlo of e_a +- e_b against the closed-form K_a K_b mixtures (KS, moments)."""
+    from toapos.models.noise import mixture_difference_1d, mixture_moments_1d, mixture_sum_1d
+
+    a = mixture_params([0.7, 0.3], [0.0, 20.0], [4.0, 100.0])
+    b = mixture_params([0.5, 0.2, 0.3], [1.0, -3.0, 8.0], [1.0, 9.0, 25.0])
+    ka, kb = jax.random.split(jax.random.PRNGKey(3))
+    n = 200_000
+    ea = mixture_distribution(a).sample(ka, (n,))[:, 0]
+    eb = mixture_distribution(b).sample(kb, (n,))[:, 0]
+    for dens, draws in ((mixture_sum_1d(a, b), ea + eb), (mixture_difference_1d(a, b), ea - eb)):
+        assert dens.weights.shape == (6,)
+        np.testing.assert_allclose(float(jnp.sum(dens.weights)), 1.0, rtol=1e-12)
+        mean, var = (float(v) for v in mixture_moments_1d(dens))
+        d = np.asarray(draws)
+        assert abs(d.mean() - mean) < 5 * np.sqrt(var / n)
+        assert abs(d.var() - var) < 15 * var * np.sqrt(2.0 / n)  # generous: heavy-ish tails
+        ks = stats.kstest(d, lambda q, p=dens: np.asarray(mixture_cdf(p, jnp.asarray(q))))
+        assert ks.pvalue > 1e-3
+
+
+def test_uniform_background_density_and_its_zero_weight_case(rng):
+    from toapos.models.noise import UniformBackground, mixture_log_prob_1d
+
+    params = mixture_params([0.6, 0.4], [0.0, 10.0], [1.0, 16.0])
+    x = jnp.array([-500.0, -3.0, 0.5, 12.0, 900.0])
+    bg = UniformBackground(jnp.asarray(0.05), jnp.asarray(-400.0), jnp.asarray(400.0))
+    got = np.asarray(mixture_log_prob(params, x[:, None], bg))
+    lp_gauss = np.asarray(mixture_log_prob(params, x[:, None]))
+    inside = (np.asarray(x) >= -400) & (np.asarray(x) <= 400)
+    with np.errstate(divide="ignore"):
+        want = np.logaddexp(np.log(0.95) + lp_gauss, np.log(0.05 / 800.0 * inside))
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    rows = jax.tree.map(lambda a: jnp.broadcast_to(a, (5,) + a.shape), params)
+    bgs = jax.tree.map(lambda a: jnp.broadcast_to(a, (5,)), bg)
+    np.testing.assert_allclose(np.asarray(mixture_log_prob_1d(rows, x, bgs)), want, rtol=1e-12)
+    none = bg._replace(weight=jnp.asarray(0.0))
+    np.testing.assert_allclose(np.asarray(mixture_log_prob(params, x[:, None], none)),
+                               lp_gauss, rtol=1e-12)
+    g = jax.grad(lambda v: mixture_log_prob(params, v[None], none))(jnp.asarray(2.0))
+    assert np.isfinite(float(g))

@@ -7,10 +7,9 @@ import pytest
 from numpyro.diagnostics import effective_sample_size
 from numpyro.infer import MCMC, NUTS, init_to_value
 
-from toapos.inference import static as st
-from toapos.inference.ensemble import sample_emcee
+from toapos.inference.emcee_driver import sample_emcee
 from toapos.models import measurements as mm
-from toapos.models.noise import los_nlos_params
+from toapos.models.noise import GaussianNoise, MixtureNoise, los_nlos_params
 from toapos.models.position import log_likelihood, log_posterior, position_model
 
 
@@ -56,7 +55,7 @@ def test_bimodal_two_toa_nuts_emcee_grid(key):
     stations = jnp.array([[0.0, 0.0], [1000.0, 0.0]])
     spec = mm.make_spec(["toa", "toa"], stations)
     y = mm.predict(jnp.array([500.0, 110.0]), spec) + jnp.array([3.0, -2.0])
-    noise = st.GaussianNoise(jnp.eye(2) * 100.0)
+    noise = GaussianNoise(jnp.eye(2) * 100.0)
     pm, pc = jnp.array([500.0, 60.0]), jnp.diag(jnp.array([200.0, 150.0]) ** 2)
     lp = lambda t: log_posterior(t, y, spec, noise, pm, pc)  # noqa: E731
     xs, ys = np.linspace(300, 700, 301), np.linspace(-320, 320, 481)
@@ -86,7 +85,7 @@ def test_unimodal_mixture_noise_flat_prior(key):
     stations = jnp.array([[0.0, 0.0], [800.0, 0.0], [400.0, 700.0], [-200.0, 500.0]])
     spec = mm.make_spec(["toa"] * 4, stations)
     p = los_nlos_params(8.0, 0.3, 60.0, 40.0)
-    noise = st.MixtureNoise(jax.tree.map(lambda a: jnp.broadcast_to(a, (4,) + a.shape), p))
+    noise = MixtureNoise(jax.tree.map(lambda a: jnp.broadcast_to(a, (4,) + a.shape), p))
     y = mm.predict(jnp.array([300.0, 250.0]), spec) + jnp.array([4.0, 70.0, -6.0, 2.0])
     lp = lambda t: log_likelihood(t, y, spec, noise)  # noqa: E731
     mean, cov, _, kurt = _grid_moments(lp, np.linspace(150, 450, 301), np.linspace(100, 400, 301))
@@ -100,7 +99,7 @@ def test_unimodal_mixture_noise_flat_prior(key):
 def test_gaussian_log_likelihood_is_normalised():
     """exp(log p(y | theta)) integrates to 1 over y (1-D check via the closed form)."""
     spec = mm.make_spec(["toa"], [[0.0, 0.0]])
-    noise = st.GaussianNoise(jnp.eye(1) * 4.0)
+    noise = GaussianNoise(jnp.eye(1) * 4.0)
     ys = jnp.linspace(-20.0, 40.0, 6001)
     vals = jax.vmap(lambda yy: log_likelihood(jnp.array([10.0, 0.0]), yy[None], spec, noise))(ys)
     assert abs(float(jnp.trapezoid(jnp.exp(vals), ys)) - 1.0) < 1e-6

@@ -10,6 +10,7 @@ from toapos.inference import em
 from toapos.inference import quasi_bayes as qb
 from toapos.inference.mixture_fit import fit_mixture
 from toapos.models.mixture import MixtureParams, default_prior
+from toapos.models.noise import component_log_probs
 
 RUN_QB = jax.jit(qb.run_qb, static_argnames="max_iter")
 
@@ -57,7 +58,7 @@ def test_m_step_is_the_exact_maximiser(x2d):
 
     def q(means, covs):
         p = MixtureParams(p0.weights, means, 0.5 * (covs + jnp.swapaxes(covs, 1, 2)))
-        return jnp.sum(resp * em.component_log_densities(p, x2d)) + qb.penalty(p, pen)
+        return jnp.sum(resp * component_log_probs(p, x2d)) + qb.penalty(p, pen)
 
     new, ok = qb.qb_m_step(x2d, resp, pen)
     g_mu, g_cov = jax.grad(q, argnums=(0, 1))(new.means, new.covariances)

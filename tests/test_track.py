@@ -112,7 +112,7 @@ def test_cli_round_trip(rng, tmp_path, capsys):
 
 
 def test_decimate_keeps_every_kth_epoch(rng):
-    from toapos.analysis.sections.tracking import decimate
+    from toapos.analysis.demo_sections.tracking import decimate
 
     meas, _ = _log(rng, T=12)
     d = decimate(meas, 5)

@@ -27,7 +27,7 @@ _EXPORTS = {
     "CampaignConfig": "toapos.models.campaign",
     "simulate_campaign": "toapos.models.campaign",
     # mixtures
-    "MixtureParams": "toapos.models.mixture",
+    "MixtureParams": "toapos.models.noise",
     "MixturePrior": "toapos.models.mixture",
     "default_prior": "toapos.models.mixture",
     "MixtureFit": "toapos.inference.mixture_fit",

@@ -17,10 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from toapos.inference.static import GaussianNoise, MixtureNoise
 from toapos.models import measurements as mm
-from toapos.models.mixture import MixtureParams
-from toapos.models.noise import mixture_log_prob
+from toapos.models.noise import GaussianNoise, MixtureNoise, MixtureParams, mixture_log_prob
 
 __all__ = [
     "mixture_fisher_information",
@@ -71,8 +69,8 @@ def fisher_information(theta: Array, spec: mm.MeasurementSpec, noise) -> Array:
     Args:
         theta: ``(2,)`` true position [m].
         spec: the measurement stack.
-        noise: :class:`~toapos.inference.static.GaussianNoise` (R independent of theta, 5.22) or
-            :class:`~toapos.inference.static.MixtureNoise` (independent rows; the density of each
+        noise: :class:`~toapos.models.noise.GaussianNoise` (R independent of theta, 5.22) or
+            :class:`~toapos.models.noise.MixtureNoise` (independent rows; the density of each
             row's error is a location family, so J = sum_m I_m h_m^T h_m).
     """
     h = mm.jacobian(jnp.asarray(theta), spec)

@@ -9,7 +9,7 @@ and then lets each room of the package add its section to one ``report.md``:
 3. positioning — Gaussian NLS against robust ML with the fitted mixture, error CDFs;
 4. tracking    — EKF with all stations against the two-station filter bank.
 
-Each section is a function ``add_section(report, ctx)`` in ``toapos.analysis.sections.NAME``;
+Each section is a function ``add_section(report, ctx)`` in ``toapos.analysis.demo_sections.NAME``;
 sections hand results to later ones through ``ctx.shared``.
 """
 
@@ -26,7 +26,7 @@ from toapos.analysis.report import Report
 
 __all__ = ["DemoContext", "SECTIONS", "run_demo"]
 
-#: The report's sections, in order (modules of ``toapos.analysis.sections``).
+#: The report's sections, in order (modules of ``toapos.analysis.demo_sections``).
 SECTIONS: tuple[str, ...] = ("errors", "mixtures", "positioning", "tracking")
 
 #: The seed of the embedded default campaign.
@@ -60,9 +60,9 @@ def _available_sections() -> list[tuple[str, Any]]:
     out = []
     for name in SECTIONS:
         try:
-            mod = importlib.import_module(f"toapos.analysis.sections.{name}")
+            mod = importlib.import_module(f"toapos.analysis.demo_sections.{name}")
         except ModuleNotFoundError as err:
-            if err.name == f"toapos.analysis.sections.{name}":
+            if err.name == f"toapos.analysis.demo_sections.{name}":
                 continue
             raise
         out.append((name, mod.add_section))

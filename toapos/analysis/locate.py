@@ -2,7 +2,7 @@
 
 The pandas side of positioning: :func:`epochs_from_log` turns the normalised measurement table of
 :func:`toapos.io.read_log` into fixed-size, masked arrays (one epoch = one ``(ue, time_s)``), and
-:func:`locate` runs a snapshot estimator of :mod:`toapos.inference.static` on every epoch
+:func:`locate` runs a snapshot estimator of :mod:`toapos.inference.snapshot` on every epoch
 (``vmap``, in fixed-size chunks so one compilation serves any log length).
 
 Noise models
@@ -45,7 +45,7 @@ given and ``"rss"`` is in ``kinds``.
 
 Initialisation: linear WLS (2.10) on the epoch's range rows (toa, tof/2) when it succeeds, else the
 centroid of the epoch's stations.  ML under a mixture is multi-started from a coarse grid search
-(:func:`toapos.inference.static.grid_starts`) plus the Gaussian (GN) estimate.
+(:func:`toapos.inference.snapshot.grid_starts`) plus the Gaussian (GN) estimate.
 """
 
 from __future__ import annotations
@@ -61,10 +61,11 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from toapos.inference import static as st
+from toapos.inference import snapshot as st
 from toapos.io import FieldLog, InputError
 from toapos.models import measurements as mm
 from toapos.models.mixture import MixtureParams
+from toapos.models.noise import GaussianNoise, MixtureNoise
 
 __all__ = [
     "DEFAULT_SIGMA",
@@ -422,14 +423,14 @@ def _gaussian_cov(spec: mm.MeasurementSpec, sig: dict, num_stations: int):
 @partial(jax.jit, static_argnames=("method", "stop", "fallback_step"))
 def _run_gaussian(y, spec, cov, theta0, *, method, stop, fallback_step):
     return jax.vmap(lambda yy, ss, nn, t0: st.solve(
-        yy, ss, st.GaussianNoise(nn), t0, method=method, stop=stop, fallback_step=fallback_step
+        yy, ss, GaussianNoise(nn), t0, method=method, stop=stop, fallback_step=fallback_step
     ))(y, spec, cov, theta0)
 
 
 @partial(jax.jit, static_argnames=("stop", "num_grid", "num_best"))
 def _run_ml_mixture(y, spec, params, theta0, *, stop, num_grid, num_best):
     def one(yy, ss, pp, t0):
-        noise = st.MixtureNoise(pp)
+        noise = MixtureNoise(pp)
         starts = st.grid_starts(yy, ss, noise, t0, num_grid=num_grid, num_best=num_best)
         return st.maximum_likelihood(yy, ss, noise, starts, stop=stop)
 
@@ -515,14 +516,14 @@ def locate(
         max_iter: iteration cap (default 50; 500 for ``sd``).
         fallback_step: damped-GN step when no trial step decreases J [A-5] (None: stop).
         ml_grid: ``(num_grid, num_best)`` of the grid search that multi-starts robust ML
-            (:func:`toapos.inference.static.grid_starts`).
+            (:func:`toapos.inference.snapshot.grid_starts`).
 
     Returns:
         DataFrame, one row per epoch: ``ue, time_s, x_m, y_m, cov_xx, cov_xy, cov_yy, converged,
         status, iterations, num_measurements`` and, with ground truth, ``true_x_m, true_y_m,
         error_m`` (horizontal error [m]).  ``status`` is ``ok`` or why the epoch could not be
         positioned (``too_few``, ``collinear``, ``singular``, ``max_iter``, ``diverged``; see
-        :mod:`toapos.inference.static`); x_m/y_m of such rows are the last iterate and must not
+        :mod:`toapos.inference.snapshot`); x_m/y_m of such rows are the last iterate and must not
         be used as positions.
 
     Raises:

@@ -39,8 +39,8 @@ def add(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from toapos.analysis.demo_sections.mixtures import add_comparison, compare_fits
     from toapos.analysis.report import Report
-    from toapos.analysis.sections.mixtures import add_comparison, compare_fits
     from toapos.io import atomic_path, write_json
 
     if args.components == "auto":

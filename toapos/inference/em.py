@@ -2,7 +2,8 @@
 
 The core is pure and jit/vmap-friendly:
 
-* :func:`component_log_densities` -- ``log pi_k + log N(x_n | mu_k, Sigma_k)`` via Cholesky factors;
+* the component log densities ``log pi_k + log N(x_n | mu_k, Sigma_k)`` come from the one density
+  module, :func:`toapos.models.noise.component_log_probs`;
 * :func:`e_step` -- responsibilities zeta_nk (6.9) in log space and the log-likelihood (6.8);
 * :func:`m_step` -- the closed-form updates (6.10a-d) with an explicit ``reg_covar``;
 * :func:`run_em` -- Algorithm 5 as a ``lax.while_loop`` from given initial parameters;
@@ -35,15 +36,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import Array, lax
-from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import logsumexp
 
-from toapos.models.mixture import MixtureParams
+from toapos.models.noise import MixtureParams, component_log_probs
 
 __all__ = [
     "EMResult",
     "THESIS_TOL",
-    "component_log_densities",
     "default_reg_covar",
     "e_step",
     "em_step",
@@ -101,52 +100,14 @@ def default_reg_covar(data: Array, scale: float = 1e-6) -> Array:
     return scale * jnp.mean(jnp.var(x, axis=0))
 
 
-def _whiten(chol: Array, diff: Array) -> Array:
-    """Solve ``L z = diff`` for lower-triangular ``chol (K, D, D)`` and ``diff (N, K, D)``.
-
-    Forward substitution unrolled over the (static, small) dimension: plain elementwise
-    arithmetic that XLA fuses, much faster on CPU than a batched triangular-solve call for the
-    D <= 8 of error models; larger D use ``solve_triangular``.
-    """
-    d = chol.shape[-1]
-    if d > 8:
-        return jax.vmap(lambda l, v: solve_triangular(l, v.T, lower=True).T, in_axes=(0, 1),
-                        out_axes=1)(chol, diff)
-    z = []
-    for i in range(d):
-        acc = diff[..., i]
-        for j in range(i):
-            acc = acc - chol[:, i, j] * z[j]
-        z.append(acc / chol[:, i, i])
-    return jnp.stack(z, axis=-1)
-
-
-def component_log_densities(params: MixtureParams, x: Array) -> Array:
-    """Return ``log pi_k + log N(x_n | mu_k, Sigma_k)`` (6.1), shape ``(num_samples, K)``.
-
-    Uses the Cholesky factor L of each Sigma_k: ``log N = -D/2 log 2pi - sum log diag L
-    - |L^{-1}(x - mu)|^2 / 2``.
-
-    Args:
-        params: mixture with ``means (K, D)``, ``covariances (K, D, D)``.
-        x: ``(num_samples, D)`` data.
-    """
-    d = x.shape[-1]
-    chol = jnp.linalg.cholesky(params.covariances)  # (K, D, D)
-    z = _whiten(chol, x[:, None, :] - params.means[None])  # (N, K, D)
-    half_log_det = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)  # (K,)
-    log_n = -0.5 * jnp.sum(z * z, axis=-1) - half_log_det - 0.5 * d * jnp.log(2 * jnp.pi)
-    return log_n + jnp.log(params.weights)
-
-
 def log_likelihood(params: MixtureParams, x: Array) -> Array:
     """Return the plain data log-likelihood ``sum_n log sum_k pi_k N(x_n|mu_k,Sigma_k)`` (6.4)."""
-    return jnp.sum(logsumexp(component_log_densities(params, _as_2d(x)), axis=1))
+    return jnp.sum(logsumexp(component_log_probs(params, _as_2d(x)), axis=1))
 
 
 def e_step(params: MixtureParams, x: Array) -> tuple[Array, Array]:
     """E-step (6.9): log responsibilities ``(N, K)`` and the log-likelihood (6.8) at ``params``."""
-    log_joint = component_log_densities(params, x)
+    log_joint = component_log_probs(params, x)
     log_norm = logsumexp(log_joint, axis=1, keepdims=True)
     return log_joint - log_norm, jnp.sum(log_norm)
 

@@ -37,7 +37,8 @@ from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import gammaln, logsumexp, multigammaln
 
 from toapos.inference import em
-from toapos.models.mixture import MixtureParams, MixturePrior
+from toapos.models.mixture import MixturePrior
+from toapos.models.noise import MixtureParams, component_log_probs, whiten
 
 __all__ = [
     "GibbsSamples",
@@ -160,8 +161,8 @@ def _iw_from_bartlett(chi2: Array, normals: Array, scale: Array) -> Array:
     """
     d = scale.shape[-1]
     a = jnp.tril(normals, -1) + jnp.diag(jnp.sqrt(chi2))
-    # rows of em._whiten(A, I) are A^-1 e_i, i.e. the matrix A^-T
-    a_inv_t = em._whiten(a[None], jnp.eye(d, dtype=scale.dtype)[:, None, :])[:, 0, :]
+    # rows of whiten(A, I) are A^-1 e_i, i.e. the matrix A^-T
+    a_inv_t = whiten(a[None], jnp.eye(d, dtype=scale.dtype)[:, None, :])[:, 0, :]
     m = jnp.linalg.cholesky(scale) @ a_inv_t
     return m @ m.T
 
@@ -225,7 +226,7 @@ def sample_labels(key: Array, params: MixtureParams, x: Array) -> tuple[Array, A
     Returns:
         ``(labels (N,) int, log_likelihood ())``.
     """
-    log_joint = em.component_log_densities(params, x)  # (N, K)
+    log_joint = component_log_probs(params, x)  # (N, K)
     log_norm = logsumexp(log_joint, axis=1, keepdims=True)
     # inverse CDF with one uniform per point (cheaper than K Gumbels per point)
     cdf = jnp.cumsum(jnp.exp(log_joint - log_norm), axis=1)[:, :-1]  # (N, K-1)

@@ -1,7 +1,9 @@
 """Gaussian-mixture parameters and the thesis's priors (SPEC.md 7.1, 7.3, 8.4; eqs. 6.1-6.15).
 
-The containers here are shared by every fitter (EM, Gibbs, quasi-Bayes, NUTS) and by the error
-densities that feed positioning, so that one parameter pytree means the same thing everywhere.
+The prior container and density here are shared by every Bayesian fitter (Gibbs, quasi-Bayes,
+NUTS); the mixture parameters themselves (:class:`MixtureParams`, re-exported here) and their
+density live in :mod:`toapos.models.noise`, so one parameter pytree means the same thing
+everywhere.
 """
 
 from __future__ import annotations
@@ -16,21 +18,9 @@ import numpyro
 import numpyro.distributions as dist
 from jax import Array
 
+from toapos.models.noise import GaussianMixture, MixtureParams
+
 __all__ = ["MixtureParams", "MixturePrior", "default_prior", "log_prior", "mixture_model"]
-
-
-class MixtureParams(NamedTuple):
-    """Parameters psi = (pi, mu, Sigma) of a K-component, D-dimensional Gaussian mixture (6.3).
-
-    Attributes:
-        weights: ``(num_components,)`` mixing weights pi^(k), on the simplex.
-        means: ``(num_components, dim)`` component means mu^(k) [data units, e.g. m].
-        covariances: ``(num_components, dim, dim)`` full covariances Sigma^(k) [units^2].
-    """
-
-    weights: Array
-    means: Array
-    covariances: Array
 
 
 class MixturePrior(NamedTuple):
@@ -210,7 +200,5 @@ def mixture_model(
             ),
         )
     w = numpyro.sample("weights", dist.Dirichlet(prior.alpha0))
-    from toapos.models.noise import GaussianMixture  # noise imports this module
-
     with numpyro.plate("data", n):
         numpyro.sample("obs", GaussianMixture(w, mu, chol), obs=x)

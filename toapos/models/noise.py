@@ -1,10 +1,23 @@
-"""Error densities: Gaussian mixtures and the LOS/NLOS model (SPEC.md 2.10, 7.1; eqs. 6.1-6.4).
+"""Error densities: the one home of the Gaussian-mixture density (eqs. 6.1-6.4, 2.10).
 
-One parameter pytree (:class:`~toapos.models.mixture.MixtureParams`) describes every error model;
-the functions here evaluate it in pure JAX (log space, Cholesky factors, ``logsumexp``) and wrap
-it as a NumPyro distribution whose ``sample_with_intermediates`` returns the component labels
-(for the LOS/NLOS model: 0 = LOS, 1 = NLOS).  The same density serves the simulators, the
-mixture fitters and the position likelihoods.
+One parameter pytree (:class:`MixtureParams`) describes every error model, optionally with a
+uniform outlier background (:class:`UniformBackground`); the functions here evaluate it in pure
+JAX (log space, Cholesky factors, ``logsumexp``) and wrap it as a NumPyro distribution whose
+``sample_with_intermediates`` returns the component labels (for the LOS/NLOS model: 0 = LOS,
+1 = NLOS).  The same density serves the simulators, the mixture fitters, the position
+likelihoods and the trackers:
+
+* any dimension: :func:`component_log_probs`, :func:`mixture_log_prob`, :class:`GaussianMixture`;
+* the fast one-dimensional path (scalar variances, no Cholesky) used inside Newton steps, EM
+  passes and filter updates: :func:`component_log_probs_1d`, :func:`mixture_log_prob_1d`;
+* exact algebra of independent 1-D mixtures: :func:`mixture_sum_1d` (a TOF round trip
+  e_dl + e_ul), :func:`mixture_difference_1d` (a TDOA e_j - e_ref), :func:`mixture_moments_1d`;
+* the measurement-noise containers of positioning and tracking: :class:`GaussianNoise` (any
+  covariance) and :class:`MixtureNoise` (an independent 1-D mixture per row).
+
+Outlier background: the density is ``w0 U(x; a, b) + (1 - w0) sum_k pi_k N(x; mu_k, Sigma_k)``
+with the Gaussian weights ``pi`` summing to one, so a model without a background is the
+``w0 = 0`` case and a consumer that ignores the background still has a proper density.
 
 Example:
     >>> import jax, jax.numpy as jnp
@@ -19,6 +32,7 @@ Example:
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,19 +43,86 @@ import numpyro.distributions as dist
 from jax import Array
 from jax.typing import ArrayLike
 
-from toapos.models.mixture import MixtureParams
-
 __all__ = [
     "GaussianMixture",
+    "GaussianNoise",
+    "MixtureNoise",
+    "MixtureParams",
+    "UniformBackground",
+    "background_log_prob",
     "check_params",
     "component_log_probs",
+    "component_log_probs_1d",
     "gaussian_params",
     "los_nlos_params",
     "mixture_cdf",
+    "mixture_difference_1d",
     "mixture_distribution",
     "mixture_log_prob",
+    "mixture_log_prob_1d",
+    "mixture_moments_1d",
     "mixture_params",
+    "mixture_sum_1d",
+    "whiten",
 ]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+class MixtureParams(NamedTuple):
+    """Parameters psi = (pi, mu, Sigma) of a K-component, D-dimensional Gaussian mixture (6.3).
+
+    Attributes:
+        weights: ``(num_components,)`` mixing weights pi^(k), on the simplex.
+        means: ``(num_components, dim)`` component means mu^(k) [data units, e.g. m].
+        covariances: ``(num_components, dim, dim)`` full covariances Sigma^(k) [units^2].
+
+    Leading batch axes are allowed wherever a function says so (e.g. one mixture per
+    measurement row in :class:`MixtureNoise`).
+    """
+
+    weights: Array
+    means: Array
+    covariances: Array
+
+
+class UniformBackground(NamedTuple):
+    """A uniform outlier component ``w0 U(a, b)`` beside the Gaussian mixture (mclust's "noise").
+
+    Attributes:
+        weight: ``()`` w0 in [0, 1), the outlier share (0 = no background).
+        low: ``()`` a [data units].
+        high: ``()`` b > a [data units]; the density is 1 / (b - a) inside [a, b], 0 outside.
+    """
+
+    weight: Array
+    low: Array
+    high: Array
+
+
+class GaussianNoise(NamedTuple):
+    """Gaussian measurement errors with covariance ``cov`` ``(M, M)`` [row units^2].
+
+    Padding rows must have unit diagonal and zero off-diagonal (the covariance builders of
+    :mod:`toapos.models.measurements` do this).
+    """
+
+    cov: Array
+
+
+class MixtureNoise(NamedTuple):
+    """Independent 1-D Gaussian-mixture errors, one mixture per row (robust positioning).
+
+    Attributes:
+        params: :class:`MixtureParams` with a leading row axis: weights ``(M, K)``, means
+            ``(M, K, 1)``, covariances ``(M, K, 1, 1)`` [row units].  A Gaussian row is a
+            one-component mixture; mixtures with fewer components pad with zero weights.
+        background: optional :class:`UniformBackground` with ``(M,)`` leaves (one outlier
+            component per row), or None.
+    """
+
+    params: MixtureParams
+    background: UniformBackground | None = None
 
 
 def _is_concrete(*arrays) -> bool:
@@ -167,6 +248,31 @@ def los_nlos_params(
     )
 
 
+def whiten(chol: Array, diff: Array) -> Array:
+    """Solve ``L z = diff`` for lower-triangular ``chol (K, D, D)`` and ``diff (..., K, D)``.
+
+    Forward substitution unrolled over the (static, small) dimension: plain elementwise
+    arithmetic that XLA fuses, much faster on CPU than a batched triangular-solve call for the
+    D <= 8 of error models; larger D use ``solve_triangular``.
+
+    Returns:
+        ``(..., K, D)`` whitened differences ``L^-1 diff``.
+    """
+    d = chol.shape[-1]
+    if d > 8:
+        flat = diff.reshape((-1,) + diff.shape[-2:])  # (N, K, D)
+        z = jax.vmap(lambda l, v: jsl.solve_triangular(l, v.T, lower=True).T, in_axes=(0, 1),
+                     out_axes=1)(chol, flat)
+        return z.reshape(diff.shape)
+    z = []
+    for i in range(d):
+        acc = diff[..., i]
+        for j in range(i):
+            acc = acc - chol[:, i, j] * z[j]
+        z.append(acc / chol[:, i, i])
+    return jnp.stack(z, axis=-1)
+
+
 def _log_probs_chol(log_w: Array, mu: Array, chol: Array, x: Array) -> Array:
     """Per-component log pi + log N(x | mu, L L^T) from Cholesky factors (see below)."""
     d = mu.shape[-1]
@@ -174,21 +280,16 @@ def _log_probs_chol(log_w: Array, mu: Array, chol: Array, x: Array) -> Array:
         raise ValueError(
             f"points must have shape (..., {d}) for a {d}-dimensional mixture, got {x.shape}"
         )
-    eye = jnp.broadcast_to(jnp.eye(d, dtype=chol.dtype), chol.shape)
-    prec_chol = jsl.solve_triangular(chol, eye, lower=True)  # (K, D, D): L^-1, triangular
-    z = jnp.einsum("ked,...kd->...ke", prec_chol, x[..., None, :] - mu)  # (..., K, D)
+    z = whiten(chol, x[..., None, :] - mu)  # (..., K, D)
     half_logdet = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)  # (K,)
-    log_norm = -0.5 * d * math.log(2.0 * math.pi) - half_logdet
-    return log_w + log_norm - 0.5 * jnp.sum(z**2, axis=-1)
+    return log_w - 0.5 * d * _LOG_2PI - half_logdet - 0.5 * jnp.sum(z * z, axis=-1)
 
 
 def component_log_probs(params: MixtureParams, x: ArrayLike) -> Array:
     """Return log pi^(k) + log N(x | mu^(k), Sigma^(k)) per component (the terms of 6.3).
 
-    With the Cholesky factor Sigma = L L^T and its triangular inverse L^-1 (the precision
-    Cholesky factor, a K x D x D triangular solve, as scikit-learn does): log N = -D/2 log 2pi
-    - sum log diag L - |L^-1 (x - mu)|^2 / 2.  The N x K products are then one ``einsum``, which
-    is several times faster on CPU than a triangular solve against all points.
+    With the Cholesky factor Sigma = L L^T: log N = -D/2 log 2pi - sum log diag L
+    - |L^-1 (x - mu)|^2 / 2, the triangular solve unrolled for small D (:func:`whiten`).
 
     Args:
         params: ``MixtureParams`` (weights ``(K,)``, means ``(K, D)``, covariances ``(K, D, D)``).
@@ -201,19 +302,113 @@ def component_log_probs(params: MixtureParams, x: ArrayLike) -> Array:
     return _log_probs_chol(jnp.log(w), mu, jnp.linalg.cholesky(cov), jnp.asarray(x))
 
 
-def mixture_log_prob(params: MixtureParams, x: ArrayLike) -> Array:
+def component_log_probs_1d(log_weights: Array, means: Array, variances: Array, x: Array) -> Array:
+    """The fast 1-D path of :func:`component_log_probs`: scalar variances, no Cholesky.
+
+    log pi_k - 1/2 log(2 pi v_k) - (x - mu_k)^2 / (2 v_k), broadcasting ``x[..., None]``
+    against the component axis.
+
+    Args:
+        log_weights, means, variances: ``(..., K)`` [log, data units, units^2].
+        x: ``(...)`` scalar points (not ``(..., 1)``).
+
+    Returns:
+        ``(..., K)``.
+    """
+    d = x[..., None] - means
+    return log_weights - 0.5 * (_LOG_2PI + jnp.log(variances)) - 0.5 * d * d / variances
+
+
+def mixture_log_prob_1d(params: MixtureParams, x: Array,
+                        background: UniformBackground | None = None) -> Array:
+    """log p(x) of 1-D mixtures (6.3) with batch axes, optionally with an outlier background.
+
+    Args:
+        params: weights ``(..., K)``, means ``(..., K, 1)``, covariances ``(..., K, 1, 1)``
+            (e.g. one mixture per measurement row); zero weights are ignored.
+        x: ``(...)`` scalar points.
+        background: :class:`UniformBackground` with ``(...)`` leaves, or None.
+
+    Returns:
+        ``(...)`` log densities.
+    """
+    lp = jss.logsumexp(component_log_probs_1d(
+        jnp.log(params.weights), params.means[..., 0], params.covariances[..., 0, 0], x), axis=-1)
+    if background is None:
+        return lp
+    return _with_background(lp, x, background)
+
+
+def background_log_prob(background: UniformBackground, x: Array) -> Array:
+    """log(w0 / (b - a)) inside [a, b] and -inf outside (``-inf`` everywhere when w0 = 0)."""
+    inside = (x >= background.low) & (x <= background.high)
+    width = jnp.maximum(background.high - background.low, jnp.finfo(jnp.result_type(x)).tiny)
+    return jnp.where(inside, jnp.log(background.weight) - jnp.log(width), -jnp.inf)
+
+
+def _with_background(lp: Array, x: Array, background: UniformBackground) -> Array:
+    """logaddexp(log(1 - w0) + lp, log w0 - log(b - a)), with a value-preserving -inf guard."""
+    lb = background_log_prob(background, x)
+    lg = jnp.log1p(-background.weight) + lp
+    top = jnp.maximum(lg, lb)
+    top = jnp.where(jnp.isfinite(top), top, 0.0)
+    return top + jnp.log(jnp.exp(lg - top) + jnp.exp(lb - top))
+
+
+def mixture_sum_1d(a: MixtureParams, b: MixtureParams) -> MixtureParams:
+    """Density of e_a + e_b for independent 1-D mixtures: exact, K_a K_b components.
+
+    Weights w_a w_b, means mu_a + mu_b, variances v_a + v_b (component i * K_b + j pairs
+    component i of ``a`` with component j of ``b``).  Used for the TOF round trip e_dl + e_ul.
+    """
+    return _pairwise(a, b, 1.0)
+
+
+def mixture_difference_1d(a: MixtureParams, b: MixtureParams) -> MixtureParams:
+    """Density of e_a - e_b for independent 1-D mixtures: exact, K_a K_b components.
+
+    Weights w_a w_b, means mu_a - mu_b, variances v_a + v_b.  Used for a TDOA e_j - e_ref.
+    """
+    return _pairwise(a, b, -1.0)
+
+
+def _pairwise(a: MixtureParams, b: MixtureParams, sign: float) -> MixtureParams:
+    w = (a.weights[:, None] * b.weights[None, :]).reshape(-1)
+    mu = (a.means[:, None, 0] + sign * b.means[None, :, 0]).reshape(-1, 1)
+    var = (a.covariances[:, None, 0, 0] + b.covariances[None, :, 0, 0]).reshape(-1, 1, 1)
+    return MixtureParams(w, mu, var)
+
+
+def mixture_moments_1d(params: MixtureParams) -> tuple[Array, Array]:
+    """Mean and variance of 1-D mixtures ``(...)`` (batch axes lead, components last)."""
+    w = params.weights
+    mu = params.means[..., 0]
+    var = params.covariances[..., 0, 0]
+    mean = jnp.sum(w * mu, axis=-1)
+    return mean, jnp.sum(w * (var + mu * mu), axis=-1) - mean * mean
+
+
+def mixture_log_prob(params: MixtureParams, x: ArrayLike,
+                     background: UniformBackground | None = None) -> Array:
     """Return log p(x) = log sum_k pi^(k) N(x | mu^(k), Sigma^(k)) (eq. 6.3), in log space.
 
-    Zero weights give -inf terms that ``logsumexp`` ignores.
+    Zero weights give -inf terms that ``logsumexp`` ignores.  With a ``background`` (D = 1
+    only) the density is ``w0 U(a, b) + (1 - w0) sum_k pi_k N`` (module docstring).
 
     Args:
         params: ``MixtureParams`` with K components of dimension D.
         x: ``(..., D)`` points [data units].
+        background: optional :class:`UniformBackground` (scalar leaves).
 
     Returns:
         ``(...)`` log densities [log units^-D].
     """
-    return jss.logsumexp(component_log_probs(params, x), axis=-1)
+    lp = jss.logsumexp(component_log_probs(params, x), axis=-1)
+    if background is None:
+        return lp
+    if params.means.shape[-1] != 1:
+        raise ValueError("a uniform outlier background needs a one-dimensional mixture")
+    return _with_background(lp, jnp.asarray(x)[..., 0], background)
 
 
 def mixture_cdf(params: MixtureParams, x: ArrayLike) -> Array:

@@ -1,12 +1,16 @@
 """A device position given measurements and any error density, as a NumPyro program.
 
-SPEC.md 2 and 3.2 in Bayesian form: theta ~ prior (flat, or Gaussian N(m, P)), and the measurement
-vector y of one epoch has the log-likelihood of :mod:`toapos.inference.static`:
+The measurement model of thesis Ch. 2 with the cost functions of (3.2) in Bayesian form: theta ~
+prior (flat, or Gaussian N(m, P)), and the measurement vector y of one epoch has the likelihood
 
-* :class:`~toapos.inference.static.GaussianNoise`: log N(y; h(theta), R) (any covariance R, e.g.
-  the correlated TDOA covariance of SPEC.md 5.4);
-* :class:`~toapos.inference.static.MixtureNoise`: sum_m log p_m(y_m - h_m(theta)) with an
-  independent 1-D Gaussian mixture per row (robust, NLOS-aware).
+* :class:`~toapos.models.noise.GaussianNoise`: log N(y; h(theta), R) (any covariance R, e.g.
+  the correlated TDOA covariance [A-8]);
+* :class:`~toapos.models.noise.MixtureNoise`: sum_m log p_m(y_m - h_m(theta)) with an
+  independent 1-D Gaussian mixture per row (robust, NLOS-aware), optionally with a uniform
+  outlier background per row.
+
+:func:`negative_log_likelihood` is also the objective of the snapshot estimators
+(:mod:`toapos.inference.snapshot`).
 
 The same ``h`` (:func:`toapos.models.measurements.predict`, AOA residuals wrapped) serves the
 estimators, this model and the filters.  The likelihood enters through ``numpyro.factor`` (the
@@ -21,14 +25,34 @@ from __future__ import annotations
 import math
 
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 import numpyro
 import numpyro.distributions as dist
 from jax import Array
 
-from toapos.inference.static import GaussianNoise, negative_log_likelihood
 from toapos.models import measurements as mm
+from toapos.models.noise import GaussianNoise, mixture_log_prob_1d
 
-__all__ = ["log_likelihood", "log_posterior", "position_model"]
+__all__ = ["log_likelihood", "log_posterior", "negative_log_likelihood", "position_model"]
+
+
+def negative_log_likelihood(theta: Array, y: Array, spec: mm.MeasurementSpec, noise) -> Array:
+    """J(theta): 1/2 e^T R^-1 e (Gaussian, up to a constant) or -sum log p_m(e_m) (mixture).
+
+    The cost functions (3.2c) and (3.2a) [A-4]; e = y - h(theta) with wrapped angle residuals.
+
+    Args:
+        theta: ``(2,)`` position [m]; y: ``(M,)`` measurements; spec: the stack;
+        noise: :class:`~toapos.models.noise.GaussianNoise` or
+            :class:`~toapos.models.noise.MixtureNoise`.
+    """
+    e = mm.residual(y, theta, spec)
+    if isinstance(noise, GaussianNoise):
+        chol = jnp.linalg.cholesky(noise.cov)
+        z = jsl.solve_triangular(chol, e, lower=True)
+        return 0.5 * jnp.sum(z * z)
+    lp = mixture_log_prob_1d(noise.params, e, noise.background)
+    return -jnp.sum(jnp.where(spec.mask, lp, 0.0))
 
 
 def log_likelihood(theta: Array, y: Array, spec: mm.MeasurementSpec, noise) -> Array:

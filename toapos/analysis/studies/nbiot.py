@@ -348,7 +348,8 @@ def static_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True) -> d
         ``{(channel, num_cells): dict(errors (n,), heard (n,))}`` horizontal errors [m] and the
         number of cells actually used per snapshot.
     """
-    from toapos.inference.static import GaussianNoise, damped_gauss_newton
+    from toapos.inference.snapshot import damped_gauss_newton
+    from toapos.models.noise import GaussianNoise
 
     net = make_network(config)
     rng = np.random.default_rng([config.seed, 41])

@@ -8,9 +8,16 @@ import numpy as np
 import pytest
 
 from toapos.analysis.bounds import crlb
-from toapos.inference import static as st
+from toapos.inference import snapshot as st
 from toapos.models import measurements as mm
-from toapos.models.noise import los_nlos_params, mixture_params
+from toapos.models.noise import (
+    GaussianNoise,
+    MixtureNoise,
+    los_nlos_params,
+    mixture_log_prob_1d,
+    mixture_params,
+)
+from toapos.models.position import negative_log_likelihood
 
 STATIONS = np.array([[0.0, 0.0], [1000.0, 0.0], [500.0, 900.0], [-200.0, 700.0], [900.0, 800.0]])
 TRUTH = jnp.array([320.0, 270.0])
@@ -20,7 +27,7 @@ START = jnp.array([650.0, 620.0])
 def _gpad(cov, pad_to=6):
     """Gaussian noise with the covariance padded by identity rows."""
     m = cov.shape[0]
-    return st.GaussianNoise(jnp.eye(pad_to).at[:m, :m].set(cov))
+    return GaussianNoise(jnp.eye(pad_to).at[:m, :m].set(cov))
 
 
 def _spec(kind, n=5, pad_to=None):
@@ -91,7 +98,7 @@ def _sigma(kind):
 
 def _row_mixtures(m, p):
     """One mixture per row, float64 strong-typed so every call hits the same compilation."""
-    return st.MixtureNoise(jax.tree.map(
+    return MixtureNoise(jax.tree.map(
         lambda a: jnp.array(jnp.broadcast_to(a, (m,) + a.shape), dtype=jnp.float64), p))
 
 
@@ -107,9 +114,9 @@ def test_exact_recovery_iterative(method):
             prm = _row_mixtures(M, mixture_params([0.8, 0.2], [[0.0], [0.0]],
                                                   [[[1.0]], [[25.0]]])).params
             cov = prm.covariances * sig[:, None, None, None] ** 2
-            res = ML1(y, spec, st.MixtureNoise(prm._replace(covariances=cov)), START)
+            res = ML1(y, spec, MixtureNoise(prm._replace(covariances=cov)), START)
         else:
-            noise = st.GaussianNoise(mm.diagonal_covariance(spec, sig))
+            noise = GaussianNoise(mm.diagonal_covariance(spec, sig))
             res = SOLVE[method](y, spec, noise, START)
         assert bool(res.converged), (kind, st.STATUS_NAMES[int(res.status)])
         np.testing.assert_allclose(res.theta, TRUTH, atol=1e-3 if method == "sd" else 1e-6,
@@ -168,16 +175,16 @@ def test_gn_and_ml_reach_crlb_at_high_snr(key):
     cov = mm.diagonal_covariance(spec, jnp.full(M, 0.5))
     y = mm.predict(TRUTH, spec) + 0.5 * jax.random.normal(k1, (n, M)) * spec.mask
     start = jnp.broadcast_to(START, (n, 2))
-    res = VSOLVE["gn"](y, _bcast(spec, n), _bcast(st.GaussianNoise(cov), n), start)
+    res = VSOLVE["gn"](y, _bcast(spec, n), _bcast(GaussianNoise(cov), n), start)
     assert bool(jnp.all(res.converged))
-    _mc_trace_check(res.theta, TRUTH, np.asarray(crlb(TRUTH, spec, st.GaussianNoise(cov))))
+    _mc_trace_check(res.theta, TRUTH, np.asarray(crlb(TRUTH, spec, GaussianNoise(cov))))
 
     spec_d = _spec("tdoa", pad_to=M)
     r = jnp.eye(M).at[:4, :4].set(mm.tdoa_covariance(jnp.full(4, 0.5), 0.5))
     yd = mm.predict(TRUTH, spec_d) + jax.random.multivariate_normal(k2, jnp.zeros(M), r, (n,))
-    res_d = VSOLVE["ml"](yd, _bcast(spec_d, n), _bcast(st.GaussianNoise(r), n), start)
+    res_d = VSOLVE["ml"](yd, _bcast(spec_d, n), _bcast(GaussianNoise(r), n), start)
     assert bool(jnp.all(res_d.converged))
-    bound = np.asarray(crlb(TRUTH, spec_d, st.GaussianNoise(r)))
+    bound = np.asarray(crlb(TRUTH, spec_d, GaussianNoise(r)))
     _mc_trace_check(res_d.theta, TRUTH, bound)
     # the reported covariance is the CRLB at the estimate
     np.testing.assert_allclose(res_d.cov[0], bound, rtol=0.01)
@@ -201,7 +208,7 @@ def test_ml_mixture_near_crlb_many_stations(key):
     e = jnp.where(lab, 10.0, 1.0) * jax.random.normal(k2, (n, m))
     truth = jnp.array([100.0, -50.0])
     y = mm.predict(truth, spec) + e
-    gauss = st.GaussianNoise(20.8 * jnp.eye(m))  # the mixture's variance
+    gauss = GaussianNoise(20.8 * jnp.eye(m))  # the mixture's variance
     gn = jax.vmap(lambda yy: st.gauss_newton(yy, spec, gauss, jnp.zeros(2)))(y)
     res = jax.jit(jax.vmap(lambda yy, t0: st.maximum_likelihood(
         yy, spec, noise, st.spread_starts(t0, spec, 2))))(y, gn.theta)
@@ -266,7 +273,7 @@ def test_robust_ml_beats_gaussian_nls_under_nlos(key):
     e = 5.0 * jax.random.normal(k2, (n, M)) + nlos * 150.0 * jax.random.exponential(k3, (n, M))
     y = mm.predict(TRUTH, spec) + e
     start = jnp.broadcast_to(START, (n, 2))
-    nls = VSOLVE["gn"](y, _bcast(spec, n), _bcast(st.GaussianNoise(jnp.eye(M) * 25.0), n), start)
+    nls = VSOLVE["gn"](y, _bcast(spec, n), _bcast(GaussianNoise(jnp.eye(M) * 25.0), n), start)
     noise = _row_mixtures(M, los_nlos_params(5.0, 0.2, 150.0, 150.0))
     ml = _stack([ML1(y[i], spec, noise, nls.theta[i]) for i in range(n)])
     rmse = lambda t: float(jnp.sqrt(jnp.mean(jnp.sum((t - TRUTH) ** 2, 1))))  # noqa: E731
@@ -276,7 +283,7 @@ def test_robust_ml_beats_gaussian_nls_under_nlos(key):
 
 def test_jit_eager_vmap_loop_and_no_retrace(rng):
     spec = _spec("toa", pad_to=M)
-    g = st.GaussianNoise(jnp.eye(M) * 25.0)
+    g = GaussianNoise(jnp.eye(M) * 25.0)
     ys = jnp.asarray(np.asarray(mm.predict(TRUTH, spec)) + 5 * rng.standard_normal((3, M)))
     traces = []
 
@@ -302,7 +309,7 @@ def test_row_log_prob_equals_mixture_log_prob():
 
     p = los_nlos_params(5.0, 0.2, 100.0, 50.0)
     e = jnp.array([-7.0, 0.0, 3.0, 120.0])
-    got = st._row_log_prob(jax.tree.map(lambda a: jnp.broadcast_to(a, (4,) + a.shape), p), e)
+    got = mixture_log_prob_1d(jax.tree.map(lambda a: jnp.broadcast_to(a, (4,) + a.shape), p), e)
     np.testing.assert_allclose(got, mixture_log_prob(p, e[:, None]), rtol=1e-12)
 
 
@@ -311,10 +318,10 @@ def test_ml_mixture_covariance_is_observed_information():
     noise = _row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 50.0))
     y = mm.predict(TRUTH, spec) + jnp.array([1.0, -2.0, 90.0, 0.5, 3.0, 0.0])
     r = ML1(y, spec, noise, START)
-    hess = jax.jit(jax.hessian(st.negative_log_likelihood))(r.theta, y, spec, noise)
+    hess = jax.jit(jax.hessian(negative_log_likelihood))(r.theta, y, spec, noise)
     assert int(r.cov_source) == 1
     np.testing.assert_allclose(r.cov @ hess, np.eye(2), atol=1e-8)
-    np.testing.assert_allclose(jax.jit(jax.grad(st.negative_log_likelihood))(
+    np.testing.assert_allclose(jax.jit(jax.grad(negative_log_likelihood))(
         r.theta, y, spec, noise), 0.0, atol=1e-4)
 
 
@@ -331,14 +338,14 @@ def test_bad_arguments():
 
 def test_runaway_estimate_is_reported_as_diverged():
     """A start far outside the network on a flat TDOA cost is a failure, not a fix."""
-    from toapos.inference import static as st
+    from toapos.inference import snapshot as st
     from toapos.models import measurements as mm
 
     stations = jnp.asarray([[0.0, 0.0], [500.0, 0.0], [0.0, 500.0]])
     spec = mm.make_spec(["tdoa", "tdoa"], stations[1:], ref_station=stations[:1].repeat(2, 0))
     truth = jnp.asarray([100.0, 120.0])
     y = mm.predict(truth, spec)
-    noise = st.GaussianNoise(jnp.eye(2) * 25.0)
+    noise = GaussianNoise(jnp.eye(2) * 25.0)
     near = st.damped_gauss_newton(y, spec, noise, jnp.asarray([50.0, 50.0]))
     assert bool(near.converged) and float(jnp.linalg.norm(near.theta - truth)) < 1e-3
     far = st.solve(y, spec, noise, jnp.asarray([2.0e6, 1.5e6]), method="dgn", max_range_factor=10.0)

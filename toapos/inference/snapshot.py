@@ -1,0 +1,669 @@
+"""Snapshot position estimators: WLS, steepest descent, (damped) Gauss-Newton, ML (thesis Ch. 3).
+
+One epoch's measurements are a vector ``y (num_measurements,)`` described by a
+:class:`toapos.models.measurements.MeasurementSpec` (mixed kinds, masked padding rows), and an error
+density from :mod:`toapos.models.noise`, either
+
+* :class:`~toapos.models.noise.GaussianNoise` -- any covariance R ``(M, M)`` (independent, or
+  correlated such as TDOAs sharing a reference [A-8]), giving the (W)NLS cost (3.2b)/(3.2c)
+  J(theta) = 1/2 (y - h)^T R^-1 (y - h), or
+* :class:`~toapos.models.noise.MixtureNoise` -- an independent 1-D Gaussian mixture per row
+  (robust positioning: ML (3.2a), J(theta) = -sum_m log p_m(y_m - h_m(theta)) [A-4]).
+
+The objective J is :func:`toapos.models.position.negative_log_likelihood` (the position
+likelihood of the NumPyro program).
+
+Estimators (all pure, ``jit``-able and ``vmap``-able over epochs; loops are ``lax.while_loop``):
+
+* :func:`wls_toa` (2.10), :func:`wls_tdoa` (2.11), :func:`wls_aoa` (2.12) -- closed-form linearised
+  WLS with ``weights`` = ``"thesis"`` (W = R^-1), ``"identity"`` or ``"propagated"`` [A-3];
+* :func:`solve` with ``method`` = ``"sd"`` (3.5), ``"gn"`` (3.6), ``"dgn"`` (3.7, step halving
+  over {1, 1/2, 1/4, 1/8} with ``fallback_step`` [A-5]) or ``"ml"`` (Newton on the negative
+  log-likelihood, Levenberg-shifted when the Hessian is indefinite, step halving down to 2^-12);
+* :func:`maximum_likelihood` -- ``solve(method="ml")`` from several starts, best objective kept
+  (starts from :func:`grid_starts`: a coarse grid search of J, or :func:`spread_starts`).
+
+Every estimator returns a :class:`StaticResult` with the estimate, a covariance, a convergence
+flag, the iteration count and a status code.  **Rules for geometry that cannot determine a
+position** (``converged=False`` and the status, never a confident answer):
+
+* ``TOO_FEW`` -- fewer valid rows than unknowns (2 for the iterative estimators; WLS: 3 TOAs,
+  3 TDOAs (4 stations), 2 AOAs).
+* ``COLLINEAR`` -- no AOA row and all stations involved lie on one line (this includes the case
+  of only two distinct stations): every TOA/TOF/TDOA/RSS value is then symmetric about that line,
+  so the mirror position fits equally well.  Test: sqrt(lambda_min / lambda_max) of the scatter
+  matrix of the involved station positions below ``collinear_tol`` (default 1e-6).
+* ``SINGULAR`` -- the information matrix at the solution is singular or has condition number
+  above ``1 / cond_tol`` (default cond_tol = 1e-12); e.g. parallel bearings.
+* ``MAX_ITER`` -- the stopping rule was not met within ``max_iter`` iterations.
+* ``DIVERGED`` -- a non-finite cost or iterate, or a runaway estimate: farther from the centroid
+  of the involved stations than ``max_range_factor`` (default 10) times their spread (at least
+  1 km).  Far outside the network TDOA/TOF costs flatten along the hyperbola asymptotes, so the
+  relative-decrease rule can be met at an absurd position; that is a failure, not a fix.
+
+Stopping rule (SPEC.md 3.3 [NIT], :class:`StopRule`): stop when ||alpha_k p_k|| < ``step_tol``
+(1e-3 m), when the relative decrease of J is below ``rel_tol`` (1e-9), when no trial step
+decreases J (damped GN with ``fallback_step=None``, and ML), or after ``max_iter`` (50) iterations.
+
+Covariance: (H^T R^-1 H)^-1 at the solution for Gaussian noise (``cov_source`` 0).  For ML under a
+mixture: the inverse observed information (Hessian of J by autodiff, ``cov_source`` 1); when that
+is not positive definite, the Gauss-Newton information with each row weighted by the inverse of its
+mixture variance (a conservative fallback, ``cov_source`` 2).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+from jax import Array, lax
+
+from toapos.models import measurements as mm
+from toapos.models.noise import GaussianNoise, MixtureParams, mixture_moments_1d
+from toapos.models.position import negative_log_likelihood
+
+__all__ = [
+    "OK",
+    "TOO_FEW",
+    "COLLINEAR",
+    "SINGULAR",
+    "MAX_ITER",
+    "DIVERGED",
+    "STATUS_NAMES",
+    "StopRule",
+    "StaticResult",
+    "solve",
+    "steepest_descent",
+    "gauss_newton",
+    "damped_gauss_newton",
+    "maximum_likelihood",
+    "spread_starts",
+    "grid_starts",
+    "wls_toa",
+    "wls_tdoa",
+    "wls_aoa",
+    "geometry_status",
+]
+
+OK, TOO_FEW, COLLINEAR, SINGULAR, MAX_ITER, DIVERGED = 0, 1, 2, 3, 4, 5
+#: Name of each status code (``toapos.locate`` writes these in its ``status`` column).
+STATUS_NAMES = {
+    OK: "ok",
+    TOO_FEW: "too_few",
+    COLLINEAR: "collinear",
+    SINGULAR: "singular",
+    MAX_ITER: "max_iter",
+    DIVERGED: "diverged",
+}
+
+DGN_STEPS = (1.0, 0.5, 0.25, 0.125)
+ML_STEPS = tuple(2.0**-i for i in range(13))
+
+
+class StopRule(NamedTuple):
+    """Stopping rule of the line-search iterations (SPEC.md 3.3 [NIT]); static configuration."""
+
+    step_tol: float = 1e-3
+    rel_tol: float = 1e-9
+    max_iter: int = 50
+
+
+DEFAULT_STOP = StopRule()
+
+
+class StaticResult(NamedTuple):
+    """Result of a snapshot estimator.
+
+    Attributes:
+        theta: ``(2,)`` position estimate [m] (the last iterate when not converged).
+        cov: ``(2, 2)`` covariance of the estimate [m^2].
+        converged: bool, ``status == OK``.
+        iterations: int, iterations run (0 for WLS).
+        status: int status code (:data:`STATUS_NAMES`).
+        cost: the objective J at ``theta`` (NLS: 1/2 weighted squared residual; ML: -log p).
+        cov_source: 0 Gauss-Newton/Fisher information, 1 observed information (ML Hessian),
+            2 fallback information (ML with an indefinite Hessian).
+    """
+
+    theta: Array
+    cov: Array
+    converged: Array
+    iterations: Array
+    status: Array
+    cost: Array
+    cov_source: Array
+
+
+# ---------------------------------------------------------------------------------------------
+# Objectives
+# ---------------------------------------------------------------------------------------------
+
+
+def _whitened(theta, y, spec, chol):
+    """Whitened residual and Jacobian L^-1 e ``(M,)``, L^-1 H ``(M, 2)``."""
+    e = mm.residual(y, theta, spec)
+    h = mm.jacobian(theta, spec)
+    return (
+        jsl.solve_triangular(chol, e, lower=True),
+        jsl.solve_triangular(chol, h, lower=True),
+    )
+
+
+def _mixture_row_variance(params: MixtureParams) -> Array:
+    """Variance of each row's mixture ``(M,)``."""
+    return mixture_moments_1d(params)[1]
+
+
+def _eig2(a: Array) -> tuple[Array, Array]:
+    """Eigenvalues (low, high) of a symmetric 2x2 matrix in closed form (no LAPACK call)."""
+    half_tr = 0.5 * (a[0, 0] + a[1, 1])
+    rad = jnp.sqrt(0.25 * (a[0, 0] - a[1, 1]) ** 2 + a[0, 1] ** 2)
+    return half_tr - rad, half_tr + rad
+
+
+def _inv2(a: Array) -> Array:
+    """Inverse of a non-singular 2x2 matrix by the adjugate (callers check conditioning)."""
+    det = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+    det = jnp.where(det == 0, 1.0, det)
+    return jnp.array([[a[1, 1], -a[0, 1]], [-a[1, 0], a[0, 0]]]) / det
+
+
+def _inv_spd_2x2(info: Array, cond_tol: float):
+    """Inverse of a 2x2 information matrix and whether it is well conditioned (closed form)."""
+    info = 0.5 * (info + info.T)
+    lo, hi = _eig2(info)
+    ok = (lo > cond_tol * hi) & (lo > 0) & jnp.isfinite(lo) & jnp.isfinite(hi)
+    safe = jnp.where(ok, info, jnp.eye(2, dtype=info.dtype))
+    return _inv2(safe), ok
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry checks
+# ---------------------------------------------------------------------------------------------
+
+
+def geometry_status(spec: mm.MeasurementSpec, *, min_rows: int = 2, collinear_tol: float = 1e-6):
+    """Status code from the geometry alone (``OK``, ``TOO_FEW`` or ``COLLINEAR``); see module doc.
+
+    Args:
+        spec: the stack (only valid rows count; TDOA rows contribute both stations).
+        min_rows: the fewest valid rows that can determine the position.
+        collinear_tol: threshold on sqrt(lambda_min / lambda_max) of the station scatter.
+    """
+    w = spec.mask.astype(spec.station.dtype)
+    n = jnp.sum(w)
+    is_tdoa = (spec.kind == mm.TDOA).astype(w.dtype) * w
+    pts = jnp.concatenate([spec.station, spec.ref_station])
+    pw = jnp.concatenate([w, is_tdoa])
+    tot = jnp.maximum(jnp.sum(pw), 1.0)
+    centre = jnp.sum(pw[:, None] * pts, axis=0) / tot
+    d = pts - centre
+    scatter = (pw[:, None] * d).T @ d / tot
+    ev = _eig2(0.5 * (scatter + scatter.T))
+    ratio = jnp.sqrt(jnp.maximum(ev[0], 0.0) / jnp.maximum(ev[1], jnp.finfo(w.dtype).tiny))
+    has_aoa = jnp.any(spec.mask & (spec.kind == mm.AOA))
+    collinear = (~has_aoa) & ((ratio < collinear_tol) | (ev[1] <= 0))
+    return jnp.where(n < min_rows, TOO_FEW, jnp.where(collinear, COLLINEAR, OK))
+
+
+
+
+# ---------------------------------------------------------------------------------------------
+# Iterative estimators (3.3)-(3.7)
+# ---------------------------------------------------------------------------------------------
+
+
+class _Carry(NamedTuple):
+    theta: Array
+    cost: Array
+    k: Array
+    done: Array
+    status: Array
+
+
+def solve(
+    y: Array,
+    spec: mm.MeasurementSpec,
+    noise,
+    theta0: Array,
+    *,
+    method: str = "gn",
+    stop: StopRule = DEFAULT_STOP,
+    steps: tuple[float, ...] | None = None,
+    fallback_step: float | None = 0.125,
+    collinear_tol: float = 1e-6,
+    cond_tol: float = 1e-12,
+    max_range_factor: float = 10.0,
+) -> StaticResult:
+    """Minimise J(theta) by the line-search iteration (3.3)-(3.4) from ``theta0``.
+
+    Methods (p_k the direction, alpha_k the step):
+
+    * ``"sd"`` steepest descent (3.5): p = H^T R^-1 e (= -grad J); alpha = the Cauchy step of the
+      Gauss-Newton model, g^T g / (g^T H^T R^-1 H g), then halved until J decreases [NIT].
+    * ``"gn"`` Gauss-Newton (3.6): p = (H^T R^-1 H)^-1 H^T R^-1 e, alpha = 1.
+    * ``"dgn"`` damped Gauss-Newton (3.7): GN direction, alpha = the largest of ``steps``
+      (default {1, 1/2, 1/4, 1/8}) that decreases J; when none does, ``fallback_step`` (1/8
+      [A-5]) or, with ``fallback_step=None``, stop as converged.
+    * ``"ml"`` maximum likelihood (3.2a) under ``noise``; alpha the largest of ``steps`` (default
+      2^0..2^-12) that decreases J, stop as converged when none does.  Mixture noise: Newton
+      direction -(nabla^2 J)^-1 nabla J (Hessian by autodiff) where the Hessian is positive
+      definite, else the scoring-like direction with H^T diag(1 / var_m) H (var_m the variance
+      of row m's mixture).  Gaussian noise: ML is WNLS (3.2c) and the
+      direction is the Gauss-Newton (Fisher-scoring) one.
+
+    ``sd``/``gn``/``dgn`` need :class:`GaussianNoise`.
+
+    Args:
+        y: ``(M,)`` measurements [row units]; spec: the stack; noise: the error density;
+        theta0: ``(2,)`` initial position [m].
+        stop: :class:`StopRule`; collinear_tol, cond_tol, max_range_factor: see the module
+        docstring.
+    Returns:
+        :class:`StaticResult`.
+    """
+    if method not in ("sd", "gn", "dgn", "ml"):
+        raise ValueError(f"method must be sd, gn, dgn or ml, got {method!r}")
+    gaussian = isinstance(noise, GaussianNoise)
+    if method != "ml" and not gaussian:
+        raise ValueError(f"method {method!r} needs GaussianNoise; use method='ml' for mixtures")
+    theta0 = jnp.asarray(theta0)
+    if steps is None:
+        steps = ML_STEPS if method == "ml" else DGN_STEPS
+    alphas = jnp.asarray(steps, dtype=theta0.dtype)
+    chol = jnp.linalg.cholesky(noise.cov) if gaussian else None
+
+    def cost(theta):
+        if gaussian:  # the Cholesky factor of R is computed once per solve, not per evaluation
+            z = jsl.solve_triangular(chol, mm.residual(y, theta, spec), lower=True)
+            return 0.5 * jnp.sum(z * z)
+        return negative_log_likelihood(theta, y, spec, noise)
+
+    grad = jax.grad(cost)
+    hess = jax.hessian(cost)
+
+    def _fallback_information(theta):
+        """H^T diag(1 / var_m) H + tiny ridge: Gauss-Newton with each mixture's variance."""
+        h = mm.jacobian(theta, spec)
+        wgt = jnp.where(spec.mask, 1.0 / _mixture_row_variance(noise.params), 0.0)
+        info = (h * wgt[:, None]).T @ h
+        return info + jnp.finfo(theta.dtype).eps * jnp.trace(info) * jnp.eye(2)
+
+    def direction(theta):
+        if method == "ml" and not gaussian:
+            g = grad(theta)
+            hm = hess(theta)
+            hm = 0.5 * (hm + hm.T)
+            lo, hi = _eig2(hm)
+            pd = (lo > 1e-8 * jnp.abs(hi)) & jnp.all(jnp.isfinite(hm))
+            a = jnp.where(pd, hm, _fallback_information(theta))
+            return -_inv2(a) @ g, None
+        ew, hw = _whitened(theta, y, spec, chol)
+        g = hw.T @ ew  # = -grad J
+        info = hw.T @ hw
+        if method == "sd":
+            curv = g @ info @ g
+            alpha0 = (g @ g) / jnp.where(curv > 0, curv, 1.0)
+            return alpha0 * g, None
+        info_reg = info + jnp.finfo(theta.dtype).eps * jnp.trace(info) * jnp.eye(2)
+        return _inv2(info_reg) @ g, None
+
+    def body(c: _Carry) -> _Carry:
+        p, _ = direction(c.theta)
+        if method == "gn":
+            alpha = jnp.asarray(1.0, theta0.dtype)
+            new_cost = cost(c.theta + p)
+            decreased = jnp.asarray(True)
+            no_progress = jnp.asarray(False)
+        else:
+            trial = jax.vmap(lambda a: cost(c.theta + a * p))(alphas)
+            ok = jnp.isfinite(trial) & (trial < c.cost)
+            first = jnp.argmax(ok)
+            decreased = jnp.any(ok)
+            if method == "dgn" and fallback_step is not None:
+                alpha = jnp.where(decreased, alphas[first], fallback_step)
+                no_progress = jnp.asarray(False)
+            else:
+                alpha = jnp.where(decreased, alphas[first], 0.0)
+                no_progress = ~decreased
+            new_cost = jnp.where(decreased, trial[first], cost(c.theta + alpha * p))
+        theta = c.theta + alpha * p
+        step = jnp.linalg.norm(alpha * p)
+        finite = jnp.all(jnp.isfinite(theta)) & jnp.isfinite(new_cost)
+        rel = jnp.abs(c.cost - new_cost) <= stop.rel_tol * jnp.abs(c.cost)
+        small = (step < stop.step_tol) | (rel & decreased) | no_progress
+        k = c.k + 1
+        status = jnp.where(
+            ~finite, DIVERGED, jnp.where(small, OK, jnp.where(k >= stop.max_iter, MAX_ITER, OK))
+        )
+        done = (~finite) | small | (k >= stop.max_iter)
+        theta = jnp.where(finite, theta, c.theta)
+        new_cost = jnp.where(finite, new_cost, c.cost)
+        return _Carry(theta, new_cost, k, done, status)
+
+    geo = geometry_status(spec, min_rows=2, collinear_tol=collinear_tol)
+    c0 = _Carry(theta0, cost(theta0), jnp.asarray(0), geo != OK, jnp.asarray(OK))
+    c = lax.while_loop(lambda c: ~c.done, body, c0)
+
+    # covariance at the solution
+    if gaussian:
+        _, hw = _whitened(c.theta, y, spec, chol)
+        cov, well = _inv_spd_2x2(hw.T @ hw, cond_tol)
+        cov_source = jnp.asarray(0)
+    else:
+        cov_obs, well_obs = _inv_spd_2x2(hess(c.theta), cond_tol)
+        h = mm.jacobian(c.theta, spec)
+        var = _mixture_row_variance(noise.params)
+        wgt = jnp.where(spec.mask, 1.0 / var, 0.0)
+        cov_fb, well_fb = _inv_spd_2x2((h * wgt[:, None]).T @ h, cond_tol)
+        cov = jnp.where(well_obs, cov_obs, cov_fb)
+        well = well_obs | well_fb
+        cov_source = jnp.where(well_obs, 1, 2)
+    status = jnp.where(geo != OK, geo, jnp.where((c.status == OK) & ~well, SINGULAR, c.status))
+    status = jnp.where((geo == OK) & _runaway(c.theta, spec, max_range_factor), DIVERGED, status)
+    return StaticResult(c.theta, cov, status == OK, c.k, status, c.cost, cov_source)
+
+
+def _runaway(theta: Array, spec: mm.MeasurementSpec, factor: float) -> Array:
+    """True when ``theta`` lies farther than ``factor`` x max(station spread, 1 km) from the
+    centroid of the stations (and references) of the valid rows."""
+    w = spec.mask.astype(theta.dtype)
+    pts = jnp.concatenate([spec.station, spec.ref_station])
+    uses_ref = spec.mask & (spec.kind == mm.TDOA)
+    wp = jnp.concatenate([w, uses_ref.astype(theta.dtype)])
+    tot = jnp.maximum(jnp.sum(wp), 1.0)
+    centre = jnp.sum(wp[:, None] * pts, axis=0) / tot
+    spread = jnp.sqrt(jnp.sum(wp * jnp.sum((pts - centre) ** 2, axis=1)) / tot)
+    return jnp.linalg.norm(theta - centre) > factor * jnp.maximum(spread, 1000.0)
+
+
+def steepest_descent(y, spec, noise, theta0, **kw) -> StaticResult:
+    """Steepest descent (3.5); see :func:`solve` (default ``max_iter`` 500)."""
+    kw.setdefault("stop", StopRule(max_iter=500))
+    return solve(y, spec, noise, theta0, method="sd", **kw)
+
+
+def gauss_newton(y, spec, noise, theta0, **kw) -> StaticResult:
+    """Gauss-Newton (3.6); see :func:`solve`."""
+    return solve(y, spec, noise, theta0, method="gn", **kw)
+
+
+def damped_gauss_newton(y, spec, noise, theta0, **kw) -> StaticResult:
+    """Damped Gauss-Newton with step halving over {1, 1/2, 1/4, 1/8} (3.7); see :func:`solve`."""
+    return solve(y, spec, noise, theta0, method="dgn", **kw)
+
+
+def spread_starts(theta0: Array, spec: mm.MeasurementSpec, num_ring: int = 6) -> Array:
+    """Starting points for multi-start ML ``(2 + num_ring, 2)`` [m].
+
+    ``theta0``, the centroid of the valid stations, and ``num_ring`` points on a circle around
+    ``theta0`` of radius half the RMS distance of the stations from their centroid (at least 10 m).
+    """
+    w = spec.mask.astype(spec.station.dtype)
+    tot = jnp.maximum(jnp.sum(w), 1.0)
+    centre = jnp.sum(w[:, None] * spec.station, axis=0) / tot
+    spread = jnp.sqrt(jnp.sum(w * jnp.sum((spec.station - centre) ** 2, axis=1)) / tot)
+    radius = jnp.maximum(0.5 * spread, 10.0)
+    ang = 2.0 * jnp.pi * jnp.arange(num_ring) / num_ring
+    ring = theta0 + radius * jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=1)
+    return jnp.concatenate([theta0[None], centre[None], ring])
+
+
+def grid_starts(
+    y: Array,
+    spec: mm.MeasurementSpec,
+    noise,
+    theta0: Array,
+    *,
+    num_grid: int = 41,
+    num_best: int = 8,
+    margin: float = 0.3,
+) -> Array:
+    """Starts for multi-start ML from a coarse grid search of J ``(4 + num_best, 2)`` [m].
+
+    J is evaluated on a ``num_grid x num_grid`` grid over the valid stations' bounding box
+    widened by ``margin`` of its size on every side (at least 100 m); the ``num_best`` grid
+    points that are local minima of J in their 3x3 neighbourhood, lowest first, are returned
+    after ``theta0``, the station centroid and two points of :func:`spread_starts`.  Under a
+    mixture the likelihood has one basin per hypothesis of which rows are NLOS; the grid finds the
+    basins that a local search from a Gaussian estimate misses.
+    """
+    w = spec.mask[:, None]
+    big = jnp.asarray(jnp.finfo(spec.station.dtype).max / 4, spec.station.dtype)
+    lo = jnp.min(jnp.where(w, spec.station, big), axis=0)
+    hi = jnp.max(jnp.where(w, spec.station, -big), axis=0)
+    pad = jnp.maximum(margin * (hi - lo), 100.0)
+    t = jnp.linspace(0.0, 1.0, num_grid)
+    gx = lo[0] - pad[0] + t * (hi[0] - lo[0] + 2 * pad[0])
+    gy = lo[1] - pad[1] + t * (hi[1] - lo[1] + 2 * pad[1])
+    pts = jnp.stack(jnp.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
+    c = jax.vmap(lambda p: negative_log_likelihood(p, y, spec, noise))(pts)
+    c = jnp.where(jnp.isfinite(c), c, jnp.inf).reshape(num_grid, num_grid)
+    cp = jnp.pad(c, 1, constant_values=jnp.inf)
+    neigh = jnp.stack([
+        cp[1 + di:1 + di + num_grid, 1 + dj:1 + dj + num_grid]
+        for di in (-1, 0, 1) for dj in (-1, 0, 1) if (di, dj) != (0, 0)
+    ])
+    is_min = jnp.all(c <= neigh, axis=0)
+    score = jnp.where(is_min, c, jnp.inf).reshape(-1)
+    best = jnp.argsort(score)[:num_best]
+    return jnp.concatenate([spread_starts(theta0, spec, 2), pts[best]])
+
+
+def maximum_likelihood(
+    y: Array, spec: mm.MeasurementSpec, noise, starts: Array, **kw
+) -> StaticResult:
+    """ML (3.2a) from several starts (``vmap``), keeping the lowest objective (multi-start).
+
+    Args:
+        starts: ``(num_starts, 2)`` initial positions [m], e.g. :func:`spread_starts` of a WLS or
+            GN estimate.  Results that did not converge are only kept when none did.
+        **kw: passed to :func:`solve`.
+    """
+    res = jax.vmap(lambda t0: solve(y, spec, noise, t0, method="ml", **kw))(jnp.asarray(starts))
+    score = jnp.where(res.converged, res.cost, jnp.inf)
+    score = jnp.where(jnp.any(res.converged), score, jnp.where(jnp.isfinite(res.cost),
+                                                               res.cost, jnp.inf))
+    best = jnp.argmin(score)
+    return jax.tree.map(lambda a: a[best], res)
+
+
+# ---------------------------------------------------------------------------------------------
+# Linearised WLS (2.10)-(2.12)
+# ---------------------------------------------------------------------------------------------
+
+
+def _wls_solve(h, yv, wmat, valid, n_min, cond_tol):
+    """Solve (H^T W H) x = H^T W Y on the valid rows; return x, B = (H^T W H)^-1, W, status."""
+    p = h.shape[1]
+    vm = valid[:, None] & valid[None, :]
+    wmat = jnp.where(vm, wmat, 0.0)
+    a = h.T @ wmat @ h
+    a = 0.5 * (a + a.T)
+    ev = jnp.linalg.eigvalsh(a)
+    ok = (ev[0] > cond_tol * ev[-1]) & (ev[0] > 0)
+    safe = jnp.where(ok, a, jnp.eye(p, dtype=a.dtype))
+    chol = jnp.linalg.cholesky(safe)
+    x = jsl.cho_solve((chol, True), h.T @ wmat @ yv)
+    bread = jsl.cho_solve((chol, True), jnp.eye(p, dtype=a.dtype))
+    n = jnp.sum(valid)
+    status = jnp.where(n < n_min, TOO_FEW, jnp.where(ok, OK, SINGULAR))
+    return x, bread, wmat, status
+
+
+def _linear_cost(h, yv, x, wmat):
+    """1/2 (Y - H x)^T W (Y - H x): the WLS objective at the solution."""
+    r = yv - h @ x
+    return 0.5 * r @ wmat @ r
+
+
+def _sandwich(h, bread, wmat, cmat, valid):
+    """First-order covariance of the WLS estimate, B H^T W C W H B, C = equation-error cov."""
+    vm = valid[:, None] & valid[None, :]
+    meat = h.T @ wmat @ jnp.where(vm, cmat, 0.0) @ wmat @ h
+    cov = bread @ meat @ bread
+    return 0.5 * (cov + cov.T)
+
+
+def _masked_inv(r, valid):
+    """Inverse of a covariance restricted to the valid rows (identity on the others), 0 outside."""
+    m = r.shape[0]
+    vm = valid[:, None] & valid[None, :]
+    rr = jnp.where(vm, r, jnp.eye(m, dtype=r.dtype))
+    chol = jnp.linalg.cholesky(rr)
+    w = jsl.cho_solve((chol, True), jnp.eye(m, dtype=r.dtype))
+    return jnp.where(vm, w, 0.0)
+
+
+def _first_valid(mask):
+    return jnp.argmax(mask)
+
+
+def _result(theta, cov, status, cost):
+    return StaticResult(theta, cov, status == OK, jnp.asarray(0), status, cost, jnp.asarray(0))
+
+
+def _check_weights(weights):
+    if weights not in ("thesis", "identity", "propagated"):
+        raise ValueError(f"weights must be thesis, identity or propagated, got {weights!r}")
+
+
+def wls_toa(
+    ranges: Array,
+    stations: Array,
+    sigma: Array,
+    mask: Array | None = None,
+    *,
+    weights: str = "thesis",
+    cond_tol: float = 1e-12,
+    collinear_tol: float = 1e-6,
+) -> StaticResult:
+    """TOA lateration by linear WLS (2.10a-c), the first valid station as reference.
+
+    Rows i = 2..N: H_i = (l^(i) - l^(1))^T, Y_i = 1/2 (r_1^2 - r_i^2 + ||l^(i)||^2 - ||l^(1)||^2).
+    ``weights`` [A-3]: ``"thesis"`` W = diag(sigma_i^2)^-1 (raw range variances of the rows),
+    ``"identity"``, ``"propagated"`` W = C^-1 with C = diag(r_i^2 sigma_i^2) + r_1^2 sigma_1^2 11^T
+    (first-order covariance of the Y_i errors).  Needs N >= 3 non-collinear stations.
+
+    Args:
+        ranges: ``(N,)`` one-way ranges [m]; stations: ``(N, 2)`` [m]; sigma: ``(N,)`` range error
+        stds [m]; mask: ``(N,)`` bool valid rows.
+    Returns:
+        :class:`StaticResult`; cov is the first-order (sandwich) covariance B H^T W C W H B,
+        B = (H^T W H)^-1, with C the propagated equation-error covariance (exact for any W).
+    """
+    _check_weights(weights)
+    ranges = jnp.asarray(ranges)
+    stations = jnp.asarray(stations, ranges.dtype)
+    sigma = jnp.broadcast_to(jnp.asarray(sigma, ranges.dtype), ranges.shape)
+    mask = jnp.ones(ranges.shape, bool) if mask is None else jnp.asarray(mask, bool)
+    i1 = _first_valid(mask)
+    valid = mask.at[i1].set(False)
+    l1, r1 = stations[i1], ranges[i1]
+    h = stations - l1
+    sq = jnp.sum(stations**2, axis=1)
+    yv = 0.5 * (r1**2 - ranges**2 + sq - sq[i1])
+    n = ranges.shape[0]
+    c = jnp.diag(ranges**2 * sigma**2) + (r1 * sigma[i1]) ** 2 * jnp.ones((n, n))
+    if weights == "identity":
+        wmat = jnp.eye(n, dtype=ranges.dtype)
+    elif weights == "thesis":
+        wmat = jnp.diag(1.0 / sigma**2)
+    else:
+        wmat = _masked_inv(c, valid)
+    theta, bread, wmat, status = _wls_solve(h, yv, wmat, valid, 2, cond_tol)
+    cov = _sandwich(h, bread, wmat, c, valid)
+    cost = _linear_cost(h, yv, theta, wmat)
+    spec = mm.make_spec(jnp.zeros(n, jnp.int32), stations, mask=mask, dtype=ranges.dtype)
+    geo = geometry_status(spec, min_rows=3, collinear_tol=collinear_tol)
+    return _result(theta, cov, jnp.where(geo != OK, geo, status), cost)
+
+
+def wls_tdoa(
+    tdoas: Array,
+    stations: Array,
+    ref_station: Array,
+    cov: Array,
+    mask: Array | None = None,
+    *,
+    weights: str = "thesis",
+    cond_tol: float = 1e-12,
+) -> StaticResult:
+    """TDOA hyperbolic positioning by linear WLS with the extra range unknown r_ref (2.11a-d).
+
+    All TDOAs d_i = r_i - r_ref share one reference station.  Unknowns (theta_x, theta_y, r_ref):
+    H_i = (l^(i) - l_ref, d_i), Y_i = 1/2 (||l^(i)||^2 - ||l_ref||^2 - d_i^2).  ``weights``
+    [A-3]: ``"thesis"`` W = R^-1 (``cov`` of the TDOAs), ``"identity"``, ``"propagated"``:
+    the equation error is -r_i e_i, so C = diag(r_i) R diag(r_i) with r_i from a first
+    (thesis-weighted) solution.  Needs 3 TDOAs (4 stations).
+
+    Args:
+        tdoas: ``(N,)`` range differences [m]; stations: ``(N, 2)``; ref_station: ``(2,)``;
+        cov: ``(N, N)`` TDOA covariance [m^2] (e.g. :func:`toapos.models.measurements.
+        tdoa_covariance`); mask: ``(N,)``.
+    """
+    _check_weights(weights)
+    d = jnp.asarray(tdoas)
+    stations = jnp.asarray(stations, d.dtype)
+    ref = jnp.asarray(ref_station, d.dtype)
+    mask = jnp.ones(d.shape, bool) if mask is None else jnp.asarray(mask, bool)
+    n = d.shape[0]
+    h = jnp.concatenate([stations - ref, d[:, None]], axis=1)
+    yv = 0.5 * (jnp.sum(stations**2, axis=1) - ref @ ref - d**2)
+    w_thesis = _masked_inv(jnp.asarray(cov, d.dtype), mask)
+    if weights == "identity":
+        wmat = jnp.eye(n, dtype=d.dtype)
+    else:
+        wmat = w_thesis
+    x, bread, wmat, status = _wls_solve(h, yv, wmat, mask, 3, cond_tol)
+    ri = jnp.linalg.norm(x[:2] - stations, axis=1)
+    cp = ri[:, None] * jnp.asarray(cov, d.dtype) * ri[None, :]
+    if weights == "propagated":
+        x, bread, wmat, status = _wls_solve(h, yv, _masked_inv(cp, mask), mask, 3, cond_tol)
+        ri = jnp.linalg.norm(x[:2] - stations, axis=1)
+        cp = ri[:, None] * jnp.asarray(cov, d.dtype) * ri[None, :]
+    c = _sandwich(h, bread, wmat, cp, mask)
+    return _result(x[:2], c[:2, :2], status, _linear_cost(h, yv, x, wmat))
+
+
+def wls_aoa(
+    angles: Array,
+    stations: Array,
+    sigma: Array,
+    mask: Array | None = None,
+    *,
+    weights: str = "thesis",
+    cond_tol: float = 1e-12,
+) -> StaticResult:
+    """AOA angulation by linear WLS (2.12b-c).
+
+    H_i = (-sin a_i, cos a_i), Y_i = l_y cos a_i - l_x sin a_i.  ``weights`` [A-3]:
+    ``"thesis"`` W = diag(sigma_i^-2), ``"identity"``, ``"propagated"``: the equation error is
+    r_i e_i, so W = diag(r_i^-2 sigma_i^-2) with r_i from a first solution.  Needs 2 non-parallel
+    bearings (else ``SINGULAR``).
+
+    Args:
+        angles: ``(N,)`` bearings [rad]; stations: ``(N, 2)`` [m]; sigma: ``(N,)`` [rad].
+    """
+    _check_weights(weights)
+    a = jnp.asarray(angles)
+    stations = jnp.asarray(stations, a.dtype)
+    sigma = jnp.broadcast_to(jnp.asarray(sigma, a.dtype), a.shape)
+    mask = jnp.ones(a.shape, bool) if mask is None else jnp.asarray(mask, bool)
+    s, co = jnp.sin(a), jnp.cos(a)
+    h = jnp.stack([-s, co], axis=1)
+    yv = stations[:, 1] * co - stations[:, 0] * s
+    n = a.shape[0]
+    w_thesis = jnp.diag(1.0 / sigma**2)
+    wmat = jnp.eye(n, dtype=a.dtype) if weights == "identity" else w_thesis
+    x, bread, wmat, status = _wls_solve(h, yv, wmat, mask, 2, cond_tol)
+    ri = jnp.linalg.norm(x - stations, axis=1)
+    if weights == "propagated":
+        x, bread, wmat, status = _wls_solve(
+            h, yv, jnp.diag(1.0 / (ri * sigma) ** 2), mask, 2, cond_tol
+        )
+        ri = jnp.linalg.norm(x - stations, axis=1)
+    c = _sandwich(h, bread, wmat, jnp.diag((ri * sigma) ** 2), mask)
+    return _result(x, c, status, _linear_cost(h, yv, x, wmat))
