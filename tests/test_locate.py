@@ -8,6 +8,7 @@ import pandas as pd
 import pytest
 
 from toapos.analysis import locate as loc
+from toapos.analysis.error_models import row_densities
 from toapos.cli import main
 from toapos.io import InputError, log_from_frames
 from toapos.models import measurements as mm
@@ -106,11 +107,11 @@ def test_locate_ml_with_grouped_error_model():
 
 def test_row_densities_roles_kinds_and_tdoa_difference():
     ep = loc.epochs_from_log(_log(), kinds=["toa", "tof", "tdoa"])
-    g = {"serving": {"weights": np.array([1.0]), "means": np.array([2.0]),
-                     "variances": np.array([4.0])},
-         "neighbour": {"weights": np.array([0.5, 0.5]), "means": np.array([0.0, 10.0]),
-                       "variances": np.array([1.0, 9.0])}}
-    (w, mu, var), idx = loc._row_densities(ep, g, loc.DEFAULT_SIGMA)
+    g = loc.load_error_model({"groups": {
+        "serving": {"weights": [1.0], "means": [2.0], "covariances": [4.0]},
+        "neighbour": {"weights": [0.5, 0.5], "means": [0.0, 10.0], "covariances": [1.0, 9.0]}}})
+    table, idx = row_densities(ep, g, loc.DEFAULT_SIGMA)
+    w, mu, var = table.weights, table.means, table.variances
     kind = np.asarray(ep.spec.kind)
     tof_rows = idx[kind == mm.TOF]
     serving_toa = idx[(kind == mm.TOA) & ep.serving_row]
@@ -173,3 +174,65 @@ def test_cli_locate(tmp_path, capsys, rng):
     rc = main(["locate", str(meas), "--stations", str(sta), "--sigma", "toa:3",
                "--out", str(tmp_path / "p3.csv"), "--quiet"])
     assert rc == 2 and not (tmp_path / "p3.csv").exists()
+
+
+def test_outlier_background_keeps_a_gross_outlier_from_dragging_the_fix(rng):
+    """One TOA per epoch 3 km off: the background's tiny density makes ML ignore it."""
+    log = _log(noise=1.0, rng=rng)
+    m = log.measurements.copy()
+    first_toa = m[m.kind == "toa"].groupby("time_s").head(1).index
+    m.loc[first_toa, "value"] += 3000.0
+    log = log_from_frames(m.drop(columns=["row"]), ST)
+    gauss = {"dim": 1, "weights": [0.7, 0.3], "means": [0.0, 5.0], "covariances": [1.0, 100.0]}
+    robust = {**gauss, "outliers": {"weight": 0.02, "low": -5000.0, "high": 5000.0}}
+    plain = loc.locate(log, estimator="ml", error_model=gauss, kinds=["toa"])
+    back = loc.locate(log, estimator="ml", error_model=robust, kinds=["toa"])
+    assert back.converged.all() and back.error_m.max() < 5.0
+    assert plain.error_m.median() > 10 * back.error_m.median()
+    # zero background weight is the plain mixture, exactly
+    zero = {**gauss, "outliers": {"weight": 0.0, "low": -5000.0, "high": 5000.0}}
+    np.testing.assert_allclose(loc.locate(log, estimator="ml", error_model=zero, kinds=["toa"])
+                               [["x_m", "y_m"]], plain[["x_m", "y_m"]], atol=1e-9)
+
+
+def test_error_model_forms_and_bad_outliers():
+    """fit.json dict == fitted-mixture object; malformed outlier entries are one-line errors."""
+    from types import SimpleNamespace
+
+    from toapos.models.noise import UniformBackground
+
+    obj = SimpleNamespace(weights=np.array([0.6, 0.4]), means=np.array([[0.0], [9.0]]),
+                          covariances=np.array([[[4.0]], [[50.0]]]),
+                          background=UniformBackground(0.05, -100.0, 300.0))
+    a = loc.load_error_model(obj)["all"]
+    b = loc.load_error_model({"dim": 1, "weights": [0.6, 0.4], "means": [0.0, 9.0],
+                              "covariances": [4.0, 50.0],
+                              "outliers": {"weight": 0.05, "low": -100, "high": 300}})["all"]
+    for key in ("weights", "means", "variances"):
+        np.testing.assert_array_equal(a[key], b[key])
+    assert a["outliers"] == b["outliers"] == (0.05, -100.0, 300.0)
+    base = {"dim": 1, "weights": [1.0], "means": [0.0], "covariances": [1.0]}
+    for bad in ({"weight": 1.0, "low": 0, "high": 1}, {"weight": 0.1, "low": 5, "high": 1},
+                {"weight": 0.1, "low": 0}):
+        with pytest.raises(InputError, match="outliers"):
+            loc.load_error_model({**base, "outliers": bad})
+    with pytest.raises(InputError, match="fitted mixture"):
+        loc.load_error_model(42)
+
+
+def test_combined_rows_carry_the_boxed_background():
+    """TOF = e_dl + e_ul and TDOA = e_nb - e_sv: w0 = 1 - (1 - w_a)(1 - w_b), range of the sum."""
+    ep = loc.epochs_from_log(_log(), kinds=["toa", "tof", "tdoa"])
+    g = loc.load_error_model({"groups": {
+        "serving": {"weights": [1.0], "means": [2.0], "covariances": [4.0],
+                    "outliers": {"weight": 0.1, "low": -50.0, "high": 150.0}},
+        "neighbour": {"weights": [1.0], "means": [0.0], "covariances": [1.0],
+                      "outliers": {"weight": 0.2, "low": -20.0, "high": 400.0}}}})
+    table, idx = row_densities(ep, g, loc.DEFAULT_SIGMA)
+    names = list(table.names)
+    tof, diff = names.index("tof-round-trip"), names.index("tdoa-diff")
+    np.testing.assert_allclose(table.outlier_weight[tof], 1 - 0.9 * 0.9)
+    np.testing.assert_allclose([table.outlier_low[tof], table.outlier_high[tof]], [-100, 300])
+    np.testing.assert_allclose(table.outlier_weight[diff], 1 - 0.9 * 0.8)
+    np.testing.assert_allclose([table.outlier_low[diff], table.outlier_high[diff]], [-170, 450])
+    assert set(np.unique(idx[np.asarray(ep.spec.kind) == mm.TOF])) == {tof}

@@ -14,26 +14,10 @@ toa 10 m, tof 14 m (round trip, ~sqrt(2) x a one-way link), tdoa 14 m, aoa 0.05 
   except that the TDOAs of an epoch that share a reference station are correlated as in SPEC.md
   5.4 [A-8]: each is e_j - e_ref with one-way link std sigma_tdoa / sqrt(2), so
   R = (sigma_tdoa^2 / 2)(I + 11^T).  Correlations across kinds are not modelled.
-* ``error_model`` (``ml`` only): a fit.json dict or path with ``dim = 1``, ``weights``, ``means``,
-  ``covariances`` (a 1-D Gaussian mixture of errors in metres of the measured kind), or grouped
-  ``{"groups": {name: {...}}}``.  Which density a row gets:
-
-  - grouped by kind (group names among toa/tof/tdoa/aoa): the rows of that kind, as they are
-    (a kind group is a density of that kind's own errors, e.g. round-trip metres for tof);
-  - ungrouped: every toa row (the model is read as a one-way link error density);
-  - grouped by role (``serving``/``neighbour``, as in :func:`toapos.io.errors_from_log`: serving
-    = the epoch's TOF station, else its TDOA reference, else the station nearest to the truth,
-    else the one with the smallest TOA): the toa rows of that role (one-way link densities);
-  - a tof row without a tof kind group: the round trip e_dl + e_ul with both links drawn
-    independently from the serving-role (or ungrouped) density -- the exact self-convolution
-    (weights w_a w_b, means mu_a + mu_b, variances v_a + v_b).  That the TOF shares e_dl with
-    the serving TOA is ignored (rows are treated as independent);
-  - a tdoa row without its own kind group: the exact density of the difference e_j - e_ref of two
-    independent link errors with the densities of the neighbour/serving roles (or the ungrouped
-    density): the mixture with weights w_a w_b, means mu_a - mu_b, variances v_a + v_b.  The
-    correlation of TDOAs sharing a reference is ignored in this case (rows are treated as
-    independent);
-  - any other row: Gaussian with its kind's sigma (a one-component mixture).
+* ``error_model`` (``ml`` only): a fit.json path, its dict or a fitted mixture; each row gets a
+  1-D density as :mod:`toapos.analysis.error_models` documents (kind groups, role groups, the
+  exact TOF round-trip and TDOA difference densities, Gaussian rows otherwise), with the model's
+  uniform outlier background when it has one.
 
 Kinds
 -----
@@ -50,22 +34,25 @@ centroid of the epoch's stations.  ML under a mixture is multi-started from a co
 
 from __future__ import annotations
 
-import json
 import math
 from functools import partial
-from pathlib import Path
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from toapos.analysis.error_models import (
+    check_groups,
+    load_error_model,
+    row_densities,
+    row_noise,
+)
 from toapos.inference import snapshot as st
 from toapos.io import FieldLog, InputError
 from toapos.models import measurements as mm
-from toapos.models.mixture import MixtureParams
-from toapos.models.noise import GaussianNoise, MixtureNoise
+from toapos.models.noise import GaussianNoise
 
 __all__ = [
     "DEFAULT_SIGMA",
@@ -256,152 +243,6 @@ def epochs_from_log(
                   mask_g.sum(axis=1), st_ids, st_xy)
 
 
-# ---------------------------------------------------------------------------------------------
-# Error models
-# ---------------------------------------------------------------------------------------------
-
-
-def load_error_model(error_model) -> dict[str, Any]:
-    """Read and check a fit.json-like error model (dict or path); returns ``{name: params}``.
-
-    ``name`` is ``"all"`` for an ungrouped model, else the group names.  Each value is a dict of
-    NumPy arrays ``weights (K,)``, ``means (K,)``, ``variances (K,)`` [m, m^2].
-
-    Raises:
-        InputError: unreadable file, missing keys, ``dim != 1``, or invalid weights/variances.
-    """
-    source = None
-    if isinstance(error_model, (str, Path)):
-        source = str(error_model)
-        try:
-            error_model = json.loads(Path(error_model).read_text())
-        except OSError as exc:
-            raise InputError(f"cannot read the error model: {exc.strerror}", path=source) from None
-        except json.JSONDecodeError as exc:
-            raise InputError(f"the error model is not valid JSON ({exc.msg}, line {exc.lineno})",
-                             path=source) from None
-    if not isinstance(error_model, dict):
-        raise InputError("the error model must be a JSON object", path=source)
-    groups = error_model["groups"] if "groups" in error_model else {"all": error_model}
-    if not isinstance(groups, dict) or not groups:
-        raise InputError("'groups' must be a non-empty object of name: model", path=source)
-    out = {}
-    for name, g in groups.items():
-        where = f"group {name!r}: " if name != "all" else ""
-        if not isinstance(g, dict):
-            raise InputError(f"{where}a model must be an object", path=source)
-        for key in ("weights", "means", "covariances"):
-            if key not in g:
-                raise InputError(f"{where}missing key {key!r} (need dim, weights, means, "
-                                 "covariances)", path=source)
-        dim = int(g.get("dim", 1))
-        if dim != 1:
-            raise InputError(f"{where}positioning needs a 1-D error model (dim 1), got dim {dim}",
-                             path=source)
-        try:
-            w = np.asarray(g["weights"], float).reshape(-1)
-            mu = np.asarray(g["means"], float).reshape(-1)
-            var = np.asarray(g["covariances"], float).reshape(-1)
-        except (TypeError, ValueError):
-            raise InputError(f"{where}weights, means and covariances must be numbers",
-                             path=source) from None
-        if not (len(w) == len(mu) == len(var)) or len(w) == 0:
-            raise InputError(f"{where}weights, means and covariances must have one entry per "
-                             f"component (got {len(w)}, {len(mu)}, {len(var)})", path=source)
-        if (not np.all(np.isfinite(np.r_[w, mu, var]))) or np.any(w < 0) or np.any(var <= 0):
-            raise InputError(f"{where}weights must be >= 0 and variances > 0 (finite)",
-                             path=source)
-        if not math.isclose(float(w.sum()), 1.0, abs_tol=1e-6):
-            raise InputError(f"{where}weights must sum to 1 (got {w.sum():.6g})", path=source)
-        out[str(name)] = {"weights": w / w.sum(), "means": mu, "variances": var}
-    return out
-
-
-def _difference(a: dict, b: dict) -> dict:
-    """Density of e_a - e_b for independent 1-D Gaussian mixtures (exact: K_a K_b components)."""
-    return {
-        "weights": np.outer(a["weights"], b["weights"]).ravel(),
-        "means": np.subtract.outer(a["means"], b["means"]).ravel(),
-        "variances": np.add.outer(a["variances"], b["variances"]).ravel(),
-    }
-
-
-def _sum(a: dict, b: dict) -> dict:
-    """Density of e_a + e_b for independent 1-D Gaussian mixtures (exact: K_a K_b components)."""
-    return {
-        "weights": np.outer(a["weights"], b["weights"]).ravel(),
-        "means": np.add.outer(a["means"], b["means"]).ravel(),
-        "variances": np.add.outer(a["variances"], b["variances"]).ravel(),
-    }
-
-
-def _gaussian(sigma: float) -> dict:
-    return {"weights": np.ones(1), "means": np.zeros(1), "variances": np.array([sigma**2])}
-
-
-def _check_groups(model: dict) -> None:
-    """Group names must be kinds (toa, tof, tdoa, aoa) or roles (serving, neighbour)."""
-    names = set(model)
-    if names != {"all"} and not names & {"toa", "tof", "tdoa", "aoa", "serving", "neighbour"}:
-        raise InputError(f"error-model groups {sorted(names)} are neither kinds "
-                         "(toa, tof, tdoa, aoa) nor roles (serving, neighbour)")
-
-
-def _row_densities(ep: Epochs, model: dict, sigma: dict):
-    """Per-row mixture table: (table of densities, (E, M) index into it)."""
-    _check_groups(model)
-    names = set(model)
-    by_role = names & {"serving", "neighbour"}
-    table: list[dict] = []
-    lookup: dict[str, int] = {}
-
-    def add(key, dens):
-        if key not in lookup:
-            lookup[key] = len(table)
-            table.append(dens)
-        return lookup[key]
-
-    kind = np.asarray(ep.spec.kind)
-    idx = np.zeros(kind.shape, dtype=np.int64)
-    for code, name in mm.KIND_NAMES.items():
-        if name == "doppler":
-            continue
-        rows = kind == code
-        if not rows.any():
-            continue
-        if name in model:
-            idx[rows] = add(name, model[name])
-        elif name == "tof" and ("all" in model or "serving" in model):
-            one_way = model.get("serving", model.get("all"))
-            idx[rows] = add("tof-round-trip", _sum(one_way, one_way))
-        elif name == "toa" and "all" in model:
-            idx[rows] = add("all", model["all"])
-        elif name == "toa" and by_role:
-            for role, sel in (("serving", ep.serving_row), ("neighbour", ~ep.serving_row)):
-                dens = model.get(role)
-                r = rows & sel
-                idx[r] = add(role, dens) if dens is not None else add(
-                    f"gauss-{name}", _gaussian(sigma[name]))
-        elif name == "tdoa" and ("all" in model or by_role):
-            nb = model.get("neighbour", model.get("all"))
-            sv = model.get("serving", model.get("all"))
-            if nb is not None and sv is not None:
-                idx[rows] = add("tdoa-diff", _difference(nb, sv))
-            else:
-                idx[rows] = add("gauss-tdoa", _gaussian(sigma["tdoa"]))
-        else:
-            idx[rows] = add(f"gauss-{name}", _gaussian(sigma[name]))
-    k_max = max(len(d["weights"]) for d in table)
-
-    def pad(a, fill):
-        return np.r_[a, np.full(k_max - len(a), fill)]
-
-    w = np.stack([pad(d["weights"], 0.0) for d in table])
-    mu = np.stack([pad(d["means"], 0.0) for d in table])
-    var = np.stack([pad(d["variances"], 1.0) for d in table])
-    return (w, mu, var), idx
-
-
 def _gaussian_cov(spec: mm.MeasurementSpec, sig: dict, num_stations: int):
     """(E, M, M) Gaussian covariances: independent rows; TDOAs sharing a reference correlated."""
     code_sigma = np.zeros(len(mm.KIND_CODES))
@@ -428,13 +269,12 @@ def _run_gaussian(y, spec, cov, theta0, *, method, stop, fallback_step):
 
 
 @partial(jax.jit, static_argnames=("stop", "num_grid", "num_best"))
-def _run_ml_mixture(y, spec, params, theta0, *, stop, num_grid, num_best):
-    def one(yy, ss, pp, t0):
-        noise = MixtureNoise(pp)
+def _run_ml_mixture(y, spec, noise, theta0, *, stop, num_grid, num_best):
+    def one(yy, ss, noise, t0):
         starts = st.grid_starts(yy, ss, noise, t0, num_grid=num_grid, num_best=num_best)
         return st.maximum_likelihood(yy, ss, noise, starts, stop=stop)
 
-    return jax.vmap(one)(y, spec, params, theta0)
+    return jax.vmap(one)(y, spec, noise, theta0)
 
 
 @partial(jax.jit, static_argnames=("weights",))
@@ -508,7 +348,8 @@ def locate(
         stations: the stations table (from the FieldLog when omitted).
         estimator: ``wls`` (2.10-2.12), ``sd`` (3.5), ``gn`` (3.6), ``dgn`` (3.7) or ``ml``
             (3.2a; with ``error_model`` the robust mixture likelihood, else Gaussian).
-        error_model: fit.json dict or path (see the module docstring); ``ml`` only.
+        error_model: fit.json path, its dict or a fitted mixture (module docstring); ``ml``
+            only.
         kinds: kinds to use (default: see the module docstring).
         sigma: per-kind error std overriding :data:`DEFAULT_SIGMA`.
         rss_model: path-loss model for rss rows (``p0`` dBm, ``eta``, ``d0`` m).
@@ -546,7 +387,7 @@ def locate(
         sig[k] = float(v)
     model = load_error_model(error_model) if error_model is not None else None
     if model is not None:
-        _check_groups(model)
+        check_groups(model)
 
     ep = epochs_from_log(measurements, stations, kinds=kinds, rss_model=rss_model)
     num_e = len(ep.time_s)
@@ -567,10 +408,9 @@ def locate(
             gn = _batched(_run_gaussian, (y, ep.spec, cov, theta0), num_e, method="gn",
                           stop=stop, fallback_step=fallback_step)
             start = np.where(gn.converged[:, None], gn.theta, np.asarray(theta0))
-            (w, mu, var), idx = _row_densities(ep, model, sig)
-            params = MixtureParams(jnp.asarray(w[idx]), jnp.asarray(mu[idx])[..., None],
-                                   jnp.asarray(var[idx])[..., None, None])
-            res = _batched(_run_ml_mixture, (y, ep.spec, params, jnp.asarray(start)), num_e,
+            table, idx = row_densities(ep, model, sig)
+            noise = row_noise(table, idx)
+            res = _batched(_run_ml_mixture, (y, ep.spec, noise, jnp.asarray(start)), num_e,
                            stop=stop, num_grid=ml_grid[0], num_best=ml_grid[1])
         else:
             res = _batched(_run_gaussian, (y, ep.spec, cov, theta0), num_e, method=estimator,
