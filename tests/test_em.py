@@ -181,3 +181,122 @@ def test_degenerate_data():
         fit = fit_mixture(x, 2, init="random")
     assert np.all(np.isfinite(fit.covariances)) and np.isfinite(fit.log_likelihood)
     assert np.min(fit.covariances) > 0
+
+
+# ----------------------------------------------------------------------------------------------
+# Sample weights, zero-weight padding and the outlier background in the kernels
+# ----------------------------------------------------------------------------------------------
+
+
+def _expanded(x, counts):
+    return np.repeat(x, counts, axis=0)
+
+
+@pytest.mark.parametrize("which,k", [("1d", 3), ("2d", 2)])
+def test_weighted_em_equals_row_expanded(which, k, data1d, data2d):
+    """Integer weights fit exactly like the data with each row repeated (same start)."""
+    x = (data1d if which == "1d" else data2d)[:300]
+    counts = np.random.default_rng(8).integers(0, 4, len(x))  # zeros drop rows
+    p0 = _start(x, k, 9)
+    a = RUN(jnp.asarray(x), p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8,
+            weights=jnp.asarray(counts, float))
+    b = RUN(jnp.asarray(_expanded(x, counts)), p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8)
+    for u, v in zip(a.params, b.params, strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(a.objective_trace, b.objective_trace, rtol=1e-10)
+
+
+def test_zero_weight_padding_changes_nothing_and_vmaps(data1d, data2d):
+    """Padding rows (weight 0, any finite value) change nothing; groups batch under vmap."""
+    rng = np.random.default_rng(12)
+    for x, k in ((data1d[:250], 3), (data2d[:250], 2)):
+        p0 = _start(x, k, 2)
+        ref = RUN(jnp.asarray(x), p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8)
+        junk = rng.normal(0.0, 1e3, (50,) + x.shape[1:])
+        xp = np.concatenate([x, junk])
+        wp = np.r_[np.ones(len(x)), np.zeros(50)]
+        pad = RUN(jnp.asarray(xp), p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8,
+                  weights=jnp.asarray(wp))
+        for u, v in zip(pad.params, ref.params, strict=True):
+            np.testing.assert_allclose(u, v, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(pad.objective_trace, ref.objective_trace, rtol=1e-12)
+    # two groups of different sizes padded into one bucket, vmapped = one run each
+    sizes = (180, 300)
+    xs = np.zeros((2, 300))
+    ws = np.zeros((2, 300))
+    for g, m in enumerate(sizes):
+        xs[g, :m] = _gmm_1d(np.random.default_rng(20 + g), m)
+        ws[g, :m] = 1.0
+    starts = jax.tree.map(lambda *a: jnp.stack(a), *[_start(xs[g, :m], 2, g)
+                                                     for g, m in enumerate(sizes)])
+    run = jax.vmap(lambda x, w, p: em.run_em(x, p, max_iter=ITERS, tol=1e-8, weights=w))
+    batched = jax.jit(run)(jnp.asarray(xs), jnp.asarray(ws), starts)
+    for g, m in enumerate(sizes):
+        single = RUN(jnp.asarray(xs[g, :m]), jax.tree.map(lambda a, g=g: a[g], starts),
+                     max_iter=ITERS, tol=1e-8)
+        np.testing.assert_allclose(batched.params.means[g], single.params.means, rtol=1e-10)
+        assert int(batched.num_iterations[g]) == int(single.num_iterations)
+
+
+def test_padded_restarts_never_start_on_padding():
+    x = _gmm_1d(np.random.default_rng(3), 200)
+    xp = np.r_[x, np.full(100, 1e6)]  # padding far away: a seed there would show
+    wp = np.r_[np.ones(200), np.zeros(100)]
+    inits = em._init_batch(jax.random.PRNGKey(0), jnp.asarray(xp)[:, None], 3, 8, "mixed",
+                           jnp.asarray(wp))
+    assert float(jnp.max(jnp.abs(inits.means))) <= np.max(np.abs(x))
+    assert float(jnp.max(inits.covariances)) < 1e3
+    best, _ = jax.jit(lambda k, x, w: em.fit_em(k, x, 3, weights=w))(
+        jax.random.PRNGKey(0), jnp.asarray(xp), jnp.asarray(wp))
+    assert bool(best.ok) and float(jnp.max(jnp.abs(best.params.means))) < 50
+
+
+def test_zero_weight_components_stay_frozen(data1d, data2d):
+    """A K_max state with zero-weight components runs exactly as the k-component one."""
+    for x, k in ((data1d, 2), (data2d, 2)):
+        p0 = _start(x, k, 4)
+        d = p0.means.shape[1]
+        padded = MixtureParams(jnp.r_[p0.weights, 0.0], jnp.concatenate([p0.means,
+                               jnp.zeros((1, d))]), jnp.concatenate([p0.covariances,
+                               jnp.eye(d)[None]]))
+        a = RUN(jnp.asarray(x), padded, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8)
+        b = RUN(jnp.asarray(x), p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8)
+        assert float(a.params.weights[-1]) == 0.0
+        np.testing.assert_allclose(a.params.means[:k], b.params.means, rtol=1e-10)
+        np.testing.assert_allclose(a.params.covariances[-1], np.eye(d))
+        np.testing.assert_allclose(a.objective_trace, b.objective_trace, rtol=1e-12)
+
+
+def test_fused_1d_step_with_weights_and_background_equals_general(data1d):
+    x = jnp.asarray(data1d)[:, None]
+    w = jnp.asarray(np.random.default_rng(1).uniform(0.0, 2.0, len(data1d)))
+    p0 = _start(data1d, 3, 7)
+    bg = em.default_background(x, w)._replace(weight=jnp.asarray(0.05))
+    a = jax.jit(em.em_update_1d)(p0, x, w, 1e-8, bg)
+    b = jax.jit(em.em_update)(p0, x, w, 1e-8, bg)
+    for u, v in zip(a[0], b[0], strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(a[1].weight, b[1].weight, rtol=1e-10)
+    np.testing.assert_allclose(a[2], b[2], rtol=1e-12)
+    # a background of weight 0 is no background (to round-off: one more row in the matmul)
+    z = bg._replace(weight=jnp.asarray(0.0))
+    c = RUN(x, p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8, weights=w, background=z)
+    d = RUN(x, p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8, weights=w)
+    for u, v in zip(c.params, d.params, strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(c.objective_trace, d.objective_trace, rtol=1e-14)
+    assert float(c.background.weight) == 0.0
+
+
+def test_weighted_fit_mixture_and_bad_weights():
+    x = _gmm_1d(np.random.default_rng(6), 200)
+    counts = np.random.default_rng(7).integers(0, 3, 200)
+    fit = fit_mixture(x, 2, weights=counts, tol=1e-10)
+    assert fit.num_samples == counts.sum() and len(fit.data) == (counts > 0).sum()
+    for bad, msg in (([-1.0] + [1.0] * 199, "non-negative.*row 0"),
+                     ([1.0] * 199 + [np.nan], "finite.*row 199"),
+                     (np.zeros(200), "all zero"), (np.ones(5), "shape")):
+        with pytest.raises(ValueError, match=msg):
+            fit_mixture(x, 2, weights=np.asarray(bad))
+    with pytest.raises(ValueError, match="em or qb"):
+        fit_mixture(x, 2, method="gibbs", weights=counts)

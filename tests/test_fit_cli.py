@@ -130,3 +130,44 @@ def test_where_bad_row_is_named(tmp_path, capsys):
                  "kind=toa", "--out", str(tmp_path / "f.json"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "row 4" in err and "error_m" in err and len(err.strip().splitlines()) == 1
+
+
+def test_weight_column_fits_like_expanded_rows_and_bad_weights(tmp_path, capsys):
+    """--weight-column: a weighted table fits as the expanded one; bad weights exit 2."""
+    rng = np.random.default_rng(9)
+    x = bimodal(2)
+    counts = rng.integers(0, 3, N)
+    table, expanded = tmp_path / "w.csv", tmp_path / "x.csv"
+    pd.DataFrame({"error_m": x, "n": counts}).to_csv(table, index=False)
+    pd.DataFrame({"error_m": np.repeat(x, counts)}).to_csv(expanded, index=False)
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    for method in ("em", "qb"):
+        assert main(["fit", str(table), "--columns", "error_m", "--components", "2",
+                     "--weight-column", "n", "--method", method, "--tol", "1e-12",
+                     "--max-iter", "2000", "--out", str(a), "--quiet"]) == 0
+        assert main(["fit", str(expanded), "--columns", "error_m", "--components", "2",
+                     "--method", method, "--tol", "1e-12", "--max-iter", "2000", "--out", str(b),
+                     "--quiet"]) == 0
+        ra, rb = json.loads(a.read_text()), json.loads(b.read_text())
+        # different starts (the seeds draw from different rows), the same maximum
+        assert ra["log_likelihood"] == pytest.approx(rb["log_likelihood"], rel=1e-9)
+        assert ra["bic"] == pytest.approx(rb["bic"], rel=1e-9)
+        assert sorted(np.ravel(ra["means"])) == pytest.approx(sorted(np.ravel(rb["means"])),
+                                                              abs=1e-5)
+    sel = tmp_path / "s.json"
+    assert main(["select", str(table), "--columns", "error_m", "--max-components", "2",
+                 "--weight-column", "n", "--out", str(sel), "--quiet"]) == 0
+    assert json.loads(sel.read_text())["best_bic"] == 2
+    out = tmp_path / "never.json"
+    for weights, needle in (([-1] + [1] * (N - 1), "row 2, column 'n': expected a non-negative"),
+                            ([1] * (N - 1) + [""], f"row {N + 1}, column 'n'"),
+                            ([0] * N, "all zero"), (["x"] + [1] * (N - 1), "row 2")):
+        pd.DataFrame({"error_m": x, "n": weights}).to_csv(table, index=False)
+        code = main(["fit", str(table), "--columns", "error_m", "--components", "2",
+                     "--weight-column", "n", "--out", str(out), "--quiet"])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and needle in err and "\n" not in err, err
+    code = main(["fit", str(table), "--columns", "error_m", "--components", "2",
+                 "--weight-column", "n", "--method", "gibbs", "--out", str(out), "--quiet"])
+    assert code == 2 and "em or qb" in capsys.readouterr().err
+    assert not out.exists()

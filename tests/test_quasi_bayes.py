@@ -90,3 +90,27 @@ def test_qb_does_not_collapse_on_ties():
     assert np.min(fit.covariances) > 1e-3  # B = Omega0 keeps the variance away from 0
     fp = fit_mixture(x, 2, method="qb", init="prior", num_restarts=1)
     assert np.isfinite(fp.log_likelihood) and fp.info["init"] == "prior"
+
+
+@pytest.mark.parametrize("dim", [1, 2])
+def test_weighted_qb_equals_row_expanded_and_fused_1d(x2d, dim):
+    x = np.asarray(x2d)[:300, :dim]
+    counts = np.random.default_rng(3).integers(0, 4, len(x))
+    prior = default_prior(x, 2)
+    pen = qb.penalty_from_prior(prior)
+    p0 = em.init_thesis_random(jax.random.PRNGKey(2), jnp.asarray(x), 2)
+    a = RUN_QB(jnp.asarray(x), p0, pen, max_iter=ITERS, tol=-jnp.inf,
+               weights=jnp.asarray(counts, float))
+    b = RUN_QB(jnp.asarray(np.repeat(x, counts, axis=0)), p0, pen, max_iter=ITERS, tol=-jnp.inf)
+    for u, v in zip(a.params, b.params, strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(a.objective_trace, b.objective_trace, rtol=1e-10)
+    if dim == 1:  # the fused one-pass 1-D iteration equals the general one
+        w = jnp.asarray(counts, float)
+        bg = em.default_background(jnp.asarray(x), w)._replace(weight=jnp.asarray(0.1))
+        f = qb.make_qb_update_1d(jnp.asarray(x), w, pen)(p0, bg)
+        g = qb.qb_update(p0, jnp.asarray(x), w, pen, 0.0, bg)
+        for u, v in zip(f[0], g[0], strict=True):
+            np.testing.assert_allclose(u, v, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(f[1].weight, g[1].weight, rtol=1e-10)
+        np.testing.assert_allclose(f[2], g[2], rtol=1e-12)

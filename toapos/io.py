@@ -41,6 +41,7 @@ __all__ = [
     "read_log",
     "read_measurements",
     "read_stations",
+    "ValueTable",
     "read_value_table",
     "summarize_errors",
     "write_json",
@@ -905,17 +906,36 @@ def summarize_errors(errors: pd.DataFrame) -> pd.DataFrame:
     return grouped.agg(["count", "mean", "std", "median", "min", "max"]).reset_index()
 
 
+class ValueTable(NamedTuple):
+    """What :func:`read_value_table` returns.
+
+    Attributes:
+        groups: ``{group_name: (N, D) float array}`` (one group ``"all"`` without group_by).
+        skipped: rows skipped because a value cell is empty.
+        columns: the value columns, in order.
+        weights: ``{group_name: (N,) float array}`` of the weight column (rows of weight 0
+            dropped), or None without one.
+    """
+
+    groups: dict
+    skipped: int
+    columns: list
+    weights: dict | None = None
+
+
 def read_value_table(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
-                     where: str | None = None):
+                     where: str | None = None, weight_column: str | None = None) -> ValueTable:
     """Read the numeric ``columns`` of a CSV/Parquet table, optionally split by ``group_by``.
 
     The table reader of the mixture verbs (``fit``, ``select``, ``compare``); any table works,
     not only field logs.
 
     ``where`` (``COL=V1[,V2]``) keeps only the rows whose COL is one of the values.
-    Returns ``{group_name: (N, D) float array}`` (one group ``"all"`` without ``group_by``).
     Rows whose value is missing (empty cell) are skipped and counted; text that is not a number
     or an infinite value is an :class:`InputError` naming the file, the row and the column.
+    ``weight_column`` names a column of non-negative frequency weights (a row of weight 2 counts
+    twice); an empty, non-numeric, negative or infinite weight is an InputError, rows of weight
+    0 are dropped, and a group whose weights are all zero is an InputError.
     """
     columns = [c.strip() for c in columns_text.split(",") if c.strip()]
     if not columns:
@@ -940,7 +960,8 @@ def read_value_table(path: str | os.PathLike, columns_text: str, group_by: str |
         where_values = {v.strip() for v in vals.split(",") if v.strip()}
         if not sep or not where_col or not where_values:
             raise InputError(f"--where: expected COL=VALUE[,VALUE], found {where!r}")
-    for col in [*columns, *([group_by] if group_by else []), *([where_col] if where else [])]:
+    extra = [c for c in (group_by, where_col, weight_column) if c]
+    for col in [*columns, *extra]:
         if col not in frame.columns:
             raise InputError(f"no such column; the table has: {', '.join(frame.columns)}",
                              path=path, column=col)
@@ -955,22 +976,48 @@ def read_value_table(path: str | os.PathLike, columns_text: str, group_by: str |
     values = np.empty((len(frame), len(columns)))
     missing = np.zeros(len(frame), dtype=bool)
     for j, col in enumerate(columns):
-        raw = frame[col]
-        text = raw.astype(str).str.strip()
-        empty = raw.isna().to_numpy() | text.str.lower().isin(["", "nan", "na", "none"]).to_numpy()
-        num = pd.to_numeric(raw.where(~empty, None), errors="coerce").to_numpy(dtype=float)
-        bad = ~empty & ~np.isfinite(num)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise InputError(f"expected a finite number, found {str(raw.iloc[i])[:40]!r}",
-                             path=path, row=int(rows[i]), column=col)
+        num, empty = _numeric_cells(frame[col], path, rows, col)
         values[:, j] = num
         missing |= empty
+    weight = np.ones(len(frame))
+    if weight_column:
+        num, empty = _numeric_cells(frame[weight_column], path, rows, weight_column)
+        bad = empty | (num < 0)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            found = "an empty cell" if empty[i] else f"{num[i]:g}"
+            raise InputError(f"expected a non-negative weight, found {found}", path=path,
+                             row=int(rows[i]), column=weight_column)
+        weight = num
+    use = ~missing & (weight > 0)
     if group_by:
         keys = frame[group_by].astype(str).str.strip().to_numpy()
-        groups = {g: values[(keys == g) & ~missing] for g in sorted(set(keys[~missing]))}
+        names = sorted(set(keys[~missing]))
+        if weight_column:
+            for g in names:
+                if not use[keys == g].any():
+                    raise InputError(f"the weights of group {group_by}={g} are all zero",
+                                     path=path, column=weight_column)
+        index = {g: (keys == g) & use for g in names}
     else:
-        groups = {"all": values[~missing]}
-    if not groups:
+        if weight_column and (~missing).any() and not use.any():
+            raise InputError("the weights are all zero", path=path, column=weight_column)
+        index = {"all": use}
+    groups = {g: values[m] for g, m in index.items()}
+    if not groups or not any(len(v) for v in groups.values()):
         raise InputError("no rows with values to fit", path=path, column=columns[0])
-    return groups, int(missing.sum()), columns
+    weights = {g: weight[m] for g, m in index.items()} if weight_column else None
+    return ValueTable(groups, int(missing.sum()), columns, weights)
+
+
+def _numeric_cells(raw: pd.Series, path, rows: np.ndarray, col: str):
+    """``(values, empty)`` of a table column; a non-number or infinite value is an InputError."""
+    text = raw.astype(str).str.strip()
+    empty = raw.isna().to_numpy() | text.str.lower().isin(["", "nan", "na", "none"]).to_numpy()
+    num = pd.to_numeric(raw.where(~empty, None), errors="coerce").to_numpy(dtype=float)
+    bad = ~empty & ~np.isfinite(num)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"expected a finite number, found {str(raw.iloc[i])[:40]!r}",
+                         path=path, row=int(rows[i]), column=col)
+    return num, empty

@@ -11,6 +11,7 @@ __all__ = [
     "fit_kwargs",
     "mixture_table_options",
     "read_value_table",
+    "weight_option",
     "where_option",
 ]
 
@@ -19,6 +20,14 @@ def where_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--where", metavar="COL=V1[,V2]",
                    help="keep only the rows whose COL is one of the values, e.g. kind=toa (the "
                         "errors table mixes kinds: TOF errors are round trips)")
+
+
+def weight_option(p: argparse.ArgumentParser, compare: bool = False) -> None:
+    p.add_argument("--weight-column", metavar="COL",
+                   help="column of non-negative frequency weights (a row of weight 2 counts "
+                        "twice; rows of weight 0 are dropped); " + (
+                            "whole numbers: each row is repeated by its weight, as Gibbs and "
+                            "NUTS take no weights" if compare else "em and qb only"))
 
 
 def mixture_table_options(p: argparse.ArgumentParser) -> None:
@@ -33,6 +42,7 @@ def mixture_table_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--group-by", metavar="COL",
                    help="fit each value of COL separately (e.g. role: serving / neighbour)")
     where_option(p)
+    weight_option(p)
     p.add_argument("--a-rule", choices=["K", "D"], default="K",
                    help="QB penalty a = nu0 - K as the thesis prints (default) or nu0 - D [A-17]")
     p.add_argument("--restarts", type=int, metavar="N", help="EM/QB parallel restarts")

@@ -13,6 +13,7 @@ from toapos.cli._shared import (
 )
 from toapos.cli._tables import (
     read_value_table,
+    weight_option,
     where_option,
 )
 
@@ -29,6 +30,7 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--group-by", metavar="COL",
                    help="compare each value of COL separately (e.g. role: serving / neighbour)")
     where_option(p)
+    weight_option(p, compare=True)
     p.add_argument("--warmup", type=int, metavar="N", help="gibbs/nuts burn-in draws per chain")
     p.add_argument("--samples", type=int, metavar="N", help="gibbs/nuts kept draws per chain")
     p.add_argument("--chains", type=int, metavar="N", help="gibbs/nuts chains")
@@ -39,7 +41,7 @@ def add(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from toapos.analysis.demo_sections.mixtures import add_comparison, compare_fits
+    from toapos.analysis.demo_sections.mixtures import add_comparison, compare_fits, expand_rows
     from toapos.analysis.report import Report
     from toapos.io import atomic_path, write_json
 
@@ -62,8 +64,8 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--{opt}: expected a positive integer, found {v}")
     expect_dir(args.out)
     out = Path(args.out)
-    groups, skipped, columns = read_value_table(
-        args.data, args.columns, args.group_by, args.where)
+    groups, skipped, columns, sample_weights = read_value_table(
+        args.data, args.columns, args.group_by, args.where, args.weight_column)
     if skipped:
         say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
     kw = {k: v for k, v in (("num_warmup", args.warmup), ("num_samples", args.samples),
@@ -76,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
         data = x[:, 0] if x.shape[1] == 1 else x
         where = f" (group {args.group_by}={name})" if args.group_by else ""
         try:
+            if sample_weights is not None:
+                data = expand_rows(data, sample_weights[name])
             prefit, selection = {}, None
             if k_fixed is None:
                 from toapos.inference.selection import select_components
@@ -88,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
                 selection = sel.to_dict()
             else:
                 k = k_fixed
-            say(args, f"{name}: K = {k}, N = {len(x)}")
+            say(args, f"{name}: K = {k}, N = {len(data)}")
             fits = compare_fits(data, k, seed=args.seed, bayes_kwargs=kw, prefit=prefit,
                                 say=lambda m: say(args, m))
         except ValueError as err:
@@ -102,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         records = add_comparison(report, name if args.group_by else "data", fits,
                                  seed=args.seed, unit="m" if "_m" in columns[0] else "units",
                                  idatas=idatas[name])
-        results[name] = {"num_components": k, "num_points": int(len(x)), "methods": records,
+        results[name] = {"num_components": k, "num_points": int(len(data)), "methods": records,
                          **({"selection": selection} if selection else {})}
     report.write()
     write_json(out / "compare.json", {"groups": results} if args.group_by else results["all"])

@@ -43,8 +43,10 @@ def run(args: argparse.Namespace) -> int:
     if args.components < 1:
         raise InputError(f"--components: expected a positive integer, found {args.components}")
     check_counts(args)
-    groups, skipped, columns = read_value_table(
-        args.data, args.columns, args.group_by, args.where)
+    if args.weight_column and args.method not in ("em", "qb"):
+        raise InputError(f"--weight-column needs method em or qb, not {args.method}")
+    groups, skipped, columns, sample_weights = read_value_table(
+        args.data, args.columns, args.group_by, args.where, args.weight_column)
     if skipped:
         say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
     records, idatas = {}, {}
@@ -52,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
         data = x[:, 0] if x.shape[1] == 1 else x
         try:
             fit = fit_mixture(data, args.components, method=args.method, seed=args.seed,
-                              a_rule=args.a_rule, **fit_kwargs(args))
+                              a_rule=args.a_rule, weights=None if sample_weights is None
+                              else sample_weights[name], **fit_kwargs(args))
         except ValueError as err:
             where = f" (group {args.group_by}={name})" if args.group_by else ""
             raise InputError(f"cannot fit{where}: {err}", path=args.data,
@@ -66,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
                                                  "ess_tail")} for r in summary_table(fit)]
             idatas[name] = idata
         records[name] = rec
-        say(args, f"{name}: {args.method} K={args.components} N={len(x)} "
+        wsum = "" if sample_weights is None else f" (weight sum {sample_weights[name].sum():g})"
+        say(args, f"{name}: {args.method} K={args.components} N={len(x)}{wsum} "
                    f"log-likelihood {fit.log_likelihood:.2f}, {fit.num_iterations} iterations, "
                    f"{fit.seconds:.2f} s")
     out = {"groups": records} if args.group_by else records["all"]

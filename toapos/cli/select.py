@@ -41,8 +41,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--max-components: expected a positive integer, found "
                          f"{args.max_components}")
     check_counts(args)
-    groups, skipped, columns = read_value_table(
-        args.data, args.columns, args.group_by, args.where)
+    if args.weight_column and args.method not in ("em", "qb"):
+        raise InputError(f"--weight-column needs method em or qb, not {args.method}")
+    groups, skipped, columns, sample_weights = read_value_table(
+        args.data, args.columns, args.group_by, args.where, args.weight_column)
     if skipped:
         say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
     results = {}
@@ -56,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
                                                         quiet=args.quiet),
                 max_iter=kw["max_iter"], tol=kw["tol"], num_restarts=kw["num_restarts"],
                 num_warmup=kw["num_warmup"], num_samples=kw["num_samples"],
-                num_chains=kw["num_chains"], a_rule=args.a_rule)
+                num_chains=kw["num_chains"], a_rule=args.a_rule,
+                weights=None if sample_weights is None else sample_weights[name])
         except ValueError as err:
             where = f" (group {args.group_by}={name})" if args.group_by else ""
             raise InputError(f"cannot select{where}: {err}", path=args.data,

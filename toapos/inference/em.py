@@ -2,21 +2,52 @@
 
 The core is pure and jit/vmap-friendly:
 
-* the component log densities ``log pi_k + log N(x_n | mu_k, Sigma_k)`` come from the one density
-  module, :func:`toapos.models.noise.component_log_probs`;
+* the component log densities ``log pi_k + log N(x_n | mu_k, Sigma_k)`` and the outlier
+  background come from the one density module, :mod:`toapos.models.noise`;
 * :func:`e_step` -- responsibilities zeta_nk (6.9) in log space and the log-likelihood (6.8);
 * :func:`m_step` -- the closed-form updates (6.10a-d) with an explicit ``reg_covar``;
+* :func:`em_update` / :func:`make_em_update_1d` -- one fused E+M iteration (general D / D = 1);
 * :func:`run_em` -- Algorithm 5 as a ``lax.while_loop`` from given initial parameters;
 * :func:`fit_em` -- restarts (k-means++-style and the thesis's random init [A-27]) vmapped, the
   restart with the highest log-likelihood kept.
 
 ``run_em`` is also the driver of quasi-Bayes (Algorithm 7): :func:`iterate` takes any fused
-``step(params) -> (next_params, objective_at_params, ok)``.
+``step(state) -> (next_state, objective_at_state, ok)`` over a pytree ``state``.
 
-One-dimensional data use a fused specialisation (:func:`em_step_1d`): one pass over the data per
-iteration accumulating only the sufficient statistics ``sum r, sum r x, sum r x^2`` per component,
-scalar variances, no Cholesky, no ``(N, K)`` responsibility matrix kept.  It computes the same
-iteration as ``e_step`` + ``m_step`` (tested to round-off).
+Kernel contract (what the grouped and batched fitters build on)
+---------------------------------------------------------------
+Every function below is pure and ``jit``/``vmap``-able; batch over groups by ``vmap`` over a
+leading axis of ``x``, ``weights`` (and ``background``, ``params0``)::
+
+    em_update(params, x, weights, reg_covar=0.0, background=None)
+        -> (next_params, next_background, log_likelihood_at_params, ok)
+    make_em_update_1d(x, weights, reg_covar=0.0)(params, background)      # D = 1, fused
+        -> (next_params, next_background, log_likelihood_at_params, ok)
+    quasi_bayes.qb_update(params, x, weights, pen, reg_covar=0.0, background=None)
+        -> (next_params, next_background, l_QB_at_params, ok)
+    run_em(x, params0, *, weights=None, background=None, max_iter, tol, reg_covar) -> EMResult
+    fit_em(key, x, K, *, weights=None, background=None, num_restarts, init, ...)
+        -> (best EMResult, all restarts)
+
+* ``x``: ``(N, D)`` (or ``(N,)`` for D = 1) [data units]; ``weights``: ``(N,)`` non-negative
+  frequency weights (None = all ones).  The weighted log-likelihood is
+  ``sum_n w_n log p(x_n)`` and every sufficient statistic is weighted, so a row of weight 2 is
+  the same as the row twice; the N of ``pi_k = N_k / N`` is ``sum_n w_n``.
+* Padding: rows with weight 0 change nothing (no statistic, no log-likelihood term, never an
+  initial seed); their ``x`` must be finite (any value).  Groups of different sizes therefore
+  share one compiled shape: pad every group to its bucket size with zero-weight rows.
+* Components with weight exactly 0 stay at weight 0 with their parameters frozen (they take no
+  responsibility), so a K_max-component state also serves every k <= K_max.
+* ``background``: ``None`` or a :class:`~toapos.models.noise.UniformBackground` (scalar leaves
+  for D = 1; ``low``/``high`` of shape ``(D,)``: a box, for D > 1).  Its range is fixed and its
+  weight w0 is updated like a mixing weight, ``w0 = sum_n w_n zeta_n0 / sum_n w_n``; the Gaussian
+  weights stay normalised to one.  With ``w0 = 0`` it stays 0 and the iteration is exactly the
+  one without a background.
+
+One-dimensional data use a fused specialisation (:func:`make_em_update_1d`): one blocked pass
+over the data per iteration accumulating only the sufficient statistics ``sum r, sum r x,
+sum r x^2`` per component, scalar variances, no Cholesky, no ``(N, K)`` responsibility matrix
+kept.  It computes the same iteration as ``e_step`` + ``m_step`` (tested to round-off).
 
 Stopping rule (thesis, SPEC 8.4): stop after iteration j when ``l_j - l_{j-1} < tol`` (the signed
 increase, not its absolute value) with ``tol = exp(-6)`` as printed [A-28], or after ``max_iter``
@@ -24,42 +55,66 @@ increase, not its absolute value) with ``tol = exp(-6)`` as printed [A-28], or a
 
 Regularisation: ``reg_covar`` is added to the diagonal of every covariance in the M-step.  It is an
 absolute value in data units squared; :func:`default_reg_covar` gives the default used by
-:func:`toapos.fit_mixture`: ``1e-6 * mean per-dimension sample variance`` of the data (scale-free,
-so metres and kilometres behave alike).  ``reg_covar = 0`` gives the textbook EM.
+:func:`toapos.fit_mixture`: ``1e-6 * mean_d s_d^2`` with ``s_d`` the robust scale (1.4826 x the
+median absolute deviation) of the data [N-25], so metres and kilometres behave alike and gross
+outliers do not inflate the floor.  ``reg_covar = 0`` gives the textbook EM.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array, lax
 from jax.scipy.special import logsumexp
 
-from toapos.models.noise import MixtureParams, component_log_probs
+from toapos.inference.fit_result import MixtureFit, warn_collapsed
+from toapos.models.noise import (
+    MixtureParams,
+    UniformBackground,
+    background_log_prob,
+    component_log_probs,
+    component_log_probs_1d,
+)
 
 __all__ = [
     "EMResult",
+    "GROSS_OUTLIER_SDS",
     "THESIS_TOL",
+    "default_background",
     "default_reg_covar",
     "e_step",
     "em_step",
     "em_step_1d",
-    "make_em_step_1d",
+    "em_update",
+    "em_update_1d",
     "fit_em",
+    "fit_mixture_em",
+    "gross_outliers",
     "init_kmeans_plus_plus",
     "init_thesis_random",
     "iterate",
     "log_likelihood",
     "m_step",
+    "make_em_step_1d",
+    "make_em_update_1d",
+    "make_stats_1d",
+    "robust_scale",
     "run_em",
+    "select_best",
     "trajectory",
+    "weighted_median",
 ]
 
 THESIS_TOL = math.exp(-6.0)
 """The thesis's stopping threshold exp(-6) ~ 2.48e-3 on the log-likelihood increase [A-28]."""
+
+GROSS_OUTLIER_SDS = 50.0
+"""Rows farther than this many robust sd from the median are gross outliers [N-36]."""
 
 
 class EMResult(NamedTuple):
@@ -68,12 +123,14 @@ class EMResult(NamedTuple):
     Attributes:
         params: the final :class:`MixtureParams` (those after ``num_iterations`` M-steps).
         objective: ``()`` objective at ``params`` (log-likelihood (6.11) for EM, penalised
-            log-likelihood (6.23) for QB).
+            log-likelihood (6.23) for QB; weighted, background included).
         num_iterations: ``()`` int, number of M-steps applied.
         converged: ``()`` bool, the stopping rule fired before ``max_iter``.
         ok: ``()`` bool, every objective was finite and every step feasible (QB: a + N_k > 0).
         objective_trace: ``(max_iter + 1,)`` objective at the initial parameters and after each
             iteration; NaN beyond ``num_iterations``.
+        background: the final :class:`UniformBackground` (weight updated, range as given), or
+            None for a fit without one.
     """
 
     params: MixtureParams
@@ -82,6 +139,7 @@ class EMResult(NamedTuple):
     converged: Array
     ok: Array
     objective_trace: Array
+    background: UniformBackground | None = None
 
 
 def _as_2d(x: Array) -> Array:
@@ -89,27 +147,177 @@ def _as_2d(x: Array) -> Array:
     return x[:, None] if x.ndim == 1 else x
 
 
-def default_reg_covar(data: Array, scale: float = 1e-6) -> Array:
-    """Return the default covariance floor ``scale * mean_d Var(x_d)`` [data units^2].
+def _row_weights(x: Array, weights: Array | None) -> Array:
+    """``(N,)`` weights: ones when None, else ``weights`` in the data's dtype."""
+    if weights is None:
+        return jnp.ones(x.shape[:1], x.dtype)
+    return jnp.asarray(weights, x.dtype).reshape(x.shape[:1])
+
+
+# ----------------------------------------------------------------------------------------------
+# Robust scale, covariance floor and outlier background defaults (all weighted, all jittable)
+# ----------------------------------------------------------------------------------------------
+
+
+def weighted_median(x: Array, weights: Array | None = None) -> Array:
+    """Weighted median per column: the smallest x with cumulative weight >= half the total.
+
+    For unit weights and an even N this is the lower of the two middle values.  Zero-weight rows
+    never count.
+
+    Args:
+        x: ``(N,)`` or ``(N, D)``.
+        weights: ``(N,)`` non-negative weights (None = ones).
+
+    Returns:
+        ``()`` for 1-D ``x``, else ``(D,)``.
+    """
+    x = jnp.asarray(x)
+    flat = x.ndim == 1
+    x2 = _as_2d(x)
+    w = _row_weights(x2, weights)
+    order = jnp.argsort(x2, axis=0)  # (N, D)
+    xs = jnp.take_along_axis(x2, order, axis=0)
+    cw = jnp.cumsum(w[order], axis=0)
+    idx = jnp.argmax(cw >= 0.5 * cw[-1], axis=0)  # first True
+    med = jnp.take_along_axis(xs, idx[None, :], axis=0)[0]
+    return med[0] if flat else med
+
+
+def robust_scale(x: Array, weights: Array | None = None) -> Array:
+    """Robust standard deviation per column: 1.4826 x the (weighted) median absolute deviation.
+
+    1.4826 makes it the sd for Gaussian data.  When more than half the weight sits on one value
+    (MAD = 0) it falls back to 1.2533 x the mean absolute deviation from the median (also the sd
+    for Gaussian data), which is 0 only for constant data [N-25].
+
+    Returns:
+        ``(D,)`` [data units].
+    """
+    x2 = _as_2d(x)
+    w = _row_weights(x2, weights)
+    med = weighted_median(x2, w)
+    dev = jnp.abs(x2 - med)
+    mad = 1.4826 * weighted_median(dev, w)
+    mean_abs = 1.2533 * jnp.sum(w[:, None] * dev, axis=0) / jnp.sum(w)
+    return jnp.where(mad > 0, mad, mean_abs)
+
+
+def default_reg_covar(data: Array, scale: float = 1e-6, weights: Array | None = None) -> Array:
+    """Return the default covariance floor ``scale * mean_d s_d^2`` [data units^2] [N-25].
+
+    ``s_d`` is :func:`robust_scale` (MAD-based), never the raw variance: a few gross outliers
+    (a counter wrap at 3e5 m beside metre-sized errors) would otherwise make the floor larger
+    than the inliers' variance.
 
     Args:
         data: ``(num_samples,)`` or ``(num_samples, dim)``.
         scale: relative size (default 1e-6).
+        weights: ``(num_samples,)`` frequency weights (None = ones).
     """
-    x = _as_2d(data)
-    return scale * jnp.mean(jnp.var(x, axis=0))
+    return scale * jnp.mean(robust_scale(data, weights) ** 2)
 
 
-def log_likelihood(params: MixtureParams, x: Array) -> Array:
-    """Return the plain data log-likelihood ``sum_n log sum_k pi_k N(x_n|mu_k,Sigma_k)`` (6.4)."""
-    return jnp.sum(logsumexp(component_log_probs(params, _as_2d(x)), axis=1))
+def gross_outliers(x: Array, weights: Array | None = None,
+                   threshold: float = GROSS_OUTLIER_SDS) -> Array:
+    """Flag rows farther than ``threshold`` robust sd from the median in any dimension [N-36].
+
+    Zero-weight rows are never flagged.
+
+    Returns:
+        ``(N,)`` bool.
+    """
+    x2 = _as_2d(x)
+    w = _row_weights(x2, weights)
+    med = weighted_median(x2, w)
+    s = robust_scale(x2, w)
+    far = jnp.any(jnp.abs(x2 - med) > threshold * s, axis=1)
+    return far & (w > 0)
 
 
-def e_step(params: MixtureParams, x: Array) -> tuple[Array, Array]:
-    """E-step (6.9): log responsibilities ``(N, K)`` and the log-likelihood (6.8) at ``params``."""
+BACKGROUND_PAD = 0.005
+"""The background's range is the data range widened by this fraction on each side [N-36]."""
+
+MIN_BACKGROUND_WEIGHT = 0.01
+"""Initial background weight when no row is a gross outlier [N-36]."""
+
+
+def default_background(x: Array, weights: Array | None = None) -> UniformBackground:
+    """The default outlier background of the data: range and initial weight [N-36].
+
+    ``[a, b]``: the range of the rows with positive weight, widened by
+    :data:`BACKGROUND_PAD` (0.5 %) of its width on each side (per dimension: a box for D > 1).
+    Initial weight: the weighted share of :func:`gross_outliers`, at least
+    :data:`MIN_BACKGROUND_WEIGHT` (1 %) and at most 0.5.
+
+    Returns:
+        :class:`UniformBackground` with scalar ``low``/``high`` for 1-D ``x`` (``(N,)`` or
+        ``(N, 1)``), else ``(D,)``.
+    """
+    x2 = _as_2d(x)
+    w = _row_weights(x2, weights)
+    pos = (w > 0)[:, None]
+    lo = jnp.min(jnp.where(pos, x2, jnp.inf), axis=0)
+    hi = jnp.max(jnp.where(pos, x2, -jnp.inf), axis=0)
+    pad = BACKGROUND_PAD * (hi - lo)
+    share = jnp.sum(jnp.where(gross_outliers(x2, w), w, 0.0)) / jnp.sum(w)
+    w0 = jnp.clip(share, MIN_BACKGROUND_WEIGHT, 0.5).astype(x2.dtype)
+    if x2.shape[1] == 1:
+        return UniformBackground(w0, lo[0] - pad[0], hi[0] + pad[0])
+    return UniformBackground(w0, lo - pad, hi + pad)
+
+
+# ----------------------------------------------------------------------------------------------
+# E-step, M-step, one iteration
+# ----------------------------------------------------------------------------------------------
+
+
+def _background_log_prob_rows(background: UniformBackground, x: Array) -> Array:
+    """``(N,)`` log(w0 / volume) inside the background's range (a box for D > 1), -inf outside."""
+    low = jnp.asarray(background.low)
+    if low.ndim == 0:
+        return background_log_prob(background, x[:, 0])
+    inside = jnp.all((x >= low) & (x <= background.high), axis=1)
+    width = jnp.maximum(background.high - low, jnp.finfo(x.dtype).tiny)
+    return jnp.where(inside, jnp.log(background.weight) - jnp.sum(jnp.log(width)), -jnp.inf)
+
+
+def _joint_log_probs(params: MixtureParams, x: Array, background) -> Array:
+    """``(N, K)`` or ``(N, K + 1)`` joint log densities, the background (if any) last."""
     log_joint = component_log_probs(params, x)
+    if background is None:
+        return log_joint
+    log_joint = log_joint + jnp.log1p(-background.weight)
+    return jnp.concatenate([log_joint, _background_log_prob_rows(background, x)[:, None]], axis=1)
+
+
+def _weighted_sum(w: Array, values: Array) -> Array:
+    """``sum_n w_n values_n`` with zero-weight rows contributing exactly 0 (even if -inf/NaN)."""
+    return jnp.sum(jnp.where(w > 0, w * values, 0.0))
+
+
+def log_likelihood(params: MixtureParams, x: Array, weights: Array | None = None,
+                   background: UniformBackground | None = None) -> Array:
+    """Return the (weighted) data log-likelihood ``sum_n w_n log p(x_n)`` (6.4).
+
+    ``p`` is the mixture, with the outlier background when given (module docstring).
+    """
+    x = _as_2d(x)
+    log_p = logsumexp(_joint_log_probs(params, x, background), axis=-1)
+    return _weighted_sum(_row_weights(x, weights), log_p)
+
+
+def e_step(params: MixtureParams, x: Array, weights: Array | None = None,
+           background: UniformBackground | None = None) -> tuple[Array, Array]:
+    """E-step (6.9): log responsibilities and the (weighted) log-likelihood (6.8) at ``params``.
+
+    Returns:
+        ``(log_resp, ll)``: ``(N, K)`` log responsibilities (``(N, K + 1)`` with a background,
+        its column last) and the scalar ``sum_n w_n log p(x_n)``.
+    """
+    log_joint = _joint_log_probs(params, x, background)
     log_norm = logsumexp(log_joint, axis=1, keepdims=True)
-    return log_joint - log_norm, jnp.sum(log_norm)
+    return log_joint - log_norm, _weighted_sum(_row_weights(x, weights), log_norm[:, 0])
 
 
 def _counts(resp: Array) -> Array:
@@ -117,63 +325,132 @@ def _counts(resp: Array) -> Array:
     return jnp.sum(resp, axis=0) + 10 * jnp.finfo(resp.dtype).eps
 
 
-def m_step(x: Array, resp: Array, reg_covar: Array | float = 0.0) -> MixtureParams:
+def _gaussian_weights(nk: Array, total: Array, outlier_count: Array | float) -> Array:
+    """pi_k = N_k / (N - N_0): the Gaussian weights sum to one beside the background's N_0."""
+    return nk / (total - outlier_count)
+
+
+def m_step(x: Array, resp: Array, reg_covar: Array | float = 0.0,
+           weights: Array | None = None, outlier_count: Array | float = 0.0) -> MixtureParams:
     """M-step (6.10a-d): weights, means and covariances from responsibilities.
 
     Args:
         x: ``(N, D)`` data.
-        resp: ``(N, K)`` responsibilities zeta_nk (rows sum to 1).
+        resp: ``(N, K)`` responsibilities zeta_nk of the Gaussian components.
         reg_covar: added to each covariance diagonal [units^2] (see module docstring).
+        weights: ``(N,)`` frequency weights (None = ones).
+        outlier_count: ``sum_n w_n zeta_n0``, the background's share (0 without one).
     """
-    n, d = x.shape
-    nk = _counts(resp)  # (K,)
-    means = (resp.T @ x) / nk[:, None]  # (K, D)
+    d = x.shape[1]
+    w = _row_weights(x, weights)
+    rw = resp * w[:, None]
+    nk = _counts(rw)  # (K,)
+    means = (rw.T @ x) / nk[:, None]  # (K, D)
     diff = x[None, :, :] - means[:, None, :]  # (K, N, D)
-    covs = jnp.einsum("nk,kni,knj->kij", resp, diff, diff) / nk[:, None, None]
+    covs = jnp.einsum("nk,kni,knj->kij", rw, diff, diff) / nk[:, None, None]
     covs = 0.5 * (covs + jnp.swapaxes(covs, -1, -2)) + reg_covar * jnp.eye(d, dtype=x.dtype)
-    return MixtureParams(nk / n, means, covs)
+    return MixtureParams(_gaussian_weights(nk, jnp.sum(w), outlier_count), means, covs)
 
 
-def em_step(params: MixtureParams, x: Array, reg_covar: Array | float = 0.0):
-    """One EM iteration: ``(next_params, log_likelihood_at_params, ok)`` (general D)."""
-    log_resp, ll = e_step(params, x)
-    new = m_step(x, jnp.exp(log_resp), reg_covar)
-    return new, ll, jnp.isfinite(ll)
+def _freeze_dead(new: MixtureParams, old: MixtureParams) -> MixtureParams:
+    """Keep components of weight exactly 0 at weight 0 with their old means and covariances."""
+    alive = old.weights > 0
+    return MixtureParams(
+        jnp.where(alive, new.weights, 0.0),
+        jnp.where(alive[:, None], new.means, old.means),
+        jnp.where(alive[:, None, None], new.covariances, old.covariances),
+    )
+
+
+def _next_background(background, outlier_count, total):
+    if background is None:
+        return None
+    return background._replace(weight=outlier_count / total)
+
+
+def em_update(params: MixtureParams, x: Array, weights: Array | None = None,
+              reg_covar: Array | float = 0.0, background: UniformBackground | None = None):
+    """One weighted EM iteration (general D): E-step (6.9) + M-step (6.10), with a background.
+
+    Args:
+        params: current mixture (K components, dimension D).
+        x: ``(N, D)`` data.
+        weights: ``(N,)`` frequency weights (None = ones; zero rows are padding).
+        reg_covar: covariance floor [units^2].
+        background: current :class:`UniformBackground` or None.
+
+    Returns:
+        ``(next_params, next_background, log_likelihood_at_params, ok)``.
+    """
+    x = _as_2d(x)
+    w = _row_weights(x, weights)
+    k = params.weights.shape[0]
+    log_resp, ll = e_step(params, x, w, background)
+    resp = jnp.exp(log_resp)
+    n0 = 0.0 if background is None else jnp.sum(w * resp[:, k])
+    new = _freeze_dead(m_step(x, resp[:, :k], reg_covar, w, n0), params)
+    ok = jnp.isfinite(ll) & (jnp.sum(w) - n0 > 0)
+    return new, _next_background(background, n0, jnp.sum(w)), ll, ok
+
+
+def em_step(params: MixtureParams, x: Array, reg_covar: Array | float = 0.0,
+            weights: Array | None = None):
+    """One EM iteration without a background: ``(next_params, log_likelihood_at_params, ok)``."""
+    new, _, ll, ok = em_update(params, x, weights, reg_covar)
+    return new, ll, ok
 
 
 CHUNK_1D = 8192
 """Points per block of the fused 1-D step: a block's temporaries stay in cache."""
 
 
-def make_em_step_1d(x: Array, reg_covar: Array | float = 0.0, chunk: int = CHUNK_1D):
-    """Build the fused one-dimensional EM step for data ``x``; see :func:`em_step_1d`.
+class Stats1D(NamedTuple):
+    """The weighted one-pass statistics of 1-D data, built once by :func:`make_stats_1d`.
 
-    Precomputes once: the data centred on their mean (``y = x - mean``, which keeps
-    ``S2/S0 - mu^2`` free of cancellation for data far from the origin) and the design
-    ``[1, y, y^2]`` in blocks of ``chunk`` points (zero-padded; padded rows carry weight 0).
-    Each step then makes one pass per block (``lax.map``): per point K log-densities, their
-    log-sum-exp, responsibilities, and the sufficient statistics
-    ``S0_k = sum r``, ``S1_k = sum r y``, ``S2_k = sum r y^2`` as one small matrix product.
-
-    Returns:
-        ``step(params) -> (next_params, log_likelihood_at_params, ok)``.
+    Attributes:
+        stats: ``stats(params, background) -> (S, log_likelihood)``: ``S`` ``(K [+1], 3)`` holds
+            ``[sum w r, sum w r y, sum w r y^2]`` per component (the background's row last) in
+            the centred coordinate ``y = x - shift``; ``log_likelihood`` is
+            ``sum_n w_n log p(x_n)`` at ``params`` (background included).
+        shift: ``()`` the weighted mean of the data [units].
+        total: ``()`` ``sum_n w_n``.
     """
-    x = x.reshape(-1)
+
+    stats: object
+    shift: Array
+    total: Array
+
+
+def make_stats_1d(x: Array, weights: Array | None = None, chunk: int = CHUNK_1D) -> Stats1D:
+    """Build the fused one-pass E-step of 1-D data (weighted; background optional).
+
+    Precomputes once: the data centred on their weighted mean (``y = x - mean``, which keeps
+    ``S2/S0 - mu^2`` free of cancellation for data far from the origin) and the weighted design
+    ``[w, w y, w y^2]`` in blocks of ``chunk`` points (zero-padded: padded rows carry weight 0).
+    Each call then makes one pass per block (``lax.map``): per point the K component log
+    densities (:func:`toapos.models.noise.component_log_probs_1d`, unrolled), the background's,
+    their log-sum-exp, the responsibilities, and the weighted sufficient statistics as one small
+    matrix product.
+    """
+    x = jnp.asarray(x).reshape(-1)
     n = x.shape[0]
     dtype = x.dtype
-    shift = jnp.mean(x)
+    w = _row_weights(x, weights)
+    total = jnp.sum(w)
+    shift = jnp.sum(w * x) / total
     y = x - shift
     blocks = max(1, -(-n // chunk))
     size = chunk if blocks > 1 else n
     pad = blocks * size - n
     yb = jnp.pad(y, (0, pad)).reshape(blocks, size)
-    mask = jnp.pad(jnp.ones((n,), dtype), (0, pad)).reshape(blocks, size)
-    design = jnp.stack([mask, yb, yb * yb], axis=-1)  # (B, size, 3); padded rows all 0
-    eps = 10 * jnp.finfo(dtype).eps
+    wb = jnp.pad(w, (0, pad)).reshape(blocks, size)
+    design = jnp.stack([wb, wb * yb, wb * yb * yb], axis=-1)  # (B, size, 3); padded rows all 0
 
-    def block_stats(const, mu, prec, yv, dv):
-        k = const.shape[0]
-        logs = [const[j] - 0.5 * prec[j] * (yv - mu[j]) ** 2 for j in range(k)]  # static K
+    def block_stats(coef, bg, yv, dv):
+        logs = component_log_probs_1d(*coef, yv, unrolled=True)  # K arrays (size,), static K
+        if bg is not None:
+            log_w0, low, high = bg
+            logs.append(jnp.where((yv >= low) & (yv <= high), log_w0, -jnp.inf))
         top = logs[0]
         for lj in logs[1:]:
             top = jnp.maximum(top, lj)
@@ -182,82 +459,143 @@ def make_em_step_1d(x: Array, reg_covar: Array | float = 0.0, chunk: int = CHUNK
         for e in ex[1:]:
             tot = tot + e
         inv = 1.0 / tot
-        resp = jnp.stack([e * inv for e in ex])  # (K, size)
-        return resp @ dv, jnp.sum(dv[:, 0] * (top + jnp.log(tot)))
+        resp = jnp.stack([e * inv for e in ex])  # (K [+1], size)
+        wv = dv[:, 0]
+        return resp @ dv, jnp.sum(jnp.where(wv > 0, wv * (top + jnp.log(tot)), 0.0))
 
-    def step(params: MixtureParams):
-        mu = params.means[:, 0] - shift
-        var = params.covariances[:, 0, 0]
-        const = jnp.log(params.weights) - 0.5 * jnp.log(2 * jnp.pi * var)
-        prec = 1.0 / var
-        stats, lls = lax.map(lambda a: block_stats(const, mu, prec, a[0], a[1]), (yb, design))
-        stats = jnp.sum(stats, axis=0)  # (K, 3)
-        ll = jnp.sum(lls)
-        s0 = stats[:, 0] + eps
-        new_mu = stats[:, 1] / s0
-        new_var = jnp.maximum(stats[:, 2] / s0 - new_mu**2, 0.0) + reg_covar
-        new = MixtureParams(s0 / n, (new_mu + shift)[:, None], new_var[:, None, None])
-        return new, ll, jnp.isfinite(ll)
+    def stats(params: MixtureParams, background: UniformBackground | None = None):
+        log_w = jnp.log(params.weights)
+        bg = None
+        if background is not None:
+            log_w = log_w + jnp.log1p(-background.weight)
+            width = jnp.maximum(background.high - background.low, jnp.finfo(dtype).tiny)
+            bg = (jnp.log(background.weight) - jnp.log(width), background.low - shift,
+                  background.high - shift)
+        coef = (log_w, params.means[:, 0] - shift, params.covariances[:, 0, 0])
+        s, lls = lax.map(lambda a: block_stats(coef, bg, a[0], a[1]), (yb, design))
+        return jnp.sum(s, axis=0), jnp.sum(lls)
+
+    return Stats1D(stats, shift, total)
+
+
+def make_em_update_1d(x: Array, weights: Array | None = None, reg_covar: Array | float = 0.0,
+                      chunk: int = CHUNK_1D):
+    """Build the fused one-dimensional weighted EM iteration for data ``x``.
+
+    One pass of :func:`make_stats_1d` per iteration, then ``pi = S0/(N - N_0)``,
+    ``mu = S1/S0``, ``sigma^2 = S2/S0 - mu^2 + reg_covar`` (6.10) and ``w0 = N_0 / N``.
+
+    Returns:
+        ``update(params, background) -> (next_params, next_background, log_likelihood, ok)``
+        (``background`` may be None).
+    """
+    pre = make_stats_1d(x, weights, chunk)
+    eps = 10 * jnp.finfo(pre.shift.dtype).eps
+
+    def update(params: MixtureParams, background: UniformBackground | None = None):
+        k = params.weights.shape[0]
+        stats, ll = pre.stats(params, background)  # (K [+1], 3)
+        n0 = 0.0 if background is None else stats[k, 0]
+        s0 = stats[:k, 0] + eps
+        new_mu = stats[:k, 1] / s0
+        new_var = jnp.maximum(stats[:k, 2] / s0 - new_mu**2, 0.0) + reg_covar
+        new = MixtureParams(_gaussian_weights(s0, pre.total, n0),
+                            (new_mu + pre.shift)[:, None], new_var[:, None, None])
+        ok = jnp.isfinite(ll) & (pre.total - n0 > 0)
+        return (_freeze_dead(new, params), _next_background(background, n0, pre.total), ll, ok)
+
+    return update
+
+
+def em_update_1d(params: MixtureParams, x: Array, weights: Array | None = None,
+                 reg_covar: Array | float = 0.0, background: UniformBackground | None = None):
+    """One fused weighted EM iteration for ``D = 1`` (same iteration as :func:`em_update`).
+
+    One pass over the data computes the log-likelihood and the weighted sufficient statistics
+    ``sum w r``, ``sum w r x``, ``sum w r x^2`` per component, then ``pi = S0/(N - N_0)``,
+    ``mu = S1/S0``, ``sigma^2 = S2/S0 - mu^2 + reg_covar``; scalar variances, no Cholesky, no
+    ``(N, K)`` matrix kept.  Built by :func:`make_em_update_1d` (which :func:`run_em` uses to
+    precompute once).
+
+    Args:
+        params: 1-D mixture (``means (K, 1)``, ``covariances (K, 1, 1)``).
+        x: ``(N, 1)`` or ``(N,)`` data.
+        weights: ``(N,)`` frequency weights (None = ones).
+        reg_covar: covariance floor [units^2].
+        background: :class:`UniformBackground` with scalar leaves, or None.
+
+    Returns:
+        ``(next_params, next_background, log_likelihood_at_params, ok)``.
+    """
+    return make_em_update_1d(x, weights, reg_covar)(params, background)
+
+
+def make_em_step_1d(x: Array, reg_covar: Array | float = 0.0, chunk: int = CHUNK_1D):
+    """The fused 1-D step without weights or background: ``step(params) -> (next, ll, ok)``."""
+    update = make_em_update_1d(x, None, reg_covar, chunk)
+
+    def step(params):
+        new, _, ll, ok = update(params, None)
+        return new, ll, ok
 
     return step
 
 
 def em_step_1d(params: MixtureParams, x: Array, reg_covar: Array | float = 0.0):
-    """One fused EM iteration for ``D = 1``: ``(next_params, log_likelihood_at_params, ok)``.
-
-    Same iteration as :func:`e_step` + :func:`m_step` (6.9)-(6.10): one pass over the data
-    computes the log-likelihood and the sufficient statistics ``sum r``, ``sum r x``,
-    ``sum r x^2`` per component, then ``pi = S0/N``, ``mu = S1/S0``,
-    ``sigma^2 = S2/S0 - mu^2 + reg_covar``; scalar variances, no Cholesky, no ``(N, K)`` matrix
-    kept.  Built by :func:`make_em_step_1d` (which :func:`run_em` uses to precompute once).
-
-    Args:
-        params: 1-D mixture (``means (K, 1)``, ``covariances (K, 1, 1)``).
-        x: ``(N, 1)`` or ``(N,)`` data.
-    """
+    """One fused EM iteration for ``D = 1`` without a background: ``(next, ll, ok)``."""
     return make_em_step_1d(x, reg_covar)(params)
 
 
-def iterate(step, params0: MixtureParams, *, max_iter: int, tol: float) -> EMResult:
+# ----------------------------------------------------------------------------------------------
+# The loop
+# ----------------------------------------------------------------------------------------------
+
+
+def iterate(step, state0, *, max_iter: int, tol: float) -> EMResult:
     """Run ``step`` until the objective increase is below ``tol`` or ``max_iter`` M-steps.
 
-    This is the loop of Algorithms 5 and 7 as a ``lax.while_loop``.  ``step(params)`` returns
-    ``(next_params, objective_at_params, ok)``; iteration j evaluates the objective l_j at the
-    current parameters, and stops with them when ``l_j - l_{j-1} < tol`` (j >= 1), when
-    ``j == max_iter``, or when ``ok`` is false (then the previous parameters are returned and
-    ``EMResult.ok`` is false).  The returned objective is exactly that of the returned parameters.
+    This is the loop of Algorithms 5 and 7 as a ``lax.while_loop``.  ``step(state)`` returns
+    ``(next_state, objective_at_state, ok)`` for any pytree ``state``: a :class:`MixtureParams`,
+    or ``(MixtureParams, UniformBackground | None)`` (then the result carries the background).
+    Iteration j evaluates the objective l_j at the current state, and stops with it when
+    ``l_j - l_{j-1} < tol`` (j >= 1), when ``j == max_iter``, or when ``ok`` is false (then the
+    previous state is returned and ``EMResult.ok`` is false).  The returned objective is exactly
+    that of the returned state.
 
     Args:
         step: fused E+M step, see above.
-        params0: initial parameters.
+        state0: initial state.
         max_iter: cap on the number of M-steps (static).
         tol: threshold on the signed increase (``-inf`` never stops early).
     """
-    dtype = params0.means.dtype
+    dtype = jax.tree.leaves(state0)[0].dtype
     trace0 = jnp.full((max_iter + 1,), jnp.nan, dtype=dtype)
 
     def cond(state):
         return ~state[-1]
 
     def body(state):
-        params, prev_params, prev_obj, j, trace, _, _, _ = state
-        nxt, obj, ok = step(params)
+        theta, prev_theta, prev_obj, j, trace, _, _, _ = state
+        nxt, obj, ok = step(theta)
         ok = ok & jnp.isfinite(obj)
         trace = trace.at[j].set(jnp.where(ok, obj, jnp.nan))
         conv = (j >= 1) & (obj - prev_obj < tol)
         done = conv | (j >= max_iter) | ~ok
-        # on a failed step keep the previous (finite) parameters and objective
-        out_params = jax.tree.map(lambda a, b: jnp.where(ok, a, b), params, prev_params)
+        # on a failed step keep the previous (finite) state and objective
+        out_theta = jax.tree.map(lambda a, b: jnp.where(ok, a, b), theta, prev_theta)
         out_obj = jnp.where(ok, obj, prev_obj)
-        new_params = jax.tree.map(lambda a, b: jnp.where(done, a, b), out_params, nxt)
+        new_theta = jax.tree.map(lambda a, b: jnp.where(done, a, b), out_theta, nxt)
         keep = jnp.where(done, out_obj, obj)
-        return (new_params, params, keep, jnp.where(done, j, j + 1), trace, conv & ok, ok, done)
+        return (new_theta, theta, keep, jnp.where(done, j, j + 1), trace, conv & ok, ok, done)
 
-    state0 = (params0, params0, jnp.array(-jnp.inf, dtype), jnp.array(0), trace0,
-              jnp.array(False), jnp.array(True), jnp.array(False))
-    params, _, obj, j, trace, conv, ok, _ = lax.while_loop(cond, body, state0)
+    state = (state0, state0, jnp.array(-jnp.inf, dtype), jnp.array(0), trace0,
+             jnp.array(False), jnp.array(True), jnp.array(False))
+    theta, _, obj, j, trace, conv, ok, _ = lax.while_loop(cond, body, state)
     j = jnp.where(ok, j, jnp.maximum(j - 1, 0))
-    return EMResult(params, obj, j, conv, ok, trace)
+    if isinstance(theta, MixtureParams):
+        return EMResult(theta, obj, j, conv, ok, trace)
+    params, background = theta
+    return EMResult(params, obj, j, conv, ok, trace, background)
 
 
 def trajectory(step, params0: MixtureParams, num_iter: int):
@@ -278,6 +616,17 @@ def trajectory(step, params0: MixtureParams, num_iter: int):
     return hist, jnp.concatenate([objs, last_obj[None]])
 
 
+def _as_step(update):
+    """Turn ``update(params, background) -> (p, b, obj, ok)`` into an :func:`iterate` step."""
+
+    def step(theta):
+        params, background = theta
+        p, b, obj, ok = update(params, background)
+        return (p, b), obj, ok
+
+    return step
+
+
 def run_em(
     x: Array,
     params0: MixtureParams,
@@ -285,6 +634,8 @@ def run_em(
     max_iter: int = 100,
     tol: float = THESIS_TOL,
     reg_covar: Array | float = 0.0,
+    weights: Array | None = None,
+    background: UniformBackground | None = None,
 ) -> EMResult:
     """Algorithm 5 from ``params0`` (pure; jit and vmap over data sets and restarts).
 
@@ -294,17 +645,23 @@ def run_em(
         max_iter: iteration cap (thesis: 100).
         tol: stopping threshold on the log-likelihood increase (thesis: exp(-6) [A-28]).
         reg_covar: diagonal covariance floor [units^2].
+        weights: ``(N,)`` frequency weights (None = ones; see the module docstring).
+        background: initial :class:`UniformBackground` (its weight is fitted, its range kept),
+            or None.
+
+    Returns:
+        :class:`EMResult` (``background`` set when one was given).
 
     Example:
         >>> res = run_em(x, init_thesis_random(key, x, 2))       # doctest: +SKIP
     """
     x = _as_2d(x)
     if x.shape[1] == 1:
-        step = make_em_step_1d(x, reg_covar)
+        update = make_em_update_1d(x, weights, reg_covar)
     else:
-        def step(p):
-            return em_step(p, x, reg_covar)
-    return iterate(step, params0, max_iter=max_iter, tol=tol)
+        def update(p, b):
+            return em_update(p, x, weights, reg_covar, b)
+    return iterate(_as_step(update), (params0, background), max_iter=max_iter, tol=tol)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -312,77 +669,103 @@ def run_em(
 # ----------------------------------------------------------------------------------------------
 
 
-def init_thesis_random(key: Array, x: Array, num_components: int) -> MixtureParams:
+def init_thesis_random(key: Array, x: Array, num_components: int,
+                       weights: Array | None = None) -> MixtureParams:
     """The thesis's random start [A-27] (SPEC 8.4-A).
 
     ``mu_0^(k) = u_k * max_n x_n`` per dimension with ``u_k ~ U(0, 1)^D``;
-    ``Sigma_0^(k) = max_{n,d} |x_nd| * I``; ``pi_0`` uniform [NIT].
+    ``Sigma_0^(k) = max_{n,d} |x_nd| * I``; ``pi_0`` uniform [NIT].  Maxima over the rows with
+    positive weight.
 
     Args:
         key: PRNG key.
         x: ``(N, D)`` or ``(N,)`` data.
         num_components: K.
+        weights: ``(N,)`` weights; rows with weight 0 are ignored (None = all rows).
     """
     x = _as_2d(x)
     d = x.shape[1]
+    pos = (_row_weights(x, weights) > 0)[:, None]
     u = jax.random.uniform(key, (num_components, d), dtype=x.dtype)
-    means = u * jnp.max(x, axis=0)
-    scale = jnp.max(jnp.abs(x))
+    means = u * jnp.max(jnp.where(pos, x, -jnp.inf), axis=0)
+    scale = jnp.max(jnp.where(pos, jnp.abs(x), 0.0))
     covs = jnp.broadcast_to(scale * jnp.eye(d, dtype=x.dtype), (num_components, d, d))
-    weights = jnp.full((num_components,), 1.0 / num_components, dtype=x.dtype)
-    return MixtureParams(weights, means, covs)
+    weights0 = jnp.full((num_components,), 1.0 / num_components, dtype=x.dtype)
+    return MixtureParams(weights0, means, covs)
 
 
-def init_kmeans_plus_plus(key: Array, x: Array, num_components: int) -> MixtureParams:
-    """k-means++ seeding, hard assignment to the nearest seed, then one M-step.
+def init_kmeans_plus_plus(key: Array, x: Array, num_components: int,
+                          weights: Array | None = None) -> MixtureParams:
+    """k-means++ seeding, hard assignment to the nearest seed, then one (weighted) M-step.
 
-    Seeds: the first uniformly, each next with probability proportional to the squared distance to
-    the nearest seed so far.  Each component's covariance is that of its points plus 1e-3 times the
-    data covariance (so a one-point cluster does not start collapsed); weights are the cluster
-    fractions (floored, renormalised).
+    Seeds: the first with probability proportional to the row weight, each next proportional to
+    weight x squared distance to the nearest seed so far (zero-weight rows are never seeds).
+    Each component's covariance is that of its points plus 1e-3 times the data covariance (so a
+    one-point cluster does not start collapsed); weights are the cluster fractions (floored at
+    one row's share, renormalised).
     """
     x = _as_2d(x)
-    n, d = x.shape
+    _, d = x.shape
+    w = _row_weights(x, weights)
+    log_w = jnp.log(w)
     keys = jax.random.split(key, num_components)
-    first = x[jax.random.randint(keys[0], (), 0, n)]
+    first = x[jax.random.categorical(keys[0], log_w)]
     centres = jnp.zeros((num_components, d), x.dtype).at[0].set(first)
     d2 = jnp.sum((x - first) ** 2, axis=1)
     for k in range(1, num_components):  # static K
-        logits = jnp.log(jnp.maximum(d2, 0.0))  # chosen points have d2 = 0 -> never again
-        idx = jax.random.categorical(keys[k], jnp.where(jnp.any(d2 > 0), logits, 0.0))
+        logits = log_w + jnp.log(jnp.maximum(d2, 0.0))  # chosen points have d2 = 0 -> never again
+        idx = jax.random.categorical(keys[k], jnp.where(jnp.any((d2 > 0) & (w > 0)), logits,
+                                                        log_w))
         centres = centres.at[k].set(x[idx])
         d2 = jnp.minimum(d2, jnp.sum((x - x[idx]) ** 2, axis=1))
     dist = jnp.sum((x[:, None, :] - centres[None]) ** 2, axis=2)
     resp = jax.nn.one_hot(jnp.argmin(dist, axis=1), num_components, dtype=x.dtype)
-    data_cov = jnp.atleast_2d(jnp.cov(x, rowvar=False))
-    params = m_step(x, resp, 0.0)
+    total = jnp.sum(w)
+    mean = (w @ x) / total
+    data_cov = ((w[:, None] * (x - mean)).T @ (x - mean)) / total
+    params = m_step(x, resp, 0.0, w)
     covs = params.covariances + 1e-3 * data_cov
-    weights = jnp.maximum(params.weights, 1.0 / n)
-    return MixtureParams(weights / jnp.sum(weights), params.means, covs)
+    floor = jnp.min(jnp.where(w > 0, w, jnp.inf)) / total
+    weights0 = jnp.maximum(params.weights, floor)
+    return MixtureParams(weights0 / jnp.sum(weights0), params.means, covs)
 
 
 _INITS = {"kmeans++": init_kmeans_plus_plus, "random": init_thesis_random}
 
 
-def _init_batch(key: Array, x: Array, num_components: int, num_restarts: int, init: str):
+def _init_batch(key: Array, x: Array, num_components: int, num_restarts: int, init: str,
+                weights: Array | None = None):
     """Initial parameters for every restart, leading axis ``num_restarts``.
 
     ``init`` is ``"kmeans++"``, ``"random"`` (thesis [A-27]) or ``"mixed"`` (even restarts
-    k-means++, odd ones random; restart 0 is k-means++).
+    k-means++, odd ones random; restart 0 is k-means++).  ``weights`` (zero = ignore the row)
+    restrict where starts are drawn.
     """
     keys = jax.random.split(key, num_restarts)
     if init in _INITS:
-        return jax.vmap(lambda k: _INITS[init](k, x, num_components))(keys)
+        return jax.vmap(lambda k: _INITS[init](k, x, num_components, weights))(keys)
     if init != "mixed":
         raise ValueError(f"init must be 'kmeans++', 'random' or 'mixed', got {init!r}")
-    kpp = jax.vmap(lambda k: init_kmeans_plus_plus(k, x, num_components))(keys)
-    rnd = jax.vmap(lambda k: init_thesis_random(k, x, num_components))(keys)
+    kpp = jax.vmap(lambda k: init_kmeans_plus_plus(k, x, num_components, weights))(keys)
+    rnd = jax.vmap(lambda k: init_thesis_random(k, x, num_components, weights))(keys)
     even = (jnp.arange(num_restarts) % 2) == 0
 
     def pick(a, b):
         return jnp.where(even.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
 
     return jax.tree.map(pick, kpp, rnd)
+
+
+def init_weights(x: Array, weights: Array | None, background) -> Array | None:
+    """Weights of the starts: without a background all rows; with one, gross outliers excluded.
+
+    Starts drawn on a counter wrap at 3e5 m would place Gaussian components there; the
+    background is what models those rows [N-36].
+    """
+    if background is None:
+        return weights
+    w = _row_weights(_as_2d(x), weights)
+    return jnp.where(gross_outliers(x, w), 0.0, w)
 
 
 def select_best(results: EMResult) -> tuple[EMResult, Array]:
@@ -406,6 +789,8 @@ def fit_em(
     max_iter: int = 100,
     tol: float = THESIS_TOL,
     reg_covar: Array | float = 0.0,
+    weights: Array | None = None,
+    background: UniformBackground | None = None,
 ) -> tuple[EMResult, EMResult]:
     """EM with restarts run in parallel (``vmap``); the best log-likelihood is kept.
 
@@ -418,21 +803,26 @@ def fit_em(
         num_restarts: number of starts (>= 1).
         init: ``"mixed"`` (default), ``"kmeans++"`` or ``"random"`` (the thesis's, [A-27]).
         max_iter, tol, reg_covar: see :func:`run_em`.
+        weights: ``(N,)`` frequency weights (None = ones; zero rows are padding).
+        background: initial outlier background (e.g. :func:`default_background`), or None.
+            With one, the starts ignore gross outliers (:func:`init_weights`).
 
     Returns:
         ``(best, all_restarts)``: the best :class:`EMResult` and the batched results.
     """
     x = _as_2d(x)
-    inits = _init_batch(key, x, num_components, num_restarts, init)
+    inits = _init_batch(key, x, num_components, num_restarts, init,
+                        init_weights(x, weights, background))
     runs = jax.vmap(
-        lambda p: run_em(x, p, max_iter=max_iter, tol=tol, reg_covar=reg_covar)
+        lambda p: run_em(x, p, max_iter=max_iter, tol=tol, reg_covar=reg_covar,
+                         weights=weights, background=background)
     )(inits)
     best, _ = select_best(runs)
     return best, runs
 
 
 # ----------------------------------------------------------------------------------------------
-# Host-side convenience (used by toapos.fit_mixture)
+# Host-side convenience (behind toapos.fit_mixture)
 # ----------------------------------------------------------------------------------------------
 
 _fit_em_jit = jax.jit(
@@ -440,19 +830,20 @@ _fit_em_jit = jax.jit(
 )
 
 
-def result_to_fit(method: str, res: EMResult, x, seconds: float, info: dict):
-    """Convert one :class:`EMResult` into a :class:`~toapos.inference.mixture_fit.MixtureFit`.
+def result_to_fit(method: str, res: EMResult, x, seconds: float, info: dict,
+                  weights=None) -> MixtureFit:
+    """Convert one :class:`EMResult` into a :class:`~toapos.inference.fit_result.MixtureFit`.
 
-    ``log_likelihood`` is the plain log-likelihood (6.4) at the returned parameters (for QB it is
-    recomputed; the penalised objective stays in ``objective_trace``).
+    ``log_likelihood`` is the plain (weighted) log-likelihood (6.4) at the returned parameters,
+    background included (for QB it is recomputed; the penalised objective stays in
+    ``objective_trace``).
     """
-    import numpy as np
-
-    from toapos.inference.mixture_fit import MixtureFit
-
     n_it = int(res.num_iterations)
     trace = np.asarray(res.objective_trace)[: n_it + 1]
-    ll = float(log_likelihood(res.params, jnp.asarray(x)))
+    ll = float(log_likelihood(res.params, jnp.asarray(x), weights, res.background))
+    background = None
+    if res.background is not None:
+        background = UniformBackground(*(np.asarray(a, dtype=float) for a in res.background))
     return MixtureFit(
         method=method,
         weights=np.asarray(res.params.weights),
@@ -465,27 +856,30 @@ def result_to_fit(method: str, res: EMResult, x, seconds: float, info: dict):
         seconds=seconds,
         data=np.asarray(x),
         info=info,
+        background=background,
+        sample_weights=None if weights is None else np.asarray(weights),
     )
 
 
 def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=None,
-                   num_restarts=None, init=None, reg_covar=None):
-    """EM behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data)."""
-    import time
+                   num_restarts=None, init=None, reg_covar=None, weights=None) -> MixtureFit:
+    """EM behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data and weights).
 
-    import numpy as np
-
-    from toapos.inference.mixture_fit import _warn_collapsed
-
+    Defaults: 4 restarts (``init="mixed"``), ``max_iter=100``, ``tol=exp(-6)`` [A-28],
+    ``reg_covar`` = :func:`default_reg_covar` (MAD-based) [N-25].
+    """
     t0 = time.perf_counter()
     xj = jnp.asarray(x)
-    reg = default_reg_covar(xj) if reg_covar is None else jnp.asarray(reg_covar, xj.dtype)
+    wj = None if weights is None else jnp.asarray(weights, xj.dtype)
+    reg = default_reg_covar(xj, weights=wj) if reg_covar is None \
+        else jnp.asarray(reg_covar, xj.dtype)
+    init = "mixed" if init is None else init
+    tol = THESIS_TOL if tol is None else float(tol)
     best, runs = _fit_em_jit(
         jax.random.PRNGKey(seed), xj, num_components=num_components,
-        num_restarts=4 if num_restarts is None else int(num_restarts),
-        init="mixed" if init is None else init,
-        max_iter=100 if max_iter is None else int(max_iter),
-        tol=THESIS_TOL if tol is None else float(tol), reg_covar=reg,
+        num_restarts=4 if num_restarts is None else int(num_restarts), init=init,
+        max_iter=100 if max_iter is None else int(max_iter), tol=tol, reg_covar=reg,
+        weights=wj,
     )
     jax.block_until_ready(best)
     seconds = time.perf_counter() - t0
@@ -494,9 +888,9 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     info = {
         "restart_log_likelihoods": np.asarray(runs.objective).tolist(),
         "reg_covar": float(reg),
-        "init": "mixed" if init is None else init,
-        "tol": THESIS_TOL if tol is None else float(tol),
+        "init": init,
+        "tol": tol,
     }
-    fit = result_to_fit("em", best, x, seconds, info)
-    _warn_collapsed(fit.covariances, fit.weights, x.shape[0], float(reg), "em")
+    fit = result_to_fit("em", best, x, seconds, info, weights)
+    warn_collapsed(fit.covariances, fit.weights, fit.num_samples, float(reg), "em")
     return fit

@@ -1,158 +1,30 @@
-"""The result of fitting a Gaussian mixture, shared by every method (DESIGN.md 5, "Mixtures")."""
+"""``fit_mixture``: the one entry point of every mixture fitter (DESIGN.md 5, "Mixtures").
+
+The container and its bookkeeping live in :mod:`toapos.inference.fit_result` (re-exported here).
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
-
 import numpy as np
 
-__all__ = ["METHODS", "MixtureFit", "fit_mixture", "fit_record", "num_parameters", "validate_data"]
+from toapos.inference.em import fit_mixture_em
+from toapos.inference.fit_result import (
+    MixtureFit,
+    check_finite_fit,
+    fit_record,
+    information_criteria,
+    num_parameters,
+    validate_data,
+    validate_weights,
+)
+from toapos.inference.quasi_bayes import fit_mixture_qb
 
-
-@dataclass(frozen=True)
-class MixtureFit:
-    """A fitted K-component, D-dimensional Gaussian mixture.
-
-    Point estimates of the Bayesian methods (gibbs, nuts) are posterior means after label
-    alignment.  Arrays are NumPy (host) arrays.
-
-    Attributes:
-        method: ``"em" | "gibbs" | "qb" | "nuts"``.
-        weights: ``(num_components,)`` mixing weights.
-        means: ``(num_components, dim)`` component means [data units].
-        covariances: ``(num_components, dim, dim)`` component covariances [units^2].
-        log_likelihood: log p(data | point estimate) (6.4), plain, not penalised.
-        num_iterations: iterations (EM/QB) or draws per chain after warm-up (gibbs/nuts).
-        converged: EM/QB: stopping rule met before the cap; Bayesian: max r_hat < 1.01.
-        objective_trace: ``(num_iterations,)`` objective per iteration (log-likelihood for EM,
-            penalised log-likelihood (6.23) for QB, log joint for Gibbs; empty for NUTS).
-        seconds: wall time of the fit, compilation included [s].
-        samples: Bayesian methods only: dict of ``(num_chains, num_samples, ...)`` label-aligned
-            draws with keys ``weights``, ``means``, ``covariances``.
-        data: the data the fit saw, ``(num_samples, dim)`` (for diagnostics and checks).
-        info: method-specific extras (e.g. ``num_divergences``, ``restart_log_likelihoods``).
-    """
-
-    method: str
-    weights: np.ndarray
-    means: np.ndarray
-    covariances: np.ndarray
-    log_likelihood: float
-    num_iterations: int
-    converged: bool
-    objective_trace: np.ndarray
-    seconds: float
-    samples: dict[str, np.ndarray] | None = None
-    data: np.ndarray | None = field(default=None, repr=False)
-    info: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def num_components(self) -> int:
-        return int(self.weights.shape[0])
-
-    @property
-    def dim(self) -> int:
-        return int(self.means.shape[1])
-
-    def to_inference_data(self):
-        """ArviZ InferenceData with posterior, log_likelihood and posterior_predictive groups.
-
-        Only for the Bayesian methods (``gibbs``, ``nuts``); built by
-        :func:`toapos.analysis.diagnostics.mixture_inference_data`.
-        """
-        if self.samples is None:
-            raise ValueError(f"method {self.method!r} has no posterior samples")
-        from toapos.analysis.diagnostics import mixture_inference_data
-
-        return mixture_inference_data(self)
-
-
-# ----------------------------------------------------------------------------------------------
-# fit_mixture: the one entry point (DESIGN.md 5)
-# ----------------------------------------------------------------------------------------------
+__all__ = ["METHODS", "MixtureFit", "fit_mixture", "fit_record", "information_criteria",
+           "num_parameters", "validate_data", "validate_weights"]
 
 METHODS = ("em", "gibbs", "qb", "nuts")
-
-
-def num_parameters(num_components: int, dim: int) -> int:
-    """J(k) = k (d^2 + 3d)/2 + k - 1 free parameters of a full-covariance GMM (6.32)."""
-    k, d = int(num_components), int(dim)
-    return k * (d * d + 3 * d) // 2 + k - 1
-
-
-def validate_data(data, num_components: int) -> np.ndarray:
-    """Check data for a K-component fit and return it as a float ``(N, D)`` array.
-
-    Raises:
-        ValueError: (one line, naming the 0-based row where relevant) for data that are not 1-D or
-            2-D, empty, non-finite (NaN/inf), constant, with fewer distinct points than
-            components, or with fewer points than free parameters J(K) (6.32).
-    """
-    x = np.asarray(data)
-    if x.dtype.kind not in "fiu" and x.dtype != bool:
-        raise ValueError(f"data must be numeric, got dtype {x.dtype}")
-    x = x.astype(np.float64) if x.dtype.kind in "iub" else x
-    if x.ndim == 1:
-        x = x[:, None]
-    if x.ndim != 2:
-        raise ValueError(f"data must have shape (N,) or (N, D), got {np.shape(data)}")
-    k = int(num_components)
-    if k < 1:
-        raise ValueError(f"num_components must be >= 1, got {num_components}")
-    n, d = x.shape
-    if n == 0 or d == 0:
-        raise ValueError("data are empty")
-    bad = ~np.isfinite(x).all(axis=1)
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0])
-        raise ValueError(
-            f"data contain {int(bad.sum())} non-finite value(s) (NaN or inf), first at row {row}"
-        )
-    j = num_parameters(k, d)
-    if n < j:
-        raise ValueError(
-            f"{n} data points are fewer than the {j} free parameters of a {k}-component, "
-            f"{d}-dimensional mixture (J(k), eq. 6.32); use fewer components"
-        )
-    distinct = np.unique(x, axis=0).shape[0]
-    if distinct == 1:
-        raise ValueError("data are constant (a single distinct value): no variance to model")
-    if distinct < k:
-        raise ValueError(
-            f"only {distinct} distinct data values for {k} components; use at most {distinct}"
-        )
-    if np.any(np.var(x, axis=0) == 0):
-        col = int(np.flatnonzero(np.var(x, axis=0) == 0)[0])
-        raise ValueError(f"data dimension {col} is constant: the covariance would be singular")
-    return x
-
-
-def _warn_collapsed(covariances: np.ndarray, weights: np.ndarray, n: int, reg: float, method):
-    """Warn when a component has collapsed onto (almost) a single point (variance at the floor)."""
-    import warnings
-
-    eig = np.linalg.eigvalsh(covariances)[:, 0]
-    floor = max(10.0 * float(reg), 0.0)
-    collapsed = [int(k) for k in np.flatnonzero((eig <= floor) | (weights * n < 1.0 + 1e-9))]
-    if collapsed:
-        warnings.warn(
-            f"{method}: component(s) {collapsed} collapsed onto (nearly) a single point; their "
-            f"covariance is held at the reg_covar floor {reg:.3g} (the likelihood is unbounded "
-            "there). Consider fewer components or method='qb'.",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-
-
-def _check_finite_fit(fit: MixtureFit) -> MixtureFit:
-    for name in ("weights", "means", "covariances"):
-        if not np.all(np.isfinite(getattr(fit, name))):
-            raise ValueError(f"{fit.method}: the fit produced non-finite {name}; the data are "
-                             "degenerate for this number of components")
-    if not np.isfinite(fit.log_likelihood):
-        raise ValueError(f"{fit.method}: non-finite log-likelihood at the estimate")
-    return fit
+WEIGHTED_METHODS = ("em", "qb")
+"""Methods that take sample weights (the Bayesian samplers do not)."""
 
 
 def fit_mixture(
@@ -172,6 +44,7 @@ def fit_mixture(
     reg_covar: float | None = None,
     point_estimate: str = "mean",
     a_rule: str = "K",
+    weights=None,
 ) -> MixtureFit:
     """Fit a K-component Gaussian mixture by ``em``, ``gibbs``, ``qb`` or ``nuts`` (DESIGN.md 5).
 
@@ -183,7 +56,7 @@ def fit_mixture(
         seed: integer seed of every random choice.
         max_iter: EM/QB iteration cap (default 100, the thesis's).
         tol: EM/QB stopping threshold on the objective increase (default exp(-6) [A-28]).
-        num_restarts: EM/QB parallel restarts (default 4 for EM, 1 for QB).
+        num_restarts: EM/QB parallel restarts (default 4).
         prior: :class:`~toapos.models.mixture.MixturePrior` for gibbs/qb/nuts
             (default :func:`~toapos.models.mixture.default_prior`, SPEC 8.4 [NIT]).
         num_warmup: burn-in draws per chain (gibbs default 100, nuts default 500).
@@ -193,11 +66,15 @@ def fit_mixture(
             alternately), ``"kmeans++"``, ``"random"`` [A-27]; QB also ``"prior"`` (draws from the
             priors (6.22) [A-18]).  Gibbs: ``"kmeans++"`` (default, one start per chain) or
             ``"prior"`` (Algorithm 6's prior draw).
-        reg_covar: EM covariance floor [units^2] (default 1e-6 x mean data variance; QB default 0,
-            its penalty B already keeps covariances positive definite).
+        reg_covar: EM covariance floor [units^2] (default 1e-6 x the mean squared robust scale,
+            1.4826 MAD, of the data [N-25]; QB default 0, its penalty B already keeps
+            covariances positive definite).
         point_estimate: gibbs: ``"mean"`` (posterior mean after label alignment [A-16]) or
             ``"last"``.
         a_rule: QB: ``"K"`` (a = nu0 - K as printed) or ``"D"`` (a = nu0 - D) [A-17].
+        weights: em/qb: ``(N,)`` non-negative frequency weights of the rows: the weighted
+            log-likelihood ``sum_n w_n log p(x_n)`` is maximised, so integer weights fit like the
+            row-expanded data; rows of weight 0 are dropped; N of AIC/BIC is ``sum(weights)``.
 
     Returns:
         :class:`MixtureFit`.
@@ -207,19 +84,23 @@ def fit_mixture(
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+    w = None
+    if weights is not None:
+        if method not in WEIGHTED_METHODS:
+            raise ValueError(f"sample weights need method em or qb, not {method!r}")
+        raw = np.asarray(data)
+        w = validate_weights(weights, raw.shape[0] if raw.ndim else 0)
+        data, w = raw[w > 0], w[w > 0]
     x = validate_data(data, num_components)
     k = int(num_components)
     if method == "em":
-        from toapos.inference.em import fit_mixture_em
-
         fit = fit_mixture_em(x, k, seed=seed, max_iter=max_iter, tol=tol,
-                             num_restarts=num_restarts, init=init, reg_covar=reg_covar)
+                             num_restarts=num_restarts, init=init, reg_covar=reg_covar,
+                             weights=w)
     elif method == "qb":
-        from toapos.inference.quasi_bayes import fit_mixture_qb
-
         fit = fit_mixture_qb(x, k, seed=seed, max_iter=max_iter, tol=tol, prior=prior,
                              num_restarts=num_restarts, init=init, reg_covar=reg_covar,
-                             a_rule=a_rule)
+                             a_rule=a_rule, weights=w)
     elif method == "gibbs":
         from toapos.inference.gibbs import fit_mixture_gibbs
 
@@ -249,31 +130,4 @@ def fit_mixture(
             from dataclasses import replace
 
             fit = replace(fit, seconds=time.perf_counter() - t0)
-    return _check_finite_fit(fit)
-
-
-def fit_record(fit: MixtureFit) -> dict[str, Any]:
-    """The ``fit.json`` fields of one fit (DESIGN.md 5), JSON-ready (lists and floats).
-
-    ``method, num_components, dim, weights, means, covariances, log_likelihood, aic, bic,
-    num_iterations, converged, seconds``; AIC/BIC from the plain log-likelihood (6.33).
-    """
-    import math
-
-    n = 0 if fit.data is None else int(np.asarray(fit.data).shape[0])
-    j = num_parameters(fit.num_components, fit.dim)
-    ll = float(fit.log_likelihood)
-    return {
-        "method": fit.method,
-        "num_components": fit.num_components,
-        "dim": fit.dim,
-        "weights": np.asarray(fit.weights, dtype=float).tolist(),
-        "means": np.asarray(fit.means, dtype=float).tolist(),
-        "covariances": np.asarray(fit.covariances, dtype=float).tolist(),
-        "log_likelihood": ll,
-        "aic": -2.0 * ll + 2.0 * j,
-        "bic": -2.0 * ll + j * math.log(n) if n > 0 else float("nan"),
-        "num_iterations": int(fit.num_iterations),
-        "converged": bool(fit.converged),
-        "seconds": float(fit.seconds),
-    }
+    return check_finite_fit(fit)

@@ -13,27 +13,22 @@ from :func:`toapos.analysis.diagnostics.waic_loo` (imported lazily).
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from toapos.inference.mixture_fit import MixtureFit, fit_mixture, num_parameters, validate_data
+from toapos.inference.fit_result import (
+    MixtureFit,
+    information_criteria,
+    num_parameters,
+    validate_data,
+    validate_weights,
+)
+from toapos.inference.mixture_fit import fit_mixture
 
 __all__ = ["Selection", "information_criteria", "num_parameters", "select_components"]
-
-
-def information_criteria(log_likelihood: float, num_components: int, dim: int,
-                         num_samples: int) -> dict:
-    """Return ``{"num_parameters": J(k), "aic": ..., "bic": ...}`` (6.32)-(6.33)."""
-    j = num_parameters(num_components, dim)
-    return {
-        "num_parameters": j,
-        "aic": -2.0 * float(log_likelihood) + 2.0 * j,
-        "bic": -2.0 * float(log_likelihood) + j * math.log(num_samples),
-    }
 
 
 @dataclass(frozen=True)
@@ -85,6 +80,7 @@ def select_components(
     num_chains: int | None = None,
     a_rule: str = "K",
     progress=None,
+    weights=None,
 ) -> Selection:
     """Fit k = ``min_components``..``max_components`` and tabulate J(k), AIC, BIC (6.32)-(6.33).
 
@@ -103,6 +99,8 @@ def select_components(
             "K" and the default nu0 = D + 2, k > D + 2 makes a negative and small components
             leave the M-step (6.28b) undefined.
         progress: optional callable wrapping the iterable of k (e.g. a progress bar).
+        weights: em/qb: ``(N,)`` frequency weights of the rows (see
+            :func:`~toapos.inference.mixture_fit.fit_mixture`); N of BIC is their sum.
 
     Returns:
         :class:`Selection`.
@@ -110,8 +108,13 @@ def select_components(
     if max_components < min_components or min_components < 1:
         raise ValueError(f"need 1 <= min_components <= max_components, got {min_components}, "
                          f"{max_components}")
+    if weights is not None:
+        raw = np.asarray(data)
+        w = validate_weights(weights, raw.shape[0] if raw.ndim else 0)
+        data, weights = raw[w > 0], w[w > 0]
     x = validate_data(data, min_components)
     n, d = x.shape
+    n_eff = n if weights is None else float(np.sum(weights))
     rows, fits, notes = [], [], []
     ks = range(int(min_components), int(max_components) + 1)
     for k in progress(ks) if progress is not None else ks:
@@ -127,9 +130,9 @@ def select_components(
                           num_restarts=num_restarts,
                           prior=None if prior_fn is None else prior_fn(x, k),
                           num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
-                          a_rule=a_rule)
+                          a_rule=a_rule, weights=weights)
         row = {"num_components": k, "log_likelihood": fit.log_likelihood,
-               **information_criteria(fit.log_likelihood, k, d, n)}
+               **information_criteria(fit.log_likelihood, k, d, n_eff)}
         if method in ("gibbs", "nuts"):
             from toapos.analysis.diagnostics import waic_loo
 

@@ -52,6 +52,7 @@ def default_prior(
     alpha0: float = 1.0,
     tau: float = 0.01,
     nu0: float | None = None,
+    weights: Array | None = None,
 ) -> MixturePrior:
     """Build the documented default prior from the data (SPEC.md 8.4 [NIT], not from the thesis).
 
@@ -63,6 +64,8 @@ def default_prior(
         data: ``(num_samples,)`` or ``(num_samples, dim)`` observations.
         num_components: K.
         alpha0, tau, nu0: overrides of the scalar defaults (nu0 defaults to D + 2).
+        weights: ``(num_samples,)`` frequency weights of the rows (None = ones): the sample
+            mean and covariance are those of the row-expanded data.
 
     Returns:
         A :class:`MixturePrior` with leading axis ``num_components``.
@@ -72,9 +75,16 @@ def default_prior(
         x = x[:, None]
     n, d = x.shape
     nu = float(d + 2) if nu0 is None else float(nu0)
-    mean = jnp.mean(x, axis=0)
-    centred = x - mean
-    cov = centred.T @ centred / max(n - 1, 1)
+    if weights is None:
+        mean = jnp.mean(x, axis=0)
+        centred = x - mean
+        cov = centred.T @ centred / max(n - 1, 1)
+    else:
+        w = jnp.asarray(weights, x.dtype)
+        total = jnp.sum(w)
+        mean = (w @ x) / total
+        centred = x - mean
+        cov = (w[:, None] * centred).T @ centred / jnp.maximum(total - 1.0, 1.0)
     # a data set of identical points has zero sample covariance: keep the prior proper
     scale = jnp.maximum(jnp.trace(cov) / d, jnp.finfo(x.dtype).tiny) * 1e-6
     cov = cov + scale * jnp.eye(d, dtype=x.dtype)

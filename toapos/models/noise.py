@@ -302,7 +302,8 @@ def component_log_probs(params: MixtureParams, x: ArrayLike) -> Array:
     return _log_probs_chol(jnp.log(w), mu, jnp.linalg.cholesky(cov), jnp.asarray(x))
 
 
-def component_log_probs_1d(log_weights: Array, means: Array, variances: Array, x: Array) -> Array:
+def component_log_probs_1d(log_weights: Array, means: Array, variances: Array, x: Array, *,
+                           unrolled: bool = False):
     """The fast 1-D path of :func:`component_log_probs`: scalar variances, no Cholesky.
 
     log pi_k - 1/2 log(2 pi v_k) - (x - mu_k)^2 / (2 v_k), broadcasting ``x[..., None]``
@@ -311,10 +312,18 @@ def component_log_probs_1d(log_weights: Array, means: Array, variances: Array, x
     Args:
         log_weights, means, variances: ``(..., K)`` [log, data units, units^2].
         x: ``(...)`` scalar points (not ``(..., 1)``).
+        unrolled: return a list of K arrays shaped like ``x`` instead of one ``(..., K)``
+            array (needs ``(K,)`` parameters; the per-component constants are computed once,
+            and elementwise kernels over the points -- the fused EM pass -- fuse best this way).
 
     Returns:
-        ``(..., K)``.
+        ``(..., K)``, or with ``unrolled`` a list of K arrays ``(...)``.
     """
+    if unrolled:
+        const = log_weights - 0.5 * (_LOG_2PI + jnp.log(variances))
+        half_prec = 0.5 / variances
+        return [const[j] - half_prec[j] * (x - means[j]) ** 2
+                for j in range(log_weights.shape[-1])]  # static K
     d = x[..., None] - means
     return log_weights - 0.5 * (_LOG_2PI + jnp.log(variances)) - 0.5 * d * d / variances
 

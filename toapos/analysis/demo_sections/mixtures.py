@@ -31,6 +31,7 @@ __all__ = [
     "add_comparison",
     "add_section",
     "compare_fits",
+    "expand_rows",
     "method_record",
     "parameter_rows",
 ]
@@ -87,6 +88,32 @@ def compare_fits(
         if say:
             say(f"  {m}: log-likelihood {fits[m].log_likelihood:.2f} in {fits[m].seconds:.2f} s")
     return fits
+
+
+MAX_EXPANDED_ROWS = 1_000_000
+"""Largest row-expanded data set :func:`expand_rows` builds."""
+
+
+def expand_rows(data, sample_weights):
+    """The rows of ``data`` repeated by their whole-number frequency weights.
+
+    ``toapos compare`` fits all four methods to the same data; Gibbs and NUTS take no sample
+    weights, so the weighted rows are expanded for all of them.
+
+    Raises:
+        ValueError: weights that are not whole numbers, or more than :data:`MAX_EXPANDED_ROWS`
+            rows after expansion.
+    """
+    w = np.asarray(sample_weights, dtype=float)
+    counts = np.rint(w)
+    if np.any(np.abs(w - counts) > 1e-9):
+        i = int(np.flatnonzero(np.abs(w - counts) > 1e-9)[0])
+        raise ValueError(f"compare repeats each row by its weight (Gibbs and NUTS take no "
+                         f"weights), so weights must be whole numbers; found {w[i]:g}")
+    if counts.sum() > MAX_EXPANDED_ROWS:
+        raise ValueError(f"the weights repeat the rows to {int(counts.sum()):,} points, more "
+                         f"than the {MAX_EXPANDED_ROWS:,} compare accepts")
+    return np.repeat(np.asarray(data), counts.astype(np.int64), axis=0)
 
 
 def method_record(fit, *, idata=None) -> dict:
