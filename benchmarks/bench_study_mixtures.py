@@ -12,7 +12,7 @@ from benchmarks._common import write_result
 
 
 def main(quick: bool = False) -> dict:
-    from toapos.analysis.studies.gmm_scenarios import StudyConfig, run_study
+    from toapos.analysis.studies.mixtures import StudyConfig, run_study
 
     cfg = StudyConfig(runs=20 if quick else 500, size=1000,
                       fisher_samples=20_000 if quick else 200_000)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from toapos.analysis.studies import gmm_scenarios as g
+from toapos.analysis.studies import mixtures as g
 from toapos.models.mixture import MixtureParams
 
 
