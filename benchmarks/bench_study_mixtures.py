@@ -12,12 +12,12 @@ from benchmarks._common import write_result
 
 
 def main(quick: bool = False) -> dict:
-    from toapos.analysis.studies.mixtures import StudyConfig, run_study
+    from toapos.analysis.studies.mixtures import StudyConfig, run
 
     cfg = StudyConfig(runs=20 if quick else 500, size=1000,
                       fisher_samples=20_000 if quick else 200_000)
     t0 = time.perf_counter()
-    result = run_study(cfg, quiet=True)
+    result = run(cfg, quiet=True)
     total = time.perf_counter() - t0
     table = {f"scenario{r['scenario']}_{r['group']}": {m: r.get(m) for m in ("em", "gibbs", "qb")}
              | {"floor": r["floor"]} for r in result.table}

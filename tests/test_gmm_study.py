@@ -1,4 +1,5 @@
-"""The Table 6.2 metric (SPEC 7.7), label alignment, the Fisher floor, and the study end to end."""
+"""``toapos study mixtures``: the Table 6.2 metric, label alignment, the Fisher floor, the signed
+multi-start [S-1, S-2] against the literal start, the stalled-run detector [S-3], end to end."""
 
 import json
 
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 
 from toapos.analysis.studies import mixtures as g
+from toapos.inference import em
 from toapos.models.mixture import MixtureParams
 
 
@@ -88,6 +90,91 @@ def test_em_from_truth_attains_the_floor():
         assert abs(e[grp].mean() - f[grp]) < 4 * se + 0.02 * f[grp]
 
 
+def test_signed_start_reaches_both_signs_and_the_literal_start_does_not():
+    x, _ = g.simulate(jax.random.PRNGKey(0), g.SCENARIOS[1], 1, 1000)
+    x = x[0]
+    keys = jax.random.split(jax.random.PRNGKey(1), 400)
+    signed = jax.vmap(lambda k: g.signed_random_start(k, x, 2))(keys)
+    literal = jax.vmap(lambda k: em.init_thesis_random(k, x, 2))(keys)
+    bound = np.max(np.abs(np.asarray(x)), axis=0)
+    m = np.asarray(signed.means)
+    assert np.all(np.abs(m) <= bound)
+    # u ~ U(-1, 1): each sign in about half of the draws (binomial, 400 x 2 per dimension)
+    frac_neg = np.mean(m < 0, axis=(0, 1))
+    assert np.all(np.abs(frac_neg - 0.5) < 4 * np.sqrt(0.25 / 800))
+    # the literal start [A-27] never puts a mean at negative e_1 (max x_1 > 0 here), where
+    # mu^(2) = (-2, 1) lies
+    assert np.all(np.asarray(literal.means)[..., 0] >= 0)
+    np.testing.assert_allclose(signed.covariances[0, 1], np.max(np.abs(np.asarray(x))) * np.eye(2))
+    np.testing.assert_allclose(signed.weights, 0.5)
+
+
+def test_stalled_flags_the_merged_saddle_only():
+    truth = g.SCENARIOS[1]
+    pooled = jnp.mean(truth.means, axis=0)
+    merged = MixtureParams(jnp.array([[0.44, 0.56]]), jnp.stack([pooled + 0.1, pooled - 0.1])[None],
+                           truth.covariances[None] * 3)
+    good = jax.tree.map(lambda a: a[None], truth)
+    assert g.stalled(merged, truth, 0.5).tolist() == [True]
+    assert g.stalled(good, truth, 0.5).tolist() == [False]
+
+
+def _batch(cfg, method, runs=30, seed=5):
+    xs, _ = g.simulate(jax.random.PRNGKey(11), g.SCENARIOS[1], runs, 1000)
+    keys = jax.random.split(jax.random.PRNGKey(seed), runs)
+    params, _ = g._make_batch_fns(cfg)[method](keys, xs)
+    return xs, keys, params
+
+
+def test_best_of_starts_is_the_best_of_the_single_runs():
+    """The kept EM fit has the highest final log-likelihood of its starts, each rerun alone."""
+    cfg = g.StudyConfig(num_starts=3)
+    xs, keys, params = _batch(cfg, "em", runs=4)
+
+    @jax.jit
+    def singles(key, x):  # each start alone, as an ordinary EM run
+        reg = em.default_reg_covar(x, cfg.reg_covar_scale)
+        return jax.vmap(lambda k: em.run_em(x, g.signed_random_start(k, x, 2),
+                                            max_iter=cfg.max_iter, tol=cfg.tol,
+                                            reg_covar=reg).objective)(jax.random.split(key, 3))
+
+    for i in range(4):
+        kept = em.log_likelihood(jax.tree.map(lambda a, i=i: a[i], params), xs[i])
+        assert float(kept) == pytest.approx(float(jnp.max(singles(keys[i], xs[i]))), abs=1e-8)
+
+
+def test_signed_multi_start_removes_the_stalls_of_the_literal_start():
+    """Scenario 1, 30 data sets: the literal single start [A-27] stalls at the merged saddle in
+    about a quarter of them (P(no stall in 30) = 0.76^30 < 3e-4); four signed starts leave none
+    (P(any) ~ 30 x 1.5e-4), and a single stall would add ~14 / 30 to the mean total error."""
+    truth = g.SCENARIOS[1]
+    for method in ("em", "qb"):
+        _, _, lit = _batch(g.StudyConfig(start="thesis", num_starts=1), method)
+        _, _, new = _batch(g.StudyConfig(), method)
+        lit, new = g.align_to_truth(lit, truth), g.align_to_truth(new, truth)
+        assert g.stalled(lit, truth, 0.5).mean() > 0.05
+        assert not g.stalled(new, truth, 0.5).any()
+        assert g.group_squared_errors(new, truth)["total"].mean() < 0.1
+
+
+def test_config_rejects_bad_settings():
+    for bad in (dict(start="both"), dict(num_starts=0), dict(methods=("em", "x")),
+                dict(gibbs_burnin=100), dict(size=5)):
+        with pytest.raises(ValueError, match=next(iter(bad)).split("_")[0]):
+            g.StudyConfig(**bad).check()
+
+
+@pytest.mark.slow
+def test_gibbs_best_chain_removes_the_stalls():
+    truth = g.SCENARIOS[1]
+    _, _, one = _batch(g.StudyConfig(gibbs_chains=1), "gibbs", runs=40)
+    _, _, best = _batch(g.StudyConfig(), "gibbs", runs=40)
+    one, best = g.align_to_truth(one, truth), g.align_to_truth(best, truth)
+    assert g.stalled(one, truth, 0.5).mean() > 0.1  # ~1/3 expected
+    assert not g.stalled(best, truth, 0.5).any()
+    assert g.group_squared_errors(best, truth)["total"].mean() < 0.2
+
+
 @pytest.mark.slow
 def test_study_end_to_end_via_cli(tmp_path):
     from toapos.cli import main
@@ -95,11 +182,13 @@ def test_study_end_to_end_via_cli(tmp_path):
     out = tmp_path / "study"
     assert main(["study", "mixtures", "--runs", "4", "--size", "150", "--fisher-samples",
                  "5000", "--out", str(out), "--quiet"]) == 0
-    for name in ("report.md", "table_6_2.csv", "config.json", "errors_per_run.csv",
+    for name in ("report.md", "table_6_2.csv", "shares.csv", "config.json", "errors_per_run.csv",
                  "figures/fig_6_2_scenarios.png", "figures/fig_6_3_trajectories.png",
                  "figures/fig_6_4_objectives.png"):
         assert (out / name).exists(), name
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["runs"] == 4 and "nit" in cfg and cfg["tol"] == pytest.approx(np.exp(-6))
+    assert cfg["runs"] == 4 and cfg["tol"] == pytest.approx(np.exp(-6))
+    assert cfg["start"] == "signed" and cfg["num_starts"] == 4 and "S-1" in str(cfg)
     text = (out / "report.md").read_text()
-    assert "A-30" in text and "floor" in text
+    assert "thesis EM [A-30]" in text and "floor" in text and "stalled" in text
+    assert "driven by" in text

@@ -1,7 +1,7 @@
 """Figures, one function per kind (matplotlib, Agg, PNG via :meth:`Report.figure`).
 
-Each function takes tables (pandas) and returns a :class:`matplotlib.figure.Figure`; saving is
-the caller's job (``report.figure(fig, name, caption)``).
+Each function takes tables (pandas) or arrays and returns a :class:`matplotlib.figure.Figure`;
+saving is the caller's job (``report.figure(fig, name, caption)``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,21 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
-__all__ = ["COMPONENT_COLOURS", "plot_drive_map", "plot_error_histograms"]
+__all__ = [
+    "COMPONENT_COLOURS",
+    "plot_bank_weights",
+    "plot_drive_map",
+    "plot_error_cdfs",
+    "plot_error_histograms",
+    "plot_estimate_trajectories",
+    "plot_mixture_samples",
+    "plot_objective_traces",
+    "plot_rmse_against_bound",
+    "plot_selection",
+    "plot_trajectory_scatter",
+    "plot_two_bs_crlb",
+    "plot_two_bs_geometry",
+]
 
 #: Colours of the latent components (and of the LOS / non-LOS split of the ``los`` column).
 COMPONENT_COLOURS = {
@@ -226,4 +240,271 @@ def plot_error_histograms(
     for ax in axes[len(groups):]:
         ax.set_visible(False)
     fig.tight_layout()
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# The thesis's studies (toapos.analysis.studies): each function takes arrays, returns a Figure
+# ---------------------------------------------------------------------------------------------
+
+
+def plot_mixture_samples(examples: dict) -> plt.Figure:
+    """Fig. 6.2: one sample of each scenario; component 1 blue, component 2 red.
+
+    Args:
+        examples: ``{scenario: (x (N, 2), labels (N,))}``.
+    """
+    fig, axes = plt.subplots(1, len(examples), figsize=(4.2 * len(examples), 3.8), squeeze=False)
+    for ax, (s, (x, z)) in zip(axes[0], sorted(examples.items()), strict=True):
+        for k, colour in ((0, "tab:blue"), (1, "tab:red")):
+            sel = z == k
+            ax.scatter(x[sel, 0], x[sel, 1], s=4, alpha=0.6, color=colour,
+                       label=f"component {k + 1} ({int(sel.sum())})")
+        ax.set_title(f"scenario {s}")
+        ax.set_xlabel("e_1")
+        ax.set_ylabel("e_2")
+        ax.legend(loc="upper right", fontsize=8, markerscale=3)
+    fig.tight_layout()
+    return fig
+
+
+def plot_estimate_trajectories(tr: dict, true_means: np.ndarray) -> plt.Figure:
+    """Fig. 6.3: mu^(k)_d against iteration for QB, EM, Gibbs; truth green; stops dashed.
+
+    Args:
+        tr: ``em``, ``qb``, ``gibbs`` -> ``(iterations + 1, K, D)`` aligned means; ``em_stop``,
+            ``qb_stop`` termination iterations.
+        true_means: ``(K, D)``.
+    """
+    k_num, d_num = np.asarray(true_means).shape
+    fig, axes = plt.subplots(k_num, d_num, figsize=(10, 3.25 * k_num), sharex=True,
+                             squeeze=False)
+    styles = {"qb": ("QB", "tab:red", 3.0), "em": ("EM", "black", 1.2),
+              "gibbs": ("Gibbs", "tab:blue", 1.2)}
+    for k in range(k_num):
+        for d in range(d_num):
+            ax = axes[k, d]
+            for name, (label, colour, lw) in styles.items():
+                ax.plot(np.arange(tr[name].shape[0]), tr[name][:, k, d], color=colour, lw=lw,
+                        label=label, alpha=0.8)
+            ax.axhline(float(true_means[k, d]), color="green", lw=2, label="true value")
+            ax.axvline(tr["qb_stop"], color="tab:red", ls="--", lw=1, label="QB stops")
+            ax.axvline(tr["em_stop"], color="black", ls="--", lw=1, label="EM stops")
+            ax.set_ylabel(f"μ^({k + 1})_{d + 1}")
+            ax.set_title(f"component {k + 1}, dimension {d + 1}", fontsize=10)
+    for ax in axes[-1]:
+        ax.set_xlabel("iteration")
+    axes[0, 0].legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    return fig
+
+
+def plot_objective_traces(tr: dict) -> plt.Figure:
+    """Fig. 6.4: EM log-likelihood and QB penalised log-likelihood (6.23) against iteration.
+
+    Args:
+        tr: ``em_objective``, ``qb_objective`` traces ``(iterations + 1,)`` and ``em_stop``,
+            ``qb_stop``.
+    """
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for key, label, colour, stop in (("em_objective", "EM: log-likelihood (6.11)", "black",
+                                      tr["em_stop"]),
+                                     ("qb_objective", "QB: penalised log-likelihood (6.23)",
+                                      "tab:red", tr["qb_stop"])):
+        y = tr[key][: stop + 1]
+        ax.plot(np.arange(len(y)), y, color=colour, marker=".", ms=4, label=label)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("objective [nats]")
+    ax.set_title("scenario 1, first data set, until each method's stopping rule")
+    lo = min(tr["em_objective"][min(2, tr["em_stop"])], tr["qb_objective"][min(2, tr["qb_stop"])])
+    hi = max(np.nanmax(tr["em_objective"]), np.nanmax(tr["qb_objective"]))
+    ax.set_ylim(lo - 0.05 * (hi - lo + 1), hi + 0.05 * (hi - lo + 1))
+    ax.legend()
+    fig.tight_layout()
+    return fig
+
+
+def plot_selection(selections, title: str = "") -> plt.Figure:
+    """AIC and BIC against k (thesis Fig. 6.5), one panel per group; best k marked.
+
+    Args:
+        selections: a :class:`~toapos.inference.selection.Selection` or ``{name: Selection}``.
+    """
+    if not isinstance(selections, dict):
+        selections = {"": selections}
+    n = len(selections)
+    fig, axes = plt.subplots(1, n, figsize=(5.2 * n, 3.8), squeeze=False)
+    for ax, (name, sel) in zip(axes[0], selections.items(), strict=True):
+        ks = [r["num_components"] for r in sel.criteria]
+        for crit, colour, best in (("aic", "tab:blue", sel.best_aic),
+                                   ("bic", "tab:red", sel.best_bic)):
+            ax.plot(ks, [r[crit] for r in sel.criteria], marker="o", color=colour,
+                    label=f"{crit.upper()} (best k = {best})")
+            ax.plot([best], [next(r[crit] for r in sel.criteria if r["num_components"] == best)],
+                    marker="*", ms=14, color=colour)
+        ax.set_xlabel("number of components k")
+        ax.set_ylabel("criterion (lower is better)")
+        ax.set_xticks(ks)
+        ax.set_title(name if name and name != "all" else title, fontsize=10)
+        ax.legend(fontsize=8)
+    if title and n > 1:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def _draw_sites(ax, sites: np.ndarray, names: Sequence[str], lim=((-1800, 1800), (-1600, 1600))):
+    ax.plot(sites[:, 0], sites[:, 1], "o", color="tab:red", ms=7, label="BS sites")
+    for nme, (x, y) in zip(names, sites, strict=True):
+        ax.annotate(nme, (x, y), textcoords="offset points", xytext=(6, 6), fontsize=9)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal")
+    ax.set_xlim(*lim[0])
+    ax.set_ylim(*lim[1])
+    ax.grid(alpha=0.3)
+
+
+def plot_two_bs_geometry(sites: np.ndarray, names: Sequence[str], truth: np.ndarray,
+                         solutions: np.ndarray, pair_changed: np.ndarray) -> plt.Figure:
+    """Fig. 5.3: sites, true trajectory, noise-free solutions of both modes, pair changes.
+
+    Args:
+        sites: ``(S, 2)`` [m]; names: ``S`` labels; truth: ``(T, 2)`` [m];
+        solutions: ``(T, 2, 2)`` noise-free solutions of delta = +1, -1; pair_changed: ``(T,)``.
+    """
+    fig, ax = plt.subplots(figsize=(7, 6.5))
+    _draw_sites(ax, sites, names)
+    ax.plot(solutions[:, 0, 0], solutions[:, 0, 1], ".", color="tab:blue", ms=3,
+            label=r"solution $\delta=+1$")
+    ax.plot(solutions[:, 1, 0], solutions[:, 1, 1], ".", color="black", ms=3,
+            label=r"solution $\delta=-1$")
+    ax.plot(truth[:, 0], truth[:, 1], "-", color="tab:green", lw=2, label="true trajectory")
+    pc = truth[np.asarray(pair_changed, bool)]
+    ax.plot(pc[:, 0], pc[:, 1], "x", color="red", ms=10, mew=2, label="BS-pair change")
+    ax.plot(*truth[0], "s", color="tab:green", ms=8,
+            label=f"start ({truth[0, 0]:.0f}, {truth[0, 1]:.0f})")
+    ax.legend(loc="lower left", fontsize=8)
+    ax.set_title("Flower trajectory and noise-free UT solutions (Fig. 5.3)")
+    return fig
+
+
+def plot_two_bs_crlb(sites: np.ndarray, names: Sequence[str], truth: np.ndarray,
+                     crlb: np.ndarray, sigma_text: str = "") -> plt.Figure:
+    """Fig. 5.6: the snapshot CRLB sqrt(tr J^-1) (5.20)-(5.22) along the path, log colour scale.
+
+    Args:
+        crlb: ``(T,)`` [m] (capped at 10 km for display).
+    """
+    from matplotlib.colors import LogNorm
+
+    fig, ax = plt.subplots(figsize=(7, 6.5))
+    _draw_sites(ax, sites, names)
+    c = np.clip(crlb, 1.0, 1e4)
+    sc = ax.scatter(truth[:, 0], truth[:, 1], c=c, cmap="viridis", s=18,
+                    norm=LogNorm(vmin=max(1.0, c.min()), vmax=min(1e4, c.max())))
+    fig.colorbar(sc, ax=ax, shrink=0.8, label=r"CRLB $\sqrt{\mathrm{tr}\,J^{-1}}$ [m] (log scale)")
+    ax.set_title(f"Static CRLB along the path{', ' + sigma_text if sigma_text else ''} (Fig. 5.6)")
+    return fig
+
+
+def plot_bank_weights(times: np.ndarray, panels: Sequence[tuple[np.ndarray, np.ndarray, str]],
+                      changes: np.ndarray, t_max: float = 120.0) -> plt.Figure:
+    """Fig. 5.8: normalised weights of both modes against time for one run, per panel.
+
+    Args:
+        times: ``(T,)`` [s].
+        panels: ``(log_weights (T, M), modes (T, M), title)`` per panel.
+        changes: times of the BS-pair changes [s] (dotted lines).
+    """
+    fig, axes = plt.subplots(len(panels), 1, figsize=(9, 3.0 * len(panels)), squeeze=False)
+    for ax, (log_w, modes, title) in zip(axes[:, 0], panels, strict=True):
+        w = np.exp(log_w)
+        ax.plot(times, np.sum(np.where(modes == 1, w, 0), 1), "-", color="tab:blue",
+                label=r"$\delta=+1$")
+        ax.plot(times, np.sum(np.where(modes == -1, w, 0), 1), "--", color="black",
+                label=r"$\delta=-1$")
+        for c in changes:
+            ax.axvline(c, color="k", ls=":", lw=1)
+        ax.set_ylabel("normalised weight")
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_xlim(0, min(times[-1], t_max))
+        ax.legend(loc="center right")
+        ax.set_title(title, fontsize=10)
+    axes[-1, 0].set_xlabel("time [s]; dotted lines: BS-pair changes")
+    fig.tight_layout()
+    return fig
+
+
+def plot_rmse_against_bound(times: np.ndarray, curves: Sequence[tuple[np.ndarray, str]],
+                            selected: Sequence[tuple[np.ndarray, str]], bound: np.ndarray,
+                            changes: np.ndarray, title: str = "") -> plt.Figure:
+    """Fig. 5.9: (a) RMSE of the MMSE estimate (5.19) against the bound sqrt(tr C_PM) (5.24);
+    (b) the state-selection estimate (5.18).
+
+    Args:
+        curves, selected: ``(values (T,), label)`` for panels (a) and (b).
+        bound: ``(T,)`` [m]; changes: pair-change times [s].
+    """
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    for ax, group in zip(axes, (curves, selected), strict=True):
+        for i, (v, label) in enumerate(group):
+            colour = ("tab:blue", "tab:green", "tab:purple", "tab:brown")[i % 4]
+            ax.semilogy(times, v, color=colour,
+                        lw=1.5 if i == 0 else 1, label=label)
+        ax.semilogy(times, bound, "--", color="black",
+                    label=r"$\sqrt{\mathrm{tr}\,C^{PM}_{t|t}}$ (5.24)")
+        ax.set_ylabel("[m]")
+        ax.legend(fontsize=8)
+        for c in changes:
+            ax.axvline(c, color="k", ls=":", lw=0.7)
+        ax.grid(alpha=0.3, which="both")
+    axes[0].set_title(f"{title} (Fig. 5.9a)")
+    axes[1].set_title("State-selection estimate (Fig. 5.9b)")
+    axes[1].set_xlabel("time [s]")
+    fig.tight_layout()
+    return fig
+
+
+def plot_trajectory_scatter(sites: np.ndarray, names: Sequence[str], truth: np.ndarray,
+                            estimates: np.ndarray, max_runs: int = 50) -> plt.Figure:
+    """Fig. 5.10: scatter of the estimated trajectories and their mean over runs.
+
+    Args:
+        estimates: ``(runs, T, 2)`` [m].
+    """
+    fig, ax = plt.subplots(figsize=(7, 6.5))
+    _draw_sites(ax, sites, names, lim=((-1100, 1100), (-1000, 1000)))
+    k = min(max_runs, estimates.shape[0])
+    ax.plot(estimates[:k, :, 0].ravel(), estimates[:k, :, 1].ravel(), ".", color="tab:gray",
+            ms=1, alpha=0.4, label=f"state-selection estimates ({k} runs)")
+    ax.plot(truth[:, 0], truth[:, 1], "-", color="tab:green", lw=1.5, label="truth")
+    mean = estimates.mean(axis=0)
+    ax.plot(mean[:, 0], mean[:, 1], "-", color="tab:blue", lw=1,
+            label=f"mean over {estimates.shape[0]} runs")
+    ax.legend(loc="lower left", fontsize=8)
+    ax.set_title("Estimated trajectory (Fig. 5.10)")
+    return fig
+
+
+def plot_error_cdfs(series: Sequence[tuple[np.ndarray, str]], *, percentile: float = 95.0,
+                    title: str = "Error CDF over all runs and steps") -> plt.Figure:
+    """Empirical CDFs of pooled horizontal errors (log x), with a marked percentile each.
+
+    Args:
+        series: ``(errors (any shape) [m], label)``; non-finite errors count as beyond the axis.
+    """
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for err, label in series:
+        e = np.sort(np.asarray(err, float).ravel())
+        p = np.percentile(e, percentile)
+        line = ax.semilogx(e, np.arange(1, e.size + 1) / e.size,
+                           label=f"{label}: {percentile:g} % = {p:.1f} m")
+        ax.axvline(p, color=line[0].get_color(), ls=":")
+    ax.axhline(percentile / 100.0, color="k", lw=0.7)
+    ax.set_xlabel("horizontal error [m]")
+    ax.set_ylabel("CDF")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(title)
     return fig

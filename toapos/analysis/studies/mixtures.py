@@ -1,11 +1,18 @@
-"""The thesis's Gaussian-mixture simulation study (SPEC.md 7.7, 8.4; thesis Section 6.2.1).
+"""The thesis's Gaussian-mixture simulation study: ``toapos study mixtures`` (Section 6.2.1).
 
-Three scenarios of 2-component, 2-D mixtures (Table 8.4-B); for each, ``runs`` (500) data sets of
-``size`` (1000) draws; EM, Gibbs and QB on every data set, each ``vmap``ped over the data sets; the
-MSE per parameter group after label alignment against the truth (SPEC 7.7), beside the thesis's
-Table 6.2 (SPEC 8.4-C, printed header order QB | Gibbs | EM, with the [A-30] alternative noted)
-and the asymptotic floor of every group: the trace of that group's block of the inverse Fisher
-information of the mixture at the true parameters, divided by N.
+Three scenarios of 2-component, 2-D mixtures (thesis Table 6.1, [A-29]); for each, ``runs`` (500)
+data sets of ``size`` (1000) draws; EM (Algorithm 5), Gibbs (Algorithm 6) and QB (Algorithm 7) on
+every data set, each ``vmap``ped over the data sets; the MSE per parameter group after label
+alignment against the truth, beside the thesis's Table 6.2 (printed header order QB | Gibbs | EM,
+and the [A-30] reading QB | EM | Gibbs) and the asymptotic floor of every group: the trace of
+that group's block of the inverse Fisher information of the mixture at the true parameters,
+divided by N.
+
+Starts.  The thesis's random start [A-27] draws both means in [0, max x]; in scenario 1
+(mu^(2) = (-2, 1)) about a quarter of such runs stall at the merged saddle.  The study draws the
+same start with a sign [S-1] and keeps the best of ``num_starts`` (4) of them, EM and QB each
+with their own draws; Gibbs keeps the best of ``gibbs_chains`` (8) chains from prior draws [S-2].
+``StudyConfig(start="thesis", num_starts=1, gibbs_chains=1)`` is the literal single-start study.
 
 Fisher information: per-sample ``I(psi) = E[s s^T]`` with ``s = grad_psi log p(e | psi)``, the
 score in the natural parameters (mu^(1), mu^(2), the 3 unique entries of each Sigma, pi^(1)),
@@ -13,10 +20,8 @@ averaged over a large fixed-seed sample from the truth (``fisher_samples``, defa
 scenario 3 the two components are identical and I is singular (the model is not identifiable
 there): no floor is reported.
 
-Settings the thesis leaves open [NIT] are in :class:`StudyConfig` and written to
-``config.json`` and the report.  Figures: 6.2 (one sample per scenario), 6.3 (trajectories of the
-mean estimates on scenario 1), 6.4 (EM and QB objective against iteration), and the AIC/BIC plot
-of model selection (Fig. 6.5 style, :func:`plot_selection`, used by ``toapos select --plot``).
+Contract: :func:`run` (config -> :class:`MixturesResult`, no I/O) and :func:`write` (result ->
+report.md, tables, config.json, figures 6.2-6.4 from :mod:`toapos.analysis.plots`).
 """
 
 from __future__ import annotations
@@ -25,29 +30,34 @@ import itertools
 import math
 import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from toapos.inference import em, gibbs, quasi_bayes  # noqa: E402
-from toapos.models.mixture import MixtureParams, default_prior  # noqa: E402
+from toapos.analysis.plots import plot_selection
+from toapos.inference import em, gibbs, quasi_bayes
+from toapos.models.mixture import MixtureParams, default_prior
 
 __all__ = [
     "GROUPS",
     "SCENARIOS",
     "THESIS_TABLE_6_2",
+    "MixturesResult",
     "StudyConfig",
     "align_to_truth",
     "fisher_floor",
     "group_squared_errors",
     "plot_selection",
+    "run",
     "run_study",
+    "settings",
+    "signed_random_start",
+    "simulate",
+    "stalled",
+    "write",
     "write_study",
 ]
 
@@ -97,7 +107,8 @@ THESIS_TABLE_6_2 = {
 
 @dataclass(frozen=True)
 class StudyConfig:
-    """Every setting of the study; [NIT] marks values not from the thesis.
+    """Every setting of the study; [NIT] marks values not from the thesis, [S-n] the study's own
+    documented choices (docs/assumptions.md, "Studies").
 
     Attributes:
         runs: Monte Carlo data sets per scenario (thesis 500).
@@ -106,20 +117,35 @@ class StudyConfig:
         seed: master seed.
         max_iter: EM/QB iteration cap (thesis 100).
         tol: EM/QB stopping threshold (thesis exp(-6) [A-28]).
-        em_init: EM start (thesis random init [A-27]; one start per data set).
-        em_restarts: EM starts per data set [NIT: 1, as the thesis describes one start].
+        start: EM/QB start.  ``"signed"`` [S-1]: the thesis's random start with a sign,
+            ``mu_0^(k) = u_k * max_n |x_n|`` per dimension, ``u_k ~ U(-1, 1)^D``,
+            ``Sigma_0 = max |x| I``, uniform ``pi_0``; ``"thesis"``: the literal reading [A-27],
+            ``u_k ~ U(0, 1)^D`` times ``max_n x_n``.
+        num_starts: starts per data set for EM and for QB (each its own draws), the best final
+            objective kept [S-2].  One signed start stalls at the merged saddle in ~11 % of the
+            scenario-1 data sets (measured on 200 sets; the literal start: ~24 %); with
+            independent starts all of them stall with probability ~0.11^n, so 4 starts leave
+            ~1.5e-4 per data set (< 0.1 expected stalled sets in 500) at 4x the cost of one.
+            ``start="thesis", num_starts=1, gibbs_chains=1`` is the literal single-start study.
         reg_covar_scale: EM covariance floor relative to the data variance [NIT].
-        qb_init: QB start [A-18]: ``"em"`` = the same start as EM, or ``"prior"``.
+        qb_init: QB start [A-18]: ``"random"`` = the ``start`` rule with QB's own draws, or
+            ``"prior"`` (draws from the priors (6.22)).
         qb_a_rule: ``"K"`` (a = nu0 - K, as printed) or ``"D"`` [A-17].
         gibbs_iterations: sweeps per chain (thesis 100).
         gibbs_burnin: sweeps discarded [NIT, A-16: the first half].
         gibbs_point: ``"mean"`` of the kept aligned draws [A-16] or ``"last"``.
-        gibbs_chains: chains per data set [NIT: 1].
+        gibbs_chains: chains per data set, each from its own prior draw (Algorithm 6); the chain
+            with the highest mean log joint density over its kept sweeps gives the estimate
+            [S-2].  One 100-sweep chain from a prior draw stalls in ~33 % of the scenario-1 sets
+            (measured on 200); 8 chains leave ~0.33^8 ~ 1.4e-4 per set, and a Gibbs sweep costs
+            a tenth of an EM iteration over the starts.
         prior_tau, prior_alpha0: default-prior scalars (SPEC 8.4 [NIT]); nu0 = D + 2,
             m0 = sample mean, Omega0 = (nu0 - D - 1) * sample covariance, per data set.
         scenario3_weight: pi^(1) of scenario 3 [NIT, not given].
         fisher_samples: Monte Carlo size of the Fisher information [NIT].
         label_matching: permutation minimising the total squared error vs the truth [NIT].
+        stall_separation: a scenario-1 fit counts as *stalled* at the merged saddle when its two
+            estimated means are closer than this fraction of the true separation [S-3].
         nuts_runs: data sets per scenario also fitted by NUTS (0 = none).
         chunk: data sets per vmapped batch (memory/progress granularity).
     """
@@ -130,34 +156,70 @@ class StudyConfig:
     seed: int = 0
     max_iter: int = 100
     tol: float = em.THESIS_TOL
-    em_init: str = "random"
-    em_restarts: int = 1
+    start: str = "signed"
+    num_starts: int = 4
     reg_covar_scale: float = 1e-6
-    qb_init: str = "em"
+    qb_init: str = "random"
     qb_a_rule: str = "K"
     gibbs_iterations: int = 100
     gibbs_burnin: int = 50
     gibbs_point: str = "mean"
-    gibbs_chains: int = 1
+    gibbs_chains: int = 8
     prior_tau: float = 0.01
     prior_alpha0: float = 1.0
     scenario3_weight: float = 0.5
     fisher_samples: int = 200_000
     label_matching: str = "min total squared error over the K! permutations"
+    stall_separation: float = 0.5
     nuts_runs: int = 0
     chunk: int = 250
 
+    def check(self) -> None:
+        """Raise ValueError naming the first bad setting."""
+        if self.runs < 1 or self.size < 12:
+            raise ValueError(f"runs >= 1 and size >= 12 (J(2) = 11) needed, got runs="
+                             f"{self.runs}, size={self.size}")
+        bad = set(self.methods) - {"em", "gibbs", "qb"}
+        if bad or not self.methods:
+            raise ValueError(f"methods must be a non-empty subset of em, gibbs, qb, got "
+                             f"{list(self.methods)}")
+        if self.start not in ("signed", "thesis"):
+            raise ValueError(f"start must be 'signed' or 'thesis', got {self.start!r}")
+        if self.qb_init not in ("random", "prior"):
+            raise ValueError(f"qb_init must be 'random' or 'prior', got {self.qb_init!r}")
+        if self.num_starts < 1 or self.gibbs_chains < 1:
+            raise ValueError(f"num_starts and gibbs_chains must be >= 1, got {self.num_starts}, "
+                             f"{self.gibbs_chains}")
+        if not 0 <= self.gibbs_burnin < self.gibbs_iterations:
+            raise ValueError(f"gibbs_burnin must be in [0, gibbs_iterations), got "
+                             f"{self.gibbs_burnin} of {self.gibbs_iterations}")
+
 
 @dataclass
-class StudyResult:
-    """Everything :func:`write_study` needs."""
+class MixturesResult:
+    """What :func:`run` computes and :func:`write` writes (no I/O in between).
+
+    Attributes:
+        config: the settings.
+        table: one row per (scenario, parameter group): mean, median and Monte Carlo standard
+            error of the squared error per method, the thesis's Table 6.2 in the printed order
+            and in the [A-30] reading, and the Fisher floor.
+        shares: one row per (scenario, method): share of stalled (scenario 1) and failed runs.
+        errors: ``(scenario, method[, "all"]) -> {group: (runs,) squared errors}``.
+        floors: scenario -> floor per group (and the information matrix's condition number).
+        seconds: wall time per stage.
+        examples: scenario -> (one data set (N, D), its labels (N,)) for Fig. 6.2.
+        trajectories: per-iteration estimates on the first scenario-1 data set (Figs. 6.3, 6.4).
+    """
 
     config: StudyConfig
     table: list[dict]
-    errors: dict = field(repr=False)  # (scenario, method) -> {group: (runs,) squared errors}
+    shares: list[dict]
+    errors: dict = field(repr=False)
     floors: dict = field(default_factory=dict)
     seconds: dict = field(default_factory=dict)
     examples: dict = field(default_factory=dict, repr=False)
+    trajectories: dict = field(default_factory=dict, repr=False)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -323,17 +385,49 @@ def _prior(x, cfg: StudyConfig):
     return default_prior(x, 2, alpha0=cfg.prior_alpha0, tau=cfg.prior_tau)
 
 
+def signed_random_start(key: jax.Array, x: jax.Array, num_components: int) -> MixtureParams:
+    """The thesis's random start with a sign [S-1] (Section 6.2.1, [A-27]).
+
+    ``mu_0^(k) = u_k * max_n |x_n|`` per dimension with ``u_k ~ U(-1, 1)^D``;
+    ``Sigma_0^(k) = max_{n,d} |x_nd| I``; ``pi_0`` uniform [NIT].  The literal reading
+    (:func:`toapos.inference.em.init_thesis_random`, ``u_k ~ U(0, 1)^D`` times ``max_n x_n``)
+    can only start means in the positive orthant of the largest point, while scenario 1 has
+    mu^(2) = (-2, 1).
+
+    Args:
+        key: PRNG key.
+        x: ``(N, D)`` data.
+        num_components: K.
+
+    Returns:
+        :class:`MixtureParams` with ``(K,)``, ``(K, D)``, ``(K, D, D)`` leaves.
+    """
+    d = x.shape[1]
+    u = jax.random.uniform(key, (num_components, d), dtype=x.dtype, minval=-1.0, maxval=1.0)
+    means = u * jnp.max(jnp.abs(x), axis=0)
+    scale = jnp.max(jnp.abs(x))
+    covs = jnp.broadcast_to(scale * jnp.eye(d, dtype=x.dtype), (num_components, d, d))
+    weights = jnp.full((num_components,), 1.0 / num_components, dtype=x.dtype)
+    return MixtureParams(weights, means, covs)
+
+
 def _start(key, x, cfg: StudyConfig):
-    if cfg.em_init == "random":
-        return em.init_thesis_random(key, x, 2)
-    return em.init_kmeans_plus_plus(key, x, 2)
+    if cfg.start == "signed":
+        return signed_random_start(key, x, 2)
+    return em.init_thesis_random(key, x, 2)
 
 
 def _make_batch_fns(cfg: StudyConfig):
-    """Jitted, vmapped fitters ``f(keys (R,), xs (R, N, D)) -> (params, info)`` per method."""
+    """Jitted, vmapped fitters ``f(keys (R,), xs (R, N, D)) -> (params, iterations)``.
+
+    EM (Algorithm 5) and QB (Algorithm 7) run from ``num_starts`` starts each and keep the
+    highest final objective (log-likelihood (6.11), resp. penalised log-likelihood (6.23));
+    Gibbs (Algorithm 6) runs ``gibbs_chains`` chains from prior draws and keeps the chain with
+    the highest mean log joint density over its kept sweeps [S-2].
+    """
 
     def em_one(key, x):
-        keys = jax.random.split(key, cfg.em_restarts)
+        keys = jax.random.split(key, cfg.num_starts)
         reg = em.default_reg_covar(x, cfg.reg_covar_scale)
         runs = jax.vmap(lambda k: em.run_em(x, _start(k, x, cfg), max_iter=cfg.max_iter,
                                             tol=cfg.tol, reg_covar=reg))(keys)
@@ -343,7 +437,7 @@ def _make_batch_fns(cfg: StudyConfig):
     def qb_one(key, x):
         prior = _prior(x, cfg)
         pen = quasi_bayes.penalty_from_prior(prior, cfg.qb_a_rule)
-        keys = jax.random.split(key, cfg.em_restarts)
+        keys = jax.random.split(key, cfg.num_starts)
         if cfg.qb_init == "prior":
             starts = jax.vmap(lambda k: quasi_bayes.init_from_prior(k, prior))(keys)
         else:
@@ -357,9 +451,12 @@ def _make_batch_fns(cfg: StudyConfig):
         prior = _prior(x, cfg)
         kept = cfg.gibbs_iterations - cfg.gibbs_burnin
         keys = jax.random.split(key, cfg.gibbs_chains)
-        draws, _, _ = jax.vmap(lambda k: gibbs.run_chain(
+        draws, log_joint, _ = jax.vmap(lambda k: gibbs.run_chain(
             k, x, prior, num_warmup=cfg.gibbs_burnin, num_samples=kept))(keys)
-        est, _ = gibbs.point_estimate(draws, jnp.std(x, axis=0), cfg.gibbs_point)
+        score = jnp.mean(log_joint[:, cfg.gibbs_burnin:], axis=1)
+        best = jnp.argmax(jnp.where(jnp.isfinite(score), score, -jnp.inf))
+        chain = jax.tree.map(lambda a: a[best][None], draws)
+        est, _ = gibbs.point_estimate(chain, jnp.std(x, axis=0), cfg.gibbs_point)
         return est, jnp.asarray(cfg.gibbs_iterations)
 
     fns = {"em": em_one, "qb": qb_one, "gibbs": gibbs_one}
@@ -391,20 +488,43 @@ def _scenarios(cfg: StudyConfig) -> dict[int, MixtureParams]:
     return s
 
 
-def run_study(cfg: StudyConfig, *, quiet: bool = True) -> StudyResult:
-    """Run every scenario and method; return the MSE table, per-run errors, floors, timings."""
+#: Per-method key streams: EM, Gibbs and QB each draw their own starts (QB: [S-2]).
+_METHOD_STREAM = {"em": 0, "gibbs": 1, "qb": 2}
+
+
+def stalled(est: MixtureParams, truth: MixtureParams, fraction: float) -> np.ndarray:
+    """Runs stuck at the merged saddle [S-3]: estimated means closer than ``fraction`` of the
+    true separation ``||mu^(1) - mu^(2)||`` (both components then cover the pooled data).
+
+    Args:
+        est: estimates with a leading ``runs`` axis.
+        truth: true parameters (separated means; scenario 1).
+
+    Returns:
+        ``(runs,)`` bool.
+    """
+    sep = float(jnp.linalg.norm(truth.means[0] - truth.means[1]))
+    got = np.asarray(jnp.linalg.norm(est.means[:, 0] - est.means[:, 1], axis=-1))
+    return got < fraction * sep
+
+
+def run(cfg: StudyConfig, *, quiet: bool = True) -> MixturesResult:
+    """Run every scenario and method; return the MSE table, per-run errors, floors, figures' data.
+
+    Per scenario (Table 8.4-B): ``runs`` data sets of ``size`` draws; EM (Algorithm 5), QB
+    (Algorithm 7) and Gibbs (Algorithm 6) on each, vmapped; label alignment against the truth;
+    squared errors per parameter group (SPEC 7.7); the Fisher floor.  No I/O.
+    """
     from toapos._progress import progress
 
+    cfg.check()
     methods = tuple(cfg.methods)
-    unknown = set(methods) - {"em", "gibbs", "qb"}
-    if unknown:
-        raise ValueError(f"unknown methods {sorted(unknown)}; choose from em, gibbs, qb")
     chunk = max(1, min(cfg.chunk, cfg.runs))
     num_chunks = math.ceil(cfg.runs / chunk)
     fns = _make_batch_fns(cfg)
     root = jax.random.PRNGKey(cfg.seed)
     scen = _scenarios(cfg)
-    errors, seconds, floors, examples = {}, {}, {}, {}
+    errors, seconds, floors, examples, stall, first_keys = {}, {}, {}, {}, {}, {}
     bar = progress(total=len(scen) * (len(methods) * num_chunks + 1), desc="mixtures study",
                    quiet=quiet, unit="batch")
     compiled = set()
@@ -416,9 +536,8 @@ def run_study(cfg: StudyConfig, *, quiet: bool = True) -> StudyResult:
         floors[s] = fisher_floor(k_fisher, truth, cfg.size, cfg.fisher_samples, include_pi)
         bar.update(1)
         for m in methods:
-            # EM and QB share their starts (QB's default start is EM's [A-18]); Gibbs its own
-            k_m = jax.random.fold_in(k_fit, 1) if m == "gibbs" else k_fit
-            keys = jax.random.split(k_m, cfg.runs)
+            keys = jax.random.split(jax.random.fold_in(k_fit, _METHOD_STREAM[m]), cfg.runs)
+            first_keys.setdefault(s, {})[m] = keys[0]
             parts = []
             t_total = 0.0
             for c in range(num_chunks):
@@ -441,6 +560,8 @@ def run_study(cfg: StudyConfig, *, quiet: bool = True) -> StudyResult:
             errors[(s, m)] = group_squared_errors(aligned, truth, include_pi=include_pi)
             errors[(s, m, "all")] = group_squared_errors(aligned, truth, include_pi=include_pi,
                                                           cov_entries="all")
+            if s == 1:
+                stall[(s, m)] = stalled(aligned, truth, cfg.stall_separation)
         if cfg.nuts_runs > 0:
             r = min(cfg.nuts_runs, cfg.runs)
             t0 = time.perf_counter()
@@ -451,13 +572,24 @@ def run_study(cfg: StudyConfig, *, quiet: bool = True) -> StudyResult:
             errors[(s, "nuts", "all")] = group_squared_errors(aligned, truth,
                                                               include_pi=include_pi,
                                                               cov_entries="all")
+            if s == 1:
+                stall[(s, "nuts")] = stalled(aligned, truth, cfg.stall_separation)
     bar.close()
     all_methods = methods + (("nuts",) if cfg.nuts_runs > 0 else ())
-    table = _table(errors, floors, all_methods, cfg.runs)
-    return StudyResult(cfg, table, errors, floors, seconds, examples)
+    table = _table(errors, floors, all_methods)
+    shares = _shares(errors, floors, stall, all_methods)
+    t0 = time.perf_counter()
+    # the figures' keys: those of the first scenario-1 data set (a method not run gets its own)
+    k1 = jax.random.split(jax.random.fold_in(root, 1), 3)[1]
+    fig_keys = {m: first_keys.get(1, {}).get(m, jax.random.split(jax.random.fold_in(k1, i),
+                                                                   cfg.runs)[0])
+                for m, i in _METHOD_STREAM.items()}
+    tr = trajectories(examples[1][0], scen[1], fig_keys, cfg)
+    seconds["figure_trajectories"] = time.perf_counter() - t0
+    return MixturesResult(cfg, table, shares, errors, floors, seconds, examples, tr)
 
 
-def _table(errors, floors, methods, runs) -> list[dict]:
+def _table(errors, floors, methods) -> list[dict]:
     rows = []
     for s in (1, 2, 3):
         if not any((s, m) in errors for m in methods):
@@ -477,61 +609,95 @@ def _table(errors, floors, methods, runs) -> list[dict]:
                 row[f"{m}_se"] = float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else \
                     float("nan")
             thesis = THESIS_TABLE_6_2[s].get(g)
-            row["thesis_qb"], row["thesis_gibbs_printed"], row["thesis_em_printed"] = (
-                thesis if thesis is not None else (float("nan"),) * 3)
+            qb, gibbs_printed, em_printed = thesis if thesis is not None else (float("nan"),) * 3
+            row["thesis_qb"] = qb
+            row["thesis_gibbs_printed"], row["thesis_em_printed"] = gibbs_printed, em_printed
+            # [A-30]: the prose fits QB | EM | Gibbs, i.e. the two last printed columns swapped
+            row["thesis_em_a30"], row["thesis_gibbs_a30"] = gibbs_printed, em_printed
             row["floor"] = floors[s].get(g, float("nan"))
             rows.append(row)
     return rows
 
 
-# ----------------------------------------------------------------------------------------------
-# Figures
-# ----------------------------------------------------------------------------------------------
+def _shares(errors, floors, stall, methods) -> list[dict]:
+    """Per (scenario, method): share of stalled runs (scenario 1, [S-3]) and of failed runs
+    (total squared error above 10 x the floor's total; above 1 in scenario 3, which has none)."""
+    rows = []
+    for s in (1, 2, 3):
+        floor = floors.get(s, {}).get("total", float("nan"))
+        limit = 10.0 * floor if np.isfinite(floor) else 1.0
+        for m in methods:
+            if (s, m) not in errors:
+                continue
+            total = errors[(s, m)]["total"]
+            rows.append({"scenario": s, "method": m, "runs": int(len(total)),
+                         "stalled_share": float(np.mean(stall[(s, m)])) if (s, m) in stall
+                         else float("nan"),
+                         "failed_share": float(np.mean(total > limit)),
+                         "failed_limit": limit})
+    return rows
 
 
-def plot_scenarios(examples: dict) -> plt.Figure:
-    """Fig. 6.2: one sample of each scenario; component 1 blue, component 2 red."""
-    fig, axes = plt.subplots(1, len(examples), figsize=(4.2 * len(examples), 3.8), squeeze=False)
-    for ax, (s, (x, z)) in zip(axes[0], sorted(examples.items()), strict=True):
-        for k, colour in ((0, "tab:blue"), (1, "tab:red")):
-            sel = z == k
-            ax.scatter(x[sel, 0], x[sel, 1], s=4, alpha=0.6, color=colour,
-                       label=f"component {k + 1} ({int(sel.sum())})")
-        ax.set_title(f"scenario {s}")
-        ax.set_xlabel("e_1")
-        ax.set_ylabel("e_2")
-        ax.legend(loc="upper right", fontsize=8, markerscale=3)
-    fig.tight_layout()
-    return fig
-
-
-def trajectories(x: np.ndarray, truth: MixtureParams, key: jax.Array, cfg: StudyConfig) -> dict:
+def trajectories(x: np.ndarray, truth: MixtureParams, keys: dict, cfg: StudyConfig) -> dict:
     """Per-iteration estimates on one data set for EM, QB and Gibbs (Figs. 6.3, 6.4).
 
-    Returns dict with ``em``/``qb``/``gibbs`` -> ``means (iterations + 1, K, D)`` aligned to the
-    truth, ``em_objective``, ``qb_objective`` traces, and the EM/QB termination iterations.
+    Each method is traced from the start (EM, QB) or chain (Gibbs) that the study keeps on this
+    data set under ``cfg`` (best of ``num_starts`` / ``gibbs_chains``, [S-2]).
+
+    Args:
+        x: ``(N, D)`` data set.
+        truth: its true parameters (for the label alignment).
+        keys: ``{"em", "gibbs", "qb"} -> key`` the study used on this data set.
+        cfg: the study's settings.
+
+    Returns:
+        dict with ``em``/``qb``/``gibbs`` -> ``means (iterations + 1, K, D)`` aligned to the
+        truth, ``em_objective``, ``qb_objective`` traces, and the EM/QB termination iterations.
     """
-    xj = jnp.asarray(x)
-    start = _start(key, xj, cfg)
-    reg = em.default_reg_covar(xj, cfg.reg_covar_scale)
-    prior = _prior(xj, cfg)
-    pen = quasi_bayes.penalty_from_prior(prior, cfg.qb_a_rule)
-    n = cfg.max_iter
-    em_hist, em_obj = em.trajectory(lambda p: em.em_step(p, xj, reg), start, n)
-    qb_hist, qb_obj = em.trajectory(lambda p: quasi_bayes.qb_step(p, xj, pen), start, n)
-    em_stop = em.run_em(xj, start, max_iter=n, tol=cfg.tol, reg_covar=reg).num_iterations
-    qb_stop = quasi_bayes.run_qb(xj, start, pen, max_iter=n, tol=cfg.tol).num_iterations
-    draws, _, _ = gibbs.run_chain(key, xj, prior, num_warmup=0,
-                                  num_samples=cfg.gibbs_iterations)
+    em_hist, em_obj, em_stop, qb_hist, qb_obj, qb_stop, draws = _trace(
+        keys["em"], keys["gibbs"], keys["qb"], jnp.asarray(x), cfg)
     out = {"em_objective": np.asarray(em_obj), "qb_objective": np.asarray(qb_obj),
            "em_stop": int(em_stop), "qb_stop": int(qb_stop)}
     for name, hist in (("em", em_hist), ("qb", qb_hist)):
         final = jax.tree.map(lambda a: a[-1:], hist)
         perm = _perm_to_truth(final, truth)
         out[name] = np.asarray(hist.means)[:, perm]
-    aligned = align_to_truth(draws, truth)
-    out["gibbs"] = np.asarray(aligned.means)
+    out["gibbs"] = np.asarray(align_to_truth(draws, truth).means)
     return out
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def _trace(k_em, k_gibbs, k_qb, xj, cfg: StudyConfig):
+    """The compiled part of :func:`trajectories`: histories of the kept start / chain."""
+    reg = em.default_reg_covar(xj, cfg.reg_covar_scale)
+    prior = _prior(xj, cfg)
+    pen = quasi_bayes.penalty_from_prior(prior, cfg.qb_a_rule)
+    n = cfg.max_iter
+
+    def best_start(k, step_run, init):
+        starts = jax.vmap(init)(jax.random.split(k, cfg.num_starts))
+        runs = jax.vmap(step_run)(starts)
+        _, idx = em.select_best(runs)
+        return jax.tree.map(lambda a: a[idx], starts), runs.num_iterations[idx]
+
+    def em_run(p):
+        return em.run_em(xj, p, max_iter=n, tol=cfg.tol, reg_covar=reg)
+
+    def qb_run(p):
+        return quasi_bayes.run_qb(xj, p, pen, max_iter=n, tol=cfg.tol)
+
+    qb_init = ((lambda k: quasi_bayes.init_from_prior(k, prior)) if cfg.qb_init == "prior"
+               else (lambda k: _start(k, xj, cfg)))
+    em_start, em_stop = best_start(k_em, em_run, lambda k: _start(k, xj, cfg))
+    qb_start, qb_stop = best_start(k_qb, qb_run, qb_init)
+    em_hist, em_obj = em.trajectory(lambda p: em.em_step(p, xj, reg), em_start, n)
+    qb_hist, qb_obj = em.trajectory(lambda p: quasi_bayes.qb_step(p, xj, pen), qb_start, n)
+    keys = jax.random.split(k_gibbs, cfg.gibbs_chains)
+    draws, log_joint, _ = jax.vmap(lambda k: gibbs.run_chain(
+        k, xj, prior, num_warmup=0, num_samples=cfg.gibbs_iterations))(keys)
+    best = jnp.argmax(jnp.mean(log_joint[:, cfg.gibbs_burnin:], axis=1))
+    chain = jax.tree.map(lambda a: a[best], draws)
+    return em_hist, em_obj, em_stop, qb_hist, qb_obj, qb_stop, chain
 
 
 def _perm_to_truth(p: MixtureParams, truth: MixtureParams) -> np.ndarray:
@@ -543,95 +709,56 @@ def _perm_to_truth(p: MixtureParams, truth: MixtureParams) -> np.ndarray:
     return np.array(best)
 
 
-def plot_trajectories(tr: dict, truth: MixtureParams) -> plt.Figure:
-    """Fig. 6.3: mu^(k)_d against iteration for QB, EM, Gibbs; truth green; stops dashed."""
-    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True)
-    styles = {"qb": ("QB", "tab:red", 3.0), "em": ("EM", "black", 1.2),
-              "gibbs": ("Gibbs", "tab:blue", 1.2)}
-    for k in range(2):
-        for d in range(2):
-            ax = axes[k, d]
-            for name, (label, colour, lw) in styles.items():
-                ax.plot(np.arange(tr[name].shape[0]), tr[name][:, k, d], color=colour, lw=lw,
-                        label=label, alpha=0.8)
-            ax.axhline(float(truth.means[k, d]), color="green", lw=2, label="true value")
-            ax.axvline(tr["qb_stop"], color="tab:red", ls="--", lw=1, label="QB stops")
-            ax.axvline(tr["em_stop"], color="black", ls="--", lw=1, label="EM stops")
-            ax.set_ylabel(f"μ^({k + 1})_{d + 1}")
-            ax.set_title(f"component {k + 1}, dimension {d + 1}", fontsize=10)
-    for ax in axes[1]:
-        ax.set_xlabel("iteration")
-    axes[0, 0].legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    return fig
-
-
-def plot_objectives(tr: dict) -> plt.Figure:
-    """Fig. 6.4: EM log-likelihood and QB penalised log-likelihood (6.23) against iteration."""
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for key, label, colour, stop in (("em_objective", "EM: log-likelihood (6.11)", "black",
-                                      tr["em_stop"]),
-                                     ("qb_objective", "QB: penalised log-likelihood (6.23)",
-                                      "tab:red", tr["qb_stop"])):
-        y = tr[key][: stop + 1]
-        ax.plot(np.arange(len(y)), y, color=colour, marker=".", ms=4, label=label)
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("objective [nats]")
-    ax.set_title("scenario 1, first data set, until each method's stopping rule")
-    lo = min(tr["em_objective"][min(2, tr["em_stop"])], tr["qb_objective"][min(2, tr["qb_stop"])])
-    hi = max(tr["em_objective"].max(), tr["qb_objective"].max())
-    ax.set_ylim(lo - 0.05 * (hi - lo + 1), hi + 0.05 * (hi - lo + 1))
-    ax.legend()
-    fig.tight_layout()
-    return fig
-
-
-def plot_selection(selections, title: str = "") -> plt.Figure:
-    """AIC and BIC against k (thesis Fig. 6.5), one panel per group; best k marked.
-
-    Args:
-        selections: a :class:`~toapos.inference.selection.Selection` or ``{name: Selection}``.
-    """
-    if not isinstance(selections, dict):
-        selections = {"": selections}
-    n = len(selections)
-    fig, axes = plt.subplots(1, n, figsize=(5.2 * n, 3.8), squeeze=False)
-    for ax, (name, sel) in zip(axes[0], selections.items(), strict=True):
-        ks = [r["num_components"] for r in sel.criteria]
-        for crit, colour, best in (("aic", "tab:blue", sel.best_aic),
-                                   ("bic", "tab:red", sel.best_bic)):
-            ax.plot(ks, [r[crit] for r in sel.criteria], marker="o", color=colour,
-                    label=f"{crit.upper()} (best k = {best})")
-            ax.plot([best], [next(r[crit] for r in sel.criteria if r["num_components"] == best)],
-                    marker="*", ms=14, color=colour)
-        ax.set_xlabel("number of components k")
-        ax.set_ylabel("criterion (lower is better)")
-        ax.set_xticks(ks)
-        ax.set_title(name if name and name != "all" else title, fontsize=10)
-        ax.legend(fontsize=8)
-    if title and n > 1:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return fig
-
-
 # ----------------------------------------------------------------------------------------------
 # Outputs
 # ----------------------------------------------------------------------------------------------
 
 
-def write_study(result: StudyResult, out_dir: str | Path) -> Path:
-    """Write report.md, table_6_2.csv, errors_per_run.csv, config.json and figures into out_dir."""
+def settings(cfg: StudyConfig) -> dict:
+    """Every setting, with what the thesis leaves open spelled out (for config.json/report)."""
+    start = ("signed: u ~ U(-1, 1)^D x max|x| per dimension [S-1]" if cfg.start == "signed"
+             else "thesis: u ~ U(0, 1)^D x max x per dimension [A-27]")
+    return {
+        **asdict(cfg), "methods": list(cfg.methods),
+        "not_from_thesis": {
+            "em_start": f"{start}; Sigma0 = max|x| I; pi0 uniform [NIT]",
+            "em_qb_starts": f"best final objective of {cfg.num_starts} start(s) per data set, "
+                            "EM and QB each with their own draws [S-2]",
+            "reg_covar": f"{cfg.reg_covar_scale:g} x mean data variance [NIT]",
+            "prior": f"m0 = sample mean, tau = {cfg.prior_tau}, nu0 = D + 2, Omega0 = "
+                     "(nu0 - D - 1) x sample covariance, alpha0 = "
+                     f"{cfg.prior_alpha0} (SPEC 8.4 [NIT])",
+            "gibbs": f"{cfg.gibbs_chains} chain(s) of {cfg.gibbs_iterations} sweeps, each from a "
+                     f"prior draw (Algorithm 6); first {cfg.gibbs_burnin} discarded; the chain "
+                     "with the highest mean log joint over the kept sweeps is used [S-2]; point "
+                     f"estimate = {cfg.gibbs_point} of its kept draws after alignment to the "
+                     "last draw [A-16]",
+            "qb": f"a = nu0 - {cfg.qb_a_rule} [A-17], c = tau, B = Omega0, m = m0; start: "
+                  + (start if cfg.qb_init == "random" else "prior draws (6.22)") + " [A-18]",
+            "scenario3_weight": f"{cfg.scenario3_weight} [NIT]",
+            "label_matching": cfg.label_matching + " [NIT]",
+            "stalled": f"scenario 1: estimated means closer than {cfg.stall_separation:g} x the "
+                       "true separation [S-3]",
+            "fisher_information": f"Monte Carlo E[s s^T], {cfg.fisher_samples} draws [NIT]",
+            "tol": "exp(-6) [A-28]" if cfg.tol == em.THESIS_TOL else f"{cfg.tol:g}",
+        },
+    }
+
+
+def write(result: MixturesResult, out_dir: str | Path) -> Path:
+    """Write report.md, table_6_2.csv, shares.csv, errors_per_run.csv, config.json and the
+    figures (6.2, 6.3, 6.4) into ``out_dir``; returns the path of report.md."""
     import pandas as pd
 
+    from toapos.analysis import plots
     from toapos.analysis.report import Report
     from toapos.io import write_json, write_table
 
     cfg = result.config
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    frame = pd.DataFrame(result.table)
-    write_table(out / "table_6_2.csv", frame)
+    write_table(out / "table_6_2.csv", pd.DataFrame(result.table))
+    write_table(out / "shares.csv", pd.DataFrame(result.shares))
     per_run = []
     for key, groups in result.errors.items():
         if len(key) != 2:
@@ -641,51 +768,38 @@ def write_study(result: StudyResult, out_dir: str | Path) -> Path:
             per_run.append({"scenario": s, "method": m, "run": i,
                             **{g: float(v[i]) for g, v in groups.items()}})
     write_table(out / "errors_per_run.csv", pd.DataFrame(per_run))
-    config = {**asdict(cfg), "methods": list(cfg.methods),
-              "nit": {
-                  "em_pi0": "uniform [NIT]", "em_restarts": cfg.em_restarts,
-                  "reg_covar": f"{cfg.reg_covar_scale:g} x mean data variance [NIT]",
-                  "prior": f"m0 = sample mean, tau = {cfg.prior_tau}, nu0 = D + 2, Omega0 = "
-                           "(nu0 - D - 1) x sample covariance, alpha0 = "
-                           f"{cfg.prior_alpha0} (SPEC 8.4 [NIT])",
-                  "gibbs": f"{cfg.gibbs_chains} chain(s), {cfg.gibbs_iterations} sweeps, first "
-                           f"{cfg.gibbs_burnin} discarded, point estimate = {cfg.gibbs_point} of "
-                           "the rest after alignment to the last draw [A-16]; start: prior draw",
-                  "qb": f"a = nu0 - {cfg.qb_a_rule} [A-17], c = tau, B = Omega0, m = m0; start: "
-                        f"{'same as EM' if cfg.qb_init == 'em' else 'prior draw'} [A-18]",
-                  "scenario3_weight": cfg.scenario3_weight,
-                  "label_matching": cfg.label_matching,
-                  "fisher_information": f"Monte Carlo E[s s^T], {cfg.fisher_samples} draws",
-                  "tol": "exp(-6) [A-28]" if cfg.tol == em.THESIS_TOL else cfg.tol},
-              "seconds": result.seconds,
-              "fisher_condition": {
-                  s: (f["condition"] if np.isfinite(f["condition"]) else "singular")
-                  for s, f in result.floors.items()}}
+    config = settings(cfg)
+    config["seconds"] = result.seconds
+    config["fisher_condition"] = {
+        s: (f["condition"] if np.isfinite(f["condition"]) else "singular")
+        for s, f in result.floors.items()}
     write_json(out / "config.json", config)
 
-    rep = Report(out, "Gaussian-mixture simulation study (thesis Section 6.2.1)")
+    rep = Report(out, "Gaussian-mixture simulation study (thesis Section 6.2.1, Table 6.2)")
     methods = [m for m in ("em", "gibbs", "qb", "nuts") if any(m in r for r in result.table)]
     rep.text(
         f"{cfg.runs} Monte Carlo data sets of N = {cfg.size} draws per scenario from the "
-        "2-component, 2-D mixtures of Table 8.4-B; "
+        "2-component, 2-D mixtures of thesis Table 6.1 [A-29]; "
         f"{', '.join(m.upper() for m in methods)} on every data set"
         + (f" (NUTS on the first {cfg.nuts_runs})" if cfg.nuts_runs else "")
         + ". MSE = mean over runs of the squared error summed over the scalar parameters of each "
         "group, after permuting the estimated components to minimise the total squared error "
-        "against the truth (SPEC 7.7). Covariances over their 3 unique entries (consistent with "
-        "J(2) = 11) and, in the extra rows, all 4 entries [A-20]. In scenario 3, π is not "
-        "identifiable and excluded from the total."
+        "against the truth. Covariances over their 3 unique entries (consistent with "
+        "J(2) = 11, eq. 6.32) and, in the extra rows, all 4 entries [A-20]. In scenario 3, π is "
+        "not identifiable and excluded from the total."
     )
-    rep.heading("Settings (values not from the thesis are [NIT])")
-    rep.table([{"setting": k, "value": v} for k, v in config["nit"].items()])
+    rep.heading("Headline numbers and the assumptions that drive them")
+    rep.table(_headlines(result), floatfmt=".4g")
+    rep.heading("Settings (values not from the thesis are tagged)")
+    rep.table([{"setting": k, "value": v} for k, v in config["not_from_thesis"].items()])
     rep.heading("Table 6.2: ours beside the thesis's and the asymptotic floor")
     rep.text(
-        "Thesis columns in the **printed** header order QB | Gibbs | EM. [A-30]: the thesis's "
-        "prose (Gibbs best in scenario 1; QB and EM fine in scenario 3) only fits the order "
-        "QB | EM | Gibbs, i.e. the two last thesis columns swapped. *floor* = trace of the "
-        "group's block of the inverse Fisher information at the truth, divided by N (not "
-        "available in scenario 3, where the information matrix is singular). ± is one Monte "
-        "Carlo standard error of our MSE."
+        "Thesis columns in the **printed** header order QB | Gibbs | EM, and beside them the "
+        "[A-30] reading: the thesis's prose (Gibbs best in scenario 1; QB and EM fine in "
+        "scenario 3) only fits the order QB | EM | Gibbs, i.e. the two last printed columns "
+        "swapped. *floor* = trace of the group's block of the inverse Fisher information at the "
+        "truth, divided by N (not available in scenario 3, where the information matrix is "
+        "singular). ± is one Monte Carlo standard error of our MSE."
     )
     show = []
     for r in result.table:
@@ -697,23 +811,20 @@ def write_study(result: StudyResult, out_dir: str | Path) -> Path:
         row["thesis QB"] = r["thesis_qb"]
         row["thesis Gibbs (printed)"] = r["thesis_gibbs_printed"]
         row["thesis EM (printed)"] = r["thesis_em_printed"]
+        row["thesis EM [A-30]"] = r["thesis_em_a30"]
+        row["thesis Gibbs [A-30]"] = r["thesis_gibbs_a30"]
         row["floor"] = r["floor"]
         show.append(row)
     rep.table(show, floatfmt=".4f")
+    rep.heading("Medians, stalled and failed runs")
     rep.text(
-        "The MSE of a method that sometimes stops in a poor local optimum (EM and QB from the "
-        "thesis's single random start [A-27] with the loose exp(-6) threshold [A-28]; Gibbs "
-        "after only 100 sweeps from a prior draw) is dominated by those runs. The median squared "
-        "error per run shows the typical run; *failed* = share of runs whose total squared "
-        "error exceeds 10 x the floor's total (1 in scenario 3, which has no floor)."
+        "A mean squared error is dominated by the few runs that end in a poor local optimum. The "
+        "median per run shows the typical run. *stalled* (scenario 1) = the two estimated means "
+        f"closer than {cfg.stall_separation:g} x the true separation, i.e. the merged saddle "
+        "where both components cover the pooled data [S-3]; *failed* = total squared error above "
+        "10 x the floor's total (above 1 in scenario 3, which has no floor)."
     )
     med = []
-    fails = {}
-    for key, gr in result.errors.items():
-        if len(key) == 2:
-            floor = result.floors[key[0]].get("total", float("nan"))
-            limit = 10.0 * floor if np.isfinite(floor) else 1.0
-            fails[key] = float(np.mean(gr["total"] > limit))
     for r in result.table:
         if r["group"].endswith("_all"):
             continue
@@ -721,13 +832,14 @@ def write_study(result: StudyResult, out_dir: str | Path) -> Path:
         for m in methods:
             if f"{m}_median" in r:
                 row[f"{m.upper()} median"] = r[f"{m}_median"]
-        if r["group"] == "total":
-            for m in methods:
-                if (r["scenario"], m) in fails:
-                    row[f"{m.upper()} failed"] = f"{100 * fails[(r['scenario'], m)]:.1f}%"
         med.append(row)
-    cols = list(dict.fromkeys(c for r in med for c in r))
-    rep.table(med, columns=cols, floatfmt=".4f")
+    rep.table(med, floatfmt=".4f")
+    rep.table([{"scen.": r["scenario"], "method": r["method"].upper(),
+                "stalled": (f"{100 * r['stalled_share']:.1f}%"
+                            if np.isfinite(r["stalled_share"]) else "–"),
+                "failed": f"{100 * r['failed_share']:.1f}%",
+                "failed if total >": r["failed_limit"]} for r in result.shares],
+              floatfmt=".4g")
     checks = []
     for key, g in result.errors.items():
         if len(key) == 2:
@@ -738,15 +850,64 @@ def write_study(result: StudyResult, out_dir: str | Path) -> Path:
     rep.heading("Timing")
     rep.table([{"stage": k, "seconds": v} for k, v in result.seconds.items()], floatfmt=".2f")
     rep.heading("Figures")
-    rep.figure(plot_scenarios(result.examples), "fig_6_2_scenarios",
+    rep.figure(plots.plot_mixture_samples(result.examples), "fig_6_2_scenarios",
                "Fig. 6.2: one sample of each scenario (component 1 blue, component 2 red)")
-    scen = _scenarios(cfg)
-    x1 = result.examples[1][0]
-    tr = trajectories(x1, scen[1], jax.random.PRNGKey(cfg.seed + 1), cfg)
-    rep.figure(plot_trajectories(tr, scen[1]), "fig_6_3_trajectories",
+    truth = _scenarios(cfg)[1]
+    rep.figure(plots.plot_estimate_trajectories(result.trajectories, np.asarray(truth.means)),
+               "fig_6_3_trajectories",
                "Fig. 6.3: estimates of μ^(k)_d against iteration on the first scenario-1 data "
-               "set; truth green; dashed: QB (red) and EM (black) termination")
-    rep.figure(plot_objectives(tr), "fig_6_4_objectives",
+               "set, from the start (chain) the study keeps; truth green; dashed: QB (red) and "
+               "EM (black) termination")
+    rep.figure(plots.plot_objective_traces(result.trajectories), "fig_6_4_objectives",
                "Fig. 6.4: EM log-likelihood and QB penalised log-likelihood against iteration "
                "(both never decrease)")
     return rep.write()
+
+
+def _headlines(result: MixturesResult) -> list[dict]:
+    """One row per headline number with the documented assumptions that drive it."""
+    cfg = result.config
+    tab = {(r["scenario"], r["group"]): r for r in result.table}
+    share = {(r["scenario"], r["method"]): r for r in result.shares}
+    start = "[S-1] signed start" if cfg.start == "signed" else "[A-27] literal start"
+    rows = []
+    for m in ("em", "qb", "gibbs"):
+        r = tab.get((1, "total"))
+        if r is None or m not in r:
+            continue
+        drive = (f"{start}, [S-2] best of {cfg.num_starts} starts, [A-28] exp(-6) stop"
+                 if m != "gibbs" else
+                 f"[S-2] best of {cfg.gibbs_chains} prior-draw chains, [A-16] point estimate, "
+                 "100 sweeps (thesis)")
+        rows.append({"number": f"scenario 1, total MSE of ψ, {m.upper()}",
+                     "ours (mean / median)": f"{r[m]:.4f} / {r[m + '_median']:.4f}",
+                     "thesis": f"{r['thesis_qb']:.4f}" if m == "qb" else
+                     f"{r['thesis_' + m + '_printed']:.4f} printed, "
+                     f"{r['thesis_' + m + '_a30']:.4f} [A-30]",
+                     "floor": r["floor"], "driven by": drive + "; [A-29] μ^(2) = (-2, 1)"})
+        sh = share.get((1, m))
+        if sh is not None:
+            rows.append({"number": f"scenario 1, stalled share, {m.upper()}",
+                         "ours (mean / median)": f"{100 * sh['stalled_share']:.1f}%",
+                         "thesis": "not reported", "floor": float("nan"),
+                         "driven by": f"{start}, [S-2], [S-3] definition"})
+    for s, what in ((2, "[NIT] priors of SPEC 8.4 (tau, nu0, Omega0), [A-17] a = nu0 - "
+                        f"{cfg.qb_a_rule}, [A-18] QB start"),
+                    (3, f"[A-16] Gibbs point estimate, [NIT] pi = {cfg.scenario3_weight}, "
+                        "[NIT] label matching; no floor (singular information)")):
+        r = tab.get((s, "total"))
+        if r is None:
+            continue
+        best = min((m for m in ("em", "qb", "gibbs") if m in r), key=lambda m: r[m])
+        rows.append({"number": f"scenario {s}, total MSE of ψ, best method",
+                     "ours (mean / median)": f"{best.upper()} {r[best]:.4f} / "
+                                             f"{r[best + '_median']:.4f}",
+                     "thesis": "QB best (either column order [A-30])" if s == 2 else
+                     "QB 0.0639; EM/Gibbs 0.1631 / 91.63 (order [A-30])",
+                     "floor": r["floor"], "driven by": what})
+    return rows
+
+
+#: Old names (the CLI of before the split calls them); ``plot_selection`` lives in plots.py.
+run_study = run
+write_study = write
