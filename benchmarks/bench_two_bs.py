@@ -7,7 +7,7 @@
   in Python over a few runs, extrapolated per run -> the speed-up of ``vmap``;
 * the ratio of the filter-bank RMSE (MMSE estimate, 5.19) to the performance measure
   ``sqrt(tr C_PM)`` (5.24) over time: mean / median / max, overall and after the first pair
-  change, for the thesis initialisation (disc) and the symmetric one (closest BS).
+  change, for the symmetric start (closest BS, the default [S-4]) and the disc start.
 """
 
 from __future__ import annotations
@@ -69,8 +69,8 @@ def main(quick: bool = False) -> dict:
         jax.block_until_ready(simulate_runs(*a_i, **kw1))
     per_run_loop = (time.perf_counter() - t0) / n_loop
 
-    disc = run_two_bs(cfg)
-    sym = run_two_bs(dataclasses.replace(cfg, init="closest-bs"))
+    disc = run_two_bs(dataclasses.replace(cfg, init="disc"))
+    sym = run_two_bs(cfg)  # the default start: exactly at the closest BS [S-4]
     payload = {
         "runs": runs,
         "num_steps": cfg.num_steps,

@@ -1,4 +1,5 @@
-"""The Chapter 5 study: geometry constraints, handover resolution, SPEC 8.5 checks, outputs."""
+"""The Chapter 5 study: geometry constraints, handover resolution, the symmetric start [S-4]
+against the disc start, the alpha rule of (5.24), SPEC 8.5 checks, run/write outputs."""
 
 import dataclasses
 import json
@@ -14,8 +15,8 @@ CFG = st.TwoBSConfig(runs=24, num_steps=60, seed=3)
 
 @pytest.fixture(scope="module")
 def results():
-    disc = st.run_two_bs(CFG)
-    sym = st.run_two_bs(dataclasses.replace(CFG, init="closest-bs"))
+    disc = st.run_two_bs(dataclasses.replace(CFG, init="disc"))
+    sym = st.run_two_bs(CFG)
     return disc, sym
 
 
@@ -63,24 +64,68 @@ def test_weights_equal_then_collapse_and_handover_resolves(results):
     assert np.all(np.isfinite(disc["err_mmse"])) and np.all(np.isfinite(sym["err_sel"]))
 
 
+def _alpha_oracle(local_y, pair_changed, close):
+    """Plain-Python [A-15] on positions, as (5.24) is written: 1/2 from the start and from every
+    step where truth and mirror image (2 |local y| apart) are closer than ``close``, until the
+    next change of the BS pair."""
+    alive, out = True, []
+    for t, (y, changed) in enumerate(zip(local_y, pair_changed, strict=True)):
+        alive = t == 0 or 2 * abs(y) < close or (alive and not changed)
+        out.append(0.5 if alive else 1.0)
+    return np.array(out)
+
+
 def test_crlb_and_bound(results):
-    _, sym = results
+    disc, sym = results
     c = st.checks(sym)
     assert c["fraction_crlb_below_80m_away_from_collinear"] == 1.0
     assert np.isfinite(sym["pm_bound"]).all()
-    # alpha = 1/2 until the first pair change, then 1 (the flower crosses baselines at speed)
-    np.testing.assert_array_equal(sym["alpha"][:18], 0.5)
-    np.testing.assert_array_equal(sym["alpha"][18:], 1.0)
+    assert CFG.close_speed is None  # positions only by default, as (5.24) is written
+    expected = _alpha_oracle(sym["local_y"], sym["pair_changed"], CFG.close_factor * CFG.sigma_dl)
+    np.testing.assert_array_equal(sym["alpha"], expected)
+    # the flower re-arms the ambiguity at the petal minimum on the BS5-BS2 baseline (t = 36 s)
+    assert sym["alpha"][35] == 0.5 and sym["alpha"][20] == 1.0
+    # the velocity test (an option): the crossing at speed does not re-arm it
+    vel = st.run_two_bs(dataclasses.replace(CFG, close_speed=2.0, runs=2))
+    np.testing.assert_array_equal(vel["alpha"][:18], 0.5)
+    np.testing.assert_array_equal(vel["alpha"][18:], 1.0)
 
 
-def test_writer_outputs(results, tmp_path):
+def test_disc_start_commits_the_bank_before_the_first_pair_change(results):
     disc, sym = results
-    path = st.write_two_bs(disc, tmp_path, sym)
+    d, s = st.checks(disc), st.checks(sym)
+    # the 50 m disc with P0 sd 10 m: the median run's best weight leaves 1/2 long before t = 19 s
+    assert d["weights_before_first_change_max_abs_dev_from_half_median_run"] > 0.4
+    assert s["weights_before_first_change_max_abs_dev_from_half_median_run"] < 1e-6
+
+
+def test_run_and_write_outputs(tmp_path):
+    result = st.run(dataclasses.replace(CFG, runs=6))
+    labels = [lab for lab, _, _ in result.variants]
+    assert "init disc" in labels and any("velocity" in lab for lab in labels)
+    path = st.write(result, tmp_path)
     text = path.read_text()
-    assert "SPEC 8.5 checks" in text and "init closest-bs" in text
+    assert "SPEC 8.5 checks" in text and "init closest-bs" in text and "S-4" in text
+    assert "driven by" in text
     for name in ("trajectory", "crlb", "weights", "rmse", "scatter", "cdf"):
         assert (tmp_path / "figures" / f"two_bs_{name}.png").stat().st_size > 1000
     cfg = json.loads((tmp_path / "config.json").read_text())
-    assert cfg["config"]["runs"] == CFG.runs and "dt" in cfg["not_from_thesis"]
+    assert cfg["config"]["runs"] == 6 and "dt" in cfg["not_from_thesis"]
+    assert cfg["config"]["init"] == "closest-bs" and cfg["config"]["close_speed"] is None
     summ = json.loads((tmp_path / "summary.json").read_text())
     assert summ["main"]["first_pair_change_s"] == 19.0
+
+
+def test_config_rejects_bad_settings():
+    for bad in (dict(init="middle"), dict(close_speed=-1.0), dict(pseudo="ekf"),
+                dict(stay=1.5)):
+        with pytest.raises(ValueError, match=next(iter(bad)).split("_")[0]):
+            st.study_inputs(dataclasses.replace(CFG, **bad))
+
+
+@pytest.mark.slow
+def test_measured_targets_at_200_runs():
+    """Issue 10's targets at the defaults: mean RMSE / PM <= 2, 95 % selected error <= 100 m."""
+    c = st.checks(st.run_two_bs(st.TwoBSConfig(runs=200)))
+    assert c["rmse_over_pm_mean"] <= 2.0
+    assert c["err95_selected_m"] <= 100.0

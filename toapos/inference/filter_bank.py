@@ -580,12 +580,12 @@ def performance_measure(
     position, the shadow sequence about the mirror image of the truth in the current baseline.
     ``alpha_t = 0.5`` while the ambiguity is alive, ``1`` otherwise.  The ambiguity is alive at
     the start (the branches are initiated from the same prior) and from every later step where
-    the two solutions coincide *in state space* -- positions closer than ``close_distance`` and,
-    when ``truth_velocity`` is given, velocities (the truth's and its mirror image's) closer than
-    ``close_speed`` -- until the next change of the unordered BS pair.  At such a step the shadow
-    filter is re-initiated from the true filter.  A CV tracker crossing a baseline at speed
-    keeps its velocity, so the mirror hypothesis (which would reverse the cross-baseline
-    velocity) is not re-born there; only a tangential touch of the baseline re-arms the ambiguity.
+    the two solutions coincide -- positions closer than ``close_distance``, as (5.24) is written
+    -- until the next change of the unordered BS pair.  At such a step the shadow filter is
+    re-initiated from the true filter.  Option (not in the thesis): with ``truth_velocity`` the
+    solutions must also coincide in velocity (the truth's and its mirror image's closer than
+    ``close_speed``): a CV tracker crossing a baseline at speed keeps its velocity, so the mirror
+    hypothesis (which would reverse the cross-baseline velocity) is then not re-born there.
 
     Args:
         initial_mean: ``(n,)``; initial_cov: ``(n, n)``; dynamics: CV model.
@@ -594,7 +594,8 @@ def performance_measure(
         pair_changed: ``(T,)`` bool, the unordered pair differs from the previous step's.
         close_distance: ``()`` [m] distance between the two solutions below which they count as
             coinciding [A-15, NIT].
-        truth_velocity: ``(T, 2)`` [m/s] true velocity, or None (positions only).
+        truth_velocity: ``(T, 2)`` [m/s] true velocity for the velocity test, or None
+            (positions only, as (5.24)).
         close_speed: ``()`` [m/s] velocity-difference threshold (used with ``truth_velocity``).
 
     Returns:

@@ -19,6 +19,17 @@ at t = 18.5 s, so the first pair change is at t = 19 s, and passes (689.6, 384.6
 (thesis: (690, 390)).  Speed ``omega sqrt(r^2 + r'^2)`` is 18.0 m/s at the petal minima (on the
 baselines), 26.9 m/s at phi = 15 deg and 23.6 m/s at the petal tips (r = 790 m < 866 m, so BS5
 serves throughout and the neighbour cycles BS1 -> BS2 -> ... -> BS6 -> BS1).
+
+Start [S-4].  Fig. 5.8 shows the weights of both modes equal until the first pair change
+(t = 19 s); that needs a prior that is mirror-symmetric about the BS5-BS1 baseline.  The default
+filter start is therefore the closest BS itself (on the baseline, the thesis's real-data
+initialisation, Table 8.3-C); the thesis's simulation text (a uniform draw in a 50 m disc around
+the closest BS, P0 sd 10 m [A-25]) is the ``init="disc"`` variant: its random cross-baseline
+offset, held with sd 10 m while the pseudo-measurements carry almost no cross-baseline
+information near the baseline, commits the bank to one mode long before the pair change.
+
+Contract: :func:`run` (config -> :class:`TwoBSResult` with the main study and its variants, no
+I/O) and :func:`write` (result -> report.md, config.json, summary.json, curves.csv, figures).
 """
 
 from __future__ import annotations
@@ -37,16 +48,20 @@ from toapos.inference import filter_bank as fb
 from toapos.models.dynamics import constant_velocity, position_selector
 
 __all__ = [
-    "TwoBSConfig",
     "SITES_83B",
-    "site_positions",
+    "TwoBSConfig",
+    "TwoBSResult",
+    "checks",
     "flower_trajectory",
+    "run",
+    "run_two_bs",
     "select_pairs",
     "simulate_runs",
-    "run_two_bs",
+    "site_positions",
     "study_inputs",
     "variant_label",
-    "checks",
+    "variants",
+    "write",
     "write_two_bs",
 ]
 
@@ -81,16 +96,19 @@ class TwoBSConfig:
         num_branches: M (thesis 2).
         ut_lambda: UT lambda [NIT].
         stay: sticky Pi stay probability, or None for uniform Pi [A-12].
-        close_factor: the two solutions count as coinciding for the alpha rule [A-15] when closer
-            than ``close_factor * sigma_dl`` [NIT] ...
-        close_speed: ... and their velocities (truth and mirror image) differ by less than this
-            [m/s] [NIT].
+        close_factor: the two solutions count as coinciding for the alpha rule of (5.24) [A-15]
+            when closer than ``close_factor * sigma_dl`` [NIT].
+        close_speed: ``None`` (the default): alpha on positions only, as (5.24) is written;
+            a number [m/s]: also require the velocities of the truth and of its mirror image to
+            differ by less than this (an option, not in the thesis).
         clip_eps: margin of the r21 clipping [m] [NIT, SPEC 6.3].
         min_variance: diagonal regularisation of Lambda [m^2] [NIT].
         renormalise: renormalise kept weights after pruning [NIT].
-        init: ``"disc"`` (thesis, Table 8.3-A: x0 uniform in the ``init_radius`` disc around the
-            closest BS) or ``"closest-bs"`` (x0 exactly at the closest BS, the thesis's real-data
-            initialisation, Table 8.3-C; mirror-symmetric about the first baseline).
+        init: ``"closest-bs"`` (default [S-4]: x0 exactly at the closest BS, the thesis's
+            real-data initialisation, Table 8.3-C; mirror-symmetric about the first baseline, so
+            the weights stay equal until the first pair change as in Fig. 5.8) or ``"disc"``
+            (the simulation text, Table 8.3-A: x0 uniform in the ``init_radius`` disc around the
+            closest BS).
         pseudo: pseudo-measurement moments: ``"ut"`` (Algorithm 3, thesis) or ``"gauss"`` (5.5).
         resolve_factor: the mode counts as resolvable at steps where the two solutions are more
             than ``resolve_factor * sigma_dl`` apart (for the mode-agreement statistics) [NIT].
@@ -116,12 +134,12 @@ class TwoBSConfig:
     ut_lambda: float = 1.0
     stay: float | None = None
     close_factor: float = 4.0
-    close_speed: float = 2.0
+    close_speed: float | None = None
     clip_eps: float = 1e-3
     min_variance: float = 1e-6
     renormalise: bool = True
     collinear_angle_deg: float = 20.0
-    init: str = "disc"
+    init: str = "closest-bs"
     resolve_factor: float = 10.0
     pseudo: str = "ut"
 
@@ -140,11 +158,13 @@ NOT_FROM_THESIS = {
     "ut_lambda": "NIT: SPEC 6.6 default",
     "stay": "A-12: Pi not given; None = uniform 0.5",
     "close_factor": "A-15/NIT: alpha = 0.5 while solutions closer than close_factor*sigma_dl",
-    "close_speed": "A-15/NIT: ... and mirror velocities closer than close_speed [m/s]",
+    "close_speed": "option, not in (5.24): None = positions only as written; a number = also "
+                   "mirror velocities closer than close_speed [m/s]",
     "clip_eps": "NIT: SPEC 6.3 infeasibility handling",
     "min_variance": "NIT: regularisation of Lambda",
     "renormalise": "NIT: Fig. 5.8 shows normalised weights after pruning",
-    "init": "thesis: disc around the closest BS; 'closest-bs' is the real-data variant",
+    "init": "S-4: 'closest-bs' (symmetric, reproduces Fig. 5.8; the thesis's real-data start); "
+            "'disc' = the simulation text (50 m disc around the closest BS)",
     "resolve_factor": "NIT: separation above which the mode must be right (statistics only)",
     "collinear_angle_deg": "NIT: definition of 'collinear points' for the CRLB check",
 }
@@ -287,6 +307,10 @@ def study_inputs(cfg: TwoBSConfig) -> tuple[tuple, dict, dict]:
         raise ValueError(f"pseudo must be 'ut' or 'gauss', got {cfg.pseudo!r}")
     if cfg.init not in ("disc", "closest-bs"):
         raise ValueError(f"init must be 'disc' or 'closest-bs', got {cfg.init!r}")
+    if cfg.close_speed is not None and not cfg.close_speed > 0:
+        raise ValueError(f"close_speed must be None or > 0 m/s, got {cfg.close_speed!r}")
+    if cfg.stay is not None and not 0.0 < cfg.stay < 1.0:
+        raise ValueError(f"stay must be None or in (0, 1), got {cfg.stay!r}")
     names, sites = site_positions()
     times, truth, velocity = flower_trajectory(cfg)
     pairs = select_pairs(truth, sites)
@@ -313,7 +337,8 @@ def study_inputs(cfg: TwoBSConfig) -> tuple[tuple, dict, dict]:
     args = (
         keys, jnp.asarray(truth, dtype), jnp.asarray(s_xy, dtype), jnp.asarray(n_xy, dtype),
         jnp.asarray(pairs["pair_changed"]), jnp.asarray(pairs["role_swap"]), x0, P0, dyn, R,
-        log_pi, cfg.close_factor * cfg.sigma_dl, jnp.asarray(velocity, dtype), cfg.close_speed,
+        log_pi, cfg.close_factor * cfg.sigma_dl, jnp.asarray(velocity, dtype),
+        jnp.inf if cfg.close_speed is None else cfg.close_speed,
         cfg.clip_eps, cfg.min_variance,
     )  # fmt: skip
     kw = dict(num_branches=cfg.num_branches, renormalise=cfg.renormalise, lam=cfg.ut_lambda,
@@ -452,173 +477,101 @@ def checks(res: dict) -> dict:
     }
 
 
-def _figures(rep, res: dict, variant: dict | None = None) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import LogNorm
-
-    cfg = res["config"]
-    t = res["times"]
-    truth = res["truth"]
-    sites = res["sites"]
-    names = res["site_names"]
-    changes = t[res["pair_changed"]]
-
-    def draw_sites(ax):
-        ax.plot(sites[:, 0], sites[:, 1], "o", color="tab:red", ms=7, label="BS sites")
-        for nme, (x, y) in zip(names, sites, strict=True):
-            ax.annotate(nme, (x, y), textcoords="offset points", xytext=(6, 6), fontsize=9)
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.set_aspect("equal")
-        ax.set_xlim(-1800, 1800)
-        ax.set_ylim(-1600, 1600)
-        ax.grid(alpha=0.3)
-
-    # Fig. 5.3: trajectory, both noise-free solution sets, pair-change points
-    fig, ax = plt.subplots(figsize=(7, 6.5))
-    draw_sites(ax)
-    nf = res["noise_free_solutions"]
-    ax.plot(nf[:, 0, 0], nf[:, 0, 1], ".", color="tab:blue", ms=3, label=r"solution $\delta=+1$")
-    ax.plot(nf[:, 1, 0], nf[:, 1, 1], ".", color="black", ms=3, label=r"solution $\delta=-1$")
-    ax.plot(truth[:, 0], truth[:, 1], "-", color="tab:green", lw=2, label="true trajectory")
-    pc = truth[res["pair_changed"]]
-    ax.plot(pc[:, 0], pc[:, 1], "x", color="red", ms=10, mew=2, label="BS-pair change")
-    ax.plot(*truth[0], "s", color="tab:green", ms=8, label="start (600, 0)")
-    ax.legend(loc="lower left", fontsize=8)
-    ax.set_title("Flower trajectory and noise-free UT solutions (Fig. 5.3)")
-    rep.figure(fig, "two_bs_trajectory", "Trajectory, both noise-free solution sets, pair changes")
-
-    # Fig. 5.6: CRLB along the path
-    fig, ax = plt.subplots(figsize=(7, 6.5))
-    draw_sites(ax)
-    crlb = np.clip(res["crlb"], 1.0, 1e4)
-    sc = ax.scatter(truth[:, 0], truth[:, 1], c=crlb, cmap="viridis", s=18,
-                    norm=LogNorm(vmin=max(1.0, crlb.min()), vmax=min(1e4, crlb.max())))  # fmt: skip
-    fig.colorbar(sc, ax=ax, shrink=0.8, label=r"CRLB $\sqrt{\mathrm{tr}\,J^{-1}}$ [m] (log scale)")
-    ax.set_title(r"Static CRLB along the path, $\sigma_{dl}=\sigma_{ul}=8$ m (Fig. 5.6)")
-    rep.figure(fig, "two_bs_crlb", "CRLB along the trajectory (capped at 10 km for display)")
-
-    # Fig. 5.8: normalised weights of both modes for one run
-    panels = [(res, f"init {res['config'].init}")]
-    if variant is not None:
-        panels.append((variant, f"init {variant['config'].init}"))
-    fig, axes = plt.subplots(len(panels), 1, figsize=(9, 3.2 * len(panels)), squeeze=False)
-    for ax, (r, lab) in zip(axes[:, 0], panels, strict=True):
-        w = np.exp(r["log_weights"][0])
-        modes = r["modes"][0]
-        ax.plot(t, np.sum(np.where(modes == 1, w, 0), 1), "-", color="tab:blue",
-                label=r"$\delta=+1$")  # fmt: skip
-        ax.plot(t, np.sum(np.where(modes == -1, w, 0), 1), "--", color="black",
-                label=r"$\delta=-1$")  # fmt: skip
-        for c in changes:
-            ax.axvline(c, color="k", ls=":", lw=1)
-        ax.set_ylabel("normalised weight")
-        ax.set_ylim(-0.05, 1.05)
-        ax.set_xlim(0, min(t[-1], 120))
-        ax.legend(loc="center right")
-        ax.set_title(f"Weights after pruning, run 0, M = 2, {lab} (Fig. 5.8)")
-    axes[-1, 0].set_xlabel("time [s]; dotted lines: BS-pair changes")
-    rep.figure(fig, "two_bs_weights", "Normalised mode weights of one run with handovers")
-
-    # Fig. 5.9: RMSE vs PM bound, and the state-selection error
-    fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
-    ax = axes[0]
-    ax.semilogy(t, res["rmse_mmse"], label=f"RMSE of the MMSE estimate (5.19), init {cfg.init}")
-    if variant is not None:
-        ax.semilogy(t, variant["rmse_mmse"], color="tab:purple", lw=1,
-                    label=f"RMSE, init {variant['config'].init}")  # fmt: skip
-    ax.semilogy(t, res["pm_bound"], "--", label=r"$\sqrt{\mathrm{tr}\,C^{PM}_{t|t}}$ (5.24)")
-    ax.set_ylabel("[m]")
-    ax.legend()
-    ax.set_title(f"{res['config'].runs} Monte Carlo runs (Fig. 5.9a)")
-    ax = axes[1]
-    ax.semilogy(t, res["rmse_sel"], color="tab:green",
-                label=f"RMSE after state selection (5.18), init {cfg.init}")  # fmt: skip
-    if variant is not None:
-        ax.semilogy(t, variant["rmse_sel"], color="tab:purple", lw=1,
-                    label=f"state selection, init {variant['config'].init}")  # fmt: skip
-    ax.semilogy(t, np.median(res["err_sel"], axis=0), ":", color="tab:green",
-                label=f"median error after state selection, init {cfg.init}")  # fmt: skip
-    ax.semilogy(t, res["pm_bound"], "--", color="tab:orange", label="PM bound")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("[m]")
-    ax.legend()
-    ax.set_title("State-selection estimate (Fig. 5.9b)")
-    for a in axes:
-        for c in changes:
-            a.axvline(c, color="k", ls=":", lw=0.7)
-        a.grid(alpha=0.3, which="both")
-    rep.figure(fig, "two_bs_rmse", "RMSE against the performance measure, and state selection")
-
-    # Fig. 5.10: estimated-trajectory scatter
-    fig, ax = plt.subplots(figsize=(7, 6.5))
-    draw_sites(ax)
-    sel = res["selected"][..., :2]
-    k = min(50, sel.shape[0])
-    ax.plot(sel[:k, :, 0].ravel(), sel[:k, :, 1].ravel(), ".", color="tab:gray", ms=1,
-            alpha=0.4, label=f"state-selection estimates ({k} runs)")  # fmt: skip
-    ax.plot(truth[:, 0], truth[:, 1], "-", color="tab:green", lw=1.5, label="truth")
-    mean_sel = sel.mean(axis=0)
-    ax.plot(mean_sel[:, 0], mean_sel[:, 1], "-", color="tab:blue", lw=1,
-            label=f"mean over {sel.shape[0]} runs")  # fmt: skip
-    ax.set_xlim(-1100, 1100)
-    ax.set_ylim(-1000, 1000)
-    ax.legend(loc="lower left", fontsize=8)
-    ax.set_title("Estimated trajectory (Fig. 5.10)")
-    rep.figure(fig, "two_bs_scatter", "Scatter of the estimated trajectories")
-
-    # error CDF with the 95th percentile
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for err, lab in ((res["err_mmse"], "MMSE (5.19)"), (res["err_sel"], "state selection (5.18)")):
-        e = np.sort(err.ravel())
-        p95 = np.percentile(e, 95)
-        line = ax.semilogx(e, np.arange(1, e.size + 1) / e.size, label=f"{lab}: 95 % = {p95:.1f} m")
-        ax.axvline(p95, color=line[0].get_color(), ls=":")
-    ax.axhline(0.95, color="k", lw=0.7)
-    ax.set_xlabel("horizontal error [m]")
-    ax.set_ylabel("CDF")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(loc="upper left")
-    ax.set_title("Error CDF over all runs and steps")
-    rep.figure(fig, "two_bs_cdf", "Error CDF with 95th percentiles")
-
-
 def variant_label(cfg: TwoBSConfig) -> str:
-    """Short label of a study variant: initialisation, moments, transition matrix."""
+    """Short label of a study variant: initialisation, P0, moments, transition matrix, alpha."""
     label = f"init {cfg.init}"
+    if cfg.p0_pos_std != 10.0:
+        label += f", P0 sd {cfg.p0_pos_std:g} m"
     if cfg.pseudo != "ut":
         label += f", {cfg.pseudo}"
     if cfg.stay is not None:
         label += f", sticky {cfg.stay:g}"
+    if cfg.close_speed is not None:
+        label += f", alpha velocity test {cfg.close_speed:g} m/s"
     return label
 
 
-def write_two_bs(
-    res: dict, out_dir: str | Path, variant: dict | None = None, extras: tuple = ()
-) -> Path:
-    """Write report.md, figures/*.png, config.json, summary.json and curves.csv into ``out_dir``.
+def variants(cfg: TwoBSConfig) -> list[TwoBSConfig]:
+    """The comparisons the report shows beside ``cfg``: the other start (the thesis's disc or
+    the symmetric one), the disc with P0 sd 100 m (the other way to Fig. 5.8), the alpha rule
+    with the velocity test, and the Gauss approximation (5.5) in place of the UT."""
+    other = "disc" if cfg.init == "closest-bs" else "closest-bs"
+    out = [dataclasses.replace(cfg, init=other)]
+    if cfg.init != "disc" or cfg.p0_pos_std != 100.0:
+        out.append(dataclasses.replace(cfg, init="disc", p0_pos_std=100.0))
+    out.append(dataclasses.replace(cfg, close_speed=2.0 if cfg.close_speed is None else None))
+    out.append(dataclasses.replace(cfg, pseudo="gauss" if cfg.pseudo == "ut" else "ut"))
+    return out
 
-    ``variant``: an optional second result (another initialisation) shown beside the first in
-    the tables and figures; ``extras``: further results shown in the tables only.
+
+@dataclass
+class TwoBSResult:
+    """What :func:`run` computes and :func:`write` writes.
+
+    Attributes:
+        config: the main study's settings.
+        main: the arrays of the main study (:func:`run_two_bs`).
+        summary: :func:`checks` of the main study.
+        variants: ``(label, arrays, summary)`` of each comparison (:func:`variants`).
+        seconds: wall time per variant, including compilation.
     """
+
+    config: TwoBSConfig
+    main: dict
+    summary: dict
+    variants: list = dataclasses.field(default_factory=list)
+    seconds: dict = dataclasses.field(default_factory=dict)
+
+
+def run(cfg: TwoBSConfig, *, with_variants: bool = True, quiet: bool = True) -> TwoBSResult:
+    """Run the Chapter 5 study (and its comparison variants); no I/O."""
+    main = run_two_bs(cfg, quiet=quiet)
+    seconds = {variant_label(cfg): main["seconds"]}
+    out = []
+    for v in variants(cfg) if with_variants else []:
+        r = run_two_bs(v, quiet=quiet)
+        seconds[variant_label(v)] = r["seconds"]
+        out.append((variant_label(v), r, checks(r)))
+    return TwoBSResult(cfg, main, checks(main), out, seconds)
+
+
+#: Per headline number: the summary key, its label, and the assumptions that drive it.
+_HEADLINES = (
+    ("rmse_over_pm_mean", "mean over time of RMSE (5.19) / sqrt(tr C_PM) (5.24)",
+     "[S-4] start, [A-15] alpha rule on positions (close_factor [NIT]), [A-25] P0, [A-13] "
+     "sigma = 8 m, [A-24] T = 1 s, flower [NIT]"),
+    ("err95_selected_m", "95 % error of the state-selection estimate (5.18) [m]",
+     "[S-4] start, [A-12] uniform Pi, [A-13] sigma = 8 m, flower [NIT] (baseline crossings)"),
+    ("err95_mmse_m", "95 % error of the MMSE estimate (5.19) [m]",
+     "[S-4] start (the ambiguity before t = 19 s puts the MMSE between the solutions)"),
+    ("fraction_runs_on_mirror_somewhere_after_first_change",
+     "share of runs on the mirror solution somewhere after the first change",
+     "[S-4] start, [A-12] uniform Pi, M = 2 pruning (thesis)"),
+    ("weights_before_first_change_max_abs_dev_from_half_median_run",
+     "median run's largest |w - 1/2| before the first pair change (Fig. 5.8: 0)",
+     "[S-4] start, [A-25] P0"),
+    ("fraction_crlb_below_80m_away_from_collinear", "CRLB (5.22) < 80 m away from collinear points",
+     "[A-13] sigma = 8 m and mu = (2 r1, r21); collinear_angle_deg [NIT]"),
+)
+
+
+def write(result: TwoBSResult, out_dir: str | Path) -> Path:
+    """Write report.md, figures/*.png, config.json, summary.json and curves.csv into ``out_dir``."""
+    from toapos.analysis import plots
     from toapos.analysis.report import Report
     from toapos.io import write_json, write_table
 
     out = Path(out_dir)
-    cfg = res["config"]
-    summary = checks(res)
+    res, cfg, summary = result.main, result.config, result.summary
     config = dataclasses.asdict(cfg)
-    write_json(out / "config.json", {"config": config, "not_from_thesis": NOT_FROM_THESIS,
-                                     "sites": SITES_83B})  # fmt: skip
-    vsum = checks(variant) if variant is not None else None
-    others = [r for r in (variant, *extras) if r is not None]
+    write_json(out / "config.json", {
+        "config": config, "not_from_thesis": NOT_FROM_THESIS, "sites": SITES_83B,
+        "variants": [{"label": lab, "config": dataclasses.asdict(r["config"])}
+                     for lab, r, _ in result.variants]})  # fmt: skip
     write_json(out / "summary.json", {
         "main": summary, "main_label": variant_label(cfg),
-        "variants": [{"label": variant_label(r["config"]), "summary": checks(r),
-                      "config": dataclasses.asdict(r["config"])} for r in others],
+        "variants": [{"label": lab, "summary": sm, "config": dataclasses.asdict(r["config"])}
+                     for lab, r, sm in result.variants],
     })  # fmt: skip
     import pandas as pd
 
@@ -642,25 +595,41 @@ def write_two_bs(
     rep = Report(out, "Two-BS TOF + TDOA fusion with a jump-Markov filter bank (thesis Ch. 5)")
     rep.text(
         f"{cfg.runs} Monte Carlo runs, seed {cfg.seed}, {cfg.num_steps} reports at T = {cfg.dt} s "
-        f"on the 7-site layout of Table 8.3-B (ISD 1500 m). Serving = nearest, neighbour = "
-        "second-nearest site. Per report: one TOF and one TDOA (5.2) with "
-        f"σ_dl = {cfg.sigma_dl} m, σ_ul = {cfg.sigma_ul} m; UT pseudo-measurements of both modes "
-        f"(λ = {cfg.ut_lambda}); CV model with σ_w = {cfg.sigma_w} m/s²; Kalman filter bank with "
-        f"M = {cfg.num_branches}; Π {'uniform' if cfg.stay is None else f'sticky {cfg.stay}'}. "
-        f"The vmapped study took {res['seconds']:.1f} s including compilation."
+        f"[A-24] on the 7-site layout of Table 8.3-B (ISD 1500 m). Serving = nearest, neighbour "
+        "= second-nearest site. Per report: one TOF and one TDOA (5.2) with "
+        f"σ_dl = {cfg.sigma_dl} m, σ_ul = {cfg.sigma_ul} m [A-13]; UT pseudo-measurements of "
+        f"both modes (Algorithm 3, λ = {cfg.ut_lambda}); CV model with σ_w = {cfg.sigma_w} m/s²; "
+        f"Kalman filter bank (Algorithm 4) with M = {cfg.num_branches}; Π "
+        f"{'uniform [A-12]' if cfg.stay is None else f'sticky {cfg.stay} [A-12]'}. Main study: "
+        f"**{variant_label(cfg)}**. The vmapped study took {res['seconds']:.1f} s including "
+        "compilation."
+    )
+    rep.heading("Headline numbers and the assumptions that drive them")
+    rep.table([{"number": label, variant_label(cfg): summary[key],
+                **{lab: sm[key] for lab, _, sm in result.variants}, "driven by": drive}
+               for key, label, drive in _HEADLINES], floatfmt=".3g")
+    rep.text(
+        "Start [S-4]. Fig. 5.8 shows both weights equal until the first pair change at t = 19 s. "
+        "Equal weights need a prior that is mirror-symmetric about the BS5–BS1 baseline: the "
+        "filter starts exactly at the closest BS (BS5, on that baseline; the thesis's real-data "
+        "initialisation). With the simulation text's start (x0 uniform in a 50 m disc around "
+        "BS5, P0 = diag(10², 10², 1, 1) [A-25]) each run's random cross-baseline offset, held "
+        "with σ = 10 m while the pseudo-measurements carry almost no cross-baseline information "
+        "near the baseline, favours one mode long before the pair change; with M = 2 pruning the "
+        "other lineage is lost, and the run follows the mirror solution when it picked wrong. "
+        "With P0 sd 100 m the same disc start is nearly symmetric again."
     )
     rep.text(
-        "Flower trajectory [NIT]: r(φ) = r0 − a·cos(6φ) around BS5 with r0 = "
-        f"{cfg.r0:g} m, a = {cfg.amplitude:g} m, φ(t) = ω(t − 1 s), ω = (π/6)/17.5 rad/s; speed "
-        "18–27 m/s. It starts at (600, 0) on the BS5–BS1 baseline; the first pair change (BS5+BS1 "
-        f"→ BS5+BS2) is at t = {summary['first_pair_change_s']} s, with the truth at "
-        f"({res['truth'][17, 0]:.0f}, {res['truth'][17, 1]:.0f}) at t = 18 s. Each petal minimum "
-        "lies on a BS5 baseline, where both solutions coincide and the ambiguity re-appears until "
-        "the next pair change."
+        "α of (5.24) [A-15]: ½ from the start and from every step where the two solutions "
+        f"coincide (closer than {cfg.close_factor:g}·σ_dl = {cfg.close_factor * cfg.sigma_dl:g} m"
+        + (")" if cfg.close_speed is None else
+           f" and mirror velocities within {cfg.close_speed:g} m/s, an option not in the thesis)")
+        + " until the next change of the unordered BS pair; 1 otherwise. The flower crosses a "
+        "baseline at every petal minimum, so the position-only rule (as (5.24) is written) "
+        "re-arms the ambiguity there; the velocity test (a CV tracker keeps its cross-baseline "
+        "velocity through the crossing) is the variant."
     )
-    sums = [(variant_label(cfg), summary)] + [
-        (variant_label(r["config"]), vsum if r is variant else checks(r)) for r in others
-    ]
+    sums = [(variant_label(cfg), summary)] + [(lab, sm) for lab, _, sm in result.variants]
 
     def rows_of(items):
         return [{"quantity": label, **{name: sm[key] for name, sm in sums}} for label, key in items]
@@ -682,15 +651,6 @@ def write_two_bs(
         ("max CRLB away from collinear points [m]", "crlb_max_away_from_collinear_m"),
         ("CRLB < 80 m over all points: fraction", "fraction_crlb_below_80m_all_points"),
     ]), floatfmt=".3g")  # fmt: skip
-    rep.text(
-        "With the thesis's initialisation (x0 uniform in a 50 m disc around BS5, P0 = diag(10², "
-        "10², 1, 1)) each run's prior is *not* mirror-symmetric about the BS5–BS1 baseline: its "
-        "random cross-baseline offset, held with σ = 10 m while the pseudo-measurements carry "
-        "almost no cross-baseline information near the baseline, favours one mode long before "
-        "the pair change, and with M = 2 pruning the other lineage is lost. Started exactly at "
-        "the closest BS (the thesis's real-data initialisation) the two lineages are exact "
-        "mirror images, the weights stay at ½ until t = 19 s and collapse there, as in Fig. 5.8."
-    )
     rep.heading("Accuracy against the bound")
     rep.table(rows_of([
         ("mean RMSE over time, MMSE (5.19) [m]", "rmse_mmse_mean_m"),
@@ -709,30 +669,64 @@ def write_two_bs(
         ("fraction of infeasible (clipped) measurement pairs", "fraction_infeasible_measurements"),
         ("wall time of the vmapped runs incl. compilation [s]", "seconds_run"),
     ]), floatfmt=".3g")  # fmt: skip
-    _figures(rep, res, variant)
+    rep.text(
+        "The bound is a linearised, noise-free, known-mode quantity: it ignores model mismatch "
+        "(the petals' accelerations, 2.5–3.8 m/s², exceed σ_w = 1 m/s²), the bias of the "
+        "pseudo-measurements near the baselines, where noise makes many pairs infeasible "
+        "(r1 + r2 < D) and SPEC 6.3's rule puts both solutions on the baseline, and the "
+        "occasional wrong lineage kept after a baseline crossing; the RMSE therefore stays above "
+        "it. The median error stays close to the bound while the few runs on the mirror solution "
+        "(hundreds of metres off) set the RMSE peaks before each pair change."
+    )
+    _figures(rep, result, plots)
     rep.heading("Settings (values not from the thesis are marked)")
     rep.table(
         [{"setting": k, "value": str(v), "source": NOT_FROM_THESIS.get(k, "thesis")}
          for k, v in config.items()]
     )  # fmt: skip
-    rep.text(
-        "The initial filter state is drawn uniformly in a 50 m disc around the closest BS (BS5), "
-        "600 m from the true start, with P0 = diag(10², 10², 1, 1): the first seconds are "
-        "dominated by this deliberately poor initialisation (as in the thesis). The performance "
-        "measure uses the same per-run initialisation; its α rule [A-15]: α = ½ from the start "
-        "and from every step where the two solutions coincide in state space (positions closer "
-        f"than {cfg.close_factor:g}·σ_dl = {cfg.close_factor * cfg.sigma_dl:g} m and the "
-        "velocities of the truth and of its mirror image closer than "
-        f"{cfg.close_speed:g} m/s), until the next change of the unordered BS pair; α = 1 "
-        "otherwise. The flower crosses each baseline at 18 m/s, so a CV tracker keeps the true "
-        "branch through the crossing (the mirror branch would have to reverse its cross-baseline "
-        "velocity) and the ambiguity is alive only until the first pair change. The bound is "
-        "a linearised, noise-free, known-mode quantity: it ignores model mismatch (the petals' "
-        "accelerations, 2.5–3.8 m/s², exceed σ_w = 1 m/s²), the bias of the pseudo-measurements "
-        "near the baselines, where noise makes many pairs infeasible (r1 + r2 < D) and SPEC "
-        "6.3's rule puts both solutions on the baseline, and the occasional wrong lineage kept "
-        "after a baseline crossing; the RMSE therefore stays above it. The last effect "
-        "dominates the RMSE peaks before each pair change: the median error stays close to the "
-        "bound while the few runs on the mirror solution (hundreds of metres off) set the RMSE."
-    )
     return rep.write()
+
+
+def _figures(rep, result: TwoBSResult, plots) -> None:
+    res, cfg = result.main, result.config
+    t = res["times"]
+    changes = t[res["pair_changed"]]
+    sites, names, truth = res["sites"], res["site_names"], res["truth"]
+    rep.figure(plots.plot_two_bs_geometry(sites, names, truth, res["noise_free_solutions"],
+                                          res["pair_changed"]),
+               "two_bs_trajectory", "Fig. 5.3: trajectory, both noise-free solution sets, "
+               "BS-pair changes")
+    rep.figure(plots.plot_two_bs_crlb(sites, names, truth, res["crlb"],
+                                      f"σ_dl = σ_ul = {cfg.sigma_dl:g} m"),
+               "two_bs_crlb", "Fig. 5.6: CRLB along the trajectory (capped at 10 km for display)")
+    panels = [(res["log_weights"][0], res["modes"][0],
+               f"run 0, M = {cfg.num_branches}, {variant_label(cfg)}")]
+    panels += [(r["log_weights"][0], r["modes"][0], f"run 0, {lab}")
+               for lab, r, _ in result.variants if r["config"].pseudo == cfg.pseudo
+               and r["config"].close_speed == cfg.close_speed]
+    rep.figure(plots.plot_bank_weights(t, panels, changes), "two_bs_weights",
+               "Fig. 5.8: normalised mode weights after pruning, one run, per start; dotted "
+               "lines: BS-pair changes")
+    other = [(lab, r) for lab, r, _ in result.variants if r["config"].init != cfg.init][:1]
+    rep.figure(plots.plot_rmse_against_bound(
+        t, [(res["rmse_mmse"], f"RMSE of the MMSE estimate (5.19), {variant_label(cfg)}")]
+        + [(r["rmse_mmse"], f"RMSE, {lab}") for lab, r in other],
+        [(res["rmse_sel"], f"RMSE after state selection (5.18), {variant_label(cfg)}"),
+         (np.median(res["err_sel"], axis=0), "median error after state selection")]
+        + [(r["rmse_sel"], f"state selection, {lab}") for lab, r in other],
+        res["pm_bound"], changes, f"{cfg.runs} Monte Carlo runs"),
+        "two_bs_rmse", "Fig. 5.9: RMSE against the performance measure, and state selection")
+    rep.figure(plots.plot_trajectory_scatter(sites, names, truth, res["selected"][..., :2]),
+               "two_bs_scatter", "Fig. 5.10: scatter of the estimated trajectories")
+    rep.figure(plots.plot_error_cdfs([(res["err_mmse"], "MMSE (5.19)"),
+                                      (res["err_sel"], "state selection (5.18)")]),
+               "two_bs_cdf", "Error CDF over all runs and steps, with 95th percentiles")
+
+
+def write_two_bs(res: dict, out_dir: str | Path, variant: dict | None = None,
+                 extras: tuple = ()) -> Path:
+    """Old entry point (the CLI of before the split): :func:`write` of these runs."""
+    others = [r for r in (variant, *extras) if r is not None]
+    result = TwoBSResult(res["config"], res, checks(res),
+                         [(variant_label(r["config"]), r, checks(r)) for r in others])
+    return write(result, out_dir)
