@@ -108,3 +108,167 @@ def test_rstd_cancels_the_pulse_offset(occasion):
         for d in (2.0e-6, 6.5e-6)
     ]
     assert abs(float(est[1] - est[0]) - 4.5e-6) * 3e8 < 0.5
+
+
+# --- Doppler fading [S-8] ------------------------------------------------------------------
+
+
+def test_doppler_of_30_kmh_at_2_ghz():
+    assert channel.doppler_hz(30.0) == pytest.approx(30 / 3.6 * 2e9 / 299_792_458.0)
+
+
+def test_jakes_taps_have_the_clarke_autocorrelation_and_the_profile_power():
+    from scipy.special import j0
+
+    fd, n, draws = 55.6, 40, 4000
+    factor = jnp.asarray(channel.jakes_factor(n, fd))
+    keys = jax.random.split(jax.random.PRNGKey(7), draws)
+    taps = np.asarray(jax.vmap(lambda k: channel.draw_taps_doppler(k, channel.EPA, factor))(keys))
+    p = channel.tap_powers(channel.EPA)
+    # power of every tap at every time: exponential |alpha|^2 with mean p, se p / sqrt(draws)
+    power = np.mean(np.abs(taps) ** 2, axis=0)  # (n, taps)
+    assert np.all(np.abs(power - p) < 5 * p / np.sqrt(draws))
+    # normalised autocorrelation of tap 0 against J0(2 pi f_D k 1 ms); |rho_hat - rho| has
+    # standard error <= 1 / sqrt(draws)
+    a = taps[:, :, 0] / np.sqrt(p[0])
+    for lag in (1, 5, 10, 20, 39):
+        rho = np.mean(a[:, lag:] * np.conj(a[:, :-lag])).real
+        assert abs(rho - j0(2 * np.pi * fd * lag * 1e-3)) < 5 / np.sqrt(draws)
+    # taps are independent of each other
+    cross = np.mean(taps[:, :, 0] * np.conj(taps[:, :, 1])) / np.sqrt(p[0] * p[1])
+    assert abs(cross) < 5 / np.sqrt(draws)
+
+
+def test_zero_doppler_is_block_fading():
+    factor = jnp.asarray(channel.jakes_factor(12, 0.0))
+    taps = np.asarray(channel.draw_taps_doppler(jax.random.PRNGKey(2), channel.ETU, factor))
+    np.testing.assert_allclose(taps, np.broadcast_to(taps[:1], taps.shape), atol=1e-12)
+
+
+# --- fast receiver, detection test [S-7], delay bound [S-11] -------------------------------
+
+
+@pytest.fixture(scope="module")
+def rx40():
+    return nprs.make_receiver(jnp.asarray(nprs.nprs_occasion(3, num_subframes=40)))
+
+
+def _td_rx(occ, delay, taps, tap_delays, n, noise=None):
+    """Time-domain received subframes (oracle): zero-padded reference through the channel."""
+    num, n_ref = occ.shape
+    padded = jnp.concatenate([occ, jnp.zeros((num, n - n_ref), occ.dtype)], axis=1)
+    taps = jnp.broadcast_to(jnp.asarray(taps), (num, len(tap_delays)))
+    out = jax.vmap(lambda s, t: channel.apply_channel(s, t, jnp.asarray(tap_delays) + delay,
+                                                      nprs.FS))(padded, taps)
+    return out if noise is None else out + noise
+
+
+@pytest.mark.parametrize("doppler", [0.0, 55.6])
+def test_fast_receiver_equals_the_band_limited_fft_correlation(rx40, doppler):
+    """Noise-free multipath and with time-domain noise: the frequency-domain R_ave (one matrix
+    product on the in-band bins) equals correlate(..., band_edge_hz) of the time-domain signal."""
+    occ = jnp.asarray(nprs.nprs_occasion(3, num_subframes=40))
+    n = int(rx40.n)
+    factor = jnp.asarray(channel.jakes_factor(40, doppler))
+    taps = channel.draw_taps_doppler(jax.random.PRNGKey(4), channel.ETU, factor)
+    d = np.asarray(channel.ETU.delays_s)
+    kr, ki = jax.random.split(jax.random.PRNGKey(9))
+    noise = 0.3 * (jax.random.normal(kr, (40, n)) + 1j * jax.random.normal(ki, (40, n)))
+    for w in (None, noise):
+        sig = _td_rx(occ, 3.1e-6, taps, d, n, w)
+        lags, mag = jax.vmap(lambda r, u: nprs.correlate(
+            r, u, 48, 4, band_edge_hz=nprs.BAND_EDGE_HZ))(sig, occ)
+        f = np.fft.fftfreq(n, 1 / nprs.FS)
+        x = np.fft.fft(np.asarray(sig), axis=1)[:, np.abs(f) <= nprs.BAND_EDGE_HZ]
+        x = x * np.conj(np.asarray(rx40.spectra))
+        r_fast = np.mean(np.abs(x @ np.asarray(rx40.window)), axis=0)
+        np.testing.assert_allclose(r_fast, np.mean(np.asarray(mag), axis=0), rtol=1e-9,
+                                   atol=1e-9 * r_fast.max())
+        np.testing.assert_allclose(np.asarray(rx40.lags_s), np.asarray(lags[0]), atol=1e-15)
+    # the noise-free TOA of the fast receiver = that of the time-domain receiver
+    occ_fast = nprs.receive_occasion(jax.random.PRNGKey(0), rx40, 3.1e-6, taps, d, None)
+    td = nprs.estimate_toa(jax.random.PRNGKey(0), occ, 3.1e-6, taps, d, None,
+                           band_edge_hz=nprs.BAND_EDGE_HZ, offset_s=float(rx40.offset_s))
+    assert float(occ_fast.toa_s) == pytest.approx(float(td), abs=1e-12)
+    assert float(occ_fast.gain) == pytest.approx(float(np.mean(np.sum(np.abs(taps) ** 2, -1))))
+
+
+def test_calibrated_single_path_is_unbiased(rx40):
+    one = jnp.ones(1, complex)
+    for delay in (0.7e-6, 5.3e-6, 11.1e-6):
+        occ = nprs.receive_occasion(jax.random.PRNGKey(0), rx40, delay, one, jnp.zeros(1), None)
+        assert abs(float(occ.toa_s) - delay) * 3e8 < 0.5 and bool(occ.detected)
+
+
+def test_noise_floor_is_the_rayleigh_mean_and_noise_is_never_detected(rx40):
+    """Noise only: every lag's |R_s| is Rayleigh with E|R| = sqrt(pi/4 var), var = sigma^2
+    sum_f |U_s(f)|^2 / n; the detection test [S-7] passes with probability < 1e-4 per occasion,
+    so none of 3000 noise-only occasions may pass."""
+    snr = -10.0
+    zero = jnp.zeros(1, complex)
+    f = jax.jit(jax.vmap(lambda k: nprs.receive_occasion(k, rx40, 0.0, zero, jnp.zeros(1), snr)))
+    occ = f(jax.random.split(jax.random.PRNGKey(5), 3000))
+    assert not np.any(np.asarray(occ.detected))
+    x, _ = jax.vmap(lambda k: nprs.cross_spectra(k, rx40, 0.0, zero, jnp.zeros(1), snr))(
+        jax.random.split(jax.random.PRNGKey(6), 300))
+    floor = np.mean(np.abs(np.asarray(x) @ np.asarray(rx40.noise)), axis=(1, 2))
+    var = 10 ** (-snr / 10) * np.sum(np.abs(np.asarray(rx40.spectra)) ** 2, axis=1) / float(rx40.n)
+    expected = np.mean(np.sqrt(np.pi / 4 * var))
+    # the mean over 300 occasions x 40 subframes x 64 lags: well below 1 % standard error
+    assert np.mean(floor) == pytest.approx(expected, rel=0.02)
+
+
+def test_detection_rejects_deep_fades_that_would_report_noise(rx40):
+    """EPA at -13 dB: occasions failing the test include the noise-led first taps (km early);
+    the detected ones never are."""
+    d = jnp.asarray(channel.EPA.delays_s)
+    f = jax.jit(jax.vmap(lambda k: nprs.receive_occasion(
+        k, rx40, 6e-6, channel.draw_taps(jax.random.fold_in(k, 1), channel.EPA), d, -13.0)))
+    occ = f(jax.random.split(jax.random.PRNGKey(8), 600))
+    err = (np.asarray(occ.toa_s) - 6e-6) * 3e8
+    det = np.asarray(occ.detected)
+    assert 0.0 < det.mean() < 1.0
+    assert np.max(np.abs(err[det])) < 600.0
+    assert np.min(err[~det]) < -1000.0
+    # strong single path: always detected
+    one = nprs.receive_occasion(jax.random.PRNGKey(1), rx40, 6e-6, jnp.ones(1, complex),
+                                jnp.zeros(1), -5.0)
+    assert bool(one.detected)
+
+
+def test_toa_bound_matches_finite_difference_fisher_information(rx40):
+    """J = (2 / sigma^2) sum |d s / d tau|^2 of the band-limited received signal by central
+    differences in the time domain, against the Parseval form of toa_crlb_m [S-11]."""
+    from toapos.analysis.studies.nbiot import toa_crlb_m
+
+    occ = jnp.asarray(nprs.nprs_occasion(3, num_subframes=40))
+    n = int(rx40.n)
+    f = np.fft.fftfreq(n, 1 / nprs.FS)
+    keep = np.abs(f) <= nprs.BAND_EDGE_HZ
+
+    def band_limited(delay):
+        s = np.fft.fft(np.asarray(_td_rx(occ, delay, jnp.ones(1, complex), [0.0], n)), axis=1)
+        return np.fft.ifft(np.where(keep, s, 0.0), axis=1)
+
+    eps = 1e-9
+    deriv = (band_limited(2e-6 + eps) - band_limited(2e-6 - eps)) / (2 * eps)
+    snr_db = -10.0
+    sigma2 = 10 ** (-snr_db / 10)
+    info = 2.0 / sigma2 * np.sum(np.abs(deriv) ** 2)
+    assert toa_crlb_m(rx40, snr_db) == pytest.approx(3e8 / np.sqrt(info) * 299_792_458.0 / 3e8,
+                                                     rel=1e-4)
+
+
+@pytest.mark.slow
+def test_first_tap_errors_respect_the_delay_bound(rx40):
+    """Single path in white noise: the first-tap estimator's sd is not below the CRLB."""
+    from toapos.analysis.studies.nbiot import toa_crlb_m
+
+    one = jnp.ones(1, complex)
+    for snr in (-15.0, -5.0):
+        f = jax.jit(jax.vmap(lambda k, s=snr: nprs.receive_occasion(k, rx40, 4e-6, one,
+                                                                    jnp.zeros(1), s)))
+        occ = f(jax.random.split(jax.random.PRNGKey(3), 800))
+        e = (np.asarray(occ.toa_s) - 4e-6) * 299_792_458.0
+        # sample sd of 800 draws: relative standard error ~2.5 %
+        assert np.std(e) > 0.9 * toa_crlb_m(rx40, snr)

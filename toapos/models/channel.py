@@ -6,6 +6,12 @@ Gaussian (Rayleigh) taps with E|alpha_l|^2 equal to the tabulated linear powers,
 unit total power, and places taps at fractional delays by band-limited (frequency-domain)
 interpolation, so a tap at 30 ns is not rounded to the 520 ns sample grid of 1.92 MHz.
 
+Time-varying (Doppler) fading [S-8]: for a moving UE every tap is a complex Gaussian process with
+the Clarke/Jakes autocorrelation ``E[alpha_l(t) alpha_l(t + dt)^*] = p_l J0(2 pi f_D dt)``,
+``f_D = v f_c / c`` (SPEC 5.3 [NIT]: f_c = 2 GHz), sampled once per 1 ms subframe (the phase
+moves by 2 pi f_D 1 ms <= 0.35 rad within a subframe at 30 km/h, so a tap is held constant over
+one); :func:`draw_taps_doppler` draws it exactly through a square root of the correlation matrix.
+
 Example:
     >>> taps = draw_taps(jax.random.PRNGKey(0), EPA)            # (7,) complex
     >>> rx = apply_channel(tx, taps, EPA.delays_s, 1.92e6)       # doctest: +SKIP
@@ -20,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from toapos.constants import SPEED_OF_LIGHT
+
 __all__ = [
     "TDLProfile",
     "EPA",
@@ -27,6 +35,9 @@ __all__ = [
     "PROFILES",
     "tap_powers",
     "draw_taps",
+    "doppler_hz",
+    "jakes_factor",
+    "draw_taps_doppler",
     "delay_signal",
     "apply_channel",
 ]
@@ -86,6 +97,58 @@ def draw_taps(key: Array, profile: TDLProfile, num_draws: int | None = None) -> 
     kr, ki = jax.random.split(key)
     z = jax.random.normal(kr, shape) + 1j * jax.random.normal(ki, shape)
     return z * jnp.sqrt(p / 2.0)
+
+
+#: Carrier frequency of the Doppler model [Hz] (SPEC 5.3 [NIT]: 2 GHz).
+CARRIER_HZ = 2.0e9
+
+
+def doppler_hz(speed_kmh: float, carrier_hz: float = CARRIER_HZ) -> float:
+    """Maximum Doppler shift ``f_D = v f_c / c`` [Hz] of a UE moving at ``speed_kmh``."""
+    return float(speed_kmh) / 3.6 * float(carrier_hz) / SPEED_OF_LIGHT
+
+
+def jakes_factor(num_times: int, doppler: float, dt_s: float = 1e-3) -> np.ndarray:
+    """A square root ``A`` (``A A^T = C``) of the Clarke/Jakes correlation matrix
+    ``C_ij = J0(2 pi f_D |i - j| dt)`` of ``num_times`` samples ``dt_s`` apart.
+
+    Computed by a symmetric eigendecomposition with round-off eigenvalues set to zero, so
+    it also serves the nearly rank-deficient slow-fading case (and ``doppler = 0``: block
+    fading, ``C = 1 1^T``).
+
+    Returns:
+        ``(num_times, num_times)`` real matrix.
+    """
+    from scipy.special import j0
+
+    t = np.arange(num_times) * dt_s
+    c = j0(2.0 * np.pi * doppler * np.abs(t[:, None] - t[None, :]))
+    w, v = np.linalg.eigh(c)
+    w = np.where(w > 1e-12 * w.max(), w, 0.0)  # round-off of a (nearly) singular C
+    return v * np.sqrt(w)[None, :]
+
+
+def draw_taps_doppler(key: Array, profile: TDLProfile, factor: Array) -> Array:
+    """Rayleigh taps that vary over time with the Clarke/Jakes spectrum [S-8].
+
+    ``alpha_l(t_i) = sqrt(p_l / 2) sum_j A_ij (g_lj + i h_lj)`` with ``g, h ~ N(0, 1)``, so each
+    tap is CN(0, p_l) at every time with correlation ``J0(2 pi f_D (t_i - t_j))``; taps are
+    independent of each other.
+
+    Args:
+        key: PRNG key.
+        profile: the delay profile.
+        factor: ``(num_times, num_times)`` :func:`jakes_factor`.
+
+    Returns:
+        ``(num_times, num_taps)`` complex gains.
+    """
+    p = jnp.asarray(tap_powers(profile))
+    a = jnp.asarray(factor)
+    n = a.shape[0]
+    kr, ki = jax.random.split(key)
+    z = jax.random.normal(kr, (n, p.shape[0])) + 1j * jax.random.normal(ki, (n, p.shape[0]))
+    return (a @ z) * jnp.sqrt(p / 2.0)
 
 
 def delay_signal(signal: Array, delay_s: Array, fs: float) -> Array:

@@ -19,6 +19,21 @@ What is modelled (every [NIT] choice is an argument with the default named here)
   ``first_tap_offset`` measures that offset on the noise-free autocorrelation and
   :func:`estimate_toa` adds it back, so a single LOS path gives an unbiased TOA.  The offset is
   common to all cells and cancels in RSTDs (4.4) anyway.
+* **Fast receiver** (:func:`make_receiver`, :func:`receive_occasion`): the same correlation
+  receiver behind a channel filter that passes the NPRS's band (+-100 kHz [NIT]; the 12
+  subcarriers reach +-97.5 kHz), computed in the frequency domain: the cross spectrum of each
+  subframe, ``|U(f)|^2 H_s(f) + W_s(f) U(f)^*``, evaluated on the lag grid by one matrix product
+  (band-limited interpolation, equal to the zero-padded FFT of :func:`correlate` with
+  ``band_edge_hz``), with ``W`` the FFT of white noise (independent CN(0, n sigma^2) bins).  It
+  also returns the occasion's channel gain and a **detection test** [S-7]: the occasion is
+  reported only when ``(zeta - rho) max R_ave >= (1 + 4.5 cv) floor``.  ``floor`` is the mean
+  of R_ave over lags 100-300 us before the search window (where no path arrives);
+  ``cv = sqrt((4 - pi) / pi) / sqrt(N_NPRS)`` is the coefficient of variation of a noise-only
+  magnitude average (Rayleigh); ``rho`` is the reference's own mean sidelobe level relative to
+  its peak (measured on the noise-free calibration pulse, ~0.08: 168 QPSK symbols per subframe).
+  Ahead of the true path R_ave is at most sidelobe + noise, so the test asks the first-tap level
+  to clear both, the noise by 4.5 noise standard deviations: noise ahead of the path then does
+  not cross it, and an occasion in a deep fade is rejected instead of reporting noise.
 
 Example:
     >>> ref = nprs_occasion(cell_id=7, num_subframes=40)          # (40, 1920) complex
@@ -28,6 +43,7 @@ Example:
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -46,6 +62,12 @@ __all__ = [
     "first_tap",
     "first_tap_offset",
     "estimate_toa",
+    "BAND_EDGE_HZ",
+    "Receiver",
+    "Occasion",
+    "make_receiver",
+    "receive_occasion",
+    "detection_factor",
 ]
 
 #: Sampling rate of the simulated receiver [Hz] [NIT].
@@ -54,6 +76,8 @@ FS = 1.92e6
 NFFT = 128
 #: Samples per 1 ms subframe at FS.
 SUBFRAME_SAMPLES = 1920
+#: Edge of the receiver's channel filter [Hz] (the NPRS's subcarriers reach +-97.5 kHz) [NIT].
+BAND_EDGE_HZ = 100e3
 _CP = (10, 9, 9, 9, 9, 9, 9)  # normal CP per slot at 1.92 MHz
 _NC = 1600
 
@@ -119,7 +143,8 @@ def nprs_occasion(cell_id: int, num_subframes: int = 40) -> np.ndarray:
 
 
 def correlate(
-    rx: Array, ref: Array, max_lag: int, upsample: int = 1, min_lag: int = -16
+    rx: Array, ref: Array, max_lag: int, upsample: int = 1, min_lag: int = -16,
+    band_edge_hz: float | None = None,
 ) -> tuple[Array, Array]:
     """Cross-correlation magnitude |R(tau)| = |sum_n rx[n + tau] conj(ref[n])| on a fine lag grid.
 
@@ -133,6 +158,7 @@ def correlate(
         max_lag: largest lag in samples.
         upsample: interpolation factor of the lag grid.
         min_lag: smallest (negative) lag in samples.
+        band_edge_hz: channel filter: bins with ``|f| > band_edge_hz`` are zeroed (None: all).
 
     Returns:
         ``(lags_s, magnitude)``: ``(num_lags,)`` lags [s] (min_lag .. max_lag, step
@@ -142,6 +168,8 @@ def correlate(
     ref_pad = jnp.zeros(n, dtype=jnp.complex128 if rx.dtype == jnp.complex128 else rx.dtype)
     ref_pad = ref_pad.at[: ref.shape[-1]].set(ref)
     spec = jnp.fft.fft(rx) * jnp.conj(jnp.fft.fft(ref_pad))
+    if band_edge_hz is not None:
+        spec = jnp.where(jnp.abs(jnp.fft.fftfreq(n, d=1.0 / FS)) <= band_edge_hz, spec, 0.0)
     # zero-pad the spectrum in the middle (between positive and negative frequencies)
     half = n // 2
     pad = jnp.zeros((*spec.shape[:-1], n * (upsample - 1)), dtype=spec.dtype)
@@ -204,7 +232,8 @@ def first_tap_offset(
     return float(-first_tap(lags, r_ave, zeta))
 
 
-def _averaged_correlation(key, ref, delay_s, taps, tap_delays_s, snr_db, window_s, upsample):
+def _averaged_correlation(key, ref, delay_s, taps, tap_delays_s, snr_db, window_s, upsample,
+                          band_edge_hz=None):
     """R_ave over the occasion: received subframes correlated with the reference, |.| averaged."""
     num_sub, n_ref = ref.shape
     max_lag = int(np.ceil(window_s * FS))
@@ -217,7 +246,8 @@ def _averaged_correlation(key, ref, delay_s, taps, tap_delays_s, snr_db, window_
         sd = jnp.sqrt(10.0 ** (-jnp.asarray(snr_db) / 10.0) / 2.0)
         kr, ki = jax.random.split(key)
         rx = rx + sd * (jax.random.normal(kr, rx.shape) + 1j * jax.random.normal(ki, rx.shape))
-    lags, mag = jax.vmap(lambda r, u: correlate(r, u, max_lag, upsample))(rx, ref)
+    lags, mag = jax.vmap(lambda r, u: correlate(r, u, max_lag, upsample,
+                                                band_edge_hz=band_edge_hz))(rx, ref)
     return lags[0], jnp.mean(mag, axis=0)  # magnitude (non-coherent) average [A-6]
 
 
@@ -233,6 +263,7 @@ def estimate_toa(
     zeta: float = 0.5,
     upsample: int = 4,
     offset_s: float = 0.0,
+    band_edge_hz: float | None = None,
 ) -> Array:
     """Simulate one positioning occasion and return the first-tap TOA estimate [s] (4.2)-(4.3).
 
@@ -252,11 +283,181 @@ def estimate_toa(
         zeta: first-tap threshold (4.3).
         upsample: lag-grid interpolation factor (4: a 130 ns grid, refined by interpolation).
         offset_s: pulse offset added to the raw first-tap lag (:func:`first_tap_offset`).
+        band_edge_hz: the receiver's channel filter (None: no filter).
 
     Returns:
         Scalar TOA estimate [s].
     """
     lags, r_ave = _averaged_correlation(
-        key, jnp.asarray(ref), delay_s, taps, tap_delays_s, snr_db, window_s, upsample
+        key, jnp.asarray(ref), delay_s, taps, tap_delays_s, snr_db, window_s, upsample,
+        band_edge_hz,
     )
     return first_tap(lags, r_ave, zeta) + offset_s
+
+
+# ---------------------------------------------------------------------------------------------
+# Fast receiver: frequency-domain correlation, channel gain, detection test
+# ---------------------------------------------------------------------------------------------
+
+
+class Receiver(NamedTuple):
+    """Precomputed pieces of the band-limited correlation receiver (a pytree of arrays).
+
+    Attributes:
+        freqs: ``(B,)`` [Hz] in-band FFT bins of the zero-padded subframe.
+        spectra: ``(num_subframes, B)`` reference spectra U_s(f) at those bins.
+        lags_s: ``(L,)`` [s] lags of the search window.
+        window: ``(B, L)`` ``exp(2 pi i f tau) / n``: cross spectrum -> correlation at the lags.
+        noise: ``(B, L0)`` the same for the noise-floor lags (100-300 us before the window).
+        n: ``()`` FFT length (float).
+        zeta: ``()`` first-tap threshold (4.3).
+        offset_s: ``()`` calibrated first-tap offset [s] (:func:`first_tap_offset`).
+        kappa: ``()`` detection factor ``1 + detect_sigmas cv`` (:func:`detection_factor`).
+        sidelobe: ``()`` mean sidelobe level of the noise-free pulse relative to its peak.
+    """
+
+    freqs: Array
+    spectra: Array
+    lags_s: Array
+    window: Array
+    noise: Array
+    n: Array
+    zeta: Array
+    offset_s: Array
+    kappa: Array
+    sidelobe: Array
+
+
+class Occasion(NamedTuple):
+    """One positioning occasion at the receiver (leaves batch under ``vmap``).
+
+    Attributes:
+        toa_s: first-tap TOA estimate [s] (4.3), calibrated.
+        detected: the detection test passed [S-7].
+        peak_to_floor: ``max R_ave / floor``.
+        gain: channel power gain of the occasion, ``mean_s sum_l |alpha_{s,l}|^2`` (mean 1).
+    """
+
+    toa_s: Array
+    detected: Array
+    peak_to_floor: Array
+    gain: Array
+
+
+def detection_factor(num_subframes: int, detect_sigmas: float = 4.5) -> float:
+    """``1 + detect_sigmas * cv`` with ``cv = sqrt((4 - pi) / pi) / sqrt(num_subframes)``: the
+    coefficient of variation of a magnitude average of ``num_subframes`` Rayleigh variables
+    (noise-only correlation), so the test ``zeta peak >= factor * floor`` asks the first-tap
+    level to clear the noise floor by ``detect_sigmas`` noise standard deviations [S-7]."""
+    return 1.0 + detect_sigmas * float(np.sqrt((4.0 - np.pi) / np.pi) / np.sqrt(num_subframes))
+
+
+def make_receiver(
+    ref: Array,
+    *,
+    zeta: float = 0.5,
+    upsample: int = 4,
+    window_s: float = 25e-6,
+    min_lag: int = -16,
+    band_edge_hz: float = BAND_EDGE_HZ,
+    noise_lags_s: tuple[float, float] = (-300e-6, -100e-6),
+    num_noise_lags: int = 64,
+    detect_sigmas: float = 4.5,
+) -> Receiver:
+    """Build the fast receiver for the reference occasion ``ref``.
+
+    The lag grid is that of :func:`correlate` (``min_lag .. ceil(window_s FS)`` samples, step
+    ``1 / (upsample FS)``), the FFT length that of :func:`estimate_toa`, so with
+    ``band_edge_hz`` both compute the same R_ave.
+
+    Args:
+        ref: ``(num_subframes, 1920)`` reference subframes (:func:`nprs_occasion`).
+        zeta: first-tap threshold (4.3).
+        upsample, window_s, min_lag: lag grid.
+        band_edge_hz: channel filter edge [Hz].
+        noise_lags_s: range of the noise-floor lags [s] (before the window; circular).
+        num_noise_lags: number of noise-floor lags (evenly spaced).
+        detect_sigmas: margin of the detection test in noise standard deviations [S-7].
+    """
+    ref = np.asarray(ref)
+    num_sub, n_ref = ref.shape
+    max_lag = int(np.ceil(window_s * FS))
+    n = int(2 ** np.ceil(np.log2(n_ref + max_lag + 32)))
+    f_all = np.fft.fftfreq(n, d=1.0 / FS)
+    bins = np.flatnonzero(np.abs(f_all) <= band_edge_hz)
+    freqs = f_all[bins]
+    padded = np.concatenate([ref, np.zeros((num_sub, n - n_ref), dtype=ref.dtype)], axis=1)
+    spectra = np.fft.fft(padded, axis=1)[:, bins]
+    num_lags = (max_lag - min_lag) * upsample + 1
+    lags = (min_lag * upsample + np.arange(num_lags)) / (upsample * FS)
+    noise_lags = np.linspace(noise_lags_s[0], noise_lags_s[1], num_noise_lags)
+    window = np.exp(2j * np.pi * freqs[:, None] * lags[None, :]) / n
+    noise = np.exp(2j * np.pi * freqs[:, None] * noise_lags[None, :]) / n
+    rx = Receiver(jnp.asarray(freqs), jnp.asarray(spectra), jnp.asarray(lags),
+                  jnp.asarray(window), jnp.asarray(noise), jnp.asarray(float(n)),
+                  jnp.asarray(zeta), jnp.asarray(0.0),
+                  jnp.asarray(detection_factor(num_sub, detect_sigmas)), jnp.asarray(0.0))
+    # calibration: the raw first-tap lag and the sidelobe level of one noise-free path at 0
+    raw = receive_occasion(jax.random.PRNGKey(0), rx, 0.0, jnp.ones(1, spectra.dtype),
+                           jnp.zeros(1), None)
+    return rx._replace(offset_s=-raw.toa_s, sidelobe=1.0 / raw.peak_to_floor)
+
+
+def cross_spectra(key: Array, rx: Receiver, delay_s, taps: Array, tap_delays_s: Array,
+                  snr_db) -> tuple[Array, Array]:
+    """In-band cross spectra of the received subframes with the reference (4.2).
+
+    ``X_s(f) = |U_s(f)|^2 H_s(f) + W_s(f) U_s(f)^*``, ``H_s(f) = sum_l alpha_{s,l}
+    exp(-2 pi i f (tau_l + delay))``, ``W_s(f) ~ CN(0, n 10^(-snr/10))`` (the FFT of white noise
+    of per-sample SNR ``snr_db`` against the unit-power reference).
+
+    Args:
+        taps: ``(num_taps,)`` (block fading) or ``(num_subframes, num_taps)`` complex gains.
+        tap_delays_s: ``(num_taps,)`` [s]; delay_s: bulk delay [s]; snr_db: dB or None.
+
+    Returns:
+        ``(X (num_subframes, B), gain ())``.
+    """
+    u = rx.spectra
+    num_sub = u.shape[0]
+    taps = jnp.broadcast_to(jnp.asarray(taps), (num_sub, jnp.shape(taps)[-1]))
+    phase = jnp.exp(-2j * jnp.pi * rx.freqs[None, :]
+                    * (jnp.asarray(tap_delays_s)[:, None] + delay_s))  # (L, B)
+    h = taps @ phase
+    x = (jnp.abs(u) ** 2) * h
+    if snr_db is not None:
+        sd = jnp.sqrt(rx.n * 10.0 ** (-jnp.asarray(snr_db) / 10.0) / 2.0)
+        kr, ki = jax.random.split(key)
+        w = sd * (jax.random.normal(kr, u.shape) + 1j * jax.random.normal(ki, u.shape))
+        x = x + w * jnp.conj(u)
+    gain = jnp.mean(jnp.sum(jnp.abs(taps) ** 2, axis=-1))
+    return x, gain
+
+
+def occasion_from_spectra(rx: Receiver, x: Array, gain) -> Occasion:
+    """R_ave on the window (magnitude average [A-6]), first-tap TOA (4.3), detection test."""
+    r_ave = jnp.mean(jnp.abs(x @ rx.window), axis=0)
+    floor = jnp.mean(jnp.abs(x @ rx.noise))
+    peak = jnp.max(r_ave)
+    toa = first_tap(rx.lags_s, r_ave, rx.zeta) + rx.offset_s
+    detected = (rx.zeta - rx.sidelobe) * peak >= rx.kappa * floor
+    return Occasion(toa, detected, peak / floor, jnp.asarray(gain))
+
+
+def receive_occasion(key: Array, rx: Receiver, delay_s, taps: Array, tap_delays_s: Array,
+                     snr_db) -> Occasion:
+    """Simulate one positioning occasion with the fast receiver (4.2)-(4.3) and [S-7].
+
+    Args:
+        key: PRNG key (noise).
+        rx: :func:`make_receiver`.
+        delay_s: true propagation delay [s] (0 <= delay < window).
+        taps: ``(num_taps,)`` or ``(num_subframes, num_taps)`` complex gains.
+        tap_delays_s: ``(num_taps,)`` excess tap delays [s].
+        snr_db: per-sample SNR [dB], or None (noise-free).
+
+    Returns:
+        :class:`Occasion`.
+    """
+    x, gain = cross_spectra(key, rx, delay_s, taps, tap_delays_s, snr_db)
+    return occasion_from_spectra(rx, x, gain)
