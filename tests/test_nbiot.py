@@ -1,4 +1,5 @@
-"""The NB-IoT study's system level (SPEC.md 5.5-5.8) against brute force and exact cases."""
+"""The NB-IoT study (SPEC.md 5.5-5.8): system level against brute force, one-position rules and
+exact cases; the tracker against the EKF of Algorithm 2; gating and re-starts [S-10]."""
 
 import dataclasses
 
@@ -82,41 +83,187 @@ def test_on_demand_cases_never_exceed_their_rolling_budget(cfg):
     assert nbiot._num_rstd(periodic, cfg, np.zeros(12), 1000) == periodic.num_rstd
 
 
+def test_batched_selection_equals_the_one_position_rule(cfg):
+    """select_cells_batch against select_cells on random SINRs and hearability masks."""
+    net = nbiot.make_network(cfg)
+    rng = np.random.default_rng(4)
+    n, c = 300, len(net.cell_site)
+    sinr = rng.uniform(-25, 20, size=(n, c))
+    heard = (sinr >= -13.0) & (rng.random((n, c)) < 0.8)
+    want = rng.integers(2, 8, size=n)
+    cells, valid = nbiot.select_cells_batch(net, sinr, heard, want, 9)
+    for i in range(n):
+        ref = nbiot.select_cells(net, sinr[i], int(want[i]), -13.0, heard=heard[i])
+        np.testing.assert_array_equal(cells[i][valid[i]], ref)
+
+
 def test_report_is_exact_with_zero_errors_and_has_the_common_reference_covariance(cfg):
     net = nbiot.make_network(cfg)
+    pos = np.array([[400.0, 300.0]])
+    sinr, images = nbiot.cell_sinr(cfg, net, pos, np.zeros(len(net.sites)))
+    heard = sinr >= cfg.detect_sinr_db
+    cells, valid = nbiot.select_cells_batch(net, sinr, heard, 4, 4)
+    sigma = np.linspace(10, 30, sinr.shape[1])[None]
+    y, st, ref, mask, cov = nbiot.build_reports(net, pos, images, cells, valid,
+                                                np.zeros_like(sinr), sigma, 6)
+    site = images[0][net.cell_site[cells[0]]]
+    r = np.linalg.norm(site - pos[0], axis=1)
+    np.testing.assert_allclose(y[0, :3], r[1:] - r[0], atol=1e-9)
+    assert mask[0].tolist() == [True] * 3 + [False] * 3
+    s = sigma[0, cells[0]]
+    np.testing.assert_allclose(cov[0, :3, :3], np.diag(s[1:] ** 2) + s[0] ** 2)
+    np.testing.assert_allclose(cov[0, 3:, 3:], np.eye(3))
+    np.testing.assert_allclose(st[0, :3], site[1:])
+    np.testing.assert_allclose(ref[0, :3], np.broadcast_to(site[0], (3, 2)))
+    # link errors enter as TOA errors of the cells: y_j = (r_j + e_j) - (r_ref + e_ref)
+    e = np.zeros_like(sinr)
+    e[0, cells[0]] = [5.0, -3.0, 2.0, 7.0]
+    y2 = nbiot.build_reports(net, pos, images, cells, valid, e, sigma, 6)[0]
+    np.testing.assert_allclose(y2[0, :3] - y[0, :3], [-8.0, -3.0, 2.0])
+
+
+def test_occasion_gain_ranks_the_cells_and_detection_hears_them():
+    """draw_links: the occasion SINR is the mean SINR plus the drawn occasion's gain [S-6]."""
+    grid = np.array([-10.0, 0.0, 10.0])
+    tab = nbiot.LinkTable(grid, np.arange(6.0).reshape(3, 2) * np.ones((3, 2)),
+                          np.array([[True, False]] * 3), np.array([[-20.0, 3.0]] * 3),
+                          np.ones(3))
     rng = np.random.default_rng(0)
-    pos = np.array([400.0, 300.0])
-    sinr, images = nbiot.cell_sinr(cfg, net, pos[None], np.zeros(len(net.sites)))
-    cells = nbiot.select_cells(net, sinr[0], 4, cfg.detect_sinr_db)
-    table = np.zeros((len(cfg.snr_grid_db), 5))
-    sigma = np.linspace(10, 30, len(cfg.snr_grid_db))
-    y, st, ref, mask, cov = nbiot._report(cfg, net, table, sigma, rng, pos, sinr[0], images[0],
-                                          cells, 6)
-    site = images[0][net.cell_site[cells]]
-    r = np.linalg.norm(site - pos, axis=1)
-    np.testing.assert_allclose(y[:3], r[1:] - r[0], atol=1e-9)
-    assert mask.tolist() == [True] * 3 + [False] * 3
-    s = sigma[nbiot._table_index(cfg, sinr[0][cells])]
-    np.testing.assert_allclose(cov[:3, :3], np.diag(s[1:] ** 2) + s[0] ** 2)
-    np.testing.assert_allclose(cov[3:, 3:], np.eye(3))
+    err, occ, det = nbiot.draw_links(rng, tab, np.full((2000,), 1.0))
+    row = 1  # 1 dB -> grid point 0 dB
+    first = err == tab.errors_m[row, 0]
+    np.testing.assert_allclose(occ[first], 1.0 - 20.0)
+    np.testing.assert_allclose(occ[~first], 1.0 + 3.0)
+    assert det[first].all() and not det[~first].any()
+    assert abs(first.mean() - 0.5) < 4 * np.sqrt(0.25 / 2000)
+
+
+def test_link_sigma_is_the_whole_spread_of_the_nearest_detected_occasions():
+    grid = np.array([0.0, 10.0])
+    occ = np.array([[0.0, 0.1, 9.0, 30.0], [10.0, 10.5, -5.0, 11.0]])
+    err = np.array([[1.0, -1.0, 50.0, 100.0], [4.0, -4.0, 77.0, 0.0]])
+    det = np.array([[True, True, True, False], [True, True, True, True]])
+    s = nbiot.link_sigma(grid, occ, err, det, neighbours=3)
+    # nearest 3 detected to 0 dB: errors 1, -1, 77 (at -5 dB); to 10 dB: 4, -4, 0 (10, 10.5, 11)
+    np.testing.assert_allclose(s, [np.std([1.0, -1.0, 77.0], ddof=1),
+                                   np.std([4.0, -4.0, 0.0], ddof=1)])
+
+
+def test_batched_budget_equals_the_scalar_rule(cfg):
+    rng = np.random.default_rng(5)
+    ss = -np.sort(-rng.uniform(-15, 25, size=(200, 12)), axis=1)
+    used = rng.integers(0, 90, size=200)
+    for case in nbiot.CASES:
+        batch = nbiot._num_rstd(case, cfg, ss, used)
+        scalar = [nbiot._num_rstd(case, cfg, ss[i], int(used[i])) for i in range(200)]
+        np.testing.assert_array_equal(batch, scalar)
+
+
+def _linear_track(T=12, m=3, seed=0):
+    """A CV truth seen through noise-free TDOAs of 4 fixed stations."""
+    from toapos.models.dynamics import constant_velocity
+
+    rng = np.random.default_rng(seed)
+    stations = np.array([[0.0, 0.0], [600.0, 0.0], [0.0, 600.0], [600.0, 600.0]])
+    truth = np.stack([100.0 + 5.0 * np.arange(T), 200.0 + 2.0 * np.arange(T)], axis=1)
+    st = np.broadcast_to(stations[1:1 + m], (T, m, 2)).copy()
+    rf = np.broadcast_to(stations[0], (T, m, 2)).copy()
+    y = (np.linalg.norm(truth[:, None] - st, axis=-1)
+         - np.linalg.norm(truth[:, None] - rf, axis=-1)) + rng.normal(0, 3.0, (T, m))
+    mk = np.ones((T, m), bool)
+    R = np.broadcast_to(9.0 * (np.eye(m) + 1.0), (T, m, m)).copy()
+    return truth, y, st, rf, mk, R, constant_velocity(1.0, 0.5)
+
+
+def test_tracker_without_rejections_is_the_ekf_of_algorithm_2():
+    import jax.numpy as jnp
+
+    from toapos.inference.kalman import extended_kalman_filter
+
+    truth, y, st, rf, mk, R, dyn = _linear_track()
+    spec_of = nbiot._tdoa_spec(3)
+    h = nbiot._tdoa_h(spec_of)
+    x0 = jnp.array([150.0, 150.0, 0.0, 0.0])
+    P0 = jnp.diag(jnp.array([200.0**2, 200.0**2, 10.0**2, 10.0**2]))
+    thr = jnp.full(4, jnp.inf)  # never reject
+    T = y.shape[0]
+    means, acc, rst, req = nbiot.track_with_restarts(
+        x0, P0, dyn, jnp.asarray(R), jnp.asarray(y), (jnp.asarray(st), jnp.asarray(rf),
+                                                      jnp.asarray(mk)),
+        jnp.asarray(mk), jnp.zeros((T, 2)), jnp.zeros(T, jnp.int32), thr, P0, h=h,
+        restart_after=2)
+    ref = extended_kalman_filter(x0, P0, dyn, h, jnp.asarray(R), jnp.asarray(y),
+                                 (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)),
+                                 jnp.asarray(mk))
+    np.testing.assert_allclose(np.asarray(means), np.asarray(ref.filtered_means), atol=1e-8)
+    assert np.asarray(acc).all() and not np.asarray(rst).any() and not np.asarray(req).any()
+
+
+def test_tracker_gates_the_whole_innovation_and_restarts_from_the_fix():
+    import jax.numpy as jnp
+
+    from toapos.inference.kalman import gate_thresholds
+
+    truth, y, st, rf, mk, R, dyn = _linear_track(T=12)
+    y = y.copy()
+    y[4:8] += 900.0  # four corrupted reports
+    spec_of = nbiot._tdoa_spec(3)
+    h = nbiot._tdoa_h(spec_of)
+    x0 = jnp.array([truth[0, 0], truth[0, 1], 5.0, 2.0])
+    P0 = jnp.diag(jnp.array([20.0**2, 20.0**2, 1.0, 1.0]))
+    thr = jnp.asarray(gate_thresholds(3, 0.99, "vector"))
+    T = y.shape[0]
+    fixes = truth + 7.0  # snapshot fixes a few metres off
+    args = (x0, P0, dyn, jnp.asarray(R), jnp.asarray(y),
+            (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)), jnp.asarray(mk),
+            jnp.asarray(fixes))
+    restart_cov = jnp.diag(jnp.array([50.0**2, 50.0**2, 10.0**2, 10.0**2]))
+    # fixes unknown: the 3rd rejected report in a row onward asks for one
+    means, acc, rst, req = (np.asarray(a) for a in nbiot.track_with_restarts(
+        *args, jnp.zeros(T, jnp.int32), thr, restart_cov, h=h, restart_after=2))
+    assert acc.tolist() == [True] * 4 + [False] * 4 + [True] * 4
+    assert np.flatnonzero(req).tolist() == [6, 7] and not rst.any()
+    # with the fixes available: re-start at report 6 from its fix, velocity 0; the corrupted
+    # report 7 is rejected, the clean ones after it are taken
+    state = np.ones(T, np.int32)
+    means, acc, rst, req = (np.asarray(a) for a in nbiot.track_with_restarts(
+        *args, jnp.asarray(state), thr, restart_cov, h=h, restart_after=2))
+    assert np.flatnonzero(rst).tolist() == [6] and not req.any()
+    np.testing.assert_allclose(means[6], [*fixes[6], 0.0, 0.0])
+    assert acc.tolist() == [True] * 4 + [False] * 4 + [True] * 4
+    assert np.all(np.linalg.norm(means[8:, :2] - truth[8:], axis=1) < 30.0)
+
+
+def test_config_rejects_bad_settings(cfg):
+    for bad, word in ((dict(channels=("EPA", "XYZ")), "channels"),
+                      (dict(gate_probability=1.5), "gate_probability"),
+                      (dict(restart_after=0), "restart_after"),
+                      (dict(static_cells=(2, 4)), "static_cells")):
+        with pytest.raises(ValueError, match=word):
+            dataclasses.replace(cfg, **bad).check()
 
 
 @pytest.fixture(scope="module")
 def small(cfg):
     return dataclasses.replace(cfg, runs=2, static_positions_per_run=5, static_cells=(4,),
-                               speeds_kmh=(10.0,), duration_s=48.0, gate_after_s=12.0,
-                               channels=("EPA",))
+                               speeds_kmh=(10.0,), duration_s=48.0, channels=("EPA",))
+
+
+def _zero_tables(config):
+    grid = np.asarray(config.snr_grid_db)
+    z = nbiot.LinkTable(grid, np.zeros((len(grid), 3)), np.ones((len(grid), 3), bool),
+                        np.zeros((len(grid), 3)), np.full(len(grid), 10.0))
+    return {(ch, v): z for ch in config.channels for v in (0.0, *config.speeds_kmh)}
 
 
 def test_error_free_links_give_exact_static_fixes(small):
-    zero = {"EPA": np.zeros((len(small.snr_grid_db), 3))}
-    e = nbiot.static_errors(small, zero)[("EPA", 4)]
+    e = nbiot.static_errors(small, _zero_tables(small))[("EPA", 4)]
     assert e["converged"].all() and e["errors"].max() < 0.01
+    assert np.all(np.isfinite(e["crlb"])) and np.all(e["crlb"] > 0)
 
 
 def test_error_free_rstd_tracks_converge(small):
-    zero = {"EPA": np.zeros((len(small.snr_grid_db), 3))}
-    dyn = nbiot.dynamic_errors(small, zero, cases=(nbiot.CASES[2],))
+    dyn = nbiot.dynamic_errors(small, _zero_tables(small), cases=(nbiot.CASES[2],))
     d = dyn[("EPA", 3, 10.0)]
     # noise-free RSTDs of 6 cells: the EKF started at the serving site ends within metres
     assert np.all(d["errors"][:, -2:] < 5.0)
@@ -130,3 +277,6 @@ def test_quick_study_end_to_end(tmp_path):
     assert main(["study", "nbiot", "--quick", "--quiet", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "report.md").read_text()
     assert "Table 4.3" in text and (tmp_path / "figures" / "nbiot_static_cdf.png").exists()
+    assert "CRLB" in text and "driven by" in text and "S-10" in text
+    for name in ("static.csv", "tracking.csv", "crlb.csv", "link_table.csv", "config.json"):
+        assert (tmp_path / name).exists(), name

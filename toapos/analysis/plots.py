@@ -21,11 +21,15 @@ from matplotlib.patches import Rectangle  # noqa: E402
 __all__ = [
     "COMPONENT_COLOURS",
     "plot_bank_weights",
+    "plot_cdf_panels",
     "plot_drive_map",
+    "plot_error_band",
     "plot_error_cdfs",
     "plot_error_histograms",
     "plot_estimate_trajectories",
+    "plot_link_curves",
     "plot_mixture_samples",
+    "plot_nbiot_layout",
     "plot_objective_traces",
     "plot_rmse_against_bound",
     "plot_selection",
@@ -507,4 +511,104 @@ def plot_error_cdfs(series: Sequence[tuple[np.ndarray, str]], *, percentile: flo
     ax.grid(alpha=0.3, which="both")
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title(title)
+    return fig
+
+
+def plot_nbiot_layout(sites: np.ndarray, wrap: np.ndarray, azimuths_deg: Sequence[float],
+                      path: np.ndarray) -> plt.Figure:
+    """Fig. 4.2: the sites (red, sector azimuths as ticks), the wrap-around torus, a trajectory.
+
+    Args:
+        sites: ``(S, 2)`` [m]; wrap: ``(2, 2)`` wrap vectors (rows) [m]; path: ``(T, 2)`` [m].
+    """
+    fig, ax = plt.subplots(figsize=(6.5, 5.5))
+    corners = np.array([[0, 0], wrap[0], wrap[0] + wrap[1], wrap[1], [0, 0]])
+    ax.plot(corners[:, 0], corners[:, 1], "k--", lw=0.8, label="wrap-around torus")
+    ax.plot(sites[:, 0], sites[:, 1], "o", color="red", label="sites (3 cells each)")
+    for s in sites:
+        for az in azimuths_deg:
+            a = np.radians(az)
+            ax.plot([s[0], s[0] + 120 * np.cos(a)], [s[1], s[1] + 120 * np.sin(a)], "r-", lw=0.6)
+    ax.plot(path[:, 0], path[:, 1], "b-", lw=1.2, label="UE trajectory (10 km/h)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(f"{len(sites)} sites with radio-distance wrap-around")
+    return fig
+
+
+def plot_link_curves(snr_db: np.ndarray, curves: dict) -> plt.Figure:
+    """Link level: TOA error statistics and the detection rate against the mean SINR.
+
+    Args:
+        snr_db: ``(G,)`` grid [dB].
+        curves: ``{label: {"mean": (G,), "sigma": (G,), "p90": (G,), "detected": (G,)}}`` with
+            errors in metres over the detected occasions.
+    """
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(12, 4))
+    for i, (label, c) in enumerate(curves.items()):
+        col = f"C{i}"
+        ax.plot(snr_db, c["mean"], "-", color=col, label=f"{label} mean")
+        ax.plot(snr_db, c["sigma"], ":", color=col, label=f"{label} sd (R)")
+        ax.plot(snr_db, c["p90"], "--", color=col, label=f"{label} |e| p90")
+        ax2.plot(snr_db, c["detected"], "-", color=col, label=label)
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_xlabel("mean per-sample SINR [dB]")
+    ax.set_ylabel("TOA error of detected occasions [m]")
+    ax.set_yscale("symlog", linthresh=10.0)
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
+    ax2.set_xlabel("mean per-sample SINR [dB]")
+    ax2.set_ylabel("share of occasions detected")
+    ax2.set_ylim(-0.02, 1.02)
+    ax2.legend(fontsize=7)
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def plot_cdf_panels(panels: Sequence[tuple[str, Sequence[tuple[np.ndarray, str, dict]]]], *,
+                    xlabel: str = "horizontal error [m]", xlim=(1.0, 1e4),
+                    legend_size: int = 7) -> plt.Figure:
+    """Empirical CDFs, one panel per group, log x axis (Figs. 4.3, 4.5, 4.6).
+
+    Args:
+        panels: ``(title, [(values, label, line style kwargs), ...])``; non-finite values count
+            as beyond the axis (they keep the CDF below 1).
+    """
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.6 * len(panels), 4.2), sharey=True,
+                             squeeze=False)
+    for ax, (title, series) in zip(axes[0], panels, strict=True):
+        for values, label, style in series:
+            v = np.sort(np.asarray(values, float).ravel())
+            ax.plot(v, np.arange(1, v.size + 1) / v.size, label=label, **style)
+        ax.set_xscale("log")
+        ax.set_xlim(*xlim)
+        ax.set_xlabel(xlabel)
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=legend_size)
+    axes[0, 0].set_ylabel("CDF")
+    fig.tight_layout()
+    return fig
+
+
+def plot_error_band(panels: Sequence[tuple[str, np.ndarray, np.ndarray]]) -> plt.Figure:
+    """Fig. 4.4: error over time, min-max over runs (band) and the mean (line), per panel.
+
+    Args:
+        panels: ``(title, times (T,) [s], errors (runs, T) [m])``.
+    """
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.6 * len(panels), 3.8), squeeze=False)
+    for ax, (title, t, e) in zip(axes[0], panels, strict=True):
+        ax.fill_between(t, e.min(axis=0), e.max(axis=0), alpha=0.3, label="min-max")
+        ax.plot(t, e.mean(axis=0), "b-", lw=1, label="mean")
+        ax.plot(t, np.median(e, axis=0), "k:", lw=1, label="median")
+        ax.set_yscale("log")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("horizontal error [m]")
+        ax.set_title(title, fontsize=10)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
     return fig

@@ -1,56 +1,81 @@
-"""The Chapter 4 study: NB-IoT OTDOA with NPRS over EPA/ETU channels (SPEC.md 5, 8.2).
+"""The Chapter 4 study: NB-IoT OTDOA with NPRS over EPA/ETU channels, ``toapos study nbiot``.
 
 Two levels, as system simulators do (the thesis used a proprietary one):
 
-1. **Link level.** For each channel (EPA, ETU) and each per-sample SINR on a grid, simulate
-   positioning occasions with :mod:`toapos.models.nprs`: N_NPRS = 40 subframes of the cell's
-   NPRS through Rayleigh taps of the profile (block fading over the occasion [NIT]) and white
-   noise, magnitude-averaged correlation and the first-tap estimator (4.3) with zeta = 0.5.
-   The result is an empirical table of TOA errors [m] per (channel, SINR).
+1. **Link level.** For each channel (EPA, ETU), each UE speed (0 for the static snapshots) and
+   each per-sample SINR on a grid, simulate positioning occasions with the band-limited NPRS
+   receiver of :mod:`toapos.models.nprs`: N_NPRS = 40 subframes of the cell's NPRS through
+   Rayleigh taps of the profile -- block fading for a static UE, Clarke/Jakes time-varying
+   fading at f_D = v f_c / c for a moving one [S-8] -- and white noise; magnitude-averaged
+   correlation [A-6], the first-tap estimator (4.3) with zeta = 0.5, and the peak-to-noise-floor
+   detection test [S-7].  Each occasion gives a TOA error, a detection flag and the occasion's
+   channel gain: an empirical link table per (channel, speed, SINR).
 2. **System level.** 16 three-sector sites (4 x 4 rhombus, ISD 577 m, radio-distance
-   wrap-around), a link budget for every cell, hearability, the K strongest cells with the
-   strongest as reference, RSTDs (4.4)-(4.5) whose TOA errors are drawn from the link table at
-   each link's SINR, and the estimators of SPEC 5.8: damped Gauss-Newton (3.7) on the WNLS cost
-   with the correlated R for snapshots, and an EKF with the CV model (3.22) and innovation
-   gating (4.7) for tracking under the five reporting cases of SPEC 5.7.
+   wrap-around), a link budget for every cell, and per report and cell one occasion drawn from
+   the link table at the cell's mean SINR.  The occasion's gain enters the SINR that ranks the
+   cells [S-6] (a cell in a deep fade is not among the strongest); a cell is heard when that
+   SINR reaches the hearability floor and the occasion passed the detection test.  The K
+   strongest heard cells, unique sites first, with the strongest as reference, give the RSTDs
+   (4.4)-(4.5); R = diag(s_j^2) + s_ref^2 11^T [A-8] with s the whole spread (standard
+   deviation) of the detected link errors at the cell's occasion SINR [S-9].  Estimators
+   (SPEC 5.8): damped Gauss-Newton (3.7) on the WNLS cost for snapshots; the EKF of Algorithm 2
+   with the CV model (3.22), chi-square gating of the whole innovation from the first report,
+   and a re-start from the snapshot fix of the report after repeated rejections [S-10].
+3. **Bound** (thesis Ch. 7.2, future work): the CRLB of NB-IoT OTDOA for the network geometry
+   and the SINRs of the chosen cells -- per cell the delay bound of the NPRS at the occasion's
+   SINR, combined over the RSTDs with the common-reference R [S-11] -- against the static errors.
 
 Every value the thesis leaves open is a field of :class:`NbiotConfig` (recorded in config.json
 and report.md); the TDOA convention is the field log's, value = r_j - r_ref [A-7].
+Contract: :func:`run` (config -> :class:`NbiotResult`, no I/O) and :func:`write`.
 """
 
 from __future__ import annotations
 
-import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from toapos._progress import progress
-from toapos.analysis.report import Report
+from toapos.analysis.bounds import crlb_rmse
 from toapos.constants import SPEED_OF_LIGHT
+from toapos.inference.kalman import condition_on, gate_thresholds, predict
 from toapos.models import channel as chan
 from toapos.models import measurements as mm
 from toapos.models import nprs
 from toapos.models.geometry import rhombic_sites, wrapped_images
 
 __all__ = [
-    "NbiotConfig",
     "CASES",
-    "THESIS_TABLE_4_3",
     "THESIS_STATIC_P90",
-    "link_table",
+    "THESIS_TABLE_4_3",
+    "LinkTable",
     "Network",
-    "make_network",
+    "NbiotConfig",
+    "NbiotResult",
+    "ReportingCase",
+    "build_reports",
     "cell_sinr",
-    "select_cells",
-    "static_errors",
+    "crlb_static",
+    "draw_links",
     "dynamic_errors",
-    "run_study",
+    "link_sigma",
+    "link_table",
+    "make_network",
+    "quick_config",
+    "run",
+    "select_cells",
+    "select_cells_batch",
+    "static_errors",
+    "toa_crlb_m",
+    "track_with_restarts",
+    "write",
 ]
 
 
@@ -103,7 +128,8 @@ THESIS_STATIC_P90 = {"EPA": 76.0, "ETU": 495.0}
 
 @dataclass(frozen=True)
 class NbiotConfig:
-    """Every setting of the study.  Fields marked [NIT] are not from the thesis (SPEC 5.5, 9.3).
+    """Every setting of the study.  [NIT] = not from the thesis (SPEC 5.5, 9.3); [S-n] = the
+    study's own documented choices (docs/assumptions.md, "Studies").
 
     Attributes (thesis values): isd_m 577, 4 x 4 sites x 3 cells, num_nprs 40, period 160 ms,
     zeta 0.5, speeds 3/10/30 km/h, 50 Monte Carlo runs per curve.
@@ -123,12 +149,16 @@ class NbiotConfig:
     noise_figure_db: float = 9.0  # [NIT]
     bandwidth_hz: float = 180e3
     vshift_reuse: int = 6  # NPRS collide only within the same v-shift (PCI mod 6) [NIT]
-    detect_sinr_db: float = -13.0  # hearability per sample (3GPP RSTD Es/Iot floor) [NIT]
+    detect_sinr_db: float = -13.0  # hearability of the occasion's SINR (3GPP RSTD floor) [NIT]
     num_nprs: int = 40
     nprs_period_ms: float = 160.0
     zeta: float = 0.5
-    snr_grid_db: tuple[float, ...] = tuple(float(x) for x in np.arange(-13.0, 32.0, 3.0))
-    link_occasions: int = 150  # occasions per (channel, SINR) of the link table [NIT]
+    band_edge_hz: float = nprs.BAND_EDGE_HZ  # receiver channel filter [NIT]
+    detect_sigmas: float = 4.5  # detection test margin [S-7]
+    carrier_hz: float = chan.CARRIER_HZ  # Doppler f_D = v f_c / c [NIT, S-8]
+    snr_grid_db: tuple[float, ...] = tuple(float(x) for x in np.arange(-22.0, 32.0, 3.0))
+    link_occasions: int = 150  # occasions per (channel, speed, SINR) of the link table [NIT]
+    sigma_neighbours: int = 60  # detected occasions nearest in SINR behind each s [S-9]
     channels: tuple[str, ...] = ("EPA", "ETU")
     static_cells: tuple[int, ...] = (3, 4, 5, 6)
     runs: int = 50
@@ -139,10 +169,9 @@ class NbiotConfig:
     max_turn_deg: float = 90.0
     ekf_sigma_w: float = 0.5  # m/s^2 [NIT]
     ekf_p0_std: tuple[float, float] = (500.0, 10.0)  # position [m], velocity [m/s] [NIT]
-    gate_probability: float = 0.9973  # |nu_j| <= 3 sqrt(S_jj) per component (SPEC 4.7) [NIT]
-    gate_after_s: float = 60.0  # no gating during the first minute of tracking [NIT]
-    gate_max_misses: int = 2  # track-loss guard: accept a report after 2 fully rejected [NIT]
-    ekf_iterations: int = 10  # iterated EKF (SPEC 4.4): 10 passes, tol 1e-3 m [NIT]
+    gate_probability: float = 0.99  # chi2_{m, p} on the whole innovation (SPEC 4.7) [S-10]
+    restart_after: int = 3  # consecutive rejected reports before a re-start [S-10]
+    restart_std: tuple[float, float] = (100.0, 10.0)  # P at a re-start: position, velocity [S-10]
     extra_sinr_db: float = -3.0  # case 4: extra RSTDs from cells above this SINR [A-9]
     strong_sinr_db: float = 0.0  # case 5: a third RSTD only if its cell is above this [A-9]
     max_rstd: int = 8
@@ -153,62 +182,163 @@ class NbiotConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def check(self) -> None:
+        """Raise ValueError naming the first bad setting."""
+        if self.runs < 1 or self.link_occasions < 2 or self.num_nprs < 1:
+            raise ValueError(f"runs, link_occasions and num_nprs must be positive, got "
+                             f"{self.runs}, {self.link_occasions}, {self.num_nprs}")
+        bad = set(self.channels) - set(chan.PROFILES)
+        if bad or not self.channels:
+            raise ValueError(f"channels must be a non-empty subset of {sorted(chan.PROFILES)}, "
+                             f"got {list(self.channels)}")
+        if not 0.0 < self.gate_probability < 1.0:
+            raise ValueError(f"gate_probability must be in (0, 1), got {self.gate_probability}")
+        if self.restart_after < 1:
+            raise ValueError(f"restart_after must be >= 1, got {self.restart_after}")
+        if min(self.static_cells) < 3 or max(self.static_cells) > self.max_rstd + 1:
+            raise ValueError(f"static_cells must lie in 3..{self.max_rstd + 1}, got "
+                             f"{list(self.static_cells)}")
+        if any(v <= 0 for v in self.speeds_kmh):
+            raise ValueError(f"speeds_kmh must be positive, got {list(self.speeds_kmh)}")
+
 
 # ---------------------------------------------------------------------------------------------
 # Link level
 # ---------------------------------------------------------------------------------------------
 
 
-def link_table(key, config: NbiotConfig, *, quiet: bool = True) -> dict[str, np.ndarray]:
-    """Empirical TOA errors [m] of the NPRS receiver per channel and per-sample SINR.
+@dataclass(frozen=True)
+class LinkTable:
+    """Empirical occasions of the NPRS receiver per (channel, speed) and per-sample SINR.
 
-    Each occasion draws a true delay uniform in [0.5, 12] us, Rayleigh taps of the profile
-    (constant over the occasion), noise at the SINR, and a reference cell id; the error is
-    (tau_hat - tau) c with the receiver's calibrated first-tap estimate.
+    Attributes:
+        snr_db: ``(G,)`` the SINR grid [dB] (mean SINR of the link).
+        errors_m: ``(G, O)`` TOA errors [m] (tau_hat - tau) c.
+        detected: ``(G, O)`` the detection test passed [S-7].
+        gain_db: ``(G, O)`` channel power gain of the occasion [dB] (mean 0 dB in linear terms).
+        sigma_m: ``(G,)`` spread of the detected errors at occasion SINR = the grid point [S-9].
+    """
+
+    snr_db: np.ndarray
+    errors_m: np.ndarray
+    detected: np.ndarray
+    gain_db: np.ndarray
+    sigma_m: np.ndarray
+
+
+def link_sigma(snr_db: np.ndarray, occasion_snr_db: np.ndarray, errors_m: np.ndarray,
+               detected: np.ndarray, neighbours: int) -> np.ndarray:
+    """Spread of the link errors per occasion SINR [S-9]: for each grid point, the standard
+    deviation of the ``neighbours`` detected errors whose occasion SINR (mean SINR + gain) is
+    nearest to it -- the whole spread, tails included, not a robust core.
+
+    Args:
+        snr_db: ``(G,)`` grid; occasion_snr_db, errors_m, detected: ``(G, O)``.
 
     Returns:
-        ``{channel: (num_snr, link_occasions)}`` errors [m].
+        ``(G,)`` [m] (NaN when fewer than two occasions were detected).
     """
-    ref = jnp.asarray(nprs.nprs_occasion(1, config.num_nprs))
-    offset = nprs.first_tap_offset(ref, zeta=config.zeta)
-    out = {}
-    batch = 25
-    for name in config.channels:
-        profile = chan.PROFILES[name]
-
-        @jax.jit
-        def run(keys, snr, profile=profile):
-            def one(k):
-                kd, kt, kn = jax.random.split(k, 3)
-                delay = jax.random.uniform(kd, minval=0.5e-6, maxval=12e-6)
-                taps = chan.draw_taps(kt, profile)
-                tau = nprs.estimate_toa(kn, ref, delay, taps, jnp.asarray(profile.delays_s), snr,
-                                        zeta=config.zeta, offset_s=offset)
-                return (tau - delay) * SPEED_OF_LIGHT
-
-            return jax.lax.map(one, keys)
-
-        rows = []
-        grid = config.snr_grid_db
-        for i in progress(range(len(grid)), desc=f"link level {name}", quiet=quiet):
-            keys = jax.random.split(jax.random.fold_in(jax.random.fold_in(key, i), len(name)),
-                                    config.link_occasions)
-            errs = [np.asarray(run(keys[j:j + batch], grid[i]))
-                    for j in range(0, config.link_occasions, batch)]
-            rows.append(np.concatenate(errs))
-        out[name] = np.stack(rows)
+    s = occasion_snr_db[detected]
+    e = errors_m[detected]
+    out = np.full(len(snr_db), np.nan)
+    if e.size < 2:
+        return out
+    k = int(min(max(neighbours, 2), e.size))
+    for i, g in enumerate(snr_db):
+        near = np.argpartition(np.abs(s - g), k - 1)[:k]
+        out[i] = np.std(e[near], ddof=1)
     return out
 
 
-def _table_index(config: NbiotConfig, sinr_db: np.ndarray) -> np.ndarray:
+def link_table(key, config: NbiotConfig, *, quiet: bool = True) -> dict:
+    """Simulate the link tables of every channel at speed 0 (static) and every UE speed.
+
+    Each occasion draws a true delay uniform in [0.5, 12] us, Rayleigh taps of the profile (block
+    fading at speed 0, Clarke/Jakes over the N_NPRS subframes otherwise [S-8]), noise at the
+    SINR, and runs the fast receiver (:func:`toapos.models.nprs.receive_occasion`).
+
+    Returns:
+        ``{(channel, speed_kmh): LinkTable}``.
+    """
+    ref = jnp.asarray(nprs.nprs_occasion(1, config.num_nprs))
+    rx = nprs.make_receiver(ref, zeta=config.zeta, band_edge_hz=config.band_edge_hz,
+                            detect_sigmas=config.detect_sigmas)
     grid = np.asarray(config.snr_grid_db)
-    return np.abs(np.asarray(sinr_db)[..., None] - grid).argmin(axis=-1)
+    out = {}
+    speeds = (0.0, *config.speeds_kmh)
+    jobs = [(c, v) for c in config.channels for v in speeds]
+    for ci, (name, speed) in enumerate(progress(jobs, desc="link level", quiet=quiet)):
+        profile = chan.PROFILES[name]
+        factor = jnp.asarray(chan.jakes_factor(config.num_nprs,
+                                               chan.doppler_hz(speed, config.carrier_hz)))
+        out[(name, speed)] = _link_rows(jax.random.fold_in(key, ci), rx, profile, factor,
+                                        grid, config)
+    return out
 
 
-def _robust_sigma(errors: np.ndarray) -> np.ndarray:
-    """Per-SINR spread of the link errors: 1.4826 x MAD (outliers are what gating is for)."""
-    med = np.median(errors, axis=-1, keepdims=True)
-    return 1.4826 * np.median(np.abs(errors - med), axis=-1)
+def _link_rows(key, rx, profile, factor, grid, config) -> LinkTable:
+    delays = jnp.asarray(profile.delays_s)
+
+    @jax.jit
+    def rows(keys, snr):
+        def one(k):
+            kd, kt, kn = jax.random.split(k, 3)
+            delay = jax.random.uniform(kd, minval=0.5e-6, maxval=12e-6)
+            taps = chan.draw_taps_doppler(kt, profile, factor)
+            occ = nprs.receive_occasion(kn, rx, delay, taps, delays, snr)
+            return (occ.toa_s - delay) * SPEED_OF_LIGHT, occ.detected, occ.gain
+
+        return jax.vmap(one)(keys)
+
+    errs, dets, gains = [], [], []
+    for i, snr in enumerate(grid):
+        keys = jax.random.split(jax.random.fold_in(key, i), config.link_occasions)
+        e, d, g = rows(keys, snr)
+        errs.append(np.asarray(e))
+        dets.append(np.asarray(d))
+        gains.append(np.asarray(g))
+    errors, detected = np.stack(errs), np.stack(dets)
+    gain_db = 10.0 * np.log10(np.maximum(np.stack(gains), 1e-30))
+    sigma = link_sigma(grid, grid[:, None] + gain_db, errors, detected, config.sigma_neighbours)
+    return LinkTable(grid, errors, detected, gain_db, sigma)
+
+
+def _grid_index(grid: np.ndarray, sinr_db: np.ndarray) -> np.ndarray:
+    """Nearest grid point of each SINR (clamped to the grid)."""
+    return np.abs(np.asarray(sinr_db)[..., None] - np.asarray(grid)).argmin(axis=-1)
+
+
+def draw_links(rng: np.random.Generator, table: LinkTable, sinr_db: np.ndarray):
+    """One occasion per link: the link-table row at the link's mean SINR, a random occasion.
+
+    Args:
+        sinr_db: ``(..., num_cells)`` mean SINR of every cell [dB].
+
+    Returns:
+        ``(errors_m, occasion_sinr_db, detected)``, each shaped like ``sinr_db``: the occasion's
+        TOA error [m], its SINR = mean SINR + the occasion's gain [dB] [S-6], its detection flag.
+    """
+    row = _grid_index(table.snr_db, sinr_db)
+    col = rng.integers(0, table.errors_m.shape[1], size=row.shape)
+    return (table.errors_m[row, col], np.asarray(sinr_db) + table.gain_db[row, col],
+            table.detected[row, col])
+
+
+def link_sigma_at(table: LinkTable, occasion_sinr_db: np.ndarray, floor_m: float) -> np.ndarray:
+    """R's per-link sigma [m] at the occasion SINR (nearest grid point, floored) [S-9]."""
+    return np.maximum(table.sigma_m[_grid_index(table.snr_db, occasion_sinr_db)], floor_m)
+
+
+def toa_crlb_m(rx: nprs.Receiver, snr_db) -> np.ndarray:
+    """CRLB of the TOA [m] of one path through the NPRS occasion at per-sample SNR ``snr_db``
+    [S-11]: ``J = 2 SNR sum_s sum_f (2 pi f)^2 |U_s(f)|^2 / n`` (the Fisher information of a
+    delay in white noise with an unknown phase per subframe, whose centroid term vanishes for the
+    symmetric NPRS spectrum; Parseval on the zero-padded subframe), ``sigma = c / sqrt(J)``."""
+    f = np.asarray(rx.freqs)
+    u2 = np.abs(np.asarray(rx.spectra)) ** 2
+    beta = float(np.sum((2.0 * np.pi * f[None, :]) ** 2 * u2) / float(rx.n))
+    snr = 10.0 ** (np.asarray(snr_db, dtype=float) / 10.0)
+    return SPEED_OF_LIGHT / np.sqrt(2.0 * snr * beta)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -245,14 +375,15 @@ def make_network(config: NbiotConfig) -> Network:
 
 def cell_sinr(config: NbiotConfig, net: Network, positions: np.ndarray,
               shadowing_db: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-sample SINR of every cell and the site images heard, at each position.
+    """Per-sample mean SINR of every cell and the site images heard, at each position.
 
     Received power = P_tx - PL(d) - shadowing(site) + antenna gain(angle off the sector
     azimuth); noise = -174 dBm/Hz + 10 log10(B) + NF; interference = the cells with the same
     v-shift (their NPRS collide) [NIT].
 
     Args:
-        positions: ``(..., 2)`` [m]; shadowing_db: ``(num_sites,)`` per-site shadowing [dB].
+        positions: ``(..., 2)`` [m]; shadowing_db: ``(num_sites,)`` or ``(..., num_sites)``
+            per-site shadowing [dB].
 
     Returns:
         ``(sinr_db (..., num_cells), images (..., num_sites, 2))``.
@@ -265,7 +396,7 @@ def cell_sinr(config: NbiotConfig, net: Network, positions: np.ndarray,
     off = (bearing - net.cell_azimuth + 180.0) % 360.0 - 180.0
     gain = -np.minimum(config.antenna_slope_db * (off / config.antenna_beamwidth_deg) ** 2,
                        config.antenna_backoff_db)
-    rx_dbm = config.tx_power_dbm - pl - shadowing_db[net.cell_site] + gain
+    rx_dbm = config.tx_power_dbm - pl - np.asarray(shadowing_db)[..., net.cell_site] + gain
     noise_mw = 10.0 ** ((-174.0 + 10 * np.log10(config.bandwidth_hz) + config.noise_figure_db)
                         / 10.0)
     rx_mw = 10.0 ** (rx_dbm / 10.0)
@@ -276,33 +407,65 @@ def cell_sinr(config: NbiotConfig, net: Network, positions: np.ndarray,
 
 
 def select_cells(net: Network, sinr_db: np.ndarray, num_cells: int,
-                 detect_db: float) -> np.ndarray:
+                 detect_db: float, heard: np.ndarray | None = None) -> np.ndarray:
     """The ``num_cells`` strongest heard cells, unique sites first (SPEC 5.6, 5.8).
 
     The reference is the strongest cell.  Cells of a site already chosen carry no extra
-    geometry, so they are taken only when too few unique sites are heard.
+    geometry, so they are taken only when too few unique sites are heard.  (One position; the
+    study uses :func:`select_cells_batch`, which this function checks.)
 
     Args:
-        sinr_db: ``(num_cells_total,)`` SINR of every cell at one position.
+        sinr_db: ``(num_cells_total,)`` SINR of every cell at one position (the occasion's).
+        heard: ``(num_cells_total,)`` bool, cells whose occasion passed detection (default all).
 
     Returns:
         ``(n,)`` cell indices, strongest first, ``n <= num_cells`` (fewer when fewer are heard).
     """
-    order = np.argsort(-sinr_db)
-    heard = order[sinr_db[order] >= detect_db]
+    order = np.argsort(-sinr_db, kind="stable")
+    ok = sinr_db[order] >= detect_db
+    if heard is not None:
+        ok &= heard[order]
+    heard_order = order[ok]
     chosen, sites = [], set()
-    for c in heard:
+    for c in heard_order:
         if net.cell_site[c] not in sites:
             chosen.append(c)
             sites.add(net.cell_site[c])
         if len(chosen) == num_cells:
             return np.asarray(chosen)
-    for c in heard:  # fill with same-site cells ("not always achievable", SPEC 5.5)
+    for c in heard_order:  # fill with same-site cells ("not always achievable", SPEC 5.5)
         if c not in chosen:
             chosen.append(c)
         if len(chosen) == num_cells:
             break
     return np.asarray(chosen, dtype=int)
+
+
+def select_cells_batch(net: Network, sinr_db: np.ndarray, heard: np.ndarray,
+                       num_cells: np.ndarray, k_max: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`select_cells` for a batch of positions at once.
+
+    Args:
+        sinr_db: ``(N, C)`` SINR of every cell [dB]; heard: ``(N, C)`` bool (hearable cells).
+        num_cells: ``(N,)`` or scalar, cells wanted per position; k_max: static width.
+
+    Returns:
+        ``(cells (N, k_max) int, valid (N, k_max) bool)``; the valid ones are what
+        :func:`select_cells` returns, in the same order.
+    """
+    n, c = sinr_db.shape
+    order = np.argsort(-np.where(heard, sinr_db, -np.inf), axis=1, kind="stable")
+    s_heard = np.take_along_axis(heard, order, axis=1)
+    s_site = net.cell_site[order]
+    onehot = (s_site[..., None] == np.arange(len(net.sites))) & s_heard[..., None]
+    first = np.any(onehot & (np.cumsum(onehot, axis=1) == 1), axis=-1)
+    pos = np.arange(c)[None, :]
+    rank = np.where(s_heard, np.where(first, pos, c + pos), 3 * c + pos)
+    pick = np.argsort(rank, axis=1, kind="stable")[:, :k_max]
+    cells = np.take_along_axis(order, pick, axis=1)
+    want = np.minimum(np.broadcast_to(np.asarray(num_cells), (n,)), s_heard.sum(axis=1))
+    valid = np.arange(k_max)[None, :] < want[:, None]
+    return cells, valid
 
 
 def _tdoa_spec(m_max: int):
@@ -317,36 +480,49 @@ def _tdoa_spec(m_max: int):
     return spec_of
 
 
-def _report(config, net, table, sigma_tab, rng, pos, sinr, images, cells, m_max):
-    """One RSTD report: padded (y, spec arrays, R) for the chosen cells; ref = cells[0]."""
-    y = np.zeros(m_max)
-    st = np.zeros((m_max, 2))
-    ref = np.zeros((m_max, 2))
-    mask = np.zeros(m_max, bool)
-    cov = np.eye(m_max)
-    if len(cells) < 2:
-        return y, st, ref, mask, cov
-    idx = _table_index(config, sinr[cells])
-    draws = table[idx, rng.integers(0, table.shape[1], size=len(cells))]
-    site_pos = images[net.cell_site[cells]]
-    r = np.linalg.norm(site_pos - pos, axis=-1)
-    toa = r + draws
-    n = len(cells) - 1
-    y[:n] = toa[1:] - toa[0]
-    st[:n] = site_pos[1:]
-    ref[:n] = site_pos[0]
-    mask[:n] = True
-    sig = np.maximum(sigma_tab[idx], config.sigma_floor_m)
-    cov[:n, :n] = np.diag(sig[1:] ** 2) + sig[0] ** 2  # R = diag(s_j^2) + s_ref^2 11^T [A-8]
+def build_reports(net: Network, positions: np.ndarray, images: np.ndarray, cells: np.ndarray,
+                  valid: np.ndarray, errors_m: np.ndarray, sigma_m: np.ndarray, m_max: int):
+    """RSTD reports (4.4)-(4.5) of a batch of positions; the reference is ``cells[:, 0]``.
+
+    Args:
+        positions: ``(N, 2)`` [m]; images: ``(N, num_sites, 2)`` site images heard [m].
+        cells, valid: ``(N, K)`` from :func:`select_cells_batch`.
+        errors_m: ``(N, num_cells)`` TOA error of every cell's occasion [m].
+        sigma_m: ``(N, num_cells)`` per-link sigma of R [m] [S-9].
+        m_max: padded number of RSTD rows.
+
+    Returns:
+        ``(y (N, m), station (N, m, 2), ref (N, m, 2), mask (N, m), R (N, m, m))`` with
+        ``y_j = (r_j + e_j) - (r_ref + e_ref)`` and ``R = diag(s_j^2) + s_ref^2 11^T`` on the
+        valid rows [A-8] (identity on padding); fewer than two valid cells give no rows.
+    """
+    n, k = cells.shape
+    idx = np.arange(n)[:, None]
+    site_pos = images[idx, net.cell_site[cells]]  # (N, K, 2)
+    r = np.linalg.norm(site_pos - positions[:, None, :], axis=-1)
+    toa = r + errors_m[idx, cells]
+    sig = sigma_m[idx, cells]
+    num = np.maximum(valid.sum(axis=1) - 1, 0)
+    mask = np.arange(m_max)[None, :] < num[:, None]
+    take = np.minimum(np.arange(1, m_max + 1), k - 1)
+    y = np.where(mask, toa[:, take] - toa[:, :1], 0.0)
+    st = np.where(mask[..., None], site_pos[:, take], 0.0)
+    ref = np.where(mask[..., None], site_pos[:, :1], 0.0)
+    s = np.where(mask, sig[:, take], 0.0)
+    both = mask[:, :, None] & mask[:, None, :]
+    cov = np.where(both, s[:, :, None] ** 2 * np.eye(m_max) + sig[:, :1, None] ** 2, 0.0)
+    cov = np.where(both, cov, np.eye(m_max))
     return y, st, ref, mask, cov
 
 
 def static_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True) -> dict:
-    """Static snapshots: damped GN (3.7) on WNLS (3.2c), init at the serving site (SPEC 5.8).
+    """Static snapshots: damped GN (3.7) on WNLS (3.2c), init at the serving site (SPEC 5.8),
+    and the OTDOA CRLB of every snapshot [S-11].
 
     Returns:
-        ``{(channel, num_cells): dict(errors (n,), heard (n,))}`` horizontal errors [m] and the
-        number of cells actually used per snapshot.
+        ``{(channel, num_cells): dict(errors (n,), heard (n,), converged (n,), crlb (n,))}``:
+        horizontal errors [m], the number of cells used, the estimator's convergence flag and
+        sqrt(tr CRLB) [m] of the cells used at their occasion SINRs.
     """
     from toapos.inference.snapshot import damped_gauss_newton
     from toapos.models.noise import GaussianNoise
@@ -363,29 +539,56 @@ def static_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True) -> d
     solve = jax.jit(jax.vmap(
         lambda y, st, rf, mk, cov, t0: damped_gauss_newton(y, spec_of(st, rf, mk),
                                                            GaussianNoise(cov), t0)))
+    bound = jax.jit(jax.vmap(
+        lambda th, st, rf, mk, cov: crlb_rmse(th, spec_of(st, rf, mk), GaussianNoise(cov))))
+    sinr, images = cell_sinr(config, net, positions, shadow[run_of])
+    rx = _static_receiver(config)
     out = {}
-    sinr_all, images_all = [], []
-    for r in range(config.runs):
-        sel = run_of == r
-        s, im = cell_sinr(config, net, positions[sel], shadow[r])
-        sinr_all.append(s)
-        images_all.append(im)
-    sinr_all = np.concatenate(sinr_all)
-    images_all = np.concatenate(images_all)
-    jobs = [(c, k) for c in config.channels for k in config.static_cells]
-    for ch, k in progress(jobs, desc="static", quiet=quiet):
-        table = tables[ch]
-        sigma_tab = _robust_sigma(table)
-        batch = [_report(config, net, table, sigma_tab, rng, positions[i], sinr_all[i],
-                         images_all[i], select_cells(net, sinr_all[i], k, config.detect_sinr_db),
-                         m_max) + (images_all[i][net.cell_site[np.argmax(sinr_all[i])]],)
-                 for i in range(n_pos)]
-        y, st, rf, mk, cov, t0 = (np.stack(a) for a in zip(*batch, strict=True))
-        res = solve(*(jnp.asarray(a) for a in (y, st, rf, mk, cov, t0)))
-        err = np.linalg.norm(np.asarray(res.theta) - positions, axis=-1)
-        out[(ch, k)] = {"errors": err, "heard": mk.sum(axis=1) + 1,
-                        "converged": np.asarray(res.converged)}
+    for ch in progress(config.channels, desc="static", quiet=quiet):
+        table = tables[(ch, 0.0)]
+        err, occ_sinr, det = draw_links(rng, table, sinr)
+        heard = det & (occ_sinr >= config.detect_sinr_db)
+        sig = link_sigma_at(table, occ_sinr, config.sigma_floor_m)
+        bound_sig = toa_crlb_m(rx, occ_sinr)
+        for k in config.static_cells:
+            cells, valid = select_cells_batch(net, occ_sinr, heard, k, k)
+            y, st, rf, mk, cov = build_reports(net, positions, images, cells, valid, err, sig,
+                                               m_max)
+            t0 = images[np.arange(n_pos), net.cell_site[cells[:, 0]]]
+            res = solve(*(jnp.asarray(a) for a in (y, st, rf, mk, cov, t0)))
+            _, _, _, _, cov_b = build_reports(net, positions, images, cells, valid,
+                                              np.zeros_like(err), bound_sig, m_max)
+            crlb = np.asarray(bound(*(jnp.asarray(a) for a in (positions, st, rf, mk, cov_b))))
+            e = np.linalg.norm(np.asarray(res.theta) - positions, axis=-1)
+            out[(ch, k)] = {"errors": e, "heard": mk.sum(axis=1) + 1,
+                            "converged": np.asarray(res.converged), "crlb": crlb}
     return out
+
+
+def _static_receiver(config: NbiotConfig) -> nprs.Receiver:
+    ref = jnp.asarray(nprs.nprs_occasion(1, config.num_nprs))
+    return nprs.make_receiver(ref, zeta=config.zeta, band_edge_hz=config.band_edge_hz,
+                              detect_sigmas=config.detect_sigmas)
+
+
+def crlb_static(static: dict) -> list[dict]:
+    """Per (channel, cells): percentiles of the static errors beside those of the CRLB [S-11]."""
+    rows = []
+    for (ch, k), d in static.items():
+        ok = d["converged"]
+        e = np.where(ok, d["errors"], np.inf)
+        b = d["crlb"]
+        q = lambda v, p: float(np.quantile(v, p / 100.0, method="inverted_cdf"))  # noqa: E731
+        rows.append({"channel": ch, "cells": k, "crlb_p50_m": q(b, 50), "crlb_p90_m": q(b, 90),
+                     "error_p50_m": q(e, 50), "error_p90_m": q(e, 90),
+                     "median_error_over_crlb": float(np.median(d["errors"][ok] / b[ok]))
+                     if ok.any() else float("nan")})
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# Tracking
+# ---------------------------------------------------------------------------------------------
 
 
 def trajectory(rng, config: NbiotConfig, speed_kmh: float, period_s: float,
@@ -418,215 +621,238 @@ def trajectory(rng, config: NbiotConfig, speed_kmh: float, period_s: float,
 
 
 def _num_rstd(case: ReportingCase, config: NbiotConfig, sinr_sorted: np.ndarray,
-              used_last_minute: int) -> int:
-    """RSTDs in this report under ``case`` (SPEC 5.7 [A-9])."""
+              used_last_minute) -> np.ndarray:
+    """RSTDs in this report under ``case`` (SPEC 5.7 [A-9]), for one or a batch of UEs.
+
+    Args:
+        sinr_sorted: ``(..., num_cells)`` heard cells' SINRs, strongest first (-inf = unheard).
+        used_last_minute: ``(...)`` RSTDs already sent in the rolling minute.
+    """
+    ss = np.asarray(sinr_sorted, float)
     if case.on_demand is None:
-        n = case.num_rstd
+        n = np.full(ss.shape[:-1], case.num_rstd)
     elif case.on_demand == "more":
-        extra = int(np.sum(sinr_sorted[case.num_rstd + 1:] >= config.extra_sinr_db))
+        extra = np.sum(ss[..., case.num_rstd + 1:] >= config.extra_sinr_db, axis=-1)
         n = case.num_rstd + extra
     else:  # "fewer": a third RSTD only when its cell is strong
-        strong = len(sinr_sorted) > 3 and sinr_sorted[3] >= config.strong_sinr_db
-        n = 3 if strong else 2
+        strong = (ss[..., 3] >= config.strong_sinr_db) if ss.shape[-1] > 3 else False
+        n = np.where(strong, 3, 2)
     if case.budget_max is not None:
-        n = min(n, case.budget_max - used_last_minute)
-    return int(max(min(n, config.max_rstd), 0))
+        n = np.minimum(n, case.budget_max - np.asarray(used_last_minute))
+    out = np.maximum(np.minimum(n, config.max_rstd), 0).astype(int)
+    return out if out.ndim else int(out)
+
+
+def _restart_gate_table(m_max: int, probability: float) -> np.ndarray:
+    return gate_thresholds(m_max, probability, "vector")
+
+
+@partial(jax.jit, static_argnames=("h", "restart_after"))
+def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix_state,
+                        thresholds, restart_cov, *, h, restart_after: int):
+    """EKF (Algorithm 2, eqs. 3.19-3.20) with chi-square gating of the whole innovation from the
+    first step and re-starts from snapshot fixes [S-10].
+
+    At each report: the innovation ``nu = y - h(x_{k|k-1})`` with ``S = H P H^T + R`` over the
+    observed rows; the update is made when ``nu^T S^-1 nu <= chi2_{m, p}`` (``thresholds[m]``),
+    else the report is rejected (SPEC 4.7).  After ``restart_after`` consecutive rejected
+    reports, the next rejected report whose snapshot fix is available (``fix_state == 1``)
+    re-starts the filter there: position = the fix, velocity 0, covariance ``restart_cov`` (the
+    fix carries that report's information, so it is not used again).  A rejected report past
+    the limit whose fix has not been computed (``fix_state == 0``) is *requested*, so the caller
+    can compute exactly the fixes needed and run again (the result does not depend on fixes
+    never requested).
+
+    Args:
+        x0: ``(4,)``; P0: ``(4, 4)``; dynamics: CV model.
+        R: ``(T, m, m)``; emissions: ``(T, m)``; specs: pytree with leading axis T; masks:
+            ``(T, m)``; fixes: ``(T, 2)`` [m]; fix_state: ``(T,)`` int (0 unknown, 1 available,
+            2 unavailable); thresholds: ``(m + 1,)`` chi-square table; restart_cov: ``(4, 4)``.
+        h: ``h(state, spec) -> (m,)`` (static); restart_after: static.
+
+    Returns:
+        ``(filtered_means (T, 4), accepted (T,), restarted (T,), requested (T,))``.
+    """
+    def step(carry, inputs):
+        mean, cov, misses = carry
+        y, spec, mask, R_k, fix, state = inputs
+        H = jax.jacfwd(h)(mean, spec)
+        nu = jnp.where(mask, y - h(mean, spec), 0.0)
+        H_m = jnp.where(mask[:, None], H, 0.0)
+        both = mask[:, None] & mask[None, :]
+        R_m = jnp.where(both, R_k, jnp.eye(R_k.shape[0], dtype=R_k.dtype))
+        S = H_m @ cov @ H_m.T + R_m
+        d2 = nu @ jnp.linalg.solve(S, nu)
+        m = jnp.sum(mask)
+        observed = m > 0
+        accept = observed & (d2 <= thresholds[m])
+        limit = observed & ~accept & (misses >= restart_after)
+        restart = limit & (state == 1)
+        requested = limit & (state == 0)
+        u_mean, u_cov, _, _ = condition_on(mean, cov, H, R_k, nu, mask & accept)
+        f_mean = jnp.where(restart, jnp.concatenate([fix, jnp.zeros(2, fix.dtype)]),
+                           jnp.where(accept, u_mean, mean))
+        f_cov = jnp.where(restart, restart_cov, jnp.where(accept, u_cov, cov))
+        misses = jnp.where(accept | restart, 0, jnp.where(observed, misses + 1, misses))
+        p_mean, p_cov = predict(f_mean, f_cov, dynamics.F, dynamics.Q)
+        return (p_mean, p_cov, misses), (f_mean, accept, restart, requested)
+
+    init = (jnp.asarray(x0), jnp.asarray(P0), jnp.zeros((), jnp.int32))
+    _, outs = lax.scan(step, init, (emissions, specs, masks, R, fixes, fix_state))
+    return outs
+
+
+def _tdoa_h(spec_of):
+    def h(state, sp):
+        return mm.predict(state, spec_of(*sp))
+
+    return h
+
+
+def _snapshot_fixes(y, st, rf, mk, cov, t0, m_max, extent) -> tuple[np.ndarray, np.ndarray]:
+    """Damped GN (3.7) snapshots of a batch of reports from their serving sites ``t0``:
+    ``(theta (n, 2), available (n,))``; available = converged, at least two RSTDs, and within
+    ``extent`` [m] of the serving site."""
+    from toapos.inference.static import GaussianNoise, damped_gauss_newton
+
+    spec_of = _tdoa_spec(m_max)
+    n = y.shape[0]
+    size = 1 << max(4, int(np.ceil(np.log2(max(n, 1)))))  # pad: few distinct compiled shapes
+    pad = lambda a: np.concatenate([a, np.repeat(a[:1], size - n, axis=0)])  # noqa: E731
+    res = _SOLVE_CACHE.setdefault(m_max, jax.jit(jax.vmap(
+        lambda y, st, rf, mk, cov, t0: damped_gauss_newton(y, spec_of(st, rf, mk),
+                                                           GaussianNoise(cov), t0))))(
+        *(jnp.asarray(pad(a)) for a in (y, st, rf, mk, cov, t0)))
+    theta = np.asarray(res.theta)[:n]
+    ok = np.asarray(res.converged)[:n] & (mk.sum(axis=1) >= 2)
+    ok &= np.linalg.norm(theta - t0, axis=-1) < extent
+    return theta, ok
+
+
+_SOLVE_CACHE: dict = {}
 
 
 def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
                    cases: tuple[ReportingCase, ...] = CASES) -> dict:
-    """EKF-CV tracking of RSTD reports under each case, speed and channel (SPEC 5.8).
+    """EKF-CV tracking of RSTD reports under each case, speed and channel (SPEC 5.8) [S-10].
 
     Returns:
-        ``{(channel, case, speed): dict(errors (runs, T), budget (runs,), times (T,))}``.
+        ``{(channel, case, speed): dict(errors (runs, T), budget (runs,), times (T,),
+        accepted (runs, T), restarts (runs,), cells (runs, T))}``.
     """
-    from toapos.inference.kalman import extended_kalman_filter
     from toapos.models.dynamics import constant_velocity
 
     net = make_network(config)
     m_max = config.max_rstd
+    k_max = m_max + 1
     spec_of = _tdoa_spec(m_max)
-
-    def h(state, sp):
-        return mm.predict(state, spec_of(*sp))
-
-    def filt(x0, p0, dyn, cov, y, st, rf, mk, *, w):
-        """IEKF, gated from step ``w`` on: gating a filter that has not converged yet rejects
-        the good measurements and loses lock; after ``gate_max_misses`` fully rejected reports
-        the next one is taken whole (track-loss guard) [NIT]."""
-        res = extended_kalman_filter(
-            x0, p0, dyn, h, cov, y, (st, rf, mk), mk, num_iter=config.ekf_iterations,
-            gate_probability=config.gate_probability, gate="component",
-            gate_steps=jnp.arange(y.shape[0]) >= w, gate_max_misses=config.gate_max_misses)
-        return res.filtered_means
-
-    filters: dict[int, object] = {}  # one compiled filter per warm-up length (shape)
+    h = _tdoa_h(spec_of)
+    thresholds = jnp.asarray(_restart_gate_table(m_max, config.gate_probability))
+    sp, sv = config.ekf_p0_std
+    p0 = jnp.diag(jnp.asarray([sp**2, sp**2, sv**2, sv**2]))
+    rp, rv = config.restart_std
+    restart_cov = jnp.diag(jnp.asarray([rp**2, rp**2, rv**2, rv**2]))
+    extent = 2.0 * float(np.max(np.linalg.norm(net.wrap, axis=1)))
+    filt = jax.jit(jax.vmap(partial(track_with_restarts, h=h,
+                                    restart_after=config.restart_after),
+                            in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None)))
     out = {}
     jobs = [(ch, c, v) for ch in config.channels for c in cases for v in config.speeds_kmh]
     for ch, case, speed in progress(jobs, desc="tracking", quiet=quiet):
-        table = tables[ch]
-        sigma_tab = _robust_sigma(table)
+        table = tables[(ch, speed)]
         rng = np.random.default_rng([config.seed, 7, case.case, int(speed * 10),
                                      config.channels.index(ch)])
-        per_run, truths, starts, budgets = [], [], [], []
+        pos, sinr, images = [], [], []
         for _ in range(config.runs):
-            pos = trajectory(rng, config, speed, case.period_s, net)
+            p = trajectory(rng, config, speed, case.period_s, net)
             shadow = rng.normal(0.0, config.shadowing_db, size=len(net.sites))
-            sinr, images = cell_sinr(config, net, pos, shadow)
-            steps, history = [], []
-            for t in range(len(pos)):
-                window = int(round(60.0 / case.period_s))
-                used = int(sum(history[-(window - 1):])) if window > 1 else 0
-                ss = np.sort(sinr[t])[::-1]
-                n = _num_rstd(case, config, ss, used)
-                cells = select_cells(net, sinr[t], n + 1, config.detect_sinr_db) if n else []
-                rep = _report(config, net, table, sigma_tab, rng, pos[t], sinr[t], images[t],
-                              np.asarray(cells, dtype=int), m_max)
-                history.append(int(rep[3].sum()))
-                steps.append(rep)
-            serving = images[0][net.cell_site[np.argmax(sinr[0])]]
-            starts.append(np.concatenate([serving, np.zeros(2)]))
-            per_run.append([np.stack(a) for a in zip(*steps, strict=True)])
-            truths.append(pos)
-            budgets.append(np.sum(history) / (len(pos) * case.period_s / 60.0))
-        y, st, rf, mk, cov = (np.stack([r[i] for r in per_run]) for i in range(5))
-        warm_steps = max(1, min(y.shape[1] - 1, int(round(config.gate_after_s / case.period_s))))
-        if warm_steps not in filters:
-            filters[warm_steps] = jax.jit(jax.vmap(partial(filt, w=warm_steps),
-                                                   in_axes=(0, None, None, 0, 0, 0, 0, 0)))
-        run_filter = filters[warm_steps]
+            s, im = cell_sinr(config, net, p, shadow)
+            pos.append(p)
+            sinr.append(s)
+            images.append(im)
+        pos, sinr, images = np.stack(pos), np.stack(sinr), np.stack(images)
+        R_, T_, C_ = sinr.shape
+        err, occ, det = draw_links(rng, table, sinr)
+        heard = det & (occ >= config.detect_sinr_db)
+        sig = link_sigma_at(table, occ, config.sigma_floor_m)
+        ranked = -np.sort(-np.where(heard, occ, -np.inf), axis=-1)
+        want = np.zeros((R_, T_), int)
+        sent = np.zeros((R_, T_), int)
+        window = int(round(60.0 / case.period_s))
+        num_heard = heard.sum(axis=-1)
+        for t in range(T_):  # the rolling budget makes the counts sequential in time
+            used = sent[:, max(0, t - (window - 1)):t].sum(axis=1) if window > 1 else 0
+            n = _num_rstd(case, config, ranked[:, t], used)
+            want[:, t] = np.where(n > 0, n + 1, 0)
+            sent[:, t] = np.where(n > 0, np.maximum(np.minimum(n + 1, num_heard[:, t]) - 1, 0),
+                                  0)
+        n_all = R_ * T_
+        im_flat = images.reshape(n_all, *images.shape[2:])
+        cells, valid = select_cells_batch(net, occ.reshape(n_all, C_), heard.reshape(n_all, C_),
+                                          want.reshape(n_all), k_max)
+        reports = build_reports(net, pos.reshape(n_all, 2), im_flat, cells, valid,
+                                err.reshape(n_all, C_), sig.reshape(n_all, C_), m_max)
+        serving = im_flat[np.arange(n_all), net.cell_site[cells[:, 0]]]
+        y, st, rf, mk, cov, serving = (a.reshape(R_, T_, *a.shape[1:])
+                                       for a in (*reports, serving))
+        x0 = np.concatenate([serving[:, 0], np.zeros((R_, 2))], axis=1)
         dyn = constant_velocity(case.period_s, config.ekf_sigma_w)
-        sp, sv = config.ekf_p0_std
-        p0 = jnp.diag(jnp.asarray([sp**2, sp**2, sv**2, sv**2]))
-        res = run_filter(jnp.asarray(np.stack(starts)), p0, dyn, jnp.asarray(cov), jnp.asarray(y),
-                         jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk))
-        est = np.asarray(res)[..., :2]
+        fixes = np.zeros((R_, T_, 2))
+        state = np.zeros((R_, T_), np.int32)
+        while True:
+            means, acc, rst, req = (np.asarray(a) for a in filt(
+                jnp.asarray(x0), p0, dyn, jnp.asarray(cov), jnp.asarray(y),
+                (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)), jnp.asarray(mk),
+                jnp.asarray(fixes), jnp.asarray(state), thresholds, restart_cov))
+            ask = req & (state == 0)
+            if not ask.any():
+                break
+            r_i, t_i = np.nonzero(ask)
+            th, ok = _snapshot_fixes(y[r_i, t_i], st[r_i, t_i], rf[r_i, t_i], mk[r_i, t_i],
+                                     cov[r_i, t_i], serving[r_i, t_i], m_max, extent)
+            fixes[r_i, t_i] = th
+            state[r_i, t_i] = np.where(ok, 1, 2)
         out[(ch, case.case, speed)] = {
-            "errors": np.linalg.norm(est - np.stack(truths), axis=-1),
-            "budget": np.asarray(budgets),
-            "times": np.arange(y.shape[1]) * case.period_s,
+            "errors": np.linalg.norm(means[..., :2] - pos, axis=-1),
+            "budget": sent.sum(axis=1) / (T_ * case.period_s / 60.0),
+            "times": np.arange(T_) * case.period_s,
+            "accepted": acc,
+            "restarts": rst.sum(axis=1),
+            "cells": np.where(mk.any(axis=-1), mk.sum(axis=-1) + 1, 0),
         }
     return out
 
 
 # ---------------------------------------------------------------------------------------------
-# Figures and report
+# The study: run (no I/O) and write
 # ---------------------------------------------------------------------------------------------
 
 
-def _cdf(ax, values, **kw):
-    v = np.sort(np.asarray(values))
-    ax.plot(v, np.arange(1, v.size + 1) / v.size, **kw)
+@dataclass
+class NbiotResult:
+    """What :func:`run` computes and :func:`write` writes.
+
+    Attributes:
+        config: the settings.
+        tables: ``{(channel, speed): LinkTable}``.
+        static: :func:`static_errors` output; dynamic: :func:`dynamic_errors` output.
+        static_rows, tracking_rows, crlb_rows: the report's tables (lists of dicts).
+        example_path: ``(T, 2)`` one trajectory for the layout figure [m].
+        seconds: wall time per stage.
+    """
+
+    config: NbiotConfig
+    tables: dict = field(repr=False)
+    static: dict = field(repr=False)
+    dynamic: dict = field(repr=False)
+    static_rows: list
+    tracking_rows: list
+    crlb_rows: list
+    example_path: np.ndarray = field(repr=False)
+    seconds: dict = field(default_factory=dict)
 
 
-def _figures(report: Report, config, tables, static, dynamic, example_path):
-    import matplotlib.pyplot as plt
-
-    net = make_network(config)
-    # Fig. 4.2: layout and one trajectory
-    fig, ax = plt.subplots(figsize=(6.5, 5.5))
-    corners = np.array([[0, 0], net.wrap[0], net.wrap[0] + net.wrap[1], net.wrap[1], [0, 0]])
-    ax.plot(corners[:, 0], corners[:, 1], "k--", lw=0.8, label="wrap-around torus")
-    ax.plot(net.sites[:, 0], net.sites[:, 1], "o", color="red", label="sites (3 cells each)")
-    for s in net.sites:
-        for az in config.sector_azimuths_deg:
-            a = np.radians(az)
-            ax.plot([s[0], s[0] + 120 * np.cos(a)], [s[1], s[1] + 120 * np.sin(a)], "r-", lw=0.6)
-    ax.plot(example_path[:, 0], example_path[:, 1], "b-", lw=1.2, label="UE trajectory (10 km/h)")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.legend(loc="upper left", fontsize=8)
-    ax.set_title("16 sites, ISD 577 m, with radio-distance wrap-around")
-    report.figure(fig, "nbiot_layout", "Fig. 4.2: sites (red, sector azimuths as ticks) and an "
-                  "example trajectory (unwrapped; the radio distance wraps on the torus).")
-    # link level
-    fig, ax = plt.subplots(figsize=(6.5, 4))
-    grid = np.asarray(config.snr_grid_db)
-    for ch, col in zip(config.channels, ("tab:green", "tab:red"), strict=False):
-        e = tables[ch]
-        ax.plot(grid, np.mean(e, axis=1), "-", color=col, label=f"{ch} mean")
-        ax.plot(grid, np.percentile(np.abs(e), 90, axis=1), "--", color=col, label=f"{ch} |e| p90")
-        ax.plot(grid, _robust_sigma(e), ":", color=col, label=f"{ch} robust sd")
-    ax.axhline(0, color="k", lw=0.5)
-    ax.set_xlabel("per-sample SINR [dB]")
-    ax.set_ylabel("TOA error [m]")
-    ax.set_title(f"NPRS first-tap TOA errors, N_NPRS = {config.num_nprs}")
-    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
-    report.figure(fig, "nbiot_link_level", "Link level: TOA error of the first-tap receiver "
-                  "(4.3) against SINR; mean (bias), 90th percentile of |error|, robust sd.")
-    # Fig. 4.3: static CDFs
-    fig, axes = plt.subplots(1, len(config.channels), figsize=(11, 4), sharey=True)
-    for ax, ch in zip(np.atleast_1d(axes), config.channels, strict=True):
-        for k in config.static_cells:
-            d = static[(ch, k)]
-            _cdf(ax, np.where(d["converged"], d["errors"], np.inf),
-                 label=f"{k} cells ({100 * np.mean(~d['converged']):.0f}% failed)")
-        ax.set_xscale("log")
-        ax.set_xlim(1.0, 1e4)
-        ax.set_xlabel("horizontal error [m]")
-        ax.set_title(f"static, {ch}")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    np.atleast_1d(axes)[0].set_ylabel("CDF")
-    report.figure(fig, "nbiot_static_cdf", "Fig. 4.3: CDFs of the static horizontal error "
-                  "(damped Gauss-Newton, WNLS with correlated R) by the number of measured cells; "
-                  "snapshots the estimator reports as failed count as infinite errors.")
-    # Fig. 4.4: case 1 at the top speed
-    vmax = max(config.speeds_kmh)
-    fig, axes = plt.subplots(1, len(config.channels), figsize=(11, 3.8), sharey=False)
-    for ax, ch in zip(np.atleast_1d(axes), config.channels, strict=True):
-        d = dynamic[(ch, 1, vmax)]
-        e = d["errors"]
-        ax.fill_between(d["times"], e.min(axis=0), e.max(axis=0), alpha=0.3, label="min-max")
-        ax.plot(d["times"], e.mean(axis=0), "b-", lw=1, label="mean")
-        ax.set_yscale("log")
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("horizontal error [m]")
-        ax.set_title(f"EKF, case 1, {vmax:g} km/h, {ch} ({config.runs} runs)")
-        ax.legend(fontsize=8)
-    report.figure(fig, "nbiot_ekf_time", "Fig. 4.4: EKF error over time for case 1 at "
-                  f"{vmax:g} km/h: min-max over the runs (band) and mean (line).")
-    # Fig. 4.5 (cases 2, 3) and 4.6 (cases 3, 4, 5 at the top speed)
-    for name, cases, speeds, caption in (
-        ("nbiot_cases_2_3", (2, 3), config.speeds_kmh,
-         "Fig. 4.5: CDFs of the EKF error, case 2 (solid) against case 3 (dashed), per speed."),
-        ("nbiot_cases_3_4_5", (3, 4, 5), (vmax,),
-         f"Fig. 4.6: CDFs of the EKF error at {vmax:g} km/h, cases 3, 4 (on demand, more) and "
-         "5 (on demand, fewer)."),
-    ):
-        fig, axes = plt.subplots(1, len(config.channels), figsize=(11, 4), sharey=True)
-        styles = ["-", "--", ":"]
-        for ax, ch in zip(np.atleast_1d(axes), config.channels, strict=True):
-            for si, v in enumerate(speeds):
-                for ci, c in enumerate(cases):
-                    _cdf(ax, dynamic[(ch, c, v)]["errors"].ravel(),
-                         ls=styles[ci], color=f"C{si}", label=f"case {c}, {v:g} km/h")
-            ax.set_xscale("log")
-            ax.set_xlabel("horizontal error [m]")
-            ax.set_title(f"EKF, {ch}")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
-        np.atleast_1d(axes)[0].set_ylabel("CDF")
-        report.figure(fig, name, caption)
-
-
-def run_study(out_dir, config: NbiotConfig = NbiotConfig(), *, quiet: bool = False) -> Path:
-    """Run the whole Chapter 4 study into ``out_dir``; returns the path of report.md."""
-    import pandas as pd
-
-    from toapos.io import write_json, write_table
-
-    out = Path(out_dir)
-    t0 = time.perf_counter()
-    key = jax.random.PRNGKey(config.seed)
-    tables = link_table(key, config, quiet=quiet)
-    t_link = time.perf_counter() - t0
-    static = static_errors(config, tables, quiet=quiet)
-    t_static = time.perf_counter() - t0 - t_link
-    dynamic = dynamic_errors(config, tables, quiet=quiet)
-    t_dyn = time.perf_counter() - t0 - t_link - t_static
-
+def _static_rows(static: dict) -> list[dict]:
     rows = []
     for (ch, k), d in static.items():
         # a snapshot the estimator reports as failed counts as an infinite error: percentiles
@@ -639,28 +865,132 @@ def run_study(out_dir, config: NbiotConfig = NbiotConfig(), *, quiet: bool = Fal
                      "failed_share": float(np.mean(~ok)),
                      "share_fewer_cells_heard": float(np.mean(d["heard"] < k)),
                      "thesis_p90_m": THESIS_STATIC_P90[ch] if k == 4 else float("nan")})
-    static_df = pd.DataFrame(rows)
-    drows = []
+    return rows
+
+
+def _tracking_rows(config: NbiotConfig, dynamic: dict) -> list[dict]:
+    rows = []
     for (ch, c, v), d in dynamic.items():
         e = d["errors"].ravel()
         th = THESIS_TABLE_4_3.get((ch, c))
         vi = config.speeds_kmh.index(v) if th and len(config.speeds_kmh) == 3 else None
-        drows.append({
-            "channel": ch, "case": c, "speed_kmh": v, "mean_m": e.mean(),
-            "median_m": np.median(e),
-            "p67_m": np.percentile(e, 67), "p90_m": np.percentile(e, 90),
+        rows.append({
+            "channel": ch, "case": c, "speed_kmh": v, "mean_m": float(e.mean()),
+            "median_m": float(np.median(e)),
+            "p67_m": float(np.percentile(e, 67)), "p90_m": float(np.percentile(e, 90)),
             "lost_runs": float(np.mean(d["errors"][:, -1] > config.lost_after_m)),
+            "rejected_reports": float(1.0 - np.mean(d["accepted"][d["cells"] > 1]))
+            if np.any(d["cells"] > 1) else float("nan"),
+            "restarts_per_run": float(np.mean(d["restarts"])),
             "budget_per_min": float(np.mean(d["budget"])),
             "thesis_mean_m": th[0][vi] if vi is not None else float("nan"),
             "thesis_p67_m": th[1][vi] if vi is not None else float("nan"),
             "thesis_p90_m": th[2][vi] if vi is not None else float("nan"),
+            "mean_over_thesis": float(e.mean()) / th[0][vi] if vi is not None else float("nan"),
             "thesis_budget": th[3] if th else "",
         })
-    dyn_df = pd.DataFrame(drows)
-    write_table(out / "static.csv", static_df)
-    write_table(out / "tracking.csv", dyn_df)
+    return rows
+
+
+def run(config: NbiotConfig = NbiotConfig(), *, quiet: bool = True) -> NbiotResult:
+    """Run the whole Chapter 4 study (link level, static snapshots with the CRLB, tracking)."""
+    config.check()
+    t0 = time.perf_counter()
+    tables = link_table(jax.random.PRNGKey(config.seed), config, quiet=quiet)
+    t_link = time.perf_counter() - t0
+    static = static_errors(config, tables, quiet=quiet)
+    t_static = time.perf_counter() - t0 - t_link
+    dynamic = dynamic_errors(config, tables, quiet=quiet)
+    t_dyn = time.perf_counter() - t0 - t_link - t_static
+    example = trajectory(np.random.default_rng(config.seed), config, 10.0, 4.0,
+                         make_network(config))
+    return NbiotResult(config, tables, static, dynamic, _static_rows(static),
+                       _tracking_rows(config, dynamic), crlb_static(static), example,
+                       {"link_level": t_link, "static": t_static, "tracking": t_dyn})
+
+
+def quick_config(**overrides) -> NbiotConfig:
+    """A small configuration for tests and the demo (minutes become seconds)."""
+    base = NbiotConfig(num_nprs=10, link_occasions=25, runs=4, static_positions_per_run=10,
+                       duration_s=120.0, snr_grid_db=tuple(float(x) for x in range(-22, 32, 6)),
+                       sigma_neighbours=20)
+    return replace(base, **overrides)
+
+
+def settings(config: NbiotConfig) -> dict:
+    """Every setting, the reporting cases, and the tags of what the thesis leaves open."""
     cfg = config.to_dict()
     cfg["cases"] = [asdict(c) for c in CASES]
+    cfg["not_from_thesis"] = {
+        "link budget": "path loss 128.1 + 37.6 log10(d/km), 8 dB shadowing per site, 3GPP "
+                       "sector pattern, 46 dBm / 100 PRB, NF 9 dB, v-shift reuse 6 [NIT]",
+        "cell selection": "the occasion's SINR (mean SINR + fading gain) ranks the cells [S-6]",
+        "detection": f"zeta peak >= (1 + {config.detect_sigmas:g} cv) x noise floor [S-7]",
+        "fading": f"Rayleigh taps; block fading when static, Clarke/Jakes at f_D = v f_c / c, "
+                  f"f_c = {config.carrier_hz / 1e9:g} GHz, when moving [S-8]",
+        "R": f"diag(s_j^2) + s_ref^2 11^T [A-8]; s = sd of the {config.sigma_neighbours} "
+             "detected link errors nearest in occasion SINR [S-9], floored at "
+             f"{config.sigma_floor_m:g} m",
+        "EKF": f"Algorithm 2, CV with sigma_w = {config.ekf_sigma_w} m/s^2 [NIT], start at the "
+               f"serving site with P0 sd {config.ekf_p0_std} [NIT]; chi2 gate p = "
+               f"{config.gate_probability} on the whole innovation from the first report; "
+               f"re-start from the report's snapshot fix after {config.restart_after} "
+               f"rejected reports, P sd {config.restart_std} [S-10]",
+        "CRLB": "per cell the NPRS delay bound at the occasion SINR, RSTD covariance with the "
+                "common reference, J = H^T R^-1 H [S-11]",
+        "cases 4 and 5": "4 s period, SINR-driven counts, rolling-minute budget [A-9]",
+        "metrics": "pooled per-epoch horizontal errors [A-10]; Table 4.3 rows = cases 1..5 "
+                   "[A-22]",
+    }
+    return cfg
+
+
+#: Per headline number: what it is and the assumptions that drive it.
+_DRIVERS = {
+    "static": "[S-6] fading in cell ranking, [S-7] detection test, [S-9] R, link budget [NIT] "
+              "(shadowing 8 dB, path loss), GN start at the serving site (SPEC 5.8)",
+    "EPA": "[S-7] detection test (no noise reported in deep fades), [S-10] whole-innovation gate "
+           "and re-starts, [S-9] R, [S-8] Doppler diversity, trajectory and sigma_w [NIT]",
+    "ETU": "first-tap bias of unresolved ETU multipath at 180 kHz (4.3), [S-9] R from the whole "
+           "spread, [S-10] gate, [A-9] cases 4/5, [A-10] pooled errors",
+    "lost": "[S-10] re-start from the snapshot fix after repeated rejections",
+    "crlb": "[S-11] single-path delay bound at the occasion SINR (no multipath), [S-6] "
+            "selection",
+}
+
+
+def write(result: NbiotResult, out_dir: str | Path) -> Path:
+    """Write report.md, static.csv, tracking.csv, crlb.csv, link_table.csv, config.json and the
+    figures into ``out_dir``; returns the path of report.md."""
+    import json
+
+    import pandas as pd
+
+    from toapos.analysis import plots
+    from toapos.analysis.report import Report
+    from toapos.io import write_json, write_table
+
+    config = result.config
+    out = Path(out_dir)
+    static_df = pd.DataFrame(result.static_rows)
+    dyn_df = pd.DataFrame(result.tracking_rows)
+    crlb_df = pd.DataFrame(result.crlb_rows)
+    link_rows = []
+    for (ch, v), tab in result.tables.items():
+        for i, g in enumerate(tab.snr_db):
+            d = tab.detected[i]
+            e = tab.errors_m[i][d]
+            link_rows.append({"channel": ch, "speed_kmh": v, "snr_db": g,
+                              "detected_share": float(d.mean()),
+                              "mean_m": float(e.mean()) if e.size else np.nan,
+                              "sd_m": float(e.std(ddof=1)) if e.size > 1 else np.nan,
+                              "sigma_R_m": float(tab.sigma_m[i])})
+    write_table(out / "static.csv", static_df)
+    write_table(out / "tracking.csv", dyn_df)
+    write_table(out / "crlb.csv", crlb_df)
+    write_table(out / "link_table.csv", pd.DataFrame(link_rows))
+    cfg = settings(config)
+    cfg["seconds"] = result.seconds
     write_json(out / "config.json", cfg)
 
     report = Report(out, "NB-IoT OTDOA study (thesis Chapter 4)")
@@ -668,14 +998,69 @@ def run_study(out_dir, config: NbiotConfig = NbiotConfig(), *, quiet: bool = Fal
         f"NPRS with N_NPRS = {config.num_nprs} subframes every {config.nprs_period_ms:g} ms over "
         f"EPA/ETU channels; {config.lattice ** 2} sites x {len(config.sector_azimuths_deg)} cells,"
         f" ISD {config.isd_m:g} m with wrap-around; {config.runs} Monte Carlo runs per curve. "
-        "Link level: the NPRS receiver of `toapos.models.nprs` (first-tap threshold 0.5, "
-        "magnitude-averaged correlation); system level: link budget, hearability, the K "
-        "strongest cells, RSTDs with TOA errors drawn from the link-level table at each link's "
-        "SINR, damped Gauss-Newton snapshots and EKF-CV tracking with gating."
+        "Link level: the band-limited NPRS receiver of `toapos.models.nprs` (first-tap threshold "
+        "0.5 (4.3), magnitude-averaged correlation [A-6], peak-to-noise-floor detection [S-7]) "
+        "over Rayleigh taps, block-fading when static and Clarke/Jakes-fading at the UE speed "
+        "[S-8]. System level: link budget, per report one occasion per cell whose fading gain "
+        "enters the SINR that ranks the cells [S-6], RSTDs of the K strongest heard cells, "
+        "R from the whole spread of the link errors [S-9], damped Gauss-Newton snapshots and the "
+        "EKF of Algorithm 2 with whole-innovation gating and re-starts [S-10]."
     )
-    example = trajectory(np.random.default_rng(config.seed), config, 10.0, 4.0,
-                         make_network(config))
-    _figures(report, config, tables, static, dynamic, example)
+    report.heading("Headline numbers and the assumptions that drive them")
+    report.table(_headlines(result), floatfmt=".3g")
+    report.figure(plots.plot_nbiot_layout(make_network(config).sites, make_network(config).wrap,
+                                          config.sector_azimuths_deg, result.example_path),
+                  "nbiot_layout", "Fig. 4.2: sites (red, sector azimuths as ticks) and an "
+                  "example trajectory (unwrapped; the radio distance wraps on the torus).")
+    curves = {}
+    for (ch, v), tab in result.tables.items():
+        if v not in (0.0, max(config.speeds_kmh)):
+            continue
+        d = tab.detected
+        e = np.where(d, tab.errors_m, np.nan)
+        curves[f"{ch} {v:g} km/h"] = {
+            "mean": np.nanmean(e, axis=1), "sigma": tab.sigma_m,
+            "p90": np.nanpercentile(np.abs(e), 90, axis=1), "detected": d.mean(axis=1)}
+    report.figure(plots.plot_link_curves(np.asarray(config.snr_grid_db), curves),
+                  "nbiot_link_level", "Link level: TOA error of the detected occasions of the "
+                  "first-tap receiver (4.3) against the mean SINR (mean = bias, sd = R's sigma "
+                  "[S-9], |e| p90) and the share of occasions passing the detection test [S-7].")
+    panels = []
+    for ch in config.channels:
+        series = []
+        for i, k in enumerate(config.static_cells):
+            d = result.static[(ch, k)]
+            series.append((np.where(d["converged"], d["errors"], np.inf),
+                           f"{k} cells ({100 * np.mean(~d['converged']):.0f}% failed)",
+                           {"color": f"C{i}"}))
+            series.append((d["crlb"], f"CRLB, {k} cells", {"color": f"C{i}", "ls": ":"}))
+        panels.append((f"static, {ch}", series))
+    report.figure(plots.plot_cdf_panels(panels, xlim=(0.3, 1e4)), "nbiot_static_cdf",
+                  "Fig. 4.3 with the bound: CDFs of the static horizontal error (damped "
+                  "Gauss-Newton, WNLS with correlated R) by the number of measured cells (solid; "
+                  "failed snapshots count as infinite errors), and of the OTDOA CRLB of the same "
+                  "snapshots (dotted) [S-11].")
+    vmax = max(config.speeds_kmh)
+    report.figure(plots.plot_error_band([
+        (f"EKF, case 1, {vmax:g} km/h, {ch} ({config.runs} runs)",
+         result.dynamic[(ch, 1, vmax)]["times"], result.dynamic[(ch, 1, vmax)]["errors"])
+        for ch in config.channels if (ch, 1, vmax) in result.dynamic]),
+        "nbiot_ekf_time", f"Fig. 4.4: EKF error over time for case 1 at {vmax:g} km/h: min-max "
+        "over the runs (band), mean (line) and median (dotted).")
+    styles = ["-", "--", ":"]
+    for name, cases, speeds, caption in (
+        ("nbiot_cases_2_3", (2, 3), config.speeds_kmh,
+         "Fig. 4.5: CDFs of the EKF error, case 2 (solid) against case 3 (dashed), per speed."),
+        ("nbiot_cases_3_4_5", (3, 4, 5), (vmax,),
+         f"Fig. 4.6: CDFs of the EKF error at {vmax:g} km/h, cases 3, 4 (on demand, more) and "
+         "5 (on demand, fewer)."),
+    ):
+        panels = [(f"EKF, {ch}", [(result.dynamic[(ch, c, v)]["errors"],
+                                   f"case {c}, {v:g} km/h", {"ls": styles[ci], "color": f"C{si}"})
+                                  for si, v in enumerate(speeds) for ci, c in enumerate(cases)
+                                  if (ch, c, v) in result.dynamic])
+                  for ch in config.channels]
+        report.figure(plots.plot_cdf_panels(panels), name, caption)
     report.heading("Static positioning")
     report.text("Horizontal errors of damped Gauss-Newton initialised at the serving site. "
                 "`failed_share`: snapshots the estimator reports as not converged (they count as "
@@ -683,27 +1068,62 @@ def run_study(out_dir, config: NbiotConfig = NbiotConfig(), *, quiet: bool = Fal
                 "fewer cells than asked were heard (failure mode S4.2). The thesis reports 76 m "
                 "(EPA) and 495 m (ETU) as 90th percentiles with 4 cells (S4.1).")
     report.table(static_df, floatfmt=".3g")
+    report.heading("Static errors against the CRLB of NB-IoT OTDOA (beyond the thesis, Ch. 7.2)")
+    report.text("Per snapshot, sqrt(tr J^-1) with J = H^T R^-1 H for the RSTDs of the cells the "
+                "UE used, R = diag(s_j^2) + s_ref^2 11^T and s_i = c / sqrt(2 SNR_i beta^2) the "
+                "delay bound of cell i's NPRS occasion at its SINR (beta^2 = the NPRS's "
+                "mean-square bandwidth summed over the N_NPRS subframes) [S-11]. The bound "
+                "assumes one resolved path: the gap to the errors is the price of the first-tap "
+                "estimator and of the unresolved multipath at 180 kHz, largest for ETU.")
+    report.table(crlb_df, floatfmt=".3g")
     report.heading("Tracking under reporting budgets (Table 4.3)")
     report.text("Pooled per-epoch horizontal errors of the EKF [A-10]; `budget_per_min` is the "
                 "measured number of RSTDs per minute; `lost_runs` is the share of runs whose "
-                f"final error exceeds {config.lost_after_m:g} m: an EKF that has locked onto a "
-                "wrong position (gating then rejects the good reports), which drives the means "
-                "of some EPA rows far above their medians. Thesis rows are taken as cases 1..5 in "
-                "printed order [A-22]; compare by case definition, and expect orders of "
-                "magnitude, not digits: the thesis's system simulator is not public.")
+                f"final error exceeds {config.lost_after_m:g} m; `rejected_reports` the share of "
+                "reports (with at least one RSTD) the chi-square gate rejected; "
+                "`restarts_per_run` the re-starts from a snapshot fix [S-10]. Thesis rows are "
+                "taken as cases 1..5 in printed order [A-22]; compare by case definition, and "
+                "expect orders of magnitude, not digits: the thesis's system simulator is not "
+                "public.")
     report.table(dyn_df, floatfmt=".3g")
     report.heading("Configuration")
-    report.text("Every setting, [NIT] marks values the thesis does not give "
-                "(also in `config.json`):")
-    report.text("```\n" + json.dumps(cfg, indent=1, default=float) + "\n```")
-    report.text(f"Wall time: link level {t_link:.1f} s, static {t_static:.1f} s, "
-                f"tracking {t_dyn:.1f} s.")
+    report.text("Every setting (also in `config.json`); tagged entries are not from the thesis:")
+    report.table([{"setting": k, "value": v} for k, v in cfg["not_from_thesis"].items()])
+    report.text("```\n" + json.dumps({k: v for k, v in cfg.items() if k != "not_from_thesis"},
+                                     indent=1, default=float) + "\n```")
+    report.text("Wall time: " + ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items())
+                + ".")
     return report.write()
 
 
-def quick_config(**overrides) -> NbiotConfig:
-    """A small configuration for tests and the demo (minutes become seconds)."""
-    base = NbiotConfig(num_nprs=10, link_occasions=25, runs=4, static_positions_per_run=10,
-                       duration_s=120.0, snr_grid_db=tuple(float(x) for x in range(-13, 32, 6)))
-    return replace(base, **overrides)
-
+def _headlines(result: NbiotResult) -> list[dict]:
+    rows = []
+    st = {(r["channel"], r["cells"]): r for r in result.static_rows}
+    for ch in result.config.channels:
+        r = st.get((ch, 4))
+        if r is not None:
+            rows.append({"number": f"static p90, 4 cells, {ch} [m]", "ours": r["p90_m"],
+                         "thesis": r["thesis_p90_m"], "driven by": _DRIVERS["static"]})
+    for ch in result.config.channels:
+        tr = [r for r in result.tracking_rows if r["channel"] == ch]
+        if not tr:
+            continue
+        ratios = [r["mean_over_thesis"] for r in tr if np.isfinite(r["mean_over_thesis"])]
+        if ratios:
+            rows.append({"number": f"Table 4.3 {ch}: mean / thesis mean, range over rows",
+                         "ours": f"{min(ratios):.2f}-{max(ratios):.2f}",
+                         "thesis": "1", "driven by": _DRIVERS[ch]})
+        rows.append({"number": f"Table 4.3 {ch}: median [m], range over rows",
+                     "ours": f"{min(r['median_m'] for r in tr):.0f}-"
+                             f"{max(r['median_m'] for r in tr):.0f}",
+                     "thesis": "(67th pct) " + ("11-18" if ch == "EPA" else "80-145"),
+                     "driven by": _DRIVERS[ch]})
+        rows.append({"number": f"Table 4.3 {ch}: lost runs, worst row",
+                     "ours": f"{100 * max(r['lost_runs'] for r in tr):.1f}%",
+                     "thesis": "not reported", "driven by": _DRIVERS["lost"]})
+    for r in result.crlb_rows:
+        if r["cells"] == 4:
+            rows.append({"number": f"static median error / CRLB, 4 cells, {r['channel']}",
+                         "ours": r["median_error_over_crlb"], "thesis": "not in the thesis",
+                         "driven by": _DRIVERS["crlb"]})
+    return rows
