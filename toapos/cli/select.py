@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
         else results["all"].to_dict()
     write_json(args.out, out)
     if args.plot:
-        from toapos.analysis.studies.gmm_scenarios import plot_selection
+        from toapos.analysis.plots import plot_selection
 
         fig = plot_selection(results, title=f"{args.method.upper()} on {', '.join(columns)}")
         write_png(args, fig, args.plot)

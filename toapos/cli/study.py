@@ -18,32 +18,40 @@ from toapos.cli._shared import (
 def add_two_bs_study(p: argparse.ArgumentParser) -> None:
     common_options(p, out_help="output directory (report.md, figures/, config.json, summary.json)")
     p.add_argument("--runs", type=int, default=1000, help="Monte Carlo runs (default 1000)")
-    p.add_argument("--init", choices=["disc", "closest-bs"], default="disc",
-                   help="initial position: thesis disc around the closest BS (default) or "
-                        "exactly at it; the other one runs as the comparison")  # fmt: skip
+    p.add_argument("--init", choices=["closest-bs", "disc"], default="closest-bs",
+                   help="filter start: exactly at the closest BS (default, symmetric: weights "
+                        "equal until the first pair change as in Fig. 5.8 [S-4]) or uniform in "
+                        "the 50 m disc around it (the simulation text); the other runs as a "
+                        "variant")  # fmt: skip
+    p.add_argument("--p0-sd", type=float, default=10.0, metavar="M",
+                   help="initial position standard deviation [m] (default 10 [A-25])")
+    p.add_argument("--alpha-velocity", type=float, default=None, metavar="M/S",
+                   help="alpha of (5.24) also requires the mirror velocities to agree within "
+                        "this [m/s] (an option; default: positions only, as written)")
     p.add_argument("--stay", type=float, default=None, metavar="P",
                    help="sticky mode-transition probability [A-12] (default: uniform 0.5)")
 
 
 def run_two_bs_study(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from toapos.analysis.studies.two_bs import TwoBSConfig, run_two_bs, write_two_bs
+    from toapos.analysis.studies import two_bs
 
     expect_runs_seed(args)
     if args.stay is not None and not 0.0 < args.stay < 1.0:
         raise InputError(f"--stay: expected a probability in (0, 1), found {args.stay:g}")
+    if not args.p0_sd > 0:
+        raise InputError(f"--p0-sd: expected a positive standard deviation [m], found "
+                         f"{args.p0_sd:g}")
+    if args.alpha_velocity is not None and not args.alpha_velocity > 0:
+        raise InputError(f"--alpha-velocity: expected a positive speed [m/s], found "
+                         f"{args.alpha_velocity:g}")
     expect_dir(args.out)
-    cfg = TwoBSConfig(runs=args.runs, seed=args.seed, init=args.init, stay=args.stay)
-    other = "closest-bs" if args.init == "disc" else "disc"
-    say(args, f"toapos study two-bs: {args.runs} runs (init {args.init}, then {other}, then "
-               "closest-bs with Gauss-approximation moments) ...")
-    res = run_two_bs(cfg)
-    var = run_two_bs(dataclasses.replace(cfg, init=other))
-    gauss = run_two_bs(dataclasses.replace(cfg, init="closest-bs", pseudo="gauss"))
-    path = write_two_bs(res, args.out, var, extras=(gauss,))
-    took = res["seconds"] + var["seconds"] + gauss["seconds"]
-    say(args, f"toapos study two-bs: {took:.1f} s -> {path}")
+    cfg = two_bs.TwoBSConfig(runs=args.runs, seed=args.seed, init=args.init, stay=args.stay,
+                             p0_pos_std=args.p0_sd, close_speed=args.alpha_velocity)
+    say(args, f"toapos study two-bs: {args.runs} runs ({two_bs.variant_label(cfg)}) and "
+              f"{len(two_bs.variants(cfg))} variants ...")
+    result = two_bs.run(cfg)
+    path = two_bs.write(result, args.out)
+    say(args, f"toapos study two-bs: {sum(result.seconds.values()):.1f} s -> {path}")
     return 0
 
 
@@ -53,7 +61,7 @@ add_two_bs_study.run = run_two_bs_study
 @study("nbiot", "thesis Ch. 4: NB-IoT OTDOA over EPA/ETU, RSTD snapshots and EKF tracking")
 def add_nbiot_study(p: argparse.ArgumentParser) -> None:
     common_options(
-        p, out_help="output directory (report.md, figures/, config.json, static/tracking.csv)")
+        p, out_help="output directory (report.md, figures/, config.json, static/tracking/crlb.csv)")
     p.add_argument("--runs", type=int, default=None,
                    help="Monte Carlo runs per curve (default 50, as in the thesis)")
     p.add_argument("--quick", action="store_true",
@@ -63,15 +71,16 @@ def add_nbiot_study(p: argparse.ArgumentParser) -> None:
 def run_nbiot_study(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from toapos.analysis.studies.nbiot import NbiotConfig, quick_config, run_study
+    from toapos.analysis.studies import nbiot
 
     expect_runs_seed(args)
     expect_dir(args.out)
-    cfg = quick_config(seed=args.seed) if args.quick else NbiotConfig(seed=args.seed)
+    cfg = nbiot.quick_config(seed=args.seed) if args.quick else nbiot.NbiotConfig(seed=args.seed)
     if args.runs is not None:
         cfg = dataclasses.replace(cfg, runs=args.runs)
-    path = run_study(args.out, cfg, quiet=args.quiet)
-    say(args, f"toapos study nbiot: wrote {path}")
+    result = nbiot.run(cfg, quiet=args.quiet)
+    path = nbiot.write(result, args.out)
+    say(args, f"toapos study nbiot: {sum(result.seconds.values()):.1f} s -> {path}")
     return 0
 
 
@@ -89,13 +98,21 @@ def add_mixtures_study(p: argparse.ArgumentParser) -> None:
                    help="also fit the first R data sets of each scenario with NUTS (slow)")
     p.add_argument("--fisher-samples", type=int, default=200_000, metavar="M",
                    help="Monte Carlo draws for the Fisher-information floor (default 200000)")
+    p.add_argument("--start", choices=["signed", "thesis"], default="signed",
+                   help="EM/QB start: the thesis's random start with a sign (default [S-1]) or "
+                        "literally in [0, max x] [A-27]")
+    p.add_argument("--starts", type=int, default=4, metavar="N",
+                   help="starts per data set for EM and for QB, best kept (default 4 [S-2])")
+    p.add_argument("--gibbs-chains", type=int, default=8, metavar="N",
+                   help="prior-draw Gibbs chains per data set, best kept (default 8 [S-2]); "
+                        "--start thesis --starts 1 --gibbs-chains 1 is the literal study")
 
 
 def run_mixtures_study(args: argparse.Namespace) -> int:
 
-    from toapos.analysis.studies.gmm_scenarios import StudyConfig, run_study, write_study
+    from toapos.analysis.studies.mixtures import StudyConfig, run, write
 
-    for opt in ("runs", "size", "fisher_samples"):
+    for opt in ("runs", "size", "fisher_samples", "starts", "gibbs_chains"):
         if getattr(args, opt) < 1:
             raise InputError(f"--{opt.replace('_', '-')}: expected a positive integer, found "
                              f"{getattr(args, opt)}")
@@ -109,11 +126,12 @@ def run_mixtures_study(args: argparse.Namespace) -> int:
         raise InputError(f"--methods: expected a subset of em,gibbs,qb, found {args.methods!r}")
     expect_dir(args.out)
     cfg = StudyConfig(runs=args.runs, size=args.size, methods=methods, seed=args.seed,
-                      nuts_runs=args.nuts_runs, fisher_samples=args.fisher_samples)
+                      nuts_runs=args.nuts_runs, fisher_samples=args.fisher_samples,
+                      start=args.start, num_starts=args.starts, gibbs_chains=args.gibbs_chains)
     say(args, f"toapos study mixtures: 3 scenarios x {args.runs} runs x N = {args.size}, "
-               f"methods {', '.join(methods)}")
-    result = run_study(cfg, quiet=args.quiet)
-    path = write_study(result, args.out)
+               f"methods {', '.join(methods)}, {args.start} start x {args.starts}")
+    result = run(cfg, quiet=args.quiet)
+    path = write(result, args.out)
     say(args, f"toapos study mixtures: wrote {path}")
     return 0
 

@@ -37,7 +37,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from toapos.analysis.plots import plot_selection
 from toapos.inference import em, gibbs, quasi_bayes
 from toapos.models.mixture import MixtureParams, default_prior
 
@@ -50,15 +49,12 @@ __all__ = [
     "align_to_truth",
     "fisher_floor",
     "group_squared_errors",
-    "plot_selection",
     "run",
-    "run_study",
     "settings",
     "signed_random_start",
     "simulate",
     "stalled",
     "write",
-    "write_study",
 ]
 
 _BASE_MEAN = (1.0, 2.0)
@@ -73,7 +69,7 @@ def _params(w1, mu2, cov2) -> MixtureParams:
     )
 
 
-#: Table 8.4-B (thesis Table 6.1, [A-29]); scenario 3's weight is not given: 0.5 [NIT].
+#: Thesis Table 6.1 [A-29]; scenario 3's weight is not given: 0.5 [N-29].
 SCENARIOS = {
     1: _params(0.5, (-2.0, 1.0), _BASE_COV),
     2: _params(0.99, _BASE_MEAN, ((16.0, 0.0), (0.0, 4.0))),
@@ -85,12 +81,12 @@ SCENARIO_TEXT = {
     3: "a single Gaussian fitted with a 2-component model (pi = 0.5 [NIT])",
 }
 
-#: Parameter groups of Table 6.2 (SPEC 7.7), in the printed row order.
+#: Parameter groups of Table 6.2, in the printed row order.
 GROUPS = ("mu1", "mu2", "Sigma1", "Sigma2", "pi1", "total")
 GROUP_LABELS = {"mu1": "μ̂^(1)", "mu2": "μ̂^(2)", "Sigma1": "Σ̂^(1)", "Sigma2": "Σ̂^(2)",
                 "pi1": "π̂^(1)", "total": "ψ̂ (total)"}
 
-#: Table 8.4-C (thesis Table 6.2): (QB, Gibbs as printed, EM as printed).  [A-30]: the prose
+#: Thesis Table 6.2: (QB, Gibbs as printed, EM as printed).  [A-30]: the prose
 #: fits QB | EM | Gibbs, i.e. the last two columns swapped.
 THESIS_TABLE_6_2 = {
     1: {"mu1": (0.0732, 0.2257, 0.0048), "mu2": (0.0753, 0.2276, 0.0049),
@@ -139,7 +135,7 @@ class StudyConfig:
             [S-2].  One 100-sweep chain from a prior draw stalls in ~33 % of the scenario-1 sets
             (measured on 200); 8 chains leave ~0.33^8 ~ 1.4e-4 per set, and a Gibbs sweep costs
             a tenth of an EM iteration over the starts.
-        prior_tau, prior_alpha0: default-prior scalars (SPEC 8.4 [NIT]); nu0 = D + 2,
+        prior_tau, prior_alpha0: default-prior scalars [N-24]; nu0 = D + 2,
             m0 = sample mean, Omega0 = (nu0 - D - 1) * sample covariance, per data set.
         scenario3_weight: pi^(1) of scenario 3 [NIT, not given].
         fisher_samples: Monte Carlo size of the Fisher information [NIT].
@@ -250,7 +246,7 @@ def _vector(p: MixtureParams, with_pi: bool) -> jax.Array:
 @jax.jit
 def align_to_truth(est: MixtureParams, truth: MixtureParams) -> MixtureParams:
     """Permute the components of each estimate (leading batch axis) to minimise the total squared
-    error against ``truth`` (SPEC 7.7 label matching [NIT]; all K! orders tried)."""
+    error against ``truth`` ([N-28]; all K! orders tried)."""
     k = truth.weights.shape[0]
     perms = jnp.asarray(list(itertools.permutations(range(k))))
 
@@ -266,7 +262,7 @@ def align_to_truth(est: MixtureParams, truth: MixtureParams) -> MixtureParams:
 
 def group_squared_errors(est: MixtureParams, truth: MixtureParams, *, include_pi: bool = True,
                          cov_entries: str = "unique") -> dict[str, np.ndarray]:
-    """Squared error per group and run (SPEC 7.7), for label-aligned ``est`` (batch axis first).
+    """Squared error per group and run (Table 6.2), for label-aligned ``est`` (batch axis first).
 
     Args:
         est: aligned estimates, leading axis ``runs``.
@@ -511,9 +507,9 @@ def stalled(est: MixtureParams, truth: MixtureParams, fraction: float) -> np.nda
 def run(cfg: StudyConfig, *, quiet: bool = True) -> MixturesResult:
     """Run every scenario and method; return the MSE table, per-run errors, floors, figures' data.
 
-    Per scenario (Table 8.4-B): ``runs`` data sets of ``size`` draws; EM (Algorithm 5), QB
+    Per scenario (thesis Table 6.1): ``runs`` data sets of ``size`` draws; EM (Algorithm 5), QB
     (Algorithm 7) and Gibbs (Algorithm 6) on each, vmapped; label alignment against the truth;
-    squared errors per parameter group (SPEC 7.7); the Fisher floor.  No I/O.
+    squared errors per parameter group (Table 6.2); the Fisher floor [N-30].  No I/O.
     """
     from toapos._progress import progress
 
@@ -724,10 +720,10 @@ def settings(cfg: StudyConfig) -> dict:
             "em_start": f"{start}; Sigma0 = max|x| I; pi0 uniform [NIT]",
             "em_qb_starts": f"best final objective of {cfg.num_starts} start(s) per data set, "
                             "EM and QB each with their own draws [S-2]",
-            "reg_covar": f"{cfg.reg_covar_scale:g} x mean data variance [NIT]",
+            "reg_covar": f"{cfg.reg_covar_scale:g} x mean data variance [N-25]",
             "prior": f"m0 = sample mean, tau = {cfg.prior_tau}, nu0 = D + 2, Omega0 = "
                      "(nu0 - D - 1) x sample covariance, alpha0 = "
-                     f"{cfg.prior_alpha0} (SPEC 8.4 [NIT])",
+                     f"{cfg.prior_alpha0} [N-24]",
             "gibbs": f"{cfg.gibbs_chains} chain(s) of {cfg.gibbs_iterations} sweeps, each from a "
                      f"prior draw (Algorithm 6); first {cfg.gibbs_burnin} discarded; the chain "
                      "with the highest mean log joint over the kept sweeps is used [S-2]; point "
@@ -735,11 +731,11 @@ def settings(cfg: StudyConfig) -> dict:
                      "last draw [A-16]",
             "qb": f"a = nu0 - {cfg.qb_a_rule} [A-17], c = tau, B = Omega0, m = m0; start: "
                   + (start if cfg.qb_init == "random" else "prior draws (6.22)") + " [A-18]",
-            "scenario3_weight": f"{cfg.scenario3_weight} [NIT]",
-            "label_matching": cfg.label_matching + " [NIT]",
+            "scenario3_weight": f"{cfg.scenario3_weight} [N-29]",
+            "label_matching": cfg.label_matching + " [N-28]",
             "stalled": f"scenario 1: estimated means closer than {cfg.stall_separation:g} x the "
                        "true separation [S-3]",
-            "fisher_information": f"Monte Carlo E[s s^T], {cfg.fisher_samples} draws [NIT]",
+            "fisher_information": f"Monte Carlo E[s s^T], {cfg.fisher_samples} draws [N-30]",
             "tol": "exp(-6) [A-28]" if cfg.tol == em.THESIS_TOL else f"{cfg.tol:g}",
         },
     }
@@ -891,10 +887,10 @@ def _headlines(result: MixturesResult) -> list[dict]:
                          "ours (mean / median)": f"{100 * sh['stalled_share']:.1f}%",
                          "thesis": "not reported", "floor": float("nan"),
                          "driven by": f"{start}, [S-2], [S-3] definition"})
-    for s, what in ((2, "[NIT] priors of SPEC 8.4 (tau, nu0, Omega0), [A-17] a = nu0 - "
+    for s, what in ((2, "[N-24] priors (tau, nu0, Omega0), [A-17] a = nu0 - "
                         f"{cfg.qb_a_rule}, [A-18] QB start"),
-                    (3, f"[A-16] Gibbs point estimate, [NIT] pi = {cfg.scenario3_weight}, "
-                        "[NIT] label matching; no floor (singular information)")):
+                    (3, f"[A-16] Gibbs point estimate, [N-29] pi = {cfg.scenario3_weight}, "
+                        "[N-28] label matching; no floor (singular information)")):
         r = tab.get((s, "total"))
         if r is None:
             continue
@@ -906,8 +902,3 @@ def _headlines(result: MixturesResult) -> list[dict]:
                      "QB 0.0639; EM/Gibbs 0.1631 / 91.63 (order [A-30])",
                      "floor": r["floor"], "driven by": what})
     return rows
-
-
-#: Old names (the CLI of before the split calls them); ``plot_selection`` lives in plots.py.
-run_study = run
-write_study = write

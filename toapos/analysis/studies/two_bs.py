@@ -1,6 +1,6 @@
 """The thesis's Chapter 5 study: two-BS TOF + TDOA fusion with a jump-Markov filter bank.
 
-``toapos study two-bs --runs 1000 --out DIR`` (SPEC 8.3, Table 8.3-A/B).  The whole Monte Carlo
+``toapos study two-bs --runs 1000 --out DIR`` (thesis Sec. 5.2.1).  The whole Monte Carlo
 study is one jitted, ``vmap``-ped function (:func:`simulate_runs`): per run, noisy (TOF, TDOA)
 pairs (5.2) -> UT pseudo-measurements of both modes (Algorithm 3) -> Kalman filter bank with
 M = 2 (Algorithm 4) -> state selection at handovers (5.18), MMSE estimate (5.19), and the
@@ -23,7 +23,7 @@ serves throughout and the neighbour cycles BS1 -> BS2 -> ... -> BS6 -> BS1).
 Start [S-4].  Fig. 5.8 shows the weights of both modes equal until the first pair change
 (t = 19 s); that needs a prior that is mirror-symmetric about the BS5-BS1 baseline.  The default
 filter start is therefore the closest BS itself (on the baseline, the thesis's real-data
-initialisation, Table 8.3-C); the thesis's simulation text (a uniform draw in a 50 m disc around
+initialisation, Sec. 5.2.2); the thesis's simulation text (a uniform draw in a 50 m disc around
 the closest BS, P0 sd 10 m [A-25]) is the ``init="disc"`` variant: its random cross-baseline
 offset, held with sd 10 m while the pseudo-measurements carry almost no cross-baseline
 information near the baseline, commits the bank to one mode long before the pair change.
@@ -62,10 +62,9 @@ __all__ = [
     "variant_label",
     "variants",
     "write",
-    "write_two_bs",
 ]
 
-#: Table 8.3-B (reconstructed 7-site layout), ISD 1500 m.  ``hex_sites(1, 1500)`` has the same
+#: The 7-site layout, ISD 1500 m [N-12].  ``hex_sites(1, 1500)`` has the same
 #: points in another order.
 SITES_83B: dict[str, tuple[float, float]] = {
     "BS1": (1500.0, 0.0),
@@ -101,13 +100,13 @@ class TwoBSConfig:
         close_speed: ``None`` (the default): alpha on positions only, as (5.24) is written;
             a number [m/s]: also require the velocities of the truth and of its mirror image to
             differ by less than this (an option, not in the thesis).
-        clip_eps: margin of the r21 clipping [m] [NIT, SPEC 6.3].
+        clip_eps: margin of the r21 clipping [m] [N-9].
         min_variance: diagonal regularisation of Lambda [m^2] [NIT].
         renormalise: renormalise kept weights after pruning [NIT].
         init: ``"closest-bs"`` (default [S-4]: x0 exactly at the closest BS, the thesis's
-            real-data initialisation, Table 8.3-C; mirror-symmetric about the first baseline, so
+            real-data initialisation, Sec. 5.2.2; mirror-symmetric about the first baseline, so
             the weights stay equal until the first pair change as in Fig. 5.8) or ``"disc"``
-            (the simulation text, Table 8.3-A: x0 uniform in the ``init_radius`` disc around the
+            (the simulation text, Sec. 5.2.1: x0 uniform in the ``init_radius`` disc around the
             closest BS).
         pseudo: pseudo-measurement moments: ``"ut"`` (Algorithm 3, thesis) or ``"gauss"`` (5.5).
         resolve_factor: the mode counts as resolvable at steps where the two solutions are more
@@ -146,32 +145,32 @@ class TwoBSConfig:
 
 NOT_FROM_THESIS = {
     "dt": "A-24: garbled; T = 1 s from the Fig. 5.5/5.8 indexing",
-    "num_steps": "NIT: duration not given; one full flower",
-    "r0": "NIT: flower equation not given",
-    "amplitude": "NIT: flower equation not given",
-    "petals": "NIT: flower equation not given",
-    "omega": "NIT: speed chosen so that the first pair change is at t = 19 s",
+    "num_steps": "N-13: duration not given; one full flower",
+    "r0": "N-13: flower equation not given",
+    "amplitude": "N-13: flower equation not given",
+    "petals": "N-13: flower equation not given",
+    "omega": "N-13: speed chosen so that the first pair change is at t = 19 s",
     "sigma_dl": "A-13: 'sigma = 8 m' of Fig. 5.6 read as sigma_dl = sigma_ul = 8 m",
     "sigma_ul": "A-13",
     "p0_pos_std": "A-25: garbled, most plausible 10 m",
     "p0_vel_std": "A-25: garbled, most plausible 1 m/s",
-    "ut_lambda": "NIT: SPEC 6.6 default",
+    "ut_lambda": "N-8: lambda not given",
     "stay": "A-12: Pi not given; None = uniform 0.5",
-    "close_factor": "A-15/NIT: alpha = 0.5 while solutions closer than close_factor*sigma_dl",
-    "close_speed": "option, not in (5.24): None = positions only as written; a number = also "
-                   "mirror velocities closer than close_speed [m/s]",
-    "clip_eps": "NIT: SPEC 6.3 infeasibility handling",
-    "min_variance": "NIT: regularisation of Lambda",
-    "renormalise": "NIT: Fig. 5.8 shows normalised weights after pruning",
+    "close_factor": "A-15: alpha = 0.5 while the solutions are closer than close_factor*sigma_dl",
+    "close_speed": "A-15: option, not in (5.24): None = positions only as written; a number = "
+                   "also mirror velocities closer than close_speed [m/s]",
+    "clip_eps": "N-9: infeasibility handling",
+    "min_variance": "N-10: floor on Lambda",
+    "renormalise": "N-10: Fig. 5.8 shows normalised weights after pruning",
     "init": "S-4: 'closest-bs' (symmetric, reproduces Fig. 5.8; the thesis's real-data start); "
             "'disc' = the simulation text (50 m disc around the closest BS)",
-    "resolve_factor": "NIT: separation above which the mode must be right (statistics only)",
-    "collinear_angle_deg": "NIT: definition of 'collinear points' for the CRLB check",
+    "resolve_factor": "N-14: separation above which the mode must be right (statistics only)",
+    "collinear_angle_deg": "N-14: definition of 'collinear points' for the CRLB check",
 }
 
 
 def site_positions() -> tuple[list[str], np.ndarray]:
-    """Names and ``(7, 2)`` positions [m] of Table 8.3-B."""
+    """Names and ``(7, 2)`` positions [m] of the seven sites [N-12]."""
     names = list(SITES_83B)
     return names, np.array([SITES_83B[n] for n in names])
 
@@ -188,7 +187,7 @@ def flower_trajectory(cfg: TwoBSConfig) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 
 def select_pairs(positions: np.ndarray, sites: np.ndarray) -> dict[str, np.ndarray]:
-    """Serving = nearest, neighbour = second-nearest site (SPEC 6.1) and the change flags.
+    """Serving = nearest, neighbour = second-nearest site (Sec. 5.2.1) and the change flags.
 
     Returns:
         dict of ``serving``, ``neighbour`` ``(T,)`` site indices, ``pair_changed`` ``(T,)``
@@ -419,7 +418,7 @@ def run_two_bs(cfg: TwoBSConfig, *, quiet: bool = True) -> dict:
 
 
 def checks(res: dict) -> dict:
-    """SPEC 8.5 expectations and the mode-resolution statistics, as a flat dict of numbers."""
+    """The thesis's statements (Figs. 5.6, 5.8) and the mode-resolution statistics [N-14]."""
     cfg = res["config"]
     changes = np.flatnonzero(res["pair_changed"])
     first = int(changes[0]) if len(changes) else res["truth"].shape[0]
@@ -595,7 +594,7 @@ def write(result: TwoBSResult, out_dir: str | Path) -> Path:
     rep = Report(out, "Two-BS TOF + TDOA fusion with a jump-Markov filter bank (thesis Ch. 5)")
     rep.text(
         f"{cfg.runs} Monte Carlo runs, seed {cfg.seed}, {cfg.num_steps} reports at T = {cfg.dt} s "
-        f"[A-24] on the 7-site layout of Table 8.3-B (ISD 1500 m). Serving = nearest, neighbour "
+        f"[A-24] on the 7-site layout [N-12] (ISD 1500 m). Serving = nearest, neighbour "
         "= second-nearest site. Per report: one TOF and one TDOA (5.2) with "
         f"σ_dl = {cfg.sigma_dl} m, σ_ul = {cfg.sigma_ul} m [A-13]; UT pseudo-measurements of "
         f"both modes (Algorithm 3, λ = {cfg.ut_lambda}); CV model with σ_w = {cfg.sigma_w} m/s²; "
@@ -634,7 +633,7 @@ def write(result: TwoBSResult, out_dir: str | Path) -> Path:
     def rows_of(items):
         return [{"quantity": label, **{name: sm[key] for name, sm in sums}} for label, key in items]
 
-    rep.heading("SPEC 8.5 checks")
+    rep.heading("Checks of the thesis's statements (Figs. 5.6, 5.8) [N-14]")
     rep.table(rows_of([
         ("weights equal until the first pair change: median over runs of max (w_best − ½)",
          "weights_before_first_change_max_abs_dev_from_half_median_run"),
@@ -673,7 +672,7 @@ def write(result: TwoBSResult, out_dir: str | Path) -> Path:
         "The bound is a linearised, noise-free, known-mode quantity: it ignores model mismatch "
         "(the petals' accelerations, 2.5–3.8 m/s², exceed σ_w = 1 m/s²), the bias of the "
         "pseudo-measurements near the baselines, where noise makes many pairs infeasible "
-        "(r1 + r2 < D) and SPEC 6.3's rule puts both solutions on the baseline, and the "
+        "(r1 + r2 < D) and the rule of [N-9] puts both solutions on the baseline, and the "
         "occasional wrong lineage kept after a baseline crossing; the RMSE therefore stays above "
         "it. The median error stays close to the bound while the few runs on the mirror solution "
         "(hundreds of metres off) set the RMSE peaks before each pair change."
@@ -722,11 +721,3 @@ def _figures(rep, result: TwoBSResult, plots) -> None:
                                       (res["err_sel"], "state selection (5.18)")]),
                "two_bs_cdf", "Error CDF over all runs and steps, with 95th percentiles")
 
-
-def write_two_bs(res: dict, out_dir: str | Path, variant: dict | None = None,
-                 extras: tuple = ()) -> Path:
-    """Old entry point (the CLI of before the split): :func:`write` of these runs."""
-    others = [r for r in (variant, *extras) if r is not None]
-    result = TwoBSResult(res["config"], res, checks(res),
-                         [(variant_label(r["config"]), r, checks(r)) for r in others])
-    return write(result, out_dir)
