@@ -1,10 +1,11 @@
 """docs/assumptions.md: every assumption tag the package uses resolves to one heading there.
 
-Tags: ``A-n`` (the thesis is ambiguous or inconsistent) and ``N-n`` (not in the thesis, toapos
-chose).  In the source they appear in brackets, alone or with others (``[A-17]``,
-``[A-27, A-28]``, ``[NIT, A-16: the first half]``), and ``A-n`` also bare (``"A-24: garbled"``).
-``[NIT]`` itself is not a tag.  Bare ``N-n`` is only read at the start of a string (``"N-3: ..."``)
-so that arithmetic such as ``(N-1)`` is never taken for a tag.
+Tags: ``A-n`` (the thesis is ambiguous or inconsistent), ``N-n`` (not in the thesis, toapos
+chose) and ``S-n`` (a choice of one of the thesis's studies).  In the source they appear in
+brackets, alone or with others (``[A-17]``, ``[A-27, A-28]``, ``[NIT, A-16: the first half]``),
+and ``A-n`` also bare (``"A-24: garbled"``).  ``[NIT]`` itself is not a tag.  Bare ``N-n`` /
+``S-n`` is only read at the start of a string (``"N-3: ..."``) so that arithmetic such as
+``(N-1)`` is never taken for a tag.
 """
 
 from __future__ import annotations
@@ -19,21 +20,21 @@ DOC = ROOT / "docs" / "assumptions.md"
 PACKAGE = ROOT / "toapos"
 
 _BRACKET = re.compile(r"\[([^\[\]\n]*)\]")
-_TAG = re.compile(r"(?<![\w.-])([AN])-(\d+)(?![\w.])")
+_TAG = re.compile(r"(?<![\w.-])([ANS])-(\d+)(?![\w.])")
 _BARE_A = re.compile(r"(?<![\w.-])A-(\d+)(?![\w.])")
-_STRING_N = re.compile(r"""["']N-(\d+)(?![\w.])""")
-_HEADING = re.compile(r"^### ([AN]-\d+) — \S", re.MULTILINE)
+_STRING_N = re.compile(r"""["']([NS])-(\d+)(?![\w.])""")
+_HEADING = re.compile(r"^### ([ANS]-\d+) — \S", re.MULTILINE)
 _ANCHOR = re.compile(r'<a id="([^"]+)"></a>')
 _LINK = re.compile(r"\]\(#([^)]+)\)")
 
 
 def tags_in_text(text: str) -> set[str]:
-    """The ``A-n`` / ``N-n`` tags used in ``text`` (see the module docstring)."""
+    """The ``A-n`` / ``N-n`` / ``S-n`` tags used in ``text`` (see the module docstring)."""
     tags = set()
     for group in _BRACKET.findall(text):
         tags.update(f"{kind}-{int(num)}" for kind, num in _TAG.findall(group))
     tags.update(f"A-{int(num)}" for num in _BARE_A.findall(text))
-    tags.update(f"N-{int(num)}" for num in _STRING_N.findall(text))
+    tags.update(f"{kind}-{int(num)}" for kind, num in _STRING_N.findall(text))
     return tags
 
 
@@ -52,9 +53,10 @@ def heading_tags() -> list[str]:
 
 def test_tag_extraction():
     text = ('x [A-17] y [A-27, A-28] [NIT] [NIT, A-16: half] [A-15/NIT] "A-24: garbled" '
-            '"N-3: chosen" [N-12] (N-1) x 2, Table 8.4-A, SPEC.md 9.1 A-26, NA-3')
+            '"N-3: chosen" [N-12] (N-1) x 2, Table 8.4-A, SPEC.md 9.1 A-26, NA-3 [S-4] '
+            '"S-7: test" (S-1)')
     assert tags_in_text(text) == {"A-17", "A-27", "A-28", "A-16", "A-15", "A-24", "A-26",
-                                  "N-3", "N-12"}
+                                  "N-3", "N-12", "S-4", "S-7"}
 
 
 def test_every_package_tag_resolves():
