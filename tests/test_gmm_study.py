@@ -39,7 +39,7 @@ def test_total_equals_sum_of_groups_and_hand_values():
     assert e["Sigma1"][0] == pytest.approx(0.04)  # one off-diagonal entry of the 3 unique ones
     e4 = g.group_squared_errors(est, truth, cov_entries="all")
     assert e4["Sigma1"][0] == pytest.approx(0.08)  # counted twice among the 4 entries
-    # the thesis's table satisfies the same identity (SPEC 7.7), to its rounding
+    # the thesis's table satisfies the same identity, to its rounding
     for rows in g.THESIS_TABLE_6_2.values():
         for col in range(3):
             parts = sum(v[col] for k, v in rows.items() if k != "total")

@@ -1,4 +1,4 @@
-"""The NB-IoT study (SPEC.md 5.5-5.8): system level against brute force, one-position rules and
+"""The NB-IoT study (thesis Sec. 4.3): system level against brute force, one-position rules and
 exact cases; the tracker against the EKF of Algorithm 2; gating and re-starts [S-10]."""
 
 import dataclasses
@@ -232,6 +232,87 @@ def test_tracker_gates_the_whole_innovation_and_restarts_from_the_fix():
     np.testing.assert_allclose(means[6], [*fixes[6], 0.0, 0.0])
     assert acc.tolist() == [True] * 4 + [False] * 4 + [True] * 4
     assert np.all(np.linalg.norm(means[8:, :2] - truth[8:], axis=1) < 30.0)
+
+
+def test_tracker_without_a_fix_stops_coasting_and_an_implausible_one_starts_at_the_site():
+    import jax.numpy as jnp
+
+    from toapos.inference.kalman import gate_thresholds
+
+    truth, y, st, rf, mk, R, dyn = _linear_track(T=12)
+    y = y.copy()
+    y[4:8] += 900.0
+    h = nbiot._tdoa_h(nbiot._tdoa_spec(3))
+    x0 = jnp.array([truth[0, 0], truth[0, 1], 5.0, 2.0])
+    P0 = jnp.diag(jnp.array([20.0**2, 20.0**2, 1.0, 1.0]))
+    thr = jnp.asarray(gate_thresholds(3, 0.99, "vector"))
+    T = y.shape[0]
+    common = (x0, P0, dyn, jnp.asarray(R), jnp.asarray(y),
+              (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)), jnp.asarray(mk),
+              jnp.asarray(truth + 7.0))
+    restart_cov = jnp.diag(jnp.array([50.0**2, 50.0**2, 10.0**2, 10.0**2]))
+    # no fix available anywhere: at report 6 the filter keeps its position, velocity 0, P0
+    means, acc, rst, req = (np.asarray(a) for a in nbiot.track_with_restarts(
+        *common, jnp.full(T, 2, jnp.int32), thr, restart_cov, h=h, restart_after=2))
+    assert np.flatnonzero(rst).tolist() == [6] and not req.any()
+    np.testing.assert_allclose(means[6, 2:], 0.0)
+    # an anchor 5 km away: every report is implausible -> re-start from the fix each time
+    anchors = jnp.asarray(truth + 5000.0)
+    means, acc, rst, req = (np.asarray(a) for a in nbiot.track_with_restarts(
+        *common, jnp.ones(T, jnp.int32), thr, restart_cov, anchors, 1000.0, h=h,
+        restart_after=2))
+    assert rst.all() and not acc.any()
+    np.testing.assert_allclose(means[:, :2], truth + 7.0)
+    # ... and without a fix from the anchor itself (after which the filter is near the anchors)
+    means, acc, rst, _ = (np.asarray(a) for a in nbiot.track_with_restarts(
+        *common, jnp.full(T, 2, jnp.int32), thr, restart_cov, anchors, 1000.0, h=h,
+        restart_after=2))
+    assert rst[0] and not acc[0]
+    np.testing.assert_allclose(means[0], [*(truth[0] + 5000.0), 0.0, 0.0])
+
+
+def test_lazy_fixes_give_the_tracks_of_all_fixes_computed():
+    """track_lazily computes only the fixes the tracker asks for; the tracks equal those of a
+    run with every fix available from the start."""
+    import jax
+    import jax.numpy as jnp
+
+    from toapos.inference.kalman import gate_thresholds
+
+    runs = []
+    for seed in range(3):
+        truth, y, st, rf, mk, R, dyn = _linear_track(T=16, seed=seed)
+        y = y.copy()
+        y[3 + seed:8 + seed] += 700.0
+        runs.append((truth, y, st, rf, mk, R))
+    truth, y, st, rf, mk, R = (np.stack(a) for a in zip(*runs, strict=True))
+    h = nbiot._tdoa_h(nbiot._tdoa_spec(3))
+    x0 = jnp.asarray(np.concatenate([truth[:, 0], np.tile([5.0, 2.0], (3, 1))], axis=1))
+    P0 = jnp.diag(jnp.array([20.0**2, 20.0**2, 1.0, 1.0]))
+    thr = jnp.asarray(gate_thresholds(3, 0.99, "vector"))
+    filt = jax.jit(jax.vmap(lambda *a: nbiot.track_with_restarts(*a, h=h, restart_after=2),
+                            in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None)))
+
+    def run_filter(fixes, state):
+        return tuple(np.asarray(a) for a in filt(
+            x0, P0, dyn, jnp.asarray(R), jnp.asarray(y),
+            (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)), jnp.asarray(mk),
+            jnp.asarray(fixes), jnp.asarray(state), thr, P0))
+
+    asked = []
+
+    def fixes_for(idx):
+        asked.append(len(idx[0]))
+        return truth[idx] + 4.0, np.ones(len(idx[0]), bool)
+
+    eager = run_filter(truth + 4.0, np.ones((3, 16), np.int32))
+    assert eager[2].sum() >= 3  # every run re-starts at least once
+    for candidates in (None, np.ones((3, 16), bool)):
+        asked.clear()
+        lazy, state = nbiot.track_lazily(run_filter, fixes_for, (3, 16), candidates)
+        for a, b in zip(lazy, eager, strict=True):  # means, accepted, restarted, requested
+            np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float))
+        assert sum(asked) == int((state == 1).sum()) < 3 * 16 / 2  # only some fixes computed
 
 
 def test_config_rejects_bad_settings(cfg):

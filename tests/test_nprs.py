@@ -1,4 +1,4 @@
-"""NB-IoT channel models and the NPRS correlation receiver (SPEC.md 5.2-5.4)."""
+"""NB-IoT channel models and the NPRS correlation receiver (thesis eqs. 4.1-4.4)."""
 
 import jax
 import jax.numpy as jnp

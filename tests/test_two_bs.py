@@ -1,5 +1,6 @@
 """The Chapter 5 study: geometry constraints, handover resolution, the symmetric start [S-4]
-against the disc start, the alpha rule of (5.24), SPEC 8.5 checks, run/write outputs."""
+against the disc start, the alpha rule of (5.24), the checks of the thesis's statements, run and
+write."""
 
 import dataclasses
 import json
@@ -105,7 +106,8 @@ def test_run_and_write_outputs(tmp_path):
     assert "init disc" in labels and any("velocity" in lab for lab in labels)
     path = st.write(result, tmp_path)
     text = path.read_text()
-    assert "SPEC 8.5 checks" in text and "init closest-bs" in text and "S-4" in text
+    assert "Checks of the thesis's statements" in text and "init closest-bs" in text
+    assert "S-4" in text
     assert "driven by" in text
     for name in ("trajectory", "crlb", "weights", "rmse", "scatter", "cdf"):
         assert (tmp_path / "figures" / f"two_bs_{name}.png").stat().st_size > 1000

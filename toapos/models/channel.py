@@ -1,4 +1,4 @@
-"""EPA / ETU tapped-delay-line multipath channels (SPEC.md 5.3, Table 8.2-B; eq. 4.1).
+"""EPA / ETU tapped-delay-line multipath channels (thesis Table 4.1; eq. 4.1).
 
 h(t) = sum_l alpha_l delta(t - tau_l)  (4.1), with the 3GPP TS 36.101/36.104 Annex B delay
 profiles.  The thesis does not give the tap statistics [NIT]; toapos draws independent complex
@@ -8,7 +8,7 @@ interpolation, so a tap at 30 ns is not rounded to the 520 ns sample grid of 1.9
 
 Time-varying (Doppler) fading [S-8]: for a moving UE every tap is a complex Gaussian process with
 the Clarke/Jakes autocorrelation ``E[alpha_l(t) alpha_l(t + dt)^*] = p_l J0(2 pi f_D dt)``,
-``f_D = v f_c / c`` (SPEC 5.3 [NIT]: f_c = 2 GHz), sampled once per 1 ms subframe (the phase
+``f_D = v f_c / c`` (f_c = 2 GHz), sampled once per 1 ms subframe (the phase
 moves by 2 pi f_D 1 ms <= 0.35 rad within a subframe at 30 km/h, so a tap is held constant over
 one); :func:`draw_taps_doppler` draws it exactly through a square root of the correlation matrix.
 
@@ -57,14 +57,14 @@ class TDLProfile(NamedTuple):
     powers_db: np.ndarray
 
 
-#: Extended Pedestrian A: low delay spread (Table 8.2-B).
+#: Extended Pedestrian A: low delay spread (thesis Table 4.1).
 EPA = TDLProfile(
     "EPA",
     np.array([0, 30, 70, 90, 110, 190, 410], dtype=float) * 1e-9,
     np.array([0.0, -1.0, -2.0, -3.0, -8.0, -17.2, -20.8]),
 )
 
-#: Extended Typical Urban: high delay spread (Table 8.2-B).
+#: Extended Typical Urban: high delay spread (thesis Table 4.1).
 ETU = TDLProfile(
     "ETU",
     np.array([0, 50, 120, 200, 230, 500, 1600, 2300, 5000], dtype=float) * 1e-9,
@@ -99,7 +99,7 @@ def draw_taps(key: Array, profile: TDLProfile, num_draws: int | None = None) -> 
     return z * jnp.sqrt(p / 2.0)
 
 
-#: Carrier frequency of the Doppler model [Hz] (SPEC 5.3 [NIT]: 2 GHz).
+#: Carrier frequency of the Doppler model [Hz] (2 GHz) [S-8].
 CARRIER_HZ = 2.0e9
 
 

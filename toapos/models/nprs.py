@@ -1,4 +1,4 @@
-"""NB-IoT positioning reference signal (NPRS) and the correlation TOA receiver (SPEC.md 5.2-5.4).
+"""NB-IoT positioning reference signal (NPRS) and the correlation TOA receiver (eqs. 4.2-4.4).
 
 What is modelled (every [NIT] choice is an argument with the default named here):
 
@@ -20,7 +20,7 @@ What is modelled (every [NIT] choice is an argument with the default named here)
   :func:`estimate_toa` adds it back, so a single LOS path gives an unbiased TOA.  The offset is
   common to all cells and cancels in RSTDs (4.4) anyway.
 * **Fast receiver** (:func:`make_receiver`, :func:`receive_occasion`): the same correlation
-  receiver behind a channel filter that passes the NPRS's band (+-100 kHz [NIT]; the 12
+  receiver behind a channel filter that passes the NPRS's band (+-100 kHz [S-5]; the 12
   subcarriers reach +-97.5 kHz), computed in the frequency domain: the cross spectrum of each
   subframe, ``|U(f)|^2 H_s(f) + W_s(f) U(f)^*``, evaluated on the lag grid by one matrix product
   (band-limited interpolation, equal to the zero-padded FFT of :func:`correlate` with
@@ -76,7 +76,7 @@ FS = 1.92e6
 NFFT = 128
 #: Samples per 1 ms subframe at FS.
 SUBFRAME_SAMPLES = 1920
-#: Edge of the receiver's channel filter [Hz] (the NPRS's subcarriers reach +-97.5 kHz) [NIT].
+#: Edge of the receiver's channel filter [Hz] (the NPRS's subcarriers reach +-97.5 kHz) [S-5].
 BAND_EDGE_HZ = 100e3
 _CP = (10, 9, 9, 9, 9, 9, 9)  # normal CP per slot at 1.92 MHz
 _NC = 1600
@@ -193,7 +193,7 @@ def first_tap(lags_s: Array, r_ave: Array, zeta: float = 0.5, interpolate: bool 
     Args:
         lags_s: ``(num_lags,)`` lag grid [s], increasing and evenly spaced.
         r_ave: ``(..., num_lags)`` averaged correlation magnitude.
-        zeta: threshold fraction of the peak (0.5 in the thesis, Table 8.2-A).
+        zeta: threshold fraction of the peak (0.5 in the thesis, Table 4.2).
         interpolate: refine the crossing between grid points.
 
     Returns:

@@ -17,8 +17,8 @@ Two levels, as system simulators do (the thesis used a proprietary one):
    SINR reaches the hearability floor and the occasion passed the detection test.  The K
    strongest heard cells, unique sites first, with the strongest as reference, give the RSTDs
    (4.4)-(4.5); R = diag(s_j^2) + s_ref^2 11^T [A-8] with s the whole spread (standard
-   deviation) of the detected link errors at the cell's occasion SINR [S-9].  Estimators
-   (SPEC 5.8): damped Gauss-Newton (3.7) on the WNLS cost for snapshots; the EKF of Algorithm 2
+   deviation) of the detected link errors at the cell's occasion SINR [S-9].  Estimators (thesis
+   Sec. 4.3.3): damped Gauss-Newton (3.7) on the WNLS cost for snapshots; the EKF of Algorithm 2
    with the CV model (3.22), chi-square gating of the whole innovation from the first report,
    and a re-start from the snapshot fix of the report after repeated rejections [S-10].
 3. **Bound** (thesis Ch. 7.2, future work): the CRLB of NB-IoT OTDOA for the network geometry
@@ -74,6 +74,7 @@ __all__ = [
     "select_cells_batch",
     "static_errors",
     "toa_crlb_m",
+    "track_lazily",
     "track_with_restarts",
     "write",
 ]
@@ -81,7 +82,7 @@ __all__ = [
 
 @dataclass(frozen=True)
 class ReportingCase:
-    """One RSTD reporting policy of SPEC.md 5.7.
+    """One RSTD reporting policy of thesis Table 4.3 [A-9].
 
     Attributes:
         case: case number 1..5.
@@ -98,7 +99,7 @@ class ReportingCase:
     budget_max: int | None = None
 
 
-#: The five cases of SPEC 5.7 (Table 4.3); cases 4 and 5 use a 4 s period [A-9].
+#: The five cases of thesis Table 4.3; cases 4 and 5 use a 4 s period [A-9].
 CASES = (
     ReportingCase(1, 2.0, 2),
     ReportingCase(2, 3.0, 3),
@@ -107,7 +108,7 @@ CASES = (
     ReportingCase(5, 4.0, 2, "fewer", 45),
 )
 
-#: Thesis Table 4.3 (SPEC 8.2-D): (channel, case) -> mean, p67, p90 at 3/10/30 km/h and the
+#: Thesis Table 4.3: (channel, case) -> mean, p67, p90 at 3/10/30 km/h and the
 #: printed budget; rows taken as cases 1..5 in printed order [A-22].
 THESIS_TABLE_4_3 = {
     ("EPA", 1): ((13, 15, 19), (14, 15, 17), (25, 29, 36), "60"),
@@ -128,8 +129,8 @@ THESIS_STATIC_P90 = {"EPA": 76.0, "ETU": 495.0}
 
 @dataclass(frozen=True)
 class NbiotConfig:
-    """Every setting of the study.  [NIT] = not from the thesis (SPEC 5.5, 9.3); [S-n] = the
-    study's own documented choices (docs/assumptions.md, "Studies").
+    """Every setting of the study.  [NIT] = not from the thesis (docs/assumptions.md, N-15 to
+    N-23); [S-n] = the study's own documented choices (docs/assumptions.md, "Studies").
 
     Attributes (thesis values): isd_m 577, 4 x 4 sites x 3 cells, num_nprs 40, period 160 ms,
     zeta 0.5, speeds 3/10/30 km/h, 50 Monte Carlo runs per curve.
@@ -167,15 +168,16 @@ class NbiotConfig:
     duration_s: float = 600.0  # [NIT]
     turn_every_m: float = 200.0  # trajectory: random heading change every 200 m [NIT]
     max_turn_deg: float = 90.0
-    ekf_sigma_w: float = 0.5  # m/s^2 [NIT]
+    ekf_sigma_w: float = 1.0  # m/s^2, the thesis's Ch. 5 CV value [S-12]
     ekf_p0_std: tuple[float, float] = (500.0, 10.0)  # position [m], velocity [m/s] [NIT]
-    gate_probability: float = 0.99  # chi2_{m, p} on the whole innovation (SPEC 4.7) [S-10]
+    gate_probability: float = 0.99  # chi2_{m, p} on the whole innovation [N-5, S-10]
     restart_after: int = 3  # consecutive rejected reports before a re-start [S-10]
     restart_std: tuple[float, float] = (100.0, 10.0)  # P at a re-start: position, velocity [S-10]
+    restart_range_isd: float = 2.0  # re-start when farther than this x ISD from the ref site [S-10]
     extra_sinr_db: float = -3.0  # case 4: extra RSTDs from cells above this SINR [A-9]
     strong_sinr_db: float = 0.0  # case 5: a third RSTD only if its cell is above this [A-9]
     max_rstd: int = 8
-    lost_after_m: float = 200.0  # a run ending farther off than this counts as lost [NIT]
+    lost_after_m: float = 200.0  # lost: median error of the final minute above this [N-23]
     sigma_floor_m: float = 5.0  # floor of the per-link sigma used in R [NIT]
     seed: int = 0
 
@@ -364,7 +366,7 @@ class Network:
 
 
 def make_network(config: NbiotConfig) -> Network:
-    """16 macro sites with 3 cells each on a rhombic torus (SPEC 5.5, Table 8.2-C)."""
+    """16 macro sites with 3 cells each on a rhombic torus (thesis Sec. 4.3.1) [N-18]."""
     sites, wrap = rhombic_sites(config.lattice, config.isd_m)
     nsec = len(config.sector_azimuths_deg)
     cell_site = np.repeat(np.arange(len(sites)), nsec)
@@ -408,7 +410,7 @@ def cell_sinr(config: NbiotConfig, net: Network, positions: np.ndarray,
 
 def select_cells(net: Network, sinr_db: np.ndarray, num_cells: int,
                  detect_db: float, heard: np.ndarray | None = None) -> np.ndarray:
-    """The ``num_cells`` strongest heard cells, unique sites first (SPEC 5.6, 5.8).
+    """The ``num_cells`` strongest heard cells, unique sites first (Sec. 4.3.2) [N-19].
 
     The reference is the strongest cell.  Cells of a site already chosen carry no extra
     geometry, so they are taken only when too few unique sites are heard.  (One position; the
@@ -433,7 +435,7 @@ def select_cells(net: Network, sinr_db: np.ndarray, num_cells: int,
             sites.add(net.cell_site[c])
         if len(chosen) == num_cells:
             return np.asarray(chosen)
-    for c in heard_order:  # fill with same-site cells ("not always achievable", SPEC 5.5)
+    for c in heard_order:  # fill with same-site cells ("not always achievable", Sec. 4.3.1)
         if c not in chosen:
             chosen.append(c)
         if len(chosen) == num_cells:
@@ -516,7 +518,7 @@ def build_reports(net: Network, positions: np.ndarray, images: np.ndarray, cells
 
 
 def static_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True) -> dict:
-    """Static snapshots: damped GN (3.7) on WNLS (3.2c), init at the serving site (SPEC 5.8),
+    """Static snapshots: damped GN (3.7) on WNLS (3.2c), init at the serving site [N-21],
     and the OTDOA CRLB of every snapshot [S-11].
 
     Returns:
@@ -622,7 +624,7 @@ def trajectory(rng, config: NbiotConfig, speed_kmh: float, period_s: float,
 
 def _num_rstd(case: ReportingCase, config: NbiotConfig, sinr_sorted: np.ndarray,
               used_last_minute) -> np.ndarray:
-    """RSTDs in this report under ``case`` (SPEC 5.7 [A-9]), for one or a batch of UEs.
+    """RSTDs in this report under ``case`` [A-9], for one or a batch of UEs.
 
     Args:
         sinr_sorted: ``(..., num_cells)`` heard cells' SINRs, strongest first (-inf = unheard).
@@ -649,18 +651,26 @@ def _restart_gate_table(m_max: int, probability: float) -> np.ndarray:
 
 @partial(jax.jit, static_argnames=("h", "restart_after"))
 def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix_state,
-                        thresholds, restart_cov, *, h, restart_after: int):
+                        thresholds, restart_cov, anchors=None, max_range=jnp.inf, *, h,
+                        restart_after: int):
     """EKF (Algorithm 2, eqs. 3.19-3.20) with chi-square gating of the whole innovation from the
     first step and re-starts from snapshot fixes [S-10].
 
     At each report: the innovation ``nu = y - h(x_{k|k-1})`` with ``S = H P H^T + R`` over the
     observed rows; the update is made when ``nu^T S^-1 nu <= chi2_{m, p}`` (``thresholds[m]``),
-    else the report is rejected (SPEC 4.7).  After ``restart_after`` consecutive rejected
+    else the report is rejected [N-5].  After ``restart_after`` consecutive rejected
     reports, the next rejected report whose snapshot fix is available (``fix_state == 1``)
     re-starts the filter there: position = the fix, velocity 0, covariance ``restart_cov`` (the
-    fix carries that report's information, so it is not used again).  A rejected report past
-    the limit whose fix has not been computed (``fix_state == 0``) is *requested*, so the caller
-    can compute exactly the fixes needed and run again (the result does not depend on fixes
+    fix carries that report's information, so it is not used again).  A report whose predicted
+    position lies farther than ``max_range`` from its ``anchor`` (the reference cell's site: the
+    strongest cell is near the UE) re-starts the filter the same way, accepted or not: a filter
+    that has run away along a hyperbola's asymptote passes any gate.  A re-start at a report
+    without a fix (``fix_state == 2``: fewer than two RSTDs, or the snapshot failed) keeps the
+    position (the anchor's, when the position is implausible), sets the velocity to 0 and the
+    covariance to ``P0``: a filter that only coasts would follow its last velocity
+    indefinitely, and the wide covariance lets the next reports in.  A report
+    past the limit whose fix has not been computed (``fix_state == 0``) is *requested*, so the
+    caller can compute exactly the fixes needed and run again (the result does not depend on fixes
     never requested).
 
     Args:
@@ -668,14 +678,16 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
         R: ``(T, m, m)``; emissions: ``(T, m)``; specs: pytree with leading axis T; masks:
             ``(T, m)``; fixes: ``(T, 2)`` [m]; fix_state: ``(T,)`` int (0 unknown, 1 available,
             2 unavailable); thresholds: ``(m + 1,)`` chi-square table; restart_cov: ``(4, 4)``.
+        anchors: ``(T, 2)`` [m] or None; max_range: ``()`` [m] plausibility radius.
         h: ``h(state, spec) -> (m,)`` (static); restart_after: static.
 
     Returns:
-        ``(filtered_means (T, 4), accepted (T,), restarted (T,), requested (T,))``.
+        ``(filtered_means (T, 4), accepted (T,), restarted (T,), requested (T,))``; accepted =
+        the report updated the filter, restarted = the filter re-started there.
     """
     def step(carry, inputs):
         mean, cov, misses = carry
-        y, spec, mask, R_k, fix, state = inputs
+        y, spec, mask, R_k, fix, state, anchor = inputs
         H = jax.jacfwd(h)(mean, spec)
         nu = jnp.where(mask, y - h(mean, spec), 0.0)
         H_m = jnp.where(mask[:, None], H, 0.0)
@@ -686,20 +698,62 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
         m = jnp.sum(mask)
         observed = m > 0
         accept = observed & (d2 <= thresholds[m])
-        limit = observed & ~accept & (misses >= restart_after)
+        far = jnp.linalg.norm(mean[:2] - anchor) > max_range
+        limit = observed & ((~accept & (misses >= restart_after)) | far)
         restart = limit & (state == 1)
+        fallback = limit & (state == 2)  # no fix for this report: the initial prior at the anchor
         requested = limit & (state == 0)
         u_mean, u_cov, _, _ = condition_on(mean, cov, H, R_k, nu, mask & accept)
-        f_mean = jnp.where(restart, jnp.concatenate([fix, jnp.zeros(2, fix.dtype)]),
-                           jnp.where(accept, u_mean, mean))
-        f_cov = jnp.where(restart, restart_cov, jnp.where(accept, u_cov, cov))
+        zero_v = jnp.zeros(2, fix.dtype)
+        # without a fix: from the anchor when the position is implausible, else from where it is
+        fallback_pos = jnp.where(far, anchor, mean[:2])
+        f_mean = jnp.where(restart, jnp.concatenate([fix, zero_v]),
+                           jnp.where(fallback, jnp.concatenate([fallback_pos, zero_v]),
+                                     jnp.where(accept, u_mean, mean)))
+        f_cov = jnp.where(restart, restart_cov,
+                          jnp.where(fallback, P0, jnp.where(accept, u_cov, cov)))
+        restart = restart | fallback
         misses = jnp.where(accept | restart, 0, jnp.where(observed, misses + 1, misses))
+        accept = accept & ~restart
         p_mean, p_cov = predict(f_mean, f_cov, dynamics.F, dynamics.Q)
         return (p_mean, p_cov, misses), (f_mean, accept, restart, requested)
 
     init = (jnp.asarray(x0), jnp.asarray(P0), jnp.zeros((), jnp.int32))
-    _, outs = lax.scan(step, init, (emissions, specs, masks, R, fixes, fix_state))
+    if anchors is None:
+        anchors = jnp.zeros_like(fixes)
+    _, outs = lax.scan(step, init, (emissions, specs, masks, R, fixes, fix_state, anchors))
     return outs
+
+
+def track_lazily(run_filter, fixes_for, shape: tuple[int, ...], candidates=None):
+    """Run a tracker that asks for snapshot fixes, computing only the fixes it may use [S-10].
+
+    ``run_filter(fixes (*shape, 2), fix_state (*shape,))`` returns
+    ``(means, accepted, restarted, requested)`` (:func:`track_with_restarts`, batched);
+    ``fixes_for(index)`` returns ``(theta (n, 2), available (n,))`` for the reports at the
+    ``np.nonzero`` index.  Each run asks for the fixes of the requested reports and, with
+    ``candidates`` (``(*shape,)`` bool, e.g. reports with at least two RSTDs), of every rejected
+    candidate report (only a rejected report can re-start the filter, so this prefetch saves
+    re-runs); the tracker is run again until no requested fix is missing.  The result equals one
+    run with every fix computed beforehand.
+
+    Returns:
+        ``(outputs of the last run, fix_state)``.
+    """
+    fixes = np.zeros((*shape, 2))
+    state = np.zeros(shape, np.int32)
+    while True:
+        out = run_filter(fixes, state)
+        requested = np.asarray(out[3]) & (state == 0)
+        if not requested.any():
+            return out, state
+        ask = requested
+        if candidates is not None:
+            ask = ask | (~np.asarray(out[1], bool) & candidates & (state == 0))
+        idx = np.nonzero(ask)
+        theta, ok = fixes_for(idx)
+        fixes[idx] = theta
+        state[idx] = np.where(ok, 1, 2)
 
 
 def _tdoa_h(spec_of):
@@ -713,28 +767,35 @@ def _snapshot_fixes(y, st, rf, mk, cov, t0, m_max, extent) -> tuple[np.ndarray, 
     """Damped GN (3.7) snapshots of a batch of reports from their serving sites ``t0``:
     ``(theta (n, 2), available (n,))``; available = converged, at least two RSTDs, and within
     ``extent`` [m] of the serving site."""
-    from toapos.inference.static import GaussianNoise, damped_gauss_newton
+    from toapos.inference.snapshot import damped_gauss_newton
+    from toapos.models.noise import GaussianNoise
 
     spec_of = _tdoa_spec(m_max)
-    n = y.shape[0]
-    size = 1 << max(4, int(np.ceil(np.log2(max(n, 1)))))  # pad: few distinct compiled shapes
-    pad = lambda a: np.concatenate([a, np.repeat(a[:1], size - n, axis=0)])  # noqa: E731
-    res = _SOLVE_CACHE.setdefault(m_max, jax.jit(jax.vmap(
+    solve = _SOLVE_CACHE.setdefault(m_max, jax.jit(jax.vmap(
         lambda y, st, rf, mk, cov, t0: damped_gauss_newton(y, spec_of(st, rf, mk),
-                                                           GaussianNoise(cov), t0))))(
-        *(jnp.asarray(pad(a)) for a in (y, st, rf, mk, cov, t0)))
-    theta = np.asarray(res.theta)[:n]
-    ok = np.asarray(res.converged)[:n] & (mk.sum(axis=1) >= 2)
+                                                           GaussianNoise(cov), t0))))
+    n = y.shape[0]
+    chunk = _FIX_CHUNK  # one compiled shape for every batch of requests
+    pad = (-n) % chunk
+    args = [np.concatenate([a, np.repeat(a[:1], pad, axis=0)]) for a in (y, st, rf, mk, cov, t0)]
+    thetas, conv = [], []
+    for lo in range(0, n + pad, chunk):
+        r = solve(*(jnp.asarray(a[lo:lo + chunk]) for a in args))
+        thetas.append(np.asarray(r.theta))
+        conv.append(np.asarray(r.converged))
+    theta = np.concatenate(thetas)[:n]
+    ok = np.concatenate(conv)[:n] & (mk.sum(axis=1) >= 2)
     ok &= np.linalg.norm(theta - t0, axis=-1) < extent
     return theta, ok
 
 
 _SOLVE_CACHE: dict = {}
+_FIX_CHUNK = 64
 
 
 def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
                    cases: tuple[ReportingCase, ...] = CASES) -> dict:
-    """EKF-CV tracking of RSTD reports under each case, speed and channel (SPEC 5.8) [S-10].
+    """EKF-CV tracking of RSTD reports under each case, speed and channel [N-23, S-10].
 
     Returns:
         ``{(channel, case, speed): dict(errors (runs, T), budget (runs,), times (T,),
@@ -755,7 +816,8 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
     extent = 2.0 * float(np.max(np.linalg.norm(net.wrap, axis=1)))
     filt = jax.jit(jax.vmap(partial(track_with_restarts, h=h,
                                     restart_after=config.restart_after),
-                            in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None)))
+                            in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None, 0, None)))
+    max_range = config.restart_range_isd * config.isd_m
     out = {}
     jobs = [(ch, c, v) for ch in config.channels for c in cases for v in config.speeds_kmh]
     for ch, case, speed in progress(jobs, desc="tracking", quiet=quiet):
@@ -797,21 +859,21 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
                                        for a in (*reports, serving))
         x0 = np.concatenate([serving[:, 0], np.zeros((R_, 2))], axis=1)
         dyn = constant_velocity(case.period_s, config.ekf_sigma_w)
-        fixes = np.zeros((R_, T_, 2))
-        state = np.zeros((R_, T_), np.int32)
-        while True:
-            means, acc, rst, req = (np.asarray(a) for a in filt(
+
+        def run_filter(fixes, state, x0=x0, dyn=dyn, cov=cov, y=y, st=st, rf=rf, mk=mk,
+                       serving=serving):
+            return tuple(np.asarray(a) for a in filt(
                 jnp.asarray(x0), p0, dyn, jnp.asarray(cov), jnp.asarray(y),
                 (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)), jnp.asarray(mk),
-                jnp.asarray(fixes), jnp.asarray(state), thresholds, restart_cov))
-            ask = req & (state == 0)
-            if not ask.any():
-                break
-            r_i, t_i = np.nonzero(ask)
-            th, ok = _snapshot_fixes(y[r_i, t_i], st[r_i, t_i], rf[r_i, t_i], mk[r_i, t_i],
-                                     cov[r_i, t_i], serving[r_i, t_i], m_max, extent)
-            fixes[r_i, t_i] = th
-            state[r_i, t_i] = np.where(ok, 1, 2)
+                jnp.asarray(fixes), jnp.asarray(state), thresholds, restart_cov,
+                jnp.asarray(serving), max_range))
+
+        def fixes_for(idx, y=y, st=st, rf=rf, mk=mk, cov=cov, serving=serving):
+            return _snapshot_fixes(y[idx], st[idx], rf[idx], mk[idx], cov[idx], serving[idx],
+                                   m_max, extent)
+
+        (means, acc, rst, _), _ = track_lazily(run_filter, fixes_for, (R_, T_),
+                                               candidates=mk.sum(axis=-1) >= 2)
         out[(ch, case.case, speed)] = {
             "errors": np.linalg.norm(means[..., :2] - pos, axis=-1),
             "budget": sent.sum(axis=1) / (T_ * case.period_s / 60.0),
@@ -868,6 +930,17 @@ def _static_rows(static: dict) -> list[dict]:
     return rows
 
 
+def _case(number: int) -> ReportingCase:
+    return next(c for c in CASES if c.case == number)
+
+
+def _lost(errors: np.ndarray, limit_m: float, last: int) -> np.ndarray:
+    """Runs whose median error over the final ``last`` reports exceeds ``limit_m`` [N-23]: a
+    tracker that has lost the UE stays off; one epoch beyond the limit is the normal ETU spread
+    (its 90th percentile is ~200 m)."""
+    return np.median(errors[:, -max(1, int(last)):], axis=1) > limit_m
+
+
 def _tracking_rows(config: NbiotConfig, dynamic: dict) -> list[dict]:
     rows = []
     for (ch, c, v), d in dynamic.items():
@@ -878,7 +951,8 @@ def _tracking_rows(config: NbiotConfig, dynamic: dict) -> list[dict]:
             "channel": ch, "case": c, "speed_kmh": v, "mean_m": float(e.mean()),
             "median_m": float(np.median(e)),
             "p67_m": float(np.percentile(e, 67)), "p90_m": float(np.percentile(e, 90)),
-            "lost_runs": float(np.mean(d["errors"][:, -1] > config.lost_after_m)),
+            "lost_runs": float(np.mean(_lost(d["errors"], config.lost_after_m,
+                                             round(60.0 / _case(c).period_s)))),
             "rejected_reports": float(1.0 - np.mean(d["accepted"][d["cells"] > 1]))
             if np.any(d["cells"] > 1) else float("nan"),
             "restarts_per_run": float(np.mean(d["restarts"])),
@@ -931,7 +1005,7 @@ def settings(config: NbiotConfig) -> dict:
         "R": f"diag(s_j^2) + s_ref^2 11^T [A-8]; s = sd of the {config.sigma_neighbours} "
              "detected link errors nearest in occasion SINR [S-9], floored at "
              f"{config.sigma_floor_m:g} m",
-        "EKF": f"Algorithm 2, CV with sigma_w = {config.ekf_sigma_w} m/s^2 [NIT], start at the "
+        "EKF": f"Algorithm 2, CV with sigma_w = {config.ekf_sigma_w} m/s^2 [S-12], start at the "
                f"serving site with P0 sd {config.ekf_p0_std} [NIT]; chi2 gate p = "
                f"{config.gate_probability} on the whole innovation from the first report; "
                f"re-start from the report's snapshot fix after {config.restart_after} "
@@ -947,13 +1021,16 @@ def settings(config: NbiotConfig) -> dict:
 
 #: Per headline number: what it is and the assumptions that drive it.
 _DRIVERS = {
-    "static": "[S-6] fading in cell ranking, [S-7] detection test, [S-9] R, link budget [NIT] "
-              "(shadowing 8 dB, path loss), GN start at the serving site (SPEC 5.8)",
-    "EPA": "[S-7] detection test (no noise reported in deep fades), [S-10] whole-innovation gate "
-           "and re-starts, [S-9] R, [S-8] Doppler diversity, trajectory and sigma_w [NIT]",
-    "ETU": "first-tap bias of unresolved ETU multipath at 180 kHz (4.3), [S-9] R from the whole "
-           "spread, [S-10] gate, [A-9] cases 4/5, [A-10] pooled errors",
-    "lost": "[S-10] re-start from the snapshot fix after repeated rejections",
+    "static": "[S-6] fading in cell ranking, [S-7] detection test, [S-9] R, link budget "
+              "(shadowing 8 dB, path loss) [N-19], GN start at the serving site [N-21]",
+    "EPA": "[S-7] detection test (no noise reported in deep fades), [S-10] whole-innovation gate, "
+           "re-starts and the plausibility range, [S-12] sigma_w, [S-9] R, [S-8] Doppler, "
+           "trajectory [N-22]; case 1 (3 cells): the two-branch ambiguity of two RSTDs",
+    "ETU": "first-tap bias of unresolved ETU multipath at 180 kHz (4.3); [S-8] Doppler: the "
+           "magnitude average over 40 ms gains time diversity at 10 and 30 km/h (link sd ~200 m "
+           "static, ~63 m at 30 km/h); [S-9] R, [S-10] gate, [A-9] cases 4/5, [A-10]",
+    "lost": "[S-10] re-starts (snapshot fix, plausibility range), [N-23] definition (median of "
+            "the final minute)",
     "crlb": "[S-11] single-path delay bound at the occasion SINR (no multipath), [S-6] "
             "selection",
 }
@@ -1079,7 +1156,8 @@ def write(result: NbiotResult, out_dir: str | Path) -> Path:
     report.heading("Tracking under reporting budgets (Table 4.3)")
     report.text("Pooled per-epoch horizontal errors of the EKF [A-10]; `budget_per_min` is the "
                 "measured number of RSTDs per minute; `lost_runs` is the share of runs whose "
-                f"final error exceeds {config.lost_after_m:g} m; `rejected_reports` the share of "
+                f"median error over the final minute exceeds {config.lost_after_m:g} m [N-23]; "
+                "`rejected_reports` the share of "
                 "reports (with at least one RSTD) the chi-square gate rejected; "
                 "`restarts_per_run` the re-starts from a snapshot fix [S-10]. Thesis rows are "
                 "taken as cases 1..5 in printed order [A-22]; compare by case definition, and "
