@@ -1191,11 +1191,11 @@ def _headlines(result: NbiotResult) -> list[dict]:
             rows.append({"number": f"Table 4.3 {ch}: mean / thesis mean, range over rows",
                          "ours": f"{min(ratios):.2f}-{max(ratios):.2f}",
                          "thesis": "1", "driven by": _DRIVERS[ch]})
-        rows.append({"number": f"Table 4.3 {ch}: median [m], range over rows",
-                     "ours": f"{min(r['median_m'] for r in tr):.0f}-"
-                             f"{max(r['median_m'] for r in tr):.0f}",
-                     "thesis": "(67th pct) " + ("11-18" if ch == "EPA" else "80-145"),
-                     "driven by": _DRIVERS[ch]})
+        p67 = [v for (c, _), t in THESIS_TABLE_4_3.items() if c == ch for v in t[1]]
+        rows.append({"number": f"Table 4.3 {ch}: 67th percentile [m], range over rows",
+                     "ours": f"{min(r['p67_m'] for r in tr):.0f}-"
+                             f"{max(r['p67_m'] for r in tr):.0f}",
+                     "thesis": f"{min(p67)}-{max(p67)}", "driven by": _DRIVERS[ch]})
         rows.append({"number": f"Table 4.3 {ch}: lost runs, worst row",
                      "ours": f"{100 * max(r['lost_runs'] for r in tr):.1f}%",
                      "thesis": "not reported", "driven by": _DRIVERS["lost"]})
