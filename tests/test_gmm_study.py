@@ -192,3 +192,78 @@ def test_study_end_to_end_via_cli(tmp_path):
     text = (out / "report.md").read_text()
     assert "thesis EM [A-30]" in text and "floor" in text and "stalled" in text
     assert "driven by" in text
+
+
+def _synthetic_result(tmp_rng):
+    """A MixturesResult built by hand: known per-run errors with one stalled EM run in scenario 1
+    (the write contract does not need a single fit)."""
+    cfg = g.StudyConfig(runs=6, size=40, methods=("em", "qb"))
+    scen = g._scenarios(cfg)
+    errors, stall, floors, examples = {}, {}, {}, {}
+    for s, truth in scen.items():
+        include_pi = s != 3
+        floors[s] = {grp: 0.001 * (i + 1) for i, grp in enumerate(g.GROUPS)}
+        floors[s]["total"] = sum(v for k, v in floors[s].items() if k != "total")
+        floors[s]["condition"] = 10.0
+        xs, labels = g.simulate(jax.random.PRNGKey(s), truth, 1, cfg.size)
+        examples[s] = (np.asarray(xs[0]), np.asarray(labels[0]))
+        for mi, m in enumerate(cfg.methods):
+            est = g.align_to_truth(_noisy(truth, tmp_rng, runs=cfg.runs, scale=0.1 + 0.1 * mi),
+                                   truth)
+            if s == 1 and m == "em":  # run 2 at the merged saddle
+                pooled = jnp.mean(truth.means, axis=0)
+                est = est._replace(means=est.means.at[2].set(jnp.stack([pooled, pooled + 0.1])))
+            errors[(s, m)] = g.group_squared_errors(est, truth, include_pi=include_pi)
+            errors[(s, m, "all")] = g.group_squared_errors(est, truth, include_pi=include_pi,
+                                                           cov_entries="all")
+            if s == 1:
+                stall[(s, m)] = g.stalled(est, truth, cfg.stall_separation)
+    table = g._table(errors, floors, cfg.methods)
+    shares = g._shares(errors, floors, stall, cfg.methods)
+    it = cfg.max_iter + 1
+    means = np.broadcast_to(np.asarray(scen[1].means), (it, 2, 2))
+    obj = np.linspace(-3000.0, -2000.0, it)
+    tr = {"em": means, "qb": means, "gibbs": means[:50], "em_objective": obj,
+          "qb_objective": obj + 1.0, "em_stop": 20, "qb_stop": 30}
+    return g.MixturesResult(cfg, table, shares, errors, floors, {"fit": 1.0}, examples, tr)
+
+
+def test_write_reports_the_per_run_errors_it_was_given(tmp_path):
+    """The written table is the per-run errors' mean / median (recomputed with pandas from
+    errors_per_run.csv), the stalled share counts the one saddle run, and the report's headline
+    rows carry those numbers and their assumption tags."""
+    import pandas as pd
+
+    result = _synthetic_result(np.random.default_rng(3))
+    path = g.write(result, tmp_path)
+    per_run = pd.read_csv(tmp_path / "errors_per_run.csv")
+    table = pd.read_csv(tmp_path / "table_6_2.csv")
+    assert len(per_run) == 3 * 2 * result.config.runs
+    for (s, m), grp in per_run.groupby(["scenario", "method"]):
+        for name in ("mu1", "Sigma2", "total"):
+            row = table[(table.scenario == s) & (table.group == name)].iloc[0]
+            assert row[m] == pytest.approx(grp[name].mean(), rel=1e-9)
+            assert row[f"{m}_median"] == pytest.approx(grp[name].median(), rel=1e-9)
+            se = grp[name].std(ddof=1) / np.sqrt(len(grp))
+            assert row[f"{m}_se"] == pytest.approx(se, rel=1e-9)
+    # the thesis's columns beside ours: the [A-30] reading swaps the two last printed ones
+    r1 = table[(table.scenario == 1) & (table.group == "total")].iloc[0]
+    assert r1.thesis_em_a30 == r1.thesis_gibbs_printed == g.THESIS_TABLE_6_2[1]["total"][1]
+    shares = pd.read_csv(tmp_path / "shares.csv").set_index(["scenario", "method"])
+    assert shares.loc[(1, "em"), "stalled_share"] == pytest.approx(1 / 6)
+    assert shares.loc[(1, "qb"), "stalled_share"] == 0.0
+    assert np.isnan(shares.loc[(2, "em"), "stalled_share"])
+    limit = 10.0 * result.floors[2]["total"]
+    s2 = per_run[(per_run.scenario == 2) & (per_run.method == "qb")]
+    assert shares.loc[(2, "qb"), "failed_share"] == pytest.approx(np.mean(s2.total > limit))
+    text = path.read_text()
+    em1 = per_run[(per_run.scenario == 1) & (per_run.method == "em")].total
+    assert f"{em1.mean():.4f} / {em1.median():.4f}" in text
+    assert "scenario 1, stalled share, EM | 16.7%" in text
+    for tag in ("[S-1]", "[S-2]", "[S-3]", "[A-30]", "[A-28]"):
+        assert tag in text
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    assert cfg["runs"] == 6 and cfg["methods"] == ["em", "qb"]
+    assert cfg["fisher_condition"] == {"1": 10.0, "2": 10.0, "3": 10.0}
+    for name in ("fig_6_2_scenarios", "fig_6_3_trajectories", "fig_6_4_objectives"):
+        assert (tmp_path / "figures" / f"{name}.png").stat().st_size > 5000

@@ -337,18 +337,81 @@ def _zero_tables(config):
     return {(ch, v): z for ch in config.channels for v in (0.0, *config.speeds_kmh)}
 
 
-def test_error_free_links_give_exact_static_fixes(small):
-    e = nbiot.static_errors(small, _zero_tables(small))[("EPA", 4)]
+@pytest.fixture(scope="module")
+def small_static(small):
+    return nbiot.static_errors(small, _zero_tables(small))
+
+
+@pytest.fixture(scope="module")
+def small_dynamic(small):
+    return nbiot.dynamic_errors(small, _zero_tables(small), cases=(nbiot.CASES[0],
+                                                                   nbiot.CASES[2]))
+
+
+def test_error_free_links_give_exact_static_fixes(small_static):
+    e = small_static[("EPA", 4)]
     assert e["converged"].all() and e["errors"].max() < 0.01
     assert np.all(np.isfinite(e["crlb"])) and np.all(e["crlb"] > 0)
 
 
-def test_error_free_rstd_tracks_converge(small):
-    dyn = nbiot.dynamic_errors(small, _zero_tables(small), cases=(nbiot.CASES[2],))
-    d = dyn[("EPA", 3, 10.0)]
+def test_error_free_rstd_tracks_converge(small_dynamic):
+    d = small_dynamic[("EPA", 3, 10.0)]
     # noise-free RSTDs of 6 cells: the EKF started at the serving site ends within metres
     assert np.all(d["errors"][:, -2:] < 5.0)
     assert d["budget"] == pytest.approx([75.0, 75.0])
+
+
+def test_write_reports_the_errors_it_was_given(small, small_static, small_dynamic, tmp_path):
+    """write(result, dir): the tables are the result's errors (percentiles recomputed by sorting,
+    a failed snapshot an infinite error, a run off by 500 m over its final minute lost [N-23]),
+    and the report's headline rows carry them."""
+    import copy
+    import json
+
+    import pandas as pd
+
+    static, dynamic = copy.deepcopy(small_static), copy.deepcopy(small_dynamic)
+    s4 = static[("EPA", 4)]
+    s4["errors"] = np.linspace(1.0, 10.0, len(s4["errors"]))
+    s4["converged"][-1] = False  # the largest error's snapshot failed
+    d3 = dynamic[("EPA", 3, 10.0)]
+    d3["errors"][0] = 500.0  # run 0 off for the whole drive, run 1 on track
+    result = nbiot.NbiotResult(
+        small, _zero_tables(small), static, dynamic, nbiot._static_rows(static),
+        nbiot._tracking_rows(small, dynamic), nbiot.crlb_static(static),
+        np.array([[0.0, 0.0], [100.0, 50.0]]), {"link_level": 0.0})
+    path = nbiot.write(result, tmp_path)
+
+    st = pd.read_csv(tmp_path / "static.csv").iloc[0]
+    e = np.sort(np.where(s4["converged"], s4["errors"], np.inf))
+    n = len(e)
+    for p in (50, 67, 90):
+        assert st[f"p{p}_m"] == pytest.approx(e[int(np.ceil(p / 100 * n)) - 1])
+    assert st.failed_share == pytest.approx(1 / n)
+    assert st.mean_converged_m == pytest.approx(np.mean(s4["errors"][:-1]))
+    assert st.thesis_p90_m == 76.0
+    tr = pd.read_csv(tmp_path / "tracking.csv").set_index(["case"])
+    assert tr.loc[3, "lost_runs"] == 0.5
+    d1 = dynamic[("EPA", 1, 10.0)]["errors"]  # case 1: a 2 s period, the final minute = 30
+    assert tr.loc[1, "lost_runs"] == np.mean([np.median(r[-30:]) > 200.0 for r in d1])
+    assert tr.loc[3, "mean_m"] == pytest.approx(d3["errors"].mean())
+    assert tr.loc[3, "p90_m"] == pytest.approx(np.percentile(d3["errors"], 90))
+    assert tr.loc[3, "budget_per_min"] == pytest.approx(75.0)
+    crlb = pd.read_csv(tmp_path / "crlb.csv").iloc[0]
+    ok = s4["converged"]
+    assert crlb.median_error_over_crlb == pytest.approx(np.median(s4["errors"][ok]
+                                                                  / s4["crlb"][ok]))
+    link = pd.read_csv(tmp_path / "link_table.csv")
+    assert (link.detected_share == 1.0).all() and (link.sigma_R_m == 10.0).all()
+    text = path.read_text()
+    assert "Table 4.3 EPA: lost runs, worst row | 50.0%" in text
+    assert f"| static p90, 4 cells, EPA [m] | {e[int(np.ceil(0.9 * n)) - 1]:.3g} | 76 |" in text
+    for tag in ("[S-6]", "[S-7]", "[S-9]", "[S-10]", "[S-11]", "[N-23]"):
+        assert tag in text
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    assert cfg["runs"] == 2 and len(cfg["cases"]) == 5 and "S-10" in cfg["not_from_thesis"]["EKF"]
+    for name in ("layout", "link_level", "static_cdf", "ekf_time", "cases_2_3", "cases_3_4_5"):
+        assert (tmp_path / "figures" / f"nbiot_{name}.png").stat().st_size > 5000, name
 
 
 @pytest.mark.slow
