@@ -183,3 +183,63 @@ def test_unwritable_out_is_one_line(tmp_path, capsys, where):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["blocker.csv"]
     if where == "a_directory":
         assert list(blocker.iterdir()) == []
+
+
+def _log_dir(tmp_path):
+    """The example log split over a CSV and a Parquet file of one directory."""
+    frame = pd.read_csv(MEAS, dtype=str, keep_default_na=False)
+    d = tmp_path / "log"
+    d.mkdir()
+    frame.iloc[:4].to_csv(d / "a.csv", index=False)
+    frame.iloc[4:].to_parquet(d / "b.parquet")
+    return d
+
+
+def test_errors_on_a_directory(tmp_path, capsys):
+    d = _log_dir(tmp_path)
+    out = tmp_path / "errors.csv"
+    status, _, stderr = _run(capsys, d, "--stations", STATIONS, "--out", out)
+    assert status == 0, stderr
+    table = pd.read_csv(out, keep_default_na=False)
+    assert table["source_row"].tolist() == [2, 3, 4, 5, 2, 3, 5, 6]  # b's row 4 is the rss
+    assert table["source_file"].tolist() == [str(d / "a.csv")] * 4 + [str(d / "b.parquet")] * 4
+    # the same errors as from the single file
+    single = tmp_path / "single.csv"
+    assert _run(capsys, MEAS, "--stations", STATIONS, "--out", single)[0] == 0
+    pd.testing.assert_series_equal(table["error_m"], pd.read_csv(single)["error_m"])
+
+
+def test_directory_bad_input_is_one_line(tmp_path, capsys):
+    d = _log_dir(tmp_path)
+    out = tmp_path / "errors.csv"
+    out.write_text("earlier\n")
+    inside = d / "errors.csv"
+    status, _, err = _run(capsys, d, "--stations", STATIONS, "--out", inside)
+    assert status == 2 and "--out is inside an input directory" in err and not inside.exists()
+    status, _, err = _run(capsys, str(d / "*"), "--stations", STATIONS, "--out", d / "e.csv")
+    assert status == 2 and "--out matches an input pattern" in err
+    frame = pd.read_parquet(d / "b.parquet").reset_index(drop=True)
+    frame.loc[2, "value"] = "4l2"  # spreadsheet row 4 of b.parquet
+    frame.to_parquet(d / "b.parquet")
+    status, _, err = _run(capsys, d, "--stations", STATIONS, "--out", out)
+    assert status == 2 and len(err.splitlines()) == 1
+    assert err.startswith(f"toapos errors: error: {d / 'b.parquet'}, row 4, column 'value': "
+                          "expected a finite number, found '4l2'")
+    frame.drop(columns=["snr_db"]).to_parquet(d / "b.parquet")
+    status, _, err = _run(capsys, d, "--stations", STATIONS, "--out", out)
+    assert status == 2 and "the columns differ from those of" in err and "missing snr_db" in err
+    assert out.read_text() == "earlier\n"
+
+
+def test_fit_and_locate_read_directories(tmp_path, capsys):
+    d = _log_dir(tmp_path)
+    errors = tmp_path / "errors_dir"
+    errors.mkdir()
+    assert _run(capsys, d, "--stations", STATIONS, "--out", errors / "e.parquet")[0] == 0
+    fit = tmp_path / "fit.json"
+    assert main(["fit", str(errors), "--columns", "error_m", "--components", "1", "--out",
+                 str(fit), "--quiet"]) == 0
+    positions = tmp_path / "positions.csv"
+    assert main(["locate", str(d), "--stations", str(STATIONS), "--out", str(positions),
+                 "--quiet"]) == 0
+    assert len(pd.read_csv(positions)) == 2

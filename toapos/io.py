@@ -12,20 +12,23 @@ from __future__ import annotations
 import codecs
 import contextlib
 import csv
+import glob
 import json
-import math
 import os
 import re
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
-from io import BytesIO, StringIO
+from io import StringIO
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
 
+from toapos import _cells
 from toapos.constants import SPEED_OF_LIGHT
 
 __all__ = [
@@ -34,16 +37,18 @@ __all__ = [
     "STATION_COLUMNS",
     "TIMING_KINDS",
     "FieldLog",
+    "GroupedValues",
     "InputError",
     "atomic_path",
     "errors_from_log",
     "log_from_frames",
     "read_log",
+    "read_grouped_values",
     "read_measurements",
     "read_stations",
-    "ValueTable",
     "read_value_table",
     "summarize_errors",
+    "table_files",
     "write_json",
     "write_table",
     "write_text",
@@ -167,11 +172,82 @@ def write_table(path: str | os.PathLike, frame) -> Path:
     if ext not in (".csv", ".parquet"):
         raise InputError("expected an output file ending in .csv or .parquet", path=target)
     with atomic_path(target) as tmp:
-        if ext == ".csv":
-            frame.to_csv(tmp, index=False)
-        else:
+        if ext == ".parquet":
             frame.to_parquet(tmp, index=False)
+        elif not (isinstance(frame, pd.DataFrame) and _write_csv_arrow(frame, tmp)):
+            frame.to_csv(tmp, index=False)
     return target
+
+
+def _csv_cells(column: pd.Series) -> pa.Array | None:
+    """One column as pyarrow cells that pyarrow writes exactly as ``DataFrame.to_csv`` would.
+
+    float64 as ``repr`` (shortest round trip; NaN empty), integers as digits, booleans as
+    ``True``/``False`` (NA empty), text as is.  ``None`` for any other dtype.
+    """
+    dtype = column.dtype
+    if dtype == np.float64:
+        x = column.to_numpy()
+        text = pc.cast(pa.array(x), pa.string())
+        with np.errstate(invalid="ignore"):
+            size = np.abs(x)
+            odd = (~np.isfinite(x) | ((size < 1e-4) & (x != 0)) | (size >= 1e16)
+                   | _cells.to_numpy(pc.match_substring(text, "e")))
+        # the same digits, laid out differently (pyarrow: 0.00001, 1.3e+11; repr: 1e-05,
+        # 130000000000.0): Python's repr for those few
+        if odd.any():
+            fixed = [repr(float(v)) if np.isfinite(v) or np.isinf(v) else "" for v in x[odd]]
+            text = pc.replace_with_mask(text, pa.array(odd), pa.array(fixed, type=pa.string()))
+        whole = ~odd & ~_cells.to_numpy(pc.match_substring(text, "."))
+        if whole.any():  # 3.0: pyarrow writes 3, repr 3.0
+            text = pc.if_else(pa.array(whole), pc.binary_join_element_wise(text, ".0", ""), text)
+        return text
+    if pd.api.types.is_integer_dtype(dtype):
+        return pa.array(column)
+    if pd.api.types.is_bool_dtype(dtype):
+        flags = pa.array(column.to_numpy(dtype=object, na_value=None), type=pa.bool_())
+        return pc.if_else(flags, "True", "False").fill_null("")
+    if isinstance(dtype, pd.StringDtype) or (
+            isinstance(dtype, pd.CategoricalDtype) and
+            pd.api.types.is_string_dtype(dtype.categories.dtype)):
+        return pc.cast(pa.array(column.astype(str) if isinstance(dtype, pd.CategoricalDtype)
+                                else column), pa.string()).fill_null("")
+    if pd.api.types.is_object_dtype(dtype):
+        try:
+            return pa.array(column.to_numpy(), type=pa.string()).fill_null("")
+        except (pa.ArrowInvalid, pa.ArrowTypeError):
+            return None
+    return None
+
+
+def _write_csv_arrow(frame: pd.DataFrame, path: Path) -> bool:
+    """Write ``frame`` as ``frame.to_csv(path, index=False)`` writes it, with pyarrow's C writer.
+
+    Returns False (nothing written) when a column has another dtype, a cell would need quoting
+    (a delimiter, quote or line break in it), the frame has one column (pandas quotes an empty
+    cell there) or duplicate column names: :meth:`DataFrame.to_csv` then writes it.
+    """
+    import pyarrow.csv as pv
+
+    if frame.shape[1] < 2 or not frame.columns.is_unique:
+        return False
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:  # pyarrow frees the GIL
+        columns = list(pool.map(_csv_cells, (frame.iloc[:, j] for j in range(frame.shape[1]))))
+    if any(c is None for c in columns):
+        return False
+    buffer = StringIO()
+    csv.writer(buffer, lineterminator="\n").writerow([str(c) for c in frame.columns])
+    names = [f"c{j}" for j in range(len(columns))]
+    try:
+        with open(path, "wb") as f:
+            f.write(buffer.getvalue().encode("utf-8"))
+            pv.write_csv(pa.table(dict(zip(names, columns, strict=True))), f,
+                         pv.WriteOptions(include_header=False, quoting_style="none"))
+    except pa.ArrowInvalid:
+        return False
+    return True
 
 
 # ----------------------------------------------------------------------------------------------
@@ -213,7 +289,6 @@ _UNITS = {
 }
 _LOS_TRUE = frozenset({"true", "t", "yes", "y", "1", "1.0", "los"})
 _LOS_FALSE = frozenset({"false", "f", "no", "n", "0", "0.0", "nlos"})
-_INT_DECIMAL = re.compile(r"([+-]?\d+)\.0*")
 
 
 class FieldLog(NamedTuple):
@@ -237,31 +312,74 @@ class FieldLog(NamedTuple):
 class _Table:
     """Raw cells of one input table before validation.
 
-    ``cells[name]`` holds one entry per data row: ``str`` for CSV, typed NumPy arrays (or objects
-    with ``None`` for nulls) for Parquet and in-memory frames.  ``rows`` are the 1-based
-    spreadsheet rows of the data rows (header = ``header_row``).
+    ``cells[name]`` holds one column of cells (see :mod:`toapos._cells`: pyarrow text or boolean
+    arrays, NumPy numbers, or NumPy objects for mixed in-memory cells).  ``rows`` are the 1-based
+    spreadsheet rows of the data rows (header = ``header_row``); ``files``, when given, names the
+    source file of every row (a table gathered from several files).
     """
 
     path: str
     header_row: int
     names: tuple[str, ...]
-    cells: dict[str, np.ndarray]
+    cells: dict[str, Any]
     rows: np.ndarray
+    files: np.ndarray | None = None
 
     def position(self, column: str) -> int:
         return self.names.index(column) if column in self.names else len(self.names)
 
+    def where(self, i: int) -> str:
+        """The file of data row ``i``."""
+        return self.path if self.files is None else str(self.files[i])
 
-def _norm_name(name: Any) -> str:
-    return str(name).replace("\ufeff", "").strip().lower()
+
+def _norm_name(name: Any, fold_case: bool = True) -> str:
+    name = str(name).replace("\ufeff", "").strip()
+    return name.lower() if fold_case else name
 
 
-def _open_table(path: str | os.PathLike) -> _Table:
-    """Read a CSV or Parquet file into raw cells, or raise a one-line :class:`InputError`."""
+_TABLE_SUFFIXES = (".csv", ".parquet")
+
+
+def table_files(path: str | os.PathLike) -> list[str] | None:
+    """The files of a table given as a directory or a glob pattern; ``None`` for a single file.
+
+    A directory means every ``.csv``/``.parquet`` file below it (recursively, sorted by path;
+    names starting with ``.`` or ``_`` -- ``_SUCCESS``, ``.crc`` -- are skipped).  A pattern
+    (``*``, ``?``, ``[``; ``**`` recursive) that is not itself an existing path means its matching
+    files, sorted.
+
+    Raises:
+        InputError: a directory without table files, or a pattern matching no file.
+    """
+    shown = str(path)
+    p = Path(path)
+    if p.is_dir():
+        files = sorted(
+            str(f) for f in p.rglob("*")
+            if f.suffix.lower() in _TABLE_SUFFIXES and f.is_file()
+            and not any(part.startswith((".", "_")) for part in f.relative_to(p).parts))
+        if not files:
+            raise InputError("is a directory without .csv or .parquet files; expected a table "
+                             "file or a directory of them", path=shown)
+        return files
+    if not p.exists() and any(c in shown for c in "*?["):
+        files = sorted(f for f in glob.glob(shown, recursive=True) if Path(f).is_file())
+        if not files:
+            raise InputError("no file matches this pattern", path=shown)
+        return files
+    return None
+
+
+def _open_table(path: str | os.PathLike, fold_case: bool = True) -> _Table:
+    """Read a CSV or Parquet file into raw cells, or raise a one-line :class:`InputError`.
+
+    Column names are trimmed and, with ``fold_case`` (field logs), lower-cased.
+    """
     shown = str(path)
     p = Path(path)
     ext = p.suffix.lower()
-    if ext not in (".csv", ".parquet"):
+    if ext not in _TABLE_SUFFIXES:
         found = _q(p.suffix) if p.suffix else "no extension"
         raise InputError(
             f"expected a file ending in .csv or .parquet, found {found} "
@@ -270,16 +388,19 @@ def _open_table(path: str | os.PathLike) -> _Table:
         )
     if not p.exists():
         raise InputError("no such file", path=shown)
-    if p.is_dir():
-        raise InputError("is a directory; expected a .csv or .parquet file", path=shown)
     try:
         data = p.read_bytes()
+    except IsADirectoryError:
+        raise InputError("is a directory; expected a .csv or .parquet file", path=shown) from None
     except OSError as err:
         raise InputError(f"cannot read the file ({err.strerror or err})", path=shown) from None
-    if not data.removeprefix(codecs.BOM_UTF8).strip():
+    if not data[:65536].removeprefix(codecs.BOM_UTF8).strip() and (
+            len(data) <= 65536 or not data.removeprefix(codecs.BOM_UTF8).strip()):
         raise InputError("the file is empty; expected a header row naming the columns", path=shown,
                          row=1)
-    return _parse_csv(shown, data) if ext == ".csv" else _parse_parquet(shown, data)
+    if ext == ".csv":
+        return _parse_csv(shown, data, fold_case)
+    return _parse_parquet(shown, data, fold_case)
 
 
 def _decode(shown: str, data: bytes) -> str:
@@ -299,10 +420,109 @@ def _decode(shown: str, data: bytes) -> str:
         ) from None
 
 
-def _parse_csv(shown: str, data: bytes) -> _Table:
+def _delimiter(first: str) -> str:
+    """The one of ``,`` ``;`` tab that the header line holds most (``,`` when none)."""
+    return max(",;\t", key=first.count) if any(d in first for d in ",;\t") else ","
+
+
+def _parse_csv(shown: str, data: bytes, fold_case: bool = True) -> _Table:
+    """Parse CSV bytes: pyarrow for well-formed files, the exact Python parser otherwise."""
+    table = _parse_csv_arrow(shown, data, fold_case)
+    return table if table is not None else _parse_csv_python(shown, data, fold_case)
+
+
+_NOT_NEWLINE = re.compile(rb"[^\r\n]")
+#: Python's csv module refuses longer fields ("field larger than field limit").
+_CSV_FIELD_LIMIT = csv.field_size_limit()
+
+
+def _parse_csv_arrow(shown: str, data: bytes, fold_case: bool = True) -> _Table | None:
+    """Parse a well-formed CSV in C (pyarrow); ``None`` when the file needs the Python parser.
+
+    Well-formed: UTF-8 (or UTF-16 with BOM), the header alone on the first line, the same number
+    of cells on every row, no NUL byte, no cell longer than Python's csv field limit.  Blank rows
+    and all-empty rows are skipped but counted, as :func:`_parse_csv_python` counts them; anything
+    else (ragged rows, bad bytes, a blank first line) goes to the Python parser, which produces
+    the same table and every one-line message.
+    """
+    import pyarrow.csv as pv
+
+    if data.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
+        try:
+            data = data.decode("utf-16").encode("utf-8")
+        except UnicodeDecodeError:
+            return None
+    body = data.removeprefix(codecs.BOM_UTF8)
+    if b"\x00" in body:
+        return None
+    end = body.find(b"\n")
+    try:
+        first_line = (body if end < 0 else body[:end]).decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    pieces = first_line.splitlines()
+    if len(pieces) != 1 or not pieces[0].strip():
+        return None
+    first = pieces[0]
+    delimiter = _delimiter(first)
+    records = list(csv.reader(StringIO(first + "\nend", newline=""), delimiter=delimiter))
+    if len(records) != 2 or records[1] != ["end"]:
+        return None  # the header row continues on the next line (a quoted line break)
+    header = records[0]
+    if not any(cell.strip() for cell in header) or max(map(len, header)) > _CSV_FIELD_LIMIT:
+        return None
+    width = len(header)
+    internal = [f"c{j}" for j in range(width)]
+    start = len(body) if end < 0 else end + 1
+    if _NOT_NEWLINE.search(body, start):
+        try:
+            parsed = pv.read_csv(
+                pa.BufferReader(pa.py_buffer(body).slice(start)),
+                read_options=pv.ReadOptions(column_names=internal),
+                parse_options=pv.ParseOptions(delimiter=delimiter, ignore_empty_lines=False,
+                                              newlines_in_values=body.find(b'"', start) >= 0),
+                convert_options=pv.ConvertOptions(
+                    column_types=dict.fromkeys(internal, pa.string()), strings_can_be_null=False,
+                    quoted_strings_can_be_null=False),
+            )
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowKeyError):
+            return None  # ragged rows, invalid UTF-8, ...: the Python parser says exactly what
+        columns = [_cells.text_cells(parsed.column(j)) for j in range(width)]
+    else:
+        columns = [pa.array([], type=pa.string()) for _ in range(width)]
+    if any(_cells.longer_than(c, _CSV_FIELD_LIMIT) for c in columns):
+        return None
+    rows = np.arange(2, len(columns[0]) + 2, dtype=np.int64)
+    blank = _cells.equal(columns[0], "")
+    if blank.any():
+        for c in columns[1:]:
+            blank &= _cells.equal(c, "")
+        if blank.any():
+            keep = pa.array(~blank)
+            columns = [c.filter(keep) for c in columns]
+            rows = rows[~blank]
+    return _named_cells(shown, header, columns, rows, 1, fold_case)
+
+
+def _named_cells(shown: str, header: list[str], columns: list, rows: np.ndarray,
+                 header_row: int, fold_case: bool = True) -> _Table:
+    names = [_norm_name(h, fold_case) for h in header]
+    cells = {}
+    for name, column in zip(names, columns, strict=True):
+        if name == "":
+            continue  # columns without a header name are ignored
+        if name in cells:
+            raise InputError("this column appears twice in the header; expected unique names",
+                             path=shown, row=header_row, column=name)
+        cells[name] = column
+    return _Table(shown, header_row, tuple(cells), cells, rows)
+
+
+def _parse_csv_python(shown: str, data: bytes, fold_case: bool = True) -> _Table:
+    """Parse CSV text record by record with Python's csv module (any file; exact messages)."""
     text = _decode(shown, data)
     first = next((line for line in text.splitlines() if line.strip()), "")
-    delimiter = max(",;\t", key=first.count) if any(d in first for d in ",;\t") else ","
+    delimiter = _delimiter(first)
     reader = csv.reader(StringIO(text, newline=""), delimiter=delimiter)
     header: list[str] | None = None
     header_row = 1
@@ -321,8 +541,7 @@ def _parse_csv(shown: str, data: bytes) -> _Table:
         raise InputError(f"cannot parse the CSV ({err})", path=shown, row=reader.line_num) from None
     if header is None:  # only blank lines (e.g. a UTF-16 file holding just its BOM)
         raise InputError("the file is empty; expected a header row", path=shown, row=1)
-    names = [_norm_name(h) for h in header]
-    width = len(names)
+    width = len(header)
     for record, number in zip(records, rows, strict=True):
         if len(record) > width and any(cell.strip() for cell in record[width:]):
             raise InputError(
@@ -332,30 +551,62 @@ def _parse_csv(shown: str, data: bytes) -> _Table:
                 path=shown,
                 row=number,
             )
-    cells = {}
-    for j, name in enumerate(names):
-        if name == "":
-            continue  # columns without a header name are ignored
-        if name in cells:
-            raise InputError("this column appears twice in the header; expected unique names",
-                             path=shown, row=header_row, column=name)
-        cells[name] = np.array([r[j] if j < len(r) else "" for r in records], dtype=object)
-    return _Table(shown, header_row, tuple(cells), cells, np.asarray(rows, dtype=np.int64))
+    columns = [_cells.text_cells(pa.array([r[j] if j < len(r) else "" for r in records],
+                                          type=pa.string())) for j in range(width)]
+    return _named_cells(shown, header, columns, np.asarray(rows, dtype=np.int64), header_row,
+                        fold_case)
 
 
-def _parse_parquet(shown: str, data: bytes) -> _Table:
+def _parse_parquet(shown: str, data: bytes, fold_case: bool = True) -> _Table:
     import pyarrow.parquet as pq
 
     try:
-        frame = pq.read_table(BytesIO(data)).to_pandas()
+        table = pq.read_table(pa.BufferReader(pa.py_buffer(data)))
     except Exception as err:  # pyarrow raises several types for a corrupt or foreign file
         reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise InputError(f"cannot read it as Parquet ({reason})", path=shown) from None
-    return _frame_table(frame, shown)
+    # a pandas index stored as columns (to_parquet(index=True)) is the frame's index, not data
+    meta = table.schema.pandas_metadata or {}
+    index = {c for c in meta.get("index_columns", []) if isinstance(c, str)}
+    nullable = {c.get("name") for c in meta.get("columns", [])
+                if str(c.get("numpy_type", "")).startswith(("Int", "UInt"))}
+    cells = {}
+    for j, field in enumerate(table.schema):
+        if field.name in index:
+            continue
+        name = _norm_name(field.name, fold_case)
+        if name == "":
+            continue
+        if name in cells:
+            raise InputError("this column appears twice; expected unique names", path=shown,
+                             row=1, column=name)
+        cells[name] = _arrow_cells(table.column(j), nullable_int=field.name in nullable)
+    rows = np.arange(2, table.num_rows + 2, dtype=np.int64)
+    return _Table(shown, 1, tuple(cells), cells, rows)
 
 
-def _frame_table(frame: pd.DataFrame, shown: str, rows: np.ndarray | None = None) -> _Table:
-    """Raw cells of a DataFrame (Parquet, in memory): data row k is spreadsheet row k + 2."""
+def _arrow_cells(column: pa.ChunkedArray, nullable_int: bool = False):
+    """A Parquet column as cells, typed as pandas reads it: integers with nulls become floats,
+    unless pandas wrote them from a nullable integer column (``nullable_int``): then objects."""
+    t = column.type
+    if pa.types.is_string(t) or pa.types.is_large_string(t) or pa.types.is_string_view(t):
+        return _cells.text_cells(column)
+    if pa.types.is_boolean(t):
+        return column.combine_chunks()
+    if pa.types.is_floating(t):
+        return column.cast(pa.float64()).to_numpy()
+    if pa.types.is_integer(t):
+        if column.null_count and nullable_int:
+            return np.asarray(column.to_pylist(), dtype=object)
+        if column.null_count:
+            return pc.cast(column, pa.float64(), safe=False).to_numpy()
+        return column.to_numpy()
+    return _series_cells(column.to_pandas())  # dates, decimals, categories: through pandas
+
+
+def _frame_table(frame: pd.DataFrame, shown: str, rows: np.ndarray | None = None,
+                 files: np.ndarray | None = None) -> _Table:
+    """Raw cells of a DataFrame (in memory): data row k is spreadsheet row k + 2."""
     cells = {}
     for column in frame.columns:
         name = _norm_name(column)
@@ -367,122 +618,32 @@ def _frame_table(frame: pd.DataFrame, shown: str, rows: np.ndarray | None = None
         cells[name] = _series_cells(frame[column])
     if rows is None:
         rows = np.arange(2, len(frame) + 2, dtype=np.int64)
-    return _Table(shown, 1, tuple(cells), cells, rows)
+    return _Table(shown, 1, tuple(cells), cells, rows, files)
 
 
-def _series_cells(series: pd.Series) -> np.ndarray:
+def _series_cells(series: pd.Series):
     dtype = series.dtype
     if pd.api.types.is_bool_dtype(dtype):
-        return series.to_numpy(dtype=object, na_value=None)
+        return pa.array(series.to_numpy(dtype=object, na_value=None), type=pa.bool_())
     if pd.api.types.is_float_dtype(dtype):
         return series.to_numpy(dtype=np.float64, na_value=np.nan)
     if pd.api.types.is_integer_dtype(dtype):
         if series.isna().any():
             return series.to_numpy(dtype=object, na_value=None)
         return series.to_numpy()
-    values = series.to_numpy(dtype=object)
+    if isinstance(dtype, pd.StringDtype):
+        return _cells.text_cells(pa.array(series.array))
+    values = series.to_numpy(dtype=object, copy=True)
     values[pd.isna(series).to_numpy()] = None
-    return values
+    try:
+        return _cells.text_cells(pa.array(values, type=pa.string()))
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        return values  # mixed Python types: converted cell by cell
 
 
-# --- cells -> typed columns -------------------------------------------------------------------
+# --- cells -> typed columns (toapos._cells) ---------------------------------------------------
 
-
-def _float_text(v: float) -> str:
-    if math.isnan(v):
-        return ""
-    if v.is_integer() and abs(v) < 1e16:
-        return str(int(v))
-    return repr(v)
-
-
-def _cell_text(v: Any) -> str:
-    if v is None or v is pd.NA:
-        return ""
-    if isinstance(v, str):
-        return v.strip()
-    if isinstance(v, (bool, np.bool_)):
-        return "true" if v else "false"
-    if isinstance(v, (float, np.floating)):
-        return _float_text(float(v))
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    return str(v).strip()
-
-
-def _as_text(cells: np.ndarray) -> np.ndarray:
-    """Cells as trimmed strings, ``""`` for empty/null (object array)."""
-    if cells.dtype.kind in "iu":
-        return cells.astype(str).astype(object)
-    return np.array([_cell_text(v) for v in cells], dtype=object).reshape(len(cells))
-
-
-def _as_ids(cells: np.ndarray) -> np.ndarray:
-    """Cells as ids: trimmed text; an integer-valued decimal like ``1.0`` reads as ``1``."""
-    text = _as_text(cells)
-    for i, t in enumerate(text):
-        m = _INT_DECIMAL.fullmatch(t)
-        if m:
-            text[i] = m.group(1)
-    return text
-
-
-def _q(text: str, limit: int = 40) -> str:
-    """Quote a user's cell for a one-line message: escaped line breaks, long cells shortened."""
-    text = str(text)
-    if len(text) > limit:
-        text = text[: limit - 3] + "..."
-    return "'" + text.replace("\r", "\\r").replace("\n", "\\n").replace("\t", "\\t") + "'"
-
-
-def _found(cells: np.ndarray, i: int) -> str:
-    v = cells[i]
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "an empty cell" if cells.dtype == object else "NaN/null"
-    if isinstance(v, str) and not v.strip():
-        return "an empty cell"
-    return _q(_cell_text(v))
-
-
-def _as_numbers(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Parse cells as floats: ``(values, missing, bad)``; bad = unparsable or non-finite."""
-    n = len(cells)
-    if cells.dtype.kind in "fiu":
-        x = cells.astype(np.float64)
-        missing = np.isnan(x)
-        return x, missing, np.isinf(x)
-    if all(type(v) is str for v in cells):  # CSV: try one float() per cell in C first
-        text = np.array([v.strip() for v in cells], dtype=object).reshape(n)
-        missing = text == ""
-        try:
-            x = np.where(missing, "nan", text).astype(np.float64)
-        except ValueError:
-            pass  # some cell is not a number: find it below
-        else:
-            bad = ~missing & ~np.isfinite(x)
-            x[bad] = np.nan
-            return x, missing, bad
-    x = np.full(n, np.nan)
-    missing = np.zeros(n, dtype=bool)
-    bad = np.zeros(n, dtype=bool)
-    for i, v in enumerate(cells):
-        if isinstance(v, (bool, np.bool_)):
-            bad[i] = True
-            continue
-        t = _cell_text(v)
-        if not t:
-            missing[i] = True
-            continue
-        try:
-            f = float(t)
-        except ValueError:
-            bad[i] = True
-            continue
-        if math.isfinite(f):
-            x[i] = f
-        else:
-            bad[i] = True
-    return x, missing, bad
+_q = _cells.q
 
 
 class _Problems:
@@ -504,7 +665,7 @@ class _Problems:
     def raise_first(self) -> None:
         if self.first is not None:
             (i, _), column, message = self.first
-            raise InputError(message, path=self.table.path, row=int(self.table.rows[i]),
+            raise InputError(message, path=self.table.where(i), row=int(self.table.rows[i]),
                              column=column)
 
 
@@ -530,12 +691,12 @@ def _numbers(table: _Table, problems: _Problems, column: str, *, required: bool)
     if column not in table.cells:
         return np.full(n, np.nan), np.ones(n, dtype=bool)
     cells = table.cells[column]
-    x, missing, bad = _as_numbers(cells)
+    x, missing, bad = _cells.as_numbers(cells)
 
     def message(i: int) -> str:
-        found = _found(cells, i)
+        found = _cells.found(cells, i)
         hint = ""
-        t = _cell_text(cells[i])
+        t = _cells.cell_text(_cells.item(cells, i))
         if "," in t:
             with contextlib.suppress(ValueError):
                 float(t.replace(",", "."))
@@ -547,18 +708,34 @@ def _numbers(table: _Table, problems: _Problems, column: str, *, required: bool)
     return x, missing
 
 
-def _texts(table: _Table, column: str, *, ids: bool = False) -> np.ndarray:
+def _texts(table: _Table, column: str, *, ids: bool = False) -> pa.Array:
     if column not in table.cells:
-        return np.full(len(table.rows), "", dtype=object)
-    return (_as_ids if ids else _as_text)(table.cells[column])
+        return pa.array(np.full(len(table.rows), "", dtype=object), type=pa.string())
+    return (_cells.as_ids if ids else _cells.as_text)(table.cells[column])
 
 
 def _a(kind: str) -> str:
     return f"an {kind}" if kind in ("aoa", "rss") else f"a {kind}"
 
 
-def _str_column(values: np.ndarray) -> pd.Series:
-    return pd.Series(values.astype(str), dtype=str)
+def _file_column(files: np.ndarray) -> pd.Categorical:
+    return pd.Categorical(files)
+
+
+def _codes(table: _Table, column: str, lookup=None) -> tuple[np.ndarray, list[str]]:
+    """``(code per row, lower-cased distinct texts)`` of a low-cardinality text column.
+
+    The code is the index of the row's distinct text, or ``lookup(text)`` of it (Python semantics,
+    once per distinct value).  An absent column reads as empty cells.
+    """
+    if column not in table.cells:
+        codes, values = np.zeros(len(table.rows), dtype=np.int64), [""]
+    else:
+        codes, values = _cells.encode(_cells.as_text(table.cells[column]))
+        values = [v.lower() for v in values]
+    if lookup is None or not values:
+        return codes, values
+    return np.asarray([lookup(v) for v in values], dtype=np.int64)[codes], values
 
 
 def _measurements(table: _Table) -> pd.DataFrame:
@@ -568,54 +745,61 @@ def _measurements(table: _Table) -> pd.DataFrame:
         given, absent = ("true_x_m", "true_y_m") if has_x else ("true_y_m", "true_x_m")
         raise InputError(f"{given} is given but {absent} is missing; expected both truth columns "
                          "or neither", path=table.path, row=table.header_row, column=absent)
+    item, equal = _cells.item, _cells.equal
     problems = _Problems(table)
     time_s, _ = _numbers(table, problems, "time_s", required=True)
 
     raw_kind = table.cells["kind"]
-    kind = np.array([t.lower() for t in _as_text(raw_kind)], dtype=object)
-    known = np.isin(kind, KINDS)
+    kind, _ = _codes(table, "kind", lambda t: KINDS.index(t) if t in KINDS else -1)
+    known = kind >= 0
     problems.add(~known, "kind", lambda i: "expected one of toa, tof, tdoa, aoa, rss, found "
-                 + _found(raw_kind, i))
+                 + _cells.found(raw_kind, i))
 
     station = _texts(table, "station", ids=True)
-    problems.add(station == "", "station", "expected a station id, found an empty cell")
+    problems.add(equal(station, ""), "station", "expected a station id, found an empty cell")
 
     ref = _texts(table, "ref_station", ids=True)
-    tdoa = kind == "tdoa"
+    tdoa = kind == KINDS.index("tdoa")
+    no_ref = equal(ref, "")
     if "ref_station" in table.cells:
-        problems.add(tdoa & (ref == ""), "ref_station",
+        problems.add(tdoa & no_ref, "ref_station",
                      "a tdoa row needs the id of its reference station i, found an empty cell")
     else:
         problems.add(tdoa, "ref_station", "a tdoa row needs the id of its reference station i, "
                      "but the file has no ref_station column")
-    problems.add(tdoa & (ref != "") & (ref == station), "ref_station",
-                 lambda i: f"the reference station equals the station ({_q(ref[i])}); a tdoa needs "
-                 "two different stations")
-    problems.add(known & ~tdoa & (ref != ""), "ref_station",
-                 lambda i: f"ref_station is only for tdoa rows; expected an empty cell on "
-                 f"{_a(kind[i])} row, found {_q(ref[i])}")
+    if "ref_station" in table.cells:
+        problems.add(tdoa & ~no_ref & _cells.to_numpy(pc.equal(ref, station)), "ref_station",
+                     lambda i: f"the reference station equals the station ({_q(item(ref, i))}); "
+                     "a tdoa needs two different stations")
+        problems.add(known & ~tdoa & ~no_ref, "ref_station",
+                     lambda i: f"ref_station is only for tdoa rows; expected an empty cell on "
+                     f"{_a(KINDS[kind[i]])} row, found {_q(item(ref, i))}")
 
     value, _ = _numbers(table, problems, "value", required=True)
-    unit = np.array([t.lower() for t in _texts(table, "unit")], dtype=object)
+    unit, units = _codes(table, "unit")
+    unit_text = np.asarray(units, dtype=object)
     if "unit" in table.cells:
-        ok = np.array([k not in _UNITS or u in _UNITS[k] for k, u in zip(kind, unit,
-                                                                          strict=True)])
+        # accepted[k, u]: unit u is allowed on kind k
+        accepted = np.array([[u in _UNITS[k] for u in units] for k in KINDS], dtype=bool)
+        ok = ~known | accepted[np.maximum(kind, 0), unit]
 
         def unit_message(i: int) -> str:
-            accepted = {"aoa": "'rad'", "rss": "'dBm'"}.get(kind[i], "'m', 's' or 'ns'")
-            return (f"expected an empty cell or {accepted} for {_a(kind[i])} row, found "
-                    + _found(table.cells["unit"], i))
+            k = KINDS[kind[i]]
+            allowed = {"aoa": "'rad'", "rss": "'dBm'"}.get(k, "'m', 's' or 'ns'")
+            return (f"expected an empty cell or {allowed} for {_a(k)} row, found "
+                    + _cells.found(table.cells["unit"], i))
 
         problems.add(~ok, "unit", unit_message)
-    timing = np.isin(kind, TIMING_KINDS)
+    timing = known & (kind <= KINDS.index("tdoa"))
+    assert KINDS[:3] == TIMING_KINDS
     with np.errstate(over="ignore"):
-        value = np.where(timing & (unit == "s"), value * SPEED_OF_LIGHT, value)
-        value = np.where(timing & (unit == "ns"), value * SPEED_OF_LIGHT / 1e9, value)
+        value = np.where(timing & (unit_text == "s")[unit], value * SPEED_OF_LIGHT, value)
+        value = np.where(timing & (unit_text == "ns")[unit], value * SPEED_OF_LIGHT / 1e9, value)
     problems.add(np.isinf(value), "value", lambda i: "expected a time whose range in metres is "
-                 f"finite, found {_found(table.cells['value'], i)} {unit[i]}")
+                 f"finite, found {_cells.found(table.cells['value'], i)} {unit_text[unit[i]]}")
 
     ue = _texts(table, "ue", ids=True)
-    ue[ue == ""] = "0"
+    ue = pc.if_else(pc.equal(ue, ""), "0", ue)
     snr_db, _ = _numbers(table, problems, "snr_db", required=False)
     true_x, miss_x = _numbers(table, problems, "true_x_m", required=False)
     true_y, miss_y = _numbers(table, problems, "true_y_m", required=False)
@@ -624,114 +808,176 @@ def _measurements(table: _Table) -> pd.DataFrame:
     problems.add(miss_y & ~miss_x, "true_y_m", "true_y_m is empty but true_x_m is given; expected "
                  "both truth coordinates or neither")
 
-    los = np.full(len(table.rows), None, dtype=object)
+    # los: 1 true, 0 false, -1 empty (unknown), -2 not a flag
+    los, _ = _codes(table, "los", lambda t: 1 if t in _LOS_TRUE else 0 if t in _LOS_FALSE
+                    else -1 if not t else -2)
     if "los" in table.cells:
         raw_los = table.cells["los"]
-        text = [t.lower() for t in _as_text(raw_los)]
-        bad = np.zeros(len(text), dtype=bool)
-        for i, t in enumerate(text):
-            if t in _LOS_TRUE:
-                los[i] = True
-            elif t in _LOS_FALSE:
-                los[i] = False
-            elif t:
-                bad[i] = True
-        problems.add(bad, "los", lambda i: "expected true/false (or 1/0, yes/no, los/nlos) or an "
-                     "empty cell, found " + _found(raw_los, i))
+        problems.add(los == -2, "los", lambda i: "expected true/false (or 1/0, yes/no, los/nlos) "
+                     "or an empty cell, found " + _cells.found(raw_los, i))
 
     problems.raise_first()
-    return pd.DataFrame({
+    frame = pd.DataFrame({
         "time_s": time_s,
-        "kind": _str_column(kind),
-        "station": _str_column(station),
-        "ref_station": _str_column(ref),
+        "kind": _cells.str_series(pa.array(KINDS).take(pa.array(kind))),
+        "station": _cells.str_series(station),
+        "ref_station": _cells.str_series(ref),
         "value": value.astype(np.float64),
-        "ue": _str_column(ue),
+        "ue": _cells.str_series(ue),
         "snr_db": snr_db,
         "true_x_m": true_x,
         "true_y_m": true_y,
-        "los": pd.array(list(los), dtype="boolean"),
+        "los": pd.arrays.BooleanArray(los == 1, los < 0),
         "row": table.rows.astype(np.int64),
     })
+    if table.files is not None:
+        frame["file"] = _file_column(table.files)
+    return frame
 
 
 def _stations(table: _Table) -> pd.DataFrame:
     _require(table, _ST_REQUIRED, "stations")
     problems = _Problems(table)
     station = _texts(table, "station", ids=True)
-    problems.add(station == "", "station", "expected a station id, found an empty cell")
-    first_row: dict[str, int] = {}
-    duplicate = np.zeros(len(station), dtype=bool)
-    for i, s in enumerate(station):
-        if s and s in first_row:
-            duplicate[i] = True
-        elif s:
-            first_row[s] = int(table.rows[i])
-    problems.add(duplicate, "station", lambda i: f"station id {_q(station[i])} appears again "
-                 f"(first on row {first_row[station[i]]}); expected unique ids")
+    problems.add(_cells.equal(station, ""), "station",
+                 "expected a station id, found an empty cell")
+    ids = station.to_numpy(zero_copy_only=False)
+    duplicate, first = _repeats(ids)
+    problems.add(duplicate, "station", lambda i: f"station id {_q(ids[i])} appears again "
+                 f"(first on row {table.rows[first[i]]}); expected unique ids")
     x, _ = _numbers(table, problems, "x_m", required=True)
     y, _ = _numbers(table, problems, "y_m", required=True)
     azimuth, _ = _numbers(table, problems, "azimuth_deg", required=False)
     height, _ = _numbers(table, problems, "height_m", required=False)
     problems.raise_first()
     return pd.DataFrame({
-        "station": _str_column(station),
+        "station": _cells.str_series(station),
         "x_m": x,
         "y_m": y,
-        "site": _str_column(_texts(table, "site")),
+        "site": _cells.str_series(_texts(table, "site")),
         "azimuth_deg": azimuth,
         "height_m": height,
     })
 
 
+def _repeats(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(repeated, first)``: rows whose non-empty id appeared on an earlier row, and the index of
+    that id's first row (per row)."""
+    if len(ids) == 0:
+        return np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64)
+    codes, _ = pd.factorize(ids)
+    first_of_code = np.full(codes.max() + 1, len(ids), dtype=np.int64)
+    np.minimum.at(first_of_code, codes, np.arange(len(ids)))
+    first = first_of_code[codes]
+    return (first != np.arange(len(ids))) & (ids != ""), first
+
+
+def _gather(path: str | os.PathLike, files: list[str], parse) -> pd.DataFrame:
+    """Validate every file of a directory/glob table with ``parse`` and stack them in order.
+
+    Every file must have the same columns as the first (names after trimming and lower-casing).
+    """
+    frames, first = [], None
+    for f in files:
+        table = _open_table(f)
+        if first is None:
+            first = table
+        elif set(table.names) != set(first.names):
+            missing = [c for c in first.names if c not in table.names]
+            extra = [c for c in table.names if c not in first.names]
+            diff = "; ".join(part for part in (
+                f"missing {', '.join(missing)}" if missing else "",
+                f"extra {', '.join(extra)}" if extra else "") if part)
+            raise InputError(f"the columns differ from those of {first.path} ({diff}); expected "
+                             f"every file of {path} to have the same columns", path=f,
+                             row=table.header_row)
+        frame = parse(table)
+        frame["file"] = f
+        frames.append(frame)
+    out = pd.concat(frames, ignore_index=True)
+    out["file"] = _file_column(out["file"].to_numpy(dtype=object))
+    return out
+
+
 def read_measurements(path: str | os.PathLike) -> pd.DataFrame:
-    """Read and validate a measurements table (CSV or Parquet by extension).
+    """Read and validate a measurements table (CSV or Parquet by extension; or a directory/glob).
 
     Returns the normalised table with :data:`MEASUREMENT_COLUMNS`: ``time_s`` [s], ``kind``,
     ``station``, ``ref_station`` ("" unless tdoa), ``value`` (timing kinds in metres: toa = r,
     tof = 2r, tdoa = r_j - r_i, converted from ``unit`` s/ns with c = 299 792 458 m/s; aoa [rad];
     rss [dBm]), ``ue`` ("0" by default), ``snr_db``, ``true_x_m``, ``true_y_m`` [m] (NaN when
     absent), ``los`` (pandas "boolean", NA when absent) and ``row`` (the 1-based spreadsheet row
-    in the file; header = row 1).  Unknown columns are dropped.
+    in the file; header = row 1).  Unknown columns are dropped.  A directory or glob pattern
+    (:func:`table_files`) is one table: its files are stacked in path order and a last column
+    ``file`` (categorical) names each row's file.
 
     Raises:
         InputError: one line naming the file, row, column and what was expected, for the first
-            offending row (see docs/field-logs.md for every rule).
+            offending row (see docs/field-logs.md for every rule); for several files, the first
+            file with a problem, or a file whose columns differ from the first file's.
     """
-    return _measurements(_open_table(path))
+    files = table_files(path)
+    if files is None:
+        return _measurements(_open_table(path))
+    return _gather(path, files, _measurements)
 
 
 def read_stations(path: str | os.PathLike) -> pd.DataFrame:
-    """Read and validate a stations table (CSV or Parquet by extension).
+    """Read and validate a stations table (CSV or Parquet by extension; or a directory/glob).
 
     Returns :data:`STATION_COLUMNS`: ``station`` (text id), ``x_m``, ``y_m`` [m, local east/north
-    frame], ``site`` ("" when absent), ``azimuth_deg``, ``height_m`` (NaN when absent).
+    frame], ``site`` ("" when absent), ``azimuth_deg``, ``height_m`` (NaN when absent).  The files
+    of a directory or glob are stacked (station ids unique over all of them).
 
     Raises:
         InputError: bad file, missing column, empty or duplicate id, non-finite coordinate.
     """
-    return _stations(_open_table(path))
+    files = table_files(path)
+    if files is None:
+        return _stations(_open_table(path))
+    rows: list[np.ndarray] = []
+
+    def parse(table: _Table) -> pd.DataFrame:
+        rows.append(table.rows)
+        return _stations(table)
+
+    stations = _gather(path, files, parse)
+    ids = stations["station"].to_numpy(dtype=object)
+    duplicate, first = _repeats(ids)
+    if duplicate.any():
+        i = int(np.argmax(duplicate))
+        row = np.concatenate(rows)
+        where = stations["file"]
+        raise InputError(f"station id {_q(ids[i])} appears again (first on row {row[first[i]]} "
+                         f"of {where.iloc[first[i]]}); expected unique ids",
+                         path=where.iloc[i], row=int(row[i]), column="station")
+    return stations.drop(columns=["file"])
+
+
+def _source(m: pd.DataFrame, i: int, path: str) -> str:
+    """The file of row ``i`` of a normalised table (its ``file`` column, else ``path``)."""
+    return str(m["file"].iloc[i]) if "file" in m.columns else path
 
 
 def _check_station_ids(measurements: pd.DataFrame, stations: pd.DataFrame, measurements_path: str,
                        stations_path: str) -> None:
     known = stations["station"].to_numpy(dtype=object)
-    known_set = set(known)
-    station = measurements["station"].to_numpy(dtype=object)
-    ref = measurements["ref_station"].to_numpy(dtype=object)
-    bad_station = np.array([s not in known_set for s in station], dtype=bool)
-    bad_ref = np.array([r != "" and r not in known_set for r in ref], dtype=bool)
+    station = measurements["station"]
+    ref = measurements["ref_station"]
+    bad_station = ~station.isin(known).to_numpy()
+    bad_ref = ((ref != "") & ~ref.isin(known)).to_numpy()
     if not (bad_station.any() or bad_ref.any()):
         return
-    i_s = int(np.argmax(bad_station)) if bad_station.any() else len(station)
-    i_r = int(np.argmax(bad_ref)) if bad_ref.any() else len(station)
+    n = len(station)
+    i_s = int(np.argmax(bad_station)) if bad_station.any() else n
+    i_r = int(np.argmax(bad_ref)) if bad_ref.any() else n
     i, column = (i_s, "station") if i_s <= i_r else (i_r, "ref_station")
-    sid = (station if column == "station" else ref)[i]
+    sid = (station if column == "station" else ref).iloc[i]
     listed = ", ".join(_q(k) for k in known[:10]) + (", ..." if len(known) > 10 else "")
     hint = next((f"; did you mean {_q(k)}? (ids are case-sensitive)" for k in known
                  if k.lower() == sid.lower()), "")
     raise InputError(f"station {_q(sid)} is not in the stations table {stations_path} (it has "
-                     f"{listed}){hint}", path=measurements_path,
+                     f"{listed}){hint}", path=_source(measurements, i, measurements_path),
                      row=int(measurements["row"].iloc[i]), column=column)
 
 
@@ -739,8 +985,8 @@ def read_log(measurements_path: str | os.PathLike, stations_path: str | os.PathL
     """Read both tables of a field log and check that every station id is in the stations table.
 
     Args:
-        measurements_path: measurements table (.csv or .parquet).
-        stations_path: stations table (.csv or .parquet).
+        measurements_path: measurements table (.csv or .parquet, or a directory/glob of them).
+        stations_path: stations table (.csv or .parquet, or a directory/glob of them).
 
     Returns:
         :class:`FieldLog` with the normalised tables (see :func:`read_measurements`).
@@ -761,14 +1007,17 @@ def log_from_frames(measurements: pd.DataFrame, stations: pd.DataFrame, *,
 
     The frames use the file columns (a ``unit`` column is honoured).  Rows are numbered as in a
     file (data row k -> row k + 2) unless ``measurements`` has an integer ``row`` column (as the
-    normalised table does), which is kept so that a filtered log still points at its source rows.
+    normalised table does), which is kept so that a filtered log still points at its source rows
+    (and with a ``file`` column, at its source files).
     """
-    rows = None
+    rows, files = None, None
     if "row" in measurements.columns and pd.api.types.is_integer_dtype(measurements["row"]):
         if not measurements["row"].isna().any():
             rows = measurements["row"].to_numpy(dtype=np.int64)
-    m = _measurements(_frame_table(measurements.drop(columns=["row"], errors="ignore"),
-                                   measurements_name, rows))
+            if "file" in measurements.columns and not measurements["file"].isna().any():
+                files = measurements["file"].astype(str).to_numpy(dtype=object)
+    m = _measurements(_frame_table(measurements.drop(columns=["row", "file"], errors="ignore"),
+                                   measurements_name, rows, files))
     s = _stations(_frame_table(stations, stations_name))
     _check_station_ids(m, s, measurements_name, stations_name)
     return FieldLog(m, s, measurements_name, stations_name)
@@ -779,8 +1028,41 @@ def log_from_frames(measurements: pd.DataFrame, stations: pd.DataFrame, *,
 # ----------------------------------------------------------------------------------------------
 
 
-def _serving_stations(m: pd.DataFrame, stations: pd.DataFrame, path: str) -> np.ndarray:
-    """Serving station of each row's epoch ``(ue, time_s)``.
+def _nearest_station(px: np.ndarray, py: np.ndarray, sx: np.ndarray, sy: np.ndarray) -> np.ndarray:
+    """Index of the station nearest to each point (``np.hypot`` distances; ties: lowest index).
+
+    For small problems every distance is compared (in blocks of rows).  Otherwise a k-d tree
+    proposes the two nearest stations; where the second is (nearly) as close as the first, all
+    stations are compared exactly, so ties always go to the lower index.
+    """
+    num = len(sx)
+
+    def brute(i: np.ndarray) -> np.ndarray:
+        out = np.empty(i.size, dtype=np.int64)
+        block = max(1, 4_000_000 // num)
+        for start in range(0, i.size, block):
+            j = i[start:start + block]
+            out[start:start + block] = np.argmin(
+                np.hypot(px[j, None] - sx[None, :], py[j, None] - sy[None, :]), axis=1)
+        return out
+
+    if len(px) * num <= 20_000_000 or num <= 2:
+        return brute(np.arange(len(px)))
+    from scipy.spatial import cKDTree
+
+    _, cand = cKDTree(np.column_stack([sx, sy])).query(np.column_stack([px, py]), k=2)
+    d = np.hypot(px[:, None] - sx[cand], py[:, None] - sy[cand])
+    out = cand[np.arange(len(px)), np.argmin(d, axis=1)]
+    unsure = np.flatnonzero(d.max(axis=1) <= d.min(axis=1) * (1 + 1e-9))
+    out[unsure] = brute(unsure)
+    return out
+
+
+def _serving_stations(m: pd.DataFrame, stations: pd.DataFrame, codes: dict[str, np.ndarray],
+                      path: str) -> np.ndarray:
+    """Index (into ``stations``) of the serving station of each row's epoch ``(ue, time_s)``.
+
+    ``codes`` holds the station indices of the ``station`` and ``ref_station`` columns.
 
     The station of the epoch's tof; without a tof the reference station of its tdoa rows;
     without either the station nearest to the epoch's truth (first row of the epoch; ties go to
@@ -789,32 +1071,40 @@ def _serving_stations(m: pd.DataFrame, stations: pd.DataFrame, path: str) -> np.
     """
     epoch = m.groupby(["ue", "time_s"], sort=False).ngroup().to_numpy()
     num_epochs = int(epoch.max()) + 1 if len(epoch) else 0
-    kind = m["kind"].to_numpy(dtype=object)
-    serving = np.full(num_epochs, None, dtype=object)
+    rows = m["row"].to_numpy(dtype=np.int64)
+    serving = np.full(num_epochs, -1, dtype=np.int64)
     for source, column, what in (("tof", "station", "tof station"),
                                  ("tdoa", "ref_station", "tdoa reference station")):
-        ids = m[column].to_numpy(dtype=object)
-        first_row: dict[int, int] = {}
-        for i in np.flatnonzero(kind == source):
-            e = epoch[i]
-            if e in first_row:
-                if ids[i] != serving[e]:
-                    raise InputError(
-                        f"{what} {_q(ids[i])} differs from {_q(serving[e])} on row {first_row[e]} "
-                        f"of the same epoch (ue {_q(m['ue'].iloc[i])}, time_s "
-                        f"{m['time_s'].iloc[i]:g}); expected one serving station per epoch",
-                        path=path, row=int(m["row"].iloc[i]), column=column)
-            elif serving[e] is None:
-                serving[e] = ids[i]
-                first_row[e] = int(m["row"].iloc[i])
-    missing = np.flatnonzero(np.array([s is None for s in serving], dtype=bool))
+        sel = np.flatnonzero((m["kind"] == source).to_numpy())
+        sel = sel[serving[epoch[sel]] < 0]  # tdoa references count only in epochs without tof
+        if sel.size == 0:
+            continue
+        e = epoch[sel]
+        ids = codes[column][sel]
+        epochs, first = np.unique(e, return_index=True)
+        first_id = np.full(num_epochs, -1, dtype=np.int64)
+        first_id[epochs] = ids[first]
+        conflict = ids != first_id[e]
+        if conflict.any():
+            j = int(np.argmax(conflict))
+            i, ej = int(sel[j]), e[j]
+            k = int(sel[first[np.searchsorted(epochs, ej)]])
+            other = f"row {rows[k]}"
+            if _source(m, k, path) != _source(m, i, path):
+                other += f" of {_source(m, k, path)}"
+            raise InputError(
+                f"{what} {_q(m[column].iloc[i])} differs from {_q(m[column].iloc[k])} on {other} "
+                f"of the same epoch (ue {_q(m['ue'].iloc[i])}, time_s "
+                f"{m['time_s'].iloc[i]:g}); expected one serving station per epoch",
+                path=_source(m, i, path), row=int(rows[i]), column=column)
+        serving[epochs] = first_id[epochs]
+    missing = np.flatnonzero(serving < 0)
     if missing.size:
-        _, first = np.unique(epoch, return_index=True)  # first row of each epoch
-        rows = first[missing]
-        dx = m["true_x_m"].to_numpy()[rows, None] - stations["x_m"].to_numpy()[None, :]
-        dy = m["true_y_m"].to_numpy()[rows, None] - stations["y_m"].to_numpy()[None, :]
-        nearest = np.argmin(np.hypot(dx, dy), axis=1)
-        serving[missing] = stations["station"].to_numpy(dtype=object)[nearest]
+        _, first_row = np.unique(epoch, return_index=True)  # first row of each epoch
+        at = first_row[missing]
+        serving[missing] = _nearest_station(
+            m["true_x_m"].to_numpy()[at], m["true_y_m"].to_numpy()[at],
+            stations["x_m"].to_numpy(dtype=np.float64), stations["y_m"].to_numpy(dtype=np.float64))
     return serving[epoch]
 
 
@@ -838,9 +1128,10 @@ def errors_from_log(log: FieldLog) -> pd.DataFrame:
         log: a validated :class:`FieldLog` (``read_log`` or ``log_from_frames``).
 
     Returns:
-        DataFrame with the measurement columns (``row`` renamed ``source_row``) followed by
-        ``role``, ``true_value`` and ``error_m = value - true_value``; one row per toa, tof, tdoa
-        and aoa measurement, in file order.
+        DataFrame with the measurement columns (``row`` renamed ``source_row``, and for a log of
+        several files ``file`` renamed ``source_file``) followed by ``role``, ``true_value`` and
+        ``error_m = value - true_value``; one row per toa, tof, tdoa and aoa measurement, in file
+        order.
 
     Raises:
         InputError: a row without ground truth (named), no rows other than rss, or an epoch with
@@ -848,7 +1139,7 @@ def errors_from_log(log: FieldLog) -> pd.DataFrame:
     """
     path = log.measurements_path
     m = log.measurements
-    m = m[m["kind"] != "rss"].reset_index(drop=True)
+    m = m[(m["kind"] != "rss").to_numpy()].reset_index(drop=True)
     if len(m) == 0:
         raise InputError("no toa, tof, tdoa or aoa rows; errors are not defined for rss alone",
                          path=path)
@@ -859,7 +1150,7 @@ def errors_from_log(log: FieldLog) -> pd.DataFrame:
     if no_truth.any():
         i = int(np.argmax(no_truth))
         raise InputError("this row has no ground truth; errors need true_x_m and true_y_m on "
-                         "every row (drop rows without truth first)", path=path,
+                         "every row (drop rows without truth first)", path=_source(m, i, path),
                          row=int(m["row"].iloc[i]), column="true_x_m")
     st = log.stations.set_index("station")
     for column in ("station", "ref_station"):
@@ -867,33 +1158,34 @@ def errors_from_log(log: FieldLog) -> pd.DataFrame:
         unknown = ~ids.isin(st.index)
         if unknown.any():
             i = int(unknown.to_numpy().argmax())
+            at = int(ids.index[i])
             raise InputError(f"station {_q(ids.iloc[i])} is not in the stations table "
-                             f"{log.stations_path}", path=path,
-                             row=int(m["row"].loc[ids.index[i]]), column=column)
+                             f"{log.stations_path}", path=_source(m, at, path),
+                             row=int(m["row"].iloc[at]), column=column)
 
+    index = pd.Index(st.index.to_numpy(dtype=object))
+    sx, sy = st["x_m"].to_numpy(dtype=np.float64), st["y_m"].to_numpy(dtype=np.float64)
+    sid = index.get_indexer(m["station"])
+    tdoa = (m["kind"] == "tdoa").to_numpy()
+    ref_code = np.full(len(m), -1, dtype=np.int64)
+    ref_code[tdoa] = index.get_indexer(m["ref_station"][tdoa])
+    rid = np.where(tdoa, ref_code, sid)  # any valid id where not tdoa
     tx = m["true_x_m"].to_numpy(dtype=np.float64)
     ty = m["true_y_m"].to_numpy(dtype=np.float64)
-    sx = st["x_m"].reindex(m["station"]).to_numpy(dtype=np.float64)
-    sy = st["y_m"].reindex(m["station"]).to_numpy(dtype=np.float64)
-    kind = m["kind"].to_numpy(dtype=object)
-    tdoa = kind == "tdoa"
-    ref = m["ref_station"].where(tdoa, m["station"])  # any valid id where not tdoa
-    rx = st["x_m"].reindex(ref).to_numpy(dtype=np.float64)
-    ry = st["y_m"].reindex(ref).to_numpy(dtype=np.float64)
-    r = np.hypot(tx - sx, ty - sy)
-    r_ref = np.hypot(tx - rx, ty - ry)
-    angle = np.arctan2(ty - sy, tx - sx)
-    true_value = np.select([kind == "toa", kind == "tof", tdoa, kind == "aoa"],
-                           [r, 2.0 * r, r - r_ref, angle])
+    r = np.hypot(tx - sx[sid], ty - sy[sid])
+    r_ref = np.hypot(tx - sx[rid], ty - sy[rid])
+    angle = np.arctan2(ty - sy[sid], tx - sx[sid])
+    aoa = (m["kind"] == "aoa").to_numpy()
+    true_value = np.select([(m["kind"] == "toa").to_numpy(), (m["kind"] == "tof").to_numpy(),
+                            tdoa, aoa], [r, 2.0 * r, r - r_ref, angle])
     value = m["value"].to_numpy(dtype=np.float64)
     error = value - true_value
-    aoa = kind == "aoa"
     error[aoa] = (error[aoa] + np.pi) % (2.0 * np.pi) - np.pi
 
-    serving = _serving_stations(m, log.stations, path)
-    role = np.where(m["station"].to_numpy(dtype=object) == serving, "serving", "neighbour")
-    out = m.rename(columns={"row": "source_row"})
-    out["role"] = pd.Series(role.astype(str), dtype=str)
+    serving = _serving_stations(m, log.stations, {"station": sid, "ref_station": ref_code}, path)
+    role = pa.array(["neighbour", "serving"]).take(pa.array((sid == serving).astype(np.int8)))
+    out = m.rename(columns={"row": "source_row", "file": "source_file"})
+    out["role"] = _cells.str_series(role)
     out["true_value"] = true_value
     out["error_m"] = error
     return out
@@ -906,118 +1198,156 @@ def summarize_errors(errors: pd.DataFrame) -> pd.DataFrame:
     return grouped.agg(["count", "mean", "std", "median", "min", "max"]).reset_index()
 
 
-class ValueTable(NamedTuple):
-    """What :func:`read_value_table` returns.
+class GroupedValues(NamedTuple):
+    """Numeric columns of a table split by a group column, as one array sorted by group.
 
-    Attributes:
-        groups: ``{group_name: (N, D) float array}`` (one group ``"all"`` without group_by).
-        skipped: rows skipped because a value cell is empty.
-        columns: the value columns, in order.
-        weights: ``{group_name: (N,) float array}`` of the weight column (rows of weight 0
-            dropped), or None without one.
+    Fields:
+        names: ``(num_groups,)`` group names, sorted (``["all"]`` without a group column).
+        values: ``(num_rows, dim)`` float64, the rows of group g at ``offsets[g]:offsets[g + 1]``
+            (file order within a group); rows with an empty value are left out.
+        offsets: ``(num_groups + 1,)`` int64 start of each group in ``values``.
+        skipped: rows left out because a value was empty (or ``nan``/``na``/``none``).
+        columns: the value columns.
+        group_by: the group column (None without one).
     """
 
-    groups: dict
+    names: list[str]
+    values: np.ndarray
+    offsets: np.ndarray
     skipped: int
-    columns: list
-    weights: dict | None = None
+    columns: list[str]
+    group_by: str | None
+
+    @property
+    def sizes(self) -> np.ndarray:
+        """``(num_groups,)`` rows per group."""
+        return np.diff(self.offsets)
+
+    def group(self, g: int) -> np.ndarray:
+        """``(n_g, dim)`` values of group ``g`` (a view)."""
+        return self.values[self.offsets[g]:self.offsets[g + 1]]
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        """``{name: (n_g, dim) array}`` in name order."""
+        return {name: self.group(g) for g, name in enumerate(self.names)}
 
 
-def read_value_table(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
-                     where: str | None = None, weight_column: str | None = None) -> ValueTable:
-    """Read the numeric ``columns`` of a CSV/Parquet table, optionally split by ``group_by``.
+def _parse_where(where: str | None):
+    if where is None:
+        return None, None
+    col, sep, vals = where.partition("=")
+    col = col.strip()
+    values = {v.strip() for v in vals.split(",") if v.strip()}
+    if not sep or not col or not values:
+        raise InputError(f"--where: expected COL=VALUE[,VALUE], found {where!r}")
+    return col, values
 
-    The table reader of the mixture verbs (``fit``, ``select``, ``compare``); any table works,
-    not only field logs.
 
-    ``where`` (``COL=V1[,V2]``) keeps only the rows whose COL is one of the values.
-    Rows whose value is missing (empty cell) are skipped and counted; text that is not a number
-    or an infinite value is an :class:`InputError` naming the file, the row and the column.
-    ``weight_column`` names a column of non-negative frequency weights (a row of weight 2 counts
-    twice); an empty, non-numeric, negative or infinite weight is an InputError, rows of weight
-    0 are dropped, and a group whose weights are all zero is an InputError.
+_SKIPPED_WORDS = ("nan", "na", "none")
+
+
+def _table_values(table: _Table, columns: list[str], group_by: str | None, where_col, where_values):
+    """``(keys, values, missing, rows)`` of one table; ``keys`` a text array (or None)."""
+    for col in [*columns, *([group_by] if group_by else []), *([where_col] if where_col else [])]:
+        if col not in table.cells:
+            raise InputError(f"no such column; the table has: {', '.join(table.names)}",
+                             path=table.path, column=col)
+    keep = None
+    if where_col is not None:
+        keep = _cells.isin(_cells.as_ids(table.cells[where_col]), where_values)
+    values = np.empty((len(table.rows), len(columns)))
+    missing = np.zeros(len(table.rows), dtype=bool)
+    for j, col in enumerate(columns):
+        cells = table.cells[col]
+        x, empty, bad = _cells.as_numbers(cells)
+        if _cells.is_text(cells):  # an exported spreadsheet's nan / NA / None: an empty value
+            word = _cells.isin(_cells.lower(cells), _SKIPPED_WORDS)
+            empty, bad = empty | word, bad & ~word
+        if keep is not None:
+            bad &= keep
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(f"expected a finite number, found "
+                             f"{str(_cells.item(cells, i))[:40]!r}", path=table.where(i),
+                             row=int(table.rows[i]), column=col)
+        values[:, j] = x
+        missing |= empty
+    keys = _cells.as_ids(table.cells[group_by]) if group_by else None
+    if keys is not None:
+        blank = _cells.equal(keys, "") & ~missing & (keep if keep is not None else True)
+        if blank.any():
+            i = int(np.argmax(blank))
+            raise InputError("expected a group name, found an empty cell", path=table.where(i),
+                             row=int(table.rows[i]), column=group_by)
+    if keep is not None:
+        values, missing, rows = values[keep], missing[keep], table.rows[keep]
+        keys = keys.filter(pa.array(keep)) if keys is not None else None
+    else:
+        rows = table.rows
+    return keys, values, missing, rows
+
+
+def read_grouped_values(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
+                        where: str | None = None) -> GroupedValues:
+    """Read the numeric ``columns`` of a table (a file, a directory or a glob), split by a column.
+
+    Any table works, not only field logs; column names are matched exactly (after trimming).
+    ``where`` (``COL=V1[,V2]``) keeps only the rows whose COL is one of the values.  Rows with an
+    empty value (or the text ``nan``, ``na``, ``none``) are skipped and counted; text that is not
+    a number, or an infinite value, is an :class:`InputError` naming the file, the row and the
+    column, as is an empty group name.  Group names read like ids (``1.0`` is ``1``).
+
+    Returns:
+        :class:`GroupedValues` (one group ``"all"`` without ``group_by``).
     """
     columns = [c.strip() for c in columns_text.split(",") if c.strip()]
     if not columns:
         raise InputError("--columns: expected one or more column names, e.g. error_m")
-    p = Path(path)
-    ext = p.suffix.lower()
-    if ext not in (".csv", ".parquet"):
-        raise InputError("expected a file ending in .csv or .parquet", path=path)
-    if not p.is_file():
-        raise InputError("no such file", path=path)
-    try:
-        frame = pd.read_csv(p, dtype=str, keep_default_na=False) if ext == ".csv" \
-            else pd.read_parquet(p)
-    except Exception as err:  # noqa: BLE001 - any reader failure is a bad input file
-        raise InputError(f"cannot read the table ({str(err).splitlines()[0]})", path=path) \
-            from None
-    frame.columns = [str(c).strip() for c in frame.columns]
-    where_col, where_values = None, None
-    if where is not None:
-        where_col, sep, vals = where.partition("=")
-        where_col = where_col.strip()
-        where_values = {v.strip() for v in vals.split(",") if v.strip()}
-        if not sep or not where_col or not where_values:
-            raise InputError(f"--where: expected COL=VALUE[,VALUE], found {where!r}")
-    extra = [c for c in (group_by, where_col, weight_column) if c]
-    for col in [*columns, *extra]:
-        if col not in frame.columns:
-            raise InputError(f"no such column; the table has: {', '.join(frame.columns)}",
-                             path=path, column=col)
-    if where is not None:
-        keep = frame[where_col].astype(str).str.strip().isin(where_values).to_numpy()
-        if not keep.any():
-            raise InputError(f"--where: no row has {where_col} in {sorted(where_values)}",
-                             path=path, column=where_col)
-        # keep the original spreadsheet row numbers for messages about values
-        frame = frame.assign(_row=np.arange(len(frame)) + 2)[keep].reset_index(drop=True)
-    rows = frame["_row"].to_numpy() if where is not None else np.arange(len(frame)) + 2
-    values = np.empty((len(frame), len(columns)))
-    missing = np.zeros(len(frame), dtype=bool)
-    for j, col in enumerate(columns):
-        num, empty = _numeric_cells(frame[col], path, rows, col)
-        values[:, j] = num
-        missing |= empty
-    weight = np.ones(len(frame))
-    if weight_column:
-        num, empty = _numeric_cells(frame[weight_column], path, rows, weight_column)
-        bad = empty | (num < 0)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            found = "an empty cell" if empty[i] else f"{num[i]:g}"
-            raise InputError(f"expected a non-negative weight, found {found}", path=path,
-                             row=int(rows[i]), column=weight_column)
-        weight = num
-    use = ~missing & (weight > 0)
+    where_col, where_values = _parse_where(where)
+    files = table_files(path)
+    parts, first = [], None
+    for f in files or [str(path)]:
+        table = _open_table(f, fold_case=False)
+        if first is None:
+            first = table
+        elif set(table.names) != set(first.names):
+            raise InputError(f"the columns differ from those of {first.path}; expected every "
+                             f"file of {path} to have the same columns", path=f,
+                             row=table.header_row)
+        parts.append(_table_values(table, columns, group_by, where_col, where_values))
+    if where_col is not None and not any(len(p[1]) for p in parts):
+        raise InputError(f"--where: no row has {where_col} in {sorted(where_values)}", path=path,
+                         column=where_col)
+    values = np.concatenate([p[1] for p in parts])
+    missing = np.concatenate([p[2] for p in parts])
     if group_by:
-        keys = frame[group_by].astype(str).str.strip().to_numpy()
-        names = sorted(set(keys[~missing]))
-        if weight_column:
-            for g in names:
-                if not use[keys == g].any():
-                    raise InputError(f"the weights of group {group_by}={g} are all zero",
-                                     path=path, column=weight_column)
-        index = {g: (keys == g) & use for g in names}
+        keys = pa.chunked_array([p[0].cast(pa.large_string()) for p in parts],
+                                type=pa.large_string()).combine_chunks()
+        codes, distinct = _cells.encode(keys.filter(pa.array(~missing)))
+        by_name = np.argsort(np.asarray(distinct, dtype=object), kind="stable")  # as sorted()
+        names = [distinct[i] for i in by_name]
+        rank = np.empty(len(distinct), dtype=np.int64)
+        rank[by_name] = np.arange(len(names))
+        group = rank[codes]
+        order = np.argsort(group, kind="stable")
+        kept = values[~missing][order]
+        offsets = np.concatenate([[0], np.cumsum(np.bincount(group, minlength=len(names)))])
     else:
-        if weight_column and (~missing).any() and not use.any():
-            raise InputError("the weights are all zero", path=path, column=weight_column)
-        index = {"all": use}
-    groups = {g: values[m] for g, m in index.items()}
-    if not groups or not any(len(v) for v in groups.values()):
+        names, kept = ["all"], values[~missing]
+        offsets = np.array([0, len(kept)])
+    if len(kept) == 0:
         raise InputError("no rows with values to fit", path=path, column=columns[0])
-    weights = {g: weight[m] for g, m in index.items()} if weight_column else None
-    return ValueTable(groups, int(missing.sum()), columns, weights)
+    return GroupedValues(names, kept, offsets.astype(np.int64), int(missing.sum()), columns,
+                         group_by)
 
 
-def _numeric_cells(raw: pd.Series, path, rows: np.ndarray, col: str):
-    """``(values, empty)`` of a table column; a non-number or infinite value is an InputError."""
-    text = raw.astype(str).str.strip()
-    empty = raw.isna().to_numpy() | text.str.lower().isin(["", "nan", "na", "none"]).to_numpy()
-    num = pd.to_numeric(raw.where(~empty, None), errors="coerce").to_numpy(dtype=float)
-    bad = ~empty & ~np.isfinite(num)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise InputError(f"expected a finite number, found {str(raw.iloc[i])[:40]!r}",
-                         path=path, row=int(rows[i]), column=col)
-    return num, empty
+def read_value_table(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
+                     where: str | None = None):
+    """Read the numeric ``columns`` of a CSV/Parquet table, optionally split by ``group_by``.
+
+    The table reader of the mixture verbs (``fit``, ``select``, ``compare``); see
+    :func:`read_grouped_values` for the rules.  Returns ``({group_name: (N, D) float array},
+    skipped_rows, columns)`` (one group ``"all"`` without ``group_by``).
+    """
+    grouped = read_grouped_values(path, columns_text, group_by, where)
+    return grouped.as_dict(), grouped.skipped, grouped.columns

@@ -13,6 +13,7 @@ order of :data:`_ORDER` (``study`` last).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from toapos.cli import (  # noqa: F401  (each module registers its verb on import)
@@ -34,11 +35,18 @@ _ORDER = ("simulate", "errors", "fit", "select", "compare", "locate", "track", "
 
 
 def _enable_x64() -> None:
-    """The CLI computes in float64: field coordinates are large and errors small."""
-    import jax
+    """The CLI computes in float64 on the CPU: field coordinates are large and errors small.
 
-    jax.config.update("jax_enable_x64", True)
-    jax.config.update("jax_platforms", "cpu")
+    Set through the environment, so verbs that never use JAX (``errors``) do not import it, and
+    processes started by a verb (Dask workers) inherit it; a JAX imported already is configured.
+    """
+    os.environ["JAX_ENABLE_X64"] = "1"
+    os.environ["JAX_PLATFORMS"] = "cpu"
+    if "jax" in sys.modules:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        jax.config.update("jax_platforms", "cpu")
 
 
 def _add_study(p: argparse.ArgumentParser) -> None:

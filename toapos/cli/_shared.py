@@ -22,6 +22,7 @@ __all__ = [
     "VERBS",
     "common_options",
     "expect_dir",
+    "expect_not_an_input",
     "expect_runs_seed",
     "expect_suffix",
     "parse_sigma",
@@ -131,6 +132,31 @@ def expect_dir(path, option: str = "--out") -> None:
 
     if Path(path).exists() and not Path(path).is_dir():
         raise InputError(f"{option}: expected a directory, found an existing file", path=path)
+
+
+def expect_not_an_input(out, *inputs) -> None:
+    """One-line InputError when ``out`` is an input file, or would be one of the files of an input
+    directory or glob the next time it is read."""
+    import fnmatch
+    from pathlib import Path
+
+    target = Path(out).resolve()
+    for given in inputs:
+        if given is None:
+            continue
+        p = Path(given)
+        if p.is_dir():
+            if target.is_relative_to(p.resolve()):
+                raise InputError("--out is inside an input directory (it would be read with it "
+                                 "next time); expected a path outside it", path=out)
+        elif p.exists():
+            if target == p.resolve():
+                raise InputError("--out is an input file; expected a different output path",
+                                 path=out)
+        elif fnmatch.fnmatch(str(target), str(Path(given).absolute())) or fnmatch.fnmatch(
+                str(out), str(given)):
+            raise InputError("--out matches an input pattern (it would be read with it next "
+                             "time); expected a path outside it", path=out)
 
 
 def say(args: argparse.Namespace, message: str) -> None:

@@ -33,8 +33,8 @@ def weight_option(p: argparse.ArgumentParser, compare: bool = False) -> None:
 def mixture_table_options(p: argparse.ArgumentParser) -> None:
     """DATA, --columns, --method, --group-by: shared by ``fit`` and ``select``."""
     p.add_argument("data", metavar="DATA",
-                   help="table with the values to model, .csv or .parquet (e.g. the errors table "
-                        "of 'toapos errors')")
+                   help="table with the values to model, .csv or .parquet, or a directory or glob "
+                        "of them (e.g. the errors table of 'toapos errors')")
     p.add_argument("--columns", required=True, metavar="C1[,C2]",
                    help="comma-separated numeric column(s): one column = 1-D data (e.g. error_m)")
     p.add_argument("--method", default="em", choices=["em", "gibbs", "qb", "nuts"],

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 
 from toapos.cli._shared import (
-    InputError,
     common_options,
+    expect_not_an_input,
     expect_suffix,
     say,
     verb,
@@ -16,9 +16,10 @@ from toapos.cli._shared import (
 @verb("errors", "per-measurement errors against the ground truth (measured minus geometric value)")
 def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("measurements", metavar="MEAS",
-                   help="measurements table, .csv or .parquet (field-log v1, docs/field-logs.md)")
+                   help="measurements table, .csv or .parquet, or a directory or glob of them "
+                        "(field-log v1, docs/field-logs.md)")
     p.add_argument("--stations", required=True, metavar="ST",
-                   help="stations table, .csv or .parquet")
+                   help="stations table, .csv or .parquet (or a directory/glob)")
     common_options(p, out_help="errors table to write, .csv or .parquet (written atomically)")
 
 
@@ -29,10 +30,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     expect_suffix(out, "--out", ".csv", ".parquet")
-    for given in (args.measurements, args.stations):
-        if Path(given).exists() and out.exists() and out.resolve() == Path(given).resolve():
-            raise InputError("--out is an input file; expected a different output path",
-                             path=out)
+    expect_not_an_input(out, args.measurements, args.stations)
     log = read_log(args.measurements, args.stations)
     errors = errors_from_log(log)
     write_table(out, errors)

@@ -17,7 +17,8 @@ from toapos.cli._shared import (
 
 @verb("locate", "per-epoch snapshot positions (WLS, SD, GN, damped GN, ML incl. robust mixtures)")
 def add(p: argparse.ArgumentParser) -> None:
-    p.add_argument("measurements", metavar="MEAS", help="measurements table, .csv or .parquet")
+    p.add_argument("measurements", metavar="MEAS",
+                   help="measurements table, .csv or .parquet, or a directory or glob of them")
     p.add_argument("--stations", required=True, metavar="ST", help="stations table")
     p.add_argument("--estimator", default="gn", choices=["wls", "sd", "gn", "dgn", "ml"],
                    help="estimator (default gn: Gauss-Newton on the Gaussian NLS cost)")

@@ -15,7 +15,8 @@ from toapos.cli._shared import (
 
 @verb("track", "track devices of a field log with the EKF or the two-station filter bank")
 def add(p: argparse.ArgumentParser) -> None:
-    p.add_argument("measurements", metavar="MEAS", help="measurements table (.csv or .parquet)")
+    p.add_argument("measurements", metavar="MEAS",
+                   help="measurements table (.csv or .parquet, or a directory or glob of them)")
     p.add_argument("--stations", required=True, metavar="ST", help="stations table")
     p.add_argument("--method", choices=["ekf", "filter-bank"], default="ekf",
                    help="ekf: every station, CV model, gating; filter-bank: serving TOF + "

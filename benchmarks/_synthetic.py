@@ -1,0 +1,157 @@
+"""Synthetic network-scale data for the I/O and grouped-fit benchmarks (seeded, vectorised NumPy).
+
+* :func:`network` -- a hexagonal network: ``num_sites`` sites on a hexagonal lattice, 3 sectors
+  (cells) each, 500 m inter-site distance;
+* :func:`field_log` -- a drive-test/MDT measurements table in the field-log v1 format: devices
+  report every second a tof to the serving (nearest) cell, toas to the 6 nearest cells, tdoas of
+  the 5 neighbours against the serving cell, an aoa and an rss; errors are LOS Gaussian (sd 3 m)
+  or, with a per-cell NLOS probability, a shifted exponential (bias 5 m + Exp(mean 25 m));
+* :func:`cell_errors` -- a per-cell error table (``cell, kind, error_m``): each cell has its own
+  two-component LOS/NLOS mixture, as the per-cell error models of a network look;
+* :func:`network_partitions` -- the same per-cell errors written as Parquet partitions one at a
+  time (never all in memory), for logs far larger than memory.
+
+Everything is from an explicit seed; the same arguments give the same tables bit for bit.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ISD_M = 500.0
+
+
+def network(num_sites: int) -> pd.DataFrame:
+    """Stations table of ``3 * num_sites`` cells (``station, x_m, y_m, site, azimuth_deg``)."""
+    q, r = np.meshgrid(np.arange(-40, 41), np.arange(-40, 41))
+    x = ISD_M * (q + 0.5 * r).ravel()
+    y = ISD_M * (np.sqrt(3) / 2 * r).ravel()
+    order = np.argsort(np.hypot(x, y), kind="stable")[:num_sites]
+    x, y = np.round(x[order], 3), np.round(y[order], 3)
+    site = np.repeat(np.arange(num_sites), 3)
+    return pd.DataFrame({
+        "station": [f"C{s:05d}-{k}" for s in range(num_sites) for k in range(3)],
+        "x_m": np.repeat(x, 3),
+        "y_m": np.repeat(y, 3),
+        "site": [f"S{s:05d}" for s in site],
+        "azimuth_deg": np.tile([0.0, 120.0, 240.0], num_sites),
+    })
+
+
+def _errors(rng: np.random.Generator, p_nlos: np.ndarray) -> np.ndarray:
+    nlos = rng.random(p_nlos.shape) < p_nlos
+    los = 3.0 * rng.standard_normal(p_nlos.shape)
+    return np.where(nlos, 5.0 + rng.exponential(25.0, p_nlos.shape) + los, los)
+
+
+def field_log(num_rows: int, seed: int = 0, num_sites: int = 19):
+    """``(measurements, stations)`` with about ``num_rows`` measurement rows (field-log v1)."""
+    rng = np.random.default_rng(seed)
+    stations = network(num_sites)
+    sxy = stations[["x_m", "y_m"]].to_numpy()
+    p_cell = rng.uniform(0.05, 0.4, len(stations))
+    per_epoch = 1 + 6 + 5 + 1 + 1
+    num_epochs = -(-num_rows // per_epoch)
+    num_ue = max(1, num_epochs // 600)
+    radius = ISD_M * (np.sqrt(num_sites / 3.0) + 0.5)
+    ue = np.arange(num_epochs) % num_ue  # each device reports once a second
+    time_s = (np.arange(num_epochs) // num_ue).astype(np.float64)
+    truth = rng.uniform(-radius, radius, (num_epochs, 2)).round(3)
+    d = np.hypot(truth[:, None, 0] - sxy[None, :, 0], truth[:, None, 1] - sxy[None, :, 1])
+    near = np.argsort(d, axis=1)[:, :7]  # serving + 6 neighbours
+    r = np.take_along_axis(d, near, axis=1)
+    e = _errors(rng, p_cell[near])
+    cols = {k: [] for k in ("time_s", "kind", "station", "ref_station", "value", "snr_db")}
+
+    def add(kind, station, ref, value, snr):
+        cols["time_s"].append(time_s)
+        cols["kind"].append(np.full(num_epochs, kind))
+        cols["station"].append(station)
+        cols["ref_station"].append(ref)
+        cols["value"].append(value)
+        cols["snr_db"].append(snr)
+
+    ids = stations["station"].to_numpy()
+    snr = np.round(30.0 - 20.0 * np.log10(np.maximum(r, 10.0) / 100.0), 1)
+    empty = np.full(num_epochs, "")
+    add("tof", ids[near[:, 0]], empty, 2 * r[:, 0] + e[:, 0] + 3.0 * rng.standard_normal(
+        num_epochs), snr[:, 0])
+    for j in range(7):
+        add("toa", ids[near[:, j]], empty, r[:, j] + e[:, j], snr[:, j])
+    for j in range(1, 6):
+        add("tdoa", ids[near[:, j]], ids[near[:, 0]], r[:, j] - r[:, 0] + e[:, j] - e[:, 0],
+            snr[:, j])
+    delta = truth - sxy[near[:, 0]]
+    add("aoa", ids[near[:, 0]], empty, np.arctan2(delta[:, 1], delta[:, 0])
+        + 0.05 * rng.standard_normal(num_epochs), snr[:, 0])
+    add("rss", ids[near[:, 0]], empty, np.round(-60.0 - 30.0 * np.log10(np.maximum(
+        r[:, 0], 10.0) / 100.0), 1), snr[:, 0])
+    blocks = len(cols["time_s"])
+    order = np.argsort(np.tile(np.arange(num_epochs), blocks), kind="stable")
+    frame = pd.DataFrame({k: np.concatenate(v)[order] for k, v in cols.items()})
+    frame.insert(5, "ue", np.tile([f"ue-{u:05d}" for u in range(num_ue)], 1)[
+        np.tile(ue, blocks)[order]])
+    frame["true_x_m"] = np.tile(truth[:, 0], blocks)[order]
+    frame["true_y_m"] = np.tile(truth[:, 1], blocks)[order]
+    frame["los"] = rng.random(len(frame)) < 0.7
+    frame.insert(5, "unit", "")
+    return frame.iloc[:num_rows].reset_index(drop=True), stations
+
+
+def cell_params(num_cells: int, seed: int):
+    """Per-cell true mixture: LOS ``N(mu0, s0^2)`` and NLOS ``N(mu1, s1^2)`` with weight ``w1``."""
+    rng = np.random.default_rng([seed, 7])
+    return {"mu0": rng.normal(0.0, 1.0, num_cells), "s0": rng.uniform(2.0, 5.0, num_cells),
+            "mu1": rng.uniform(15.0, 40.0, num_cells), "s1": rng.uniform(6.0, 15.0, num_cells),
+            "w1": rng.uniform(0.15, 0.45, num_cells)}
+
+
+def cell_errors(num_cells: int, rows_per_cell, seed: int = 0, *, first_cell: int = 0,
+                total_cells: int | None = None, part: int = 0,
+                shuffle: bool = True) -> pd.DataFrame:
+    """Errors of ``num_cells`` cells (``cell`` ids from ``first_cell``), LOS/NLOS per cell.
+
+    ``rows_per_cell`` is an int or an array (different sizes per cell).  ``total_cells`` fixes
+    the parameter table and ``part`` the noise stream, so partitions of one network share the
+    cells' densities and draw independent errors.
+    """
+    params = cell_params(total_cells or first_cell + num_cells, seed)
+    rng = np.random.default_rng([seed, first_cell, part])
+    sizes = np.broadcast_to(np.asarray(rows_per_cell), (num_cells,))
+    cell = np.repeat(np.arange(first_cell, first_cell + num_cells), sizes)
+    nlos = rng.random(cell.size) < params["w1"][cell]
+    z = rng.standard_normal(cell.size)
+    err = np.where(nlos, params["mu1"][cell] + params["s1"][cell] * z,
+                   params["mu0"][cell] + params["s0"][cell] * z)
+    names = np.array([f"cell-{c:06d}" for c in range(first_cell, first_cell + num_cells)])
+    frame = pd.DataFrame({
+        "cell": np.repeat(names, sizes),
+        "kind": "toa",
+        "error_m": err,
+    })
+    if shuffle:
+        frame = frame.iloc[rng.permutation(len(frame))].reset_index(drop=True)
+    return frame
+
+
+def network_partitions(out: Path, num_rows: int, rows_per_partition: int, *,
+                       rows_per_cell: int = 10_000, seed: int = 0) -> list[Path]:
+    """Write ``num_rows`` per-cell errors as Parquet partitions, one generated at a time.
+
+    Cell c's rows are spread over all partitions (as a log sorted by time is): partition p holds
+    ``rows_per_cell / num_partitions`` rows of every cell.  Returns the partition paths.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    num_parts = -(-num_rows // rows_per_partition)
+    num_cells = max(1, num_rows // rows_per_cell)
+    per_part = max(1, rows_per_cell // num_parts)
+    paths = []
+    for p in range(num_parts):
+        frame = cell_errors(num_cells, per_part, seed=seed, total_cells=num_cells, part=p)
+        path = out / f"part-{p:05d}.parquet"
+        frame.to_parquet(path, index=False)
+        paths.append(path)
+    return paths
