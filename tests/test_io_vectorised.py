@@ -21,7 +21,8 @@ from hypothesis import strategies as st
 from reference import python_field_log as ref
 from test_io import BAD_MEASUREMENTS, BAD_STATIONS, GOOD_ROWS, HEADER, NASTY, PLAUSIBLE, STATIONS
 
-from toapos import _cells, io as tio
+from toapos import _cells
+from toapos import io as tio
 from toapos.io import InputError
 
 
@@ -284,7 +285,8 @@ def test_directory_bad_input(tmp_path):
     with pytest.raises(InputError) as info:
         tio.read_measurements(d)
     assert info.value.path == str(d / "part-1.csv") and info.value.row == 1
-    assert "the columns differ from those of" in str(info.value) and "missing los" in str(info.value)
+    assert "the columns differ from those of" in str(info.value)
+    assert "missing los" in str(info.value)
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(InputError, match="is a directory without .csv or .parquet files"):
@@ -325,8 +327,9 @@ def _value_frame(rng, n=400):
     text = np.array([repr(float(v)) for v in x], dtype=object)
     text[rng.random(n) < 0.05] = ""
     text[rng.random(n) < 0.03] = "NaN"
-    return pd.DataFrame({"cell": cells[rng.integers(0, 4, n)], "Kind": rng.choice(["toa", "tof"], n),
-                         "error_m": text, "y": rng.normal(size=n)})
+    return pd.DataFrame({"cell": cells[rng.integers(0, 4, n)],
+                         "Kind": rng.choice(["toa", "tof"], n), "error_m": text,
+                         "y": rng.normal(size=n)})
 
 
 @pytest.mark.parametrize("ext", ["csv", "parquet"])

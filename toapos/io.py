@@ -39,7 +39,10 @@ __all__ = [
     "FieldLog",
     "GroupedValues",
     "InputError",
+    "ValuesPart",
     "atomic_path",
+    "combine_value_parts",
+    "group_codes",
     "errors_from_log",
     "log_from_frames",
     "read_log",
@@ -47,6 +50,7 @@ __all__ = [
     "read_measurements",
     "read_stations",
     "read_value_table",
+    "read_values_part",
     "summarize_errors",
     "table_files",
     "write_json",
@@ -1287,6 +1291,97 @@ def _table_values(table: _Table, columns: list[str], group_by: str | None, where
     return keys, values, missing, rows
 
 
+class ValuesPart(NamedTuple):
+    """The values of one file of a table (a partition), before grouping.
+
+    Fields:
+        path: the file.
+        names: the file's column names (to check that the files of a table agree).
+        keys: ``(n,)`` object array of group names (None without a group column).
+        values: ``(n, dim)`` float64, rows with an empty value left out, file order.
+        skipped: rows left out because a value was empty.
+        matched: rows kept by ``where`` (all rows without it), empty values included.
+        header_row: the header's row (for messages).
+    """
+
+    path: str
+    names: tuple[str, ...]
+    keys: np.ndarray | None
+    values: np.ndarray
+    skipped: int
+    matched: int
+    header_row: int
+
+
+def _value_columns(columns_text: str) -> list[str]:
+    columns = [c.strip() for c in columns_text.split(",") if c.strip()]
+    if not columns:
+        raise InputError("--columns: expected one or more column names, e.g. error_m")
+    return columns
+
+
+def read_values_part(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
+                     where: str | None = None, *, like: ValuesPart | None = None,
+                     table_path=None) -> ValuesPart:
+    """Read the numeric ``columns`` (and group names) of one file; see :func:`read_grouped_values`.
+
+    What the Dask engine runs on a worker per partition; a file without matching rows is not an
+    error here (the whole table is checked by :func:`combine_value_parts`).  ``like`` (the first
+    file's part, values not needed) makes a file whose columns differ an error before its cells
+    are read; ``table_path`` is the directory/glob named in that message.
+    """
+    columns = _value_columns(columns_text)
+    where_col, where_values = _parse_where(where)
+    table = _open_table(path, fold_case=False)
+    if like is not None:
+        _same_columns(table_path or path, like, ValuesPart(str(path), table.names, None,
+                                                           np.zeros((0, 0)), 0, 0,
+                                                           table.header_row))
+    keys, values, missing, _ = _table_values(table, columns, group_by, where_col, where_values)
+    if keys is not None:
+        keys = keys.filter(pa.array(~missing)).to_numpy(zero_copy_only=False)
+    return ValuesPart(str(path), table.names, keys, values[~missing], int(missing.sum()),
+                      len(values), table.header_row)
+
+
+def combine_value_parts(path, parts: list[ValuesPart], columns_text: str,
+                        group_by: str | None = None, where: str | None = None) -> GroupedValues:
+    """Group the values of a table's files (in file order) into :class:`GroupedValues`.
+
+    Raises:
+        InputError: a file whose columns differ from the first file's, no row matching
+            ``where``, or no value at all.
+    """
+    columns = _value_columns(columns_text)
+    where_col, where_values = _parse_where(where)
+    for part in parts[1:]:
+        _same_columns(path, parts[0], part)
+    if where_col is not None and not any(p.matched for p in parts):
+        raise InputError(f"--where: no row has {where_col} in {sorted(where_values)}", path=path,
+                         column=where_col)
+    values = np.concatenate([p.values for p in parts])
+    if len(values) == 0:
+        raise InputError("no rows with values to fit", path=path, column=columns[0])
+    skipped = sum(p.skipped for p in parts)
+    if not group_by:
+        return GroupedValues(["all"], values, np.array([0, len(values)]), skipped, columns, None)
+    names, group = group_codes(np.concatenate([p.keys for p in parts]))
+    order = np.argsort(group, kind="stable")
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(group, minlength=len(names)))])
+    return GroupedValues(names, values[order], offsets.astype(np.int64), skipped, columns,
+                         group_by)
+
+
+def group_codes(keys: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """``(names, code)``: the distinct group names sorted as ``sorted()`` sorts them, and the
+    index of each row's name."""
+    codes, distinct = pd.factorize(keys)
+    by_name = np.argsort(np.asarray(distinct, dtype=object), kind="stable")
+    rank = np.empty(len(distinct), dtype=np.int64)
+    rank[by_name] = np.arange(len(distinct))
+    return [str(distinct[i]) for i in by_name], rank[codes]
+
+
 def read_grouped_values(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
                         where: str | None = None) -> GroupedValues:
     """Read the numeric ``columns`` of a table (a file, a directory or a glob), split by a column.
@@ -1295,50 +1390,31 @@ def read_grouped_values(path: str | os.PathLike, columns_text: str, group_by: st
     ``where`` (``COL=V1[,V2]``) keeps only the rows whose COL is one of the values.  Rows with an
     empty value (or the text ``nan``, ``na``, ``none``) are skipped and counted; text that is not
     a number, or an infinite value, is an :class:`InputError` naming the file, the row and the
-    column, as is an empty group name.  Group names read like ids (``1.0`` is ``1``).
+    column, as is an empty group name.  Group names read like ids (``1.0`` is ``1``).  The files
+    of a directory/glob are read in path order and must have the same columns.
 
     Returns:
         :class:`GroupedValues` (one group ``"all"`` without ``group_by``).
     """
-    columns = [c.strip() for c in columns_text.split(",") if c.strip()]
-    if not columns:
-        raise InputError("--columns: expected one or more column names, e.g. error_m")
-    where_col, where_values = _parse_where(where)
-    files = table_files(path)
-    parts, first = [], None
-    for f in files or [str(path)]:
-        table = _open_table(f, fold_case=False)
-        if first is None:
-            first = table
-        elif set(table.names) != set(first.names):
-            raise InputError(f"the columns differ from those of {first.path}; expected every "
-                             f"file of {path} to have the same columns", path=f,
-                             row=table.header_row)
-        parts.append(_table_values(table, columns, group_by, where_col, where_values))
-    if where_col is not None and not any(len(p[1]) for p in parts):
-        raise InputError(f"--where: no row has {where_col} in {sorted(where_values)}", path=path,
-                         column=where_col)
-    values = np.concatenate([p[1] for p in parts])
-    missing = np.concatenate([p[2] for p in parts])
-    if group_by:
-        keys = pa.chunked_array([p[0].cast(pa.large_string()) for p in parts],
-                                type=pa.large_string()).combine_chunks()
-        codes, distinct = _cells.encode(keys.filter(pa.array(~missing)))
-        by_name = np.argsort(np.asarray(distinct, dtype=object), kind="stable")  # as sorted()
-        names = [distinct[i] for i in by_name]
-        rank = np.empty(len(distinct), dtype=np.int64)
-        rank[by_name] = np.arange(len(names))
-        group = rank[codes]
-        order = np.argsort(group, kind="stable")
-        kept = values[~missing][order]
-        offsets = np.concatenate([[0], np.cumsum(np.bincount(group, minlength=len(names)))])
-    else:
-        names, kept = ["all"], values[~missing]
-        offsets = np.array([0, len(kept)])
-    if len(kept) == 0:
-        raise InputError("no rows with values to fit", path=path, column=columns[0])
-    return GroupedValues(names, kept, offsets.astype(np.int64), int(missing.sum()), columns,
-                         group_by)
+    _value_columns(columns_text)
+    _parse_where(where)
+    files = table_files(path) or [str(path)]
+    parts: list[ValuesPart] = []
+    for f in files:  # the first problem in file order is reported
+        parts.append(read_values_part(f, columns_text, group_by, where,
+                                      like=parts[0] if parts else None, table_path=path))
+    return combine_value_parts(path, parts, columns_text, group_by, where)
+
+
+def _same_columns(path, first: ValuesPart, part: ValuesPart) -> None:
+    if set(part.names) != set(first.names):
+        missing = [c for c in first.names if c not in part.names]
+        extra = [c for c in part.names if c not in first.names]
+        diff = "; ".join(x for x in (f"missing {', '.join(missing)}" if missing else "",
+                                     f"extra {', '.join(extra)}" if extra else "") if x)
+        raise InputError(f"the columns differ from those of {first.path} ({diff}); expected "
+                         f"every file of {path} to have the same columns", path=part.path,
+                         row=part.header_row)
 
 
 def read_value_table(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
