@@ -42,6 +42,7 @@ __all__ = [
     "ValuesPart",
     "atomic_path",
     "combine_value_parts",
+    "frame_values_part",
     "group_codes",
     "errors_from_log",
     "log_from_frames",
@@ -91,6 +92,13 @@ class InputError(ValueError):
         prefix = ", ".join(where)
         text = f"{prefix}: {message}" if prefix else message
         super().__init__(" ".join(text.splitlines()))  # one line, whatever the user's cells hold
+
+    def __reduce__(self):  # keeps path/row/column across processes (Dask workers)
+        return _input_error, (self.detail, self.path, self.row, self.column)
+
+
+def _input_error(detail, path, row, column) -> InputError:
+    return InputError(detail, path=path, row=row, column=column)
 
 
 def _output_mode(target: Path) -> int:
@@ -609,11 +617,11 @@ def _arrow_cells(column: pa.ChunkedArray, nullable_int: bool = False):
 
 
 def _frame_table(frame: pd.DataFrame, shown: str, rows: np.ndarray | None = None,
-                 files: np.ndarray | None = None) -> _Table:
+                 files: np.ndarray | None = None, fold_case: bool = True) -> _Table:
     """Raw cells of a DataFrame (in memory): data row k is spreadsheet row k + 2."""
     cells = {}
     for column in frame.columns:
-        name = _norm_name(column)
+        name = _norm_name(column, fold_case)
         if name == "":
             continue
         if name in cells:
@@ -1342,6 +1350,19 @@ def read_values_part(path: str | os.PathLike, columns_text: str, group_by: str |
         keys = keys.filter(pa.array(~missing)).to_numpy(zero_copy_only=False)
     return ValuesPart(str(path), table.names, keys, values[~missing], int(missing.sum()),
                       len(values), table.header_row)
+
+
+def frame_values_part(frame: pd.DataFrame, columns_text: str, group_by: str | None = None,
+                      where: str | None = None, name: str = "<table>") -> ValuesPart:
+    """:func:`read_values_part` of an in-memory table (data row k is row k + 2 in messages)."""
+    columns = _value_columns(columns_text)
+    where_col, where_values = _parse_where(where)
+    table = _frame_table(frame, name, fold_case=False)
+    keys, values, missing, _ = _table_values(table, columns, group_by, where_col, where_values)
+    if keys is not None:
+        keys = keys.filter(pa.array(~missing)).to_numpy(zero_copy_only=False)
+    return ValuesPart(name, table.names, keys, values[~missing], int(missing.sum()), len(values),
+                      table.header_row)
 
 
 def combine_value_parts(path, parts: list[ValuesPart], columns_text: str,

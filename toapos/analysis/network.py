@@ -1,0 +1,684 @@
+"""Per-group error models for a whole network, on one machine or on a Dask cluster (issue 9).
+
+An operator's log holds millions of measurements over thousands of cells, and the error model
+that matters is per cell (or cell x role x kind).  :func:`fit_groups` fits one mixture per group
+of a table (a file, a directory or a glob of CSV/Parquet files, or a DataFrame) and returns the
+records of ``fit.json`` (:func:`toapos.inference.mixture_fit.fit_record`, plus ``n``).
+
+Engines (the numbers do not depend on the engine):
+
+* ``"local"``: the table is read in this process (:func:`toapos.io.read_grouped_values`) and the
+  groups are fitted one after another.
+* ``"dask"``: on a ``distributed`` cluster -- an existing one (``client=`` or ``scheduler=``
+  ADDRESS; nothing is started) or a ``LocalCluster`` of ``workers`` processes started and shut
+  down here.  Each file (partition) is read by a worker (:func:`toapos.io.read_values_part`),
+  split into buckets by a stable hash of the group name, and every bucket (the pieces of all
+  partitions, in file order) is fitted on a worker; the client gathers the records.  Within a
+  group the rows keep the file order, so each group sees exactly the data, in exactly the order,
+  the local engine gives it: identical fits.
+
+Groups with more rows than ``large_group_rows`` are fitted by **map-reduce EM** instead
+(:func:`mapreduce_em`): the group's rows stay in their partitions, every iteration each partition
+returns the sufficient statistics of its rows (per restart and component: sum of
+responsibilities, of r x, of r x x^T, and the log-likelihood), and the client sums them (in
+partition order) and takes the M-step (6.10a-d).  Both engines run it over the same chunks, so
+they agree exactly; it computes the same iteration as :func:`toapos.inference.em.run_em` up to
+round-off.
+
+A group that cannot be fitted (fewer rows than the mixture has parameters, constant values) is
+reported in ``GroupFits.failed`` with its reason; the other groups are fitted.
+
+Processes: workers are started with the ``spawn`` method (``distributed``'s
+``multiprocessing-method``), never forked from a process whose JAX runtime already runs threads;
+they compute in the client's float precision (``jax_enable_x64`` is passed to every task).
+
+Memory: each task holds one partition while reading it (about 5x the partition's value columns;
+other columns are never converted), then only the compact values of its rows (8 bytes per value
+and the group name) until the bucket that owns them is fitted.  The client holds the fit records
+only.  Peak memory per worker is therefore bounded by the partition size plus the worker's share
+of the value column, not by the log size (docs/network.md has the measured figures).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import time
+import warnings
+import zlib
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from toapos.io import (
+    GroupedValues,
+    InputError,
+    ValuesPart,
+    combine_value_parts,
+    frame_values_part,
+    group_codes,
+    read_values_part,
+    table_files,
+)
+
+__all__ = ["ENGINES", "GroupFits", "dask_client", "fit_groups", "mapreduce_em"]
+
+ENGINES = ("local", "dask")
+
+
+class GroupFits(NamedTuple):
+    """Fits of every group of a table.
+
+    Fields:
+        records: ``{group: fit.json record}`` of the fitted groups (name order), each with ``n``
+            (rows fitted) besides the fields of :func:`~toapos.inference.mixture_fit.fit_record`.
+        failed: ``{group: {"n": rows, "error": reason}}`` of the groups that could not be fitted.
+        skipped: rows left out because a value was empty.
+        columns: the value columns; group_by: the group column (None: one group ``all``).
+        engine: ``"local"`` or ``"dask"``.
+    """
+
+    records: dict[str, dict]
+    failed: dict[str, dict]
+    skipped: int
+    columns: list[str]
+    group_by: str | None
+    engine: str
+
+
+# ----------------------------------------------------------------------------------------------
+# One group
+# ----------------------------------------------------------------------------------------------
+
+
+def _use_x64(x64: bool) -> None:
+    import jax
+
+    if bool(jax.config.jax_enable_x64) != x64:
+        jax.config.update("jax_enable_x64", x64)
+
+
+def _fit_one(x: np.ndarray, options: dict) -> dict:
+    """fit.json record of one group (plus ``n``), or ``{"n", "error"}`` when it cannot be fitted."""
+    from toapos.inference.mixture_fit import fit_mixture, fit_record
+
+    data = x[:, 0] if x.shape[1] == 1 else x
+    kw = {k: v for k, v in options.items() if k not in ("num_components", "method")}
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", RuntimeWarning)
+            fit = fit_mixture(data, options["num_components"], method=options["method"], **kw)
+    except ValueError as err:
+        return {"n": int(len(x)), "error": str(err)}
+    record = {**fit_record(fit), "n": int(len(x))}
+    notes = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    if notes:
+        record["warning"] = notes[0]
+    return record
+
+
+def _fit_many(names: list[str], groups: list[np.ndarray], options: dict, x64: bool,
+              tick: Callable[[int], None] | None = None) -> dict[str, dict]:
+    _use_x64(x64)
+    out = {}
+    for name, x in zip(names, groups, strict=True):
+        out[name] = _fit_one(x, options)
+        if tick is not None:
+            tick(1)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Map-reduce EM (one group too large for one worker)
+# ----------------------------------------------------------------------------------------------
+
+
+def _chunk_stats(x: np.ndarray, weights, means, covs, shift, x64: bool):
+    """Sufficient statistics of one chunk for R parameter sets (6.9-6.10): NumPy arrays
+    ``s0 (R, K)``, ``s1 (R, K, D)``, ``s2 (R, K, D, D)`` (of the data minus ``shift``) and the
+    log-likelihood ``(R,)`` of the chunk under each set."""
+    _use_x64(x64)
+    import jax
+    import jax.numpy as jnp
+
+    from toapos.inference.em import e_step
+    from toapos.models.noise import MixtureParams
+
+    y = jnp.asarray(x) - jnp.asarray(shift)
+
+    def one(w, m, c):
+        log_resp, ll = e_step(MixtureParams(w, m - shift, c), y)
+        r = jnp.exp(log_resp)
+        return (jnp.sum(r, axis=0), r.T @ y, jnp.einsum("nk,ni,nj->kij", r, y, y), ll)
+
+    out = jax.jit(jax.vmap(one))(jnp.asarray(weights), jnp.asarray(means), jnp.asarray(covs))
+    return tuple(np.asarray(a) for a in out)
+
+
+def mapreduce_em(map_stats: Callable, num_rows: int, params0, *, max_iter: int = 100,
+                 tol: float = math.exp(-6.0), reg_covar: float = 0.0, shift=None):
+    """Algorithm 5 (eqs. 6.7-6.11) with the E-step spread over chunks held elsewhere.
+
+    ``map_stats(weights, means, covs, shift)`` returns, per chunk (in a fixed order), the
+    statistics of :func:`_chunk_stats`; they are summed here and the M-step (6.10a-d) is taken
+    from the sums: ``pi = S0 / N``, ``mu = S1 / S0``, ``Sigma = S2 / S0 - mu mu^T + reg I``
+    (on data centred by ``shift``, so no cancellation for data far from the origin).  Every
+    restart (leading axis R of ``params0``) has its own stopping rule, as in
+    :func:`toapos.inference.em.iterate`: stop after iteration j when ``l_j - l_{j-1} < tol`` or
+    ``j == max_iter``, keeping the parameters whose log-likelihood was l_j.
+
+    Returns:
+        ``(weights (R, K), means (R, K, D), covs (R, K, D, D), log_likelihood (R,),
+        num_iterations (R,), converged (R,))`` as NumPy arrays.
+    """
+    w = np.array(params0.weights, dtype=np.float64)
+    m = np.array(params0.means, dtype=np.float64)
+    c = np.array(params0.covariances, dtype=np.float64)
+    r, k, d = m.shape
+    shift = np.zeros(d) if shift is None else np.asarray(shift, dtype=np.float64)
+    eps = 10 * np.finfo(np.float64).eps
+    done = np.zeros(r, dtype=bool)
+    conv = np.zeros(r, dtype=bool)
+    its = np.zeros(r, dtype=np.int64)
+    prev = np.full(r, -np.inf)
+    final_ll = np.full(r, -np.inf)
+    for j in range(max_iter + 1):
+        parts = map_stats(w, m, c, shift)
+        s0 = sum(p[0] for p in parts)
+        s1 = sum(p[1] for p in parts)
+        s2 = sum(p[2] for p in parts)
+        ll = sum(p[3] for p in parts)
+        stop = ~done & (((j >= 1) & (ll - prev < tol)) | (j >= max_iter) | ~np.isfinite(ll))
+        conv |= stop & (j >= 1) & (ll - prev < tol) & np.isfinite(ll)
+        final_ll = np.where(stop, ll, final_ll)
+        its = np.where(stop, j, its)
+        done |= stop
+        if done.all():
+            break
+        n_k = s0 + eps
+        mu = s1 / n_k[..., None]
+        cov = s2 / n_k[..., None, None] - mu[..., :, None] * mu[..., None, :]
+        cov = 0.5 * (cov + np.swapaxes(cov, -1, -2)) + reg_covar * np.eye(d)
+        live = ~done
+        w = np.where(live[:, None], n_k / num_rows, w)
+        m = np.where(live[:, None, None], mu + shift, m)
+        c = np.where(live[:, None, None, None], cov, c)
+        prev = np.where(live, ll, prev)
+    return w, m, c, final_ll, its, conv
+
+
+def _large_group_record(map_stats, n: int, sample: np.ndarray, moments, options: dict) -> dict:
+    """fit.json record of one large group fitted by :func:`mapreduce_em` (EM only)."""
+    import jax
+    import jax.numpy as jnp
+
+    from toapos.inference.em import _init_batch
+    from toapos.inference.mixture_fit import num_parameters
+
+    t0 = time.perf_counter()
+    mean, var = moments
+    k = int(options["num_components"])
+    restarts = int(options.get("num_restarts") or 4)
+    reg = options.get("reg_covar")
+    reg = 1e-6 * float(np.mean(var)) if reg is None else float(reg)
+    inits = _init_batch(jax.random.PRNGKey(int(options.get("seed", 0))), jnp.asarray(sample), k,
+                        restarts, options.get("init") or "mixed")
+    w, m, c, ll, its, conv = mapreduce_em(
+        map_stats, n, inits, max_iter=int(options.get("max_iter") or 100),
+        tol=float(options["tol"]) if options.get("tol") is not None else math.exp(-6.0),
+        reg_covar=reg, shift=mean)
+    score = np.where(np.isfinite(ll), ll, -np.inf)
+    b = int(np.argmax(score))
+    if not np.isfinite(score[b]):
+        return {"n": n, "error": "em: every restart produced a non-finite log-likelihood"}
+    j = num_parameters(k, m.shape[-1])
+    return {"method": "em", "num_components": k, "dim": int(m.shape[-1]),
+            "weights": w[b].tolist(), "means": m[b].tolist(), "covariances": c[b].tolist(),
+            "log_likelihood": float(ll[b]), "aic": -2.0 * float(ll[b]) + 2.0 * j,
+            "bic": -2.0 * float(ll[b]) + j * math.log(n), "num_iterations": int(its[b]),
+            "converged": bool(conv[b]), "seconds": time.perf_counter() - t0, "n": n,
+            "fitted_by": "map-reduce EM"}
+
+
+def _moments(chunks: list[tuple[int, np.ndarray, np.ndarray]]):
+    """Mean and variance per dimension from per-chunk ``(n, sum, sum of squares about the chunk
+    mean)`` (Chan's parallel combination)."""
+    n, mean, m2 = 0, None, None
+    for cn, csum, cm2 in chunks:
+        if cn == 0:
+            continue
+        cmean = csum / cn
+        if mean is None:
+            n, mean, m2 = cn, cmean, cm2
+            continue
+        delta = cmean - mean
+        total = n + cn
+        mean = mean + delta * cn / total
+        m2 = m2 + cm2 + delta**2 * n * cn / total
+        n = total
+    return mean, m2 / n
+
+
+def _chunk_moments(x: np.ndarray):
+    if len(x) == 0:
+        return 0, np.zeros(x.shape[1]), np.zeros(x.shape[1])
+    return len(x), x.sum(axis=0), ((x - x.mean(axis=0)) ** 2).sum(axis=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Engines
+# ----------------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def dask_client(client=None, *, workers: int | None = None,
+                scheduler: str | None = None) -> Iterator[Any]:
+    """A ``distributed.Client``: the one given, one connected to ``scheduler`` (nothing started),
+    or one of a ``LocalCluster`` of ``workers`` processes (default: one per core) that is shut
+    down on exit.  Workers are spawned, never forked.
+
+    Raises:
+        InputError: the scheduler cannot be reached, or ``workers`` is not positive.
+    """
+    if client is not None:
+        yield client
+        return
+    import dask
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        try:
+            with dask.config.set({"distributed.comm.timeouts.connect": "10s"}):
+                connected = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError, ValueError) as err:
+            reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise InputError(f"--scheduler {scheduler}: cannot reach a Dask scheduler there "
+                             f"({reason}); expected the address of a running scheduler, e.g. "
+                             "tcp://10.0.0.5:8786") from None
+        try:
+            yield connected
+        finally:
+            connected.close()
+        return
+    if workers is not None and workers < 1:
+        raise InputError(f"--workers: expected a positive integer, found {workers}")
+    n = workers or os.cpu_count() or 1
+    env = {"JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
+    with dask.config.set({"distributed.worker.multiprocessing-method": "spawn",
+                          "distributed.worker.daemon": False}):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=None, env=env, silence_logs=40)
+    try:
+        with Client(cluster) as c:
+            yield c
+    finally:
+        cluster.close()
+
+
+def _bucket_of(names: np.ndarray, num_buckets: int) -> np.ndarray:
+    """Stable bucket of each group name (CRC-32, the same in every process)."""
+    codes, distinct = pd.factorize(names)
+    per = np.array([zlib.crc32(str(v).encode("utf-8")) % num_buckets for v in distinct],
+                   dtype=np.int64)
+    return per[codes] if len(codes) else np.zeros(0, dtype=np.int64)
+
+
+def _split(part: ValuesPart, num_buckets: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The rows of a partition by bucket: ``[(names, values)] * num_buckets`` (file order kept)."""
+    if part.keys is None:
+        return [(np.full(len(part.values), "all", dtype=object), part.values)] + [
+            (np.zeros(0, dtype=object), part.values[:0])] * (num_buckets - 1)
+    bucket = _bucket_of(part.keys, num_buckets)
+    return [(part.keys[bucket == b], part.values[bucket == b]) for b in range(num_buckets)]
+
+
+def _light(part: ValuesPart) -> ValuesPart:
+    return part._replace(keys=None, values=np.zeros((len(part.values), 0)))
+
+
+def _group_pieces(pieces, exclude: frozenset) -> tuple[list[str], list[np.ndarray]]:
+    keys = np.concatenate([p[0] for p in pieces]) if pieces else np.zeros(0, dtype=object)
+    values = np.concatenate([p[1] for p in pieces])
+    if exclude:
+        keep = ~pd.Series(keys).isin(exclude).to_numpy()
+        keys, values = keys[keep], values[keep]
+    if len(keys) == 0:
+        return [], []
+    names, group = group_codes(keys)
+    order = np.argsort(group, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(group, minlength=len(names)))])
+    values = values[order]
+    return names, [values[bounds[g]:bounds[g + 1]] for g in range(len(names))]
+
+
+def _fit_bucket(options: dict, x64: bool, exclude: frozenset, *pieces) -> dict[str, dict]:
+    names, groups = _group_pieces(pieces, exclude)
+    return _fit_many(names, groups, options, x64)
+
+
+def _group_rows(part: ValuesPart, name: str) -> np.ndarray:
+    if part.keys is None:
+        return part.values
+    return part.values[part.keys == name]
+
+
+def _sizes(part: ValuesPart) -> dict[str, int]:
+    if part.keys is None:
+        return {"all": len(part.values)}
+    return pd.Series(part.keys).value_counts(sort=False).to_dict()
+
+
+# ----------------------------------------------------------------------------------------------
+# fit_groups
+# ----------------------------------------------------------------------------------------------
+
+
+def _options(num_components: int, method: str, seed: int, fit_options: dict) -> dict:
+    allowed = {"max_iter", "tol", "num_restarts", "num_warmup", "num_samples", "num_chains",
+               "init", "reg_covar", "a_rule", "prior", "point_estimate"}
+    unknown = set(fit_options) - allowed
+    if unknown:
+        raise TypeError(f"fit_groups() got unexpected options {sorted(unknown)}")
+    return {"num_components": int(num_components), "method": method, "seed": int(seed),
+            **{k: v for k, v in fit_options.items() if v is not None}}
+
+
+def _x64() -> bool:
+    import jax
+
+    return bool(jax.config.jax_enable_x64)
+
+
+def _finish(records: dict[str, dict], skipped: int, columns, group_by, engine) -> GroupFits:
+    ordered = dict(sorted(records.items()))
+    fitted = {k: v for k, v in ordered.items() if "error" not in v}
+    failed = {k: v for k, v in ordered.items() if "error" in v}
+    return GroupFits(fitted, failed, skipped, list(columns), group_by, engine)
+
+
+def fit_groups(table_or_path, by: str | None = None, *, columns: str = "error_m",
+               num_components: int = 2, method: str = "em", where: str | None = None,
+               seed: int = 0, engine: str = "local", client=None, workers: int | None = None,
+               scheduler: str | None = None, large_group_rows: int | None = None,
+               quiet: bool = True, **fit_options) -> GroupFits:
+    """Fit one Gaussian mixture per group of a table, locally or on a Dask cluster.
+
+    Args:
+        table_or_path: a CSV/Parquet file, a directory or glob of them (one table), or a
+            DataFrame.
+        by: the group column (e.g. ``"cell"``); None fits the whole table as group ``all``.
+        columns: comma-separated value column(s) (1-D or D-dimensional data).
+        num_components: K (Gaussian components).
+        method: ``em``, ``qb``, ``gibbs`` or ``nuts`` (see :func:`toapos.fit_mixture`).
+        where: ``COL=V1[,V2]`` keeps only the rows whose COL is one of the values.
+        seed: seed of every fit (the same for every group).
+        engine: ``"local"`` or ``"dask"``.
+        client: an existing ``distributed.Client`` (dask engine; nothing is started or closed).
+        workers: processes of the ``LocalCluster`` started for this call (dask engine).
+        scheduler: address of a running scheduler (dask engine; nothing is started).
+        large_group_rows: groups with more rows are fitted by :func:`mapreduce_em` over their
+            partitions (EM only; default: none).
+        quiet: no progress bar on stderr.
+        **fit_options: ``max_iter``, ``tol``, ``num_restarts``, ``init``, ``reg_covar``,
+            ``a_rule``, ... as :func:`toapos.fit_mixture` takes them.
+
+    Returns:
+        :class:`GroupFits` (identical numbers for both engines).
+
+    Raises:
+        InputError: a bad table (file, row and column named), a missing group or value column,
+            an unreachable scheduler; ValueError for an unknown engine or method.
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {', '.join(ENGINES)}; got {engine!r}")
+    from toapos.inference.mixture_fit import METHODS
+
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+    if large_group_rows is not None and method != "em":
+        raise ValueError("large_group_rows (map-reduce EM) needs method='em'")
+    options = _options(num_components, method, seed, fit_options)
+    if engine == "local":
+        return _fit_local(table_or_path, by, columns, where, options, large_group_rows, quiet)
+    with dask_client(client, workers=workers, scheduler=scheduler) as c:
+        return _fit_dask(c, table_or_path, by, columns, where, options, large_group_rows, quiet)
+
+
+def _fit_local(table_or_path, by, columns, where, options, large, quiet) -> GroupFits:
+    from toapos._progress import progress
+
+    if isinstance(table_or_path, pd.DataFrame):
+        parts = [frame_values_part(table_or_path, columns, by, where)]
+    else:
+        files = table_files(table_or_path) or [str(table_or_path)]
+        parts = []
+        for f in progress(files, desc="reading", quiet=quiet or len(files) < 2, unit="file"):
+            parts.append(read_values_part(f, columns, by, where, like=parts[0] if parts else None,
+                                          table_path=table_or_path))
+    grouped: GroupedValues = combine_value_parts(
+        table_or_path if not isinstance(table_or_path, pd.DataFrame) else "<table>", parts,
+        columns, by, where)
+    x64 = _x64()
+    sizes = grouped.sizes
+    records: dict[str, dict] = {}
+    big = [g for g, s in enumerate(sizes) if large is not None and s > large]
+    for g in big:
+        name = grouped.names[g]
+        chunks = [_group_rows(p, name) for p in parts]
+
+        def map_stats(w, m, c, shift, chunks=chunks):
+            return [_chunk_stats(x, w, m, c, shift, x64) for x in chunks if len(x)]
+
+        moments = _moments([_chunk_moments(x) for x in chunks])
+        records[name] = _large_group_record(map_stats, int(sizes[g]), _sample(chunks),
+                                            moments, options)
+    small = [g for g in range(len(sizes)) if g not in set(big)]
+    with progress(total=len(small), desc="fitting", quiet=quiet, unit="group") as bar:
+        records.update(_fit_many([grouped.names[g] for g in small],
+                                 [grouped.group(g) for g in small], options, x64, bar.update))
+    return _finish(records, grouped.skipped, grouped.columns, by, "local")
+
+
+_SAMPLE_ROWS = 100_000
+
+
+def _sample(chunks: list[np.ndarray]) -> np.ndarray:
+    """The first rows of a large group in file order: the data its EM starts are drawn from."""
+    out, left = [], _SAMPLE_ROWS
+    for x in chunks:
+        if left <= 0:
+            break
+        out.append(x[:left])
+        left -= len(out[-1])
+    return np.concatenate(out)
+
+
+def _raise_first_error(futures) -> None:
+    """Raise the exception of the first failed future, in the given (file) order."""
+    from distributed import wait
+
+    wait(futures)
+    for f in futures:
+        if f.status == "error":
+            raise f.exception()
+
+
+def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet) -> GroupFits:
+    from distributed import as_completed
+
+    from toapos._progress import progress
+
+    x64 = _x64()
+    if isinstance(table_or_path, pd.DataFrame):  # validated here, its values sent out
+        part_futs = [client.scatter(frame_values_part(table_or_path, columns, by, where))]
+        source = "<table>"
+    else:
+        files = table_files(table_or_path) or [str(table_or_path)]
+        first = client.submit(read_values_part, files[0], columns, by, where, pure=False)
+        _raise_first_error([first])
+        like = client.submit(_light, first).result()
+        part_futs = [first] + [client.submit(read_values_part, f, columns, by, where, like=like,
+                                             table_path=table_or_path, pure=False)
+                               for f in files[1:]]
+        source = table_or_path
+    with progress(total=len(part_futs), desc="reading", quiet=quiet, unit="part") as bar:
+        for _ in as_completed(part_futs):
+            bar.update(1)
+    _raise_first_error(part_futs)
+    lights = client.gather([client.submit(_light, f) for f in part_futs])
+    combine_value_parts(source, lights, columns, None, where)  # column, where and emptiness checks
+    sizes: dict[str, int] = {}
+    for s in client.gather([client.submit(_sizes, f) for f in part_futs]):
+        for k, v in s.items():
+            sizes[k] = sizes.get(k, 0) + int(v)
+    big = sorted(k for k, v in sizes.items() if large is not None and v > large)
+    records: dict[str, dict] = {}
+    for name in big:
+        chunk_futs = [client.submit(_group_rows, f, name) for f in part_futs]
+        counts = client.gather([client.submit(len, f) for f in chunk_futs])
+        chunk_futs = [f for f, n in zip(chunk_futs, counts, strict=True) if n]
+
+        def map_stats(w, m, c, shift, chunk_futs=chunk_futs):
+            futs = [client.submit(_chunk_stats, f, w, m, c, shift, x64, pure=False)
+                    for f in chunk_futs]
+            return client.gather(futs)
+
+        moments = _moments(client.gather([client.submit(_chunk_moments, f) for f in chunk_futs]))
+        sample = _sample(client.gather([client.submit(_head, f, _SAMPLE_ROWS)
+                                        for f in chunk_futs]))
+        records[name] = _large_group_record(map_stats, sizes[name], sample, moments, options)
+        del chunk_futs
+    num_buckets = max(1, min(len(sizes) - len(big), 4 * sum(client.nthreads().values())))
+    split = [client.submit(_split, f, num_buckets) for f in part_futs]
+    exclude = frozenset(big)
+    bucket_futs = []
+    for b in range(num_buckets):
+        pieces = [client.submit(_item, s, b) for s in split]
+        bucket_futs.append(client.submit(_fit_bucket, options, x64, exclude, *pieces,
+                                         pure=False))
+    del split, part_futs
+    with progress(total=len(sizes) - len(big), desc="fitting", quiet=quiet, unit="group") as bar:
+        for fut in as_completed(bucket_futs):
+            if fut.status == "error":
+                continue
+            part = fut.result()
+            records.update(part)
+            bar.update(len(part))
+    _raise_first_error(bucket_futs)
+    skipped = sum(p.skipped for p in lights)
+    return _finish(records, skipped, [c.strip() for c in columns.split(",") if c.strip()], by,
+                   "dask")
+
+
+def _item(seq, i):
+    return seq[i]
+
+
+def _head(x: np.ndarray, n: int) -> np.ndarray:
+    return x[:n]
+
+
+# ----------------------------------------------------------------------------------------------
+# fit.json / fits.parquet
+# ----------------------------------------------------------------------------------------------
+
+
+def fits_frame(fits: GroupFits) -> pd.DataFrame:
+    """One row per group: the group key, ``K``, ``n``, ``converged``, ``log_likelihood``,
+    ``weight_k``, ``mean_k[_d]``, ``var_k[_d]`` / ``cov_k_i_j`` (named columns), and for a group
+    that could not be fitted its ``error`` (numbers NaN)."""
+    rows = []
+    key = fits.group_by or "group"
+    for name, rec in {**fits.records, **fits.failed}.items():
+        row: dict[str, Any] = {key: name, "n": rec["n"]}
+        if "error" in rec:
+            row["error"] = rec["error"]
+            rows.append(row)
+            continue
+        k, d = rec["num_components"], rec["dim"]
+        row.update({"method": rec["method"], "K": k, "dim": d, "converged": rec["converged"],
+                    "log_likelihood": rec["log_likelihood"], "aic": rec["aic"],
+                    "bic": rec["bic"], "num_iterations": rec["num_iterations"], "error": ""})
+        w, mu, cov = (np.asarray(rec[f]) for f in ("weights", "means", "covariances"))
+        for j in range(k):
+            row[f"weight_{j}"] = float(w[j])
+            for a in range(d):
+                row[f"mean_{j}" + (f"_{a}" if d > 1 else "")] = float(mu[j, a])
+            if d == 1:
+                row[f"var_{j}"] = float(cov[j, 0, 0])
+            else:
+                for a in range(d):
+                    for b in range(a, d):
+                        row[f"cov_{j}_{a}_{b}"] = float(cov[j, a, b])
+        rows.append(row)
+    frame = pd.DataFrame(rows)
+    return frame.sort_values(key, kind="stable").reset_index(drop=True)
+
+
+def read_fits_table(path: str | os.PathLike) -> dict:
+    """A ``fits.parquet`` (:func:`fits_frame`) as the fit.json-like ``{"groups": {...}}`` dict.
+
+    Groups that were not fitted (an ``error``) are left out.  The first column is the group key.
+
+    Raises:
+        InputError: not a fits table (file named).
+    """
+    shown = str(path)
+    try:
+        frame = pd.read_parquet(path)
+    except Exception as err:  # noqa: BLE001 - any reader failure is a bad input file
+        raise InputError(f"cannot read it as Parquet ({str(err).splitlines()[0]})",
+                         path=shown) from None
+    needed = {"K", "dim", "n", "weight_0"}
+    if not needed <= set(frame.columns):
+        raise InputError("not a fits table: expected the columns K, dim, n, weight_0, mean_0, "
+                         "... that 'toapos fit --out fits.parquet' writes", path=shown)
+    key = frame.columns[0]
+    groups = {}
+    for i, row in frame.iterrows():
+        if isinstance(row.get("error"), str) and row["error"]:
+            continue
+        k, d = int(row["K"]), int(row["dim"])
+        means = [[row[f"mean_{j}" + (f"_{a}" if d > 1 else "")] for a in range(d)]
+                 for j in range(k)]
+        covs = []
+        for j in range(k):
+            if d == 1:
+                covs.append([[row[f"var_{j}"]]])
+                continue
+            c = np.zeros((d, d))
+            for a in range(d):
+                for b in range(a, d):
+                    c[a, b] = c[b, a] = row[f"cov_{j}_{a}_{b}"]
+            covs.append(c.tolist())
+        values = [row[f"weight_{j}"] for j in range(k)] + [v for m in means for v in m]
+        if not np.all(np.isfinite(np.asarray(values, dtype=float))):
+            raise InputError("expected finite weights and means", path=shown, row=int(i) + 2)
+        groups[str(row[key])] = {
+            "method": row.get("method", "em"), "num_components": k, "dim": d,
+            "weights": [float(row[f"weight_{j}"]) for j in range(k)], "means": means,
+            "covariances": covs, "log_likelihood": float(row["log_likelihood"]),
+            "converged": bool(row["converged"]), "n": int(row["n"])}
+    return {"groups": groups}
+
+
+def fits_json(fits: GroupFits) -> dict:
+    """The fit.json object of a grouped fit: ``{"groups": {...}}`` (and ``not_fitted``)."""
+    out: dict[str, Any] = {"groups": fits.records}
+    if fits.failed:
+        out["not_fitted"] = fits.failed
+    return out
+
+
+def write_fits(path: str | os.PathLike, fits: GroupFits) -> Path:
+    """Write ``fit.json`` (``.json``) or ``fits.parquet`` (``.parquet``) atomically."""
+    from toapos.io import write_json, write_table
+
+    if Path(path).suffix.lower() == ".parquet":
+        return write_table(path, fits_frame(fits))
+    return write_json(path, fits_json(fits) if fits.group_by else next(iter(
+        fits.records.values())))
