@@ -341,10 +341,10 @@ def test_value_table_same_as_before(tmp_path, rng, ext, group_by, where):
     frame.to_csv(path, index=False) if ext == "csv" else frame.to_parquet(path)
     new = tio.read_value_table(path, "error_m,y", group_by, where)
     old = ref.read_value_table(path, "error_m,y", group_by, where)
-    assert new[1:] == old[1:]
-    assert list(new[0]) == list(old[0])
+    assert (new.skipped, new.columns, new.weights) == (old[1], old[2], None)
+    assert list(new.groups) == list(old[0])
     for name in old[0]:
-        np.testing.assert_array_equal(new[0][name], old[0][name])
+        np.testing.assert_array_equal(new.groups[name], old[0][name])
 
 
 def test_value_table_directory_and_messages(tmp_path, rng):

@@ -39,6 +39,7 @@ __all__ = [
     "FieldLog",
     "GroupedValues",
     "InputError",
+    "ValueTable",
     "ValuesPart",
     "atomic_path",
     "combine_value_parts",
@@ -1216,11 +1217,13 @@ class GroupedValues(NamedTuple):
     Fields:
         names: ``(num_groups,)`` group names, sorted (``["all"]`` without a group column).
         values: ``(num_rows, dim)`` float64, the rows of group g at ``offsets[g]:offsets[g + 1]``
-            (file order within a group); rows with an empty value are left out.
+            (file order within a group); rows with an empty value (or weight 0) are left out.
         offsets: ``(num_groups + 1,)`` int64 start of each group in ``values``.
         skipped: rows left out because a value was empty (or ``nan``/``na``/``none``).
         columns: the value columns.
         group_by: the group column (None without one).
+        weights: ``(num_rows,)`` frequency weights aligned with ``values`` (None without a
+            weight column).
     """
 
     names: list[str]
@@ -1229,6 +1232,7 @@ class GroupedValues(NamedTuple):
     skipped: int
     columns: list[str]
     group_by: str | None
+    weights: np.ndarray | None = None
 
     @property
     def sizes(self) -> np.ndarray:
@@ -1238,6 +1242,10 @@ class GroupedValues(NamedTuple):
     def group(self, g: int) -> np.ndarray:
         """``(n_g, dim)`` values of group ``g`` (a view)."""
         return self.values[self.offsets[g]:self.offsets[g + 1]]
+
+    def group_weights(self, g: int) -> np.ndarray | None:
+        """``(n_g,)`` weights of group ``g`` (None without a weight column)."""
+        return None if self.weights is None else self.weights[self.offsets[g]:self.offsets[g + 1]]
 
     def as_dict(self) -> dict[str, np.ndarray]:
         """``{name: (n_g, dim) array}`` in name order."""
@@ -1258,9 +1266,28 @@ def _parse_where(where: str | None):
 _SKIPPED_WORDS = ("nan", "na", "none")
 
 
-def _table_values(table: _Table, columns: list[str], group_by: str | None, where_col, where_values):
-    """``(keys, values, missing, rows)`` of one table; ``keys`` a text array (or None)."""
-    for col in [*columns, *([group_by] if group_by else []), *([where_col] if where_col else [])]:
+def _value_cells(table: _Table, col: str, keep) -> tuple[np.ndarray, np.ndarray]:
+    """``(values, empty)`` of a numeric column; text or an infinite value is an InputError."""
+    cells = table.cells[col]
+    x, empty, bad = _cells.as_numbers(cells)
+    if _cells.is_text(cells):  # an exported spreadsheet's nan / NA / None: an empty value
+        word = _cells.isin(_cells.lower(cells), _SKIPPED_WORDS)
+        empty, bad = empty | word, bad & ~word
+    if keep is not None:
+        bad &= keep
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError(f"expected a finite number, found {str(_cells.item(cells, i))[:40]!r}",
+                         path=table.where(i), row=int(table.rows[i]), column=col)
+    return x, empty
+
+
+def _table_values(table: _Table, columns: list[str], group_by: str | None, where_col, where_values,
+                  weight_column: str | None = None):
+    """``(keys, values, missing, weights)`` of the rows of one table kept by ``where``; ``keys``
+    a text array (None without a group column), ``weights`` None without a weight column."""
+    extra = [c for c in (group_by, where_col, weight_column) if c]
+    for col in [*columns, *extra]:
         if col not in table.cells:
             raise InputError(f"no such column; the table has: {', '.join(table.names)}",
                              path=table.path, column=col)
@@ -1270,20 +1297,17 @@ def _table_values(table: _Table, columns: list[str], group_by: str | None, where
     values = np.empty((len(table.rows), len(columns)))
     missing = np.zeros(len(table.rows), dtype=bool)
     for j, col in enumerate(columns):
-        cells = table.cells[col]
-        x, empty, bad = _cells.as_numbers(cells)
-        if _cells.is_text(cells):  # an exported spreadsheet's nan / NA / None: an empty value
-            word = _cells.isin(_cells.lower(cells), _SKIPPED_WORDS)
-            empty, bad = empty | word, bad & ~word
-        if keep is not None:
-            bad &= keep
+        values[:, j], empty = _value_cells(table, col, keep)
+        missing |= empty
+    weights = None
+    if weight_column:
+        weights, empty = _value_cells(table, weight_column, keep)
+        bad = (empty | (weights < 0)) & (keep if keep is not None else True)
         if bad.any():
             i = int(np.argmax(bad))
-            raise InputError(f"expected a finite number, found "
-                             f"{str(_cells.item(cells, i))[:40]!r}", path=table.where(i),
-                             row=int(table.rows[i]), column=col)
-        values[:, j] = x
-        missing |= empty
+            found = "an empty cell" if empty[i] else f"{weights[i]:g}"
+            raise InputError(f"expected a non-negative weight, found {found}",
+                             path=table.where(i), row=int(table.rows[i]), column=weight_column)
     keys = _cells.as_ids(table.cells[group_by]) if group_by else None
     if keys is not None:
         blank = _cells.equal(keys, "") & ~missing & (keep if keep is not None else True)
@@ -1292,11 +1316,10 @@ def _table_values(table: _Table, columns: list[str], group_by: str | None, where
             raise InputError("expected a group name, found an empty cell", path=table.where(i),
                              row=int(table.rows[i]), column=group_by)
     if keep is not None:
-        values, missing, rows = values[keep], missing[keep], table.rows[keep]
+        values, missing = values[keep], missing[keep]
+        weights = weights[keep] if weights is not None else None
         keys = keys.filter(pa.array(keep)) if keys is not None else None
-    else:
-        rows = table.rows
-    return keys, values, missing, rows
+    return keys, values, missing, weights
 
 
 class ValuesPart(NamedTuple):
@@ -1310,6 +1333,7 @@ class ValuesPart(NamedTuple):
         skipped: rows left out because a value was empty.
         matched: rows kept by ``where`` (all rows without it), empty values included.
         header_row: the header's row (for messages).
+        weights: ``(n,)`` weights of the rows (None without a weight column; zeros kept).
     """
 
     path: str
@@ -1319,6 +1343,7 @@ class ValuesPart(NamedTuple):
     skipped: int
     matched: int
     header_row: int
+    weights: np.ndarray | None = None
 
 
 def _value_columns(columns_text: str) -> list[str]:
@@ -1328,9 +1353,21 @@ def _value_columns(columns_text: str) -> list[str]:
     return columns
 
 
+def _part(path: str, table: _Table, columns_text, group_by, where, weight_column) -> ValuesPart:
+    columns = _value_columns(columns_text)
+    where_col, where_values = _parse_where(where)
+    keys, values, missing, weights = _table_values(table, columns, group_by, where_col,
+                                                   where_values, weight_column)
+    if keys is not None:
+        keys = keys.filter(pa.array(~missing)).to_numpy(zero_copy_only=False)
+    return ValuesPart(path, table.names, keys, values[~missing], int(missing.sum()),
+                      len(values), table.header_row,
+                      None if weights is None else weights[~missing])
+
+
 def read_values_part(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
-                     where: str | None = None, *, like: ValuesPart | None = None,
-                     table_path=None) -> ValuesPart:
+                     where: str | None = None, weight_column: str | None = None, *,
+                     like: ValuesPart | None = None, table_path=None) -> ValuesPart:
     """Read the numeric ``columns`` (and group names) of one file; see :func:`read_grouped_values`.
 
     What the Dask engine runs on a worker per partition; a file without matching rows is not an
@@ -1338,40 +1375,32 @@ def read_values_part(path: str | os.PathLike, columns_text: str, group_by: str |
     file's part, values not needed) makes a file whose columns differ an error before its cells
     are read; ``table_path`` is the directory/glob named in that message.
     """
-    columns = _value_columns(columns_text)
-    where_col, where_values = _parse_where(where)
+    _value_columns(columns_text)
+    _parse_where(where)
     table = _open_table(path, fold_case=False)
     if like is not None:
         _same_columns(table_path or path, like, ValuesPart(str(path), table.names, None,
                                                            np.zeros((0, 0)), 0, 0,
                                                            table.header_row))
-    keys, values, missing, _ = _table_values(table, columns, group_by, where_col, where_values)
-    if keys is not None:
-        keys = keys.filter(pa.array(~missing)).to_numpy(zero_copy_only=False)
-    return ValuesPart(str(path), table.names, keys, values[~missing], int(missing.sum()),
-                      len(values), table.header_row)
+    return _part(str(path), table, columns_text, group_by, where, weight_column)
 
 
 def frame_values_part(frame: pd.DataFrame, columns_text: str, group_by: str | None = None,
-                      where: str | None = None, name: str = "<table>") -> ValuesPart:
+                      where: str | None = None, weight_column: str | None = None,
+                      name: str = "<table>") -> ValuesPart:
     """:func:`read_values_part` of an in-memory table (data row k is row k + 2 in messages)."""
-    columns = _value_columns(columns_text)
-    where_col, where_values = _parse_where(where)
     table = _frame_table(frame, name, fold_case=False)
-    keys, values, missing, _ = _table_values(table, columns, group_by, where_col, where_values)
-    if keys is not None:
-        keys = keys.filter(pa.array(~missing)).to_numpy(zero_copy_only=False)
-    return ValuesPart(name, table.names, keys, values[~missing], int(missing.sum()), len(values),
-                      table.header_row)
+    return _part(name, table, columns_text, group_by, where, weight_column)
 
 
 def combine_value_parts(path, parts: list[ValuesPart], columns_text: str,
-                        group_by: str | None = None, where: str | None = None) -> GroupedValues:
+                        group_by: str | None = None, where: str | None = None,
+                        weight_column: str | None = None) -> GroupedValues:
     """Group the values of a table's files (in file order) into :class:`GroupedValues`.
 
     Raises:
         InputError: a file whose columns differ from the first file's, no row matching
-            ``where``, or no value at all.
+            ``where``, no value at all, or a group (or table) whose weights are all zero.
     """
     columns = _value_columns(columns_text)
     where_col, where_values = _parse_where(where)
@@ -1381,16 +1410,26 @@ def combine_value_parts(path, parts: list[ValuesPart], columns_text: str,
         raise InputError(f"--where: no row has {where_col} in {sorted(where_values)}", path=path,
                          column=where_col)
     values = np.concatenate([p.values for p in parts])
+    skipped = sum(p.skipped for p in parts)
+    weights = np.concatenate([p.weights for p in parts]) if weight_column else None
+    if group_by:
+        names, group = group_codes(np.concatenate([p.keys for p in parts]))
+    else:
+        names, group = ["all"], np.zeros(len(values), dtype=np.int64)
+    if weights is not None:
+        positive = np.bincount(group, weights=(weights > 0), minlength=len(names)) > 0
+        if len(values) and not positive.all():
+            g = int(np.argmin(positive))
+            what = f" of group {group_by}={names[g]}" if group_by else ""
+            raise InputError(f"the weights{what} are all zero", path=path, column=weight_column)
+        use = weights > 0
+        values, weights, group = values[use], weights[use], group[use]
     if len(values) == 0:
         raise InputError("no rows with values to fit", path=path, column=columns[0])
-    skipped = sum(p.skipped for p in parts)
-    if not group_by:
-        return GroupedValues(["all"], values, np.array([0, len(values)]), skipped, columns, None)
-    names, group = group_codes(np.concatenate([p.keys for p in parts]))
     order = np.argsort(group, kind="stable")
     offsets = np.concatenate([[0], np.cumsum(np.bincount(group, minlength=len(names)))])
     return GroupedValues(names, values[order], offsets.astype(np.int64), skipped, columns,
-                         group_by)
+                         group_by, None if weights is None else weights[order])
 
 
 def group_codes(keys: np.ndarray) -> tuple[list[str], np.ndarray]:
@@ -1404,7 +1443,8 @@ def group_codes(keys: np.ndarray) -> tuple[list[str], np.ndarray]:
 
 
 def read_grouped_values(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
-                        where: str | None = None) -> GroupedValues:
+                        where: str | None = None,
+                        weight_column: str | None = None) -> GroupedValues:
     """Read the numeric ``columns`` of a table (a file, a directory or a glob), split by a column.
 
     Any table works, not only field logs; column names are matched exactly (after trimming).
@@ -1413,6 +1453,9 @@ def read_grouped_values(path: str | os.PathLike, columns_text: str, group_by: st
     a number, or an infinite value, is an :class:`InputError` naming the file, the row and the
     column, as is an empty group name.  Group names read like ids (``1.0`` is ``1``).  The files
     of a directory/glob are read in path order and must have the same columns.
+    ``weight_column`` names a column of non-negative frequency weights (a row of weight 2 counts
+    twice): an empty, non-numeric, negative or infinite weight is an InputError, rows of weight 0
+    are left out, and a group (or table) whose weights are all zero is an InputError.
 
     Returns:
         :class:`GroupedValues` (one group ``"all"`` without ``group_by``).
@@ -1422,9 +1465,9 @@ def read_grouped_values(path: str | os.PathLike, columns_text: str, group_by: st
     files = table_files(path) or [str(path)]
     parts: list[ValuesPart] = []
     for f in files:  # the first problem in file order is reported
-        parts.append(read_values_part(f, columns_text, group_by, where,
+        parts.append(read_values_part(f, columns_text, group_by, where, weight_column,
                                       like=parts[0] if parts else None, table_path=path))
-    return combine_value_parts(path, parts, columns_text, group_by, where)
+    return combine_value_parts(path, parts, columns_text, group_by, where, weight_column)
 
 
 def _same_columns(path, first: ValuesPart, part: ValuesPart) -> None:
@@ -1438,13 +1481,32 @@ def _same_columns(path, first: ValuesPart, part: ValuesPart) -> None:
                          row=part.header_row)
 
 
+class ValueTable(NamedTuple):
+    """What :func:`read_value_table` returns.
+
+    Attributes:
+        groups: ``{group_name: (N, D) float array}`` (one group ``"all"`` without group_by).
+        skipped: rows skipped because a value cell is empty.
+        columns: the value columns, in order.
+        weights: ``{group_name: (N,) float array}`` of the weight column (rows of weight 0
+            dropped), or None without one.
+    """
+
+    groups: dict
+    skipped: int
+    columns: list
+    weights: dict | None = None
+
+
 def read_value_table(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
-                     where: str | None = None):
+                     where: str | None = None, weight_column: str | None = None) -> ValueTable:
     """Read the numeric ``columns`` of a CSV/Parquet table, optionally split by ``group_by``.
 
     The table reader of the mixture verbs (``fit``, ``select``, ``compare``); see
-    :func:`read_grouped_values` for the rules.  Returns ``({group_name: (N, D) float array},
-    skipped_rows, columns)`` (one group ``"all"`` without ``group_by``).
+    :func:`read_grouped_values` for the rules (directories and globs included).
     """
-    grouped = read_grouped_values(path, columns_text, group_by, where)
-    return grouped.as_dict(), grouped.skipped, grouped.columns
+    grouped = read_grouped_values(path, columns_text, group_by, where, weight_column)
+    weights = None
+    if grouped.weights is not None:
+        weights = {name: grouped.group_weights(g) for g, name in enumerate(grouped.names)}
+    return ValueTable(grouped.as_dict(), grouped.skipped, grouped.columns, weights)

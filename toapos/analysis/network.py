@@ -121,9 +121,50 @@ def _fit_one(x: np.ndarray, options: dict) -> dict:
     return record
 
 
+_BATCHED = {"num_components", "method", "seed", "num_restarts", "init", "max_iter", "tol",
+            "reg_covar"}
+
+
+def _batched_records(groups: list[np.ndarray], options: dict, tick) -> list[dict]:
+    """fit.json records of many groups by :func:`toapos.inference.batched.fit_em_groups`, the
+    same fields (and the same collapsed-component warning) as :func:`_fit_one`."""
+    from toapos.inference.batched import fit_em_groups
+    from toapos.inference.fit_result import information_criteria, warn_collapsed
+
+    kw = {k: options.get(k) for k in ("num_restarts", "init", "max_iter", "tol", "reg_covar")}
+    fits = fit_em_groups(groups, options["num_components"], seed=options.get("seed", 0),
+                         tick=tick, **kw)
+    out = []
+    for x, fit in zip(groups, fits, strict=True):
+        n = int(len(x))
+        if "error" in fit:
+            out.append({"n": n, "error": fit["error"]})
+            continue
+        k, d = fit["means"].shape
+        ic = information_criteria(fit["log_likelihood"], k, d, n)
+        record = {"method": "em", "num_components": int(k), "dim": int(d),
+                  "weights": np.asarray(fit["weights"], dtype=float).tolist(),
+                  "means": np.asarray(fit["means"], dtype=float).tolist(),
+                  "covariances": np.asarray(fit["covariances"], dtype=float).tolist(),
+                  "log_likelihood": fit["log_likelihood"], "aic": ic["aic"], "bic": ic["bic"],
+                  "num_iterations": fit["num_iterations"], "converged": fit["converged"],
+                  "seconds": fit["seconds"], "n": n}
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", RuntimeWarning)
+            warn_collapsed(np.asarray(fit["covariances"]), np.asarray(fit["weights"]), n,
+                           fit["reg_covar"], "em")
+        if caught:
+            record["warning"] = str(caught[0].message)
+        out.append(record)
+    return out
+
+
 def _fit_many(names: list[str], groups: list[np.ndarray], options: dict, x64: bool,
               tick: Callable[[int], None] | None = None) -> dict[str, dict]:
+    """Records of many groups: EM batched by bucket size, the other methods one by one."""
     _use_x64(x64)
+    if options["method"] == "em" and set(options) <= _BATCHED:
+        return dict(zip(names, _batched_records(groups, options, tick), strict=True))
     out = {}
     for name, x in zip(names, groups, strict=True):
         out[name] = _fit_one(x, options)

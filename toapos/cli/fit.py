@@ -27,7 +27,72 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--idata", metavar="NC",
                    help="gibbs/nuts: also write the ArviZ InferenceData (.nc); with --group-by "
                         "one file per group, NAME_GROUP.nc")
-    common_options(p, out_help="fit.json to write (DESIGN.md 5; written atomically)")
+    p.add_argument("--engine", choices=["local", "dask"], default="local",
+                   help="local (default): this process, groups batched by size (EM); dask: "
+                        "partitions read and groups fitted on a Dask cluster, same numbers")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="dask: start a local cluster of N worker processes for this command")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="dask: use the running cluster at ADDRESS (e.g. tcp://10.0.0.5:8786); "
+                        "nothing is started")
+    common_options(p, out_help="fit.json to write (DESIGN.md 5; written atomically), or "
+                               "fits.parquet: one row per group (for many groups)")
+
+
+def _grouped_route(args: argparse.Namespace) -> bool:
+    """Whether the fit goes through :func:`toapos.analysis.network.fit_groups` (many groups)."""
+    from pathlib import Path
+
+    if args.workers is not None or args.scheduler is not None:
+        if args.engine != "dask":
+            raise InputError("--workers and --scheduler need --engine dask")
+        if args.workers is not None and args.scheduler is not None:
+            raise InputError("--workers starts a cluster, --scheduler uses one: give only one")
+    many = (args.engine == "dask" or Path(args.out).suffix.lower() == ".parquet"
+            or (args.group_by and args.method == "em"))
+    if many and (args.idata or args.weight_column):
+        if args.engine == "dask" or Path(args.out).suffix.lower() == ".parquet":
+            what = "--idata" if args.idata else "--weight-column"
+            raise InputError(f"{what} is not available with --engine dask or a .parquet --out")
+        return False
+    return bool(many)
+
+
+def _run_groups(args: argparse.Namespace) -> int:
+    """Grouped fits through :func:`toapos.analysis.network.fit_groups`: fit.json or fits.parquet;
+    a group that cannot be fitted is reported (``not_fitted``), the others are written."""
+    from toapos.analysis.network import fit_groups, write_fits
+
+    fits = fit_groups(args.data, args.group_by, columns=args.columns,
+                      num_components=args.components, method=args.method, where=args.where,
+                      seed=args.seed, engine=args.engine, workers=args.workers,
+                      scheduler=args.scheduler, quiet=args.quiet,
+                      a_rule=args.a_rule if args.method == "qb" else None, **fit_kwargs(args))
+    if fits.skipped:
+        say(args, f"skipped {fits.skipped} row(s) with an empty value in "
+                  f"{', '.join(fits.columns)}")
+    if not fits.records:
+        name, rec = next(iter(fits.failed.items()))
+        where = f" (group {args.group_by}={name})" if args.group_by else ""
+        raise InputError(f"cannot fit{where}: {rec['error']}", path=args.data,
+                         column=",".join(fits.columns))
+    if len(fits.records) <= 20:
+        for name, rec in fits.records.items():
+            say(args, f"{name}: {args.method} K={args.components} N={rec['n']} "
+                       f"log-likelihood {rec['log_likelihood']:.2f}, {rec['num_iterations']} "
+                       "iterations")
+    else:
+        say(args, f"fitted {len(fits.records)} groups ({args.engine} engine)")
+    if fits.failed:
+        names = list(fits.failed)
+        shown = ", ".join(names[:5]) + (", ..." if len(names) > 5 else "")
+        first = fits.failed[names[0]]["error"]
+        say(args, f"not fitted: {len(names)} group(s) ({shown}; e.g. {first}); listed under "
+                  "not_fitted" + (" (rows with an error)" if args.out.endswith(".parquet")
+                                  else ""))
+    write_fits(args.out, fits)
+    say(args, f"wrote {args.out}")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,13 +101,15 @@ def run(args: argparse.Namespace) -> int:
     from toapos.inference.mixture_fit import fit_mixture, fit_record
     from toapos.io import atomic_path, write_json
 
-    expect_suffix(args.out, "--out", ".json")
+    expect_suffix(args.out, "--out", ".json", ".parquet")
     expect_suffix(args.idata, "--idata", ".nc")
     if args.idata and args.method not in ("gibbs", "nuts"):
         raise InputError(f"--idata needs a Bayesian method (gibbs or nuts), not {args.method}")
     if args.components < 1:
         raise InputError(f"--components: expected a positive integer, found {args.components}")
     check_counts(args)
+    if _grouped_route(args):
+        return _run_groups(args)
     if args.weight_column and args.method not in ("em", "qb"):
         raise InputError(f"--weight-column needs method em or qb, not {args.method}")
     groups, skipped, columns, sample_weights = read_value_table(

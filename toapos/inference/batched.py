@@ -1,0 +1,160 @@
+"""Many groups' EM fits in one compiled call: padded, masked, vmapped (issue 9, deliverable 2).
+
+A network's error models are one small mixture per cell: thousands of groups of a few hundred
+rows.  Fitting them one by one compiles (and dispatches) once per group size.  Here the groups
+are padded to **bucket sizes** (powers of two, at least :data:`MIN_BUCKET` rows) with zero-weight
+rows and stacked into batches of :data:`batch_groups` groups, and the whole batch -- every group,
+every restart -- runs as one ``vmap`` of :func:`toapos.inference.em.fit_em` (Algorithm 5,
+eqs. 6.7-6.11).  One compilation per bucket size, no Python loop per group.
+
+Exactness: the EM kernels of :mod:`toapos.inference.em` are padding-invariant (a zero-weight
+row changes no statistic, no log-likelihood term and no initial seed; the default covariance
+floor is a weighted median), and every group starts from the same key as
+:func:`toapos.fit_mixture` uses (``PRNGKey(seed)``), so a group fitted here gives the fit of
+``fit_mixture(x_g, K, method="em", seed=seed)`` up to round-off (tested to 1e-8).
+
+Host-side: :func:`fit_em_groups` takes a list of ``(n_g, D)`` arrays (NumPy) and returns one
+result dict per group (``weights``, ``means``, ``covariances``, ``log_likelihood``,
+``num_iterations``, ``converged``, ``reg_covar``, ``restart_log_likelihoods``) or the reason it
+could not be fitted (:func:`toapos.inference.fit_result.validate_data`).
+"""
+
+from __future__ import annotations
+
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from toapos.inference import em
+from toapos.inference.fit_result import validate_data
+
+__all__ = ["MIN_BUCKET", "bucket_size", "fit_em_batch", "fit_em_groups"]
+
+MIN_BUCKET = 64
+"""Smallest padded group size [rows]."""
+
+_BATCH_ROWS = 1 << 19
+"""Rows (groups x bucket size) per compiled call: bounds the memory of one batch."""
+
+
+def bucket_size(n: int) -> int:
+    """Padded size of a group of ``n`` rows: the next power of two, at least :data:`MIN_BUCKET`."""
+    return max(MIN_BUCKET, 1 << max(0, int(n) - 1).bit_length())
+
+
+def batch_groups(size: int) -> int:
+    """Groups per compiled call for bucket ``size`` (a power of two, at most 4096)."""
+    return int(min(4096, max(1, _BATCH_ROWS // size)))
+
+
+@partial(jax.jit, static_argnames=("num_components", "num_restarts", "init", "max_iter"))
+def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
+                 num_restarts: int = 4, init: str = "mixed", max_iter: int = 100,
+                 tol: float = em.THESIS_TOL, reg_covar: Array | None = None):
+    """EM with restarts for a batch of padded groups, one ``vmap`` (eqs. 6.7-6.11).
+
+    Args:
+        key: PRNG key, the same for every group (as ``fit_mixture(seed=...)`` uses it).
+        x: ``(G, S, D)`` data, each group padded to S rows (padding values finite, any).
+        weights: ``(G, S)`` 1 for a real row, 0 for padding (or frequency weights).
+        num_components, num_restarts, init, max_iter, tol: see :func:`toapos.inference.em.fit_em`.
+        reg_covar: ``(G,)`` covariance floors [units^2]; default
+            :func:`toapos.inference.em.default_reg_covar` of each group.
+
+    Returns:
+        ``(best, restart_objectives, log_likelihood, reg_covar)``: the best
+        :class:`~toapos.inference.em.EMResult` per group (leading axis G), ``(G, R)`` objectives
+        of every restart, ``(G,)`` log-likelihood (6.4) at the best parameters and ``(G,)`` the
+        floors used.
+    """
+    if reg_covar is None:
+        reg_covar = jax.vmap(lambda xg, wg: em.default_reg_covar(xg, weights=wg))(x, weights)
+
+    def one(xg, wg, reg):
+        best, runs = em.fit_em(key, xg, num_components, num_restarts=num_restarts, init=init,
+                               max_iter=max_iter, tol=tol, reg_covar=reg, weights=wg)
+        ll = em.log_likelihood(best.params, xg, wg)
+        return best, runs.objective, ll
+
+    best, objectives, ll = jax.vmap(one)(x, weights, reg_covar)
+    return best, objectives, ll, reg_covar
+
+
+def _padded(groups: list[np.ndarray], size: int, count: int):
+    """``(count, size, D)`` data and ``(count, size)`` weights; missing groups copy group 0."""
+    d = groups[0].shape[1]
+    x = np.zeros((count, size, d))
+    w = np.zeros((count, size))
+    for i in range(count):
+        g = groups[i] if i < len(groups) else groups[0]
+        x[i, :len(g)] = g
+        w[i, :len(g)] = 1.0
+    return x, w
+
+
+def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 0,
+                  num_restarts: int | None = None, init: str | None = None,
+                  max_iter: int | None = None, tol: float | None = None,
+                  reg_covar: float | None = None, tick=None) -> list[dict]:
+    """Fit one K-component mixture by EM to each of many groups, batched by bucket size.
+
+    Args:
+        groups: ``(n_g, D)`` float arrays (the same D for all).
+        num_components: K.
+        seed: seed of every group's starts (``PRNGKey(seed)``, as ``fit_mixture``).
+        num_restarts, init, max_iter, tol, reg_covar: as :func:`toapos.fit_mixture` (defaults 4,
+            ``"mixed"``, 100, exp(-6), the MAD-based floor of each group).
+        tick: called with the number of groups done after each batch (a progress bar).
+
+    Returns:
+        One dict per group, in order: the fit (``weights (K,)``, ``means (K, D)``,
+        ``covariances (K, D, D)``, ``log_likelihood``, ``num_iterations``, ``converged``,
+        ``reg_covar``, ``restart_log_likelihoods``, ``seconds``: the group's share of its
+        batch) or ``{"error": reason}`` for data that cannot be fitted.
+    """
+    k = int(num_components)
+    groups = list(groups)
+    out: list[dict | None] = [None] * len(groups)
+    valid: dict[int, list[int]] = {}
+    for i, g in enumerate(groups):
+        try:
+            groups[i] = validate_data(g, k)
+        except ValueError as err:
+            out[i] = {"error": str(err)}
+            continue
+        valid.setdefault(bucket_size(len(groups[i])), []).append(i)
+    key = jax.random.PRNGKey(seed)
+    options = {"num_components": k, "num_restarts": 4 if num_restarts is None else int(
+        num_restarts), "init": "mixed" if init is None else init,
+        "max_iter": 100 if max_iter is None else int(max_iter),
+        "tol": em.THESIS_TOL if tol is None else float(tol)}
+    for size in sorted(valid):
+        members = valid[size]
+        per_call = batch_groups(size)
+        for start in range(0, len(members), per_call):
+            ids = members[start:start + per_call]
+            t0 = time.perf_counter()
+            x, w = _padded([groups[i] for i in ids], size, per_call)
+            reg = None if reg_covar is None else jnp.full((per_call,), float(reg_covar))
+            best, objectives, ll, regs = jax.device_get(
+                fit_em_batch(key, jnp.asarray(x), jnp.asarray(w), reg_covar=reg, **options))
+            seconds = (time.perf_counter() - t0) / len(ids)
+            for j, i in enumerate(ids):
+                if not bool(best.ok[j]):
+                    out[i] = {"error": "em: every restart produced a non-finite "
+                                       "log-likelihood"}
+                    continue
+                out[i] = {"weights": best.params.weights[j], "means": best.params.means[j],
+                          "covariances": best.params.covariances[j],
+                          "log_likelihood": float(ll[j]),
+                          "num_iterations": int(best.num_iterations[j]),
+                          "converged": bool(best.converged[j]), "reg_covar": float(regs[j]),
+                          "restart_log_likelihoods": objectives[j].tolist(),
+                          "seconds": seconds}
+            if tick is not None:
+                tick(len(ids))
+    return out
