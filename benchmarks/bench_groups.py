@@ -1,0 +1,142 @@
+"""Per-cell error models over a network: batched EM, Dask, against a scikit-learn loop.
+
+10,000 cells x 200 rows, K = 2 (``benchmarks/_synthetic.py``: every cell its own LOS/NLOS
+mixture, rows shuffled over 8 Parquet partitions, as a log sorted by time is), in one process:
+
+* ``fit_groups(engine="local")`` (groups padded to bucket sizes, one vmapped EM per batch);
+* ``fit_groups(engine="dask", workers=2)`` (a LocalCluster started and closed by the call;
+  partitions read on the workers) -- its numbers must equal the local engine's;
+* a plain scikit-learn loop, ``GaussianMixture(2).fit`` per cell (n_init=1, its defaults);
+
+reported as ratios against the scikit-learn loop measured in the same run (targets: dask >= 5x,
+aim 20x; local faster than the loop), and the share of cells whose log-likelihood is at least
+scikit-learn's (minus 1e-6 relative).
+
+``python -m benchmarks.bench_groups --network ROWS`` runs the large case instead: ROWS rows of
+per-cell errors written as Parquet partitions one at a time (never all in memory, under the
+system temporary directory, removed afterwards), fitted end to end by the Dask engine with two
+workers; it reports the time, the peak memory of the client and of the workers, and a paper
+estimate for a 100-worker cluster from the measured per-partition costs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks._common import write_result
+
+
+def _sklearn_loop(frame) -> tuple[float, dict]:
+    import warnings
+
+    from sklearn.mixture import GaussianMixture
+
+    t0 = time.perf_counter()
+    out = {}
+    for name, g in frame.groupby("cell", sort=True):
+        x = g[["error_m"]].to_numpy()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            gm = GaussianMixture(2, random_state=0).fit(x)
+        out[name] = float(gm.score(x) * len(x))
+    return time.perf_counter() - t0, out
+
+
+def main(quick: bool = False) -> dict:
+    import pandas as pd
+
+    from benchmarks._synthetic import cell_errors
+    from toapos.analysis.network import fit_groups
+
+    num_cells = 200 if quick else 10_000
+    frame = cell_errors(num_cells, 200, seed=0)
+    results: dict = {"num_cells": num_cells, "rows_per_cell": 200, "num_components": 2}
+    with tempfile.TemporaryDirectory(prefix="toapos-bench-groups-") as tmp:
+        d = Path(tmp) / "cells"
+        d.mkdir()
+        for p in range(8):
+            frame.iloc[p::8].to_parquet(d / f"part-{p}.parquet", index=False)
+        t_sk, sk = _sklearn_loop(frame)
+        t0 = time.perf_counter()
+        local = fit_groups(d, "cell", num_components=2)
+        t_local = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        dask = fit_groups(d, "cell", num_components=2, engine="dask", workers=2)
+        t_dask = time.perf_counter() - t0
+    same = all(dask.records[k][f] == r[f] for k, r in local.records.items()
+               for f in ("weights", "means", "covariances", "log_likelihood"))
+    ll = pd.Series({k: r["log_likelihood"] for k, r in local.records.items()})
+    ref = pd.Series(sk).reindex(ll.index)
+    at_least = float(np.mean(ll.to_numpy() >= ref.to_numpy() - 1e-6 * np.abs(ref.to_numpy())))
+    results.update({
+        "sklearn_loop_s": t_sk, "local_batched_s": t_local, "dask_2_workers_s": t_dask,
+        "sklearn_over_local": t_sk / t_local, "sklearn_over_dask": t_sk / t_dask,
+        "dask_equals_local": bool(same), "cells_fitted": len(local.records),
+        "share_loglik_at_least_sklearn": at_least,
+        "mean_loglik_gain_per_cell": float(np.mean(ll.to_numpy() - ref.to_numpy())),
+    })
+    summary = {k: results[k] for k in ("sklearn_over_local", "sklearn_over_dask",
+                                       "dask_equals_local", "share_loglik_at_least_sklearn")}
+    summary["targets"] = "dask >= 5x the sklearn loop (aim 20x), identical to local"
+    results["summary"] = summary
+    write_result("groups", results)
+    return summary
+
+
+def network(num_rows: int, rows_per_partition: int = 2_000_000) -> dict:
+    """The large case: ``num_rows`` rows in partitions, fitted by the Dask engine (2 workers)."""
+    import resource
+
+    from distributed import Client
+
+    from benchmarks._synthetic import network_partitions
+    from toapos.analysis.network import dask_client, fit_groups
+
+    tmp = Path(tempfile.mkdtemp(prefix="toapos-network-"))
+    try:
+        t0 = time.perf_counter()
+        paths = network_partitions(tmp / "log", num_rows, rows_per_partition)
+        t_gen = time.perf_counter() - t0
+        size_mb = sum(p.stat().st_size for p in paths) / 2**20
+        with dask_client(workers=2) as client:
+            assert isinstance(client, Client)
+            t0 = time.perf_counter()
+            fits = fit_groups(tmp / "log", "cell", num_components=2, engine="dask",
+                              client=client)
+            t_fit = time.perf_counter() - t0
+            peak_workers = client.run(lambda: resource.getrusage(
+                resource.RUSAGE_SELF).ru_maxrss / 1024)
+        peak_client = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    per_partition = t_fit * 2 / len(paths)  # worker-seconds per partition (read + fit share)
+    result = {
+        "num_rows": num_rows, "num_partitions": len(paths), "rows_per_partition":
+            rows_per_partition, "data_mb": size_mb, "generate_s": t_gen, "fit_s": t_fit,
+        "cells_fitted": len(fits.records), "cells_failed": len(fits.failed),
+        "peak_rss_client_mb": peak_client, "peak_rss_workers_mb": peak_workers,
+        "worker_seconds_per_partition": per_partition,
+        "estimate_100_workers_s": per_partition * len(paths) / 100,
+    }
+    write_result("network", result)
+    return result
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_groups")
+    parser.add_argument("--network", type=int, metavar="ROWS",
+                        help="run the large partitioned case with ROWS rows instead")
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    out = network(args.network) if args.network else main(quick=args.quick)
+    print(json.dumps(out, indent=2, default=float))

@@ -1,0 +1,175 @@
+"""Grouped fits over many groups: batched EM, the Dask engine, map-reduce EM, fits.parquet."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+from toapos.analysis import network as net
+from toapos.cli import main
+from toapos.inference import em
+from toapos.inference.batched import bucket_size, fit_em_groups
+from toapos.io import InputError
+from toapos.models.noise import MixtureParams
+
+
+def _cells(rng, sizes):
+    """Per-cell LOS/NLOS errors: cell c has its own two-component mixture."""
+    rows = []
+    for c, n in enumerate(sizes):
+        nlos = rng.random(n) < 0.3
+        x = np.where(nlos, 20 + 3 * c + rng.normal(0, 6, n), rng.normal(0, 2 + c % 3, n))
+        rows.append(pd.DataFrame({"cell": f"c{c:03d}", "error_m": x}))
+    frame = pd.concat(rows, ignore_index=True)
+    return frame.iloc[rng.permutation(len(frame))].reset_index(drop=True)
+
+
+@pytest.fixture(scope="module")
+def cells():
+    return _cells(np.random.default_rng(5), [40, 75, 130, 60, 200, 4, 90, 64])
+
+
+def test_bucket_sizes():
+    assert [bucket_size(n) for n in (1, 64, 65, 128, 129, 1000)] == [64, 64, 128, 128, 256, 1024]
+
+
+def test_batched_equals_per_group_fits(cells):
+    """One vmapped call per bucket = fit_mixture on each group alone (to 1e-8)."""
+    groups = [g[["error_m"]].to_numpy() for _, g in cells.groupby("cell")]
+    batched = fit_em_groups(groups, 2, seed=3)
+    assert "error" in batched[5] and "free parameters" in batched[5]["error"]  # 4 rows, K = 2
+    for x, b in zip(groups, batched, strict=True):
+        one = net._fit_one(x, {"num_components": 2, "method": "em", "seed": 3})
+        if "error" in one:
+            assert "error" in b
+            continue
+        for field in ("weights", "means", "covariances"):
+            np.testing.assert_allclose(b[field], one[field], rtol=0, atol=1e-8)
+        assert abs(b["log_likelihood"] - one["log_likelihood"]) < 1e-8
+        assert b["num_iterations"] == one["num_iterations"]
+
+
+def test_mapreduce_em_equals_single_process_em(rng):
+    """Sufficient statistics summed over chunks = EM on all the data (to 1e-10)."""
+    x = np.concatenate([rng.normal(0, 3, 3000), rng.normal(25, 8, 1000)])
+    x = x[rng.permutation(len(x))][:, None] + 1e4  # far from 0: the shift matters
+    params0 = jax.vmap(lambda k: em.init_kmeans_plus_plus(k, jnp.asarray(x), 3))(
+        jax.random.split(jax.random.PRNGKey(0), 2))
+    chunks = np.array_split(x, 7)
+
+    def map_stats(w, m, c, shift):
+        return [net._chunk_stats(ch, w, m, c, shift, True) for ch in chunks]
+
+    reg = 1e-6 * float(np.var(x))
+    w, m, c, ll, its, conv = net.mapreduce_em(map_stats, len(x), params0, max_iter=60,
+                                              tol=1e-9, reg_covar=reg, shift=x.mean(axis=0))
+    for r in range(2):
+        p0 = MixtureParams(params0.weights[r], params0.means[r], params0.covariances[r])
+        ref = em.run_em(jnp.asarray(x), p0, max_iter=60, tol=1e-9, reg_covar=reg)
+        assert its[r] == int(ref.num_iterations) and conv[r] == bool(ref.converged)
+        np.testing.assert_allclose(w[r], ref.params.weights, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(m[r], ref.params.means, rtol=1e-10)
+        np.testing.assert_allclose(c[r], ref.params.covariances, rtol=1e-10)
+        assert abs(ll[r] - float(ref.objective)) < 1e-10 * abs(ll[r])
+
+
+def test_fit_groups_local_reports_small_groups(cells, tmp_path):
+    d = tmp_path / "cells"
+    d.mkdir()
+    for i in range(3):
+        cells.iloc[i::3].to_parquet(d / f"part-{i}.parquet")
+    fits = net.fit_groups(d, "cell", num_components=2)
+    assert list(fits.records) == sorted(fits.records) and "c005" in fits.failed
+    assert fits.failed["c005"]["n"] == 4 and "free parameters" in fits.failed["c005"]["error"]
+    assert fits.records["c004"]["n"] == 200
+    with pytest.raises(InputError, match="no such column; the table has: cell, error_m"):
+        net.fit_groups(d, "site", num_components=2)
+    frame = net.fits_frame(fits)
+    path = tmp_path / "fits.parquet"
+    net.write_fits(path, fits)
+    back = net.read_fits_table(path)["groups"]
+    assert set(back) == set(fits.records) and len(frame) == len(cells["cell"].unique())
+    for name, rec in fits.records.items():
+        for field in ("weights", "means", "covariances"):
+            np.testing.assert_array_equal(back[name][field], rec[field])
+    assert {"cell", "K", "n", "converged", "log_likelihood", "weight_0", "mean_1", "var_1",
+            "error"} <= set(frame.columns)
+
+
+def test_fit_cli_parquet_and_not_fitted(cells, tmp_path, capsys):
+    table = tmp_path / "cells.csv"
+    cells.to_csv(table, index=False)
+    out = tmp_path / "fit.json"
+    assert main(["fit", str(table), "--columns", "error_m", "--group-by", "cell",
+                 "--components", "2", "--out", str(out), "--quiet"]) == 0
+    rec = json.loads(out.read_text())
+    assert "c005" in rec["not_fitted"] and "c005" not in rec["groups"]
+    assert main(["fit", str(table), "--columns", "error_m", "--group-by", "cell",
+                 "--components", "2", "--out", str(tmp_path / "fits.parquet")]) == 0
+    err = capsys.readouterr().err
+    assert "not fitted: 1 group(s) (c005" in err
+    assert main(["fit", str(table), "--columns", "error_m", "--components", "2", "--out",
+                 str(out), "--workers", "2"]) == 2
+    assert "--workers and --scheduler need --engine dask" in capsys.readouterr().err
+
+
+def test_unreachable_scheduler_is_one_line(cells, tmp_path, capsys):
+    table = tmp_path / "cells.csv"
+    cells.to_csv(table, index=False)
+    out = tmp_path / "fit.json"
+    status = main(["fit", str(table), "--columns", "error_m", "--group-by", "cell",
+                   "--components", "2", "--engine", "dask", "--scheduler", "tcp://127.0.0.1:9",
+                   "--out", str(out)])
+    err = capsys.readouterr().err
+    assert status == 2 and len(err.strip().splitlines()) == 1, err
+    assert "--scheduler tcp://127.0.0.1:9: cannot reach a Dask scheduler there" in err
+    assert not out.exists()
+
+
+# --- a two-worker LocalCluster (processes, spawned) -------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def client():
+    jax.numpy.ones(3).block_until_ready()  # JAX threads run in this process before the cluster
+    with net.dask_client(workers=2) as c:
+        yield c
+
+
+def test_dask_equals_local(client, cells, tmp_path):
+    d = tmp_path / "cells"
+    d.mkdir()
+    for i in range(3):
+        cells.iloc[i::3].to_csv(d / f"part-{i}.csv", index=False)
+    local = net.fit_groups(d, "cell", num_components=2, large_group_rows=150)
+    dask = net.fit_groups(d, "cell", num_components=2, engine="dask", client=client,
+                          large_group_rows=150)
+    assert local.records.keys() == dask.records.keys() and local.failed.keys() == dask.failed.keys()
+    assert local.records["c004"]["fitted_by"] == "map-reduce EM"  # 200 rows > 150
+    for name, rec in local.records.items():
+        for field in ("weights", "means", "covariances", "log_likelihood", "num_iterations"):
+            assert dask.records[name][field] == rec[field], (name, field)
+    workers = client.run(lambda: __import__("multiprocessing").current_process().name)
+    assert len(workers) == 2
+
+
+def test_dask_reports_bad_partitions_in_file_order(client, cells, tmp_path):
+    d = tmp_path / "cells"
+    d.mkdir()
+    cells.iloc[:100].to_csv(d / "a.csv", index=False)
+    bad = cells.iloc[100:].astype({"error_m": object}).reset_index(drop=True)
+    bad.loc[3, "error_m"] = "12,5"
+    bad.to_csv(d / "b.csv", index=False)
+    cells.iloc[:10].drop(columns=["error_m"]).assign(x=1.0).to_csv(d / "c.csv", index=False)
+    with pytest.raises(InputError) as info:
+        net.fit_groups(d, "cell", num_components=2, engine="dask", client=client)
+    assert (info.value.path, info.value.row, info.value.column) == (str(d / "b.csv"), 5,
+                                                                    "error_m")
+    (d / "b.csv").unlink()
+    with pytest.raises(InputError, match="the columns differ from those of"):
+        net.fit_groups(d, "cell", num_components=2, engine="dask", client=client)
