@@ -33,6 +33,7 @@ _EXPORTS = {
     "MixtureFit": "toapos.inference.mixture_fit",
     "fit_mixture": "toapos.inference.mixture_fit",
     "select_components": "toapos.inference.selection",
+    "fit_groups": "toapos.analysis.network",
     "Selection": "toapos.inference.selection",
     "mixture_log_prob": "toapos.models.noise",
     "mixture_distribution": "toapos.models.noise",
