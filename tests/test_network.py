@@ -51,7 +51,9 @@ def test_batched_equals_per_group_fits(cells):
         for field in ("weights", "means", "covariances"):
             np.testing.assert_allclose(b[field], one[field], rtol=0, atol=1e-8)
         assert abs(b["log_likelihood"] - one["log_likelihood"]) < 1e-8
-        assert b["num_iterations"] == one["num_iterations"]
+        # (the iteration count may differ by one: the stopping rule compares an increase of
+        # ~tol, which round-off can tip)
+        assert abs(b["num_iterations"] - one["num_iterations"]) <= 1
 
 
 def test_mapreduce_em_equals_single_process_em(rng):

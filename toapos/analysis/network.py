@@ -707,9 +707,16 @@ def read_fits_table(path: str | os.PathLike) -> dict:
     return {"groups": groups}
 
 
+_EXTRA_FIELDS = ("n", "warning", "fitted_by")
+
+
 def fits_json(fits: GroupFits) -> dict:
-    """The fit.json object of a grouped fit: ``{"groups": {...}}`` (and ``not_fitted``)."""
-    out: dict[str, Any] = {"groups": fits.records}
+    """The fit.json object of a grouped fit: ``{"groups": {...}}`` with the fields of
+    :func:`~toapos.inference.fit_result.fit_record` (DESIGN.md 5), and ``not_fitted``
+    (``{group: {"n", "error"}}``) when some group could not be fitted."""
+    records = {name: {k: v for k, v in rec.items() if k not in _EXTRA_FIELDS}
+               for name, rec in fits.records.items()}
+    out: dict[str, Any] = {"groups": records}
     if fits.failed:
         out["not_fitted"] = fits.failed
     return out
@@ -721,5 +728,5 @@ def write_fits(path: str | os.PathLike, fits: GroupFits) -> Path:
 
     if Path(path).suffix.lower() == ".parquet":
         return write_table(path, fits_frame(fits))
-    return write_json(path, fits_json(fits) if fits.group_by else next(iter(
-        fits.records.values())))
+    doc = fits_json(fits)
+    return write_json(path, doc if fits.group_by else next(iter(doc["groups"].values())))

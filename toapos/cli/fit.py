@@ -83,6 +83,11 @@ def _run_groups(args: argparse.Namespace) -> int:
                        "iterations")
     else:
         say(args, f"fitted {len(fits.records)} groups ({args.engine} engine)")
+    warned = [(name, rec["warning"]) for name, rec in fits.records.items() if "warning" in rec]
+    for name, text in warned[:5]:
+        say(args, f"{name}: warning: {text}")
+    if len(warned) > 5:
+        say(args, f"... and {len(warned) - 5} more group(s) with a warning")
     if fits.failed:
         names = list(fits.failed)
         shown = ", ".join(names[:5]) + (", ..." if len(names) > 5 else "")
