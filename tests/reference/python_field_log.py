@@ -12,12 +12,9 @@ from __future__ import annotations
 import codecs
 import contextlib
 import csv
-import json
 import math
 import os
 import re
-import tempfile
-from collections.abc import Iterator
 from dataclasses import dataclass
 from io import BytesIO, StringIO
 from pathlib import Path
@@ -27,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 from toapos.constants import SPEED_OF_LIGHT
-from toapos.io import InputError
+from toapos.io import InputError, atomic_path, write_json, write_table, write_text
 
 __all__ = [
     "KINDS",
@@ -48,96 +45,6 @@ __all__ = [
     "write_table",
     "write_text",
 ]
-
-
-def _output_mode(target: Path) -> int:
-    """Permissions of a new output: the existing file's, else 0o666 minus the umask.
-
-    (``mkstemp`` creates 0o600 files; a result should be as readable as any ``open()``-ed file.)
-    """
-    with contextlib.suppress(OSError):
-        return target.stat().st_mode & 0o7777
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it over ``path`` only on success.
-
-    A failure inside the block removes the temporary file and leaves ``path`` untouched, so an
-    earlier result is never lost or half-written.
-
-    Raises:
-        InputError: the output cannot be created there (its folder is a file, no permission,
-            ``path`` is a directory).
-    """
-    target = Path(path)
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix,
-                                   dir=target.parent)
-    except OSError as err:
-        raise InputError(f"cannot write the output here ({err.strerror or err})",
-                         path=target) from None
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        yield tmp_path
-        os.chmod(tmp_path, _output_mode(target))
-        try:
-            os.replace(tmp_path, target)
-        except OSError as err:
-            raise InputError(f"cannot write the output here ({err.strerror or err})",
-                             path=target) from None
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
-        raise
-
-
-def write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (UTF-8)."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(text, encoding="utf-8")
-    return Path(path)
-
-
-def _json_default(obj: Any):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if hasattr(obj, "__array__"):
-        return np.asarray(obj).tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"cannot serialise {type(obj).__name__} to JSON")
-
-
-def write_json(path: str | os.PathLike, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON atomically; NumPy/JAX arrays become lists."""
-    text = json.dumps(obj, indent=2, default=_json_default, allow_nan=False) + "\n"
-    return write_text(path, text)
-
-
-def write_table(path: str | os.PathLike, frame) -> Path:
-    """Write a pandas DataFrame atomically as CSV or Parquet, by the extension of ``path``.
-
-    Raises:
-        InputError: for an extension other than ``.csv`` or ``.parquet``.
-    """
-    target = Path(path)
-    ext = target.suffix.lower()
-    if ext not in (".csv", ".parquet"):
-        raise InputError("expected an output file ending in .csv or .parquet", path=target)
-    with atomic_path(target) as tmp:
-        if ext == ".csv":
-            frame.to_csv(tmp, index=False)
-        else:
-            frame.to_parquet(tmp, index=False)
-    return target
 
 
 # ----------------------------------------------------------------------------------------------
