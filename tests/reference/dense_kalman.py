@@ -10,11 +10,13 @@ import numpy as np
 from scipy.stats import multivariate_normal
 
 
-def dense_filter(m1, P1, F, Q, H, R, ys, masks=None):
+def dense_filter(m1, P1, F, Q, H, R, ys, masks=None, smooth=False):
     """Filtering means/covariances and total log-likelihood of a linear Gaussian SSM.
 
     ``x_1 ~ N(m1, P1)``, ``x_{t+1} = F x_t + w``, ``w ~ N(0, Q)``, ``y_t = H x_t + e``,
     ``e ~ N(0, R)``; ``masks[t, j]`` False drops ``y_t[j]``.  ``H``/``R`` may be per step.
+
+    ``smooth=True`` conditions every state on all measurements (the fixed-interval smoother).
 
     Returns:
         ``(means (T, n), covs (T, n, n), log_lik)``.
@@ -70,7 +72,7 @@ def dense_filter(m1, P1, F, Q, H, R, ys, masks=None):
     mu_y = Hbig @ mean_x
     means, covs = np.zeros((T, n)), np.zeros((T, n, n))
     for t in range(T):
-        sel = t_of <= t
+        sel = np.ones_like(t_of, bool) if smooth else t_of <= t
         blk = slice(t * n, (t + 1) * n)
         if not sel.any():
             means[t], covs[t] = mean_x[blk], Sx[blk, blk]

@@ -51,6 +51,8 @@ __all__ = [
     "extended_kalman_filter",
     "unscented_transform",
     "gate_thresholds",
+    "SmootherResult",
+    "rts_smoother",
 ]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
@@ -396,6 +398,63 @@ def extended_kalman_filter(
     (_, _, ll, _), outs = lax.scan(step, init, (Fs, Qs, Rs, ys, masks, specs_xs, gate_steps))
     f_m, f_P, p_m, p_P, step_ll, acc, iters = outs
     return FilterResult(f_m, f_P, p_m, p_P, ll, step_ll, acc, iters)
+
+
+class SmootherResult(NamedTuple):
+    """Output of :func:`rts_smoother`.
+
+    Attributes:
+        smoothed_means: ``(T, n)`` ``x_{t|T}``; smoothed_covs: ``(T, n, n)`` ``P_{t|T}``.
+    """
+
+    smoothed_means: jnp.ndarray
+    smoothed_covs: jnp.ndarray
+
+
+@jax.jit
+def rts_smoother(filtered_means, filtered_covs, predicted_means, predicted_covs, F,
+                 breaks=None) -> SmootherResult:
+    """Rauch-Tung-Striebel fixed-interval smoother of a filter's output (thesis future work).
+
+    Backward pass ``G_t = P_{t|t} F_t^T P_{t+1|t}^{-1}`` (Cholesky solve),
+    ``x_{t|T} = x_{t|t} + G_t (x_{t+1|T} - x_{t+1|t})``,
+    ``P_{t|T} = P_{t|t} + G_t (P_{t+1|T} - P_{t+1|t}) G_t^T``: the exact posterior marginals of a
+    linear Gaussian model (and the usual approximation after an EKF, linearised where the filter
+    linearised).
+
+    Args:
+        filtered_means: ``(T, n)``; filtered_covs: ``(T, n, n)``.
+        predicted_means: ``(T, n)`` ``x_{t|t-1}``; predicted_covs: ``(T, n, n)`` (step t's prior,
+            as :class:`FilterResult` stores them).
+        F: ``(n, n)`` or ``(T, n, n)``; ``F[t]`` predicts from t to t + 1.
+        breaks: ``(T,)`` bool, ``breaks[t]`` True cuts the link between t - 1 and t (the prior of
+            step t did not come from step t - 1, e.g. a re-seed): step t - 1 is not smoothed
+            through it.
+
+    Returns:
+        :class:`SmootherResult`.
+    """
+    T, n = filtered_means.shape
+    Fs = _per_step(F, T, 2)
+    breaks = jnp.zeros(T, bool) if breaks is None else jnp.asarray(breaks, bool)
+
+    def back(carry, inp):
+        xs_next, Ps_next = carry
+        xf, Pf, xp_next, Pp_next, F_t, cut = inp
+        L = jnp.linalg.cholesky(_symmetrise(Pp_next))
+        G = cho_solve((L, True), F_t @ Pf).T
+        xs = xf + G @ (xs_next - xp_next)
+        Ps = _symmetrise(Pf + G @ (Ps_next - Pp_next) @ G.T)
+        xs = jnp.where(cut, xf, xs)
+        Ps = jnp.where(cut, Pf, Ps)
+        return (xs, Ps), (xs, Ps)
+
+    inputs = (filtered_means[:-1], filtered_covs[:-1], predicted_means[1:], predicted_covs[1:],
+              Fs[:-1], breaks[1:])
+    last = (filtered_means[-1], filtered_covs[-1])
+    _, (xs, Ps) = lax.scan(back, last, inputs, reverse=True)
+    return SmootherResult(jnp.concatenate([xs, last[0][None]]),
+                          jnp.concatenate([Ps, last[1][None]]))
 
 
 def unscented_transform(mean, cov, g: Callable, lam=1.0, min_eigenvalue=0.0) -> UTResult:
