@@ -59,6 +59,7 @@ __all__ = [
     "ESTIMATORS",
     "Epochs",
     "epochs_from_log",
+    "gauss_newton_fixes",
     "load_error_model",
     "locate",
 ]
@@ -435,3 +436,31 @@ def locate(
         out["error_m"] = np.hypot(res.theta[:, 0] - ep.truth[:, 0],
                                   res.theta[:, 1] - ep.truth[:, 1])
     return out
+
+
+def gauss_newton_fixes(ep: Epochs, cov, *, max_iter: int = 50) -> st.StaticResult:
+    """Per-epoch Gauss-Newton snapshot fixes of :class:`Epochs` under a given row covariance.
+
+    The Gaussian path of :func:`locate` (WLS start, else the centroid; GN (3.6)) with the
+    covariance given per epoch instead of built from per-kind sigmas: used by ``toapos.track``
+    to start its filters from the data and to re-seed them.
+
+    Args:
+        ep: the epochs.
+        cov: ``(E, M, M)`` row covariances [row units^2] (padding rows: identity).
+        max_iter: GN iteration cap.
+
+    Returns:
+        :class:`~toapos.inference.snapshot.StaticResult` with NumPy leaves of leading axis E.
+    """
+    num_e = len(ep.time_s)
+    y = jnp.asarray(ep.y)
+    cov = jnp.asarray(cov)
+    sd = jnp.sqrt(jnp.diagonal(cov, axis1=-2, axis2=-1))
+    kind = np.asarray(ep.spec.kind)
+    sig_range = jnp.where(jnp.asarray(kind) == mm.TOF, 0.5 * sd, sd)
+    wls = _batched(_run_wls, (y, ep.spec, cov, sig_range, sd), num_e, weights="thesis")
+    theta0 = jnp.asarray(np.where(wls.converged[:, None], wls.theta,
+                                  np.asarray(_centroid(ep.spec))))
+    return _batched(_run_gaussian, (y, ep.spec, cov, theta0), num_e, method="gn",
+                    stop=st.StopRule(max_iter=max_iter), fallback_step=0.125)

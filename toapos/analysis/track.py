@@ -1,66 +1,393 @@
 """``toapos.track``: tracking of field logs with the EKF or the two-station filter bank.
 
-The field log (DESIGN.md 4, normalised by :mod:`toapos.io`) is turned into fixed-size per-epoch
-arrays here (a small conversion of our own: one epoch = one ``(ue, time_s)``), then handed to the
-pure JAX filters:
+The field log (DESIGN.md 4) is turned into fixed-size, masked per-epoch arrays by
+:func:`toapos.analysis.locate.epochs_from_log` (one epoch = one ``(ue, time_s)``; the same inputs as
+``toapos.locate``), laid out per device, padded to the longest device, and handed to the pure JAX
+filters, ``vmap``-ed over devices (no Python loop per device):
 
-* ``method="ekf"``: extended Kalman filter (Algorithm 2) with the CV model (3.22) on every
+* ``method="ekf"``: the extended Kalman filter (Algorithm 2) with the CV model (3.22) on every
   station's measurements of each epoch.  By default the TOF to the serving station and the TOA to
   every station are used (the TDOAs of the campaign are differences of the same TOAs, so using
-  both would count each link twice: ``kinds`` overrides this).  The noise covariance of each
-  epoch comes from shared one-way link errors (``link_covariance``, eqs. 2.3-2.5, 5.3), and
-  chi-square innovation gating (SPEC 4.7) is on by default.
+  both would count each link twice: ``kinds`` overrides this).
+
+  - Without an error model: Gaussian errors, the covariance of each epoch from shared one-way
+    link errors (``link_covariance``, eqs. 2.3-2.5, 5.3) and chi-square innovation gating
+    ([N-5]) on by default.
+  - With ``error_model`` (a fit.json path, its dict or a fitted mixture; the same model and
+    groups as ``toapos locate --error-model``, :mod:`toapos.analysis.error_models`): the
+    NLOS-aware EKF of :mod:`toapos.inference.nlos_kalman` -- every link's mixture component is a
+    mode of a sticky Markov chain (eq. 3.23; stay probability ``nlos_stay``, leaving goes to the
+    fitted weights), updated with the component-conditional likelihoods and merged by moments;
+    the model's uniform outlier background is one more mode.  Rows are treated as independent
+    given their modes (as ``locate`` does).
+
 * ``method="filter-bank"``: the thesis's two-station fusion (Ch. 5): per epoch the serving TOF
   and the TDOA of the strongest neighbour against it (largest ``snr_db``; without SNR, the
   smallest TDOA, i.e. the neighbour measured nearest), UT pseudo-measurements of both modes
   (Algorithm 3), the Kalman filter bank (Algorithm 4) and the delayed state selection at
-  handovers (5.18).  It needs only two stations per epoch.  An epoch with no TOF but a TOA to the
-  serving station uses ``TOF = 2 TOA`` [A-26] (flagged in ``tof_from_toa``); an epoch with no usable
-  pair is a prediction step.
+  handovers (5.18).  An epoch with no TOF but a TOA to the serving station uses ``TOF = 2 TOA``
+  [A-26] (flagged in ``tof_from_toa``); an epoch with no usable pair is a prediction step.
 
-Both start at the position of the first epoch's serving station (the TOF station, else the
-station with the smallest TOA), with zero velocity and ``P0 = diag(p0_pos_std^2, p0_pos_std^2,
-p0_vel_std^2, p0_vel_std^2)`` (thesis Table 8.3-C: "initialised at the closest BS"; SPEC [A-25]
-values by default).  Irregular epoch spacing is handled by per-step CV matrices.
+Start from the data [N-36]: the EKF starts at the first epoch's snapshot fix (Gauss-Newton on that
+epoch, :func:`toapos.analysis.locate.gauss_newton_fixes`; P0 = the fix covariance plus
+``p0_pos_std^2``, velocity 0 with ``p0_vel_std``); only when no epoch can be fixed does it start at
+the first serving station.  The NLOS-aware EKF re-seeds from the epoch's fix after
+``reseed_after`` consecutive epochs in which fix and prediction disagree beyond the chi-square
+gate (status ``reseeded``).  Epochs without usable measurements are predicted only (status
+``predicted``).  ``smooth=True`` adds a Rauch-Tung-Striebel pass (``x_smooth_m, y_smooth_m``).
+
+The filter bank starts at the station of its first epoch as the thesis's field set-up
+(Table 8.3-C: "initialised at the closest BS" [A-25]).  Irregular epoch spacing is handled by
+per-step CV matrices.
 """
 
 from __future__ import annotations
 
+import math
+from functools import partial
+from typing import NamedTuple
+
 import numpy as np
 import pandas as pd
 
-from toapos.io import InputError
+from toapos.analysis.error_models import check_groups, load_error_model, row_densities
+from toapos.analysis.locate import Epochs, epochs_from_log, gauss_newton_fixes
+from toapos.io import FieldLog, InputError
 
-__all__ = ["track", "error_cdf_figure", "TRACK_METHODS"]
+__all__ = ["track", "error_cdf_figure", "TRACK_METHODS", "STATUS_NAMES"]
 
 TRACK_METHODS = ("ekf", "filter-bank")
+#: ``status`` column values: updated, predicted only (no usable row), re-seeded from the fix,
+#: every row rejected by the Gaussian EKF's gate.
+STATUS_NAMES = {0: "ok", 1: "predicted", 2: "reseeded", 3: "rejected"}
+_TIMING = ("toa", "tof", "tdoa")
+#: Stay probabilities tried by ``nlos_stay="auto"`` [N-36].
+STAY_GRID = (0.1, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99)
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+# ---------------------------------------------------------------------------------------------
+
+
+def _resolve_sigma(sigma, sigma_dl, sigma_ul) -> tuple[float, float]:
+    """One-way downlink and uplink std [m] from ``sigma`` (per kind) or the two scalars.
+
+    ``sigma={"toa": s}`` sets the downlink, ``"tof"`` the round trip (uplink = sqrt(tof^2 -
+    dl^2)), ``"tdoa"`` a difference of two downlinks (dl = tdoa / sqrt 2) when ``toa`` is absent.
+    """
+    dl, ul = sigma_dl, sigma_ul
+    if sigma:
+        bad = set(sigma) - set(_TIMING)
+        if bad:
+            raise InputError(f"track: sigma for unknown or non-timing kind {sorted(bad)[0]!r}")
+        for k, v in sigma.items():
+            if not (math.isfinite(float(v)) and float(v) > 0):
+                raise InputError(f"track: sigma of {k} must be a positive number, got {v!r}")
+        if "toa" in sigma:
+            dl = float(sigma["toa"])
+        elif "tdoa" in sigma:
+            dl = float(sigma["tdoa"]) / math.sqrt(2.0)
+        if "tof" in sigma:
+            dl_ = 8.0 if dl is None else dl
+            tof = float(sigma["tof"])
+            if tof <= dl_:
+                raise InputError(f"track: sigma of tof ({tof:g} m, a round trip) must exceed "
+                                 f"the one-way sigma ({dl_:g} m)")
+            ul = math.sqrt(tof**2 - dl_**2)
+    dl = 8.0 if dl is None else float(dl)
+    ul = 8.0 if ul is None else float(ul)
+    return dl, ul
+
+
+def _tables(log_or_measurements, stations) -> tuple[pd.DataFrame, pd.DataFrame]:
+    if isinstance(log_or_measurements, FieldLog):
+        stations = log_or_measurements.stations if stations is None else stations
+        log_or_measurements = log_or_measurements.measurements
+    if stations is None:
+        raise InputError("track: the stations table is needed (or pass a FieldLog)")
+    m = log_or_measurements.copy()
+    if "ref_station" not in m:
+        m["ref_station"] = ""
+    for col in ("station", "ref_station", "ue"):
+        if col in m:
+            m[col] = m[col].fillna("").astype(str)
+    if "ue" not in m:
+        m["ue"] = "0"
+    return m, stations
+
+
+class _Devices(NamedTuple):
+    """Per-device layout of the epochs: device d has ``length[d]`` grid epochs ``times[d, :]``.
+
+    ``epoch[d, k]`` is the index of grid epoch k in the :class:`Epochs` arrays (-1: the epoch has
+    no row of the used kinds; padding beyond ``length`` is -1 as well).
+    """
+
+    ue: np.ndarray
+    times: np.ndarray
+    length: np.ndarray
+    epoch: np.ndarray
+
+
+def _devices(m: pd.DataFrame, ep: Epochs) -> _Devices:
+    """Every (ue, time_s) of the full table is a grid epoch, whichever kinds are used."""
+    grid = m[["ue", "time_s"]].drop_duplicates().sort_values(["ue", "time_s"], kind="stable")
+    ues, start, length = np.unique(grid["ue"].to_numpy(str), return_index=True,
+                                   return_counts=True)
+    short = ues[length < 2]
+    if short.size:
+        raise InputError(f"track: device {str(short[0])!r} has fewer than 2 epochs")
+    T = int(length.max())
+    times = np.zeros((len(ues), T))
+    epoch = -np.ones((len(ues), T), np.int64)
+    lookup = {(str(u), float(t)): i for i, (u, t) in enumerate(zip(ep.ue, ep.time_s,
+                                                                   strict=True))}
+    tgrid = grid["time_s"].to_numpy(float)
+    ugrid = grid["ue"].to_numpy(str)
+    for d in range(len(ues)):
+        tt = tgrid[start[d]:start[d] + length[d]]
+        # padding epochs continue the grid one second apart (prediction only, never output)
+        times[d] = np.r_[tt, tt[-1] + np.arange(1, T - len(tt) + 1)]
+        epoch[d, :len(tt)] = [lookup.get((ugrid[start[d]], float(t)), -1) for t in tt]
+    return _Devices(ues, times, length, epoch)
+
+
+def _per_device(values: np.ndarray, dev: _Devices, fill) -> np.ndarray:
+    """Gather per-epoch ``values (E, ...)`` into ``(U, T, ...)``; missing epochs get ``fill``."""
+    out = values[np.clip(dev.epoch, 0, None)]
+    missing = (dev.epoch < 0).reshape(dev.epoch.shape + (1,) * (values.ndim - 1))
+    return np.where(missing, fill, out)
+
+
+def _cv_matrices(times: np.ndarray, sigma_w: float):
+    """Per-step CV ``F, Q`` ``(U, T, 4, 4)``: step k predicts from epoch k to epoch k + 1."""
+    dt = np.diff(times, axis=-1, append=times[..., -1:] + 1.0)
+    dt = np.where(dt > 0, dt, 1.0)
+    F = np.broadcast_to(np.eye(4), dt.shape + (4, 4)).copy()
+    F[..., 0, 2] = F[..., 1, 3] = dt
+    q = sigma_w**2
+    Q = np.zeros(dt.shape + (4, 4))
+    for i in (0, 1):  # (5.10g): sigma_w^2 [T^2/2; T][T^2/2; T]^T per axis
+        Q[..., i, i] = q * dt**4 / 4
+        Q[..., i, i + 2] = Q[..., i + 2, i] = q * dt**3 / 2
+        Q[..., i + 2, i + 2] = q * dt**2
+    return F, Q
+
+
+def _truth_per_device(ep: Epochs, m: pd.DataFrame, dev: _Devices) -> np.ndarray | None:
+    if "true_x_m" not in m or m["true_x_m"].isna().all():
+        return None
+    t = (m.dropna(subset=["true_x_m", "true_y_m"])
+         .groupby(["ue", "time_s"])[["true_x_m", "true_y_m"]].first())
+    out = np.full(dev.epoch.shape + (2,), np.nan)
+    for d, ue in enumerate(dev.ue):
+        n = dev.length[d]
+        idx = pd.MultiIndex.from_arrays([[str(ue)] * n, dev.times[d, :n]])
+        out[d, :n] = t.reindex(idx).to_numpy(float)
+    return out
+
+
+def _serving_station(ep: Epochs, st_xy: np.ndarray) -> np.ndarray:
+    """Position of each epoch's serving station ``(E, 2)`` (the centroid when unknown)."""
+    serv = np.asarray(ep.serving)
+    return np.where((serv >= 0)[:, None], st_xy[np.clip(serv, 0, None)], st_xy.mean(axis=0))
+
+
+def _initial_states(fix, fix_cov, fix_ok, fallback, dev, p0_pos_std, p0_vel_std):
+    """x0, P0 per device: the first grid epoch with a converged fix (else the fallback point)."""
+    U, T = dev.epoch.shape
+    x0 = np.zeros((U, 4))
+    P0 = np.zeros((U, 4, 4))
+    for d in range(U):
+        ok = np.flatnonzero(fix_ok[d, :dev.length[d]])
+        P0[d, 2, 2] = P0[d, 3, 3] = p0_vel_std**2
+        if ok.size:
+            k = ok[0]
+            x0[d, :2] = fix[d, k]
+            P0[d, :2, :2] = fix_cov[d, k] + p0_pos_std**2 * np.eye(2)
+        else:
+            first = np.flatnonzero(dev.epoch[d] >= 0)
+            x0[d, :2] = fallback[d, first[0] if first.size else 0]
+            P0[d, :2, :2] = p0_pos_std**2 * np.eye(2)
+    return x0, P0
+
+
+# ---------------------------------------------------------------------------------------------
+# EKF
+# ---------------------------------------------------------------------------------------------
+
+
+def _ekf_kinds(m: pd.DataFrame, kinds):
+    if kinds is None:
+        present = set(m["kind"])
+        return ("tof", "toa") if "toa" in present else ("tof", "tdoa", "toa")
+    return tuple(kinds)
+
+
+def _links(ep: Epochs, density: np.ndarray, dev: _Devices) -> tuple[np.ndarray, int]:
+    """Link index per row, numbered per device: one link per (kind, station, ref, density)."""
+    kind = np.asarray(ep.spec.kind)
+    sid = np.asarray(ep.spec.station_id)
+    rid = np.asarray(ep.spec.ref_id)
+    mask = np.asarray(ep.spec.mask)
+    dev_of = np.zeros(len(ep.time_s), np.int64)
+    for d in range(len(dev.ue)):
+        e = dev.epoch[d][dev.epoch[d] >= 0]
+        dev_of[e] = d
+    keys = np.stack([np.broadcast_to(dev_of[:, None], kind.shape), kind, sid, rid, density],
+                    axis=-1)[mask]
+    uniq, inv = np.unique(keys, axis=0, return_inverse=True)
+    first = np.searchsorted(uniq[:, 0], uniq[:, 0], side="left")
+    local = np.arange(len(uniq)) - first
+    link = np.zeros(kind.shape, np.int64)
+    link[mask] = local[inv.reshape(-1)]
+    num = int(local.max()) + 1 if len(local) else 1
+    return link, num
+
+
+def _mode_arrays(table, idx):
+    """(E, M, C) log weights, means, variances and (E, M) log outlier density of the rows."""
+    w = table.weights[idx]
+    w0 = table.outlier_weight[idx]
+    with np.errstate(divide="ignore"):
+        logw = np.log(np.concatenate([w * (1.0 - w0)[..., None], w0[..., None]], axis=-1))
+    means = np.concatenate([table.means[idx], np.zeros(idx.shape + (1,))], axis=-1)
+    var = np.concatenate([table.variances[idx], np.ones(idx.shape + (1,))], axis=-1)
+    width = np.maximum(table.outlier_high[idx] - table.outlier_low[idx], 1e-300)
+    return logw, means, var, -np.log(width)
+
+
+def _check_coverage(ep: Epochs, table, idx, mask, model) -> None:
+    """Every used row must get its density from the model (no silent Gaussian fallback)."""
+    from toapos.models import measurements as mm
+
+    fallback = np.array([n.startswith("gauss-") for n in table.names])[idx] & mask
+    if fallback.any():
+        kind = np.asarray(ep.spec.kind)[fallback]
+        kinds = sorted({mm.KIND_NAMES[int(k)] for k in kind})
+        roles = set()
+        if "toa" in kinds:
+            roles = {"serving" if s else "neighbour" for s in ep.serving_row[fallback]}
+        what = ", ".join(kinds) + (f" ({', '.join(sorted(roles))} role)" if roles else "")
+        raise InputError(f"track: the error model (groups {', '.join(sorted(model))}) has no "
+                         f"density for the {what} rows; fit those too or choose --kinds")
+
+
+def _track_ekf(m, stations, dev, ep, sig_dl, sig_ul, model, opts) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from toapos.inference.kalman import extended_kalman_filter, rts_smoother
+    from toapos.inference.nlos_kalman import LinkModes, nlos_ekf
+    from toapos.models import measurements as mm
+    from toapos.models.dynamics import LinearDynamics
+
+    E, M = ep.y.shape
+    S = len(ep.station_ids)
+    mask = np.asarray(ep.spec.mask) & np.isfinite(ep.y)
+    y = np.where(mask, ep.y, 0.0)
+    spec = ep.spec._replace(mask=jnp.asarray(mask))
+    ep = ep._replace(y=y, spec=spec)
+    link_sd = jnp.full(S, sig_dl)
+    up_sd = jnp.full(S, sig_ul)
+    R = np.asarray(jax.vmap(lambda sp: mm.link_covariance(
+        sp, link_sd, up_sd, jnp.ones(M), jitter=opts["jitter"]))(spec))
+    if model is not None:
+        kind_sigma = {"toa": sig_dl, "tof": math.hypot(sig_dl, sig_ul),
+                      "tdoa": math.sqrt(2.0) * sig_dl, "aoa": 0.05, "rss": 6.0}
+        table, idx = row_densities(ep, model, kind_sigma)
+        _check_coverage(ep, table, idx, mask, model)
+        logw, mu, var, lout = _mode_arrays(table, idx)
+        # fixes under the moment-matched row densities (mean-corrected values)
+        w = np.exp(logw)
+        mean = np.sum(w[..., :-1] * mu[..., :-1], -1) / np.maximum(w[..., :-1].sum(-1), 1e-300)
+        second = np.sum(w[..., :-1] * (var[..., :-1] + mu[..., :-1] ** 2), -1) / np.maximum(
+            w[..., :-1].sum(-1), 1e-300)
+        fix_cov_rows = np.where(mask, second - mean**2, 1.0)
+        fix_ep = ep._replace(y=np.where(mask, y - mean, 0.0))
+        fix_R = np.eye(M)[None] * fix_cov_rows[:, :, None]
+    else:
+        fix_ep, fix_R = ep, R
+    fx = gauss_newton_fixes(fix_ep, fix_R)
+    fix = _per_device(np.asarray(fx.theta), dev, 0.0)
+    fix_cov = _per_device(np.asarray(fx.cov), dev, np.eye(2))
+    fix_ok = _per_device(np.asarray(fx.converged), dev, False) & (dev.epoch >= 0)
+    fallback = _per_device(_serving_station(ep, np.asarray(ep.station_xy)), dev, 0.0)
+    x0, P0 = _initial_states(fix, fix_cov, fix_ok, fallback, dev, opts["p0_pos_std"],
+                             opts["p0_vel_std"])
+    F, Q = _cv_matrices(dev.times, opts["sigma_w"])
+    yd = _per_device(y, dev, 0.0)
+    md = _per_device(mask, dev, False)
+    specs = jax.tree.map(lambda a: jnp.asarray(_per_device(np.asarray(a), dev, 0)), spec)
+    specs = specs._replace(mask=jnp.asarray(md))
+    dyn = LinearDynamics(jnp.asarray(F), jnp.asarray(Q))
+    if model is None:
+        Rd = _per_device(R, dev, np.eye(M))
+        T = dev.epoch.shape[1]
+        gate_steps = jnp.broadcast_to(jnp.arange(T) >= opts["gate_warmup"], dev.epoch.shape)
+
+        def run(x0_, P0_, dyn_, R_, y_, spec_, m_, g_):
+            return extended_kalman_filter(
+                x0_, P0_, dyn_, mm.predict, R_, y_, spec_, m_, num_iter=opts["num_iter"],
+                gate_probability=opts["gate_probability"], gate=opts["gate"], gate_steps=g_,
+                gate_max_misses=opts["gate_max_misses"])
+
+        res = jax.vmap(run)(jnp.asarray(x0), jnp.asarray(P0), dyn, jnp.asarray(Rd),
+                            jnp.asarray(yd), specs, jnp.asarray(md), gate_steps)
+        acc = np.asarray(res.accepted)
+        status = np.where(acc.any(-1), 0, np.where(md.any(-1), 3, 1))
+        out = {"num_measurements": acc.sum(-1), "num_rejected": (md & ~acc).sum(-1)}
+        breaks = np.zeros(dev.epoch.shape, bool)
+    else:
+        link, num_links = _links(ep, idx, dev)
+        modes = LinkModes(*(jnp.asarray(_per_device(a, dev, f)) for a, f in (
+            (link, 0), (logw, -np.inf), (mu, 0.0), (var, 1.0), (lout, 0.0))))
+        reseed_after = int(opts["reseed_after"] or 0)
+
+        def run(x0_, P0_, dyn_, y_, spec_, m_, modes_, fx_, fc_, fo_, stay):
+            return nlos_ekf(x0_, P0_, dyn_, mm.predict, mm.residual, y_, spec_, m_, modes_,
+                            num_links=num_links, stay=stay, fixes=fx_,
+                            fix_covs=fc_, fix_valid=fo_, reseed_after=reseed_after)
+
+        args = (jnp.asarray(x0), jnp.asarray(P0), dyn, jnp.asarray(yd), specs,
+                jnp.asarray(md), modes, jnp.asarray(fix), jnp.asarray(fix_cov),
+                jnp.asarray(fix_ok))
+        if opts["nlos_stay"] == "auto":
+            # the stay of each device that maximises its predictive log-likelihood [N-36]
+            grid = jnp.asarray(STAY_GRID)
+            lls = jax.vmap(lambda s: jax.vmap(partial(run, stay=s))(*args).log_likelihood)(grid)
+            chosen = np.asarray(grid)[np.argmax(np.asarray(lls), axis=0)]
+        else:
+            chosen = np.full(len(dev.ue), float(opts["nlos_stay"]))
+        res = jax.vmap(run)(*args, stay=jnp.asarray(chosen))
+        status = np.asarray(res.status)
+        probs = np.asarray(res.mode_probs)
+        # rows whose most probable mode is not the component with the smallest |mean|
+        los_col = np.argmin(np.where(np.isfinite(_per_device(logw, dev, -np.inf)),
+                                     np.abs(_per_device(mu, dev, 0.0)), np.inf), axis=-1)
+        best = np.argmax(probs, axis=-1)
+        out = {"num_measurements": md.sum(-1), "num_nlos": (md & (best != los_col)).sum(-1),
+               "nlos_stay": np.broadcast_to(chosen[:, None], dev.epoch.shape)}
+        breaks = status == 2
+    result = {"mean": np.asarray(res.filtered_means), "cov": np.asarray(res.filtered_covs),
+              "status": status, **out}
+    if opts["smooth"]:
+        sm = jax.vmap(rts_smoother)(res.filtered_means, res.filtered_covs, res.predicted_means,
+                                    res.predicted_covs, jnp.asarray(F), jnp.asarray(breaks))
+        result["smooth"] = np.asarray(sm.smoothed_means)
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# Filter bank
+# ---------------------------------------------------------------------------------------------
 
 
 def _station_table(stations: pd.DataFrame) -> tuple[dict[str, int], np.ndarray]:
     ids = [str(s) for s in stations["station"]]
     xy = stations[["x_m", "y_m"]].to_numpy(dtype=np.float64)
     return {s: i for i, s in enumerate(ids)}, xy
-
-
-def _cv_matrices(times: np.ndarray, sigma_w: float):
-    """Per-step CV ``F, Q`` (T, 4, 4): step k predicts from epoch k to epoch k + 1."""
-    from toapos.models.dynamics import constant_velocity
-
-    dts = np.diff(times, append=times[-1] + (times[-1] - times[-2] if len(times) > 1 else 1.0))
-    dts = np.where(dts > 0, dts, 1.0)
-    mats = [constant_velocity(float(d), sigma_w) for d in dts]
-    return np.stack([np.asarray(m.F) for m in mats]), np.stack([np.asarray(m.Q) for m in mats])
-
-
-def _truth(g: pd.DataFrame, times: np.ndarray):
-    if "true_x_m" not in g or g["true_x_m"].isna().all():
-        return None
-    t = (
-        g.dropna(subset=["true_x_m", "true_y_m"])
-        .groupby("time_s")[["true_x_m", "true_y_m"]]
-        .first()
-    )
-    return t.reindex(times).to_numpy(dtype=np.float64)
 
 
 def _serving_of(g: pd.DataFrame) -> str | None:
@@ -73,97 +400,7 @@ def _serving_of(g: pd.DataFrame) -> str | None:
     return None
 
 
-def _initial_state(groups, sid, st_xy, p0_pos_std, p0_vel_std):
-    x0 = np.zeros(4)
-    for _, g in groups:
-        s = _serving_of(g)
-        if s is not None:
-            x0[:2] = st_xy[sid[s]]
-            break
-    else:
-        x0[:2] = st_xy.mean(axis=0)
-    P0 = np.diag([p0_pos_std**2] * 2 + [p0_vel_std**2] * 2)
-    return x0, P0
-
-
-def _track_ekf(m: pd.DataFrame, sid, st_xy, times, opts) -> dict:
-    import jax
-    import jax.numpy as jnp
-
-    from toapos.inference.kalman import extended_kalman_filter
-    from toapos.models import measurements as meas
-    from toapos.models.dynamics import LinearDynamics
-
-    kinds = opts["kinds"]
-    if kinds is None:
-        kinds = ("tof", "toa") if (m["kind"] == "toa").any() else ("tof", "tdoa", "toa")
-    use = m[m["kind"].isin(kinds)]
-    if use.empty:
-        raise InputError(f"track: no measurements of kind {', '.join(kinds)} to use")
-    groups = dict(list(use.groupby("time_s", sort=True)))
-    T = len(times)
-    width = max(len(g) for g in groups.values())
-    kind = np.zeros((T, width), np.int32)
-    sta = np.zeros((T, width, 2))
-    ref = np.zeros((T, width, 2))
-    s_id = -np.ones((T, width), np.int32)
-    r_id = -np.ones((T, width), np.int32)
-    y = np.zeros((T, width))
-    mask = np.zeros((T, width), bool)
-    for k, t in enumerate(times):
-        g = groups.get(t)
-        if g is None:
-            continue
-        n = len(g)
-        kind[k, :n] = [meas.KIND_CODES[x] for x in g["kind"]]
-        ids = [sid[str(s)] for s in g["station"]]
-        sta[k, :n] = st_xy[ids]
-        s_id[k, :n] = ids
-        rs = [str(r) for r in g["ref_station"]]
-        rids = [sid[r] if r else -1 for r in rs]
-        ref[k, :n] = [st_xy[i] if i >= 0 else (0.0, 0.0) for i in rids]
-        r_id[k, :n] = rids
-        y[k, :n] = g["value"].to_numpy(dtype=np.float64)
-        mask[k, :n] = np.isfinite(y[k, :n])
-    y = np.where(mask, y, 0.0)
-    zeros = jnp.zeros((T, width))
-    specs = meas.MeasurementSpec(
-        jnp.asarray(kind),
-        jnp.asarray(sta),
-        jnp.asarray(ref),
-        jnp.asarray(mask),
-        jnp.asarray(s_id),
-        jnp.asarray(r_id),
-        zeros,
-        zeros + 3.5,
-        zeros + 1.0,
-    )  # fmt: skip  (per-epoch stack: leading axis T; RSS fields unused)
-    S = st_xy.shape[0]
-    link = jnp.full(S, opts["sigma_dl"])
-    up = jnp.full(S, opts["sigma_ul"])
-    Rs = jax.vmap(
-        lambda sp: meas.link_covariance(sp, link, up, jnp.ones(width), jitter=opts["jitter"])
-    )(specs)
-    x0, P0 = _initial_state(sorted(groups.items()), sid, st_xy, opts["p0_pos_std"],
-                            opts["p0_vel_std"])  # fmt: skip
-    F, Q = _cv_matrices(times, opts["sigma_w"])
-    res = extended_kalman_filter(
-        jnp.asarray(x0), jnp.asarray(P0), LinearDynamics(jnp.asarray(F), jnp.asarray(Q)),
-        meas.predict, Rs, jnp.asarray(y), specs, jnp.asarray(mask),
-        num_iter=opts["num_iter"], gate_probability=opts["gate_probability"],
-        gate=opts["gate"], gate_steps=jnp.arange(T) >= opts["gate_warmup"],
-        gate_max_misses=opts["gate_max_misses"],
-    )  # fmt: skip
-    acc = np.asarray(res.accepted)
-    return {
-        "mean": np.asarray(res.filtered_means),
-        "cov": np.asarray(res.filtered_covs),
-        "num_measurements": acc.sum(axis=1),
-        "num_rejected": (mask & ~acc).sum(axis=1),
-    }
-
-
-def _pair_epochs(m: pd.DataFrame, sid, st_xy, times):
+def _pair_epochs(m: pd.DataFrame, sid, times):
     """Per epoch: serving TOF + strongest neighbour's TDOA -> (z, serving, neighbour, flags)."""
     T = len(times)
     z = np.zeros((T, 2))
@@ -200,14 +437,14 @@ def _pair_epochs(m: pd.DataFrame, sid, st_xy, times):
     return z, s_idx, n_idx, from_toa
 
 
-def _track_bank(m: pd.DataFrame, sid, st_xy, times, opts) -> dict:
+def _track_bank(g: pd.DataFrame, sid, st_xy, times, sig_dl, sig_ul, opts) -> dict:
     import jax
     import jax.numpy as jnp
 
     from toapos.inference import filter_bank as fb
     from toapos.models.dynamics import LinearDynamics, position_selector
 
-    z, s_idx, n_idx, from_toa = _pair_epochs(m, sid, st_xy, times)
+    z, s_idx, n_idx, from_toa = _pair_epochs(g, sid, times)
     valid = (s_idx >= 0) & (n_idx >= 0) & (s_idx != n_idx)
     if not valid.any():
         raise InputError("track: filter-bank needs at least one epoch with a serving TOF (or TOA) "
@@ -233,16 +470,17 @@ def _track_bank(m: pd.DataFrame, sid, st_xy, times, opts) -> dict:
     changed[0] = swap[0] = False
     serving = jnp.asarray(st_xy[s_f])
     neighbour = jnp.asarray(st_xy[n_f])
-    R = fb.tof_tdoa_covariance(opts["sigma_dl"], opts["sigma_ul"])
+    R = fb.tof_tdoa_covariance(sig_dl, sig_ul)
     pm, pc, status = jax.jit(
         jax.vmap(lambda zz, s, n: fb.pseudo_measurements(zz, R, s, n, lam=opts["ut_lambda"]))
     )(jnp.asarray(z_f), serving, neighbour)
-    groups = sorted(m.groupby("time_s"), key=lambda kv: kv[0])
-    x0, P0 = _initial_state(groups, sid, st_xy, opts["p0_pos_std"], opts["p0_vel_std"])
-    F, Q = _cv_matrices(times, opts["sigma_w"])
+    x0 = np.zeros(4)
+    x0[:2] = st_xy[s_idx[first]]
+    P0 = np.diag([opts["p0_pos_std"] ** 2] * 2 + [opts["p0_vel_std"] ** 2] * 2)
+    F, Q = _cv_matrices(times[None], opts["sigma_w"])
     log_pi = fb.transition_matrices(jnp.asarray(changed), opts["stay"])
     res = fb.filter_bank(
-        jnp.asarray(x0), jnp.asarray(P0), LinearDynamics(jnp.asarray(F), jnp.asarray(Q)),
+        jnp.asarray(x0), jnp.asarray(P0), LinearDynamics(jnp.asarray(F[0]), jnp.asarray(Q[0])),
         position_selector(4), pm, pc, log_pi, jnp.asarray(swap), jnp.asarray(valid),
         num_branches=opts["num_branches"],
     )  # fmt: skip
@@ -259,17 +497,25 @@ def _track_bank(m: pd.DataFrame, sid, st_xy, times, opts) -> dict:
         "neighbour_idx": np.where(valid, n_idx, -1),
         "pair_changed": changed,
         "tof_from_toa": from_toa & valid,
-        "status": np.where(valid, np.asarray(status), -1),
+        "status": np.where(valid, 0, 1),
+        "intersection_status": np.where(valid, np.asarray(status), -1),
     }
 
 
+# ---------------------------------------------------------------------------------------------
+# The public function
+# ---------------------------------------------------------------------------------------------
+
+
 def track(
-    measurements: pd.DataFrame,
-    stations: pd.DataFrame,
+    log_or_measurements: pd.DataFrame | FieldLog,
+    stations: pd.DataFrame | None = None,
     *,
     method: str = "ekf",
-    sigma_dl: float = 8.0,
-    sigma_ul: float = 8.0,
+    error_model=None,
+    sigma: dict | None = None,
+    sigma_dl: float | None = None,
+    sigma_ul: float | None = None,
     sigma_w: float = 1.0,
     p0_pos_std: float = 10.0,
     p0_vel_std: float = 1.0,
@@ -283,112 +529,153 @@ def track(
     num_branches: int = 2,
     ut_lambda: float = 1.0,
     stay: float | None = None,
+    nlos_stay: float | str = "auto",
+    reseed_after: int | None = 5,
+    smooth: bool = False,
 ) -> pd.DataFrame:
     """Track every device of a field log; one row per (ue, epoch).
 
     Args:
-        measurements: normalised measurements (:func:`toapos.io.read_measurements`).
-        stations: normalised stations (:func:`toapos.io.read_stations`).
+        log_or_measurements: a :class:`~toapos.io.FieldLog`, or the normalised measurement table
+            (:func:`toapos.io.read_measurements`) with ``stations``.
+        stations: the stations table (taken from the FieldLog when omitted).
         method: ``"ekf"`` or ``"filter-bank"`` (module docstring).
-        sigma_dl, sigma_ul: one-way downlink / uplink error std [m] (R of eqs. 5.3 / 2.3-2.5).
+        error_model: a fit.json path, its dict, or a fitted mixture (``MixtureFit``): the
+            NLOS-aware EKF (``ekf`` only, for now).
+        sigma: per-kind Gaussian error std [m] (``toa`` one-way, ``tof`` round trip, ``tdoa``),
+            as ``toapos.locate`` takes it; overrides ``sigma_dl``/``sigma_ul``.
+        sigma_dl, sigma_ul: one-way downlink / uplink error std [m] (R of eqs. 5.3 / 2.3-2.5;
+            default 8 each).
         sigma_w: CV process noise [m/s^2].
-        p0_pos_std, p0_vel_std: initial standard deviations [m], [m/s].
-        gate_probability: EKF chi-square gate probability (SPEC 4.7); None = no gating.
+        p0_pos_std, p0_vel_std: initial standard deviations [m], [m/s] (the EKF adds the first
+            fix's covariance to ``p0_pos_std^2``).
+        gate_probability: Gaussian EKF chi-square gate probability ([N-5]); None = no gating.
         gate: ``"vector"`` (reject the epoch) or ``"component"`` (reject single rows).
-        gate_warmup: epochs without gating at the start [NIT]: the filter starts at a station
-            with a tight P0, so gating from the first epoch would lock every measurement out.
+        gate_warmup: epochs without gating at the start [N-5].
         gate_max_misses: after this many consecutive fully rejected epochs the next epoch is
-            accepted whole (track-loss guard [NIT]); None = never.
+            accepted whole (track-loss guard [N-5]); None = never.
         kinds: EKF measurement kinds (default: tof + toa, or everything when no toa).
-        num_iter: EKF linearisation passes (> 1: iterated EKF, SPEC 4.4).
-        jitter: EKF diagonal regularisation of R [m^2].
+        num_iter: Gaussian EKF linearisation passes (> 1: iterated EKF).
+        jitter: diagonal regularisation of R [m^2].
         num_branches: filter-bank M.
         ut_lambda: UT λ.
-        stay: filter-bank sticky transition probability (None = uniform) [A-12].
+        stay: filter-bank sticky transition probability of the intersection mode (None =
+            uniform) [A-12].
+        nlos_stay: NLOS-aware EKF: probability that a link keeps its error component from one
+            epoch to the next, in (0, 1), or ``"auto"``: per device the value of
+            :data:`STAY_GRID` with the highest predictive log-likelihood [N-36].
+        reseed_after: NLOS-aware EKF: consecutive epochs of fix/prediction disagreement before
+            a re-seed from the fix (None or 0 = never) [N-36].
+        smooth: add the Rauch-Tung-Striebel smoothed positions ``x_smooth_m, y_smooth_m`` (EKF).
 
     Returns:
         DataFrame with ``ue, time_s, x_m, y_m, vx_mps, vy_mps, cov_xx, cov_xy, cov_yy,
-        num_measurements`` (+ ``num_rejected`` for the EKF; ``x_sel_m, y_sel_m, mode_sel,
-        weight_best, serving, neighbour, pair_changed, tof_from_toa, intersection_status`` for the
-        filter bank) and, when the log has ground truth, ``true_x_m, true_y_m, error_m`` (+
-        ``error_sel_m``).
+        num_measurements, status`` (+ ``num_rejected`` for the Gaussian EKF, ``num_nlos`` for
+        the NLOS-aware EKF: rows whose most probable component is not the one with the smallest
+        |mean|; ``x_sel_m, y_sel_m, mode_sel, weight_best, serving, neighbour, pair_changed,
+        tof_from_toa, intersection_status`` for the filter bank; ``x_smooth_m, y_smooth_m`` with
+        ``smooth``) and, when the log has ground truth, ``true_x_m, true_y_m, error_m`` (+
+        ``error_sel_m``, ``error_smooth_m``).
+
+    Raises:
+        InputError: a bad option value, an unusable error model, unknown stations, or a device
+            with fewer than two epochs.
     """
     if method not in TRACK_METHODS:
         raise InputError(f"track: method must be one of {', '.join(TRACK_METHODS)}, got {method!r}")
-    for name, v in (("sigma_dl", sigma_dl), ("sigma_ul", sigma_ul), ("sigma_w", sigma_w),
+    sig_dl, sig_ul = _resolve_sigma(sigma, sigma_dl, sigma_ul)
+    for name, v in (("sigma_dl", sig_dl), ("sigma_ul", sig_ul), ("sigma_w", sigma_w),
                     ("p0_pos_std", p0_pos_std), ("p0_vel_std", p0_vel_std)):  # fmt: skip
         if not (np.isfinite(v) and v > 0):
             raise InputError(f"track: {name} must be a positive number, got {v}")
-    sid, st_xy = _station_table(stations)
-    m = measurements.copy()
-    if "ref_station" not in m:
-        m["ref_station"] = ""
-    for col in ("station", "ref_station", "ue"):
-        if col in m:
-            m[col] = m[col].fillna("").astype(str)
-    if "ue" not in m:
-        m["ue"] = "0"
-    unknown = (set(m["station"]) | (set(m["ref_station"]) - {""})) - set(sid)
-    if kinds is not None and not set(kinds) <= {"toa", "tof", "tdoa"}:
+    if nlos_stay != "auto" and not (0.0 < float(nlos_stay) < 1.0):
+        raise InputError(f"track: nlos_stay must be a probability in (0, 1) or 'auto', got "
+                         f"{nlos_stay}")
+    if kinds is not None and not set(kinds) <= set(_TIMING):
         raise InputError(f"track: kinds must be timing kinds (toa, tof, tdoa), got {kinds}")
-    if unknown:
-        raise InputError(f"track: unknown station id(s) {', '.join(sorted(unknown)[:5])}")
-    opts = dict(sigma_dl=sigma_dl, sigma_ul=sigma_ul, sigma_w=sigma_w, p0_pos_std=p0_pos_std,
-                p0_vel_std=p0_vel_std, gate_probability=gate_probability, kinds=kinds,
-                gate=gate, gate_warmup=gate_warmup, gate_max_misses=gate_max_misses,
-                num_iter=num_iter, jitter=jitter, num_branches=num_branches,
-                ut_lambda=ut_lambda, stay=stay)  # fmt: skip
+    model = None
+    if error_model is not None:
+        model = load_error_model(error_model)
+        check_groups(model)
+        if method != "ekf":
+            raise InputError("track: --error-model is supported by the ekf method only (the "
+                             "NLOS-aware filter bank is not built yet)")
+    m, stations = _tables(log_or_measurements, stations)
+    opts = dict(sigma_w=sigma_w, p0_pos_std=p0_pos_std, p0_vel_std=p0_vel_std,
+                gate_probability=gate_probability, gate=gate, gate_warmup=gate_warmup,
+                gate_max_misses=gate_max_misses, num_iter=num_iter, jitter=jitter,
+                num_branches=num_branches, ut_lambda=ut_lambda, stay=stay,
+                nlos_stay=nlos_stay, reseed_after=reseed_after, smooth=smooth)  # fmt: skip
+    if method == "ekf":
+        ep = epochs_from_log(m, stations, kinds=list(_ekf_kinds(m, kinds)))
+        dev = _devices(m, ep)
+        out = _track_ekf(m, stations, dev, ep, sig_dl, sig_ul, model, opts)
+        truth = _truth_per_device(ep, m, dev)
+        return _table(dev, out, truth, method)
+    sid, st_xy = _station_table(stations)
+    ep = epochs_from_log(m, stations, kinds=[k for k in _TIMING if k in set(m["kind"])])
+    dev = _devices(m, ep)
     names = list(sid)
-    frames = []
-    for ue, g in m.groupby("ue", sort=True):
-        times = np.unique(g["time_s"].to_numpy(dtype=np.float64))
-        if len(times) < 2:
-            raise InputError(f"track: device {ue!r} has fewer than 2 epochs")
-        out = (_track_ekf if method == "ekf" else _track_bank)(g, sid, st_xy, times, opts)
-        mean, cov = out["mean"], out["cov"]
-        df = pd.DataFrame(
-            {
-                "ue": ue,
-                "time_s": times,
-                "x_m": mean[:, 0],
-                "y_m": mean[:, 1],
-                "vx_mps": mean[:, 2],
-                "vy_mps": mean[:, 3],
-                "cov_xx": cov[:, 0, 0],
-                "cov_xy": cov[:, 0, 1],
-                "cov_yy": cov[:, 1, 1],
-                "num_measurements": out["num_measurements"].astype(np.int64),
-            }
-        )
-        if method == "ekf":
-            df["num_rejected"] = out["num_rejected"].astype(np.int64)
-        else:
-            df["x_sel_m"] = out["sel"][:, 0]
-            df["y_sel_m"] = out["sel"][:, 1]
-            df["mode_sel"] = out["sel_mode"].astype(np.int64)
-            df["weight_best"] = out["weight_best"]
-            df["serving"] = [names[i] if i >= 0 else "" for i in out["serving_idx"]]
-            df["neighbour"] = [names[i] if i >= 0 else "" for i in out["neighbour_idx"]]
-            df["pair_changed"] = out["pair_changed"]
-            df["tof_from_toa"] = out["tof_from_toa"]
-            df["intersection_status"] = out["status"].astype(np.int64)
-        truth = _truth(g, times)
-        if truth is not None:
-            df["true_x_m"], df["true_y_m"] = truth[:, 0], truth[:, 1]
-            df["error_m"] = np.hypot(df["x_m"] - truth[:, 0], df["y_m"] - truth[:, 1])
-            if method != "ekf":
-                df["error_sel_m"] = np.hypot(df["x_sel_m"] - truth[:, 0],
-                                             df["y_sel_m"] - truth[:, 1])  # fmt: skip
-        frames.append(df)
-    return pd.concat(frames, ignore_index=True)
+    outs = []
+    for d, ue in enumerate(dev.ue):
+        g = m[m["ue"] == ue]
+        o = _track_bank(g, sid, st_xy, dev.times[d, :dev.length[d]], sig_dl, sig_ul, opts)
+        o["serving"] = np.array([names[i] if i >= 0 else "" for i in o.pop("serving_idx")])
+        o["neighbour"] = np.array([names[i] if i >= 0 else "" for i in o.pop("neighbour_idx")])
+        outs.append(o)
+    T = dev.epoch.shape[1]
+    out = {k: np.stack([np.concatenate([o[k], np.repeat(o[k][-1:], T - len(o[k]), axis=0)])
+                        for o in outs]) for k in outs[0]}
+    truth = _truth_per_device(ep, m, dev)
+    return _table(dev, out, truth, method)
+
+
+def _table(dev: _Devices, out: dict, truth, method: str) -> pd.DataFrame:
+    """Assemble the output table (valid grid epochs of every device, in device order)."""
+    keep = np.arange(dev.epoch.shape[1])[None, :] < dev.length[:, None]
+    mean, cov = out["mean"][keep], out["cov"][keep]
+    df = pd.DataFrame({
+        "ue": np.repeat(dev.ue.astype(str), dev.length),
+        "time_s": dev.times[keep],
+        "x_m": mean[:, 0], "y_m": mean[:, 1], "vx_mps": mean[:, 2], "vy_mps": mean[:, 3],
+        "cov_xx": cov[:, 0, 0], "cov_xy": cov[:, 0, 1], "cov_yy": cov[:, 1, 1],
+        "num_measurements": out["num_measurements"][keep].astype(np.int64),
+        "status": [STATUS_NAMES[int(s)] for s in out["status"][keep]],
+    })
+    for col in ("num_rejected", "num_nlos", "nlos_stay"):
+        if col in out:
+            df[col] = out[col][keep] if col == "nlos_stay" else out[col][keep].astype(np.int64)
+    if method != "ekf":
+        df["x_sel_m"] = out["sel"][keep][:, 0]
+        df["y_sel_m"] = out["sel"][keep][:, 1]
+        df["mode_sel"] = out["sel_mode"][keep].astype(np.int64)
+        df["weight_best"] = out["weight_best"][keep]
+        df["serving"] = out["serving"][keep]
+        df["neighbour"] = out["neighbour"][keep]
+        df["pair_changed"] = out["pair_changed"][keep]
+        df["tof_from_toa"] = out["tof_from_toa"][keep]
+        df["intersection_status"] = out["intersection_status"][keep].astype(np.int64)
+    if "smooth" in out:
+        df["x_smooth_m"] = out["smooth"][keep][:, 0]
+        df["y_smooth_m"] = out["smooth"][keep][:, 1]
+    if truth is not None:
+        tr = truth[keep]
+        df["true_x_m"], df["true_y_m"] = tr[:, 0], tr[:, 1]
+        df["error_m"] = np.hypot(df["x_m"] - tr[:, 0], df["y_m"] - tr[:, 1])
+        if method != "ekf":
+            df["error_sel_m"] = np.hypot(df["x_sel_m"] - tr[:, 0], df["y_sel_m"] - tr[:, 1])
+        if "smooth" in out:
+            df["error_smooth_m"] = np.hypot(df["x_smooth_m"] - tr[:, 0],
+                                            df["y_smooth_m"] - tr[:, 1])
+    return df
 
 
 def error_cdf_figure(tables: dict, *, title: str = "Horizontal error CDF"):
     """Error CDFs of track tables with their 95th percentiles (one curve per label and estimate).
 
     Args:
-        tables: ``{label: track DataFrame}``; ``error_m`` is drawn, and ``error_sel_m`` too when
-            present (filter-bank state selection).
+        tables: ``{label: track DataFrame}``; ``error_m`` is drawn, and ``error_sel_m`` /
+            ``error_smooth_m`` too when present (state selection, smoothing).
 
     Returns:
         a matplotlib Figure.
@@ -400,7 +687,8 @@ def error_cdf_figure(tables: dict, *, title: str = "Horizontal error CDF"):
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for label, df in tables.items():
-        for col, suffix in (("error_m", ""), ("error_sel_m", ", state selection")):
+        for col, suffix in (("error_m", ""), ("error_sel_m", ", state selection"),
+                            ("error_smooth_m", ", smoothed")):
             if col not in df:
                 continue
             e = np.sort(df[col].dropna().to_numpy())

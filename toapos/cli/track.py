@@ -7,6 +7,7 @@ import argparse
 from toapos.cli._shared import (
     InputError,
     common_options,
+    parse_sigma,
     say,
     verb,
     write_png,
@@ -21,6 +22,20 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=["ekf", "filter-bank"], default="ekf",
                    help="ekf: every station, CV model, gating; filter-bank: serving TOF + "
                         "strongest neighbour's TDOA (thesis Ch. 5)")  # fmt: skip
+    p.add_argument("--error-model", metavar="FIT_JSON",
+                   help="fit.json error density (as for locate; grouped by role or kind): the "
+                        "NLOS-aware EKF, one sticky Markov mode per link over its components")
+    p.add_argument("--nlos-stay", default="auto", metavar="P|auto",
+                   help="with --error-model: probability that a link keeps its error component "
+                        "from one epoch to the next, or 'auto' (default): per device the value "
+                        "with the highest predictive likelihood")
+    p.add_argument("--smooth", action="store_true",
+                   help="EKF: also a Rauch-Tung-Striebel pass (x_smooth_m, y_smooth_m)")
+    p.add_argument("--kinds", metavar="K1,K2",
+                   help="EKF kinds to use, e.g. toa,tof (default: tof and toa; tdoa without toa)")
+    p.add_argument("--sigma", metavar="KIND=STD,...",
+                   help="Gaussian error std per kind [m]: toa (one way), tof (round trip), tdoa; "
+                        "overrides --sigma-dl/--sigma-ul")
     p.add_argument("--sigma-dl", type=float, default=8.0, metavar="M",
                    help="one-way downlink error std [m] (default 8)")
     p.add_argument("--sigma-ul", type=float, default=8.0, metavar="M",
@@ -47,10 +62,25 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--out: expected a .csv or .parquet file name", path=args.out)
     if args.cdf_plot is not None and not str(args.cdf_plot).lower().endswith(".png"):
         raise InputError("--cdf-plot: expected a .png file name", path=args.cdf_plot)
+    stay = args.nlos_stay
+    if stay != "auto":
+        try:
+            stay = float(stay)
+        except ValueError:
+            stay = float("nan")
+        if not 0.0 < stay < 1.0:
+            raise InputError(f"--nlos-stay: expected a probability in (0, 1) or 'auto', found "
+                             f"{args.nlos_stay!r}")
+    if args.error_model is not None and args.method != "ekf":
+        raise InputError("--error-model: supported with --method ekf only")
+    kinds = [k.strip() for k in args.kinds.split(",") if k.strip()] if args.kinds else None
+    sigma = parse_sigma(args.sigma)
     log = read_log(args.measurements, args.stations)
     gate = None if args.no_gate else 0.99
-    table = track(log.measurements, log.stations, method=args.method, sigma_dl=args.sigma_dl,
-                  sigma_ul=args.sigma_ul, sigma_w=args.sigma_w, gate_probability=gate)  # fmt: skip
+    table = track(log, method=args.method, error_model=args.error_model, sigma=sigma,
+                  sigma_dl=args.sigma_dl, sigma_ul=args.sigma_ul, sigma_w=args.sigma_w,
+                  gate_probability=gate, kinds=kinds, nlos_stay=stay,
+                  smooth=args.smooth)  # fmt: skip
     write_table(args.out, table)
     msg = f"toapos track: {len(table)} epochs ({args.method}) -> {args.out}"
     if "error_m" in table and table["error_m"].notna().any():
@@ -60,6 +90,9 @@ def run(args: argparse.Namespace) -> int:
         if "error_sel_m" in table:
             es = table["error_sel_m"].dropna().to_numpy()
             msg += f"; after state selection 95 % {np.percentile(es, 95):.1f} m"
+        if "error_smooth_m" in table:
+            es = table["error_smooth_m"].dropna().to_numpy()
+            msg += f"; smoothed 95 % {np.percentile(es, 95):.1f} m"
         print(msg)
     else:
         say(args, msg)
