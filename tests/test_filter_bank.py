@@ -14,6 +14,7 @@ from toapos.models.dynamics import constant_velocity, position_selector
 
 sys.path.insert(0, str(Path(__file__).parent))
 from reference.brute_force_bank import enumerate_bank  # noqa: E402
+from reference.dense_kalman import dense_filter  # noqa: E402
 
 BS5 = jnp.array([0.0, 0.0])
 BS1 = jnp.array([1500.0, 0.0])
@@ -310,3 +311,159 @@ def test_identical_parents_are_merged_before_pruning():
     b = fb.filter_bank(x0, P0, dyn, H, pm, pc, num_branches=8, merge_tol=-1.0)
     np.testing.assert_allclose(a.mmse_mean, b.mmse_mean, atol=1e-9)
     np.testing.assert_allclose(a.mmse_cov, b.mmse_cov, atol=1e-9)
+
+
+# --- the NLOS-aware generalisation: component modes, several initial branches, re-seeding ---
+
+
+@pytest.fixture(scope="module")
+def component_bank():
+    """T = 3 steps, C = 2 component combinations -> S = 4 modes (4^3 = 64 sequences)."""
+    rng = np.random.default_rng(21)
+    T, C = 3, 2
+    dyn = constant_velocity(1.0, 1.0)
+    truth = np.cumsum(rng.normal(size=(T, 2)) * 3.0, axis=0)
+    pm = np.stack([truth + rng.normal(size=(T, 2)) * 2, truth + 6 + rng.normal(size=(T, 2)),
+                   -truth * 0.3 + rng.normal(size=(T, 2)), -truth * 0.3 + 5], axis=1)
+    A = rng.normal(size=(T, 4, 2, 2))
+    pc = A @ np.swapaxes(A, -1, -2) + 3.0 * np.eye(2)
+    lp = np.log(rng.dirichlet(np.ones(4), size=(T, 4)))
+    log_jac = rng.normal(size=(T, 4))
+    return dict(T=T, C=C, dyn=dyn, H=position_selector(4), pm=pm, pc=pc, log_pi=lp,
+                log_jac=log_jac, x0=np.array([1.0, 0.0, 0.0, 0.0]),
+                P0=np.diag([25.0, 25.0, 1.0, 1.0]), log_init=np.log(np.full(4, 0.25)))
+
+
+def test_component_bank_without_pruning_equals_brute_force(component_bank):
+    b = component_bank
+    res = fb.filter_bank(jnp.asarray(b["x0"]), jnp.asarray(b["P0"]), b["dyn"], b["H"],
+                         jnp.asarray(b["pm"]), jnp.asarray(b["pc"]), jnp.asarray(b["log_pi"]),
+                         log_initial_modes=jnp.asarray(b["log_init"]), num_branches=4**b["T"],
+                         num_components=b["C"], pseudo_log_jacobians=jnp.asarray(b["log_jac"]))
+    ref = enumerate_bank(b["x0"], b["P0"], np.asarray(b["dyn"].F), np.asarray(b["dyn"].Q),
+                         np.asarray(b["H"]), b["pm"], b["pc"], b["log_pi"], b["log_init"],
+                         log_jac=b["log_jac"])
+    np.testing.assert_allclose(res.mmse_mean, ref["mmse"], atol=1e-8)
+    np.testing.assert_allclose(res.log_likelihood,
+                               np.logaddexp.reduce(ref["log_joint"][:, -1]), atol=1e-8)
+    # delta of each kept branch follows its mode index (modes 0, 1 -> +1; 2, 3 -> -1)
+    live = np.isfinite(np.asarray(res.log_weights))
+    np.testing.assert_array_equal(np.asarray(res.modes)[live],
+                                  1 - 2 * (np.asarray(res.mode_index)[live] // b["C"]))
+
+
+def test_two_mode_jacobians_cancel(tiny_bank):
+    """Equal log-Jacobians for both modes (mirror images) change nothing."""
+    b = tiny_bank
+    args = (jnp.asarray(b["x0"]), jnp.asarray(b["P0"]), b["dyn"], b["H"], jnp.asarray(b["pm"]),
+            jnp.asarray(b["pc"]), jnp.asarray(b["log_pi"]), jnp.asarray(b["flips"]))
+    a = fb.filter_bank(*args, num_branches=2)
+    lj = jnp.repeat(jnp.asarray(np.random.default_rng(0).normal(size=(b["T"], 1))), 2, axis=1)
+    c = fb.filter_bank(*args, num_branches=2, pseudo_log_jacobians=lj)
+    np.testing.assert_allclose(a.mmse_mean, c.mmse_mean, atol=1e-10)
+    np.testing.assert_allclose(a.log_weights, c.log_weights, atol=1e-10)
+
+
+def test_start_from_both_solutions_equals_brute_force_from_that_mixture(tiny_bank):
+    """Several initial branches = the step-0 posterior; the rest is the exact enumeration."""
+    b = tiny_bank
+    T = b["T"]
+    x0 = np.stack([np.r_[b["pm"][0, 0], 0, 0], np.r_[b["pm"][0, 1], 0, 0]])
+    P0 = np.stack([np.diag([9.0, 9.0, 1.0, 1.0]), np.diag([16.0, 4.0, 1.0, 1.0])])
+    lw0 = np.log([0.4, 0.6])
+    res = fb.filter_bank(jnp.asarray(x0), jnp.asarray(P0), b["dyn"], b["H"],
+                         jnp.asarray(b["pm"]), jnp.asarray(b["pc"]), jnp.asarray(b["log_pi"]),
+                         num_branches=2**T, initial_log_weights=jnp.asarray(lw0),
+                         initial_modes=jnp.array([0, 1]))
+    np.testing.assert_allclose(res.means[0, :2], x0, atol=1e-12)
+    F, Q, H = (np.asarray(a) for a in (b["dyn"].F, b["dyn"].Q, b["H"]))
+    # brute force: each initial branch, then every sequence of the remaining steps
+    terms = []
+    for i in range(2):
+        ref = enumerate_bank(F @ x0[i], F @ P0[i] @ F.T + Q, F, Q, H, b["pm"][1:], b["pc"][1:],
+                             np.concatenate([b["log_pi"][1:2] * 0, b["log_pi"][2:]]),
+                             b["log_pi"][1][i])
+        terms.append((lw0[i], ref))
+    for t in range(1, T):
+        lws, ms = [], []
+        for lw_i, ref in terms:
+            seqs = ref["sequences"][:, :t]
+            _, first = np.unique(seqs, axis=0, return_index=True)
+            lws.append(lw_i + ref["log_joint"][first, t - 1])
+            ms.append(ref["means"][first, t - 1])
+        lws, ms = np.concatenate(lws), np.concatenate(ms)
+        w = np.exp(lws - np.logaddexp.reduce(lws))
+        np.testing.assert_allclose(res.mmse_mean[t], w @ ms, atol=1e-8)
+
+
+def test_keep_both_never_loses_a_solution(tiny_bank):
+    """Solutions that almost coincide (device near the baseline), then separate: plain pruning
+    keeps two children of the same delta and loses the other one; per-delta pruning keeps it."""
+    b = tiny_bank
+    pm = b["pm"].copy()
+    pm[1, 1] = pm[1, 0] + 0.5  # step 1: the two solutions (nearly) coincide
+    pm[2:, 1] = pm[2:, 0] + 300.0  # then they separate; the data favour delta = +1
+    pc = b["pc"].copy()
+    pc[1, 1] = pc[1, 0]
+    args = (jnp.asarray(b["x0"]), jnp.asarray(b["P0"]), b["dyn"], b["H"], jnp.asarray(pm),
+            jnp.asarray(pc))
+    plain = fb.filter_bank(*args, num_branches=2)
+    both = fb.filter_bank(*args, num_branches=2, keep_both=True)
+    assert set(np.asarray(plain.modes[2]).tolist()) == {1}
+    for t in range(b["T"]):
+        assert set(np.asarray(both.modes[t]).tolist()) == {1, -1}
+        np.testing.assert_allclose(np.exp(np.asarray(both.log_weights[t])).sum(), 1.0, atol=1e-12)
+    alt, w_alt = fb.alternative(both)
+    assert float(w_alt[2]) < 1e-3
+    mirror = np.asarray(both.modes[2]) == -1
+    np.testing.assert_allclose(np.asarray(alt)[2], np.asarray(both.means[2])[mirror][0],
+                               atol=1e-9)
+    alt_p, w_plain = fb.alternative(plain)
+    assert float(w_plain[2]) == 0.0 and np.isnan(np.asarray(alt_p)[2]).all()
+
+
+def test_reseed_when_every_branch_disagrees():
+    T = 12
+    dyn = constant_velocity(1.0, 0.5)
+    H = position_selector(4)
+    truth = np.stack([np.arange(T) * 5.0, np.full(T, 100.0)], 1)
+    pm = np.stack([truth, truth * np.array([1, -1])], 1)
+    pm[6:] += np.array([400.0, 0.0])  # a jump the CV model cannot follow
+    pc = np.broadcast_to(np.eye(2) * 4.0, (T, 2, 2, 2))
+    kw = dict(num_branches=2, keep_both=True, initial_log_weights=jnp.log(jnp.array([0.5, 0.5])),
+              initial_modes=jnp.array([0, 1]))
+    x0 = jnp.asarray(np.stack([np.r_[pm[0, 0], 5, 0], np.r_[pm[0, 1], 5, 0]]))
+    P0 = jnp.broadcast_to(jnp.diag(jnp.array([4.0, 4.0, 1.0, 1.0])), (2, 4, 4))
+    args = (x0, P0, dyn, H, jnp.asarray(pm), jnp.asarray(pc))
+    stuck = fb.filter_bank(*args, **kw)
+    re = fb.filter_bank(*args, reseed_means=jnp.asarray(pm), reseed_covs=jnp.asarray(pc),
+                        reseed_after=2, **kw)
+    assert np.flatnonzero(np.asarray(re.reseeded)).tolist() == [7]
+    def err(r):  # the delta = +1 branch against the delta = +1 solution
+        plus = np.argmax(np.asarray(r.modes) == 1, axis=1)
+        est = np.asarray(r.means)[np.arange(T), plus, :2]
+        return np.linalg.norm(est[8:] - pm[8:, 0], axis=1)
+
+    np.testing.assert_array_less(err(re), 10.0)
+    assert err(stuck)[0] > 5 * err(re)[0]
+    # the lineage smoother does not smooth across the re-seed
+    branch, sm = fb.smooth_lineage(re, dyn)
+    np.testing.assert_allclose(sm.smoothed_means[6], re.means[6, branch[6]], atol=1e-9)
+
+
+def test_lineage_smoother_is_the_rts_of_the_surviving_sequence(tiny_bank):
+    """Given the lineage's mode sequence the model is linear: dense joint posterior == RTS."""
+    b = tiny_bank
+    res = fb.filter_bank(jnp.asarray(b["x0"]), jnp.asarray(b["P0"]), b["dyn"], b["H"],
+                         jnp.asarray(b["pm"]), jnp.asarray(b["pc"]), num_branches=2)
+    branch, sm = fb.smooth_lineage(res, b["dyn"])
+    delta = np.asarray(res.modes)[np.arange(b["T"]), np.asarray(branch)]
+    s = (1 - delta) // 2
+    T = b["T"]
+    ys = b["pm"][np.arange(T), s]
+    Rs = b["pc"][np.arange(T), s]
+    means, covs, _ = dense_filter(b["x0"], b["P0"], np.asarray(b["dyn"].F),
+                                  np.asarray(b["dyn"].Q), np.asarray(b["H"]), Rs, ys,
+                                  smooth=True)
+    np.testing.assert_allclose(sm.smoothed_means, means, atol=1e-8)
+    np.testing.assert_allclose(sm.smoothed_covs, covs, atol=1e-8)

@@ -25,23 +25,29 @@ def _kf_sequence(x0, P0, F, Q, H, ys, Ls):
     return np.array(means), np.array(covs), np.array(lls)
 
 
-def enumerate_bank(x0, P0, F, Q, H, pseudo_means, pseudo_covs, log_pi, log_init):
-    """All ``2^T`` sequences: log weights ``(2^T,)`` at every prefix and MMSE means ``(T, n)``.
+def enumerate_bank(x0, P0, F, Q, H, pseudo_means, pseudo_covs, log_pi, log_init,
+                   log_jac=None):
+    """All ``S^T`` sequences: log weights at every prefix and MMSE means ``(T, n)``.
+
+    ``S = pseudo_means.shape[1]`` modes (2 for the thesis's bank); ``log_jac (T, S)`` is added
+    to each step's log-likelihood when given.
 
     ``log_pi[t, a, b]``: log transition from mode index a at t-1 to b at t (t >= 1).
 
     Returns:
-        dict with ``sequences (2^T, T)`` mode indices, ``log_joint (2^T, T)`` unnormalised log
-        probabilities of each prefix, ``means (2^T, T, n)`` filtered means along each sequence,
+        dict with ``sequences (S^T, T)`` mode indices, ``log_joint (S^T, T)`` unnormalised log
+        probabilities of each prefix, ``means (S^T, T, n)`` filtered means along each sequence,
         ``mmse (T, n)`` and ``prefix_log_weights``: per t, {prefix tuple: normalised log weight}.
     """
-    T = pseudo_means.shape[0]
-    seqs = np.array(list(itertools.product([0, 1], repeat=T)))
+    T, S = pseudo_means.shape[:2]
+    seqs = np.array(list(itertools.product(range(S), repeat=T)))
     all_means, logw = [], []
     for s in seqs:
         ys = pseudo_means[np.arange(T), s]
         Ls = pseudo_covs[np.arange(T), s]
         m, _, ll = _kf_sequence(x0, P0, F, Q, H, ys, Ls)
+        if log_jac is not None:
+            ll = ll + log_jac[np.arange(T), s]
         lp = np.empty(T)
         lp[0] = log_init[s[0]] + ll[0]
         for t in range(1, T):
@@ -49,11 +55,11 @@ def enumerate_bank(x0, P0, F, Q, H, pseudo_means, pseudo_covs, log_pi, log_init)
         all_means.append(m)
         logw.append(lp)
     all_means = np.array(all_means)
-    logw = np.array(logw)  # (2^T, T) joint log prob of the prefix
+    logw = np.array(logw)  # (S^T, T) joint log prob of the prefix
     mmse = np.zeros((T, all_means.shape[-1]))
     prefix_weights = []
     for t in range(T):
-        # distinct prefixes of length t+1 (each appears 2^(T-t-1) times among full sequences)
+        # distinct prefixes of length t+1 (each appears S^(T-t-1) times among full sequences)
         _, first = np.unique(seqs[:, : t + 1], axis=0, return_index=True)
         lw = logw[first, t]
         lw = lw - np.logaddexp.reduce(lw)

@@ -58,8 +58,8 @@ __all__ = ["track", "error_cdf_figure", "TRACK_METHODS", "STATUS_NAMES"]
 
 TRACK_METHODS = ("ekf", "filter-bank")
 #: ``status`` column values: updated, predicted only (no usable row), re-seeded from the fix,
-#: every row rejected by the Gaussian EKF's gate.
-STATUS_NAMES = {0: "ok", 1: "predicted", 2: "reseeded", 3: "rejected"}
+#: every row rejected by the Gaussian EKF's gate, waiting for the bank's first usable pair.
+STATUS_NAMES = {0: "ok", 1: "predicted", 2: "reseeded", 3: "rejected", 4: "waiting"}
 _TIMING = ("toa", "tof", "tdoa")
 #: Stay probabilities tried by ``nlos_stay="auto"`` [N-36].
 STAY_GRID = (0.1, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99)
@@ -390,116 +390,283 @@ def _station_table(stations: pd.DataFrame) -> tuple[dict[str, int], np.ndarray]:
     return {s: i for i, s in enumerate(ids)}, xy
 
 
-def _serving_of(g: pd.DataFrame) -> str | None:
-    tof = g[g["kind"] == "tof"]
-    if len(tof):
-        return str(tof["station"].iloc[0])
-    toa = g[g["kind"] == "toa"]
-    if len(toa):
-        return str(toa.loc[toa["value"].idxmin(), "station"])
-    return None
+def _pairs(m: pd.DataFrame, sid: dict, dev: _Devices, score=None):
+    """Per grid epoch: the serving TOF (or 2 x TOA) and the most favourable neighbour's TDOA.
 
-
-def _pair_epochs(m: pd.DataFrame, sid, times):
-    """Per epoch: serving TOF + strongest neighbour's TDOA -> (z, serving, neighbour, flags)."""
-    T = len(times)
-    z = np.zeros((T, 2))
-    s_idx = -np.ones(T, np.int64)
-    n_idx = -np.ones(T, np.int64)
-    from_toa = np.zeros(T, bool)
-    by_time = dict(list(m.groupby("time_s", sort=True)))
-    for k, t in enumerate(times):
-        g = by_time.get(t)
-        if g is None:
-            continue
-        s = _serving_of(g)
-        if s is None:
-            continue
-        tof = g[(g["kind"] == "tof") & (g["station"] == s)]
-        if len(tof):
-            z1 = float(tof["value"].iloc[0])
-        else:
-            toa = g[(g["kind"] == "toa") & (g["station"] == s)]
-            if not len(toa):
-                continue
-            z1, from_toa[k] = 2.0 * float(toa["value"].iloc[0]), True
-        td = g[(g["kind"] == "tdoa") & (g["ref_station"] == s) & np.isfinite(g["value"])]
-        if not len(td):
-            continue
-        if "snr_db" in td and td["snr_db"].notna().any():
-            best = td.loc[td["snr_db"].fillna(-np.inf).idxmax()]
-        else:
-            best = td.loc[td["value"].idxmin()]
-        if not np.isfinite(z1):
-            continue
-        z[k] = (z1, float(best["value"]))
-        s_idx[k], n_idx[k] = sid[s], sid[str(best["station"])]
+    Returns ``(z (U, T, 2), serving (U, T), neighbour (U, T), from_toa (U, T))`` with -1 where
+    an epoch has no usable pair.  Serving = the TOF station, else the station with the smallest
+    TOA; neighbour = the TDOA against the serving station with the largest ``snr_db`` (without
+    SNR the smallest TDOA), or, with ``score(z (n, 2), serving (n,), neighbour (n,)) -> (n,)``,
+    the candidate with the smallest score.
+    """
+    key = ["ue", "time_s"]
+    v = m[np.isfinite(m["value"].to_numpy(float))]
+    tof = v[v["kind"] == "tof"].drop_duplicates(key)[key + ["station", "value"]]
+    toa = v[v["kind"] == "toa"].sort_values("value", kind="stable").drop_duplicates(key)
+    toa = toa[key + ["station", "value"]].assign(value=lambda d: 2.0 * d["value"])
+    serv = pd.concat([tof.assign(from_toa=False), toa.assign(from_toa=True)])
+    serv = serv.drop_duplicates(key, keep="first").rename(
+        columns={"station": "serving", "value": "z1"})
+    td = v[v["kind"] == "tdoa"].merge(serv[key + ["serving", "z1"]], on=key)
+    td = td[(td["ref_station"] == td["serving"]) & (td["station"] != td["serving"])]
+    if score is not None and len(td):
+        s_of = td["serving"].map(sid).to_numpy(np.int64)
+        n_of = td["station"].astype(str).map(sid).to_numpy(np.int64)
+        zz = np.stack([td["z1"].to_numpy(float), td["value"].to_numpy(float)], axis=1)
+        td = td.assign(_rank=np.asarray(score(zz, s_of, n_of)))
+    elif "snr_db" in td and td["snr_db"].notna().any():
+        td = td.assign(_rank=-td["snr_db"].fillna(-np.inf))
+    else:
+        td = td.assign(_rank=td["value"])
+    td = td.sort_values("_rank", kind="stable").drop_duplicates(key)
+    pairs = serv.merge(td[key + ["station", "value"]], on=key).rename(
+        columns={"station": "neighbour", "value": "z2"})
+    U, T = dev.epoch.shape
+    z = np.zeros((U, T, 2))
+    s_idx = -np.ones((U, T), np.int64)
+    n_idx = -np.ones((U, T), np.int64)
+    from_toa = np.zeros((U, T), bool)
+    pos = {(str(u), float(tt)): (d, k) for d, u in enumerate(dev.ue)
+           for k, tt in enumerate(dev.times[d, :dev.length[d]])}
+    for row in pairs.itertuples(index=False):
+        d, k = pos[(str(row.ue), float(row.time_s))]
+        z[d, k] = (row.z1, row.z2)
+        s_idx[d, k], n_idx[d, k] = sid[str(row.serving)], sid[str(row.neighbour)]
+        from_toa[d, k] = row.from_toa
+    bad = s_idx == n_idx
+    s_idx[bad] = n_idx[bad] = -1
     return z, s_idx, n_idx, from_toa
 
 
-def _track_bank(g: pd.DataFrame, sid, st_xy, times, sig_dl, sig_ul, opts) -> dict:
+def _pair_components(model, sig_dl, sig_ul):
+    """Error combinations of a (TOF, TDOA) pair: log weights ``(C,)``, means ``(C, 2)``,
+    covariances ``(C, 2, 2)`` [m, m^2].
+
+    With one-way link densities (role groups or ungrouped) a combination is (serving
+    component, neighbour component); the serving link's downlink and uplink share its component
+    [N-38], so TOF error ~ N(2 mu_s, 2 v_s), TDOA error ~ N(mu_n - mu_s, v_n + v_s), covariance
+    -v_s (the (5.3) structure per combination).  With kind groups (tof, tdoa) the two rows are
+    independent: N(mu_tof, v_tof) x N(mu_tdoa, v_tdoa).  Without a model: one combination, zero
+    mean, the covariance (5.3) of sigma_dl, sigma_ul.
+    """
+    if model is None:
+        R = np.array([[sig_dl**2 + sig_ul**2, -(sig_dl**2)], [-(sig_dl**2), 2.0 * sig_dl**2]])
+        return np.zeros(1), np.zeros((1, 2)), R[None], 1
+    if {"tof", "tdoa"} <= set(model):
+        a, b = model["tof"], model["tdoa"]
+        w = np.outer(a["weights"], b["weights"]).ravel()
+        mu = np.stack(np.broadcast_arrays(a["means"][:, None], b["means"][None, :]), -1)
+        var = np.stack(np.broadcast_arrays(a["variances"][:, None], b["variances"][None, :]), -1)
+        cov = np.zeros(var.shape[:2] + (2, 2))
+        cov[..., 0, 0], cov[..., 1, 1] = var[..., 0], var[..., 1]
+        return np.log(w), mu.reshape(-1, 2), cov.reshape(-1, 2, 2), len(a["weights"])
+    sv = model.get("serving", model.get("all"))
+    nb = model.get("neighbour", model.get("all"))
+    if sv is None or nb is None:
+        raise InputError(f"track: the filter bank needs densities for both roles (serving and "
+                         f"neighbour), an ungrouped model, or tof and tdoa kind groups; the error "
+                         f"model has groups {', '.join(sorted(model))}")
+    ws, ms, vs = sv["weights"], sv["means"], sv["variances"]
+    wn, mn, vn = nb["weights"], nb["means"], nb["variances"]
+    w = np.outer(ws, wn).ravel()
+    mu = np.stack([np.broadcast_to(2 * ms[:, None], (len(ws), len(wn))),
+                   mn[None, :] - ms[:, None]], -1).reshape(-1, 2)
+    cov = np.zeros((len(ws), len(wn), 2, 2))
+    cov[..., 0, 0] = 2 * vs[:, None]
+    cov[..., 0, 1] = cov[..., 1, 0] = -vs[:, None]
+    cov[..., 1, 1] = vs[:, None] + vn[None, :]
+    with np.errstate(divide="ignore"):
+        return np.log(w), mu, cov.reshape(-1, 2, 2), len(ws)
+
+
+def _moments(logw, mu, cov):
+    """Mean ``(2,)`` and covariance ``(2, 2)`` of the pair-error mixture."""
+    w = np.exp(logw)
+    mbar = w @ mu
+    d = mu - mbar
+    return mbar, np.einsum("c,cij->ij", w, cov) + np.einsum("c,ci,cj->ij", w, d, d)
+
+
+def _component_transitions(logw, s_idx, n_idx, changed, swap, reset, stay, K_s):
+    """``(T, C, C)`` log transitions of the component combination (serving x neighbour).
+
+    A link keeps its component with ``stay`` (leaving goes to the weights) while it is the same
+    station in the same role; otherwise it starts afresh from the weights.
+    """
+    C = len(logw)
+    K_n = C // K_s
+    w = np.exp(logw).reshape(K_s, K_n)
+    ws, wn = w.sum(1), w.sum(0)
+    T = len(s_idx)
+    prev_s = np.r_[s_idx[:1], s_idx[:-1]]
+    prev_n = np.r_[n_idx[:1], n_idx[:-1]]
+    keep_s = (s_idx == prev_s) & ~reset & ~swap
+    keep_n = (n_idx == prev_n) & ~reset & ~swap
+    out = np.empty((T, C, C))
+    eye_s, eye_n = np.eye(K_s), np.eye(K_n)
+    sticky_s = stay * eye_s + (1 - stay) * ws[None, :]
+    sticky_n = stay * eye_n + (1 - stay) * wn[None, :]
+    fresh_s, fresh_n = np.broadcast_to(ws, (K_s, K_s)), np.broadcast_to(wn, (K_n, K_n))
+    with np.errstate(divide="ignore"):
+        for k in range(T):
+            a = sticky_s if keep_s[k] else fresh_s
+            b = sticky_n if keep_n[k] else fresh_n
+            out[k] = np.log(np.kron(a, b))
+    return out
+
+
+def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
     import jax
     import jax.numpy as jnp
 
     from toapos.inference import filter_bank as fb
     from toapos.models.dynamics import LinearDynamics, position_selector
 
-    z, s_idx, n_idx, from_toa = _pair_epochs(g, sid, times)
-    valid = (s_idx >= 0) & (n_idx >= 0) & (s_idx != n_idx)
-    if not valid.any():
-        raise InputError("track: filter-bank needs at least one epoch with a serving TOF (or TOA) "
-                         "and a TDOA against that station")  # fmt: skip
+    sid, st_xy = _station_table(stations)
+    if len(st_xy) < 2:
+        raise InputError("track: filter-bank needs at least two stations")
+    logw, cmu, ccov, K_s = _pair_components(model, sig_dl, sig_ul)
+    mbar, Rbar = _moments(logw, cmu, ccov)
+    lam = opts["ut_lambda"]
+    score = None
+    if opts["neighbour"] == "geometry":
+        # the neighbour whose pair gives the tightest solution: trace of the UT covariance of
+        # the moment-matched pseudo-measurement (both mirror images have the same) [N-39]
+        ut = jax.jit(jax.vmap(lambda zz, s, n: jnp.trace(fb.pseudo_measurements(
+            zz - jnp.asarray(mbar), jnp.asarray(Rbar), s, n, lam=lam)[1][0])))
+
+        def score(zz, s_of, n_of):
+            return np.asarray(ut(jnp.asarray(zz), jnp.asarray(st_xy[s_of]),
+                                 jnp.asarray(st_xy[n_of])))
+
+    z, s_idx, n_idx, from_toa = _pairs(m, sid, dev, score)
+    valid = (s_idx >= 0) & (n_idx >= 0)
+    U, T = valid.shape
+    no_pair = ~valid.any(axis=1)
+    if no_pair.any():
+        raise InputError(f"track: filter-bank needs at least one epoch with a serving TOF (or "
+                         f"TOA) and a TDOA against that station (device "
+                         f"{str(dev.ue[np.argmax(no_pair)])!r} has none)")
+    if opts["bank_components"] == "moments":
+        logw, cmu, ccov, K_s = np.zeros(1), mbar[None], Rbar[None], 1
+    C = len(logw)
+    # every device starts at its first valid epoch (earlier epochs: no estimate yet)
+    first = np.argmax(valid, axis=1)
+    shift = lambda a: np.stack([np.roll(a[d], -first[d], axis=0) for d in range(U)])  # noqa: E731
+    z_s, s_s, n_s, v_s = shift(z), shift(s_idx), shift(n_idx), shift(valid)
+    v_s &= (np.arange(T)[None, :] < (dev.length - first)[:, None])
     # carry the last valid pair through invalid epochs (dummy but feasible geometry)
-    first = int(np.flatnonzero(valid)[0])
-    s_f, n_f, z_f = s_idx.copy(), n_idx.copy(), z.copy()
-    last = first
-    for k in range(len(times)):
-        if valid[k]:
-            last = k
-        else:
-            s_f[k], n_f[k] = s_idx[last], n_idx[last]
-            D = np.linalg.norm(st_xy[n_idx[last]] - st_xy[s_idx[last]])
-            z_f[k] = (2.0 * D, 0.0)
-    prev_s = np.r_[s_f[0], s_f[:-1]]
-    prev_n = np.r_[n_f[0], n_f[:-1]]
+    s_f, n_f, z_f = s_s.copy(), n_s.copy(), z_s.copy()
+    for d in range(U):
+        last = 0
+        for k in range(T):
+            if v_s[d, k]:
+                last = k
+            else:
+                s_f[d, k], n_f[d, k] = s_s[d, last], n_s[d, last]
+                z_f[d, k] = (2.0 * np.linalg.norm(st_xy[n_s[d, last]] - st_xy[s_s[d, last]]), 0.0)
+    prev_s = np.concatenate([s_f[:, :1], s_f[:, :-1]], axis=1)
+    prev_n = np.concatenate([n_f[:, :1], n_f[:, :-1]], axis=1)
     same = (np.minimum(s_f, n_f) == np.minimum(prev_s, prev_n)) & (
-        np.maximum(s_f, n_f) == np.maximum(prev_s, prev_n)
-    )
+        np.maximum(s_f, n_f) == np.maximum(prev_s, prev_n))
     changed = ~same
     swap = same & (s_f != prev_s)
-    changed[0] = swap[0] = False
+    changed[:, 0] = swap[:, 0] = False
+    # the first valid step after the start: component memory starts from the weights
+    second = np.zeros_like(v_s)
+    for d in range(U):
+        nxt = np.flatnonzero(v_s[d, 1:])
+        if nxt.size:
+            second[d, nxt[0] + 1] = True
+    log_delta = np.asarray(fb.transition_matrices(jnp.asarray(changed.reshape(-1)),
+                                                  opts["stay"])).reshape(U, T, 2, 2)
+    comp_stay = 0.95 if opts["nlos_stay"] == "auto" else float(opts["nlos_stay"])
+    log_comp = np.stack([_component_transitions(logw, s_f[d], n_f[d], changed[d], swap[d],
+                                                second[d], comp_stay, K_s) for d in range(U)])
+    log_pi = (log_delta[..., :, None, :, None] + log_comp[..., None, :, None, :]).reshape(
+        U, T, 2 * C, 2 * C)
     serving = jnp.asarray(st_xy[s_f])
     neighbour = jnp.asarray(st_xy[n_f])
-    R = fb.tof_tdoa_covariance(sig_dl, sig_ul)
-    pm, pc, status = jax.jit(
-        jax.vmap(lambda zz, s, n: fb.pseudo_measurements(zz, R, s, n, lam=opts["ut_lambda"]))
-    )(jnp.asarray(z_f), serving, neighbour)
-    x0 = np.zeros(4)
-    x0[:2] = st_xy[s_idx[first]]
-    P0 = np.diag([opts["p0_pos_std"] ** 2] * 2 + [opts["p0_vel_std"] ** 2] * 2)
-    F, Q = _cv_matrices(times[None], opts["sigma_w"])
-    log_pi = fb.transition_matrices(jnp.asarray(changed), opts["stay"])
-    res = fb.filter_bank(
-        jnp.asarray(x0), jnp.asarray(P0), LinearDynamics(jnp.asarray(F[0]), jnp.asarray(Q[0])),
-        position_selector(4), pm, pc, log_pi, jnp.asarray(swap), jnp.asarray(valid),
-        num_branches=opts["num_branches"],
-    )  # fmt: skip
-    sel = fb.select_states(res, jnp.asarray(changed))
-    w = np.exp(np.asarray(res.log_weights))
-    return {
-        "mean": np.asarray(res.mmse_mean),
-        "cov": np.asarray(res.mmse_cov),
-        "sel": np.asarray(sel.mean),
-        "sel_mode": np.asarray(sel.modes),
-        "weight_best": w.max(axis=1),
-        "num_measurements": np.where(valid, 2, 0),
-        "serving_idx": np.where(valid, s_idx, -1),
-        "neighbour_idx": np.where(valid, n_idx, -1),
-        "pair_changed": changed,
-        "tof_from_toa": from_toa & valid,
-        "status": np.where(valid, 0, 1),
-        "intersection_status": np.where(valid, np.asarray(status), -1),
+
+    def pseudo(zz, s, n, mu, R):
+        return fb.pseudo_measurements(zz - mu, R, s, n, lam=lam)
+
+    per_comp = jax.vmap(pseudo, in_axes=(None, None, None, 0, 0))  # over combinations
+    pm, pc, status = jax.jit(jax.vmap(jax.vmap(per_comp, in_axes=(0, 0, 0, None, None)),
+                                      in_axes=(0, 0, 0, None, None)))(
+        jnp.asarray(z_f), serving, neighbour, jnp.asarray(cmu), jnp.asarray(ccov))
+    # (U, T, C, 2, p) -> modes s = d C + c
+    pm = jnp.swapaxes(pm, 2, 3).reshape(U, T, 2 * C, 2)
+    pc = jnp.swapaxes(pc, 2, 3).reshape(U, T, 2 * C, 2, 2)
+    # log |det dg/dz| per mode from the Gauss relation Lambda = J R J^T [N-38]
+    _, logdet_lam = jnp.linalg.slogdet(pc)
+    _, logdet_r = np.linalg.slogdet(ccov)
+    log_jac = 0.5 * (logdet_lam - jnp.tile(jnp.asarray(logdet_r), 2)[None, None, :])
+    # the moment-matched solutions: start and re-seed
+    sm, sc, _ = jax.jit(jax.vmap(jax.vmap(lambda zz, s, n: fb.pseudo_measurements(
+        zz - jnp.asarray(mbar), jnp.asarray(Rbar), s, n, lam=lam))))(
+        jnp.asarray(z_f), serving, neighbour)
+    F, Q = _cv_matrices(np.stack([np.roll(dev.times[d], -first[d]) for d in range(U)]),
+                        opts["sigma_w"])
+    n = 4
+    x0 = np.zeros((U, 2, n))
+    P0 = np.zeros((U, 2, n, n))
+    x0[:, :, :2] = np.asarray(sm[:, 0])
+    P0[:, :, :2, :2] = np.asarray(sc[:, 0])
+    P0[:, :, 2, 2] = P0[:, :, 3, 3] = opts["p0_vel_std"] ** 2
+    # both solutions in the most probable combination of that epoch (the component memory is
+    # reset at the next valid step anyway)
+    init_modes = np.array([0, C])
+    reseed_after = int(opts["reseed_after"] or 0)
+
+    def run(x0_, P0_, F_, Q_, pm_, pc_, lp_, sw_, v_, sm_, sc_, lj_):
+        return fb.filter_bank(
+            x0_, P0_, LinearDynamics(F_, Q_), position_selector(4), pm_, pc_, lp_, sw_, v_,
+            num_branches=opts["num_branches"], num_components=C,
+            initial_log_weights=jnp.log(jnp.array([0.5, 0.5])), initial_modes=init_modes,
+            reseed_means=sm_, reseed_covs=sc_, reseed_after=reseed_after,
+            pseudo_log_jacobians=lj_, keep_both=opts["num_branches"] % 2 == 0)
+
+    res = jax.vmap(run)(jnp.asarray(x0), jnp.asarray(P0), jnp.asarray(F), jnp.asarray(Q), pm,
+                        pc, jnp.asarray(log_pi), jnp.asarray(swap), jnp.asarray(v_s), sm, sc,
+                        log_jac)
+    sel = jax.vmap(fb.select_states)(res, jnp.asarray(changed))
+    alt_mean, alt_w = jax.vmap(fb.alternative)(res)
+    out = {
+        "mean": np.asarray(res.mmse_mean), "cov": np.asarray(res.mmse_cov),
+        "sel": np.asarray(sel.mean), "sel_mode": np.asarray(sel.modes),
+        "weight_best": np.exp(np.asarray(res.log_weights)).max(axis=-1),
+        "alt": np.asarray(alt_mean), "weight_alt": np.asarray(alt_w),
+        "num_measurements": np.where(v_s, 2, 0),
+        "serving_idx": np.where(v_s, s_s, -1), "neighbour_idx": np.where(v_s, n_s, -1),
+        "pair_changed": changed, "tof_from_toa": shift(from_toa) & v_s,
+        "status": np.where(np.asarray(res.reseeded), 2, np.where(v_s, 0, 1)),
+        "intersection_status": np.where(v_s, np.asarray(status)[:, :, 0], -1),
     }
+    if opts["smooth"]:
+        dyn = LinearDynamics(jnp.asarray(F), jnp.asarray(Q))
+        _, smr = jax.vmap(fb.smooth_lineage)(res, dyn)
+        out["smooth"] = np.asarray(smr.smoothed_means)
+    # undo the shift; epochs before the start have no estimate (status "waiting")
+    for key, val in out.items():
+        rolled = np.stack([np.roll(val[d], first[d], axis=0) for d in range(U)])
+        before = np.arange(T)[None, :] < first[:, None]
+        if key == "status":
+            rolled = np.where(before, 4, rolled)
+        elif rolled.dtype.kind == "f":
+            rolled = np.where(before.reshape(before.shape + (1,) * (rolled.ndim - 2)), np.nan,
+                              rolled)
+        elif key in ("serving_idx", "neighbour_idx", "intersection_status"):
+            rolled = np.where(before, -1, rolled)
+        elif rolled.dtype == bool:
+            rolled = rolled & ~before
+        out[key] = rolled
+    names = list(sid)
+    out["serving"] = np.array([[names[i] if i >= 0 else "" for i in r]
+                               for r in out.pop("serving_idx")])
+    out["neighbour"] = np.array([[names[i] if i >= 0 else "" for i in r]
+                                 for r in out.pop("neighbour_idx")])
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -532,6 +699,8 @@ def track(
     nlos_stay: float | str = "auto",
     reseed_after: int | None = 5,
     smooth: bool = False,
+    bank_components: str = "moments",
+    neighbour: str = "geometry",
 ) -> pd.DataFrame:
     """Track every device of a field log; one row per (ue, epoch).
 
@@ -566,6 +735,11 @@ def track(
             :data:`STAY_GRID` with the highest predictive log-likelihood [N-36].
         reseed_after: NLOS-aware EKF: consecutive epochs of fix/prediction disagreement before
             a re-seed from the fix (None or 0 = never) [N-36].
+        bank_components: filter bank with an error model: ``"moments"`` (one Gaussian of the
+            (TOF, TDOA) error pair with the model's mean and covariance) or ``"mixture"`` (every
+            component combination a mode) [N-38].
+        neighbour: filter bank: the neighbour of each epoch's pair, ``"snr"`` (the strongest,
+            [A-26]) or ``"geometry"`` (the tightest two-station solution) [N-39].
         smooth: add the Rauch-Tung-Striebel smoothed positions ``x_smooth_m, y_smooth_m`` (EKF).
 
     Returns:
@@ -588,6 +762,11 @@ def track(
                     ("p0_pos_std", p0_pos_std), ("p0_vel_std", p0_vel_std)):  # fmt: skip
         if not (np.isfinite(v) and v > 0):
             raise InputError(f"track: {name} must be a positive number, got {v}")
+    if neighbour not in ("snr", "geometry"):
+        raise InputError(f"track: neighbour must be snr or geometry, got {neighbour!r}")
+    if bank_components not in ("moments", "mixture"):
+        raise InputError(f"track: bank_components must be moments or mixture, got "
+                         f"{bank_components!r}")
     if nlos_stay != "auto" and not (0.0 < float(nlos_stay) < 1.0):
         raise InputError(f"track: nlos_stay must be a probability in (0, 1) or 'auto', got "
                          f"{nlos_stay}")
@@ -597,35 +776,22 @@ def track(
     if error_model is not None:
         model = load_error_model(error_model)
         check_groups(model)
-        if method != "ekf":
-            raise InputError("track: --error-model is supported by the ekf method only (the "
-                             "NLOS-aware filter bank is not built yet)")
     m, stations = _tables(log_or_measurements, stations)
     opts = dict(sigma_w=sigma_w, p0_pos_std=p0_pos_std, p0_vel_std=p0_vel_std,
                 gate_probability=gate_probability, gate=gate, gate_warmup=gate_warmup,
                 gate_max_misses=gate_max_misses, num_iter=num_iter, jitter=jitter,
                 num_branches=num_branches, ut_lambda=ut_lambda, stay=stay,
-                nlos_stay=nlos_stay, reseed_after=reseed_after, smooth=smooth)  # fmt: skip
+                nlos_stay=nlos_stay, reseed_after=reseed_after, smooth=smooth,
+                bank_components=bank_components, neighbour=neighbour)  # fmt: skip
     if method == "ekf":
         ep = epochs_from_log(m, stations, kinds=list(_ekf_kinds(m, kinds)))
         dev = _devices(m, ep)
         out = _track_ekf(m, stations, dev, ep, sig_dl, sig_ul, model, opts)
         truth = _truth_per_device(ep, m, dev)
         return _table(dev, out, truth, method)
-    sid, st_xy = _station_table(stations)
     ep = epochs_from_log(m, stations, kinds=[k for k in _TIMING if k in set(m["kind"])])
     dev = _devices(m, ep)
-    names = list(sid)
-    outs = []
-    for d, ue in enumerate(dev.ue):
-        g = m[m["ue"] == ue]
-        o = _track_bank(g, sid, st_xy, dev.times[d, :dev.length[d]], sig_dl, sig_ul, opts)
-        o["serving"] = np.array([names[i] if i >= 0 else "" for i in o.pop("serving_idx")])
-        o["neighbour"] = np.array([names[i] if i >= 0 else "" for i in o.pop("neighbour_idx")])
-        outs.append(o)
-    T = dev.epoch.shape[1]
-    out = {k: np.stack([np.concatenate([o[k], np.repeat(o[k][-1:], T - len(o[k]), axis=0)])
-                        for o in outs]) for k in outs[0]}
+    out = _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts)
     truth = _truth_per_device(ep, m, dev)
     return _table(dev, out, truth, method)
 
@@ -655,6 +821,9 @@ def _table(dev: _Devices, out: dict, truth, method: str) -> pd.DataFrame:
         df["pair_changed"] = out["pair_changed"][keep]
         df["tof_from_toa"] = out["tof_from_toa"][keep]
         df["intersection_status"] = out["intersection_status"][keep].astype(np.int64)
+        df["x_alt_m"] = out["alt"][keep][:, 0]
+        df["y_alt_m"] = out["alt"][keep][:, 1]
+        df["weight_alt"] = out["weight_alt"][keep]
     if "smooth" in out:
         df["x_smooth_m"] = out["smooth"][keep][:, 0]
         df["y_smooth_m"] = out["smooth"][keep][:, 1]

@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from toapos.inference.kalman import condition_on, predict, unscented_transform
+from toapos.inference.kalman import condition_on, predict, rts_smoother, unscented_transform
 from toapos.models.dynamics import LinearDynamics
 
 __all__ = [
@@ -70,6 +70,9 @@ __all__ = [
     "transition_matrices",
     "filter_bank",
     "select_states",
+    "lineage",
+    "smooth_lineage",
+    "alternative",
     "mixture_moments",
     "crlb_tof_tdoa",
     "performance_measure",
@@ -290,6 +293,9 @@ class BankResult(NamedTuple):
         mmse_mean: ``(T, n)`` MMSE estimate (5.19a); mmse_cov: ``(T, n, n)`` (5.19b).
         log_likelihood: ``()`` ``log p(y_{1:T})`` of the kept mixture (sum of per-step
             log-normalisers of 5.15a; exact when no branch is ever pruned).
+        mode_index: ``(T, M)`` int, the full mode of each branch: ``delta index * C + component
+            combination`` (``delta index`` 0 <-> +1, 1 <-> -1; equal to the delta index for C = 1).
+        reseeded: ``(T,)`` bool, the bank was re-seeded from the step's two solutions.
     """
 
     means: jnp.ndarray
@@ -300,6 +306,8 @@ class BankResult(NamedTuple):
     mmse_mean: jnp.ndarray
     mmse_cov: jnp.ndarray
     log_likelihood: jnp.ndarray
+    mode_index: jnp.ndarray | None = None
+    reseeded: jnp.ndarray | None = None
 
 
 def mixture_moments(log_weights, means, covs):
@@ -327,7 +335,14 @@ def _gauss_loglik(residual, S):
     )
 
 
-@partial(jax.jit, static_argnames=("num_branches", "renormalise"))
+def _mahalanobis2(residual, S):
+    L = jnp.linalg.cholesky(S)
+    a = jax.scipy.linalg.solve_triangular(L, residual, lower=True)
+    return a @ a
+
+
+@partial(jax.jit, static_argnames=("num_branches", "renormalise", "num_components",
+                                   "reseed_after", "keep_both"))
 def filter_bank(
     initial_mean,
     initial_cov,
@@ -343,70 +358,137 @@ def filter_bank(
     num_branches: int = 2,
     renormalise: bool = True,
     merge_tol=1e-9,
+    num_components: int = 1,
+    initial_log_weights=None,
+    initial_modes=None,
+    reseed_means=None,
+    reseed_covs=None,
+    reseed_after: int = 0,
+    reseed_threshold=18.42,
+    reseed_vel_var=1.0,
+    pseudo_log_jacobians=None,
+    keep_both: bool = False,
 ) -> BankResult:
     """Kalman filter bank with splitting and pruning, Algorithm 4 (eqs. 5.13-5.17).
 
-    Fixed-size arrays: ``M = num_branches`` branches are carried, ``2M`` exist after splitting;
-    empty branches carry log weight ``-inf``.  Child ``i`` (``i < M``) continues parent ``i`` with
-    ``delta = +1`` and child ``i + M`` continues it with ``delta = -1`` (5.14).  Weights (5.15a)
-    are updated in log space, normalised (5.15b), the ``M`` best kept (5.16) and renormalised
-    ([NIT], ``renormalise``), then the kept branches get the measurement update (5.17).  The
-    first step has no time update (``x_{1|0} = x_0``) and uses ``log_initial_modes`` instead of
-    the transition matrix.
+    Fixed-size arrays: ``M = num_branches`` branches are carried, ``S M`` exist after splitting
+    into the ``S`` modes; empty branches carry log weight ``-inf``.  Child ``i + M s`` continues
+    parent ``i`` with mode ``s`` (5.14; for the thesis's two modes, s = 0 is ``delta = +1`` and
+    s = 1 is ``delta = -1``).  Weights (5.15a) are updated in log space, normalised (5.15b), the
+    ``M`` best kept (5.16) and renormalised ([N-9], ``renormalise``), then the kept branches get
+    the measurement update (5.17).  The first step has no time update (``x_{1|0} = x_0``) and
+    uses ``log_initial_modes`` instead of the transition matrix.
+
+    Error components (the NLOS-aware bank): with ``num_components = C`` the modes are
+    ``S = 2 C`` pairs (intersection solution, component combination of the two links), mode
+    ``s = d C + c`` with ``d`` the delta index; ``pseudo_means[t, s]`` is then the solution ``d``
+    of the measurements corrected by the combination's mean error, with its UT covariance.  The
+    transition matrix covers both parts; a role swap (``flips``) maps the previous mode's delta
+    ``d -> 1 - d`` and keeps its component index.
+
+    Starting from several branches: ``initial_mean (M0, n)``, ``initial_cov (M0, n, n)`` with
+    ``initial_log_weights (M0,)`` and ``initial_modes (M0,)`` (mode indices): the bank then
+    starts *after* step 0 -- these branches are its filtered state at step 0 (e.g. both
+    intersection solutions of the first epoch), step 0's pseudo-measurements are not used again.
+
+    ``keep_both=True`` prunes per intersection solution: the ``M / 2`` best children of each
+    delta survive (M even), so the mirror hypothesis is never lost where the two solutions
+    coincide (device on a baseline) and can win back when the geometry separates them [N-39];
+    the thesis's pruning (5.16) is the default.
+
+    Mode evidence across components: a pseudo-measurement ``theta = g(z - m_c)`` is a change of
+    variables of the measurement, so its density in position space differs from the
+    measurement's by ``|det dg/dz|``, which depends on the component's correction ``m_c``.
+    ``pseudo_log_jacobians (T, S)`` (``log |det dg/dz|`` per mode) is added to each child's
+    log-likelihood so that components are compared on the measurement's density [N-38]; with the
+    thesis's two modes it is the same for both (the mirror images have equal Jacobians) and
+    cancels.
+
+    Re-seeding (``reseed_after > 0``): when at ``reseed_after`` consecutive valid steps every
+    kept branch's innovation exceeds the chi-square gate ``reseed_threshold`` (its squared
+    Mahalanobis distance), the bank restarts from ``reseed_means (T, 2, p)``, ``reseed_covs (T,
+    2, p, p)`` of that step (both solutions, weight 1/2 each, velocity 0 with
+    ``reseed_vel_var``) instead of locking onto a wrong solution.
 
     Args:
-        initial_mean: ``(n,)`` x0; initial_cov: ``(n, n)`` P0.
+        initial_mean: ``(n,)`` x0 (or ``(M0, n)``, see above); initial_cov: ``(n, n)`` P0.
         dynamics: CV model (5.10f-g); ``F``, ``Q`` fixed ``(n, n)`` or per step ``(T, n, n)``
             (step t's matrices predict from t to t + 1).
         H: ``(p, n)`` position selector ``[I 0]``.
-        pseudo_means: ``(T, 2, p)`` ``theta_hat_t(delta)`` (index 0: +1, 1: -1).
-        pseudo_covs: ``(T, 2, p, p)`` ``Lambda_t(delta)``.
-        log_transition: ``(T, 2, 2)`` or ``(2, 2)`` ``log Pi_t^{a,b}`` (default uniform) [A-12].
-        flips: ``(T,)`` bool, role swap at t: the previous mode is mapped ``a -> -a`` first.
+        pseudo_means: ``(T, S, p)`` ``theta_hat_t(s)``.
+        pseudo_covs: ``(T, S, p, p)`` ``Lambda_t(s)``.
+        log_transition: ``(T, S, S)`` or ``(S, S)`` ``log Pi_t^{a,b}`` (default uniform) [A-12].
+        flips: ``(T,)`` bool, role swap at t: the previous mode is mapped first (see above).
         valid: ``(T,)`` bool, False = no pseudo-measurement at t (prediction only, no split).
-        log_initial_modes: ``(2,)`` ``log p(delta_1)`` (default ``log 0.5`` each).
+        log_initial_modes: ``(S,)`` ``log p(s_1)`` (default uniform).
         num_branches: M.
         renormalise: renormalise the kept weights after pruning.
         merge_tol: children of parents whose predicted means and covariances agree to
             ``merge_tol`` (relative to the largest entry) and that take the same mode are the same
             hypothesis: their weights are added before pruning, so that M = 2 keeps two distinct
             branches even where a degenerate pseudo-measurement made the parents identical (an
-            exact operation on the mixture; [NIT]).  A negative value disables merging.
+            exact operation on the mixture; [N-9]).  A negative value disables merging.
+        num_components: C (static).
+        initial_log_weights, initial_modes: see above.
+        reseed_means, reseed_covs, reseed_after, reseed_threshold, reseed_vel_var: see above.
+        pseudo_log_jacobians: ``(T, S)`` or None (see above).
+        keep_both: prune per intersection solution (static; see above).
 
     Returns:
         :class:`BankResult`.
     """
-    T = pseudo_means.shape[0]
+    T, S = pseudo_means.shape[:2]
+    C = num_components
+    if S != 2 * C:
+        raise ValueError(f"pseudo-measurements need 2 x num_components = {2 * C} modes, got {S}")
     M = num_branches
-    n = initial_mean.shape[-1]
+    if keep_both and M % 2:
+        raise ValueError(f"keep_both needs an even number of branches, got {M}")
     dtype = pseudo_means.dtype
+    initial_mean = jnp.asarray(initial_mean, dtype)
+    n = initial_mean.shape[-1]
     if log_transition is None:
-        log_transition = jnp.full((T, 2, 2), _LOG_HALF, dtype)
-    log_transition = jnp.broadcast_to(jnp.asarray(log_transition, dtype), (T, 2, 2))
+        log_transition = jnp.full((T, S, S), -np.log(S), dtype)
+    log_transition = jnp.broadcast_to(jnp.asarray(log_transition, dtype), (T, S, S))
     flips = jnp.zeros(T, bool) if flips is None else jnp.asarray(flips, bool)
     valid = jnp.ones(T, bool) if valid is None else jnp.asarray(valid, bool)
     if log_initial_modes is None:
-        log_initial_modes = jnp.full(2, _LOG_HALF, dtype)
+        log_initial_modes = jnp.full(S, -np.log(S), dtype)
     log_initial_modes = jnp.asarray(log_initial_modes, dtype)
+    if reseed_means is None or reseed_after <= 0:
+        reseed_means = jnp.zeros((T, 2) + pseudo_means.shape[2:], dtype)
+        reseed_covs = jnp.broadcast_to(jnp.eye(pseudo_means.shape[-1], dtype=dtype),
+                                       (T, 2) + pseudo_covs.shape[2:])
 
-    children = jnp.arange(2 * M, dtype=jnp.int32)
+    children = jnp.arange(S * M, dtype=jnp.int32)
     parent_of = children % M
-    mode_of = children // M  # 0 <-> delta = +1, 1 <-> delta = -1
+    mode_of = children // M
+    flip_of = (1 - jnp.arange(S) // C) * C + jnp.arange(S) % C  # delta d -> 1 - d
     neg_inf = jnp.asarray(-jnp.inf, dtype)
+    pdim = pseudo_means.shape[-1]
+
+    def seed_state(means2, covs2):
+        xs = jnp.zeros((M, n), dtype).at[:2, :pdim].set(means2)
+        Ps = jnp.broadcast_to(jnp.diag(jnp.zeros(n, dtype).at[pdim:].set(reseed_vel_var)),
+                              (M, n, n))
+        Ps = Ps.at[:2, :pdim, :pdim].set(covs2)
+        lw = jnp.full(M, neg_inf).at[:2].set(jnp.log(0.5))
+        md = jnp.zeros(M, jnp.int32).at[1].set(C)
+        return xs, Ps, lw, md
 
     def step(carry, inputs):
-        means, covs, lw, modes, started, ll = carry
-        y_both, Lam_both, log_pi, flip, ok, F, Q = inputs
+        means, covs, lw, modes, started, ll, misses = carry
+        y_all, Lam_all, log_pi, flip, ok, F, Q, seed_m, seed_c, log_jac = inputs
         # 2. splitting (5.14): children share the parent's predicted state
-        prev_eff = jnp.where(flip, 1 - modes, modes)[parent_of]
+        prev_eff = jnp.where(flip, flip_of[modes], modes)[parent_of]
         new_mode = jnp.where(ok, mode_of, modes[parent_of])
         x_c = means[parent_of]
         P_c = covs[parent_of]
-        y = y_both[new_mode]
-        Lam = Lam_both[new_mode]
+        y = y_all[new_mode]
+        Lam = Lam_all[new_mode]
         resid = y - x_c @ H.T
-        S = jnp.einsum("ij,cjk,lk->cil", H, P_c, H) + Lam
-        loglik = jax.vmap(_gauss_loglik)(resid, S)
+        Sm = jnp.einsum("ij,cjk,lk->cil", H, P_c, H) + Lam
+        loglik = jax.vmap(_gauss_loglik)(resid, Sm) + log_jac[new_mode]
         log_tr = jnp.where(started, log_pi[prev_eff, new_mode], log_initial_modes[new_mode])
         # 3. weight update (5.15a) in log space
         lw_bar = jnp.where(
@@ -422,10 +504,18 @@ def filter_bank(
         same = (jnp.maximum(d_mean, d_cov) <= merge_tol * scale) & jnp.isfinite(lw)[None, :]
         canonical = jnp.argmax(same | jnp.eye(M, dtype=bool), axis=1)  # first identical parent
         target = canonical[parent_of] + M * new_mode
-        hit = target[None, :] == children[:, None]  # (2M child slots, 2M children)
+        hit = target[None, :] == children[:, None]  # (S M child slots, S M children)
         lw_bar = jax.scipy.special.logsumexp(jnp.where(hit, lw_bar[None, :], neg_inf), axis=1)
-        # 4. pruning (5.16): keep the M best
-        lw_keep, idx = lax.top_k(lw_bar, M)
+        # 4. pruning (5.16): keep the M best (or the M / 2 best of each delta)
+        if keep_both:
+            d_child = (children // M) // C
+            halves = [lax.top_k(jnp.where(d_child == d, lw_bar, neg_inf), M // 2) for d in (0, 1)]
+            lw_keep = jnp.concatenate([h[0] for h in halves])
+            idx = jnp.concatenate([h[1] for h in halves])
+            order = jnp.argsort(-lw_keep)
+            lw_keep, idx = lw_keep[order], idx[order]
+        else:
+            lw_keep, idx = lax.top_k(lw_bar, M)
         if renormalise:
             lw_keep = lw_keep - jax.scipy.special.logsumexp(lw_keep)
 
@@ -438,24 +528,63 @@ def filter_bank(
         xf = jnp.where(ok, xu, x_c[idx])
         Pf = jnp.where(ok, Pu, P_c[idx])
         kept_modes = new_mode[idx].astype(jnp.int32)
+        parents = parent_of[idx]
+        # re-seed when every kept branch disagrees with its pseudo-measurement
+        d2 = jax.vmap(_mahalanobis2)(resid[idx], Sm[idx])
+        alive = jnp.isfinite(lw_keep)
+        far = ok & started & jnp.all(jnp.where(alive, d2 > reseed_threshold, True))
+        misses = jnp.where(far, misses + 1, jnp.where(ok, 0, misses))
+        reseed = (reseed_after > 0) & (misses >= max(reseed_after, 1))
+        sx, sP, slw, smd = seed_state(seed_m, seed_c)
+        xf = jnp.where(reseed, sx, xf)
+        Pf = jnp.where(reseed, sP, Pf)
+        lw_keep = jnp.where(reseed, slw, lw_keep)
+        kept_modes = jnp.where(reseed, smd, kept_modes)
+        parents = jnp.where(reseed, 0, parents)
+        misses = jnp.where(reseed, 0, misses)
         mm, mc = mixture_moments(lw_keep, xf, Pf)
         # 1. time update (5.13) for the next step
         xp, Pp = jax.vmap(lambda x, P: predict(x, P, F, Q))(xf, Pf)
-        out = (xf, Pf, lw_keep, 1 - 2 * kept_modes, parent_of[idx], mm, mc)
-        new_ll = ll + jnp.where(ok, log_norm, 0.0)
-        return (xp, Pp, lw_keep, kept_modes, started | ok, new_ll), out
+        delta = 1 - 2 * (kept_modes // C)
+        out = (xf, Pf, lw_keep, delta, parents, mm, mc, kept_modes, reseed)
+        new_ll = ll + jnp.where(ok & ~reseed, log_norm, 0.0)
+        return (xp, Pp, lw_keep, kept_modes, started | ok, new_ll, misses), out
 
-    means0 = jnp.broadcast_to(jnp.asarray(initial_mean, dtype), (M, n))
-    covs0 = jnp.broadcast_to(jnp.asarray(initial_cov, dtype), (M, n, n))
-    lw0 = jnp.full(M, neg_inf).at[0].set(0.0)
-    modes0 = jnp.zeros(M, jnp.int32)
-    init = (means0, covs0, lw0, modes0, jnp.asarray(False), jnp.zeros((), dtype))
     Fs = jnp.broadcast_to(jnp.asarray(dynamics.F, dtype), (T, n, n))
     Qs = jnp.broadcast_to(jnp.asarray(dynamics.Q, dtype), (T, n, n))
-    xs = (pseudo_means, pseudo_covs, log_transition, flips, valid, Fs, Qs)
-    (*_, ll), outs = lax.scan(step, init, xs)
-    xf, Pf, lw, modes, parents, mm, mc = outs
-    return BankResult(xf, Pf, lw, modes, parents.astype(jnp.int32), mm, mc, ll)
+    if pseudo_log_jacobians is None:
+        pseudo_log_jacobians = jnp.zeros((T, S), dtype)
+    xs = (pseudo_means, pseudo_covs, log_transition, flips, valid, Fs, Qs,
+          jnp.asarray(reseed_means, dtype), jnp.asarray(reseed_covs, dtype),
+          jnp.asarray(pseudo_log_jacobians, dtype))
+    if initial_mean.ndim == 2:
+        # several initial branches = the filtered state at step 0; the scan starts at step 1
+        m0 = initial_mean.shape[0]
+        means0 = jnp.zeros((M, n), dtype).at[:m0].set(initial_mean)
+        covs0 = jnp.broadcast_to(jnp.eye(n, dtype=dtype), (M, n, n)).at[:m0].set(
+            jnp.asarray(initial_cov, dtype))
+        lw0 = jnp.full(M, neg_inf).at[:m0].set(jnp.asarray(initial_log_weights, dtype))
+        lw0 = lw0 - jax.scipy.special.logsumexp(lw0)
+        modes0 = jnp.zeros(M, jnp.int32).at[:m0].set(jnp.asarray(initial_modes, jnp.int32))
+        mm0, mc0 = mixture_moments(lw0, means0, covs0)
+        xp0, Pp0 = jax.vmap(lambda x, P: predict(x, P, Fs[0], Qs[0]))(means0, covs0)
+        init = (xp0, Pp0, lw0, modes0, jnp.asarray(True), jnp.zeros((), dtype),
+                jnp.zeros((), jnp.int32))
+        (*_, ll, _), outs = lax.scan(step, init, jax.tree.map(lambda a: a[1:], xs))
+        first = (means0, covs0, lw0, 1 - 2 * (modes0 // C), jnp.zeros(M, jnp.int32), mm0, mc0,
+                 modes0, jnp.asarray(False))
+        outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, outs)
+    else:
+        means0 = jnp.broadcast_to(initial_mean, (M, n))
+        covs0 = jnp.broadcast_to(jnp.asarray(initial_cov, dtype), (M, n, n))
+        lw0 = jnp.full(M, neg_inf).at[0].set(0.0)
+        modes0 = jnp.zeros(M, jnp.int32)
+        init = (means0, covs0, lw0, modes0, jnp.asarray(False), jnp.zeros((), dtype),
+                jnp.zeros((), jnp.int32))
+        (*_, ll, _), outs = lax.scan(step, init, xs)
+    xf, Pf, lw, modes, parents, mm, mc, mode_index, reseeded = outs
+    return BankResult(xf, Pf, lw, modes, parents.astype(jnp.int32), mm, mc, ll, mode_index,
+                      reseeded)
 
 
 class SelectionResult(NamedTuple):
@@ -509,6 +638,75 @@ def select_states(result: BankResult, handovers) -> SelectionResult:
         result.covs[steps, branch],
         result.modes[steps, branch],
     )
+
+
+def lineage(result: BankResult) -> jnp.ndarray:
+    """``(T,)`` branch index of the final best branch's ancestor at every step."""
+    T = result.parents.shape[0]
+    last = jnp.argmax(result.log_weights[-1]).astype(jnp.int32)
+
+    def back(idx, t):
+        return result.parents[t, idx], idx
+
+    _, branch = lax.scan(back, last, jnp.arange(T), reverse=True)
+    return branch
+
+
+@jax.jit
+def smooth_lineage(result: BankResult, dynamics: LinearDynamics, breaks=None):
+    """Rauch-Tung-Striebel pass along the surviving branch (the final best branch's ancestry).
+
+    Given its mode sequence the bank's model is linear Gaussian (pseudo-measurements with known
+    covariances, 5.10), so the backward pass over that branch's filtered moments is the exact
+    fixed-interval smoother conditional on the sequence; the predicted moments are recomputed
+    from the parent's filtered ones.  Steps where the lineage restarts (a re-seed, ``breaks``)
+    are not smoothed across.
+
+    Args:
+        result: :class:`BankResult`.
+        dynamics: the bank's ``F``, ``Q`` (fixed or per step).
+        breaks: ``(T,)`` bool, cut the link into step t (default: ``result.reseeded``).
+
+    Returns:
+        ``(branch (T,), SmootherResult)``.
+    """
+    branch = lineage(result)
+    T, M, n = result.means.shape
+    steps = jnp.arange(T)
+    xf = result.means[steps, branch]
+    Pf = result.covs[steps, branch]
+    Fs = jnp.broadcast_to(jnp.asarray(dynamics.F, xf.dtype), (T, n, n))
+    Qs = jnp.broadcast_to(jnp.asarray(dynamics.Q, xf.dtype), (T, n, n))
+    prev = jnp.concatenate([branch[:1], result.parents[steps[1:], branch[1:]]])
+    x_par = result.means[jnp.maximum(steps - 1, 0), prev]
+    P_par = result.covs[jnp.maximum(steps - 1, 0), prev]
+    F_prev = Fs[jnp.maximum(steps - 1, 0)]
+    Q_prev = Qs[jnp.maximum(steps - 1, 0)]
+    xp = jnp.einsum("tij,tj->ti", F_prev, x_par)
+    Pp = jnp.einsum("tij,tjk,tlk->til", F_prev, P_par, F_prev) + Q_prev
+    if breaks is None:
+        breaks = result.reseeded if result.reseeded is not None else jnp.zeros(T, bool)
+    return branch, rts_smoother(xf, Pf, xp, Pp, Fs, breaks)
+
+
+def alternative(result: BankResult):
+    """The other hypothesis per step: the branches whose delta differs from the best branch's.
+
+    Returns:
+        ``(mean (T, n), weight (T,))``: their weighted mean and total weight (which may
+        underflow to 0 while the branches exist); where no such branch is kept the mean is NaN
+        (no alternative).
+    """
+    best = jnp.argmax(result.log_weights, axis=-1)
+    d_best = jnp.take_along_axis(result.modes, best[:, None], axis=1)
+    other = (result.modes != d_best) & jnp.isfinite(result.log_weights)
+    lw = jnp.where(other, result.log_weights, -jnp.inf)
+    lse = jax.scipy.special.logsumexp(lw, axis=-1)
+    any_other = jnp.any(other, axis=-1)
+    w_in = jnp.exp(lw - jnp.where(any_other, lse, 0.0)[:, None])
+    mean = jnp.einsum("tm,tmn->tn", w_in, result.means)
+    return (jnp.where(any_other[:, None], mean, jnp.nan),
+            jnp.where(any_other, jnp.exp(lse), 0.0))
 
 
 def crlb_tof_tdoa(theta, serving, neighbour, R):
