@@ -118,3 +118,144 @@ def test_decimate_keeps_every_kth_epoch(rng):
     d = decimate(meas, 5)
     assert sorted(set(d["time_s"])) == [0.0, 5.0, 10.0]
     assert len(d) == len(meas[meas["time_s"].isin([0.0, 5.0, 10.0])])
+
+
+# --- issue 8: one API with locate, NLOS-aware EKF, devices, status, smoothing, bad input ---
+
+MODEL = {"groups": {
+    "serving": {"dim": 1, "weights": [0.8, 0.2], "means": [0.0, 30.0],
+                "covariances": [9.0, 400.0]},
+    "neighbour": {"dim": 1, "weights": [0.7, 0.3], "means": [0.0, 40.0],
+                  "covariances": [9.0, 600.0]}}}
+
+
+def _nlos_log(rng, T=60):
+    """The _log drive with persistent NLOS on station B's links for 20 epochs."""
+    meas, path = _log(rng, T=T)
+    hit = (meas.station == "B") & meas.time_s.between(20, 39) & meas.kind.isin(["toa", "tdoa"])
+    meas.loc[hit, "value"] += 60.0
+    return meas, path
+
+
+def test_track_inputs_like_locate(rng, tmp_path):
+    """A FieldLog or tables; an error model as dict, path or fitted mixture: same track."""
+    import json
+
+    from toapos.io import log_from_frames
+    from toapos.models.noise import MixtureParams
+
+    meas, _ = _nlos_log(rng)
+    log = log_from_frames(meas, STATIONS)
+    one = {"dim": 1, "weights": [0.75, 0.25], "means": [0.0, 35.0], "covariances": [9.0, 500.0]}
+    path = tmp_path / "fit.json"
+    path.write_text(json.dumps(one))
+
+    class Fit(MixtureParams):  # a fitted-mixture object with weights/means/covariances
+        pass
+
+    fit = Fit(np.array([0.75, 0.25]), np.array([[0.0], [35.0]]), np.array([[[9.0]], [[500.0]]]))
+    a = track(log, error_model=one, nlos_stay=0.9)
+    b = track(meas, STATIONS, error_model=str(path), nlos_stay=0.9)
+    c = track(log.measurements, log.stations, error_model=fit, nlos_stay=0.9)
+    cols = ["x_m", "y_m", "cov_xx"]
+    np.testing.assert_allclose(a[cols], b[cols], atol=1e-9)
+    np.testing.assert_allclose(a[cols], c[cols], atol=1e-9)
+    sig = track(log, sigma={"toa": 3.0, "tof": 5.0})
+    np.testing.assert_allclose(sig[cols], track(log, sigma_dl=3.0, sigma_ul=4.0)[cols])
+
+
+def test_nlos_aware_ekf_rides_through_persistent_nlos(rng):
+    meas, path = _nlos_log(rng)
+    gauss = track(meas, STATIONS, sigma_dl=3.0, sigma_ul=3.0)
+    nlos = track(meas, STATIONS, error_model=MODEL, smooth=True)
+    seg = slice(22, 40)
+    assert nlos["error_m"].iloc[seg].max() < 0.5 * gauss["error_m"].iloc[seg].max()
+    assert nlos["num_nlos"].iloc[25:38].min() >= 1 and nlos["num_nlos"].iloc[45:].max() <= 1
+    assert set(nlos["status"]) <= {"ok", "reseeded"} and nlos["nlos_stay"].nunique() == 1
+    e, es = nlos["error_m"].to_numpy()[5:], nlos["error_smooth_m"].to_numpy()[5:]
+    assert np.sqrt(np.mean(es**2)) < np.sqrt(np.mean(e**2))
+    # one fixed stay is one value of the automatic grid
+    fixed = track(meas, STATIONS, error_model=MODEL, nlos_stay=float(nlos["nlos_stay"].iloc[0]))
+    np.testing.assert_allclose(fixed[["x_m", "y_m"]], nlos[["x_m", "y_m"]], atol=1e-9)
+
+
+@pytest.mark.parametrize("kw", [
+    {"error_model": MODEL, "nlos_stay": 0.9},
+    pytest.param({}, marks=pytest.mark.slow),
+    pytest.param({"method": "filter-bank"}, marks=pytest.mark.slow),
+])
+def test_devices_are_tracked_independently_in_one_call(rng, kw):
+    """Two devices of different lengths in one log == each tracked alone (EKF, NLOS, bank)."""
+    m1, _ = _log(rng, T=60)
+    m2, _ = _nlos_log(rng, T=60)
+    m2 = m2[m2.time_s < 45].assign(ue="1", time_s=lambda d: d.time_s + 0.5)
+    both = pd.concat([m1, m2], ignore_index=True)
+    if True:
+        joint = track(both, STATIONS, **kw)
+        assert list(joint.groupby("ue").size()) == [60, 45]
+        for ue, alone in (("0", m1), ("1", m2)):
+            got = joint[joint.ue == ue].reset_index(drop=True)
+            want = track(alone, STATIONS, **kw)
+            np.testing.assert_allclose(got[["x_m", "y_m"]], want[["x_m", "y_m"]], atol=1e-8)
+
+
+def test_status_marks_epochs_without_usable_rows(rng):
+    meas, _ = _log(rng)
+    meas.loc[meas.time_s == 30, "value"] = np.nan
+    aoa = meas[meas.time_s == 31].iloc[:1].assign(kind="aoa", value=0.3)  # only an unused kind
+    meas = pd.concat([meas[meas.time_s != 31], aoa], ignore_index=True)
+    for kw in ({}, {"error_model": MODEL, "nlos_stay": 0.9}):
+        df = track(meas, STATIONS, **kw)
+        assert len(df) == 60
+        assert df.loc[df.time_s.isin([30, 31]), "status"].tolist() == ["predicted"] * 2
+        assert np.isfinite(df[["x_m", "y_m"]]).all().all()
+    bank = track(meas, STATIONS, method="filter-bank")
+    assert bank.loc[bank.time_s.isin([30, 31]), "status"].tolist() == ["predicted"] * 2
+    assert {"x_alt_m", "y_alt_m", "weight_alt"} <= set(bank.columns)
+    assert bank["weight_alt"].between(0.0, 0.5 + 1e-9).all()
+
+
+def test_tracking_bad_input(rng, tmp_path, capsys):
+    meas, _ = _log(rng, T=12)
+    serving_only = {"groups": {"serving": MODEL["groups"]["serving"]}}
+    with pytest.raises(InputError, match=r"no density for the toa \(neighbour role\) rows"):
+        track(meas, STATIONS, error_model=serving_only)
+    with pytest.raises(InputError, match="dim 1"):
+        track(meas, STATIONS, error_model={"dim": 2, "weights": [1.0], "means": [[0, 0]],
+                                           "covariances": [np.eye(2).tolist()]})
+    for bad in (0.0, 1.0, 1.5):
+        with pytest.raises(InputError, match="nlos_stay"):
+            track(meas, STATIONS, error_model=MODEL, nlos_stay=bad)
+    one = STATIONS.iloc[:1]
+    with pytest.raises(InputError, match="at least two stations"):
+        track(meas[meas.station == "A"].assign(ref_station=""), one, method="filter-bank")
+    with pytest.raises(InputError, match="both roles"):
+        track(meas, STATIONS, method="filter-bank", error_model=serving_only)
+    mp, sp = tmp_path / "m.csv", tmp_path / "s.csv"
+    meas.to_csv(mp, index=False)
+    STATIONS.to_csv(sp, index=False)
+    out = tmp_path / "t.csv"
+    out.write_text("earlier\n")
+    fit = tmp_path / "fit.json"
+    fit.write_text(__import__("json").dumps(serving_only))
+    for extra in (["--nlos-stay", "1.5"], ["--error-model", str(fit)]):
+        rc = main(["track", str(mp), "--stations", str(sp), "--out", str(out), *extra])
+        err = capsys.readouterr().err
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+        assert out.read_text() == "earlier\n"
+
+
+def test_cli_nlos_track_with_smoothing(rng, tmp_path, capsys):
+    import json
+
+    meas, _ = _nlos_log(rng)
+    mp, sp, fit = tmp_path / "m.csv", tmp_path / "s.csv", tmp_path / "fit.json"
+    meas.to_csv(mp, index=False)
+    STATIONS.to_csv(sp, index=False)
+    fit.write_text(json.dumps(MODEL))
+    out = tmp_path / "t.parquet"
+    rc = main(["track", str(mp), "--stations", str(sp), "--error-model", str(fit), "--smooth",
+               "--out", str(out)])
+    assert rc == 0 and "smoothed 95 %" in capsys.readouterr().out
+    table = pd.read_parquet(out)
+    assert {"x_smooth_m", "y_smooth_m", "status", "num_nlos"} <= set(table.columns)

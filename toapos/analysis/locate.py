@@ -320,7 +320,8 @@ def _pad_batch(tree, a, b, size):
 
 
 def _batched(fn, trees, num, **kw):
-    size = min(num, _CHUNK)
+    # chunks of a power-of-two size (at least 16): logs of similar length share one compilation
+    size = min(_CHUNK, max(16, 1 << (num - 1).bit_length()))
     parts = []
     for a, b in _chunks(num, size):
         res = fn(*[_pad_batch(t, a, b, size) for t in trees], **kw)

@@ -28,7 +28,7 @@ filters, ``vmap``-ed over devices (no Python loop per device):
   handovers (5.18).  An epoch with no TOF but a TOA to the serving station uses ``TOF = 2 TOA``
   [A-26] (flagged in ``tof_from_toa``); an epoch with no usable pair is a prediction step.
 
-Start from the data [N-36]: the EKF starts at the first epoch's snapshot fix (Gauss-Newton on that
+Start from the data [T-1]: the EKF starts at the first epoch's snapshot fix (Gauss-Newton on that
 epoch, :func:`toapos.analysis.locate.gauss_newton_fixes`; P0 = the fix covariance plus
 ``p0_pos_std^2``, velocity 0 with ``p0_vel_std``); only when no epoch can be fixed does it start at
 the first serving station.  The NLOS-aware EKF re-seeds from the epoch's fix after
@@ -61,7 +61,7 @@ TRACK_METHODS = ("ekf", "filter-bank")
 #: every row rejected by the Gaussian EKF's gate, waiting for the bank's first usable pair.
 STATUS_NAMES = {0: "ok", 1: "predicted", 2: "reseeded", 3: "rejected", 4: "waiting"}
 _TIMING = ("toa", "tof", "tdoa")
-#: Stay probabilities tried by ``nlos_stay="auto"`` [N-36].
+#: Stay probabilities tried by ``nlos_stay="auto"`` [T-2].
 STAY_GRID = (0.1, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99)
 
 
@@ -138,7 +138,7 @@ def _devices(m: pd.DataFrame, ep: Epochs) -> _Devices:
     short = ues[length < 2]
     if short.size:
         raise InputError(f"track: device {str(short[0])!r} has fewer than 2 epochs")
-    T = int(length.max())
+    T = _bucket(int(length.max()))
     times = np.zeros((len(ues), T))
     epoch = -np.ones((len(ues), T), np.int64)
     lookup = {(str(u), float(t)): i for i, (u, t) in enumerate(zip(ep.ue, ep.time_s,
@@ -150,7 +150,17 @@ def _devices(m: pd.DataFrame, ep: Epochs) -> _Devices:
         # padding epochs continue the grid one second apart (prediction only, never output)
         times[d] = np.r_[tt, tt[-1] + np.arange(1, T - len(tt) + 1)]
         epoch[d, :len(tt)] = [lookup.get((ugrid[start[d]], float(t)), -1) for t in tt]
-    return _Devices(ues, times, length, epoch)
+    # padding devices (no epochs, never output) up to a power of two: shared compilations
+    U = 1 << (len(ues) - 1).bit_length()
+    pad = U - len(ues)
+    return _Devices(np.r_[ues, np.full(pad, "")], np.r_[times, np.tile(np.arange(T, dtype=float),
+                    (pad, 1))], np.r_[length, np.zeros(pad, np.int64)],
+                    np.r_[epoch, -np.ones((pad, T), np.int64)])
+
+
+def _bucket(n: int) -> int:
+    """Padded length: a power of two up to 256, then a multiple of 256 (shared compilations)."""
+    return max(8, 1 << (n - 1).bit_length()) if n <= 256 else -(-n // 256) * 256
 
 
 def _per_device(values: np.ndarray, dev: _Devices, fill) -> np.ndarray:
@@ -354,7 +364,7 @@ def _track_ekf(m, stations, dev, ep, sig_dl, sig_ul, model, opts) -> dict:
                 jnp.asarray(md), modes, jnp.asarray(fix), jnp.asarray(fix_cov),
                 jnp.asarray(fix_ok))
         if opts["nlos_stay"] == "auto":
-            # the stay of each device that maximises its predictive log-likelihood [N-36]
+            # the stay of each device that maximises its predictive log-likelihood [T-2]
             grid = jnp.asarray(STAY_GRID)
             lls = jax.vmap(lambda s: jax.vmap(partial(run, stay=s))(*args).log_likelihood)(grid)
             chosen = np.asarray(grid)[np.argmax(np.asarray(lls), axis=0)]
@@ -444,7 +454,7 @@ def _pair_components(model, sig_dl, sig_ul):
 
     With one-way link densities (role groups or ungrouped) a combination is (serving
     component, neighbour component); the serving link's downlink and uplink share its component
-    [N-38], so TOF error ~ N(2 mu_s, 2 v_s), TDOA error ~ N(mu_n - mu_s, v_n + v_s), covariance
+    [T-4], so TOF error ~ N(2 mu_s, 2 v_s), TDOA error ~ N(mu_n - mu_s, v_n + v_s), covariance
     -v_s (the (5.3) structure per combination).  With kind groups (tof, tdoa) the two rows are
     independent: N(mu_tof, v_tof) x N(mu_tdoa, v_tdoa).  Without a model: one combination, zero
     mean, the covariance (5.3) of sigma_dl, sigma_ul.
@@ -531,7 +541,7 @@ def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
     score = None
     if opts["neighbour"] == "geometry":
         # the neighbour whose pair gives the tightest solution: trace of the UT covariance of
-        # the moment-matched pseudo-measurement (both mirror images have the same) [N-39]
+        # the moment-matched pseudo-measurement (both mirror images have the same) [T-5]
         ut = jax.jit(jax.vmap(lambda zz, s, n: jnp.trace(fb.pseudo_measurements(
             zz - jnp.asarray(mbar), jnp.asarray(Rbar), s, n, lam=lam)[1][0])))
 
@@ -542,7 +552,7 @@ def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
     z, s_idx, n_idx, from_toa = _pairs(m, sid, dev, score)
     valid = (s_idx >= 0) & (n_idx >= 0)
     U, T = valid.shape
-    no_pair = ~valid.any(axis=1)
+    no_pair = ~valid.any(axis=1) & (dev.length > 0)
     if no_pair.any():
         raise InputError(f"track: filter-bank needs at least one epoch with a serving TOF (or "
                          f"TOA) and a TDOA against that station (device "
@@ -598,7 +608,7 @@ def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
     # (U, T, C, 2, p) -> modes s = d C + c
     pm = jnp.swapaxes(pm, 2, 3).reshape(U, T, 2 * C, 2)
     pc = jnp.swapaxes(pc, 2, 3).reshape(U, T, 2 * C, 2, 2)
-    # log |det dg/dz| per mode from the Gauss relation Lambda = J R J^T [N-38]
+    # log |det dg/dz| per mode from the Gauss relation Lambda = J R J^T [T-4]
     _, logdet_lam = jnp.linalg.slogdet(pc)
     _, logdet_r = np.linalg.slogdet(ccov)
     log_jac = 0.5 * (logdet_lam - jnp.tile(jnp.asarray(logdet_r), 2)[None, None, :])
@@ -732,14 +742,14 @@ def track(
             uniform) [A-12].
         nlos_stay: NLOS-aware EKF: probability that a link keeps its error component from one
             epoch to the next, in (0, 1), or ``"auto"``: per device the value of
-            :data:`STAY_GRID` with the highest predictive log-likelihood [N-36].
+            :data:`STAY_GRID` with the highest predictive log-likelihood [T-2].
         reseed_after: NLOS-aware EKF: consecutive epochs of fix/prediction disagreement before
-            a re-seed from the fix (None or 0 = never) [N-36].
+            a re-seed from the fix (None or 0 = never) [T-1].
         bank_components: filter bank with an error model: ``"moments"`` (one Gaussian of the
             (TOF, TDOA) error pair with the model's mean and covariance) or ``"mixture"`` (every
-            component combination a mode) [N-38].
+            component combination a mode) [T-4].
         neighbour: filter bank: the neighbour of each epoch's pair, ``"snr"`` (the strongest,
-            [A-26]) or ``"geometry"`` (the tightest two-station solution) [N-39].
+            [A-26]) or ``"geometry"`` (the tightest two-station solution) [T-5].
         smooth: add the Rauch-Tung-Striebel smoothed positions ``x_smooth_m, y_smooth_m`` (EKF).
 
     Returns:

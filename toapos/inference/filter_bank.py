@@ -393,14 +393,14 @@ def filter_bank(
 
     ``keep_both=True`` prunes per intersection solution: the ``M / 2`` best children of each
     delta survive (M even), so the mirror hypothesis is never lost where the two solutions
-    coincide (device on a baseline) and can win back when the geometry separates them [N-39];
+    coincide (device on a baseline) and can win back when the geometry separates them [T-5];
     the thesis's pruning (5.16) is the default.
 
     Mode evidence across components: a pseudo-measurement ``theta = g(z - m_c)`` is a change of
     variables of the measurement, so its density in position space differs from the
     measurement's by ``|det dg/dz|``, which depends on the component's correction ``m_c``.
     ``pseudo_log_jacobians (T, S)`` (``log |det dg/dz|`` per mode) is added to each child's
-    log-likelihood so that components are compared on the measurement's density [N-38]; with the
+    log-likelihood so that components are compared on the measurement's density [T-4]; with the
     thesis's two modes it is the same for both (the mirror images have equal Jacobians) and
     cancels.
 

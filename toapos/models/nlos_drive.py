@@ -4,7 +4,7 @@ A device drives along a route through a hexagonal network (every site a station)
 every ``period_s``: the TOA to every station within ``max_range_m`` (the nearest ``max_links``),
 the TOF (round trip) to the nearest station, and the TDOA of every other measured station against
 the nearest.  Each link (device, station) has its own propagation state, a two-state Markov
-chain over the epochs [N-37]:
+chain over the epochs [T-3]:
 
     P(LOS -> NLOS) = p_enter,   P(NLOS -> LOS) = p_exit      (per epoch; NLOS share
                                                               p_enter / (p_enter + p_exit))
@@ -41,7 +41,7 @@ __all__ = ["NlosDrive", "NlosDriveConfig", "simulate_nlos_drive"]
 
 @dataclass(frozen=True)
 class NlosDriveConfig:
-    """Settings of :func:`simulate_nlos_drive` (none from the thesis; [N-37]).
+    """Settings of :func:`simulate_nlos_drive` (none from the thesis; [T-3]).
 
     Attributes:
         num_rings: rings of the hexagonal network around the centre site (1: 7 sites).
