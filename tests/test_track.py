@@ -190,13 +190,12 @@ def test_devices_are_tracked_independently_in_one_call(rng, kw):
     m2, _ = _nlos_log(rng, T=60)
     m2 = m2[m2.time_s < 45].assign(ue="1", time_s=lambda d: d.time_s + 0.5)
     both = pd.concat([m1, m2], ignore_index=True)
-    if True:
-        joint = track(both, STATIONS, **kw)
-        assert list(joint.groupby("ue").size()) == [60, 45]
-        for ue, alone in (("0", m1), ("1", m2)):
-            got = joint[joint.ue == ue].reset_index(drop=True)
-            want = track(alone, STATIONS, **kw)
-            np.testing.assert_allclose(got[["x_m", "y_m"]], want[["x_m", "y_m"]], atol=1e-8)
+    joint = track(both, STATIONS, **kw)
+    assert list(joint.groupby("ue").size()) == [60, 45]
+    for ue, alone in (("0", m1), ("1", m2)):
+        got = joint[joint.ue == ue].reset_index(drop=True)
+        want = track(alone, STATIONS, **kw)
+        np.testing.assert_allclose(got[["x_m", "y_m"]], want[["x_m", "y_m"]], atol=1e-8)
 
 
 def test_status_marks_epochs_without_usable_rows(rng):
