@@ -20,10 +20,10 @@ DOC = ROOT / "docs" / "assumptions.md"
 PACKAGE = ROOT / "toapos"
 
 _BRACKET = re.compile(r"\[([^\[\]\n]*)\]")
-_TAG = re.compile(r"(?<![\w.-])([ANS])-(\d+)(?![\w.])")
+_TAG = re.compile(r"(?<![\w.-])([ANST])-(\d+)(?![\w.])")
 _BARE_A = re.compile(r"(?<![\w.-])A-(\d+)(?![\w.])")
-_STRING_N = re.compile(r"""["']([NS])-(\d+)(?![\w.])""")
-_HEADING = re.compile(r"^### ([ANS]-\d+) — \S", re.MULTILINE)
+_STRING_N = re.compile(r"""["']([NST])-(\d+)(?![\w.])""")
+_HEADING = re.compile(r"^### ([ANST]-\d+) — \S", re.MULTILINE)
 _ANCHOR = re.compile(r'<a id="([^"]+)"></a>')
 _LINK = re.compile(r"\]\(#([^)]+)\)")
 
