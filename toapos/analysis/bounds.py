@@ -28,6 +28,7 @@ __all__ = [
     "network_spec",
     "crlb_map",
     "plot_crlb_map",
+    "posterior_crlb",
 ]
 
 
@@ -228,3 +229,37 @@ def plot_crlb_map(
     ax.set_title(title or f"CRLB map: {'+'.join(kinds)}, sigma = {sig['toa']:g} m")
     fig.tight_layout()
     return fig
+
+
+@jax.jit
+def posterior_crlb(measurement_information, F, Q, initial_cov):
+    """Posterior CRLB of a tracker: the Tichavsky recursion over a CV model.
+
+    ``J_1 = P_0^-1 + J_z(1)``, ``J_{t+1} = (Q_t + F_t J_t^-1 F_t^T)^-1 + J_z(t+1)`` with the
+    measurement information ``J_z(t)`` of the position embedded in the state's position block
+    (linear Gaussian dynamics; the information of each epoch's measurements at the true position,
+    e.g. :func:`fisher_information` with a mixture per row).
+
+    Args:
+        measurement_information: ``(T, 2, 2)`` J_z of the position [m^-2].
+        F, Q: ``(T, n, n)``; step t predicts t -> t + 1.
+        initial_cov: ``(n, n)`` P_0 of the first epoch.
+
+    Returns:
+        ``(T,)`` sqrt(tr) of the position block of J_t^-1 [m]: the bound on the RMSE.
+    """
+    n = initial_cov.shape[-1]
+
+    def embed(jz):
+        return jnp.zeros((n, n), jz.dtype).at[:2, :2].set(jz)
+
+    def step(J, inp):
+        jz, F_t, Q_t = inp
+        J = J + embed(jz)
+        P = jnp.linalg.inv(J)
+        bound = jnp.sqrt(jnp.trace(P[:2, :2]))
+        pred = F_t @ P @ F_t.T + Q_t
+        return jnp.linalg.inv(0.5 * (pred + pred.T)), bound
+
+    _, out = jax.lax.scan(step, jnp.linalg.inv(initial_cov), (measurement_information, F, Q))
+    return out

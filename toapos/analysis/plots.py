@@ -32,7 +32,10 @@ __all__ = [
     "plot_nbiot_layout",
     "plot_objective_traces",
     "plot_rmse_against_bound",
+    "plot_rmse_over_time",
     "plot_selection",
+    "plot_track_cdfs",
+    "plot_track_map",
     "plot_trajectory_scatter",
     "plot_two_bs_crlb",
     "plot_two_bs_geometry",
@@ -514,6 +517,42 @@ def plot_error_cdfs(series: Sequence[tuple[np.ndarray, str]], *, percentile: flo
     return fig
 
 
+_TRACK_ESTIMATES = (("error_m", ""), ("error_sel_m", ", state selection"),
+                    ("error_smooth_m", ", smoothed"))
+
+
+def plot_track_cdfs(tables: dict, *, title: str = "Horizontal error CDF"):
+    """Error CDFs of track tables with their 95th percentiles (one curve per label and estimate).
+
+    Args:
+        tables: ``{label: track table}``; ``error_m`` is drawn, and ``error_sel_m`` /
+            ``error_smooth_m`` too when present (state selection, smoothing).
+
+    Returns:
+        a matplotlib Figure.
+    """
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for label, df in tables.items():
+        for col, suffix in _TRACK_ESTIMATES:
+            if col not in df:
+                continue
+            e = np.sort(df[col].dropna().to_numpy())
+            if e.size == 0:
+                continue
+            p95 = float(np.percentile(e, 95))
+            (line,) = ax.plot(e, np.arange(1, e.size + 1) / e.size,
+                              label=f"{label}{suffix}: 95 % = {p95:.1f} m")  # fmt: skip
+            ax.axvline(p95, color=line.get_color(), ls=":", lw=1)
+    ax.axhline(0.95, color="k", lw=0.7)
+    ax.set_xscale("log")
+    ax.set_xlabel("horizontal error [m]")
+    ax.set_ylabel("CDF")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="lower right", fontsize=7.5, framealpha=0.9)
+    ax.set_title(title)
+    return fig
+
+
 def plot_nbiot_layout(sites: np.ndarray, wrap: np.ndarray, azimuths_deg: Sequence[float],
                       path: np.ndarray) -> plt.Figure:
     """Fig. 4.2: the sites (red, sector azimuths as ticks), the wrap-around torus, a trajectory.
@@ -611,4 +650,57 @@ def plot_error_band(panels: Sequence[tuple[str, np.ndarray, np.ndarray]]) -> plt
         ax.set_title(title, fontsize=10)
         ax.legend(fontsize=8)
     fig.tight_layout()
+    return fig
+
+
+def plot_rmse_over_time(tables: dict, bound: np.ndarray | None = None, *,
+                        title: str = "RMSE over time"):
+    """RMSE over the devices (runs) at each epoch index, per label and estimate, and a bound.
+
+    Args:
+        tables: ``{label: track table}`` with ``ue`` and error columns; epoch k of every
+            device is averaged.
+        bound: ``(T,)`` RMSE bound [m] (e.g. a posterior CRLB), or None.
+    """
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    for label, df in tables.items():
+        k = df.groupby("ue").cumcount().to_numpy()
+        for col, suffix in _TRACK_ESTIMATES:
+            if col not in df:
+                continue
+            e2 = pd.Series(df[col].to_numpy(float) ** 2).groupby(k).mean()
+            ax.plot(e2.index, np.sqrt(e2.to_numpy()), lw=1, label=f"{label}{suffix}")
+    if bound is not None:
+        ax.plot(np.arange(len(bound)), bound, "k--", lw=1.2, label="bound (posterior CRLB)")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("RMSE over the runs [m]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7.5, ncol=2)
+    ax.set_title(title)
+    return fig
+
+
+def plot_track_map(tables: dict, stations: pd.DataFrame, *, ue: str = "0",
+                   title: str = "Tracks"):
+    """Truth and the estimates of one device over the stations (first table's truth)."""
+    fig, ax = plt.subplots(figsize=(7.5, 6.5))
+    first = next(iter(tables.values()))
+    one = first[first["ue"].astype(str) == str(ue)]
+    ax.plot(one["true_x_m"], one["true_y_m"], "-", color="tab:green", lw=2.5, label="truth")
+    for (label, df), colour in zip(tables.items(), ("tab:blue", "tab:red", "tab:purple",
+                                                     "tab:orange"), strict=False):
+        d = df[df["ue"].astype(str) == str(ue)]
+        col = ("x_sel_m", "y_sel_m") if "x_sel_m" in d else ("x_m", "y_m")
+        ax.plot(d[col[0]], d[col[1]], ".", ms=2.5, color=colour, label=label)
+    xy = stations[["x_m", "y_m"]].to_numpy(float)
+    ax.plot(xy[:, 0], xy[:, 1], "^", color="k", ms=8, label="stations")
+    for name, (x, y) in zip(stations["station"], xy, strict=True):
+        ax.annotate(str(name), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(title)
     return fig

@@ -54,7 +54,7 @@ from toapos.analysis.error_models import check_groups, load_error_model, row_den
 from toapos.analysis.locate import Epochs, epochs_from_log, gauss_newton_fixes
 from toapos.io import FieldLog, InputError
 
-__all__ = ["track", "error_cdf_figure", "TRACK_METHODS", "STATUS_NAMES"]
+__all__ = ["track", "TRACK_METHODS", "STATUS_NAMES"]
 
 TRACK_METHODS = ("ekf", "filter-bank")
 #: ``status`` column values: updated, predicted only (no usable row), re-seeded from the fix,
@@ -847,41 +847,3 @@ def _table(dev: _Devices, out: dict, truth, method: str) -> pd.DataFrame:
             df["error_smooth_m"] = np.hypot(df["x_smooth_m"] - tr[:, 0],
                                             df["y_smooth_m"] - tr[:, 1])
     return df
-
-
-def error_cdf_figure(tables: dict, *, title: str = "Horizontal error CDF"):
-    """Error CDFs of track tables with their 95th percentiles (one curve per label and estimate).
-
-    Args:
-        tables: ``{label: track DataFrame}``; ``error_m`` is drawn, and ``error_sel_m`` /
-            ``error_smooth_m`` too when present (state selection, smoothing).
-
-    Returns:
-        a matplotlib Figure.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for label, df in tables.items():
-        for col, suffix in (("error_m", ""), ("error_sel_m", ", state selection"),
-                            ("error_smooth_m", ", smoothed")):
-            if col not in df:
-                continue
-            e = np.sort(df[col].dropna().to_numpy())
-            if e.size == 0:
-                continue
-            p95 = float(np.percentile(e, 95))
-            (line,) = ax.plot(e, np.arange(1, e.size + 1) / e.size,
-                              label=f"{label}{suffix}: 95 % = {p95:.1f} m")  # fmt: skip
-            ax.axvline(p95, color=line.get_color(), ls=":", lw=1)
-    ax.axhline(0.95, color="k", lw=0.7)
-    ax.set_xscale("log")
-    ax.set_xlabel("horizontal error [m]")
-    ax.set_ylabel("CDF")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(loc="lower right", fontsize=7.5, framealpha=0.9)
-    ax.set_title(title)
-    return fig

@@ -137,3 +137,53 @@ def run_mixtures_study(args: argparse.Namespace) -> int:
 
 
 add_mixtures_study.run = run_mixtures_study
+
+
+@study("tracking-nlos", "Gaussian vs NLOS-aware trackers (EKF on every station, two-station "
+                        "bank, smoothed) on drives with persistent NLOS")
+def add_tracking_nlos_study(p: argparse.ArgumentParser) -> None:
+    common_options(p, out_help="output directory (report.md, figures/, config.json, "
+                               "summary.csv, track tables)")
+    p.add_argument("--runs", type=int, default=10,
+                   help="drives per part, tracked as that many devices (default 10)")
+    p.add_argument("--duration-s", type=float, default=600.0, metavar="S",
+                   help="length of each test drive [s] (default 600)")
+    p.add_argument("--components", type=int, default=3, metavar="K",
+                   help="components of the fitted per-role error model (default 3)")
+    p.add_argument("--nlos-stay", default="auto", metavar="P|auto",
+                   help="stay probability of the NLOS-aware filters (default auto)")
+
+
+def run_tracking_nlos_study(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from toapos.analysis.studies.tracking_nlos import TrackingNlosConfig, run, write
+
+    expect_runs_seed(args)
+    if not (args.duration_s > 10 and args.duration_s < 1e6):
+        raise InputError(f"--duration-s: expected a number of seconds in (10, 1e6), found "
+                         f"{args.duration_s:g}")
+    if args.components < 1 or args.components > 8:
+        raise InputError(f"--components: expected 1 to 8, found {args.components}")
+    stay = args.nlos_stay
+    if stay != "auto":
+        try:
+            stay = float(stay)
+        except ValueError:
+            stay = float("nan")
+        if not 0.0 < stay < 1.0:
+            raise InputError(f"--nlos-stay: expected a probability in (0, 1) or 'auto', found "
+                             f"{args.nlos_stay!r}")
+    expect_dir(args.out)
+    base = TrackingNlosConfig()
+    cfg = TrackingNlosConfig(
+        runs=args.runs, seed=args.seed, components=args.components, nlos_stay=stay,
+        all_stations=dataclasses.replace(base.all_stations, duration_s=args.duration_s),
+        two_stations=dataclasses.replace(base.two_stations, duration_s=args.duration_s))
+    say(args, f"toapos study tracking-nlos: {args.runs} drives per part, {args.duration_s:g} s")
+    path = write(run(cfg, quiet=args.quiet), args.out)
+    say(args, f"toapos study tracking-nlos: wrote {path}")
+    return 0
+
+
+add_tracking_nlos_study.run = run_tracking_nlos_study

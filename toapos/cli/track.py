@@ -100,9 +100,9 @@ def run(args: argparse.Namespace) -> int:
         if "error_m" not in table:
             raise InputError("--cdf-plot: the log has no ground truth (true_x_m/true_y_m)",
                              path=args.measurements)  # fmt: skip
-        from toapos.analysis.track import error_cdf_figure
+        from toapos.analysis.plots import plot_track_cdfs
 
-        write_png(args, error_cdf_figure({args.method: table}), args.cdf_plot)
+        write_png(args, plot_track_cdfs({args.method: table}), args.cdf_plot)
     return 0
 
 

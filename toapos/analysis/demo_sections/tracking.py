@@ -50,7 +50,8 @@ def add_section(report: Report, ctx) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from toapos.analysis.track import error_cdf_figure, track
+    from toapos.analysis.plots import plot_track_cdfs
+    from toapos.analysis.track import track
 
     report.heading("Tracking: EKF on every station vs the two-station filter bank")
     meas, stations = ctx.log.measurements, ctx.log.stations
@@ -101,7 +102,7 @@ def add_section(report: Report, ctx) -> None:
             f"{100 * r['share_below_40m']:.0f} % of epochs within 40 m). The campaign's NLOS "
             "links are not modelled by these Gaussian filters; the bank uses two links only."
         )
-    fig = error_cdf_figure(
+    fig = plot_track_cdfs(
         {f"{label}, T = {per:g} s": df for (label, per), df in runs.items()},
         title="Tracking error CDF on the demo campaign",
     )
