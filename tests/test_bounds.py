@@ -96,3 +96,30 @@ def test_plot_crlb_map_figure(tmp_path):
     assert isinstance(fig, Figure)
     fig.savefig(tmp_path / "crlb.png")
     assert (tmp_path / "crlb.png").stat().st_size > 5000
+
+
+def test_posterior_crlb_equals_kalman_riccati_on_a_linear_model():
+    # linear Gaussian: direct position measurements z = H x + v, v ~ N(0, R_t); the posterior
+    # CRLB is exactly the Kalman filter's covariance (Tichavsky et al. 1998)
+    rng = np.random.default_rng(3)
+    T, dt, q = 12, 1.0, 0.7
+    F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    G = np.array([[dt**2 / 2, 0], [0, dt**2 / 2], [dt, 0], [0, dt]])
+    Q = q**2 * G @ G.T + 1e-9 * np.eye(4)
+    H = np.hstack([np.eye(2), np.zeros((2, 2))])
+    P0 = np.diag([100.0, 100.0, 4.0, 4.0])
+    Rs = []
+    for _ in range(T):
+        A = rng.normal(size=(2, 2))
+        Rs.append(A @ A.T + 0.5 * np.eye(2))
+    info = np.stack([np.linalg.inv(R) for R in Rs])
+    got = bounds.posterior_crlb(jnp.asarray(info), jnp.asarray(np.repeat(F[None], T, 0)),
+                                jnp.asarray(np.repeat(Q[None], T, 0)), jnp.asarray(P0))
+    P, want = P0, []
+    for t in range(T):
+        S = H @ P @ H.T + Rs[t]
+        K = P @ H.T @ np.linalg.inv(S)
+        P = (np.eye(4) - K @ H) @ P
+        want.append(np.sqrt(np.trace(P[:2, :2])))
+        P = F @ P @ F.T + Q
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-9)

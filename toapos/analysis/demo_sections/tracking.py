@@ -1,12 +1,13 @@
-"""Demo section 4: tracking the campaign — EKF with every station vs the two-station filter bank.
+"""Demo section 4: tracking the campaign — Gaussian and NLOS-aware filters.
 
 On the demo campaign (``ctx.log``): the EKF (Algorithm 2, CV model, chi-square gating) on the TOF
-and every station's TOA, against the thesis's two-station fusion (serving TOF + strongest
-neighbour's TDOA, UT pseudo-measurements, Kalman filter bank with M = 2 and state selection at
-handovers, Ch. 5), at the campaign's 1 s report period and at the thesis's T = 5 s (every fifth
-epoch).  Error CDFs and 95 % errors; the thesis reports better than 40 m 95 % of the time on its
-field data (Kista, filter bank, T = 5 s).  Noise levels: σ_dl = σ_ul = 8 m and σ_w = 1 m/s²
-for every filter (the Ch. 5 settings, no tuning to the campaign).
+and every station's TOA, against the thesis's two-station fusion (serving TOF + one neighbour's
+TDOA, UT pseudo-measurements, Kalman filter bank with M = 2 and state selection at handovers,
+Ch. 5), each with Gaussian errors (σ_dl = σ_ul = 8 m, the Ch. 5 setting) and NLOS-aware with the
+mixtures section's error model (``ctx.shared["error_model"]``; per-link sticky modes, eq. 3.23),
+with the RTS-smoothed tracks, at the campaign's 1 s report period and at the thesis's T = 5 s
+(every fifth epoch).  Error CDFs and 95 % errors; the thesis reports better than 40 m 95 % of
+the time on its field data (Kista, filter bank, T = 5 s).
 """
 
 from __future__ import annotations
@@ -53,70 +54,92 @@ def add_section(report: Report, ctx) -> None:
     from toapos.analysis.plots import plot_track_cdfs
     from toapos.analysis.track import track
 
-    report.heading("Tracking: EKF on every station vs the two-station filter bank")
+    report.heading("Tracking: Gaussian and NLOS-aware filters, all stations and two stations")
     meas, stations = ctx.log.measurements, ctx.log.stations
     times = np.unique(meas["time_s"].to_numpy(float))
     period = float(np.median(np.diff(times))) if len(times) > 1 else 1.0
     every = max(1, int(round(5.0 / period)))
+    model = ctx.shared.get("error_model")
     runs = {}
     t0 = time.perf_counter()
-    coarse = decimate(meas, every)
-    for label, method in (("EKF, all stations", "ekf"), ("filter bank, 2 stations", "filter-bank")):
-        runs[(label, period)] = track(meas, stations, method=method)
-        runs[(label, period * every)] = track(coarse, stations, method=method)
-    sticky = track(coarse, stations, method="filter-bank", stay=0.9)
+    for per, data in ((period, meas), (period * every, decimate(meas, every))):
+        runs[("EKF, Gaussian", per)] = track(data, stations, method="ekf")
+        runs[("bank, Gaussian", per)] = track(data, stations, method="filter-bank")
+        if model is not None:
+            runs[("EKF, NLOS-aware", per)] = track(data, stations, method="ekf",
+                                                   error_model=model, smooth=True)
+            runs[("bank, NLOS-aware", per)] = track(data, stations, method="filter-bank",
+                                                    error_model=model, smooth=True)
     seconds = time.perf_counter() - t0
-    has_truth = all("error_m" in df for df in runs.values())
-    n_st = len(stations)
     report.text(
-        f"{len(times)} epochs of {n_st} stations. The EKF uses the TOF to the serving station "
-        "and the TOA to every station each epoch (constant-velocity model, σ_w = 1 m/s², "
-        "chi-square gate at 0.99 after a 10-epoch warm-up, an epoch after a fully rejected "
-        "one is accepted whole); the filter bank uses only the serving TOF and the TDOA of "
-        "the neighbour with the highest SNR (thesis Ch. 5: UT pseudo-measurements of both "
-        "intersection modes, M = 2 branches, state selection at BS-pair changes). Both start "
-        "at the first serving station with P0 = diag(10², 10², 1, 1) and assume σ_dl = σ_ul = "
-        f"8 m (Gaussian, no NLOS model). Each filter also runs at T = {period * every:g} s "
-        f"(every {every}th epoch), the thesis's field-data period; at that period the bank also "
-        "runs with a sticky mode-transition matrix (Π stay = 0.9 while the BS pair is "
-        f"unchanged, [A-12]). The five runs took {seconds:.1f} s."
+        f"{len(times)} epochs of {len(stations)} stations. The EKF uses the serving TOF and "
+        "every station's TOA each epoch (constant-velocity model, σ_w = 1 m/s², chi-square "
+        "gate, Algorithm 2); the filter bank only the serving TOF and one neighbour's TDOA "
+        "(thesis Ch. 5: UT pseudo-measurements of both intersection solutions, M = 2 branches, "
+        "state selection at BS-pair changes; the neighbour that separates the two solutions "
+        "best, [T-5]). Both start from the data: the EKF at the first snapshot fix, the bank "
+        "at both intersection solutions [T-1]. The Gaussian filters assume σ_dl = σ_ul = 8 m; "
+        "the NLOS-aware ones use the error model of the mixtures section (one mixture per "
+        "role, fitted on this campaign's errors, so in-sample): every link's component is a "
+        "sticky Markov mode (eq. 3.23, stay probability chosen by predictive likelihood, "
+        "[T-2]) and the bank's pair density comes from the same model [T-4]; their RTS "
+        f"smoothed tracks are shown too. Each filter also runs at T = {period * every:g} s "
+        f"(every {every}th epoch), the thesis's field-data period. The runs took "
+        f"{seconds:.1f} s."
     )
-    if not has_truth:
+    if model is None:
+        report.text("The mixtures section did not run, so only the Gaussian filters are shown.")
+    if not all("error_m" in df for df in runs.values()):
         report.text("The log has no ground truth, so no errors can be shown.")
         return
-    rows = []
+    rows, curves = [], {}
     for (label, per), df in runs.items():
-        rows.append(_stats(label + " (MMSE)" if "bank" in label else label, per, df, "error_m"))
-        if "error_sel_m" in df:
-            rows.append(_stats(label + " (state selection)", per, df, "error_sel_m"))
-    rows.append(_stats("filter bank, sticky Π 0.9 (state selection)", period * every, sticky,
-                       "error_sel_m"))  # fmt: skip
+        col = "error_sel_m" if "bank" in label else "error_m"
+        name = label + (" (state selection)" if "bank" in label else "")
+        rows.append(_stats(name, per, df, col))
+        curves[f"{name}, T = {per:g} s"] = df[[col]].rename(columns={col: "error_m"})
+        if "error_smooth_m" in df:
+            rows.append(_stats(label + ", smoothed", per, df, "error_smooth_m"))
+            curves[f"{label}, smoothed, T = {per:g} s"] = df[["error_smooth_m"]].rename(
+                columns={"error_smooth_m": "error_m"})
     report.table(pd.DataFrame(rows), floatfmt=".3g")
-    bank5 = [r for r in rows if "state selection" in r["method"] and r["T_s"] == period * every]
-    if bank5:
-        r = bank5[0]
-        verdict = "better" if r["p95_m"] < 40.0 else "worse"
+    coarse = period * every
+    bank = [r for r in rows if r["T_s"] == coarse and r["method"].startswith("bank")]
+    verdicts = ", ".join(f"{r['method']} {r['p95_m']:.1f} m" for r in bank)
+    report.text(
+        f"95 % errors of the two-station bank at T = {coarse:g} s: {verdicts} (the thesis "
+        "reports better than 40 m on its Kista data with this bank)."
+    )
+    for per in sorted({p for _, p in runs}):
+        ekf = {r["method"]: r for r in rows if r["T_s"] == per and r["method"].startswith("EKF")}
+        if "EKF, NLOS-aware" in ekf:
+            ratio = ekf["EKF, NLOS-aware"]["p95_m"] / ekf["EKF, Gaussian"]["p95_m"]
+            report.text(f"T = {per:g} s: the NLOS-aware EKF's 95 % error is {ratio:.2f}x the "
+                        "Gaussian EKF's.")
+    alt = runs.get(("bank, NLOS-aware", period), runs[("bank, Gaussian", period)])
+    if "weight_alt" in alt:
+        share = float(np.mean(alt["weight_alt"].to_numpy(float) > 0.2))
         report.text(
-            f"Filter bank at T = {r['T_s']:g} s with state selection: 95 % error "
-            f"{r['p95_m']:.1f} m ({verdict} than the thesis's 40 m on its Kista data; "
-            f"{100 * r['share_below_40m']:.0f} % of epochs within 40 m). The campaign's NLOS "
-            "links are not modelled by these Gaussian filters; the bank uses two links only."
+            f"The bank also reports the other intersection solution (`x_alt_m`, `y_alt_m`, "
+            f"`weight_alt`): at T = {period:g} s it keeps more than 20 % of the weight in "
+            f"{100 * share:.0f} % of the epochs, the epochs whose fix is ambiguous."
         )
     fig = plot_track_cdfs(
-        {f"{label}, T = {per:g} s": df for (label, per), df in runs.items()},
-        title="Tracking error CDF on the demo campaign",
+        {k: v for k, v in curves.items() if k.endswith(f"T = {coarse:g} s")},
+        title=f"Tracking error CDF on the demo campaign (T = {coarse:g} s)",
     )
     report.figure(fig, "tracking_cdf", "Tracking error CDFs with 95th percentiles (dotted)")
 
     # map: GPS track with the estimates (cf. Fig. 5.12)
+    kind = "NLOS-aware" if model is not None else "Gaussian"
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.5), sharex=True, sharey=True)
     xy = stations[["x_m", "y_m"]].to_numpy(float)
-    for ax, (label, col) in zip(axes, (("EKF, all stations", ("x_m", "y_m")),
-                                       ("filter bank, 2 stations", ("x_sel_m", "y_sel_m"))),
-                                strict=True):  # fmt: skip
+    panels = ((f"EKF, {kind}", ("x_m", "y_m")), (f"bank, {kind}", ("x_sel_m", "y_sel_m")))
+    for ax, (label, col) in zip(axes, panels, strict=True):
         df = runs[(label, period)]
         ax.plot(df["true_x_m"], df["true_y_m"], "-", color="tab:green", lw=2.5, label="truth")
-        ax.plot(df[col[0]], df[col[1]], ".", color="black", ms=2, label="estimate (T = 1 s)")
+        ax.plot(df[col[0]], df[col[1]], ".", color="black", ms=2,
+                label=f"estimate (T = {period:g} s)")
         ax.plot(xy[:, 0], xy[:, 1], "^", color="tab:red", ms=9, label="stations")
         for name, (x, y) in zip(stations["station"], xy, strict=True):
             ax.annotate(str(name), (x, y), textcoords="offset points", xytext=(5, 5))

@@ -303,6 +303,12 @@ def write(result: TrackingNlosResult, out_dir: str | Path) -> Path:
     rep.figure(plot_track_cdfs({k: v for k, v in result.tracks["two"].items()},
                                title="Two stations: horizontal error CDF"),
                "cdf_two", "Error CDFs, two-station filter bank")
+    rep.text(
+        "The bound below is the filtering posterior CRLB (Tichavsky recursion over the CV "
+        "model) with every row's Fisher information under the fitted mixture, i.e. for "
+        "errors independent over time. It does not know that NLOS persists, so the smoothed "
+        "tracks (which also use later epochs) and at times the filters go below it; with few "
+        "runs the RMSE over the runs is itself noisy.")
     rep.figure(plot_rmse_over_time(result.tracks["all"], result.bounds["all"],
                                    title="All stations: RMSE over the runs vs the bound"),
                "rmse_all", "RMSE over time (over the runs) against the posterior CRLB")
