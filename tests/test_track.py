@@ -258,3 +258,20 @@ def test_cli_nlos_track_with_smoothing(rng, tmp_path, capsys):
     assert rc == 0 and "smoothed 95 %" in capsys.readouterr().out
     table = pd.read_parquet(out)
     assert {"x_smooth_m", "y_smooth_m", "status", "num_nlos"} <= set(table.columns)
+
+
+def test_cli_filter_bank_with_error_model(rng, tmp_path, capsys):
+    import json
+
+    meas, _ = _nlos_log(rng)
+    mp, sp, fit = tmp_path / "m.csv", tmp_path / "s.csv", tmp_path / "fit.json"
+    meas.to_csv(mp, index=False)
+    STATIONS.to_csv(sp, index=False)
+    fit.write_text(json.dumps(MODEL))
+    out = tmp_path / "b.csv"
+    rc = main(["track", str(mp), "--stations", str(sp), "--method", "filter-bank",
+               "--error-model", str(fit), "--smooth", "--out", str(out)])
+    assert rc == 0 and "after state selection" in capsys.readouterr().out
+    table = pd.read_csv(out)
+    assert {"x_smooth_m", "x_alt_m", "weight_alt", "status"} <= set(table.columns)
+    assert table["weight_alt"].between(0, 1).all()

@@ -179,3 +179,16 @@ def parse_sigma(text: str | None) -> dict | None:
         if not eq:
             raise InputError(f"--sigma expects KIND=STD pairs, got {part!r}")
     return out
+
+
+def nlos_stay_value(text: str) -> float | str:
+    """`--nlos-stay`: "auto" or a probability in (0, 1) [T-2]; anything else is an InputError."""
+    if text == "auto":
+        return text
+    try:
+        stay = float(text)
+    except ValueError:
+        stay = float("nan")
+    if not 0.0 < stay < 1.0:
+        raise InputError(f"--nlos-stay: expected a probability in (0, 1) or 'auto', found {text!r}")
+    return stay

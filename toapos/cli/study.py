@@ -9,6 +9,7 @@ from toapos.cli._shared import (
     common_options,
     expect_dir,
     expect_runs_seed,
+    nlos_stay_value,
     say,
     study,
 )
@@ -165,15 +166,7 @@ def run_tracking_nlos_study(args: argparse.Namespace) -> int:
                          f"{args.duration_s:g}")
     if args.components < 1 or args.components > 8:
         raise InputError(f"--components: expected 1 to 8, found {args.components}")
-    stay = args.nlos_stay
-    if stay != "auto":
-        try:
-            stay = float(stay)
-        except ValueError:
-            stay = float("nan")
-        if not 0.0 < stay < 1.0:
-            raise InputError(f"--nlos-stay: expected a probability in (0, 1) or 'auto', found "
-                             f"{args.nlos_stay!r}")
+    stay = nlos_stay_value(args.nlos_stay)
     expect_dir(args.out)
     base = TrackingNlosConfig()
     cfg = TrackingNlosConfig(

@@ -7,6 +7,7 @@ import argparse
 from toapos.cli._shared import (
     InputError,
     common_options,
+    nlos_stay_value,
     parse_sigma,
     say,
     verb,
@@ -24,13 +25,15 @@ def add(p: argparse.ArgumentParser) -> None:
                         "strongest neighbour's TDOA (thesis Ch. 5)")  # fmt: skip
     p.add_argument("--error-model", metavar="FIT_JSON",
                    help="fit.json error density (as for locate; grouped by role or kind): the "
-                        "NLOS-aware EKF, one sticky Markov mode per link over its components")
+                        "NLOS-aware EKF, one sticky Markov mode per link over its components; "
+                        "with --method filter-bank the bank's (TOF, TDOA) pair density [T-4]")
     p.add_argument("--nlos-stay", default="auto", metavar="P|auto",
                    help="with --error-model: probability that a link keeps its error component "
                         "from one epoch to the next, or 'auto' (default): per device the value "
                         "with the highest predictive likelihood")
     p.add_argument("--smooth", action="store_true",
-                   help="EKF: also a Rauch-Tung-Striebel pass (x_smooth_m, y_smooth_m)")
+                   help="also a Rauch-Tung-Striebel pass (x_smooth_m, y_smooth_m); the bank "
+                        "smooths along its surviving branch lineage")
     p.add_argument("--kinds", metavar="K1,K2",
                    help="EKF kinds to use, e.g. toa,tof (default: tof and toa; tdoa without toa)")
     p.add_argument("--sigma", metavar="KIND=STD,...",
@@ -62,17 +65,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--out: expected a .csv or .parquet file name", path=args.out)
     if args.cdf_plot is not None and not str(args.cdf_plot).lower().endswith(".png"):
         raise InputError("--cdf-plot: expected a .png file name", path=args.cdf_plot)
-    stay = args.nlos_stay
-    if stay != "auto":
-        try:
-            stay = float(stay)
-        except ValueError:
-            stay = float("nan")
-        if not 0.0 < stay < 1.0:
-            raise InputError(f"--nlos-stay: expected a probability in (0, 1) or 'auto', found "
-                             f"{args.nlos_stay!r}")
-    if args.error_model is not None and args.method != "ekf":
-        raise InputError("--error-model: supported with --method ekf only")
+    stay = nlos_stay_value(args.nlos_stay)
     kinds = [k.strip() for k in args.kinds.split(",") if k.strip()] if args.kinds else None
     sigma = parse_sigma(args.sigma)
     log = read_log(args.measurements, args.stations)
