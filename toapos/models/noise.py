@@ -253,17 +253,18 @@ def whiten(chol: Array, diff: Array) -> Array:
 
     Forward substitution unrolled over the (static, small) dimension: plain elementwise
     arithmetic that XLA fuses, much faster on CPU than a batched triangular-solve call for the
-    D <= 8 of error models; larger D use ``solve_triangular``.
+    D <= 8 of error models; larger D solve for L^-1 once per component and multiply.
 
     Returns:
         ``(..., K, D)`` whitened differences ``L^-1 diff``.
     """
     d = chol.shape[-1]
     if d > 8:
-        flat = diff.reshape((-1,) + diff.shape[-2:])  # (N, K, D)
-        z = jax.vmap(lambda l, v: jsl.solve_triangular(l, v.T, lower=True).T, in_axes=(0, 1),
-                     out_axes=1)(chol, flat)
-        return z.reshape(diff.shape)
+        # K small (D, D) triangular solves for L^-1, then one batched product: XLA's CPU
+        # triangular solve against an (D, N) right-hand side is ~50x slower than this
+        eye = jnp.broadcast_to(jnp.eye(d, dtype=chol.dtype), chol.shape)
+        inv = jsl.solve_triangular(chol, eye, lower=True)  # (K, D, D)
+        return jnp.einsum("kij,...kj->...ki", inv, diff)
     z = []
     for i in range(d):
         acc = diff[..., i]
