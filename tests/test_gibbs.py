@@ -275,16 +275,93 @@ def test_relabelling_equals_the_plain_fixed_point_iteration():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_split_rhat_matches_numpyro(rng):
-    from numpyro.diagnostics import split_gelman_rubin
+@pytest.mark.parametrize("d", [1, 2])
+def test_unconstrained_map_round_trip_and_jacobian(d, rng):
+    """u(psi) inverts, and log|d psi / d u| equals the autodiff log-determinant of the map
+    u -> (pi_1..pi_{K-1}, mu, vech Sigma)."""
+    k = 3
+    u = jnp.asarray(rng.normal(size=gibbs.num_unconstrained(k, d)) * 0.5)
+    params, chol, log_jac = gibbs.from_unconstrained(u, k, d)
+    np.testing.assert_allclose(gibbs.to_unconstrained(params), u, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(chol @ jnp.swapaxes(chol, -1, -2), params.covariances, rtol=1e-12)
+    iu, ju = np.tril_indices(d)
 
-    draws = MixtureParams(jnp.asarray(rng.random((3, 40, 2))),
-                          jnp.asarray(rng.normal(size=(3, 40, 2, 1)) + np.arange(3)[:, None, None,
-                                                                                   None] * 0.3),
-                          jnp.ones((3, 40, 2, 1, 1)))  # constant entries are skipped
-    want = max(float(np.nanmax(split_gelman_rubin(np.asarray(a)))) for a in draws[:2])
-    assert float(gibbs._split_rhat_max(draws)) == pytest.approx(want, rel=1e-12)
-    assert np.isnan(float(gibbs._split_rhat_max(MixtureParams(*(jnp.ones((2, 8, 1)),) * 3))))
+    def flat(v):
+        p, _, _ = gibbs.from_unconstrained(v, k, d)
+        return jnp.concatenate([p.weights[:-1], p.means.reshape(-1),
+                                p.covariances[:, iu, ju].reshape(-1)])
+
+    want = np.linalg.slogdet(np.asarray(jax.jacfwd(flat)(u)))[1]
+    assert float(log_jac) == pytest.approx(want, rel=1e-10)
+
+
+def test_mh_weight_is_posterior_over_proposal(rng):
+    """The independence sampler's log weight = log p(e|psi) + log p(psi) (models.mixture, checked
+    against scipy) + log|d psi/d u| - log q(u): each piece from an independent route."""
+    from toapos.models import mixture as mm
+
+    k, d = 2, 1
+    x = jnp.asarray(bimodal(1)[:, None])
+    c, s = gibbs._standardise(x)
+    z = (x - c) / s
+    prior_z = gibbs._prior_to_z(default_prior(x, k), c, s)
+    p_dim = gibbs.num_unconstrained(k, d)
+    q = gibbs.Proposal(jnp.zeros(1), jnp.zeros((1, p_dim)), jnp.eye(p_dim)[None] * 2.0,
+                       jnp.asarray(5.0))
+    for _ in range(3):
+        u = jnp.asarray(rng.normal(size=p_dim))
+        params, chol, log_jac = gibbs.from_unconstrained(u, k, d)
+        coef, rest = gibbs._target_terms(prior_z, q, params, chol, log_jac, u)
+        _, _, ll = gibbs._log_lik_rows(coef @ gibbs._features(z))
+        log_q = stats.multivariate_t(np.zeros(p_dim), 4.0 * np.eye(p_dim), df=5).logpdf(
+            np.asarray(u))
+        want = (float(em.log_likelihood(params, z)) + float(mm.log_prior(params, prior_z))
+                + float(log_jac) - log_q)
+        got = float(ll + rest)
+        norm = float(gibbs._proposal_log_prob(q, u)) - log_q  # the dropped constant
+        assert got + norm == pytest.approx(want, rel=1e-9)
+
+
+def test_imh_kernel_k1_matches_conjugate_posterior():
+    """K = 1 through the MH-within-Gibbs kernel (a deliberately poor proposal): the draws
+    still follow the Normal-inverse-gamma posterior (6.18)-(6.19) (MCSE from ArviZ's ESS)."""
+    import arviz as az
+
+    x = jnp.asarray(bimodal(3)[:, None])
+    prior = default_prior(x, 1, tau=0.5)
+    p_dim = gibbs.num_unconstrained(1, 1)
+    q = gibbs.Proposal(jnp.zeros(1), jnp.full((1, p_dim), 0.3), jnp.eye(p_dim)[None] * 0.5,
+                       jnp.asarray(7.0))
+    start = MixtureParams(jnp.ones((4, 1)), jnp.zeros((4, 1, 1)), jnp.ones((4, 1, 1, 1)))
+    draws, _, _, acc = gibbs._mwg_chains(jax.random.split(jax.random.PRNGKey(0), 4), x, prior,
+                                         start, q, num_sweeps=600, num_moves=2)
+    assert 0.0 < float(jnp.mean(acc)) < 1.0
+    n, xs = x.shape[0], np.asarray(x[:, 0])
+    tau, m0, nu0, om = (float(prior.tau[0]), float(prior.m0[0, 0]), float(prior.nu0[0]),
+                        float(prior.omega0[0, 0, 0]))
+    xbar = xs.mean()
+    psi = om + np.sum((xs - xbar) ** 2) + n * tau / (n + tau) * (m0 - xbar) ** 2
+    want = {"mu": (tau * m0 + n * xbar) / (tau + n), "var": psi / (nu0 + n - 2)}
+    got = {"mu": np.asarray(draws.means)[:, 100:, 0, 0],
+           "var": np.asarray(draws.covariances)[:, 100:, 0, 0, 0]}
+    for name, v in got.items():
+        mcse = v.std() / np.sqrt(float(az.ess(v)))
+        assert abs(v.mean() - want[name]) < 4 * mcse, name
+
+
+def test_imh_is_the_default_and_alg6_stays_available():
+    x = bimodal(5)
+    fit = fit_mixture(x, 2, method="gibbs", seed=1, **GIBBS)
+    assert fit.info["kernel"] == "imh" and 0.0 < fit.info["acceptance"] <= 1.0
+    ref = gibbs.fit_mixture_gibbs(x[:, None], 2, seed=1, kernel="alg6", **GIBBS)
+    assert ref.info["kernel"] == "alg6" and "acceptance" not in ref.info
+    for f in (fit, ref):
+        inv = f.info["invariant"]
+        assert inv["log_likelihood"].shape == (2, 50) and inv["log_density"].shape == (2, 50, 5)
+        assert np.isfinite(f.info["r_hat_max_invariant"])
+        assert f.converged == (max(f.info["r_hat_max"], f.info["r_hat_max_invariant"]) < 1.01)
+    with pytest.raises(ValueError, match="kernel"):
+        gibbs.fit_mixture_gibbs(x[:, None], 2, kernel="nope")
 
 
 @pytest.mark.slow

@@ -597,6 +597,211 @@ def _run_fused(stream: _Stream, x: Array, prior: MixturePrior, params0: MixtureP
     return _params_from_z(draws, c, s), counts, ll - log_jac
 
 
+# ----------------------------------------------------------------------------------------------
+# Metropolis-within-Gibbs: an independence move on psi with the labels summed out [N-36]
+# ----------------------------------------------------------------------------------------------
+#
+# When components overlap, Algorithm 6 moves slowly: the labels given psi and psi given the labels
+# pin each other down, and the chain crawls along the weakly identified direction (two components
+# trading mass) with a step set by the fraction of missing information.  Each iteration below
+# first proposes a whole new psi from a fixed multivariate-t proposal q, fitted to label-aligned
+# warm-up draws in an unconstrained parametrisation u(psi), and accepts it with the
+# Metropolis-Hastings probability for the labels-marginalised posterior p(psi | e) (6.4) x (6.15);
+# then it runs the Gibbs sweep (6.17)-(6.20) from the accepted state.  Both moves leave p(psi | e)
+# invariant (the sweep's labels are auxiliary: s | psi, then psi | s), so their composition does.
+# The log-likelihoods of the current and the proposed psi come from one pass over the quadratic
+# features (2K rows), and the labels of the sweep reuse the accepted half of it.
+#
+# u(psi) = [log pi_k - log pi_K (k < K), mu (K D), per component the log-diagonal and the strict
+# lower triangle of chol Sigma_k]; the density of u is p(psi | e) |d psi / d u| with
+# log|d psi / d u| = sum_k log pi_k + sum_k [D log 2 + sum_i (D - i + 2) log L_ii] (i = 1..D;
+# the additive-logistic Jacobian and that of Sigma = L L^T with L_ii = exp(l_i)).
+
+
+class Proposal(NamedTuple):
+    """Mixture of multivariate t's: the independence proposal in the unconstrained coordinates u.
+
+    Attributes:
+        log_weights: ``(J,)`` log mixing weights.
+        loc: ``(J, P)`` locations.
+        chol: ``(J, P, P)`` lower Cholesky factors of the scale matrices.
+        df: ``()`` degrees of freedom (shared).
+    """
+
+    log_weights: Array
+    loc: Array
+    chol: Array
+    df: Array
+
+
+def num_unconstrained(num_components: int, dim: int) -> int:
+    """P = (K - 1) + K D + K D (D + 1) / 2, the dimension of u(psi)."""
+    k, d = num_components, dim
+    return (k - 1) + k * d + k * d * (d + 1) // 2
+
+
+def to_unconstrained(params: MixtureParams) -> Array:
+    """Map one mixture ``(K,), (K, D), (K, D, D)`` to ``u (P,)`` (module comment above)."""
+    k, d = params.means.shape
+    log_w = jnp.log(params.weights)
+    chol = _chol_small(params.covariances)
+    rows, cols = jnp.tril_indices(d, -1)
+    return jnp.concatenate([log_w[:-1] - log_w[-1], params.means.reshape(-1),
+                            jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)).reshape(-1),
+                            chol[:, rows, cols].reshape(-1)])
+
+
+def from_unconstrained(u: Array, num_components: int, dim: int):
+    """Inverse of :func:`to_unconstrained`.
+
+    Returns:
+        ``(params, chol (K, D, D), log_jacobian ())`` with ``log |d psi / d u|`` (see above).
+    """
+    k, d = num_components, dim
+    a = jnp.concatenate([u[: k - 1], jnp.zeros((1,), u.dtype)])
+    log_w = a - logsumexp(a)
+    pos = k - 1
+    means = u[pos: pos + k * d].reshape(k, d)
+    pos += k * d
+    log_diag = u[pos: pos + k * d].reshape(k, d)
+    pos += k * d
+    off = u[pos:].reshape(k, d * (d - 1) // 2)
+    rows, cols = jnp.tril_indices(d, -1)
+    chol = jnp.zeros((k, d, d), u.dtype).at[:, rows, cols].set(off)
+    chol = chol + jax.vmap(jnp.diag)(jnp.exp(log_diag))
+    covs = _mm(chol, jnp.swapaxes(chol, -1, -2))
+    power = jnp.arange(d + 1, 1, -1, dtype=u.dtype)  # D - i + 2 for i = 1..D
+    log_jac = jnp.sum(log_w) + k * d * math.log(2.0) + jnp.sum(log_diag * power)
+    return MixtureParams(jnp.exp(log_w), means, covs), chol, log_jac
+
+
+def _proposal_log_prob(q: Proposal, u: Array) -> Array:
+    """log q(u) of the t mixture up to a constant shared by all u (it cancels in the MH ratio)."""
+    p = u.shape[-1]
+    z = jax.vmap(lambda l, m: solve_triangular(l, u - m, lower=True))(q.chol, q.loc)  # (J, P)
+    log_det = jnp.sum(jnp.log(jnp.diagonal(q.chol, axis1=-2, axis2=-1)), -1)
+    return logsumexp(q.log_weights - log_det
+                     - 0.5 * (q.df + p) * jnp.log1p(jnp.sum(z * z, -1) / q.df))
+
+
+def _proposal_draw(q: Proposal, u: Array, p_dim: int) -> Array:
+    """One draw of q from ``p_dim + p_dim % 2 + 17 + 1`` uniforms (normals, chi2, component)."""
+    n_norm = p_dim + p_dim % 2
+    g = _gamma_from_uniforms(u[n_norm: n_norm + _UNIFORMS_PER_GAMMA].reshape(-1, 1),
+                             0.5 * q.df[None])[0]
+    eps = _normal(u[:n_norm])[:p_dim]
+    cdf = jnp.cumsum(jnp.exp(q.log_weights - logsumexp(q.log_weights)))
+    j = jnp.minimum(jnp.sum(u[-1] > cdf), cdf.shape[0] - 1)
+    return q.loc[j] + (q.chol[j] @ eps) * jnp.sqrt(q.df / (2.0 * g))
+
+
+def fit_proposal(key: Array, draws: MixtureParams, x: Array, *, num_components: int = 3,
+                 df: float = 7.0, inflation: float = 1.2) -> Proposal:
+    """Fit the independence proposal to label-aligned draws (leading axis ``M``, data units).
+
+    The draws are mapped to u(psi) in the sampler's standardised coordinates and whitened by
+    their mean and covariance; a ``num_components``-component Gaussian mixture is fitted there by
+    EM (:func:`toapos.inference.em.fit_em`, 2 restarts, covariance floor 1e-3 of the whitened
+    unit variance); each component becomes a t with ``df`` degrees of freedom and its scale
+    inflated by ``inflation^2`` (tails wider than the target's keep the independence sampler's
+    weights bounded).
+
+    Args:
+        key: PRNG key of the EM starts.
+        draws: aligned draws, weights ``(M, K)``, means ``(M, K, D)``, covariances ``(M, K, D, D)``.
+        x: ``(N, D)`` the data (its standardisation).
+        num_components: J.
+        df: degrees of freedom of the t's.
+        inflation: scale factor of the proposal's standard deviations.
+    """
+    c, s = _standardise(em._as_2d(x))
+    u = jax.vmap(lambda p: to_unconstrained(_params_to_z(p, c, s)))(draws)
+    p = u.shape[1]
+    mean = jnp.mean(u, axis=0)
+    cov = jnp.cov(u, rowvar=False).reshape(p, p)
+    cov = cov + 1e-9 * jnp.trace(cov) / p * jnp.eye(p, dtype=u.dtype)
+    root = jnp.linalg.cholesky(cov)
+    w = solve_triangular(root, (u - mean).T, lower=True).T
+    best, _ = em.fit_em(key, w, num_components, num_restarts=2, init="kmeans++",
+                        reg_covar=1e-3)
+    chol = jnp.linalg.cholesky(best.params.covariances) * inflation
+    return Proposal(jnp.log(best.params.weights), mean + best.params.means @ root.T,
+                    jnp.einsum("ij,kjl->kil", root, chol), jnp.asarray(df, u.dtype))
+
+
+def _log_lik_rows(logit: Array):
+    """Per row group of K: ``(max (N,), exp(logit - max) (K, N), log p (scalar))``."""
+    k = logit.shape[0]
+    m = jnp.max(logit, axis=0)
+    e = jnp.exp(logit - m)
+    cum = jnp.cumsum(e, axis=0)
+    return m, cum, jnp.sum(m) + _sum_log(cum[-1], float(k))
+
+
+def _target_terms(prior: MixturePrior, proposal: Proposal, params: MixtureParams, chol: Array,
+                  log_jac: Array, u: Array):
+    """Feature coefficients of psi(u) and ``log p(psi) + log|d psi / d u| - log q(u)``.
+
+    With the log-likelihood ``W . phi`` summed over the data (:func:`_log_lik_rows`) this is the
+    log of the independence sampler's weight p(u | e) / q(u), up to a constant.
+    """
+    inv = _tri_inv_small(chol)
+    coef = _coefficients(jnp.log(params.weights), params.means,
+                         _mm(jnp.swapaxes(inv, -1, -2), inv),
+                         2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), -1))
+    return coef, log_prior(params, prior) + log_jac - _proposal_log_prob(proposal, u)
+
+
+def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixtureParams,
+             proposal: Proposal, num_sweeps: int, num_moves: int = 1):
+    """``num_sweeps`` iterations of [``num_moves`` independence MH moves on psi, Gibbs sweep].
+
+    Returns:
+        ``(draws (T, ...), counts (T, K), log_likelihood_at_entering_state (T,), accepted (T,))``,
+        draws in data units; the log-likelihood is that of the state after the MH moves,
+        ``accepted`` the share of accepted moves.
+    """
+    n, d = x.shape
+    k = prior.m0.shape[0]
+    p_dim = num_unconstrained(k, d)
+    c, s = _standardise(x)
+    z = (x - c) / s
+    prior_z = _prior_to_z(prior, c, s)
+    phi = _features(z)
+    n_gamma, n_norm = _num_param_uniforms(k, d)
+    n_gibbs = _UNIFORMS_PER_GAMMA * n_gamma + n_norm
+    n_norm_mh = p_dim + p_dim % 2
+    n_mh = n_norm_mh + _UNIFORMS_PER_GAMMA + 2
+    n_u = n + n_gibbs + num_moves * n_mh
+    params0_z = _params_to_z(params0, c, s)
+
+    def step(params, t):
+        u = _stream_uniforms(stream, t, n_u, x.dtype)
+        u_lab, u_gibbs = u[:n], u[n: n + n_gibbs]
+        x_u = to_unconstrained(params)
+        params, chol, log_jac = from_unconstrained(x_u, k, d)
+        coef, rest = _target_terms(prior_z, proposal, params, chol, log_jac, x_u)
+        _, cum, ll = _log_lik_rows(coef @ phi)
+        accepted = jnp.zeros((), x.dtype)
+        for j in range(num_moves):
+            u_mh = u[n + n_gibbs + j * n_mh: n + n_gibbs + (j + 1) * n_mh]
+            y = _proposal_draw(proposal, u_mh[:-1], p_dim)
+            params_y, chol_y, log_jac_y = from_unconstrained(y, k, d)
+            coef_y, rest_y = _target_terms(prior_z, proposal, params_y, chol_y, log_jac_y, y)
+            _, cum_y, ll_y = _log_lik_rows(coef_y @ phi)
+            acc = jnp.log(u_mh[-1]) < ll_y + rest_y - ll - rest
+            cum = jnp.where(acc, cum_y, cum)
+            ll, rest = jnp.where(acc, ll_y, ll), jnp.where(acc, rest_y, rest)
+            accepted = accepted + acc
+        labels = jnp.sum(u_lab * cum[-1] > cum[:-1], axis=0)  # (6.17) at the accepted psi
+        onehot = (labels[None] == jnp.arange(k)[:, None]).astype(phi.dtype)
+        _, params_next, nk = _param_pass(onehot @ phi.T, u_gibbs, prior_z)
+        return params_next, (params_next, nk, ll, accepted / num_moves)
+
+    _, (draws, counts, ll, acc) = lax.scan(step, params0_z, jnp.arange(num_sweeps))
+    log_jac = n * jnp.sum(jnp.log(s))
+    return _params_from_z(draws, c, s), counts, ll - log_jac, acc
+
 def run_chain(key: Array, x: Array, prior: MixturePrior, *, num_warmup: int, num_samples: int,
               init: MixtureParams | None = None):
     """Run one chain of ``num_warmup + num_samples`` sweeps (``lax.scan``); keep the last ones.
@@ -682,103 +887,200 @@ _fit_gibbs_jit = jax.jit(
 )
 
 
-def _split_rhat_max(samples: MixtureParams) -> Array:
-    """Max split R-hat over all scalar entries (numpyro's ``split_gelman_rubin``), NaN if none.
-
-    Entries that are constant (e.g. the weight of K = 1) give 0/0 and are skipped.
-    """
-    def rhat(v):  # (C, S, ...)
-        h = v.shape[1] // 2
-        v = jnp.concatenate([v[:, :h], v[:, v.shape[1] - h:]], axis=0)
-        n = v.shape[1]
-        within = jnp.mean(jnp.var(v, axis=1, ddof=1), axis=0)
-        est = within * (n - 1) / n + jnp.var(jnp.mean(v, axis=1), axis=0, ddof=1)
-        return jnp.ravel(jnp.sqrt(est / within))
-
-    r = jnp.concatenate([rhat(a) for a in samples])
-    m = jnp.max(jnp.where(jnp.isfinite(r), r, -jnp.inf))
-    return jnp.where(jnp.isfinite(m), m, jnp.nan)
-
-
-def _fit_all(key, x, prior, *, num_components, num_chains, num_warmup, num_samples, init, how):
-    """Sampler, relabelling, point estimate, its log-likelihood and R-hat: one compiled call."""
-    from toapos.models.mixture import default_prior
-
-    prior = default_prior(x, num_components) if prior is None else prior
-    raw = fit_gibbs(key, x, prior, num_chains=num_chains, num_warmup=num_warmup,
-                    num_samples=num_samples, init=init)
-    est, aligned = point_estimate(raw.params, jnp.std(x, axis=0), how)
-    rhat = _split_rhat_max(aligned) if num_samples >= 4 else jnp.asarray(jnp.nan, x.dtype)
-    return prior, raw.log_joint, est, aligned, em.log_likelihood(est, x), rhat
-
-
-_fit_all_jit = jax.jit(_fit_all, static_argnames=(
-    "num_components", "num_chains", "num_warmup", "num_samples", "init", "how"))
-
+KERNELS = ("imh", "alg6")
+DEFAULT_KERNEL = "imh"
 DEFAULT_NUM_CHAINS = 8
-DEFAULT_NUM_WARMUP = 100
+DEFAULT_NUM_WARMUP = 500
 DEFAULT_NUM_SAMPLES = 1000
+PROPOSAL_COMPONENTS = 3
+
+
+def _relabel(draws: MixtureParams, scale: Array, reference: MixtureParams | None = None):
+    """:func:`toapos.inference.relabel.relabel_chains`, compiled when K <= 6 (pure JAX there)."""
+    from toapos.inference.relabel import MAX_ENUMERATE, relabel_chains
+
+    if draws.weights.shape[-1] <= MAX_ENUMERATE:
+        return _relabel_jit(draws, scale, reference)
+    return relabel_chains(draws, scale, reference)
+
+
+def _relabel_impl(draws, scale, reference):
+    from toapos.inference.relabel import relabel_chains
+
+    return relabel_chains(draws, scale, reference)
+
+
+_relabel_jit = jax.jit(_relabel_impl)
+
+
+def _flatten_chains(draws: MixtureParams) -> MixtureParams:
+    return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), draws)
+
+
+_fit_proposal_jit = jax.jit(fit_proposal, static_argnames=("num_components",))
+
+
+@jax.jit
+def _z_last(draws: MixtureParams) -> MixtureParams:
+    return jax.tree.map(lambda a: a[:, -1], draws)
+
+
+def _mwg_chains_impl(keys, x, prior, starts, proposal, *, num_sweeps, num_moves):
+    return jax.vmap(lambda kc, p0: _run_mwg(_make_stream(kc), x, prior, p0, proposal,
+                                            num_sweeps, num_moves))(keys, starts)
+
+
+_mwg_chains = jax.jit(_mwg_chains_impl, static_argnames=("num_sweeps", "num_moves"))
+
+
+def _proposal_from(key: Array, aligned: MixtureParams, x: Array) -> Proposal:
+    """The t-mixture proposal from aligned draws ``(C, S, ...)``: J = 3 when there are at least
+    50 P J draws, else a single t (few draws cannot support more components)."""
+    flat = _flatten_chains(aligned)
+    k, d = aligned.means.shape[-2:]
+    j = PROPOSAL_COMPONENTS
+    if flat.weights.shape[0] < 50 * num_unconstrained(k, d) * j:
+        j = 1
+    return _fit_proposal_jit(key, flat, x, num_components=j)
+
+
+def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int = 8,
+                  num_warmup: int = 500, num_samples: int = 1000, num_moves: int = 1,
+                  init: str = "kmeans++"):
+    """Gibbs with independence Metropolis-Hastings moves on psi (labels summed out) [N-36].
+
+    Warm-up in two stages: ``w1 = max(num_warmup // 5, 10)`` plain Algorithm-6 sweeps per chain
+    (from k-means++ or prior starts); their second half, label-aligned across chains, fits the
+    first t-mixture proposal (:func:`fit_proposal`); then ``num_warmup - w1`` iterations of
+    [``num_moves`` independence MH moves, Gibbs sweep] (see the comment block above
+    :class:`Proposal`), whose aligned draws refit the proposal.  Sampling keeps
+    ``num_samples`` iterations with that fixed proposal.  Each chain starts every stage in the
+    common labelling (a permutation of the state is an exact move: the posterior is symmetric).
+
+    Args:
+        key: PRNG key.
+        x: ``(N, D)`` data.
+        prior: hyperparameters (6.12)-(6.14).
+        num_chains, num_warmup, num_samples, num_moves: sizes (Python ints).
+        init: ``"kmeans++"`` or ``"prior"`` (see :func:`fit_gibbs`).
+
+    Returns:
+        ``(draws, acceptance)``: raw draws (``(num_chains, num_samples, ...)``, one labelling
+        across chains up to switches inside the run) and the acceptance rate of the MH moves
+        during sampling.
+    """
+    x = em._as_2d(x)
+    k_1, k_2, k_3, k_q1, k_q2 = jax.random.split(key, 5)
+    w1 = max(num_warmup // 5, 10)
+    w2 = max(num_warmup - w1, 0)
+    scale = jnp.std(x, axis=0)
+    half = w1 // 2
+    raw = _fit_gibbs_jit(k_1, x, prior, num_chains=num_chains, num_warmup=w1 - half,
+                         num_samples=half, init=init)
+    aligned, _ = _relabel(raw.params, scale)
+    proposal = _proposal_from(k_q1, aligned, x)
+    start = _z_last(aligned)
+    if w2 > 0:
+        warm, _, _, _ = _mwg_chains(jax.random.split(k_2, num_chains), x, prior, start,
+                                    proposal, num_sweeps=w2, num_moves=num_moves)
+        aligned, _ = _relabel(warm, scale)
+        proposal = _proposal_from(k_q2, aligned, x)
+        start = _z_last(aligned)
+    draws, _, _, acc = _mwg_chains(jax.random.split(k_3, num_chains), x, prior, start, proposal,
+                                   num_sweeps=num_samples, num_moves=num_moves)
+    return draws, jnp.mean(acc)
 
 
 def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_warmup=None,
                       num_samples=None, num_chains=None, point_estimate: str = "mean",
-                      init=None):
+                      init=None, kernel: str | None = None):
     """Gibbs behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data).
 
-    Defaults: ``DEFAULT_NUM_CHAINS = 8`` chains (batched: per chain-sweep the fused sweep is
-    cheaper with 8 chains than with 4) of ``DEFAULT_NUM_WARMUP = 100`` burn-in and
-    ``DEFAULT_NUM_SAMPLES = 1000`` kept sweeps, start ``init="kmeans++"`` (see
-    :func:`fit_gibbs`; ``"prior"`` is Algorithm 6's).  Sampling, relabelling, the point
-    estimate, its log-likelihood and the max split R-hat run as one compiled call.
+    Kernels: ``"imh"`` (default, :func:`fit_gibbs_imh`: Algorithm-6 sweeps plus an independence
+    MH move on psi with the labels summed out, [N-36]; mixes on overlapping components) or
+    ``"alg6"`` (Algorithm 6 alone, the thesis's reference, :func:`fit_gibbs`).  Defaults:
+    ``DEFAULT_NUM_CHAINS = 8`` chains (batched: per chain-sweep the fused sweep is cheaper with 8
+    chains than with 4) of ``DEFAULT_NUM_WARMUP = 500`` warm-up (alg6: 100) and
+    ``DEFAULT_NUM_SAMPLES = 1000`` kept iterations, start ``init="kmeans++"`` (``"prior"`` is
+    Algorithm 6's).  Draws are label-aligned (:mod:`toapos.inference.relabel`); R-hat and ESS
+    (ArviZ's) of the aligned parameters and of the label-invariant summaries
+    (:mod:`toapos.inference.convergence`) go into ``info``, ``converged`` requires all R-hats
+    below 1.01.
     """
     import time
 
     import numpy as np
 
+    from toapos.inference.convergence import convergence_report, invariant_draws
     from toapos.inference.mixture_fit import MixtureFit
+    from toapos.models.mixture import default_prior
 
     how = point_estimate
     if how not in ("mean", "last"):
         raise ValueError(f"point_estimate must be 'mean' or 'last', got {how!r}")
+    kernel = DEFAULT_KERNEL if kernel is None else kernel
+    if kernel not in KERNELS:
+        raise ValueError(f"gibbs kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
     t0 = time.perf_counter()
     xj = jnp.asarray(x)
-    if prior is not None and prior.m0.shape != (num_components, xj.shape[1]):
+    k = int(num_components)
+    if prior is not None and prior.m0.shape != (k, xj.shape[1]):
         raise ValueError(f"prior is for {prior.m0.shape[0]} components of dimension "
-                         f"{prior.m0.shape[1]}, data need ({num_components}, {xj.shape[1]})")
+                         f"{prior.m0.shape[1]}, data need ({k}, {xj.shape[1]})")
     num_chains = DEFAULT_NUM_CHAINS if num_chains is None else int(num_chains)
-    num_warmup = DEFAULT_NUM_WARMUP if num_warmup is None else int(num_warmup)
+    default_warmup = DEFAULT_NUM_WARMUP if kernel == "imh" else 100
+    num_warmup = default_warmup if num_warmup is None else int(num_warmup)
     num_samples = DEFAULT_NUM_SAMPLES if num_samples is None else int(num_samples)
     if num_samples < 2 or num_chains < 1 or num_warmup < 0:
         raise ValueError("gibbs needs num_samples >= 2, num_chains >= 1, num_warmup >= 0")
     init = "kmeans++" if init is None else init
     if init not in ("prior", "kmeans++"):
         raise ValueError(f"gibbs init must be 'prior' or 'kmeans++', got {init!r}")
+    prior = default_prior(xj, k) if prior is None else prior
+    prior = MixturePrior(*(jnp.asarray(a, xj.dtype) for a in prior))
     # the "rbg" key only seeds the starts and the per-chain SplitMix64 streams
-    out = _fit_all_jit(jax.random.key(seed, impl="rbg"), xj, prior,
-                       num_components=int(num_components), num_chains=num_chains,
-                       num_warmup=num_warmup, num_samples=num_samples, init=init, how=how)
-    prior, log_joint, est, aligned, ll, rhat = jax.device_get(out)
-    seconds = time.perf_counter() - t0
+    key = jax.random.key(seed, impl="rbg")
+    info = {}
+    if kernel == "imh" and k > 1:
+        raw, acc = fit_gibbs_imh(key, xj, prior, num_chains=num_chains, num_warmup=num_warmup,
+                                 num_samples=num_samples, init=init)
+        info["acceptance"] = float(acc)
+        log_joint = None
+    else:
+        out = _fit_gibbs_jit(key, xj, prior, num_chains=num_chains, num_warmup=num_warmup,
+                             num_samples=num_samples, init=init)
+        raw, log_joint = out.params, np.asarray(out.log_joint)
+    scale = jnp.std(xj, axis=0)
+    aligned, _ = _relabel(raw, scale)
+    est = (jax.tree.map(lambda a: jnp.mean(a, axis=(0, 1)), aligned) if how == "mean"
+           else jax.tree.map(lambda a: a[0, -1], aligned))
+    ll = float(em.log_likelihood(est, xj))
     samples = {name: np.asarray(getattr(aligned, name)) for name in MixtureParams._fields}
-    rhat = float(rhat)
-    log_joint = np.asarray(log_joint)
+    inv = invariant_draws(aligned, np.asarray(x))
+    report = convergence_report(samples, inv)
+    if log_joint is None:  # the kept draws' log joint, for the objective trace
+        lp = np.asarray(jax.vmap(jax.vmap(lambda p: log_prior(p, prior)))(aligned))
+        log_joint = inv["log_likelihood"] + lp
+    seconds = time.perf_counter() - t0
+    info.update({
+        "kernel": kernel, "num_chains": num_chains, "num_warmup": num_warmup,
+        "num_samples": num_samples, "point_estimate": how, "max_r_hat": report["r_hat_max"],
+        **report, "init": init,
+        "prior": {f: np.asarray(getattr(prior, f)).tolist() for f in MixturePrior._fields},
+        "log_joint": log_joint, "invariant": inv,
+    })
     return MixtureFit(
         method="gibbs",
         weights=np.asarray(est.weights),
         means=np.asarray(est.means),
         covariances=np.asarray(est.covariances),
-        log_likelihood=float(ll),
+        log_likelihood=ll,
         num_iterations=num_samples,
-        converged=bool(rhat < 1.01),
+        converged=report["converged"],
         objective_trace=log_joint.mean(axis=0),
         seconds=seconds,
         samples=samples,
         data=np.asarray(x),
-        info={"num_chains": num_chains, "num_warmup": num_warmup, "num_samples": num_samples,
-              "point_estimate": how, "max_r_hat": rhat, "init": init, "prior": {
-                  f: np.asarray(getattr(prior, f)).tolist() for f in MixturePrior._fields},
-              "log_joint": log_joint},
+        info=info,
     )
 
-
-_point_jit = jax.jit(point_estimate, static_argnames=("how",))

@@ -29,17 +29,18 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from numpyro.diagnostics import effective_sample_size, split_gelman_rubin
 from numpyro.distributions import constraints
 from numpyro.distributions.transforms import biject_to
 from numpyro.infer.hmc import hmc
 from numpyro.infer.util import constrain_fn, potential_energy
 
+from toapos.inference.convergence import convergence_report, invariant_draws
 from toapos.inference.mixture_fit import MixtureFit
+from toapos.inference.relabel import align_labels
 from toapos.models.mixture import MixtureParams, MixturePrior, default_prior, mixture_model
 from toapos.models.noise import mixture_log_prob
 
-__all__ = ["align_labels", "fit_nuts", "initial_params", "parameter_diagnostics", "sample_chains"]
+__all__ = ["align_labels", "fit_nuts", "initial_params", "sample_chains"]
 
 CHAIN_METHODS = ("sequential", "vectorized")
 
@@ -167,71 +168,6 @@ def _unconstrained(params: MixtureParams, dtype) -> dict[str, jax.Array]:
     }
 
 
-def align_labels(
-    samples: dict[str, np.ndarray], *, reference: int = 0, scale=None
-) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Relabel mixture draws into one labelling with :mod:`toapos.inference.relabel`.
-
-    The same rule as the Gibbs sampler's (best permutation against a reference, refreshed as
-    the mean of the aligned draws until no label changes), started here at draw ``reference``
-    (the highest-posterior draw in :func:`fit_nuts`).
-
-    Args:
-        samples: ``weights (M, K)``, ``means (M, K, D)``, ``covariances (M, K, D, D)``.
-        reference: index of the draw used as the first reference.
-        scale: ``(D,)`` per-dimension scale of the distance (default: the standard deviation of
-            the draws' mixture means, or 1).
-
-    Returns:
-        ``(aligned, perms)``: the relabelled draws (same shapes) and ``perms (M, K)`` with
-        ``aligned[m, k] = samples[m, perms[m, k]]``.
-    """
-    from toapos.inference.relabel import align_draws
-
-    draws = MixtureParams(*(jnp.asarray(samples[n]) for n in ("weights", "means", "covariances")))
-    if scale is None:
-        spread = jnp.std(draws.means.reshape(-1, draws.means.shape[-1]), axis=0)
-        scale = jnp.where(spread > 0, spread, 1.0)
-    ref = MixtureParams(*(a[reference] for a in draws))
-    aligned, perms = align_draws(draws, jnp.asarray(scale), reference=ref)
-    out = {
-        n: np.asarray(a) for n, a in zip(("weights", "means", "covariances"), aligned, strict=True)
-    }
-    return out, np.asarray(perms)
-
-
-def parameter_diagnostics(samples: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Split R-hat and ESS (NumPyro's estimators) of every scalar parameter.
-
-    Scalars: the K weights, K*D means and the K*D(D+1)/2 unique covariance entries; a parameter
-    that is constant over all draws (the weight of a one-component mixture) is left out.
-
-    Args:
-        samples: ``weights (C, S, K)``, ``means (C, S, K, D)``, ``covariances (C, S, K, D, D)``.
-
-    Returns:
-        ``{"r_hat": (P,), "ess": (P,)}``.
-    """
-    cols = _scalar_columns(samples)
-    keep = np.ptp(cols.reshape(-1, cols.shape[-1]), axis=0) > 0
-    cols = cols[..., keep]
-    if cols.shape[-1] == 0:
-        return {"r_hat": np.ones(0), "ess": np.ones(0)}
-    return {
-        "r_hat": np.asarray(split_gelman_rubin(cols)),
-        "ess": np.asarray(effective_sample_size(cols)),
-    }
-
-
-def _scalar_columns(samples):
-    w, mu, cov = samples["weights"], samples["means"], samples["covariances"]
-    c, s, k, d = mu.shape
-    iu, ju = np.triu_indices(d)
-    return np.concatenate(
-        [w.reshape(c, s, -1), mu.reshape(c, s, -1), cov[..., iu, ju].reshape(c, s, -1)], axis=-1
-    )
-
-
 def fit_nuts(
     key: jax.Array,
     data,
@@ -279,8 +215,12 @@ def fit_nuts(
 
     Returns:
         :class:`MixtureFit` with ``method="nuts"``, samples ``(num_chains, num_samples, ...)``
-        label-aligned, ``converged = max split R-hat < 1.01``, ``info`` with ``num_divergences``,
-        ``r_hat_max``, ``ess_min``, ``step_size``, ``num_relabelled`` and ``chain_method``.
+        label-aligned, ``converged``: every R-hat (ArviZ's) < 1.01, ``info`` with
+        ``num_divergences``,
+        the :func:`~toapos.inference.convergence.convergence_report` of the aligned parameters and
+        the label-invariant summaries (``r_hat_max``, ``ess_bulk_min``, ``r_hat_max_invariant``,
+        ...; ``ess_min`` = ``ess_bulk_min``), ``invariant`` (the summaries' draws),
+        ``step_size``, ``num_relabelled`` and ``chain_method``.
     """
     t0 = time.perf_counter()
     if chain_method not in CHAIN_METHODS:
@@ -332,9 +272,8 @@ def fit_nuts(
         flat, reference=int(np.argmin(potential)), scale=jnp.std(xj, axis=0)
     )
     samples = {name: a.reshape(shape + a.shape[1:]) for name, a in aligned.items()}
-    diag = parameter_diagnostics(samples)
-    r_hat_max = float(np.max(diag["r_hat"])) if diag["r_hat"].size else 1.0
-    ess_min = float(np.min(diag["ess"])) if diag["ess"].size else float(num_chains * num_samples)
+    inv = invariant_draws(MixtureParams(*(samples[n] for n in MixtureParams._fields)), x)
+    report = convergence_report(samples, inv)
 
     point = MixtureParams(
         jnp.asarray(aligned["weights"].mean(axis=0)),
@@ -351,7 +290,7 @@ def fit_nuts(
         covariances=np.asarray(point.covariances),
         log_likelihood=log_lik,
         num_iterations=int(num_samples),
-        converged=bool(np.isfinite(r_hat_max) and r_hat_max < 1.01),
+        converged=report["converged"],
         objective_trace=np.zeros(0),
         seconds=seconds,
         samples=samples,
@@ -359,8 +298,9 @@ def fit_nuts(
         info={
             "num_divergences": num_div,
             "diverging": np.asarray(diverging).reshape(shape),
-            "r_hat_max": r_hat_max,
-            "ess_min": ess_min,
+            **report,
+            "ess_min": report["ess_bulk_min"],
+            "invariant": inv,
             "step_size": np.asarray(step).tolist(),
             "num_leapfrog_warmup": np.asarray(warm_steps).tolist(),
             "num_leapfrog": np.asarray(steps).tolist(),

@@ -26,7 +26,14 @@ from jax import Array
 
 from toapos.models.mixture import MixtureParams
 
-__all__ = ["align_draws", "align_to_reference", "cost_matrix", "permutations", "relabel_chains"]
+__all__ = [
+    "align_draws",
+    "align_labels",
+    "align_to_reference",
+    "cost_matrix",
+    "permutations",
+    "relabel_chains",
+]
 
 MAX_ENUMERATE = 6
 
@@ -158,3 +165,34 @@ def relabel_chains(samples: MixtureParams, scale: Array, reference: MixtureParam
     aligned, perms = align_draws(flat, scale, reference=reference)
     unflat = jax.tree.map(lambda a: a.reshape((c, s) + a.shape[1:]), aligned)
     return unflat, perms.reshape(c, s, -1)
+
+
+def align_labels(
+    samples: dict[str, np.ndarray], *, reference: int = 0, scale=None
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Relabel a flat dict of mixture draws into one labelling (:func:`align_draws`).
+
+    The dict form of :func:`align_draws` (NUTS uses it): best permutation against a reference,
+    refreshed as the mean of the aligned draws until no label changes, started at draw
+    ``reference`` (NUTS: the highest-posterior draw).
+
+    Args:
+        samples: ``weights (M, K)``, ``means (M, K, D)``, ``covariances (M, K, D, D)``.
+        reference: index of the draw used as the first reference.
+        scale: ``(D,)`` per-dimension scale of the distance (default: the standard deviation of
+            the draws' mixture means, or 1).
+
+    Returns:
+        ``(aligned, perms)``: the relabelled draws (same shapes) and ``perms (M, K)`` with
+        ``aligned[m, k] = samples[m, perms[m, k]]``.
+    """
+    draws = MixtureParams(*(jnp.asarray(samples[n]) for n in ("weights", "means", "covariances")))
+    if scale is None:
+        spread = jnp.std(draws.means.reshape(-1, draws.means.shape[-1]), axis=0)
+        scale = jnp.where(spread > 0, spread, 1.0)
+    ref = MixtureParams(*(a[reference] for a in draws))
+    aligned, perms = align_draws(draws, jnp.asarray(scale), reference=ref)
+    out = {
+        n: np.asarray(a) for n, a in zip(("weights", "means", "covariances"), aligned, strict=True)
+    }
+    return out, np.asarray(perms)
