@@ -1,17 +1,29 @@
-"""Gibbs (Algorithm 6) and QB (Algorithm 7) against NUTS on N = 1000, K = 2, D = 1 and D = 2.
+"""Gibbs against NUTS: min bulk ESS per second and max R-hat, compile excluded for both.
 
-Reports wall seconds (first call with compilation apart from the best of the repeats) and the
-minimum bulk ESS per second over all parameters (weights, means, unique covariance entries;
-ArviZ's rank-normalised bulk ESS of the label-aligned draws) for Gibbs and NUTS, and their ratio
-(target of issue 3: Gibbs at least 20x NUTS).  Also NUTS with NumPyro's lock-step "vectorized"
-chains against the default "sequential" ones.
+Cases (Gibbs and NUTS at their defaults, the same prior, SPEC 8.4 defaults):
 
-Data: the thesis's scenario 1 (Table 6.1): mu = (1, 2), (-2, 1), Sigma = diag(1, 0.25), pi = 0.5;
-for D = 1 the first coordinate.  Samplers at their defaults: Gibbs 8 chains x (100 + 1000),
-NUTS 2 chains x (500 + 500), the same prior (SPEC 8.4 defaults).
+- ``toy-d1``, ``toy-d2``: the thesis's scenario 1 (Table 6.1), N = 1000, K = 2 (well separated;
+  for D = 1 the first coordinate);
+- ``overlap-k4``: an NLOS-like sample of N = 2000 from four overlapping components (LOS
+  N(0, 4^2) 55 %, NLOS N(11, 6.5^2) 24 %, N(25, 10.5^2) 14 %, N(44, 19^2) 7 %), K = 4;
+- ``demo-serving``, ``demo-neighbour``: the TOA errors of the demo campaign (``toapos simulate
+  campaign --seed 0`` then ``toapos errors``), role serving (N = 1080) and neighbour
+  (N = 2160), K = 4.
+
+Per case and sampler: wall seconds of a second call with the same shapes (the first call, with
+compilation, is reported apart), the minimum bulk ESS over the label-aligned parameters and over
+the label-invariant summaries (total log-likelihood, mixture log-density at fixed points; ArviZ's
+estimators), the maximum R-hat of both, and ESS/s.  Gibbs is the default kernel ("imh":
+Algorithm-6 sweeps plus independence MH moves) and Algorithm 6 alone ("alg6", the thesis's
+reference); NUTS runs with sequential and vectorized chains and the better one is the reference.
+The ratio is Gibbs's min bulk ESS/s (parameters and invariants, whichever is lower) over NUTS's.
+Targets (issue 12): on the overlapping K = 4 case and the demo's errors, Gibbs max R-hat <= 1.01
+and ESS/s >= 5x NUTS's.
 """
 
 from __future__ import annotations
+
+import tempfile
 
 import jax
 import numpy as np
@@ -21,7 +33,7 @@ from benchmarks._common import timed, write_result
 NAME = "gibbs_nuts"
 
 
-def _data(dim: int, n: int = 1000, seed: int = 0) -> np.ndarray:
+def _toy(dim: int, n: int = 1000, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     mu = np.array([[1.0, 2.0], [-2.0, 1.0]])
     sd = np.sqrt(np.array([1.0, 0.25]))
@@ -30,59 +42,96 @@ def _data(dim: int, n: int = 1000, seed: int = 0) -> np.ndarray:
     return x[:, 0] if dim == 1 else x
 
 
-def _ess_min(fit) -> float:
-    from toapos.analysis.diagnostics import summary_table
+def _overlap(n: int = 2000, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    w = np.array([0.55, 0.24, 0.14, 0.07])
+    mu, sd = np.array([0.0, 11.0, 25.0, 44.0]), np.array([4.0, 6.5, 10.5, 19.0])
+    s = rng.choice(4, size=n, p=w)
+    return mu[s] + sd[s] * rng.normal(size=n)
 
-    return float(min(r["ess_bulk"] for r in summary_table(fit) if np.isfinite(r["ess_bulk"])))
+
+def _demo_errors() -> dict[str, np.ndarray]:
+    """TOA errors of the demo campaign by role (what ``toapos simulate`` + ``errors`` write)."""
+    from toapos.analysis.campaign import write_campaign
+    from toapos.io import errors_from_log, read_log
+    from toapos.models.campaign import CampaignConfig, simulate_campaign
+
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = write_campaign(simulate_campaign(CampaignConfig(), seed=0), tmp)
+        log = read_log(paths["measurements.csv"], paths["stations.csv"])
+    err = errors_from_log(log)
+    toa = err[err["kind"] == "toa"]
+    return {role: toa.loc[toa["role"] == role, "error_m"].to_numpy(np.float64)
+            for role in ("serving", "neighbour")}
 
 
-def _one(dim: int, quick: bool) -> dict:
-    from toapos.inference.mixture_fit import fit_mixture
+def _diag(fit) -> dict:
+    i = fit.info
+    return {"r_hat_max": i["r_hat_max"], "r_hat_max_invariant": i["r_hat_max_invariant"],
+            "ess_bulk_min": i["ess_bulk_min"],
+            "ess_bulk_min_invariant": i["ess_bulk_min_invariant"]}
+
+
+def _record(t: dict, **extra) -> dict:
+    f = t["result"]
+    rec = {"first_call_s": t["first_call_s"], "run_s": t["run_s"],
+           "draws": int(np.prod(f.samples["weights"].shape[:2])), **_diag(f), **extra}
+    ess = min(rec["ess_bulk_min"], rec["ess_bulk_min_invariant"])
+    rec["ess_per_s"] = ess / t["run_s"]
+    rec["r_hat_worst"] = max(rec["r_hat_max"], rec["r_hat_max_invariant"])
+    return rec
+
+
+def _one(name: str, x: np.ndarray, k: int, quick: bool) -> dict:
+    from toapos.inference.gibbs import fit_mixture_gibbs
+    from toapos.inference.mixture_fit import validate_data
     from toapos.inference.nuts import fit_nuts
 
-    x = _data(dim)
     repeats = 1 if quick else 3
     ident = lambda f: f  # noqa: E731 - fits are host objects, nothing to block on
-    out = {"dim": dim, "num_points": int(x.shape[0]), "num_components": 2}
-
-    qb = timed(fit_mixture, x, 2, method="qb", seed=0, repeats=repeats, block=ident)
-    out["qb"] = {"first_call_s": qb["first_call_s"], "run_s": qb["run_s"],
-                 "iterations": qb["result"].num_iterations}
-
-    gb = timed(fit_mixture, x, 2, method="gibbs", seed=0, repeats=repeats, block=ident)
-    g_ess = _ess_min(gb["result"])
-    out["gibbs"] = {"first_call_s": gb["first_call_s"], "run_s": gb["run_s"],
-                    "draws": int(np.prod(gb["result"].samples["weights"].shape[:2])),
-                    "ess_bulk_min": g_ess, "ess_per_s": g_ess / gb["run_s"]}
-
+    xv = validate_data(x, k)
+    out = {"case": name, "num_points": int(xv.shape[0]), "dim": int(xv.shape[1]),
+           "num_components": k}
+    sizes = {"num_warmup": 100, "num_samples": 200} if quick else {}
+    gibbs = {}
+    for kernel in ("imh", "alg6"):
+        gb = timed(fit_mixture_gibbs, xv, k, seed=0, kernel=kernel, repeats=repeats, block=ident,
+                   **sizes)
+        gibbs[kernel] = _record(gb, acceptance=gb["result"].info.get("acceptance"))
+    out["gibbs"] = gibbs
     nuts = {}
+    nuts_sizes = {"num_warmup": 100, "num_samples": 100} if quick else {}
     for method in ("sequential", "vectorized"):
-        nt = timed(fit_nuts, jax.random.PRNGKey(0), x, 2, chain_method=method,
-                   repeats=repeats, block=ident)
+        nt = timed(fit_nuts, jax.random.PRNGKey(0), xv, k, chain_method=method,
+                   repeats=repeats, block=ident, **nuts_sizes)
         f = nt["result"]
-        ess = _ess_min(f)
-        nuts[method] = {"first_call_s": nt["first_call_s"], "run_s": nt["run_s"],
-                        "draws": int(np.prod(f.samples["weights"].shape[:2])),
-                        "ess_bulk_min": ess, "ess_per_s": ess / nt["run_s"],
-                        "num_divergences": f.info["num_divergences"],
-                        "leapfrog_steps": int(np.sum(f.info["num_leapfrog"])
-                                              + np.sum(f.info["num_leapfrog_warmup"]))}
+        nuts[method] = _record(nt, num_divergences=f.info["num_divergences"],
+                               leapfrog_steps=int(np.sum(f.info["num_leapfrog"])
+                                                  + np.sum(f.info["num_leapfrog_warmup"])))
     out["nuts"] = nuts
     best = max(nuts.values(), key=lambda r: r["ess_per_s"])
-    out["gibbs_over_nuts_ess_per_s"] = out["gibbs"]["ess_per_s"] / best["ess_per_s"]
-    out["gibbs_over_nuts_seconds"] = best["run_s"] / out["gibbs"]["run_s"]
-    out["vectorized_over_sequential_seconds"] = nuts["vectorized"]["run_s"] / nuts["sequential"][
-        "run_s"]
+    for kernel, rec in gibbs.items():
+        out[f"{kernel}_over_nuts_ess_per_s"] = rec["ess_per_s"] / best["ess_per_s"]
+    out["vectorized_over_sequential_seconds"] = (nuts["vectorized"]["run_s"]
+                                                 / nuts["sequential"]["run_s"])
     return out
 
 
 def main(quick: bool = False) -> dict:
     jax.config.update("jax_enable_x64", True)
-    cases = [_one(d, quick) for d in (1, 2)]
+    demo = _demo_errors()
+    cases = [("toy-d1", _toy(1), 2), ("toy-d2", _toy(2), 2), ("overlap-k4", _overlap(), 4),
+             ("demo-serving", demo["serving"], 4), ("demo-neighbour", demo["neighbour"], 4)]
+    if quick:
+        cases = [("toy-d1", _toy(1, n=200), 2), ("overlap-k4", _overlap(n=400), 4)]
+    results = [_one(name, x, k, quick) for name, x, k in cases]
+    hard = [r for r in results if not r["case"].startswith("toy")]
     payload = {
-        "cases": cases,
-        "target": "Gibbs min-bulk-ESS/s at least 20x NUTS",
-        "met": all(c["gibbs_over_nuts_ess_per_s"] >= 20 for c in cases),
+        "cases": results,
+        "target": "overlapping K = 4 and demo errors: Gibbs max R-hat <= 1.01 (parameters and "
+                  "label-invariant summaries) and min bulk ESS/s >= 5x NUTS's, compile excluded",
+        "met": bool(hard) and all(r["imh_over_nuts_ess_per_s"] >= 5
+                                  and r["gibbs"]["imh"]["r_hat_worst"] <= 1.01 for r in hard),
         "quick": quick,
     }
     write_result(NAME, payload)

@@ -94,7 +94,10 @@ def test_posterior_predictive_follows_the_draws(fit2d, idata2d):
 def test_summary_table_against_numpy(fit2d, idata2d):
     rows = summary_table(fit2d, idata=idata2d)
     d = 2
-    assert len(rows) == K + K * d + K * d * (d + 1) // 2
+    # parameters, then the label-invariant rows: the total log-likelihood, 5 log-densities
+    assert len(rows) == K + K * d + K * d * (d + 1) // 2 + 1 + 5
+    assert [r["parameter"] for r in rows[-6:]] == ["total_log_likelihood"] + [
+        f"log_density[{j}]" for j in range(5)]
     assert set(rows[0]) == {"parameter", "mean", "sd", "r_hat", "ess_bulk", "ess_tail", "mcse_mean"}
     by_name = {r["parameter"]: r for r in rows}
     assert "covariances[1, 0, 1]" in by_name and "covariances[1, 1, 0]" not in by_name
@@ -102,6 +105,11 @@ def test_summary_table_against_numpy(fit2d, idata2d):
     r = by_name["means[1, 0]"]
     assert r["mean"] == pytest.approx(m.mean(), rel=1e-12)
     assert r["sd"] == pytest.approx(m.std(ddof=1), rel=1e-10)
+    # the invariant rows summarise log p(e | psi) and log p(x_j | psi) of every draw
+    from toapos.analysis.diagnostics import pointwise_log_likelihood
+
+    total_ll = pointwise_log_likelihood(fit2d).sum(-1)
+    assert by_name["total_log_likelihood"]["mean"] == pytest.approx(total_ll.mean(), rel=1e-10)
     # iid draws: ESS close to the number of draws, R-hat close to 1, MCSE = sd / sqrt(ESS)
     total = C * S
     for r in rows:

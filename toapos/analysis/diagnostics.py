@@ -4,7 +4,10 @@
 label-aligned draws into an ``arviz.InferenceData`` with the groups
 
 - ``posterior``: ``weights (chain, draw, component)``, ``means (chain, draw, component, dim)``,
-  ``covariances (chain, draw, component, dim, dim2)``;
+  ``covariances (chain, draw, component, dim, dim2)``, and the label-invariant summaries of
+  :mod:`toapos.inference.convergence`: ``total_log_likelihood (chain, draw)`` (log p(e | psi),
+  6.4) and ``log_density (chain, draw, point)`` (the mixture log-density at the fixed points,
+  coordinate ``point_value``), whose R-hat and ESS label switching cannot fake or hide;
 - ``log_likelihood``: ``obs (chain, draw, observation)``, log p(e_n | psi_draw) per
   observation (6.3), what ``az.waic``/``az.loo`` need;
 - ``posterior_predictive``: ``obs (chain, draw, observation, dim)``, one replicated data set per
@@ -30,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
+from toapos.inference.convergence import invariant_draws
 from toapos.inference.mixture_fit import MixtureFit
 from toapos.models.mixture import MixtureParams
 from toapos.models.noise import GaussianMixture, mixture_log_prob
@@ -69,6 +73,34 @@ def _replicate(keys: jax.Array, draws: MixtureParams, x: jax.Array) -> jax.Array
     return jax.lax.map(lambda a: one(*a), (keys, draws))
 
 
+def _invariant(fit: MixtureFit) -> dict:
+    """The fit's label-invariant summaries (computed by the sampler, else here)."""
+    inv = (fit.info or {}).get("invariant")
+    if inv is None:
+        if fit.data is None:
+            raise ValueError("the fit carries no data; cannot evaluate label-invariant summaries")
+        inv = invariant_draws(_draws(fit), np.asarray(fit.data))
+    return inv
+
+
+def _posterior(fit: MixtureFit) -> tuple[dict, dict, dict]:
+    """Posterior variables, their dims and extra coords (parameters + invariant summaries)."""
+    draws = _draws(fit)
+    inv = _invariant(fit)
+    d = draws.means.shape[-1]
+    pts = np.asarray(inv["points"])
+    posterior = {"weights": draws.weights, "means": draws.means,
+                 "covariances": draws.covariances,
+                 "total_log_likelihood": np.asarray(inv["log_likelihood"]),
+                 "log_density": np.asarray(inv["log_density"])}
+    dims = {"weights": ["component"], "means": ["component", "dim"],
+            "covariances": ["component", "dim", "dim2"], "log_density": ["point"]}
+    coords = {"point": np.arange(pts.shape[0])}
+    if d == 1:
+        coords["point_value"] = ("point", pts[:, 0])
+    return posterior, dims, coords
+
+
 def pointwise_log_likelihood(fit: MixtureFit) -> np.ndarray:
     """Return log p(e_n | psi_draw) for every draw and observation (6.3).
 
@@ -105,26 +137,19 @@ def mixture_inference_data(fit: MixtureFit, *, seed: int = 0) -> az.InferenceDat
         sample_stats["lp"] = -np.asarray(info["potential_energy"]).reshape(c, s)
     if fit.method == "nuts" and "diverging" in info:
         sample_stats["diverging"] = np.asarray(info["diverging"]).reshape(c, s).astype(bool)
+    posterior, dims, extra = _posterior(fit)
     coords = {
         "component": np.arange(k),
         "dim": np.arange(d),
         "dim2": np.arange(d),
         "observation": np.arange(x.shape[0]),
+        "point": extra["point"],
     }
-    dims = {
-        "weights": ["component"],
-        "means": ["component", "dim"],
-        "covariances": ["component", "dim", "dim2"],
-        "obs": ["observation", "dim"],
-    }
+    dims["obs"] = ["observation", "dim"]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         idata = az.from_dict(
-            posterior={
-                "weights": draws.weights,
-                "means": draws.means,
-                "covariances": draws.covariances,
-            },
+            posterior=posterior,
             posterior_predictive={"obs": replicas},
             observed_data={"obs": np.asarray(fit.data)},
             sample_stats=sample_stats or None,
@@ -143,6 +168,8 @@ def mixture_inference_data(fit: MixtureFit, *, seed: int = 0) -> az.InferenceDat
         },
     )
     idata.add_groups(log_likelihood=xr.Dataset({"obs": loglik_da}))
+    if "point_value" in extra:
+        idata.posterior = idata.posterior.assign_coords(point_value=extra["point_value"])
     return idata
 
 
@@ -153,7 +180,9 @@ def summary_table(fit: MixtureFit, *, idata: az.InferenceData | None = None) -> 
     """Return one row per scalar parameter: mean, sd, r_hat, ess_bulk, ess_tail, mcse_mean.
 
     ``arviz.summary`` (rank-normalised split R-hat, bulk and tail ESS) on the aligned draws; of
-    each symmetric covariance only the entries with dim <= dim2 are listed.
+    each symmetric covariance only the entries with dim <= dim2 are listed.  The label-invariant
+    summaries follow as rows ``total_log_likelihood`` and ``log_density[j]`` (the mixture
+    log-density at fixed point j, :func:`toapos.inference.convergence.invariant_points`).
 
     Args:
         fit: a gibbs or nuts :class:`MixtureFit`.
@@ -163,25 +192,15 @@ def summary_table(fit: MixtureFit, *, idata: az.InferenceData | None = None) -> 
         list of dicts with keys ``parameter`` (e.g. ``"means[1, 0]"``), ``mean``, ``sd``,
         ``r_hat``, ``ess_bulk``, ``ess_tail``, ``mcse_mean``.
     """
-    draws = _draws(fit)
     if idata is None:
-        idata = az.from_dict(
-            posterior={
-                "weights": draws.weights,
-                "means": draws.means,
-                "covariances": draws.covariances,
-            },
-            dims={
-                "weights": ["component"],
-                "means": ["component", "dim"],
-                "covariances": ["component", "dim", "dim2"],
-            },
-        )
+        posterior, dims, coords = _posterior(fit)
+        idata = az.from_dict(posterior=posterior, dims=dims,
+                             coords={"point": coords["point"]})
+    names = ["weights", "means", "covariances"]
+    names += [n for n in ("total_log_likelihood", "log_density") if n in idata.posterior]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        table = az.summary(
-            idata, var_names=["weights", "means", "covariances"], round_to="none", kind="all"
-        )
+        table = az.summary(idata, var_names=names, round_to="none", kind="all")
     rows = []
     for label, r in table.iterrows():
         m = _LABEL.match(str(label))
