@@ -598,7 +598,7 @@ def _run_fused(stream: _Stream, x: Array, prior: MixturePrior, params0: MixtureP
 
 
 # ----------------------------------------------------------------------------------------------
-# Metropolis-within-Gibbs: an independence move on psi with the labels summed out [N-36]
+# Metropolis-within-Gibbs: an independence move on psi with the labels summed out [N-37]
 # ----------------------------------------------------------------------------------------------
 #
 # When components overlap, Algorithm 6 moves slowly: the labels given psi and psi given the labels
@@ -947,7 +947,7 @@ def _proposal_from(key: Array, aligned: MixtureParams, x: Array) -> Proposal:
 def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int = 8,
                   num_warmup: int = 500, num_samples: int = 1000, num_moves: int = 1,
                   init: str = "kmeans++"):
-    """Gibbs with independence Metropolis-Hastings moves on psi (labels summed out) [N-36].
+    """Gibbs with independence Metropolis-Hastings moves on psi (labels summed out) [N-37].
 
     Warm-up in two stages: ``w1 = max(num_warmup // 5, 10)`` plain Algorithm-6 sweeps per chain
     (from k-means++ or prior starts); their second half, label-aligned across chains, fits the
@@ -997,7 +997,7 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     """Gibbs behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data).
 
     Kernels: ``"imh"`` (default, :func:`fit_gibbs_imh`: Algorithm-6 sweeps plus an independence
-    MH move on psi with the labels summed out, [N-36]; mixes on overlapping components) or
+    MH move on psi with the labels summed out, [N-37]; mixes on overlapping components) or
     ``"alg6"`` (Algorithm 6 alone, the thesis's reference, :func:`fit_gibbs`).  Defaults:
     ``DEFAULT_NUM_CHAINS = 8`` chains (batched: per chain-sweep the fused sweep is cheaper with 8
     chains than with 4) of ``DEFAULT_NUM_WARMUP = 500`` warm-up (alg6: 100) and

@@ -59,7 +59,7 @@ def fit_mixture(
         num_restarts: EM/QB parallel restarts (default 4).
         prior: :class:`~toapos.models.mixture.MixturePrior` for gibbs/qb/nuts
             (default :func:`~toapos.models.mixture.default_prior`, SPEC 8.4 [NIT]).
-        num_warmup: burn-in draws per chain (gibbs default 100, nuts default 500).
+        num_warmup: burn-in draws per chain (gibbs default 500 [N-37], nuts default 500).
         num_samples: kept draws per chain (gibbs default 1000, nuts default 500).
         num_chains: chains (default 8 for gibbs, batched in one compiled call; 2 for nuts).
         init: EM/QB start: ``"mixed"`` (default: k-means++ and the thesis's random init
