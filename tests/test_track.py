@@ -244,7 +244,8 @@ def test_tracking_bad_input(rng, tmp_path, capsys):
         assert out.read_text() == "earlier\n"
 
 
-def test_cli_nlos_track_with_smoothing(rng, tmp_path, capsys):
+def _nlos_files(rng, tmp_path):
+    """The NLOS log, the stations and MODEL written as m.csv, s.csv and fit.json."""
     import json
 
     meas, _ = _nlos_log(rng)
@@ -252,6 +253,11 @@ def test_cli_nlos_track_with_smoothing(rng, tmp_path, capsys):
     meas.to_csv(mp, index=False)
     STATIONS.to_csv(sp, index=False)
     fit.write_text(json.dumps(MODEL))
+    return mp, sp, fit
+
+
+def test_cli_nlos_track_with_smoothing(rng, tmp_path, capsys):
+    mp, sp, fit = _nlos_files(rng, tmp_path)
     out = tmp_path / "t.parquet"
     rc = main(["track", str(mp), "--stations", str(sp), "--error-model", str(fit), "--smooth",
                "--out", str(out)])
@@ -261,13 +267,7 @@ def test_cli_nlos_track_with_smoothing(rng, tmp_path, capsys):
 
 
 def test_cli_filter_bank_with_error_model(rng, tmp_path, capsys):
-    import json
-
-    meas, _ = _nlos_log(rng)
-    mp, sp, fit = tmp_path / "m.csv", tmp_path / "s.csv", tmp_path / "fit.json"
-    meas.to_csv(mp, index=False)
-    STATIONS.to_csv(sp, index=False)
-    fit.write_text(json.dumps(MODEL))
+    mp, sp, fit = _nlos_files(rng, tmp_path)
     out = tmp_path / "b.csv"
     rc = main(["track", str(mp), "--stations", str(sp), "--method", "filter-bank",
                "--error-model", str(fit), "--smooth", "--out", str(out)])
