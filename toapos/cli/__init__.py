@@ -2,7 +2,8 @@
 
 Every verb is ``toapos VERB INPUT... [options] --out PATH`` with ``--seed`` and ``--quiet``.  A user
 mistake (bad file, bad option value) prints one line on stderr and exits with status 2, never a
-traceback; outputs are written atomically by :mod:`toapos.io`.
+traceback; outputs are written atomically by :mod:`toapos.io`.  Every warning is one line
+``toapos VERB: warning: ...`` (no source line, no traceback), silenced by ``--quiet``.
 
 One small module per verb (``toapos/cli/fit.py`` is ``toapos fit``); each registers itself with
 :func:`toapos.cli._shared.verb` (or ``study``), adds its options in ``add`` and does its work in
@@ -27,7 +28,7 @@ from toapos.cli import (  # noqa: F401  (each module registers its verb on impor
     study,
     track,
 )
-from toapos.cli._shared import STUDIES, VERBS, InputError, Parser, Verb
+from toapos.cli._shared import STUDIES, VERBS, InputError, Parser, Verb, warnings_as_lines
 
 __all__ = ["build_parser", "main"]
 
@@ -86,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     _enable_x64()
     try:
-        return int(args._run(args) or 0)
+        with warnings_as_lines(args):
+            return int(args._run(args) or 0)
     except InputError as err:
         print(f"toapos {args.verb}: error: {err}", file=sys.stderr)
         return 2

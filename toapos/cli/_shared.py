@@ -9,8 +9,10 @@ line with exit status 2 by :func:`toapos.cli.main`.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 from toapos.io import InputError
@@ -29,6 +31,8 @@ __all__ = [
     "say",
     "study",
     "verb",
+    "warn",
+    "warnings_as_lines",
     "write_png",
 ]
 
@@ -163,6 +167,38 @@ def say(args: argparse.Namespace, message: str) -> None:
     """Print a progress message on stderr unless ``--quiet``."""
     if not getattr(args, "quiet", False):
         print(message, file=sys.stderr)
+
+
+def warn(args: argparse.Namespace, message: str) -> None:
+    """Print one warning line ``toapos VERB: warning: MESSAGE`` on stderr unless ``--quiet``."""
+    if getattr(args, "quiet", False):
+        return
+    text = " ".join(str(message).split()) or "warning"
+    print(f"toapos {getattr(args, 'verb', None) or 'toapos'}: warning: {text}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def warnings_as_lines(args: argparse.Namespace) -> Iterator[None]:
+    """Route every Python warning raised while a verb runs through :func:`warn`.
+
+    One line each (the message's first line; no source line, no category, no traceback), each
+    distinct message once; silenced by ``--quiet``.  Deprecation and future warnings of the
+    libraries underneath are not the user's business and stay hidden.
+    """
+    seen: set[str] = set()
+
+    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ARG001
+        text = (str(message).strip().splitlines() or [category.__name__])[0]
+        if text not in seen:
+            seen.add(text)
+            warn(args, text)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        for category in (DeprecationWarning, PendingDeprecationWarning, FutureWarning):
+            warnings.simplefilter("ignore", category)
+        warnings.showwarning = show
+        yield
 
 
 def parse_sigma(text: str | None) -> dict | None:
