@@ -243,3 +243,23 @@ def test_fit_and_locate_read_directories(tmp_path, capsys):
     assert main(["locate", str(d), "--stations", str(STATIONS), "--out", str(positions),
                  "--quiet"]) == 0
     assert len(pd.read_csv(positions)) == 2
+
+
+def test_errors_where_filters_by_value_and_kind(tmp_path, capsys):
+    out = tmp_path / "errors.csv"
+    status, _, stderr = _run(capsys, MEAS, "--stations", STATIONS, "--out", out)
+    every = pd.read_csv(out, keep_default_na=False)
+    bound = float(every["error_m"].abs().median())
+    status, _, stderr = _run(capsys, MEAS, "--stations", STATIONS, "--where", "kind=toa",
+                             "--where", f"abs(error_m)<{bound}", "--out", out)
+    kept = pd.read_csv(out, keep_default_na=False)
+    want = every[(every["kind"] == "toa") & (every["error_m"].abs() < bound)]
+    assert status == 0 and len(kept) == len(want) > 0
+    assert f"--where kept {len(want)} of {len(every)} errors" in stderr
+    for bad, needle in (("abs(kind)=toa", "abs() needs"), ("error_m<x", "expected a number"),
+                        ("error_m~3", "expected COL=V1"), ("nope>1", "no such column"),
+                        ("error_m>1e99", "no error satisfies")):
+        status, _, stderr = _run(capsys, MEAS, "--stations", STATIONS, "--where", bad,
+                                 "--out", out)
+        assert status == 2 and needle in stderr and len(stderr.strip().splitlines()) == 1
+    assert len(pd.read_csv(out, keep_default_na=False)) == len(want)  # kept the earlier output

@@ -13,6 +13,7 @@ from sklearn.mixture import GaussianMixture
 from toapos.inference import em
 from toapos.inference.mixture_fit import fit_mixture
 from toapos.models.mixture import MixtureParams
+from toapos.models.noise import UniformBackground
 
 # one jitted runner shared by the tests, so each (shape, K) compiles once
 RUN = jax.jit(em.run_em, static_argnames="max_iter")
@@ -105,9 +106,13 @@ def test_best_of_restarts_not_below_sklearn(rng):
         gm = GaussianMixture(2, n_init=1, tol=1e-9, max_iter=300, random_state=seed).fit(x)
         ll_sk = gm.score(x) * len(x)
         assert fit.log_likelihood >= ll_sk - 1e-6 * abs(ll_sk)
+        bg = UniformBackground(*(jnp.asarray(a) for a in fit.background))
         assert fit.log_likelihood == pytest.approx(float(em.log_likelihood(
             MixtureParams(jnp.asarray(fit.weights), jnp.asarray(fit.means),
-                          jnp.asarray(fit.covariances)), jnp.asarray(x))))
+                          jnp.asarray(fit.covariances)), jnp.asarray(x), background=bg)))
+        plain = fit_mixture(x, 2, seed=seed, tol=1e-9, outliers=None)  # nested: never higher
+        assert plain.background is None and plain.log_likelihood >= ll_sk - 1e-6 * abs(ll_sk)
+        assert plain.log_likelihood <= fit.log_likelihood + 1e-6 * abs(ll_sk)
 
 
 def test_recovers_known_parameters_up_to_permutation():
@@ -300,3 +305,73 @@ def test_weighted_fit_mixture_and_bad_weights():
             fit_mixture(x, 2, weights=np.asarray(bad))
     with pytest.raises(ValueError, match="em or qb"):
         fit_mixture(x, 2, method="gibbs", weights=counts)
+
+
+@pytest.mark.parametrize("which,k", [("1d", 3), ("2d", 2)])
+def test_background_em_matches_numpy_reference(which, k, data1d, data2d):
+    """Weighted EM with the uniform background against the plain NumPy reference."""
+    from reference.numpy_em import em_uniform
+
+    rng = np.random.default_rng(31)
+    x = (data1d if which == "1d" else data2d)[:400]
+    x = np.concatenate([x, rng.uniform(-60.0, 60.0, (20,) + x.shape[1:])])  # real outliers
+    c = rng.uniform(0.2, 2.0, len(x))
+    p0 = _start(x, k, 6)
+    bg = em.default_background(jnp.asarray(x), jnp.asarray(c))._replace(weight=jnp.asarray(0.2))
+    res = RUN(jnp.asarray(x), p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8,
+              weights=jnp.asarray(c), background=bg)
+    w, m, cv, w0, lls = em_uniform(x, c, p0.weights, p0.means, p0.covariances, 0.2, bg.low,
+                                   bg.high, ITERS, 1e-8)
+    np.testing.assert_allclose(res.params.weights, w, rtol=1e-8)
+    np.testing.assert_allclose(res.params.means, m, rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(res.params.covariances, cv, rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(res.background.weight, w0, rtol=1e-8)
+    np.testing.assert_allclose(res.objective_trace, lls, rtol=1e-11)
+    assert 0.02 < w0 < 0.2  # the 20 uniform rows (~5 %) and some tail mass
+    tr = np.asarray(res.objective_trace)
+    assert np.all(np.diff(tr) >= -1e-9 * np.abs(tr[1:]))
+
+
+def _gross_outlier_log(rng, n=2000, share=0.07):
+    """UWB-like log: inliers within about +-1 m, and gross outliers near +-3.4e5 m."""
+    inl = np.where(rng.random(n) < 0.7, rng.normal(0.0, 0.15, n), rng.normal(0.35, 0.3, n))
+    m = int(round(share * n))
+    out = rng.choice([-1.0, 1.0], m) * 3.4e5 + rng.normal(0.0, 50.0, m)
+    return inl, out
+
+
+def test_gross_outliers_leave_the_inlier_fit_intact():
+    """5-10 % gross outliers of both signs: the inlier density as if fitted on inliers alone."""
+    from toapos.models.noise import mixture_log_prob
+
+    rng = np.random.default_rng(13)
+    inl, out = _gross_outlier_log(rng)
+    x = rng.permutation(np.r_[inl, out])
+    fit = fit_mixture(x, 2, seed=0)
+    ideal = fit_mixture(inl, 2, seed=0, outliers=None)
+    share = len(inl) / len(x)
+    assert fit.info["num_gross_outliers"] == len(out)
+    assert float(fit.background.weight) == pytest.approx(1 - share, abs=2e-3)
+    params = MixtureParams(*(jnp.asarray(a) for a in (fit.weights, fit.means, fit.covariances)))
+    bg = UniformBackground(*(jnp.asarray(a) for a in fit.background))
+    got = float(jnp.mean(mixture_log_prob(params, jnp.asarray(inl)[:, None], bg)))
+    want = float(np.mean(np.log(share) + mixture_log_prob(
+        MixtureParams(*(jnp.asarray(a) for a in (ideal.weights, ideal.means,
+                                                  ideal.covariances))),
+        jnp.asarray(inl)[:, None])))
+    assert abs(got - want) < 0.05
+    # without the background the outliers take components and the inlier density is lost
+    plain = fit_mixture(x, 2, seed=0, outliers=None)
+    lost = float(jnp.mean(mixture_log_prob(MixtureParams(*(jnp.asarray(a) for a in (
+        plain.weights, plain.means, plain.covariances))), jnp.asarray(inl)[:, None])))
+    assert lost < want - 1.0
+
+
+def test_fewer_inliers_than_parameters_is_an_error():
+    rng = np.random.default_rng(2)
+    x = np.r_[rng.normal(0.0, 1.0, 22), rng.choice([-1e6, 1e6], 18)]
+    with pytest.raises(ValueError, match="only 22 of 40 rows.*at least 24 inlier rows"):
+        fit_mixture(x, 8)
+    fit_mixture(x, 8, outliers=None, num_restarts=1)  # the plain mixture is still defined
+    with pytest.raises(ValueError, match="outliers must be"):
+        fit_mixture(x, 2, outliers="gauss")

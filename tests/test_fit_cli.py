@@ -33,7 +33,10 @@ def test_fit_writes_design_format(errors_csv, tmp_path):
     doc = json.loads(out.read_text())
     assert set(doc) == {"groups"} and set(doc["groups"]) == {"serving", "neighbour"}
     for rec in doc["groups"].values():
-        assert set(rec) == FIT_KEYS
+        assert set(rec) == FIT_KEYS | {"outliers"}  # the uniform background, on by default
+        o = rec["outliers"]
+        # a uniform over the data range also takes some tail mass of small clean samples
+        assert 0 <= o["weight"] < 0.15 and o["low"] < min(np.ravel(rec["means"])) < o["high"]
         assert rec["method"] == "em" and rec["dim"] == 1 and rec["num_components"] == 2
         assert np.asarray(rec["means"]).shape == (2, 1)
         assert np.asarray(rec["covariances"]).shape == (2, 1, 1)
@@ -170,4 +173,93 @@ def test_weight_column_fits_like_expanded_rows_and_bad_weights(tmp_path, capsys)
     code = main(["fit", str(table), "--columns", "error_m", "--components", "2",
                  "--weight-column", "n", "--method", "gibbs", "--out", str(out), "--quiet"])
     assert code == 2 and "em or qb" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def _outlier_table(tmp_path, m=30, nan_rows=2):
+    rng = np.random.default_rng(4)
+    values = [f"{v:.6f}" for v in np.r_[bimodal(3), bimodal(5), rng.choice([-3e5, 3e5], m)]]
+    values[5:5 + nan_rows] = ["", "nan"][:nan_rows]
+    path = tmp_path / "e.csv"
+    path.write_text("error_m,kind\n" + "\n".join(f"{v},toa" for v in values) + "\n")
+    return path
+
+
+def test_warnings_are_one_line_and_quiet_silences_them(tmp_path, capsys):
+    data, out = _outlier_table(tmp_path), tmp_path / "fit.json"
+    assert main(["fit", str(data), "--columns", "error_m", "--components", "2",
+                 "--out", str(out)]) == 0
+    err = capsys.readouterr().err.splitlines()
+    warns = [line for line in err if ": warning: " in line]
+    assert warns == [
+        "toapos fit: warning: skipped 2 row(s) with an empty or NaN value in error_m",
+        "toapos fit: warning: 30 row(s) (7.0%) beyond 50 robust sd of the median: modelled "
+        "as outliers"]
+    rec = json.loads(out.read_text())
+    assert rec["outliers"]["weight"] == pytest.approx(30 / 428, abs=0.02)
+    assert rec["outliers"]["low"] < -3e5 < 3e5 < rec["outliers"]["high"]
+    # a library warning (collapsed component, gibbs without background) is one line too
+    ties = tmp_path / "ties.csv"
+    ties.write_text("e\n" + "\n".join(["0"] * 40 + [f"{v:.5f}" for v in bimodal(4)[:60]]) + "\n")
+    assert main(["fit", str(ties), "--columns", "e", "--components", "3", "--restarts", "1",
+                 "--outliers", "none", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    line = next(x for x in err.splitlines() if "collapsed" in x)
+    assert line.startswith("toapos fit: warning: em: component(s) [")
+    assert "Traceback" not in err and ".py" not in err and "warnings.warn" not in err
+    assert "outliers" not in json.loads(out.read_text())
+    assert main(["fit", str(data), "--columns", "error_m", "--components", "2", "--method",
+                 "gibbs", "--samples", "20", "--warmup", "5", "--chains", "2", "--out",
+                 str(out)]) == 0
+    assert "toapos fit: warning: gibbs: no outlier background" in capsys.readouterr().err
+    assert main(["fit", str(data), "--columns", "error_m", "--components", "2", "--quiet",
+                 "--out", str(out)]) == 0
+    assert capsys.readouterr().err == ""
+
+
+def test_where_value_filters(tmp_path, capsys):
+    data, out = _outlier_table(tmp_path), tmp_path / "fit.json"
+    assert main(["fit", str(data), "--columns", "error_m", "--components", "2", "--where",
+                 "abs(error_m)<1000", "--where", "kind=toa", "--outliers", "none",
+                 "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    # the two empty cells fail the numeric condition too
+    assert "--where kept 398 of 430 rows" in err and "beyond 50 robust sd" not in err
+    assert sorted(np.ravel(json.loads(out.read_text())["means"]))[1] == pytest.approx(8, abs=1)
+    for bad in ("abs(error_m)=3", "error_m<<3", "kind>1"):
+        assert main(["fit", str(data), "--columns", "error_m", "--components", "1", "--where",
+                     bad, "--out", str(out), "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("toapos fit: error: ") and "\n" not in err
+
+
+def test_work_options_are_checked_before_any_fit(tmp_path, capsys):
+    import time
+
+    data, out = _outlier_table(tmp_path), tmp_path / "x.json"
+    two = tmp_path / "two.csv"
+    pd.DataFrame({"a": np.random.default_rng(0).normal(size=3240),
+                  "b": np.random.default_rng(1).normal(size=3240)}).to_csv(two, index=False)
+    cases = [
+        (["select", str(data), "--columns", "error_m", "--max-components", "500"],
+         "--max-components 500: at most 50 components"),
+        (["select", str(data), "--columns", "error_m", "--max-components", "45"],
+         "--max-components 45 cannot be fitted"),
+        (["fit", str(data), "--columns", "error_m", "--components", "60"], "at most 50"),
+        (["fit", str(data), "--columns", "error_m", "--components", "2", "--max-iter",
+          "1000000"], "--max-iter 1000000: at most 100,000"),
+        (["fit", str(two), "--columns", "a,b", "--components", "3", "--restarts", "100000"],
+         "--restarts 100000: 100000 parallel restarts"),
+        (["fit", str(two), "--columns", "a,b", "--components", "3", "--method", "gibbs",
+          "--chains", "100", "--samples", "90000"], "the draws and the replicated data"),
+        (["compare", str(data), "--columns", "error_m", "--max-components", "99"],
+         "at most 50"),
+    ]
+    for argv, needle in cases:
+        t0 = time.perf_counter()
+        code = main([*argv, "--out", str(out if argv[0] != "compare" else tmp_path / "c"),
+                     "--quiet"])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and needle in err and "\n" not in err, (argv, err)
+        assert time.perf_counter() - t0 < 10  # refused before any fit
     assert not out.exists()

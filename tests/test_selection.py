@@ -36,7 +36,7 @@ def test_select_em_picks_two_components():
     assert [r["num_components"] for r in sel.criteria] == [1, 2]
     for r, fit in zip(sel.criteria, sel.fits, strict=True):
         assert r["log_likelihood"] == fit.log_likelihood  # plain log-likelihood [A-19]
-        j = 3 * r["num_components"] - 1
+        j = 3 * r["num_components"] - 1 + 1  # + the outlier weight [N-36]
         assert r["num_parameters"] == j
         assert r["aic"] == pytest.approx(-2 * r["log_likelihood"] + 2 * j)
         assert r["bic"] == pytest.approx(-2 * r["log_likelihood"] + j * math.log(N))
@@ -50,10 +50,34 @@ def test_select_em_picks_two_components():
 
 
 def test_select_gibbs_adds_waic_and_loo():
+    from toapos.analysis.diagnostics import waic_loo
+
     x = bimodal(1)
-    sel = select_components(x, 2, method="gibbs", num_warmup=10, num_samples=50, num_chains=2)
+    sel = select_components(x, 2, method="gibbs", num_warmup=10, num_samples=50, num_chains=2,
+                            outliers=None, criteria=lambda f: {
+                                k: v for k, v in waic_loo(f).items() if k in ("waic", "loo")})
     for r in sel.criteria:
         assert np.isfinite(r["waic"]) and np.isfinite(r["loo"])
     # the bimodal data strongly prefer 2 components under every criterion
     assert sel.criteria[1]["waic"] < sel.criteria[0]["waic"]
     assert sel.to_dict()["best_loo"] == 2
+
+
+def test_select_with_gross_outliers_picks_the_inlier_k():
+    """BIC with the background on a log with 7 % gross outliers: the K of the inliers (+-1)."""
+    from test_em import _gross_outlier_log
+
+    inl, out = _gross_outlier_log(np.random.default_rng(17), n=1500)
+    x = np.random.default_rng(1).permutation(np.r_[inl, out])
+    on_inliers = select_components(inl, 4, method="em", outliers=None)
+    with_outliers = select_components(x, 4, method="em")
+    assert abs(with_outliers.best_bic - on_inliers.best_bic) <= 1
+    assert on_inliers.best_bic >= 2
+
+
+def test_max_components_checked_before_any_fit():
+    x = bimodal()
+    with pytest.raises(ValueError, match="at most 50 components"):
+        select_components(x, 500)
+    with pytest.raises(ValueError, match="max_components 40 cannot be fitted: 100 data points"):
+        select_components(x[:100], 40)

@@ -14,6 +14,7 @@ import contextlib
 import csv
 import glob
 import json
+import math
 import os
 import re
 import tempfile
@@ -51,12 +52,15 @@ __all__ = [
     "read_grouped_values",
     "read_measurements",
     "read_stations",
+    "WHERE_HELP",
+    "parse_where",
     "read_value_table",
     "read_values_part",
     "summarize_errors",
     "table_files",
     "write_json",
     "write_table",
+    "where_mask",
     "write_text",
 ]
 
@@ -1211,6 +1215,95 @@ def summarize_errors(errors: pd.DataFrame) -> pd.DataFrame:
     return grouped.agg(["count", "mean", "std", "median", "min", "max"]).reset_index()
 
 
+_WHERE = re.compile(
+    r"^\s*(?:abs\(\s*(?P<abs>[^()]+?)\s*\)|(?P<col>[^<>=!()]+?))\s*"
+    r"(?P<op><=|>=|!=|<|>|=)\s*(?P<value>.*?)\s*$")
+_NUMERIC_OPS = {"<": np.less, "<=": np.less_equal, ">": np.greater, ">=": np.greater_equal}
+WHERE_HELP = ("keep only matching rows; repeat to combine (all must hold): COL=V1[,V2] (text "
+              "is one of), COL!=V1[,V2] (is none of), COL<X, COL<=X, COL>X, COL>=X and "
+              "abs(COL)<X ... (numbers; an empty cell fails), e.g. --where kind=toa --where "
+              "'abs(error_m)<1000'")
+"""The help text of ``--where`` (one filter syntax for every verb that reads tables)."""
+
+
+class WhereCondition(NamedTuple):
+    """One parsed ``--where`` condition (see :func:`parse_where`)."""
+
+    text: str
+    column: str
+    op: str
+    absolute: bool
+    values: frozenset | float
+
+
+def parse_where(text: str) -> WhereCondition:
+    """Parse one ``--where`` condition: ``COL=V1[,V2]``, ``COL!=V``, ``[abs(]COL[)] OP NUMBER``.
+
+    Raises:
+        InputError: a condition that matches none of the forms.
+    """
+    m = _WHERE.match(text or "")
+    if m is None or not (m["abs"] or m["col"]) or not m["value"]:
+        raise InputError(f"--where: expected COL=V1[,V2], COL!=V, COL<X, COL>=X or abs(COL)<X "
+                         f"..., found {text!r}")
+    column, op = (m["abs"] or m["col"]).strip(), m["op"]
+    if op in ("=", "!="):
+        if m["abs"]:
+            raise InputError(f"--where: abs() needs a comparison < <= > >=, found {text!r}")
+        values = frozenset(v.strip() for v in m["value"].split(",") if v.strip())
+        if not values:
+            raise InputError(f"--where: expected COL=VALUE[,VALUE], found {text!r}")
+        return WhereCondition(text, column, op, False, values)
+    try:
+        bound = float(m["value"])
+    except ValueError:
+        raise InputError(f"--where: expected a number after {op!r}, found {text!r}") from None
+    if not math.isfinite(bound):
+        raise InputError(f"--where: expected a finite number after {op!r}, found {text!r}")
+    return WhereCondition(text, column, op, bool(m["abs"]), bound)
+
+
+def where_mask(frame: pd.DataFrame, where, *, path=None, rows=None) -> np.ndarray:
+    """Rows of ``frame`` that satisfy every ``--where`` condition (``str``, list or None).
+
+    Text conditions compare the trimmed cell text; numeric ones parse the cell (an empty cell
+    fails the condition, text that is not a number is an :class:`InputError` naming the row).
+    ``rows`` are the spreadsheet row numbers of ``frame`` for messages (default 2, 3, ...).
+
+    Raises:
+        InputError: a malformed condition, a missing column, or a non-number in a numeric one.
+    """
+    keep = np.ones(len(frame), dtype=bool)
+    if not where:
+        return keep
+    rows = np.arange(len(frame)) + 2 if rows is None else np.asarray(rows)
+    for text in [where] if isinstance(where, str) else list(where):
+        cond = parse_where(text)
+        if cond.column not in frame.columns:
+            raise InputError(f"--where: no such column; the table has: "
+                             f"{', '.join(map(str, frame.columns))}", path=path,
+                             column=cond.column)
+        raw = frame[cond.column]
+        if cond.op in ("=", "!="):
+            hit = raw.astype(str).str.strip().isin(cond.values).to_numpy()
+            keep &= hit if cond.op == "=" else ~hit
+            continue
+        text_cells = raw.astype(str).str.strip()
+        empty = raw.isna().to_numpy() | text_cells.str.lower().isin(
+            ["", "nan", "na", "none"]).to_numpy()
+        num = pd.to_numeric(raw.where(~empty, None), errors="coerce").to_numpy(dtype=float)
+        bad = ~empty & np.isnan(num)
+        if bad.any():
+            j = int(np.flatnonzero(bad)[0])
+            raise InputError(f"--where {cond.text}: expected a number, found "
+                             f"{str(raw.iloc[j])[:40]!r}", path=path, row=int(rows[j]),
+                             column=cond.column)
+        value = np.abs(num) if cond.absolute else num
+        with np.errstate(invalid="ignore"):
+            keep &= ~empty & _NUMERIC_OPS[cond.op](value, cond.values)
+    return keep
+
+
 class GroupedValues(NamedTuple):
     """Numeric columns of a table split by a group column, as one array sorted by group.
 
@@ -1224,6 +1317,8 @@ class GroupedValues(NamedTuple):
         group_by: the group column (None without one).
         weights: ``(num_rows,)`` frequency weights aligned with ``values`` (None without a
             weight column).
+        kept: rows kept by ``where`` (all rows without it), empty values included.
+        total: rows in the table (every file).
     """
 
     names: list[str]
@@ -1233,6 +1328,8 @@ class GroupedValues(NamedTuple):
     columns: list[str]
     group_by: str | None
     weights: np.ndarray | None = None
+    kept: int = 0
+    total: int = 0
 
     @property
     def sizes(self) -> np.ndarray:
@@ -1252,15 +1349,44 @@ class GroupedValues(NamedTuple):
         return {name: self.group(g) for g, name in enumerate(self.names)}
 
 
-def _parse_where(where: str | None):
-    if where is None:
-        return None, None
-    col, sep, vals = where.partition("=")
-    col = col.strip()
-    values = {v.strip() for v in vals.split(",") if v.strip()}
-    if not sep or not col or not values:
-        raise InputError(f"--where: expected COL=VALUE[,VALUE], found {where!r}")
-    return col, values
+def _conditions(where) -> list[WhereCondition]:
+    """The parsed ``--where`` conditions of ``where`` (one string, a list, or None)."""
+    if not where:
+        return []
+    return [parse_where(text) for text in ([where] if isinstance(where, str) else list(where))]
+
+
+def _table_keep(table: _Table, conditions: list[WhereCondition]) -> np.ndarray | None:
+    """Rows of one table that satisfy every condition (None without conditions).
+
+    The same rules as :func:`where_mask` on the table's stored cells: text conditions compare
+    the trimmed cell read as an id, numeric ones parse the cell (an empty cell fails).
+    """
+    if not conditions:
+        return None
+    keep = np.ones(len(table.rows), dtype=bool)
+    for cond in conditions:
+        if cond.column not in table.cells:
+            raise InputError(f"--where: no such column; the table has: {', '.join(table.names)}",
+                             path=table.path, column=cond.column)
+        cells = table.cells[cond.column]
+        if cond.op in ("=", "!="):
+            hit = _cells.isin(_cells.as_ids(cells), cond.values)
+            keep &= hit if cond.op == "=" else ~hit
+            continue
+        x, empty, bad = _cells.as_numbers(cells)
+        if _cells.is_text(cells):
+            word = _cells.isin(_cells.lower(cells), _SKIPPED_WORDS)
+            empty, bad = empty | word, bad & ~word
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(f"--where {cond.text}: expected a number, found "
+                             f"{str(_cells.item(cells, i))[:40]!r}", path=table.where(i),
+                             row=int(table.rows[i]), column=cond.column)
+        value = np.abs(x) if cond.absolute else x
+        with np.errstate(invalid="ignore"):
+            keep &= ~empty & _NUMERIC_OPS[cond.op](value, cond.values)
+    return keep
 
 
 _SKIPPED_WORDS = ("nan", "na", "none")
@@ -1282,18 +1408,16 @@ def _value_cells(table: _Table, col: str, keep) -> tuple[np.ndarray, np.ndarray]
     return x, empty
 
 
-def _table_values(table: _Table, columns: list[str], group_by: str | None, where_col, where_values,
-                  weight_column: str | None = None):
+def _table_values(table: _Table, columns: list[str], group_by: str | None,
+                  conditions: list[WhereCondition], weight_column: str | None = None):
     """``(keys, values, missing, weights)`` of the rows of one table kept by ``where``; ``keys``
     a text array (None without a group column), ``weights`` None without a weight column."""
-    extra = [c for c in (group_by, where_col, weight_column) if c]
+    extra = [c for c in (group_by, weight_column) if c]
     for col in [*columns, *extra]:
         if col not in table.cells:
             raise InputError(f"no such column; the table has: {', '.join(table.names)}",
                              path=table.path, column=col)
-    keep = None
-    if where_col is not None:
-        keep = _cells.isin(_cells.as_ids(table.cells[where_col]), where_values)
+    keep = _table_keep(table, conditions)
     values = np.empty((len(table.rows), len(columns)))
     missing = np.zeros(len(table.rows), dtype=bool)
     for j, col in enumerate(columns):
@@ -1334,6 +1458,7 @@ class ValuesPart(NamedTuple):
         matched: rows kept by ``where`` (all rows without it), empty values included.
         header_row: the header's row (for messages).
         weights: ``(n,)`` weights of the rows (None without a weight column; zeros kept).
+        total: rows in the file.
     """
 
     path: str
@@ -1344,6 +1469,7 @@ class ValuesPart(NamedTuple):
     matched: int
     header_row: int
     weights: np.ndarray | None = None
+    total: int = 0
 
 
 def _value_columns(columns_text: str) -> list[str]:
@@ -1355,14 +1481,13 @@ def _value_columns(columns_text: str) -> list[str]:
 
 def _part(path: str, table: _Table, columns_text, group_by, where, weight_column) -> ValuesPart:
     columns = _value_columns(columns_text)
-    where_col, where_values = _parse_where(where)
-    keys, values, missing, weights = _table_values(table, columns, group_by, where_col,
-                                                   where_values, weight_column)
+    keys, values, missing, weights = _table_values(table, columns, group_by, _conditions(where),
+                                                   weight_column)
     if keys is not None:
         keys = keys.filter(pa.array(~missing)).to_numpy(zero_copy_only=False)
     return ValuesPart(path, table.names, keys, values[~missing], int(missing.sum()),
                       len(values), table.header_row,
-                      None if weights is None else weights[~missing])
+                      None if weights is None else weights[~missing], len(table.rows))
 
 
 def read_values_part(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
@@ -1376,7 +1501,7 @@ def read_values_part(path: str | os.PathLike, columns_text: str, group_by: str |
     are read; ``table_path`` is the directory/glob named in that message.
     """
     _value_columns(columns_text)
-    _parse_where(where)
+    _conditions(where)
     table = _open_table(path, fold_case=False)
     if like is not None:
         _same_columns(table_path or path, like, ValuesPart(str(path), table.names, None,
@@ -1403,12 +1528,11 @@ def combine_value_parts(path, parts: list[ValuesPart], columns_text: str,
             ``where``, no value at all, or a group (or table) whose weights are all zero.
     """
     columns = _value_columns(columns_text)
-    where_col, where_values = _parse_where(where)
+    conditions = _conditions(where)
     for part in parts[1:]:
         _same_columns(path, parts[0], part)
-    if where_col is not None and not any(p.matched for p in parts):
-        raise InputError(f"--where: no row has {where_col} in {sorted(where_values)}", path=path,
-                         column=where_col)
+    if conditions and not any(p.matched for p in parts):
+        raise InputError(f"--where: no row satisfies {_where_text(where)}", path=path)
     values = np.concatenate([p.values for p in parts])
     skipped = sum(p.skipped for p in parts)
     weights = np.concatenate([p.weights for p in parts]) if weight_column else None
@@ -1429,7 +1553,8 @@ def combine_value_parts(path, parts: list[ValuesPart], columns_text: str,
     order = np.argsort(group, kind="stable")
     offsets = np.concatenate([[0], np.cumsum(np.bincount(group, minlength=len(names)))])
     return GroupedValues(names, values[order], offsets.astype(np.int64), skipped, columns,
-                         group_by, None if weights is None else weights[order])
+                         group_by, None if weights is None else weights[order],
+                         sum(p.matched for p in parts), sum(p.total for p in parts))
 
 
 def group_codes(keys: np.ndarray) -> tuple[list[str], np.ndarray]:
@@ -1448,7 +1573,8 @@ def read_grouped_values(path: str | os.PathLike, columns_text: str, group_by: st
     """Read the numeric ``columns`` of a table (a file, a directory or a glob), split by a column.
 
     Any table works, not only field logs; column names are matched exactly (after trimming).
-    ``where`` (``COL=V1[,V2]``) keeps only the rows whose COL is one of the values.  Rows with an
+    ``where`` (one condition or a list, all must hold; :func:`parse_where`, e.g. ``kind=toa`` or
+    ``abs(error_m)<1000``) keeps the matching rows.  Rows with an
     empty value (or the text ``nan``, ``na``, ``none``) are skipped and counted; text that is not
     a number, or an infinite value, is an :class:`InputError` naming the file, the row and the
     column, as is an empty group name.  Group names read like ids (``1.0`` is ``1``).  The files
@@ -1461,7 +1587,7 @@ def read_grouped_values(path: str | os.PathLike, columns_text: str, group_by: st
         :class:`GroupedValues` (one group ``"all"`` without ``group_by``).
     """
     _value_columns(columns_text)
-    _parse_where(where)
+    _conditions(where)
     files = table_files(path) or [str(path)]
     parts: list[ValuesPart] = []
     for f in files:  # the first problem in file order is reported
@@ -1490,16 +1616,24 @@ class ValueTable(NamedTuple):
         columns: the value columns, in order.
         weights: ``{group_name: (N,) float array}`` of the weight column (rows of weight 0
             dropped), or None without one.
+        kept: rows kept by ``where`` (all rows without it).
+        total: rows in the table.
     """
 
     groups: dict
     skipped: int
     columns: list
     weights: dict | None = None
+    kept: int = 0
+    total: int = 0
+
+
+def _where_text(where) -> str:
+    return " and ".join([where] if isinstance(where, str) else list(where))
 
 
 def read_value_table(path: str | os.PathLike, columns_text: str, group_by: str | None = None,
-                     where: str | None = None, weight_column: str | None = None) -> ValueTable:
+                     where=None, weight_column: str | None = None) -> ValueTable:
     """Read the numeric ``columns`` of a CSV/Parquet table, optionally split by ``group_by``.
 
     The table reader of the mixture verbs (``fit``, ``select``, ``compare``); see
@@ -1509,4 +1643,5 @@ def read_value_table(path: str | os.PathLike, columns_text: str, group_by: str |
     weights = None
     if grouped.weights is not None:
         weights = {name: grouped.group_weights(g) for g, name in enumerate(grouped.names)}
-    return ValueTable(grouped.as_dict(), grouped.skipped, grouped.columns, weights)
+    return ValueTable(grouped.as_dict(), grouped.skipped, grouped.columns, weights, grouped.kept,
+                      grouped.total)

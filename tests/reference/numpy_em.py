@@ -66,3 +66,43 @@ def em_1d(x, weights, means, variances, num_iter: int, reg_covar: float = 0.0):
         mu = (r.T @ x) / nk
         var = (r * (x[:, None] - mu) ** 2).sum(axis=0) / nk + reg_covar
     return w, mu, var, ll
+
+
+def em_uniform(x, sample_weights, weights, means, covs, w0, low, high, num_iter: int,
+               reg_covar: float = 0.0):
+    """Weighted EM with a uniform outlier component on the box [low, high], written plainly.
+
+    Density ``w0 U(box) + (1 - w0) sum_k pi_k N(mu_k, S_k)`` (the Gaussian weights sum to one);
+    per iteration: responsibilities of the K Gaussians and of the background, then
+    ``w0 = sum_n c_n r_n0 / sum_n c_n``, ``pi_k = N_k / (sum c - N_0)`` and the weighted means and
+    covariances.  Exactly ``num_iter`` iterations.
+
+    Returns:
+        ``(weights, means, covs, w0, lls)`` with ``lls[j]`` the weighted log-likelihood at
+        iterate j (length ``num_iter + 1``).
+    """
+    x = np.asarray(x, float)
+    x = x[:, None] if x.ndim == 1 else x
+    c = np.asarray(sample_weights, float)
+    w, m, cv = (np.array(a, float) for a in (weights, means, covs))
+    low, high = np.atleast_1d(np.asarray(low, float)), np.atleast_1d(np.asarray(high, float))
+    n, d = x.shape
+    inside = np.all((x >= low) & (x <= high), axis=1)
+    log_u = np.where(inside, -np.sum(np.log(high - low)), -np.inf)
+    lls = []
+    for it in range(num_iter + 1):
+        lj = np.stack([np.log(1 - w0) + np.log(w[k]) + log_gauss(x, m[k], cv[k])
+                       for k in range(len(w))] + [np.log(w0) + log_u], axis=1)
+        lse = logsumexp(lj, axis=1, keepdims=True)
+        lls.append(float(np.sum(c * lse[:, 0])))
+        if it == num_iter:
+            break
+        r = np.exp(lj - lse) * c[:, None]
+        n0 = r[:, -1].sum()
+        nk = r[:, :-1].sum(axis=0) + 10 * np.finfo(float).eps
+        w0 = n0 / c.sum()
+        w = nk / (c.sum() - n0)
+        m = (r[:, :-1].T @ x) / nk[:, None]
+        cv = np.stack([((r[:, k, None] * (x - m[k])).T @ (x - m[k])) / nk[k]
+                       + reg_covar * np.eye(d) for k in range(len(w))])
+    return w, m, cv, w0, np.array(lls)

@@ -12,6 +12,9 @@
   [A-31]), :func:`ecdf_figure` (Fig. 6.7: ECDF against every method's CDF, predictive bands for
   the Bayesian methods), :func:`pit_figure`.
 
+A fit's outlier background (``MixtureFit.background``, [N-36]) is part of its CDF, PIT and pdf
+here: ``w0 U(a, b) + (1 - w0) sum_k pi_k N`` per marginal (a box's marginal is uniform).
+
 Matplotlib lives here (analysis), never in models/inference.
 """
 
@@ -27,7 +30,12 @@ from scipy import stats
 
 from toapos.inference.mixture_fit import MixtureFit
 from toapos.models.mixture import MixtureParams
-from toapos.models.noise import GaussianMixture, mixture_cdf, mixture_log_prob
+from toapos.models.noise import (
+    GaussianMixture,
+    UniformBackground,
+    mixture_cdf,
+    mixture_log_prob,
+)
 
 __all__ = [
     "ecdf_band",
@@ -36,6 +44,7 @@ __all__ = [
     "histogram_figure",
     "ks_statistic",
     "marginal",
+    "marginal_background",
     "pit_figure",
     "pit_histogram",
     "pit_values",
@@ -64,13 +73,28 @@ def marginal(fit_or_params, dim: int) -> MixtureParams:
     return MixtureParams(w, mu[:, dim : dim + 1], cov[:, dim : dim + 1, dim : dim + 1])
 
 
+def marginal_background(fit_or_params, dim: int) -> UniformBackground | None:
+    """The outlier background of a fit on coordinate ``dim`` (a box's marginal is uniform too)."""
+    bg = getattr(fit_or_params, "background", None)
+    if bg is None:
+        return None
+    low, high = np.atleast_1d(bg.low), np.atleast_1d(bg.high)
+    return UniformBackground(jnp.asarray(float(bg.weight)), jnp.asarray(float(low[dim])),
+                             jnp.asarray(float(high[dim])))
+
+
 _mixture_cdf = jax.jit(mixture_cdf)
 _mixture_log_prob = jax.jit(mixture_log_prob)
 
 
-def _cdf(params: MixtureParams, x: np.ndarray) -> np.ndarray:
+def _cdf(params: MixtureParams, x: np.ndarray, background=None) -> np.ndarray:
     p = MixtureParams(*(jnp.asarray(a) for a in params))
-    return np.asarray(_mixture_cdf(p, jnp.asarray(x)))
+    return np.asarray(_mixture_cdf(p, jnp.asarray(x), background))
+
+
+def _marginal_cdf(fit_or_params, dim: int, x: np.ndarray) -> np.ndarray:
+    """CDF of coordinate ``dim`` of a fit, its outlier background included."""
+    return _cdf(marginal(fit_or_params, dim), x, marginal_background(fit_or_params, dim))
 
 
 def pit_values(fit_or_params, data) -> np.ndarray:
@@ -84,7 +108,7 @@ def pit_values(fit_or_params, data) -> np.ndarray:
         ``(N, D)`` values in [0, 1].
     """
     x = _data(data)
-    return np.stack([_cdf(marginal(fit_or_params, j), x[:, j]) for j in range(x.shape[1])], -1)
+    return np.stack([_marginal_cdf(fit_or_params, j, x[:, j]) for j in range(x.shape[1])], -1)
 
 
 def ks_statistic(fit_or_params, data) -> dict:
@@ -102,8 +126,7 @@ def ks_statistic(fit_or_params, data) -> dict:
     x = _data(data)
     per = []
     for j in range(x.shape[1]):
-        m = marginal(fit_or_params, j)
-        res = stats.kstest(x[:, j], lambda v, m=m: _cdf(m, np.asarray(v)))
+        res = stats.kstest(x[:, j], lambda v, j=j: _marginal_cdf(fit_or_params, j, np.asarray(v)))
         per.append({"dim": j, "statistic": float(res.statistic), "pvalue": float(res.pvalue)})
     return {
         "statistic": max(r["statistic"] for r in per),
@@ -188,6 +211,7 @@ def histogram_figure(
     binwidth: float | None = 1.0,
     unit: str = "m",
     title: str = "",
+    limits: tuple[float, float] | None = None,
 ):
     """Density histogram of the data with each fit's mixture pdf (thesis Fig. 6.6, [A-31]).
 
@@ -195,18 +219,25 @@ def histogram_figure(
         data: ``(N,)`` or ``(N, D)``; the histogram shows coordinate ``dim``.
         fits: method name -> :class:`MixtureFit` or ``MixtureParams``.
         binwidth: bin width [unit] (1 m in the thesis); see :func:`histogram_bins`.
+        limits: ``(low, high)``: show only this range (e.g. without gross outliers); the bars
+            stay densities of all N rows, as the pdfs.
 
     Returns:
         a matplotlib Figure.
     """
-    x = _data(data)[:, dim]
+    x_all = _data(data)[:, dim]
+    x = x_all if limits is None else x_all[(x_all >= limits[0]) & (x_all <= limits[1])]
     edges = histogram_bins(x, binwidth)
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.hist(x, bins=edges, density=True, color="0.8", edgecolor="0.6", label=f"data (N={x.size})")
+    scale = np.full(x.size, 1.0 / (x_all.size * np.diff(edges).mean()))
+    ax.hist(x, bins=edges, weights=scale, color="0.8", edgecolor="0.6",
+            label=f"data (N={x_all.size}" + ("" if x.size == x_all.size
+                                               else f", {x.size} shown") + ")")
     grid = np.linspace(edges[0], edges[-1], 800)
     for name, f in fits.items():
         m = MixtureParams(*(jnp.asarray(a) for a in marginal(f, dim)))
-        pdf = np.exp(np.asarray(_mixture_log_prob(m, jnp.asarray(grid)[:, None])))
+        pdf = np.exp(np.asarray(_mixture_log_prob(m, jnp.asarray(grid)[:, None],
+                                                  marginal_background(f, dim))))
         ax.plot(grid, pdf, color=METHOD_COLOURS.get(name), lw=1.6, label=_label(name, f))
     ax.set_xlabel(f"error [{unit}]")
     ax.set_ylabel(f"density [1/{unit}]")
@@ -224,6 +255,7 @@ def ecdf_figure(
     bands: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
     unit: str = "m",
     title: str = "",
+    limits: tuple[float, float] | None = None,
 ):
     """Empirical CDF against each fit's CDF, with predictive bands (thesis Fig. 6.7).
 
@@ -231,13 +263,15 @@ def ecdf_figure(
         data: ``(N,)`` or ``(N, D)``.
         fits: method name -> fit or params.
         bands: method name -> ``(grid, lower, upper)`` from :func:`ecdf_band`.
+        limits: ``(low, high)``: show only this range; the ECDF is still that of all rows.
 
     Returns:
         a matplotlib Figure.
     """
     x = np.sort(_data(data)[:, dim])
     fig, ax = plt.subplots(figsize=(7, 4))
-    grid = np.linspace(x[0], x[-1], 800)
+    lo, hi = (x[0], x[-1]) if limits is None else limits
+    grid = np.linspace(lo, hi, 800)
     for name, (g, lo, hi) in (bands or {}).items():
         ax.fill_between(
             g,
@@ -259,7 +293,7 @@ def ecdf_figure(
     for name, f in fits.items():
         ax.plot(
             grid,
-            _cdf(marginal(f, dim), grid),
+            _marginal_cdf(f, dim, grid),
             color=METHOD_COLOURS.get(name),
             lw=1.2,
             ls="--",
@@ -268,6 +302,7 @@ def ecdf_figure(
     ax.set_xlabel(f"error [{unit}]")
     ax.set_ylabel("cumulative probability")
     ax.set_ylim(0, 1)
+    ax.set_xlim(lo, hi)
     ax.set_title(title or "Empirical CDF and fitted mixture CDFs")
     ax.legend(frameon=False, loc="lower right")
     fig.tight_layout()

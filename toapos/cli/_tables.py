@@ -1,25 +1,53 @@
-"""Options and table reading shared by the mixture verbs (``fit``, ``select``, ``compare``)."""
+"""Options, table reading and checks shared by the mixture verbs (``fit``, ``select``, ``compare``).
+
+Every option that sets an amount of work is checked against the data before any fit starts
+(:func:`check_work`): the number of components against what the data can support, and the
+restarts, iterations, draws and chains against the memory they take [N-38].
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from toapos.io import InputError, read_value_table
+from toapos.cli._shared import say, warn
+from toapos.io import WHERE_HELP, InputError, read_value_table
+
+# the fitters (and JAX) are imported by the functions that need them: `toapos --help` and the
+# verbs that fit nothing stay fast
 
 __all__ = [
+    "MAX_ITERATIONS",
+    "MEMORY_LIMIT_BYTES",
     "check_counts",
+    "check_work",
     "fit_kwargs",
     "mixture_table_options",
+    "outliers_option",
+    "read_table",
     "read_value_table",
+    "report_gross_outliers",
     "weight_option",
     "where_option",
 ]
 
+MAX_ITERATIONS = 100_000
+"""Largest ``--max-iter``, ``--warmup`` and ``--samples`` accepted [N-38]."""
+
+MEMORY_LIMIT_BYTES = 4 * 2**30
+"""The arrays a fit holds (restarts x rows x components, draws, replicated data) stay below
+this [N-38]."""
+
 
 def where_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--where", metavar="COL=V1[,V2]",
-                   help="keep only the rows whose COL is one of the values, e.g. kind=toa (the "
-                        "errors table mixes kinds: TOF errors are round trips)")
+    p.add_argument("--where", action="append", metavar="COND", help=WHERE_HELP + " (the errors "
+                   "table mixes kinds: TOF errors are round trips)")
+
+
+def outliers_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--outliers", choices=["uniform", "none"], default="uniform",
+                   help="a uniform outlier background over the data range beside the "
+                        "--components Gaussian components (default uniform; 'none': the plain "
+                        "mixture) [N-36]")
 
 
 def weight_option(p: argparse.ArgumentParser, compare: bool = False) -> None:
@@ -43,6 +71,7 @@ def mixture_table_options(p: argparse.ArgumentParser) -> None:
                    help="fit each value of COL separately (e.g. role: serving / neighbour)")
     where_option(p)
     weight_option(p)
+    outliers_option(p)
     p.add_argument("--a-rule", choices=["K", "D"], default="K",
                    help="QB penalty a = nu0 - K as the thesis prints (default) or nu0 - D [A-17]")
     p.add_argument("--restarts", type=int, metavar="N", help="EM/QB parallel restarts")
@@ -54,13 +83,110 @@ def mixture_table_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--chains", type=int, metavar="N", help="gibbs/nuts chains")
 
 
+def outliers_arg(args: argparse.Namespace) -> str | None:
+    """``--outliers`` as the library's ``outliers=`` (``"uniform"`` or None)."""
+    return None if getattr(args, "outliers", "uniform") == "none" else "uniform"
+
+
 def fit_kwargs(args: argparse.Namespace) -> dict:
     return {"max_iter": args.max_iter, "tol": args.tol, "num_restarts": args.restarts,
-            "num_warmup": args.warmup, "num_samples": args.samples, "num_chains": args.chains}
+            "num_warmup": args.warmup, "num_samples": args.samples, "num_chains": args.chains,
+            "outliers": outliers_arg(args)}
 
 
 def check_counts(args: argparse.Namespace) -> None:
+    """Positive counts, and no count beyond :data:`MAX_ITERATIONS` [N-38]."""
     for opt in ("restarts", "max_iter", "warmup", "samples", "chains"):
-        v = getattr(args, opt)
+        v = getattr(args, opt, None)
         if v is not None and v < (0 if opt == "warmup" else 1):
             raise InputError(f"--{opt.replace('_', '-')}: expected a positive integer, found {v}")
+        if v is not None and opt in ("max_iter", "warmup", "samples") and v > MAX_ITERATIONS:
+            raise InputError(f"--{opt.replace('_', '-')} {v}: at most {MAX_ITERATIONS:,} (EM and "
+                             "QB converge in tens to hundreds of iterations; chains of that "
+                             "length give ample ESS) [N-38]")
+
+
+def read_table(args: argparse.Namespace, *, weight_column: str | None = None):
+    """Read the mixture verbs' table and say what was dropped (one line each).
+
+    Returns :class:`toapos.io.ValueTable`.
+    """
+    table = read_value_table(args.data, args.columns, args.group_by, args.where, weight_column)
+    if args.where:
+        say(args, f"--where kept {table.kept:,} of {table.total:,} rows")
+    if table.skipped:
+        warn(args, f"skipped {table.skipped:,} row(s) with an empty or NaN value in "
+                   f"{', '.join(table.columns)}")
+    return table
+
+
+def _gib(nbytes: float) -> str:
+    return f"{nbytes / 2**30:.1f} GB"
+
+
+def check_work(args: argparse.Namespace, groups: dict, num_components: int, *,
+               option: str = "--components", methods=None) -> None:
+    """Check the work options against the data before any fit starts; InputError otherwise.
+
+    * ``num_components`` (``option``) at most :data:`MAX_COMPONENTS` and feasible for every group
+      (:func:`~toapos.inference.fit_result.validate_data`; with the outlier background enough
+      inliers, :func:`~toapos.inference.em.prepare_background`);
+    * EM/QB: ``restarts x N x K x D`` doubles of responsibilities below
+      :data:`MEMORY_LIMIT_BYTES` (general D; the fused 1-D pass holds one block per restart);
+    * Gibbs/NUTS: the draws and the replicated data of the InferenceData
+      (``chains x samples x N x (D + 1)`` doubles) below it [N-38].
+    """
+    from toapos.inference.em import prepare_background
+    from toapos.inference.fit_result import MAX_COMPONENTS, validate_data
+
+    k = int(num_components)
+    if k > MAX_COMPONENTS:
+        raise InputError(f"{option} {k}: at most {MAX_COMPONENTS} components (each is unrolled in "
+                         "the compiled kernels; beyond that a mixture is a density estimate, not "
+                         "an error model) [N-38]")
+    methods = methods or [args.method]
+    outliers = outliers_arg(args)
+    for name, x in groups.items():
+        label = f" (group {args.group_by}={name})" if getattr(args, "group_by", None) else ""
+        try:
+            validate_data(x, k)
+            if outliers and any(m in ("em", "qb") for m in methods):
+                prepare_background(x, k, outliers)
+        except ValueError as err:
+            raise InputError(f"{option} {k} cannot be fitted{label}: {err}", path=args.data) \
+                from None
+    n = max(len(x) for x in groups.values())
+    d = next(iter(groups.values())).shape[1]
+    if any(m in ("em", "qb") for m in methods) and d > 1:
+        restarts = getattr(args, "restarts", None) or 4
+        need = 8.0 * restarts * n * (k + 1) * d * 2
+        if need > MEMORY_LIMIT_BYTES:
+            most = max(1, int(MEMORY_LIMIT_BYTES // (need / restarts)))
+            raise InputError(f"--restarts {restarts}: {restarts} parallel restarts of {n:,} rows "
+                             f"and {k} components need about {_gib(need)}, more than "
+                             f"{_gib(MEMORY_LIMIT_BYTES)}; at most {most} fit [N-38]")
+    if any(m in ("gibbs", "nuts") for m in methods):
+        chains = getattr(args, "chains", None) or 8
+        samples = getattr(args, "samples", None) or 1000
+        need = 8.0 * chains * samples * (n * (d + 1) + k * (d * d + d + 1))
+        if need > MEMORY_LIMIT_BYTES:
+            raise InputError(f"--chains {chains} x --samples {samples} on {n:,} rows: the draws "
+                             f"and the replicated data need about {_gib(need)}, more than "
+                             f"{_gib(MEMORY_LIMIT_BYTES)}; use fewer chains or samples [N-38]")
+
+
+def report_gross_outliers(args: argparse.Namespace, name: str, x, weights=None) -> None:
+    """One line per group with gross outliers (beyond 50 robust sd of the median) [N-36]."""
+    from toapos.inference.em import count_gross_outliers
+
+    if outliers_arg(args) is None:
+        return
+    count = count_gross_outliers(x, weights)
+    if count:
+        where = f"{name}: " if getattr(args, "group_by", None) else ""
+        share = count / len(x)
+        warn(args, f"{where}{count:,} row(s) ({share:.1%}) beyond 50 robust sd of the median: "
+                   "modelled as outliers")
+
+
+__all__ += ["outliers_arg"]

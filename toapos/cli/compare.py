@@ -12,7 +12,12 @@ from toapos.cli._shared import (
     verb,
 )
 from toapos.cli._tables import (
-    read_value_table,
+    check_counts,
+    check_work,
+    outliers_arg,
+    outliers_option,
+    read_table,
+    report_gross_outliers,
     weight_option,
     where_option,
 )
@@ -24,13 +29,15 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--columns", required=True, metavar="C1[,C2]",
                    help="comma-separated numeric column(s): one column = 1-D data (e.g. error_m)")
     p.add_argument("--components", default="auto", metavar="K|auto",
-                   help="number of components, or 'auto': BIC of QB fits (eq. 6.33; default)")
+                   help="number of Gaussian components (the outlier background is extra), or "
+                        "'auto': BIC of QB fits (eq. 6.33; default)")
     p.add_argument("--max-components", type=int, default=5, metavar="K",
                    help="largest k tried by --components auto (default 5)")
     p.add_argument("--group-by", metavar="COL",
                    help="compare each value of COL separately (e.g. role: serving / neighbour)")
     where_option(p)
     weight_option(p, compare=True)
+    outliers_option(p)
     p.add_argument("--warmup", type=int, metavar="N", help="gibbs/nuts burn-in draws per chain")
     p.add_argument("--samples", type=int, metavar="N", help="gibbs/nuts kept draws per chain")
     p.add_argument("--chains", type=int, metavar="N", help="gibbs/nuts chains")
@@ -41,7 +48,7 @@ def add(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from toapos.analysis.demo_sections.mixtures import add_comparison, compare_fits, expand_rows
+    from toapos.analysis.compare import compare_group, expand_rows
     from toapos.analysis.report import Report
     from toapos.io import atomic_path, write_json
 
@@ -58,16 +65,18 @@ def run(args: argparse.Namespace) -> int:
     if args.max_components < 1:
         raise InputError(f"--max-components: expected a positive integer, found "
                          f"{args.max_components}")
-    for opt in ("warmup", "samples", "chains"):
-        v = getattr(args, opt)
-        if v is not None and v < (0 if opt == "warmup" else 1):
-            raise InputError(f"--{opt}: expected a positive integer, found {v}")
+    check_counts(args)
     expect_dir(args.out)
     out = Path(args.out)
-    groups, skipped, columns, sample_weights = read_value_table(
-        args.data, args.columns, args.group_by, args.where, args.weight_column)
-    if skipped:
-        say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
+    groups, _, columns, sample_weights, *_ = read_table(args, weight_column=args.weight_column)
+    if sample_weights is not None:
+        try:
+            groups = {name: expand_rows(x, sample_weights[name]) for name, x in groups.items()}
+        except ValueError as err:
+            raise InputError(str(err), path=args.data, column=args.weight_column) from None
+    check_work(args, groups, args.max_components if k_fixed is None else k_fixed,
+               option="--max-components" if k_fixed is None else "--components",
+               methods=("em", "qb", "gibbs", "nuts"))
     kw = {k: v for k, v in (("num_warmup", args.warmup), ("num_samples", args.samples),
                             ("num_chains", args.chains)) if v is not None}
     report = Report(out, f"toapos compare: {', '.join(columns)} of {Path(args.data).name}")
@@ -76,38 +85,18 @@ def run(args: argparse.Namespace) -> int:
     results, idatas = {}, {}
     for name, x in groups.items():
         data = x[:, 0] if x.shape[1] == 1 else x
-        where = f" (group {args.group_by}={name})" if args.group_by else ""
+        report_gross_outliers(args, name, x)
         try:
-            if sample_weights is not None:
-                data = expand_rows(data, sample_weights[name])
-            prefit, selection = {}, None
-            if k_fixed is None:
-                from toapos.inference.selection import select_components
-
-                say(args, f"{name}: choosing K by BIC (QB, k = 1..{args.max_components})")
-                sel = select_components(data, args.max_components, method="qb", seed=args.seed)
-                k = int(sel.best_bic)
-                prefit["qb"] = next(f for r, f in zip(sel.criteria, sel.fits, strict=True)
-                                    if r["num_components"] == k)
-                selection = sel.to_dict()
-            else:
-                k = k_fixed
-            say(args, f"{name}: K = {k}, N = {len(data)}")
-            fits = compare_fits(data, k, seed=args.seed, bayes_kwargs=kw, prefit=prefit,
+            res = compare_group(report, name if args.group_by else "data", data,
+                                num_components=k_fixed, max_components=args.max_components,
+                                seed=args.seed, bayes_kwargs=kw, outliers=outliers_arg(args),
+                                unit="m" if "_m" in columns[0] else "units",
                                 say=lambda m: say(args, m))
         except ValueError as err:
+            where = f" (group {args.group_by}={name})" if args.group_by else ""
             raise InputError(f"cannot fit{where}: {err}", path=args.data,
                              column=",".join(columns)) from None
-        from toapos.analysis.diagnostics import mixture_inference_data
-
-        report.heading(f"{name}: K = {k}" + (" (BIC)" if k_fixed is None else ""))
-        idatas[name] = {m: mixture_inference_data(f, seed=args.seed) for m, f in fits.items()
-                        if f.samples is not None}
-        records = add_comparison(report, name if args.group_by else "data", fits,
-                                 seed=args.seed, unit="m" if "_m" in columns[0] else "units",
-                                 idatas=idatas[name])
-        results[name] = {"num_components": k, "num_points": int(len(data)), "methods": records,
-                         **({"selection": selection} if selection else {})}
+        results[name], idatas[name] = res.record, res.idatas
     report.write()
     write_json(out / "compare.json", {"groups": results} if args.group_by else results["all"])
     for name, per in idatas.items():

@@ -13,9 +13,11 @@ from toapos.cli._shared import (
 )
 from toapos.cli._tables import (
     check_counts,
+    check_work,
     fit_kwargs,
     mixture_table_options,
-    read_value_table,
+    read_table,
+    report_gross_outliers,
 )
 
 
@@ -23,7 +25,7 @@ from toapos.cli._tables import (
 def add(p: argparse.ArgumentParser) -> None:
     mixture_table_options(p)
     p.add_argument("--components", required=True, type=int, metavar="K",
-                   help="number of mixture components")
+                   help="number of Gaussian components (the outlier background is extra)")
     p.add_argument("--idata", metavar="NC",
                    help="gibbs/nuts: also write the ArviZ InferenceData (.nc); with --group-by "
                         "one file per group, NAME_GROUP.nc")
@@ -117,13 +119,12 @@ def run(args: argparse.Namespace) -> int:
         return _run_groups(args)
     if args.weight_column and args.method not in ("em", "qb"):
         raise InputError(f"--weight-column needs method em or qb, not {args.method}")
-    groups, skipped, columns, sample_weights = read_value_table(
-        args.data, args.columns, args.group_by, args.where, args.weight_column)
-    if skipped:
-        say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
+    groups, _, columns, sample_weights, *_ = read_table(args, weight_column=args.weight_column)
+    check_work(args, groups, args.components)
     records, idatas = {}, {}
     for name, x in groups.items():
         data = x[:, 0] if x.shape[1] == 1 else x
+        report_gross_outliers(args, name, x)
         try:
             fit = fit_mixture(data, args.components, method=args.method, seed=args.seed,
                               a_rule=args.a_rule, weights=None if sample_weights is None
@@ -142,7 +143,9 @@ def run(args: argparse.Namespace) -> int:
             idatas[name] = idata
         records[name] = rec
         wsum = "" if sample_weights is None else f" (weight sum {sample_weights[name].sum():g})"
-        say(args, f"{name}: {args.method} K={args.components} N={len(x)}{wsum} "
+        bg = "" if fit.background is None else \
+            f" + outliers {float(fit.background.weight):.2%}"
+        say(args, f"{name}: {args.method} K={args.components}{bg} N={len(x)}{wsum} "
                    f"log-likelihood {fit.log_likelihood:.2f}, {fit.num_iterations} iterations, "
                    f"{fit.seconds:.2f} s")
     out = {"groups": records} if args.group_by else records["all"]

@@ -14,9 +14,11 @@ from toapos.cli._shared import (
 )
 from toapos.cli._tables import (
     check_counts,
+    check_work,
     fit_kwargs,
     mixture_table_options,
-    read_value_table,
+    read_table,
+    report_gross_outliers,
 )
 
 
@@ -43,13 +45,19 @@ def run(args: argparse.Namespace) -> int:
     check_counts(args)
     if args.weight_column and args.method not in ("em", "qb"):
         raise InputError(f"--weight-column needs method em or qb, not {args.method}")
-    groups, skipped, columns, sample_weights = read_value_table(
-        args.data, args.columns, args.group_by, args.where, args.weight_column)
-    if skipped:
-        say(args, f"skipped {skipped} row(s) with an empty value in {', '.join(columns)}")
+    groups, _, columns, sample_weights, *_ = read_table(args, weight_column=args.weight_column)
+    check_work(args, groups, args.max_components, option="--max-components")
+    criteria = None
+    if args.method in ("gibbs", "nuts"):
+        from toapos.analysis.diagnostics import waic_loo
+
+        def criteria(fit):
+            wl = waic_loo(fit)
+            return {"waic": wl["waic"], "loo": wl["loo"]}
     results = {}
     for name, x in groups.items():
         data = x[:, 0] if x.shape[1] == 1 else x
+        report_gross_outliers(args, name, x)
         kw = fit_kwargs(args)
         try:
             sel = select_components(
@@ -58,8 +66,9 @@ def run(args: argparse.Namespace) -> int:
                                                         quiet=args.quiet),
                 max_iter=kw["max_iter"], tol=kw["tol"], num_restarts=kw["num_restarts"],
                 num_warmup=kw["num_warmup"], num_samples=kw["num_samples"],
-                num_chains=kw["num_chains"], a_rule=args.a_rule,
-                weights=None if sample_weights is None else sample_weights[name])
+                num_chains=kw["num_chains"], a_rule=args.a_rule, outliers=kw["outliers"],
+                weights=None if sample_weights is None else sample_weights[name],
+                criteria=criteria)
         except ValueError as err:
             where = f" (group {args.group_by}={name})" if args.group_by else ""
             raise InputError(f"cannot select{where}: {err}", path=args.data,

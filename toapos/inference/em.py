@@ -72,7 +72,7 @@ import numpy as np
 from jax import Array, lax
 from jax.scipy.special import logsumexp
 
-from toapos.inference.fit_result import MixtureFit, warn_collapsed
+from toapos.inference.fit_result import MixtureFit, num_parameters, warn_collapsed
 from toapos.models.noise import (
     MixtureParams,
     UniformBackground,
@@ -84,7 +84,10 @@ from toapos.models.noise import (
 __all__ = [
     "EMResult",
     "GROSS_OUTLIER_SDS",
+    "OUTLIER_MODELS",
     "THESIS_TOL",
+    "check_background_share",
+    "count_gross_outliers",
     "default_background",
     "default_reg_covar",
     "e_step",
@@ -103,6 +106,7 @@ __all__ = [
     "make_em_step_1d",
     "make_em_update_1d",
     "make_stats_1d",
+    "prepare_background",
     "robust_scale",
     "run_em",
     "select_best",
@@ -238,7 +242,7 @@ def gross_outliers(x: Array, weights: Array | None = None,
 BACKGROUND_PAD = 0.005
 """The background's range is the data range widened by this fraction on each side [N-36]."""
 
-MIN_BACKGROUND_WEIGHT = 0.01
+MIN_BACKGROUND_WEIGHT = 1e-3
 """Initial background weight when no row is a gross outlier [N-36]."""
 
 
@@ -248,7 +252,7 @@ def default_background(x: Array, weights: Array | None = None) -> UniformBackgro
     ``[a, b]``: the range of the rows with positive weight, widened by
     :data:`BACKGROUND_PAD` (0.5 %) of its width on each side (per dimension: a box for D > 1).
     Initial weight: the weighted share of :func:`gross_outliers`, at least
-    :data:`MIN_BACKGROUND_WEIGHT` (1 %) and at most 0.5.
+    :data:`MIN_BACKGROUND_WEIGHT` (0.1 %) and at most 0.5.
 
     Returns:
         :class:`UniformBackground` with scalar ``low``/``high`` for 1-D ``x`` (``(N,)`` or
@@ -861,16 +865,73 @@ def result_to_fit(method: str, res: EMResult, x, seconds: float, info: dict,
     )
 
 
+OUTLIER_MODELS = ("uniform", None)
+"""``outliers=`` of the host fitters: the uniform background [N-36], or none."""
+
+
+def count_gross_outliers(x, weights=None) -> int:
+    """Number of rows farther than 50 robust sd from the median (:func:`gross_outliers`)."""
+    xj = jnp.asarray(x)
+    return int(np.sum(np.asarray(gross_outliers(xj, None if weights is None
+                                                else jnp.asarray(weights, xj.dtype)))))
+
+
+def prepare_background(x, num_components: int, outliers, weights=None):
+    """The initial background of a host fit and the number of gross outliers, checked.
+
+    Returns:
+        ``(background or None, num_gross_outliers)``.
+
+    Raises:
+        ValueError: ``outliers`` not ``"uniform"``/None, or fewer inlier rows (within 50
+            robust sd of the median) than the J(k) parameters (6.32) or than k distinct values.
+    """
+    if outliers not in OUTLIER_MODELS:
+        raise ValueError(f"outliers must be 'uniform' or None, got {outliers!r}")
+    if outliers is None:
+        return None, 0
+    xj = jnp.asarray(x)
+    wj = None if weights is None else jnp.asarray(weights, xj.dtype)
+    gross = np.asarray(gross_outliers(xj, wj))
+    inliers = np.asarray(x)[~gross]
+    n, d = np.asarray(x).shape
+    j = num_parameters(num_components, d, background=True)
+    if len(inliers) < j or len(np.unique(inliers, axis=0)) < num_components:
+        raise ValueError(
+            f"only {len(inliers)} of {n} rows ({len(np.unique(inliers, axis=0))} distinct "
+            f"values) lie within {GROSS_OUTLIER_SDS:g} robust sd of the median; the rest are "
+            f"gross outliers, and a {num_components}-component mixture with a background needs "
+            f"at least {max(j, num_components)} inlier rows (J(k), eq. 6.32) [N-36]")
+    return default_background(xj, wj), int(gross.sum())
+
+
+def check_background_share(fit: MixtureFit) -> MixtureFit:
+    """Raise when the fitted background leaves fewer inliers than the J(k) parameters."""
+    if fit.background is None:
+        return fit
+    inliers = (1.0 - float(fit.background.weight)) * fit.num_samples
+    j = num_parameters(fit.num_components, fit.dim, background=True)
+    if inliers < j:
+        raise ValueError(
+            f"{fit.method}: the outlier background took {float(fit.background.weight):.1%} of "
+            f"the rows, leaving {inliers:.1f} for the Gaussian components, fewer than their "
+            f"{j} parameters (J(k), eq. 6.32): the data look like outliers only")
+    return fit
+
+
 def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=None,
-                   num_restarts=None, init=None, reg_covar=None, weights=None) -> MixtureFit:
+                   num_restarts=None, init=None, reg_covar=None, weights=None,
+                   outliers="uniform") -> MixtureFit:
     """EM behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data and weights).
 
     Defaults: 4 restarts (``init="mixed"``), ``max_iter=100``, ``tol=exp(-6)`` [A-28],
-    ``reg_covar`` = :func:`default_reg_covar` (MAD-based) [N-25].
+    ``reg_covar`` = :func:`default_reg_covar` (MAD-based) [N-25], the uniform outlier background
+    (:func:`default_background`, [N-36]; ``outliers=None`` fits without one).
     """
     t0 = time.perf_counter()
     xj = jnp.asarray(x)
     wj = None if weights is None else jnp.asarray(weights, xj.dtype)
+    background, num_gross = prepare_background(x, num_components, outliers, weights)
     reg = default_reg_covar(xj, weights=wj) if reg_covar is None \
         else jnp.asarray(reg_covar, xj.dtype)
     init = "mixed" if init is None else init
@@ -879,7 +940,7 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
         jax.random.PRNGKey(seed), xj, num_components=num_components,
         num_restarts=4 if num_restarts is None else int(num_restarts), init=init,
         max_iter=100 if max_iter is None else int(max_iter), tol=tol, reg_covar=reg,
-        weights=wj,
+        weights=wj, background=background,
     )
     jax.block_until_ready(best)
     seconds = time.perf_counter() - t0
@@ -890,7 +951,9 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
         "reg_covar": float(reg),
         "init": init,
         "tol": tol,
+        "outliers": outliers,
+        "num_gross_outliers": num_gross,
     }
-    fit = result_to_fit("em", best, x, seconds, info, weights)
+    fit = check_background_share(result_to_fit("em", best, x, seconds, info, weights))
     warn_collapsed(fit.covariances, fit.weights, fit.num_samples, float(reg), "em")
     return fit

@@ -20,6 +20,7 @@ import numpy as np
 from toapos.models.noise import UniformBackground
 
 __all__ = [
+    "MAX_COMPONENTS",
     "MixtureFit",
     "collapsed_components",
     "fit_record",
@@ -155,13 +156,18 @@ def validate_weights(weights, num_rows: int) -> np.ndarray:
     return w
 
 
+MAX_COMPONENTS = 50
+"""Most Gaussian components a fit or a model selection takes [N-38]."""
+
+
 def validate_data(data, num_components: int) -> np.ndarray:
     """Check data for a K-component fit and return it as a float ``(N, D)`` array.
 
     Raises:
         ValueError: (one line, naming the 0-based row where relevant) for data that are not 1-D or
             2-D, empty, non-finite (NaN/inf), constant, with fewer distinct points than
-            components, or with fewer points than free parameters J(K) (6.32).
+            components, with fewer points than free parameters J(K) (6.32), or for more than
+            :data:`MAX_COMPONENTS` components.
     """
     x = np.asarray(data)
     if x.dtype.kind not in "fiu" and x.dtype != bool:
@@ -174,6 +180,10 @@ def validate_data(data, num_components: int) -> np.ndarray:
     k = int(num_components)
     if k < 1:
         raise ValueError(f"num_components must be >= 1, got {num_components}")
+    if k > MAX_COMPONENTS:
+        raise ValueError(f"at most {MAX_COMPONENTS} components, got {k} (each is unrolled in "
+                         "the compiled kernels; a mixture that large is a density estimate, not "
+                         "an error model) [N-38]")
     n, d = x.shape
     if n == 0 or d == 0:
         raise ValueError("data are empty")

@@ -1012,7 +1012,7 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     import numpy as np
 
     from toapos.inference.convergence import convergence_report, invariant_draws
-    from toapos.inference.mixture_fit import MixtureFit
+    from toapos.inference.fit_result import MixtureFit
     from toapos.models.mixture import default_prior
 
     how = point_estimate

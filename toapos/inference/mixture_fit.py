@@ -1,10 +1,18 @@
 """``fit_mixture``: the one entry point of every mixture fitter (DESIGN.md 5, "Mixtures").
 
-The container and its bookkeeping live in :mod:`toapos.inference.fit_result` (re-exported here).
+It validates the data, then dispatches through :data:`BACKENDS`, a table of each method's
+``fit_mixture_<method>`` and the options it takes.  The container and its bookkeeping live in
+:mod:`toapos.inference.fit_result` (re-exported here).
 """
 
 from __future__ import annotations
 
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import jax
 import numpy as np
 
 from toapos.inference.em import fit_mixture_em
@@ -17,14 +25,59 @@ from toapos.inference.fit_result import (
     validate_data,
     validate_weights,
 )
+from toapos.inference.gibbs import fit_mixture_gibbs
+from toapos.inference.nuts import fit_nuts
 from toapos.inference.quasi_bayes import fit_mixture_qb
+from toapos.models.mixture import default_prior
 
-__all__ = ["METHODS", "MixtureFit", "fit_mixture", "fit_record", "information_criteria",
-           "num_parameters", "validate_data", "validate_weights"]
+__all__ = ["BACKENDS", "METHODS", "MixtureFit", "fit_mixture", "fit_record",
+           "information_criteria", "num_parameters", "validate_data", "validate_weights"]
+
+
+def fit_mixture_nuts(x, num_components, *, seed=0, prior=None, num_warmup=None,
+                     num_samples=None, num_chains=None):
+    """NUTS on the mixture program: :func:`toapos.inference.nuts.fit_nuts` with its defaults."""
+    t0 = time.perf_counter()
+    fit = fit_nuts(
+        jax.random.PRNGKey(seed), x, num_components,
+        prior=default_prior(x, num_components) if prior is None else prior,
+        num_warmup=500 if num_warmup is None else num_warmup,
+        num_samples=500 if num_samples is None else num_samples,
+        num_chains=2 if num_chains is None else num_chains,
+    )
+    return fit if fit.seconds else replace(fit, seconds=time.perf_counter() - t0)
+
+
+@dataclass(frozen=True)
+class Backend:
+    """One row of :data:`BACKENDS`: a method's fitter and the options it takes."""
+
+    fit: Callable[..., MixtureFit]
+    options: tuple[str, ...]
+
+    @property
+    def weights(self) -> bool:
+        return "weights" in self.options
+
+    @property
+    def outliers(self) -> bool:
+        return "outliers" in self.options
+
+
+_EMQB = ("seed", "max_iter", "tol", "num_restarts", "init", "reg_covar", "weights", "outliers")
+BACKENDS: dict[str, Backend] = {
+    "em": Backend(fit_mixture_em, _EMQB),
+    "qb": Backend(fit_mixture_qb, (*_EMQB, "prior", "a_rule")),
+    "gibbs": Backend(fit_mixture_gibbs, ("seed", "prior", "num_warmup", "num_samples",
+                                         "num_chains", "point_estimate", "init")),
+    "nuts": Backend(fit_mixture_nuts, ("seed", "prior", "num_warmup", "num_samples",
+                                       "num_chains")),
+}
+"""method -> (``fit_mixture_<method>``, the :func:`fit_mixture` options it takes)."""
 
 METHODS = ("em", "gibbs", "qb", "nuts")
-WEIGHTED_METHODS = ("em", "qb")
-"""Methods that take sample weights (the Bayesian samplers do not)."""
+WEIGHTED_METHODS = tuple(m for m in METHODS if BACKENDS[m].weights)
+"""Methods that take sample weights."""
 
 
 def fit_mixture(
@@ -45,6 +98,7 @@ def fit_mixture(
     point_estimate: str = "mean",
     a_rule: str = "K",
     weights=None,
+    outliers: str | None = "uniform",
 ) -> MixtureFit:
     """Fit a K-component Gaussian mixture by ``em``, ``gibbs``, ``qb`` or ``nuts`` (DESIGN.md 5).
 
@@ -75,6 +129,10 @@ def fit_mixture(
         weights: em/qb: ``(N,)`` non-negative frequency weights of the rows: the weighted
             log-likelihood ``sum_n w_n log p(x_n)`` is maximised, so integer weights fit like the
             row-expanded data; rows of weight 0 are dropped; N of AIC/BIC is ``sum(weights)``.
+        outliers: ``"uniform"`` (default): a uniform outlier background over the data range
+            beside the K Gaussian components (w0 fitted; ``MixtureFit.background``) [N-36];
+            None: the plain mixture.  Methods without a background yet (see
+            :data:`BACKENDS`) warn and fit without one.
 
     Returns:
         :class:`MixtureFit`.
@@ -84,50 +142,25 @@ def fit_mixture(
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+    backend = BACKENDS[method]
     w = None
     if weights is not None:
-        if method not in WEIGHTED_METHODS:
-            raise ValueError(f"sample weights need method em or qb, not {method!r}")
+        if not backend.weights:
+            raise ValueError(f"sample weights need method {' or '.join(WEIGHTED_METHODS)}, "
+                             f"not {method!r}")
         raw = np.asarray(data)
         w = validate_weights(weights, raw.shape[0] if raw.ndim else 0)
         data, w = raw[w > 0], w[w > 0]
     x = validate_data(data, num_components)
-    k = int(num_components)
-    if method == "em":
-        fit = fit_mixture_em(x, k, seed=seed, max_iter=max_iter, tol=tol,
-                             num_restarts=num_restarts, init=init, reg_covar=reg_covar,
-                             weights=w)
-    elif method == "qb":
-        fit = fit_mixture_qb(x, k, seed=seed, max_iter=max_iter, tol=tol, prior=prior,
-                             num_restarts=num_restarts, init=init, reg_covar=reg_covar,
-                             a_rule=a_rule, weights=w)
-    elif method == "gibbs":
-        from toapos.inference.gibbs import fit_mixture_gibbs
-
-        fit = fit_mixture_gibbs(x, k, seed=seed, prior=prior, num_warmup=num_warmup,
-                                num_samples=num_samples, num_chains=num_chains,
-                                point_estimate=point_estimate, init=init)
-    else:
-        try:
-            from toapos.inference.nuts import fit_nuts
-        except ImportError as err:  # pragma: no cover - depends on the other helper's module
-            raise ValueError(f"method 'nuts' is not available yet: {err}") from err
-        import time
-
-        import jax
-
-        from toapos.models.mixture import default_prior
-
-        t0 = time.perf_counter()
-        fit = fit_nuts(
-            jax.random.PRNGKey(seed), x, k,
-            prior=default_prior(x, k) if prior is None else prior,
-            num_warmup=500 if num_warmup is None else num_warmup,
-            num_samples=500 if num_samples is None else num_samples,
-            num_chains=2 if num_chains is None else num_chains,
-        )
-        if not fit.seconds:
-            from dataclasses import replace
-
-            fit = replace(fit, seconds=time.perf_counter() - t0)
+    if outliers not in ("uniform", None):
+        raise ValueError(f"outliers must be 'uniform' or None, got {outliers!r}")
+    if outliers is not None and not backend.outliers:
+        warnings.warn(f"{method}: no outlier background in this fitter yet; fitted without one",
+                      RuntimeWarning, stacklevel=2)
+    options = {"seed": seed, "max_iter": max_iter, "tol": tol, "num_restarts": num_restarts,
+               "prior": prior, "num_warmup": num_warmup, "num_samples": num_samples,
+               "num_chains": num_chains, "init": init, "reg_covar": reg_covar,
+               "point_estimate": point_estimate, "a_rule": a_rule, "weights": w,
+               "outliers": outliers}
+    fit = backend.fit(x, int(num_components), **{name: options[name] for name in backend.options})
     return check_finite_fit(fit)

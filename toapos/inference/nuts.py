@@ -35,7 +35,7 @@ from numpyro.infer.hmc import hmc
 from numpyro.infer.util import constrain_fn, potential_energy
 
 from toapos.inference.convergence import convergence_report, invariant_draws
-from toapos.inference.mixture_fit import MixtureFit
+from toapos.inference.fit_result import MixtureFit
 from toapos.inference.relabel import align_labels
 from toapos.models.mixture import MixtureParams, MixturePrior, default_prior, mixture_model
 from toapos.models.noise import mixture_log_prob

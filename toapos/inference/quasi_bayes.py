@@ -311,11 +311,17 @@ _fit_qb_jit = jax.jit(fit_qb, static_argnames=("num_restarts", "init", "a_rule",
 
 def fit_mixture_qb(x, num_components: int, *, seed: int = 0, max_iter=None, tol=None, prior=None,
                    num_restarts=None, init=None, reg_covar=None, a_rule: str = "K",
-                   weights=None) -> MixtureFit:
-    """QB behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data and weights)."""
+                   weights=None, outliers="uniform") -> MixtureFit:
+    """QB behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data and weights).
+
+    The default prior is :func:`~toapos.models.mixture.default_prior` of the (weighted) data;
+    ``outliers="uniform"`` (default) adds the background of
+    :func:`toapos.inference.em.default_background` [N-36] (no penalty on its weight).
+    """
     t0 = time.perf_counter()
     xj = jnp.asarray(x)
     wj = None if weights is None else jnp.asarray(weights, xj.dtype)
+    background, num_gross = em.prepare_background(x, num_components, outliers, weights)
     prior = default_prior(xj, num_components, weights=wj) if prior is None else prior
     if prior.m0.shape != (num_components, xj.shape[1]):
         raise ValueError(f"prior is for {prior.m0.shape[0]} components of dimension "
@@ -328,6 +334,7 @@ def fit_mixture_qb(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
         num_restarts=4 if num_restarts is None else int(num_restarts), init=init, pen=pen,
         max_iter=100 if max_iter is None else int(max_iter), tol=tol,
         reg_covar=0.0 if reg_covar is None else float(reg_covar), weights=wj,
+        background=background,
     )
     jax.block_until_ready(best)
     seconds = time.perf_counter() - t0
@@ -344,5 +351,7 @@ def fit_mixture_qb(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
         "init": init,
         "tol": tol,
         "penalised_objective": float(best.objective),
+        "outliers": outliers,
+        "num_gross_outliers": num_gross,
     }
-    return em.result_to_fit("qb", best, x, seconds, info, weights)
+    return em.check_background_share(em.result_to_fit("qb", best, x, seconds, info, weights))

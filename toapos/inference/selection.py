@@ -6,19 +6,25 @@ For k = 1..K_max fit the mixture, take the plain log-likelihood at the estimate 
     AIC(k) = -2 log p(e | psi_hat) + 2 J(k)              (6.33a)
     BIC(k) = -2 log p(e | psi_hat) + J(k) ln N           (6.33b)
 
-lower is better.  The thesis uses the QB estimates; any fitter works here.  For the Bayesian
-fitters (gibbs, nuts) WAIC and PSIS-LOO (ArviZ, deviance scale -2 elpd, lower is better) are added
-from :func:`toapos.analysis.diagnostics.waic_loo` (imported lazily).
+lower is better.  The thesis uses the QB estimates; any fitter works here.  With the outlier
+background (the default, [N-36]) J(k) counts its weight too.  Further criteria per fit, e.g.
+WAIC and PSIS-LOO of the Bayesian fitters (:func:`toapos.analysis.diagnostics.waic_loo`, which
+``toapos select`` passes), come in through the ``criteria`` callback: inference never imports
+analysis.
+
+Every k is checked against the data before any fit starts (the feasibility rules of
+:func:`~toapos.inference.fit_result.validate_data` and, with a background, of the inliers), so
+an order the data cannot support is refused at once, with the reason, not after minutes of work.
 """
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from toapos.inference.em import prepare_background
 from toapos.inference.fit_result import (
     MixtureFit,
     information_criteria,
@@ -26,7 +32,7 @@ from toapos.inference.fit_result import (
     validate_data,
     validate_weights,
 )
-from toapos.inference.mixture_fit import fit_mixture
+from toapos.inference.mixture_fit import BACKENDS, fit_mixture
 
 __all__ = ["Selection", "information_criteria", "num_parameters", "select_components"]
 
@@ -81,11 +87,15 @@ def select_components(
     a_rule: str = "K",
     progress=None,
     weights=None,
+    outliers: str | None = "uniform",
+    criteria=None,
 ) -> Selection:
     """Fit k = ``min_components``..``max_components`` and tabulate J(k), AIC, BIC (6.32)-(6.33).
 
-    Orders the data cannot support (fewer points than parameters, more components than distinct
-    values) are skipped with a note and a warning; the first order must be feasible.
+    ``max_components`` is checked before any fit: more than
+    :data:`~toapos.inference.fit_result.MAX_COMPONENTS` components, or an order the data cannot
+    support (fewer points than parameters, fewer distinct values than components, too few
+    inliers beside the outlier background), raises at once.
 
     Args:
         data: ``(N,)`` or ``(N, D)`` observations.
@@ -101,6 +111,10 @@ def select_components(
         progress: optional callable wrapping the iterable of k (e.g. a progress bar).
         weights: em/qb: ``(N,)`` frequency weights of the rows (see
             :func:`~toapos.inference.mixture_fit.fit_mixture`); N of BIC is their sum.
+        outliers: ``"uniform"`` (default) or None, as :func:`fit_mixture`.
+        criteria: optional ``criteria(fit) -> dict`` of further per-fit criteria (lower is
+            better) added to each row, e.g. ``{"waic": ..., "loo": ...}``; ``best_<name>`` of
+            ``waic``/``loo`` then appear in :meth:`Selection.to_dict`.
 
     Returns:
         :class:`Selection`.
@@ -113,32 +127,27 @@ def select_components(
         w = validate_weights(weights, raw.shape[0] if raw.ndim else 0)
         data, weights = raw[w > 0], w[w > 0]
     x = validate_data(data, min_components)
+    try:  # every k must be feasible: check the largest before any work
+        validate_data(x, max_components)
+        if outliers is not None and BACKENDS[method].outliers:
+            prepare_background(x, int(max_components), outliers, weights)
+    except ValueError as err:
+        raise ValueError(f"max_components {max_components} cannot be fitted: {err}") from None
     n, d = x.shape
     n_eff = n if weights is None else float(np.sum(weights))
     rows, fits, notes = [], [], []
     ks = range(int(min_components), int(max_components) + 1)
     for k in progress(ks) if progress is not None else ks:
-        try:
-            validate_data(x, k)
-        except ValueError as err:
-            if k == min_components:
-                raise
-            notes.append(f"k >= {k} skipped: {err}")
-            warnings.warn(notes[-1], RuntimeWarning, stacklevel=2)
-            break
         fit = fit_mixture(x, k, method=method, seed=seed, max_iter=max_iter, tol=tol,
                           num_restarts=num_restarts,
                           prior=None if prior_fn is None else prior_fn(x, k),
                           num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
-                          a_rule=a_rule, weights=weights)
+                          a_rule=a_rule, weights=weights, outliers=outliers)
         row = {"num_components": k, "log_likelihood": fit.log_likelihood,
-               **information_criteria(fit.log_likelihood, k, d, n_eff)}
-        if method in ("gibbs", "nuts"):
-            from toapos.analysis.diagnostics import waic_loo
-
-            wl = waic_loo(fit)
-            row["waic"] = wl["waic"]
-            row["loo"] = wl["loo"]
+               **information_criteria(fit.log_likelihood, k, d, n_eff,
+                                      background=fit.background is not None)}
+        if criteria is not None:
+            row.update(criteria(fit))
         rows.append(row)
         fits.append(fit)
     best_aic = int(min(rows, key=lambda r: r["aic"])["num_components"])

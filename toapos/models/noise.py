@@ -421,12 +421,17 @@ def mixture_log_prob(params: MixtureParams, x: ArrayLike,
     return _with_background(lp, jnp.asarray(x)[..., 0], background)
 
 
-def mixture_cdf(params: MixtureParams, x: ArrayLike) -> Array:
+def mixture_cdf(params: MixtureParams, x: ArrayLike,
+                background: UniformBackground | None = None) -> Array:
     """Return the CDF F(x) = sum_k pi^(k) Phi((x - mu^(k)) / sigma^(k)) of a 1-D mixture.
+
+    With a ``background`` the CDF of ``w0 U(a, b) + (1 - w0) sum_k pi_k N``:
+    ``w0 clip((x - a) / (b - a), 0, 1) + (1 - w0) F(x)``.
 
     Args:
         params: ``MixtureParams`` with D = 1.
         x: ``(...)`` scalar points [data units] (not ``(..., 1)``).
+        background: optional :class:`UniformBackground` (scalar leaves).
 
     Returns:
         ``(...)`` probabilities in [0, 1].
@@ -437,7 +442,12 @@ def mixture_cdf(params: MixtureParams, x: ArrayLike) -> Array:
     x = jnp.asarray(x)
     sd = jnp.sqrt(cov[:, 0, 0])
     u = (x[..., None] - mu[:, 0]) / sd
-    return jnp.sum(w * jss.ndtr(u), axis=-1)
+    cdf = jnp.sum(w * jss.ndtr(u), axis=-1)
+    if background is None:
+        return cdf
+    width = jnp.maximum(background.high - background.low, jnp.finfo(cdf.dtype).tiny)
+    uniform = jnp.clip((x - background.low) / width, 0.0, 1.0)
+    return background.weight * uniform + (1.0 - background.weight) * cdf
 
 
 class GaussianMixture(dist.Distribution):
