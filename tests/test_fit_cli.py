@@ -198,7 +198,7 @@ def test_warnings_are_one_line_and_quiet_silences_them(tmp_path, capsys):
     rec = json.loads(out.read_text())
     assert rec["outliers"]["weight"] == pytest.approx(30 / 428, abs=0.02)
     assert rec["outliers"]["low"] < -3e5 < 3e5 < rec["outliers"]["high"]
-    # a library warning (collapsed component, gibbs without background) is one line too
+    # a library warning (a collapsed component) is one line too
     ties = tmp_path / "ties.csv"
     ties.write_text("e\n" + "\n".join(["0"] * 40 + [f"{v:.5f}" for v in bimodal(4)[:60]]) + "\n")
     assert main(["fit", str(ties), "--columns", "e", "--components", "3", "--restarts", "1",
@@ -208,10 +208,6 @@ def test_warnings_are_one_line_and_quiet_silences_them(tmp_path, capsys):
     assert line.startswith("toapos fit: warning: em: component(s) [")
     assert "Traceback" not in err and ".py" not in err and "warnings.warn" not in err
     assert "outliers" not in json.loads(out.read_text())
-    assert main(["fit", str(data), "--columns", "error_m", "--components", "2", "--method",
-                 "gibbs", "--samples", "20", "--warmup", "5", "--chains", "2", "--out",
-                 str(out)]) == 0
-    assert "toapos fit: warning: gibbs: no outlier background" in capsys.readouterr().err
     assert main(["fit", str(data), "--columns", "error_m", "--components", "2", "--quiet",
                  "--out", str(out)]) == 0
     assert capsys.readouterr().err == ""

@@ -395,3 +395,61 @@ def test_fused_chain_agrees_with_reference_gibbs_step():
         se = np.sqrt(a.mean(1).var(0, ddof=1) / 8 + b.mean(1).var(0, ddof=1) / 8) + 1e-12
         assert np.all(np.abs(a.mean((0, 1)) - b.mean((0, 1))) < 5 * se)
         np.testing.assert_allclose(b.std((0, 1)), a.std((0, 1)), rtol=0.15, atol=1e-12)
+
+
+# ---- the uniform outlier background [N-36] ----
+
+def _small_bimodal(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.where(rng.random(n) < 0.6, rng.normal(0.0, 1.0, n), rng.normal(4.0, 1.5, n))
+
+
+def test_background_of_weight_zero_is_the_chain_without_one():
+    """w0 = 0 stays 0 and the draws are those without a background (both kernels; K = 3, as
+    K = 2 without a background takes the one-exponential label path)."""
+    x = jnp.asarray(_small_bimodal())[:, None]
+    prior = default_prior(x, 3)
+    key = jax.random.key(1, impl="rbg")
+    bg0 = em.default_background(x)._replace(weight=jnp.asarray(0.0))
+    sizes = {"num_chains": 2, "num_warmup": 20, "num_samples": 30}
+    a = gibbs._fit_gibbs_jit(key, x, prior, init="kmeans++", **sizes)
+    b = gibbs._fit_gibbs_jit(key, x, prior, init="kmeans++", background=bg0, **sizes)
+    assert float(jnp.max(b.outlier_weight)) == 0.0
+    np.testing.assert_allclose(b.params.means, a.params.means, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(b.log_joint, a.log_joint, rtol=1e-10)
+    r1, _, none = gibbs.fit_gibbs_imh(key, x, prior, num_chains=2, num_warmup=20, num_samples=20)
+    r2, _, w0 = gibbs.fit_gibbs_imh(key, x, prior, num_chains=2, num_warmup=20, num_samples=20,
+                                    background=bg0)
+    assert none is None and float(jnp.max(w0)) == 0.0
+    np.testing.assert_allclose(r2.covariances, r1.covariances, rtol=1e-9, atol=1e-12)
+
+
+def test_outlier_weight_conditional_is_the_beta_of_the_labels():
+    """w0 | labels ~ Beta(1 + N_0, sum alpha0 + N - N_0) (scipy), from the chain's uniforms."""
+    out = gibbs._Outliers(jnp.asarray(0.0), jnp.asarray(3.0))
+    u = jax.random.uniform(jax.random.PRNGKey(4), (20000, gibbs._OUTLIER_UNIFORMS),
+                           dtype=jnp.float64, minval=1e-300)
+    draws = jax.vmap(lambda v: gibbs._draw_outlier_weight(v, 12.0, 200, jnp.asarray(0.1), out))(u)
+    assert stats.kstest(np.asarray(draws), stats.beta(13.0, 3.0 + 188.0).cdf).pvalue > 1e-3
+    w = jnp.asarray(0.2)
+    prior3 = default_prior(jnp.arange(5.0)[:, None], 3)
+    assert float(gibbs.log_outlier_prior(w, prior3)) \
+        == pytest.approx(stats.beta(1.0, 3.0).logpdf(0.2))
+
+
+def test_gibbs_background_takes_the_gross_outliers():
+    """7 % gross errors near +-3e5: w0 near their share, the Gaussian part as on the inliers."""
+    rng = np.random.default_rng(5)
+    inl = _small_bimodal(400, 6)
+    m = 30
+    x = rng.permutation(np.r_[inl, rng.choice([-1.0, 1.0], m) * 3e5 + rng.normal(0.0, 50.0, m)])
+    fit = fit_mixture(x, 2, method="gibbs", num_chains=2, num_warmup=100, num_samples=100)
+    share = m / len(x)
+    w0 = fit.samples["outlier_weight"]
+    assert w0.shape == (2, 100) and fit.background is not None
+    assert abs(fit.background.weight - share) < 4 * np.sqrt(share * (1 - share) / len(x))
+    assert fit.background.low < -3e5 and fit.background.high > 3e5
+    np.testing.assert_allclose(np.sort(fit.means[:, 0]), [0.0, 4.0], atol=0.6)
+    assert np.all(np.sqrt(fit.covariances[:, 0, 0]) < 3.0)
+    assert fit.info["num_gross_outliers"] == m
+    assert np.isfinite(fit.info["r_hat_max_invariant"])

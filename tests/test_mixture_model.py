@@ -142,3 +142,52 @@ def test_default_prior_is_used_when_none(rng):
 def test_prior_predictive_needs_prior():
     with pytest.raises(ValueError, match="prior predictive"):
         mixture_model(None, 2)
+
+
+def test_outlier_background_adds_a_beta_weight_and_a_uniform_label(rng):
+    """With ``outliers`` the joint gains log Beta(w0 | 1, sum alpha0) and each observation's
+    density becomes w0 / (b - a) + (1 - w0) p_mix (scipy); with w0 = 0 it is the plain one."""
+    from toapos.models.noise import GaussianMixture, MixtureWithBackground, UniformBackground
+
+    k, n = 3, 8
+    prior, params = _prior(rng, k, 1), _params(rng, k, 1)
+    x = rng.normal(size=(n, 1)) * 3
+    bg = UniformBackground(jnp.asarray(0.0), jnp.asarray(-20.0), jnp.asarray(25.0))
+    sites = {"chol_cov": jnp.linalg.cholesky(params.covariances), "means": params.means,
+             "weights": params.weights}
+    plain, _ = log_density(mixture_model, (jnp.asarray(x), k, prior), {}, sites)
+    w, mu, cov = (np.asarray(a) for a in params)
+    p_mix = sum(w[c] * stats.norm(mu[c, 0], np.sqrt(cov[c, 0, 0])).pdf(x[:, 0]) for c in range(k))
+    for w0 in (0.0, 0.07):
+        lp, _ = log_density(mixture_model, (jnp.asarray(x), k, prior), {"outliers": bg},
+                            {**sites, "outlier_weight": jnp.asarray(w0)})
+        extra = np.sum(np.log(w0 / 45.0 + (1 - w0) * p_mix) - np.log(p_mix))
+        beta = stats.beta(1.0, float(np.sum(prior.alpha0))).logpdf(w0)
+        np.testing.assert_allclose(float(lp), float(plain) + beta + extra, rtol=1e-10)
+    d = MixtureWithBackground(GaussianMixture(params.weights, params.means,
+                                              jnp.linalg.cholesky(params.covariances)),
+                              bg._replace(weight=jnp.asarray(0.0)))
+    np.testing.assert_allclose(d.log_prob(jnp.asarray(x)),
+                               np.log(p_mix), rtol=1e-10)
+
+
+def test_background_draws_carry_the_outlier_label(key):
+    from toapos.models.noise import GaussianMixture, MixtureWithBackground, UniformBackground
+
+    mix = GaussianMixture(jnp.array([1.0]), jnp.array([[0.0]]), jnp.array([[[1.0]]]))
+    d = MixtureWithBackground(mix, UniformBackground(jnp.asarray(0.2), jnp.asarray(100.0),
+                                                     jnp.asarray(200.0)))
+    e, [s] = d.sample_with_intermediates(key, (20000,))
+    out = np.asarray(s) == -1
+    assert abs(out.mean() - 0.2) < 4 * np.sqrt(0.2 * 0.8 / 20000)
+    vals = np.asarray(e)[:, 0]
+    assert np.all((vals[out] >= 100.0) & (vals[out] <= 200.0)) and np.all(np.abs(vals[~out]) < 10)
+    assert stats.kstest((vals[out] - 100.0) / 100.0, "uniform").pvalue > 1e-3
+    # a box for D = 2: log density log(w0 / area) + ... as the scipy mixture
+    mix2 = GaussianMixture(jnp.ones(1), jnp.zeros((1, 2)), jnp.eye(2)[None])
+    box = UniformBackground(jnp.asarray(0.3), jnp.array([-10.0, -20.0]), jnp.array([10.0, 20.0]))
+    pts = np.array([[0.5, -1.0], [9.0, 19.0], [11.0, 0.0]])
+    want = np.log(0.3 / 800.0 * np.all(np.abs(pts) <= [10, 20], axis=1)
+                  + 0.7 * stats.multivariate_normal(np.zeros(2), np.eye(2)).pdf(pts))
+    np.testing.assert_allclose(MixtureWithBackground(mix2, box).log_prob(jnp.asarray(pts)), want,
+                               rtol=1e-10)

@@ -240,3 +240,27 @@ def test_compiled_sampler_vmaps_over_data_sets():
     single = run(keys[1], xs[1], priors[1])
     # the same trajectory; batched reductions round differently (~1e-9 relative)
     np.testing.assert_allclose(batched[0]["means"][1], single[0]["means"], rtol=1e-6, atol=1e-7)
+
+
+def test_outlier_background_absorbs_gross_errors():
+    """5 % gross errors spread over +-200: with outliers="uniform" NUTS puts them in the
+    background (w0 within 4 binomial sd of 0.05) and recovers the Gaussian components."""
+    rng = np.random.default_rng(3)
+    x = well_separated()
+    bad = rng.random(N) < 0.05
+    x = np.where(bad, rng.uniform(-200.0, 200.0, N), x)
+    f = fit_nuts(jax.random.PRNGKey(2), x, 2, num_warmup=WARMUP, num_samples=SAMPLES,
+                 num_chains=CHAINS, outliers="uniform")
+    w0 = f.samples["outlier_weight"]
+    assert w0.shape == (CHAINS, SAMPLES) and f.background is not None
+    share = bad.mean() * (1 - 10 / 400)  # a few gross errors land among the inliers
+    assert abs(f.background.weight - share) < 4 * np.sqrt(share * (1 - share) / N) + 0.01
+    np.testing.assert_allclose(np.sort(f.means[:, 0]), TRUE["means"], atol=0.5)
+    assert f.background.low <= x.min() and f.background.high >= x.max()
+    point = mixture_params(f.weights, f.means, f.covariances)
+    bg = nuts.UniformBackground(*(jnp.asarray(v) for v in f.background))
+    want = float(jnp.sum(mixture_log_prob(point, jnp.asarray(f.data), bg)))
+    assert f.log_likelihood == pytest.approx(want, rel=1e-10)
+    assert np.isfinite(f.info["r_hat_max_invariant"])
+    with pytest.raises(ValueError, match="outliers"):
+        fit_nuts(jax.random.PRNGKey(2), x, 2, outliers="gaussian")

@@ -36,7 +36,12 @@ import xarray as xr
 from toapos.inference.convergence import invariant_draws
 from toapos.inference.mixture_fit import MixtureFit
 from toapos.models.mixture import MixtureParams
-from toapos.models.noise import GaussianMixture, mixture_log_prob
+from toapos.models.noise import (
+    GaussianMixture,
+    MixtureWithBackground,
+    UniformBackground,
+    mixture_log_prob,
+)
 
 __all__ = ["mixture_inference_data", "pointwise_log_likelihood", "summary_table", "waic_loo"]
 
@@ -59,18 +64,33 @@ def _flat(draws: MixtureParams) -> tuple[MixtureParams, tuple[int, int]]:
     return MixtureParams(*(jnp.asarray(a.reshape((c * d,) + a.shape[2:])) for a in draws)), (c, d)
 
 
-@jax.jit
-def _pointwise(draws: MixtureParams, x: jax.Array) -> jax.Array:
-    return jax.lax.map(lambda p: mixture_log_prob(p, x), draws)
+def _background(fit: MixtureFit, num_draws: int, dtype):
+    """The per-draw outlier background ``(C * S,)`` leaves, or None for a plain mixture."""
+    if fit.background is None or "outlier_weight" not in (fit.samples or {}):
+        return None
+    w0 = jnp.asarray(np.asarray(fit.samples["outlier_weight"]).reshape(num_draws), dtype)
+    return UniformBackground(w0, *(jnp.broadcast_to(jnp.asarray(a, dtype),
+                                                    (num_draws,) + np.shape(a))
+                                   for a in (fit.background.low, fit.background.high)))
 
 
 @jax.jit
-def _replicate(keys: jax.Array, draws: MixtureParams, x: jax.Array) -> jax.Array:
-    def one(key, p):
-        chol = jnp.linalg.cholesky(p.covariances)
-        return GaussianMixture(p.weights, p.means, chol).sample(key, (x.shape[0],))
+def _pointwise(draws: MixtureParams, x: jax.Array, background=None) -> jax.Array:
+    if background is None:
+        return jax.lax.map(lambda p: mixture_log_prob(p, x), draws)
+    return jax.lax.map(lambda a: mixture_log_prob(a[0], x, a[1]), (draws, background))
 
-    return jax.lax.map(lambda a: one(*a), (keys, draws))
+
+@jax.jit
+def _replicate(keys: jax.Array, draws: MixtureParams, x: jax.Array, background=None):
+    def one(key, p, b):
+        mix = GaussianMixture(p.weights, p.means, jnp.linalg.cholesky(p.covariances))
+        d = mix if b is None else MixtureWithBackground(mix, b)
+        return d.sample(key, (x.shape[0],))
+
+    if background is None:
+        return jax.lax.map(lambda a: one(a[0], a[1], None), (keys, draws))
+    return jax.lax.map(lambda a: one(*a), (keys, draws, background))
 
 
 def _invariant(fit: MixtureFit) -> dict:
@@ -79,7 +99,12 @@ def _invariant(fit: MixtureFit) -> dict:
     if inv is None:
         if fit.data is None:
             raise ValueError("the fit carries no data; cannot evaluate label-invariant summaries")
-        inv = invariant_draws(_draws(fit), np.asarray(fit.data))
+        draws = _draws(fit)
+        bg = _background(fit, int(np.prod(draws.weights.shape[:2])), np.float64)
+        if bg is not None:
+            bg = UniformBackground(*(np.asarray(a).reshape(draws.weights.shape[:2]
+                                                            + np.shape(a)[1:]) for a in bg))
+        inv = invariant_draws(draws, np.asarray(fit.data), background=bg)
     return inv
 
 
@@ -93,6 +118,8 @@ def _posterior(fit: MixtureFit) -> tuple[dict, dict, dict]:
                  "covariances": draws.covariances,
                  "total_log_likelihood": np.asarray(inv["log_likelihood"]),
                  "log_density": np.asarray(inv["log_density"])}
+    if "outlier_weight" in (fit.samples or {}):
+        posterior["outlier_weight"] = np.asarray(fit.samples["outlier_weight"])
     dims = {"weights": ["component"], "means": ["component", "dim"],
             "covariances": ["component", "dim", "dim2"], "log_density": ["point"]}
     coords = {"point": np.arange(pts.shape[0])}
@@ -109,7 +136,8 @@ def pointwise_log_likelihood(fit: MixtureFit) -> np.ndarray:
     """
     flat, (c, d) = _flat(_draws(fit))
     x = jnp.asarray(fit.data, flat.means.dtype)
-    return np.asarray(_pointwise(flat, x)).reshape(c, d, -1)
+    bg = _background(fit, c * d, flat.means.dtype)
+    return np.asarray(_pointwise(flat, x, bg)).reshape(c, d, -1)
 
 
 def mixture_inference_data(fit: MixtureFit, *, seed: int = 0) -> az.InferenceData:
@@ -128,9 +156,10 @@ def mixture_inference_data(fit: MixtureFit, *, seed: int = 0) -> az.InferenceDat
     c, s, k, d = draws.means.shape
     flat, _ = _flat(draws)
     x = jnp.asarray(fit.data, flat.means.dtype)
-    loglik = np.asarray(_pointwise(flat, x)).reshape(c, s, -1)
+    bg = _background(fit, c * s, flat.means.dtype)
+    loglik = np.asarray(_pointwise(flat, x, bg)).reshape(c, s, -1)
     keys = jax.random.split(jax.random.PRNGKey(seed), c * s)
-    replicas = np.asarray(_replicate(keys, flat, x)).reshape(c, s, x.shape[0], d)
+    replicas = np.asarray(_replicate(keys, flat, x, bg)).reshape(c, s, x.shape[0], d)
     sample_stats = {}
     info = fit.info or {}
     if "potential_energy" in info:
@@ -197,7 +226,8 @@ def summary_table(fit: MixtureFit, *, idata: az.InferenceData | None = None) -> 
         idata = az.from_dict(posterior=posterior, dims=dims,
                              coords={"point": coords["point"]})
     names = ["weights", "means", "covariances"]
-    names += [n for n in ("total_log_likelihood", "log_density") if n in idata.posterior]
+    names += [n for n in ("outlier_weight", "total_log_likelihood", "log_density")
+              if n in idata.posterior]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         table = az.summary(idata, var_names=names, round_to="none", kind="all")

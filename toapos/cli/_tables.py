@@ -150,7 +150,7 @@ def check_work(args: argparse.Namespace, groups: dict, num_components: int, *,
         label = f" (group {args.group_by}={name})" if getattr(args, "group_by", None) else ""
         try:
             validate_data(x, k)
-            if outliers and any(m in ("em", "qb") for m in methods):
+            if outliers:
                 prepare_background(x, k, outliers)
         except ValueError as err:
             raise InputError(f"{option} {k} cannot be fitted{label}: {err}", path=args.data) \

@@ -91,7 +91,8 @@ def invariant_draws(draws: MixtureParams, x, points=None, background=None) -> di
         x: ``(N, D)`` data.
         points: ``(P, D)`` evaluation points (default :func:`invariant_points` of ``x``).
         background: optional :class:`~toapos.models.noise.UniformBackground` with ``(C, S)``
-            leaves (the outlier component of each draw).
+            leaves (the outlier component of each draw; ``low``/``high`` ``(C, S, D)`` for a
+            box).
 
     Returns:
         ``{"log_likelihood": (C, S), "log_density": (C, S, P), "points": (P, D)}`` (NumPy).
@@ -107,8 +108,8 @@ def invariant_draws(draws: MixtureParams, x, points=None, background=None) -> di
     if background is None:
         ll, ld = _invariant(flat, xj, pj)
     else:
-        bg = UniformBackground(*(jnp.asarray(np.asarray(a, dtype=np.float64).reshape(c * s),
-                                             dtype) for a in background))
+        bg = UniformBackground(*(jnp.asarray(np.asarray(a, dtype=np.float64).reshape(
+            (c * s,) + np.shape(a)[2:]), dtype) for a in background))
         ll, ld = _invariant_bg(flat, bg, xj, pj)
     return {"log_likelihood": np.asarray(ll).reshape(c, s),
             "log_density": np.asarray(ld).reshape(c, s, -1), "points": pts}

@@ -77,6 +77,7 @@ from toapos.models.noise import (
     MixtureParams,
     UniformBackground,
     background_log_prob,
+    background_log_prob_box,
     component_log_probs,
     component_log_probs_1d,
 )
@@ -278,12 +279,9 @@ def default_background(x: Array, weights: Array | None = None) -> UniformBackgro
 
 def _background_log_prob_rows(background: UniformBackground, x: Array) -> Array:
     """``(N,)`` log(w0 / volume) inside the background's range (a box for D > 1), -inf outside."""
-    low = jnp.asarray(background.low)
-    if low.ndim == 0:
+    if x.shape[1] == 1:
         return background_log_prob(background, x[:, 0])
-    inside = jnp.all((x >= low) & (x <= background.high), axis=1)
-    width = jnp.maximum(background.high - low, jnp.finfo(x.dtype).tiny)
-    return jnp.where(inside, jnp.log(background.weight) - jnp.sum(jnp.log(width)), -jnp.inf)
+    return background_log_prob_box(background, x)
 
 
 def _joint_log_probs(params: MixtureParams, x: Array, background) -> Array:

@@ -37,7 +37,7 @@ from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import gammaln, logsumexp, multigammaln
 
 from toapos.inference import em
-from toapos.models.mixture import MixturePrior
+from toapos.models.mixture import OUTLIER_CONCENTRATION, MixturePrior
 from toapos.models.noise import MixtureParams, component_log_probs, whiten
 
 __all__ = [
@@ -64,11 +64,14 @@ class GibbsSamples(NamedTuple):
         log_joint: ``(num_chains, num_warmup + num_samples)`` ``log p(e|psi_i) + log p(psi_i)``
             at the state entering iteration i (i = 0 is the prior draw).
         counts: ``(num_chains, num_samples, K)`` N_k of the labels behind each kept draw.
+        outlier_weight: ``(num_chains, num_samples)`` w0 of the outlier background [N-36], or
+            None without one.
     """
 
     params: MixtureParams
     log_joint: Array
     counts: Array
+    outlier_weight: Array | None = None
 
 
 NUM_GAMMA_PROPOSALS = 8
@@ -546,10 +549,21 @@ def _param_pass(stats: Array, u: Array, prior: MixturePrior):
     return coef, MixtureParams(weights, means, covs), nk
 
 
-def _standardise(x: Array):
-    """Per-dimension centre and scale of ``x (N, D)`` (scale 1 for a constant column)."""
-    c = jnp.mean(x, axis=0)
-    s = jnp.std(x, axis=0)
+def _standardise(x: Array, background=None):
+    """Per-dimension centre and scale of ``x (N, D)`` (scale 1 for a constant column).
+
+    With an outlier ``background`` those of the rows that are not gross outliers
+    (:func:`toapos.inference.em.gross_outliers`): a counter wrap at 3e5 m must not set the scale
+    of metre-sized errors (any affine map gives the same posterior; this one keeps the quadratic
+    features well scaled).
+    """
+    if background is None:
+        c = jnp.mean(x, axis=0)
+        s = jnp.std(x, axis=0)
+    else:
+        w = jnp.where(em.gross_outliers(x), 0.0, 1.0).astype(x.dtype)
+        c = (w @ x) / jnp.sum(w)
+        s = jnp.sqrt((w @ (x - c) ** 2) / jnp.sum(w))
     return c, jnp.where(s > 0, s, jnp.ones_like(s))
 
 
@@ -568,16 +582,80 @@ def _params_from_z(params: MixtureParams, c: Array, s: Array) -> MixtureParams:
     return MixtureParams(params.weights, c + s * params.means, params.covariances * ss)
 
 
+# ----------------------------------------------------------------------------------------------
+# The uniform outlier background in the chain [N-36]
+# ----------------------------------------------------------------------------------------------
+#
+# Density w0 U(box) + (1 - w0) sum_k pi_k N(mu_k, Sigma_k) (the convention of models/noise.py).
+# In the sampler the background is one more label, the last: its row of feature coefficients is
+# the constant log w0 + log U(z) (z standardised, U the uniform on the standardised box), and the
+# Gaussian rows carry log(1 - w0).  The prior of the NumPyro program (models/mixture.py),
+# Dir(OUTLIER_CONCENTRATION = 1, alpha0) on (w0, (1 - w0) pi), leaves pi ~ Dir(alpha0)
+# independent of w0 ~ Beta(1, sum alpha0), so given the labels (6.18)-(6.20) are unchanged for
+# the Gaussian rows and w0 | labels ~ Beta(1 + N_0, sum alpha0 + N - N_0).  The IMH move on psi
+# keeps w0 fixed (Metropolis-within-Gibbs).  A background of weight 0 stays at 0: the chain is
+# then the one without a background (up to rounding).  Its uniforms come from a stream of their
+# own, so the Gaussian part consumes the same uniforms with and without a background.
+
+_OUTLIER_UNIFORMS = 2 * _UNIFORMS_PER_GAMMA
+
+
+class _Outliers(NamedTuple):
+    """The background in the sampler's coordinates: ``log_u`` () log U(z) inside the box,
+    ``alpha_sum`` () sum alpha0 (the prior count of the Gaussian labels)."""
+
+    log_u: Array
+    alpha_sum: Array
+
+
+def _outliers_z(background, s: Array, prior: MixturePrior) -> _Outliers:
+    """The background's constants in the standardised coordinates z = (x - c) / s."""
+    d = s.shape[0]
+    width = jnp.broadcast_to(jnp.asarray(background.high - background.low, s.dtype), (d,))
+    return _Outliers(-jnp.sum(jnp.log(width / s)), jnp.sum(prior.alpha0))
+
+
+def _outlier_stream(stream: _Stream) -> _Stream:
+    """A stream of uniforms disjoint from ``stream`` (the background's draws)."""
+    if stream.seed is not None:
+        return _Stream(stream.seed ^ jnp.uint64(0xD1B54A32D192ED03), None)
+    return _Stream(None, jax.random.fold_in(stream.key, 0x6A09E667))
+
+
+def _with_outlier_row(coef: Array, w0: Array, out: _Outliers) -> Array:
+    """``(K + 1, F)``: the Gaussian rows scaled by 1 - w0, the background's constant row last."""
+    row = jnp.zeros_like(coef[:1]).at[0, 0].set(jnp.log(w0) + out.log_u)
+    return jnp.concatenate([coef.at[:, 0].add(jnp.log1p(-w0)), row])
+
+
+def _draw_outlier_weight(u: Array, n0: Array, n: int, w0: Array, out: _Outliers) -> Array:
+    """w0 | labels ~ Beta(OUTLIER_CONCENTRATION + N_0, sum alpha0 + N - N_0); 0 stays 0."""
+    shapes = jnp.stack([OUTLIER_CONCENTRATION + n0, out.alpha_sum + n - n0])
+    g = _gamma_from_uniforms(u.reshape(-1, 2), shapes)
+    return jnp.where(w0 > 0, g[0] / (g[0] + g[1]), jnp.zeros_like(w0))
+
+
+def log_outlier_prior(w0: Array, prior: MixturePrior) -> Array:
+    """log Beta(w0 | OUTLIER_CONCENTRATION, sum alpha0), the outlier share's prior."""
+    a, b = OUTLIER_CONCENTRATION, jnp.sum(prior.alpha0)
+    return (gammaln(a + b) - gammaln(a) - gammaln(b) + (a - 1.0) * jnp.log(w0)
+            + (b - 1.0) * jnp.log1p(-w0))
+
+
 def _run_fused(stream: _Stream, x: Array, prior: MixturePrior, params0: MixtureParams,
-               num_sweeps: int):
+               num_sweeps: int, background=None):
     """``num_sweeps`` fused sweeps from ``params0`` (data units in and out).
 
+    ``background``: None, or a :class:`~toapos.models.noise.UniformBackground` (data units; its
+    weight the start of w0) sampled along (see the comment block above).
+
     Returns:
-        ``(draws (T, ...), counts (T, K), log_likelihood_at_entering_state (T,))``.
+        ``(draws (T, ...), counts (T, K), log_likelihood_at_entering_state (T,), w0 (T,))``
+        (``w0`` None without a background).
     """
     n, d = x.shape
     k = prior.m0.shape[0]
-    c, s = _standardise(x)
+    c, s = _standardise(x, background)
     z = (x - c) / s
     prior_z = _prior_to_z(prior, c, s)
     phi = _features(z)
@@ -586,15 +664,32 @@ def _run_fused(stream: _Stream, x: Array, prior: MixturePrior, params0: MixtureP
     n_u = n + _UNIFORMS_PER_GAMMA * n_gamma + n_norm
     coef0 = _coefficients_from_params(_params_to_z(params0, c, s))
 
-    def sweep(coef, t):
-        u = _stream_uniforms(stream, t, n_u, x.dtype)
-        stats, ll = _label_pass(coef, phi, total, u[:n])
-        coef_next, params, nk = _param_pass(stats, u[n:], prior_z)
-        return coef_next, (params, nk, ll)
-
-    _, (draws, counts, ll) = lax.scan(sweep, coef0, jnp.arange(num_sweeps))
     log_jac = n * jnp.sum(jnp.log(s))  # p(x | psi) = p(z | psi') / prod s
-    return _params_from_z(draws, c, s), counts, ll - log_jac
+    if background is None:
+        def sweep(coef, t):
+            u = _stream_uniforms(stream, t, n_u, x.dtype)
+            stats, ll = _label_pass(coef, phi, total, u[:n])
+            coef_next, params, nk = _param_pass(stats, u[n:], prior_z)
+            return coef_next, (params, nk, ll)
+
+        _, (draws, counts, ll) = lax.scan(sweep, coef0, jnp.arange(num_sweeps))
+        return _params_from_z(draws, c, s), counts, ll - log_jac, None
+
+    out = _outliers_z(background, s, prior)
+    stream_bg = _outlier_stream(stream)
+
+    def sweep_bg(state, t):
+        coef, w0 = state
+        u = _stream_uniforms(stream, t, n_u, x.dtype)
+        stats, ll = _label_pass(_with_outlier_row(coef, w0, out), phi, total, u[:n])
+        coef_next, params, nk = _param_pass(stats[:k], u[n:], prior_z)
+        w0_next = _draw_outlier_weight(_stream_uniforms(stream_bg, t, _OUTLIER_UNIFORMS, x.dtype),
+                                       stats[k, 0], n, w0, out)
+        return (coef_next, w0_next), (params, nk, ll, w0_next)
+
+    w0_start = jnp.asarray(background.weight, x.dtype)
+    _, (draws, counts, ll, w0) = lax.scan(sweep_bg, (coef0, w0_start), jnp.arange(num_sweeps))
+    return _params_from_z(draws, c, s), counts, ll - log_jac, w0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -696,7 +791,7 @@ def _proposal_draw(q: Proposal, u: Array, p_dim: int) -> Array:
 
 
 def fit_proposal(key: Array, draws: MixtureParams, x: Array, *, num_components: int = 3,
-                 df: float = 7.0, inflation: float = 1.2) -> Proposal:
+                 df: float = 7.0, inflation: float = 1.2, background=None) -> Proposal:
     """Fit the independence proposal to label-aligned draws (leading axis ``M``, data units).
 
     The draws are mapped to u(psi) in the sampler's standardised coordinates and whitened by
@@ -713,8 +808,9 @@ def fit_proposal(key: Array, draws: MixtureParams, x: Array, *, num_components: 
         num_components: J.
         df: degrees of freedom of the t's.
         inflation: scale factor of the proposal's standard deviations.
+        background: the chain's outlier background or None (its standardisation).
     """
-    c, s = _standardise(em._as_2d(x))
+    c, s = _standardise(em._as_2d(x), background)
     u = jax.vmap(lambda p: to_unconstrained(_params_to_z(p, c, s)))(draws)
     p = u.shape[1]
     mean = jnp.mean(u, axis=0)
@@ -753,18 +849,21 @@ def _target_terms(prior: MixturePrior, proposal: Proposal, params: MixtureParams
 
 
 def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixtureParams,
-             proposal: Proposal, num_sweeps: int, num_moves: int = 1):
+             proposal: Proposal, num_sweeps: int, num_moves: int = 1, background=None):
     """``num_sweeps`` iterations of [``num_moves`` independence MH moves on psi, Gibbs sweep].
 
+    ``background``: None or a :class:`~toapos.models.noise.UniformBackground` (data units, its
+    weight the start of w0): w0 is fixed during the MH moves and drawn after the sweep's labels.
+
     Returns:
-        ``(draws (T, ...), counts (T, K), log_likelihood_at_entering_state (T,), accepted (T,))``,
-        draws in data units; the log-likelihood is that of the state after the MH moves,
-        ``accepted`` the share of accepted moves.
+        ``(draws (T, ...), counts (T, K), log_likelihood_at_entering_state (T,), accepted (T,),
+        w0 (T,) or None)``, draws in data units; the log-likelihood is that of the state after
+        the MH moves, ``accepted`` the share of accepted moves.
     """
     n, d = x.shape
     k = prior.m0.shape[0]
     p_dim = num_unconstrained(k, d)
-    c, s = _standardise(x)
+    c, s = _standardise(x, background)
     z = (x - c) / s
     prior_z = _prior_to_z(prior, c, s)
     phi = _features(z)
@@ -774,36 +873,52 @@ def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixturePar
     n_mh = n_norm_mh + _UNIFORMS_PER_GAMMA + 2
     n_u = n + n_gibbs + num_moves * n_mh
     params0_z = _params_to_z(params0, c, s)
+    out = None if background is None else _outliers_z(background, s, prior)
+    stream_bg = _outlier_stream(stream)
+    rows = k if background is None else k + 1
 
-    def step(params, t):
+    def step(state, t):
+        params, w0 = state
         u = _stream_uniforms(stream, t, n_u, x.dtype)
         u_lab, u_gibbs = u[:n], u[n: n + n_gibbs]
-        x_u = to_unconstrained(params)
-        params, chol, log_jac = from_unconstrained(x_u, k, d)
-        coef, rest = _target_terms(prior_z, proposal, params, chol, log_jac, x_u)
-        _, cum, ll = _log_lik_rows(coef @ phi)
+
+        def terms(xu):
+            p, chol, log_jac = from_unconstrained(xu, k, d)
+            coef, rest = _target_terms(prior_z, proposal, p, chol, log_jac, xu)
+            if out is not None:
+                coef = _with_outlier_row(coef, w0, out)
+            _, cum, ll = _log_lik_rows(coef @ phi)
+            return cum, ll, rest
+
+        cum, ll, rest = terms(to_unconstrained(params))
         accepted = jnp.zeros((), x.dtype)
         for j in range(num_moves):
             u_mh = u[n + n_gibbs + j * n_mh: n + n_gibbs + (j + 1) * n_mh]
-            y = _proposal_draw(proposal, u_mh[:-1], p_dim)
-            params_y, chol_y, log_jac_y = from_unconstrained(y, k, d)
-            coef_y, rest_y = _target_terms(prior_z, proposal, params_y, chol_y, log_jac_y, y)
-            _, cum_y, ll_y = _log_lik_rows(coef_y @ phi)
+            cum_y, ll_y, rest_y = terms(_proposal_draw(proposal, u_mh[:-1], p_dim))
             acc = jnp.log(u_mh[-1]) < ll_y + rest_y - ll - rest
             cum = jnp.where(acc, cum_y, cum)
             ll, rest = jnp.where(acc, ll_y, ll), jnp.where(acc, rest_y, rest)
             accepted = accepted + acc
         labels = jnp.sum(u_lab * cum[-1] > cum[:-1], axis=0)  # (6.17) at the accepted psi
-        onehot = (labels[None] == jnp.arange(k)[:, None]).astype(phi.dtype)
-        _, params_next, nk = _param_pass(onehot @ phi.T, u_gibbs, prior_z)
-        return params_next, (params_next, nk, ll, accepted / num_moves)
+        onehot = (labels[None] == jnp.arange(rows)[:, None]).astype(phi.dtype)
+        stats = onehot @ phi.T
+        _, params_next, nk = _param_pass(stats[:k], u_gibbs, prior_z)
+        if out is not None:
+            w0 = _draw_outlier_weight(_stream_uniforms(stream_bg, t, _OUTLIER_UNIFORMS, x.dtype),
+                                      stats[k, 0], n, w0, out)
+        return (params_next, w0), (params_next, nk, ll, accepted / num_moves, w0)
 
-    _, (draws, counts, ll, acc) = lax.scan(step, params0_z, jnp.arange(num_sweeps))
+    w0_start = jnp.zeros((), x.dtype) if background is None else \
+        jnp.asarray(background.weight, x.dtype)
+    _, (draws, counts, ll, acc, w0) = lax.scan(step, (params0_z, w0_start),
+                                               jnp.arange(num_sweeps))
     log_jac = n * jnp.sum(jnp.log(s))
-    return _params_from_z(draws, c, s), counts, ll - log_jac, acc
+    return (_params_from_z(draws, c, s), counts, ll - log_jac, acc,
+            None if background is None else w0)
+
 
 def run_chain(key: Array, x: Array, prior: MixturePrior, *, num_warmup: int, num_samples: int,
-              init: MixtureParams | None = None):
+              init: MixtureParams | None = None, background=None):
     """Run one chain of ``num_warmup + num_samples`` sweeps (``lax.scan``); keep the last ones.
 
     Args:
@@ -813,24 +928,33 @@ def run_chain(key: Array, x: Array, prior: MixturePrior, *, num_warmup: int, num
         num_warmup: burn-in sweeps discarded (static).
         num_samples: kept sweeps (static).
         init: start; default a draw from the prior (Algorithm 6).
+        background: optional :class:`~toapos.models.noise.UniformBackground` (data units; its
+            weight starts w0, 0 keeps it at 0) [N-36].
 
     Returns:
-        ``(params (num_samples, ...), log_joint (num_warmup + num_samples,), counts)``.
+        ``(params (num_samples, ...), log_joint (num_warmup + num_samples,), counts)``, and with
+        a background a fourth entry, the kept ``w0 (num_samples,)``; the log joint then includes
+        the background and log Beta(w0 | 1, sum alpha0).
     """
     x = em._as_2d(x)
     k_init, k_run = jax.random.split(key)
     params0 = sample_prior(k_init, prior) if init is None else init
-    draws, counts, ll = _run_fused(_make_stream(k_run), x, prior, params0,
-                                   num_warmup + num_samples)
+    draws, counts, ll, w0 = _run_fused(_make_stream(k_run), x, prior, params0,
+                                       num_warmup + num_samples, background)
     # log joint of the state entering each sweep (psi_0 = the start), vectorised after the loop
     entering = jax.tree.map(lambda a0, d: jnp.concatenate([a0[None], d[:-1]]), params0, draws)
     log_joint = ll + jax.vmap(lambda p: log_prior(p, prior))(entering)
     kept = jax.tree.map(lambda a: a[num_warmup:], draws)
-    return kept, log_joint, counts[num_warmup:]
+    if background is None:
+        return kept, log_joint, counts[num_warmup:]
+    w0_in = jnp.concatenate([jnp.asarray(background.weight, x.dtype)[None], w0[:-1]])
+    log_joint = log_joint + jnp.where(w0_in > 0, log_outlier_prior(w0_in, prior), 0.0)
+    return kept, log_joint, counts[num_warmup:], w0[num_warmup:]
 
 
 def fit_gibbs(key: Array, x: Array, prior: MixturePrior, *, num_chains: int = 4,
-              num_warmup: int = 200, num_samples: int = 1000, init: str = "prior") -> GibbsSamples:
+              num_warmup: int = 200, num_samples: int = 1000, init: str = "prior",
+              background=None) -> GibbsSamples:
     """Run ``num_chains`` chains in parallel (``vmap``); raw (not yet relabelled) draws.
 
     Args:
@@ -841,7 +965,10 @@ def fit_gibbs(key: Array, x: Array, prior: MixturePrior, *, num_chains: int = 4,
         init: ``"prior"`` (a prior draw per chain, Algorithm 6) or ``"kmeans++"`` (an independent
             k-means++ start per chain, :func:`toapos.inference.em.init_kmeans_plus_plus`; shortens
             the burn-in, since with the vague default prior an empty component drawn from the
-            prior can take tens of sweeps to find the data).
+            prior can take tens of sweeps to find the data; with a background it ignores gross
+            outliers, :func:`toapos.inference.em.init_weights`).
+        background: optional :class:`~toapos.models.noise.UniformBackground` (data units; its
+            weight starts w0 in every chain) [N-36]; ``outlier_weight`` of the result.
     """
     x = em._as_2d(x)
     keys = jax.random.split(key, num_chains)
@@ -851,12 +978,13 @@ def fit_gibbs(key: Array, x: Array, prior: MixturePrior, *, num_chains: int = 4,
 
     def chain(kc):
         k_i, k_r = jax.random.split(kc)
-        start = None if init == "prior" else em.init_kmeans_plus_plus(k_i, x, k)
+        start = None if init == "prior" else em.init_kmeans_plus_plus(
+            k_i, x, k, em.init_weights(x, None, background))
         return run_chain(k_r, x, prior, num_warmup=num_warmup, num_samples=num_samples,
-                         init=start)
+                         init=start, background=background)
 
-    params, log_joint, counts = jax.vmap(chain)(keys)
-    return GibbsSamples(params, log_joint, counts)
+    out = jax.vmap(chain)(keys)
+    return GibbsSamples(*out) if background is not None else GibbsSamples(*out, None)
 
 
 def point_estimate(samples: MixtureParams, scale: Array, how: str = "mean",
@@ -925,15 +1053,19 @@ def _z_last(draws: MixtureParams) -> MixtureParams:
     return jax.tree.map(lambda a: a[:, -1], draws)
 
 
-def _mwg_chains_impl(keys, x, prior, starts, proposal, *, num_sweeps, num_moves):
-    return jax.vmap(lambda kc, p0: _run_mwg(_make_stream(kc), x, prior, p0, proposal,
-                                            num_sweeps, num_moves))(keys, starts)
+def _mwg_chains_impl(keys, x, prior, starts, proposal, background, w0_starts, *, num_sweeps,
+                     num_moves):
+    def one(kc, p0, w0):
+        bg = None if background is None else background._replace(weight=w0)
+        return _run_mwg(_make_stream(kc), x, prior, p0, proposal, num_sweeps, num_moves, bg)
+
+    return jax.vmap(one)(keys, starts, w0_starts)
 
 
 _mwg_chains = jax.jit(_mwg_chains_impl, static_argnames=("num_sweeps", "num_moves"))
 
 
-def _proposal_from(key: Array, aligned: MixtureParams, x: Array) -> Proposal:
+def _proposal_from(key: Array, aligned: MixtureParams, x: Array, background=None) -> Proposal:
     """The t-mixture proposal from aligned draws ``(C, S, ...)``: J = 3 when there are at least
     50 P J draws, else a single t (few draws cannot support more components)."""
     flat = _flatten_chains(aligned)
@@ -941,12 +1073,12 @@ def _proposal_from(key: Array, aligned: MixtureParams, x: Array) -> Proposal:
     j = PROPOSAL_COMPONENTS
     if flat.weights.shape[0] < 50 * num_unconstrained(k, d) * j:
         j = 1
-    return _fit_proposal_jit(key, flat, x, num_components=j)
+    return _fit_proposal_jit(key, flat, x, num_components=j, background=background)
 
 
 def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int = 8,
                   num_warmup: int = 500, num_samples: int = 1000, num_moves: int = 1,
-                  init: str = "kmeans++"):
+                  init: str = "kmeans++", background=None):
     """Gibbs with independence Metropolis-Hastings moves on psi (labels summed out) [N-37].
 
     Warm-up in two stages: ``w1 = max(num_warmup // 5, 10)`` plain Algorithm-6 sweeps per chain
@@ -963,37 +1095,44 @@ def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int 
         prior: hyperparameters (6.12)-(6.14).
         num_chains, num_warmup, num_samples, num_moves: sizes (Python ints).
         init: ``"kmeans++"`` or ``"prior"`` (see :func:`fit_gibbs`).
+        background: optional :class:`~toapos.models.noise.UniformBackground` (data units, its
+            weight the start of w0) [N-36]; w0 is fixed in the MH moves, drawn in the sweeps.
 
     Returns:
-        ``(draws, acceptance)``: raw draws (``(num_chains, num_samples, ...)``, one labelling
-        across chains up to switches inside the run) and the acceptance rate of the MH moves
-        during sampling.
+        ``(draws, acceptance, w0)``: raw draws (``(num_chains, num_samples, ...)``, one labelling
+        across chains up to switches inside the run), the acceptance rate of the MH moves
+        during sampling and the ``(num_chains, num_samples)`` draws of w0 (None without a
+        background).
     """
     x = em._as_2d(x)
     k_1, k_2, k_3, k_q1, k_q2 = jax.random.split(key, 5)
     w1 = max(num_warmup // 5, 10)
     w2 = max(num_warmup - w1, 0)
-    scale = jnp.std(x, axis=0)
+    scale = _standardise(x, background)[1]
     half = w1 // 2
     raw = _fit_gibbs_jit(k_1, x, prior, num_chains=num_chains, num_warmup=w1 - half,
-                         num_samples=half, init=init)
+                         num_samples=half, init=init, background=background)
     aligned, _ = _relabel(raw.params, scale)
-    proposal = _proposal_from(k_q1, aligned, x)
+    proposal = _proposal_from(k_q1, aligned, x, background)
     start = _z_last(aligned)
+    w0 = None if background is None else raw.outlier_weight[:, -1]
     if w2 > 0:
-        warm, _, _, _ = _mwg_chains(jax.random.split(k_2, num_chains), x, prior, start,
-                                    proposal, num_sweeps=w2, num_moves=num_moves)
+        warm, _, _, _, w0_warm = _mwg_chains(jax.random.split(k_2, num_chains), x, prior, start,
+                                             proposal, background, w0, num_sweeps=w2,
+                                             num_moves=num_moves)
         aligned, _ = _relabel(warm, scale)
-        proposal = _proposal_from(k_q2, aligned, x)
+        proposal = _proposal_from(k_q2, aligned, x, background)
         start = _z_last(aligned)
-    draws, _, _, acc = _mwg_chains(jax.random.split(k_3, num_chains), x, prior, start, proposal,
-                                   num_sweeps=num_samples, num_moves=num_moves)
-    return draws, jnp.mean(acc)
+        w0 = None if background is None else w0_warm[:, -1]
+    draws, _, _, acc, w0_draws = _mwg_chains(jax.random.split(k_3, num_chains), x, prior, start,
+                                             proposal, background, w0,
+                                             num_sweeps=num_samples, num_moves=num_moves)
+    return draws, jnp.mean(acc), w0_draws
 
 
 def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_warmup=None,
                       num_samples=None, num_chains=None, point_estimate: str = "mean",
-                      init=None, kernel: str | None = None):
+                      init=None, kernel: str | None = None, outliers="uniform"):
     """Gibbs behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data).
 
     Kernels: ``"imh"`` (default, :func:`fit_gibbs_imh`: Algorithm-6 sweeps plus an independence
@@ -1006,6 +1145,12 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     (ArviZ's) of the aligned parameters and of the label-invariant summaries
     (:mod:`toapos.inference.convergence`) go into ``info``, ``converged`` requires all R-hats
     below 1.01.
+
+    ``outliers="uniform"`` (default): the outlier background of
+    :func:`toapos.inference.em.default_background` with w0 sampled (prior Beta(1, sum alpha0),
+    as the NumPyro program; ``samples["outlier_weight"]``; the point estimate's background
+    carries the posterior mean of w0) [N-36]; the default prior is then that of the rows that are
+    not gross outliers.  ``None``: the plain mixture.
     """
     import time
 
@@ -1014,6 +1159,7 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     from toapos.inference.convergence import convergence_report, invariant_draws
     from toapos.inference.fit_result import MixtureFit
     from toapos.models.mixture import default_prior
+    from toapos.models.noise import UniformBackground
 
     how = point_estimate
     if how not in ("mean", "last"):
@@ -1036,30 +1182,43 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     init = "kmeans++" if init is None else init
     if init not in ("prior", "kmeans++"):
         raise ValueError(f"gibbs init must be 'prior' or 'kmeans++', got {init!r}")
-    prior = default_prior(xj, k) if prior is None else prior
+    background, num_gross = em.prepare_background(x, k, outliers)
+    prior = default_prior(xj, k, weights=em.init_weights(xj, None, background)) \
+        if prior is None else prior
     prior = MixturePrior(*(jnp.asarray(a, xj.dtype) for a in prior))
     # the "rbg" key only seeds the starts and the per-chain SplitMix64 streams
     key = jax.random.key(seed, impl="rbg")
     info = {}
     if kernel == "imh" and k > 1:
-        raw, acc = fit_gibbs_imh(key, xj, prior, num_chains=num_chains, num_warmup=num_warmup,
-                                 num_samples=num_samples, init=init)
+        raw, acc, w0 = fit_gibbs_imh(key, xj, prior, num_chains=num_chains,
+                                     num_warmup=num_warmup, num_samples=num_samples, init=init,
+                                     background=background)
         info["acceptance"] = float(acc)
         log_joint = None
     else:
         out = _fit_gibbs_jit(key, xj, prior, num_chains=num_chains, num_warmup=num_warmup,
-                             num_samples=num_samples, init=init)
-        raw, log_joint = out.params, np.asarray(out.log_joint)
-    scale = jnp.std(xj, axis=0)
+                             num_samples=num_samples, init=init, background=background)
+        raw, log_joint, w0 = out.params, np.asarray(out.log_joint), out.outlier_weight
+    scale = _standardise(em._as_2d(xj), background)[1]
     aligned, _ = _relabel(raw, scale)
     est = (jax.tree.map(lambda a: jnp.mean(a, axis=(0, 1)), aligned) if how == "mean"
            else jax.tree.map(lambda a: a[0, -1], aligned))
-    ll = float(em.log_likelihood(est, xj))
     samples = {name: np.asarray(getattr(aligned, name)) for name in MixtureParams._fields}
-    inv = invariant_draws(aligned, np.asarray(x))
+    bg_est = bg_draws = None
+    if background is not None:
+        w0 = np.asarray(w0)
+        samples["outlier_weight"] = w0
+        bg_est = background._replace(weight=jnp.asarray(w0.mean() if how == "mean"
+                                                        else w0[0, -1], xj.dtype))
+        bg_draws = UniformBackground(w0, *(np.broadcast_to(np.asarray(a), w0.shape + np.shape(a))
+                                           for a in (background.low, background.high)))
+    ll = float(em.log_likelihood(est, xj, background=bg_est))
+    inv = invariant_draws(aligned, np.asarray(x), background=bg_draws)
     report = convergence_report(samples, inv)
     if log_joint is None:  # the kept draws' log joint, for the objective trace
         lp = np.asarray(jax.vmap(jax.vmap(lambda p: log_prior(p, prior)))(aligned))
+        if background is not None:
+            lp = lp + np.asarray(log_outlier_prior(jnp.asarray(w0), prior))
         log_joint = inv["log_likelihood"] + lp
     seconds = time.perf_counter() - t0
     info.update({
@@ -1067,9 +1226,10 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
         "num_samples": num_samples, "point_estimate": how, "max_r_hat": report["r_hat_max"],
         **report, "init": init,
         "prior": {f: np.asarray(getattr(prior, f)).tolist() for f in MixturePrior._fields},
-        "log_joint": log_joint, "invariant": inv,
+        "log_joint": log_joint, "invariant": inv, "outliers": outliers,
+        "num_gross_outliers": num_gross,
     })
-    return MixtureFit(
+    fit = MixtureFit(
         method="gibbs",
         weights=np.asarray(est.weights),
         means=np.asarray(est.means),
@@ -1082,5 +1242,8 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
         samples=samples,
         data=np.asarray(x),
         info=info,
+        background=None if bg_est is None else UniformBackground(
+            float(bg_est.weight), *(np.asarray(a, float) if np.ndim(a) else float(a)
+                                    for a in (background.low, background.high))),
     )
-
+    return em.check_background_share(fit)

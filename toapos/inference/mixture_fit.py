@@ -8,14 +8,13 @@ It validates the data, then dispatches through :data:`BACKENDS`, a table of each
 from __future__ import annotations
 
 import time
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import jax
 import numpy as np
 
-from toapos.inference.em import fit_mixture_em
+from toapos.inference.em import check_background_share, fit_mixture_em
 from toapos.inference.fit_result import (
     MixtureFit,
     check_finite_fit,
@@ -28,22 +27,21 @@ from toapos.inference.fit_result import (
 from toapos.inference.gibbs import fit_mixture_gibbs
 from toapos.inference.nuts import fit_nuts
 from toapos.inference.quasi_bayes import fit_mixture_qb
-from toapos.models.mixture import default_prior
 
 __all__ = ["BACKENDS", "METHODS", "MixtureFit", "fit_mixture", "fit_record",
            "information_criteria", "num_parameters", "validate_data", "validate_weights"]
 
 
 def fit_mixture_nuts(x, num_components, *, seed=0, prior=None, num_warmup=None,
-                     num_samples=None, num_chains=None):
-    """NUTS on the mixture program: :func:`toapos.inference.nuts.fit_nuts` with its defaults."""
+                     num_samples=None, num_chains=None, outliers="uniform"):
+    """NUTS on the mixture program: :func:`toapos.inference.nuts.fit_nuts` with its defaults
+    (500 warm-up and 500 kept draws per chain, 2 chains; the outlier background by default)."""
     t0 = time.perf_counter()
     fit = fit_nuts(
-        jax.random.PRNGKey(seed), x, num_components,
-        prior=default_prior(x, num_components) if prior is None else prior,
+        jax.random.PRNGKey(seed), x, num_components, prior=prior,
         num_warmup=500 if num_warmup is None else num_warmup,
         num_samples=500 if num_samples is None else num_samples,
-        num_chains=2 if num_chains is None else num_chains,
+        num_chains=2 if num_chains is None else num_chains, outliers=outliers,
     )
     return fit if fit.seconds else replace(fit, seconds=time.perf_counter() - t0)
 
@@ -69,9 +67,9 @@ BACKENDS: dict[str, Backend] = {
     "em": Backend(fit_mixture_em, _EMQB),
     "qb": Backend(fit_mixture_qb, (*_EMQB, "prior", "a_rule")),
     "gibbs": Backend(fit_mixture_gibbs, ("seed", "prior", "num_warmup", "num_samples",
-                                         "num_chains", "point_estimate", "init")),
+                                         "num_chains", "point_estimate", "init", "outliers")),
     "nuts": Backend(fit_mixture_nuts, ("seed", "prior", "num_warmup", "num_samples",
-                                       "num_chains")),
+                                       "num_chains", "outliers")),
 }
 """method -> (``fit_mixture_<method>``, the :func:`fit_mixture` options it takes)."""
 
@@ -130,9 +128,8 @@ def fit_mixture(
             log-likelihood ``sum_n w_n log p(x_n)`` is maximised, so integer weights fit like the
             row-expanded data; rows of weight 0 are dropped; N of AIC/BIC is ``sum(weights)``.
         outliers: ``"uniform"`` (default): a uniform outlier background over the data range
-            beside the K Gaussian components (w0 fitted; ``MixtureFit.background``) [N-36];
-            None: the plain mixture.  Methods without a background yet (see
-            :data:`BACKENDS`) warn and fit without one.
+            (a box for D > 1) beside the K Gaussian components, in every method (EM/QB fit w0,
+            Gibbs/NUTS sample it; ``MixtureFit.background``) [N-36]; None: the plain mixture.
 
     Returns:
         :class:`MixtureFit`.
@@ -154,13 +151,10 @@ def fit_mixture(
     x = validate_data(data, num_components)
     if outliers not in ("uniform", None):
         raise ValueError(f"outliers must be 'uniform' or None, got {outliers!r}")
-    if outliers is not None and not backend.outliers:
-        warnings.warn(f"{method}: no outlier background in this fitter yet; fitted without one",
-                      RuntimeWarning, stacklevel=2)
     options = {"seed": seed, "max_iter": max_iter, "tol": tol, "num_restarts": num_restarts,
                "prior": prior, "num_warmup": num_warmup, "num_samples": num_samples,
                "num_chains": num_chains, "init": init, "reg_covar": reg_covar,
                "point_estimate": point_estimate, "a_rule": a_rule, "weights": w,
                "outliers": outliers}
     fit = backend.fit(x, int(num_components), **{name: options[name] for name in backend.options})
-    return check_finite_fit(fit)
+    return check_finite_fit(check_background_share(fit))

@@ -35,10 +35,12 @@ from numpyro.infer.hmc import hmc
 from numpyro.infer.util import constrain_fn, potential_energy
 
 from toapos.inference.convergence import convergence_report, invariant_draws
+from toapos.inference.em import init_weights as em_init_weights
+from toapos.inference.em import prepare_background
 from toapos.inference.fit_result import MixtureFit
 from toapos.inference.relabel import align_labels
 from toapos.models.mixture import MixtureParams, MixturePrior, default_prior, mixture_model
-from toapos.models.noise import mixture_log_prob
+from toapos.models.noise import UniformBackground, mixture_log_prob
 
 __all__ = ["align_labels", "fit_nuts", "initial_params", "sample_chains"]
 
@@ -76,8 +78,8 @@ def initial_params(data: np.ndarray, num_components: int) -> MixtureParams:
     return MixtureParams(np.full(k, 1.0 / k), np.stack(means), np.stack(covs))
 
 
-def _model(data, prior, *, num_components):
-    mixture_model(data, num_components, prior)
+def _model(data, prior, outliers, *, num_components):
+    mixture_model(data, num_components, prior, outliers=outliers)
 
 
 @functools.partial(
@@ -103,6 +105,7 @@ def sample_chains(
     chain_method: str,
     target_accept: float,
     max_tree_depth: int,
+    outliers: UniformBackground | None = None,
 ):
     """Run NumPyro's NUTS kernel (``numpyro.infer.hmc.hmc``) for every chain, in one jit.
 
@@ -125,7 +128,7 @@ def sample_chains(
         ``sites`` (``weights``, ``means``, ``covariances``, ...) of leading shape ``(C, S)``.
     """
     model = functools.partial(_model, num_components=num_components)
-    args = (data, prior)
+    args = (data, prior, outliers)
 
     def potential(z):
         return potential_energy(model, args, {}, z)
@@ -182,6 +185,7 @@ def fit_nuts(
     chain_method: str = "sequential",
     init_jitter: float = 0.1,
     max_tree_depth: int = 10,
+    outliers: str | None = None,
 ) -> MixtureFit:
     """Sample the mixture posterior p(psi | e) (6.15)-(6.16), labels marginalised, with NUTS.
 
@@ -207,6 +211,13 @@ def fit_nuts(
             at D = 2; sequential is the default because its cost never doubles.
         init_jitter: standard deviation of the per-chain start perturbation (unconstrained).
         max_tree_depth: NUTS tree-depth cap (2^depth leapfrog steps at most).
+        outliers: ``"uniform"`` adds the uniform outlier label of
+            :func:`~toapos.models.mixture.mixture_model` over the range (a box for D > 1) of
+            :func:`toapos.inference.em.default_background` [N-36] (``samples["outlier_weight"]``
+            and ``background`` of the fit, whose weight is the posterior mean of w0; the default
+            prior and the start then come from the rows that are not gross outliers), ``None``
+            (default here; :func:`toapos.fit_mixture` defaults to ``"uniform"``) the plain
+            mixture.
 
     Degenerate data: :func:`toapos.fit_mixture` rejects them first (its ``validate_data``);
     called directly, the proper Normal-inverse-Wishart prior keeps the posterior proper, so tied
@@ -232,11 +243,16 @@ def fit_nuts(
         raise ValueError("fit_nuts needs finite data of shape (N,) or (N, D) with N >= 2")
     k = int(num_components)
     xj = jnp.asarray(x)
+    background, _ = prepare_background(x, k, outliers)
+    keep = em_init_weights(xj, None, background)  # None, or 0 on the gross outliers
     if prior is None:
-        prior = default_prior(xj, k)
+        prior = default_prior(xj, k, weights=keep)
     key_init, key_run = jax.random.split(key)
 
-    z0 = _unconstrained(initial_params(x, k), xj.dtype)
+    inliers = x if keep is None else x[np.asarray(keep) > 0]
+    z0 = _unconstrained(initial_params(inliers, k), xj.dtype)
+    if background is not None:
+        z0["outlier_weight"] = biject_to(constraints.unit_interval).inv(background.weight)
     leaves, tree = jax.tree_util.tree_flatten(z0)
     noise_keys = jax.random.split(key_init, len(leaves))
     init = jax.tree_util.tree_unflatten(
@@ -259,6 +275,7 @@ def fit_nuts(
         chain_method=chain_method,
         target_accept=float(target_accept),
         max_tree_depth=int(max_tree_depth),
+        outliers=background,
     )
     jax.block_until_ready(raw)
     t_sample = time.perf_counter() - t_sample
@@ -269,10 +286,18 @@ def fit_nuts(
     }
     potential = np.asarray(potential).reshape(-1)
     aligned, perms = align_labels(
-        flat, reference=int(np.argmin(potential)), scale=jnp.std(xj, axis=0)
+        flat, reference=int(np.argmin(potential)), scale=jnp.std(jnp.asarray(inliers), axis=0)
     )
     samples = {name: a.reshape(shape + a.shape[1:]) for name, a in aligned.items()}
-    inv = invariant_draws(MixtureParams(*(samples[n] for n in MixtureParams._fields)), x)
+    bg_draws = point_bg = None
+    if background is not None:
+        samples["outlier_weight"] = np.asarray(raw["outlier_weight"])
+        bg_draws = UniformBackground(samples["outlier_weight"], *(
+            np.broadcast_to(np.asarray(a), shape + np.shape(a))
+            for a in (background.low, background.high)))
+        point_bg = background._replace(weight=jnp.asarray(samples["outlier_weight"].mean()))
+    inv = invariant_draws(MixtureParams(*(samples[n] for n in MixtureParams._fields)), x,
+                          background=bg_draws)
     report = convergence_report(samples, inv)
 
     point = MixtureParams(
@@ -280,7 +305,7 @@ def fit_nuts(
         jnp.asarray(aligned["means"].mean(axis=0)),
         jnp.asarray(aligned["covariances"].mean(axis=0)),
     )
-    log_lik = float(jnp.sum(mixture_log_prob(point, xj)))
+    log_lik = float(jnp.sum(mixture_log_prob(point, xj, point_bg)))
     num_div = int(np.sum(np.asarray(diverging)))
     seconds = time.perf_counter() - t0
     return MixtureFit(
@@ -295,6 +320,8 @@ def fit_nuts(
         seconds=seconds,
         samples=samples,
         data=x,
+        background=None if point_bg is None else UniformBackground(
+            *(np.asarray(a, float) if np.ndim(a) else float(a) for a in point_bg)),
         info={
             "num_divergences": num_div,
             "diverging": np.asarray(diverging).reshape(shape),

@@ -314,7 +314,8 @@ def fit_mixture_qb(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
                    weights=None, outliers="uniform") -> MixtureFit:
     """QB behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data and weights).
 
-    The default prior is :func:`~toapos.models.mixture.default_prior` of the (weighted) data;
+    The default prior is :func:`~toapos.models.mixture.default_prior` of the (weighted) data
+    (with the background: of the rows that are not gross outliers);
     ``outliers="uniform"`` (default) adds the background of
     :func:`toapos.inference.em.default_background` [N-36] (no penalty on its weight).
     """
@@ -322,7 +323,10 @@ def fit_mixture_qb(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     xj = jnp.asarray(x)
     wj = None if weights is None else jnp.asarray(weights, xj.dtype)
     background, num_gross = em.prepare_background(x, num_components, outliers, weights)
-    prior = default_prior(xj, num_components, weights=wj) if prior is None else prior
+    # with a background the default prior is that of the rows that are not gross outliers:
+    # a counter wrap at 3e5 m must not set the prior scale of metre-sized errors [N-36]
+    prior = default_prior(xj, num_components, weights=em.init_weights(xj, wj, background)) \
+        if prior is None else prior
     if prior.m0.shape != (num_components, xj.shape[1]):
         raise ValueError(f"prior is for {prior.m0.shape[0]} components of dimension "
                          f"{prior.m0.shape[1]}, data need ({num_components}, {xj.shape[1]})")

@@ -18,9 +18,24 @@ import numpyro
 import numpyro.distributions as dist
 from jax import Array
 
-from toapos.models.noise import GaussianMixture, MixtureParams
+from toapos.models.noise import (
+    GaussianMixture,
+    MixtureParams,
+    MixtureWithBackground,
+    UniformBackground,
+)
 
-__all__ = ["MixtureParams", "MixturePrior", "default_prior", "log_prior", "mixture_model"]
+__all__ = [
+    "OUTLIER_CONCENTRATION",
+    "MixtureParams",
+    "MixturePrior",
+    "default_prior",
+    "log_prior",
+    "mixture_model",
+]
+
+# Dirichlet concentration of the outlier label beside alpha0 (a flat share, like alpha0 = 1)
+OUTLIER_CONCENTRATION = 1.0
 
 
 class MixturePrior(NamedTuple):
@@ -154,6 +169,7 @@ def mixture_model(
     prior: MixturePrior | None = None,
     *,
     num_observations: int | None = None,
+    outliers: UniformBackground | None = None,
 ) -> None:
     """NumPyro program of the K-component Gaussian mixture with the thesis's prior (6.12)-(6.16).
 
@@ -172,6 +188,14 @@ def mixture_model(
       :class:`toapos.models.noise.GaussianMixture` distribution (the density of
       :func:`toapos.models.noise.mixture_log_prob`).
 
+    With ``outliers`` a uniform outlier component (a box for D > 1) joins as one more label [N-36]:
+
+    - ``outlier_weight`` ``()``: w0 ~ Beta(1, sum alpha0), the outlier label's share under
+      Dir(OUTLIER_CONCENTRATION = 1, alpha0) over (w0, (1 - w0) pi) (the aggregation property
+      leaves pi ~ Dir(alpha0) independent of w0, so the Gaussian part's prior is unchanged);
+    - ``obs``: w0 U(e_n; a, b) + (1 - w0) sum_k pi^(k) N(e_n | mu^(k), Sigma^(k))
+      (:class:`toapos.models.noise.MixtureWithBackground`), with [a, b] fixed by ``outliers``.
+
     The program is exchangeable in the component labels; identifiability is restored after
     sampling by relabelling (see :mod:`toapos.inference.nuts`).
 
@@ -182,6 +206,9 @@ def mixture_model(
         prior: hyperparameters; ``None`` -> :func:`default_prior` of ``data`` (SPEC.md 8.4
             defaults, not from the thesis).
         num_observations: N when ``data`` is ``None``.
+        outliers: ``None`` (no background) or a :class:`~toapos.models.noise.UniformBackground`
+            whose ``low``/``high`` fix the outlier range [data units] (its ``weight`` is not
+            used: w0 is sampled).
 
     Example:
         >>> from numpyro.infer import MCMC, NUTS
@@ -210,5 +237,10 @@ def mixture_model(
             ),
         )
     w = numpyro.sample("weights", dist.Dirichlet(prior.alpha0))
+    obs = GaussianMixture(w, mu, chol)
+    if outliers is not None:
+        w0 = numpyro.sample("outlier_weight",
+                            dist.Beta(OUTLIER_CONCENTRATION, jnp.sum(prior.alpha0)))
+        obs = MixtureWithBackground(obs, UniformBackground(w0, outliers.low, outliers.high))
     with numpyro.plate("data", n):
-        numpyro.sample("obs", GaussianMixture(w, mu, chol), obs=x)
+        numpyro.sample("obs", obs, obs=x)

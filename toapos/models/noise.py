@@ -48,8 +48,10 @@ __all__ = [
     "GaussianNoise",
     "MixtureNoise",
     "MixtureParams",
+    "MixtureWithBackground",
     "UniformBackground",
     "background_log_prob",
+    "background_log_prob_box",
     "check_params",
     "component_log_probs",
     "component_log_probs_1d",
@@ -356,9 +358,27 @@ def background_log_prob(background: UniformBackground, x: Array) -> Array:
     return jnp.where(inside, jnp.log(background.weight) - jnp.log(width), -jnp.inf)
 
 
-def _with_background(lp: Array, x: Array, background: UniformBackground) -> Array:
-    """logaddexp(log(1 - w0) + lp, log w0 - log(b - a)), with a value-preserving -inf guard."""
-    lb = background_log_prob(background, x)
+def background_log_prob_box(background: UniformBackground, x: Array) -> Array:
+    """log(w0 / volume) inside the box [a, b] and -inf outside, for ``x (..., D)``.
+
+    ``low``/``high`` are ``(D,)`` (one range per dimension) or scalars (the same range in
+    every dimension); D = 1 is :func:`background_log_prob` of ``x[..., 0]``.
+    """
+    low, high = jnp.asarray(background.low), jnp.asarray(background.high)
+    d = jnp.shape(x)[-1]
+    inside = jnp.all((x >= low) & (x <= high), axis=-1)
+    width = jnp.maximum(high - low, jnp.finfo(jnp.result_type(x)).tiny)
+    log_volume = jnp.sum(jnp.broadcast_to(jnp.log(width), (d,)))
+    return jnp.where(inside, jnp.log(background.weight) - log_volume, -jnp.inf)
+
+
+def _with_background(lp: Array, x: Array, background: UniformBackground,
+                     lb: Array | None = None) -> Array:
+    """logaddexp(log(1 - w0) + lp, log w0 - log(b - a)), with a value-preserving -inf guard.
+
+    ``lb``: the background's log density if already known (the box of D > 1).
+    """
+    lb = background_log_prob(background, x) if lb is None else lb
     lg = jnp.log1p(-background.weight) + lp
     top = jnp.maximum(lg, lb)
     top = jnp.where(jnp.isfinite(top), top, 0.0)
@@ -402,13 +422,15 @@ def mixture_log_prob(params: MixtureParams, x: ArrayLike,
                      background: UniformBackground | None = None) -> Array:
     """Return log p(x) = log sum_k pi^(k) N(x | mu^(k), Sigma^(k)) (eq. 6.3), in log space.
 
-    Zero weights give -inf terms that ``logsumexp`` ignores.  With a ``background`` (D = 1
-    only) the density is ``w0 U(a, b) + (1 - w0) sum_k pi_k N`` (module docstring).
+    Zero weights give -inf terms that ``logsumexp`` ignores.  With a ``background`` the density
+    is ``w0 U(a, b) + (1 - w0) sum_k pi_k N`` (module docstring; a box for D > 1,
+    :func:`background_log_prob_box`).
 
     Args:
         params: ``MixtureParams`` with K components of dimension D.
         x: ``(..., D)`` points [data units].
-        background: optional :class:`UniformBackground` (scalar leaves).
+        background: optional :class:`UniformBackground` (scalar weight; scalar or ``(D,)``
+            ``low``/``high``).
 
     Returns:
         ``(...)`` log densities [log units^-D].
@@ -416,9 +438,10 @@ def mixture_log_prob(params: MixtureParams, x: ArrayLike,
     lp = jss.logsumexp(component_log_probs(params, x), axis=-1)
     if background is None:
         return lp
+    x = jnp.asarray(x)
     if params.means.shape[-1] != 1:
-        raise ValueError("a uniform outlier background needs a one-dimensional mixture")
-    return _with_background(lp, jnp.asarray(x)[..., 0], background)
+        return _with_background(lp, x, background, background_log_prob_box(background, x))
+    return _with_background(lp, x[..., 0], background)
 
 
 def mixture_cdf(params: MixtureParams, x: ArrayLike,
@@ -520,6 +543,50 @@ class GaussianMixture(dist.Distribution):
         eps = jax.random.normal(key_e, shape + self.event_shape, dtype=self.means.dtype)
         e = self.means[s] + jnp.einsum("...de,...e->...d", self.scale_tril[s], eps)
         return e, [s]
+
+    def sample(self, key, sample_shape=()):
+        return self.sample_with_intermediates(key, sample_shape)[0]
+
+
+class MixtureWithBackground(dist.Distribution):
+    """NumPyro distribution of ``w0 U(box) + (1 - w0) GaussianMixture`` (event ``(D,)``).
+
+    A pytree; ``log_prob`` is :func:`mixture_log_prob` with the background (a value-preserving
+    guard against ``-inf``); ``sample_with_intermediates(key, shape)`` returns ``(e (*shape, D),
+    [s (*shape,)])`` with ``s = -1`` for a background (outlier) draw.
+
+    Args:
+        mixture: the Gaussian part, a :class:`GaussianMixture`.
+        background: :class:`UniformBackground` with a scalar weight and scalar (D = 1) or
+            ``(D,)`` ``low``/``high``.
+    """
+
+    arg_constraints = {}
+    support = dist.constraints.real_vector
+    pytree_data_fields = ("mixture", "background")
+
+    def __init__(self, mixture: GaussianMixture, background: UniformBackground, *,
+                 validate_args=None):
+        self.mixture, self.background = mixture, background
+        super().__init__(batch_shape=(), event_shape=mixture.event_shape,
+                         validate_args=validate_args)
+
+    def log_prob(self, value: ArrayLike) -> Array:
+        value = jnp.asarray(value)
+        lp = self.mixture.log_prob(value)
+        if value.shape[-1] == 1:
+            return _with_background(lp, value[..., 0], self.background)
+        return _with_background(lp, value, self.background,
+                                background_log_prob_box(self.background, value))
+
+    def sample_with_intermediates(self, key, sample_shape=()):
+        key_m, key_o, key_u = jax.random.split(key, 3)
+        shape = tuple(sample_shape)
+        e, [s] = self.mixture.sample_with_intermediates(key_m, shape)
+        out = jax.random.uniform(key_o, shape) < self.background.weight
+        u = jax.random.uniform(key_u, shape + e.shape[-1:], dtype=e.dtype,
+                               minval=self.background.low, maxval=self.background.high)
+        return jnp.where(out[..., None], u, e), [jnp.where(out, -1, s)]
 
     def sample(self, key, sample_shape=()):
         return self.sample_with_intermediates(key, sample_shape)[0]
