@@ -54,7 +54,7 @@ def test_fit_gibbs_summary_and_idata(errors_csv, tmp_path):
                  "gibbs", "--warmup", "10", "--samples", "50", "--chains", "2", "--out",
                  str(out), "--idata", str(nc), "--quiet"]) == 0
     rec = json.loads(out.read_text())
-    assert set(rec) == FIT_KEYS | {"summary"}
+    assert set(rec) == FIT_KEYS | {"summary", "outliers"}  # gibbs samples w0 too
     row = rec["summary"][0]
     assert set(row) == {"parameter", "mean", "sd", "r_hat", "ess_bulk", "ess_tail"}
     import arviz as az
