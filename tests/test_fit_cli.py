@@ -233,14 +233,17 @@ def test_work_options_are_checked_before_any_fit(tmp_path, capsys):
     import time
 
     data, out = _outlier_table(tmp_path), tmp_path / "x.json"
+    few = tmp_path / "few.csv"
+    pd.DataFrame({"error_m": np.r_[np.random.default_rng(2).normal(size=20),
+                                   [3e5, -3e5, 3e5, 3e5, -3e5]]}).to_csv(few, index=False)
     two = tmp_path / "two.csv"
     pd.DataFrame({"a": np.random.default_rng(0).normal(size=3240),
                   "b": np.random.default_rng(1).normal(size=3240)}).to_csv(two, index=False)
     cases = [
         (["select", str(data), "--columns", "error_m", "--max-components", "500"],
          "--max-components 500: at most 50 components"),
-        (["select", str(data), "--columns", "error_m", "--max-components", "45"],
-         "--max-components 45 cannot be fitted"),
+        (["select", str(few), "--columns", "error_m", "--max-components", "7"],
+         "--max-components 7 cannot be fitted"),  # 20 inliers < J(7) = 21 with the background
         (["fit", str(data), "--columns", "error_m", "--components", "60"], "at most 50"),
         (["fit", str(data), "--columns", "error_m", "--components", "2", "--max-iter",
           "1000000"], "--max-iter 1000000: at most 100,000"),

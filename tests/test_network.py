@@ -38,19 +38,34 @@ def test_bucket_sizes():
     assert [bucket_size(n) for n in (1, 64, 65, 128, 129, 1000)] == [64, 64, 128, 128, 256, 1024]
 
 
-def test_batched_equals_per_group_fits(cells):
-    """One vmapped call per bucket = fit_mixture on each group alone (to 1e-8)."""
+@pytest.mark.parametrize("outliers", ["uniform", None])
+def test_batched_equals_per_group_fits(cells, outliers):
+    """One vmapped call per bucket = fit_mixture on each group alone (to 1e-8), with the
+    outlier background [N-36] (a group with counter-wrap rows among them) and without."""
     groups = [g[["error_m"]].to_numpy() for _, g in cells.groupby("cell")]
-    batched = fit_em_groups(groups, 2, seed=3)
+    wrap = np.r_[np.random.default_rng(9).normal(0, 2, 150), [3.4e5] * 8, [-3.4e5] * 4]
+    groups.append(wrap[:, None])
+    batched = fit_em_groups(groups, 2, seed=3, outliers=outliers)
     assert "error" in batched[5] and "free parameters" in batched[5]["error"]  # 4 rows, K = 2
     for x, b in zip(groups, batched, strict=True):
-        one = net._fit_one(x, {"num_components": 2, "method": "em", "seed": 3})
+        one = net._fit_one(x, {"num_components": 2, "method": "em", "seed": 3,
+                               "outliers": outliers})
         if "error" in one:
-            assert "error" in b
+            assert b["error"] == one["error"]
             continue
         for field in ("weights", "means", "covariances"):
             np.testing.assert_allclose(b[field], one[field], rtol=0, atol=1e-8)
         assert abs(b["log_likelihood"] - one["log_likelihood"]) < 1e-8
+        if outliers is None:
+            assert "background" not in b and "outliers" not in one
+        else:
+            assert abs(b["background"][0] - one["outliers"]["weight"]) < 1e-8
+            assert (b["background"][1], b["background"][2]) == pytest.approx(
+                (one["outliers"]["low"], one["outliers"]["high"]), abs=1e-8)
+            assert b["num_gross_outliers"] == one.get("num_gross_outliers", 0)
+    if outliers is not None:  # the wrapped rows are the background's, not a component's
+        assert batched[-1]["num_gross_outliers"] == 12
+        assert np.all(np.abs(batched[-1]["means"]) < 5)
         # (the iteration count may differ by one: the stopping rule compares an increase of
         # ~tol, which round-off can tip)
         assert abs(b["num_iterations"] - one["num_iterations"]) <= 1
@@ -148,14 +163,23 @@ def test_dask_equals_local(client, cells, tmp_path):
     d.mkdir()
     for i in range(3):
         cells.iloc[i::3].to_csv(d / f"part-{i}.csv", index=False)
-    local = net.fit_groups(d, "cell", num_components=2, large_group_rows=150)
+    # map-reduce EM for the large group fits without the outlier background [N-36]
+    local = net.fit_groups(d, "cell", num_components=2, large_group_rows=150, outliers=None)
     dask = net.fit_groups(d, "cell", num_components=2, engine="dask", client=client,
-                          large_group_rows=150)
+                          large_group_rows=150, outliers=None)
     assert local.records.keys() == dask.records.keys() and local.failed.keys() == dask.failed.keys()
     assert local.records["c004"]["fitted_by"] == "map-reduce EM"  # 200 rows > 150
     for name, rec in local.records.items():
         for field in ("weights", "means", "covariances", "log_likelihood", "num_iterations"):
             assert dask.records[name][field] == rec[field], (name, field)
+    with pytest.raises(ValueError, match="without the outlier background"):
+        net.fit_groups(d, "cell", num_components=2, large_group_rows=150)
+    # the default fit (with the background) is the same on both engines too
+    local = net.fit_groups(d, "cell", num_components=2)
+    dask = net.fit_groups(d, "cell", num_components=2, engine="dask", client=client)
+    assert local.records == {k: {**v, "seconds": local.records[k]["seconds"]}
+                             for k, v in dask.records.items()}
+    assert all("outliers" in rec for rec in local.records.values())
     workers = client.run(lambda: __import__("multiprocessing").current_process().name)
     assert len(workers) == 2
 

@@ -115,6 +115,8 @@ def _fit_one(x: np.ndarray, options: dict) -> dict:
     except ValueError as err:
         return {"n": int(len(x)), "error": str(err)}
     record = {**fit_record(fit), "n": int(len(x))}
+    if fit.info.get("num_gross_outliers"):
+        record["num_gross_outliers"] = int(fit.info["num_gross_outliers"])
     notes = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
     if notes:
         record["warning"] = notes[0]
@@ -122,7 +124,7 @@ def _fit_one(x: np.ndarray, options: dict) -> dict:
 
 
 _BATCHED = {"num_components", "method", "seed", "num_restarts", "init", "max_iter", "tol",
-            "reg_covar"}
+            "reg_covar", "outliers"}
 
 
 def _batched_records(groups: list[np.ndarray], options: dict, tick) -> list[dict]:
@@ -132,8 +134,9 @@ def _batched_records(groups: list[np.ndarray], options: dict, tick) -> list[dict
     from toapos.inference.fit_result import information_criteria, warn_collapsed
 
     kw = {k: options.get(k) for k in ("num_restarts", "init", "max_iter", "tol", "reg_covar")}
+    outliers = options.get("outliers", "uniform")
     fits = fit_em_groups(groups, options["num_components"], seed=options.get("seed", 0),
-                         tick=tick, **kw)
+                         outliers=outliers, tick=tick, **kw)
     out = []
     for x, fit in zip(groups, fits, strict=True):
         n = int(len(x))
@@ -141,7 +144,8 @@ def _batched_records(groups: list[np.ndarray], options: dict, tick) -> list[dict
             out.append({"n": n, "error": fit["error"]})
             continue
         k, d = fit["means"].shape
-        ic = information_criteria(fit["log_likelihood"], k, d, n)
+        ic = information_criteria(fit["log_likelihood"], k, d, n,
+                                  background=outliers is not None)
         record = {"method": "em", "num_components": int(k), "dim": int(d),
                   "weights": np.asarray(fit["weights"], dtype=float).tolist(),
                   "means": np.asarray(fit["means"], dtype=float).tolist(),
@@ -149,6 +153,12 @@ def _batched_records(groups: list[np.ndarray], options: dict, tick) -> list[dict
                   "log_likelihood": fit["log_likelihood"], "aic": ic["aic"], "bic": ic["bic"],
                   "num_iterations": fit["num_iterations"], "converged": fit["converged"],
                   "seconds": fit["seconds"], "n": n}
+        if "background" in fit:  # as fit_record writes it
+            w0, low, high = fit["background"]
+            record["outliers"] = {"weight": w0, "low": _json_floats(low),
+                                  "high": _json_floats(high)}
+            if fit["num_gross_outliers"]:
+                record["num_gross_outliers"] = fit["num_gross_outliers"]
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", RuntimeWarning)
             warn_collapsed(np.asarray(fit["covariances"]), np.asarray(fit["weights"]), n,
@@ -157,6 +167,11 @@ def _batched_records(groups: list[np.ndarray], options: dict, tick) -> list[dict
             record["warning"] = str(caught[0].message)
         out.append(record)
     return out
+
+
+def _json_floats(a):
+    a = np.asarray(a, dtype=float)
+    return float(a) if a.ndim == 0 else a.tolist()
 
 
 def _fit_many(names: list[str], groups: list[np.ndarray], options: dict, x64: bool,
@@ -420,12 +435,14 @@ def _sizes(part: ValuesPart) -> dict[str, int]:
 
 def _options(num_components: int, method: str, seed: int, fit_options: dict) -> dict:
     allowed = {"max_iter", "tol", "num_restarts", "num_warmup", "num_samples", "num_chains",
-               "init", "reg_covar", "a_rule", "prior", "point_estimate"}
+               "init", "reg_covar", "a_rule", "prior", "point_estimate", "outliers"}
     unknown = set(fit_options) - allowed
     if unknown:
         raise TypeError(f"fit_groups() got unexpected options {sorted(unknown)}")
+    # outliers=None (no background) is a choice, not a missing value
     return {"num_components": int(num_components), "method": method, "seed": int(seed),
-            **{k: v for k, v in fit_options.items() if v is not None}}
+            "outliers": fit_options.get("outliers", "uniform"),
+            **{k: v for k, v in fit_options.items() if v is not None and k != "outliers"}}
 
 
 def _x64() -> bool:
@@ -483,6 +500,9 @@ def fit_groups(table_or_path, by: str | None = None, *, columns: str = "error_m"
     if large_group_rows is not None and method != "em":
         raise ValueError("large_group_rows (map-reduce EM) needs method='em'")
     options = _options(num_components, method, seed, fit_options)
+    if large_group_rows is not None and options["outliers"] is not None:
+        raise ValueError("large_group_rows (map-reduce EM) fits without the outlier background: "
+                         "pass outliers=None")
     if engine == "local":
         return _fit_local(table_or_path, by, columns, where, options, large_group_rows, quiet)
     with dask_client(client, workers=workers, scheduler=scheduler) as c:
@@ -707,7 +727,7 @@ def read_fits_table(path: str | os.PathLike) -> dict:
     return {"groups": groups}
 
 
-_EXTRA_FIELDS = ("n", "warning", "fitted_by")
+_EXTRA_FIELDS = ("n", "warning", "fitted_by", "num_gross_outliers")
 
 
 def fits_json(fits: GroupFits) -> dict:

@@ -30,8 +30,14 @@ def add(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from toapos.io import (InputError, errors_from_log, read_log, summarize_errors, where_mask,
-                           write_table)
+    from toapos.io import (
+        InputError,
+        errors_from_log,
+        read_log,
+        summarize_errors,
+        where_mask,
+        write_table,
+    )
 
     out = Path(args.out)
     expect_suffix(out, "--out", ".csv", ".parquet")

@@ -10,6 +10,7 @@ from toapos.cli._shared import (
     expect_suffix,
     say,
     verb,
+    warn,
 )
 from toapos.cli._tables import (
     check_counts,
@@ -85,6 +86,14 @@ def _run_groups(args: argparse.Namespace) -> int:
                        "iterations")
     else:
         say(args, f"fitted {len(fits.records)} groups ({args.engine} engine)")
+    gross = {name: rec["num_gross_outliers"] for name, rec in fits.records.items()
+             if rec.get("num_gross_outliers")}
+    for name, count in list(gross.items())[:5]:  # as report_gross_outliers words it [N-36]
+        n = fits.records[name]["n"]
+        warn(args, f"{name}: {count:,} row(s) ({count / n:.1%}) beyond 50 robust sd of the "
+                   "median: modelled as outliers")
+    if len(gross) > 5:
+        warn(args, f"... and {len(gross) - 5} more group(s) with gross outliers")
     warned = [(name, rec["warning"]) for name, rec in fits.records.items() if "warning" in rec]
     for name, text in warned[:5]:
         say(args, f"{name}: warning: {text}")

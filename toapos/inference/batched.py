@@ -51,10 +51,12 @@ def batch_groups(size: int) -> int:
     return int(min(4096, max(1, _BATCH_ROWS // size)))
 
 
-@partial(jax.jit, static_argnames=("num_components", "num_restarts", "init", "max_iter"))
+@partial(jax.jit, static_argnames=("num_components", "num_restarts", "init", "max_iter",
+                                   "outliers"))
 def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
                  num_restarts: int = 4, init: str = "mixed", max_iter: int = 100,
-                 tol: float = em.THESIS_TOL, reg_covar: Array | None = None):
+                 tol: float = em.THESIS_TOL, reg_covar: Array | None = None,
+                 outliers: bool = True):
     """EM with restarts for a batch of padded groups, one ``vmap`` (eqs. 6.7-6.11).
 
     Args:
@@ -64,24 +66,31 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
         num_components, num_restarts, init, max_iter, tol: see :func:`toapos.inference.em.fit_em`.
         reg_covar: ``(G,)`` covariance floors [units^2]; default
             :func:`toapos.inference.em.default_reg_covar` of each group.
+        outliers: fit each group's uniform outlier background
+            (:func:`toapos.inference.em.default_background`, [N-36]) beside the K components.
 
     Returns:
-        ``(best, restart_objectives, log_likelihood, reg_covar)``: the best
-        :class:`~toapos.inference.em.EMResult` per group (leading axis G), ``(G, R)`` objectives
-        of every restart, ``(G,)`` log-likelihood (6.4) at the best parameters and ``(G,)`` the
-        floors used.
+        ``(best, restart_objectives, log_likelihood, reg_covar, gross)``: the best
+        :class:`~toapos.inference.em.EMResult` per group (leading axis G, its ``background``
+        fitted when ``outliers``), ``(G, R)`` objectives of every restart, ``(G,)``
+        log-likelihood (6.4) at the best parameters, ``(G,)`` the floors used and ``(G, S)``
+        the gross outliers (:func:`toapos.inference.em.gross_outliers`; all False without
+        ``outliers``).
     """
     if reg_covar is None:
         reg_covar = jax.vmap(lambda xg, wg: em.default_reg_covar(xg, weights=wg))(x, weights)
 
     def one(xg, wg, reg):
+        background = em.default_background(xg, wg) if outliers else None
         best, runs = em.fit_em(key, xg, num_components, num_restarts=num_restarts, init=init,
-                               max_iter=max_iter, tol=tol, reg_covar=reg, weights=wg)
-        ll = em.log_likelihood(best.params, xg, wg)
-        return best, runs.objective, ll
+                               max_iter=max_iter, tol=tol, reg_covar=reg, weights=wg,
+                               background=background)
+        ll = em.log_likelihood(best.params, xg, wg, best.background)
+        gross = em.gross_outliers(xg, wg) if outliers else jnp.zeros(wg.shape, bool)
+        return best, runs.objective, ll, gross
 
-    best, objectives, ll = jax.vmap(one)(x, weights, reg_covar)
-    return best, objectives, ll, reg_covar
+    best, objectives, ll, gross = jax.vmap(one)(x, weights, reg_covar)
+    return best, objectives, ll, reg_covar, gross
 
 
 def _padded(groups: list[np.ndarray], size: int, count: int):
@@ -99,7 +108,8 @@ def _padded(groups: list[np.ndarray], size: int, count: int):
 def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 0,
                   num_restarts: int | None = None, init: str | None = None,
                   max_iter: int | None = None, tol: float | None = None,
-                  reg_covar: float | None = None, tick=None) -> list[dict]:
+                  reg_covar: float | None = None, outliers: str | None = "uniform",
+                  tick=None) -> list[dict]:
     """Fit one K-component mixture by EM to each of many groups, batched by bucket size.
 
     Args:
@@ -108,14 +118,20 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
         seed: seed of every group's starts (``PRNGKey(seed)``, as ``fit_mixture``).
         num_restarts, init, max_iter, tol, reg_covar: as :func:`toapos.fit_mixture` (defaults 4,
             ``"mixed"``, 100, exp(-6), the MAD-based floor of each group).
+        outliers: ``"uniform"`` (default, as ``fit_mixture``) or None: the outlier background
+            [N-36]; a group with too few inliers, or whose fitted background leaves fewer inliers
+            than the J(k) parameters, gets the ``error`` ``fit_mixture`` raises.
         tick: called with the number of groups done after each batch (a progress bar).
 
     Returns:
         One dict per group, in order: the fit (``weights (K,)``, ``means (K, D)``,
         ``covariances (K, D, D)``, ``log_likelihood``, ``num_iterations``, ``converged``,
         ``reg_covar``, ``restart_log_likelihoods``, ``seconds``: the group's share of its
-        batch) or ``{"error": reason}`` for data that cannot be fitted.
+        batch; with the background ``background`` as ``(weight, low, high)`` and
+        ``num_gross_outliers``) or ``{"error": reason}`` for data that cannot be fitted.
     """
+    if outliers not in em.OUTLIER_MODELS:
+        raise ValueError(f"outliers must be 'uniform' or None, got {outliers!r}")
     k = int(num_components)
     groups = list(groups)
     out: list[dict | None] = [None] * len(groups)
@@ -131,7 +147,7 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
     options = {"num_components": k, "num_restarts": 4 if num_restarts is None else int(
         num_restarts), "init": "mixed" if init is None else init,
         "max_iter": 100 if max_iter is None else int(max_iter),
-        "tol": em.THESIS_TOL if tol is None else float(tol)}
+        "tol": em.THESIS_TOL if tol is None else float(tol), "outliers": outliers is not None}
     for size in sorted(valid):
         members = valid[size]
         per_call = batch_groups(size)
@@ -140,13 +156,25 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             t0 = time.perf_counter()
             x, w = _padded([groups[i] for i in ids], size, per_call)
             reg = None if reg_covar is None else jnp.full((per_call,), float(reg_covar))
-            best, objectives, ll, regs = jax.device_get(
+            best, objectives, ll, regs, gross = jax.device_get(
                 fit_em_batch(key, jnp.asarray(x), jnp.asarray(w), reg_covar=reg, **options))
             seconds = (time.perf_counter() - t0) / len(ids)
             for j, i in enumerate(ids):
-                if not bool(best.ok[j]):
-                    out[i] = {"error": "em: every restart produced a non-finite "
-                                       "log-likelihood"}
+                g = groups[i]
+                message = None
+                if outliers is not None:  # the checks and messages of fit_mixture, in its order
+                    far = gross[j, :len(g)]
+                    inliers = g[~far]
+                    message = em.background_data_error(len(g), len(inliers),
+                                                       len(np.unique(inliers, axis=0)), k,
+                                                       g.shape[1])
+                if message is None and not bool(best.ok[j]):
+                    message = "em: every restart produced a non-finite log-likelihood"
+                if message is None and outliers is not None:
+                    message = em.background_share_error(
+                        "em", float(best.background.weight[j]), len(g), k, g.shape[1])
+                if message is not None:
+                    out[i] = {"error": message}
                     continue
                 out[i] = {"weights": best.params.weights[j], "means": best.params.means[j],
                           "covariances": best.params.covariances[j],
@@ -155,6 +183,11 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
                           "converged": bool(best.converged[j]), "reg_covar": float(regs[j]),
                           "restart_log_likelihoods": objectives[j].tolist(),
                           "seconds": seconds}
+                if outliers is not None:
+                    bg = best.background
+                    out[i]["background"] = (float(bg.weight[j]), np.asarray(bg.low[j]),
+                                            np.asarray(bg.high[j]))
+                    out[i]["num_gross_outliers"] = int(far.sum())
             if tick is not None:
                 tick(len(ids))
     return out

@@ -874,6 +874,19 @@ def count_gross_outliers(x, weights=None) -> int:
                                                 else jnp.asarray(weights, xj.dtype)))))
 
 
+def background_data_error(n: int, num_inliers: int, num_distinct: int, num_components: int,
+                          dim: int) -> str | None:
+    """Why ``n`` rows with ``num_inliers`` inliers (``num_distinct`` distinct inlier values)
+    cannot carry a K-component mixture with the background, or None when they can [N-36]."""
+    j = num_parameters(num_components, dim, background=True)
+    if num_inliers >= j and num_distinct >= num_components:
+        return None
+    return (f"only {num_inliers} of {n} rows ({num_distinct} distinct values) lie within "
+            f"{GROSS_OUTLIER_SDS:g} robust sd of the median; the rest are gross outliers, and a "
+            f"{num_components}-component mixture with a background needs at least "
+            f"{max(j, num_components)} inlier rows (J(k), eq. 6.32) [N-36]")
+
+
 def prepare_background(x, num_components: int, outliers, weights=None):
     """The initial background of a host fit and the number of gross outliers, checked.
 
@@ -893,27 +906,33 @@ def prepare_background(x, num_components: int, outliers, weights=None):
     gross = np.asarray(gross_outliers(xj, wj))
     inliers = np.asarray(x)[~gross]
     n, d = np.asarray(x).shape
-    j = num_parameters(num_components, d, background=True)
-    if len(inliers) < j or len(np.unique(inliers, axis=0)) < num_components:
-        raise ValueError(
-            f"only {len(inliers)} of {n} rows ({len(np.unique(inliers, axis=0))} distinct "
-            f"values) lie within {GROSS_OUTLIER_SDS:g} robust sd of the median; the rest are "
-            f"gross outliers, and a {num_components}-component mixture with a background needs "
-            f"at least {max(j, num_components)} inlier rows (J(k), eq. 6.32) [N-36]")
+    message = background_data_error(n, len(inliers), len(np.unique(inliers, axis=0)),
+                                    num_components, d)
+    if message:
+        raise ValueError(message)
     return default_background(xj, wj), int(gross.sum())
+
+
+def background_share_error(method: str, weight: float, num_samples: float, num_components: int,
+                           dim: int) -> str | None:
+    """Why a fitted background of ``weight`` leaves too few inliers, or None [N-36]."""
+    inliers = (1.0 - float(weight)) * num_samples
+    j = num_parameters(num_components, dim, background=True)
+    if inliers >= j:
+        return None
+    return (f"{method}: the outlier background took {float(weight):.1%} of the rows, leaving "
+            f"{inliers:.1f} for the Gaussian components, fewer than their {j} parameters "
+            "(J(k), eq. 6.32): the data look like outliers only")
 
 
 def check_background_share(fit: MixtureFit) -> MixtureFit:
     """Raise when the fitted background leaves fewer inliers than the J(k) parameters."""
     if fit.background is None:
         return fit
-    inliers = (1.0 - float(fit.background.weight)) * fit.num_samples
-    j = num_parameters(fit.num_components, fit.dim, background=True)
-    if inliers < j:
-        raise ValueError(
-            f"{fit.method}: the outlier background took {float(fit.background.weight):.1%} of "
-            f"the rows, leaving {inliers:.1f} for the Gaussian components, fewer than their "
-            f"{j} parameters (J(k), eq. 6.32): the data look like outliers only")
+    message = background_share_error(fit.method, float(fit.background.weight), fit.num_samples,
+                                     fit.num_components, fit.dim)
+    if message:
+        raise ValueError(message)
     return fit
 
 
