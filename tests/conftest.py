@@ -4,6 +4,9 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# the CLI's persistent compilation cache stays off: tests never write to the user's cache
+# (subprocesses inherit this; tests of the cache set their own directory)
+os.environ["TOAPOS_NO_CACHE"] = "1"
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 from toapos.cli import (  # noqa: F401  (each module registers its verb on import)
     compare,
@@ -30,7 +31,7 @@ from toapos.cli import (  # noqa: F401  (each module registers its verb on impor
 )
 from toapos.cli._shared import STUDIES, VERBS, InputError, Parser, Verb, warnings_as_lines
 
-__all__ = ["build_parser", "main"]
+__all__ = ["build_parser", "compilation_cache_dir", "main"]
 
 _ORDER = ("simulate", "errors", "fit", "select", "compare", "locate", "track", "demo")
 
@@ -40,6 +41,7 @@ def _enable_x64() -> None:
 
     Set through the environment, so verbs that never use JAX (``errors``) do not import it, and
     processes started by a verb (Dask workers) inherit it; a JAX imported already is configured.
+    It also switches on JAX's persistent compilation cache (:func:`_enable_compilation_cache`).
     """
     os.environ["JAX_ENABLE_X64"] = "1"
     os.environ["JAX_PLATFORMS"] = "cpu"
@@ -48,6 +50,54 @@ def _enable_x64() -> None:
 
         jax.config.update("jax_enable_x64", True)
         jax.config.update("jax_platforms", "cpu")
+    _enable_compilation_cache()
+
+
+def compilation_cache_dir() -> Path | None:
+    """Where the CLI keeps compiled programs between runs, or None when the cache is off.
+
+    ``TOAPOS_NO_CACHE`` set to anything but ``""`` or ``"0"`` turns the cache off;
+    ``TOAPOS_CACHE_DIR`` names the directory; otherwise it is the user cache directory of the
+    platform (:func:`platformdirs.user_cache_path`: ``$XDG_CACHE_HOME/toapos/jax``, by default
+    ``~/.cache/toapos/jax`` on Linux, ``~/Library/Caches/toapos/jax`` on macOS).
+    """
+    if os.environ.get("TOAPOS_NO_CACHE", "") not in ("", "0"):
+        return None
+    if os.environ.get("TOAPOS_CACHE_DIR"):
+        return Path(os.environ["TOAPOS_CACHE_DIR"]).expanduser()
+    import platformdirs
+
+    return platformdirs.user_cache_path("toapos") / "jax"
+
+
+def _enable_compilation_cache() -> None:
+    """Persist compiled XLA programs across runs (JAX's persistent compilation cache).
+
+    Every program is cached, however quick its compilation
+    (``jax_persistent_cache_min_compile_time_secs`` 0, ``..._min_entry_size_bytes`` -1): a CLI
+    run compiles hundreds of small programs, and their sum is most of a short run's time.  The
+    cache is keyed by the program, the JAX/XLA versions and the machine, so a stale entry is
+    never used; it is a trusted directory (JAX runs what it finds there), so it lives in the
+    user's own cache directory.  A directory that cannot be created leaves the cache off (the
+    run only compiles as before).  Set through the environment like x64, so Dask workers started by a verb share the cache.
+    """
+    path = compilation_cache_dir()
+    if path is None:
+        return
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return
+    settings = {"jax_compilation_cache_dir": str(path),
+                "jax_persistent_cache_min_compile_time_secs": 0.0,
+                "jax_persistent_cache_min_entry_size_bytes": -1}
+    for name, value in settings.items():
+        os.environ[name.upper()] = str(value)
+    if "jax" in sys.modules:
+        import jax
+
+        for name, value in settings.items():
+            jax.config.update(name, value)
 
 
 def _add_study(p: argparse.ArgumentParser) -> None:
