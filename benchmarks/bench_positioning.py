@@ -1,5 +1,11 @@
 """Benchmark of the snapshot estimators (``toapos.inference.snapshot``).
 
+* ``locate_robust_ml`` (issue 12): robust ML through ``toapos.locate`` against Gauss-Newton on
+  20,000 5-station snapshots at 20 % and 25 % NLOS: time ratio (target <= 3), RMSE ratio
+  (target <= 0.8) and agreement with the exhaustive grid multi-start on a subset
+  (:func:`locate_pipeline`; ``python -m benchmarks.bench_positioning --locate-only`` runs only
+  this part);
+
 * throughput [problems/s] of vmapped Gauss-Newton on 100,000 snapshot problems and of ML under a
   LOS/NLOS mixture (6 TOA stations, a different device position per problem), compile time
   apart.  ML is multi-started from the grid search (:func:`~toapos.inference.snapshot.grid_starts`,
@@ -56,6 +62,83 @@ def _rmse(est, truth):
 
 def _p95(est, truth):
     return float(np.percentile(np.linalg.norm(np.asarray(est) - np.asarray(truth), axis=1), 95))
+
+
+def _snapshot_log(rng, n: int, share: float):
+    """A field log of ``n`` 5-station TOA snapshots (ring of radius 700 m), NLOS on ``share`` of
+    the links (bias 20 m + Exp(mean 100 m)), and the true errors ``(n, 5)``."""
+    import pandas as pd
+
+    from toapos.io import log_from_frames
+
+    ang = np.deg2rad(np.arange(0, 360, 72) + 18.0)
+    xy = 700.0 * np.stack([np.cos(ang), np.sin(ang)], 1)
+    names = list("ABCDE")
+    stations = pd.DataFrame({"station": names, "x_m": xy[:, 0], "y_m": xy[:, 1]})
+    truth = rng.uniform(-400.0, 400.0, (n, 2))
+    r = np.linalg.norm(truth[:, None] - xy[None], axis=-1)
+    nlos = rng.random(r.shape) < share
+    e = SIGMA * rng.standard_normal(r.shape) + nlos * (20.0 + rng.exponential(100.0, r.shape))
+    m = pd.DataFrame({
+        "time_s": np.repeat(np.arange(n, dtype=float), 5), "kind": "toa",
+        "station": np.tile(names, n), "ref_station": "", "value": (r + e).ravel(),
+        "true_x_m": np.repeat(truth[:, 0], 5), "true_y_m": np.repeat(truth[:, 1], 5)})
+    return log_from_frames(m, stations), e
+
+
+def locate_pipeline(quick: bool = False) -> dict:
+    """``toapos.locate`` robust ML against Gauss-Newton on 20,000 5-station snapshots (issue 12).
+
+    Time per problem of ``locate(estimator="ml", error_model=fit)`` (a K = 3 EM fit of the true
+    errors) over that of ``locate(estimator="gn")``, each the second call (compile excluded), at
+    20 % and 25 % NLOS links; the robust-vs-Gaussian RMSE ratio; and on a subset the exhaustive
+    solve (``ml_search="all"``: grid multi-start of every epoch) as the accuracy reference --
+    the share of epochs whose objective is above the exhaustive one and both RMSEs.
+    """
+    import time
+
+    from toapos.analysis.locate import locate
+    from toapos.inference.mixture_fit import fit_mixture
+
+    n = 2_000 if quick else 20_000
+    n_ref = 500 if quick else 2_000
+    out = {"num_problems": n, "num_stations": 5, "target_time_ratio": 3.0,
+           "target_rmse_ratio": 0.8}
+    rng = np.random.default_rng(12)
+
+    def second(fn):
+        fn()
+        t0 = time.perf_counter()
+        res = fn()
+        return time.perf_counter() - t0, res
+
+    def rmse(table):
+        return float(np.sqrt(np.mean(table["error_m"].to_numpy() ** 2)))
+
+    for share in (0.2, 0.25):
+        log, e = _snapshot_log(rng, n, share)
+        fit = fit_mixture(rng.choice(e.ravel(), 5000, replace=False), 3, method="em", seed=0)
+        t_gn, gn = second(lambda log=log: locate(log, estimator="gn"))
+        t_ml, ml = second(lambda log=log, fit=fit: locate(log, estimator="ml", error_model=fit))
+        head = log._replace(measurements=log.measurements.iloc[:5 * n_ref])
+        ref = locate(head, estimator="ml", error_model=fit, ml_search="all")
+        out[f"nlos_{int(share * 100)}"] = {
+            "gn_s": t_gn, "ml_s": t_ml, "time_ratio_ml_over_gn": t_ml / t_gn,
+            "rmse_gn_m": rmse(gn), "rmse_ml_m": rmse(ml),
+            "rmse_ratio_ml_over_gn": rmse(ml) / rmse(gn),
+            "exhaustive_subset": {
+                "num_problems": n_ref,
+                "rmse_ml_exhaustive_m": rmse(ref),
+                "rmse_ml_m": rmse(ml.iloc[:n_ref]),
+                "max_position_difference_m": float(np.max(np.hypot(
+                    ml["x_m"].to_numpy()[:n_ref] - ref["x_m"].to_numpy(),
+                    ml["y_m"].to_numpy()[:n_ref] - ref["y_m"].to_numpy()))),
+                "share_positions_within_1m": float(np.mean(np.hypot(
+                    ml["x_m"].to_numpy()[:n_ref] - ref["x_m"].to_numpy(),
+                    ml["y_m"].to_numpy()[:n_ref] - ref["y_m"].to_numpy()) < 1.0)),
+            },
+        }
+    return out
 
 
 def main(quick: bool = False) -> dict:
@@ -129,6 +212,7 @@ def main(quick: bool = False) -> dict:
     m_ng = ml(y_n[:n_sub], spec, g_n.theta[:n_sub], fitted, grid=True)
 
     payload = {
+        "locate_robust_ml": locate_pipeline(quick),
         "num_problems": n,
         "num_stations": m,
         "sigma_m": SIGMA,
@@ -179,4 +263,8 @@ if __name__ == "__main__":
     import json
     import sys
 
-    print(json.dumps(main("--quick" in sys.argv), indent=2, default=float))
+    if "--locate-only" in sys.argv:
+        jax.config.update("jax_enable_x64", True)
+        print(json.dumps(locate_pipeline("--quick" in sys.argv), indent=2, default=float))
+    else:
+        print(json.dumps(main("--quick" in sys.argv), indent=2, default=float))

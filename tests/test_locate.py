@@ -236,3 +236,39 @@ def test_combined_rows_carry_the_boxed_background():
     np.testing.assert_allclose(table.outlier_weight[diff], 1 - 0.9 * 0.8)
     np.testing.assert_allclose([table.outlier_low[diff], table.outlier_high[diff]], [-170, 450])
     assert set(np.unique(idx[np.asarray(ep.spec.kind) == mm.TOF])) == {tof}
+
+
+@pytest.mark.slow
+def test_robust_ml_search_finds_the_exhaustive_optimum():
+    """Issue 12 oracle: the per-epoch start search [N-37] reaches the objective of the exhaustive
+    grid multi-start (``ml_search="all"``) to 1e-6 on >= 97 % of random 5-station epochs with
+    20 % NLOS links, is lower on average, and its RMSE is no worse; robust/Gaussian RMSE <= 0.8."""
+    from toapos.analysis.error_models import load_error_model
+    from toapos.inference import snapshot as st
+    from toapos.inference.mixture_fit import fit_mixture
+
+    rng = np.random.default_rng(12)
+    n = 600
+    ang = np.deg2rad(np.arange(0, 360, 72) + 18.0)
+    xy = 700.0 * np.stack([np.cos(ang), np.sin(ang)], 1)
+    names = list("ABCDE")
+    stations = pd.DataFrame({"station": names, "x_m": xy[:, 0], "y_m": xy[:, 1]})
+    truth = rng.uniform(-400.0, 400.0, (n, 2))
+    r = np.linalg.norm(truth[:, None] - xy[None], axis=-1)
+    e = 5.0 * rng.standard_normal(r.shape) + (rng.random(r.shape) < 0.2) * (
+        20.0 + rng.exponential(100.0, r.shape))
+    m = pd.DataFrame({"time_s": np.repeat(np.arange(n, dtype=float), 5), "kind": "toa",
+                      "station": np.tile(names, n), "ref_station": "", "value": (r + e).ravel()})
+    ep = loc.epochs_from_log(log_from_frames(m, stations))
+    model = load_error_model(fit_mixture(e.ravel(), 3, method="em", seed=0))
+    gn = loc.estimate(ep, estimator="gn")
+    auto = loc.estimate(ep, estimator="ml", model=model)
+    full = loc.estimate(ep, estimator="ml", model=model, ml_search="all")
+    worse = auto.cost > full.cost + 1e-6
+    assert np.mean(worse) <= 0.03 and np.mean(auto.cost - full.cost) <= 0.0
+
+    def rmse(res):
+        return float(np.sqrt(np.mean(np.sum((res.theta - truth) ** 2, axis=1))))
+
+    assert rmse(auto) <= rmse(full) * 1.001 and rmse(auto) <= 0.8 * rmse(gn)
+    assert np.all(np.isin(auto.status, [st.OK, st.MAX_ITER]))

@@ -237,3 +237,29 @@ def test_uniform_background_density_and_its_zero_weight_case(rng):
                                lp_gauss, rtol=1e-12)
     g = jax.grad(lambda v: mixture_log_prob(params, v[None], none))(jnp.asarray(2.0))
     assert np.isfinite(float(g))
+
+
+def test_closed_form_derivatives_equal_autodiff(rng):
+    """log p, d/dx and d2/dx2 of 1-D mixtures (with and without a background) = jax.grad."""
+    from toapos.models.noise import (
+        UniformBackground,
+        mixture_log_prob_1d,
+        mixture_log_prob_derivatives_1d,
+    )
+
+    params = _random_params(rng, 3, 1)
+    x = jnp.asarray(np.r_[rng.normal(size=5) * 6, 40.0, -35.0])  # two points in the far tail
+    rows = jax.tree.map(lambda a: jnp.broadcast_to(a, (7,) + a.shape), params)
+    bg = UniformBackground(jnp.full(7, 0.03), jnp.full(7, -50.0), jnp.full(7, 60.0))
+    for back in (None, bg):
+        def one(i, v, back=back):
+            sub = jax.tree.map(lambda a: a[i], rows)
+            b = None if back is None else jax.tree.map(lambda a: a[i], back)
+            return mixture_log_prob_1d(sub, v, b)
+
+        lp, d1, d2 = mixture_log_prob_derivatives_1d(rows, x, back)
+        idx = jnp.arange(7)
+        np.testing.assert_allclose(lp, mixture_log_prob_1d(rows, x, back), rtol=1e-12)
+        np.testing.assert_allclose(d1, jax.vmap(jax.grad(one, 1))(idx, x), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(d2, jax.vmap(jax.grad(jax.grad(one, 1), 1))(idx, x),
+                                   rtol=1e-9, atol=1e-12)

@@ -350,3 +350,87 @@ def test_runaway_estimate_is_reported_as_diverged():
     assert bool(near.converged) and float(jnp.linalg.norm(near.theta - truth)) < 1e-3
     far = st.solve(y, spec, noise, jnp.asarray([2.0e6, 1.5e6]), method="dgn", max_range_factor=10.0)
     assert int(far.status) == st.DIVERGED and not bool(far.converged)
+
+
+def test_mixture_derivatives_equal_autodiff(key):
+    """Closed-form J, grad J, nabla^2 J of the mixture likelihood = jax.grad / jax.hessian."""
+    from toapos.models.noise import UniformBackground
+
+    spec = _spec("mixed", pad_to=M)
+    sig = jnp.asarray([_sigma(mm.KIND_NAMES[int(k)]) for k in spec.kind])
+    prm = _row_mixtures(M, los_nlos_params(1.0, 0.2, 30.0, 20.0)).params
+    prm = prm._replace(means=prm.means * sig[:, None, None],
+                       covariances=prm.covariances * sig[:, None, None, None] ** 2)
+    y = mm.predict(TRUTH, spec) + sig * jax.random.normal(key, (M,))
+    theta = TRUTH + jnp.array([7.0, -4.0])
+    bg = UniformBackground(jnp.full(M, 0.02), jnp.full(M, -1e3), jnp.full(M, 1e3))
+    for noise in (MixtureNoise(prm), MixtureNoise(prm, bg)):
+        j, g, h = jax.jit(st.mixture_derivatives)(theta, y, spec, noise)
+        np.testing.assert_allclose(j, negative_log_likelihood(theta, y, spec, noise), rtol=1e-12)
+        np.testing.assert_allclose(g, jax.grad(negative_log_likelihood)(theta, y, spec, noise),
+                                   rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(h, jax.hessian(negative_log_likelihood)(theta, y, spec, noise),
+                                   rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("tail", [1, 16])
+def test_solve_batch_equals_vmapped_solve(key, tail):
+    """Per-problem convergence changes the schedule, not the iterates: every field of every
+    problem equals ``vmap(solve)`` (mixture ML from far starts, so the lazy line search and the
+    stragglers' batch are both exercised)."""
+    n = N_MC
+    spec = _spec("toa", pad_to=M)
+    k1, k2, k3 = jax.random.split(key, 3)
+    nlos = jax.random.bernoulli(k1, 0.2, (n, M))
+    e = 5.0 * jax.random.normal(k2, (n, M)) + nlos * 100.0 * jax.random.exponential(k3, (n, M))
+    y = (mm.predict(TRUTH, spec) + e) * spec.mask
+    noise = _bcast(_row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 100.0)), n)
+    starts = TRUTH + jax.random.uniform(k1, (n, 2), minval=-600.0, maxval=600.0)
+    specs = _bcast(spec, n)
+    want = VSOLVE["ml"](y, specs, noise, starts)
+    got = jax.jit(partial(st.solve_batch, method="ml", stop=STOP, tail=tail))(
+        y, specs, noise, starts)
+    assert int(jnp.max(want.iterations)) > 3 * int(jnp.median(want.iterations))  # a real tail
+    for name, a, b in zip(st.StaticResult._fields, got, want, strict=True):
+        # the covariance of flat likelihoods (1e3 m^2) amplifies last-bit differences of theta
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), err_msg=name,
+                                   rtol=1e-6 if name == "cov" else 1e-9, atol=1e-9)
+
+
+def test_maximum_likelihood_batch_equals_vmapped_multistart(key):
+    """Per-start convergence and the best-start rule = ``vmap(maximum_likelihood)``."""
+    n, s = 40, 3
+    spec = _spec("toa", pad_to=M)
+    k1, k2, k3 = jax.random.split(key, 3)
+    nlos = jax.random.bernoulli(k1, 0.2, (n, M))
+    e = 5.0 * jax.random.normal(k2, (n, M)) + nlos * 100.0 * jax.random.exponential(k3, (n, M))
+    y = (mm.predict(TRUTH, spec) + e) * spec.mask
+    noise = _bcast(_row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 100.0)), n)
+    starts = TRUTH + jax.random.uniform(k1, (n, s, 2), minval=-400.0, maxval=400.0)
+    specs = _bcast(spec, n)
+    want = jax.jit(jax.vmap(partial(st.maximum_likelihood, stop=STOP)))(y, specs, noise, starts)
+    got = jax.jit(partial(st.maximum_likelihood_batch, stop=STOP, tail=8))(
+        y, specs, noise, starts)
+    np.testing.assert_allclose(got.theta, want.theta, atol=1e-8)
+    np.testing.assert_allclose(got.cost, want.cost, rtol=1e-10)
+    np.testing.assert_array_equal(got.status, want.status)
+
+
+def test_looks_gaussian_and_subset_starts(key):
+    """LOS residuals pass the core-component chi^2 test about 99 % of the time (binomial bound);
+    one gross NLOS row fails it, and a LOS-hypothesis start (that row left out) is the
+    least-squares fit of the others -- exact for noise-free LOS rows [N-37]."""
+    n = N_MC
+    spec = _spec("toa", pad_to=M)
+    noise = _row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 100.0))
+    y = mm.predict(TRUTH, spec) + 5.0 * jax.random.normal(key, (n, M))
+    ok = jax.vmap(lambda yy: st.looks_gaussian(yy * spec.mask, spec, noise, TRUTH))(y)
+    # n - 2 = 3 dof at the truth has 5 dof; the 99 % point of chi^2_3 is then passed less often
+    # than 99 %, but by far most of the time (P(chi^2_5 <= 11.34) = 0.955)
+    assert 0.90 <= float(jnp.mean(ok)) <= 1.0
+    clean = mm.predict(TRUTH, spec) * spec.mask
+    bad = clean.at[2].add(300.0)
+    assert bool(st.looks_gaussian(clean, spec, noise, TRUTH))
+    assert not bool(st.looks_gaussian(bad, spec, noise, TRUTH))
+    starts = jax.jit(st.subset_starts)(bad, spec, noise, TRUTH + jnp.array([30.0, -20.0]))
+    assert float(jnp.min(jnp.linalg.norm(starts - TRUTH, axis=1))) < 1e-3

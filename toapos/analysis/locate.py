@@ -28,8 +28,11 @@ path-loss model (``rss_model={"p0": dBm, "eta": exponent, "d0": m}``) and are on
 given and ``"rss"`` is in ``kinds``.
 
 Initialisation: linear WLS (2.10) on the epoch's range rows (toa, tof/2) when it succeeds, else the
-centroid of the epoch's stations.  ML under a mixture is multi-started from a coarse grid search
-(:func:`toapos.inference.snapshot.grid_starts`) plus the Gaussian (GN) estimate.
+centroid of the epoch's stations.  ML under a mixture starts from the Gaussian (GN) estimate; an
+epoch whose GN residuals do not look Gaussian under the model (some row off its LOS core) is
+multi-started from a coarse grid search (:func:`toapos.inference.snapshot.grid_starts`) plus the
+GN estimate [N-37].  Every (epoch, start) stops on its own
+(:func:`toapos.inference.snapshot.solve_batch`).
 """
 
 from __future__ import annotations
@@ -61,6 +64,8 @@ __all__ = [
     "epochs_from_log",
     "gauss_newton_fixes",
     "load_error_model",
+    "checked_sigma",
+    "estimate",
     "locate",
 ]
 
@@ -69,6 +74,8 @@ DEFAULT_SIGMA = {"toa": 10.0, "tof": 14.0, "tdoa": 14.0, "aoa": 0.05, "rss": 6.0
 #: The estimators of :func:`locate`.
 ESTIMATORS = ("wls", "sd", "gn", "dgn", "ml")
 _CHUNK = 1024
+_SEARCH_CHUNK = 256  # epochs per grid-search chunk
+_TAIL = 32  # stragglers' batch of the per-problem-convergence solve
 
 
 class Epochs(NamedTuple):
@@ -269,13 +276,68 @@ def _run_gaussian(y, spec, cov, theta0, *, method, stop, fallback_step):
     ))(y, spec, cov, theta0)
 
 
-@partial(jax.jit, static_argnames=("stop", "num_grid", "num_best"))
-def _run_ml_mixture(y, spec, noise, theta0, *, stop, num_grid, num_best):
-    def one(yy, ss, noise, t0):
-        starts = st.grid_starts(yy, ss, noise, t0, num_grid=num_grid, num_best=num_best)
-        return st.maximum_likelihood(yy, ss, noise, starts, stop=stop)
+@partial(jax.jit, static_argnames=("stop",))
+def _run_ml_local(y, spec, noise, theta0, *, stop):
+    """One Newton solve per epoch from ``theta0`` and whether its residuals look Gaussian."""
+    res = st.solve_batch(y, spec, noise, theta0, method="ml", stop=stop, tail=_TAIL)
+    return res, jax.vmap(st.looks_gaussian)(y, spec, noise, theta0)
 
-    return jax.vmap(one)(y, spec, noise, theta0)
+
+@partial(jax.jit, static_argnames=("stop", "num_grid", "num_best"))
+def _run_ml_search(y, spec, noise, theta0, *, stop, num_grid, num_best):
+    """Multi-start ML from the grid search of every epoch (starts solved one by one)."""
+    starts = jax.vmap(lambda yy, ss, nn, t0: st.grid_starts(
+        yy, ss, nn, t0, num_grid=num_grid, num_best=num_best))(y, spec, noise, theta0)
+    return st.maximum_likelihood_batch(y, spec, noise, starts, stop=stop, tail=2 * _TAIL)
+
+
+@partial(jax.jit, static_argnames=("stop",))
+def _run_ml_refine(y, spec, noise, theta0, local, *, stop):
+    """Multi-start ML from the LOS-hypothesis starts; the lower of it and ``local``."""
+    starts = jax.vmap(st.subset_starts)(y, spec, noise, theta0)
+    res = st.maximum_likelihood_batch(y, spec, noise, starts, stop=stop, tail=_TAIL)
+    better = (res.converged & ((res.cost < local.cost) | ~local.converged)) | (
+        ~local.converged & (res.cost < local.cost))
+    return jax.tree.map(lambda a, b: jnp.where(better.reshape(better.shape + (1,) * (a.ndim - 1)),
+                                               a, b), res, local)
+
+
+def _robust_ml(y, spec, noise, theta0, *, stop, ml_grid, ml_search):
+    """Robust ML (3.2a) of every epoch; the start search only where it is needed [N-37].
+
+    ``ml_search="auto"``: every epoch gets one Newton solve from its Gauss-Newton estimate; the
+    epochs whose GN residuals fail :func:`toapos.inference.snapshot.looks_gaussian`, or whose
+    solve did not converge, also get solves from the two best LOS-hypothesis starts
+    (:func:`toapos.inference.snapshot.subset_starts`: the fits with 0, 1 or 2 rows left out),
+    and keep the lowest objective.
+    ``"all"``: the exhaustive solve of every epoch (:func:`~toapos.inference.snapshot.grid_starts`
+    multi-start, ``ml_grid``); ``"none"``: the local solve only.  Chunks of fixed size keep
+    memory flat
+    and one compilation per chunk shape.
+    """
+    num = y.shape[0]
+    if ml_search == "all":
+        need = np.ones(num, bool)
+        res = None
+    else:
+        res, gauss = _batched(_run_ml_local, (y, spec, noise, theta0), num, stop=stop)
+        need = (~gauss | ~res.converged) if ml_search == "auto" else np.zeros(num, bool)
+    idx = np.flatnonzero(need)
+    if not idx.size:
+        return res
+    sel = jax.tree.map(lambda a: a[jnp.asarray(idx)], (y, spec, noise, theta0))
+    if res is None:  # the exhaustive multi-start solve
+        return _batched(_run_ml_search, sel, idx.size, size=_SEARCH_CHUNK, stop=stop,
+                        num_grid=ml_grid[0], num_best=ml_grid[1])
+    local = jax.tree.map(lambda a: jnp.asarray(a[idx]), res)
+    found = _batched(_run_ml_refine, sel + (local,), idx.size, size=_SEARCH_CHUNK, stop=stop)
+    return jax.tree.map(lambda a, b: _scatter(a, idx, b), res, found)
+
+
+def _scatter(a, idx, b):
+    a = np.array(a)
+    a[idx] = b
+    return a
 
 
 @partial(jax.jit, static_argnames=("weights",))
@@ -319,14 +381,64 @@ def _pad_batch(tree, a, b, size):
     return jax.tree.map(f, tree)
 
 
-def _batched(fn, trees, num, **kw):
+def _batched(fn, trees, num, size=_CHUNK, **kw):
     # chunks of a power-of-two size (at least 16): logs of similar length share one compilation
-    size = min(_CHUNK, max(16, 1 << (num - 1).bit_length()))
+    size = min(size, max(16, 1 << (num - 1).bit_length()))
     parts = []
     for a, b in _chunks(num, size):
         res = fn(*[_pad_batch(t, a, b, size) for t in trees], **kw)
         parts.append(jax.tree.map(lambda x, n=b - a: np.asarray(x[:n]), res))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+
+
+def checked_sigma(sigma: dict | None) -> dict:
+    """:data:`DEFAULT_SIGMA` overridden by ``sigma`` (checked: known kinds, positive stds)."""
+    sig = dict(DEFAULT_SIGMA)
+    for k, v in (sigma or {}).items():
+        if k not in sig:
+            raise InputError(f"sigma for unknown kind {k!r}")
+        if not (float(v) > 0 and math.isfinite(float(v))):
+            raise InputError(f"sigma of {k} must be a positive number, got {v!r}")
+        sig[k] = float(v)
+    return sig
+
+
+def estimate(ep: Epochs, *, estimator: str = "gn", model: dict | None = None,
+             sigma: dict | None = None, weights: str = "thesis", max_iter: int | None = None,
+             fallback_step: float | None = 0.125, ml_grid: tuple[int, int] = (31, 6),
+             ml_search: str = "auto", theta0=None) -> st.StaticResult:
+    """The estimator of :func:`locate` on every epoch of ``ep`` (options as there, checked).
+
+    ``model`` is a :func:`load_error_model` dict (``ml`` only); ``sigma`` the full per-kind
+    table (:func:`checked_sigma`); ``theta0`` ``(E, 2)`` [m] replaces the WLS/GN start of
+    robust ML (e.g. the previous positions of a self-calibration).  Returns the batched
+    :class:`~toapos.inference.snapshot.StaticResult` (NumPy arrays, leading axis E).
+    """
+    sig = dict(DEFAULT_SIGMA) if sigma is None else sigma
+    num_e = len(ep.time_s)
+    y = jnp.asarray(ep.y)
+    cov = _gaussian_cov(ep.spec, sig, len(ep.station_ids))
+    stop = st.StopRule(max_iter=max_iter or (500 if estimator == "sd" else 50))
+    kind = np.asarray(ep.spec.kind)
+    sig_range = jnp.asarray(np.where(kind == mm.TOF, 0.5 * sig["tof"], sig["toa"]))
+    sig_aoa = jnp.full(kind.shape, sig["aoa"])
+    if estimator == "ml" and model is not None and theta0 is not None:
+        start = np.asarray(theta0)
+    else:
+        wls = _batched(_run_wls, (y, ep.spec, cov, sig_range, sig_aoa), num_e, weights=weights)
+        if estimator == "wls":
+            return wls
+        start = np.where(wls.converged[:, None], wls.theta, np.asarray(_centroid(ep.spec)))
+        if not (estimator == "ml" and model is not None):
+            return _batched(_run_gaussian, (y, ep.spec, cov, jnp.asarray(start)), num_e,
+                            method=estimator, stop=stop, fallback_step=fallback_step)
+        gn = _batched(_run_gaussian, (y, ep.spec, cov, jnp.asarray(start)), num_e, method="gn",
+                      stop=stop, fallback_step=fallback_step)
+        start = np.where(gn.converged[:, None], gn.theta, start)
+    table, idx = row_densities(ep, model, sig)
+    noise = row_noise(table, idx)
+    return _robust_ml(y, ep.spec, noise, jnp.asarray(start), stop=stop, ml_grid=ml_grid,
+                      ml_search=ml_search)
 
 
 def locate(
@@ -342,6 +454,7 @@ def locate(
     max_iter: int | None = None,
     fallback_step: float | None = 0.125,
     ml_grid: tuple[int, int] = (31, 6),
+    ml_search: str = "auto",
 ) -> pd.DataFrame:
     """Per-epoch snapshot positions from field-log tables (DESIGN.md 5).
 
@@ -360,6 +473,9 @@ def locate(
         fallback_step: damped-GN step when no trial step decreases J [A-5] (None: stop).
         ml_grid: ``(num_grid, num_best)`` of the grid search that multi-starts robust ML
             (:func:`toapos.inference.snapshot.grid_starts`).
+        ml_search: which epochs robust ML start-searches [N-37]: ``auto`` (those whose
+            Gauss-Newton residuals do not look Gaussian under the model's core components, or
+            whose local solve fails), ``all`` (every epoch: the exhaustive solve) or ``none``.
 
     Returns:
         DataFrame, one row per epoch: ``ue, time_s, x_m, y_m, cov_xx, cov_xy, cov_yy, converged,
@@ -380,43 +496,16 @@ def locate(
         raise InputError(f"an error model needs --estimator ml (got {estimator})")
     if weights not in ("thesis", "identity", "propagated"):
         raise InputError(f"weights must be thesis, identity or propagated, got {weights!r}")
-    sig = dict(DEFAULT_SIGMA)
-    for k, v in (sigma or {}).items():
-        if k not in sig:
-            raise InputError(f"sigma for unknown kind {k!r}")
-        if not (float(v) > 0 and math.isfinite(float(v))):
-            raise InputError(f"sigma of {k} must be a positive number, got {v!r}")
-        sig[k] = float(v)
+    if ml_search not in ("auto", "all", "none"):
+        raise InputError(f"ml_search must be auto, all or none, got {ml_search!r}")
+    sig = checked_sigma(sigma)
     model = load_error_model(error_model) if error_model is not None else None
     if model is not None:
         check_groups(model)
-
     ep = epochs_from_log(measurements, stations, kinds=kinds, rss_model=rss_model)
-    num_e = len(ep.time_s)
-    y = jnp.asarray(ep.y)
-    cov = _gaussian_cov(ep.spec, sig, len(ep.station_ids))
-    stop = st.StopRule(max_iter=max_iter or (500 if estimator == "sd" else 50))
-
-    kind = np.asarray(ep.spec.kind)
-    sig_range = jnp.asarray(np.where(kind == mm.TOF, 0.5 * sig["tof"], sig["toa"]))
-    sig_aoa = jnp.full(kind.shape, sig["aoa"])
-    wls = _batched(_run_wls, (y, ep.spec, cov, sig_range, sig_aoa), num_e, weights=weights)
-    if estimator == "wls":
-        res = wls
-    else:
-        theta0 = np.where(wls.converged[:, None], wls.theta, np.asarray(_centroid(ep.spec)))
-        theta0 = jnp.asarray(theta0)
-        if estimator == "ml" and model is not None:
-            gn = _batched(_run_gaussian, (y, ep.spec, cov, theta0), num_e, method="gn",
-                          stop=stop, fallback_step=fallback_step)
-            start = np.where(gn.converged[:, None], gn.theta, np.asarray(theta0))
-            table, idx = row_densities(ep, model, sig)
-            noise = row_noise(table, idx)
-            res = _batched(_run_ml_mixture, (y, ep.spec, noise, jnp.asarray(start)), num_e,
-                           stop=stop, num_grid=ml_grid[0], num_best=ml_grid[1])
-        else:
-            res = _batched(_run_gaussian, (y, ep.spec, cov, theta0), num_e, method=estimator,
-                           stop=stop, fallback_step=fallback_step)
+    res = estimate(ep, estimator=estimator, model=model, sigma=sig, weights=weights,
+                   max_iter=max_iter, fallback_step=fallback_step, ml_grid=ml_grid,
+                   ml_search=ml_search)
 
     out = pd.DataFrame({
         "ue": pd.Series(ep.ue.astype(str), dtype=str),

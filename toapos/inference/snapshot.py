@@ -61,7 +61,12 @@ import jax.scipy.linalg as jsl
 from jax import Array, lax
 
 from toapos.models import measurements as mm
-from toapos.models.noise import GaussianNoise, MixtureParams, mixture_moments_1d
+from toapos.models.noise import (
+    GaussianNoise,
+    MixtureParams,
+    mixture_log_prob_derivatives_1d,
+    mixture_moments_1d,
+)
 from toapos.models.position import negative_log_likelihood
 
 __all__ = [
@@ -75,12 +80,19 @@ __all__ = [
     "StopRule",
     "StaticResult",
     "solve",
+    "solve_batch",
+    "mixture_derivatives",
     "steepest_descent",
     "gauss_newton",
     "damped_gauss_newton",
     "maximum_likelihood",
+    "maximum_likelihood_batch",
+    "core_components",
+    "looks_gaussian",
     "spread_starts",
     "grid_starts",
+    "grid_search",
+    "subset_starts",
     "wls_toa",
     "wls_tdoa",
     "wls_aoa",
@@ -216,11 +228,175 @@ def geometry_status(spec: mm.MeasurementSpec, *, min_rows: int = 2, collinear_to
 
 
 class _Carry(NamedTuple):
+    """State of the line-search iteration (one problem; a leading batch axis when batched)."""
+
     theta: Array
     cost: Array
     k: Array
     done: Array
     status: Array
+
+
+def _check_method(method: str, noise) -> bool:
+    """Validate ``method`` against ``noise``; True when the noise is Gaussian."""
+    if method not in ("sd", "gn", "dgn", "ml"):
+        raise ValueError(f"method must be sd, gn, dgn or ml, got {method!r}")
+    gaussian = isinstance(noise, GaussianNoise)
+    if method != "ml" and not gaussian:
+        raise ValueError(f"method {method!r} needs GaussianNoise; use method='ml' for mixtures")
+    return gaussian
+
+
+def mixture_derivatives(theta: Array, y: Array, spec: mm.MeasurementSpec, noise):
+    """J(theta), its gradient and its Hessian under independent 1-D mixture rows (3.2a).
+
+    With e_m = y_m - h_m(theta), H = dh/dtheta and the closed-form derivatives d1_m, d2_m of
+    log p_m at e_m (:func:`toapos.models.noise.mixture_log_prob_derivatives_1d`):
+    grad J = H^T d1, and nabla^2 J = -H^T diag(d2) H + sum_m d1_m nabla^2 h_m (the curvature of
+    the measurement model by autodiff of the scalar sum_m d1_m h_m(theta), d1 held fixed).
+    Equal to ``jax.grad`` / ``jax.hessian`` of :func:`negative_log_likelihood` (tested), at
+    about half their cost.
+
+    Args:
+        theta: ``(2,)`` [m]; y: ``(M,)``; spec: the stack; noise: :class:`MixtureNoise`.
+    Returns:
+        ``(J, grad (2,), hessian (2, 2))``.
+    """
+    e = mm.residual(y, theta, spec)
+    h = mm.jacobian(theta, spec)
+    lp, d1, d2 = mixture_log_prob_derivatives_1d(noise.params, e, noise.background)
+    d1 = jnp.where(spec.mask, d1, 0.0)
+    d2 = jnp.where(spec.mask, d2, 0.0)
+    curv = jax.hessian(lambda t: jnp.dot(d1, mm.predict(t, spec)))(theta)
+    hess = curv - (h * d2[:, None]).T @ h
+    return -jnp.sum(jnp.where(spec.mask, lp, 0.0)), h.T @ d1, 0.5 * (hess + hess.T)
+
+
+class _Problem(NamedTuple):
+    """The pieces of one snapshot problem that the iteration needs (static configuration apart).
+
+    ``chol`` is the Cholesky factor of R for Gaussian noise, computed once per solve (``None``
+    for mixtures).
+    """
+
+    y: Array
+    spec: mm.MeasurementSpec
+    noise: object
+    chol: Array | None
+
+
+def _make_problem(y, spec, noise) -> _Problem:
+    gaussian = isinstance(noise, GaussianNoise)
+    return _Problem(y, spec, noise, jnp.linalg.cholesky(noise.cov) if gaussian else None)
+
+
+def _cost(pr: _Problem, theta: Array) -> Array:
+    if pr.chol is not None:
+        z = jsl.solve_triangular(pr.chol, mm.residual(pr.y, theta, pr.spec), lower=True)
+        return 0.5 * jnp.sum(z * z)
+    return negative_log_likelihood(theta, pr.y, pr.spec, pr.noise)
+
+
+def _fallback_information(pr: _Problem, theta: Array) -> Array:
+    """H^T diag(1 / var_m) H + tiny ridge: Gauss-Newton with each mixture's variance."""
+    h = mm.jacobian(theta, pr.spec)
+    wgt = jnp.where(pr.spec.mask, 1.0 / _mixture_row_variance(pr.noise.params), 0.0)
+    info = (h * wgt[:, None]).T @ h
+    return info + jnp.finfo(theta.dtype).eps * jnp.trace(info) * jnp.eye(2)
+
+
+def _direction(pr: _Problem, theta: Array, method: str) -> Array:
+    """The search direction p_k of ``method`` at ``theta`` ``(2,)`` (see :func:`solve`)."""
+    if method == "ml" and pr.chol is None:
+        _, g, hm = mixture_derivatives(theta, pr.y, pr.spec, pr.noise)
+        lo, hi = _eig2(hm)
+        pd = (lo > 1e-8 * jnp.abs(hi)) & jnp.all(jnp.isfinite(hm))
+        a = jnp.where(pd, hm, _fallback_information(pr, theta))
+        return -_inv2(a) @ g
+    ew, hw = _whitened(theta, pr.y, pr.spec, pr.chol)
+    g = hw.T @ ew  # = -grad J
+    info = hw.T @ hw
+    if method == "sd":
+        curv = g @ info @ g
+        alpha0 = (g @ g) / jnp.where(curv > 0, curv, 1.0)
+        return alpha0 * g
+    info_reg = info + jnp.finfo(theta.dtype).eps * jnp.trace(info) * jnp.eye(2)
+    return _inv2(info_reg) @ g
+
+
+def _init(pr: _Problem, theta0: Array, collinear_tol: float) -> _Carry:
+    """Start state; problems whose geometry cannot determine a position start done."""
+    geo = geometry_status(pr.spec, min_rows=2, collinear_tol=collinear_tol)
+    return _Carry(theta0, _cost(pr, theta0), jnp.asarray(0), geo != OK, jnp.asarray(OK))
+
+
+def _accept(c: _Carry, p: Array, trial: Array, alphas: Array, method: str,
+            fallback_step: float | None, stop: StopRule, final_cost) -> _Carry:
+    """One iteration's bookkeeping given the direction ``p`` and the trial costs (3.3)-(3.4)."""
+    ok = jnp.isfinite(trial) & (trial < c.cost)
+    first = jnp.argmax(ok)
+    decreased = jnp.any(ok)
+    if method == "dgn" and fallback_step is not None:
+        alpha = jnp.where(decreased, alphas[first], fallback_step)
+        no_progress = jnp.asarray(False)
+    else:
+        alpha = jnp.where(decreased, alphas[first], 0.0)
+        no_progress = ~decreased
+    new_cost = jnp.where(decreased, trial[first], final_cost(alpha))
+    return _advance(c, alpha * p, new_cost, decreased, no_progress, stop)
+
+
+def _advance(c: _Carry, step_vec: Array, new_cost: Array, decreased, no_progress,
+             stop: StopRule) -> _Carry:
+    theta = c.theta + step_vec
+    step = jnp.linalg.norm(step_vec)
+    finite = jnp.all(jnp.isfinite(theta)) & jnp.isfinite(new_cost)
+    rel = jnp.abs(c.cost - new_cost) <= stop.rel_tol * jnp.abs(c.cost)
+    small = (step < stop.step_tol) | (rel & decreased) | no_progress
+    k = c.k + 1
+    status = jnp.where(
+        ~finite, DIVERGED, jnp.where(small, OK, jnp.where(k >= stop.max_iter, MAX_ITER, OK))
+    )
+    done = (~finite) | small | (k >= stop.max_iter)
+    theta = jnp.where(finite, theta, c.theta)
+    new_cost = jnp.where(finite, new_cost, c.cost)
+    return _Carry(theta, new_cost, k, done, status)
+
+
+def _step(pr: _Problem, c: _Carry, method: str, alphas: Array, stop: StopRule,
+          fallback_step: float | None) -> _Carry:
+    """One iteration of :func:`solve` (all trial steps evaluated)."""
+    p = _direction(pr, c.theta, method)
+    if method == "gn":
+        new_cost = _cost(pr, c.theta + p)
+        return _advance(c, p, new_cost, jnp.asarray(True), jnp.asarray(False), stop)
+    trial = jax.vmap(lambda a: _cost(pr, c.theta + a * p))(alphas)
+    return _accept(c, p, trial, alphas, method, fallback_step, stop,
+                   lambda a: _cost(pr, c.theta + a * p))
+
+
+def _finish(pr: _Problem, c: _Carry, cond_tol: float, collinear_tol: float,
+            max_range_factor: float) -> StaticResult:
+    """Covariance and the status rules at the last iterate (module docstring)."""
+    if pr.chol is not None:
+        _, hw = _whitened(c.theta, pr.y, pr.spec, pr.chol)
+        cov, well = _inv_spd_2x2(hw.T @ hw, cond_tol)
+        cov_source = jnp.asarray(0)
+    else:
+        _, _, hm = mixture_derivatives(c.theta, pr.y, pr.spec, pr.noise)
+        cov_obs, well_obs = _inv_spd_2x2(hm, cond_tol)
+        h = mm.jacobian(c.theta, pr.spec)
+        var = _mixture_row_variance(pr.noise.params)
+        wgt = jnp.where(pr.spec.mask, 1.0 / var, 0.0)
+        cov_fb, well_fb = _inv_spd_2x2((h * wgt[:, None]).T @ h, cond_tol)
+        cov = jnp.where(well_obs, cov_obs, cov_fb)
+        well = well_obs | well_fb
+        cov_source = jnp.where(well_obs, 1, 2)
+    geo = geometry_status(pr.spec, min_rows=2, collinear_tol=collinear_tol)
+    status = jnp.where(geo != OK, geo, jnp.where((c.status == OK) & ~well, SINGULAR, c.status))
+    status = jnp.where((geo == OK) & _runaway(c.theta, pr.spec, max_range_factor), DIVERGED,
+                       status)
+    return StaticResult(c.theta, cov, status == OK, c.k, status, c.cost, cov_source)
 
 
 def solve(
@@ -249,12 +425,14 @@ def solve(
       [A-5]) or, with ``fallback_step=None``, stop as converged.
     * ``"ml"`` maximum likelihood (3.2a) under ``noise``; alpha the largest of ``steps`` (default
       2^0..2^-12) that decreases J, stop as converged when none does.  Mixture noise: Newton
-      direction -(nabla^2 J)^-1 nabla J (Hessian by autodiff) where the Hessian is positive
+      direction -(nabla^2 J)^-1 nabla J (closed-form derivatives,
+      :func:`mixture_derivatives`) where the Hessian is positive
       definite, else the scoring-like direction with H^T diag(1 / var_m) H (var_m the variance
       of row m's mixture).  Gaussian noise: ML is WNLS (3.2c) and the
       direction is the Gauss-Newton (Fisher-scoring) one.
 
-    ``sd``/``gn``/``dgn`` need :class:`GaussianNoise`.
+    ``sd``/``gn``/``dgn`` need :class:`GaussianNoise`.  :func:`solve_batch` runs the same
+    iteration on a batch without making every problem wait for the slowest one.
 
     Args:
         y: ``(M,)`` measurements [row units]; spec: the stack; noise: the error density;
@@ -264,106 +442,94 @@ def solve(
     Returns:
         :class:`StaticResult`.
     """
-    if method not in ("sd", "gn", "dgn", "ml"):
-        raise ValueError(f"method must be sd, gn, dgn or ml, got {method!r}")
-    gaussian = isinstance(noise, GaussianNoise)
-    if method != "ml" and not gaussian:
-        raise ValueError(f"method {method!r} needs GaussianNoise; use method='ml' for mixtures")
+    _check_method(method, noise)
     theta0 = jnp.asarray(theta0)
     if steps is None:
         steps = ML_STEPS if method == "ml" else DGN_STEPS
     alphas = jnp.asarray(steps, dtype=theta0.dtype)
-    chol = jnp.linalg.cholesky(noise.cov) if gaussian else None
+    pr = _make_problem(y, spec, noise)
+    c0 = _init(pr, theta0, collinear_tol)
+    c = lax.while_loop(lambda c: ~c.done,
+                       lambda c: _step(pr, c, method, alphas, stop, fallback_step), c0)
+    return _finish(pr, c, cond_tol, collinear_tol, max_range_factor)
 
-    def cost(theta):
-        if gaussian:  # the Cholesky factor of R is computed once per solve, not per evaluation
-            z = jsl.solve_triangular(chol, mm.residual(y, theta, spec), lower=True)
-            return 0.5 * jnp.sum(z * z)
-        return negative_log_likelihood(theta, y, spec, noise)
 
-    grad = jax.grad(cost)
-    hess = jax.hessian(cost)
+def solve_batch(
+    y: Array,
+    spec: mm.MeasurementSpec,
+    noise,
+    theta0: Array,
+    *,
+    method: str = "ml",
+    stop: StopRule = DEFAULT_STOP,
+    steps: tuple[float, ...] | None = None,
+    fallback_step: float | None = 0.125,
+    collinear_tol: float = 1e-6,
+    cond_tol: float = 1e-12,
+    max_range_factor: float = 10.0,
+    tail: int = 32,
+) -> StaticResult:
+    """:func:`solve` on a batch of B problems, each stopping on its own (per-problem convergence).
 
-    def _fallback_information(theta):
-        """H^T diag(1 / var_m) H + tiny ridge: Gauss-Newton with each mixture's variance."""
-        h = mm.jacobian(theta, spec)
-        wgt = jnp.where(spec.mask, 1.0 / _mixture_row_variance(noise.params), 0.0)
-        info = (h * wgt[:, None]).T @ h
-        return info + jnp.finfo(theta.dtype).eps * jnp.trace(info) * jnp.eye(2)
+    ``jax.vmap(solve)`` runs every problem of a batch until the slowest one stops: with a few
+    problems needing 30-50 iterations where the median needs 5, the batch pays ~10x.  Here the
+    batch iterates only while more than ``tail`` problems are still running; those few are then
+    gathered into a batch of ``tail`` and finished there, so the full batch pays for the typical
+    problem and the stragglers cost ``tail / B`` per iteration (two compiled loop bodies).  The
+    line search is lazy: the first trial step (alpha = 1) is evaluated for every problem, the
+    shorter ones only in iterations where some problem needs them.  Iterates, stopping rule and
+    results are those of ``jax.vmap(solve)`` (tested); ``jit`` it with the options static.
 
-    def direction(theta):
-        if method == "ml" and not gaussian:
-            g = grad(theta)
-            hm = hess(theta)
-            hm = 0.5 * (hm + hm.T)
-            lo, hi = _eig2(hm)
-            pd = (lo > 1e-8 * jnp.abs(hi)) & jnp.all(jnp.isfinite(hm))
-            a = jnp.where(pd, hm, _fallback_information(theta))
-            return -_inv2(a) @ g, None
-        ew, hw = _whitened(theta, y, spec, chol)
-        g = hw.T @ ew  # = -grad J
-        info = hw.T @ hw
-        if method == "sd":
-            curv = g @ info @ g
-            alpha0 = (g @ g) / jnp.where(curv > 0, curv, 1.0)
-            return alpha0 * g, None
-        info_reg = info + jnp.finfo(theta.dtype).eps * jnp.trace(info) * jnp.eye(2)
-        return _inv2(info_reg) @ g, None
+    Args:
+        y: ``(B, M)``; spec: stack with a leading batch axis; noise: noise pytree with a leading
+            batch axis; theta0: ``(B, 2)`` [m]; tail: size of the stragglers' batch (static,
+            at most B).  Other options as :func:`solve`.
+    Returns:
+        :class:`StaticResult` with a leading batch axis.
+    """
+    _check_method(method, noise)
+    theta0 = jnp.asarray(theta0)
+    if steps is None:
+        steps = ML_STEPS if method == "ml" else DGN_STEPS
+    alphas = jnp.asarray(steps, dtype=theta0.dtype)
+    batch = theta0.shape[0]
+    tail = min(int(tail), batch)
+    prs = jax.vmap(_make_problem)(y, spec, noise)
+    c0 = jax.vmap(lambda pr, t0: _init(pr, t0, collinear_tol))(prs, theta0)
 
-    def body(c: _Carry) -> _Carry:
-        p, _ = direction(c.theta)
+    def body(args):
+        pr, c = args
+        live = ~c.done
+        p = jax.vmap(lambda q, t: _direction(q, t, method))(pr, c.theta)
         if method == "gn":
-            alpha = jnp.asarray(1.0, theta0.dtype)
-            new_cost = cost(c.theta + p)
-            decreased = jnp.asarray(True)
-            no_progress = jnp.asarray(False)
+            new_cost = jax.vmap(lambda q, t, d: _cost(q, t + d))(pr, c.theta, p)
+            nxt = jax.vmap(lambda cc, d, n: _advance(cc, d, n, jnp.asarray(True),
+                                                     jnp.asarray(False), stop))(c, p, new_cost)
         else:
-            trial = jax.vmap(lambda a: cost(c.theta + a * p))(alphas)
-            ok = jnp.isfinite(trial) & (trial < c.cost)
-            first = jnp.argmax(ok)
-            decreased = jnp.any(ok)
-            if method == "dgn" and fallback_step is not None:
-                alpha = jnp.where(decreased, alphas[first], fallback_step)
-                no_progress = jnp.asarray(False)
-            else:
-                alpha = jnp.where(decreased, alphas[first], 0.0)
-                no_progress = ~decreased
-            new_cost = jnp.where(decreased, trial[first], cost(c.theta + alpha * p))
-        theta = c.theta + alpha * p
-        step = jnp.linalg.norm(alpha * p)
-        finite = jnp.all(jnp.isfinite(theta)) & jnp.isfinite(new_cost)
-        rel = jnp.abs(c.cost - new_cost) <= stop.rel_tol * jnp.abs(c.cost)
-        small = (step < stop.step_tol) | (rel & decreased) | no_progress
-        k = c.k + 1
-        status = jnp.where(
-            ~finite, DIVERGED, jnp.where(small, OK, jnp.where(k >= stop.max_iter, MAX_ITER, OK))
-        )
-        done = (~finite) | small | (k >= stop.max_iter)
-        theta = jnp.where(finite, theta, c.theta)
-        new_cost = jnp.where(finite, new_cost, c.cost)
-        return _Carry(theta, new_cost, k, done, status)
+            first = jax.vmap(lambda q, t, d: _cost(q, t + alphas[0] * d))(pr, c.theta, p)
+            need = live & ~(jnp.isfinite(first) & (first < c.cost))
+            others = lax.cond(
+                jnp.any(need),
+                lambda: jax.vmap(lambda q, t, d: jax.vmap(lambda a: _cost(q, t + a * d))(
+                    alphas[1:]))(pr, c.theta, p),
+                lambda: jnp.full((first.shape[0], alphas.shape[0] - 1), jnp.inf, first.dtype),
+            )
+            trial = jnp.concatenate([first[:, None], others], axis=1)
+            nxt = jax.vmap(lambda q, cc, d, tr: _accept(
+                cc, d, tr, alphas, method, fallback_step, stop,
+                lambda a: _cost(q, cc.theta + a * d)))(pr, c, p, trial)
+        keep = lambda new, old: jnp.where(  # noqa: E731
+            live.reshape(live.shape + (1,) * (new.ndim - 1)), new, old)
+        return pr, jax.tree.map(keep, nxt, c)
 
-    geo = geometry_status(spec, min_rows=2, collinear_tol=collinear_tol)
-    c0 = _Carry(theta0, cost(theta0), jnp.asarray(0), geo != OK, jnp.asarray(OK))
-    c = lax.while_loop(lambda c: ~c.done, body, c0)
-
-    # covariance at the solution
-    if gaussian:
-        _, hw = _whitened(c.theta, y, spec, chol)
-        cov, well = _inv_spd_2x2(hw.T @ hw, cond_tol)
-        cov_source = jnp.asarray(0)
-    else:
-        cov_obs, well_obs = _inv_spd_2x2(hess(c.theta), cond_tol)
-        h = mm.jacobian(c.theta, spec)
-        var = _mixture_row_variance(noise.params)
-        wgt = jnp.where(spec.mask, 1.0 / var, 0.0)
-        cov_fb, well_fb = _inv_spd_2x2((h * wgt[:, None]).T @ h, cond_tol)
-        cov = jnp.where(well_obs, cov_obs, cov_fb)
-        well = well_obs | well_fb
-        cov_source = jnp.where(well_obs, 1, 2)
-    status = jnp.where(geo != OK, geo, jnp.where((c.status == OK) & ~well, SINGULAR, c.status))
-    status = jnp.where((geo == OK) & _runaway(c.theta, spec, max_range_factor), DIVERGED, status)
-    return StaticResult(c.theta, cov, status == OK, c.k, status, c.cost, cov_source)
+    # the full batch while more than ``tail`` problems run; then the stragglers on their own
+    _, c = lax.while_loop(lambda a: jnp.sum(~a[1].done) > tail, body, (prs, c0))
+    idx = jnp.argsort(c.done, stable=True)[:tail]
+    sub = jax.tree.map(lambda a: a[idx], (prs, c))
+    _, sub_c = lax.while_loop(lambda a: jnp.any(~a[1].done), body, sub)
+    c = jax.tree.map(lambda a, b: a.at[idx].set(b), c, sub_c)
+    return jax.vmap(lambda pr, cc: _finish(pr, cc, cond_tol, collinear_tol, max_range_factor))(
+        prs, c)
 
 
 def _runaway(theta: Array, spec: mm.MeasurementSpec, factor: float) -> Array:
@@ -430,6 +596,13 @@ def grid_starts(
     mixture the likelihood has one basin per hypothesis of which rows are NLOS; the grid finds the
     basins that a local search from a Gaussian estimate misses.
     """
+    pts, c, _ = _coarse_grid(y, spec, noise, num_grid, margin)
+    best = jnp.argsort(_local_minima_score(c, num_grid))[:num_best]
+    return jnp.concatenate([spread_starts(theta0, spec, 2), pts[best]])
+
+
+def _coarse_grid(y, spec, noise, num_grid, margin):
+    """Grid points ``(G^2, 2)``, J on them ``(G, G)`` and the spacing ``(2,)`` (see grid_starts)."""
     w = spec.mask[:, None]
     big = jnp.asarray(jnp.finfo(spec.station.dtype).max / 4, spec.station.dtype)
     lo = jnp.min(jnp.where(w, spec.station, big), axis=0)
@@ -441,15 +614,112 @@ def grid_starts(
     pts = jnp.stack(jnp.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
     c = jax.vmap(lambda p: negative_log_likelihood(p, y, spec, noise))(pts)
     c = jnp.where(jnp.isfinite(c), c, jnp.inf).reshape(num_grid, num_grid)
+    return pts, c, (hi - lo + 2 * pad) / (num_grid - 1)
+
+
+def _local_minima_score(c, num_grid):
+    """J at the grid's local minima (3x3 neighbourhood), +inf elsewhere ``(G^2,)``."""
     cp = jnp.pad(c, 1, constant_values=jnp.inf)
     neigh = jnp.stack([
         cp[1 + di:1 + di + num_grid, 1 + dj:1 + dj + num_grid]
         for di in (-1, 0, 1) for dj in (-1, 0, 1) if (di, dj) != (0, 0)
     ])
     is_min = jnp.all(c <= neigh, axis=0)
-    score = jnp.where(is_min, c, jnp.inf).reshape(-1)
-    best = jnp.argsort(score)[:num_best]
-    return jnp.concatenate([spread_starts(theta0, spec, 2), pts[best]])
+    return jnp.where(is_min, c, jnp.inf).reshape(-1)
+
+
+def _best_start(res: StaticResult) -> StaticResult:
+    """The start with the lowest objective among the converged ones (all, when none converged)."""
+    score = jnp.where(res.converged, res.cost, jnp.inf)
+    score = jnp.where(jnp.any(res.converged), score, jnp.where(jnp.isfinite(res.cost),
+                                                               res.cost, jnp.inf))
+    best = jnp.argmin(score)
+    return jax.tree.map(lambda a: a[best], res)
+
+
+def grid_search(
+    y: Array,
+    spec: mm.MeasurementSpec,
+    noise,
+    *,
+    num_grid: int = 31,
+    num_best: int = 3,
+    num_fine: int = 7,
+    margin: float = 0.3,
+) -> Array:
+    """The lowest point of J on a coarse grid refined around its best local minima ``(2,)`` [m].
+
+    The coarse grid is that of :func:`grid_starts`; around each of its ``num_best`` lowest local
+    minima a ``num_fine x num_fine`` grid spanning +- one coarse spacing is evaluated, and the
+    lowest of all points is returned: a start inside the basin of the global minimum unless two
+    basins are closer in depth than the fine grid resolves.  Costs
+    ``num_grid^2 + num_best num_fine^2`` evaluations of J and no iteration.
+    """
+    pts, c, spacing = _coarse_grid(y, spec, noise, num_grid, margin)
+    best = jnp.argsort(_local_minima_score(c, num_grid))[:num_best]
+    t = jnp.linspace(-1.0, 1.0, num_fine)
+    off = jnp.stack(jnp.meshgrid(t, t), axis=-1).reshape(-1, 2) * spacing
+    fine = (pts[best][:, None, :] + off[None]).reshape(-1, 2)
+    cf = jax.vmap(lambda p: negative_log_likelihood(p, y, spec, noise))(fine)
+    cf = jnp.where(jnp.isfinite(cf), cf, jnp.inf)
+    return fine[jnp.argmin(cf)]
+
+
+def _drop_masks(num_rows: int, max_out: int):
+    """``(S, M)`` bool keep-masks: all rows, and every set of 1..max_out rows left out."""
+    from itertools import combinations
+
+    out = [[True] * num_rows]
+    for k in range(1, max_out + 1):
+        for drop in combinations(range(num_rows), k):
+            out.append([i not in drop for i in range(num_rows)])
+    return jnp.asarray(out)
+
+
+def subset_starts(
+    y: Array,
+    spec: mm.MeasurementSpec,
+    noise,
+    theta0: Array,
+    *,
+    max_out: int = 2,
+    num_iter: int = 3,
+    num_best: int = 2,
+) -> Array:
+    """Starts for robust ML from the LOS hypotheses of the rows ``(num_best, 2)`` [m] [N-37].
+
+    Under a LOS/NLOS mixture the likelihood has about one basin per hypothesis of which rows are
+    NLOS, and its minimum is near the least-squares fit of the other rows under their core
+    components (:func:`core_components`).  For the full set and every set with 1..``max_out``
+    rows left out (1 + M + M(M-1)/2 sets for ``max_out`` 2), ``num_iter`` Gauss-Newton steps from
+    ``theta0`` on the kept rows, with residuals e_m - mu_m weighted by 1 / v_m; the ``num_best``
+    fits with the lowest J (all rows, the full mixture) are returned.  Sets with fewer than 3
+    valid rows (nothing left to test the fit against) or a left-out padding row are skipped.
+    Fixed work, no iteration to wait for.
+    """
+    mu, v = core_components(noise.params)
+    keep = _drop_masks(spec.mask.shape[0], max_out) & spec.mask
+    n_out = jnp.sum(~_drop_masks(spec.mask.shape[0], max_out), axis=1)
+    valid = (jnp.sum(keep, axis=1) >= 3) & (jnp.sum(spec.mask) - jnp.sum(keep, axis=1) == n_out)
+
+    def fit(k):
+        w = jnp.where(k, 1.0 / v, 0.0)
+
+        def step(_, th):
+            e = mm.residual(y, th, spec) - mu
+            h = mm.jacobian(th, spec)
+            info = (h * w[:, None]).T @ h
+            info = info + jnp.finfo(th.dtype).eps * jnp.trace(info) * jnp.eye(2)
+            return th + _inv2(info) @ (h.T @ (w * e))
+
+        th = lax.fori_loop(0, num_iter, step, theta0)
+        return th, negative_log_likelihood(th, y, spec, noise)
+
+    pts, cost = jax.vmap(fit)(keep)
+    cost = jnp.where(valid & jnp.isfinite(cost) & jnp.all(jnp.isfinite(pts), axis=1), cost,
+                     jnp.inf)
+    best = jnp.argsort(cost)[:num_best]
+    return jnp.where(jnp.isfinite(cost[best])[:, None], pts[best], theta0)
 
 
 def maximum_likelihood(
@@ -463,11 +733,68 @@ def maximum_likelihood(
         **kw: passed to :func:`solve`.
     """
     res = jax.vmap(lambda t0: solve(y, spec, noise, t0, method="ml", **kw))(jnp.asarray(starts))
-    score = jnp.where(res.converged, res.cost, jnp.inf)
-    score = jnp.where(jnp.any(res.converged), score, jnp.where(jnp.isfinite(res.cost),
-                                                               res.cost, jnp.inf))
-    best = jnp.argmin(score)
-    return jax.tree.map(lambda a: a[best], res)
+    return _best_start(res)
+
+
+def maximum_likelihood_batch(
+    y: Array, spec: mm.MeasurementSpec, noise, starts: Array, *, tail: int = 32, **kw
+) -> StaticResult:
+    """:func:`maximum_likelihood` on B problems with S starts each, per-start convergence.
+
+    The B x S (problem, start) pairs are one batch of :func:`solve_batch`, so no start waits for
+    the slowest; the best start of every problem is kept by the rule of
+    :func:`maximum_likelihood` (equal to ``vmap(maximum_likelihood)``, tested).
+
+    Args:
+        y: ``(B, M)``; spec, noise: with a leading batch axis B; starts: ``(B, S, 2)`` [m];
+        tail: stragglers' batch size of :func:`solve_batch`; **kw: passed to it.
+    Returns:
+        :class:`StaticResult` with a leading batch axis B.
+    """
+    starts = jnp.asarray(starts)
+    b, s = starts.shape[:2]
+    rep = jax.tree.map(lambda a: jnp.repeat(a, s, axis=0), (y, spec, noise))
+    res = solve_batch(*rep, starts.reshape(b * s, 2), method="ml", tail=tail, **kw)
+    return jax.vmap(_best_start)(jax.tree.map(lambda a: a.reshape((b, s) + a.shape[1:]), res))
+
+
+def core_components(params: MixtureParams) -> tuple[Array, Array]:
+    """Mean and variance of each row's *core* component ``(M,)``, ``(M,)``.
+
+    The core is the component with the highest peak density pi_k / sqrt(v_k): under a LOS/NLOS
+    mixture the LOS component, the one a line-of-sight error follows.
+    """
+    v = params.covariances[..., 0, 0]
+    peak = jnp.log(params.weights) - 0.5 * jnp.log(v)
+    k = jnp.argmax(peak, axis=-1)
+    take = lambda a: jnp.take_along_axis(a, k[..., None], axis=-1)[..., 0]  # noqa: E731
+    return take(params.means[..., 0]), take(v)
+
+
+def looks_gaussian(y: Array, spec: mm.MeasurementSpec, noise, theta: Array, *,
+                   z: float = 2.326) -> Array:
+    """Whether the residuals at ``theta`` are consistent with every row's core component.
+
+    Test [N-37]: T = sum_m (e_m - mu_m)^2 / v_m over the valid rows (mu_m, v_m of
+    :func:`core_components`) against the upper 1 % point of chi^2 with n - 2 degrees of freedom
+    (n valid rows; a least-squares fit of the 2 coordinates), by the Wilson-Hilferty
+    approximation q = k (1 - 2/(9k) + z sqrt(2/(9k)))^3 (``z`` = the normal quantile, 2.326 for
+    1 %).  Problems with n <= 2 rows pass (nothing to test).  Where it fails, some row is off its
+    core (NLOS), and the likelihood may have a basin per hypothesis of which rows are: those
+    problems get a start search; LOS-like ones one Newton solve from ``theta``.
+
+    Args:
+        y: ``(M,)``; spec: the stack; noise: :class:`MixtureNoise`; theta: ``(2,)`` [m], e.g. the
+            Gauss-Newton estimate.
+    Returns:
+        bool scalar.
+    """
+    mu, v = core_components(noise.params)
+    e = mm.residual(y, theta, spec)
+    t = jnp.sum(jnp.where(spec.mask, (e - mu) ** 2 / v, 0.0))
+    k = jnp.maximum(jnp.sum(spec.mask) - 2, 1).astype(t.dtype)
+    q = k * (1.0 - 2.0 / (9.0 * k) + z * jnp.sqrt(2.0 / (9.0 * k))) ** 3
+    return (jnp.sum(spec.mask) <= 2) | (jnp.isfinite(t) & (t <= q))
 
 
 # ---------------------------------------------------------------------------------------------

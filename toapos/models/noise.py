@@ -9,7 +9,9 @@ likelihoods and the trackers:
 
 * any dimension: :func:`component_log_probs`, :func:`mixture_log_prob`, :class:`GaussianMixture`;
 * the fast one-dimensional path (scalar variances, no Cholesky) used inside Newton steps, EM
-  passes and filter updates: :func:`component_log_probs_1d`, :func:`mixture_log_prob_1d`;
+  passes and filter updates: :func:`component_log_probs_1d`, :func:`mixture_log_prob_1d`, and
+  :func:`mixture_log_prob_derivatives_1d` (log p, its first and second derivative in closed
+  form: the robust-ML Newton step);
 * exact algebra of independent 1-D mixtures: :func:`mixture_sum_1d` (a TOF round trip
   e_dl + e_ul), :func:`mixture_difference_1d` (a TDOA e_j - e_ref), :func:`mixture_moments_1d`;
 * the measurement-noise containers of positioning and tracking: :class:`GaussianNoise` (any
@@ -62,6 +64,7 @@ __all__ = [
     "mixture_distribution",
     "mixture_log_prob",
     "mixture_log_prob_1d",
+    "mixture_log_prob_derivatives_1d",
     "mixture_moments_1d",
     "mixture_params",
     "mixture_sum_1d",
@@ -349,6 +352,37 @@ def mixture_log_prob_1d(params: MixtureParams, x: Array,
     if background is None:
         return lp
     return _with_background(lp, x, background)
+
+
+def mixture_log_prob_derivatives_1d(params: MixtureParams, x: Array,
+                                    background: UniformBackground | None = None):
+    """log p(x), d/dx log p(x) and d^2/dx^2 log p(x) of 1-D mixtures, in closed form.
+
+    With responsibilities r_k = pi_k N(x; mu_k, v_k) / sum_j pi_j N(x; mu_j, v_j) and
+    b_k = -(x - mu_k) / v_k: p'/p = rho sum_k r_k b_k and p''/p = rho sum_k r_k (b_k^2 - 1/v_k),
+    where rho = (1 - w0) p_gauss / p is the Gaussian share (1 without a background; the uniform
+    background is flat inside [a, b], so it adds no slope); d2 = p''/p - (p'/p)^2.
+
+    Args:
+        params, x, background: as :func:`mixture_log_prob_1d`.
+
+    Returns:
+        ``(log_prob, d1, d2)``, each ``(...)`` [log, 1/units, 1/units^2].
+    """
+    v = params.covariances[..., 0, 0]
+    mu = params.means[..., 0]
+    a = component_log_probs_1d(jnp.log(params.weights), mu, v, x)
+    lpg = jss.logsumexp(a, axis=-1)
+    r = jnp.exp(a - lpg[..., None])
+    b = (mu - x[..., None]) / v
+    m1 = jnp.sum(r * b, axis=-1)
+    m2 = jnp.sum(r * (b * b - 1.0 / v), axis=-1)
+    if background is None:
+        return lpg, m1, m2 - m1 * m1
+    lp = _with_background(lpg, x, background)
+    rho = jnp.exp(jnp.log1p(-background.weight) + lpg - lp)
+    d1 = rho * m1
+    return lp, d1, rho * m2 - d1 * d1
 
 
 def background_log_prob(background: UniformBackground, x: Array) -> Array:
