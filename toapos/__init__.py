@@ -42,6 +42,7 @@ _EXPORTS = {
     "summary_table": "toapos.analysis.diagnostics",
     # positioning and tracking
     "locate": "toapos.analysis.locate",
+    "calibrate": "toapos.analysis.calibrate",
     "track": "toapos.analysis.track",
     "kalman_filter": "toapos.inference.kalman",
     "extended_kalman_filter": "toapos.inference.kalman",

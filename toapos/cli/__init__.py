@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from toapos.cli import (  # noqa: F401  (each module registers its verb on import)
+    calibrate,
     compare,
     demo,
     errors,
@@ -33,7 +34,8 @@ from toapos.cli._shared import STUDIES, VERBS, InputError, Parser, Verb, warning
 
 __all__ = ["build_parser", "compilation_cache_dir", "main"]
 
-_ORDER = ("simulate", "errors", "fit", "select", "compare", "locate", "track", "demo")
+_ORDER = ("simulate", "errors", "fit", "select", "compare", "calibrate", "locate", "track",
+          "demo")
 
 
 def _enable_x64() -> None:
