@@ -38,7 +38,7 @@ def test_noise_free_log_recovers_the_positions_exactly(rng):
     xy = cal.positions[["x_m", "y_m"]].to_numpy()
     np.testing.assert_allclose(xy, truth, atol=1e-6)
     assert cal.num_usable == 24 and cal.positions["converged"].all()
-    # the fitted density: all mass at 0 with the documented floor of the variance [N-38]
+    # the fitted density: all mass at 0 with the documented floor of the variance [N-40]
     np.testing.assert_allclose(np.ravel(cal.model["means"]), 0.0, atol=1e-6)
     assert np.all(np.ravel(cal.model["covariances"]) <= 1e-5)
     # it plugs into locate unchanged

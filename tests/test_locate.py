@@ -240,7 +240,7 @@ def test_combined_rows_carry_the_boxed_background():
 
 @pytest.mark.slow
 def test_robust_ml_search_finds_the_exhaustive_optimum():
-    """Issue 12 oracle: the per-epoch start search [N-37] reaches the objective of the exhaustive
+    """Issue 12 oracle: the per-epoch start search [N-39] reaches the objective of the exhaustive
     grid multi-start (``ml_search="all"``) to 1e-6 on >= 97 % of random 5-station epochs with
     20 % NLOS links, is lower on average, and its RMSE is no worse; robust/Gaussian RMSE <= 0.8."""
     from toapos.analysis.error_models import load_error_model

@@ -419,7 +419,7 @@ def test_maximum_likelihood_batch_equals_vmapped_multistart(key):
 def test_looks_gaussian_and_subset_starts(key):
     """LOS residuals pass the core-component chi^2 test about 99 % of the time (binomial bound);
     one gross NLOS row fails it, and a LOS-hypothesis start (that row left out) is the
-    least-squares fit of the others -- exact for noise-free LOS rows [N-37]."""
+    least-squares fit of the others -- exact for noise-free LOS rows [N-39]."""
     n = N_MC
     spec = _spec("toa", pad_to=M)
     noise = _row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 100.0))

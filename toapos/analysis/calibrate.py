@@ -6,11 +6,11 @@ The thesis's stated next step (Ch. 7.4): estimate the error density and the posi
 1. positions: robust ML (3.2a) of every usable epoch under the current density (the machinery of
    :func:`toapos.analysis.locate.estimate`: per-row densities of
    :mod:`toapos.analysis.error_models`, one Newton solve from the previous position, the start
-   search where the residuals do not look Gaussian [N-37]); the first round starts from
+   search where the residuals do not look Gaussian [N-39]); the first round starts from
    Gauss-Newton with the default per-kind sigmas;
 2. density: a K-component mixture fit (:func:`toapos.fit_mixture`, EM, with per-row weights) per
    group on the residuals e_m = y_m - h_m(theta_hat), corrected for what the positions absorb
-   [N-38]: each residual is divided by sqrt(1 - l_m), l_m the leverage of row m in the robust fit,
+   [N-40]: each residual is divided by sqrt(1 - l_m), l_m the leverage of row m in the robust fit,
 
        l_m = w_m H_m (H^T W H)^-1 H_m^T,   W = diag(w),   w_m = max(0, -d^2/de^2 log p_m(e_m)),
 
@@ -52,7 +52,7 @@ from toapos.models.noise import mixture_log_prob_derivatives_1d
 
 __all__ = ["Calibration", "calibrate"]
 
-#: Rows whose leverage exceeds this get weight 0 in the mixture fit [N-38].
+#: Rows whose leverage exceeds this get weight 0 in the mixture fit [N-40].
 MAX_LEVERAGE = 0.95
 
 
@@ -100,7 +100,7 @@ def _row_groups(ep: Epochs, group_by: str | None) -> np.ndarray:
 
 @jax.jit
 def _residual_leverage(y, spec, noise, theta):
-    """Residuals, leverages l_m and log p_m of every row (batched over epochs) [N-38]."""
+    """Residuals, leverages l_m and log p_m of every row (batched over epochs) [N-40]."""
 
     def one(yy, ss, nn, th):
         e = mm.residual(yy, th, ss)
@@ -148,7 +148,7 @@ def calibrate(
     tol: float = 1e-3,
     progress=None,
 ) -> Calibration:
-    """Fit the error mixtures of a log without ground truth (module docstring; [N-38]).
+    """Fit the error mixtures of a log without ground truth (module docstring; [N-40]).
 
     Args:
         measurements, stations: the log (as :func:`toapos.locate`; truth columns are ignored).

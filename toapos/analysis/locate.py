@@ -31,7 +31,7 @@ Initialisation: linear WLS (2.10) on the epoch's range rows (toa, tof/2) when it
 centroid of the epoch's stations.  ML under a mixture starts from the Gaussian (GN) estimate; an
 epoch whose GN residuals do not look Gaussian under the model (some row off its LOS core) is
 multi-started from a coarse grid search (:func:`toapos.inference.snapshot.grid_starts`) plus the
-GN estimate [N-37].  Every (epoch, start) stops on its own
+GN estimate [N-39].  Every (epoch, start) stops on its own
 (:func:`toapos.inference.snapshot.solve_batch`).
 """
 
@@ -303,7 +303,7 @@ def _run_ml_refine(y, spec, noise, theta0, local, *, stop):
 
 
 def _robust_ml(y, spec, noise, theta0, *, stop, ml_grid, ml_search):
-    """Robust ML (3.2a) of every epoch; the start search only where it is needed [N-37].
+    """Robust ML (3.2a) of every epoch; the start search only where it is needed [N-39].
 
     ``ml_search="auto"``: every epoch gets one Newton solve from its Gauss-Newton estimate; the
     epochs whose GN residuals fail :func:`toapos.inference.snapshot.looks_gaussian`, or whose
@@ -473,7 +473,7 @@ def locate(
         fallback_step: damped-GN step when no trial step decreases J [A-5] (None: stop).
         ml_grid: ``(num_grid, num_best)`` of the grid search that multi-starts robust ML
             (:func:`toapos.inference.snapshot.grid_starts`).
-        ml_search: which epochs robust ML start-searches [N-37]: ``auto`` (those whose
+        ml_search: which epochs robust ML start-searches [N-39]: ``auto`` (those whose
             Gauss-Newton residuals do not look Gaussian under the model's core components, or
             whose local solve fails), ``all`` (every epoch: the exhaustive solve) or ``none``.
 

@@ -686,7 +686,7 @@ def subset_starts(
     num_iter: int = 3,
     num_best: int = 2,
 ) -> Array:
-    """Starts for robust ML from the LOS hypotheses of the rows ``(num_best, 2)`` [m] [N-37].
+    """Starts for robust ML from the LOS hypotheses of the rows ``(num_best, 2)`` [m] [N-39].
 
     Under a LOS/NLOS mixture the likelihood has about one basin per hypothesis of which rows are
     NLOS, and its minimum is near the least-squares fit of the other rows under their core
@@ -775,7 +775,7 @@ def looks_gaussian(y: Array, spec: mm.MeasurementSpec, noise, theta: Array, *,
                    z: float = 2.326) -> Array:
     """Whether the residuals at ``theta`` are consistent with every row's core component.
 
-    Test [N-37]: T = sum_m (e_m - mu_m)^2 / v_m over the valid rows (mu_m, v_m of
+    Test [N-39]: T = sum_m (e_m - mu_m)^2 / v_m over the valid rows (mu_m, v_m of
     :func:`core_components`) against the upper 1 % point of chi^2 with n - 2 degrees of freedom
     (n valid rows; a least-squares fit of the 2 coordinates), by the Wilson-Hilferty
     approximation q = k (1 - 2/(9k) + z sqrt(2/(9k)))^3 (``z`` = the normal quantile, 2.326 for
