@@ -691,18 +691,26 @@ def subset_starts(
     Under a LOS/NLOS mixture the likelihood has about one basin per hypothesis of which rows are
     NLOS, and its minimum is near the least-squares fit of the other rows under their core
     components (:func:`core_components`).  For the full set and every set with 1..``max_out``
-    rows left out (1 + M + M(M-1)/2 sets for ``max_out`` 2), ``num_iter`` Gauss-Newton steps from
-    ``theta0`` on the kept rows, with residuals e_m - mu_m weighted by 1 / v_m; the ``num_best``
-    fits with the lowest J (all rows, the full mixture) are returned.  Sets with fewer than 3
-    valid rows (nothing left to test the fit against) or a left-out padding row are skipped.
-    Fixed work, no iteration to wait for.
+    rows left out (1 + M + M(M-1)/2 sets for ``max_out`` 2), ``num_iter`` Gauss-Newton steps on
+    the kept rows, with residuals e_m - mu_m weighted by 1 / v_m, from two origins: ``theta0``
+    and the centroid of the valid rows' stations (a gross outlier can drag or throw ``theta0``
+    kilometres off, from where a few steps do not come back); the ``num_best`` fits with the
+    lowest J (all rows, the full mixture) are returned.  Sets with fewer than 3 valid rows
+    (nothing left to test the fit against) or a left-out padding row are skipped.  Fixed work,
+    no iteration to wait for.
     """
     mu, v = core_components(noise.params)
     keep = _drop_masks(spec.mask.shape[0], max_out) & spec.mask
     n_out = jnp.sum(~_drop_masks(spec.mask.shape[0], max_out), axis=1)
     valid = (jnp.sum(keep, axis=1) >= 3) & (jnp.sum(spec.mask) - jnp.sum(keep, axis=1) == n_out)
+    rows = spec.mask.astype(theta0.dtype)
+    centroid = (rows @ spec.station) / jnp.maximum(jnp.sum(rows), 1.0)
+    keep = jnp.concatenate([keep, keep])
+    valid = jnp.concatenate([valid, valid])
+    origin = jnp.concatenate([jnp.broadcast_to(theta0, (keep.shape[0] // 2, 2)),
+                              jnp.broadcast_to(centroid, (keep.shape[0] // 2, 2))])
 
-    def fit(k):
+    def fit(k, theta0):
         w = jnp.where(k, 1.0 / v, 0.0)
 
         def step(_, th):
@@ -715,7 +723,7 @@ def subset_starts(
         th = lax.fori_loop(0, num_iter, step, theta0)
         return th, negative_log_likelihood(th, y, spec, noise)
 
-    pts, cost = jax.vmap(fit)(keep)
+    pts, cost = jax.vmap(fit)(keep, origin)
     cost = jnp.where(valid & jnp.isfinite(cost) & jnp.all(jnp.isfinite(pts), axis=1), cost,
                      jnp.inf)
     best = jnp.argsort(cost)[:num_best]
