@@ -81,7 +81,8 @@ def _enable_compilation_cache() -> None:
     cache is keyed by the program, the JAX/XLA versions and the machine, so a stale entry is
     never used; it is a trusted directory (JAX runs what it finds there), so it lives in the
     user's own cache directory.  A directory that cannot be created leaves the cache off (the
-    run only compiles as before).  Set through the environment like x64, so Dask workers started by a verb share the cache.
+    run only compiles as before).  Set through the environment like x64, so Dask workers
+    started by a verb share the cache.
     """
     path = compilation_cache_dir()
     if path is None:
