@@ -272,3 +272,114 @@ def test_robust_ml_search_finds_the_exhaustive_optimum():
 
     assert rmse(auto) <= rmse(full) * 1.001 and rmse(auto) <= 0.8 * rmse(gn)
     assert np.all(np.isin(auto.status, [st.OK, st.MAX_ITER]))
+
+
+# --- per-station (per-cell) error models -------------------------------------------------------
+
+
+def _station_model():
+    return {"groups": {
+        "A": {"dim": 1, "weights": [1.0], "means": [1.0], "covariances": [4.0]},
+        "B": {"dim": 1, "weights": [0.7, 0.3], "means": [0.0, 12.0], "covariances": [2.0, 30.0]},
+        "C": {"dim": 1, "weights": [0.5, 0.5], "means": [-1.0, 6.0], "covariances": [1.0, 9.0]},
+    }}  # no model for D
+
+
+def test_station_row_densities_against_the_exact_sum_and_difference():
+    """toa: the station's density; tof: mixture_sum_1d of it with itself; tdoa:
+    mixture_difference_1d of station and reference; no model: Gaussian sigma, reported."""
+    from toapos.analysis.error_models import unmodelled_stations
+    from toapos.models.noise import MixtureParams, mixture_difference_1d, mixture_sum_1d
+
+    ep = loc.epochs_from_log(_log(), kinds=["toa", "tof", "tdoa"])
+    model = loc.load_error_model(_station_model())
+    table, idx = row_densities(ep, model, loc.DEFAULT_SIGMA, group_by="cell")
+    ids = list(ep.station_ids)
+    raw = _station_model()["groups"]
+
+    def params(s):
+        g = raw[s]
+        return MixtureParams(np.array(g["weights"]), np.array(g["means"])[:, None],
+                             np.array(g["covariances"])[:, None, None])
+
+    def components(i):
+        live = table.weights[i] > 0
+        return sorted(zip(table.weights[i][live], table.means[i][live], table.variances[i][live],
+                          strict=True))
+
+    def expected(p):
+        return sorted(zip(np.asarray(p.weights), np.asarray(p.means)[:, 0],
+                          np.asarray(p.covariances)[:, 0, 0], strict=True))
+
+    kind, sid, rid = (np.asarray(a) for a in (ep.spec.kind, ep.spec.station_id, ep.spec.ref_id))
+    mask = np.asarray(ep.spec.mask)
+    checked = 0
+    for e, m in zip(*np.nonzero(mask), strict=True):
+        s, r = ids[sid[e, m]], ids[rid[e, m]] if rid[e, m] >= 0 else None
+        if s == "D" or r == "D":
+            sd = loc.DEFAULT_SIGMA[mm.KIND_NAMES[int(kind[e, m])]]
+            assert components(idx[e, m]) == [(1.0, 0.0, sd ** 2)]
+            continue
+        want = {mm.TOA: lambda s=s: params(s), mm.TOF: lambda s=s: mixture_sum_1d(params(s),
+                                                                                   params(s)),
+                mm.TDOA: lambda s=s, r=r: mixture_difference_1d(params(s), params(r))}
+        np.testing.assert_allclose(components(idx[e, m]), expected(want[int(kind[e, m])]()),
+                                   rtol=1e-12)
+        checked += 1
+    assert checked > 20
+    frame = _log().measurements
+    d_rows = int(((frame.station == "D") | (frame.ref_station == "D")).sum())
+    assert unmodelled_stations(ep, model) == (["D"], d_rows)
+
+
+def test_station_model_with_one_density_everywhere_is_the_ungrouped_model(rng):
+    """The exact special case: every station has the ungrouped density -> the same positions."""
+    log = _log(noise=2.0, rng=rng)
+    one = {"dim": 1, "weights": [0.7, 0.3], "means": [0.0, 5.0], "covariances": [4.0, 100.0]}
+    per_station = {"groups": {s: one for s in ST.station}}
+    plain = loc.locate(log, estimator="ml", error_model=one, kinds=["toa", "tof"])
+    cells = loc.locate(log, estimator="ml", error_model=per_station, group_by="station",
+                       kinds=["toa", "tof"])
+    np.testing.assert_allclose(cells[["x_m", "y_m"]], plain[["x_m", "y_m"]], atol=1e-9)
+    assert cells.attrs["unmodelled_stations"] == ([], 0)
+
+
+def test_cli_locate_with_fits_parquet_per_station(tmp_path, capsys, rng):
+    """errors -> fit --group-by station --out fits.parquet -> locate --group-by cell: the same
+    positions as with the same fits as fit.json; bad combinations are one line, exit 2."""
+    from toapos.analysis import network as net
+
+    log = _log(noise=3.0, rng=rng)
+    meas, sta = tmp_path / "m.csv", tmp_path / "s.csv"
+    log.measurements.drop(columns=["row"]).to_csv(meas, index=False)
+    ST.to_csv(sta, index=False)
+    errors = tmp_path / "errors.csv"
+    assert main(["errors", str(meas), "--stations", str(sta), "--out", str(errors),
+                 "--quiet"]) == 0
+    fits = net.fit_groups(errors, "station", where="kind=toa", num_components=1)
+    assert set(fits.records) == {"A", "B", "C", "D"}
+    parquet, fit_json = tmp_path / "fits.parquet", tmp_path / "fit.json"
+    assert main(["fit", str(errors), "--columns", "error_m", "--where", "kind=toa",
+                 "--group-by", "station", "--components", "1", "--out", str(parquet),
+                 "--quiet"]) == 0
+    net.write_fits(fit_json, fits)
+    common = ["locate", str(meas), "--stations", str(sta), "--estimator", "ml", "--kinds",
+              "toa", "--group-by"]
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    assert main([*common, "cell", "--error-model", str(parquet), "--out", str(a)]) == 0
+    assert main([*common, "station", "--error-model", str(fit_json), "--out", str(b),
+                 "--quiet"]) == 0
+    pa, pb = pd.read_csv(a), pd.read_csv(b)
+    np.testing.assert_allclose(pa[["x_m", "y_m"]], pb[["x_m", "y_m"]], atol=1e-9)
+    assert pa.converged.all()
+    capsys.readouterr()
+    # a model of kind groups is not a per-station model; --group-by needs a model
+    kinds_model = tmp_path / "kinds.json"
+    kinds_model.write_text(json.dumps({"groups": {"toa": {
+        "dim": 1, "weights": [1.0], "means": [0.0], "covariances": [1.0]}}}))
+    for extra, text in ((["--error-model", str(kinds_model)], "is a station of the log"),
+                        ([], "--group-by goes with --error-model")):
+        out = tmp_path / "bad.csv"
+        assert main([*common, "station", *extra, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert text in err and len(err.strip().splitlines()) == 1 and not out.exists()

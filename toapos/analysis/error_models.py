@@ -4,7 +4,10 @@
 (written by ``toapos fit``), its dict, or a :class:`~toapos.inference.mixture_fit.MixtureFit`; a
 hand-written model needs only ``dim`` (1), ``weights``, ``means`` and ``covariances``, optionally
 ``"outliers": {"weight", "low", "high"}`` (a uniform background, :mod:`toapos.models.noise`), and
-may be grouped ``{"groups": {name: {...}}}`` by kind or by role.
+may be grouped ``{"groups": {name: {...}}}`` by kind or by role -- or by station (a cell): the
+``fits.parquet`` of ``toapos fit --group-by station``
+(:func:`toapos.analysis.network.read_fits_table`) or a fit.json of such a fit, read with
+``group_by="station"`` (``"cell"`` is the same: a cell is a station of the stations table).
 
 Which density a row gets (:func:`row_densities`):
 
@@ -22,6 +25,16 @@ Which density a row gets (:func:`row_densities`):
   density) (:func:`toapos.models.noise.mixture_difference_1d`); the correlation of TDOAs sharing
   a reference is ignored in this case;
 - any other row: Gaussian with its kind's sigma (a one-component mixture).
+
+Per-station models (``row_densities(..., group_by="station")``) [N-41]: each group is the one-way
+link error density of that station (fit it to the toa errors of the cell, ``--where kind=toa``):
+
+- a toa row: its station's density;
+- a tof row: the round trip through its station, the exact self-convolution of that density;
+- a tdoa row: the exact difference e_j - e_ref of its station's and its reference's densities;
+- a row whose station (or, for a tdoa, either station) has no model -- not in the table, or
+  listed as not fitted -- and any aoa/rss row: Gaussian with its kind's sigma.  Which stations
+  fell back is reported (:func:`unmodelled_stations`), never silently.
 
 Outlier backgrounds of combined rows (sums, differences) [N-35]: the combination of two links is
 an outlier when either link is, so its weight is ``1 - (1 - w_a)(1 - w_b)``, and its range is the
@@ -44,12 +57,14 @@ from toapos.io import InputError
 from toapos.models import measurements as mm
 from toapos.models.noise import MixtureNoise, MixtureParams, UniformBackground
 
-__all__ = ["ROLE_GROUPS", "KIND_GROUPS", "RowDensities", "check_groups", "load_error_model",
-           "row_densities", "row_noise"]
+__all__ = ["ROLE_GROUPS", "KIND_GROUPS", "STATION_GROUPS", "RowDensities", "check_groups",
+           "load_error_model", "row_densities", "row_noise", "unmodelled_stations"]
 
 #: Group names that select rows by kind, and by role.
 KIND_GROUPS = ("toa", "tof", "tdoa", "aoa")
 ROLE_GROUPS = ("serving", "neighbour")
+#: ``group_by`` values of a per-station (per-cell) model: the groups are station ids.
+STATION_GROUPS = ("station", "cell")
 
 
 class RowDensities(NamedTuple):
@@ -77,6 +92,10 @@ def _record(error_model) -> tuple[Any, str | None]:
     """fit.json dict of a path, a dict or a fitted model object (``weights``/``means``/...)."""
     if isinstance(error_model, (str, Path)):
         source = str(error_model)
+        if Path(error_model).suffix.lower() == ".parquet":
+            from toapos.analysis.network import read_fits_table
+
+            return read_fits_table(error_model), source
         try:
             return json.loads(Path(error_model).read_text()), source
         except OSError as exc:
@@ -120,9 +139,11 @@ def load_error_model(error_model) -> dict[str, dict[str, Any]]:
     """Read and check an error model; returns ``{name: density}``.
 
     Args:
-        error_model: a fit.json path, its dict (grouped or not), or a fitted mixture object
-            with ``weights``, ``means``, ``covariances`` (and optionally ``background``), e.g.
-            a :class:`~toapos.inference.mixture_fit.MixtureFit`.
+        error_model: a fit.json path, its dict (grouped or not), a ``fits.parquet`` path (one
+            row per group, :func:`toapos.analysis.network.read_fits_table`; groups that were
+            not fitted are left out), or a fitted mixture object with ``weights``, ``means``,
+            ``covariances`` (and optionally ``background``), e.g. a
+            :class:`~toapos.inference.mixture_fit.MixtureFit`.
 
     Returns:
         ``name`` is ``"all"`` for an ungrouped model, else the group names.  Each density is a
@@ -171,12 +192,26 @@ def load_error_model(error_model) -> dict[str, dict[str, Any]]:
     return out
 
 
-def check_groups(model: dict) -> None:
-    """Group names must be kinds (toa, tof, tdoa, aoa) or roles (serving, neighbour)."""
+def check_groups(model: dict, group_by: str | None = None, station_ids=None) -> None:
+    """Group names must be kinds (toa, tof, tdoa, aoa) or roles (serving, neighbour); with
+    ``group_by="station"`` (or ``"cell"``) some of them must be ids of ``station_ids``."""
     names = set(model)
+    if group_by is not None:
+        if group_by not in STATION_GROUPS:
+            raise InputError(f"an error model can be grouped by station (or cell), not "
+                             f"{group_by!r}")
+        if names == {"all"}:
+            raise InputError(f"a model grouped by {group_by} needs one group per station "
+                             "(toapos fit --group-by station); this one is not grouped")
+        if station_ids is not None and not names & {str(s) for s in station_ids}:
+            shown = ", ".join(repr(n) for n in sorted(names)[:3])
+            raise InputError(f"none of the error model's {len(names)} groups ({shown}"
+                             f"{', ...' if len(names) > 3 else ''}) is a station of the log")
+        return
     if names != {"all"} and not names & {*KIND_GROUPS, *ROLE_GROUPS}:
-        raise InputError(f"error-model groups {sorted(names)} are neither kinds "
-                         "(toa, tof, tdoa, aoa) nor roles (serving, neighbour)")
+        raise InputError(f"error-model groups {sorted(names)[:5]} are neither kinds "
+                         "(toa, tof, tdoa, aoa) nor roles (serving, neighbour); a model per "
+                         "station needs --group-by station")
 
 
 def _combine(a: dict, b: dict, sign: float) -> dict:
@@ -198,27 +233,58 @@ def _gaussian(sigma: float) -> dict:
             "outliers": (0.0, 0.0, 1.0)}
 
 
-def row_densities(ep, model: dict, sigma: dict) -> tuple[RowDensities, np.ndarray]:
+class _Table:
+    """Distinct densities, added once by name; :meth:`densities` pads them to one K."""
+
+    def __init__(self):
+        self.rows: list[dict] = []
+        self.lookup: dict[str, int] = {}
+
+    def add(self, key: str, dens) -> int:
+        """Index of density ``key``; ``dens`` (a dict or a function giving it) is new."""
+        if key not in self.lookup:
+            self.lookup[key] = len(self.rows)
+            self.rows.append(dens() if callable(dens) else dens)
+        return self.lookup[key]
+
+    def densities(self) -> RowDensities:
+        k_max = max(len(d["weights"]) for d in self.rows)
+
+        def pad(a, fill):
+            return np.r_[a, np.full(k_max - len(a), fill)]
+
+        return RowDensities(
+            weights=np.stack([pad(d["weights"], 0.0) for d in self.rows]),
+            means=np.stack([pad(d["means"], 0.0) for d in self.rows]),
+            variances=np.stack([pad(d["variances"], 1.0) for d in self.rows]),
+            outlier_weight=np.array([d["outliers"][0] for d in self.rows]),
+            outlier_low=np.array([d["outliers"][1] for d in self.rows]),
+            outlier_high=np.array([d["outliers"][2] for d in self.rows]),
+            names=tuple(sorted(self.lookup, key=self.lookup.get)),
+        )
+
+
+def row_densities(ep, model: dict, sigma: dict,
+                  group_by: str | None = None) -> tuple[RowDensities, np.ndarray]:
     """Assign a 1-D density to every row of an :class:`~toapos.analysis.locate.Epochs`.
 
     Args:
-        ep: the epochs (``spec.kind``, ``serving_row`` are used).
+        ep: the epochs (``spec.kind``, ``serving_row`` are used; per station also
+            ``spec.station_id``, ``spec.ref_id``, ``station_ids``).
         model: :func:`load_error_model` output.
         sigma: per-kind Gaussian std for rows the model does not cover.
+        group_by: None (groups are kinds or roles), or ``"station"``/``"cell"``: the groups are
+            station ids (module docstring).
 
     Returns:
         ``(table, index)``: the distinct densities and the ``(E, M)`` index of each row's.
     """
-    check_groups(model)
+    check_groups(model, group_by, ep.station_ids if group_by else None)
+    if group_by is not None:
+        return _station_densities(ep, model, sigma)
     by_role = set(model) & set(ROLE_GROUPS)
-    table: list[dict] = []
-    lookup: dict[str, int] = {}
-
-    def add(key, dens):
-        if key not in lookup:
-            lookup[key] = len(table)
-            table.append(dens)
-        return lookup[key]
+    densities = _Table()
+    add = densities.add
 
     kind = np.asarray(ep.spec.kind)
     idx = np.zeros(kind.shape, dtype=np.int64)
@@ -250,21 +316,60 @@ def row_densities(ep, model: dict, sigma: dict) -> tuple[RowDensities, np.ndarra
                 idx[rows] = add("gauss-tdoa", _gaussian(sigma["tdoa"]))
         else:
             idx[rows] = add(f"gauss-{name}", _gaussian(sigma[name]))
-    k_max = max(len(d["weights"]) for d in table)
+    return densities.densities(), idx
 
-    def pad(a, fill):
-        return np.r_[a, np.full(k_max - len(a), fill)]
 
-    out = RowDensities(
-        weights=np.stack([pad(d["weights"], 0.0) for d in table]),
-        means=np.stack([pad(d["means"], 0.0) for d in table]),
-        variances=np.stack([pad(d["variances"], 1.0) for d in table]),
-        outlier_weight=np.array([d["outliers"][0] for d in table]),
-        outlier_low=np.array([d["outliers"][1] for d in table]),
-        outlier_high=np.array([d["outliers"][2] for d in table]),
-        names=tuple(sorted(lookup, key=lookup.get)),
-    )
-    return out, idx
+def _station_densities(ep, model: dict, sigma: dict) -> tuple[RowDensities, np.ndarray]:
+    """Per-station densities (module docstring): one table entry per distinct station (toa,
+    tof) or station pair (tdoa) among the rows, named ``toa:S``, ``tof:S``, ``tdoa:J-I``, or
+    ``gauss-KIND`` where a model is missing."""
+    ids = [str(s) for s in ep.station_ids]
+    kind = np.asarray(ep.spec.kind)
+    sid = np.asarray(ep.spec.station_id)
+    rid = np.asarray(ep.spec.ref_id)
+    densities = _Table()
+    idx = np.zeros(kind.shape, dtype=np.int64)
+    for code, name in mm.KIND_NAMES.items():
+        rows = kind == code
+        if name == "doppler" or not rows.any():
+            continue
+        if name not in ("toa", "tof", "tdoa"):
+            idx[rows] = densities.add(f"gauss-{name}", _gaussian(sigma[name]))
+            continue
+        pairs = np.stack([sid[rows], rid[rows] if name == "tdoa" else sid[rows]], axis=1)
+        distinct, inverse = np.unique(pairs, axis=0, return_inverse=True)
+        at = np.empty(len(distinct), dtype=np.int64)
+        for u, (s, r) in enumerate(distinct):
+            a = model.get(ids[s])
+            b = model.get(ids[r]) if r >= 0 else None
+            if a is None or b is None:
+                at[u] = densities.add(f"gauss-{name}", _gaussian(sigma[name]))
+            elif name == "toa":
+                at[u] = densities.add(f"toa:{ids[s]}", a)
+            elif name == "tof":
+                at[u] = densities.add(f"tof:{ids[s]}", lambda a=a: _combine(a, a, 1.0))
+            else:
+                at[u] = densities.add(f"tdoa:{ids[s]}-{ids[r]}",
+                                      lambda a=a, b=b: _combine(a, b, -1.0))
+        idx[rows] = at[inverse.reshape(-1)]
+    return densities.densities(), idx
+
+
+def unmodelled_stations(ep, model: dict) -> tuple[list[str], int]:
+    """Stations of the timing rows (toa, tof, tdoa incl. references) that a per-station model
+    has no density for, and the number of rows that therefore use the Gaussian sigma."""
+    ids = np.array([str(s) for s in ep.station_ids], dtype=object)
+    known = np.array([s in model for s in ids])
+    kind = np.asarray(ep.spec.kind)
+    timing = np.asarray(ep.spec.mask) & np.isin(kind, [mm.TOA, mm.TOF, mm.TDOA])
+    sid = np.asarray(ep.spec.station_id)
+    rid = np.asarray(ep.spec.ref_id)
+    missing = timing & (~known[sid] | ((kind == mm.TDOA) & ~known[np.maximum(rid, 0)]))
+    used = np.zeros(len(ids), bool)
+    used[sid[missing]] = True
+    tdoa_missing = missing & (kind == mm.TDOA)
+    used[rid[tdoa_missing]] = True
+    return [s for s, u, k in zip(ids, used, known, strict=True) if u and not k], int(missing.sum())
 
 
 def row_noise(table: RowDensities, index: np.ndarray) -> MixtureNoise:

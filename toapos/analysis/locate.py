@@ -17,7 +17,10 @@ toa 10 m, tof 14 m (round trip, ~sqrt(2) x a one-way link), tdoa 14 m, aoa 0.05 
 * ``error_model`` (``ml`` only): a fit.json path, its dict or a fitted mixture; each row gets a
   1-D density as :mod:`toapos.analysis.error_models` documents (kind groups, role groups, the
   exact TOF round-trip and TDOA difference densities, Gaussian rows otherwise), with the model's
-  uniform outlier background when it has one.
+  uniform outlier background when it has one.  With ``group_by="station"`` (or ``"cell"``) the
+  model has one group per station (e.g. ``fits.parquet`` of ``toapos fit --group-by station``)
+  and each row gets its station's density; the stations without one are listed in
+  ``out.attrs["unmodelled_stations"]`` (their rows use the Gaussian sigma).
 
 Kinds
 -----
@@ -51,6 +54,7 @@ from toapos.analysis.error_models import (
     load_error_model,
     row_densities,
     row_noise,
+    unmodelled_stations,
 )
 from toapos.inference import snapshot as st
 from toapos.io import FieldLog, InputError
@@ -406,11 +410,12 @@ def checked_sigma(sigma: dict | None) -> dict:
 def estimate(ep: Epochs, *, estimator: str = "gn", model: dict | None = None,
              sigma: dict | None = None, weights: str = "thesis", max_iter: int | None = None,
              fallback_step: float | None = 0.125, ml_grid: tuple[int, int] = (31, 6),
-             ml_search: str = "auto", theta0=None) -> st.StaticResult:
+             ml_search: str = "auto", theta0=None, group_by: str | None = None) -> st.StaticResult:
     """The estimator of :func:`locate` on every epoch of ``ep`` (options as there, checked).
 
-    ``model`` is a :func:`load_error_model` dict (``ml`` only); ``sigma`` the full per-kind
-    table (:func:`checked_sigma`); ``theta0`` ``(E, 2)`` [m] replaces the WLS/GN start of
+    ``model`` is a :func:`load_error_model` dict (``ml`` only; per station with ``group_by``
+    ``"station"``/``"cell"`` [N-41]); ``sigma`` the full per-kind table (:func:`checked_sigma`);
+    ``theta0`` ``(E, 2)`` [m] replaces the WLS/GN start of
     robust ML (e.g. the previous positions of a self-calibration).  Returns the batched
     :class:`~toapos.inference.snapshot.StaticResult` (NumPy arrays, leading axis E).
     """
@@ -435,7 +440,7 @@ def estimate(ep: Epochs, *, estimator: str = "gn", model: dict | None = None,
         gn = _batched(_run_gaussian, (y, ep.spec, cov, jnp.asarray(start)), num_e, method="gn",
                       stop=stop, fallback_step=fallback_step)
         start = np.where(gn.converged[:, None], gn.theta, start)
-    table, idx = row_densities(ep, model, sig)
+    table, idx = row_densities(ep, model, sig, group_by)
     noise = row_noise(table, idx)
     return _robust_ml(y, ep.spec, noise, jnp.asarray(start), stop=stop, ml_grid=ml_grid,
                       ml_search=ml_search)
@@ -447,6 +452,7 @@ def locate(
     *,
     estimator: str = "gn",
     error_model=None,
+    group_by: str | None = None,
     kinds=None,
     sigma: dict | None = None,
     rss_model: dict | None = None,
@@ -463,8 +469,10 @@ def locate(
         stations: the stations table (from the FieldLog when omitted).
         estimator: ``wls`` (2.10-2.12), ``sd`` (3.5), ``gn`` (3.6), ``dgn`` (3.7) or ``ml``
             (3.2a; with ``error_model`` the robust mixture likelihood, else Gaussian).
-        error_model: fit.json path, its dict or a fitted mixture (module docstring); ``ml``
-            only.
+        error_model: fit.json or fits.parquet path, its dict or a fitted mixture (module
+            docstring); ``ml`` only.
+        group_by: ``"station"`` or ``"cell"`` (the same): the model is grouped by station id
+            (one density per cell); None: by kind or role, or not grouped.
         kinds: kinds to use (default: see the module docstring).
         sigma: per-kind error std overriding :data:`DEFAULT_SIGMA`.
         rss_model: path-loss model for rss rows (``p0`` dBm, ``eta``, ``d0`` m).
@@ -480,10 +488,11 @@ def locate(
     Returns:
         DataFrame, one row per epoch: ``ue, time_s, x_m, y_m, cov_xx, cov_xy, cov_yy, converged,
         status, iterations, num_measurements`` and, with ground truth, ``true_x_m, true_y_m,
-        error_m`` (horizontal error [m]).  ``status`` is ``ok`` or why the epoch could not be
-        positioned (``too_few``, ``collinear``, ``singular``, ``max_iter``, ``diverged``; see
-        :mod:`toapos.inference.snapshot`); x_m/y_m of such rows are the last iterate and must not
-        be used as positions.
+        error_m`` (horizontal error [m]).  With ``group_by``, ``attrs["unmodelled_stations"]``
+        ``(station ids, rows)`` names the stations that had no density.  ``status`` is ``ok`` or
+        why the epoch could not be positioned (``too_few``, ``collinear``, ``singular``,
+        ``max_iter``, ``diverged``; see :mod:`toapos.inference.snapshot`); x_m/y_m of such rows
+        are the last iterate and must not be used as positions.
 
     Raises:
         InputError: an unknown estimator, an error model with another estimator than ``ml``, a
@@ -494,18 +503,22 @@ def locate(
                          f"{', '.join(ESTIMATORS)}")
     if error_model is not None and estimator != "ml":
         raise InputError(f"an error model needs --estimator ml (got {estimator})")
+    if group_by is not None and error_model is None:
+        raise InputError("--group-by goes with --error-model (a model per station)")
     if weights not in ("thesis", "identity", "propagated"):
         raise InputError(f"weights must be thesis, identity or propagated, got {weights!r}")
     if ml_search not in ("auto", "all", "none"):
         raise InputError(f"ml_search must be auto, all or none, got {ml_search!r}")
     sig = checked_sigma(sigma)
     model = load_error_model(error_model) if error_model is not None else None
-    if model is not None:
+    if model is not None and group_by is None:
         check_groups(model)
     ep = epochs_from_log(measurements, stations, kinds=kinds, rss_model=rss_model)
+    if model is not None and group_by is not None:
+        check_groups(model, group_by, ep.station_ids)
     res = estimate(ep, estimator=estimator, model=model, sigma=sig, weights=weights,
                    max_iter=max_iter, fallback_step=fallback_step, ml_grid=ml_grid,
-                   ml_search=ml_search)
+                   ml_search=ml_search, group_by=group_by)
 
     out = pd.DataFrame({
         "ue": pd.Series(ep.ue.astype(str), dtype=str),
@@ -525,6 +538,8 @@ def locate(
         out["true_y_m"] = ep.truth[:, 1]
         out["error_m"] = np.hypot(res.theta[:, 0] - ep.truth[:, 0],
                                   res.theta[:, 1] - ep.truth[:, 1])
+    if model is not None and group_by is not None:
+        out.attrs["unmodelled_stations"] = unmodelled_stations(ep, model)
     return out
 
 

@@ -22,8 +22,13 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stations", required=True, metavar="ST", help="stations table")
     p.add_argument("--estimator", default="gn", choices=["wls", "sd", "gn", "dgn", "ml"],
                    help="estimator (default gn: Gauss-Newton on the Gaussian NLS cost)")
-    p.add_argument("--error-model", metavar="FIT_JSON",
-                   help="fit.json error density (grouped by role or kind allowed); needs ml")
+    p.add_argument("--error-model", metavar="FIT",
+                   help="fit.json error density (grouped by role or kind allowed), or with "
+                        "--group-by station a fits.parquet / fit.json with one group per "
+                        "station; needs ml")
+    p.add_argument("--group-by", choices=["station", "cell"], metavar="station",
+                   help="the error model has one density per station (cell is the same): each "
+                        "row gets its station's (tof: round trip, tdoa: difference)")
     p.add_argument("--kinds", metavar="K1,K2",
                    help="kinds to use, e.g. toa,tof (default: toa, tof, aoa; tdoa without toa)")
     p.add_argument("--sigma", metavar="KIND=STD,...",
@@ -51,12 +56,18 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--max-iter must be at least 1, got {args.max_iter}")
     kinds = [k.strip() for k in args.kinds.split(",") if k.strip()] if args.kinds else None
     log = read_log(args.measurements, args.stations)
-    table = locate(log, estimator=args.estimator, error_model=args.error_model, kinds=kinds,
-                   sigma=parse_sigma(args.sigma), weights=args.weights, max_iter=args.max_iter)
+    table = locate(log, estimator=args.estimator, error_model=args.error_model,
+                   group_by=args.group_by, kinds=kinds, sigma=parse_sigma(args.sigma),
+                   weights=args.weights, max_iter=args.max_iter)
     if args.cdf_plot and "error_m" not in table.columns:
         raise InputError("--cdf-plot needs ground truth (true_x_m, true_y_m) in the log",
                          path=args.measurements)
+    missing, rows = table.attrs.pop("unmodelled_stations", ([], 0))
     write_table(out, table)
+    if missing:
+        shown = ", ".join(missing[:5]) + (", ..." if len(missing) > 5 else "")
+        say(args, f"no error model for {len(missing)} station(s) ({shown}): their {rows} "
+                  "timing row(s) use the Gaussian --sigma")
     n_ok = int(table["converged"].sum())
     failed = table.loc[~table["converged"], "status"].value_counts().to_dict()
     say(args, f"wrote {len(table)} epochs to {out} ({n_ok} positioned"
