@@ -81,3 +81,40 @@ def test_max_components_checked_before_any_fit():
         select_components(x, 500)
     with pytest.raises(ValueError, match="max_components 40 cannot be fitted: 100 data points"):
         select_components(x[:100], 40)
+
+
+@pytest.mark.parametrize("outliers", ["uniform", None])
+@pytest.mark.parametrize("dim, weighted", [(1, False), (1, True), (2, False)])
+def test_orders_in_one_call_equal_the_per_order_fits(dim, weighted, outliers):
+    """fit_em_orders (every k padded to K_max zero-weight components, one vmap) = fit_mixture of
+    each k alone, to 1e-8 -- the oracle is the per-k fitter."""
+    from toapos.inference.batched import fit_em_orders
+    from toapos.inference.mixture_fit import fit_mixture
+
+    rng = np.random.default_rng(7)
+    x = bimodal(2)[:, None] if dim == 1 else np.c_[bimodal(2), rng.normal(0, 2, N)]
+    w = rng.integers(1, 4, N).astype(float) if weighted else None
+    if outliers:  # a few counter-wrap rows for the background
+        x = np.r_[x, np.full((6, dim), 3.4e5)]
+        w = None if w is None else np.r_[w, np.ones(6)]
+    batched = fit_em_orders(x, (1, 2, 3), seed=4, weights=w, outliers=outliers)
+    for k, fit in zip((1, 2, 3), batched, strict=True):
+        one = fit_mixture(x if dim > 1 else x[:, 0], k, method="em", seed=4, weights=w,
+                          outliers=outliers)
+        assert fit.means.shape == (k, dim)
+        # 1e-8; with rows at 3.4e5 beside components of sd ~1 the fused 1-D kernel of
+        # fit_mixture accumulates the moments in another order (1e-10 of the log-likelihood
+        # per iteration, ~3e-7 of a variance after a few): 1e-6 there
+        tol = 1e-6 if outliers and dim == 1 else 1e-8
+        for field in ("weights", "means", "covariances"):
+            np.testing.assert_allclose(getattr(fit, field), getattr(one, field), rtol=tol,
+                                       atol=tol)
+        assert abs(fit.log_likelihood - one.log_likelihood) < tol * max(1.0, abs(
+            one.log_likelihood))
+        np.testing.assert_allclose(fit.info["restart_log_likelihoods"],
+                                   one.info["restart_log_likelihoods"], rtol=tol)
+        assert abs(fit.num_iterations - one.num_iterations) <= 1
+        assert (fit.background is None) == (one.background is None)
+        if outliers:
+            assert abs(float(fit.background.weight) - float(one.background.weight)) < 1e-8
+            assert fit.info["num_gross_outliers"] == one.info["num_gross_outliers"] == 6

@@ -13,6 +13,12 @@ floor is a weighted median), and every group starts from the same key as
 :func:`toapos.fit_mixture` uses (``PRNGKey(seed)``), so a group fitted here gives the fit of
 ``fit_mixture(x_g, K, method="em", seed=seed)`` up to round-off (tested to 1e-8).
 
+Model orders: :func:`fit_em_orders` fits k = k_1..k_m components to one data set in one compiled
+call (``toapos select``): every order's starts are drawn exactly as ``fit_mixture(x, k)`` draws
+them, then padded to K_max components of weight 0 (the EM kernels keep such components at weight
+0 with frozen parameters), and all orders x restarts run as one ``vmap``.  Small data sets are
+padded to their bucket size too, so the groups of a grouped ``select`` share compilations.
+
 Host-side: :func:`fit_em_groups` takes a list of ``(n_g, D)`` arrays (NumPy) and returns one
 result dict per group (``weights``, ``means``, ``covariances``, ``log_likelihood``,
 ``num_iterations``, ``converged``, ``reg_covar``, ``restart_log_likelihoods``) or the reason it
@@ -32,13 +38,18 @@ from jax import Array
 from toapos.inference import em
 from toapos.inference.fit_result import validate_data
 
-__all__ = ["MIN_BUCKET", "bucket_size", "fit_em_batch", "fit_em_groups"]
+__all__ = ["MIN_BUCKET", "bucket_size", "fit_em_batch", "fit_em_groups", "fit_em_orders",
+           "fit_em_orders_batch"]
 
 MIN_BUCKET = 64
 """Smallest padded group size [rows]."""
 
 _BATCH_ROWS = 1 << 19
 """Rows (groups x bucket size) per compiled call: bounds the memory of one batch."""
+
+_ORDERS_BUCKET_ROWS = 1 << 16
+"""Data sets up to this many rows are padded to their bucket size by :func:`fit_em_orders`
+(compilation dominates there); larger ones keep their own shape (padding would cost up to 2x)."""
 
 
 def bucket_size(n: int) -> int:
@@ -191,3 +202,118 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             if tick is not None:
                 tick(len(ids))
     return out
+
+
+def _pad_components(p, k_max: int):
+    """``(R, k, ...)`` start parameters -> ``(R, k_max, ...)``: extra components of weight 0."""
+    from toapos.models.noise import MixtureParams
+
+    r, k, d = p.means.shape
+    extra = k_max - k
+    eye = jnp.broadcast_to(jnp.eye(d, dtype=p.means.dtype), (r, extra, d, d))
+    return MixtureParams(jnp.pad(p.weights, ((0, 0), (0, extra))),
+                         jnp.pad(p.means, ((0, 0), (0, extra), (0, 0))),
+                         jnp.concatenate([p.covariances, eye], axis=1))
+
+
+@partial(jax.jit, static_argnames=("orders", "num_restarts", "init", "max_iter", "outliers"))
+def fit_em_orders_batch(key: Array, x: Array, weights: Array, reg_covar: Array, *,
+                        orders: tuple[int, ...], num_restarts: int = 4, init: str = "mixed",
+                        max_iter: int = 100, tol: float = em.THESIS_TOL, outliers: bool = True):
+    """EM with restarts for several model orders of one data set, one ``vmap`` (eqs. 6.7-6.11).
+
+    Args:
+        key: PRNG key (as ``fit_mixture(seed=...)`` uses it, the same for every order).
+        x: ``(N, D)`` data (padding rows finite, any); weights: ``(N,)`` (0 = padding).
+        reg_covar: ``()`` covariance floor [units^2] (the same for every order).
+        orders: the component counts k (static).
+        num_restarts, init, max_iter, tol: see :func:`toapos.inference.em.fit_em`.
+        outliers: fit the uniform outlier background (:func:`toapos.inference.em.
+            default_background`, [N-36]) beside the components of every order.
+
+    Returns:
+        ``(best, restart_objectives)``: the best :class:`~toapos.inference.em.EMResult` per order
+        (leading axis ``len(orders)``, K_max = max(orders) components, those beyond k of weight
+        0; ``background`` fitted when ``outliers``) and the ``(len(orders), R)`` objectives of
+        every restart.
+    """
+    k_max = max(orders)
+    background = em.default_background(x, weights) if outliers else None
+    start_weights = em.init_weights(x, weights, background)
+    starts = [_pad_components(em._init_batch(key, x, k, num_restarts, init, start_weights),
+                              k_max) for k in orders]
+    inits = jax.tree.map(lambda *a: jnp.stack(a), *starts)
+
+    def one(p):
+        return em.run_em(x, p, max_iter=max_iter, tol=tol, reg_covar=reg_covar, weights=weights,
+                         background=background)
+
+    runs = jax.vmap(jax.vmap(one))(inits)
+    best, _ = jax.vmap(em.select_best)(runs)
+    return best, runs.objective
+
+
+def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray | None = None,
+                  num_restarts: int | None = None, init: str | None = None,
+                  max_iter: int | None = None, tol: float | None = None,
+                  reg_covar: float | None = None, outliers: str | None = "uniform") -> list:
+    """EM fits of k = each of ``orders`` components to ``x``, all in one compiled call.
+
+    Each fit is the one ``fit_mixture(x, k, method="em", seed=seed, weights=weights)`` gives
+    (same starts, same iteration; tested to 1e-8).
+
+    Args:
+        x: ``(N, D)`` validated float data (:func:`~toapos.inference.fit_result.validate_data`
+            for max(orders)); weights: ``(N,)`` positive frequency weights or None.
+        orders: increasing component counts.
+        seed, num_restarts, init, max_iter, tol, reg_covar, outliers: as
+            :func:`toapos.fit_mixture` (``outliers`` ``"uniform"`` or None [N-36]).
+
+    Returns:
+        One :class:`~toapos.inference.fit_result.MixtureFit` per order (``seconds``: its share
+        of the call).
+
+    Raises:
+        ValueError: data with too few inliers for max(orders) with the background, every
+            restart of some order with a non-finite log-likelihood, or a background that leaves
+            too few inliers (as ``fit_mixture``).
+    """
+    from toapos.inference.fit_result import check_finite_fit, warn_collapsed
+    from toapos.models.noise import MixtureParams
+
+    orders = tuple(int(k) for k in orders)
+    t0 = time.perf_counter()
+    x = np.asarray(x, dtype=float)
+    n, d = x.shape
+    num_gross = 0
+    for k in sorted(set(orders)):  # the checks of fit_mixture, smallest order first
+        _, num_gross = em.prepare_background(x, k, outliers, weights)
+    size = bucket_size(n) if n <= _ORDERS_BUCKET_ROWS else n
+    xp = np.zeros((size, d))
+    xp[:n] = x
+    wp = np.zeros(size)
+    wp[:n] = 1.0 if weights is None else np.asarray(weights, dtype=float)
+    xj, wj = jnp.asarray(xp), jnp.asarray(wp)
+    reg = em.default_reg_covar(xj, weights=wj) if reg_covar is None \
+        else jnp.asarray(float(reg_covar))
+    init = "mixed" if init is None else init
+    tol = em.THESIS_TOL if tol is None else float(tol)
+    best, objectives = jax.device_get(fit_em_orders_batch(
+        jax.random.PRNGKey(seed), xj, wj, reg, orders=orders,
+        num_restarts=4 if num_restarts is None else int(num_restarts), init=init,
+        max_iter=100 if max_iter is None else int(max_iter), tol=tol,
+        outliers=outliers is not None))
+    seconds = (time.perf_counter() - t0) / len(orders)
+    fits = []
+    for o, k in enumerate(orders):
+        res = jax.tree.map(lambda a, o=o: a[o], best)
+        if not bool(res.ok):
+            raise ValueError("em: every restart produced a non-finite log-likelihood")
+        res = res._replace(params=MixtureParams(res.params.weights[:k], res.params.means[:k],
+                                                res.params.covariances[:k]))
+        info = {"restart_log_likelihoods": objectives[o].tolist(), "reg_covar": float(reg),
+                "init": init, "tol": tol, "outliers": outliers, "num_gross_outliers": num_gross}
+        fit = em.check_background_share(em.result_to_fit("em", res, x, seconds, info, weights))
+        warn_collapsed(fit.covariances, fit.weights, fit.num_samples, float(reg), "em")
+        fits.append(check_finite_fit(fit))
+    return fits

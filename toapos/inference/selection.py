@@ -137,12 +137,19 @@ def select_components(
     n_eff = n if weights is None else float(np.sum(weights))
     rows, fits, notes = [], [], []
     ks = range(int(min_components), int(max_components) + 1)
+    batched = None
+    if method == "em":  # every order in one compiled call (toapos.inference.batched)
+        from toapos.inference.batched import fit_em_orders
+
+        batched = iter(fit_em_orders(x, list(ks), seed=seed, weights=weights,
+                                     num_restarts=num_restarts, max_iter=max_iter, tol=tol,
+                                     outliers=outliers))
     for k in progress(ks) if progress is not None else ks:
-        fit = fit_mixture(x, k, method=method, seed=seed, max_iter=max_iter, tol=tol,
-                          num_restarts=num_restarts,
-                          prior=None if prior_fn is None else prior_fn(x, k),
-                          num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
-                          a_rule=a_rule, weights=weights, outliers=outliers)
+        fit = next(batched) if batched is not None else fit_mixture(
+            x, k, method=method, seed=seed, max_iter=max_iter, tol=tol,
+            num_restarts=num_restarts, prior=None if prior_fn is None else prior_fn(x, k),
+            num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
+            a_rule=a_rule, weights=weights, outliers=outliers)
         row = {"num_components": k, "log_likelihood": fit.log_likelihood,
                **information_criteria(fit.log_likelihood, k, d, n_eff,
                                       background=fit.background is not None)}
