@@ -199,3 +199,38 @@ def test_dask_reports_bad_partitions_in_file_order(client, cells, tmp_path):
     (d / "b.csv").unlink()
     with pytest.raises(InputError, match="the columns differ from those of"):
         net.fit_groups(d, "cell", num_components=2, engine="dask", client=client)
+
+
+@pytest.mark.parametrize("case", ["missing group column", "files disagree", "bad cell",
+                                  "all groups too small"])
+def test_fit_bad_input_is_one_line_exit_2_nothing_written(cells, tmp_path, capsys, case):
+    """Each fatal bad input: one line naming the file (and row/column), exit 2, and the earlier
+    output left as it was (never half-written)."""
+    d = tmp_path / "cells"
+    d.mkdir()
+    cells.iloc[:200].to_csv(d / "a.csv", index=False)
+    group_by, expect = "cell", ""
+    if case == "missing group column":
+        cells.iloc[200:].to_csv(d / "b.csv", index=False)
+        group_by, expect = "site", "column 'site': no such column; the table has: cell, error_m"
+    elif case == "files disagree":
+        cells.iloc[200:].rename(columns={"cell": "sector"}).to_csv(d / "b.csv", index=False)
+        expect = "b.csv, row 1: the columns differ from those of"
+    elif case == "bad cell":
+        bad = cells.iloc[200:].astype({"error_m": object}).reset_index(drop=True)
+        bad.loc[6, "error_m"] = "n/a"
+        bad.to_csv(d / "b.csv", index=False)
+        expect = "b.csv, row 8, column 'error_m'"
+    else:
+        (d / "a.csv").write_text("cell,error_m\nx,1.0\nx,2.0\ny,3.0\n")
+        expect = "cannot fit (group cell=x)"
+    for out_name in ("fits.parquet", "fit.json"):
+        out = tmp_path / out_name
+        out.write_text("earlier result")
+        status = main(["fit", str(d), "--columns", "error_m", "--group-by", group_by,
+                       "--components", "2", "--out", str(out), "--quiet"])
+        err = capsys.readouterr().err
+        assert status == 2 and len(err.strip().splitlines()) == 1, err
+        assert expect in err, err
+        assert out.read_text() == "earlier result"
+        assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
