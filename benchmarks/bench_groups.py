@@ -10,7 +10,14 @@ mixture, rows shuffled over 8 Parquet partitions, as a log sorted by time is), i
 
 reported as ratios against the scikit-learn loop measured in the same run (targets: dask >= 5x,
 aim 20x; local faster than the loop), and the share of cells whose log-likelihood is at least
-scikit-learn's (minus 1e-6 relative).
+scikit-learn's (minus 1e-6 relative).  The same for the realistic case: 2,000 cells of uneven
+sizes (log-normal, 20 to 5,000 rows: a few busy cells, many quiet ones), local engine against the
+scikit-learn loop.
+
+Model orders (``toapos select``, k = 1..10 on one cell of 2,000 rows): every order in one
+compiled call (:func:`toapos.inference.batched.fit_em_orders`) against one ``fit_mixture`` per k
+(what ``select`` did before, compilation included: each k is a new shape) and against a
+scikit-learn loop over k; and a grouped ``select`` over 50 cells (shared compilation).
 
 ``python -m benchmarks.bench_groups --network ROWS`` runs the large case instead: ROWS rows of
 per-cell errors written as Parquet partitions one at a time (never all in memory, under the
@@ -49,6 +56,76 @@ def _sklearn_loop(frame) -> tuple[float, dict]:
     return time.perf_counter() - t0, out
 
 
+def _sklearn_orders(x: np.ndarray, orders) -> float:
+    import warnings
+
+    from sklearn.mixture import GaussianMixture
+
+    t0 = time.perf_counter()
+    for k in orders:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            GaussianMixture(k, random_state=0).fit(x)
+    return time.perf_counter() - t0
+
+
+def _orders(quick: bool) -> dict:
+    """``select`` over k: one compiled call for all k vs one fit_mixture per k vs scikit-learn."""
+    from benchmarks._synthetic import cell_errors
+    from toapos.inference.batched import fit_em_orders
+    from toapos.inference.mixture_fit import fit_mixture
+    from toapos.inference.selection import select_components
+
+    k_max = 4 if quick else 10
+    orders = tuple(range(1, k_max + 1))
+    x = cell_errors(1, 2000, seed=3)[["error_m"]].to_numpy()
+    t0 = time.perf_counter()
+    batched = fit_em_orders(x, orders, seed=0)
+    t_batched = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    loop = [fit_mixture(x[:, 0], k, method="em", seed=0) for k in orders]
+    t_loop = time.perf_counter() - t0
+    t_sk = _sklearn_orders(x, orders)
+    diff = max(float(np.max(np.abs(a.means - b.means))) for a, b in zip(batched, loop,
+                                                                          strict=True))
+    cells = cell_errors(10 if quick else 50, 300, seed=4)
+    t0 = time.perf_counter()
+    for _, g in cells.groupby("cell"):
+        select_components(g["error_m"].to_numpy(), k_max, method="em", seed=0)
+    t_groups = time.perf_counter() - t0
+    t_sk_groups = sum(_sklearn_orders(g[["error_m"]].to_numpy(), orders)
+                      for _, g in cells.groupby("cell"))
+    return {"k_max": k_max, "rows": len(x), "one_call_s": t_batched, "per_k_loop_s": t_loop,
+            "sklearn_loop_s": t_sk, "per_k_over_one_call": t_loop / t_batched,
+            "sklearn_over_one_call": t_sk / t_batched, "max_abs_mean_difference": diff,
+            "grouped_cells": int(cells["cell"].nunique()), "grouped_select_s": t_groups,
+            "grouped_sklearn_s": t_sk_groups, "grouped_sklearn_over_select": t_sk_groups / t_groups}
+
+
+def _uneven(quick: bool) -> dict:
+    """The realistic case: cells of very different sizes, local engine vs the sklearn loop."""
+    import pandas as pd
+
+    from benchmarks._synthetic import cell_errors
+    from toapos.analysis.network import fit_groups
+
+    rng = np.random.default_rng(11)
+    num_cells = 100 if quick else 2000
+    sizes = np.clip(np.exp(rng.normal(np.log(200), 1.0, num_cells)), 20, 5000).astype(int)
+    frame = cell_errors(num_cells, sizes, seed=1)
+    t_sk, sk = _sklearn_loop(frame)
+    t0 = time.perf_counter()
+    local = fit_groups(frame, "cell", num_components=2)
+    t_local = time.perf_counter() - t0
+    ll = pd.Series({k: r["log_likelihood"] for k, r in local.records.items()})
+    ref = pd.Series(sk).reindex(ll.index).to_numpy()
+    return {"num_cells": num_cells, "rows": int(sizes.sum()), "min_rows": int(sizes.min()),
+            "max_rows": int(sizes.max()), "sklearn_loop_s": t_sk, "local_batched_s": t_local,
+            "sklearn_over_local": t_sk / t_local,
+            "share_loglik_at_least_sklearn": float(np.mean(ll.to_numpy() >= ref - 1e-6
+                                                           * np.abs(ref)))}
+
+
 def main(quick: bool = False) -> dict:
     import pandas as pd
 
@@ -82,15 +159,37 @@ def main(quick: bool = False) -> dict:
         "share_loglik_at_least_sklearn": at_least,
         "mean_loglik_gain_per_cell": float(np.mean(ll.to_numpy() - ref.to_numpy())),
     })
+    results["uneven"] = _uneven(quick)
+    results["orders"] = _orders(quick)
     summary = {k: results[k] for k in ("sklearn_over_local", "sklearn_over_dask",
                                        "dask_equals_local", "share_loglik_at_least_sklearn")}
-    summary["targets"] = "dask >= 5x the sklearn loop (aim 20x), identical to local"
+    summary["uneven_sklearn_over_local"] = results["uneven"]["sklearn_over_local"]
+    summary["uneven_share_loglik_at_least_sklearn"] = \
+        results["uneven"]["share_loglik_at_least_sklearn"]
+    for key in ("per_k_over_one_call", "sklearn_over_one_call", "grouped_sklearn_over_select"):
+        summary[f"select_{key}"] = results["orders"][key]
+    summary["targets"] = ("dask >= 5x the sklearn loop (aim 20x), identical to local; local "
+                          "faster than the loop; select: one call for all k")
     results["summary"] = summary
     write_result("groups", results)
     return summary
 
 
-def network(num_rows: int, rows_per_partition: int = 2_000_000) -> dict:
+def memory_rule(quick: bool = False) -> dict:
+    """Peak memory follows the partition, not the log: the large case at N and 4N rows with the
+    same partition size (fresh workers each time); the worker peak should barely move."""
+    part = 100_000 if quick else 1_000_000
+    small, large = (network(n, part, rows_per_cell=n // 200) for n in (4 * part, 16 * part))
+    ratio = max(large["peak_rss_workers_mb"].values()) / max(small["peak_rss_workers_mb"].values())
+    result = {"rows_per_partition": part, "small": small, "large": large,
+              "log_size_ratio": 4.0, "worker_peak_ratio": ratio,
+              "client_peak_ratio": large["peak_rss_client_mb"] / small["peak_rss_client_mb"]}
+    write_result("network_memory", result)
+    return result
+
+
+def network(num_rows: int, rows_per_partition: int = 2_000_000,
+            rows_per_cell: int = 10_000) -> dict:
     """The large case: ``num_rows`` rows in partitions, fitted by the Dask engine (2 workers)."""
     import resource
 
@@ -102,7 +201,8 @@ def network(num_rows: int, rows_per_partition: int = 2_000_000) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="toapos-network-"))
     try:
         t0 = time.perf_counter()
-        paths = network_partitions(tmp / "log", num_rows, rows_per_partition)
+        paths = network_partitions(tmp / "log", num_rows, rows_per_partition,
+                                   rows_per_cell=rows_per_cell)
         t_gen = time.perf_counter() - t0
         size_mb = sum(p.stat().st_size for p in paths) / 2**20
         with dask_client(workers=2) as client:
@@ -133,10 +233,19 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_groups")
     parser.add_argument("--network", type=int, metavar="ROWS",
                         help="run the large partitioned case with ROWS rows instead")
+    parser.add_argument("--partition-rows", type=int, default=2_000_000, metavar="N",
+                        help="rows per partition of --network (default 2,000,000)")
+    parser.add_argument("--memory", action="store_true",
+                        help="peak memory at two log sizes with the same partition size")
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    out = network(args.network) if args.network else main(quick=args.quick)
+    if args.memory:
+        out = memory_rule(quick=args.quick)
+    elif args.network:
+        out = network(args.network, args.partition_rows)
+    else:
+        out = main(quick=args.quick)
     print(json.dumps(out, indent=2, default=float))
