@@ -80,7 +80,7 @@ def test_k1_matches_conjugate_niw_posterior():
     """K = 1: Normal-inverse-gamma posterior (6.18)-(6.19) in closed form."""
     x = bimodal(3)
     prior = default_prior(x, 1, tau=0.5)
-    fit = fit_mixture(x, 1, method="gibbs", prior=prior, seed=4, **GIBBS)
+    fit = fit_mixture(x, 1, method="gibbs", prior=prior, seed=4, outliers=None, **GIBBS)
     n = len(x)
     tau, m0, nu0, om = (float(prior.tau[0]), float(prior.m0[0, 0]), float(prior.nu0[0]),
                         float(prior.omega0[0, 0, 0]))
@@ -106,6 +106,7 @@ def test_two_component_fit_aligned_and_recovers():
     n = len(x)
     fit = fit_mixture(x, 2, method="gibbs", seed=1, **GIBBS)
     assert fit.samples["means"].shape == (2, 50, 2, 1)
+    assert fit.samples["outlier_weight"].shape == (2, 50)  # the background's w0 [N-36]
     assert fit.samples["covariances"].shape == (2, 50, 2, 1, 1)
     # every chain, every draw carries the same labelling after alignment
     per_chain = fit.samples["means"].mean(axis=1)
@@ -114,7 +115,7 @@ def test_two_component_fit_aligned_and_recovers():
     np.testing.assert_allclose(fit.means[order, 0], [0.0, 8.0], atol=5 * 1.5 / np.sqrt(n / 2))
     np.testing.assert_allclose(fit.weights, [0.5, 0.5], atol=5 * np.sqrt(0.25 / n))
     assert np.isfinite(fit.log_likelihood) and fit.info["max_r_hat"] < 1.1
-    raw = {k: jnp.asarray(v) for k, v in fit.samples.items()}
+    raw = {k: jnp.asarray(fit.samples[k]) for k in ("weights", "means", "covariances")}
     est, _ = gibbs.point_estimate(MixtureParams(**raw), jnp.std(jnp.asarray(x)[:, None], 0),
                                  how="last")
     np.testing.assert_allclose(est.means, fit.samples["means"][0, -1])
@@ -333,8 +334,9 @@ def test_imh_kernel_k1_matches_conjugate_posterior():
     q = gibbs.Proposal(jnp.zeros(1), jnp.full((1, p_dim), 0.3), jnp.eye(p_dim)[None] * 0.5,
                        jnp.asarray(7.0))
     start = MixtureParams(jnp.ones((4, 1)), jnp.zeros((4, 1, 1)), jnp.ones((4, 1, 1, 1)))
-    draws, _, _, acc = gibbs._mwg_chains(jax.random.split(jax.random.PRNGKey(0), 4), x, prior,
-                                         start, q, num_sweeps=600, num_moves=2)
+    draws, _, _, acc, _ = gibbs._mwg_chains(jax.random.split(jax.random.PRNGKey(0), 4), x,
+                                            prior, start, q, None, jnp.zeros(4),
+                                            num_sweeps=600, num_moves=2)
     assert 0.0 < float(jnp.mean(acc)) < 1.0
     n, xs = x.shape[0], np.asarray(x[:, 0])
     tau, m0, nu0, om = (float(prior.tau[0]), float(prior.m0[0, 0]), float(prior.nu0[0]),

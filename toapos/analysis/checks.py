@@ -272,11 +272,11 @@ def ecdf_figure(
     fig, ax = plt.subplots(figsize=(7, 4))
     lo, hi = (x[0], x[-1]) if limits is None else limits
     grid = np.linspace(lo, hi, 800)
-    for name, (g, lo, hi) in (bands or {}).items():
+    for name, (g, band_lo, band_hi) in (bands or {}).items():
         ax.fill_between(
             g,
-            lo,
-            hi,
+            band_lo,
+            band_hi,
             step="post",
             color=METHOD_COLOURS.get(name, "0.5"),
             alpha=0.15,
