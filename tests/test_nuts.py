@@ -174,7 +174,7 @@ def _summary_by_param(f):
 
     # relabel to increasing first mean, so both samplers name components alike
     order = np.argsort(f.means[:, 0])
-    s = {n: np.take(a, order, axis=2) for n, a in f.samples.items()}
+    s = {n: np.take(a, order, axis=2) if a.ndim > 2 else a for n, a in f.samples.items()}
     g = type(f)(**{**f.__dict__, "samples": s})
     return {r["parameter"]: r for r in summary_table(g)}
 
@@ -188,7 +188,7 @@ def test_gibbs_and_nuts_posteriors_agree(fit):
     """
     from toapos.inference.mixture_fit import fit_mixture
 
-    gibbs = fit_mixture(fit.data[:, 0], 2, method="gibbs", seed=3)
+    gibbs = fit_mixture(fit.data[:, 0], 2, method="gibbs", seed=3, outliers=None)  # as `fit`
     assert gibbs.samples["means"].shape[2:] == (2, 1)
     sg, sn = _summary_by_param(gibbs), _summary_by_param(fit)
     assert set(sg) == set(sn)

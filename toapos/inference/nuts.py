@@ -36,7 +36,7 @@ from numpyro.infer.util import constrain_fn, potential_energy
 
 from toapos.inference.convergence import convergence_report, invariant_draws
 from toapos.inference.em import init_weights as em_init_weights
-from toapos.inference.em import prepare_background
+from toapos.inference.em import prepare_background, robust_scale
 from toapos.inference.fit_result import MixtureFit
 from toapos.inference.relabel import align_labels
 from toapos.models.mixture import MixtureParams, MixturePrior, default_prior, mixture_model
@@ -45,6 +45,11 @@ from toapos.models.noise import UniformBackground, mixture_log_prob
 __all__ = ["align_labels", "fit_nuts", "initial_params", "sample_chains"]
 
 CHAIN_METHODS = ("sequential", "vectorized")
+
+
+START_CORE_SDS = 5.0
+"""With the outlier background the chains start from the rows within this many robust sd of
+the median (the rest start in the background) [N-36]."""
 
 
 def initial_params(data: np.ndarray, num_components: int) -> MixtureParams:
@@ -215,7 +220,8 @@ def fit_nuts(
             :func:`~toapos.models.mixture.mixture_model` over the range (a box for D > 1) of
             :func:`toapos.inference.em.default_background` [N-36] (``samples["outlier_weight"]``
             and ``background`` of the fit, whose weight is the posterior mean of w0; the default
-            prior and the start then come from the rows that are not gross outliers), ``None``
+            prior comes from the rows that are not gross outliers, the chains start from the
+            rows within :data:`START_CORE_SDS` robust sd of the median), ``None``
             (default here; :func:`toapos.fit_mixture` defaults to ``"uniform"``) the plain
             mixture.
 
@@ -250,9 +256,20 @@ def fit_nuts(
     key_init, key_run = jax.random.split(key)
 
     inliers = x if keep is None else x[np.asarray(keep) > 0]
-    z0 = _unconstrained(initial_params(inliers, k), xj.dtype)
-    if background is not None:
-        z0["outlier_weight"] = biject_to(constraints.unit_interval).inv(background.weight)
+    if background is None:
+        z0 = _unconstrained(initial_params(inliers, k), xj.dtype)
+    else:  # the slices of initial_params on the core rows (within START_CORE_SDS robust sd of
+        # the median), w0 their complement's share: outliers that are not gross would widen the
+        # slices, and a chain started there can stay in the mode whose components cover the
+        # outliers [N-36]
+        core = np.all(np.abs(x - np.median(x, axis=0)) <= START_CORE_SDS * np.asarray(
+            robust_scale(xj)), axis=1)
+        if core.sum() < 2 * k:
+            core = np.asarray(keep) > 0
+        z0 = _unconstrained(initial_params(x[core], k), xj.dtype)
+        w0 = float(np.clip(1.0 - core.mean(), 1e-3, 0.5))
+        z0["outlier_weight"] = biject_to(constraints.unit_interval).inv(jnp.asarray(w0,
+                                                                                 xj.dtype))
     leaves, tree = jax.tree_util.tree_flatten(z0)
     noise_keys = jax.random.split(key_init, len(leaves))
     init = jax.tree_util.tree_unflatten(
