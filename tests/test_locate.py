@@ -356,12 +356,13 @@ def test_cli_locate_with_fits_parquet_per_station(tmp_path, capsys, rng):
     errors = tmp_path / "errors.csv"
     assert main(["errors", str(meas), "--stations", str(sta), "--out", str(errors),
                  "--quiet"]) == 0
-    fits = net.fit_groups(errors, "station", where="kind=toa", num_components=1)
+    # 5 rows per station: too few for the outlier background (it would take them) [N-36]
+    fits = net.fit_groups(errors, "station", where="kind=toa", num_components=1, outliers=None)
     assert set(fits.records) == {"A", "B", "C", "D"}
     parquet, fit_json = tmp_path / "fits.parquet", tmp_path / "fit.json"
     assert main(["fit", str(errors), "--columns", "error_m", "--where", "kind=toa",
-                 "--group-by", "station", "--components", "1", "--out", str(parquet),
-                 "--quiet"]) == 0
+                 "--group-by", "station", "--components", "1", "--outliers", "none", "--out",
+                 str(parquet), "--quiet"]) == 0
     net.write_fits(fit_json, fits)
     common = ["locate", str(meas), "--stations", str(sta), "--estimator", "ml", "--kinds",
               "toa", "--group-by"]
