@@ -1,6 +1,6 @@
 """Gibbs against NUTS: min bulk ESS per second and max R-hat, compile excluded for both.
 
-Cases (Gibbs and NUTS at their defaults, the same prior, SPEC 8.4 defaults):
+Cases (Gibbs and NUTS at their defaults, the same prior, the default prior [N-24]):
 
 - ``toy-d1``, ``toy-d2``: the thesis's scenario 1 (Table 6.1), N = 1000, K = 2 (well separated;
   for D = 1 the first coordinate);

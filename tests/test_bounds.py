@@ -1,4 +1,4 @@
-"""CRLB (SPEC.md 6.10, eqs. 5.20-5.22) for Gaussian and mixture noise; the CRLB map figure."""
+"""CRLB (thesis Sec. 5.1.3, eqs. 5.20-5.22) for Gaussian and mixture noise; the CRLB map figure."""
 
 import jax
 import jax.numpy as jnp

@@ -45,7 +45,7 @@ def test_closed_form_on_circle_and_hyperbola(rng):
 
 
 def test_mode_convention_matches_thesis_example():
-    # SPEC 6.2: (690, 390) with BS5 -> BS1 is delta = +1; (680, 400) with BS5 -> BS2 is delta = -1
+    # Sec. 5.2.1: (690, 390) with BS5 -> BS1 is delta = +1; (680, 400) with BS5 -> BS2 is delta = -1
     for theta, nb, delta in (((690.0, 390.0), BS1, 1.0), ((680.0, 400.0), BS2, -1.0)):
         theta = jnp.array(theta)
         z = fb.tof_tdoa_mean(theta, BS5, nb)

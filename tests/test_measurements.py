@@ -1,4 +1,4 @@
-"""Measurement models (SPEC.md 2): closed forms, analytic vs autodiff Jacobians, covariances."""
+"""Measurement models (eqs. 2.3-2.8): closed forms, analytic vs autodiff Jacobians, covariances."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""Position posteriors: NUTS and emcee against a dense 2-D grid evaluation (SPEC.md 2, 3.2)."""
+"""Position posteriors: NUTS and emcee against a dense 2-D grid evaluation (eqs. 2.3-2.8, 3.2)."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,5 @@
-"""Snapshot estimators (SPEC.md 3): exact recovery, CRLB efficiency, geometry status, robustness."""
+"""Snapshot estimators (thesis Sec. 3.1): exact recovery, CRLB efficiency, geometry status,
+robustness."""
 
 from functools import partial
 

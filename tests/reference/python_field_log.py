@@ -648,7 +648,7 @@ def log_from_frames(measurements: pd.DataFrame, stations: pd.DataFrame, *,
 
 
 # ----------------------------------------------------------------------------------------------
-# Errors against the ground truth (DESIGN.md 4; SPEC.md 8.4-D, 8.3-C)
+# Errors against the ground truth (DESIGN.md 4; thesis Sec. 6.2.2 and 5.2)
 # ----------------------------------------------------------------------------------------------
 
 
@@ -657,7 +657,7 @@ def _serving_stations(m: pd.DataFrame, stations: pd.DataFrame, path: str) -> np.
 
     The station of the epoch's tof; without a tof the reference station of its tdoa rows;
     without either the station nearest to the epoch's truth (first row of the epoch; ties go to
-    the first station in the stations table; SPEC.md 9.1 A-26).  Two different tof stations (or,
+    the first station in the stations table; [A-26]).  Two different tof stations (or,
     without tof, two different tdoa references) in one epoch are an :class:`InputError`.
     """
     epoch = m.groupby(["ue", "time_s"], sort=False).ngroup().to_numpy()
@@ -694,8 +694,8 @@ def _serving_stations(m: pd.DataFrame, stations: pd.DataFrame, path: str) -> np.
 def errors_from_log(log: FieldLog) -> pd.DataFrame:
     """Per-measurement errors against the ground truth: measured minus geometric value.
 
-    As the thesis prepares its Chapter 6 data (SPEC.md 8.4-D: measured TOA range minus the
-    GPS-based true distance; 8.3-C), with r_i = ||theta - l_i|| the horizontal (2-D) distance
+    As the thesis prepares its Chapter 6 data (Sec. 6.2.2: measured TOA range minus the
+    GPS-based true distance; Sec. 5.2), with r_i = ||theta - l_i|| the horizontal (2-D) distance
     from the truth theta = (true_x_m, true_y_m) to station i (``height_m`` is not used):
 
     - toa: ``true_value = r_i``; tof: ``2 r_i`` (round-trip metres);

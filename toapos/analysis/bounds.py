@@ -1,4 +1,4 @@
-"""Cramer-Rao lower bounds for snapshot positioning (SPEC.md 6.10, eqs. 5.20-5.22) and CRLB maps.
+"""Cramer-Rao lower bounds for snapshot positioning (Sec. 5.1.3, eqs. 5.20-5.22) and CRLB maps.
 
 * :func:`fisher_information` -- J(theta) for any mix of kinds (a
   :class:`~toapos.models.measurements.MeasurementSpec`) under Gaussian noise of any covariance,
@@ -96,7 +96,7 @@ def crlb(theta: Array, spec: mm.MeasurementSpec, noise) -> Array:
 
 
 def crlb_rmse(theta: Array, spec: mm.MeasurementSpec, noise) -> Array:
-    """sqrt(tr J^-1) [m], the bound on the position RMSE (SPEC.md 6.10)."""
+    """sqrt(tr J^-1) [m], the bound on the position RMSE (thesis eq. 5.21)."""
     return jnp.sqrt(jnp.trace(crlb(theta, spec, noise)))
 
 

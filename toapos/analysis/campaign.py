@@ -120,8 +120,8 @@ def campaign_meta(campaign: Campaign) -> dict[str, Any]:
         "random_streams": "numpy.random.Generator(PCG64) per stream, from "
                           "SeedSequence(seed).spawn(5) in the order drive, labels, downlink, "
                           "uplink, shadowing",
-        "not_from_thesis": "every parameter below is a [NIT] choice modelled on SPEC.md 8.3 "
-                           "(Table 8.3-C) and 2.10; the thesis gives none of them",
+        "not_from_thesis": "every parameter below is a toapos choice [N-31, N-32, N-33] "
+                           "after the Kista campaign (Sec. 5.2); the thesis gives none of them",
         "config": cfg.to_dict(),
         "component_moments_m": {
             "downlink": cfg.downlink.moments(),

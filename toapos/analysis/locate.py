@@ -11,8 +11,8 @@ Default per-kind error standard deviations (:data:`DEFAULT_SIGMA`, override with
 toa 10 m, tof 14 m (round trip, ~sqrt(2) x a one-way link), tdoa 14 m, aoa 0.05 rad, rss 6 dB.
 
 * Gaussian (``wls``, ``sd``, ``gn``, ``dgn``, and ``ml`` without an error model): independent rows,
-  except that the TDOAs of an epoch that share a reference station are correlated as in SPEC.md
-  5.4 [A-8]: each is e_j - e_ref with one-way link std sigma_tdoa / sqrt(2), so
+  except that the TDOAs of an epoch that share a reference station are correlated as in [A-8]:
+  each is e_j - e_ref with one-way link std sigma_tdoa / sqrt(2), so
   R = (sigma_tdoa^2 / 2)(I + 11^T).  Correlations across kinds are not modelled.
 * ``error_model`` (``ml`` only): a fit.json path, its dict or a fitted mixture; each row gets a
   1-D density as :mod:`toapos.analysis.error_models` documents (kind groups, role groups, the
@@ -73,7 +73,7 @@ __all__ = [
     "locate",
 ]
 
-#: Default per-kind error std (toa/tof/tdoa [m], aoa [rad], rss [dB]); not from the thesis [NIT].
+#: Default per-kind error std (toa/tof/tdoa [m], aoa [rad], rss [dB]); not from the thesis [N-4].
 DEFAULT_SIGMA = {"toa": 10.0, "tof": 14.0, "tdoa": 14.0, "aoa": 0.05, "rss": 6.0}
 #: The estimators of :func:`locate`.
 ESTIMATORS = ("wls", "sd", "gn", "dgn", "ml")

@@ -1,4 +1,4 @@
-"""Position-error metrics: RMSE, error percentiles, empirical CDFs (SPEC.md 5.9 [A-10])."""
+"""Position-error metrics: RMSE, error percentiles, empirical CDFs ([A-10])."""
 
 from __future__ import annotations
 

@@ -37,7 +37,7 @@ gate (status ``reseeded``).  Epochs without usable measurements are predicted on
 ``predicted``).  ``smooth=True`` adds a Rauch-Tung-Striebel pass (``x_smooth_m, y_smooth_m``).
 
 The filter bank starts at the station of its first epoch as the thesis's field set-up
-(Table 8.3-C: "initialised at the closest BS" [A-25]).  Irregular epoch spacing is handled by
+(thesis Sec. 5.2: "initialised at the closest BS" [A-25]).  Irregular epoch spacing is handled by
 per-step CV matrices.
 """
 

@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
                             ("num_chains", args.chains)) if v is not None}
     report = Report(out, f"toapos compare: {', '.join(columns)} of {Path(args.data).name}")
     report.text("All four fitters on the same data (DESIGN.md 5): EM (Algorithm 5), quasi-Bayes "
-                "(Algorithm 7), Gibbs (Algorithm 6) and NUTS; priors: SPEC 8.4 defaults.")
+                "(Algorithm 7), Gibbs (Algorithm 6) and NUTS; priors: the default prior [N-24].")
     results, idatas = {}, {}
     for name, x in groups.items():
         data = x[:, 0] if x.shape[1] == 1 else x

@@ -1,4 +1,4 @@
-"""Expectation maximisation for Gaussian mixtures (SPEC.md 7.2; Algorithm 5, eqs. 6.7-6.11).
+"""Expectation maximisation for Gaussian mixtures (thesis Sec. 6.1.2; Algorithm 5, eqs. 6.7-6.11).
 
 The core is pure and jit/vmap-friendly:
 
@@ -49,7 +49,7 @@ over the data per iteration accumulating only the sufficient statistics ``sum r,
 sum r x^2`` per component, scalar variances, no Cholesky, no ``(N, K)`` responsibility matrix
 kept.  It computes the same iteration as ``e_step`` + ``m_step`` (tested to round-off).
 
-Stopping rule (thesis, SPEC 8.4): stop after iteration j when ``l_j - l_{j-1} < tol`` (the signed
+Stopping rule (thesis Sec. 6.2.1): stop after iteration j when ``l_j - l_{j-1} < tol`` (the signed
 increase, not its absolute value) with ``tol = exp(-6)`` as printed [A-28], or after ``max_iter``
 (100) iterations; both configurable.
 
@@ -673,10 +673,10 @@ def run_em(
 
 def init_thesis_random(key: Array, x: Array, num_components: int,
                        weights: Array | None = None) -> MixtureParams:
-    """The thesis's random start [A-27] (SPEC 8.4-A).
+    """The thesis's random start [A-27] (thesis Sec. 6.2.1).
 
     ``mu_0^(k) = u_k * max_n x_n`` per dimension with ``u_k ~ U(0, 1)^D``;
-    ``Sigma_0^(k) = max_{n,d} |x_nd| * I``; ``pi_0`` uniform [NIT].  Maxima over the rows with
+    ``Sigma_0^(k) = max_{n,d} |x_nd| * I``; ``pi_0`` uniform [A-27].  Maxima over the rows with
     positive weight.
 
     Args:

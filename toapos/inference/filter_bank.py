@@ -1,8 +1,8 @@
-"""Two-station TOF + TDOA fusion and the jump-Markov Kalman filter bank (thesis Ch. 5, SPEC 6).
+"""Two-station TOF + TDOA fusion and the jump-Markov Kalman filter bank (thesis Ch. 5).
 
 Pieces, in the order of the thesis's flow diagram (Fig. 5.4):
 
-1. :func:`local_frame` / :func:`to_local` / :func:`to_global`: the frame of SPEC 6.2 with the
+1. :func:`local_frame` / :func:`to_local` / :func:`to_global`: the frame of Fig. 5.2 with the
    serving BS at ``(-D/2, 0)`` and the neighbour at ``(D/2, 0)``.
 2. :func:`intersect_local` / :func:`solve_position`: the closed-form circle-hyperbola
    intersection (5.1) and ``g(z, delta)`` with ``r1 = z1/2`` [A-11].
@@ -16,11 +16,11 @@ Pieces, in the order of the thesis's flow diagram (Fig. 5.4):
    :func:`performance_measure`: the approximate performance measure (5.23-5.24) with the
    alpha rule [A-15].
 
-Mode convention (SPEC 6.2): ``delta = +1`` is the solution with positive local y, i.e. to the
+Mode convention (Sec. 5.2.1): ``delta = +1`` is the solution with positive local y, i.e. to the
 *left* of the directed line serving -> neighbour; mode index 0 <-> ``delta = +1`` and index 1 <->
 ``delta = -1`` in every array.
 
-Degenerate and empty intersections (SPEC 6.3 [NIT]); ``status`` codes returned by
+Degenerate and empty intersections [N-9]; ``status`` codes returned by
 :func:`intersect_local`:
 
 * ``0`` two distinct solutions (``r1 + r2 > D`` and ``|r21| < D``);
@@ -31,10 +31,10 @@ Degenerate and empty intersections (SPEC 6.3 [NIT]); ``status`` codes returned b
 
 The same rule holds inside the UT sigma-point propagation (every sigma point is solved with it).
 
-Role swaps (same two BSs, serving and neighbour exchanged): the local frame turns by 180°, so the
-physical solution with ``delta = +1`` before the swap has ``delta = -1`` after it.  The bank takes a
-per-step ``flips`` flag and maps the previous mode through the frame change (``a -> -a``) before
-applying the transition matrix, so a sticky ``Pi`` keeps the *physical* solution; the stored
+Role swaps [N-11] (same two BSs, serving and neighbour exchanged): the local frame turns by 180°,
+so the physical solution with ``delta = +1`` before the swap has ``delta = -1`` after it.  The bank
+takes a per-step ``flips`` flag and maps the previous mode through the frame change (``a -> -a``)
+before applying the transition matrix, so a sticky ``Pi`` keeps the *physical* solution; the stored
 ``modes`` are always in the frame of their own step.
 """
 
@@ -82,7 +82,7 @@ _LOG_HALF = float(np.log(0.5))
 
 
 class Frame(NamedTuple):
-    """Local frame of a BS pair (SPEC 6.2): ``theta_bar = rotation @ theta + translation``.
+    """Local frame of a BS pair (Fig. 5.2): ``theta_bar = rotation @ theta + translation``.
 
     Attributes:
         rotation: ``(2, 2)`` R.
@@ -156,7 +156,7 @@ def solve_position(z, delta, frame: Frame, eps=1e-3):
 
     Args:
         z: ``(2,)`` ``(TOF round trip 2 r1, TDOA r2 - r1)`` [m].
-        delta: ``+1`` or ``-1`` (SPEC 6.2 convention).
+        delta: ``+1`` or ``-1`` (the module's mode convention).
         frame: :class:`Frame` of (serving, neighbour).
 
     Returns:
@@ -167,7 +167,7 @@ def solve_position(z, delta, frame: Frame, eps=1e-3):
 
 
 def analytic_jacobian(r1, r21, delta, frame: Frame):
-    """Analytic ``d g / d (r1, r21)`` in global coordinates (SPEC 6.3), ``(2, 2)``.
+    """Analytic ``d g / d (r1, r21)`` of the closed form (5.1) in global coordinates, ``(2, 2)``.
 
     Singular (infinite) where ``gy = 0``; use only for two distinct solutions.
     """
@@ -791,7 +791,7 @@ def performance_measure(
         R: ``(2, 2)`` (5.3).
         pair_changed: ``(T,)`` bool, the unordered pair differs from the previous step's.
         close_distance: ``()`` [m] distance between the two solutions below which they count as
-            coinciding [A-15, NIT].
+            coinciding [A-15].
         truth_velocity: ``(T, 2)`` [m/s] true velocity for the velocity test, or None
             (positions only, as (5.24)).
         close_speed: ``()`` [m/s] velocity-difference threshold (used with ``truth_velocity``).

@@ -1,4 +1,4 @@
-"""Gibbs sampler for Gaussian mixtures with the thesis's priors (SPEC.md 7.3; Algorithm 6).
+"""Gibbs sampler for Gaussian mixtures with the thesis's priors (Sec. 6.1.3; Algorithm 6).
 
 One iteration (``gibbs_step``) draws, in order:
 

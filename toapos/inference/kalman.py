@@ -1,4 +1,4 @@
-"""Kalman filter family: KF (Algorithm 1), EKF (Algorithm 2), iterated EKF (SPEC 4.4), UT (Alg. 3).
+"""Kalman filter family: KF (Algorithm 1), EKF (Algorithm 2), iterated EKF ([N-7]), UT (Alg. 3).
 
 Every filter is a pure function driven by ``lax.scan``: the carry holds the predicted Gaussian
 ``N(x_{k|k-1}, P_{k|k-1})``; each step conditions on the measurement ``y_k`` (3.16 / 3.19), then
@@ -13,8 +13,8 @@ Conventions:
   row of ``H`` and its residual are zeroed and its block of ``R`` replaced by the identity, which
   decouples it exactly).  A fully masked step is a prediction only and adds 0 to the likelihood.
 * The innovation log-likelihood ``log N(y_k; y_{k|k-1}, S_k)`` of the kept components is summed
-  into ``log_likelihood`` (needed by the filter bank, SPEC 6.8).
-* Optional innovation gating (SPEC 4.7, [NIT]): ``gate="vector"`` rejects the whole step when
+  into ``log_likelihood`` (needed by the filter bank, eq. 5.15a).
+* Optional innovation gating ([N-5]): ``gate="vector"`` rejects the whole step when
   ``nu^T S^{-1} nu > chi2_{m, p}`` (``m`` = kept components), ``gate="component"`` rejects each
   component with ``nu_j^2 / S_jj > chi2_{1, p}`` and re-forms ``S`` from the rest.  The decision
   per step is reported in ``FilterResult.accepted``.
@@ -160,7 +160,7 @@ def condition_on(mean, cov, H, R, residual, mask=None):
 
 
 def gate_thresholds(num_measurements: int, probability: float, kind: str) -> np.ndarray:
-    """Chi-square gate thresholds (SPEC 4.7): ``(m+1,)`` for ``kind="vector"``, ``(1,)`` else.
+    """Chi-square gate thresholds ([N-5]): ``(m+1,)`` for ``kind="vector"``, ``(1,)`` else.
 
     Entry ``j`` of the vector table is ``chi2_{j, p}`` (entry 0 is +inf: nothing to test).
     """
@@ -178,7 +178,7 @@ def gate_thresholds(num_measurements: int, probability: float, kind: str) -> np.
 
 
 def _gate(cov, H, R, residual, mask, thresholds, kind):
-    """Accepted components after the chi-square innovation test (SPEC 4.7)."""
+    """Accepted components after the chi-square innovation test ([N-5])."""
     if thresholds is None:
         return mask
     H_m, R_m, r_m = _masked_model(H, R, residual, mask)
@@ -246,11 +246,11 @@ def kalman_filter(
         emissions: ``(T, m)`` measurements ``y_k`` (values at masked entries are ignored, NaN ok).
         masks: ``(T, m)`` bool, True = observed (default all).
         gate_probability: chi-square gate probability (e.g. 0.99) or None for no gating.
-        gate: ``"vector"`` or ``"component"`` (SPEC 4.7).
+        gate: ``"vector"`` or ``"component"`` ([N-5]).
         gate_steps: ``(T,)`` bool, steps where the gate applies (default all), e.g. False during
             a warm-up so that a poor prior cannot lock every measurement out.
         gate_max_misses: after this many consecutive steps with every measurement rejected the
-            next step is accepted whole (track-loss guard, [NIT]); None = never.
+            next step is accepted whole (track-loss guard, [N-6]); None = never.
 
     Returns:
         :class:`FilterResult`.
@@ -286,7 +286,7 @@ def kalman_filter(
 
 
 def _iterated_update(mean, cov, y, h, spec, R, mask, num_iter, tol):
-    """Iterated EKF measurement update (SPEC 4.4); ``num_iter = 1`` is the EKF update (3.19).
+    """Iterated EKF measurement update ([N-7]); ``num_iter = 1`` is the EKF update (3.19).
 
     Iterates ``x^{(i+1)} = x_{k|k-1} + K_i [y - h(x^{(i)}) - H_i (x_{k|k-1} - x^{(i)})]`` until
     ``||x^{(i+1)} - x^{(i)}|| < tol`` or ``num_iter`` passes.  The likelihood is that of the
@@ -353,9 +353,9 @@ def extended_kalman_filter(
         specs: pytree with leading axis T passed to ``h`` per step (stations, kinds...), or None.
         masks: ``(T, m)`` bool, True = observed.
         f: optional nonlinear ``f(state) -> state``; None uses the linear ``dynamics.F``.
-        num_iter: linearisation passes per update (SPEC 4.4 [NIT]: 10 for the IEKF).
-        tol: IEKF stopping tolerance on the state change (SPEC 4.4 [NIT]: 1e-3).
-        gate_probability, gate: chi-square innovation gating (SPEC 4.7), evaluated at the prior.
+        num_iter: linearisation passes per update ([N-7]: 10 for the IEKF).
+        tol: IEKF stopping tolerance on the state change ([N-7]: 1e-3).
+        gate_probability, gate: chi-square innovation gating ([N-5]), evaluated at the prior.
         gate_steps: ``(T,)`` bool, steps where the gate applies (default all).
         gate_max_misses: consecutive all-rejected steps before a forced update (None = never).
 
@@ -465,12 +465,12 @@ def unscented_transform(mean, cov, g: Callable, lam=1.0, min_eigenvalue=0.0) -> 
     weights ``lam/(n+lam)`` and ``1/(2(n+lam))`` (5.8); output moments (5.9).  The UT is exact for
     affine ``g``.  ``lam`` must exceed ``-n``; for ``lam < 0`` the weighted covariance may lose
     positive semi-definiteness, so its eigenvalues are clipped at ``min_eigenvalue`` and
-    ``repaired`` says so (SPEC 6.6).
+    ``repaired`` says so ([N-8]).
 
     Args:
         mean: ``(n,)``; cov: ``(n, n)`` PSD.
         g: ``g(x (n,)) -> (p,)``.
-        lam: spread parameter λ (SPEC 6.6 [NIT]: default 1, so n + λ = 3 for n = 2).
+        lam: spread parameter λ ([N-8]: default 1, so n + λ = 3 for n = 2).
         min_eigenvalue: floor of the repaired covariance's eigenvalues.
 
     Returns:

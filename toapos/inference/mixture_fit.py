@@ -110,7 +110,7 @@ def fit_mixture(
         tol: EM/QB stopping threshold on the objective increase (default exp(-6) [A-28]).
         num_restarts: EM/QB parallel restarts (default 4).
         prior: :class:`~toapos.models.mixture.MixturePrior` for gibbs/qb/nuts
-            (default :func:`~toapos.models.mixture.default_prior`, SPEC 8.4 [NIT]).
+            (default :func:`~toapos.models.mixture.default_prior`, [N-24]).
         num_warmup: burn-in draws per chain (gibbs default 500 [N-37], nuts default 500).
         num_samples: kept draws per chain (gibbs default 1000, nuts default 500).
         num_chains: chains (default 8 for gibbs, batched in one compiled call; 2 for nuts).

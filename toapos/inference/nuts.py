@@ -202,7 +202,7 @@ def fit_nuts(
         key: PRNG key.
         data: ``(N,)`` or ``(N, D)`` observations [units].
         num_components: K.
-        prior: hyperparameters (default :func:`~toapos.models.mixture.default_prior`, SPEC.md 8.4).
+        prior: hyperparameters (default :func:`~toapos.models.mixture.default_prior`, [N-24]).
         num_warmup: adaptation draws per chain (discarded).
         num_samples: kept draws per chain.
         num_chains: independent chains.

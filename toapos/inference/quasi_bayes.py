@@ -1,4 +1,4 @@
-"""Quasi-Bayes (QB) penalised-likelihood EM for Gaussian mixtures (SPEC.md 7.4; Algorithm 7).
+"""Quasi-Bayes (QB) penalised-likelihood EM for Gaussian mixtures (Sec. 6.1.4; Algorithm 7).
 
 Objective (6.23), maximised by EM because the penalty does not involve the labels::
 

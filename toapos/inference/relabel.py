@@ -2,8 +2,8 @@
 
 The mixture likelihood is invariant to permuting the components, so Gibbs/NUTS chains visit
 K! symmetric copies of each mode and a raw posterior mean mixes them.  Before any summary every
-draw is relabelled by the permutation that minimises its distance to a reference draw (SPEC 7.3,
-[A-16]): the reference is first the last draw, then (Stephens-style fixed point) the mean of the
+draw is relabelled by the permutation that minimises its distance to a reference draw
+([A-16]): the reference is first the last draw, then (Stephens-style fixed point) the mean of the
 aligned draws, repeated until no label changes (at most ``num_rounds`` rounds).
 
 Distance between draw component j and reference component k (data scale ``s`` per dimension)::

@@ -1,4 +1,4 @@
-"""Model-order selection for Gaussian mixtures (SPEC.md 7.6; eqs. 6.32-6.33).
+"""Model-order selection for Gaussian mixtures (thesis Sec. 6.2.2; eqs. 6.32-6.33).
 
 For k = 1..K_max fit the mixture, take the plain log-likelihood at the estimate [A-19] and
 

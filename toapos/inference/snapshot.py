@@ -41,7 +41,7 @@ position** (``converged=False`` and the status, never a confident answer):
   1 km).  Far outside the network TDOA/TOF costs flatten along the hyperbola asymptotes, so the
   relative-decrease rule can be met at an absurd position; that is a failure, not a fix.
 
-Stopping rule (SPEC.md 3.3 [NIT], :class:`StopRule`): stop when ||alpha_k p_k|| < ``step_tol``
+Stopping rule ([N-2], :class:`StopRule`): stop when ||alpha_k p_k|| < ``step_tol``
 (1e-3 m), when the relative decrease of J is below ``rel_tol`` (1e-9), when no trial step
 decreases J (damped GN with ``fallback_step=None``, and ML), or after ``max_iter`` (50) iterations.
 
@@ -115,7 +115,7 @@ ML_STEPS = tuple(2.0**-i for i in range(13))
 
 
 class StopRule(NamedTuple):
-    """Stopping rule of the line-search iterations (SPEC.md 3.3 [NIT]); static configuration."""
+    """Stopping rule of the line-search iterations ([N-2]); static configuration."""
 
     step_tol: float = 1e-3
     rel_tol: float = 1e-9
@@ -418,7 +418,7 @@ def solve(
     Methods (p_k the direction, alpha_k the step):
 
     * ``"sd"`` steepest descent (3.5): p = H^T R^-1 e (= -grad J); alpha = the Cauchy step of the
-      Gauss-Newton model, g^T g / (g^T H^T R^-1 H g), then halved until J decreases [NIT].
+      Gauss-Newton model, g^T g / (g^T H^T R^-1 H g), then halved until J decreases [N-3].
     * ``"gn"`` Gauss-Newton (3.6): p = (H^T R^-1 H)^-1 H^T R^-1 e, alpha = 1.
     * ``"dgn"`` damped Gauss-Newton (3.7): GN direction, alpha = the largest of ``steps``
       (default {1, 1/2, 1/4, 1/8}) that decreases J; when none does, ``fallback_step`` (1/8

@@ -1,9 +1,9 @@
-"""Synthetic urban drive-test campaigns, modelled on the thesis's Kista campaign (SPEC.md 8.3).
+"""Synthetic urban drive-test campaigns, modelled on the thesis's Kista campaign (Sec. 5.2, [N-31]).
 
 A car drives for 18 minutes along a street-like route through a small network of three sites
-(inter-site distances 350-600 m, not equilateral, Table 8.3-C) and reports every second:
+(inter-site distances 350-600 m, not equilateral, thesis Sec. 5.2) and reports every second:
 
-* ``tof``  to the serving station s (the geometrically nearest one, SPEC.md 6.1 / [A-26]):
+* ``tof``  to the serving station s (the geometrically nearest one, [A-26]):
   ``z = 2 r_s + e_dl,s + e_ul,s``                                          (eq. 5.2a, 2.5)
 * ``toa``  to every station i: ``z = r_i + e_dl,i``                        (eq. 2.3)
 * ``tdoa`` of every neighbour j against the serving one:
@@ -11,9 +11,9 @@ A car drives for 18 minutes along a street-like route through a small network of
 
 all in metres, each with an SNR.  The *same* downlink error ``e_dl,i`` of a link enters its TOA,
 the TOF and every TDOA that uses it, exactly as eq. 5.2 says, so the TDOAs of one report are
-correlated through the serving link (SPEC.md 2.3).
+correlated through the serving link (eq. 2.4).
 
-Error generator (SPEC.md 2.10, three sources of TOA error), per link i and epoch t:
+Error generator (the three sources of TOA error of Sec. 1.2; [N-32]), per link i and epoch t:
 
 1. a latent propagation state ``c in {los, multipath, nlos}`` drawn independently per (t, i),
    shared by the downlink and the uplink of the link (same path, both directions):
@@ -31,14 +31,14 @@ Error generator (SPEC.md 2.10, three sources of TOA error), per link i and epoch
    * multipath:  ``e ~ N(mu_mp, sigma_mp^2)``, small positive bias            (close multipath)
    * nlos:       ``e = b + X + n``, ``X ~ Exponential(mean lambda)``, ``n ~ N(0, sigma_nlos^2)``:
      a shifted exponential convolved with Gaussian noise (the "convolution of a positive random
-     variable's pdf with the LOS Gaussian" of SPEC.md 2.10); mean ``b + lambda``, variance
+     variable's pdf with the LOS Gaussian" of thesis Sec. 1.1); mean ``b + lambda``, variance
      ``lambda^2 + sigma_nlos^2``.
 
 The propagation states are independent over time *given the position*; the persistence of NLOS
 along a blocked street comes from the position dependence of ``p_i``.  The default values
-(:class:`CampaignConfig`) are chosen to resemble the thesis's Kista fits (Table 8.4-E: a near-zero
+(:class:`CampaignConfig`) are chosen to resemble the thesis's Kista fits (Table 6.3: a near-zero
 component with variance ~30 m^2 and an NLOS component around 15-25 m with variance 60-250 m^2);
-they are **not from the thesis** [NIT].
+they are **not from the thesis** [N-32].
 
 SNR (per downlink, dB, reported with every row): ``SNR = EIRP - PL(d3) - X_sh - L_nlos [c=nlos] -
 N0``, capped at ``snr_max_db``, with the 3GPP TR 36.942 urban macro path loss
@@ -273,12 +273,12 @@ DEFAULT_ZONES: tuple[NlosZone, ...] = (
 
 @dataclass(frozen=True)
 class CampaignConfig:
-    """Every parameter of a synthetic campaign (all defaults are [NIT]: not from the thesis).
+    """Every parameter of a synthetic campaign (no default is from the thesis: [N-31, N-32, N-33]).
 
     Attributes:
         stations: the sites (ids must be unique).
         route: closed-loop waypoints ``((x, y), ...)`` [m] the car drives, lap after lap.
-        duration_s: length of the drive [s] (18 min, Table 8.3-C).
+        duration_s: length of the drive [s] (18 min, thesis Sec. 5.2).
         report_period_s: time between reports [s].
         drive: the speed profile.
         downlink, uplink: per-direction error models (the uplink only enters the TOF).

@@ -1,7 +1,7 @@
 """EPA / ETU tapped-delay-line multipath channels (thesis Table 4.1; eq. 4.1).
 
 h(t) = sum_l alpha_l delta(t - tau_l)  (4.1), with the 3GPP TS 36.101/36.104 Annex B delay
-profiles.  The thesis does not give the tap statistics [NIT]; toapos draws independent complex
+profiles.  The thesis does not give the tap statistics [N-17]; toapos draws independent complex
 Gaussian (Rayleigh) taps with E|alpha_l|^2 equal to the tabulated linear powers, normalised to
 unit total power, and places taps at fractional delays by band-limited (frequency-domain)
 interpolation, so a tap at 30 ns is not rounded to the 520 ns sample grid of 1.92 MHz.
@@ -82,7 +82,7 @@ def tap_powers(profile: TDLProfile) -> np.ndarray:
 
 
 def draw_taps(key: Array, profile: TDLProfile, num_draws: int | None = None) -> Array:
-    """Draw Rayleigh tap gains alpha_l ~ CN(0, p_l) of ``profile`` [NIT: tap statistics].
+    """Draw Rayleigh tap gains alpha_l ~ CN(0, p_l) of ``profile`` [N-17].
 
     Args:
         key: PRNG key.

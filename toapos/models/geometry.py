@@ -1,4 +1,4 @@
-"""Stations, hexagonal networks and trajectories (SPEC.md 5.5, 6.1-6.2, 8.3).
+"""Stations, hexagonal networks and trajectories (thesis Sec. 4.3.1, 5.1.1, 5.2.1).
 
 Coordinates are a local metric frame (east, north) in metres; positions are ``(..., 2)`` arrays.
 """
@@ -122,7 +122,7 @@ def distances(positions: np.ndarray, stations: np.ndarray) -> np.ndarray:
         stations: ``(num_stations, 2)`` [m].
 
     Returns:
-        ``(..., num_stations)`` ranges r_s = ||theta - l_s|| [m] (SPEC.md 0).
+        ``(..., num_stations)`` ranges r_s = ||theta - l_s|| [m] (thesis Ch. 2).
     """
     p = np.asarray(positions, dtype=float)[..., None, :]
     return np.linalg.norm(p - np.asarray(stations, dtype=float), axis=-1)
@@ -143,7 +143,7 @@ def inter_site_distances(stations: np.ndarray) -> np.ndarray:
 
 
 def nearest_station(positions: np.ndarray, stations: np.ndarray) -> np.ndarray:
-    """Index of the geometrically closest station (the serving-BS rule of SPEC.md 6.1).
+    """Index of the geometrically closest station (the serving-BS rule of Sec. 5.2.1).
 
     Ties go to the lower index.
 
@@ -158,11 +158,11 @@ def nearest_station(positions: np.ndarray, stations: np.ndarray) -> np.ndarray:
 
 
 def rhombic_sites(n: int, isd: float) -> tuple[np.ndarray, np.ndarray]:
-    """An n x n rhombic patch of a hexagonal site grid and its torus wrap vectors (SPEC.md 5.5).
+    """An n x n rhombic patch of a hexagonal site grid and its torus wrap vectors ([N-18]).
 
     Sites are ``i a1 + j a2`` for ``i, j = 0..n-1`` with ``a1 = isd (1, 0)`` and
     ``a2 = isd (1/2, sqrt(3)/2)``; the radio-distance wrap-around identifies positions that differ
-    by ``n a1`` or ``n a2`` [NIT: the thesis's 16-site arrangement is not given; 4 x 4 is the
+    by ``n a1`` or ``n a2`` [N-18: the thesis's 16-site arrangement is not given; 4 x 4 is the
     natural torus].
 
     Returns:
@@ -178,7 +178,7 @@ def wrapped_images(positions: np.ndarray, sites: np.ndarray, wrap: np.ndarray) -
     """The periodic image of every site nearest to each position (radio-distance wrap-around).
 
     Every site is treated as repeated at ``site + m w1 + n w2`` for all integers m, n; the image
-    nearest to the device is the one it hears (SPEC.md 5.5, ref. [106]).
+    nearest to the device is the one it hears (Sec. 4.3.1, thesis ref. [106]).
 
     Args:
         positions: ``(..., 2)`` device positions [m] (anywhere in the plane).

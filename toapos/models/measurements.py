@@ -1,4 +1,4 @@
-"""Measurement models h(theta, stations) for TOA, TDOA, TOF, AOA, RSS and Doppler (SPEC.md 2).
+"""Measurement models h(theta, stations) for TOA, TDOA, TOF, AOA, RSS and Doppler (Sec. 2.1.1).
 
 All functions are pure JAX, range kinds in metres (timing values are converted to metres with c at
 the edge, :mod:`toapos.io`).  The *state* is ``(state_dim,)`` with the position in the first two
@@ -33,7 +33,7 @@ one ``num_measurements`` and ``vmap`` over epochs:
 (3,)
 
 Noise covariances: :func:`tdoa_covariance` (TDOAs sharing one reference, R = sigma^2 (I + 11^T) in
-the equal-sigma case, SPEC.md 5.4 [A-8]) and :func:`link_covariance` (any stack of TOA/TOF/TDOA rows
+the equal-sigma case, [A-8]) and :func:`link_covariance` (any stack of TOA/TOF/TDOA rows
 built from per-station one-way link errors, plus independent errors for the other kinds).
 """
 
@@ -107,7 +107,7 @@ def toa(state: Array, station: Array) -> Array:
 
 
 def tof(state: Array, station: Array) -> Array:
-    """Round-trip range 2 r [m] of the timing advance (eq. 2.5, SPEC.md 2.4)."""
+    """Round-trip range 2 r [m] of the timing advance (eq. 2.5)."""
     return 2.0 * _range(state, station)
 
 
@@ -267,7 +267,7 @@ def jacobian(state: Array, spec: MeasurementSpec) -> Array:
 
 
 def jacobian_analytic(state: Array, spec: MeasurementSpec) -> Array:
-    """dh/dstate from the closed forms of SPEC.md 2.9: ``(num_measurements, state_dim)``.
+    """dh/dstate from the derivatives of eqs. 2.3-2.8: ``(num_measurements, state_dim)``.
 
     For a CV state the velocity columns are zero except for Doppler (d rdot / dv = u^T).  Used to
     test :func:`jacobian`; the estimators use autodiff.
@@ -302,7 +302,7 @@ def jacobian_analytic(state: Array, spec: MeasurementSpec) -> Array:
 
 
 def tdoa_covariance(sigma: Array, sigma_ref: Array) -> Array:
-    """Covariance of TDOAs r_j - r_ref that share one reference link (SPEC.md 5.4 [A-8]).
+    """Covariance of TDOAs r_j - r_ref that share one reference link ([A-8]).
 
     Each TDOA is e_j - e_ref with independent one-way link errors, so
     R = diag(sigma_j^2) + sigma_ref^2 1 1^T; for sigma_j = sigma_ref = sigma this is
@@ -333,7 +333,7 @@ def link_covariance(
 ) -> Array:
     """Covariance of a stacked measurement vector built from shared one-way link errors.
 
-    The error of each row is a signed sum of latent, independent errors (SPEC.md 2.3-2.5, 6.4):
+    The error of each row is a signed sum of latent, independent errors (eqs. 2.3-2.5, 5.2-5.3):
 
     * toa at station s:        e_dl[s]
     * tof at station s:        e_dl[s] + e_ul[s]          (the round trip, eq. 2.5)

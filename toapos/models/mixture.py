@@ -1,4 +1,4 @@
-"""Gaussian-mixture parameters and the thesis's priors (SPEC.md 7.1, 7.3, 8.4; eqs. 6.1-6.15).
+"""Gaussian-mixture parameters and the thesis's priors (thesis Sec. 6.1; eqs. 6.1-6.15; [N-24]).
 
 The prior container and density here are shared by every Bayesian fitter (Gibbs, quasi-Bayes,
 NUTS); the mixture parameters themselves (:class:`MixtureParams`, re-exported here) and their
@@ -69,7 +69,7 @@ def default_prior(
     nu0: float | None = None,
     weights: Array | None = None,
 ) -> MixturePrior:
-    """Build the documented default prior from the data (SPEC.md 8.4 [NIT], not from the thesis).
+    """Build the documented default prior from the data ([N-24], not from the thesis).
 
     m0 = sample mean, tau = 0.01, nu0 = D + 2, Omega0 = (nu0 - D - 1) * sample covariance (so the
     prior mean of Sigma is the sample covariance), alpha0 = 1; equal for all components, as in the
@@ -203,7 +203,7 @@ def mixture_model(
         data: ``(N,)`` or ``(N, D)`` observations, or ``None`` to sample from the prior
             predictive (then ``num_observations`` and a ``prior`` are required).
         num_components: K (static).
-        prior: hyperparameters; ``None`` -> :func:`default_prior` of ``data`` (SPEC.md 8.4
+        prior: hyperparameters; ``None`` -> :func:`default_prior` of ``data`` ([N-24]
             defaults, not from the thesis).
         num_observations: N when ``data`` is ``None``.
         outliers: ``None`` (no background) or a :class:`~toapos.models.noise.UniformBackground`

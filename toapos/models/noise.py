@@ -225,7 +225,7 @@ def gaussian_params(mean: ArrayLike, cov: ArrayLike) -> MixtureParams:
 def los_nlos_params(
     sigma_los: float, nlos_prob: float, nlos_mean: float, nlos_std: float
 ) -> MixtureParams:
-    """Return the two-component LOS/NLOS TOA error model of SPEC.md 2.10.
+    """Return the two-component LOS/NLOS TOA error model of Sec. 1.2 [N-27].
 
     p(e) = (1 - eps) N(e; 0, sigma_los^2) + eps N(e; nlos_mean, nlos_std^2): component 0 is LOS
     (zero mean), component 1 is NLOS (the thesis's H(e), here Gaussian, with a positive bias and

@@ -1,11 +1,11 @@
 """NB-IoT positioning reference signal (NPRS) and the correlation TOA receiver (eqs. 4.2-4.4).
 
-What is modelled (every [NIT] choice is an argument with the default named here):
+What is modelled (every choice of [N-15, N-16] is an argument with the default named here):
 
 * **Reference sequence.** The LTE pseudo-random (Gold) sequence c(n) of 3GPP TS 36.211 7.2
   (two length-31 LFSRs, N_c = 1600), QPSK-mapped, with the PRS initialisation
   c_init = 2^10 (7 (n_s + 1) + l + 1)(2 N_ID + 1) + 2 N_ID + 1 (normal CP).  Simplification
-  [NIT]: the QPSK symbols fill all 12 subcarriers (180 kHz, one PRB) of all 14 OFDM symbols of a
+  [N-15]: the QPSK symbols fill all 12 subcarriers (180 kHz, one PRB) of all 14 OFDM symbols of a
   subframe, instead of the diagonal NPRS resource-element pattern; the bandwidth, and hence the
   TOA resolution, is the NPRS's.
 * **Waveform.** OFDM at 1.92 MHz (128-point FFT, 15 kHz spacing, normal CP of 10 / 9 samples):
@@ -70,7 +70,7 @@ __all__ = [
     "detection_factor",
 ]
 
-#: Sampling rate of the simulated receiver [Hz] [NIT].
+#: Sampling rate of the simulated receiver [Hz] [N-15].
 FS = 1.92e6
 #: FFT size at FS (15 kHz subcarriers).
 NFFT = 128
@@ -186,7 +186,7 @@ def first_tap(lags_s: Array, r_ave: Array, zeta: float = 0.5, interpolate: bool 
     """First-tap TOA (4.3): the earliest lag with R_ave(tau) >= zeta * max R_ave.
 
     With ``interpolate`` the crossing of the level zeta * max is located by linear interpolation
-    between the last lag below and the first lag above it [NIT]: the correlation of a 180 kHz
+    between the last lag below and the first lag above it [N-16]: the correlation of a 180 kHz
     signal sampled at 1.92 MHz is ten times oversampled, so the crossing is resolved far below
     the lag step.
 

@@ -1,9 +1,9 @@
 """Demo section 1: the campaign and its measurement errors.
 
 Per-role (serving / neighbour) and per-kind error statistics as the thesis prepares its Chapter 6
-data (measured minus geometric value, SPEC.md 8.4-D), density histograms with 1 m bins (Fig. 6.6)
-split by the latent component, and a map of the drive with the blocked (NLOS) zones and the NLOS
-links per station (cf. Fig. 5.11).
+data (measured minus geometric value, thesis Sec. 6.2.2), density histograms with 1 m bins
+(Fig. 6.6) split by the latent component, and a map of the drive with the blocked (NLOS) zones and
+the NLOS links per station (cf. Fig. 5.11).
 
 The latent component labels (los / multipath / nlos) are not in the field log, which keeps only
 the ``los`` flag; the section recovers them by re-simulating the campaign from its meta.json (the
@@ -125,13 +125,13 @@ def add_section(report: Report, ctx) -> None:
             f"grid at {mean_kmh:.0f} km/h on average (max {max_kmh:.0f} km/h, stopped "
             f"{stopped:.0f}% of the time), one report per second: TOF (round trip) to the "
             "serving = nearest station, TOA to every station, TDOA of each neighbour against "
-            "the serving station (SPEC.md 8.3, Table 8.3-C; every parameter is a documented "
-            "choice, not from the thesis)."
+            "the serving station (as in the thesis's Kista campaign, Sec. 5.2; every parameter is "
+            "a documented choice, not from the thesis [N-31])."
         )
     if cfg:
         dl, ul = cfg["downlink"], cfg["uplink"]
         report.text(
-            "Error generator, per link and epoch (SPEC.md 2.10): a latent state los / "
+            "Error generator, per link and epoch (thesis Sec. 1.2; [N-32]): a latent state los / "
             "multipath / nlos shared by the downlink and uplink of the link; P(nlos) = max of "
             f"{cfg['nlos_probability_near']:.2f} + ({cfg['nlos_probability_far']:.2f} - "
             f"{cfg['nlos_probability_near']:.2f}) min(r / {cfg['nlos_far_distance_m']:.0f} m, 1) "

@@ -1,7 +1,7 @@
 """Demo section 2: NLOS error mixtures by EM, QB, Gibbs and NUTS (the compare workflow of
 :mod:`toapos.analysis.compare` on the campaign's TOA errors).
 
-As the thesis's real-data study (SPEC.md 8.4-D): the one-way **TOA** range errors (``kind ==
+As the thesis's real-data study (thesis Sec. 6.2.2): the one-way **TOA** range errors (``kind ==
 "toa"``, ``error_m`` = measured range - true distance [m]) of the serving and of the neighbouring
 stations, modelled separately; the number of components is chosen by BIC (6.33) from the QB fits
 (k = 1..5 here, 1..10 in the thesis, to stay within the demo's time budget); then all four
@@ -71,12 +71,12 @@ def add_section(report: Report, ctx) -> None:
     report.heading("NLOS error mixtures: EM, quasi-Bayes, Gibbs and NUTS")
     report.text(
         "The campaign's one-way TOA range errors (measured range - true distance, as the "
-        "thesis's real-data study, SPEC 8.4-D), serving and neighbouring stations separately. "
+        "thesis's real-data study, Sec. 6.2.2), serving and neighbouring stations separately. "
         f"The number of components is chosen by BIC from QB fits for k = 1..{DEMO_MAX_COMPONENTS} "
         "(eq. 6.33; the thesis uses 1..10); then EM (Alg. 5), QB (Alg. 7), Gibbs (Alg. 6) and "
-        "NUTS (labels marginalised) fit that k. Hyperparameters: SPEC 8.4 defaults (m0 = sample "
-        "mean, tau = 0.01, nu0 = D + 2, Omega0 = (nu0 - D - 1) x sample covariance, alpha0 = 1), "
-        "not from the thesis. "
+        "NUTS (labels marginalised) fit that k. Hyperparameters: the default prior [N-24] "
+        "(m0 = sample mean, tau = 0.01, nu0 = D + 2, Omega0 = (nu0 - D - 1) x sample covariance, "
+        "alpha0 = 1), not from the thesis. "
         f"At most {DEMO_MAX_POINTS} errors per role are used (a seeded random subset of the same "
         "size for both roles, so each jitted fitter compiles once); NUTS runs 2 chains of "
         "300 warm-up + 300 draws."

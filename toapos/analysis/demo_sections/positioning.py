@@ -20,7 +20,7 @@ from toapos.analysis.report import Report
 
 __all__ = ["add_section", "fallback_error_model"]
 
-#: Components per role of the fallback fit (used only without the mixtures section) [NIT].
+#: Components per role of the fallback fit (used only without the mixtures section) [N-34].
 FALLBACK_COMPONENTS = 3
 
 

@@ -78,7 +78,7 @@ SCENARIOS = {
 SCENARIO_TEXT = {
     1: "well-separated means, equal covariances, equal weights",
     2: "1% outliers with 4x the standard deviation",
-    3: "a single Gaussian fitted with a 2-component model (pi = 0.5 [NIT])",
+    3: "a single Gaussian fitted with a 2-component model (pi = 0.5 [N-29])",
 }
 
 #: Parameter groups of Table 6.2, in the printed row order.
@@ -103,7 +103,7 @@ THESIS_TABLE_6_2 = {
 
 @dataclass(frozen=True)
 class StudyConfig:
-    """Every setting of the study; [NIT] marks values not from the thesis, [S-n] the study's own
+    """Every setting of the study; [N-n] marks values not from the thesis, [S-n] the study's own
     documented choices (docs/assumptions.md, "Studies").
 
     Attributes:
@@ -123,12 +123,12 @@ class StudyConfig:
             independent starts all of them stall with probability ~0.11^n, so 4 starts leave
             ~1.5e-4 per data set (< 0.1 expected stalled sets in 500) at 4x the cost of one.
             ``start="thesis", num_starts=1, gibbs_chains=1`` is the literal single-start study.
-        reg_covar_scale: EM covariance floor relative to the data variance [NIT].
+        reg_covar_scale: EM covariance floor relative to the data variance [N-25].
         qb_init: QB start [A-18]: ``"random"`` = the ``start`` rule with QB's own draws, or
             ``"prior"`` (draws from the priors (6.22)).
         qb_a_rule: ``"K"`` (a = nu0 - K, as printed) or ``"D"`` [A-17].
         gibbs_iterations: sweeps per chain (thesis 100).
-        gibbs_burnin: sweeps discarded [NIT, A-16: the first half].
+        gibbs_burnin: sweeps discarded [N-26, A-16: the first half].
         gibbs_point: ``"mean"`` of the kept aligned draws [A-16] or ``"last"``.
         gibbs_chains: chains per data set, each from its own prior draw (Algorithm 6); the chain
             with the highest mean log joint density over its kept sweeps gives the estimate
@@ -137,9 +137,9 @@ class StudyConfig:
             a tenth of an EM iteration over the starts.
         prior_tau, prior_alpha0: default-prior scalars [N-24]; nu0 = D + 2,
             m0 = sample mean, Omega0 = (nu0 - D - 1) * sample covariance, per data set.
-        scenario3_weight: pi^(1) of scenario 3 [NIT, not given].
-        fisher_samples: Monte Carlo size of the Fisher information [NIT].
-        label_matching: permutation minimising the total squared error vs the truth [NIT].
+        scenario3_weight: pi^(1) of scenario 3 [N-29, not given].
+        fisher_samples: Monte Carlo size of the Fisher information [N-30].
+        label_matching: permutation minimising the total squared error vs the truth [N-28].
         stall_separation: a scenario-1 fit counts as *stalled* at the merged saddle when its two
             estimated means are closer than this fraction of the true separation [S-3].
         nuts_runs: data sets per scenario also fitted by NUTS (0 = none).
@@ -385,7 +385,7 @@ def signed_random_start(key: jax.Array, x: jax.Array, num_components: int) -> Mi
     """The thesis's random start with a sign [S-1] (Section 6.2.1, [A-27]).
 
     ``mu_0^(k) = u_k * max_n |x_n|`` per dimension with ``u_k ~ U(-1, 1)^D``;
-    ``Sigma_0^(k) = max_{n,d} |x_nd| I``; ``pi_0`` uniform [NIT].  The literal reading
+    ``Sigma_0^(k) = max_{n,d} |x_nd| I``; ``pi_0`` uniform [A-27].  The literal reading
     (:func:`toapos.inference.em.init_thesis_random`, ``u_k ~ U(0, 1)^D`` times ``max_n x_n``)
     can only start means in the positive orthant of the largest point, while scenario 1 has
     mu^(2) = (-2, 1).
@@ -717,7 +717,7 @@ def settings(cfg: StudyConfig) -> dict:
     return {
         **asdict(cfg), "methods": list(cfg.methods),
         "not_from_thesis": {
-            "em_start": f"{start}; Sigma0 = max|x| I; pi0 uniform [NIT]",
+            "em_start": f"{start}; Sigma0 = max|x| I; pi0 uniform [A-27]",
             "em_qb_starts": f"best final objective of {cfg.num_starts} start(s) per data set, "
                             "EM and QB each with their own draws [S-2]",
             "reg_covar": f"{cfg.reg_covar_scale:g} x mean data variance [N-25]",

@@ -129,7 +129,7 @@ THESIS_STATIC_P90 = {"EPA": 76.0, "ETU": 495.0}
 
 @dataclass(frozen=True)
 class NbiotConfig:
-    """Every setting of the study.  [NIT] = not from the thesis (docs/assumptions.md, N-15 to
+    """Every setting of the study.  [N-n] = not from the thesis (docs/assumptions.md, N-15 to
     N-23); [S-n] = the study's own documented choices (docs/assumptions.md, "Studies").
 
     Attributes (thesis values): isd_m 577, 4 x 4 sites x 3 cells, num_nprs 40, period 160 ms,
@@ -138,38 +138,38 @@ class NbiotConfig:
 
     isd_m: float = 577.0
     lattice: int = 4
-    sector_azimuths_deg: tuple[float, ...] = (30.0, 150.0, 270.0)  # [NIT]
-    tx_power_dbm: float = 46.0 - 10.0 * np.log10(100.0)  # 46 dBm in 20 MHz, one PRB [NIT]
-    path_loss_a_db: float = 128.1  # 3GPP macro, d in km [NIT]
+    sector_azimuths_deg: tuple[float, ...] = (30.0, 150.0, 270.0)  # [N-18]
+    tx_power_dbm: float = 46.0 - 10.0 * np.log10(100.0)  # 46 dBm in 20 MHz, one PRB [N-19]
+    path_loss_a_db: float = 128.1  # 3GPP macro, d in km [N-19]
     path_loss_b_db: float = 37.6
-    min_distance_m: float = 35.0  # [NIT]
-    shadowing_db: float = 8.0  # log-normal, per site and run [NIT]
-    antenna_slope_db: float = 12.0  # -min(12 (phi/70)^2, 20) dB [NIT]
+    min_distance_m: float = 35.0  # [N-19]
+    shadowing_db: float = 8.0  # log-normal, per site and run [N-19]
+    antenna_slope_db: float = 12.0  # -min(12 (phi/70)^2, 20) dB [N-19]
     antenna_beamwidth_deg: float = 70.0
     antenna_backoff_db: float = 20.0
-    noise_figure_db: float = 9.0  # [NIT]
+    noise_figure_db: float = 9.0  # [N-19]
     bandwidth_hz: float = 180e3
-    vshift_reuse: int = 6  # NPRS collide only within the same v-shift (PCI mod 6) [NIT]
-    detect_sinr_db: float = -13.0  # hearability of the occasion's SINR (3GPP RSTD floor) [NIT]
+    vshift_reuse: int = 6  # NPRS collide only within the same v-shift (PCI mod 6) [N-19]
+    detect_sinr_db: float = -13.0  # hearability of the occasion's SINR (3GPP RSTD floor) [N-19]
     num_nprs: int = 40
     nprs_period_ms: float = 160.0
     zeta: float = 0.5
-    band_edge_hz: float = nprs.BAND_EDGE_HZ  # receiver channel filter [NIT]
+    band_edge_hz: float = nprs.BAND_EDGE_HZ  # receiver channel filter [S-5]
     detect_sigmas: float = 4.5  # detection test margin [S-7]
-    carrier_hz: float = chan.CARRIER_HZ  # Doppler f_D = v f_c / c [NIT, S-8]
+    carrier_hz: float = chan.CARRIER_HZ  # Doppler f_D = v f_c / c [S-8]
     snr_grid_db: tuple[float, ...] = tuple(float(x) for x in np.arange(-22.0, 32.0, 3.0))
-    link_occasions: int = 150  # occasions per (channel, speed, SINR) of the link table [NIT]
+    link_occasions: int = 150  # occasions per (channel, speed, SINR) of the link table [N-20]
     sigma_neighbours: int = 60  # detected occasions nearest in SINR behind each s [S-9]
     channels: tuple[str, ...] = ("EPA", "ETU")
     static_cells: tuple[int, ...] = (3, 4, 5, 6)
     runs: int = 50
-    static_positions_per_run: int = 20  # a run = one shadowing draw with these positions [NIT]
+    static_positions_per_run: int = 20  # a run = one shadowing draw with these positions [N-21]
     speeds_kmh: tuple[float, ...] = (3.0, 10.0, 30.0)
-    duration_s: float = 600.0  # [NIT]
-    turn_every_m: float = 200.0  # trajectory: random heading change every 200 m [NIT]
+    duration_s: float = 600.0  # [N-22]
+    turn_every_m: float = 200.0  # trajectory: random heading change every 200 m [N-22]
     max_turn_deg: float = 90.0
     ekf_sigma_w: float = 1.0  # m/s^2, the thesis's Ch. 5 CV value [S-12]
-    ekf_p0_std: tuple[float, float] = (500.0, 10.0)  # position [m], velocity [m/s] [NIT]
+    ekf_p0_std: tuple[float, float] = (500.0, 10.0)  # position [m], velocity [m/s] [N-23]
     gate_probability: float = 0.99  # chi2_{m, p} on the whole innovation [N-5, S-10]
     restart_after: int = 3  # consecutive rejected reports before a re-start [S-10]
     restart_std: tuple[float, float] = (100.0, 10.0)  # P at a re-start: position, velocity [S-10]
@@ -178,7 +178,7 @@ class NbiotConfig:
     strong_sinr_db: float = 0.0  # case 5: a third RSTD only if its cell is above this [A-9]
     max_rstd: int = 8
     lost_after_m: float = 200.0  # lost: median error of the final minute above this [N-23]
-    sigma_floor_m: float = 5.0  # floor of the per-link sigma used in R [NIT]
+    sigma_floor_m: float = 5.0  # floor of the per-link sigma used in R [N-20]
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -381,7 +381,7 @@ def cell_sinr(config: NbiotConfig, net: Network, positions: np.ndarray,
 
     Received power = P_tx - PL(d) - shadowing(site) + antenna gain(angle off the sector
     azimuth); noise = -174 dBm/Hz + 10 log10(B) + NF; interference = the cells with the same
-    v-shift (their NPRS collide) [NIT].
+    v-shift (their NPRS collide) [N-19].
 
     Args:
         positions: ``(..., 2)`` [m]; shadowing_db: ``(num_sites,)`` or ``(..., num_sites)``
@@ -595,7 +595,7 @@ def crlb_static(static: dict) -> list[dict]:
 
 def trajectory(rng, config: NbiotConfig, speed_kmh: float, period_s: float,
                net: Network) -> np.ndarray:
-    """Asset-tracking path [NIT]: random start on the torus, constant speed, a random heading
+    """Asset-tracking path [N-22]: random start on the torus, constant speed, a random heading
     change of up to +-max_turn_deg every turn_every_m metres.  Returns ``(T, 2)`` [m] at the
     report times 0, T_rep, 2 T_rep, ... (unwrapped coordinates)."""
     v = speed_kmh / 3.6
@@ -997,7 +997,7 @@ def settings(config: NbiotConfig) -> dict:
     cfg["cases"] = [asdict(c) for c in CASES]
     cfg["not_from_thesis"] = {
         "link budget": "path loss 128.1 + 37.6 log10(d/km), 8 dB shadowing per site, 3GPP "
-                       "sector pattern, 46 dBm / 100 PRB, NF 9 dB, v-shift reuse 6 [NIT]",
+                       "sector pattern, 46 dBm / 100 PRB, NF 9 dB, v-shift reuse 6 [N-19]",
         "cell selection": "the occasion's SINR (mean SINR + fading gain) ranks the cells [S-6]",
         "detection": f"zeta peak >= (1 + {config.detect_sigmas:g} cv) x noise floor [S-7]",
         "fading": f"Rayleigh taps; block fading when static, Clarke/Jakes at f_D = v f_c / c, "
@@ -1006,7 +1006,7 @@ def settings(config: NbiotConfig) -> dict:
              "detected link errors nearest in occasion SINR [S-9], floored at "
              f"{config.sigma_floor_m:g} m",
         "EKF": f"Algorithm 2, CV with sigma_w = {config.ekf_sigma_w} m/s^2 [S-12], start at the "
-               f"serving site with P0 sd {config.ekf_p0_std} [NIT]; chi2 gate p = "
+               f"serving site with P0 sd {config.ekf_p0_std} [N-23]; chi2 gate p = "
                f"{config.gate_probability} on the whole innovation from the first report; "
                f"re-start from the report's snapshot fix after {config.restart_after} "
                f"rejected reports, P sd {config.restart_std} [S-10]",

@@ -7,7 +7,7 @@ M = 2 (Algorithm 4) -> state selection at handovers (5.18), MMSE estimate (5.19)
 approximate performance measure (5.24) from the run's own initialisation.
 
 Values the thesis leaves open are fields of :class:`TwoBSConfig`, all written to config.json and
-report.md.  The flower trajectory (not given by the thesis, [NIT]) is the 6-petal polar curve
+report.md.  The flower trajectory (not given by the thesis, [N-13]) is the 6-petal polar curve
 around BS5
 
     r(phi) = r0 - a cos(6 phi),  phi(t) = omega (t - t_1),   r0 = 695 m, a = 95 m,
@@ -79,30 +79,30 @@ SITES_83B: dict[str, tuple[float, float]] = {
 
 @dataclass(frozen=True)
 class TwoBSConfig:
-    """Settings of the Chapter 5 study.  ``[NIT]``/``[A-n]`` mark values the thesis leaves open.
+    """Settings of the Chapter 5 study.  ``[N-n]``/``[A-n]`` (docs/assumptions.md) mark open values.
 
     Attributes:
         runs: Monte Carlo runs (thesis 1000).
         seed: seed of every random draw.
         dt: sampling period T [s] [A-24].
-        num_steps: number of reports (t = dt, 2 dt, ...) [NIT: one full flower, 210 s].
-        r0, amplitude, petals: flower ``r = r0 - amplitude cos(petals phi)`` [m] [NIT].
-        omega: angular speed [rad/s] [NIT: first pair change at t = 19 s].
+        num_steps: number of reports (t = dt, 2 dt, ...) [N-13: one full flower, 210 s].
+        r0, amplitude, petals: flower ``r = r0 - amplitude cos(petals phi)`` [m] [N-13].
+        omega: angular speed [rad/s] [N-13: first pair change at t = 19 s].
         sigma_dl, sigma_ul: link noise std [m] [A-13].
         sigma_w: process noise [m/s^2] (thesis).
         init_radius: initial position uniform in this disc around the closest BS [m] (thesis).
         p0_pos_std, p0_vel_std: P0 standard deviations [m], [m/s] [A-25].
         num_branches: M (thesis 2).
-        ut_lambda: UT lambda [NIT].
+        ut_lambda: UT lambda [N-8].
         stay: sticky Pi stay probability, or None for uniform Pi [A-12].
         close_factor: the two solutions count as coinciding for the alpha rule of (5.24) [A-15]
-            when closer than ``close_factor * sigma_dl`` [NIT].
+            when closer than ``close_factor * sigma_dl``.
         close_speed: ``None`` (the default): alpha on positions only, as (5.24) is written;
             a number [m/s]: also require the velocities of the truth and of its mirror image to
             differ by less than this (an option, not in the thesis).
         clip_eps: margin of the r21 clipping [m] [N-9].
-        min_variance: diagonal regularisation of Lambda [m^2] [NIT].
-        renormalise: renormalise kept weights after pruning [NIT].
+        min_variance: diagonal regularisation of Lambda [m^2] [N-10].
+        renormalise: renormalise kept weights after pruning [N-10].
         init: ``"closest-bs"`` (default [S-4]: x0 exactly at the closest BS, the thesis's
             real-data initialisation, Sec. 5.2.2; mirror-symmetric about the first baseline, so
             the weights stay equal until the first pair change as in Fig. 5.8) or ``"disc"``
@@ -110,9 +110,9 @@ class TwoBSConfig:
             closest BS).
         pseudo: pseudo-measurement moments: ``"ut"`` (Algorithm 3, thesis) or ``"gauss"`` (5.5).
         resolve_factor: the mode counts as resolvable at steps where the two solutions are more
-            than ``resolve_factor * sigma_dl`` apart (for the mode-agreement statistics) [NIT].
+            than ``resolve_factor * sigma_dl`` apart (for the mode-agreement statistics) [N-14].
         collinear_angle_deg: a point counts as near-collinear with its BS pair when the angle
-            BS1-UE-BS2 is within this many degrees of 180 (or of 0) [NIT, used for the CRLB check].
+            BS1-UE-BS2 is within this many degrees of 180 (or of 0) [N-14, used for the CRLB check].
     """
 
     runs: int = 1000
@@ -537,10 +537,10 @@ def run(cfg: TwoBSConfig, *, with_variants: bool = True, quiet: bool = True) -> 
 #: Per headline number: the summary key, its label, and the assumptions that drive it.
 _HEADLINES = (
     ("rmse_over_pm_mean", "mean over time of RMSE (5.19) / sqrt(tr C_PM) (5.24)",
-     "[S-4] start, [A-15] alpha rule on positions (close_factor [NIT]), [A-25] P0, [A-13] "
-     "sigma = 8 m, [A-24] T = 1 s, flower [NIT]"),
+     "[S-4] start, [A-15] alpha rule on positions (and its close_factor), [A-25] P0, [A-13] "
+     "sigma = 8 m, [A-24] T = 1 s, flower [N-13]"),
     ("err95_selected_m", "95 % error of the state-selection estimate (5.18) [m]",
-     "[S-4] start, [A-12] uniform Pi, [A-13] sigma = 8 m, flower [NIT] (baseline crossings)"),
+     "[S-4] start, [A-12] uniform Pi, [A-13] sigma = 8 m, flower [N-13] (baseline crossings)"),
     ("err95_mmse_m", "95 % error of the MMSE estimate (5.19) [m]",
      "[S-4] start (the ambiguity before t = 19 s puts the MMSE between the solutions)"),
     ("fraction_runs_on_mirror_somewhere_after_first_change",
@@ -550,7 +550,7 @@ _HEADLINES = (
      "median run's largest |w - 1/2| before the first pair change (Fig. 5.8: 0)",
      "[S-4] start, [A-25] P0"),
     ("fraction_crlb_below_80m_away_from_collinear", "CRLB (5.22) < 80 m away from collinear points",
-     "[A-13] sigma = 8 m and mu = (2 r1, r21); collinear_angle_deg [NIT]"),
+     "[A-13] sigma = 8 m and mu = (2 r1, r21); collinear_angle_deg [N-14]"),
 )
 
 
