@@ -1,19 +1,22 @@
 """docs/assumptions.md: every assumption tag the package uses resolves to one heading there.
 
 Tags: ``A-n`` (the thesis is ambiguous or inconsistent), ``N-n`` (not in the thesis, toapos
-chose) and ``S-n`` (a choice of one of the thesis's studies).  In the source they appear in
-brackets, alone or with others (``[A-17]``, ``[A-27, A-28]``, ``[NIT, A-16: the first half]``),
-and ``A-n`` also bare (``"A-24: garbled"``).  ``[NIT]`` itself is not a tag.  Bare ``N-n`` /
+chose), ``S-n`` (a choice of one of the thesis's studies) and ``T-n`` (tracking of field logs).
+In the source they appear in brackets, alone or with others (``[A-17]``, ``[A-27, A-28]``,
+``[N-26, A-16: the first half]``), and ``A-n`` also bare (``"A-24: garbled"``).  Bare ``N-n`` /
 ``S-n`` is only read at the start of a string (``"N-3: ..."``) so that arithmetic such as
 ``(N-1)`` is never taken for a tag.
+
+Every reference a reader can follow with the repository alone: no reference is left to the
+reading aid the project started from (its section and table numbers, its open-value mark), in the
+package, the README, docs/, benchmarks/, tests/ or the CLI help of any verb.
 """
 
 from __future__ import annotations
 
+import argparse
 import re
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "assumptions.md"
@@ -52,11 +55,11 @@ def heading_tags() -> list[str]:
 
 
 def test_tag_extraction():
-    text = ('x [A-17] y [A-27, A-28] [NIT] [NIT, A-16: half] [A-15/NIT] "A-24: garbled" '
-            '"N-3: chosen" [N-12] (N-1) x 2, Table 8.4-A, SPEC.md 9.1 A-26, NA-3 [S-4] '
-            '"S-7: test" (S-1)')
+    text = ('x [A-17] y [A-27, A-28] [m] [x, A-16: half] [A-15/y] "A-24: garbled" '
+            '"N-3: chosen" [N-12] (N-1) x 2, Table 8.4-A, ref. 9.1 A-26, NA-3 [S-4] '
+            '"S-7: test" (S-1) [T-2]')
     assert tags_in_text(text) == {"A-17", "A-27", "A-28", "A-16", "A-15", "A-24", "A-26",
-                                  "N-3", "N-12", "S-4", "S-7"}
+                                  "N-3", "N-12", "S-4", "S-7", "T-2"}
 
 
 def test_every_package_tag_resolves():
@@ -82,21 +85,64 @@ def test_anchors_and_contents_links():
     assert set(_LINK.findall(text)) == set(anchors), "the contents must list every entry"
 
 
-def spec_references() -> list[str]:
-    """``file:line: text`` of every reference to SPEC.md (outside the repository) that is left."""
-    pattern = re.compile(r"\bSPEC(\.md)?\b|\bthe spec\b|(?<![\d.])8\.[1-5]-[A-E]\b")
-    files = [ROOT / "README.md", *sorted(PACKAGE.rglob("*.py")),
-             *sorted((ROOT / "benchmarks").rglob("*.py")),
-             *sorted(p for p in (ROOT / "tests").rglob("*.py") if p.name != "test_docs.py")]
-    hits = []
-    for path in files:
-        for i, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-            if pattern.search(line):
-                hits.append(f"{path.relative_to(ROOT)}:{i}: {line.strip()}")
-    return hits
+#: A reference to the reading aid, which is not in the repository: ``SPEC`` / ``SPEC.md`` (any case
+#: for the file name), "the spec", its table numbers (``8.3-C``) and its mark ``NIT`` for values
+#: the thesis leaves open (in brackets, alone or with tags, ``"NIT: ..."``, ``A-15/NIT``).
+_DEAD_REFERENCE = re.compile(
+    r"\bSPEC\b|(?i:\bspec\.md\b)|\bthe spec\b|(?<![\d.])8\.[1-9]-[A-E]\b|\bNIT\b")
 
 
-@pytest.mark.skip(reason="enabled after the SPEC-reference sweep (issue 11)")
-def test_no_spec_references_left():
-    hits = spec_references()
-    assert not hits, "references to SPEC.md, which is not in the repository:\n" + "\n".join(hits)
+def _source_files() -> list[Path]:
+    """Every file a reader of the repository reads (this file excepted: it names the patterns)."""
+    return [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md")),
+            *sorted(PACKAGE.rglob("*.py")), *sorted((ROOT / "benchmarks").rglob("*.py")),
+            *sorted(p for p in (ROOT / "tests").rglob("*.py") if p.name != "test_docs.py")]
+
+
+def _help_texts() -> dict[str, str]:
+    """``toapos ... --help`` of the top level, of every verb and of every study, unwrapped."""
+    from toapos.cli import build_parser
+
+    texts = {}
+
+    def walk(parser: argparse.ArgumentParser, name: str) -> None:
+        texts[name] = parser.format_help()
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub_name, sub in action.choices.items():
+                    walk(sub, f"{name} {sub_name}")
+
+    walk(build_parser(), "toapos")
+    return texts
+
+
+def dead_references(texts: dict[str, str]) -> list[str]:
+    """``where:line: text`` of every line of ``texts`` (where -> text) that matches."""
+    return [f"{where}:{i}: {line.strip()}"
+            for where, text in texts.items()
+            for i, line in enumerate(text.splitlines(), 1) if _DEAD_REFERENCE.search(line)]
+
+
+def test_dead_reference_pattern():
+    nit = "[" + "NIT]"  # spelt in two pieces so that a grep for the mark finds nothing here
+    found = ["see SPEC 8.4", "(SPEC.md 6.10)", "spec.md", f"marks them {nit}", "[NIT, A-16: half]",
+             '"NIT: first change"', "[A-15/NIT]", "Table 8.3-C", "(the spec marks them)"]
+    fine = ["h(x_lin, spec)", "UNIT", "nits", "Table 6.2", "eq. 5.21", "Sec. 8.4", "[N-24]",
+            "eqs. 6.32-6.33", "Fig. 5.8", "specification"]
+    assert [s for s in found if not _DEAD_REFERENCE.search(s)] == []
+    assert [s for s in fine if _DEAD_REFERENCE.search(s)] == []
+    assert dead_references({"f.py": "a\n(SPEC 4.7)\n"}) == ["f.py:2: (SPEC 4.7)"]
+
+
+def test_no_spec_references_left(monkeypatch):
+    files = _source_files()
+    assert len(files) > 50 and ROOT / "docs" / "assumptions.md" in files
+    texts = {str(p.relative_to(ROOT)): p.read_text(encoding="utf-8") for p in files}
+    monkeypatch.setenv("COLUMNS", "10000")  # one help entry per line: nothing split by wrapping
+    helps = _help_texts()
+    assert {"toapos fit", "toapos locate", "toapos study"} <= set(helps)
+    assert len(helps) > 10
+    texts.update({f"{name} --help": text for name, text in helps.items()})
+    hits = dead_references(texts)
+    assert not hits, ("references to the reading aid, which is not in the repository (use thesis "
+                      "numbers and docs/assumptions.md tags):\n" + "\n".join(hits))
