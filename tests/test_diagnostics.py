@@ -137,6 +137,32 @@ def test_waic_loo_finite_and_consistent(fit2d, idata2d):
     assert out["elpd_waic"] == pytest.approx(lppd - out["p_waic"], rel=1e-8)
 
 
+def test_to_inference_data_is_mixture_inference_data(fit2d, idata2d):
+    """The method (inference layer) and the function (re-exported by analysis) are one builder."""
+    import toapos
+    from toapos.inference import inference_data
+
+    assert mixture_inference_data is inference_data.mixture_inference_data
+    assert toapos.mixture_inference_data is mixture_inference_data
+    again = fit2d.to_inference_data()
+    assert set(again.groups()) == set(idata2d.groups())
+    for group in ("posterior", "log_likelihood", "posterior_predictive", "observed_data"):
+        for name, var in idata2d[group].data_vars.items():
+            np.testing.assert_array_equal(again[group][name].values, var.values)
+
+
+def test_inference_layer_stays_light():
+    """Importing the fitters and the InferenceData builder loads neither ArviZ nor pandas."""
+    import subprocess
+    import sys
+
+    code = ("import sys, toapos.inference.mixture_fit, toapos.inference.inference_data; "
+            "print(sorted(m for m in ('arviz', 'pandas', 'xarray', 'toapos.analysis') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
 def test_point_estimate_fit_has_no_diagnostics(fit2d):
     from dataclasses import replace
 

@@ -38,7 +38,7 @@ _EXPORTS = {
     "mixture_log_prob": "toapos.models.noise",
     "mixture_distribution": "toapos.models.noise",
     "mixture_model": "toapos.models.mixture",
-    "mixture_inference_data": "toapos.analysis.diagnostics",
+    "mixture_inference_data": "toapos.inference.inference_data",
     "summary_table": "toapos.analysis.diagnostics",
     # positioning and tracking
     "locate": "toapos.analysis.locate",

@@ -96,11 +96,12 @@ class MixtureFit:
         """ArviZ InferenceData with posterior, log_likelihood and posterior_predictive groups.
 
         Only for the Bayesian methods (``gibbs``, ``nuts``); built by
-        :func:`toapos.analysis.diagnostics.mixture_inference_data`.
+        :func:`toapos.inference.inference_data.mixture_inference_data` (imported here, on
+        use: that module imports this one).
         """
         if self.samples is None:
             raise ValueError(f"method {self.method!r} has no posterior samples")
-        from toapos.analysis.diagnostics import mixture_inference_data
+        from toapos.inference.inference_data import mixture_inference_data
 
         return mixture_inference_data(self)
 
