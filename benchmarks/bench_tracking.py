@@ -164,4 +164,15 @@ if __name__ == "__main__":
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
-    print(json.dumps(main(quick=parser.parse_args().quick), indent=2, default=float))
+    parser.add_argument("--throughput", nargs=2, type=int, metavar=("DEVICES", "EPOCHS"),
+                        help="run only the throughput case at this size (the full run: 1000 1000)")
+    args = parser.parse_args()
+    if args.throughput:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        res = {"throughput": _throughput(*args.throughput)}
+        write_result(f"tracking_throughput_{args.throughput[0]}x{args.throughput[1]}", res)
+        print(json.dumps(res, indent=2, default=float))
+    else:
+        print(json.dumps(main(quick=args.quick), indent=2, default=float))
