@@ -439,6 +439,7 @@ def test_outlier_weight_conditional_is_the_beta_of_the_labels():
         == pytest.approx(stats.beta(1.0, 3.0).logpdf(0.2))
 
 
+@pytest.mark.slow
 def test_gibbs_background_takes_the_gross_outliers():
     """7 % gross errors near +-3e5: w0 near their share, the Gaussian part as on the inliers."""
     rng = np.random.default_rng(5)

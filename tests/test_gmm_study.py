@@ -143,6 +143,7 @@ def test_best_of_starts_is_the_best_of_the_single_runs():
         assert float(kept) == pytest.approx(float(jnp.max(singles(keys[i], xs[i]))), abs=1e-8)
 
 
+@pytest.mark.slow
 def test_signed_multi_start_removes_the_stalls_of_the_literal_start():
     """Scenario 1, 30 data sets: the literal single start [A-27] stalls at the merged saddle in
     about a quarter of them (P(no stall in 30) = 0.76^30 < 3e-4); four signed starts leave none

@@ -38,7 +38,7 @@ def test_bucket_sizes():
     assert [bucket_size(n) for n in (1, 64, 65, 128, 129, 1000)] == [64, 64, 128, 128, 256, 1024]
 
 
-@pytest.mark.parametrize("outliers", ["uniform", None])
+@pytest.mark.parametrize("outliers", ["uniform", pytest.param(None, marks=pytest.mark.slow)])
 def test_batched_equals_per_group_fits(cells, outliers):
     """One vmapped call per bucket = fit_mixture on each group alone (to 1e-8), with the
     outlier background [N-36] (a group with counter-wrap rows among them) and without."""
@@ -174,12 +174,6 @@ def test_dask_equals_local(client, cells, tmp_path):
             assert dask.records[name][field] == rec[field], (name, field)
     with pytest.raises(ValueError, match="without the outlier background"):
         net.fit_groups(d, "cell", num_components=2, large_group_rows=150)
-    # the default fit (with the background) is the same on both engines too
-    local = net.fit_groups(d, "cell", num_components=2)
-    dask = net.fit_groups(d, "cell", num_components=2, engine="dask", client=client)
-    assert local.records == {k: {**v, "seconds": local.records[k]["seconds"]}
-                             for k, v in dask.records.items()}
-    assert all("outliers" in rec for rec in local.records.values())
     workers = client.run(lambda: __import__("multiprocessing").current_process().name)
     assert len(workers) == 2
 

@@ -63,6 +63,7 @@ def test_select_gibbs_adds_waic_and_loo():
     assert sel.to_dict()["best_loo"] == 2
 
 
+@pytest.mark.slow
 def test_select_with_gross_outliers_picks_the_inlier_k():
     """BIC with the background on a log with 7 % gross outliers: the K of the inliers (+-1)."""
     from test_em import _gross_outlier_log

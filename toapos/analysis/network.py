@@ -198,20 +198,13 @@ def _chunk_stats(x: np.ndarray, weights, means, covs, shift, x64: bool):
     ``s0 (R, K)``, ``s1 (R, K, D)``, ``s2 (R, K, D, D)`` (of the data minus ``shift``) and the
     log-likelihood ``(R,)`` of the chunk under each set."""
     _use_x64(x64)
-    import jax
     import jax.numpy as jnp
 
-    from toapos.inference.em import e_step
-    from toapos.models.noise import MixtureParams
+    from toapos.inference.batched import chunk_statistics
 
-    y = jnp.asarray(x) - jnp.asarray(shift)
-
-    def one(w, m, c):
-        log_resp, ll = e_step(MixtureParams(w, m - shift, c), y)
-        r = jnp.exp(log_resp)
-        return (jnp.sum(r, axis=0), r.T @ y, jnp.einsum("nk,ni,nj->kij", r, y, y), ll)
-
-    out = jax.jit(jax.vmap(one))(jnp.asarray(weights), jnp.asarray(means), jnp.asarray(covs))
+    shift = jnp.asarray(shift)
+    out = chunk_statistics(jnp.asarray(x) - shift, shift, jnp.asarray(weights),
+                           jnp.asarray(means), jnp.asarray(covs))
     return tuple(np.asarray(a) for a in out)
 
 

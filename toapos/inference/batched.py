@@ -38,7 +38,8 @@ from jax import Array
 from toapos.inference import em
 from toapos.inference.fit_result import validate_data
 
-__all__ = ["MIN_BUCKET", "bucket_size", "fit_em_batch", "fit_em_groups", "fit_em_orders",
+__all__ = ["MIN_BUCKET", "bucket_size", "chunk_statistics", "fit_em_batch", "fit_em_groups",
+           "fit_em_orders",
            "fit_em_orders_batch"]
 
 MIN_BUCKET = 64
@@ -317,3 +318,29 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
         warn_collapsed(fit.covariances, fit.weights, fit.num_samples, float(reg), "em")
         fits.append(check_finite_fit(fit))
     return fits
+
+
+@jax.jit
+def chunk_statistics(y: Array, shift: Array, weights: Array, means: Array, covs: Array):
+    """E-step sufficient statistics of one chunk for R parameter sets (6.9-6.10).
+
+    One compiled program per chunk shape (the map-reduce EM calls it every iteration on every
+    chunk).
+
+    Args:
+        y: ``(n, D)`` the chunk's data minus ``shift``.
+        shift: ``(D,)`` the centring (e.g. the data mean), so the sums do not cancel.
+        weights, means, covs: ``(R, K)``, ``(R, K, D)``, ``(R, K, D, D)`` parameter sets (means
+            not shifted).
+
+    Returns:
+        ``(s0 (R, K), s1 (R, K, D), s2 (R, K, D, D), log_likelihood (R,))`` of the centred data.
+    """
+    from toapos.models.noise import MixtureParams
+
+    def one(w, m, c):
+        log_resp, ll = em.e_step(MixtureParams(w, m - shift, c), y)
+        r = jnp.exp(log_resp)
+        return (jnp.sum(r, axis=0), r.T @ y, jnp.einsum("nk,ni,nj->kij", r, y, y), ll)
+
+    return jax.vmap(one)(weights, means, covs)
