@@ -1266,42 +1266,20 @@ def parse_where(text: str) -> WhereCondition:
 def where_mask(frame: pd.DataFrame, where, *, path=None, rows=None) -> np.ndarray:
     """Rows of ``frame`` that satisfy every ``--where`` condition (``str``, list or None).
 
-    Text conditions compare the trimmed cell text; numeric ones parse the cell (an empty cell
-    fails the condition, text that is not a number is an :class:`InputError` naming the row).
-    ``rows`` are the spreadsheet row numbers of ``frame`` for messages (default 2, 3, ...).
+    The rules of the table reader (:func:`_table_keep`) on an in-memory table: text conditions
+    compare the trimmed cell read as an id, numeric ones parse the cell (an empty cell fails the
+    condition, text that is not a number is an :class:`InputError` naming the row).  ``rows``
+    are the spreadsheet row numbers of ``frame`` for messages (default 2, 3, ...).
 
     Raises:
         InputError: a malformed condition, a missing column, or a non-number in a numeric one.
     """
-    keep = np.ones(len(frame), dtype=bool)
-    if not where:
-        return keep
-    rows = np.arange(len(frame)) + 2 if rows is None else np.asarray(rows)
-    for text in [where] if isinstance(where, str) else list(where):
-        cond = parse_where(text)
-        if cond.column not in frame.columns:
-            raise InputError(f"--where: no such column; the table has: "
-                             f"{', '.join(map(str, frame.columns))}", path=path,
-                             column=cond.column)
-        raw = frame[cond.column]
-        if cond.op in ("=", "!="):
-            hit = raw.astype(str).str.strip().isin(cond.values).to_numpy()
-            keep &= hit if cond.op == "=" else ~hit
-            continue
-        text_cells = raw.astype(str).str.strip()
-        empty = raw.isna().to_numpy() | text_cells.str.lower().isin(
-            ["", "nan", "na", "none"]).to_numpy()
-        num = pd.to_numeric(raw.where(~empty, None), errors="coerce").to_numpy(dtype=float)
-        bad = ~empty & np.isnan(num)
-        if bad.any():
-            j = int(np.flatnonzero(bad)[0])
-            raise InputError(f"--where {cond.text}: expected a number, found "
-                             f"{str(raw.iloc[j])[:40]!r}", path=path, row=int(rows[j]),
-                             column=cond.column)
-        value = np.abs(num) if cond.absolute else num
-        with np.errstate(invalid="ignore"):
-            keep &= ~empty & _NUMERIC_OPS[cond.op](value, cond.values)
-    return keep
+    conditions = _conditions(where)
+    if not conditions:
+        return np.ones(len(frame), dtype=bool)
+    table = _frame_table(frame, "" if path is None else str(path),
+                         None if rows is None else np.asarray(rows), fold_case=False)
+    return _table_keep(table, conditions)
 
 
 class GroupedValues(NamedTuple):
@@ -1368,7 +1346,7 @@ def _table_keep(table: _Table, conditions: list[WhereCondition]) -> np.ndarray |
     for cond in conditions:
         if cond.column not in table.cells:
             raise InputError(f"--where: no such column; the table has: {', '.join(table.names)}",
-                             path=table.path, column=cond.column)
+                             path=table.path or None, column=cond.column)
         cells = table.cells[cond.column]
         if cond.op in ("=", "!="):
             hit = _cells.isin(_cells.as_ids(cells), cond.values)
@@ -1381,7 +1359,7 @@ def _table_keep(table: _Table, conditions: list[WhereCondition]) -> np.ndarray |
         if bad.any():
             i = int(np.argmax(bad))
             raise InputError(f"--where {cond.text}: expected a number, found "
-                             f"{str(_cells.item(cells, i))[:40]!r}", path=table.where(i),
+                             f"{str(_cells.item(cells, i))[:40]!r}", path=table.where(i) or None,
                              row=int(table.rows[i]), column=cond.column)
         value = np.abs(x) if cond.absolute else x
         with np.errstate(invalid="ignore"):
