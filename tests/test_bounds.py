@@ -84,6 +84,26 @@ def test_mixture_crlb_reduces_to_gaussian_and_is_tighter_than_variance_bound():
     assert float(jnp.trace(c_mix)) < float(jnp.trace(c_var))
 
 
+def test_information_per_row_equals_the_mixture_rows():
+    """Per-density information computed once and indexed per row == the per-row MixtureNoise
+    path (the same quadrature), with masked rows contributing nothing."""
+    stations = np.array([[0.0, 0.0], [900.0, 0.0], [400.0, 800.0]])
+    spec = mm.make_spec(["toa"] * 3, stations)
+    spec = spec._replace(mask=jnp.array([True, True, False]))
+    theta = jnp.array([300.0, 200.0])
+    dens = [los_nlos_params(5.0, 0.2, 100.0, 50.0), los_nlos_params(3.0, 0.4, 60.0, 20.0)]
+    idx = np.array([1, 0, 1])
+    params = jax.tree.map(lambda *a: jnp.stack(a)[idx], *dens)
+    per_density = jnp.stack([bounds.mixture_fisher_information(d) for d in dens])
+    np.testing.assert_allclose(bounds.fisher_information_rows(theta, spec, per_density[idx]),
+                               bounds.fisher_information(theta, spec, MixtureNoise(params)),
+                               rtol=1e-12)
+    h = np.asarray(mm.jacobian(theta, spec))
+    expected = sum(float(per_density[idx[m]]) * np.outer(h[m], h[m]) for m in (0, 1))
+    np.testing.assert_allclose(bounds.fisher_information_rows(theta, spec, per_density[idx]),
+                               expected, rtol=1e-10)
+
+
 def jax_bcast(p, m):
     return jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), p)
 

@@ -467,3 +467,79 @@ def test_lineage_smoother_is_the_rts_of_the_surviving_sequence(tiny_bank):
                                   smooth=True)
     np.testing.assert_allclose(sm.smoothed_means, means, atol=1e-8)
     np.testing.assert_allclose(sm.smoothed_covs, covs, atol=1e-8)
+
+
+def _merged(b, T, M, **kw):
+    return fb.filter_bank(jnp.asarray(b["x0"]), jnp.asarray(b["P0"]), b["dyn"], b["H"],
+                          jnp.asarray(b["pm"][:T]), jnp.asarray(b["pc"][:T]),
+                          jnp.asarray(b["log_pi"][:T]),
+                          log_initial_modes=jnp.asarray(b["log_init"]), num_branches=M,
+                          num_components=b["C"], pseudo_log_jacobians=jnp.asarray(
+                              b["log_jac"][:T]), merge_components=True, **kw)
+
+
+def test_merged_components_first_step_is_the_exact_mixture(component_bank):
+    """One step: each solution's child is the moment merge of the C component-conditional KF
+    updates weighted by prior x likelihood x Jacobian, so the bank's MMSE moments and evidence are
+    those of the exact 2C-term Gaussian sum (enumerated here with NumPy)."""
+    b = component_bank
+    res = _merged(b, 1, 2)
+    H, x0, P0 = np.asarray(b["H"]), b["x0"], b["P0"]
+    logw, means, covs = [], [], []
+    for s in range(4):
+        S = H @ P0 @ H.T + b["pc"][0, s]
+        r = b["pm"][0, s] - H @ x0
+        K = P0 @ H.T @ np.linalg.inv(S)
+        means.append(x0 + K @ r)
+        covs.append(P0 - K @ H @ P0)
+        logw.append(b["log_init"][s] + b["log_jac"][0, s] - 0.5 * r @ np.linalg.solve(S, r)
+                    - 0.5 * np.log(np.linalg.det(2 * np.pi * S)))
+    logw = np.array(logw)
+    w = np.exp(logw - np.logaddexp.reduce(logw))
+    mean = w @ np.array(means)
+    d = np.array(means) - mean
+    cov = np.einsum("s,sij->ij", w, np.array(covs)) + np.einsum("s,si,sj->ij", w, d, d)
+    np.testing.assert_allclose(res.mmse_mean[0], mean, atol=1e-9)
+    np.testing.assert_allclose(res.mmse_cov[0], cov, atol=1e-8)
+    np.testing.assert_allclose(res.log_likelihood, np.logaddexp.reduce(logw), atol=1e-9)
+    # one branch per solution, weights = the solutions' total posterior weights
+    np.testing.assert_allclose(np.sort(np.exp(res.log_weights[0])),
+                               np.sort([w[:2].sum(), w[2:].sum()]), atol=1e-12)
+
+
+def test_merged_components_with_one_combination_is_the_plain_bank(tiny_bank):
+    b = tiny_bank
+    args = (jnp.asarray(b["x0"]), jnp.asarray(b["P0"]), b["dyn"], b["H"], jnp.asarray(b["pm"]),
+            jnp.asarray(b["pc"]), jnp.asarray(b["log_pi"]), jnp.asarray(b["flips"]))
+    kw = dict(log_initial_modes=jnp.asarray(b["log_init"]), num_branches=2)
+    plain = fb.filter_bank(*args, **kw)
+    merged = fb.filter_bank(*args, merge_components=True, **kw)
+    for a, m in zip(plain, merged, strict=True):
+        np.testing.assert_allclose(np.asarray(m), np.asarray(a), atol=1e-10)
+
+
+def test_merged_components_close_to_the_exact_gaussian_sum(component_bank):
+    """T = 3 against the exact sum over all 4^3 (solution, combination) sequences.  Merging the
+    combinations per branch (GPB1) is exact at the first step and an approximation after it (this
+    fixture's random transitions give the combinations a strong memory, the hard case): with
+    M = 2 branches the MMSE mean stays within 0.45 posterior sd of the exact one (measured 0.42),
+    closer than the pruned bank with the same M (0.50; it is not exact at the first step)."""
+    b = component_bank
+    ref = enumerate_bank(b["x0"], b["P0"], np.asarray(b["dyn"].F), np.asarray(b["dyn"].Q),
+                         np.asarray(b["H"]), b["pm"], b["pc"], b["log_pi"], b["log_init"],
+                         log_jac=b["log_jac"])
+
+    def err(res):
+        sd = np.sqrt(np.diagonal(np.asarray(res.mmse_cov), axis1=1, axis2=2))
+        return (np.abs(np.asarray(res.mmse_mean) - ref["mmse"]) / sd).max(axis=1)  # per step
+
+    merged = err(_merged(b, b["T"], 2))
+    pruned = err(fb.filter_bank(jnp.asarray(b["x0"]), jnp.asarray(b["P0"]), b["dyn"], b["H"],
+                                jnp.asarray(b["pm"]), jnp.asarray(b["pc"]),
+                                jnp.asarray(b["log_pi"]),
+                                log_initial_modes=jnp.asarray(b["log_init"]), num_branches=2,
+                                num_components=b["C"],
+                                pseudo_log_jacobians=jnp.asarray(b["log_jac"])))
+    np.testing.assert_allclose(merged[0], 0.0, atol=1e-8)
+    assert merged.max() < 0.45
+    assert merged.max() < pruned.max()

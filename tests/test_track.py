@@ -62,15 +62,41 @@ def test_ekf_gate_rejects_outlier(rng):
 
 
 def test_filter_bank_with_two_stations_only(rng):
-    meas, path = _log(rng, drop=("C",))
+    """Two stations, no pair change, noise-free data on a straight constant-velocity path: the
+    mirror image of the path across the baseline fits the data as well, so the bank keeps both
+    (x_sel, x_alt) = {truth, mirror of truth} with equal weights."""
+    meas, path = _log(rng, sigma=0.0, drop=("C",))
     df = track(meas, STATIONS, method="filter-bank", sigma_dl=3.0, sigma_ul=3.0)
-    for col in ("x_sel_m", "y_sel_m", "error_sel_m", "mode_sel", "serving", "neighbour"):
-        assert col in df
     assert set(df["serving"]) | set(df["neighbour"]) <= {"A", "B"}
-    assert np.all(np.isfinite(df[["x_m", "y_m", "x_sel_m", "y_sel_m"]].to_numpy()))
-    # the path stays on one side of the A-B baseline: the bank may keep both mirror images
-    # (no handover), but the selected estimate follows one solution consistently
-    assert df["weight_best"].between(0.5 - 1e-9, 1.0 + 1e-9).all()
+    a, b = STATIONS[["x_m", "y_m"]].to_numpy()[:2]
+    u = (b - a) / np.linalg.norm(b - a)
+    rel = path - a
+    mirror = a + 2 * np.outer(rel @ u, u) - rel  # reflection across the line A-B
+    sel = df[["x_sel_m", "y_sel_m"]].to_numpy()
+    alt = df[["x_alt_m", "y_alt_m"]].to_numpy()
+    d = lambda p, q: np.linalg.norm(p - q, axis=1)[10:]  # noqa: E731 (after the CV warm-up)
+    straight = np.maximum(d(sel, path), d(alt, mirror))
+    swapped = np.maximum(d(sel, mirror), d(alt, path))
+    assert np.all(np.minimum(straight, swapped) < 2.0)
+    np.testing.assert_allclose(df["weight_best"].to_numpy()[10:], 0.5, atol=0.02)
+    np.testing.assert_allclose(df["weight_alt"].to_numpy()[10:], 0.5, atol=0.02)
+
+
+def test_merged_bank_with_identical_components_is_the_one_gaussian_bank(rng):
+    """A model whose components are all the same density: every combination gives the same
+    pseudo-measurement, so the merged bank [T-6] equals the bank with that one Gaussian."""
+    meas, _ = _log(rng, drop=("C",))
+    one = {"weights": [1.0], "means": [[1.5]], "covariances": [[[9.0]]]}
+    two = {"weights": [0.3, 0.7], "means": [[1.5], [1.5]], "covariances": [[[9.0]], [[9.0]]]}
+    model = lambda g: {"groups": {"serving": g, "neighbour": g}}  # noqa: E731
+    ref = track(meas, STATIONS, method="filter-bank", error_model=model(one))
+    got = track(meas, STATIONS, method="filter-bank", error_model=model(two),
+                bank_components="merged")
+    cols = ["x_m", "y_m", "cov_xx", "cov_xy", "cov_yy", "weight_best"]
+    np.testing.assert_allclose(got[cols].to_numpy(float), ref[cols].to_numpy(float),
+                               atol=1e-6)
+    # (x_sel, x_alt are not compared: with both solutions at weight 1/2 on this path, which
+    # lineage state selection follows is a tie)
 
 
 def test_filter_bank_with_snr_neighbour_selection(rng):

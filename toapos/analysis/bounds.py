@@ -23,6 +23,7 @@ from toapos.models.noise import GaussianNoise, MixtureNoise, MixtureParams, mixt
 __all__ = [
     "mixture_fisher_information",
     "fisher_information",
+    "fisher_information_rows",
     "crlb",
     "crlb_rmse",
     "network_spec",
@@ -80,10 +81,20 @@ def fisher_information(theta: Array, spec: mm.MeasurementSpec, noise) -> Array:
         hw = jax.scipy.linalg.solve_triangular(chol, h, lower=True)
         return hw.T @ hw
     if isinstance(noise, MixtureNoise):
-        info = _row_fisher_information(noise.params)
-        info = jnp.where(spec.mask, info, 0.0)
-        return (h * info[:, None]).T @ h
+        return fisher_information_rows(theta, spec, _row_fisher_information(noise.params))
     raise TypeError(f"noise must be GaussianNoise or MixtureNoise, got {type(noise).__name__}")
+
+
+def fisher_information_rows(theta: Array, spec: mm.MeasurementSpec, row_information) -> Array:
+    """J(theta) = sum_m I_m h_m^T h_m ``(2, 2)`` [m^-2] from each row's location information.
+
+    For many epochs that share a few error densities, compute
+    :func:`mixture_fisher_information` once per density and pass ``I_m`` ``(M,)`` [row
+    units^-2] here: the quadrature is then not repeated (nor held in memory) for every row.
+    """
+    h = mm.jacobian(jnp.asarray(theta), spec)
+    info = jnp.where(spec.mask, row_information, 0.0)
+    return (h * info[:, None]).T @ h
 
 
 def crlb(theta: Array, spec: mm.MeasurementSpec, noise) -> Array:

@@ -22,23 +22,24 @@ filters, ``vmap``-ed over devices (no Python loop per device):
     given their modes (as ``locate`` does).
 
 * ``method="filter-bank"``: the thesis's two-station fusion (Ch. 5): per epoch the serving TOF
-  and the TDOA of the strongest neighbour against it (largest ``snr_db``; without SNR, the
-  smallest TDOA, i.e. the neighbour measured nearest), UT pseudo-measurements of both modes
-  (Algorithm 3), the Kalman filter bank (Algorithm 4) and the delayed state selection at
-  handovers (5.18).  An epoch with no TOF but a TOA to the serving station uses ``TOF = 2 TOA``
-  [A-26] (flagged in ``tof_from_toa``); an epoch with no usable pair is a prediction step.
+  and one neighbour's TDOA against it (by default the neighbour whose pair gives the tightest
+  solution, ``neighbour="geometry"`` [T-5]; ``"snr"``: the strongest), UT pseudo-measurements of
+  both intersection solutions (Algorithm 3), the Kalman filter bank (Algorithm 4) and the delayed
+  state selection at handovers (5.18).  An epoch with no TOF but a TOA to the serving station
+  uses ``TOF = 2 TOA`` [A-26] (flagged in ``tof_from_toa``); an epoch with no usable pair is a
+  prediction step.  With ``error_model`` the pair's error is the mixture of its links' component
+  combinations [T-4], merged by moments per branch [T-6].
 
 Start from the data [T-1]: the EKF starts at the first epoch's snapshot fix (Gauss-Newton on that
 epoch, :func:`toapos.analysis.locate.gauss_newton_fixes`; P0 = the fix covariance plus
 ``p0_pos_std^2``, velocity 0 with ``p0_vel_std``); only when no epoch can be fixed does it start at
-the first serving station.  The NLOS-aware EKF re-seeds from the epoch's fix after
-``reseed_after`` consecutive epochs in which fix and prediction disagree beyond the chi-square
-gate (status ``reseeded``).  Epochs without usable measurements are predicted only (status
-``predicted``).  ``smooth=True`` adds a Rauch-Tung-Striebel pass (``x_smooth_m, y_smooth_m``).
-
-The filter bank starts at the station of its first epoch as the thesis's field set-up
-(thesis Sec. 5.2: "initialised at the closest BS" [A-25]).  Irregular epoch spacing is handled by
-per-step CV matrices.
+the first serving station.  The bank starts from both intersection solutions of its first usable
+epoch (UT covariances, weight 1/2 each).  Both re-seed from the epoch's fix (the bank: both
+solutions) after ``reseed_after`` consecutive epochs in which every hypothesis disagrees with the
+data beyond the chi-square gate (status ``reseeded``).  Epochs without usable measurements are
+predicted only (status ``predicted``).  ``smooth=True`` adds a Rauch-Tung-Striebel pass
+(``x_smooth_m, y_smooth_m``; the bank: along the surviving branch).  Irregular epoch spacing is
+handled by per-step CV matrices.
 """
 
 from __future__ import annotations
@@ -448,6 +449,17 @@ def _pairs(m: pd.DataFrame, sid: dict, dev: _Devices, score=None):
     return z, s_idx, n_idx, from_toa
 
 
+def _with_background(density: dict) -> dict:
+    """The uniform outlier background as one more, moment-matched Gaussian component [T-6]."""
+    w0, a, b = density["outliers"]
+    if w0 <= 0:
+        return density
+    return {"weights": np.r_[(1.0 - w0) * density["weights"], w0],
+            "means": np.r_[density["means"], 0.5 * (a + b)],
+            "variances": np.r_[density["variances"], (b - a) ** 2 / 12.0],
+            "outliers": (0.0, 0.0, 1.0)}
+
+
 def _pair_components(model, sig_dl, sig_ul):
     """Error combinations of a (TOF, TDOA) pair: log weights ``(C,)``, means ``(C, 2)``,
     covariances ``(C, 2, 2)`` [m, m^2].
@@ -457,13 +469,14 @@ def _pair_components(model, sig_dl, sig_ul):
     [T-4], so TOF error ~ N(2 mu_s, 2 v_s), TDOA error ~ N(mu_n - mu_s, v_n + v_s), covariance
     -v_s (the (5.3) structure per combination).  With kind groups (tof, tdoa) the two rows are
     independent: N(mu_tof, v_tof) x N(mu_tdoa, v_tdoa).  Without a model: one combination, zero
-    mean, the covariance (5.3) of sigma_dl, sigma_ul.
+    mean, the covariance (5.3) of sigma_dl, sigma_ul.  A density's outlier background enters as
+    one more component (:func:`_with_background`).
     """
     if model is None:
         R = np.array([[sig_dl**2 + sig_ul**2, -(sig_dl**2)], [-(sig_dl**2), 2.0 * sig_dl**2]])
         return np.zeros(1), np.zeros((1, 2)), R[None], 1
     if {"tof", "tdoa"} <= set(model):
-        a, b = model["tof"], model["tdoa"]
+        a, b = _with_background(model["tof"]), _with_background(model["tdoa"])
         w = np.outer(a["weights"], b["weights"]).ravel()
         mu = np.stack(np.broadcast_arrays(a["means"][:, None], b["means"][None, :]), -1)
         var = np.stack(np.broadcast_arrays(a["variances"][:, None], b["variances"][None, :]), -1)
@@ -476,6 +489,7 @@ def _pair_components(model, sig_dl, sig_ul):
         raise InputError(f"track: the filter bank needs densities for both roles (serving and "
                          f"neighbour), an ungrouped model, or tof and tdoa kind groups; the error "
                          f"model has groups {', '.join(sorted(model))}")
+    sv, nb = _with_background(sv), _with_background(nb)
     ws, ms, vs = sv["weights"], sv["means"], sv["variances"]
     wn, mn, vn = nb["weights"], nb["means"], nb["variances"]
     w = np.outer(ws, wn).ravel()
@@ -590,7 +604,10 @@ def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
             second[d, nxt[0] + 1] = True
     log_delta = np.asarray(fb.transition_matrices(jnp.asarray(changed.reshape(-1)),
                                                   opts["stay"])).reshape(U, T, 2, 2)
-    comp_stay = 0.95 if opts["nlos_stay"] == "auto" else float(opts["nlos_stay"])
+    # "auto": the merged bank draws the combinations afresh each epoch, the pruned one keeps
+    # them with 0.95 [T-6]
+    comp_stay = ({"merged": 0.0}.get(opts["bank_components"], 0.95)
+                 if opts["nlos_stay"] == "auto" else float(opts["nlos_stay"]))
     log_comp = np.stack([_component_transitions(logw, s_f[d], n_f[d], changed[d], swap[d],
                                                 second[d], comp_stay, K_s) for d in range(U)])
     log_pi = (log_delta[..., :, None, :, None] + log_comp[..., None, :, None, :]).reshape(
@@ -635,7 +652,8 @@ def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
             num_branches=opts["num_branches"], num_components=C,
             initial_log_weights=jnp.log(jnp.array([0.5, 0.5])), initial_modes=init_modes,
             reseed_means=sm_, reseed_covs=sc_, reseed_after=reseed_after,
-            pseudo_log_jacobians=lj_, keep_both=opts["num_branches"] % 2 == 0)
+            pseudo_log_jacobians=lj_, keep_both=opts["num_branches"] % 2 == 0,
+            merge_components=opts["bank_components"] == "merged" and C > 1)
 
     res = jax.vmap(run)(jnp.asarray(x0), jnp.asarray(P0), jnp.asarray(F), jnp.asarray(Q), pm,
                         pc, jnp.asarray(log_pi), jnp.asarray(swap), jnp.asarray(v_s), sm, sc,
@@ -709,7 +727,7 @@ def track(
     nlos_stay: float | str = "auto",
     reseed_after: int | None = 5,
     smooth: bool = False,
-    bank_components: str = "moments",
+    bank_components: str = "merged",
     neighbour: str = "geometry",
 ) -> pd.DataFrame:
     """Track every device of a field log; one row per (ue, epoch).
@@ -719,8 +737,8 @@ def track(
             (:func:`toapos.io.read_measurements`) with ``stations``.
         stations: the stations table (taken from the FieldLog when omitted).
         method: ``"ekf"`` or ``"filter-bank"`` (module docstring).
-        error_model: a fit.json path, its dict, or a fitted mixture (``MixtureFit``): the
-            NLOS-aware EKF (``ekf`` only, for now).
+        error_model: a fit.json path, its dict, a fits.parquet path or a fitted mixture
+            (``MixtureFit``): the NLOS-aware EKF, or the NLOS-aware bank (role or kind groups).
         sigma: per-kind Gaussian error std [m] (``toa`` one-way, ``tof`` round trip, ``tdoa``),
             as ``toapos.locate`` takes it; overrides ``sigma_dl``/``sigma_ul``.
         sigma_dl, sigma_ul: one-way downlink / uplink error std [m] (R of eqs. 5.3 / 2.3-2.5;
@@ -740,14 +758,16 @@ def track(
         ut_lambda: UT λ.
         stay: filter-bank sticky transition probability of the intersection mode (None =
             uniform) [A-12].
-        nlos_stay: NLOS-aware EKF: probability that a link keeps its error component from one
-            epoch to the next, in (0, 1), or ``"auto"``: per device the value of
-            :data:`STAY_GRID` with the highest predictive log-likelihood [T-2].
+        nlos_stay: probability that a link keeps its error component from one epoch to the
+            next, in (0, 1), or ``"auto"``: the EKF takes per device the value of
+            :data:`STAY_GRID` with the highest predictive log-likelihood [T-2]; the merged bank
+            draws the components afresh each epoch [T-6].
         reseed_after: NLOS-aware EKF: consecutive epochs of fix/prediction disagreement before
             a re-seed from the fix (None or 0 = never) [T-1].
-        bank_components: filter bank with an error model: ``"moments"`` (one Gaussian of the
-            (TOF, TDOA) error pair with the model's mean and covariance) or ``"mixture"`` (every
-            component combination a mode) [T-4].
+        bank_components: filter bank with an error model: ``"merged"`` (the component
+            combinations of the (TOF, TDOA) pair merged by moments per branch, [T-6]),
+            ``"moments"`` (one Gaussian with the pair mixture's mean and covariance) or
+            ``"mixture"`` (every combination a mode of its own) [T-4].
         neighbour: filter bank: the neighbour of each epoch's pair, ``"snr"`` (the strongest,
             [A-26]) or ``"geometry"`` (the tightest two-station solution) [T-5].
         smooth: add the Rauch-Tung-Striebel smoothed positions ``x_smooth_m, y_smooth_m`` (EKF).
@@ -774,8 +794,8 @@ def track(
             raise InputError(f"track: {name} must be a positive number, got {v}")
     if neighbour not in ("snr", "geometry"):
         raise InputError(f"track: neighbour must be snr or geometry, got {neighbour!r}")
-    if bank_components not in ("moments", "mixture"):
-        raise InputError(f"track: bank_components must be moments or mixture, got "
+    if bank_components not in ("moments", "mixture", "merged"):
+        raise InputError(f"track: bank_components must be moments, mixture or merged, got "
                          f"{bank_components!r}")
     if nlos_stay != "auto" and not (0.0 < float(nlos_stay) < 1.0):
         raise InputError(f"track: nlos_stay must be a probability in (0, 1) or 'auto', got "

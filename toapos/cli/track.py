@@ -22,15 +22,17 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stations", required=True, metavar="ST", help="stations table")
     p.add_argument("--method", choices=["ekf", "filter-bank"], default="ekf",
                    help="ekf: every station, CV model, gating; filter-bank: serving TOF + "
-                        "strongest neighbour's TDOA (thesis Ch. 5)")  # fmt: skip
+                        "one neighbour's TDOA (thesis Ch. 5; the tightest pair, [T-5])")
     p.add_argument("--error-model", metavar="FIT_JSON",
                    help="fit.json error density (as for locate; grouped by role or kind): the "
                         "NLOS-aware EKF, one sticky Markov mode per link over its components; "
-                        "with --method filter-bank the bank's (TOF, TDOA) pair density [T-4]")
+                        "with --method filter-bank the bank's (TOF, TDOA) pair density, its "
+                        "component combinations merged per branch [T-4, T-6]")
     p.add_argument("--nlos-stay", default="auto", metavar="P|auto",
                    help="with --error-model: probability that a link keeps its error component "
-                        "from one epoch to the next, or 'auto' (default): per device the value "
-                        "with the highest predictive likelihood")
+                        "from one epoch to the next, or 'auto' (default): the EKF takes per "
+                        "device the value with the highest predictive likelihood, the bank "
+                        "draws the components afresh each epoch [T-2, T-6]")
     p.add_argument("--smooth", action="store_true",
                    help="also a Rauch-Tung-Striebel pass (x_smooth_m, y_smooth_m); the bank "
                         "smooths along its surviving branch lineage")

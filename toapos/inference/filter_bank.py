@@ -342,7 +342,7 @@ def _mahalanobis2(residual, S):
 
 
 @partial(jax.jit, static_argnames=("num_branches", "renormalise", "num_components",
-                                   "reseed_after", "keep_both"))
+                                   "reseed_after", "keep_both", "merge_components"))
 def filter_bank(
     initial_mean,
     initial_cov,
@@ -368,6 +368,7 @@ def filter_bank(
     reseed_vel_var=1.0,
     pseudo_log_jacobians=None,
     keep_both: bool = False,
+    merge_components: bool = False,
 ) -> BankResult:
     """Kalman filter bank with splitting and pruning, Algorithm 4 (eqs. 5.13-5.17).
 
@@ -404,6 +405,17 @@ def filter_bank(
     thesis's two modes it is the same for both (the mirror images have equal Jacobians) and
     cancels.
 
+    Merged components (``merge_components=True``, a Gaussian-sum update, GPB1 over the
+    components [T-6]): a branch is then an intersection solution only.  Each branch carries the
+    probabilities of the component combinations (``C``); at a step every (branch, solution)
+    child is updated with every combination's pseudo-measurement, weighted by its prior (the
+    carried probabilities through the transition matrix) times its likelihood, and the ``C``
+    updated states are merged by moments into one child, so ``2 M`` children compete in the
+    pruning instead of ``2 C M``.  The pruned variant (default) keeps the best combination
+    per branch, which follows a biased combination once chosen; the merged one keeps every
+    combination in proportion to its evidence.  ``mode_index`` reports the most probable
+    combination.
+
     Re-seeding (``reseed_after > 0``): when at ``reseed_after`` consecutive valid steps every
     kept branch's innovation exceeds the chi-square gate ``reseed_threshold`` (its squared
     Mahalanobis distance), the bank restarts from ``reseed_means (T, 2, p)``, ``reseed_covs (T,
@@ -433,6 +445,7 @@ def filter_bank(
         reseed_means, reseed_covs, reseed_after, reseed_threshold, reseed_vel_var: see above.
         pseudo_log_jacobians: ``(T, S)`` or None (see above).
         keep_both: prune per intersection solution (static; see above).
+        merge_components: merge the component combinations per branch (static; see above).
 
     Returns:
         :class:`BankResult`.
@@ -460,12 +473,16 @@ def filter_bank(
         reseed_covs = jnp.broadcast_to(jnp.eye(pseudo_means.shape[-1], dtype=dtype),
                                        (T, 2) + pseudo_covs.shape[2:])
 
-    children = jnp.arange(S * M, dtype=jnp.int32)
+    # children of the pruning: i + M s over the modes s (default) or i + M d over the two
+    # solutions d (merged components, where the C combinations are merged within a child)
+    S_child = 2 if merge_components else S
+    children = jnp.arange(S_child * M, dtype=jnp.int32)
     parent_of = children % M
     mode_of = children // M
     flip_of = (1 - jnp.arange(S) // C) * C + jnp.arange(S) % C  # delta d -> 1 - d
     neg_inf = jnp.asarray(-jnp.inf, dtype)
     pdim = pseudo_means.shape[-1]
+    uniform_comp = jnp.full((M, C), -np.log(C), dtype)
 
     def seed_state(means2, covs2):
         xs = jnp.zeros((M, n), dtype).at[:2, :pdim].set(means2)
@@ -476,24 +493,84 @@ def filter_bank(
         md = jnp.zeros(M, jnp.int32).at[1].set(C)
         return xs, Ps, lw, md
 
-    def step(carry, inputs):
-        means, covs, lw, modes, started, ll, misses = carry
-        y_all, Lam_all, log_pi, flip, ok, F, Q, seed_m, seed_c, log_jac = inputs
-        # 2. splitting (5.14): children share the parent's predicted state
+    def update(x, P, r, L):
+        xm, Pm, _, _ = condition_on(x, P, H, L, r)
+        return xm, Pm
+
+    def pruned_children(means, covs, lw, modes, comp_lp, started, y_all, Lam_all, log_pi, flip,
+                        ok, log_jac):
+        """Children over every mode; the measurement update waits for the pruning."""
         prev_eff = jnp.where(flip, flip_of[modes], modes)[parent_of]
         new_mode = jnp.where(ok, mode_of, modes[parent_of])
         x_c = means[parent_of]
         P_c = covs[parent_of]
-        y = y_all[new_mode]
-        Lam = Lam_all[new_mode]
-        resid = y - x_c @ H.T
-        Sm = jnp.einsum("ij,cjk,lk->cil", H, P_c, H) + Lam
+        resid = y_all[new_mode] - x_c @ H.T
+        Sm = jnp.einsum("ij,cjk,lk->cil", H, P_c, H) + Lam_all[new_mode]
         loglik = jax.vmap(_gauss_loglik)(resid, Sm) + log_jac[new_mode]
         log_tr = jnp.where(started, log_pi[prev_eff, new_mode], log_initial_modes[new_mode])
         # 3. weight update (5.15a) in log space
         lw_bar = jnp.where(
             ok, lw[parent_of] + log_tr + loglik, jnp.where(children < M, lw[parent_of], neg_inf)
         )
+
+        def finish(idx):  # 5. measurement update (5.17) of the kept children
+            xu, Pu = jax.vmap(update)(x_c[idx], P_c[idx], resid[idx], Lam_all[new_mode[idx]])
+            d2 = jax.vmap(_mahalanobis2)(resid[idx], Sm[idx])
+            return (jnp.where(ok, xu, x_c[idx]), jnp.where(ok, Pu, P_c[idx]),
+                    new_mode[idx].astype(jnp.int32), comp_lp[parent_of[idx]], d2)
+
+        return lw_bar, finish
+
+    def merged_children(means, covs, lw, modes, comp_lp, started, y_all, Lam_all, log_pi, flip,
+                        ok, log_jac):
+        """One child per (branch, solution): the C combinations updated and merged by moments."""
+        d_prev = jnp.where(flip, 1 - modes // C, modes // C)  # (M,) solution in this frame
+        rows = d_prev[:, None] * C + jnp.arange(C)[None, :]  # (M, C) previous modes
+        # prior of the new mode s given the branch's combination probabilities (M, S)
+        log_prior = jax.scipy.special.logsumexp(comp_lp[:, :, None] + log_pi[rows], axis=1)
+        log_prior = jnp.where(started, log_prior, log_initial_modes[None, :])
+        resid = y_all[None] - means[:, None] @ H.T  # (M, S, p)
+        Sm = jnp.einsum("ij,mjk,lk->mil", H, covs, H)[:, None] + Lam_all[None]
+        loglik = jax.vmap(jax.vmap(_gauss_loglik))(resid, Sm) + log_jac[None]
+        joint = (log_prior + loglik).reshape(M, 2, C)
+        lw_d = jax.scipy.special.logsumexp(joint, axis=-1)  # (M, 2)
+        empty = ~jnp.isfinite(lw_d)
+        post = jnp.where(empty[..., None], -np.log(C), joint - jnp.where(empty, 0.0, lw_d)[
+            ..., None])
+        upd = jax.vmap(jax.vmap(update, in_axes=(None, None, 0, 0)), in_axes=(0, 0, 0, None))
+        xu, Pu = upd(means, covs, resid, Lam_all)  # (M, S, n), (M, S, n, n)
+        xm, Pm = jax.vmap(jax.vmap(mixture_moments))(post, xu.reshape(M, 2, C, n),
+                                                     Pu.reshape(M, 2, C, n, n))
+        d2 = jax.vmap(jax.vmap(_mahalanobis2))(resid, Sm).reshape(M, 2, C)
+        best_c = jnp.argmax(post, axis=-1)  # (M, 2)
+        d2_best = jnp.take_along_axis(d2, best_c[..., None], axis=-1)[..., 0]
+        # child i + M d (no measurement: the branch keeps its solution, prior-propagated memory)
+        d_child = mode_of
+        comp_prior = log_prior.reshape(M, 2, C)[parent_of, d_child]
+        comp_prior = comp_prior - jax.scipy.special.logsumexp(comp_prior, axis=-1, keepdims=True)
+        keep_d = jnp.where(ok, d_child, d_prev[parent_of])
+        lw_bar = jnp.where(ok, lw[parent_of] + lw_d[parent_of, d_child],
+                           jnp.where(d_child == d_prev[parent_of], lw[parent_of], neg_inf))
+        x_all = jnp.where(ok, xm[parent_of, d_child], means[parent_of])
+        P_all = jnp.where(ok, Pm[parent_of, d_child], covs[parent_of])
+        c_all = jnp.where(ok, post[parent_of, d_child], comp_prior)
+        m_all = (keep_d * C + jnp.where(ok, best_c[parent_of, d_child],
+                                        jnp.argmax(comp_prior, axis=-1))).astype(jnp.int32)
+        d2_all = d2_best[parent_of, d_child]
+
+        def finish(idx):
+            return x_all[idx], P_all[idx], m_all[idx], c_all[idx], d2_all[idx]
+
+        return lw_bar, finish
+
+    children_of = merged_children if merge_components else pruned_children
+
+    def step(carry, inputs):
+        means, covs, lw, modes, comp_lp, started, ll, misses = carry
+        y_all, Lam_all, log_pi, flip, ok, F, Q, seed_m, seed_c, log_jac = inputs
+        # 2. splitting (5.14): children share the parent's predicted state
+        lw_bar, finish = children_of(means, covs, lw, modes, comp_lp, started, y_all, Lam_all,
+                                     log_pi, flip, ok, log_jac)
         log_norm = jax.scipy.special.logsumexp(lw_bar)
         lw_bar = lw_bar - log_norm  # (5.15b)
         # merge duplicates: children of identical parents with the same mode are one hypothesis
@@ -503,12 +580,12 @@ def filter_bank(
         d_cov = jnp.abs(covs[:, None] - covs[None]).max(axis=(-2, -1))
         same = (jnp.maximum(d_mean, d_cov) <= merge_tol * scale) & jnp.isfinite(lw)[None, :]
         canonical = jnp.argmax(same | jnp.eye(M, dtype=bool), axis=1)  # first identical parent
-        target = canonical[parent_of] + M * new_mode
-        hit = target[None, :] == children[:, None]  # (S M child slots, S M children)
+        target = canonical[parent_of] + M * mode_of
+        hit = target[None, :] == children[:, None]  # (child slots, children)
         lw_bar = jax.scipy.special.logsumexp(jnp.where(hit, lw_bar[None, :], neg_inf), axis=1)
         # 4. pruning (5.16): keep the M best (or the M / 2 best of each delta)
         if keep_both:
-            d_child = (children // M) // C
+            d_child = (children // M) // (1 if merge_components else C)
             halves = [lax.top_k(jnp.where(d_child == d, lw_bar, neg_inf), M // 2) for d in (0, 1)]
             lw_keep = jnp.concatenate([h[0] for h in halves])
             idx = jnp.concatenate([h[1] for h in halves])
@@ -518,19 +595,9 @@ def filter_bank(
             lw_keep, idx = lax.top_k(lw_bar, M)
         if renormalise:
             lw_keep = lw_keep - jax.scipy.special.logsumexp(lw_keep)
-
-        # 5. measurement update (5.17) of the kept branches
-        def update(x, P, r, L):
-            xm, Pm, _, _ = condition_on(x, P, H, L, r)
-            return xm, Pm
-
-        xu, Pu = jax.vmap(update)(x_c[idx], P_c[idx], resid[idx], Lam[idx])
-        xf = jnp.where(ok, xu, x_c[idx])
-        Pf = jnp.where(ok, Pu, P_c[idx])
-        kept_modes = new_mode[idx].astype(jnp.int32)
+        xf, Pf, kept_modes, kept_comp, d2 = finish(idx)
         parents = parent_of[idx]
         # re-seed when every kept branch disagrees with its pseudo-measurement
-        d2 = jax.vmap(_mahalanobis2)(resid[idx], Sm[idx])
         alive = jnp.isfinite(lw_keep)
         far = ok & started & jnp.all(jnp.where(alive, d2 > reseed_threshold, True))
         misses = jnp.where(far, misses + 1, jnp.where(ok, 0, misses))
@@ -540,6 +607,7 @@ def filter_bank(
         Pf = jnp.where(reseed, sP, Pf)
         lw_keep = jnp.where(reseed, slw, lw_keep)
         kept_modes = jnp.where(reseed, smd, kept_modes)
+        kept_comp = jnp.where(reseed, uniform_comp, kept_comp)
         parents = jnp.where(reseed, 0, parents)
         misses = jnp.where(reseed, 0, misses)
         mm, mc = mixture_moments(lw_keep, xf, Pf)
@@ -548,7 +616,7 @@ def filter_bank(
         delta = 1 - 2 * (kept_modes // C)
         out = (xf, Pf, lw_keep, delta, parents, mm, mc, kept_modes, reseed)
         new_ll = ll + jnp.where(ok & ~reseed, log_norm, 0.0)
-        return (xp, Pp, lw_keep, kept_modes, started | ok, new_ll, misses), out
+        return (xp, Pp, lw_keep, kept_modes, kept_comp, started | ok, new_ll, misses), out
 
     Fs = jnp.broadcast_to(jnp.asarray(dynamics.F, dtype), (T, n, n))
     Qs = jnp.broadcast_to(jnp.asarray(dynamics.Q, dtype), (T, n, n))
@@ -568,7 +636,8 @@ def filter_bank(
         modes0 = jnp.zeros(M, jnp.int32).at[:m0].set(jnp.asarray(initial_modes, jnp.int32))
         mm0, mc0 = mixture_moments(lw0, means0, covs0)
         xp0, Pp0 = jax.vmap(lambda x, P: predict(x, P, Fs[0], Qs[0]))(means0, covs0)
-        init = (xp0, Pp0, lw0, modes0, jnp.asarray(True), jnp.zeros((), dtype),
+        comp0 = jnp.where(jnp.arange(C)[None, :] == (modes0 % C)[:, None], 0.0, neg_inf)
+        init = (xp0, Pp0, lw0, modes0, comp0, jnp.asarray(True), jnp.zeros((), dtype),
                 jnp.zeros((), jnp.int32))
         (*_, ll, _), outs = lax.scan(step, init, jax.tree.map(lambda a: a[1:], xs))
         first = (means0, covs0, lw0, 1 - 2 * (modes0 // C), jnp.zeros(M, jnp.int32), mm0, mc0,
@@ -579,8 +648,8 @@ def filter_bank(
         covs0 = jnp.broadcast_to(jnp.asarray(initial_cov, dtype), (M, n, n))
         lw0 = jnp.full(M, neg_inf).at[0].set(0.0)
         modes0 = jnp.zeros(M, jnp.int32)
-        init = (means0, covs0, lw0, modes0, jnp.asarray(False), jnp.zeros((), dtype),
-                jnp.zeros((), jnp.int32))
+        init = (means0, covs0, lw0, modes0, uniform_comp, jnp.asarray(False),
+                jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
         (*_, ll, _), outs = lax.scan(step, init, xs)
     xf, Pf, lw, modes, parents, mm, mc, mode_index, reseeded = outs
     return BankResult(xf, Pf, lw, modes, parents.astype(jnp.int32), mm, mc, ll, mode_index,

@@ -13,7 +13,7 @@ does it, beside the two-station bank, on the drives of :mod:`toapos.models.nlos_
    the true position (rows independent).
 3. **Two stations.**  ``runs`` drives along the station baselines (the two solutions' mirror
    line), the serving TOF and one neighbour's TDOA: the Gaussian filter bank, the NLOS-aware bank
-   and its lineage-smoothed version ([T-4], [T-5]); the bound is the posterior CRLB of the
+   and its lineage-smoothed version ([T-4], [T-5], [T-6]); the bound is the posterior CRLB of the
    (TOF, TDOA) pair.
 
 Results: error CDFs, RMSE over time against the bound, a map of the first run, and a table of
@@ -157,17 +157,24 @@ def _bound(log: FieldLog, model: dict, kinds, sigma_w: float, p0_pos_std: float)
     import jax
     import jax.numpy as jnp
 
-    from toapos.analysis.bounds import fisher_information, posterior_crlb
-    from toapos.analysis.error_models import load_error_model, row_densities, row_noise
+    from toapos.analysis.bounds import (
+        fisher_information_rows,
+        mixture_fisher_information,
+        posterior_crlb,
+    )
+    from toapos.analysis.error_models import load_error_model, row_densities
     from toapos.analysis.locate import DEFAULT_SIGMA, epochs_from_log
     from toapos.analysis.track import _cv_matrices
+    from toapos.models.noise import MixtureParams
 
     ep = epochs_from_log(log, kinds=list(kinds))
     table, idx = row_densities(ep, load_error_model(model), DEFAULT_SIGMA)
-    noise = row_noise(table, idx)
-    info = jax.vmap(lambda th, sp, nz: fisher_information(th, sp, nz))(
-        jnp.asarray(ep.truth), ep.spec, noise)
-    info = np.asarray(info)
+    # the location information once per distinct density, then per row by index
+    per_density = jax.vmap(mixture_fisher_information)(MixtureParams(
+        jnp.asarray(table.weights), jnp.asarray(table.means)[..., None],
+        jnp.asarray(table.variances)[..., None, None]))
+    info = np.asarray(jax.vmap(fisher_information_rows)(
+        jnp.asarray(ep.truth), ep.spec, per_density[jnp.asarray(idx)]))
     out = []
     for ue in np.unique(ep.ue):
         sel = ep.ue == ue
@@ -213,7 +220,7 @@ def run(config: TrackingNlosConfig, *, quiet: bool = True) -> TrackingNlosResult
     tracks["two"] = {
         "Gaussian bank": track(logs["two"], method="filter-bank", sigma=sig, **kw),
         "NLOS-aware bank": track(logs["two"], method="filter-bank", error_model=model,
-                                 smooth=True, **kw),
+                                 nlos_stay=config.nlos_stay, smooth=True, **kw),
     }
     next(it, None)
     bounds["all"] = _bound(logs["all"], model, ("tof", "toa"), config.sigma_w, 10.0)
@@ -278,7 +285,8 @@ def write(result: TrackingNlosResult, out_dir: str | Path) -> Path:
         f"{ac.nlos_scale_m:g} m) + the LOS noise. The error model (K = {cfg.components} per "
         f"role, EM) is fitted on an independent {cfg.train_duration_s:g}-s drive, as "
         "`toapos fit --group-by role` would. The Gaussian filters assume the LOS sd; the "
-        f"NLOS-aware ones use the model with stay = {cfg.nlos_stay} ([T-2]). The study took "
+        f"NLOS-aware ones use the model with stay = {cfg.nlos_stay} ([T-2]; under 'auto' the "
+        "bank draws the components afresh each epoch, [T-6]). The study took "
         f"{result.seconds:.1f} s.")
     rep.heading("Results")
     rep.table(summary, floatfmt=".3g")
@@ -296,7 +304,7 @@ def write(result: TrackingNlosResult, out_dir: str | Path) -> Path:
         + "; ".join(f"{k}: median {v['median_m']:.1f} m, {100 * v['share_beyond_60m']:.0f} % "
                     "of epochs beyond 60 m" for k, v in b.items())
         + ". The bank's neighbour choice and per-solution pruning are [T-5], its pair density "
-        "[T-4].")
+        "[T-4], whose component combinations are merged per branch [T-6].")
     rep.figure(plot_track_cdfs({k: v for k, v in result.tracks["all"].items()},
                                title="All stations: horizontal error CDF"),
                "cdf_all", "Error CDFs, all stations (95th percentiles dotted)")
