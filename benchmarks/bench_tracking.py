@@ -108,7 +108,7 @@ def _campaign(seeds: tuple[int, ...]) -> dict:
             "targets": {"bank_selected_p95_m": 40.0, "ekf_p95_ratio": 0.85}}
 
 
-def _throughput(devices: int, epochs: int) -> dict:
+def _throughput(devices: int, epochs: int, calls: int = 2) -> dict:
     from toapos.analysis.studies.tracking_nlos import TrackingNlosConfig, _fit_model, drive_log
     from toapos.analysis.track import track
     from toapos.models.nlos_drive import NlosDriveConfig, simulate_nlos_drive
@@ -126,12 +126,13 @@ def _throughput(devices: int, epochs: int) -> dict:
                       ("nlos_aware_ekf_stay_0.95", dict(error_model=model, nlos_stay=0.95)),
                       ("nlos_aware_ekf_stay_auto", dict(error_model=model))):
         times = []
-        for _ in range(2):  # first call compiles
+        for _ in range(calls):  # the first call compiles; calls = 1: run_s includes compiling
             t0 = time.perf_counter()
             df = track(log, **kw)
             times.append(time.perf_counter() - t0)
-        res[label] = {"first_call_s": times[0], "run_s": times[1],
-                      "epochs_per_s": devices * epochs / times[1],
+        res[label] = {"first_call_s": times[0], "run_s": times[-1],
+                      "run_includes_compile": calls == 1,
+                      "epochs_per_s": devices * epochs / times[-1],
                       "p95_m": float(np.percentile(df["error_m"].dropna(), 95))}
     g = res["gaussian_ekf"]["run_s"]
     for label in ("nlos_aware_ekf_stay_0.95", "nlos_aware_ekf_stay_auto"):
@@ -166,13 +167,24 @@ if __name__ == "__main__":
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--throughput", nargs=2, type=int, metavar=("DEVICES", "EPOCHS"),
                         help="run only the throughput case at this size (the full run: 1000 1000)")
+    parser.add_argument("--calls", type=int, default=2,
+                        help="throughput: calls per tracker, the last one timed (1: the time "
+                             "includes compiling; halves the run at 1000 x 1000)")
+    parser.add_argument("--accuracy", action="store_true",
+                        help="run only the accuracy cases (persistent NLOS, baselines, campaign)")
     args = parser.parse_args()
-    if args.throughput:
+    if args.throughput or args.accuracy:
         import jax
 
         jax.config.update("jax_enable_x64", True)
-        res = {"throughput": _throughput(*args.throughput)}
+    if args.throughput:
+        res = {"throughput": _throughput(*args.throughput, calls=args.calls)}
         write_result(f"tracking_throughput_{args.throughput[0]}x{args.throughput[1]}", res)
+        print(json.dumps(res, indent=2, default=float))
+    elif args.accuracy:
+        res = {"persistent_nlos": _persistent_nlos(10, 600.0, 3600.0),
+               "baselines": _baselines(10, 600.0), "campaign": _campaign((2, 3, 4))}
+        write_result("tracking_accuracy", res)
         print(json.dumps(res, indent=2, default=float))
     else:
         print(json.dumps(main(quick=args.quick), indent=2, default=float))

@@ -511,32 +511,30 @@ def _moments(logw, mu, cov):
     return mbar, np.einsum("c,cij->ij", w, cov) + np.einsum("c,ci,cj->ij", w, d, d)
 
 
-def _component_transitions(logw, s_idx, n_idx, changed, swap, reset, stay, K_s):
-    """``(T, C, C)`` log transitions of the component combination (serving x neighbour).
+def _transition_table(logw, K_s, stay_delta, stay_comp):
+    """The 8 distinct ``(2C, 2C)`` log transitions of the bank's modes (solution x combination).
 
-    A link keeps its component with ``stay`` (leaving goes to the weights) while it is the same
-    station in the same role; otherwise it starts afresh from the weights.
+    Index ``4 changed + 2 keep_s + keep_n``: the solution's transition is uniform where the pair
+    changed, else sticky with ``stay_delta`` (None = uniform) [A-12]; a link keeps its component
+    with ``stay_comp`` (leaving goes to the weights) while it is the same station in the same
+    role (``keep_*``), else it starts afresh from the weights.
     """
     C = len(logw)
     K_n = C // K_s
     w = np.exp(logw).reshape(K_s, K_n)
     ws, wn = w.sum(1), w.sum(0)
-    T = len(s_idx)
-    prev_s = np.r_[s_idx[:1], s_idx[:-1]]
-    prev_n = np.r_[n_idx[:1], n_idx[:-1]]
-    keep_s = (s_idx == prev_s) & ~reset & ~swap
-    keep_n = (n_idx == prev_n) & ~reset & ~swap
-    out = np.empty((T, C, C))
-    eye_s, eye_n = np.eye(K_s), np.eye(K_n)
-    sticky_s = stay * eye_s + (1 - stay) * ws[None, :]
-    sticky_n = stay * eye_n + (1 - stay) * wn[None, :]
-    fresh_s, fresh_n = np.broadcast_to(ws, (K_s, K_s)), np.broadcast_to(wn, (K_n, K_n))
+    uniform = np.full((2, 2), 0.5)
+    sticky = uniform if stay_delta is None else np.array(
+        [[stay_delta, 1 - stay_delta], [1 - stay_delta, stay_delta]])
+    comp = {(ks, kn): np.kron(stay_comp * np.eye(K_s) + (1 - stay_comp) * ws if ks else
+                              np.broadcast_to(ws, (K_s, K_s)),
+                              stay_comp * np.eye(K_n) + (1 - stay_comp) * wn if kn else
+                              np.broadcast_to(wn, (K_n, K_n)))
+            for ks in (0, 1) for kn in (0, 1)}
+    table = np.stack([np.kron(uniform if ch else sticky, comp[ks, kn])
+                      for ch in (0, 1) for ks in (0, 1) for kn in (0, 1)])
     with np.errstate(divide="ignore"):
-        for k in range(T):
-            a = sticky_s if keep_s[k] else fresh_s
-            b = sticky_n if keep_n[k] else fresh_n
-            out[k] = np.log(np.kron(a, b))
-    return out
+        return np.log(table)
 
 
 def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
@@ -580,15 +578,12 @@ def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
     z_s, s_s, n_s, v_s = shift(z), shift(s_idx), shift(n_idx), shift(valid)
     v_s &= (np.arange(T)[None, :] < (dev.length - first)[:, None])
     # carry the last valid pair through invalid epochs (dummy but feasible geometry)
-    s_f, n_f, z_f = s_s.copy(), n_s.copy(), z_s.copy()
-    for d in range(U):
-        last = 0
-        for k in range(T):
-            if v_s[d, k]:
-                last = k
-            else:
-                s_f[d, k], n_f[d, k] = s_s[d, last], n_s[d, last]
-                z_f[d, k] = (2.0 * np.linalg.norm(st_xy[n_s[d, last]] - st_xy[s_s[d, last]]), 0.0)
+    last = np.maximum.accumulate(np.where(v_s, np.arange(T)[None, :], 0), axis=1)
+    s_f = np.take_along_axis(s_s, last, axis=1)
+    n_f = np.take_along_axis(n_s, last, axis=1)
+    dummy = np.stack([2.0 * np.linalg.norm(st_xy[n_f] - st_xy[s_f], axis=-1),
+                      np.zeros((U, T))], axis=-1)
+    z_f = np.where(v_s[..., None], z_s, dummy)
     prev_s = np.concatenate([s_f[:, :1], s_f[:, :-1]], axis=1)
     prev_n = np.concatenate([n_f[:, :1], n_f[:, :-1]], axis=1)
     same = (np.minimum(s_f, n_f) == np.minimum(prev_s, prev_n)) & (
@@ -598,20 +593,18 @@ def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
     changed[:, 0] = swap[:, 0] = False
     # the first valid step after the start: component memory starts from the weights
     second = np.zeros_like(v_s)
-    for d in range(U):
-        nxt = np.flatnonzero(v_s[d, 1:])
-        if nxt.size:
-            second[d, nxt[0] + 1] = True
-    log_delta = np.asarray(fb.transition_matrices(jnp.asarray(changed.reshape(-1)),
-                                                  opts["stay"])).reshape(U, T, 2, 2)
+    later = v_s.copy()
+    later[:, 0] = False
+    has = later.any(axis=1)
+    second[np.flatnonzero(has), np.argmax(later, axis=1)[has]] = True
     # "auto": the merged bank draws the combinations afresh each epoch, the pruned one keeps
     # them with 0.95 [T-6]
     comp_stay = ({"merged": 0.0}.get(opts["bank_components"], 0.95)
                  if opts["nlos_stay"] == "auto" else float(opts["nlos_stay"]))
-    log_comp = np.stack([_component_transitions(logw, s_f[d], n_f[d], changed[d], swap[d],
-                                                second[d], comp_stay, K_s) for d in range(U)])
-    log_pi = (log_delta[..., :, None, :, None] + log_comp[..., None, :, None, :]).reshape(
-        U, T, 2 * C, 2 * C)
+    keep_s = (s_f == prev_s) & ~second & ~swap
+    keep_n = (n_f == prev_n) & ~second & ~swap
+    log_table = _transition_table(logw, K_s, opts["stay"], comp_stay)
+    tr_index = (4 * changed + 2 * keep_s + keep_n).astype(np.int32)
     serving = jnp.asarray(st_xy[s_f])
     neighbour = jnp.asarray(st_xy[n_f])
 
@@ -646,9 +639,10 @@ def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
     init_modes = np.array([0, C])
     reseed_after = int(opts["reseed_after"] or 0)
 
-    def run(x0_, P0_, F_, Q_, pm_, pc_, lp_, sw_, v_, sm_, sc_, lj_):
+    def run(x0_, P0_, F_, Q_, pm_, pc_, ti_, sw_, v_, sm_, sc_, lj_):
         return fb.filter_bank(
-            x0_, P0_, LinearDynamics(F_, Q_), position_selector(4), pm_, pc_, lp_, sw_, v_,
+            x0_, P0_, LinearDynamics(F_, Q_), position_selector(4), pm_, pc_,
+            jnp.asarray(log_table), sw_, v_, transition_index=ti_,
             num_branches=opts["num_branches"], num_components=C,
             initial_log_weights=jnp.log(jnp.array([0.5, 0.5])), initial_modes=init_modes,
             reseed_means=sm_, reseed_covs=sc_, reseed_after=reseed_after,
@@ -656,7 +650,7 @@ def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
             merge_components=opts["bank_components"] == "merged" and C > 1)
 
     res = jax.vmap(run)(jnp.asarray(x0), jnp.asarray(P0), jnp.asarray(F), jnp.asarray(Q), pm,
-                        pc, jnp.asarray(log_pi), jnp.asarray(swap), jnp.asarray(v_s), sm, sc,
+                        pc, jnp.asarray(tr_index), jnp.asarray(swap), jnp.asarray(v_s), sm, sc,
                         log_jac)
     sel = jax.vmap(fb.select_states)(res, jnp.asarray(changed))
     alt_mean, alt_w = jax.vmap(fb.alternative)(res)

@@ -369,6 +369,7 @@ def filter_bank(
     pseudo_log_jacobians=None,
     keep_both: bool = False,
     merge_components: bool = False,
+    transition_index=None,
 ) -> BankResult:
     """Kalman filter bank with splitting and pruning, Algorithm 4 (eqs. 5.13-5.17).
 
@@ -446,6 +447,9 @@ def filter_bank(
         pseudo_log_jacobians: ``(T, S)`` or None (see above).
         keep_both: prune per intersection solution (static; see above).
         merge_components: merge the component combinations per branch (static; see above).
+        transition_index: ``(T,)`` int: ``log_transition`` is then a table ``(L, S, S)`` of
+            the distinct matrices and step t uses ``log_transition[transition_index[t]]``
+            (memory ``L S^2`` instead of ``T S^2``).
 
     Returns:
         :class:`BankResult`.
@@ -461,8 +465,14 @@ def filter_bank(
     initial_mean = jnp.asarray(initial_mean, dtype)
     n = initial_mean.shape[-1]
     if log_transition is None:
-        log_transition = jnp.full((T, S, S), -np.log(S), dtype)
-    log_transition = jnp.broadcast_to(jnp.asarray(log_transition, dtype), (T, S, S))
+        log_transition = jnp.full((1, S, S), -np.log(S), dtype)
+    log_transition = jnp.asarray(log_transition, dtype)
+    if transition_index is None:
+        if log_transition.ndim == 2:
+            log_transition = log_transition[None]
+        transition_index = (jnp.zeros(T, jnp.int32) if log_transition.shape[0] == 1
+                            else jnp.arange(T, dtype=jnp.int32))
+    transition_index = jnp.broadcast_to(jnp.asarray(transition_index, jnp.int32), (T,))
     flips = jnp.zeros(T, bool) if flips is None else jnp.asarray(flips, bool)
     valid = jnp.ones(T, bool) if valid is None else jnp.asarray(valid, bool)
     if log_initial_modes is None:
@@ -567,7 +577,8 @@ def filter_bank(
 
     def step(carry, inputs):
         means, covs, lw, modes, comp_lp, started, ll, misses = carry
-        y_all, Lam_all, log_pi, flip, ok, F, Q, seed_m, seed_c, log_jac = inputs
+        y_all, Lam_all, tr_idx, flip, ok, F, Q, seed_m, seed_c, log_jac = inputs
+        log_pi = log_transition[tr_idx]
         # 2. splitting (5.14): children share the parent's predicted state
         lw_bar, finish = children_of(means, covs, lw, modes, comp_lp, started, y_all, Lam_all,
                                      log_pi, flip, ok, log_jac)
@@ -622,7 +633,7 @@ def filter_bank(
     Qs = jnp.broadcast_to(jnp.asarray(dynamics.Q, dtype), (T, n, n))
     if pseudo_log_jacobians is None:
         pseudo_log_jacobians = jnp.zeros((T, S), dtype)
-    xs = (pseudo_means, pseudo_covs, log_transition, flips, valid, Fs, Qs,
+    xs = (pseudo_means, pseudo_covs, transition_index, flips, valid, Fs, Qs,
           jnp.asarray(reseed_means, dtype), jnp.asarray(reseed_covs, dtype),
           jnp.asarray(pseudo_log_jacobians, dtype))
     if initial_mean.ndim == 2:
