@@ -543,3 +543,19 @@ def test_merged_components_close_to_the_exact_gaussian_sum(component_bank):
     np.testing.assert_allclose(merged[0], 0.0, atol=1e-8)
     assert merged.max() < 0.45
     assert merged.max() < pruned.max()
+
+
+def test_transition_table_and_index_equal_the_per_step_tensor(component_bank):
+    b = component_bank
+    rng = np.random.default_rng(5)
+    table = np.log(rng.dirichlet(np.ones(4), size=(3, 4)))
+    index = np.array([2, 0, 2])
+    args = (jnp.asarray(b["x0"]), jnp.asarray(b["P0"]), b["dyn"], b["H"], jnp.asarray(b["pm"]),
+            jnp.asarray(b["pc"]))
+    kw = dict(log_initial_modes=jnp.asarray(b["log_init"]), num_branches=4,
+              num_components=b["C"], pseudo_log_jacobians=jnp.asarray(b["log_jac"]))
+    full = fb.filter_bank(*args, jnp.asarray(table[index]), **kw)
+    indexed = fb.filter_bank(*args, jnp.asarray(table), transition_index=jnp.asarray(index),
+                             **kw)
+    for a, m in zip(full, indexed, strict=True):
+        np.testing.assert_array_equal(np.asarray(m), np.asarray(a))
