@@ -1,4 +1,4 @@
-"""The curated public API (DESIGN.md 5) resolves, lazily."""
+"""The curated public API (docs/interfaces.md, "Python API") resolves, lazily."""
 
 import subprocess
 import sys

@@ -85,11 +85,13 @@ def test_anchors_and_contents_links():
     assert set(_LINK.findall(text)) == set(anchors), "the contents must list every entry"
 
 
-#: A reference to the reading aid, which is not in the repository: ``SPEC`` / ``SPEC.md`` (any case
-#: for the file name), "the spec", its table numbers (``8.3-C``) and its mark ``NIT`` for values
-#: the thesis leaves open (in brackets, alone or with tags, ``"NIT: ..."``, ``A-15/NIT``).
+#: A reference to the reading aids, which are not in the repository: ``SPEC`` / ``SPEC.md`` (any
+#: case for the file name), "the spec", its table numbers (``8.3-C``), its mark ``NIT`` for values
+#: the thesis leaves open (in brackets, alone or with tags, ``"NIT: ..."``, ``A-15/NIT``), and the
+#: design notes ``DESIGN.md`` (docs/interfaces.md and docs/field-logs.md say what they fixed).
 _DEAD_REFERENCE = re.compile(
-    r"\bSPEC\b|(?i:\bspec\.md\b)|\bthe spec\b|(?<![\d.])8\.[1-9]-[A-E]\b|\bNIT\b")
+    r"\bSPEC\b|(?i:\bspec\.md\b)|\bthe spec\b|(?<![\d.])8\.[1-9]-[A-E]\b|\bNIT\b"
+    r"|(?i:\bdesign\.md\b)")
 
 
 def _source_files() -> list[Path]:
@@ -127,8 +129,10 @@ def test_dead_reference_pattern():
     nit = "[" + "NIT]"  # spelt in two pieces so that a grep for the mark finds nothing here
     found = ["see SPEC 8.4", "(SPEC.md 6.10)", "spec.md", f"marks them {nit}", "[NIT, A-16: half]",
              '"NIT: first change"', "[A-15/NIT]", "Table 8.3-C", "(the spec marks them)"]
+    found += ["(DESIGN.md 5)", "DESIGN.md section 4", "see design.md"]
     fine = ["h(x_lin, spec)", "UNIT", "nits", "Table 6.2", "eq. 5.21", "Sec. 8.4", "[N-24]",
-            "eqs. 6.32-6.33", "Fig. 5.8", "specification"]
+            "eqs. 6.32-6.33", "Fig. 5.8", "specification", "the design", "DESIGN",
+            "docs/interfaces.md"]
     assert [s for s in found if not _DEAD_REFERENCE.search(s)] == []
     assert [s for s in fine if _DEAD_REFERENCE.search(s)] == []
     assert dead_references({"f.py": "a\n(SPEC 4.7)\n"}) == ["f.py:2: (SPEC 4.7)"]
@@ -146,3 +150,51 @@ def test_no_spec_references_left(monkeypatch):
     hits = dead_references(texts)
     assert not hits, ("references to the reading aid, which is not in the repository (use thesis "
                       "numbers and docs/assumptions.md tags):\n" + "\n".join(hits))
+
+
+#: A document of the repository cited as ``docs/NAME.md``, optionally with a section:
+#: ``docs/interfaces.md, "fit.json"`` or ``docs/field-logs.md: "Errors table"``.
+_DOC_CITE = re.compile(r'\bdocs/([\w-]+\.md)(?:[,:]?\s+"([^"\n]+)")?')
+
+
+def doc_citations(texts: dict[str, str]) -> list[tuple[str, str, str | None]]:
+    """``(where:line, file name, section or None)`` of every ``docs/NAME.md`` cited in ``texts``."""
+    return [(f"{where}:{text.count(chr(10), 0, m.start()) + 1}", m.group(1), m.group(2))
+            for where, text in texts.items() for m in _DOC_CITE.finditer(text)]
+
+
+def _headings(path: Path) -> set[str]:
+    """The headings of a Markdown file, without the ``#`` marks and surrounding backticks."""
+    return {line.lstrip("#").strip().strip("`")
+            for line in path.read_text(encoding="utf-8").splitlines() if line.startswith("#")}
+
+
+def test_doc_citation_pattern():
+    text = ('a (docs/interfaces.md, "fit.json") b\nsee docs/field-logs.md.\n'
+            'docs/interfaces.md: "Python API" and docs/x-y.md')
+    assert doc_citations({"f": text}) == [("f:1", "interfaces.md", "fit.json"),
+                                          ("f:2", "field-logs.md", None),
+                                          ("f:3", "interfaces.md", "Python API"),
+                                          ("f:3", "x-y.md", None)]
+
+
+def test_cited_docs_exist(monkeypatch):
+    """Every ``docs/NAME.md`` the package, the benchmarks, the tests or the CLI help cite is in
+    the repository, and a section cited with it is one of its headings (word for word, or the
+    start of one: ``"Errors table"`` for ``## Errors table (`toapos errors`, ...)``)."""
+    files = [*sorted(PACKAGE.rglob("*.py")), *sorted((ROOT / "benchmarks").rglob("*.py")),
+             *sorted(p for p in (ROOT / "tests").rglob("*.py") if p.name != "test_docs.py")]
+    texts = {str(p.relative_to(ROOT)): p.read_text(encoding="utf-8") for p in files}
+    monkeypatch.setenv("COLUMNS", "10000")
+    texts.update({f"{name} --help": text for name, text in _help_texts().items()})
+    cites = doc_citations(texts)
+    assert {"interfaces.md", "field-logs.md", "assumptions.md"} <= {c[1] for c in cites}
+    bad = []
+    for where, name, section in cites:
+        path = ROOT / "docs" / name
+        if not path.is_file():
+            bad.append(f"{where}: docs/{name} does not exist")
+        elif section is not None and not any(h == section or h.startswith(section + " ")
+                                             for h in _headings(path)):
+            bad.append(f"{where}: docs/{name} has no section {section!r}")
+    assert not bad, "\n".join(bad)

@@ -1,4 +1,4 @@
-"""Field-log v1 reader, validation and errors (toapos.io; DESIGN.md 4, docs/field-logs.md)."""
+"""Field-log v1 reader, validation and errors (toapos.io; docs/field-logs.md)."""
 
 from __future__ import annotations
 

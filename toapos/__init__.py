@@ -1,7 +1,7 @@
 """toapos: timing-based radio positioning with realistic, non-Gaussian NLOS errors.
 
-The curated public API (DESIGN.md section 5).  Names are imported lazily on first use, so
-``import toapos`` (and the CLI's ``--help``) stays fast; ``dir(toapos)`` lists them all.
+The curated public API (docs/interfaces.md, "Python API").  Names are imported lazily on first
+use, so ``import toapos`` (and the CLI's ``--help``) stays fast; ``dir(toapos)`` lists them all.
 
 >>> import toapos
 >>> fit = toapos.fit_mixture(errors, 3, method="qb")              # doctest: +SKIP

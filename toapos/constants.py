@@ -1,7 +1,7 @@
-"""Physical and system constants, defined once (DESIGN.md 6; [N-1])."""
+"""Physical and system constants, defined once [N-1]."""
 
 #: Speed of light in vacuum [m/s].  Field logs convert timing values with this exact value
-#: (DESIGN.md 4).  The thesis rounds to 3e8 [N-1]; use ``C_THESIS`` to reproduce it.
+#: (docs/field-logs.md).  The thesis rounds to 3e8 [N-1]; use ``C_THESIS`` to reproduce it.
 SPEED_OF_LIGHT = 299_792_458.0
 
 #: The thesis's rounded speed of light [m/s] (thesis Ch. 2).

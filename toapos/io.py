@@ -1,4 +1,4 @@
-"""Field logs: schema, reading, validation and atomic writing (DESIGN.md 4).
+"""Field logs: schema, reading, validation and atomic writing (docs/field-logs.md).
 
 pandas lives here, in ``cli`` and in ``analysis`` only; the numerical core never sees a DataFrame.
 
@@ -268,7 +268,7 @@ def _write_csv_arrow(frame: pd.DataFrame, path: Path) -> bool:
 
 
 # ----------------------------------------------------------------------------------------------
-# Field-log schema v1 (DESIGN.md 4; docs/field-logs.md)
+# Field-log schema v1 (docs/field-logs.md)
 # ----------------------------------------------------------------------------------------------
 
 #: Measurement kinds of the v1 format.
@@ -1041,7 +1041,7 @@ def log_from_frames(measurements: pd.DataFrame, stations: pd.DataFrame, *,
 
 
 # ----------------------------------------------------------------------------------------------
-# Errors against the ground truth (DESIGN.md 4; thesis Sec. 6.2.2 and 5.2)
+# Errors against the ground truth (docs/field-logs.md, "Errors table"; thesis Sec. 6.2.2 and 5.2)
 # ----------------------------------------------------------------------------------------------
 
 

@@ -48,7 +48,7 @@ __all__ = [
 
 
 # ----------------------------------------------------------------------------------------------
-# Field-log schema v1 (DESIGN.md 4; docs/field-logs.md)
+# Field-log schema v1 (docs/field-logs.md)
 # ----------------------------------------------------------------------------------------------
 
 #: Measurement kinds of the v1 format.
@@ -648,7 +648,7 @@ def log_from_frames(measurements: pd.DataFrame, stations: pd.DataFrame, *,
 
 
 # ----------------------------------------------------------------------------------------------
-# Errors against the ground truth (DESIGN.md 4; thesis Sec. 6.2.2 and 5.2)
+# Errors against the ground truth (docs/field-logs.md, "Errors table"; thesis Sec. 6.2.2 and 5.2)
 # ----------------------------------------------------------------------------------------------
 
 

@@ -1,6 +1,6 @@
 """A simulated :class:`~toapos.models.campaign.Campaign` as field-log tables and files.
 
-(DESIGN.md 4.)
+(docs/field-logs.md.)
 
 :func:`campaign_tables` turns a campaign into the v1 ``measurements`` and ``stations``
 DataFrames; :func:`write_campaign` writes ``measurements.csv``, ``stations.csv`` and
@@ -112,7 +112,7 @@ def campaign_meta(campaign: Campaign) -> dict[str, Any]:
 
     cfg = campaign.config
     return {
-        "format": "toapos field log v1 (DESIGN.md 4)",
+        "format": "toapos field log v1 (docs/field-logs.md)",
         "generator": "toapos.models.campaign.simulate_campaign",
         "toapos_version": toapos.__version__,
         "numpy_version": np.__version__,

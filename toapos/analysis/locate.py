@@ -1,4 +1,6 @@
-"""``toapos.locate``: per-epoch snapshot positions from field-log tables (DESIGN.md 5).
+"""``toapos.locate``: per-epoch snapshot positions from field-log tables.
+
+The interface: docs/interfaces.md, "Python API" and "Command line".
 
 The pandas side of positioning: :func:`epochs_from_log` turns the normalised measurement table of
 :func:`toapos.io.read_log` into fixed-size, masked arrays (one epoch = one ``(ue, time_s)``), and
@@ -462,7 +464,7 @@ def locate(
     ml_grid: tuple[int, int] = (31, 6),
     ml_search: str = "auto",
 ) -> pd.DataFrame:
-    """Per-epoch snapshot positions from field-log tables (DESIGN.md 5).
+    """Per-epoch snapshot positions from field-log tables (docs/interfaces.md, "Python API").
 
     Args:
         measurements: normalised measurement table (:func:`toapos.io.read_log`) or a FieldLog.

@@ -754,8 +754,8 @@ _EXTRA_FIELDS = ("n", "warning", "fitted_by", "num_gross_outliers")
 
 def fits_json(fits: GroupFits) -> dict:
     """The fit.json object of a grouped fit: ``{"groups": {...}}`` with the fields of
-    :func:`~toapos.inference.fit_result.fit_record` (DESIGN.md 5), and ``not_fitted``
-    (``{group: {"n", "error"}}``) when some group could not be fitted."""
+    :func:`~toapos.inference.fit_result.fit_record` (docs/interfaces.md, "fit.json"), and
+    ``not_fitted`` (``{group: {"n", "error"}}``) when some group could not be fitted."""
     records = {name: {k: v for k, v in rec.items() if k not in _EXTRA_FIELDS}
                for name, rec in fits.records.items()}
     out: dict[str, Any] = {"groups": records}

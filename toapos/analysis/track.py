@@ -1,6 +1,6 @@
 """``toapos.track``: tracking of field logs with the EKF or the two-station filter bank.
 
-The field log (DESIGN.md 4) is turned into fixed-size, masked per-epoch arrays by
+The field log (docs/field-logs.md) is turned into fixed-size, masked per-epoch arrays by
 :func:`toapos.analysis.locate.epochs_from_log` (one epoch = one ``(ue, time_s)``; the same inputs as
 ``toapos.locate``), laid out per device, padded to the longest device, and handed to the pure JAX
 filters, ``vmap``-ed over devices (no Python loop per device):

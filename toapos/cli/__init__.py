@@ -1,4 +1,6 @@
-"""The ``toapos`` command-line app: parse -> call the library -> write outputs (DESIGN.md 5).
+"""The ``toapos`` command-line app: parse -> call the library -> write outputs.
+
+The verbs and what they write: docs/interfaces.md, "Command line".
 
 Every verb is ``toapos VERB INPUT... [options] --out PATH`` with ``--seed`` and ``--quiet``.  A user
 mistake (bad file, bad option value) prints one line on stderr and exits with status 2, never a

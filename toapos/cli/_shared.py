@@ -87,7 +87,7 @@ def common_options(p: argparse.ArgumentParser, *, out_help: str | None = None,
     """The options every verb shares: ``--out``, ``--seed``, ``--quiet``.
 
     ``seed=False`` marks a deterministic verb: ``--seed`` is still accepted (every command takes
-    it, DESIGN.md 5) and changes nothing.
+    it, docs/interfaces.md "Command line") and changes nothing.
     """
     if out_help is not None:
         p.add_argument("--out", required=True, metavar="PATH", help=out_help)

@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     kw = {k: v for k, v in (("num_warmup", args.warmup), ("num_samples", args.samples),
                             ("num_chains", args.chains)) if v is not None}
     report = Report(out, f"toapos compare: {', '.join(columns)} of {Path(args.data).name}")
-    report.text("All four fitters on the same data (DESIGN.md 5): EM (Algorithm 5), quasi-Bayes "
+    report.text("All four fitters on the same data: EM (Algorithm 5), quasi-Bayes "
                 "(Algorithm 7), Gibbs (Algorithm 6) and NUTS; priors: the default prior [N-24].")
     results, idatas = {}, {}
     for name, x in groups.items():

@@ -38,7 +38,7 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="dask: use the running cluster at ADDRESS (e.g. tcp://10.0.0.5:8786); "
                         "nothing is started")
-    common_options(p, out_help="fit.json to write (DESIGN.md 5; written atomically), or "
+    common_options(p, out_help="fit.json to write (docs/interfaces.md; written atomically), or "
                                "fits.parquet: one row per group (for many groups)")
 
 

@@ -28,7 +28,7 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-components", type=int, default=10, metavar="K",
                    help="largest number of components tried (default 10, the thesis's)")
     p.add_argument("--plot", metavar="PNG", help="also draw AIC and BIC against k (Fig. 6.5)")
-    common_options(p, out_help="selection.json to write (DESIGN.md 5; written atomically)")
+    common_options(p, out_help="selection.json to write (docs/interfaces.md; written atomically)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,4 +1,4 @@
-"""Affine-invariant ensemble sampling with emcee: the gradient-free baseline (DESIGN.md 1).
+"""Affine-invariant ensemble sampling with emcee: the gradient-free baseline.
 
 :func:`sample_emcee` drives ``emcee.EnsembleSampler`` (stretch move, Goodman & Weare 2010) on a
 JAX log-density evaluated for the whole ensemble at once (``vmap`` + ``jit``, emcee's

@@ -5,8 +5,8 @@ Imports no fitter: every backend (:mod:`~toapos.inference.em`, ``quasi_bayes``, 
 (:mod:`toapos.inference.mixture_fit`) dispatches to them.  Here: the container, the data and
 weight checks every method shares (:func:`validate_data`, :func:`validate_weights`), the number
 of free parameters and the information criteria (6.32)-(6.33) (:func:`information_criteria`,
-the one place AIC and BIC are computed), the fit.json record (:func:`fit_record`, DESIGN.md 5)
-and the warnings of degenerate fits (:func:`collapsed_components`).
+the one place AIC and BIC are computed), the fit.json record (:func:`fit_record`;
+docs/interfaces.md, "fit.json") and the warnings of degenerate fits (:func:`collapsed_components`).
 """
 
 from __future__ import annotations
@@ -254,7 +254,7 @@ def _floats(a) -> float | list:
 
 
 def fit_record(fit: MixtureFit) -> dict[str, Any]:
-    """The ``fit.json`` fields of one fit (DESIGN.md 5), JSON-ready (lists and floats).
+    """The ``fit.json`` fields of one fit (docs/interfaces.md, "fit.json"), JSON-ready.
 
     ``method, num_components, dim, weights, means, covariances, log_likelihood, aic, bic,
     num_iterations, converged, seconds``; AIC/BIC from the plain log-likelihood (6.33), the

@@ -1,4 +1,4 @@
-"""``fit_mixture``: the one entry point of every mixture fitter (DESIGN.md 5, "Mixtures").
+"""``fit_mixture``: the one entry point of every mixture fitter (docs/interfaces.md, "Python API").
 
 It validates the data, then dispatches through :data:`BACKENDS`, a table of each method's
 ``fit_mixture_<method>`` and the options it takes.  The container and its bookkeeping live in
@@ -98,7 +98,9 @@ def fit_mixture(
     weights=None,
     outliers: str | None = "uniform",
 ) -> MixtureFit:
-    """Fit a K-component Gaussian mixture by ``em``, ``gibbs``, ``qb`` or ``nuts`` (DESIGN.md 5).
+    """Fit a K-component Gaussian mixture by ``em``, ``gibbs``, ``qb`` or ``nuts``.
+
+    The interface: docs/interfaces.md, "Python API".
 
     Args:
         data: ``(N,)`` or ``(N, D)`` observations [units].

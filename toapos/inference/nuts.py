@@ -1,4 +1,4 @@
-"""NUTS on the Gaussian-mixture program with the thesis's prior (DESIGN.md 5, method "nuts").
+"""NUTS on the Gaussian-mixture program with the thesis's prior (``fit_mixture`` method "nuts").
 
 NumPyro's No-U-Turn sampler runs on :func:`toapos.models.mixture.mixture_model`, in which the
 labels s_n are summed out (6.4), so only (pi, mu, Sigma) are sampled, in the unconstrained space

@@ -59,7 +59,7 @@ class Selection:
     notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        """The ``selection.json`` content (DESIGN.md 5)."""
+        """The ``selection.json`` content (docs/interfaces.md, "selection.json")."""
         out = {"method": self.method, "criteria": self.criteria, "best_aic": self.best_aic,
                "best_bic": self.best_bic}
         for key in ("best_waic", "best_loo"):

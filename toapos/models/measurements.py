@@ -20,8 +20,8 @@ doppler     (theta - l_s)^T v / r_s [m/s]          (v - rdot u_s)^T / r_s  (and 
 =========  =====================================  ==========================================
 
 u_s = (theta - l_s) / r_s.  RSS uses the standard log-distance law with the minus sign [A-1].
-The TDOA sign follows DESIGN.md 4 (``value = r_station - r_ref``); the thesis's (2.4) is the same
-function with i and j named the other way round [A-7].
+The TDOA sign follows the field logs (docs/field-logs.md: ``value = r_station - r_ref``); the
+thesis's (2.4) is the same function with i and j named the other way round [A-7].
 
 Mixed kinds stack into one fixed-size, masked model, :class:`MeasurementSpec`: every row carries an
 integer kind code, its station (and reference station) position and a mask, so ragged epochs pad to
@@ -112,7 +112,7 @@ def tof(state: Array, station: Array) -> Array:
 
 
 def tdoa(state: Array, station: Array, ref_station: Array) -> Array:
-    """Range difference r_station - r_ref [m] (eq. 2.4; field-log sign, DESIGN.md 4)."""
+    """Range difference r_station - r_ref [m] (eq. 2.4; field-log sign, docs/field-logs.md)."""
     return _range(state, station) - _range(state, ref_station)
 
 

@@ -11,7 +11,7 @@ second and maximum R-hat (gibbs, nuts), KS statistic, and the posterior predicti
 bands for the Bayesian ones, Fig. 6.7; PIT histograms).
 
 The QB fit of each role becomes ``ctx.shared["error_model"] = {"groups": {"serving": {...},
-"neighbour": {...}}}`` in the fit.json layout of DESIGN.md 5 (``dim``, ``weights``, ``means``,
+"neighbour": {...}}}`` in the fit.json layout (docs/interfaces.md: ``dim``, ``weights``, ``means``,
 ``covariances``, ...), which the positioning section uses as its error density.
 
 Demo choices (not from the thesis): at most :data:`DEMO_MAX_POINTS` errors per role, a seeded

@@ -104,7 +104,7 @@ THESIS_TABLE_6_2 = {
 @dataclass(frozen=True)
 class StudyConfig:
     """Every setting of the study; [N-n] marks values not from the thesis, [S-n] the study's own
-    documented choices (docs/assumptions.md, "Studies").
+    documented choices (docs/assumptions.md, "S · The studies' own choices").
 
     Attributes:
         runs: Monte Carlo data sets per scenario (thesis 500).

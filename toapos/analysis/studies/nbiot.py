@@ -130,7 +130,8 @@ THESIS_STATIC_P90 = {"EPA": 76.0, "ETU": 495.0}
 @dataclass(frozen=True)
 class NbiotConfig:
     """Every setting of the study.  [N-n] = not from the thesis (docs/assumptions.md, N-15 to
-    N-23); [S-n] = the study's own documented choices (docs/assumptions.md, "Studies").
+    N-23); [S-n] = the study's own documented choices (docs/assumptions.md,
+    "S · The studies' own choices").
 
     Attributes (thesis values): isd_m 577, 4 x 4 sites x 3 cells, num_nprs 40, period 160 ms,
     zeta 0.5, speeds 3/10/30 km/h, 50 Monte Carlo runs per curve.
