@@ -201,6 +201,29 @@ def warnings_as_lines(args: argparse.Namespace) -> Iterator[None]:
         yield
 
 
+def log_inputs(p: argparse.ArgumentParser, measurements_help: str) -> None:
+    """The field log of the positioning verbs (locate, track, calibrate): ``MEAS --stations ST``."""
+    p.add_argument("measurements", metavar="MEAS", help=measurements_help)
+    p.add_argument("--stations", required=True, metavar="ST", help="stations table")
+
+
+#: ``--kinds`` of the snapshot verbs (``toapos.analysis.locate``'s default kinds).
+KINDS_HELP = "kinds to use, e.g. toa,tof (default: toa, tof, aoa; tdoa without toa)"
+
+
+def kinds_sigma_options(p: argparse.ArgumentParser, *, sigma_help: str,
+                        kinds_help: str = KINDS_HELP) -> None:
+    """``--kinds K1,K2`` (read by :func:`parse_kinds`) and ``--sigma KIND=STD,...``
+    (:func:`parse_sigma`) of the positioning verbs."""
+    p.add_argument("--kinds", metavar="K1,K2", help=kinds_help)
+    p.add_argument("--sigma", metavar="KIND=STD,...", help=sigma_help)
+
+
+def parse_kinds(text: str | None) -> list[str] | None:
+    """``K1,K2`` -> ``["K1", "K2"]`` (blanks dropped; None when empty: the verb's default)."""
+    return [k.strip() for k in text.split(",") if k.strip()] if text else None
+
+
 def parse_sigma(text: str | None) -> dict | None:
     """``KIND=STD,...`` -> ``{kind: std}`` (None when empty); a malformed pair is an InputError."""
     if not text:

@@ -8,6 +8,9 @@ from toapos.cli._shared import (
     InputError,
     common_options,
     expect_suffix,
+    kinds_sigma_options,
+    log_inputs,
+    parse_kinds,
     parse_sigma,
     say,
     verb,
@@ -17,19 +20,14 @@ from toapos.cli._shared import (
 @verb("calibrate", "fit error mixtures from a log without ground truth (self-calibration: "
                    "robust ML positions and mixture fits alternated)")
 def add(p: argparse.ArgumentParser) -> None:
-    p.add_argument("measurements", metavar="MEAS", help="measurements table, .csv or .parquet "
-                   "(truth columns, if any, are ignored)")
-    p.add_argument("--stations", required=True, metavar="ST", help="stations table")
+    log_inputs(p, "measurements table, .csv or .parquet (truth columns, if any, are ignored)")
     p.add_argument("--components", required=True, type=int, metavar="K",
                    help="Gaussian components per group")
     p.add_argument("--group-by", choices=["role", "kind"], default=None,
                    help="one density per role (serving/neighbour toa rows) or per kind "
                         "(default: one density of the toa rows)")
-    p.add_argument("--kinds", metavar="K1,K2",
-                   help="kinds to use, e.g. toa,tof (default: toa, tof, aoa; tdoa without toa)")
-    p.add_argument("--sigma", metavar="KIND=STD,...",
-                   help="per-kind std of the first (Gaussian) round, overriding toa=10,tof=14,"
-                        "tdoa=14 [m], aoa=0.05 [rad]")
+    kinds_sigma_options(p, sigma_help="per-kind std of the first (Gaussian) round, overriding "
+                                      "toa=10,tof=14,tdoa=14 [m], aoa=0.05 [rad]")
     p.add_argument("--max-rounds", type=int, default=10,
                    help="most position/density rounds (default 10)")
     p.add_argument("--tol", type=float, default=1e-3,
@@ -51,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--max-rounds: expected a positive integer, found {args.max_rounds}")
     if not (math.isfinite(args.tol) and args.tol >= 0):
         raise InputError(f"--tol: expected a non-negative number, found {args.tol}")
-    kinds = [k.strip() for k in args.kinds.split(",") if k.strip()] if args.kinds else None
+    kinds = parse_kinds(args.kinds)
     log = read_log(args.measurements, args.stations)
 
     def report(r, obj):

@@ -8,6 +8,9 @@ from toapos.cli._shared import (
     InputError,
     common_options,
     expect_suffix,
+    kinds_sigma_options,
+    log_inputs,
+    parse_kinds,
     parse_sigma,
     say,
     verb,
@@ -17,9 +20,7 @@ from toapos.cli._shared import (
 
 @verb("locate", "per-epoch snapshot positions (WLS, SD, GN, damped GN, ML incl. robust mixtures)")
 def add(p: argparse.ArgumentParser) -> None:
-    p.add_argument("measurements", metavar="MEAS",
-                   help="measurements table, .csv or .parquet, or a directory or glob of them")
-    p.add_argument("--stations", required=True, metavar="ST", help="stations table")
+    log_inputs(p, "measurements table, .csv or .parquet, or a directory or glob of them")
     p.add_argument("--estimator", default="gn", choices=["wls", "sd", "gn", "dgn", "ml"],
                    help="estimator (default gn: Gauss-Newton on the Gaussian NLS cost)")
     p.add_argument("--error-model", metavar="FIT",
@@ -29,11 +30,8 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--group-by", choices=["station", "cell"], metavar="station",
                    help="the error model has one density per station (cell is the same): each "
                         "row gets its station's (tof: round trip, tdoa: difference)")
-    p.add_argument("--kinds", metavar="K1,K2",
-                   help="kinds to use, e.g. toa,tof (default: toa, tof, aoa; tdoa without toa)")
-    p.add_argument("--sigma", metavar="KIND=STD,...",
-                   help="per-kind error std overriding the defaults toa=10,tof=14,tdoa=14 [m], "
-                        "aoa=0.05 [rad]")
+    kinds_sigma_options(p, sigma_help="per-kind error std overriding the defaults toa=10,tof=14,"
+                                      "tdoa=14 [m], aoa=0.05 [rad]")
     p.add_argument("--weights", default="thesis", choices=["thesis", "identity", "propagated"],
                    help="WLS weighting [A-3] (default thesis)")
     p.add_argument("--max-iter", type=int, default=None, help="iteration cap (default 50)")
@@ -54,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     expect_suffix(args.cdf_plot, "--cdf-plot", ".png")
     if args.max_iter is not None and args.max_iter < 1:
         raise InputError(f"--max-iter must be at least 1, got {args.max_iter}")
-    kinds = [k.strip() for k in args.kinds.split(",") if k.strip()] if args.kinds else None
+    kinds = parse_kinds(args.kinds)
     log = read_log(args.measurements, args.stations)
     table = locate(log, estimator=args.estimator, error_model=args.error_model,
                    group_by=args.group_by, kinds=kinds, sigma=parse_sigma(args.sigma),

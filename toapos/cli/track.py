@@ -7,7 +7,10 @@ import argparse
 from toapos.cli._shared import (
     InputError,
     common_options,
+    kinds_sigma_options,
+    log_inputs,
     nlos_stay_value,
+    parse_kinds,
     parse_sigma,
     say,
     verb,
@@ -17,9 +20,7 @@ from toapos.cli._shared import (
 
 @verb("track", "track devices of a field log with the EKF or the two-station filter bank")
 def add(p: argparse.ArgumentParser) -> None:
-    p.add_argument("measurements", metavar="MEAS",
-                   help="measurements table (.csv or .parquet, or a directory or glob of them)")
-    p.add_argument("--stations", required=True, metavar="ST", help="stations table")
+    log_inputs(p, "measurements table (.csv or .parquet, or a directory or glob of them)")
     p.add_argument("--method", choices=["ekf", "filter-bank"], default="ekf",
                    help="ekf: every station, CV model, gating; filter-bank: serving TOF + "
                         "one neighbour's TDOA (thesis Ch. 5; the tightest pair, [T-5])")
@@ -36,11 +37,10 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--smooth", action="store_true",
                    help="also a Rauch-Tung-Striebel pass (x_smooth_m, y_smooth_m); the bank "
                         "smooths along its surviving branch lineage")
-    p.add_argument("--kinds", metavar="K1,K2",
-                   help="EKF kinds to use, e.g. toa,tof (default: tof and toa; tdoa without toa)")
-    p.add_argument("--sigma", metavar="KIND=STD,...",
-                   help="Gaussian error std per kind [m]: toa (one way), tof (round trip), tdoa; "
-                        "overrides --sigma-dl/--sigma-ul")
+    kinds_sigma_options(
+        p, kinds_help="EKF kinds to use, e.g. toa,tof (default: tof and toa; tdoa without toa)",
+        sigma_help="Gaussian error std per kind [m]: toa (one way), tof (round trip), tdoa; "
+                   "overrides --sigma-dl/--sigma-ul")
     p.add_argument("--sigma-dl", type=float, default=8.0, metavar="M",
                    help="one-way downlink error std [m] (default 8)")
     p.add_argument("--sigma-ul", type=float, default=8.0, metavar="M",
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     if args.cdf_plot is not None and not str(args.cdf_plot).lower().endswith(".png"):
         raise InputError("--cdf-plot: expected a .png file name", path=args.cdf_plot)
     stay = nlos_stay_value(args.nlos_stay)
-    kinds = [k.strip() for k in args.kinds.split(",") if k.strip()] if args.kinds else None
+    kinds = parse_kinds(args.kinds)
     sigma = parse_sigma(args.sigma)
     log = read_log(args.measurements, args.stations)
     gate = None if args.no_gate else 0.99
