@@ -9,7 +9,9 @@
 * :func:`cell_errors` -- a per-cell error table (``cell, kind, error_m``): each cell has its own
   two-component LOS/NLOS mixture, as the per-cell error models of a network look;
 * :func:`network_partitions` -- the same per-cell errors written as Parquet partitions one at a
-  time (never all in memory), for logs far larger than memory.
+  time (never all in memory), for logs far larger than memory;
+* :func:`pentagon_snapshots` -- 5-station TOA snapshots inside a 700-m pentagon with NLOS links
+  (the positioning and self-calibration benchmarks and their tests).
 
 Everything is from an explicit seed; the same arguments give the same tables bit for bit.
 """
@@ -155,3 +157,42 @@ def network_partitions(out: Path, num_rows: int, rows_per_partition: int, *,
         frame.to_parquet(path, index=False)
         paths.append(path)
     return paths
+
+
+#: Station ids of :func:`pentagon_stations`.
+PENTAGON_NAMES = list("ABCDE")
+
+
+def pentagon_stations(radius_m: float = 700.0) -> pd.DataFrame:
+    """Stations table of 5 stations on a regular pentagon of circumradius ``radius_m`` [m]
+    around the origin, at the angles 18, 90, 162, 234 and 306 degrees."""
+    ang = np.deg2rad(np.arange(0, 360, 72) + 18.0)
+    return pd.DataFrame({"station": PENTAGON_NAMES, "x_m": radius_m * np.cos(ang),
+                         "y_m": radius_m * np.sin(ang)})
+
+
+def pentagon_snapshots(rng: np.random.Generator, n: int, share: float = 0.0,
+                       sigma: float = 5.0, *, truth_columns: bool = True):
+    """``(log, truth, errors)``: a field log of ``n`` TOA snapshots of :func:`pentagon_stations`.
+
+    One epoch per second (``time_s`` 0, 1, ...), the device uniform in [-400, 400]^2 m
+    (``truth (n, 2)``); every link's error (``errors (n, 5)`` [m]) is ``sigma`` x N(0, 1) plus,
+    on a ``share`` of the links (Bernoulli), an NLOS excess of 20 m + Exp(mean 100 m).  With
+    ``truth_columns`` the log carries ``true_x_m, true_y_m``.  The draws, in this order, from
+    ``rng``: truth, NLOS flags, Gaussian noise, exponential excess.
+    """
+    from toapos.io import log_from_frames
+
+    stations = pentagon_stations()
+    xy = stations[["x_m", "y_m"]].to_numpy()
+    truth = rng.uniform(-400.0, 400.0, (n, 2))
+    r = np.linalg.norm(truth[:, None] - xy[None], axis=-1)
+    nlos = rng.random(r.shape) < share
+    e = sigma * rng.standard_normal(r.shape) + nlos * (20.0 + rng.exponential(100.0, r.shape))
+    m = pd.DataFrame({"time_s": np.repeat(np.arange(n, dtype=float), 5), "kind": "toa",
+                      "station": np.tile(PENTAGON_NAMES, n), "ref_station": "",
+                      "value": (r + e).ravel()})
+    if truth_columns:
+        m["true_x_m"] = np.repeat(truth[:, 0], 5)
+        m["true_y_m"] = np.repeat(truth[:, 1], 5)
+    return log_from_frames(m, stations), truth, e

@@ -13,29 +13,11 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pandas as pd
 
 from benchmarks._common import write_result
+from benchmarks._synthetic import pentagon_snapshots
 
 NAME = "calibrate"
-_ANG = np.deg2rad(np.arange(0, 360, 72) + 18.0)
-XY = 700.0 * np.stack([np.cos(_ANG), np.sin(_ANG)], 1)
-
-
-def snapshots(rng, n: int, share: float, sigma: float = 5.0):
-    """``(log, errors)`` of ``n`` 5-station TOA snapshots (module docstring)."""
-    from toapos.io import log_from_frames
-
-    names = list("ABCDE")
-    truth = rng.uniform(-400.0, 400.0, (n, 2))
-    r = np.linalg.norm(truth[:, None] - XY[None], axis=-1)
-    nlos = rng.random(r.shape) < share
-    e = sigma * rng.standard_normal(r.shape) + nlos * (20.0 + rng.exponential(100.0, r.shape))
-    m = pd.DataFrame({"time_s": np.repeat(np.arange(n, dtype=float), 5), "kind": "toa",
-                      "station": np.tile(names, n), "ref_station": "", "value": (r + e).ravel(),
-                      "true_x_m": np.repeat(truth[:, 0], 5), "true_y_m": np.repeat(truth[:, 1], 5)})
-    stations = pd.DataFrame({"station": names, "x_m": XY[:, 0], "y_m": XY[:, 1]})
-    return log_from_frames(m, stations), e
 
 
 def main(quick: bool = False) -> dict:
@@ -47,7 +29,7 @@ def main(quick: bool = False) -> dict:
     from toapos.inference.mixture_fit import fit_mixture, fit_record
 
     n = 200 if quick else 1500
-    log, e = snapshots(np.random.default_rng(13), n, share=0.25)
+    log, _, e = pentagon_snapshots(np.random.default_rng(13), n, share=0.25)
     free = log._replace(measurements=log.measurements.drop(columns=["true_x_m", "true_y_m"]))
     t0 = time.perf_counter()
     cal = calibrate(free, num_components=3)

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks._common import timed, write_result
+from benchmarks._synthetic import pentagon_snapshots
 
 SIGMA = 5.0
 NLOS_SHARE = 0.2
@@ -64,28 +65,6 @@ def _p95(est, truth):
     return float(np.percentile(np.linalg.norm(np.asarray(est) - np.asarray(truth), axis=1), 95))
 
 
-def _snapshot_log(rng, n: int, share: float):
-    """A field log of ``n`` 5-station TOA snapshots (ring of radius 700 m), NLOS on ``share`` of
-    the links (bias 20 m + Exp(mean 100 m)), and the true errors ``(n, 5)``."""
-    import pandas as pd
-
-    from toapos.io import log_from_frames
-
-    ang = np.deg2rad(np.arange(0, 360, 72) + 18.0)
-    xy = 700.0 * np.stack([np.cos(ang), np.sin(ang)], 1)
-    names = list("ABCDE")
-    stations = pd.DataFrame({"station": names, "x_m": xy[:, 0], "y_m": xy[:, 1]})
-    truth = rng.uniform(-400.0, 400.0, (n, 2))
-    r = np.linalg.norm(truth[:, None] - xy[None], axis=-1)
-    nlos = rng.random(r.shape) < share
-    e = SIGMA * rng.standard_normal(r.shape) + nlos * (20.0 + rng.exponential(100.0, r.shape))
-    m = pd.DataFrame({
-        "time_s": np.repeat(np.arange(n, dtype=float), 5), "kind": "toa",
-        "station": np.tile(names, n), "ref_station": "", "value": (r + e).ravel(),
-        "true_x_m": np.repeat(truth[:, 0], 5), "true_y_m": np.repeat(truth[:, 1], 5)})
-    return log_from_frames(m, stations), e
-
-
 def locate_pipeline(quick: bool = False) -> dict:
     """``toapos.locate`` robust ML against Gauss-Newton on 20,000 5-station snapshots (issue 12).
 
@@ -116,7 +95,7 @@ def locate_pipeline(quick: bool = False) -> dict:
         return float(np.sqrt(np.mean(table["error_m"].to_numpy() ** 2)))
 
     for share in (0.2, 0.25):
-        log, e = _snapshot_log(rng, n, share)
+        log, _, e = pentagon_snapshots(rng, n, share, SIGMA)
         fit = fit_mixture(rng.choice(e.ravel(), 5000, replace=False), 3, method="em", seed=0)
         t_gn, gn = second(lambda log=log: locate(log, estimator="gn"))
         t_ml, ml = second(lambda log=log, fit=fit: locate(log, estimator="ml", error_model=fit))

@@ -3,37 +3,19 @@
 import json
 
 import numpy as np
-import pandas as pd
 import pytest
 
+from benchmarks._synthetic import pentagon_snapshots, pentagon_stations
 from toapos.analysis import locate as loc
 from toapos.analysis.calibrate import calibrate
 from toapos.cli import main
-from toapos.io import InputError, log_from_frames
+from toapos.io import InputError
 
-NAMES = list("ABCDE")
-_ANG = np.deg2rad(np.arange(0, 360, 72) + 18.0)
-XY = 700.0 * np.stack([np.cos(_ANG), np.sin(_ANG)], 1)
-STATIONS = pd.DataFrame({"station": NAMES, "x_m": XY[:, 0], "y_m": XY[:, 1]})
-
-
-def _snapshots(rng, n, share=0.0, sigma=5.0, truth_columns=True):
-    """``n`` 5-station TOA snapshots, NLOS (20 m + Exp(100 m)) on ``share`` of the links."""
-    truth = rng.uniform(-400.0, 400.0, (n, 2))
-    r = np.linalg.norm(truth[:, None] - XY[None], axis=-1)
-    nlos = rng.random(r.shape) < share
-    e = sigma * rng.standard_normal(r.shape) + nlos * (20.0 + rng.exponential(100.0, r.shape))
-    m = pd.DataFrame({"time_s": np.repeat(np.arange(n, dtype=float), 5), "kind": "toa",
-                      "station": np.tile(NAMES, n), "ref_station": "",
-                      "value": (r + e).ravel()})
-    if truth_columns:
-        m["true_x_m"] = np.repeat(truth[:, 0], 5)
-        m["true_y_m"] = np.repeat(truth[:, 1], 5)
-    return log_from_frames(m, STATIONS), truth, e
+STATIONS = pentagon_stations()
 
 
 def test_noise_free_log_recovers_the_positions_exactly(rng):
-    log, truth, _ = _snapshots(rng, 24, sigma=0.0, truth_columns=False)
+    log, truth, _ = pentagon_snapshots(rng, 24, sigma=0.0, truth_columns=False)
     cal = calibrate(log, num_components=2, max_rounds=2)
     xy = cal.positions[["x_m", "y_m"]].to_numpy()
     np.testing.assert_allclose(xy, truth, atol=1e-6)
@@ -47,7 +29,7 @@ def test_noise_free_log_recovers_the_positions_exactly(rng):
 
 
 def test_unusable_epochs_and_bad_options(rng):
-    log, _, _ = _snapshots(rng, 6, sigma=1.0)
+    log, _, _ = pentagon_snapshots(rng, 6, sigma=1.0)
     two = log.measurements.groupby("time_s").head(2)  # 2 measurements per epoch: 2 unknowns
     with pytest.raises(InputError, match="no usable epoch.*at most 2 measurement"):
         calibrate(log._replace(measurements=two), num_components=1)
@@ -59,7 +41,7 @@ def test_unusable_epochs_and_bad_options(rng):
 
 
 def test_cli_calibrate_writes_a_model_locate_reads(tmp_path, capsys, rng):
-    log, _, _ = _snapshots(rng, 40, share=0.2)
+    log, _, _ = pentagon_snapshots(rng, 40, share=0.2)
     meas, st, fit = tmp_path / "m.csv", tmp_path / "st.csv", tmp_path / "fit.json"
     log.measurements.to_csv(meas, index=False)
     STATIONS.to_csv(st, index=False)
@@ -90,7 +72,7 @@ def test_calibrated_model_positions_nearly_as_well_as_the_truth_fitted_one():
     from toapos.inference.mixture_fit import fit_mixture, fit_record
 
     rng = np.random.default_rng(13)
-    log, _, e = _snapshots(rng, 1500, share=0.25)
+    log, _, e = pentagon_snapshots(rng, 1500, share=0.25)
     free = log._replace(measurements=log.measurements.drop(columns=["true_x_m", "true_y_m"]))
     cal = calibrate(free, num_components=3)
     truth_fit = fit_record(fit_mixture(e.ravel(), 3, method="em", seed=0))
