@@ -495,24 +495,35 @@ def plot_trajectory_scatter(sites: np.ndarray, names: Sequence[str], truth: np.n
 
 
 def plot_error_cdfs(series: Sequence[tuple[np.ndarray, str]], *, percentile: float = 95.0,
-                    title: str = "Error CDF over all runs and steps") -> plt.Figure:
+                    title: str = "Error CDF over all runs and steps",
+                    figsize: tuple[float, float] = (7, 4), legend: dict | None = None,
+                    marker_lw: float | None = None) -> plt.Figure:
     """Empirical CDFs of pooled horizontal errors (log x), with a marked percentile each.
+
+    The one CDF-with-percentile figure: the studies call it with their error arrays,
+    :func:`plot_track_cdfs` with the error columns of track tables.
 
     Args:
         series: ``(errors (any shape) [m], label)``; non-finite errors count as beyond the axis.
+        percentile: the percentile marked on every curve (dotted line, value in the legend) [%].
+        figsize: figure size [in].
+        legend: keyword arguments of the legend (default upper left, font size 8).
+        marker_lw: line width of the percentile markers (None: matplotlib's default).
     """
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = plt.subplots(figsize=figsize)
+    marker = {} if marker_lw is None else {"lw": marker_lw}
     for err, label in series:
         e = np.sort(np.asarray(err, float).ravel())
-        p = np.percentile(e, percentile)
-        line = ax.semilogx(e, np.arange(1, e.size + 1) / e.size,
-                           label=f"{label}: {percentile:g} % = {p:.1f} m")
-        ax.axvline(p, color=line[0].get_color(), ls=":")
+        p = float(np.percentile(e, percentile))
+        (line,) = ax.plot(e, np.arange(1, e.size + 1) / e.size,
+                          label=f"{label}: {percentile:g} % = {p:.1f} m")
+        ax.axvline(p, color=line.get_color(), ls=":", **marker)
     ax.axhline(percentile / 100.0, color="k", lw=0.7)
+    ax.set_xscale("log")
     ax.set_xlabel("horizontal error [m]")
     ax.set_ylabel("CDF")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(**({"loc": "upper left", "fontsize": 8} if legend is None else legend))
     ax.set_title(title)
     return fig
 
@@ -526,31 +537,17 @@ def plot_track_cdfs(tables: dict, *, title: str = "Horizontal error CDF"):
 
     Args:
         tables: ``{label: track table}``; ``error_m`` is drawn, and ``error_sel_m`` /
-            ``error_smooth_m`` too when present (state selection, smoothing).
+            ``error_smooth_m`` too when present (state selection, smoothing); missing errors
+            (NaN) are left out, and an estimate without any is not drawn.
 
     Returns:
-        a matplotlib Figure.
+        a matplotlib Figure (:func:`plot_error_cdfs`).
     """
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for label, df in tables.items():
-        for col, suffix in _TRACK_ESTIMATES:
-            if col not in df:
-                continue
-            e = np.sort(df[col].dropna().to_numpy())
-            if e.size == 0:
-                continue
-            p95 = float(np.percentile(e, 95))
-            (line,) = ax.plot(e, np.arange(1, e.size + 1) / e.size,
-                              label=f"{label}{suffix}: 95 % = {p95:.1f} m")  # fmt: skip
-            ax.axvline(p95, color=line.get_color(), ls=":", lw=1)
-    ax.axhline(0.95, color="k", lw=0.7)
-    ax.set_xscale("log")
-    ax.set_xlabel("horizontal error [m]")
-    ax.set_ylabel("CDF")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(loc="lower right", fontsize=7.5, framealpha=0.9)
-    ax.set_title(title)
-    return fig
+    series = [(e, f"{label}{suffix}") for label, df in tables.items()
+              for col, suffix in _TRACK_ESTIMATES if col in df
+              for e in [df[col].dropna().to_numpy()] if e.size]
+    return plot_error_cdfs(series, title=title, figsize=(8, 4.5), marker_lw=1,
+                           legend={"loc": "lower right", "fontsize": 7.5, "framealpha": 0.9})
 
 
 def plot_nbiot_layout(sites: np.ndarray, wrap: np.ndarray, azimuths_deg: Sequence[float],
