@@ -55,7 +55,13 @@ import numpy as np
 
 from toapos.io import InputError
 from toapos.models import measurements as mm
-from toapos.models.noise import MixtureNoise, MixtureParams, UniformBackground
+from toapos.models.noise import (
+    MixtureNoise,
+    MixtureParams,
+    UniformBackground,
+    mixture_difference_1d,
+    mixture_sum_1d,
+)
 
 __all__ = ["ROLE_GROUPS", "KIND_GROUPS", "STATION_GROUPS", "RowDensities", "check_groups",
            "load_error_model", "row_densities", "row_noise", "unmodelled_stations"]
@@ -215,15 +221,20 @@ def check_groups(model: dict, group_by: str | None = None, station_ids=None) -> 
 
 
 def _combine(a: dict, b: dict, sign: float) -> dict:
-    """e_a + sign e_b of independent links: exact Gaussian part, boxed background [N-35]."""
+    """e_a + sign e_b of independent links: the exact Gaussian part of
+    :func:`~toapos.models.noise.mixture_sum_1d` / ``mixture_difference_1d`` (here on NumPy
+    arrays), the boxed background [N-35]."""
+    pair = (mixture_sum_1d if sign > 0 else mixture_difference_1d)(*(
+        MixtureParams(d["weights"], d["means"][:, None], d["variances"][:, None, None])
+        for d in (a, b)))
     wa, la, ha = a["outliers"]
     wb, lb, hb = b["outliers"]
     lo, hi = (la + lb, ha + hb) if sign > 0 else (la - hb, ha - lb)
     w0 = 1.0 - (1.0 - wa) * (1.0 - wb)
     return {
-        "weights": np.outer(a["weights"], b["weights"]).ravel(),
-        "means": np.add.outer(a["means"], sign * b["means"]).ravel(),
-        "variances": np.add.outer(a["variances"], b["variances"]).ravel(),
+        "weights": pair.weights,
+        "means": pair.means[:, 0],
+        "variances": pair.covariances[:, 0, 0],
         "outliers": (w0, lo, hi) if w0 > 0 else (0.0, 0.0, 1.0),
     }
 

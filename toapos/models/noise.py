@@ -437,6 +437,8 @@ def mixture_difference_1d(a: MixtureParams, b: MixtureParams) -> MixtureParams:
 
 
 def _pairwise(a: MixtureParams, b: MixtureParams, sign: float) -> MixtureParams:
+    # Indexing and arithmetic only: NumPy inputs give NumPy outputs (the error-model tables of
+    # toapos.analysis.error_models build their TOF/TDOA densities with it).
     w = (a.weights[:, None] * b.weights[None, :]).reshape(-1)
     mu = (a.means[:, None, 0] + sign * b.means[None, :, 0]).reshape(-1, 1)
     var = (a.covariances[:, None, 0, 0] + b.covariances[None, :, 0, 0]).reshape(-1, 1, 1)
