@@ -101,25 +101,39 @@ def test_k1_matches_conjugate_niw_posterior():
     np.testing.assert_allclose(fit.weights, [1.0])
 
 
-def test_two_component_fit_aligned_and_recovers():
+def test_two_component_fit_matches_the_posterior_given_the_labels():
+    """Two clusters 8 apart (sd 1 and 1.5): the labels are all but certain (split at 4), so the
+    posterior is the conjugate one given them (6.18)-(6.19): E[pi_k] = (alpha0 + N_k) /
+    (K alpha0 + N), E[mu_k] = (tau m0 + N_k xbar_k) / (tau + N_k), E[Sigma_k] = psi_k /
+    (nu0 + N_k - 2).  The aligned posterior means agree within 4 Monte Carlo standard errors
+    (effective size at least half the draws), the draws' spread with the posterior sd, and every
+    aligned draw keeps one labelling."""
     x = bimodal(5)
-    n = len(x)
-    fit = fit_mixture(x, 2, method="gibbs", seed=1, **GIBBS)
-    assert fit.samples["means"].shape == (2, 50, 2, 1)
-    assert fit.samples["outlier_weight"].shape == (2, 50)  # the background's w0 [N-36]
-    assert fit.samples["covariances"].shape == (2, 50, 2, 1, 1)
-    # every chain, every draw carries the same labelling after alignment
-    per_chain = fit.samples["means"].mean(axis=1)
-    np.testing.assert_allclose(per_chain[0], per_chain[1], atol=0.5)
-    order = np.argsort(fit.means[:, 0])
-    np.testing.assert_allclose(fit.means[order, 0], [0.0, 8.0], atol=5 * 1.5 / np.sqrt(n / 2))
-    np.testing.assert_allclose(fit.weights, [0.5, 0.5], atol=5 * np.sqrt(0.25 / n))
-    assert np.isfinite(fit.log_likelihood) and fit.info["max_r_hat"] < 1.1
-    raw = {k: jnp.asarray(fit.samples[k]) for k in ("weights", "means", "covariances")}
-    est, _ = gibbs.point_estimate(MixtureParams(**raw), jnp.std(jnp.asarray(x)[:, None], 0),
-                                 how="last")
-    np.testing.assert_allclose(est.means, fit.samples["means"][0, -1])
-    assert np.isfinite(fit.objective_trace).all()
+    prior = default_prior(x, 2)
+    fit = fit_mixture(x, 2, method="gibbs", seed=1, prior=prior, outliers=None, **GIBBS)
+    assert fit.info["max_r_hat"] < 1.1
+    mu = fit.samples["means"][..., 0]  # (chains, draws, K)
+    s = mu.shape[0] * mu.shape[1]
+    lo, hi = np.argsort(fit.means[:, 0])
+    assert np.all(mu[..., lo] < 4.0) and np.all(mu[..., hi] > 4.0)
+    tau, m0, nu0, om, alpha0 = (float(prior.tau[0]), float(prior.m0[0, 0]),
+                                float(prior.nu0[0]), float(prior.omega0[0, 0, 0]),
+                                float(prior.alpha0[0]))
+    for k, rows in ((lo, x < 4.0), (hi, x >= 4.0)):
+        n_k, xbar = rows.sum(), x[rows].mean()
+        psi = om + np.sum((x[rows] - xbar) ** 2) + n_k * tau / (n_k + tau) * (m0 - xbar) ** 2
+        var = psi / (nu0 + n_k - 2)
+        a, b = alpha0 + n_k, alpha0 + len(x) - n_k
+        want = {"weights": (a / (a + b), np.sqrt(a * b / ((a + b) ** 2 * (a + b + 1)))),
+                "means": ((tau * m0 + n_k * xbar) / (tau + n_k), np.sqrt(var / (tau + n_k))),
+                "covariances": (var, var * np.sqrt(2 / (nu0 + n_k - 4)))}
+        got = {"weights": fit.weights[k], "means": fit.means[k, 0],
+               "covariances": fit.covariances[k, 0, 0]}
+        draws = {"weights": fit.samples["weights"][..., k], "means": mu[..., k],
+                 "covariances": fit.samples["covariances"][..., k, 0, 0]}
+        for name, (mean, sd) in want.items():
+            assert abs(got[name] - mean) < 4 * sd * np.sqrt(2 / s), (name, k, got[name], mean)
+            assert np.std(draws[name]) == pytest.approx(sd, rel=0.35), (name, k)
 
 
 # ---- the fused sweep behind run_chain: each ingredient against an independent reference ----
