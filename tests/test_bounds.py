@@ -108,14 +108,29 @@ def jax_bcast(p, m):
     return jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), p)
 
 
-def test_plot_crlb_map_figure(tmp_path):
-    from matplotlib.figure import Figure
+def test_plot_crlb_map_draws_the_closed_form_bound():
+    """TOA with i.i.d. errors: every cell of the map is sqrt(tr (H^T H / sigma^2)^-1), H the unit
+    vectors to the stations (5.22, here in NumPy); at the centre of 4 stations on a circle
+    2 sigma / sqrt(4) (the circle case above); the stations are marked where they are."""
+    import matplotlib.pyplot as plt
 
-    fig = bounds.plot_crlb_map(np.array([[0.0, 0.0], [600.0, 0.0]]), ("tof", "tdoa"),
-                               resolution=40)
-    assert isinstance(fig, Figure)
-    fig.savefig(tmp_path / "crlb.png")
-    assert (tmp_path / "crlb.png").stat().st_size > 5000
+    sigma, n = 8.0, 4
+    a = 2 * np.pi * np.arange(n) / n + 0.4
+    st = 500.0 * np.stack([np.cos(a), np.sin(a)], 1)
+    fig = bounds.plot_crlb_map(st, ("toa",), sigma={"toa": sigma}, resolution=21,
+                               extent=(-400.0, 400.0, -300.0, 300.0), vmax=1e4)
+    ax = fig.axes[0]
+    xs, ys = np.linspace(-400.0, 400.0, 21), np.linspace(-300.0, 300.0, 21)
+    gx, gy = np.meshgrid(xs, ys)
+    u = np.stack([gx, gy], -1)[..., None, :] - st  # (ny, nx, N, 2)
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    info = np.einsum("...ni,...nj->...ij", u, u) / sigma**2
+    want = np.sqrt(np.trace(np.linalg.inv(info), axis1=-2, axis2=-1))
+    np.testing.assert_allclose(np.asarray(ax.collections[0].get_array()).reshape(21, 21), want,
+                               rtol=1e-6)
+    assert want[10, 10] == pytest.approx(2 * sigma / np.sqrt(n), rel=1e-12)
+    np.testing.assert_allclose(ax.lines[0].get_xydata(), st)
+    plt.close(fig)
 
 
 def test_posterior_crlb_equals_kalman_riccati_on_a_linear_model():

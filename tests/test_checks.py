@@ -124,19 +124,36 @@ def test_histogram_bins_use_one_metre_unless_too_many():
     assert len(wide) <= 201
 
 
-def test_figures_build(tmp_path):
+def test_figures_draw_the_data_and_model_values():
+    """The figures show what they claim, against scipy: histogram bars = the density histogram,
+    pdf curves = the mixture pdf, the ECDF = i/N at the sorted data, CDF curves = the mixture
+    CDF, PIT bars = the normalised histogram of the model CDF at the data."""
     x = draw(TRUE, 300, 6)
-    fit = _degenerate_posterior_fit(TRUE, x)
-    fits = {"em": TRUE, "nuts": fit}
+    fits = {"em": TRUE, "nuts": _degenerate_posterior_fit(TRUE, x)}
+    w, mu, cov = (np.asarray(a) for a in TRUE)
+    pdf = lambda g: sum(w[k] * stats.norm(mu[k, 0], np.sqrt(cov[k, 0, 0])).pdf(g)  # noqa: E731
+                        for k in range(len(w)))
+    cdf = scipy_cdf(TRUE)
     fig = histogram_figure(x, fits, title="serving")
-    assert len(fig.axes[0].lines) == 2
-    fig.savefig(tmp_path / "hist.png")
-    grid = np.linspace(x.min(), x.max(), 50)
-    lo, hi = ecdf_band(fit, grid)
-    fig2 = ecdf_figure(x, fits, bands={"nuts": (grid, lo, hi)})
-    assert len(fig2.axes[0].lines) == 3  # ECDF + two model CDFs
-    fig3 = pit_figure({"em": pit_values(TRUE, x), "nuts": pit_values(fit, x)})
+    ax = fig.axes[0]
+    edges = histogram_bins(x[:, 0], 1.0)
+    np.testing.assert_allclose([b.get_height() for b in ax.containers[0]],
+                               np.histogram(x[:, 0], bins=edges, density=True)[0], rtol=1e-12)
+    assert len(ax.lines) == 2
+    for line in ax.lines:
+        np.testing.assert_allclose(line.get_ydata(), pdf(line.get_xdata()), rtol=1e-6)
+    lo, hi = ecdf_band(fits["nuts"], np.linspace(x.min(), x.max(), 50))
+    fig2 = ecdf_figure(x, fits, bands={"nuts": (np.linspace(x.min(), x.max(), 50), lo, hi)})
+    step, *models = fig2.axes[0].lines
+    np.testing.assert_array_equal(step.get_xdata(), np.sort(x[:, 0]))
+    np.testing.assert_allclose(step.get_ydata(), np.arange(1, 301) / 300)
+    assert len(models) == 2
+    for line in models:
+        np.testing.assert_allclose(line.get_ydata(), cdf(line.get_xdata()), atol=1e-7)
+    fig3 = pit_figure({"em": pit_values(TRUE, x), "nuts": pit_values(fits["nuts"], x)})
+    want = np.histogram(cdf(x[:, 0]), bins=np.linspace(0, 1, 11))[0] / 300 * 10
     assert len(fig3.axes) == 2
+    for ax3 in fig3.axes:
+        np.testing.assert_allclose([b.get_height() for b in ax3.containers[0]], want, atol=1e-12)
     for f in (fig, fig2, fig3):
         plt.close(f)
-    assert (tmp_path / "hist.png").stat().st_size > 1000
