@@ -66,13 +66,23 @@ def test_compare_json(compared):
     assert np.all(np.ptp(mus, axis=0) < 1.0)
 
 
-def test_netcdf_files(compared):
+def test_netcdf_files(compared, table):
+    """The .nc files hold the data and the draws compare.json summarises: observed_data is the
+    column, and the posterior means of the draws are the reported point estimates (posterior
+    means after label alignment)."""
+    data = pd.read_csv(table)["error_m"].to_numpy()
+    methods = json.loads((compared / "compare.json").read_text())["methods"]
     for m in ("gibbs", "nuts"):
         idata = az.from_netcdf(compared / f"{m}.nc")
         assert {"posterior", "log_likelihood", "posterior_predictive", "observed_data"} <= set(
             idata.groups()
         )
         assert idata.posterior["means"].shape[:2] == (2, 300)  # --chains 2 --samples 300
+        np.testing.assert_allclose(np.ravel(idata.observed_data["obs"]), data, rtol=1e-12)
+        for name in ("weights", "means"):
+            np.testing.assert_allclose(
+                np.ravel(idata.posterior[name].mean(("chain", "draw"))),
+                np.ravel(methods[m][name]), rtol=1e-6, atol=1e-9, err_msg=f"{m} {name}")
     assert not (compared / "em.nc").exists()
 
 

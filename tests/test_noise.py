@@ -139,10 +139,20 @@ def test_distribution_is_a_pytree_through_jit_and_vmap(rng):
     np.testing.assert_allclose(out2, out, rtol=1e-12)
 
 
-def test_grad_is_finite(rng):
+def test_grad_matches_the_closed_form(rng):
+    """d/dpsi of sum_n log p(x_n), 1-D, by hand: with N_k = N(x; mu_k, v_k), p = sum w_k N_k and
+    r_k = w_k N_k / p: d/dw_k = N_k / p, d/dmu_k = r_k (x - mu_k) / v_k,
+    d/dv_k = r_k ((x - mu_k)^2 / v_k - 1) / (2 v_k)."""
     params = _random_params(rng, 2, 1)
-    g = jax.grad(lambda p: mixture_log_prob(p, jnp.array([[0.3], [5.0]])).sum())(params)
-    assert all(np.isfinite(np.asarray(a)).all() for a in g)
+    x = np.array([0.3, 5.0])
+    g = jax.grad(lambda p: mixture_log_prob(p, jnp.asarray(x)[:, None]).sum())(params)
+    w, mu, v = (np.asarray(a).ravel() for a in params)
+    dens = stats.norm(mu, np.sqrt(v)).pdf(x[:, None])  # (N, K)
+    r = w * dens / (dens @ w)[:, None]
+    np.testing.assert_allclose(g.weights, (dens / (dens @ w)[:, None]).sum(0), rtol=1e-9)
+    np.testing.assert_allclose(g.means[:, 0], (r * (x[:, None] - mu) / v).sum(0), rtol=1e-9)
+    np.testing.assert_allclose(g.covariances[:, 0, 0],
+                               (r * ((x[:, None] - mu) ** 2 / v - 1) / (2 * v)).sum(0), rtol=1e-9)
 
 
 @pytest.mark.parametrize(

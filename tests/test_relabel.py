@@ -1,5 +1,7 @@
 """Label alignment: random permutations of draws are undone (enumeration and Hungarian)."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,8 +24,11 @@ def _draws(rng, k, s, d=2):
 
 
 def test_permutations_enumerated():
-    p = relabel.permutations(3)
-    assert p.shape == (6, 3) and len({tuple(r) for r in p}) == 6
+    """K! distinct rows, each a rearrangement of 0..K-1 (so: every permutation once)."""
+    for k in (1, 2, 3, 4):
+        p = relabel.permutations(k)
+        assert len(p) == math.factorial(k) and len({tuple(r) for r in p}) == len(p)
+        np.testing.assert_array_equal(np.sort(p, axis=1), np.broadcast_to(np.arange(k), p.shape))
 
 
 def test_alignment_undoes_permutations():
