@@ -12,6 +12,7 @@ import pytest
 
 from toapos.analysis import network as net
 from toapos.cli import main
+from toapos.inference import batched as batching
 from toapos.inference import em
 from toapos.inference.batched import bucket_size, fit_em_groups
 from toapos.io import InputError
@@ -29,9 +30,26 @@ def _cells(rng, sizes):
     return frame.iloc[rng.permutation(len(frame))].reset_index(drop=True)
 
 
+# Two bucket sizes (64: groups of 40 rows, padded, and of 64, not padded; 256: the large c004)
+# and three group sizes: every compiled shape (batched per bucket, fit_mixture per size) is
+# compiled once in this module and shared by its tests.
+SIZES = [40, 64, 40, 64, 200, 4, 40, 64]
+
+
 @pytest.fixture(scope="module")
 def cells():
-    return _cells(np.random.default_rng(5), [40, 75, 130, 60, 200, 4, 90, 64])
+    return _cells(np.random.default_rng(5), SIZES)
+
+
+SMALL_BATCH_ROWS = 256
+"""Rows per compiled batch here (default 2**19): 4 groups of 64 rows, one of 256, so a bucket
+takes several calls, the last padded with copies of group 0 -- the same code and the same
+per-group results as one large call, without EM on 2**19 rows per call."""
+
+
+@pytest.fixture(autouse=True)
+def small_batches(monkeypatch):
+    monkeypatch.setattr(batching, "_BATCH_ROWS", SMALL_BATCH_ROWS)
 
 
 def test_bucket_sizes():
@@ -40,10 +58,12 @@ def test_bucket_sizes():
 
 @pytest.mark.parametrize("outliers", ["uniform", pytest.param(None, marks=pytest.mark.slow)])
 def test_batched_equals_per_group_fits(cells, outliers):
-    """One vmapped call per bucket = fit_mixture on each group alone (to 1e-8), with the
-    outlier background [N-36] (a group with counter-wrap rows among them) and without."""
+    """vmapped calls per bucket (here two of the 64-row bucket, the second padded with copies
+    of group 0, and two of the 256-row one) = fit_mixture on each group alone (to 1e-8), with
+    the outlier background [N-36] (a group with counter-wrap rows among them) and without."""
+    assert batching.batch_groups(64) == 4 and batching.batch_groups(256) == 1
     groups = [g[["error_m"]].to_numpy() for _, g in cells.groupby("cell")]
-    wrap = np.r_[np.random.default_rng(9).normal(0, 2, 150), [3.4e5] * 8, [-3.4e5] * 4]
+    wrap = np.r_[np.random.default_rng(9).normal(0, 2, 188), [3.4e5] * 8, [-3.4e5] * 4]
     groups.append(wrap[:, None])
     batched = fit_em_groups(groups, 2, seed=3, outliers=outliers)
     assert "error" in batched[5] and "free parameters" in batched[5]["error"]  # 4 rows, K = 2
@@ -155,6 +175,7 @@ def test_unreachable_scheduler_is_one_line(cells, tmp_path, capsys):
 def client():
     jax.numpy.ones(3).block_until_ready()  # JAX threads run in this process before the cluster
     with net.dask_client(workers=2) as c:
+        c.run(setattr, batching, "_BATCH_ROWS", SMALL_BATCH_ROWS)  # as in this process
         yield c
 
 
@@ -176,6 +197,7 @@ def test_dask_equals_local(client, cells, tmp_path):
         net.fit_groups(d, "cell", num_components=2, large_group_rows=150)
     workers = client.run(lambda: __import__("multiprocessing").current_process().name)
     assert len(workers) == 2
+    assert set(client.run(lambda: batching.batch_groups(64)).values()) == {4}  # as here
 
 
 def test_dask_reports_bad_partitions_in_file_order(client, cells, tmp_path):
