@@ -422,19 +422,21 @@ def _small_bimodal(n=300, seed=0):
 
 def test_background_of_weight_zero_is_the_chain_without_one():
     """w0 = 0 stays 0 and the draws are those without a background (both kernels; K = 3, as
-    K = 2 without a background takes the one-exponential label path)."""
+    K = 2 without a background takes the one-exponential label path).  Sizes: the IMH run of
+    15 warm-up and 5 kept iterations is 5 + 5 Algorithm-6 sweeps (the direct chain's sizes),
+    then 5 + 5 MH iterations: one compiled shape per stage, shared (compilation is the cost)."""
     x = jnp.asarray(_small_bimodal())[:, None]
     prior = default_prior(x, 3)
     key = jax.random.key(1, impl="rbg")
     bg0 = em.default_background(x)._replace(weight=jnp.asarray(0.0))
-    sizes = {"num_chains": 2, "num_warmup": 20, "num_samples": 30}
-    a = gibbs._fit_gibbs_jit(key, x, prior, init="kmeans++", **sizes)
+    sizes = {"num_chains": 2, "num_warmup": 5, "num_samples": 5}
+    a = gibbs._fit_gibbs_jit(key, x, prior, init="kmeans++", background=None, **sizes)
     b = gibbs._fit_gibbs_jit(key, x, prior, init="kmeans++", background=bg0, **sizes)
     assert float(jnp.max(b.outlier_weight)) == 0.0
     np.testing.assert_allclose(b.params.means, a.params.means, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(b.log_joint, a.log_joint, rtol=1e-10)
-    r1, _, none = gibbs.fit_gibbs_imh(key, x, prior, num_chains=2, num_warmup=20, num_samples=20)
-    r2, _, w0 = gibbs.fit_gibbs_imh(key, x, prior, num_chains=2, num_warmup=20, num_samples=20,
+    r1, _, none = gibbs.fit_gibbs_imh(key, x, prior, num_chains=2, num_warmup=15, num_samples=5)
+    r2, _, w0 = gibbs.fit_gibbs_imh(key, x, prior, num_chains=2, num_warmup=15, num_samples=5,
                                     background=bg0)
     assert none is None and float(jnp.max(w0)) == 0.0
     np.testing.assert_allclose(r2.covariances, r1.covariances, rtol=1e-9, atol=1e-12)
