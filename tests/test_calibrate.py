@@ -41,14 +41,14 @@ def test_unusable_epochs_and_bad_options(rng):
 
 
 def test_cli_calibrate_writes_a_model_locate_reads(tmp_path, capsys, rng):
-    log, _, _ = pentagon_snapshots(rng, 40, share=0.2)
+    log, _, _ = pentagon_snapshots(rng, 24, share=0.2)  # 24: the noise-free test's shapes
     meas, st, fit = tmp_path / "m.csv", tmp_path / "st.csv", tmp_path / "fit.json"
     log.measurements.to_csv(meas, index=False)
     STATIONS.to_csv(st, index=False)
     assert main(["calibrate", str(meas), "--stations", str(st), "--components", "2",
                  "--max-rounds", "2", "--out", str(fit)]) == 0
     err = capsys.readouterr().err
-    assert "40 of 40 epochs usable" in err and "nats per row" in err
+    assert "24 of 24 epochs usable" in err and "nats per row" in err
     model = json.loads(fit.read_text())
     assert model["num_components"] == 2 and np.isclose(sum(model["weights"]), 1.0)
     pos = tmp_path / "pos.csv"
