@@ -177,7 +177,8 @@ def test_cli_locate(tmp_path, capsys, rng):
 
 
 def test_outlier_background_keeps_a_gross_outlier_from_dragging_the_fix(rng):
-    """One TOA per epoch 3 km off: the background's tiny density makes ML ignore it."""
+    """One TOA per epoch 3 km off: the background's tiny density makes ML ignore it.  (TOA and
+    TOF rows: the shapes of the station-model test below, compiled once.)"""
     log = _log(noise=1.0, rng=rng)
     m = log.measurements.copy()
     first_toa = m[m.kind == "toa"].groupby("time_s").head(1).index
@@ -185,13 +186,14 @@ def test_outlier_background_keeps_a_gross_outlier_from_dragging_the_fix(rng):
     log = log_from_frames(m.drop(columns=["row"]), ST)
     gauss = {"dim": 1, "weights": [0.7, 0.3], "means": [0.0, 5.0], "covariances": [1.0, 100.0]}
     robust = {**gauss, "outliers": {"weight": 0.02, "low": -5000.0, "high": 5000.0}}
-    plain = loc.locate(log, estimator="ml", error_model=gauss, kinds=["toa"])
-    back = loc.locate(log, estimator="ml", error_model=robust, kinds=["toa"])
+    kinds = ["toa", "tof"]
+    plain = loc.locate(log, estimator="ml", error_model=gauss, kinds=kinds)
+    back = loc.locate(log, estimator="ml", error_model=robust, kinds=kinds)
     assert back.converged.all() and back.error_m.max() < 5.0
     assert plain.error_m.median() > 10 * back.error_m.median()
     # zero background weight is the plain mixture, exactly
     zero = {**gauss, "outliers": {"weight": 0.0, "low": -5000.0, "high": 5000.0}}
-    np.testing.assert_allclose(loc.locate(log, estimator="ml", error_model=zero, kinds=["toa"])
+    np.testing.assert_allclose(loc.locate(log, estimator="ml", error_model=zero, kinds=kinds)
                                [["x_m", "y_m"]], plain[["x_m", "y_m"]], atol=1e-9)
 
 
