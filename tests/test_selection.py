@@ -88,7 +88,8 @@ def test_max_components_checked_before_any_fit():
 @pytest.mark.parametrize("dim, weighted", [(1, False), (1, True), (2, False)])
 def test_orders_in_one_call_equal_the_per_order_fits(dim, weighted, outliers):
     """fit_em_orders (every k padded to K_max zero-weight components, one vmap) = fit_mixture of
-    each k alone, to 1e-8 -- the oracle is the per-k fitter."""
+    each k alone, to 1e-8 -- the oracle is the per-k fitter.  Orders 1 and 3: one order padded
+    by two components, one not (each order costs a compilation of the oracle per case)."""
     from toapos.inference.batched import fit_em_orders
     from toapos.inference.mixture_fit import fit_mixture
 
@@ -98,8 +99,8 @@ def test_orders_in_one_call_equal_the_per_order_fits(dim, weighted, outliers):
     if outliers:  # a few counter-wrap rows for the background
         x = np.r_[x, np.full((6, dim), 3.4e5)]
         w = None if w is None else np.r_[w, np.ones(6)]
-    batched = fit_em_orders(x, (1, 2, 3), seed=4, weights=w, outliers=outliers)
-    for k, fit in zip((1, 2, 3), batched, strict=True):
+    batched = fit_em_orders(x, (1, 3), seed=4, weights=w, outliers=outliers)
+    for k, fit in zip((1, 3), batched, strict=True):
         one = fit_mixture(x if dim > 1 else x[:, 0], k, method="em", seed=4, weights=w,
                           outliers=outliers)
         assert fit.means.shape == (k, dim)
