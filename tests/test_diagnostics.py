@@ -1,6 +1,5 @@
 """ArviZ InferenceData, summaries and WAIC/LOO of Bayesian mixture fits."""
 
-import jax
 import numpy as np
 import pytest
 from scipy import stats
@@ -12,7 +11,6 @@ from toapos.analysis.diagnostics import (
     waic_loo,
 )
 from toapos.inference.mixture_fit import MixtureFit
-from toapos.inference.nuts import fit_nuts
 
 C, S, K = 2, 400, 2
 
@@ -171,17 +169,3 @@ def test_point_estimate_fit_has_no_diagnostics(fit2d):
         mixture_inference_data(em)
     with pytest.raises(ValueError, match="no posterior"):
         summary_table(em)
-
-
-def test_nuts_fit_gets_divergences_and_lp():
-    rng = np.random.default_rng(7)
-    s = rng.random(300) < 0.6
-    x = np.where(s, rng.normal(4.0, 1.5, 300), rng.normal(-5.0, 1.0, 300))
-    fit = fit_nuts(jax.random.PRNGKey(0), x, 2, num_warmup=300, num_samples=300, num_chains=2)
-    idata = fit.to_inference_data()
-    assert idata.sample_stats["diverging"].shape == (2, 300)
-    assert idata.sample_stats["diverging"].dtype == bool
-    assert int(idata.sample_stats["diverging"].sum()) == fit.info["num_divergences"]
-    assert np.isfinite(idata.sample_stats["lp"].values).all()
-    out = waic_loo(fit, idata=idata)
-    assert np.isfinite(out["loo"]) and out["pareto_k_max"] < 0.7

@@ -57,6 +57,20 @@ def test_shapes_and_bookkeeping(fit):
     np.testing.assert_allclose(fit.samples["weights"].sum(axis=-1), 1.0, rtol=1e-12)
 
 
+def test_nuts_fit_gets_divergences_and_lp(fit):
+    """The sampler's statistics reach the InferenceData (this module's fit: the data, key and
+    sizes the test had in tests/test_diagnostics.py, without a second run)."""
+    from toapos.analysis.diagnostics import waic_loo
+
+    idata = fit.to_inference_data()
+    assert idata.sample_stats["diverging"].shape == (2, 300)
+    assert idata.sample_stats["diverging"].dtype == bool
+    assert int(idata.sample_stats["diverging"].sum()) == fit.info["num_divergences"]
+    assert np.isfinite(idata.sample_stats["lp"].values).all()
+    out = waic_loo(fit, idata=idata)
+    assert np.isfinite(out["loo"]) and out["pareto_k_max"] < 0.7
+
+
 def test_recovers_known_parameters(fit):
     # the truth lies within 4 posterior standard deviations plus the sampling error of the
     # data set itself (posterior sd already reflects it); labels are aligned to the truth order
