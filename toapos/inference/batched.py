@@ -3,9 +3,11 @@
 A network's error models are one small mixture per cell: thousands of groups of a few hundred
 rows.  Fitting them one by one compiles (and dispatches) once per group size.  Here the groups
 are padded to **bucket sizes** (powers of two, at least :data:`MIN_BUCKET` rows) with zero-weight
-rows and stacked into batches of :data:`batch_groups` groups, and the whole batch -- every group,
-every restart -- runs as one ``vmap`` of :func:`toapos.inference.em.fit_em` (Algorithm 5,
-eqs. 6.7-6.11).  One compilation per bucket size, no Python loop per group.
+rows and stacked into batches of at most :data:`batch_groups` groups (a partial batch is padded
+to the next power of two of its group count, :func:`batch_count`, so two groups cost two groups'
+work, not a full batch's), and the whole batch -- every group, every restart -- runs as one
+``vmap`` of :func:`toapos.inference.em.fit_em` (Algorithm 5, eqs. 6.7-6.11).  One compilation per
+(bucket size, batch count), no Python loop per group.
 
 Exactness: the EM kernels of :mod:`toapos.inference.em` are padding-invariant (a zero-weight
 row changes no statistic, no log-likelihood term and no initial seed; the default covariance
@@ -38,7 +40,8 @@ from jax import Array
 from toapos.inference import em
 from toapos.inference.fit_result import validate_data
 
-__all__ = ["MIN_BUCKET", "bucket_size", "chunk_statistics", "fit_em_batch", "fit_em_groups",
+__all__ = ["MIN_BUCKET", "batch_count", "bucket_size", "chunk_statistics", "fit_em_batch",
+           "fit_em_groups",
            "fit_em_orders",
            "fit_em_orders_batch"]
 
@@ -61,6 +64,12 @@ def bucket_size(n: int) -> int:
 def batch_groups(size: int) -> int:
     """Groups per compiled call for bucket ``size`` (a power of two, at most 4096)."""
     return int(min(4096, max(1, _BATCH_ROWS // size)))
+
+
+def batch_count(num_groups: int, size: int) -> int:
+    """Padded group count of a batch of ``num_groups`` groups of bucket ``size``: the next power
+    of two, at most :func:`batch_groups` (padding groups copy a real one and are discarded)."""
+    return int(min(batch_groups(size), 1 << max(0, int(num_groups) - 1).bit_length()))
 
 
 @partial(jax.jit, static_argnames=("num_components", "num_restarts", "init", "max_iter",
@@ -166,8 +175,9 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
         for start in range(0, len(members), per_call):
             ids = members[start:start + per_call]
             t0 = time.perf_counter()
-            x, w = _padded([groups[i] for i in ids], size, per_call)
-            reg = None if reg_covar is None else jnp.full((per_call,), float(reg_covar))
+            count = batch_count(len(ids), size)
+            x, w = _padded([groups[i] for i in ids], size, count)
+            reg = None if reg_covar is None else jnp.full((count,), float(reg_covar))
             best, objectives, ll, regs, gross = jax.device_get(
                 fit_em_batch(key, jnp.asarray(x), jnp.asarray(w), reg_covar=reg, **options))
             seconds = (time.perf_counter() - t0) / len(ids)
