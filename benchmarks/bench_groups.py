@@ -237,12 +237,17 @@ if __name__ == "__main__":
                         help="rows per partition of --network (default 2,000,000)")
     parser.add_argument("--memory", action="store_true",
                         help="peak memory at two log sizes with the same partition size")
+    parser.add_argument("--uneven", action="store_true",
+                        help="only the uneven-cells case (2,000 cells of 20-5,000 rows)")
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    if args.memory:
+    if args.uneven:
+        out = _uneven(quick=args.quick)
+        write_result("groups_uneven", out)
+    elif args.memory:
         out = memory_rule(quick=args.quick)
     elif args.network:
         out = network(args.network, args.partition_rows)
