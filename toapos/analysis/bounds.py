@@ -6,8 +6,8 @@
   J = sum_m I_m h_m^T h_m with I_m = E[(d/de log p_m(e))^2] the location Fisher information of
   row m's density (5.20), computed by quadrature (:func:`mixture_fisher_information`).
 * :func:`crlb` -- J^-1 (5.21); :func:`crlb_rmse` -- sqrt(tr J^-1) [m].
-* :func:`network_spec`, :func:`crlb_map`, :func:`plot_crlb_map` -- sqrt(tr CRLB) over an area for
-  a network and a set of kinds (thesis Fig. 5.6 style).
+* :func:`network_spec`, :func:`crlb_map` -- sqrt(tr CRLB) over an area for a network and a set
+  of kinds (thesis Fig. 5.6 style; the figure: :func:`toapos.analysis.plots.plot_crlb_map`).
 """
 
 from __future__ import annotations
@@ -28,7 +28,6 @@ __all__ = [
     "crlb_rmse",
     "network_spec",
     "crlb_map",
-    "plot_crlb_map",
     "posterior_crlb",
 ]
 
@@ -178,70 +177,6 @@ def crlb_map(spec_fn, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     return out
 
 
-def plot_crlb_map(
-    stations: np.ndarray,
-    kinds=("tof", "tdoa"),
-    *,
-    serving: int = 0,
-    sigma: dict | None = None,
-    extent: tuple[float, float, float, float] | None = None,
-    resolution: int = 150,
-    vmax: float | None = None,
-    title: str | None = None,
-):
-    """Figure of sqrt(tr CRLB) [m] over an area (thesis Fig. 5.6 style); returns the Figure.
-
-    Args:
-        stations: ``(N, 2)`` station positions [m].
-        kinds, serving, sigma: the measurement set, see :func:`network_spec`.
-        extent: ``(xmin, xmax, ymin, ymax)`` [m] (default: the stations' box plus a margin).
-        resolution: grid points per axis.
-        vmax: colour-scale cap [m] (default: the 95th percentile of the map).
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import LogNorm
-
-    st = np.asarray(stations, float)
-    if extent is None:
-        lo, hi = st.min(axis=0), st.max(axis=0)
-        pad = max(0.5 * float(np.max(hi - lo)), 200.0)
-        extent = (lo[0] - pad, hi[0] + pad, lo[1] - pad, hi[1] + pad)
-    xs = np.linspace(extent[0], extent[1], resolution)
-    ys = np.linspace(extent[2], extent[3], resolution)
-    spec, noise = network_spec(st, kinds, serving=serving, sigma=sigma)
-    z = crlb_map((spec, noise), xs, ys)
-    finite = z[np.isfinite(z)]
-    vmax = vmax or float(np.percentile(finite, 95))
-    vmin = max(float(finite.min()), 1e-3)
-    fig, ax = plt.subplots(figsize=(6.4, 5.2))
-    im = ax.pcolormesh(xs, ys, np.clip(np.where(np.isfinite(z), z, vmax), vmin, vmax),
-                       norm=LogNorm(vmin=vmin, vmax=vmax), cmap="viridis", shading="auto")
-    levels = [v for v in (10, 20, 50, 100, 200, 500) if vmin < v < vmax]
-    if levels:
-        cs = ax.contour(xs, ys, z, levels=levels, colors="white", linewidths=0.7)
-        ax.clabel(cs, fmt="%g m", fontsize=7)
-    ax.plot(st[:, 0], st[:, 1], "r^", ms=9, label="stations")
-    if {"tof", "tdoa"} & set(kinds):
-        ax.plot(st[serving, 0], st[serving, 1], "r*", ms=14, label="serving")
-    from matplotlib.ticker import FuncFormatter
-
-    cb = fig.colorbar(im, ax=ax, label="sqrt(tr CRLB) [m]")
-    plain = FuncFormatter(lambda v, _: f"{v:g}")
-    cb.ax.yaxis.set_major_formatter(plain)
-    cb.ax.yaxis.set_minor_formatter(plain)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_aspect("equal")
-    ax.legend(loc="upper right", fontsize=8)
-    sig = {"toa": 8.0} | (sigma or {})
-    ax.set_title(title or f"CRLB map: {'+'.join(kinds)}, sigma = {sig['toa']:g} m")
-    fig.tight_layout()
-    return fig
-
-
 @jax.jit
 def posterior_crlb(measurement_information, F, Q, initial_cov):
     """Posterior CRLB of a tracker: the Tichavsky recursion over a CV model.
@@ -274,3 +209,12 @@ def posterior_crlb(measurement_information, F, Q, initial_cov):
 
     _, out = jax.lax.scan(step, jnp.linalg.inv(initial_cov), (measurement_information, F, Q))
     return out
+
+
+def __getattr__(name):
+    # the figure lives with the other figures (analysis/plots.py), imported on use
+    if name == "plot_crlb_map":
+        from toapos.analysis.plots import plot_crlb_map
+
+        return plot_crlb_map
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -6,7 +6,6 @@ import numpy as np
 
 __all__ = [
     "horizontal_errors", "rmse", "error_percentiles", "error_cdf", "error_summary",
-    "error_cdf_figure",
 ]
 
 #: The percentiles reported with every positioning result [%].
@@ -58,34 +57,11 @@ def error_summary(errors) -> dict[str, float]:
     }
 
 
-def error_cdf_figure(errors_by_label: dict, *, title: str = "Horizontal position error CDF",
-                     xmax: float | None = None):
-    """One figure with the empirical error CDF of each labelled error set; returns the Figure.
+def __getattr__(name):
+    # the figure lives with the other figures (analysis/plots.py); imported on use so that the
+    # metrics stay free of matplotlib
+    if name == "error_cdf_figure":
+        from toapos.analysis.plots import error_cdf_figure
 
-    Args:
-        errors_by_label: ``{label: errors (N,) [m]}``.
-        xmax: x-axis limit [m] (default: the largest 99th percentile).
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
-    tops = []
-    for label, errors in errors_by_label.items():
-        x, f = error_cdf(errors)
-        p95 = float(np.percentile(x, 95))
-        ax.step(x, f, where="post", label=f"{label} (95 %: {p95:.1f} m)")
-        tops.append(float(np.percentile(x, 99)))
-    for level in (0.67, 0.90, 0.95):
-        ax.axhline(level, color="0.7", lw=0.6, ls=":")
-    ax.set_xlim(0, xmax or max(tops))
-    ax.set_ylim(0, 1.0)
-    ax.set_xlabel("horizontal error [m]")
-    ax.set_ylabel("empirical CDF")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    return fig
+        return error_cdf_figure
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -22,6 +22,8 @@ __all__ = [
     "COMPONENT_COLOURS",
     "plot_bank_weights",
     "plot_cdf_panels",
+    "error_cdf_figure",
+    "plot_crlb_map",
     "plot_drive_map",
     "plot_error_band",
     "plot_error_cdfs",
@@ -700,4 +702,95 @@ def plot_track_map(tables: dict, stations: pd.DataFrame, *, ue: str = "0",
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     ax.set_title(title)
+    return fig
+
+
+def error_cdf_figure(errors_by_label: dict, *, title: str = "Horizontal position error CDF",
+                     xmax: float | None = None):
+    """One figure with the empirical error CDF of each labelled error set; returns the Figure.
+
+    Args:
+        errors_by_label: ``{label: errors (N,) [m]}``.
+        xmax: x-axis limit [m] (default: the largest 99th percentile).
+    """
+    from toapos.analysis.metrics import error_cdf
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    tops = []
+    for label, errors in errors_by_label.items():
+        x, f = error_cdf(errors)
+        p95 = float(np.percentile(x, 95))
+        ax.step(x, f, where="post", label=f"{label} (95 %: {p95:.1f} m)")
+        tops.append(float(np.percentile(x, 99)))
+    for level in (0.67, 0.90, 0.95):
+        ax.axhline(level, color="0.7", lw=0.6, ls=":")
+    ax.set_xlim(0, xmax or max(tops))
+    ax.set_ylim(0, 1.0)
+    ax.set_xlabel("horizontal error [m]")
+    ax.set_ylabel("empirical CDF")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_crlb_map(
+    stations: np.ndarray,
+    kinds=("tof", "tdoa"),
+    *,
+    serving: int = 0,
+    sigma: dict | None = None,
+    extent: tuple[float, float, float, float] | None = None,
+    resolution: int = 150,
+    vmax: float | None = None,
+    title: str | None = None,
+):
+    """Figure of sqrt(tr CRLB) [m] over an area (thesis Fig. 5.6 style); returns the Figure.
+
+    Args:
+        stations: ``(N, 2)`` station positions [m].
+        kinds, serving, sigma: the measurement set, see :func:`toapos.analysis.bounds.network_spec`.
+        extent: ``(xmin, xmax, ymin, ymax)`` [m] (default: the stations' box plus a margin).
+        resolution: grid points per axis.
+        vmax: colour-scale cap [m] (default: the 95th percentile of the map).
+    """
+    from matplotlib.colors import LogNorm
+    from matplotlib.ticker import FuncFormatter
+
+    from toapos.analysis.bounds import crlb_map, network_spec
+
+    st = np.asarray(stations, float)
+    if extent is None:
+        lo, hi = st.min(axis=0), st.max(axis=0)
+        pad = max(0.5 * float(np.max(hi - lo)), 200.0)
+        extent = (lo[0] - pad, hi[0] + pad, lo[1] - pad, hi[1] + pad)
+    xs = np.linspace(extent[0], extent[1], resolution)
+    ys = np.linspace(extent[2], extent[3], resolution)
+    spec, noise = network_spec(st, kinds, serving=serving, sigma=sigma)
+    z = crlb_map((spec, noise), xs, ys)
+    finite = z[np.isfinite(z)]
+    vmax = vmax or float(np.percentile(finite, 95))
+    vmin = max(float(finite.min()), 1e-3)
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    im = ax.pcolormesh(xs, ys, np.clip(np.where(np.isfinite(z), z, vmax), vmin, vmax),
+                       norm=LogNorm(vmin=vmin, vmax=vmax), cmap="viridis", shading="auto")
+    levels = [v for v in (10, 20, 50, 100, 200, 500) if vmin < v < vmax]
+    if levels:
+        cs = ax.contour(xs, ys, z, levels=levels, colors="white", linewidths=0.7)
+        ax.clabel(cs, fmt="%g m", fontsize=7)
+    ax.plot(st[:, 0], st[:, 1], "r^", ms=9, label="stations")
+    if {"tof", "tdoa"} & set(kinds):
+        ax.plot(st[serving, 0], st[serving, 1], "r*", ms=14, label="serving")
+    cb = fig.colorbar(im, ax=ax, label="sqrt(tr CRLB) [m]")
+    plain = FuncFormatter(lambda v, _: f"{v:g}")
+    cb.ax.yaxis.set_major_formatter(plain)
+    cb.ax.yaxis.set_minor_formatter(plain)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal")
+    ax.legend(loc="upper right", fontsize=8)
+    sig = {"toa": 8.0} | (sigma or {})
+    ax.set_title(title or f"CRLB map: {'+'.join(kinds)}, sigma = {sig['toa']:g} m")
+    fig.tight_layout()
     return fig

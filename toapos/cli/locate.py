@@ -44,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from toapos.analysis.locate import locate
-    from toapos.analysis.metrics import error_cdf_figure, error_summary
+    from toapos.analysis.metrics import error_summary
+    from toapos.analysis.plots import error_cdf_figure
     from toapos.io import read_log, write_table
 
     out = Path(args.out)

@@ -78,9 +78,8 @@ def _percentile_bars(rows: list[dict]):
 
 def add_section(report: Report, ctx) -> None:
     """Add the positioning section: GN vs robust ML on the campaign, CDFs, percentiles, CRLB map."""
-    from toapos.analysis.bounds import plot_crlb_map
     from toapos.analysis.locate import DEFAULT_SIGMA, locate
-    from toapos.analysis.metrics import error_cdf_figure
+    from toapos.analysis.plots import error_cdf_figure, plot_crlb_map
 
     t0 = time.perf_counter()
 
