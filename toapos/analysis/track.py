@@ -523,9 +523,11 @@ def _transition_table(logw, K_s, stay_delta, stay_comp):
     K_n = C // K_s
     w = np.exp(logw).reshape(K_s, K_n)
     ws, wn = w.sum(1), w.sum(0)
-    uniform = np.full((2, 2), 0.5)
-    sticky = uniform if stay_delta is None else np.array(
-        [[stay_delta, 1 - stay_delta], [1 - stay_delta, stay_delta]])
+    # the solution's part: filter_bank.transition_matrices for "pair kept" and "pair changed"
+    from toapos.inference.filter_bank import transition_matrices
+
+    sticky, uniform = np.exp(np.asarray(transition_matrices(np.array([False, True]),
+                                                            stay_delta), dtype=float))
     comp = {(ks, kn): np.kron(stay_comp * np.eye(K_s) + (1 - stay_comp) * ws if ks else
                               np.broadcast_to(ws, (K_s, K_s)),
                               stay_comp * np.eye(K_n) + (1 - stay_comp) * wn if kn else

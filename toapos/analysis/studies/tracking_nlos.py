@@ -162,17 +162,15 @@ def _bound(log: FieldLog, model: dict, kinds, sigma_w: float, p0_pos_std: float)
         mixture_fisher_information,
         posterior_crlb,
     )
-    from toapos.analysis.error_models import load_error_model, row_densities
+    from toapos.analysis.error_models import load_error_model, row_densities, row_noise
     from toapos.analysis.locate import DEFAULT_SIGMA, epochs_from_log
     from toapos.analysis.track import _cv_matrices
-    from toapos.models.noise import MixtureParams
 
     ep = epochs_from_log(log, kinds=list(kinds))
     table, idx = row_densities(ep, load_error_model(model), DEFAULT_SIGMA)
     # the location information once per distinct density, then per row by index
-    per_density = jax.vmap(mixture_fisher_information)(MixtureParams(
-        jnp.asarray(table.weights), jnp.asarray(table.means)[..., None],
-        jnp.asarray(table.variances)[..., None, None]))
+    per_density = jax.vmap(mixture_fisher_information)(
+        row_noise(table, np.arange(len(table.weights))).params)
     info = np.asarray(jax.vmap(fisher_information_rows)(
         jnp.asarray(ep.truth), ep.spec, per_density[jnp.asarray(idx)]))
     out = []
