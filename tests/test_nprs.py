@@ -193,6 +193,92 @@ def test_fast_receiver_equals_the_band_limited_fft_correlation(rx40, doppler):
     assert float(occ_fast.gain) == pytest.approx(float(np.mean(np.sum(np.abs(taps) ** 2, -1))))
 
 
+@pytest.fixture(scope="module")
+def rx40_coherent():
+    return nprs.make_receiver(jnp.asarray(nprs.nprs_occasion(3, num_subframes=40)),
+                              averaging="coherent")
+
+
+def test_coherent_fast_receiver_equals_the_time_domain_average_and_its_toa(rx40_coherent):
+    """Coherent averaging [A-6]: |mean_s R_s| of the fast receiver equals |mean_s R_s| of the
+    band-limited time-domain correlation, with noise and Doppler fading; the noise-free TOA
+    equals estimate_toa(averaging="coherent")."""
+    rx = rx40_coherent
+    occ = jnp.asarray(nprs.nprs_occasion(3, num_subframes=40))
+    n = int(rx.n)
+    taps = channel.draw_taps_doppler(jax.random.PRNGKey(4), channel.ETU,
+                                     jnp.asarray(channel.jakes_factor(40, 18.5)))
+    d = np.asarray(channel.ETU.delays_s)
+    kr, ki = jax.random.split(jax.random.PRNGKey(9))
+    noise = 0.3 * (jax.random.normal(kr, (40, n)) + 1j * jax.random.normal(ki, (40, n)))
+    sig = _td_rx(occ, 3.1e-6, taps, d, n, noise)
+    _, r = jax.vmap(lambda a, u: nprs.correlate(a, u, 48, 4, band_edge_hz=nprs.BAND_EDGE_HZ,
+                                                magnitude=False))(sig, occ)
+    f = np.fft.fftfreq(n, 1 / nprs.FS)
+    x = np.fft.fft(np.asarray(sig), axis=1)[:, np.abs(f) <= nprs.BAND_EDGE_HZ]
+    x = x * np.conj(np.asarray(rx.spectra))
+    r_fast = np.abs(np.mean(x, axis=0) @ np.asarray(rx.window))
+    np.testing.assert_allclose(r_fast, np.abs(np.mean(np.asarray(r), axis=0)), rtol=1e-9,
+                               atol=1e-9 * r_fast.max())
+    occ_fast = nprs.receive_occasion(jax.random.PRNGKey(0), rx, 3.1e-6, taps, d, None)
+    td = nprs.estimate_toa(jax.random.PRNGKey(0), occ, 3.1e-6, taps, d, None,
+                           band_edge_hz=nprs.BAND_EDGE_HZ, offset_s=float(rx.offset_s),
+                           averaging="coherent")
+    assert float(occ_fast.toa_s) == pytest.approx(float(td), abs=1e-12)
+
+
+def test_coherent_and_magnitude_averages_agree_for_a_constant_channel():
+    """Block fading without noise: the subframes' correlations differ only in their sidelobes
+    (different sequences), so the two averages have the same peak and the same first tap up to
+    the sidelobe differences; with one subframe they are identical."""
+    occ = jnp.asarray(nprs.nprs_occasion(5, num_subframes=1))
+    taps = channel.draw_taps(jax.random.PRNGKey(2), channel.EPA)
+    d = channel.EPA.delays_s
+    a, b = (nprs.estimate_toa(jax.random.PRNGKey(0), occ, 4e-6, taps, d, None,
+                              band_edge_hz=nprs.BAND_EDGE_HZ, averaging=m)
+            for m in ("magnitude", "coherent"))
+    assert float(a) == pytest.approx(float(b), abs=1e-15)
+    with pytest.raises(ValueError, match="averaging"):
+        nprs.make_receiver(occ, averaging="mean")
+
+
+def test_coherent_peak_loses_the_clarke_correlation_of_the_occasion(rx40_coherent):
+    """One path under Clarke/Jakes fading [S-8], no noise: at the path's lag the coherent
+    average is mean_s(alpha_s) E (E the subframe energy), so the peak power relative to a
+    constant unit channel is |mean_s alpha_s|^2 with expectation (1/N^2) sum_ij J0(2 pi f_D
+    |i - j| dt) -- the Doppler loss of coherent averaging (closed form)."""
+    from scipy.special import j0
+
+    rx = rx40_coherent
+    one = channel.TDLProfile("one", np.zeros(1), np.zeros(1))
+    unit, _ = nprs.cross_spectra(None, rx, 2e-6, jnp.ones(1, complex), jnp.zeros(1), None)
+    r0 = jnp.max(jnp.abs(jnp.mean(unit, axis=0) @ rx.window))
+    t = np.arange(40) * 1e-3
+    for f_d in (5.6, 55.6):
+        factor = jnp.asarray(channel.jakes_factor(40, f_d))
+
+        def peak(k, factor=factor):
+            x, _ = nprs.cross_spectra(None, rx, 2e-6, channel.draw_taps_doppler(k, one, factor),
+                                      jnp.zeros(1), None)
+            return (jnp.max(jnp.abs(jnp.mean(x, axis=0) @ rx.window)) / r0) ** 2
+
+        p = np.asarray(jax.jit(jax.vmap(peak))(jax.random.split(jax.random.PRNGKey(11), 1000)))
+        expected = np.mean(j0(2 * np.pi * f_d * np.abs(t[:, None] - t[None, :])))
+        # |mean alpha|^2 is exponential (sd = mean): 1000 draws give a 3 % standard error
+        assert np.mean(p) == pytest.approx(expected, rel=0.1)
+
+
+def test_coherent_noise_is_never_detected(rx40_coherent):
+    """Noise only, coherent average: every lag is one Rayleigh variable, the detection factor
+    uses cv = sqrt((4 - pi) / pi) (no 1/sqrt(N)); none of 3000 noise-only occasions passes."""
+    assert float(rx40_coherent.kappa) == pytest.approx(
+        1 + 4.5 * np.sqrt((4 - np.pi) / np.pi))
+    zero = jnp.zeros(1, complex)
+    f = jax.jit(jax.vmap(lambda k: nprs.receive_occasion(k, rx40_coherent, 0.0, zero,
+                                                         jnp.zeros(1), -10.0)))
+    assert not np.any(np.asarray(f(jax.random.split(jax.random.PRNGKey(5), 3000)).detected))
+
+
 def test_calibrated_single_path_is_unbiased(rx40):
     one = jnp.ones(1, complex)
     for delay in (0.7e-6, 5.3e-6, 11.1e-6):

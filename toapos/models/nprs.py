@@ -12,8 +12,10 @@ What is modelled (every choice of [N-15, N-16] is an argument with the default n
   1920 complex samples per 1 ms subframe, unit mean power.
 * **Receiver** (4.2)-(4.3): r = u * h + w per subframe; the cross-correlation R_s(tau) with the
   known reference on an upsampled lag grid (band-limited interpolation, ``upsample``); the
-  magnitude (non-coherent) average over the N_NPRS subframes of an occasion [A-6]; the first-tap
-  estimate tau = min{tau : R_ave(tau) >= zeta max R_ave} with zeta = 0.5 (4.3).
+  average over the N_NPRS subframes of an occasion [A-6], ``averaging="magnitude"``
+  (mean_s |R_s|, non-coherent; the functions' default) or ``"coherent"`` (|mean_s R_s|, the
+  NB-IoT study's default: it loses signal when the channel changes within the occasion); the
+  first-tap estimate tau = min{tau : R_ave(tau) >= zeta max R_ave} with zeta = 0.5 (4.3).
 * **Calibration.** With 180 kHz of bandwidth the main lobe of |R| is microseconds wide, so the
   half-maximum crossing precedes the path delay by a fixed offset of the pulse (about 1 km!).
   ``first_tap_offset`` measures that offset on the noise-free autocorrelation and
@@ -29,8 +31,10 @@ What is modelled (every choice of [N-15, N-16] is an argument with the default n
   reported only when ``(zeta - rho) max R_ave >= (1 + 4.5 cv) floor``.  ``floor`` is the mean
   of R_ave over lags 100-300 us before the search window (where no path arrives);
   ``cv = sqrt((4 - pi) / pi) / sqrt(N_NPRS)`` is the coefficient of variation of a noise-only
-  magnitude average (Rayleigh); ``rho`` is the reference's own mean sidelobe level relative to
-  its peak (measured on the noise-free calibration pulse, ~0.08: 168 QPSK symbols per subframe).
+  magnitude average (Rayleigh), ``sqrt((4 - pi) / pi)`` that of the magnitude of a coherent
+  average; ``rho`` is the reference's own mean sidelobe level relative to its peak (measured on
+  the noise-free calibration pulse with the same averaging, ~0.08 for the magnitude average:
+  168 QPSK symbols per subframe).
   Ahead of the true path R_ave is at most sidelobe + noise, so the test asks the first-tap level
   to clear both, the noise by 4.5 noise standard deviations: noise ahead of the path then does
   not cross it, and an occasion in a deep fade is rejected instead of reporting noise.
@@ -48,7 +52,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import Array
+from jax import Array, lax
 
 from toapos.models.channel import apply_channel
 
@@ -78,8 +82,15 @@ NFFT = 128
 SUBFRAME_SAMPLES = 1920
 #: Edge of the receiver's channel filter [Hz] (the NPRS's subcarriers reach +-97.5 kHz) [S-5].
 BAND_EDGE_HZ = 100e3
+#: How the correlations of an occasion's subframes are averaged [A-6].
+AVERAGING = ("coherent", "magnitude")
 _CP = (10, 9, 9, 9, 9, 9, 9)  # normal CP per slot at 1.92 MHz
 _NC = 1600
+
+
+def _check_averaging(averaging: str) -> None:
+    if averaging not in AVERAGING:
+        raise ValueError(f"averaging must be one of {AVERAGING}, got {averaging!r}")
 
 
 def gold_sequence(c_init: int, length: int) -> np.ndarray:
@@ -144,7 +155,7 @@ def nprs_occasion(cell_id: int, num_subframes: int = 40) -> np.ndarray:
 
 def correlate(
     rx: Array, ref: Array, max_lag: int, upsample: int = 1, min_lag: int = -16,
-    band_edge_hz: float | None = None,
+    band_edge_hz: float | None = None, magnitude: bool = True,
 ) -> tuple[Array, Array]:
     """Cross-correlation magnitude |R(tau)| = |sum_n rx[n + tau] conj(ref[n])| on a fine lag grid.
 
@@ -159,10 +170,11 @@ def correlate(
         upsample: interpolation factor of the lag grid.
         min_lag: smallest (negative) lag in samples.
         band_edge_hz: channel filter: bins with ``|f| > band_edge_hz`` are zeroed (None: all).
+        magnitude: return |R| (True) or the complex R (False, for coherent averaging [A-6]).
 
     Returns:
         ``(lags_s, magnitude)``: ``(num_lags,)`` lags [s] (min_lag .. max_lag, step
-        1/(upsample FS)) and ``(..., num_lags)`` |R|.
+        1/(upsample FS)) and ``(..., num_lags)`` |R| (or R).
     """
     n = rx.shape[-1]
     ref_pad = jnp.zeros(n, dtype=jnp.complex128 if rx.dtype == jnp.complex128 else rx.dtype)
@@ -179,7 +191,8 @@ def correlate(
     r = jnp.roll(r, -first, axis=-1)
     num_lags = (max_lag - min_lag) * upsample + 1
     lags = (first + jnp.arange(num_lags)) / (upsample * FS)
-    return lags, jnp.abs(r[..., :num_lags])
+    r = r[..., :num_lags]
+    return lags, jnp.abs(r) if magnitude else r
 
 
 def first_tap(lags_s: Array, r_ave: Array, zeta: float = 0.5, interpolate: bool = True) -> Array:
@@ -213,7 +226,8 @@ def first_tap(lags_s: Array, r_ave: Array, zeta: float = 0.5, interpolate: bool 
 
 
 def first_tap_offset(
-    ref: Array, zeta: float = 0.5, upsample: int = 4, window_s: float = 25e-6
+    ref: Array, zeta: float = 0.5, upsample: int = 4, window_s: float = 25e-6,
+    averaging: str = "magnitude",
 ) -> float:
     """Offset [s] between the path delay and the raw first-tap estimate of the noise-free pulse.
 
@@ -223,18 +237,21 @@ def first_tap_offset(
 
     Args:
         ref: ``(num_subframes, 1920)`` reference subframes (:func:`nprs_occasion`).
+        averaging: ``"magnitude"`` or ``"coherent"`` [A-6].
     """
     ref = jnp.asarray(ref)
     lags, r_ave = _averaged_correlation(
         jax.random.PRNGKey(0), ref, 0.0, jnp.ones(1, ref.dtype), jnp.zeros(1), None,
-        window_s, upsample,
+        window_s, upsample, averaging=averaging,
     )
     return float(-first_tap(lags, r_ave, zeta))
 
 
 def _averaged_correlation(key, ref, delay_s, taps, tap_delays_s, snr_db, window_s, upsample,
-                          band_edge_hz=None):
-    """R_ave over the occasion: received subframes correlated with the reference, |.| averaged."""
+                          band_edge_hz=None, averaging="magnitude"):
+    """R_ave over the occasion [A-6]: received subframes correlated with the reference, then
+    ``|mean_s R_s|`` (coherent) or ``mean_s |R_s|`` (magnitude)."""
+    _check_averaging(averaging)
     num_sub, n_ref = ref.shape
     max_lag = int(np.ceil(window_s * FS))
     n = int(2 ** np.ceil(np.log2(n_ref + max_lag + 32)))  # FFT-friendly length
@@ -246,9 +263,12 @@ def _averaged_correlation(key, ref, delay_s, taps, tap_delays_s, snr_db, window_
         sd = jnp.sqrt(10.0 ** (-jnp.asarray(snr_db) / 10.0) / 2.0)
         kr, ki = jax.random.split(key)
         rx = rx + sd * (jax.random.normal(kr, rx.shape) + 1j * jax.random.normal(ki, rx.shape))
-    lags, mag = jax.vmap(lambda r, u: correlate(r, u, max_lag, upsample,
-                                                band_edge_hz=band_edge_hz))(rx, ref)
-    return lags[0], jnp.mean(mag, axis=0)  # magnitude (non-coherent) average [A-6]
+    coherent = averaging == "coherent"
+    lags, r = jax.vmap(lambda r, u: correlate(r, u, max_lag, upsample, band_edge_hz=band_edge_hz,
+                                              magnitude=not coherent))(rx, ref)
+    if coherent:
+        return lags[0], jnp.abs(jnp.mean(r, axis=0))
+    return lags[0], jnp.mean(r, axis=0)
 
 
 def estimate_toa(
@@ -264,6 +284,7 @@ def estimate_toa(
     upsample: int = 4,
     offset_s: float = 0.0,
     band_edge_hz: float | None = None,
+    averaging: str = "magnitude",
 ) -> Array:
     """Simulate one positioning occasion and return the first-tap TOA estimate [s] (4.2)-(4.3).
 
@@ -284,13 +305,14 @@ def estimate_toa(
         upsample: lag-grid interpolation factor (4: a 130 ns grid, refined by interpolation).
         offset_s: pulse offset added to the raw first-tap lag (:func:`first_tap_offset`).
         band_edge_hz: the receiver's channel filter (None: no filter).
+        averaging: ``"magnitude"`` (mean of |R_s|) or ``"coherent"`` (|mean of R_s|) [A-6].
 
     Returns:
         Scalar TOA estimate [s].
     """
     lags, r_ave = _averaged_correlation(
         key, jnp.asarray(ref), delay_s, taps, tap_delays_s, snr_db, window_s, upsample,
-        band_edge_hz,
+        band_edge_hz, averaging,
     )
     return first_tap(lags, r_ave, zeta) + offset_s
 
@@ -314,6 +336,7 @@ class Receiver(NamedTuple):
         offset_s: ``()`` calibrated first-tap offset [s] (:func:`first_tap_offset`).
         kappa: ``()`` detection factor ``1 + detect_sigmas cv`` (:func:`detection_factor`).
         sidelobe: ``()`` mean sidelobe level of the noise-free pulse relative to its peak.
+        coherent: ``()`` bool, R_ave = |mean_s R_s| (coherent) instead of mean_s |R_s| [A-6].
     """
 
     freqs: Array
@@ -326,6 +349,7 @@ class Receiver(NamedTuple):
     offset_s: Array
     kappa: Array
     sidelobe: Array
+    coherent: Array = False
 
 
 class Occasion(NamedTuple):
@@ -344,12 +368,17 @@ class Occasion(NamedTuple):
     gain: Array
 
 
-def detection_factor(num_subframes: int, detect_sigmas: float = 4.5) -> float:
-    """``1 + detect_sigmas * cv`` with ``cv = sqrt((4 - pi) / pi) / sqrt(num_subframes)``: the
-    coefficient of variation of a magnitude average of ``num_subframes`` Rayleigh variables
-    (noise-only correlation), so the test ``zeta peak >= factor * floor`` asks the first-tap
-    level to clear the noise floor by ``detect_sigmas`` noise standard deviations [S-7]."""
-    return 1.0 + detect_sigmas * float(np.sqrt((4.0 - np.pi) / np.pi) / np.sqrt(num_subframes))
+def detection_factor(num_subframes: int, detect_sigmas: float = 4.5,
+                     averaging: str = "magnitude") -> float:
+    """``1 + detect_sigmas * cv``, ``cv`` the coefficient of variation of R_ave at a noise-only
+    lag: ``sqrt((4 - pi) / pi) / sqrt(num_subframes)`` for a magnitude average of
+    ``num_subframes`` Rayleigh variables, ``sqrt((4 - pi) / pi)`` for the magnitude of a coherent
+    average (one Rayleigh variable) [A-6].  The test ``zeta peak >= factor * floor`` then asks
+    the first-tap level to clear the noise floor by ``detect_sigmas`` noise standard
+    deviations [S-7]."""
+    _check_averaging(averaging)
+    looks = num_subframes if averaging == "magnitude" else 1
+    return 1.0 + detect_sigmas * float(np.sqrt((4.0 - np.pi) / np.pi) / np.sqrt(looks))
 
 
 def make_receiver(
@@ -363,6 +392,7 @@ def make_receiver(
     noise_lags_s: tuple[float, float] = (-300e-6, -100e-6),
     num_noise_lags: int = 64,
     detect_sigmas: float = 4.5,
+    averaging: str = "magnitude",
 ) -> Receiver:
     """Build the fast receiver for the reference occasion ``ref``.
 
@@ -378,7 +408,9 @@ def make_receiver(
         noise_lags_s: range of the noise-floor lags [s] (before the window; circular).
         num_noise_lags: number of noise-floor lags (evenly spaced).
         detect_sigmas: margin of the detection test in noise standard deviations [S-7].
+        averaging: ``"magnitude"`` (mean_s |R_s|) or ``"coherent"`` (|mean_s R_s|) [A-6].
     """
+    _check_averaging(averaging)
     ref = np.asarray(ref)
     num_sub, n_ref = ref.shape
     max_lag = int(np.ceil(window_s * FS))
@@ -396,7 +428,8 @@ def make_receiver(
     rx = Receiver(jnp.asarray(freqs), jnp.asarray(spectra), jnp.asarray(lags),
                   jnp.asarray(window), jnp.asarray(noise), jnp.asarray(float(n)),
                   jnp.asarray(zeta), jnp.asarray(0.0),
-                  jnp.asarray(detection_factor(num_sub, detect_sigmas)), jnp.asarray(0.0))
+                  jnp.asarray(detection_factor(num_sub, detect_sigmas, averaging)),
+                  jnp.asarray(0.0), jnp.asarray(averaging == "coherent"))
     # calibration: the raw first-tap lag and the sidelobe level of one noise-free path at 0
     raw = receive_occasion(jax.random.PRNGKey(0), rx, 0.0, jnp.ones(1, spectra.dtype),
                            jnp.zeros(1), None)
@@ -435,9 +468,16 @@ def cross_spectra(key: Array, rx: Receiver, delay_s, taps: Array, tap_delays_s: 
 
 
 def occasion_from_spectra(rx: Receiver, x: Array, gain) -> Occasion:
-    """R_ave on the window (magnitude average [A-6]), first-tap TOA (4.3), detection test."""
-    r_ave = jnp.mean(jnp.abs(x @ rx.window), axis=0)
-    floor = jnp.mean(jnp.abs(x @ rx.noise))
+    """R_ave on the window (coherent or magnitude average [A-6]), first-tap TOA (4.3), detection
+    test [S-7]."""
+    def coherent():
+        xm = jnp.mean(x, axis=0)
+        return jnp.abs(xm @ rx.window), jnp.mean(jnp.abs(xm @ rx.noise))
+
+    def magnitude():
+        return jnp.mean(jnp.abs(x @ rx.window), axis=0), jnp.mean(jnp.abs(x @ rx.noise))
+
+    r_ave, floor = lax.cond(rx.coherent, coherent, magnitude)
     peak = jnp.max(r_ave)
     toa = first_tap(rx.lags_s, r_ave, rx.zeta) + rx.offset_s
     detected = (rx.zeta - rx.sidelobe) * peak >= rx.kappa * floor
