@@ -354,6 +354,62 @@ def test_error_free_links_give_exact_static_fixes(small_static):
     assert np.all(np.isfinite(e["crlb"])) and np.all(e["crlb"] > 0)
 
 
+def test_matched_process_noise_is_the_velocity_diffusion_of_the_trajectory(cfg):
+    """[S-12]: sigma_w^2 = v^3 (1 - sin(a) / a) / L against the trajectory itself: sampled at
+    its turns (one segment per report), the squared velocity increments per axis and second
+    (2000 turns; |dv|^2 has cv 0.85 per turn, so a 2 % standard error)."""
+    speed = 30.0
+    L = cfg.turn_every_m
+    period = L / (speed / 3.6)
+    c = dataclasses.replace(cfg, duration_s=2001 * period)
+    path = nbiot.trajectory(np.random.default_rng(3), c, speed, period, nbiot.make_network(c))
+    vel = np.diff(path, axis=0) / period
+    q = np.sum(np.diff(vel, axis=0) ** 2) / 2.0 / (len(vel) * period)
+    assert nbiot.process_noise_sigma(c, speed) ** 2 == pytest.approx(q, rel=0.08)
+    assert nbiot.process_noise_sigma(c, 30.0) == pytest.approx(1.025, abs=0.001)
+    assert nbiot.process_noise_sigma(c, 3.0) == pytest.approx(1.025 / 10**1.5, abs=0.001)
+    assert nbiot.process_noise_sigma(dataclasses.replace(c, ekf_sigma_w=0.5), 3.0) == 0.5
+
+
+def test_tracking_rows_check_the_acceptance_target(cfg):
+    """Per Table 4.3 row: the mean over the thesis's against MEAN_RATIO_TARGET (EPA <= 2x, ETU
+    0.6-1.5x, bounds included) and the lost share against LOST_TARGET (2 %: 1 of 50 runs)."""
+    T = 30
+    dyn = {}
+    for ch, mean, lost in (("EPA", 2.0 * 13, 1), ("ETU", 1.51 * 99, 0)):
+        e = np.full((50, T), mean)
+        e[:lost] = 300.0 * np.ones(T)
+        e[lost:] = (mean * 50 - 300.0 * lost) / (50 - lost)  # keep the pooled mean
+        dyn[(ch, 1, 3.0)] = {"errors": e, "accepted": np.ones((50, T), bool),
+                             "cells": np.full((50, T), 3), "restarts": np.zeros(50),
+                             "budget": np.full(50, 60.0)}
+    e2 = dyn[("EPA", 1, 3.0)]["errors"].copy()
+    e2[:2] = 300.0
+    dyn[("EPA", 1, 10.0)] = dict(dyn[("EPA", 1, 3.0)], errors=e2)
+    rows = {(r["channel"], r["speed_kmh"]): r for r in nbiot._tracking_rows(cfg, dyn)}
+    assert rows[("EPA", 3.0)]["mean_over_thesis"] == pytest.approx(2.0)
+    assert rows[("EPA", 3.0)]["meets_mean_target"] and rows[("EPA", 3.0)]["meets_lost_target"]
+    assert rows[("EPA", 10.0)]["lost_runs"] == 0.04
+    assert not rows[("EPA", 10.0)]["meets_lost_target"]
+    assert rows[("ETU", 3.0)]["meets_mean_target"] is False
+
+
+def test_failed_snapshots_report_the_serving_site(small):
+    """Link errors of +-3 km break many 3-cell snapshots (runaway, iteration limit): each
+    failed one reports its serving cell's site [N-21], so its error is the UE's distance from
+    that site -- finite, never NaN or infinite; converged ones keep the GN fix."""
+    cfg = dataclasses.replace(small, static_cells=(3,))
+    grid = np.asarray(cfg.snr_grid_db)
+    wild = np.tile([3000.0, -3000.0, 0.0], (len(grid), 1))
+    t = nbiot.LinkTable(grid, wild, np.ones_like(wild, bool), np.zeros_like(wild),
+                        np.full(len(grid), 10.0))
+    d = nbiot.static_errors(cfg, {(ch, 0.0): t for ch in cfg.channels})[("EPA", 3)]
+    bad = ~d["converged"]
+    assert bad.any() and np.all(np.isfinite(d["errors"]))
+    np.testing.assert_allclose(d["errors"][bad], d["serving_m"][bad])
+    assert np.all(d["serving_m"] < 2 * cfg.isd_m)
+
+
 def test_error_free_rstd_tracks_converge(small_dynamic):
     d = small_dynamic[("EPA", 3, 10.0)]
     # noise-free RSTDs of 6 cells: the EKF started at the serving site ends within metres
@@ -363,8 +419,8 @@ def test_error_free_rstd_tracks_converge(small_dynamic):
 
 def test_write_reports_the_errors_it_was_given(small, small_static, small_dynamic, tmp_path):
     """write(result, dir): the tables are the result's errors (percentiles recomputed by sorting,
-    a failed snapshot an infinite error, a run off by 500 m over its final minute lost [N-23]),
-    and the report's headline rows carry them."""
+    a failed snapshot with its fallback's error, a run off by 500 m over its final minute lost
+    [N-23]), and the report's headline rows carry them."""
     import copy
     import json
 
@@ -383,12 +439,13 @@ def test_write_reports_the_errors_it_was_given(small, small_static, small_dynami
     path = nbiot.write(result, tmp_path)
 
     st = pd.read_csv(tmp_path / "static.csv").iloc[0]
-    e = np.sort(np.where(s4["converged"], s4["errors"], np.inf))
+    e = np.sort(s4["errors"])
     n = len(e)
     for p in (50, 67, 90):
         assert st[f"p{p}_m"] == pytest.approx(e[int(np.ceil(p / 100 * n)) - 1])
     assert st.failed_share == pytest.approx(1 / n)
     assert st.mean_converged_m == pytest.approx(np.mean(s4["errors"][:-1]))
+    assert st.mean_m == pytest.approx(np.mean(s4["errors"]))
     assert st.thesis_p90_m == 76.0
     tr = pd.read_csv(tmp_path / "tracking.csv").set_index(["case"])
     assert tr.loc[3, "lost_runs"] == 0.5

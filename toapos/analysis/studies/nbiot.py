@@ -6,8 +6,9 @@ Two levels, as system simulators do (the thesis used a proprietary one):
    each per-sample SINR on a grid, simulate positioning occasions with the band-limited NPRS
    receiver of :mod:`toapos.models.nprs`: N_NPRS = 40 subframes of the cell's NPRS through
    Rayleigh taps of the profile -- block fading for a static UE, Clarke/Jakes time-varying
-   fading at f_D = v f_c / c for a moving one [S-8] -- and white noise; magnitude-averaged
-   correlation [A-6], the first-tap estimator (4.3) with zeta = 0.5, and the peak-to-noise-floor
+   fading at f_D = v f_c / c for a moving one [S-8] -- and white noise; coherently averaged
+   correlation [A-6] (which loses signal, not gains diversity, when the channel changes within
+   the occasion), the first-tap estimator (4.3) with zeta = 0.5, and the peak-to-noise-floor
    detection test [S-7].  Each occasion gives a TOA error, a detection flag and the occasion's
    channel gain: an empirical link table per (channel, speed, SINR).
 2. **System level.** 16 three-sector sites (4 x 4 rhombus, ISD 577 m, radio-distance
@@ -18,9 +19,11 @@ Two levels, as system simulators do (the thesis used a proprietary one):
    strongest heard cells, unique sites first, with the strongest as reference, give the RSTDs
    (4.4)-(4.5); R = diag(s_j^2) + s_ref^2 11^T [A-8] with s the whole spread (standard
    deviation) of the detected link errors at the cell's occasion SINR [S-9].  Estimators (thesis
-   Sec. 4.3.3): damped Gauss-Newton (3.7) on the WNLS cost for snapshots; the EKF of Algorithm 2
-   with the CV model (3.22), chi-square gating of the whole innovation from the first report,
-   and a re-start from the snapshot fix of the report after repeated rejections [S-10].
+   Sec. 4.3.3): damped Gauss-Newton (3.7) on the WNLS cost for snapshots, a failed one
+   reporting its serving cell's site [N-21]; the EKF of Algorithm 2 with the CV model (3.22) and
+   the process noise of the trajectory's turns [S-12], chi-square gating of the whole innovation
+   from the first report, and a re-start from the snapshot fix of the report after repeated
+   rejections [S-10].
 3. **Bound** (thesis Ch. 7.2, future work): the CRLB of NB-IoT OTDOA for the network geometry
    and the SINRs of the chosen cells -- per cell the delay bound of the NPRS at the occasion's
    SINR, combined over the RSTDs with the common-reference R [S-11] -- against the static errors.
@@ -55,6 +58,8 @@ __all__ = [
     "CASES",
     "THESIS_STATIC_P90",
     "THESIS_TABLE_4_3",
+    "MEAN_RATIO_TARGET",
+    "LOST_TARGET",
     "LinkTable",
     "Network",
     "NbiotConfig",
@@ -68,6 +73,7 @@ __all__ = [
     "link_sigma",
     "link_table",
     "make_network",
+    "process_noise_sigma",
     "quick_config",
     "run",
     "select_cells",
@@ -126,6 +132,11 @@ THESIS_TABLE_4_3 = {
 #: Thesis statement S4.1: static 90th-percentile error with 4 cells [m].
 THESIS_STATIC_P90 = {"EPA": 76.0, "ETU": 495.0}
 
+#: The project's acceptance target for Table 4.3 (not the thesis's): per row, the mean over the
+#: thesis's mean within these bounds, and at most ``LOST_TARGET`` of the runs lost [N-23].
+MEAN_RATIO_TARGET = {"EPA": (0.0, 2.0), "ETU": (0.6, 1.5)}
+LOST_TARGET = 0.02
+
 
 @dataclass(frozen=True)
 class NbiotConfig:
@@ -155,6 +166,7 @@ class NbiotConfig:
     num_nprs: int = 40
     nprs_period_ms: float = 160.0
     zeta: float = 0.5
+    averaging: str = "coherent"  # the subframes' correlations: "coherent" or "magnitude" [A-6]
     band_edge_hz: float = nprs.BAND_EDGE_HZ  # receiver channel filter [S-5]
     detect_sigmas: float = 4.5  # detection test margin [S-7]
     carrier_hz: float = chan.CARRIER_HZ  # Doppler f_D = v f_c / c [S-8]
@@ -169,7 +181,7 @@ class NbiotConfig:
     duration_s: float = 600.0  # [N-22]
     turn_every_m: float = 200.0  # trajectory: random heading change every 200 m [N-22]
     max_turn_deg: float = 90.0
-    ekf_sigma_w: float = 1.0  # m/s^2, the thesis's Ch. 5 CV value [S-12]
+    ekf_sigma_w: float | None = None  # m/s^2; None: matched to the trajectory's turns [S-12]
     ekf_p0_std: tuple[float, float] = (500.0, 10.0)  # position [m], velocity [m/s] [N-23]
     gate_probability: float = 0.99  # chi2_{m, p} on the whole innovation [N-5, S-10]
     restart_after: int = 3  # consecutive rejected reports before a re-start [S-10]
@@ -201,6 +213,9 @@ class NbiotConfig:
         if min(self.static_cells) < 3 or max(self.static_cells) > self.max_rstd + 1:
             raise ValueError(f"static_cells must lie in 3..{self.max_rstd + 1}, got "
                              f"{list(self.static_cells)}")
+        nprs._check_averaging(self.averaging)
+        if self.ekf_sigma_w is not None and not self.ekf_sigma_w > 0:
+            raise ValueError(f"ekf_sigma_w must be positive or None, got {self.ekf_sigma_w}")
         if any(v <= 0 for v in self.speeds_kmh):
             raise ValueError(f"speeds_kmh must be positive, got {list(self.speeds_kmh)}")
 
@@ -265,7 +280,7 @@ def link_table(key, config: NbiotConfig, *, quiet: bool = True) -> dict:
     """
     ref = jnp.asarray(nprs.nprs_occasion(1, config.num_nprs))
     rx = nprs.make_receiver(ref, zeta=config.zeta, band_edge_hz=config.band_edge_hz,
-                            detect_sigmas=config.detect_sigmas)
+                            detect_sigmas=config.detect_sigmas, averaging=config.averaging)
     grid = np.asarray(config.snr_grid_db)
     out = {}
     speeds = (0.0, *config.speeds_kmh)
@@ -522,10 +537,16 @@ def static_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True) -> d
     """Static snapshots: damped GN (3.7) on WNLS (3.2c), init at the serving site [N-21],
     and the OTDOA CRLB of every snapshot [S-11].
 
+    A snapshot the estimator reports as failed (not converged: too few rows, collinear sites,
+    the iteration limit, a runaway estimate) falls back to the serving (reference) cell's site,
+    the cell-ID fix a positioning server reports when OTDOA fails [N-21].
+
     Returns:
-        ``{(channel, num_cells): dict(errors (n,), heard (n,), converged (n,), crlb (n,))}``:
-        horizontal errors [m], the number of cells used, the estimator's convergence flag and
-        sqrt(tr CRLB) [m] of the cells used at their occasion SINRs.
+        ``{(channel, num_cells): dict(errors, heard, converged, crlb, serving_m)}``, each
+        ``(n,)``: horizontal errors [m] of the reported fix (GN, or the fallback when not
+        converged), the number of cells used, the estimator's convergence flag, sqrt(tr CRLB)
+        [m] of the cells used at their occasion SINRs, and the distance of the UE from its
+        serving cell's site [m] (the fallback's error).
     """
     from toapos.inference.snapshot import damped_gauss_newton
     from toapos.models.noise import GaussianNoise
@@ -562,16 +583,18 @@ def static_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True) -> d
             _, _, _, _, cov_b = build_reports(net, positions, images, cells, valid,
                                               np.zeros_like(err), bound_sig, m_max)
             crlb = np.asarray(bound(*(jnp.asarray(a) for a in (positions, st, rf, mk, cov_b))))
-            e = np.linalg.norm(np.asarray(res.theta) - positions, axis=-1)
-            out[(ch, k)] = {"errors": e, "heard": mk.sum(axis=1) + 1,
-                            "converged": np.asarray(res.converged), "crlb": crlb}
+            ok = np.asarray(res.converged)
+            fix = np.where(ok[:, None], np.asarray(res.theta), t0)  # cell-ID fallback [N-21]
+            e = np.linalg.norm(fix - positions, axis=-1)
+            out[(ch, k)] = {"errors": e, "heard": mk.sum(axis=1) + 1, "converged": ok,
+                            "crlb": crlb, "serving_m": np.linalg.norm(t0 - positions, axis=-1)}
     return out
 
 
 def _static_receiver(config: NbiotConfig) -> nprs.Receiver:
     ref = jnp.asarray(nprs.nprs_occasion(1, config.num_nprs))
     return nprs.make_receiver(ref, zeta=config.zeta, band_edge_hz=config.band_edge_hz,
-                              detect_sigmas=config.detect_sigmas)
+                              detect_sigmas=config.detect_sigmas, averaging=config.averaging)
 
 
 def crlb_static(static: dict) -> list[dict]:
@@ -579,7 +602,7 @@ def crlb_static(static: dict) -> list[dict]:
     rows = []
     for (ch, k), d in static.items():
         ok = d["converged"]
-        e = np.where(ok, d["errors"], np.inf)
+        e = d["errors"]
         b = d["crlb"]
         q = lambda v, p: float(np.quantile(v, p / 100.0, method="inverted_cdf"))  # noqa: E731
         rows.append({"channel": ch, "cells": k, "crlb_p50_m": q(b, 50), "crlb_p90_m": q(b, 90),
@@ -621,6 +644,23 @@ def trajectory(rng, config: NbiotConfig, speed_kmh: float, period_s: float,
             last = nxt
         pos[i] = p
     return pos
+
+
+def process_noise_sigma(config: NbiotConfig, speed_kmh: float) -> float:
+    """sigma_w [m/s^2] of the EKF's CV model (3.22) at ``speed_kmh`` [S-12].
+
+    ``config.ekf_sigma_w`` when set; otherwise matched to the trajectory [N-22]: a turn by
+    phi ~ U(-a, a) every L metres at speed v changes the velocity by |dv|^2 = 2 v^2 (1 - cos phi),
+    at v / L turns per second, so the velocity diffuses with, per axis,
+    ``q = E|dv|^2 / 2 * v / L = v^3 (1 - sin(a) / a) / L`` [m^2/s^3] -- the white-acceleration
+    density of the CV model, ``sigma_w = sqrt(q)`` (1.03 m/s^2 at 30 km/h, 0.032 at 3 km/h).
+    """
+    if config.ekf_sigma_w is not None:
+        return float(config.ekf_sigma_w)
+    v = speed_kmh / 3.6
+    a = np.radians(config.max_turn_deg)
+    mean_cos = np.sin(a) / a if a > 0 else 1.0
+    return float(np.sqrt(v**3 * (1.0 - mean_cos) / config.turn_every_m))
 
 
 def _num_rstd(case: ReportingCase, config: NbiotConfig, sinr_sorted: np.ndarray,
@@ -859,10 +899,10 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
         y, st, rf, mk, cov, serving = (a.reshape(R_, T_, *a.shape[1:])
                                        for a in (*reports, serving))
         x0 = np.concatenate([serving[:, 0], np.zeros((R_, 2))], axis=1)
-        dyn = constant_velocity(case.period_s, config.ekf_sigma_w)
+        dyn = constant_velocity(case.period_s, process_noise_sigma(config, speed))
 
-        def run_filter(fixes, state, x0=x0, dyn=dyn, cov=cov, y=y, st=st, rf=rf, mk=mk,
-                       serving=serving):
+        def run_filter(fixes, state, x0=x0, dyn=dyn, p0=p0, restart_cov=restart_cov, cov=cov, y=y,
+                       st=st, rf=rf, mk=mk, serving=serving):
             return tuple(np.asarray(a) for a in filt(
                 jnp.asarray(x0), p0, dyn, jnp.asarray(cov), jnp.asarray(y),
                 (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)), jnp.asarray(mk),
@@ -918,13 +958,14 @@ class NbiotResult:
 def _static_rows(static: dict) -> list[dict]:
     rows = []
     for (ch, k), d in static.items():
-        # a snapshot the estimator reports as failed counts as an infinite error: percentiles
-        # above the success rate are then honestly infinite, never a confident wrong number
+        # a failed snapshot carries the error of its cell-ID fallback [N-21]; the share of
+        # them is reported beside the percentiles
         ok = d["converged"]
-        e = np.where(ok, d["errors"], np.inf)
+        e = d["errors"]
         q = lambda p, e=e: float(np.quantile(e, p / 100.0, method="inverted_cdf"))  # noqa: E731
         rows.append({"channel": ch, "cells": k, "p50_m": q(50), "p67_m": q(67), "p90_m": q(90),
-                     "mean_converged_m": float(d["errors"][ok].mean()) if ok.any() else np.nan,
+                     "mean_m": float(e.mean()),
+                     "mean_converged_m": float(e[ok].mean()) if ok.any() else np.nan,
                      "failed_share": float(np.mean(~ok)),
                      "share_fewer_cells_heard": float(np.mean(d["heard"] < k)),
                      "thesis_p90_m": THESIS_STATIC_P90[ch] if k == 4 else float("nan")})
@@ -964,6 +1005,11 @@ def _tracking_rows(config: NbiotConfig, dynamic: dict) -> list[dict]:
             "mean_over_thesis": float(e.mean()) / th[0][vi] if vi is not None else float("nan"),
             "thesis_budget": th[3] if th else "",
         })
+        r = rows[-1]
+        lo, hi = MEAN_RATIO_TARGET.get(ch, (-np.inf, np.inf))
+        ratio = r["mean_over_thesis"]
+        r["meets_mean_target"] = bool(lo <= ratio <= hi) if np.isfinite(ratio) else None
+        r["meets_lost_target"] = bool(r["lost_runs"] <= LOST_TARGET)
     return rows
 
 
@@ -1001,12 +1047,20 @@ def settings(config: NbiotConfig) -> dict:
                        "sector pattern, 46 dBm / 100 PRB, NF 9 dB, v-shift reuse 6 [N-19]",
         "cell selection": "the occasion's SINR (mean SINR + fading gain) ranks the cells [S-6]",
         "detection": f"zeta peak >= (1 + {config.detect_sigmas:g} cv) x noise floor [S-7]",
+        "averaging": f"{config.averaging} average of the N_NPRS correlations [A-6]",
+        "static fallback": "a failed GN snapshot reports its serving cell's site [N-21]",
         "fading": f"Rayleigh taps; block fading when static, Clarke/Jakes at f_D = v f_c / c, "
                   f"f_c = {config.carrier_hz / 1e9:g} GHz, when moving [S-8]",
         "R": f"diag(s_j^2) + s_ref^2 11^T [A-8]; s = sd of the {config.sigma_neighbours} "
              "detected link errors nearest in occasion SINR [S-9], floored at "
              f"{config.sigma_floor_m:g} m",
-        "EKF": f"Algorithm 2, CV with sigma_w = {config.ekf_sigma_w} m/s^2 [S-12], start at the "
+        "EKF": "Algorithm 2, CV with sigma_w = "
+               + (f"{config.ekf_sigma_w} m/s^2" if config.ekf_sigma_w is not None else
+                  "sqrt(v^3 (1 - sin(a)/a) / L), matched to the trajectory's turns ("
+                  + ", ".join(f"{process_noise_sigma(config, v):.3g}"
+                              for v in config.speeds_kmh) + " m/s^2 at "
+                  + "/".join(f"{v:g}" for v in config.speeds_kmh) + " km/h)")
+               + " [S-12], start at the "
                f"serving site with P0 sd {config.ekf_p0_std} [N-23]; chi2 gate p = "
                f"{config.gate_probability} on the whole innovation from the first report; "
                f"re-start from the report's snapshot fix after {config.restart_after} "
@@ -1023,15 +1077,19 @@ def settings(config: NbiotConfig) -> dict:
 #: Per headline number: what it is and the assumptions that drive it.
 _DRIVERS = {
     "static": "[S-6] fading in cell ranking, [S-7] detection test, [S-9] R, link budget "
-              "(shadowing 8 dB, path loss) [N-19], GN start at the serving site [N-21]",
-    "EPA": "[S-7] detection test (no noise reported in deep fades), [S-10] whole-innovation gate, "
-           "re-starts and the plausibility range, [S-12] sigma_w, [S-9] R, [S-8] Doppler, "
-           "trajectory [N-22]; case 1 (3 cells): the two-branch ambiguity of two RSTDs",
-    "ETU": "first-tap bias of unresolved ETU multipath at 180 kHz (4.3); [S-8] Doppler: the "
-           "magnitude average over 40 ms gains time diversity at 10 and 30 km/h (link sd ~200 m "
-           "static, ~63 m at 30 km/h); [S-9] R, [S-10] gate, [A-9] cases 4/5, [A-10]",
-    "lost": "[S-10] re-starts (snapshot fix, plausibility range), [N-23] definition (median of "
-            "the final minute)",
+              "(shadowing 8 dB, path loss) [N-19], GN start at the serving site and the cell-ID "
+              "fallback of failed snapshots [N-21]",
+    "EPA": "[S-12] sigma_w matched to the trajectory's turns (the speed trend), [A-6] coherent "
+           "averaging with [S-8] Doppler (link errors grow with speed), [S-7] detection test, "
+           "[S-10] gate and re-starts, [S-9] R, trajectory [N-22]; case 1 (3 cells): the "
+           "first minutes from the serving site and the two-branch ambiguity of two RSTDs",
+    "ETU": "first-tap bias of unresolved ETU multipath at 180 kHz (4.3); [A-6] coherent "
+           "averaging with [S-8] Doppler (40 ms at 30 km/h keeps 0.14 of the coherent gain); "
+           "[S-12] sigma_w matched to the trajectory's turns; [S-9] R, [S-10] gate, [A-9] "
+           "cases 4/5, [A-10]",
+    "lost": "[N-23] definition (median of the final minute above 200 m, channel-independent); "
+            "[S-12] sigma_w (a stiff 3 km/h filter drifts slowly after a turn), [S-10] "
+            "re-starts; 2 RSTDs in ETU (cases 1, 5)",
     "crlb": "[S-11] single-path delay bound at the occasion SINR (no multipath), [S-6] "
             "selection",
 }
@@ -1077,12 +1135,14 @@ def write(result: NbiotResult, out_dir: str | Path) -> Path:
         f"EPA/ETU channels; {config.lattice ** 2} sites x {len(config.sector_azimuths_deg)} cells,"
         f" ISD {config.isd_m:g} m with wrap-around; {config.runs} Monte Carlo runs per curve. "
         "Link level: the band-limited NPRS receiver of `toapos.models.nprs` (first-tap threshold "
-        "0.5 (4.3), magnitude-averaged correlation [A-6], peak-to-noise-floor detection [S-7]) "
+        f"0.5 (4.3), {config.averaging} averaging of the subframes' correlations [A-6], "
+        "peak-to-noise-floor detection [S-7]) "
         "over Rayleigh taps, block-fading when static and Clarke/Jakes-fading at the UE speed "
         "[S-8]. System level: link budget, per report one occasion per cell whose fading gain "
         "enters the SINR that ranks the cells [S-6], RSTDs of the K strongest heard cells, "
         "R from the whole spread of the link errors [S-9], damped Gauss-Newton snapshots and the "
-        "EKF of Algorithm 2 with whole-innovation gating and re-starts [S-10]."
+        "EKF of Algorithm 2 with the process noise of the trajectory's turns [S-12], "
+        "whole-innovation gating and re-starts [S-10]."
     )
     report.heading("Headline numbers and the assumptions that drive them")
     report.table(_headlines(result), floatfmt=".3g")
@@ -1108,16 +1168,16 @@ def write(result: NbiotResult, out_dir: str | Path) -> Path:
         series = []
         for i, k in enumerate(config.static_cells):
             d = result.static[(ch, k)]
-            series.append((np.where(d["converged"], d["errors"], np.inf),
-                           f"{k} cells ({100 * np.mean(~d['converged']):.0f}% failed)",
+            series.append((d["errors"],
+                           f"{k} cells ({100 * np.mean(~d['converged']):.0f}% cell-ID fallback)",
                            {"color": f"C{i}"}))
             series.append((d["crlb"], f"CRLB, {k} cells", {"color": f"C{i}", "ls": ":"}))
         panels.append((f"static, {ch}", series))
     report.figure(plots.plot_cdf_panels(panels, xlim=(0.3, 1e4)), "nbiot_static_cdf",
                   "Fig. 4.3 with the bound: CDFs of the static horizontal error (damped "
                   "Gauss-Newton, WNLS with correlated R) by the number of measured cells (solid; "
-                  "failed snapshots count as infinite errors), and of the OTDOA CRLB of the same "
-                  "snapshots (dotted) [S-11].")
+                  "a failed snapshot reports its serving cell's site [N-21]), and of the OTDOA "
+                  "CRLB of the same snapshots (dotted) [S-11].")
     vmax = max(config.speeds_kmh)
     report.figure(plots.plot_error_band([
         (f"EKF, case 1, {vmax:g} km/h, {ch} ({config.runs} runs)",
@@ -1141,8 +1201,11 @@ def write(result: NbiotResult, out_dir: str | Path) -> Path:
         report.figure(plots.plot_cdf_panels(panels), name, caption)
     report.heading("Static positioning")
     report.text("Horizontal errors of damped Gauss-Newton initialised at the serving site. "
-                "`failed_share`: snapshots the estimator reports as not converged (they count as "
-                "infinite errors in the percentiles); `share_fewer_cells_heard`: snapshots where "
+                "`failed_share`: snapshots the estimator reports as not converged (collinear "
+                "sites, the iteration limit or a runaway estimate); they report the serving "
+                "cell's site, the cell-ID fallback [N-21], and enter the percentiles and `mean_m` "
+                "with its error (`mean_converged_m` leaves them out); "
+                "`share_fewer_cells_heard`: snapshots where "
                 "fewer cells than asked were heard (failure mode S4.2). The thesis reports 76 m "
                 "(EPA) and 495 m (ETU) as 90th percentiles with 4 cells (S4.1).")
     report.table(static_df, floatfmt=".3g")
@@ -1163,8 +1226,18 @@ def write(result: NbiotResult, out_dir: str | Path) -> Path:
                 "`restarts_per_run` the re-starts from a snapshot fix [S-10]. Thesis rows are "
                 "taken as cases 1..5 in printed order [A-22]; compare by case definition, and "
                 "expect orders of magnitude, not digits: the thesis's system simulator is not "
-                "public.")
+                "public. `meets_mean_target` / `meets_lost_target`: the project's acceptance "
+                "target (EPA mean at most 2x the thesis's, ETU mean within 0.6-1.5x, at most 2 % "
+                "of the runs lost), not a thesis statement.")
     report.table(dyn_df, floatfmt=".3g")
+    misses = [r for r in result.tracking_rows
+              if r["meets_mean_target"] is False or not r["meets_lost_target"]]
+    report.text("Rows missing the target: " + ("none." if not misses else "; ".join(
+        f"{r['channel']} case {r['case']} at {r['speed_kmh']:g} km/h ("
+        + ", ".join(x for x in (
+            None if r["meets_mean_target"] is not False else f"mean {r['mean_over_thesis']:.2f}x",
+            None if r["meets_lost_target"] else f"{100 * r['lost_runs']:.0f}% lost") if x)
+        + ")" for r in misses) + "."))
     report.heading("Configuration")
     report.text("Every setting (also in `config.json`); tagged entries are not from the thesis:")
     report.table([{"setting": k, "value": v} for k, v in cfg["not_from_thesis"].items()])
@@ -1200,6 +1273,13 @@ def _headlines(result: NbiotResult) -> list[dict]:
         rows.append({"number": f"Table 4.3 {ch}: lost runs, worst row",
                      "ours": f"{100 * max(r['lost_runs'] for r in tr):.1f}%",
                      "thesis": "not reported", "driven by": _DRIVERS["lost"]})
+        lo, hi = MEAN_RATIO_TARGET.get(ch, (-np.inf, np.inf))
+        rows.append({"number": f"Table 4.3 {ch}: rows meeting the target (mean / thesis in "
+                               f"[{lo:g}, {hi:g}]; lost runs <= {100 * LOST_TARGET:g}%)",
+                     "ours": f"mean {sum(bool(r['meets_mean_target']) for r in tr)}/{len(tr)}, "
+                             f"lost {sum(r['meets_lost_target'] for r in tr)}/{len(tr)}",
+                     "thesis": "project target", "driven by": _DRIVERS[ch] + "; lost: "
+                     + _DRIVERS["lost"]})
     for r in result.crlb_rows:
         if r["cells"] == 4:
             rows.append({"number": f"static median error / CRLB, 4 cells, {r['channel']}",
