@@ -8,14 +8,12 @@ from scipy import stats
 
 from toapos.analysis.checks import (
     ecdf_band,
-    ecdf_figure,
     histogram_bins,
-    histogram_figure,
     ks_statistic,
-    pit_figure,
     pit_histogram,
     pit_values,
 )
+from toapos.analysis.plots import ecdf_figure, histogram_figure, pit_figure
 from toapos.inference.mixture_fit import MixtureFit
 from toapos.models.noise import mixture_distribution, mixture_params
 

@@ -110,3 +110,22 @@ def test_layers_import_downward_only():
     bad = upward_imports()
     assert not bad, ("upward imports (layers: models <- inference <- analysis <- cli; io, "
                      "constants, _progress, _cells below all):\n" + "\n".join(bad))
+
+
+#: The modules that may import matplotlib: the figures, and the two PNG writers (saving only).
+FIGURE_MODULES = {"toapos.analysis.plots", "toapos.analysis.report", "toapos.cli._shared"}
+
+
+def test_figures_are_drawn_in_one_module():
+    drawing = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        name = module_name(path)
+        for line, target in imports(path.read_text(encoding="utf-8"), name,
+                                    path.name == "__init__.py"):
+            if target.split(".")[0] == "matplotlib" and name not in FIGURE_MODULES:
+                drawing.append(f"{path.relative_to(ROOT)}:{line}: imports {target}")
+    assert not drawing, "figures belong in toapos/analysis/plots.py:\n" + "\n".join(drawing)
+    # the writers only save and close: no axes are drawn outside plots.py
+    for name in FIGURE_MODULES - {"toapos.analysis.plots"}:
+        source = (ROOT / (name.replace(".", "/") + ".py")).read_text(encoding="utf-8")
+        assert "subplots" not in source and ".plot(" not in source, name

@@ -8,23 +8,21 @@
   right; :func:`pit_histogram` counts them.
 - :func:`ecdf_band`: pointwise posterior predictive band of the empirical CDF (replicated data
   sets from the posterior predictive, one per draw).
-- Figures: :func:`histogram_figure` (Fig. 6.6: density histogram with every method's pdf,
-  [A-31]), :func:`ecdf_figure` (Fig. 6.7: ECDF against every method's CDF, predictive bands for
-  the Bayesian methods), :func:`pit_figure`.
+- :func:`marginal_cdf`, :func:`marginal_pdf`: a fit's CDF and pdf on one coordinate.
+- The figures of these checks (Fig. 6.6 histogram with every method's pdf [A-31], Fig. 6.7
+  ECDF with predictive bands, PIT panels) are drawn in :mod:`toapos.analysis.plots`
+  (``histogram_figure``, ``ecdf_figure``, ``pit_figure``); the old names here resolve there.
 
 A fit's outlier background (``MixtureFit.background``, [N-36]) is part of its CDF, PIT and pdf
 here: ``w0 U(a, b) + (1 - w0) sum_k pi_k N`` per marginal (a box's marginal is uniform).
 
-Matplotlib lives here (analysis), never in models/inference.
+This module imports no matplotlib.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-
 import jax
 import jax.numpy as jnp
-import matplotlib.pyplot as plt
 import numpy as np
 from scipy import stats
 
@@ -39,20 +37,15 @@ from toapos.models.noise import (
 
 __all__ = [
     "ecdf_band",
-    "ecdf_figure",
     "histogram_bins",
-    "histogram_figure",
     "ks_statistic",
     "marginal",
     "marginal_background",
-    "pit_figure",
+    "marginal_cdf",
+    "marginal_pdf",
     "pit_histogram",
     "pit_values",
 ]
-
-# thesis colours of Fig. 6.7 (QB red, EM blue, Gibbs black), NUTS added in green-free purple
-METHOD_COLOURS = {"qb": "tab:red", "em": "tab:blue", "gibbs": "black", "nuts": "tab:purple"}
-
 
 def _params(fit_or_params) -> MixtureParams:
     if isinstance(fit_or_params, MixtureFit):
@@ -92,9 +85,16 @@ def _cdf(params: MixtureParams, x: np.ndarray, background=None) -> np.ndarray:
     return np.asarray(_mixture_cdf(p, jnp.asarray(x), background))
 
 
-def _marginal_cdf(fit_or_params, dim: int, x: np.ndarray) -> np.ndarray:
-    """CDF of coordinate ``dim`` of a fit, its outlier background included."""
+def marginal_cdf(fit_or_params, dim: int, x: np.ndarray) -> np.ndarray:
+    """CDF of coordinate ``dim`` of a fit at ``x`` ``(G,)``, its outlier background included."""
     return _cdf(marginal(fit_or_params, dim), x, marginal_background(fit_or_params, dim))
+
+
+def marginal_pdf(fit_or_params, dim: int, x: np.ndarray) -> np.ndarray:
+    """Density of coordinate ``dim`` of a fit at ``x`` ``(G,)`` [1/unit], background included."""
+    m = MixtureParams(*(jnp.asarray(a) for a in marginal(fit_or_params, dim)))
+    log_p = _mixture_log_prob(m, jnp.asarray(x)[:, None], marginal_background(fit_or_params, dim))
+    return np.exp(np.asarray(log_p))
 
 
 def pit_values(fit_or_params, data) -> np.ndarray:
@@ -108,7 +108,7 @@ def pit_values(fit_or_params, data) -> np.ndarray:
         ``(N, D)`` values in [0, 1].
     """
     x = _data(data)
-    return np.stack([_marginal_cdf(fit_or_params, j, x[:, j]) for j in range(x.shape[1])], -1)
+    return np.stack([marginal_cdf(fit_or_params, j, x[:, j]) for j in range(x.shape[1])], -1)
 
 
 def ks_statistic(fit_or_params, data) -> dict:
@@ -126,7 +126,7 @@ def ks_statistic(fit_or_params, data) -> dict:
     x = _data(data)
     per = []
     for j in range(x.shape[1]):
-        res = stats.kstest(x[:, j], lambda v, j=j: _marginal_cdf(fit_or_params, j, np.asarray(v)))
+        res = stats.kstest(x[:, j], lambda v, j=j: marginal_cdf(fit_or_params, j, np.asarray(v)))
         per.append({"dim": j, "statistic": float(res.statistic), "pvalue": float(res.pvalue)})
     return {
         "statistic": max(r["statistic"] for r in per),
@@ -199,149 +199,14 @@ def histogram_bins(x: np.ndarray, binwidth: float | None = 1.0, max_bins: int = 
     return np.histogram_bin_edges(x, bins="fd")[: max_bins + 1]
 
 
-def _label(name: str, fit_or_params) -> str:
-    return name.upper() if name in METHOD_COLOURS else name
+_FIGURES = ("histogram_figure", "ecdf_figure", "pit_figure")
 
 
-def histogram_figure(
-    data,
-    fits: Mapping[str, object],
-    *,
-    dim: int = 0,
-    binwidth: float | None = 1.0,
-    unit: str = "m",
-    title: str = "",
-    limits: tuple[float, float] | None = None,
-):
-    """Density histogram of the data with each fit's mixture pdf (thesis Fig. 6.6, [A-31]).
+def __getattr__(name):
+    # the figures live with the other figures (analysis/plots.py); imported on use so that the
+    # checks stay free of matplotlib
+    if name in _FIGURES:
+        from toapos.analysis import plots
 
-    Args:
-        data: ``(N,)`` or ``(N, D)``; the histogram shows coordinate ``dim``.
-        fits: method name -> :class:`MixtureFit` or ``MixtureParams``.
-        binwidth: bin width [unit] (1 m in the thesis); see :func:`histogram_bins`.
-        limits: ``(low, high)``: show only this range (e.g. without gross outliers); the bars
-            stay densities of all N rows, as the pdfs.
-
-    Returns:
-        a matplotlib Figure.
-    """
-    x_all = _data(data)[:, dim]
-    x = x_all if limits is None else x_all[(x_all >= limits[0]) & (x_all <= limits[1])]
-    edges = histogram_bins(x, binwidth)
-    fig, ax = plt.subplots(figsize=(7, 4))
-    scale = np.full(x.size, 1.0 / (x_all.size * np.diff(edges).mean()))
-    ax.hist(x, bins=edges, weights=scale, color="0.8", edgecolor="0.6",
-            label=f"data (N={x_all.size}" + ("" if x.size == x_all.size
-                                               else f", {x.size} shown") + ")")
-    grid = np.linspace(edges[0], edges[-1], 800)
-    for name, f in fits.items():
-        m = MixtureParams(*(jnp.asarray(a) for a in marginal(f, dim)))
-        pdf = np.exp(np.asarray(_mixture_log_prob(m, jnp.asarray(grid)[:, None],
-                                                  marginal_background(f, dim))))
-        ax.plot(grid, pdf, color=METHOD_COLOURS.get(name), lw=1.6, label=_label(name, f))
-    ax.set_xlabel(f"error [{unit}]")
-    ax.set_ylabel(f"density [1/{unit}]")
-    ax.set_title(title or "Histogram and fitted mixture densities")
-    ax.legend(frameon=False)
-    fig.tight_layout()
-    return fig
-
-
-def ecdf_figure(
-    data,
-    fits: Mapping[str, object],
-    *,
-    dim: int = 0,
-    bands: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
-    unit: str = "m",
-    title: str = "",
-    limits: tuple[float, float] | None = None,
-):
-    """Empirical CDF against each fit's CDF, with predictive bands (thesis Fig. 6.7).
-
-    Args:
-        data: ``(N,)`` or ``(N, D)``.
-        fits: method name -> fit or params.
-        bands: method name -> ``(grid, lower, upper)`` from :func:`ecdf_band`.
-        limits: ``(low, high)``: show only this range; the ECDF is still that of all rows.
-
-    Returns:
-        a matplotlib Figure.
-    """
-    x = np.sort(_data(data)[:, dim])
-    fig, ax = plt.subplots(figsize=(7, 4))
-    lo, hi = (x[0], x[-1]) if limits is None else limits
-    grid = np.linspace(lo, hi, 800)
-    for name, (g, band_lo, band_hi) in (bands or {}).items():
-        ax.fill_between(
-            g,
-            band_lo,
-            band_hi,
-            step="post",
-            color=METHOD_COLOURS.get(name, "0.5"),
-            alpha=0.15,
-            label=f"{_label(name, None)} 90% predictive band",
-        )
-    ax.step(
-        x,
-        np.arange(1, x.size + 1) / x.size,
-        where="post",
-        color="tab:green",
-        lw=2,
-        label="empirical CDF",
-    )
-    for name, f in fits.items():
-        ax.plot(
-            grid,
-            _marginal_cdf(f, dim, grid),
-            color=METHOD_COLOURS.get(name),
-            lw=1.2,
-            ls="--",
-            label=_label(name, f),
-        )
-    ax.set_xlabel(f"error [{unit}]")
-    ax.set_ylabel("cumulative probability")
-    ax.set_ylim(0, 1)
-    ax.set_xlim(lo, hi)
-    ax.set_title(title or "Empirical CDF and fitted mixture CDFs")
-    ax.legend(frameon=False, loc="lower right")
-    fig.tight_layout()
-    return fig
-
-
-def pit_figure(pits: Mapping[str, np.ndarray], *, num_bins: int = 10, title: str = ""):
-    """PIT histograms, one panel per method, with the uniform level and its 95% binomial band.
-
-    Args:
-        pits: method name -> PIT values ``(N,)`` or ``(N, D)`` (all marginals pooled).
-
-    Returns:
-        a matplotlib Figure.
-    """
-    names = list(pits)
-    fig, axes = plt.subplots(
-        1, len(names), figsize=(3.2 * len(names), 3), squeeze=False, sharey=True
-    )
-    for ax, name in zip(axes[0], names, strict=True):
-        counts, edges = pit_histogram(pits[name], num_bins)
-        n = counts.sum()
-        p = 1.0 / num_bins
-        ax.bar(
-            edges[:-1],
-            counts / n * num_bins,
-            width=np.diff(edges),
-            align="edge",
-            color=METHOD_COLOURS.get(name, "0.5"),
-            alpha=0.6,
-            edgecolor="white",
-        )
-        half = 1.96 * np.sqrt(p * (1 - p) / n) * num_bins
-        ax.axhspan(1 - half, 1 + half, color="0.85", zorder=0)
-        ax.axhline(1.0, color="0.3", lw=1)
-        ax.set_title(_label(name, None))
-        ax.set_xlabel("PIT  F(e)")
-    axes[0][0].set_ylabel("density")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return fig
+        return getattr(plots, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

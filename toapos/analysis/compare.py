@@ -15,15 +15,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from toapos.analysis.checks import (
-    ecdf_band,
-    ecdf_figure,
-    histogram_figure,
-    ks_statistic,
-    pit_figure,
-    pit_values,
-)
+from toapos.analysis.checks import ecdf_band, ks_statistic, pit_values
 from toapos.analysis.diagnostics import mixture_inference_data, summary_table, waic_loo
+from toapos.analysis.plots import ecdf_figure, histogram_figure, pit_figure
 from toapos.analysis.report import Report
 from toapos.inference.em import gross_outliers
 from toapos.inference.mixture_fit import fit_mixture, fit_record

@@ -7,7 +7,7 @@ saving is the caller's job (``report.figure(fig, name, caption)``).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import matplotlib
@@ -18,8 +18,19 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
+from toapos.analysis.checks import (  # noqa: E402
+    histogram_bins,
+    marginal_cdf,
+    marginal_pdf,
+    pit_histogram,
+)
+
 __all__ = [
     "COMPONENT_COLOURS",
+    "METHOD_COLOURS",
+    "ecdf_figure",
+    "histogram_figure",
+    "pit_figure",
     "plot_bank_weights",
     "plot_cdf_panels",
     "error_cdf_figure",
@@ -33,11 +44,13 @@ __all__ = [
     "plot_mixture_samples",
     "plot_nbiot_layout",
     "plot_objective_traces",
+    "plot_percentile_bars",
     "plot_rmse_against_bound",
     "plot_rmse_over_time",
     "plot_selection",
     "plot_track_cdfs",
     "plot_track_map",
+    "plot_track_panels",
     "plot_trajectory_scatter",
     "plot_two_bs_crlb",
     "plot_two_bs_geometry",
@@ -705,6 +718,59 @@ def plot_track_map(tables: dict, stations: pd.DataFrame, *, ue: str = "0",
     return fig
 
 
+def plot_track_panels(tables: dict, stations: pd.DataFrame, *, period_s: float):
+    """One panel per track table: its truth, its estimates and the stations (cf. Fig. 5.12).
+
+    Args:
+        tables: ``{panel title: track table}``; a bank's table is drawn by its state selection
+            (``x_sel_m``, ``y_sel_m``), any other by ``x_m``, ``y_m``.
+        stations: the log's stations (``station``, ``x_m``, ``y_m``).
+        period_s: the report period of the estimates [s] (legend).
+    """
+    fig, axes = plt.subplots(1, len(tables), figsize=(6 * len(tables), 5.5), sharex=True,
+                             sharey=True, squeeze=False)
+    axes = axes[0]
+    xy = stations[["x_m", "y_m"]].to_numpy(float)
+    for ax, (label, df) in zip(axes, tables.items(), strict=True):
+        bank = "x_sel_m" in df
+        col = ("x_sel_m", "y_sel_m") if bank else ("x_m", "y_m")
+        ax.plot(df["true_x_m"], df["true_y_m"], "-", color="tab:green", lw=2.5, label="truth")
+        ax.plot(df[col[0]], df[col[1]], ".", color="black", ms=2,
+                label=f"estimate (T = {period_s:g} s)")
+        ax.plot(xy[:, 0], xy[:, 1], "^", color="tab:red", ms=9, label="stations")
+        for name, (x, y) in zip(stations["station"], xy, strict=True):
+            ax.annotate(str(name), (x, y), textcoords="offset points", xytext=(5, 5))
+        ax.set_title(label + (" (state selection)" if bank else ""))
+        ax.set_xlabel("x [m]")
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("y [m]")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3, bbox_to_anchor=(0.5, -0.02))
+    return fig
+
+
+def plot_percentile_bars(rows: Sequence[dict], levels: Sequence[str], *,
+                         title: str = "Position error percentiles"):
+    """Grouped bars: one group per percentile column ``levels`` (e.g. ``"95 % [m]"``), one bar
+    per row (labelled by its ``"estimator"``), each bar with its value."""
+    fig, ax = plt.subplots(figsize=(6.0, 3.6))
+    width = 0.8 / len(rows)
+    x = np.arange(len(levels))
+    for i, r in enumerate(rows):
+        vals = [r[k] for k in levels]
+        bars = ax.bar(x + (i - (len(rows) - 1) / 2) * width, vals, width, label=r["estimator"])
+        ax.bar_label(bars, fmt="%.1f", fontsize=8)
+    ax.set_xticks(x, [lv.replace(" [m]", "") for lv in levels])
+    ax.set_xlabel("error percentile")
+    ax.set_ylabel("horizontal error [m]")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.margins(y=0.15)
+    fig.tight_layout()
+    return fig
+
+
 def error_cdf_figure(errors_by_label: dict, *, title: str = "Horizontal position error CDF",
                      xmax: float | None = None):
     """One figure with the empirical error CDF of each labelled error set; returns the Figure.
@@ -792,5 +858,162 @@ def plot_crlb_map(
     ax.legend(loc="upper right", fontsize=8)
     sig = {"toa": 8.0} | (sigma or {})
     ax.set_title(title or f"CRLB map: {'+'.join(kinds)}, sigma = {sig['toa']:g} m")
+    fig.tight_layout()
+    return fig
+
+
+# ---- mixture fit checks (thesis Figs 6.6, 6.7; numbers from toapos.analysis.checks) ----
+
+#: Thesis colours of Fig. 6.7 (QB red, EM blue, Gibbs black), NUTS added in green-free purple.
+METHOD_COLOURS = {"qb": "tab:red", "em": "tab:blue", "gibbs": "black", "nuts": "tab:purple"}
+
+
+def _as_columns(data) -> np.ndarray:
+    x = np.asarray(data, dtype=np.float64)
+    return x[:, None] if x.ndim == 1 else x
+
+
+def _label(name: str, fit_or_params) -> str:  # noqa: ARG001
+    return name.upper() if name in METHOD_COLOURS else name
+
+
+def histogram_figure(
+    data,
+    fits: Mapping[str, object],
+    *,
+    dim: int = 0,
+    binwidth: float | None = 1.0,
+    unit: str = "m",
+    title: str = "",
+    limits: tuple[float, float] | None = None,
+):
+    """Density histogram of the data with each fit's mixture pdf (thesis Fig. 6.6, [A-31]).
+
+    Args:
+        data: ``(N,)`` or ``(N, D)``; the histogram shows coordinate ``dim``.
+        fits: method name -> :class:`MixtureFit` or ``MixtureParams``.
+        binwidth: bin width [unit] (1 m in the thesis); see :func:`histogram_bins`.
+        limits: ``(low, high)``: show only this range (e.g. without gross outliers); the bars
+            stay densities of all N rows, as the pdfs.
+
+    Returns:
+        a matplotlib Figure.
+    """
+    x_all = _as_columns(data)[:, dim]
+    x = x_all if limits is None else x_all[(x_all >= limits[0]) & (x_all <= limits[1])]
+    edges = histogram_bins(x, binwidth)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    scale = np.full(x.size, 1.0 / (x_all.size * np.diff(edges).mean()))
+    ax.hist(x, bins=edges, weights=scale, color="0.8", edgecolor="0.6",
+            label=f"data (N={x_all.size}" + ("" if x.size == x_all.size
+                                               else f", {x.size} shown") + ")")
+    grid = np.linspace(edges[0], edges[-1], 800)
+    for name, f in fits.items():
+        ax.plot(grid, marginal_pdf(f, dim, grid), color=METHOD_COLOURS.get(name), lw=1.6,
+                label=_label(name, f))
+    ax.set_xlabel(f"error [{unit}]")
+    ax.set_ylabel(f"density [1/{unit}]")
+    ax.set_title(title or "Histogram and fitted mixture densities")
+    ax.legend(frameon=False)
+    fig.tight_layout()
+    return fig
+
+
+def ecdf_figure(
+    data,
+    fits: Mapping[str, object],
+    *,
+    dim: int = 0,
+    bands: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
+    unit: str = "m",
+    title: str = "",
+    limits: tuple[float, float] | None = None,
+):
+    """Empirical CDF against each fit's CDF, with predictive bands (thesis Fig. 6.7).
+
+    Args:
+        data: ``(N,)`` or ``(N, D)``.
+        fits: method name -> fit or params.
+        bands: method name -> ``(grid, lower, upper)`` from :func:`ecdf_band`.
+        limits: ``(low, high)``: show only this range; the ECDF is still that of all rows.
+
+    Returns:
+        a matplotlib Figure.
+    """
+    x = np.sort(_as_columns(data)[:, dim])
+    fig, ax = plt.subplots(figsize=(7, 4))
+    lo, hi = (x[0], x[-1]) if limits is None else limits
+    grid = np.linspace(lo, hi, 800)
+    for name, (g, band_lo, band_hi) in (bands or {}).items():
+        ax.fill_between(
+            g,
+            band_lo,
+            band_hi,
+            step="post",
+            color=METHOD_COLOURS.get(name, "0.5"),
+            alpha=0.15,
+            label=f"{_label(name, None)} 90% predictive band",
+        )
+    ax.step(
+        x,
+        np.arange(1, x.size + 1) / x.size,
+        where="post",
+        color="tab:green",
+        lw=2,
+        label="empirical CDF",
+    )
+    for name, f in fits.items():
+        ax.plot(
+            grid,
+            marginal_cdf(f, dim, grid),
+            color=METHOD_COLOURS.get(name),
+            lw=1.2,
+            ls="--",
+            label=_label(name, f),
+        )
+    ax.set_xlabel(f"error [{unit}]")
+    ax.set_ylabel("cumulative probability")
+    ax.set_ylim(0, 1)
+    ax.set_xlim(lo, hi)
+    ax.set_title(title or "Empirical CDF and fitted mixture CDFs")
+    ax.legend(frameon=False, loc="lower right")
+    fig.tight_layout()
+    return fig
+
+
+def pit_figure(pits: Mapping[str, np.ndarray], *, num_bins: int = 10, title: str = ""):
+    """PIT histograms, one panel per method, with the uniform level and its 95% binomial band.
+
+    Args:
+        pits: method name -> PIT values ``(N,)`` or ``(N, D)`` (all marginals pooled).
+
+    Returns:
+        a matplotlib Figure.
+    """
+    names = list(pits)
+    fig, axes = plt.subplots(
+        1, len(names), figsize=(3.2 * len(names), 3), squeeze=False, sharey=True
+    )
+    for ax, name in zip(axes[0], names, strict=True):
+        counts, edges = pit_histogram(pits[name], num_bins)
+        n = counts.sum()
+        p = 1.0 / num_bins
+        ax.bar(
+            edges[:-1],
+            counts / n * num_bins,
+            width=np.diff(edges),
+            align="edge",
+            color=METHOD_COLOURS.get(name, "0.5"),
+            alpha=0.6,
+            edgecolor="white",
+        )
+        half = 1.96 * np.sqrt(p * (1 - p) / n) * num_bins
+        ax.axhspan(1 - half, 1 + half, color="0.85", zorder=0)
+        ax.axhline(1.0, color="0.3", lw=1)
+        ax.set_title(_label(name, None))
+        ax.set_xlabel("PIT  F(e)")
+    axes[0][0].set_ylabel("density")
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
     return fig

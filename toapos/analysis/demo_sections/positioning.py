@@ -52,34 +52,10 @@ def _summary_row(label: str, table: pd.DataFrame) -> dict:
             "90 % [m]": s["p90_m"], "95 % [m]": s["p95_m"]}
 
 
-def _percentile_bars(rows: list[dict]):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    levels = ["67 % [m]", "90 % [m]", "95 % [m]"]
-    fig, ax = plt.subplots(figsize=(6.0, 3.6))
-    width = 0.8 / len(rows)
-    x = np.arange(len(levels))
-    for i, r in enumerate(rows):
-        vals = [r[k] for k in levels]
-        bars = ax.bar(x + (i - (len(rows) - 1) / 2) * width, vals, width, label=r["estimator"])
-        ax.bar_label(bars, fmt="%.1f", fontsize=8)
-    ax.set_xticks(x, [lv.replace(" [m]", "") for lv in levels])
-    ax.set_xlabel("error percentile")
-    ax.set_ylabel("horizontal error [m]")
-    ax.set_title("Position error percentiles")
-    ax.legend(fontsize=8)
-    ax.margins(y=0.15)
-    fig.tight_layout()
-    return fig
-
-
 def add_section(report: Report, ctx) -> None:
     """Add the positioning section: GN vs robust ML on the campaign, CDFs, percentiles, CRLB map."""
     from toapos.analysis.locate import DEFAULT_SIGMA, locate
-    from toapos.analysis.plots import error_cdf_figure, plot_crlb_map
+    from toapos.analysis.plots import error_cdf_figure, plot_crlb_map, plot_percentile_bars
 
     t0 = time.perf_counter()
 
@@ -131,7 +107,8 @@ def add_section(report: Report, ctx) -> None:
     report.figure(error_cdf_figure(errors, title="Campaign: horizontal position error CDF"),
                   "positioning_error_cdf",
                   "Empirical CDFs of the horizontal position error, both estimators.")
-    report.figure(_percentile_bars(rows), "positioning_percentiles",
+    report.figure(plot_percentile_bars(rows, ["67 % [m]", "90 % [m]", "95 % [m]"]),
+                  "positioning_percentiles",
                   "67/90/95 % horizontal errors side by side.")
     st_xy = ctx.log.stations[["x_m", "y_m"]].to_numpy(dtype=float)
     truth = gn[["true_x_m", "true_y_m"]].to_numpy(dtype=float)

@@ -46,12 +46,7 @@ def _stats(label, period, df, col):
 
 def add_section(report: Report, ctx) -> None:
     """Add the tracking section to the demo report (see the module docstring)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from toapos.analysis.plots import plot_track_cdfs
+    from toapos.analysis.plots import plot_track_cdfs, plot_track_panels
     from toapos.analysis.track import track
 
     report.heading("Tracking: Gaussian and NLOS-aware filters, all stations and two stations")
@@ -133,23 +128,8 @@ def add_section(report: Report, ctx) -> None:
 
     # map: GPS track with the estimates (cf. Fig. 5.12)
     kind = "NLOS-aware" if model is not None else "Gaussian"
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5.5), sharex=True, sharey=True)
-    xy = stations[["x_m", "y_m"]].to_numpy(float)
-    panels = ((f"EKF, {kind}", ("x_m", "y_m")), (f"bank, {kind}", ("x_sel_m", "y_sel_m")))
-    for ax, (label, col) in zip(axes, panels, strict=True):
-        df = runs[(label, period)]
-        ax.plot(df["true_x_m"], df["true_y_m"], "-", color="tab:green", lw=2.5, label="truth")
-        ax.plot(df[col[0]], df[col[1]], ".", color="black", ms=2,
-                label=f"estimate (T = {period:g} s)")
-        ax.plot(xy[:, 0], xy[:, 1], "^", color="tab:red", ms=9, label="stations")
-        for name, (x, y) in zip(stations["station"], xy, strict=True):
-            ax.annotate(str(name), (x, y), textcoords="offset points", xytext=(5, 5))
-        ax.set_title(label + (" (state selection)" if "bank" in label else ""))
-        ax.set_xlabel("x [m]")
-        ax.set_aspect("equal")
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("y [m]")
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=3, bbox_to_anchor=(0.5, -0.02))
+    fig = plot_track_panels({f"EKF, {kind}": runs[(f"EKF, {kind}", period)],
+                             f"bank, {kind}": runs[(f"bank, {kind}", period)]},
+                            stations, period_s=period)
     report.figure(fig, "tracking_map", "Estimated tracks over the true drive (cf. Fig. 5.12)")
     ctx.shared["tracking"] = {"rows": rows}
