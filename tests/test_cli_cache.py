@@ -22,12 +22,16 @@ def test_cache_directory_precedence(monkeypatch, tmp_path):
         assert cli.compilation_cache_dir() is None
 
 
+_CACHE_SETTINGS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+                   "jax_persistent_cache_min_entry_size_bytes")
+
+
 @pytest.fixture
 def restore_cache_config():
+    before = {name: getattr(jax.config, name) for name in _CACHE_SETTINGS}
     yield
-    jax.config.update("jax_compilation_cache_dir", None)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    for name, value in before.items():
+        jax.config.update(name, value)
     cc.reset_cache()
 
 
@@ -47,5 +51,6 @@ def test_uncreatable_directory_leaves_the_cache_off(monkeypatch, tmp_path, resto
     blocker.write_text("not a directory")
     monkeypatch.delenv("TOAPOS_NO_CACHE", raising=False)
     monkeypatch.setenv("TOAPOS_CACHE_DIR", str(blocker / "jax"))
+    before = jax.config.jax_compilation_cache_dir  # None, or the test run's shared cache
     cli._enable_compilation_cache()
-    assert jax.config.jax_compilation_cache_dir is None
+    assert jax.config.jax_compilation_cache_dir == before
