@@ -50,6 +50,39 @@ per-group results as one large call, without EM on 2**19 rows per call."""
 @pytest.fixture(autouse=True)
 def small_batches(monkeypatch):
     monkeypatch.setattr(batching, "_BATCH_ROWS", SMALL_BATCH_ROWS)
+    monkeypatch.setattr(batching, "MERGE_ROWS", 0)  # the buckets as described above
+
+
+def test_sparse_buckets_move_up_while_the_padding_is_small():
+    buckets = {64: [0, 1], 256: [2], 1024: [3, 4], 8192: [5]}
+    # 2 x 192 = 384 rows up into 256; then 3 x 768 = 2304 > 2000 stays; 2 x 7168 > 2000 stays
+    assert batching.merge_buckets(buckets, max_rows=2000) == {256: [0, 1, 2], 1024: [3, 4],
+                                                              8192: [5]}
+    # the bound is inclusive, and moved groups move on
+    assert batching.merge_buckets(buckets, max_rows=2304) == {1024: [0, 1, 2, 3, 4], 8192: [5]}
+    assert batching.merge_buckets(buckets, max_rows=0) == buckets
+    assert batching.merge_buckets({}, max_rows=10) == {}
+
+
+def test_merged_buckets_give_the_fits_of_their_own_buckets(cells, monkeypatch):
+    """Groups of the 64-row bucket fitted in the 256-row one: the same fits (to 1e-8)."""
+    groups = [g[["error_m"]].to_numpy() for _, g in cells.groupby("cell")]
+    own = fit_em_groups(groups, 2, seed=3)
+    monkeypatch.setattr(batching, "MERGE_ROWS", 1 << 17)
+    calls = []
+    real = batching.fit_em_batch
+    monkeypatch.setattr(batching, "fit_em_batch",
+                        lambda key, x, w, **kw: calls.append(x.shape) or real(key, x, w, **kw))
+    merged = fit_em_groups(groups, 2, seed=3)
+    assert {shape[1] for shape in calls} == {256}  # one bucket size: one compiled program
+    for a, b in zip(own, merged, strict=True):
+        assert ("error" in a) == ("error" in b)
+        if "error" in a:
+            assert a["error"] == b["error"]
+            continue
+        for field in ("weights", "means", "covariances"):
+            np.testing.assert_allclose(b[field], a[field], rtol=0, atol=1e-8)
+        assert abs(b["log_likelihood"] - a["log_likelihood"]) < 1e-8
 
 
 def test_bucket_sizes():

@@ -5,9 +5,10 @@ rows.  Fitting them one by one compiles (and dispatches) once per group size.  H
 are padded to **bucket sizes** (powers of two, at least :data:`MIN_BUCKET` rows) with zero-weight
 rows and stacked into batches of at most :data:`batch_groups` groups (a partial batch is padded
 to the next power of two of its group count, :func:`batch_count`, so two groups cost two groups'
-work, not a full batch's), and the whole batch -- every group, every restart -- runs as one
-``vmap`` of :func:`toapos.inference.em.fit_em` (Algorithm 5, eqs. 6.7-6.11).  One compilation per
-(bucket size, batch count), no Python loop per group.
+work, not a full batch's; a sparse bucket joins the next larger one, :func:`merge_buckets`), and
+the whole batch -- every group, every restart -- runs as one ``vmap`` of
+:func:`toapos.inference.em.fit_em` (Algorithm 5, eqs. 6.7-6.11).  One compilation per (bucket
+size, batch count), no Python loop per group.
 
 Exactness: the EM kernels of :mod:`toapos.inference.em` are padding-invariant (a zero-weight
 row changes no statistic, no log-likelihood term and no initial seed; the default covariance
@@ -40,8 +41,8 @@ from jax import Array
 from toapos.inference import em
 from toapos.inference.fit_result import validate_data
 
-__all__ = ["MIN_BUCKET", "batch_count", "bucket_size", "chunk_statistics", "fit_em_batch",
-           "fit_em_groups",
+__all__ = ["MERGE_ROWS", "MIN_BUCKET", "batch_count", "bucket_size", "chunk_statistics",
+           "fit_em_batch", "fit_em_groups", "merge_buckets",
            "fit_em_orders",
            "fit_em_orders_batch"]
 
@@ -56,9 +57,40 @@ _ORDERS_BUCKET_ROWS = 1 << 16
 (compilation dominates there); larger ones keep their own shape (padding would cost up to 2x)."""
 
 
+MERGE_ROWS = 1 << 17
+"""A bucket whose groups would cost at most this many extra padded rows in the next larger
+bucket is fitted there (:func:`merge_buckets`)."""
+
+
 def bucket_size(n: int) -> int:
     """Padded size of a group of ``n`` rows: the next power of two, at least :data:`MIN_BUCKET`."""
     return max(MIN_BUCKET, 1 << max(0, int(n) - 1).bit_length())
+
+
+def merge_buckets(buckets: dict[int, list[int]], max_rows: int | None = None) -> dict[int, list]:
+    """Move the groups of a sparse bucket up into the next larger bucket.
+
+    Every bucket size is its own compiled program: a call traces it (about a second for the EM
+    with restarts, on every run, the persistent cache included) and a first run compiles it
+    (several seconds).  A bucket of ``n`` groups of size ``s`` moves into the next larger bucket
+    ``s'`` when the extra padding ``n (s' - s)`` is at most ``max_rows`` rows (2^17 rows of EM
+    cost a fraction of a second, less than one trace).  Smallest first, so moved groups can move
+    on.  The fits do not change: EM is padding-invariant (:mod:`toapos.inference.batched`).
+
+    Args:
+        buckets: bucket size -> member indices.
+        max_rows: the padding a merge may add [rows] (default :data:`MERGE_ROWS`).
+
+    Returns:
+        bucket size -> member indices (sorted by size; members keep their order).
+    """
+    max_rows = MERGE_ROWS if max_rows is None else int(max_rows)
+    sizes = sorted(buckets)
+    out = {s: list(buckets[s]) for s in sizes}
+    for small, large in zip(sizes, sizes[1:], strict=False):
+        if len(out[small]) * (large - small) <= max_rows:
+            out[large] = out.pop(small) + out[large]
+    return dict(sorted(out.items()))
 
 
 def batch_groups(size: int) -> int:
@@ -169,8 +201,7 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
         num_restarts), "init": "mixed" if init is None else init,
         "max_iter": 100 if max_iter is None else int(max_iter),
         "tol": em.THESIS_TOL if tol is None else float(tol), "outliers": outliers is not None}
-    for size in sorted(valid):
-        members = valid[size]
+    for size, members in merge_buckets(valid).items():
         per_call = batch_groups(size)
         for start in range(0, len(members), per_call):
             ids = members[start:start + per_call]
