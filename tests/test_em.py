@@ -375,3 +375,13 @@ def test_fewer_inliers_than_parameters_is_an_error():
     fit_mixture(x, 8, outliers=None, num_restarts=1)  # the plain mixture is still defined
     with pytest.raises(ValueError, match="outliers must be"):
         fit_mixture(x, 2, outliers="gauss")
+
+
+@pytest.mark.parametrize("d", [1, 2])
+def test_num_distinct_rows_is_numpys_unique(d):
+    from toapos.inference.fit_result import num_distinct_rows
+
+    x = np.random.default_rng(3).integers(0, 4, (50, d)).astype(float)
+    assert num_distinct_rows(x) == len(np.unique(x, axis=0))
+    assert num_distinct_rows(x[:1]) == 1 and num_distinct_rows(x[:0]) == 0
+    assert num_distinct_rows(np.array([[0.0], [-0.0], [np.inf], [np.inf]])) == 2

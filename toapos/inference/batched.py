@@ -39,7 +39,7 @@ import numpy as np
 from jax import Array
 
 from toapos.inference import em
-from toapos.inference.fit_result import validate_data
+from toapos.inference.fit_result import num_distinct_rows, validate_data
 
 __all__ = ["MERGE_ROWS", "MIN_BUCKET", "batch_count", "bucket_size", "chunk_statistics",
            "fit_em_batch", "fit_em_groups", "merge_buckets",
@@ -219,7 +219,7 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
                     far = gross[j, :len(g)]
                     inliers = g[~far]
                     message = em.background_data_error(len(g), len(inliers),
-                                                       len(np.unique(inliers, axis=0)), k,
+                                                       num_distinct_rows(inliers), k,
                                                        g.shape[1])
                 if message is None and not bool(best.ok[j]):
                     message = "em: every restart produced a non-finite log-likelihood"

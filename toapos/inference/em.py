@@ -72,7 +72,12 @@ import numpy as np
 from jax import Array, lax
 from jax.scipy.special import logsumexp
 
-from toapos.inference.fit_result import MixtureFit, num_parameters, warn_collapsed
+from toapos.inference.fit_result import (
+    MixtureFit,
+    num_distinct_rows,
+    num_parameters,
+    warn_collapsed,
+)
 from toapos.models.noise import (
     MixtureParams,
     UniformBackground,
@@ -906,7 +911,7 @@ def prepare_background(x, num_components: int, outliers, weights=None):
     gross = np.asarray(gross_outliers(xj, wj))
     inliers = np.asarray(x)[~gross]
     n, d = np.asarray(x).shape
-    message = background_data_error(n, len(inliers), len(np.unique(inliers, axis=0)),
+    message = background_data_error(n, len(inliers), num_distinct_rows(inliers),
                                     num_components, d)
     if message:
         raise ValueError(message)

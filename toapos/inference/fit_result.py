@@ -25,6 +25,7 @@ __all__ = [
     "collapsed_components",
     "fit_record",
     "information_criteria",
+    "num_distinct_rows",
     "num_parameters",
     "validate_data",
     "validate_weights",
@@ -161,6 +162,16 @@ MAX_COMPONENTS = 50
 """Most Gaussian components a fit or a model selection takes [N-38]."""
 
 
+def num_distinct_rows(x: np.ndarray) -> int:
+    """Number of distinct rows of ``(N, D)`` data (for D = 1 without ``np.unique``'s row view,
+    which costs ~10x more: thousands of groups check their data one by one)."""
+    x = np.asarray(x)
+    if x.ndim == 2 and x.shape[1] == 1:
+        v = np.sort(x[:, 0])
+        return int(v.size and 1 + np.count_nonzero(v[1:] != v[:-1]))
+    return int(np.unique(x, axis=0).shape[0])
+
+
 def validate_data(data, num_components: int) -> np.ndarray:
     """Check data for a K-component fit and return it as a float ``(N, D)`` array.
 
@@ -200,7 +211,7 @@ def validate_data(data, num_components: int) -> np.ndarray:
             f"{n} data points are fewer than the {j} free parameters of a {k}-component, "
             f"{d}-dimensional mixture (J(k), eq. 6.32); use fewer components"
         )
-    distinct = np.unique(x, axis=0).shape[0]
+    distinct = num_distinct_rows(x)
     if distinct == 1:
         raise ValueError("data are constant (a single distinct value): no variance to model")
     if distinct < k:
