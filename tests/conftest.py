@@ -1,6 +1,7 @@
 """Test set-up: CPU only, float64 for oracle comparisons, fixed seeds, headless matplotlib."""
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
@@ -54,3 +55,28 @@ def rng():
 def key():
     """A JAX PRNG key with a fixed seed."""
     return jax.random.PRNGKey(20261213)
+
+
+def _check_png(path, min_pixels=(300, 200)):
+    """A written figure is a PNG with something drawn: at least ``min_pixels`` (width, height),
+    several colours, and between 0.2 % and 98 % of its pixels inked (not white) -- a blank or
+    an all-black canvas fails.  Returns the image ``(height, width, channels)`` in [0, 1]."""
+    import matplotlib.image
+
+    path = Path(path)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    img = matplotlib.image.imread(path)
+    h, w = img.shape[:2]
+    assert w >= min_pixels[0] and h >= min_pixels[1], f"{path}: {w} x {h} pixels"
+    rgb = img[..., :3].reshape(-1, 3)
+    inked = float(np.mean(rgb.min(axis=1) < 0.95))
+    assert 0.002 < inked < 0.98, f"{path}: {100 * inked:.2f} % of the pixels inked"
+    assert len(np.unique((rgb * 255).round().astype(np.uint8), axis=0)) >= 8, \
+        f"{path}: fewer than 8 colours"
+    return img
+
+
+@pytest.fixture
+def check_png():
+    """:func:`_check_png`: a figure file holds a drawn image (not only: the file exists)."""
+    return _check_png

@@ -358,7 +358,7 @@ def test_read_back_log_matches_the_campaign(tmp_path, camp):
 # ----------------------------------------------------------------------------------------------
 
 
-def test_errors_section_statistics_and_figures(tmp_path):
+def test_errors_section_statistics_and_figures(tmp_path, check_png):
     from toapos.analysis.demo import DemoContext
     from toapos.analysis.demo_sections.errors import add_section, error_statistics
     from toapos.analysis.report import Report
@@ -376,7 +376,7 @@ def test_errors_section_statistics_and_figures(tmp_path):
     assert "## Measurement errors" in text and "nlos_share" in text
     for name in ("errors_histograms", "drive_map"):
         png = tmp_path / "figures" / f"{name}.png"
-        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        check_png(png)
     # the table against a direct computation from the campaign arrays
     stats = ctx.shared["error_statistics"].set_index(["role", "kind"])
     m = short.measurements

@@ -35,10 +35,10 @@ def compared(table, tmp_path_factory):
     return out
 
 
-def test_outputs_written(compared):
+def test_outputs_written(compared, check_png):
     assert (compared / "report.md").is_file()
     for name in ("data_hist", "data_ecdf", "data_pit"):
-        assert (compared / "figures" / f"{name}.png").stat().st_size > 1000
+        check_png(compared / "figures" / f"{name}.png")
     text = (compared / "report.md").read_text()
     for word in ("em", "qb", "gibbs", "nuts", "ESS/s", "max R-hat", "KS"):
         assert word in text
@@ -125,7 +125,7 @@ def test_degenerate_data_is_an_input_error(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_group_by_with_auto_components(table, tmp_path):
+def test_group_by_with_auto_components(table, tmp_path, check_png):
     out = tmp_path / "grouped"
     argv = ["compare", str(table), "--columns", "error_m", "--group-by", "role",
             "--max-components", "3", "--out", str(out), "--quiet"]  # fmt: skip
@@ -137,4 +137,4 @@ def test_group_by_with_auto_components(table, tmp_path):
         assert g["num_components"] == sel["best_bic"]
         assert [r["num_components"] for r in sel["criteria"]] == [1, 2, 3]
         assert (out / f"nuts_{name}.nc").is_file() and (out / f"gibbs_{name}.nc").is_file()
-        assert (out / "figures" / f"{name}_ecdf.png").is_file()
+        check_png(out / "figures" / f"{name}_ecdf.png")

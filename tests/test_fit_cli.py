@@ -63,7 +63,7 @@ def test_fit_gibbs_summary_and_idata(errors_csv, tmp_path):
     assert "posterior" in idata.groups() and "log_likelihood" in idata.groups()
 
 
-def test_select_writes_criteria_and_plot(errors_csv, tmp_path):
+def test_select_writes_criteria_and_plot(errors_csv, tmp_path, check_png):
     out, png = tmp_path / "sel.json", tmp_path / "sel.png"
     assert main(["select", str(errors_csv), "--columns", "error_m", "--max-components", "2",
                  "--group-by", "role", "--out", str(out), "--plot", str(png), "--quiet"]) == 0
@@ -72,7 +72,7 @@ def test_select_writes_criteria_and_plot(errors_csv, tmp_path):
     assert sel["best_bic"] == 2 and len(sel["criteria"]) == 2
     assert set(sel["criteria"][0]) == {"num_components", "log_likelihood", "num_parameters",
                                        "aic", "bic"}
-    assert png.stat().st_size > 1000
+    check_png(png)
 
 
 def test_bad_inputs_exit_2_with_one_line(errors_csv, tmp_path, capsys):

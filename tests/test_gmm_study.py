@@ -229,7 +229,7 @@ def _synthetic_result(tmp_rng):
     return g.MixturesResult(cfg, table, shares, errors, floors, {"fit": 1.0}, examples, tr)
 
 
-def test_write_reports_the_per_run_errors_it_was_given(tmp_path):
+def test_write_reports_the_per_run_errors_it_was_given(tmp_path, check_png):
     """The written table is the per-run errors' mean / median (recomputed with pandas from
     errors_per_run.csv), the stalled share counts the one saddle run, and the report's headline
     rows carry those numbers and their assumption tags."""
@@ -267,4 +267,4 @@ def test_write_reports_the_per_run_errors_it_was_given(tmp_path):
     assert cfg["runs"] == 6 and cfg["methods"] == ["em", "qb"]
     assert cfg["fisher_condition"] == {"1": 10.0, "2": 10.0, "3": 10.0}
     for name in ("fig_6_2_scenarios", "fig_6_3_trajectories", "fig_6_4_objectives"):
-        assert (tmp_path / "figures" / f"{name}.png").stat().st_size > 5000
+        check_png(tmp_path / "figures" / f"{name}.png")

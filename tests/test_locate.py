@@ -150,7 +150,7 @@ def test_error_model_and_option_errors(tmp_path):
             "dim": 1, "weights": [1.0], "means": [0.0], "covariances": [1.0]}}})
 
 
-def test_cli_locate(tmp_path, capsys, rng):
+def test_cli_locate(tmp_path, capsys, rng, check_png):
     log = _log(noise=3.0, rng=rng)
     meas, sta = tmp_path / "m.csv", tmp_path / "s.csv"
     log.measurements.drop(columns=["row"]).to_csv(meas, index=False)
@@ -164,7 +164,7 @@ def test_cli_locate(tmp_path, capsys, rng):
     assert "RMSE" in err and "95 %" in err
     table = pd.read_csv(out)
     assert len(table) == 5 and "error_m" in table.columns and table.converged.all()
-    assert png.stat().st_size > 1000
+    check_png(png)
     fit = tmp_path / "fit.json"
     fit.write_text(json.dumps({"dim": 2, "weights": [1.0], "means": [[0, 0]],
                                "covariances": [[[1, 0], [0, 1]]]}))

@@ -417,7 +417,8 @@ def test_error_free_rstd_tracks_converge(small_dynamic):
     assert d["budget"] == pytest.approx([75.0, 75.0])
 
 
-def test_write_reports_the_errors_it_was_given(small, small_static, small_dynamic, tmp_path):
+def test_write_reports_the_errors_it_was_given(small, small_static, small_dynamic, tmp_path,
+                                               check_png):
     """write(result, dir): the tables are the result's errors (percentiles recomputed by sorting,
     a failed snapshot with its fallback's error, a run off by 500 m over its final minute lost
     [N-23]), and the report's headline rows carry them."""
@@ -468,7 +469,7 @@ def test_write_reports_the_errors_it_was_given(small, small_static, small_dynami
     cfg = json.loads((tmp_path / "config.json").read_text())
     assert cfg["runs"] == 2 and len(cfg["cases"]) == 5 and "S-10" in cfg["not_from_thesis"]["EKF"]
     for name in ("layout", "link_level", "static_cdf", "ekf_time", "cases_2_3", "cases_3_4_5"):
-        assert (tmp_path / "figures" / f"nbiot_{name}.png").stat().st_size > 5000, name
+        check_png(tmp_path / "figures" / f"nbiot_{name}.png")
 
 
 @pytest.mark.slow

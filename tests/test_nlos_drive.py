@@ -79,7 +79,7 @@ def test_drive_log_errors_are_the_simulated_ones():
 
 
 @pytest.mark.slow
-def test_study_writes_consistent_tables_and_figures(tmp_path):
+def test_study_writes_consistent_tables_and_figures(tmp_path, check_png):
     from toapos.analysis.studies.tracking_nlos import TrackingNlosConfig, run, write
 
     short = NlosDriveConfig(duration_s=40.0)
@@ -98,7 +98,7 @@ def test_study_writes_consistent_tables_and_figures(tmp_path):
     report = (out / "report.md").read_text()
     for name in ("cdf_all", "cdf_two", "rmse_all", "rmse_two", "map_all", "map_two"):
         assert f"figures/{name}.png" in report
-        assert (out / "figures" / f"{name}.png").stat().st_size > 10_000
+        check_png(out / "figures" / f"{name}.png")
     config = json.loads((out / "config.json").read_text())
     assert config["nlos_stay"] == 0.9 and config["all_stations"]["duration_s"] == 40.0
     # the bound is finite, positive and no larger than the first epoch's prior

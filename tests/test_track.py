@@ -120,7 +120,7 @@ def test_bad_input():
         track(meas.assign(station="A", kind="tdoa", ref_station="Q"), STATIONS)
 
 
-def test_cli_round_trip(rng, tmp_path, capsys):
+def test_cli_round_trip(rng, tmp_path, capsys, check_png):
     meas, _ = _log(rng)  # same shapes as above: no new compilation
     mp, sp = tmp_path / "m.csv", tmp_path / "s.csv"
     meas.to_csv(mp, index=False)
@@ -133,7 +133,7 @@ def test_cli_round_trip(rng, tmp_path, capsys):
     table = pd.read_csv(out)
     assert {"time_s", "x_m", "y_m", "x_sel_m", "y_sel_m"} <= set(table.columns)
     assert "95 %" in capsys.readouterr().out
-    assert png.stat().st_size > 1000
+    check_png(png)
     assert main(["track", str(mp), "--stations", str(sp), "--out", str(tmp_path / "x.txt")]) == 2
 
 

@@ -100,7 +100,7 @@ def test_disc_start_commits_the_bank_before_the_first_pair_change(results):
     assert s["weights_before_first_change_max_abs_dev_from_half_median_run"] < 1e-6
 
 
-def test_run_and_write_outputs(tmp_path):
+def test_run_and_write_outputs(tmp_path, check_png):
     result = st.run(dataclasses.replace(CFG, runs=6))
     labels = [lab for lab, _, _ in result.variants]
     assert "init disc" in labels and any("velocity" in lab for lab in labels)
@@ -110,7 +110,7 @@ def test_run_and_write_outputs(tmp_path):
     assert "S-4" in text
     assert "driven by" in text
     for name in ("trajectory", "crlb", "weights", "rmse", "scatter", "cdf"):
-        assert (tmp_path / "figures" / f"two_bs_{name}.png").stat().st_size > 1000
+        check_png(tmp_path / "figures" / f"two_bs_{name}.png")
     cfg = json.loads((tmp_path / "config.json").read_text())
     assert cfg["config"]["runs"] == 6 and "dt" in cfg["not_from_thesis"]
     assert cfg["config"]["init"] == "closest-bs" and cfg["config"]["close_speed"] is None
