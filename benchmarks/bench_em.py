@@ -11,6 +11,13 @@ Compares, on the same data, from the same start, in the same process:
 Reports wall times and the ratios sklearn / toapos and NumPy / toapos (targets: >= 10x and >= 2x),
 and the largest parameter difference between the implementations (they compute the same
 iterates; float32 is checked against float64).
+
+Converged fits (issue 12 item 1's second target): ``toapos.fit_mixture(x, 3)`` at its defaults
+(4 restarts, k-means++ and random starts alternately, tol exp(-6) on the log-likelihood, at
+most 100 iterations; with and without the outlier background) against scikit-learn converging
+from its own k-means start (``tol=1e-6``, ``max_iter=1000``, one start): the time ratio
+(target >= 5x; toapos's compiling first call reported apart) and the log-likelihoods of the
+fitted densities on the data (target: toapos's at least scikit-learn's).
 """
 
 from __future__ import annotations
@@ -112,8 +119,40 @@ def main(quick: bool = False) -> dict:
         "note": "run_s = best of 2 calls after the compiling first call; the fused 1-D step "
                 "makes one blocked pass per iteration (toapos.inference.em.make_em_step_1d)",
     })
+    results["converged"] = _converged(x)
     write_result("bench_em", results)
     return results
+
+
+def _converged(x: np.ndarray) -> dict:
+    """Default fits to convergence, toapos against scikit-learn (see the module docstring)."""
+    from sklearn.mixture import GaussianMixture
+
+    from toapos.inference.mixture_fit import fit_mixture
+
+    gm = GaussianMixture(3, tol=1e-6, max_iter=1000, n_init=1, random_state=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t0 = time.perf_counter()
+        gm.fit(x[:, None])
+        sklearn_s = time.perf_counter() - t0
+    sk_ll = float(gm.score(x[:, None]) * x.size)
+    out = {"sklearn_s": sklearn_s, "sklearn_iterations": int(gm.n_iter_),
+           "sklearn_converged": bool(gm.converged_), "sklearn_log_likelihood": sk_ll,
+           "target_ratio": 5.0}
+    for name, outliers in (("plain", None), ("with_background", "uniform")):
+        t0 = time.perf_counter()
+        fit_mixture(x, 3, seed=0, outliers=outliers)
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        fit = fit_mixture(x, 3, seed=0, outliers=outliers)
+        run = time.perf_counter() - t0
+        out[name] = {"first_call_s": first, "run_s": run,
+                     "ratio_sklearn_over_toapos": sklearn_s / run,
+                     "log_likelihood": float(fit.log_likelihood),
+                     "log_likelihood_minus_sklearn": float(fit.log_likelihood) - sk_ll,
+                     "iterations": int(fit.num_iterations), "converged": bool(fit.converged)}
+    return out
 
 
 if __name__ == "__main__":  # pragma: no cover
