@@ -36,7 +36,7 @@ _EXPORTS = {
     "fit_groups": "toapos.analysis.network",
     "Selection": "toapos.inference.selection",
     "mixture_log_prob": "toapos.models.noise",
-    "mixture_distribution": "toapos.models.noise",
+    "mixture_distribution": "toapos.models.distributions",
     "mixture_model": "toapos.models.mixture",
     "mixture_inference_data": "toapos.inference.inference_data",
     "summary_table": "toapos.analysis.diagnostics",

@@ -27,13 +27,7 @@ import numpy as np
 from scipy import stats
 
 from toapos.inference.mixture_fit import MixtureFit
-from toapos.models.mixture import MixtureParams
-from toapos.models.noise import (
-    GaussianMixture,
-    UniformBackground,
-    mixture_cdf,
-    mixture_log_prob,
-)
+from toapos.models.noise import MixtureParams, UniformBackground, mixture_cdf, mixture_log_prob
 
 __all__ = [
     "ecdf_band",
@@ -142,6 +136,8 @@ def pit_histogram(pit: np.ndarray, num_bins: int = 10) -> tuple[np.ndarray, np.n
 
 @jax.jit
 def _replicas(keys, w, mu, cov, n_template):
+    from toapos.models.distributions import GaussianMixture
+
     def one(key, ww, mm, cc):
         return GaussianMixture(ww, mm, jnp.linalg.cholesky(cc)).sample(key, n_template.shape)
 

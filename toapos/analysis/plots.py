@@ -18,13 +18,6 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
-from toapos.analysis.checks import (  # noqa: E402
-    histogram_bins,
-    marginal_cdf,
-    marginal_pdf,
-    pit_histogram,
-)
-
 __all__ = [
     "COMPONENT_COLOURS",
     "METHOD_COLOURS",
@@ -862,7 +855,8 @@ def plot_crlb_map(
     return fig
 
 
-# ---- mixture fit checks (thesis Figs 6.6, 6.7; numbers from toapos.analysis.checks) ----
+# ---- mixture fit checks (thesis Figs 6.6, 6.7) ----
+# the numbers come from toapos.analysis.checks, imported on use (it imports the JAX densities)
 
 #: Thesis colours of Fig. 6.7 (QB red, EM blue, Gibbs black), NUTS added in green-free purple.
 METHOD_COLOURS = {"qb": "tab:red", "em": "tab:blue", "gibbs": "black", "nuts": "tab:purple"}
@@ -899,6 +893,8 @@ def histogram_figure(
     Returns:
         a matplotlib Figure.
     """
+    from toapos.analysis.checks import histogram_bins, marginal_pdf
+
     x_all = _as_columns(data)[:, dim]
     x = x_all if limits is None else x_all[(x_all >= limits[0]) & (x_all <= limits[1])]
     edges = histogram_bins(x, binwidth)
@@ -940,6 +936,8 @@ def ecdf_figure(
     Returns:
         a matplotlib Figure.
     """
+    from toapos.analysis.checks import marginal_cdf
+
     x = np.sort(_as_columns(data)[:, dim])
     fig, ax = plt.subplots(figsize=(7, 4))
     lo, hi = (x[0], x[-1]) if limits is None else limits
@@ -990,6 +988,8 @@ def pit_figure(pits: Mapping[str, np.ndarray], *, num_bins: int = 10, title: str
     Returns:
         a matplotlib Figure.
     """
+    from toapos.analysis.checks import pit_histogram
+
     names = list(pits)
     fig, axes = plt.subplots(
         1, len(names), figsize=(3.2 * len(names), 3), squeeze=False, sharey=True

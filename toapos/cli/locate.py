@@ -45,7 +45,6 @@ def run(args: argparse.Namespace) -> int:
 
     from toapos.analysis.locate import locate
     from toapos.analysis.metrics import error_summary
-    from toapos.analysis.plots import error_cdf_figure
     from toapos.io import read_log, write_table
 
     out = Path(args.out)
@@ -78,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
             say(args, f"{args.estimator}: RMSE {s['rmse_m']:.2f} m, 67 % {s['p67_m']:.2f} m, "
                        f"90 % {s['p90_m']:.2f} m, 95 % {s['p95_m']:.2f} m over {s['n']} epochs")
             if args.cdf_plot:
+                from toapos.analysis.plots import error_cdf_figure  # matplotlib only when asked
+
                 write_png(args, error_cdf_figure({args.estimator: errs}), args.cdf_plot)
     return 0
 

@@ -33,13 +33,9 @@ import numpy as np
 
 from toapos.inference.convergence import invariant_draws
 from toapos.inference.fit_result import MixtureFit
+from toapos.models.distributions import GaussianMixture, MixtureWithBackground
 from toapos.models.mixture import MixtureParams
-from toapos.models.noise import (
-    GaussianMixture,
-    MixtureWithBackground,
-    UniformBackground,
-    mixture_log_prob,
-)
+from toapos.models.noise import UniformBackground, mixture_log_prob
 
 __all__ = ["mixture_inference_data", "pointwise_log_likelihood", "posterior_variables"]
 

@@ -7,6 +7,7 @@ It validates the data, then dispatches through :data:`BACKENDS`, a table of each
 
 from __future__ import annotations
 
+import importlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -14,7 +15,7 @@ from dataclasses import dataclass, replace
 import jax
 import numpy as np
 
-from toapos.inference.em import check_background_share, fit_mixture_em
+from toapos.inference.em import check_background_share
 from toapos.inference.fit_result import (
     MixtureFit,
     check_finite_fit,
@@ -24,9 +25,6 @@ from toapos.inference.fit_result import (
     validate_data,
     validate_weights,
 )
-from toapos.inference.gibbs import fit_mixture_gibbs
-from toapos.inference.nuts import fit_nuts
-from toapos.inference.quasi_bayes import fit_mixture_qb
 
 __all__ = ["BACKENDS", "METHODS", "MixtureFit", "fit_mixture", "fit_record",
            "information_criteria", "num_parameters", "validate_data", "validate_weights"]
@@ -36,6 +34,8 @@ def fit_mixture_nuts(x, num_components, *, seed=0, prior=None, num_warmup=None,
                      num_samples=None, num_chains=None, outliers="uniform"):
     """NUTS on the mixture program: :func:`toapos.inference.nuts.fit_nuts` with its defaults
     (500 warm-up and 500 kept draws per chain, 2 chains; the outlier background by default)."""
+    from toapos.inference.nuts import fit_nuts
+
     t0 = time.perf_counter()
     fit = fit_nuts(
         jax.random.PRNGKey(seed), x, num_components, prior=prior,
@@ -48,10 +48,19 @@ def fit_mixture_nuts(x, num_components, *, seed=0, prior=None, num_warmup=None,
 
 @dataclass(frozen=True)
 class Backend:
-    """One row of :data:`BACKENDS`: a method's fitter and the options it takes."""
+    """One row of :data:`BACKENDS`: where a method's fitter lives and the options it takes.
 
-    fit: Callable[..., MixtureFit]
+    The fitter's module is imported on first use (:attr:`fit`): the samplers import NumPyro,
+    a third of a second that an EM fit does not need.
+    """
+
+    module: str
+    function: str
     options: tuple[str, ...]
+
+    @property
+    def fit(self) -> Callable[..., MixtureFit]:
+        return getattr(importlib.import_module(self.module), self.function)
 
     @property
     def weights(self) -> bool:
@@ -64,12 +73,13 @@ class Backend:
 
 _EMQB = ("seed", "max_iter", "tol", "num_restarts", "init", "reg_covar", "weights", "outliers")
 BACKENDS: dict[str, Backend] = {
-    "em": Backend(fit_mixture_em, _EMQB),
-    "qb": Backend(fit_mixture_qb, (*_EMQB, "prior", "a_rule")),
-    "gibbs": Backend(fit_mixture_gibbs, ("seed", "prior", "num_warmup", "num_samples",
-                                         "num_chains", "point_estimate", "init", "outliers")),
-    "nuts": Backend(fit_mixture_nuts, ("seed", "prior", "num_warmup", "num_samples",
-                                       "num_chains", "outliers")),
+    "em": Backend("toapos.inference.em", "fit_mixture_em", _EMQB),
+    "qb": Backend("toapos.inference.quasi_bayes", "fit_mixture_qb", (*_EMQB, "prior", "a_rule")),
+    "gibbs": Backend("toapos.inference.gibbs", "fit_mixture_gibbs",
+                     ("seed", "prior", "num_warmup", "num_samples", "num_chains",
+                      "point_estimate", "init", "outliers")),
+    "nuts": Backend("toapos.inference.mixture_fit", "fit_mixture_nuts",
+                    ("seed", "prior", "num_warmup", "num_samples", "num_chains", "outliers")),
 }
 """method -> (``fit_mixture_<method>``, the :func:`fit_mixture` options it takes)."""
 

@@ -18,12 +18,8 @@ import numpyro
 import numpyro.distributions as dist
 from jax import Array
 
-from toapos.models.noise import (
-    GaussianMixture,
-    MixtureParams,
-    MixtureWithBackground,
-    UniformBackground,
-)
+from toapos.models.distributions import GaussianMixture, MixtureWithBackground
+from toapos.models.noise import MixtureParams, UniformBackground
 
 __all__ = [
     "OUTLIER_CONCENTRATION",
@@ -185,7 +181,7 @@ def mixture_model(
     - ``means`` ``(K, D)``: mu^(k) | Sigma^(k) ~ N(m0^(k), Sigma^(k)/tau^(k)) (6.13).
     - ``weights`` ``(K,)``: pi ~ Dir(alpha0) (6.14).
     - ``obs`` ``(N, D)``: prod_n sum_k pi^(k) N(e_n | mu^(k), Sigma^(k)) (6.4), the
-      :class:`toapos.models.noise.GaussianMixture` distribution (the density of
+      :class:`toapos.models.distributions.GaussianMixture` distribution (the density of
       :func:`toapos.models.noise.mixture_log_prob`).
 
     With ``outliers`` a uniform outlier component (a box for D > 1) joins as one more label [N-36]:
@@ -194,7 +190,8 @@ def mixture_model(
       Dir(OUTLIER_CONCENTRATION = 1, alpha0) over (w0, (1 - w0) pi) (the aggregation property
       leaves pi ~ Dir(alpha0) independent of w0, so the Gaussian part's prior is unchanged);
     - ``obs``: w0 U(e_n; a, b) + (1 - w0) sum_k pi^(k) N(e_n | mu^(k), Sigma^(k))
-      (:class:`toapos.models.noise.MixtureWithBackground`), with [a, b] fixed by ``outliers``.
+      (:class:`toapos.models.distributions.MixtureWithBackground`), with [a, b] fixed by
+      ``outliers``.
 
     The program is exchangeable in the component labels; identifiability is restored after
     sampling by relabelling (see :mod:`toapos.inference.nuts`).

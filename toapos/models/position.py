@@ -26,8 +26,7 @@ import math
 
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
-import numpyro
-import numpyro.distributions as dist
+import jax.scipy.stats as jst
 from jax import Array
 
 from toapos.models import measurements as mm
@@ -80,7 +79,7 @@ def log_posterior(
     """Unnormalised log p(theta | y) = log p(y | theta) + log p(theta) (flat prior if no mean)."""
     lp = log_likelihood(theta, y, spec, noise)
     if prior_mean is not None:
-        lp = lp + dist.MultivariateNormal(prior_mean, prior_cov).log_prob(theta)
+        lp = lp + jst.multivariate_normal.logpdf(theta, prior_mean, prior_cov)
     return lp
 
 
@@ -99,6 +98,9 @@ def position_model(
             the flat (improper) prior -- the posterior is then proper only when the data
             determine the position (at least two independent rows).
     """
+    import numpyro  # here, not at the top: the estimators import this module without NumPyro
+    import numpyro.distributions as dist
+
     if prior_mean is None:
         theta = numpyro.sample(
             "theta",
