@@ -67,6 +67,7 @@ __all__ = [
     "residual",
     "jacobian",
     "jacobian_analytic",
+    "weighted_curvature",
     "wrap_angle",
     "tdoa_covariance",
     "diagonal_covariance",
@@ -294,6 +295,49 @@ def jacobian_analytic(state: Array, spec: MeasurementSpec) -> Array:
     else:
         out = jnp.concatenate([gpos, jnp.zeros((m, n - 2), gpos.dtype)], axis=1)
     return jnp.where(spec.mask[:, None], out, 0.0)
+
+
+def weighted_curvature(state: Array, spec: MeasurementSpec, weights: Array) -> Array:
+    """sum_m w_m nabla^2 h_m(theta) of a position-only state, in closed form ``(2, 2)``.
+
+    With d = theta - l, r = ||d||, u = d / r, the Hessians of eqs. 2.3-2.7 are
+    toa (I - u u^T) / r, tof twice that, tdoa the station's minus the reference's,
+    aoa [[2 d_x d_y, d_y^2 - d_x^2], [d_y^2 - d_x^2, -2 d_x d_y]] / r^4 and
+    rss -c (I - 2 u u^T) / r^2 (c = 10 eta / ln 10); Doppler rows of a position-only state are
+    0 (no velocity).  A row at its station (r = 0) and padding rows contribute 0.  The second-order
+    term of a Newton step on -sum_m log p_m(y_m - h_m) (``weights`` = d log p_m / de_m); equal to
+    ``jax.hessian`` of ``weights @ predict`` (tested), without second-order autodiff.
+
+    Args:
+        state: ``(2,)`` position [m]; spec: the stack ``(M,)``; weights: ``(M,)`` [1 / row units].
+    Returns:
+        ``(2, 2)`` [row units x weights / m^2].
+    """
+    pos = state[:2]
+    inv = lambda x: jnp.where(x > 0, 1.0 / jnp.where(x > 0, x, 1.0), 0.0)  # noqa: E731
+    eye = jnp.eye(2, dtype=pos.dtype)
+
+    def bend(d):  # (M, 2, 2): (I - u u^T) / r, and r
+        r = _safe_norm(d)
+        ir = inv(r)
+        u = d * ir[:, None]
+        return (eye - u[:, :, None] * u[:, None, :]) * ir[:, None, None], r, u
+
+    d = pos - spec.station
+    h_st, r, u = bend(d)
+    h_ref, _, _ = bend(pos - spec.ref_station)
+    ir2 = inv(r * r)
+    dx, dy = d[:, 0], d[:, 1]
+    off = (dy * dy - dx * dx) * ir2 * ir2
+    diag = 2.0 * dx * dy * ir2 * ir2
+    h_aoa = jnp.stack([jnp.stack([diag, off], -1), jnp.stack([off, -diag], -1)], -2)
+    c = 10.0 * spec.eta / jnp.log(10.0)
+    h_rss = -(c * ir2)[:, None, None] * (eye - 2.0 * u[:, :, None] * u[:, None, :])
+    zero = jnp.zeros_like(h_st)
+    table = jnp.stack([h_st, h_st - h_ref, 2.0 * h_st, h_aoa, h_rss, zero], axis=1)  # (M,6,2,2)
+    rows = jnp.take_along_axis(table, spec.kind[:, None, None, None], axis=1)[:, 0]
+    w = jnp.where(spec.mask, weights, 0.0)
+    return jnp.einsum("m,mij->ij", w, rows)
 
 
 # ---------------------------------------------------------------------------------------------
