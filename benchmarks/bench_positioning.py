@@ -69,11 +69,13 @@ def locate_pipeline(quick: bool = False) -> dict:
     """``toapos.locate`` robust ML against Gauss-Newton on 20,000 5-station snapshots (issue 12).
 
     Time per problem of ``locate(estimator="ml", error_model=fit)`` (a K = 3 EM fit of the true
-    errors) over that of ``locate(estimator="gn")``, each the second call (compile excluded), at
+    errors) over that of ``locate(estimator="gn")``, each the fastest of three calls after a
+    first (compile excluded; the same rule for both, so a busy machine disturbs either alike), at
     20 % and 25 % NLOS links; the robust-vs-Gaussian RMSE ratio; and on a subset the exhaustive
     solve (``ml_search="all"``: grid multi-start of every epoch) as the accuracy reference --
     the share of epochs whose objective is above the exhaustive one and both RMSEs.
     """
+    import math
     import time
 
     from toapos.analysis.locate import locate
@@ -85,11 +87,14 @@ def locate_pipeline(quick: bool = False) -> dict:
            "target_rmse_ratio": 0.8}
     rng = np.random.default_rng(12)
 
-    def second(fn):
-        fn()
-        t0 = time.perf_counter()
+    def second(fn, repeats=3):  # the fastest of ``repeats`` calls after a first (compile)
         res = fn()
-        return time.perf_counter() - t0, res
+        best = math.inf
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = fn()
+            best = min(best, time.perf_counter() - t0)
+        return best, res
 
     def rmse(table):
         return float(np.sqrt(np.mean(table["error_m"].to_numpy() ** 2)))

@@ -374,11 +374,11 @@ def test_mixture_derivatives_equal_autodiff(key):
                                    rtol=1e-9, atol=1e-12)
 
 
-@pytest.mark.parametrize("tail", [1, 16])
-def test_solve_batch_equals_vmapped_solve(key, tail):
+@pytest.mark.parametrize("tail,pool", [(1, None), (16, None), (4, 24)])
+def test_solve_batch_equals_vmapped_solve(key, tail, pool):
     """Per-problem convergence changes the schedule, not the iterates: every field of every
-    problem equals ``vmap(solve)`` (mixture ML from far starts, so the lazy line search and the
-    stragglers' batch are both exercised)."""
+    problem equals ``vmap(solve)`` (mixture ML from far starts, so the backtracking line search,
+    the work queue of ``pool`` slots and the stragglers' batch are all exercised)."""
     n = N_MC
     spec = _spec("toa", pad_to=M)
     k1, k2, k3 = jax.random.split(key, 3)
@@ -389,13 +389,47 @@ def test_solve_batch_equals_vmapped_solve(key, tail):
     starts = TRUTH + jax.random.uniform(k1, (n, 2), minval=-600.0, maxval=600.0)
     specs = _bcast(spec, n)
     want = VSOLVE["ml"](y, specs, noise, starts)
-    got = jax.jit(partial(st.solve_batch, method="ml", stop=STOP, tail=tail))(
+    got = jax.jit(partial(st.solve_batch, method="ml", stop=STOP, tail=tail, pool=pool))(
         y, specs, noise, starts)
     assert int(jnp.max(want.iterations)) > 3 * int(jnp.median(want.iterations))  # a real tail
+    _assert_same_solves(got, want)
+
+
+def _assert_same_solves(got, want, rows=slice(None)):
+    """Every field equal; theta to 10x the step tolerance (the two compiled forms round the
+    Newton steps differently, and the last accepted step is below ``STOP.step_tol``), and the
+    covariance of flat likelihoods (1e3 m^2) amplifies those differences."""
     for name, a, b in zip(st.StaticResult._fields, got, want, strict=True):
-        # the covariance of flat likelihoods (1e3 m^2) amplifies last-bit differences of theta
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), err_msg=name,
-                                   rtol=1e-6 if name == "cov" else 1e-9, atol=1e-9)
+        tol = {"theta": (1e-9, 10 * STOP.step_tol), "cov": (1e-4, 1e-6)}.get(name, (1e-9, 1e-9))
+        np.testing.assert_allclose(np.asarray(a)[rows], np.asarray(b)[rows], err_msg=name,
+                                   rtol=tol[0], atol=tol[1])
+
+
+@pytest.mark.parametrize("method", ["gn", "dgn"])
+def test_solve_batch_gaussian_methods_and_inactive_problems(key, method):
+    """Gauss-Newton and damped GN (the fallback step taken where no trial step decreases J)
+    through the work queue equal ``vmap(solve)``; an inactive problem costs nothing and returns
+    its start, and the geometry rules still apply (a collinear problem starts done)."""
+    n = N_MC
+    spec = _spec("tdoa", pad_to=M)
+    noise = _bcast(_gpad(25.0 * mm.tdoa_covariance(jnp.ones(4), 1.0)), n)
+    y = (mm.predict(TRUTH, spec) + 5.0 * jax.random.normal(key, (n, M))) * spec.mask
+    starts = TRUTH + jax.random.uniform(key, (n, 2), minval=-3000.0, maxval=3000.0)
+    specs = _bcast(spec, n)
+    specs = specs._replace(station=specs.station.at[0, :, 1].set(0.0),
+                           ref_station=specs.ref_station.at[0, :, 1].set(0.0))  # collinear
+    solve = jax.jit(jax.vmap(partial(st.solve, method=method, stop=STOP)))
+    want = solve(y, specs, noise, starts)
+    active = jnp.arange(n) % 7 != 3
+    got = jax.jit(partial(st.solve_batch, method=method, stop=STOP, tail=4, pool=32))(
+        y, specs, noise, starts, active=active)
+    assert int(got.status[0]) == st.COLLINEAR
+    a = np.asarray(active)
+    np.testing.assert_array_equal(np.asarray(got.status)[a], np.asarray(want.status)[a])
+    # runaway TDOA solves (status diverged, ~1e19 m) are chaotic: compare the others in full
+    _assert_same_solves(got, want, a & np.asarray(want.status != st.DIVERGED))
+    np.testing.assert_array_equal(np.asarray(got.theta)[~a], np.asarray(starts)[~a])
+    np.testing.assert_array_equal(np.asarray(got.iterations)[~a], 0)
 
 
 def test_maximum_likelihood_batch_equals_vmapped_multistart(key):
@@ -433,5 +467,43 @@ def test_looks_gaussian_and_subset_starts(key):
     bad = clean.at[2].add(300.0)
     assert bool(st.looks_gaussian(clean, spec, noise, TRUTH))
     assert not bool(st.looks_gaussian(bad, spec, noise, TRUTH))
-    starts = jax.jit(st.subset_starts)(bad, spec, noise, TRUTH + jnp.array([30.0, -20.0]))
-    assert float(jnp.min(jnp.linalg.norm(starts - TRUTH, axis=1))) < 1e-3
+    origin = TRUTH + jnp.array([30.0, -20.0])
+    for keep in (6, None):  # the best first steps continued, or every fit (the brute force)
+        starts = jax.jit(partial(st.subset_starts, num_keep=keep))(bad, spec, noise, origin)
+        assert float(jnp.min(jnp.linalg.norm(starts - TRUTH, axis=1))) < 1e-3
+        # the second start is another basin, not a repeat of the first (or the origin)
+        gap = float(jnp.linalg.norm(starts[0] - starts[1]))
+        assert gap >= 1.0 or bool(jnp.all(starts[1] == origin))
+
+
+def test_distinct_starts():
+    """A start within min_separation of an earlier one is a repeat; the first never is."""
+    starts = jnp.array([[0.0, 0.0], [0.5, 0.0], [3.0, 0.0], [3.0, 0.9], [0.0, 0.0]])
+    np.testing.assert_array_equal(st.distinct_starts(starts),
+                                  [True, False, True, False, False])
+    np.testing.assert_array_equal(st.distinct_starts(starts, 0.1), [True, True, True, True, False])
+
+
+def test_maximum_likelihood_batch_skips_inactive_starts(key):
+    """Starts marked inactive are neither solved nor candidates: the result equals the
+    multi-start over the active starts alone (brute force: ``vmap(maximum_likelihood)``)."""
+    n, s = 40, 3
+    spec = _spec("toa", pad_to=M)
+    k1, k2, k3 = jax.random.split(key, 3)
+    nlos = jax.random.bernoulli(k1, 0.2, (n, M))
+    e = 5.0 * jax.random.normal(k2, (n, M)) + nlos * 100.0 * jax.random.exponential(k3, (n, M))
+    y = (mm.predict(TRUTH, spec) + e) * spec.mask
+    noise = _bcast(_row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 100.0)), n)
+    starts = TRUTH + jax.random.uniform(k1, (n, s, 2), minval=-400.0, maxval=400.0)
+    specs = _bcast(spec, n)
+    active = jnp.ones((n, s), bool).at[:, 1].set(jnp.arange(n) % 2 == 0)
+    got = jax.jit(partial(st.maximum_likelihood_batch, stop=STOP, tail=8, pool=32))(
+        y, specs, noise, starts, active=active)
+    ml = jax.jit(jax.vmap(partial(st.maximum_likelihood, stop=STOP)))
+    odd = ml(y, specs, noise, starts[:, [0, 2]])
+    want = jax.tree.map(lambda a, b: jnp.where(
+        (jnp.arange(n) % 2 == 0).reshape((n,) + (1,) * (a.ndim - 1)), a, b),
+        ml(y, specs, noise, starts), odd)
+    np.testing.assert_allclose(got.theta, want.theta, atol=10 * STOP.step_tol)
+    np.testing.assert_allclose(got.cost, want.cost, rtol=1e-9)
+    np.testing.assert_array_equal(got.status, want.status)

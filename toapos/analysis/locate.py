@@ -35,9 +35,9 @@ given and ``"rss"`` is in ``kinds``.
 Initialisation: linear WLS (2.10) on the epoch's range rows (toa, tof/2) when it succeeds, else the
 centroid of the epoch's stations.  ML under a mixture starts from the Gaussian (GN) estimate; an
 epoch whose GN residuals do not look Gaussian under the model (some row off its LOS core) is
-multi-started from a coarse grid search (:func:`toapos.inference.snapshot.grid_starts`) plus the
-GN estimate [N-39].  Every (epoch, start) stops on its own
-(:func:`toapos.inference.snapshot.solve_batch`).
+multi-started from the GN estimate and the two best LOS-hypothesis starts
+(:func:`toapos.inference.snapshot.subset_starts`) [N-39].  Every (epoch, start) stops on its own
+in a work queue (:func:`toapos.inference.snapshot.solve_batch`).
 """
 
 from __future__ import annotations
@@ -81,6 +81,8 @@ DEFAULT_SIGMA = {"toa": 10.0, "tof": 14.0, "tdoa": 14.0, "aoa": 0.05, "rss": 6.0
 ESTIMATORS = ("wls", "sd", "gn", "dgn", "ml")
 _CHUNK = 1024
 _SEARCH_CHUNK = 256  # epochs per grid-search chunk
+_QUEUE = 8192  # (epoch, start) problems per call of the robust-ML solves (memory stays flat)
+_POOL = 1024  # slots of their work queue (toapos.inference.snapshot.solve_batch)
 _TAIL = 32  # stragglers' batch of the per-problem-convergence solve
 
 
@@ -282,62 +284,80 @@ def _run_gaussian(y, spec, cov, theta0, *, method, stop, fallback_step):
     ))(y, spec, cov, theta0)
 
 
+@jax.jit
+def _run_looks_gaussian(y, spec, noise, theta0):
+    """Whether each epoch's residuals at ``theta0`` look Gaussian under the model [N-39]."""
+    return jax.vmap(st.looks_gaussian)(y, spec, noise, theta0)
+
+
 @partial(jax.jit, static_argnames=("stop",))
-def _run_ml_local(y, spec, noise, theta0, *, stop):
-    """One Newton solve per epoch from ``theta0`` and whether its residuals look Gaussian."""
-    res = st.solve_batch(y, spec, noise, theta0, method="ml", stop=stop, tail=_TAIL)
-    return res, jax.vmap(st.looks_gaussian)(y, spec, noise, theta0)
+def _run_ml_local(y, spec, noise, theta0, active, *, stop):
+    """One Newton solve per epoch from ``theta0`` (a work queue of ``_POOL`` slots)."""
+    return st.solve_batch(y, spec, noise, theta0, method="ml", stop=stop, tail=_TAIL,
+                          pool=_POOL, active=active)
 
 
 @partial(jax.jit, static_argnames=("stop", "num_grid", "num_best"))
-def _run_ml_search(y, spec, noise, theta0, *, stop, num_grid, num_best):
-    """Multi-start ML from the grid search of every epoch (starts solved one by one)."""
+def _run_ml_search(y, spec, noise, theta0, active, *, stop, num_grid, num_best):
+    """Multi-start ML from the grid search of every epoch."""
     starts = jax.vmap(lambda yy, ss, nn, t0: st.grid_starts(
         yy, ss, nn, t0, num_grid=num_grid, num_best=num_best))(y, spec, noise, theta0)
-    return st.maximum_likelihood_batch(y, spec, noise, starts, stop=stop, tail=2 * _TAIL)
+    return st.maximum_likelihood_batch(y, spec, noise, starts, stop=stop, tail=_TAIL,
+                                       pool=_POOL, active=active)
 
 
 @partial(jax.jit, static_argnames=("stop",))
-def _run_ml_refine(y, spec, noise, theta0, local, *, stop):
-    """Multi-start ML from the LOS-hypothesis starts; the lower of it and ``local``."""
-    starts = jax.vmap(st.subset_starts)(y, spec, noise, theta0)
-    res = st.maximum_likelihood_batch(y, spec, noise, starts, stop=stop, tail=_TAIL)
-    better = (res.converged & ((res.cost < local.cost) | ~local.converged)) | (
-        ~local.converged & (res.cost < local.cost))
-    return jax.tree.map(lambda a, b: jnp.where(better.reshape(better.shape + (1,) * (a.ndim - 1)),
-                                               a, b), res, local)
+def _run_ml_refine(y, spec, noise, theta0, active, *, stop):
+    """Multi-start ML from ``theta0`` and the two best LOS-hypothesis starts; lowest J kept."""
+    starts = jnp.concatenate([theta0[:, None], jax.vmap(st.subset_starts)(
+        y, spec, noise, theta0)], axis=1)
+    active = active[:, None] & jax.vmap(st.distinct_starts)(starts)
+    return st.maximum_likelihood_batch(y, spec, noise, starts, stop=stop, tail=_TAIL,
+                                       pool=_POOL, active=active)
 
 
 def _robust_ml(y, spec, noise, theta0, *, stop, ml_grid, ml_search):
     """Robust ML (3.2a) of every epoch; the start search only where it is needed [N-39].
 
-    ``ml_search="auto"``: every epoch gets one Newton solve from its Gauss-Newton estimate; the
-    epochs whose GN residuals fail :func:`toapos.inference.snapshot.looks_gaussian`, or whose
-    solve did not converge, also get solves from the two best LOS-hypothesis starts
+    ``ml_search="auto"``: the epochs whose Gauss-Newton residuals pass
+    :func:`toapos.inference.snapshot.looks_gaussian` (LOS-like) get one Newton solve from their
+    GN estimate; the others -- and the LOS-like ones whose solve did not converge -- get solves
+    from the GN estimate and the two best LOS-hypothesis starts
     (:func:`toapos.inference.snapshot.subset_starts`: the fits with 0, 1 or 2 rows left out),
-    and keep the lowest objective.
-    ``"all"``: the exhaustive solve of every epoch (:func:`~toapos.inference.snapshot.grid_starts`
-    multi-start, ``ml_grid``); ``"none"``: the local solve only.  Chunks of fixed size keep
-    memory flat
-    and one compilation per chunk shape.
+    and keep the lowest objective.  The two groups are solved apart, each as compacted work
+    queues (:func:`~toapos.inference.snapshot.solve_batch` with ``pool`` slots): no epoch waits
+    for another.  ``"all"``: the exhaustive solve of every epoch
+    (:func:`~toapos.inference.snapshot.grid_starts` multi-start, ``ml_grid``); ``"none"``: the
+    local solve only.  Chunks of fixed size (their padding inactive) keep memory flat and one
+    compilation per chunk shape.
     """
     num = y.shape[0]
+    everything = (y, spec, noise, theta0)
     if ml_search == "all":
-        need = np.ones(num, bool)
-        res = None
-    else:
-        res, gauss = _batched(_run_ml_local, (y, spec, noise, theta0), num, stop=stop)
-        need = (~gauss | ~res.converged) if ml_search == "auto" else np.zeros(num, bool)
-    idx = np.flatnonzero(need)
-    if not idx.size:
-        return res
-    sel = jax.tree.map(lambda a: a[jnp.asarray(idx)], (y, spec, noise, theta0))
-    if res is None:  # the exhaustive multi-start solve
-        return _batched(_run_ml_search, sel, idx.size, size=_SEARCH_CHUNK, stop=stop,
-                        num_grid=ml_grid[0], num_best=ml_grid[1])
-    local = jax.tree.map(lambda a: jnp.asarray(a[idx]), res)
-    found = _batched(_run_ml_refine, sel + (local,), idx.size, size=_SEARCH_CHUNK, stop=stop)
-    return jax.tree.map(lambda a, b: _scatter(a, idx, b), res, found)
+        return _batched(_run_ml_search, everything, num, size=_SEARCH_CHUNK, active=True,
+                        stop=stop, num_grid=ml_grid[0], num_best=ml_grid[1])
+    if ml_search == "none":
+        return _batched(_run_ml_local, everything, num, size=_QUEUE, active=True, stop=stop)
+    gauss = _batched(_run_looks_gaussian, everything, num, size=_QUEUE)
+    pick = lambda idx: jax.tree.map(lambda a: a[jnp.asarray(idx)], everything)  # noqa: E731
+    los, out = np.flatnonzero(gauss), None
+    if los.size:
+        res = _batched(_run_ml_local, pick(los), los.size, size=_QUEUE, active=True, stop=stop)
+        out = _scatter_rows(out, num, los, res)
+    search = np.sort(np.concatenate([np.flatnonzero(~gauss), los[~out.converged[los]]])
+                     if los.size else np.flatnonzero(~gauss))
+    if search.size:
+        res = _batched(_run_ml_refine, pick(search), search.size, size=_QUEUE // 4,
+                       active=True, stop=stop)
+        out = _scatter_rows(out, num, search, res)
+    return out
+
+
+def _scatter_rows(out, num, idx, res):
+    """``out`` (or a new result of ``num`` rows) with rows ``idx`` set from ``res``."""
+    if out is None:
+        out = jax.tree.map(lambda a: np.zeros((num,) + a.shape[1:], a.dtype), res)
+    return jax.tree.map(lambda a, b: _scatter(a, idx, b), out, res)
 
 
 def _scatter(a, idx, b):
@@ -387,12 +407,15 @@ def _pad_batch(tree, a, b, size):
     return jax.tree.map(f, tree)
 
 
-def _batched(fn, trees, num, size=_CHUNK, **kw):
-    # chunks of a power-of-two size (at least 16): logs of similar length share one compilation
+def _batched(fn, trees, num, size=_CHUNK, active=False, **kw):
+    """``fn`` on chunks of a power-of-two size (at least 16; logs of similar length share one
+    compilation), padded by repeating a row; with ``active`` ``fn`` also gets the ``(size,)``
+    mask of the real rows (its padding costs nothing)."""
     size = min(size, max(16, 1 << (num - 1).bit_length()))
     parts = []
     for a, b in _chunks(num, size):
-        res = fn(*[_pad_batch(t, a, b, size) for t in trees], **kw)
+        extra = (jnp.arange(size) < b - a,) if active else ()
+        res = fn(*[_pad_batch(t, a, b, size) for t in trees], *extra, **kw)
         parts.append(jax.tree.map(lambda x, n=b - a: np.asarray(x[:n]), res))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
 

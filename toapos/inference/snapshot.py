@@ -53,6 +53,8 @@ mixture variance (a conservative fallback, ``cov_source`` 2).
 
 from __future__ import annotations
 
+import itertools
+import math
 from typing import NamedTuple
 
 import jax
@@ -93,6 +95,7 @@ __all__ = [
     "grid_starts",
     "grid_search",
     "subset_starts",
+    "distinct_starts",
     "wls_toa",
     "wls_tdoa",
     "wls_aoa",
@@ -252,24 +255,30 @@ def mixture_derivatives(theta: Array, y: Array, spec: mm.MeasurementSpec, noise)
 
     With e_m = y_m - h_m(theta), H = dh/dtheta and the closed-form derivatives d1_m, d2_m of
     log p_m at e_m (:func:`toapos.models.noise.mixture_log_prob_derivatives_1d`):
-    grad J = H^T d1, and nabla^2 J = -H^T diag(d2) H + sum_m d1_m nabla^2 h_m (the curvature of
-    the measurement model by autodiff of the scalar sum_m d1_m h_m(theta), d1 held fixed).
-    Equal to ``jax.grad`` / ``jax.hessian`` of :func:`negative_log_likelihood` (tested), at
-    about half their cost.
+    grad J = H^T d1, and nabla^2 J = -H^T diag(d2) H + sum_m d1_m nabla^2 h_m (H and the
+    curvature of the measurement model in closed form, :func:`~toapos.models.measurements.
+    jacobian_analytic`, :func:`~toapos.models.measurements.weighted_curvature`).  Equal to
+    ``jax.grad`` / ``jax.hessian`` of :func:`negative_log_likelihood` (tested), without any
+    autodiff (a Newton iteration's derivatives cost about 2.5 objective evaluations).
 
     Args:
         theta: ``(2,)`` [m]; y: ``(M,)``; spec: the stack; noise: :class:`MixtureNoise`.
     Returns:
         ``(J, grad (2,), hessian (2, 2))``.
     """
+    j, g, hess, _ = _mixture_derivatives(theta, y, spec, noise)
+    return j, g, hess
+
+
+def _mixture_derivatives(theta, y, spec, noise):
+    """:func:`mixture_derivatives` and the Jacobian H ``(M, 2)``."""
     e = mm.residual(y, theta, spec)
-    h = mm.jacobian(theta, spec)
+    h = mm.jacobian_analytic(theta, spec)
     lp, d1, d2 = mixture_log_prob_derivatives_1d(noise.params, e, noise.background)
     d1 = jnp.where(spec.mask, d1, 0.0)
     d2 = jnp.where(spec.mask, d2, 0.0)
-    curv = jax.hessian(lambda t: jnp.dot(d1, mm.predict(t, spec)))(theta)
-    hess = curv - (h * d2[:, None]).T @ h
-    return -jnp.sum(jnp.where(spec.mask, lp, 0.0)), h.T @ d1, 0.5 * (hess + hess.T)
+    hess = mm.weighted_curvature(theta, spec, d1) - (h * d2[:, None]).T @ h
+    return -jnp.sum(jnp.where(spec.mask, lp, 0.0)), h.T @ d1, 0.5 * (hess + hess.T), h
 
 
 class _Problem(NamedTuple):
@@ -297,9 +306,9 @@ def _cost(pr: _Problem, theta: Array) -> Array:
     return negative_log_likelihood(theta, pr.y, pr.spec, pr.noise)
 
 
-def _fallback_information(pr: _Problem, theta: Array) -> Array:
+def _fallback_information(pr: _Problem, theta: Array, h: Array | None = None) -> Array:
     """H^T diag(1 / var_m) H + tiny ridge: Gauss-Newton with each mixture's variance."""
-    h = mm.jacobian(theta, pr.spec)
+    h = mm.jacobian(theta, pr.spec) if h is None else h
     wgt = jnp.where(pr.spec.mask, 1.0 / _mixture_row_variance(pr.noise.params), 0.0)
     info = (h * wgt[:, None]).T @ h
     return info + jnp.finfo(theta.dtype).eps * jnp.trace(info) * jnp.eye(2)
@@ -308,10 +317,10 @@ def _fallback_information(pr: _Problem, theta: Array) -> Array:
 def _direction(pr: _Problem, theta: Array, method: str) -> Array:
     """The search direction p_k of ``method`` at ``theta`` ``(2,)`` (see :func:`solve`)."""
     if method == "ml" and pr.chol is None:
-        _, g, hm = mixture_derivatives(theta, pr.y, pr.spec, pr.noise)
+        _, g, hm, h = _mixture_derivatives(theta, pr.y, pr.spec, pr.noise)
         lo, hi = _eig2(hm)
         pd = (lo > 1e-8 * jnp.abs(hi)) & jnp.all(jnp.isfinite(hm))
-        a = jnp.where(pd, hm, _fallback_information(pr, theta))
+        a = jnp.where(pd, hm, _fallback_information(pr, theta, h))
         return -_inv2(a) @ g
     ew, hw = _whitened(theta, pr.y, pr.spec, pr.chol)
     g = hw.T @ ew  # = -grad J
@@ -334,6 +343,8 @@ def _accept(c: _Carry, p: Array, trial: Array, alphas: Array, method: str,
             fallback_step: float | None, stop: StopRule, final_cost) -> _Carry:
     """One iteration's bookkeeping given the direction ``p`` and the trial costs (3.3)-(3.4)."""
     ok = jnp.isfinite(trial) & (trial < c.cost)
+    if not (method == "dgn" and fallback_step is not None):
+        ok = ok & _long_enough(alphas, p, stop)
     first = jnp.argmax(ok)
     decreased = jnp.any(ok)
     if method == "dgn" and fallback_step is not None:
@@ -344,6 +355,15 @@ def _accept(c: _Carry, p: Array, trial: Array, alphas: Array, method: str,
         no_progress = ~decreased
     new_cost = jnp.where(decreased, trial[first], final_cost(alpha))
     return _advance(c, alpha * p, new_cost, decreased, no_progress, stop)
+
+
+def _long_enough(alphas: Array, p: Array, stop: StopRule) -> Array:
+    """Which trial steps alpha p are at least ``step_tol`` long ``alphas.shape`` [N-2].
+
+    A shorter step would end the iteration anyway (converged), so it is not tried: the line
+    search stops where it is once its remaining trial steps are shorter than ``step_tol``.
+    """
+    return alphas * jnp.linalg.norm(p) >= stop.step_tol
 
 
 def _advance(c: _Carry, step_vec: Array, new_cost: Array, decreased, no_progress,
@@ -383,9 +403,8 @@ def _finish(pr: _Problem, c: _Carry, cond_tol: float, collinear_tol: float,
         cov, well = _inv_spd_2x2(hw.T @ hw, cond_tol)
         cov_source = jnp.asarray(0)
     else:
-        _, _, hm = mixture_derivatives(c.theta, pr.y, pr.spec, pr.noise)
+        _, _, hm, h = _mixture_derivatives(c.theta, pr.y, pr.spec, pr.noise)
         cov_obs, well_obs = _inv_spd_2x2(hm, cond_tol)
-        h = mm.jacobian(c.theta, pr.spec)
         var = _mixture_row_variance(pr.noise.params)
         wgt = jnp.where(pr.spec.mask, 1.0 / var, 0.0)
         cov_fb, well_fb = _inv_spd_2x2((h * wgt[:, None]).T @ h, cond_tol)
@@ -454,6 +473,83 @@ def solve(
     return _finish(pr, c, cond_tol, collinear_tol, max_range_factor)
 
 
+class _LineCarry(NamedTuple):
+    """:class:`_Carry` of :func:`solve_batch` plus the line search in progress: the direction
+    ``p`` and the index ``j`` of the next trial step (0: a new direction is due)."""
+
+    c: _Carry
+    p: Array
+    j: Array
+
+
+def _where(mask: Array, new, old):
+    """Leafwise ``where`` of two pytrees with a leading batch axis ``mask (B,)``."""
+    return jax.tree.map(
+        lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
+def _packed(tree):
+    """``tree`` (leaves with a leading batch axis B) as one ``(B, F)`` float array, and the
+    function taking such rows back to the tree: one gather instead of one per leaf."""
+    leaves, treedef = jax.tree.flatten(tree)
+    dtype = jnp.result_type(float)
+    n = leaves[0].shape[0]
+    flat = jnp.concatenate([a.reshape(n, -1).astype(dtype) for a in leaves], axis=1)
+    sizes = [math.prod(a.shape[1:]) for a in leaves]
+    ends = list(itertools.accumulate(sizes))
+
+    def unpack(rows):
+        parts = [rows[:, e - k:e] for e, k in zip(ends, sizes, strict=True)]
+        return jax.tree.unflatten(treedef, [
+            (x.astype(bool) if a.dtype == bool else x.astype(a.dtype)).reshape(
+                (rows.shape[0],) + a.shape[1:]) for x, a in zip(parts, leaves, strict=True)])
+
+    return flat, unpack
+
+
+def _line_body(prs: _Problem, lc: _LineCarry, method: str, alphas: Array, stop: StopRule,
+               fallback_step: float | None) -> _LineCarry:
+    """One trial step of every problem of a batch (sequential backtracking, see solve_batch)."""
+    c = lc.c
+    live = ~c.done
+    fresh = lc.j == 0
+    p = jax.vmap(lambda q, t: _direction(q, t, method))(prs, c.theta)
+    p = jnp.where(fresh[:, None], p, lc.p)
+    if method == "gn":
+        trial = jax.vmap(lambda q, t, d: _cost(q, t + d))(prs, c.theta, p)
+        adv = jax.vmap(lambda cc, d, n: _advance(cc, d, n, jnp.asarray(True),
+                                                 jnp.asarray(False), stop))(c, p, trial)
+        return _LineCarry(_where(live, adv, c), p, lc.j)
+    a = alphas[lc.j]
+    trial = jax.vmap(lambda q, t, d, s: _cost(q, t + s * d))(prs, c.theta, p, a)
+    ok = jnp.isfinite(trial) & (trial < c.cost)
+    last = lc.j == alphas.shape[0] - 1
+    fallback = method == "dgn" and fallback_step is not None
+    if not fallback:  # trial steps shorter than step_tol are not tried (_long_enough)
+        length = jnp.linalg.norm(p, axis=1)
+        ok = ok & (a * length >= stop.step_tol)
+        nxt = alphas[jnp.minimum(lc.j + 1, alphas.shape[0] - 1)]
+        last = last | (nxt * length < stop.step_tol)
+    # a non-finite direction gives non-finite trials at every step: fail at once
+    fail = ~ok & (last | ~jnp.all(jnp.isfinite(p), axis=1))
+    if fallback:
+        fb = lax.cond(
+            jnp.any(live & fail),
+            lambda: jax.vmap(lambda q, t, d: _cost(q, t + fallback_step * d))(prs, c.theta, p),
+            lambda: jnp.full(trial.shape, jnp.inf, trial.dtype))
+        alpha = jnp.where(ok, a, fallback_step)
+        new_cost = jnp.where(ok, trial, fb)
+        no_progress = jnp.zeros_like(ok)
+    else:  # no trial step decreases J: stop where it is (the cost at alpha = 0 is J(theta))
+        alpha = jnp.where(ok, a, 0.0)
+        new_cost = jnp.where(ok, trial, c.cost)
+        no_progress = ~ok
+    adv = jax.vmap(lambda cc, d, n, dec, nop: _advance(cc, d, n, dec, nop, stop))(
+        c, alpha[:, None] * p, new_cost, ok, no_progress)
+    moved = live & (ok | fail)
+    return _LineCarry(_where(moved, adv, c), p, jnp.where(moved, 0, lc.j + live))
+
+
 def solve_batch(
     y: Array,
     spec: mm.MeasurementSpec,
@@ -468,22 +564,35 @@ def solve_batch(
     cond_tol: float = 1e-12,
     max_range_factor: float = 10.0,
     tail: int = 32,
+    pool: int | None = None,
+    active: Array | None = None,
 ) -> StaticResult:
     """:func:`solve` on a batch of B problems, each stopping on its own (per-problem convergence).
 
-    ``jax.vmap(solve)`` runs every problem of a batch until the slowest one stops: with a few
-    problems needing 30-50 iterations where the median needs 5, the batch pays ~10x.  Here the
-    batch iterates only while more than ``tail`` problems are still running; those few are then
-    gathered into a batch of ``tail`` and finished there, so the full batch pays for the typical
-    problem and the stragglers cost ``tail / B`` per iteration (two compiled loop bodies).  The
-    line search is lazy: the first trial step (alpha = 1) is evaluated for every problem, the
-    shorter ones only in iterations where some problem needs them.  Iterates, stopping rule and
-    results are those of ``jax.vmap(solve)`` (tested); ``jit`` it with the options static.
+    ``jax.vmap(solve)`` runs every problem of a batch until the slowest one stops, and evaluates
+    every trial step of the line search: with a few problems needing 30-50 iterations where the
+    median needs 5, the batch pays ~10x.  Here
+
+    * the line search backtracks one trial step per loop step (alpha = 1 first, the next shorter
+      one only where the last did not decrease J), so a problem pays for the trial steps it
+      uses;
+    * ``pool`` slots (default: all B) iterate; a slot whose problem stops takes the next waiting
+      problem, so no slot waits for a slow neighbour (a work queue; ``pool`` 1,024 with B in the
+      ten thousands keeps the slots busy);
+    * once the queue is empty and at most ``pool / 8`` problems still run, those are gathered
+      into a batch of ``pool / 8``, and at most ``tail`` into a batch of ``tail`` where they
+      finish (the stragglers cost ``tail / pool`` per step).
+
+    Iterates, stopping rule and results are those of ``jax.vmap(solve)`` (tested); ``jit`` it
+    with the options static.
 
     Args:
         y: ``(B, M)``; spec: stack with a leading batch axis; noise: noise pytree with a leading
             batch axis; theta0: ``(B, 2)`` [m]; tail: size of the stragglers' batch (static,
-            at most B).  Other options as :func:`solve`.
+            at most ``pool``); pool: number of slots (static, at most B; None: B);
+            active: ``(B,)`` bool, the problems to solve (default all); an inactive one (e.g.
+            padding of a fixed-size chunk) costs nothing and returns its start.  Other options as
+            :func:`solve`.
     Returns:
         :class:`StaticResult` with a leading batch axis.
     """
@@ -493,43 +602,75 @@ def solve_batch(
         steps = ML_STEPS if method == "ml" else DGN_STEPS
     alphas = jnp.asarray(steps, dtype=theta0.dtype)
     batch = theta0.shape[0]
-    tail = min(int(tail), batch)
+    slots = batch if pool is None else max(1, min(int(pool), batch))
+    tail = max(1, min(int(tail), slots))
     prs = jax.vmap(_make_problem)(y, spec, noise)
     c0 = jax.vmap(lambda pr, t0: _init(pr, t0, collinear_tol))(prs, theta0)
+    if active is not None:
+        c0 = c0._replace(done=c0.done | ~jnp.asarray(active, bool))
+    fresh = lambda c: _LineCarry(c, jnp.zeros_like(c.theta), jnp.zeros_like(c.k))  # noqa: E731
+    body = lambda pr, lc: _line_body(pr, lc, method, alphas, stop, fallback_step)  # noqa: E731
+    take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
+    running = lambda lc: jnp.sum(~lc.c.done)  # noqa: E731
 
-    def body(args):
-        pr, c = args
-        live = ~c.done
-        p = jax.vmap(lambda q, t: _direction(q, t, method))(pr, c.theta)
-        if method == "gn":
-            new_cost = jax.vmap(lambda q, t, d: _cost(q, t + d))(pr, c.theta, p)
-            nxt = jax.vmap(lambda cc, d, n: _advance(cc, d, n, jnp.asarray(True),
-                                                     jnp.asarray(False), stop))(c, p, new_cost)
-        else:
-            first = jax.vmap(lambda q, t, d: _cost(q, t + alphas[0] * d))(pr, c.theta, p)
-            need = live & ~(jnp.isfinite(first) & (first < c.cost))
-            others = lax.cond(
-                jnp.any(need),
-                lambda: jax.vmap(lambda q, t, d: jax.vmap(lambda a: _cost(q, t + a * d))(
-                    alphas[1:]))(pr, c.theta, p),
-                lambda: jnp.full((first.shape[0], alphas.shape[0] - 1), jnp.inf, first.dtype),
-            )
-            trial = jnp.concatenate([first[:, None], others], axis=1)
-            nxt = jax.vmap(lambda q, cc, d, tr: _accept(
-                cc, d, tr, alphas, method, fallback_step, stop,
-                lambda a: _cost(q, cc.theta + a * d)))(pr, c, p, trial)
-        keep = lambda new, old: jnp.where(  # noqa: E731
-            live.reshape(live.shape + (1,) * (new.ndim - 1)), new, old)
-        return pr, jax.tree.map(keep, nxt, c)
+    if slots == batch:  # every problem has its slot: no queue
+        slot, slot_pr, nxt, n_live = jnp.arange(batch), prs, jnp.asarray(batch), batch
+        lc, out = fresh(c0), c0
 
-    # the full batch while more than ``tail`` problems run; then the stragglers on their own
-    _, c = lax.while_loop(lambda a: jnp.sum(~a[1].done) > tail, body, (prs, c0))
-    idx = jnp.argsort(c.done, stable=True)[:tail]
-    sub = jax.tree.map(lambda a: a[idx], (prs, c))
-    _, sub_c = lax.while_loop(lambda a: jnp.any(~a[1].done), body, sub)
-    c = jax.tree.map(lambda a, b: a.at[idx].set(b), c, sub_c)
+        def step(a):
+            slot, slot_pr, lc, nxt, out = a
+            return slot, slot_pr, body(slot_pr, lc), nxt, out
+    else:
+        order = jnp.argsort(c0.done, stable=True)  # the problems to solve first
+        n_live = jnp.sum(~c0.done)
+        flat_pr, unpack_pr = _packed(prs)
+        flat_c0, unpack_c0 = _packed(c0)
+        row = lambda i: (unpack_pr(flat_pr[i]), unpack_c0(flat_c0[i]))  # noqa: E731
+        slot = jnp.where(jnp.arange(slots) < n_live, order[:slots], batch)
+        slot_pr, c = row(jnp.minimum(slot, batch - 1))
+        lc = fresh(c._replace(done=c.done | (slot >= batch)))
+        nxt, out = jnp.minimum(n_live, slots), c0
+
+        def step(a):
+            slot, slot_pr, lc, nxt, out = a
+            was = ~lc.c.done
+            lc = body(slot_pr, lc)
+            fin = was & lc.c.done
+            out = jax.tree.map(lambda o, n: o.at[jnp.where(fin, slot, batch)].set(n, mode="drop"),
+                               out, lc.c)
+            pos = nxt + jnp.cumsum(fin) - 1
+            refill = fin & (pos < n_live)
+            new = jnp.where(refill, order[jnp.clip(pos, 0, batch - 1)], batch)
+            slot = jnp.where(fin, new, slot)
+            new_pr, new_c = row(jnp.minimum(new, batch - 1))
+            slot_pr = _where(refill, new_pr, slot_pr)
+            lc = _where(refill, fresh(new_c), lc)
+            return slot, slot_pr, lc, jnp.minimum(nxt + jnp.sum(fin), n_live), out
+
+    # the pool while the queue lasts and more than ``mid`` problems run, then those in a batch
+    # of ``mid`` while more than ``tail`` run, then the stragglers in a batch of ``tail``
+    mid = max(tail, slots // 8)
+    slot, slot_pr, lc, nxt, out = lax.while_loop(
+        lambda a: (a[3] < n_live) | (running(a[2]) > mid), step, (slot, slot_pr, lc, nxt, out))
+    if slots == batch:
+        slot_lc = lc.c
+    for size, until in ((mid, tail), (tail, 0)):
+        if size < slot.shape[0]:  # gather the running slots into a batch of ``size``
+            idx = jnp.argsort(lc.c.done, stable=True)[:size]
+            if slots == batch:
+                slot_lc = jax.tree.map(lambda a, b, i=slot: a.at[i].set(b), slot_lc, lc.c)
+            else:  # record every slot's problem (a slot without one has the index B: dropped)
+                out = jax.tree.map(lambda o, n, i=slot: o.at[i].set(n, mode="drop"), out, lc.c)
+            slot, lc, slot_pr = slot[idx], take(lc, idx), take(slot_pr, idx)
+        slot, slot_pr, lc = lax.while_loop(
+            lambda a, until=until: running(a[2]) > until,
+            lambda a: (a[0], a[1], body(a[1], a[2])), (slot, slot_pr, lc))
+    if slots == batch:  # no queue: slot i holds problem i
+        out = jax.tree.map(lambda a, b: a.at[slot].set(b), slot_lc, lc.c)
+    else:
+        out = jax.tree.map(lambda o, n: o.at[slot].set(n, mode="drop"), out, lc.c)
     return jax.vmap(lambda pr, cc: _finish(pr, cc, cond_tol, collinear_tol, max_range_factor))(
-        prs, c)
+        prs, out)
 
 
 def _runaway(theta: Array, spec: mm.MeasurementSpec, factor: float) -> Array:
@@ -685,49 +826,79 @@ def subset_starts(
     max_out: int = 2,
     num_iter: int = 3,
     num_best: int = 2,
+    num_keep: int | None = 6,
+    min_separation: float = 1.0,
 ) -> Array:
     """Starts for robust ML from the LOS hypotheses of the rows ``(num_best, 2)`` [m] [N-39].
 
     Under a LOS/NLOS mixture the likelihood has about one basin per hypothesis of which rows are
     NLOS, and its minimum is near the least-squares fit of the other rows under their core
     components (:func:`core_components`).  For the full set and every set with 1..``max_out``
-    rows left out (1 + M + M(M-1)/2 sets for ``max_out`` 2), ``num_iter`` Gauss-Newton steps on
-    the kept rows, with residuals e_m - mu_m weighted by 1 / v_m, from two origins: ``theta0``
-    and the centroid of the valid rows' stations (a gross outlier can drag or throw ``theta0``
-    kilometres off, from where a few steps do not come back); the ``num_best`` fits with the
-    lowest J (all rows, the full mixture) are returned.  Sets with fewer than 3 valid rows
-    (nothing left to test the fit against) or a left-out padding row are skipped.  Fixed work,
-    no iteration to wait for.
+    rows left out (1 + M + M(M-1)/2 sets for ``max_out`` 2), a Gauss-Newton step on the kept
+    rows, with residuals e_m - mu_m weighted by 1 / v_m, from two origins: ``theta0`` and the
+    centroid of the valid rows' stations (a gross outlier can drag or throw ``theta0``
+    kilometres off, from where a few steps do not come back); the first step of every set from
+    one origin shares its residuals and Jacobian.  The ``num_keep`` first steps with the lowest
+    J (all rows, the full mixture; None: all of them) take ``num_iter - 1`` more steps, and the
+    ``num_best`` fits with the lowest J are returned, each at least ``min_separation`` [m] from
+    the ones before it (the next best instead of a repeat of one basin; ``theta0`` where there
+    is none).  Sets with fewer than 3 valid rows (nothing left to test the fit against) or a
+    left-out padding row are skipped.  Fixed work, no iteration to wait for.
     """
     mu, v = core_components(noise.params)
-    keep = _drop_masks(spec.mask.shape[0], max_out) & spec.mask
-    n_out = jnp.sum(~_drop_masks(spec.mask.shape[0], max_out), axis=1)
+    drop = _drop_masks(spec.mask.shape[0], max_out)
+    keep = drop & spec.mask
+    n_out = jnp.sum(~drop, axis=1)
     valid = (jnp.sum(keep, axis=1) >= 3) & (jnp.sum(spec.mask) - jnp.sum(keep, axis=1) == n_out)
     rows = spec.mask.astype(theta0.dtype)
     centroid = (rows @ spec.station) / jnp.maximum(jnp.sum(rows), 1.0)
-    keep = jnp.concatenate([keep, keep])
+    w = jnp.where(keep, 1.0 / v, 0.0)  # (S, M)
+
+    def linear(th):  # core residual and Jacobian at th
+        return mm.residual(y, th, spec) - mu, mm.jacobian_analytic(th, spec)
+
+    def step(th, e, h, w):  # one Gauss-Newton step on the rows weighted by w
+        info = (h * w[:, None]).T @ h
+        info = info + jnp.finfo(th.dtype).eps * jnp.trace(info) * jnp.eye(2)
+        return th + _inv2(info) @ (h.T @ (w * e))
+
+    nll = jax.vmap(lambda t: negative_log_likelihood(t, y, spec, noise))
+
+    def first(origin):  # every set's first step from one origin shares e and H
+        e, h = linear(origin)
+        return jax.vmap(lambda ww: step(origin, e, h, ww))(w)
+
+    pts = jax.vmap(first)(jnp.stack([theta0, centroid])).reshape(-1, 2)  # (2 S, 2)
     valid = jnp.concatenate([valid, valid])
-    origin = jnp.concatenate([jnp.broadcast_to(theta0, (keep.shape[0] // 2, 2)),
-                              jnp.broadcast_to(centroid, (keep.shape[0] // 2, 2))])
+    ww = jnp.concatenate([w, w])
 
-    def fit(k, theta0):
-        w = jnp.where(k, 1.0 / v, 0.0)
+    def ranked(pts, cost, ok):
+        return jnp.where(ok & jnp.isfinite(cost) & jnp.all(jnp.isfinite(pts), axis=1), cost,
+                         jnp.inf)
 
-        def step(_, th):
-            e = mm.residual(y, th, spec) - mu
-            h = mm.jacobian(th, spec)
-            info = (h * w[:, None]).T @ h
-            info = info + jnp.finfo(th.dtype).eps * jnp.trace(info) * jnp.eye(2)
-            return th + _inv2(info) @ (h.T @ (w * e))
+    if num_keep is not None and num_keep < pts.shape[0]:  # continue the best first steps only
+        keep_idx = jnp.argsort(ranked(pts, nll(pts), valid))[:num_keep]
+        pts, valid, ww = pts[keep_idx], valid[keep_idx], ww[keep_idx]
+    pts = lax.fori_loop(1, num_iter, lambda _, th: jax.vmap(
+        lambda t, w_: step(t, *linear(t), w_))(th, ww), pts)
+    cost = ranked(pts, nll(pts), valid)
+    out = []
+    for _ in range(num_best):  # the lowest J, then the lowest at least min_separation away
+        b = jnp.argmin(cost)
+        out.append(jnp.where(jnp.isfinite(cost[b]), pts[b], theta0))
+        cost = jnp.where(jnp.linalg.norm(pts - pts[b], axis=1) < min_separation, jnp.inf, cost)
+    return jnp.stack(out)
 
-        th = lax.fori_loop(0, num_iter, step, theta0)
-        return th, negative_log_likelihood(th, y, spec, noise)
 
-    pts, cost = jax.vmap(fit)(keep, origin)
-    cost = jnp.where(valid & jnp.isfinite(cost) & jnp.all(jnp.isfinite(pts), axis=1), cost,
-                     jnp.inf)
-    best = jnp.argsort(cost)[:num_best]
-    return jnp.where(jnp.isfinite(cost[best])[:, None], pts[best], theta0)
+def distinct_starts(starts: Array, min_separation: float = 1.0) -> Array:
+    """Which starts ``(S, 2)`` are at least ``min_separation`` [m] from every earlier one ``(S,)``.
+
+    Two starts closer than that lie in one basin of J and give the same solve; the repeats need
+    not be solved (``active`` of :func:`maximum_likelihood_batch`).
+    """
+    d = jnp.linalg.norm(starts[:, None] - starts[None], axis=-1)
+    earlier = jnp.tril(jnp.ones(d.shape, bool), k=-1)
+    return ~jnp.any(earlier & (d < min_separation), axis=1)
 
 
 def maximum_likelihood(
@@ -745,7 +916,8 @@ def maximum_likelihood(
 
 
 def maximum_likelihood_batch(
-    y: Array, spec: mm.MeasurementSpec, noise, starts: Array, *, tail: int = 32, **kw
+    y: Array, spec: mm.MeasurementSpec, noise, starts: Array, *, tail: int = 32,
+    active: Array | None = None, **kw
 ) -> StaticResult:
     """:func:`maximum_likelihood` on B problems with S starts each, per-start convergence.
 
@@ -755,15 +927,27 @@ def maximum_likelihood_batch(
 
     Args:
         y: ``(B, M)``; spec, noise: with a leading batch axis B; starts: ``(B, S, 2)`` [m];
-        tail: stragglers' batch size of :func:`solve_batch`; **kw: passed to it.
+        tail: stragglers' batch size of :func:`solve_batch`; active: ``(B,)`` bool, the
+        problems to solve (the others return their first start), or ``(B, S)``, the starts to
+        solve (a start not solved is not a candidate, e.g. a repeat, :func:`distinct_starts`);
+        **kw: passed to :func:`solve_batch` (e.g. ``pool``).
     Returns:
         :class:`StaticResult` with a leading batch axis B.
     """
     starts = jnp.asarray(starts)
     b, s = starts.shape[:2]
     rep = jax.tree.map(lambda a: jnp.repeat(a, s, axis=0), (y, spec, noise))
+    if active is not None:
+        active = jnp.asarray(active, bool)
+        active = jnp.broadcast_to(active[:, None] if active.ndim == 1 else active, (b, s))
+        kw["active"] = active.reshape(b * s)
     res = solve_batch(*rep, starts.reshape(b * s, 2), method="ml", tail=tail, **kw)
-    return jax.vmap(_best_start)(jax.tree.map(lambda a: a.reshape((b, s) + a.shape[1:]), res))
+    res = jax.tree.map(lambda a: a.reshape((b, s) + a.shape[1:]), res)
+    if active is not None:  # a start not solved is no candidate (unless none of them is)
+        skip = ~active & jnp.any(active, axis=1, keepdims=True)
+        res = res._replace(converged=res.converged & ~skip,
+                           cost=jnp.where(skip, jnp.inf, res.cost))
+    return jax.vmap(_best_start)(res)
 
 
 def core_components(params: MixtureParams) -> tuple[Array, Array]:
