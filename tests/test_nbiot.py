@@ -389,7 +389,7 @@ def test_tracking_rows_check_the_acceptance_target(cfg):
     rows = {(r["channel"], r["speed_kmh"]): r for r in nbiot._tracking_rows(cfg, dyn)}
     assert rows[("EPA", 3.0)]["mean_over_thesis"] == pytest.approx(2.0)
     assert rows[("EPA", 3.0)]["meets_mean_target"] and rows[("EPA", 3.0)]["meets_lost_target"]
-    assert rows[("EPA", 10.0)]["lost_runs"] == 0.04
+    assert rows[("EPA", 10.0)]["lost_runs"] == 0.04 and rows[("EPA", 10.0)]["diverged_runs"] == 0
     assert not rows[("EPA", 10.0)]["meets_lost_target"]
     assert rows[("ETU", 3.0)]["meets_mean_target"] is False
 
@@ -449,7 +449,7 @@ def test_write_reports_the_errors_it_was_given(small, small_static, small_dynami
     assert st.mean_m == pytest.approx(np.mean(s4["errors"]))
     assert st.thesis_p90_m == 76.0
     tr = pd.read_csv(tmp_path / "tracking.csv").set_index(["case"])
-    assert tr.loc[3, "lost_runs"] == 0.5
+    assert tr.loc[3, "lost_runs"] == 0.5 and tr.loc[3, "diverged_runs"] == 0.0
     d1 = dynamic[("EPA", 1, 10.0)]["errors"]  # case 1: a 2 s period, the final minute = 30
     assert tr.loc[1, "lost_runs"] == np.mean([np.median(r[-30:]) > 200.0 for r in d1])
     assert tr.loc[3, "mean_m"] == pytest.approx(d3["errors"].mean())

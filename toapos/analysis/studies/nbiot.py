@@ -995,6 +995,8 @@ def _tracking_rows(config: NbiotConfig, dynamic: dict) -> list[dict]:
             "p67_m": float(np.percentile(e, 67)), "p90_m": float(np.percentile(e, 90)),
             "lost_runs": float(np.mean(_lost(d["errors"], config.lost_after_m,
                                              round(60.0 / _case(c).period_s)))),
+            "diverged_runs": float(np.mean(_lost(d["errors"], config.isd_m,
+                                                 round(60.0 / _case(c).period_s)))),
             "rejected_reports": float(1.0 - np.mean(d["accepted"][d["cells"] > 1]))
             if np.any(d["cells"] > 1) else float("nan"),
             "restarts_per_run": float(np.mean(d["restarts"])),
@@ -1220,7 +1222,10 @@ def write(result: NbiotResult, out_dir: str | Path) -> Path:
     report.heading("Tracking under reporting budgets (Table 4.3)")
     report.text("Pooled per-epoch horizontal errors of the EKF [A-10]; `budget_per_min` is the "
                 "measured number of RSTDs per minute; `lost_runs` is the share of runs whose "
-                f"median error over the final minute exceeds {config.lost_after_m:g} m [N-23]; "
+                f"median error over the final minute exceeds {config.lost_after_m:g} m [N-23], "
+                "`diverged_runs` those where it exceeds one ISD (the filter is a cell away; a "
+                "diagnostic beside the lost runs, which also count minute-long excursions "
+                "the filter recovers from); "
                 "`rejected_reports` the share of "
                 "reports (with at least one RSTD) the chi-square gate rejected; "
                 "`restarts_per_run` the re-starts from a snapshot fix [S-10]. Thesis rows are "
@@ -1278,8 +1283,8 @@ def _headlines(result: NbiotResult) -> list[dict]:
                                f"[{lo:g}, {hi:g}]; lost runs <= {100 * LOST_TARGET:g}%)",
                      "ours": f"mean {sum(bool(r['meets_mean_target']) for r in tr)}/{len(tr)}, "
                              f"lost {sum(r['meets_lost_target'] for r in tr)}/{len(tr)}",
-                     "thesis": "project target", "driven by": _DRIVERS[ch] + "; lost: "
-                     + _DRIVERS["lost"]})
+                     "thesis": "project target",
+                     "driven by": "the mean and lost-run rows above"})
     for r in result.crlb_rows:
         if r["cells"] == 4:
             rows.append({"number": f"static median error / CRLB, 4 cells, {r['channel']}",
