@@ -340,7 +340,6 @@ def _gross_outlier_log(rng, n=2000, share=0.07):
     return inl, out
 
 
-@pytest.mark.slow  # compile-bound (~40 s); run by make test-slow
 def test_gross_outliers_leave_the_inlier_fit_intact():
     """5-10 % gross outliers of both signs: the inlier density as if fitted on inliers alone."""
     from toapos.models.noise import mixture_log_prob

@@ -365,7 +365,6 @@ def test_imh_kernel_k1_matches_conjugate_posterior():
         assert abs(v.mean() - want[name]) < 4 * mcse, name
 
 
-@pytest.mark.slow  # compile-bound (~40 s); run by make test-slow
 def test_imh_is_the_default_and_alg6_stays_available():
     x = bimodal(5)
     fit = fit_mixture(x, 2, method="gibbs", seed=1, **GIBBS)
@@ -421,7 +420,6 @@ def _small_bimodal(n=300, seed=0):
     return np.where(rng.random(n) < 0.6, rng.normal(0.0, 1.0, n), rng.normal(4.0, 1.5, n))
 
 
-@pytest.mark.slow  # compile-bound (~40 s); run by make test-slow
 def test_background_of_weight_zero_is_the_chain_without_one():
     """w0 = 0 stays 0 and the draws are those without a background (both kernels; K = 3, as
     K = 2 without a background takes the one-exponential label path).  Sizes: the IMH run of
