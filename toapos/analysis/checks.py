@@ -30,6 +30,7 @@ from toapos.inference.mixture_fit import MixtureFit
 from toapos.models.noise import MixtureParams, UniformBackground, mixture_cdf, mixture_log_prob
 
 __all__ = [
+    "as_columns",
     "ecdf_band",
     "histogram_bins",
     "ks_statistic",
@@ -49,7 +50,8 @@ def _params(fit_or_params) -> MixtureParams:
     return MixtureParams(np.asarray(w), np.asarray(mu), np.asarray(cov))
 
 
-def _data(data) -> np.ndarray:
+def as_columns(data) -> np.ndarray:
+    """Data ``(N,)`` or ``(N, D)`` as a float ``(N, D)`` array (one column for 1-D data)."""
     x = np.asarray(data, dtype=np.float64)
     return x[:, None] if x.ndim == 1 else x
 
@@ -101,7 +103,7 @@ def pit_values(fit_or_params, data) -> np.ndarray:
     Returns:
         ``(N, D)`` values in [0, 1].
     """
-    x = _data(data)
+    x = as_columns(data)
     return np.stack([marginal_cdf(fit_or_params, j, x[:, j]) for j in range(x.shape[1])], -1)
 
 
@@ -117,7 +119,7 @@ def ks_statistic(fit_or_params, data) -> dict:
         ``statistic`` the largest and ``pvalue`` the smallest over the marginals (D = 1: the
         plain one-sample KS test).
     """
-    x = _data(data)
+    x = as_columns(data)
     per = []
     for j in range(x.shape[1]):
         res = stats.kstest(x[:, j], lambda v, j=j: marginal_cdf(fit_or_params, j, np.asarray(v)))

@@ -862,11 +862,6 @@ def plot_crlb_map(
 METHOD_COLOURS = {"qb": "tab:red", "em": "tab:blue", "gibbs": "black", "nuts": "tab:purple"}
 
 
-def _as_columns(data) -> np.ndarray:
-    x = np.asarray(data, dtype=np.float64)
-    return x[:, None] if x.ndim == 1 else x
-
-
 def _label(name: str, fit_or_params) -> str:  # noqa: ARG001
     return name.upper() if name in METHOD_COLOURS else name
 
@@ -893,9 +888,9 @@ def histogram_figure(
     Returns:
         a matplotlib Figure.
     """
-    from toapos.analysis.checks import histogram_bins, marginal_pdf
+    from toapos.analysis.checks import as_columns, histogram_bins, marginal_pdf
 
-    x_all = _as_columns(data)[:, dim]
+    x_all = as_columns(data)[:, dim]
     x = x_all if limits is None else x_all[(x_all >= limits[0]) & (x_all <= limits[1])]
     edges = histogram_bins(x, binwidth)
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -936,9 +931,9 @@ def ecdf_figure(
     Returns:
         a matplotlib Figure.
     """
-    from toapos.analysis.checks import marginal_cdf
+    from toapos.analysis.checks import as_columns, marginal_cdf
 
-    x = np.sort(_as_columns(data)[:, dim])
+    x = np.sort(as_columns(data)[:, dim])
     fig, ax = plt.subplots(figsize=(7, 4))
     lo, hi = (x[0], x[-1]) if limits is None else limits
     grid = np.linspace(lo, hi, 800)
