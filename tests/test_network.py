@@ -80,9 +80,14 @@ def test_merged_buckets_give_the_fits_of_their_own_buckets(cells, monkeypatch):
         if "error" in a:
             assert a["error"] == b["error"]
             continue
-        for field in ("weights", "means", "covariances"):
-            np.testing.assert_allclose(b[field], a[field], rtol=0, atol=1e-8)
-        assert abs(b["log_likelihood"] - a["log_likelihood"]) < 1e-8
+        assert_same_mixture(b, a)
+
+
+def assert_same_mixture(got: dict, want: dict, atol: float = 1e-8) -> None:
+    """Weights, means, covariances and log-likelihood of two fit records equal to ``atol``."""
+    for field in ("weights", "means", "covariances"):
+        np.testing.assert_allclose(got[field], want[field], rtol=0, atol=atol)
+    assert abs(got["log_likelihood"] - want["log_likelihood"]) < atol
 
 
 def test_bucket_sizes():
@@ -106,9 +111,7 @@ def test_batched_equals_per_group_fits(cells, outliers):
         if "error" in one:
             assert b["error"] == one["error"]
             continue
-        for field in ("weights", "means", "covariances"):
-            np.testing.assert_allclose(b[field], one[field], rtol=0, atol=1e-8)
-        assert abs(b["log_likelihood"] - one["log_likelihood"]) < 1e-8
+        assert_same_mixture(b, one)
         if outliers is None:
             assert "background" not in b and "outliers" not in one
         else:
