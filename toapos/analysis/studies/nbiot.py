@@ -182,10 +182,11 @@ class NbiotConfig:
     turn_every_m: float = 200.0  # trajectory: random heading change every 200 m [N-22]
     max_turn_deg: float = 90.0
     ekf_sigma_w: float | None = None  # m/s^2; None: matched to the trajectory's turns [S-12]
-    ekf_p0_std: tuple[float, float] = (500.0, 10.0)  # position [m], velocity [m/s] [N-23]
+    # position [m], velocity [m/s] (None: v / sqrt(2) of the speed class [N-46]) [N-23]
+    ekf_p0_std: tuple[float, float | None] = (500.0, None)
     gate_probability: float = 0.99  # chi2_{m, p} on the whole innovation [N-5, S-10]
     restart_after: int = 3  # consecutive rejected reports before a re-start [S-10]
-    restart_std: tuple[float, float] = (100.0, 10.0)  # P at a re-start: position, velocity [S-10]
+    restart_std: tuple[float, float | None] = (100.0, None)  # P at a re-start [S-10, N-46]
     restart_range_isd: float = 2.0  # re-start when farther than this x ISD from the ref site [S-10]
     extra_sinr_db: float = -3.0  # case 4: extra RSTDs from cells above this SINR [A-9]
     strong_sinr_db: float = 0.0  # case 5: a third RSTD only if its cell is above this [A-9]
@@ -214,6 +215,11 @@ class NbiotConfig:
             raise ValueError(f"static_cells must lie in 3..{self.max_rstd + 1}, got "
                              f"{list(self.static_cells)}")
         nprs._check_averaging(self.averaging)
+        for name in ("ekf_p0_std", "restart_std"):
+            pos, vel = getattr(self, name)
+            if not pos > 0 or (vel is not None and not vel > 0):
+                raise ValueError(f"{name} must be (position > 0, velocity > 0 or None), got "
+                                 f"{getattr(self, name)}")
         if self.ekf_sigma_w is not None and not self.ekf_sigma_w > 0:
             raise ValueError(f"ekf_sigma_w must be positive or None, got {self.ekf_sigma_w}")
         if any(v <= 0 for v in self.speeds_kmh):
@@ -663,6 +669,18 @@ def process_noise_sigma(config: NbiotConfig, speed_kmh: float) -> float:
     return float(np.sqrt(v**3 * (1.0 - mean_cos) / config.turn_every_m))
 
 
+def velocity_std(config: NbiotConfig, speed_kmh: float, configured: float | None) -> float:
+    """Per-axis sd [m/s] of the velocity in the EKF's start and re-start covariances [N-46].
+
+    ``configured`` (``ekf_p0_std[1]`` / ``restart_std[1]``) when set; otherwise that of the
+    path's velocity [N-22]: speed v in a uniform heading, so E[v v^T] = v^2 / 2 I and the sd
+    per axis is v / sqrt(2) (the speed class the EKF is told, as for sigma_w [S-12]).
+    """
+    if configured is not None:
+        return float(configured)
+    return float(speed_kmh / 3.6 / np.sqrt(2.0))
+
+
 def _num_rstd(case: ReportingCase, config: NbiotConfig, sinr_sorted: np.ndarray,
               used_last_minute) -> np.ndarray:
     """RSTDs in this report under ``case`` [A-9], for one or a batch of UEs.
@@ -692,8 +710,8 @@ def _restart_gate_table(m_max: int, probability: float) -> np.ndarray:
 
 @partial(jax.jit, static_argnames=("h", "restart_after"))
 def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix_state,
-                        thresholds, restart_cov, anchors=None, max_range=jnp.inf, *, h,
-                        restart_after: int):
+                        thresholds, restart_cov, anchors=None, max_range=jnp.inf,
+                        candidates=None, fix_cov=None, witness=None, *, h, restart_after: int):
     """EKF (Algorithm 2, eqs. 3.19-3.20) with chi-square gating of the whole innovation from the
     first step and re-starts from snapshot fixes [S-10].
 
@@ -714,12 +732,22 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
     caller can compute exactly the fixes needed and run again (the result does not depend on fixes
     never requested).
 
+    Witness fixes [N-48]: a report flagged ``witness`` carries a fix computed for every such
+    report (the two-RSTD intersection of :func:`two_rstd_fixes`, ``fix_state == 1``) with its
+    covariance ``fix_cov``; the fix is tested against the predicted position,
+    ``(z - x)^T (P_xx + C_fix)^-1 (z - x) <= chi2_{2, p}`` (``thresholds[2]``, the innovation
+    gate's probability).  After ``restart_after`` consecutive witnesses that fail the test, the
+    next failing one re-starts the filter at its fix, accepted or not: two RSTDs fit both
+    intersections of their hyperbolas, so a filter on the wrong one passes the innovation gate
+    indefinitely while the fixes, which pick the intersection by the reference cell, disagree.
+
     Args:
         x0: ``(4,)``; P0: ``(4, 4)``; dynamics: CV model.
         R: ``(T, m, m)``; emissions: ``(T, m)``; specs: pytree with leading axis T; masks:
             ``(T, m)``; fixes: ``(T, 2)`` [m]; fix_state: ``(T,)`` int (0 unknown, 1 available,
             2 unavailable); thresholds: ``(m + 1,)`` chi-square table; restart_cov: ``(4, 4)``.
         anchors: ``(T, 2)`` [m] or None; max_range: ``()`` [m] plausibility radius.
+        fix_cov: ``(T, 2, 2)`` [m^2] or None; witness: ``(T,)`` bool or None (no witnesses).
         h: ``h(state, spec) -> (m,)`` (static); restart_after: static.
 
     Returns:
@@ -727,8 +755,14 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
         the report updated the filter, restarted = the filter re-started there.
     """
     def step(carry, inputs):
-        mean, cov, misses = carry
-        y, spec, mask, R_k, fix, state, anchor = inputs
+        mean, cov, misses, fix_misses = carry
+        y, spec, mask, R_k, fix, state, anchor, cands, C_fix, wit = inputs
+        ok = wit & ~jnp.any(jnp.isnan(cands), axis=-1)
+        dz = jnp.where(ok[:, None], jnp.nan_to_num(cands) - mean[:2], 0.0)
+        S_fix = jnp.where(ok[:, None, None], cov[:2, :2] + C_fix, jnp.eye(2, dtype=cov.dtype))
+        d2_fix = jnp.einsum("ki,ki->k", dz, jnp.linalg.solve(S_fix, dz[..., None])[..., 0])
+        disagree = jnp.any(ok) & jnp.all(~ok | (d2_fix > thresholds[2]))
+        switch = disagree & (fix_misses >= restart_after)
         H = jax.jacfwd(h)(mean, spec)
         nu = jnp.where(mask, y - h(mean, spec), 0.0)
         H_m = jnp.where(mask[:, None], H, 0.0)
@@ -741,9 +775,9 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
         accept = observed & (d2 <= thresholds[m])
         far = jnp.linalg.norm(mean[:2] - anchor) > max_range
         limit = observed & ((~accept & (misses >= restart_after)) | far)
-        restart = limit & (state == 1)
-        fallback = limit & (state == 2)  # no fix for this report: the initial prior at the anchor
-        requested = limit & (state == 0)
+        restart = (limit & (state == 1)) | switch
+        fallback = limit & (state == 2) & ~switch  # no fix: the initial prior at the anchor
+        requested = limit & (state == 0) & ~switch
         u_mean, u_cov, _, _ = condition_on(mean, cov, H, R_k, nu, mask & accept)
         zero_v = jnp.zeros(2, fix.dtype)
         # without a fix: from the anchor when the position is implausible, else from where it is
@@ -755,18 +789,28 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
                           jnp.where(fallback, P0, jnp.where(accept, u_cov, cov)))
         restart = restart | fallback
         misses = jnp.where(accept | restart, 0, jnp.where(observed, misses + 1, misses))
+        fix_misses = jnp.where(restart | (wit & ~disagree), 0,
+                               jnp.where(disagree, fix_misses + 1, fix_misses))
         accept = accept & ~restart
         p_mean, p_cov = predict(f_mean, f_cov, dynamics.F, dynamics.Q)
-        return (p_mean, p_cov, misses), (f_mean, accept, restart, requested)
+        return (p_mean, p_cov, misses, fix_misses), (f_mean, accept, restart, requested)
 
-    init = (jnp.asarray(x0), jnp.asarray(P0), jnp.zeros((), jnp.int32))
+    zero = jnp.zeros((), jnp.int32)
+    init = (jnp.asarray(x0), jnp.asarray(P0), zero, zero)
+    T = fixes.shape[0]
     if anchors is None:
         anchors = jnp.zeros_like(fixes)
-    _, outs = lax.scan(step, init, (emissions, specs, masks, R, fixes, fix_state, anchors))
+    if witness is None:
+        candidates = jnp.full((T, 1, 2), jnp.nan, fixes.dtype)
+        fix_cov = jnp.broadcast_to(jnp.eye(2, dtype=fixes.dtype), (T, 1, 2, 2))
+        witness = jnp.zeros(T, bool)
+    _, outs = lax.scan(step, init, (emissions, specs, masks, R, fixes, fix_state, anchors,
+                                    candidates, fix_cov, witness))
     return outs
 
 
-def track_lazily(run_filter, fixes_for, shape: tuple[int, ...], candidates=None):
+def track_lazily(run_filter, fixes_for, shape: tuple[int, ...], candidates=None, fixes=None,
+                 fix_state=None):
     """Run a tracker that asks for snapshot fixes, computing only the fixes it may use [S-10].
 
     ``run_filter(fixes (*shape, 2), fix_state (*shape,))`` returns
@@ -776,13 +820,14 @@ def track_lazily(run_filter, fixes_for, shape: tuple[int, ...], candidates=None)
     ``candidates`` (``(*shape,)`` bool, e.g. reports with at least two RSTDs), of every rejected
     candidate report (only a rejected report can re-start the filter, so this prefetch saves
     re-runs); the tracker is run again until no requested fix is missing.  The result equals one
-    run with every fix computed beforehand.
+    run with every fix computed beforehand.  ``fixes`` / ``fix_state`` (``(*shape, 2)``,
+    ``(*shape,)``) are fixes known from the start (state 1 or 2; 0 = to be computed on request).
 
     Returns:
         ``(outputs of the last run, fix_state)``.
     """
-    fixes = np.zeros((*shape, 2))
-    state = np.zeros(shape, np.int32)
+    fixes = np.zeros((*shape, 2)) if fixes is None else np.array(fixes, float)
+    state = np.zeros(shape, np.int32) if fix_state is None else np.array(fix_state, np.int32)
     while True:
         out = run_filter(fixes, state)
         requested = np.asarray(out[3]) & (state == 0)
@@ -795,6 +840,118 @@ def track_lazily(run_filter, fixes_for, shape: tuple[int, ...], candidates=None)
         theta, ok = fixes_for(idx)
         fixes[idx] = theta
         state[idx] = np.where(ok, 1, 2)
+
+
+def tdoa_intersections(ref: np.ndarray, stations: np.ndarray, rstd: np.ndarray,
+                       collinear_tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """Every position with exactly the given two RSTDs: the intersections of two hyperbolas [N-47].
+
+    Closed form (Fang's solution for three stations in the plane): with the reference at the
+    origin, ``r_j - r_ref = d_j`` squared gives the linear pair ``s_j . x = (|s_j|^2 - d_j^2) / 2
+    - d_j r`` in x for a given reference range r, so ``x = p - r q``; ``r = |x|`` is then the
+    quadratic ``(|q|^2 - 1) r^2 - 2 (p . q) r + |p|^2 = 0``.  A root is kept when it is real,
+    ``r >= 0`` and ``r + d_j >= 0`` for both rows (squaring adds the roots of ``r_j = -(r +
+    d_j)``).  Two hyperbolas of three sites cross at most twice; noisy RSTDs may not cross.
+
+    Args:
+        ref: ``(..., 2)`` reference site [m]; stations: ``(..., 2, 2)`` the two other sites [m];
+        rstd: ``(..., 2)`` values ``r_j - r_ref`` [m] [A-7].
+        collinear_tol: sites whose 2 x 2 system has ``|det| <= tol * |s_1| |s_2|`` (collinear
+            with the reference) give no candidate.
+
+    Returns:
+        ``(candidates (..., 2, 2) [m], valid (..., 2) bool)``; a candidate's RSTDs equal
+        ``rstd`` to round-off; invalid entries are NaN.
+    """
+    s = np.asarray(stations, float) - np.asarray(ref, float)[..., None, :]
+    d = np.asarray(rstd, float)
+    det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
+    scale = np.linalg.norm(s[..., 0, :], axis=-1) * np.linalg.norm(s[..., 1, :], axis=-1)
+    ok = np.abs(det) > collinear_tol * scale
+    det = np.where(ok, det, 1.0)
+    inv = np.stack([np.stack([s[..., 1, 1], -s[..., 0, 1]], -1),
+                    np.stack([-s[..., 1, 0], s[..., 0, 0]], -1)], -2) / det[..., None, None]
+    k = 0.5 * (np.sum(s**2, axis=-1) - d**2)
+    p = np.einsum("...ij,...j->...i", inv, k)
+    q = np.einsum("...ij,...j->...i", inv, d)
+    a = np.sum(q**2, axis=-1) - 1.0
+    b = -2.0 * np.sum(p * q, axis=-1)
+    c = np.sum(p**2, axis=-1)
+    disc = b**2 - 4.0 * a * c
+    root = np.sqrt(np.maximum(disc, 0.0))
+    linear = np.abs(a) < 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # the two roots in the cancellation-free form (q, c / q); one root when a = 0
+        qq = -0.5 * (b + np.where(b >= 0, root, -root))
+        r1 = np.where(linear, -c / np.where(b == 0, np.nan, b), qq / np.where(a == 0, 1.0, a))
+        r2 = np.where(linear, np.nan, c / np.where(qq == 0, np.nan, qq))
+    r = np.stack([r1, r2], axis=-1)
+    valid = (ok & (disc >= 0.0))[..., None] & np.isfinite(r) & (r >= 0.0)
+    valid &= np.all(r[..., None] + d[..., None, :] >= -1e-9 * (1.0 + np.abs(r[..., None])),
+                    axis=-1)
+    x = p[..., None, :] - r[..., None] * q[..., None, :]
+    x = x + np.asarray(ref, float)[..., None, :]
+    # a double root appears twice: keep one
+    valid[..., 1] &= ~(valid[..., 0] & (np.linalg.norm(x[..., 0, :] - x[..., 1, :], axis=-1)
+                                        < 1e-6))
+    return np.where(valid[..., None], x, np.nan), valid
+
+
+def reference_power_db(config: NbiotConfig, site: np.ndarray, azimuth_deg: np.ndarray,
+                       x: np.ndarray) -> np.ndarray:
+    """Mean received power of the reference cell at candidate positions, up to a constant [dB]
+    [N-47]: ``-b log10(d) + antenna gain`` of the link budget [N-19] (no shadowing: unknown).
+
+    Args:
+        site: ``(..., 2)`` reference site [m]; azimuth_deg: ``(...)`` its sector azimuth [deg];
+        x: ``(..., k, 2)`` candidates [m].
+
+    Returns:
+        ``(..., k)`` [dB].
+    """
+    d = np.asarray(x) - np.asarray(site)[..., None, :]
+    dist = np.maximum(np.linalg.norm(d, axis=-1), config.min_distance_m)
+    bearing = np.degrees(np.arctan2(d[..., 1], d[..., 0]))
+    off = (bearing - np.asarray(azimuth_deg)[..., None] + 180.0) % 360.0 - 180.0
+    gain = -np.minimum(config.antenna_slope_db * (off / config.antenna_beamwidth_deg) ** 2,
+                       config.antenna_backoff_db)
+    return gain - config.path_loss_b_db * np.log10(dist / 1000.0)
+
+
+def two_rstd_fixes(config: NbiotConfig, y: np.ndarray, st: np.ndarray, rf: np.ndarray,
+                   cov: np.ndarray, ref_azimuth: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Snapshot fixes of two-RSTD reports from both hyperbola intersections [N-47].
+
+    Of the (up to two) exact intersections (:func:`tdoa_intersections`) the fix is the one at
+    which the reference cell -- the strongest the UE heard -- would be received stronger
+    (:func:`reference_power_db`: nearer its site, inside its sector).  Each candidate's
+    covariance is ``H^-1 R H^-T`` (H the 2 x 2 Jacobian of the RSTDs there: the WNLS covariance
+    of an exactly determined fix, long along the hyperbolas where they cross at a shallow angle).
+
+    Args:
+        y: ``(n, m)`` reports whose first two rows are the RSTDs; st, rf: ``(n, m, 2)``;
+        cov: ``(n, m, m)``; ref_azimuth: ``(n,)`` [deg] the reference cell's azimuth.
+
+    Returns:
+        ``(fix (n, 2), available (n,), candidates (n, 2, 2), valid (n, 2),
+        candidate_cov (n, 2, 2, 2))``; available = an intersection exists; invalid candidates
+        are NaN.
+    """
+    cand, valid = tdoa_intersections(rf[:, 0], st[:, :2], y[:, :2])
+    x = np.nan_to_num(cand)
+    d_s = x[:, :, None] - st[:, None, :2]  # (n, k, 2 rows, 2)
+    d_r = x - rf[:, None, 0]
+    H = (d_s / np.maximum(np.linalg.norm(d_s, axis=-1, keepdims=True), 1e-9)
+         - (d_r / np.maximum(np.linalg.norm(d_r, axis=-1, keepdims=True), 1e-9))[:, :, None])
+    valid &= np.abs(np.linalg.det(H)) > 1e-9  # tangent hyperbolas: no 2-D fix
+    Hinv = np.linalg.inv(np.where(valid[..., None, None], H, np.eye(2)))
+    cand_cov = Hinv @ cov[:, None, :2, :2] @ np.swapaxes(Hinv, -1, -2)
+    power = np.where(valid, reference_power_db(config, rf[:, 0], ref_azimuth, x), -np.inf)
+    best = np.argmax(power, axis=1)
+    avail = valid.any(axis=1)
+    fix = np.where(avail[:, None], cand[np.arange(len(best)), best], np.nan)
+    cand = np.where(valid[..., None], cand, np.nan)
+    return fix, avail, cand, valid, cand_cov
 
 
 def _tdoa_h(spec_of):
@@ -850,18 +1007,19 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
     spec_of = _tdoa_spec(m_max)
     h = _tdoa_h(spec_of)
     thresholds = jnp.asarray(_restart_gate_table(m_max, config.gate_probability))
-    sp, sv = config.ekf_p0_std
-    p0 = jnp.diag(jnp.asarray([sp**2, sp**2, sv**2, sv**2]))
-    rp, rv = config.restart_std
-    restart_cov = jnp.diag(jnp.asarray([rp**2, rp**2, rv**2, rv**2]))
     extent = 2.0 * float(np.max(np.linalg.norm(net.wrap, axis=1)))
     filt = jax.jit(jax.vmap(partial(track_with_restarts, h=h,
                                     restart_after=config.restart_after),
-                            in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None, 0, None)))
+                            in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None, 0, None, 0,
+                                     0, 0)))
     max_range = config.restart_range_isd * config.isd_m
     out = {}
     jobs = [(ch, c, v) for ch in config.channels for c in cases for v in config.speeds_kmh]
     for ch, case, speed in progress(jobs, desc="tracking", quiet=quiet):
+        sp, sv = config.ekf_p0_std[0], velocity_std(config, speed, config.ekf_p0_std[1])
+        p0 = jnp.diag(jnp.asarray([sp**2, sp**2, sv**2, sv**2]))
+        rp, rv = config.restart_std[0], velocity_std(config, speed, config.restart_std[1])
+        restart_cov = jnp.diag(jnp.asarray([rp**2, rp**2, rv**2, rv**2]))
         table = tables[(ch, speed)]
         rng = np.random.default_rng([config.seed, 7, case.case, int(speed * 10),
                                      config.channels.index(ch)])
@@ -896,25 +1054,45 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
         reports = build_reports(net, pos.reshape(n_all, 2), im_flat, cells, valid,
                                 err.reshape(n_all, C_), sig.reshape(n_all, C_), m_max)
         serving = im_flat[np.arange(n_all), net.cell_site[cells[:, 0]]]
-        y, st, rf, mk, cov, serving = (a.reshape(R_, T_, *a.shape[1:])
-                                       for a in (*reports, serving))
+        # two-RSTD reports: both intersections, the fix by the reference cell [N-47]; these
+        # fixes are known for every such report and witness the track [N-48]
+        two = reports[3].sum(axis=1) == 2
+        wfix, wok, wcand, wvalid, wcov = two_rstd_fixes(
+            config, reports[0][two], reports[1][two], reports[2][two], reports[4][two],
+            net.cell_azimuth[cells[two, 0]])
+        wvalid &= np.linalg.norm(np.nan_to_num(wcand) - serving[two, None], axis=-1) < extent
+        wok &= np.linalg.norm(np.nan_to_num(wfix) - serving[two], axis=-1) < extent
+        fix0 = np.zeros((n_all, 2))
+        cands = np.full((n_all, 2, 2), np.nan)
+        fix_cov = np.broadcast_to(np.eye(2), (n_all, 2, 2, 2)).copy()
+        witness = np.zeros(n_all, bool)
+        fix0[two] = np.where(wok[:, None], np.nan_to_num(wfix), 0.0)
+        cands[two] = np.where((wvalid & wok[:, None])[..., None], wcand, np.nan)
+        fix_cov[two] = np.where(wok[:, None, None, None], wcov, np.eye(2))
+        witness[two] = wok
+        y, st, rf, mk, cov, serving, fix0, cands, fix_cov, witness = (
+            a.reshape(R_, T_, *a.shape[1:])
+            for a in (*reports, serving, fix0, cands, fix_cov, witness))
         x0 = np.concatenate([serving[:, 0], np.zeros((R_, 2))], axis=1)
         dyn = constant_velocity(case.period_s, process_noise_sigma(config, speed))
 
         def run_filter(fixes, state, x0=x0, dyn=dyn, p0=p0, restart_cov=restart_cov, cov=cov, y=y,
-                       st=st, rf=rf, mk=mk, serving=serving):
+                       st=st, rf=rf, mk=mk, serving=serving, cands=cands, fix_cov=fix_cov,
+                       witness=witness):
             return tuple(np.asarray(a) for a in filt(
                 jnp.asarray(x0), p0, dyn, jnp.asarray(cov), jnp.asarray(y),
                 (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)), jnp.asarray(mk),
                 jnp.asarray(fixes), jnp.asarray(state), thresholds, restart_cov,
-                jnp.asarray(serving), max_range))
+                jnp.asarray(serving), max_range, jnp.asarray(cands), jnp.asarray(fix_cov),
+                jnp.asarray(witness)))
 
         def fixes_for(idx, y=y, st=st, rf=rf, mk=mk, cov=cov, serving=serving):
             return _snapshot_fixes(y[idx], st[idx], rf[idx], mk[idx], cov[idx], serving[idx],
                                    m_max, extent)
 
         (means, acc, rst, _), _ = track_lazily(run_filter, fixes_for, (R_, T_),
-                                               candidates=mk.sum(axis=-1) >= 2)
+                                               candidates=mk.sum(axis=-1) >= 2, fixes=fix0,
+                                               fix_state=witness.astype(np.int32))
         out[(ch, case.case, speed)] = {
             "errors": np.linalg.norm(means[..., :2] - pos, axis=-1),
             "budget": sent.sum(axis=1) / (T_ * case.period_s / 60.0),
@@ -1040,6 +1218,11 @@ def quick_config(**overrides) -> NbiotConfig:
     return replace(base, **overrides)
 
 
+def _std_text(std: tuple) -> str:
+    pos, vel = std
+    return f"{pos:g} m, " + ("v / sqrt(2)" if vel is None else f"{vel:g} m/s")
+
+
 def settings(config: NbiotConfig) -> dict:
     """Every setting, the reporting cases, and the tags of what the thesis leaves open."""
     cfg = config.to_dict()
@@ -1063,10 +1246,12 @@ def settings(config: NbiotConfig) -> dict:
                               for v in config.speeds_kmh) + " m/s^2 at "
                   + "/".join(f"{v:g}" for v in config.speeds_kmh) + " km/h)")
                + " [S-12], start at the "
-               f"serving site with P0 sd {config.ekf_p0_std} [N-23]; chi2 gate p = "
-               f"{config.gate_probability} on the whole innovation from the first report; "
-               f"re-start from the report's snapshot fix after {config.restart_after} "
-               f"rejected reports, P sd {config.restart_std} [S-10]",
+               f"serving site with P0 sd ({_std_text(config.ekf_p0_std)}) [N-23, N-46]; "
+               f"chi2 gate p = {config.gate_probability} on the whole innovation from the "
+               f"first report; re-start from the report's snapshot fix after "
+               f"{config.restart_after} rejected reports or {config.restart_after} two-RSTD "
+               f"fixes off the track, P sd ({_std_text(config.restart_std)}) [S-10, N-48]; "
+               "two-RSTD fixes: the intersection the reference cell favours [N-47]",
         "CRLB": "per cell the NPRS delay bound at the occasion SINR, RSTD covariance with the "
                 "common reference, J = H^T R^-1 H [S-11]",
         "cases 4 and 5": "4 s period, SINR-driven counts, rolling-minute budget [A-9]",
