@@ -482,3 +482,179 @@ def test_quick_study_end_to_end(tmp_path):
     assert "CRLB" in text and "driven by" in text and "S-10" in text
     for name in ("static.csv", "tracking.csv", "crlb.csv", "link_table.csv", "config.json"):
         assert (tmp_path / name).exists(), name
+
+
+def _branch_roots(a, b, c, d1, d2, num=200_001, r_max=1e5):
+    """Brute force for tdoa_intersections: walk the branch |x - b| - |x - a| = d1 by the
+    bearing t around a (x = a + r(t) u(t), r from the squared equation, kept where r >= 0 and
+    r + d1 >= 0), find the sign changes of |x - c| - |x - a| - d2 on a fine grid and refine each
+    by bisection."""
+    rel = b - a
+
+    def point(t):
+        u = np.stack([np.cos(t), np.sin(t)], axis=-1)
+        den = 2.0 * (d1 + u @ rel)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = (rel @ rel - d1**2) / den
+        ok = (r >= 0) & (r + d1 >= 0) & (r < r_max)
+        return a + r[..., None] * u, ok
+
+    def g(t):
+        x, ok = point(t)
+        return np.linalg.norm(x - c, axis=-1) - np.linalg.norm(x - a, axis=-1) - d2, ok
+
+    t = np.linspace(-np.pi, np.pi, num)
+    v, ok = g(t)
+    roots = []
+    for i in np.flatnonzero(ok[:-1] & ok[1:] & (np.sign(v[:-1]) != np.sign(v[1:]))):
+        lo, hi = t[i], t[i + 1]
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if np.sign(g(np.array([mid]))[0][0]) == np.sign(g(np.array([lo]))[0][0]):
+                lo = mid
+            else:
+                hi = mid
+        x, _ = point(np.array([lo]))
+        if abs(g(np.array([lo]))[0][0]) < 1e-3:  # not a jump through infinity
+            roots.append(x[0])
+    return np.array(roots).reshape(-1, 2)
+
+
+def test_two_rstd_intersections_equal_a_brute_force_scan_of_the_branch():
+    """[N-47]: the closed form's candidates are exactly the crossings of the two hyperbolas:
+    same number (0, 1 or 2) and positions as a scan along the first hyperbola, on random
+    three-site geometries with noisy RSTDs (so that some have no crossing)."""
+    rng = np.random.default_rng(11)
+    counts = []
+    for _ in range(40):
+        sites = rng.uniform(-600, 600, size=(3, 2))
+        x = rng.uniform(-800, 800, size=2)
+        r = np.linalg.norm(sites - x, axis=1)
+        d = r[1:] - r[0] + rng.normal(0.0, 60.0, size=2)
+        cand, valid = nbiot.tdoa_intersections(sites[0], sites[1:], d)
+        brute = _branch_roots(sites[0], sites[1], sites[2], d[0], d[1])
+        near = np.linalg.norm(cand - sites[0], axis=-1) < 5e4  # the scan's range
+        got = cand[valid & near]
+        assert len(got) == len(brute), (got, brute)
+        for p in brute:
+            assert np.min(np.linalg.norm(got - p, axis=1)) < 1e-3
+        rr = np.linalg.norm(got[:, None] - sites, axis=-1)
+        np.testing.assert_allclose(rr[:, 1:] - rr[:, :1], np.broadcast_to(d, rr[:, 1:].shape),
+                                   atol=1e-6)
+        counts.append(len(got))
+    assert {0, 2} <= set(counts)  # the cases that matter occur in the sample
+
+
+def test_two_rstd_fix_takes_the_intersection_the_reference_cell_favours():
+    """[N-47]: of two crossings the fix is the one where the reference cell's mean received
+    power (antenna pattern and path loss of the link budget, computed here by hand) is larger;
+    turning the reference sector towards the other crossing flips the choice; each candidate's
+    covariance is J R J^T with J the derivative of the crossing in the RSTDs (central
+    differences of the closed form)."""
+    cfg = nbiot.quick_config()
+    rng = np.random.default_rng(5)
+    sites = np.array([[0.0, 0.0], [577.0, 0.0], [288.5, 500.0]])
+    R = np.array([[40.0**2 + 30.0**2, 30.0**2], [30.0**2, 50.0**2 + 30.0**2]])
+    found = 0
+    while found < 5:
+        x = rng.uniform(-700, 900, size=2)
+        r = np.linalg.norm(sites - x, axis=1)
+        d = r[1:] - r[0]
+        cand, valid = nbiot.tdoa_intersections(sites[0], sites[1:], d)
+        if not valid.all():
+            continue
+        found += 1
+        y = np.concatenate([d, np.zeros(6)])[None]
+        st = np.zeros((1, 8, 2))
+        st[0, :2] = sites[1:]
+        rf = np.broadcast_to(sites[0], (1, 8, 2)).copy()
+        cov = np.eye(8)[None].copy()
+        cov[0, :2, :2] = R
+        for az in (30.0, 150.0, 270.0):
+            fix, ok, c2, v2, ccov = nbiot.two_rstd_fixes(cfg, y, st, rf, cov, np.array([az]))
+            bearing = np.degrees(np.arctan2(cand[:, 1], cand[:, 0]))
+            off = (bearing - az + 180.0) % 360.0 - 180.0
+            power = (-np.minimum(12.0 * (off / 70.0) ** 2, 20.0)
+                     - 37.6 * np.log10(np.maximum(np.linalg.norm(cand, axis=1), 35.0) / 1000.0))
+            assert ok[0]
+            np.testing.assert_allclose(fix[0], cand[np.argmax(power)], atol=1e-9)
+        for k in range(2):
+            J = np.zeros((2, 2))
+            for j in range(2):
+                e = np.zeros(2)
+                e[j] = 1e-3
+                cp, _ = nbiot.tdoa_intersections(sites[0], sites[1:], d + e)
+                cm, _ = nbiot.tdoa_intersections(sites[0], sites[1:], d - e)
+                ip = np.argmin(np.linalg.norm(cp - cand[k], axis=1))
+                im = np.argmin(np.linalg.norm(cm - cand[k], axis=1))
+                J[:, j] = (cp[ip] - cm[im]) / 2e-3
+            np.testing.assert_allclose(ccov[0, k], J @ R @ J.T, rtol=1e-4, atol=1e-6)
+
+
+def test_tracker_restarts_when_every_crossing_of_repeated_two_rstd_reports_disagrees():
+    """[N-48]: witness fixes far from an accepted track, report after report: after
+    restart_after disagreeing witnesses the next one re-starts the filter at its fix; one
+    crossing that agrees with the track (the other one far) keeps the track."""
+    import jax.numpy as jnp
+
+    from toapos.inference.kalman import gate_thresholds
+
+    truth, y, st, rf, mk, R, dyn = _linear_track(T=12, m=2)
+    h = nbiot._tdoa_h(nbiot._tdoa_spec(2))
+    x0 = jnp.array([truth[0, 0], truth[0, 1], 5.0, 2.0])
+    P0 = jnp.diag(jnp.array([20.0**2, 20.0**2, 1.0, 1.0]))
+    thr = jnp.asarray(gate_thresholds(2, 0.99, "vector"))
+    T = y.shape[0]
+    far = truth + np.array([400.0, -300.0])
+    witness = np.zeros(T, bool)
+    witness[3:] = True
+    ccov = np.broadcast_to(30.0**2 * np.eye(2), (T, 2, 2, 2)).copy()
+    restart_cov = jnp.diag(jnp.array([50.0**2, 50.0**2, 1.0, 1.0]))
+    common = (x0, P0, dyn, jnp.asarray(R), jnp.asarray(y),
+              (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)), jnp.asarray(mk),
+              jnp.asarray(far), jnp.asarray(witness.astype(np.int32)), thr, restart_cov, None,
+              jnp.inf)
+    # both crossings far: disagreements at 3, 4; the third (report 5) re-starts at its fix
+    cands = np.stack([far, far + 50.0], axis=1)
+    means, acc, rst, req = (np.asarray(a) for a in nbiot.track_with_restarts(
+        *common, jnp.asarray(cands), jnp.asarray(ccov), jnp.asarray(witness), h=h,
+        restart_after=2))
+    assert acc[:5].all() and np.flatnonzero(rst)[:1].tolist() == [5]
+    np.testing.assert_allclose(means[5], [*far[5], 0.0, 0.0])
+    # one crossing on the track: never a witness re-start
+    cands = np.stack([far, truth + 3.0], axis=1)
+    means, acc, rst, req = (np.asarray(a) for a in nbiot.track_with_restarts(
+        *common, jnp.asarray(cands), jnp.asarray(ccov), jnp.asarray(witness), h=h,
+        restart_after=2))
+    assert acc.all() and not rst.any()
+    # NaN (missing) crossings are ignored: a witness with only a far one still disagrees
+    cands = np.stack([far, np.full_like(far, np.nan)], axis=1)
+    _, _, rst, _ = (np.asarray(a) for a in nbiot.track_with_restarts(
+        *common, jnp.asarray(cands), jnp.asarray(ccov), jnp.asarray(witness), h=h,
+        restart_after=2))
+    assert np.flatnonzero(rst)[:1].tolist() == [5]
+
+
+def test_velocity_prior_is_the_spread_of_the_trajectorys_velocity(cfg):
+    """[N-46]: per axis, the velocity of the path [N-22] has sd v / sqrt(2) (uniform heading);
+    checked on 400 random paths' first velocities: both axes pooled exactly (the speed is
+    constant), each axis alone within 4 Monte Carlo standard errors (1.8 % each)."""
+    net = nbiot.make_network(cfg)
+    rng = np.random.default_rng(8)
+    v = 10.0
+    c = dataclasses.replace(cfg, duration_s=8.0)
+    vel = np.array([np.diff(nbiot.trajectory(rng, c, v, 4.0, net)[:2], axis=0)[0] / 4.0
+                    for _ in range(400)])
+    assert nbiot.velocity_std(cfg, v, None) == pytest.approx(v / 3.6 / np.sqrt(2))
+    sd = nbiot.velocity_std(cfg, v, None)
+    assert np.sqrt(np.mean(vel**2)) == pytest.approx(sd, rel=1e-9)
+    np.testing.assert_allclose(np.sqrt(np.mean(vel**2, axis=0)), sd, rtol=0.07)
+    assert nbiot.velocity_std(cfg, v, 7.0) == 7.0
+
+
+def test_minutes_over_limit_counts_whole_windows():
+    e = np.zeros((2, 7))
+    e[0, 1:4] = 300.0  # run 0: the first whole window (reports 1-3) is over
+    e[1, 4:6] = 250.0  # run 1: two of the last window's three reports are over
+    assert nbiot._minutes_over(e, 200.0, 3) == pytest.approx(2 / 4)
+    assert np.isnan(nbiot._minutes_over(e, 200.0, 10))

@@ -1161,6 +1161,18 @@ def _lost(errors: np.ndarray, limit_m: float, last: int) -> np.ndarray:
     return np.median(errors[:, -max(1, int(last)):], axis=1) > limit_m
 
 
+def _minutes_over(errors: np.ndarray, limit_m: float, last: int) -> float:
+    """Share of all whole one-minute windows (``last`` reports, non-overlapping, every run)
+    whose median error exceeds ``limit_m`` [N-23]: the rate of minute-long excursions; a lost
+    share near it says the final minute is an ordinary one, not a lost track."""
+    n = max(1, int(last))
+    k = errors.shape[1] // n
+    if k == 0:
+        return float("nan")
+    windows = errors[:, errors.shape[1] - k * n:].reshape(errors.shape[0], k, n)
+    return float(np.mean(np.median(windows, axis=-1) > limit_m))
+
+
 def _tracking_rows(config: NbiotConfig, dynamic: dict) -> list[dict]:
     rows = []
     for (ch, c, v), d in dynamic.items():
@@ -1175,6 +1187,8 @@ def _tracking_rows(config: NbiotConfig, dynamic: dict) -> list[dict]:
                                              round(60.0 / _case(c).period_s)))),
             "diverged_runs": float(np.mean(_lost(d["errors"], config.isd_m,
                                                  round(60.0 / _case(c).period_s)))),
+            "minutes_over_limit": _minutes_over(d["errors"], config.lost_after_m,
+                                                round(60.0 / _case(c).period_s)),
             "rejected_reports": float(1.0 - np.mean(d["accepted"][d["cells"] > 1]))
             if np.any(d["cells"] > 1) else float("nan"),
             "restarts_per_run": float(np.mean(d["restarts"])),
@@ -1410,7 +1424,10 @@ def write(result: NbiotResult, out_dir: str | Path) -> Path:
                 f"median error over the final minute exceeds {config.lost_after_m:g} m [N-23], "
                 "`diverged_runs` those where it exceeds one ISD (the filter is a cell away; a "
                 "diagnostic beside the lost runs, which also count minute-long excursions "
-                "the filter recovers from); "
+                "the filter recovers from); `minutes_over_limit` the share of all one-minute "
+                f"windows of all runs whose median exceeds {config.lost_after_m:g} m (the "
+                "excursion rate: a lost share near it means the final minute is an ordinary "
+                "minute, not a track that stays lost); "
                 "`rejected_reports` the share of "
                 "reports (with at least one RSTD) the chi-square gate rejected; "
                 "`restarts_per_run` the re-starts from a snapshot fix [S-10]. Thesis rows are "
