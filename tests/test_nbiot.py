@@ -658,3 +658,36 @@ def test_minutes_over_limit_counts_whole_windows():
     e[1, 4:6] = 250.0  # run 1: two of the last window's three reports are over
     assert nbiot._minutes_over(e, 200.0, 3) == pytest.approx(2 / 4)
     assert np.isnan(nbiot._minutes_over(e, 200.0, 10))
+
+
+def test_tracker_starts_at_the_first_reports_fix():
+    """[N-49]: with start_at_fix the first report re-starts the filter at its fix (velocity 0,
+    the re-start covariance), is requested when its fix is unknown, and without a fix the run
+    equals the plain start from x0 / P0."""
+    import jax.numpy as jnp
+
+    from toapos.inference.kalman import gate_thresholds
+
+    truth, y, st, rf, mk, R, dyn = _linear_track(T=10)
+    h = nbiot._tdoa_h(nbiot._tdoa_spec(3))
+    x0 = jnp.array([truth[0, 0] + 300.0, truth[0, 1] - 200.0, 0.0, 0.0])
+    P0 = jnp.diag(jnp.array([400.0**2, 400.0**2, 4.0, 4.0]))
+    thr = jnp.asarray(gate_thresholds(3, 0.99, "vector"))
+    T = y.shape[0]
+    fixes = truth + 6.0
+    restart_cov = jnp.diag(jnp.array([30.0**2, 30.0**2, 4.0, 4.0]))
+
+    def run(state, start):
+        return [np.asarray(a) for a in nbiot.track_with_restarts(
+            x0, P0, dyn, jnp.asarray(R), jnp.asarray(y),
+            (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)), jnp.asarray(mk),
+            jnp.asarray(fixes), jnp.asarray(state, jnp.int32), thr, restart_cov, h=h,
+            restart_after=3, start_at_fix=start)]
+
+    means, acc, rst, req = run(np.ones(T), True)
+    np.testing.assert_allclose(means[0], [*fixes[0], 0.0, 0.0])
+    assert rst[0] and not acc[0] and acc[1:].all()
+    assert not run(np.zeros(T), True)[2][0] and run(np.zeros(T), True)[3][0]
+    for a, b in zip(run(np.full(T, 2), True), run(np.full(T, 2), False), strict=True):
+        np.testing.assert_allclose(a, b)
+    assert not run(np.ones(T), False)[2][0]

@@ -186,6 +186,7 @@ class NbiotConfig:
     ekf_p0_std: tuple[float, float | None] = (500.0, None)
     gate_probability: float = 0.99  # chi2_{m, p} on the whole innovation [N-5, S-10]
     restart_after: int = 3  # consecutive rejected reports before a re-start [S-10]
+    start_at_fix: bool = True  # the EKF starts at the first report's snapshot fix [N-49]
     restart_std: tuple[float, float | None] = (100.0, None)  # P at a re-start [S-10, N-46]
     restart_range_isd: float = 2.0  # re-start when farther than this x ISD from the ref site [S-10]
     extra_sinr_db: float = -3.0  # case 4: extra RSTDs from cells above this SINR [A-9]
@@ -708,10 +709,11 @@ def _restart_gate_table(m_max: int, probability: float) -> np.ndarray:
     return gate_thresholds(m_max, probability, "vector")
 
 
-@partial(jax.jit, static_argnames=("h", "restart_after"))
+@partial(jax.jit, static_argnames=("h", "restart_after", "start_at_fix"))
 def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix_state,
                         thresholds, restart_cov, anchors=None, max_range=jnp.inf,
-                        candidates=None, fix_cov=None, witness=None, *, h, restart_after: int):
+                        candidates=None, fix_cov=None, witness=None, *, h, restart_after: int,
+                        start_at_fix: bool = False):
     """EKF (Algorithm 2, eqs. 3.19-3.20) with chi-square gating of the whole innovation from the
     first step and re-starts from snapshot fixes [S-10].
 
@@ -741,6 +743,11 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
     intersections of their hyperbolas, so a filter on the wrong one passes the innovation gate
     indefinitely while the fixes, which pick the intersection by the reference cell, disagree.
 
+    With ``start_at_fix`` the filter starts as it re-starts [N-49]: at the first report's
+    snapshot fix (requested like any other when not computed; ``x0`` / ``P0`` are kept when the
+    first report has no fix), so the first EKF update is not linearised at a cell site hundreds
+    of metres off.
+
     Args:
         x0: ``(4,)``; P0: ``(4, 4)``; dynamics: CV model.
         R: ``(T, m, m)``; emissions: ``(T, m)``; specs: pytree with leading axis T; masks:
@@ -748,7 +755,7 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
             2 unavailable); thresholds: ``(m + 1,)`` chi-square table; restart_cov: ``(4, 4)``.
         anchors: ``(T, 2)`` [m] or None; max_range: ``()`` [m] plausibility radius.
         fix_cov: ``(T, 2, 2)`` [m^2] or None; witness: ``(T,)`` bool or None (no witnesses).
-        h: ``h(state, spec) -> (m,)`` (static); restart_after: static.
+        h: ``h(state, spec) -> (m,)`` (static); restart_after, start_at_fix: static.
 
     Returns:
         ``(filtered_means (T, 4), accepted (T,), restarted (T,), requested (T,))``; accepted =
@@ -756,7 +763,7 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
     """
     def step(carry, inputs):
         mean, cov, misses, fix_misses = carry
-        y, spec, mask, R_k, fix, state, anchor, cands, C_fix, wit = inputs
+        y, spec, mask, R_k, fix, state, anchor, cands, C_fix, wit, first = inputs
         ok = wit & ~jnp.any(jnp.isnan(cands), axis=-1)
         dz = jnp.where(ok[:, None], jnp.nan_to_num(cands) - mean[:2], 0.0)
         S_fix = jnp.where(ok[:, None, None], cov[:2, :2] + C_fix, jnp.eye(2, dtype=cov.dtype))
@@ -775,9 +782,10 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
         accept = observed & (d2 <= thresholds[m])
         far = jnp.linalg.norm(mean[:2] - anchor) > max_range
         limit = observed & ((~accept & (misses >= restart_after)) | far)
-        restart = (limit & (state == 1)) | switch
+        start = first & observed
+        restart = ((limit | start) & (state == 1)) | switch
         fallback = limit & (state == 2) & ~switch  # no fix: the initial prior at the anchor
-        requested = limit & (state == 0) & ~switch
+        requested = (limit | start) & (state == 0) & ~switch
         u_mean, u_cov, _, _ = condition_on(mean, cov, H, R_k, nu, mask & accept)
         zero_v = jnp.zeros(2, fix.dtype)
         # without a fix: from the anchor when the position is implausible, else from where it is
@@ -804,8 +812,9 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
         candidates = jnp.full((T, 1, 2), jnp.nan, fixes.dtype)
         fix_cov = jnp.broadcast_to(jnp.eye(2, dtype=fixes.dtype), (T, 1, 2, 2))
         witness = jnp.zeros(T, bool)
+    first = (jnp.arange(T) == 0) & start_at_fix
     _, outs = lax.scan(step, init, (emissions, specs, masks, R, fixes, fix_state, anchors,
-                                    candidates, fix_cov, witness))
+                                    candidates, fix_cov, witness, first))
     return outs
 
 
@@ -1009,7 +1018,8 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
     thresholds = jnp.asarray(_restart_gate_table(m_max, config.gate_probability))
     extent = 2.0 * float(np.max(np.linalg.norm(net.wrap, axis=1)))
     filt = jax.jit(jax.vmap(partial(track_with_restarts, h=h,
-                                    restart_after=config.restart_after),
+                                    restart_after=config.restart_after,
+                                    start_at_fix=config.start_at_fix),
                             in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None, 0, None, 0,
                                      0, 0)))
     max_range = config.restart_range_isd * config.isd_m
@@ -1098,7 +1108,7 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
             "budget": sent.sum(axis=1) / (T_ * case.period_s / 60.0),
             "times": np.arange(T_) * case.period_s,
             "accepted": acc,
-            "restarts": rst.sum(axis=1),
+            "restarts": rst[:, 1:].sum(axis=1),  # the start at a fix is not a re-start
             "cells": np.where(mk.any(axis=-1), mk.sum(axis=-1) + 1, 0),
         }
     return out
