@@ -20,10 +20,13 @@ Two levels, as system simulators do (the thesis used a proprietary one):
    (4.4)-(4.5); R = diag(s_j^2) + s_ref^2 11^T [A-8] with s the whole spread (standard
    deviation) of the detected link errors at the cell's occasion SINR [S-9].  Estimators (thesis
    Sec. 4.3.3): damped Gauss-Newton (3.7) on the WNLS cost for snapshots, a failed one
-   reporting its serving cell's site [N-21]; the EKF of Algorithm 2 with the CV model (3.22) and
-   the process noise of the trajectory's turns [S-12], chi-square gating of the whole innovation
-   from the first report, and a re-start from the snapshot fix of the report after repeated
-   rejections [S-10].
+   reporting its serving cell's site [N-21]; the EKF of Algorithm 2 with the CV model (3.22),
+   the process noise of the trajectory's turns [S-12] and the velocity prior of the speed class
+   [N-46], started at the first report's snapshot fix [N-49], chi-square gating of the whole
+   innovation from the first report, and a re-start from the snapshot fix of the report after
+   repeated rejections [S-10] or when the fixes of two-RSTD reports keep disagreeing with the
+   track [N-48]; a two-RSTD fix is the crossing of its two hyperbolas (closed form) that the
+   reference cell favours [N-47].
 3. **Bound** (thesis Ch. 7.2, future work): the CRLB of NB-IoT OTDOA for the network geometry
    and the SINRs of the chosen cells -- per cell the delay bound of the NPRS at the occasion's
    SINR, combined over the RSTDs with the common-reference R [S-11] -- against the static errors.
@@ -1293,14 +1296,16 @@ _DRIVERS = {
     "EPA": "[S-12] sigma_w matched to the trajectory's turns (the speed trend), [A-6] coherent "
            "averaging with [S-8] Doppler (link errors grow with speed), [S-7] detection test, "
            "[S-10] gate and re-starts, [S-9] R, trajectory [N-22]; case 1 (3 cells): the "
-           "first minutes from the serving site and the two-branch ambiguity of two RSTDs",
+           "two crossings of two RSTD hyperbolas [N-47, N-48], the start at the first fix "
+           "[N-49] and the velocity prior [N-46]",
     "ETU": "first-tap bias of unresolved ETU multipath at 180 kHz (4.3); [A-6] coherent "
            "averaging with [S-8] Doppler (40 ms at 30 km/h keeps 0.14 of the coherent gain); "
-           "[S-12] sigma_w matched to the trajectory's turns; [S-9] R, [S-10] gate, [A-9] "
-           "cases 4/5, [A-10]",
-    "lost": "[N-23] definition (median of the final minute above 200 m, channel-independent); "
-            "[S-12] sigma_w (a stiff 3 km/h filter drifts slowly after a turn), [S-10] "
-            "re-starts; 2 RSTDs in ETU (cases 1, 5)",
+           "[S-12] sigma_w matched to the trajectory's turns and [N-46] the velocity prior "
+           "(below the thesis at 3 km/h); [S-9] R, [S-10] gate, [A-9] cases 4/5, [A-10]",
+    "lost": "[N-23] definition (median of the final minute above 200 m, channel-independent; "
+            "compare minutes_over_limit, the rate of such minutes anywhere in the runs); "
+            "2 RSTDs of ETU links per report at 10-30 km/h (cases 1, 5): excursions the "
+            "RSTDs cannot tell from the truth [N-23]; [S-12] sigma_w, [S-10] re-starts",
     "crlb": "[S-11] single-path delay bound at the occasion SINR (no multipath), [S-6] "
             "selection",
 }
