@@ -190,6 +190,8 @@ class NbiotConfig:
     gate_probability: float = 0.99  # chi2_{m, p} on the whole innovation [N-5, S-10]
     restart_after: int = 3  # consecutive rejected reports before a re-start [S-10]
     start_at_fix: bool = True  # the EKF starts at the first report's snapshot fix [N-49]
+    crossing_fixes: bool = True  # two-RSTD fixes: the crossing the reference cell favours [N-47]
+    crossing_witness: bool = True  # re-start when those fixes keep disagreeing [N-48]
     restart_std: tuple[float, float | None] = (100.0, None)  # P at a re-start [S-10, N-46]
     restart_range_isd: float = 2.0  # re-start when farther than this x ISD from the ref site [S-10]
     extra_sinr_db: float = -3.0  # case 4: extra RSTDs from cells above this SINR
@@ -1069,7 +1071,7 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
         serving = im_flat[np.arange(n_all), net.cell_site[cells[:, 0]]]
         # two-RSTD reports: both intersections, the fix by the reference cell [N-47]; these
         # fixes are known for every such report and witness the track [N-48]
-        two = reports[3].sum(axis=1) == 2
+        two = (reports[3].sum(axis=1) == 2) & config.crossing_fixes
         wfix, wok, wcand, wvalid, wcov = two_rstd_fixes(
             config, reports[0][two], reports[1][two], reports[2][two], reports[4][two],
             net.cell_azimuth[cells[two, 0]])
@@ -1083,9 +1085,11 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
         cands[two] = np.where((wvalid & wok[:, None])[..., None], wcand, np.nan)
         fix_cov[two] = np.where(wok[:, None, None, None], wcov, np.eye(2))
         witness[two] = wok
-        y, st, rf, mk, cov, serving, fix0, cands, fix_cov, witness = (
+        fix_state0 = witness.astype(np.int32)
+        witness &= config.crossing_witness
+        y, st, rf, mk, cov, serving, fix0, cands, fix_cov, witness, fix_state0 = (
             a.reshape(R_, T_, *a.shape[1:])
-            for a in (*reports, serving, fix0, cands, fix_cov, witness))
+            for a in (*reports, serving, fix0, cands, fix_cov, witness, fix_state0))
         x0 = np.concatenate([serving[:, 0], np.zeros((R_, 2))], axis=1)
         dyn = constant_velocity(case.period_s, process_noise_sigma(config, speed))
 
@@ -1105,7 +1109,7 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
 
         (means, acc, rst, _), _ = track_lazily(run_filter, fixes_for, (R_, T_),
                                                candidates=mk.sum(axis=-1) >= 2, fixes=fix0,
-                                               fix_state=witness.astype(np.int32))
+                                               fix_state=fix_state0)
         out[(ch, case.case, speed)] = {
             "errors": np.linalg.norm(means[..., :2] - pos, axis=-1),
             "budget": sent.sum(axis=1) / (T_ * case.period_s / 60.0),
