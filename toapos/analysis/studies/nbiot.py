@@ -1115,7 +1115,8 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
             "budget": sent.sum(axis=1) / (T_ * case.period_s / 60.0),
             "times": np.arange(T_) * case.period_s,
             "accepted": acc,
-            "restarts": rst[:, 1:].sum(axis=1),  # the start at a fix is not a re-start
+            # the start at the first fix [N-49] is not a re-start
+            "restarts": rst[:, int(config.start_at_fix):].sum(axis=1),
             "cells": np.where(mk.any(axis=-1), mk.sum(axis=-1) + 1, 0),
         }
     return out
