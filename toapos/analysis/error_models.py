@@ -390,8 +390,8 @@ def row_noise(table: RowDensities, index: np.ndarray) -> MixtureNoise:
     mixture path).
     """
     params = MixtureParams(jnp.asarray(table.weights[index]),
-                           jnp.asarray(table.means[index])[..., None],
-                           jnp.asarray(table.variances[index])[..., None, None])
+                           jnp.asarray(table.means[index][..., None]),
+                           jnp.asarray(table.variances[index][..., None, None]))
     if not np.any(table.outlier_weight > 0):
         return MixtureNoise(params)
     bg = UniformBackground(jnp.asarray(table.outlier_weight[index]),

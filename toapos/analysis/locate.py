@@ -251,9 +251,9 @@ def epochs_from_log(
         mask=jnp.asarray(mask_g),
         station_id=jnp.asarray(sid_g),
         ref_id=jnp.asarray(rid_g),
-        p0=jnp.full((num_e, num_m), float(rss.get("p0", 0.0))),
-        eta=jnp.full((num_e, num_m), float(rss.get("eta", 3.5))),
-        d0=jnp.full((num_e, num_m), float(rss.get("d0", 1.0))),
+        p0=jnp.asarray(np.full((num_e, num_m), float(rss.get("p0", 0.0)))),
+        eta=jnp.asarray(np.full((num_e, num_m), float(rss.get("eta", 3.5)))),
+        d0=jnp.asarray(np.full((num_e, num_m), float(rss.get("d0", 1.0)))),
     )
     return Epochs(ue, time_s, y_g, spec, truth, serving, serving_row, row_g,
                   mask_g.sum(axis=1), st_ids, st_xy)
@@ -264,10 +264,15 @@ def _gaussian_cov(spec: mm.MeasurementSpec, sig: dict, num_stations: int):
     code_sigma = np.zeros(len(mm.KIND_CODES))
     for name, code in mm.KIND_CODES.items():
         code_sigma[code] = sig.get(name, 1.0)
-    other = jnp.asarray(code_sigma)[spec.kind]
-    is_tdoa = spec.kind == mm.TDOA
-    sid = jnp.where(is_tdoa, spec.station_id, -1)
-    link = jnp.full(num_stations, sig["tdoa"] / math.sqrt(2.0))
+    link = np.full(num_stations, sig["tdoa"] / math.sqrt(2.0))
+    return _link_covariances(spec, jnp.asarray(code_sigma), jnp.asarray(link))
+
+
+@jax.jit
+def _link_covariances(spec: mm.MeasurementSpec, code_sigma, link):
+    """One compiled program (run eagerly, every primitive would compile on its own)."""
+    other = code_sigma[spec.kind]
+    sid = jnp.where(spec.kind == mm.TDOA, spec.station_id, -1)
     tspec = spec._replace(station_id=sid)
     return jax.vmap(lambda s, o: mm.link_covariance(s, link, link * 0.0, o))(tspec, other)
 
@@ -339,7 +344,7 @@ def _robust_ml(y, spec, noise, theta0, *, stop, ml_grid, ml_search):
     if ml_search == "none":
         return _batched(_run_ml_local, everything, num, size=_QUEUE, active=True, stop=stop)
     gauss = _batched(_run_looks_gaussian, everything, num, size=_QUEUE)
-    pick = lambda idx: jax.tree.map(lambda a: a[jnp.asarray(idx)], everything)  # noqa: E731
+    pick = lambda idx: jax.tree.map(lambda a: np.asarray(a)[idx], everything)  # noqa: E731
     los, out = np.flatnonzero(gauss), None
     if los.size:
         res = _batched(_run_ml_local, pick(los), los.size, size=_QUEUE, active=True, stop=stop)
@@ -386,8 +391,9 @@ def _run_wls(y, spec, cov, sig_range, sig_aoa, *, weights):
 
 
 def _centroid(spec):
-    w = spec.mask.astype(float)
-    return jnp.sum(w[..., None] * spec.station, axis=-2) / jnp.maximum(w.sum(-1), 1.0)[..., None]
+    w = np.asarray(spec.mask, float)
+    st_xy = np.asarray(spec.station)
+    return np.sum(w[..., None] * st_xy, axis=-2) / np.maximum(w.sum(-1), 1.0)[..., None]
 
 
 def _chunks(num, size):
@@ -396,12 +402,16 @@ def _chunks(num, size):
 
 
 def _pad_batch(tree, a, b, size):
-    """Slice [a, b) of every leaf and pad (by repeating the first row) to ``size`` rows."""
+    """Slice [a, b) of every leaf and pad (by repeating the first row) to ``size`` rows.
+
+    On the host (NumPy): eager JAX slicing and concatenation would compile a small program per
+    leaf and chunk shape (dozens per call, a large share of a short run's compile time).
+    """
 
     def f(x):
-        x = x[a:b]
+        x = np.asarray(x)[a:b]
         if x.shape[0] < size:
-            x = jnp.concatenate([x, jnp.repeat(x[:1], size - x.shape[0], axis=0)])
+            x = np.concatenate([x, np.repeat(x[:1], size - x.shape[0], axis=0)])
         return x
 
     return jax.tree.map(f, tree)
@@ -414,9 +424,9 @@ def _batched(fn, trees, num, size=_CHUNK, active=False, **kw):
     size = min(size, max(16, 1 << (num - 1).bit_length()))
     parts = []
     for a, b in _chunks(num, size):
-        extra = (jnp.arange(size) < b - a,) if active else ()
+        extra = (np.arange(size) < b - a,) if active else ()
         res = fn(*[_pad_batch(t, a, b, size) for t in trees], *extra, **kw)
-        parts.append(jax.tree.map(lambda x, n=b - a: np.asarray(x[:n]), res))
+        parts.append(jax.tree.map(lambda x, n=b - a: np.asarray(x)[:n], res))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
 
 
