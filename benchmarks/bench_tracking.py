@@ -8,9 +8,12 @@ Accuracy (every error model fitted on an independent drive of the same statistic
 * **baselines** (Gaussian errors, drives along the station baselines, the mirror-ambiguity
   case): the Gaussian two-station bank's online (MMSE) median (target <= 16 m) and its share of
   state-selection epochs beyond 60 m (target <= 27 %);
-* **campaign** (the built-in synthetic campaign, seeds 2, 3; the model fitted on seed 1): the
+* **campaign** (the built-in synthetic campaign, seeds 2, 3, 4; the model fitted on seed 1): the
   NLOS-aware bank's 95 % state-selection error (target <= 40 m) and the NLOS-aware EKF's 95 %
-  error against the Gaussian EKF's (target <= 0.85), at T = 1 s and at T = 5 s.
+  error against the Gaussian EKF's (target <= 0.85), at T = 1 s and at T = 5 s.  At T = 5 s the
+  bank's percentiles are also put against a Bayes reference (:mod:`benchmarks._bayes_reference`:
+  a particle filter that knows the campaign's true error law and NLOS probabilities, on the same
+  pairs with the same motion model): what no filter with that motion model can beat.
 
 Throughput: 1,000 devices x 1,000 epochs x 5 TOA links + the serving TOF, K = 3, in one call of
 :func:`toapos.track` (log to track table, compilation apart): the NLOS-aware EKF (fixed stay
@@ -85,7 +88,8 @@ def _role_model(log, components: int = 3, seed: int = 0) -> dict:
     return {"groups": groups}
 
 
-def _campaign(seeds: tuple[int, ...]) -> dict:
+def _campaign(seeds: tuple[int, ...], reference_periods: tuple[int, ...] = (5,),
+              particles: int = 4000) -> dict:
     from toapos.analysis.demo_sections.tracking import decimate
     from toapos.analysis.track import track
 
@@ -99,13 +103,49 @@ def _campaign(seeds: tuple[int, ...]) -> dict:
             g = _q(track(lg), "error_m")
             n = _q(track(lg, error_model=model), "error_m")
             b = track(lg, method="filter-bank", error_model=model, smooth=True)
-            out[f"seed {seed}, T = {every} s"] = {
+            case = {
                 "gaussian_ekf": g, "nlos_aware_ekf": n, "ekf_p95_ratio": n["p95_m"] / g["p95_m"],
                 "bank_selected": _q(b, "error_sel_m"), "bank_online": _q(b, "error_m"),
                 "bank_smoothed": _q(b, "error_smooth_m"),
             }
+            if every in reference_periods:
+                case["bayes_reference"] = _bayes_reference(lg, b, particles)
+                case["bank_selected_p95_over_reference"] = (
+                    case["bank_selected"]["p95_m"] / case["bayes_reference"]["p95_m"])
+            out[f"seed {seed}, T = {every} s"] = case
     return {"model": "per-role K = 3 EM on campaign seed 1", "cases": out,
+            "bayes_reference": {"periods_s": list(reference_periods), "particles": particles,
+                                "what": "bootstrap particle filter with the campaign's true "
+                                        "error law and NLOS probabilities, the bank's pairs, "
+                                        "the same CV model, started at the truth "
+                                        "(benchmarks/_bayes_reference.py)"},
             "targets": {"bank_selected_p95_m": 40.0, "ekf_p95_ratio": 0.85}}
+
+
+def _bayes_reference(log, bank, particles: int) -> dict:
+    """The true-law particle filter on the pairs the bank used (benchmarks/_bayes_reference)."""
+    from benchmarks._bayes_reference import particle_filter
+    from toapos.analysis.track import _cv_matrices
+    from toapos.models.campaign import CampaignConfig
+
+    m = log.measurements
+    tof = m[m["kind"] == "tof"].set_index(["time_s", "station"])["value"]
+    tdoa = m[m["kind"] == "tdoa"].set_index(["time_s", "station", "ref_station"])["value"]
+    pairs, skipped = [], 0
+    for r in bank.itertuples(index=False):
+        z = (tof.get((r.time_s, r.serving)), tdoa.get((r.time_s, r.neighbour, r.serving)))
+        ok = r.serving and r.neighbour and not r.tof_from_toa and None not in z
+        pairs.append((r.serving, r.neighbour, float(z[0]), float(z[1])) if ok else None)
+        skipped += bool(r.serving and r.neighbour) and not ok
+    times = bank["time_s"].to_numpy(float)
+    F, Q = _cv_matrices(times[None], 1.0)  # the trackers' default sigma_w
+    truth = bank[["true_x_m", "true_y_m"]].to_numpy(float)
+    stations = {str(s.station): (s.x_m, s.y_m) for s in log.stations.itertuples(index=False)}
+    est = particle_filter(CampaignConfig(), stations, times, pairs, truth[0], F[0], Q[0],
+                          num_particles=particles)
+    e = np.linalg.norm(est - truth, axis=1)
+    return {"median_m": float(np.median(e)), "p95_m": float(np.percentile(e, 95)),
+            "share_beyond_60m": float(np.mean(e > 60.0)), "pairs_skipped": skipped}
 
 
 def _throughput(devices: int, epochs: int, calls: int = 2) -> dict:
@@ -147,7 +187,7 @@ def main(quick: bool = False) -> dict:
     if quick:
         res = {"persistent_nlos": _persistent_nlos(2, 120.0, 600.0),
                "baselines": _baselines(2, 120.0),
-               "campaign": _campaign((2,)),
+               "campaign": _campaign((2,), particles=500),
                "throughput": _throughput(20, 100)}
     else:
         res = {"persistent_nlos": _persistent_nlos(10, 600.0, 3600.0),
@@ -172,14 +212,20 @@ if __name__ == "__main__":
                              "includes compiling; halves the run at 1000 x 1000)")
     parser.add_argument("--accuracy", action="store_true",
                         help="run only the accuracy cases (persistent NLOS, baselines, campaign)")
+    parser.add_argument("--campaign", action="store_true",
+                        help="run only the campaign case (seeds 2, 3, 4; with the Bayes reference)")
     args = parser.parse_args()
-    if args.throughput or args.accuracy:
+    if args.throughput or args.accuracy or args.campaign:
         import jax
 
         jax.config.update("jax_enable_x64", True)
     if args.throughput:
         res = {"throughput": _throughput(*args.throughput, calls=args.calls)}
         write_result(f"tracking_throughput_{args.throughput[0]}x{args.throughput[1]}", res)
+        print(json.dumps(res, indent=2, default=float))
+    elif args.campaign:
+        res = {"campaign": _campaign((2, 3, 4))}
+        write_result("tracking_campaign", res)
         print(json.dumps(res, indent=2, default=float))
     elif args.accuracy:
         res = {"persistent_nlos": _persistent_nlos(10, 600.0, 3600.0),

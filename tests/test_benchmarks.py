@@ -48,3 +48,32 @@ def _same(a, b) -> bool:
     if isinstance(a, list) and isinstance(b, list):
         return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
     return a == b
+
+
+def test_bayes_reference_pair_density_is_the_campaign_generators_law():
+    """The reference's exact (TOF error, TDOA error) density against the generator itself:
+    box probabilities integrated from the density equal the frequencies of 400,000 pairs drawn
+    by the campaign's own state and error draws, within 4.5 binomial sd."""
+    import numpy as np
+
+    from benchmarks._bayes_reference import PairDensity
+    from toapos.models import campaign as cp
+
+    cfg = cp.CampaignConfig()
+    rng = np.random.default_rng(3)
+    n, p_s, p_n = 400_000, 0.3, 0.45
+    lab_s = cp._draw_labels(rng, np.full(n, p_s), cfg.multipath_probability)
+    lab_n = cp._draw_labels(rng, np.full(n, p_n), cfg.multipath_probability)
+    e_s, u_s = cp._draw_errors(rng, cfg.downlink, lab_s), cp._draw_errors(rng, cfg.uplink, lab_s)
+    e_n = cp._draw_errors(rng, cfg.downlink, lab_n)
+    a, b = e_s + u_s, e_n - e_s
+    density = PairDensity(cfg)
+    step = 0.5
+    for (a0, a1), (b0, b1) in [((-10, 10), (-10, 10)), ((20, 60), (-40, 0)),
+                               ((-5, 15), (15, 45)), ((60, 140), (-80, 20))]:
+        ga, gb = np.meshgrid(np.arange(a0, a1, step) + step / 2, np.arange(b0, b1, step) + step / 2)
+        prob = density(ga.ravel(), gb.ravel(), np.full(ga.size, p_s),
+                       np.full(ga.size, p_n)).sum() * step**2
+        freq = np.mean((a >= a0) & (a < a1) & (b >= b0) & (b < b1))
+        sd = np.sqrt(prob * (1 - prob) / n)
+        assert abs(freq - prob) <= 4.5 * sd + 1e-4, ((a0, a1, b0, b1), freq, prob)
