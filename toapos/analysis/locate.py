@@ -594,13 +594,12 @@ def gauss_newton_fixes(ep: Epochs, cov, *, max_iter: int = 50) -> st.StaticResul
         :class:`~toapos.inference.snapshot.StaticResult` with NumPy leaves of leading axis E.
     """
     num_e = len(ep.time_s)
-    y = jnp.asarray(ep.y)
-    cov = jnp.asarray(cov)
-    sd = jnp.sqrt(jnp.diagonal(cov, axis1=-2, axis2=-1))
+    y = np.asarray(ep.y)
+    cov = np.asarray(cov)
+    sd = np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
     kind = np.asarray(ep.spec.kind)
-    sig_range = jnp.where(jnp.asarray(kind) == mm.TOF, 0.5 * sd, sd)
+    sig_range = np.where(kind == mm.TOF, 0.5 * sd, sd)
     wls = _batched(_run_wls, (y, ep.spec, cov, sig_range, sd), num_e, weights="thesis")
-    theta0 = jnp.asarray(np.where(wls.converged[:, None], wls.theta,
-                                  np.asarray(_centroid(ep.spec))))
+    theta0 = np.where(wls.converged[:, None], wls.theta, _centroid(ep.spec))
     return _batched(_run_gaussian, (y, ep.spec, cov, theta0), num_e, method="gn",
                     stop=st.StopRule(max_iter=max_iter), fallback_step=0.125)

@@ -300,10 +300,10 @@ def _track_ekf(m, stations, dev, ep, sig_dl, sig_ul, model, opts) -> dict:
     y = np.where(mask, ep.y, 0.0)
     spec = ep.spec._replace(mask=jnp.asarray(mask))
     ep = ep._replace(y=y, spec=spec)
-    link_sd = jnp.full(S, sig_dl)
-    up_sd = jnp.full(S, sig_ul)
-    R = np.asarray(jax.vmap(lambda sp: mm.link_covariance(
-        sp, link_sd, up_sd, jnp.ones(M), jitter=opts["jitter"]))(spec))
+    # one compiled program (run eagerly, each primitive of the covariance compiles alone)
+    R = np.asarray(jax.jit(jax.vmap(lambda sp, dl, ul: mm.link_covariance(
+        sp, dl, ul, jnp.ones(M), jitter=opts["jitter"]), in_axes=(0, None, None)))(
+        spec, jnp.asarray(np.full(S, sig_dl)), jnp.asarray(np.full(S, sig_ul))))
     if model is not None:
         kind_sigma = {"toa": sig_dl, "tof": math.hypot(sig_dl, sig_ul),
                       "tdoa": math.sqrt(2.0) * sig_dl, "aoa": 0.05, "rss": 6.0}
@@ -344,7 +344,7 @@ def _track_ekf(m, stations, dev, ep, sig_dl, sig_ul, model, opts) -> dict:
                 gate_probability=opts["gate_probability"], gate=opts["gate"], gate_steps=g_,
                 gate_max_misses=opts["gate_max_misses"])
 
-        res = jax.vmap(run)(jnp.asarray(x0), jnp.asarray(P0), dyn, jnp.asarray(Rd),
+        res = jax.jit(jax.vmap(run))(jnp.asarray(x0), jnp.asarray(P0), dyn, jnp.asarray(Rd),
                             jnp.asarray(yd), specs, jnp.asarray(md), gate_steps)
         acc = np.asarray(res.accepted)
         status = np.where(acc.any(-1), 0, np.where(md.any(-1), 3, 1))
@@ -367,11 +367,12 @@ def _track_ekf(m, stations, dev, ep, sig_dl, sig_ul, model, opts) -> dict:
         if opts["nlos_stay"] == "auto":
             # the stay of each device that maximises its predictive log-likelihood [T-2]
             grid = jnp.asarray(STAY_GRID)
-            lls = jax.vmap(lambda s: jax.vmap(partial(run, stay=s))(*args).log_likelihood)(grid)
+            lls = jax.jit(jax.vmap(lambda s, a: jax.vmap(partial(run, stay=s))(*a).log_likelihood,
+                                   in_axes=(0, None)))(grid, args)
             chosen = np.asarray(grid)[np.argmax(np.asarray(lls), axis=0)]
         else:
             chosen = np.full(len(dev.ue), float(opts["nlos_stay"]))
-        res = jax.vmap(run)(*args, stay=jnp.asarray(chosen))
+        res = jax.jit(jax.vmap(run))(*args, stay=jnp.asarray(chosen))
         status = np.asarray(res.status)
         probs = np.asarray(res.mode_probs)
         # rows whose most probable mode is not the component with the smallest |mean|
@@ -384,8 +385,9 @@ def _track_ekf(m, stations, dev, ep, sig_dl, sig_ul, model, opts) -> dict:
     result = {"mean": np.asarray(res.filtered_means), "cov": np.asarray(res.filtered_covs),
               "status": status, **out}
     if opts["smooth"]:
-        sm = jax.vmap(rts_smoother)(res.filtered_means, res.filtered_covs, res.predicted_means,
-                                    res.predicted_covs, jnp.asarray(F), jnp.asarray(breaks))
+        sm = jax.jit(jax.vmap(rts_smoother))(res.filtered_means, res.filtered_covs,
+                                             res.predicted_means, res.predicted_covs,
+                                             jnp.asarray(F), jnp.asarray(breaks))
         result["smooth"] = np.asarray(sm.smoothed_means)
     return result
 
@@ -621,9 +623,9 @@ def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
     pm = jnp.swapaxes(pm, 2, 3).reshape(U, T, 2 * C, 2)
     pc = jnp.swapaxes(pc, 2, 3).reshape(U, T, 2 * C, 2, 2)
     # log |det dg/dz| per mode from the Gauss relation Lambda = J R J^T [T-4]
-    _, logdet_lam = jnp.linalg.slogdet(pc)
+    _, logdet_lam = np.linalg.slogdet(np.asarray(pc))
     _, logdet_r = np.linalg.slogdet(ccov)
-    log_jac = 0.5 * (logdet_lam - jnp.tile(jnp.asarray(logdet_r), 2)[None, None, :])
+    log_jac = jnp.asarray(0.5 * (logdet_lam - np.tile(logdet_r, 2)[None, None, :]))
     # the moment-matched solutions: start and re-seed
     sm, sc, _ = jax.jit(jax.vmap(jax.vmap(lambda zz, s, n: fb.pseudo_measurements(
         zz - jnp.asarray(mbar), jnp.asarray(Rbar), s, n, lam=lam))))(
@@ -651,11 +653,11 @@ def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
             pseudo_log_jacobians=lj_, keep_both=opts["num_branches"] % 2 == 0,
             merge_components=opts["bank_components"] == "merged" and C > 1)
 
-    res = jax.vmap(run)(jnp.asarray(x0), jnp.asarray(P0), jnp.asarray(F), jnp.asarray(Q), pm,
-                        pc, jnp.asarray(tr_index), jnp.asarray(swap), jnp.asarray(v_s), sm, sc,
-                        log_jac)
-    sel = jax.vmap(fb.select_states)(res, jnp.asarray(changed))
-    alt_mean, alt_w = jax.vmap(fb.alternative)(res)
+    res = jax.jit(jax.vmap(run))(jnp.asarray(x0), jnp.asarray(P0), jnp.asarray(F),
+                                 jnp.asarray(Q), pm, pc, jnp.asarray(tr_index),
+                                 jnp.asarray(swap), jnp.asarray(v_s), sm, sc, log_jac)
+    sel = jax.jit(jax.vmap(fb.select_states))(res, jnp.asarray(changed))
+    alt_mean, alt_w = jax.jit(jax.vmap(fb.alternative))(res)
     out = {
         "mean": np.asarray(res.mmse_mean), "cov": np.asarray(res.mmse_cov),
         "sel": np.asarray(sel.mean), "sel_mode": np.asarray(sel.modes),
@@ -669,7 +671,7 @@ def _track_bank(m, stations, dev, sig_dl, sig_ul, model, opts) -> dict:
     }
     if opts["smooth"]:
         dyn = LinearDynamics(jnp.asarray(F), jnp.asarray(Q))
-        _, smr = jax.vmap(fb.smooth_lineage)(res, dyn)
+        _, smr = jax.jit(jax.vmap(fb.smooth_lineage))(res, dyn)
         out["smooth"] = np.asarray(smr.smoothed_means)
     # undo the shift; epochs before the start have no estimate (status "waiting")
     for key, val in out.items():
