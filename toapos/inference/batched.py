@@ -336,7 +336,7 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
     wp = np.zeros(size)
     wp[:n] = 1.0 if weights is None else np.asarray(weights, dtype=float)
     xj, wj = jnp.asarray(xp), jnp.asarray(wp)
-    reg = em.default_reg_covar(xj, weights=wj) if reg_covar is None \
+    reg = em._default_reg_covar_jit(xj, weights=wj) if reg_covar is None \
         else jnp.asarray(float(reg_covar))
     init = "mixed" if init is None else init
     tol = em.THESIS_TOL if tol is None else float(tol)

@@ -837,6 +837,15 @@ _fit_em_jit = jax.jit(
 )
 
 
+# The host fitters' set-up and finishing steps, each one compiled program: run eagerly, every
+# primitive of them would compile on its own for each new data shape (~90 small programs per
+# fit, as long as the fit's own compilation on a short run).
+_gross_outliers_jit = jax.jit(gross_outliers)
+_default_background_jit = jax.jit(default_background)
+_default_reg_covar_jit = jax.jit(default_reg_covar)
+_log_likelihood_jit = jax.jit(log_likelihood)
+
+
 def result_to_fit(method: str, res: EMResult, x, seconds: float, info: dict,
                   weights=None) -> MixtureFit:
     """Convert one :class:`EMResult` into a :class:`~toapos.inference.fit_result.MixtureFit`.
@@ -847,7 +856,9 @@ def result_to_fit(method: str, res: EMResult, x, seconds: float, info: dict,
     """
     n_it = int(res.num_iterations)
     trace = np.asarray(res.objective_trace)[: n_it + 1]
-    ll = float(log_likelihood(res.params, jnp.asarray(x), weights, res.background))
+    ll = float(_log_likelihood_jit(res.params, _as_2d(np.asarray(x)),
+                                   None if weights is None else jnp.asarray(weights),
+                                   res.background))
     background = None
     if res.background is not None:
         background = UniformBackground(*(np.asarray(a, dtype=float) for a in res.background))
@@ -875,8 +886,8 @@ OUTLIER_MODELS = ("uniform", None)
 def count_gross_outliers(x, weights=None) -> int:
     """Number of rows farther than 50 robust sd from the median (:func:`gross_outliers`)."""
     xj = jnp.asarray(x)
-    return int(np.sum(np.asarray(gross_outliers(xj, None if weights is None
-                                                else jnp.asarray(weights, xj.dtype)))))
+    return int(np.sum(np.asarray(_gross_outliers_jit(xj, None if weights is None
+                                                     else jnp.asarray(weights, xj.dtype)))))
 
 
 def background_data_error(n: int, num_inliers: int, num_distinct: int, num_components: int,
@@ -908,14 +919,14 @@ def prepare_background(x, num_components: int, outliers, weights=None):
         return None, 0
     xj = jnp.asarray(x)
     wj = None if weights is None else jnp.asarray(weights, xj.dtype)
-    gross = np.asarray(gross_outliers(xj, wj))
+    gross = np.asarray(_gross_outliers_jit(xj, wj))
     inliers = np.asarray(x)[~gross]
     n, d = np.asarray(x).shape
     message = background_data_error(n, len(inliers), num_distinct_rows(inliers),
                                     num_components, d)
     if message:
         raise ValueError(message)
-    return default_background(xj, wj), int(gross.sum())
+    return _default_background_jit(xj, wj), int(gross.sum())
 
 
 def background_share_error(method: str, weight: float, num_samples: float, num_components: int,
@@ -954,7 +965,7 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     xj = jnp.asarray(x)
     wj = None if weights is None else jnp.asarray(weights, xj.dtype)
     background, num_gross = prepare_background(x, num_components, outliers, weights)
-    reg = default_reg_covar(xj, weights=wj) if reg_covar is None \
+    reg = _default_reg_covar_jit(xj, weights=wj) if reg_covar is None \
         else jnp.asarray(reg_covar, xj.dtype)
     init = "mixed" if init is None else init
     tol = THESIS_TOL if tol is None else float(tol)

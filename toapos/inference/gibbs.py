@@ -1212,7 +1212,7 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
                                                         else w0[0, -1], xj.dtype))
         bg_draws = UniformBackground(w0, *(np.broadcast_to(np.asarray(a), w0.shape + np.shape(a))
                                            for a in (background.low, background.high)))
-    ll = float(em.log_likelihood(est, xj, background=bg_est))
+    ll = float(em._log_likelihood_jit(est, xj, None, bg_est))
     inv = invariant_draws(aligned, np.asarray(x), background=bg_draws)
     report = convergence_report(samples, inv)
     if log_joint is None:  # the kept draws' log joint, for the objective trace
