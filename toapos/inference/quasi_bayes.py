@@ -309,6 +309,14 @@ _fit_qb_jit = jax.jit(fit_qb, static_argnames=("num_restarts", "init", "a_rule",
 """Jitted :func:`fit_qb`; :func:`fit_mixture_qb` passes ``pen`` so ``a_rule`` never recompiles."""
 
 
+# the host fit's set-up as compiled programs (eagerly, each primitive compiles on its own for
+# every new data shape)
+_default_prior_jit = jax.jit(default_prior,
+                             static_argnames=("num_components", "alpha0", "tau", "nu0"))
+_init_weights_jit = jax.jit(em.init_weights)
+_penalty_from_prior_jit = jax.jit(penalty_from_prior, static_argnames=("a_rule",))
+
+
 def fit_mixture_qb(x, num_components: int, *, seed: int = 0, max_iter=None, tol=None, prior=None,
                    num_restarts=None, init=None, reg_covar=None, a_rule: str = "K",
                    weights=None, outliers="uniform") -> MixtureFit:
@@ -325,12 +333,13 @@ def fit_mixture_qb(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     background, num_gross = em.prepare_background(x, num_components, outliers, weights)
     # with a background the default prior is that of the rows that are not gross outliers:
     # a counter wrap at 3e5 m must not set the prior scale of metre-sized errors [N-36]
-    prior = default_prior(xj, num_components, weights=em.init_weights(xj, wj, background)) \
+    prior = _default_prior_jit(xj, num_components,
+                               weights=_init_weights_jit(xj, wj, background)) \
         if prior is None else prior
     if prior.m0.shape != (num_components, xj.shape[1]):
         raise ValueError(f"prior is for {prior.m0.shape[0]} components of dimension "
                          f"{prior.m0.shape[1]}, data need ({num_components}, {xj.shape[1]})")
-    pen = penalty_from_prior(prior, a_rule)
+    pen = _penalty_from_prior_jit(prior, a_rule)
     init = "mixed" if init is None else init
     tol = em.THESIS_TOL if tol is None else float(tol)
     best, runs = _fit_qb_jit(
