@@ -15,9 +15,12 @@ and the pair's exact density is one integral over the shared ``e_s`` (evaluated 
 
 A bootstrap particle filter with this likelihood and the trackers' CV model (5.10f-g) is then the
 filter that knows everything the data generator knows (the NLOS probabilities of every position
-included); with enough particles its MMSE estimate is the best any filter with that motion model
-can do on the same pairs.  The benchmarks compare the bank's percentiles against it: a target
-that this reference misses is beyond the data, not beyond the method.  It is a benchmark tool
+included); with enough particles its MMSE estimate has the smallest mean squared error any
+filter with that motion model can reach on the same pairs (not necessarily the smallest 95th
+percentile: where the mirror ambiguity leaves two modes the mean lies between them, as the bank's
+online MMSE does, while the bank's delayed state selection picks one).  The benchmarks compare
+the bank's percentiles against it: a filtering target that this reference misses is at the limit
+of the data, not of the method.  It is a benchmark tool
 (NumPy, float64), not part of the toolkit: it needs the generator's parameters, which a field
 log never has.
 """

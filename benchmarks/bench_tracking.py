@@ -13,7 +13,8 @@ Accuracy (every error model fitted on an independent drive of the same statistic
   error against the Gaussian EKF's (target <= 0.85), at T = 1 s and at T = 5 s.  At T = 5 s the
   bank's percentiles are also put against a Bayes reference (:mod:`benchmarks._bayes_reference`:
   a particle filter that knows the campaign's true error law and NLOS probabilities, on the same
-  pairs with the same motion model): what no filter with that motion model can beat.
+  pairs with the same motion model, its MMSE estimate): the smallest mean squared error of any
+  filter with that motion model.
 
 Throughput: 1,000 devices x 1,000 epochs x 5 TOA links + the serving TOF, K = 3, in one call of
 :func:`toapos.track` (log to track table, compilation apart): the NLOS-aware EKF (fixed stay
