@@ -614,12 +614,7 @@ def solve_batch(
     running = lambda lc: jnp.sum(~lc.c.done)  # noqa: E731
 
     if slots == batch:  # every problem has its slot: no queue
-        slot, slot_pr, nxt, n_live = jnp.arange(batch), prs, jnp.asarray(batch), batch
-        lc, out = fresh(c0), c0
-
-        def step(a):
-            slot, slot_pr, lc, nxt, out = a
-            return slot, slot_pr, body(slot_pr, lc), nxt, out
+        slot, slot_pr, lc = jnp.arange(batch), prs, fresh(c0)
     else:
         order = jnp.argsort(c0.done, stable=True)  # the problems to solve first
         n_live = jnp.sum(~c0.done)
@@ -648,23 +643,34 @@ def solve_batch(
             return slot, slot_pr, lc, jnp.minimum(nxt + jnp.sum(fin), n_live), out
 
     # the pool while the queue lasts and more than ``mid`` problems run, then those in a batch
-    # of ``mid`` while more than ``tail`` run, then the stragglers in a batch of ``tail``
+    # of ``mid`` while more than ``tail`` run, then the stragglers in a batch of ``tail``; loops
+    # on the same slots one after the other (no gather between them: ``mid`` or ``tail`` is
+    # the size the slots have already) are one loop, so their body is traced and compiled once
     mid = max(tail, slots // 8)
-    slot, slot_pr, lc, nxt, out = lax.while_loop(
-        lambda a: (a[3] < n_live) | (running(a[2]) > mid), step, (slot, slot_pr, lc, nxt, out))
-    if slots == batch:
-        slot_lc = lc.c
+
+    def plain_loop(slot, slot_pr, lc, until):
+        return lax.while_loop(lambda a: running(a[2]) > until,
+                              lambda a: (a[0], a[1], body(a[1], a[2])), (slot, slot_pr, lc))
+
+    if slots == batch:  # no queue: the pool's loop is a plain one, run with the stages below
+        pending, slot_lc = mid, lc.c
+    else:
+        slot, slot_pr, lc, nxt, out = lax.while_loop(
+            lambda a: (a[3] < n_live) | (running(a[2]) > mid), step,
+            (slot, slot_pr, lc, nxt, out))
+        pending = None
     for size, until in ((mid, tail), (tail, 0)):
         if size < slot.shape[0]:  # gather the running slots into a batch of ``size``
+            if pending is not None:
+                slot, slot_pr, lc = plain_loop(slot, slot_pr, lc, pending)
             idx = jnp.argsort(lc.c.done, stable=True)[:size]
             if slots == batch:
                 slot_lc = jax.tree.map(lambda a, b, i=slot: a.at[i].set(b), slot_lc, lc.c)
             else:  # record every slot's problem (a slot without one has the index B: dropped)
                 out = jax.tree.map(lambda o, n, i=slot: o.at[i].set(n, mode="drop"), out, lc.c)
             slot, lc, slot_pr = slot[idx], take(lc, idx), take(slot_pr, idx)
-        slot, slot_pr, lc = lax.while_loop(
-            lambda a, until=until: running(a[2]) > until,
-            lambda a: (a[0], a[1], body(a[1], a[2])), (slot, slot_pr, lc))
+        pending = until
+    slot, slot_pr, lc = plain_loop(slot, slot_pr, lc, pending)
     if slots == batch:  # no queue: slot i holds problem i
         out = jax.tree.map(lambda a, b: a.at[slot].set(b), slot_lc, lc.c)
     else:
