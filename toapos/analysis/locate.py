@@ -281,28 +281,56 @@ def _link_covariances(spec: mm.MeasurementSpec, code_sigma, link):
 # Batched estimators
 # ---------------------------------------------------------------------------------------------
 
+#: Chunks of at most this many epochs are compiled with
+#: :data:`_QUICK_OPTIONS` [N-50].
+_QUICK_ROWS = 64
+#: XLA options of the small chunks' programs: LLVM's optimisation passes off.  XLA's CPU
+#: compile of these programs is almost all LLVM code generation of their ~100-200 distinct
+#: small kernels; without the passes it takes ~40-50 % less CPU time and the programs run
+#: ~2-3x slower: under a millisecond on a chunk of <= 64 epochs, against seconds of
+#: compilation on every first run [N-50].  Larger chunks keep XLA's defaults.
+_QUICK_OPTIONS = {"xla_backend_optimization_level": 0}
 
-@partial(jax.jit, static_argnames=("method", "stop", "fallback_step"))
+
+def _jit(fn=None, *, static_argnames=()):
+    """``jax.jit`` of ``fn`` with two builds chosen by the leading size of its first argument:
+    :data:`_QUICK_OPTIONS` for at most :data:`_QUICK_ROWS` rows, XLA's defaults above [N-50].
+
+    The two builds agree to round-off (positions to ~1e-9 relative; [N-50]).
+    """
+    if fn is None:
+        return partial(_jit, static_argnames=static_argnames)
+    fast = jax.jit(fn, static_argnames=static_argnames)
+    quick = jax.jit(fn, static_argnames=static_argnames, compiler_options=_QUICK_OPTIONS)
+
+    def run(first, *args, **kw):
+        return (quick if first.shape[0] <= _QUICK_ROWS else fast)(first, *args, **kw)
+
+    run.__doc__, run.__name__, run.__wrapped__ = fn.__doc__, fn.__name__, fn
+    return run
+
+
+@_jit(static_argnames=("method", "stop", "fallback_step"))
 def _run_gaussian(y, spec, cov, theta0, *, method, stop, fallback_step):
     return jax.vmap(lambda yy, ss, nn, t0: st.solve(
         yy, ss, GaussianNoise(nn), t0, method=method, stop=stop, fallback_step=fallback_step
     ))(y, spec, cov, theta0)
 
 
-@jax.jit
+@_jit
 def _run_looks_gaussian(y, spec, noise, theta0):
     """Whether each epoch's residuals at ``theta0`` look Gaussian under the model [N-39]."""
     return jax.vmap(st.looks_gaussian)(y, spec, noise, theta0)
 
 
-@partial(jax.jit, static_argnames=("stop",))
+@_jit(static_argnames=("stop",))
 def _run_ml_local(y, spec, noise, theta0, active, *, stop):
     """One Newton solve per epoch from ``theta0`` (a work queue of ``_POOL`` slots)."""
     return st.solve_batch(y, spec, noise, theta0, method="ml", stop=stop, tail=_TAIL,
                           pool=_POOL, active=active)
 
 
-@partial(jax.jit, static_argnames=("stop", "num_grid", "num_best"))
+@_jit(static_argnames=("stop", "num_grid", "num_best"))
 def _run_ml_search(y, spec, noise, theta0, active, *, stop, num_grid, num_best):
     """Multi-start ML from the grid search of every epoch."""
     starts = jax.vmap(lambda yy, ss, nn, t0: st.grid_starts(
@@ -311,7 +339,7 @@ def _run_ml_search(y, spec, noise, theta0, active, *, stop, num_grid, num_best):
                                        pool=_POOL, active=active)
 
 
-@partial(jax.jit, static_argnames=("stop",))
+@_jit(static_argnames=("stop",))
 def _run_ml_refine(y, spec, noise, theta0, active, *, stop):
     """Multi-start ML from ``theta0`` and the two best LOS-hypothesis starts; lowest J kept."""
     starts = jnp.concatenate([theta0[:, None], jax.vmap(st.subset_starts)(
@@ -371,7 +399,7 @@ def _scatter(a, idx, b):
     return a
 
 
-@partial(jax.jit, static_argnames=("weights",))
+@_jit(static_argnames=("weights",))
 def _run_wls(y, spec, cov, sig_range, sig_aoa, *, weights):
     """Per-epoch WLS: ranges (toa, tof/2) if possible, else TDOA, else AOA; plus the centroid."""
 
