@@ -293,6 +293,39 @@ def test_fused_1d_step_with_weights_and_background_equals_general(data1d):
     assert float(c.background.weight) == 0.0
 
 
+def test_segment_product_log_likelihood_equals_per_point_logs(data1d):
+    """The 1-D pass takes log prod(tot) over runs of points when weights are 0/1 (None or a
+    boolean mask); it equals the per-point logs of float weights and the general E-step, over
+    several blocks, one block with a ragged size, with a background, and without overflow in
+    float32 (each factor is at most the number of terms)."""
+    rng = np.random.default_rng(11)
+    x = jnp.asarray(data1d)
+    mask = rng.uniform(size=len(data1d)) > 0.2
+    p0 = _start(data1d, 3, 7)
+    bg = em.default_background(x)._replace(weight=jnp.asarray(0.05))
+    _, ref_ll = em.e_step(p0, x[:, None], jnp.asarray(mask, float), bg)
+    for chunk in (128, None):  # 7 blocks of 128 rows; one block (800 rows padded to 832)
+        for background in (bg, None):
+            fast = em.make_stats_1d(x, jnp.asarray(mask), chunk)
+            slow = em.make_stats_1d(x, jnp.asarray(mask, float), chunk)
+            sf, llf = fast.stats(p0, background)
+            ss, lls = slow.stats(p0, background)
+            np.testing.assert_allclose(sf, ss, rtol=1e-13, atol=1e-12)
+            np.testing.assert_allclose(llf, lls, rtol=1e-13)
+            want = em.log_likelihood(p0, x, jnp.asarray(mask, float), background)
+            np.testing.assert_allclose(llf, want, rtol=1e-12)
+    np.testing.assert_allclose(em.make_stats_1d(x, jnp.asarray(mask)).stats(p0, bg)[1], ref_ll,
+                               rtol=1e-12)
+    # float32: 4 terms per point, 2^128 would overflow at runs of 64; the run length is 32
+    assert em.segment_length(4, jnp.float32) == 32 and em.segment_length(4, jnp.float64) == 256
+    assert em.segment_length(3, jnp.float32) == 64
+    x32 = x.astype(jnp.float32)
+    p32 = jax.tree.map(lambda a: a.astype(jnp.float32), p0)
+    b32 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), bg)
+    _, ll32 = em.make_stats_1d(x32, None, 256).stats(p32, b32)
+    np.testing.assert_allclose(ll32, em.log_likelihood(p0, x, None, bg), rtol=1e-5)
+
+
 def test_weighted_fit_mixture_and_bad_weights():
     x = _gmm_1d(np.random.default_rng(6), 200)
     counts = np.random.default_rng(7).integers(0, 3, 200)

@@ -33,6 +33,8 @@ leading axis of ``x``, ``weights`` (and ``background``, ``params0``)::
   frequency weights (None = all ones).  The weighted log-likelihood is
   ``sum_n w_n log p(x_n)`` and every sufficient statistic is weighted, so a row of weight 2 is
   the same as the row twice; the N of ``pi_k = N_k / N`` is ``sum_n w_n``.
+* ``weights`` may be a boolean mask (True = weight 1): the same fit, with the faster 1-D
+  log-likelihood of 0/1 weights (:func:`make_stats_1d`, [N-42]).
 * Padding: rows with weight 0 change nothing (no statistic, no log-likelihood term, never an
   initial seed); their ``x`` must be finite (any value).  Groups of different sizes therefore
   share one compiled shape: pad every group to its bucket size with zero-weight rows.
@@ -47,7 +49,8 @@ leading axis of ``x``, ``weights`` (and ``background``, ``params0``)::
 One-dimensional data use a fused specialisation (:func:`make_em_update_1d`): one blocked pass
 over the data per iteration accumulating only the sufficient statistics ``sum r, sum r x,
 sum r x^2`` per component, scalar variances, no Cholesky, no ``(N, K)`` responsibility matrix
-kept.  It computes the same iteration as ``e_step`` + ``m_step`` (tested to round-off).
+kept, the log-likelihood of 0/1 weights as one log per 256 points [N-42].  It computes the same
+iteration as ``e_step`` + ``m_step`` (tested to round-off).
 
 Stopping rule (thesis Sec. 6.2.1): stop after iteration j when ``l_j - l_{j-1} < tol`` (the signed
 increase, not its absolute value) with ``tol = exp(-6)`` as printed [A-28], or after ``max_iter``
@@ -115,6 +118,7 @@ __all__ = [
     "prepare_background",
     "robust_scale",
     "run_em",
+    "segment_length",
     "select_best",
     "trajectory",
     "weighted_median",
@@ -407,8 +411,29 @@ def em_step(params: MixtureParams, x: Array, reg_covar: Array | float = 0.0,
     return new, ll, ok
 
 
+MAX_SEGMENT_1D = 256
+"""Longest run of points whose mixture densities are multiplied before one log (1-D EM)."""
+
+
+def segment_length(num_terms: int, dtype) -> int:
+    """Points per segment product of the 1-D log-likelihood: a power of two L <= 256 with
+    ``num_terms ** L`` finite in ``dtype`` (each point's factor lies in [1, num_terms])."""
+    room = (jnp.finfo(dtype).maxexp - 2) / max(math.log2(num_terms), 1.0)
+    return int(min(MAX_SEGMENT_1D, 1 << max(0, int(math.floor(math.log2(room))))))
+
+
 CHUNK_1D = 8192
-"""Points per block of the fused 1-D step: a block's temporaries stay in cache."""
+"""Points per block of the fused 1-D step in float64: a block's temporaries stay in cache."""
+
+CHUNK_1D_FLOAT32 = 131072
+"""Points per block in float32 (measured fastest on the 2-core benchmark machine, as 8,192 is
+for float64)."""
+
+
+def _chunk(chunk: int | None, dtype) -> int:
+    if chunk is not None:
+        return int(chunk)
+    return CHUNK_1D if jnp.dtype(dtype).itemsize >= 8 else CHUNK_1D_FLOAT32
 
 
 class Stats1D(NamedTuple):
@@ -428,32 +453,41 @@ class Stats1D(NamedTuple):
     total: Array
 
 
-def make_stats_1d(x: Array, weights: Array | None = None, chunk: int = CHUNK_1D) -> Stats1D:
+def make_stats_1d(x: Array, weights: Array | None = None, chunk: int | None = None) -> Stats1D:
     """Build the fused one-pass E-step of 1-D data (weighted; background optional).
 
     Precomputes once: the data centred on their weighted mean (``y = x - mean``, which keeps
     ``S2/S0 - mu^2`` free of cancellation for data far from the origin) and the weighted design
-    ``[w, w y, w y^2]`` in blocks of ``chunk`` points (zero-padded: padded rows carry weight 0).
-    Each call then makes one pass per block (``lax.map``): per point the K component log
-    densities (:func:`toapos.models.noise.component_log_probs_1d`, unrolled), the background's,
-    their log-sum-exp, the responsibilities, and the weighted sufficient statistics as one small
-    matrix product.
+    ``[w, w y, w y^2]`` in blocks of ``chunk`` points (zero-padded: padded rows carry weight 0;
+    default 8,192 points in float64, 131,072 in float32).  Each call then makes one pass per
+    block (``lax.map``): per point the K component log densities
+    (:func:`toapos.models.noise.component_log_probs_1d`, unrolled), the background's, their
+    log-sum-exp ``top + log(tot)`` (``top`` the largest term, ``tot`` in [1, K + 1]), the
+    responsibilities, and the weighted sufficient statistics as one small matrix product.
+
+    Log-likelihood: with 0/1 weights (``weights`` None or a boolean mask) ``sum_n log tot_n`` is
+    taken as one log per run of :func:`segment_length` points of the product of their ``tot``
+    (at most 256 points, so the product stays finite in the dtype): one log per 256 points
+    instead of one per point, which cost as much as all K exponentials [N-42].  Float weights
+    take one log per point.
     """
     x = jnp.asarray(x).reshape(-1)
     n = x.shape[0]
     dtype = x.dtype
+    chunk = _chunk(chunk, dtype)
     w = _row_weights(x, weights)
     total = jnp.sum(w)
     shift = jnp.sum(w * x) / total
     y = x - shift
     blocks = max(1, -(-n // chunk))
-    size = chunk if blocks > 1 else n
+    size = chunk if blocks > 1 else -(-n // 64) * 64  # a multiple of 64 rows
     pad = blocks * size - n
     yb = jnp.pad(y, (0, pad)).reshape(blocks, size)
     wb = jnp.pad(w, (0, pad)).reshape(blocks, size)
     design = jnp.stack([wb, wb * yb, wb * yb * yb], axis=-1)  # (B, size, 3); padded rows all 0
+    unit = weights is None or jnp.asarray(weights).dtype == bool
 
-    def block_stats(coef, bg, yv, dv):
+    def block_stats(coef, bg, yv, wv, dv):
         logs = component_log_probs_1d(*coef, yv, unrolled=True)  # K arrays (size,), static K
         if bg is not None:
             log_w0, low, high = bg
@@ -467,8 +501,13 @@ def make_stats_1d(x: Array, weights: Array | None = None, chunk: int = CHUNK_1D)
             tot = tot + e
         inv = 1.0 / tot
         resp = jnp.stack([e * inv for e in ex])  # (K [+1], size)
-        wv = dv[:, 0]
-        return resp @ dv, jnp.sum(jnp.where(wv > 0, wv * (top + jnp.log(tot)), 0.0))
+        pos = wv > 0
+        ll_top = jnp.sum(jnp.where(pos, wv * top, 0.0))
+        if unit:  # log prod(tot) per segment; padding rows (weight 0) count as a factor 1
+            run = min(segment_length(len(ex), dtype), size & -size)
+            seg = jnp.prod(jnp.where(pos, tot, 1.0).reshape(-1, run), axis=1)
+            return resp @ dv, ll_top + jnp.sum(jnp.log(seg))
+        return resp @ dv, ll_top + jnp.sum(jnp.where(pos, wv * jnp.log(tot), 0.0))
 
     def stats(params: MixtureParams, background: UniformBackground | None = None):
         log_w = jnp.log(params.weights)
@@ -479,14 +518,14 @@ def make_stats_1d(x: Array, weights: Array | None = None, chunk: int = CHUNK_1D)
             bg = (jnp.log(background.weight) - jnp.log(width), background.low - shift,
                   background.high - shift)
         coef = (log_w, params.means[:, 0] - shift, params.covariances[:, 0, 0])
-        s, lls = lax.map(lambda a: block_stats(coef, bg, a[0], a[1]), (yb, design))
+        s, lls = lax.map(lambda a: block_stats(coef, bg, a[0], a[1], a[2]), (yb, wb, design))
         return jnp.sum(s, axis=0), jnp.sum(lls)
 
     return Stats1D(stats, shift, total)
 
 
 def make_em_update_1d(x: Array, weights: Array | None = None, reg_covar: Array | float = 0.0,
-                      chunk: int = CHUNK_1D):
+                      chunk: int | None = None):
     """Build the fused one-dimensional weighted EM iteration for data ``x``.
 
     One pass of :func:`make_stats_1d` per iteration, then ``pi = S0/(N - N_0)``,
@@ -537,7 +576,7 @@ def em_update_1d(params: MixtureParams, x: Array, weights: Array | None = None,
     return make_em_update_1d(x, weights, reg_covar)(params, background)
 
 
-def make_em_step_1d(x: Array, reg_covar: Array | float = 0.0, chunk: int = CHUNK_1D):
+def make_em_step_1d(x: Array, reg_covar: Array | float = 0.0, chunk: int | None = None):
     """The fused 1-D step without weights or background: ``step(params) -> (next, ll, ok)``."""
     update = make_em_update_1d(x, None, reg_covar, chunk)
 

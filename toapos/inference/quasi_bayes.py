@@ -174,7 +174,7 @@ def qb_update(params: MixtureParams, x: Array, weights: Array | None, pen: QBPen
 
 
 def make_qb_update_1d(x: Array, weights: Array | None, pen: QBPenalty,
-                      reg_covar: Array | float = 0.0, chunk: int = em.CHUNK_1D):
+                      reg_covar: Array | float = 0.0, chunk: int | None = None):
     """The fused 1-D QB iteration: one pass of :func:`toapos.inference.em.make_stats_1d`.
 
     From ``S0, S1, S2`` (centred coordinates): (6.27b) ``mu = (c m + S1) / (c + S0)``, the
