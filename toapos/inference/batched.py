@@ -41,10 +41,9 @@ from jax import Array
 from toapos.inference import em
 from toapos.inference.fit_result import num_distinct_rows, validate_data
 
-__all__ = ["MERGE_ROWS", "MIN_BUCKET", "batch_count", "bucket_size", "chunk_statistics",
-           "fit_em_batch", "fit_em_groups", "merge_buckets",
-           "fit_em_orders",
-           "fit_em_orders_batch"]
+__all__ = ["MERGE_ROWS", "MIN_BUCKET", "POOL_ROWS", "batch_count", "bucket_size",
+           "chunk_statistics", "fit_em_batch", "fit_em_groups", "merge_buckets",
+           "fit_em_orders", "fit_em_orders_batch", "pool_slots"]
 
 MIN_BUCKET = 64
 """Smallest padded group size [rows]."""
@@ -104,23 +103,42 @@ def batch_count(num_groups: int, size: int) -> int:
     return int(min(batch_groups(size), 1 << max(0, int(num_groups) - 1).bit_length()))
 
 
+POOL_ROWS = 1 << 17
+"""Rows (slots x bucket size) the work queue of :func:`fit_em_batch` iterates at once."""
+
+
+def pool_slots(num_problems: int, size: int) -> int:
+    """Slots of the work queue for ``num_problems`` (group, restart) problems of ``size`` rows:
+    :data:`POOL_ROWS` / ``size`` (at least 16), at most ``num_problems``."""
+    return int(min(num_problems, max(16, POOL_ROWS // size)))
+
+
 @partial(jax.jit, static_argnames=("num_components", "num_restarts", "init", "max_iter",
-                                   "outliers"))
+                                   "outliers", "pool"))
 def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
                  num_restarts: int = 4, init: str = "mixed", max_iter: int = 100,
                  tol: float = em.THESIS_TOL, reg_covar: Array | None = None,
-                 outliers: bool = True):
-    """EM with restarts for a batch of padded groups, one ``vmap`` (eqs. 6.7-6.11).
+                 outliers: bool = True, pool: int | None = None):
+    """EM with restarts for a batch of padded groups through one work queue (eqs. 6.7-6.11).
+
+    Every (group, restart) pair is one problem; the starts are those of
+    :func:`toapos.inference.em.fit_em` for each group (the same key for every group), and the
+    problems run through :func:`toapos.inference.em.iterate_pool`: ``pool`` slots, each
+    refilled with the next problem when its problem stops [N-43], so no slot waits for the
+    slowest restart of the batch.  The best restart of each group is kept
+    (:func:`toapos.inference.em.select_best`).  Same fits as ``vmap`` of ``fit_em`` (tested).
 
     Args:
         key: PRNG key, the same for every group (as ``fit_mixture(seed=...)`` uses it).
         x: ``(G, S, D)`` data, each group padded to S rows (padding values finite, any).
-        weights: ``(G, S)`` 1 for a real row, 0 for padding (or frequency weights).
+        weights: ``(G, S)`` True / 1 for a real row, False / 0 for padding (a boolean mask
+            takes the faster 1-D log-likelihood [N-42]; float frequency weights are allowed).
         num_components, num_restarts, init, max_iter, tol: see :func:`toapos.inference.em.fit_em`.
         reg_covar: ``(G,)`` covariance floors [units^2]; default
             :func:`toapos.inference.em.default_reg_covar` of each group.
         outliers: fit each group's uniform outlier background
             (:func:`toapos.inference.em.default_background`, [N-36]) beside the K components.
+        pool: slots of the work queue (static; default :func:`pool_slots`).
 
     Returns:
         ``(best, restart_objectives, log_likelihood, reg_covar, gross)``: the best
@@ -130,31 +148,55 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
         the gross outliers (:func:`toapos.inference.em.gross_outliers`; all False without
         ``outliers``).
     """
+    num_groups, size, dim = x.shape
+    r = int(num_restarts)
     if reg_covar is None:
         reg_covar = jax.vmap(lambda xg, wg: em.default_reg_covar(xg, weights=wg))(x, weights)
+    backgrounds = jax.vmap(em.default_background)(x, weights) if outliers else None
 
-    def one(xg, wg, reg):
-        background = em.default_background(xg, wg) if outliers else None
-        best, runs = em.fit_em(key, xg, num_components, num_restarts=num_restarts, init=init,
-                               max_iter=max_iter, tol=tol, reg_covar=reg, weights=wg,
-                               background=background)
-        ll = em.log_likelihood(best.params, xg, wg, best.background)
-        gross = em.gross_outliers(xg, wg) if outliers else jnp.zeros(wg.shape, bool)
-        return best, runs.objective, ll, gross
+    def starts(xg, wg, bg):
+        return em._init_batch(key, xg, num_components, r, init, em.init_weights(xg, wg, bg))
 
-    best, objectives, ll, gross = jax.vmap(one)(x, weights, reg_covar)
-    return best, objectives, ll, reg_covar, gross
+    inits = jax.vmap(starts)(x, weights, backgrounds)  # (G, R, ...)
+    flat = lambda a: a.reshape((num_groups * r,) + a.shape[2:])  # noqa: E731
+    theta0 = (jax.tree.map(flat, inits),
+              None if backgrounds is None else jax.tree.map(lambda a: jnp.repeat(a, r, axis=0),
+                                                            backgrounds))
+    if dim == 1:
+        unit = em.unit_weights(weights)
+        data = (jax.vmap(em.prepare_1d)(x[..., 0], weights), reg_covar)
+
+        def step(d, theta):
+            p, b, obj, ok = em.update_1d(d[0], d[1], theta[0], theta[1], unit)
+            return (p, b), obj, ok
+    else:
+        data = (x, weights, reg_covar)
+
+        def step(d, theta):
+            p, b, obj, ok = em.em_update(theta[0], d[0], d[1], d[2], theta[1])
+            return (p, b), obj, ok
+
+    slots = pool_slots(num_groups * r, size) if pool is None else int(pool)
+    runs = em.iterate_pool(step, data, theta0, jnp.repeat(jnp.arange(num_groups), r),
+                           max_iter=max_iter, tol=tol, pool=slots)
+    runs = jax.tree.map(lambda a: a.reshape((num_groups, r) + a.shape[1:]), runs)
+    best, _ = jax.vmap(em.select_best)(runs)
+    ll = jax.vmap(em.log_likelihood)(best.params, x, weights, best.background)
+    gross = jax.vmap(em.gross_outliers)(x, weights) if outliers \
+        else jnp.zeros(weights.shape, bool)
+    return best, runs.objective, ll, reg_covar, gross
 
 
 def _padded(groups: list[np.ndarray], size: int, count: int):
-    """``(count, size, D)`` data and ``(count, size)`` weights; missing groups copy group 0."""
+    """``(count, size, D)`` data and a ``(count, size)`` boolean mask of the real rows (0/1
+    weights [N-42]); missing groups copy group 0."""
     d = groups[0].shape[1]
     x = np.zeros((count, size, d))
-    w = np.zeros((count, size))
+    w = np.zeros((count, size), bool)
     for i in range(count):
         g = groups[i] if i < len(groups) else groups[0]
         x[i, :len(g)] = g
-        w[i, :len(g)] = 1.0
+        w[i, :len(g)] = True
     return x, w
 
 

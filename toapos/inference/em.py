@@ -110,6 +110,7 @@ __all__ = [
     "init_kmeans_plus_plus",
     "init_thesis_random",
     "iterate",
+    "iterate_pool",
     "log_likelihood",
     "m_step",
     "make_em_step_1d",
@@ -436,15 +437,106 @@ def _chunk(chunk: int | None, dtype) -> int:
     return CHUNK_1D if jnp.dtype(dtype).itemsize >= 8 else CHUNK_1D_FLOAT32
 
 
+class Data1D(NamedTuple):
+    """The precomputed arrays of the fused 1-D pass of one data set (:func:`prepare_1d`).
+
+    A pytree: stack them with a leading axis to batch data sets (the work-queue EM,
+    :func:`iterate_pool`, keeps one per group).
+
+    Attributes:
+        yb: ``(B, size)`` the data centred on ``shift`` in blocks (padded rows 0).
+        wb: ``(B, size)`` the weights in blocks (padded rows 0).
+        design: ``(B, size, 3)`` ``[w, w y, w y^2]``.
+        shift: ``()`` the weighted median of the data [units] [N-44].
+        total: ``()`` ``sum_n w_n``.
+    """
+
+    yb: Array
+    wb: Array
+    design: Array
+    shift: Array
+    total: Array
+
+
+def unit_weights(weights) -> bool:
+    """Whether ``weights`` are 0/1 by construction: None or a boolean mask (static) [N-42]."""
+    return weights is None or jnp.asarray(weights).dtype == bool
+
+
+def prepare_1d(x: Array, weights: Array | None = None, chunk: int | None = None) -> Data1D:
+    """The arrays of :func:`make_stats_1d`, computed once per data set (pure, vmap-able)."""
+    x = jnp.asarray(x).reshape(-1)
+    n = x.shape[0]
+    chunk = _chunk(chunk, x.dtype)
+    w = _row_weights(x, weights)
+    total = jnp.sum(w)
+    shift = weighted_median(x, w)  # a centre that gross outliers do not move [N-44]
+    y = x - shift
+    blocks = max(1, -(-n // chunk))
+    size = chunk if blocks > 1 else -(-n // 64) * 64  # a multiple of 64 rows
+    pad = blocks * size - n
+    yb = jnp.pad(y, (0, pad)).reshape(blocks, size)
+    wb = jnp.pad(w, (0, pad)).reshape(blocks, size)
+    design = jnp.stack([wb, wb * yb, wb * yb * yb], axis=-1)  # (B, size, 3); padded rows all 0
+    return Data1D(yb, wb, design, shift, total)
+
+
+def _block_stats_1d(coef, bg, yv, wv, dv, unit: bool):
+    """One block of the fused 1-D pass: ``(S (K [+1], 3), log-likelihood)``."""
+    dtype = yv.dtype
+    size = yv.shape[0]
+    logs = component_log_probs_1d(*coef, yv, unrolled=True)  # K arrays (size,), static K
+    if bg is not None:
+        log_w0, low, high = bg
+        logs.append(jnp.where((yv >= low) & (yv <= high), log_w0, -jnp.inf))
+    top = logs[0]
+    for lj in logs[1:]:
+        top = jnp.maximum(top, lj)
+    ex = [jnp.exp(lj - top) for lj in logs]
+    tot = ex[0]
+    for e in ex[1:]:
+        tot = tot + e
+    inv = 1.0 / tot
+    resp = jnp.stack([e * inv for e in ex])  # (K [+1], size)
+    pos = wv > 0
+    ll_top = jnp.sum(jnp.where(pos, wv * top, 0.0))
+    if unit:  # log prod(tot) per run of points; padding rows (weight 0) are a factor 1 [N-42]
+        run = min(segment_length(len(ex), dtype), size & -size)
+        seg = jnp.prod(jnp.where(pos, tot, 1.0).reshape(-1, run), axis=1)
+        return resp @ dv, ll_top + jnp.sum(jnp.log(seg))
+    return resp @ dv, ll_top + jnp.sum(jnp.where(pos, wv * jnp.log(tot), 0.0))
+
+
+def stats_1d(data: Data1D, params: MixtureParams, background: UniformBackground | None = None,
+             unit: bool = False):
+    """The fused 1-D pass over ``data`` (:func:`prepare_1d`): ``(S, log_likelihood)``.
+
+    ``S`` ``(K [+1], 3)`` holds ``[sum w r, sum w r y, sum w r y^2]`` per component (the
+    background's row last) in the centred coordinate ``y = x - shift``; ``log_likelihood`` is
+    ``sum_n w_n log p(x_n)`` at ``params`` (background included).  ``unit``: the weights are 0/1
+    (static; :func:`unit_weights`), one log per run of points [N-42].
+    """
+    dtype = data.yb.dtype
+    shift = data.shift
+    log_w = jnp.log(params.weights)
+    bg = None
+    if background is not None:
+        log_w = log_w + jnp.log1p(-background.weight)
+        width = jnp.maximum(background.high - background.low, jnp.finfo(dtype).tiny)
+        bg = (jnp.log(background.weight) - jnp.log(width), background.low - shift,
+              background.high - shift)
+    coef = (log_w, params.means[:, 0] - shift, params.covariances[:, 0, 0])
+    s, lls = lax.map(lambda a: _block_stats_1d(coef, bg, a[0], a[1], a[2], unit),
+                     (data.yb, data.wb, data.design))
+    return jnp.sum(s, axis=0), jnp.sum(lls)
+
+
 class Stats1D(NamedTuple):
     """The weighted one-pass statistics of 1-D data, built once by :func:`make_stats_1d`.
 
     Attributes:
-        stats: ``stats(params, background) -> (S, log_likelihood)``: ``S`` ``(K [+1], 3)`` holds
-            ``[sum w r, sum w r y, sum w r y^2]`` per component (the background's row last) in
-            the centred coordinate ``y = x - shift``; ``log_likelihood`` is
-            ``sum_n w_n log p(x_n)`` at ``params`` (background included).
-        shift: ``()`` the weighted mean of the data [units].
+        stats: ``stats(params, background) -> (S, log_likelihood)`` (:func:`stats_1d`).
+        shift: ``()`` the weighted median of the data [units] [N-44].
         total: ``()`` ``sum_n w_n``.
     """
 
@@ -456,14 +548,15 @@ class Stats1D(NamedTuple):
 def make_stats_1d(x: Array, weights: Array | None = None, chunk: int | None = None) -> Stats1D:
     """Build the fused one-pass E-step of 1-D data (weighted; background optional).
 
-    Precomputes once: the data centred on their weighted mean (``y = x - mean``, which keeps
-    ``S2/S0 - mu^2`` free of cancellation for data far from the origin) and the weighted design
-    ``[w, w y, w y^2]`` in blocks of ``chunk`` points (zero-padded: padded rows carry weight 0;
-    default 8,192 points in float64, 131,072 in float32).  Each call then makes one pass per
-    block (``lax.map``): per point the K component log densities
-    (:func:`toapos.models.noise.component_log_probs_1d`, unrolled), the background's, their
-    log-sum-exp ``top + log(tot)`` (``top`` the largest term, ``tot`` in [1, K + 1]), the
-    responsibilities, and the weighted sufficient statistics as one small matrix product.
+    Precomputes once (:func:`prepare_1d`): the data centred on their weighted median
+    (``y = x - median``, which keeps ``S2/S0 - mu^2`` free of cancellation for data far from
+    the origin, and, unlike the mean, is not moved off the inliers by gross outliers [N-44]) and the weighted design ``[w, w y, w y^2]`` in blocks of ``chunk`` points
+    (zero-padded: padded rows carry weight 0; default 8,192 points in float64, 131,072 in
+    float32).  Each call then makes one pass per block (``lax.map``, :func:`stats_1d`): per point
+    the K component log densities (:func:`toapos.models.noise.component_log_probs_1d`,
+    unrolled), the background's, their log-sum-exp ``top + log(tot)`` (``top`` the largest
+    term, ``tot`` in [1, K + 1]), the responsibilities, and the weighted sufficient statistics
+    as one small matrix product.
 
     Log-likelihood: with 0/1 weights (``weights`` None or a boolean mask) ``sum_n log tot_n`` is
     taken as one log per run of :func:`segment_length` points of the product of their ``tot``
@@ -471,57 +564,30 @@ def make_stats_1d(x: Array, weights: Array | None = None, chunk: int | None = No
     instead of one per point, which cost as much as all K exponentials [N-42].  Float weights
     take one log per point.
     """
-    x = jnp.asarray(x).reshape(-1)
-    n = x.shape[0]
-    dtype = x.dtype
-    chunk = _chunk(chunk, dtype)
-    w = _row_weights(x, weights)
-    total = jnp.sum(w)
-    shift = jnp.sum(w * x) / total
-    y = x - shift
-    blocks = max(1, -(-n // chunk))
-    size = chunk if blocks > 1 else -(-n // 64) * 64  # a multiple of 64 rows
-    pad = blocks * size - n
-    yb = jnp.pad(y, (0, pad)).reshape(blocks, size)
-    wb = jnp.pad(w, (0, pad)).reshape(blocks, size)
-    design = jnp.stack([wb, wb * yb, wb * yb * yb], axis=-1)  # (B, size, 3); padded rows all 0
-    unit = weights is None or jnp.asarray(weights).dtype == bool
-
-    def block_stats(coef, bg, yv, wv, dv):
-        logs = component_log_probs_1d(*coef, yv, unrolled=True)  # K arrays (size,), static K
-        if bg is not None:
-            log_w0, low, high = bg
-            logs.append(jnp.where((yv >= low) & (yv <= high), log_w0, -jnp.inf))
-        top = logs[0]
-        for lj in logs[1:]:
-            top = jnp.maximum(top, lj)
-        ex = [jnp.exp(lj - top) for lj in logs]
-        tot = ex[0]
-        for e in ex[1:]:
-            tot = tot + e
-        inv = 1.0 / tot
-        resp = jnp.stack([e * inv for e in ex])  # (K [+1], size)
-        pos = wv > 0
-        ll_top = jnp.sum(jnp.where(pos, wv * top, 0.0))
-        if unit:  # log prod(tot) per segment; padding rows (weight 0) count as a factor 1
-            run = min(segment_length(len(ex), dtype), size & -size)
-            seg = jnp.prod(jnp.where(pos, tot, 1.0).reshape(-1, run), axis=1)
-            return resp @ dv, ll_top + jnp.sum(jnp.log(seg))
-        return resp @ dv, ll_top + jnp.sum(jnp.where(pos, wv * jnp.log(tot), 0.0))
+    data = prepare_1d(x, weights, chunk)
+    unit = unit_weights(weights)
 
     def stats(params: MixtureParams, background: UniformBackground | None = None):
-        log_w = jnp.log(params.weights)
-        bg = None
-        if background is not None:
-            log_w = log_w + jnp.log1p(-background.weight)
-            width = jnp.maximum(background.high - background.low, jnp.finfo(dtype).tiny)
-            bg = (jnp.log(background.weight) - jnp.log(width), background.low - shift,
-                  background.high - shift)
-        coef = (log_w, params.means[:, 0] - shift, params.covariances[:, 0, 0])
-        s, lls = lax.map(lambda a: block_stats(coef, bg, a[0], a[1], a[2]), (yb, wb, design))
-        return jnp.sum(s, axis=0), jnp.sum(lls)
+        return stats_1d(data, params, background, unit)
 
-    return Stats1D(stats, shift, total)
+    return Stats1D(stats, data.shift, data.total)
+
+
+def update_1d(data: Data1D, reg_covar, params: MixtureParams,
+              background: UniformBackground | None = None, unit: bool = False):
+    """One fused 1-D EM iteration on prepared data (:func:`prepare_1d`); see
+    :func:`make_em_update_1d`.  Returns ``(next_params, next_background, ll, ok)``."""
+    eps = 10 * jnp.finfo(data.shift.dtype).eps
+    k = params.weights.shape[0]
+    stats, ll = stats_1d(data, params, background, unit)  # (K [+1], 3)
+    n0 = 0.0 if background is None else stats[k, 0]
+    s0 = stats[:k, 0] + eps
+    new_mu = stats[:k, 1] / s0
+    new_var = jnp.maximum(stats[:k, 2] / s0 - new_mu**2, 0.0) + reg_covar
+    new = MixtureParams(_gaussian_weights(s0, data.total, n0),
+                        (new_mu + data.shift)[:, None], new_var[:, None, None])
+    ok = jnp.isfinite(ll) & (data.total - n0 > 0)
+    return (_freeze_dead(new, params), _next_background(background, n0, data.total), ll, ok)
 
 
 def make_em_update_1d(x: Array, weights: Array | None = None, reg_covar: Array | float = 0.0,
@@ -535,20 +601,11 @@ def make_em_update_1d(x: Array, weights: Array | None = None, reg_covar: Array |
         ``update(params, background) -> (next_params, next_background, log_likelihood, ok)``
         (``background`` may be None).
     """
-    pre = make_stats_1d(x, weights, chunk)
-    eps = 10 * jnp.finfo(pre.shift.dtype).eps
+    data = prepare_1d(x, weights, chunk)
+    unit = unit_weights(weights)
 
     def update(params: MixtureParams, background: UniformBackground | None = None):
-        k = params.weights.shape[0]
-        stats, ll = pre.stats(params, background)  # (K [+1], 3)
-        n0 = 0.0 if background is None else stats[k, 0]
-        s0 = stats[:k, 0] + eps
-        new_mu = stats[:k, 1] / s0
-        new_var = jnp.maximum(stats[:k, 2] / s0 - new_mu**2, 0.0) + reg_covar
-        new = MixtureParams(_gaussian_weights(s0, pre.total, n0),
-                            (new_mu + pre.shift)[:, None], new_var[:, None, None])
-        ok = jnp.isfinite(ll) & (pre.total - n0 > 0)
-        return (_freeze_dead(new, params), _next_background(background, n0, pre.total), ll, ok)
+        return update_1d(data, reg_covar, params, background, unit)
 
     return update
 
@@ -614,11 +671,21 @@ def iterate(step, state0, *, max_iter: int, tol: float) -> EMResult:
         max_iter: cap on the number of M-steps (static).
         tol: threshold on the signed increase (``-inf`` never stops early).
     """
-    dtype = jax.tree.leaves(state0)[0].dtype
-    trace0 = jnp.full((max_iter + 1,), jnp.nan, dtype=dtype)
+    state = lax.while_loop(lambda st: ~st[-1], _loop_body(step, max_iter, tol),
+                           _loop_start(state0, max_iter))
+    return _loop_result(state)
 
-    def cond(state):
-        return ~state[-1]
+
+def _loop_start(theta0, max_iter: int):
+    """The loop state of :func:`iterate` before its first iteration."""
+    dtype = jax.tree.leaves(theta0)[0].dtype
+    return (theta0, theta0, jnp.array(-jnp.inf, dtype), jnp.array(0),
+            jnp.full((max_iter + 1,), jnp.nan, dtype=dtype), jnp.array(False), jnp.array(True),
+            jnp.array(False))
+
+
+def _loop_body(step, max_iter: int, tol: float):
+    """One iteration of :func:`iterate` on its state (the last entry: done)."""
 
     def body(state):
         theta, prev_theta, prev_obj, j, trace, _, _, _ = state
@@ -634,14 +701,90 @@ def iterate(step, state0, *, max_iter: int, tol: float) -> EMResult:
         keep = jnp.where(done, out_obj, obj)
         return (new_theta, theta, keep, jnp.where(done, j, j + 1), trace, conv & ok, ok, done)
 
-    state = (state0, state0, jnp.array(-jnp.inf, dtype), jnp.array(0), trace0,
-             jnp.array(False), jnp.array(True), jnp.array(False))
-    theta, _, obj, j, trace, conv, ok, _ = lax.while_loop(cond, body, state)
+    return body
+
+
+def _loop_result(state) -> EMResult:
+    """The :class:`EMResult` of a finished :func:`iterate` state (batch axes allowed)."""
+    theta, _, obj, j, trace, conv, ok, _ = state
     j = jnp.where(ok, j, jnp.maximum(j - 1, 0))
     if isinstance(theta, MixtureParams):
         return EMResult(theta, obj, j, conv, ok, trace)
     params, background = theta
     return EMResult(params, obj, j, conv, ok, trace, background)
+
+
+POOL_STAGES = 8
+"""The work queue's slots shrink by this factor once its queue is empty (:func:`iterate_pool`)."""
+
+
+def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
+                 pool: int | None = None, tail: int = 16) -> EMResult:
+    """:func:`iterate` for P problems through a work queue of ``pool`` slots [N-43].
+
+    ``jax.vmap(iterate)`` runs every problem of a batch until the slowest one stops.  Here
+    ``pool`` slots iterate side by side; when a slot's problem stops (the rule of
+    :func:`iterate`: converged, ``max_iter`` or a failed step) its result is written out and
+    the next problem of the queue (in index order) is loaded into the slot.  Once the queue is
+    empty and at most ``pool / 8`` problems still run, those move into a batch of ``pool / 8``
+    slots, then ``pool / 64`` ..., down to ``tail``, so the stragglers do not pay for idle
+    slots.  Every problem runs exactly the iterations of :func:`iterate` from its start (the
+    results equal ``jax.vmap(iterate)``'s; tested).
+
+    Args:
+        step: ``step(data_i, theta) -> (next_theta, objective_at_theta, ok)`` (pure), the
+            fused E+M step of one problem on its data.
+        data: pytree with a leading axis of G data sets (e.g. groups; :class:`Data1D` or
+            ``(x, weights)``).
+        theta0: pytree of starts with a leading axis P.
+        problem_data: ``(P,)`` int, the data set of each problem.
+        max_iter, tol: as :func:`iterate` (static max_iter).
+        pool: number of slots (static; default P, i.e. no queue: each problem has its slot and
+            only the tail stages apply).
+        tail: the smallest batch of stragglers (static).
+
+    Returns:
+        :class:`EMResult` with a leading axis P (problem order).
+    """
+    num = int(problem_data.shape[0])
+    slots = num if pool is None else max(1, min(int(pool), num))
+    take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
+    start = jax.vmap(lambda th: _loop_start(th, max_iter))
+    body = jax.vmap(lambda d, st: _loop_body(lambda th: step(d, th), max_iter, tol)(st))
+
+    def advance(carry):
+        slot, state, nxt, out = carry
+        running = ~state[-1]
+        moved = body(take(data, problem_data[jnp.minimum(slot, num - 1)]), state)
+        state = jax.tree.map(lambda a, b: jnp.where(
+            running.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), moved, state)
+        fin = running & state[-1]
+        out = jax.tree.map(lambda o, n: o.at[jnp.where(fin, slot, num)].set(n, mode="drop"),
+                           out, state)
+        pos = nxt + jnp.cumsum(fin) - 1
+        refill = fin & (pos < num)
+        slot = jnp.where(fin, jnp.where(refill, pos, num), slot)
+        fresh = start(take(theta0, jnp.clip(pos, 0, num - 1)))
+        state = jax.tree.map(lambda a, b: jnp.where(
+            refill.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, state)
+        return slot, state, jnp.minimum(nxt + jnp.sum(fin), num), out
+
+    slot = jnp.arange(slots)
+    state = start(take(theta0, slot))
+    out = start(theta0)
+    nxt = jnp.asarray(slots)
+    sizes = [slots]
+    while sizes[-1] // POOL_STAGES >= max(1, tail):
+        sizes.append(sizes[-1] // POOL_STAGES)
+    for i, size in enumerate(sizes):
+        if size < slot.shape[0]:  # the running slots (first by a stable sort) into ``size``
+            keep = jnp.argsort(state[-1], stable=True)[:size]
+            slot, state = slot[keep], take(state, keep)
+        until = sizes[i + 1] if i + 1 < len(sizes) else 0
+        slot, state, nxt, out = lax.while_loop(
+            lambda c, until=until: (c[2] < num) | (jnp.sum(~c[1][-1]) > until), advance,
+            (slot, state, nxt, out))
+    return _loop_result(out)
 
 
 def trajectory(step, params0: MixtureParams, num_iter: int):
