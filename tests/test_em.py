@@ -418,3 +418,61 @@ def test_num_distinct_rows_is_numpys_unique(d):
     assert num_distinct_rows(x) == len(np.unique(x, axis=0))
     assert num_distinct_rows(x[:1]) == 1 and num_distinct_rows(x[:0]) == 0
     assert num_distinct_rows(np.array([[0.0], [-0.0], [np.inf], [np.inf]])) == 2
+
+
+def test_work_queue_equals_vmapped_iterate():
+    """iterate_pool (a pool of slots refilled from a queue as problems stop, stragglers moved
+    into smaller batches) = vmap(run_em) problem by problem: the same iteration counts, flags,
+    traces and parameters (1-D fused kernel with a background, and the general-D kernel)."""
+    rng = np.random.default_rng(21)
+    g_count, size, k, r = 5, 64, 2, 3
+    n = rng.integers(30, 65, g_count)
+    x = np.zeros((g_count, size))
+    for g in range(g_count):
+        z = rng.uniform(size=n[g]) < 0.3
+        x[g, :n[g]] = np.where(z, rng.normal(6, 3, n[g]), rng.normal(0, 1, n[g]))
+    x = jnp.asarray(x)
+    mask = jnp.arange(size)[None, :] < jnp.asarray(n)[:, None]
+    key = jax.random.PRNGKey(4)
+    inits = jax.vmap(lambda xg, wg: em._init_batch(key, xg[:, None], k, r, "mixed", wg))(x, mask)
+    bgs = jax.vmap(em.default_background)(x, mask)
+    want = jax.jit(jax.vmap(lambda xg, wg, ps, bg: jax.vmap(lambda p: em.run_em(
+        xg, p, max_iter=60, tol=1e-3, reg_covar=1e-6, weights=wg, background=bg))(ps)))(
+        x, mask, inits, bgs)
+    flat = lambda a: a.reshape((g_count * r,) + a.shape[2:])  # noqa: E731
+    theta0 = (jax.tree.map(flat, inits), jax.tree.map(lambda a: jnp.repeat(a, r), bgs))
+    owner = jnp.repeat(jnp.arange(g_count), r)
+    data = jax.vmap(em.prepare_1d)(x, mask)
+
+    def step(d, th):
+        p, b, ll, ok = em.update_1d(d, 1e-6, th[0], th[1], True)
+        return (p, b), ll, ok
+
+    want = jax.tree.map(flat, want)
+    assert len(set(np.asarray(want.num_iterations).tolist())) > 3  # problems stop at many j
+    for pool in (4,):
+        got = jax.jit(lambda d, t, o, pool=pool: em.iterate_pool(
+            step, d, t, o, max_iter=60, tol=1e-3, pool=pool, tail=1))(data, theta0, owner)
+        np.testing.assert_array_equal(got.num_iterations, want.num_iterations)
+        np.testing.assert_array_equal(got.converged, want.converged)
+        np.testing.assert_allclose(got.objective_trace, want.objective_trace, rtol=1e-12)
+        for u, v in zip(got.params, want.params, strict=True):
+            np.testing.assert_allclose(u, v, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(got.background.weight, want.background.weight, atol=1e-12)
+    # general D (here D = 2): the (x, weights) data of em_update
+    x2 = jnp.stack([x, 0.5 * x + 0.1], axis=-1)
+    inits2 = jax.vmap(lambda xg, wg: em._init_batch(key, xg, k, r, "kmeans++", wg))(x2, mask)
+    want2 = jax.jit(jax.vmap(lambda xg, wg, ps: jax.vmap(lambda p: em.run_em(
+        xg, p, max_iter=30, tol=1e-3, reg_covar=1e-6, weights=wg))(ps)))(x2, mask, inits2)
+
+    def step2(d, th):
+        p, _, ll, ok = em.em_update(th, d[0], d[1], 1e-6)
+        return p, ll, ok
+
+    got2 = jax.jit(lambda d, t, o: em.iterate_pool(step2, d, t, o, max_iter=30, tol=1e-3,
+                                                   pool=4, tail=1))(
+        (x2, mask), jax.tree.map(flat, inits2), owner)
+    want2 = jax.tree.map(flat, want2)
+    np.testing.assert_array_equal(got2.num_iterations, want2.num_iterations)
+    np.testing.assert_allclose(got2.params.covariances, want2.params.covariances, rtol=1e-10,
+                               atol=1e-12)

@@ -550,9 +550,9 @@ def make_stats_1d(x: Array, weights: Array | None = None, chunk: int | None = No
 
     Precomputes once (:func:`prepare_1d`): the data centred on their weighted median
     (``y = x - median``, which keeps ``S2/S0 - mu^2`` free of cancellation for data far from
-    the origin, and, unlike the mean, is not moved off the inliers by gross outliers [N-44]) and the weighted design ``[w, w y, w y^2]`` in blocks of ``chunk`` points
-    (zero-padded: padded rows carry weight 0; default 8,192 points in float64, 131,072 in
-    float32).  Each call then makes one pass per block (``lax.map``, :func:`stats_1d`): per point
+    the origin, and, unlike the mean, is not moved off the inliers by gross outliers [N-44])
+    and the weighted design ``[w, w y, w y^2]`` in blocks of ``chunk`` points (zero-padded:
+    padded rows carry weight 0; default 8,192 points in float64, 131,072 in float32).  Each call then makes one pass per block (``lax.map``, :func:`stats_1d`): per point
     the K component log densities (:func:`toapos.models.noise.component_log_probs_1d`,
     unrolled), the background's, their log-sum-exp ``top + log(tot)`` (``top`` the largest
     term, ``tot`` in [1, K + 1]), the responsibilities, and the weighted sufficient statistics
