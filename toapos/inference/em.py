@@ -548,15 +548,15 @@ class Stats1D(NamedTuple):
 def make_stats_1d(x: Array, weights: Array | None = None, chunk: int | None = None) -> Stats1D:
     """Build the fused one-pass E-step of 1-D data (weighted; background optional).
 
-    Precomputes once (:func:`prepare_1d`): the data centred on their weighted median
-    (``y = x - median``, which keeps ``S2/S0 - mu^2`` free of cancellation for data far from
-    the origin, and, unlike the mean, is not moved off the inliers by gross outliers [N-44])
-    and the weighted design ``[w, w y, w y^2]`` in blocks of ``chunk`` points (zero-padded:
-    padded rows carry weight 0; default 8,192 points in float64, 131,072 in float32).  Each call then makes one pass per block (``lax.map``, :func:`stats_1d`): per point
-    the K component log densities (:func:`toapos.models.noise.component_log_probs_1d`,
-    unrolled), the background's, their log-sum-exp ``top + log(tot)`` (``top`` the largest
-    term, ``tot`` in [1, K + 1]), the responsibilities, and the weighted sufficient statistics
-    as one small matrix product.
+    Precomputes once (:func:`prepare_1d`): the data centred on their weighted median (``y = x -
+    median``, which keeps ``S2/S0 - mu^2`` free of cancellation for data far from the origin,
+    and, unlike the mean, is not moved off the inliers by gross outliers [N-44]) and the
+    weighted design ``[w, w y, w y^2]`` in blocks of ``chunk`` points (zero-padded: padded rows
+    carry weight 0; default 8,192 points in float64, 131,072 in float32). Each call then makes
+    one pass per block (``lax.map``, :func:`stats_1d`): per point the K component log densities
+    (:func:`toapos.models.noise.component_log_probs_1d`, unrolled), the background's, their log-
+    sum-exp ``top + log(tot)`` (``top`` the largest term, ``tot`` in [1, K + 1]), the
+    responsibilities, and the weighted sufficient statistics as one small matrix product.
 
     Log-likelihood: with 0/1 weights (``weights`` None or a boolean mask) ``sum_n log tot_n`` is
     taken as one log per run of :func:`segment_length` points of the product of their ``tot``
