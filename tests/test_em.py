@@ -476,3 +476,43 @@ def test_work_queue_equals_vmapped_iterate():
     np.testing.assert_array_equal(got2.num_iterations, want2.num_iterations)
     np.testing.assert_allclose(got2.params.covariances, want2.params.covariances, rtol=1e-10,
                                atol=1e-12)
+
+
+def test_settle_background_takes_the_maximum_over_w0(data1d):
+    """settle_background: where l'(0) <= 0 the background weight becomes 0 and the objective
+    the log-likelihood there, which is the largest over a grid of w0 (brute force, the Gaussian
+    components fixed); where it keeps w0, a small w0 beats 0 on the grid; with gross outliers
+    the result is unchanged."""
+    p0 = MixtureParams(jnp.array([0.5, 0.5]), jnp.array([[0.5], [25.0]]),
+                       jnp.array([[[10.0]], [[50.0]]]))
+    grid = jnp.linspace(0.0, 0.02, 41)
+    drops = 0
+    for seed in range(8):  # l'(0) < 0 for seed 6 only
+        rng = np.random.default_rng(seed)
+        nlos = rng.random(200) < 0.3  # a cell's LOS/NLOS errors [m]
+        x = jnp.asarray(np.where(nlos, rng.normal(30.0, 6.0, 200), rng.normal(0.0, 2.0, 200)))
+        bg = em.default_background(x)  # weight 1e-3 (no gross outliers), as EM leaves it
+        res = RUN(x, p0, max_iter=ITERS, tol=em.THESIS_TOL, reg_covar=1e-8)
+        res = res._replace(background=bg, objective=em.log_likelihood(res.params, x, None, bg))
+        got = em.settle_background(res, x)
+        lls = jax.vmap(lambda w0, res=res, x=x: em.log_likelihood(
+            res.params, x, None, res.background._replace(weight=w0)))(grid)
+        if float(got.background.weight) == 0.0:
+            drops += 1
+            assert int(jnp.argmax(lls)) == 0
+            np.testing.assert_allclose(got.objective, em.log_likelihood(res.params, x),
+                                       rtol=1e-13)
+            assert float(got.objective) >= float(res.objective)
+        else:
+            assert float(lls[1]) > float(lls[0]) and float(got.objective) == float(res.objective)
+    assert drops >= 1
+    x = jnp.asarray(data1d)
+    p0 = _start(data1d, 3, 7)
+    # counter-wrap rows: the background is what explains them; kept as fitted
+    wrapped = jnp.concatenate([x, jnp.full((20,), 3.4e5)])
+    bgw = em.default_background(wrapped)
+    resw = RUN(wrapped, p0, max_iter=ITERS, tol=em.THESIS_TOL, reg_covar=1e-8, background=bgw)
+    same = em.settle_background(resw, wrapped)
+    assert float(same.background.weight) == float(resw.background.weight) > 0.02
+    assert float(same.objective) == float(resw.objective)
+    assert em.settle_background(res._replace(background=None), x) is not None

@@ -6,9 +6,11 @@ are padded to **bucket sizes** (powers of two, at least :data:`MIN_BUCKET` rows)
 rows and stacked into batches of at most :data:`batch_groups` groups (a partial batch is padded
 to the next power of two of its group count, :func:`batch_count`, so two groups cost two groups'
 work, not a full batch's; a sparse bucket joins the next larger one, :func:`merge_buckets`), and
-the whole batch -- every group, every restart -- runs as one ``vmap`` of
-:func:`toapos.inference.em.fit_em` (Algorithm 5, eqs. 6.7-6.11).  One compilation per (bucket
-size, batch count), no Python loop per group.
+the whole batch -- every group, every restart -- runs in one compiled call of the EM of
+:func:`toapos.inference.em.fit_em` (Algorithm 5, eqs. 6.7-6.11): the (group, restart) problems go
+through a work queue of slots, a slot refilled with the next problem when its problem stops
+(:func:`toapos.inference.em.iterate_pool`, [N-43]), so no problem waits for the slowest restart of
+the batch.  One compilation per (bucket size, batch count), no Python loop per group.
 
 Exactness: the EM kernels of :mod:`toapos.inference.em` are padding-invariant (a zero-weight
 row changes no statistic, no log-likelihood term and no initial seed; the default covariance
@@ -126,7 +128,9 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     problems run through :func:`toapos.inference.em.iterate_pool`: ``pool`` slots, each
     refilled with the next problem when its problem stops [N-43], so no slot waits for the
     slowest restart of the batch.  The best restart of each group is kept
-    (:func:`toapos.inference.em.select_best`).  Same fits as ``vmap`` of ``fit_em`` (tested).
+    (:func:`toapos.inference.em.select_best`) after
+    :func:`toapos.inference.em.settle_background` [N-45].  Same fits as ``vmap`` of ``fit_em``
+    (tested).
 
     Args:
         key: PRNG key, the same for every group (as ``fit_mixture(seed=...)`` uses it).
@@ -180,6 +184,7 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     runs = em.iterate_pool(step, data, theta0, jnp.repeat(jnp.arange(num_groups), r),
                            max_iter=max_iter, tol=tol, pool=slots)
     runs = jax.tree.map(lambda a: a.reshape((num_groups, r) + a.shape[1:]), runs)
+    runs = jax.vmap(jax.vmap(em.settle_background, (0, None, None)))(runs, x, weights)
     best, _ = jax.vmap(em.select_best)(runs)
     ll = jax.vmap(em.log_likelihood)(best.params, x, weights, best.background)
     gross = jax.vmap(em.gross_outliers)(x, weights) if outliers \
@@ -329,8 +334,9 @@ def fit_em_orders_batch(key: Array, x: Array, weights: Array, reg_covar: Array, 
     inits = jax.tree.map(lambda *a: jnp.stack(a), *starts)
 
     def one(p):
-        return em.run_em(x, p, max_iter=max_iter, tol=tol, reg_covar=reg_covar, weights=weights,
-                         background=background)
+        return em.settle_background(em.run_em(x, p, max_iter=max_iter, tol=tol,
+                                              reg_covar=reg_covar, weights=weights,
+                                              background=background), x, weights)
 
     runs = jax.vmap(jax.vmap(one))(inits)
     best, _ = jax.vmap(em.select_best)(runs)

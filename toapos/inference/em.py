@@ -8,8 +8,11 @@ The core is pure and jit/vmap-friendly:
 * :func:`m_step` -- the closed-form updates (6.10a-d) with an explicit ``reg_covar``;
 * :func:`em_update` / :func:`make_em_update_1d` -- one fused E+M iteration (general D / D = 1);
 * :func:`run_em` -- Algorithm 5 as a ``lax.while_loop`` from given initial parameters;
+  :func:`iterate_pool` -- the same loop for many problems through a work queue of slots
+  [N-43];
 * :func:`fit_em` -- restarts (k-means++-style and the thesis's random init [A-27]) vmapped, the
-  restart with the highest log-likelihood kept.
+  background weight of each set to 0 where the likelihood's maximum over it lies
+  (:func:`settle_background`, [N-45]), the restart with the highest log-likelihood kept.
 
 ``run_em`` is also the driver of quasi-Bayes (Algorithm 7): :func:`iterate` takes any fused
 ``step(state) -> (next_state, objective_at_state, ok)`` over a pytree ``state``.
@@ -121,6 +124,7 @@ __all__ = [
     "run_em",
     "segment_length",
     "select_best",
+    "settle_background",
     "trajectory",
     "weighted_median",
 ]
@@ -968,6 +972,37 @@ def select_best(results: EMResult) -> tuple[EMResult, Array]:
     return jax.tree.map(lambda a: a[idx], results), idx
 
 
+def settle_background(res: EMResult, x: Array, weights: Array | None = None) -> EMResult:
+    """Set the background weight to 0 where the likelihood's maximum over w0 lies there [N-45].
+
+    For fixed Gaussian components ``g`` the log-likelihood
+    ``l(w0) = sum_n w_n log((1 - w0) g(x_n) + w0 u(x_n))`` is concave in w0, with
+    ``l'(0) = sum_n w_n u(x_n) / g(x_n) - sum_n w_n``.  When ``l'(0) <= 0`` its maximum over
+    [0, 1) is at w0 = 0: the result gets w0 = 0 and the objective ``l(0)`` (at least the old
+    one); the Gaussian parameters stay.  EM itself only lets w0 decay slowly there (the
+    likelihood is flat in w0 near 0), so on data without outliers its stopping rule fires with
+    w0 still near its start.  A result without a background, or with ``l'(0) > 0``, is
+    returned unchanged.  Pure; vmap over restarts and groups.
+
+    Args:
+        res: one :class:`EMResult` (no batch axis).
+        x: ``(N,)`` or ``(N, D)`` its data; weights: ``(N,)`` (None = ones; 0 = padding).
+    """
+    if res.background is None:
+        return res
+    x2 = _as_2d(x)
+    w = _row_weights(x2, weights)
+    log_g = logsumexp(component_log_probs(res.params, x2), axis=1)
+    log_u = _background_log_prob_rows(res.background._replace(
+        weight=jnp.ones_like(res.background.weight)), x2)
+    slope = _weighted_sum(w, jnp.exp(log_u - log_g)) - jnp.sum(w)
+    drop = (slope <= 0) & (res.background.weight > 0) & res.ok
+    background = res.background._replace(
+        weight=jnp.where(drop, jnp.zeros_like(res.background.weight), res.background.weight))
+    return res._replace(background=background,
+                        objective=jnp.where(drop, _weighted_sum(w, log_g), res.objective))
+
+
 def fit_em(
     key: Array,
     x: Array,
@@ -1003,8 +1038,9 @@ def fit_em(
     inits = _init_batch(key, x, num_components, num_restarts, init,
                         init_weights(x, weights, background))
     runs = jax.vmap(
-        lambda p: run_em(x, p, max_iter=max_iter, tol=tol, reg_covar=reg_covar,
-                         weights=weights, background=background)
+        lambda p: settle_background(run_em(x, p, max_iter=max_iter, tol=tol,
+                                           reg_covar=reg_covar, weights=weights,
+                                           background=background), x, weights)
     )(inits)
     best, _ = select_best(runs)
     return best, runs
