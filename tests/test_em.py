@@ -516,3 +516,22 @@ def test_settle_background_takes_the_maximum_over_w0(data1d):
     assert float(same.background.weight) == float(resw.background.weight) > 0.02
     assert float(same.objective) == float(resw.objective)
     assert em.settle_background(res._replace(background=None), x) is not None
+
+
+def test_centre_of_the_1d_pass_is_a_sample_median_that_ignores_padding():
+    """centre_1d = numpy's lower median of every s-th row of positive weight (brute force);
+    zero-weight rows anywhere, or a boolean mask instead of 0/1 floats, change nothing."""
+    rng = np.random.default_rng(5)
+    for n in (200, 10_001):
+        x = rng.normal(3.0, 2.0, n)
+        x[:7] = 3.4e5  # gross outliers do not move it
+        stride = -(-n // em.CENTRE_ROWS)
+        sample = np.sort(x[::stride])
+        want = sample[(len(sample) - 1) // 2]
+        got = em.centre_1d(jnp.asarray(x), jnp.ones(n))
+        assert float(got) == want and abs(float(got) - 3.0) < 0.5
+        padded = np.insert(x, rng.integers(0, n, 50), -9.0)
+        mask = np.ones(len(padded), bool)
+        mask[np.isin(padded, -9.0)] = False
+        assert float(em.centre_1d(jnp.asarray(padded), jnp.asarray(mask))) == want
+        assert float(em.centre_1d(jnp.asarray(padded), jnp.asarray(mask, float))) == want

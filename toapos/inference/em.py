@@ -99,6 +99,7 @@ __all__ = [
     "OUTLIER_MODELS",
     "THESIS_TOL",
     "check_background_share",
+    "centre_1d",
     "count_gross_outliers",
     "default_background",
     "default_reg_covar",
@@ -451,7 +452,7 @@ class Data1D(NamedTuple):
         yb: ``(B, size)`` the data centred on ``shift`` in blocks (padded rows 0).
         wb: ``(B, size)`` the weights in blocks (padded rows 0).
         design: ``(B, size, 3)`` ``[w, w y, w y^2]``.
-        shift: ``()`` the weighted median of the data [units] [N-44].
+        shift: ``()`` the centre of the data (:func:`centre_1d`) [units] [N-44].
         total: ``()`` ``sum_n w_n``.
     """
 
@@ -467,6 +468,30 @@ def unit_weights(weights) -> bool:
     return weights is None or jnp.asarray(weights).dtype == bool
 
 
+CENTRE_ROWS = 4096
+"""Rows of the evenly spaced sample whose median centres the 1-D EM pass [N-44]."""
+
+
+def centre_1d(x: Array, w: Array) -> Array:
+    """The centre of the fused 1-D pass: the (lower) median of up to :data:`CENTRE_ROWS` evenly
+    spaced rows of positive weight [N-44].
+
+    Rows are taken by their rank among the rows of positive weight (every s-th, s =
+    ceil(count / CENTRE_ROWS)), so zero-weight padding anywhere changes nothing; one O(N) pass
+    and a sort of at most 4,096 values (a full weighted median costs a sort of all N rows).
+    """
+    pos = w > 0
+    rank = jnp.cumsum(pos) - 1
+    count = jnp.sum(pos)
+    stride = jnp.maximum(1, -(-count // CENTRE_ROWS))
+    take = pos & (rank % stride == 0)
+    size = min(CENTRE_ROWS, x.shape[0])
+    sample = jnp.full((size,), jnp.inf, x.dtype).at[
+        jnp.where(take, rank // stride, size)].set(x, mode="drop")
+    used = -(-count // stride)
+    return jnp.sort(sample)[jnp.maximum(used - 1, 0) // 2]
+
+
 def prepare_1d(x: Array, weights: Array | None = None, chunk: int | None = None) -> Data1D:
     """The arrays of :func:`make_stats_1d`, computed once per data set (pure, vmap-able)."""
     x = jnp.asarray(x).reshape(-1)
@@ -474,7 +499,7 @@ def prepare_1d(x: Array, weights: Array | None = None, chunk: int | None = None)
     chunk = _chunk(chunk, x.dtype)
     w = _row_weights(x, weights)
     total = jnp.sum(w)
-    shift = weighted_median(x, w)  # a centre that gross outliers do not move [N-44]
+    shift = centre_1d(x, w)  # a centre that gross outliers do not move [N-44]
     y = x - shift
     blocks = max(1, -(-n // chunk))
     size = chunk if blocks > 1 else -(-n // 64) * 64  # a multiple of 64 rows
@@ -540,7 +565,7 @@ class Stats1D(NamedTuple):
 
     Attributes:
         stats: ``stats(params, background) -> (S, log_likelihood)`` (:func:`stats_1d`).
-        shift: ``()`` the weighted median of the data [units] [N-44].
+        shift: ``()`` the centre of the data (:func:`centre_1d`) [units] [N-44].
         total: ``()`` ``sum_n w_n``.
     """
 
@@ -552,8 +577,8 @@ class Stats1D(NamedTuple):
 def make_stats_1d(x: Array, weights: Array | None = None, chunk: int | None = None) -> Stats1D:
     """Build the fused one-pass E-step of 1-D data (weighted; background optional).
 
-    Precomputes once (:func:`prepare_1d`): the data centred on their weighted median (``y = x -
-    median``, which keeps ``S2/S0 - mu^2`` free of cancellation for data far from the origin,
+    Precomputes once (:func:`prepare_1d`): the data centred on a median (:func:`centre_1d`;
+    ``y = x - c``, which keeps ``S2/S0 - mu^2`` free of cancellation for data far from the origin,
     and, unlike the mean, is not moved off the inliers by gross outliers [N-44]) and the
     weighted design ``[w, w y, w y^2]`` in blocks of ``chunk`` points (zero-padded: padded rows
     carry weight 0; default 8,192 points in float64, 131,072 in float32). Each call then makes
