@@ -37,7 +37,7 @@ from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import gammaln, logsumexp, multigammaln
 
 from toapos.inference import em
-from toapos.models.mixture import OUTLIER_CONCENTRATION, MixturePrior
+from toapos.models.mixture import OUTLIER_CONCENTRATION, MixturePrior, default_prior
 from toapos.models.noise import MixtureParams, component_log_probs, whiten
 
 __all__ = [
@@ -1040,7 +1040,21 @@ def _relabel_impl(draws, scale, reference):
 
 _relabel_jit = jax.jit(_relabel_impl)
 
+# the host fit's set-up and summaries as compiled programs (eagerly, each primitive would
+# compile on its own for every new data shape: ~170 small programs per fit)
+_init_weights_jit = jax.jit(em.init_weights)
+_default_prior_jit = jax.jit(default_prior,
+                             static_argnames=("num_components", "alpha0", "tau", "nu0"))
+_log_outlier_prior_jit = jax.jit(log_outlier_prior)
 
+
+@jax.jit
+def _log_prior_draws(draws: MixtureParams, prior: MixturePrior) -> Array:
+    """``(C, S)`` log prior (6.12)-(6.15) of every draw."""
+    return jax.vmap(jax.vmap(lambda p: log_prior(p, prior)))(draws)
+
+
+@jax.jit
 def _flatten_chains(draws: MixtureParams) -> MixtureParams:
     return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), draws)
 
@@ -1158,7 +1172,6 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
 
     from toapos.inference.convergence import convergence_report, invariant_draws
     from toapos.inference.fit_result import MixtureFit
-    from toapos.models.mixture import default_prior
     from toapos.models.noise import UniformBackground
 
     how = point_estimate
@@ -1183,7 +1196,7 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     if init not in ("prior", "kmeans++"):
         raise ValueError(f"gibbs init must be 'prior' or 'kmeans++', got {init!r}")
     background, num_gross = em.prepare_background(x, k, outliers)
-    prior = default_prior(xj, k, weights=em.init_weights(xj, None, background)) \
+    prior = _default_prior_jit(xj, k, weights=_init_weights_jit(xj, None, background)) \
         if prior is None else prior
     prior = MixturePrior(*(jnp.asarray(a, xj.dtype) for a in prior))
     # the "rbg" key only seeds the starts and the per-chain SplitMix64 streams
@@ -1201,8 +1214,8 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
         raw, log_joint, w0 = out.params, np.asarray(out.log_joint), out.outlier_weight
     scale = _standardise(em._as_2d(xj), background)[1]
     aligned, _ = _relabel(raw, scale)
-    est = (jax.tree.map(lambda a: jnp.mean(a, axis=(0, 1)), aligned) if how == "mean"
-           else jax.tree.map(lambda a: a[0, -1], aligned))
+    est = (jax.tree.map(lambda a: np.mean(np.asarray(a), axis=(0, 1)), aligned) if how == "mean"
+           else jax.tree.map(lambda a: np.asarray(a)[0, -1], aligned))
     samples = {name: np.asarray(getattr(aligned, name)) for name in MixtureParams._fields}
     bg_est = bg_draws = None
     if background is not None:
@@ -1216,9 +1229,9 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     inv = invariant_draws(aligned, np.asarray(x), background=bg_draws)
     report = convergence_report(samples, inv)
     if log_joint is None:  # the kept draws' log joint, for the objective trace
-        lp = np.asarray(jax.vmap(jax.vmap(lambda p: log_prior(p, prior)))(aligned))
+        lp = np.asarray(_log_prior_draws(aligned, prior))
         if background is not None:
-            lp = lp + np.asarray(log_outlier_prior(jnp.asarray(w0), prior))
+            lp = lp + np.asarray(_log_outlier_prior_jit(jnp.asarray(w0), prior))
         log_joint = inv["log_likelihood"] + lp
     seconds = time.perf_counter() - t0
     info.update({
