@@ -229,9 +229,7 @@ def test_where_value_filters(tmp_path, capsys):
         assert err.startswith("toapos fit: error: ") and "\n" not in err
 
 
-def test_work_options_are_checked_before_any_fit(tmp_path, capsys):
-    import time
-
+def test_work_options_are_checked_before_any_fit(tmp_path, capsys, monkeypatch):
     data, out = _outlier_table(tmp_path), tmp_path / "x.json"
     few = tmp_path / "few.csv"
     pd.DataFrame({"error_m": np.r_[np.random.default_rng(2).normal(size=20),
@@ -254,11 +252,19 @@ def test_work_options_are_checked_before_any_fit(tmp_path, capsys):
         (["compare", str(data), "--columns", "error_m", "--max-components", "99"],
          "at most 50"),
     ]
+    # refused before any fit: every fitter raises if it is reached
+    from toapos.inference import batched, em, gibbs, mixture_fit, quasi_bayes
+
+    def reached(*args, **kwargs):
+        raise AssertionError("a fit started before the options were refused")
+
+    for module, name in ((em, "fit_mixture_em"), (quasi_bayes, "fit_mixture_qb"),
+                         (gibbs, "fit_mixture_gibbs"), (mixture_fit, "fit_mixture_nuts"),
+                         (batched, "fit_em_orders_batch")):
+        monkeypatch.setattr(module, name, reached)
     for argv, needle in cases:
-        t0 = time.perf_counter()
         code = main([*argv, "--out", str(out if argv[0] != "compare" else tmp_path / "c"),
                      "--quiet"])
         err = capsys.readouterr().err.strip()
         assert code == 2 and needle in err and "\n" not in err, (argv, err)
-        assert time.perf_counter() - t0 < 10  # refused before any fit
     assert not out.exists()
