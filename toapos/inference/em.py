@@ -1087,6 +1087,7 @@ _gross_outliers_jit = jax.jit(gross_outliers)
 _default_background_jit = jax.jit(default_background)
 _default_reg_covar_jit = jax.jit(default_reg_covar)
 _log_likelihood_jit = jax.jit(log_likelihood)
+_init_weights_jit = jax.jit(init_weights)
 
 
 def result_to_fit(method: str, res: EMResult, x, seconds: float, info: dict,

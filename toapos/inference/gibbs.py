@@ -37,7 +37,7 @@ from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import gammaln, logsumexp, multigammaln
 
 from toapos.inference import em
-from toapos.models.mixture import OUTLIER_CONCENTRATION, MixturePrior, default_prior
+from toapos.models.mixture import OUTLIER_CONCENTRATION, MixturePrior, _default_prior_jit
 from toapos.models.noise import MixtureParams, component_log_probs, whiten
 
 __all__ = [
@@ -1042,9 +1042,6 @@ _relabel_jit = jax.jit(_relabel_impl)
 
 # the host fit's set-up and summaries as compiled programs (eagerly, each primitive would
 # compile on its own for every new data shape: ~170 small programs per fit)
-_init_weights_jit = jax.jit(em.init_weights)
-_default_prior_jit = jax.jit(default_prior,
-                             static_argnames=("num_components", "alpha0", "tau", "nu0"))
 _log_outlier_prior_jit = jax.jit(log_outlier_prior)
 
 
@@ -1196,7 +1193,7 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     if init not in ("prior", "kmeans++"):
         raise ValueError(f"gibbs init must be 'prior' or 'kmeans++', got {init!r}")
     background, num_gross = em.prepare_background(x, k, outliers)
-    prior = _default_prior_jit(xj, k, weights=_init_weights_jit(xj, None, background)) \
+    prior = _default_prior_jit(xj, k, weights=em._init_weights_jit(xj, None, background)) \
         if prior is None else prior
     prior = MixturePrior(*(jnp.asarray(a, xj.dtype) for a in prior))
     # the "rbg" key only seeds the starts and the per-chain SplitMix64 streams

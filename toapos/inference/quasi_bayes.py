@@ -43,7 +43,7 @@ from jax.scipy.linalg import cho_solve
 from toapos.inference import em
 from toapos.inference.fit_result import MixtureFit
 from toapos.inference.gibbs import sample_prior
-from toapos.models.mixture import MixtureParams, MixturePrior, default_prior
+from toapos.models.mixture import MixtureParams, MixturePrior, _default_prior_jit
 from toapos.models.noise import UniformBackground
 
 __all__ = [
@@ -311,9 +311,6 @@ _fit_qb_jit = jax.jit(fit_qb, static_argnames=("num_restarts", "init", "a_rule",
 
 # the host fit's set-up as compiled programs (eagerly, each primitive compiles on its own for
 # every new data shape)
-_default_prior_jit = jax.jit(default_prior,
-                             static_argnames=("num_components", "alpha0", "tau", "nu0"))
-_init_weights_jit = jax.jit(em.init_weights)
 _penalty_from_prior_jit = jax.jit(penalty_from_prior, static_argnames=("a_rule",))
 
 
@@ -334,7 +331,7 @@ def fit_mixture_qb(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     # with a background the default prior is that of the rows that are not gross outliers:
     # a counter wrap at 3e5 m must not set the prior scale of metre-sized errors [N-36]
     prior = _default_prior_jit(xj, num_components,
-                               weights=_init_weights_jit(xj, wj, background)) \
+                               weights=em._init_weights_jit(xj, wj, background)) \
         if prior is None else prior
     if prior.m0.shape != (num_components, xj.shape[1]):
         raise ValueError(f"prior is for {prior.m0.shape[0]} components of dimension "

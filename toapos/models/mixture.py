@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import jax.scipy.special as jss
@@ -107,6 +108,12 @@ def default_prior(
         nu0=jnp.full((k,), nu, dtype=x.dtype),
         omega0=jnp.broadcast_to((nu - d - 1.0) * cov, (k, d, d)),
     )
+
+
+_default_prior_jit = jax.jit(default_prior,
+                             static_argnames=("num_components", "alpha0", "tau", "nu0"))
+"""Jitted :func:`default_prior` for the host fitters (run eagerly, each primitive would
+compile on its own for every new data shape)."""
 
 
 def _as_2d(data: Array) -> Array:
