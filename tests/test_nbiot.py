@@ -691,3 +691,179 @@ def test_tracker_starts_at_the_first_reports_fix():
     for a, b in zip(run(np.full(T, 2), True), run(np.full(T, 2), False), strict=True):
         np.testing.assert_allclose(a, b)
     assert not run(np.ones(T), False)[2][0]
+
+
+def test_config_rejects_bad_coverage_settings(cfg):
+    for bad in (dict(coverage_probability=1.0), dict(coverage_inflation=0.0),
+                dict(coverage_bins=0)):
+        with pytest.raises(ValueError, match="coverage"):
+            dataclasses.replace(cfg, **bad).check()
+
+
+def test_serving_power_and_sector_frame_match_a_hand_link_budget(cfg):
+    """[N-54]: cell_power_dbm against the link budget by hand; a UE straight ahead of a sector
+    is served by it, at (d, 0) in its sector frame; behind a site, by another sector."""
+    net = nbiot.make_network(cfg)
+    site = net.sites[5]
+    az = np.radians(150.0)  # the second sector of every site
+    pos = np.array([site + 200.0 * np.array([np.cos(az), np.sin(az)]),
+                    site + 120.0 * np.array([np.cos(az + np.pi / 3), np.sin(az + np.pi / 3)])])
+    shadow = np.linspace(-4, 4, len(net.sites))
+    rx, images = nbiot.cell_power_dbm(cfg, net, pos, shadow)
+    for i in range(len(pos)):
+        for k in (3 * 5, 3 * 5 + 1, 3 * 5 + 2, 7):
+            v = pos[i] - images[i, net.cell_site[k]]
+            d = max(np.hypot(*v), cfg.min_distance_m)
+            off = (np.degrees(np.arctan2(v[1], v[0])) - net.cell_azimuth[k] + 180) % 360 - 180
+            hand = (cfg.tx_power_dbm - (128.1 + 37.6 * np.log10(d / 1000))
+                    - shadow[net.cell_site[k]] - min(12 * (off / 70) ** 2, 20))
+            assert rx[i, k] == pytest.approx(hand, abs=1e-9)
+    serving = rx.argmax(axis=1)
+    assert serving[0] == 3 * 5 + 1
+    np.testing.assert_allclose(nbiot.sector_offsets(net, images, serving, pos)[0], [200.0, 0.0],
+                               atol=1e-9)
+    # 60 deg off the 150 deg sector = halfway to the 270 deg one: one of the two serves it,
+    # at 60 deg to its azimuth (across = +-120 sin 60)
+    assert serving[1] in (3 * 5 + 1, 3 * 5 + 2)
+    off = nbiot.sector_offsets(net, images, serving, pos)[1]
+    np.testing.assert_allclose([off[0], abs(off[1])], [60.0, 120.0 * np.sin(np.pi / 3)],
+                               atol=1e-9)
+
+
+def test_coverage_model_equals_a_grid_average_of_the_best_server_areas(cfg):
+    """[N-54] without shadowing the coverage is the deterministic best-server area: the Monte
+    Carlo model's mean and covariance equal those of a regular grid over the torus (an
+    independent quadrature) within the Monte Carlo error; the across mean is 0 by symmetry."""
+    c0 = dataclasses.replace(cfg, shadowing_db=0.0)
+    model = nbiot.coverage_model(c0, bins=1, draws=1, positions_per_draw=40_000)
+    net = nbiot.make_network(c0)
+    g = (np.arange(300) + 0.5) / 300
+    grid = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2) @ net.wrap
+    rx, images = nbiot.cell_power_dbm(c0, net, grid, np.zeros(len(net.sites)))
+    off = nbiot.sector_offsets(net, images, rx.argmax(axis=1), grid)
+    se = np.sqrt(np.diag(np.cov(off.T)) / 40_000)
+    np.testing.assert_allclose(model.mean_m[0], off.mean(axis=0), atol=float(4 * se.max()))
+    assert abs(model.mean_m[0, 1]) < 4 * se[1] and model.mean_m[0, 0] > 100.0
+    np.testing.assert_allclose(model.cov_m2[0], np.cov(off.T), rtol=0.05,
+                               atol=0.05 * np.cov(off.T).max())
+    # with shadowing: stronger serving power, nearer the site (the classes are power quantiles)
+    m8 = nbiot.coverage_model(cfg, draws=50, positions_per_draw=200)
+    assert len(m8.edges_dbm) == cfg.coverage_bins - 1 and np.all(np.diff(m8.edges_dbm) > 0)
+    assert np.all(np.diff(m8.mean_m[:, 0]) < 0)
+
+
+def test_coverage_prior_rotates_the_sector_model_to_the_cell(cfg):
+    net = nbiot.make_network(cfg)
+    model = nbiot.CoverageModel(np.array([-80.0]), np.array([[300.0, 0.0], [200.0, 10.0]]),
+                                np.array([np.diag([200.0**2, 100.0**2]),
+                                          np.diag([120.0**2, 90.0**2])]))
+    images = np.broadcast_to(net.sites, (2, *net.sites.shape))
+    cell = np.array([3 * 2 + 1, 3 * 4 + 2])  # azimuths 150 and 270 deg
+    mean, cov = nbiot.coverage_prior(model, net, images, cell, np.array([-90.0, -70.0]))
+    a = np.radians(150.0)
+    np.testing.assert_allclose(mean[0], net.sites[2] + 300.0 * np.array([np.cos(a), np.sin(a)]),
+                               atol=1e-9)
+    u = np.array([np.cos(a), np.sin(a)])
+    np.testing.assert_allclose(cov[0], 200.0**2 * np.outer(u, u)
+                               + 100.0**2 * (np.eye(2) - np.outer(u, u)), atol=1e-6)
+    # 270 deg: along = -y, across (to the left) = +x; the strong class
+    np.testing.assert_allclose(mean[1], net.sites[4] + np.array([10.0, -200.0]), atol=1e-9)
+    np.testing.assert_allclose(cov[1], np.diag([90.0**2, 120.0**2]), atol=1e-6)
+
+
+def _coverage_step(x0, P0, z, C, threshold):
+    """One report with no RSTDs through the tracker with a coverage pseudo-measurement."""
+    import jax.numpy as jnp
+
+    from toapos.models.dynamics import constant_velocity
+
+    spec_of = nbiot._tdoa_spec(2)
+    h = nbiot._tdoa_h(spec_of)
+    T = 1
+    mk = np.zeros((T, 2), bool)
+    zeros2 = jnp.zeros((T, 2, 2))
+    means, acc, rst, req = nbiot.track_with_restarts(
+        jnp.asarray(x0), jnp.asarray(P0), constant_velocity(2.0, 0.1),
+        jnp.broadcast_to(jnp.eye(2), (T, 2, 2)), jnp.zeros((T, 2)), (zeros2, zeros2,
+                                                                    jnp.asarray(mk)),
+        jnp.asarray(mk), jnp.zeros((T, 2)), jnp.full(T, 2, jnp.int32), jnp.full(3, jnp.inf),
+        jnp.asarray(P0), None, jnp.inf, None, None, None, jnp.asarray(z)[None],
+        jnp.asarray(C)[None], threshold, h=h, restart_after=3)
+    return np.asarray(means)[0]
+
+
+def test_coverage_constraint_is_the_hand_computed_kalman_update_outside_its_region():
+    """[N-54]: outside the region the step is the linear Kalman update with H = [I 0]
+    (K = P H^T (H P H^T + C)^-1, computed here in NumPy); inside it the state is untouched;
+    threshold 0 conditions at every report."""
+    x0 = np.array([0.0, 0.0, 1.0, -2.0])
+    A = np.array([[4.0, 1.0, 0.5, 0.0], [1.0, 3.0, 0.0, 0.2], [0.5, 0.0, 1.0, 0.1],
+                  [0.0, 0.2, 0.1, 2.0]])
+    P0 = 100.0 * A @ A.T
+    C = np.array([[150.0**2, 3000.0], [3000.0, 120.0**2]])
+    H = np.eye(2, 4)
+    thr = 5.991  # chi2_2(0.95)
+    for z, outside in ((np.array([600.0, -100.0]), True), (np.array([100.0, 50.0]), False)):
+        d2 = (z - x0[:2]) @ np.linalg.solve(C, z - x0[:2])
+        assert (d2 > thr) == outside
+        K = P0 @ H.T @ np.linalg.inv(H @ P0 @ H.T + C)
+        expected = x0 + K @ (z - H @ x0) if outside else x0
+        np.testing.assert_allclose(_coverage_step(x0, P0, z, C, thr), expected, rtol=1e-9,
+                                   atol=1e-9)
+    z = np.array([100.0, 50.0])
+    K = P0 @ H.T @ np.linalg.inv(H @ P0 @ H.T + C)
+    np.testing.assert_allclose(_coverage_step(x0, P0, z, C, 0.0), x0 + K @ (z - x0[:2]),
+                               rtol=1e-9, atol=1e-9)
+
+
+def _non_collinear_by_hand(net, images, cells, valid, heard, tol_deg):
+    out = cells.copy()
+    for i in range(len(cells)):
+        if valid[i].sum() != 3:
+            continue
+        p = images[i, net.cell_site[cells[i]]]
+
+        def line(q, p=p):
+            u, w = p[1] - p[0], q - p[0]
+            return abs(u[0] * w[1] - u[1] * w[0]) <= np.sin(np.radians(tol_deg)) * (
+                np.hypot(*u) * np.hypot(*w))
+
+        if not line(p[2]):
+            continue
+        seen = {net.cell_site[c] for c in cells[i, :3]}
+        for j in range(3, cells.shape[1]):
+            c = cells[i, j]
+            s = net.cell_site[c]
+            if heard[i, c] and s not in seen and not line(p[j]):
+                out[i, 2], out[i, j] = cells[i, j], cells[i, 2]
+                break
+            seen.add(s)
+    return out
+
+
+def test_three_cell_reports_avoid_a_collinear_third_site(cfg):
+    """[N-55] against a loop over the ranked cells, on random SINRs at random positions; a
+    lattice row (sites 0, 1, 2 of the rhombus) is collinear and gets replaced."""
+    net = nbiot.make_network(cfg)
+    rng = np.random.default_rng(9)
+    n, c = 400, len(net.cell_site)
+    pos = rng.uniform(size=(n, 2)) @ net.wrap
+    images = wrapped_images(pos, net.sites, net.wrap)
+    sinr = rng.uniform(-25, 20, size=(n, c))
+    heard = (sinr >= -13.0) & (rng.random((n, c)) < 0.8)
+    want = rng.integers(3, 5, size=n)
+    cells, valid = nbiot.select_cells_batch(net, sinr, heard, want, 9)
+    got = nbiot.prefer_non_collinear(net, images, cells, valid, heard)
+    np.testing.assert_array_equal(got, _non_collinear_by_hand(net, images, cells, valid, heard,
+                                                              5.0))
+    assert np.any(got != cells) and np.all(got[want == 4] == cells[want == 4])
+    # a row of the lattice: sites 0, 1, 2 are collinear; site 4 (next row) is the alternative
+    s = np.full(c, -30.0)
+    s[[0, 3, 6, 12]] = [10.0, 9.0, 8.0, 7.0]
+    h = s > -13.0
+    x = net.sites[1][None] + 1.0
+    im = wrapped_images(x, net.sites, net.wrap)
+    assert nbiot._collinear(im[0, 0], im[0, 1], im[0, 2], 1e-6)
+    cl, vl = nbiot.select_cells_batch(net, s[None], h[None], 3, 4)
+    assert cl[0, :3].tolist() == [0, 3, 6]
+    assert nbiot.prefer_non_collinear(net, im, cl, vl, h[None])[0, :3].tolist() == [0, 3, 12]

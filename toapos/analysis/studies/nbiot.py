@@ -26,7 +26,10 @@ Two levels, as system simulators do (the thesis used a proprietary one):
    innovation from the first report, and a re-start from the snapshot fix of the report after
    repeated rejections [S-10] or when the fixes of two-RSTD reports keep disagreeing with the
    track [N-48]; a two-RSTD fix is the crossing of its two hyperbolas (closed form) that the
-   reference cell favours [N-47].
+   reference cell favours [N-47].  Beyond the thesis, two pieces of information a positioning
+   server has: the serving cell's coverage model, a pseudo-measurement applied when the
+   filtered position leaves it [N-54], and three-cell reports without three collinear sites
+   [N-55].
 3. **Bound** (thesis Ch. 7.2, future work): the CRLB of NB-IoT OTDOA for the network geometry
    and the SINRs of the chosen cells -- per cell the delay bound of the NPRS at the occasion's
    SINR, combined over the RSTDs with the common-reference R [S-11] -- against the static errors.
@@ -59,6 +62,7 @@ from toapos.models.geometry import rhombic_sites, wrapped_images
 
 __all__ = [
     "CASES",
+    "CoverageModel",
     "THESIS_STATIC_P90",
     "THESIS_TABLE_4_3",
     "MEAN_RATIO_TARGET",
@@ -69,17 +73,22 @@ __all__ = [
     "NbiotResult",
     "ReportingCase",
     "build_reports",
+    "cell_power_dbm",
     "cell_sinr",
+    "coverage_model",
+    "coverage_prior",
     "crlb_static",
     "draw_links",
     "dynamic_errors",
     "link_sigma",
     "link_table",
     "make_network",
+    "prefer_non_collinear",
     "process_noise_sigma",
     "quick_config",
     "run",
     "select_cells",
+    "sector_offsets",
     "select_cells_batch",
     "static_errors",
     "toa_crlb_m",
@@ -194,6 +203,11 @@ class NbiotConfig:
     crossing_witness: bool = True  # re-start when those fixes keep disagreeing [N-48]
     restart_std: tuple[float, float | None] = (100.0, None)  # P at a re-start [S-10, N-46]
     restart_range_isd: float = 2.0  # re-start when farther than this x ISD from the ref site [S-10]
+    coverage_constraint: bool = True  # the serving cell's coverage as a constraint [N-54]
+    coverage_probability: float = 0.95  # left alone inside this region (0: every report) [N-54]
+    coverage_inflation: float = 1.0  # the pseudo-measurement's covariance x this [N-54]
+    coverage_bins: int = 8  # serving-power classes of the coverage model [N-54]
+    avoid_collinear: bool = True  # three-cell reports: no third site on the first two's line [N-55]
     extra_sinr_db: float = -3.0  # case 4: extra RSTDs from cells above this SINR [A-9]
     strong_sinr_db: float = 0.0  # case 5: a third RSTD only if its cell is above this [A-9]
     max_rstd: int = 8
@@ -228,6 +242,12 @@ class NbiotConfig:
                                  f"{getattr(self, name)}")
         if self.ekf_sigma_w is not None and not self.ekf_sigma_w > 0:
             raise ValueError(f"ekf_sigma_w must be positive or None, got {self.ekf_sigma_w}")
+        if not 0.0 <= self.coverage_probability < 1.0:
+            raise ValueError(f"coverage_probability must be in [0, 1), got "
+                             f"{self.coverage_probability}")
+        if not self.coverage_inflation > 0 or self.coverage_bins < 1:
+            raise ValueError(f"coverage_inflation must be positive and coverage_bins >= 1, got "
+                             f"{self.coverage_inflation}, {self.coverage_bins}")
         if any(v <= 0 for v in self.speeds_kmh):
             raise ValueError(f"speeds_kmh must be positive, got {list(self.speeds_kmh)}")
 
@@ -403,20 +423,19 @@ def make_network(config: NbiotConfig) -> Network:
     return Network(sites, wrap, cell_site, cell_az, cell_id % config.vshift_reuse)
 
 
-def cell_sinr(config: NbiotConfig, net: Network, positions: np.ndarray,
-              shadowing_db: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-sample mean SINR of every cell and the site images heard, at each position.
+def cell_power_dbm(config: NbiotConfig, net: Network, positions: np.ndarray,
+                   shadowing_db: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean received power of every cell and the site images heard, at each position [N-19].
 
     Received power = P_tx - PL(d) - shadowing(site) + antenna gain(angle off the sector
-    azimuth); noise = -174 dBm/Hz + 10 log10(B) + NF; interference = the cells with the same
-    v-shift (their NPRS collide) [N-19].
+    azimuth) [dBm] (no fast fading: the long-term power a UE camps on, [N-54]).
 
     Args:
         positions: ``(..., 2)`` [m]; shadowing_db: ``(num_sites,)`` or ``(..., num_sites)``
             per-site shadowing [dB].
 
     Returns:
-        ``(sinr_db (..., num_cells), images (..., num_sites, 2))``.
+        ``(rx_dbm (..., num_cells), images (..., num_sites, 2))``.
     """
     images = wrapped_images(positions, net.sites, net.wrap)
     d = images[..., net.cell_site, :] - np.asarray(positions)[..., None, :]  # site -> UE is -d
@@ -427,13 +446,34 @@ def cell_sinr(config: NbiotConfig, net: Network, positions: np.ndarray,
     gain = -np.minimum(config.antenna_slope_db * (off / config.antenna_beamwidth_deg) ** 2,
                        config.antenna_backoff_db)
     rx_dbm = config.tx_power_dbm - pl - np.asarray(shadowing_db)[..., net.cell_site] + gain
+    return rx_dbm, images
+
+
+def cell_sinr(config: NbiotConfig, net: Network, positions: np.ndarray,
+              shadowing_db: np.ndarray, *, power: bool = False):
+    """Per-sample mean SINR of every cell and the site images heard, at each position.
+
+    Received power = P_tx - PL(d) - shadowing(site) + antenna gain(angle off the sector
+    azimuth) (:func:`cell_power_dbm`); noise = -174 dBm/Hz + 10 log10(B) + NF; interference =
+    the cells with the same v-shift (their NPRS collide) [N-19].
+
+    Args:
+        positions: ``(..., 2)`` [m]; shadowing_db: ``(num_sites,)`` or ``(..., num_sites)``
+            per-site shadowing [dB].
+        power: also return the received powers.
+
+    Returns:
+        ``(sinr_db (..., num_cells), images (..., num_sites, 2))``, and ``rx_dbm`` like
+        ``sinr_db`` last when ``power``.
+    """
+    rx_dbm, images = cell_power_dbm(config, net, positions, shadowing_db)
     noise_mw = 10.0 ** ((-174.0 + 10 * np.log10(config.bandwidth_hz) + config.noise_figure_db)
                         / 10.0)
     rx_mw = 10.0 ** (rx_dbm / 10.0)
     same = net.cell_vshift[:, None] == net.cell_vshift[None, :]
     interf = rx_mw @ same.astype(float).T - rx_mw  # sum over same-v-shift cells, minus self
     sinr = 10.0 * np.log10(rx_mw / (noise_mw + interf))
-    return sinr, images
+    return (sinr, images, rx_dbm) if power else (sinr, images)
 
 
 def select_cells(net: Network, sinr_db: np.ndarray, num_cells: int,
@@ -496,6 +536,144 @@ def select_cells_batch(net: Network, sinr_db: np.ndarray, heard: np.ndarray,
     want = np.minimum(np.broadcast_to(np.asarray(num_cells), (n,)), s_heard.sum(axis=1))
     valid = np.arange(k_max)[None, :] < want[:, None]
     return cells, valid
+
+
+@dataclass(frozen=True)
+class CoverageModel:
+    """Where a UE is, given its serving cell and that cell's received power [N-54].
+
+    The positioning server's coverage model of a cell (as cell-ID and E-CID positioning use
+    it), learned once from the link budget [N-19] over uniform positions and shadowing draws,
+    never from a run's own shadowing.  By the symmetry of the wrapped lattice every cell has the
+    same model in its sector frame.
+
+    Attributes:
+        edges_dbm: ``(B - 1,)`` inner edges of the serving-power bins [dBm] (quantiles).
+        mean_m: ``(B, 2)`` mean offset of the UE from the serving site in the sector frame
+            (along the sector azimuth, across it to the left) [m].
+        cov_m2: ``(B, 2, 2)`` covariance of that offset [m^2].
+    """
+
+    edges_dbm: np.ndarray
+    mean_m: np.ndarray
+    cov_m2: np.ndarray
+
+
+def sector_offsets(net: Network, images: np.ndarray, cell: np.ndarray,
+                   positions: np.ndarray) -> np.ndarray:
+    """Offsets of positions from their cell's site image in the cell's sector frame [N-54].
+
+    Args:
+        images: ``(..., num_sites, 2)`` [m]; cell: ``(...)`` int; positions: ``(..., 2)`` [m].
+
+    Returns:
+        ``(..., 2)`` (along the azimuth, across it to the left) [m].
+    """
+    site = np.take_along_axis(images, net.cell_site[cell][..., None, None], axis=-2)[..., 0, :]
+    v = np.asarray(positions) - site
+    az = np.radians(net.cell_azimuth[cell])
+    c, s = np.cos(az), np.sin(az)
+    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
+def coverage_model(config: NbiotConfig, *, bins: int | None = None,
+                   draws: int = 200, positions_per_draw: int = 200) -> CoverageModel:
+    """The serving-cell coverage model [N-54] by Monte Carlo over the link budget [N-19].
+
+    ``draws`` shadowing draws (per site, as in a run) times ``positions_per_draw`` positions
+    uniform on the torus; the serving cell is the one received strongest on average
+    (:func:`cell_power_dbm`, no fast fading); its power is binned at its quantiles into
+    ``bins`` classes (``config.coverage_bins`` by default), and per class the mean and
+    covariance of the UE's offset in the sector frame (:func:`sector_offsets`) are kept.
+    """
+    bins = int(config.coverage_bins if bins is None else bins)
+    net = make_network(config)
+    rng = np.random.default_rng([config.seed, 54])
+    pos = rng.uniform(size=(draws, positions_per_draw, 2)) @ net.wrap
+    shadow = rng.normal(0.0, config.shadowing_db, size=(draws, 1, len(net.sites)))
+    rx, images = cell_power_dbm(config, net, pos, shadow)
+    cell = rx.argmax(axis=-1)
+    power = rx.max(axis=-1).ravel()
+    off = sector_offsets(net, images, cell, pos).reshape(-1, 2)
+    edges = np.quantile(power, np.arange(1, bins) / bins)
+    which = np.searchsorted(edges, power)
+    mean = np.stack([off[which == b].mean(axis=0) for b in range(bins)])
+    cov = np.stack([np.cov(off[which == b].T) for b in range(bins)])
+    return CoverageModel(edges, mean, cov)
+
+
+def coverage_prior(model: CoverageModel, net: Network, images: np.ndarray, cell: np.ndarray,
+                   power_dbm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The coverage model of each report's serving cell in the network's frame [N-54].
+
+    Args:
+        images: ``(..., num_sites, 2)`` [m]; cell: ``(...)`` serving cell; power_dbm: ``(...)``
+            its mean received power [dBm].
+
+    Returns:
+        ``(mean (..., 2) [m], cov (..., 2, 2) [m^2])``: site + rot(az) mean_b and
+        rot(az) cov_b rot(az)^T of the power bin b.
+    """
+    b = np.searchsorted(model.edges_dbm, power_dbm)
+    site = np.take_along_axis(images, net.cell_site[cell][..., None, None], axis=-2)[..., 0, :]
+    az = np.radians(net.cell_azimuth[cell])
+    c, s = np.cos(az), np.sin(az)
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # sector -> network
+    mean = site + np.einsum("...ij,...j->...i", rot, model.mean_m[b])
+    cov = rot @ model.cov_m2[b] @ np.swapaxes(rot, -1, -2)
+    return mean, cov
+
+
+def _collinear(a: np.ndarray, b: np.ndarray, c: np.ndarray, tol_deg: float) -> np.ndarray:
+    """Whether the points a, b, c (``(..., 2)``) lie within ``tol_deg`` of one line: the sine
+    of the angle at a between b and c is at most sin(tol_deg) in magnitude."""
+    u, w = b - a, c - a
+    cross = u[..., 0] * w[..., 1] - u[..., 1] * w[..., 0]
+    scale = np.linalg.norm(u, axis=-1) * np.linalg.norm(w, axis=-1)
+    return np.abs(cross) <= np.sin(np.radians(tol_deg)) * np.maximum(scale, 1e-12)
+
+
+def prefer_non_collinear(net: Network, images: np.ndarray, cells: np.ndarray,
+                         valid: np.ndarray, heard: np.ndarray,
+                         tol_deg: float = 5.0) -> np.ndarray:
+    """Three-cell reports: swap a third site collinear with the first two for the strongest
+    heard one that is not [N-55].
+
+    Three sites on one line (a row or diagonal of the lattice) give two RSTD hyperbolas that
+    are symmetric about that line: the position is determined only up to its mirror image.
+    For every report with exactly three valid cells whose sites lie within ``tol_deg`` of a
+    line, the third cell becomes the first heard cell of a further site, in the ranked order of
+    :func:`select_cells_batch`, that is not collinear with the first two; the report keeps its
+    sites when there is none.  Reports with more or fewer cells are unchanged.
+
+    Args:
+        images: ``(N, num_sites, 2)`` site images heard [m]; cells, valid: ``(N, K)`` from
+            :func:`select_cells_batch` (its ranked order, K > 3 to leave a choice);
+            heard: ``(N, num_cells)`` bool.
+
+    Returns:
+        ``(N, K)`` cells, the same as ``cells`` except for the swapped third cells.
+    """
+    cells = np.array(cells)
+    n, k = cells.shape
+    rows = np.nonzero(valid.sum(axis=1) == 3)[0]
+    if k <= 3 or rows.size == 0:
+        return cells
+    site = net.cell_site[cells[rows]]  # (r, K)
+    pts = images[rows[:, None], site]  # (r, K, 2)
+    line = _collinear(pts[:, :1], pts[:, 1:2], pts, tol_deg)  # (r, K)
+    bad = line[:, 2]
+    new_site = (site != site[:, :1]) & (site != site[:, 1:2])
+    first = np.ones_like(new_site)  # the first cell of its site in the ranked order
+    for j in range(1, k):
+        first[:, j] = ~np.any(site[:, :j] == site[:, j:j + 1], axis=1)
+    ok = heard[rows[:, None], cells[rows]] & new_site & first & ~line
+    ok[:, :3] = False
+    has = ok.any(axis=1) & bad
+    j = ok.argmax(axis=1)
+    r, jj = rows[has], j[has]
+    cells[r, 2], cells[r, jj] = cells[r, jj], cells[r, 2]
+    return cells
 
 
 def _tdoa_spec(m_max: int):
@@ -717,8 +895,9 @@ def _restart_gate_table(m_max: int, probability: float) -> np.ndarray:
 @partial(jax.jit, static_argnames=("h", "restart_after", "start_at_fix"))
 def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix_state,
                         thresholds, restart_cov, anchors=None, max_range=jnp.inf,
-                        candidates=None, fix_cov=None, witness=None, *, h, restart_after: int,
-                        start_at_fix: bool = False):
+                        candidates=None, fix_cov=None, witness=None, coverage_mean=None,
+                        coverage_cov=None, coverage_threshold=jnp.inf, *, h,
+                        restart_after: int, start_at_fix: bool = False):
     """EKF (Algorithm 2, eqs. 3.19-3.20) with chi-square gating of the whole innovation from the
     first step and re-starts from snapshot fixes [S-10].
 
@@ -753,6 +932,14 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
     first report has no fix), so the first EKF update is not linearised at a cell site hundreds
     of metres off.
 
+    Serving-cell coverage [N-54]: with ``coverage_mean`` / ``coverage_cov`` (the coverage model
+    of each report's serving cell, :func:`coverage_prior`), after the report's update (or
+    re-start) the filtered position x is tested against it, ``(z - x)^T C^-1 (z - x) >
+    coverage_threshold``; outside that region the position is conditioned on the
+    pseudo-measurement ``z = [I 0] x + e``, ``e ~ N(0, C)`` (3.16, linear H); inside it is left
+    alone (an inequality constraint: the coverage model's error is the same for every report
+    of a cell's dwell, so applying it everywhere would count it many times).
+
     Args:
         x0: ``(4,)``; P0: ``(4, 4)``; dynamics: CV model.
         R: ``(T, m, m)``; emissions: ``(T, m)``; specs: pytree with leading axis T; masks:
@@ -760,6 +947,9 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
             2 unavailable); thresholds: ``(m + 1,)`` chi-square table; restart_cov: ``(4, 4)``.
         anchors: ``(T, 2)`` [m] or None; max_range: ``()`` [m] plausibility radius.
         fix_cov: ``(T, 2, 2)`` [m^2] or None; witness: ``(T,)`` bool or None (no witnesses).
+        coverage_mean: ``(T, 2)`` [m] or None (no coverage constraint); coverage_cov:
+            ``(T, 2, 2)`` [m^2]; coverage_threshold: ``()`` squared Mahalanobis radius of the
+            region left alone (0: condition on the coverage at every report).
         h: ``h(state, spec) -> (m,)`` (static); restart_after, start_at_fix: static.
 
     Returns:
@@ -768,7 +958,7 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
     """
     def step(carry, inputs):
         mean, cov, misses, fix_misses = carry
-        y, spec, mask, R_k, fix, state, anchor, cands, C_fix, wit, first = inputs
+        y, spec, mask, R_k, fix, state, anchor, cands, C_fix, wit, first, z_c, C_c = inputs
         ok = wit & ~jnp.any(jnp.isnan(cands), axis=-1)
         dz = jnp.where(ok[:, None], jnp.nan_to_num(cands) - mean[:2], 0.0)
         S_fix = jnp.where(ok[:, None, None], cov[:2, :2] + C_fix, jnp.eye(2, dtype=cov.dtype))
@@ -800,6 +990,12 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
                                      jnp.where(accept, u_mean, mean)))
         f_cov = jnp.where(restart, restart_cov,
                           jnp.where(fallback, P0, jnp.where(accept, u_cov, cov)))
+        if coverage_mean is not None:  # [N-54]
+            dz_c = z_c - f_mean[:2]
+            d2_c = dz_c @ jnp.linalg.solve(C_c, dz_c)
+            out = jnp.broadcast_to((d2_c > coverage_threshold) & ~(restart | fallback), (2,))
+            f_mean, f_cov, _, _ = condition_on(f_mean, f_cov, jnp.eye(2, 4, dtype=f_cov.dtype),
+                                               C_c, dz_c, out)
         restart = restart | fallback
         misses = jnp.where(accept | restart, 0, jnp.where(observed, misses + 1, misses))
         fix_misses = jnp.where(restart | (wit & ~disagree), 0,
@@ -818,8 +1014,13 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
         fix_cov = jnp.broadcast_to(jnp.eye(2, dtype=fixes.dtype), (T, 1, 2, 2))
         witness = jnp.zeros(T, bool)
     first = (jnp.arange(T) == 0) & start_at_fix
+    if coverage_mean is None:
+        z_c, C_c = jnp.zeros_like(fixes), jnp.broadcast_to(jnp.eye(2, dtype=fixes.dtype),
+                                                             (T, 2, 2))
+    else:
+        z_c, C_c = coverage_mean, coverage_cov
     _, outs = lax.scan(step, init, (emissions, specs, masks, R, fixes, fix_state, anchors,
-                                    candidates, fix_cov, witness, first))
+                                    candidates, fix_cov, witness, first, z_c, C_c))
     return outs
 
 
@@ -1011,7 +1212,12 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
 
     Returns:
         ``{(channel, case, speed): dict(errors (runs, T), budget (runs,), times (T,),
-        accepted (runs, T), restarts (runs,), cells (runs, T))}``.
+        accepted (runs, T), restarts (runs,), cells (runs, T), positions (runs, T, 2),
+        estimates (runs, T, 2), reference_cell (runs, T), serving_cell (runs, T),
+        serving_power_dbm (runs, T))}``: errors [m], the RSTDs per minute, report times [s],
+        reports used, re-starts, cells measured, the true and the filtered positions [m], the
+        reference (strongest occasion) and serving (strongest mean power [N-54]) cells and the
+        serving cell's mean received power [dBm].
     """
     from toapos.models.dynamics import constant_velocity
 
@@ -1026,7 +1232,12 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
                                     restart_after=config.restart_after,
                                     start_at_fix=config.start_at_fix),
                             in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None, 0, None, 0,
-                                     0, 0)))
+                                     0, 0, 0, 0, None)))
+    if config.coverage_constraint:
+        from scipy.stats import chi2
+
+        cov_model = coverage_model(config)
+        cov_threshold = float(chi2.ppf(config.coverage_probability, 2))
     max_range = config.restart_range_isd * config.isd_m
     out = {}
     jobs = [(ch, c, v) for ch in config.channels for c in cases for v in config.speeds_kmh]
@@ -1038,15 +1249,16 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
         table = tables[(ch, speed)]
         rng = np.random.default_rng([config.seed, 7, case.case, int(speed * 10),
                                      config.channels.index(ch)])
-        pos, sinr, images = [], [], []
+        pos, sinr, images, power = [], [], [], []
         for _ in range(config.runs):
             p = trajectory(rng, config, speed, case.period_s, net)
             shadow = rng.normal(0.0, config.shadowing_db, size=len(net.sites))
-            s, im = cell_sinr(config, net, p, shadow)
+            s, im, pw = cell_sinr(config, net, p, shadow, power=True)
             pos.append(p)
             sinr.append(s)
             images.append(im)
-        pos, sinr, images = np.stack(pos), np.stack(sinr), np.stack(images)
+            power.append(pw)
+        pos, sinr, images, power = np.stack(pos), np.stack(sinr), np.stack(images), np.stack(power)
         R_, T_, C_ = sinr.shape
         err, occ, det = draw_links(rng, table, sinr)
         heard = det & (occ >= config.detect_sinr_db)
@@ -1066,6 +1278,8 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
         im_flat = images.reshape(n_all, *images.shape[2:])
         cells, valid = select_cells_batch(net, occ.reshape(n_all, C_), heard.reshape(n_all, C_),
                                           want.reshape(n_all), k_max)
+        if config.avoid_collinear:  # [N-55]
+            cells = prefer_non_collinear(net, im_flat, cells, valid, heard.reshape(n_all, C_))
         reports = build_reports(net, pos.reshape(n_all, 2), im_flat, cells, valid,
                                 err.reshape(n_all, C_), sig.reshape(n_all, C_), m_max)
         serving = im_flat[np.arange(n_all), net.cell_site[cells[:, 0]]]
@@ -1091,17 +1305,24 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
             a.reshape(R_, T_, *a.shape[1:])
             for a in (*reports, serving, fix0, cands, fix_cov, witness, fix_state0))
         x0 = np.concatenate([serving[:, 0], np.zeros((R_, 2))], axis=1)
+        serving_cell = power.argmax(axis=-1)
+        if config.coverage_constraint:  # [N-54]
+            z_c, C_c = coverage_prior(cov_model, net, images, serving_cell, power.max(axis=-1))
+            cover = (jnp.asarray(z_c), jnp.asarray(C_c * config.coverage_inflation),
+                     cov_threshold)
+        else:
+            cover = (None, None, jnp.inf)
         dyn = constant_velocity(case.period_s, process_noise_sigma(config, speed))
 
         def run_filter(fixes, state, x0=x0, dyn=dyn, p0=p0, restart_cov=restart_cov, cov=cov, y=y,
                        st=st, rf=rf, mk=mk, serving=serving, cands=cands, fix_cov=fix_cov,
-                       witness=witness):
+                       witness=witness, cover=cover):
             return tuple(np.asarray(a) for a in filt(
                 jnp.asarray(x0), p0, dyn, jnp.asarray(cov), jnp.asarray(y),
                 (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)), jnp.asarray(mk),
                 jnp.asarray(fixes), jnp.asarray(state), thresholds, restart_cov,
                 jnp.asarray(serving), max_range, jnp.asarray(cands), jnp.asarray(fix_cov),
-                jnp.asarray(witness)))
+                jnp.asarray(witness), *cover))
 
         def fixes_for(idx, y=y, st=st, rf=rf, mk=mk, cov=cov, serving=serving):
             return _snapshot_fixes(y[idx], st[idx], rf[idx], mk[idx], cov[idx], serving[idx],
@@ -1118,6 +1339,10 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
             # the start at the first fix [N-49] is not a re-start
             "restarts": rst[:, int(config.start_at_fix):].sum(axis=1),
             "cells": np.where(mk.any(axis=-1), mk.sum(axis=-1) + 1, 0),
+            "positions": pos, "estimates": means[..., :2],
+            "reference_cell": cells[:, 0].reshape(R_, T_),
+            "serving_cell": serving_cell,
+            "serving_power_dbm": power.max(axis=-1),
         }
     return out
 
@@ -1284,6 +1509,14 @@ def settings(config: NbiotConfig) -> dict:
                f"{config.restart_after} rejected reports or {config.restart_after} two-RSTD "
                f"fixes off the track, P sd ({_std_text(config.restart_std)}) [S-10, N-48]; "
                "two-RSTD fixes: the intersection the reference cell favours [N-47]",
+        "serving-cell coverage": (
+            f"outside the {config.coverage_probability:g} region of the serving cell's coverage "
+            f"model ({config.coverage_bins} power classes, covariance x "
+            f"{config.coverage_inflation:g}) the position is conditioned on it [N-54]"
+            if config.coverage_constraint else "off [N-54]"),
+        "three-cell reports": ("a third site collinear with the first two is replaced by the "
+                               "strongest heard one that is not [N-55]"
+                               if config.avoid_collinear else "the K strongest [N-19, N-55]"),
         "CRLB": "per cell the NPRS delay bound at the occasion SINR, RSTD covariance with the "
                 "common reference, J = H^T R^-1 H [S-11]",
         "cases 4 and 5": "4 s period, SINR-driven counts, rolling-minute budget [A-9]",
@@ -1302,15 +1535,19 @@ _DRIVERS = {
            "averaging with [S-8] Doppler (link errors grow with speed), [S-7] detection test, "
            "[S-10] gate and re-starts, [S-9] R, trajectory [N-22]; case 1 (3 cells): the "
            "two crossings of two RSTD hyperbolas [N-47, N-48], the start at the first fix "
-           "[N-49] and the velocity prior [N-46]",
+           "[N-49] and the velocity prior [N-46]; the serving cell's coverage [N-54] and no "
+           "collinear three-cell reports [N-55]",
     "ETU": "first-tap bias of unresolved ETU multipath at 180 kHz (4.3); [A-6] coherent "
            "averaging with [S-8] Doppler (40 ms at 30 km/h keeps 0.14 of the coherent gain); "
            "[S-12] sigma_w matched to the trajectory's turns and [N-46] the velocity prior "
-           "(below the thesis at 3 km/h); [S-9] R, [S-10] gate, [A-9] cases 4/5, [A-10]",
+           "(below the thesis at 3 km/h); [N-54] the serving cell's coverage (below the "
+           "thesis at 10-30 km/h); [N-55]; [S-9] R, [S-10] gate, [A-9] cases 4/5, "
+           "[A-10]",
     "lost": "[N-23] definition (median of the final minute above 200 m, channel-independent; "
             "compare minutes_over_limit, the rate of such minutes anywhere in the runs); "
-            "2 RSTDs of ETU links per report at 10-30 km/h (cases 1, 5): excursions the "
-            "RSTDs cannot tell from the truth [N-23]; [S-12] sigma_w, [S-10] re-starts",
+            "2 RSTDs of ETU links per report (cases 1, 5): excursions the RSTDs cannot tell "
+            "from the truth [N-23], bounded by the serving cell's coverage [N-54]; [N-55] "
+            "collinear sites; [S-12] sigma_w, [S-10] re-starts",
     "crlb": "[S-11] single-path delay bound at the occasion SINR (no multipath), [S-6] "
             "selection",
 }
@@ -1363,7 +1600,8 @@ def write(result: NbiotResult, out_dir: str | Path) -> Path:
         "enters the SINR that ranks the cells [S-6], RSTDs of the K strongest heard cells, "
         "R from the whole spread of the link errors [S-9], damped Gauss-Newton snapshots and the "
         "EKF of Algorithm 2 with the process noise of the trajectory's turns [S-12], "
-        "whole-innovation gating and re-starts [S-10]."
+        "whole-innovation gating and re-starts [S-10]; beyond the thesis, the serving cell's "
+        "coverage as a constraint [N-54] and no collinear three-cell reports [N-55]."
     )
     report.heading("Headline numbers and the assumptions that drive them")
     report.table(_headlines(result), floatfmt=".3g")
