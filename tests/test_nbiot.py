@@ -695,9 +695,19 @@ def test_tracker_starts_at_the_first_reports_fix():
 
 def test_config_rejects_bad_coverage_settings(cfg):
     for bad in (dict(coverage_probability=1.0), dict(coverage_inflation=0.0),
-                dict(coverage_bins=0)):
+                dict(coverage_bins=0), dict(coverage_metres=-1.0)):
         with pytest.raises(ValueError, match="coverage"):
             dataclasses.replace(cfg, **bad).check()
+
+
+def test_coverage_inflation_keeps_the_weight_per_metre_travelled(cfg):
+    """[N-54]: max(1, coverage_metres / (v T_rep)); 1 at 30 km/h every 2 s, 10 at 3 km/h."""
+    assert nbiot.coverage_inflation(cfg, 30.0, 2.0) == pytest.approx(1.0)
+    assert nbiot.coverage_inflation(cfg, 3.0, 2.0) == pytest.approx(10.0)
+    assert nbiot.coverage_inflation(cfg, 10.0, 4.0) == pytest.approx(1.5)
+    assert nbiot.coverage_inflation(cfg, 30.0, 4.0) == 1.0
+    fixed = dataclasses.replace(cfg, coverage_inflation=2.5)
+    assert nbiot.coverage_inflation(fixed, 3.0, 2.0) == 2.5
 
 
 def test_serving_power_and_sector_frame_match_a_hand_link_budget(cfg):

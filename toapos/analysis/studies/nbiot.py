@@ -75,6 +75,7 @@ __all__ = [
     "build_reports",
     "cell_power_dbm",
     "cell_sinr",
+    "coverage_inflation",
     "coverage_model",
     "coverage_prior",
     "crlb_static",
@@ -205,7 +206,9 @@ class NbiotConfig:
     restart_range_isd: float = 2.0  # re-start when farther than this x ISD from the ref site [S-10]
     coverage_constraint: bool = True  # the serving cell's coverage as a constraint [N-54]
     coverage_probability: float = 0.95  # left alone inside this region (0: every report) [N-54]
-    coverage_inflation: float = 1.0  # the pseudo-measurement's covariance x this [N-54]
+    # the pseudo-measurement's covariance x this (None: max(1, coverage_metres / (v T_rep))) [N-54]
+    coverage_inflation: float | None = None
+    coverage_metres: float = 50.0 / 3.0  # one full-weight coverage update per this path [N-54]
     coverage_bins: int = 8  # serving-power classes of the coverage model [N-54]
     avoid_collinear: bool = True  # three-cell reports: no third site on the first two's line [N-55]
     extra_sinr_db: float = -3.0  # case 4: extra RSTDs from cells above this SINR [A-9]
@@ -245,9 +248,11 @@ class NbiotConfig:
         if not 0.0 <= self.coverage_probability < 1.0:
             raise ValueError(f"coverage_probability must be in [0, 1), got "
                              f"{self.coverage_probability}")
-        if not self.coverage_inflation > 0 or self.coverage_bins < 1:
-            raise ValueError(f"coverage_inflation must be positive and coverage_bins >= 1, got "
-                             f"{self.coverage_inflation}, {self.coverage_bins}")
+        if (self.coverage_inflation is not None and not self.coverage_inflation > 0) or (
+                self.coverage_bins < 1 or not self.coverage_metres > 0):
+            raise ValueError(f"coverage_inflation (or None), coverage_metres must be positive "
+                             f"and coverage_bins >= 1, got {self.coverage_inflation}, "
+                             f"{self.coverage_metres}, {self.coverage_bins}")
         if any(v <= 0 for v in self.speeds_kmh):
             raise ValueError(f"speeds_kmh must be positive, got {list(self.speeds_kmh)}")
 
@@ -865,6 +870,20 @@ def velocity_std(config: NbiotConfig, speed_kmh: float, configured: float | None
     return float(speed_kmh / 3.6 / np.sqrt(2.0))
 
 
+def coverage_inflation(config: NbiotConfig, speed_kmh: float, period_s: float) -> float:
+    """Factor on the coverage pseudo-measurement's covariance [N-54].
+
+    ``config.coverage_inflation`` when set; otherwise ``max(1, coverage_metres / (v T_rep))``:
+    the coverage model's error moves with the UE, so the reports of one stretch of path share
+    it; a slow or often-reporting UE would count it many times over the same metres.  The
+    inflation keeps the weight per metre travelled at most that of one full update per
+    ``coverage_metres`` (1 at 30 km/h with a 2 s period: 16.7 m per report).
+    """
+    if config.coverage_inflation is not None:
+        return float(config.coverage_inflation)
+    return float(max(1.0, config.coverage_metres / (speed_kmh / 3.6 * period_s)))
+
+
 def _num_rstd(case: ReportingCase, config: NbiotConfig, sinr_sorted: np.ndarray,
               used_last_minute) -> np.ndarray:
     """RSTDs in this report under ``case`` [A-9], for one or a batch of UEs.
@@ -1308,7 +1327,8 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
         serving_cell = power.argmax(axis=-1)
         if config.coverage_constraint:  # [N-54]
             z_c, C_c = coverage_prior(cov_model, net, images, serving_cell, power.max(axis=-1))
-            cover = (jnp.asarray(z_c), jnp.asarray(C_c * config.coverage_inflation),
+            cover = (jnp.asarray(z_c),
+                     jnp.asarray(C_c * coverage_inflation(config, speed, case.period_s)),
                      cov_threshold)
         else:
             cover = (None, None, jnp.inf)
@@ -1512,7 +1532,9 @@ def settings(config: NbiotConfig) -> dict:
         "serving-cell coverage": (
             f"outside the {config.coverage_probability:g} region of the serving cell's coverage "
             f"model ({config.coverage_bins} power classes, covariance x "
-            f"{config.coverage_inflation:g}) the position is conditioned on it [N-54]"
+            + (f"{config.coverage_inflation:g}" if config.coverage_inflation is not None else
+               f"max(1, {config.coverage_metres:.3g} m / (v T_rep))")
+            + ") the position is conditioned on it [N-54]"
             if config.coverage_constraint else "off [N-54]"),
         "three-cell reports": ("a third site collinear with the first two is replaced by the "
                                "strongest heard one that is not [N-55]"
