@@ -781,7 +781,7 @@ def test_coverage_prior_rotates_the_sector_model_to_the_cell(cfg):
     np.testing.assert_allclose(cov[1], np.diag([90.0**2, 120.0**2]), atol=1e-6)
 
 
-def _coverage_step(x0, P0, z, C, threshold):
+def _coverage_step(x0, P0, z, C, threshold, max_rows=np.inf):
     """One report with no RSTDs through the tracker with a coverage pseudo-measurement."""
     import jax.numpy as jnp
 
@@ -798,7 +798,7 @@ def _coverage_step(x0, P0, z, C, threshold):
                                                                     jnp.asarray(mk)),
         jnp.asarray(mk), jnp.zeros((T, 2)), jnp.full(T, 2, jnp.int32), jnp.full(3, jnp.inf),
         jnp.asarray(P0), None, jnp.inf, None, None, None, jnp.asarray(z)[None],
-        jnp.asarray(C)[None], threshold, h=h, restart_after=3)
+        jnp.asarray(C)[None], threshold, max_rows, h=h, restart_after=3)
     return np.asarray(means)[0]
 
 
@@ -824,6 +824,8 @@ def test_coverage_constraint_is_the_hand_computed_kalman_update_outside_its_regi
     K = P0 @ H.T @ np.linalg.inv(H @ P0 @ H.T + C)
     np.testing.assert_allclose(_coverage_step(x0, P0, z, C, 0.0), x0 + K @ (z - x0[:2]),
                                rtol=1e-9, atol=1e-9)
+    # a report with more RSTDs than coverage_max_rows (here 0 > -1) is left alone
+    np.testing.assert_allclose(_coverage_step(x0, P0, z, C, 0.0, -1.0), x0, atol=1e-12)
 
 
 def _non_collinear_by_hand(net, images, cells, valid, heard, tol_deg):

@@ -210,6 +210,7 @@ class NbiotConfig:
     coverage_inflation: float | None = None
     coverage_metres: float = 50.0 / 3.0  # one full-weight coverage update per this path [N-54]
     coverage_bins: int = 8  # serving-power classes of the coverage model [N-54]
+    coverage_max_rstd: int = 3  # only reports with at most this many RSTDs [N-54]
     avoid_collinear: bool = True  # three-cell reports: no third site on the first two's line [N-55]
     extra_sinr_db: float = -3.0  # case 4: extra RSTDs from cells above this SINR [A-9]
     strong_sinr_db: float = 0.0  # case 5: a third RSTD only if its cell is above this [A-9]
@@ -915,7 +916,8 @@ def _restart_gate_table(m_max: int, probability: float) -> np.ndarray:
 def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix_state,
                         thresholds, restart_cov, anchors=None, max_range=jnp.inf,
                         candidates=None, fix_cov=None, witness=None, coverage_mean=None,
-                        coverage_cov=None, coverage_threshold=jnp.inf, *, h,
+                        coverage_cov=None, coverage_threshold=jnp.inf, coverage_max_rows=jnp.inf,
+                        *, h,
                         restart_after: int, start_at_fix: bool = False):
     """EKF (Algorithm 2, eqs. 3.19-3.20) with chi-square gating of the whole innovation from the
     first step and re-starts from snapshot fixes [S-10].
@@ -952,12 +954,13 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
     of metres off.
 
     Serving-cell coverage [N-54]: with ``coverage_mean`` / ``coverage_cov`` (the coverage model
-    of each report's serving cell, :func:`coverage_prior`), after the report's update (or
-    re-start) the filtered position x is tested against it, ``(z - x)^T C^-1 (z - x) >
-    coverage_threshold``; outside that region the position is conditioned on the
-    pseudo-measurement ``z = [I 0] x + e``, ``e ~ N(0, C)`` (3.16, linear H); inside it is left
-    alone (an inequality constraint: the coverage model's error is the same for every report
-    of a cell's dwell, so applying it everywhere would count it many times).
+    of each report's serving cell, :func:`coverage_prior`), after the report's update the
+    filtered position x is tested against it, ``(z - x)^T C^-1 (z - x) > coverage_threshold``;
+    outside that region the position is conditioned on the pseudo-measurement
+    ``z = [I 0] x + e``, ``e ~ N(0, C)`` (3.16, linear H), in reports with at most
+    ``coverage_max_rows`` RSTDs and not at a re-start; inside it is left alone (an inequality
+    constraint: the coverage model's error is the same for every report of a cell's dwell, so
+    applying it everywhere would count it many times).
 
     Args:
         x0: ``(4,)``; P0: ``(4, 4)``; dynamics: CV model.
@@ -968,7 +971,8 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
         fix_cov: ``(T, 2, 2)`` [m^2] or None; witness: ``(T,)`` bool or None (no witnesses).
         coverage_mean: ``(T, 2)`` [m] or None (no coverage constraint); coverage_cov:
             ``(T, 2, 2)`` [m^2]; coverage_threshold: ``()`` squared Mahalanobis radius of the
-            region left alone (0: condition on the coverage at every report).
+            region left alone (0: condition on the coverage at every report);
+            coverage_max_rows: ``()`` only reports with at most this many RSTDs.
         h: ``h(state, spec) -> (m,)`` (static); restart_after, start_at_fix: static.
 
     Returns:
@@ -1012,7 +1016,8 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
         if coverage_mean is not None:  # [N-54]
             dz_c = z_c - f_mean[:2]
             d2_c = dz_c @ jnp.linalg.solve(C_c, dz_c)
-            out = jnp.broadcast_to((d2_c > coverage_threshold) & ~(restart | fallback), (2,))
+            out = jnp.broadcast_to((d2_c > coverage_threshold) & ~(restart | fallback)
+                                   & (m <= coverage_max_rows), (2,))
             f_mean, f_cov, _, _ = condition_on(f_mean, f_cov, jnp.eye(2, 4, dtype=f_cov.dtype),
                                                C_c, dz_c, out)
         restart = restart | fallback
@@ -1251,7 +1256,7 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
                                     restart_after=config.restart_after,
                                     start_at_fix=config.start_at_fix),
                             in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None, 0, None, 0,
-                                     0, 0, 0, 0, None)))
+                                     0, 0, 0, 0, None, None)))
     if config.coverage_constraint:
         from scipy.stats import chi2
 
@@ -1329,9 +1334,9 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
             z_c, C_c = coverage_prior(cov_model, net, images, serving_cell, power.max(axis=-1))
             cover = (jnp.asarray(z_c),
                      jnp.asarray(C_c * coverage_inflation(config, speed, case.period_s)),
-                     cov_threshold)
+                     cov_threshold, config.coverage_max_rstd)
         else:
-            cover = (None, None, jnp.inf)
+            cover = (None, None, jnp.inf, jnp.inf)
         dyn = constant_velocity(case.period_s, process_noise_sigma(config, speed))
 
         def run_filter(fixes, state, x0=x0, dyn=dyn, p0=p0, restart_cov=restart_cov, cov=cov, y=y,
@@ -1531,7 +1536,8 @@ def settings(config: NbiotConfig) -> dict:
                "two-RSTD fixes: the intersection the reference cell favours [N-47]",
         "serving-cell coverage": (
             f"outside the {config.coverage_probability:g} region of the serving cell's coverage "
-            f"model ({config.coverage_bins} power classes, covariance x "
+            f"model ({config.coverage_bins} power classes, reports with <= "
+            f"{config.coverage_max_rstd} RSTDs, covariance x "
             + (f"{config.coverage_inflation:g}" if config.coverage_inflation is not None else
                f"max(1, {config.coverage_metres:.3g} m / (v T_rep))")
             + ") the position is conditioned on it [N-54]"
