@@ -1045,6 +1045,16 @@ def log_from_frames(measurements: pd.DataFrame, stations: pd.DataFrame, *,
 # ----------------------------------------------------------------------------------------------
 
 
+def _text_array(column: pd.Series) -> pa.Array | pa.ChunkedArray:
+    """A text column of a normalised table as pyarrow text (no copy for a pyarrow-backed str)."""
+    return pa.array(column, type=None if isinstance(column.dtype, pd.StringDtype) else pa.string())
+
+
+def _to_numpy_codes(codes) -> np.ndarray:
+    """``pc.index_in`` indices as int64 (a null, not found, becomes -1)."""
+    return codes.fill_null(-1).to_numpy(zero_copy_only=False).astype(np.int64, copy=False)
+
+
 def _nearest_station(px: np.ndarray, py: np.ndarray, sx: np.ndarray, sy: np.ndarray) -> np.ndarray:
     """Index of the station nearest to each point (``np.hypot`` distances; ties: lowest index).
 
@@ -1075,8 +1085,20 @@ def _nearest_station(px: np.ndarray, py: np.ndarray, sx: np.ndarray, sy: np.ndar
     return out
 
 
+def _epochs(m: pd.DataFrame) -> np.ndarray:
+    """Epoch number of each row: ``(ue, time_s)`` groups numbered by first appearance.
+
+    ``m.groupby(["ue", "time_s"], sort=False).ngroup()``, from two hash factorisations.
+    """
+    ue, _ = pd.factorize(m["ue"], use_na_sentinel=True)
+    t, times = pd.factorize(m["time_s"].to_numpy(), use_na_sentinel=True)
+    if (ue < 0).any() or (t < 0).any():  # a missing key: groupby's rules
+        return m.groupby(["ue", "time_s"], sort=False).ngroup().to_numpy()
+    return pd.factorize(ue.astype(np.int64) * max(len(times), 1) + t)[0]
+
+
 def _serving_stations(m: pd.DataFrame, stations: pd.DataFrame, codes: dict[str, np.ndarray],
-                      path: str) -> np.ndarray:
+                      path: str, kind: np.ndarray | None = None) -> np.ndarray:
     """Index (into ``stations``) of the serving station of each row's epoch ``(ue, time_s)``.
 
     ``codes`` holds the station indices of the ``station`` and ``ref_station`` columns.
@@ -1086,13 +1108,15 @@ def _serving_stations(m: pd.DataFrame, stations: pd.DataFrame, codes: dict[str, 
     the first station in the stations table; [A-26]).  Two different tof stations (or,
     without tof, two different tdoa references) in one epoch are an :class:`InputError`.
     """
-    epoch = m.groupby(["ue", "time_s"], sort=False).ngroup().to_numpy()
+    epoch = _epochs(m)
+    if kind is None:
+        kind = _to_numpy_codes(pc.index_in(_text_array(m["kind"]), value_set=pa.array(KINDS)))
     num_epochs = int(epoch.max()) + 1 if len(epoch) else 0
     rows = m["row"].to_numpy(dtype=np.int64)
     serving = np.full(num_epochs, -1, dtype=np.int64)
     for source, column, what in (("tof", "station", "tof station"),
                                  ("tdoa", "ref_station", "tdoa reference station")):
-        sel = np.flatnonzero((m["kind"] == source).to_numpy())
+        sel = np.flatnonzero(kind == KINDS.index(source))
         sel = sel[serving[epoch[sel]] < 0]  # tdoa references count only in epochs without tof
         if sel.size == 0:
             continue
@@ -1156,11 +1180,19 @@ def errors_from_log(log: FieldLog) -> pd.DataFrame:
     """
     path = log.measurements_path
     m = log.measurements
-    m = m[(m["kind"] != "rss").to_numpy()].reset_index(drop=True)
+    kinds = pa.array(list(KINDS))
+    kind = _to_numpy_codes(pc.index_in(_text_array(m["kind"]), value_set=kinds))
+    rss = kind == KINDS.index("rss")
+    if rss.any():
+        keep = np.flatnonzero(~rss)
+        m = m.take(keep).reset_index(drop=True)
+        kind = kind[keep]
     if len(m) == 0:
         raise InputError("no toa, tof, tdoa or aoa rows; errors are not defined for rss alone",
                          path=path)
-    no_truth = (m["true_x_m"].isna() | m["true_y_m"].isna()).to_numpy()
+    tx = m["true_x_m"].to_numpy(dtype=np.float64)
+    ty = m["true_y_m"].to_numpy(dtype=np.float64)
+    no_truth = np.isnan(tx) | np.isnan(ty)
     if no_truth.all():
         raise InputError("the log has no ground truth; errors need true_x_m and true_y_m on "
                          "every row", path=path, column="true_x_m")
@@ -1169,37 +1201,41 @@ def errors_from_log(log: FieldLog) -> pd.DataFrame:
         raise InputError("this row has no ground truth; errors need true_x_m and true_y_m on "
                          "every row (drop rows without truth first)", path=_source(m, i, path),
                          row=int(m["row"].iloc[i]), column="true_x_m")
-    st = log.stations.set_index("station")
+    st = log.stations
+    known = pa.array(st["station"].to_numpy(dtype=object), type=pa.string())
+    codes = {}
     for column in ("station", "ref_station"):
-        ids = m[column][m[column] != ""]
-        unknown = ~ids.isin(st.index)
+        text = _text_array(m[column])
+        code = pc.index_in(text, value_set=known)
+        unknown = _cells.to_numpy(pc.and_(pc.is_null(code), pc.not_equal(text, "")))
         if unknown.any():
-            i = int(unknown.to_numpy().argmax())
-            at = int(ids.index[i])
-            raise InputError(f"station {_q(ids.iloc[i])} is not in the stations table "
+            at = int(np.argmax(unknown))
+            raise InputError(f"station {_q(m[column].iloc[at])} is not in the stations table "
                              f"{log.stations_path}", path=_source(m, at, path),
                              row=int(m["row"].iloc[at]), column=column)
+        codes[column] = _to_numpy_codes(code)
 
-    index = pd.Index(st.index.to_numpy(dtype=object))
     sx, sy = st["x_m"].to_numpy(dtype=np.float64), st["y_m"].to_numpy(dtype=np.float64)
-    sid = index.get_indexer(m["station"])
-    tdoa = (m["kind"] == "tdoa").to_numpy()
-    ref_code = np.full(len(m), -1, dtype=np.int64)
-    ref_code[tdoa] = index.get_indexer(m["ref_station"][tdoa])
-    rid = np.where(tdoa, ref_code, sid)  # any valid id where not tdoa
-    tx = m["true_x_m"].to_numpy(dtype=np.float64)
-    ty = m["true_y_m"].to_numpy(dtype=np.float64)
-    r = np.hypot(tx - sx[sid], ty - sy[sid])
-    r_ref = np.hypot(tx - sx[rid], ty - sy[rid])
-    angle = np.arctan2(ty - sy[sid], tx - sx[sid])
-    aoa = (m["kind"] == "aoa").to_numpy()
-    true_value = np.select([(m["kind"] == "toa").to_numpy(), (m["kind"] == "tof").to_numpy(),
-                            tdoa, aoa], [r, 2.0 * r, r - r_ref, angle])
+    sid = codes["station"]
+    tdoa = kind == KINDS.index("tdoa")
+    aoa = kind == KINDS.index("aoa")
+    ref_code = np.where(tdoa, codes["ref_station"], -1)
+    # each kind's geometric value, computed on its own rows only
+    dx, dy = tx - sx[sid], ty - sy[sid]
+    true_value = np.hypot(dx, dy)  # toa: r_i
+    tof = np.flatnonzero(kind == KINDS.index("tof"))
+    true_value[tof] *= 2.0
+    at = np.flatnonzero(tdoa)
+    ref = ref_code[at]
+    true_value[at] -= np.hypot(tx[at] - sx[ref], ty[at] - sy[ref])  # r_j - r_i
+    at = np.flatnonzero(aoa)
+    true_value[at] = np.arctan2(dy[at], dx[at])
     value = m["value"].to_numpy(dtype=np.float64)
     error = value - true_value
-    error[aoa] = (error[aoa] + np.pi) % (2.0 * np.pi) - np.pi
+    error[at] = (error[at] + np.pi) % (2.0 * np.pi) - np.pi
 
-    serving = _serving_stations(m, log.stations, {"station": sid, "ref_station": ref_code}, path)
+    serving = _serving_stations(m, log.stations, {"station": sid, "ref_station": ref_code}, path,
+                                kind=kind)
     role = pa.array(["neighbour", "serving"]).take(pa.array((sid == serving).astype(np.int8)))
     out = m.rename(columns={"row": "source_row", "file": "source_file"})
     out["role"] = _cells.str_series(role)
