@@ -190,10 +190,59 @@ def write_table(path: str | os.PathLike, frame) -> Path:
         raise InputError("expected an output file ending in .csv or .parquet", path=target)
     with atomic_path(target) as tmp:
         if ext == ".parquet":
-            frame.to_parquet(tmp, index=False)
+            if isinstance(frame, pd.DataFrame):  # what to_parquet(index=False) does, minus pandas
+                import pyarrow.parquet as pq
+
+                pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), tmp)
+            else:
+                frame.to_parquet(tmp, index=False)
         elif not (isinstance(frame, pd.DataFrame) and _write_csv_arrow(frame, tmp)):
             frame.to_csv(tmp, index=False)
     return target
+
+
+#: Below 2**53 every integer is a float64, so an integral float's ``repr`` is its digits + ``.0``.
+_EXACT_INTEGERS = 2.0**53
+
+
+def _float_text(x: np.ndarray) -> pa.Array:
+    """float64 cells as ``repr`` writes them (Python's shortest round trip), NaN as ``""``.
+
+    Four kinds of cells, each formatted in one vectorised call, then put back in order:
+
+    * integral values below 2**53 (not -0.0): the int64's digits and ``.0`` (exact: every such
+      integer is a float64, so no shorter decimal reads back as it);
+    * other finite values with 1e-4 <= |x| < 1e10: pyarrow's cast (the same shortest digits
+      as ``repr``, laid out the same in that range; pyarrow switches to an exponent at 1e10 and
+      below 1e-6, Python's ``repr`` at 1e16 and below 1e-4);
+    * NaN: empty;
+    * the rest (tiny, huge, infinite, -0.0): Python's ``repr``, one call per cell.
+    """
+    n = len(x)
+    with np.errstate(invalid="ignore"):
+        size = np.abs(x)
+        nan = np.isnan(x)
+        whole = (x == np.trunc(x)) & (size < _EXACT_INTEGERS) & ~((x == 0) & np.signbit(x))
+        plain = ~whole & (size >= 1e-4) & (size < 1e10)  # NaN and inf compare False
+    odd = ~(whole | plain | nan)
+    parts, places = [], []
+    for mask, make in (
+            (plain, lambda v: pc.cast(pa.array(v), pa.string())),
+            (whole, lambda v: pc.binary_join_element_wise(
+                pc.cast(pa.array(v.astype(np.int64)), pa.string()), ".0", "")),
+            (nan, lambda v: pa.repeat(pa.scalar("", pa.string()), len(v))),
+            (odd, lambda v: pa.array([repr(float(c)) for c in v], type=pa.string()))):
+        if mask.all():
+            return make(x)
+        at = np.flatnonzero(mask)
+        if at.size:
+            parts.append(make(x[at]))
+            places.append(at)
+    if not parts:
+        return pa.array([], type=pa.string())
+    order = np.empty(n, dtype=np.int64)
+    order[np.concatenate(places)] = np.arange(n, dtype=np.int64)
+    return pa.concat_arrays(parts).take(pa.array(order))
 
 
 def _csv_cells(column: pd.Series) -> pa.Array | None:
@@ -204,25 +253,11 @@ def _csv_cells(column: pd.Series) -> pa.Array | None:
     """
     dtype = column.dtype
     if dtype == np.float64:
-        x = column.to_numpy()
-        text = pc.cast(pa.array(x), pa.string())
-        with np.errstate(invalid="ignore"):
-            size = np.abs(x)
-            odd = (~np.isfinite(x) | ((size < 1e-4) & (x != 0)) | (size >= 1e16)
-                   | _cells.to_numpy(pc.match_substring(text, "e")))
-        # the same digits, laid out differently (pyarrow: 0.00001, 1.3e+11; repr: 1e-05,
-        # 130000000000.0): Python's repr for those few
-        if odd.any():
-            fixed = [repr(float(v)) if np.isfinite(v) or np.isinf(v) else "" for v in x[odd]]
-            text = pc.replace_with_mask(text, pa.array(odd), pa.array(fixed, type=pa.string()))
-        whole = ~odd & ~_cells.to_numpy(pc.match_substring(text, "."))
-        if whole.any():  # 3.0: pyarrow writes 3, repr 3.0
-            text = pc.if_else(pa.array(whole), pc.binary_join_element_wise(text, ".0", ""), text)
-        return text
+        return _float_text(column.to_numpy())
     if pd.api.types.is_integer_dtype(dtype):
         return pa.array(column)
     if pd.api.types.is_bool_dtype(dtype):
-        flags = pa.array(column.to_numpy(dtype=object, na_value=None), type=pa.bool_())
+        flags = pa.array(column, type=pa.bool_())
         return pc.if_else(flags, "True", "False").fill_null("")
     if isinstance(dtype, pd.StringDtype) or (
             isinstance(dtype, pd.CategoricalDtype) and
@@ -237,12 +272,29 @@ def _csv_cells(column: pd.Series) -> pa.Array | None:
     return None
 
 
+#: Rows per block of the CSV writer: blocks are formatted on a thread pool while the blocks
+#: before them are written, so formatting and writing overlap.
+_CSV_BLOCK_ROWS = 1 << 17
+
+
+def _csv_block(frame: pd.DataFrame, start: int, stop: int) -> pa.Table | None:
+    """Rows ``start:stop`` of ``frame`` as a table of :func:`_csv_cells` (None: not writable)."""
+    columns = []
+    for j in range(frame.shape[1]):
+        cells = _csv_cells(frame.iloc[start:stop, j])
+        if cells is None:
+            return None
+        columns.append(cells)
+    return pa.table({f"c{j}": c for j, c in enumerate(columns)})
+
+
 def _write_csv_arrow(frame: pd.DataFrame, path: Path) -> bool:
     """Write ``frame`` as ``frame.to_csv(path, index=False)`` writes it, with pyarrow's C writer.
 
-    Returns False (nothing written) when a column has another dtype, a cell would need quoting
-    (a delimiter, quote or line break in it), the frame has one column (pandas quotes an empty
-    cell there) or duplicate column names: :meth:`DataFrame.to_csv` then writes it.
+    Returns False when a column has another dtype, a cell would need quoting (a delimiter,
+    quote or line break in it), the frame has one column (pandas quotes an empty cell there) or
+    duplicate column names: :meth:`DataFrame.to_csv` then writes it (over whatever was written
+    to ``path``, a temporary file of :func:`atomic_path`).
     """
     import pyarrow.csv as pv
 
@@ -250,20 +302,26 @@ def _write_csv_arrow(frame: pd.DataFrame, path: Path) -> bool:
         return False
     from concurrent.futures import ThreadPoolExecutor
 
-    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:  # pyarrow frees the GIL
-        columns = list(pool.map(_csv_cells, (frame.iloc[:, j] for j in range(frame.shape[1]))))
-    if any(c is None for c in columns):
-        return False
     buffer = StringIO()
     csv.writer(buffer, lineterminator="\n").writerow([str(c) for c in frame.columns])
-    names = [f"c{j}" for j in range(len(columns))]
-    try:
-        with open(path, "wb") as f:
+    options = pv.WriteOptions(include_header=False, quoting_style="none")
+    n = len(frame)
+    # pyarrow and NumPy free the GIL: blocks are formatted on every core, written in order
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool, open(path, "wb") as f:
+        blocks = [pool.submit(_csv_block, frame, start, min(start + _CSV_BLOCK_ROWS, n))
+                  for start in range(0, n, _CSV_BLOCK_ROWS)]
+        try:
             f.write(buffer.getvalue().encode("utf-8"))
-            pv.write_csv(pa.table(dict(zip(names, columns, strict=True))), f,
-                         pv.WriteOptions(include_header=False, quoting_style="none"))
-    except pa.ArrowInvalid:
-        return False
+            for block in blocks:
+                table = block.result()
+                if table is None:
+                    return False
+                pv.write_csv(table, f, options)
+        except pa.ArrowInvalid:
+            return False
+        finally:
+            for block in blocks:
+                block.cancel()
     return True
 
 
