@@ -8,7 +8,9 @@ TDOAs in nanoseconds: the messy case), in CSV and Parquet:
 * ``read_measurements`` / ``read_log`` (every rule of docs/field-logs.md checked) against
   ``pandas.read_csv`` / ``pandas.read_parquet`` of the same file (no checks): target <= 5x;
 * the ``errors`` pipeline (``read_log`` + ``errors_from_log`` + ``write_table``) against the
-  pandas CSV read: target <= 5x, with a Parquet and a CSV output;
+  pandas CSV read: target <= 5x, with a Parquet and a CSV output, from the CSV and the Parquet
+  log; and the whole verb, ``toapos errors MEAS --stations ST --out OUT --quiet`` in this
+  process (``toapos.cli.main``), once per input and output;
 * peak memory is not measured here (it needs a fresh process per case; docs/field-logs.md gives
   the figures).
 
@@ -53,6 +55,7 @@ def main(quick: bool = False) -> dict:
     import pandas as pd
 
     from benchmarks._synthetic import field_log
+    from toapos.cli import main as main_cli
     from toapos.io import errors_from_log, read_log, read_measurements, write_table
 
     n = 20_000 if quick else 1_000_000
@@ -99,6 +102,14 @@ def main(quick: bool = False) -> dict:
                     case[f"errors_to_{ext}_over_pandas_csv"] = total / results["cases"].get(
                         "clean_csv", case)["pandas_read_s"]
                 case["errors_from_log_s"] = t_err
+                for ext in ("parquet", "csv"):
+                    out = tmp / f"cli_errors.{ext}"
+                    argv = ["errors", str(path), "--stations", str(st), "--out", str(out),
+                            "--quiet"]
+                    t_cli = _best(lambda argv=argv: main_cli(argv), repeats)
+                    case[f"cli_errors_to_{ext}_s"] = t_cli
+                    case[f"cli_errors_to_{ext}_over_pandas_csv"] = t_cli / results["cases"].get(
+                        "clean_csv", case)["pandas_read_s"]
             results["cases"][name] = case
     summary = {
         "read_csv_over_pandas": results["cases"]["clean_csv"]["read_log_over_pandas"],
@@ -108,6 +119,13 @@ def main(quick: bool = False) -> dict:
             results["cases"]["clean_csv"]["errors_to_parquet_over_pandas_csv"],
         "errors_csv_to_csv_over_pandas_csv":
             results["cases"]["clean_csv"]["errors_to_csv_over_pandas_csv"],
+        "errors_parquet_to_parquet_over_pandas_csv":
+            results["cases"]["clean_parquet"]["errors_to_parquet_over_pandas_csv"],
+        "errors_parquet_to_csv_over_pandas_csv":
+            results["cases"]["clean_parquet"]["errors_to_csv_over_pandas_csv"],
+        "cli_errors_over_pandas_csv": {
+            f"{name}_to_{ext}": results["cases"][name][f"cli_errors_to_{ext}_over_pandas_csv"]
+            for name in ("clean_csv", "clean_parquet") for ext in ("parquet", "csv")},
         "targets": "read <= 5x pandas; errors <= 5x a pandas CSV read",
     }
     results["summary"] = summary

@@ -55,9 +55,10 @@ def run(args: argparse.Namespace) -> int:
     note = (f" ({skipped} rss row{'s' if skipped != 1 else ''} skipped: no geometric value "
             "without a path-loss model)")
     say(args, f"wrote {len(errors)} errors to {out}" + (note if skipped else ""))
-    summary = summarize_errors(errors)
-    say(args, "error_m per role and kind [m; rad for aoa]:\n"
-         + summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    if not args.quiet:  # nobody reads the summary under --quiet: no need to compute it
+        summary = summarize_errors(errors)
+        say(args, "error_m per role and kind [m; rad for aoa]:\n"
+            + summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     return 0
 
 
