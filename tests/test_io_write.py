@@ -48,6 +48,29 @@ def test_float_text_of_one_kind_of_cell(kind):
     assert tio._float_text(x).to_pylist() == _expected(x)
 
 
+def _repeating(rng: np.random.Generator, how: str) -> np.ndarray:
+    values = np.concatenate([_nasty_floats(rng, 300), [0.0, -0.0, 0.0, np.nan, np.nan, -0.0]])
+    if how == "long runs":  # a truth position on every row of its epoch
+        return np.repeat(values, rng.integers(1, 30, values.size))
+    if how == "short runs":
+        return np.repeat(values, rng.integers(1, 3, values.size))
+    return rng.choice(values[:40], 5_000)  # few distinct values, in no order (SNRs)
+
+
+@pytest.mark.parametrize(("how", "formatted"), [("long runs", "runs"), ("short runs", "runs"),
+                                                 ("few distinct", "distinct")])
+def test_float_text_formats_each_repeated_value_once(monkeypatch, how, formatted):
+    x = _repeating(np.random.default_rng(5), how)
+    sizes = []
+    cells = tio._float_cells
+    monkeypatch.setattr(tio, "_float_cells", lambda v: sizes.append(len(v)) or cells(v))
+    assert tio._float_text(x).to_pylist() == _expected(x)
+    bits = x.view(np.int64)
+    expected = (int((bits[1:] != bits[:-1]).sum()) + 1 if formatted == "runs"
+                else len(np.unique(bits)))
+    assert sizes == [expected] and expected < 0.8 * len(x)
+
+
 def _mixed_frame(rng: np.random.Generator, n: int) -> pd.DataFrame:
     x = _nasty_floats(rng, n)
     x = x[rng.permutation(x.size)[:n]]

@@ -208,6 +208,33 @@ _EXACT_INTEGERS = 2.0**53
 def _float_text(x: np.ndarray) -> pa.Array:
     """float64 cells as ``repr`` writes them (Python's shortest round trip), NaN as ``""``.
 
+    Each distinct value is formatted once where values repeat: in runs (a truth position on
+    every row of its epoch), else when a sample of the column shows few distinct values (SNRs,
+    times).  Values are compared by their bits, so 0.0 and -0.0 stay apart.
+    """
+    n = len(x)
+    if n < 64:
+        return _float_cells(x)
+    bits = np.ascontiguousarray(x).view(np.int64)
+    change = bits[1:] != bits[:-1]
+    runs = int(change.sum()) + 1
+
+    def by_runs() -> pa.Array:  # the first value of each run, repeated
+        starts = np.concatenate([[0], np.flatnonzero(change) + 1])
+        return _float_cells(x[starts]).take(pa.array(np.concatenate([[0], np.cumsum(change)])))
+
+    if runs <= n // 8:
+        return by_runs()
+    if len(np.unique(bits[:4096])) < 1024:  # few distinct values in a sample: hash them
+        codes, distinct = pd.factorize(bits)
+        if len(distinct) < n // 4:
+            return _float_cells(distinct.view(np.float64)).take(pa.array(codes))
+    return by_runs() if runs <= 3 * n // 4 else _float_cells(x)
+
+
+def _float_cells(x: np.ndarray) -> pa.Array:
+    """float64 cells as ``repr`` writes them, NaN as ``""``, each cell formatted on its own.
+
     Four kinds of cells, each formatted in one vectorised call, then put back in order:
 
     * integral values below 2**53 (not -0.0): the int64's digits and ``.0`` (exact: every such
