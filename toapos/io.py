@@ -289,8 +289,10 @@ def _csv_cells(column: pd.Series) -> pa.Array | None:
     if isinstance(dtype, pd.StringDtype) or (
             isinstance(dtype, pd.CategoricalDtype) and
             pd.api.types.is_string_dtype(dtype.categories.dtype)):
-        return pc.cast(pa.array(column.astype(str) if isinstance(dtype, pd.CategoricalDtype)
-                                else column), pa.string()).fill_null("")
+        text = pa.array(column.astype(str) if isinstance(dtype, pd.CategoricalDtype) else column)
+        if not (pa.types.is_string(text.type) or pa.types.is_large_string(text.type)):
+            text = pc.cast(text, pa.string())  # (the writer takes large_string as it is)
+        return text.fill_null("") if text.null_count else text
     if pd.api.types.is_object_dtype(dtype):
         try:
             return pa.array(column.to_numpy(), type=pa.string()).fill_null("")
