@@ -535,3 +535,83 @@ def test_centre_of_the_1d_pass_is_a_sample_median_that_ignores_padding():
         mask[np.isin(padded, -9.0)] = False
         assert float(em.centre_1d(jnp.asarray(padded), jnp.asarray(mask))) == want
         assert float(em.centre_1d(jnp.asarray(padded), jnp.asarray(mask, float))) == want
+
+
+@pytest.mark.parametrize("d", [1, 2])
+def test_host_robust_statistics_equal_the_jitted_ones(d):
+    """The host (NumPy) median, floor, gross outliers and background of the host fits are the
+    jitted functions' values: ties, MAD = 0 and weights included."""
+    rng = np.random.default_rng(5)
+    cases = [rng.normal(size=(501, d)), rng.normal(size=(500, d)),
+             np.round(rng.normal(size=(400, d)), 0),                  # many ties
+             np.concatenate([np.zeros((300, d)), rng.normal(size=(100, d))])]  # MAD = 0
+    cases[0][:3] += 1e4                                               # gross outliers
+    for x in cases:
+        for w in (None, rng.integers(1, 4, size=len(x)).astype(float)):
+            wj = None if w is None else jnp.asarray(w)
+            assert em.host_reg_covar(x, w) == pytest.approx(
+                float(em.default_reg_covar(jnp.asarray(x), weights=wj)), rel=1e-12)
+            gross = em._gross_outliers_np(x, w)
+            np.testing.assert_array_equal(gross, np.asarray(em.gross_outliers(jnp.asarray(x),
+                                                                              wj)))
+            host = em._default_background_np(x, gross, w)
+            ref = em.default_background(jnp.asarray(x), wj)
+            for a, b in zip(host, ref, strict=True):
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14)
+
+
+def _increase_at_stop(fit):
+    trace = np.asarray(fit.objective_trace)
+    trace = trace[np.isfinite(trace)]
+    return np.diff(trace)
+
+
+def test_stopping_threshold_grows_with_the_rows():
+    """[N-57]: the default stops at the first increase below max(exp(-6), 1e-6 N); row_tol=0
+    is the thesis's absolute rule (which runs on past it), and small data keep that rule."""
+    rng = np.random.default_rng(8)
+    n = 20_000
+    x = np.where(rng.random(n) < 0.7, rng.normal(0, 3, n), rng.normal(5, 6, n))
+    fit = fit_mixture(x, 2, seed=0, outliers=None, max_iter=500)
+    thesis = fit_mixture(x, 2, seed=0, outliers=None, max_iter=500, row_tol=0.0)
+    tol = max(em.THESIS_TOL, 1e-6 * n)
+    inc = _increase_at_stop(fit)
+    assert fit.converged and inc[-1] < tol and np.all(inc[:-1] >= tol)
+    assert thesis.num_iterations > fit.num_iterations
+    inc0 = _increase_at_stop(thesis)
+    assert thesis.converged and inc0[-1] < em.THESIS_TOL and np.all(inc0[:-1] >= em.THESIS_TOL)
+    assert thesis.log_likelihood >= fit.log_likelihood
+    assert thesis.log_likelihood - fit.log_likelihood < 1e-6 * n * 100   # 100 * the threshold
+    small = x[:2000]                                                    # below 2,479 rows
+    a = fit_mixture(small, 2, seed=0, outliers=None)
+    b = fit_mixture(small, 2, seed=0, outliers=None, row_tol=0.0)
+    assert a.num_iterations == b.num_iterations and a.log_likelihood == b.log_likelihood
+
+
+def test_large_fit_starts_from_a_subsample_and_keeps_rare_outliers():
+    """[N-58]: from 65,536 rows the restarts run on 32,768 rows and the best continues on all;
+    EM's ascent from the subsample's start, a likelihood at least scikit-learn's converged
+    one, and a few gross outliers (absent from the subsample's fit) still go to the
+    background."""
+    rng = np.random.default_rng(9)
+    n = em.LARGE_ROWS + 4000
+    x = np.where(rng.random(n) < 0.6, rng.normal(0, 3, n), rng.normal(20, 8, n))
+    x[rng.choice(n, 6, replace=False)] = 3e5                         # a counter wrap, 6 rows
+    fit = fit_mixture(x, 2, seed=0)
+    sub = fit.info["subsample"]
+    assert sub["rows"] == em.SUBSAMPLE_ROWS and len(sub["restart_log_likelihoods"]) == 4
+    assert len(fit.info["restart_log_likelihoods"]) == 1
+    assert fit.background.weight == pytest.approx(6 / n, rel=0.05)
+    assert fit_mixture(x, 2, seed=0).log_likelihood == fit.log_likelihood   # deterministic
+    inliers = x[x < 1e5]
+    gm = GaussianMixture(2, tol=1e-6, max_iter=1000, random_state=0).fit(inliers[:, None])
+    plain = fit_mixture(inliers, 2, seed=0, outliers=None)
+    assert "subsample" in plain.info
+    assert plain.log_likelihood >= gm.score(inliers[:, None]) * len(inliers) - 1e-6
+    trace = _increase_at_stop(plain)
+    assert np.all(trace >= -1e-7 * len(inliers))                     # EM never goes down
+    full = fit_mixture(inliers, 2, seed=0, outliers=None, start_rows=0)
+    assert "subsample" not in full.info and len(full.info["restart_log_likelihoods"]) == 4
+    np.testing.assert_allclose(np.sort(plain.means[:, 0]), np.sort(full.means[:, 0]), atol=0.05)
+    with pytest.raises(ValueError, match="start_rows"):
+        fit_mixture(inliers, 2, start_rows=-1)

@@ -120,7 +120,7 @@ def pool_slots(num_problems: int, size: int) -> int:
 def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
                  num_restarts: int = 4, init: str = "mixed", max_iter: int = 100,
                  tol: float = em.THESIS_TOL, reg_covar: Array | None = None,
-                 outliers: bool = True, pool: int | None = None):
+                 outliers: bool = True, pool: int | None = None, row_tol: float = 0.0):
     """EM with restarts for a batch of padded groups through one work queue (eqs. 6.7-6.11).
 
     Every (group, restart) pair is one problem; the starts are those of
@@ -143,6 +143,8 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
         outliers: fit each group's uniform outlier background
             (:func:`toapos.inference.em.default_background`, [N-36]) beside the K components.
         pool: slots of the work queue (static; default :func:`pool_slots`).
+        row_tol: per-row part of each group's threshold ``max(tol, row_tol * n_g)``
+            (:func:`toapos.inference.em.stopping_tol`, [N-57]).
 
     Returns:
         ``(best, restart_objectives, log_likelihood, reg_covar, gross)``: the best
@@ -181,8 +183,9 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
             return (p, b), obj, ok
 
     slots = pool_slots(num_groups * r, size) if pool is None else int(pool)
+    tols = em.stopping_tol(tol, row_tol, jnp.sum(weights.astype(x.dtype), axis=1))
     runs = em.iterate_pool(step, data, theta0, jnp.repeat(jnp.arange(num_groups), r),
-                           max_iter=max_iter, tol=tol, pool=slots)
+                           max_iter=max_iter, tol=tols, pool=slots)
     runs = jax.tree.map(lambda a: a.reshape((num_groups, r) + a.shape[1:]), runs)
     runs = jax.vmap(jax.vmap(em.settle_background, (0, None, None)))(runs, x, weights)
     best, _ = jax.vmap(em.select_best)(runs)
@@ -209,8 +212,12 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
                   num_restarts: int | None = None, init: str | None = None,
                   max_iter: int | None = None, tol: float | None = None,
                   reg_covar: float | None = None, outliers: str | None = "uniform",
-                  tick=None) -> list[dict]:
+                  tick=None, row_tol: float | None = None) -> list[dict]:
     """Fit one K-component mixture by EM to each of many groups, batched by bucket size.
+
+    Groups of at least :data:`toapos.inference.em.LARGE_ROWS` rows are fitted one by one by
+    :func:`toapos.inference.em.fit_mixture_em` (restarts on a subsample, [N-58]), as
+    ``fit_mixture`` fits them; all other groups in batches.
 
     Args:
         groups: ``(n_g, D)`` float arrays (the same D for all).
@@ -222,6 +229,7 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             [N-36]; a group with too few inliers, or whose fitted background leaves fewer inliers
             than the J(k) parameters, gets the ``error`` ``fit_mixture`` raises.
         tick: called with the number of groups done after each batch (a progress bar).
+        row_tol: per-row part of the stopping threshold (default 1e-6, [N-57]).
 
     Returns:
         One dict per group, in order: the fit (``weights (K,)``, ``means (K, D)``,
@@ -247,7 +255,13 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
     options = {"num_components": k, "num_restarts": 4 if num_restarts is None else int(
         num_restarts), "init": "mixed" if init is None else init,
         "max_iter": 100 if max_iter is None else int(max_iter),
-        "tol": em.THESIS_TOL if tol is None else float(tol), "outliers": outliers is not None}
+        "tol": em.THESIS_TOL if tol is None else float(tol), "outliers": outliers is not None,
+        "row_tol": em.ROW_TOL if row_tol is None else float(row_tol)}
+    for size in [s for s in valid if s >= em.LARGE_ROWS]:
+        for i in valid.pop(size):
+            out[i] = _large_group(groups[i], seed, reg_covar, outliers, options)
+            if tick is not None:
+                tick(1)
     for size, members in merge_buckets(valid).items():
         per_call = batch_groups(size)
         for start in range(0, len(members), per_call):
@@ -291,6 +305,31 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             if tick is not None:
                 tick(len(ids))
     return out
+
+
+def _large_group(x: np.ndarray, seed: int, reg_covar, outliers, options: dict) -> dict:
+    """The result dict of :func:`fit_em_groups` for one group fitted by ``fit_mixture_em``."""
+    if len(x) < em.LARGE_ROWS:  # only groups the subsample start applies to come here
+        raise ValueError(f"a group of {len(x)} rows is not a large group")
+    try:
+        fit = em.fit_mixture_em(x, options["num_components"], seed=seed,
+                                max_iter=options["max_iter"], tol=options["tol"],
+                                num_restarts=options["num_restarts"], init=options["init"],
+                                reg_covar=reg_covar, outliers=outliers,
+                                row_tol=options["row_tol"])
+    except ValueError as err:
+        return {"error": str(err)}
+    rec = {"weights": fit.weights, "means": fit.means, "covariances": fit.covariances,
+           "log_likelihood": float(fit.log_likelihood),
+           "num_iterations": int(fit.num_iterations), "converged": bool(fit.converged),
+           "reg_covar": float(fit.info["reg_covar"]),
+           "restart_log_likelihoods": list(fit.info["restart_log_likelihoods"]),
+           "seconds": float(fit.seconds)}
+    if outliers is not None:
+        bg = fit.background
+        rec["background"] = (float(bg.weight), np.asarray(bg.low), np.asarray(bg.high))
+        rec["num_gross_outliers"] = int(fit.info["num_gross_outliers"])
+    return rec
 
 
 def _pad_components(p, k_max: int):
@@ -346,17 +385,20 @@ def fit_em_orders_batch(key: Array, x: Array, weights: Array, reg_covar: Array, 
 def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray | None = None,
                   num_restarts: int | None = None, init: str | None = None,
                   max_iter: int | None = None, tol: float | None = None,
-                  reg_covar: float | None = None, outliers: str | None = "uniform") -> list:
+                  reg_covar: float | None = None, outliers: str | None = "uniform",
+                  row_tol: float | None = None) -> list:
     """EM fits of k = each of ``orders`` components to ``x``, all in one compiled call.
 
     Each fit is the one ``fit_mixture(x, k, method="em", seed=seed, weights=weights)`` gives
-    (same starts, same iteration; tested to 1e-8).
+    (same starts, same iteration; tested to 1e-8).  Data of at least
+    :data:`toapos.inference.em.LARGE_ROWS` rows are fitted order by order by ``fit_mixture``'s
+    own path (restarts on a subsample, [N-58]).
 
     Args:
         x: ``(N, D)`` validated float data (:func:`~toapos.inference.fit_result.validate_data`
             for max(orders)); weights: ``(N,)`` positive frequency weights or None.
         orders: increasing component counts.
-        seed, num_restarts, init, max_iter, tol, reg_covar, outliers: as
+        seed, num_restarts, init, max_iter, tol, reg_covar, outliers, row_tol: as
             :func:`toapos.fit_mixture` (``outliers`` ``"uniform"`` or None [N-36]).
 
     Returns:
@@ -375,24 +417,32 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
     t0 = time.perf_counter()
     x = np.asarray(x, dtype=float)
     n, d = x.shape
+    row_tol = em.ROW_TOL if row_tol is None else float(row_tol)
+    if n >= em.LARGE_ROWS:
+        return [check_finite_fit(em.fit_mixture_em(
+            x, k, seed=seed, max_iter=max_iter, tol=tol, num_restarts=num_restarts, init=init,
+            reg_covar=reg_covar, weights=weights, outliers=outliers, row_tol=row_tol))
+            for k in orders]
     num_gross = 0
     for k in sorted(set(orders)):  # the checks of fit_mixture, smallest order first
         _, num_gross = em.prepare_background(x, k, outliers, weights)
     size = bucket_size(n) if n <= _ORDERS_BUCKET_ROWS else n
     xp = np.zeros((size, d))
     xp[:n] = x
-    wp = np.zeros(size)
-    wp[:n] = 1.0 if weights is None else np.asarray(weights, dtype=float)
+    if weights is None:  # a boolean mask: the 1-D pass's one log per run of points [N-42]
+        wp = np.arange(size) < n
+    else:
+        wp = np.zeros(size)
+        wp[:n] = np.asarray(weights, dtype=float)
     xj, wj = jnp.asarray(xp), jnp.asarray(wp)
-    reg = em._default_reg_covar_jit(xj, weights=wj) if reg_covar is None \
-        else jnp.asarray(float(reg_covar))
+    reg = jnp.asarray(em.host_reg_covar(x, weights) if reg_covar is None else float(reg_covar))
     init = "mixed" if init is None else init
     tol = em.THESIS_TOL if tol is None else float(tol)
     best, objectives = jax.device_get(fit_em_orders_batch(
         jax.random.PRNGKey(seed), xj, wj, reg, orders=orders,
         num_restarts=4 if num_restarts is None else int(num_restarts), init=init,
-        max_iter=100 if max_iter is None else int(max_iter), tol=tol,
-        outliers=outliers is not None))
+        max_iter=100 if max_iter is None else int(max_iter),
+        tol=em.stopping_tol(tol, row_tol, float(np.sum(wp))), outliers=outliers is not None))
     seconds = (time.perf_counter() - t0) / len(orders)
     fits = []
     for o, k in enumerate(orders):
@@ -402,7 +452,8 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
         res = res._replace(params=MixtureParams(res.params.weights[:k], res.params.means[:k],
                                                 res.params.covariances[:k]))
         info = {"restart_log_likelihoods": objectives[o].tolist(), "reg_covar": float(reg),
-                "init": init, "tol": tol, "outliers": outliers, "num_gross_outliers": num_gross}
+                "init": init, "tol": tol, "row_tol": row_tol, "outliers": outliers,
+                "num_gross_outliers": num_gross}
         fit = em.check_background_share(em.result_to_fit("em", res, x, seconds, info, weights))
         warn_collapsed(fit.covariances, fit.weights, fit.num_samples, float(reg), "em")
         fits.append(check_finite_fit(fit))

@@ -57,7 +57,12 @@ iteration as ``e_step`` + ``m_step`` (tested to round-off).
 
 Stopping rule (thesis Sec. 6.2.1): stop after iteration j when ``l_j - l_{j-1} < tol`` (the signed
 increase, not its absolute value) with ``tol = exp(-6)`` as printed [A-28], or after ``max_iter``
-(100) iterations; both configurable.
+(100) iterations; both configurable.  :func:`toapos.fit_mixture` (and the grouped and
+model-order fits that equal it) uses ``max(tol, row_tol * N)`` with ``row_tol = 1e-6`` per row
+(:func:`stopping_tol`, [N-57]): the thesis's threshold up to N = 2,479 rows, a per-row one beyond
+(an absolute 2.5e-3 nats on 10^6 rows never fires).  Beyond :data:`LARGE_ROWS` rows its restarts
+run on a random subsample and only the best continues on all rows (:func:`fit_mixture_em`,
+[N-58]).
 
 Regularisation: ``reg_covar`` is added to the diagonal of every covariance in the M-step.  It is an
 absolute value in data units squared; :func:`default_reg_covar` gives the default used by
@@ -97,9 +102,13 @@ __all__ = [
     "EMResult",
     "GROSS_OUTLIER_SDS",
     "OUTLIER_MODELS",
+    "LARGE_ROWS",
+    "ROW_TOL",
+    "SUBSAMPLE_ROWS",
     "THESIS_TOL",
     "check_background_share",
     "centre_1d",
+    "continue_em",
     "count_gross_outliers",
     "default_background",
     "default_reg_covar",
@@ -111,6 +120,7 @@ __all__ = [
     "fit_em",
     "fit_mixture_em",
     "gross_outliers",
+    "host_reg_covar",
     "init_kmeans_plus_plus",
     "init_thesis_random",
     "iterate",
@@ -126,12 +136,33 @@ __all__ = [
     "segment_length",
     "select_best",
     "settle_background",
+    "stopping_tol",
+    "subsample_rows",
     "trajectory",
     "weighted_median",
 ]
 
 THESIS_TOL = math.exp(-6.0)
 """The thesis's stopping threshold exp(-6) ~ 2.48e-3 on the log-likelihood increase [A-28]."""
+
+ROW_TOL = 1e-6
+"""Per-row part of the stopping threshold of :func:`fit_mixture_em`: ``max(tol, ROW_TOL * N)``
+[N-57] (scikit-learn's rule at ``tol=1e-6``; the thesis's exp(-6) up to N = 2,479 rows)."""
+
+LARGE_ROWS = 1 << 16
+"""From this many rows (sum of the weights) :func:`fit_mixture_em` runs its restarts on a
+subsample of :data:`SUBSAMPLE_ROWS` rows and continues only the best on all rows [N-58]."""
+
+SUBSAMPLE_ROWS = 1 << 15
+"""Rows of the random subsample the restarts of a large fit run on [N-58]."""
+
+
+def stopping_tol(tol, row_tol, total):
+    """The stopping threshold ``max(tol, row_tol * total)`` on the objective increase [N-57].
+
+    ``total`` is the number of rows (the sum of the weights); ``row_tol = 0`` is the thesis's
+    absolute rule [A-28].  Works on floats and traced arrays."""
+    return jnp.maximum(tol, row_tol * total)
 
 GROSS_OUTLIER_SDS = 50.0
 """Rows farther than this many robust sd from the median are gross outliers [N-36]."""
@@ -767,7 +798,8 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
             ``(x, weights)``).
         theta0: pytree of starts with a leading axis P.
         problem_data: ``(P,)`` int, the data set of each problem.
-        max_iter, tol: as :func:`iterate` (static max_iter).
+        max_iter, tol: as :func:`iterate` (static max_iter); ``tol`` may also be ``(G,)``, one
+            threshold per data set.
         pool: number of slots (static; default P, i.e. no queue: each problem has its slot and
             only the tail stages apply).
         tail: the smallest batch of stragglers (static).
@@ -779,12 +811,14 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
     slots = num if pool is None else max(1, min(int(pool), num))
     take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
     start = jax.vmap(lambda th: _loop_start(th, max_iter))
-    body = jax.vmap(lambda d, st: _loop_body(lambda th: step(d, th), max_iter, tol)(st))
+    tols = jnp.broadcast_to(jnp.asarray(tol), (jax.tree.leaves(data)[0].shape[0],))
+    body = jax.vmap(lambda d, t, st: _loop_body(lambda th: step(d, th), max_iter, t)(st))
 
     def advance(carry):
         slot, state, nxt, out = carry
         running = ~state[-1]
-        moved = body(take(data, problem_data[jnp.minimum(slot, num - 1)]), state)
+        group = problem_data[jnp.minimum(slot, num - 1)]
+        moved = body(take(data, group), tols[group], state)
         state = jax.tree.map(lambda a, b: jnp.where(
             running.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), moved, state)
         fin = running & state[-1]
@@ -1040,6 +1074,7 @@ def fit_em(
     reg_covar: Array | float = 0.0,
     weights: Array | None = None,
     background: UniformBackground | None = None,
+    row_tol: float = 0.0,
 ) -> tuple[EMResult, EMResult]:
     """EM with restarts run in parallel (``vmap``); the best log-likelihood is kept.
 
@@ -1055,6 +1090,8 @@ def fit_em(
         weights: ``(N,)`` frequency weights (None = ones; zero rows are padding).
         background: initial outlier background (e.g. :func:`default_background`), or None.
             With one, the starts ignore gross outliers (:func:`init_weights`).
+        row_tol: per-row part of the threshold, ``max(tol, row_tol * N)`` (:func:`stopping_tol`,
+            [N-57]; 0, the default here, is the thesis's rule).
 
     Returns:
         ``(best, all_restarts)``: the best :class:`EMResult` and the batched results.
@@ -1062,6 +1099,7 @@ def fit_em(
     x = _as_2d(x)
     inits = _init_batch(key, x, num_components, num_restarts, init,
                         init_weights(x, weights, background))
+    tol = stopping_tol(tol, row_tol, jnp.sum(_row_weights(x, weights)))
     runs = jax.vmap(
         lambda p: settle_background(run_em(x, p, max_iter=max_iter, tol=tol,
                                            reg_covar=reg_covar, weights=weights,
@@ -1083,9 +1121,6 @@ _fit_em_jit = jax.jit(
 # The host fitters' set-up and finishing steps, each one compiled program: run eagerly, every
 # primitive of them would compile on its own for each new data shape (~90 small programs per
 # fit, as long as the fit's own compilation on a short run).
-_gross_outliers_jit = jax.jit(gross_outliers)
-_default_background_jit = jax.jit(default_background)
-_default_reg_covar_jit = jax.jit(default_reg_covar)
 _log_likelihood_jit = jax.jit(log_likelihood)
 _init_weights_jit = jax.jit(init_weights)
 
@@ -1127,11 +1162,62 @@ OUTLIER_MODELS = ("uniform", None)
 """``outliers=`` of the host fitters: the uniform background [N-36], or none."""
 
 
+def _median_np(x2: np.ndarray, w: np.ndarray | None) -> np.ndarray:
+    """:func:`weighted_median` per column in NumPy (the same order statistic): a selection in
+    O(N) without weights; XLA's sort of 10^6 rows costs a fraction of a second on the CPU."""
+    if w is None:
+        k = (x2.shape[0] - 1) // 2
+        return np.partition(x2, k, axis=0)[k]
+    order = np.argsort(x2, axis=0, kind="stable")
+    cw = np.cumsum(w[order], axis=0)
+    idx = np.argmax(cw >= 0.5 * cw[-1], axis=0)
+    return np.take_along_axis(x2, order, axis=0)[idx, np.arange(x2.shape[1])]
+
+
+def _robust_np(x, weights=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Host versions of the median and :func:`robust_scale`: ``(x2, median, scale, weights)``."""
+    x2 = np.asarray(x, dtype=float)
+    x2 = x2[:, None] if x2.ndim == 1 else x2
+    w = None if weights is None else np.asarray(weights, dtype=float)
+    med = _median_np(x2, w)
+    dev = np.abs(x2 - med)
+    mad = 1.4826 * _median_np(dev, w)
+    mean_abs = 1.2533 * (dev.mean(axis=0) if w is None else (w @ dev) / w.sum())
+    return x2, med, np.where(mad > 0, mad, mean_abs), w
+
+
+def _gross_outliers_np(x, weights=None) -> np.ndarray:
+    """:func:`gross_outliers` on the host (the same rows)."""
+    x2, med, scale, w = _robust_np(x, weights)
+    far = np.any(np.abs(x2 - med) > GROSS_OUTLIER_SDS * scale, axis=1)
+    return far if w is None else far & (w > 0)
+
+
+def _default_background_np(x, gross: np.ndarray, weights=None) -> UniformBackground:
+    """:func:`default_background` on the host, from the rows' :func:`gross_outliers`."""
+    x2 = np.asarray(x, dtype=float)
+    x2 = x2[:, None] if x2.ndim == 1 else x2
+    w = np.ones(x2.shape[0]) if weights is None else np.asarray(weights, dtype=float)
+    pos = w > 0
+    lo, hi = x2[pos].min(axis=0), x2[pos].max(axis=0)
+    pad = BACKGROUND_PAD * (hi - lo)
+    w0 = np.clip(np.sum(w[gross]) / np.sum(w), MIN_BACKGROUND_WEIGHT, 0.5)
+    dtype = jnp.asarray(x2[:1]).dtype
+    if x2.shape[1] == 1:
+        lo, hi, pad = lo[0], hi[0], pad[0]
+    return UniformBackground(jnp.asarray(w0, dtype), jnp.asarray(lo - pad, dtype),
+                             jnp.asarray(hi + pad, dtype))
+
+
+def host_reg_covar(x, weights=None, scale: float = 1e-6):
+    """:func:`default_reg_covar` computed on the host (NumPy; the same value) [N-25]."""
+    _, _, s, _ = _robust_np(x, weights)
+    return scale * float(np.mean(s ** 2))
+
+
 def count_gross_outliers(x, weights=None) -> int:
     """Number of rows farther than 50 robust sd from the median (:func:`gross_outliers`)."""
-    xj = jnp.asarray(x)
-    return int(np.sum(np.asarray(_gross_outliers_jit(xj, None if weights is None
-                                                     else jnp.asarray(weights, xj.dtype)))))
+    return int(np.sum(_gross_outliers_np(x, weights)))
 
 
 def background_data_error(n: int, num_inliers: int, num_distinct: int, num_components: int,
@@ -1161,16 +1247,14 @@ def prepare_background(x, num_components: int, outliers, weights=None):
         raise ValueError(f"outliers must be 'uniform' or None, got {outliers!r}")
     if outliers is None:
         return None, 0
-    xj = jnp.asarray(x)
-    wj = None if weights is None else jnp.asarray(weights, xj.dtype)
-    gross = np.asarray(_gross_outliers_jit(xj, wj))
+    gross = _gross_outliers_np(x, weights)
     inliers = np.asarray(x)[~gross]
     n, d = np.asarray(x).shape
     message = background_data_error(n, len(inliers), num_distinct_rows(inliers),
                                     num_components, d)
     if message:
         raise ValueError(message)
-    return _default_background_jit(xj, wj), int(gross.sum())
+    return _default_background_np(x, gross, weights), int(gross.sum())
 
 
 def background_share_error(method: str, weight: float, num_samples: float, num_components: int,
@@ -1196,40 +1280,93 @@ def check_background_share(fit: MixtureFit) -> MixtureFit:
     return fit
 
 
+def continue_em(x: Array, params: MixtureParams, background: UniformBackground | None,
+                background0: UniformBackground | None = None, *, max_iter: int = 100,
+                tol: float = THESIS_TOL, row_tol: float = 0.0, reg_covar: Array | float = 0.0,
+                weights: Array | None = None) -> EMResult:
+    """Algorithm 5 from a fit's parameters (e.g. a subsample's, [N-58]), background settled.
+
+    A background weight of 0 (the subsample's likelihood preferred none: its few gross
+    outliers may all be missing from it) restarts at ``background0``'s weight, so the full
+    data decide again; :func:`settle_background` runs at the end as in :func:`fit_em`.
+    Pure; ``max_iter`` static.
+    """
+    x = _as_2d(x)
+    if background is not None and background0 is not None:
+        background = background._replace(weight=jnp.where(
+            background.weight > 0, background.weight, background0.weight))
+    tol = stopping_tol(tol, row_tol, jnp.sum(_row_weights(x, weights)))
+    return settle_background(run_em(x, params, max_iter=max_iter, tol=tol, reg_covar=reg_covar,
+                                    weights=weights, background=background), x, weights)
+
+
+_continue_em_jit = jax.jit(continue_em, static_argnames=("max_iter",))
+
+
+def subsample_rows(num_rows: int, size: int, seed: int) -> np.ndarray:
+    """Sorted indices of ``size`` distinct rows out of ``num_rows``, drawn with ``seed`` [N-58]."""
+    return np.sort(np.random.default_rng(seed).choice(num_rows, size=size, replace=False))
+
+
 def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=None,
                    num_restarts=None, init=None, reg_covar=None, weights=None,
-                   outliers="uniform") -> MixtureFit:
+                   outliers="uniform", row_tol=None, start_rows=None) -> MixtureFit:
     """EM behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data and weights).
 
-    Defaults: 4 restarts (``init="mixed"``), ``max_iter=100``, ``tol=exp(-6)`` [A-28],
+    Defaults: 4 restarts (``init="mixed"``), ``max_iter=100``, the threshold
+    ``max(tol, row_tol * N)`` with ``tol=exp(-6)`` [A-28] and ``row_tol=1e-6`` [N-57],
     ``reg_covar`` = :func:`default_reg_covar` (MAD-based) [N-25], the uniform outlier background
-    (:func:`default_background`, [N-36]; ``outliers=None`` fits without one).
+    (:func:`default_background`, [N-36]; ``outliers=None`` fits without one).  With at least
+    :data:`LARGE_ROWS` rows the restarts run on a random subsample of ``start_rows``
+    (default :data:`SUBSAMPLE_ROWS`) rows and the best continues on all rows
+    (:func:`continue_em`) [N-58]; ``start_rows=0`` runs them on all rows.  The floor, the
+    background's range and the gross outliers always come from all rows.
     """
     t0 = time.perf_counter()
     xj = jnp.asarray(x)
     wj = None if weights is None else jnp.asarray(weights, xj.dtype)
     background, num_gross = prepare_background(x, num_components, outliers, weights)
-    reg = _default_reg_covar_jit(xj, weights=wj) if reg_covar is None \
-        else jnp.asarray(reg_covar, xj.dtype)
+    reg = jnp.asarray(host_reg_covar(x, weights) if reg_covar is None else reg_covar, xj.dtype)
     init = "mixed" if init is None else init
     tol = THESIS_TOL if tol is None else float(tol)
-    best, runs = _fit_em_jit(
-        jax.random.PRNGKey(seed), xj, num_components=num_components,
-        num_restarts=4 if num_restarts is None else int(num_restarts), init=init,
-        max_iter=100 if max_iter is None else int(max_iter), tol=tol, reg_covar=reg,
-        weights=wj, background=background,
-    )
+    row_tol = ROW_TOL if row_tol is None else float(row_tol)
+    start_rows = SUBSAMPLE_ROWS if start_rows is None else int(start_rows)
+    if start_rows < 0:
+        raise ValueError(f"start_rows must be >= 0, got {start_rows}")
+    max_iter = 100 if max_iter is None else int(max_iter)
+    options = {"num_components": num_components, "init": init, "max_iter": max_iter,
+               "num_restarts": 4 if num_restarts is None else int(num_restarts), "tol": tol,
+               "reg_covar": reg, "row_tol": row_tol}
+    large = 0 < start_rows < xj.shape[0] and xj.shape[0] >= LARGE_ROWS
+    info: dict = {}
+    if large:
+        rows = jnp.asarray(subsample_rows(xj.shape[0], start_rows, seed))
+        start, runs = _fit_em_jit(jax.random.PRNGKey(seed), xj[rows], **options,
+                                  weights=None if wj is None else wj[rows],
+                                  background=background)
+        best = _continue_em_jit(xj, start.params, start.background, background,
+                                max_iter=max_iter, tol=tol, row_tol=row_tol, reg_covar=reg,
+                                weights=wj)
+        info["subsample"] = {"rows": start_rows, "num_iterations": int(start.num_iterations),
+                             "restart_log_likelihoods": np.asarray(runs.objective).tolist()}
+        restarts = [float(best.objective)]
+    else:
+        best, runs = _fit_em_jit(jax.random.PRNGKey(seed), xj, **options, weights=wj,
+                                 background=background)
+        restarts = np.asarray(runs.objective).tolist()
     jax.block_until_ready(best)
     seconds = time.perf_counter() - t0
     if not bool(best.ok):
         raise ValueError("em: every restart produced a non-finite log-likelihood")
     info = {
-        "restart_log_likelihoods": np.asarray(runs.objective).tolist(),
+        "restart_log_likelihoods": restarts,
         "reg_covar": float(reg),
         "init": init,
         "tol": tol,
+        "row_tol": row_tol,
         "outliers": outliers,
         "num_gross_outliers": num_gross,
+        **info,
     }
     fit = check_background_share(result_to_fit("em", best, x, seconds, info, weights))
     warn_collapsed(fit.covariances, fit.weights, fit.num_samples, float(reg), "em")

@@ -73,7 +73,7 @@ class Backend:
 
 _EMQB = ("seed", "max_iter", "tol", "num_restarts", "init", "reg_covar", "weights", "outliers")
 BACKENDS: dict[str, Backend] = {
-    "em": Backend("toapos.inference.em", "fit_mixture_em", _EMQB),
+    "em": Backend("toapos.inference.em", "fit_mixture_em", (*_EMQB, "row_tol", "start_rows")),
     "qb": Backend("toapos.inference.quasi_bayes", "fit_mixture_qb", (*_EMQB, "prior", "a_rule")),
     "gibbs": Backend("toapos.inference.gibbs", "fit_mixture_gibbs",
                      ("seed", "prior", "num_warmup", "num_samples", "num_chains",
@@ -107,6 +107,8 @@ def fit_mixture(
     a_rule: str = "K",
     weights=None,
     outliers: str | None = "uniform",
+    row_tol: float | None = None,
+    start_rows: int | None = None,
 ) -> MixtureFit:
     """Fit a K-component Gaussian mixture by ``em``, ``gibbs``, ``qb`` or ``nuts``.
 
@@ -142,6 +144,11 @@ def fit_mixture(
         outliers: ``"uniform"`` (default): a uniform outlier background over the data range
             (a box for D > 1) beside the K Gaussian components, in every method (EM/QB fit w0,
             Gibbs/NUTS sample it; ``MixtureFit.background``) [N-36]; None: the plain mixture.
+        row_tol: EM: per-row part of the stopping threshold ``max(tol, row_tol * N)`` (default
+            1e-6 [N-57]; 0 is the thesis's absolute rule).
+        start_rows: EM with at least 65,536 rows: the restarts run on a random subsample of
+            this many rows (default 32,768), the best continues on all rows [N-58]; 0 runs
+            them on all rows.
 
     Returns:
         :class:`MixtureFit`.
@@ -167,6 +174,6 @@ def fit_mixture(
                "prior": prior, "num_warmup": num_warmup, "num_samples": num_samples,
                "num_chains": num_chains, "init": init, "reg_covar": reg_covar,
                "point_estimate": point_estimate, "a_rule": a_rule, "weights": w,
-               "outliers": outliers}
+               "outliers": outliers, "row_tol": row_tol, "start_rows": start_rows}
     fit = backend.fit(x, int(num_components), **{name: options[name] for name in backend.options})
     return check_finite_fit(check_background_share(fit))
