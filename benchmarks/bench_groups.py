@@ -14,6 +14,11 @@ scikit-learn's (minus 1e-6 relative).  The same for the realistic case: 2,000 ce
 sizes (log-normal, 20 to 5,000 rows: a few busy cells, many quiet ones), local engine against the
 scikit-learn loop.
 
+The same fits as a user runs them (``toapos fit DIR --group-by cell``, fresh processes): the
+local and the dask engine, each a first run that fills a new persistent compilation cache and a
+second that loads from it, and two jobs against an existing two-worker cluster
+(``--scheduler``), each against the same scikit-learn loop.
+
 Model orders (``toapos select``, k = 1..10 on one cell of 2,000 rows): every order in one
 compiled call (:func:`toapos.inference.batched.fit_em_orders`) against one ``fit_mixture`` per k
 (what ``select`` did before, compilation included: each k is a new shape) and against a
@@ -147,6 +152,9 @@ def main(quick: bool = False) -> dict:
         t0 = time.perf_counter()
         dask = fit_groups(d, "cell", num_components=2, engine="dask", workers=2)
         t_dask = time.perf_counter() - t0
+        cli = _cli_runs(d, Path(tmp))
+        results["cli"] = {name: {"first_s": a, "second_s": b, "sklearn_over_second": t_sk / b}
+                          for name, (a, b) in cli.items()}
     same = all(dask.records[k][f] == r[f] for k, r in local.records.items()
                for f in ("weights", "means", "covariances", "log_likelihood"))
     ll = pd.Series({k: r["log_likelihood"] for k, r in local.records.items()})
@@ -168,11 +176,58 @@ def main(quick: bool = False) -> dict:
         results["uneven"]["share_loglik_at_least_sklearn"]
     for key in ("per_k_over_one_call", "sklearn_over_one_call", "grouped_sklearn_over_select"):
         summary[f"select_{key}"] = results["orders"][key]
+    for name, rec in results["cli"].items():
+        summary[f"cli_{name}_sklearn_over_second_run"] = rec["sklearn_over_second"]
     summary["targets"] = ("dask >= 5x the sklearn loop (aim 20x), identical to local; local "
                           "faster than the loop; select: one call for all k")
     results["summary"] = summary
     write_result("groups", results)
     return summary
+
+
+def _cli_runs(d: Path, out_dir: Path) -> dict:
+    """``toapos fit DIR --group-by cell`` as a user runs it, each in a fresh process: the local
+    and the dask engine (``--workers 2``), each twice with one new persistent compilation cache
+    (the first run compiles and fills it, the second loads from it), and twice against an
+    existing two-worker cluster (``--scheduler``; the second job finds its programs already in
+    the workers).  Wall seconds, interpreter and imports included."""
+    import os
+    import subprocess
+    import sys
+
+    from distributed import LocalCluster
+
+    def run(args, env):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "toapos", "fit", str(d), "--group-by", "cell",
+                        "--components", "2", "--quiet", *args], check=True, env=env,
+                       stdout=subprocess.DEVNULL)
+        return time.perf_counter() - t0
+
+    out: dict = {}
+    for name, extra in (("local", []), ("dask_workers_2", ["--engine", "dask", "--workers",
+                                                           "2"])):
+        env = {**os.environ, "TOAPOS_CACHE_DIR": str(out_dir / f"cache-{name}")}
+        out[name] = [run([*extra, "--out", str(out_dir / f"{name}-{i}.parquet")], env)
+                     for i in range(2)]
+    env = {**os.environ, "TOAPOS_CACHE_DIR": str(out_dir / "cache-scheduler")}
+    saved = dict(os.environ)
+    os.environ.update(env)  # the cluster's workers inherit the cache settings
+    os.environ.update({"JAX_COMPILATION_CACHE_DIR": env["TOAPOS_CACHE_DIR"],
+                       "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+                       "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1",
+                       "JAX_ENABLE_X64": "1"})
+    try:
+        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                          dashboard_address=None) as cluster:
+            out["dask_scheduler"] = [run(["--engine", "dask", "--scheduler",
+                                          cluster.scheduler_address, "--out",
+                                          str(out_dir / f"sched-{i}.parquet")], env)
+                                     for i in range(2)]
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+    return out
 
 
 def memory_rule(quick: bool = False) -> dict:

@@ -582,6 +582,8 @@ def test_stopping_threshold_grows_with_the_rows():
     assert thesis.converged and inc0[-1] < em.THESIS_TOL and np.all(inc0[:-1] >= em.THESIS_TOL)
     assert thesis.log_likelihood >= fit.log_likelihood
     assert thesis.log_likelihood - fit.log_likelihood < 1e-6 * n * 100   # 100 * the threshold
+    explicit = fit_mixture(x, 2, seed=0, outliers=None, max_iter=500, tol=em.THESIS_TOL)
+    assert explicit.log_likelihood == thesis.log_likelihood               # a tol alone rules
     small = x[:2000]                                                    # below 2,479 rows
     a = fit_mixture(small, 2, seed=0, outliers=None)
     b = fit_mixture(small, 2, seed=0, outliers=None, row_tol=0.0)

@@ -229,7 +229,8 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             [N-36]; a group with too few inliers, or whose fitted background leaves fewer inliers
             than the J(k) parameters, gets the ``error`` ``fit_mixture`` raises.
         tick: called with the number of groups done after each batch (a progress bar).
-        row_tol: per-row part of the stopping threshold (default 1e-6, [N-57]).
+        row_tol: per-row part of the stopping threshold (default 1e-6, or 0 when ``tol`` is
+            given, [N-57]).
 
     Returns:
         One dict per group, in order: the fit (``weights (K,)``, ``means (K, D)``,
@@ -256,7 +257,7 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
         num_restarts), "init": "mixed" if init is None else init,
         "max_iter": 100 if max_iter is None else int(max_iter),
         "tol": em.THESIS_TOL if tol is None else float(tol), "outliers": outliers is not None,
-        "row_tol": em.ROW_TOL if row_tol is None else float(row_tol)}
+        "row_tol": (em.ROW_TOL if tol is None else 0.0) if row_tol is None else float(row_tol)}
     for size in [s for s in valid if s >= em.LARGE_ROWS]:
         for i in valid.pop(size):
             out[i] = _large_group(groups[i], seed, reg_covar, outliers, options)
@@ -417,7 +418,7 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
     t0 = time.perf_counter()
     x = np.asarray(x, dtype=float)
     n, d = x.shape
-    row_tol = em.ROW_TOL if row_tol is None else float(row_tol)
+    row_tol = (em.ROW_TOL if tol is None else 0.0) if row_tol is None else float(row_tol)
     if n >= em.LARGE_ROWS:
         return [check_finite_fit(em.fit_mixture_em(
             x, k, seed=seed, max_iter=max_iter, tol=tol, num_restarts=num_restarts, init=init,

@@ -1314,7 +1314,8 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     """EM behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data and weights).
 
     Defaults: 4 restarts (``init="mixed"``), ``max_iter=100``, the threshold
-    ``max(tol, row_tol * N)`` with ``tol=exp(-6)`` [A-28] and ``row_tol=1e-6`` [N-57],
+    ``max(tol, row_tol * N)`` with ``tol=exp(-6)`` [A-28] and ``row_tol=1e-6`` [N-57] (a
+    ``tol`` given alone is the threshold: ``row_tol`` then defaults to 0),
     ``reg_covar`` = :func:`default_reg_covar` (MAD-based) [N-25], the uniform outlier background
     (:func:`default_background`, [N-36]; ``outliers=None`` fits without one).  With at least
     :data:`LARGE_ROWS` rows the restarts run on a random subsample of ``start_rows``
@@ -1328,8 +1329,8 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     background, num_gross = prepare_background(x, num_components, outliers, weights)
     reg = jnp.asarray(host_reg_covar(x, weights) if reg_covar is None else reg_covar, xj.dtype)
     init = "mixed" if init is None else init
+    row_tol = (ROW_TOL if tol is None else 0.0) if row_tol is None else float(row_tol)
     tol = THESIS_TOL if tol is None else float(tol)
-    row_tol = ROW_TOL if row_tol is None else float(row_tol)
     start_rows = SUBSAMPLE_ROWS if start_rows is None else int(start_rows)
     if start_rows < 0:
         raise ValueError(f"start_rows must be >= 0, got {start_rows}")

@@ -145,7 +145,8 @@ def fit_mixture(
             (a box for D > 1) beside the K Gaussian components, in every method (EM/QB fit w0,
             Gibbs/NUTS sample it; ``MixtureFit.background``) [N-36]; None: the plain mixture.
         row_tol: EM: per-row part of the stopping threshold ``max(tol, row_tol * N)`` (default
-            1e-6 [N-57]; 0 is the thesis's absolute rule).
+            1e-6 [N-57], or 0 when ``tol`` is given: then ``tol`` is the threshold, the thesis's
+            absolute rule).
         start_rows: EM with at least 65,536 rows: the restarts run on a random subsample of
             this many rows (default 32,768), the best continues on all rows [N-58]; 0 runs
             them on all rows.
