@@ -116,11 +116,12 @@ def pool_slots(num_problems: int, size: int) -> int:
 
 
 @partial(jax.jit, static_argnames=("num_components", "num_restarts", "init", "max_iter",
-                                   "outliers", "pool"))
+                                   "outliers", "pool", "screen_iter"))
 def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
                  num_restarts: int = 4, init: str = "mixed", max_iter: int = 100,
                  tol: float = em.THESIS_TOL, reg_covar: Array | None = None,
-                 outliers: bool = True, pool: int | None = None, row_tol: float = 0.0):
+                 outliers: bool = True, pool: int | None = None, row_tol: float = 0.0,
+                 screen_iter: int = 0):
     """EM with restarts for a batch of padded groups through one work queue (eqs. 6.7-6.11).
 
     Every (group, restart) pair is one problem; the starts are those of
@@ -145,6 +146,8 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
         pool: slots of the work queue (static; default :func:`pool_slots`).
         row_tol: per-row part of each group's threshold ``max(tol, row_tol * n_g)``
             (:func:`toapos.inference.em.stopping_tol`, [N-57]).
+        screen_iter: after this many iterations only each group's best restart continues
+            (:func:`toapos.inference.em.run_restarts`, [N-59]; 0: every restart to the end).
 
     Returns:
         ``(best, restart_objectives, log_likelihood, reg_covar, gross)``: the best
@@ -184,15 +187,29 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
 
     slots = pool_slots(num_groups * r, size) if pool is None else int(pool)
     tols = em.stopping_tol(tol, row_tol, jnp.sum(weights.astype(x.dtype), axis=1))
-    runs = em.iterate_pool(step, data, theta0, jnp.repeat(jnp.arange(num_groups), r),
-                           max_iter=max_iter, tol=tols, pool=slots)
-    runs = jax.tree.map(lambda a: a.reshape((num_groups, r) + a.shape[1:]), runs)
-    runs = jax.vmap(jax.vmap(em.settle_background, (0, None, None)))(runs, x, weights)
-    best, _ = jax.vmap(em.select_best)(runs)
+    problems = jnp.repeat(jnp.arange(num_groups), r)
+    grouped = lambda t: jax.tree.map(  # noqa: E731
+        lambda a: a.reshape((num_groups, r) + a.shape[1:]), t)
+    if 0 < screen_iter < max_iter and r > 1:  # the best restart of each group continues [N-59]
+        first = grouped(em.iterate_pool(step, data, theta0, problems, max_iter=screen_iter,
+                                        tol=tols, pool=slots))
+        top, idx = jax.vmap(em.select_best)(first)
+        rest = em.iterate_pool(step, data, (top.params, top.background), jnp.arange(num_groups),
+                               max_iter=max_iter - screen_iter, tol=tols,
+                               pool=pool_slots(num_groups, size) if pool is None else pool)
+        best = jax.vmap(lambda a, b: em.join_screened(a, b, max_iter))(top, rest)
+        best = jax.vmap(em.settle_background)(best, x, weights)
+        objectives = first.objective.at[jnp.arange(num_groups), idx].set(best.objective)
+    else:
+        runs = grouped(em.iterate_pool(step, data, theta0, problems, max_iter=max_iter,
+                                       tol=tols, pool=slots))
+        runs = jax.vmap(jax.vmap(em.settle_background, (0, None, None)))(runs, x, weights)
+        best, _ = jax.vmap(em.select_best)(runs)
+        objectives = runs.objective
     ll = jax.vmap(em.log_likelihood)(best.params, x, weights, best.background)
     gross = jax.vmap(em.gross_outliers)(x, weights) if outliers \
         else jnp.zeros(weights.shape, bool)
-    return best, runs.objective, ll, reg_covar, gross
+    return best, objectives, ll, reg_covar, gross
 
 
 def _padded(groups: list[np.ndarray], size: int, count: int):
@@ -212,7 +229,8 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
                   num_restarts: int | None = None, init: str | None = None,
                   max_iter: int | None = None, tol: float | None = None,
                   reg_covar: float | None = None, outliers: str | None = "uniform",
-                  tick=None, row_tol: float | None = None) -> list[dict]:
+                  tick=None, row_tol: float | None = None,
+                  screen_iter: int | None = None) -> list[dict]:
     """Fit one K-component mixture by EM to each of many groups, batched by bucket size.
 
     Groups of at least :data:`toapos.inference.em.LARGE_ROWS` rows are fitted one by one by
@@ -231,6 +249,8 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
         tick: called with the number of groups done after each batch (a progress bar).
         row_tol: per-row part of the stopping threshold (default 1e-6, or 0 when ``tol`` is
             given, [N-57]).
+        screen_iter: restart screening (default 10 iterations, [N-59]; 0: every restart to the
+            end).
 
     Returns:
         One dict per group, in order: the fit (``weights (K,)``, ``means (K, D)``,
@@ -257,7 +277,8 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
         num_restarts), "init": "mixed" if init is None else init,
         "max_iter": 100 if max_iter is None else int(max_iter),
         "tol": em.THESIS_TOL if tol is None else float(tol), "outliers": outliers is not None,
-        "row_tol": (em.ROW_TOL if tol is None else 0.0) if row_tol is None else float(row_tol)}
+        "row_tol": (em.ROW_TOL if tol is None else 0.0) if row_tol is None else float(row_tol),
+        "screen_iter": em.SCREEN_ITER if screen_iter is None else int(screen_iter)}
     for size in [s for s in valid if s >= em.LARGE_ROWS]:
         for i in valid.pop(size):
             out[i] = _large_group(groups[i], seed, reg_covar, outliers, options)
@@ -317,7 +338,7 @@ def _large_group(x: np.ndarray, seed: int, reg_covar, outliers, options: dict) -
                                 max_iter=options["max_iter"], tol=options["tol"],
                                 num_restarts=options["num_restarts"], init=options["init"],
                                 reg_covar=reg_covar, outliers=outliers,
-                                row_tol=options["row_tol"])
+                                row_tol=options["row_tol"], screen_iter=options["screen_iter"])
     except ValueError as err:
         return {"error": str(err)}
     rec = {"weights": fit.weights, "means": fit.means, "covariances": fit.covariances,
@@ -345,10 +366,12 @@ def _pad_components(p, k_max: int):
                          jnp.concatenate([p.covariances, eye], axis=1))
 
 
-@partial(jax.jit, static_argnames=("orders", "num_restarts", "init", "max_iter", "outliers"))
+@partial(jax.jit, static_argnames=("orders", "num_restarts", "init", "max_iter", "outliers",
+                                   "screen_iter"))
 def fit_em_orders_batch(key: Array, x: Array, weights: Array, reg_covar: Array, *,
                         orders: tuple[int, ...], num_restarts: int = 4, init: str = "mixed",
-                        max_iter: int = 100, tol: float = em.THESIS_TOL, outliers: bool = True):
+                        max_iter: int = 100, tol: float = em.THESIS_TOL, outliers: bool = True,
+                        screen_iter: int = 0):
     """EM with restarts for several model orders of one data set, one ``vmap`` (eqs. 6.7-6.11).
 
     Args:
@@ -359,6 +382,8 @@ def fit_em_orders_batch(key: Array, x: Array, weights: Array, reg_covar: Array, 
         num_restarts, init, max_iter, tol: see :func:`toapos.inference.em.fit_em`.
         outliers: fit the uniform outlier background (:func:`toapos.inference.em.
             default_background`, [N-36]) beside the components of every order.
+        screen_iter: restart screening per order (:func:`toapos.inference.em.run_restarts`,
+            [N-59]; 0: every restart to the end).
 
     Returns:
         ``(best, restart_objectives)``: the best :class:`~toapos.inference.em.EMResult` per order
@@ -373,13 +398,9 @@ def fit_em_orders_batch(key: Array, x: Array, weights: Array, reg_covar: Array, 
                               k_max) for k in orders]
     inits = jax.tree.map(lambda *a: jnp.stack(a), *starts)
 
-    def one(p):
-        return em.settle_background(em.run_em(x, p, max_iter=max_iter, tol=tol,
-                                              reg_covar=reg_covar, weights=weights,
-                                              background=background), x, weights)
-
-    runs = jax.vmap(jax.vmap(one))(inits)
-    best, _ = jax.vmap(em.select_best)(runs)
+    best, runs = jax.vmap(lambda p: em.run_restarts(
+        x, p, max_iter=max_iter, tol=tol, reg_covar=reg_covar, weights=weights,
+        background=background, screen_iter=screen_iter))(inits)
     return best, runs.objective
 
 
@@ -387,7 +408,7 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
                   num_restarts: int | None = None, init: str | None = None,
                   max_iter: int | None = None, tol: float | None = None,
                   reg_covar: float | None = None, outliers: str | None = "uniform",
-                  row_tol: float | None = None) -> list:
+                  row_tol: float | None = None, screen_iter: int | None = None) -> list:
     """EM fits of k = each of ``orders`` components to ``x``, all in one compiled call.
 
     Each fit is the one ``fit_mixture(x, k, method="em", seed=seed, weights=weights)`` gives
@@ -399,7 +420,7 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
         x: ``(N, D)`` validated float data (:func:`~toapos.inference.fit_result.validate_data`
             for max(orders)); weights: ``(N,)`` positive frequency weights or None.
         orders: increasing component counts.
-        seed, num_restarts, init, max_iter, tol, reg_covar, outliers, row_tol: as
+        seed, num_restarts, init, max_iter, tol, reg_covar, outliers, row_tol, screen_iter: as
             :func:`toapos.fit_mixture` (``outliers`` ``"uniform"`` or None [N-36]).
 
     Returns:
@@ -422,8 +443,9 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
     if n >= em.LARGE_ROWS:
         return [check_finite_fit(em.fit_mixture_em(
             x, k, seed=seed, max_iter=max_iter, tol=tol, num_restarts=num_restarts, init=init,
-            reg_covar=reg_covar, weights=weights, outliers=outliers, row_tol=row_tol))
-            for k in orders]
+            reg_covar=reg_covar, weights=weights, outliers=outliers, row_tol=row_tol,
+            screen_iter=screen_iter)) for k in orders]
+    screen_iter = em.SCREEN_ITER if screen_iter is None else int(screen_iter)
     num_gross = 0
     for k in sorted(set(orders)):  # the checks of fit_mixture, smallest order first
         _, num_gross = em.prepare_background(x, k, outliers, weights)
@@ -443,7 +465,8 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
         jax.random.PRNGKey(seed), xj, wj, reg, orders=orders,
         num_restarts=4 if num_restarts is None else int(num_restarts), init=init,
         max_iter=100 if max_iter is None else int(max_iter),
-        tol=em.stopping_tol(tol, row_tol, float(np.sum(wp))), outliers=outliers is not None))
+        tol=em.stopping_tol(tol, row_tol, float(np.sum(wp))), outliers=outliers is not None,
+        screen_iter=screen_iter))
     seconds = (time.perf_counter() - t0) / len(orders)
     fits = []
     for o, k in enumerate(orders):

@@ -104,6 +104,7 @@ __all__ = [
     "OUTLIER_MODELS",
     "LARGE_ROWS",
     "ROW_TOL",
+    "SCREEN_ITER",
     "SUBSAMPLE_ROWS",
     "THESIS_TOL",
     "check_background_share",
@@ -132,7 +133,9 @@ __all__ = [
     "make_stats_1d",
     "prepare_background",
     "robust_scale",
+    "join_screened",
     "run_em",
+    "run_restarts",
     "segment_length",
     "select_best",
     "settle_background",
@@ -144,6 +147,9 @@ __all__ = [
 
 THESIS_TOL = math.exp(-6.0)
 """The thesis's stopping threshold exp(-6) ~ 2.48e-3 on the log-likelihood increase [A-28]."""
+
+SCREEN_ITER = 10
+"""Iterations after which only the best restart of a host fit continues [N-59]."""
 
 ROW_TOL = 1e-6
 """Per-row part of the stopping threshold of :func:`fit_mixture_em`: ``max(tol, ROW_TOL * N)``
@@ -1075,6 +1081,7 @@ def fit_em(
     weights: Array | None = None,
     background: UniformBackground | None = None,
     row_tol: float = 0.0,
+    screen_iter: int = 0,
 ) -> tuple[EMResult, EMResult]:
     """EM with restarts run in parallel (``vmap``); the best log-likelihood is kept.
 
@@ -1092,6 +1099,8 @@ def fit_em(
             With one, the starts ignore gross outliers (:func:`init_weights`).
         row_tol: per-row part of the threshold, ``max(tol, row_tol * N)`` (:func:`stopping_tol`,
             [N-57]; 0, the default here, is the thesis's rule).
+        screen_iter: iterations after which only the best start continues
+            (:func:`run_restarts`, [N-59]; 0, the default here: every start to the end).
 
     Returns:
         ``(best, all_restarts)``: the best :class:`EMResult` and the batched results.
@@ -1100,13 +1109,59 @@ def fit_em(
     inits = _init_batch(key, x, num_components, num_restarts, init,
                         init_weights(x, weights, background))
     tol = stopping_tol(tol, row_tol, jnp.sum(_row_weights(x, weights)))
-    runs = jax.vmap(
-        lambda p: settle_background(run_em(x, p, max_iter=max_iter, tol=tol,
-                                           reg_covar=reg_covar, weights=weights,
-                                           background=background), x, weights)
-    )(inits)
-    best, _ = select_best(runs)
-    return best, runs
+    return run_restarts(x, inits, max_iter=max_iter, tol=tol, reg_covar=reg_covar,
+                        weights=weights, background=background, screen_iter=screen_iter)
+
+
+def run_restarts(x: Array, inits: MixtureParams, *, max_iter: int, tol, reg_covar=0.0,
+                 weights: Array | None = None, background: UniformBackground | None = None,
+                 screen_iter: int = 0) -> tuple[EMResult, EMResult]:
+    """EM from every start (leading axis R of ``inits``); the best log-likelihood is kept.
+
+    ``screen_iter = 0``: every start runs to the stopping rule.  ``screen_iter = s > 0`` [N-59]:
+    every start runs ``s`` iterations, and only the best of them continues, exactly as it would
+    have run on (:func:`join_screened`: the same states and the same stopping rule, ``max_iter``
+    in all), so the result is the full-restart one whenever the best start after ``s``
+    iterations is the best at the end.  Pure; ``max_iter``, ``screen_iter`` static.
+
+    Returns:
+        ``(best, runs)``: the best :class:`EMResult` (background settled, [N-45]) and the
+        batched runs (with screening: after ``s`` iterations, the best's ``objective`` its final
+        one).
+    """
+    def run(p, b, m):
+        return run_em(x, p, max_iter=m, tol=tol, reg_covar=reg_covar, weights=weights,
+                      background=b)
+
+    if screen_iter <= 0 or screen_iter >= max_iter or inits.weights.shape[0] == 1:
+        runs = jax.vmap(lambda p: settle_background(run(p, background, max_iter), x, weights))(
+            inits)
+        best, _ = select_best(runs)
+        return best, runs
+    first = jax.vmap(lambda p: run(p, background, screen_iter))(inits)
+    top, idx = select_best(first)
+    rest = run(top.params, top.background, max_iter - screen_iter)
+    best = settle_background(join_screened(top, rest, max_iter), x, weights)
+    return best, first._replace(objective=first.objective.at[idx].set(best.objective))
+
+
+def join_screened(first: EMResult, rest: EMResult, max_iter: int) -> EMResult:
+    """One run from a screened run ``first`` and its continuation ``rest`` [N-59].
+
+    ``rest`` started at ``first``'s final state (whose objective is its first trace entry), so
+    the pair is the uninterrupted run: iterations add up and the traces join.  A ``first`` that
+    already stopped (converged or failed) is returned as it is, its trace padded to
+    ``max_iter + 1``.  Pure (vmap over groups).
+    """
+    done = first.converged | ~first.ok
+    n0 = first.num_iterations
+    trace = jnp.full((max_iter + 1,), jnp.nan, first.objective.dtype)
+    trace = trace.at[:first.objective_trace.shape[0]].set(first.objective_trace)
+    tail = rest.objective_trace[1:]
+    joined = trace.at[n0 + 1 + jnp.arange(tail.shape[0])].set(tail, mode="drop")
+    merged = rest._replace(num_iterations=n0 + rest.num_iterations, objective_trace=joined)
+    first = first._replace(objective_trace=trace)
+    return jax.tree.map(lambda a, b: jnp.where(done, a, b), first, merged)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1114,7 +1169,8 @@ def fit_em(
 # ----------------------------------------------------------------------------------------------
 
 _fit_em_jit = jax.jit(
-    fit_em, static_argnames=("num_components", "num_restarts", "init", "max_iter")
+    fit_em, static_argnames=("num_components", "num_restarts", "init", "max_iter",
+                             "screen_iter")
 )
 
 
@@ -1310,7 +1366,8 @@ def subsample_rows(num_rows: int, size: int, seed: int) -> np.ndarray:
 
 def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=None,
                    num_restarts=None, init=None, reg_covar=None, weights=None,
-                   outliers="uniform", row_tol=None, start_rows=None) -> MixtureFit:
+                   outliers="uniform", row_tol=None, start_rows=None,
+                   screen_iter=None) -> MixtureFit:
     """EM behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data and weights).
 
     Defaults: 4 restarts (``init="mixed"``), ``max_iter=100``, the threshold
@@ -1321,7 +1378,9 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     :data:`LARGE_ROWS` rows the restarts run on a random subsample of ``start_rows``
     (default :data:`SUBSAMPLE_ROWS`) rows and the best continues on all rows
     (:func:`continue_em`) [N-58]; ``start_rows=0`` runs them on all rows.  The floor, the
-    background's range and the gross outliers always come from all rows.
+    background's range and the gross outliers always come from all rows.  The restarts are
+    screened: after ``screen_iter`` (default :data:`SCREEN_ITER`) iterations only the best
+    continues [N-59]; ``screen_iter=0`` runs every restart to the end.
     """
     t0 = time.perf_counter()
     xj = jnp.asarray(x)
@@ -1337,7 +1396,10 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     max_iter = 100 if max_iter is None else int(max_iter)
     options = {"num_components": num_components, "init": init, "max_iter": max_iter,
                "num_restarts": 4 if num_restarts is None else int(num_restarts), "tol": tol,
-               "reg_covar": reg, "row_tol": row_tol}
+               "reg_covar": reg, "row_tol": row_tol,
+               "screen_iter": SCREEN_ITER if screen_iter is None else int(screen_iter)}
+    if options["screen_iter"] < 0:
+        raise ValueError(f"screen_iter must be >= 0, got {options['screen_iter']}")
     large = 0 < start_rows < xj.shape[0] and xj.shape[0] >= LARGE_ROWS
     info: dict = {}
     if large:
@@ -1365,6 +1427,7 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
         "init": init,
         "tol": tol,
         "row_tol": row_tol,
+        "screen_iter": options["screen_iter"],
         "outliers": outliers,
         "num_gross_outliers": num_gross,
         **info,

@@ -73,7 +73,8 @@ class Backend:
 
 _EMQB = ("seed", "max_iter", "tol", "num_restarts", "init", "reg_covar", "weights", "outliers")
 BACKENDS: dict[str, Backend] = {
-    "em": Backend("toapos.inference.em", "fit_mixture_em", (*_EMQB, "row_tol", "start_rows")),
+    "em": Backend("toapos.inference.em", "fit_mixture_em", (*_EMQB, "row_tol", "start_rows",
+                                                            "screen_iter")),
     "qb": Backend("toapos.inference.quasi_bayes", "fit_mixture_qb", (*_EMQB, "prior", "a_rule")),
     "gibbs": Backend("toapos.inference.gibbs", "fit_mixture_gibbs",
                      ("seed", "prior", "num_warmup", "num_samples", "num_chains",
@@ -109,6 +110,7 @@ def fit_mixture(
     outliers: str | None = "uniform",
     row_tol: float | None = None,
     start_rows: int | None = None,
+    screen_iter: int | None = None,
 ) -> MixtureFit:
     """Fit a K-component Gaussian mixture by ``em``, ``gibbs``, ``qb`` or ``nuts``.
 
@@ -150,6 +152,8 @@ def fit_mixture(
         start_rows: EM with at least 65,536 rows: the restarts run on a random subsample of
             this many rows (default 32,768), the best continues on all rows [N-58]; 0 runs
             them on all rows.
+        screen_iter: EM: after this many iterations only the best restart continues (default
+            10 [N-59]; 0 runs every restart to the end).
 
     Returns:
         :class:`MixtureFit`.
@@ -175,6 +179,7 @@ def fit_mixture(
                "prior": prior, "num_warmup": num_warmup, "num_samples": num_samples,
                "num_chains": num_chains, "init": init, "reg_covar": reg_covar,
                "point_estimate": point_estimate, "a_rule": a_rule, "weights": w,
-               "outliers": outliers, "row_tol": row_tol, "start_rows": start_rows}
+               "outliers": outliers, "row_tol": row_tol, "start_rows": start_rows,
+               "screen_iter": screen_iter}
     fit = backend.fit(x, int(num_components), **{name: options[name] for name in backend.options})
     return check_finite_fit(check_background_share(fit))
