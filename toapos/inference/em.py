@@ -1404,7 +1404,9 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     info: dict = {}
     if large:
         rows = jnp.asarray(subsample_rows(xj.shape[0], start_rows, seed))
-        start, runs = _fit_em_jit(jax.random.PRNGKey(seed), xj[rows], **options,
+        # on the subsample the restarts are cheap: each runs to the thesis's absolute rule
+        start, runs = _fit_em_jit(jax.random.PRNGKey(seed), xj[rows],
+                                  **{**options, "row_tol": 0.0, "screen_iter": 0},
                                   weights=None if wj is None else wj[rows],
                                   background=background)
         best = _continue_em_jit(xj, start.params, start.background, background,
