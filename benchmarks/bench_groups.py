@@ -195,13 +195,13 @@ def _cli_runs(d: Path, out_dir: Path) -> dict:
     import subprocess
     import sys
 
-    from distributed import LocalCluster
+    from toapos.analysis.network import dask_client
 
     def run(args, env):
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "toapos", "fit", str(d), "--group-by", "cell",
-                        "--components", "2", "--quiet", *args], check=True, env=env,
-                       stdout=subprocess.DEVNULL)
+        subprocess.run([sys.executable, "-m", "toapos.cli", "fit", str(d), "--columns",
+                        "error_m", "--group-by", "cell", "--components", "2", "--quiet", *args],
+                       check=True, env=env, stdout=subprocess.DEVNULL)
         return time.perf_counter() - t0
 
     out: dict = {}
@@ -218,10 +218,9 @@ def _cli_runs(d: Path, out_dir: Path) -> dict:
                        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1",
                        "JAX_ENABLE_X64": "1"})
     try:
-        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                          dashboard_address=None) as cluster:
-            out["dask_scheduler"] = [run(["--engine", "dask", "--scheduler",
-                                          cluster.scheduler_address, "--out",
+        with dask_client(workers=2) as client:  # spawned workers, as the CLI starts them
+            address = client.scheduler.address
+            out["dask_scheduler"] = [run(["--engine", "dask", "--scheduler", address, "--out",
                                           str(out_dir / f"sched-{i}.parquet")], env)
                                      for i in range(2)]
     finally:

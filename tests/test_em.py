@@ -593,8 +593,8 @@ def test_stopping_threshold_grows_with_the_rows():
 def test_large_fit_starts_from_a_subsample_and_keeps_rare_outliers():
     """[N-58]: from 65,536 rows the restarts run on 32,768 rows and the best continues on all;
     EM's ascent from the subsample's start, a likelihood within the stopping threshold of
-    scikit-learn's converged one (the same per-row rule), and a few gross outliers (absent from the subsample's fit) still go to the
-    background."""
+    scikit-learn's converged one (the same per-row rule), and a few gross outliers (absent from
+    the subsample's fit) still go to the background."""
     rng = np.random.default_rng(9)
     n = em.LARGE_ROWS + 4000
     x = np.where(rng.random(n) < 0.6, rng.normal(0, 3, n), rng.normal(20, 8, n))
