@@ -32,6 +32,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array, lax
 from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import gammaln, logsumexp, multigammaln
@@ -779,6 +780,67 @@ def _proposal_log_prob(q: Proposal, u: Array) -> Array:
                      - 0.5 * (q.df + p) * jnp.log1p(jnp.sum(z * z, -1) / q.df))
 
 
+def _permutations(k: int):
+    from toapos.inference.relabel import permutations
+
+    return permutations(k)
+
+
+def permute_unconstrained(u: Array, perm: Array, num_components: int, dim: int) -> Array:
+    """u(psi) of the relabelled mixture (new component k = old ``perm[k]``); a trailing
+    coordinate beyond P (w0) is kept.  The map is linear with |det| = 1."""
+    k, d = num_components, dim
+    a = jnp.concatenate([u[: k - 1], jnp.zeros((1,), u.dtype)])[perm]
+    parts = [a[:-1] - a[-1]]
+    pos = k - 1
+    for width in (d, d, d * (d - 1) // 2):
+        parts.append(u[pos: pos + k * width].reshape(k, width)[perm].reshape(-1))
+        pos += k * width
+    return jnp.concatenate(parts + [u[pos:]])
+
+
+def _permutation_maps(num_components: int, dim: int, p_dim: int) -> np.ndarray:
+    """``(K!, p_dim, p_dim)`` matrices A_sigma with sigma(u) = A_sigma u
+    (:func:`permute_unconstrained` as a matrix, built in NumPy: a static constant)."""
+    k, d = num_components, dim
+    out = []
+    for pm in _permutations(k):
+        a = np.zeros((p_dim, p_dim))
+        # alr: a'_i = a_pm[i] - a_pm[K-1], with a_{K-1} = 0 not a coordinate
+        for i in range(k - 1):
+            if pm[i] < k - 1:
+                a[i, pm[i]] += 1.0
+            if pm[k - 1] < k - 1:
+                a[i, pm[k - 1]] -= 1.0
+        pos = k - 1
+        for width in (d, d, d * (d - 1) // 2):
+            for i in range(k):
+                for w in range(width):
+                    a[pos + i * width + w, pos + pm[i] * width + w] = 1.0
+            pos += k * width
+        for r in range(pos, p_dim):
+            a[r, r] = 1.0
+        out.append(a)
+    return np.stack(out)
+
+
+def _proposal_log_prob_sym(q: Proposal, q_inv: Array, maps: Array, u: Array) -> Array:
+    """log of the label-symmetrised proposal (1/K!) sum_sigma q(sigma u), up to a constant
+    [N-51]: a state's weight p/q no longer depends on its labelling (with the identity alone
+    in ``maps``, log q(u) itself).
+
+    Args:
+        q: the proposal; q_inv: ``(J, P, P)`` inverses of its Cholesky factors.
+        maps: ``(K!, P, P)`` from :func:`_permutation_maps`; u: ``(P,)``.
+    """
+    p = u.shape[-1]
+    su = maps @ u  # (K!, P)
+    z = jnp.einsum("jab,sjb->sja", q_inv, su[:, None, :] - q.loc[None])  # (K!, J, P)
+    log_det = jnp.sum(jnp.log(jnp.diagonal(q.chol, axis1=-2, axis2=-1)), -1)
+    lq = q.log_weights - log_det - 0.5 * (q.df + p) * jnp.log1p(jnp.sum(z * z, -1) / q.df)
+    return logsumexp(lq)
+
+
 def _proposal_draw(q: Proposal, u: Array, p_dim: int) -> Array:
     """One draw of q from ``p_dim + p_dim % 2 + 17 + 1`` uniforms (normals, chi2, component)."""
     n_norm = p_dim + p_dim % 2
@@ -791,7 +853,8 @@ def _proposal_draw(q: Proposal, u: Array, p_dim: int) -> Array:
 
 
 def fit_proposal(key: Array, draws: MixtureParams, x: Array, *, num_components: int = 3,
-                 df: float = 7.0, inflation: float = 1.2, background=None) -> Proposal:
+                 df: float = 7.0, inflation: float = 1.2, background=None,
+                 outlier_weight: Array | None = None) -> Proposal:
     """Fit the independence proposal to label-aligned draws (leading axis ``M``, data units).
 
     The draws are mapped to u(psi) in the sampler's standardised coordinates and whitened by
@@ -809,9 +872,13 @@ def fit_proposal(key: Array, draws: MixtureParams, x: Array, *, num_components: 
         df: degrees of freedom of the t's.
         inflation: scale factor of the proposal's standard deviations.
         background: the chain's outlier background or None (its standardisation).
+        outlier_weight: ``(M,)`` draws of w0 in (0, 1) to propose along (their logit is one
+            more coordinate of u, last) [N-51], or None (w0 not moved).
     """
     c, s = _standardise(em._as_2d(x), background)
     u = jax.vmap(lambda p: to_unconstrained(_params_to_z(p, c, s)))(draws)
+    if outlier_weight is not None:
+        u = jnp.concatenate([u, outlier_weight.astype(u.dtype)[:, None]], axis=1)
     p = u.shape[1]
     mean = jnp.mean(u, axis=0)
     cov = jnp.cov(u, rowvar=False).reshape(p, p)
@@ -849,20 +916,31 @@ def _target_terms(prior: MixturePrior, proposal: Proposal, params: MixtureParams
 
 
 def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixtureParams,
-             proposal: Proposal, num_sweeps: int, num_moves: int = 1, background=None):
-    """``num_sweeps`` iterations of [``num_moves`` independence MH moves on psi, Gibbs sweep].
+             proposal: Proposal, num_sweeps: int, num_moves: int = 1, background=None,
+             move_w0: bool = False, rw_chol: Array | None = None, num_rw: int = 0,
+             symmetric: bool = False):
+    """``num_sweeps`` iterations of [``num_moves`` independence MH moves, ``num_rw`` random-walk
+    MH moves, Gibbs sweep], the MH moves on psi (and w0 when ``move_w0``) with the labels summed
+    out [N-37, N-51].
 
     ``background``: None or a :class:`~toapos.models.noise.UniformBackground` (data units, its
-    weight the start of w0): w0 is fixed during the MH moves and drawn after the sweep's labels.
+    weight the start of w0): w0 is drawn after the sweep's labels; in the MH moves it is fixed
+    (``move_w0=False``, the kernel "imh") or moved with psi (``move_w0=True``: u has one more
+    coordinate, logit w0, and the target the factor Beta(w0 | 1, sum alpha0) w0 (1 - w0)).
+    ``rw_chol``: ``(P, P)`` Cholesky factor of the random-walk step's covariance in u (used
+    when ``num_rw > 0``).  ``symmetric``: the independence proposal is q symmetrised over the
+    K! labellings (a draw of q, relabelled by a uniform random permutation) [N-51].
 
     Returns:
-        ``(draws (T, ...), counts (T, K), log_likelihood_at_entering_state (T,), accepted (T,),
+        ``(draws (T, ...), counts (T, K), log_likelihood_at_entering_state (T,), accepted (T, 2),
         w0 (T,) or None)``, draws in data units; the log-likelihood is that of the state after
-        the MH moves, ``accepted`` the share of accepted moves.
+        the MH moves, ``accepted`` the shares of accepted independence and random-walk moves.
     """
     n, d = x.shape
     k = prior.m0.shape[0]
-    p_dim = num_unconstrained(k, d)
+    p_psi = num_unconstrained(k, d)
+    move_w0 = bool(move_w0) and background is not None
+    p_dim = p_psi + int(move_w0)
     c, s = _standardise(x, background)
     z = (x - c) / s
     prior_z = _prior_to_z(prior, c, s)
@@ -870,8 +948,15 @@ def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixturePar
     n_gamma, n_norm = _num_param_uniforms(k, d)
     n_gibbs = _UNIFORMS_PER_GAMMA * n_gamma + n_norm
     n_norm_mh = p_dim + p_dim % 2
-    n_mh = n_norm_mh + _UNIFORMS_PER_GAMMA + 2
-    n_u = n + n_gibbs + num_moves * n_mh
+    n_mh = n_norm_mh + _UNIFORMS_PER_GAMMA + 3
+    perms = jnp.asarray(_permutations(k))
+    # sigma(u) = A_sigma u for every relabelling (only the identity without symmetrisation)
+    maps = jnp.asarray(_permutation_maps(k, d, p_dim) if symmetric else np.eye(p_dim)[None],
+                       x.dtype)
+    eye = jnp.eye(p_dim, dtype=x.dtype)
+    q_inv = jax.vmap(lambda lo: solve_triangular(lo, eye, lower=True))(proposal.chol)
+    n_rw = n_norm_mh + 1
+    n_u = n + n_gibbs + num_moves * n_mh + num_rw * n_rw
     params0_z = _params_to_z(params0, c, s)
     out = None if background is None else _outliers_z(background, s, prior)
     stream_bg = _outlier_stream(stream)
@@ -882,23 +967,60 @@ def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixturePar
         u = _stream_uniforms(stream, t, n_u, x.dtype)
         u_lab, u_gibbs = u[:n], u[n: n + n_gibbs]
 
-        def terms(xu):
-            p, chol, log_jac = from_unconstrained(xu, k, d)
-            coef, rest = _target_terms(prior_z, proposal, p, chol, log_jac, xu)
+        def terms(xu, w0_fixed):
+            """``(cum, ll, log target - ll, log q)`` at u = ``xu`` (w0 from u or fixed)."""
+            p, chol, log_jac = from_unconstrained(xu[:p_psi], k, d)
+            inv = _tri_inv_small(chol)
+            coef = _coefficients(jnp.log(p.weights), p.means, _mm(jnp.swapaxes(inv, -1, -2), inv),
+                                 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), -1))
+            rest = log_prior(p, prior_z) + log_jac
+            lq = _proposal_log_prob_sym(proposal, q_inv, maps, xu)
+            w = w0_fixed
+            if move_w0:  # w0 itself is the last coordinate; outside (0, 1) the target is 0
+                w = xu[p_psi]
+                inside = (w > 0.0) & (w < 1.0)
+                w = jnp.where(inside, w, 0.5)
+                rest = rest + log_outlier_prior(w, prior)
             if out is not None:
-                coef = _with_outlier_row(coef, w0, out)
+                coef = _with_outlier_row(coef, w, out)
             _, cum, ll = _log_lik_rows(coef @ phi)
-            return cum, ll, rest
+            if move_w0:
+                ll = jnp.where(inside, ll, -jnp.inf)
+            return cum, ll, rest, lq, w
 
-        cum, ll, rest = terms(to_unconstrained(params))
+        xu = to_unconstrained(params)
+        if move_w0:
+            xu = jnp.concatenate([xu, w0[None]])
+        cum, ll, lp, lq, w0 = terms(xu, w0)
         accepted = jnp.zeros((), x.dtype)
-        for j in range(num_moves):
-            u_mh = u[n + n_gibbs + j * n_mh: n + n_gibbs + (j + 1) * n_mh]
-            cum_y, ll_y, rest_y = terms(_proposal_draw(proposal, u_mh[:-1], p_dim))
-            acc = jnp.log(u_mh[-1]) < ll_y + rest_y - ll - rest
+        pos = n + n_gibbs
+        for _ in range(num_moves):  # independence moves: weight p / q
+            u_mh = u[pos: pos + n_mh]
+            pos += n_mh
+            y = _proposal_draw(proposal, u_mh[:-2], p_dim)
+            if symmetric:
+                pick = jnp.minimum((u_mh[-2] * perms.shape[0]).astype(jnp.int32),
+                                   perms.shape[0] - 1)
+                y = permute_unconstrained(y, perms[pick], k, d)
+            cum_y, ll_y, lp_y, lq_y, w0_y = terms(y, w0)
+            acc = jnp.log(u_mh[-1]) < ll_y + lp_y - lq_y - (ll + lp - lq)
             cum = jnp.where(acc, cum_y, cum)
-            ll, rest = jnp.where(acc, ll_y, ll), jnp.where(acc, rest_y, rest)
+            xu = jnp.where(acc, y, xu)
+            ll, lp, lq, w0 = (jnp.where(acc, a, b) for a, b in
+                              ((ll_y, ll), (lp_y, lp), (lq_y, lq), (w0_y, w0)))
             accepted = accepted + acc
+        accepted_rw = jnp.zeros((), x.dtype)
+        for _ in range(num_rw):  # random-walk moves: symmetric, ratio of targets
+            u_rw = u[pos: pos + n_rw]
+            pos += n_rw
+            y = xu + rw_chol @ _normal(u_rw[:-1])[:p_dim]
+            cum_y, ll_y, lp_y, lq_y, w0_y = terms(y, w0)
+            acc = jnp.log(u_rw[-1]) < ll_y + lp_y - (ll + lp)
+            cum = jnp.where(acc, cum_y, cum)
+            xu = jnp.where(acc, y, xu)
+            ll, lp, lq, w0 = (jnp.where(acc, a, b) for a, b in
+                              ((ll_y, ll), (lp_y, lp), (lq_y, lq), (w0_y, w0)))
+            accepted_rw = accepted_rw + acc
         labels = jnp.sum(u_lab * cum[-1] > cum[:-1], axis=0)  # (6.17) at the accepted psi
         onehot = (labels[None] == jnp.arange(rows)[:, None]).astype(phi.dtype)
         stats = onehot @ phi.T
@@ -906,7 +1028,8 @@ def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixturePar
         if out is not None:
             w0 = _draw_outlier_weight(_stream_uniforms(stream_bg, t, _OUTLIER_UNIFORMS, x.dtype),
                                       stats[k, 0], n, w0, out)
-        return (params_next, w0), (params_next, nk, ll, accepted / num_moves, w0)
+        share = jnp.stack([accepted / max(num_moves, 1), accepted_rw / max(num_rw, 1)])
+        return (params_next, w0), (params_next, nk, ll, share, w0)
 
     w0_start = jnp.zeros((), x.dtype) if background is None else \
         jnp.asarray(background.weight, x.dtype)
@@ -1015,12 +1138,22 @@ _fit_gibbs_jit = jax.jit(
 )
 
 
-KERNELS = ("imh", "alg6")
-DEFAULT_KERNEL = "imh"
+KERNELS = ("joint", "imh", "alg6")
+DEFAULT_KERNEL = "joint"
+# settings of fit_gibbs_imh per kernel: "imh" as measured in BENCHMARKS.md before N-51 (one
+# adaptation stage, J = 3, w0 fixed in the moves), "joint" the default [N-37, N-51]
+_MH_KERNELS = {
+    "imh": {"num_moves": 1, "move_w0": False, "num_rw": 0, "symmetric": False,
+            "warmup_stages": 1, "proposal_components": 3, "draws_per_parameter": 50},
+    "joint": {"num_moves": 1, "move_w0": True, "num_rw": 0, "symmetric": True,
+              "warmup_stages": 4, "proposal_components": 6, "draws_per_parameter": 20},
+}
 DEFAULT_NUM_CHAINS = 8
 DEFAULT_NUM_WARMUP = 500
 DEFAULT_NUM_SAMPLES = 1000
 PROPOSAL_COMPONENTS = 3
+PROPOSAL_DRAWS_PER_PARAMETER = 50
+MAX_SYMMETRISED = 24  # K! up to which the proposal is label-symmetrised (K <= 4)
 
 
 def _relabel(draws: MixtureParams, scale: Array, reference: MixtureParams | None = None):
@@ -1064,81 +1197,164 @@ def _z_last(draws: MixtureParams) -> MixtureParams:
     return jax.tree.map(lambda a: a[:, -1], draws)
 
 
-def _mwg_chains_impl(keys, x, prior, starts, proposal, background, w0_starts, *, num_sweeps,
-                     num_moves):
-    def one(kc, p0, w0):
+def _mwg_chains_impl(keys, x, prior, starts, proposal, background, w0_starts, rw_chol=None, *,
+                     num_sweeps, num_moves, move_w0=False, num_rw=0, symmetric=False):
+    """:func:`_run_mwg` for every chain (``vmap``); ``rw_chol``: ``(C, P, P)`` per chain."""
+    def one(kc, p0, w0, rw):
         bg = None if background is None else background._replace(weight=w0)
-        return _run_mwg(_make_stream(kc), x, prior, p0, proposal, num_sweeps, num_moves, bg)
+        return _run_mwg(_make_stream(kc), x, prior, p0, proposal, num_sweeps, num_moves, bg,
+                        move_w0=move_w0, rw_chol=rw, num_rw=num_rw, symmetric=symmetric)
 
-    return jax.vmap(one)(keys, starts, w0_starts)
+    if rw_chol is None:
+        rw_chol = jnp.zeros((keys.shape[0], 1, 1), x.dtype)
+    return jax.vmap(one)(keys, starts, w0_starts, rw_chol)
 
 
-_mwg_chains = jax.jit(_mwg_chains_impl, static_argnames=("num_sweeps", "num_moves"))
+_mwg_chains = jax.jit(_mwg_chains_impl,
+                      static_argnames=("num_sweeps", "num_moves", "move_w0", "num_rw",
+                                       "symmetric"))
+
+RW_TARGET_ACCEPTANCE = 0.234
 
 
-def _proposal_from(key: Array, aligned: MixtureParams, x: Array, background=None) -> Proposal:
-    """The t-mixture proposal from aligned draws ``(C, S, ...)``: J = 3 when there are at least
-    50 P J draws, else a single t (few draws cannot support more components)."""
+def _rw_chol_impl(draws: MixtureParams, x: Array, background, w0, factor: Array) -> Array:
+    """``(C, P, P)`` Cholesky factors of the random-walk steps, one per chain: ``factor_c``^2 x
+    (2.38^2 / P) x the covariance of u over chain c's label-aligned draws ``(C, S, ...)`` (data
+    units), w0 appended as the last coordinate when ``w0 (C, S)`` is given [N-51]."""
+    c, s = _standardise(em._as_2d(x), background)
+    u = jax.vmap(jax.vmap(lambda p: to_unconstrained(_params_to_z(p, c, s))))(draws)
+    if w0 is not None:
+        u = jnp.concatenate([u, w0.astype(u.dtype)[..., None]], axis=-1)
+    p = u.shape[-1]
+
+    def one(uc, f):
+        cov = jnp.cov(uc, rowvar=False).reshape(p, p)
+        cov = cov + 1e-9 * jnp.trace(cov) / p * jnp.eye(p, dtype=u.dtype)
+        return jnp.linalg.cholesky(cov) * (f * 2.38 / math.sqrt(p))
+
+    return jax.vmap(one)(u, factor)
+
+
+_rw_chol_jit = jax.jit(_rw_chol_impl)
+
+
+def _proposal_from(key: Array, aligned: MixtureParams, x: Array, background=None, w0=None,
+                   num_components: int = PROPOSAL_COMPONENTS,
+                   draws_per_parameter: int = PROPOSAL_DRAWS_PER_PARAMETER):
+    """The t-mixture proposal from aligned draws ``(C, S, ...)``: J = ``num_components`` when
+    there are at least ``draws_per_parameter`` P J draws, else a single t (few draws cannot
+    support more components).  ``w0``: ``(C, S)`` draws of w0 to move along, or None."""
     flat = _flatten_chains(aligned)
     k, d = aligned.means.shape[-2:]
-    j = PROPOSAL_COMPONENTS
-    if flat.weights.shape[0] < 50 * num_unconstrained(k, d) * j:
+    j = num_components
+    p_dim = num_unconstrained(k, d) + (w0 is not None)
+    if flat.weights.shape[0] < draws_per_parameter * p_dim * j:
         j = 1
-    return _fit_proposal_jit(key, flat, x, num_components=j, background=background)
+    w0_flat = None if w0 is None else jnp.reshape(w0, (-1,))
+    return _fit_proposal_jit(key, flat, x, num_components=j, background=background,
+                             outlier_weight=w0_flat)
 
 
 def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int = 8,
                   num_warmup: int = 500, num_samples: int = 1000, num_moves: int = 1,
-                  init: str = "kmeans++", background=None):
-    """Gibbs with independence Metropolis-Hastings moves on psi (labels summed out) [N-37].
+                  init: str = "kmeans++", background=None, move_w0: bool = False,
+                  num_rw: int = 0, symmetric: bool = False, warmup_stages: int = 1,
+                  proposal_components: int = PROPOSAL_COMPONENTS,
+                  draws_per_parameter: int = PROPOSAL_DRAWS_PER_PARAMETER):
+    """Gibbs with Metropolis-Hastings moves on psi (labels summed out) [N-37, N-51].
 
-    Warm-up in two stages: ``w1 = max(num_warmup // 5, 10)`` plain Algorithm-6 sweeps per chain
-    (from k-means++ or prior starts); their second half, label-aligned across chains, fits the
-    first t-mixture proposal (:func:`fit_proposal`); then ``num_warmup - w1`` iterations of
-    [``num_moves`` independence MH moves, Gibbs sweep] (see the comment block above
-    :class:`Proposal`), whose aligned draws refit the proposal.  Sampling keeps
-    ``num_samples`` iterations with that fixed proposal.  Each chain starts every stage in the
-    common labelling (a permutation of the state is an exact move: the posterior is symmetric).
-
+    Warm-up: ``w1 = max(num_warmup // 5, 10)`` plain Algorithm-6 sweeps per chain (from
+    k-means++ or prior starts; plus the remainder of the stages' split); their second half,
+    label-aligned across chains, fits the first t-mixture proposal (:func:`fit_proposal`) and
+    the random-walk steps; then ``warmup_stages`` equal stages, together ``num_warmup - w1``
+    iterations, of [``num_moves`` independence MH moves, ``num_rw`` random-walk MH moves,
+    Gibbs sweep] (see the comment block above :class:`Proposal`); after each stage its aligned
+    draws refit both (the last fit: the draws of all stages but the first, when there are
+    several), and the random-walk scale moves towards ``RW_TARGET_ACCEPTANCE``.  Sampling keeps
+    ``num_samples`` iterations with them fixed.  Each chain starts every stage in the common
+    labelling (a permutation of the state is an exact move: the posterior is symmetric).
     Args:
         key: PRNG key.
         x: ``(N, D)`` data.
         prior: hyperparameters (6.12)-(6.14).
-        num_chains, num_warmup, num_samples, num_moves: sizes (Python ints).
+        num_chains, num_warmup, num_samples, num_moves, num_rw, warmup_stages: sizes
+            (Python ints).
         init: ``"kmeans++"`` or ``"prior"`` (see :func:`fit_gibbs`).
         background: optional :class:`~toapos.models.noise.UniformBackground` (data units, its
-            weight the start of w0) [N-36]; w0 is fixed in the MH moves, drawn in the sweeps.
+            weight the start of w0) [N-36]; w0 is drawn in the sweeps and, in the MH moves,
+            fixed (``move_w0=False``, kernel "imh" [N-37]) or moved with psi (``move_w0=True``,
+            kernel "joint" [N-51]; a background of weight 0 is never moved: it stays 0).
+        symmetric: propose from q symmetrised over the K! labellings (K! <= 24) [N-51].
+        proposal_components, draws_per_parameter: J of the t mixture and the draws per
+            parameter and component it needs (else J = 1).
 
     Returns:
         ``(draws, acceptance, w0)``: raw draws (``(num_chains, num_samples, ...)``, one labelling
-        across chains up to switches inside the run), the acceptance rate of the MH moves
-        during sampling and the ``(num_chains, num_samples)`` draws of w0 (None without a
-        background).
+        across chains up to switches inside the run), the ``(2,)`` acceptance rates of the
+        independence and the random-walk moves during sampling (0 for a move not made) and the
+        ``(num_chains, num_samples)`` draws of w0 (None without a background).
     """
     x = em._as_2d(x)
-    k_1, k_2, k_3, k_q1, k_q2 = jax.random.split(key, 5)
+    k_1, k_2, k_3, k_q = jax.random.split(key, 4)
     w1 = max(num_warmup // 5, 10)
     w2 = max(num_warmup - w1, 0)
+    stages = warmup_stages if w2 >= 10 * warmup_stages else (1 if w2 > 0 else 0)
+    length = w2 // stages if stages else 0
+    w1 = num_warmup - stages * length if num_warmup > w1 else w1
     scale = _standardise(x, background)[1]
+    move_w0 = bool(move_w0) and background is not None and float(background.weight) > 0
+    symmetric = bool(symmetric) and math.factorial(prior.m0.shape[0]) <= MAX_SYMMETRISED
+    sizes = {"num_moves": num_moves, "move_w0": move_w0, "num_rw": num_rw,
+             "symmetric": symmetric}
     half = w1 // 2
     raw = _fit_gibbs_jit(k_1, x, prior, num_chains=num_chains, num_warmup=w1 - half,
                          num_samples=half, init=init, background=background)
     aligned, _ = _relabel(raw.params, scale)
-    proposal = _proposal_from(k_q1, aligned, x, background)
-    start = _z_last(aligned)
-    w0 = None if background is None else raw.outlier_weight[:, -1]
-    if w2 > 0:
-        warm, _, _, _, w0_warm = _mwg_chains(jax.random.split(k_2, num_chains), x, prior, start,
-                                             proposal, background, w0, num_sweeps=w2,
-                                             num_moves=num_moves)
-        aligned, _ = _relabel(warm, scale)
-        proposal = _proposal_from(k_q2, aligned, x, background)
+    w0_draws = raw.outlier_weight
+    factor = jnp.ones((num_chains,), x.dtype)
+    keys_q = jax.random.split(k_q, stages + 1)
+    keys_w = jax.random.split(k_2, max(stages, 1))
+
+    def fitted(i, aligned, w0_draws, factor):
+        proposal = _proposal_from(keys_q[i], aligned, x, background,
+                                  w0_draws if move_w0 else None, proposal_components,
+                                  draws_per_parameter)
+        rw = None if num_rw == 0 else _rw_chol_jit(aligned, x, background,
+                                                   w0_draws if move_w0 else None, factor)
         start = _z_last(aligned)
-        w0 = None if background is None else w0_warm[:, -1]
+        w0 = None if background is None else w0_draws[:, -1]
+        return proposal, rw, start, w0
+
+    history = []
+    for i in range(stages):  # adaptation: refit q and the random-walk steps after every stage
+        proposal, rw, start, w0 = fitted(i, aligned, w0_draws, factor)
+        warm, _, _, acc, w0_draws = _mwg_chains(jax.random.split(keys_w[i], num_chains), x,
+                                                prior, start, proposal, background, w0, rw,
+                                                num_sweeps=length, **sizes)
+        history.append((warm, w0_draws))
+        aligned, _ = _relabel(warm, scale)
+        factor = _adapt_factor(factor, jnp.mean(acc[..., 1], axis=1))
+    if stages > 1:  # the final q from the draws of all stages but the first
+        pooled = _concat_draws([h[0] for h in history[1:]])
+        aligned, _ = _relabel(pooled, scale)
+        if w0_draws is not None:
+            w0_draws = jnp.concatenate([h[1] for h in history[1:]], axis=1)
+    proposal, rw, start, w0 = fitted(stages, aligned, w0_draws, factor)
     draws, _, _, acc, w0_draws = _mwg_chains(jax.random.split(k_3, num_chains), x, prior, start,
-                                             proposal, background, w0,
-                                             num_sweeps=num_samples, num_moves=num_moves)
-    return draws, jnp.mean(acc), w0_draws
+                                             proposal, background, w0, rw,
+                                             num_sweeps=num_samples, **sizes)
+    return draws, jnp.mean(acc, axis=(0, 1)), w0_draws
+
+
+def _concat_draws(parts: list) -> MixtureParams:
+    """Join ``(C, S_i, ...)`` draws along the draw axis."""
+    return jax.tree.map(lambda *a: jnp.concatenate(a, axis=1), *parts)
+
+
+@jax.jit
+def _adapt_factor(factor: Array, acceptance: Array) -> Array:
+    """Scale the random-walk steps towards RW_TARGET_ACCEPTANCE (one stage's acceptance)."""
+    return factor * jnp.exp(jnp.clip(3.0 * (acceptance - RW_TARGET_ACCEPTANCE), -1.5, 1.5))
 
 
 def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_warmup=None,
@@ -1165,8 +1381,6 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     """
     import time
 
-    import numpy as np
-
     from toapos.inference.convergence import convergence_report, invariant_draws
     from toapos.inference.fit_result import MixtureFit
     from toapos.models.noise import UniformBackground
@@ -1184,7 +1398,7 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
         raise ValueError(f"prior is for {prior.m0.shape[0]} components of dimension "
                          f"{prior.m0.shape[1]}, data need ({k}, {xj.shape[1]})")
     num_chains = DEFAULT_NUM_CHAINS if num_chains is None else int(num_chains)
-    default_warmup = DEFAULT_NUM_WARMUP if kernel == "imh" else 100
+    default_warmup = DEFAULT_NUM_WARMUP if kernel in _MH_KERNELS else 100
     num_warmup = default_warmup if num_warmup is None else int(num_warmup)
     num_samples = DEFAULT_NUM_SAMPLES if num_samples is None else int(num_samples)
     if num_samples < 2 or num_chains < 1 or num_warmup < 0:
@@ -1199,11 +1413,12 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     # the "rbg" key only seeds the starts and the per-chain SplitMix64 streams
     key = jax.random.key(seed, impl="rbg")
     info = {}
-    if kernel == "imh" and k > 1:
+    if kernel in _MH_KERNELS and k > 1:
         raw, acc, w0 = fit_gibbs_imh(key, xj, prior, num_chains=num_chains,
                                      num_warmup=num_warmup, num_samples=num_samples, init=init,
-                                     background=background)
-        info["acceptance"] = float(acc)
+                                     background=background, **_MH_KERNELS[kernel])
+        info["acceptance"] = float(acc[0] if _MH_KERNELS[kernel]["num_moves"] else acc[1])
+        info["acceptance_independence"], info["acceptance_random_walk"] = map(float, acc)
         log_joint = None
     else:
         out = _fit_gibbs_jit(key, xj, prior, num_chains=num_chains, num_warmup=num_warmup,
