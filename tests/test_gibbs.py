@@ -351,7 +351,7 @@ def test_imh_kernel_k1_matches_conjugate_posterior():
     draws, _, _, acc, _ = gibbs._mwg_chains(jax.random.split(jax.random.PRNGKey(0), 4), x,
                                             prior, start, q, None, jnp.zeros(4),
                                             num_sweeps=600, num_moves=2)
-    assert 0.0 < float(jnp.mean(acc)) < 1.0
+    assert 0.0 < float(jnp.mean(acc[..., 0])) < 1.0 and float(jnp.max(acc[..., 1])) == 0.0
     n, xs = x.shape[0], np.asarray(x[:, 0])
     tau, m0, nu0, om = (float(prior.tau[0]), float(prior.m0[0, 0]), float(prior.nu0[0]),
                         float(prior.omega0[0, 0, 0]))
@@ -365,19 +365,97 @@ def test_imh_kernel_k1_matches_conjugate_posterior():
         assert abs(v.mean() - want[name]) < 4 * mcse, name
 
 
-def test_imh_is_the_default_and_alg6_stays_available():
+def test_joint_is_the_default_and_imh_alg6_stay_available():
     x = bimodal(5)
     fit = fit_mixture(x, 2, method="gibbs", seed=1, **GIBBS)
-    assert fit.info["kernel"] == "imh" and 0.0 < fit.info["acceptance"] <= 1.0
+    assert fit.info["kernel"] == "joint" and 0.0 < fit.info["acceptance"] <= 1.0
+    assert fit.info["acceptance_random_walk"] == 0.0
+    imh = gibbs.fit_mixture_gibbs(x[:, None], 2, seed=1, kernel="imh", **GIBBS)
     ref = gibbs.fit_mixture_gibbs(x[:, None], 2, seed=1, kernel="alg6", **GIBBS)
+    assert imh.info["kernel"] == "imh" and 0.0 < imh.info["acceptance"] <= 1.0
     assert ref.info["kernel"] == "alg6" and "acceptance" not in ref.info
-    for f in (fit, ref):
+    for f in (fit, imh, ref):
         inv = f.info["invariant"]
         assert inv["log_likelihood"].shape == (2, 50) and inv["log_density"].shape == (2, 50, 5)
         assert np.isfinite(f.info["r_hat_max_invariant"])
         assert f.converged == (max(f.info["r_hat_max"], f.info["r_hat_max_invariant"]) < 1.01)
     with pytest.raises(ValueError, match="kernel"):
         gibbs.fit_mixture_gibbs(x[:, None], 2, kernel="nope")
+
+
+@pytest.mark.parametrize("d", [1, 2])
+def test_relabelling_u_is_the_permuted_mixture(d, rng):
+    """sigma(u) (permute_unconstrained and its matrix) is u of the mixture whose component k is
+    the old component perm[k]; the map keeps a trailing w0 and has |det| = 1 (so the target
+    density in u is label-symmetric, N-51)."""
+    k = 3
+    p_psi = gibbs.num_unconstrained(k, d)
+    u = jnp.asarray(rng.normal(size=p_psi + 1) * 0.5)
+    maps = gibbs._permutation_maps(k, d, p_psi + 1)
+    for perm, a in zip(gibbs._permutations(k), maps, strict=True):
+        v = gibbs.permute_unconstrained(u, jnp.asarray(perm), k, d)
+        np.testing.assert_allclose(a @ np.asarray(u), v, rtol=1e-12, atol=1e-12)
+        got, _, _ = gibbs.from_unconstrained(v[:p_psi], k, d)
+        want, _, _ = gibbs.from_unconstrained(u[:p_psi], k, d)
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_allclose(g, np.asarray(w)[perm], rtol=1e-10, atol=1e-12)
+        assert float(v[-1]) == float(u[-1])
+        assert abs(np.linalg.det(a)) == pytest.approx(1.0)
+
+
+def test_symmetrised_proposal_density_is_the_average_over_labellings(rng):
+    """log q_sym(u) = log (1/K!) sum_sigma q(sigma u) with q a mixture of multivariate t's
+    (scipy), up to the constant that _proposal_log_prob drops."""
+    k, d = 3, 1
+    p = gibbs.num_unconstrained(k, d) + 1
+    chol = np.stack([np.tril(rng.normal(size=(p, p)) * 0.2) + np.eye(p) for _ in range(2)])
+    loc = rng.normal(size=(2, p))
+    q = gibbs.Proposal(jnp.log(jnp.asarray([0.3, 0.7])), jnp.asarray(loc), jnp.asarray(chol),
+                       jnp.asarray(5.0))
+    q_inv = jnp.asarray(np.linalg.inv(chol))
+    maps = jnp.asarray(gibbs._permutation_maps(k, d, p))
+    const = stats.multivariate_t(np.zeros(p), np.eye(p), df=5).logpdf(np.zeros(p))
+    for _ in range(3):
+        u = rng.normal(size=p)
+        dens = [sum(w * stats.multivariate_t(loc[j], chol[j] @ chol[j].T, df=5).pdf(a @ u)
+                    for j, w in enumerate((0.3, 0.7))) for a in np.asarray(maps)]
+        want = np.log(np.mean(dens))
+        got = float(gibbs._proposal_log_prob_sym(q, q_inv, maps, jnp.asarray(u)))
+        assert got + const - np.log(len(dens)) == pytest.approx(want, rel=1e-9)
+        ident = float(gibbs._proposal_log_prob_sym(q, q_inv, maps[:1], jnp.asarray(u)))
+        assert ident == pytest.approx(float(gibbs._proposal_log_prob(q, jnp.asarray(u))),
+                                      rel=1e-10)
+
+
+def test_random_walk_moves_k1_match_conjugate_posterior():
+    """K = 1 through random-walk moves alone (no independence move, no Gibbs sweep): the
+    Normal-inverse-gamma posterior (6.18)-(6.19) (MCSE from ArviZ's ESS)."""
+    import arviz as az
+
+    x = jnp.asarray(bimodal(3)[:, None])
+    prior = default_prior(x, 1, tau=0.5)
+    p_dim = gibbs.num_unconstrained(1, 1)
+    q = gibbs.Proposal(jnp.zeros(1), jnp.zeros((1, p_dim)), jnp.eye(p_dim)[None],
+                       jnp.asarray(7.0))
+    start = MixtureParams(jnp.ones((4, 1)), jnp.full((4, 1, 1), jnp.mean(x)),
+                          jnp.full((4, 1, 1, 1), jnp.var(x)))
+    rw = jnp.broadcast_to(jnp.eye(p_dim) * 0.12, (4, p_dim, p_dim))
+    draws, _, _, acc, _ = gibbs._mwg_chains(jax.random.split(jax.random.PRNGKey(2), 4), x,
+                                            prior, start, q, None, jnp.zeros(4), rw,
+                                            num_sweeps=1500, num_moves=0, num_rw=2,
+                                            sweep=False)
+    assert float(jnp.max(acc[..., 0])) == 0.0 and 0.0 < float(jnp.mean(acc[..., 1])) < 1.0
+    n, xs = x.shape[0], np.asarray(x[:, 0])
+    tau, m0, nu0, om = (float(prior.tau[0]), float(prior.m0[0, 0]), float(prior.nu0[0]),
+                        float(prior.omega0[0, 0, 0]))
+    xbar = xs.mean()
+    psi = om + np.sum((xs - xbar) ** 2) + n * tau / (n + tau) * (m0 - xbar) ** 2
+    want = {"mu": (tau * m0 + n * xbar) / (tau + n), "var": psi / (nu0 + n - 2)}
+    got = {"mu": np.asarray(draws.means)[:, 100:, 0, 0],
+           "var": np.asarray(draws.covariances)[:, 100:, 0, 0, 0]}
+    for name, v in got.items():
+        mcse = v.std() / np.sqrt(float(az.ess(v)))
+        assert abs(v.mean() - want[name]) < 4 * mcse, name
 
 
 @pytest.mark.slow
@@ -472,3 +550,82 @@ def test_gibbs_background_takes_the_gross_outliers():
     assert np.all(np.sqrt(fit.covariances[:, 0, 0]) < 3.0)
     assert fit.info["num_gross_outliers"] == m
     assert np.isfinite(fit.info["r_hat_max_invariant"])
+
+
+# ---- the joint kernel's moves alone leave p(psi, w0 | e) invariant [N-51] ----
+
+def _importance_reference(x, prior, background, num_draws=40_000, seed=3):
+    """Self-normalised importance sampling from the prior (6.12)-(6.14) x Beta(w0 | 1, sum
+    alpha0): weights p(e | psi, w0) from models.noise.mixture_log_prob (no sampler code)."""
+    from toapos.models.noise import mixture_log_prob
+
+    @jax.jit
+    def run(key):
+        k_p, k_w = jax.random.split(key)
+        draws = jax.vmap(lambda kk: gibbs.sample_prior(kk, prior))(jax.random.split(k_p,
+                                                                                    num_draws))
+        w0 = jax.random.beta(k_w, 1.0, jnp.sum(prior.alpha0), (num_draws,), jnp.float64)
+        ll = jax.vmap(lambda p, w: jnp.sum(mixture_log_prob(
+            p, x, background._replace(weight=w))))(draws, w0)
+        return draws, w0, ll
+
+    draws, w0, ll = run(jax.random.PRNGKey(seed))
+    w = np.exp(np.asarray(ll) - np.max(np.asarray(ll)))
+    return draws, np.asarray(w0), w / w.sum()
+
+
+def _invariants(draws, w0, x_points):
+    """Label-invariant functions per draw: w0, the smaller mean, log-density at two points."""
+    from toapos.models.noise import mixture_log_prob
+
+    lead = np.shape(w0)
+    flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[len(lead):]), draws)
+    means = np.asarray(draws.means)[..., 0]
+    dens = jax.jit(jax.vmap(lambda p: mixture_log_prob(p, jnp.asarray(x_points)[:, None])))
+    log_density = np.asarray(dens(flat)).reshape(lead + (len(x_points),))
+    return {"w0": np.asarray(w0), "min_mean": means.min(-1),
+            **{f"log_density_{i}": log_density[..., i] for i in range(len(x_points))}}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("moves", [{"num_moves": 1, "num_rw": 0}, {"num_moves": 0, "num_rw": 2}])
+def test_joint_moves_alone_leave_the_posterior_invariant(moves):
+    """K = 2, N = 16 with the background: chains of the label-symmetrised independence move on
+    (psi, w0) (or of the random-walk moves) WITHOUT the Gibbs sweep match the importance-sampling
+    reference on label-invariant moments, within 5 combined Monte Carlo standard errors (chains:
+    ArviZ's ESS; reference: Kish's effective size)."""
+    import arviz as az
+
+    rng = np.random.default_rng(11)
+    x = jnp.asarray(np.r_[rng.normal(0.0, 1.0, 10), rng.normal(3.0, 1.0, 6)][:, None])
+    prior = default_prior(x, 2, tau=1.0)
+    bg = em.default_background(x)
+    ref, w0_ref, wts = _importance_reference(x, prior, bg)
+    kish = 1.0 / np.sum(wts**2)
+    assert kish > 500
+    # a fixed proposal: fitted to a resample of the reference (any fixed q is exact)
+    idx = np.random.default_rng(0).choice(len(wts), 4000, p=wts)
+    pick = jax.tree.map(lambda a: a[idx], ref)
+    aligned, _ = gibbs._relabel(jax.tree.map(lambda a: a[None], pick), jnp.std(x, 0))
+    flat = gibbs._flatten_chains(aligned)
+    q = gibbs._fit_proposal_jit(jax.random.PRNGKey(1), flat, x, num_components=2,
+                                background=bg, outlier_weight=jnp.asarray(w0_ref[idx]))
+    c = 4
+    rw = gibbs._rw_chol_jit(jax.tree.map(lambda a: a.reshape((c, -1) + a.shape[1:]), flat), x,
+                            bg, jnp.asarray(w0_ref[idx]).reshape(c, -1), jnp.full((c,), 0.7))
+    start = jax.tree.map(lambda a: a[:c], flat)
+    draws, _, _, acc, w0 = gibbs._mwg_chains(
+        jax.random.split(jax.random.PRNGKey(5), c), x, prior, start, q, bg,
+        jnp.asarray(w0_ref[idx][:c]), rw, num_sweeps=2500, move_w0=True, symmetric=True,
+        sweep=False, **moves)
+    share = np.asarray(acc).mean((0, 1))
+    assert 0.05 < max(share) < 1.0
+    points = (0.0, 3.0)
+    got = _invariants(draws, w0, points)
+    want = _invariants(ref, w0_ref, points)
+    for name, v in got.items():
+        v = v[:, 300:]
+        m_ref = np.sum(wts * want[name])
+        sd_ref = np.sqrt(np.sum(wts * (want[name] - m_ref) ** 2))
+        se = np.sqrt(v.var() / float(az.ess(v)) + sd_ref**2 / kish)
+        assert abs(v.mean() - m_ref) < 5 * se, (name, v.mean(), m_ref, se)

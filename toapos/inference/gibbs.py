@@ -918,7 +918,7 @@ def _target_terms(prior: MixturePrior, proposal: Proposal, params: MixtureParams
 def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixtureParams,
              proposal: Proposal, num_sweeps: int, num_moves: int = 1, background=None,
              move_w0: bool = False, rw_chol: Array | None = None, num_rw: int = 0,
-             symmetric: bool = False):
+             symmetric: bool = False, sweep: bool = True):
     """``num_sweeps`` iterations of [``num_moves`` independence MH moves, ``num_rw`` random-walk
     MH moves, Gibbs sweep], the MH moves on psi (and w0 when ``move_w0``) with the labels summed
     out [N-37, N-51].
@@ -930,6 +930,8 @@ def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixturePar
     ``rw_chol``: ``(P, P)`` Cholesky factor of the random-walk step's covariance in u (used
     when ``num_rw > 0``).  ``symmetric``: the independence proposal is q symmetrised over the
     K! labellings (a draw of q, relabelled by a uniform random permutation) [N-51].
+    ``sweep=False`` leaves the Gibbs sweep out (the MH moves alone, for the tests: they must
+    leave p(psi, w0 | e) invariant by themselves); the draws are then the post-move states.
 
     Returns:
         ``(draws (T, ...), counts (T, K), log_likelihood_at_entering_state (T,), accepted (T, 2),
@@ -1021,6 +1023,10 @@ def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixturePar
             ll, lp, lq, w0 = (jnp.where(acc, a, b) for a, b in
                               ((ll_y, ll), (lp_y, lp), (lq_y, lq), (w0_y, w0)))
             accepted_rw = accepted_rw + acc
+        if not sweep:
+            params_next = from_unconstrained(xu[:p_psi], k, d)[0]
+            share = jnp.stack([accepted / max(num_moves, 1), accepted_rw / max(num_rw, 1)])
+            return (params_next, w0), (params_next, jnp.zeros((k,), x.dtype), ll, share, w0)
         labels = jnp.sum(u_lab * cum[-1] > cum[:-1], axis=0)  # (6.17) at the accepted psi
         onehot = (labels[None] == jnp.arange(rows)[:, None]).astype(phi.dtype)
         stats = onehot @ phi.T
@@ -1198,12 +1204,14 @@ def _z_last(draws: MixtureParams) -> MixtureParams:
 
 
 def _mwg_chains_impl(keys, x, prior, starts, proposal, background, w0_starts, rw_chol=None, *,
-                     num_sweeps, num_moves, move_w0=False, num_rw=0, symmetric=False):
+                     num_sweeps, num_moves, move_w0=False, num_rw=0, symmetric=False,
+                     sweep=True):
     """:func:`_run_mwg` for every chain (``vmap``); ``rw_chol``: ``(C, P, P)`` per chain."""
     def one(kc, p0, w0, rw):
         bg = None if background is None else background._replace(weight=w0)
         return _run_mwg(_make_stream(kc), x, prior, p0, proposal, num_sweeps, num_moves, bg,
-                        move_w0=move_w0, rw_chol=rw, num_rw=num_rw, symmetric=symmetric)
+                        move_w0=move_w0, rw_chol=rw, num_rw=num_rw, symmetric=symmetric,
+                        sweep=sweep)
 
     if rw_chol is None:
         rw_chol = jnp.zeros((keys.shape[0], 1, 1), x.dtype)
@@ -1212,7 +1220,7 @@ def _mwg_chains_impl(keys, x, prior, starts, proposal, background, w0_starts, rw
 
 _mwg_chains = jax.jit(_mwg_chains_impl,
                       static_argnames=("num_sweeps", "num_moves", "move_w0", "num_rw",
-                                       "symmetric"))
+                                       "symmetric", "sweep"))
 
 RW_TARGET_ACCEPTANCE = 0.234
 
