@@ -13,12 +13,16 @@ Cases (Gibbs and NUTS at their defaults, the same prior, the default prior [N-24
 Per case and sampler: wall seconds of a second call with the same shapes (the first call, with
 compilation, is reported apart), the minimum bulk ESS over the label-aligned parameters and over
 the label-invariant summaries (total log-likelihood, mixture log-density at fixed points; ArviZ's
-estimators), the maximum R-hat of both, and ESS/s.  Gibbs is the default kernel ("imh":
-Algorithm-6 sweeps plus independence MH moves) and Algorithm 6 alone ("alg6", the thesis's
-reference); NUTS runs with sequential and vectorized chains and the better one is the reference.
-The ratio is Gibbs's min bulk ESS/s (parameters and invariants, whichever is lower) over NUTS's.
-Targets (issue 12): on the overlapping K = 4 case and the demo's errors, Gibbs max R-hat <= 1.01
-and ESS/s >= 5x NUTS's.
+estimators), the maximum R-hat of both, and ESS/s.  Gibbs runs the default kernel ("joint":
+Algorithm-6 sweeps plus label-symmetrised independence MH moves on (psi, w0) [N-51]), the older
+"imh" [N-37] and Algorithm 6 alone ("alg6", the thesis's reference); NUTS runs with sequential
+and vectorized chains and the better one is the reference.  Both samplers fit the same model,
+the library default of ``toapos.fit_mixture``: the mixture plus the uniform outlier background
+[N-36] (``--no-background``: the plain mixture for both).  The ratio is Gibbs's min bulk ESS/s
+(parameters and invariants, whichever is lower) over NUTS's.  Targets (issue 12): on the
+overlapping K = 4 case and the demo's errors, Gibbs max R-hat <= 1.01 and ESS/s >= 5x NUTS's.
+On those cases the default kernel is also run with 4x the kept draws (``joint-4x``: what R-hat
+the default sampler reaches with a longer run).
 """
 
 from __future__ import annotations
@@ -82,7 +86,11 @@ def _record(t: dict, **extra) -> dict:
     return rec
 
 
-def _one(name: str, x: np.ndarray, k: int, quick: bool) -> dict:
+KERNELS = ("joint", "imh", "alg6")
+
+
+def _one(name: str, x: np.ndarray, k: int, quick: bool, outliers: str | None = "uniform",
+         long: bool = False) -> dict:
     from toapos.inference.gibbs import fit_mixture_gibbs
     from toapos.inference.mixture_fit import validate_data
     from toapos.inference.nuts import fit_nuts
@@ -94,16 +102,21 @@ def _one(name: str, x: np.ndarray, k: int, quick: bool) -> dict:
            "num_components": k}
     sizes = {"num_warmup": 100, "num_samples": 200} if quick else {}
     gibbs = {}
-    for kernel in ("imh", "alg6"):
+    for kernel in KERNELS:
         gb = timed(fit_mixture_gibbs, xv, k, seed=0, kernel=kernel, repeats=repeats, block=ident,
-                   **sizes)
+                   outliers=outliers, **sizes)
         gibbs[kernel] = _record(gb, acceptance=gb["result"].info.get("acceptance"))
+    if long:
+        n_long = 4 * sizes.get("num_samples", 1000)
+        gb = timed(fit_mixture_gibbs, xv, k, seed=0, kernel="joint", repeats=min(repeats, 1),
+                   block=ident, outliers=outliers, **{**sizes, "num_samples": n_long})
+        gibbs["joint-4x"] = _record(gb, acceptance=gb["result"].info.get("acceptance"))
     out["gibbs"] = gibbs
     nuts = {}
     nuts_sizes = {"num_warmup": 100, "num_samples": 100} if quick else {}
     for method in ("sequential", "vectorized"):
         nt = timed(fit_nuts, jax.random.PRNGKey(0), xv, k, chain_method=method,
-                   repeats=repeats, block=ident, **nuts_sizes)
+                   repeats=repeats, block=ident, outliers=outliers, **nuts_sizes)
         f = nt["result"]
         nuts[method] = _record(nt, num_divergences=f.info["num_divergences"],
                                leapfrog_steps=int(np.sum(f.info["num_leapfrog"])
@@ -117,21 +130,24 @@ def _one(name: str, x: np.ndarray, k: int, quick: bool) -> dict:
     return out
 
 
-def main(quick: bool = False) -> dict:
+def main(quick: bool = False, background: bool = True) -> dict:
     jax.config.update("jax_enable_x64", True)
     demo = _demo_errors()
     cases = [("toy-d1", _toy(1), 2), ("toy-d2", _toy(2), 2), ("overlap-k4", _overlap(), 4),
              ("demo-serving", demo["serving"], 4), ("demo-neighbour", demo["neighbour"], 4)]
     if quick:
         cases = [("toy-d1", _toy(1, n=200), 2), ("overlap-k4", _overlap(n=400), 4)]
-    results = [_one(name, x, k, quick) for name, x, k in cases]
+    outliers = "uniform" if background else None
+    results = [_one(name, x, k, quick, outliers, long=not name.startswith("toy"))
+               for name, x, k in cases]
     hard = [r for r in results if not r["case"].startswith("toy")]
     payload = {
         "cases": results,
+        "outliers": outliers,
         "target": "overlapping K = 4 and demo errors: Gibbs max R-hat <= 1.01 (parameters and "
                   "label-invariant summaries) and min bulk ESS/s >= 5x NUTS's, compile excluded",
-        "met": bool(hard) and all(r["imh_over_nuts_ess_per_s"] >= 5
-                                  and r["gibbs"]["imh"]["r_hat_worst"] <= 1.01 for r in hard),
+        "met": bool(hard) and all(r["joint_over_nuts_ess_per_s"] >= 5
+                                  and r["gibbs"]["joint"]["r_hat_worst"] <= 1.01 for r in hard),
         "quick": quick,
     }
     write_result(NAME, payload)
@@ -142,4 +158,14 @@ if __name__ == "__main__":
     import json
     import sys
 
-    print(json.dumps(main("--quick" in sys.argv), indent=2, default=float))
+    result = main("--quick" in sys.argv, background="--no-background" not in sys.argv)
+    print(json.dumps(result, indent=2, default=float))
+    for r in result["cases"]:  # one line per case and sampler, for the BENCHMARKS.md table
+        nuts = max(r["nuts"].values(), key=lambda v: v["ess_per_s"])
+        for name, v in [*r["gibbs"].items(), ("nuts", nuts)]:
+            ratio = v["ess_per_s"] / nuts["ess_per_s"]
+            print(f"{r['case']:15s} {name:9s} run {v['run_s']:7.2f} s"
+                  f"  first {v['first_call_s']:7.2f} s"
+                  f"  R-hat {v['r_hat_max']:.3f} / {v['r_hat_max_invariant']:.3f}"
+                  f"  ESS {v['ess_bulk_min']:6.0f} / {v['ess_bulk_min_invariant']:6.0f}"
+                  f"  ESS/s {v['ess_per_s']:7.1f}  x NUTS {ratio:5.2f}")
