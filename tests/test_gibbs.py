@@ -370,7 +370,7 @@ def test_joint_is_the_default_and_imh_alg6_stay_available():
     fit = fit_mixture(x, 2, method="gibbs", seed=1, **GIBBS)
     assert fit.info["kernel"] == "joint" and 0.0 < fit.info["acceptance"] <= 1.0
     assert fit.info["acceptance_random_walk"] == 0.0
-    imh = gibbs.fit_mixture_gibbs(x[:, None], 2, seed=1, kernel="imh", **GIBBS)
+    imh = fit_mixture(x, 2, method="gibbs", seed=1, kernel="imh", **GIBBS)
     ref = gibbs.fit_mixture_gibbs(x[:, None], 2, seed=1, kernel="alg6", **GIBBS)
     assert imh.info["kernel"] == "imh" and 0.0 < imh.info["acceptance"] <= 1.0
     assert ref.info["kernel"] == "alg6" and "acceptance" not in ref.info
@@ -381,6 +381,8 @@ def test_joint_is_the_default_and_imh_alg6_stay_available():
         assert f.converged == (max(f.info["r_hat_max"], f.info["r_hat_max_invariant"]) < 1.01)
     with pytest.raises(ValueError, match="kernel"):
         gibbs.fit_mixture_gibbs(x[:, None], 2, kernel="nope")
+    with pytest.raises(ValueError, match="kernel"):
+        fit_mixture(x, 2, method="em", kernel="alg6")
 
 
 @pytest.mark.parametrize("d", [1, 2])

@@ -712,6 +712,13 @@ def _run_fused(stream: _Stream, x: Array, prior: MixturePrior, params0: MixtureP
 # lower triangle of chol Sigma_k]; the density of u is p(psi | e) |d psi / d u| with
 # log|d psi / d u| = sum_k log pi_k + sum_k [D log 2 + sum_i (D - i + 2) log L_ii] (i = 1..D;
 # the additive-logistic Jacobian and that of Sigma = L L^T with L_ii = exp(l_i)).
+#
+# The default kernel "joint" [N-51]: with an outlier background, w0 itself is one more (last)
+# coordinate of u, moved with psi (target p(psi, w0 | e): the background row in the likelihood,
+# log Beta(w0 | 1, sum alpha0), zero outside (0, 1)); and q is symmetrised over the K!
+# relabellings sigma, q_sym(u) = (1/K!) sum_sigma q(sigma u) (sigma(u) = A_sigma u, |det| = 1):
+# a chain whose labels have switched then has the same weight p/q_sym as before the switch,
+# instead of a huge one that rejects every proposal until a sweep switches the labels back.
 
 
 class Proposal(NamedTuple):
@@ -1370,9 +1377,13 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
                       init=None, kernel: str | None = None, outliers="uniform"):
     """Gibbs behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data).
 
-    Kernels: ``"imh"`` (default, :func:`fit_gibbs_imh`: Algorithm-6 sweeps plus an independence
-    MH move on psi with the labels summed out, [N-37]; mixes on overlapping components) or
-    ``"alg6"`` (Algorithm 6 alone, the thesis's reference, :func:`fit_gibbs`).  Defaults:
+    Kernels: ``"joint"`` (default, :func:`fit_gibbs_imh`: Algorithm-6 sweeps plus an
+    independence MH move on (psi, w0) with the labels summed out, from a t-mixture proposal
+    symmetrised over the labellings and refitted over 4 warm-up stages [N-51]; mixes on
+    overlapping components), ``"imh"`` (the earlier move: w0 fixed in it, plain proposal, one
+    stage [N-37]) or ``"alg6"`` (Algorithm 6 alone, the thesis's reference, :func:`fit_gibbs`).
+    ``info`` gives the move's ``acceptance`` (and ``acceptance_independence``,
+    ``acceptance_random_walk``).  Defaults:
     ``DEFAULT_NUM_CHAINS = 8`` chains (batched: per chain-sweep the fused sweep is cheaper with 8
     chains than with 4) of ``DEFAULT_NUM_WARMUP = 500`` warm-up (alg6: 100) and
     ``DEFAULT_NUM_SAMPLES = 1000`` kept iterations, start ``init="kmeans++"`` (``"prior"`` is

@@ -78,7 +78,7 @@ BACKENDS: dict[str, Backend] = {
     "qb": Backend("toapos.inference.quasi_bayes", "fit_mixture_qb", (*_EMQB, "prior", "a_rule")),
     "gibbs": Backend("toapos.inference.gibbs", "fit_mixture_gibbs",
                      ("seed", "prior", "num_warmup", "num_samples", "num_chains",
-                      "point_estimate", "init", "outliers")),
+                      "point_estimate", "init", "outliers", "kernel")),
     "nuts": Backend("toapos.inference.mixture_fit", "fit_mixture_nuts",
                     ("seed", "prior", "num_warmup", "num_samples", "num_chains", "outliers")),
 }
@@ -111,6 +111,7 @@ def fit_mixture(
     row_tol: float | None = None,
     start_rows: int | None = None,
     screen_iter: int | None = None,
+    kernel: str | None = None,
 ) -> MixtureFit:
     """Fit a K-component Gaussian mixture by ``em``, ``gibbs``, ``qb`` or ``nuts``.
 
@@ -154,6 +155,9 @@ def fit_mixture(
             them on all rows.
         screen_iter: EM: after this many iterations only the best restart continues (default
             10 [N-59]; 0 runs every restart to the end).
+        kernel: gibbs only: ``"joint"`` (default: Algorithm-6 sweeps plus label-symmetrised
+            independence MH moves on (psi, w0) [N-51]), ``"imh"`` (the earlier independence
+            moves, w0 fixed in them [N-37]) or ``"alg6"`` (Algorithm 6 alone, the thesis's).
 
     Returns:
         :class:`MixtureFit`.
@@ -175,11 +179,13 @@ def fit_mixture(
     x = validate_data(data, num_components)
     if outliers not in ("uniform", None):
         raise ValueError(f"outliers must be 'uniform' or None, got {outliers!r}")
+    if kernel is not None and method != "gibbs":
+        raise ValueError(f"kernel is an option of method 'gibbs', not {method!r}")
     options = {"seed": seed, "max_iter": max_iter, "tol": tol, "num_restarts": num_restarts,
                "prior": prior, "num_warmup": num_warmup, "num_samples": num_samples,
                "num_chains": num_chains, "init": init, "reg_covar": reg_covar,
                "point_estimate": point_estimate, "a_rule": a_rule, "weights": w,
                "outliers": outliers, "row_tol": row_tol, "start_rows": start_rows,
-               "screen_iter": screen_iter}
+               "screen_iter": screen_iter, "kernel": kernel}
     fit = backend.fit(x, int(num_components), **{name: options[name] for name in backend.options})
     return check_finite_fit(check_background_share(fit))
