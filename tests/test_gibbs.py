@@ -337,21 +337,11 @@ def test_mh_weight_is_posterior_over_proposal(rng):
         assert got + norm == pytest.approx(want, rel=1e-9)
 
 
-def test_imh_kernel_k1_matches_conjugate_posterior():
-    """K = 1 through the MH-within-Gibbs kernel (a deliberately poor proposal): the draws
-    still follow the Normal-inverse-gamma posterior (6.18)-(6.19) (MCSE from ArviZ's ESS)."""
+def _assert_conjugate_k1(draws, x, prior):
+    """K = 1 draws (after 100 burn-in) against the conjugate posterior's mean of mu and of the
+    variance, within 4 Monte Carlo standard errors (ArviZ's ESS)."""
     import arviz as az
 
-    x = jnp.asarray(bimodal(3)[:, None])
-    prior = default_prior(x, 1, tau=0.5)
-    p_dim = gibbs.num_unconstrained(1, 1)
-    q = gibbs.Proposal(jnp.zeros(1), jnp.full((1, p_dim), 0.3), jnp.eye(p_dim)[None] * 0.5,
-                       jnp.asarray(7.0))
-    start = MixtureParams(jnp.ones((4, 1)), jnp.zeros((4, 1, 1)), jnp.ones((4, 1, 1, 1)))
-    draws, _, _, acc, _ = gibbs._mwg_chains(jax.random.split(jax.random.PRNGKey(0), 4), x,
-                                            prior, start, q, None, jnp.zeros(4),
-                                            num_sweeps=600, num_moves=2)
-    assert 0.0 < float(jnp.mean(acc[..., 0])) < 1.0 and float(jnp.max(acc[..., 1])) == 0.0
     n, xs = x.shape[0], np.asarray(x[:, 0])
     tau, m0, nu0, om = (float(prior.tau[0]), float(prior.m0[0, 0]), float(prior.nu0[0]),
                         float(prior.omega0[0, 0, 0]))
@@ -363,6 +353,23 @@ def test_imh_kernel_k1_matches_conjugate_posterior():
     for name, v in got.items():
         mcse = v.std() / np.sqrt(float(az.ess(v)))
         assert abs(v.mean() - want[name]) < 4 * mcse, name
+
+
+def test_imh_kernel_k1_matches_conjugate_posterior():
+    """K = 1 through the MH-within-Gibbs kernel (a deliberately poor proposal): the draws
+    still follow the Normal-inverse-gamma posterior (6.18)-(6.19) (MCSE from ArviZ's ESS)."""
+
+    x = jnp.asarray(bimodal(3)[:, None])
+    prior = default_prior(x, 1, tau=0.5)
+    p_dim = gibbs.num_unconstrained(1, 1)
+    q = gibbs.Proposal(jnp.zeros(1), jnp.full((1, p_dim), 0.3), jnp.eye(p_dim)[None] * 0.5,
+                       jnp.asarray(7.0))
+    start = MixtureParams(jnp.ones((4, 1)), jnp.zeros((4, 1, 1)), jnp.ones((4, 1, 1, 1)))
+    draws, _, _, acc, _ = gibbs._mwg_chains(jax.random.split(jax.random.PRNGKey(0), 4), x,
+                                            prior, start, q, None, jnp.zeros(4),
+                                            num_sweeps=600, num_moves=2)
+    assert 0.0 < float(jnp.mean(acc[..., 0])) < 1.0 and float(jnp.max(acc[..., 1])) == 0.0
+    _assert_conjugate_k1(draws, x, prior)
 
 
 def test_joint_is_the_default_and_imh_alg6_stay_available():
@@ -432,7 +439,6 @@ def test_symmetrised_proposal_density_is_the_average_over_labellings(rng):
 def test_random_walk_moves_k1_match_conjugate_posterior():
     """K = 1 through random-walk moves alone (no independence move, no Gibbs sweep): the
     Normal-inverse-gamma posterior (6.18)-(6.19) (MCSE from ArviZ's ESS)."""
-    import arviz as az
 
     x = jnp.asarray(bimodal(3)[:, None])
     prior = default_prior(x, 1, tau=0.5)
@@ -447,17 +453,7 @@ def test_random_walk_moves_k1_match_conjugate_posterior():
                                             num_sweeps=1500, num_moves=0, num_rw=2,
                                             sweep=False)
     assert float(jnp.max(acc[..., 0])) == 0.0 and 0.0 < float(jnp.mean(acc[..., 1])) < 1.0
-    n, xs = x.shape[0], np.asarray(x[:, 0])
-    tau, m0, nu0, om = (float(prior.tau[0]), float(prior.m0[0, 0]), float(prior.nu0[0]),
-                        float(prior.omega0[0, 0, 0]))
-    xbar = xs.mean()
-    psi = om + np.sum((xs - xbar) ** 2) + n * tau / (n + tau) * (m0 - xbar) ** 2
-    want = {"mu": (tau * m0 + n * xbar) / (tau + n), "var": psi / (nu0 + n - 2)}
-    got = {"mu": np.asarray(draws.means)[:, 100:, 0, 0],
-           "var": np.asarray(draws.covariances)[:, 100:, 0, 0, 0]}
-    for name, v in got.items():
-        mcse = v.std() / np.sqrt(float(az.ess(v)))
-        assert abs(v.mean() - want[name]) < 4 * mcse, name
+    _assert_conjugate_k1(draws, x, prior)
 
 
 @pytest.mark.slow
