@@ -277,7 +277,7 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
         num_restarts), "init": "mixed" if init is None else init,
         "max_iter": 100 if max_iter is None else int(max_iter),
         "tol": em.THESIS_TOL if tol is None else float(tol), "outliers": outliers is not None,
-        "row_tol": (em.ROW_TOL if tol is None else 0.0) if row_tol is None else float(row_tol),
+        "row_tol": em.default_row_tol(tol, row_tol),
         "screen_iter": em.SCREEN_ITER if screen_iter is None else int(screen_iter)}
     for size in [s for s in valid if s >= em.LARGE_ROWS]:
         for i in valid.pop(size):
@@ -331,8 +331,6 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
 
 def _large_group(x: np.ndarray, seed: int, reg_covar, outliers, options: dict) -> dict:
     """The result dict of :func:`fit_em_groups` for one group fitted by ``fit_mixture_em``."""
-    if len(x) < em.LARGE_ROWS:  # only groups the subsample start applies to come here
-        raise ValueError(f"a group of {len(x)} rows is not a large group")
     try:
         fit = em.fit_mixture_em(x, options["num_components"], seed=seed,
                                 max_iter=options["max_iter"], tol=options["tol"],
@@ -439,7 +437,7 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
     t0 = time.perf_counter()
     x = np.asarray(x, dtype=float)
     n, d = x.shape
-    row_tol = (em.ROW_TOL if tol is None else 0.0) if row_tol is None else float(row_tol)
+    row_tol = em.default_row_tol(tol, row_tol)
     if n >= em.LARGE_ROWS:
         return [check_finite_fit(em.fit_mixture_em(
             x, k, seed=seed, max_iter=max_iter, tol=tol, num_restarts=num_restarts, init=init,

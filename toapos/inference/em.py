@@ -113,6 +113,7 @@ __all__ = [
     "count_gross_outliers",
     "default_background",
     "default_reg_covar",
+    "default_row_tol",
     "e_step",
     "em_step",
     "em_step_1d",
@@ -161,6 +162,14 @@ subsample of :data:`SUBSAMPLE_ROWS` rows and continues only the best on all rows
 
 SUBSAMPLE_ROWS = 1 << 15
 """Rows of the random subsample the restarts of a large fit run on [N-58]."""
+
+
+def default_row_tol(tol, row_tol) -> float:
+    """The ``row_tol`` of a host fit: as given, else :data:`ROW_TOL` -- or 0 when ``tol`` is
+    given, so an explicit ``tol`` alone is the threshold [N-57]."""
+    if row_tol is not None:
+        return float(row_tol)
+    return ROW_TOL if tol is None else 0.0
 
 
 def stopping_tol(tol, row_tol, total):
@@ -1388,7 +1397,7 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     background, num_gross = prepare_background(x, num_components, outliers, weights)
     reg = jnp.asarray(host_reg_covar(x, weights) if reg_covar is None else reg_covar, xj.dtype)
     init = "mixed" if init is None else init
-    row_tol = (ROW_TOL if tol is None else 0.0) if row_tol is None else float(row_tol)
+    row_tol = default_row_tol(tol, row_tol)
     tol = THESIS_TOL if tol is None else float(tol)
     start_rows = SUBSAMPLE_ROWS if start_rows is None else int(start_rows)
     if start_rows < 0:
