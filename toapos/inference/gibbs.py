@@ -891,12 +891,29 @@ def fit_proposal(key: Array, draws: MixtureParams, x: Array, *, num_components: 
     cov = jnp.cov(u, rowvar=False).reshape(p, p)
     cov = cov + 1e-9 * jnp.trace(cov) / p * jnp.eye(p, dtype=u.dtype)
     root = jnp.linalg.cholesky(cov)
+    if num_components == 1:  # EM's one-component fit in closed form (nothing to compile)
+        m = u.shape[0]
+        chol = jnp.sqrt((m - 1.0) / m + 1e-3) * inflation * root
+        return Proposal(jnp.zeros((1,), u.dtype), mean[None], chol[None],
+                        jnp.asarray(df, u.dtype))
     w = solve_triangular(root, (u - mean).T, lower=True).T
     best, _ = em.fit_em(key, w, num_components, num_restarts=2, init="kmeans++",
                         reg_covar=1e-3)
     chol = jnp.linalg.cholesky(best.params.covariances) * inflation
     return Proposal(jnp.log(best.params.weights), mean + best.params.means @ root.T,
                     jnp.einsum("ij,kjl->kil", root, chol), jnp.asarray(df, u.dtype))
+
+
+def _pad_proposal(q: Proposal, num_components: int) -> Proposal:
+    """``q`` with components of weight 0 appended up to ``num_components`` (the same density
+    and draws; one compiled MH program serves the stages' single t and the final mixture)."""
+    extra = num_components - q.loc.shape[0]
+    if extra <= 0:
+        return q
+    return Proposal(jnp.concatenate([q.log_weights, jnp.full((extra,), -jnp.inf,
+                                                              q.log_weights.dtype)]),
+                    jnp.concatenate([q.loc, jnp.repeat(q.loc[:1], extra, 0)]),
+                    jnp.concatenate([q.chol, jnp.repeat(q.chol[:1], extra, 0)]), q.df)
 
 
 def _log_lik_rows(logit: Array):
@@ -925,7 +942,7 @@ def _target_terms(prior: MixturePrior, proposal: Proposal, params: MixtureParams
 def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixtureParams,
              proposal: Proposal, num_sweeps: int, num_moves: int = 1, background=None,
              move_w0: bool = False, rw_chol: Array | None = None, num_rw: int = 0,
-             symmetric: bool = False, sweep: bool = True):
+             symmetric: bool = False, sweep: bool = True, first_sweep: Array | int = 0):
     """``num_sweeps`` iterations of [``num_moves`` independence MH moves, ``num_rw`` random-walk
     MH moves, Gibbs sweep], the MH moves on psi (and w0 when ``move_w0``) with the labels summed
     out [N-37, N-51].
@@ -939,6 +956,10 @@ def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixturePar
     K! labellings (a draw of q, relabelled by a uniform random permutation) [N-51].
     ``sweep=False`` leaves the Gibbs sweep out (the MH moves alone, for the tests: they must
     leave p(psi, w0 | e) invariant by themselves); the draws are then the post-move states.
+    ``first_sweep``: number of the first iteration in the stream (dynamic): a run of T sweeps
+    from ``first_sweep = 0`` continued by one of T' sweeps from ``first_sweep = T`` (started
+    from the last state) is the run of T + T' sweeps, so one compiled block length serves any
+    multiple of it.
 
     Returns:
         ``(draws (T, ...), counts (T, K), log_likelihood_at_entering_state (T,), accepted (T, 2),
@@ -1046,8 +1067,8 @@ def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixturePar
 
     w0_start = jnp.zeros((), x.dtype) if background is None else \
         jnp.asarray(background.weight, x.dtype)
-    _, (draws, counts, ll, acc, w0) = lax.scan(step, (params0_z, w0_start),
-                                               jnp.arange(num_sweeps))
+    sweeps = jnp.arange(num_sweeps) + jnp.asarray(first_sweep, jnp.int32)
+    _, (draws, counts, ll, acc, w0) = lax.scan(step, (params0_z, w0_start), sweeps)
     log_jac = n * jnp.sum(jnp.log(s))
     return (_params_from_z(draws, c, s), counts, ll - log_jac, acc,
             None if background is None else w0)
@@ -1205,20 +1226,16 @@ def _flatten_chains(draws: MixtureParams) -> MixtureParams:
 _fit_proposal_jit = jax.jit(fit_proposal, static_argnames=("num_components",))
 
 
-@jax.jit
-def _z_last(draws: MixtureParams) -> MixtureParams:
-    return jax.tree.map(lambda a: a[:, -1], draws)
-
-
-def _mwg_chains_impl(keys, x, prior, starts, proposal, background, w0_starts, rw_chol=None, *,
-                     num_sweeps, num_moves, move_w0=False, num_rw=0, symmetric=False,
-                     sweep=True):
-    """:func:`_run_mwg` for every chain (``vmap``); ``rw_chol``: ``(C, P, P)`` per chain."""
+def _mwg_chains_impl(keys, x, prior, starts, proposal, background, w0_starts, rw_chol=None,
+                     first_sweep=0, *, num_sweeps, num_moves, move_w0=False, num_rw=0,
+                     symmetric=False, sweep=True):
+    """:func:`_run_mwg` for every chain (``vmap``); ``rw_chol``: ``(C, P, P)`` per chain;
+    ``first_sweep``: the stream position of the first iteration (see :func:`_run_mwg`)."""
     def one(kc, p0, w0, rw):
         bg = None if background is None else background._replace(weight=w0)
         return _run_mwg(_make_stream(kc), x, prior, p0, proposal, num_sweeps, num_moves, bg,
                         move_w0=move_w0, rw_chol=rw, num_rw=num_rw, symmetric=symmetric,
-                        sweep=sweep)
+                        sweep=sweep, first_sweep=first_sweep)
 
     if rw_chol is None:
         rw_chol = jnp.zeros((keys.shape[0], 1, 1), x.dtype)
@@ -1253,21 +1270,83 @@ def _rw_chol_impl(draws: MixtureParams, x: Array, background, w0, factor: Array)
 _rw_chol_jit = jax.jit(_rw_chol_impl)
 
 
-def _proposal_from(key: Array, aligned: MixtureParams, x: Array, background=None, w0=None,
-                   num_components: int = PROPOSAL_COMPONENTS,
-                   draws_per_parameter: int = PROPOSAL_DRAWS_PER_PARAMETER):
-    """The t-mixture proposal from aligned draws ``(C, S, ...)``: J = ``num_components`` when
-    there are at least ``draws_per_parameter`` P J draws, else a single t (few draws cannot
-    support more components).  ``w0``: ``(C, S)`` draws of w0 to move along, or None."""
+def _warmup_schedule(num_warmup: int, warmup_stages: int) -> tuple[int, int, int]:
+    """``(w1, stages, length)``: Algorithm-6 sweeps, adaptation stages and their length, with
+    ``w1 + stages * length = num_warmup`` (w1 at least 10; fewer stages when they would be
+    shorter than 10 iterations)."""
+    w1 = max(num_warmup // 5, 10)
+    w2 = max(num_warmup - w1, 0)
+    stages = warmup_stages if w2 >= 10 * warmup_stages else (1 if w2 > 0 else 0)
+    length = w2 // stages if stages else 0
+    w1 = num_warmup - stages * length if num_warmup > w1 else w1
+    return w1, stages, length
+
+
+MAX_BLOCKS = 40  # most calls of the one compiled block of MH-within-Gibbs iterations per run
+
+
+def _block_lengths(stages: int, length: int, num_samples: int) -> tuple[int, int]:
+    """Sweeps per call of the compiled MH-within-Gibbs program, ``(in a stage, sampling)``:
+    one block length dividing both phases (their gcd: one compile) unless that takes more than
+    ``MAX_BLOCKS`` calls, then each phase in one call (two compiles)."""
+    if stages == 0:
+        return 0, num_samples
+    block = math.gcd(length, num_samples)
+    if (stages * length + num_samples) // block <= MAX_BLOCKS:
+        return block, block
+    return length, num_samples
+
+
+def _even_draws(draws, size: int):
+    """``size`` draws per chain of ``(C, S, ...)`` arrays, taken evenly with the last one kept:
+    draw ``ceil((i + 1) S / size) - 1`` for i < size (each repeated ``size / S`` times when
+    S < size).  On the host: gathers compiled per S would cost more than they save."""
+    if draws is None:
+        return None
+    s = jax.tree.leaves(draws)[0].shape[1]
+    if s == size:
+        return draws
+    idx = -(-(np.arange(1, size + 1) * s) // size) - 1
+    return jax.tree.map(lambda a: np.asarray(a)[:, idx], draws)
+
+
+def _concat_draws(parts: list):
+    """Join ``(C, S_i, ...)`` draws (or None) along the draw axis, on the host."""
+    if parts[0] is None:
+        return None
+    return jax.tree.map(lambda *a: np.concatenate([np.asarray(b) for b in a], axis=1), *parts)
+
+
+def _refit_impl(key, aligned, x, background, w0, factor, *, num_components, pad_to, with_rw):
+    """The moves' settings from label-aligned draws ``(C, S, ...)`` (``w0 (C, S)`` when moved):
+    ``(proposal, rw_chol, start)``: the t mixture (J = ``num_components``, padded to
+    ``pad_to`` components, :func:`_pad_proposal`), the random-walk factors (None without
+    ``with_rw``) and the chains' last draws as starts."""
     flat = _flatten_chains(aligned)
-    k, d = aligned.means.shape[-2:]
-    j = num_components
-    p_dim = num_unconstrained(k, d) + (w0 is not None)
-    if flat.weights.shape[0] < draws_per_parameter * p_dim * j:
-        j = 1
-    w0_flat = None if w0 is None else jnp.reshape(w0, (-1,))
-    return _fit_proposal_jit(key, flat, x, num_components=j, background=background,
-                             outlier_weight=w0_flat)
+    proposal = fit_proposal(key, flat, x, num_components=num_components, background=background,
+                            outlier_weight=None if w0 is None else jnp.reshape(w0, (-1,)))
+    rw = _rw_chol_impl(aligned, x, background, w0, factor) if with_rw else None
+    return _pad_proposal(proposal, pad_to), rw, jax.tree.map(lambda a: a[:, -1], aligned)
+
+
+_refit_jit = jax.jit(_refit_impl, static_argnames=("num_components", "pad_to", "with_rw"))
+
+
+def _run_blocks(keys, x, prior, start, proposal, background, w0, rw, *, num_sweeps: int,
+                block: int, sizes: dict):
+    """``num_sweeps`` MH-within-Gibbs iterations per chain as ``num_sweeps / block`` calls of
+    the program compiled for ``block`` sweeps, each continuing the stream and the state of the
+    last (the draws of a single call of ``num_sweeps``); outputs of :func:`_run_mwg` per chain,
+    on the host."""
+    parts = []
+    for first in range(0, num_sweeps, block):
+        out = _mwg_chains(keys, x, prior, start, proposal, background, w0, rw, first,
+                          num_sweeps=block, **sizes)
+        out = jax.tree.map(np.asarray, out)
+        parts.append(out)
+        start = jax.tree.map(lambda a: a[:, -1], out[0])
+        w0 = None if out[4] is None else out[4][:, -1]
+    return tuple(_concat_draws([p[i] for p in parts]) for i in range(5))
 
 
 def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int = 8,
@@ -1288,6 +1367,13 @@ def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int 
     several), and the random-walk scale moves towards ``RW_TARGET_ACCEPTANCE``.  Sampling keeps
     ``num_samples`` iterations with them fixed.  Each chain starts every stage in the common
     labelling (a permutation of the state is an exact move: the posterior is symmetric).
+
+    Compiled once per data shape and sizes [N-51]: every fit aligns and uses the same number
+    of draws per chain (the largest set's, the smaller sets' draws taken evenly and repeated,
+    :func:`_even_draws`), the proposal always has ``proposal_components`` components (unused
+    ones of weight 0), and the stages and the sampling run as calls of one block length
+    (:func:`_block_lengths`, :func:`_run_blocks`).
+
     Args:
         key: PRNG key.
         x: ``(N, D)`` data.
@@ -1311,59 +1397,58 @@ def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int 
     """
     x = em._as_2d(x)
     k_1, k_2, k_3, k_q = jax.random.split(key, 4)
-    w1 = max(num_warmup // 5, 10)
-    w2 = max(num_warmup - w1, 0)
-    stages = warmup_stages if w2 >= 10 * warmup_stages else (1 if w2 > 0 else 0)
-    length = w2 // stages if stages else 0
-    w1 = num_warmup - stages * length if num_warmup > w1 else w1
+    w1, stages, length = _warmup_schedule(num_warmup, warmup_stages)
+    block_stage, block_sample = _block_lengths(stages, length, num_samples)
     scale = _standardise(x, background)[1]
     move_w0 = bool(move_w0) and background is not None and float(background.weight) > 0
-    symmetric = bool(symmetric) and math.factorial(prior.m0.shape[0]) <= MAX_SYMMETRISED
+    k, d = prior.m0.shape
+    symmetric = bool(symmetric) and math.factorial(k) <= MAX_SYMMETRISED
     sizes = {"num_moves": num_moves, "move_w0": move_w0, "num_rw": num_rw,
              "symmetric": symmetric}
     half = w1 // 2
     raw = _fit_gibbs_jit(k_1, x, prior, num_chains=num_chains, num_warmup=w1 - half,
                          num_samples=half, init=init, background=background)
-    aligned, _ = _relabel(raw.params, scale)
-    w0_draws = raw.outlier_weight
+    # draws per chain of every fit: the Algorithm-6 half, the stages', the pooled stages'
+    pooled = length * (stages - 1) if stages > 1 else (length if stages else half)
+    per_fit = max([half, pooled] + ([length] if stages > 1 else []))
+    p_dim = num_unconstrained(k, d) + int(move_w0)
     factor = jnp.ones((num_chains,), x.dtype)
     keys_q = jax.random.split(k_q, stages + 1)
     keys_w = jax.random.split(k_2, max(stages, 1))
 
-    def fitted(i, aligned, w0_draws, factor):
-        proposal = _proposal_from(keys_q[i], aligned, x, background,
-                                  w0_draws if move_w0 else None, proposal_components,
-                                  draws_per_parameter)
-        rw = None if num_rw == 0 else _rw_chol_jit(aligned, x, background,
-                                                   w0_draws if move_w0 else None, factor)
-        start = _z_last(aligned)
-        w0 = None if background is None else w0_draws[:, -1]
-        return proposal, rw, start, w0
+    def fitted(i, draws, w0_draws, distinct, factor):
+        """Moves' settings from ``distinct`` draws per chain (J = 1 when they are too few)."""
+        draws, w0_draws = _even_draws(draws, per_fit), _even_draws(w0_draws, per_fit)
+        aligned, _ = _relabel(draws, scale)
+        j = proposal_components
+        if num_chains * distinct < draws_per_parameter * p_dim * j:
+            j = 1
+        proposal, rw, start = _refit_jit(keys_q[i], aligned, x, background,
+                                         w0_draws if move_w0 else None, factor,
+                                         num_components=j, pad_to=proposal_components,
+                                         with_rw=num_rw > 0)
+        return proposal, rw, start, None if w0_draws is None else w0_draws[:, -1]
 
     history = []
+    draws, w0_draws, distinct = raw.params, raw.outlier_weight, half
     for i in range(stages):  # adaptation: refit q and the random-walk steps after every stage
-        proposal, rw, start, w0 = fitted(i, aligned, w0_draws, factor)
-        warm, _, _, acc, w0_draws = _mwg_chains(jax.random.split(keys_w[i], num_chains), x,
-                                                prior, start, proposal, background, w0, rw,
-                                                num_sweeps=length, **sizes)
-        history.append((warm, w0_draws))
-        aligned, _ = _relabel(warm, scale)
-        factor = _adapt_factor(factor, jnp.mean(acc[..., 1], axis=1))
+        proposal, rw, start, w0 = fitted(i, draws, w0_draws, distinct, factor)
+        draws, _, _, acc, w0_draws = _run_blocks(
+            jax.random.split(keys_w[i], num_chains), x, prior, start, proposal, background, w0,
+            rw, num_sweeps=length, block=block_stage, sizes=sizes)
+        history.append((draws, w0_draws))
+        distinct = length
+        if num_rw:
+            factor = _adapt_factor(factor, np.mean(acc[..., 1], axis=1))
     if stages > 1:  # the final q from the draws of all stages but the first
-        pooled = _concat_draws([h[0] for h in history[1:]])
-        aligned, _ = _relabel(pooled, scale)
-        if w0_draws is not None:
-            w0_draws = jnp.concatenate([h[1] for h in history[1:]], axis=1)
-    proposal, rw, start, w0 = fitted(stages, aligned, w0_draws, factor)
-    draws, _, _, acc, w0_draws = _mwg_chains(jax.random.split(k_3, num_chains), x, prior, start,
-                                             proposal, background, w0, rw,
-                                             num_sweeps=num_samples, **sizes)
-    return draws, jnp.mean(acc, axis=(0, 1)), w0_draws
-
-
-def _concat_draws(parts: list) -> MixtureParams:
-    """Join ``(C, S_i, ...)`` draws along the draw axis."""
-    return jax.tree.map(lambda *a: jnp.concatenate(a, axis=1), *parts)
+        draws = _concat_draws([h[0] for h in history[1:]])
+        w0_draws = _concat_draws([h[1] for h in history[1:]])
+        distinct = pooled
+    proposal, rw, start, w0 = fitted(stages, draws, w0_draws, distinct, factor)
+    draws, _, _, acc, w0_draws = _run_blocks(
+        jax.random.split(k_3, num_chains), x, prior, start, proposal, background, w0, rw,
+        num_sweeps=num_samples, block=block_sample, sizes=sizes)
+    return draws, np.mean(acc, axis=(0, 1)), w0_draws
 
 
 @jax.jit
