@@ -942,7 +942,8 @@ def _target_terms(prior: MixturePrior, proposal: Proposal, params: MixtureParams
 def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixtureParams,
              proposal: Proposal, num_sweeps: int, num_moves: int = 1, background=None,
              move_w0: bool = False, rw_chol: Array | None = None, num_rw: int = 0,
-             symmetric: bool = False, sweep: bool = True, first_sweep: Array | int = 0):
+             symmetric: bool = False, sweep: bool = True, first_sweep: Array | int = 0,
+             moves_on: Array | bool = True):
     """``num_sweeps`` iterations of [``num_moves`` independence MH moves, ``num_rw`` random-walk
     MH moves, Gibbs sweep], the MH moves on psi (and w0 when ``move_w0``) with the labels summed
     out [N-37, N-51].
@@ -959,7 +960,8 @@ def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixturePar
     ``first_sweep``: number of the first iteration in the stream (dynamic): a run of T sweeps
     from ``first_sweep = 0`` continued by one of T' sweeps from ``first_sweep = T`` (started
     from the last state) is the run of T + T' sweeps, so one compiled block length serves any
-    multiple of it.
+    multiple of it.  ``moves_on``: False (or a traced False) skips the MH moves: the sweeps of
+    Algorithm 6 alone (the warm-up's first phase in the same compiled program).
 
     Returns:
         ``(draws (T, ...), counts (T, K), log_likelihood_at_entering_state (T,), accepted (T, 2),
@@ -1022,35 +1024,51 @@ def _run_mwg(stream: _Stream, x: Array, prior: MixturePrior, params0: MixturePar
         if move_w0:
             xu = jnp.concatenate([xu, w0[None]])
         cum, ll, lp, lq, w0 = terms(xu, w0)
-        accepted = jnp.zeros((), x.dtype)
-        pos = n + n_gibbs
-        for _ in range(num_moves):  # independence moves: weight p / q
-            u_mh = u[pos: pos + n_mh]
-            pos += n_mh
-            y = _proposal_draw(proposal, u_mh[:-2], p_dim)
-            if symmetric:
-                pick = jnp.minimum((u_mh[-2] * perms.shape[0]).astype(jnp.int32),
-                                   perms.shape[0] - 1)
-                y = permute_unconstrained(y, perms[pick], k, d)
-            cum_y, ll_y, lp_y, lq_y, w0_y = terms(y, w0)
-            acc = jnp.log(u_mh[-1]) < ll_y + lp_y - lq_y - (ll + lp - lq)
-            cum = jnp.where(acc, cum_y, cum)
-            xu = jnp.where(acc, y, xu)
-            ll, lp, lq, w0 = (jnp.where(acc, a, b) for a, b in
-                              ((ll_y, ll), (lp_y, lp), (lq_y, lq), (w0_y, w0)))
-            accepted = accepted + acc
-        accepted_rw = jnp.zeros((), x.dtype)
-        for _ in range(num_rw):  # random-walk moves: symmetric, ratio of targets
-            u_rw = u[pos: pos + n_rw]
-            pos += n_rw
-            y = xu + rw_chol @ _normal(u_rw[:-1])[:p_dim]
-            cum_y, ll_y, lp_y, lq_y, w0_y = terms(y, w0)
-            acc = jnp.log(u_rw[-1]) < ll_y + lp_y - (ll + lp)
-            cum = jnp.where(acc, cum_y, cum)
-            xu = jnp.where(acc, y, xu)
-            ll, lp, lq, w0 = (jnp.where(acc, a, b) for a, b in
-                              ((ll_y, ll), (lp_y, lp), (lq_y, lq), (w0_y, w0)))
-            accepted_rw = accepted_rw + acc
+        zero = jnp.zeros((), x.dtype)
+
+        def moves(state):
+            """The MH moves from ``(cum, xu, ll, lp, lq, w0)``; also the numbers accepted."""
+            cum, xu, ll, lp, lq, w0 = state
+            accepted = zero
+            pos = n + n_gibbs
+            for _ in range(num_moves):  # independence moves: weight p / q
+                u_mh = u[pos: pos + n_mh]
+                pos += n_mh
+                y = _proposal_draw(proposal, u_mh[:-2], p_dim)
+                if symmetric:
+                    pick = jnp.minimum((u_mh[-2] * perms.shape[0]).astype(jnp.int32),
+                                       perms.shape[0] - 1)
+                    y = permute_unconstrained(y, perms[pick], k, d)
+                cum_y, ll_y, lp_y, lq_y, w0_y = terms(y, w0)
+                acc = jnp.log(u_mh[-1]) < ll_y + lp_y - lq_y - (ll + lp - lq)
+                cum = jnp.where(acc, cum_y, cum)
+                xu = jnp.where(acc, y, xu)
+                ll, lp, lq, w0 = (jnp.where(acc, a, b) for a, b in
+                                  ((ll_y, ll), (lp_y, lp), (lq_y, lq), (w0_y, w0)))
+                accepted = accepted + acc
+            accepted_rw = zero
+            for _ in range(num_rw):  # random-walk moves: symmetric, ratio of targets
+                u_rw = u[pos: pos + n_rw]
+                pos += n_rw
+                y = xu + rw_chol @ _normal(u_rw[:-1])[:p_dim]
+                cum_y, ll_y, lp_y, lq_y, w0_y = terms(y, w0)
+                acc = jnp.log(u_rw[-1]) < ll_y + lp_y - (ll + lp)
+                cum = jnp.where(acc, cum_y, cum)
+                xu = jnp.where(acc, y, xu)
+                ll, lp, lq, w0 = (jnp.where(acc, a, b) for a, b in
+                                  ((ll_y, ll), (lp_y, lp), (lq_y, lq), (w0_y, w0)))
+                accepted_rw = accepted_rw + acc
+            return cum, xu, ll, w0, accepted, accepted_rw
+
+        def no_moves(state):
+            cum, xu, ll, _, _, w0 = state
+            return cum, xu, ll, w0, zero, zero
+
+        state = (cum, xu, ll, lp, lq, w0)
+        if isinstance(moves_on, bool):
+            cum, xu, ll, w0, accepted, accepted_rw = (moves if moves_on else no_moves)(state)
+        else:  # Algorithm 6 alone when off (a real branch: the predicate is shared by the chains)
+            cum, xu, ll, w0, accepted, accepted_rw = lax.cond(moves_on, moves, no_moves, state)
         if not sweep:
             params_next = from_unconstrained(xu[:p_psi], k, d)[0]
             share = jnp.stack([accepted / max(num_moves, 1), accepted_rw / max(num_rw, 1)])
@@ -1227,15 +1245,15 @@ _fit_proposal_jit = jax.jit(fit_proposal, static_argnames=("num_components",))
 
 
 def _mwg_chains_impl(keys, x, prior, starts, proposal, background, w0_starts, rw_chol=None,
-                     first_sweep=0, *, num_sweeps, num_moves, move_w0=False, num_rw=0,
-                     symmetric=False, sweep=True):
+                     first_sweep=0, moves_on=True, *, num_sweeps, num_moves, move_w0=False,
+                     num_rw=0, symmetric=False, sweep=True):
     """:func:`_run_mwg` for every chain (``vmap``); ``rw_chol``: ``(C, P, P)`` per chain;
-    ``first_sweep``: the stream position of the first iteration (see :func:`_run_mwg`)."""
+    ``first_sweep``, ``moves_on`` (traced, shared by the chains): see :func:`_run_mwg`."""
     def one(kc, p0, w0, rw):
         bg = None if background is None else background._replace(weight=w0)
         return _run_mwg(_make_stream(kc), x, prior, p0, proposal, num_sweeps, num_moves, bg,
                         move_w0=move_w0, rw_chol=rw, num_rw=num_rw, symmetric=symmetric,
-                        sweep=sweep, first_sweep=first_sweep)
+                        sweep=sweep, first_sweep=first_sweep, moves_on=moves_on)
 
     if rw_chol is None:
         rw_chol = jnp.zeros((keys.shape[0], 1, 1), x.dtype)
@@ -1285,16 +1303,37 @@ def _warmup_schedule(num_warmup: int, warmup_stages: int) -> tuple[int, int, int
 MAX_BLOCKS = 40  # most calls of the one compiled block of MH-within-Gibbs iterations per run
 
 
-def _block_lengths(stages: int, length: int, num_samples: int) -> tuple[int, int]:
-    """Sweeps per call of the compiled MH-within-Gibbs program, ``(in a stage, sampling)``:
-    one block length dividing both phases (their gcd: one compile) unless that takes more than
-    ``MAX_BLOCKS`` calls, then each phase in one call (two compiles)."""
-    if stages == 0:
-        return 0, num_samples
-    block = math.gcd(length, num_samples)
-    if (stages * length + num_samples) // block <= MAX_BLOCKS:
-        return block, block
-    return length, num_samples
+def _block_length(w1: int, stages: int, length: int, num_samples: int) -> int:
+    """Sweeps per call of the one compiled MH-within-Gibbs program that runs the Algorithm-6
+    sweeps, the stages and the sampling (the gcd of their lengths), or 0 when that takes more
+    than ``MAX_BLOCKS`` calls (then each phase compiles its own program)."""
+    phases = [w1, num_samples] + ([length] if stages else [])
+    block = math.gcd(*phases)
+    return block if (w1 + stages * length + num_samples) // block <= MAX_BLOCKS else 0
+
+
+def _starts_impl(key, x, prior, background, *, num_chains, init):
+    """Per chain a start (k-means++ or a prior draw, as :func:`fit_gibbs`) and a stream key."""
+    k = prior.m0.shape[0]
+
+    def one(kc):
+        k_i, k_r = jax.random.split(kc)
+        start = sample_prior(k_i, prior) if init == "prior" else em.init_kmeans_plus_plus(
+            k_i, x, k, em.init_weights(x, None, background))
+        return start, k_r
+
+    return jax.vmap(one)(jax.random.split(key, num_chains))
+
+
+_starts_jit = jax.jit(_starts_impl, static_argnames=("num_chains", "init"))
+
+
+def _idle_proposal(num_components: int, p_dim: int, dtype) -> Proposal:
+    """A standard t of ``num_components`` (padded) components: the shape of the moves' proposal
+    while they are off (Algorithm 6 alone)."""
+    return _pad_proposal(Proposal(jnp.zeros((1,), dtype), jnp.zeros((1, p_dim), dtype),
+                                  jnp.eye(p_dim, dtype=dtype)[None], jnp.asarray(7.0, dtype)),
+                         num_components)
 
 
 def _even_draws(draws, size: int):
@@ -1333,14 +1372,15 @@ _refit_jit = jax.jit(_refit_impl, static_argnames=("num_components", "pad_to", "
 
 
 def _run_blocks(keys, x, prior, start, proposal, background, w0, rw, *, num_sweeps: int,
-                block: int, sizes: dict):
+                block: int, sizes: dict, moves_on: bool = True):
     """``num_sweeps`` MH-within-Gibbs iterations per chain as ``num_sweeps / block`` calls of
     the program compiled for ``block`` sweeps, each continuing the stream and the state of the
     last (the draws of a single call of ``num_sweeps``); outputs of :func:`_run_mwg` per chain,
-    on the host."""
+    on the host.  ``moves_on=False``: Algorithm 6 alone (the same program)."""
     parts = []
+    on = jnp.asarray(moves_on)
     for first in range(0, num_sweeps, block):
-        out = _mwg_chains(keys, x, prior, start, proposal, background, w0, rw, first,
+        out = _mwg_chains(keys, x, prior, start, proposal, background, w0, rw, first, on,
                           num_sweeps=block, **sizes)
         out = jax.tree.map(np.asarray, out)
         parts.append(out)
@@ -1371,8 +1411,9 @@ def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int 
     Compiled once per data shape and sizes [N-51]: every fit aligns and uses the same number
     of draws per chain (the largest set's, the smaller sets' draws taken evenly and repeated,
     :func:`_even_draws`), the proposal always has ``proposal_components`` components (unused
-    ones of weight 0), and the stages and the sampling run as calls of one block length
-    (:func:`_block_lengths`, :func:`_run_blocks`).
+    ones of weight 0), and the Algorithm-6 sweeps (the MH moves off), the stages and the
+    sampling run as calls of one program of a common block length (:func:`_block_length`,
+    :func:`_run_blocks`; with more than ``MAX_BLOCKS`` calls each phase compiles its own).
 
     Args:
         key: PRNG key.
@@ -1398,20 +1439,35 @@ def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int 
     x = em._as_2d(x)
     k_1, k_2, k_3, k_q = jax.random.split(key, 4)
     w1, stages, length = _warmup_schedule(num_warmup, warmup_stages)
-    block_stage, block_sample = _block_lengths(stages, length, num_samples)
+    block = _block_length(w1, stages, length, num_samples)
     scale = _standardise(x, background)[1]
     move_w0 = bool(move_w0) and background is not None and float(background.weight) > 0
     k, d = prior.m0.shape
     symmetric = bool(symmetric) and math.factorial(k) <= MAX_SYMMETRISED
     sizes = {"num_moves": num_moves, "move_w0": move_w0, "num_rw": num_rw,
              "symmetric": symmetric}
+    p_dim = num_unconstrained(k, d) + int(move_w0)
     half = w1 // 2
-    raw = _fit_gibbs_jit(k_1, x, prior, num_chains=num_chains, num_warmup=w1 - half,
-                         num_samples=half, init=init, background=background)
+    if block:  # Algorithm 6 through the MH program with the moves off: one compile for all
+        starts, stream_keys = _starts_jit(k_1, x, prior, background, num_chains=num_chains,
+                                          init=init)
+        w0_start = None if background is None else \
+            np.full((num_chains,), float(background.weight), x.dtype)
+        rw_idle = None if num_rw == 0 else np.broadcast_to(np.eye(p_dim, dtype=x.dtype),
+                                                           (num_chains, p_dim, p_dim))
+        out = _run_blocks(stream_keys, x, prior, starts,
+                          _idle_proposal(proposal_components, p_dim, x.dtype), background,
+                          w0_start, rw_idle, num_sweeps=w1, block=block, sizes=sizes,
+                          moves_on=False)
+        raw = GibbsSamples(jax.tree.map(lambda a: a[:, w1 - half:], out[0]), None, None,
+                           None if out[4] is None else out[4][:, w1 - half:])
+    else:
+        raw = _fit_gibbs_jit(k_1, x, prior, num_chains=num_chains, num_warmup=w1 - half,
+                             num_samples=half, init=init, background=background)
+    block_stage, block_sample = (block, block) if block else (length, num_samples)
     # draws per chain of every fit: the Algorithm-6 half, the stages', the pooled stages'
     pooled = length * (stages - 1) if stages > 1 else (length if stages else half)
     per_fit = max([half, pooled] + ([length] if stages > 1 else []))
-    p_dim = num_unconstrained(k, d) + int(move_w0)
     factor = jnp.ones((num_chains,), x.dtype)
     keys_q = jax.random.split(k_q, stages + 1)
     keys_w = jax.random.split(k_2, max(stages, 1))
