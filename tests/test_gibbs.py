@@ -372,18 +372,81 @@ def test_imh_kernel_k1_matches_conjugate_posterior():
     _assert_conjugate_k1(draws, x, prior)
 
 
+def test_mh_program_in_blocks_padded_and_with_the_moves_off():
+    """One compiled MH program serves every phase of a fit [N-51]: (a) three calls of 200
+    sweeps, each continuing the stream and the state of the last, with the proposal padded by
+    two components of weight 0, give the draws of one call of 600 sweeps with the plain
+    proposal (the program of test_imh_kernel_k1_matches_conjugate_posterior); (b) the same
+    block program with the moves off accepts nothing and is Algorithm 6 alone: K = 1 draws
+    from the Normal-inverse-gamma posterior (6.18)-(6.19)."""
+    x = jnp.asarray(bimodal(3)[:, None])
+    prior = default_prior(x, 1, tau=0.5)
+    p_dim = gibbs.num_unconstrained(1, 1)
+    q = gibbs.Proposal(jnp.zeros(1), jnp.full((1, p_dim), 0.3), jnp.eye(p_dim)[None] * 0.5,
+                       jnp.asarray(7.0))
+    start = MixtureParams(jnp.ones((4, 1)), jnp.zeros((4, 1, 1)), jnp.ones((4, 1, 1, 1)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    whole = gibbs._mwg_chains(keys, x, prior, start, q, None, jnp.zeros(4), num_sweeps=600,
+                              num_moves=2)
+    sizes = {"num_moves": 2, "move_w0": False, "num_rw": 0, "symmetric": False}
+    padded = gibbs._pad_proposal(q, 3)
+    assert padded.loc.shape == (3, p_dim)
+    blocks = gibbs._run_blocks(keys, x, prior, start, padded, None, jnp.zeros(4), None,
+                               num_sweeps=600, block=200, sizes=sizes)
+    for a, b in zip(jax.tree.leaves(blocks[0]), jax.tree.leaves(whole[0]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(blocks[3], whole[3])
+    off = gibbs._run_blocks(keys, x, prior, start, padded, None, jnp.zeros(4), None,
+                            num_sweeps=600, block=200, sizes=sizes, moves_on=False)
+    assert float(np.max(off[3])) == 0.0
+    _assert_conjugate_k1(MixtureParams(*off[0]), x, prior)
+
+
+def test_one_component_proposal_is_the_em_fit_in_closed_form(rng):
+    """J = 1: fit_proposal's closed form (no EM to compile) is EM's one-component fit of the
+    whitened draws, mapped back (em.fit_em, reg_covar 1e-3, the inflation 1.2)."""
+    k, d, m = 2, 1, 300
+    draws = MixtureParams(jnp.asarray(rng.dirichlet([5.0, 5.0], m)),
+                          jnp.asarray(rng.normal(size=(m, k, d)) + [[0.0], [3.0]]),
+                          jnp.asarray(np.exp(rng.normal(size=(m, k, d, 1)) * 0.2)))
+    x = jnp.asarray(bimodal(2)[:, None])
+    q = gibbs._fit_proposal_jit(jax.random.PRNGKey(0), draws, x, num_components=1)
+    c, s = gibbs._standardise(x)
+    u = jax.jit(jax.vmap(lambda p: gibbs.to_unconstrained(gibbs._params_to_z(p, c, s))))(draws)
+    root = np.linalg.cholesky(np.cov(np.asarray(u), rowvar=False))
+    mean = np.asarray(u).mean(0)
+    w = np.linalg.solve(root, (np.asarray(u) - mean).T).T
+    best, _ = em._fit_em_jit(jax.random.PRNGKey(0), jnp.asarray(w), num_components=1,
+                             num_restarts=1, init="kmeans++", reg_covar=1e-3)
+    want_cov = 1.44 * root @ np.asarray(best.params.covariances[0]) @ root.T
+    np.testing.assert_allclose(q.loc[0], mean + root @ np.asarray(best.params.means[0]),
+                               rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(q.chol[0] @ q.chol[0].T, want_cov, rtol=1e-6, atol=1e-10)
+
+
 def test_joint_is_the_default_and_imh_alg6_stay_available():
+    """The three kernels through fit_mixture; the default's run (4 adaptation stages of 10,
+    20 kept) compiles its MH program once, its refits at most twice (J = 1 and J), its
+    relabelling once, and a second run of the same shapes nothing [N-51]."""
     x = bimodal(5)
-    fit = fit_mixture(x, 2, method="gibbs", seed=1, **GIBBS)
+    programs = (gibbs._mwg_chains, gibbs._refit_jit, gibbs._relabel_jit)
+    before = [f._cache_size() for f in programs]
+    sizes = {"num_chains": 2, "num_warmup": 50, "num_samples": 20}
+    fit = fit_mixture(x, 2, method="gibbs", seed=1, **sizes)
+    after = [f._cache_size() for f in programs]
+    new = [b - a for a, b in zip(before, after, strict=True)]
+    assert new[0] <= 1 and new[1] <= 2 and new[2] <= 2, new  # relabel: the fits', the draws'
+    fit_mixture(x, 2, method="gibbs", seed=2, **sizes)
+    assert [f._cache_size() for f in programs] == after
     assert fit.info["kernel"] == "joint" and 0.0 < fit.info["acceptance"] <= 1.0
     assert fit.info["acceptance_random_walk"] == 0.0
     imh = fit_mixture(x, 2, method="gibbs", seed=1, kernel="imh", **GIBBS)
     ref = gibbs.fit_mixture_gibbs(x[:, None], 2, seed=1, kernel="alg6", **GIBBS)
     assert imh.info["kernel"] == "imh" and 0.0 < imh.info["acceptance"] <= 1.0
     assert ref.info["kernel"] == "alg6" and "acceptance" not in ref.info
-    for f in (fit, imh, ref):
+    for f, m in ((fit, 20), (imh, 50), (ref, 50)):
         inv = f.info["invariant"]
-        assert inv["log_likelihood"].shape == (2, 50) and inv["log_density"].shape == (2, 50, 5)
+        assert inv["log_likelihood"].shape == (2, m) and inv["log_density"].shape == (2, m, 5)
         assert np.isfinite(f.info["r_hat_max_invariant"])
         assert f.converged == (max(f.info["r_hat_max"], f.info["r_hat_max_invariant"]) < 1.01)
     with pytest.raises(ValueError, match="kernel"):

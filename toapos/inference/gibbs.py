@@ -1379,13 +1379,14 @@ def _run_blocks(keys, x, prior, start, proposal, background, w0, rw, *, num_swee
     on the host.  ``moves_on=False``: Algorithm 6 alone (the same program)."""
     parts = []
     on = jnp.asarray(moves_on)
+    state = jax.tree.map(jnp.asarray, (start, w0, rw))  # one kind of input: one cache entry
     for first in range(0, num_sweeps, block):
-        out = _mwg_chains(keys, x, prior, start, proposal, background, w0, rw, first, on,
-                          num_sweeps=block, **sizes)
+        out = _mwg_chains(keys, x, prior, state[0], proposal, background, state[1], state[2],
+                          first, on, num_sweeps=block, **sizes)
         out = jax.tree.map(np.asarray, out)
         parts.append(out)
-        start = jax.tree.map(lambda a: a[:, -1], out[0])
-        w0 = None if out[4] is None else out[4][:, -1]
+        state = (jax.tree.map(lambda a: jnp.asarray(a[:, -1]), out[0]),
+                 None if out[4] is None else jnp.asarray(out[4][:, -1]), state[2])
     return tuple(_concat_draws([p[i] for p in parts]) for i in range(5))
 
 
