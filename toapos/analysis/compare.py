@@ -81,8 +81,8 @@ def compare_fits(
         num_components: K.
         seed: seed of every method.
         methods: subset of ``("em", "qb", "gibbs", "nuts")``.
-        bayes_kwargs: ``num_warmup``/``num_samples``/``num_chains`` for gibbs and nuts, per
-            method (``{"nuts": {...}}``) or shared (a flat dict).
+        bayes_kwargs: ``num_warmup``/``num_samples``/``num_chains`` for gibbs and nuts (and
+            ``kernel`` for gibbs), per method (``{"nuts": {...}}``) or shared (a flat dict).
         say: optional ``callable(str)`` for progress messages.
         prefit: fits already made on the same data and K (e.g. QB from model selection),
             reused instead of refitting.
@@ -104,7 +104,9 @@ def compare_fits(
         kw = {}
         if m in ("gibbs", "nuts"):
             kw = bayes_kwargs.get(m, bayes_kwargs) if isinstance(bayes_kwargs, dict) else {}
-            kw = {k: v for k, v in kw.items() if k in ("num_warmup", "num_samples", "num_chains")}
+            allowed = ("num_warmup", "num_samples", "num_chains") + (
+                ("kernel",) if m == "gibbs" else ())
+            kw = {k: v for k, v in kw.items() if k in allowed}
         if say:
             say(f"  {m}: fitting K={num_components} to N={np.shape(data)[0]} ...")
         fits[m] = fit_mixture(data, num_components, method=m, seed=seed, outliers=outliers,

@@ -20,7 +20,9 @@ __all__ = [
     "MEMORY_LIMIT_BYTES",
     "check_counts",
     "check_work",
+    "GIBBS_KERNELS",
     "fit_kwargs",
+    "gibbs_kernel_option",
     "mixture_table_options",
     "outliers_option",
     "read_table",
@@ -32,6 +34,9 @@ __all__ = [
 
 MAX_ITERATIONS = 100_000
 """Largest ``--max-iter``, ``--warmup`` and ``--samples`` accepted [N-38]."""
+
+GIBBS_KERNELS = ("joint", "imh", "alg6")
+"""``--kernel`` choices: ``toapos.inference.gibbs.KERNELS`` (written out: no JAX import here)."""
 
 MEMORY_LIMIT_BYTES = 4 * 2**30
 """The arrays a fit holds (restarts x rows x components, draws, replicated data) stay below
@@ -58,8 +63,18 @@ def weight_option(p: argparse.ArgumentParser, compare: bool = False) -> None:
                             "NUTS take no weights" if compare else "em and qb only"))
 
 
+def gibbs_kernel_option(p: argparse.ArgumentParser) -> None:
+    """``--kernel``: the Gibbs sampler's kernel (``toapos fit --method gibbs``, ``compare``)."""
+    p.add_argument("--kernel", choices=GIBBS_KERNELS, metavar="|".join(GIBBS_KERNELS),
+                   help="gibbs sampler: joint (default: Algorithm-6 sweeps plus "
+                        "label-symmetrised independence moves on the parameters and the "
+                        "outlier share [N-51]), imh (the moves with the outlier share fixed "
+                        "[N-37]) or alg6 (Algorithm 6 alone, the thesis's)")
+
+
 def mixture_table_options(p: argparse.ArgumentParser) -> None:
-    """DATA, --columns, --method, --group-by: shared by ``fit`` and ``select``."""
+    """DATA, --columns, --method, --group-by: shared by ``fit`` and ``select`` (``--kernel``:
+    ``fit`` only, as ``select`` fits by its own defaults)."""
     p.add_argument("data", metavar="DATA",
                    help="table with the values to model, .csv or .parquet, or a directory or glob "
                         "of them (e.g. the errors table of 'toapos errors')")
@@ -81,6 +96,8 @@ def mixture_table_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, metavar="N", help="gibbs/nuts burn-in draws per chain")
     p.add_argument("--samples", type=int, metavar="N", help="gibbs/nuts kept draws per chain")
     p.add_argument("--chains", type=int, metavar="N", help="gibbs/nuts chains")
+    if p.prog.split()[-1] == "fit":
+        gibbs_kernel_option(p)
 
 
 def outliers_arg(args: argparse.Namespace) -> str | None:
@@ -89,13 +106,25 @@ def outliers_arg(args: argparse.Namespace) -> str | None:
 
 
 def fit_kwargs(args: argparse.Namespace) -> dict:
-    return {"max_iter": args.max_iter, "tol": args.tol, "num_restarts": args.restarts,
-            "num_warmup": args.warmup, "num_samples": args.samples, "num_chains": args.chains,
-            "outliers": outliers_arg(args)}
+    kw = {"max_iter": args.max_iter, "tol": args.tol, "num_restarts": args.restarts,
+          "num_warmup": args.warmup, "num_samples": args.samples, "num_chains": args.chains,
+          "outliers": outliers_arg(args)}
+    if getattr(args, "kernel", None) is not None:
+        kw["kernel"] = args.kernel
+    return kw
 
 
 def check_counts(args: argparse.Namespace) -> None:
-    """Positive counts, and no count beyond :data:`MAX_ITERATIONS` [N-38]."""
+    """Positive counts, and no count beyond :data:`MAX_ITERATIONS` [N-38]; ``--kernel`` only
+    with ``--method gibbs`` (and not on the grouped route of many groups)."""
+    if getattr(args, "kernel", None) is not None and hasattr(args, "method"):
+        if args.method != "gibbs":
+            raise InputError(f"--kernel sets the Gibbs sampler: it needs --method gibbs, "
+                             f"not {args.method}")
+        if getattr(args, "engine", "local") == "dask" or str(args.out).lower().endswith(
+                ".parquet"):
+            raise InputError("--kernel is not available with --engine dask or a .parquet "
+                             "--out (the default kernel is used there)")
     for opt in ("restarts", "max_iter", "warmup", "samples", "chains"):
         v = getattr(args, opt, None)
         if v is not None and v < (0 if opt == "warmup" else 1):

@@ -14,6 +14,7 @@ from toapos.cli._shared import (
 from toapos.cli._tables import (
     check_counts,
     check_work,
+    gibbs_kernel_option,
     outliers_arg,
     outliers_option,
     read_table,
@@ -41,6 +42,7 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, metavar="N", help="gibbs/nuts burn-in draws per chain")
     p.add_argument("--samples", type=int, metavar="N", help="gibbs/nuts kept draws per chain")
     p.add_argument("--chains", type=int, metavar="N", help="gibbs/nuts chains")
+    gibbs_kernel_option(p)
     common_options(
         p, out_help="output directory: report.md, compare.json, figures/, gibbs.nc, nuts.nc")
 
@@ -79,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
                methods=("em", "qb", "gibbs", "nuts"))
     kw = {k: v for k, v in (("num_warmup", args.warmup), ("num_samples", args.samples),
                             ("num_chains", args.chains)) if v is not None}
+    if args.kernel is not None:  # Gibbs only; NUTS keeps the shared sizes
+        kw = {"gibbs": {**kw, "kernel": args.kernel}, "nuts": kw}
     report = Report(out, f"toapos compare: {', '.join(columns)} of {Path(args.data).name}")
     report.text("All four fitters on the same data: EM (Algorithm 5), quasi-Bayes "
                 "(Algorithm 7), Gibbs (Algorithm 6) and NUTS; priors: the default prior [N-24].")
