@@ -464,8 +464,14 @@ def test_write_reports_the_errors_it_was_given(small, small_static, small_dynami
     text = path.read_text()
     assert "Table 4.3 EPA: lost runs, worst row | 50.0%" in text
     assert f"| static p90, 4 cells, EPA [m] | {e[int(np.ceil(0.9 * n)) - 1]:.3g} | 76 |" in text
-    for tag in ("[S-6]", "[S-7]", "[S-9]", "[S-10]", "[S-11]", "[N-23]"):
+    for tag in ("[S-6]", "[S-7]", "[S-9]", "[S-10]", "[S-11]", "[N-23]", "[N-63]"):
         assert tag in text
+    # cases 1 and 3 only: no case-2 row, so no gain table [N-65]; with case 3 in its place
+    # the gain is the static p90 above over that row's p90
+    assert "What the tracker adds" not in text
+    assert not nbiot.tracking_gain_rows(result.static_rows, result.tracking_rows)
+    (g,) = nbiot.tracking_gain_rows(result.static_rows, result.tracking_rows, case=3)
+    assert g["gain"] == pytest.approx(st.p90_m / tr.loc[3, "p90_m"])
     cfg = json.loads((tmp_path / "config.json").read_text())
     assert cfg["runs"] == 2 and len(cfg["cases"]) == 5 and "S-10" in cfg["not_from_thesis"]["EKF"]
     for name in ("layout", "link_level", "static_cdf", "ekf_time", "cases_2_3", "cases_3_4_5"):
@@ -633,6 +639,77 @@ def test_tracker_restarts_when_every_crossing_of_repeated_two_rstd_reports_disag
         *common, jnp.asarray(cands), jnp.asarray(ccov), jnp.asarray(witness), h=h,
         restart_after=2))
     assert np.flatnonzero(rst)[:1].tolist() == [5]
+
+
+def test_pooled_witnesses_restart_a_track_that_every_single_witness_passes():
+    """[N-63]: a still track (no RSTD rows, F = I, Q = 0: mean and P fixed) with witness fixes
+    at a constant offset delta, each inside the per-report gate (d^2 = |delta|^2 / (s^2 + p^2)
+    < chi2_2(0.99), so [N-48] never fires): the pooled offset is exactly delta and its
+    covariance B^-1 + P with B = sum_k lambda^k C^-1 = (1 - lambda^n) / (1 - lambda) C^-1 after
+    n witnesses, so the re-start comes at the first n (>= restart_after) whose closed-form
+    d^2 = |delta|^2 / (s^2 (1 - lambda) / (1 - lambda^n) + p^2) exceeds the gate; at its fix.
+    Without pooling (decay 0) the track is kept; a second crossing on the track keeps it too."""
+    import jax.numpy as jnp
+    from scipy.stats import chi2
+
+    from toapos.inference.kalman import gate_thresholds
+    from toapos.models.dynamics import LinearDynamics
+
+    T, m, s, p, lam = 40, 2, 200.0, 20.0, 0.9
+    delta = np.array([220.0, -130.0])
+    x = np.array([1000.0, 500.0])
+    dyn = LinearDynamics(jnp.eye(4), jnp.zeros((4, 4)))
+    P0 = jnp.diag(jnp.array([p**2, p**2, 1.0, 1.0]))
+    thr = jnp.asarray(gate_thresholds(m, 0.99, "vector"))
+    gate = chi2.ppf(0.99, 2)
+    assert delta @ delta / (s**2 + p**2) < gate  # every single witness agrees
+    fixes = np.broadcast_to(x + delta, (T, 2)).copy()
+    cands = np.stack([fixes, np.full_like(fixes, np.nan)], axis=1)
+    ccov = np.broadcast_to(s**2 * np.eye(2), (T, 2, 2, 2)).copy()
+    zeros = np.zeros((T, m))
+    common = (jnp.asarray([*x, 0.0, 0.0]), P0, dyn, jnp.asarray(np.broadcast_to(np.eye(m),
+                                                                                (T, m, m))),
+              jnp.asarray(zeros), (jnp.asarray(np.zeros((T, m, 2))),
+                                   jnp.asarray(np.zeros((T, m, 2))),
+                                   jnp.asarray(np.zeros((T, m), bool))),
+              jnp.asarray(np.zeros((T, m), bool)), jnp.asarray(fixes),
+              jnp.asarray(np.ones(T, np.int32)), thr, P0)
+    n = np.arange(1, T + 1)
+    d2 = delta @ delta / (s**2 * (1 - lam) / (1 - lam**n) + p**2)
+    expected = int(np.flatnonzero((d2 > gate) & (n >= 3))[0])
+
+    def run(cands, decay):
+        return (np.asarray(a) for a in nbiot.track_with_restarts(
+            *common, None, jnp.inf, jnp.asarray(cands), jnp.asarray(ccov),
+            jnp.asarray(np.ones(T, bool)), witness_decay=decay, h=nbiot._tdoa_h(
+                nbiot._tdoa_spec(m)), restart_after=3))
+
+    means, acc, rst, _ = run(cands, lam)
+    assert np.flatnonzero(rst).tolist()[:1] == [expected] and 3 <= expected < T - 1
+    np.testing.assert_allclose(means[expected], [*(x + delta), 0.0, 0.0])
+    _, _, rst, _ = run(cands, 0.0)
+    assert not rst.any()
+    on_track = cands.copy()
+    on_track[:, 1] = x + 1.0
+    _, _, rst, _ = run(on_track, lam)
+    assert not rst.any()
+
+
+def test_tracking_gain_is_the_static_p90_over_the_case_2_p90_beside_the_thesis():
+    """[N-65]: gain = static p90 (4 cells) / tracking p90 (case 2) per channel and speed, by
+    hand; the thesis's from S4.1 (76 / 495 m) and its Table 4.3 case-2 p90; other cases and
+    cells are left out."""
+    static = [{"channel": "ETU", "cells": 4, "p90_m": 550.0},
+              {"channel": "ETU", "cells": 3, "p90_m": 900.0}]
+    tracking = [{"channel": "ETU", "case": 2, "speed_kmh": 3.0, "p90_m": 110.0,
+                 "thesis_p90_m": 180.0},
+                {"channel": "ETU", "case": 1, "speed_kmh": 3.0, "p90_m": 130.0,
+                 "thesis_p90_m": 178.0}]
+    (row,) = nbiot.tracking_gain_rows(static, tracking)
+    assert row["gain"] == pytest.approx(5.0)
+    assert row["thesis_gain"] == pytest.approx(495.0 / 180.0)
+    assert row["gain_over_thesis"] == pytest.approx(5.0 / (495.0 / 180.0))
+    assert nbiot.tracking_gain_rows(static, tracking, cells=5) == []
 
 
 def test_velocity_prior_is_the_spread_of_the_trajectorys_velocity(cfg):

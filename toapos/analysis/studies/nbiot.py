@@ -25,11 +25,11 @@ Two levels, as system simulators do (the thesis used a proprietary one):
    [N-46], started at the first report's snapshot fix [N-49], chi-square gating of the whole
    innovation from the first report, and a re-start from the snapshot fix of the report after
    repeated rejections [S-10] or when the fixes of two-RSTD reports keep disagreeing with the
-   track [N-48]; a two-RSTD fix is the crossing of its two hyperbolas (closed form) that the
-   reference cell favours [N-47].  Beyond the thesis, two pieces of information a positioning
-   server has: the serving cell's coverage model, a pseudo-measurement applied when the
-   filtered position leaves it [N-54], and three-cell reports without three collinear sites
-   [N-55].
+   track [N-48], report after report or pooled over the last minute [N-63]; a two-RSTD fix is
+   the crossing of its two hyperbolas (closed form) that the reference cell favours [N-47].
+   Beyond the thesis, two pieces of information a positioning server has: the serving cell's
+   coverage model, a pseudo-measurement applied when the filtered position leaves it [N-54],
+   and three-cell reports without three collinear sites [N-55].
 3. **Bound** (thesis Ch. 7.2, future work): the CRLB of NB-IoT OTDOA for the network geometry
    and the SINRs of the chosen cells -- per cell the delay bound of the NPRS at the occasion's
    SINR, combined over the RSTDs with the common-reference R [S-11] -- against the static errors.
@@ -95,6 +95,7 @@ __all__ = [
     "toa_crlb_m",
     "track_lazily",
     "track_with_restarts",
+    "tracking_gain_rows",
     "write",
 ]
 
@@ -202,6 +203,8 @@ class NbiotConfig:
     start_at_fix: bool = True  # the EKF starts at the first report's snapshot fix [N-49]
     crossing_fixes: bool = True  # two-RSTD fixes: the crossing the reference cell favours [N-47]
     crossing_witness: bool = True  # re-start when those fixes keep disagreeing [N-48]
+    # the witnesses' pooled offset from the track over this memory [s] (0: off) [N-63]
+    witness_memory_s: float = 60.0
     restart_std: tuple[float, float | None] = (100.0, None)  # P at a re-start [S-10, N-46]
     restart_range_isd: float = 2.0  # re-start when farther than this x ISD from the ref site [S-10]
     coverage_constraint: bool = True  # the serving cell's coverage as a constraint [N-54]
@@ -917,7 +920,7 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
                         thresholds, restart_cov, anchors=None, max_range=jnp.inf,
                         candidates=None, fix_cov=None, witness=None, coverage_mean=None,
                         coverage_cov=None, coverage_threshold=jnp.inf, coverage_max_rows=jnp.inf,
-                        *, h,
+                        witness_decay=0.0, *, h,
                         restart_after: int, start_at_fix: bool = False):
     """EKF (Algorithm 2, eqs. 3.19-3.20) with chi-square gating of the whole innovation from the
     first step and re-starts from snapshot fixes [S-10].
@@ -948,6 +951,14 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
     intersections of their hyperbolas, so a filter on the wrong one passes the innovation gate
     indefinitely while the fixes, which pick the intersection by the reference cell, disagree.
 
+    Pooled witnesses [N-63]: with ``witness_decay`` = lambda > 0, each witness's crossing nearest
+    the track adds its offset z - x with the information C_fix^-1 to a pool that decays by lambda
+    per report, a = sum lambda^k C^-1 (z - x), B = sum lambda^k C^-1; once the decayed count of
+    witnesses reaches ``restart_after``, a witness whose pooled offset B^-1 a fails
+    ``(B^-1 a)^T (B^-1 + P_xx)^-1 (B^-1 a) <= chi2_{2, p}`` re-starts the filter at its fix (a
+    re-start empties the pool): single ETU fixes are too wide to contradict a track hundreds of
+    metres off, a minute of them is not.
+
     With ``start_at_fix`` the filter starts as it re-starts [N-49]: at the first report's
     snapshot fix (requested like any other when not computed; ``x0`` / ``P0`` are kept when the
     first report has no fix), so the first EKF update is not linearised at a cell site hundreds
@@ -973,6 +984,7 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
             ``(T, 2, 2)`` [m^2]; coverage_threshold: ``()`` squared Mahalanobis radius of the
             region left alone (0: condition on the coverage at every report);
             coverage_max_rows: ``()`` only reports with at most this many RSTDs.
+        witness_decay: ``()`` lambda of the witness pool (0: no pooling) [N-63].
         h: ``h(state, spec) -> (m,)`` (static); restart_after, start_at_fix: static.
 
     Returns:
@@ -980,14 +992,30 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
         the report updated the filter, restarted = the filter re-started there.
     """
     def step(carry, inputs):
-        mean, cov, misses, fix_misses = carry
+        mean, cov, misses, fix_misses, w_info, w_sum, w_count = carry
         y, spec, mask, R_k, fix, state, anchor, cands, C_fix, wit, first, z_c, C_c = inputs
         ok = wit & ~jnp.any(jnp.isnan(cands), axis=-1)
         dz = jnp.where(ok[:, None], jnp.nan_to_num(cands) - mean[:2], 0.0)
         S_fix = jnp.where(ok[:, None, None], cov[:2, :2] + C_fix, jnp.eye(2, dtype=cov.dtype))
         d2_fix = jnp.einsum("ki,ki->k", dz, jnp.linalg.solve(S_fix, dz[..., None])[..., 0])
         disagree = jnp.any(ok) & jnp.all(~ok | (d2_fix > thresholds[2]))
-        switch = disagree & (fix_misses >= restart_after)
+        # the witnesses' evidence pooled over their recent past [N-63]: each witness's
+        # crossing nearest the track (Mahalanobis), information-weighted, decaying by
+        # witness_decay per report; its mean offset tested against the pooled covariance + P_xx
+        near = jnp.argmin(jnp.where(ok, d2_fix, jnp.inf))
+        wit_ok = jnp.any(ok)
+        C_near = jnp.where(wit_ok, C_fix[near], jnp.eye(2, dtype=cov.dtype))
+        info = jnp.linalg.solve(C_near, jnp.eye(2, dtype=cov.dtype))
+        w_info = witness_decay * w_info + jnp.where(wit_ok, info, 0.0)
+        w_sum = witness_decay * w_sum + jnp.where(wit_ok, info @ dz[near], 0.0)
+        w_count = witness_decay * w_count + wit_ok
+        pooled = w_count >= restart_after
+        B = jnp.where(pooled, w_info, jnp.eye(2, dtype=cov.dtype))
+        offset = jnp.linalg.solve(B, w_sum)
+        S_pool = jnp.linalg.solve(B, jnp.eye(2, dtype=cov.dtype)) + cov[:2, :2]
+        d2_pool = offset @ jnp.linalg.solve(S_pool, offset)
+        off_track = pooled & wit_ok & (d2_pool > thresholds[2])
+        switch = (disagree & (fix_misses >= restart_after)) | off_track
         H = jax.jacfwd(h)(mean, spec)
         nu = jnp.where(mask, y - h(mean, spec), 0.0)
         H_m = jnp.where(mask[:, None], H, 0.0)
@@ -1026,10 +1054,16 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
                                jnp.where(disagree, fix_misses + 1, fix_misses))
         accept = accept & ~restart
         p_mean, p_cov = predict(f_mean, f_cov, dynamics.F, dynamics.Q)
-        return (p_mean, p_cov, misses, fix_misses), (f_mean, accept, restart, requested)
+        keep = ~restart
+        w_info, w_sum, w_count = (jnp.where(keep, w_info, 0.0), jnp.where(keep, w_sum, 0.0),
+                                  jnp.where(keep, w_count, 0.0))
+        return ((p_mean, p_cov, misses, fix_misses, w_info, w_sum, w_count),
+                (f_mean, accept, restart, requested))
 
     zero = jnp.zeros((), jnp.int32)
-    init = (jnp.asarray(x0), jnp.asarray(P0), zero, zero)
+    dt = jnp.asarray(P0).dtype
+    init = (jnp.asarray(x0), jnp.asarray(P0), zero, zero, jnp.zeros((2, 2), dt), jnp.zeros(2, dt),
+            jnp.zeros((), dt))
     T = fixes.shape[0]
     if anchors is None:
         anchors = jnp.zeros_like(fixes)
@@ -1231,17 +1265,24 @@ _FIX_CHUNK = 64
 
 
 def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
-                   cases: tuple[ReportingCase, ...] = CASES) -> dict:
+                   cases: tuple[ReportingCase, ...] = CASES,
+                   channels: tuple[str, ...] | None = None) -> dict:
     """EKF-CV tracking of RSTD reports under each case, speed and channel [N-23, S-10].
+
+    ``channels`` (default ``config.channels``) runs a subset; each row keeps the random stream
+    it has in the whole study.
 
     Returns:
         ``{(channel, case, speed): dict(errors (runs, T), budget (runs,), times (T,),
         accepted (runs, T), restarts (runs,), cells (runs, T), positions (runs, T, 2),
         estimates (runs, T, 2), reference_cell (runs, T), serving_cell (runs, T),
-        serving_power_dbm (runs, T))}``: errors [m], the RSTDs per minute, report times [s],
-        reports used, re-starts, cells measured, the true and the filtered positions [m], the
-        reference (strongest occasion) and serving (strongest mean power [N-54]) cells and the
-        serving cell's mean received power [dBm].
+        serving_power_dbm (runs, T), restarted (runs, T), rstd_noise_m (runs, T, m),
+        rstd_sd_m (runs, T, m))}``: errors [m], the RSTDs per minute, report times [s], reports
+        used, re-starts, cells measured, the true and the filtered positions [m], the reference
+        (strongest occasion) and serving (strongest mean power [N-54]) cells and the serving
+        cell's mean received power [dBm], where the filter re-started (the first report's start
+        [N-49] included), and per RSTD row its error y - h(truth) and R's sd sqrt(R_jj) [m]
+        (0 on padding) -- the diagnostics behind [N-63].
     """
     from toapos.models.dynamics import constant_velocity
 
@@ -1256,7 +1297,7 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
                                     restart_after=config.restart_after,
                                     start_at_fix=config.start_at_fix),
                             in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None, 0, None, 0,
-                                     0, 0, 0, 0, None, None)))
+                                     0, 0, 0, 0, None, None, None)))
     if config.coverage_constraint:
         from scipy.stats import chi2
 
@@ -1264,7 +1305,8 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
         cov_threshold = float(chi2.ppf(config.coverage_probability, 2))
     max_range = config.restart_range_isd * config.isd_m
     out = {}
-    jobs = [(ch, c, v) for ch in config.channels for c in cases for v in config.speeds_kmh]
+    jobs = [(ch, c, v) for ch in (config.channels if channels is None else channels)
+            for c in cases for v in config.speeds_kmh]
     for ch, case, speed in progress(jobs, desc="tracking", quiet=quiet):
         sp, sv = config.ekf_p0_std[0], velocity_std(config, speed, config.ekf_p0_std[1])
         p0 = jnp.diag(jnp.asarray([sp**2, sp**2, sv**2, sv**2]))
@@ -1332,22 +1374,24 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
         serving_cell = power.argmax(axis=-1)
         if config.coverage_constraint:  # [N-54]
             z_c, C_c = coverage_prior(cov_model, net, images, serving_cell, power.max(axis=-1))
-            cover = (jnp.asarray(z_c),
-                     jnp.asarray(C_c * coverage_inflation(config, speed, case.period_s)),
-                     cov_threshold, config.coverage_max_rstd)
+            kappa = coverage_inflation(config, speed, case.period_s)
+            cover = (jnp.asarray(z_c), jnp.asarray(C_c * kappa), cov_threshold,
+                     config.coverage_max_rstd)
         else:
             cover = (None, None, jnp.inf, jnp.inf)
         dyn = constant_velocity(case.period_s, process_noise_sigma(config, speed))
+        decay = (float(np.exp(-case.period_s / config.witness_memory_s))
+                 if config.witness_memory_s > 0 else 0.0)  # [N-63]
 
         def run_filter(fixes, state, x0=x0, dyn=dyn, p0=p0, restart_cov=restart_cov, cov=cov, y=y,
                        st=st, rf=rf, mk=mk, serving=serving, cands=cands, fix_cov=fix_cov,
-                       witness=witness, cover=cover):
+                       witness=witness, cover=cover, decay=decay):
             return tuple(np.asarray(a) for a in filt(
                 jnp.asarray(x0), p0, dyn, jnp.asarray(cov), jnp.asarray(y),
                 (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)), jnp.asarray(mk),
                 jnp.asarray(fixes), jnp.asarray(state), thresholds, restart_cov,
                 jnp.asarray(serving), max_range, jnp.asarray(cands), jnp.asarray(fix_cov),
-                jnp.asarray(witness), *cover))
+                jnp.asarray(witness), *cover, decay))
 
         def fixes_for(idx, y=y, st=st, rf=rf, mk=mk, cov=cov, serving=serving):
             return _snapshot_fixes(y[idx], st[idx], rf[idx], mk[idx], cov[idx], serving[idx],
@@ -1363,6 +1407,11 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
             "accepted": acc,
             # the start at the first fix [N-49] is not a re-start
             "restarts": rst[:, int(config.start_at_fix):].sum(axis=1),
+            "restarted": rst,
+            "rstd_noise_m": np.where(mk, y - (np.linalg.norm(st - pos[:, :, None], axis=-1)
+                                               - np.linalg.norm(rf - pos[:, :, None], axis=-1)),
+                                     0.0),
+            "rstd_sd_m": np.sqrt(np.where(mk, np.diagonal(cov, axis1=-2, axis2=-1), 0.0)),
             "cells": np.where(mk.any(axis=-1), mk.sum(axis=-1) + 1, 0),
             "positions": pos, "estimates": means[..., :2],
             "reference_cell": cells[:, 0].reshape(R_, T_),
@@ -1415,6 +1464,34 @@ def _static_rows(static: dict) -> list[dict]:
                      "failed_share": float(np.mean(~ok)),
                      "share_fewer_cells_heard": float(np.mean(d["heard"] < k)),
                      "thesis_p90_m": THESIS_STATIC_P90[ch] if k == 4 else float("nan")})
+    return rows
+
+
+def tracking_gain_rows(static_rows: list[dict], tracking_rows: list[dict],
+                       cells: int = 4, case: int = 2) -> list[dict]:
+    """What the tracker adds to the snapshots, ours beside the thesis's (the evidence of
+    [N-65]): per channel and speed, the static 90th percentile with ``cells`` cells over the
+    tracking 90th percentile of ``case`` (case 2: 3 RSTDs, the same 4 cells), for our rows and
+    for the thesis's (S4.1 with Table 4.3).  The snapshots share the link and system level with
+    the tracker, so a gain above the thesis's with static errors at or above its own says
+    that the tracker, not the model of the links, lowers the tracking errors.
+
+    Returns:
+        rows of ``channel, speed_kmh, static_p90_m, tracking_p90_m, gain, thesis_gain,
+        gain_over_thesis`` (NaN where the thesis has no number).
+    """
+    static = {(r["channel"], r["cells"]): r for r in static_rows}
+    rows = []
+    for r in tracking_rows:
+        st = static.get((r["channel"], cells))
+        if r["case"] != case or st is None:
+            continue
+        gain = st["p90_m"] / r["p90_m"]
+        thesis = (THESIS_STATIC_P90.get(r["channel"], np.nan) / r["thesis_p90_m"]
+                  if cells == 4 and np.isfinite(r["thesis_p90_m"]) else float("nan"))
+        rows.append({"channel": r["channel"], "speed_kmh": r["speed_kmh"],
+                     "static_p90_m": st["p90_m"], "tracking_p90_m": r["p90_m"],
+                     "gain": gain, "thesis_gain": thesis, "gain_over_thesis": gain / thesis})
     return rows
 
 
@@ -1532,7 +1609,9 @@ def settings(config: NbiotConfig) -> dict:
                f"chi2 gate p = {config.gate_probability} on the whole innovation from the "
                f"first report; re-start from the report's snapshot fix after "
                f"{config.restart_after} rejected reports or {config.restart_after} two-RSTD "
-               f"fixes off the track, P sd ({_std_text(config.restart_std)}) [S-10, N-48]; "
+               f"fixes off the track, or when the witnesses pooled over the last "
+               f"{config.witness_memory_s:g} s are [N-63], P sd "
+               f"({_std_text(config.restart_std)}) [S-10, N-48]; "
                "two-RSTD fixes: the intersection the reference cell favours [N-47]",
         "serving-cell coverage": (
             f"outside the {config.coverage_probability:g} region of the serving cell's coverage "
@@ -1568,16 +1647,21 @@ _DRIVERS = {
     "ETU": "first-tap bias of unresolved ETU multipath at 180 kHz (4.3); [A-6] coherent "
            "averaging with [S-8] Doppler (40 ms at 30 km/h keeps 0.14 of the coherent gain); "
            "[S-12] sigma_w matched to the trajectory's turns and [N-46] the velocity prior "
-           "(below the thesis at 3 km/h); [N-54] the serving cell's coverage (below the "
-           "thesis at 10-30 km/h); [N-55]; [S-9] R, [S-10] gate, [A-9] cases 4/5, "
-           "[A-10]",
+           "(below the thesis at 3 km/h: the tracker, not the links, [N-65]); [N-54] the "
+           "serving cell's coverage (below the thesis at 10-30 km/h); [N-55]; [N-63] pooled "
+           "witnesses (case 1); [S-9] R, [S-10] gate, [A-9] cases 4/5, [A-10]",
     "lost": "[N-23] definition (median of the final minute above 200 m, channel-independent; "
             "compare minutes_over_limit, the rate of such minutes anywhere in the runs); "
             "2 RSTDs of ETU links per report (cases 1, 5): excursions the RSTDs cannot tell "
-            "from the truth [N-23], bounded by the serving cell's coverage [N-54]; [N-55] "
-            "collinear sites; [S-12] sigma_w, [S-10] re-starts",
+            "from the truth [N-23], bounded by the serving cell's coverage [N-54]; a track on "
+            "the second crossing of two hyperbolas or drifting along them at 3 km/h, re-started "
+            "by the witnesses pooled over a minute [N-63]; [N-55] collinear sites; [S-12] "
+            "sigma_w, [S-10] re-starts",
     "crlb": "[S-11] single-path delay bound at the occasion SINR (no multipath), [S-6] "
             "selection",
+    "gain": "[N-65]: the static snapshots share the link and system level with the tracker; "
+            "[S-12] sigma_w and [N-46] the velocity prior of the speed class (error ~ q^(1/8), "
+            "q ~ v^3)",
 }
 
 
@@ -1723,6 +1807,18 @@ def write(result: NbiotResult, out_dir: str | Path) -> Path:
                 "target (EPA mean at most 2x the thesis's, ETU mean within 0.6-1.5x, at most 2 % "
                 "of the runs lost), not a thesis statement.")
     report.table(dyn_df, floatfmt=".3g")
+    gain = tracking_gain_rows(result.static_rows, result.tracking_rows)
+    if gain:
+        report.heading("What the tracker adds to the snapshots (Table 4.3 against S4.1)")
+        report.text("Static 90th percentile with 4 cells over the case-2 tracking 90th percentile "
+                    "(3 RSTDs: the same 4 cells), ours and the thesis's (S4.1 with Table 4.3). The "
+                    "snapshots share the link and system level with the tracker: static errors at "
+                    "or above the thesis's with a gain above its gain mean that the tracker, not "
+                    "the model of the links, puts our tracking errors below the thesis's [N-65]. "
+                    "The gain grows at low speed because the EKF is told the speed class "
+                    "[S-12, N-46]: a measurement-limited CV filter's error scales as q^(1/8), "
+                    "and q ~ v^3.")
+        report.table(gain, floatfmt=".3g")
     misses = [r for r in result.tracking_rows
               if r["meets_mean_target"] is False or not r["meets_lost_target"]]
     report.text("Rows missing the target: " + ("none." if not misses else "; ".join(
@@ -1773,6 +1869,15 @@ def _headlines(result: NbiotResult) -> list[dict]:
                              f"lost {sum(r['meets_lost_target'] for r in tr)}/{len(tr)}",
                      "thesis": "project target",
                      "driven by": "the mean and lost-run rows above"})
+    gain = tracking_gain_rows(result.static_rows, result.tracking_rows)
+    for ch in result.config.channels:
+        g = [r for r in gain if r["channel"] == ch]
+        if g:
+            rows.append({"number": f"Table 4.3 {ch}: static p90 (4 cells) / case-2 p90, at "
+                                   + "/".join(f"{r['speed_kmh']:g}" for r in g) + " km/h",
+                         "ours": "/".join(f"{r['gain']:.2f}" for r in g),
+                         "thesis": "/".join(f"{r['thesis_gain']:.2f}" for r in g),
+                         "driven by": _DRIVERS["gain"]})
     for r in result.crlb_rows:
         if r["cells"] == 4:
             rows.append({"number": f"static median error / CRLB, 4 cells, {r['channel']}",
