@@ -319,7 +319,8 @@ def test_config_rejects_bad_settings(cfg):
     for bad, word in ((dict(channels=("EPA", "XYZ")), "channels"),
                       (dict(gate_probability=1.5), "gate_probability"),
                       (dict(restart_after=0), "restart_after"),
-                      (dict(static_cells=(2, 4)), "static_cells")):
+                      (dict(static_cells=(2, 4)), "static_cells"),
+                      (dict(witness_memory_s=-1.0), "witness_memory_s")):
         with pytest.raises(ValueError, match=word):
             dataclasses.replace(cfg, **bad).check()
 

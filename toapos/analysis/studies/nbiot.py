@@ -257,6 +257,9 @@ class NbiotConfig:
             raise ValueError(f"coverage_inflation (or None), coverage_metres must be positive "
                              f"and coverage_bins >= 1, got {self.coverage_inflation}, "
                              f"{self.coverage_metres}, {self.coverage_bins}")
+        if not self.witness_memory_s >= 0:
+            raise ValueError(f"witness_memory_s must be >= 0 (0: off), got "
+                             f"{self.witness_memory_s}")
         if any(v <= 0 for v in self.speeds_kmh):
             raise ValueError(f"speeds_kmh must be positive, got {list(self.speeds_kmh)}")
 
