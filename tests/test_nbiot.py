@@ -679,11 +679,12 @@ def test_pooled_witnesses_restart_a_track_that_every_single_witness_passes():
     d2 = delta @ delta / (s**2 * (1 - lam) / (1 - lam**n) + p**2)
     expected = int(np.flatnonzero((d2 > gate) & (n >= 3))[0])
 
+    h = nbiot._tdoa_h(nbiot._tdoa_spec(m))  # one static h: one compilation for all runs
+
     def run(cands, decay):
         return (np.asarray(a) for a in nbiot.track_with_restarts(
             *common, None, jnp.inf, jnp.asarray(cands), jnp.asarray(ccov),
-            jnp.asarray(np.ones(T, bool)), witness_decay=decay, h=nbiot._tdoa_h(
-                nbiot._tdoa_spec(m)), restart_after=3))
+            jnp.asarray(np.ones(T, bool)), witness_decay=decay, h=h, restart_after=3))
 
     means, acc, rst, _ = run(cands, lam)
     assert np.flatnonzero(rst).tolist()[:1] == [expected] and 3 <= expected < T - 1
