@@ -649,7 +649,8 @@ def test_pooled_witnesses_restart_a_track_that_every_single_witness_passes():
     covariance B^-1 + P with B = sum_k lambda^k C^-1 = (1 - lambda^n) / (1 - lambda) C^-1 after
     n witnesses, so the re-start comes at the first n (>= restart_after) whose closed-form
     d^2 = |delta|^2 / (s^2 (1 - lambda) / (1 - lambda^n) + p^2) exceeds the gate; at its fix.
-    Without pooling (decay 0) the track is kept; a second crossing on the track keeps it too."""
+    Without pooling (decay 0) the track is kept; witnesses with a second crossing (on the track)
+    are not pooled, so they keep it too."""
     import jax.numpy as jnp
     from scipy.stats import chi2
 
@@ -694,6 +695,10 @@ def test_pooled_witnesses_restart_a_track_that_every_single_witness_passes():
     on_track = cands.copy()
     on_track[:, 1] = x + 1.0
     _, _, rst, _ = run(on_track, lam)
+    assert not rst.any()
+    far_too = cands.copy()  # two crossings, both off the track: ambiguous, still not pooled
+    far_too[:, 1] = x + 2.0 * delta
+    _, _, rst, _ = run(far_too, lam)
     assert not rst.any()
 
 

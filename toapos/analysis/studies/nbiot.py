@@ -954,10 +954,11 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
     intersections of their hyperbolas, so a filter on the wrong one passes the innovation gate
     indefinitely while the fixes, which pick the intersection by the reference cell, disagree.
 
-    Pooled witnesses [N-63]: with ``witness_decay`` = lambda > 0, each witness's crossing nearest
-    the track adds its offset z - x with the information C_fix^-1 to a pool that decays by lambda
-    per report, a = sum lambda^k C^-1 (z - x), B = sum lambda^k C^-1; once the decayed count of
-    witnesses reaches ``restart_after``, a witness whose pooled offset B^-1 a fails
+    Pooled witnesses [N-63]: with ``witness_decay`` = lambda > 0, each witness with exactly one
+    crossing adds its offset z - x with the information C_fix^-1 to a pool that decays by lambda
+    per report, a = sum lambda^k C^-1 (z - x), B = sum lambda^k C^-1 (a witness with two
+    crossings is not pooled: it cannot say which one the UE is on); once the decayed count of
+    witnesses reaches ``restart_after``, a pooled witness whose pooled offset B^-1 a fails
     ``(B^-1 a)^T (B^-1 + P_xx)^-1 (B^-1 a) <= chi2_{2, p}`` re-starts the filter at its fix (a
     re-start empties the pool): single ETU fixes are too wide to contradict a track hundreds of
     metres off, a minute of them is not.
@@ -1002,11 +1003,12 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
         S_fix = jnp.where(ok[:, None, None], cov[:2, :2] + C_fix, jnp.eye(2, dtype=cov.dtype))
         d2_fix = jnp.einsum("ki,ki->k", dz, jnp.linalg.solve(S_fix, dz[..., None])[..., 0])
         disagree = jnp.any(ok) & jnp.all(~ok | (d2_fix > thresholds[2]))
-        # the witnesses' evidence pooled over their recent past [N-63]: each witness's
-        # crossing nearest the track (Mahalanobis), information-weighted, decaying by
-        # witness_decay per report; its mean offset tested against the pooled covariance + P_xx
-        near = jnp.argmin(jnp.where(ok, d2_fix, jnp.inf))
-        wit_ok = jnp.any(ok)
+        # the witnesses' evidence pooled over their recent past [N-63]: the crossing of each
+        # witness whose hyperbolas cross once (two crossings cannot say which one the UE is
+        # on), information-weighted, decaying by witness_decay per report; its mean offset
+        # tested against the pooled covariance + P_xx
+        near = jnp.argmax(ok)
+        wit_ok = jnp.sum(ok) == 1
         C_near = jnp.where(wit_ok, C_fix[near], jnp.eye(2, dtype=cov.dtype))
         info = jnp.linalg.solve(C_near, jnp.eye(2, dtype=cov.dtype))
         w_info = witness_decay * w_info + jnp.where(wit_ok, info, 0.0)
