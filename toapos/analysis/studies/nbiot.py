@@ -1007,12 +1007,12 @@ def track_with_restarts(x0, P0, dynamics, R, emissions, specs, masks, fixes, fix
         # witness whose hyperbolas cross once (two crossings cannot say which one the UE is
         # on), information-weighted, decaying by witness_decay per report; its mean offset
         # tested against the pooled covariance + P_xx
-        near = jnp.argmax(ok)
+        one = jnp.argmax(ok)  # the only crossing, when there is one
         wit_ok = jnp.sum(ok) == 1
-        C_near = jnp.where(wit_ok, C_fix[near], jnp.eye(2, dtype=cov.dtype))
-        info = jnp.linalg.solve(C_near, jnp.eye(2, dtype=cov.dtype))
+        C_one = jnp.where(wit_ok, C_fix[one], jnp.eye(2, dtype=cov.dtype))
+        info = jnp.linalg.solve(C_one, jnp.eye(2, dtype=cov.dtype))
         w_info = witness_decay * w_info + jnp.where(wit_ok, info, 0.0)
-        w_sum = witness_decay * w_sum + jnp.where(wit_ok, info @ dz[near], 0.0)
+        w_sum = witness_decay * w_sum + jnp.where(wit_ok, info @ dz[one], 0.0)
         w_count = witness_decay * w_count + wit_ok
         pooled = w_count >= restart_after
         B = jnp.where(pooled, w_info, jnp.eye(2, dtype=cov.dtype))
