@@ -48,6 +48,25 @@ def test_fit_passes_the_kernel_to_the_gibbs_fit(kernel, errors_csv, tmp_path, mo
     assert seen[0]["method"] == "gibbs" and seen[0].get("kernel") == kernel
 
 
+@pytest.mark.parametrize("out", ["fits.json", "fits.parquet"])
+def test_grouped_fits_pass_the_kernel_to_each_group(out, errors_csv, tmp_path, monkeypatch):
+    """fit --group-by with --kernel (the grouped route, also its Parquet output and the Dask
+    engine's options): every group's fit_mixture gets kernel=K."""
+    from toapos.analysis import network as net
+
+    frame = pd.read_csv(errors_csv).assign(cell=lambda f: ["a", "b"] * (len(f) // 2))
+    path = tmp_path / "cells.csv"
+    frame.to_csv(path, index=False)
+    seen = []
+    monkeypatch.setattr(mf, "fit_mixture", _recorder(seen))
+    with pytest.raises(Stop):
+        main(["fit", str(path), "--columns", "error_m", "--components", "2", "--method",
+              "gibbs", "--kernel", "imh", "--group-by", "cell", "--out", str(tmp_path / out),
+              "--quiet"])
+    assert seen[0]["kernel"] == "imh"
+    assert net._options(2, "gibbs", 0, {"kernel": "alg6"})["kernel"] == "alg6"  # dask's too
+
+
 def test_compare_passes_the_kernel_to_gibbs_only(errors_csv, tmp_path, monkeypatch):
     """compare --kernel imh: Gibbs gets the kernel and the shared sizes, NUTS the sizes alone,
     down to compare_fits' call of fit_mixture."""
@@ -73,8 +92,6 @@ def test_compare_passes_the_kernel_to_gibbs_only(errors_csv, tmp_path, monkeypat
     (["fit", "--method", "gibbs", "--components", "2", "--kernel", "nope"], "--kernel"),
     (["compare", "--components", "2", "--kernel", "nope"], "--kernel"),
     (["fit", "--method", "em", "--components", "2", "--kernel", "imh"], "--method gibbs"),
-    (["fit", "--method", "gibbs", "--components", "2", "--kernel", "imh", "--engine", "dask"],
-     "--engine dask"),
 ])
 def test_bad_kernel_is_one_line_and_exit_2(argv, needle, errors_csv, tmp_path, capsys):
     out = tmp_path / "never.json"

@@ -428,7 +428,7 @@ def _sizes(part: ValuesPart) -> dict[str, int]:
 
 def _options(num_components: int, method: str, seed: int, fit_options: dict) -> dict:
     allowed = {"max_iter", "tol", "num_restarts", "num_warmup", "num_samples", "num_chains",
-               "init", "reg_covar", "a_rule", "prior", "point_estimate", "outliers"}
+               "init", "reg_covar", "a_rule", "prior", "point_estimate", "outliers", "kernel"}
     unknown = set(fit_options) - allowed
     if unknown:
         raise TypeError(f"fit_groups() got unexpected options {sorted(unknown)}")

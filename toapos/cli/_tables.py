@@ -116,15 +116,11 @@ def fit_kwargs(args: argparse.Namespace) -> dict:
 
 def check_counts(args: argparse.Namespace) -> None:
     """Positive counts, and no count beyond :data:`MAX_ITERATIONS` [N-38]; ``--kernel`` only
-    with ``--method gibbs`` (and not on the grouped route of many groups)."""
+    with ``--method gibbs``."""
     if getattr(args, "kernel", None) is not None and hasattr(args, "method"):
         if args.method != "gibbs":
             raise InputError(f"--kernel sets the Gibbs sampler: it needs --method gibbs, "
                              f"not {args.method}")
-        if getattr(args, "engine", "local") == "dask" or str(args.out).lower().endswith(
-                ".parquet"):
-            raise InputError("--kernel is not available with --engine dask or a .parquet "
-                             "--out (the default kernel is used there)")
     for opt in ("restarts", "max_iter", "warmup", "samples", "chains"):
         v = getattr(args, opt, None)
         if v is not None and v < (0 if opt == "warmup" else 1):
