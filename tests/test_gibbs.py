@@ -416,8 +416,9 @@ def test_one_component_proposal_is_the_em_fit_in_closed_form(rng):
     root = np.linalg.cholesky(np.cov(np.asarray(u), rowvar=False))
     mean = np.asarray(u).mean(0)
     w = np.linalg.solve(root, (np.asarray(u) - mean).T).T
-    best, _ = em._fit_em_jit(jax.random.PRNGKey(0), jnp.asarray(w), num_components=1,
-                             num_restarts=1, init="kmeans++", reg_covar=1e-3)
+    best, _ = jax.jit(lambda key, w: em.fit_em(key, w, 1, num_restarts=1, init="kmeans++",
+                                               reg_covar=1e-3))(jax.random.PRNGKey(0),
+                                                                jnp.asarray(w))
     want_cov = 1.44 * root @ np.asarray(best.params.covariances[0]) @ root.T
     np.testing.assert_allclose(q.loc[0], mean + root @ np.asarray(best.params.means[0]),
                                rtol=1e-6, atol=1e-8)
