@@ -1158,16 +1158,12 @@ def init_kmeans_plus_plus(key: Array, x: Array, num_components: int,
     first = x[jax.random.categorical(keys[0], log_w)]
     centres = jnp.zeros((num_components, d), x.dtype).at[0].set(first)
     d2 = jnp.sum((x - first) ** 2, axis=1)
-
-    def seed(k, carry):  # a loop, not unrolled: one compiled body for every K
-        centres, d2 = carry
+    for k in range(1, num_components):  # static K
         logits = log_w + jnp.log(jnp.maximum(d2, 0.0))  # chosen points have d2 = 0 -> never again
         idx = jax.random.categorical(keys[k], jnp.where(jnp.any((d2 > 0) & (w > 0)), logits,
                                                         log_w))
-        return (centres.at[k].set(x[idx]),
-                jnp.minimum(d2, jnp.sum((x - x[idx]) ** 2, axis=1)))
-
-    centres, d2 = lax.fori_loop(1, num_components, seed, (centres, d2))
+        centres = centres.at[k].set(x[idx])
+        d2 = jnp.minimum(d2, jnp.sum((x - x[idx]) ** 2, axis=1))
     dist = jnp.sum((x[:, None, :] - centres[None]) ** 2, axis=2)
     resp = jax.nn.one_hot(jnp.argmin(dist, axis=1), num_components, dtype=x.dtype)
     total = jnp.sum(w)
