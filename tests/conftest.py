@@ -33,7 +33,7 @@ def shared_compilation_cache(tmp_path_factory):
     path = tmp_path_factory.getbasetemp().parent / "jax-compilation-cache"
     path.mkdir(exist_ok=True)
     settings = {"jax_compilation_cache_dir": str(path),
-                "jax_persistent_cache_min_compile_time_secs": 0.1,
+                "jax_persistent_cache_min_compile_time_secs": 0.5,
                 "jax_persistent_cache_min_entry_size_bytes": 0}
     before = {name: getattr(jax.config, name) for name in settings}
     for name, value in settings.items():

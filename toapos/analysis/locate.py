@@ -43,6 +43,7 @@ in a work queue (:func:`toapos.inference.snapshot.solve_batch`).
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -58,7 +59,6 @@ from toapos.analysis.error_models import (
     unmodelled_stations,
 )
 from toapos.inference import snapshot as st
-from toapos.inference.compiled import QUICK_OPTIONS, dual_jit
 from toapos.io import FieldLog, InputError
 from toapos.models import measurements as mm
 from toapos.models.noise import GaussianNoise
@@ -289,7 +289,7 @@ _QUICK_ROWS = 64
 #: small kernels; without the passes it takes ~40-50 % less CPU time and the programs run
 #: ~2-3x slower: under a millisecond on a chunk of <= 64 epochs, against seconds of
 #: compilation on every first run [N-50].  Larger chunks keep XLA's defaults.
-_QUICK_OPTIONS = QUICK_OPTIONS
+_QUICK_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
 def _jit(fn=None, *, static_argnames=()):
@@ -298,8 +298,16 @@ def _jit(fn=None, *, static_argnames=()):
 
     The two builds agree to round-off (positions to ~1e-9 relative; [N-50]).
     """
-    return dual_jit(fn, size=lambda first, *_, **__: first.shape[0], limit=_QUICK_ROWS,
-                    static_argnames=static_argnames)
+    if fn is None:
+        return partial(_jit, static_argnames=static_argnames)
+    fast = jax.jit(fn, static_argnames=static_argnames)
+    quick = jax.jit(fn, static_argnames=static_argnames, compiler_options=_QUICK_OPTIONS)
+
+    def run(first, *args, **kw):
+        return (quick if first.shape[0] <= _QUICK_ROWS else fast)(first, *args, **kw)
+
+    run.__doc__, run.__name__, run.__wrapped__ = fn.__doc__, fn.__name__, fn
+    return run
 
 
 @_jit(static_argnames=("method", "stop", "fallback_step"))

@@ -43,7 +43,6 @@ import numpy as np
 from jax import Array
 
 from toapos.inference import em
-from toapos.inference.compiled import dual_jit
 from toapos.inference.fit_result import num_distinct_rows, validate_data
 
 __all__ = ["MERGE_ROWS", "MIN_BUCKET", "batch_count", "bucket_size",
@@ -111,12 +110,7 @@ def batch_count(num_groups: int, size: int) -> int:
     return int(min(batch_groups(size), padded))
 
 
-def _group_rows(x) -> int:
-    return x.shape[0] * x.shape[1]
-
-
-@partial(dual_jit, size=lambda key, x, *_, **__: _group_rows(x), limit=em.QUICK_ROWS,
-         static_argnames=("num_components", "num_restarts", "init", "outliers"))
+@partial(jax.jit, static_argnames=("num_components", "num_restarts", "init", "outliers"))
 def _batch_setup(key: Array, x: Array, weights: Array, reg_covar, *, num_components: int,
                  num_restarts: int, init: str, outliers: bool):
     """Every group's floor, background, starts and (D = 1) fused-pass data: one program."""
@@ -133,8 +127,7 @@ def _batch_setup(key: Array, x: Array, weights: Array, reg_covar, *, num_compone
     return reg_covar, backgrounds, inits, data, jnp.sum(weights.astype(x.dtype), axis=1)
 
 
-@partial(dual_jit, size=lambda data_b, *_, **__: data_b[0].yb.size,
-         limit=em.QUICK_STEP_ROWS, static_argnames=("unit",))
+@partial(jax.jit, static_argnames=("unit",))
 def _step_1d(data_b, theta_b, unit: bool):
     """One fused 1-D EM iteration of each problem of a batch on its own group's data."""
     def one(d, r, th):
@@ -144,8 +137,7 @@ def _step_1d(data_b, theta_b, unit: bool):
     return jax.vmap(one)(*data_b, theta_b)
 
 
-@partial(dual_jit, size=lambda data_b, *_: data_b[0][0].shape[0] * data_b[0][0].shape[1],
-         limit=em.QUICK_STEP_ROWS)
+@jax.jit
 def _step_nd(data_b, theta_b):
     """One EM iteration (general D) of each problem of a batch on its own group's data."""
     def one(d, r, th):
@@ -155,13 +147,10 @@ def _step_nd(data_b, theta_b):
     return jax.vmap(one)(*data_b, theta_b)
 
 
-_take = dual_jit(lambda tree, idx: jax.tree.map(lambda a: a[idx], tree), size=lambda *_: 0,
-                 limit=0)
-_refill = dual_jit(lambda batch, tree, places, idx: jax.tree.map(
-    lambda b, a: b.at[places].set(a[idx], mode="drop"), batch, tree), size=lambda *_: 0,
-    limit=0, donate_argnums=0)
-_settle_groups = dual_jit(jax.vmap(em.settle_background),
-                          size=lambda res, x, w: x.shape[0] * x.shape[1], limit=em.QUICK_ROWS)
+_take = jax.jit(lambda tree, idx: jax.tree.map(lambda a: a[idx], tree))
+_refill = jax.jit(lambda batch, tree, places, idx: jax.tree.map(
+    lambda b, a: b.at[places].set(a[idx], mode="drop"), batch, tree), donate_argnums=0)
+_settle_groups = jax.jit(jax.vmap(em.settle_background))
 
 SLOT_ROWS = 1 << 19
 """Rows (slots x bucket size) one step of the grouped host loop iterates (:func:`fit_em_batch`)."""
@@ -192,8 +181,7 @@ def group_loader(data):
     return load
 
 
-@partial(dual_jit, size=lambda params, background, x, *_: _group_rows(x), limit=em.QUICK_ROWS,
-         static_argnames=("outliers",))
+@partial(jax.jit, static_argnames=("outliers",))
 def _batch_finish(params, background, x: Array, weights: Array, outliers: bool):
     ll = jax.vmap(em.log_likelihood)(params, x, weights, background)
     gross = jax.vmap(em.gross_outliers)(x, weights) if outliers \
@@ -413,8 +401,7 @@ def _pad_components(p, k_max: int):
                          jnp.concatenate([p.covariances, eye], axis=1))
 
 
-@partial(dual_jit, size=lambda key, x, *_, **__: x.shape[0], limit=em.QUICK_ROWS,
-         static_argnames=("orders", "num_restarts", "init", "outliers"))
+@partial(jax.jit, static_argnames=("orders", "num_restarts", "init", "outliers"))
 def _orders_setup(key: Array, x: Array, weights: Array, *, orders: tuple[int, ...],
                   num_restarts: int, init: str, outliers: bool):
     """The background and every order's starts (padded to K_max components): one program."""

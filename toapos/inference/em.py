@@ -84,7 +84,6 @@ import numpy as np
 from jax import Array, lax
 from jax.scipy.special import logsumexp
 
-from toapos.inference.compiled import dual_jit
 from toapos.inference.fit_result import (
     MixtureFit,
     num_distinct_rows,
@@ -167,14 +166,6 @@ LARGE_ROWS = 1 << 16
 subsample of :data:`SUBSAMPLE_ROWS` rows and continues only the best on all rows [N-58]."""
 
 SUBSAMPLE_ROWS = 1 << 15
-
-QUICK_ROWS = 1 << 16
-"""Programs run once per fit (starts, set-up, finish) on at most this many rows are compiled
-without LLVM's optimisation (:func:`toapos.inference.compiled.dual_jit`, [N-50])."""
-
-QUICK_STEP_ROWS = 1 << 12
-"""EM steps on at most this many rows (rows x problems of a batch) are compiled without LLVM's
-optimisation [N-50] (a step runs ~100 times per fit: larger ones keep XLA's defaults)."""
 """Rows of the random subsample the restarts of a large fit run on [N-58]."""
 
 
@@ -919,9 +910,8 @@ def iterate_host(step, load, theta0, tol, *, max_iter: int, slots: int | None = 
     return EMResult(params, prev_obj, j, conv, ok_all, trace, background)
 
 
-_join_screened_jit = dual_jit(
-    lambda a, b, max_iter: jax.vmap(lambda u, v: join_screened(u, v, max_iter))(a, b),
-    size=lambda *_, **__: 0, limit=0, static_argnames=("max_iter",))
+_join_screened_jit = jax.jit(jax.vmap(lambda a, b, m: join_screened(a, b, m), (0, 0, None)),
+                             static_argnums=2)
 
 
 def _select_best_np(runs: EMResult) -> tuple[EMResult, np.ndarray]:
@@ -974,14 +964,13 @@ def run_restarts_host(step, load, theta0, tol, *, num_restarts: int, max_iter: i
     rest = iterate_host(step, load, (top.params, top.background), tol,
                         max_iter=max_iter - screen_iter,
                         slots=None if slots is None else max(1, slots // r))
-    best = jax.device_get(settle(_join_screened_jit(top, rest, max_iter=max_iter)))
+    best = jax.device_get(settle(_join_screened_jit(top, rest, max_iter)))
     objectives = np.array(first.objective)
     objectives[np.arange(g), idx] = best.objective
     return best, objectives
 
 
-@partial(dual_jit, size=lambda data, theta_b, **_: data[0].yb.size * theta_b[0].weights.shape[0],
-         limit=QUICK_STEP_ROWS, static_argnames=("unit",))
+@partial(jax.jit, static_argnames=("unit",))
 def _shared_step_1d(data, theta_b, unit: bool):
     """One fused 1-D EM iteration of each problem of a batch, all on the same data."""
     d, reg = data
@@ -993,8 +982,7 @@ def _shared_step_1d(data, theta_b, unit: bool):
     return jax.vmap(one)(theta_b)
 
 
-@partial(dual_jit, size=lambda data, theta_b: data[0].shape[0] * theta_b[0].weights.shape[0],
-         limit=QUICK_STEP_ROWS)
+@jax.jit
 def _shared_step_nd(data, theta_b):
     """One EM iteration (general D) of each problem of a batch, all on the same data."""
     x, w, reg = data
@@ -1006,10 +994,9 @@ def _shared_step_nd(data, theta_b):
     return jax.vmap(one)(theta_b)
 
 
-_prepare_1d_jit = dual_jit(prepare_1d, size=lambda x, *_: x.shape[0], limit=QUICK_ROWS)
-_settle_shared = dual_jit(jax.vmap(lambda res, x, w: settle_background(res, x, w),
-                                   (0, None, None)), size=lambda res, x, w: x.shape[0],
-                          limit=QUICK_ROWS)
+_prepare_1d_jit = jax.jit(prepare_1d)
+_settle_shared = jax.jit(jax.vmap(lambda res, x, w: settle_background(res, x, w),
+                                  (0, None, None)))
 
 
 def run_restarts_shared(x, inits: MixtureParams, *, max_iter: int, tol, reg_covar=0.0,
@@ -1359,8 +1346,8 @@ def join_screened(first: EMResult, rest: EMResult, max_iter: int) -> EMResult:
 # The host fitters' set-up and finishing steps, each one compiled program: run eagerly, every
 # primitive of them would compile on its own for each new data shape (~90 small programs per
 # fit, as long as the fit's own compilation on a short run).
-_log_likelihood_jit = dual_jit(log_likelihood, size=lambda p, x, *_: x.shape[0], limit=QUICK_ROWS)
-_init_weights_jit = dual_jit(init_weights, size=lambda x, *_: x.shape[0], limit=QUICK_ROWS)
+_log_likelihood_jit = jax.jit(log_likelihood)
+_init_weights_jit = jax.jit(init_weights)
 
 
 def result_to_fit(method: str, res: EMResult, x, seconds: float, info: dict,
@@ -1523,8 +1510,7 @@ def subsample_rows(num_rows: int, size: int, seed: int) -> np.ndarray:
     return np.sort(np.random.default_rng(seed).choice(num_rows, size=size, replace=False))
 
 
-@partial(dual_jit, size=lambda key, x, *_, **__: x.shape[0], limit=QUICK_ROWS,
-         static_argnames=("num_components", "num_restarts", "init"))
+@partial(jax.jit, static_argnames=("num_components", "num_restarts", "init"))
 def starts(key, x, weights, background, num_components: int, num_restarts: int,
            init: str) -> MixtureParams:
     """The ``(R, ...)`` starts of :func:`fit_em` (``init`` ``"mixed"``, ``"kmeans++"`` or
