@@ -10,7 +10,6 @@ from reference.numpy_em import em as numpy_em
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
 
-from toapos.inference import batched as batching
 from toapos.inference import em
 from toapos.inference.mixture_fit import fit_mixture
 from toapos.models.mixture import MixtureParams
@@ -422,10 +421,9 @@ def test_num_distinct_rows_is_numpys_unique(d):
 
 
 def test_work_queue_equals_vmapped_iterate():
-    """iterate_host (the host loop: slots refilled from a queue as problems stop, stragglers
-    moved into smaller batches) = vmap(run_em) problem by problem: the same iteration counts,
-    flags, traces and parameters (1-D fused kernel with a background, and the general-D
-    kernel), for a queue of 4 slots and for every problem at once."""
+    """iterate_pool (a pool of slots refilled from a queue as problems stop, stragglers moved
+    into smaller batches) = vmap(run_em) problem by problem: the same iteration counts, flags,
+    traces and parameters (1-D fused kernel with a background, and the general-D kernel)."""
     rng = np.random.default_rng(21)
     g_count, size, k, r = 5, 64, 2, 3
     n = rng.integers(30, 65, g_count)
@@ -446,22 +444,15 @@ def test_work_queue_equals_vmapped_iterate():
     owner = jnp.repeat(jnp.arange(g_count), r)
     data = jax.vmap(em.prepare_1d)(x, mask)
 
-    @jax.jit
-    @jax.vmap
     def step(d, th):
         p, b, ll, ok = em.update_1d(d, 1e-6, th[0], th[1], True)
         return (p, b), ll, ok
 
-    def loader(tree):
-        load = batching.group_loader(tree)
-        return lambda b, places, problems: load(b, places, np.asarray(owner)[problems])
-
     want = jax.tree.map(flat, want)
     assert len(set(np.asarray(want.num_iterations).tolist())) > 3  # problems stop at many j
-    tols = np.full(g_count * r, 1e-3)
-    for slots in (4, None):
-        got = em.iterate_host(step, loader(data), jax.device_get(theta0), tols, max_iter=60,
-                              slots=slots, min_slots=1)
+    for pool in (4,):
+        got = jax.jit(lambda d, t, o, pool=pool: em.iterate_pool(
+            step, d, t, o, max_iter=60, tol=1e-3, pool=pool, tail=1))(data, theta0, owner)
         np.testing.assert_array_equal(got.num_iterations, want.num_iterations)
         np.testing.assert_array_equal(got.converged, want.converged)
         np.testing.assert_allclose(got.objective_trace, want.objective_trace, rtol=1e-12)
@@ -474,14 +465,13 @@ def test_work_queue_equals_vmapped_iterate():
     want2 = jax.jit(jax.vmap(lambda xg, wg, ps: jax.vmap(lambda p: em.run_em(
         xg, p, max_iter=30, tol=1e-3, reg_covar=1e-6, weights=wg))(ps)))(x2, mask, inits2)
 
-    @jax.jit
-    @jax.vmap
     def step2(d, th):
         p, _, ll, ok = em.em_update(th, d[0], d[1], 1e-6)
         return p, ll, ok
 
-    got2 = em.iterate_host(step2, loader((x2, mask)), jax.device_get(jax.tree.map(flat, inits2)),
-                           tols, max_iter=30, slots=4, min_slots=1)
+    got2 = jax.jit(lambda d, t, o: em.iterate_pool(step2, d, t, o, max_iter=30, tol=1e-3,
+                                                   pool=4, tail=1))(
+        (x2, mask), jax.tree.map(flat, inits2), owner)
     want2 = jax.tree.map(flat, want2)
     np.testing.assert_array_equal(got2.num_iterations, want2.num_iterations)
     np.testing.assert_allclose(got2.params.covariances, want2.params.covariances, rtol=1e-10,

@@ -1,4 +1,4 @@
-"""Many groups' EM fits side by side: padded, masked, vmapped (issue 9, deliverable 2).
+"""Many groups' EM fits in one compiled call: padded, masked, vmapped (issue 9, deliverable 2).
 
 A network's error models are one small mixture per cell: thousands of groups of a few hundred
 rows.  Fitting them one by one compiles (and dispatches) once per group size.  Here the groups
@@ -6,13 +6,11 @@ are padded to **bucket sizes** (powers of two, at least :data:`MIN_BUCKET` rows)
 rows and stacked into batches of at most :data:`batch_groups` groups (a partial batch is padded
 to the next power of two of its group count, :func:`batch_count`, so two groups cost two groups'
 work, not a full batch's; a sparse bucket joins the next larger one, :func:`merge_buckets`), and
-the whole batch -- every group, every restart -- runs the EM of
-:func:`toapos.inference.em.fit_em` (Algorithm 5, eqs. 6.7-6.11) side by side: the (group,
-restart) problems go through a work queue of slots on the host, a slot refilled with the next
-problem when its problem stops (:func:`toapos.inference.em.iterate_host`, [N-43]), so no problem
-waits for the slowest restart of the batch.  Compiled: one set-up program per (bucket size, batch
-count) and one small E+M step per number of slots -- no Python loop per group, no loop compiled
-per data shape.
+the whole batch -- every group, every restart -- runs in one compiled call of the EM of
+:func:`toapos.inference.em.fit_em` (Algorithm 5, eqs. 6.7-6.11): the (group, restart) problems go
+through a work queue of slots, a slot refilled with the next problem when its problem stops
+(:func:`toapos.inference.em.iterate_pool`, [N-43]), so no problem waits for the slowest restart of
+the batch.  One compilation per (bucket size, batch count), no Python loop per group.
 
 Exactness: the EM kernels of :mod:`toapos.inference.em` are padding-invariant (a zero-weight
 row changes no statistic, no log-likelihood term and no initial seed; the default covariance
@@ -45,14 +43,14 @@ from jax import Array
 from toapos.inference import em
 from toapos.inference.fit_result import num_distinct_rows, validate_data
 
-__all__ = ["MERGE_ROWS", "MIN_BUCKET", "batch_count", "bucket_size",
+__all__ = ["MERGE_ROWS", "MIN_BUCKET", "POOL_ROWS", "batch_count", "bucket_size",
            "chunk_statistics", "fit_em_batch", "fit_em_groups", "merge_buckets",
-           "fit_em_orders", "fit_em_orders_batch"]
+           "fit_em_orders", "fit_em_orders_batch", "pool_slots"]
 
 MIN_BUCKET = 64
 """Smallest padded group size [rows]."""
 
-_BATCH_ROWS = 1 << 21
+_BATCH_ROWS = 1 << 19
 """Rows (groups x bucket size) per compiled call: bounds the memory of one batch."""
 
 _ORDERS_BUCKET_ROWS = 1 << 16
@@ -103,106 +101,37 @@ def batch_groups(size: int) -> int:
 
 def batch_count(num_groups: int, size: int) -> int:
     """Padded group count of a batch of ``num_groups`` groups of bucket ``size``: the next power
-    of two up to 64 groups, the next multiple of 64 above, at most :func:`batch_groups`
-    (padding groups copy a real one and are discarded)."""
-    n = max(1, int(num_groups))
-    padded = 1 << (n - 1).bit_length() if n <= 64 else -(-n // 64) * 64
-    return int(min(batch_groups(size), padded))
+    of two, at most :func:`batch_groups` (padding groups copy a real one and are discarded)."""
+    return int(min(batch_groups(size), 1 << max(0, int(num_groups) - 1).bit_length()))
 
 
-@partial(jax.jit, static_argnames=("num_components", "num_restarts", "init", "outliers"))
-def _batch_setup(key: Array, x: Array, weights: Array, reg_covar, *, num_components: int,
-                 num_restarts: int, init: str, outliers: bool):
-    """Every group's floor, background, starts and (D = 1) fused-pass data: one program."""
-    if reg_covar is None:
-        reg_covar = jax.vmap(lambda xg, wg: em.default_reg_covar(xg, weights=wg))(x, weights)
-    backgrounds = jax.vmap(em.default_background)(x, weights) if outliers else None
-
-    def starts(xg, wg, bg):
-        return em._init_batch(key, xg, num_components, num_restarts, init,
-                              em.init_weights(xg, wg, bg))
-
-    inits = jax.vmap(starts)(x, weights, backgrounds)  # (G, R, ...)
-    data = jax.vmap(em.prepare_1d)(x[..., 0], weights) if x.shape[2] == 1 else (x, weights)
-    return reg_covar, backgrounds, inits, data, jnp.sum(weights.astype(x.dtype), axis=1)
+POOL_ROWS = 1 << 17
+"""Rows (slots x bucket size) the work queue of :func:`fit_em_batch` iterates at once."""
 
 
-@partial(jax.jit, static_argnames=("unit",))
-def _step_1d(data_b, theta_b, unit: bool):
-    """One fused 1-D EM iteration of each problem of a batch on its own group's data."""
-    def one(d, r, th):
-        p, b, obj, ok = em.update_1d(d, r, th[0], th[1], unit)
-        return (p, b), obj, ok
-
-    return jax.vmap(one)(*data_b, theta_b)
+def pool_slots(num_problems: int, size: int) -> int:
+    """Slots of the work queue for ``num_problems`` (group, restart) problems of ``size`` rows:
+    :data:`POOL_ROWS` / ``size`` (at least 16), at most ``num_problems``."""
+    return int(min(num_problems, max(16, POOL_ROWS // size)))
 
 
-@jax.jit
-def _step_nd(data_b, theta_b):
-    """One EM iteration (general D) of each problem of a batch on its own group's data."""
-    def one(d, r, th):
-        p, b, obj, ok = em.em_update(th[0], d[0], d[1], r, th[1])
-        return (p, b), obj, ok
-
-    return jax.vmap(one)(*data_b, theta_b)
-
-
-_take = jax.jit(lambda tree, idx: jax.tree.map(lambda a: a[idx], tree))
-_refill = jax.jit(lambda batch, tree, places, idx: jax.tree.map(
-    lambda b, a: b.at[places].set(a[idx], mode="drop"), batch, tree), donate_argnums=0)
-_settle_groups = jax.jit(jax.vmap(em.settle_background))
-
-SLOT_ROWS = 1 << 19
-"""Rows (slots x bucket size) one step of the grouped host loop iterates (:func:`fit_em_batch`)."""
-
-
-def slots_for(size: int) -> int:
-    """Slots of the grouped work queue for bucket ``size``: :data:`SLOT_ROWS` / ``size``."""
-    return int(max(em.MIN_SLOTS, SLOT_ROWS // int(size)))
-
-
-def group_loader(data):
-    """The ``load`` of :func:`toapos.inference.em.iterate_host` for per-group data (leading
-    axis G of every leaf): a new batch is one gather; freed slots are refilled in place
-    (the batch's buffers donated), at most 1/8 of the slots per compiled call."""
-    def load(batch, places, groups):
-        if batch is None:
-            return _take(data, jnp.asarray(groups))
-        cap = jax.tree.leaves(batch)[0].shape[0]
-        chunk = max(1, cap // 8)
-        for i in range(0, len(places), chunk):
-            p = np.full(chunk, cap)
-            g = np.zeros(chunk, int)
-            p[:len(places[i:i + chunk])] = places[i:i + chunk]
-            g[:len(groups[i:i + chunk])] = groups[i:i + chunk]
-            batch = _refill(batch, data, jnp.asarray(p), jnp.asarray(g))
-        return batch
-
-    return load
-
-
-@partial(jax.jit, static_argnames=("outliers",))
-def _batch_finish(params, background, x: Array, weights: Array, outliers: bool):
-    ll = jax.vmap(em.log_likelihood)(params, x, weights, background)
-    gross = jax.vmap(em.gross_outliers)(x, weights) if outliers \
-        else jnp.zeros(weights.shape, bool)
-    return ll, gross
-
-
+@partial(jax.jit, static_argnames=("num_components", "num_restarts", "init", "max_iter",
+                                   "outliers", "pool", "screen_iter"))
 def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
                  num_restarts: int = 4, init: str = "mixed", max_iter: int = 100,
                  tol: float = em.THESIS_TOL, reg_covar: Array | None = None,
-                 outliers: bool = True, row_tol: float = 0.0, screen_iter: int = 0,
-                 slots: int | None = None):
-    """EM with restarts for a batch of padded groups on the host loop (eqs. 6.7-6.11).
+                 outliers: bool = True, pool: int | None = None, row_tol: float = 0.0,
+                 screen_iter: int = 0):
+    """EM with restarts for a batch of padded groups through one work queue (eqs. 6.7-6.11).
 
     Every (group, restart) pair is one problem; the starts are those of
     :func:`toapos.inference.em.fit_em` for each group (the same key for every group), and the
-    problems run side by side through :func:`toapos.inference.em.run_restarts_host` (one small
-    compiled EM step per batch size; the stragglers move into smaller batches, [N-43]), the
-    restarts screened after ``screen_iter`` iterations [N-59].  The best restart of each group
-    is kept after :func:`toapos.inference.em.settle_background` [N-45].  Same fits as ``vmap``
-    of ``fit_em`` (tested).
+    problems run through :func:`toapos.inference.em.iterate_pool`: ``pool`` slots, each
+    refilled with the next problem when its problem stops [N-43], so no slot waits for the
+    slowest restart of the batch.  The best restart of each group is kept
+    (:func:`toapos.inference.em.select_best`) after
+    :func:`toapos.inference.em.settle_background` [N-45].  Same fits as ``vmap`` of ``fit_em``
+    (tested).
 
     Args:
         key: PRNG key, the same for every group (as ``fit_mixture(seed=...)`` uses it).
@@ -214,38 +143,73 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
             :func:`toapos.inference.em.default_reg_covar` of each group.
         outliers: fit each group's uniform outlier background
             (:func:`toapos.inference.em.default_background`, [N-36]) beside the K components.
+        pool: slots of the work queue (static; default :func:`pool_slots`).
         row_tol: per-row part of each group's threshold ``max(tol, row_tol * n_g)``
             (:func:`toapos.inference.em.stopping_tol`, [N-57]).
         screen_iter: after this many iterations only each group's best restart continues
             (:func:`toapos.inference.em.run_restarts`, [N-59]; 0: every restart to the end).
-        slots: problems iterated side by side (default :func:`slots_for` the bucket size).
 
     Returns:
-        ``(best, restart_objectives, log_likelihood, reg_covar, gross)`` (NumPy): the best
+        ``(best, restart_objectives, log_likelihood, reg_covar, gross)``: the best
         :class:`~toapos.inference.em.EMResult` per group (leading axis G, its ``background``
         fitted when ``outliers``), ``(G, R)`` objectives of every restart, ``(G,)``
         log-likelihood (6.4) at the best parameters, ``(G,)`` the floors used and ``(G, S)``
         the gross outliers (:func:`toapos.inference.em.gross_outliers`; all False without
         ``outliers``).
     """
-    x, weights = jnp.asarray(x), jnp.asarray(weights)
+    num_groups, size, dim = x.shape
     r = int(num_restarts)
-    reg, backgrounds, inits, data, total = jax.device_get(_batch_setup(
-        key, x, weights, reg_covar, num_components=int(num_components), num_restarts=r,
-        init=init, outliers=bool(outliers)))
-    flat = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
+    if reg_covar is None:
+        reg_covar = jax.vmap(lambda xg, wg: em.default_reg_covar(xg, weights=wg))(x, weights)
+    backgrounds = jax.vmap(em.default_background)(x, weights) if outliers else None
+
+    def starts(xg, wg, bg):
+        return em._init_batch(key, xg, num_components, r, init, em.init_weights(xg, wg, bg))
+
+    inits = jax.vmap(starts)(x, weights, backgrounds)  # (G, R, ...)
+    flat = lambda a: a.reshape((num_groups * r,) + a.shape[2:])  # noqa: E731
     theta0 = (jax.tree.map(flat, inits),
-              None if backgrounds is None else jax.tree.map(lambda a: np.repeat(a, r, axis=0),
+              None if backgrounds is None else jax.tree.map(lambda a: jnp.repeat(a, r, axis=0),
                                                             backgrounds))
-    step = partial(_step_1d, unit=em.unit_weights(weights)) if x.shape[2] == 1 else _step_nd
-    best, objectives = em.run_restarts_host(
-        step, group_loader((jax.device_put(data), jnp.asarray(reg))), theta0,
-        em.stopping_tol(tol, row_tol, total), num_restarts=r, max_iter=int(max_iter),
-        screen_iter=int(screen_iter), settle=lambda res: _settle_groups(res, x, weights),
-        slots=slots_for(x.shape[1]) if slots is None else int(slots))
-    ll, gross = jax.device_get(_batch_finish(best.params, best.background, x, weights,
-                                             bool(outliers)))
-    return best, objectives, ll, reg, gross
+    if dim == 1:
+        unit = em.unit_weights(weights)
+        data = (jax.vmap(em.prepare_1d)(x[..., 0], weights), reg_covar)
+
+        def step(d, theta):
+            p, b, obj, ok = em.update_1d(d[0], d[1], theta[0], theta[1], unit)
+            return (p, b), obj, ok
+    else:
+        data = (x, weights, reg_covar)
+
+        def step(d, theta):
+            p, b, obj, ok = em.em_update(theta[0], d[0], d[1], d[2], theta[1])
+            return (p, b), obj, ok
+
+    slots = pool_slots(num_groups * r, size) if pool is None else int(pool)
+    tols = em.stopping_tol(tol, row_tol, jnp.sum(weights.astype(x.dtype), axis=1))
+    problems = jnp.repeat(jnp.arange(num_groups), r)
+    grouped = lambda t: jax.tree.map(  # noqa: E731
+        lambda a: a.reshape((num_groups, r) + a.shape[1:]), t)
+    if 0 < screen_iter < max_iter and r > 1:  # the best restart of each group continues [N-59]
+        first = grouped(em.iterate_pool(step, data, theta0, problems, max_iter=screen_iter,
+                                        tol=tols, pool=slots))
+        top, idx = jax.vmap(em.select_best)(first)
+        rest = em.iterate_pool(step, data, (top.params, top.background), jnp.arange(num_groups),
+                               max_iter=max_iter - screen_iter, tol=tols,
+                               pool=pool_slots(num_groups, size) if pool is None else pool)
+        best = jax.vmap(lambda a, b: em.join_screened(a, b, max_iter))(top, rest)
+        best = jax.vmap(em.settle_background)(best, x, weights)
+        objectives = first.objective.at[jnp.arange(num_groups), idx].set(best.objective)
+    else:
+        runs = grouped(em.iterate_pool(step, data, theta0, problems, max_iter=max_iter,
+                                       tol=tols, pool=slots))
+        runs = jax.vmap(jax.vmap(em.settle_background, (0, None, None)))(runs, x, weights)
+        best, _ = jax.vmap(em.select_best)(runs)
+        objectives = runs.objective
+    ll = jax.vmap(em.log_likelihood)(best.params, x, weights, best.background)
+    gross = jax.vmap(em.gross_outliers)(x, weights) if outliers \
+        else jnp.zeros(weights.shape, bool)
+    return best, objectives, ll, reg_covar, gross
 
 
 def _padded(groups: list[np.ndarray], size: int, count: int):
@@ -321,8 +285,7 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             if tick is not None:
                 tick(1)
     for size, members in merge_buckets(valid).items():
-        calls = -(-len(members) // batch_groups(size))  # equal calls: one compiled shape
-        per_call = -(-len(members) // calls)
+        per_call = batch_groups(size)
         for start in range(0, len(members), per_call):
             ids = members[start:start + per_call]
             t0 = time.perf_counter()
@@ -401,33 +364,19 @@ def _pad_components(p, k_max: int):
                          jnp.concatenate([p.covariances, eye], axis=1))
 
 
-@partial(jax.jit, static_argnames=("orders", "num_restarts", "init", "outliers"))
-def _orders_setup(key: Array, x: Array, weights: Array, *, orders: tuple[int, ...],
-                  num_restarts: int, init: str, outliers: bool):
-    """The background and every order's starts (padded to K_max components): one program."""
-    k_max = max(orders)
-    background = em.default_background(x, weights) if outliers else None
-    start_weights = em.init_weights(x, weights, background)
-    starts = [_pad_components(em._init_batch(key, x, k, num_restarts, init, start_weights),
-                              k_max) for k in orders]
-    return background, jax.tree.map(lambda *a: jnp.stack(a), *starts)
-
-
+@partial(jax.jit, static_argnames=("orders", "num_restarts", "init", "max_iter", "outliers",
+                                   "screen_iter"))
 def fit_em_orders_batch(key: Array, x: Array, weights: Array, reg_covar: Array, *,
                         orders: tuple[int, ...], num_restarts: int = 4, init: str = "mixed",
                         max_iter: int = 100, tol: float = em.THESIS_TOL, outliers: bool = True,
                         screen_iter: int = 0):
-    """EM with restarts for several model orders of one data set, side by side (eqs. 6.7-6.11).
-
-    Every order's starts are padded to K_max components of weight 0 and all orders x restarts
-    run through :func:`toapos.inference.em.run_restarts_shared` (one small compiled step for
-    every order, [N-43]).
+    """EM with restarts for several model orders of one data set, one ``vmap`` (eqs. 6.7-6.11).
 
     Args:
         key: PRNG key (as ``fit_mixture(seed=...)`` uses it, the same for every order).
         x: ``(N, D)`` data (padding rows finite, any); weights: ``(N,)`` (0 = padding).
         reg_covar: ``()`` covariance floor [units^2] (the same for every order).
-        orders: the component counts k.
+        orders: the component counts k (static).
         num_restarts, init, max_iter, tol: see :func:`toapos.inference.em.fit_em`.
         outliers: fit the uniform outlier background (:func:`toapos.inference.em.
             default_background`, [N-36]) beside the components of every order.
@@ -435,17 +384,22 @@ def fit_em_orders_batch(key: Array, x: Array, weights: Array, reg_covar: Array, 
             [N-59]; 0: every restart to the end).
 
     Returns:
-        ``(best, restart_objectives)`` (NumPy): the best :class:`~toapos.inference.em.EMResult`
-        per order (leading axis ``len(orders)``, K_max = max(orders) components, those beyond
-        k of weight 0; ``background`` fitted when ``outliers``) and the ``(len(orders), R)``
-        objectives of every restart.
+        ``(best, restart_objectives)``: the best :class:`~toapos.inference.em.EMResult` per order
+        (leading axis ``len(orders)``, K_max = max(orders) components, those beyond k of weight
+        0; ``background`` fitted when ``outliers``) and the ``(len(orders), R)`` objectives of
+        every restart.
     """
-    background, inits = jax.device_get(_orders_setup(
-        key, jnp.asarray(x), jnp.asarray(weights), orders=tuple(int(k) for k in orders),
-        num_restarts=int(num_restarts), init=init, outliers=bool(outliers)))
-    return em.run_restarts_shared(x, inits, max_iter=max_iter, tol=tol, reg_covar=reg_covar,
-                                  weights=weights, background=background,
-                                  screen_iter=screen_iter)
+    k_max = max(orders)
+    background = em.default_background(x, weights) if outliers else None
+    start_weights = em.init_weights(x, weights, background)
+    starts = [_pad_components(em._init_batch(key, x, k, num_restarts, init, start_weights),
+                              k_max) for k in orders]
+    inits = jax.tree.map(lambda *a: jnp.stack(a), *starts)
+
+    best, runs = jax.vmap(lambda p: em.run_restarts(
+        x, p, max_iter=max_iter, tol=tol, reg_covar=reg_covar, weights=weights,
+        background=background, screen_iter=screen_iter))(inits)
+    return best, runs.objective
 
 
 def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray | None = None,
@@ -505,12 +459,12 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
     reg = jnp.asarray(em.host_reg_covar(x, weights) if reg_covar is None else float(reg_covar))
     init = "mixed" if init is None else init
     tol = em.THESIS_TOL if tol is None else float(tol)
-    best, objectives = fit_em_orders_batch(
+    best, objectives = jax.device_get(fit_em_orders_batch(
         jax.random.PRNGKey(seed), xj, wj, reg, orders=orders,
         num_restarts=4 if num_restarts is None else int(num_restarts), init=init,
         max_iter=100 if max_iter is None else int(max_iter),
-        tol=float(em.stopping_tol(tol, row_tol, float(np.sum(wp)))),
-        outliers=outliers is not None, screen_iter=screen_iter)
+        tol=em.stopping_tol(tol, row_tol, float(np.sum(wp))), outliers=outliers is not None,
+        screen_iter=screen_iter))
     seconds = (time.perf_counter() - t0) / len(orders)
     fits = []
     for o, k in enumerate(orders):

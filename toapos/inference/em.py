@@ -8,8 +8,8 @@ The core is pure and jit/vmap-friendly:
 * :func:`m_step` -- the closed-form updates (6.10a-d) with an explicit ``reg_covar``;
 * :func:`em_update` / :func:`make_em_update_1d` -- one fused E+M iteration (general D / D = 1);
 * :func:`run_em` -- Algorithm 5 as a ``lax.while_loop`` from given initial parameters;
-  :func:`iterate_host` / :func:`run_restarts_host` -- the same loop for many problems (restarts,
-  groups, model orders) on the host, one small compiled step per batch size [N-43];
+  :func:`iterate_pool` -- the same loop for many problems through a work queue of slots
+  [N-43];
 * :func:`fit_em` -- restarts (k-means++-style and the thesis's random init [A-27]) vmapped, the
   background weight of each set to 0 where the likelihood's maximum over it lies
   (:func:`settle_background`, [N-45]), the restart with the highest log-likelihood kept.
@@ -75,7 +75,6 @@ from __future__ import annotations
 
 import math
 import time
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -104,14 +103,13 @@ __all__ = [
     "GROSS_OUTLIER_SDS",
     "OUTLIER_MODELS",
     "LARGE_ROWS",
-    "MIN_SLOTS",
     "ROW_TOL",
     "SCREEN_ITER",
-    "SHRINK",
     "SUBSAMPLE_ROWS",
     "THESIS_TOL",
     "check_background_share",
     "centre_1d",
+    "continue_em",
     "count_gross_outliers",
     "default_background",
     "default_reg_covar",
@@ -128,7 +126,7 @@ __all__ = [
     "init_kmeans_plus_plus",
     "init_thesis_random",
     "iterate",
-    "iterate_host",
+    "iterate_pool",
     "log_likelihood",
     "m_step",
     "make_em_step_1d",
@@ -139,12 +137,9 @@ __all__ = [
     "join_screened",
     "run_em",
     "run_restarts",
-    "run_restarts_host",
-    "run_restarts_shared",
     "segment_length",
     "select_best",
     "settle_background",
-    "starts",
     "stopping_tol",
     "subsample_rows",
     "trajectory",
@@ -496,8 +491,8 @@ def _chunk(chunk: int | None, dtype) -> int:
 class Data1D(NamedTuple):
     """The precomputed arrays of the fused 1-D pass of one data set (:func:`prepare_1d`).
 
-    A pytree: stack them with a leading axis to batch data sets (the host loop,
-    :func:`iterate_host` gathers one per problem of a batch).
+    A pytree: stack them with a leading axis to batch data sets (the work-queue EM,
+    :func:`iterate_pool`, keeps one per group).
 
     Attributes:
         yb: ``(B, size)`` the data centred on ``shift`` in blocks (padded rows 0).
@@ -794,241 +789,80 @@ def _loop_result(state) -> EMResult:
     return EMResult(params, obj, j, conv, ok, trace, background)
 
 
-SHRINK = 4
-"""Once its queue is empty, the host loop moves its running problems into a batch of the next
-power of two of their number when at most 1/SHRINK of the slots still run (:func:`iterate_host`,
-[N-43])."""
-
-MIN_SLOTS = 16
-"""The smallest batch of the host loop's stragglers."""
+POOL_STAGES = 8
+"""The work queue's slots shrink by this factor once its queue is empty (:func:`iterate_pool`)."""
 
 
-def _pow2(n: int) -> int:
-    return 1 << max(0, int(n) - 1).bit_length()
+def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
+                 pool: int | None = None, tail: int = 16) -> EMResult:
+    """:func:`iterate` for P problems through a work queue of ``pool`` slots [N-43].
 
-
-def _take_np(tree, idx):
-    return jax.tree.map(lambda a: a[idx], tree)
-
-
-def _put_np(tree, idx, values) -> None:
-    jax.tree.map(lambda a, v: a.__setitem__(idx, v), tree, values)
-
-
-def iterate_host(step, load, theta0, tol, *, max_iter: int, slots: int | None = None,
-                 shrink: int = SHRINK, min_slots: int = MIN_SLOTS) -> EMResult:
-    """:func:`iterate` for P problems through a work queue of slots, the loop on the host [N-43].
-
-    ``slots`` problems iterate side by side, one call of the compiled ``step`` per iteration;
-    the bookkeeping of :func:`iterate` (objective trace, stopping rule, a failed step keeping
-    the previous state) runs in NumPy per problem, so every problem runs exactly the
-    iterations it runs alone (results equal ``jax.vmap(iterate)``'s to round-off; tested).
-    When a problem stops its slot takes the next problem of the queue (in index order); once
-    the queue is empty and at most ``1 / shrink`` of the slots still run, the running problems
-    move into a batch of the next power of two of their number (at least ``min_slots``), so
-    the stragglers do not pay for idle slots.  Only ``step`` and ``load`` are compiled -- small
-    programs, one per batch size -- where a ``lax.while_loop`` over the whole fit compiles for
-    seconds per data shape.
+    ``jax.vmap(iterate)`` runs every problem of a batch until the slowest one stops.  Here
+    ``pool`` slots iterate side by side; when a slot's problem stops (the rule of
+    :func:`iterate`: converged, ``max_iter`` or a failed step) its result is written out and
+    the next problem of the queue (in index order) is loaded into the slot.  Once the queue is
+    empty and at most ``pool / 8`` problems still run, those move into a batch of ``pool / 8``
+    slots, then ``pool / 64`` ..., down to ``tail``, so the stragglers do not pay for idle
+    slots.  Every problem runs exactly the iterations of :func:`iterate` from its start (the
+    results equal ``jax.vmap(iterate)``'s; tested).
 
     Args:
-        step: ``step(data_b, theta_b) -> (next_theta_b, objective_b, ok_b)``, compiled, for a
-            batch (leading axis B on ``theta_b`` and the outputs): the fused E+M step of each
-            problem on its data, the objective at ``theta_b``.
-        load: ``load(data_b, places, problems) -> data_b``: the batch with the data of
-            ``problems`` at the rows ``places`` (``(L,)`` int each); ``data_b`` None: a new
-            batch of ``len(problems)`` rows.  Data shared by all problems: return them.
-        theta0: pytree of NumPy starts with a leading axis P.
-        tol: ``(P,)`` stopping thresholds.
-        max_iter: cap on the number of M-steps.
-        slots: the batch size (default: all P problems at once); shrink, min_slots: see above.
+        step: ``step(data_i, theta) -> (next_theta, objective_at_theta, ok)`` (pure), the
+            fused E+M step of one problem on its data.
+        data: pytree with a leading axis of G data sets (e.g. groups; :class:`Data1D` or
+            ``(x, weights)``).
+        theta0: pytree of starts with a leading axis P.
+        problem_data: ``(P,)`` int, the data set of each problem.
+        max_iter, tol: as :func:`iterate` (static max_iter); ``tol`` may also be ``(G,)``, one
+            threshold per data set.
+        pool: number of slots (static; default P, i.e. no queue: each problem has its slot and
+            only the tail stages apply).
+        tail: the smallest batch of stragglers (static).
 
     Returns:
-        :class:`EMResult` with a leading axis P (NumPy leaves).
+        :class:`EMResult` with a leading axis P (problem order).
     """
-    tol = np.asarray(tol, dtype=float)
-    num = tol.shape[0]
-    theta0 = jax.tree.map(np.asarray, theta0)
-    result = jax.tree.map(np.array, theta0)
-    dtype = jax.tree.leaves(theta0)[0].dtype
-    prev_obj = np.full(num, -np.inf, dtype)
-    j = np.zeros(num, np.int32)
-    trace = np.full((num, max_iter + 1), np.nan, dtype)
-    conv = np.zeros(num, bool)
-    ok_all = np.ones(num, bool)
-    cap = _pow2(min(num, num if slots is None else max(int(slots), 1)))
-    owner = np.minimum(np.arange(cap), num - 1)  # the problem of each slot ...
-    busy = np.arange(cap) < num  # ... while it runs
-    queued = int(busy.sum())
-    theta_b = _take_np(theta0, owner)
-    prev_b = _take_np(theta0, owner)
-    data_b = load(None, np.arange(cap), owner)
-    while busy.any():
-        nxt, obj, ok = jax.device_get(step(data_b, theta_b))
-        at = np.flatnonzero(busy)
-        live = owner[at]
-        obj, ok = np.asarray(obj)[at], np.asarray(ok)[at]
-        ok = ok & np.isfinite(obj)
-        jl = j[live]
-        trace[live, jl] = np.where(ok, obj, np.nan)
-        with np.errstate(invalid="ignore"):
-            cv = (jl >= 1) & (obj - prev_obj[live] < tol[live])
-        done = cv | (jl >= max_iter) | ~ok
-        fin, fin_at, fin_ok = live[done], at[done], ok[done]
-        # a stopped problem keeps the state it was evaluated at; a failed step the one before
-        _put_np(result, fin[fin_ok], _take_np(theta_b, fin_at[fin_ok]))
-        _put_np(result, fin[~fin_ok], _take_np(prev_b, fin_at[~fin_ok]))
-        prev_obj[fin[fin_ok]] = obj[done][fin_ok]
-        conv[fin] = cv[done] & fin_ok
-        ok_all[fin] = fin_ok
-        busy[fin_at] = False
-        run_at = at[~done]
-        _put_np(prev_b, run_at, _take_np(theta_b, run_at))
-        _put_np(theta_b, run_at, _take_np(nxt, run_at))
-        prev_obj[live[~done]] = obj[~done]
-        j[live[~done]] += 1
-        if queued < num and fin_at.size:  # refill the freed slots from the queue
-            places = fin_at[:num - queued]
-            new = np.arange(queued, queued + places.size)
-            queued += places.size
-            owner[places], busy[places] = new, True
-            _put_np(theta_b, places, _take_np(theta0, new))
-            _put_np(prev_b, places, _take_np(theta0, new))
-            data_b = load(data_b, places, new)
-        running = int(busy.sum())
-        if queued == num and 0 < running <= cap // max(int(shrink), 2) and cap > min_slots:
-            keep = np.flatnonzero(busy)
-            cap = max(_pow2(running), min(min_slots, cap))
-            order = np.concatenate([keep, np.full(cap - keep.size, keep[0])])
-            owner, theta_b, prev_b = owner[order], _take_np(theta_b, order), _take_np(prev_b,
-                                                                                     order)
-            busy = np.arange(cap) < keep.size
-            data_b = load(None, np.arange(cap), owner)
-    j = np.where(ok_all, j, np.maximum(j - 1, 0))
-    if isinstance(result, MixtureParams):
-        return EMResult(result, prev_obj, j, conv, ok_all, trace)
-    params, background = result
-    return EMResult(params, prev_obj, j, conv, ok_all, trace, background)
+    num = int(problem_data.shape[0])
+    slots = num if pool is None else max(1, min(int(pool), num))
+    take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
+    start = jax.vmap(lambda th: _loop_start(th, max_iter))
+    tols = jnp.broadcast_to(jnp.asarray(tol), (jax.tree.leaves(data)[0].shape[0],))
+    body = jax.vmap(lambda d, t, st: _loop_body(lambda th: step(d, th), max_iter, t)(st))
 
+    def advance(carry):
+        slot, state, nxt, out = carry
+        running = ~state[-1]
+        group = problem_data[jnp.minimum(slot, num - 1)]
+        moved = body(take(data, group), tols[group], state)
+        state = jax.tree.map(lambda a, b: jnp.where(
+            running.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), moved, state)
+        fin = running & state[-1]
+        out = jax.tree.map(lambda o, n: o.at[jnp.where(fin, slot, num)].set(n, mode="drop"),
+                           out, state)
+        pos = nxt + jnp.cumsum(fin) - 1
+        refill = fin & (pos < num)
+        slot = jnp.where(fin, jnp.where(refill, pos, num), slot)
+        fresh = start(take(theta0, jnp.clip(pos, 0, num - 1)))
+        state = jax.tree.map(lambda a, b: jnp.where(
+            refill.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, state)
+        return slot, state, jnp.minimum(nxt + jnp.sum(fin), num), out
 
-_join_screened_jit = jax.jit(jax.vmap(lambda a, b, m: join_screened(a, b, m), (0, 0, None)),
-                             static_argnums=2)
-
-
-def _select_best_np(runs: EMResult) -> tuple[EMResult, np.ndarray]:
-    """:func:`select_best` along axis 1 of ``(G, R)`` host results."""
-    score = np.where(runs.ok & np.isfinite(runs.objective), runs.objective, -np.inf)
-    idx = np.argmax(score, axis=1)
-    rows = np.arange(idx.shape[0])
-    return jax.tree.map(lambda a: a[rows, idx], runs), idx
-
-
-def run_restarts_host(step, load, theta0, tol, *, num_restarts: int, max_iter: int,
-                      screen_iter: int, settle, slots: int | None = None
-                      ) -> tuple[EMResult, np.ndarray]:
-    """:func:`run_restarts` for G data sets x R starts on the host loop (:func:`iterate_host`).
-
-    Args:
-        step: the compiled batch step of :func:`iterate_host`.
-        load: ``load(data_b, places, groups) -> data_b`` of :func:`iterate_host`, by data set
-            (``groups``: the data sets of the problems loaded).
-        theta0: NumPy starts with a leading axis G * R (data set major).
-        tol: ``(G,)`` stopping thresholds.
-        num_restarts: R.
-        max_iter, screen_iter: as :func:`run_restarts` [N-59].
-        settle: ``settle(res) -> res`` for results with a leading axis G
-            (:func:`settle_background` of each data set's run, [N-45]).
-        slots: the slots of the work queue (default: every problem at once).
-
-    Returns:
-        ``(best, objectives)``: the best :class:`EMResult` per data set (NumPy leaves, leading
-        axis G) and the ``(G, R)`` objectives of every start (with screening: after
-        ``screen_iter`` iterations, the best's its final one), as :func:`run_restarts`.
-    """
-    r = int(num_restarts)
-    tol = np.asarray(tol, dtype=float)
-    g = tol.shape[0]
-    owner = np.repeat(np.arange(g), r)
-    grouped = lambda t: jax.tree.map(  # noqa: E731
-        lambda a: a.reshape((g, r) + a.shape[1:]), t)
-    screened = 0 < screen_iter < max_iter and r > 1
-    first = grouped(iterate_host(
-        step, lambda d, places, problems: load(d, places, owner[problems]), theta0, tol[owner],
-        max_iter=screen_iter if screened else max_iter, slots=slots))
-    if not screened:
-        runs = [jax.device_get(settle(jax.tree.map(lambda a, i=i: a[:, i], first)))
-                for i in range(r)]
-        runs = jax.tree.map(lambda *a: np.stack(a, axis=1), *runs)
-        best, _ = _select_best_np(runs)
-        return best, np.asarray(runs.objective)
-    top, idx = _select_best_np(first)
-    rest = iterate_host(step, load, (top.params, top.background), tol,
-                        max_iter=max_iter - screen_iter,
-                        slots=None if slots is None else max(1, slots // r))
-    best = jax.device_get(settle(_join_screened_jit(top, rest, max_iter)))
-    objectives = np.array(first.objective)
-    objectives[np.arange(g), idx] = best.objective
-    return best, objectives
-
-
-@partial(jax.jit, static_argnames=("unit",))
-def _shared_step_1d(data, theta_b, unit: bool):
-    """One fused 1-D EM iteration of each problem of a batch, all on the same data."""
-    d, reg = data
-
-    def one(th):
-        p, b, obj, ok = update_1d(d, reg, th[0], th[1], unit)
-        return (p, b), obj, ok
-
-    return jax.vmap(one)(theta_b)
-
-
-@jax.jit
-def _shared_step_nd(data, theta_b):
-    """One EM iteration (general D) of each problem of a batch, all on the same data."""
-    x, w, reg = data
-
-    def one(th):
-        p, b, obj, ok = em_update(th[0], x, w, reg, th[1])
-        return (p, b), obj, ok
-
-    return jax.vmap(one)(theta_b)
-
-
-_prepare_1d_jit = jax.jit(prepare_1d)
-_settle_shared = jax.jit(jax.vmap(lambda res, x, w: settle_background(res, x, w),
-                                  (0, None, None)))
-
-
-def run_restarts_shared(x, inits: MixtureParams, *, max_iter: int, tol, reg_covar=0.0,
-                        weights=None, background: UniformBackground | None = None,
-                        screen_iter: int = 0) -> tuple[EMResult, np.ndarray]:
-    """:func:`run_restarts` for G sets of R starts on one data set, on the host loop.
-
-    The host fitters' EM (``fit_mixture``, ``select``'s model orders): each set of starts
-    (leading axes ``(G, R)`` of ``inits``; e.g. one set per model order, padded to K_max
-    components of weight 0) gets the result :func:`run_restarts` gives it (tested), through
-    :func:`run_restarts_host` -- a small compiled step instead of the whole loop.
-
-    Returns:
-        ``(best, objectives)``: the best :class:`EMResult` of each set (NumPy, leading axis G)
-        and the ``(G, R)`` objectives of every start.
-    """
-    x = _as_2d(jnp.asarray(x))
-    g, r = inits.weights.shape[:2]
-    reg = jnp.asarray(reg_covar, x.dtype)
-    if x.shape[1] == 1:
-        data = (_prepare_1d_jit(x[:, 0], weights), reg)
-        step = partial(_shared_step_1d, unit=unit_weights(weights))
-    else:
-        data = (x, weights, reg)
-        step = _shared_step_nd
-    flat = lambda a: np.asarray(a).reshape((g * r,) + a.shape[2:])  # noqa: E731
-    theta0 = (jax.tree.map(flat, inits), None if background is None else jax.tree.map(
-        lambda a: np.broadcast_to(np.asarray(a), (g * r,) + np.shape(a)).copy(), background))
-    return run_restarts_host(step, lambda *_: data, theta0, np.full(g, float(tol)),
-                             num_restarts=r, max_iter=int(max_iter),
-                             screen_iter=int(screen_iter),
-                             settle=lambda res: _settle_shared(res, x, weights))
+    slot = jnp.arange(slots)
+    state = start(take(theta0, slot))
+    out = start(theta0)
+    nxt = jnp.asarray(slots)
+    sizes = [slots]
+    while sizes[-1] // POOL_STAGES >= max(1, tail):
+        sizes.append(sizes[-1] // POOL_STAGES)
+    for i, size in enumerate(sizes):
+        if size < slot.shape[0]:  # the running slots (first by a stable sort) into ``size``
+            keep = jnp.argsort(state[-1], stable=True)[:size]
+            slot, state = slot[keep], take(state, keep)
+        until = sizes[i + 1] if i + 1 < len(sizes) else 0
+        slot, state, nxt, out = lax.while_loop(
+            lambda c, until=until: (c[2] < num) | (jnp.sum(~c[1][-1]) > until), advance,
+            (slot, state, nxt, out))
+    return _loop_result(out)
 
 
 def trajectory(step, params0: MixtureParams, num_iter: int):
@@ -1343,6 +1177,12 @@ def join_screened(first: EMResult, rest: EMResult, max_iter: int) -> EMResult:
 # Host-side convenience (behind toapos.fit_mixture)
 # ----------------------------------------------------------------------------------------------
 
+_fit_em_jit = jax.jit(
+    fit_em, static_argnames=("num_components", "num_restarts", "init", "max_iter",
+                             "screen_iter")
+)
+
+
 # The host fitters' set-up and finishing steps, each one compiled program: run eagerly, every
 # primitive of them would compile on its own for each new data shape (~90 small programs per
 # fit, as long as the fit's own compilation on a short run).
@@ -1505,28 +1345,32 @@ def check_background_share(fit: MixtureFit) -> MixtureFit:
     return fit
 
 
+def continue_em(x: Array, params: MixtureParams, background: UniformBackground | None,
+                background0: UniformBackground | None = None, *, max_iter: int = 100,
+                tol: float = THESIS_TOL, row_tol: float = 0.0, reg_covar: Array | float = 0.0,
+                weights: Array | None = None) -> EMResult:
+    """Algorithm 5 from a fit's parameters (e.g. a subsample's, [N-58]), background settled.
+
+    A background weight of 0 (the subsample's likelihood preferred none: its few gross
+    outliers may all be missing from it) restarts at ``background0``'s weight, so the full
+    data decide again; :func:`settle_background` runs at the end as in :func:`fit_em`.
+    Pure; ``max_iter`` static.
+    """
+    x = _as_2d(x)
+    if background is not None and background0 is not None:
+        background = background._replace(weight=jnp.where(
+            background.weight > 0, background.weight, background0.weight))
+    tol = stopping_tol(tol, row_tol, jnp.sum(_row_weights(x, weights)))
+    return settle_background(run_em(x, params, max_iter=max_iter, tol=tol, reg_covar=reg_covar,
+                                    weights=weights, background=background), x, weights)
+
+
+_continue_em_jit = jax.jit(continue_em, static_argnames=("max_iter",))
+
+
 def subsample_rows(num_rows: int, size: int, seed: int) -> np.ndarray:
     """Sorted indices of ``size`` distinct rows out of ``num_rows``, drawn with ``seed`` [N-58]."""
     return np.sort(np.random.default_rng(seed).choice(num_rows, size=size, replace=False))
-
-
-@partial(jax.jit, static_argnames=("num_components", "num_restarts", "init"))
-def starts(key, x, weights, background, num_components: int, num_restarts: int,
-           init: str) -> MixtureParams:
-    """The ``(R, ...)`` starts of :func:`fit_em` (``init`` ``"mixed"``, ``"kmeans++"`` or
-    ``"random"``; gross outliers excluded with a background, :func:`init_weights`), one
-    compiled program per shape."""
-    return _init_batch(key, x, num_components, num_restarts, init,
-                       init_weights(x, weights, background))
-
-
-def _expand(params: MixtureParams) -> MixtureParams:
-    """``(R, ...)`` starts -> one set ``(1, R, ...)``."""
-    return jax.tree.map(lambda a: np.asarray(a)[None], params)
-
-
-def _row_weights_np(x, weights) -> np.ndarray:
-    return np.ones(len(x)) if weights is None else np.asarray(weights, dtype=float)
 
 
 def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=None,
@@ -1541,11 +1385,11 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     ``reg_covar`` = :func:`default_reg_covar` (MAD-based) [N-25], the uniform outlier background
     (:func:`default_background`, [N-36]; ``outliers=None`` fits without one).  With at least
     :data:`LARGE_ROWS` rows the restarts run on a random subsample of ``start_rows``
-    (default :data:`SUBSAMPLE_ROWS`) rows and the best continues on all rows [N-58];
-    ``start_rows=0`` runs them on all rows.  The floor, the background's range and the gross
-    outliers always come from all rows.  The restarts are screened: after ``screen_iter``
-    (default :data:`SCREEN_ITER`) iterations only the best continues [N-59]; ``screen_iter=0``
-    runs every restart to the end.
+    (default :data:`SUBSAMPLE_ROWS`) rows and the best continues on all rows
+    (:func:`continue_em`) [N-58]; ``start_rows=0`` runs them on all rows.  The floor, the
+    background's range and the gross outliers always come from all rows.  The restarts are
+    screened: after ``screen_iter`` (default :data:`SCREEN_ITER`) iterations only the best
+    continues [N-59]; ``screen_iter=0`` runs every restart to the end.
     """
     t0 = time.perf_counter()
     xj = jnp.asarray(x)
@@ -1567,35 +1411,24 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
         raise ValueError(f"screen_iter must be >= 0, got {options['screen_iter']}")
     large = 0 < start_rows < xj.shape[0] and xj.shape[0] >= LARGE_ROWS
     info: dict = {}
-    key = jax.random.PRNGKey(seed)
-    r = options["num_restarts"]
     if large:
         rows = jnp.asarray(subsample_rows(xj.shape[0], start_rows, seed))
-        xs, ws = xj[rows], None if wj is None else wj[rows]
         # on the subsample the restarts are cheap: each runs to the thesis's absolute rule
-        start, objectives = run_restarts_shared(
-            xs, _expand(starts(key, xs, ws, background, num_components, r, init)),
-            max_iter=max_iter, tol=tol, reg_covar=reg, weights=ws, background=background)
-        start = jax.tree.map(lambda a: a[0], start)
-        bg = start.background
-        if bg is not None:  # a weight of 0 restarts at the initial weight [N-58]
-            bg = bg._replace(weight=np.where(bg.weight > 0, bg.weight, background.weight))
-        best, _ = run_restarts_shared(
-            xj, _expand(jax.tree.map(lambda a: a[None], start.params)), max_iter=max_iter,
-            tol=stopping_tol(tol, row_tol, float(np.sum(_row_weights_np(x, weights)))),
-            reg_covar=reg, weights=wj, background=bg)
+        start, runs = _fit_em_jit(jax.random.PRNGKey(seed), xj[rows],
+                                  **{**options, "row_tol": 0.0, "screen_iter": 0},
+                                  weights=None if wj is None else wj[rows],
+                                  background=background)
+        best = _continue_em_jit(xj, start.params, start.background, background,
+                                max_iter=max_iter, tol=tol, row_tol=row_tol, reg_covar=reg,
+                                weights=wj)
         info["subsample"] = {"rows": start_rows, "num_iterations": int(start.num_iterations),
-                             "restart_log_likelihoods": objectives[0].tolist()}
-        restarts = [float(best.objective[0])]
+                             "restart_log_likelihoods": np.asarray(runs.objective).tolist()}
+        restarts = [float(best.objective)]
     else:
-        best, objectives = run_restarts_shared(
-            xj, _expand(starts(key, xj, wj, background, num_components, r, init)),
-            max_iter=max_iter,
-            tol=stopping_tol(tol, row_tol, float(np.sum(_row_weights_np(x, weights)))),
-            reg_covar=reg, weights=wj, background=background,
-            screen_iter=options["screen_iter"])
-        restarts = objectives[0].tolist()
-    best = jax.tree.map(lambda a: a[0], best)
+        best, runs = _fit_em_jit(jax.random.PRNGKey(seed), xj, **options, weights=wj,
+                                 background=background)
+        restarts = np.asarray(runs.objective).tolist()
+    jax.block_until_ready(best)
     seconds = time.perf_counter() - t0
     if not bool(best.ok):
         raise ValueError("em: every restart produced a non-finite log-likelihood")
