@@ -355,16 +355,21 @@ def _assert_conjugate_k1(draws, x, prior):
         assert abs(v.mean() - want[name]) < 4 * mcse, name
 
 
-def test_imh_kernel_k1_matches_conjugate_posterior():
-    """K = 1 through the MH-within-Gibbs kernel (a deliberately poor proposal): the draws
-    still follow the Normal-inverse-gamma posterior (6.18)-(6.19) (MCSE from ArviZ's ESS)."""
-
+def _k1_case():
+    """K = 1 data, prior, a deliberately poor proposal and 4 chain starts."""
     x = jnp.asarray(bimodal(3)[:, None])
     prior = default_prior(x, 1, tau=0.5)
     p_dim = gibbs.num_unconstrained(1, 1)
     q = gibbs.Proposal(jnp.zeros(1), jnp.full((1, p_dim), 0.3), jnp.eye(p_dim)[None] * 0.5,
                        jnp.asarray(7.0))
     start = MixtureParams(jnp.ones((4, 1)), jnp.zeros((4, 1, 1)), jnp.ones((4, 1, 1, 1)))
+    return x, prior, q, start
+
+
+def test_imh_kernel_k1_matches_conjugate_posterior():
+    """K = 1 through the MH-within-Gibbs kernel (a deliberately poor proposal): the draws
+    still follow the Normal-inverse-gamma posterior (6.18)-(6.19) (MCSE from ArviZ's ESS)."""
+    x, prior, q, start = _k1_case()
     draws, _, _, acc, _ = gibbs._mwg_chains(jax.random.split(jax.random.PRNGKey(0), 4), x,
                                             prior, start, q, None, jnp.zeros(4),
                                             num_sweeps=600, num_moves=2)
@@ -379,18 +384,13 @@ def test_mh_program_in_blocks_padded_and_with_the_moves_off():
     proposal (the program of test_imh_kernel_k1_matches_conjugate_posterior); (b) the same
     block program with the moves off accepts nothing and is Algorithm 6 alone: K = 1 draws
     from the Normal-inverse-gamma posterior (6.18)-(6.19)."""
-    x = jnp.asarray(bimodal(3)[:, None])
-    prior = default_prior(x, 1, tau=0.5)
-    p_dim = gibbs.num_unconstrained(1, 1)
-    q = gibbs.Proposal(jnp.zeros(1), jnp.full((1, p_dim), 0.3), jnp.eye(p_dim)[None] * 0.5,
-                       jnp.asarray(7.0))
-    start = MixtureParams(jnp.ones((4, 1)), jnp.zeros((4, 1, 1)), jnp.ones((4, 1, 1, 1)))
+    x, prior, q, start = _k1_case()
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
     whole = gibbs._mwg_chains(keys, x, prior, start, q, None, jnp.zeros(4), num_sweeps=600,
                               num_moves=2)
     sizes = {"num_moves": 2, "move_w0": False, "num_rw": 0, "symmetric": False}
     padded = gibbs._pad_proposal(q, 3)
-    assert padded.loc.shape == (3, p_dim)
+    assert padded.loc.shape == (3, q.loc.shape[1])
     blocks = gibbs._run_blocks(keys, x, prior, start, padded, None, jnp.zeros(4), None,
                                num_sweeps=600, block=200, sizes=sizes)
     for a, b in zip(jax.tree.leaves(blocks[0]), jax.tree.leaves(whole[0]), strict=True):
