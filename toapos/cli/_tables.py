@@ -73,8 +73,7 @@ def gibbs_kernel_option(p: argparse.ArgumentParser) -> None:
 
 
 def mixture_table_options(p: argparse.ArgumentParser) -> None:
-    """DATA, --columns, --method, --group-by: shared by ``fit`` and ``select`` (``--kernel``:
-    ``fit`` only, as ``select`` fits by its own defaults)."""
+    """DATA, --columns, --method, --group-by: shared by ``fit`` and ``select``."""
     p.add_argument("data", metavar="DATA",
                    help="table with the values to model, .csv or .parquet, or a directory or glob "
                         "of them (e.g. the errors table of 'toapos errors')")
@@ -96,8 +95,6 @@ def mixture_table_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, metavar="N", help="gibbs/nuts burn-in draws per chain")
     p.add_argument("--samples", type=int, metavar="N", help="gibbs/nuts kept draws per chain")
     p.add_argument("--chains", type=int, metavar="N", help="gibbs/nuts chains")
-    if p.prog.split()[-1] == "fit":
-        gibbs_kernel_option(p)
 
 
 def outliers_arg(args: argparse.Namespace) -> str | None:

@@ -16,6 +16,7 @@ from toapos.cli._tables import (
     check_counts,
     check_work,
     fit_kwargs,
+    gibbs_kernel_option,
     mixture_table_options,
     read_table,
     report_gross_outliers,
@@ -25,6 +26,7 @@ from toapos.cli._tables import (
 @verb("fit", "fit a Gaussian-mixture error model (EM, Gibbs, quasi-Bayes or NUTS) to table columns")
 def add(p: argparse.ArgumentParser) -> None:
     mixture_table_options(p)
+    gibbs_kernel_option(p)  # fit only: select fits by its own defaults
     p.add_argument("--components", required=True, type=int, metavar="K",
                    help="number of Gaussian components (the outlier background is extra)")
     p.add_argument("--idata", metavar="NC",
