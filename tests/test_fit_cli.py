@@ -135,8 +135,19 @@ def test_where_bad_row_is_named(tmp_path, capsys):
     assert "row 4" in err and "error_m" in err and len(err.strip().splitlines()) == 1
 
 
-def test_weight_column_fits_like_expanded_rows_and_bad_weights(tmp_path, capsys):
-    """--weight-column: a weighted table fits as the expanded one; bad weights exit 2."""
+class _Stop(Exception):
+    """Raised by a recorder: the options' wiring is checked, the fit is not run."""
+
+
+def test_weight_column_fits_like_expanded_rows_and_bad_weights(tmp_path, capsys, monkeypatch):
+    """--weight-column: a weighted table fits as the expanded one; bad weights exit 2.
+
+    EM end to end (weighted file vs expanded file); for QB and ``select`` the weights that reach
+    the library are checked (their weighted fits equal the row-expanded ones in
+    test_quasi_bayes.py and test_selection.py), so no further program is compiled here."""
+    from toapos.inference import mixture_fit as mf
+    from toapos.inference import selection
+
     rng = np.random.default_rng(9)
     x = bimodal(2)
     counts = rng.integers(0, 3, N)
@@ -144,23 +155,36 @@ def test_weight_column_fits_like_expanded_rows_and_bad_weights(tmp_path, capsys)
     pd.DataFrame({"error_m": x, "n": counts}).to_csv(table, index=False)
     pd.DataFrame({"error_m": np.repeat(x, counts)}).to_csv(expanded, index=False)
     a, b = tmp_path / "a.json", tmp_path / "b.json"
-    for method in ("em", "qb"):
-        assert main(["fit", str(table), "--columns", "error_m", "--components", "2",
-                     "--weight-column", "n", "--method", method, "--tol", "1e-12",
-                     "--max-iter", "2000", "--out", str(a), "--quiet"]) == 0
-        assert main(["fit", str(expanded), "--columns", "error_m", "--components", "2",
-                     "--method", method, "--tol", "1e-12", "--max-iter", "2000", "--out", str(b),
-                     "--quiet"]) == 0
-        ra, rb = json.loads(a.read_text()), json.loads(b.read_text())
-        # different starts (the seeds draw from different rows), the same maximum
-        assert ra["log_likelihood"] == pytest.approx(rb["log_likelihood"], rel=1e-9)
-        assert ra["bic"] == pytest.approx(rb["bic"], rel=1e-9)
-        assert sorted(np.ravel(ra["means"])) == pytest.approx(sorted(np.ravel(rb["means"])),
-                                                              abs=1e-5)
-    sel = tmp_path / "s.json"
-    assert main(["select", str(table), "--columns", "error_m", "--max-components", "2",
-                 "--weight-column", "n", "--out", str(sel), "--quiet"]) == 0
-    assert json.loads(sel.read_text())["best_bic"] == 2
+    assert main(["fit", str(table), "--columns", "error_m", "--components", "2",
+                 "--weight-column", "n", "--tol", "1e-12", "--max-iter", "2000", "--out", str(a),
+                 "--quiet"]) == 0
+    assert main(["fit", str(expanded), "--columns", "error_m", "--components", "2",
+                 "--tol", "1e-12", "--max-iter", "2000", "--out", str(b), "--quiet"]) == 0
+    ra, rb = json.loads(a.read_text()), json.loads(b.read_text())
+    # different starts (the seeds draw from different rows), the same maximum
+    assert ra["log_likelihood"] == pytest.approx(rb["log_likelihood"], rel=1e-9)
+    assert ra["bic"] == pytest.approx(rb["bic"], rel=1e-9)
+    assert sorted(np.ravel(ra["means"])) == pytest.approx(sorted(np.ravel(rb["means"])),
+                                                          abs=1e-5)
+    seen = []
+
+    def record(*args, **kwargs):
+        seen.append((np.asarray(args[0]).ravel(), kwargs))
+        raise _Stop
+
+    monkeypatch.setattr(mf, "fit_mixture", record)
+    monkeypatch.setattr(selection, "select_components", record)
+    with pytest.raises(_Stop):
+        main(["fit", str(table), "--columns", "error_m", "--components", "2",
+              "--weight-column", "n", "--method", "qb", "--out", str(a), "--quiet"])
+    with pytest.raises(_Stop):
+        main(["select", str(table), "--columns", "error_m", "--max-components", "2",
+              "--weight-column", "n", "--out", str(tmp_path / "s.json"), "--quiet"])
+    kept = counts > 0  # rows of weight zero are dropped before the fit
+    for data, kw in seen:
+        assert data == pytest.approx(x[kept]) and kw["weights"] == pytest.approx(counts[kept])
+    assert seen[0][1]["method"] == "qb"
+    monkeypatch.undo()
     out = tmp_path / "never.json"
     for weights, needle in (([-1] + [1] * (N - 1), "row 2, column 'n': expected a non-negative"),
                             ([1] * (N - 1) + [""], f"row {N + 1}, column 'n'"),
