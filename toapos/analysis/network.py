@@ -265,7 +265,7 @@ def _large_group_record(map_stats, n: int, sample: np.ndarray, moments, options:
     import jax
     import jax.numpy as jnp
 
-    from toapos.inference.em import _init_batch
+    from toapos.inference.em import init_batch_jit
     from toapos.inference.mixture_fit import num_parameters
 
     t0 = time.perf_counter()
@@ -274,8 +274,8 @@ def _large_group_record(map_stats, n: int, sample: np.ndarray, moments, options:
     restarts = int(options.get("num_restarts") or 4)
     reg = options.get("reg_covar")
     reg = 1e-6 * float(np.mean(var)) if reg is None else float(reg)
-    inits = _init_batch(jax.random.PRNGKey(int(options.get("seed", 0))), jnp.asarray(sample), k,
-                        restarts, options.get("init") or "mixed")
+    inits = init_batch_jit(jax.random.PRNGKey(int(options.get("seed", 0))), jnp.asarray(sample),
+                           k, restarts, options.get("init") or "mixed")
     w, m, c, ll, its, conv = mapreduce_em(
         map_stats, n, inits, max_iter=int(options.get("max_iter") or 100),
         tol=float(options["tol"]) if options.get("tol") is not None else math.exp(-6.0),

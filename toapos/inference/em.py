@@ -1188,6 +1188,8 @@ _fit_em_jit = jax.jit(
 # fit, as long as the fit's own compilation on a short run).
 _log_likelihood_jit = jax.jit(log_likelihood)
 _init_weights_jit = jax.jit(init_weights)
+# the map-reduce EM's starts (toapos.analysis.network): one program, not ~60 primitive compiles
+init_batch_jit = jax.jit(_init_batch, static_argnums=(2, 3, 4))
 
 
 def result_to_fit(method: str, res: EMResult, x, seconds: float, info: dict,
