@@ -207,11 +207,24 @@ def test_unreachable_scheduler_is_one_line(cells, tmp_path, capsys):
 # --- a two-worker LocalCluster (processes, spawned) -------------------------------------------
 
 
+def _share_cache(path: str, min_seconds: float) -> None:
+    """On a worker: read and write the test run's persistent compilation cache."""
+    from jax.experimental.compilation_cache import compilation_cache
+
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_seconds)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    compilation_cache.reset_cache()
+
+
 @pytest.fixture(scope="module")
-def client():
+def client(shared_compilation_cache):
     jax.numpy.ones(3).block_until_ready()  # JAX threads run in this process before the cluster
     with net.dask_client(workers=2) as c:
         c.run(setattr, batching, "_BATCH_ROWS", SMALL_BATCH_ROWS)  # as in this process
+        if shared_compilation_cache is not None:  # programs this process compiled: read, not
+            c.run(_share_cache, str(shared_compilation_cache),  # compiled again per worker
+                  jax.config.jax_persistent_cache_min_compile_time_secs)
         yield c
 
 
