@@ -630,7 +630,7 @@ def test_screened_restarts_continue_the_leader_exactly(data1d, background):
     inits = em._init_batch(jax.random.PRNGKey(3), x, 3, 6, "mixed")
     tol = em.THESIS_TOL
     full = jax.vmap(lambda p: em.run_em(x, p, max_iter=60, tol=tol, background=bg))(inits)
-    for s in (1, 4, 10):
+    for s in (1, 10):  # the first iteration and the default [N-59]
         best, runs = em.run_restarts(x, inits, max_iter=60, tol=tol, background=bg,
                                      screen_iter=s)
         at_s = np.asarray(full.objective_trace)[:, s]

@@ -193,6 +193,7 @@ def _summary_by_param(f):
     return {r["parameter"]: r for r in summary_table(g)}
 
 
+@pytest.mark.slow  # statistical, a default Gibbs fit; test_gibbs.py keeps exact oracles
 def test_gibbs_and_nuts_posteriors_agree(fit):
     """Same data, same prior (6.12)-(6.15): posterior means agree within MCSE-based tolerances.
 

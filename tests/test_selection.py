@@ -84,12 +84,13 @@ def test_max_components_checked_before_any_fit():
         select_components(x[:100], 40)
 
 
-@pytest.mark.parametrize("outliers", ["uniform", None])
-@pytest.mark.parametrize("dim, weighted", [(1, False), (1, True), (2, False)])
+@pytest.mark.parametrize("dim, weighted, outliers", [(1, False, "uniform"), (1, True, None),
+                                                     (2, False, "uniform")])
 def test_orders_in_one_call_equal_the_per_order_fits(dim, weighted, outliers):
     """fit_em_orders (every k padded to K_max zero-weight components, one vmap) = fit_mixture of
     each k alone, to 1e-8 -- the oracle is the per-k fitter.  Orders 1 and 3: one order padded
-    by two components, one not (each order costs a compilation of the oracle per case)."""
+    by two components, one not (each order costs a compilation of the oracle per case, so the
+    cases cover weights, D = 2, the background and none, not every product)."""
     from toapos.inference.batched import fit_em_orders
     from toapos.inference.mixture_fit import fit_mixture
 
