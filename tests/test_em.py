@@ -211,6 +211,31 @@ def test_weighted_em_equals_row_expanded(which, k, data1d, data2d):
     np.testing.assert_allclose(a.objective_trace, b.objective_trace, rtol=1e-10)
 
 
+def test_fit_mixture_pads_to_a_bucket_and_equals_the_unpadded_program():
+    """[N-64]: fit_mixture's EM runs n <= LARGE_ROWS rows in a power-of-two bucket of
+    zero-weight rows; the fit is the exact-shape program's (same starts, iterations and
+    restarts, to round-off), and two sizes of one bucket compile one program."""
+    rng = np.random.default_rng(5)
+    xs = [_gmm_1d(rng, n) for n in (150, 200)]  # both in the bucket of 256 rows
+    before = em._fit_em_jit._cache_size()
+    fits = [fit_mixture(x, 2, method="em", seed=3) for x in xs]
+    assert em._fit_em_jit._cache_size() - before == 1
+    x = jnp.asarray(xs[1])[:, None]
+    bg, _ = em.prepare_background(np.asarray(x), 2, "uniform", None)
+    best, runs = em._fit_em_jit(jax.random.PRNGKey(3), x, num_components=2, init="mixed",
+                                max_iter=100, num_restarts=4, tol=em.THESIS_TOL,
+                                reg_covar=jnp.asarray(em.host_reg_covar(np.asarray(x), None)),
+                                row_tol=em.ROW_TOL, screen_iter=em.SCREEN_ITER, background=bg)
+    assert fits[1].num_iterations == int(best.num_iterations)
+    np.testing.assert_allclose(fits[1].means, best.params.means, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fits[1].info["restart_log_likelihoods"], runs.objective,
+                               rtol=1e-12)
+    xp, wp = em.bucket_padded(x, None)
+    assert xp.shape == (256, 1) and wp.dtype == bool and int(wp.sum()) == 200
+    assert em.bucket_padded(jnp.zeros((em.LARGE_ROWS + 1, 1)), None)[0].shape[0] \
+        == em.LARGE_ROWS + 1
+
+
 def test_zero_weight_padding_changes_nothing_and_vmaps(data1d, data2d):
     """Padding rows (weight 0, any finite value) change nothing; groups batch under vmap."""
     rng = np.random.default_rng(12)

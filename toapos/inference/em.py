@@ -1370,6 +1370,29 @@ def continue_em(x: Array, params: MixtureParams, background: UniformBackground |
 _continue_em_jit = jax.jit(continue_em, static_argnames=("max_iter",))
 
 
+def bucket_padded(x: Array, weights: Array | None) -> tuple[Array, Array]:
+    """``(N, D)`` data and weights padded with zero-weight rows to a bucket of rows, so that
+    one compiled program of :func:`fit_mixture_em` serves every size of the bucket [N-64].
+
+    Buckets: the next power of two, at least 64 rows, for ``N <= LARGE_ROWS``; above, the data
+    as given.  The weights come back as an array in every case (None becomes a boolean mask,
+    the unit-weight path of the 1-D pass [N-42]), so sizes that fill their bucket exactly
+    share the program of the padded ones.  EM, its starts and its stopping rule are
+    padding-invariant (zero-weight rows add nothing; the random draws of row ``i`` do not depend
+    on the array's length), which is what :func:`toapos.inference.batched.fit_em_orders` and
+    the grouped fits rely on too.
+    """
+    n = x.shape[0]
+    size = max(64, 1 << max(0, n - 1).bit_length()) if n <= LARGE_ROWS else n
+    if weights is None:
+        wp = jnp.arange(size) < n
+    else:
+        wp = jnp.zeros((size,), x.dtype).at[:n].set(jnp.asarray(weights, x.dtype))
+    if size == n:
+        return x, wp
+    return jnp.zeros((size,) + x.shape[1:], x.dtype).at[:n].set(x), wp
+
+
 def subsample_rows(num_rows: int, size: int, seed: int) -> np.ndarray:
     """Sorted indices of ``size`` distinct rows out of ``num_rows``, drawn with ``seed`` [N-58]."""
     return np.sort(np.random.default_rng(seed).choice(num_rows, size=size, replace=False))
@@ -1427,7 +1450,8 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
                              "restart_log_likelihoods": np.asarray(runs.objective).tolist()}
         restarts = [float(best.objective)]
     else:
-        best, runs = _fit_em_jit(jax.random.PRNGKey(seed), xj, **options, weights=wj,
+        xp, wp = bucket_padded(xj, wj)  # one program per bucket of sizes [N-64]
+        best, runs = _fit_em_jit(jax.random.PRNGKey(seed), xp, **options, weights=wp,
                                  background=background)
         restarts = np.asarray(runs.objective).tolist()
     jax.block_until_ready(best)
