@@ -26,6 +26,11 @@ def test_wrapped_images_are_the_nearest_periodic_copies():
     np.testing.assert_allclose(coef, np.round(coef), atol=1e-9)
 
 
+#: the tracker's measurement function per number of RSTD rows, one object per size: it is a
+#: static argument of the compiled tracker, so tests of one size share its compilation
+_H = {m: nbiot._tdoa_h(nbiot._tdoa_spec(m)) for m in (2, 3)}
+
+
 @pytest.fixture(scope="module")
 def cfg():
     return nbiot.quick_config()
@@ -181,8 +186,7 @@ def test_tracker_without_rejections_is_the_ekf_of_algorithm_2():
     from toapos.inference.kalman import extended_kalman_filter
 
     truth, y, st, rf, mk, R, dyn = _linear_track()
-    spec_of = nbiot._tdoa_spec(3)
-    h = nbiot._tdoa_h(spec_of)
+    h = _H[3]
     x0 = jnp.array([150.0, 150.0, 0.0, 0.0])
     P0 = jnp.diag(jnp.array([200.0**2, 200.0**2, 10.0**2, 10.0**2]))
     thr = jnp.full(4, jnp.inf)  # never reject
@@ -207,8 +211,7 @@ def test_tracker_gates_the_whole_innovation_and_restarts_from_the_fix():
     truth, y, st, rf, mk, R, dyn = _linear_track(T=12)
     y = y.copy()
     y[4:8] += 900.0  # four corrupted reports
-    spec_of = nbiot._tdoa_spec(3)
-    h = nbiot._tdoa_h(spec_of)
+    h = _H[3]
     x0 = jnp.array([truth[0, 0], truth[0, 1], 5.0, 2.0])
     P0 = jnp.diag(jnp.array([20.0**2, 20.0**2, 1.0, 1.0]))
     thr = jnp.asarray(gate_thresholds(3, 0.99, "vector"))
@@ -242,7 +245,7 @@ def test_tracker_without_a_fix_stops_coasting_and_an_implausible_one_starts_at_t
     truth, y, st, rf, mk, R, dyn = _linear_track(T=12)
     y = y.copy()
     y[4:8] += 900.0
-    h = nbiot._tdoa_h(nbiot._tdoa_spec(3))
+    h = _H[3]
     x0 = jnp.array([truth[0, 0], truth[0, 1], 5.0, 2.0])
     P0 = jnp.diag(jnp.array([20.0**2, 20.0**2, 1.0, 1.0]))
     thr = jnp.asarray(gate_thresholds(3, 0.99, "vector"))
@@ -286,7 +289,7 @@ def test_lazy_fixes_give_the_tracks_of_all_fixes_computed():
         y[3 + seed:8 + seed] += 700.0
         runs.append((truth, y, st, rf, mk, R))
     truth, y, st, rf, mk, R = (np.stack(a) for a in zip(*runs, strict=True))
-    h = nbiot._tdoa_h(nbiot._tdoa_spec(3))
+    h = _H[3]
     x0 = jnp.asarray(np.concatenate([truth[:, 0], np.tile([5.0, 2.0], (3, 1))], axis=1))
     P0 = jnp.diag(jnp.array([20.0**2, 20.0**2, 1.0, 1.0]))
     thr = jnp.asarray(gate_thresholds(3, 0.99, "vector"))
@@ -327,8 +330,11 @@ def test_config_rejects_bad_settings(cfg):
 
 @pytest.fixture(scope="module")
 def small(cfg):
+    # at most 3 RSTDs, so that the snapshots of the static fixture (4 cells) and the tracker's
+    # share one compiled Gauss-Newton solver
     return dataclasses.replace(cfg, runs=2, static_positions_per_run=5, static_cells=(4,),
-                               speeds_kmh=(10.0,), duration_s=48.0, channels=("EPA",))
+                               speeds_kmh=(10.0,), duration_s=48.0, channels=("EPA",),
+                               max_rstd=3)
 
 
 def _zero_tables(config):
@@ -345,8 +351,10 @@ def small_static(small):
 
 @pytest.fixture(scope="module")
 def small_dynamic(small):
-    return nbiot.dynamic_errors(small, _zero_tables(small), cases=(nbiot.CASES[0],
-                                                                   nbiot.CASES[2]))
+    # cases 3 and 5: one report period (4 s), so one compilation of the tracker; case 5 has
+    # two-RSTD reports (crossing fixes and witnesses [N-47, N-48]), case 3 five RSTDs
+    return nbiot.dynamic_errors(small, _zero_tables(small), cases=(nbiot.CASES[2],
+                                                                   nbiot.CASES[4]))
 
 
 def test_error_free_links_give_exact_static_fixes(small_static):
@@ -396,15 +404,16 @@ def test_tracking_rows_check_the_acceptance_target(cfg):
 
 
 def test_failed_snapshots_report_the_serving_site(small):
-    """Link errors of +-3 km break many 3-cell snapshots (runaway, iteration limit): each
-    failed one reports its serving cell's site [N-21], so its error is the UE's distance from
-    that site -- finite, never NaN or infinite; converged ones keep the GN fix."""
-    cfg = dataclasses.replace(small, static_cells=(3,))
+    """Link errors of +-3 km break most 4-cell snapshots (runaway, iteration limit; 9 of the
+    10): each failed one reports its serving cell's site [N-21], so its error is the UE's
+    distance from that site -- finite, never NaN or infinite; converged ones keep the GN fix.
+    (4 cells, as small_static: the same compiled solver.)"""
+    cfg = small
     grid = np.asarray(cfg.snr_grid_db)
     wild = np.tile([3000.0, -3000.0, 0.0], (len(grid), 1))
     t = nbiot.LinkTable(grid, wild, np.ones_like(wild, bool), np.zeros_like(wild),
                         np.full(len(grid), 10.0))
-    d = nbiot.static_errors(cfg, {(ch, 0.0): t for ch in cfg.channels})[("EPA", 3)]
+    d = nbiot.static_errors(cfg, {(ch, 0.0): t for ch in cfg.channels})[("EPA", 4)]
     bad = ~d["converged"]
     assert bad.any() and np.all(np.isfinite(d["errors"]))
     np.testing.assert_allclose(d["errors"][bad], d["serving_m"][bad])
@@ -413,9 +422,10 @@ def test_failed_snapshots_report_the_serving_site(small):
 
 def test_error_free_rstd_tracks_converge(small_dynamic):
     d = small_dynamic[("EPA", 3, 10.0)]
-    # noise-free RSTDs of 6 cells: the EKF started at the serving site ends within metres
+    # noise-free RSTDs of 4 cells (case 3's 5 RSTDs capped at max_rstd = 3): the EKF started
+    # at the first fix ends within metres; 3 RSTDs every 4 s = 45 per minute
     assert np.all(d["errors"][:, -2:] < 5.0)
-    assert d["budget"] == pytest.approx([75.0, 75.0])
+    assert d["budget"] == pytest.approx([45.0, 45.0])
 
 
 def test_write_reports_the_errors_it_was_given(small, small_static, small_dynamic, tmp_path,
@@ -451,11 +461,11 @@ def test_write_reports_the_errors_it_was_given(small, small_static, small_dynami
     assert st.thesis_p90_m == 76.0
     tr = pd.read_csv(tmp_path / "tracking.csv").set_index(["case"])
     assert tr.loc[3, "lost_runs"] == 0.5 and tr.loc[3, "diverged_runs"] == 0.0
-    d1 = dynamic[("EPA", 1, 10.0)]["errors"]  # case 1: a 2 s period, the final minute = 30
-    assert tr.loc[1, "lost_runs"] == np.mean([np.median(r[-30:]) > 200.0 for r in d1])
+    d5 = dynamic[("EPA", 5, 10.0)]["errors"]  # case 5: a 4 s period, the final minute = 15
+    assert tr.loc[5, "lost_runs"] == np.mean([np.median(r[-15:]) > 200.0 for r in d5])
     assert tr.loc[3, "mean_m"] == pytest.approx(d3["errors"].mean())
     assert tr.loc[3, "p90_m"] == pytest.approx(np.percentile(d3["errors"], 90))
-    assert tr.loc[3, "budget_per_min"] == pytest.approx(75.0)
+    assert tr.loc[3, "budget_per_min"] == pytest.approx(45.0)
     crlb = pd.read_csv(tmp_path / "crlb.csv").iloc[0]
     ok = s4["converged"]
     assert crlb.median_error_over_crlb == pytest.approx(np.median(s4["errors"][ok]
@@ -467,7 +477,7 @@ def test_write_reports_the_errors_it_was_given(small, small_static, small_dynami
     assert f"| static p90, 4 cells, EPA [m] | {e[int(np.ceil(0.9 * n)) - 1]:.3g} | 76 |" in text
     for tag in ("[S-6]", "[S-7]", "[S-9]", "[S-10]", "[S-11]", "[N-23]", "[N-63]"):
         assert tag in text
-    # cases 1 and 3 only: no case-2 row, so no gain table [N-65]; with case 3 in its place
+    # cases 3 and 5 only: no case-2 row, so no gain table [N-65]; with case 3 in its place
     # the gain is the static p90 above over that row's p90
     assert "What the tracker adds" not in text
     assert not nbiot.tracking_gain_rows(result.static_rows, result.tracking_rows)
@@ -607,7 +617,7 @@ def test_tracker_restarts_when_every_crossing_of_repeated_two_rstd_reports_disag
     from toapos.inference.kalman import gate_thresholds
 
     truth, y, st, rf, mk, R, dyn = _linear_track(T=12, m=2)
-    h = nbiot._tdoa_h(nbiot._tdoa_spec(2))
+    h = _H[2]
     x0 = jnp.array([truth[0, 0], truth[0, 1], 5.0, 2.0])
     P0 = jnp.diag(jnp.array([20.0**2, 20.0**2, 1.0, 1.0]))
     thr = jnp.asarray(gate_thresholds(2, 0.99, "vector"))
@@ -680,7 +690,7 @@ def test_pooled_witnesses_restart_a_track_that_every_single_witness_passes():
     d2 = delta @ delta / (s**2 * (1 - lam) / (1 - lam**n) + p**2)
     expected = int(np.flatnonzero((d2 > gate) & (n >= 3))[0])
 
-    h = nbiot._tdoa_h(nbiot._tdoa_spec(m))  # one static h: one compilation for all runs
+    h = _H[m]  # one static h: one compilation for all runs
 
     def run(cands, decay):
         return (np.asarray(a) for a in nbiot.track_with_restarts(
@@ -752,8 +762,8 @@ def test_tracker_starts_at_the_first_reports_fix():
 
     from toapos.inference.kalman import gate_thresholds
 
-    truth, y, st, rf, mk, R, dyn = _linear_track(T=10)
-    h = nbiot._tdoa_h(nbiot._tdoa_spec(3))
+    truth, y, st, rf, mk, R, dyn = _linear_track(T=12)  # the shapes of the tests above
+    h = _H[3]
     x0 = jnp.array([truth[0, 0] + 300.0, truth[0, 1] - 200.0, 0.0, 0.0])
     P0 = jnp.diag(jnp.array([400.0**2, 400.0**2, 4.0, 4.0]))
     thr = jnp.asarray(gate_thresholds(3, 0.99, "vector"))
@@ -766,7 +776,7 @@ def test_tracker_starts_at_the_first_reports_fix():
             x0, P0, dyn, jnp.asarray(R), jnp.asarray(y),
             (jnp.asarray(st), jnp.asarray(rf), jnp.asarray(mk)), jnp.asarray(mk),
             jnp.asarray(fixes), jnp.asarray(state, jnp.int32), thr, restart_cov, h=h,
-            restart_after=3, start_at_fix=start)]
+            restart_after=2, start_at_fix=start)]
 
     means, acc, rst, req = run(np.ones(T), True)
     np.testing.assert_allclose(means[0], [*fixes[0], 0.0, 0.0])
@@ -871,8 +881,7 @@ def _coverage_step(x0, P0, z, C, threshold, max_rows=np.inf):
 
     from toapos.models.dynamics import constant_velocity
 
-    spec_of = nbiot._tdoa_spec(2)
-    h = nbiot._tdoa_h(spec_of)
+    h = _H[2]  # the same static h every call: one compilation
     T = 1
     mk = np.zeros((T, 2), bool)
     zeros2 = jnp.zeros((T, 2, 2))

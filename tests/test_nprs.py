@@ -1,5 +1,7 @@
 """NB-IoT channel models and the NPRS correlation receiver (thesis eqs. 4.1-4.4)."""
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -254,15 +256,17 @@ def test_coherent_peak_loses_the_clarke_correlation_of_the_occasion(rx40_coheren
     unit, _ = nprs.cross_spectra(None, rx, 2e-6, jnp.ones(1, complex), jnp.zeros(1), None)
     r0 = jnp.max(jnp.abs(jnp.mean(unit, axis=0) @ rx.window))
     t = np.arange(40) * 1e-3
+
+    @jax.jit  # the Doppler factor is an argument: one compilation for both f_D
+    @partial(jax.vmap, in_axes=(0, None))
+    def peak(k, factor):
+        x, _ = nprs.cross_spectra(None, rx, 2e-6, channel.draw_taps_doppler(k, one, factor),
+                                  jnp.zeros(1), None)
+        return (jnp.max(jnp.abs(jnp.mean(x, axis=0) @ rx.window)) / r0) ** 2
+
     for f_d in (5.6, 55.6):
         factor = jnp.asarray(channel.jakes_factor(40, f_d))
-
-        def peak(k, factor=factor):
-            x, _ = nprs.cross_spectra(None, rx, 2e-6, channel.draw_taps_doppler(k, one, factor),
-                                      jnp.zeros(1), None)
-            return (jnp.max(jnp.abs(jnp.mean(x, axis=0) @ rx.window)) / r0) ** 2
-
-        p = np.asarray(jax.jit(jax.vmap(peak))(jax.random.split(jax.random.PRNGKey(11), 1000)))
+        p = np.asarray(peak(jax.random.split(jax.random.PRNGKey(11), 1000), factor))
         expected = np.mean(j0(2 * np.pi * f_d * np.abs(t[:, None] - t[None, :])))
         # |mean alpha|^2 is exponential (sd = mean): 1000 draws give a 3 % standard error
         assert np.mean(p) == pytest.approx(expected, rel=0.1)
@@ -270,13 +274,11 @@ def test_coherent_peak_loses_the_clarke_correlation_of_the_occasion(rx40_coheren
 
 def test_coherent_noise_is_never_detected(rx40_coherent):
     """Noise only, coherent average: every lag is one Rayleigh variable, the detection factor
-    uses cv = sqrt((4 - pi) / pi) (no 1/sqrt(N)); none of 3000 noise-only occasions passes."""
+    uses cv = sqrt((4 - pi) / pi) (no 1/sqrt(N)); none of 1000 noise-only occasions passes
+    (3000 in the slow run, test_noise_only_occasions_are_never_detected_at_full_size)."""
     assert float(rx40_coherent.kappa) == pytest.approx(
         1 + 4.5 * np.sqrt((4 - np.pi) / np.pi))
-    zero = jnp.zeros(1, complex)
-    f = jax.jit(jax.vmap(lambda k: nprs.receive_occasion(k, rx40_coherent, 0.0, zero,
-                                                         jnp.zeros(1), -10.0)))
-    assert not np.any(np.asarray(f(jax.random.split(jax.random.PRNGKey(5), 3000)).detected))
+    assert not _noise_only(rx40_coherent, 1000)[0].detected.any()
 
 
 def test_calibrated_single_path_is_unbiased(rx40):
@@ -286,31 +288,56 @@ def test_calibrated_single_path_is_unbiased(rx40):
         assert abs(float(occ.toa_s) - delay) * 3e8 < 0.5 and bool(occ.detected)
 
 
+def _noise_only(rx, num, snr=-10.0, seed=5):
+    """``num`` noise-only occasions through ``rx``: the Occasion and the noise lags' |R_s|
+    (``(num, num_subframes, 64)``), both from the same cross spectra."""
+    zero = jnp.zeros(1, complex)
+
+    def one(k):
+        x, gain = nprs.cross_spectra(k, rx, 0.0, zero, jnp.zeros(1), snr)
+        return nprs.occasion_from_spectra(rx, x, gain), jnp.abs(x @ rx.noise)
+
+    occ, floor = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(seed), num))
+    return jax.tree.map(np.asarray, occ), np.asarray(floor)
+
+
 def test_noise_floor_is_the_rayleigh_mean_and_noise_is_never_detected(rx40):
     """Noise only: every lag's |R_s| is Rayleigh with E|R| = sqrt(pi/4 var), var = sigma^2
-    sum_f |U_s(f)|^2 / n; the detection test [S-7] passes with probability < 1e-4 per occasion,
-    so none of 3000 noise-only occasions may pass."""
+    sum_f |U_s(f)|^2 / n, and the magnitude average over the N = 40 subframes has the
+    coefficient of variation sqrt((4 - pi) / pi) / sqrt(N) that the detection factor is built
+    from [S-7]; the test passes with probability < 1e-4 per occasion, so none of 1000
+    noise-only occasions may pass (3000 in the slow run)."""
     snr = -10.0
-    zero = jnp.zeros(1, complex)
-    f = jax.jit(jax.vmap(lambda k: nprs.receive_occasion(k, rx40, 0.0, zero, jnp.zeros(1), snr)))
-    occ = f(jax.random.split(jax.random.PRNGKey(5), 3000))
-    assert not np.any(np.asarray(occ.detected))
-    x, _ = jax.vmap(lambda k: nprs.cross_spectra(k, rx40, 0.0, zero, jnp.zeros(1), snr))(
-        jax.random.split(jax.random.PRNGKey(6), 300))
-    floor = np.mean(np.abs(np.asarray(x) @ np.asarray(rx40.noise)), axis=(1, 2))
+    occ, r = _noise_only(rx40, 1000, snr)
+    assert not np.any(occ.detected)
     var = 10 ** (-snr / 10) * np.sum(np.abs(np.asarray(rx40.spectra)) ** 2, axis=1) / float(rx40.n)
     expected = np.mean(np.sqrt(np.pi / 4 * var))
-    # the mean over 300 occasions x 40 subframes x 64 lags: well below 1 % standard error
-    assert np.mean(floor) == pytest.approx(expected, rel=0.02)
+    # the mean over 1000 occasions x 40 subframes x 64 lags: well below 1 % standard error
+    assert np.mean(r) == pytest.approx(expected, rel=0.02)
+    # cv of the 40-subframe average at each noise lag over the 1000 occasions: its standard
+    # error is ~cv / sqrt(2 x 1000) = 2.2 % per lag, less pooled over the 64 lags
+    ave = r.mean(axis=1)  # (occasions, lags)
+    cv = np.mean(ave.std(axis=0, ddof=1) / ave.mean(axis=0))
+    assert cv == pytest.approx(np.sqrt((4 - np.pi) / np.pi) / np.sqrt(40), rel=0.05)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("averaging", ["magnitude", "coherent"])
+def test_noise_only_occasions_are_never_detected_at_full_size(rx40, rx40_coherent, averaging):
+    """The false-alarm checks above at 3000 noise-only occasions (a false-alarm rate of 1e-3
+    fails with probability 0.95, against 0.63 with the default run's 1000)."""
+    rx = rx40 if averaging == "magnitude" else rx40_coherent
+    assert not _noise_only(rx, 3000)[0].detected.any()
 
 
 def test_detection_rejects_deep_fades_that_would_report_noise(rx40):
     """EPA at -13 dB: occasions failing the test include the noise-led first taps (km early);
-    the detected ones never are."""
+    the detected ones never are (300 occasions: ~7 % fail, ~14 of them km early; the detected
+    errors stay within ~130 m of the truth)."""
     d = jnp.asarray(channel.EPA.delays_s)
     f = jax.jit(jax.vmap(lambda k: nprs.receive_occasion(
         k, rx40, 6e-6, channel.draw_taps(jax.random.fold_in(k, 1), channel.EPA), d, -13.0)))
-    occ = f(jax.random.split(jax.random.PRNGKey(8), 600))
+    occ = f(jax.random.split(jax.random.PRNGKey(8), 300))
     err = (np.asarray(occ.toa_s) - 6e-6) * 3e8
     det = np.asarray(occ.detected)
     assert 0.0 < det.mean() < 1.0

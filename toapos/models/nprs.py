@@ -431,9 +431,16 @@ def make_receiver(
                   jnp.asarray(detection_factor(num_sub, detect_sigmas, averaging)),
                   jnp.asarray(0.0), jnp.asarray(averaging == "coherent"))
     # calibration: the raw first-tap lag and the sidelobe level of one noise-free path at 0
-    raw = receive_occasion(jax.random.PRNGKey(0), rx, 0.0, jnp.ones(1, spectra.dtype),
-                           jnp.zeros(1), None)
+    raw = _calibration_occasion(rx)
     return rx._replace(offset_s=-raw.toa_s, sidelobe=1.0 / raw.peak_to_floor)
+
+
+@jax.jit
+def _calibration_occasion(rx: Receiver) -> Occasion:
+    """One noise-free path at delay 0 through ``rx`` (one compiled program per receiver
+    shape, not one per operation: make_receiver runs in every study and test)."""
+    return receive_occasion(jax.random.PRNGKey(0), rx, 0.0, jnp.ones(1, rx.spectra.dtype),
+                            jnp.zeros(1), None)
 
 
 def cross_spectra(key: Array, rx: Receiver, delay_s, taps: Array, tap_delays_s: Array,

@@ -750,7 +750,6 @@ def static_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True) -> d
         [m] of the cells used at their occasion SINRs, and the distance of the UE from its
         serving cell's site [m] (the fallback's error).
     """
-    from toapos.inference.snapshot import damped_gauss_newton
     from toapos.models.noise import GaussianNoise
 
     net = make_network(config)
@@ -761,12 +760,11 @@ def static_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True) -> d
     positions = rng.uniform(size=(n_pos, 2)) @ net.wrap
     shadow = rng.normal(0.0, config.shadowing_db, size=(config.runs, len(net.sites)))
     run_of = np.repeat(np.arange(config.runs), config.static_positions_per_run)
-    spec_of = _tdoa_spec(m_max)
-    solve = jax.jit(jax.vmap(
-        lambda y, st, rf, mk, cov, t0: damped_gauss_newton(y, spec_of(st, rf, mk),
-                                                           GaussianNoise(cov), t0)))
-    bound = jax.jit(jax.vmap(
-        lambda th, st, rf, mk, cov: crlb_rmse(th, spec_of(st, rf, mk), GaussianNoise(cov))))
+    if ("crlb", m_max) not in _JIT_CACHE:
+        spec_of = _tdoa_spec(m_max)
+        _JIT_CACHE[("crlb", m_max)] = jax.jit(jax.vmap(
+            lambda th, st, rf, mk, cov: crlb_rmse(th, spec_of(st, rf, mk), GaussianNoise(cov))))
+    bound = _JIT_CACHE[("crlb", m_max)]
     sinr, images = cell_sinr(config, net, positions, shadow[run_of])
     rx = _static_receiver(config)
     out = {}
@@ -781,12 +779,11 @@ def static_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True) -> d
             y, st, rf, mk, cov = build_reports(net, positions, images, cells, valid, err, sig,
                                                m_max)
             t0 = images[np.arange(n_pos), net.cell_site[cells[:, 0]]]
-            res = solve(*(jnp.asarray(a) for a in (y, st, rf, mk, cov, t0)))
+            theta, ok = _gauss_newton_batch(y, st, rf, mk, cov, t0, m_max)
             _, _, _, _, cov_b = build_reports(net, positions, images, cells, valid,
                                               np.zeros_like(err), bound_sig, m_max)
             crlb = np.asarray(bound(*(jnp.asarray(a) for a in (positions, st, rf, mk, cov_b))))
-            ok = np.asarray(res.converged)
-            fix = np.where(ok[:, None], np.asarray(res.theta), t0)  # cell-ID fallback [N-21]
+            fix = np.where(ok[:, None], theta, t0)  # cell-ID fallback [N-21]
             e = np.linalg.norm(fix - positions, axis=-1)
             out[(ch, k)] = {"errors": e, "heard": mk.sum(axis=1) + 1, "converged": ok,
                             "crlb": crlb, "serving_m": np.linalg.norm(t0 - positions, axis=-1)}
@@ -1243,15 +1240,19 @@ def _snapshot_fixes(y, st, rf, mk, cov, t0, m_max, extent) -> tuple[np.ndarray, 
     """Damped GN (3.7) snapshots of a batch of reports from their serving sites ``t0``:
     ``(theta (n, 2), available (n,))``; available = converged, at least two RSTDs, and within
     ``extent`` [m] of the serving site."""
-    from toapos.inference.snapshot import damped_gauss_newton
-    from toapos.models.noise import GaussianNoise
+    theta, ok = _gauss_newton_batch(y, st, rf, mk, cov, t0, m_max)
+    ok &= mk.sum(axis=1) >= 2
+    ok &= np.linalg.norm(theta - t0, axis=-1) < extent
+    return theta, ok
 
-    spec_of = _tdoa_spec(m_max)
-    solve = _SOLVE_CACHE.setdefault(m_max, jax.jit(jax.vmap(
-        lambda y, st, rf, mk, cov, t0: damped_gauss_newton(y, spec_of(st, rf, mk),
-                                                           GaussianNoise(cov), t0))))
+
+def _gauss_newton_batch(y, st, rf, mk, cov, t0, m_max) -> tuple[np.ndarray, np.ndarray]:
+    """Damped GN (3.7) on a batch of reports (:func:`build_reports`) from ``t0`` ``(n, 2)``, in
+    chunks of ``_FIX_CHUNK`` (the last padded): one compiled shape for every batch, the static
+    snapshots' and the tracker's requests alike.  Returns ``(theta (n, 2), converged (n,))``."""
+    solve = _snapshot_solver(m_max)
     n = y.shape[0]
-    chunk = _FIX_CHUNK  # one compiled shape for every batch of requests
+    chunk = _FIX_CHUNK
     pad = (-n) % chunk
     args = [np.concatenate([a, np.repeat(a[:1], pad, axis=0)]) for a in (y, st, rf, mk, cov, t0)]
     thetas, conv = [], []
@@ -1259,14 +1260,39 @@ def _snapshot_fixes(y, st, rf, mk, cov, t0, m_max, extent) -> tuple[np.ndarray, 
         r = solve(*(jnp.asarray(a[lo:lo + chunk]) for a in args))
         thetas.append(np.asarray(r.theta))
         conv.append(np.asarray(r.converged))
-    theta = np.concatenate(thetas)[:n]
-    ok = np.concatenate(conv)[:n] & (mk.sum(axis=1) >= 2)
-    ok &= np.linalg.norm(theta - t0, axis=-1) < extent
-    return theta, ok
+    return np.concatenate(thetas)[:n], np.concatenate(conv)[:n]
 
 
-_SOLVE_CACHE: dict = {}
 _FIX_CHUNK = 64
+#: compiled programs shared by every call with the same static sizes (the study, its tests)
+_JIT_CACHE: dict = {}
+
+
+def _snapshot_solver(m_max: int):
+    """Batched damped GN (3.7) on ``m_max`` TDOA rows, compiled once per ``m_max``."""
+    from toapos.inference.snapshot import damped_gauss_newton
+    from toapos.models.noise import GaussianNoise
+
+    if ("gn", m_max) not in _JIT_CACHE:
+        spec_of = _tdoa_spec(m_max)
+        _JIT_CACHE[("gn", m_max)] = jax.jit(jax.vmap(
+            lambda y, st, rf, mk, cov, t0: damped_gauss_newton(y, spec_of(st, rf, mk),
+                                                               GaussianNoise(cov), t0)))
+    return _JIT_CACHE[("gn", m_max)]
+
+
+def _batched_tracker(m_max: int, restart_after: int, start_at_fix: bool):
+    """:func:`track_with_restarts` over runs (vmap) with ``m_max`` RSTD rows, compiled once
+    per static setting."""
+    key = ("track", m_max, restart_after, start_at_fix)
+    if key not in _JIT_CACHE:
+        h = _tdoa_h(_tdoa_spec(m_max))
+        _JIT_CACHE[key] = jax.jit(jax.vmap(
+            partial(track_with_restarts, h=h, restart_after=restart_after,
+                    start_at_fix=start_at_fix),
+            in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None, 0, None, 0, 0, 0, 0, 0, None,
+                     None, None)))
+    return _JIT_CACHE[key]
 
 
 def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
@@ -1294,15 +1320,9 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
     net = make_network(config)
     m_max = config.max_rstd
     k_max = m_max + 1
-    spec_of = _tdoa_spec(m_max)
-    h = _tdoa_h(spec_of)
     thresholds = jnp.asarray(_restart_gate_table(m_max, config.gate_probability))
     extent = 2.0 * float(np.max(np.linalg.norm(net.wrap, axis=1)))
-    filt = jax.jit(jax.vmap(partial(track_with_restarts, h=h,
-                                    restart_after=config.restart_after,
-                                    start_at_fix=config.start_at_fix),
-                            in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None, 0, None, 0,
-                                     0, 0, 0, 0, None, None, None)))
+    filt = _batched_tracker(m_max, config.restart_after, config.start_at_fix)
     if config.coverage_constraint:
         from scipy.stats import chi2
 
@@ -1755,12 +1775,15 @@ def write(result: NbiotResult, out_dir: str | Path) -> Path:
                   "a failed snapshot reports its serving cell's site [N-21]), and of the OTDOA "
                   "CRLB of the same snapshots (dotted) [S-11].")
     vmax = max(config.speeds_kmh)
+    # Fig. 4.4 is case 1; a result without case-1 rows (a subset of the cases) shows its first
+    ran = sorted({c for (_, c, v) in result.dynamic if v == vmax})
+    c4 = 1 if 1 in ran or not ran else ran[0]
     report.figure(plots.plot_error_band([
-        (f"EKF, case 1, {vmax:g} km/h, {ch} ({config.runs} runs)",
-         result.dynamic[(ch, 1, vmax)]["times"], result.dynamic[(ch, 1, vmax)]["errors"])
-        for ch in config.channels if (ch, 1, vmax) in result.dynamic]),
-        "nbiot_ekf_time", f"Fig. 4.4: EKF error over time for case 1 at {vmax:g} km/h: min-max "
-        "over the runs (band), mean (line) and median (dotted).")
+        (f"EKF, case {c4}, {vmax:g} km/h, {ch} ({config.runs} runs)",
+         result.dynamic[(ch, c4, vmax)]["times"], result.dynamic[(ch, c4, vmax)]["errors"])
+        for ch in config.channels if (ch, c4, vmax) in result.dynamic]),
+        "nbiot_ekf_time", f"Fig. 4.4: EKF error over time for case {c4} at {vmax:g} km/h: "
+        "min-max over the runs (band), mean (line) and median (dotted).")
     styles = ["-", "--", ":"]
     for name, cases, speeds, caption in (
         ("nbiot_cases_2_3", (2, 3), config.speeds_kmh,
