@@ -288,16 +288,21 @@ def test_calibrated_single_path_is_unbiased(rx40):
         assert abs(float(occ.toa_s) - delay) * 3e8 < 0.5 and bool(occ.detected)
 
 
+@jax.jit
+@partial(jax.vmap, in_axes=(0, None, None))
+def _noise_only_batch(k, rx, snr):
+    # the receiver is an argument (its averaging a traced flag): one compilation serves the
+    # magnitude and the coherent receivers of equal size
+    zero = jnp.zeros(1, complex)
+    x, gain = nprs.cross_spectra(k, rx, 0.0, zero, jnp.zeros(1), snr)
+    return nprs.occasion_from_spectra(rx, x, gain), jnp.abs(x @ rx.noise)
+
+
 def _noise_only(rx, num, snr=-10.0, seed=5):
     """``num`` noise-only occasions through ``rx``: the Occasion and the noise lags' |R_s|
     (``(num, num_subframes, 64)``), both from the same cross spectra."""
-    zero = jnp.zeros(1, complex)
-
-    def one(k):
-        x, gain = nprs.cross_spectra(k, rx, 0.0, zero, jnp.zeros(1), snr)
-        return nprs.occasion_from_spectra(rx, x, gain), jnp.abs(x @ rx.noise)
-
-    occ, floor = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(seed), num))
+    occ, floor = _noise_only_batch(jax.random.split(jax.random.PRNGKey(seed), num), rx,
+                                   jnp.asarray(snr))
     return jax.tree.map(np.asarray, occ), np.asarray(floor)
 
 
@@ -332,12 +337,11 @@ def test_noise_only_occasions_are_never_detected_at_full_size(rx40, rx40_coheren
 
 def test_detection_rejects_deep_fades_that_would_report_noise(rx40):
     """EPA at -13 dB: occasions failing the test include the noise-led first taps (km early);
-    the detected ones never are (300 occasions: ~7 % fail, ~14 of them km early; the detected
-    errors stay within ~130 m of the truth)."""
+    the detected ones never are."""
     d = jnp.asarray(channel.EPA.delays_s)
     f = jax.jit(jax.vmap(lambda k: nprs.receive_occasion(
         k, rx40, 6e-6, channel.draw_taps(jax.random.fold_in(k, 1), channel.EPA), d, -13.0)))
-    occ = f(jax.random.split(jax.random.PRNGKey(8), 300))
+    occ = f(jax.random.split(jax.random.PRNGKey(8), 600))
     err = (np.asarray(occ.toa_s) - 6e-6) * 3e8
     det = np.asarray(occ.detected)
     assert 0.0 < det.mean() < 1.0
