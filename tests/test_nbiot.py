@@ -789,7 +789,8 @@ def test_tracker_starts_at_the_first_reports_fix():
 
 def test_config_rejects_bad_coverage_settings(cfg):
     for bad in (dict(coverage_probability=1.0), dict(coverage_inflation=0.0),
-                dict(coverage_bins=0), dict(coverage_metres=-1.0)):
+                dict(coverage_bins=0), dict(coverage_metres=-1.0),
+                dict(coverage_neighbour_min=-1)):
         with pytest.raises(ValueError, match="coverage"):
             dataclasses.replace(cfg, **bad).check()
 
@@ -972,3 +973,59 @@ def test_three_cell_reports_avoid_a_collinear_third_site(cfg):
     cl, vl = nbiot.select_cells_batch(net, s[None], h[None], 3, 4)
     assert cl[0, :3].tolist() == [0, 3, 6]
     assert nbiot.prefer_non_collinear(net, im, cl, vl, h[None])[0, :3].tolist() == [0, 3, 12]
+
+
+def test_neighbour_class_is_the_neighbours_site_and_azimuth_in_the_serving_sector_frame(cfg):
+    """[N-69]: by hand -- the neighbour's site relative to the serving site, rotated into the
+    serving cell's sector frame (along its azimuth, across to the left), in 10 m units, and the
+    azimuth difference; the same class for the same relative layout anywhere in the lattice."""
+    net = nbiot.make_network(cfg)
+    images = np.broadcast_to(net.sites, (2, *net.sites.shape))
+    cell = np.array([3 * 5 + 1, 3 * 5 + 1])  # site 5, azimuth 150 deg
+    nb = np.array([3 * 6 + 2, 3 * 5 + 0])  # site 6 at 270 deg; the same site at 30 deg
+    got = nbiot.neighbour_class(net, images, cell, nb)
+    a = np.radians(150.0)
+    v = net.sites[6] - net.sites[5]
+    along, across = np.cos(a) * v[0] + np.sin(a) * v[1], -np.sin(a) * v[0] + np.cos(a) * v[1]
+    np.testing.assert_array_equal(got[0], [round(along / 10), round(across / 10), 120])
+    np.testing.assert_array_equal(got[1], [0, 0, 240])
+
+
+def test_neighbour_coverage_classes_are_the_grouped_offsets(cfg):
+    """[N-69] against a loop: every class of coverage_model(neighbour_min=k) is the mean and
+    covariance of the offsets of exactly the positions with that power bin and neighbour
+    class (recomputed here from the link budget with the model's random stream), and only
+    classes with >= k positions are kept; coverage_prior takes a class when the report has it
+    and the power bin's model otherwise."""
+    model = nbiot.coverage_model(cfg, draws=20, positions_per_draw=200, neighbour_min=25)
+    net = nbiot.make_network(cfg)
+    rng = np.random.default_rng([cfg.seed, 54])
+    pos = rng.uniform(size=(20, 200, 2)) @ net.wrap
+    shadow = rng.normal(0.0, cfg.shadowing_db, size=(20, 1, len(net.sites)))
+    rx, images = nbiot.cell_power_dbm(cfg, net, pos, shadow)
+    cell, nb = rx.argmax(axis=-1), np.argsort(-rx, axis=-1)[..., 1]
+    b = np.searchsorted(model.edges_dbm, rx.max(axis=-1)).ravel()
+    cls = nbiot.neighbour_class(net, images, cell, nb).reshape(-1, 3)
+    off = nbiot.sector_offsets(net, images, cell, pos).reshape(-1, 2)
+    groups = {}
+    for i in range(len(b)):
+        groups.setdefault((int(b[i]), *map(int, cls[i])), []).append(i)
+    kept = {k for k, v in groups.items() if len(v) >= 25}
+    assert set(model.neighbour) == kept and len(kept) > 3
+    for k in kept:
+        np.testing.assert_allclose(model.neighbour[k][0], off[groups[k]].mean(axis=0))
+        np.testing.assert_allclose(model.neighbour[k][1], np.cov(off[groups[k]].T))
+    # the prior: a report of a kept class gets it, one of a missing class its bin's model
+    i_kept = groups[next(iter(kept))][0]
+    i_miss = next(v[0] for k, v in groups.items() if k not in kept)
+    idx = np.array([i_kept, i_miss])
+    flat = (lambda a: a.reshape(-1, *a.shape[2:])[idx])  # noqa: E731
+    mean, cov = nbiot.coverage_prior(model, net, flat(images), flat(cell),
+                                     flat(rx.max(axis=-1)), flat(nb))
+    plain = dataclasses.replace(model, neighbour=None)
+    m0, c0 = nbiot.coverage_prior(plain, net, flat(images), flat(cell), flat(rx.max(axis=-1)))
+    np.testing.assert_allclose(mean[1], m0[1])
+    np.testing.assert_allclose(cov[1], c0[1])
+    k = (int(b[i_kept]), *map(int, cls[i_kept]))
+    back = nbiot.sector_offsets(net, flat(images)[:1], flat(cell)[:1], mean[:1])[0]
+    np.testing.assert_allclose(back, model.neighbour[k][0], atol=1e-9)

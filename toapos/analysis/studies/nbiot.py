@@ -28,8 +28,9 @@ Two levels, as system simulators do (the thesis used a proprietary one):
    track [N-48], report after report or pooled over the last minute [N-63]; a two-RSTD fix is
    the crossing of its two hyperbolas (closed form) that the reference cell favours [N-47].
    Beyond the thesis, two pieces of information a positioning server has: the serving cell's
-   coverage model, a pseudo-measurement applied when the filtered position leaves it [N-54],
-   and three-cell reports without three collinear sites [N-55].
+   coverage model, a pseudo-measurement applied when the filtered position leaves it [N-54]
+   (per serving-power class and the place of the second-strongest cell [N-69]), and three-cell
+   reports without three collinear sites [N-55].
 3. **Bound** (thesis Ch. 7.2, future work): the CRLB of NB-IoT OTDOA for the network geometry
    and the SINRs of the chosen cells -- per cell the delay bound of the NPRS at the occasion's
    SINR, combined over the RSTDs with the common-reference R [S-11] -- against the static errors.
@@ -84,6 +85,7 @@ __all__ = [
     "link_sigma",
     "link_table",
     "make_network",
+    "neighbour_class",
     "prefer_non_collinear",
     "process_noise_sigma",
     "quick_config",
@@ -214,6 +216,9 @@ class NbiotConfig:
     coverage_metres: float = 50.0 / 3.0  # one full-weight coverage update per this path [N-54]
     coverage_bins: int = 8  # serving-power classes of the coverage model [N-54]
     coverage_max_rstd: int = 3  # only reports with at most this many RSTDs [N-54]
+    # coverage per (power class, second-strongest cell's place) with >= this many of the
+    # model's positions (0: the serving cell's power class only) [N-69]
+    coverage_neighbour_min: int = 30
     avoid_collinear: bool = True  # three-cell reports: no third site on the first two's line [N-55]
     extra_sinr_db: float = -3.0  # case 4: extra RSTDs from cells above this SINR [A-9]
     strong_sinr_db: float = 0.0  # case 5: a third RSTD only if its cell is above this [A-9]
@@ -257,6 +262,9 @@ class NbiotConfig:
             raise ValueError(f"coverage_inflation (or None), coverage_metres must be positive "
                              f"and coverage_bins >= 1, got {self.coverage_inflation}, "
                              f"{self.coverage_metres}, {self.coverage_bins}")
+        if self.coverage_neighbour_min < 0:
+            raise ValueError(f"coverage_neighbour_min must be >= 0 (0: off), got "
+                             f"{self.coverage_neighbour_min}")
         if not self.witness_memory_s >= 0:
             raise ValueError(f"witness_memory_s must be >= 0 (0: off), got "
                              f"{self.witness_memory_s}")
@@ -564,11 +572,26 @@ class CoverageModel:
         mean_m: ``(B, 2)`` mean offset of the UE from the serving site in the sector frame
             (along the sector azimuth, across it to the left) [m].
         cov_m2: ``(B, 2, 2)`` covariance of that offset [m^2].
+        neighbour: ``{(bin, along, across, azimuth): (mean (2,), cov (2, 2))}`` the same per
+            power class and :func:`neighbour_class` of the second-strongest cell, for the
+            classes with enough positions, or None [N-69].
     """
 
     edges_dbm: np.ndarray
     mean_m: np.ndarray
     cov_m2: np.ndarray
+    neighbour: dict | None = None
+
+
+def neighbour_class(net: Network, images: np.ndarray, cell: np.ndarray,
+                    neighbour: np.ndarray) -> np.ndarray:
+    """Where the second-strongest cell is, seen from the serving cell [N-69]: its site's offset
+    in the serving cell's sector frame (rounded to 10 m) and its azimuth relative to the serving
+    cell's, as an ``(..., 3)`` int array (the same for every cell by the lattice's symmetry)."""
+    site = np.take_along_axis(images, net.cell_site[neighbour][..., None, None], axis=-2)[..., 0, :]
+    off = np.round(sector_offsets(net, images, cell, site) / 10.0).astype(int)
+    az = np.round((net.cell_azimuth[neighbour] - net.cell_azimuth[cell]) % 360.0).astype(int)
+    return np.concatenate([off, az[..., None]], axis=-1)
 
 
 def sector_offsets(net: Network, images: np.ndarray, cell: np.ndarray,
@@ -589,14 +612,17 @@ def sector_offsets(net: Network, images: np.ndarray, cell: np.ndarray,
 
 
 def coverage_model(config: NbiotConfig, *, bins: int | None = None,
-                   draws: int = 200, positions_per_draw: int = 200) -> CoverageModel:
+                   draws: int = 200, positions_per_draw: int = 200,
+                   neighbour_min: int = 0) -> CoverageModel:
     """The serving-cell coverage model [N-54] by Monte Carlo over the link budget [N-19].
 
     ``draws`` shadowing draws (per site, as in a run) times ``positions_per_draw`` positions
     uniform on the torus; the serving cell is the one received strongest on average
     (:func:`cell_power_dbm`, no fast fading); its power is binned at its quantiles into
     ``bins`` classes (``config.coverage_bins`` by default), and per class the mean and
-    covariance of the UE's offset in the sector frame (:func:`sector_offsets`) are kept.
+    covariance of the UE's offset in the sector frame (:func:`sector_offsets`) are kept.  With
+    ``neighbour_min > 0`` also per (power class, :func:`neighbour_class` of the second-strongest
+    cell) with at least that many positions [N-69].
     """
     bins = int(config.coverage_bins if bins is None else bins)
     net = make_network(config)
@@ -611,28 +637,53 @@ def coverage_model(config: NbiotConfig, *, bins: int | None = None,
     which = np.searchsorted(edges, power)
     mean = np.stack([off[which == b].mean(axis=0) for b in range(bins)])
     cov = np.stack([np.cov(off[which == b].T) for b in range(bins)])
-    return CoverageModel(edges, mean, cov)
+    classes = None
+    if neighbour_min > 0:  # [N-69]
+        nb = np.argsort(-rx, axis=-1)[..., 1]
+        key = np.concatenate([which.reshape(-1, 1),
+                              neighbour_class(net, images, cell, nb).reshape(-1, 3)], axis=1)
+        uniq, inv, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        classes = {}
+        for j in np.flatnonzero(count >= neighbour_min):
+            o = off[inv.ravel() == j]
+            classes[tuple(int(v) for v in uniq[j])] = (o.mean(axis=0), np.cov(o.T))
+    return CoverageModel(edges, mean, cov, classes)
 
 
 def coverage_prior(model: CoverageModel, net: Network, images: np.ndarray, cell: np.ndarray,
-                   power_dbm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                   power_dbm: np.ndarray, neighbour: np.ndarray | None = None,
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """The coverage model of each report's serving cell in the network's frame [N-54].
 
     Args:
         images: ``(..., num_sites, 2)`` [m]; cell: ``(...)`` serving cell; power_dbm: ``(...)``
             its mean received power [dBm].
 
+        neighbour: ``(...)`` the second-strongest cell, or None [N-69].
+
     Returns:
         ``(mean (..., 2) [m], cov (..., 2, 2) [m^2])``: site + rot(az) mean_b and
-        rot(az) cov_b rot(az)^T of the power bin b.
+        rot(az) cov_b rot(az)^T of the power bin b -- of the (bin, neighbour class) when the
+        model has that class and ``neighbour`` is given.
     """
     b = np.searchsorted(model.edges_dbm, power_dbm)
+    m_b, c_b = model.mean_m[b], model.cov_m2[b]
+    if neighbour is not None and model.neighbour:
+        key = np.concatenate([np.asarray(b)[..., None],
+                              neighbour_class(net, images, cell, neighbour)], axis=-1)
+        flat = key.reshape(-1, 4)
+        m_b, c_b = m_b.reshape(-1, 2).copy(), c_b.reshape(-1, 2, 2).copy()
+        for i, k in enumerate(map(tuple, flat.tolist())):
+            hit = model.neighbour.get(k)
+            if hit is not None:
+                m_b[i], c_b[i] = hit
+        m_b, c_b = m_b.reshape(*key.shape[:-1], 2), c_b.reshape(*key.shape[:-1], 2, 2)
     site = np.take_along_axis(images, net.cell_site[cell][..., None, None], axis=-2)[..., 0, :]
     az = np.radians(net.cell_azimuth[cell])
     c, s = np.cos(az), np.sin(az)
     rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # sector -> network
-    mean = site + np.einsum("...ij,...j->...i", rot, model.mean_m[b])
-    cov = rot @ model.cov_m2[b] @ np.swapaxes(rot, -1, -2)
+    mean = site + np.einsum("...ij,...j->...i", rot, m_b)
+    cov = rot @ c_b @ np.swapaxes(rot, -1, -2)
     return mean, cov
 
 
@@ -1326,7 +1377,7 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
     if config.coverage_constraint:
         from scipy.stats import chi2
 
-        cov_model = coverage_model(config)
+        cov_model = coverage_model(config, neighbour_min=config.coverage_neighbour_min)
         cov_threshold = float(chi2.ppf(config.coverage_probability, 2))
     max_range = config.restart_range_isd * config.isd_m
     out = {}
@@ -1398,7 +1449,8 @@ def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
         x0 = np.concatenate([serving[:, 0], np.zeros((R_, 2))], axis=1)
         serving_cell = power.argmax(axis=-1)
         if config.coverage_constraint:  # [N-54]
-            z_c, C_c = coverage_prior(cov_model, net, images, serving_cell, power.max(axis=-1))
+            z_c, C_c = coverage_prior(cov_model, net, images, serving_cell, power.max(axis=-1),
+                                      np.argsort(-power, axis=-1)[..., 1])
             kappa = coverage_inflation(config, speed, case.period_s)
             cover = (jnp.asarray(z_c), jnp.asarray(C_c * kappa), cov_threshold,
                      config.coverage_max_rstd)
@@ -1640,7 +1692,11 @@ def settings(config: NbiotConfig) -> dict:
                "two-RSTD fixes: the intersection the reference cell favours [N-47]",
         "serving-cell coverage": (
             f"outside the {config.coverage_probability:g} region of the serving cell's coverage "
-            f"model ({config.coverage_bins} power classes, reports with <= "
+            f"model ({config.coverage_bins} power classes"
+            + (f" x the second-strongest cell's place, classes of >= "
+               f"{config.coverage_neighbour_min} positions [N-69]"
+               if config.coverage_neighbour_min > 0 else "")
+            + f", reports with <= "
             f"{config.coverage_max_rstd} RSTDs, covariance x "
             + (f"{config.coverage_inflation:g}" if config.coverage_inflation is not None else
                f"max(1, {config.coverage_metres:.3g} m / (v T_rep))")
@@ -1673,12 +1729,14 @@ _DRIVERS = {
            "averaging with [S-8] Doppler (40 ms at 30 km/h keeps 0.14 of the coherent gain); "
            "[S-12] sigma_w matched to the trajectory's turns and [N-46] the velocity prior "
            "(below the thesis at 3 km/h: the tracker, not the links, [N-65]); [N-54] the "
-           "serving cell's coverage (below the thesis at 10-30 km/h); [N-55]; [N-63] pooled "
+           "serving cell's coverage with the second-strongest cell's place [N-69] (below the "
+           "thesis at 10-30 km/h); [N-55]; [N-63] pooled "
            "witnesses (case 1); [S-9] R, [S-10] gate, [A-9] cases 4/5, [A-10]",
     "lost": "[N-23] definition (median of the final minute above 200 m, channel-independent; "
             "compare minutes_over_limit, the rate of such minutes anywhere in the runs); "
             "2 RSTDs of ETU links per report (cases 1, 5): excursions the RSTDs cannot tell "
-            "from the truth [N-23], bounded by the serving cell's coverage [N-54]; a track on "
+            "from the truth [N-23], bounded by the serving cell's coverage and the "
+            "second-strongest cell's place [N-54, N-69]; a track on "
             "the second crossing of two hyperbolas or drifting along them at 3 km/h, re-started "
             "by the witnesses pooled over a minute [N-63]; [N-55] collinear sites; [S-12] "
             "sigma_w, [S-10] re-starts",
