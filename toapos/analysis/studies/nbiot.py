@@ -657,9 +657,8 @@ def coverage_prior(model: CoverageModel, net: Network, images: np.ndarray, cell:
 
     Args:
         images: ``(..., num_sites, 2)`` [m]; cell: ``(...)`` serving cell; power_dbm: ``(...)``
-            its mean received power [dBm].
-
-        neighbour: ``(...)`` the second-strongest cell, or None [N-69].
+            its mean received power [dBm]; neighbour: ``(...)`` the second-strongest cell
+            (by mean power), or None [N-69].
 
     Returns:
         ``(mean (..., 2) [m], cov (..., 2, 2) [m^2])``: site + rot(az) mean_b and
