@@ -50,6 +50,7 @@ def _same(a, b) -> bool:
     return a == b
 
 
+@pytest.mark.slow  # statistical: 400,000 draws against box integrals of the density
 def test_bayes_reference_pair_density_is_the_campaign_generators_law():
     """The reference's exact (TOF error, TDOA error) density against the generator itself:
     box probabilities integrated from the density equal the frequencies of 400,000 pairs drawn

@@ -68,13 +68,13 @@ def test_weighted_curvature_equals_autodiff_hessian(rng):
     row of a position-only state is 0), and finite (0) for a row at its station."""
     spec = _mixed_spec()
     f = jax.jit(mm.weighted_curvature)
+    hessian = jax.jit(lambda t, w: jax.hessian(lambda tt: w @ mm.predict(tt, spec))(t))
     for _ in range(5):
         th = jnp.asarray(rng.uniform(-500, 900, 2))
         w = jnp.asarray(rng.normal(size=8))
-        want = jax.hessian(lambda t, w=w: w @ mm.predict(t, spec))(th)
-        np.testing.assert_allclose(f(th, spec, w), want, rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(f(th, spec, w), hessian(th, w), rtol=1e-10, atol=1e-14)
     at_station = mm.make_spec(["toa", "aoa", "rss"], [[0, 0], [0, 0], [0, 0]], p0=-40.0)
-    assert np.all(np.asarray(mm.weighted_curvature(jnp.zeros(2), at_station, jnp.ones(3))) == 0)
+    assert np.all(np.asarray(f(jnp.zeros(2), at_station, jnp.ones(3))) == 0)
 
 
 def test_jacobian_finite_at_station_and_padding():
