@@ -145,7 +145,7 @@ def test_grad_matches_the_closed_form(rng):
     d/dv_k = r_k ((x - mu_k)^2 / v_k - 1) / (2 v_k)."""
     params = _random_params(rng, 2, 1)
     x = np.array([0.3, 5.0])
-    g = jax.grad(lambda p: mixture_log_prob(p, jnp.asarray(x)[:, None]).sum())(params)
+    g = jax.jit(jax.grad(lambda p: mixture_log_prob(p, jnp.asarray(x)[:, None]).sum()))(params)
     w, mu, v = (np.asarray(a).ravel() for a in params)
     dens = stats.norm(mu, np.sqrt(v)).pdf(x[:, None])  # (N, K)
     r = w * dens / (dens @ w)[:, None]
@@ -267,9 +267,11 @@ def test_closed_form_derivatives_equal_autodiff(rng):
             b = None if back is None else jax.tree.map(lambda a: a[i], back)
             return mixture_log_prob_1d(sub, v, b)
 
-        lp, d1, d2 = mixture_log_prob_derivatives_1d(rows, x, back)
+        lp, d1, d2 = jax.jit(mixture_log_prob_derivatives_1d)(rows, x, back)
         idx = jnp.arange(7)
-        np.testing.assert_allclose(lp, mixture_log_prob_1d(rows, x, back), rtol=1e-12)
-        np.testing.assert_allclose(d1, jax.vmap(jax.grad(one, 1))(idx, x), rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(d2, jax.vmap(jax.grad(jax.grad(one, 1), 1))(idx, x),
+        np.testing.assert_allclose(lp, jax.jit(mixture_log_prob_1d)(rows, x, back), rtol=1e-12)
+        # the autodiff oracles compiled (eager, each primitive would compile on its own)
+        np.testing.assert_allclose(d1, jax.jit(jax.vmap(jax.grad(one, 1)))(idx, x), rtol=1e-9,
+                                   atol=1e-12)
+        np.testing.assert_allclose(d2, jax.jit(jax.vmap(jax.grad(jax.grad(one, 1), 1)))(idx, x),
                                    rtol=1e-9, atol=1e-12)

@@ -60,8 +60,8 @@ def test_m_step_is_the_exact_maximiser(x2d):
         p = MixtureParams(p0.weights, means, 0.5 * (covs + jnp.swapaxes(covs, 1, 2)))
         return jnp.sum(resp * component_log_probs(p, x2d)) + qb.penalty(p, pen)
 
-    new, ok = qb.qb_m_step(x2d, resp, pen)
-    g_mu, g_cov = jax.grad(q, argnums=(0, 1))(new.means, new.covariances)
+    new, ok = jax.jit(qb.qb_m_step)(x2d, resp, pen)
+    g_mu, g_cov = jax.jit(jax.grad(q, argnums=(0, 1)))(new.means, new.covariances)
     assert bool(ok)
     assert float(jnp.max(jnp.abs(g_mu))) < 1e-8 and float(jnp.max(jnp.abs(g_cov))) < 1e-8
     # (6.26) pi is the EM update

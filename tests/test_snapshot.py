@@ -367,11 +367,12 @@ def test_mixture_derivatives_equal_autodiff(key):
     bg = UniformBackground(jnp.full(M, 0.02), jnp.full(M, -1e3), jnp.full(M, 1e3))
     for noise in (MixtureNoise(prm), MixtureNoise(prm, bg)):
         j, g, h = jax.jit(st.mixture_derivatives)(theta, y, spec, noise)
-        np.testing.assert_allclose(j, negative_log_likelihood(theta, y, spec, noise), rtol=1e-12)
-        np.testing.assert_allclose(g, jax.grad(negative_log_likelihood)(theta, y, spec, noise),
-                                   rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(h, jax.hessian(negative_log_likelihood)(theta, y, spec, noise),
-                                   rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(j, jax.jit(negative_log_likelihood)(theta, y, spec, noise),
+                                   rtol=1e-12)
+        np.testing.assert_allclose(g, jax.jit(jax.grad(negative_log_likelihood))(
+            theta, y, spec, noise), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(h, jax.jit(jax.hessian(negative_log_likelihood))(
+            theta, y, spec, noise), rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize("tail,pool", [(1, None), (16, None), (4, 24)])
