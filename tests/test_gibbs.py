@@ -402,6 +402,27 @@ def test_mh_program_in_blocks_padded_and_with_the_moves_off():
     _assert_conjugate_k1(MixtureParams(*off[0]), x, prior)
 
 
+def test_thinned_sampling_is_every_thin_th_draw_of_the_long_run():
+    """thin = 3 [N-66]: the kept draws (and w0) are draws 3, 6, 9, ... of the run that keeps
+    every iteration (the same stream: one block program for both), and the default kernel's
+    sizes are 16 chains x 500 kept draws thinned by 4."""
+    x = jnp.asarray(bimodal(4)[:, None])
+    prior = default_prior(x, 2)
+    bg = em.default_background(x)
+    key = jax.random.key(3, impl="rbg")
+    sizes = {"num_chains": 2, "num_warmup": 30, "background": bg, "move_w0": True,
+             "symmetric": True, "warmup_stages": 2, "proposal_components": 2}
+    long, _, w0_long = gibbs.fit_gibbs_imh(key, x, prior, num_samples=12, **sizes)
+    short, _, w0_short = gibbs.fit_gibbs_imh(key, x, prior, num_samples=4, thin=3, **sizes)
+    for a, b in zip(jax.tree.leaves(short), jax.tree.leaves(long), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[:, 2::3])
+    np.testing.assert_array_equal(w0_short, np.asarray(w0_long)[:, 2::3])
+    assert gibbs.default_sizes() == (16, 500) and gibbs._MH_KERNELS["joint"]["thin"] == 4
+    assert gibbs.default_sizes("alg6") == (8, 1000) == gibbs.default_sizes("imh")
+    with pytest.raises(ValueError, match="thin"):
+        gibbs.fit_gibbs_imh(key, x, prior, num_samples=4, thin=0, **sizes)
+
+
 def test_one_component_proposal_is_the_em_fit_in_closed_form(rng):
     """J = 1: fit_proposal's closed form (no EM to compile) is EM's one-component fit of the
     whitened draws, mapped back (em.fit_em, reg_covar 1e-3, the inflation 1.2)."""

@@ -188,8 +188,12 @@ def check_work(args: argparse.Namespace, groups: dict, num_components: int, *,
                              f"and {k} components need about {_gib(need)}, more than "
                              f"{_gib(MEMORY_LIMIT_BYTES)}; at most {most} fit [N-38]")
     if any(m in ("gibbs", "nuts") for m in methods):
-        chains = getattr(args, "chains", None) or 8
-        samples = getattr(args, "samples", None) or 1000
+        from toapos.inference.gibbs import default_sizes
+
+        kernel = getattr(args, "kernel", None) if "gibbs" in methods else None
+        chains_default, samples_default = default_sizes(kernel)
+        chains = getattr(args, "chains", None) or chains_default
+        samples = getattr(args, "samples", None) or samples_default
         need = 8.0 * chains * samples * (n * (d + 1) + k * (d * d + d + 1))
         if need > MEMORY_LIMIT_BYTES:
             raise InputError(f"--chains {chains} x --samples {samples} on {n:,} rows: the draws "

@@ -1198,11 +1198,26 @@ _MH_KERNELS = {
     "imh": {"num_moves": 1, "move_w0": False, "num_rw": 0, "symmetric": False,
             "warmup_stages": 1, "proposal_components": 3, "draws_per_parameter": 50},
     "joint": {"num_moves": 1, "move_w0": True, "num_rw": 0, "symmetric": True,
-              "warmup_stages": 4, "proposal_components": 6, "draws_per_parameter": 20},
+              "warmup_stages": 4, "proposal_components": 10, "draws_per_parameter": 20,
+              "thin": 4},
 }
 DEFAULT_NUM_CHAINS = 8
 DEFAULT_NUM_WARMUP = 500
 DEFAULT_NUM_SAMPLES = 1000
+# the default kernel's sizes [N-66]: twice the chains (a proposal fitted to twice the draws),
+# half the kept draws per chain (the same 8000 in all), each the last of 4 iterations
+JOINT_NUM_CHAINS = 16
+JOINT_NUM_SAMPLES = 500
+
+
+def default_sizes(kernel: str | None = None) -> tuple[int, int]:
+    """``(num_chains, num_samples)`` a Gibbs fit of ``kernel`` (default: the default kernel)
+    uses when they are not given: 16 x 500 kept draws (thinned by 4) for ``"joint"``
+    [N-66], 8 x 1000 for ``"imh"`` and ``"alg6"``."""
+    kernel = DEFAULT_KERNEL if kernel is None else kernel
+    if kernel == "joint":
+        return JOINT_NUM_CHAINS, JOINT_NUM_SAMPLES
+    return DEFAULT_NUM_CHAINS, DEFAULT_NUM_SAMPLES
 PROPOSAL_COMPONENTS = 3
 PROPOSAL_DRAWS_PER_PARAMETER = 50
 MAX_SYMMETRISED = 24  # K! up to which the proposal is label-symmetrised (K <= 4)
@@ -1395,7 +1410,7 @@ def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int 
                   init: str = "kmeans++", background=None, move_w0: bool = False,
                   num_rw: int = 0, symmetric: bool = False, warmup_stages: int = 1,
                   proposal_components: int = PROPOSAL_COMPONENTS,
-                  draws_per_parameter: int = PROPOSAL_DRAWS_PER_PARAMETER):
+                  draws_per_parameter: int = PROPOSAL_DRAWS_PER_PARAMETER, thin: int = 1):
     """Gibbs with Metropolis-Hastings moves on psi (labels summed out) [N-37, N-51].
 
     Warm-up: ``w1 = max(num_warmup // 5, 10)`` plain Algorithm-6 sweeps per chain (from
@@ -1430,6 +1445,8 @@ def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int 
         symmetric: propose from q symmetrised over the K! labellings (K! <= 24) [N-51].
         proposal_components, draws_per_parameter: J of the t mixture and the draws per
             parameter and component it needs (else J = 1).
+        thin: sampling runs ``num_samples * thin`` iterations and keeps every ``thin``-th
+            (the last of each group) [N-66]; the acceptance is that of all of them.
 
     Returns:
         ``(draws, acceptance, w0)``: raw draws (``(num_chains, num_samples, ...)``, one labelling
@@ -1440,7 +1457,10 @@ def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int 
     x = em._as_2d(x)
     k_1, k_2, k_3, k_q = jax.random.split(key, 4)
     w1, stages, length = _warmup_schedule(num_warmup, warmup_stages)
-    block = _block_length(w1, stages, length, num_samples)
+    thin = int(thin)
+    if thin < 1:
+        raise ValueError(f"thin must be >= 1, got {thin}")
+    block = _block_length(w1, stages, length, num_samples * thin)
     scale = _standardise(x, background)[1]
     move_w0 = bool(move_w0) and background is not None and float(background.weight) > 0
     k, d = prior.m0.shape
@@ -1465,7 +1485,7 @@ def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int 
     else:
         raw = _fit_gibbs_jit(k_1, x, prior, num_chains=num_chains, num_warmup=w1 - half,
                              num_samples=half, init=init, background=background)
-    block_stage, block_sample = (block, block) if block else (length, num_samples)
+    block_stage, block_sample = (block, block) if block else (length, num_samples * thin)
     # draws per chain of every fit: the Algorithm-6 half, the stages', the pooled stages'
     pooled = length * (stages - 1) if stages > 1 else (length if stages else half)
     per_fit = max([half, pooled] + ([length] if stages > 1 else []))
@@ -1504,7 +1524,10 @@ def fit_gibbs_imh(key: Array, x: Array, prior: MixturePrior, *, num_chains: int 
     proposal, rw, start, w0 = fitted(stages, draws, w0_draws, distinct, factor)
     draws, _, _, acc, w0_draws = _run_blocks(
         jax.random.split(k_3, num_chains), x, prior, start, proposal, background, w0, rw,
-        num_sweeps=num_samples, block=block_sample, sizes=sizes)
+        num_sweeps=num_samples * thin, block=block_sample, sizes=sizes)
+    if thin > 1:  # keep the last iteration of every group of thin (on the host)
+        draws = jax.tree.map(lambda a: a[:, thin - 1::thin], draws)
+        w0_draws = None if w0_draws is None else w0_draws[:, thin - 1::thin]
     return draws, np.mean(acc, axis=(0, 1)), w0_draws
 
 
@@ -1525,11 +1548,13 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     overlapping components), ``"imh"`` (the earlier move: w0 fixed in it, plain proposal, one
     stage [N-37]) or ``"alg6"`` (Algorithm 6 alone, the thesis's reference, :func:`fit_gibbs`).
     ``info`` gives the move's ``acceptance`` (and ``acceptance_independence``,
-    ``acceptance_random_walk``).  Defaults:
-    ``DEFAULT_NUM_CHAINS = 8`` chains (batched: per chain-sweep the fused sweep is cheaper with 8
-    chains than with 4) of ``DEFAULT_NUM_WARMUP = 500`` warm-up (alg6: 100) and
-    ``DEFAULT_NUM_SAMPLES = 1000`` kept iterations, start ``init="kmeans++"`` (``"prior"`` is
-    Algorithm 6's).  Draws are label-aligned (:mod:`toapos.inference.relabel`); R-hat and ESS
+    ``acceptance_random_walk``).  Defaults (:func:`default_sizes`): ``"joint"`` 16 chains of
+    ``DEFAULT_NUM_WARMUP = 500`` warm-up and 500 kept draws, each the last of 4 iterations
+    (``info["thin"]``), its final proposal a mixture of 10 t's [N-66]; ``"imh"`` and ``"alg6"``
+    ``DEFAULT_NUM_CHAINS = 8`` chains of 500 (alg6: 100) warm-up and ``DEFAULT_NUM_SAMPLES =
+    1000`` kept iterations (chains are batched: per chain-sweep the fused sweep is cheaper with
+    more chains); start ``init="kmeans++"`` (``"prior"`` is Algorithm 6's).  Draws are
+    label-aligned (:mod:`toapos.inference.relabel`); R-hat and ESS
     (ArviZ's) of the aligned parameters and of the label-invariant summaries
     (:mod:`toapos.inference.convergence`) go into ``info``, ``converged`` requires all R-hats
     below 1.01.
@@ -1558,10 +1583,11 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     if prior is not None and prior.m0.shape != (k, xj.shape[1]):
         raise ValueError(f"prior is for {prior.m0.shape[0]} components of dimension "
                          f"{prior.m0.shape[1]}, data need ({k}, {xj.shape[1]})")
-    num_chains = DEFAULT_NUM_CHAINS if num_chains is None else int(num_chains)
+    chains_default, samples_default = default_sizes(kernel)
+    num_chains = chains_default if num_chains is None else int(num_chains)
     default_warmup = DEFAULT_NUM_WARMUP if kernel in _MH_KERNELS else 100
     num_warmup = default_warmup if num_warmup is None else int(num_warmup)
-    num_samples = DEFAULT_NUM_SAMPLES if num_samples is None else int(num_samples)
+    num_samples = samples_default if num_samples is None else int(num_samples)
     if num_samples < 2 or num_chains < 1 or num_warmup < 0:
         raise ValueError("gibbs needs num_samples >= 2, num_chains >= 1, num_warmup >= 0")
     init = "kmeans++" if init is None else init
@@ -1609,7 +1635,9 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     seconds = time.perf_counter() - t0
     info.update({
         "kernel": kernel, "num_chains": num_chains, "num_warmup": num_warmup,
-        "num_samples": num_samples, "point_estimate": how, "max_r_hat": report["r_hat_max"],
+        "num_samples": num_samples,
+        "thin": _MH_KERNELS[kernel].get("thin", 1) if kernel in _MH_KERNELS and k > 1 else 1,
+        "point_estimate": how, "max_r_hat": report["r_hat_max"],
         **report, "init": init,
         "prior": {f: np.asarray(getattr(prior, f)).tolist() for f in MixturePrior._fields},
         "log_joint": log_joint, "invariant": inv, "outliers": outliers,
