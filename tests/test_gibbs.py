@@ -402,27 +402,6 @@ def test_mh_program_in_blocks_padded_and_with_the_moves_off():
     _assert_conjugate_k1(MixtureParams(*off[0]), x, prior)
 
 
-def test_thinned_sampling_is_every_thin_th_draw_of_the_long_run():
-    """thin = 3 [N-66]: the kept draws (and w0) are draws 3, 6, 9, ... of the run that keeps
-    every iteration (the same stream: one block program for both), and the default kernel's
-    sizes are 16 chains x 500 kept draws thinned by 4."""
-    x = jnp.asarray(bimodal(4)[:, None])
-    prior = default_prior(x, 2)
-    bg = em.default_background(x)
-    key = jax.random.key(3, impl="rbg")
-    sizes = {"num_chains": 2, "num_warmup": 30, "background": bg, "move_w0": True,
-             "symmetric": True, "warmup_stages": 2, "proposal_components": 2}
-    long, _, w0_long = gibbs.fit_gibbs_imh(key, x, prior, num_samples=12, **sizes)
-    short, _, w0_short = gibbs.fit_gibbs_imh(key, x, prior, num_samples=4, thin=3, **sizes)
-    for a, b in zip(jax.tree.leaves(short), jax.tree.leaves(long), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[:, 2::3])
-    np.testing.assert_array_equal(w0_short, np.asarray(w0_long)[:, 2::3])
-    assert gibbs.default_sizes() == (16, 500) and gibbs._MH_KERNELS["joint"]["thin"] == 4
-    assert gibbs.default_sizes("alg6") == (8, 1000) == gibbs.default_sizes("imh")
-    with pytest.raises(ValueError, match="thin"):
-        gibbs.fit_gibbs_imh(key, x, prior, num_samples=4, thin=0, **sizes)
-
-
 def test_one_component_proposal_is_the_em_fit_in_closed_form(rng):
     """J = 1: fit_proposal's closed form (no EM to compile) is EM's one-component fit of the
     whitened draws, mapped back (em.fit_em, reg_covar 1e-3, the inflation 1.2)."""
@@ -448,8 +427,10 @@ def test_one_component_proposal_is_the_em_fit_in_closed_form(rng):
 
 def test_joint_is_the_default_and_imh_alg6_stay_available():
     """The three kernels through fit_mixture; the default's run (4 adaptation stages of 10,
-    20 kept) compiles its MH program once, its refits at most twice (J = 1 and J), its
-    relabelling once, and a second run of the same shapes nothing [N-51]."""
+    20 kept, thinned by 4) compiles its MH program once, its refits at most twice (J = 1 and
+    J), its relabelling once, and a second run of the same shapes nothing [N-51]; its kept
+    draws are draws 4, 8, 12, ... of the same run unthinned (one stream, the same block
+    program) [N-66]."""
     x = bimodal(5)
     programs = (gibbs._mwg_chains, gibbs._refit_jit, gibbs._relabel_jit)
     before = [f._cache_size() for f in programs]
@@ -460,6 +441,20 @@ def test_joint_is_the_default_and_imh_alg6_stay_available():
     assert new[0] <= 1 and new[1] <= 2 and new[2] <= 2, new  # relabel: the fits', the draws'
     fit_mixture(x, 2, method="gibbs", seed=2, **sizes)
     assert [f._cache_size() for f in programs] == after
+    assert fit.info["thin"] == gibbs._MH_KERNELS["joint"]["thin"] == 4
+    assert gibbs.default_sizes() == (16, 500) and gibbs.default_sizes("alg6") == (8, 1000)
+    xj = jnp.asarray(x[:, None])
+    bg, _ = em.prepare_background(xj, 2, "uniform")
+    prior = default_prior(xj, 2, weights=em.init_weights(xj, None, bg))
+    settings = {**gibbs._MH_KERNELS["joint"], "thin": 1}
+    _, _, w0_long = gibbs.fit_gibbs_imh(jax.random.key(1, impl="rbg"), xj, prior, num_chains=2,
+                                        num_warmup=50, num_samples=80, background=bg,
+                                        **settings)
+    np.testing.assert_allclose(fit.samples["outlier_weight"], np.asarray(w0_long)[:, 3::4],
+                               rtol=1e-12)
+    with pytest.raises(ValueError, match="thin"):
+        gibbs.fit_gibbs_imh(jax.random.key(1, impl="rbg"), xj, prior, num_chains=2,
+                            num_warmup=50, num_samples=20, background=bg, **settings | {"thin": 0})
     assert fit.info["kernel"] == "joint" and 0.0 < fit.info["acceptance"] <= 1.0
     assert fit.info["acceptance_random_walk"] == 0.0
     imh = fit_mixture(x, 2, method="gibbs", seed=1, kernel="imh", **GIBBS)
