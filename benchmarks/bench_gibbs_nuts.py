@@ -22,7 +22,9 @@ the library default of ``toapos.fit_mixture``: the mixture plus the uniform outl
 (parameters and invariants, whichever is lower) over NUTS's.  Targets (issue 12): on the
 overlapping K = 4 case and the demo's errors, Gibbs max R-hat <= 1.01 and ESS/s >= 5x NUTS's.
 On those cases the default kernel is also run with 4x the kept draws (``joint-4x``: what R-hat
-the default sampler reaches with a longer run).
+the default sampler reaches with a longer run).  Sizes are each kernel's defaults: "joint" 16
+chains x (500 warm-up + 500 kept draws, each the last of 4 iterations) [N-66], "imh" and "alg6"
+8 x (500 + 1000) (alg6: 100 warm-up); NUTS 2 x (500 + 500).
 """
 
 from __future__ import annotations
@@ -91,7 +93,7 @@ KERNELS = ("joint", "imh", "alg6")
 
 def _one(name: str, x: np.ndarray, k: int, quick: bool, outliers: str | None = "uniform",
          long: bool = False) -> dict:
-    from toapos.inference.gibbs import fit_mixture_gibbs
+    from toapos.inference.gibbs import default_sizes, fit_mixture_gibbs
     from toapos.inference.mixture_fit import validate_data
     from toapos.inference.nuts import fit_nuts
 
@@ -107,7 +109,7 @@ def _one(name: str, x: np.ndarray, k: int, quick: bool, outliers: str | None = "
                    outliers=outliers, **sizes)
         gibbs[kernel] = _record(gb, acceptance=gb["result"].info.get("acceptance"))
     if long:
-        n_long = 4 * sizes.get("num_samples", 1000)
+        n_long = 4 * sizes.get("num_samples", default_sizes("joint")[1])
         gb = timed(fit_mixture_gibbs, xv, k, seed=0, kernel="joint", repeats=min(repeats, 1),
                    block=ident, outliers=outliers, **{**sizes, "num_samples": n_long})
         gibbs["joint-4x"] = _record(gb, acceptance=gb["result"].info.get("acceptance"))
