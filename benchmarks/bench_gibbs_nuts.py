@@ -23,7 +23,7 @@ the library default of ``toapos.fit_mixture``: the mixture plus the uniform outl
 overlapping K = 4 case and the demo's errors, Gibbs max R-hat <= 1.01 and ESS/s >= 5x NUTS's.
 On those cases the default kernel is also run with 4x the kept draws (``joint-4x``: what R-hat
 the default sampler reaches with a longer run).  Sizes are each kernel's defaults: "joint" 16
-chains x (500 warm-up + 500 kept draws, each the last of 4 iterations) [N-66], "imh" and "alg6"
+chains x (500 warm-up + 500 kept draws, each the last of 8 iterations) [N-66], "imh" and "alg6"
 8 x (500 + 1000) (alg6: 100 warm-up); NUTS 2 x (500 + 500).
 """
 

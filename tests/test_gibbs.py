@@ -427,9 +427,9 @@ def test_one_component_proposal_is_the_em_fit_in_closed_form(rng):
 
 def test_joint_is_the_default_and_imh_alg6_stay_available():
     """The three kernels through fit_mixture; the default's run (4 adaptation stages of 10,
-    20 kept, thinned by 4) compiles its MH program once, its refits at most twice (J = 1 and
+    20 kept, thinned by 8) compiles its MH program once, its refits at most twice (J = 1 and
     J), its relabelling once, and a second run of the same shapes nothing [N-51]; its kept
-    draws are draws 4, 8, 12, ... of the same run unthinned (one stream, the same block
+    draws are draws 8, 16, 24, ... of the same run unthinned (one stream, the same block
     program) [N-66]."""
     x = bimodal(5)
     programs = (gibbs._mwg_chains, gibbs._refit_jit, gibbs._relabel_jit)
@@ -441,16 +441,16 @@ def test_joint_is_the_default_and_imh_alg6_stay_available():
     assert new[0] <= 1 and new[1] <= 2 and new[2] <= 2, new  # relabel: the fits', the draws'
     fit_mixture(x, 2, method="gibbs", seed=2, **sizes)
     assert [f._cache_size() for f in programs] == after
-    assert fit.info["thin"] == gibbs._MH_KERNELS["joint"]["thin"] == 4
+    assert fit.info["thin"] == gibbs._MH_KERNELS["joint"]["thin"] == 8
     assert gibbs.default_sizes() == (16, 500) and gibbs.default_sizes("alg6") == (8, 1000)
     xj = jnp.asarray(x[:, None])
     bg, _ = em.prepare_background(xj, 2, "uniform")
     prior = default_prior(xj, 2, weights=em.init_weights(xj, None, bg))
     settings = {**gibbs._MH_KERNELS["joint"], "thin": 1}
     _, _, w0_long = gibbs.fit_gibbs_imh(jax.random.key(1, impl="rbg"), xj, prior, num_chains=2,
-                                        num_warmup=50, num_samples=80, background=bg,
+                                        num_warmup=50, num_samples=160, background=bg,
                                         **settings)
-    np.testing.assert_allclose(fit.samples["outlier_weight"], np.asarray(w0_long)[:, 3::4],
+    np.testing.assert_allclose(fit.samples["outlier_weight"], np.asarray(w0_long)[:, 7::8],
                                rtol=1e-12)
     with pytest.raises(ValueError, match="thin"):
         gibbs.fit_gibbs_imh(jax.random.key(1, impl="rbg"), xj, prior, num_chains=2,

@@ -1199,20 +1199,20 @@ _MH_KERNELS = {
             "warmup_stages": 1, "proposal_components": 3, "draws_per_parameter": 50},
     "joint": {"num_moves": 1, "move_w0": True, "num_rw": 0, "symmetric": True,
               "warmup_stages": 4, "proposal_components": 10, "draws_per_parameter": 20,
-              "thin": 4},
+              "thin": 8},
 }
 DEFAULT_NUM_CHAINS = 8
 DEFAULT_NUM_WARMUP = 500
 DEFAULT_NUM_SAMPLES = 1000
 # the default kernel's sizes [N-66]: twice the chains (a proposal fitted to twice the draws),
-# half the kept draws per chain (the same 8000 in all), each the last of 4 iterations
+# half the kept draws per chain (the same 8000 in all), each the last of 8 iterations
 JOINT_NUM_CHAINS = 16
 JOINT_NUM_SAMPLES = 500
 
 
 def default_sizes(kernel: str | None = None) -> tuple[int, int]:
     """``(num_chains, num_samples)`` a Gibbs fit of ``kernel`` (default: the default kernel)
-    uses when they are not given: 16 x 500 kept draws (thinned by 4) for ``"joint"``
+    uses when they are not given: 16 x 500 kept draws (thinned by 8) for ``"joint"``
     [N-66], 8 x 1000 for ``"imh"`` and ``"alg6"``."""
     kernel = DEFAULT_KERNEL if kernel is None else kernel
     if kernel == "joint":
@@ -1315,7 +1315,7 @@ def _warmup_schedule(num_warmup: int, warmup_stages: int) -> tuple[int, int, int
     return w1, stages, length
 
 
-MAX_BLOCKS = 40  # most calls of the one compiled block of MH-within-Gibbs iterations per run
+MAX_BLOCKS = 64  # most calls of the one compiled block of MH-within-Gibbs iterations per run
 
 
 def _block_length(w1: int, stages: int, length: int, num_samples: int) -> int:
@@ -1549,7 +1549,7 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     stage [N-37]) or ``"alg6"`` (Algorithm 6 alone, the thesis's reference, :func:`fit_gibbs`).
     ``info`` gives the move's ``acceptance`` (and ``acceptance_independence``,
     ``acceptance_random_walk``).  Defaults (:func:`default_sizes`): ``"joint"`` 16 chains of
-    ``DEFAULT_NUM_WARMUP = 500`` warm-up and 500 kept draws, each the last of 4 iterations
+    ``DEFAULT_NUM_WARMUP = 500`` warm-up and 500 kept draws, each the last of 8 iterations
     (``info["thin"]``), its final proposal a mixture of 10 t's [N-66]; ``"imh"`` and ``"alg6"``
     ``DEFAULT_NUM_CHAINS = 8`` chains of 500 (alg6: 100) warm-up and ``DEFAULT_NUM_SAMPLES =
     1000`` kept iterations (chains are batched: per chain-sweep the fused sweep is cheaper with
