@@ -129,8 +129,10 @@ def fit_mixture(
         prior: :class:`~toapos.models.mixture.MixturePrior` for gibbs/qb/nuts
             (default :func:`~toapos.models.mixture.default_prior`, [N-24]).
         num_warmup: burn-in draws per chain (gibbs default 500 [N-37], nuts default 500).
-        num_samples: kept draws per chain (gibbs default 1000, nuts default 500).
-        num_chains: chains (default 8 for gibbs, batched in one compiled call; 2 for nuts).
+        num_samples: kept draws per chain (gibbs: 500 for the default kernel, each the last of
+            8 iterations [N-66], 1000 for ``kernel="imh"``/``"alg6"``; nuts default 500).
+        num_chains: chains (gibbs: 16 for the default kernel, 8 for ``"imh"``/``"alg6"``
+            [N-66], batched in one compiled call; 2 for nuts).
         init: EM/QB start: ``"mixed"`` (default: k-means++ and the thesis's random init
             alternately), ``"kmeans++"``, ``"random"`` [A-27]; QB also ``"prior"`` (draws from the
             priors (6.22) [A-18]).  Gibbs: ``"kmeans++"`` (default, one start per chain) or
