@@ -20,6 +20,17 @@ RUN = jax.jit(em.run_em, static_argnames="max_iter")
 ITERS = 40
 
 
+_JITTED = {}
+
+
+def jitted(fn):
+    """``fn`` compiled once per test run: eager JAX compiles every primitive on its own, per
+    new shape, which cost this file most of its time."""
+    if fn not in _JITTED:
+        _JITTED[fn] = jax.jit(fn)
+    return _JITTED[fn]
+
+
 def _gmm_2d(rng, n=600):
     a = rng.multivariate_normal([1.0, 2.0], [[1.0, 0.3], [0.3, 0.5]], n // 2)
     b = rng.multivariate_normal([-2.0, 0.5], [[0.6, -0.2], [-0.2, 0.4]], n - n // 2)
@@ -272,7 +283,7 @@ def test_padded_restarts_never_start_on_padding():
     x = _gmm_1d(np.random.default_rng(3), 200)
     xp = np.r_[x, np.full(100, 1e6)]  # padding far away: a seed there would show
     wp = np.r_[np.ones(200), np.zeros(100)]
-    inits = em._init_batch(jax.random.PRNGKey(0), jnp.asarray(xp)[:, None], 3, 8, "mixed",
+    inits = em.init_batch_jit(jax.random.PRNGKey(0), jnp.asarray(xp)[:, None], 3, 8, "mixed",
                            jnp.asarray(wp))
     assert float(jnp.max(jnp.abs(inits.means))) <= np.max(np.abs(x))
     assert float(jnp.max(inits.covariances)) < 1e3
@@ -301,7 +312,7 @@ def test_fused_1d_step_with_weights_and_background_equals_general(data1d):
     x = jnp.asarray(data1d)[:, None]
     w = jnp.asarray(np.random.default_rng(1).uniform(0.0, 2.0, len(data1d)))
     p0 = _start(data1d, 3, 7)
-    bg = em.default_background(x, w)._replace(weight=jnp.asarray(0.05))
+    bg = jitted(em.default_background)(x, w)._replace(weight=jnp.asarray(0.05))
     a = jax.jit(em.em_update_1d)(p0, x, w, 1e-8, bg)
     b = jax.jit(em.em_update)(p0, x, w, 1e-8, bg)
     for u, v in zip(a[0], b[0], strict=True):
@@ -327,8 +338,8 @@ def test_segment_product_log_likelihood_equals_per_point_logs(data1d):
     x = jnp.asarray(data1d)
     mask = rng.uniform(size=len(data1d)) > 0.2
     p0 = _start(data1d, 3, 7)
-    bg = em.default_background(x)._replace(weight=jnp.asarray(0.05))
-    _, ref_ll = em.e_step(p0, x[:, None], jnp.asarray(mask, float), bg)
+    bg = jitted(em.default_background)(x)._replace(weight=jnp.asarray(0.05))
+    _, ref_ll = jitted(em.e_step)(p0, x[:, None], jnp.asarray(mask, float), bg)
     for chunk in (128, None):  # 7 blocks of 128 rows; one block (800 rows padded to 832)
         for background in (bg, None):
             fast = em.make_stats_1d(x, jnp.asarray(mask), chunk)
@@ -337,7 +348,7 @@ def test_segment_product_log_likelihood_equals_per_point_logs(data1d):
             ss, lls = slow.stats(p0, background)
             np.testing.assert_allclose(sf, ss, rtol=1e-13, atol=1e-12)
             np.testing.assert_allclose(llf, lls, rtol=1e-13)
-            want = em.log_likelihood(p0, x, jnp.asarray(mask, float), background)
+            want = jitted(em.log_likelihood)(p0, x, jnp.asarray(mask, float), background)
             np.testing.assert_allclose(llf, want, rtol=1e-12)
     np.testing.assert_allclose(em.make_stats_1d(x, jnp.asarray(mask)).stats(p0, bg)[1], ref_ll,
                                rtol=1e-12)
@@ -348,7 +359,7 @@ def test_segment_product_log_likelihood_equals_per_point_logs(data1d):
     p32 = jax.tree.map(lambda a: a.astype(jnp.float32), p0)
     b32 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), bg)
     _, ll32 = em.make_stats_1d(x32, None, 256).stats(p32, b32)
-    np.testing.assert_allclose(ll32, em.log_likelihood(p0, x, None, bg), rtol=1e-5)
+    np.testing.assert_allclose(ll32, jitted(em.log_likelihood)(p0, x, None, bg), rtol=1e-5)
 
 
 def test_weighted_fit_mixture_and_bad_weights():
@@ -375,7 +386,8 @@ def test_background_em_matches_numpy_reference(which, k, data1d, data2d):
     x = np.concatenate([x, rng.uniform(-60.0, 60.0, (20,) + x.shape[1:])])  # real outliers
     c = rng.uniform(0.2, 2.0, len(x))
     p0 = _start(x, k, 6)
-    bg = em.default_background(jnp.asarray(x), jnp.asarray(c))._replace(weight=jnp.asarray(0.2))
+    bg = jitted(em.default_background)(jnp.asarray(x), jnp.asarray(c))._replace(
+        weight=jnp.asarray(0.2))
     res = RUN(jnp.asarray(x), p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8,
               weights=jnp.asarray(c), background=bg)
     w, m, cv, w0, lls = em_uniform(x, c, p0.weights, p0.means, p0.covariances, 0.2, bg.low,
@@ -486,7 +498,8 @@ def test_work_queue_equals_vmapped_iterate():
         np.testing.assert_allclose(got.background.weight, want.background.weight, atol=1e-12)
     # general D (here D = 2): the (x, weights) data of em_update
     x2 = jnp.stack([x, 0.5 * x + 0.1], axis=-1)
-    inits2 = jax.vmap(lambda xg, wg: em._init_batch(key, xg, k, r, "kmeans++", wg))(x2, mask)
+    inits2 = jax.jit(jax.vmap(lambda xg, wg: em._init_batch(key, xg, k, r, "kmeans++", wg)))(x2,
+                                                                                      mask)
     want2 = jax.jit(jax.vmap(lambda xg, wg, ps: jax.vmap(lambda p: em.run_em(
         xg, p, max_iter=30, tol=1e-3, reg_covar=1e-6, weights=wg))(ps)))(x2, mask, inits2)
 
@@ -516,16 +529,17 @@ def test_settle_background_takes_the_maximum_over_w0(data1d):
         rng = np.random.default_rng(seed)
         nlos = rng.random(200) < 0.3  # a cell's LOS/NLOS errors [m]
         x = jnp.asarray(np.where(nlos, rng.normal(30.0, 6.0, 200), rng.normal(0.0, 2.0, 200)))
-        bg = em.default_background(x)  # weight 1e-3 (no gross outliers), as EM leaves it
+        bg = jitted(em.default_background)(x)  # weight 1e-3 (no gross outliers), as EM leaves it
         res = RUN(x, p0, max_iter=ITERS, tol=em.THESIS_TOL, reg_covar=1e-8)
-        res = res._replace(background=bg, objective=em.log_likelihood(res.params, x, None, bg))
-        got = em.settle_background(res, x)
-        lls = jax.vmap(lambda w0, res=res, x=x: em.log_likelihood(
+        res = res._replace(background=bg,
+                           objective=jitted(em.log_likelihood)(res.params, x, None, bg))
+        got = jitted(em.settle_background)(res, x)
+        lls = jax.vmap(lambda w0, res=res, x=x: jitted(em.log_likelihood)(
             res.params, x, None, res.background._replace(weight=w0)))(grid)
         if float(got.background.weight) == 0.0:
             drops += 1
             assert int(jnp.argmax(lls)) == 0
-            np.testing.assert_allclose(got.objective, em.log_likelihood(res.params, x),
+            np.testing.assert_allclose(got.objective, jitted(em.log_likelihood)(res.params, x),
                                        rtol=1e-13)
             assert float(got.objective) >= float(res.objective)
         else:
@@ -535,12 +549,12 @@ def test_settle_background_takes_the_maximum_over_w0(data1d):
     p0 = _start(data1d, 3, 7)
     # counter-wrap rows: the background is what explains them; kept as fitted
     wrapped = jnp.concatenate([x, jnp.full((20,), 3.4e5)])
-    bgw = em.default_background(wrapped)
+    bgw = jitted(em.default_background)(wrapped)
     resw = RUN(wrapped, p0, max_iter=ITERS, tol=em.THESIS_TOL, reg_covar=1e-8, background=bgw)
-    same = em.settle_background(resw, wrapped)
+    same = jitted(em.settle_background)(resw, wrapped)
     assert float(same.background.weight) == float(resw.background.weight) > 0.02
     assert float(same.objective) == float(resw.objective)
-    assert em.settle_background(res._replace(background=None), x) is not None
+    assert jitted(em.settle_background)(res._replace(background=None), x) is not None
 
 
 def test_centre_of_the_1d_pass_is_a_sample_median_that_ignores_padding():
@@ -553,7 +567,7 @@ def test_centre_of_the_1d_pass_is_a_sample_median_that_ignores_padding():
         stride = -(-n // em.CENTRE_ROWS)
         sample = np.sort(x[::stride])
         want = sample[(len(sample) - 1) // 2]
-        got = em.centre_1d(jnp.asarray(x), jnp.ones(n))
+        got = jitted(em.centre_1d)(jnp.asarray(x), jnp.ones(n))
         assert float(got) == want and abs(float(got) - 3.0) < 0.5
         padded = np.insert(x, rng.integers(0, n, 50), -9.0)
         mask = np.ones(len(padded), bool)
@@ -580,7 +594,7 @@ def test_host_robust_statistics_equal_the_jitted_ones(d):
             np.testing.assert_array_equal(gross, np.asarray(em.gross_outliers(jnp.asarray(x),
                                                                               wj)))
             host = em._default_background_np(x, gross, w)
-            ref = em.default_background(jnp.asarray(x), wj)
+            ref = jitted(em.default_background)(jnp.asarray(x), wj)
             for a, b in zip(host, ref, strict=True):
                 np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-14)
 
@@ -651,8 +665,8 @@ def test_screened_restarts_continue_the_leader_exactly(data1d, background):
     s iterations (same parameters, objective, iterations and trace), and without it every start
     runs to the end."""
     x = jnp.asarray(data1d)[:, None]
-    bg = em.default_background(x) if background else None
-    inits = em._init_batch(jax.random.PRNGKey(3), x, 3, 6, "mixed")
+    bg = jitted(em.default_background)(x) if background else None
+    inits = em.init_batch_jit(jax.random.PRNGKey(3), x, 3, 6, "mixed")
     tol = em.THESIS_TOL
     full = jax.vmap(lambda p: em.run_em(x, p, max_iter=60, tol=tol, background=bg))(inits)
     for s in (1, 10):  # the first iteration and the default [N-59]
@@ -662,7 +676,7 @@ def test_screened_restarts_continue_the_leader_exactly(data1d, background):
         done = np.asarray(full.num_iterations) < s
         at_s = np.where(done, np.asarray(full.objective), at_s)
         lead = int(np.argmax(at_s))
-        ref = em.settle_background(jax.tree.map(lambda a, lead=lead: a[lead], full), x)
+        ref = jitted(em.settle_background)(jax.tree.map(lambda a, lead=lead: a[lead], full), x)
         assert int(best.num_iterations) == int(ref.num_iterations)
         np.testing.assert_allclose(np.asarray(best.objective_trace),
                                    np.asarray(ref.objective_trace), rtol=1e-12)
