@@ -80,19 +80,3 @@ def _check_png(path, min_pixels=(300, 200)):
 def check_png():
     """:func:`_check_png`: a figure file holds a drawn image (not only: the file exists)."""
     return _check_png
-
-
-# The files whose compilations take longest (a whole-suite count of XLA compilations, 2026-12-24),
-# heaviest first.  `--dist loadfile` hands files to the workers in collection order, so running
-# these first leaves the short files for the end, where a long one would keep one worker busy
-# while the other idles.  Any order is correct; this one only shortens the run.
-HEAVY_FIRST = ("test_gibbs.py", "test_em.py", "test_snapshot.py", "test_network.py",
-               "test_selection.py", "test_track.py", "test_fit_cli.py", "test_nuts.py",
-               "test_locate.py", "test_two_bs.py", "test_quasi_bayes.py", "test_noise.py",
-               "test_nprs.py", "test_nbiot.py", "test_compare_cli.py", "test_calibrate.py",
-               "test_position.py")
-
-
-def pytest_collection_modifyitems(session, config, items):
-    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
