@@ -224,7 +224,7 @@ def test_label_pass_draws_the_conditional_6_17(k, mixture_case):
 
     m = 4000
     u = jax.random.uniform(jax.random.PRNGKey(2), (m, 60), minval=1e-12)
-    freq = np.asarray(jnp.mean(jax.vmap(counts)(u), axis=0))  # (N, K)
+    freq = np.asarray(jnp.mean(jax.jit(jax.vmap(counts))(u), axis=0))  # (N, K); compiled once
     resp = np.asarray(jax.nn.softmax(component_log_probs(pz, z), axis=1))
     assert np.all(np.abs(freq - resp) < 5 * np.sqrt(resp * (1 - resp) / m) + 1e-9)
 
@@ -603,7 +603,8 @@ def test_outlier_weight_conditional_is_the_beta_of_the_labels():
     out = gibbs._Outliers(jnp.asarray(0.0), jnp.asarray(3.0))
     u = jax.random.uniform(jax.random.PRNGKey(4), (20000, gibbs._OUTLIER_UNIFORMS),
                            dtype=jnp.float64, minval=1e-300)
-    draws = jax.vmap(lambda v: gibbs._draw_outlier_weight(v, 12.0, 200, jnp.asarray(0.1), out))(u)
+    draws = jax.jit(jax.vmap(lambda v: gibbs._draw_outlier_weight(v, 12.0, 200, jnp.asarray(0.1),
+                                                                  out)))(u)
     assert stats.kstest(np.asarray(draws), stats.beta(13.0, 3.0 + 188.0).cdf).pvalue > 1e-3
     w = jnp.asarray(0.2)
     prior3 = default_prior(jnp.arange(5.0)[:, None], 3)
