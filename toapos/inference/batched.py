@@ -53,10 +53,6 @@ MIN_BUCKET = 64
 _BATCH_ROWS = 1 << 19
 """Rows (groups x bucket size) per compiled call: bounds the memory of one batch."""
 
-_ORDERS_BUCKET_ROWS = 1 << 16
-"""Data sets up to this many rows are padded to their bucket size by :func:`fit_em_orders`
-(compilation dominates there); larger ones keep their own shape (padding would cost up to 2x)."""
-
 
 MERGE_ROWS = 1 << 17
 """A bucket whose groups would cost at most this many extra padded rows in the next larger
@@ -436,7 +432,7 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
     orders = tuple(int(k) for k in orders)
     t0 = time.perf_counter()
     x = np.asarray(x, dtype=float)
-    n, d = x.shape
+    n = x.shape[0]
     row_tol = em.default_row_tol(tol, row_tol)
     if n >= em.LARGE_ROWS:
         return [check_finite_fit(em.fit_mixture_em(
@@ -447,15 +443,7 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
     num_gross = 0
     for k in sorted(set(orders)):  # the checks of fit_mixture, smallest order first
         _, num_gross = em.prepare_background(x, k, outliers, weights)
-    size = bucket_size(n) if n <= _ORDERS_BUCKET_ROWS else n
-    xp = np.zeros((size, d))
-    xp[:n] = x
-    if weights is None:  # a boolean mask: the 1-D pass's one log per run of points [N-42]
-        wp = np.arange(size) < n
-    else:
-        wp = np.zeros(size)
-        wp[:n] = np.asarray(weights, dtype=float)
-    xj, wj = jnp.asarray(xp), jnp.asarray(wp)
+    xj, wj = em.bucket_padded(jnp.asarray(x), weights)  # fit_mixture's bucket [N-64]
     reg = jnp.asarray(em.host_reg_covar(x, weights) if reg_covar is None else float(reg_covar))
     init = "mixed" if init is None else init
     tol = em.THESIS_TOL if tol is None else float(tol)
@@ -463,7 +451,7 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
         jax.random.PRNGKey(seed), xj, wj, reg, orders=orders,
         num_restarts=4 if num_restarts is None else int(num_restarts), init=init,
         max_iter=100 if max_iter is None else int(max_iter),
-        tol=em.stopping_tol(tol, row_tol, float(np.sum(wp))), outliers=outliers is not None,
+        tol=em.stopping_tol(tol, row_tol, float(jnp.sum(wj))), outliers=outliers is not None,
         screen_iter=screen_iter))
     seconds = (time.perf_counter() - t0) / len(orders)
     fits = []

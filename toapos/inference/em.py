@@ -1374,16 +1374,19 @@ def bucket_padded(x: Array, weights: Array | None) -> tuple[Array, Array]:
     """``(N, D)`` data and weights padded with zero-weight rows to a bucket of rows, so that
     one compiled program of :func:`fit_mixture_em` serves every size of the bucket [N-64].
 
-    Buckets: the next power of two, at least 64 rows, for ``N <= LARGE_ROWS``; above, the data
-    as given.  The weights come back as an array in every case (None becomes a boolean mask,
-    the unit-weight path of the 1-D pass [N-42]), so sizes that fill their bucket exactly
-    share the program of the padded ones.  EM, its starts and its stopping rule are
-    padding-invariant (zero-weight rows add nothing; the random draws of row ``i`` do not depend
-    on the array's length), which is what :func:`toapos.inference.batched.fit_em_orders` and
-    the grouped fits rely on too.
+    Buckets: :func:`toapos.inference.batched.bucket_size` (the next power of two, at least 64
+    rows) for ``N <= LARGE_ROWS``; above, the data as given.  The weights come back as an array
+    in every case (None becomes a boolean mask, the unit-weight path of the 1-D pass [N-42]),
+    so sizes that fill their bucket exactly share the program of the padded ones.  EM, its
+    starts and its stopping rule are padding-invariant (zero-weight rows add nothing; the random
+    draws of row ``i`` do not depend on the array's length);
+    :func:`toapos.inference.batched.fit_em_orders` pads the same way, so each order's fit is
+    ``fit_mixture``'s.
     """
+    from toapos.inference.batched import bucket_size  # (batched builds on this module)
+
     n = x.shape[0]
-    size = max(64, 1 << max(0, n - 1).bit_length()) if n <= LARGE_ROWS else n
+    size = bucket_size(n) if n <= LARGE_ROWS else n
     if weights is None:
         wp = jnp.arange(size) < n
     else:
