@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+from test_gibbs_cli import Stop
 from test_selection import N, bimodal
 
 from toapos.cli import main
@@ -135,10 +136,6 @@ def test_where_bad_row_is_named(tmp_path, capsys):
     assert "row 4" in err and "error_m" in err and len(err.strip().splitlines()) == 1
 
 
-class _Stop(Exception):
-    """Raised by a recorder: the options' wiring is checked, the fit is not run."""
-
-
 def test_weight_column_fits_like_expanded_rows_and_bad_weights(tmp_path, capsys, monkeypatch):
     """--weight-column: a weighted table fits as the expanded one; bad weights exit 2.
 
@@ -170,14 +167,14 @@ def test_weight_column_fits_like_expanded_rows_and_bad_weights(tmp_path, capsys,
 
     def record(*args, **kwargs):
         seen.append((np.asarray(args[0]).ravel(), kwargs))
-        raise _Stop
+        raise Stop
 
     monkeypatch.setattr(mf, "fit_mixture", record)
     monkeypatch.setattr(selection, "select_components", record)
-    with pytest.raises(_Stop):
+    with pytest.raises(Stop):
         main(["fit", str(table), "--columns", "error_m", "--components", "2",
               "--weight-column", "n", "--method", "qb", "--out", str(a), "--quiet"])
-    with pytest.raises(_Stop):
+    with pytest.raises(Stop):
         main(["select", str(table), "--columns", "error_m", "--max-components", "2",
               "--weight-column", "n", "--out", str(tmp_path / "s.json"), "--quiet"])
     kept = counts > 0  # rows of weight zero are dropped before the fit
