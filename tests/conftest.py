@@ -8,6 +8,14 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # the CLI's persistent compilation cache stays off: tests never write to the user's cache
 # (subprocesses inherit this; tests of the cache set their own directory)
 os.environ["TOAPOS_NO_CACHE"] = "1"
+# the tests' programs are compiled without LLVM's optimisation passes: the same XLA programs
+# (HLO), a third less compile CPU, and compilation is most of the suite's time.  The product
+# and the benchmarks keep XLA's defaults (as does a run with its own backend level in
+# XLA_FLAGS).  Set before JAX starts its backend; subprocesses and the Dask test workers
+# inherit it.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_backend_optimization_level=0").strip()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

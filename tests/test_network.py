@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -239,9 +240,20 @@ def test_dask_equals_local(client, cells, tmp_path):
                           large_group_rows=150, outliers=None)
     assert local.records.keys() == dask.records.keys() and local.failed.keys() == dask.failed.keys()
     assert local.records["c004"]["fitted_by"] == "map-reduce EM"  # 200 rows > 150
+    # bitwise equal at XLA's defaults; the suite compiles without LLVM's optimisation passes
+    # (tests/conftest.py), where the buckets' batches round differently in the last bits: a
+    # converged group may then stop one iteration apart (2 vs 3 seen) at the same fit
+    exact = "optimization_level=0" not in os.environ.get("XLA_FLAGS", "")
     for name, rec in local.records.items():
         for field in ("weights", "means", "covariances", "log_likelihood", "num_iterations"):
-            assert dask.records[name][field] == rec[field], (name, field)
+            got = dask.records[name][field]
+            if exact:
+                assert got == rec[field], (name, field)
+            elif field == "num_iterations":
+                assert abs(got - rec[field]) <= 1, (name, got, rec[field])
+            else:
+                np.testing.assert_allclose(got, rec[field], rtol=1e-10, atol=0,
+                                           err_msg=f"{name} {field}")
     with pytest.raises(ValueError, match="without the outlier background"):
         net.fit_groups(d, "cell", num_components=2, large_group_rows=150)
     workers = client.run(lambda: __import__("multiprocessing").current_process().name)
