@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field, replace
-from functools import partial
+from functools import cache, partial
 from pathlib import Path
 
 import jax
@@ -672,10 +672,17 @@ def coverage_prior(model: CoverageModel, net: Network, images: np.ndarray, cell:
                               neighbour_class(net, images, cell, neighbour)], axis=-1)
         flat = key.reshape(-1, 4)
         m_b, c_b = m_b.reshape(-1, 2).copy(), c_b.reshape(-1, 2, 2).copy()
-        for i, k in enumerate(map(tuple, flat.tolist())):
-            hit = model.neighbour.get(k)
-            if hit is not None:
-                m_b[i], c_b[i] = hit
+        known = np.asarray(list(model.neighbour), dtype=flat.dtype).reshape(-1, 4)
+        # one row-unique over the model's classes and the reports: the class of each report
+        _, inv = np.unique(np.concatenate([known, flat]), axis=0, return_inverse=True)
+        inv = inv.ravel()
+        slot = np.full(inv.max() + 1, -1)
+        slot[inv[:len(known)]] = np.arange(len(known))
+        idx = slot[inv[len(known):]]
+        hit = idx >= 0
+        stats = list(model.neighbour.values())
+        m_b[hit] = np.stack([m for m, _ in stats])[idx[hit]]
+        c_b[hit] = np.stack([c for _, c in stats])[idx[hit]]
         m_b, c_b = m_b.reshape(*key.shape[:-1], 2), c_b.reshape(*key.shape[:-1], 2, 2)
     site = np.take_along_axis(images, net.cell_site[cell][..., None, None], axis=-2)[..., 0, :]
     az = np.radians(net.cell_azimuth[cell])
@@ -800,8 +807,6 @@ def static_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True) -> d
         [m] of the cells used at their occasion SINRs, and the distance of the UE from its
         serving cell's site [m] (the fallback's error).
     """
-    from toapos.models.noise import GaussianNoise
-
     net = make_network(config)
     rng = np.random.default_rng([config.seed, 41])
     m_max = max(config.static_cells) - 1
@@ -810,11 +815,7 @@ def static_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True) -> d
     positions = rng.uniform(size=(n_pos, 2)) @ net.wrap
     shadow = rng.normal(0.0, config.shadowing_db, size=(config.runs, len(net.sites)))
     run_of = np.repeat(np.arange(config.runs), config.static_positions_per_run)
-    if ("crlb", m_max) not in _JIT_CACHE:
-        spec_of = _tdoa_spec(m_max)
-        _JIT_CACHE[("crlb", m_max)] = jax.jit(jax.vmap(
-            lambda th, st, rf, mk, cov: crlb_rmse(th, spec_of(st, rf, mk), GaussianNoise(cov))))
-    bound = _JIT_CACHE[("crlb", m_max)]
+    bound = _crlb_batch(m_max)
     sinr, images = cell_sinr(config, net, positions, shadow[run_of])
     rx = _static_receiver(config)
     out = {}
@@ -1314,35 +1315,40 @@ def _gauss_newton_batch(y, st, rf, mk, cov, t0, m_max) -> tuple[np.ndarray, np.n
 
 
 _FIX_CHUNK = 64
-#: compiled programs shared by every call with the same static sizes (the study, its tests)
-_JIT_CACHE: dict = {}
+# the compiled programs below are built once per static setting and shared by every call
+# (the study, its tests)
 
 
+@cache
+def _crlb_batch(m_max: int):
+    """sqrt(tr CRLB) of ``m_max`` TDOA rows [S-11], vmapped over positions."""
+    from toapos.models.noise import GaussianNoise
+
+    spec_of = _tdoa_spec(m_max)
+    return jax.jit(jax.vmap(
+        lambda th, st, rf, mk, cov: crlb_rmse(th, spec_of(st, rf, mk), GaussianNoise(cov))))
+
+
+@cache
 def _snapshot_solver(m_max: int):
-    """Batched damped GN (3.7) on ``m_max`` TDOA rows, compiled once per ``m_max``."""
+    """Batched damped GN (3.7) on ``m_max`` TDOA rows."""
     from toapos.inference.snapshot import damped_gauss_newton
     from toapos.models.noise import GaussianNoise
 
-    if ("gn", m_max) not in _JIT_CACHE:
-        spec_of = _tdoa_spec(m_max)
-        _JIT_CACHE[("gn", m_max)] = jax.jit(jax.vmap(
-            lambda y, st, rf, mk, cov, t0: damped_gauss_newton(y, spec_of(st, rf, mk),
-                                                               GaussianNoise(cov), t0)))
-    return _JIT_CACHE[("gn", m_max)]
+    spec_of = _tdoa_spec(m_max)
+    return jax.jit(jax.vmap(
+        lambda y, st, rf, mk, cov, t0: damped_gauss_newton(y, spec_of(st, rf, mk),
+                                                           GaussianNoise(cov), t0)))
 
 
+@cache
 def _batched_tracker(m_max: int, restart_after: int, start_at_fix: bool):
-    """:func:`track_with_restarts` over runs (vmap) with ``m_max`` RSTD rows, compiled once
-    per static setting."""
-    key = ("track", m_max, restart_after, start_at_fix)
-    if key not in _JIT_CACHE:
-        h = _tdoa_h(_tdoa_spec(m_max))
-        _JIT_CACHE[key] = jax.jit(jax.vmap(
-            partial(track_with_restarts, h=h, restart_after=restart_after,
-                    start_at_fix=start_at_fix),
-            in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None, 0, None, 0, 0, 0, 0, 0, None,
-                     None, None)))
-    return _JIT_CACHE[key]
+    """:func:`track_with_restarts` over runs (vmap) with ``m_max`` RSTD rows."""
+    h = _tdoa_h(_tdoa_spec(m_max))
+    return jax.jit(jax.vmap(
+        partial(track_with_restarts, h=h, restart_after=restart_after, start_at_fix=start_at_fix),
+        in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, None, None, 0, None, 0, 0, 0, 0, 0, None,
+                 None, None)))
 
 
 def dynamic_errors(config: NbiotConfig, tables: dict, *, quiet: bool = True,
