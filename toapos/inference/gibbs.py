@@ -1599,8 +1599,9 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     prior = MixturePrior(*(jnp.asarray(a, xj.dtype) for a in prior))
     # the "rbg" key only seeds the starts and the per-chain SplitMix64 streams
     key = jax.random.key(seed, impl="rbg")
-    info = {}
+    info = {"thin": 1}
     if kernel in _MH_KERNELS and k > 1:
+        info["thin"] = _MH_KERNELS[kernel].get("thin", 1)
         raw, acc, w0 = fit_gibbs_imh(key, xj, prior, num_chains=num_chains,
                                      num_warmup=num_warmup, num_samples=num_samples, init=init,
                                      background=background, **_MH_KERNELS[kernel])
@@ -1636,7 +1637,6 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     info.update({
         "kernel": kernel, "num_chains": num_chains, "num_warmup": num_warmup,
         "num_samples": num_samples,
-        "thin": _MH_KERNELS[kernel].get("thin", 1) if kernel in _MH_KERNELS and k > 1 else 1,
         "point_estimate": how, "max_r_hat": report["r_hat_max"],
         **report, "init": init,
         "prior": {f: np.asarray(getattr(prior, f)).tolist() for f in MixturePrior._fields},
