@@ -1,5 +1,7 @@
 """Gibbs sampler (Algorithm 6): IW draws, prior density, K = 1 conjugate posterior, recovery."""
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -192,19 +194,24 @@ def mixture_case():
 
 def test_feature_coefficients_give_component_log_densities(mixture_case):
     x, prior, params, c, s, _ = mixture_case
-    z = (x - c) / s
-    pz = gibbs._params_to_z(params, c, s)
-    coef = gibbs._coefficients_from_params(pz)
-    logit = np.asarray(coef @ gibbs._features(z)).T  # (N, K)
-    np.testing.assert_allclose(logit, np.asarray(component_log_probs(pz, z)), rtol=1e-10)
-    # the label pass returns log p(z | psi), which is log p(x | psi) + N sum log s
-    phi = gibbs._features(z)
-    for k in (1, 2, 3):
+
+    @partial(jax.jit, static_argnames="k")  # one program per k, not a compile per primitive
+    def run(params, x, c, s, k):
+        z = (x - c) / s
+        pz = gibbs._params_to_z(params, c, s)
+        phi = gibbs._features(z)
+        logit = (gibbs._coefficients_from_params(pz) @ phi).T  # (N, K)
         sub = MixtureParams(pz.weights[:k] / jnp.sum(pz.weights[:k]), pz.means[:k],
                             pz.covariances[:k])
-        _, ll = jax.jit(gibbs._label_pass)(gibbs._coefficients_from_params(sub), phi, phi.sum(1),
-                                           jnp.full((60,), 0.5))
-        assert float(ll) == pytest.approx(float(em.log_likelihood(sub, z)), rel=1e-12)
+        _, ll = gibbs._label_pass(gibbs._coefficients_from_params(sub), phi, phi.sum(1),
+                                  jnp.full((60,), 0.5))
+        return logit, component_log_probs(pz, z), ll, em.log_likelihood(sub, z)
+
+    for k in (1, 2, 3):
+        logit, want, ll, ll_want = run(params, x, c, s, k)
+        np.testing.assert_allclose(logit, want, rtol=1e-10)
+        # the label pass returns log p(z | psi), which is log p(x | psi) + N sum log s
+        assert float(ll) == pytest.approx(float(ll_want), rel=1e-12)
 
 
 @pytest.mark.parametrize("k", [2, 3])
@@ -296,9 +303,6 @@ def test_unconstrained_map_round_trip_and_jacobian(d, rng):
     u -> (pi_1..pi_{K-1}, mu, vech Sigma)."""
     k = 3
     u = jnp.asarray(rng.normal(size=gibbs.num_unconstrained(k, d)) * 0.5)
-    params, chol, log_jac = gibbs.from_unconstrained(u, k, d)
-    np.testing.assert_allclose(gibbs.to_unconstrained(params), u, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(chol @ jnp.swapaxes(chol, -1, -2), params.covariances, rtol=1e-12)
     iu, ju = np.tril_indices(d)
 
     def flat(v):
@@ -306,7 +310,17 @@ def test_unconstrained_map_round_trip_and_jacobian(d, rng):
         return jnp.concatenate([p.weights[:-1], p.means.reshape(-1),
                                 p.covariances[:, iu, ju].reshape(-1)])
 
-    want = np.linalg.slogdet(np.asarray(jax.jacfwd(flat)(u)))[1]
+    @jax.jit  # one program, not an eager compile per primitive (compilation is the cost)
+    def run(v):
+        params, chol, log_jac = gibbs.from_unconstrained(v, k, d)
+        return (params, chol, log_jac, gibbs.to_unconstrained(params),
+                jax.jacfwd(flat)(v))
+
+    params, chol, log_jac, back, jac = run(u)
+    np.testing.assert_allclose(back, u, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(chol) @ np.swapaxes(np.asarray(chol), -1, -2),
+                               params.covariances, rtol=1e-12)
+    want = np.linalg.slogdet(np.asarray(jac))[1]
     assert float(log_jac) == pytest.approx(want, rel=1e-10)
 
 

@@ -1,7 +1,7 @@
 """Snapshot estimators (thesis Sec. 3.1): exact recovery, CRLB efficiency, geometry status,
 robustness."""
 
-from functools import partial
+from functools import cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -433,18 +433,28 @@ def test_solve_batch_gaussian_methods_and_inactive_problems(key, method):
     np.testing.assert_array_equal(np.asarray(got.iterations)[~a], 0)
 
 
-def test_maximum_likelihood_batch_equals_vmapped_multistart(key):
-    """Per-start convergence and the best-start rule = ``vmap(maximum_likelihood)``."""
+_VML = jax.jit(jax.vmap(partial(st.maximum_likelihood, stop=STOP)))
+
+
+@cache
+def _multistart_case():
+    """40 mixture-ML problems of 3 starts each (20 % NLOS links) and ``vmap(maximum_likelihood)``
+    over all three starts: shared by the two multi-start tests (one compile, one run)."""
     n, s = 40, 3
     spec = _spec("toa", pad_to=M)
-    k1, k2, k3 = jax.random.split(key, 3)
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(20261213), 3)  # the `key` fixture's seed
     nlos = jax.random.bernoulli(k1, 0.2, (n, M))
     e = 5.0 * jax.random.normal(k2, (n, M)) + nlos * 100.0 * jax.random.exponential(k3, (n, M))
     y = (mm.predict(TRUTH, spec) + e) * spec.mask
     noise = _bcast(_row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 100.0)), n)
     starts = TRUTH + jax.random.uniform(k1, (n, s, 2), minval=-400.0, maxval=400.0)
     specs = _bcast(spec, n)
-    want = jax.jit(jax.vmap(partial(st.maximum_likelihood, stop=STOP)))(y, specs, noise, starts)
+    return (y, specs, noise, starts), _VML(y, specs, noise, starts)
+
+
+def test_maximum_likelihood_batch_equals_vmapped_multistart():
+    """Per-start convergence and the best-start rule = ``vmap(maximum_likelihood)``."""
+    (y, specs, noise, starts), want = _multistart_case()
     got = jax.jit(partial(st.maximum_likelihood_batch, stop=STOP, tail=8))(
         y, specs, noise, starts)
     np.testing.assert_allclose(got.theta, want.theta, atol=1e-8)
@@ -485,26 +495,17 @@ def test_distinct_starts():
     np.testing.assert_array_equal(st.distinct_starts(starts, 0.1), [True, True, True, True, False])
 
 
-def test_maximum_likelihood_batch_skips_inactive_starts(key):
+def test_maximum_likelihood_batch_skips_inactive_starts():
     """Starts marked inactive are neither solved nor candidates: the result equals the
     multi-start over the active starts alone (brute force: ``vmap(maximum_likelihood)``)."""
-    n, s = 40, 3
-    spec = _spec("toa", pad_to=M)
-    k1, k2, k3 = jax.random.split(key, 3)
-    nlos = jax.random.bernoulli(k1, 0.2, (n, M))
-    e = 5.0 * jax.random.normal(k2, (n, M)) + nlos * 100.0 * jax.random.exponential(k3, (n, M))
-    y = (mm.predict(TRUTH, spec) + e) * spec.mask
-    noise = _bcast(_row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 100.0)), n)
-    starts = TRUTH + jax.random.uniform(k1, (n, s, 2), minval=-400.0, maxval=400.0)
-    specs = _bcast(spec, n)
-    active = jnp.ones((n, s), bool).at[:, 1].set(jnp.arange(n) % 2 == 0)
+    (y, specs, noise, starts), all_three = _multistart_case()
+    n = len(y)
+    active = jnp.ones(starts.shape[:2], bool).at[:, 1].set(jnp.arange(n) % 2 == 0)
     got = jax.jit(partial(st.maximum_likelihood_batch, stop=STOP, tail=8, pool=32))(
         y, specs, noise, starts, active=active)
-    ml = jax.jit(jax.vmap(partial(st.maximum_likelihood, stop=STOP)))
-    odd = ml(y, specs, noise, starts[:, [0, 2]])
+    odd = _VML(y, specs, noise, starts[:, [0, 2]])
     want = jax.tree.map(lambda a, b: jnp.where(
-        (jnp.arange(n) % 2 == 0).reshape((n,) + (1,) * (a.ndim - 1)), a, b),
-        ml(y, specs, noise, starts), odd)
+        (jnp.arange(n) % 2 == 0).reshape((n,) + (1,) * (a.ndim - 1)), a, b), all_three, odd)
     np.testing.assert_allclose(got.theta, want.theta, atol=10 * STOP.step_tol)
     np.testing.assert_allclose(got.cost, want.cost, rtol=1e-9)
     np.testing.assert_array_equal(got.status, want.status)
