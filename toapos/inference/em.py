@@ -496,17 +496,22 @@ class Data1D(NamedTuple):
 
     Attributes:
         yb: ``(B, size)`` the data centred on ``shift`` in blocks (padded rows 0).
-        wb: ``(B, size)`` the weights in blocks (padded rows 0).
-        design: ``(B, size, 3)`` ``[w, w y, w y^2]``.
+        wb: ``(B, size)`` the weights in blocks (padded rows 0); None for data without weights,
+            whose full blocks need no mask [N-73].
+        design: ``(B, size, 3)`` ``[w, w y, w y^2]``; None with ``wb``.
         shift: ``()`` the centre of the data (:func:`centre_1d`) [units] [N-44].
         total: ``()`` ``sum_n w_n``.
+        tail: None, or for data without weights whose size is not a multiple of the block the
+            last rows as one masked block ``(y, w, design)`` of ``(T,)``, ``(T,)``, ``(T, 3)``
+            (T a multiple of 64; padded rows weight 0) [N-73].
     """
 
     yb: Array
-    wb: Array
-    design: Array
+    wb: Array | None
+    design: Array | None
     shift: Array
     total: Array
+    tail: tuple | None = None
 
 
 def unit_weights(weights) -> bool:
@@ -538,8 +543,22 @@ def centre_1d(x: Array, w: Array) -> Array:
     return jnp.sort(sample)[jnp.maximum(used - 1, 0) // 2]
 
 
+def _masked_blocks(y: Array, w: Array, size: int) -> tuple[Array, Array, Array]:
+    """``y`` and ``w`` zero-padded into blocks of ``size`` rows, and their ``[w, w y, w y^2]``."""
+    n = y.shape[0]
+    blocks = max(1, -(-n // size))
+    pad = blocks * size - n
+    yb = jnp.pad(y, (0, pad)).reshape(blocks, size)
+    wb = jnp.pad(w, (0, pad)).reshape(blocks, size)
+    return yb, wb, jnp.stack([wb, wb * yb, wb * yb * yb], axis=-1)  # padded rows all 0
+
+
 def prepare_1d(x: Array, weights: Array | None = None, chunk: int | None = None) -> Data1D:
-    """The arrays of :func:`make_stats_1d`, computed once per data set (pure, vmap-able)."""
+    """The arrays of :func:`make_stats_1d`, computed once per data set (pure, vmap-able).
+
+    Without weights the full blocks of ``chunk`` rows carry no weights and no design (the pass
+    needs neither, [N-73]); the remaining rows form one masked block (:attr:`Data1D.tail`).
+    """
     x = jnp.asarray(x).reshape(-1)
     n = x.shape[0]
     chunk = _chunk(chunk, x.dtype)
@@ -547,19 +566,23 @@ def prepare_1d(x: Array, weights: Array | None = None, chunk: int | None = None)
     total = jnp.sum(w)
     shift = centre_1d(x, w)  # a centre that gross outliers do not move [N-44]
     y = x - shift
-    blocks = max(1, -(-n // chunk))
-    size = chunk if blocks > 1 else -(-n // 64) * 64  # a multiple of 64 rows
-    pad = blocks * size - n
-    yb = jnp.pad(y, (0, pad)).reshape(blocks, size)
-    wb = jnp.pad(w, (0, pad)).reshape(blocks, size)
-    design = jnp.stack([wb, wb * yb, wb * yb * yb], axis=-1)  # (B, size, 3); padded rows all 0
+    if weights is None:
+        full = n // chunk
+        yb = y[: full * chunk].reshape(full, chunk)
+        tail = None
+        if full * chunk < n:
+            rest = n - full * chunk
+            tail = _masked_blocks(y[full * chunk:], w[full * chunk:], -(-rest // 64) * 64)
+            tail = tuple(a[0] for a in tail)
+        return Data1D(yb, None, None, shift, total, tail)
+    size = chunk if n > chunk else -(-n // 64) * 64  # one block: a multiple of 64 rows
+    yb, wb, design = _masked_blocks(y, w, size)
     return Data1D(yb, wb, design, shift, total)
 
 
-def _block_stats_1d(coef, bg, yv, wv, dv, unit: bool):
-    """One block of the fused 1-D pass: ``(S (K [+1], 3), log-likelihood)``."""
-    dtype = yv.dtype
-    size = yv.shape[0]
+def _terms_1d(coef, bg, yv):
+    """The K (+ background) log terms of a block, their largest ``top``, the exponentials of
+    the terms minus ``top`` and their sum ``tot`` in [1, K + 1] (one exp per term and point)."""
     logs = component_log_probs_1d(*coef, yv, unrolled=True)  # K arrays (size,), static K
     if bg is not None:
         log_w0, low, high = bg
@@ -571,6 +594,14 @@ def _block_stats_1d(coef, bg, yv, wv, dv, unit: bool):
     tot = ex[0]
     for e in ex[1:]:
         tot = tot + e
+    return top, ex, tot
+
+
+def _block_stats_1d(coef, bg, yv, wv, dv, unit: bool):
+    """One masked block of the fused 1-D pass: ``(S (K [+1], 3), log-likelihood)``."""
+    dtype = yv.dtype
+    size = yv.shape[0]
+    top, ex, tot = _terms_1d(coef, bg, yv)
     inv = 1.0 / tot
     resp = jnp.stack([e * inv for e in ex])  # (K [+1], size)
     pos = wv > 0
@@ -580,6 +611,19 @@ def _block_stats_1d(coef, bg, yv, wv, dv, unit: bool):
         seg = jnp.prod(jnp.where(pos, tot, 1.0).reshape(-1, run), axis=1)
         return resp @ dv, ll_top + jnp.sum(jnp.log(seg))
     return resp @ dv, ll_top + jnp.sum(jnp.where(pos, wv * jnp.log(tot), 0.0))
+
+
+def _block_stats_unit_1d(coef, bg, yv):
+    """One full block of data without weights: no mask, the design ``[1, y, y^2]`` formed in
+    the block instead of read from memory [N-73]; otherwise :func:`_block_stats_1d`."""
+    size = yv.shape[0]
+    top, ex, tot = _terms_1d(coef, bg, yv)
+    inv = 1.0 / tot
+    resp = jnp.stack([e * inv for e in ex])  # (K [+1], size)
+    design = jnp.stack([jnp.ones_like(yv), yv, yv * yv], axis=-1)  # (size, 3)
+    run = min(segment_length(len(ex), yv.dtype), size & -size)
+    seg = jnp.prod(tot.reshape(-1, run), axis=1)
+    return resp @ design, jnp.sum(top) + jnp.sum(jnp.log(seg))
 
 
 def stats_1d(data: Data1D, params: MixtureParams, background: UniformBackground | None = None,
@@ -601,9 +645,19 @@ def stats_1d(data: Data1D, params: MixtureParams, background: UniformBackground 
         bg = (jnp.log(background.weight) - jnp.log(width), background.low - shift,
               background.high - shift)
     coef = (log_w, params.means[:, 0] - shift, params.covariances[:, 0, 0])
-    s, lls = lax.map(lambda a: _block_stats_1d(coef, bg, a[0], a[1], a[2], unit),
-                     (data.yb, data.wb, data.design))
-    return jnp.sum(s, axis=0), jnp.sum(lls)
+    rows = params.weights.shape[0] + (bg is not None)
+    s, ll = jnp.zeros((rows, 3), dtype), jnp.zeros((), dtype)
+    if data.wb is not None:
+        sb, lls = lax.map(lambda a: _block_stats_1d(coef, bg, a[0], a[1], a[2], unit),
+                          (data.yb, data.wb, data.design))
+        s, ll = jnp.sum(sb, axis=0), jnp.sum(lls)
+    elif data.yb.shape[0] > 0:  # no weights: unmasked full blocks [N-73]
+        sb, lls = lax.map(lambda yv: _block_stats_unit_1d(coef, bg, yv), data.yb)
+        s, ll = jnp.sum(sb, axis=0), jnp.sum(lls)
+    if data.tail is not None:  # the rows after the full blocks, one masked block
+        st, llt = _block_stats_1d(coef, bg, *data.tail, True)
+        s, ll = s + st, ll + llt
+    return s, ll
 
 
 class Stats1D(NamedTuple):
