@@ -2,15 +2,20 @@
 
 Compares, on the same data, from the same start, in the same process:
 
-* toapos EM (jitted, fused 1-D step: one blocked pass per iteration accumulating the sufficient
-  statistics), float64 and float32 (compile time reported apart from run time);
+* toapos EM (compiled as the fitters compile it, ``em.em_jit`` [N-74]; the fused 1-D step: one
+  blocked pass per iteration accumulating the sufficient statistics), float64 and float32
+  (compile time reported apart from run time);
 * scikit-learn ``GaussianMixture(max_iter=100, tol=0, n_init=1)`` with the same initial weights,
   means and precisions;
 * a plain NumPy EM (``tests/reference/numpy_em.py::em_1d``).
 
-Reports wall times and the ratios sklearn / toapos and NumPy / toapos (targets: >= 10x and >= 2x),
-and the largest parameter difference between the implementations (they compute the same
-iterates; float32 is checked against float64).
+* the exponential floor: 3 exps per point per iteration (with the squares and the sums), the
+  same 100 iterations in one compiled loop (:func:`_exp_floor`).
+
+Reports wall times and the ratios sklearn / toapos and NumPy / toapos (issue 12 item 1: >= 25x;
+>= 2x), toapos / the floor (target ~3x), CPU times (all threads), and the largest parameter
+difference between the implementations (they compute the same iterates; float32 is checked
+against float64).
 
 Converged fits (issue 12 item 1's second target): ``toapos.fit_mixture(x, 3)`` at its defaults
 (4 restarts, k-means++ and random starts alternately, tol exp(-6) on the log-likelihood, at
@@ -69,15 +74,19 @@ def main(quick: bool = False) -> dict:
         xj = jnp.asarray(x, dtype)
         p0 = MixtureParams(jnp.asarray(w0, dtype), jnp.asarray(mu0[:, None], dtype),
                            jnp.asarray(var0[:, None, None], dtype))
-        f = jax.jit(lambda xx, p: em.run_em(xx, p, max_iter=NUM_ITER, tol=-jnp.inf,
-                                            reg_covar=reg))
+        f = em.em_jit(lambda xx, p: em.run_em(xx, p, max_iter=NUM_ITER, tol=-jnp.inf,
+                                              reg_covar=reg))  # the fitters' build [N-74]
         t = timed(f, xj, p0, repeats=2)
+        c0 = time.process_time()  # one more call: CPU time of all threads
+        jax.block_until_ready(f(xj, p0))
+        t["cpu_s"] = time.process_time() - c0
         res = t["result"]
         assert int(res.num_iterations) == NUM_ITER
         return t, res
 
     t64, r64 = run(jnp.float64)
     t32, r32 = run(jnp.float32)
+    floor = _exp_floor(jnp.asarray(x), em.em_jit)
     mu64 = np.asarray(r64.params.means).ravel()
     var64 = np.asarray(r64.params.covariances).ravel()
 
@@ -108,6 +117,11 @@ def main(quick: bool = False) -> dict:
         "ratio_numpy_over_toapos_f64": numpy_s / t64["run_s"],
         "ratio_sklearn_over_toapos_f32": sklearn_s / t32["run_s"],
         "ratio_numpy_over_toapos_f32": numpy_s / t32["run_s"],
+        "exp_floor_s": floor["run_s"],
+        "exp_floor_cpu_s": floor["cpu_s"],
+        "toapos_f64_cpu_s": t64["cpu_s"],
+        "ratio_toapos_f64_over_exp_floor": t64["run_s"] / floor["run_s"],
+        "ratio_toapos_f32_over_exp_floor": t32["run_s"] / floor["run_s"],
         "max_abs_mean_diff_vs_sklearn_m": float(np.max(np.abs(mu64 - gm.means_.ravel()))),
         "max_abs_mean_diff_vs_numpy_m": float(np.max(np.abs(mu64 - mun))),
         "max_rel_var_diff_vs_numpy": float(np.max(np.abs(var64 / varn - 1))),
@@ -115,13 +129,36 @@ def main(quick: bool = False) -> dict:
             np.asarray(r32.params.means, np.float64).ravel() - mu64))),
         "max_rel_var_diff_f32_vs_f64": float(np.max(np.abs(
             np.asarray(r32.params.covariances, np.float64).ravel() / var64 - 1))),
-        "targets": {"sklearn_ratio": 10.0, "numpy_ratio": 2.0},
+        "targets": {"sklearn_ratio": 25.0, "numpy_ratio": 2.0, "exp_floor_ratio": 3.0},
         "note": "run_s = best of 2 calls after the compiling first call; the fused 1-D step "
                 "makes one blocked pass per iteration (toapos.inference.em.make_em_step_1d)",
     })
     results["converged"] = _converged(x)
     write_result("bench_em", results)
     return results
+
+
+def _exp_floor(x, jit) -> dict:
+    """The exponential floor of one run: 3 exps per point per iteration (with the squares and
+    the sums of their results), ``NUM_ITER`` iterations in one compiled loop, best of 3."""
+    import jax
+    import jax.numpy as jnp
+    from jax import lax
+
+    def loop(x):
+        def body(_, acc):
+            y = x + acc * 1e-300  # depends on the last iteration: no hoisting
+            return acc + sum(jnp.sum(jnp.exp(-c * y * y)) for c in (0.5, 0.125, 0.02))
+        return lax.fori_loop(0, NUM_ITER, body, jnp.zeros((), x.dtype))
+
+    f = jit(loop)
+    jax.block_until_ready(f(x))
+    best = (np.inf, np.inf)
+    for _ in range(3):
+        c0, t0 = time.process_time(), time.perf_counter()
+        jax.block_until_ready(f(x))
+        best = min(best, (time.perf_counter() - t0, time.process_time() - c0))
+    return {"run_s": best[0], "cpu_s": best[1]}
 
 
 def _converged(x: np.ndarray) -> dict:

@@ -100,6 +100,7 @@ from toapos.models.noise import (
 
 __all__ = [
     "EMResult",
+    "EM_COMPILER_OPTIONS",
     "GROSS_OUTLIER_SDS",
     "OUTLIER_MODELS",
     "LARGE_ROWS",
@@ -118,6 +119,7 @@ __all__ = [
     "em_step",
     "em_step_1d",
     "em_update",
+    "em_jit",
     "em_update_1d",
     "fit_em",
     "fit_mixture_em",
@@ -1231,7 +1233,19 @@ def join_screened(first: EMResult, rest: EMResult, max_iter: int) -> EMResult:
 # Host-side convenience (behind toapos.fit_mixture)
 # ----------------------------------------------------------------------------------------------
 
-_fit_em_jit = jax.jit(
+EM_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+"""XLA options of the compiled EM programs (:func:`em_jit`) [N-74]: LLVM vectorises the
+fused pass's loops with the CPU's 512-bit registers where it has them (AVX-512; XLA's default
+prefers 256 bits).  CPUs without them, and other backends, compile as by default."""
+
+
+def em_jit(fn, **kwargs):
+    """``jax.jit(fn, **kwargs)`` compiled with :data:`EM_COMPILER_OPTIONS` [N-74]: the jit of
+    the host fitters' EM programs, for callers that compile EM (e.g. ``run_em``) themselves."""
+    return jax.jit(fn, compiler_options=EM_COMPILER_OPTIONS, **kwargs)
+
+
+_fit_em_jit = em_jit(
     fit_em, static_argnames=("num_components", "num_restarts", "init", "max_iter",
                              "screen_iter")
 )
@@ -1421,7 +1435,7 @@ def continue_em(x: Array, params: MixtureParams, background: UniformBackground |
                                     weights=weights, background=background), x, weights)
 
 
-_continue_em_jit = jax.jit(continue_em, static_argnames=("max_iter",))
+_continue_em_jit = em_jit(continue_em, static_argnames=("max_iter",))
 
 
 def bucket_padded(x: Array, weights: Array | None) -> tuple[Array, Array]:
