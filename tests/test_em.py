@@ -362,6 +362,46 @@ def test_segment_product_log_likelihood_equals_per_point_logs(data1d):
     np.testing.assert_allclose(ll32, jitted(em.log_likelihood)(p0, x, None, bg), rtol=1e-5)
 
 
+def test_unweighted_pass_unmasked_blocks_and_tail_equal_the_general_e_step(data1d):
+    """Data without weights run their full blocks unmasked and the rest as one masked block
+    [N-73]: with no rest (800 = 25 x 32 rows), a rest (7 x 112 rows + 16), only the rest (one
+    block of 832 > 800 rows), with and without a background, the statistics and the
+    log-likelihood equal the general E-step's responsibilities summed in NumPy (an independent
+    implementation) and the boolean-mask pass."""
+    x = jnp.asarray(data1d)
+    p0 = _start(data1d, 3, 7)
+    bg = jitted(em.default_background)(x)._replace(weight=jnp.asarray(0.05))
+    stats = jax.jit(lambda d, p, b: em.stats_1d(d, p, b, True))
+    for chunk, full, tail, background in ((32, 25, None, bg), (112, 7, 64, bg),
+                                          (None, 0, 832, bg), (112, 7, 64, None)):
+        data = em.prepare_1d(x, None, chunk)
+        assert data.wb is None and data.yb.shape[0] == full
+        assert (data.tail is None) if tail is None else data.tail[0].shape == (tail,)
+        s, ll = stats(data, p0, background)
+        log_resp, want_ll = jitted(em.e_step)(p0, x[:, None], None, background)
+        y = np.asarray(x) - float(data.shift)
+        r = np.exp(np.asarray(log_resp))
+        want = np.stack([r.sum(0), r.T @ y, r.T @ y**2], axis=1)
+        np.testing.assert_allclose(s, want, rtol=1e-11, atol=1e-9)
+        np.testing.assert_allclose(ll, want_ll, rtol=1e-13)
+    masked = stats(em.prepare_1d(x, jnp.ones(len(x), bool), 112), p0, None)
+    np.testing.assert_allclose(s, masked[0], rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(ll, masked[1], rtol=1e-14)
+
+
+def test_em_jit_build_equals_the_default_build(data1d):
+    """The fitters' build (:func:`em.em_jit`, 512-bit vectors [N-74]) runs the same iterations
+    as XLA's default build, to round-off."""
+    x = jnp.asarray(data1d)
+    p0 = _start(data1d, 3, 5)
+    a = em.em_jit(em.run_em, static_argnames="max_iter")(x, p0, max_iter=ITERS, tol=-jnp.inf,
+                                                         reg_covar=1e-8)
+    b = RUN(x, p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8)
+    for u, v in zip(a.params, b.params, strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(a.objective_trace, b.objective_trace, rtol=1e-12)
+
+
 def test_weighted_fit_mixture_and_bad_weights():
     x = _gmm_1d(np.random.default_rng(6), 200)
     counts = np.random.default_rng(7).integers(0, 3, 200)
