@@ -52,8 +52,10 @@ leading axis of ``x``, ``weights`` (and ``background``, ``params0``)::
 One-dimensional data use a fused specialisation (:func:`make_em_update_1d`): one blocked pass
 over the data per iteration accumulating only the sufficient statistics ``sum r, sum r x,
 sum r x^2`` per component, scalar variances, no Cholesky, no ``(N, K)`` responsibility matrix
-kept, the log-likelihood of 0/1 weights as one log per 256 points [N-42].  It computes the same
-iteration as ``e_step`` + ``m_step`` (tested to round-off).
+kept, the log-likelihood of 0/1 weights as one log per 256 points [N-42]; data without weights
+run their full blocks unmasked [N-73].  It computes the same iteration as ``e_step`` +
+``m_step`` (tested to round-off).  The host fitters compile their programs with
+:func:`em_jit` (512-bit vectors where the CPU has them, [N-74]).
 
 Stopping rule (thesis Sec. 6.2.1): stop after iteration j when ``l_j - l_{j-1} < tol`` (the signed
 increase, not its absolute value) with ``tol = exp(-6)`` as printed [A-28], or after ``max_iter``
