@@ -152,6 +152,44 @@ def test_mapreduce_em_equals_single_process_em(rng):
         assert abs(ll[r] - float(ref.objective)) < 1e-10 * abs(ll[r])
 
 
+def test_chunk_buckets():
+    assert [batching.chunk_bucket(n) for n in (1, 64, 100, 65_536)] == [64, 64, 128, 65_536]
+    # above 2^16 rows: multiples of 1/8 of the power of two, at most 12.5 % padding [N-70]
+    assert [batching.chunk_bucket(n) for n in (65_537, 73_728, 73_729, 10**6)] == [
+        73_728, 73_728, 81_920, 1_048_576]
+    for n in np.random.default_rng(2).integers(65_537, 10**7, 50):
+        b = batching.chunk_bucket(int(n))
+        assert n <= b <= 1.125 * n
+
+
+def test_chunk_statistics_padded_equal_the_exact_shape_and_compile_once(rng):
+    """Chunks of 100 and 120 rows padded to their 128-row bucket give the statistics of the
+    unpadded chunks (computed in NumPy from the mixture's densities, to 1e-12) and share one
+    compiled program [N-70]."""
+    from scipy.stats import norm
+
+    params0 = jax.vmap(lambda k: em.init_kmeans_plus_plus(k, jnp.asarray(rng.normal(
+        0, 5, (200, 1))), 2))(jax.random.split(jax.random.PRNGKey(1), 3))
+    w, m, c = (np.asarray(a) for a in params0)
+    shift = np.array([0.7])
+    before = batching.chunk_statistics._cache_size()
+    for n in (100, 120):
+        x = np.concatenate([rng.normal(0, 2, n - n // 3), rng.normal(20, 6, n // 3)])[:, None]
+        got = net._chunk_stats(x, w, m, c, shift, True)
+        # oracle: responsibilities from scipy's normal densities, the sums of 6.9-6.10
+        dens = w[:, None, :] * norm.pdf(x[None, :, 0, None], m[:, None, :, 0],
+                                        np.sqrt(c[:, None, :, 0, 0]))  # (R, n, K)
+        r = dens / dens.sum(axis=2, keepdims=True)
+        y = x[:, 0] - shift[0]
+        np.testing.assert_allclose(got[0], r.sum(axis=1), rtol=1e-12)
+        np.testing.assert_allclose(got[1][..., 0], np.einsum("rnk,n->rk", r, y), rtol=1e-12,
+                                   atol=1e-12)
+        np.testing.assert_allclose(got[2][..., 0, 0], np.einsum("rnk,n->rk", r, y * y),
+                                   rtol=1e-12)
+        np.testing.assert_allclose(got[3], np.log(dens.sum(axis=2)).sum(axis=1), rtol=1e-12)
+    assert batching.chunk_statistics._cache_size() - before == 1
+
+
 def test_fit_groups_local_reports_small_groups(cells, tmp_path):
     d = tmp_path / "cells"
     d.mkdir()

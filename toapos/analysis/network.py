@@ -196,15 +196,17 @@ def _fit_many(names: list[str], groups: list[np.ndarray], options: dict, x64: bo
 def _chunk_stats(x: np.ndarray, weights, means, covs, shift, x64: bool):
     """Sufficient statistics of one chunk for R parameter sets (6.9-6.10): NumPy arrays
     ``s0 (R, K)``, ``s1 (R, K, D)``, ``s2 (R, K, D, D)`` (of the data minus ``shift``) and the
-    log-likelihood ``(R,)`` of the chunk under each set."""
+    log-likelihood ``(R,)`` of the chunk under each set.  The chunk is padded to its bucket
+    (:func:`toapos.inference.batched.chunk_bucket`) with zero-weight rows [N-70]."""
     _use_x64(x64)
     import jax.numpy as jnp
 
-    from toapos.inference.batched import chunk_statistics
+    from toapos.inference.batched import chunk_statistics, padded_chunk
 
-    shift = jnp.asarray(shift)
-    out = chunk_statistics(jnp.asarray(x) - shift, shift, jnp.asarray(weights),
-                           jnp.asarray(means), jnp.asarray(covs))
+    shift = np.asarray(shift, dtype=x.dtype)
+    y, mask = padded_chunk(x - shift)  # one program per chunk bucket, not per size [N-70]
+    out = chunk_statistics(jnp.asarray(y), jnp.asarray(shift), jnp.asarray(weights),
+                           jnp.asarray(means), jnp.asarray(covs), jnp.asarray(mask))
     return tuple(np.asarray(a) for a in out)
 
 

@@ -43,9 +43,10 @@ from jax import Array
 from toapos.inference import em
 from toapos.inference.fit_result import num_distinct_rows, validate_data
 
-__all__ = ["MERGE_ROWS", "MIN_BUCKET", "POOL_ROWS", "batch_count", "bucket_size",
-           "chunk_statistics", "fit_em_batch", "fit_em_groups", "merge_buckets",
-           "fit_em_orders", "fit_em_orders_batch", "pool_slots"]
+__all__ = ["CHUNK_FINE_ROWS", "MERGE_ROWS", "MIN_BUCKET", "POOL_ROWS", "batch_count",
+           "bucket_size", "chunk_bucket", "chunk_statistics", "fit_em_batch", "fit_em_groups",
+           "fit_em_orders", "fit_em_orders_batch", "merge_buckets", "padded_chunk",
+           "pool_slots"]
 
 MIN_BUCKET = 64
 """Smallest padded group size [rows]."""
@@ -470,27 +471,61 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
     return fits
 
 
+CHUNK_FINE_ROWS = 1 << 16
+"""Chunks of at most this many rows are padded to a power of two (:func:`chunk_bucket`)."""
+
+
+def chunk_bucket(n: int) -> int:
+    """Padded size of a map-reduce chunk of ``n`` rows [N-70]: the next power of two (at least
+    :data:`MIN_BUCKET`) up to :data:`CHUNK_FINE_ROWS` rows; above, ``n`` rounded up to a multiple
+    of 1/8 of its power of two (8 sizes per octave, at most 12.5 % padding)."""
+    n = int(n)
+    if n <= CHUNK_FINE_ROWS:
+        return bucket_size(n)
+    step = 1 << (max(0, n - 1).bit_length() - 4)
+    return -(-n // step) * step
+
+
+def padded_chunk(y: np.ndarray, size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(size, D)`` rows (zeros after the ``n`` real ones) and the ``(size,)`` boolean mask of
+    the real rows: a chunk at its :func:`chunk_bucket` size (default) for
+    :func:`chunk_statistics` [N-70]."""
+    n = y.shape[0]
+    size = chunk_bucket(n) if size is None else int(size)
+    out = np.zeros((size,) + y.shape[1:], dtype=y.dtype)
+    out[:n] = y
+    return out, np.arange(size) < n
+
+
 @jax.jit
-def chunk_statistics(y: Array, shift: Array, weights: Array, means: Array, covs: Array):
+def chunk_statistics(y: Array, shift: Array, weights: Array, means: Array, covs: Array,
+                     mask: Array | None = None):
     """E-step sufficient statistics of one chunk for R parameter sets (6.9-6.10).
 
-    One compiled program per chunk shape (the map-reduce EM calls it every iteration on every
-    chunk).
+    One compiled program per chunk shape; the map-reduce EM calls it every iteration on every
+    chunk, each padded to its :func:`chunk_bucket` (:func:`padded_chunk`, zero-weight rows
+    through ``mask``), so a worker compiles once per bucket, not once per partition size [N-70].
 
     Args:
-        y: ``(n, D)`` the chunk's data minus ``shift``.
+        y: ``(n, D)`` the chunk's data minus ``shift`` (padding rows: any finite value).
         shift: ``(D,)`` the centring (e.g. the data mean), so the sums do not cancel.
         weights, means, covs: ``(R, K)``, ``(R, K, D)``, ``(R, K, D, D)`` parameter sets (means
             not shifted).
+        mask: ``(n,)`` True for a real row, False for padding (None: every row is real); a
+            padding row adds nothing to any statistic or to the log-likelihood.
 
     Returns:
         ``(s0 (R, K), s1 (R, K, D), s2 (R, K, D, D), log_likelihood (R,))`` of the centred data.
     """
     from toapos.models.noise import MixtureParams
 
+    row_w = None if mask is None else jnp.asarray(mask).astype(y.dtype)
+
     def one(w, m, c):
-        log_resp, ll = em.e_step(MixtureParams(w, m - shift, c), y)
+        log_resp, ll = em.e_step(MixtureParams(w, m - shift, c), y, row_w)
         r = jnp.exp(log_resp)
+        if row_w is not None:
+            r = r * row_w[:, None]
         return (jnp.sum(r, axis=0), r.T @ y, jnp.einsum("nk,ni,nj->kij", r, y, y), ll)
 
     return jax.vmap(one)(weights, means, covs)
