@@ -10,6 +10,9 @@
   two-component LOS/NLOS mixture, as the per-cell error models of a network look;
 * :func:`network_partitions` -- the same per-cell errors written as Parquet partitions one at a
   time (never all in memory), for logs far larger than memory;
+* :func:`network_log` -- a network-scale error log for the scale benchmark: cells of uneven
+  sizes (log-normal), each with its own LOS/NLOS mixture and a share of gross outliers, written
+  as time-ordered Parquet partitions one at a time (:func:`network_log_truth` gives the truth);
 * :func:`pentagon_snapshots` -- 5-station TOA snapshots inside a 700-m pentagon with NLOS links
   (the positioning and self-calibration benchmarks and their tests).
 
@@ -157,6 +160,73 @@ def network_partitions(out: Path, num_rows: int, rows_per_partition: int, *,
         frame.to_parquet(path, index=False)
         paths.append(path)
     return paths
+
+
+def network_log_truth(num_cells: int, num_rows: int, seed: int = 0,
+                      size_sigma: float = 1.0, max_share: float = 12.0) -> pd.DataFrame:
+    """The per-cell truth of :func:`network_log`: one row per cell (``cell``, expected rows
+    ``rows``, LOS ``mu0, s0``, NLOS ``mu1, s1``, the NLOS share ``w1`` of the inliers and the
+    gross-outlier share ``p_out``).
+
+    Cell sizes: ``num_rows`` times shares proportional to log-normal draws (sd ``size_sigma``),
+    each at most ``max_share`` times the mean share and at least 1/100 of it (a few busy
+    cells, many quiet ones)."""
+    params = cell_params(num_cells, seed)
+    rng = np.random.default_rng([seed, 11])
+    share = np.exp(size_sigma * rng.standard_normal(num_cells))
+    share = np.clip(share / share.mean(), 0.01, max_share)
+    share /= share.sum()
+    return pd.DataFrame({"cell": [f"cell-{c:06d}" for c in range(num_cells)],
+                         "rows": num_rows * share, **params,
+                         "p_out": rng.uniform(0.0, 0.01, num_cells)})
+
+
+OUTLIER_RANGE_M = (-1000.0, 3000.0)
+"""Gross outliers of :func:`network_log`: uniform over this range [m]."""
+
+
+def network_log(out: Path, num_rows: int, rows_per_partition: int, *, num_cells: int = 20_000,
+                seed: int = 0) -> tuple[list[Path], pd.DataFrame]:
+    """Write a network's error log of ``num_rows`` rows as Parquet partitions, one at a time.
+
+    Partition p (a stretch of time) holds ``rows_per_partition`` rows (the last one the rest),
+    their cells drawn from the cells' shares (:func:`network_log_truth`), in a random order;
+    a row is a gross outlier (uniform over :data:`OUTLIER_RANGE_M`) with its cell's ``p_out``,
+    else NLOS ``N(mu1, s1^2)`` with probability ``w1`` or LOS ``N(mu0, s0^2)``.  Columns:
+    ``cell`` (dictionary-encoded), ``kind`` (``toa``), ``error_m``.  Never more than one
+    partition in memory; every partition from its own seed ``[seed, 13, p]``.
+
+    Returns:
+        ``(paths, truth)``.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    truth = network_log_truth(num_cells, num_rows, seed)
+    share = truth["rows"].to_numpy() / num_rows
+    names = pd.Categorical(truth["cell"])
+    cols = {k: truth[k].to_numpy() for k in ("mu0", "s0", "mu1", "s1", "w1", "p_out")}
+    lo, hi = OUTLIER_RANGE_M
+    paths = []
+    num_parts = -(-num_rows // rows_per_partition)
+    for p in range(num_parts):
+        n = min(rows_per_partition, num_rows - p * rows_per_partition)
+        rng = np.random.default_rng([seed, 13, p])
+        cell = rng.choice(num_cells, size=n, p=share)
+        u = rng.random(n)
+        z = rng.standard_normal(n)
+        out_row = u < cols["p_out"][cell]
+        nlos = rng.random(n) < cols["w1"][cell]
+        err = np.where(nlos, cols["mu1"][cell] + cols["s1"][cell] * z,
+                       cols["mu0"][cell] + cols["s0"][cell] * z)
+        err = np.where(out_row, rng.uniform(lo, hi, n), err)
+        frame = pd.DataFrame({"cell": pd.Categorical.from_codes(cell, dtype=names.dtype),
+                              "kind": pd.Categorical.from_codes(np.zeros(n, dtype=np.int8),
+                                                                ["toa"]),
+                              "error_m": err})
+        path = out / f"part-{p:05d}.parquet"
+        frame.to_parquet(path, index=False)
+        paths.append(path)
+        del frame, cell, u, z, out_row, nlos, err
+    return paths, truth
 
 
 #: Station ids of :func:`pentagon_stations`.

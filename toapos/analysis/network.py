@@ -46,7 +46,6 @@ import math
 import os
 import time
 import warnings
-import zlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -60,7 +59,6 @@ from toapos.io import (
     ValuesPart,
     combine_value_parts,
     frame_values_part,
-    group_codes,
     read_values_part,
     table_files,
 )
@@ -127,7 +125,8 @@ _BATCHED = {"num_components", "method", "seed", "num_restarts", "init", "max_ite
             "reg_covar", "outliers"}
 
 
-def _batched_records(groups: list[np.ndarray], options: dict, tick) -> list[dict]:
+def _batched_records(groups: list[np.ndarray], options: dict, tick,
+                     bucket: int | None = None) -> list[dict]:
     """fit.json records of many groups by :func:`toapos.inference.batched.fit_em_groups`, the
     same fields (and the same collapsed-component warning) as :func:`_fit_one`."""
     from toapos.inference.batched import fit_em_groups
@@ -136,7 +135,8 @@ def _batched_records(groups: list[np.ndarray], options: dict, tick) -> list[dict
     kw = {k: options.get(k) for k in ("num_restarts", "init", "max_iter", "tol", "reg_covar")}
     outliers = options.get("outliers", "uniform")
     fits = fit_em_groups(groups, options["num_components"], seed=options.get("seed", 0),
-                         outliers=outliers, tick=tick, **kw)
+                         outliers=outliers, tick=tick, **kw,
+                         **({} if bucket is None else {"bucket": bucket[0], "batch": bucket[1]}))
     out = []
     for x, fit in zip(groups, fits, strict=True):
         n = int(len(x))
@@ -175,11 +175,13 @@ def _json_floats(a):
 
 
 def _fit_many(names: list[str], groups: list[np.ndarray], options: dict, x64: bool,
-              tick: Callable[[int], None] | None = None) -> dict[str, dict]:
-    """Records of many groups: EM batched by bucket size, the other methods one by one."""
+              tick: Callable[[int], None] | None = None,
+              bucket: int | None = None) -> dict[str, dict]:
+    """Records of many groups: EM batched by bucket size (``bucket``: the padded size of
+    every group and the groups per call, :func:`plan_tasks`), the other methods one by one."""
     _use_x64(x64)
     if options["method"] == "em" and set(options) <= _BATCHED:
-        return dict(zip(names, _batched_records(groups, options, tick), strict=True))
+        return dict(zip(names, _batched_records(groups, options, tick, bucket), strict=True))
     out = {}
     for name, x in zip(names, groups, strict=True):
         out[name] = _fit_one(x, options)
@@ -358,7 +360,7 @@ def dask_client(client=None, *, workers: int | None = None,
     if workers is not None and workers < 1:
         raise InputError(f"--workers: expected a positive integer, found {workers}")
     n = workers or os.cpu_count() or 1
-    env = {"JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")}
+    env = {"JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu"), **_cache_env()}
     with dask.config.set({"distributed.worker.multiprocessing-method": "spawn",
                           "distributed.worker.daemon": False}):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
@@ -370,57 +372,181 @@ def dask_client(client=None, *, workers: int | None = None,
         cluster.close()
 
 
-def _bucket_of(names: np.ndarray, num_buckets: int) -> np.ndarray:
-    """Stable bucket of each group name (CRC-32, the same in every process)."""
-    codes, distinct = pd.factorize(names)
-    per = np.array([zlib.crc32(str(v).encode("utf-8")) % num_buckets for v in distinct],
-                   dtype=np.int64)
-    return per[codes] if len(codes) else np.zeros(0, dtype=np.int64)
+def _cache_env() -> dict[str, str]:
+    """This process's JAX persistent compilation cache settings as environment variables, so
+    the workers of a ``LocalCluster`` started here read and write the same cache (and load a
+    program another worker compiled, [N-71]); empty when no cache is configured."""
+    import sys
+
+    if "jax" not in sys.modules:
+        return {}
+    import jax
+
+    path = jax.config.jax_compilation_cache_dir
+    if not path:
+        return {}
+    return {"JAX_COMPILATION_CACHE_DIR": str(path),
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS":
+                str(jax.config.jax_persistent_cache_min_compile_time_secs),
+            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES":
+                str(jax.config.jax_persistent_cache_min_entry_size_bytes)}
 
 
-def _split(part: ValuesPart, num_buckets: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The rows of a partition by bucket: ``[(names, values)] * num_buckets`` (file order kept)."""
+class CompactPart(NamedTuple):
+    """One partition as the Dask workers keep it: the group names once, a code per row.
+
+    Fields:
+        light: the partition's :class:`~toapos.io.ValuesPart` without keys and values (path,
+            columns, counts: what the checks of :func:`~toapos.io.combine_value_parts` need).
+        names: ``(m,)`` object array, the distinct group names of the partition (``["all"]``
+            without a group column).
+        codes: ``(n,)`` int32, each row's index into ``names``.
+        values: ``(n, dim)`` float64, file order.
+    """
+
+    light: ValuesPart
+    names: np.ndarray
+    codes: np.ndarray
+    values: np.ndarray
+
+
+def _compact(part: ValuesPart) -> CompactPart:
+    """12 bytes per 1-D row instead of a Python string per row (~70 bytes) [N-71]."""
+    light = _light(part)
     if part.keys is None:
-        return [(np.full(len(part.values), "all", dtype=object), part.values)] + [
-            (np.zeros(0, dtype=object), part.values[:0])] * (num_buckets - 1)
-    bucket = _bucket_of(part.keys, num_buckets)
-    return [(part.keys[bucket == b], part.values[bucket == b]) for b in range(num_buckets)]
+        return CompactPart(light, np.array(["all"], dtype=object),
+                           np.zeros(len(part.values), dtype=np.int32), part.values)
+    codes, distinct = pd.factorize(part.keys)
+    return CompactPart(light, np.asarray(distinct, dtype=object), codes.astype(np.int32),
+                       part.values)
+
+
+def _read_compact(path, columns, by, where, like=None, table_path=None) -> CompactPart:
+    """What a worker runs per partition: read and validate it, keep it compact."""
+    return _compact(read_values_part(path, columns, by, where, like=like, table_path=table_path))
 
 
 def _light(part: ValuesPart) -> ValuesPart:
     return part._replace(keys=None, values=np.zeros((len(part.values), 0)))
 
 
-def _group_pieces(pieces, exclude: frozenset) -> tuple[list[str], list[np.ndarray]]:
-    keys = np.concatenate([p[0] for p in pieces]) if pieces else np.zeros(0, dtype=object)
-    values = np.concatenate([p[1] for p in pieces])
-    if exclude:
-        keep = ~pd.Series(keys).isin(exclude).to_numpy()
-        keys, values = keys[keep], values[keep]
-    if len(keys) == 0:
+def _part_light(part: CompactPart) -> ValuesPart:
+    return part.light
+
+
+def _sizes(part: CompactPart) -> tuple[np.ndarray, np.ndarray]:
+    """``(names, rows)`` of the partition's groups."""
+    return part.names, np.bincount(part.codes, minlength=len(part.names))
+
+
+def _split_tasks(part: CompactPart, task_of: dict) -> dict[int, tuple]:
+    """The partition's rows by fit task: ``{task: (names, codes, values)}`` (file order kept;
+    groups without a task, the map-reduce ones, left out)."""
+    per = np.array([task_of.get(str(v), -1) for v in part.names], dtype=np.int64)
+    row_task = per[part.codes]
+    order = np.argsort(row_task, kind="stable")
+    tasks, first = np.unique(row_task[order], return_index=True)
+    bounds = np.append(first, len(order))
+    out = {}
+    for i, t in enumerate(tasks):
+        if t < 0:
+            continue
+        rows = order[bounds[i]:bounds[i + 1]]
+        local = np.flatnonzero(per == t)
+        remap = np.full(len(part.names), -1, dtype=np.int32)
+        remap[local] = np.arange(len(local), dtype=np.int32)
+        out[int(t)] = (part.names[local], remap[part.codes[rows]], part.values[rows])
+    return out
+
+
+_EMPTY_PIECE = (np.zeros(0, dtype=object), np.zeros(0, dtype=np.int32), None)
+
+
+def _piece(split: dict, t: int):
+    return split.get(t, _EMPTY_PIECE)
+
+
+def _group_pieces(pieces) -> tuple[list[str], list[np.ndarray]]:
+    """Groups (name order) of a task's pieces, each group's rows in partition order."""
+    pieces = [p for p in pieces if p[2] is not None and len(p[2])]
+    if not pieces:
         return [], []
-    names, group = group_codes(keys)
-    order = np.argsort(group, kind="stable")
-    bounds = np.concatenate([[0], np.cumsum(np.bincount(group, minlength=len(names)))])
+    names = sorted({str(v) for p in pieces for v in p[0]})
+    index = {v: i for i, v in enumerate(names)}
+    codes = np.concatenate([np.array([index[str(v)] for v in p[0]], dtype=np.int64)[p[1]]
+                            for p in pieces])
+    values = np.concatenate([p[2] for p in pieces])
+    order = np.argsort(codes, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(codes, minlength=len(names)))])
     values = values[order]
     return names, [values[bounds[g]:bounds[g + 1]] for g in range(len(names))]
 
 
-def _fit_bucket(options: dict, x64: bool, exclude: frozenset, *pieces) -> dict[str, dict]:
-    names, groups = _group_pieces(pieces, exclude)
-    return _fit_many(names, groups, options, x64)
+def _fit_task(options: dict, x64: bool, bucket, *pieces) -> dict[str, dict]:
+    """Records of one task's groups; ``bucket``: ``(padded size, groups per call)`` or None."""
+    names, groups = _group_pieces(pieces)
+    return _fit_many(names, groups, options, x64, bucket=bucket)
 
 
-def _group_rows(part: ValuesPart, name: str) -> np.ndarray:
+def _group_rows(part, name: str) -> np.ndarray:
+    if isinstance(part, CompactPart):
+        hit = np.flatnonzero(part.names == name)
+        return part.values[part.codes == hit[0]] if len(hit) else part.values[:0]
     if part.keys is None:
         return part.values
     return part.values[part.keys == name]
 
 
-def _sizes(part: ValuesPart) -> dict[str, int]:
-    if part.keys is None:
-        return {"all": len(part.values)}
-    return pd.Series(part.keys).value_counts(sort=False).to_dict()
+TASK_ROWS = 1 << 21
+"""Padded rows per fit task of the Dask engine at most (:func:`plan_tasks`)."""
+
+
+def plan_tasks(names: list[str], sizes: np.ndarray, options: dict, num_threads: int,
+               dim: int = 1) -> tuple[dict[str, int], list[int | None]]:
+    """Cut the groups into the Dask engine's fit tasks, each of one padded size [N-71].
+
+    The padded sizes are those the local engine gives the same groups
+    (:func:`toapos.inference.batched.plan_buckets`).  A bucket of size S is cut into tasks of
+    ``g`` groups, ``g`` the largest power of two with ``g S <= min(total / (4 x threads),``
+    :data:`TASK_ROWS` ``)`` (at least one group, at most one compiled batch), so a task is one
+    compiled EM call with no padding groups but the last, every worker gets work, and a task
+    holds at most about :data:`TASK_ROWS` rows.  Groups too small to fit get a task of their
+    own (refused there with their reason, nothing compiled); groups fitted one by one (EM on
+    large groups; other methods: about 4 tasks per thread) have no padded size (None).
+
+    Returns:
+        ``(task_of, buckets)``: each group's task, and each task's ``(padded size, groups per
+        compiled call)`` -- every task of a size is padded to the same group count, so each
+        size is one compiled program -- or None (no padding given).
+    """
+    from toapos.inference.batched import batch_groups, plan_buckets
+
+    sizes = np.asarray(sizes, dtype=np.int64)
+    em_batched = options["method"] == "em" and set(options) <= _BATCHED
+    if em_batched:
+        plan, large = plan_buckets(sizes, options["num_components"], dim)
+    else:
+        plan, large = {}, list(range(len(names)))
+    total = sum(s * len(m) for s, m in plan.items()) + int(sum(sizes[g] for g in large))
+    target = max(1, min(total // max(1, 4 * num_threads), TASK_ROWS))
+    task_of: dict[str, int] = {}
+    buckets: list[tuple[int, int] | None] = []
+    cuts = [(size, members, min(batch_groups(size),
+                                1 << max(0, (max(1, target // size)).bit_length() - 1)))
+            for size, members in plan.items()]
+    # one by one (large EM groups; other methods: about 4 tasks per thread)
+    cuts.append((None, large, 1 if em_batched else max(1, -(-len(large) // (4 * num_threads)))))
+    for size, members, per in cuts:
+        for start in range(0, len(members), per):
+            for g in members[start:start + per]:
+                task_of[names[g]] = len(buckets)
+            buckets.append(None if size is None else (size, per))
+    left = [name for name in names if name not in task_of]
+    if left or not buckets:  # the groups too small to fit: a task of their own, refused there
+        for name in left:
+            task_of[name] = len(buckets)
+        buckets.append(None)
+    return task_of, buckets
 
 
 # ----------------------------------------------------------------------------------------------
@@ -570,14 +696,15 @@ def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet) 
 
     x64 = _x64()
     if isinstance(table_or_path, pd.DataFrame):  # validated here, its values sent out
-        part_futs = [client.scatter(frame_values_part(table_or_path, columns, by, where))]
+        part_futs = [client.scatter(_compact(frame_values_part(table_or_path, columns, by,
+                                                               where)))]
         source = "<table>"
     else:
         files = table_files(table_or_path) or [str(table_or_path)]
-        first = client.submit(read_values_part, files[0], columns, by, where, pure=False)
+        first = client.submit(_read_compact, files[0], columns, by, where, pure=False)
         _raise_first_error([first])
-        like = client.submit(_light, first).result()
-        part_futs = [first] + [client.submit(read_values_part, f, columns, by, where, like=like,
+        like = client.submit(_part_light, first).result()
+        part_futs = [first] + [client.submit(_read_compact, f, columns, by, where, like=like,
                                              table_path=table_or_path, pure=False)
                                for f in files[1:]]
         source = table_or_path
@@ -585,18 +712,19 @@ def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet) 
         for _ in as_completed(part_futs):
             bar.update(1)
     _raise_first_error(part_futs)
-    lights = client.gather([client.submit(_light, f) for f in part_futs])
+    lights = client.gather([client.submit(_part_light, f) for f in part_futs])
     combine_value_parts(source, lights, columns, None, where)  # column, where and emptiness checks
-    sizes: dict[str, int] = {}
-    for s in client.gather([client.submit(_sizes, f) for f in part_futs]):
-        for k, v in s.items():
-            sizes[k] = sizes.get(k, 0) + int(v)
+    counts: dict[str, int] = {}
+    for names, rows in client.gather([client.submit(_sizes, f) for f in part_futs]):
+        for k, v in zip(names, rows, strict=True):
+            counts[str(k)] = counts.get(str(k), 0) + int(v)
+    sizes = dict(sorted(counts.items()))
     big = sorted(k for k, v in sizes.items() if large is not None and v > large)
     records: dict[str, dict] = {}
     for name in big:
         chunk_futs = [client.submit(_group_rows, f, name) for f in part_futs]
-        counts = client.gather([client.submit(len, f) for f in chunk_futs])
-        chunk_futs = [f for f, n in zip(chunk_futs, counts, strict=True) if n]
+        lens = client.gather([client.submit(len, f) for f in chunk_futs])
+        chunk_futs = [f for f, n in zip(chunk_futs, lens, strict=True) if n]
 
         def map_stats(w, m, c, shift, chunk_futs=chunk_futs):
             futs = [client.submit(_chunk_stats, f, w, m, c, shift, x64, pure=False)
@@ -608,30 +736,61 @@ def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet) 
                                         for f in chunk_futs]))
         records[name] = _large_group_record(map_stats, sizes[name], sample, moments, options)
         del chunk_futs
-    num_buckets = max(1, min(len(sizes) - len(big), 4 * sum(client.nthreads().values())))
-    split = [client.submit(_split, f, num_buckets) for f in part_futs]
-    exclude = frozenset(big)
-    bucket_futs = []
-    for b in range(num_buckets):
-        pieces = [client.submit(_item, s, b) for s in split]
-        bucket_futs.append(client.submit(_fit_bucket, options, x64, exclude, *pieces,
-                                         pure=False))
+    small = [k for k in sizes if k not in set(big)]
+    dim = len(_value_names(columns))
+    task_of, buckets = plan_tasks(small, np.array([sizes[k] for k in small], dtype=np.int64),
+                                  options, sum(client.nthreads().values()), dim)
+    task_map = client.scatter(task_of, broadcast=True)
+    split = [client.submit(_split_tasks, f, task_map) for f in part_futs]
+    task_futs, compiled = [], {}
+    for t, program in _first_of_each_program(buckets):
+        pieces = [client.submit(_piece, s, t) for s in split]
+        if program is not None and program in compiled:  # after the program's first task
+            fut = client.submit(_fit_task_after, options, x64, program, compiled[program],
+                                *pieces, pure=False)
+        else:
+            fut = client.submit(_fit_task, options, x64, program, *pieces, pure=False)
+            if program is not None:
+                compiled[program] = client.submit(_nothing, fut, pure=False)
+        task_futs.append(fut)
     del split, part_futs
-    with progress(total=len(sizes) - len(big), desc="fitting", quiet=quiet, unit="group") as bar:
-        for fut in as_completed(bucket_futs):
+    with progress(total=len(small), desc="fitting", quiet=quiet, unit="group") as bar:
+        for fut in as_completed(task_futs):
             if fut.status == "error":
                 continue
             part = fut.result()
             records.update(part)
             bar.update(len(part))
-    _raise_first_error(bucket_futs)
+    _raise_first_error(task_futs)
     skipped = sum(p.skipped for p in lights)
-    return _finish(records, skipped, [c.strip() for c in columns.split(",") if c.strip()], by,
-                   "dask")
+    return _finish(records, skipped, _value_names(columns), by, "dask")
 
 
-def _item(seq, i):
-    return seq[i]
+def _first_of_each_program(buckets: list) -> list[tuple]:
+    """``[(task, program)]`` in the order the tasks are submitted: the first task of every
+    compiled program (``(padded size, groups per call)``; None for a task without one) first,
+    then the rest.  The rest of a program's tasks wait for its first (:func:`_fit_dask`), so
+    the workers compile different programs side by side and load the others from the shared
+    persistent compilation cache instead of compiling each program on every worker [N-71]."""
+    seen, first, rest = set(), [], []
+    for t, program in enumerate(buckets):
+        (rest if program in seen else first).append((t, program))
+        if program is not None:
+            seen.add(program)
+    return first + rest
+
+
+def _nothing(_) -> None:
+    return None
+
+
+def _fit_task_after(options: dict, x64: bool, bucket, _first, *pieces) -> dict[str, dict]:
+    """:func:`_fit_task`, run once the first task of the same program is done (``_first``)."""
+    return _fit_task(options, x64, bucket, *pieces)
+
+
+def _value_names(columns: str) -> list[str]:
+    return [c.strip() for c in columns.split(",") if c.strip()]
 
 
 def _head(x: np.ndarray, n: int) -> np.ndarray:

@@ -46,7 +46,7 @@ from toapos.inference.fit_result import num_distinct_rows, validate_data
 __all__ = ["CHUNK_FINE_ROWS", "MERGE_ROWS", "MIN_BUCKET", "POOL_ROWS", "batch_count",
            "bucket_size", "chunk_bucket", "chunk_statistics", "fit_em_batch", "fit_em_groups",
            "fit_em_orders", "fit_em_orders_batch", "merge_buckets", "padded_chunk",
-           "pool_slots"]
+           "plan_buckets", "pool_slots"]
 
 MIN_BUCKET = 64
 """Smallest padded group size [rows]."""
@@ -89,6 +89,32 @@ def merge_buckets(buckets: dict[int, list[int]], max_rows: int | None = None) ->
         if len(out[small]) * (large - small) <= max_rows:
             out[large] = out.pop(small) + out[large]
     return dict(sorted(out.items()))
+
+
+def plan_buckets(sizes, num_components: int,
+                 dim: int = 1) -> tuple[dict[int, list[int]], list[int]]:
+    """The padded size of every group as :func:`fit_em_groups` chooses it, from the row counts
+    alone: ``({bucket size: member indices}, large)`` -- the buckets after
+    :func:`merge_buckets`, and the groups :func:`fit_em_groups` fits one by one (bucket of at
+    least ``LARGE_ROWS`` rows); groups with fewer rows than the J(k) parameters are left out.
+
+    What the Dask engine's client computes from the partitions' counts to cut the groups into
+    tasks of one bucket each [N-71].  A group that :func:`fit_em_groups` refuses for another
+    reason (constant values) only makes the plan's count of its bucket one larger."""
+    from toapos.inference.fit_result import num_parameters
+
+    j = num_parameters(int(num_components), int(dim))
+    valid: dict[int, list[int]] = {}
+    large: list[int] = []
+    for i, n in enumerate(sizes):
+        if int(n) < j:
+            continue
+        size = bucket_size(int(n))
+        if size >= em.LARGE_ROWS:
+            large.append(i)
+        else:
+            valid.setdefault(size, []).append(i)
+    return merge_buckets(valid), large
 
 
 def batch_groups(size: int) -> int:
@@ -227,7 +253,8 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
                   max_iter: int | None = None, tol: float | None = None,
                   reg_covar: float | None = None, outliers: str | None = "uniform",
                   tick=None, row_tol: float | None = None,
-                  screen_iter: int | None = None) -> list[dict]:
+                  screen_iter: int | None = None, bucket: int | None = None,
+                  batch: int | None = None) -> list[dict]:
     """Fit one K-component mixture by EM to each of many groups, batched by bucket size.
 
     Groups of at least :data:`toapos.inference.em.LARGE_ROWS` rows are fitted one by one by
@@ -248,6 +275,13 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             given, [N-57]).
         screen_iter: restart screening (default 10 iterations, [N-59]; 0: every restart to the
             end).
+        bucket: pad every group of fewer than ``LARGE_ROWS`` rows to this many rows instead of
+            its (merged) bucket size: the Dask engine gives each task the bucket the groups
+            have among all groups (:func:`plan_buckets`), so a task pads as the local engine
+            does [N-71].  At least the largest group's :func:`bucket_size`.
+        batch: groups per compiled call, every call padded to it (default
+            :func:`batch_groups`; a bucket of several calls pads its last call to a full one,
+            so each bucket size is one compiled program [N-71]).
 
     Returns:
         One dict per group, in order: the fit (``weights (K,)``, ``means (K, D)``,
@@ -281,12 +315,19 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             out[i] = _large_group(groups[i], seed, reg_covar, outliers, options)
             if tick is not None:
                 tick(1)
-    for size, members in merge_buckets(valid).items():
-        per_call = batch_groups(size)
+    if bucket is not None and valid:
+        if int(bucket) < max(valid):
+            raise ValueError(f"bucket={bucket} is smaller than a group's bucket {max(valid)}")
+        valid = {int(bucket): sorted(i for m in valid.values() for i in m)}
+    for size, members in (valid if bucket is not None else merge_buckets(valid)).items():
+        per_call = batch_groups(size) if batch is None else max(1, int(batch))
         for start in range(0, len(members), per_call):
             ids = members[start:start + per_call]
             t0 = time.perf_counter()
-            count = batch_count(len(ids), size)
+            # the last call of a bucket of several calls (or of a fixed batch) is padded to a
+            # full call: one compiled program per bucket size [N-71]
+            count = per_call if (batch is not None or len(members) > per_call) \
+                else batch_count(len(ids), size)
             x, w = _padded([groups[i] for i in ids], size, count)
             reg = None if reg_covar is None else jnp.full((count,), float(reg_covar))
             best, objectives, ll, regs, gross = jax.device_get(
