@@ -8,8 +8,6 @@
   or, with a per-cell NLOS probability, a shifted exponential (bias 5 m + Exp(mean 25 m));
 * :func:`cell_errors` -- a per-cell error table (``cell, kind, error_m``): each cell has its own
   two-component LOS/NLOS mixture, as the per-cell error models of a network look;
-* :func:`network_partitions` -- the same per-cell errors written as Parquet partitions one at a
-  time (never all in memory), for logs far larger than memory;
 * :func:`network_log` -- a network-scale error log for the scale benchmark: cells of uneven
   sizes (log-normal), each with its own LOS/NLOS mixture and a share of gross outliers, written
   as time-ordered Parquet partitions one at a time (:func:`network_log_truth` gives the truth);
@@ -140,26 +138,6 @@ def cell_errors(num_cells: int, rows_per_cell, seed: int = 0, *, first_cell: int
     if shuffle:
         frame = frame.iloc[rng.permutation(len(frame))].reset_index(drop=True)
     return frame
-
-
-def network_partitions(out: Path, num_rows: int, rows_per_partition: int, *,
-                       rows_per_cell: int = 10_000, seed: int = 0) -> list[Path]:
-    """Write ``num_rows`` per-cell errors as Parquet partitions, one generated at a time.
-
-    Cell c's rows are spread over all partitions (as a log sorted by time is): partition p holds
-    ``rows_per_cell / num_partitions`` rows of every cell.  Returns the partition paths.
-    """
-    out.mkdir(parents=True, exist_ok=True)
-    num_parts = -(-num_rows // rows_per_partition)
-    num_cells = max(1, num_rows // rows_per_cell)
-    per_part = max(1, rows_per_cell // num_parts)
-    paths = []
-    for p in range(num_parts):
-        frame = cell_errors(num_cells, per_part, seed=seed, total_cells=num_cells, part=p)
-        path = out / f"part-{p:05d}.parquet"
-        frame.to_parquet(path, index=False)
-        paths.append(path)
-    return paths
 
 
 def network_log_truth(num_cells: int, num_rows: int, seed: int = 0,

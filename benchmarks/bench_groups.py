@@ -24,18 +24,14 @@ compiled call (:func:`toapos.inference.batched.fit_em_orders`) against one ``fit
 (what ``select`` did before, compilation included: each k is a new shape) and against a
 scikit-learn loop over k; and a grouped ``select`` over 50 cells (shared compilation).
 
-``python -m benchmarks.bench_groups --network ROWS`` runs the large case instead: ROWS rows of
-per-cell errors written as Parquet partitions one at a time (never all in memory, under the
-system temporary directory, removed afterwards), fitted end to end by the Dask engine with two
-workers; it reports the time, the peak memory of the client and of the workers, and a paper
-estimate for a 100-worker cluster from the measured per-partition costs.
+The network-scale case (10^7-10^8 rows in Parquet partitions, Dask, memory and a 100-worker
+estimate) is ``benchmarks/bench_network_scale.py``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -229,68 +225,8 @@ def _cli_runs(d: Path, out_dir: Path) -> dict:
     return out
 
 
-def memory_rule(quick: bool = False) -> dict:
-    """Peak memory follows the partition, not the log: the large case at N and 4N rows with the
-    same partition size (fresh workers each time); the worker peak should barely move."""
-    part = 100_000 if quick else 1_000_000
-    small, large = (network(n, part, rows_per_cell=n // 200) for n in (4 * part, 16 * part))
-    ratio = max(large["peak_rss_workers_mb"].values()) / max(small["peak_rss_workers_mb"].values())
-    result = {"rows_per_partition": part, "small": small, "large": large,
-              "log_size_ratio": 4.0, "worker_peak_ratio": ratio,
-              "client_peak_ratio": large["peak_rss_client_mb"] / small["peak_rss_client_mb"]}
-    write_result("network_memory", result)
-    return result
-
-
-def network(num_rows: int, rows_per_partition: int = 2_000_000,
-            rows_per_cell: int = 10_000) -> dict:
-    """The large case: ``num_rows`` rows in partitions, fitted by the Dask engine (2 workers)."""
-    import resource
-
-    from distributed import Client
-
-    from benchmarks._synthetic import network_partitions
-    from toapos.analysis.network import dask_client, fit_groups
-
-    tmp = Path(tempfile.mkdtemp(prefix="toapos-network-"))
-    try:
-        t0 = time.perf_counter()
-        paths = network_partitions(tmp / "log", num_rows, rows_per_partition,
-                                   rows_per_cell=rows_per_cell)
-        t_gen = time.perf_counter() - t0
-        size_mb = sum(p.stat().st_size for p in paths) / 2**20
-        with dask_client(workers=2) as client:
-            assert isinstance(client, Client)
-            t0 = time.perf_counter()
-            fits = fit_groups(tmp / "log", "cell", num_components=2, engine="dask",
-                              client=client)
-            t_fit = time.perf_counter() - t0
-            peak_workers = client.run(lambda: resource.getrusage(
-                resource.RUSAGE_SELF).ru_maxrss / 1024)
-        peak_client = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    per_partition = t_fit * 2 / len(paths)  # worker-seconds per partition (read + fit share)
-    result = {
-        "num_rows": num_rows, "num_partitions": len(paths), "rows_per_partition":
-            rows_per_partition, "data_mb": size_mb, "generate_s": t_gen, "fit_s": t_fit,
-        "cells_fitted": len(fits.records), "cells_failed": len(fits.failed),
-        "peak_rss_client_mb": peak_client, "peak_rss_workers_mb": peak_workers,
-        "worker_seconds_per_partition": per_partition,
-        "estimate_100_workers_s": per_partition * len(paths) / 100,
-    }
-    write_result("network", result)
-    return result
-
-
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_groups")
-    parser.add_argument("--network", type=int, metavar="ROWS",
-                        help="run the large partitioned case with ROWS rows instead")
-    parser.add_argument("--partition-rows", type=int, default=2_000_000, metavar="N",
-                        help="rows per partition of --network (default 2,000,000)")
-    parser.add_argument("--memory", action="store_true",
-                        help="peak memory at two log sizes with the same partition size")
     parser.add_argument("--uneven", action="store_true",
                         help="only the uneven-cells case (2,000 cells of 20-5,000 rows)")
     parser.add_argument("--quick", action="store_true")
@@ -301,10 +237,6 @@ if __name__ == "__main__":
     if args.uneven:
         out = _uneven(quick=args.quick)
         write_result("groups_uneven", out)
-    elif args.memory:
-        out = memory_rule(quick=args.quick)
-    elif args.network:
-        out = network(args.network, args.partition_rows)
     else:
         out = main(quick=args.quick)
     print(json.dumps(out, indent=2, default=float))

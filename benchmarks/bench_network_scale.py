@@ -137,46 +137,55 @@ def _task_costs(stream: list[dict]) -> dict:
     return out
 
 
-def estimate(costs: dict, *, num_rows: int, num_partitions: int, num_buckets: int,
-             compile_s: float, client_s: float, workers: int = CLUSTER_WORKERS,
+def estimate(costs: dict, compile_s: dict, *, num_rows: int, num_partitions: int,
+             num_programs: int, serial_s: float, workers: int = CLUSTER_WORKERS,
              bandwidth: float = CLUSTER_BANDWIDTH) -> dict:
     """Paper estimate of the same log on ``workers`` workers from the measured costs.
 
-    Model (seconds): ``T = read + shuffle + compile + fit + client`` with
+    Model (seconds; P partitions, W workers): ``T = serial + read + shuffle + compile + fit``:
 
-    * read: the partitions' read + validate + split tasks, ``ceil(P / W)`` rounds of the mean
-      measured task (each worker reads its own partitions; P = partitions, W = workers);
-    * shuffle: every row's compact value and group code (12 bytes) leaves its reading worker
-      with probability ``1 - 1/W``; each worker sends and receives ``12 N / W`` bytes at
-      ``bandwidth`` (plus the measured per-piece overhead of the small tasks, spread over W);
-    * compile: the measured compile seconds of one worker (each worker compiles the programs of
-      the bucket sizes it meets: with a shared persistent cache, once for the cluster);
-    * fit: the measured fit worker-seconds per row times ``N / W`` (buckets spread evenly; at
-      least the largest bucket's measured time scaled to the same rows per bucket);
-    * client: the measured client-side seconds (scheduling, gathering the per-group records,
-      writing fits.parquet), which do not shrink with W; scheduling grows with the task count
-      ``P x B`` (B buckets, at least 4 per worker thread): scaled by that count.
+    * serial: what the client does alone, measured here -- the first partition read before the
+      others (its columns are the reference), the group counts, the plan (``serial_s``);
+    * read: ``ceil(P / W)`` rounds of the mean measured read + validate task and of the mean
+      split task (each worker reads and splits its own partitions);
+    * shuffle: every row's value and group code (12 bytes) leaves its reading worker with
+      probability ``1 - 1/W``; each worker sends and receives ``12 N / W`` bytes at
+      ``bandwidth``;
+    * compile: each program (padded size) is compiled once on the cluster (the shared
+      persistent cache) and traced on every worker that runs it: the critical path is one
+      program's compilation (measured: all workers' compile seconds / programs) plus the
+      tracing of every program on one worker (measured per program);
+    * fit: the measured EM worker-seconds (fit tasks minus compilation and tracing) / W.
+
+    Gathering and writing the records is in ``serial`` only as far as it was measured (the
+    write of fits.parquet); it does not shrink with W.
     """
-    read = costs.get("read", {"mean_s": 0.0})
-    fit = costs.get("fit", {"compute_s": 0.0})
-    small = costs.get("small", {"compute_s": 0.0, "count": 1})
-    buckets_w = max(num_buckets, 4 * workers)
-    rounds = -(-num_partitions // workers)
-    t_read = rounds * read["mean_s"]
-    per_small = small["compute_s"] / max(1, small["count"])
-    t_shuffle = 12.0 * num_rows / workers / bandwidth + per_small * num_partitions * buckets_w \
-        / workers
-    t_fit = fit["compute_s"] / workers
-    t_client = client_s * (num_partitions * buckets_w) / max(1, num_partitions * num_buckets)
-    total = t_read + t_shuffle + compile_s + t_fit + t_client
-    return {"workers": workers, "bandwidth_bytes_s": bandwidth, "read_s": t_read,
-            "shuffle_s": t_shuffle, "compile_s": compile_s, "fit_s": t_fit,
-            "client_s": t_client, "total_s": total, "buckets": buckets_w}
+    read = costs["read"]
+    split = costs.get("split", {"mean_s": 0.0})
+    fit = costs["fit"]
+    compile_total = sum(c.get("compile", 0.0) for c in compile_s.values())
+    trace_total = sum(c.get("trace", 0.0) + c.get("lower", 0.0) for c in compile_s.values())
+    n_workers_measured = max(1, len(compile_s))
+    per_program = compile_total / max(1, num_programs)
+    trace_per_program = trace_total / n_workers_measured / max(1, num_programs)
+    em_s = max(0.0, fit["compute_s"] - compile_total - trace_total)
+    rounds = -(-max(0, num_partitions - 1) // workers)
+    t_read = rounds * read["mean_s"] + -(-num_partitions // workers) * split["mean_s"]
+    t_shuffle = 12.0 * num_rows * (1 - 1 / workers) / workers / bandwidth
+    t_compile = per_program + num_programs * trace_per_program
+    t_fit = em_s / workers
+    total = serial_s + read["mean_s"] + t_read + t_shuffle + t_compile + t_fit
+    return {"workers": workers, "bandwidth_bytes_s": bandwidth, "serial_s": serial_s,
+            "first_read_s": read["mean_s"], "read_split_s": t_read, "shuffle_s": t_shuffle,
+            "compile_s": t_compile, "compile_per_program_s": per_program,
+            "trace_per_program_s": trace_per_program, "em_worker_s": em_s, "fit_s": t_fit,
+            "total_s": total}
 
 
 def _classify(costs: dict) -> dict:
     """Task kinds grouped into the phases of :func:`estimate`."""
-    kinds = {"read": ("_read_compact",), "fit": ("_fit_task",)}
+    kinds = {"read": ("_read_compact",), "split": ("_split_tasks",),
+             "fit": ("_fit_task", "_fit_task_after")}
     out = {}
     for phase, names in kinds.items():
         recs = [costs[n] for n in names if n in costs]
@@ -217,17 +226,22 @@ def _truth_check(fits, truth, min_rows: int = 500) -> dict:
             "nlos_weight_within_0.05": float(np.mean(dw < 0.05)) if n_cells else float("nan")}
 
 
-def _sklearn_check(fits, directory: Path, names: list[str]) -> list[dict]:
+def _sklearn_check(fits, directory: Path, names: list[str], truth) -> list[dict]:
     """A few cells against scikit-learn ``GaussianMixture(2, n_init=4)`` on the same cell's
-    inliers (the rows toapos did not flag as gross outliers: within 8 robust sd of the median,
-    the rule of N-36): the largest difference of the sorted means [m] and weights."""
+    inliers (the rows within 8 robust sd of the median, the gross-outlier rule of N-36): the
+    largest difference of the sorted means [m] and weights, each fit's LOS mean against the
+    truth, and the inliers' log-likelihood under each fit's two Gaussians (toapos's weights
+    renormalised without the background)."""
     import warnings
 
     import pandas as pd
+    from scipy.special import logsumexp
+    from scipy.stats import norm
     from sklearn.mixture import GaussianMixture
 
     from toapos.inference.em import GROSS_OUTLIER_SDS
 
+    t = truth.set_index("cell")
     frame = pd.read_parquet(directory, columns=["cell", "error_m"],
                             filters=[("cell", "in", names)])
     out = []
@@ -243,14 +257,19 @@ def _sklearn_check(fits, directory: Path, names: list[str]) -> list[dict]:
         order_t = np.argsort(np.asarray(rec["means"])[:, 0])
         order_s = np.argsort(gm.means_[:, 0])
         mt = np.asarray(rec["means"])[order_t, 0]
+        vt = np.asarray(rec["covariances"])[order_t, 0, 0]
         ms = gm.means_[order_s, 0]
         wt = np.asarray(rec["weights"])[order_t]
+        wt = wt / wt.sum()
         ws = gm.weights_[order_s]
-        se = np.sqrt(gm.covariances_[order_s, 0, 0] / (len(inl) * ws))
+        ll_t = float(np.sum(logsumexp(np.log(wt) + norm.logpdf(inl, mt, np.sqrt(vt)), axis=1)))
+        ll_s = float(gm.score(inl) * len(inl))
         out.append({"cell": name, "n": int(len(x)), "inliers": int(len(inl)),
                     "max_abs_mean_diff_m": float(np.max(np.abs(mt - ms))),
-                    "max_abs_mean_diff_se": float(np.max(np.abs(mt - ms) / se)),
-                    "max_abs_weight_diff": float(np.max(np.abs(wt - ws)))})
+                    "max_abs_weight_diff": float(np.max(np.abs(wt - ws))),
+                    "los_mean_truth": float(t.loc[name, "mu0"]),
+                    "los_mean_toapos": float(mt[0]), "los_mean_sklearn": float(ms[0]),
+                    "inlier_loglik_toapos_minus_sklearn": ll_t - ll_s})
     return out
 
 
@@ -297,18 +316,23 @@ def run(num_rows: int, rows_per_partition: int, num_cells: int, *, workers: int 
         idle_workers = {str(a): base[p] for a, p in pids.items()}
         costs = _task_costs(stream)
         phases = _classify(costs)
-        num_buckets = phases["fit"]["count"]
         worker_busy = sum(r["compute_s"] for r in costs.values())
-        # the client's share: wall time of the fit beyond the workers' busy time spread over them
-        client_s = max(0.0, t_fit - worker_busy / workers) + t_write
-        per_worker_compile = max((c.get("trace", 0) + c.get("lower", 0) + c.get("compile", 0)
-                                  for c in compile_s.values()), default=0.0)
-        est = estimate(phases, num_rows=num_rows, num_partitions=len(paths),
-                       num_buckets=num_buckets, compile_s=per_worker_compile, client_s=client_s)
+        # the client alone: wall time before the first fit task starts beyond the reads
+        first_fit = min((t["startstops"][0]["start"] for t in stream
+                         if str(t["key"]).startswith("_fit_task") and t.get("startstops")),
+                        default=None)
+        first_start = min((ss["start"] for t in stream for ss in t.get("startstops", ())),
+                          default=None)
+        serial_s = 0.0 if first_fit is None else max(
+            0.0, (first_fit - first_start) - phases["read"]["compute_s"] / workers
+            - phases["split"]["compute_s"] / workers) + t_write
+        num_programs = costs.get("_fit_task", {"count": 0})["count"]
+        est = estimate(phases, compile_s, num_rows=num_rows, num_partitions=len(paths),
+                       num_programs=num_programs, serial_s=serial_s)
         sizes = truth["rows"].to_numpy()
         big = list(truth.sort_values("rows")["cell"].iloc[[-1, len(truth) // 2, len(truth) // 10]])
         check = _truth_check(fits, truth)
-        sk = _sklearn_check(fits, tmp / "log", [c for c in big if c in fits.records])
+        sk = _sklearn_check(fits, tmp / "log", [c for c in big if c in fits.records], truth)
     finally:
         os.environ.clear()
         os.environ.update(saved)
@@ -327,7 +351,7 @@ def run(num_rows: int, rows_per_partition: int, num_cells: int, *, workers: int 
         "rss_workers_idle_mb": idle_workers,
         "tasks": costs, "phases": phases, "worker_busy_s": worker_busy,
         "compile_s_per_worker": {str(a): c for a, c in compile_s.items()},
-        "client_share_s": client_s,
+        "serial_s": serial_s, "num_programs": num_programs,
         "fit_worker_s_per_million_rows": phases["fit"]["compute_s"] / num_rows * 1e6,
         "read_s_per_partition": phases["read"]["mean_s"],
         "estimate_100_workers": est,

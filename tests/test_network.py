@@ -190,6 +190,66 @@ def test_chunk_statistics_padded_equal_the_exact_shape_and_compile_once(rng):
     assert batching.chunk_statistics._cache_size() - before == 1
 
 
+def test_dask_plan_gives_each_group_its_local_bucket():
+    """plan_tasks [N-71]: every group in exactly one task; a task's groups share the padded
+    size the local engine's merged buckets give them; every task of a size has the same
+    groups per call (a power of two, at most one compiled batch); too-small groups in a task
+    of their own; the first task of each program is submitted first."""
+    sizes = np.r_[np.full(300, 40), np.full(5, 100), np.full(90, 200), [3, 4], 70_000]
+    names = [f"g{i:03d}" for i in range(len(sizes))]
+    options = net._options(2, "em", 0, {})
+    task_of, buckets = net.plan_tasks(names, sizes, options, num_threads=2)
+    assert set(task_of) == set(names)
+    plan, large = batching.plan_buckets(sizes, 2)
+    # MERGE_ROWS is 0 here: 64 (40 rows), 128 (100), 256 (200); 70,000 rows alone
+    assert sorted(plan) == [64, 128, 256] and large == [len(sizes) - 1]
+    want = {names[g]: s for s, members in plan.items() for g in members}
+    for name, t in task_of.items():
+        if name in want:
+            assert buckets[t][0] == want[name]
+            assert buckets[t][1] <= batching.batch_groups(want[name])
+            assert buckets[t][1] & (buckets[t][1] - 1) == 0
+        else:  # too small (3 and 4 rows: fewer than the J(2) = 5 parameters) or large
+            assert buckets[t] is None
+    assert task_of["g395"] != task_of["g397"]  # the too-small ones apart from the large one
+    per_size = {}
+    for b in buckets:
+        if b is not None:
+            per_size.setdefault(b[0], set()).add(b[1])
+    assert all(len(v) == 1 for v in per_size.values())
+    order = [t for t, _ in net._first_of_each_program(buckets)]
+    assert sorted(order) == list(range(len(buckets)))
+    firsts = order[:len({b for b in buckets if b is not None})]
+    assert len({buckets[t] for t in firsts if buckets[t] is not None}) == len(per_size)
+
+
+def test_fixed_bucket_and_batch_give_the_same_fits(cells):
+    """fit_em_groups(bucket=, batch=) -- what a Dask task runs [N-71] -- equals the default
+    padding (to 1e-8), the groups of 40 and 64 rows padded to 256 rows, one per call."""
+    groups = [g[["error_m"]].to_numpy() for _, g in cells.groupby("cell")]
+    default = fit_em_groups(groups, 2, seed=3)
+    fixed = fit_em_groups(groups, 2, seed=3, bucket=256, batch=1)
+    for a, b in zip(default, fixed, strict=True):
+        assert ("error" in a) == ("error" in b)
+        if "error" not in a:
+            assert_same_mixture(b, a)
+    with pytest.raises(ValueError, match="smaller than a group's bucket"):
+        fit_em_groups(groups, 2, bucket=64)
+
+
+def test_compact_partitions_split_by_task_keep_file_order():
+    part = net.CompactPart(None, np.array(["b", "a", "c"], dtype=object),
+                           np.array([0, 1, 0, 2, 1, 0], dtype=np.int32),
+                           np.arange(6.0)[:, None])
+    split = net._split_tasks(part, {"a": 1, "b": 0})  # c: no task (a map-reduce group)
+    assert sorted(split) == [0, 1]
+    names, groups = net._group_pieces([split[0], net._piece(split, 5), split[1]])
+    assert names == ["a", "b"]
+    np.testing.assert_array_equal(groups[0][:, 0], [1.0, 4.0])
+    np.testing.assert_array_equal(groups[1][:, 0], [0.0, 2.0, 5.0])
+    np.testing.assert_array_equal(net._group_rows(part, "c")[:, 0], [3.0])
+
+
 def test_fit_groups_local_reports_small_groups(cells, tmp_path):
     d = tmp_path / "cells"
     d.mkdir()

@@ -11,11 +11,17 @@ Engines (the numbers do not depend on the engine):
   groups are fitted one after another.
 * ``"dask"``: on a ``distributed`` cluster -- an existing one (``client=`` or ``scheduler=``
   ADDRESS; nothing is started) or a ``LocalCluster`` of ``workers`` processes started and shut
-  down here.  Each file (partition) is read by a worker (:func:`toapos.io.read_values_part`),
-  split into buckets by a stable hash of the group name, and every bucket (the pieces of all
-  partitions, in file order) is fitted on a worker; the client gathers the records.  Within a
-  group the rows keep the file order, so each group sees exactly the data, in exactly the order,
-  the local engine gives it: identical fits.
+  down here.  Each file (partition) is read by a worker (:func:`toapos.io.read_values_part`)
+  and kept compact (:class:`CompactPart`: the group names once, an int32 code per row); the
+  client sums the partitions' group counts and plans the fit tasks (:func:`plan_tasks`, [N-71]):
+  each task is a set of groups of one padded size -- the size the local engine gives them --
+  and one group count per compiled call, so a task is one compiled program.  Every partition
+  is split by task, and every task (the pieces of all partitions, in file order) is fitted on a
+  worker; the first task of each program runs before the others of that program, so the workers
+  compile different programs and load the rest from the shared persistent compilation cache.
+  The client gathers the records.  Within a group the rows keep the file order, so each group
+  sees exactly the data, in exactly the order, and the padding the local engine gives it:
+  identical fits.
 
 Groups with more rows than ``large_group_rows`` are fitted by **map-reduce EM** instead
 (:func:`mapreduce_em`): the group's rows stay in their partitions, every iteration each partition
@@ -34,9 +40,11 @@ they compute in the client's float precision (``jax_enable_x64`` is passed to ev
 
 Memory: each task holds one partition while reading it (about 5x the partition's value columns;
 other columns are never converted), then only the compact values of its rows (8 bytes per value
-and the group name) until the bucket that owns them is fitted.  The client holds the fit records
-only.  Peak memory per worker is therefore bounded by the partition size plus the worker's share
-of the value column, not by the log size (docs/network.md has the measured figures).
+and a 4-byte group code) until the task that owns them is fitted; a fit task holds at most about
+:data:`TASK_ROWS` padded rows.  The client holds the group counts and the fit records only.
+Peak memory per worker is therefore the partition's read peak plus the worker's share of the
+compact values (12 bytes per row of a 1-D log), not the log's table (docs/network.md and
+BENCHMARKS.md have the measured figures).
 """
 
 from __future__ import annotations
