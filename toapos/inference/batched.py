@@ -43,9 +43,10 @@ from jax import Array
 from toapos.inference import em
 from toapos.inference.fit_result import num_distinct_rows, validate_data
 
-__all__ = ["MERGE_ROWS", "MIN_BUCKET", "POOL_ROWS", "batch_count", "bucket_size",
-           "chunk_statistics", "fit_em_batch", "fit_em_groups", "merge_buckets",
-           "fit_em_orders", "fit_em_orders_batch", "pool_slots"]
+__all__ = ["CHUNK_FINE_ROWS", "MERGE_ROWS", "MIN_BUCKET", "POOL_ROWS", "batch_count",
+           "bucket_size", "chunk_bucket", "chunk_statistics", "fit_em_batch", "fit_em_groups",
+           "fit_em_orders", "fit_em_orders_batch", "merge_buckets", "padded_chunk",
+           "plan_buckets", "pool_slots"]
 
 MIN_BUCKET = 64
 """Smallest padded group size [rows]."""
@@ -88,6 +89,32 @@ def merge_buckets(buckets: dict[int, list[int]], max_rows: int | None = None) ->
         if len(out[small]) * (large - small) <= max_rows:
             out[large] = out.pop(small) + out[large]
     return dict(sorted(out.items()))
+
+
+def plan_buckets(sizes, num_components: int,
+                 dim: int = 1) -> tuple[dict[int, list[int]], list[int]]:
+    """The padded size of every group as :func:`fit_em_groups` chooses it, from the row counts
+    alone: ``({bucket size: member indices}, large)`` -- the buckets after
+    :func:`merge_buckets`, and the groups :func:`fit_em_groups` fits one by one (bucket of at
+    least ``LARGE_ROWS`` rows); groups with fewer rows than the J(k) parameters are left out.
+
+    What the Dask engine's client computes from the partitions' counts to cut the groups into
+    tasks of one bucket each [N-71].  A group that :func:`fit_em_groups` refuses for another
+    reason (constant values) only makes the plan's count of its bucket one larger."""
+    from toapos.inference.fit_result import num_parameters
+
+    j = num_parameters(int(num_components), int(dim))
+    valid: dict[int, list[int]] = {}
+    large: list[int] = []
+    for i, n in enumerate(sizes):
+        if int(n) < j:
+            continue
+        size = bucket_size(int(n))
+        if size >= em.LARGE_ROWS:
+            large.append(i)
+        else:
+            valid.setdefault(size, []).append(i)
+    return merge_buckets(valid), large
 
 
 def batch_groups(size: int) -> int:
@@ -226,7 +253,8 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
                   max_iter: int | None = None, tol: float | None = None,
                   reg_covar: float | None = None, outliers: str | None = "uniform",
                   tick=None, row_tol: float | None = None,
-                  screen_iter: int | None = None) -> list[dict]:
+                  screen_iter: int | None = None, bucket: int | None = None,
+                  batch: int | None = None) -> list[dict]:
     """Fit one K-component mixture by EM to each of many groups, batched by bucket size.
 
     Groups of at least :data:`toapos.inference.em.LARGE_ROWS` rows are fitted one by one by
@@ -247,6 +275,13 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             given, [N-57]).
         screen_iter: restart screening (default 10 iterations, [N-59]; 0: every restart to the
             end).
+        bucket: pad every group of fewer than ``LARGE_ROWS`` rows to this many rows instead of
+            its (merged) bucket size: the Dask engine gives each task the bucket the groups
+            have among all groups (:func:`plan_buckets`), so a task pads as the local engine
+            does [N-71].  At least the largest group's :func:`bucket_size`.
+        batch: groups per compiled call, every call padded to it (default
+            :func:`batch_groups`; a bucket of several calls pads its last call to a full one,
+            so each bucket size is one compiled program [N-71]).
 
     Returns:
         One dict per group, in order: the fit (``weights (K,)``, ``means (K, D)``,
@@ -280,12 +315,19 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             out[i] = _large_group(groups[i], seed, reg_covar, outliers, options)
             if tick is not None:
                 tick(1)
-    for size, members in merge_buckets(valid).items():
-        per_call = batch_groups(size)
+    if bucket is not None and valid:
+        if int(bucket) < max(valid):
+            raise ValueError(f"bucket={bucket} is smaller than a group's bucket {max(valid)}")
+        valid = {int(bucket): sorted(i for m in valid.values() for i in m)}
+    for size, members in (valid if bucket is not None else merge_buckets(valid)).items():
+        per_call = batch_groups(size) if batch is None else max(1, int(batch))
         for start in range(0, len(members), per_call):
             ids = members[start:start + per_call]
             t0 = time.perf_counter()
-            count = batch_count(len(ids), size)
+            # the last call of a bucket of several calls (or of a fixed batch) is padded to a
+            # full call: one compiled program per bucket size [N-71]
+            count = per_call if (batch is not None or len(members) > per_call) \
+                else batch_count(len(ids), size)
             x, w = _padded([groups[i] for i in ids], size, count)
             reg = None if reg_covar is None else jnp.full((count,), float(reg_covar))
             best, objectives, ll, regs, gross = jax.device_get(
@@ -470,27 +512,61 @@ def fit_em_orders(x: np.ndarray, orders, *, seed: int = 0, weights: np.ndarray |
     return fits
 
 
+CHUNK_FINE_ROWS = 1 << 16
+"""Chunks of at most this many rows are padded to a power of two (:func:`chunk_bucket`)."""
+
+
+def chunk_bucket(n: int) -> int:
+    """Padded size of a map-reduce chunk of ``n`` rows [N-70]: the next power of two (at least
+    :data:`MIN_BUCKET`) up to :data:`CHUNK_FINE_ROWS` rows; above, ``n`` rounded up to a multiple
+    of 1/8 of its power of two (8 sizes per octave, at most 12.5 % padding)."""
+    n = int(n)
+    if n <= CHUNK_FINE_ROWS:
+        return bucket_size(n)
+    step = 1 << (max(0, n - 1).bit_length() - 4)
+    return -(-n // step) * step
+
+
+def padded_chunk(y: np.ndarray, size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(size, D)`` rows (zeros after the ``n`` real ones) and the ``(size,)`` boolean mask of
+    the real rows: a chunk at its :func:`chunk_bucket` size (default) for
+    :func:`chunk_statistics` [N-70]."""
+    n = y.shape[0]
+    size = chunk_bucket(n) if size is None else int(size)
+    out = np.zeros((size,) + y.shape[1:], dtype=y.dtype)
+    out[:n] = y
+    return out, np.arange(size) < n
+
+
 @jax.jit
-def chunk_statistics(y: Array, shift: Array, weights: Array, means: Array, covs: Array):
+def chunk_statistics(y: Array, shift: Array, weights: Array, means: Array, covs: Array,
+                     mask: Array | None = None):
     """E-step sufficient statistics of one chunk for R parameter sets (6.9-6.10).
 
-    One compiled program per chunk shape (the map-reduce EM calls it every iteration on every
-    chunk).
+    One compiled program per chunk shape; the map-reduce EM calls it every iteration on every
+    chunk, each padded to its :func:`chunk_bucket` (:func:`padded_chunk`, zero-weight rows
+    through ``mask``), so a worker compiles once per bucket, not once per partition size [N-70].
 
     Args:
-        y: ``(n, D)`` the chunk's data minus ``shift``.
+        y: ``(n, D)`` the chunk's data minus ``shift`` (padding rows: any finite value).
         shift: ``(D,)`` the centring (e.g. the data mean), so the sums do not cancel.
         weights, means, covs: ``(R, K)``, ``(R, K, D)``, ``(R, K, D, D)`` parameter sets (means
             not shifted).
+        mask: ``(n,)`` True for a real row, False for padding (None: every row is real); a
+            padding row adds nothing to any statistic or to the log-likelihood.
 
     Returns:
         ``(s0 (R, K), s1 (R, K, D), s2 (R, K, D, D), log_likelihood (R,))`` of the centred data.
     """
     from toapos.models.noise import MixtureParams
 
+    row_w = None if mask is None else jnp.asarray(mask).astype(y.dtype)
+
     def one(w, m, c):
-        log_resp, ll = em.e_step(MixtureParams(w, m - shift, c), y)
+        log_resp, ll = em.e_step(MixtureParams(w, m - shift, c), y, row_w)
         r = jnp.exp(log_resp)
+        if row_w is not None:
+            r = r * row_w[:, None]
         return (jnp.sum(r, axis=0), r.T @ y, jnp.einsum("nk,ni,nj->kij", r, y, y), ll)
 
     return jax.vmap(one)(weights, means, covs)
