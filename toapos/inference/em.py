@@ -585,8 +585,9 @@ def prepare_1d(x: Array, weights: Array | None = None, chunk: int | None = None)
 
 
 def _terms_1d(coef, bg, yv):
-    """The K (+ background) log terms of a block, their largest ``top``, the exponentials of
-    the terms minus ``top`` and their sum ``tot`` in [1, K + 1] (one exp per term and point)."""
+    """The K (+ background) log terms of a block: their largest ``top``, the responsibilities
+    ``(K [+1], size)`` and the sum ``tot`` of the exponentials of the terms minus ``top``, in
+    [1, K + 1] (one exp per term and point)."""
     logs = component_log_probs_1d(*coef, yv, unrolled=True)  # K arrays (size,), static K
     if bg is not None:
         log_w0, low, high = bg
@@ -598,36 +599,33 @@ def _terms_1d(coef, bg, yv):
     tot = ex[0]
     for e in ex[1:]:
         tot = tot + e
-    return top, ex, tot
+    inv = 1.0 / tot
+    return top, jnp.stack([e * inv for e in ex]), tot
+
+
+def _log_of_segment_products(tot, num_terms: int):
+    """``sum log tot`` as one log per run of points of the product of their ``tot`` [N-42]."""
+    run = min(segment_length(num_terms, tot.dtype), tot.shape[0] & -tot.shape[0])
+    return jnp.sum(jnp.log(jnp.prod(tot.reshape(-1, run), axis=1)))
 
 
 def _block_stats_1d(coef, bg, yv, wv, dv, unit: bool):
     """One masked block of the fused 1-D pass: ``(S (K [+1], 3), log-likelihood)``."""
-    dtype = yv.dtype
-    size = yv.shape[0]
-    top, ex, tot = _terms_1d(coef, bg, yv)
-    inv = 1.0 / tot
-    resp = jnp.stack([e * inv for e in ex])  # (K [+1], size)
+    top, resp, tot = _terms_1d(coef, bg, yv)
     pos = wv > 0
     ll_top = jnp.sum(jnp.where(pos, wv * top, 0.0))
-    if unit:  # log prod(tot) per run of points; padding rows (weight 0) are a factor 1 [N-42]
-        run = min(segment_length(len(ex), dtype), size & -size)
-        seg = jnp.prod(jnp.where(pos, tot, 1.0).reshape(-1, run), axis=1)
-        return resp @ dv, ll_top + jnp.sum(jnp.log(seg))
+    if unit:  # padding rows (weight 0) are a factor 1 of the products
+        return resp @ dv, ll_top + _log_of_segment_products(jnp.where(pos, tot, 1.0),
+                                                            resp.shape[0])
     return resp @ dv, ll_top + jnp.sum(jnp.where(pos, wv * jnp.log(tot), 0.0))
 
 
 def _block_stats_unit_1d(coef, bg, yv):
     """One full block of data without weights: no mask, the design ``[1, y, y^2]`` formed in
     the block instead of read from memory [N-73]; otherwise :func:`_block_stats_1d`."""
-    size = yv.shape[0]
-    top, ex, tot = _terms_1d(coef, bg, yv)
-    inv = 1.0 / tot
-    resp = jnp.stack([e * inv for e in ex])  # (K [+1], size)
+    top, resp, tot = _terms_1d(coef, bg, yv)
     design = jnp.stack([jnp.ones_like(yv), yv, yv * yv], axis=-1)  # (size, 3)
-    run = min(segment_length(len(ex), yv.dtype), size & -size)
-    seg = jnp.prod(tot.reshape(-1, run), axis=1)
-    return resp @ design, jnp.sum(top) + jnp.sum(jnp.log(seg))
+    return resp @ design, jnp.sum(top) + _log_of_segment_products(tot, resp.shape[0])
 
 
 def stats_1d(data: Data1D, params: MixtureParams, background: UniformBackground | None = None,
