@@ -1451,17 +1451,19 @@ def bucket_padded(x: Array, weights: Array | None) -> tuple[Array, Array]:
     :func:`toapos.inference.batched.fit_em_orders` pads the same way, so each order's fit is
     ``fit_mixture``'s.
     """
-    from toapos.inference.batched import bucket_size  # (batched builds on this module)
+    from toapos.inference.batched import bucket_size, padded_chunk  # (batched builds on em)
 
     n = x.shape[0]
     size = bucket_size(n) if n <= LARGE_ROWS else n
+    mask = np.ones(n, bool)
+    if size != n:  # padded on the host: no eager scatter compiled per data size
+        xp, mask = padded_chunk(np.asarray(x), size)
+        x = jnp.asarray(xp)
     if weights is None:
-        wp = jnp.arange(size) < n
-    else:
-        wp = jnp.zeros((size,), x.dtype).at[:n].set(jnp.asarray(weights, x.dtype))
-    if size == n:
-        return x, wp
-    return jnp.zeros((size,) + x.shape[1:], x.dtype).at[:n].set(x), wp
+        return x, jnp.asarray(mask)
+    wp = np.zeros(size, x.dtype)
+    wp[:n] = np.asarray(weights, x.dtype)
+    return x, jnp.asarray(wp)
 
 
 def subsample_rows(num_rows: int, size: int, seed: int) -> np.ndarray:
