@@ -721,7 +721,8 @@ def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet) 
             bar.update(1)
     _raise_first_error(part_futs)
     lights = client.gather([client.submit(_part_light, f) for f in part_futs])
-    combine_value_parts(source, lights, columns, None, where)  # column, where and emptiness checks
+    # the column, where and emptiness checks; its columns and skipped rows are the log's
+    checked = combine_value_parts(source, lights, columns, None, where)
     counts: dict[str, int] = {}
     for names, rows in client.gather([client.submit(_sizes, f) for f in part_futs]):
         for k, v in zip(names, rows, strict=True):
@@ -744,8 +745,9 @@ def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet) 
                                         for f in chunk_futs]))
         records[name] = _large_group_record(map_stats, sizes[name], sample, moments, options)
         del chunk_futs
-    small = [k for k in sizes if k not in set(big)]
-    dim = len(_value_names(columns))
+    mapreduced = set(big)
+    small = [k for k in sizes if k not in mapreduced]
+    dim = len(checked.columns)
     task_of, buckets = plan_tasks(small, np.array([sizes[k] for k in small], dtype=np.int64),
                                   options, sum(client.nthreads().values()), dim)
     task_map = client.scatter(task_of, broadcast=True)
@@ -770,8 +772,7 @@ def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet) 
             records.update(part)
             bar.update(len(part))
     _raise_first_error(task_futs)
-    skipped = sum(p.skipped for p in lights)
-    return _finish(records, skipped, _value_names(columns), by, "dask")
+    return _finish(records, checked.skipped, checked.columns, by, "dask")
 
 
 def _first_of_each_program(buckets: list) -> list[tuple]:
@@ -795,10 +796,6 @@ def _nothing(_) -> None:
 def _fit_task_after(options: dict, x64: bool, bucket, _first, *pieces) -> dict[str, dict]:
     """:func:`_fit_task`, run once the first task of the same program is done (``_first``)."""
     return _fit_task(options, x64, bucket, *pieces)
-
-
-def _value_names(columns: str) -> list[str]:
-    return [c.strip() for c in columns.split(",") if c.strip()]
 
 
 def _head(x: np.ndarray, n: int) -> np.ndarray:
