@@ -1218,6 +1218,8 @@ def default_sizes(kernel: str | None = None) -> tuple[int, int]:
     if kernel == "joint":
         return JOINT_NUM_CHAINS, JOINT_NUM_SAMPLES
     return DEFAULT_NUM_CHAINS, DEFAULT_NUM_SAMPLES
+
+
 PROPOSAL_COMPONENTS = 3
 PROPOSAL_DRAWS_PER_PARAMETER = 50
 MAX_SYMMETRISED = 24  # K! up to which the proposal is label-symmetrised (K <= 4)
@@ -1636,8 +1638,7 @@ def fit_mixture_gibbs(x, num_components: int, *, seed: int = 0, prior=None, num_
     seconds = time.perf_counter() - t0
     info.update({
         "kernel": kernel, "num_chains": num_chains, "num_warmup": num_warmup,
-        "num_samples": num_samples,
-        "point_estimate": how, "max_r_hat": report["r_hat_max"],
+        "num_samples": num_samples, "point_estimate": how, "max_r_hat": report["r_hat_max"],
         **report, "init": init,
         "prior": {f: np.asarray(getattr(prior, f)).tolist() for f in MixturePrior._fields},
         "log_joint": log_joint, "invariant": inv, "outliers": outliers,
