@@ -103,3 +103,25 @@ def test_bad_kernel_is_one_line_and_exit_2(argv, needle, errors_csv, tmp_path, c
     err = capsys.readouterr().err.strip()
     assert code == 2 and needle in err and "\n" not in err and "Traceback" not in err, err
     assert not out.exists()
+
+
+def test_the_memory_check_sizes_each_sampler_by_its_own_defaults(tmp_path, monkeypatch, capsys):
+    """[N-38] on 50,000 rows: Gibbs's default 16 x 500 kept draws of the replicated data need
+    ~6.4 GB (refused, exit 2); NUTS's own 2 x 500 need ~0.8 GB (the fit starts)."""
+    import numpy as np
+
+    path = tmp_path / "big.csv"
+    rng = np.random.default_rng(0)
+    pd.DataFrame({"error_m": np.concatenate([rng.normal(0, 1, 30_000),
+                                             rng.normal(8, 2, 20_000)])}).to_csv(path,
+                                                                                 index=False)
+    argv = ["fit", str(path), "--columns", "error_m", "--components", "2", "--out",
+            str(tmp_path / "fit.json"), "--quiet", "--outliers", "none"]
+    seen = []
+    monkeypatch.setattr(mf, "fit_mixture", _recorder(seen))
+    assert main([*argv, "--method", "gibbs"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--chains 16 x --samples 500 on 50,000 rows" in err and "\n" not in err, err
+    with pytest.raises(Stop):
+        main([*argv, "--method", "nuts"])
+    assert seen[0]["method"] == "nuts"

@@ -187,11 +187,8 @@ def check_work(args: argparse.Namespace, groups: dict, num_components: int, *,
             raise InputError(f"--restarts {restarts}: {restarts} parallel restarts of {n:,} rows "
                              f"and {k} components need about {_gib(need)}, more than "
                              f"{_gib(MEMORY_LIMIT_BYTES)}; at most {most} fit [N-38]")
-    if any(m in ("gibbs", "nuts") for m in methods):
-        from toapos.inference.gibbs import default_sizes
-
-        kernel = getattr(args, "kernel", None) if "gibbs" in methods else None
-        chains_default, samples_default = default_sizes(kernel)
+    for method in (m for m in methods if m in ("gibbs", "nuts")):
+        chains_default, samples_default = _draw_sizes(method, getattr(args, "kernel", None))
         chains = getattr(args, "chains", None) or chains_default
         samples = getattr(args, "samples", None) or samples_default
         need = 8.0 * chains * samples * (n * (d + 1) + k * (d * d + d + 1))
@@ -199,6 +196,20 @@ def check_work(args: argparse.Namespace, groups: dict, num_components: int, *,
             raise InputError(f"--chains {chains} x --samples {samples} on {n:,} rows: the draws "
                              f"and the replicated data need about {_gib(need)}, more than "
                              f"{_gib(MEMORY_LIMIT_BYTES)}; use fewer chains or samples [N-38]")
+
+
+def _draw_sizes(method: str, kernel: str | None) -> tuple[int, int]:
+    """Default (chains, kept draws per chain) of a sampler: Gibbs's per kernel, NUTS's own."""
+    if method == "gibbs":
+        from toapos.inference.gibbs import default_sizes
+
+        return default_sizes(kernel)
+    import inspect
+
+    from toapos.inference.nuts import fit_nuts
+
+    params = inspect.signature(fit_nuts).parameters
+    return params["num_chains"].default, params["num_samples"].default
 
 
 def report_gross_outliers(args: argparse.Namespace, name: str, x, weights=None) -> None:
