@@ -92,19 +92,20 @@ KERNELS = ("joint", "imh", "alg6")
 
 
 def _one(name: str, x: np.ndarray, k: int, quick: bool, outliers: str | None = "uniform",
-         long: bool = False) -> dict:
+         long: bool = False, kernels: tuple[str, ...] = KERNELS,
+         repeats: int | None = None) -> dict:
     from toapos.inference.gibbs import default_sizes, fit_mixture_gibbs
     from toapos.inference.mixture_fit import validate_data
     from toapos.inference.nuts import fit_nuts
 
-    repeats = 1 if quick else 3
+    repeats = (1 if quick else 3) if repeats is None else repeats
     ident = lambda f: f  # noqa: E731 - fits are host objects, nothing to block on
     xv = validate_data(x, k)
     out = {"case": name, "num_points": int(xv.shape[0]), "dim": int(xv.shape[1]),
            "num_components": k}
     sizes = {"num_warmup": 100, "num_samples": 200} if quick else {}
     gibbs = {}
-    for kernel in KERNELS:
+    for kernel in kernels:
         gb = timed(fit_mixture_gibbs, xv, k, seed=0, kernel=kernel, repeats=repeats, block=ident,
                    outliers=outliers, **sizes)
         gibbs[kernel] = _record(gb, acceptance=gb["result"].info.get("acceptance"))
@@ -132,24 +133,39 @@ def _one(name: str, x: np.ndarray, k: int, quick: bool, outliers: str | None = "
     return out
 
 
-def main(quick: bool = False, background: bool = True) -> dict:
+CASES = ("toy-d1", "toy-d2", "overlap-k4", "demo-serving", "demo-neighbour")
+
+
+def main(quick: bool = False, background: bool = True, cases: tuple[str, ...] = CASES,
+         kernels: tuple[str, ...] = KERNELS, repeats: int | None = None,
+         long: bool = True) -> dict:
+    """All cases and kernels by default (``make bench``); ``cases`` / ``kernels`` / ``repeats``
+    / ``long=False`` run a subset (the command line's ``--cases``, ``--kernels``,
+    ``--repeats``, ``--no-long``)."""
     jax.config.update("jax_enable_x64", True)
-    demo = _demo_errors()
-    cases = [("toy-d1", _toy(1), 2), ("toy-d2", _toy(2), 2), ("overlap-k4", _overlap(), 4),
-             ("demo-serving", demo["serving"], 4), ("demo-neighbour", demo["neighbour"], 4)]
+    demo = _demo_errors() if any(c.startswith("demo") for c in cases) else {}
+    data = {"toy-d1": lambda: (_toy(1), 2), "toy-d2": lambda: (_toy(2), 2),
+            "overlap-k4": lambda: (_overlap(), 4),
+            "demo-serving": lambda: (demo["serving"], 4),
+            "demo-neighbour": lambda: (demo["neighbour"], 4)}
+    chosen = [(name, *data[name]()) for name in cases]
     if quick:
-        cases = [("toy-d1", _toy(1, n=200), 2), ("overlap-k4", _overlap(n=400), 4)]
+        chosen = [("toy-d1", _toy(1, n=200), 2), ("overlap-k4", _overlap(n=400), 4)]
     outliers = "uniform" if background else None
-    results = [_one(name, x, k, quick, outliers, long=not name.startswith("toy"))
-               for name, x, k in cases]
+    results = [_one(name, x, k, quick, outliers, long=long and not name.startswith("toy"),
+                    kernels=kernels, repeats=repeats)
+               for name, x, k in chosen]
     hard = [r for r in results if not r["case"].startswith("toy")]
     payload = {
         "cases": results,
         "outliers": outliers,
         "target": "overlapping K = 4 and demo errors: Gibbs max R-hat <= 1.01 (parameters and "
                   "label-invariant summaries) and min bulk ESS/s >= 5x NUTS's, compile excluded",
-        "met": bool(hard) and all(r["joint_over_nuts_ess_per_s"] >= 5
-                                  and r["gibbs"]["joint"]["r_hat_worst"] <= 1.01 for r in hard),
+        "met": bool(hard) and "joint" in kernels and all(
+            r["joint_over_nuts_ess_per_s"] >= 5 and r["gibbs"]["joint"]["r_hat_worst"] <= 1.01
+            for r in hard),
+        "cases_run": [r["case"] for r in results], "kernels_run": list(kernels),
+        "repeats": repeats,
         "quick": quick,
     }
     write_result(NAME, payload)
@@ -157,10 +173,27 @@ def main(quick: bool = False, background: bool = True) -> dict:
 
 
 if __name__ == "__main__":
+    import argparse
     import json
-    import sys
 
-    result = main("--quick" in sys.argv, background="--no-background" not in sys.argv)
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_gibbs_nuts")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
+    parser.add_argument("--no-background", action="store_true",
+                        help="the plain mixture for both samplers (default: with the background)")
+    parser.add_argument("--cases", default=",".join(CASES),
+                        help=f"comma-separated subset of {','.join(CASES)} (default: all)")
+    parser.add_argument("--kernels", default=",".join(KERNELS),
+                        help=f"comma-separated Gibbs kernels of {','.join(KERNELS)} (default: all)")
+    parser.add_argument("--repeats", type=int, default=None,
+                        help="timed calls after the first (default 3; the fastest counts)")
+    parser.add_argument("--no-long", action="store_true", help="skip the joint-4x runs")
+    a = parser.parse_args()
+    picked = {"cases": tuple(a.cases.split(",")), "kernels": tuple(a.kernels.split(","))}
+    for what, allowed in (("cases", CASES), ("kernels", KERNELS)):
+        if bad := [v for v in picked[what] if v not in allowed]:
+            parser.error(f"--{what}: unknown {', '.join(bad)} (choose from {', '.join(allowed)})")
+    result = main(a.quick, background=not a.no_background, repeats=a.repeats,
+                  long=not a.no_long, **picked)
     print(json.dumps(result, indent=2, default=float))
     for r in result["cases"]:  # one line per case and sampler, for the BENCHMARKS.md table
         nuts = max(r["nuts"].values(), key=lambda v: v["ess_per_s"])
