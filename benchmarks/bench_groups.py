@@ -156,11 +156,15 @@ def main(quick: bool = False) -> dict:
     ll = pd.Series({k: r["log_likelihood"] for k, r in local.records.items()})
     ref = pd.Series(sk).reindex(ll.index)
     at_least = float(np.mean(ll.to_numpy() >= ref.to_numpy() - 1e-6 * np.abs(ref.to_numpy())))
+    rel = (ll.to_numpy() - ref.to_numpy()) / np.abs(ref.to_numpy())
+    below = {f"{t:g}": int(np.sum(rel < -t)) for t in (1e-6, 1e-9, 1e-12, 0.0)}
     results.update({
         "sklearn_loop_s": t_sk, "local_batched_s": t_local, "dask_2_workers_s": t_dask,
         "sklearn_over_local": t_sk / t_local, "sklearn_over_dask": t_sk / t_dask,
         "dask_equals_local": bool(same), "cells_fitted": len(local.records),
         "share_loglik_at_least_sklearn": at_least,
+        "cells_below_sklearn_by_relative_tolerance": below,
+        "worst_loglik_gap_nats": float(np.min(ll.to_numpy() - ref.to_numpy())),
         "mean_loglik_gain_per_cell": float(np.mean(ll.to_numpy() - ref.to_numpy())),
     })
     results["uneven"] = _uneven(quick)

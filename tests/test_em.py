@@ -709,6 +709,7 @@ def test_screened_restarts_continue_the_leader_exactly(data1d, background):
     inits = em.init_batch_jit(jax.random.PRNGKey(3), x, 3, 6, "mixed")
     tol = em.THESIS_TOL
     full = jax.vmap(lambda p: em.run_em(x, p, max_iter=60, tol=tol, background=bg))(inits)
+    finish = jax.jit(lambda r, x: em.refit_settled(r, x, max_iter=60, tol=tol))  # [N-75]
     for s in (1, 10):  # the first iteration and the default [N-59]
         best, runs = em.run_restarts(x, inits, max_iter=60, tol=tol, background=bg,
                                      screen_iter=s)
@@ -716,7 +717,7 @@ def test_screened_restarts_continue_the_leader_exactly(data1d, background):
         done = np.asarray(full.num_iterations) < s
         at_s = np.where(done, np.asarray(full.objective), at_s)
         lead = int(np.argmax(at_s))
-        ref = jitted(em.settle_background)(jax.tree.map(lambda a, lead=lead: a[lead], full), x)
+        ref = finish(jax.tree.map(lambda a, lead=lead: a[lead], full), x)
         assert int(best.num_iterations) == int(ref.num_iterations)
         np.testing.assert_allclose(np.asarray(best.objective_trace),
                                    np.asarray(ref.objective_trace), rtol=1e-12)
@@ -725,6 +726,6 @@ def test_screened_restarts_continue_the_leader_exactly(data1d, background):
         assert float(best.objective) == pytest.approx(float(ref.objective), rel=1e-12)
         assert float(runs.objective[lead]) == pytest.approx(float(ref.objective), rel=1e-12)
     plain, _ = em.run_restarts(x, inits, max_iter=60, tol=tol, background=bg, screen_iter=0)
-    scores = [float(em.settle_background(jax.tree.map(lambda a, i=i: a[i], full), x).objective)
+    scores = [float(finish(jax.tree.map(lambda a, i=i: a[i], full), x).objective)
               for i in range(6)]
     assert float(plain.objective) == pytest.approx(max(scores), rel=1e-12)

@@ -45,7 +45,7 @@ from toapos.inference.fit_result import num_distinct_rows, validate_data
 
 __all__ = ["CHUNK_FINE_ROWS", "MERGE_ROWS", "MIN_BUCKET", "POOL_ROWS", "batch_count",
            "bucket_size", "chunk_bucket", "chunk_statistics", "fit_em_batch", "fit_em_groups",
-           "fit_em_orders", "fit_em_orders_batch", "merge_buckets", "padded_chunk",
+           "fit_em_orders", "fit_em_orders_batch", "host_setup", "merge_buckets", "padded_chunk",
            "plan_buckets", "pool_slots"]
 
 MIN_BUCKET = 64
@@ -144,7 +144,7 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
                  num_restarts: int = 4, init: str = "mixed", max_iter: int = 100,
                  tol: float = em.THESIS_TOL, reg_covar: Array | None = None,
                  outliers: bool = True, pool: int | None = None, row_tol: float = 0.0,
-                 screen_iter: int = 0):
+                 screen_iter: int = 0, background=None, gross: Array | None = None):
     """EM with restarts for a batch of padded groups through one work queue (eqs. 6.7-6.11).
 
     Every (group, restart) pair is one problem; the starts are those of
@@ -171,6 +171,9 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
             (:func:`toapos.inference.em.stopping_tol`, [N-57]).
         screen_iter: after this many iterations only each group's best restart continues
             (:func:`toapos.inference.em.run_restarts`, [N-59]; 0: every restart to the end).
+        background, gross: each group's initial background and ``(G, S)`` gross outliers as
+            :func:`host_setup` computes them (default: computed here, the same values); used
+            with ``outliers`` only.
 
     Returns:
         ``(best, restart_objectives, log_likelihood, reg_covar, gross)``: the best
@@ -184,12 +187,18 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     r = int(num_restarts)
     if reg_covar is None:
         reg_covar = jax.vmap(lambda xg, wg: em.default_reg_covar(xg, weights=wg))(x, weights)
-    backgrounds = jax.vmap(em.default_background)(x, weights) if outliers else None
+    backgrounds = None
+    if outliers:
+        backgrounds = jax.vmap(em.default_background)(x, weights) if background is None \
+            else background
+        if gross is None:
+            gross = jax.vmap(em.gross_outliers)(x, weights)
 
-    def starts(xg, wg, bg):
-        return em._init_batch(key, xg, num_components, r, init, em.init_weights(xg, wg, bg))
+    def starts(xg, wg, far):
+        w0 = None if far is None else jnp.where(far, 0.0, wg.astype(xg.dtype))  # init_weights
+        return em._init_batch(key, xg, num_components, r, init, w0 if outliers else wg)
 
-    inits = jax.vmap(starts)(x, weights, backgrounds)  # (G, R, ...)
+    inits = jax.vmap(starts)(x, weights, gross)  # (G, R, ...)
     flat = lambda a: a.reshape((num_groups * r,) + a.shape[2:])  # noqa: E731
     theta0 = (jax.tree.map(flat, inits),
               None if backgrounds is None else jax.tree.map(lambda a: jnp.repeat(a, r, axis=0),
@@ -208,8 +217,28 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
             p, b, obj, ok = em.em_update(theta[0], d[0], d[1], d[2], theta[1])
             return (p, b), obj, ok
 
+    step = jax.jit(step)  # traced once, however many loops run it
     slots = pool_slots(num_groups * r, size) if pool is None else int(pool)
     tols = em.stopping_tol(tol, row_tol, jnp.sum(weights.astype(x.dtype), axis=1))
+
+    def refit(res, of, slots):
+        """:func:`toapos.inference.em.refit_settled` of every run (group ``of``), the refits
+        through the work queue [N-75]."""
+        if not outliers:
+            return res
+        starts, active = jax.vmap(lambda r, xg, wg: em.refit_starts(r, xg, wg,
+                                                                      max_iter=max_iter))(
+            res, x[of], weights[of])  # (P, 2)
+        two = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731  (P, 2) -> 2P
+        starts, active = jax.tree.map(two, starts), two(active)
+        more = em.iterate_pool(step, data, None, jnp.repeat(of, 2), max_iter=max_iter,
+                               tol=tols, pool=2 * slots,
+                               states0=jax.vmap(em._resume_start)(starts, active))
+        runs = jax.tree.map(lambda a, b: jnp.where(
+            active.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), more, starts)
+        pairs = jax.tree.map(lambda a: a.reshape((-1, 2) + a.shape[1:]), runs)
+        return jax.vmap(lambda p: em.select_best(p)[0])(pairs)
+
     problems = jnp.repeat(jnp.arange(num_groups), r)
     grouped = lambda t: jax.tree.map(  # noqa: E731
         lambda a: a.reshape((num_groups, r) + a.shape[1:]), t)
@@ -221,18 +250,59 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
                                max_iter=max_iter - screen_iter, tol=tols,
                                pool=pool_slots(num_groups, size) if pool is None else pool)
         best = jax.vmap(lambda a, b: em.join_screened(a, b, max_iter))(top, rest)
-        best = jax.vmap(em.settle_background)(best, x, weights)
+        best = refit(best, jnp.arange(num_groups),
+                     pool_slots(num_groups, size) if pool is None else pool)
         objectives = first.objective.at[jnp.arange(num_groups), idx].set(best.objective)
     else:
-        runs = grouped(em.iterate_pool(step, data, theta0, problems, max_iter=max_iter,
-                                       tol=tols, pool=slots))
-        runs = jax.vmap(jax.vmap(em.settle_background, (0, None, None)))(runs, x, weights)
+        runs = em.iterate_pool(step, data, theta0, problems, max_iter=max_iter, tol=tols,
+                               pool=slots)
+        runs = grouped(refit(runs, problems, slots))
         best, _ = jax.vmap(em.select_best)(runs)
         objectives = runs.objective
     ll = jax.vmap(em.log_likelihood)(best.params, x, weights, best.background)
-    gross = jax.vmap(em.gross_outliers)(x, weights) if outliers \
-        else jnp.zeros(weights.shape, bool)
+    if not outliers:
+        gross = jnp.zeros(weights.shape, bool)
     return best, objectives, ll, reg_covar, gross
+
+
+def host_setup(x: np.ndarray, mask: np.ndarray):
+    """Each padded group's covariance floor, initial background and gross outliers in NumPy:
+    ``(reg_covar (G,), UniformBackground, gross (G, S))``, the values
+    :func:`toapos.inference.em.default_reg_covar`, :func:`~toapos.inference.em.default_background`
+    and :func:`~toapos.inference.em.gross_outliers` give on ``(x[g], mask[g])`` (the same order
+    statistics: the lower median of the real rows; the mean-absolute-deviation fallback of a
+    zero MAD summed in another order).  On the host, so the compiled batch program does not
+    trace its sorts and reductions on every run.
+
+    Args:
+        x: ``(G, S, D)`` padded data; mask: ``(G, S)`` True for a real row (at least one).
+    """
+    from toapos.models.noise import UniformBackground
+
+    x = np.asarray(x, dtype=float)
+    mask = np.asarray(mask, dtype=bool)
+    m = mask[..., None]
+    n = mask.sum(axis=1)
+    mid = ((n - 1) // 2)[:, None, None]
+
+    def lower_median(v):  # (G, S, D) -> (G, 1, D) over the real rows
+        return np.take_along_axis(np.sort(np.where(m, v, np.inf), axis=1), mid, axis=1)
+
+    med = lower_median(x)
+    dev = np.abs(x - med)
+    mad = 1.4826 * lower_median(dev)
+    mean_abs = 1.2533 * np.sum(np.where(m, dev, 0.0), axis=1, keepdims=True) / n[:, None, None]
+    s = np.where(mad > 0, mad, mean_abs)  # (G, 1, D)
+    reg = 1e-6 * np.mean(s[:, 0, :] ** 2, axis=1)
+    gross = np.any(dev > em.GROSS_OUTLIER_SDS * s, axis=2) & mask
+    lo = np.min(np.where(m, x, np.inf), axis=1)
+    hi = np.max(np.where(m, x, -np.inf), axis=1)
+    pad = em.BACKGROUND_PAD * (hi - lo)
+    w0 = np.clip(gross.sum(axis=1) / n, em.MIN_BACKGROUND_WEIGHT, 0.5)
+    low, high = lo - pad, hi + pad
+    if x.shape[2] == 1:
+        low, high = low[:, 0], high[:, 0]
+    return reg, UniformBackground(w0, low, high), gross
 
 
 def _padded(groups: list[np.ndarray], size: int, count: int):
@@ -329,9 +399,13 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             count = per_call if (batch is not None or len(members) > per_call) \
                 else batch_count(len(ids), size)
             x, w = _padded([groups[i] for i in ids], size, count)
-            reg = None if reg_covar is None else jnp.full((count,), float(reg_covar))
+            reg, bg, far = host_setup(x, w)  # the set-up on the host, not traced per run
+            if reg_covar is not None:
+                reg = np.full((count,), float(reg_covar))
+            extra = {"background": bg, "gross": far} if outliers is not None else {}
             best, objectives, ll, regs, gross = jax.device_get(
-                fit_em_batch(key, jnp.asarray(x), jnp.asarray(w), reg_covar=reg, **options))
+                fit_em_batch(key, jnp.asarray(x), jnp.asarray(w), reg_covar=jnp.asarray(reg),
+                             **extra, **options))
             seconds = (time.perf_counter() - t0) / len(ids)
             for j, i in enumerate(ids):
                 g = groups[i]

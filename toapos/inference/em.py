@@ -140,6 +140,10 @@ __all__ = [
     "robust_scale",
     "join_screened",
     "run_em",
+    "maximise_background_weight",
+    "refit_starts",
+    "refit_settled",
+    "resume",
     "run_restarts",
     "segment_length",
     "select_best",
@@ -850,7 +854,7 @@ POOL_STAGES = 8
 
 
 def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
-                 pool: int | None = None, tail: int = 16) -> EMResult:
+                 pool: int | None = None, tail: int = 16, states0=None) -> EMResult:
     """:func:`iterate` for P problems through a work queue of ``pool`` slots [N-43].
 
     ``jax.vmap(iterate)`` runs every problem of a batch until the slowest one stops.  Here
@@ -874,6 +878,8 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
         pool: number of slots (static; default P, i.e. no queue: each problem has its slot and
             only the tail stages apply).
         tail: the smallest batch of stragglers (static).
+        states0: instead of ``theta0`` (then None), the problems' loop states to run from
+            (leading axis P), e.g. finished runs to continue (:func:`resume`'s states).
 
     Returns:
         :class:`EMResult` with a leading axis P (problem order).
@@ -881,7 +887,9 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
     num = int(problem_data.shape[0])
     slots = num if pool is None else max(1, min(int(pool), num))
     take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
-    start = jax.vmap(lambda th: _loop_start(th, max_iter))
+    if states0 is None:
+        states0 = jax.vmap(lambda th: _loop_start(th, max_iter))(theta0)
+    start = lambda st: st  # noqa: E731
     tols = jnp.broadcast_to(jnp.asarray(tol), (jax.tree.leaves(data)[0].shape[0],))
     body = jax.vmap(lambda d, t, st: _loop_body(lambda th: step(d, th), max_iter, t)(st))
 
@@ -898,14 +906,14 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
         pos = nxt + jnp.cumsum(fin) - 1
         refill = fin & (pos < num)
         slot = jnp.where(fin, jnp.where(refill, pos, num), slot)
-        fresh = start(take(theta0, jnp.clip(pos, 0, num - 1)))
+        fresh = start(take(states0, jnp.clip(pos, 0, num - 1)))
         state = jax.tree.map(lambda a, b: jnp.where(
             refill.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, state)
         return slot, state, jnp.minimum(nxt + jnp.sum(fin), num), out
 
     slot = jnp.arange(slots)
-    state = start(take(theta0, slot))
-    out = start(theta0)
+    state = start(take(states0, slot))
+    out = states0
     nxt = jnp.asarray(slots)
     sizes = [slots]
     while sizes[-1] // POOL_STAGES >= max(1, tail):
@@ -1133,6 +1141,151 @@ def settle_background(res: EMResult, x: Array, weights: Array | None = None) -> 
                         objective=jnp.where(drop, _weighted_sum(w, log_g), res.objective))
 
 
+BACKGROUND_NEWTON_STEPS = 30
+"""Safeguarded Newton steps of :func:`maximise_background_weight` (converges in < 10)."""
+
+
+def maximise_background_weight(res: EMResult, x: Array, weights: Array | None = None) -> EMResult:
+    """Set the background weight to the likelihood's maximum over w0, the Gaussians fixed [N-75].
+
+    ``l(w0) = sum_n w_n log((1 - w0) g(x_n) + w0 u(x_n))`` is concave in w0 with
+    ``l'(w0) = sum_n w_n / (t_n + w0)``, ``t_n = 1 / (u(x_n)/g(x_n) - 1)``.  Where ``l'(0) <= 0``
+    the maximum is w0 = 0 (:func:`settle_background`, [N-45]); else the root of ``l'`` in
+    (0, 1), found by :data:`BACKGROUND_NEWTON_STEPS` Newton steps kept inside a bracket
+    (bisection where a step leaves it).  EM approaches that maximum slowly (the likelihood is
+    flat in w0 near it), so its stopping rule fires with w0 still near its start.  The result
+    gets the maximising w0 and the objective ``l`` there (at least the old one); the Gaussian
+    parameters stay.  A result without a background, or not ``ok``, is returned unchanged.
+    Pure; vmap over restarts and groups.
+    """
+    if res.background is None:
+        return res
+    x2 = _as_2d(x)
+    w = _row_weights(x2, weights)
+    pos = w > 0
+    log_g = logsumexp(component_log_probs(res.params, x2), axis=1)
+    log_u = _background_log_prob_rows(res.background._replace(
+        weight=jnp.ones_like(res.background.weight)), x2)
+    t = 1.0 / jnp.expm1(jnp.where(pos, log_u - log_g, 0.0))  # +-inf where u = g (term 0)
+    wt = jnp.where(pos, w, 0.0)
+
+    def slope(w0):
+        return jnp.sum(jnp.where(pos, wt / (t + w0), 0.0))
+
+    def newton(_, state):
+        w0, lo, hi = state
+        d = t + w0
+        f = jnp.sum(jnp.where(pos, wt / d, 0.0))
+        df = -jnp.sum(jnp.where(pos, wt / (d * d), 0.0))
+        lo, hi = jnp.where(f > 0, w0, lo), jnp.where(f > 0, hi, w0)
+        step = w0 - f / df
+        inside = (step > lo) & (step < hi) & jnp.isfinite(step)
+        return jnp.where(inside, step, 0.5 * (lo + hi)), lo, hi
+
+    dtype = res.objective.dtype
+    w_start = jnp.clip(res.background.weight, 1e-12, 1.0 - 1e-12).astype(dtype)
+    one = jnp.asarray(1.0 - jnp.finfo(dtype).eps, dtype)
+    w_star, _, _ = lax.fori_loop(0, BACKGROUND_NEWTON_STEPS, newton,
+                                 (w_start, jnp.zeros((), dtype), one))
+    w_star = jnp.where(slope(jnp.zeros((), dtype)) > 0, w_star, 0.0)
+    log_p = jnp.where(w_star > 0, jnp.logaddexp(jnp.log1p(-w_star) + log_g,
+                                                jnp.log(w_star) + log_u), log_g)
+    objective = _weighted_sum(w, log_p)
+    use = (res.ok & (res.background.weight > 0) & jnp.isfinite(objective)
+           & (objective >= res.objective))
+    background = res.background._replace(weight=jnp.where(use, w_star, res.background.weight))
+    return res._replace(background=background,
+                        objective=jnp.where(use, objective, res.objective))
+
+
+def _resume_start(res: EMResult, active: Array):
+    """The loop state of :func:`iterate` that continues the finished run ``res`` where
+    ``active``: its state, iteration count and trace, the stopping rule re-armed (the previous
+    objective -inf, so at least one more M-step).  Inactive: a state that stops at its first
+    evaluation (previous objective +inf; the caller keeps ``res`` there)."""
+    theta = (res.params, res.background)
+    dtype = res.objective.dtype
+    prev = jnp.where(active, -jnp.inf, jnp.inf).astype(dtype)
+    j = jnp.where(active, res.num_iterations, jnp.maximum(res.num_iterations, 1))
+    false = jnp.zeros_like(res.converged)
+    return (theta, theta, prev, j, res.objective_trace, false, jnp.ones_like(res.ok), false)
+
+
+def refit_starts(res: EMResult, x: Array, weights: Array | None = None, *,
+                 max_iter: int) -> tuple[EMResult, Array]:
+    """The two states :func:`refit_settled` continues EM from, and where it does [N-75].
+
+    ``[0]``: ``res`` with its background weight at the maximum for its Gaussians
+    (:func:`maximise_background_weight`), continued where that moved the weight; ``[1]``:
+    ``res`` with the background dropped (w0 = 0, objective the Gaussians' log-likelihood),
+    continued where ``[0]`` keeps a background.  Both only where ``res`` is ``ok`` and
+    iterations are left.
+
+    Returns:
+        ``(starts, active)``: an :class:`EMResult` with a leading axis 2 and ``(2,)`` bool.
+    """
+    settled = maximise_background_weight(res, x, weights)
+    if res.background is None:
+        return jax.tree.map(lambda a: jnp.stack([a, a]), settled), jnp.zeros(2, bool)
+    x2 = _as_2d(x)
+    w = _row_weights(x2, weights)
+    zero = jnp.zeros_like(res.background.weight)
+    dropped = res._replace(
+        background=res.background._replace(weight=zero),
+        objective=_weighted_sum(w, logsumexp(component_log_probs(res.params, x2), axis=1)))
+    left = res.ok & (res.num_iterations < max_iter)
+    active = jnp.stack([left & (settled.background.weight != res.background.weight),
+                        left & (settled.background.weight > 0)])
+    return jax.tree.map(lambda a, b: jnp.stack([a, b]), settled, dropped), active
+
+
+def resume(step, res: EMResult, active: Array, *, max_iter: int, tol) -> EMResult:
+    """:func:`iterate` continued from the finished run ``res`` where ``active`` (else ``res``).
+
+    The continuation is the loop of :func:`iterate` from ``res``'s state, iteration count and
+    trace (``max_iter`` in all, the same ``tol``); the objective at that state is evaluated again
+    (and replaces the trace's entry).  Pure; vmap over runs."""
+    state = lax.while_loop(lambda st: ~st[-1], _loop_body(step, max_iter, tol),
+                           _resume_start(res, active))
+    out = _loop_result(state)
+    return jax.tree.map(lambda a, b: jnp.where(active, a, b), out, res)
+
+
+def refit_settled(res: EMResult, x: Array, weights: Array | None = None, *, max_iter: int,
+                  tol, reg_covar: Array | float = 0.0) -> EMResult:
+    """A finished run with a background, finished [N-75]: EM continued from two states, the
+    better kept.
+
+    EM approaches the background weight's maximum slowly (the likelihood is flat in w0 near
+    it), so on data without outliers its stopping rule fires with w0 near its start of 0.1 %
+    and the Gaussians fitted beside it -- on separated 200-row cells 0.0005-0.0014 nats below
+    the maximum of the Gaussians alone (scikit-learn's).  From :func:`refit_starts`: (a) w0 at
+    its maximum for those Gaussians (:func:`maximise_background_weight`; 0 where
+    :func:`settle_background` drops it [N-45]) and (b) w0 = 0, EM continues (:func:`resume`;
+    same ``tol``, ``max_iter`` in all; w0 = 0 is a fixed point of the update, so (b) fits the K
+    Gaussians alone), and the higher log-likelihood is kept: at least the Gaussians' own
+    maximum as EM reaches it, and at least ``res``'s.  Pure; vmap over runs and data sets.
+
+    Args:
+        res: one finished :class:`EMResult` (no batch axis), its trace ``(max_iter + 1,)``.
+        x: ``(N,)`` or ``(N, D)`` its data; weights: ``(N,)`` (None = ones; 0 = padding).
+        max_iter, tol, reg_covar: those of the run (``tol`` the threshold, e.g.
+            :func:`stopping_tol`'s).
+    """
+    if res.background is None:
+        return res
+    starts, active = refit_starts(res, x, weights, max_iter=max_iter)
+    x2 = _as_2d(x)
+    if x2.shape[1] == 1:
+        update = make_em_update_1d(x2, weights, reg_covar)
+    else:
+        def update(p, b):
+            return em_update(p, x2, weights, reg_covar, b)
+    runs = jax.vmap(lambda r, a: resume(_as_step(update), r, a, max_iter=max_iter, tol=tol))(
+        starts, active)
+    return select_best(runs)[0]
+
+
 def fit_em(
     key: Array,
     x: Array,
@@ -1198,15 +1351,17 @@ def run_restarts(x: Array, inits: MixtureParams, *, max_iter: int, tol, reg_cova
         return run_em(x, p, max_iter=m, tol=tol, reg_covar=reg_covar, weights=weights,
                       background=b)
 
+    def finish(res):  # the background settled, the Gaussians refitted where it went [N-75]
+        return refit_settled(res, x, weights, max_iter=max_iter, tol=tol, reg_covar=reg_covar)
+
     if screen_iter <= 0 or screen_iter >= max_iter or inits.weights.shape[0] == 1:
-        runs = jax.vmap(lambda p: settle_background(run(p, background, max_iter), x, weights))(
-            inits)
+        runs = jax.vmap(lambda p: finish(run(p, background, max_iter)))(inits)
         best, _ = select_best(runs)
         return best, runs
     first = jax.vmap(lambda p: run(p, background, screen_iter))(inits)
     top, idx = select_best(first)
     rest = run(top.params, top.background, max_iter - screen_iter)
-    best = settle_background(join_screened(top, rest, max_iter), x, weights)
+    best = finish(join_screened(top, rest, max_iter))
     return best, first._replace(objective=first.objective.at[idx].set(best.objective))
 
 
@@ -1431,8 +1586,9 @@ def continue_em(x: Array, params: MixtureParams, background: UniformBackground |
         background = background._replace(weight=jnp.where(
             background.weight > 0, background.weight, background0.weight))
     tol = stopping_tol(tol, row_tol, jnp.sum(_row_weights(x, weights)))
-    return settle_background(run_em(x, params, max_iter=max_iter, tol=tol, reg_covar=reg_covar,
-                                    weights=weights, background=background), x, weights)
+    return refit_settled(run_em(x, params, max_iter=max_iter, tol=tol, reg_covar=reg_covar,
+                                weights=weights, background=background), x, weights,
+                         max_iter=max_iter, tol=tol, reg_covar=reg_covar)
 
 
 _continue_em_jit = em_jit(continue_em, static_argnames=("max_iter",))
