@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from toapos.inference import em
-from toapos.inference.batched import _padded, host_setup
+from toapos.inference.batched import _padded, host_key, host_setup
 
 
 @pytest.mark.parametrize("dim", [1, 2])
@@ -27,3 +27,9 @@ def test_host_setup_equals_the_traced_defaults(dim):
     for a, b in zip(bg, bg_j, strict=True):
         assert np.shape(a) == np.shape(b)
         np.testing.assert_allclose(a, b, rtol=1e-14)
+
+
+def test_host_key_is_prngkey():
+    for seed in (0, 1, 7, 2**31 + 5, 2**32 - 1):
+        np.testing.assert_array_equal(host_key(seed), jax.random.PRNGKey(seed))
+    np.testing.assert_array_equal(host_key(-3), jax.random.PRNGKey(-3))

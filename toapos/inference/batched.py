@@ -45,7 +45,7 @@ from toapos.inference.fit_result import num_distinct_rows, validate_data
 
 __all__ = ["CHUNK_FINE_ROWS", "MERGE_ROWS", "MIN_BUCKET", "POOL_ROWS", "batch_count",
            "bucket_size", "chunk_bucket", "chunk_statistics", "fit_em_batch", "fit_em_groups",
-           "fit_em_orders", "fit_em_orders_batch", "host_setup", "merge_buckets", "padded_chunk",
+           "fit_em_orders", "fit_em_orders_batch", "host_key", "host_setup", "merge_buckets", "padded_chunk",
            "plan_buckets", "pool_slots"]
 
 MIN_BUCKET = 64
@@ -139,7 +139,8 @@ def pool_slots(num_problems: int, size: int) -> int:
 
 
 @partial(jax.jit, static_argnames=("num_components", "num_restarts", "init", "max_iter",
-                                   "outliers", "pool", "screen_iter"))
+                                   "outliers", "pool", "screen_iter"),
+         compiler_options=em.EM_COMPILER_OPTIONS)  # [N-74]
 def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
                  num_restarts: int = 4, init: str = "mixed", max_iter: int = 100,
                  tol: float = em.THESIS_TOL, reg_covar: Array | None = None,
@@ -265,6 +266,15 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     return best, objectives, ll, reg_covar, gross
 
 
+def host_key(seed: int):
+    """``jax.random.PRNGKey(seed)`` built on the host (the threefry key ``[0, seed]`` of a seed in
+    [0, 2^32)), so a run compiles no seeding program; other seeds through ``PRNGKey``."""
+    seed = int(seed)
+    if 0 <= seed < 1 << 32 and jax.config.jax_default_prng_impl == "threefry2x32":
+        return np.array([0, seed], dtype=np.uint32)
+    return jax.random.PRNGKey(seed)
+
+
 def host_setup(x: np.ndarray, mask: np.ndarray):
     """Each padded group's covariance floor, initial background and gross outliers in NumPy:
     ``(reg_covar (G,), UniformBackground, gross (G, S))``, the values
@@ -373,7 +383,7 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             out[i] = {"error": str(err)}
             continue
         valid.setdefault(bucket_size(len(groups[i])), []).append(i)
-    key = jax.random.PRNGKey(seed)
+    key = host_key(seed)
     options = {"num_components": k, "num_restarts": 4 if num_restarts is None else int(
         num_restarts), "init": "mixed" if init is None else init,
         "max_iter": 100 if max_iter is None else int(max_iter),
@@ -403,9 +413,8 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             if reg_covar is not None:
                 reg = np.full((count,), float(reg_covar))
             extra = {"background": bg, "gross": far} if outliers is not None else {}
-            best, objectives, ll, regs, gross = jax.device_get(
-                fit_em_batch(key, jnp.asarray(x), jnp.asarray(w), reg_covar=jnp.asarray(reg),
-                             **extra, **options))
+            best, objectives, ll, regs, gross = jax.device_get(  # NumPy in: no staging programs
+                fit_em_batch(key, x, w, reg_covar=reg, **extra, **options))
             seconds = (time.perf_counter() - t0) / len(ids)
             for j, i in enumerate(ids):
                 g = groups[i]
@@ -477,7 +486,7 @@ def _pad_components(p, k_max: int):
 
 
 @partial(jax.jit, static_argnames=("orders", "num_restarts", "init", "max_iter", "outliers",
-                                   "screen_iter"))
+                                   "screen_iter"), compiler_options=em.EM_COMPILER_OPTIONS)
 def fit_em_orders_batch(key: Array, x: Array, weights: Array, reg_covar: Array, *,
                         orders: tuple[int, ...], num_restarts: int = 4, init: str = "mixed",
                         max_iter: int = 100, tol: float = em.THESIS_TOL, outliers: bool = True,
