@@ -45,8 +45,8 @@ from toapos.inference.fit_result import num_distinct_rows, validate_data
 
 __all__ = ["CHUNK_FINE_ROWS", "MERGE_ROWS", "MIN_BUCKET", "POOL_ROWS", "batch_count",
            "bucket_size", "chunk_bucket", "chunk_statistics", "fit_em_batch", "fit_em_groups",
-           "fit_em_orders", "fit_em_orders_batch", "host_key", "host_setup", "merge_buckets", "padded_chunk",
-           "plan_buckets", "pool_slots"]
+           "fit_em_orders", "fit_em_orders_batch", "host_key", "host_setup", "merge_buckets",
+           "padded_chunk", "plan_buckets", "pool_slots"]
 
 MIN_BUCKET = 64
 """Smallest padded group size [rows]."""
