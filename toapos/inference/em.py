@@ -1218,8 +1218,8 @@ def refit_starts(res: EMResult, x: Array, weights: Array | None = None, *,
     ``[0]``: ``res`` with its background weight at the maximum for its Gaussians
     (:func:`maximise_background_weight`), continued where that moved the weight; ``[1]``:
     ``res`` with the background dropped (w0 = 0, objective the Gaussians' log-likelihood),
-    continued where ``[0]`` keeps a background.  Both only where ``res`` is ``ok`` and
-    iterations are left.
+    continued where ``[0]`` keeps a background that explains less than one row (w0 N < 1).
+    Both only where ``res`` is ``ok`` and iterations are left.
 
     Returns:
         ``(starts, active)``: an :class:`EMResult` with a leading axis 2 and ``(2,)`` bool.
@@ -1234,8 +1234,11 @@ def refit_starts(res: EMResult, x: Array, weights: Array | None = None, *,
         background=res.background._replace(weight=zero),
         objective=_weighted_sum(w, logsumexp(component_log_probs(res.params, x2), axis=1)))
     left = res.ok & (res.num_iterations < max_iter)
+    # (b) only where the background explains less than one row: elsewhere (real outliers) the
+    # Gaussians alone cannot come close, and their EM would run long for nothing
+    faint = settled.background.weight * jnp.sum(w) < 1.0
     active = jnp.stack([left & (settled.background.weight != res.background.weight),
-                        left & (settled.background.weight > 0)])
+                        left & (settled.background.weight > 0) & faint])
     return jax.tree.map(lambda a, b: jnp.stack([a, b]), settled, dropped), active
 
 
