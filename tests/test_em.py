@@ -53,12 +53,18 @@ def data1d():
 
 
 def _start(x, k, seed):
-    p = em.init_thesis_random(jax.random.PRNGKey(seed), jnp.asarray(x), k)
-    # a start that is not too far off so both runs stay in the same basin
+    """Uniform weights, k distinct data rows as means and the data's covariance for every
+    component: a start that is not too far off so both runs stay in the same basin (built in
+    NumPy: eager JAX would compile each of its primitives per data shape)."""
     x2 = x if x.ndim == 2 else x[:, None]
     idx = np.random.default_rng(seed).choice(len(x2), k, replace=False)
-    return MixtureParams(p.weights, jnp.asarray(x2[idx]), p.covariances * 0 + jnp.cov(x2.T).reshape(
-        x2.shape[1], x2.shape[1]))
+    d = x2.shape[1]
+    cov = np.broadcast_to(np.cov(x2.T).reshape(d, d), (k, d, d))
+    return MixtureParams(jnp.asarray(np.full(k, 1.0 / k)), jnp.asarray(x2[idx]),
+                         jnp.asarray(cov.copy()))
+
+
+INIT_RANDOM = jax.jit(em.init_thesis_random, static_argnums=2)
 
 
 @pytest.mark.parametrize("which,k", [("2d", 2), ("1d", 3)])
@@ -102,7 +108,7 @@ def test_matches_numpy_oracle_and_fused_1d_step(data1d, data2d):
 def test_log_likelihood_never_decreases(data2d, data1d):
     for x, k in ((data2d, 2), (data1d, 3)):
         for seed in range(3):
-            p0 = em.init_thesis_random(jax.random.PRNGKey(seed), jnp.asarray(x), k)
+            p0 = INIT_RANDOM(jax.random.PRNGKey(seed), jnp.asarray(x), k)
             res = RUN(jnp.asarray(x), p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=0.0)
             tr = np.asarray(res.objective_trace)
             assert np.all(np.isfinite(tr))
@@ -118,7 +124,7 @@ def test_best_of_restarts_not_below_sklearn(rng):
         ll_sk = gm.score(x) * len(x)
         assert fit.log_likelihood >= ll_sk - 1e-6 * abs(ll_sk)
         bg = UniformBackground(*(jnp.asarray(a) for a in fit.background))
-        assert fit.log_likelihood == pytest.approx(float(em.log_likelihood(
+        assert fit.log_likelihood == pytest.approx(float(jitted(em.log_likelihood)(
             MixtureParams(jnp.asarray(fit.weights), jnp.asarray(fit.means),
                           jnp.asarray(fit.covariances)), jnp.asarray(x), background=bg)))
         plain = fit_mixture(x, 2, seed=seed, tol=1e-9, outliers=None)  # nested: never higher
@@ -268,8 +274,8 @@ def test_zero_weight_padding_changes_nothing_and_vmaps(data1d, data2d):
     for g, m in enumerate(sizes):
         xs[g, :m] = _gmm_1d(np.random.default_rng(20 + g), m)
         ws[g, :m] = 1.0
-    starts = jax.tree.map(lambda *a: jnp.stack(a), *[_start(xs[g, :m], 2, g)
-                                                     for g, m in enumerate(sizes)])
+    starts = jax.tree.map(lambda *a: np.stack(a), *[_start(xs[g, :m], 2, g)
+                                                    for g, m in enumerate(sizes)])
     run = jax.vmap(lambda x, w, p: em.run_em(x, p, max_iter=ITERS, tol=1e-8, weights=w))
     batched = jax.jit(run)(jnp.asarray(xs), jnp.asarray(ws), starts)
     for g, m in enumerate(sizes):
@@ -285,8 +291,8 @@ def test_padded_restarts_never_start_on_padding():
     wp = np.r_[np.ones(200), np.zeros(100)]
     inits = em.init_batch_jit(jax.random.PRNGKey(0), jnp.asarray(xp)[:, None], 3, 8, "mixed",
                            jnp.asarray(wp))
-    assert float(jnp.max(jnp.abs(inits.means))) <= np.max(np.abs(x))
-    assert float(jnp.max(inits.covariances)) < 1e3
+    assert np.max(np.abs(np.asarray(inits.means))) <= np.max(np.abs(x))
+    assert np.max(np.asarray(inits.covariances)) < 1e3
     best, _ = jax.jit(lambda k, x, w: em.fit_em(k, x, 3, weights=w))(
         jax.random.PRNGKey(0), jnp.asarray(xp), jnp.asarray(wp))
     assert bool(best.ok) and float(jnp.max(jnp.abs(best.params.means))) < 50
@@ -297,14 +303,14 @@ def test_zero_weight_components_stay_frozen(data1d, data2d):
     for x, k in ((data1d, 2), (data2d, 2)):
         p0 = _start(x, k, 4)
         d = p0.means.shape[1]
-        padded = MixtureParams(jnp.r_[p0.weights, 0.0], jnp.concatenate([p0.means,
-                               jnp.zeros((1, d))]), jnp.concatenate([p0.covariances,
-                               jnp.eye(d)[None]]))
+        padded = MixtureParams(*(jnp.asarray(a) for a in (
+            np.r_[p0.weights, 0.0], np.concatenate([p0.means, np.zeros((1, d))]),
+            np.concatenate([p0.covariances, np.eye(d)[None]]))))
         a = RUN(jnp.asarray(x), padded, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8)
         b = RUN(jnp.asarray(x), p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=1e-8)
-        assert float(a.params.weights[-1]) == 0.0
-        np.testing.assert_allclose(a.params.means[:k], b.params.means, rtol=1e-10)
-        np.testing.assert_allclose(a.params.covariances[-1], np.eye(d))
+        assert float(np.asarray(a.params.weights)[-1]) == 0.0
+        np.testing.assert_allclose(np.asarray(a.params.means)[:k], b.params.means, rtol=1e-10)
+        np.testing.assert_allclose(np.asarray(a.params.covariances)[-1], np.eye(d))
         np.testing.assert_allclose(a.objective_trace, b.objective_trace, rtol=1e-12)
 
 
@@ -329,6 +335,10 @@ def test_fused_1d_step_with_weights_and_background_equals_general(data1d):
     assert float(c.background.weight) == 0.0
 
 
+STATS_1D = jax.jit(lambda x, w, p, b, chunk: em.make_stats_1d(x, w, chunk).stats(p, b),
+                   static_argnames="chunk")
+
+
 def test_segment_product_log_likelihood_equals_per_point_logs(data1d):
     """The 1-D pass takes log prod(tot) over runs of points when weights are 0/1 (None or a
     boolean mask); it equals the per-point logs of float weights and the general E-step, over
@@ -342,23 +352,21 @@ def test_segment_product_log_likelihood_equals_per_point_logs(data1d):
     _, ref_ll = jitted(em.e_step)(p0, x[:, None], jnp.asarray(mask, float), bg)
     for chunk in (128, None):  # 7 blocks of 128 rows; one block (800 rows padded to 832)
         for background in (bg, None):
-            fast = em.make_stats_1d(x, jnp.asarray(mask), chunk)
-            slow = em.make_stats_1d(x, jnp.asarray(mask, float), chunk)
-            sf, llf = fast.stats(p0, background)
-            ss, lls = slow.stats(p0, background)
+            sf, llf = STATS_1D(x, jnp.asarray(mask), p0, background, chunk=chunk)
+            ss, lls = STATS_1D(x, jnp.asarray(mask, float), p0, background, chunk=chunk)
             np.testing.assert_allclose(sf, ss, rtol=1e-13, atol=1e-12)
             np.testing.assert_allclose(llf, lls, rtol=1e-13)
             want = jitted(em.log_likelihood)(p0, x, jnp.asarray(mask, float), background)
             np.testing.assert_allclose(llf, want, rtol=1e-12)
-    np.testing.assert_allclose(em.make_stats_1d(x, jnp.asarray(mask)).stats(p0, bg)[1], ref_ll,
-                               rtol=1e-12)
+            if chunk is None and background is bg:
+                np.testing.assert_allclose(llf, ref_ll, rtol=1e-12)
     # float32: 4 terms per point, 2^128 would overflow at runs of 64; the run length is 32
     assert em.segment_length(4, jnp.float32) == 32 and em.segment_length(4, jnp.float64) == 256
     assert em.segment_length(3, jnp.float32) == 64
     x32 = x.astype(jnp.float32)
     p32 = jax.tree.map(lambda a: a.astype(jnp.float32), p0)
     b32 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), bg)
-    _, ll32 = em.make_stats_1d(x32, None, 256).stats(p32, b32)
+    _, ll32 = STATS_1D(x32, None, p32, b32, chunk=256)
     np.testing.assert_allclose(ll32, jitted(em.log_likelihood)(p0, x, None, bg), rtol=1e-5)
 
 
@@ -374,7 +382,7 @@ def test_unweighted_pass_unmasked_blocks_and_tail_equal_the_general_e_step(data1
     stats = jax.jit(lambda d, p, b: em.stats_1d(d, p, b, True))
     for chunk, full, tail, background in ((32, 25, None, bg), (112, 7, 64, bg),
                                           (None, 0, 832, bg), (112, 7, 64, None)):
-        data = em.prepare_1d(x, None, chunk)
+        data = jax.jit(em.prepare_1d, static_argnums=2)(x, None, chunk)
         assert data.wb is None and data.yb.shape[0] == full
         assert (data.tail is None) if tail is None else data.tail[0].shape == (tail,)
         s, ll = stats(data, p0, background)
@@ -384,7 +392,8 @@ def test_unweighted_pass_unmasked_blocks_and_tail_equal_the_general_e_step(data1
         want = np.stack([r.sum(0), r.T @ y, r.T @ y**2], axis=1)
         np.testing.assert_allclose(s, want, rtol=1e-11, atol=1e-9)
         np.testing.assert_allclose(ll, want_ll, rtol=1e-13)
-    masked = stats(em.prepare_1d(x, jnp.ones(len(x), bool), 112), p0, None)
+    masked = stats(jax.jit(em.prepare_1d, static_argnums=2)(x, np.ones(len(x), bool), 112), p0,
+                   None)
     np.testing.assert_allclose(s, masked[0], rtol=1e-12, atol=1e-10)
     np.testing.assert_allclose(ll, masked[1], rtol=1e-14)
 
@@ -455,8 +464,9 @@ def test_gross_outliers_leave_the_inlier_fit_intact():
     from toapos.models.noise import mixture_log_prob
 
     rng = np.random.default_rng(13)
-    inl, out = _gross_outlier_log(rng)
+    inl, out = _gross_outlier_log(rng, n=1900)  # 2,033 rows: the fits pad to one bucket
     x = rng.permutation(np.r_[inl, out])
+    log_prob = jitted(mixture_log_prob)
     fit = fit_mixture(x, 2, seed=0)
     ideal = fit_mixture(inl, 2, seed=0, outliers=None)
     share = len(inl) / len(x)
@@ -464,15 +474,15 @@ def test_gross_outliers_leave_the_inlier_fit_intact():
     assert float(fit.background.weight) == pytest.approx(1 - share, abs=2e-3)
     params = MixtureParams(*(jnp.asarray(a) for a in (fit.weights, fit.means, fit.covariances)))
     bg = UniformBackground(*(jnp.asarray(a) for a in fit.background))
-    got = float(jnp.mean(mixture_log_prob(params, jnp.asarray(inl)[:, None], bg)))
-    want = float(np.mean(np.log(share) + mixture_log_prob(
+    got = float(np.mean(log_prob(params, jnp.asarray(inl)[:, None], bg)))
+    want = float(np.mean(np.log(share) + log_prob(
         MixtureParams(*(jnp.asarray(a) for a in (ideal.weights, ideal.means,
                                                   ideal.covariances))),
         jnp.asarray(inl)[:, None])))
     assert abs(got - want) < 0.05
     # without the background the outliers take components and the inlier density is lost
     plain = fit_mixture(x, 2, seed=0, outliers=None)
-    lost = float(jnp.mean(mixture_log_prob(MixtureParams(*(jnp.asarray(a) for a in (
+    lost = float(np.mean(log_prob(MixtureParams(*(jnp.asarray(a) for a in (
         plain.weights, plain.means, plain.covariances))), jnp.asarray(inl)[:, None])))
     assert lost < want - 1.0
 
@@ -508,24 +518,29 @@ def test_work_queue_equals_vmapped_iterate():
     for g in range(g_count):
         z = rng.uniform(size=n[g]) < 0.3
         x[g, :n[g]] = np.where(z, rng.normal(6, 3, n[g]), rng.normal(0, 1, n[g]))
+    mask = jnp.asarray(np.arange(size)[None, :] < n[:, None])
     x = jnp.asarray(x)
-    mask = jnp.arange(size)[None, :] < jnp.asarray(n)[:, None]
     key = jax.random.PRNGKey(4)
-    inits = jax.vmap(lambda xg, wg: em._init_batch(key, xg[:, None], k, r, "mixed", wg))(x, mask)
-    bgs = jax.vmap(em.default_background)(x, mask)
-    want = jax.jit(jax.vmap(lambda xg, wg, ps, bg: jax.vmap(lambda p: em.run_em(
-        xg, p, max_iter=60, tol=1e-3, reg_covar=1e-6, weights=wg, background=bg))(ps)))(
-        x, mask, inits, bgs)
+    owner = jnp.asarray(np.repeat(np.arange(g_count), r))
     flat = lambda a: a.reshape((g_count * r,) + a.shape[2:])  # noqa: E731
-    theta0 = (jax.tree.map(flat, inits), jax.tree.map(lambda a: jnp.repeat(a, r), bgs))
-    owner = jnp.repeat(jnp.arange(g_count), r)
-    data = jax.vmap(em.prepare_1d)(x, mask)
+
+    @jax.jit
+    def setup(x, mask):  # one program: eager, each primitive of it compiled on its own
+        inits = jax.vmap(lambda xg, wg: em._init_batch(key, xg[:, None], k, r, "mixed", wg))(
+            x, mask)
+        bgs = jax.vmap(em.default_background)(x, mask)
+        want = jax.vmap(lambda xg, wg, ps, bg: jax.vmap(lambda p: em.run_em(
+            xg, p, max_iter=60, tol=1e-3, reg_covar=1e-6, weights=wg, background=bg))(ps))(
+            x, mask, inits, bgs)
+        theta0 = (jax.tree.map(flat, inits), jax.tree.map(lambda a: jnp.repeat(a, r), bgs))
+        return jax.tree.map(flat, want), theta0, jax.vmap(em.prepare_1d)(x, mask)
+
+    want, theta0, data = setup(x, mask)
 
     def step(d, th):
         p, b, ll, ok = em.update_1d(d, 1e-6, th[0], th[1], True)
         return (p, b), ll, ok
 
-    want = jax.tree.map(flat, want)
     assert len(set(np.asarray(want.num_iterations).tolist())) > 3  # problems stop at many j
     for pool in (4,):
         got = jax.jit(lambda d, t, o, pool=pool: em.iterate_pool(
@@ -537,23 +552,31 @@ def test_work_queue_equals_vmapped_iterate():
             np.testing.assert_allclose(u, v, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(got.background.weight, want.background.weight, atol=1e-12)
     # general D (here D = 2): the (x, weights) data of em_update
-    x2 = jnp.stack([x, 0.5 * x + 0.1], axis=-1)
-    inits2 = jax.jit(jax.vmap(lambda xg, wg: em._init_batch(key, xg, k, r, "kmeans++", wg)))(x2,
-                                                                                      mask)
-    want2 = jax.jit(jax.vmap(lambda xg, wg, ps: jax.vmap(lambda p: em.run_em(
-        xg, p, max_iter=30, tol=1e-3, reg_covar=1e-6, weights=wg))(ps)))(x2, mask, inits2)
+    x2 = jnp.asarray(np.stack([np.asarray(x), 0.5 * np.asarray(x) + 0.1], axis=-1))
+
+    @jax.jit
+    def setup2(x2, mask):
+        inits2 = jax.vmap(lambda xg, wg: em._init_batch(key, xg, k, r, "kmeans++", wg))(x2, mask)
+        want2 = jax.vmap(lambda xg, wg, ps: jax.vmap(lambda p: em.run_em(
+            xg, p, max_iter=30, tol=1e-3, reg_covar=1e-6, weights=wg))(ps))(x2, mask, inits2)
+        return jax.tree.map(flat, inits2), jax.tree.map(flat, want2)
+
+    inits2, want2 = setup2(x2, mask)
 
     def step2(d, th):
         p, _, ll, ok = em.em_update(th, d[0], d[1], 1e-6)
         return p, ll, ok
 
     got2 = jax.jit(lambda d, t, o: em.iterate_pool(step2, d, t, o, max_iter=30, tol=1e-3,
-                                                   pool=4, tail=1))(
-        (x2, mask), jax.tree.map(flat, inits2), owner)
-    want2 = jax.tree.map(flat, want2)
+                                                   pool=4, tail=1))((x2, mask), inits2, owner)
     np.testing.assert_array_equal(got2.num_iterations, want2.num_iterations)
     np.testing.assert_allclose(got2.params.covariances, want2.params.covariances, rtol=1e-10,
                                atol=1e-12)
+
+
+def _log_likelihood_over_w0(params, x, background, grid):
+    return jax.vmap(lambda w0: em.log_likelihood(params, x, None,
+                                                 background._replace(weight=w0)))(grid)
 
 
 def test_settle_background_takes_the_maximum_over_w0(data1d):
@@ -574,8 +597,7 @@ def test_settle_background_takes_the_maximum_over_w0(data1d):
         res = res._replace(background=bg,
                            objective=jitted(em.log_likelihood)(res.params, x, None, bg))
         got = jitted(em.settle_background)(res, x)
-        lls = jax.vmap(lambda w0, res=res, x=x: jitted(em.log_likelihood)(
-            res.params, x, None, res.background._replace(weight=w0)))(grid)
+        lls = jitted(_log_likelihood_over_w0)(res.params, x, res.background, grid)
         if float(got.background.weight) == 0.0:
             drops += 1
             assert int(jnp.argmax(lls)) == 0
@@ -607,13 +629,13 @@ def test_centre_of_the_1d_pass_is_a_sample_median_that_ignores_padding():
         stride = -(-n // em.CENTRE_ROWS)
         sample = np.sort(x[::stride])
         want = sample[(len(sample) - 1) // 2]
-        got = jitted(em.centre_1d)(jnp.asarray(x), jnp.ones(n))
+        got = jitted(em.centre_1d)(jnp.asarray(x), np.ones(n))
         assert float(got) == want and abs(float(got) - 3.0) < 0.5
         padded = np.insert(x, rng.integers(0, n, 50), -9.0)
         mask = np.ones(len(padded), bool)
         mask[np.isin(padded, -9.0)] = False
-        assert float(em.centre_1d(jnp.asarray(padded), jnp.asarray(mask))) == want
-        assert float(em.centre_1d(jnp.asarray(padded), jnp.asarray(mask, float))) == want
+        assert float(jitted(em.centre_1d)(jnp.asarray(padded), jnp.asarray(mask))) == want
+        assert float(jitted(em.centre_1d)(jnp.asarray(padded), jnp.asarray(mask, float))) == want
 
 
 @pytest.mark.parametrize("d", [1, 2])
@@ -621,18 +643,19 @@ def test_host_robust_statistics_equal_the_jitted_ones(d):
     """The host (NumPy) median, floor, gross outliers and background of the host fits are the
     jitted functions' values: ties, MAD = 0 and weights included."""
     rng = np.random.default_rng(5)
+    # an odd and an even N (each size one compiled program of the jitted functions)
     cases = [rng.normal(size=(501, d)), rng.normal(size=(500, d)),
-             np.round(rng.normal(size=(400, d)), 0),                  # many ties
-             np.concatenate([np.zeros((300, d)), rng.normal(size=(100, d))])]  # MAD = 0
+             np.round(rng.normal(size=(500, d)), 0),                  # many ties
+             np.concatenate([np.zeros((300, d)), rng.normal(size=(200, d))])]  # MAD = 0
     cases[0][:3] += 1e4                                               # gross outliers
     for x in cases:
         for w in (None, rng.integers(1, 4, size=len(x)).astype(float)):
             wj = None if w is None else jnp.asarray(w)
             assert em.host_reg_covar(x, w) == pytest.approx(
-                float(em.default_reg_covar(jnp.asarray(x), weights=wj)), rel=1e-12)
+                float(jitted(em.default_reg_covar)(jnp.asarray(x), weights=wj)), rel=1e-12)
             gross = em._gross_outliers_np(x, w)
-            np.testing.assert_array_equal(gross, np.asarray(em.gross_outliers(jnp.asarray(x),
-                                                                              wj)))
+            np.testing.assert_array_equal(gross, np.asarray(jitted(em.gross_outliers)(
+                jnp.asarray(x), wj)))
             host = em._default_background_np(x, gross, w)
             ref = jitted(em.default_background)(jnp.asarray(x), wj)
             for a, b in zip(host, ref, strict=True):
@@ -708,15 +731,15 @@ def test_screened_restarts_continue_the_leader_exactly(data1d, background):
     bg = jitted(em.default_background)(x) if background else None
     inits = em.init_batch_jit(jax.random.PRNGKey(3), x, 3, 6, "mixed")
     tol = em.THESIS_TOL
-    full = jax.vmap(lambda p: em.run_em(x, p, max_iter=60, tol=tol, background=bg))(inits)
+    # every start run alone to the end, and each such run's settled result
+    full, settled = jitted(_uninterrupted_runs)(x, inits, bg)
     for s in (1, 10):  # the first iteration and the default [N-59]
-        best, runs = em.run_restarts(x, inits, max_iter=60, tol=tol, background=bg,
-                                     screen_iter=s)
+        best, runs = RESTARTS(x, inits, max_iter=60, tol=tol, background=bg, screen_iter=s)
         at_s = np.asarray(full.objective_trace)[:, s]
         done = np.asarray(full.num_iterations) < s
         at_s = np.where(done, np.asarray(full.objective), at_s)
         lead = int(np.argmax(at_s))
-        ref = jitted(em.settle_background)(jax.tree.map(lambda a, lead=lead: a[lead], full), x)
+        ref = jax.tree.map(lambda a, lead=lead: np.asarray(a)[lead], settled)
         assert int(best.num_iterations) == int(ref.num_iterations)
         np.testing.assert_allclose(np.asarray(best.objective_trace),
                                    np.asarray(ref.objective_trace), rtol=1e-12)
@@ -724,7 +747,15 @@ def test_screened_restarts_continue_the_leader_exactly(data1d, background):
                                    rtol=1e-12, atol=1e-12)
         assert float(best.objective) == pytest.approx(float(ref.objective), rel=1e-12)
         assert float(runs.objective[lead]) == pytest.approx(float(ref.objective), rel=1e-12)
-    plain, _ = em.run_restarts(x, inits, max_iter=60, tol=tol, background=bg, screen_iter=0)
-    scores = [float(em.settle_background(jax.tree.map(lambda a, i=i: a[i], full), x).objective)
-              for i in range(6)]
-    assert float(plain.objective) == pytest.approx(max(scores), rel=1e-12)
+    plain, _ = RESTARTS(x, inits, max_iter=60, tol=tol, background=bg, screen_iter=0)
+    assert float(plain.objective) == pytest.approx(float(np.max(settled.objective)), rel=1e-12)
+
+
+RESTARTS = jax.jit(em.run_restarts, static_argnames=("max_iter", "screen_iter"))
+
+
+def _uninterrupted_runs(x, inits, bg):
+    """Each start of ``inits`` run alone (no screening) and then settled, as two batches."""
+    full = jax.vmap(lambda p: em.run_em(x, p, max_iter=60, tol=em.THESIS_TOL, background=bg))(
+        inits)
+    return full, jax.vmap(lambda r: em.settle_background(r, x))(full)
