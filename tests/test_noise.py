@@ -17,6 +17,15 @@ from toapos.models.noise import (
     mixture_params,
 )
 
+# the library functions compiled as one program each (eager, every primitive of them would
+# compile on its own, per shape); the error checks below call them eagerly
+LOG_PROB = jax.jit(mixture_log_prob)
+CDF = jax.jit(mixture_cdf)
+DIST_LOG_PROB = jax.jit(lambda p, x: mixture_distribution(p).log_prob(x))
+DIST_CDF = jax.jit(lambda p, x: mixture_distribution(p).cdf(x))
+SAMPLE_LABELS = jax.jit(lambda p, key, n: mixture_distribution(p).sample_with_intermediates(
+    key, (n,)), static_argnums=2)
+
 
 def _random_params(rng, k, d):
     w = rng.dirichlet(np.ones(k))
@@ -36,30 +45,30 @@ def _scipy_logpdf(params, x):
 def test_log_prob_matches_scipy(rng, k, d):
     params = _random_params(rng, k, d)
     x = rng.normal(size=(7, 5, d)) * 3
-    got = np.asarray(mixture_log_prob(params, x))
+    got = np.asarray(LOG_PROB(params, x))
     assert got.shape == (7, 5)
     want = _scipy_logpdf(params, x.reshape(-1, d)).reshape(7, 5)
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
     # the NumPyro distribution gives the same density
-    np.testing.assert_allclose(mixture_distribution(params).log_prob(x), want, rtol=1e-10)
+    np.testing.assert_allclose(DIST_LOG_PROB(params, x), want, rtol=1e-10)
 
 
 def test_log_prob_single_point_and_float32(rng):
     params = _random_params(rng, 2, 2)
     x = rng.normal(size=2)
-    assert mixture_log_prob(params, x).shape == ()
+    assert LOG_PROB(params, x).shape == ()
     np.testing.assert_allclose(
-        mixture_log_prob(params, x), float(_scipy_logpdf(params, x)), rtol=1e-10
+        LOG_PROB(params, x), float(_scipy_logpdf(params, x)), rtol=1e-10
     )
-    p32 = MixtureParams(*(a.astype(jnp.float32) for a in params))
-    out = mixture_log_prob(p32, jnp.asarray(x, jnp.float32))
+    p32 = MixtureParams(*(jnp.asarray(np.asarray(a), jnp.float32) for a in params))
+    out = LOG_PROB(p32, jnp.asarray(x, jnp.float32))
     assert out.dtype == jnp.float32
     np.testing.assert_allclose(out, float(_scipy_logpdf(params, x)), rtol=1e-5)
 
 
 def test_log_prob_far_tail_is_finite():
     params = mixture_params([0.5, 0.5], [0.0, 1.0], [1.0, 1.0])
-    out = mixture_log_prob(params, jnp.array([[1e3]]))
+    out = LOG_PROB(params, np.array([[1e3]]))
     assert np.isfinite(out).all()
     # logsumexp keeps far tails exact: the dominant component alone
     np.testing.assert_allclose(out, np.log(0.5) + stats.norm(1.0, 1.0).logpdf(1e3), rtol=1e-12)
@@ -70,8 +79,8 @@ def test_cdf_matches_scipy(rng):
     x = np.linspace(-10, 10, 41)
     w, mu, cov = (np.asarray(a) for a in params)
     want = sum(w[k] * stats.norm(mu[k, 0], np.sqrt(cov[k, 0, 0])).cdf(x) for k in range(3))
-    np.testing.assert_allclose(mixture_cdf(params, x), want, rtol=1e-10, atol=1e-14)
-    np.testing.assert_allclose(mixture_distribution(params).cdf(x[:, None]), want, rtol=1e-10)
+    np.testing.assert_allclose(CDF(params, x), want, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(DIST_CDF(params, x[:, None]), want, rtol=1e-10)
     with pytest.raises(ValueError, match="one-dimensional"):
         mixture_cdf(_random_params(rng, 2, 2), x)
 
@@ -81,7 +90,7 @@ def test_gaussian_params_is_one_component():
     assert p.weights.shape == (1,) and p.means.shape == (1, 1) and p.covariances.shape == (1, 1, 1)
     x = np.linspace(-5, 5, 11)[:, None]
     np.testing.assert_allclose(
-        mixture_log_prob(p, x), stats.norm(1.5, 2.0).logpdf(x[:, 0]), rtol=1e-12
+        LOG_PROB(p, x), stats.norm(1.5, 2.0).logpdf(x[:, 0]), rtol=1e-12
     )
     p2 = gaussian_params(jnp.array([1.0, 2.0]), jnp.diag(jnp.array([1.0, 0.25])))
     assert p2.covariances.shape == (1, 2, 2)
@@ -91,7 +100,7 @@ def test_labels_have_right_frequencies_and_component_laws():
     eps = 0.3
     p = los_nlos_params(sigma_los=2.0, nlos_prob=eps, nlos_mean=50.0, nlos_std=10.0)
     n = 20000
-    e, (s,) = mixture_distribution(p).sample_with_intermediates(jax.random.PRNGKey(1), (n,))
+    e, (s,) = SAMPLE_LABELS(p, jax.random.PRNGKey(1), n)
     assert e.shape == (n, 1) and s.shape == (n,)
     s, e = np.asarray(s), np.asarray(e[:, 0])
     # binomial tolerance: 5 standard errors
@@ -109,9 +118,7 @@ def test_labels_have_right_frequencies_and_component_laws():
 
 def test_two_dimensional_samples_have_component_covariances(rng):
     params = _random_params(rng, 2, 2)
-    e, (s,) = mixture_distribution(params).sample_with_intermediates(
-        jax.random.PRNGKey(3), (20000,)
-    )
+    e, (s,) = SAMPLE_LABELS(params, jax.random.PRNGKey(3), 20000)
     e, s = np.asarray(e), np.asarray(s)
     for k in range(2):
         ek = e[s == k]
@@ -129,12 +136,12 @@ def test_distribution_is_a_pytree_through_jit_and_vmap(rng):
     x = jnp.asarray(rng.normal(size=(4, 2)))
     d = mixture_distribution(params)
     got = jax.jit(lambda dd, xx: dd.log_prob(xx))(d, x)
-    np.testing.assert_allclose(got, mixture_log_prob(params, x), rtol=1e-12)
+    np.testing.assert_allclose(got, LOG_PROB(params, x), rtol=1e-12)
     # a batch of parameter sets, vmapped through the constructor and log_prob
-    stacked = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), params)
-    out = jax.vmap(lambda p: mixture_distribution(p).log_prob(x))(stacked)
+    stacked = jax.tree_util.tree_map(lambda a: jnp.asarray(np.stack([a, a])), params)
+    out = jax.jit(jax.vmap(lambda p: mixture_distribution(p).log_prob(x)))(stacked)
     assert out.shape == (2, 4)
-    np.testing.assert_allclose(out[1], mixture_log_prob(params, x), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(out)[1], LOG_PROB(params, x), rtol=1e-12)
     out2 = jax.jit(jax.vmap(mixture_log_prob, in_axes=(0, None)))(stacked, x)
     np.testing.assert_allclose(out2, out, rtol=1e-12)
 
@@ -189,11 +196,11 @@ def test_whiten_beyond_the_unrolled_sizes_matches_a_solve(rng):
 
     for d in (3, 10):
         p = _random_params(rng, 2, d)
-        chol = jnp.linalg.cholesky(p.covariances)
-        diff = jnp.asarray(rng.normal(size=(5, 2, d)))
-        want = np.stack([np.linalg.solve(np.asarray(chol[k]), np.asarray(diff[:, k]).T).T
-                         for k in range(2)], axis=1)
-        np.testing.assert_allclose(np.asarray(whiten(chol, diff)), want, rtol=1e-10, atol=1e-12)
+        chol = np.linalg.cholesky(np.asarray(p.covariances))
+        diff = rng.normal(size=(5, 2, d))
+        want = np.stack([np.linalg.solve(chol[k], diff[:, k].T).T for k in range(2)], axis=1)
+        np.testing.assert_allclose(np.asarray(jax.jit(whiten)(chol, diff)), want, rtol=1e-10,
+                                   atol=1e-12)
 
 
 def test_one_dimensional_path_equals_the_general_density(rng):
@@ -201,9 +208,9 @@ def test_one_dimensional_path_equals_the_general_density(rng):
 
     params = _random_params(rng, 4, 1)
     x = jnp.asarray(rng.normal(size=(6,)) * 5)
-    rows = jax.tree.map(lambda a: jnp.broadcast_to(a, (6,) + a.shape), params)
-    np.testing.assert_allclose(np.asarray(mixture_log_prob_1d(rows, x)),
-                               np.asarray(mixture_log_prob(params, x[:, None])), rtol=1e-12)
+    rows = jax.tree.map(lambda a: np.broadcast_to(a, (6,) + a.shape), params)
+    np.testing.assert_allclose(np.asarray(jax.jit(mixture_log_prob_1d)(rows, x)),
+                               np.asarray(LOG_PROB(params, x[:, None])), rtol=1e-12)
 
 
 def test_sum_and_difference_are_the_exact_convolutions(rng):
@@ -214,16 +221,16 @@ def test_sum_and_difference_are_the_exact_convolutions(rng):
     b = mixture_params([0.5, 0.2, 0.3], [1.0, -3.0, 8.0], [1.0, 9.0, 25.0])
     ka, kb = jax.random.split(jax.random.PRNGKey(3))
     n = 200_000
-    ea = mixture_distribution(a).sample(ka, (n,))[:, 0]
-    eb = mixture_distribution(b).sample(kb, (n,))[:, 0]
-    for dens, draws in ((mixture_sum_1d(a, b), ea + eb), (mixture_difference_1d(a, b), ea - eb)):
+    sample = jax.jit(lambda p, key: mixture_distribution(p).sample(key, (n,))[:, 0])
+    ea, eb = np.asarray(sample(a, ka)), np.asarray(sample(b, kb))
+    for dens, d in ((jax.jit(mixture_sum_1d)(a, b), ea + eb),
+                    (jax.jit(mixture_difference_1d)(a, b), ea - eb)):
         assert dens.weights.shape == (6,)
-        np.testing.assert_allclose(float(jnp.sum(dens.weights)), 1.0, rtol=1e-12)
-        mean, var = (float(v) for v in mixture_moments_1d(dens))
-        d = np.asarray(draws)
+        np.testing.assert_allclose(float(np.sum(np.asarray(dens.weights))), 1.0, rtol=1e-12)
+        mean, var = (float(v) for v in jax.jit(mixture_moments_1d)(dens))
         assert abs(d.mean() - mean) < 5 * np.sqrt(var / n)
         assert abs(d.var() - var) < 15 * var * np.sqrt(2.0 / n)  # generous: heavy-ish tails
-        ks = stats.kstest(d, lambda q, p=dens: np.asarray(mixture_cdf(p, jnp.asarray(q))))
+        ks = stats.kstest(d, lambda q, p=dens: np.asarray(CDF(p, jnp.asarray(q))))
         assert ks.pvalue > 1e-3
 
 
@@ -231,21 +238,22 @@ def test_uniform_background_density_and_its_zero_weight_case(rng):
     from toapos.models.noise import UniformBackground, mixture_log_prob_1d
 
     params = mixture_params([0.6, 0.4], [0.0, 10.0], [1.0, 16.0])
-    x = jnp.array([-500.0, -3.0, 0.5, 12.0, 900.0])
+    x = np.array([-500.0, -3.0, 0.5, 12.0, 900.0])
     bg = UniformBackground(jnp.asarray(0.05), jnp.asarray(-400.0), jnp.asarray(400.0))
-    got = np.asarray(mixture_log_prob(params, x[:, None], bg))
-    lp_gauss = np.asarray(mixture_log_prob(params, x[:, None]))
+    got = np.asarray(LOG_PROB(params, x[:, None], bg))
+    lp_gauss = np.asarray(LOG_PROB(params, x[:, None]))
     inside = (np.asarray(x) >= -400) & (np.asarray(x) <= 400)
     with np.errstate(divide="ignore"):
         want = np.logaddexp(np.log(0.95) + lp_gauss, np.log(0.05 / 800.0 * inside))
     np.testing.assert_allclose(got, want, rtol=1e-12)
-    rows = jax.tree.map(lambda a: jnp.broadcast_to(a, (5,) + a.shape), params)
-    bgs = jax.tree.map(lambda a: jnp.broadcast_to(a, (5,)), bg)
-    np.testing.assert_allclose(np.asarray(mixture_log_prob_1d(rows, x, bgs)), want, rtol=1e-12)
+    rows = jax.tree.map(lambda a: np.broadcast_to(a, (5,) + a.shape), params)
+    bgs = jax.tree.map(lambda a: np.broadcast_to(a, (5,)), bg)
+    np.testing.assert_allclose(np.asarray(jax.jit(mixture_log_prob_1d)(rows, x, bgs)), want,
+                               rtol=1e-12)
     none = bg._replace(weight=jnp.asarray(0.0))
-    np.testing.assert_allclose(np.asarray(mixture_log_prob(params, x[:, None], none)),
+    np.testing.assert_allclose(np.asarray(LOG_PROB(params, x[:, None], none)),
                                lp_gauss, rtol=1e-12)
-    g = jax.grad(lambda v: mixture_log_prob(params, v[None], none))(jnp.asarray(2.0))
+    g = jax.jit(jax.grad(lambda v: mixture_log_prob(params, v[None], none)))(jnp.asarray(2.0))
     assert np.isfinite(float(g))
 
 
