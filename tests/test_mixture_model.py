@@ -17,6 +17,16 @@ from toapos.models.mixture import (
     mixture_model,
 )
 
+# the library's densities compiled as one program each (eager, every primitive of them would
+# compile on its own, per shape)
+LOG_PRIOR = jax.jit(log_prior)
+LOG_DENSITY = jax.jit(lambda x, k, prior, params, sites: log_density(
+    mixture_model, (x, k, prior), params, sites)[0], static_argnums=1)
+
+
+def _chol(cov):
+    return jnp.asarray(np.linalg.cholesky(np.asarray(cov)))
+
 
 def _prior(rng, k, d, nu_extra=2.0):
     a = rng.normal(size=(k, d, d))
@@ -54,7 +64,7 @@ def _scipy_log_prior(params, prior):
 def test_log_prior_matches_scipy(rng, k, d):
     prior, params = _prior(rng, k, d), _params(rng, k, d)
     np.testing.assert_allclose(
-        log_prior(params, prior), _scipy_log_prior(params, prior), rtol=1e-10
+        LOG_PRIOR(params, prior), _scipy_log_prior(params, prior), rtol=1e-10
     )
 
 
@@ -67,7 +77,7 @@ def test_one_dimensional_prior_is_normal_inverse_gamma(rng):
         s2 = cov[k, 0, 0]
         want += stats.invgamma(nu / 2, scale=om / 2).logpdf(s2)
         want += stats.norm(float(prior.m0[k, 0]), np.sqrt(s2 / tau)).logpdf(mu[k, 0])
-    np.testing.assert_allclose(log_prior(params, prior), want, rtol=1e-10)
+    np.testing.assert_allclose(LOG_PRIOR(params, prior), want, rtol=1e-10)
 
 
 def _log_jacobian_chol(chol):
@@ -88,7 +98,7 @@ def test_model_joint_density_matches_scipy(rng, d):
     k, n = 2, 6
     prior, params = _prior(rng, k, d), _params(rng, k, d)
     x = rng.normal(size=(n, d))
-    chol = jnp.linalg.cholesky(params.covariances)
+    chol = _chol(params.covariances)
 
     @jax.jit
     def joint(sites):
@@ -127,16 +137,22 @@ def test_default_prior_is_used_when_none(rng):
     x = jnp.asarray(rng.normal(size=20))
     params = _params(rng, 3, 1)
     sites = {
-        "chol_cov": jnp.linalg.cholesky(params.covariances),
+        "chol_cov": _chol(params.covariances),
         "means": params.means,
         "weights": params.weights,
     }
-    with numpyro.handlers.trace() as tr, numpyro.handlers.substitute(data=sites):
-        mixture_model(x, 3)
+
+    @jax.jit
+    def traced(x, sites):  # one program, not a compile per primitive
+        with numpyro.handlers.trace() as tr, numpyro.handlers.substitute(data=sites):
+            mixture_model(x, 3)
+        return tr["means"]["fn"].loc, tr["chol_cov"]["fn"].concentration, tr["obs"]["value"]
+
+    loc, concentration, obs = traced(x, sites)
     prior = default_prior(x, 3)
-    np.testing.assert_allclose(tr["means"]["fn"].loc, prior.m0)
-    np.testing.assert_allclose(tr["chol_cov"]["fn"].concentration, prior.nu0)
-    assert tr["obs"]["value"].shape == (20, 1)
+    np.testing.assert_allclose(loc, prior.m0)
+    np.testing.assert_allclose(concentration, prior.nu0)
+    assert obs.shape == (20, 1)
 
 
 def test_prior_predictive_needs_prior():
@@ -153,21 +169,21 @@ def test_outlier_background_adds_a_beta_weight_and_a_uniform_label(rng):
     prior, params = _prior(rng, k, 1), _params(rng, k, 1)
     x = rng.normal(size=(n, 1)) * 3
     bg = UniformBackground(jnp.asarray(0.0), jnp.asarray(-20.0), jnp.asarray(25.0))
-    sites = {"chol_cov": jnp.linalg.cholesky(params.covariances), "means": params.means,
+    sites = {"chol_cov": _chol(params.covariances), "means": params.means,
              "weights": params.weights}
-    plain, _ = log_density(mixture_model, (jnp.asarray(x), k, prior), {}, sites)
+    plain = LOG_DENSITY(jnp.asarray(x), k, prior, {}, sites)
     w, mu, cov = (np.asarray(a) for a in params)
     p_mix = sum(w[c] * stats.norm(mu[c, 0], np.sqrt(cov[c, 0, 0])).pdf(x[:, 0]) for c in range(k))
     for w0 in (0.0, 0.07):
-        lp, _ = log_density(mixture_model, (jnp.asarray(x), k, prior), {"outliers": bg},
-                            {**sites, "outlier_weight": jnp.asarray(w0)})
+        lp = LOG_DENSITY(jnp.asarray(x), k, prior, {"outliers": bg},
+                         {**sites, "outlier_weight": jnp.asarray(w0)})
         extra = np.sum(np.log(w0 / 45.0 + (1 - w0) * p_mix) - np.log(p_mix))
         beta = stats.beta(1.0, float(np.sum(prior.alpha0))).logpdf(w0)
         np.testing.assert_allclose(float(lp), float(plain) + beta + extra, rtol=1e-10)
     d = MixtureWithBackground(GaussianMixture(params.weights, params.means,
-                                              jnp.linalg.cholesky(params.covariances)),
+                                              _chol(params.covariances)),
                               bg._replace(weight=jnp.asarray(0.0)))
-    np.testing.assert_allclose(d.log_prob(jnp.asarray(x)),
+    np.testing.assert_allclose(jax.jit(lambda d, x: d.log_prob(x))(d, jnp.asarray(x)),
                                np.log(p_mix), rtol=1e-10)
 
 
@@ -177,7 +193,7 @@ def test_background_draws_carry_the_outlier_label(key):
     mix = GaussianMixture(jnp.array([1.0]), jnp.array([[0.0]]), jnp.array([[[1.0]]]))
     d = MixtureWithBackground(mix, UniformBackground(jnp.asarray(0.2), jnp.asarray(100.0),
                                                      jnp.asarray(200.0)))
-    e, [s] = d.sample_with_intermediates(key, (20000,))
+    e, [s] = jax.jit(lambda d, key: d.sample_with_intermediates(key, (20000,)))(d, key)
     out = np.asarray(s) == -1
     assert abs(out.mean() - 0.2) < 4 * np.sqrt(0.2 * 0.8 / 20000)
     vals = np.asarray(e)[:, 0]
@@ -189,5 +205,5 @@ def test_background_draws_carry_the_outlier_label(key):
     pts = np.array([[0.5, -1.0], [9.0, 19.0], [11.0, 0.0]])
     want = np.log(0.3 / 800.0 * np.all(np.abs(pts) <= [10, 20], axis=1)
                   + 0.7 * stats.multivariate_normal(np.zeros(2), np.eye(2)).pdf(pts))
-    np.testing.assert_allclose(MixtureWithBackground(mix2, box).log_prob(jnp.asarray(pts)), want,
-                               rtol=1e-10)
+    np.testing.assert_allclose(jax.jit(lambda d, x: d.log_prob(x))(
+        MixtureWithBackground(mix2, box), jnp.asarray(pts)), want, rtol=1e-10)
