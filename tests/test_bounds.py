@@ -10,6 +10,11 @@ from toapos.analysis import bounds
 from toapos.models import measurements as mm
 from toapos.models.noise import GaussianNoise, MixtureNoise, los_nlos_params, mixture_params
 
+# the bounds compiled as one program each (eager, every primitive of them would compile on its
+# own, per shape)
+CRLB = jax.jit(bounds.crlb)
+FISHER_ROWS = jax.jit(bounds.fisher_information_rows)
+
 
 @pytest.mark.parametrize("n", [3, 4, 7])
 def test_circle_of_toa_stations_trace_is_4_sigma2_over_n(n):
@@ -26,8 +31,8 @@ def test_circle_of_toa_stations_trace_is_4_sigma2_over_n(n):
     a = a0 + 2 * np.pi * np.arange(n) / n
     stations = theta + radius * np.stack([np.cos(a), np.sin(a)], 1)
     spec = mm.make_spec(["toa"] * n, stations)
-    c = bounds.crlb(jnp.asarray(theta), spec, GaussianNoise(sigma**2 * jnp.eye(n)))
-    assert float(jnp.trace(c)) == pytest.approx(4 * sigma**2 / n, rel=1e-10)
+    c = CRLB(jnp.asarray(theta), spec, GaussianNoise(jnp.asarray(sigma**2 * np.eye(n))))
+    assert float(np.trace(np.asarray(c))) == pytest.approx(4 * sigma**2 / n, rel=1e-10)
     np.testing.assert_allclose(c, 2 * sigma**2 / n * np.eye(2), atol=1e-10)
 
 
@@ -42,9 +47,9 @@ def test_tof_tdoa_two_station_crlb_matches_eq_5_22():
     expected = np.linalg.inv(h.T @ np.linalg.solve(r, h))
     spec, noise = bounds.network_spec(np.stack([l1, l2]), ("tof", "tdoa"), sigma={"toa": 8.0})
     np.testing.assert_allclose(noise.cov, r, atol=1e-6)
-    np.testing.assert_allclose(bounds.crlb(jnp.asarray(theta), spec, noise), expected, rtol=1e-6)
+    np.testing.assert_allclose(CRLB(jnp.asarray(theta), spec, noise), expected, rtol=1e-6)
     # on the baseline u1 || u2: singular information -> inf bound
-    on_line = bounds.crlb_rmse(jnp.array([900.0, 0.0]), spec, noise)
+    on_line = jax.jit(bounds.crlb_rmse)(jnp.array([900.0, 0.0]), spec, noise)
     assert not np.isfinite(float(on_line))
 
 
@@ -72,16 +77,16 @@ def test_mixture_crlb_reduces_to_gaussian_and_is_tighter_than_variance_bound():
     theta = jnp.array([300.0, 200.0])
     one = mixture_params([1.0], [[0.0]], [[[25.0]]])
     rows = lambda p: MixtureNoise(jax_bcast(p, 3))  # noqa: E731
-    np.testing.assert_allclose(bounds.crlb(theta, spec, rows(one)),
-                               bounds.crlb(theta, spec, GaussianNoise(25.0 * jnp.eye(3))),
+    np.testing.assert_allclose(CRLB(theta, spec, rows(one)),
+                               CRLB(theta, spec, GaussianNoise(jnp.asarray(25.0 * np.eye(3)))),
                                rtol=1e-8)
     mix = los_nlos_params(5.0, 0.2, 100.0, 50.0)
     var = float(np.sum(mix.weights * (mix.covariances[:, 0, 0] + mix.means[:, 0] ** 2))
                 - np.sum(mix.weights * mix.means[:, 0]) ** 2)
-    c_mix = bounds.crlb(theta, spec, rows(mix))
-    c_var = bounds.crlb(theta, spec, GaussianNoise(var * jnp.eye(3)))
+    c_mix = CRLB(theta, spec, rows(mix))
+    c_var = CRLB(theta, spec, GaussianNoise(jnp.asarray(var * np.eye(3))))
     # a Gaussian is the least informative density of a given variance: I >= 1 / var
-    assert float(jnp.trace(c_mix)) < float(jnp.trace(c_var))
+    assert np.trace(np.asarray(c_mix)) < np.trace(np.asarray(c_var))
 
 
 def test_information_per_row_equals_the_mixture_rows():
@@ -89,23 +94,24 @@ def test_information_per_row_equals_the_mixture_rows():
     path (the same quadrature), with masked rows contributing nothing."""
     stations = np.array([[0.0, 0.0], [900.0, 0.0], [400.0, 800.0]])
     spec = mm.make_spec(["toa"] * 3, stations)
-    spec = spec._replace(mask=jnp.array([True, True, False]))
+    spec = spec._replace(mask=jnp.asarray(np.array([True, True, False])))
     theta = jnp.array([300.0, 200.0])
     dens = [los_nlos_params(5.0, 0.2, 100.0, 50.0), los_nlos_params(3.0, 0.4, 60.0, 20.0)]
     idx = np.array([1, 0, 1])
-    params = jax.tree.map(lambda *a: jnp.stack(a)[idx], *dens)
-    per_density = jnp.stack([bounds.mixture_fisher_information(d) for d in dens])
-    np.testing.assert_allclose(bounds.fisher_information_rows(theta, spec, per_density[idx]),
-                               bounds.fisher_information(theta, spec, MixtureNoise(params)),
+    params = jax.tree.map(lambda *a: jnp.asarray(np.stack(a)[idx]), *dens)
+    info = jax.jit(bounds.mixture_fisher_information)
+    per_density = np.stack([float(info(d)) for d in dens])
+    np.testing.assert_allclose(FISHER_ROWS(theta, spec, per_density[idx]),
+                               jax.jit(bounds.fisher_information)(theta, spec,
+                                                                  MixtureNoise(params)),
                                rtol=1e-12)
-    h = np.asarray(mm.jacobian(theta, spec))
+    h = np.asarray(jax.jit(mm.jacobian)(theta, spec))
     expected = sum(float(per_density[idx[m]]) * np.outer(h[m], h[m]) for m in (0, 1))
-    np.testing.assert_allclose(bounds.fisher_information_rows(theta, spec, per_density[idx]),
-                               expected, rtol=1e-10)
+    np.testing.assert_allclose(FISHER_ROWS(theta, spec, per_density[idx]), expected, rtol=1e-10)
 
 
 def jax_bcast(p, m):
-    return jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), p)
+    return jax.tree.map(lambda a: jnp.asarray(np.broadcast_to(a, (m,) + a.shape)), p)
 
 
 def test_plot_crlb_map_draws_the_closed_form_bound():
