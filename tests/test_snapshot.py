@@ -20,6 +20,11 @@ from toapos.models.noise import (
 )
 from toapos.models.position import negative_log_likelihood
 
+# the data and the bounds computed once per shape (eager, each of their primitives would
+# compile on its own)
+PREDICT = jax.jit(mm.predict)
+CRLB = jax.jit(crlb)
+
 STATIONS = np.array([[0.0, 0.0], [1000.0, 0.0], [500.0, 900.0], [-200.0, 700.0], [900.0, 800.0]])
 TRUTH = jnp.array([320.0, 270.0])
 START = jnp.array([650.0, 620.0])
@@ -28,7 +33,9 @@ START = jnp.array([650.0, 620.0])
 def _gpad(cov, pad_to=6):
     """Gaussian noise with the covariance padded by identity rows."""
     m = cov.shape[0]
-    return GaussianNoise(jnp.eye(pad_to).at[:m, :m].set(cov))
+    full = np.eye(pad_to)
+    full[:m, :m] = np.asarray(cov)
+    return GaussianNoise(jnp.asarray(full))
 
 
 def _spec(kind, n=5, pad_to=None):
@@ -51,10 +58,12 @@ def _pad(spec, pad_to=6):
     if m == pad_to:
         return spec
     extra = pad_to - m
-    return mm.MeasurementSpec(*[
-        jnp.concatenate([a, jnp.zeros((extra,) + a.shape[1:], a.dtype)]) for a in spec
-    ])._replace(eta=jnp.concatenate([spec.eta, jnp.ones(extra)]),
-                d0=jnp.concatenate([spec.d0, jnp.ones(extra)]))
+    spec = mm.MeasurementSpec(*(np.asarray(a) for a in spec))  # padded in NumPy, not eagerly
+    padded = mm.MeasurementSpec(*[
+        np.concatenate([a, np.zeros((extra,) + a.shape[1:], a.dtype)]) for a in spec
+    ])._replace(eta=np.concatenate([spec.eta, np.ones(extra)]),
+                d0=np.concatenate([spec.d0, np.ones(extra)]))
+    return mm.MeasurementSpec(*(jnp.asarray(a) for a in padded))
 
 
 M = 6  # every stack in this file is padded to 6 rows so compiled functions are reused
@@ -108,7 +117,7 @@ def test_exact_recovery_iterative(method):
     """Noise-free data of every kind (and the mixed stack) are recovered exactly."""
     for kind in KINDS:
         spec = _spec(kind, pad_to=M)
-        y = mm.predict(TRUTH, spec)
+        y = PREDICT(TRUTH, spec)
         sig = jnp.asarray([_sigma(mm.KIND_NAMES[int(k)]) for k in spec.kind])
         if method == "ml-mixture":
             # symmetric scale mixture: its mode is at 0, so noise-free data are recovered exactly
@@ -126,14 +135,14 @@ def test_exact_recovery_iterative(method):
 
 @pytest.mark.parametrize("weights", ["thesis", "identity", "propagated"])
 def test_exact_recovery_wls(weights):
-    y = mm.predict(TRUTH, _spec("toa"))
+    y = PREDICT(TRUTH, _spec("toa"))
     r = jax.jit(partial(st.wls_toa, weights=weights))(y, STATIONS, 5.0)
     np.testing.assert_allclose(r.theta, TRUTH, atol=1e-8)
-    yd = mm.predict(TRUTH, _spec("tdoa"))
+    yd = PREDICT(TRUTH, _spec("tdoa"))
     rd = jax.jit(partial(st.wls_tdoa, weights=weights))(
         yd, STATIONS[1:], STATIONS[0], mm.tdoa_covariance(jnp.full(4, 5.0), 5.0))
     np.testing.assert_allclose(rd.theta, TRUTH, atol=1e-8)
-    ya = mm.predict(TRUTH, _spec("aoa"))
+    ya = PREDICT(TRUTH, _spec("aoa"))
     ra = jax.jit(partial(st.wls_aoa, weights=weights))(ya, STATIONS, 0.01)
     np.testing.assert_allclose(ra.theta, TRUTH, atol=1e-8)
     assert bool(r.converged) and bool(rd.converged) and bool(ra.converged)
@@ -143,7 +152,7 @@ def test_wls_sandwich_covariance_matches_monte_carlo(rng):
     """The first-order WLS covariance matches the Monte Carlo covariance at high SNR."""
     n = 4000
     sigma = 0.5
-    y0 = np.asarray(mm.predict(TRUTH, _spec("toa")))
+    y0 = np.asarray(PREDICT(TRUTH, _spec("toa")))
     ys = y0 + sigma * rng.standard_normal((n, 5))
     for w in ("thesis", "propagated"):
         res = jax.jit(jax.vmap(lambda y, w=w: st.wls_toa(y, STATIONS, sigma, weights=w)))(
@@ -174,18 +183,18 @@ def test_gn_and_ml_reach_crlb_at_high_snr(key):
     k1, k2 = jax.random.split(key)
     spec = _spec("toa", pad_to=M)
     cov = mm.diagonal_covariance(spec, jnp.full(M, 0.5))
-    y = mm.predict(TRUTH, spec) + 0.5 * jax.random.normal(k1, (n, M)) * spec.mask
+    y = PREDICT(TRUTH, spec) + 0.5 * jax.random.normal(k1, (n, M)) * spec.mask
     start = jnp.broadcast_to(START, (n, 2))
     res = VSOLVE["gn"](y, _bcast(spec, n), _bcast(GaussianNoise(cov), n), start)
     assert bool(jnp.all(res.converged))
-    _mc_trace_check(res.theta, TRUTH, np.asarray(crlb(TRUTH, spec, GaussianNoise(cov))))
+    _mc_trace_check(res.theta, TRUTH, np.asarray(CRLB(TRUTH, spec, GaussianNoise(cov))))
 
     spec_d = _spec("tdoa", pad_to=M)
     r = jnp.eye(M).at[:4, :4].set(mm.tdoa_covariance(jnp.full(4, 0.5), 0.5))
-    yd = mm.predict(TRUTH, spec_d) + jax.random.multivariate_normal(k2, jnp.zeros(M), r, (n,))
+    yd = PREDICT(TRUTH, spec_d) + jax.random.multivariate_normal(k2, jnp.zeros(M), r, (n,))
     res_d = VSOLVE["ml"](yd, _bcast(spec_d, n), _bcast(GaussianNoise(r), n), start)
     assert bool(jnp.all(res_d.converged))
-    bound = np.asarray(crlb(TRUTH, spec_d, GaussianNoise(r)))
+    bound = np.asarray(CRLB(TRUTH, spec_d, GaussianNoise(r)))
     _mc_trace_check(res_d.theta, TRUTH, bound)
     # the reported covariance is the CRLB at the estimate
     np.testing.assert_allclose(res_d.cov[0], bound, rtol=0.01)
@@ -208,7 +217,7 @@ def test_ml_mixture_near_crlb_many_stations(key):
     lab = jax.random.bernoulli(k1, 0.2, (n, m))
     e = jnp.where(lab, 10.0, 1.0) * jax.random.normal(k2, (n, m))
     truth = jnp.array([100.0, -50.0])
-    y = mm.predict(truth, spec) + e
+    y = PREDICT(truth, spec) + e
     gauss = GaussianNoise(20.8 * jnp.eye(m))  # the mixture's variance
     gn = jax.vmap(lambda yy: st.gauss_newton(yy, spec, gauss, jnp.zeros(2)))(y)
     res = jax.jit(jax.vmap(lambda yy, t0: st.maximum_likelihood(
@@ -224,35 +233,35 @@ def test_geometry_status_rules():
     gn = SOLVE["gn"]
     g = _gpad(jnp.eye(3))
     line = _pad(mm.make_spec(["toa"] * 3, [[0.0, 0.0], [500.0, 0.0], [1000.0, 0.0]]))
-    r = gn(mm.predict(TRUTH, line), line, g, START)
+    r = gn(PREDICT(TRUTH, line), line, g, START)
     assert int(r.status) == st.COLLINEAR and not bool(r.converged)
     two = _pad(mm.make_spec(["toa", "toa", "tof"], STATIONS[[0, 1, 1]]))
-    assert int(gn(mm.predict(TRUTH, two), two, g, START).status) == st.COLLINEAR
+    assert int(gn(PREDICT(TRUTH, two), two, g, START).status) == st.COLLINEAR
     one = _pad(mm.make_spec(["toa", "toa", "toa"], STATIONS[:3], mask=[True, False, False]))
-    assert int(gn(mm.predict(TRUTH, one), one, g, START).status) == st.TOO_FEW
+    assert int(gn(PREDICT(TRUTH, one), one, g, START).status) == st.TOO_FEW
     # AOA + TOA from one station determines the position
     polar = _pad(mm.make_spec(["aoa", "toa"], STATIONS[[0, 0]]))
     gp = _gpad(jnp.diag(jnp.array([0.01, 5.0]) ** 2))
-    rp = gn(mm.predict(TRUTH, polar), polar, gp, START)
+    rp = gn(PREDICT(TRUTH, polar), polar, gp, START)
     assert bool(rp.converged)
     np.testing.assert_allclose(rp.theta, TRUTH, atol=1e-6)
     # parallel bearings (device on the line of both stations): singular information
     par = mm.make_spec(["aoa", "aoa"], [[0.0, 0.0], [100.0, 0.0]])
-    ra = st.wls_aoa(mm.predict(jnp.array([300.0, 0.0]), par), par.station, 0.01)
+    ra = jax.jit(st.wls_aoa)(PREDICT(jnp.array([300.0, 0.0]), par), par.station, 0.01)
     assert int(ra.status) == st.SINGULAR
     # non-finite data: diverged, estimate stays finite
-    y = mm.predict(TRUTH, _spec("toa", pad_to=M)).at[2].set(jnp.nan)
+    y = PREDICT(TRUTH, _spec("toa", pad_to=M)).at[2].set(jnp.nan)
     rn = gn(y, _spec("toa", pad_to=M), _gpad(jnp.eye(5)), START)
     assert int(rn.status) == st.DIVERGED and bool(jnp.all(jnp.isfinite(rn.theta)))
     # WLS minimum counts
-    assert int(st.wls_toa(jnp.ones(2) * 500, STATIONS[:2], 5.0).status) == st.TOO_FEW
-    rd = st.wls_tdoa(jnp.ones(2), STATIONS[1:3], STATIONS[0], jnp.eye(2))
+    assert int(jax.jit(st.wls_toa)(np.full(2, 500.0), STATIONS[:2], 5.0).status) == st.TOO_FEW
+    rd = jax.jit(st.wls_tdoa)(np.ones(2), STATIONS[1:3], STATIONS[0], np.eye(2))
     assert int(rd.status) == st.TOO_FEW
 
 
 def test_damped_gn_fallback_step_and_max_iter():
     spec = _spec("toa", pad_to=M)
-    y = mm.predict(TRUTH, spec)
+    y = PREDICT(TRUTH, spec)
     g = _gpad(jnp.eye(5) * 25.0)
     r = jax.jit(partial(st.damped_gauss_newton, stop=st.StopRule(max_iter=1)))(y, spec, g, START)
     assert int(r.status) == st.MAX_ITER and int(r.iterations) == 1
@@ -272,7 +281,7 @@ def test_robust_ml_beats_gaussian_nls_under_nlos(key):
     k1, k2, k3 = jax.random.split(key, 3)
     nlos = jax.random.bernoulli(k1, 0.2, (n, M))
     e = 5.0 * jax.random.normal(k2, (n, M)) + nlos * 150.0 * jax.random.exponential(k3, (n, M))
-    y = mm.predict(TRUTH, spec) + e
+    y = PREDICT(TRUTH, spec) + e
     start = jnp.broadcast_to(START, (n, 2))
     nls = VSOLVE["gn"](y, _bcast(spec, n), _bcast(GaussianNoise(jnp.eye(M) * 25.0), n), start)
     noise = _row_mixtures(M, los_nlos_params(5.0, 0.2, 150.0, 150.0))
@@ -285,7 +294,7 @@ def test_robust_ml_beats_gaussian_nls_under_nlos(key):
 def test_jit_eager_vmap_loop_and_no_retrace(rng):
     spec = _spec("toa", pad_to=M)
     g = GaussianNoise(jnp.eye(M) * 25.0)
-    ys = jnp.asarray(np.asarray(mm.predict(TRUTH, spec)) + 5 * rng.standard_normal((3, M)))
+    ys = jnp.asarray(np.asarray(PREDICT(TRUTH, spec)) + 5 * rng.standard_normal((3, M)))
     traces = []
 
     def f(y):
@@ -317,7 +326,7 @@ def test_row_log_prob_equals_mixture_log_prob():
 def test_ml_mixture_covariance_is_observed_information():
     spec = _spec("toa", pad_to=M)
     noise = _row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 50.0))
-    y = mm.predict(TRUTH, spec) + jnp.array([1.0, -2.0, 90.0, 0.5, 3.0, 0.0])
+    y = PREDICT(TRUTH, spec) + jnp.array([1.0, -2.0, 90.0, 0.5, 3.0, 0.0])
     r = ML1(y, spec, noise, START)
     hess = jax.jit(jax.hessian(negative_log_likelihood))(r.theta, y, spec, noise)
     assert int(r.cov_source) == 1
@@ -345,11 +354,12 @@ def test_runaway_estimate_is_reported_as_diverged():
     stations = jnp.asarray([[0.0, 0.0], [500.0, 0.0], [0.0, 500.0]])
     spec = mm.make_spec(["tdoa", "tdoa"], stations[1:], ref_station=stations[:1].repeat(2, 0))
     truth = jnp.asarray([100.0, 120.0])
-    y = mm.predict(truth, spec)
+    y = PREDICT(truth, spec)
     noise = GaussianNoise(jnp.eye(2) * 25.0)
-    near = st.damped_gauss_newton(y, spec, noise, jnp.asarray([50.0, 50.0]))
+    near = jax.jit(st.damped_gauss_newton)(y, spec, noise, jnp.asarray([50.0, 50.0]))
     assert bool(near.converged) and float(jnp.linalg.norm(near.theta - truth)) < 1e-3
-    far = st.solve(y, spec, noise, jnp.asarray([2.0e6, 1.5e6]), method="dgn", max_range_factor=10.0)
+    far = jax.jit(partial(st.solve, method="dgn", max_range_factor=10.0))(
+        y, spec, noise, jnp.asarray([2.0e6, 1.5e6]))
     assert int(far.status) == st.DIVERGED and not bool(far.converged)
 
 
@@ -362,7 +372,7 @@ def test_mixture_derivatives_equal_autodiff(key):
     prm = _row_mixtures(M, los_nlos_params(1.0, 0.2, 30.0, 20.0)).params
     prm = prm._replace(means=prm.means * sig[:, None, None],
                        covariances=prm.covariances * sig[:, None, None, None] ** 2)
-    y = mm.predict(TRUTH, spec) + sig * jax.random.normal(key, (M,))
+    y = PREDICT(TRUTH, spec) + sig * jax.random.normal(key, (M,))
     theta = TRUTH + jnp.array([7.0, -4.0])
     bg = UniformBackground(jnp.full(M, 0.02), jnp.full(M, -1e3), jnp.full(M, 1e3))
     for noise in (MixtureNoise(prm), MixtureNoise(prm, bg)):
@@ -375,7 +385,8 @@ def test_mixture_derivatives_equal_autodiff(key):
             theta, y, spec, noise), rtol=1e-9, atol=1e-12)
 
 
-@pytest.mark.parametrize("tail,pool", [(1, None), (16, None), (4, 24)])
+# a third case, (16, None), took the code path of (1, None) with another straggler batch size
+@pytest.mark.parametrize("tail,pool", [(1, None), (4, 24)])
 def test_solve_batch_equals_vmapped_solve(key, tail, pool):
     """Per-problem convergence changes the schedule, not the iterates: every field of every
     problem equals ``vmap(solve)`` (mixture ML from far starts, so the backtracking line search,
@@ -385,7 +396,7 @@ def test_solve_batch_equals_vmapped_solve(key, tail, pool):
     k1, k2, k3 = jax.random.split(key, 3)
     nlos = jax.random.bernoulli(k1, 0.2, (n, M))
     e = 5.0 * jax.random.normal(k2, (n, M)) + nlos * 100.0 * jax.random.exponential(k3, (n, M))
-    y = (mm.predict(TRUTH, spec) + e) * spec.mask
+    y = (PREDICT(TRUTH, spec) + e) * spec.mask
     noise = _bcast(_row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 100.0)), n)
     starts = TRUTH + jax.random.uniform(k1, (n, 2), minval=-600.0, maxval=600.0)
     specs = _bcast(spec, n)
@@ -414,7 +425,7 @@ def test_solve_batch_gaussian_methods_and_inactive_problems(key, method):
     n = N_MC
     spec = _spec("tdoa", pad_to=M)
     noise = _bcast(_gpad(25.0 * mm.tdoa_covariance(jnp.ones(4), 1.0)), n)
-    y = (mm.predict(TRUTH, spec) + 5.0 * jax.random.normal(key, (n, M))) * spec.mask
+    y = (PREDICT(TRUTH, spec) + 5.0 * jax.random.normal(key, (n, M))) * spec.mask
     starts = TRUTH + jax.random.uniform(key, (n, 2), minval=-3000.0, maxval=3000.0)
     specs = _bcast(spec, n)
     specs = specs._replace(station=specs.station.at[0, :, 1].set(0.0),
@@ -445,7 +456,7 @@ def _multistart_case():
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(20261213), 3)  # the `key` fixture's seed
     nlos = jax.random.bernoulli(k1, 0.2, (n, M))
     e = 5.0 * jax.random.normal(k2, (n, M)) + nlos * 100.0 * jax.random.exponential(k3, (n, M))
-    y = (mm.predict(TRUTH, spec) + e) * spec.mask
+    y = (PREDICT(TRUTH, spec) + e) * spec.mask
     noise = _bcast(_row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 100.0)), n)
     starts = TRUTH + jax.random.uniform(k1, (n, s, 2), minval=-400.0, maxval=400.0)
     specs = _bcast(spec, n)
@@ -469,15 +480,16 @@ def test_looks_gaussian_and_subset_starts(key):
     n = N_MC
     spec = _spec("toa", pad_to=M)
     noise = _row_mixtures(M, los_nlos_params(5.0, 0.2, 100.0, 100.0))
-    y = mm.predict(TRUTH, spec) + 5.0 * jax.random.normal(key, (n, M))
-    ok = jax.vmap(lambda yy: st.looks_gaussian(yy * spec.mask, spec, noise, TRUTH))(y)
+    y = PREDICT(TRUTH, spec) + 5.0 * jax.random.normal(key, (n, M))
+    looks_gaussian = jax.jit(st.looks_gaussian)
+    ok = jax.jit(jax.vmap(lambda yy: st.looks_gaussian(yy * spec.mask, spec, noise, TRUTH)))(y)
     # n - 2 = 3 dof at the truth has 5 dof; the 99 % point of chi^2_3 is then passed less often
     # than 99 %, but by far most of the time (P(chi^2_5 <= 11.34) = 0.955)
     assert 0.90 <= float(jnp.mean(ok)) <= 1.0
-    clean = mm.predict(TRUTH, spec) * spec.mask
+    clean = PREDICT(TRUTH, spec) * spec.mask
     bad = clean.at[2].add(300.0)
-    assert bool(st.looks_gaussian(clean, spec, noise, TRUTH))
-    assert not bool(st.looks_gaussian(bad, spec, noise, TRUTH))
+    assert bool(looks_gaussian(clean, spec, noise, TRUTH))
+    assert not bool(looks_gaussian(bad, spec, noise, TRUTH))
     origin = TRUTH + jnp.array([30.0, -20.0])
     for keep in (6, None):  # the best first steps continued, or every fit (the brute force)
         starts = jax.jit(partial(st.subset_starts, num_keep=keep))(bad, spec, noise, origin)
