@@ -187,8 +187,8 @@ def mixture_case():
     rng = np.random.default_rng(7)
     x = jnp.asarray(rng.normal(size=(60, 2)) * [3.0, 0.5] + [10.0, -2.0])
     prior = default_prior(x, 3, tau=0.3)
-    params = gibbs.sample_prior(jax.random.PRNGKey(5), prior)
-    c, s = gibbs._standardise(x)
+    params = jax.jit(gibbs.sample_prior)(jax.random.PRNGKey(5), prior)
+    c, s = jax.jit(gibbs._standardise)(x)
     return x, prior, params, c, s, jnp.asarray(rng.integers(0, 3, 60))
 
 
@@ -218,12 +218,18 @@ def test_feature_coefficients_give_component_log_densities(mixture_case):
 def test_label_pass_draws_the_conditional_6_17(k, mixture_case):
     """Label frequencies over many uniforms match the responsibilities (6.17) point by point."""
     x, _, params, c, s, _ = mixture_case
-    z = (x - c) / s
-    pz = gibbs._params_to_z(params, c, s)
-    pz = MixtureParams(pz.weights[:k] / jnp.sum(pz.weights[:k]), pz.means[:k], pz.covariances[:k])
-    coef = gibbs._coefficients_from_params(pz)
-    phi = gibbs._features(z)
-    eye = jnp.eye(60)
+
+    @jax.jit
+    def setup(params, x, c, s):  # one program, not a compile per primitive
+        z = (x - c) / s
+        pz = gibbs._params_to_z(params, c, s)
+        pz = MixtureParams(pz.weights[:k] / jnp.sum(pz.weights[:k]), pz.means[:k],
+                           pz.covariances[:k])
+        return (gibbs._coefficients_from_params(pz), gibbs._features(z),
+                jax.nn.softmax(component_log_probs(pz, z), axis=1))
+
+    coef, phi, resp = setup(params, x, c, s)
+    eye = jnp.asarray(np.eye(60))
 
     def counts(u):  # N_k of each single point: push phi = e_n through the pass
         return jax.vmap(lambda e: gibbs._label_pass(coef, phi * e, (phi * e).sum(1), u)[0][:, 0])(
@@ -231,8 +237,8 @@ def test_label_pass_draws_the_conditional_6_17(k, mixture_case):
 
     m = 4000
     u = jax.random.uniform(jax.random.PRNGKey(2), (m, 60), minval=1e-12)
-    freq = np.asarray(jnp.mean(jax.jit(jax.vmap(counts))(u), axis=0))  # (N, K); compiled once
-    resp = np.asarray(jax.nn.softmax(component_log_probs(pz, z), axis=1))
+    freq = np.asarray(jax.jit(lambda u: jnp.mean(jax.vmap(counts)(u), axis=0))(u))  # (N, K)
+    resp = np.asarray(resp)
     assert np.all(np.abs(freq - resp) < 5 * np.sqrt(resp * (1 - resp) / m) + 1e-9)
 
 
@@ -283,13 +289,18 @@ def test_relabelling_equals_the_plain_fixed_point_iteration():
                                                     "init"))(
         jax.random.PRNGKey(k), x, default_prior(x, k), num_chains=2, num_warmup=0,
         num_samples=60, init="prior")
-    scale = jnp.std(x, axis=0)
+    scale = jnp.asarray(np.std(np.asarray(x), axis=0))
     want, perms = jax.jit(relabel_chains)(raw.params, scale)
-    flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), raw.params)
-    ref = jax.tree.map(lambda a: a[0, -1], raw.params)
-    for _ in range(10):  # the plain fixed point: align to the reference, then to the mean
+    flat = jax.tree.map(lambda a: np.asarray(a).reshape((-1,) + a.shape[2:]), raw.params)
+    ref = jax.tree.map(lambda a: np.asarray(a)[0, -1], raw.params)
+
+    @jax.jit
+    def align_then_mean(flat, ref):
         aligned, plain = align_to_reference(flat, ref, scale)
-        ref = jax.tree.map(lambda a: jnp.mean(a, axis=0), aligned)
+        return jax.tree.map(lambda a: jnp.mean(a, axis=0), aligned), plain
+
+    for _ in range(10):  # the plain fixed point: align to the reference, then to the mean
+        ref, plain = align_then_mean(flat, ref)
     np.testing.assert_array_equal(np.asarray(plain), np.asarray(perms).reshape(plain.shape))
     assert len(np.unique(np.asarray(perms).reshape(-1, k), axis=0)) > 1  # relabelling did work
     _, got = jax.jit(gibbs.point_estimate)(raw.params, scale)
@@ -331,23 +342,29 @@ def test_mh_weight_is_posterior_over_proposal(rng):
 
     k, d = 2, 1
     x = jnp.asarray(bimodal(1)[:, None])
-    c, s = gibbs._standardise(x)
-    z = (x - c) / s
-    prior_z = gibbs._prior_to_z(default_prior(x, k), c, s)
+    prior = default_prior(x, k)
     p_dim = gibbs.num_unconstrained(k, d)
-    q = gibbs.Proposal(jnp.zeros(1), jnp.zeros((1, p_dim)), jnp.eye(p_dim)[None] * 2.0,
+    q = gibbs.Proposal(jnp.zeros(1), jnp.zeros((1, p_dim)), jnp.asarray(np.eye(p_dim)[None] * 2.0),
                        jnp.asarray(5.0))
-    for _ in range(3):
-        u = jnp.asarray(rng.normal(size=p_dim))
+
+    @jax.jit
+    def pieces(u):  # the sampler's weight and each independent piece, one program
+        c, s = gibbs._standardise(x)
+        z = (x - c) / s
+        prior_z = gibbs._prior_to_z(prior, c, s)
         params, chol, log_jac = gibbs.from_unconstrained(u, k, d)
         coef, rest = gibbs._target_terms(prior_z, q, params, chol, log_jac, u)
         _, _, ll = gibbs._log_lik_rows(coef @ gibbs._features(z))
+        return (ll + rest, em.log_likelihood(params, z), mm.log_prior(params, prior_z), log_jac,
+                gibbs._proposal_log_prob(q, u))
+
+    for _ in range(3):
+        u = jnp.asarray(rng.normal(size=p_dim))
+        got, ll_e, log_prior, log_jac, log_q_kept = (float(v) for v in pieces(u))
         log_q = stats.multivariate_t(np.zeros(p_dim), 4.0 * np.eye(p_dim), df=5).logpdf(
             np.asarray(u))
-        want = (float(em.log_likelihood(params, z)) + float(mm.log_prior(params, prior_z))
-                + float(log_jac) - log_q)
-        got = float(ll + rest)
-        norm = float(gibbs._proposal_log_prob(q, u)) - log_q  # the dropped constant
+        want = ll_e + log_prior + log_jac - log_q
+        norm = log_q_kept - log_q  # the dropped constant
         assert got + norm == pytest.approx(want, rel=1e-9)
 
 
