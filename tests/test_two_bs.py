@@ -87,7 +87,8 @@ def test_crlb_and_bound(results):
     # the flower re-arms the ambiguity at the petal minimum on the BS5-BS2 baseline (t = 36 s)
     assert sym["alpha"][35] == 0.5 and sym["alpha"][20] == 1.0
     # the velocity test (an option): the crossing at speed does not re-arm it
-    vel = st.run_two_bs(dataclasses.replace(CFG, close_speed=2.0, runs=2))
+    # 6 runs: the program of the velocity variant of test_run_and_write_outputs (one compile)
+    vel = st.run_two_bs(dataclasses.replace(CFG, close_speed=2.0, runs=6))
     np.testing.assert_array_equal(vel["alpha"][:18], 0.5)
     np.testing.assert_array_equal(vel["alpha"][18:], 1.0)
 
