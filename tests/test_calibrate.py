@@ -15,11 +15,12 @@ STATIONS = pentagon_stations()
 
 
 def test_noise_free_log_recovers_the_positions_exactly(rng):
-    log, truth, _ = pentagon_snapshots(rng, 24, sigma=0.0, truth_columns=False)
+    # 16 epochs: every chunk of the robust-ML solves has 16 rows, here and in the CLI test below
+    log, truth, _ = pentagon_snapshots(rng, 16, sigma=0.0, truth_columns=False)
     cal = calibrate(log, num_components=2, max_rounds=2)
     xy = cal.positions[["x_m", "y_m"]].to_numpy()
     np.testing.assert_allclose(xy, truth, atol=1e-6)
-    assert cal.num_usable == 24 and cal.positions["converged"].all()
+    assert cal.num_usable == 16 and cal.positions["converged"].all()
     # the fitted density: all mass at 0 with the documented floor of the variance [N-40]
     np.testing.assert_allclose(np.ravel(cal.model["means"]), 0.0, atol=1e-6)
     assert np.all(np.ravel(cal.model["covariances"]) <= 1e-5)
@@ -41,14 +42,16 @@ def test_unusable_epochs_and_bad_options(rng):
 
 
 def test_cli_calibrate_writes_a_model_locate_reads(tmp_path, capsys, rng):
-    log, _, _ = pentagon_snapshots(rng, 24, share=0.2)  # 24: the noise-free test's shapes
+    # 16: the noise-free test's shapes; with 24 epochs the search of calibrate's rounds ran in
+    # a chunk of 16 epochs and the one of locate in a chunk of 32 (two compilations)
+    log, _, _ = pentagon_snapshots(rng, 16, share=0.2)
     meas, st, fit = tmp_path / "m.csv", tmp_path / "st.csv", tmp_path / "fit.json"
     log.measurements.to_csv(meas, index=False)
     STATIONS.to_csv(st, index=False)
     assert main(["calibrate", str(meas), "--stations", str(st), "--components", "2",
                  "--max-rounds", "2", "--out", str(fit)]) == 0
     err = capsys.readouterr().err
-    assert "24 of 24 epochs usable" in err and "nats per row" in err
+    assert "16 of 16 epochs usable" in err and "nats per row" in err
     model = json.loads(fit.read_text())
     assert model["num_components"] == 2 and np.isclose(sum(model["weights"]), 1.0)
     pos = tmp_path / "pos.csv"
