@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_em import ITERS, RUN
+from test_em import INIT_RANDOM, ITERS, RUN
 
 from toapos.inference import em
 from toapos.inference import quasi_bayes as qb
@@ -25,7 +25,7 @@ def x2d():
 
 def test_zero_penalty_equals_em(x2d):
     for seed in range(2):
-        p0 = em.init_thesis_random(jax.random.PRNGKey(seed), x2d, 2)
+        p0 = INIT_RANDOM(jax.random.PRNGKey(seed), x2d, 2)
         pen = qb.zero_penalty(2, 2)
         a = RUN_QB(x2d, p0, pen, max_iter=ITERS, tol=-jnp.inf)
         b = RUN(x2d, p0, max_iter=ITERS, tol=-jnp.inf, reg_covar=0.0)
@@ -37,23 +37,24 @@ def test_zero_penalty_equals_em(x2d):
 def test_penalised_objective_never_decreases(x2d):
     prior = default_prior(x2d, 2)
     pen = qb.penalty_from_prior(prior)
-    starts = [em.init_thesis_random(jax.random.PRNGKey(s), x2d, 2) for s in range(2)]
-    starts.append(qb.init_from_prior(jax.random.PRNGKey(5), prior))
+    starts = [INIT_RANDOM(jax.random.PRNGKey(s), x2d, 2) for s in range(2)]
+    starts.append(jax.jit(qb.init_from_prior)(jax.random.PRNGKey(5), prior))
     for p0 in starts:
         r = RUN_QB(x2d, p0, pen, max_iter=ITERS, tol=-jnp.inf)
         tr = np.asarray(r.objective_trace)
         assert bool(r.ok) and np.all(np.isfinite(tr))
         assert np.all(np.diff(tr) >= -1e-9 * np.abs(tr[1:]))
         # the trace is the penalised objective (6.23), not the plain log-likelihood
-        assert tr[-1] == pytest.approx(float(qb.qb_objective(r.params, x2d, pen)), rel=1e-12)
+        assert tr[-1] == pytest.approx(float(jax.jit(qb.qb_objective)(r.params, x2d, pen)),
+                                       rel=1e-12)
 
 
 def test_m_step_is_the_exact_maximiser(x2d):
     """The gradient of the penalised expected complete-data log-likelihood vanishes there."""
     prior = default_prior(x2d, 2)
     pen = qb.penalty_from_prior(prior)
-    p0 = em.init_thesis_random(jax.random.PRNGKey(1), x2d, 2)
-    log_resp, _ = em.e_step(p0, x2d)
+    p0 = INIT_RANDOM(jax.random.PRNGKey(1), x2d, 2)
+    log_resp, _ = jax.jit(em.e_step)(p0, x2d)
     resp = jnp.exp(log_resp)
 
     def q(means, covs):
@@ -98,7 +99,7 @@ def test_weighted_qb_equals_row_expanded_and_fused_1d(x2d, dim):
     counts = np.random.default_rng(3).integers(0, 4, len(x))
     prior = default_prior(x, 2)
     pen = qb.penalty_from_prior(prior)
-    p0 = em.init_thesis_random(jax.random.PRNGKey(2), jnp.asarray(x), 2)
+    p0 = INIT_RANDOM(jax.random.PRNGKey(2), jnp.asarray(x), 2)
     a = RUN_QB(jnp.asarray(x), p0, pen, max_iter=ITERS, tol=-jnp.inf,
                weights=jnp.asarray(counts, float))
     b = RUN_QB(jnp.asarray(np.repeat(x, counts, axis=0)), p0, pen, max_iter=ITERS, tol=-jnp.inf)
@@ -107,9 +108,10 @@ def test_weighted_qb_equals_row_expanded_and_fused_1d(x2d, dim):
     np.testing.assert_allclose(a.objective_trace, b.objective_trace, rtol=1e-10)
     if dim == 1:  # the fused one-pass 1-D iteration equals the general one
         w = jnp.asarray(counts, float)
-        bg = em.default_background(jnp.asarray(x), w)._replace(weight=jnp.asarray(0.1))
-        f = qb.make_qb_update_1d(jnp.asarray(x), w, pen)(p0, bg)
-        g = qb.qb_update(p0, jnp.asarray(x), w, pen, 0.0, bg)
+        bg = jax.jit(em.default_background)(jnp.asarray(x), w)._replace(weight=jnp.asarray(0.1))
+        f = jax.jit(lambda x, w, pen, p, b: qb.make_qb_update_1d(x, w, pen)(p, b))(
+            jnp.asarray(x), w, pen, p0, bg)
+        g = jax.jit(qb.qb_update)(p0, jnp.asarray(x), w, pen, 0.0, bg)
         for u, v in zip(f[0], g[0], strict=True):
             np.testing.assert_allclose(u, v, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(f[1].weight, g[1].weight, rtol=1e-10)
