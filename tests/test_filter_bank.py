@@ -1,6 +1,7 @@
 """Two-BS fusion and the jump-Markov filter bank against closed forms and brute force."""
 
 import sys
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -60,21 +61,24 @@ def test_mode_convention_matches_thesis_example():
 
 
 def test_degenerate_and_empty_cases_are_finite():
-    frame = fb.local_frame(BS5, BS1)
+    # each function compiled once (eager, every primitive of them would compile on its own)
+    frame = jax.jit(fb.local_frame)(BS5, BS1)
+    intersect = jax.jit(fb.intersect_local)
     # on the baseline: B = 0, both modes coincide
-    z = fb.tof_tdoa_mean(jnp.array([600.0, 0.0]), BS5, BS1)
-    gx, gy, status = fb.intersect_local(z[0] / 2, z[1], frame.baseline)
+    z = np.asarray(jax.jit(fb.tof_tdoa_mean)(jnp.array([600.0, 0.0]), BS5, BS1))
+    gx, gy, status = intersect(z[0] / 2, z[1], frame.baseline)
     assert int(status) == 1 and float(gy) == 0.0
     # empty (r1 + r2 < D from noise): still on the baseline, finite moments
-    z_bad = z - jnp.array([40.0, 0.0])
-    _, gy, status = fb.intersect_local(z_bad[0] / 2, z_bad[1], frame.baseline)
+    z_bad = z - np.array([40.0, 0.0])
+    _, gy, status = intersect(z_bad[0] / 2, z_bad[1], frame.baseline)
     assert int(status) == 1 and float(gy) == 0.0
     # TDOA beyond the baseline: clipped
-    _, _, status = fb.intersect_local(300.0, 1600.0, frame.baseline)
+    _, _, status = intersect(300.0, 1600.0, frame.baseline)
     assert int(status) & 2
-    R = fb.tof_tdoa_covariance(8.0, 8.0)
+    R = jax.jit(fb.tof_tdoa_covariance)(8.0, 8.0)
     for method in ("ut", "gauss"):
-        means, covs, st = fb.pseudo_measurements(z_bad, R, BS5, BS1, method=method)
+        means, covs, st = jax.jit(partial(fb.pseudo_measurements, method=method))(
+            z_bad, R, BS5, BS1)
         assert np.all(np.isfinite(means)) and np.all(np.isfinite(covs))
         assert np.all(np.linalg.eigvalsh(np.asarray(covs)) > 0)
         np.testing.assert_allclose(means[0], means[1], atol=1e-6 if method == "gauss" else 1e3)
@@ -97,10 +101,11 @@ def test_ut_moments_match_monte_carlo(rng):
     frame = fb.local_frame(BS5, BS1)
     z = fb.tof_tdoa_mean(theta, BS5, BS1)
     R = np.asarray(fb.tof_tdoa_covariance(8.0, 8.0))
-    mean, cov = fb.ut_moments(z, jnp.asarray(R), 1.0, frame)
+    mean, cov = jax.jit(fb.ut_moments)(z, jnp.asarray(R), 1.0, frame)
     n = 200_000
     e = rng.multivariate_normal(np.zeros(2), R, size=n)
-    pts = np.asarray(jax.vmap(lambda zz: fb.solve_position(zz, 1.0, frame))(jnp.asarray(z - e)))
+    pts = np.asarray(jax.jit(jax.vmap(lambda zz: fb.solve_position(zz, 1.0, frame)))(
+        jnp.asarray(z - e)))
     mc_mean, mc_cov = pts.mean(0), np.cov(pts.T)
     se = np.sqrt(np.diag(mc_cov) / n)
     assert np.all(np.abs(np.asarray(mean) - mc_mean) < 5 * se + 0.05)  # 2nd-order bias allowance
@@ -271,26 +276,31 @@ def test_crlb_against_formula_and_collinear():
 def test_performance_measure_true_branch_is_linearised_kf():
     T = 6
     dyn = constant_velocity(1.0, 1.0)
-    truth = jnp.stack([690.0 + 5.0 * jnp.arange(T), 390.0 + 3.0 * jnp.arange(T)], axis=1)
-    serving = jnp.broadcast_to(BS5, (T, 2))
-    nb = jnp.broadcast_to(BS1, (T, 2))
-    R = fb.tof_tdoa_covariance(8.0, 8.0)
+    truth = jnp.asarray(np.stack([690.0 + 5.0 * np.arange(T), 390.0 + 3.0 * np.arange(T)], 1))
+    serving = jnp.asarray(np.broadcast_to(BS5, (T, 2)))
+    nb = jnp.asarray(np.broadcast_to(BS1, (T, 2)))
+    R = jax.jit(fb.tof_tdoa_covariance)(8.0, 8.0)
     x0 = jnp.array([680.0, 380.0, 0.0, 0.0])
-    P0 = jnp.diag(jnp.array([100.0, 100.0, 1.0, 1.0]))
-    changed = jnp.zeros(T, bool).at[3].set(True)
+    P0 = jnp.asarray(np.diag([100.0, 100.0, 1.0, 1.0]))
+    changed = jnp.asarray(np.arange(T) == 3)
     pm = fb.performance_measure(x0, P0, dyn, truth, serving, nb, R, changed, 30.0)
     np.testing.assert_array_equal(pm.alpha, [0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
     # oracle: a plain KF on the linearised model (5.23) about the truth
-    Hs = jax.vmap(lambda th: jax.jacfwd(fb.tof_tdoa_mean)(th, BS5, BS1))(truth)
-    Hs = jnp.concatenate([Hs, jnp.zeros((T, 2, 2))], axis=2)
-    z0 = jax.vmap(lambda th: fb.tof_tdoa_mean(th, BS5, BS1))(truth)
-    c = z0 - jnp.einsum("tij,tj->ti", Hs[:, :, :2], truth)
+    @jax.jit
+    def linearised(truth):  # one program, not a compile per primitive
+        Hs = jax.vmap(lambda th: jax.jacfwd(fb.tof_tdoa_mean)(th, BS5, BS1))(truth)
+        Hs = jnp.concatenate([Hs, jnp.zeros((T, 2, 2))], axis=2)
+        z0 = jax.vmap(lambda th: fb.tof_tdoa_mean(th, BS5, BS1))(truth)
+        return Hs, z0, z0 - jnp.einsum("tij,tj->ti", Hs[:, :, :2], truth)
+
+    Hs, z0, c = linearised(truth)
     kf = kalman_filter(x0, P0, dyn, Hs, R, z0 - c)
     np.testing.assert_allclose(pm.true_mean, kf.filtered_means, atol=1e-8)
-    np.testing.assert_allclose(pm.cov[3:], kf.filtered_covs[3:], atol=1e-8)
+    kf_covs = np.asarray(kf.filtered_covs)
+    np.testing.assert_allclose(np.asarray(pm.cov)[3:], kf_covs[3:], atol=1e-8)
     assert np.all(
-        np.asarray(pm.rmse_bound[:3])
-        >= np.sqrt(np.trace(kf.filtered_covs[:3, :2, :2], axis1=1, axis2=2)) - 1e-9
+        np.asarray(pm.rmse_bound)[:3]
+        >= np.sqrt(np.trace(kf_covs[:3, :2, :2], axis1=1, axis2=2)) - 1e-9
     )
 
 
