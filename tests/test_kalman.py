@@ -96,7 +96,7 @@ def test_iekf_update_reaches_map_on_one_range():
     # one step, CP prior, 3 ranges: the IEKF update is the Gauss-Newton MAP estimate
     stations = jnp.array([[0.0, 0.0], [100.0, 0.0], [0.0, 100.0]])
     truth = jnp.array([40.0, 30.0])
-    y = _range_h(truth, stations)[None] + jnp.array([[1.0, -2.0, 0.5]])
+    y = jax.jit(_range_h)(truth, stations)[None] + jnp.array([[1.0, -2.0, 0.5]])
     m0, P0 = jnp.array([55.0, 20.0]), 400.0 * jnp.eye(2)
     dyn = constant_position(1.0, 1.0)
     R = 4.0 * jnp.eye(3)
@@ -107,8 +107,8 @@ def test_iekf_update_reaches_map_on_one_range():
         r = y[0] - _range_h(z, stations)
         return 0.5 * r @ jnp.linalg.solve(R, r) + 0.5 * (z - m0) @ jnp.linalg.solve(P0, z - m0)
 
-    g = jax.grad(grad_neg_log_post)(x)
-    assert float(jnp.linalg.norm(g)) < 1e-3
+    g = jax.jit(jax.grad(grad_neg_log_post))(x)
+    assert float(np.linalg.norm(np.asarray(g))) < 1e-3
 
 
 def test_gating_rejects_outlier(problem):
@@ -129,9 +129,10 @@ def test_joseph_update_psd_and_symmetric():
     P = jnp.diag(jnp.array([1e6, 1e-6, 1.0]))
     H = jnp.array([[1.0, 1.0, 0.0]])
     R = jnp.array([[1e-8]])
-    _, P2, _, _ = condition_on(jnp.zeros(3), P, H, R, jnp.array([1.0]))
+    _, P2, _, _ = jax.jit(condition_on)(jnp.zeros(3), P, H, R, jnp.array([1.0]))
+    P2 = np.asarray(P2)
     np.testing.assert_allclose(P2, P2.T, atol=0)
-    assert float(jnp.min(jnp.linalg.eigvalsh(P2))) > -1e-9
+    assert float(np.min(np.linalg.eigvalsh(P2))) > -1e-9
 
 
 def test_jit_equals_eager_and_no_retrace(problem):
@@ -153,7 +154,8 @@ def test_ut_exact_for_affine_maps(rng):
         cov = L @ L.T + 0.1 * np.eye(n)
         mean = rng.normal(size=n)
         for lam in (1.0, 2.5):
-            ut = unscented_transform(mean, cov, lambda x, A=A, b=b: A @ x + b, lam=lam)
+            ut = jax.jit(lambda m, c, A=A, b=b, lam=lam: unscented_transform(
+                m, c, lambda x: A @ x + b, lam=lam))(mean, cov)  # one program per case
             np.testing.assert_allclose(ut.mean, A @ mean + b, atol=1e-10)
             np.testing.assert_allclose(ut.cov, A @ cov @ A.T, atol=1e-9)
             np.testing.assert_allclose(ut.cross_cov, cov @ A.T, atol=1e-9)
