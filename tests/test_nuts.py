@@ -52,7 +52,7 @@ def test_shapes_and_bookkeeping(fit):
     # point estimate = posterior mean of the aligned draws; log-likelihood at that point
     np.testing.assert_allclose(fit.means, fit.samples["means"].mean(axis=(0, 1)))
     point = mixture_params(fit.weights, fit.means, fit.covariances)
-    want = float(jnp.sum(mixture_log_prob(point, jnp.asarray(fit.data))))
+    want = float(jnp.sum(jax.jit(mixture_log_prob)(point, jnp.asarray(fit.data))))
     assert fit.log_likelihood == pytest.approx(want, rel=1e-12)
     np.testing.assert_allclose(fit.samples["weights"].sum(axis=-1), 1.0, rtol=1e-12)
 
