@@ -101,8 +101,9 @@ def test_gaussian_log_likelihood_is_normalised():
     spec = mm.make_spec(["toa"], [[0.0, 0.0]])
     noise = GaussianNoise(jnp.eye(1) * 4.0)
     ys = jnp.linspace(-20.0, 40.0, 6001)
-    vals = jax.vmap(lambda yy: log_likelihood(jnp.array([10.0, 0.0]), yy[None], spec, noise))(ys)
-    assert abs(float(jnp.trapezoid(jnp.exp(vals), ys)) - 1.0) < 1e-6
+    vals = jax.jit(jax.vmap(lambda yy: log_likelihood(jnp.array([10.0, 0.0]), yy[None], spec,
+                                                      noise)))(ys)
+    assert abs(float(np.trapezoid(np.exp(np.asarray(vals)), np.asarray(ys))) - 1.0) < 1e-6
 
 
 def test_emcee_argument_checks():
