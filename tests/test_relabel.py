@@ -51,7 +51,7 @@ def test_relabel_chains_across_chains():
     rng = np.random.default_rng(1)
     truth, shuffled = _draws(rng, 2, 60)
     chains = jax.tree.map(lambda a: a.reshape((3, 20) + a.shape[1:]), shuffled)
-    aligned, perms = relabel.relabel_chains(chains, jnp.ones(2))
+    aligned, perms = jax.jit(relabel.relabel_chains)(chains, jnp.ones(2))
     assert perms.shape == (3, 20, 2)
     m = np.asarray(aligned.means).reshape(60, 2, 2)
     order = np.argsort(m[0, :, 0])
