@@ -1192,8 +1192,8 @@ _fit_gibbs_jit = jax.jit(
 
 KERNELS = ("joint", "imh", "alg6")
 DEFAULT_KERNEL = "joint"
-# settings of fit_gibbs_imh per kernel: "imh" as measured in BENCHMARKS.md before N-51 (one
-# adaptation stage, J = 3, w0 fixed in the moves), "joint" the default [N-37, N-51]
+# settings of fit_gibbs_imh per kernel: "imh" as measured in docs/benchmarks-log.md before
+# N-51 (one adaptation stage, J = 3, w0 fixed in the moves), "joint" the default [N-37, N-51]
 _MH_KERNELS = {
     "imh": {"num_moves": 1, "move_w0": False, "num_rw": 0, "symmetric": False,
             "warmup_stages": 1, "proposal_components": 3, "draws_per_parameter": 50},
