@@ -986,13 +986,20 @@ def run_em(
     Example:
         >>> res = run_em(x, init_thesis_random(key, x, 2))       # doctest: +SKIP
     """
-    x = _as_2d(x)
+    return iterate(_em_step(_as_2d(x), weights, reg_covar), (params0, background),
+                   max_iter=max_iter, tol=tol)
+
+
+def _em_step(x: Array, weights: Array | None, reg_covar):
+    """The EM iteration on ``(N, D)`` data as :func:`iterate`'s step: the fused 1-D pass
+    [N-42] for D = 1, :func:`em_update` otherwise."""
     if x.shape[1] == 1:
-        update = make_em_update_1d(x, weights, reg_covar)
-    else:
-        def update(p, b):
-            return em_update(p, x, weights, reg_covar, b)
-    return iterate(_as_step(update), (params0, background), max_iter=max_iter, tol=tol)
+        return _as_step(make_em_update_1d(x, weights, reg_covar))
+
+    def update(p, b):
+        return em_update(p, x, weights, reg_covar, b)
+
+    return _as_step(update)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1278,14 +1285,8 @@ def refit_settled(res: EMResult, x: Array, weights: Array | None = None, *, max_
     if res.background is None:
         return res
     starts, active = refit_starts(res, x, weights, max_iter=max_iter)
-    x2 = _as_2d(x)
-    if x2.shape[1] == 1:
-        update = make_em_update_1d(x2, weights, reg_covar)
-    else:
-        def update(p, b):
-            return em_update(p, x2, weights, reg_covar, b)
-    runs = jax.vmap(lambda r, a: resume(_as_step(update), r, a, max_iter=max_iter, tol=tol))(
-        starts, active)
+    step = _em_step(_as_2d(x), weights, reg_covar)
+    runs = jax.vmap(lambda r, a: resume(step, r, a, max_iter=max_iter, tol=tol))(starts, active)
     return select_best(runs)[0]
 
 
