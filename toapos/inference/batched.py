@@ -154,7 +154,8 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     refilled with the next problem when its problem stops [N-43], so no slot waits for the
     slowest restart of the batch.  The best restart of each group is kept
     (:func:`toapos.inference.em.select_best`) after
-    :func:`toapos.inference.em.settle_background` [N-45].  Same fits as ``vmap`` of ``fit_em``
+    :func:`toapos.inference.em.refit_settled` [N-45, N-75] (its continuations through the
+    same queue).  Same fits as ``vmap`` of ``fit_em``
     (tested).
 
     Args:

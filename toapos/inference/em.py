@@ -11,8 +11,9 @@ The core is pure and jit/vmap-friendly:
   :func:`iterate_pool` -- the same loop for many problems through a work queue of slots
   [N-43];
 * :func:`fit_em` -- restarts (k-means++-style and the thesis's random init [A-27]) vmapped, the
-  background weight of each set to 0 where the likelihood's maximum over it lies
-  (:func:`settle_background`, [N-45]), the restart with the highest log-likelihood kept.
+  background weight of each set to its maximum for the fitted Gaussians (0 where the
+  likelihood's maximum over it lies there, [N-45]) and EM continued from there
+  (:func:`refit_settled`, [N-75]), the restart with the highest log-likelihood kept.
 
 ``run_em`` is also the driver of quasi-Bayes (Algorithm 7): :func:`iterate` takes any fused
 ``step(state) -> (next_state, objective_at_state, ok)`` over a pytree ``state``.
@@ -889,7 +890,6 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
     take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
     if states0 is None:
         states0 = jax.vmap(lambda th: _loop_start(th, max_iter))(theta0)
-    start = lambda st: st  # noqa: E731
     tols = jnp.broadcast_to(jnp.asarray(tol), (jax.tree.leaves(data)[0].shape[0],))
     body = jax.vmap(lambda d, t, st: _loop_body(lambda th: step(d, th), max_iter, t)(st))
 
@@ -906,13 +906,13 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
         pos = nxt + jnp.cumsum(fin) - 1
         refill = fin & (pos < num)
         slot = jnp.where(fin, jnp.where(refill, pos, num), slot)
-        fresh = start(take(states0, jnp.clip(pos, 0, num - 1)))
+        fresh = take(states0, jnp.clip(pos, 0, num - 1))
         state = jax.tree.map(lambda a, b: jnp.where(
             refill.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, state)
         return slot, state, jnp.minimum(nxt + jnp.sum(fin), num), out
 
     slot = jnp.arange(slots)
-    state = start(take(states0, slot))
+    state = take(states0, slot)
     out = states0
     nxt = jnp.asarray(slots)
     sizes = [slots]
@@ -1582,7 +1582,7 @@ def continue_em(x: Array, params: MixtureParams, background: UniformBackground |
 
     A background weight of 0 (the subsample's likelihood preferred none: its few gross
     outliers may all be missing from it) restarts at ``background0``'s weight, so the full
-    data decide again; :func:`settle_background` runs at the end as in :func:`fit_em`.
+    data decide again; :func:`refit_settled` finishes it as in :func:`fit_em` [N-75].
     Pure; ``max_iter`` static.
     """
     x = _as_2d(x)
