@@ -167,13 +167,19 @@ def test_config_rejects_bad_settings():
 
 @pytest.mark.slow
 def test_gibbs_best_chain_removes_the_stalls():
+    """Scenario 1, 40 data sets: a single Algorithm-6 chain from a prior draw fails in about a
+    third of them (total squared error above the study's failed limit, 10 x the floor's 0.025;
+    14 of 40 here, with weights as far off as 0.17 / 0.83 but their means apart, so the saddle
+    test alone does not see them); the best of 8 chains fails in none."""
     truth = g.SCENARIOS[1]
     _, _, one = _batch(g.StudyConfig(gibbs_chains=1), "gibbs", runs=40)
     _, _, best = _batch(g.StudyConfig(), "gibbs", runs=40)
     one, best = g.align_to_truth(one, truth), g.align_to_truth(best, truth)
-    assert g.stalled(one, truth, 0.5).mean() > 0.1  # ~1/3 expected
+    limit = 10 * 0.025
+    assert np.mean(g.group_squared_errors(one, truth)["total"] > limit) > 0.1  # ~1/3 expected
     assert not g.stalled(best, truth, 0.5).any()
-    assert g.group_squared_errors(best, truth)["total"].mean() < 0.2
+    total = g.group_squared_errors(best, truth)["total"]
+    assert np.all(total <= limit) and total.mean() < 0.2
 
 
 @pytest.mark.slow

@@ -225,7 +225,7 @@ def test_gibbs_and_nuts_agree_in_two_dimensions():
     s = (rng.random(500) < 0.5).astype(int)
     x = mu[s] + np.sqrt([1.0, 0.25]) * rng.normal(size=(500, 2))
     nuts_fit = fit_nuts(jax.random.PRNGKey(4), x, 2, num_warmup=500, num_samples=1000)
-    gibbs = fit_mixture(x, 2, method="gibbs", seed=4)
+    gibbs = fit_mixture(x, 2, method="gibbs", seed=4, outliers=None)  # NUTS's model
     sg, sn = _summary_by_param(gibbs), _summary_by_param(nuts_fit)
     for name in sn:
         tol = 4 * np.hypot(sg[name]["mcse_mean"], sn[name]["mcse_mean"])
