@@ -223,23 +223,24 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     slots = pool_slots(num_groups * r, size) if pool is None else int(pool)
     tols = em.stopping_tol(tol, row_tol, jnp.sum(weights.astype(x.dtype), axis=1))
 
-    def refit(res, of, slots):
-        """:func:`toapos.inference.em.refit_settled` of every run (group ``of``), the refits
-        through the work queue [N-75]."""
+    def finish(states0, of, slots):
+        """The (group ``of``) runs from ``states0`` to the end through the work queue, each
+        finished as :func:`toapos.inference.em.refit_settled` finishes it, its continuations
+        in the same queue (:func:`toapos.inference.em.refit_phases`, [N-75])."""
+        def run(states):
+            return em.iterate_pool(step, data, None, of, max_iter=max_iter, tol=tols,
+                                   pool=slots, states0=states)
+
         if not outliers:
-            return res
-        starts, active = jax.vmap(lambda r, xg, wg: em.refit_starts(r, xg, wg,
-                                                                      max_iter=max_iter))(
-            res, x[of], weights[of])  # (P, 2)
-        two = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731  (P, 2) -> 2P
-        starts, active = jax.tree.map(two, starts), two(active)
-        more = em.iterate_pool(step, data, None, jnp.repeat(of, 2), max_iter=max_iter,
-                               tol=tols, pool=2 * slots,
-                               states0=jax.vmap(em._resume_start)(starts, active))
-        runs = jax.tree.map(lambda a, b: jnp.where(
-            active.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), more, starts)
-        pairs = jax.tree.map(lambda a: a.reshape((-1, 2) + a.shape[1:]), runs)
-        return jax.vmap(lambda p: em.select_best(p)[0])(pairs)
+            return run(states0)
+
+        def settle(res):  # (2, P): the two starts of every run and where each continues
+            starts, active = jax.vmap(lambda r, xg, wg: em.refit_starts(
+                r, xg, wg, max_iter=max_iter))(res, x[of], weights[of])
+            return jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), (starts, active))
+
+        return em.refit_phases(run, states0, settle,
+                               jax.vmap(lambda p: em.select_best(p)[0], in_axes=1))
 
     problems = jnp.repeat(jnp.arange(num_groups), r)
     grouped = lambda t: jax.tree.map(  # noqa: E731
@@ -248,17 +249,14 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
         first = grouped(em.iterate_pool(step, data, theta0, problems, max_iter=screen_iter,
                                         tol=tols, pool=slots))
         top, idx = jax.vmap(em.select_best)(first)
-        rest = em.iterate_pool(step, data, (top.params, top.background), jnp.arange(num_groups),
-                               max_iter=max_iter - screen_iter, tol=tols,
-                               pool=pool_slots(num_groups, size) if pool is None else pool)
-        best = jax.vmap(lambda a, b: em.join_screened(a, b, max_iter))(top, rest)
-        best = refit(best, jnp.arange(num_groups),
-                     pool_slots(num_groups, size) if pool is None else pool)
+        top = em.padded_trace(top, max_iter)  # continued in its continuations' loop
+        best = finish(jax.vmap(em._resume_state)(top, top.ok & ~top.converged),
+                      jnp.arange(num_groups),
+                      pool_slots(num_groups, size) if pool is None else pool)
         objectives = first.objective.at[jnp.arange(num_groups), idx].set(best.objective)
     else:
-        runs = em.iterate_pool(step, data, theta0, problems, max_iter=max_iter, tol=tols,
-                               pool=slots)
-        runs = grouped(refit(runs, problems, slots))
+        runs = grouped(finish(jax.vmap(lambda th: em._loop_start(th, max_iter))(theta0),
+                              problems, slots))
         best, _ = jax.vmap(em.select_best)(runs)
         objectives = runs.objective
     ll = jax.vmap(em.log_likelihood)(best.params, x, weights, best.background)

@@ -880,7 +880,9 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
             only the tail stages apply).
         tail: the smallest batch of stragglers (static).
         states0: instead of ``theta0`` (then None), the problems' loop states to run from
-            (leading axis P), e.g. finished runs to continue (:func:`resume`'s states).
+            (leading axis P), e.g. finished runs to continue (:func:`resume`'s states); a
+            state that is already finished (:func:`_resume_state` where not active) is
+            returned as it is, at the cost of one slot for one iteration.
 
     Returns:
         :class:`EMResult` with a leading axis P (problem order).
@@ -900,7 +902,7 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
         moved = body(take(data, group), tols[group], state)
         state = jax.tree.map(lambda a, b: jnp.where(
             running.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), moved, state)
-        fin = running & state[-1]
+        fin = (slot < num) & state[-1]  # also a state loaded finished (states0, [N-75])
         out = jax.tree.map(lambda o, n: o.at[jnp.where(fin, slot, num)].set(n, mode="drop"),
                            out, state)
         pos = nxt + jnp.cumsum(fin) - 1
@@ -1290,6 +1292,94 @@ def refit_settled(res: EMResult, x: Array, weights: Array | None = None, *, max_
     return select_best(runs)[0]
 
 
+def _resume_state(res: EMResult, active: Array):
+    """The loop state of :func:`iterate` that continues the finished run ``res`` where
+    ``active`` (as :func:`_resume_start`) and, where not, is finished already: its
+    :func:`_loop_result` is ``res`` itself, and a loop runs no iteration for it."""
+    theta = (res.params, res.background)
+    dtype = res.objective.dtype
+    prev = jnp.where(active, -jnp.inf, res.objective).astype(dtype)
+    # _loop_result takes one from the count of a failed run (its last step not made)
+    j = jnp.where(active | res.ok, res.num_iterations, res.num_iterations + 1)
+    conv = jnp.where(active, jnp.zeros_like(res.converged), res.converged)
+    ok = jnp.where(active, jnp.ones_like(res.ok), res.ok)
+    return (theta, theta, prev, j, res.objective_trace, conv, ok, ~active)
+
+
+def padded_trace(res: EMResult, max_iter: int) -> EMResult:
+    """``res`` with its objective trace padded with NaN to ``max_iter + 1`` entries (a
+    screened run's, [N-59]), so that the loop of ``max_iter`` iterations can continue it."""
+    trace = jnp.full(res.objective_trace.shape[:-1] + (max_iter + 1,), jnp.nan,
+                     res.objective.dtype)
+    return res._replace(objective_trace=trace.at[..., :res.objective_trace.shape[-1]].set(
+        res.objective_trace))
+
+
+def refit_phases(run, states0, settle, pick) -> EMResult:
+    """EM and its continuations after the background is settled, in one loop [N-75].
+
+    The three phases of :func:`refit_settled` run one after another through the same
+    ``run`` -- so a program compiles its EM loop (and step) once, not once for the main run
+    and again for the continuations: phase 0 runs ``states0`` to the stopping rule; from its
+    result ``settle`` gives the two starts (a) and (b) and where each continues
+    (:func:`refit_starts`); phase 1 continues (a), phase 2 (b) (a start not continued is a
+    finished state, :func:`_resume_state`: no iteration); ``pick`` keeps the better of the
+    two.  The phases are a ``lax.fori_loop`` over 3 whose body calls ``run`` once and
+    ``lax.switch``-es on the (unbatched) phase between the settling step and the keeping of a
+    result, so under ``vmap`` the settling step runs once, not at every iteration.  The
+    result equals :func:`refit_settled` of phase 0's result (tested).
+
+    Args:
+        run: loop states (any leading batch axes) -> their finished :class:`EMResult`
+            (:func:`iterate`'s loop, or :func:`iterate_pool`).
+        states0: the loop states of phase 0.
+        settle: finished result -> ``(starts, active)`` with a leading axis 2 (the two starts
+            of :func:`refit_starts`, their batch axes after it).
+        pick: ``(2, ...)`` results -> the better of each pair (:func:`select_best`).
+    """
+    like = _loop_result(states0)
+    stack2 = lambda a: jnp.stack([a, a])  # noqa: E731
+    take = lambda tree, k: jax.tree.map(lambda a: a[k], tree)  # noqa: E731
+    pairs = jax.tree.map(stack2, like)
+    carry0 = (states0, pairs, jnp.zeros((2,) + like.ok.shape, bool), pairs)
+
+    def phase(i, carry):
+        states, starts, active, results = carry
+        out = run(states)
+
+        def settled():
+            s, a = settle(out)
+            return _resume_state(take(s, 0), a[0]), s, a, results
+
+        def kept(k):
+            def keep():
+                results_k = jax.tree.map(lambda r, v: r.at[k].set(v), results, out)
+                nxt = _resume_state(take(starts, 1), active[1]) if k == 0 else states
+                return nxt, starts, active, results_k
+            return keep
+
+        return lax.switch(i, [settled, kept(0), kept(1)])
+
+    results = lax.fori_loop(0, 3, phase, carry0)[3]
+    return pick(results)
+
+
+def settled_em(step, states0, x: Array, weights: Array | None = None, *, max_iter: int,
+               tol) -> EMResult:
+    """:func:`iterate`'s loop of one run from ``states0``, finished as :func:`refit_settled`
+    finishes it, in one loop [N-75] (:func:`refit_phases`); without a background just the
+    loop.  Pure; vmap over runs and data sets."""
+    def run(states):
+        return _loop_result(lax.while_loop(lambda st: ~st[-1], _loop_body(step, max_iter, tol),
+                                           states))
+
+    if states0[0][1] is None:
+        return run(states0)
+    return refit_phases(run, states0,
+                        lambda res: refit_starts(res, x, weights, max_iter=max_iter),
+                        lambda pairs: select_best(pairs)[0])
+
+
 def fit_em(
     key: Array,
     x: Array,
@@ -1351,21 +1441,20 @@ def run_restarts(x: Array, inits: MixtureParams, *, max_iter: int, tol, reg_cova
         batched runs (with screening: after ``s`` iterations, the best's ``objective`` its final
         one).
     """
-    def run(p, b, m):
-        return run_em(x, p, max_iter=m, tol=tol, reg_covar=reg_covar, weights=weights,
-                      background=b)
+    step = _em_step(x, weights, reg_covar)
 
-    def finish(res):  # the background settled, the Gaussians refitted where it went [N-75]
-        return refit_settled(res, x, weights, max_iter=max_iter, tol=tol, reg_covar=reg_covar)
+    def finish(states):  # to the end, the background settled and EM continued [N-75]
+        return settled_em(step, states, x, weights, max_iter=max_iter, tol=tol)
 
     if screen_iter <= 0 or screen_iter >= max_iter or inits.weights.shape[0] == 1:
-        runs = jax.vmap(lambda p: finish(run(p, background, max_iter)))(inits)
+        runs = jax.vmap(lambda p: finish(_loop_start((p, background), max_iter)))(inits)
         best, _ = select_best(runs)
         return best, runs
-    first = jax.vmap(lambda p: run(p, background, screen_iter))(inits)
+    first = jax.vmap(lambda p: run_em(x, p, max_iter=screen_iter, tol=tol, reg_covar=reg_covar,
+                                      weights=weights, background=background))(inits)
     top, idx = select_best(first)
-    rest = run(top.params, top.background, max_iter - screen_iter)
-    best = finish(join_screened(top, rest, max_iter))
+    # the leader continues in the same loop as its continuations (join_screened's run)
+    best = finish(_resume_state(padded_trace(top, max_iter), top.ok & ~top.converged))
     return best, first._replace(objective=first.objective.at[idx].set(best.objective))
 
 
@@ -1590,9 +1679,8 @@ def continue_em(x: Array, params: MixtureParams, background: UniformBackground |
         background = background._replace(weight=jnp.where(
             background.weight > 0, background.weight, background0.weight))
     tol = stopping_tol(tol, row_tol, jnp.sum(_row_weights(x, weights)))
-    return refit_settled(run_em(x, params, max_iter=max_iter, tol=tol, reg_covar=reg_covar,
-                                weights=weights, background=background), x, weights,
-                         max_iter=max_iter, tol=tol, reg_covar=reg_covar)
+    return settled_em(_em_step(x, weights, reg_covar), _loop_start((params, background), max_iter),
+                      x, weights, max_iter=max_iter, tol=tol)
 
 
 _continue_em_jit = em_jit(continue_em, static_argnames=("max_iter",))
