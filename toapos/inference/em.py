@@ -1324,9 +1324,9 @@ def refit_phases(run, states0, settle, pick) -> EMResult:
     result ``settle`` gives the two starts (a) and (b) and where each continues
     (:func:`refit_starts`); phase 1 continues (a), phase 2 (b) (a start not continued is a
     finished state, :func:`_resume_state`: no iteration); ``pick`` keeps the better of the
-    two.  The phases are a ``lax.fori_loop`` over 3 whose body calls ``run`` once and
-    ``lax.switch``-es on the (unbatched) phase between the settling step and the keeping of a
-    result, so under ``vmap`` the settling step runs once, not at every iteration.  The
+    two.  The phases are a ``lax.fori_loop`` over 3 whose body calls ``run`` once and then
+    either settles (phase 0) or keeps the result (a ``lax.cond`` on the unbatched phase), so
+    under ``vmap`` the settling step runs once, not at every iteration.  The
     result equals :func:`refit_settled` of phase 0's result (tested).
 
     Args:
@@ -1351,14 +1351,12 @@ def refit_phases(run, states0, settle, pick) -> EMResult:
             s, a = settle(out)
             return _resume_state(take(s, 0), a[0]), s, a, results
 
-        def kept(k):
-            def keep():
-                results_k = jax.tree.map(lambda r, v: r.at[k].set(v), results, out)
-                nxt = _resume_state(take(starts, 1), active[1]) if k == 0 else states
-                return nxt, starts, active, results_k
-            return keep
+        def kept():  # phase 1 or 2's result; (b) next (unused after phase 2)
+            results_k = jax.tree.map(lambda r, v: lax.dynamic_update_index_in_dim(
+                r, v, i - 1, 0), results, out)
+            return _resume_state(take(starts, 1), active[1]), starts, active, results_k
 
-        return lax.switch(i, [settled, kept(0), kept(1)])
+        return lax.cond(i == 0, settled, kept)
 
     results = lax.fori_loop(0, 3, phase, carry0)[3]
     return pick(results)
