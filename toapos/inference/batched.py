@@ -138,9 +138,6 @@ def pool_slots(num_problems: int, size: int) -> int:
     return int(min(num_problems, max(16, POOL_ROWS // size)))
 
 
-@partial(jax.jit, static_argnames=("num_components", "num_restarts", "init", "max_iter",
-                                   "outliers", "pool", "screen_iter"),
-         compiler_options=em.EM_COMPILER_OPTIONS)  # [N-74]
 def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
                  num_restarts: int = 4, init: str = "mixed", max_iter: int = 100,
                  tol: float = em.THESIS_TOL, reg_covar: Array | None = None,
@@ -184,7 +181,35 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
         log-likelihood (6.4) at the best parameters, ``(G,)`` the floors used and ``(G, S)``
         the gross outliers (:func:`toapos.inference.em.gross_outliers`; all False without
         ``outliers``).
+
+    Compiled with :data:`toapos.inference.em.EM_COMPILER_OPTIONS` [N-74]; with JAX's
+    persistent compilation cache on (the CLI's), the program is exported once and later
+    processes call the stored program without tracing it (:func:`toapos.inference.em.exported_call`,
+    [N-76]).
     """
+    static = {"num_components": num_components, "num_restarts": num_restarts, "init": init,
+              "max_iter": max_iter, "outliers": outliers, "pool": pool,
+              "screen_iter": screen_iter}
+
+    def program(key, x, weights, tol, reg_covar, row_tol, background, gross):
+        return _fit_em_batch(key, x, weights, tol=tol, reg_covar=reg_covar, row_tol=row_tol,
+                             background=background, gross=gross, **static)
+
+    args = (key, x, weights, tol, reg_covar, row_tol, background, gross)
+    out = em.exported_call("fit_em_batch", program, args, static=static,
+                           compiler_options=em.EM_COMPILER_OPTIONS)
+    if out is not None:
+        return out
+    return _fit_em_batch_jit(key, x, weights, tol=tol, reg_covar=reg_covar, row_tol=row_tol,
+                             background=background, gross=gross, **static)
+
+
+def _fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
+                  num_restarts: int, init: str, max_iter: int, tol: float,
+                  reg_covar: Array | None, outliers: bool, pool: int | None, row_tol: float,
+                  screen_iter: int, background, gross: Array | None):
+    """The program of :func:`fit_em_batch` (its arguments), compiled by
+    :data:`_fit_em_batch_jit` or exported."""
     num_groups, size, dim = x.shape
     r = int(num_restarts)
     if reg_covar is None:
@@ -263,6 +288,12 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     if not outliers:
         gross = jnp.zeros(weights.shape, bool)
     return best, objectives, ll, reg_covar, gross
+
+
+_fit_em_batch_jit = partial(
+    jax.jit, static_argnames=("num_components", "num_restarts", "init", "max_iter", "outliers",
+                              "pool", "screen_iter"),
+    compiler_options=em.EM_COMPILER_OPTIONS)(_fit_em_batch)  # [N-74]
 
 
 def host_key(seed: int):

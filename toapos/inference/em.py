@@ -76,6 +76,7 @@ outliers do not inflate the floor.  ``reg_covar = 0`` gives the textbook EM.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from typing import NamedTuple
@@ -1489,6 +1490,148 @@ def em_jit(fn, **kwargs):
     """``jax.jit(fn, **kwargs)`` compiled with :data:`EM_COMPILER_OPTIONS` [N-74]: the jit of
     the host fitters' EM programs, for callers that compile EM (e.g. ``run_em``) themselves."""
     return jax.jit(fn, compiler_options=EM_COMPILER_OPTIONS, **kwargs)
+
+
+EXPORT_SUBDIR = "toapos-exported"
+"""Subdirectory of JAX's compilation cache directory that holds the exported programs of
+:func:`exported_call` [N-76]."""
+
+_EXPORT_FORMAT = b"toapos-exported 1\n"
+_CALLS: dict = {}  # key digest -> the jitted call of its exported program (this process)
+
+for _node, _name in ((EMResult, "toapos.EMResult"), (MixtureParams, "toapos.MixtureParams"),
+                     (UniformBackground, "toapos.UniformBackground")):
+    try:  # the pytrees of the exported programs' arguments and results
+        jax.export.register_namedtuple_serialization(_node, serialized_name=_name)
+    except ValueError:  # registered already
+        pass
+
+
+def export_dir():
+    """Where :func:`exported_call` keeps exported programs: :data:`EXPORT_SUBDIR` of JAX's
+    persistent compilation cache directory (``jax_compilation_cache_dir``, which the CLI sets
+    unless ``TOAPOS_NO_CACHE``), or None (then nothing is exported) [N-76]."""
+    from pathlib import Path
+
+    root = jax.config.jax_compilation_cache_dir
+    return Path(root) / EXPORT_SUBDIR if root else None
+
+
+@functools.cache
+def _can_serialize() -> bool:
+    """Whether ``jax.export`` can serialize here (it needs the ``flatbuffers`` package)."""
+    import importlib.util
+
+    return importlib.util.find_spec("flatbuffers") is not None
+
+
+@functools.cache
+def _source_digest() -> str:
+    """SHA-256 of the source of ``toapos.models`` and ``toapos.inference`` (what the exported
+    programs are built from), so that an edited package never runs an old program."""
+    import hashlib
+    from pathlib import Path
+
+    h = hashlib.sha256()
+    root = Path(__file__).resolve().parents[1]
+    for path in sorted([*root.glob("models/*.py"), *root.glob("inference/*.py")]):
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
+def _export_key(name: str, args, static: dict, compiler_options) -> str:
+    """The digest an exported program is stored under: its name, static options, argument
+    tree, shapes and dtypes, the toapos source and the JAX/jaxlib versions and flags."""
+    import hashlib
+
+    import jaxlib
+
+    import toapos
+
+    leaves, tree = jax.tree.flatten(args)
+    avals = [(tuple(np.shape(a)), str(jnp.result_type(a)), isinstance(a, (bool, int, float)))
+             for a in leaves]
+    text = repr((name, sorted(static.items()), str(tree), avals, sorted(
+        (compiler_options or {}).items()), toapos.__version__, jax.__version__,
+        jaxlib.__version__, bool(jax.config.jax_enable_x64), jax.default_backend(),
+        _source_digest()))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _read_exported(path, digest: str, args):
+    """The exported program stored at ``path`` under ``digest``, or None when the file is
+    missing, truncated, corrupt (its checksum), of another key or of other arguments."""
+    import hashlib
+
+    try:
+        blob = path.read_bytes()
+    except OSError:
+        return None
+    head = _EXPORT_FORMAT + digest.encode() + b"\n"
+    payload = blob[len(head) + 65:]
+    if (not blob.startswith(head)
+            or blob[len(head):len(head) + 65] != hashlib.sha256(payload).hexdigest().encode()
+            + b"\n"):
+        return None
+    try:
+        exp = jax.export.deserialize(bytearray(payload))
+    except Exception:  # noqa: BLE001  (an entry JAX cannot read is traced again)
+        return None
+    leaves = jax.tree.leaves(args)
+    if (exp.in_tree != jax.tree.structure((tuple(args), {}))
+            or [(tuple(a.shape), str(a.dtype)) for a in exp.in_avals]
+            != [(tuple(np.shape(a)), str(jnp.result_type(a))) for a in leaves]):
+        return None
+    return exp
+
+
+def _write_exported(path, digest: str, exp) -> None:
+    """Store ``exp`` at ``path`` atomically (a failure leaves the cache as it was)."""
+    import hashlib
+    import os
+    import tempfile
+
+    payload = bytes(exp.serialize())
+    blob = (_EXPORT_FORMAT + digest.encode() + b"\n"
+            + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        with os.fdopen(fd, "wb") as f:
+            f.write(blob)
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
+def exported_call(name: str, fn, args: tuple, *, static: dict, compiler_options=None):
+    """``fn(*args)`` through a program exported with ``jax.export`` and kept in the cache
+    directory (:func:`export_dir`), so that a later process calls it without tracing and
+    lowering ``fn`` again [N-76].
+
+    ``fn`` is a pure function of the array pytrees ``args`` (its static options baked in;
+    ``static`` names them for the key).  The program is stored under a digest of the name,
+    the static options, the arguments' tree, shapes and dtypes, the source of
+    ``toapos.models`` and ``toapos.inference`` and the JAX/jaxlib versions and flags; an
+    entry that is missing, corrupt (checksum), of another key or of other argument shapes is
+    traced and exported again.  The exported program is called through ``jax.jit`` with
+    ``compiler_options``, so its compiled executable comes from JAX's persistent cache.
+    Returns None when the cache is off (:func:`export_dir` None) or ``jax.export`` cannot
+    serialize (no ``flatbuffers``): the caller runs ``fn``.
+    """
+    store = export_dir()
+    if store is None or not _can_serialize():
+        return None
+    digest = _export_key(name, args, static, compiler_options)
+    call = _CALLS.get(digest)
+    if call is None:
+        path = store / f"{name}-{digest[:40]}.jaxexport"
+        exp = _read_exported(path, digest, args)
+        if exp is None:
+            exp = jax.export.export(jax.jit(fn))(*args)
+            _write_exported(path, digest, exp)
+        call = _CALLS[digest] = jax.jit(exp.call, compiler_options=compiler_options)
+    return call(*args)
 
 
 _fit_em_jit = em_jit(
