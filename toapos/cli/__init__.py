@@ -84,7 +84,8 @@ def _enable_compilation_cache() -> None:
     never used; it is a trusted directory (JAX runs what it finds there), so it lives in the
     user's own cache directory.  A directory that cannot be created leaves the cache off (the
     run only compiles as before).  Set through the environment like x64, so Dask workers
-    started by a verb share the cache.
+    started by a verb share the cache.  The grouped EM program is also kept there exported
+    (``toapos-exported/``), so a warm run does not even trace it [N-76].
     """
     path = compilation_cache_dir()
     if path is None:
