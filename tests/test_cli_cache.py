@@ -150,11 +150,23 @@ def test_corrupt_or_stale_entry_is_traced_again(store, monkeypatch, damage):
     assert em._read_exported(entry, digest, args) is not None  # stored again, valid
 
 
-def test_no_export_when_the_cache_is_off(monkeypatch):
+def test_export_directory_follows_the_compilation_cache(monkeypatch, tmp_path):
+    """Exported programs live beside JAX's persistent cache, and not at all without one."""
     from toapos.inference import em
 
-    assert em.export_dir() is None  # the tests run with the cache off (conftest)
+    before = jax.config.jax_compilation_cache_dir  # None, or the test run's shared cache
+    try:
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path / "c"))
+        assert em.export_dir() == tmp_path / "c" / em.EXPORT_SUBDIR
+        jax.config.update("jax_compilation_cache_dir", None)
+        assert em.export_dir() is None
+        assert em.exported_call("probe", _probe, _args(), static={}) is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+    monkeypatch.setattr(em, "_can_serialize", lambda: False)  # no flatbuffers: no export
+    monkeypatch.setattr(em, "export_dir", lambda: tmp_path / "e")
     assert em.exported_call("probe", _probe, _args(), static={}) is None
+    assert not (tmp_path / "e").exists()
 
 
 @pytest.mark.slow  # two compilations of the grouped program: ~20-40 s
