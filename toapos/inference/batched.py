@@ -151,9 +151,9 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     refilled with the next problem when its problem stops [N-43], so no slot waits for the
     slowest restart of the batch.  The best restart of each group is kept
     (:func:`toapos.inference.em.select_best`) after
-    :func:`toapos.inference.em.refit_settled` [N-45, N-75] (its continuations through the
-    same queue).  Same fits as ``vmap`` of ``fit_em``
-    (tested).
+    :func:`toapos.inference.em.refit_settled`'s finish [N-45, N-75], its continuations run
+    through the same queue in the same loop (:func:`toapos.inference.em.refit_phases`).  Same
+    fits as ``vmap`` of ``fit_em`` (tested).
 
     Args:
         key: PRNG key, the same for every group (as ``fit_mixture(seed=...)`` uses it).

@@ -12,8 +12,10 @@ The core is pure and jit/vmap-friendly:
   [N-43];
 * :func:`fit_em` -- restarts (k-means++-style and the thesis's random init [A-27]) vmapped, the
   background weight of each set to its maximum for the fitted Gaussians (0 where the
-  likelihood's maximum over it lies there, [N-45]) and EM continued from there
-  (:func:`refit_settled`, [N-75]), the restart with the highest log-likelihood kept.
+  likelihood's maximum over it lies there, [N-45]) and EM continued from there in the same
+  loop (:func:`refit_phases`, [N-75]), the restart with the highest log-likelihood kept;
+* :func:`exported_call` -- a program exported into the compilation cache directory, called
+  by later processes without tracing it [N-76].
 
 ``run_em`` is also the driver of quasi-Bayes (Algorithm 7): :func:`iterate` takes any fused
 ``step(state) -> (next_state, objective_at_state, ok)`` over a pytree ``state``.
@@ -1267,7 +1269,8 @@ def resume(step, res: EMResult, active: Array, *, max_iter: int, tol) -> EMResul
 def refit_settled(res: EMResult, x: Array, weights: Array | None = None, *, max_iter: int,
                   tol, reg_covar: Array | float = 0.0) -> EMResult:
     """A finished run with a background, finished [N-75]: EM continued from two states, the
-    better kept.
+    better kept (two loops after the run's; the fitters run the same in the run's own loop,
+    :func:`refit_phases`, and the tests take this as their reference).
 
     EM approaches the background weight's maximum slowly (the likelihood is flat in w0 near
     it), so on data without outliers its stopping rule fires with w0 near its start of 0.1 %
@@ -1812,8 +1815,8 @@ def continue_em(x: Array, params: MixtureParams, background: UniformBackground |
 
     A background weight of 0 (the subsample's likelihood preferred none: its few gross
     outliers may all be missing from it) restarts at ``background0``'s weight, so the full
-    data decide again; :func:`refit_settled` finishes it as in :func:`fit_em` [N-75].
-    Pure; ``max_iter`` static.
+    data decide again; it is finished as in :func:`fit_em`, in the same loop
+    (:func:`settled_em`, [N-75]).  Pure; ``max_iter`` static.
     """
     x = _as_2d(x)
     if background is not None and background0 is not None:
