@@ -152,6 +152,40 @@ def test_mapreduce_em_equals_single_process_em(rng):
         assert abs(ll[r] - float(ref.objective)) < 1e-10 * abs(ll[r])
 
 
+def test_groups_of_32769_to_65535_rows_are_batched():
+    """[N-79]: the groups between 32,768 and 65,536 rows go to the batched bucket of 65,536
+    (one compiled program), not one by one; from LARGE_ROWS rows they are fitted one by one."""
+    plan, large = batching.plan_buckets(np.array([40_000, 60_000, em.LARGE_ROWS, 50]), 2)
+    assert plan == {64: [3], em.LARGE_ROWS: [0, 1]} and large == [2]
+
+
+@pytest.mark.slow  # ~20 s of CPU: five EM compilations at 65,636-73,728 rows
+def test_large_groups_padded_to_chunk_buckets_compile_once(rng):
+    """[N-79]: groups of >= LARGE_ROWS rows continue on all rows padded to their chunk bucket:
+    the fit of fit_mixture on the exact rows (to 1e-8), and two sizes of one bucket share the
+    compiled continuation and log-likelihood (the exact-shape path compiles both per size)."""
+    sizes = (em.LARGE_ROWS + 100, em.LARGE_ROWS + 900)
+    assert len({batching.chunk_bucket(n) for n in sizes}) == 1
+    options = {"num_restarts": 2, "init": "mixed", "max_iter": 30, "tol": em.THESIS_TOL,
+               "row_tol": 1e-6, "screen_iter": 5, "num_components": 2}
+    caches = (em._continue_em_jit, em._log_likelihood_jit)
+    before = [f._cache_size() for f in caches]
+    for n in sizes:
+        x = np.where(rng.random(n) < 0.3, rng.normal(25, 8, n), rng.normal(1, 3, n))[:, None]
+        x[:5, 0] = 3e3  # gross outliers: the background [N-36]
+        got = batching._large_group(x, 3, None, "uniform", options)
+        want = em.fit_mixture_em(x, 2, seed=3, max_iter=30, num_restarts=2, screen_iter=5)
+        np.testing.assert_allclose(got["weights"], want.weights, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(got["means"], want.means, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(got["covariances"], want.covariances, rtol=1e-8)
+        assert abs(got["log_likelihood"] - want.log_likelihood) < 1e-8 * n
+        assert got["background"][0] == pytest.approx(float(want.background.weight), abs=1e-8)
+        assert got["num_gross_outliers"] == 5
+        padded = [f._cache_size() for f in caches]
+    # fit_mixture_em compiled each per size (2 + 2), the padded path once (1 + 1)
+    assert [a - b for a, b in zip(padded, before, strict=True)] == [3, 3]
+
+
 def test_chunk_buckets():
     assert [batching.chunk_bucket(n) for n in (1, 64, 100, 65_536)] == [64, 64, 128, 65_536]
     # above 2^16 rows: multiples of 1/8 of the power of two, at most 12.5 % padding [N-70]
@@ -250,6 +284,41 @@ def test_compact_partitions_split_by_task_keep_file_order():
     np.testing.assert_array_equal(net._group_rows(part, "c")[:, 0], [3.0])
 
 
+def test_spilled_partitions_hold_only_names_and_counts(tmp_path):
+    """The shuffle through a directory [N-78]: what a read task keeps in memory is the group
+    names and counts (the same whether the partition has 300 or 30,000 rows); the values are
+    in its file, sorted by group; a fit task's pieces are row ranges that read back exactly
+    the rows the in-memory split gives (file order within each group)."""
+    import pickle
+
+    rng = np.random.default_rng(4)
+    kept = {}
+    for n in (300, 30_000):
+        codes = rng.integers(0, 3, n).astype(np.int32)
+        part = net.CompactPart(None, np.array(["b", "a", "c"], dtype=object), codes,
+                               rng.normal(size=(n, 1)))
+        spilled = net._spill(part, str(tmp_path), n)
+        assert not any(isinstance(f, np.ndarray) and f.dtype == float for f in spilled)
+        kept[n] = len(pickle.dumps(spilled))
+        task_of = {"a": 1, "b": 0}  # c: no task (a map-reduce group)
+        pieces = net._spilled_pieces([(spilled.names, spilled.counts, spilled.path)], task_of)
+        assert len(pieces) == 2 and all(len(p) == 1 for p in pieces)
+        # a task reads its own groups' rows only
+        assert [int(p[0][2].counts.sum()) for p in pieces] == [int(np.sum(codes == 0)),
+                                                                int(np.sum(codes == 1))]
+        split = net._split_tasks(part, task_of)
+        for t in (0, 1):
+            want = net._group_pieces([split[t]])
+            got = net._group_pieces(pieces[t])
+            assert got[0] == want[0]
+            for a, b in zip(got[1], want[1], strict=True):
+                np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(net._group_rows(spilled, "c"),
+                                      part.values[codes == 2])
+        assert net._group_rows(spilled, "zz").shape == (0, 1)
+    assert abs(kept[30_000] - kept[300]) < 100  # memory does not grow with the rows
+
+
 def test_fit_groups_local_reports_small_groups(cells, tmp_path):
     d = tmp_path / "cells"
     d.mkdir()
@@ -334,8 +403,20 @@ def test_dask_equals_local(client, cells, tmp_path):
         cells.iloc[i::3].to_csv(d / f"part-{i}.csv", index=False)
     # map-reduce EM for the large group fits without the outlier background [N-36]
     local = net.fit_groups(d, "cell", num_components=2, large_group_rows=150, outliers=None)
+    spill = tmp_path / "spill"
+    spill.mkdir()
+    # through a shuffle directory [N-78] (the default on this machine: a temporary one)
     dask = net.fit_groups(d, "cell", num_components=2, engine="dask", client=client,
-                          large_group_rows=150, outliers=None)
+                          large_group_rows=150, outliers=None, spill_dir=spill)
+    assert list(spill.iterdir()) == []  # removed at the end
+    # and in the workers' memory
+    in_memory = net.fit_groups(d, "cell", num_components=2, engine="dask", client=client,
+                               large_group_rows=150, outliers=None, spill_dir=False)
+    assert in_memory.failed == dask.failed and in_memory.records.keys() == dask.records.keys()
+    for name, rec in in_memory.records.items():  # the same rows in the same order: bitwise
+        assert {k: v for k, v in rec.items() if k != "seconds"} == {
+            k: v for k, v in dask.records[name].items() if k != "seconds"}, name
+    assert net._workers_on_this_host(client)
     assert local.records.keys() == dask.records.keys() and local.failed.keys() == dask.failed.keys()
     assert local.records["c004"]["fitted_by"] == "map-reduce EM"  # 200 rows > 150
     # bitwise equal at XLA's defaults; the suite compiles without LLVM's optimisation passes

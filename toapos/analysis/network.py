@@ -429,9 +429,83 @@ def _compact(part: ValuesPart) -> CompactPart:
                        part.values)
 
 
-def _read_compact(path, columns, by, where, like=None, table_path=None) -> CompactPart:
-    """What a worker runs per partition: read and validate it, keep it compact."""
-    return _compact(read_values_part(path, columns, by, where, like=like, table_path=table_path))
+class SpilledPart(NamedTuple):
+    """One partition as a worker leaves it when the Dask engine shuffles through a directory
+    [N-78]: its rows, sorted by group (file order within each group), written to ``path``;
+    only the names and the row counts stay in memory.
+
+    Fields:
+        light: as :class:`CompactPart`.
+        names: ``(m,)`` object array, the partition's distinct group names (file order of
+            their first rows).
+        counts: ``(m,)`` int64, rows of each group; group j's rows are rows
+            ``counts[:j].sum()`` to ``counts[:j + 1].sum()`` of the file.
+        path: a ``.npy`` file of the ``(n, dim)`` float64 values.
+    """
+
+    light: ValuesPart
+    names: np.ndarray
+    counts: np.ndarray
+    path: str
+
+
+def _read_compact(path, columns, by, where, like=None, table_path=None, spill=None,
+                  index=0):
+    """What a worker runs per partition: read and validate it, keep it compact
+    (:class:`CompactPart`) -- or, with a shuffle directory ``spill``, write its values there
+    sorted by group and keep only the names and counts (:class:`SpilledPart`, [N-78])."""
+    part = _compact(read_values_part(path, columns, by, where, like=like,
+                                     table_path=table_path))
+    return part if spill is None else _spill(part, spill, index)
+
+
+def _spill(part: CompactPart, directory: str, index: int) -> SpilledPart:
+    """Write a partition's values, sorted by group, to ``directory/part-INDEX.npy``."""
+    order = np.argsort(part.codes, kind="stable")  # file order within each group
+    path = _spill_path(directory, index)
+    np.save(path, part.values[order])
+    counts = np.bincount(part.codes, minlength=len(part.names)).astype(np.int64)
+    return SpilledPart(part.light, part.names, counts, path)
+
+
+class SpilledRows(NamedTuple):
+    """Rows of some groups of one :class:`SpilledPart`: ``counts[i]`` rows from row
+    ``starts[i]`` of the ``.npy`` at ``path``, group after group."""
+
+    path: str
+    starts: np.ndarray
+    counts: np.ndarray
+
+    def load(self) -> np.ndarray:
+        """The rows (read from the file; only their pages)."""
+        total = int(self.counts.sum())
+        ends = np.cumsum(self.counts)
+        rows = np.arange(total) + np.repeat(self.starts - (ends - self.counts), self.counts)
+        return np.asarray(np.load(self.path, mmap_mode="r")[rows])
+
+
+def _spilled_pieces(parts: list[tuple[np.ndarray, np.ndarray, str]],
+                    task_of: dict) -> list[list[tuple]]:
+    """Each task's pieces, one per partition (file order), of the spilled partitions
+    ``[(names, counts, path)]``: ``(names, counts, SpilledRows)`` -- what
+    :func:`_group_pieces` reads.  Computed on the client from the counts alone [N-78]."""
+    num_tasks = 1 + max(task_of.values(), default=-1)
+    out: list[list[tuple]] = [[] for _ in range(num_tasks)]
+    for names, counts, path in parts:
+        per = np.array([task_of.get(str(v), -1) for v in names], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        order = np.argsort(per, kind="stable")
+        tasks, first = np.unique(per[order], return_index=True)
+        bounds = np.append(first, len(order))
+        for i, t in enumerate(tasks):
+            if t < 0:
+                continue
+            sel = order[bounds[i]:bounds[i + 1]]
+            sel = sel[counts[sel] > 0]
+            if len(sel):
+                out[t].append((names[sel], counts[sel], SpilledRows(path, starts[sel],
+                                                                    counts[sel])))
+    return out
 
 
 def _light(part: ValuesPart) -> ValuesPart:
@@ -442,8 +516,11 @@ def _part_light(part: CompactPart) -> ValuesPart:
     return part.light
 
 
-def _sizes(part: CompactPart) -> tuple[np.ndarray, np.ndarray]:
-    """``(names, rows)`` of the partition's groups."""
+def _sizes(part) -> tuple[np.ndarray, np.ndarray]:
+    """``(names, rows)`` of the partition's groups (a :class:`CompactPart` or
+    :class:`SpilledPart`)."""
+    if isinstance(part, SpilledPart):
+        return part.names, part.counts
     return part.names, np.bincount(part.codes, minlength=len(part.names))
 
 
@@ -476,7 +553,8 @@ def _piece(split: dict, t: int):
 
 def _group_pieces(pieces) -> tuple[list[str], list[np.ndarray]]:
     """Groups (name order) of a task's pieces, each group's rows in partition order."""
-    pieces = [p for p in pieces if p[2] is not None and len(p[2])]
+    pieces = [_in_memory(p) for p in pieces if p[2] is not None and (
+        p[2].counts.sum() if isinstance(p[2], SpilledRows) else len(p[2]))]
     if not pieces:
         return [], []
     names = sorted({str(v) for p in pieces for v in p[0]})
@@ -490,6 +568,15 @@ def _group_pieces(pieces) -> tuple[list[str], list[np.ndarray]]:
     return names, [values[bounds[g]:bounds[g + 1]] for g in range(len(names))]
 
 
+def _in_memory(piece: tuple) -> tuple:
+    """A piece as ``(names, codes, values)``: a spilled one (``(names, counts, SpilledRows)``)
+    read from its file."""
+    names, codes, values = piece
+    if not isinstance(values, SpilledRows):
+        return piece
+    return (names, np.repeat(np.arange(len(names), dtype=np.int32), codes), values.load())
+
+
 def _fit_task(options: dict, x64: bool, bucket, *pieces) -> dict[str, dict]:
     """Records of one task's groups; ``bucket``: ``(padded size, groups per call)`` or None."""
     names, groups = _group_pieces(pieces)
@@ -497,6 +584,13 @@ def _fit_task(options: dict, x64: bool, bucket, *pieces) -> dict[str, dict]:
 
 
 def _group_rows(part, name: str) -> np.ndarray:
+    if isinstance(part, SpilledPart):
+        hit = np.flatnonzero(part.names == name)
+        if not len(hit):
+            return np.array(np.load(part.path, mmap_mode="r")[:0])
+        j = int(hit[0])
+        start = int(part.counts[:j].sum())
+        return SpilledRows(part.path, np.array([start]), part.counts[j:j + 1]).load()
     if isinstance(part, CompactPart):
         hit = np.flatnonzero(part.names == name)
         return part.values[part.codes == hit[0]] if len(hit) else part.values[:0]
@@ -591,7 +685,7 @@ def fit_groups(table_or_path, by: str | None = None, *, columns: str = "error_m"
                num_components: int = 2, method: str = "em", where: str | None = None,
                seed: int = 0, engine: str = "local", client=None, workers: int | None = None,
                scheduler: str | None = None, large_group_rows: int | None = None,
-               quiet: bool = True, **fit_options) -> GroupFits:
+               quiet: bool = True, spill_dir=None, **fit_options) -> GroupFits:
     """Fit one Gaussian mixture per group of a table, locally or on a Dask cluster.
 
     Args:
@@ -610,6 +704,12 @@ def fit_groups(table_or_path, by: str | None = None, *, columns: str = "error_m"
         large_group_rows: groups with more rows are fitted by :func:`mapreduce_em` over their
             partitions (EM only; default: none).
         quiet: no progress bar on stderr.
+        spill_dir: where the Dask engine's workers write the partitions they read, sorted by
+            group, for the fit tasks to read back [N-78] (so a worker's memory does not grow
+            with the log): None (default) a temporary directory when every worker runs on this
+            machine, else the workers' memory; a directory every worker and this process can
+            read and write (a shared file system; a temporary directory is made inside it);
+            False: the workers' memory.  Removed at the end.
         **fit_options: ``max_iter``, ``tol``, ``num_restarts``, ``init``, ``reg_covar``,
             ``a_rule``, ... as :func:`toapos.fit_mixture` takes them.
 
@@ -635,7 +735,8 @@ def fit_groups(table_or_path, by: str | None = None, *, columns: str = "error_m"
     if engine == "local":
         return _fit_local(table_or_path, by, columns, where, options, large_group_rows, quiet)
     with dask_client(client, workers=workers, scheduler=scheduler) as c:
-        return _fit_dask(c, table_or_path, by, columns, where, options, large_group_rows, quiet)
+        return _fit_dask(c, table_or_path, by, columns, where, options, large_group_rows, quiet,
+                         spill_dir)
 
 
 def _fit_local(table_or_path, by, columns, where, options, large, quiet) -> GroupFits:
@@ -697,7 +798,16 @@ def _raise_first_error(futures) -> None:
             raise f.exception()
 
 
-def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet) -> GroupFits:
+def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet,
+              spill_dir=None) -> GroupFits:
+    frame = isinstance(table_or_path, pd.DataFrame)
+    with _shuffle_directory(client, None if frame else spill_dir) as spill:
+        return _fit_dask_in(client, table_or_path, by, columns, where, options, large, quiet,
+                            spill)
+
+
+def _fit_dask_in(client, table_or_path, by, columns, where, options, large, quiet,
+                 spill) -> GroupFits:
     from distributed import as_completed
 
     from toapos._progress import progress
@@ -709,12 +819,15 @@ def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet) 
         source = "<table>"
     else:
         files = table_files(table_or_path) or [str(table_or_path)]
-        first = client.submit(_read_compact, files[0], columns, by, where, pure=False)
+        first = client.submit(_read_compact, files[0], columns, by, where, spill=spill,
+                              index=0, pure=False)
         _raise_first_error([first])
         like = client.submit(_part_light, first).result()
         part_futs = [first] + [client.submit(_read_compact, f, columns, by, where, like=like,
-                                             table_path=table_or_path, pure=False)
-                               for f in files[1:]]
+                                             table_path=table_or_path, spill=spill, index=i,
+                                             pure=False)
+                               for i, f in enumerate(files[1:], start=1)]
+        del first
         source = table_or_path
     with progress(total=len(part_futs), desc="reading", quiet=quiet, unit="part") as bar:
         for _ in as_completed(part_futs):
@@ -724,7 +837,8 @@ def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet) 
     # the column, where and emptiness checks; its columns and skipped rows are the log's
     checked = combine_value_parts(source, lights, columns, None, where)
     counts: dict[str, int] = {}
-    for names, rows in client.gather([client.submit(_sizes, f) for f in part_futs]):
+    part_sizes = client.gather([client.submit(_sizes, f) for f in part_futs])
+    for names, rows in part_sizes:
         for k, v in zip(names, rows, strict=True):
             counts[str(k)] = counts.get(str(k), 0) + int(v)
     sizes = dict(sorted(counts.items()))
@@ -750,11 +864,23 @@ def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet) 
     dim = len(checked.columns)
     task_of, buckets = plan_tasks(small, np.array([sizes[k] for k in small], dtype=np.int64),
                                   options, sum(client.nthreads().values()), dim)
-    task_map = client.scatter(task_of, broadcast=True)
-    split = [client.submit(_split_tasks, f, task_map) for f in part_futs]
-    task_futs, compiled = [], {}
+    if spill is not None:  # the pieces are row ranges of the spilled files [N-78]
+        spilled = _spilled_pieces([(names, rows, _spill_path(spill, i))
+                                   for i, (names, rows) in enumerate(part_sizes)], task_of)
+        del part_futs  # nothing of the log stays in the workers' memory
+
+        def task_pieces(t):
+            return spilled[t] if t < len(spilled) else []
+    else:
+        task_map = client.scatter(task_of, broadcast=True)
+        split = [client.submit(_split_tasks, f, task_map) for f in part_futs]
+        del part_futs
+
+        def task_pieces(t):
+            return [client.submit(_piece, s, t) for s in split]
+    task_futs, compiled, pieces = [], {}, None
     for t, program in _first_of_each_program(buckets):
-        pieces = [client.submit(_piece, s, t) for s in split]
+        pieces = task_pieces(t)
         if program is not None and program in compiled:  # after the program's first task
             fut = client.submit(_fit_task_after, options, x64, program, compiled[program],
                                 *pieces, pure=False)
@@ -763,16 +889,63 @@ def _fit_dask(client, table_or_path, by, columns, where, options, large, quiet) 
             if program is not None:
                 compiled[program] = client.submit(_nothing, fut, pure=False)
         task_futs.append(fut)
-    del split, part_futs
+    del pieces, compiled
+    split = spilled = None
+    index = {fut.key: i for i, fut in enumerate(task_futs)}
+    errors: dict[int, BaseException] = {}
     with progress(total=len(small), desc="fitting", quiet=quiet, unit="group") as bar:
-        for fut in as_completed(task_futs):
+        done = as_completed(task_futs)
+        task_futs = None  # each task's records leave the workers once gathered
+        for fut in done:
             if fut.status == "error":
+                errors[index[fut.key]] = fut.exception()
                 continue
             part = fut.result()
+            fut.release()
             records.update(part)
             bar.update(len(part))
-    _raise_first_error(task_futs)
+    if errors:  # the first failed task in submission order
+        raise errors[min(errors)]
     return _finish(records, checked.skipped, checked.columns, by, "dask")
+
+
+def _spill_path(directory: str, index: int) -> str:
+    return os.path.join(directory, f"part-{index:06d}.npy")
+
+
+def _workers_on_this_host(client) -> bool:
+    """Whether every worker of ``client``'s cluster runs on this machine (a shuffle directory
+    here is then theirs too)."""
+    import socket
+
+    from distributed.utils import get_ip
+
+    hosts = {str(w.get("host", "")) for w in client.scheduler_info()["workers"].values()}
+    here = {"127.0.0.1", "localhost", "::1", socket.gethostname()}
+    with contextlib.suppress(OSError, ValueError):
+        here.add(get_ip())
+    return bool(hosts) and hosts <= here
+
+
+@contextlib.contextmanager
+def _shuffle_directory(client, spill_dir) -> Iterator[str | None]:
+    """The directory the Dask engine's partitions are spilled to [N-78] (removed at the end):
+    a new temporary directory when every worker runs on this machine (``spill_dir`` None), a
+    new directory inside ``spill_dir`` (one every worker and this process can read and write,
+    e.g. a shared file system), or None: the workers keep the compact values in memory
+    (``spill_dir=False``, or workers on other machines without a ``spill_dir``)."""
+    if spill_dir is False or (spill_dir is None and not _workers_on_this_host(client)):
+        yield None
+        return
+    import shutil
+    import tempfile
+
+    path = tempfile.mkdtemp(prefix="toapos-shuffle-",
+                            dir=None if spill_dir is None else os.fspath(spill_dir))
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def _first_of_each_program(buckets: list) -> list[tuple]:

@@ -95,8 +95,8 @@ def plan_buckets(sizes, num_components: int,
                  dim: int = 1) -> tuple[dict[int, list[int]], list[int]]:
     """The padded size of every group as :func:`fit_em_groups` chooses it, from the row counts
     alone: ``({bucket size: member indices}, large)`` -- the buckets after
-    :func:`merge_buckets`, and the groups :func:`fit_em_groups` fits one by one (bucket of at
-    least ``LARGE_ROWS`` rows); groups with fewer rows than the J(k) parameters are left out.
+    :func:`merge_buckets`, and the groups :func:`fit_em_groups` fits one by one (at least
+    ``LARGE_ROWS`` rows); groups with fewer rows than the J(k) parameters are left out.
 
     What the Dask engine's client computes from the partitions' counts to cut the groups into
     tasks of one bucket each [N-71].  A group that :func:`fit_em_groups` refuses for another
@@ -110,7 +110,7 @@ def plan_buckets(sizes, num_components: int,
         if int(n) < j:
             continue
         size = bucket_size(int(n))
-        if size >= em.LARGE_ROWS:
+        if int(n) >= em.LARGE_ROWS:
             large.append(i)
         else:
             valid.setdefault(size, []).append(i)
@@ -338,9 +338,11 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
                   batch: int | None = None) -> list[dict]:
     """Fit one K-component mixture by EM to each of many groups, batched by bucket size.
 
-    Groups of at least :data:`toapos.inference.em.LARGE_ROWS` rows are fitted one by one by
-    :func:`toapos.inference.em.fit_mixture_em` (restarts on a subsample, [N-58]), as
-    ``fit_mixture`` fits them; all other groups in batches.
+    Groups of at least :data:`toapos.inference.em.LARGE_ROWS` rows are fitted one by one as
+    ``fit_mixture`` fits them (restarts on a subsample, [N-58]), but padded to their
+    :func:`chunk_bucket` so that groups of similar size share the compiled continuation
+    (:func:`_fit_large_padded`, [N-79]); all other groups in batches (those of 32,769-65,535
+    rows in the bucket of 65,536).
 
     Args:
         groups: ``(n_g, D)`` float arrays (the same D for all).
@@ -383,7 +385,8 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
         except ValueError as err:
             out[i] = {"error": str(err)}
             continue
-        valid.setdefault(bucket_size(len(groups[i])), []).append(i)
+        valid.setdefault(-1 if len(groups[i]) >= em.LARGE_ROWS else bucket_size(len(groups[i])),
+                         []).append(i)
     key = host_key(seed)
     options = {"num_components": k, "num_restarts": 4 if num_restarts is None else int(
         num_restarts), "init": "mixed" if init is None else init,
@@ -391,11 +394,10 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
         "tol": em.THESIS_TOL if tol is None else float(tol), "outliers": outliers is not None,
         "row_tol": em.default_row_tol(tol, row_tol),
         "screen_iter": em.SCREEN_ITER if screen_iter is None else int(screen_iter)}
-    for size in [s for s in valid if s >= em.LARGE_ROWS]:
-        for i in valid.pop(size):
-            out[i] = _large_group(groups[i], seed, reg_covar, outliers, options)
-            if tick is not None:
-                tick(1)
+    for i in valid.pop(-1, []):  # one by one, padded to a chunk bucket [N-79]
+        out[i] = _large_group(groups[i], seed, reg_covar, outliers, options)
+        if tick is not None:
+            tick(1)
     if bucket is not None and valid:
         if int(bucket) < max(valid):
             raise ValueError(f"bucket={bucket} is smaller than a group's bucket {max(valid)}")
@@ -451,14 +453,79 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
     return out
 
 
+_LARGE_PAD_ROWS = 1 << 21
+"""Groups of ``LARGE_ROWS`` up to this many rows are padded to their :func:`chunk_bucket` for
+the continuation on all rows (:func:`_fit_large_padded`, [N-79]); larger ones keep their shape
+(the masked pass's extra cost per iteration would exceed a compilation)."""
+
+
+def _fit_large_padded(x: np.ndarray, num_components: int, *, seed: int = 0, max_iter=None,
+                     tol=None, num_restarts=None, init=None, reg_covar=None,
+                     outliers="uniform", row_tol=None, screen_iter=None):
+    """:func:`toapos.inference.em.fit_mixture_em` of ``(N, D)`` data of at least
+    :data:`~toapos.inference.em.LARGE_ROWS` rows (no weights) with the continuation on all
+    rows and the final log-likelihood run on the rows padded to :func:`chunk_bucket` with
+    zero-weight rows [N-79]: groups of similar size share one compiled program of each instead
+    of compiling both per size (a worker of the Dask engine kept every one of them).
+
+    The same restarts on the same subsample (drawn from the N real rows, [N-58]), the same
+    floor, background and gross outliers (from the real rows); the continuation is EM on the
+    padded rows with a boolean mask, the same iteration as on the exact rows up to round-off
+    ([N-73]: the masked pass, ~1.4x the unmasked one's time per iteration; tested to 1e-8).
+    Data above :data:`_LARGE_PAD_ROWS` rows, and fits whose subsample is all rows, go to
+    ``fit_mixture_em`` unpadded.
+
+    Returns:
+        :class:`~toapos.inference.fit_result.MixtureFit` (``data``: the padded rows,
+        ``sample_weights``: the 0/1 mask).
+    """
+    n = x.shape[0]
+    if not em.LARGE_ROWS <= n <= _LARGE_PAD_ROWS or em.SUBSAMPLE_ROWS >= n:
+        return em.fit_mixture_em(x, num_components, seed=seed, max_iter=max_iter, tol=tol,
+                                 num_restarts=num_restarts, init=init, reg_covar=reg_covar,
+                                 outliers=outliers, row_tol=row_tol, screen_iter=screen_iter)
+    t0 = time.perf_counter()
+    xj = jnp.asarray(x)
+    background, num_gross = em.prepare_background(x, num_components, outliers, None)
+    reg = jnp.asarray(em.host_reg_covar(x) if reg_covar is None else reg_covar, xj.dtype)
+    init = "mixed" if init is None else init
+    row_tol = em.default_row_tol(tol, row_tol)
+    tol = em.THESIS_TOL if tol is None else float(tol)
+    max_iter = 100 if max_iter is None else int(max_iter)
+    screen_iter = em.SCREEN_ITER if screen_iter is None else int(screen_iter)
+    options = {"num_components": num_components, "init": init, "max_iter": max_iter,
+               "num_restarts": 4 if num_restarts is None else int(num_restarts), "tol": tol,
+               "reg_covar": reg, "row_tol": 0.0, "screen_iter": 0}
+    rows = jnp.asarray(em.subsample_rows(n, em.SUBSAMPLE_ROWS, seed))
+    start, runs = em._fit_em_jit(jax.random.PRNGKey(seed), xj[rows], **options, weights=None,
+                                 background=background)
+    xp, mask = padded_chunk(np.asarray(x))
+    best = em._continue_em_jit(jnp.asarray(xp), start.params, start.background, background,
+                               max_iter=max_iter, tol=tol, row_tol=row_tol, reg_covar=reg,
+                               weights=jnp.asarray(mask))
+    jax.block_until_ready(best)
+    seconds = time.perf_counter() - t0
+    if not bool(best.ok):
+        raise ValueError("em: every restart produced a non-finite log-likelihood")
+    info = {"restart_log_likelihoods": [float(best.objective)], "reg_covar": float(reg),
+            "init": init, "tol": tol, "row_tol": row_tol, "screen_iter": screen_iter,
+            "outliers": outliers, "num_gross_outliers": num_gross,
+            "subsample": {"rows": em.SUBSAMPLE_ROWS,
+                          "num_iterations": int(start.num_iterations),
+                          "restart_log_likelihoods": np.asarray(runs.objective).tolist()}}
+    return em.check_background_share(em.result_to_fit("em", best, xp, seconds, info,
+                                                      mask.astype(xp.dtype)))
+
+
 def _large_group(x: np.ndarray, seed: int, reg_covar, outliers, options: dict) -> dict:
-    """The result dict of :func:`fit_em_groups` for one group fitted by ``fit_mixture_em``."""
+    """The result dict of :func:`fit_em_groups` for one group fitted by
+    :func:`_fit_large_padded`."""
     try:
-        fit = em.fit_mixture_em(x, options["num_components"], seed=seed,
-                                max_iter=options["max_iter"], tol=options["tol"],
-                                num_restarts=options["num_restarts"], init=options["init"],
-                                reg_covar=reg_covar, outliers=outliers,
-                                row_tol=options["row_tol"], screen_iter=options["screen_iter"])
+        fit = _fit_large_padded(x, options["num_components"], seed=seed,
+                               max_iter=options["max_iter"], tol=options["tol"],
+                               num_restarts=options["num_restarts"], init=options["init"],
+                               reg_covar=reg_covar, outliers=outliers,
+                               row_tol=options["row_tol"], screen_iter=options["screen_iter"])
     except ValueError as err:
         return {"error": str(err)}
     rec = {"weights": fit.weights, "means": fit.means, "covariances": fit.covariances,
