@@ -51,6 +51,7 @@ class _PeakRSS:
         self._me = psutil.Process()
         self.period = period
         self.peak: dict[int, float] = {}
+        self.samples: list[tuple[float, int, float]] = []  # (time.time(), pid, MiB)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -68,6 +69,7 @@ class _PeakRSS:
             except psutil.Error:
                 continue
             self.peak[p.pid] = max(self.peak.get(p.pid, 0.0), mb)
+            self.samples.append((time.time(), p.pid, mb))
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -313,6 +315,15 @@ def run(num_rows: int, rows_per_partition: int, num_cells: int, *, workers: int 
             stream = ts.data
         peak_client = rss.peak.get(os.getpid(), 0.0)
         peak_workers = {str(a): rss.peak.get(p, 0.0) for a, p in pids.items()}
+        # the peak before the first fit task starts (reading, counting, planning) and after
+        fit_start = min((t["startstops"][0]["start"] for t in stream
+                         if str(t["key"]).startswith("_fit_task") and t.get("startstops")),
+                        default=float("inf"))
+        peak_phase = {str(a): {"read": max((m for t, q, m in rss.samples
+                                            if q == p and t < fit_start), default=0.0),
+                               "fit": max((m for t, q, m in rss.samples
+                                           if q == p and t >= fit_start), default=0.0)}
+                      for a, p in pids.items()}
         idle_workers = {str(a): base[p] for a, p in pids.items()}
         costs = _task_costs(stream)
         phases = _classify(costs)
@@ -348,6 +359,7 @@ def run(num_rows: int, rows_per_partition: int, num_cells: int, *, workers: int 
         "generate_s": t_gen, "cluster_start_s": t_start, "fit_s": t_fit, "write_s": t_write,
         "cells_fitted": len(fits.records), "cells_failed": len(fits.failed),
         "peak_rss_client_mb": peak_client, "peak_rss_workers_mb": peak_workers,
+        "peak_rss_workers_by_phase_mb": peak_phase,
         "rss_workers_idle_mb": idle_workers,
         "tasks": costs, "phases": phases, "worker_busy_s": worker_busy,
         "compile_s_per_worker": {str(a): c for a, c in compile_s.items()},

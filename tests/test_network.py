@@ -255,6 +255,8 @@ def test_dask_plan_gives_each_group_its_local_bucket():
     assert sorted(order) == list(range(len(buckets)))
     firsts = order[:len({b for b in buckets if b is not None})]
     assert len({buckets[t] for t in firsts if buckets[t] is not None}) == len(per_size)
+    # 3 programs: 2 or 3 workers compile different ones; a 4th would wait idle, so none waits
+    assert net._wait_for_first(buckets, 3) and not net._wait_for_first(buckets, 4)
 
 
 def test_fixed_bucket_and_batch_give_the_same_fits(cells):

@@ -12,8 +12,9 @@ Engines (the numbers do not depend on the engine):
 * ``"dask"``: on a ``distributed`` cluster -- an existing one (``client=`` or ``scheduler=``
   ADDRESS; nothing is started) or a ``LocalCluster`` of ``workers`` processes started and shut
   down here.  Each file (partition) is read by a worker (:func:`toapos.io.read_values_part`)
-  and kept compact (:class:`CompactPart`: the group names once, an int32 code per row); the
-  client sums the partitions' group counts and plans the fit tasks (:func:`plan_tasks`, [N-71]):
+  and kept compact (:class:`CompactPart`: the group names once, an int32 code per row) or
+  spilled to a shuffle directory (:class:`SpilledPart`, [N-78]); the client sums the
+  partitions' group counts and plans the fit tasks (:func:`plan_tasks`, [N-71]):
   each task is a set of groups of one padded size -- the size the local engine gives them --
   and one group count per compiled call, so a task is one compiled program.  Every partition
   is split by task, and every task (the pieces of all partitions, in file order) is fitted on a
@@ -38,13 +39,15 @@ Processes: workers are started with the ``spawn`` method (``distributed``'s
 ``multiprocessing-method``), never forked from a process whose JAX runtime already runs threads;
 they compute in the client's float precision (``jax_enable_x64`` is passed to every task).
 
-Memory: each task holds one partition while reading it (about 5x the partition's value columns;
-other columns are never converted), then only the compact values of its rows (8 bytes per value
-and a 4-byte group code) until the task that owns them is fitted; a fit task holds at most about
-:data:`TASK_ROWS` padded rows.  The client holds the group counts and the fit records only.
-Peak memory per worker is therefore the partition's read peak plus the worker's share of the
-compact values (12 bytes per row of a 1-D log), not the log's table (docs/network.md and
-BENCHMARKS.md have the measured figures).
+Memory: a read task holds one partition while reading it (about 160 bytes per row of the
+partition at its peak), then -- with a shuffle directory [N-78], the default when the workers
+run on this machine -- writes its values, sorted by group, to a file there and keeps only the
+group names and counts; a fit task reads its groups' rows back from the files and holds at
+most about :data:`TASK_ROWS` padded rows; its records leave the worker once gathered.  The
+client holds the group counts and the fit records only.  Peak memory per worker is therefore
+set by the partition size and the task size, not by the log (docs/network.md has the rule and
+the measured figures).  Without a shuffle directory the workers keep the compact values in
+memory (12 bytes per row of a 1-D log, shared among the workers) until their task is fitted.
 """
 
 from __future__ import annotations
@@ -879,9 +882,10 @@ def _fit_dask_in(client, table_or_path, by, columns, where, options, large, quie
         def task_pieces(t):
             return [client.submit(_piece, s, t) for s in split]
     task_futs, compiled, pieces = [], {}, None
+    wait = _wait_for_first(buckets, len(client.nthreads()))
     for t, program in _first_of_each_program(buckets):
         pieces = task_pieces(t)
-        if program is not None and program in compiled:  # after the program's first task
+        if wait and program is not None and program in compiled:  # after its first task
             fut = client.submit(_fit_task_after, options, x64, program, compiled[program],
                                 *pieces, pure=False)
         else:
@@ -960,6 +964,14 @@ def _first_of_each_program(buckets: list) -> list[tuple]:
         if program is not None:
             seen.add(program)
     return first + rest
+
+
+def _wait_for_first(buckets: list, num_workers: int) -> bool:
+    """Whether a program's other tasks wait for its first (:func:`_first_of_each_program`):
+    only with at least as many programs as workers.  With fewer, a worker would sit idle
+    while another compiles; every worker then traces and compiles (or loads from the cache)
+    the program of its task at once, which takes no longer than one worker's compilation."""
+    return len({b for b in buckets if b is not None}) >= num_workers
 
 
 def _nothing(_) -> None:
