@@ -252,6 +252,8 @@ def _float_cells(x: np.ndarray) -> pa.Array:
         whole = (x == np.trunc(x)) & (size < _EXACT_INTEGERS) & ~((x == 0) & np.signbit(x))
         plain = ~whole & (size >= 1e-4) & (size < 1e10)  # NaN and inf compare False
     odd = ~(whole | plain | nan)
+    if 8 * int(np.count_nonzero(plain)) >= 7 * n:  # mostly plain: cast all, mend the rest
+        return _mend(pc.cast(pa.array(x), pa.string()), ~plain, x)
     parts, places = [], []
     for mask, make in (
             (plain, lambda v: pc.cast(pa.array(v), pa.string())),
@@ -270,6 +272,16 @@ def _float_cells(x: np.ndarray) -> pa.Array:
     order = np.empty(n, dtype=np.int64)
     order[np.concatenate(places)] = np.arange(n, dtype=np.int64)
     return pa.concat_arrays(parts).take(pa.array(order))
+
+
+def _mend(text: pa.Array, wrong: np.ndarray, x: np.ndarray) -> pa.Array:
+    """``text`` (pyarrow's cast of every cell of ``x``) with the ``wrong`` cells (not plain:
+    NaN, integral, tiny, huge) formatted as :func:`_float_cells` formats them, in one
+    sequential pass (no gather of the whole column)."""
+    at = np.flatnonzero(wrong)
+    if not at.size:
+        return text
+    return pc.replace_with_mask(text, pa.array(wrong), _float_cells(x[at]))
 
 
 def _csv_cells(column: pd.Series) -> pa.Array | None:
