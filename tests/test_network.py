@@ -84,10 +84,11 @@ def test_merged_buckets_give_the_fits_of_their_own_buckets(cells, monkeypatch):
         assert_same_mixture(b, a)
 
 
-def assert_same_mixture(got: dict, want: dict, atol: float = 1e-8) -> None:
-    """Weights, means, covariances and log-likelihood of two fit records equal to ``atol``."""
+def assert_same_mixture(got: dict, want: dict, atol: float = 1e-8, rtol: float = 0.0) -> None:
+    """Weights, means, covariances and log-likelihood of two fit records equal to ``atol``
+    (parameters also to ``rtol`` relative)."""
     for field in ("weights", "means", "covariances"):
-        np.testing.assert_allclose(got[field], want[field], rtol=0, atol=atol)
+        np.testing.assert_allclose(got[field], want[field], rtol=rtol, atol=atol)
     assert abs(got["log_likelihood"] - want["log_likelihood"]) < atol
 
 
@@ -112,7 +113,10 @@ def test_batched_equals_per_group_fits(cells, outliers):
         if "error" in one:
             assert b["error"] == one["error"]
             continue
-        assert_same_mixture(b, one)
+        # parameters to 1e-8 relative: without the background one group's two runs stop one
+        # iteration apart at the tests' XLA level 0 (the stopping rule's test on float noise;
+        # 2 and 3 iterations, covariance 34.53447511 against 34.53447515, same log-likelihood)
+        assert_same_mixture(b, one, rtol=1e-8)
         if outliers is None:
             assert "background" not in b and "outliers" not in one
         else:
