@@ -1210,19 +1210,6 @@ def maximise_background_weight(res: EMResult, x: Array, weights: Array | None = 
                         objective=jnp.where(use, objective, res.objective))
 
 
-def _resume_start(res: EMResult, active: Array):
-    """The loop state of :func:`iterate` that continues the finished run ``res`` where
-    ``active``: its state, iteration count and trace, the stopping rule re-armed (the previous
-    objective -inf, so at least one more M-step).  Inactive: a state that stops at its first
-    evaluation (previous objective +inf; the caller keeps ``res`` there)."""
-    theta = (res.params, res.background)
-    dtype = res.objective.dtype
-    prev = jnp.where(active, -jnp.inf, jnp.inf).astype(dtype)
-    j = jnp.where(active, res.num_iterations, jnp.maximum(res.num_iterations, 1))
-    false = jnp.zeros_like(res.converged)
-    return (theta, theta, prev, j, res.objective_trace, false, jnp.ones_like(res.ok), false)
-
-
 def refit_starts(res: EMResult, x: Array, weights: Array | None = None, *,
                  max_iter: int) -> tuple[EMResult, Array]:
     """The two states :func:`refit_settled` continues EM from, and where it does [N-75].
@@ -1261,7 +1248,7 @@ def resume(step, res: EMResult, active: Array, *, max_iter: int, tol) -> EMResul
     trace (``max_iter`` in all, the same ``tol``); the objective at that state is evaluated again
     (and replaces the trace's entry).  Pure; vmap over runs."""
     state = lax.while_loop(lambda st: ~st[-1], _loop_body(step, max_iter, tol),
-                           _resume_start(res, active))
+                           _resume_state(res, active))
     out = _loop_result(state)
     return jax.tree.map(lambda a, b: jnp.where(active, a, b), out, res)
 
@@ -1298,7 +1285,8 @@ def refit_settled(res: EMResult, x: Array, weights: Array | None = None, *, max_
 
 def _resume_state(res: EMResult, active: Array):
     """The loop state of :func:`iterate` that continues the finished run ``res`` where
-    ``active`` (as :func:`_resume_start`) and, where not, is finished already: its
+    ``active`` -- its state, iteration count and trace, the stopping rule re-armed (the previous
+    objective -inf, so at least one more M-step) -- and, where not, is finished already: its
     :func:`_loop_result` is ``res`` itself, and a loop runs no iteration for it."""
     theta = (res.params, res.background)
     dtype = res.objective.dtype
