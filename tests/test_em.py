@@ -720,6 +720,8 @@ def test_large_fit_starts_from_a_subsample_and_keeps_rare_outliers():
     np.testing.assert_allclose(np.sort(plain.means[:, 0]), np.sort(full.means[:, 0]), atol=0.05)
     with pytest.raises(ValueError, match="start_rows"):
         fit_mixture(inliers, 2, start_rows=-1)
+    with pytest.raises(ValueError, match="pad_rows must be >= the"):  # [N-79]
+        em.fit_mixture_em(inliers[:, None], 2, pad_rows=len(inliers) - 1)
 
 
 @pytest.mark.parametrize("background", [False, True])

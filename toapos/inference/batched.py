@@ -370,7 +370,7 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
     Groups of at least :data:`toapos.inference.em.LARGE_ROWS` rows are fitted one by one as
     ``fit_mixture`` fits them (restarts on a subsample, [N-58]), but padded to their
     :func:`chunk_bucket` so that groups of similar size share the compiled continuation
-    (:func:`_fit_large_padded`, [N-79]); all other groups in batches (those of 32,769-65,535
+    (:func:`_large_group`, [N-79]); all other groups in batches (those of 32,769-65,535
     rows in the bucket of 65,536).
 
     Args:
@@ -484,77 +484,23 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
 
 _LARGE_PAD_ROWS = 1 << 21
 """Groups of ``LARGE_ROWS`` up to this many rows are padded to their :func:`chunk_bucket` for
-the continuation on all rows (:func:`_fit_large_padded`, [N-79]); larger ones keep their shape
+the continuation on all rows (:func:`_large_group`, [N-79]); larger ones keep their shape
 (the masked pass's extra cost per iteration would exceed a compilation)."""
 
 
-def _fit_large_padded(x: np.ndarray, num_components: int, *, seed: int = 0, max_iter=None,
-                     tol=None, num_restarts=None, init=None, reg_covar=None,
-                     outliers="uniform", row_tol=None, screen_iter=None):
-    """:func:`toapos.inference.em.fit_mixture_em` of ``(N, D)`` data of at least
-    :data:`~toapos.inference.em.LARGE_ROWS` rows (no weights) with the continuation on all
-    rows and the final log-likelihood run on the rows padded to :func:`chunk_bucket` with
-    zero-weight rows [N-79]: groups of similar size share one compiled program of each instead
-    of compiling both per size (a worker of the Dask engine kept every one of them).
-
-    The same restarts on the same subsample (drawn from the N real rows, [N-58]), the same
-    floor, background and gross outliers (from the real rows); the continuation is EM on the
-    padded rows with a boolean mask, the same iteration as on the exact rows up to round-off
-    ([N-73]: the masked pass, ~1.4x the unmasked one's time per iteration; tested to 1e-8).
-    Data above :data:`_LARGE_PAD_ROWS` rows, and fits whose subsample is all rows, go to
-    ``fit_mixture_em`` unpadded.
-
-    Returns:
-        :class:`~toapos.inference.fit_result.MixtureFit` (``data``: the padded rows,
-        ``sample_weights``: the 0/1 mask).
-    """
-    n = x.shape[0]
-    if not em.LARGE_ROWS <= n <= _LARGE_PAD_ROWS or em.SUBSAMPLE_ROWS >= n:
-        return em.fit_mixture_em(x, num_components, seed=seed, max_iter=max_iter, tol=tol,
-                                 num_restarts=num_restarts, init=init, reg_covar=reg_covar,
-                                 outliers=outliers, row_tol=row_tol, screen_iter=screen_iter)
-    t0 = time.perf_counter()
-    xj = jnp.asarray(x)
-    background, num_gross = em.prepare_background(x, num_components, outliers, None)
-    reg = jnp.asarray(em.host_reg_covar(x) if reg_covar is None else reg_covar, xj.dtype)
-    init = "mixed" if init is None else init
-    row_tol = em.default_row_tol(tol, row_tol)
-    tol = em.THESIS_TOL if tol is None else float(tol)
-    max_iter = 100 if max_iter is None else int(max_iter)
-    screen_iter = em.SCREEN_ITER if screen_iter is None else int(screen_iter)
-    options = {"num_components": num_components, "init": init, "max_iter": max_iter,
-               "num_restarts": 4 if num_restarts is None else int(num_restarts), "tol": tol,
-               "reg_covar": reg, "row_tol": 0.0, "screen_iter": 0}
-    rows = jnp.asarray(em.subsample_rows(n, em.SUBSAMPLE_ROWS, seed))
-    start, runs = em._fit_em_jit(jax.random.PRNGKey(seed), xj[rows], **options, weights=None,
-                                 background=background)
-    xp, mask = padded_chunk(np.asarray(x))
-    best = em._continue_em_jit(jnp.asarray(xp), start.params, start.background, background,
-                               max_iter=max_iter, tol=tol, row_tol=row_tol, reg_covar=reg,
-                               weights=jnp.asarray(mask))
-    jax.block_until_ready(best)
-    seconds = time.perf_counter() - t0
-    if not bool(best.ok):
-        raise ValueError("em: every restart produced a non-finite log-likelihood")
-    info = {"restart_log_likelihoods": [float(best.objective)], "reg_covar": float(reg),
-            "init": init, "tol": tol, "row_tol": row_tol, "screen_iter": screen_iter,
-            "outliers": outliers, "num_gross_outliers": num_gross,
-            "subsample": {"rows": em.SUBSAMPLE_ROWS,
-                          "num_iterations": int(start.num_iterations),
-                          "restart_log_likelihoods": np.asarray(runs.objective).tolist()}}
-    return em.check_background_share(em.result_to_fit("em", best, xp, seconds, info,
-                                                      mask.astype(xp.dtype)))
-
-
 def _large_group(x: np.ndarray, seed: int, reg_covar, outliers, options: dict) -> dict:
-    """The result dict of :func:`fit_em_groups` for one group fitted by
-    :func:`_fit_large_padded`."""
+    """The result dict of :func:`fit_em_groups` for one group of at least
+    :data:`~toapos.inference.em.LARGE_ROWS` rows: :func:`toapos.inference.em.fit_mixture_em`
+    with the continuation padded to the group's :func:`chunk_bucket` up to
+    :data:`_LARGE_PAD_ROWS` rows [N-79]."""
+    pad = chunk_bucket(len(x)) if len(x) <= _LARGE_PAD_ROWS else None
     try:
-        fit = _fit_large_padded(x, options["num_components"], seed=seed,
-                               max_iter=options["max_iter"], tol=options["tol"],
-                               num_restarts=options["num_restarts"], init=options["init"],
-                               reg_covar=reg_covar, outliers=outliers,
-                               row_tol=options["row_tol"], screen_iter=options["screen_iter"])
+        fit = em.fit_mixture_em(x, options["num_components"], seed=seed,
+                                max_iter=options["max_iter"], tol=options["tol"],
+                                num_restarts=options["num_restarts"], init=options["init"],
+                                reg_covar=reg_covar, outliers=outliers,
+                                row_tol=options["row_tol"], screen_iter=options["screen_iter"],
+                                pad_rows=pad)
     except ValueError as err:
         return {"error": str(err)}
     rec = {"weights": fit.weights, "means": fit.means, "covariances": fit.covariances,

@@ -1854,7 +1854,7 @@ def subsample_rows(num_rows: int, size: int, seed: int) -> np.ndarray:
 def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=None,
                    num_restarts=None, init=None, reg_covar=None, weights=None,
                    outliers="uniform", row_tol=None, start_rows=None,
-                   screen_iter=None) -> MixtureFit:
+                   screen_iter=None, pad_rows=None) -> MixtureFit:
     """EM behind :func:`toapos.fit_mixture` (validated ``(N, D)`` float data and weights).
 
     Defaults: 4 restarts (``init="mixed"``), ``max_iter=100``, the threshold
@@ -1868,6 +1868,12 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
     background's range and the gross outliers always come from all rows.  The restarts are
     screened: after ``screen_iter`` (default :data:`SCREEN_ITER`) iterations only the best
     continues [N-59]; ``screen_iter=0`` runs every restart to the end.
+
+    ``pad_rows`` (at least N; data without weights on the large-data path only): the
+    continuation on all rows and the final log-likelihood run on the rows padded to this many
+    with zero-weight rows, a boolean mask marking the real ones, so data sets of similar size
+    share one compiled program of each [N-79] (the fit of the exact rows up to round-off); the
+    fit's ``data`` and ``sample_weights`` are then the padded rows and the 0/1 mask.
     """
     t0 = time.perf_counter()
     xj = jnp.asarray(x)
@@ -1887,6 +1893,8 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
                "screen_iter": SCREEN_ITER if screen_iter is None else int(screen_iter)}
     if options["screen_iter"] < 0:
         raise ValueError(f"screen_iter must be >= 0, got {options['screen_iter']}")
+    if pad_rows is not None and int(pad_rows) < xj.shape[0]:
+        raise ValueError(f"pad_rows must be >= the {xj.shape[0]} rows, got {pad_rows}")
     large = 0 < start_rows < xj.shape[0] and xj.shape[0] >= LARGE_ROWS
     info: dict = {}
     if large:
@@ -1896,6 +1904,11 @@ def fit_mixture_em(x, num_components: int, *, seed: int = 0, max_iter=None, tol=
                                   **{**options, "row_tol": 0.0, "screen_iter": 0},
                                   weights=None if wj is None else wj[rows],
                                   background=background)
+        if pad_rows is not None and wj is None:  # one program per padded size [N-79]
+            n = xj.shape[0]
+            x = np.pad(np.asarray(x), ((0, int(pad_rows) - n), (0, 0)))
+            mask = np.arange(int(pad_rows)) < n
+            xj, wj, weights = jnp.asarray(x), jnp.asarray(mask), mask.astype(x.dtype)
         best = _continue_em_jit(xj, start.params, start.background, background,
                                 max_iter=max_iter, tol=tol, row_tol=row_tol, reg_covar=reg,
                                 weights=wj)
