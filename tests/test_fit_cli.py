@@ -289,3 +289,43 @@ def test_work_options_are_checked_before_any_fit(tmp_path, capsys, monkeypatch):
         err = capsys.readouterr().err.strip()
         assert code == 2 and needle in err and "\n" not in err, (argv, err)
     assert not out.exists()
+
+
+def test_spill_dir_is_checked_and_passed_to_fit_groups(errors_csv, tmp_path, capsys,
+                                                        monkeypatch):
+    """``--spill-dir DIR`` [N-78]: only with --engine dask; DIR must exist and be writable (one
+    line naming it, exit 2, nothing written); a good DIR reaches ``fit_groups(spill_dir=)``."""
+    import toapos.analysis.network as net
+
+    out = tmp_path / "fits.json"
+    base = ["fit", str(errors_csv), "--columns", "error_m", "--group-by", "role",
+            "--components", "2", "--out", str(out)]
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    cases = [
+        ([], str(tmp_path), "--spill-dir needs --engine dask"),
+        (["--engine", "dask"], str(tmp_path / "missing"),
+         f"--spill-dir {tmp_path / 'missing'}: no such directory"),
+        (["--engine", "dask"], str(a_file), f"--spill-dir {a_file}: is not a directory"),
+    ]
+    for extra, spill, needle in cases:
+        assert main([*base, *extra, "--spill-dir", spill]) == 2
+        err = capsys.readouterr().err.strip()
+        assert needle in err and "\n" not in err and "Traceback" not in err, err
+    assert not out.exists()
+
+    seen = {}
+    real = net.fit_groups
+
+    def fit_groups(*args, engine, spill_dir, workers, **kwargs):  # the local engine instead
+        seen.update(engine=engine, spill_dir=spill_dir, workers=workers)
+        return real(*args, engine="local", **kwargs)
+
+    monkeypatch.setattr(net, "fit_groups", fit_groups)
+    spill = tmp_path / "spill"
+    spill.mkdir()
+    assert main([*base, "--engine", "dask", "--workers", "2", "--spill-dir", str(spill),
+                 "--quiet"]) == 0
+    assert seen == {"engine": "dask", "spill_dir": str(spill), "workers": 2}
+    assert list(spill.iterdir()) == []  # the writability probe left nothing behind
+    assert set(json.loads(out.read_text())["groups"]) == {"serving", "neighbour"}

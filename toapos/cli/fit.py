@@ -40,6 +40,14 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="dask: use the running cluster at ADDRESS (e.g. tcp://10.0.0.5:8786); "
                         "nothing is started")
+    p.add_argument("--spill-dir", metavar="DIR",
+                   help="dask: the shuffle directory [N-78]: the workers write the partitions "
+                        "they read there, sorted by group, and the fit tasks read them back, so "
+                        "a worker's memory does not grow with the log; an existing directory "
+                        "every worker and this process can write (a shared file system for "
+                        "workers on other machines; a temporary directory is made inside it and "
+                        "removed at the end). Default: a temporary directory when every worker "
+                        "runs on this machine, else the workers' memory")
     common_options(p, out_help="fit.json to write (docs/interfaces.md; written atomically), or "
                                "fits.parquet: one row per group (for many groups)")
 
@@ -51,6 +59,10 @@ def _grouped_route(args: argparse.Namespace) -> bool:
     if args.workers is not None or args.scheduler is not None:
         if args.engine != "dask":
             raise InputError("--workers and --scheduler need --engine dask")
+    if args.spill_dir is not None:
+        if args.engine != "dask":
+            raise InputError("--spill-dir needs --engine dask")
+        _check_spill_dir(args.spill_dir)
         if args.workers is not None and args.scheduler is not None:
             raise InputError("--workers starts a cluster, --scheduler uses one: give only one")
     many = (args.engine == "dask" or Path(args.out).suffix.lower() == ".parquet"
@@ -63,6 +75,24 @@ def _grouped_route(args: argparse.Namespace) -> bool:
     return bool(many)
 
 
+def _check_spill_dir(path: str) -> None:
+    """``--spill-dir``: an existing directory in which this process can create a directory."""
+    import os
+    import tempfile
+
+    where = f"--spill-dir {path}"
+    if not os.path.isdir(path):
+        what = "is not a directory" if os.path.exists(path) else "no such directory"
+        raise InputError(f"{where}: {what}; expected an existing directory that every Dask "
+                         "worker and this process can write [N-78]")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".toapos-spill-check-", dir=path))
+    except OSError as err:
+        raise InputError(f"{where}: cannot write there ({err.strerror or err}); expected a "
+                         "directory that every Dask worker and this process can write "
+                         "[N-78]") from None
+
+
 def _run_groups(args: argparse.Namespace) -> int:
     """Grouped fits through :func:`toapos.analysis.network.fit_groups`: fit.json or fits.parquet;
     a group that cannot be fitted is reported (``not_fitted``), the others are written."""
@@ -71,7 +101,7 @@ def _run_groups(args: argparse.Namespace) -> int:
     fits = fit_groups(args.data, args.group_by, columns=args.columns,
                       num_components=args.components, method=args.method, where=args.where,
                       seed=args.seed, engine=args.engine, workers=args.workers,
-                      scheduler=args.scheduler, quiet=args.quiet,
+                      scheduler=args.scheduler, quiet=args.quiet, spill_dir=args.spill_dir,
                       a_rule=args.a_rule if args.method == "qb" else None, **fit_kwargs(args))
     if fits.skipped:
         say(args, f"skipped {fits.skipped} row(s) with an empty value in "
