@@ -101,6 +101,43 @@ def test_odd_files_same_outcome(tmp_path, content):
     _both(path)
 
 
+_TYPED_HEAD = "time_s,kind,station,ref_station,value,unit,snr_db,true_x_m,true_y_m\n"
+
+
+@pytest.mark.parametrize("body", [
+    # number cells in every spelling the CSV reader parses (spaces, quotes, signs, exponents)
+    '0,tof,A,,1000,,10,300,400\n 1 ,toa,B,,"400.5",,+5, 3e2 ,4E+02\n,,,,,,,,\n'
+    '2,toa,C,,.5,,,5.,-0\n',
+    '0,tof,A,,1000,,10,300,400\n1,toaX,B,,400,,5,300,400\n',          # a problem elsewhere
+    '0,tof,A,,1000,,10,300,400\n1,toa,B,,1e300,s,5,300,400\n',        # finite, then not in m
+    '0,tof,A,,1000,,10,300,400\n1,toa,B,,,,5,300,400\n',              # an empty required cell
+    '0,tof,A,,1000,,10,300,\n',                                        # one truth coordinate
+    '0,tof,A,,1000,,10,300,400\n1,toa,D,,400,,5,300,400\n',           # unknown station
+    '0,tof,A,,1000,,10,300,400\n1,toa,B,,nan,,5,300,400\n',           # nan: read as text
+])
+def test_typed_number_columns_same_outcome(tmp_path, body):
+    """Number columns parsed by the CSV reader: the same tables, and every message from the
+    cells as written (the file read again as text)."""
+    meas, stations = tmp_path / "m.csv", tmp_path / "s.csv"
+    meas.write_text(_TYPED_HEAD + body)
+    stations.write_text("station,x_m,y_m,height_m\nA,0,0,\nB, 300 ,0,30\nC,0,4e2,\n")
+    _both(meas, stations)
+    table = tio._open_table(meas, numeric=tio._MEAS_NUMBERS)
+    assert (table.reopen is not None) == ("nan" not in body)  # the typed route was taken
+    if table.reopen is not None:
+        assert _cells.is_float(table.cells["value"])
+        assert _cells.is_text(table.reopen().cells["value"])
+    assert tio._open_table(stations, numeric=tio._ST_NUMBERS).reopen is not None
+
+
+def test_typed_stations_duplicate_message(tmp_path):
+    path = tmp_path / "s.csv"
+    path.write_text("station,x_m,y_m\nA,0,0\nB,1.5,2\nA, 3 ,1e1\n")
+    _same(_outcome(tio.read_stations, path), _outcome(ref.read_stations, path))
+    with pytest.raises(InputError, match="s.csv, row 4, column 'station'"):
+        tio.read_stations(path)
+
+
 # --- fuzz: random messy tables as CSV and as Parquet ---------------------------------------------
 
 

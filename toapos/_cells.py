@@ -5,6 +5,7 @@ Private helpers of :mod:`toapos.io`.  A *column of cells* is one of
 * a pyarrow text array (``string``/``large_string``): every CSV column, Parquet and in-memory
   text;
 * a pyarrow boolean array (Parquet or in-memory booleans, nulls allowed);
+* a pyarrow float64 array (a CSV number column parsed by the reader; null = empty cell);
 * a NumPy numeric array (Parquet or in-memory numbers; NaN = null for floats);
 * a NumPy object array (in-memory cells of mixed Python types: the rare, slow, exact path).
 
@@ -43,6 +44,24 @@ def is_text(cells) -> bool:
     return isinstance(cells, (pa.Array, pa.ChunkedArray)) and (
         pa.types.is_string(cells.type) or pa.types.is_large_string(cells.type)
         or pa.types.is_string_view(cells.type))
+
+
+def is_float(cells) -> bool:
+    """A pyarrow float64 column (CSV numbers parsed by the reader; null = empty cell)."""
+    return isinstance(cells, pa.Array) and pa.types.is_float64(cells.type)
+
+
+def all_finite(cells: pa.Array) -> bool:
+    """Whether every non-null value of a pyarrow float column is finite."""
+    x = cells.to_numpy(zero_copy_only=False)
+    return bool(np.isfinite(x).sum() == len(cells) - cells.null_count)
+
+
+def empty(cells) -> np.ndarray:
+    """Empty cells of a stored column (text ``""``, a null number)."""
+    if is_float(cells):
+        return to_numpy(pc.is_null(cells)) if cells.null_count else np.zeros(len(cells), bool)
+    return equal(cells, "")
 
 
 def is_bool(cells) -> bool:
@@ -223,6 +242,12 @@ def as_numbers(cells) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if is_bool(cells):
         missing = to_numpy(pc.is_null(cells))
         return np.full(len(cells), np.nan), missing, ~missing
+    if is_float(cells):
+        x = cells.to_numpy(zero_copy_only=False)  # nulls as NaN
+        if not cells.null_count:
+            return x, np.zeros(len(x), dtype=bool), ~np.isfinite(x)
+        missing = to_numpy(pc.is_null(cells))
+        return x, missing, ~missing & ~np.isfinite(x)
     if is_text(cells):
         t = cells  # stored trimmed
         n = len(t)

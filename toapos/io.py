@@ -12,6 +12,7 @@ from __future__ import annotations
 import codecs
 import contextlib
 import csv
+import dataclasses
 import glob
 import json
 import math
@@ -440,6 +441,9 @@ class _Table:
     cells: dict[str, Any]
     rows: np.ndarray
     files: np.ndarray | None = None
+    #: For a table whose number columns were parsed by the CSV reader (typed): reads the file
+    #: again with every cell as text, for the exact message of a problem (see :func:`_checked`).
+    reopen: Any = None
 
     def position(self, column: str) -> int:
         return self.names.index(column) if column in self.names else len(self.names)
@@ -487,10 +491,13 @@ def table_files(path: str | os.PathLike) -> list[str] | None:
     return None
 
 
-def _open_table(path: str | os.PathLike, fold_case: bool = True) -> _Table:
+def _open_table(path: str | os.PathLike, fold_case: bool = True,
+                numeric: frozenset[str] = frozenset()) -> _Table:
     """Read a CSV or Parquet file into raw cells, or raise a one-line :class:`InputError`.
 
-    Column names are trimmed and, with ``fold_case`` (field logs), lower-cased.
+    Column names are trimmed and, with ``fold_case`` (field logs), lower-cased.  ``numeric``
+    names columns that are only ever read as numbers: a well-formed CSV has them parsed by the
+    C reader itself (see :func:`_parse_csv_arrow`).
     """
     shown = str(path)
     p = Path(path)
@@ -515,7 +522,7 @@ def _open_table(path: str | os.PathLike, fold_case: bool = True) -> _Table:
         raise InputError("the file is empty; expected a header row naming the columns", path=shown,
                          row=1)
     if ext == ".csv":
-        return _parse_csv(shown, data, fold_case)
+        return _parse_csv(shown, data, fold_case, numeric)
     return _parse_parquet(shown, data, fold_case)
 
 
@@ -541,9 +548,10 @@ def _delimiter(first: str) -> str:
     return max(",;\t", key=first.count) if any(d in first for d in ",;\t") else ","
 
 
-def _parse_csv(shown: str, data: bytes, fold_case: bool = True) -> _Table:
+def _parse_csv(shown: str, data: bytes, fold_case: bool = True,
+               numeric: frozenset[str] = frozenset()) -> _Table:
     """Parse CSV bytes: pyarrow for well-formed files, the exact Python parser otherwise."""
-    table = _parse_csv_arrow(shown, data, fold_case)
+    table = _parse_csv_arrow(shown, data, fold_case, numeric)
     return table if table is not None else _parse_csv_python(shown, data, fold_case)
 
 
@@ -552,7 +560,18 @@ _NOT_NEWLINE = re.compile(rb"[^\r\n]")
 _CSV_FIELD_LIMIT = csv.field_size_limit()
 
 
-def _parse_csv_arrow(shown: str, data: bytes, fold_case: bool = True) -> _Table | None:
+def _short_lines(body: bytes, start: int, limit: int) -> bool:
+    """Whether no line of ``body[start:]`` is longer than ``limit`` bytes (a sufficient test:
+    every aligned window of ``(limit + 2) // 2`` bytes holds a line break, so no run of
+    ``limit + 1`` bytes without one fits between two of them)."""
+    width = (limit + 2) // 2
+    end = len(body)
+    return all(body.find(b"\n", at, at + width) >= 0 or body.find(b"\r", at, at + width) >= 0
+               for at in range(start, end - width + 1, width))
+
+
+def _parse_csv_arrow(shown: str, data: bytes, fold_case: bool = True,
+                     numeric: frozenset[str] = frozenset()) -> _Table | None:
     """Parse a well-formed CSV in C (pyarrow); ``None`` when the file needs the Python parser.
 
     Well-formed: UTF-8 (or UTF-16 with BOM), the header alone on the first line, the same number
@@ -560,6 +579,13 @@ def _parse_csv_arrow(shown: str, data: bytes, fold_case: bool = True) -> _Table 
     and all-empty rows are skipped but counted, as :func:`_parse_csv_python` counts them; anything
     else (ragged rows, bad bytes, a blank first line) goes to the Python parser, which produces
     the same table and every one-line message.
+
+    The columns named in ``numeric`` are parsed as float64 by the reader (on its threads, no
+    text kept; an empty cell is null) when every cell of them is a finite number in the syntax
+    pyarrow and Python's ``float`` read alike (the same parser as ``pc.cast``, see
+    :mod:`toapos._cells`): the values are those of the text route.  Any other cell there (text,
+    ``nan``, spaces only, ...) and the file is read as text.  Such a table carries ``reopen``: a
+    problem found later is reported from the text cells (:func:`_checked`).
     """
     import pyarrow.csv as pv
 
@@ -590,34 +616,61 @@ def _parse_csv_arrow(shown: str, data: bytes, fold_case: bool = True) -> _Table 
     width = len(header)
     internal = [f"c{j}" for j in range(width)]
     start = len(body) if end < 0 else end + 1
+    names = [_norm_name(h, fold_case) for h in header]
+    typed = {j for j, name in enumerate(names) if name and name in numeric}
+    if typed and not _short_lines(body, start, _CSV_FIELD_LIMIT):
+        typed = set()  # a line as long as the csv field limit: the text route checks its cells
+    columns = None
     if _NOT_NEWLINE.search(body, start):
-        try:
-            parsed = pv.read_csv(
-                pa.BufferReader(pa.py_buffer(body).slice(start)),
+        source = pa.py_buffer(body).slice(start)
+
+        def read(typed: set[int]) -> pa.Table:
+            return pv.read_csv(
+                pa.BufferReader(source),
                 read_options=pv.ReadOptions(column_names=internal),
                 parse_options=pv.ParseOptions(delimiter=delimiter, ignore_empty_lines=False,
                                               newlines_in_values=body.find(b'"', start) >= 0),
                 convert_options=pv.ConvertOptions(
-                    column_types=dict.fromkeys(internal, pa.string()), strings_can_be_null=False,
+                    column_types={c: pa.float64() if j in typed else pa.string()
+                                  for j, c in enumerate(internal)},
+                    null_values=[""], strings_can_be_null=False,
                     quoted_strings_can_be_null=False),
             )
-        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowKeyError):
-            return None  # ragged rows, invalid UTF-8, ...: the Python parser says exactly what
-        columns = [_cells.text_cells(parsed.column(j)) for j in range(width)]
+
+        if typed:
+            with contextlib.suppress(pa.ArrowInvalid, pa.ArrowNotImplementedError,
+                                     pa.ArrowKeyError):
+                parsed = read(typed)
+                columns = [parsed.column(j).combine_chunks() if j in typed
+                           else _cells.text_cells(parsed.column(j)) for j in range(width)]
+                if not all(_cells.all_finite(columns[j]) for j in typed):
+                    columns = None  # nan, inf, 1e999: the text route names the cell as written
+        if columns is None:
+            typed = set()
+            try:
+                parsed = read(typed)
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowKeyError):
+                return None  # ragged rows, invalid UTF-8, ...: the Python parser says exactly what
+            columns = [_cells.text_cells(parsed.column(j)) for j in range(width)]
     else:
+        typed = set()
         columns = [pa.array([], type=pa.string()) for _ in range(width)]
-    if any(_cells.longer_than(c, _CSV_FIELD_LIMIT) for c in columns):
+    if any(_cells.longer_than(c, _CSV_FIELD_LIMIT) for j, c in enumerate(columns)
+           if j not in typed):
         return None
     rows = np.arange(2, len(columns[0]) + 2, dtype=np.int64)
-    blank = _cells.equal(columns[0], "")
+    blank = _cells.empty(columns[0])
     if blank.any():
         for c in columns[1:]:
-            blank &= _cells.equal(c, "")
+            blank &= _cells.empty(c)
         if blank.any():
             keep = pa.array(~blank)
             columns = [c.filter(keep) for c in columns]
             rows = rows[~blank]
-    return _named_cells(shown, header, columns, rows, 1, fold_case)
+    table = _named_cells(shown, header, columns, rows, 1, fold_case)
+    if not typed:
+        return table
+    return dataclasses.replace(table, reopen=lambda: _parse_csv(shown, data, fold_case))
 
 
 def _named_cells(shown: str, header: list[str], columns: list, rows: np.ndarray,
@@ -988,14 +1041,31 @@ def _repeats(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (first != np.arange(len(ids))) & (ids != ""), first
 
 
-def _gather(path: str | os.PathLike, files: list[str], parse) -> pd.DataFrame:
+#: Columns of the field-log tables that are only ever read as numbers (parsed by the CSV reader).
+_MEAS_NUMBERS = frozenset({"time_s", "value", "snr_db", "true_x_m", "true_y_m"})
+_ST_NUMBERS = frozenset({"x_m", "y_m", "azimuth_deg", "height_m"})
+
+
+def _checked(table: _Table, parse):
+    """``parse(table)``; for a table with typed number columns, a problem is reported from the
+    file read again as text, so every message shows the cells as they are written."""
+    try:
+        return parse(table)
+    except InputError:
+        if table.reopen is None:
+            raise
+        return parse(table.reopen())
+
+
+def _gather(path: str | os.PathLike, files: list[str], parse,
+            numeric: frozenset[str] = frozenset()) -> pd.DataFrame:
     """Validate every file of a directory/glob table with ``parse`` and stack them in order.
 
     Every file must have the same columns as the first (names after trimming and lower-casing).
     """
     frames, first = [], None
     for f in files:
-        table = _open_table(f)
+        table = _open_table(f, numeric=numeric)
         if first is None:
             first = table
         elif set(table.names) != set(first.names):
@@ -1007,7 +1077,7 @@ def _gather(path: str | os.PathLike, files: list[str], parse) -> pd.DataFrame:
             raise InputError(f"the columns differ from those of {first.path} ({diff}); expected "
                              f"every file of {path} to have the same columns", path=f,
                              row=table.header_row)
-        frame = parse(table)
+        frame = _checked(table, parse)
         frame["file"] = f
         frames.append(frame)
     out = pd.concat(frames, ignore_index=True)
@@ -1034,8 +1104,8 @@ def read_measurements(path: str | os.PathLike) -> pd.DataFrame:
     """
     files = table_files(path)
     if files is None:
-        return _measurements(_open_table(path))
-    return _gather(path, files, _measurements)
+        return _checked(_open_table(path, numeric=_MEAS_NUMBERS), _measurements)
+    return _gather(path, files, _measurements, _MEAS_NUMBERS)
 
 
 def read_stations(path: str | os.PathLike) -> pd.DataFrame:
@@ -1050,14 +1120,15 @@ def read_stations(path: str | os.PathLike) -> pd.DataFrame:
     """
     files = table_files(path)
     if files is None:
-        return _stations(_open_table(path))
+        return _checked(_open_table(path, numeric=_ST_NUMBERS), _stations)
     rows: list[np.ndarray] = []
 
     def parse(table: _Table) -> pd.DataFrame:
+        frame = _stations(table)
         rows.append(table.rows)
-        return _stations(table)
+        return frame
 
-    stations = _gather(path, files, parse)
+    stations = _gather(path, files, parse, _ST_NUMBERS)
     ids = stations["station"].to_numpy(dtype=object)
     duplicate, first = _repeats(ids)
     if duplicate.any():
@@ -1187,13 +1258,22 @@ def _nearest_station(px: np.ndarray, py: np.ndarray, sx: np.ndarray, sy: np.ndar
 def _epochs(m: pd.DataFrame) -> np.ndarray:
     """Epoch number of each row: ``(ue, time_s)`` groups numbered by first appearance.
 
-    ``m.groupby(["ue", "time_s"], sort=False).ngroup()``, from two hash factorisations.
+    ``m.groupby(["ue", "time_s"], sort=False).ngroup()``.  A log lists an epoch's rows together,
+    so the keys are hashed once per run of equal ``(ue, time_s)`` (the first row of each run),
+    not once per row; the numbering is the same (the runs' first-appearance order is the rows').
     """
-    ue, _ = pd.factorize(m["ue"], use_na_sentinel=True)
-    t, times = pd.factorize(m["time_s"].to_numpy(), use_na_sentinel=True)
-    if (ue < 0).any() or (t < 0).any():  # a missing key: groupby's rules
+    n = len(m)
+    t = m["time_s"].to_numpy(dtype=np.float64)
+    if n == 0 or np.isnan(t).any() or m["ue"].isna().any():  # a missing key: groupby's rules
         return m.groupby(["ue", "time_s"], sort=False).ngroup().to_numpy()
-    return pd.factorize(ue.astype(np.int64) * max(len(times), 1) + t)[0]
+    ue = _text_array(m["ue"])
+    change = t[1:] != t[:-1]  # as factorize compares them (0.0 == -0.0)
+    change |= _cells.to_numpy(pc.not_equal(ue.slice(1), ue.slice(0, n - 1)))
+    starts = np.concatenate([[0], np.flatnonzero(change) + 1])
+    ue_code, _ = pd.factorize(ue.take(pa.array(starts)).to_numpy(zero_copy_only=False))
+    t_code, times = pd.factorize(t[starts])
+    run_epoch = pd.factorize(ue_code.astype(np.int64) * max(len(times), 1) + t_code)[0]
+    return np.repeat(run_epoch, np.diff(np.append(starts, n)))
 
 
 def _serving_stations(m: pd.DataFrame, stations: pd.DataFrame, codes: dict[str, np.ndarray],
