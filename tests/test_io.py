@@ -535,6 +535,29 @@ def test_failed_write_keeps_old_file_and_leaves_no_temp(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.csv"]
 
 
+def test_replacing_an_output_closes_the_old_file(tmp_path, monkeypatch):
+    """The replaced output is held open across ``os.replace`` and closed on a thread: the new
+    content is in place at once and no descriptor is left open."""
+    import toapos.io as tio
+
+    target = tmp_path / "out.txt"
+    write_text(target, "old\n" * 1000)
+    threads, release = [], tio._release
+    monkeypatch.setattr(tio, "_release", lambda fd: threads.append(release(fd)))
+    fds = (lambda: len(os.listdir("/proc/self/fd"))) if os.path.isdir("/proc/self/fd") else None
+    before = fds() if fds else None
+    write_text(target, "new\n")
+    assert target.read_text() == "new\n" and len(threads) == 1
+    assert (threads[0] is not None) == (os.name == "posix")
+    if threads[0] is not None:
+        threads[0].join(timeout=10)
+        assert not threads[0].is_alive()
+    assert fds is None or fds() <= before  # the old file's descriptor is closed
+    write_text(tmp_path / "fresh.txt", "x")  # nothing to hold for a new output
+    assert threads[1] is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fresh.txt", "out.txt"]
+
+
 def test_new_outputs_are_not_private(tmp_path):
     umask = os.umask(0o022)
     try:

@@ -18,6 +18,7 @@ import json
 import math
 import os
 import re
+import stat
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -119,6 +120,33 @@ def _output_mode(target: Path) -> int:
     return 0o666 & ~umask
 
 
+def _hold(target: Path) -> int | None:
+    """An open descriptor of the file ``target`` (on POSIX), so that replacing it does not free
+    its blocks inside ``os.replace`` (tens of ms for a file of 100 MB); None if there is none."""
+    if os.name != "posix":
+        return None
+    try:  # (non-blocking: a FIFO there must not wait for a writer)
+        fd = os.open(target, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0))
+    except OSError:
+        return None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        return None
+    return fd
+
+
+def _release(fd: int | None):
+    """Close ``fd`` of a replaced output on a thread (returned; None without ``fd``): the file
+    system frees the old file's blocks there, while the caller goes on."""
+    if fd is None:
+        return None
+    import threading
+
+    thread = threading.Thread(target=os.close, args=(fd,), daemon=True)
+    thread.start()
+    return thread
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it over ``path`` only on success.
@@ -143,11 +171,14 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     try:
         yield tmp_path
         os.chmod(tmp_path, _output_mode(target))
+        old = _hold(target)
         try:
             os.replace(tmp_path, target)
         except OSError as err:
             raise InputError(f"cannot write the output here ({err.strerror or err})",
                              path=target) from None
+        finally:
+            _release(old)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
