@@ -225,7 +225,12 @@ def write_table(path: str | os.PathLike, frame) -> Path:
             if isinstance(frame, pd.DataFrame):  # what to_parquet(index=False) does, minus pandas
                 import pyarrow.parquet as pq
 
-                pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), tmp)
+                table = pa.Table.from_pandas(frame, preserve_index=False)
+                # dictionary pages for the text, flag and integer columns only: a float column of
+                # measurements rarely repeats, and trying (then dropping) a dictionary for it
+                # costs a quarter of the write (the same table reads back)
+                pq.write_table(table, tmp, use_dictionary=[
+                    f.name for f in table.schema if not pa.types.is_floating(f.type)])
             else:
                 frame.to_parquet(tmp, index=False)
         elif not (isinstance(frame, pd.DataFrame) and _write_csv_arrow(frame, tmp)):
@@ -348,6 +353,8 @@ def _csv_cells(column: pd.Series) -> pa.Array | None:
 #: Rows per block of the CSV writer: blocks are formatted on a thread pool while the blocks
 #: before them are written, so formatting and writing overlap.
 _CSV_BLOCK_ROWS = 1 << 17
+#: Rows pyarrow's writer lays out at a time (its default, 1,024, costs ~15 % more).
+_CSV_BATCH_ROWS = 1 << 13
 
 
 def _csv_block(frame: pd.DataFrame, start: int, stop: int) -> pa.Table | None:
@@ -377,7 +384,8 @@ def _write_csv_arrow(frame: pd.DataFrame, path: Path) -> bool:
 
     buffer = StringIO()
     csv.writer(buffer, lineterminator="\n").writerow([str(c) for c in frame.columns])
-    options = pv.WriteOptions(include_header=False, quoting_style="none")
+    options = pv.WriteOptions(include_header=False, quoting_style="none",
+                              batch_size=_CSV_BATCH_ROWS)
     n = len(frame)
     # pyarrow and NumPy free the GIL: blocks are formatted on every core, written in order
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool, open(path, "wb") as f:
@@ -425,6 +433,9 @@ STATION_COLUMNS = ("station", "x_m", "y_m", "site", "azimuth_deg", "height_m")
 
 _MEAS_REQUIRED = ("time_s", "kind", "station", "value")
 _ST_REQUIRED = ("station", "x_m", "y_m")
+#: Columns of the field-log tables that are only ever read as numbers (parsed by the CSV reader).
+_MEAS_NUMBERS = frozenset({"time_s", "value", "snr_db", "true_x_m", "true_y_m"})
+_ST_NUMBERS = frozenset({"x_m", "y_m", "azimuth_deg", "height_m"})
 #: Accepted ``unit`` cells (lower-cased) per kind; empty = the kind's default (m, rad, dBm).
 #: Times convert as ``s``: ``value * c`` and ``ns``: ``value * c / 1e9`` (whole nanoseconds then
 #: convert with a single rounding).
@@ -885,13 +896,17 @@ def _require(table: _Table, required: tuple[str, ...], what: str) -> None:
                          path=table.path, row=table.header_row + 1)
 
 
-def _numbers(table: _Table, problems: _Problems, column: str, *, required: bool):
-    """Finite floats of ``column`` (NaN where optional and empty); records violations."""
+def _numbers(table: _Table, problems: _Problems, column: str, *, required: bool,
+             parsed=None):
+    """Finite floats of ``column`` (NaN where optional and empty); records violations.
+
+    ``parsed``: ``_cells.as_numbers`` of the column, if already computed.
+    """
     n = len(table.rows)
     if column not in table.cells:
         return np.full(n, np.nan), np.ones(n, dtype=bool)
     cells = table.cells[column]
-    x, missing, bad = _cells.as_numbers(cells)
+    x, missing, bad = parsed if parsed is not None else _cells.as_numbers(cells)
 
     def message(i: int) -> str:
         found = _cells.found(cells, i)
@@ -938,6 +953,37 @@ def _codes(table: _Table, column: str, lookup=None) -> tuple[np.ndarray, list[st
     return np.asarray([lookup(v) for v in values], dtype=np.int64)[codes], values
 
 
+#: Tables of at least this many rows have their columns converted on several threads.
+_PARALLEL_ROWS = 50_000
+_POOL: list = []
+
+
+def _in_parallel(tasks: dict[str, Any], rows: int) -> dict[str, Any]:
+    """``{name: fn()}`` of independent column conversions, on a thread pool for large tables.
+
+    They are pyarrow and NumPy kernels that release the GIL, so the cores share them; the
+    results are the same as one after the other.
+    """
+    if rows < _PARALLEL_ROWS or (os.cpu_count() or 1) < 2:
+        return {name: fn() for name, fn in tasks.items()}
+    if not _POOL:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL.append(ThreadPoolExecutor(max_workers=os.cpu_count() or 1,
+                                        thread_name_prefix="toapos-io"))
+    futures = {name: _POOL[0].submit(fn) for name, fn in tasks.items()}
+    return {name: f.result() for name, f in futures.items()}
+
+
+def _los_code(t: str) -> int:
+    """A lower-cased ``los`` cell: 1 true, 0 false, -1 empty (unknown), -2 not a flag."""
+    return 1 if t in _LOS_TRUE else 0 if t in _LOS_FALSE else -1 if not t else -2
+
+
+def _kind_code(t: str) -> int:
+    return KINDS.index(t) if t in KINDS else -1
+
+
 def _measurements(table: _Table) -> pd.DataFrame:
     _require(table, _MEAS_REQUIRED, "measurements")
     has_x, has_y = "true_x_m" in table.cells, "true_y_m" in table.cells
@@ -946,19 +992,30 @@ def _measurements(table: _Table) -> pd.DataFrame:
         raise InputError(f"{given} is given but {absent} is missing; expected both truth columns "
                          "or neither", path=table.path, row=table.header_row, column=absent)
     item, equal = _cells.item, _cells.equal
+    cells = table.cells
+    tasks = {c: (lambda c=c: _cells.as_numbers(cells[c])) for c in _MEAS_NUMBERS if c in cells}
+    tasks.update({
+        "kind": lambda: _codes(table, "kind", _kind_code),
+        "station": lambda: _texts(table, "station", ids=True),
+        "ref_station": lambda: _texts(table, "ref_station", ids=True),
+        "unit": lambda: _codes(table, "unit"),
+        "ue": lambda: _texts(table, "ue", ids=True),
+        "los": lambda: _codes(table, "los", _los_code),
+    })
+    done = _in_parallel(tasks, len(table.rows))
     problems = _Problems(table)
-    time_s, _ = _numbers(table, problems, "time_s", required=True)
+    time_s, _ = _numbers(table, problems, "time_s", required=True, parsed=done.get("time_s"))
 
     raw_kind = table.cells["kind"]
-    kind, _ = _codes(table, "kind", lambda t: KINDS.index(t) if t in KINDS else -1)
+    kind, _ = done["kind"]
     known = kind >= 0
     problems.add(~known, "kind", lambda i: "expected one of toa, tof, tdoa, aoa, rss, found "
                  + _cells.found(raw_kind, i))
 
-    station = _texts(table, "station", ids=True)
+    station = done["station"]
     problems.add(equal(station, ""), "station", "expected a station id, found an empty cell")
 
-    ref = _texts(table, "ref_station", ids=True)
+    ref = done["ref_station"]
     tdoa = kind == KINDS.index("tdoa")
     no_ref = equal(ref, "")
     if "ref_station" in table.cells:
@@ -975,8 +1032,8 @@ def _measurements(table: _Table) -> pd.DataFrame:
                      lambda i: f"ref_station is only for tdoa rows; expected an empty cell on "
                      f"{_a(KINDS[kind[i]])} row, found {_q(item(ref, i))}")
 
-    value, _ = _numbers(table, problems, "value", required=True)
-    unit, units = _codes(table, "unit")
+    value, _ = _numbers(table, problems, "value", required=True, parsed=done.get("value"))
+    unit, units = done["unit"]
     unit_text = np.asarray(units, dtype=object)
     if "unit" in table.cells:
         # accepted[k, u]: unit u is allowed on kind k
@@ -998,19 +1055,19 @@ def _measurements(table: _Table) -> pd.DataFrame:
     problems.add(np.isinf(value), "value", lambda i: "expected a time whose range in metres is "
                  f"finite, found {_cells.found(table.cells['value'], i)} {unit_text[unit[i]]}")
 
-    ue = _texts(table, "ue", ids=True)
+    ue = done["ue"]
     ue = pc.if_else(pc.equal(ue, ""), "0", ue)
-    snr_db, _ = _numbers(table, problems, "snr_db", required=False)
-    true_x, miss_x = _numbers(table, problems, "true_x_m", required=False)
-    true_y, miss_y = _numbers(table, problems, "true_y_m", required=False)
+    snr_db, _ = _numbers(table, problems, "snr_db", required=False, parsed=done.get("snr_db"))
+    true_x, miss_x = _numbers(table, problems, "true_x_m", required=False,
+                              parsed=done.get("true_x_m"))
+    true_y, miss_y = _numbers(table, problems, "true_y_m", required=False,
+                              parsed=done.get("true_y_m"))
     problems.add(miss_x & ~miss_y, "true_x_m", "true_x_m is empty but true_y_m is given; expected "
                  "both truth coordinates or neither")
     problems.add(miss_y & ~miss_x, "true_y_m", "true_y_m is empty but true_x_m is given; expected "
                  "both truth coordinates or neither")
 
-    # los: 1 true, 0 false, -1 empty (unknown), -2 not a flag
-    los, _ = _codes(table, "los", lambda t: 1 if t in _LOS_TRUE else 0 if t in _LOS_FALSE
-                    else -1 if not t else -2)
+    los, _ = done["los"]  # 1 true, 0 false, -1 empty (unknown), -2 not a flag
     if "los" in table.cells:
         raw_los = table.cells["los"]
         problems.add(los == -2, "los", lambda i: "expected true/false (or 1/0, yes/no, los/nlos) "
@@ -1070,11 +1127,6 @@ def _repeats(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     np.minimum.at(first_of_code, codes, np.arange(len(ids)))
     first = first_of_code[codes]
     return (first != np.arange(len(ids))) & (ids != ""), first
-
-
-#: Columns of the field-log tables that are only ever read as numbers (parsed by the CSV reader).
-_MEAS_NUMBERS = frozenset({"time_s", "value", "snr_db", "true_x_m", "true_y_m"})
-_ST_NUMBERS = frozenset({"x_m", "y_m", "azimuth_deg", "height_m"})
 
 
 def _checked(table: _Table, parse):
@@ -1446,7 +1498,7 @@ def errors_from_log(log: FieldLog) -> pd.DataFrame:
 
     serving = _serving_stations(m, log.stations, {"station": sid, "ref_station": ref_code}, path,
                                 kind=kind)
-    role = pa.array(["neighbour", "serving"]).take(pa.array((sid == serving).astype(np.int8)))
+    role = pc.if_else(pa.array(sid == serving), "serving", "neighbour")
     out = m.rename(columns={"row": "source_row", "file": "source_file"})
     out["role"] = _cells.str_series(role)
     out["true_value"] = true_value
