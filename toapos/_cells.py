@@ -184,8 +184,38 @@ def text_cells(cells) -> pa.Array:
     return trimmed(cells)
 
 
+def text_bytes(text: pa.Array) -> int | None:
+    """Bytes of all the cells of a string array (from its offsets; None for other arrays)."""
+    if not (pa.types.is_string(text.type) or pa.types.is_large_string(text.type)) or \
+            not isinstance(text, pa.Array):
+        return None
+    if len(text) == 0:
+        return 0
+    width = np.int64 if pa.types.is_large_string(text.type) else np.int32
+    offsets = np.frombuffer(text.buffers()[1], dtype=width, count=len(text) + 1,
+                            offset=text.offset * np.dtype(width).itemsize)
+    return int(offsets[-1] - offsets[0])
+
+
+def _has_byte(text: pa.Array, byte: int) -> bool:
+    """Whether the cells' bytes may hold ``byte`` (True unless the data buffer shows it does
+    not: a scan of the bytes, without a per-cell call)."""
+    size = text_bytes(text)
+    if size is None:
+        return True
+    if size == 0:
+        return False
+    width = np.int64 if pa.types.is_large_string(text.type) else np.int32
+    start = int(np.frombuffer(text.buffers()[1], dtype=width, count=1,
+                              offset=text.offset * np.dtype(width).itemsize)[0])
+    data = np.frombuffer(text.buffers()[2], dtype=np.uint8, count=size, offset=start)
+    return bool((data == byte).any())
+
+
 def encode(text: pa.Array) -> tuple[np.ndarray, list[str]]:
     """``(codes, values)``: ``text == values[codes]`` for a text column without nulls."""
+    if len(text) and text.null_count == 0 and text_bytes(text) == 0:  # every cell empty
+        return np.zeros(len(text), dtype=np.int64), [""]
     encoded = pc.dictionary_encode(text)
     return (encoded.indices.to_numpy(zero_copy_only=False).astype(np.int64),
             encoded.dictionary.to_pylist())
@@ -209,7 +239,7 @@ def as_text(cells) -> pa.Array:
 def as_ids(cells) -> pa.Array:
     """Cells as ids: trimmed text; an integer-valued decimal like ``1.0`` reads as ``1``."""
     text = as_text(cells)
-    if not pc.any(pc.match_substring(text, ".")).as_py():
+    if not _has_byte(text, 0x2E) or not pc.any(pc.match_substring(text, ".")).as_py():
         return text  # no decimal point anywhere: nothing to rewrite
     ascii_only = pc.all(pc.string_is_ascii(text)).as_py()
     if ascii_only is not False:  # on ASCII, RE2's [0-9] is Python's \d

@@ -937,14 +937,31 @@ def _file_column(files: np.ndarray) -> pd.Categorical:
     return pd.Categorical(files)
 
 
-def _codes(table: _Table, column: str, lookup=None) -> tuple[np.ndarray, list[str]]:
+def _codes(table: _Table, column: str, lookup=None,
+           common: tuple[str, ...] = ()) -> tuple[np.ndarray, list[str]]:
     """``(code per row, lower-cased distinct texts)`` of a low-cardinality text column.
 
     The code is the index of the row's distinct text, or ``lookup(text)`` of it (Python semantics,
-    once per distinct value).  An absent column reads as empty cells.
+    once per distinct value).  An absent column reads as empty cells.  ``common``: the cells a
+    column usually holds (exact texts); when every cell is one of them, they are looked up in
+    that short list instead of hashing the column's distinct values (the same codes).
     """
+    cells = table.cells.get(column)
+    if common and _cells.is_text(cells):
+        at = pc.index_in(cells, value_set=pa.array(common, type=pa.string()))
+        if at.null_count == 0:
+            codes = at.to_numpy(zero_copy_only=False).astype(np.int64)
+            values = [v.lower() for v in common]
+            if lookup is None:
+                return codes, values
+            return np.asarray([lookup(v) for v in values], dtype=np.int64)[codes], values
     if column not in table.cells:
         codes, values = np.zeros(len(table.rows), dtype=np.int64), [""]
+    elif _cells.is_bool(table.cells[column]):  # as_text's "false", "true", "" without the text
+        flags = table.cells[column]
+        codes = np.where(_cells.to_numpy(pc.is_null(flags)), 2,
+                         flags.fill_null(False).to_numpy(zero_copy_only=False).astype(np.int64))
+        values = ["false", "true", ""]
     else:
         codes, values = _cells.encode(_cells.as_text(table.cells[column]))
         values = [v.lower() for v in values]
@@ -975,6 +992,12 @@ def _in_parallel(tasks: dict[str, Any], rows: int) -> dict[str, Any]:
     return {name: f.result() for name, f in futures.items()}
 
 
+#: ``los`` cells as files usually spell them (pandas writes True/False).
+_LOS_COMMON = tuple(dict.fromkeys(
+    ["", *sorted(_LOS_TRUE | _LOS_FALSE)]
+    + [f(v) for f in (str.title, str.upper) for v in sorted(_LOS_TRUE | _LOS_FALSE)]))
+
+
 def _los_code(t: str) -> int:
     """A lower-cased ``los`` cell: 1 true, 0 false, -1 empty (unknown), -2 not a flag."""
     return 1 if t in _LOS_TRUE else 0 if t in _LOS_FALSE else -1 if not t else -2
@@ -995,12 +1018,12 @@ def _measurements(table: _Table) -> pd.DataFrame:
     cells = table.cells
     tasks = {c: (lambda c=c: _cells.as_numbers(cells[c])) for c in _MEAS_NUMBERS if c in cells}
     tasks.update({
-        "kind": lambda: _codes(table, "kind", _kind_code),
+        "kind": lambda: _codes(table, "kind", _kind_code, KINDS),
         "station": lambda: _texts(table, "station", ids=True),
         "ref_station": lambda: _texts(table, "ref_station", ids=True),
         "unit": lambda: _codes(table, "unit"),
         "ue": lambda: _texts(table, "ue", ids=True),
-        "los": lambda: _codes(table, "los", _los_code),
+        "los": lambda: _codes(table, "los", _los_code, _LOS_COMMON),
     })
     done = _in_parallel(tasks, len(table.rows))
     problems = _Problems(table)
