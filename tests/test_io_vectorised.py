@@ -244,6 +244,25 @@ def test_number_cells_parse_as_python_float(text):
         assert not bad[0] and x[0] == expected
 
 
+@pytest.mark.parametrize("large", [False, True])
+def test_byte_scans_of_sliced_text(large):
+    """The byte scans behind ``as_ids`` and ``encode`` read a sliced array's own cells only."""
+    import pyarrow as pa
+
+    cells = ["1.0", "A", "", "B", "2.50", "", "", "C"]
+    text = pa.array(cells, type=pa.large_string() if large else pa.string())
+    for start in range(len(cells)):
+        for stop in range(start, len(cells) + 1):
+            part = text[start:stop]
+            want = cells[start:stop]
+            assert _cells.text_bytes(part) == sum(len(c) for c in want)
+            assert _cells._has_byte(part, ord(".")) == any("." in c for c in want)
+            assert _cells.as_ids(part).to_pylist() == [_cells.id_text(c) for c in want]
+            if want:
+                codes, values = _cells.encode(part)
+                assert [values[c] for c in codes] == want
+
+
 def test_nearest_station_exact_with_ties():
     """k-d tree path = brute force, ties to the first station, also with many equidistant ones."""
     rng = np.random.default_rng(3)
