@@ -14,7 +14,12 @@ TDOAs in nanoseconds: the messy case), in CSV and Parquet:
 * peak memory is not measured here (it needs a fresh process per case; docs/field-logs.md gives
   the figures).
 
-Times are wall-clock best-of-``repeats`` in one process, so the ratios compare like with like.
+Times are wall-clock best-of-N in one process, both sides alike and **interleaved**: every round
+runs the pandas reference and then each measured step once, so a burst of load on the shared
+machine hits both sides (measured one after the other, a reference read at a busy moment made a
+ratio look 1.7x better).  N = 7 for the reads (the pandas Parquet reference takes 0.05-0.1 s on
+two threads: best-of-3 windows of the same 15 pairs of reads gave 3.5x-4.9x), 5 for the
+``errors`` steps and 3 for the whole verb.
 """
 
 from __future__ import annotations
@@ -26,12 +31,15 @@ from pathlib import Path
 from benchmarks._common import write_result
 
 
-def _best(fn, repeats: int) -> float:
-    best = float("inf")
+def _best(fns: dict, repeats: int) -> dict[str, float]:
+    """Best wall time of each of ``fns`` over ``repeats`` rounds, each round running every one
+    once in order (the reference first)."""
+    best = dict.fromkeys(fns, float("inf"))
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t0)
     return best
 
 
@@ -59,7 +67,9 @@ def main(quick: bool = False) -> dict:
     from toapos.io import errors_from_log, read_log, read_measurements, write_table
 
     n = 20_000 if quick else 1_000_000
-    repeats = 2 if quick else 3
+    repeats = 2 if quick else 5
+    read_repeats = 2 if quick else 7
+    cli_repeats = 2 if quick else 3
     frame, stations = field_log(n, seed=0)
     results: dict = {"num_rows": len(frame), "num_columns": frame.shape[1], "cases": {}}
     with tempfile.TemporaryDirectory(prefix="toapos-bench-io-") as tmp:
@@ -83,33 +93,41 @@ def main(quick: bool = False) -> dict:
             def plain(path=path, csv=csv, sep=sep):
                 return pd.read_csv(path, sep=sep) if csv else pd.read_parquet(path)
 
-            t_pandas = _best(plain, repeats)
-            t_read = _best(lambda path=path: read_measurements(path), repeats)
-            t_log = _best(lambda path=path: read_log(path, st), repeats)
-            case = {"file_mb": path.stat().st_size / 2**20, "pandas_read_s": t_pandas,
-                    "read_measurements_s": t_read, "read_log_s": t_log,
-                    "read_over_pandas": t_read / t_pandas, "read_log_over_pandas": t_log / t_pandas}
+            t = _best({"pandas": plain,
+                       "read": lambda path=path: read_measurements(path),
+                       "log": lambda path=path: read_log(path, st)}, read_repeats)
+            case = {"file_mb": path.stat().st_size / 2**20, "pandas_read_s": t["pandas"],
+                    "read_measurements_s": t["read"], "read_log_s": t["log"],
+                    "read_over_pandas": t["read"] / t["pandas"],
+                    "read_log_over_pandas": t["log"] / t["pandas"]}
             if name != "messy_csv":
                 log = read_log(path, st)
-                t_err = _best(lambda log=log: errors_from_log(log), repeats)
                 errors = errors_from_log(log)
+                # each errors step beside the reference of the target: a pandas CSV read
+                steps = {"pandas_csv": lambda: pd.read_csv(files["clean_csv"]),
+                         "log": lambda path=path: read_log(path, st),
+                         "errors": lambda log=log: errors_from_log(log)}
                 for ext in ("parquet", "csv"):
-                    out = tmp / f"errors.{ext}"
-                    t_write = _best(lambda out=out, errors=errors: write_table(out, errors),
-                                    repeats)
-                    total = t_log + t_err + t_write
+                    steps[ext] = lambda ext=ext, errors=errors: write_table(
+                        tmp / f"errors.{ext}", errors)
+                t = _best(steps, repeats)
+                case["pandas_csv_read_s"] = t["pandas_csv"]
+                case["errors_from_log_s"] = t["errors"]
+                for ext in ("parquet", "csv"):
+                    total = t["log"] + t["errors"] + t[ext]
+                    case[f"write_{ext}_s"] = t[ext]
                     case[f"errors_to_{ext}_s"] = total
-                    case[f"errors_to_{ext}_over_pandas_csv"] = total / results["cases"].get(
-                        "clean_csv", case)["pandas_read_s"]
-                case["errors_from_log_s"] = t_err
+                    case[f"errors_to_{ext}_over_pandas_csv"] = total / t["pandas_csv"]
+                verbs = {"pandas_csv": lambda: pd.read_csv(files["clean_csv"])}
                 for ext in ("parquet", "csv"):
-                    out = tmp / f"cli_errors.{ext}"
-                    argv = ["errors", str(path), "--stations", str(st), "--out", str(out),
-                            "--quiet"]
-                    t_cli = _best(lambda argv=argv: main_cli(argv), repeats)
-                    case[f"cli_errors_to_{ext}_s"] = t_cli
-                    case[f"cli_errors_to_{ext}_over_pandas_csv"] = t_cli / results["cases"].get(
-                        "clean_csv", case)["pandas_read_s"]
+                    argv = ["errors", str(path), "--stations", str(st), "--out",
+                            str(tmp / f"cli_errors.{ext}"), "--quiet"]
+                    verbs[ext] = lambda argv=argv: main_cli(argv)
+                t = _best(verbs, cli_repeats)
+                case["cli_pandas_csv_read_s"] = t["pandas_csv"]
+                for ext in ("parquet", "csv"):
+                    case[f"cli_errors_to_{ext}_s"] = t[ext]
+                    case[f"cli_errors_to_{ext}_over_pandas_csv"] = t[ext] / t["pandas_csv"]
             results["cases"][name] = case
     summary = {
         "read_csv_over_pandas": results["cases"]["clean_csv"]["read_log_over_pandas"],
