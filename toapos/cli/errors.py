@@ -44,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     expect_not_an_input(out, args.measurements, args.stations)
     log = read_log(args.measurements, args.stations)
     errors = errors_from_log(log)
+    skipped = len(log.measurements) - len(errors)  # errors_from_log leaves out the rss rows only
     if args.where:
         keep = where_mask(errors, args.where)
         if not keep.any():
@@ -51,7 +52,6 @@ def run(args: argparse.Namespace) -> int:
         say(args, f"--where kept {int(keep.sum()):,} of {len(errors):,} errors")
         errors = errors[keep].reset_index(drop=True)
     write_table(out, errors)
-    skipped = int((log.measurements["kind"] == "rss").sum())
     note = (f" ({skipped} rss row{'s' if skipped != 1 else ''} skipped: no geometric value "
             "without a path-loss model)")
     say(args, f"wrote {len(errors)} errors to {out}" + (note if skipped else ""))
