@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 import sys
 
 import numpy as np
@@ -261,6 +262,35 @@ def test_byte_scans_of_sliced_text(large):
             if want:
                 codes, values = _cells.encode(part)
                 assert [values[c] for c in codes] == want
+
+
+def _read_rows(path, queue):
+    queue.put(len(tio.read_measurements(path)))
+
+
+def test_parallel_conversions_same_table_and_safe_after_fork(tmp_path, monkeypatch):
+    """The column conversions on the thread pool give the serial table; a forked child (which
+    has none of the parent's pool threads) makes its own pool instead of waiting forever."""
+    import multiprocessing
+
+    path = tmp_path / "m.csv"
+    path.write_text(HEADER + "".join(r + "\n" for r in GOOD_ROWS) * 50)
+    monkeypatch.setattr(tio, "_PARALLEL_ROWS", 10**9)
+    serial = tio.read_measurements(path)
+    monkeypatch.setattr(tio, "_PARALLEL_ROWS", 1)
+    pd.testing.assert_frame_equal(tio.read_measurements(path), serial)
+    assert tio._POOL and tio._POOL[0] == os.getpid()
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_read_rows, args=(path, queue))
+    child.start()
+    child.join(60)
+    if child.is_alive():  # stuck on the parent's pool: do not leave it behind
+        child.kill()
+        child.join()
+    assert child.exitcode == 0 and queue.get(timeout=10) == len(serial)
 
 
 def test_nearest_station_exact_with_ties():

@@ -998,12 +998,12 @@ def _in_parallel(tasks: dict[str, Any], rows: int) -> dict[str, Any]:
     """
     if rows < _PARALLEL_ROWS or (os.cpu_count() or 1) < 2:
         return {name: fn() for name, fn in tasks.items()}
-    if not _POOL:
+    if not _POOL or _POOL[0] != os.getpid():  # (a forked child has none of the pool's threads)
         from concurrent.futures import ThreadPoolExecutor
 
-        _POOL.append(ThreadPoolExecutor(max_workers=os.cpu_count() or 1,
-                                        thread_name_prefix="toapos-io"))
-    futures = {name: _POOL[0].submit(fn) for name, fn in tasks.items()}
+        _POOL[:] = [os.getpid(), ThreadPoolExecutor(max_workers=os.cpu_count() or 1,
+                                                    thread_name_prefix="toapos-io")]
+    futures = {name: _POOL[1].submit(fn) for name, fn in tasks.items()}
     return {name: f.result() for name, f in futures.items()}
 
 
