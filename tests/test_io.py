@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import codecs
 import csv
 import io
 import math
@@ -367,10 +368,35 @@ def test_unreadable_file(tmp_path, monkeypatch):
     def denied(self):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(Path, "read_bytes", denied)  # chmod 0 does not stop root
+    import toapos.io as tio
+
+    # chmod 0 does not stop root: the reads fail instead (CSV is mapped, Parquet read)
+    monkeypatch.setattr(tio, "_file_bytes", lambda p: denied(p))
+    monkeypatch.setattr(Path, "read_bytes", denied)
     with pytest.raises(InputError) as info:
         read_measurements(path)
     assert str(info.value) == f"{path}: cannot read the file (Permission denied)"
+    parquet = tmp_path / "m.parquet"
+    parquet.write_bytes(b"PAR1")
+    with pytest.raises(InputError) as info:
+        read_measurements(parquet)
+    assert str(info.value) == f"{parquet}: cannot read the file (Permission denied)"
+
+
+def test_csv_read_through_a_memory_map_or_bytes(tmp_path):
+    """A CSV is parsed from a memory map of the file, or from its bytes where it cannot be
+    mapped: the same table either way."""
+    import toapos.io as tio
+
+    path = tmp_path / "m.csv"
+    path.write_bytes(codecs.BOM_UTF8 + (HEADER + "".join(r + "\n" for r in GOOD_ROWS)).encode())
+    mapped = tio._file_bytes(path)
+    assert not isinstance(mapped, bytes) and mapped[:3] == codecs.BOM_UTF8
+    pd.testing.assert_frame_equal(tio._measurements(tio._parse_csv(str(path), mapped)),
+                                  tio._measurements(tio._parse_csv(str(path), path.read_bytes())))
+    empty = tmp_path / "e.csv"
+    empty.write_bytes(b"")
+    assert tio._file_bytes(empty) == b""
 
 
 def test_parquet_rows_are_counted_like_csv(tmp_path):
@@ -533,6 +559,29 @@ def test_failed_write_keeps_old_file_and_leaves_no_temp(tmp_path):
     write_text(target, "new\n")
     assert target.read_text() == "new\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.csv"]
+
+
+def test_replacing_an_output_closes_the_old_file(tmp_path, monkeypatch):
+    """The replaced output is held open across ``os.replace`` and closed on a thread: the new
+    content is in place at once and no descriptor is left open."""
+    import toapos.io as tio
+
+    target = tmp_path / "out.txt"
+    write_text(target, "old\n" * 1000)
+    threads, release = [], tio._release
+    monkeypatch.setattr(tio, "_release", lambda fd: threads.append(release(fd)))
+    fds = (lambda: len(os.listdir("/proc/self/fd"))) if os.path.isdir("/proc/self/fd") else None
+    before = fds() if fds else None
+    write_text(target, "new\n")
+    assert target.read_text() == "new\n" and len(threads) == 1
+    assert (threads[0] is not None) == (os.name == "posix")
+    if threads[0] is not None:
+        threads[0].join(timeout=10)
+        assert not threads[0].is_alive()
+    assert fds is None or fds() <= before  # the old file's descriptor is closed
+    write_text(tmp_path / "fresh.txt", "x")  # nothing to hold for a new output
+    assert threads[1] is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fresh.txt", "out.txt"]
 
 
 def test_new_outputs_are_not_private(tmp_path):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 import sys
 
 import numpy as np
@@ -99,6 +100,43 @@ def test_odd_files_same_outcome(tmp_path, content):
     path = tmp_path / "m.csv"
     path.write_bytes(content)
     _both(path)
+
+
+_TYPED_HEAD = "time_s,kind,station,ref_station,value,unit,snr_db,true_x_m,true_y_m\n"
+
+
+@pytest.mark.parametrize("body", [
+    # number cells in every spelling the CSV reader parses (spaces, quotes, signs, exponents)
+    '0,tof,A,,1000,,10,300,400\n 1 ,toa,B,,"400.5",,+5, 3e2 ,4E+02\n,,,,,,,,\n'
+    '2,toa,C,,.5,,,5.,-0\n',
+    '0,tof,A,,1000,,10,300,400\n1,toaX,B,,400,,5,300,400\n',          # a problem elsewhere
+    '0,tof,A,,1000,,10,300,400\n1,toa,B,,1e300,s,5,300,400\n',        # finite, then not in m
+    '0,tof,A,,1000,,10,300,400\n1,toa,B,,,,5,300,400\n',              # an empty required cell
+    '0,tof,A,,1000,,10,300,\n',                                        # one truth coordinate
+    '0,tof,A,,1000,,10,300,400\n1,toa,D,,400,,5,300,400\n',           # unknown station
+    '0,tof,A,,1000,,10,300,400\n1,toa,B,,nan,,5,300,400\n',           # nan: read as text
+])
+def test_typed_number_columns_same_outcome(tmp_path, body):
+    """Number columns parsed by the CSV reader: the same tables, and every message from the
+    cells as written (the file read again as text)."""
+    meas, stations = tmp_path / "m.csv", tmp_path / "s.csv"
+    meas.write_text(_TYPED_HEAD + body)
+    stations.write_text("station,x_m,y_m,height_m\nA,0,0,\nB, 300 ,0,30\nC,0,4e2,\n")
+    _both(meas, stations)
+    table = tio._open_table(meas, numeric=tio._MEAS_NUMBERS)
+    assert (table.reopen is not None) == ("nan" not in body)  # the typed route was taken
+    if table.reopen is not None:
+        assert _cells.is_float(table.cells["value"])
+        assert _cells.is_text(table.reopen().cells["value"])
+    assert tio._open_table(stations, numeric=tio._ST_NUMBERS).reopen is not None
+
+
+def test_typed_stations_duplicate_message(tmp_path):
+    path = tmp_path / "s.csv"
+    path.write_text("station,x_m,y_m\nA,0,0\nB,1.5,2\nA, 3 ,1e1\n")
+    _same(_outcome(tio.read_stations, path), _outcome(ref.read_stations, path))
+    with pytest.raises(InputError, match="s.csv, row 4, column 'station'"):
+        tio.read_stations(path)
 
 
 # --- fuzz: random messy tables as CSV and as Parquet ---------------------------------------------
@@ -205,6 +243,54 @@ def test_number_cells_parse_as_python_float(text):
         assert bad[0] and np.isnan(x[0])
     else:
         assert not bad[0] and x[0] == expected
+
+
+@pytest.mark.parametrize("large", [False, True])
+def test_byte_scans_of_sliced_text(large):
+    """The byte scans behind ``as_ids`` and ``encode`` read a sliced array's own cells only."""
+    import pyarrow as pa
+
+    cells = ["1.0", "A", "", "B", "2.50", "", "", "C"]
+    text = pa.array(cells, type=pa.large_string() if large else pa.string())
+    for start in range(len(cells)):
+        for stop in range(start, len(cells) + 1):
+            part = text[start:stop]
+            want = cells[start:stop]
+            assert _cells.text_bytes(part) == sum(len(c) for c in want)
+            assert _cells._has_byte(part, ord(".")) == any("." in c for c in want)
+            assert _cells.as_ids(part).to_pylist() == [_cells.id_text(c) for c in want]
+            if want:
+                codes, values = _cells.encode(part)
+                assert [values[c] for c in codes] == want
+
+
+def _read_rows(path, queue):
+    queue.put(len(tio.read_measurements(path)))
+
+
+def test_parallel_conversions_same_table_and_safe_after_fork(tmp_path, monkeypatch):
+    """The column conversions on the thread pool give the serial table; a forked child (which
+    has none of the parent's pool threads) makes its own pool instead of waiting forever."""
+    import multiprocessing
+
+    path = tmp_path / "m.csv"
+    path.write_text(HEADER + "".join(r + "\n" for r in GOOD_ROWS) * 50)
+    monkeypatch.setattr(tio, "_PARALLEL_ROWS", 10**9)
+    serial = tio.read_measurements(path)
+    monkeypatch.setattr(tio, "_PARALLEL_ROWS", 1)
+    pd.testing.assert_frame_equal(tio.read_measurements(path), serial)
+    assert tio._POOL and tio._POOL[0] == os.getpid()
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_read_rows, args=(path, queue))
+    child.start()
+    child.join(60)
+    if child.is_alive():  # stuck on the parent's pool: do not leave it behind
+        child.kill()
+        child.join()
+    assert child.exitcode == 0 and queue.get(timeout=10) == len(serial)
 
 
 def test_nearest_station_exact_with_ties():

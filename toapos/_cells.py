@@ -5,6 +5,7 @@ Private helpers of :mod:`toapos.io`.  A *column of cells* is one of
 * a pyarrow text array (``string``/``large_string``): every CSV column, Parquet and in-memory
   text;
 * a pyarrow boolean array (Parquet or in-memory booleans, nulls allowed);
+* a pyarrow float64 array (a CSV number column parsed by the reader; null = empty cell);
 * a NumPy numeric array (Parquet or in-memory numbers; NaN = null for floats);
 * a NumPy object array (in-memory cells of mixed Python types: the rare, slow, exact path).
 
@@ -43,6 +44,24 @@ def is_text(cells) -> bool:
     return isinstance(cells, (pa.Array, pa.ChunkedArray)) and (
         pa.types.is_string(cells.type) or pa.types.is_large_string(cells.type)
         or pa.types.is_string_view(cells.type))
+
+
+def is_float(cells) -> bool:
+    """A pyarrow float64 column (CSV numbers parsed by the reader; null = empty cell)."""
+    return isinstance(cells, pa.Array) and pa.types.is_float64(cells.type)
+
+
+def all_finite(cells: pa.Array) -> bool:
+    """Whether every non-null value of a pyarrow float column is finite."""
+    x = cells.to_numpy(zero_copy_only=False)
+    return bool(np.isfinite(x).sum() == len(cells) - cells.null_count)
+
+
+def empty(cells) -> np.ndarray:
+    """Empty cells of a stored column (text ``""``, a null number)."""
+    if is_float(cells):
+        return to_numpy(pc.is_null(cells)) if cells.null_count else np.zeros(len(cells), bool)
+    return equal(cells, "")
 
 
 def is_bool(cells) -> bool:
@@ -165,8 +184,38 @@ def text_cells(cells) -> pa.Array:
     return trimmed(cells)
 
 
+def text_bytes(text: pa.Array) -> int | None:
+    """Bytes of all the cells of a string array (from its offsets; None for other arrays)."""
+    if not (pa.types.is_string(text.type) or pa.types.is_large_string(text.type)) or \
+            not isinstance(text, pa.Array):
+        return None
+    if len(text) == 0:
+        return 0
+    width = np.int64 if pa.types.is_large_string(text.type) else np.int32
+    offsets = np.frombuffer(text.buffers()[1], dtype=width, count=len(text) + 1,
+                            offset=text.offset * np.dtype(width).itemsize)
+    return int(offsets[-1] - offsets[0])
+
+
+def _has_byte(text: pa.Array, byte: int) -> bool:
+    """Whether the cells' bytes may hold ``byte`` (True unless the data buffer shows it does
+    not: a scan of the bytes, without a per-cell call)."""
+    size = text_bytes(text)
+    if size is None:
+        return True
+    if size == 0:
+        return False
+    width = np.int64 if pa.types.is_large_string(text.type) else np.int32
+    start = int(np.frombuffer(text.buffers()[1], dtype=width, count=1,
+                              offset=text.offset * np.dtype(width).itemsize)[0])
+    data = np.frombuffer(text.buffers()[2], dtype=np.uint8, count=size, offset=start)
+    return bool((data == byte).any())
+
+
 def encode(text: pa.Array) -> tuple[np.ndarray, list[str]]:
     """``(codes, values)``: ``text == values[codes]`` for a text column without nulls."""
+    if len(text) and text.null_count == 0 and text_bytes(text) == 0:  # every cell empty
+        return np.zeros(len(text), dtype=np.int64), [""]
     encoded = pc.dictionary_encode(text)
     return (encoded.indices.to_numpy(zero_copy_only=False).astype(np.int64),
             encoded.dictionary.to_pylist())
@@ -190,7 +239,7 @@ def as_text(cells) -> pa.Array:
 def as_ids(cells) -> pa.Array:
     """Cells as ids: trimmed text; an integer-valued decimal like ``1.0`` reads as ``1``."""
     text = as_text(cells)
-    if not pc.any(pc.match_substring(text, ".")).as_py():
+    if not _has_byte(text, 0x2E) or not pc.any(pc.match_substring(text, ".")).as_py():
         return text  # no decimal point anywhere: nothing to rewrite
     ascii_only = pc.all(pc.string_is_ascii(text)).as_py()
     if ascii_only is not False:  # on ASCII, RE2's [0-9] is Python's \d
@@ -223,6 +272,12 @@ def as_numbers(cells) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if is_bool(cells):
         missing = to_numpy(pc.is_null(cells))
         return np.full(len(cells), np.nan), missing, ~missing
+    if is_float(cells):
+        x = cells.to_numpy(zero_copy_only=False)  # nulls as NaN
+        if not cells.null_count:
+            return x, np.zeros(len(x), dtype=bool), ~np.isfinite(x)
+        missing = to_numpy(pc.is_null(cells))
+        return x, missing, ~missing & ~np.isfinite(x)
     if is_text(cells):
         t = cells  # stored trimmed
         n = len(t)

@@ -12,11 +12,13 @@ from __future__ import annotations
 import codecs
 import contextlib
 import csv
+import dataclasses
 import glob
 import json
 import math
 import os
 import re
+import stat
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -118,6 +120,33 @@ def _output_mode(target: Path) -> int:
     return 0o666 & ~umask
 
 
+def _hold(target: Path) -> int | None:
+    """An open descriptor of the file ``target`` (on POSIX), so that replacing it does not free
+    its blocks inside ``os.replace`` (tens of ms for a file of 100 MB); None if there is none."""
+    if os.name != "posix":
+        return None
+    try:  # (non-blocking: a FIFO there must not wait for a writer)
+        fd = os.open(target, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0))
+    except OSError:
+        return None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        return None
+    return fd
+
+
+def _release(fd: int | None):
+    """Close ``fd`` of a replaced output on a thread (returned; None without ``fd``): the file
+    system frees the old file's blocks there, while the caller goes on."""
+    if fd is None:
+        return None
+    import threading
+
+    thread = threading.Thread(target=os.close, args=(fd,), daemon=True)
+    thread.start()
+    return thread
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it over ``path`` only on success.
@@ -142,11 +171,14 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     try:
         yield tmp_path
         os.chmod(tmp_path, _output_mode(target))
+        old = _hold(target)
         try:
             os.replace(tmp_path, target)
         except OSError as err:
             raise InputError(f"cannot write the output here ({err.strerror or err})",
                              path=target) from None
+        finally:
+            _release(old)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
@@ -193,7 +225,12 @@ def write_table(path: str | os.PathLike, frame) -> Path:
             if isinstance(frame, pd.DataFrame):  # what to_parquet(index=False) does, minus pandas
                 import pyarrow.parquet as pq
 
-                pq.write_table(pa.Table.from_pandas(frame, preserve_index=False), tmp)
+                table = pa.Table.from_pandas(frame, preserve_index=False)
+                # dictionary pages for the text, flag and integer columns only: a float column of
+                # measurements rarely repeats, and trying (then dropping) a dictionary for it
+                # costs a quarter of the write (the same table reads back)
+                pq.write_table(table, tmp, use_dictionary=[
+                    f.name for f in table.schema if not pa.types.is_floating(f.type)])
             else:
                 frame.to_parquet(tmp, index=False)
         elif not (isinstance(frame, pd.DataFrame) and _write_csv_arrow(frame, tmp)):
@@ -316,6 +353,8 @@ def _csv_cells(column: pd.Series) -> pa.Array | None:
 #: Rows per block of the CSV writer: blocks are formatted on a thread pool while the blocks
 #: before them are written, so formatting and writing overlap.
 _CSV_BLOCK_ROWS = 1 << 17
+#: Rows pyarrow's writer lays out at a time (its default, 1,024, costs ~15 % more).
+_CSV_BATCH_ROWS = 1 << 13
 
 
 def _csv_block(frame: pd.DataFrame, start: int, stop: int) -> pa.Table | None:
@@ -345,7 +384,8 @@ def _write_csv_arrow(frame: pd.DataFrame, path: Path) -> bool:
 
     buffer = StringIO()
     csv.writer(buffer, lineterminator="\n").writerow([str(c) for c in frame.columns])
-    options = pv.WriteOptions(include_header=False, quoting_style="none")
+    options = pv.WriteOptions(include_header=False, quoting_style="none",
+                              batch_size=_CSV_BATCH_ROWS)
     n = len(frame)
     # pyarrow and NumPy free the GIL: blocks are formatted on every core, written in order
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool, open(path, "wb") as f:
@@ -393,6 +433,9 @@ STATION_COLUMNS = ("station", "x_m", "y_m", "site", "azimuth_deg", "height_m")
 
 _MEAS_REQUIRED = ("time_s", "kind", "station", "value")
 _ST_REQUIRED = ("station", "x_m", "y_m")
+#: Columns of the field-log tables that are only ever read as numbers (parsed by the CSV reader).
+_MEAS_NUMBERS = frozenset({"time_s", "value", "snr_db", "true_x_m", "true_y_m"})
+_ST_NUMBERS = frozenset({"x_m", "y_m", "azimuth_deg", "height_m"})
 #: Accepted ``unit`` cells (lower-cased) per kind; empty = the kind's default (m, rad, dBm).
 #: Times convert as ``s``: ``value * c`` and ``ns``: ``value * c / 1e9`` (whole nanoseconds then
 #: convert with a single rounding).
@@ -440,6 +483,9 @@ class _Table:
     cells: dict[str, Any]
     rows: np.ndarray
     files: np.ndarray | None = None
+    #: For a table whose number columns were parsed by the CSV reader (typed): reads the file
+    #: again with every cell as text, for the exact message of a problem (see :func:`_checked`).
+    reopen: Any = None
 
     def position(self, column: str) -> int:
         return self.names.index(column) if column in self.names else len(self.names)
@@ -487,10 +533,13 @@ def table_files(path: str | os.PathLike) -> list[str] | None:
     return None
 
 
-def _open_table(path: str | os.PathLike, fold_case: bool = True) -> _Table:
+def _open_table(path: str | os.PathLike, fold_case: bool = True,
+                numeric: frozenset[str] = frozenset()) -> _Table:
     """Read a CSV or Parquet file into raw cells, or raise a one-line :class:`InputError`.
 
-    Column names are trimmed and, with ``fold_case`` (field logs), lower-cased.
+    Column names are trimmed and, with ``fold_case`` (field logs), lower-cased.  ``numeric``
+    names columns that are only ever read as numbers: a well-formed CSV has them parsed by the
+    C reader itself (see :func:`_parse_csv_arrow`).
     """
     shown = str(path)
     p = Path(path)
@@ -505,18 +554,31 @@ def _open_table(path: str | os.PathLike, fold_case: bool = True) -> _Table:
     if not p.exists():
         raise InputError("no such file", path=shown)
     try:
-        data = p.read_bytes()
+        data = _file_bytes(p) if ext == ".csv" else p.read_bytes()
     except IsADirectoryError:
         raise InputError("is a directory; expected a .csv or .parquet file", path=shown) from None
     except OSError as err:
         raise InputError(f"cannot read the file ({err.strerror or err})", path=shown) from None
     if not data[:65536].removeprefix(codecs.BOM_UTF8).strip() and (
-            len(data) <= 65536 or not data.removeprefix(codecs.BOM_UTF8).strip()):
+            len(data) <= 65536 or not bytes(data).removeprefix(codecs.BOM_UTF8).strip()):
         raise InputError("the file is empty; expected a header row naming the columns", path=shown,
                          row=1)
     if ext == ".csv":
-        return _parse_csv(shown, data, fold_case)
+        return _parse_csv(shown, data, fold_case, numeric)
     return _parse_parquet(shown, data, fold_case)
+
+
+def _file_bytes(path: Path):
+    """The bytes of a file: mapped into memory (read-only, no copy: the C reader parses the page
+    cache itself), or read when it cannot be mapped (an empty file, a pipe).  Indexing,
+    ``find`` and the buffer protocol work alike on both."""
+    import mmap
+
+    with open(path, "rb") as f:
+        try:
+            return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except (OSError, ValueError):
+            return f.read()
 
 
 def _decode(shown: str, data: bytes) -> str:
@@ -541,9 +603,10 @@ def _delimiter(first: str) -> str:
     return max(",;\t", key=first.count) if any(d in first for d in ",;\t") else ","
 
 
-def _parse_csv(shown: str, data: bytes, fold_case: bool = True) -> _Table:
+def _parse_csv(shown: str, data: bytes, fold_case: bool = True,
+               numeric: frozenset[str] = frozenset()) -> _Table:
     """Parse CSV bytes: pyarrow for well-formed files, the exact Python parser otherwise."""
-    table = _parse_csv_arrow(shown, data, fold_case)
+    table = _parse_csv_arrow(shown, data, fold_case, numeric)
     return table if table is not None else _parse_csv_python(shown, data, fold_case)
 
 
@@ -552,7 +615,18 @@ _NOT_NEWLINE = re.compile(rb"[^\r\n]")
 _CSV_FIELD_LIMIT = csv.field_size_limit()
 
 
-def _parse_csv_arrow(shown: str, data: bytes, fold_case: bool = True) -> _Table | None:
+def _short_lines(body: bytes, start: int, limit: int) -> bool:
+    """Whether no line of ``body[start:]`` is longer than ``limit`` bytes (a sufficient test:
+    every aligned window of ``(limit + 2) // 2`` bytes holds a line break, so no run of
+    ``limit + 1`` bytes without one fits between two of them)."""
+    width = (limit + 2) // 2
+    end = len(body)
+    return all(body.find(b"\n", at, at + width) >= 0 or body.find(b"\r", at, at + width) >= 0
+               for at in range(start, end - width + 1, width))
+
+
+def _parse_csv_arrow(shown: str, data: bytes, fold_case: bool = True,
+                     numeric: frozenset[str] = frozenset()) -> _Table | None:
     """Parse a well-formed CSV in C (pyarrow); ``None`` when the file needs the Python parser.
 
     Well-formed: UTF-8 (or UTF-16 with BOM), the header alone on the first line, the same number
@@ -560,20 +634,28 @@ def _parse_csv_arrow(shown: str, data: bytes, fold_case: bool = True) -> _Table 
     and all-empty rows are skipped but counted, as :func:`_parse_csv_python` counts them; anything
     else (ragged rows, bad bytes, a blank first line) goes to the Python parser, which produces
     the same table and every one-line message.
+
+    The columns named in ``numeric`` are parsed as float64 by the reader (on its threads, no
+    text kept; an empty cell is null) when every cell of them is a finite number in the syntax
+    pyarrow and Python's ``float`` read alike (the same parser as ``pc.cast``, see
+    :mod:`toapos._cells`): the values are those of the text route.  Any other cell there (text,
+    ``nan``, spaces only, ...) and the file is read as text.  Such a table carries ``reopen``: a
+    problem found later is reported from the text cells (:func:`_checked`).
     """
     import pyarrow.csv as pv
 
-    if data.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
+    if data[:2] in (codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE):
         try:
-            data = data.decode("utf-16").encode("utf-8")
+            data = bytes(data).decode("utf-16").encode("utf-8")
         except UnicodeDecodeError:
             return None
-    body = data.removeprefix(codecs.BOM_UTF8)
-    if b"\x00" in body:
+    # ``data`` may be a memory map: positions count from its start, the BOM skipped
+    skip = len(codecs.BOM_UTF8) if data[:3] == codecs.BOM_UTF8 else 0
+    if data.find(b"\x00", skip) >= 0:
         return None
-    end = body.find(b"\n")
+    end = data.find(b"\n", skip)
     try:
-        first_line = (body if end < 0 else body[:end]).decode("utf-8")
+        first_line = (data[skip:] if end < 0 else data[skip:end]).decode("utf-8")
     except UnicodeDecodeError:
         return None
     pieces = first_line.splitlines()
@@ -589,35 +671,63 @@ def _parse_csv_arrow(shown: str, data: bytes, fold_case: bool = True) -> _Table 
         return None
     width = len(header)
     internal = [f"c{j}" for j in range(width)]
-    start = len(body) if end < 0 else end + 1
-    if _NOT_NEWLINE.search(body, start):
-        try:
-            parsed = pv.read_csv(
-                pa.BufferReader(pa.py_buffer(body).slice(start)),
+    start = len(data) if end < 0 else end + 1
+    names = [_norm_name(h, fold_case) for h in header]
+    typed = {j for j, name in enumerate(names) if name and name in numeric}
+    if typed and not _short_lines(data, start, _CSV_FIELD_LIMIT):
+        typed = set()  # a line as long as the csv field limit: the text route checks its cells
+    columns = None
+    if _NOT_NEWLINE.search(data, start):
+        source = pa.py_buffer(data).slice(start)
+        quoted = data.find(b'"', start) >= 0
+
+        def read(typed: set[int]) -> pa.Table:
+            return pv.read_csv(
+                pa.BufferReader(source),
                 read_options=pv.ReadOptions(column_names=internal),
                 parse_options=pv.ParseOptions(delimiter=delimiter, ignore_empty_lines=False,
-                                              newlines_in_values=body.find(b'"', start) >= 0),
+                                              newlines_in_values=quoted),
                 convert_options=pv.ConvertOptions(
-                    column_types=dict.fromkeys(internal, pa.string()), strings_can_be_null=False,
+                    column_types={c: pa.float64() if j in typed else pa.string()
+                                  for j, c in enumerate(internal)},
+                    null_values=[""], strings_can_be_null=False,
                     quoted_strings_can_be_null=False),
             )
-        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowKeyError):
-            return None  # ragged rows, invalid UTF-8, ...: the Python parser says exactly what
-        columns = [_cells.text_cells(parsed.column(j)) for j in range(width)]
+
+        if typed:
+            with contextlib.suppress(pa.ArrowInvalid, pa.ArrowNotImplementedError,
+                                     pa.ArrowKeyError):
+                parsed = read(typed)
+                columns = [parsed.column(j).combine_chunks() if j in typed
+                           else _cells.text_cells(parsed.column(j)) for j in range(width)]
+                if not all(_cells.all_finite(columns[j]) for j in typed):
+                    columns = None  # nan, inf, 1e999: the text route names the cell as written
+        if columns is None:
+            typed = set()
+            try:
+                parsed = read(typed)
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowKeyError):
+                return None  # ragged rows, invalid UTF-8, ...: the Python parser says exactly what
+            columns = [_cells.text_cells(parsed.column(j)) for j in range(width)]
     else:
+        typed = set()
         columns = [pa.array([], type=pa.string()) for _ in range(width)]
-    if any(_cells.longer_than(c, _CSV_FIELD_LIMIT) for c in columns):
+    if any(_cells.longer_than(c, _CSV_FIELD_LIMIT) for j, c in enumerate(columns)
+           if j not in typed):
         return None
     rows = np.arange(2, len(columns[0]) + 2, dtype=np.int64)
-    blank = _cells.equal(columns[0], "")
+    blank = _cells.empty(columns[0])
     if blank.any():
         for c in columns[1:]:
-            blank &= _cells.equal(c, "")
+            blank &= _cells.empty(c)
         if blank.any():
             keep = pa.array(~blank)
             columns = [c.filter(keep) for c in columns]
             rows = rows[~blank]
-    return _named_cells(shown, header, columns, rows, 1, fold_case)
+    table = _named_cells(shown, header, columns, rows, 1, fold_case)
+    if not typed:
+        return table
+    return dataclasses.replace(table, reopen=lambda: _parse_csv(shown, data, fold_case))
 
 
 def _named_cells(shown: str, header: list[str], columns: list, rows: np.ndarray,
@@ -636,7 +746,7 @@ def _named_cells(shown: str, header: list[str], columns: list, rows: np.ndarray,
 
 def _parse_csv_python(shown: str, data: bytes, fold_case: bool = True) -> _Table:
     """Parse CSV text record by record with Python's csv module (any file; exact messages)."""
-    text = _decode(shown, data)
+    text = _decode(shown, bytes(data))
     first = next((line for line in text.splitlines() if line.strip()), "")
     delimiter = _delimiter(first)
     reader = csv.reader(StringIO(text, newline=""), delimiter=delimiter)
@@ -801,13 +911,17 @@ def _require(table: _Table, required: tuple[str, ...], what: str) -> None:
                          path=table.path, row=table.header_row + 1)
 
 
-def _numbers(table: _Table, problems: _Problems, column: str, *, required: bool):
-    """Finite floats of ``column`` (NaN where optional and empty); records violations."""
+def _numbers(table: _Table, problems: _Problems, column: str, *, required: bool,
+             parsed=None):
+    """Finite floats of ``column`` (NaN where optional and empty); records violations.
+
+    ``parsed``: ``_cells.as_numbers`` of the column, if already computed.
+    """
     n = len(table.rows)
     if column not in table.cells:
         return np.full(n, np.nan), np.ones(n, dtype=bool)
     cells = table.cells[column]
-    x, missing, bad = _cells.as_numbers(cells)
+    x, missing, bad = parsed if parsed is not None else _cells.as_numbers(cells)
 
     def message(i: int) -> str:
         found = _cells.found(cells, i)
@@ -838,20 +952,74 @@ def _file_column(files: np.ndarray) -> pd.Categorical:
     return pd.Categorical(files)
 
 
-def _codes(table: _Table, column: str, lookup=None) -> tuple[np.ndarray, list[str]]:
+def _codes(table: _Table, column: str, lookup=None,
+           common: tuple[str, ...] = ()) -> tuple[np.ndarray, list[str]]:
     """``(code per row, lower-cased distinct texts)`` of a low-cardinality text column.
 
     The code is the index of the row's distinct text, or ``lookup(text)`` of it (Python semantics,
-    once per distinct value).  An absent column reads as empty cells.
+    once per distinct value).  An absent column reads as empty cells.  ``common``: the cells a
+    column usually holds (exact texts); when every cell is one of them, they are looked up in
+    that short list instead of hashing the column's distinct values (the same codes).
     """
+    cells = table.cells.get(column)
+    if common and _cells.is_text(cells):
+        at = pc.index_in(cells, value_set=pa.array(common, type=pa.string()))
+        if at.null_count == 0:
+            codes = at.to_numpy(zero_copy_only=False).astype(np.int64)
+            values = [v.lower() for v in common]
+            if lookup is None:
+                return codes, values
+            return np.asarray([lookup(v) for v in values], dtype=np.int64)[codes], values
     if column not in table.cells:
         codes, values = np.zeros(len(table.rows), dtype=np.int64), [""]
+    elif _cells.is_bool(table.cells[column]):  # as_text's "false", "true", "" without the text
+        flags = table.cells[column]
+        codes = np.where(_cells.to_numpy(pc.is_null(flags)), 2,
+                         flags.fill_null(False).to_numpy(zero_copy_only=False).astype(np.int64))
+        values = ["false", "true", ""]
     else:
         codes, values = _cells.encode(_cells.as_text(table.cells[column]))
         values = [v.lower() for v in values]
     if lookup is None or not values:
         return codes, values
     return np.asarray([lookup(v) for v in values], dtype=np.int64)[codes], values
+
+
+#: Tables of at least this many rows have their columns converted on several threads.
+_PARALLEL_ROWS = 50_000
+_POOL: list = []
+
+
+def _in_parallel(tasks: dict[str, Any], rows: int) -> dict[str, Any]:
+    """``{name: fn()}`` of independent column conversions, on a thread pool for large tables.
+
+    They are pyarrow and NumPy kernels that release the GIL, so the cores share them; the
+    results are the same as one after the other.
+    """
+    if rows < _PARALLEL_ROWS or (os.cpu_count() or 1) < 2:
+        return {name: fn() for name, fn in tasks.items()}
+    if not _POOL or _POOL[0] != os.getpid():  # (a forked child has none of the pool's threads)
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL[:] = [os.getpid(), ThreadPoolExecutor(max_workers=os.cpu_count() or 1,
+                                                    thread_name_prefix="toapos-io")]
+    futures = {name: _POOL[1].submit(fn) for name, fn in tasks.items()}
+    return {name: f.result() for name, f in futures.items()}
+
+
+#: ``los`` cells as files usually spell them (pandas writes True/False).
+_LOS_COMMON = tuple(dict.fromkeys(
+    ["", *sorted(_LOS_TRUE | _LOS_FALSE)]
+    + [f(v) for f in (str.title, str.upper) for v in sorted(_LOS_TRUE | _LOS_FALSE)]))
+
+
+def _los_code(t: str) -> int:
+    """A lower-cased ``los`` cell: 1 true, 0 false, -1 empty (unknown), -2 not a flag."""
+    return 1 if t in _LOS_TRUE else 0 if t in _LOS_FALSE else -1 if not t else -2
+
+
+def _kind_code(t: str) -> int:
+    return KINDS.index(t) if t in KINDS else -1
 
 
 def _measurements(table: _Table) -> pd.DataFrame:
@@ -862,19 +1030,30 @@ def _measurements(table: _Table) -> pd.DataFrame:
         raise InputError(f"{given} is given but {absent} is missing; expected both truth columns "
                          "or neither", path=table.path, row=table.header_row, column=absent)
     item, equal = _cells.item, _cells.equal
+    cells = table.cells
+    tasks = {c: (lambda c=c: _cells.as_numbers(cells[c])) for c in _MEAS_NUMBERS if c in cells}
+    tasks.update({
+        "kind": lambda: _codes(table, "kind", _kind_code, KINDS),
+        "station": lambda: _texts(table, "station", ids=True),
+        "ref_station": lambda: _texts(table, "ref_station", ids=True),
+        "unit": lambda: _codes(table, "unit"),
+        "ue": lambda: _texts(table, "ue", ids=True),
+        "los": lambda: _codes(table, "los", _los_code, _LOS_COMMON),
+    })
+    done = _in_parallel(tasks, len(table.rows))
     problems = _Problems(table)
-    time_s, _ = _numbers(table, problems, "time_s", required=True)
+    time_s, _ = _numbers(table, problems, "time_s", required=True, parsed=done.get("time_s"))
 
     raw_kind = table.cells["kind"]
-    kind, _ = _codes(table, "kind", lambda t: KINDS.index(t) if t in KINDS else -1)
+    kind, _ = done["kind"]
     known = kind >= 0
     problems.add(~known, "kind", lambda i: "expected one of toa, tof, tdoa, aoa, rss, found "
                  + _cells.found(raw_kind, i))
 
-    station = _texts(table, "station", ids=True)
+    station = done["station"]
     problems.add(equal(station, ""), "station", "expected a station id, found an empty cell")
 
-    ref = _texts(table, "ref_station", ids=True)
+    ref = done["ref_station"]
     tdoa = kind == KINDS.index("tdoa")
     no_ref = equal(ref, "")
     if "ref_station" in table.cells:
@@ -891,8 +1070,8 @@ def _measurements(table: _Table) -> pd.DataFrame:
                      lambda i: f"ref_station is only for tdoa rows; expected an empty cell on "
                      f"{_a(KINDS[kind[i]])} row, found {_q(item(ref, i))}")
 
-    value, _ = _numbers(table, problems, "value", required=True)
-    unit, units = _codes(table, "unit")
+    value, _ = _numbers(table, problems, "value", required=True, parsed=done.get("value"))
+    unit, units = done["unit"]
     unit_text = np.asarray(units, dtype=object)
     if "unit" in table.cells:
         # accepted[k, u]: unit u is allowed on kind k
@@ -914,19 +1093,19 @@ def _measurements(table: _Table) -> pd.DataFrame:
     problems.add(np.isinf(value), "value", lambda i: "expected a time whose range in metres is "
                  f"finite, found {_cells.found(table.cells['value'], i)} {unit_text[unit[i]]}")
 
-    ue = _texts(table, "ue", ids=True)
+    ue = done["ue"]
     ue = pc.if_else(pc.equal(ue, ""), "0", ue)
-    snr_db, _ = _numbers(table, problems, "snr_db", required=False)
-    true_x, miss_x = _numbers(table, problems, "true_x_m", required=False)
-    true_y, miss_y = _numbers(table, problems, "true_y_m", required=False)
+    snr_db, _ = _numbers(table, problems, "snr_db", required=False, parsed=done.get("snr_db"))
+    true_x, miss_x = _numbers(table, problems, "true_x_m", required=False,
+                              parsed=done.get("true_x_m"))
+    true_y, miss_y = _numbers(table, problems, "true_y_m", required=False,
+                              parsed=done.get("true_y_m"))
     problems.add(miss_x & ~miss_y, "true_x_m", "true_x_m is empty but true_y_m is given; expected "
                  "both truth coordinates or neither")
     problems.add(miss_y & ~miss_x, "true_y_m", "true_y_m is empty but true_x_m is given; expected "
                  "both truth coordinates or neither")
 
-    # los: 1 true, 0 false, -1 empty (unknown), -2 not a flag
-    los, _ = _codes(table, "los", lambda t: 1 if t in _LOS_TRUE else 0 if t in _LOS_FALSE
-                    else -1 if not t else -2)
+    los, _ = done["los"]  # 1 true, 0 false, -1 empty (unknown), -2 not a flag
     if "los" in table.cells:
         raw_los = table.cells["los"]
         problems.add(los == -2, "los", lambda i: "expected true/false (or 1/0, yes/no, los/nlos) "
@@ -988,14 +1167,26 @@ def _repeats(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (first != np.arange(len(ids))) & (ids != ""), first
 
 
-def _gather(path: str | os.PathLike, files: list[str], parse) -> pd.DataFrame:
+def _checked(table: _Table, parse):
+    """``parse(table)``; for a table with typed number columns, a problem is reported from the
+    file read again as text, so every message shows the cells as they are written."""
+    try:
+        return parse(table)
+    except InputError:
+        if table.reopen is None:
+            raise
+        return parse(table.reopen())
+
+
+def _gather(path: str | os.PathLike, files: list[str], parse,
+            numeric: frozenset[str] = frozenset()) -> pd.DataFrame:
     """Validate every file of a directory/glob table with ``parse`` and stack them in order.
 
     Every file must have the same columns as the first (names after trimming and lower-casing).
     """
     frames, first = [], None
     for f in files:
-        table = _open_table(f)
+        table = _open_table(f, numeric=numeric)
         if first is None:
             first = table
         elif set(table.names) != set(first.names):
@@ -1007,7 +1198,7 @@ def _gather(path: str | os.PathLike, files: list[str], parse) -> pd.DataFrame:
             raise InputError(f"the columns differ from those of {first.path} ({diff}); expected "
                              f"every file of {path} to have the same columns", path=f,
                              row=table.header_row)
-        frame = parse(table)
+        frame = _checked(table, parse)
         frame["file"] = f
         frames.append(frame)
     out = pd.concat(frames, ignore_index=True)
@@ -1034,8 +1225,8 @@ def read_measurements(path: str | os.PathLike) -> pd.DataFrame:
     """
     files = table_files(path)
     if files is None:
-        return _measurements(_open_table(path))
-    return _gather(path, files, _measurements)
+        return _checked(_open_table(path, numeric=_MEAS_NUMBERS), _measurements)
+    return _gather(path, files, _measurements, _MEAS_NUMBERS)
 
 
 def read_stations(path: str | os.PathLike) -> pd.DataFrame:
@@ -1050,14 +1241,15 @@ def read_stations(path: str | os.PathLike) -> pd.DataFrame:
     """
     files = table_files(path)
     if files is None:
-        return _stations(_open_table(path))
+        return _checked(_open_table(path, numeric=_ST_NUMBERS), _stations)
     rows: list[np.ndarray] = []
 
     def parse(table: _Table) -> pd.DataFrame:
+        frame = _stations(table)
         rows.append(table.rows)
-        return _stations(table)
+        return frame
 
-    stations = _gather(path, files, parse)
+    stations = _gather(path, files, parse, _ST_NUMBERS)
     ids = stations["station"].to_numpy(dtype=object)
     duplicate, first = _repeats(ids)
     if duplicate.any():
@@ -1187,13 +1379,22 @@ def _nearest_station(px: np.ndarray, py: np.ndarray, sx: np.ndarray, sy: np.ndar
 def _epochs(m: pd.DataFrame) -> np.ndarray:
     """Epoch number of each row: ``(ue, time_s)`` groups numbered by first appearance.
 
-    ``m.groupby(["ue", "time_s"], sort=False).ngroup()``, from two hash factorisations.
+    ``m.groupby(["ue", "time_s"], sort=False).ngroup()``.  A log lists an epoch's rows together,
+    so the keys are hashed once per run of equal ``(ue, time_s)`` (the first row of each run),
+    not once per row; the numbering is the same (the runs' first-appearance order is the rows').
     """
-    ue, _ = pd.factorize(m["ue"], use_na_sentinel=True)
-    t, times = pd.factorize(m["time_s"].to_numpy(), use_na_sentinel=True)
-    if (ue < 0).any() or (t < 0).any():  # a missing key: groupby's rules
+    n = len(m)
+    t = m["time_s"].to_numpy(dtype=np.float64)
+    if n == 0 or np.isnan(t).any() or m["ue"].isna().any():  # a missing key: groupby's rules
         return m.groupby(["ue", "time_s"], sort=False).ngroup().to_numpy()
-    return pd.factorize(ue.astype(np.int64) * max(len(times), 1) + t)[0]
+    ue = _text_array(m["ue"])
+    change = t[1:] != t[:-1]  # as factorize compares them (0.0 == -0.0)
+    change |= _cells.to_numpy(pc.not_equal(ue.slice(1), ue.slice(0, n - 1)))
+    starts = np.concatenate([[0], np.flatnonzero(change) + 1])
+    ue_code, _ = pd.factorize(ue.take(pa.array(starts)).to_numpy(zero_copy_only=False))
+    t_code, times = pd.factorize(t[starts])
+    run_epoch = pd.factorize(ue_code.astype(np.int64) * max(len(times), 1) + t_code)[0]
+    return np.repeat(run_epoch, np.diff(np.append(starts, n)))
 
 
 def _serving_stations(m: pd.DataFrame, stations: pd.DataFrame, codes: dict[str, np.ndarray],
@@ -1335,7 +1536,7 @@ def errors_from_log(log: FieldLog) -> pd.DataFrame:
 
     serving = _serving_stations(m, log.stations, {"station": sid, "ref_station": ref_code}, path,
                                 kind=kind)
-    role = pa.array(["neighbour", "serving"]).take(pa.array((sid == serving).astype(np.int8)))
+    role = pc.if_else(pa.array(sid == serving), "serving", "neighbour")
     out = m.rename(columns={"row": "source_row", "file": "source_file"})
     out["role"] = _cells.str_series(role)
     out["true_value"] = true_value
