@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import codecs
 import csv
 import io
 import math
@@ -368,35 +367,10 @@ def test_unreadable_file(tmp_path, monkeypatch):
     def denied(self):
         raise PermissionError(13, "Permission denied")
 
-    import toapos.io as tio
-
-    # chmod 0 does not stop root: the reads fail instead (CSV is mapped, Parquet read)
-    monkeypatch.setattr(tio, "_file_bytes", lambda p: denied(p))
-    monkeypatch.setattr(Path, "read_bytes", denied)
+    monkeypatch.setattr(Path, "read_bytes", denied)  # chmod 0 does not stop root
     with pytest.raises(InputError) as info:
         read_measurements(path)
     assert str(info.value) == f"{path}: cannot read the file (Permission denied)"
-    parquet = tmp_path / "m.parquet"
-    parquet.write_bytes(b"PAR1")
-    with pytest.raises(InputError) as info:
-        read_measurements(parquet)
-    assert str(info.value) == f"{parquet}: cannot read the file (Permission denied)"
-
-
-def test_csv_read_through_a_memory_map_or_bytes(tmp_path):
-    """A CSV is parsed from a memory map of the file, or from its bytes where it cannot be
-    mapped: the same table either way."""
-    import toapos.io as tio
-
-    path = tmp_path / "m.csv"
-    path.write_bytes(codecs.BOM_UTF8 + (HEADER + "".join(r + "\n" for r in GOOD_ROWS)).encode())
-    mapped = tio._file_bytes(path)
-    assert not isinstance(mapped, bytes) and mapped[:3] == codecs.BOM_UTF8
-    pd.testing.assert_frame_equal(tio._measurements(tio._parse_csv(str(path), mapped)),
-                                  tio._measurements(tio._parse_csv(str(path), path.read_bytes())))
-    empty = tmp_path / "e.csv"
-    empty.write_bytes(b"")
-    assert tio._file_bytes(empty) == b""
 
 
 def test_parquet_rows_are_counted_like_csv(tmp_path):

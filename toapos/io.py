@@ -554,31 +554,18 @@ def _open_table(path: str | os.PathLike, fold_case: bool = True,
     if not p.exists():
         raise InputError("no such file", path=shown)
     try:
-        data = _file_bytes(p) if ext == ".csv" else p.read_bytes()
+        data = p.read_bytes()
     except IsADirectoryError:
         raise InputError("is a directory; expected a .csv or .parquet file", path=shown) from None
     except OSError as err:
         raise InputError(f"cannot read the file ({err.strerror or err})", path=shown) from None
     if not data[:65536].removeprefix(codecs.BOM_UTF8).strip() and (
-            len(data) <= 65536 or not bytes(data).removeprefix(codecs.BOM_UTF8).strip()):
+            len(data) <= 65536 or not data.removeprefix(codecs.BOM_UTF8).strip()):
         raise InputError("the file is empty; expected a header row naming the columns", path=shown,
                          row=1)
     if ext == ".csv":
         return _parse_csv(shown, data, fold_case, numeric)
     return _parse_parquet(shown, data, fold_case)
-
-
-def _file_bytes(path: Path):
-    """The bytes of a file: mapped into memory (read-only, no copy: the C reader parses the page
-    cache itself), or read when it cannot be mapped (an empty file, a pipe).  Indexing,
-    ``find`` and the buffer protocol work alike on both."""
-    import mmap
-
-    with open(path, "rb") as f:
-        try:
-            return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-        except (OSError, ValueError):
-            return f.read()
 
 
 def _decode(shown: str, data: bytes) -> str:
@@ -644,18 +631,17 @@ def _parse_csv_arrow(shown: str, data: bytes, fold_case: bool = True,
     """
     import pyarrow.csv as pv
 
-    if data[:2] in (codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE):
+    if data.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
         try:
-            data = bytes(data).decode("utf-16").encode("utf-8")
+            data = data.decode("utf-16").encode("utf-8")
         except UnicodeDecodeError:
             return None
-    # ``data`` may be a memory map: positions count from its start, the BOM skipped
-    skip = len(codecs.BOM_UTF8) if data[:3] == codecs.BOM_UTF8 else 0
-    if data.find(b"\x00", skip) >= 0:
+    body = data.removeprefix(codecs.BOM_UTF8)
+    if b"\x00" in body:
         return None
-    end = data.find(b"\n", skip)
+    end = body.find(b"\n")
     try:
-        first_line = (data[skip:] if end < 0 else data[skip:end]).decode("utf-8")
+        first_line = (body if end < 0 else body[:end]).decode("utf-8")
     except UnicodeDecodeError:
         return None
     pieces = first_line.splitlines()
@@ -671,22 +657,21 @@ def _parse_csv_arrow(shown: str, data: bytes, fold_case: bool = True,
         return None
     width = len(header)
     internal = [f"c{j}" for j in range(width)]
-    start = len(data) if end < 0 else end + 1
+    start = len(body) if end < 0 else end + 1
     names = [_norm_name(h, fold_case) for h in header]
     typed = {j for j, name in enumerate(names) if name and name in numeric}
-    if typed and not _short_lines(data, start, _CSV_FIELD_LIMIT):
+    if typed and not _short_lines(body, start, _CSV_FIELD_LIMIT):
         typed = set()  # a line as long as the csv field limit: the text route checks its cells
     columns = None
-    if _NOT_NEWLINE.search(data, start):
-        source = pa.py_buffer(data).slice(start)
-        quoted = data.find(b'"', start) >= 0
+    if _NOT_NEWLINE.search(body, start):
+        source = pa.py_buffer(body).slice(start)
 
         def read(typed: set[int]) -> pa.Table:
             return pv.read_csv(
                 pa.BufferReader(source),
                 read_options=pv.ReadOptions(column_names=internal),
                 parse_options=pv.ParseOptions(delimiter=delimiter, ignore_empty_lines=False,
-                                              newlines_in_values=quoted),
+                                              newlines_in_values=body.find(b'"', start) >= 0),
                 convert_options=pv.ConvertOptions(
                     column_types={c: pa.float64() if j in typed else pa.string()
                                   for j, c in enumerate(internal)},
@@ -746,7 +731,7 @@ def _named_cells(shown: str, header: list[str], columns: list, rows: np.ndarray,
 
 def _parse_csv_python(shown: str, data: bytes, fold_case: bool = True) -> _Table:
     """Parse CSV text record by record with Python's csv module (any file; exact messages)."""
-    text = _decode(shown, bytes(data))
+    text = _decode(shown, data)
     first = next((line for line in text.splitlines() if line.strip()), "")
     delimiter = _delimiter(first)
     reader = csv.reader(StringIO(text, newline=""), delimiter=delimiter)
