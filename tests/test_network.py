@@ -255,12 +255,10 @@ def test_dask_plan_gives_each_group_its_local_bucket():
         if b is not None:
             per_size.setdefault(b[0], set()).add(b[1])
     assert all(len(v) == 1 for v in per_size.values())
-    order = [t for t, _ in net._first_of_each_program(buckets)]
-    assert sorted(order) == list(range(len(buckets)))
-    firsts = order[:len({b for b in buckets if b is not None})]
-    assert len({buckets[t] for t in firsts if buckets[t] is not None}) == len(per_size)
-    # 3 programs: 2 or 3 workers compile different ones; a 4th would wait idle, so none waits
-    assert net._wait_for_first(buckets, 3) and not net._wait_for_first(buckets, 4)
+    # one compile task per program [N-80], in the order of the programs' first tasks
+    programs = net._programs(buckets)
+    assert len(programs) == len(per_size) == len(set(programs))
+    assert programs == sorted(programs, key=buckets.index)
 
 
 def test_fixed_bucket_and_batch_give_the_same_fits(cells):

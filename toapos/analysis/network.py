@@ -143,10 +143,8 @@ def _batched_records(groups: list[np.ndarray], options: dict, tick,
     from toapos.inference.batched import fit_em_groups
     from toapos.inference.fit_result import information_criteria, warn_collapsed
 
-    kw = {k: options.get(k) for k in ("num_restarts", "init", "max_iter", "tol", "reg_covar")}
     outliers = options.get("outliers", "uniform")
-    fits = fit_em_groups(groups, options["num_components"], seed=options.get("seed", 0),
-                         outliers=outliers, tick=tick, **kw,
+    fits = fit_em_groups(groups, options["num_components"], tick=tick, **_batched_kw(options),
                          **({} if bucket is None else {"bucket": bucket[0], "batch": bucket[1]}))
     out = []
     for x, fit in zip(groups, fits, strict=True):
@@ -178,6 +176,14 @@ def _batched_records(groups: list[np.ndarray], options: dict, tick,
             record["warning"] = str(caught[0].message)
         out.append(record)
     return out
+
+
+def _batched_kw(options: dict) -> dict:
+    """The keyword arguments of :func:`toapos.inference.batched.fit_em_groups` (and of
+    ``compile_em_groups``) for the fit options."""
+    return {"seed": options.get("seed", 0), "outliers": options.get("outliers", "uniform"),
+            **{k: options.get(k) for k in ("num_restarts", "init", "max_iter", "tol",
+                                           "reg_covar")}}
 
 
 def _json_floats(a):
@@ -881,26 +887,46 @@ def _fit_dask_in(client, table_or_path, by, columns, where, options, large, quie
 
         def task_pieces(t):
             return [client.submit(_piece, s, t) for s in split]
-    task_futs, compiled, pieces = [], {}, None
-    wait = _wait_for_first(buckets, len(client.nthreads()))
-    for t, program in _first_of_each_program(buckets):
-        pieces = task_pieces(t)
-        if wait and program is not None and program in compiled:  # after its first task
-            fut = client.submit(_fit_task_after, options, x64, program, compiled[program],
-                                *pieces, pure=False)
+    # every program compiled once, by one worker, and its executable sent to every worker
+    # before the program's fit tasks start: they load it instead of compiling it [N-80]
+    compile_futs = [client.submit(_compile_task, options, x64, program, dim, pure=False)
+                    for program in _programs(buckets)]
+    compiles = {f.key: b for f, b in zip(compile_futs, _programs(buckets), strict=True)}
+    tasks_of: dict = {}
+    for t, program in enumerate(buckets):
+        tasks_of.setdefault(program if program in compiles.values() else None, []).append(t)
+    index: dict[str, int] = {}
+    done = as_completed(compile_futs)
+    del compile_futs
+
+    def submit(t: int, shipped=None) -> None:
+        if shipped is None:
+            fut = client.submit(_fit_task, options, x64, buckets[t], *task_pieces(t), pure=False)
         else:
-            fut = client.submit(_fit_task, options, x64, program, *pieces, pure=False)
-            if program is not None:
-                compiled[program] = client.submit(_nothing, fut, pure=False)
-        task_futs.append(fut)
-    del pieces, compiled
-    split = spilled = None
-    index = {fut.key: i for i, fut in enumerate(task_futs)}
+            fut = client.submit(_fit_task_shipped, options, x64, buckets[t], shipped,
+                                *task_pieces(t), pure=False)
+        index[fut.key] = t
+        done.add(fut)
+
+    for t in tasks_of.pop(None, []):  # no compiled program: they run while the others compile
+        submit(t)
     errors: dict[int, BaseException] = {}
     with progress(total=len(small), desc="fitting", quiet=quiet, unit="group") as bar:
-        done = as_completed(task_futs)
-        task_futs = None  # each task's records leave the workers once gathered
-        for fut in done:
+        for fut in done:  # each task's records leave the workers once gathered
+            if fut.key in compiles:
+                payload = fut.result() if fut.status == "finished" else None
+                fut.release()
+                # on every worker, so each fit task runs wherever a thread is free; None (not
+                # shippable): each task compiles or reads it from the persistent cache itself
+                shipped = None if payload is None else client.scatter(payload, broadcast=True,
+                                                                      hash=False)
+                del payload
+                for t in tasks_of.pop(compiles[fut.key]):
+                    submit(t, shipped)
+                del shipped
+                if not tasks_of:
+                    split = spilled = None  # noqa: F841  (every piece is submitted)
+                continue
             if fut.status == "error":
                 errors[index[fut.key]] = fut.exception()
                 continue
@@ -952,34 +978,39 @@ def _shuffle_directory(client, spill_dir) -> Iterator[str | None]:
         shutil.rmtree(path, ignore_errors=True)
 
 
-def _first_of_each_program(buckets: list) -> list[tuple]:
-    """``[(task, program)]`` in the order the tasks are submitted: the first task of every
-    compiled program (``(padded size, groups per call)``; None for a task without one) first,
-    then the rest.  The rest of a program's tasks wait for its first (:func:`_fit_dask`), so
-    the workers compile different programs side by side and load the others from the shared
-    persistent compilation cache instead of compiling each program on every worker [N-71]."""
-    seen, first, rest = set(), [], []
-    for t, program in enumerate(buckets):
-        (rest if program in seen else first).append((t, program))
-        if program is not None:
-            seen.add(program)
-    return first + rest
+def _programs(buckets: list) -> list[tuple]:
+    """The compiled programs (``(padded size, groups per call)``) of the fit tasks, in the
+    order of their first tasks."""
+    return list(dict.fromkeys(b for b in buckets if b is not None))
 
 
-def _wait_for_first(buckets: list, num_workers: int) -> bool:
-    """Whether a program's other tasks wait for its first (:func:`_first_of_each_program`):
-    only with at least as many programs as workers.  With fewer, a worker would sit idle
-    while another compiles; every worker then traces and compiles (or loads from the cache)
-    the program of its task at once, which takes no longer than one worker's compilation."""
-    return len({b for b in buckets if b is not None}) >= num_workers
+def _compile_task(options: dict, x64: bool, program: tuple, dim: int) -> bytes | None:
+    """What one worker runs per compiled program before the program's fit tasks: compile it
+    (or load it from the persistent compilation cache, [N-71]) and return the executable as
+    bytes (:func:`toapos.inference.batched.compile_em_groups`), which the fit tasks of the
+    program load instead of compiling it on every worker [N-80].  None when it cannot be
+    compiled or serialized here: each fit task then compiles it itself (and raises what
+    there is to raise)."""
+    _use_x64(x64)
+    from toapos.inference.batched import compile_em_groups
+
+    size, count = program
+    try:
+        return compile_em_groups(size, count, dim, options["num_components"],
+                                 **_batched_kw(options))
+    except Exception:  # noqa: BLE001  (the fit tasks compile and report it)
+        return None
 
 
-def _nothing(_) -> None:
-    return None
+def _fit_task_shipped(options: dict, x64: bool, bucket, shipped: bytes | None,
+                      *pieces) -> dict[str, dict]:
+    """:func:`_fit_task` with the program's executable shipped by :func:`_compile_task`
+    loaded first (nothing is loaded if this process has it already); one that cannot be
+    loaded here (another jaxlib or CPU, corrupt bytes) is compiled here instead [N-80]."""
+    _use_x64(x64)
+    from toapos.inference.em import load_program
 
-
-def _fit_task_after(options: dict, x64: bool, bucket, _first, *pieces) -> dict[str, dict]:
-    """:func:`_fit_task`, run once the first task of the same program is done (``_first``)."""
+    load_program(shipped)
     return _fit_task(options, x64, bucket, *pieces)
 
 

@@ -44,7 +44,8 @@ from toapos.inference import em
 from toapos.inference.fit_result import num_distinct_rows, validate_data
 
 __all__ = ["CHUNK_FINE_ROWS", "MERGE_ROWS", "MIN_BUCKET", "POOL_ROWS", "batch_count",
-           "bucket_size", "chunk_bucket", "chunk_statistics", "fit_em_batch", "fit_em_groups",
+           "bucket_size", "chunk_bucket", "chunk_statistics", "compile_em_batch",
+           "compile_em_groups", "fit_em_batch", "fit_em_groups",
            "fit_em_orders", "fit_em_orders_batch", "host_key", "host_setup", "merge_buckets",
            "padded_chunk", "plan_buckets", "pool_slots"]
 
@@ -190,18 +191,61 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     static = {"num_components": num_components, "num_restarts": num_restarts, "init": init,
               "max_iter": max_iter, "outliers": outliers, "pool": pool,
               "screen_iter": screen_iter}
-
-    def program(key, x, weights, tol, reg_covar, row_tol, background, gross):
-        return _fit_em_batch(key, x, weights, tol=tol, reg_covar=reg_covar, row_tol=row_tol,
-                             background=background, gross=gross, **static)
-
     args = (key, x, weights, tol, reg_covar, row_tol, background, gross)
-    out = em.exported_call("fit_em_batch", program, args, static=static,
-                           compiler_options=em.EM_COMPILER_OPTIONS)
-    if out is not None:
-        return out
-    return _fit_em_batch_jit(key, x, weights, tol=tol, reg_covar=reg_covar, row_tol=row_tol,
-                             background=background, gross=gross, **static)
+    # a program compiled here or shipped by another process (the Dask engine's) [N-80]
+    out = em.loaded_call("fit_em_batch", args, static=static,
+                         compiler_options=em.EM_COMPILER_OPTIONS)
+    if out is None:
+        out = em.exported_call("fit_em_batch", _batch_program(static), args, static=static,
+                               compiler_options=em.EM_COMPILER_OPTIONS)
+    if out is None:
+        out = _fit_em_batch_jit(*args, **static)
+    return out
+
+
+def _batch_program(static: dict):
+    """The program of :func:`fit_em_batch` with its static options baked in, a function of
+    the arguments ``(key, x, weights, tol, reg_covar, row_tol, background, gross)``."""
+    def program(key, x, weights, tol, reg_covar, row_tol, background, gross):
+        return _fit_em_batch_positional(key, x, weights, tol, reg_covar, row_tol, background,
+                                        gross, **static)
+
+    return program
+
+
+def compile_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
+                     num_restarts: int = 4, init: str = "mixed", max_iter: int = 100,
+                     tol: float = em.THESIS_TOL, reg_covar: Array | None = None,
+                     outliers: bool = True, pool: int | None = None, row_tol: float = 0.0,
+                     screen_iter: int = 0, background=None, gross: Array | None = None):
+    """Compile the program :func:`fit_em_batch` runs for arguments of these shapes and dtypes
+    (the values do not matter), keep it in this process (its later calls of these shapes run
+    it) and return it serialized for other processes, or None [N-80]: None also when the
+    program is in the persistent cache already (an earlier run exported it, [N-76]; every
+    process then reads it from there as :func:`fit_em_batch` does, nothing is compiled here).
+
+    The program is the one :func:`fit_em_batch` would compile: with JAX's persistent cache
+    on, the exported program [N-76] (its executable written to the cache); else the jitted
+    one.  Another process passes the bytes to
+    :func:`toapos.inference.em.load_program` and runs the same executable: the same numbers,
+    bit for bit, without compiling.
+    """
+    static = {"num_components": num_components, "num_restarts": num_restarts, "init": init,
+              "max_iter": max_iter, "outliers": outliers, "pool": pool,
+              "screen_iter": screen_iter}
+    args = (key, x, weights, tol, reg_covar, row_tol, background, gross)
+    opts = em.EM_COMPILER_OPTIONS
+    digest = em.program_key("fit_em_batch", args, static=static, compiler_options=opts)
+    if em.has_program(digest):  # compiled or loaded here before: no compilation
+        return em.ship_program(digest)
+    if em.exported_stored("fit_em_batch", args, static=static, compiler_options=opts):
+        return None  # an earlier run compiled it: every process reads it from the cache
+    exp = em.exported_program("fit_em_batch", _batch_program(static), args, static=static,
+                              compiler_options=opts)
+    lowered = (_fit_em_batch_jit.lower(*args, **static) if exp is None
+               else jax.jit(exp.call, compiler_options=opts).lower(*args))
+    em.compile_program(digest, lowered)
+    return em.ship_program(digest)
 
 
 def _fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
@@ -290,10 +334,21 @@ def _fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     return best, objectives, ll, reg_covar, gross
 
 
+def _fit_em_batch_positional(key, x, weights, tol, reg_covar, row_tol, background, gross, *,
+                             num_components, num_restarts, init, max_iter, outliers, pool,
+                             screen_iter):
+    """:func:`_fit_em_batch` with its array arguments positional (as a compiled executable,
+    shipped or exported, is called)."""
+    return _fit_em_batch(key, x, weights, tol=tol, reg_covar=reg_covar, row_tol=row_tol,
+                         background=background, gross=gross, num_components=num_components,
+                         num_restarts=num_restarts, init=init, max_iter=max_iter,
+                         outliers=outliers, pool=pool, screen_iter=screen_iter)
+
+
 _fit_em_batch_jit = partial(
     jax.jit, static_argnames=("num_components", "num_restarts", "init", "max_iter", "outliers",
                               "pool", "screen_iter"),
-    compiler_options=em.EM_COMPILER_OPTIONS)(_fit_em_batch)  # [N-74]
+    compiler_options=em.EM_COMPILER_OPTIONS)(_fit_em_batch_positional)  # [N-74]
 
 
 def host_key(seed: int):
@@ -358,6 +413,53 @@ def _padded(groups: list[np.ndarray], size: int, count: int):
     return x, w
 
 
+def _batch_options(k: int, num_restarts, init, max_iter, tol, outliers, row_tol,
+                   screen_iter) -> dict:
+    """The options :func:`fit_em_groups` passes to :func:`fit_em_batch` (defaults filled)."""
+    return {"num_components": int(k),
+            "num_restarts": 4 if num_restarts is None else int(num_restarts),
+            "init": "mixed" if init is None else init,
+            "max_iter": 100 if max_iter is None else int(max_iter),
+            "tol": em.THESIS_TOL if tol is None else float(tol), "outliers": outliers is not None,
+            "row_tol": em.default_row_tol(tol, row_tol),
+            "screen_iter": em.SCREEN_ITER if screen_iter is None else int(screen_iter)}
+
+
+def _batch_arguments(groups: list[np.ndarray], size: int, count: int, reg_covar, outliers):
+    """``(x, mask, {reg_covar, background, gross})`` of one call of :func:`fit_em_batch` on
+    ``groups`` padded to ``size`` rows and ``count`` groups, its set-up computed on the host
+    (:func:`host_setup`, not traced per run)."""
+    x, w = _padded(groups, size, count)
+    reg, bg, far = host_setup(x, w)
+    if reg_covar is not None:
+        reg = np.full((count,), float(reg_covar))
+    extra = {"background": bg, "gross": far} if outliers is not None else {}
+    return x, w, {"reg_covar": reg, **extra}
+
+
+def compile_em_groups(size: int, count: int, dim: int, num_components: int, *, seed: int = 0,
+                      num_restarts: int | None = None, init: str | None = None,
+                      max_iter: int | None = None, tol: float | None = None,
+                      reg_covar: float | None = None, outliers: str | None = "uniform",
+                      row_tol: float | None = None,
+                      screen_iter: int | None = None) -> bytes | None:
+    """Compile the program :func:`fit_em_groups` runs for calls of ``count`` groups padded to
+    ``size`` rows of ``dim`` columns (its other arguments as :func:`fit_em_groups` takes
+    them), keep it in this process and return it serialized (:func:`compile_em_batch`), or
+    None when it cannot be serialized [N-80].
+
+    What the Dask engine's first task of a program runs: the program's fit tasks, on any
+    worker, load these bytes (:func:`toapos.inference.em.load_program`) instead of compiling.
+    """
+    if outliers not in em.OUTLIER_MODELS:
+        raise ValueError(f"outliers must be 'uniform' or None, got {outliers!r}")
+    options = _batch_options(num_components, num_restarts, init, max_iter, tol, outliers,
+                             row_tol, screen_iter)
+    rows = np.linspace(-1.0, 1.0, int(size))[:, None] * np.ones((1, int(dim)))  # any values
+    x, w, extra = _batch_arguments([rows], int(size), int(count), reg_covar, outliers)
+    return compile_em_batch(host_key(seed), x, w, **extra, **options)
+
+
 def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 0,
                   num_restarts: int | None = None, init: str | None = None,
                   max_iter: int | None = None, tol: float | None = None,
@@ -417,12 +519,8 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
         valid.setdefault(-1 if len(groups[i]) >= em.LARGE_ROWS else bucket_size(len(groups[i])),
                          []).append(i)
     key = host_key(seed)
-    options = {"num_components": k, "num_restarts": 4 if num_restarts is None else int(
-        num_restarts), "init": "mixed" if init is None else init,
-        "max_iter": 100 if max_iter is None else int(max_iter),
-        "tol": em.THESIS_TOL if tol is None else float(tol), "outliers": outliers is not None,
-        "row_tol": em.default_row_tol(tol, row_tol),
-        "screen_iter": em.SCREEN_ITER if screen_iter is None else int(screen_iter)}
+    options = _batch_options(k, num_restarts, init, max_iter, tol, outliers, row_tol,
+                             screen_iter)
     for i in valid.pop(-1, []):  # one by one, padded to a chunk bucket [N-79]
         out[i] = _large_group(groups[i], seed, reg_covar, outliers, options)
         if tick is not None:
@@ -440,13 +538,10 @@ def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 
             # full call: one compiled program per bucket size [N-71]
             count = per_call if (batch is not None or len(members) > per_call) \
                 else batch_count(len(ids), size)
-            x, w = _padded([groups[i] for i in ids], size, count)
-            reg, bg, far = host_setup(x, w)  # the set-up on the host, not traced per run
-            if reg_covar is not None:
-                reg = np.full((count,), float(reg_covar))
-            extra = {"background": bg, "gross": far} if outliers is not None else {}
+            x, w, extra = _batch_arguments([groups[i] for i in ids], size, count, reg_covar,
+                                           outliers)
             best, objectives, ll, regs, gross = jax.device_get(  # NumPy in: no staging programs
-                fit_em_batch(key, x, w, reg_covar=reg, **extra, **options))
+                fit_em_batch(key, x, w, **extra, **options))
             seconds = (time.perf_counter() - t0) / len(ids)
             for j, i in enumerate(ids):
                 g = groups[i]

@@ -15,7 +15,9 @@ The core is pure and jit/vmap-friendly:
   likelihood's maximum over it lies there, [N-45]) and EM continued from there in the same
   loop (:func:`refit_phases`, [N-75]), the restart with the highest log-likelihood kept;
 * :func:`exported_call` -- a program exported into the compilation cache directory, called
-  by later processes without tracing it [N-76].
+  by later processes without tracing it [N-76]; :func:`compile_program`, :func:`ship_program`,
+  :func:`load_program`, :func:`loaded_call` -- a compiled program sent to other processes
+  (the Dask workers) instead of being compiled there [N-80].
 
 ``run_em`` is also the driver of quasi-Bayes (Algorithm 7): :func:`iterate` takes any fused
 ``step(state) -> (next_state, objective_at_state, ok)`` over a pytree ``state``.
@@ -1616,13 +1618,189 @@ def exported_call(name: str, fn, args: tuple, *, static: dict, compiler_options=
     digest = _export_key(name, args, static, compiler_options)
     call = _CALLS.get(digest)
     if call is None:
-        path = store / f"{name}-{digest[:40]}.jaxexport"
-        exp = _read_exported(path, digest, args)
-        if exp is None:
-            exp = jax.export.export(jax.jit(fn))(*args)
-            _write_exported(path, digest, exp)
+        exp = exported_program(name, fn, args, static=static, compiler_options=compiler_options)
         call = _CALLS[digest] = jax.jit(exp.call, compiler_options=compiler_options)
     return call(*args)
+
+
+def exported_program(name: str, fn, args: tuple, *, static: dict, compiler_options=None):
+    """The exported program :func:`exported_call` calls for ``fn(*args)``: read from the
+    cache directory, or traced, exported and stored there [N-76]; None when the cache is off
+    or ``jax.export`` cannot serialize."""
+    store = export_dir()
+    if store is None or not _can_serialize():
+        return None
+    digest = _export_key(name, args, static, compiler_options)
+    path = store / f"{name}-{digest[:40]}.jaxexport"
+    exp = _read_exported(path, digest, args)
+    if exp is None:
+        exp = jax.export.export(jax.jit(fn))(*args)
+        _write_exported(path, digest, exp)
+    return exp
+
+
+def exported_stored(name: str, args: tuple, *, static: dict, compiler_options=None) -> bool:
+    """Whether the cache directory holds a file of the exported program of ``name`` for
+    ``args``: an earlier process exported it and compiled it into the persistent cache
+    [N-76] (the file is not read: :func:`exported_call` checks it when it reads it)."""
+    store = export_dir()
+    if store is None or not _can_serialize():
+        return False
+    digest = _export_key(name, args, static, compiler_options)
+    return (store / f"{name}-{digest[:40]}.jaxexport").is_file()
+
+
+# ----------------------------------------------------------------------------------------------
+# Compiled programs shipped between processes [N-80]
+# ----------------------------------------------------------------------------------------------
+
+_SHIP_FORMAT = b"toapos-executable 1\n"
+_LOADED: dict = {}  # key digest -> a compiled executable compiled or loaded in this process
+_SHIPPED: dict = {}  # key digest -> the bytes of an executable compiled here or loaded
+
+
+def program_key(name: str, args: tuple, *, static: dict, compiler_options=None) -> str:
+    """The digest a compiled program of ``name`` for ``args`` is known by in :func:`loaded_call`,
+    :func:`compile_program` and :func:`load_program`: that of :func:`exported_call` (the
+    name, static options, argument tree, shapes and dtypes, the toapos source, the JAX/jaxlib
+    versions, the x64 flag and the backend) [N-80]."""
+    return _export_key(name, args, static, compiler_options)
+
+
+def loaded_call(name: str, args: tuple, *, static: dict, compiler_options=None):
+    """``fn(*args)`` through the executable of ``name`` for these argument shapes that this
+    process compiled (:func:`compile_program`) or loaded (:func:`load_program`), or None when
+    it has none (the caller traces, or calls :func:`exported_call`) [N-80]."""
+    if not _LOADED:
+        return None
+    call = _LOADED.get(program_key(name, args, static=static,
+                                   compiler_options=compiler_options))
+    return None if call is None else call(*args)
+
+
+_CACHE_HITS = [0]  # executables JAX read from its persistent cache in this process
+_FROM_CACHE: set = set()  # digests of _LOADED executables read from the persistent cache
+
+
+def _count_cache_hit(event: str, **_) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _CACHE_HITS[0] += 1
+
+
+@functools.cache
+def _listen_for_cache_hits() -> None:
+    jax.monitoring.register_event_listener(_count_cache_hit)
+
+
+def has_program(digest: str) -> bool:
+    """Whether this process holds the executable of ``digest`` (:func:`compile_program`,
+    :func:`load_program`)."""
+    return digest in _LOADED
+
+
+def compile_program(digest: str, lowered) -> None:
+    """Compile ``lowered`` (a ``jax.stages.Lowered`` called with positional arguments; JAX's
+    persistent cache is consulted and filled as for any compilation) and keep its executable
+    under ``digest`` (:func:`program_key`) for :func:`loaded_call` and :func:`ship_program`.
+
+    An executable JAX read from its persistent cache is kept but never shipped: serialized
+    again, its sort comparators are missing and loading it fails (seen with jax 0.10.2)."""
+    if digest in _LOADED:
+        return
+    _listen_for_cache_hits()
+    hits = _CACHE_HITS[0]
+    _LOADED[digest] = lowered.compile()
+    if _CACHE_HITS[0] != hits:
+        _FROM_CACHE.add(digest)
+
+
+@functools.cache
+def _host_fingerprint() -> str:
+    """SHA-256 of what a compiled CPU executable depends on beyond :func:`program_key`: the
+    machine, the CPU's model and instruction-set flags, the backend's platform version.  An
+    executable compiled elsewhere is loaded only on a process with the same fingerprint (it
+    holds machine code for its CPU)."""
+    import hashlib
+    import platform
+
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            lines = [ln for ln in f if ln.startswith(("model name", "flags", "vendor_id"))]
+        cpu = "".join(sorted(set(lines)))
+    except OSError:
+        cpu = platform.processor()
+    backend = jax.devices()[0].client
+    text = repr((platform.machine(), platform.system(), cpu, jax.default_backend(),
+                 getattr(backend, "platform_version", "")))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def ship_program(digest: str) -> bytes | None:
+    """The executable kept under ``digest`` as bytes another process loads with
+    :func:`load_program` (``jax.experimental.serialize_executable``, with the digest, this
+    host's fingerprint and a checksum; those it was loaded from, for a loaded one), or None
+    when there is none to ship: not here, read from the persistent cache, or not
+    serializable [N-80]."""
+    import hashlib
+    import pickle
+
+    from jax.experimental import serialize_executable
+
+    if digest in _SHIPPED or digest not in _LOADED or digest in _FROM_CACHE:
+        return _SHIPPED.get(digest)
+    # an executable is serializable once only, and not at all when this process compiled the
+    # same program before (jax 0.10.2: "`LessThan` is not serializable")
+    try:
+        payload, in_tree, out_tree = serialize_executable.serialize(_LOADED[digest])
+        body = pickle.dumps((bytes(payload), in_tree, out_tree))
+    except Exception:  # noqa: BLE001  (not serializable here: the receivers compile)
+        return None
+    blob = _SHIPPED[digest] = (
+        _SHIP_FORMAT + digest.encode() + b"\n" + _host_fingerprint().encode() + b"\n"
+        + hashlib.sha256(body).hexdigest().encode() + b"\n" + body)
+    return blob
+
+
+@functools.cache
+def _initialize_lapack() -> None:
+    """Lower (not compile) a Cholesky factorisation: JAX initialises its LAPACK kernels (the
+    ``lapack_?potrf_ffi`` custom calls of the EM programs) when it lowers one, and a loaded
+    executable that calls them in a process that has not lowered one crashes it (a
+    segmentation fault, jax 0.10.2)."""
+    jax.jit(jnp.linalg.cholesky).lower(np.eye(2))
+
+
+def load_program(blob: bytes | None) -> str | None:
+    """Load an executable shipped by :func:`ship_program` for :func:`loaded_call`; returns its
+    digest, or None -- and the caller compiles the program itself -- when ``blob`` is None,
+    not such bytes, truncated or corrupt (its checksum), from a host of another fingerprint
+    (machine, CPU flags, platform version), or JAX cannot deserialize it [N-80].  An
+    executable already here is not loaded again."""
+    import hashlib
+    import pickle
+
+    from jax.experimental import serialize_executable
+
+    if not isinstance(blob, (bytes, bytearray)) or not blob.startswith(_SHIP_FORMAT):
+        return None
+    head = blob[len(_SHIP_FORMAT):].split(b"\n", 3)
+    if len(head) != 4:
+        return None
+    digest, host, checksum, body = head[0].decode(errors="replace"), head[1], head[2], head[3]
+    if digest in _LOADED:
+        return digest
+    if host != _host_fingerprint().encode() or hashlib.sha256(body).hexdigest().encode() \
+            != checksum:
+        return None
+    _initialize_lapack()
+    try:
+        payload, in_tree, out_tree = pickle.loads(body)
+        _LOADED[digest] = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+    except Exception:  # noqa: BLE001  (another jaxlib, an unreadable payload: compile here)
+        return None
+    _SHIPPED[digest] = bytes(blob)  # shipped on as it came (a loaded one, serialized, is not
+    return digest  # loadable)
 
 
 _fit_em_jit = em_jit(
