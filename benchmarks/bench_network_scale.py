@@ -187,7 +187,7 @@ def estimate(costs: dict, compile_s: dict, *, num_rows: int, num_partitions: int
 def _classify(costs: dict) -> dict:
     """Task kinds grouped into the phases of :func:`estimate`."""
     kinds = {"read": ("_read_compact",), "split": ("_split_tasks",),
-             "fit": ("_fit_task", "_fit_task_after")}
+             "fit": ("_fit_task", "_fit_task_shipped", "_compile_task")}
     out = {}
     for phase, names in kinds.items():
         recs = [costs[n] for n in names if n in costs]

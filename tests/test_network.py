@@ -444,6 +444,67 @@ def test_dask_equals_local(client, cells, tmp_path):
     assert set(client.run(lambda: batching.batch_groups(64)).values()) == {4}  # as here
 
 
+_PROBE: dict = {}
+
+
+def _probe_programs(start: bool):
+    """On a worker: count the grouped EM programs compiled by the shipping code and by the
+    jitted fallback, the exported programs and persistent cache off (start), or restore them
+    and return ``(compiled, fallback, loaded programs)``."""
+    from jax.experimental.compilation_cache import compilation_cache
+
+    if start:
+        _PROBE.update(compiled=0, fallback=0, cache=jax.config.jax_compilation_cache_dir,
+                      compile_program=em.compile_program, jit=batching._fit_em_batch_jit)
+
+        def compile_program(digest, lowered):
+            _PROBE["compiled"] += 1
+            return _PROBE["compile_program"](digest, lowered)
+
+        def jit(*args, **kwargs):
+            _PROBE["fallback"] += 1
+            return _PROBE["jit"](*args, **kwargs)
+
+        jit.lower = _PROBE["jit"].lower  # what the shipping code compiles
+        em.compile_program, batching._fit_em_batch_jit = compile_program, jit
+        jax.config.update("jax_compilation_cache_dir", None)
+        compilation_cache.reset_cache()
+        return None
+    em.compile_program, batching._fit_em_batch_jit = _PROBE["compile_program"], _PROBE["jit"]
+    jax.config.update("jax_compilation_cache_dir", _PROBE["cache"])
+    compilation_cache.reset_cache()
+    return _PROBE["compiled"], _PROBE["fallback"], len(em._LOADED)
+
+
+def test_dask_compiles_each_program_once_and_ships_it(client, cells, tmp_path):
+    """[N-80]: one worker compiles the program, every fit task on any worker loads it; the
+    fits are those of the same program compiled here, bit for bit."""
+    names = ["c000", "c001", "c002", "c003", "c006", "c007"]  # 40 and 64 rows: bucket 64
+    part = cells[cells["cell"].isin(names)]
+    d = tmp_path / "cells"
+    d.mkdir()
+    for i in range(2):
+        part.iloc[i::2].to_parquet(d / f"part-{i}.parquet", index=False)
+    options = net._options(2, "em", 0, {"num_restarts": 3})  # a program no test compiled
+    _, buckets = net.plan_tasks(names, np.array([40, 64, 40, 64, 40, 64]), options, 2)
+    assert set(buckets) == {(64, 1)} and len(buckets) == 6  # one program, six tasks
+    client.run(_probe_programs, True)
+    try:
+        dask = net.fit_groups(d, "cell", num_components=2, engine="dask", client=client,
+                              num_restarts=3)
+    finally:
+        counts = client.run(_probe_programs, False)
+    assert sum(c[0] for c in counts.values()) == 1  # compiled once in the cluster
+    assert all(c[1] == 0 for c in counts.values())  # no task compiled it again
+    ordered = pd.concat([part.iloc[0::2], part.iloc[1::2]])  # a group's rows: file order
+    groups = [ordered.loc[ordered["cell"] == n, ["error_m"]].to_numpy() for n in names]
+    here = net._fit_many(names, groups, options, True, bucket=(64, 1))
+    assert dask.records.keys() == here.keys()
+    for name, rec in here.items():
+        assert {k: v for k, v in rec.items() if k != "seconds"} == {
+            k: v for k, v in dask.records[name].items() if k != "seconds"}, name
+
+
 def test_dask_reports_bad_partitions_in_file_order(client, cells, tmp_path):
     d = tmp_path / "cells"
     d.mkdir()

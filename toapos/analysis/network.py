@@ -18,11 +18,13 @@ Engines (the numbers do not depend on the engine):
   each task is a set of groups of one padded size -- the size the local engine gives them --
   and one group count per compiled call, so a task is one compiled program.  Every partition
   is split by task, and every task (the pieces of all partitions, in file order) is fitted on a
-  worker; the first task of each program runs before the others of that program, so the workers
-  compile different programs and load the rest from the shared persistent compilation cache.
-  The client gathers the records.  Within a group the rows keep the file order, so each group
-  sees exactly the data, in exactly the order, and the padding the local engine gives it:
-  identical fits.
+  worker.  Each program is compiled once per cluster, by one worker (a compile task per
+  program, submitted first, so the workers compile different programs side by side); its
+  executable is sent to every worker and the program's fit tasks load it instead of compiling
+  it ([N-80]; a program in the persistent compilation cache is read from there by every
+  worker, [N-76]).  The client gathers the records.  Within a group the rows keep the file
+  order, so each group sees exactly the data, in exactly the order, and the padding the local
+  engine gives it: identical fits.
 
 Groups with more rows than ``large_group_rows`` are fitted by **map-reduce EM** instead
 (:func:`mapreduce_em`): the group's rows stay in their partitions, every iteration each partition
