@@ -117,3 +117,18 @@ def test_bytes_that_cannot_be_loaded_are_refused_and_the_program_is_compiled(shi
         assert em.load_program(bad) is None
     assert em._LOADED == {}
     assert _numbers(_fit(_groups())) == want  # compiled here (jit), the same fits
+
+
+def test_the_client_looks_up_the_key_the_workers_compile_under(shipped, monkeypatch):
+    """The Dask engine's client skips the compile task of a program an earlier run exported
+    into the cache [N-76]: it must look under the very key the compiled program has."""
+    _, digest, _ = shipped
+    seen = []
+
+    def stored(name, args, *, static, compiler_options=None):
+        seen.append(em.program_key(name, args, static=static, compiler_options=compiler_options))
+        return False
+
+    monkeypatch.setattr(em, "exported_stored", stored)
+    assert not batched.em_groups_stored(SIZE, COUNT, 1, 2, num_restarts=RESTARTS)
+    assert seen == [digest]

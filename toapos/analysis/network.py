@@ -891,9 +891,11 @@ def _fit_dask_in(client, table_or_path, by, columns, where, options, large, quie
             return [client.submit(_piece, s, t) for s in split]
     # every program compiled once, by one worker, and its executable sent to every worker
     # before the program's fit tasks start: they load it instead of compiling it [N-80]
+    # (a program an earlier run compiled into the persistent cache: every worker reads it)
+    programs = [b for b in _programs(buckets) if not _stored(options, b, dim)]
     compile_futs = [client.submit(_compile_task, options, x64, program, dim, pure=False)
-                    for program in _programs(buckets)]
-    compiles = {f.key: b for f, b in zip(compile_futs, _programs(buckets), strict=True)}
+                    for program in programs]
+    compiles = {f.key: b for f, b in zip(compile_futs, programs, strict=True)}
     tasks_of: dict = {}
     for t, program in enumerate(buckets):
         tasks_of.setdefault(program if program in compiles.values() else None, []).append(t)
@@ -984,6 +986,15 @@ def _programs(buckets: list) -> list[tuple]:
     """The compiled programs (``(padded size, groups per call)``) of the fit tasks, in the
     order of their first tasks."""
     return list(dict.fromkeys(b for b in buckets if b is not None))
+
+
+def _stored(options: dict, program: tuple, dim: int) -> bool:
+    """Whether this process's persistent cache holds ``program`` (the workers of a
+    ``LocalCluster`` started here share it; a worker without it compiles it itself)."""
+    from toapos.inference.batched import em_groups_stored
+
+    size, count = program
+    return em_groups_stored(size, count, dim, options["num_components"], **_batched_kw(options))
 
 
 def _compile_task(options: dict, x64: bool, program: tuple, dim: int) -> bytes | None:

@@ -45,7 +45,7 @@ from toapos.inference.fit_result import num_distinct_rows, validate_data
 
 __all__ = ["CHUNK_FINE_ROWS", "MERGE_ROWS", "MIN_BUCKET", "POOL_ROWS", "batch_count",
            "bucket_size", "chunk_bucket", "chunk_statistics", "compile_em_batch",
-           "compile_em_groups", "fit_em_batch", "fit_em_groups",
+           "compile_em_groups", "em_groups_stored", "fit_em_batch", "fit_em_groups",
            "fit_em_orders", "fit_em_orders_batch", "host_key", "host_setup", "merge_buckets",
            "padded_chunk", "plan_buckets", "pool_slots"]
 
@@ -451,13 +451,40 @@ def compile_em_groups(size: int, count: int, dim: int, num_components: int, *, s
     What the Dask engine's first task of a program runs: the program's fit tasks, on any
     worker, load these bytes (:func:`toapos.inference.em.load_program`) instead of compiling.
     """
+    key, x, w, kw = _groups_program(size, count, dim, num_components, seed, num_restarts, init,
+                                    max_iter, tol, reg_covar, outliers, row_tol, screen_iter)
+    return compile_em_batch(key, x, w, **kw)
+
+
+def em_groups_stored(size: int, count: int, dim: int, num_components: int, *, seed: int = 0,
+                     num_restarts: int | None = None, init: str | None = None,
+                     max_iter: int | None = None, tol: float | None = None,
+                     reg_covar: float | None = None, outliers: str | None = "uniform",
+                     row_tol: float | None = None, screen_iter: int | None = None) -> bool:
+    """Whether the program of :func:`compile_em_groups` is among the exported programs of the
+    persistent cache (an earlier run compiled it, [N-76]): the Dask engine's client then
+    lets every worker read it from the cache instead of having one compile it [N-80]."""
+    key, x, w, kw = _groups_program(size, count, dim, num_components, seed, num_restarts, init,
+                                    max_iter, tol, reg_covar, outliers, row_tol, screen_iter)
+    static = {k: kw[k] for k in ("num_components", "num_restarts", "init", "max_iter",
+                                 "outliers", "screen_iter")}
+    args = (key, x, w, kw["tol"], kw["reg_covar"], kw["row_tol"], kw.get("background"),
+            kw.get("gross"))
+    return em.exported_stored("fit_em_batch", args, static={**static, "pool": None},
+                              compiler_options=em.EM_COMPILER_OPTIONS)
+
+
+def _groups_program(size, count, dim, num_components, seed, num_restarts, init, max_iter, tol,
+                    reg_covar, outliers, row_tol, screen_iter):
+    """``(key, x, mask, keyword arguments)`` of a :func:`fit_em_batch` call of
+    :func:`fit_em_groups` on ``count`` groups of ``size`` rows (any values)."""
     if outliers not in em.OUTLIER_MODELS:
         raise ValueError(f"outliers must be 'uniform' or None, got {outliers!r}")
     options = _batch_options(num_components, num_restarts, init, max_iter, tol, outliers,
                              row_tol, screen_iter)
-    rows = np.linspace(-1.0, 1.0, int(size))[:, None] * np.ones((1, int(dim)))  # any values
+    rows = np.linspace(-1.0, 1.0, int(size))[:, None] * np.ones((1, int(dim)))
     x, w, extra = _batch_arguments([rows], int(size), int(count), reg_covar, outliers)
-    return compile_em_batch(host_key(seed), x, w, **extra, **options)
+    return host_key(seed), x, w, {**extra, **options}
 
 
 def fit_em_groups(groups: list[np.ndarray], num_components: int, *, seed: int = 0,
