@@ -914,6 +914,8 @@ def _fit_dask_in(client, table_or_path, by, columns, where, options, large, quie
 
     for t in tasks_of.pop(None, []):  # no compiled program: they run while the others compile
         submit(t)
+    if not tasks_of:
+        split = spilled = None  # every piece is submitted
     errors: dict[int, BaseException] = {}
     with progress(total=len(small), desc="fitting", quiet=quiet, unit="group") as bar:
         for fut in done:  # each task's records leave the workers once gathered
