@@ -268,6 +268,7 @@ def _read_rows(path, queue):
     queue.put(len(tio.read_measurements(path)))
 
 
+@pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called")  # the fork is the test
 def test_parallel_conversions_same_table_and_safe_after_fork(tmp_path, monkeypatch):
     """The column conversions on the thread pool give the serial table; a forked child (which
     has none of the parent's pool threads) makes its own pool instead of waiting forever."""

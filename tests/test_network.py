@@ -363,7 +363,8 @@ def test_fit_cli_parquet_and_not_fitted(cells, tmp_path, capsys):
     assert "--workers and --scheduler need --engine dask" in capsys.readouterr().err
 
 
-def test_unreachable_scheduler_is_one_line(cells, tmp_path, capsys):
+def test_unreachable_scheduler_is_one_line(cells, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(net, "SCHEDULER_TIMEOUT_S", 1)  # refused at once, retried till then
     table = tmp_path / "cells.csv"
     cells.to_csv(table, index=False)
     out = tmp_path / "fit.json"

@@ -84,8 +84,9 @@ def test_max_components_checked_before_any_fit():
         select_components(x[:100], 40)
 
 
-@pytest.mark.parametrize("dim, weighted, outliers", [(1, False, "uniform"), (1, True, None),
-                                                     (2, False, "uniform")])
+@pytest.mark.parametrize("dim, weighted, outliers", [
+    (1, False, "uniform"), (1, True, None),
+    pytest.param(2, False, "uniform", marks=pytest.mark.slow)])  # ~22 s: 2-D, 10 orders
 def test_orders_in_one_call_equal_the_per_order_fits(dim, weighted, outliers):
     """fit_em_orders (every k padded to K_max zero-weight components, one vmap) = fit_mixture of
     each k alone, to 1e-8 -- the oracle is the per-k fitter.  Orders 1 and 3: one order padded

@@ -346,6 +346,10 @@ def _chunk_moments(x: np.ndarray):
 # ----------------------------------------------------------------------------------------------
 
 
+SCHEDULER_TIMEOUT_S = 10
+"""Seconds :func:`dask_client` tries to reach a ``scheduler`` before it gives up."""
+
+
 @contextlib.contextmanager
 def dask_client(client=None, *, workers: int | None = None,
                 scheduler: str | None = None) -> Iterator[Any]:
@@ -364,8 +368,9 @@ def dask_client(client=None, *, workers: int | None = None,
 
     if scheduler is not None:
         try:
-            with dask.config.set({"distributed.comm.timeouts.connect": "10s"}):
-                connected = Client(scheduler, timeout="10s")
+            wait = f"{SCHEDULER_TIMEOUT_S}s"
+            with dask.config.set({"distributed.comm.timeouts.connect": wait}):
+                connected = Client(scheduler, timeout=wait)
         except (OSError, TimeoutError, ValueError) as err:
             reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise InputError(f"--scheduler {scheduler}: cannot reach a Dask scheduler there "
