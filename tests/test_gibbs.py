@@ -607,6 +607,7 @@ def _small_bimodal(n=300, seed=0):
     return np.where(rng.random(n) < 0.6, rng.normal(0.0, 1.0, n), rng.normal(4.0, 1.5, n))
 
 
+@pytest.mark.slow  # ~18 s: two Gibbs runs, with and without the background
 def test_background_of_weight_zero_is_the_chain_without_one():
     """w0 = 0 stays 0 and the draws are those without a background (both kernels; K = 3, as
     K = 2 without a background takes the one-exponential label path).  Sizes: the IMH run of

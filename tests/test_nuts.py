@@ -257,6 +257,7 @@ def test_compiled_sampler_vmaps_over_data_sets():
     np.testing.assert_allclose(batched[0]["means"][1], single[0]["means"], rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.slow  # ~15 s: NUTS with the background, its own program
 def test_outlier_background_absorbs_gross_errors():
     """5 % gross errors spread over +-200: with outliers="uniform" NUTS puts them in the
     background (w0 within 4 binomial sd of 0.05) and recovers the Gaussian components."""

@@ -46,6 +46,7 @@ def _nuts(key, init, args, num_samples=600):
     return np.asarray(mc.get_samples(group_by_chain=True)["theta"])
 
 
+@pytest.mark.slow  # ~15 s: NUTS, emcee and the grid on one posterior
 def test_bimodal_two_toa_nuts_emcee_grid(key):
     """Two TOA stations: mirror ambiguity about the baseline, made unequal by a Gaussian prior.
 

@@ -49,6 +49,7 @@ def test_select_em_picks_two_components():
         select_components(x, 0)
 
 
+@pytest.mark.slow  # ~11 s: Gibbs over every order
 def test_select_gibbs_adds_waic_and_loo():
     from toapos.analysis.diagnostics import waic_loo
 
