@@ -188,10 +188,11 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     processes call the stored program without tracing it (:func:`toapos.inference.em.exported_call`,
     [N-76]).
     """
-    static = {"num_components": num_components, "num_restarts": num_restarts, "init": init,
-              "max_iter": max_iter, "outliers": outliers, "pool": pool,
-              "screen_iter": screen_iter}
-    args = (key, x, weights, tol, reg_covar, row_tol, background, gross)
+    static, args = _batch_call(key, x, weights, num_components=num_components,
+                               num_restarts=num_restarts, init=init, max_iter=max_iter, tol=tol,
+                               reg_covar=reg_covar, outliers=outliers, pool=pool,
+                               row_tol=row_tol, screen_iter=screen_iter, background=background,
+                               gross=gross)
     # a program compiled here or shipped by another process (the Dask engine's) [N-80]
     out = em.loaded_call("fit_em_batch", args, static=static,
                          compiler_options=em.EM_COMPILER_OPTIONS)
@@ -201,6 +202,19 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     if out is None:
         out = _fit_em_batch_jit(*args, **static)
     return out
+
+
+def _batch_call(key, x, weights, *, num_components: int, num_restarts: int = 4,
+                init: str = "mixed", max_iter: int = 100, tol: float = em.THESIS_TOL,
+                reg_covar=None, outliers: bool = True, pool: int | None = None,
+                row_tol: float = 0.0, screen_iter: int = 0, background=None,
+                gross=None) -> tuple[dict, tuple]:
+    """``(static options, array arguments)`` of the program of a :func:`fit_em_batch` call
+    (its defaults): what the program is compiled, exported, shipped and looked up by."""
+    static = {"num_components": num_components, "num_restarts": num_restarts, "init": init,
+              "max_iter": max_iter, "outliers": outliers, "pool": pool,
+              "screen_iter": screen_iter}
+    return static, (key, x, weights, tol, reg_covar, row_tol, background, gross)
 
 
 def _batch_program(static: dict):
@@ -230,10 +244,11 @@ def compile_em_batch(key: Array, x: Array, weights: Array, *, num_components: in
     :func:`toapos.inference.em.load_program` and runs the same executable: the same numbers,
     bit for bit, without compiling.
     """
-    static = {"num_components": num_components, "num_restarts": num_restarts, "init": init,
-              "max_iter": max_iter, "outliers": outliers, "pool": pool,
-              "screen_iter": screen_iter}
-    args = (key, x, weights, tol, reg_covar, row_tol, background, gross)
+    static, args = _batch_call(key, x, weights, num_components=num_components,
+                               num_restarts=num_restarts, init=init, max_iter=max_iter, tol=tol,
+                               reg_covar=reg_covar, outliers=outliers, pool=pool,
+                               row_tol=row_tol, screen_iter=screen_iter, background=background,
+                               gross=gross)
     opts = em.EM_COMPILER_OPTIONS
     digest = em.program_key("fit_em_batch", args, static=static, compiler_options=opts)
     if em.has_program(digest):  # compiled or loaded here before: no compilation
@@ -466,11 +481,8 @@ def em_groups_stored(size: int, count: int, dim: int, num_components: int, *, se
     lets every worker read it from the cache instead of having one compile it [N-80]."""
     key, x, w, kw = _groups_program(size, count, dim, num_components, seed, num_restarts, init,
                                     max_iter, tol, reg_covar, outliers, row_tol, screen_iter)
-    static = {k: kw[k] for k in ("num_components", "num_restarts", "init", "max_iter",
-                                 "outliers", "screen_iter")}
-    args = (key, x, w, kw["tol"], kw["reg_covar"], kw["row_tol"], kw.get("background"),
-            kw.get("gross"))
-    return em.exported_stored("fit_em_batch", args, static={**static, "pool": None},
+    static, args = _batch_call(key, x, w, **kw)
+    return em.exported_stored("fit_em_batch", args, static=static,
                               compiler_options=em.EM_COMPILER_OPTIONS)
 
 
