@@ -1618,7 +1618,7 @@ def exported_call(name: str, fn, args: tuple, *, static: dict, compiler_options=
     digest = _export_key(name, args, static, compiler_options)
     call = _CALLS.get(digest)
     if call is None:
-        exp = exported_program(name, fn, args, static=static, compiler_options=compiler_options)
+        exp = _exported(_export_path(store, name, digest), digest, fn, args)
         call = _CALLS[digest] = jax.jit(exp.call, compiler_options=compiler_options)
     return call(*args)
 
@@ -1631,7 +1631,17 @@ def exported_program(name: str, fn, args: tuple, *, static: dict, compiler_optio
     if store is None or not _can_serialize():
         return None
     digest = _export_key(name, args, static, compiler_options)
-    path = store / f"{name}-{digest[:40]}.jaxexport"
+    return _exported(_export_path(store, name, digest), digest, fn, args)
+
+
+def _export_path(store, name: str, digest: str):
+    """The file of the exported program of ``name`` stored under ``digest`` in ``store``."""
+    return store / f"{name}-{digest[:40]}.jaxexport"
+
+
+def _exported(path, digest: str, fn, args):
+    """The exported program at ``path`` (:func:`_read_exported`), or ``fn`` traced, exported
+    and stored there."""
     exp = _read_exported(path, digest, args)
     if exp is None:
         exp = jax.export.export(jax.jit(fn))(*args)
@@ -1646,8 +1656,7 @@ def exported_stored(name: str, args: tuple, *, static: dict, compiler_options=No
     store = export_dir()
     if store is None or not _can_serialize():
         return False
-    digest = _export_key(name, args, static, compiler_options)
-    return (store / f"{name}-{digest[:40]}.jaxexport").is_file()
+    return _export_path(store, name, _export_key(name, args, static, compiler_options)).is_file()
 
 
 # ----------------------------------------------------------------------------------------------
