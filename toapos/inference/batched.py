@@ -307,40 +307,36 @@ def _fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     slots = pool_slots(num_groups * r, size) if pool is None else int(pool)
     tols = em.stopping_tol(tol, row_tol, jnp.sum(weights.astype(x.dtype), axis=1))
 
-    def finish(states0, of, slots):
-        """The (group ``of``) runs from ``states0`` to the end through the work queue, each
-        finished as :func:`toapos.inference.em.refit_settled` finishes it, its continuations
-        in the same queue (:func:`toapos.inference.em.refit_phases`, [N-75])."""
-        def run(states):
+    def settle(res, of):  # (2, P): the two starts of every run and where each continues
+        starts, active = jax.vmap(lambda r, xg, wg: em.refit_starts(
+            r, xg, wg, max_iter=max_iter))(res, x[of], weights[of])
+        return jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), (starts, active))
+
+    pick = jax.vmap(lambda p: em.select_best(p)[0], in_axes=1)
+    problems = jnp.repeat(jnp.arange(num_groups), r)
+    states0 = jax.vmap(lambda th: em._loop_start(th, max_iter))(theta0)
+    if 0 < screen_iter < max_iter and r > 1:
+        # the best restart of each group continues [N-59], with its continuations [N-75], in
+        # the screen's loop: one work queue compiled once
+        def run(states, of, limit, count):
             return em.iterate_pool(step, data, None, of, max_iter=max_iter, tol=tols,
+                                   pool=slots, states0=states, limit=limit, count=count)
+
+        lead = jnp.arange(num_groups)
+        best, objectives = em.screened_phases(
+            run, states0, num_groups, screen_iter=screen_iter, max_iter=max_iter,
+            settle=(lambda res: settle(res, lead)) if outliers else None,
+            pick=pick if outliers else None)
+    else:
+        def run(states):
+            return em.iterate_pool(step, data, None, problems, max_iter=max_iter, tol=tols,
                                    pool=slots, states0=states)
 
-        if not outliers:
-            return run(states0)
-
-        def settle(res):  # (2, P): the two starts of every run and where each continues
-            starts, active = jax.vmap(lambda r, xg, wg: em.refit_starts(
-                r, xg, wg, max_iter=max_iter))(res, x[of], weights[of])
-            return jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), (starts, active))
-
-        return em.refit_phases(run, states0, settle,
-                               jax.vmap(lambda p: em.select_best(p)[0], in_axes=1))
-
-    problems = jnp.repeat(jnp.arange(num_groups), r)
-    grouped = lambda t: jax.tree.map(  # noqa: E731
-        lambda a: a.reshape((num_groups, r) + a.shape[1:]), t)
-    if 0 < screen_iter < max_iter and r > 1:  # the best restart of each group continues [N-59]
-        first = grouped(em.iterate_pool(step, data, theta0, problems, max_iter=screen_iter,
-                                        tol=tols, pool=slots))
-        top, idx = jax.vmap(em.select_best)(first)
-        top = em.padded_trace(top, max_iter)  # continued in its continuations' loop
-        best = finish(jax.vmap(em._resume_state)(top, top.ok & ~top.converged),
-                      jnp.arange(num_groups),
-                      pool_slots(num_groups, size) if pool is None else pool)
-        objectives = first.objective.at[jnp.arange(num_groups), idx].set(best.objective)
-    else:
-        runs = grouped(finish(jax.vmap(lambda th: em._loop_start(th, max_iter))(theta0),
-                              problems, slots))
+        # every restart to the end, each finished as refit_settled finishes it, the
+        # continuations in the same queue (refit_phases, [N-75])
+        runs = run(states0) if not outliers else em.refit_phases(
+            run, states0, lambda res: settle(res, problems), pick)
+        runs = jax.tree.map(lambda a: a.reshape((num_groups, r) + a.shape[1:]), runs)
         best, _ = jax.vmap(em.select_best)(runs)
         objectives = runs.objective
     ll = jax.vmap(em.log_likelihood)(best.params, x, weights, best.background)

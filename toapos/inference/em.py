@@ -860,7 +860,8 @@ POOL_STAGES = 8
 
 
 def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
-                 pool: int | None = None, tail: int = 16, states0=None) -> EMResult:
+                 pool: int | None = None, tail: int = 16, states0=None, limit=None,
+                 count=None) -> EMResult:
     """:func:`iterate` for P problems through a work queue of ``pool`` slots [N-43].
 
     ``jax.vmap(iterate)`` runs every problem of a batch until the slowest one stops.  Here
@@ -888,6 +889,13 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
             (leading axis P), e.g. finished runs to continue (:func:`resume`'s states); a
             state that is already finished (:func:`_resume_state` where not active) is
             returned as it is, at the cost of one slot for one iteration.
+        limit: the iteration cap of this run (traced; default ``max_iter``, which is at least
+            ``limit`` and sizes the traces): one program runs the screening (``limit`` the
+            screen's iterations) and the continuations (``max_iter``) through the same loop
+            (:func:`toapos.inference.batched.fit_em_batch`, [N-59]).
+        count: the number of problems queued (traced; default P): only the first ``count``
+            run, the others are returned as ``states0``/``theta0`` have them (so a loop can
+            run P problems once and then the first G < P of a new set, [N-59]).
 
     Returns:
         :class:`EMResult` with a leading axis P (problem order).
@@ -898,7 +906,9 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
     if states0 is None:
         states0 = jax.vmap(lambda th: _loop_start(th, max_iter))(theta0)
     tols = jnp.broadcast_to(jnp.asarray(tol), (jax.tree.leaves(data)[0].shape[0],))
-    body = jax.vmap(lambda d, t, st: _loop_body(lambda th: step(d, th), max_iter, t)(st))
+    cap = max_iter if limit is None else limit
+    queued = num if count is None else jnp.minimum(count, num)
+    body = jax.vmap(lambda d, t, st: _loop_body(lambda th: step(d, th), cap, t)(st))
 
     def advance(carry):
         slot, state, nxt, out = carry
@@ -911,17 +921,20 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
         out = jax.tree.map(lambda o, n: o.at[jnp.where(fin, slot, num)].set(n, mode="drop"),
                            out, state)
         pos = nxt + jnp.cumsum(fin) - 1
-        refill = fin & (pos < num)
+        refill = fin & (pos < queued)
         slot = jnp.where(fin, jnp.where(refill, pos, num), slot)
         fresh = take(states0, jnp.clip(pos, 0, num - 1))
         state = jax.tree.map(lambda a, b: jnp.where(
             refill.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, state)
-        return slot, state, jnp.minimum(nxt + jnp.sum(fin), num), out
+        return slot, state, jnp.minimum(nxt + jnp.sum(fin), queued), out
 
     slot = jnp.arange(slots)
     state = take(states0, slot)
+    if count is not None:  # slots beyond the queue start empty: finished, writing nowhere
+        slot = jnp.where(slot < queued, slot, num)
+        state = state[:-1] + (state[-1] | (slot == num),)
     out = states0
-    nxt = jnp.asarray(slots)
+    nxt = jnp.minimum(slots, queued)
     sizes = [slots]
     while sizes[-1] // POOL_STAGES >= max(1, tail):
         sizes.append(sizes[-1] // POOL_STAGES)
@@ -931,7 +944,7 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
             slot, state = slot[keep], take(state, keep)
         until = sizes[i + 1] if i + 1 < len(sizes) else 0
         slot, state, nxt, out = lax.while_loop(
-            lambda c, until=until: (c[2] < num) | (jnp.sum(~c[1][-1]) > until), advance,
+            lambda c, until=until: (c[2] < queued) | (jnp.sum(~c[1][-1]) > until), advance,
             (slot, state, nxt, out))
     return _loop_result(out)
 
@@ -1354,6 +1367,87 @@ def refit_phases(run, states0, settle, pick) -> EMResult:
 
     results = lax.fori_loop(0, 3, phase, carry0)[3]
     return pick(results)
+
+
+def screened_phases(run, states0, num_groups: int, *, screen_iter: int, max_iter: int,
+                    settle=None, pick=None) -> tuple[EMResult, Array]:
+    """Restart screening [N-59] and the leaders' EM with its continuations [N-75] through one
+    loop, so a program compiles its EM loop (a work queue's stages and the step) once.
+
+    ``states0`` holds R loop states per group, group-major (problem ``g * R + r``).  Phase 0
+    runs every problem ``screen_iter`` iterations; each group's best (:func:`select_best`)
+    continues (:func:`_resume_state`: its state, count and trace) as one of G problems in the
+    first G places of the same P = G * R states (the others are not queued), ``max_iter`` in
+    all; with ``settle``/``pick`` that run is phase 0 of :func:`refit_phases` and phases 2-3
+    continue its starts (a) and (b).  The phases are a ``lax.fori_loop`` whose body calls
+    ``run`` once and then, under a ``lax.switch`` on the (unbatched) phase, makes the next
+    phase's states.  The fits are those of the screening run and :func:`refit_phases` of the
+    leaders run one after another (tested: ``fit_em_batch`` against ``fit_mixture``).
+
+    Args:
+        run: ``run(states, of, limit, count)`` -> the finished :class:`EMResult` of the first
+            ``count`` of the P states (the others as given), problem ``p`` on data set
+            ``of[p]``, at most ``limit`` iterations (:func:`iterate_pool`'s ``limit`` and
+            ``count``).
+        states0: P loop states (traces of ``max_iter + 1``).
+        num_groups: G (P a multiple of it).
+        screen_iter, max_iter: the screen's and the whole run's iteration caps.
+        settle, pick: as :func:`refit_phases` (on G leaders), or None (no background: the
+            leaders' run is the result).
+
+    Returns:
+        ``(best, objectives)``: ``(G,)`` best runs and ``(G, R)`` the screened runs'
+        objectives, each group's best replaced by its final one.
+    """
+    num = jax.tree.leaves(states0)[0].shape[0]
+    r = num // num_groups
+    take = lambda tree, i: jax.tree.map(lambda a: a[i], tree)  # noqa: E731
+    lead = jnp.arange(num_groups)
+    like = take(_loop_result(states0), lead)
+    pairs = jax.tree.map(lambda a: jnp.stack([a, a]), like)
+    screened_of = jnp.repeat(lead, r)  # phase 0's problems; then the G leaders in front
+    leaders_of = jnp.zeros_like(screened_of).at[:num_groups].set(lead)
+    carry0 = (states0, {"objectives": jnp.zeros((num_groups, r), like.objective.dtype),
+                        "index": jnp.zeros((num_groups,), jnp.argmax(jnp.zeros(2)).dtype),
+                        "starts": pairs, "active": jnp.zeros((2, num_groups), bool),
+                        "results": pairs})
+
+    def phase(i, carry):
+        states, kept = carry
+        first_phase = i == 0
+        out = run(states, jnp.where(first_phase, screened_of, leaders_of),
+                  jnp.where(first_phase, screen_iter, max_iter),
+                  jnp.where(first_phase, num, num_groups))
+        leaders = take(out, lead)
+
+        # each branch: the G runs the next phase continues (and where), and what it keeps
+        def screened():  # the best start of each group continues, max_iter in all
+            first = jax.tree.map(lambda a: a.reshape((num_groups, r) + a.shape[1:]), out)
+            top, idx = jax.vmap(select_best)(first)
+            return top, top.ok & ~top.converged, {**kept, "objectives": first.objective,
+                                                  "index": idx}
+
+        def main():  # the leaders' run: the result, or settled into its starts (a), (b)
+            if settle is None:
+                return leaders, jnp.zeros_like(leaders.ok), {
+                    **kept, "results": jax.tree.map(lambda p, v: p.at[0].set(v),
+                                                    kept["results"], leaders)}
+            starts, active = settle(leaders)
+            return take(starts, 0), active[0], {**kept, "starts": starts, "active": active}
+
+        def continued():  # start (a) (phase 2) or (b) (phase 3) finished; (b) next
+            results = jax.tree.map(lambda p, v: lax.dynamic_update_index_in_dim(
+                p, v, i - 2, 0), kept["results"], leaders)
+            return take(kept["starts"], 1), kept["active"][1], {**kept, "results": results}
+
+        branches = [screened, main] + ([] if settle is None else [continued])
+        res, active, kept = lax.switch(jnp.minimum(i, len(branches) - 1), branches)
+        nxt = jax.vmap(_resume_state)(res, active)
+        return jax.tree.map(lambda a, b: a.at[:num_groups].set(b), states, nxt), kept
+
+    kept = lax.fori_loop(0, 2 if settle is None else 4, phase, carry0)[1]
+    best = take(kept["results"], 0) if settle is None else pick(kept["results"])
+    return best, kept["objectives"].at[lead, kept["index"]].set(best.objective)
 
 
 def settled_em(step, states0, x: Array, weights: Array | None = None, *, max_iter: int,
