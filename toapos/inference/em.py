@@ -1645,23 +1645,42 @@ def _export_key(name: str, args, static: dict, compiler_options) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+def _frame(form: bytes, fields: list[str], payload: bytes) -> bytes:
+    """``payload`` framed as the cache's exported programs and the shipped executables are
+    stored: a format line, one line per field, the payload's SHA-256 and the payload."""
+    import hashlib
+
+    return (form + b"".join(f.encode() + b"\n" for f in fields)
+            + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
+
+
+def _unframe(blob, form: bytes, num_fields: int) -> tuple[list[str], bytes] | None:
+    """``(fields, payload)`` of bytes :func:`_frame` made, or None when they are not such bytes
+    (another format), truncated or corrupt (the checksum)."""
+    import hashlib
+
+    if not isinstance(blob, (bytes, bytearray)) or not blob.startswith(form):
+        return None
+    parts = bytes(blob[len(form):]).split(b"\n", num_fields + 1)
+    if len(parts) != num_fields + 2:
+        return None
+    *fields, checksum, payload = parts
+    if hashlib.sha256(payload).hexdigest().encode() != checksum:
+        return None
+    return [f.decode(errors="replace") for f in fields], payload
+
+
 def _read_exported(path, digest: str, args):
     """The exported program stored at ``path`` under ``digest``, or None when the file is
     missing, truncated, corrupt (its checksum), of another key or of other arguments."""
-    import hashlib
-
     try:
-        blob = path.read_bytes()
+        framed = _unframe(path.read_bytes(), _EXPORT_FORMAT, 1)
     except OSError:
         return None
-    head = _EXPORT_FORMAT + digest.encode() + b"\n"
-    payload = blob[len(head) + 65:]
-    if (not blob.startswith(head)
-            or blob[len(head):len(head) + 65] != hashlib.sha256(payload).hexdigest().encode()
-            + b"\n"):
+    if framed is None or framed[0] != [digest]:
         return None
     try:
-        exp = jax.export.deserialize(bytearray(payload))
+        exp = jax.export.deserialize(bytearray(framed[1]))
     except Exception:  # noqa: BLE001  (an entry JAX cannot read is traced again)
         return None
     leaves = jax.tree.leaves(args)
@@ -1674,13 +1693,10 @@ def _read_exported(path, digest: str, args):
 
 def _write_exported(path, digest: str, exp) -> None:
     """Store ``exp`` at ``path`` atomically (a failure leaves the cache as it was)."""
-    import hashlib
     import os
     import tempfile
 
-    payload = bytes(exp.serialize())
-    blob = (_EXPORT_FORMAT + digest.encode() + b"\n"
-            + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
+    blob = _frame(_EXPORT_FORMAT, [digest], bytes(exp.serialize()))
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
@@ -1845,7 +1861,6 @@ def ship_program(digest: str) -> bytes | None:
     host's fingerprint and a checksum; those it was loaded from, for a loaded one), or None
     when there is none to ship: not here, read from the persistent cache, or not
     serializable [N-80]."""
-    import hashlib
     import pickle
 
     from jax.experimental import serialize_executable
@@ -1859,9 +1874,7 @@ def ship_program(digest: str) -> bytes | None:
         body = pickle.dumps((bytes(payload), in_tree, out_tree))
     except Exception:  # noqa: BLE001  (not serializable here: the receivers compile)
         return None
-    blob = _SHIPPED[digest] = (
-        _SHIP_FORMAT + digest.encode() + b"\n" + _host_fingerprint().encode() + b"\n"
-        + hashlib.sha256(body).hexdigest().encode() + b"\n" + body)
+    blob = _SHIPPED[digest] = _frame(_SHIP_FORMAT, [digest, _host_fingerprint()], body)
     return blob
 
 
@@ -1880,21 +1893,17 @@ def load_program(blob: bytes | None) -> str | None:
     not such bytes, truncated or corrupt (its checksum), from a host of another fingerprint
     (machine, CPU flags, platform version), or JAX cannot deserialize it [N-80].  An
     executable already here is not loaded again."""
-    import hashlib
     import pickle
 
     from jax.experimental import serialize_executable
 
-    if not isinstance(blob, (bytes, bytearray)) or not blob.startswith(_SHIP_FORMAT):
+    framed = _unframe(blob, _SHIP_FORMAT, 2)
+    if framed is None:
         return None
-    head = blob[len(_SHIP_FORMAT):].split(b"\n", 3)
-    if len(head) != 4:
-        return None
-    digest, host, checksum, body = head[0].decode(errors="replace"), head[1], head[2], head[3]
+    (digest, host), body = framed
     if digest in _LOADED:
         return digest
-    if host != _host_fingerprint().encode() or hashlib.sha256(body).hexdigest().encode() \
-            != checksum:
+    if host != _host_fingerprint():
         return None
     _initialize_lapack()
     try:
