@@ -908,24 +908,28 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
     tols = jnp.broadcast_to(jnp.asarray(tol), (jax.tree.leaves(data)[0].shape[0],))
     cap = max_iter if limit is None else limit
     queued = num if count is None else jnp.minimum(count, num)
+    # the queue moves states as a few (rows, columns) arrays, one per dtype, not as the ~16
+    # leaves of a loop state: its selects, gathers and scatters compile once per array
+    pack, unpack, done_of = _state_packing(states0)
     body = jax.vmap(lambda d, t, st: _loop_body(lambda th: step(d, th), cap, t)(st))
+    packed0 = pack(states0)
+
+    def select(mask, a, b):
+        return tuple(jnp.where(mask[:, None], u, v) for u, v in zip(a, b, strict=True))
 
     def advance(carry):
         slot, state, nxt, out = carry
-        running = ~state[-1]
+        running = ~done_of(state)
         group = problem_data[jnp.minimum(slot, num - 1)]
-        moved = body(take(data, group), tols[group], state)
-        state = jax.tree.map(lambda a, b: jnp.where(
-            running.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), moved, state)
-        fin = (slot < num) & state[-1]  # also a state loaded finished (states0, [N-75])
-        out = jax.tree.map(lambda o, n: o.at[jnp.where(fin, slot, num)].set(n, mode="drop"),
-                           out, state)
+        state = select(running, pack(body(take(data, group), tols[group], unpack(state))),
+                       state)
+        fin = (slot < num) & done_of(state)  # also a state loaded finished (states0, [N-75])
+        out = tuple(o.at[jnp.where(fin, slot, num)].set(n, mode="drop")
+                    for o, n in zip(out, state, strict=True))
         pos = nxt + jnp.cumsum(fin) - 1
         refill = fin & (pos < queued)
         slot = jnp.where(fin, jnp.where(refill, pos, num), slot)
-        fresh = take(states0, jnp.clip(pos, 0, num - 1))
-        state = jax.tree.map(lambda a, b: jnp.where(
-            refill.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), fresh, state)
+        state = select(refill, take(packed0, jnp.clip(pos, 0, num - 1)), state)
         return slot, state, jnp.minimum(nxt + jnp.sum(fin), queued), out
 
     slot = jnp.arange(slots)
@@ -933,20 +937,49 @@ def iterate_pool(step, data, theta0, problem_data, *, max_iter: int, tol: float,
     if count is not None:  # slots beyond the queue start empty: finished, writing nowhere
         slot = jnp.where(slot < queued, slot, num)
         state = state[:-1] + (state[-1] | (slot == num),)
-    out = states0
+    state = pack(state)
+    out = packed0
     nxt = jnp.minimum(slots, queued)
     sizes = [slots]
     while sizes[-1] // POOL_STAGES >= max(1, tail):
         sizes.append(sizes[-1] // POOL_STAGES)
     for i, size in enumerate(sizes):
         if size < slot.shape[0]:  # the running slots (first by a stable sort) into ``size``
-            keep = jnp.argsort(state[-1], stable=True)[:size]
+            keep = jnp.argsort(done_of(state), stable=True)[:size]
             slot, state = slot[keep], take(state, keep)
         until = sizes[i + 1] if i + 1 < len(sizes) else 0
         slot, state, nxt, out = lax.while_loop(
-            lambda c, until=until: (c[2] < queued) | (jnp.sum(~c[1][-1]) > until), advance,
-            (slot, state, nxt, out))
-    return _loop_result(out)
+            lambda c, until=until: (c[2] < queued) | (jnp.sum(~done_of(c[1])) > until),
+            advance, (slot, state, nxt, out))
+    return _loop_result(unpack(out))
+
+
+def _state_packing(states):
+    """``(pack, unpack, done)`` for loop states with a leading axis (:func:`_loop_start`'s,
+    batched): ``pack`` lays every leaf of a dtype side by side in one ``(n, columns)`` array
+    (a tuple, one per dtype), ``unpack`` restores the tree (exactly: no arithmetic), ``done``
+    is the packed states' last entry (the done flags)."""
+    leaves, treedef = jax.tree.flatten(states)
+    kinds = list(dict.fromkeys(jnp.dtype(a.dtype) for a in leaves))
+    layout, width = [], dict.fromkeys(kinds, 0)
+    for a in leaves:  # (which array, first column, trailing shape) of each leaf
+        kind, size = kinds.index(jnp.dtype(a.dtype)), int(np.prod(a.shape[1:], dtype=int))
+        layout.append((kind, width[kinds[kind]], a.shape[1:], size))
+        width[kinds[kind]] += size
+    done_kind, done_col = layout[-1][0], layout[-1][1]
+
+    def pack(tree):
+        parts = [[] for _ in kinds]
+        for (kind, _, _, _), a in zip(layout, jax.tree.leaves(tree), strict=True):
+            parts[kind].append(a.reshape(a.shape[0], -1))
+        return tuple(p[0] if len(p) == 1 else jnp.concatenate(p, axis=1) for p in parts)
+
+    def unpack(arrays):
+        return jax.tree.unflatten(treedef, [
+            arrays[kind][:, col:col + size].reshape((arrays[kind].shape[0],) + shape)
+            for kind, col, shape, size in layout])
+
+    return pack, unpack, lambda arrays: arrays[done_kind][:, done_col]
 
 
 def trajectory(step, params0: MixtureParams, num_iter: int):
