@@ -56,9 +56,10 @@ _BATCH_ROWS = 1 << 19
 """Rows (groups x bucket size) per compiled call: bounds the memory of one batch."""
 
 
-MERGE_ROWS = 1 << 17
+MERGE_ROWS = 1 << 20
 """A bucket whose groups would cost at most this many extra padded rows in the next larger
-bucket is fitted there (:func:`merge_buckets`)."""
+bucket is fitted there (:func:`merge_buckets`): 2^20 rows of grouped EM (restarts included)
+take ~1 s on this machine's two cores, a compilation of a bucket's program 6-9 s [N-71]."""
 
 
 def bucket_size(n: int) -> int:
@@ -72,8 +73,9 @@ def merge_buckets(buckets: dict[int, list[int]], max_rows: int | None = None) ->
     Every bucket size is its own compiled program: a call traces it (about a second for the EM
     with restarts, on every run, the persistent cache included) and a first run compiles it
     (several seconds).  A bucket of ``n`` groups of size ``s`` moves into the next larger bucket
-    ``s'`` when the extra padding ``n (s' - s)`` is at most ``max_rows`` rows (2^17 rows of EM
-    cost a fraction of a second, less than one trace).  Smallest first, so moved groups can move
+    ``s'`` when the extra padding ``n (s' - s)`` is at most ``max_rows`` rows (2^20 rows of EM
+    cost about a second, a fraction of a first run's compilation; with the persistent cache a
+    stored program loads in well under a second).  Smallest first, so moved groups can move
     on.  The fits do not change: EM is padding-invariant (:mod:`toapos.inference.batched`).
 
     Args:
