@@ -155,8 +155,10 @@ def fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     slowest restart of the batch.  The best restart of each group is kept
     (:func:`toapos.inference.em.select_best`) after
     :func:`toapos.inference.em.refit_settled`'s finish [N-45, N-75], its continuations run
-    through the same queue in the same loop (:func:`toapos.inference.em.refit_phases`).  Same
-    fits as ``vmap`` of ``fit_em`` (tested).
+    through the same queue in the same loop (:func:`toapos.inference.em.refit_phases`); with
+    screening the screen runs in that queue too, its leaders continued in the first G of its
+    slots' problems (:func:`toapos.inference.em.screened_phases`, [N-59]).  Same fits as
+    ``vmap`` of ``fit_em`` (tested).
 
     Args:
         key: PRNG key, the same for every group (as ``fit_mixture(seed=...)`` uses it).
