@@ -556,3 +556,18 @@ def test_fit_bad_input_is_one_line_exit_2_nothing_written(cells, tmp_path, capsy
         assert expect in err, err
         assert out.read_text() == "earlier result"
         assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_batched_records_warn_of_collapsed_components_as_single_fits_do():
+    """A group whose fit collapses a component (40 tied rows, K = 3) carries fit_mixture's
+    warning in its record, word for word; the groups beside it carry none (the components'
+    eigenvalues of all groups in one call, each group's check its own)."""
+    rng = np.random.default_rng(2)
+    ties = np.r_[np.zeros(40), rng.normal(0, 1, 60)][:, None]
+    plain = [np.r_[rng.normal(0, 1, 70), rng.normal(9, 1, 30)][:, None] for _ in range(2)]
+    options = net._options(3, "em", 0, {"outliers": None, "num_restarts": 1})
+    records = net._batched_records([plain[0], ties, plain[1]], options, None)
+    one = net._fit_one(ties, options)
+    assert "collapsed" in one["warning"] and records[1]["warning"] == one["warning"]
+    assert "warning" not in records[0] and "warning" not in records[2]
+    assert all("warning" not in net._fit_one(x, options) for x in plain)

@@ -143,11 +143,18 @@ def _batched_records(groups: list[np.ndarray], options: dict, tick,
     """fit.json records of many groups by :func:`toapos.inference.batched.fit_em_groups`, the
     same fields (and the same collapsed-component warning) as :func:`_fit_one`."""
     from toapos.inference.batched import fit_em_groups
-    from toapos.inference.fit_result import information_criteria, warn_collapsed
+    from toapos.inference.fit_result import (
+        collapsed_components,
+        information_criteria,
+        warn_collapsed,
+    )
 
     outliers = options.get("outliers", "uniform")
     fits = fit_em_groups(groups, options["num_components"], tick=tick, **_batched_kw(options),
                          **({} if bucket is None else {"bucket": bucket[0], "batch": bucket[1]}))
+    fitted = [fit for fit in fits if "error" not in fit]  # one eigvalsh for all their components
+    smallest = iter(np.linalg.eigvalsh(np.stack([fit["covariances"] for fit in fitted]))[..., 0]
+                    if fitted else [])
     out = []
     for x, fit in zip(groups, fits, strict=True):
         n = int(len(x))
@@ -170,11 +177,12 @@ def _batched_records(groups: list[np.ndarray], options: dict, tick,
                                   "high": _json_floats(high)}
             if fit["num_gross_outliers"]:
                 record["num_gross_outliers"] = fit["num_gross_outliers"]
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", RuntimeWarning)
-            warn_collapsed(np.asarray(fit["covariances"]), np.asarray(fit["weights"]), n,
-                           fit["reg_covar"], "em")
-        if caught:
+        covs, weights, low = np.asarray(fit["covariances"]), np.asarray(fit["weights"]), \
+            next(smallest)
+        if collapsed_components(covs, weights, n, fit["reg_covar"], low):
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", RuntimeWarning)
+                warn_collapsed(covs, weights, n, fit["reg_covar"], "em", low)
             record["warning"] = str(caught[0].message)
         out.append(record)
     return out

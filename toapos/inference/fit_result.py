@@ -225,19 +225,22 @@ def validate_data(data, num_components: int) -> np.ndarray:
 
 
 def collapsed_components(covariances: np.ndarray, weights: np.ndarray, n: float,
-                         reg: float) -> list[int]:
-    """Components collapsed onto (almost) a single point: variance at the floor or < 1 row."""
-    eig = np.linalg.eigvalsh(covariances)[:, 0]
+                         reg: float, smallest: np.ndarray | None = None) -> list[int]:
+    """Components collapsed onto (almost) a single point: variance at the floor or < 1 row.
+
+    ``smallest``: the covariances' smallest eigenvalues ``(K,)`` when the caller has them (one
+    ``eigvalsh`` over the fits of many groups), else computed here."""
+    eig = np.linalg.eigvalsh(covariances)[:, 0] if smallest is None else smallest
     floor = max(10.0 * float(reg), 0.0)
     return [int(k) for k in np.flatnonzero((eig <= floor) | (weights * n < 1.0 + 1e-9))]
 
 
 def warn_collapsed(covariances: np.ndarray, weights: np.ndarray, n: float, reg: float,
-                   method: str) -> None:
+                   method: str, smallest: np.ndarray | None = None) -> None:
     """Warn (RuntimeWarning) when a component has collapsed (see :func:`collapsed_components`)."""
     import warnings
 
-    collapsed = collapsed_components(covariances, weights, n, reg)
+    collapsed = collapsed_components(covariances, weights, n, reg, smallest)
     if collapsed:
         warnings.warn(
             f"{method}: component(s) {collapsed} collapsed onto (nearly) a single point; their "
