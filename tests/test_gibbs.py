@@ -422,13 +422,17 @@ def test_mh_program_in_blocks_padded_and_with_the_moves_off():
     sizes = {"num_moves": 2, "move_w0": False, "num_rw": 0, "symmetric": False}
     padded = gibbs._pad_proposal(q, 3)
     assert padded.loc.shape == (3, q.loc.shape[1])
-    blocks = gibbs._run_blocks(keys, x, prior, start, padded, None, jnp.zeros(4), None,
+    # w0 None, as fit_gibbs_imh passes it without a background: the blocks after the first
+    # continue from None (no w0 draws), so a w0 array in the first call compiled it twice
+    before = gibbs._mwg_chains._cache_size()
+    blocks = gibbs._run_blocks(keys, x, prior, start, padded, None, None, None,
                                num_sweeps=600, block=200, sizes=sizes)
     for a, b in zip(jax.tree.leaves(blocks[0]), jax.tree.leaves(whole[0]), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
     np.testing.assert_array_equal(blocks[3], whole[3])
-    off = gibbs._run_blocks(keys, x, prior, start, padded, None, jnp.zeros(4), None,
+    off = gibbs._run_blocks(keys, x, prior, start, padded, None, None, None,
                             num_sweeps=600, block=200, sizes=sizes, moves_on=False)
+    assert gibbs._mwg_chains._cache_size() - before == 1  # one program for all six calls
     assert float(np.max(off[3])) == 0.0
     _assert_conjugate_k1(MixtureParams(*off[0]), x, prior)
 
