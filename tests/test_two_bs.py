@@ -87,8 +87,9 @@ def test_crlb_and_bound(results):
     # the flower re-arms the ambiguity at the petal minimum on the BS5-BS2 baseline (t = 36 s)
     assert sym["alpha"][35] == 0.5 and sym["alpha"][20] == 1.0
     # the velocity test (an option): the crossing at speed does not re-arm it
-    # 6 runs: the program of the velocity variant of test_run_and_write_outputs (one compile)
-    vel = st.run_two_bs(dataclasses.replace(CFG, close_speed=2.0, runs=6))
+    # CFG's 24 runs: the number of runs is an array shape and close_speed a traced value, so
+    # this is the fixture's compiled program (6 runs compiled one of their own)
+    vel = st.run_two_bs(dataclasses.replace(CFG, close_speed=2.0))
     np.testing.assert_array_equal(vel["alpha"][:18], 0.5)
     np.testing.assert_array_equal(vel["alpha"][18:], 1.0)
 
@@ -102,7 +103,9 @@ def test_disc_start_commits_the_bank_before_the_first_pair_change(results):
 
 
 def test_run_and_write_outputs(tmp_path, check_png):
-    result = st.run(dataclasses.replace(CFG, runs=6))
+    # CFG's 24 runs: every variant but the Gauss one (its own pseudo method, static) reuses
+    # the fixture's program
+    result = st.run(CFG)
     labels = [lab for lab, _, _ in result.variants]
     assert "init disc" in labels and any("velocity" in lab for lab in labels)
     path = st.write(result, tmp_path)
@@ -113,7 +116,7 @@ def test_run_and_write_outputs(tmp_path, check_png):
     for name in ("trajectory", "crlb", "weights", "rmse", "scatter", "cdf"):
         check_png(tmp_path / "figures" / f"two_bs_{name}.png")
     cfg = json.loads((tmp_path / "config.json").read_text())
-    assert cfg["config"]["runs"] == 6 and "dt" in cfg["not_from_thesis"]
+    assert cfg["config"]["runs"] == CFG.runs == 24 and "dt" in cfg["not_from_thesis"]
     assert cfg["config"]["init"] == "closest-bs" and cfg["config"]["close_speed"] is None
     summ = json.loads((tmp_path / "summary.json").read_text())
     assert summ["main"]["first_pair_change_s"] == 19.0
