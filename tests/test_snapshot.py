@@ -515,7 +515,10 @@ def test_maximum_likelihood_batch_skips_inactive_starts():
     active = jnp.ones(starts.shape[:2], bool).at[:, 1].set(jnp.arange(n) % 2 == 0)
     got = jax.jit(partial(st.maximum_likelihood_batch, stop=STOP, tail=8, pool=32))(
         y, specs, noise, starts, active=active)
-    odd = _VML(y, specs, noise, starts[:, [0, 2]])
+    # the multi-start over starts 0 and 2 alone, as starts (0, 2, 2): a repeated start ties
+    # with itself and the first of equal costs is kept, so the best is that of (0, 2), and the
+    # three-start program of _multistart_case serves (a two-start one compiled on its own)
+    odd = _VML(y, specs, noise, starts[:, [0, 2, 2]])
     want = jax.tree.map(lambda a, b: jnp.where(
         (jnp.arange(n) % 2 == 0).reshape((n,) + (1,) * (a.ndim - 1)), a, b), all_three, odd)
     np.testing.assert_allclose(got.theta, want.theta, atol=10 * STOP.step_tol)
