@@ -350,16 +350,18 @@ def test_segment_product_log_likelihood_equals_per_point_logs(data1d):
     p0 = _start(data1d, 3, 7)
     bg = jitted(em.default_background)(x)._replace(weight=jnp.asarray(0.05))
     _, ref_ll = jitted(em.e_step)(p0, x[:, None], jnp.asarray(mask, float), bg)
-    for chunk in (128, None):  # 7 blocks of 128 rows; one block (800 rows padded to 832)
-        for background in (bg, None):
-            sf, llf = STATS_1D(x, jnp.asarray(mask), p0, background, chunk=chunk)
-            ss, lls = STATS_1D(x, jnp.asarray(mask, float), p0, background, chunk=chunk)
-            np.testing.assert_allclose(sf, ss, rtol=1e-13, atol=1e-12)
-            np.testing.assert_allclose(llf, lls, rtol=1e-13)
-            want = jitted(em.log_likelihood)(p0, x, jnp.asarray(mask, float), background)
-            np.testing.assert_allclose(llf, want, rtol=1e-12)
-            if chunk is None and background is bg:
-                np.testing.assert_allclose(llf, ref_ll, rtol=1e-12)
+    # 7 blocks of 128 rows (the last ragged) without the background; one block (800 rows
+    # padded to 832) with it.  The blocking and the background are separate code paths of the
+    # pass, so the two cases cover both of each (every product compiled 8 programs, not 4)
+    for chunk, background in ((128, None), (None, bg)):
+        sf, llf = STATS_1D(x, jnp.asarray(mask), p0, background, chunk=chunk)
+        ss, lls = STATS_1D(x, jnp.asarray(mask, float), p0, background, chunk=chunk)
+        np.testing.assert_allclose(sf, ss, rtol=1e-13, atol=1e-12)
+        np.testing.assert_allclose(llf, lls, rtol=1e-13)
+        want = jitted(em.log_likelihood)(p0, x, jnp.asarray(mask, float), background)
+        np.testing.assert_allclose(llf, want, rtol=1e-12)
+        if background is bg:
+            np.testing.assert_allclose(llf, ref_ll, rtol=1e-12)
     # float32: 4 terms per point, 2^128 would overflow at runs of 64; the run length is 32
     assert em.segment_length(4, jnp.float32) == 32 and em.segment_length(4, jnp.float64) == 256
     assert em.segment_length(3, jnp.float32) == 64
@@ -735,7 +737,10 @@ def test_screened_restarts_continue_the_leader_exactly(data1d, background):
     tol = em.THESIS_TOL
     # every start run alone to the end, and each such run's settled result
     full, settled = jitted(_uninterrupted_runs)(x, inits, bg)
-    for s in (1, 10):  # the first iteration and the default [N-59]
+    # the first iteration and the default [N-59]; with the background the default alone: the
+    # screening (which start leads at s) is the same code with and without it, and each s
+    # compiles its own program
+    for s in ((10,) if background else (1, 10)):
         best, runs = RESTARTS(x, inits, max_iter=60, tol=tol, background=bg, screen_iter=s)
         at_s = np.asarray(full.objective_trace)[:, s]
         done = np.asarray(full.num_iterations) < s
