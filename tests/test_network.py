@@ -559,13 +559,14 @@ def test_fit_bad_input_is_one_line_exit_2_nothing_written(cells, tmp_path, capsy
 
 
 def test_batched_records_warn_of_collapsed_components_as_single_fits_do():
-    """A group whose fit collapses a component (40 tied rows, K = 3) carries fit_mixture's
+    """A group whose fit collapses a component (24 tied rows, K = 2) carries fit_mixture's
     warning in its record, word for word; the groups beside it carry none (the components'
-    eigenvalues of all groups in one call, each group's check its own)."""
+    eigenvalues of all groups in one call, each group's check its own).  Groups of 40-64
+    rows: the module's 64-row programs, compiled once."""
     rng = np.random.default_rng(2)
-    ties = np.r_[np.zeros(40), rng.normal(0, 1, 60)][:, None]
-    plain = [np.r_[rng.normal(0, 1, 70), rng.normal(9, 1, 30)][:, None] for _ in range(2)]
-    options = net._options(3, "em", 0, {"outliers": None, "num_restarts": 1})
+    ties = np.r_[np.zeros(24), rng.normal(0, 1, 40)][:, None]
+    plain = [np.r_[rng.normal(0, 1, 28), rng.normal(9, 1, 12)][:, None] for _ in range(2)]
+    options = net._options(2, "em", 3, {})
     records = net._batched_records([plain[0], ties, plain[1]], options, None)
     one = net._fit_one(ties, options)
     assert "collapsed" in one["warning"] and records[1]["warning"] == one["warning"]
