@@ -395,8 +395,12 @@ def dask_client(client=None, *, workers: int | None = None,
     env = {"JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu"), **_cache_env()}
     with dask.config.set({"distributed.worker.multiprocessing-method": "spawn",
                           "distributed.worker.daemon": False}):
+        # the workers' own log stays quiet up to CRITICAL: what fails in a task reaches this
+        # process as the task's exception (a lost worker as KilledWorker), and the shutdown
+        # race of a worker's last heartbeat with the closing scheduler logged an ERROR with a
+        # traceback after a finished fit (once in four runs of bench_groups)
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                               dashboard_address=None, env=env, silence_logs=40)
+                               dashboard_address=None, env=env, silence_logs=50)
     try:
         with Client(cluster) as c:
             yield c
