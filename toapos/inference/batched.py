@@ -59,7 +59,7 @@ _BATCH_ROWS = 1 << 19
 MERGE_ROWS = 1 << 20
 """A bucket whose groups would cost at most this many extra padded rows in the next larger
 bucket is fitted there (:func:`merge_buckets`): 2^20 rows of grouped EM (restarts included)
-take ~1 s on this machine's two cores, a compilation of a bucket's program 6-9 s [N-71]."""
+take ~1 s on this machine's two cores, a compilation of a bucket's program ~4 s [N-71]."""
 
 
 def bucket_size(n: int) -> int:
