@@ -1415,7 +1415,8 @@ def screened_phases(run, states0, num_groups: int, *, screen_iter: int, max_iter
     continue its starts (a) and (b).  The phases are a ``lax.fori_loop`` whose body calls
     ``run`` once and then, under a ``lax.switch`` on the (unbatched) phase, makes the next
     phase's states.  The fits are those of the screening run and :func:`refit_phases` of the
-    leaders run one after another (tested: ``fit_em_batch`` against ``fit_mixture``).
+    leaders run one after another, bit for bit (tests/test_batched_phases.py; and
+    ``fit_em_batch`` against ``fit_mixture`` per group).
 
     Args:
         run: ``run(states, of, limit, count)`` -> the finished :class:`EMResult` of the first
