@@ -92,6 +92,9 @@ def test_crlb_and_bound(results):
     vel = st.run_two_bs(dataclasses.replace(CFG, close_speed=2.0))
     np.testing.assert_array_equal(vel["alpha"][:18], 0.5)
     np.testing.assert_array_equal(vel["alpha"][18:], 1.0)
+    # three studies on one route: the bound and the noise-free solutions compiled once each
+    # (they were a new jit(vmap(lambda)) per call)
+    assert st._crlb_along._cache_size() == 1 and st._noise_free_solutions._cache_size() == 1
 
 
 def test_disc_start_commits_the_bank_before_the_first_pair_change(results):

@@ -347,6 +347,20 @@ def study_inputs(cfg: TwoBSConfig) -> tuple[tuple, dict, dict]:
     return args, kw, geometry
 
 
+# the study's post-processing programs, compiled once per process (not once per call)
+@jax.jit
+def _crlb_along(truth, s_xy, n_xy, R):
+    """sqrt(tr CRLB) of (5.20-5.22) at every epoch of the route."""
+    return jax.vmap(lambda th, s, n: fb.crlb_tof_tdoa(th, s, n, R)[0])(truth, s_xy, n_xy)
+
+
+@partial(jax.jit, static_argnums=(4, 5))
+def _noise_free_solutions(mu, R, s_xy, n_xy, lam: float, eps: float):
+    """The UT pseudo-measurements of the noise-free solutions (Fig. 5.3) at every epoch."""
+    return jax.vmap(lambda zz, s, n: fb.pseudo_measurements(zz, R, s, n, lam=lam, eps=eps)[0])(
+        mu, s_xy, n_xy)
+
+
 def run_two_bs(cfg: TwoBSConfig, *, quiet: bool = True) -> dict:
     """Run the study and return every array needed by the report (NumPy, float64).
 
@@ -371,23 +385,15 @@ def run_two_bs(cfg: TwoBSConfig, *, quiet: bool = True) -> dict:
 
     err_mmse = np.linalg.norm(out["mmse"][..., :2] - truth, axis=-1)
     err_sel = np.linalg.norm(out["selected"][..., :2] - truth, axis=-1)
-    crlb = np.asarray(
-        jax.jit(jax.vmap(lambda th, s, n: fb.crlb_tof_tdoa(th, s, n, R)[0]))(
-            jnp.asarray(truth), jnp.asarray(s_xy), jnp.asarray(n_xy)
-        )
-    )
+    crlb = np.asarray(_crlb_along(jnp.asarray(truth), jnp.asarray(s_xy), jnp.asarray(n_xy),
+                                  jnp.asarray(R)))
     true_modes, local_y = _true_modes(truth, s_xy, n_xy)
     # noise-free UT solutions of both modes (Fig. 5.3)
     mu = np.asarray(
         jax.vmap(fb.tof_tdoa_mean)(jnp.asarray(truth), jnp.asarray(s_xy), jnp.asarray(n_xy))
     )
-    nf = jax.jit(
-        jax.vmap(
-            lambda zz, s, n: fb.pseudo_measurements(
-                zz, R, s, n, lam=cfg.ut_lambda, eps=cfg.clip_eps
-            )[0]
-        )
-    )(jnp.asarray(mu), jnp.asarray(s_xy), jnp.asarray(n_xy))
+    nf = _noise_free_solutions(jnp.asarray(mu), jnp.asarray(R), jnp.asarray(s_xy),
+                               jnp.asarray(n_xy), cfg.ut_lambda, cfg.clip_eps)
     u1 = truth - s_xy
     u2 = truth - n_xy
     cosang = np.sum(u1 * u2, 1) / (np.linalg.norm(u1, axis=1) * np.linalg.norm(u2, axis=1))
