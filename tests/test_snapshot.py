@@ -513,8 +513,11 @@ def test_maximum_likelihood_batch_skips_inactive_starts():
     (y, specs, noise, starts), all_three = _multistart_case()
     n = len(y)
     active = jnp.ones(starts.shape[:2], bool).at[:, 1].set(jnp.arange(n) % 2 == 0)
+    # the inactive starts placed at the multi-start's optimum: were an unsolved start a
+    # candidate (its cost at the start), it would win where start 1 won (problem 1)
+    placed = starts.at[1::2, 1].set(all_three.theta[1::2])
     got = jax.jit(partial(st.maximum_likelihood_batch, stop=STOP, tail=8, pool=32))(
-        y, specs, noise, starts, active=active)
+        y, specs, noise, placed, active=active)
     # the multi-start over starts 0 and 2 alone, as starts (0, 2, 2): a repeated start ties
     # with itself and the first of equal costs is kept, so the best is that of (0, 2), and the
     # three-start program of _multistart_case serves (a two-start one compiled on its own)
