@@ -50,6 +50,14 @@ def test_ekf_tracks_and_reports_columns(rng):
     assert np.sqrt(np.mean(e**2)) < 10.0
     assert np.all(df["num_measurements"] + df["num_rejected"] == 4)  # tof + 3 toa
     assert df["num_rejected"].sum() <= 3 * 4  # a 0.99 gate: about 1 % false rejections
+    # a second call of the same shapes and options compiles nothing, the same track
+    from toapos.analysis import track as tr
+
+    link_cov, ekf = tr._ekf_programs(1, 0.99, "vector", 1, 1e-6)
+    sizes = (link_cov._cache_size(), ekf._cache_size())
+    again = track(meas, STATIONS, method="ekf", sigma_dl=3.0, sigma_ul=3.0)
+    assert (link_cov._cache_size(), ekf._cache_size()) == sizes and min(sizes) >= 1
+    pd.testing.assert_frame_equal(again, df)
 
 
 def test_ekf_gate_rejects_outlier(rng):

@@ -44,6 +44,7 @@ handled by per-step CV matrices.
 
 from __future__ import annotations
 
+import functools
 import math
 from functools import partial
 from typing import NamedTuple
@@ -285,11 +286,44 @@ def _check_coverage(ep: Epochs, table, idx, mask, model) -> None:
                          f"density for the {what} rows; fit those too or choose --kinds")
 
 
+@functools.cache
+def _ekf_programs(num_iter: int, gate_probability, gate, gate_max_misses, jitter: float):
+    """The Gaussian EKF's compiled programs for these options, built once per process: the
+    rows' link covariances and the filter over devices (a second ``track()`` of the same shapes
+    and options compiles nothing; a new ``jax.jit(jax.vmap(closure))`` per call compiled both
+    again)."""
+    import jax
+    import jax.numpy as jnp
+
+    from toapos.inference.kalman import extended_kalman_filter
+    from toapos.models import measurements as mm
+
+    link_cov = jax.jit(jax.vmap(lambda sp, dl, ul: mm.link_covariance(
+        sp, dl, ul, jnp.ones(sp.mask.shape[0]), jitter=jitter), in_axes=(0, None, None)))
+
+    def run(x0_, P0_, dyn_, R_, y_, spec_, m_, g_):
+        return extended_kalman_filter(
+            x0_, P0_, dyn_, mm.predict, R_, y_, spec_, m_, num_iter=num_iter,
+            gate_probability=gate_probability, gate=gate, gate_steps=g_,
+            gate_max_misses=gate_max_misses)
+
+    return link_cov, jax.jit(jax.vmap(run))
+
+
+@functools.cache
+def _smoother():
+    """The RTS smoother over devices, compiled once per process."""
+    import jax
+
+    from toapos.inference.kalman import rts_smoother
+
+    return jax.jit(jax.vmap(rts_smoother))
+
+
 def _track_ekf(m, stations, dev, ep, sig_dl, sig_ul, model, opts) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from toapos.inference.kalman import extended_kalman_filter, rts_smoother
     from toapos.inference.nlos_kalman import LinkModes, nlos_ekf
     from toapos.models import measurements as mm
     from toapos.models.dynamics import LinearDynamics
@@ -301,9 +335,10 @@ def _track_ekf(m, stations, dev, ep, sig_dl, sig_ul, model, opts) -> dict:
     spec = ep.spec._replace(mask=jnp.asarray(mask))
     ep = ep._replace(y=y, spec=spec)
     # one compiled program (run eagerly, each primitive of the covariance compiles alone)
-    R = np.asarray(jax.jit(jax.vmap(lambda sp, dl, ul: mm.link_covariance(
-        sp, dl, ul, jnp.ones(M), jitter=opts["jitter"]), in_axes=(0, None, None)))(
-        spec, jnp.asarray(np.full(S, sig_dl)), jnp.asarray(np.full(S, sig_ul))))
+    link_cov, ekf = _ekf_programs(opts["num_iter"], opts["gate_probability"], opts["gate"],
+                                  opts["gate_max_misses"], opts["jitter"])
+    R = np.asarray(link_cov(spec, jnp.asarray(np.full(S, sig_dl)),
+                            jnp.asarray(np.full(S, sig_ul))))
     if model is not None:
         kind_sigma = {"toa": sig_dl, "tof": math.hypot(sig_dl, sig_ul),
                       "tdoa": math.sqrt(2.0) * sig_dl, "aoa": 0.05, "rss": 6.0}
@@ -338,14 +373,8 @@ def _track_ekf(m, stations, dev, ep, sig_dl, sig_ul, model, opts) -> dict:
         T = dev.epoch.shape[1]
         gate_steps = jnp.broadcast_to(jnp.arange(T) >= opts["gate_warmup"], dev.epoch.shape)
 
-        def run(x0_, P0_, dyn_, R_, y_, spec_, m_, g_):
-            return extended_kalman_filter(
-                x0_, P0_, dyn_, mm.predict, R_, y_, spec_, m_, num_iter=opts["num_iter"],
-                gate_probability=opts["gate_probability"], gate=opts["gate"], gate_steps=g_,
-                gate_max_misses=opts["gate_max_misses"])
-
-        res = jax.jit(jax.vmap(run))(jnp.asarray(x0), jnp.asarray(P0), dyn, jnp.asarray(Rd),
-                            jnp.asarray(yd), specs, jnp.asarray(md), gate_steps)
+        res = ekf(jnp.asarray(x0), jnp.asarray(P0), dyn, jnp.asarray(Rd), jnp.asarray(yd),
+                  specs, jnp.asarray(md), gate_steps)
         acc = np.asarray(res.accepted)
         status = np.where(acc.any(-1), 0, np.where(md.any(-1), 3, 1))
         out = {"num_measurements": acc.sum(-1), "num_rejected": (md & ~acc).sum(-1)}
@@ -385,9 +414,8 @@ def _track_ekf(m, stations, dev, ep, sig_dl, sig_ul, model, opts) -> dict:
     result = {"mean": np.asarray(res.filtered_means), "cov": np.asarray(res.filtered_covs),
               "status": status, **out}
     if opts["smooth"]:
-        sm = jax.jit(jax.vmap(rts_smoother))(res.filtered_means, res.filtered_covs,
-                                             res.predicted_means, res.predicted_covs,
-                                             jnp.asarray(F), jnp.asarray(breaks))
+        sm = _smoother()(res.filtered_means, res.filtered_covs, res.predicted_means,
+                         res.predicted_covs, jnp.asarray(F), jnp.asarray(breaks))
         result["smooth"] = np.asarray(sm.smoothed_means)
     return result
 
