@@ -319,23 +319,20 @@ def _fit_em_batch(key: Array, x: Array, weights: Array, *, num_components: int,
     pick = jax.vmap(lambda p: em.select_best(p)[0], in_axes=1)
     problems = jnp.repeat(jnp.arange(num_groups), r)
     states0 = jax.vmap(lambda th: em._loop_start(th, max_iter))(theta0)
+
+    def run(states, of=problems, limit=None, count=None):  # the work queue [N-43]
+        return em.iterate_pool(step, data, None, of, max_iter=max_iter, tol=tols, pool=slots,
+                               states0=states, limit=limit, count=count)
+
     if 0 < screen_iter < max_iter and r > 1:
         # the best restart of each group continues [N-59], with its continuations [N-75], in
         # the screen's loop: one work queue compiled once
-        def run(states, of, limit, count):
-            return em.iterate_pool(step, data, None, of, max_iter=max_iter, tol=tols,
-                                   pool=slots, states0=states, limit=limit, count=count)
-
         lead = jnp.arange(num_groups)
         best, objectives = em.screened_phases(
             run, states0, num_groups, screen_iter=screen_iter, max_iter=max_iter,
             settle=(lambda res: settle(res, lead)) if outliers else None,
             pick=pick if outliers else None)
     else:
-        def run(states):
-            return em.iterate_pool(step, data, None, problems, max_iter=max_iter, tol=tols,
-                                   pool=slots, states0=states)
-
         # every restart to the end, each finished as refit_settled finishes it, the
         # continuations in the same queue (refit_phases, [N-75])
         runs = run(states0) if not outliers else em.refit_phases(
